@@ -1,0 +1,324 @@
+"""The ``invaders`` command line.
+
+Commands of this package are defined here; other packages add theirs through the
+``invaders.commands`` entry-point group (a callable that takes the subparsers object), so that
+``collector`` never imports ``models`` or ``analysis``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from importlib import metadata
+from pathlib import Path
+
+from collector.env import ACTION_NAMES, EnvConfig
+from collector.errors import InvadersError
+
+ACTION_ABBREV = ("NO", "FI", "RI", "LE", "RF", "LF")
+
+
+def _env_config(args: argparse.Namespace) -> EnvConfig:
+    return EnvConfig(
+        repeat_action_probability=args.sticky,
+        decision_interval=args.decision_interval,
+        max_episode_frames=args.max_frames,
+    )
+
+
+def _add_env_options(p: argparse.ArgumentParser) -> None:
+    d = EnvConfig()
+    g = p.add_argument_group("environment (recorded in the file)")
+    g.add_argument(
+        "--sticky",
+        type=float,
+        default=d.repeat_action_probability,
+        metavar="P",
+        help="sticky-action probability (default %(default)s)",
+    )
+    g.add_argument(
+        "--decision-interval",
+        type=int,
+        default=d.decision_interval,
+        metavar="N",
+        help="frames between action changes (default %(default)s)",
+    )
+    g.add_argument(
+        "--max-frames",
+        type=int,
+        default=d.max_episode_frames,
+        metavar="N",
+        help="truncate episodes after N frames (default %(default)s)",
+    )
+
+
+# -- scripted -----------------------------------------------------------------------------------
+def cmd_scripted(args: argparse.Namespace) -> int:
+    from collector.scripted import print_episode, record_scripted
+
+    results = record_scripted(
+        args.policy,
+        args.out,
+        episodes=args.episodes,
+        epsilon=args.epsilon,
+        seed=args.seed,
+        config=_env_config(args),
+        store_frames=not args.no_frames,
+        overwrite=args.overwrite,
+        fps=args.fps,
+        on_episode=print_episode,
+    )
+    frames = sum(r.frames for r in results)
+    print(f"wrote {args.out}: {len(results)} episodes, {frames} frames")
+    return 0
+
+
+# -- replay -------------------------------------------------------------------------------------
+def cmd_replay(args: argparse.Namespace) -> int:
+    from collector.recording import Recording
+    from collector.replay import replay_episode, version_warnings, write_frames
+
+    with Recording(args.file) as rec:
+        rec.check_rom()
+        for warning in version_warnings(rec):
+            print(f"warning: {warning}", file=sys.stderr)
+        if args.write_frames:
+            results = write_frames(rec, args.write_frames, overwrite=args.overwrite)
+            for r in results:
+                print(f"episode {r.episode.name}  {r.frames} frames  ok")
+            print(f"wrote {args.write_frames} with frames")
+            return 0
+        episodes = [rec.episode(args.episode)] if args.episode is not None else rec.episodes
+        failed = 0
+        from collector.env import FrameStepper
+
+        stepper = FrameStepper(rec.env_config)
+        try:
+            for ep in episodes:
+                r = replay_episode(ep, stepper, check_frames=args.verify)
+                what = (
+                    f"ok (reward, lives, RAM on every frame; {r.checkpoints} screen checkpoints"
+                    f"{'; every stored frame' if args.verify and ep.has_frames else ''})"
+                    if r.ok
+                    else str(r.divergence)
+                )
+                fps = r.frames / r.seconds if r.seconds else 0.0
+                print(
+                    f"episode {ep.name}  seed {ep.seed}  score {ep.score}  {ep.length} frames  "
+                    f"{what}  [{fps:,.0f} frames/s]"
+                )
+                failed += not r.ok
+        finally:
+            stepper.close()
+        if failed:
+            print(f"{failed} of {len(episodes)} episodes diverged from {rec.path}", file=sys.stderr)
+            return 1
+        return 0
+
+
+# -- inspect ------------------------------------------------------------------------------------
+def cmd_inspect(args: argparse.Namespace) -> int:
+    import json
+
+    from collector.recording import Recording, episode_summary, find_recordings
+
+    files, journals = find_recordings(args.path)
+    rows = []
+    for path in files:
+        with Recording(path) as rec:
+            rows.extend(episode_summary(ep) for ep in rec)
+    if args.json:
+        print(json.dumps({"episodes": rows, "unfinished": [str(j) for j in journals]}, indent=2))
+        return 0
+    header = [
+        "file",
+        "ep",
+        "source",
+        "player",
+        "seed",
+        "score",
+        "shaped",
+        "frames",
+        "steps",
+        "status",
+        " ".join(f"{a}%" for a in ACTION_ABBREV),
+    ]
+    table = []
+    for r in rows:
+        steps = max(int(r["agent_steps"]), 1)
+        hist = " ".join(f"{100 * c / steps:3.0f}" for c in r["actions"].values())
+        table.append(
+            [
+                _short(str(r["file"])),
+                r["episode"],
+                r["source"],
+                r["player"],
+                r["seed"],
+                r["score"],
+                f"{r['shaped_score']:g}",
+                r["length"],
+                r["agent_steps"],
+                r["status"],
+                hist,
+            ]
+        )
+    _print_table(header, table)
+    if rows:
+        scores = [int(r["score"]) for r in rows]
+        print(
+            f"{len(rows)} episodes in {len(files)} files; mean score {sum(scores) / len(rows):.1f}"
+        )
+        legend = ", ".join(f"{a}={n}" for a, n in zip(ACTION_ABBREV, ACTION_NAMES, strict=True))
+        print(f"actions: % of agent steps; {legend}")
+    for j in journals:
+        print(f"unfinished session: {j} (run 'invaders recover {j}')")
+    return 0
+
+
+def _short(path: str) -> str:
+    cwd = os.getcwd() + os.sep
+    return path[len(cwd) :] if path.startswith(cwd) else path
+
+
+def _print_table(header: list[str], rows: list[list[object]]) -> None:
+    cells = [[str(c) for c in row] for row in [header, *rows]]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    for row in cells:
+        print("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+
+
+# -- recover ------------------------------------------------------------------------------------
+def cmd_recover(args: argparse.Namespace) -> int:
+    from collector.journal import journal_path
+    from collector.recording import recover
+
+    contents = recover(args.file, overwrite=args.overwrite)
+    out = Path(args.file)
+    if out.name.endswith(".journal"):
+        out = out.with_name(out.name.removesuffix(".journal"))
+    partial = sum(ep.end is None for ep in contents.episodes)
+    print(
+        f"recovered {out}: {len(contents.episodes)} episodes"
+        f" ({partial} interrupted mid-episode, kept up to its last saved block)"
+        + (
+            f"; dropped {contents.damaged_bytes} bytes of a torn last write"
+            if contents.damaged_bytes
+            else ""
+        )
+        + ("" if not contents.closed else "; the session had closed cleanly")
+    )
+    assert not journal_path(out).exists()
+    return 0
+
+
+# -- parser -------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    from collector.scripted import POLICIES
+
+    parser = argparse.ArgumentParser(
+        prog="invaders",
+        description="Record people playing Atari Space Invaders, train agents that play like "
+        "them, and compare the two.",
+    )
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    p = sub.add_parser(
+        "scripted",
+        help="record episodes of a scripted baseline player",
+        description="Record episodes of a scripted player (thesis 3.2-3.3) in the "
+        "same format as human sessions.",
+    )
+    p.add_argument("policy", choices=sorted(POLICIES), help="which scripted player")
+    p.add_argument("--episodes", type=int, default=1, help="episodes to play (default 1)")
+    p.add_argument(
+        "--epsilon",
+        type=float,
+        default=0.0,
+        help="probability of a random action at each agent step (default 0)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of episode 0; episode i uses seed+i")
+    p.add_argument("--out", required=True, help="recording file to create (.h5)")
+    p.add_argument("--no-frames", action="store_true", help="do not store RGB frames")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.add_argument(
+        "--fps",
+        type=float,
+        default=None,
+        help="pace the game at this many frames/s (default: as fast as possible)",
+    )
+    _add_env_options(p)
+    p.set_defaults(func=cmd_scripted)
+
+    p = sub.add_parser(
+        "replay",
+        help="re-simulate a recording headless and verify it",
+        description="Re-simulate every episode from its seed and actions and "
+        "compare reward, lives and RAM on every frame and the screen at each "
+        "checkpoint. Exits 1 if any episode diverges.",
+    )
+    p.add_argument("file", help="recording file (.h5)")
+    p.add_argument(
+        "--verify",
+        action="store_true",
+        help="also compare every stored RGB frame with the re-simulated screen",
+    )
+    p.add_argument("--episode", type=int, default=None, help="only this episode")
+    p.add_argument(
+        "--write-frames",
+        metavar="OUT",
+        default=None,
+        help="write a copy of FILE with re-simulated RGB frames (for --no-frames files)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.set_defaults(func=cmd_replay)
+
+    p = sub.add_parser(
+        "inspect",
+        help="list the episodes of recordings",
+        description="A table of episodes: source, player, seed, score, shaped "
+        "score, length and the agent-step action histogram.",
+    )
+    p.add_argument("path", help="a recording file or a folder of them")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser(
+        "recover",
+        help="finish the recording of an interrupted session",
+        description="Build FILE from FILE.journal, keeping every finished "
+        "episode and all but the last fraction of a second of the last one.",
+    )
+    p.add_argument("file", help="the recording (x.h5) or its journal (x.h5.journal)")
+    p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
+    p.set_defaults(func=cmd_recover)
+
+    for ep in metadata.entry_points(group="invaders.commands"):
+        ep.load()(sub)
+    return parser
+
+
+def _version() -> str:
+    from collector.schema import invaders_version
+
+    return f"invaders {invaders_version()}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except InvadersError as exc:
+        print(f"invaders: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("invaders: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,265 @@
+"""Headless, seeded replay: re-simulate a recording from seed + actions + env config and check
+it against what was recorded (every frame's reward, lives, frame number and RAM; the screen at
+each hash checkpoint; optionally every stored frame)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import ale_py
+import numpy as np
+
+from collector.env import FrameStepper, screen_hash
+from collector.errors import InvadersError
+from collector.journal import journal_path
+from collector.recording import Episode, Recording, RecordingWriter
+from collector.schema import CHUNK_FRAMES, RESET_FRAME
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """The first frame at which a replay differs from the recording (-1: right after reset)."""
+
+    frame: int
+    what: str
+
+    def __str__(self) -> str:
+        where = "right after reset" if self.frame == RESET_FRAME else f"at frame {self.frame}"
+        return f"diverged {where}: {self.what}"
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    episode: Episode
+    frames: int  # frames re-simulated
+    checkpoints: int  # screen hashes compared
+    divergence: Divergence | None
+    seconds: float
+
+    @property
+    def ok(self) -> bool:
+        return self.divergence is None
+
+
+FrameCallback = Callable[[int, FrameStepper], None]
+
+
+def replay_episode(
+    episode: Episode,
+    stepper: FrameStepper | None = None,
+    *,
+    check_frames: bool = False,
+    on_frame: FrameCallback | None = None,
+) -> ReplayResult:
+    """Re-simulate one episode and compare it with the recording.
+
+    Args:
+        episode: the recorded episode.
+        stepper: a stepper for the recording's env config (made if not given; pass one to
+            reuse it across episodes).
+        check_frames: also compare every stored RGB frame with the re-simulated screen.
+        on_frame: called after each re-simulated frame as ``on_frame(i, stepper)``.
+    """
+    t0 = time.perf_counter()
+    rec = episode.recording
+    cfg = rec.env_config
+    own = stepper is None
+    stepper = stepper or FrameStepper(cfg)
+    try:
+        actions = episode.actions
+        n = len(actions)
+        k = cfg.decision_interval
+        latched = actions[np.arange(n) - np.arange(n) % k] if n else actions
+        off_beat = np.flatnonzero(actions != latched)
+        wanted = dict(episode.checkpoints)
+        stored = episode.frames if (check_frames and episode.has_frames) else None
+
+        ram = np.empty((n, 128), dtype=np.uint8)
+        rewards = np.empty(n, dtype=np.int64)
+        lives = np.empty(n, dtype=np.int64)
+        frame_number = np.empty(n, dtype=np.int64)
+        mismatched_screens: list[int] = []
+        stepper.reset(episode.seed)
+        first: Divergence | None = None
+        if not np.array_equal(stepper.ram, episode.reset_ram):
+            first = Divergence(RESET_FRAME, _ram_difference(episode.reset_ram, stepper.ram))
+        elif RESET_FRAME in wanted and screen_hash(stepper.screen()) != wanted[RESET_FRAME]:
+            first = Divergence(RESET_FRAME, "the screen differs from the recorded hash")
+        ended_at = n
+        terminated = truncated = False
+        step, ale = stepper.step, stepper.ale
+        batch = None
+        for i in range(n if first is None else 0):
+            rewards[i], terminated, truncated = step(int(actions[i]))
+            ram[i] = stepper.ram
+            lives[i] = stepper.lives
+            frame_number[i] = ale.getEpisodeFrameNumber()
+            if i in wanted and screen_hash(stepper.screen()) != wanted[i]:
+                mismatched_screens.append(i)
+            if stored is not None:
+                if i % CHUNK_FRAMES == 0:
+                    batch = stored[i : i + CHUNK_FRAMES]
+                if not np.array_equal(batch[i % CHUNK_FRAMES], stepper.screen()):
+                    mismatched_screens.append(i)
+            if on_frame is not None:
+                on_frame(i, stepper)
+            if (terminated or truncated) and i < n - 1:
+                ended_at = i + 1
+                break
+        if first is None:
+            first = _first_difference(
+                episode, off_beat, rewards, lives, frame_number, ram, mismatched_screens, ended_at
+            )
+        recorded_end = (episode.terminated, episode.truncated)
+        replayed_end = (bool(terminated), bool(truncated))
+        if first is None and episode.complete and n and replayed_end != recorded_end:
+            first = Divergence(
+                n - 1,
+                f"the ending differs (terminated, truncated: recorded "
+                f"{recorded_end}, replayed {replayed_end})",
+            )
+        return ReplayResult(episode, ended_at, len(wanted), first, time.perf_counter() - t0)
+    finally:
+        if own:
+            stepper.close()
+
+
+def _ram_difference(recorded: np.ndarray, replayed: np.ndarray) -> str:
+    addr = int(np.flatnonzero(recorded != replayed)[0])
+    return f"RAM differs (address {addr}: recorded {recorded[addr]}, replayed {replayed[addr]})"
+
+
+def _first_difference(
+    ep: Episode,
+    off_beat: np.ndarray,
+    rewards: np.ndarray,
+    lives: np.ndarray,
+    frame_number: np.ndarray,
+    ram: np.ndarray,
+    screens: list[int],
+    ended_at: int,
+) -> Divergence | None:
+    """The earliest of all per-frame differences, with what differed."""
+    m = ended_at
+    candidates: list[Divergence] = []
+    if off_beat.size:
+        i = int(off_beat[0])
+        candidates.append(
+            Divergence(i, f"the action changes off a decision frame (recorded {ep.actions[i]})")
+        )
+    for name, recorded, replayed in (
+        ("game reward", ep.rewards[:m], rewards[:m]),
+        ("lives", ep.lives[:m], lives[:m]),
+        ("frame number", ep.frame_number[:m], frame_number[:m]),
+    ):
+        bad = np.flatnonzero(recorded != replayed)
+        if bad.size:
+            i = int(bad[0])
+            candidates.append(
+                Divergence(i, f"{name} differs (recorded {recorded[i]}, replayed {replayed[i]})")
+            )
+    bad_rows = np.flatnonzero((ep.ram[:m] != ram[:m]).any(axis=1))
+    if bad_rows.size:
+        i = int(bad_rows[0])
+        candidates.append(Divergence(i, _ram_difference(ep.ram[i], ram[i])))
+    if screens:
+        candidates.append(Divergence(screens[0], "the screen differs from the recording"))
+    if ended_at < ep.length:
+        candidates.append(
+            Divergence(
+                ended_at - 1,
+                f"the game ended after {ended_at} frames; the recording has {ep.length}",
+            )
+        )
+    return min(candidates, key=lambda d: d.frame) if candidates else None
+
+
+def version_warnings(rec: Recording) -> list[str]:
+    """Why a replay might diverge, other than a changed recording."""
+    out = []
+    if rec.metadata.get("ale_py_version") != ale_py.__version__:
+        out.append(
+            f"{rec.path} was recorded with ale-py {rec.metadata.get('ale_py_version')}; "
+            f"this is {ale_py.__version__}, so emulation may differ"
+        )
+    return out
+
+
+def write_frames(rec: Recording, out: str, *, overwrite: bool = False) -> list[ReplayResult]:
+    """Re-simulate ``rec`` and write a copy of it with RGB frames (for ``--no-frames`` files).
+
+    Everything but ``frames`` is copied from the recording; the re-simulation is verified as it
+    goes, and nothing is written if it diverges.
+    """
+    rec.check_rom()
+    header = {
+        k: v
+        for k, v in rec.metadata.items()
+        if k not in ("has_frames", "finalised", "episode_count")
+    }
+    header["frames_rebuilt_from"] = str(rec.path)
+    writer = RecordingWriter(out, header, store_frames=True, overwrite=overwrite)
+    stepper = FrameStepper(rec.env_config)
+    results = []
+    try:
+        for ep in rec:
+            writer.begin_episode(
+                ep.seed,
+                ep.reset_lives,
+                ep.reset_ram,
+                _reset_screen(stepper, ep.seed),
+                **_extra_attrs(ep),
+            )
+            keys, times = ep.keys, ep.time
+
+            def record(i: int, s: FrameStepper, keys=keys, times=times, ep=ep) -> None:
+                writer.add_frame(
+                    int(ep.actions[i]),
+                    int(keys[i]),
+                    int(ep.rewards[i]),
+                    s.lives,
+                    s.frame_number,
+                    s.ram,
+                    float(times[i]),
+                    s.screen(),
+                )
+
+            result = replay_episode(ep, stepper, on_frame=record)
+            results.append(result)
+            if not result.ok:
+                raise InvadersError(f"episode {ep.name} {result.divergence}; no file was written")
+            if ep.complete:
+                writer.end_episode(ep.terminated, ep.truncated, stepper.screen())
+            else:
+                writer.close()  # an interrupted episode stays marked as such
+                return results
+        writer.close()
+        return results
+    except BaseException:
+        writer.abandon()
+        journal_path(writer.path).unlink(missing_ok=True)
+        raise
+    finally:
+        stepper.close()
+
+
+def _reset_screen(stepper: FrameStepper, seed: int) -> np.ndarray:
+    stepper.reset(seed)
+    return stepper.screen()
+
+
+def _extra_attrs(ep: Episode) -> dict[str, object]:
+    derived = {
+        "seed",
+        "reset_lives",
+        "score",
+        "shaped_score",
+        "length",
+        "agent_steps",
+        "terminated",
+        "truncated",
+        "complete",
+    }
+    return {k: v for k, v in ep.attrs.items() if k not in derived}

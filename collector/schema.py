@@ -1,0 +1,77 @@
+"""Recording format version 1: the names and types that are the public contract.
+
+The README documents every field; this module is where the code gets them from.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import re
+from importlib import metadata
+
+import ale_py
+import gymnasium
+import numpy as np
+
+from collector.env import RAM_SIZE, EnvConfig, rom_md5
+from collector.errors import InvadersError
+
+FORMAT_NAME = "invaders-lab recording"
+SCHEMA_VERSION = 1
+#: Frames per HDF5 chunk of ``frames`` and per journal block: 32 frames = 0.53 s at 60 fps, so a
+#: killed session loses less than a second.
+CHUNK_FRAMES = 32
+#: A screen-hash checkpoint every this many frames (plus the reset screen and the last frame).
+CHECKPOINT_EVERY = 60
+#: zlib/gzip level for ``frames`` (level 4: ~1.1 KB/frame at ~1,400 frames/s on one core).
+FRAME_COMPRESSION_LEVEL = 4
+#: Frame index that stands for the screen right after reset in ``checkpoint_frames``.
+RESET_FRAME = -1
+
+#: Per-frame datasets of an episode other than ``frames``: name -> (dtype, trailing shape).
+COLUMNS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
+    "actions": (np.dtype("u1"), ()),
+    "keys": (np.dtype("u1"), ()),
+    "rewards": (np.dtype("<i2"), ()),
+    "lives": (np.dtype("u1"), ()),
+    "frame_number": (np.dtype("<i4"), ()),
+    "time": (np.dtype("<f8"), ()),
+    "ram": (np.dtype("u1"), (RAM_SIZE,)),
+}
+
+_SOURCE = re.compile(r"^(human|scripted:[\w.\-]+|agent:[\w.\-/]+)$")
+
+
+def invaders_version() -> str:
+    try:
+        return metadata.version("invaders-lab")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def make_header(config: EnvConfig, source: str, player: str) -> dict[str, object]:
+    """Root attributes of a new recording.
+
+    Args:
+        source: ``human``, ``scripted:<policy>`` or ``agent:<name>``.
+        player: who played: a participant id, or the policy/agent name.
+    """
+    if not _SOURCE.match(source):
+        raise InvadersError(
+            f"source {source!r} must be 'human', 'scripted:<policy>' or 'agent:<name>'"
+        )
+    if not player or not player.strip():
+        raise InvadersError("the player name must not be empty")
+    now = _dt.datetime.now(_dt.UTC).replace(microsecond=0)
+    return {
+        "format": FORMAT_NAME,
+        "schema_version": SCHEMA_VERSION,
+        "env_config": config.to_json(),
+        "ale_py_version": ale_py.__version__,
+        "gymnasium_version": gymnasium.__version__,
+        "rom_md5": rom_md5(config.game),
+        "player": player.strip(),
+        "created": now.isoformat(),
+        "source": source,
+        "invaders_version": invaders_version(),
+    }

@@ -1,0 +1,50 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from collector.env import EnvConfig
+from collector.scripted import record_scripted
+
+# Short episodes keep the suite fast; truncation is part of what is recorded and replayed.
+SHORT = EnvConfig(max_episode_frames=700)
+
+
+@pytest.fixture(scope="session")
+def short_config() -> EnvConfig:
+    return SHORT
+
+
+@pytest.fixture(scope="session")
+def recording_path(tmp_path_factory) -> Path:
+    """Two short shield_shoot episodes with frames (read-only: copy before changing)."""
+    path = tmp_path_factory.mktemp("rec") / "shield_shoot.h5"
+    record_scripted("shield_shoot", str(path), episodes=2, epsilon=0.1, seed=7, config=SHORT)
+    return path
+
+
+@pytest.fixture(scope="session")
+def noframes_path(tmp_path_factory) -> Path:
+    """The same session as ``recording_path`` recorded without frames."""
+    path = tmp_path_factory.mktemp("rec") / "shield_shoot_noframes.h5"
+    record_scripted(
+        "shield_shoot", str(path), episodes=2, epsilon=0.1, seed=7, config=SHORT, store_frames=False
+    )
+    return path
+
+
+def run_cli(
+    *args: str, cwd: Path | None = None, timeout: float = 120
+) -> subprocess.CompletedProcess:
+    """Run ``invaders ARGS`` in a fresh process, as a user would."""
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run(
+        [sys.executable, "-m", "collector.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=timeout,
+    )

@@ -1,0 +1,94 @@
+"""Scripted baseline players (thesis 3.2) and their epsilon noise (3.3)."""
+
+import numpy as np
+import pytest
+
+from collector.env import ACTION_NAMES, FIRE, EnvConfig, FrameStepper
+from collector.errors import InvadersError
+from collector.recording import Recording
+from collector.scripted import (
+    MIDDLE_SHIELD_X,
+    RAM_PLAYER_X,
+    EpsilonNoise,
+    RandomPolicy,
+    ScriptedPolicy,
+    make_policy,
+    record_scripted,
+)
+
+
+def play(policy_name, agent_steps, seed=0, epsilon=0.0):
+    """Run a policy on the agent timescale; returns (actions, ship x after each step)."""
+    stepper = FrameStepper(EnvConfig())
+    stepper.reset(seed)
+    policy = make_policy(policy_name, epsilon)
+    policy.reset()
+    rng = np.random.default_rng(seed)
+    actions, xs = [], []
+    for _ in range(agent_steps):
+        a = policy.act(stepper.ram, stepper.lives, rng)
+        for _ in range(4):
+            stepper.step(a)
+        actions.append(a)
+        xs.append(int(stepper.ram[RAM_PLAYER_X]))
+    stepper.close()
+    return np.array(actions), np.array(xs)
+
+
+def test_move_to_shield_parks_under_the_middle_shield_without_firing():
+    actions, xs = play("move_to_shield", 120)
+    assert MIDDLE_SHIELD_X <= xs[-1] <= MIDDLE_SHIELD_X + 1
+    assert np.all(np.abs(xs[-20:] - xs[-1]) <= 1)  # it stays
+    assert FIRE not in actions
+
+
+def test_shield_shoot_steps_out_fires_and_returns():
+    actions, xs = play("shield_shoot", 250)
+    fires = np.flatnonzero(actions == FIRE)
+    assert len(fires) >= 4
+    for f in fires[1:]:  # each shot is taken left of the shield, then it goes back under it
+        assert xs[f] < MIDDLE_SHIELD_X - 8
+        assert xs[f:].max() >= MIDDLE_SHIELD_X
+
+
+def test_epsilon_noise_rate():
+    class Always(ScriptedPolicy):
+        def act(self, ram, lives, rng):
+            return FIRE
+
+    noisy = EpsilonNoise(Always(), 0.2)
+    rng = np.random.default_rng(0)
+    acts = np.array([noisy.act(None, 3, rng) for _ in range(20000)])
+    # a random action equals FIRE 1/6 of the time: deviations = 0.2 * 5/6
+    assert (acts != FIRE).mean() == pytest.approx(0.2 * 5 / 6, abs=0.01)
+    counts = np.bincount(acts[acts != FIRE], minlength=6)
+    assert counts[FIRE] == 0 and all(c > 500 for i, c in enumerate(counts) if i != FIRE)
+    with pytest.raises(InvadersError):
+        EpsilonNoise(RandomPolicy(), 1.5)
+
+
+def test_scripted_sessions_are_reproducible_and_labelled(tmp_path, short_config):
+    paths = [tmp_path / "a.h5", tmp_path / "b.h5"]
+    for p in paths:
+        record_scripted(
+            "random",
+            str(p),
+            episodes=2,
+            epsilon=0.0,
+            seed=4,
+            config=short_config,
+            store_frames=False,
+        )
+    with Recording(paths[0]) as a, Recording(paths[1]) as b:
+        assert a.source == "scripted:random" and a.player == "random"
+        assert [e.seed for e in a] == [4, 5]
+        for ea, eb in zip(a, b, strict=True):
+            np.testing.assert_array_equal(ea.actions, eb.actions)
+        assert not np.array_equal(a[0].actions, a[1].actions)
+        assert set(np.unique(a[0].actions)) == set(range(len(ACTION_NAMES)))
+        assert (a[0].keys == 0).all()
+
+
+def test_unknown_policy_is_a_clear_error():
+    with pytest.raises(InvadersError, match="choose one of"):
+        make_policy("aimbot")
