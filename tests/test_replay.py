@@ -1,6 +1,7 @@
 """Headless replay verifies recordings both ways and rebuilds frames."""
 
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -109,3 +110,14 @@ def test_write_frames_rebuilds_a_no_frames_recording(recording_path, noframes_pa
     assert run_cli("replay", str(out), "--verify").returncode == 0
     again = run_cli("replay", str(noframes_path), "--write-frames", str(out))
     assert again.returncode == 2 and "already exists" in again.stderr
+
+
+def test_the_shipped_sample_replays_exactly():
+    """Guards the sample (and this ale-py) : `invaders replay` must confirm it frame for frame."""
+    samples = sorted((Path(__file__).parents[1] / "recordings" / "sample").glob("*.h5"))
+    assert samples, "recordings/sample/ must hold a sample session"
+    for path in samples:
+        with Recording(path) as rec:
+            assert rec.source.startswith("scripted:")
+        result = run_cli("replay", str(path))
+        assert result.returncode == 0, result.stdout + result.stderr
