@@ -388,7 +388,23 @@ def recover(path: str | os.PathLike, *, overwrite: bool = False) -> JournalConte
         if out.exists():
             raise InvadersError(f"{out} has no journal to recover from; it was finalised already")
         raise InvadersError(f"{journal}: no such file")
+    if out.exists() and not overwrite and _already_finalised(journal, out):
+        # Killed between renaming the finished file into place and deleting the journal.
+        contents = read_journal(journal)
+        journal.unlink()
+        return contents
     return finalise(journal, out, overwrite=overwrite, how="recovered")
+
+
+def _already_finalised(journal: Path, out: Path) -> bool:
+    """True if ``out`` is the complete file built from ``journal`` (which had closed cleanly)."""
+    try:
+        contents = read_journal(journal)
+        with Recording(out) as rec:
+            lengths = list(rec.lengths)
+    except InvadersError:
+        return False
+    return contents.closed and lengths == [ep.length for ep in contents.episodes]
 
 
 # --------------------------------------------------------------------------------------------

@@ -98,3 +98,32 @@ def test_a_torn_last_write_costs_only_that_record(tmp_path):
     with Recording(path) as r:
         assert r[0].length == 64 and not r[0].complete
     assert run_cli("replay", str(path)).returncode == 0
+
+
+def test_recover_after_a_kill_between_rename_and_journal_delete(tmp_path, short_config):
+    """The finished file is in place and the closed journal is still there: recover tidies up."""
+    import shutil
+
+    from collector.recorder import EpisodeRecorder
+    from collector.recording import RecordingWriter, finalise
+    from collector.schema import make_header
+
+    out = tmp_path / "s.h5"
+    w = RecordingWriter(out, make_header(short_config, "scripted:noop", "noop"))
+    r = EpisodeRecorder(w)
+    r.begin(0)
+    terminated = truncated = False
+    while not (terminated or truncated):
+        _, terminated, truncated = r.step(0, 0, 0.0)
+    r.end(terminated, truncated)
+    r.close()
+    w._journal.close()  # what RecordingWriter.close does first ...
+    j = journal_path(out)
+    shutil.copy(j, tmp_path / "journal.bak")
+    finalise(j, out, overwrite=False, how="clean")  # ... then this, which deletes the journal
+    shutil.copy(tmp_path / "journal.bak", j)  # as if killed just before that delete
+    before = out.read_bytes()
+    result = run_cli("recover", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "closed cleanly" in result.stdout
+    assert not j.exists() and out.read_bytes() == before
