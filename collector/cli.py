@@ -74,6 +74,23 @@ def cmd_scripted(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- play ---------------------------------------------------------------------------------------
+def cmd_play(args: argparse.Namespace) -> int:
+    from collector.play import PlaySession, print_summary
+
+    session = PlaySession(
+        player=args.player,
+        out_dir=args.out,
+        seed=args.seed,
+        scale=args.scale,
+        episodes=args.episodes,
+        store_frames=not args.no_frames,
+        config=_env_config(args),
+    )
+    print_summary(session.run())
+    return 0
+
+
 # -- replay -------------------------------------------------------------------------------------
 def cmd_replay(args: argparse.Namespace) -> int:
     from collector.recording import Recording
@@ -81,6 +98,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     with Recording(args.file) as rec:
         rec.check_rom()
+        if args.show:
+            from collector.playback import Playback
+
+            if not len(rec):
+                raise InvadersError(f"{rec.path} has no episodes to show")
+            first = args.episode if args.episode is not None else rec.episodes[0].index
+            Playback(rec, episode=first, scale=args.scale).run()
+            return 0
         for warning in version_warnings(rec):
             print(f"warning: {warning}", file=sys.stderr)
         if args.write_frames:
@@ -272,6 +297,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="write a copy of FILE with re-simulated RGB frames (for --no-frames files)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    p.add_argument(
+        "--show",
+        action="store_true",
+        help="watch it in a window instead (Space pause, Right step, 1-4 speed "
+        "x0.5/x1/x2/x8, N/B next/previous episode, Esc quit)",
+    )
+    p.add_argument("--scale", type=int, default=4, help="window zoom for --show (default 4)")
     p.set_defaults(func=cmd_replay)
 
     p = sub.add_parser(

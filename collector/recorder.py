@@ -41,8 +41,9 @@ class EpisodeRecorder:
         self.score += reward
         return reward, terminated, truncated
 
-    def end(self, terminated: bool, truncated: bool) -> None:
-        self.writer.end_episode(terminated, truncated, self.stepper.screen())
+    def end(self, terminated: bool, truncated: bool, **attrs: object) -> None:
+        """Close the episode; extra ``attrs`` are stored with it."""
+        self.writer.end_episode(terminated, truncated, self.stepper.screen(), **attrs)
 
     def close(self) -> None:
         self.stepper.close()

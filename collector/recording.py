@@ -200,8 +200,10 @@ class RecordingWriter:
         if i + 1 == CHUNK_FRAMES:
             self._flush_block()
 
-    def end_episode(self, terminated: bool, truncated: bool, final_screen: np.ndarray) -> None:
-        """Close the episode; it is durable (fsynced) when this returns control to the writer."""
+    def end_episode(
+        self, terminated: bool, truncated: bool, final_screen: np.ndarray, **attrs: object
+    ) -> None:
+        """Close the episode (the journal thread fsyncs it at once). Extra ``attrs`` are stored."""
         if not self._open:
             raise RuntimeError("end_episode without begin_episode")
         last = self._n - 1
@@ -211,6 +213,7 @@ class RecordingWriter:
         self._journal.put_json(
             END,
             {
+                **attrs,
                 "terminated": bool(terminated),
                 "truncated": bool(truncated),
                 "complete": True,
@@ -227,6 +230,10 @@ class RecordingWriter:
         self._open = False
 
     # -- session ----------------------------------------------------------------------------
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
     def close(self) -> Path:
         """Finish the session: end an open episode as interrupted, then build the ``.h5``."""
         if self._closed:
@@ -246,6 +253,11 @@ class RecordingWriter:
         if not self._closed:
             self._closed = True
             self._journal.abandon()
+
+    def discard(self) -> None:
+        """Stop writing and delete the journal: the session leaves nothing on disk."""
+        self.abandon()
+        journal_path(self.path).unlink(missing_ok=True)
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -337,6 +349,9 @@ def write_hdf5(contents: JournalContents, out: Path, how: str) -> None:
             g.attrs["terminated"] = bool(end["terminated"])
             g.attrs["truncated"] = bool(end["truncated"])
             g.attrs["complete"] = bool(end["complete"])
+            for key, value in end.items():
+                if key not in ("terminated", "truncated", "complete"):
+                    g.attrs[key] = value
         f.attrs["episode_count"] = len(contents.episodes)
 
 

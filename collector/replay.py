@@ -13,7 +13,6 @@ import numpy as np
 
 from collector.env import FrameStepper, screen_hash
 from collector.errors import InvadersError
-from collector.journal import journal_path
 from collector.recording import Episode, Recording, RecordingWriter
 from collector.schema import CHUNK_FRAMES, RESET_FRAME
 
@@ -238,8 +237,7 @@ def write_frames(rec: Recording, out: str, *, overwrite: bool = False) -> list[R
         writer.close()
         return results
     except BaseException:
-        writer.abandon()
-        journal_path(writer.path).unlink(missing_ok=True)
+        writer.discard()
         raise
     finally:
         stepper.close()

@@ -5,6 +5,11 @@ from pathlib import Path
 
 import pytest
 
+# pygame runs headless in every test (and in the CLI processes the tests start).
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
 from collector.env import EnvConfig
 from collector.scripted import record_scripted
 

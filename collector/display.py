@@ -1,0 +1,124 @@
+"""The pygame window shared by play sessions and recording playback.
+
+The game is drawn at an integer scale with nearest-neighbour scaling (crisp pixels) and a side
+panel (the HUD) on its right. Nothing here steps the game or touches files.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+import numpy as np
+import pygame
+
+from collector.env import SCREEN_SHAPE
+from collector.errors import InvadersError
+
+PANEL_WIDTH = 280
+BACKGROUND = (12, 12, 20)
+TEXT = (230, 230, 230)
+DIM = (140, 140, 150)
+ACCENT = (120, 220, 120)
+WARN = (255, 170, 40)
+RECORD_RED = (230, 40, 40)
+
+
+class GameWindow:
+    """A window showing a 210x160 RGB game frame at ``scale`` plus a text panel.
+
+    Args:
+        scale: integer zoom of the game area (4 gives 640x840).
+        caption: window title.
+    """
+
+    def __init__(self, scale: int = 4, caption: str = "Space Invaders"):
+        if not 1 <= scale <= 8:
+            raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
+        try:
+            pygame.display.init()
+            pygame.font.init()
+        except pygame.error as exc:
+            raise InvadersError(
+                f"cannot open a window ({exc}); run on a desktop, or under Xvfb"
+            ) from None
+        self.scale = scale
+        h, w, _ = SCREEN_SHAPE
+        self.game_size = (w * scale, h * scale)
+        height = max(self.game_size[1], 420)
+        try:
+            self.surface = pygame.display.set_mode((self.game_size[0] + PANEL_WIDTH, height))
+        except pygame.error as exc:
+            raise InvadersError(f"cannot open a window ({exc})") from None
+        pygame.display.set_caption(caption)
+        self._frame = pygame.Surface((w, h))
+        self._game_area = self.surface.subsurface((0, 0, *self.game_size))
+        self._fonts = {size: pygame.font.Font(None, size) for size in (22, 28, 36, 56)}
+        self._text_cache: dict[tuple[str, int, tuple[int, int, int]], pygame.Surface] = {}
+
+    # -- drawing ------------------------------------------------------------------------------
+    def draw_frame(self, rgb: np.ndarray) -> None:
+        """Draw an RGB frame ``(210, 160, 3)`` uint8 into the game area."""
+        pygame.surfarray.blit_array(self._frame, rgb.transpose(1, 0, 2))
+        pygame.transform.scale(self._frame, self.game_size, self._game_area)
+
+    def clear(self) -> None:
+        self.surface.fill(BACKGROUND)
+
+    def text(
+        self,
+        text: str,
+        pos: tuple[int, int],
+        size: int = 28,
+        colour: tuple[int, int, int] = TEXT,
+        centre: bool = False,
+    ) -> int:
+        """Draw one line; returns the y below it. Rendered lines are cached."""
+        key = (text, size, colour)
+        surf = self._text_cache.get(key)
+        if surf is None:
+            if len(self._text_cache) > 512:
+                self._text_cache.clear()
+            surf = self._fonts[size].render(text, True, colour)
+            self._text_cache[key] = surf
+        x, y = pos
+        if centre:
+            x -= surf.get_width() // 2
+        self.surface.blit(surf, (x, y))
+        return y + surf.get_height() + 4
+
+    def panel(self, lines: list[tuple[str, int, tuple[int, int, int]]]) -> None:
+        """Draw the side panel: ``(text, size, colour)`` lines from the top."""
+        x0 = self.game_size[0]
+        pygame.draw.rect(self.surface, BACKGROUND, (x0, 0, PANEL_WIDTH, self.surface.get_height()))
+        y = 16
+        for text, size, colour in lines:
+            y = self.text(text, (x0 + 18, y), size, colour) if text else y + size // 2
+
+    def record_dot(self, on: bool) -> None:
+        """The recording indicator in the panel's top-right corner."""
+        x = self.game_size[0] + PANEL_WIDTH - 26
+        colour = RECORD_RED if on else (90, 30, 30)
+        pygame.draw.circle(self.surface, colour, (x, 26), 9)
+
+    def overlay(self, title: str, lines: list[str], title_colour=ACCENT) -> None:
+        """A dimmed box over the game area with a title and lines of text."""
+        w, h = self.game_size
+        shade = pygame.Surface((w, h), pygame.SRCALPHA)
+        shade.fill((0, 0, 0, 185))
+        self._game_area.blit(shade, (0, 0))
+        y = h // 2 - (60 + 30 * len(lines)) // 2
+        y = self.text(title, (w // 2, y), 56, title_colour, centre=True) + 12
+        for line in lines:
+            y = self.text(line, (w // 2, y), 28 if self.scale >= 3 else 22, TEXT, centre=True)
+
+    def flip(self) -> None:
+        pygame.display.flip()
+
+    def save(self, path: str) -> None:
+        """Save what the window shows as a PNG (works with the dummy video driver too)."""
+        pygame.image.save(self.surface, path)
+
+    def close(self) -> None:
+        pygame.display.quit()

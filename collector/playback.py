@@ -1,0 +1,179 @@
+"""``invaders replay FILE --show``: watch a recording in the play window, at 60 fps.
+
+Frames come from the file; a ``--no-frames`` file is re-simulated from its seed and actions on
+the fly. Controls: Space or P pause, Right arrow steps one frame while paused, 1/2/3/4 set the
+speed to x0.5/x1/x2/x8, N and B jump to the next / previous episode, Esc or Q quits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from collector.display import ACCENT, DIM, TEXT, GameWindow, pygame
+from collector.env import ACTION_NAMES, FrameStepper
+from collector.recording import Episode, Recording
+from collector.schema import CHUNK_FRAMES
+
+SPEEDS = {pygame.K_1: 0.5, pygame.K_2: 1.0, pygame.K_3: 2.0, pygame.K_4: 8.0}
+FPS = 60.0
+
+
+class EpisodeFrames:
+    """Frame ``i`` of an episode, from the file or re-simulated in order (cached per chunk)."""
+
+    def __init__(self, episode: Episode):
+        self.episode = episode
+        self._chunk_start = -1
+        self._chunk: np.ndarray | None = None
+        self._stepper: FrameStepper | None = None
+        self._sim_at = -1
+        if not episode.has_frames:
+            self._stepper = FrameStepper(episode.recording.env_config)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        if self._stepper is None:
+            start = i - i % CHUNK_FRAMES
+            if start != self._chunk_start:
+                self._chunk = self.episode.frames[start : start + CHUNK_FRAMES]
+                self._chunk_start = start
+            return self._chunk[i - start]
+        if i < self._sim_at or self._sim_at < 0:  # going back: start over from the seed
+            self._stepper.reset(self.episode.seed)
+            self._sim_at = -1
+        actions = self.episode.actions
+        while self._sim_at < i:
+            self._sim_at += 1
+            self._stepper.step(int(actions[self._sim_at]))
+        return self._stepper.screen()
+
+    def close(self) -> None:
+        if self._stepper is not None:
+            self._stepper.close()
+
+
+class Playback:
+    """The playback loop; ``on_tick`` is called every iteration (tests post events from it)."""
+
+    def __init__(
+        self,
+        rec: Recording,
+        *,
+        episode: int = 0,
+        scale: int = 4,
+        speed: float = 1.0,
+        fps: float | None = FPS,
+        on_tick: Callable[[Playback], None] | None = None,
+    ):
+        self.rec = rec
+        self.episode_pos = [e.index for e in rec.episodes].index(rec.episode(episode).index)
+        self.scale, self.speed, self.fps, self.on_tick = scale, speed, fps, on_tick
+        self.frame = 0
+        self.paused = False
+        self.running = True
+        self.shown = 0  # frames drawn (for tests)
+
+    @property
+    def episode(self) -> Episode:
+        return self.rec.episodes[self.episode_pos]
+
+    def run(self) -> None:
+        from collector.recorder import Pacer
+
+        window = GameWindow(self.scale, f"Replay - {self.rec.path.name}")
+        frames = EpisodeFrames(self.episode)
+        score = np.cumsum(self.episode.rewards, dtype=np.int64)
+        pacer = Pacer(FPS * self.speed)
+        try:
+            while self.running:
+                if self.on_tick is not None:
+                    self.on_tick(self)
+                before = (self.episode_pos, self.speed)
+                step = self._events()
+                if (self.episode_pos, self.speed) != before:
+                    if self.episode_pos != before[0]:
+                        frames.close()
+                        frames = EpisodeFrames(self.episode)
+                        score = np.cumsum(self.episode.rewards, dtype=np.int64)
+                        self.frame = 0
+                    pacer = Pacer(FPS * self.speed)
+                if not self.running:
+                    break
+                n = self.episode.length
+                if n:
+                    window.draw_frame(frames[min(self.frame, n - 1)])
+                else:
+                    window.clear()
+                window.panel(self._panel(score))
+                if self.paused:
+                    window.text("PAUSED", (window.game_size[0] // 2, 12), 36, ACCENT, centre=True)
+                window.flip()
+                self.shown += 1
+                if (not self.paused or step) and self.frame < n - 1:
+                    self.frame += 1
+                if self.fps is not None:
+                    pacer.wait()
+        finally:
+            frames.close()
+            window.close()
+
+    def _events(self) -> bool:
+        step = False
+        for event in pygame.event.get():
+            if event.type == pygame.QUIT:
+                self.running = False
+            elif event.type == pygame.KEYDOWN:
+                k = event.key
+                if k in (pygame.K_ESCAPE, pygame.K_q):
+                    self.running = False
+                elif k in (pygame.K_SPACE, pygame.K_p):
+                    self.paused = not self.paused
+                elif k == pygame.K_RIGHT and self.paused:
+                    step = True
+                elif k in SPEEDS:
+                    self.speed = SPEEDS[k]
+                elif k == pygame.K_n and self.episode_pos < len(self.rec) - 1:
+                    self.episode_pos += 1
+                elif k == pygame.K_b and self.episode_pos > 0:
+                    self.episode_pos -= 1
+        return step
+
+    def _panel(self, score: np.ndarray) -> list[tuple[str, int, tuple[int, int, int]]]:
+        ep = self.episode
+        i = min(self.frame, max(ep.length - 1, 0))
+        t = float(ep.time[i]) if ep.length else 0.0
+        keys = int(ep.keys[i]) if ep.length else 0
+        return [
+            ("REPLAY", 36, ACCENT),
+            (self.rec.path.name, 22, DIM),
+            (f"{self.rec.source}  player {self.rec.player}", 22, DIM),
+            ("", 16, TEXT),
+            (f"Episode  {ep.name}  ({self.episode_pos + 1} of {len(self.rec)})", 28, TEXT),
+            (f"Frame  {i + 1} / {ep.length}", 28, TEXT),
+            (f"Time  {int(t) // 60:02d}:{t % 60:05.2f}", 28, TEXT),
+            (f"Score  {int(score[i]) if ep.length else 0}", 36, TEXT),
+            (f"Lives  {int(ep.lives[i]) if ep.length else ep.reset_lives}", 28, TEXT),
+            (f"Action  {ACTION_NAMES[int(ep.actions[i])] if ep.length else '-'}", 28, TEXT),
+            (f"Keys  {_keys_text(keys)}", 22, DIM),
+            (f"Speed  x{self.speed:g}{'  (paused)' if self.paused else ''}", 28, TEXT),
+            ("", 24, TEXT),
+            ("Space/P: pause   Right: step", 22, DIM),
+            ("1 2 3 4: speed x0.5 x1 x2 x8", 22, DIM),
+            ("N / B: next / previous episode", 22, DIM),
+            ("Esc: quit", 22, DIM),
+        ]
+
+
+def _keys_text(bits: int) -> str:
+    from collector.play import KEY_A, KEY_D, KEY_LEFT, KEY_RIGHT, KEY_SPACE
+
+    names = [
+        (KEY_LEFT, "Left"),
+        (KEY_RIGHT, "Right"),
+        (KEY_A, "A"),
+        (KEY_D, "D"),
+        (KEY_SPACE, "Space"),
+    ]
+    held = [n for bit, n in names if bits & bit]
+    return " ".join(held) if held else "-"

@@ -1,0 +1,90 @@
+"""Save what a participant and a researcher see, without a display (SDL dummy driver).
+
+    python -m tests.screenshots docs/
+
+writes play-start.png, play-game.png, play-game-over.png and replay-show.png. The images are
+the window's own pixels, exactly as a participant sees them.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+import pygame
+
+from collector.env import EnvConfig
+from collector.play import PlaySession
+from collector.playback import Playback
+from collector.recording import Recording
+
+from .play_driver import Driver, at_frame, in_state, key
+
+
+def save_screenshots(out_dir: str | Path) -> list[Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    shots: list[Path] = []
+
+    def shoot(name: str):
+        def action(s) -> None:
+            path = out / name
+            s.window.save(str(path))
+            shots.append(path)
+
+        return action
+
+    with tempfile.TemporaryDirectory() as tmp:
+        keys_down = [key(pygame.K_RIGHT), key(pygame.K_SPACE)]
+        session = PlaySession(
+            player="P01",
+            out_dir=tmp,
+            seed=3,
+            fps=None,
+            episodes=2,
+            config=EnvConfig(max_episode_frames=1500),
+            on_tick=Driver(
+                (in_state("start", 2), shoot("play-start.png")),
+                (in_state("start", 3), [key(pygame.K_RETURN)]),
+                (at_frame(150), keys_down),
+                (at_frame(260), [key(pygame.K_RIGHT, False), key(pygame.K_LEFT)]),
+                (at_frame(420), shoot("play-game.png")),
+                (in_state("game_over", 2), shoot("play-game-over.png")),
+                (in_state("game_over", 3), [key(pygame.K_ESCAPE)]),
+                (in_state("summary", 2), [key(pygame.K_SPACE)]),
+            ),
+        )
+        summary = session.run()
+        with Recording(summary.path) as rec:
+            Playback(
+                rec,
+                fps=None,
+                on_tick=Driver(
+                    (lambda p: p.frame == 400, [key(pygame.K_SPACE)]),
+                    (lambda p: p.paused, lambda p: None),
+                    (
+                        lambda p: p.shown == 410,
+                        lambda p: (
+                            pygame.display.get_surface() and _save(out / "replay-show.png", shots)
+                        ),
+                    ),
+                    (lambda p: p.shown == 411, [key(pygame.K_ESCAPE)]),
+                ),
+            ).run()
+    return shots
+
+
+def _save(path: Path, shots: list[Path]) -> None:
+    pygame.image.save(pygame.display.get_surface(), str(path))
+    shots.append(path)
+
+
+if __name__ == "__main__":
+    for p in save_screenshots(sys.argv[1] if len(sys.argv) > 1 else "docs"):
+        print(p)
