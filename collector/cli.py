@@ -277,6 +277,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_scripted)
 
     p = sub.add_parser(
+        "play",
+        help="play in a window; every episode is recorded",
+        description="Open a window, play Space Invaders with the keyboard at 60 frames/s, and "
+        "record every episode to DIR/<player>/<UTC time>.h5. Arrows or A/D move, Space fires, "
+        "P pauses, R restarts the game, Esc ends the session.",
+    )
+    p.add_argument(
+        "--player", default=None, help="participant id (asked in the window if not given)"
+    )
+    p.add_argument(
+        "--out",
+        default="recordings",
+        metavar="DIR",
+        help="folder for session files (default %(default)s)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of episode 0; episode i uses seed+i (default: random)",
+    )
+    p.add_argument("--scale", type=int, default=4, help="integer window zoom (default 4)")
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="end the session after N episodes (default: until Esc)",
+    )
+    p.add_argument("--no-frames", action="store_true", help="do not store RGB frames")
+    _add_env_options(p)
+    p.set_defaults(func=cmd_play)
+
+    p = sub.add_parser(
         "replay",
         help="re-simulate a recording headless and verify it",
         description="Re-simulate every episode from its seed and actions and "

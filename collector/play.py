@@ -461,8 +461,9 @@ def print_summary(summary: SessionSummary) -> None:
     for line in summary.lines():
         print(line)
     if summary.late_frames:
+        n = summary.late_frames
         print(
-            f"warning: {summary.late_frames} frames were late (the machine could not keep 60 "
-            "frames/s)",
+            f"warning: {n} frame{' was' if n == 1 else 's were'} late "
+            "(the machine did not keep up with 60 frames/s)",
             file=sys.stderr,
         )

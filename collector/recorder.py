@@ -53,9 +53,12 @@ class Pacer:
     """Deadline pacing on a monotonic clock: frame ``i`` is due at ``start + i / fps``.
 
     Unlike ``pygame.time.Clock.tick`` (whole milliseconds, ~4% fast at 60 Hz) it keeps the exact
-    rate on average. A frame that starts more than one period late counts as *late*, and the
-    schedule restarts from now instead of rushing to catch up.
+    rate on average. A frame whose work ends more than ``LATE_TOLERANCE_S`` after its deadline
+    counts as *late* (on a display it would miss its slot); one more than a whole period behind
+    restarts the schedule from now instead of rushing to catch up.
     """
+
+    LATE_TOLERANCE_S = 0.002
 
     def __init__(self, fps: float):
         self.period = 1.0 / fps
@@ -67,9 +70,11 @@ class Pacer:
         """Sleep until the next frame is due."""
         self.due += self.period
         now = time.perf_counter()
-        if now - self.due > self.period:
+        behind = now - self.due
+        if behind > self.LATE_TOLERANCE_S:
             self.late_frames += 1
-            self.due = now
+            if behind > self.period:
+                self.due = now
             return
         remaining = self.due - now
         if remaining > 0.002:

@@ -195,3 +195,42 @@ def test_a_session_without_play_writes_nothing(tmp_path):
     _s, summary = session(tmp_path, (in_state("start", 5), [key(pygame.K_ESCAPE)]))
     assert summary.path is None and summary.episodes == []
     assert not any(tmp_path.rglob("*"))
+
+
+def test_the_cli_lists_every_command_and_play_ends_on_sigterm(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    help_text = run_cli("--help").stdout
+    for command in ("scripted", "play", "replay", "inspect", "recover"):
+        assert f"    {command}" in help_text
+    child = subprocess.Popen(
+        [sys.executable, "-m", "collector.cli", "play", "--player", "p1", "--out", str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(3)  # it waits at the start screen
+    child.send_signal(signal.SIGTERM)
+    out, err = child.communicate(timeout=20)
+    assert child.returncode == 0, err
+    assert "No episode was recorded" in out and "Traceback" not in err
+    assert not any(tmp_path.rglob("*"))
+
+
+def test_screenshot_helper_saves_what_the_window_shows(tmp_path):
+    from .screenshots import save_screenshots
+
+    shots = save_screenshots(tmp_path)
+    assert [p.name for p in shots] == [
+        "play-start.png",
+        "play-game.png",
+        "play-game-over.png",
+        "replay-show.png",
+    ]
+    for p in shots:
+        image = pygame.image.load(str(p))
+        assert image.get_size() == (640 + 280, 840)
+    game = pygame.surfarray.array3d(pygame.image.load(str(shots[1])))
+    assert len(np.unique(game.reshape(-1, 3), axis=0)) > 5  # a real game frame, not a blank
