@@ -1,0 +1,250 @@
+"""What every training command shares: devices, checkpoints, run folders, progress."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from collector.errors import InvadersError
+
+CHECKPOINT_FORMAT = "invaders-lab checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` picks CUDA when present, else the CPU; asking for CUDA without one is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InvadersError("--device cuda was asked for, but torch sees no CUDA GPU here")
+    if name not in ("cpu",) and not name.startswith("cuda"):
+        raise InvadersError(f"--device must be auto, cpu or cuda, not {name!r}")
+    return torch.device(name)
+
+
+# -- checkpoints ---------------------------------------------------------------------------------
+def save_checkpoint(path: Path, kind: str, payload: dict[str, Any]) -> None:
+    """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint.
+
+    ``payload`` may hold tensors, state dicts and plain Python values only: checkpoints are
+    loaded with ``torch.load(weights_only=True)``.
+    """
+    data = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": kind, **payload}
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(data, tmp)
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(
+    path: str | Path, kinds: tuple[str, ...] | str, obs_shape: tuple[int, ...] | None = None
+) -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_checkpoint`, refusing anything else.
+
+    Args:
+        path: a checkpoint file, or a run folder (its ``checkpoint.pt``).
+        kinds: the kinds acceptable here, e.g. ``("a2c", "gail")``.
+        obs_shape: the observation shape the caller will feed; must match the checkpoint's.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / "checkpoint.pt"
+    kinds = (kinds,) if isinstance(kinds, str) else kinds
+    if not p.exists():
+        raise InvadersError(f"{p}: no such checkpoint")
+    try:
+        data = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a damaged or foreign file
+        raise InvadersError(f"{p} is not a readable checkpoint ({type(exc).__name__})") from None
+    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
+        raise InvadersError(f"{p} is not an invaders checkpoint")
+    if data.get("version") != CHECKPOINT_VERSION:
+        raise InvadersError(
+            f"{p} is checkpoint version {data.get('version')}; this reads {CHECKPOINT_VERSION}"
+        )
+    if data.get("kind") not in kinds:
+        raise InvadersError(
+            f"{p} is a checkpoint of kind {data.get('kind')!r}, but this needs "
+            f"{' or '.join(repr(k) for k in kinds)}"
+        )
+    if obs_shape is not None and tuple(data.get("obs_shape", ())) != tuple(obs_shape):
+        raise InvadersError(
+            f"{p} was trained on observations of shape "
+            f"{tuple(data.get('obs_shape', ()))}, not {tuple(obs_shape)}"
+        )
+    return data
+
+
+def load_state(module: torch.nn.Module, state: dict[str, Any], path: Path | str) -> None:
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, KeyError) as exc:
+        first = str(exc).splitlines()[0]
+        raise InvadersError(f"{path} does not fit this network ({first})") from None
+
+
+def rng_state(rng: np.random.Generator) -> dict[str, Any]:
+    """Everything needed to continue the random streams exactly (weights-only safe)."""
+    return {"numpy": json.dumps(rng.bit_generator.state), "torch": torch.get_rng_state()}
+
+
+def restore_rng(rng: np.random.Generator, state: dict[str, Any]) -> None:
+    rng.bit_generator.state = json.loads(state["numpy"])
+    torch.set_rng_state(state["torch"])
+
+
+def check_finite(value: torch.Tensor, what: str, step: int, run: RunDir) -> None:
+    if not torch.isfinite(value).all():
+        raise InvadersError(
+            f"{what} became {value.item()} at step {step}; training stopped and the last good "
+            f"checkpoint ({run.checkpoint}) was kept"
+        )
+
+
+# -- run folders ---------------------------------------------------------------------------------
+class RunDir:
+    """A training run's folder.
+
+    It holds ``config.json``, ``metrics.csv``, ``checkpoint.pt`` and ``data.json``.
+    """
+
+    def __init__(self, path: str | Path, *, resume: bool, overwrite: bool = False):
+        self.path = Path(path)
+        self.config_path = self.path / "config.json"
+        self.metrics_path = self.path / "metrics.csv"
+        self.checkpoint = self.path / "checkpoint.pt"
+        self.data_path = self.path / "data.json"
+        if resume:
+            if not self.checkpoint.exists():
+                raise InvadersError(f"cannot resume: {self.checkpoint} does not exist")
+        elif self.path.exists() and any(self.path.iterdir()) and not overwrite:
+            raise InvadersError(
+                f"{self.path} already holds a run; pass --resume to continue it or "
+                "--overwrite to start again"
+            )
+        self.path.mkdir(parents=True, exist_ok=True)
+        if overwrite and not resume:
+            for p in (self.config_path, self.metrics_path, self.checkpoint, self.data_path):
+                p.unlink(missing_ok=True)
+        self._writer = None
+        self._fields: list[str] | None = None
+
+    def write_config(self, kind: str, config: Any, extra: dict[str, Any] | None = None) -> None:
+        body = {"kind": kind, "config": dataclasses.asdict(config), **(extra or {})}
+        self.config_path.write_text(json.dumps(body, indent=2) + "\n")
+
+    def read_config(self) -> dict[str, Any]:
+        try:
+            return json.loads(self.config_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise InvadersError(f"cannot read {self.config_path} ({exc})") from None
+
+    def log(self, row: dict[str, Any]) -> None:
+        """Append one row to ``metrics.csv`` (columns fixed by the first row)."""
+        if self._writer is None:
+            new = not self.metrics_path.exists() or self.metrics_path.stat().st_size == 0
+            fh = open(self.metrics_path, "a", newline="")  # noqa: SIM115 - kept open for the run
+            if not new:
+                with open(self.metrics_path, newline="") as rd:
+                    self._fields = next(csv.reader(rd))
+            else:
+                self._fields = list(row)
+            self._writer = (fh, csv.DictWriter(fh, fieldnames=self._fields, extrasaction="ignore"))
+            if new:
+                self._writer[1].writeheader()
+        fh, w = self._writer
+        w.writerow({k: _fmt(v) for k, v in row.items()})
+        fh.flush()
+
+    def truncate_metrics(self, step: int) -> None:
+        """On resume, drop rows logged after the checkpoint (they will be redone)."""
+        if not self.metrics_path.exists():
+            return
+        with open(self.metrics_path, newline="") as fh:
+            rows = list(csv.reader(fh))
+        if not rows:
+            return
+        i = rows[0].index("steps") if "steps" in rows[0] else None
+        keep = [rows[0]] + [r for r in rows[1:] if i is None or int(float(r[i])) <= step]
+        with open(self.metrics_path, "w", newline="") as fh:
+            csv.writer(fh).writerows(keep)
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer[0].close()
+            self._writer = None
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return v
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# -- progress ------------------------------------------------------------------------------------
+class Progress:
+    """A one-line progress bar on stderr: done/total, rate, ETA, and a few live figures."""
+
+    def __init__(self, total: int, unit: str = "steps", start: int = 0):
+        self.total, self.unit, self.start = total, unit, start
+        self.t0 = time.perf_counter()
+        self.last_print = 0.0
+        self.tty = sys.stderr.isatty()
+
+    def update(self, done: int, **figures: Any) -> None:
+        now = time.perf_counter()
+        if now - self.last_print < (0.25 if self.tty else 10.0) and done < self.total:
+            return
+        self.last_print = now
+        rate = (done - self.start) / max(now - self.t0, 1e-9)
+        eta = (self.total - done) / rate if rate > 0 else math.inf
+        frac = done / self.total if self.total else 1.0
+        bar = "#" * int(frac * 20)
+        extra = "  ".join(
+            f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in figures.items()
+        )
+        line = (
+            f"[{bar:<20}] {done:,}/{self.total:,} {self.unit}  {rate:,.0f}/s  "
+            f"ETA {_duration(eta)}  {extra}"
+        )
+        print(
+            ("\r" if self.tty else "") + line,
+            end="" if self.tty else "\n",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def close(self) -> None:
+        if self.tty:
+            print(file=sys.stderr)
+
+
+def _duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "--:--"
+    s = int(seconds)
+    return (
+        f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+        if s >= 3600
+        else f"{s // 60:02d}:{s % 60:02d}"
+    )

@@ -1,0 +1,245 @@
+"""Agent-step samples from recordings, for behavioural cloning, GAIL and the discriminator.
+
+A recording is turned into the agent's view by re-simulating it through the project's agent
+environment (:meth:`collector.recording.Episode.agent_observations`), never by a second copy of
+the preprocessing. Each episode's observations are kept as their newest 84x84 frame only
+(a 4-frame stack repeats each frame 4 times) in a ``.npy`` cache that is memory-mapped, so a
+dataset streams from disk instead of holding every frame in memory. Stacks are rebuilt on access
+exactly as ``FrameStackObservation(padding_type="zero")`` builds them; a test checks byte
+equality with the environment's own observations.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from collector.env import EnvConfig
+from collector.errors import InvadersError
+from collector.recording import Recording, find_recordings
+from models.common import file_sha256
+
+CACHE_VERSION = 1
+
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "invaders-lab" / "agent-steps"
+
+
+@dataclass
+class EpisodeSteps:
+    """One episode at the agent's timescale (``T`` steps)."""
+
+    path: Path
+    index: int
+    seed: int
+    newest: np.ndarray  # uint8 (T, 84, 84): the newest frame of each observation (memory-mapped)
+    actions: np.ndarray  # int64 (T,)
+    rewards: np.ndarray  # float32 (T,): shaped reward of each step
+    dones: np.ndarray  # bool (T,): True on the last step of a game that ended (game over)
+    stack: int
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def observations(self, steps: np.ndarray) -> np.ndarray:
+        """Stacked observations before the given steps: uint8 ``(len(steps), stack, 84, 84)``."""
+        steps = np.asarray(steps, dtype=np.int64)
+        out = np.zeros((len(steps), self.stack, *self.newest.shape[1:]), dtype=np.uint8)
+        for j, k in enumerate(steps):
+            lo = max(0, k - self.stack + 1)
+            out[j, self.stack - (k - lo + 1) :] = self.newest[lo : k + 1]
+        return out
+
+
+class Split:
+    """A set of episodes with uniform sampling over all their steps."""
+
+    def __init__(self, episodes: list[EpisodeSteps]):
+        self.episodes = episodes
+        self.lengths = np.array([len(e) for e in episodes], dtype=np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def _locate(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ep = np.searchsorted(self.offsets, flat, side="right") - 1
+        return ep, flat - self.offsets[ep]
+
+    def get(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(observations uint8 (B, 4, 84, 84), actions int64 (B,))`` for flat step indices."""
+        flat = np.asarray(flat, dtype=np.int64)
+        ep, step = self._locate(flat)
+        obs = np.empty((len(flat), *self.obs_shape), dtype=np.uint8)
+        actions = np.empty(len(flat), dtype=np.int64)
+        for e in np.unique(ep):
+            sel = np.flatnonzero(ep == e)
+            obs[sel] = self.episodes[e].observations(step[sel])
+            actions[sel] = self.episodes[e].actions[step[sel]]
+        return obs, actions
+
+    def sample(self, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """A uniformly random batch of ``(observation, action)`` pairs."""
+        if len(self) == 0:
+            raise InvadersError("this split of the data holds no steps")
+        return self.get(rng.integers(0, len(self), size=batch))
+
+    def batches(self, batch: int):
+        """Every step once, in order (for evaluation)."""
+        for start in range(0, len(self), batch):
+            yield self.get(np.arange(start, min(start + batch, len(self))))
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        e = self.episodes[0]
+        return (e.stack, *e.newest.shape[1:])
+
+
+class RecordingDataset:
+    """Agent-step samples from recordings, split into train and validation by episode.
+
+    Args:
+        paths: recording files and/or folders of them.
+        players: keep only these players (``None``: all).
+        sources: keep only sources equal to, or starting with ``<s>:``, one of these
+            (e.g. ``["human"]`` or ``["scripted"]``).
+        val_fraction: share of episodes held out for validation (at least one when there are
+            two or more episodes).
+        split_seed: seed of the episode shuffle that makes the split.
+    """
+
+    def __init__(
+        self,
+        paths: str | Path | list[str | Path],
+        *,
+        players: list[str] | None = None,
+        sources: list[str] | None = None,
+        val_fraction: float = 0.1,
+        split_seed: int = 0,
+        cache_dir: Path | None = None,
+        progress: bool = False,
+    ):
+        if not 0.0 <= val_fraction < 1.0:
+            raise InvadersError(f"the validation fraction must be in [0, 1), not {val_fraction}")
+        paths = [paths] if isinstance(paths, str | Path) else list(paths)
+        if not paths:
+            raise InvadersError("no recordings were given (--data)")
+        files: list[Path] = []
+        for p in paths:
+            found, _journals = find_recordings(p)
+            files.extend(found)
+        self.cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
+        self.files: list[dict[str, object]] = []
+        self.env_config: EnvConfig | None = None
+        selected: list[tuple[Path, int, str]] = []
+        for f in files:
+            with Recording(f) as rec:
+                if players and rec.player not in players:
+                    continue
+                if sources and not any(
+                    rec.source == s or rec.source.startswith(f"{s}:") for s in sources
+                ):
+                    continue
+                if self.env_config is None:
+                    self.env_config = rec.env_config
+                elif rec.env_config != self.env_config:
+                    raise InvadersError(
+                        f"{f} was recorded with another environment config than "
+                        f"{self.files[0]['path']}; train on recordings of one config"
+                    )
+                rec.check_rom()
+                digest = file_sha256(f)
+                eps = [ep.index for ep in rec if ep.agent_steps > 0]
+                self.files.append(
+                    {
+                        "path": str(f),
+                        "sha256": digest,
+                        "player": rec.player,
+                        "source": rec.source,
+                        "episodes": eps,
+                    }
+                )
+                selected.extend((f, i, digest) for i in eps)
+        if not selected:
+            raise InvadersError(f"no recorded episodes match in {', '.join(map(str, paths))}")
+        cfg = self.env_config
+        if cfg.decision_interval != cfg.frame_skip:
+            raise InvadersError(
+                "these recordings' decision interval differs from the agent's "
+                "frame skip, so they have no agent view"
+            )
+        order = np.random.default_rng(split_seed).permutation(len(selected))
+        n_val = round(val_fraction * len(selected))
+        if val_fraction > 0 and len(selected) >= 2:
+            n_val = max(1, n_val)
+        val_ids, train_ids = set(order[:n_val].tolist()), order[n_val:]
+        if len(train_ids) == 0:
+            raise InvadersError("every episode went to validation; lower the validation fraction")
+        episodes = [self._load(*selected[i], progress=progress) for i in range(len(selected))]
+        self.train = Split([episodes[i] for i in sorted(train_ids)])
+        self.val = Split([episodes[i] for i in sorted(val_ids)])
+        self.split = {
+            "train": [_ref(episodes[i]) for i in sorted(train_ids)],
+            "val": [_ref(episodes[i]) for i in sorted(val_ids)],
+        }
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        return self.env_config.agent_obs_shape
+
+    def describe(self) -> dict[str, object]:
+        """What the run was trained on: files with hashes, and the episode split."""
+        return {
+            "files": self.files,
+            "env_config": self.env_config.to_json(),
+            "split": self.split,
+            "train_steps": len(self.train),
+            "val_steps": len(self.val),
+        }
+
+    def _load(self, path: Path, index: int, digest: str, progress: bool) -> EpisodeSteps:
+        cfg = self.env_config
+        key = hashlib.sha256(f"{CACHE_VERSION}|{digest}|{index}|{cfg.to_json()}".encode())
+        stem = self.cache_dir / key.hexdigest()[:32]
+        frames_path = Path(f"{stem}.frames.npy")
+        meta_path = Path(f"{stem}.steps.npz")
+        with Recording(path) as rec:
+            ep = rec.episode(index)
+            view = ep.agent_view()
+            if not (frames_path.exists() and meta_path.exists()):
+                if progress:
+                    print(
+                        f"building agent view of {path} episode {ep.name} ({ep.agent_steps} steps)",
+                        flush=True,
+                    )
+                newest = np.stack([obs[-1] for obs in ep.agent_observations()])
+                self.cache_dir.mkdir(parents=True, exist_ok=True)
+                tmp = frames_path.with_name(frames_path.name + f".tmp{os.getpid()}.npy")
+                np.save(tmp, newest)
+                os.replace(tmp, frames_path)
+                tmp = meta_path.with_name(meta_path.name + f".tmp{os.getpid()}.npz")
+                np.savez(tmp, actions=view.actions)
+                os.replace(tmp, meta_path)
+            newest = np.load(frames_path, mmap_mode="r")
+            if len(newest) != len(view.actions):
+                raise InvadersError(f"the cache {frames_path} does not fit {path}; delete it")
+            return EpisodeSteps(
+                path,
+                index,
+                ep.seed,
+                newest,
+                view.actions.astype(np.int64),
+                view.rewards,
+                view.dones,
+                cfg.frame_stack,
+            )
+
+
+def _ref(e: EpisodeSteps) -> dict[str, object]:
+    return {"path": str(e.path), "episode": e.index, "steps": len(e)}

@@ -1,0 +1,122 @@
+"""Networks of thesis 3.1.1: the Nature-DQN trunk, actor-critic heads, and the discriminator."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+N_ACTIONS = 6
+OBS_SHAPE = (4, 84, 84)
+
+
+def _init(layer: nn.Module, gain: float = 2**0.5) -> nn.Module:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class NatureCNN(nn.Module):
+    """3 conv layers + fc 512 (Mnih et al. 2015): uint8 ``(B, 4, 84, 84)`` -> float ``(B, 512)``.
+
+    Pixels are scaled to [0, 1] inside, so callers pass the env's uint8 observations as they are.
+    """
+
+    def __init__(self, in_channels: int = OBS_SHAPE[0]):
+        super().__init__()
+        self.conv = nn.Sequential(
+            _init(nn.Conv2d(in_channels, 32, 8, stride=4)),
+            nn.ReLU(),
+            _init(nn.Conv2d(32, 64, 4, stride=2)),
+            nn.ReLU(),
+            _init(nn.Conv2d(64, 64, 3, stride=1)),
+            nn.ReLU(),
+        )
+        self.fc = _init(nn.Linear(64 * 7 * 7, 512))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.float().div_(255.0).contiguous(memory_format=torch.channels_last)
+        x = self.conv(x)
+        return F.relu(self.fc(x.flatten(1)))
+
+
+class ActorCritic(nn.Module):
+    """Policy logits ``(B, 6)`` and state value ``(B,)`` on a shared trunk (A2C, GAIL generator)."""
+
+    def __init__(self, n_actions: int = N_ACTIONS):
+        super().__init__()
+        self.trunk = NatureCNN()
+        self.policy = _init(nn.Linear(512, n_actions), gain=0.01)
+        self.value = _init(nn.Linear(512, 1), gain=1.0)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(obs)
+        return self.policy(h), self.value(h).squeeze(-1)
+
+    def logits(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.policy(self.trunk(obs))
+
+
+class PolicyNet(nn.Module):
+    """Policy logits only (behavioural cloning; the TRPO generator's policy)."""
+
+    def __init__(self, n_actions: int = N_ACTIONS):
+        super().__init__()
+        self.trunk = NatureCNN()
+        self.policy = _init(nn.Linear(512, n_actions), gain=0.01)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.policy(self.trunk(obs))
+
+    logits = forward
+
+
+class ValueNet(nn.Module):
+    """State value ``(B,)`` (the TRPO generator's critic)."""
+
+    def __init__(self):
+        super().__init__()
+        self.trunk = NatureCNN()
+        self.value = _init(nn.Linear(512, 1), gain=1.0)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.value(self.trunk(obs)).squeeze(-1)
+
+
+class Discriminator(nn.Module):
+    """``D(s, a)``: the trunk's 512 features + one-hot action -> two fc layers -> one logit.
+
+    ``forward`` returns the logit ``(B,)``; ``D = sigmoid(logit)`` is the probability that the
+    pair is human (1) rather than generated (0).
+    """
+
+    def __init__(self, n_actions: int = N_ACTIONS, hidden: int = 512):
+        super().__init__()
+        self.n_actions = n_actions
+        self.trunk = NatureCNN()
+        self.head = nn.Sequential(
+            _init(nn.Linear(512 + n_actions, hidden)), nn.ReLU(), _init(nn.Linear(hidden, 1), 1.0)
+        )
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        h = self.trunk(obs)
+        onehot = F.one_hot(actions.long(), self.n_actions).to(h.dtype)
+        return self.head(torch.cat([h, onehot], dim=1)).squeeze(-1)
+
+    def all_actions(self, obs: torch.Tensor) -> torch.Tensor:
+        """Logits for every action, ``(B, n_actions)``, sharing one trunk pass."""
+        h = self.trunk(obs)
+        b = h.shape[0]
+        eye = torch.eye(self.n_actions, dtype=h.dtype, device=h.device)
+        pairs = torch.cat([h.repeat_interleave(self.n_actions, 0), eye.repeat(b, 1)], dim=1)
+        return self.head(pairs).view(b, self.n_actions)
+
+
+def gail_reward(d_logit: torch.Tensor, alpha: float = 1e-8) -> torch.Tensor:
+    """Generator reward ``-ln(1 - D(s, a) + alpha)`` (thesis 2.3.2), from D's logit."""
+    return -torch.log1p(-torch.sigmoid(d_logit) + alpha)
+
+
+def discriminator_reward(d_logit: torch.Tensor) -> torch.Tensor:
+    """``r(s, a) = -ln(1 - D(s, a))`` (eq. 4.4, 5.1), computed stably as ``softplus(logit)``."""
+    return F.softplus(d_logit)

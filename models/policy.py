@@ -1,0 +1,127 @@
+"""Policy objects: one interface for every trained agent (and the hybrid of eq. 5.1).
+
+Every policy answers, for a batch of uint8 observations ``(B, 4, 84, 84)``:
+``probabilities`` ``(B, 6)``, ``sample`` ``(B,)`` and ``log_likelihood`` of given actions ``(B,)``
+(natural log). Evaluation and viewing use only this interface.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from collector.env import EnvConfig
+from collector.errors import InvadersError
+from models.common import load_checkpoint, load_state
+from models.networks import ActorCritic, Discriminator, PolicyNet, discriminator_reward
+
+
+class Policy:
+    """Base class: subclasses implement :meth:`probabilities_t` on tensors."""
+
+    name = "policy"
+    device = torch.device("cpu")
+
+    def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _tensor(self, obs) -> torch.Tensor:
+        t = obs if isinstance(obs, torch.Tensor) else torch.from_numpy(np.asarray(obs))
+        return t.to(self.device)
+
+    @torch.inference_mode()
+    def probabilities(self, obs) -> np.ndarray:
+        """Action distribution, float64 ``(B, 6)`` (rows sum to 1)."""
+        return self.probabilities_t(self._tensor(obs)).double().cpu().numpy()
+
+    def sample(self, obs, rng: np.random.Generator) -> np.ndarray:
+        """One action per observation, int64 ``(B,)``, drawn with ``rng``."""
+        p = self.probabilities(obs)
+        u = rng.random((p.shape[0], 1))
+        return np.minimum((p.cumsum(axis=1) < u).sum(axis=1), p.shape[1] - 1).astype(np.int64)
+
+    def log_likelihood(self, obs, actions) -> np.ndarray:
+        """``ln pi(a|s)`` for the given actions, float64 ``(B,)``."""
+        p = self.probabilities(obs)
+        a = np.asarray(actions, dtype=np.int64)
+        return np.log(np.maximum(p[np.arange(len(a)), a], 1e-300))
+
+
+class NetworkPolicy(Policy):
+    """A softmax over a network's logits (A2C, BC, a GAIL generator)."""
+
+    def __init__(self, net: torch.nn.Module, name: str, device: torch.device | None = None):
+        self.net = net.eval()
+        self.name = name
+        self.device = device or next(net.parameters()).device
+
+    def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(self.net.logits(obs).float(), dim=-1)
+
+
+class HybridPolicy(Policy):
+    """Eq. 5.1: ``pi_l(a|s) = (l pi(a|s) + r(s,a)) / sum_j (l pi(a_j|s) + r(s,a_j))`` with
+    ``r = -ln(1 - D(s, a))``. ``lam`` is a plain attribute: changing it costs nothing."""
+
+    def __init__(self, policy: Policy, discriminator: Discriminator, lam: float):
+        self.policy = policy
+        self.discriminator = discriminator.eval()
+        self.lam = float(lam)
+        self.device = policy.device
+
+    @property
+    def name(self) -> str:
+        return f"hybrid_lam_{self.lam:.3f}"
+
+    def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
+        pi = self.policy.probabilities_t(obs)
+        r = discriminator_reward(self.discriminator.all_actions(obs).float())
+        return hybrid_distribution(pi, r, self.lam)
+
+
+def hybrid_distribution(pi: torch.Tensor, r: torch.Tensor, lam: float) -> torch.Tensor:
+    """Eq. 5.1 on tensors ``(B, A)``: ``(lam * pi + r)`` normalised over actions."""
+    w = lam * pi + r
+    return w / w.sum(dim=-1, keepdim=True)
+
+
+POLICY_KINDS = ("a2c", "bc", "gail")
+
+
+def load_policy(
+    path: str | Path, device: torch.device | None = None, env_config: EnvConfig | None = None
+) -> NetworkPolicy:
+    """The policy in an A2C, BC or GAIL checkpoint (a file or a run folder)."""
+    device = device or torch.device("cpu")
+    shape = (env_config or EnvConfig()).agent_obs_shape
+    ckpt = load_checkpoint(path, POLICY_KINDS, shape)
+    kind = ckpt["kind"]
+    if kind == "bc" or ckpt.get("generator") == "trpo":
+        net: torch.nn.Module = PolicyNet()
+        state = ckpt["policy"] if "policy" in ckpt else ckpt["model"]
+    else:
+        net = ActorCritic()
+        state = ckpt["model"]
+    load_state(net, state, path)
+    return NetworkPolicy(net.to(device), name=f"{kind}:{Path(path).name}", device=device)
+
+
+def load_discriminator(
+    path: str | Path, device: torch.device | None = None, env_config: EnvConfig | None = None
+) -> Discriminator:
+    """The discriminator of a standalone-discriminator or GAIL checkpoint."""
+    shape = (env_config or EnvConfig()).agent_obs_shape
+    ckpt = load_checkpoint(path, ("discriminator", "gail"), shape)
+    if "discriminator" not in ckpt:
+        raise InvadersError(f"{path} holds no discriminator")
+    disc = Discriminator()
+    load_state(disc, ckpt["discriminator"], path)
+    return disc.to(device or torch.device("cpu")).eval()
+
+
+def load_hybrid(
+    a2c_path: str | Path, disc_path: str | Path, lam: float, device: torch.device | None = None
+) -> HybridPolicy:
+    return HybridPolicy(load_policy(a2c_path, device), load_discriminator(disc_path, device), lam)

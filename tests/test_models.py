@@ -1,0 +1,146 @@
+"""Networks, formulas, policies and datasets of models/ (fast, CPU)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from collector.recording import Recording
+from collector.scripted import record_scripted
+from models.a2c import nstep_returns
+from models.data import RecordingDataset
+from models.networks import (
+    ActorCritic,
+    Discriminator,
+    discriminator_reward,
+    gail_reward,
+)
+from models.policy import HybridPolicy, NetworkPolicy, hybrid_distribution
+
+SAMPLE = "recordings/sample"
+
+
+def obs_batch(b=5, seed=0):
+    return torch.from_numpy(
+        np.random.default_rng(seed).integers(0, 256, (b, 4, 84, 84), dtype=np.uint8)
+    )
+
+
+def test_network_shapes_and_discriminator_all_actions():
+    torch.manual_seed(0)
+    obs = obs_batch()
+    logits, value = ActorCritic()(obs)
+    assert logits.shape == (5, 6) and value.shape == (5,)
+    disc = Discriminator()
+    every = disc.all_actions(obs)
+    for a in range(6):
+        one = disc(obs, torch.full((5,), a))
+        torch.testing.assert_close(every[:, a], one, rtol=1e-5, atol=1e-5)
+
+
+def test_gail_reward_formula_worked_values():
+    # D = sigmoid(logit): 0.5, 0.99 (logit ln 99), ~0
+    logits = torch.tensor([0.0, math.log(99.0), -50.0])
+    r = gail_reward(logits, alpha=0.01)
+    expected = [-math.log(1 - 0.5 + 0.01), -math.log(1 - 0.99 + 0.01), -math.log(1 + 0.01)]
+    torch.testing.assert_close(r, torch.tensor(expected), rtol=1e-5, atol=1e-6)
+    # eq. 4.4 / 5.1 reward without alpha: -ln(1 - D)
+    torch.testing.assert_close(
+        discriminator_reward(logits),
+        torch.tensor([math.log(2.0), math.log(100.0), 0.0]),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+
+
+def test_hybrid_is_eq_5_1_by_hand():
+    pi = torch.tensor([[0.5, 0.3, 0.1, 0.05, 0.05, 0.0]])
+    d = torch.tensor([[0.9, 0.5, 0.2, 0.0, 0.7, 0.1]])  # D(s, a_j)
+    r = -torch.log(1 - d)
+    lam = 0.8
+    by_hand = np.array(
+        [(lam * p + ri) for p, ri in zip(pi[0].tolist(), r[0].tolist(), strict=True)]
+    )
+    by_hand /= by_hand.sum()
+    torch.testing.assert_close(
+        hybrid_distribution(pi, r, lam)[0], torch.tensor(by_hand, dtype=torch.float32)
+    )
+    # lambda -> infinity recovers pi; lambda = 0 is the discriminator's preference alone
+    torch.testing.assert_close(hybrid_distribution(pi, r, 1e9), pi, atol=1e-6, rtol=0)
+    torch.testing.assert_close(hybrid_distribution(pi, r, 0.0), r / r.sum())
+
+
+def test_hybrid_policy_combines_real_networks_and_lambda_is_free():
+    torch.manual_seed(1)
+    base = NetworkPolicy(ActorCritic(), "a2c")
+    disc = Discriminator().eval()
+    obs = obs_batch(3, seed=2)
+    hybrid = HybridPolicy(base, disc, lam=0.5)
+    p = hybrid.probabilities(obs)
+    with torch.no_grad():
+        pi = torch.softmax(base.net.logits(obs), -1)
+        r = discriminator_reward(disc.all_actions(obs))
+    np.testing.assert_allclose(p, hybrid_distribution(pi, r, 0.5).numpy(), rtol=1e-5)
+    hybrid.lam = 1e9
+    np.testing.assert_allclose(hybrid.probabilities(obs), pi.numpy(), atol=1e-6)
+    assert hybrid.name == "hybrid_lam_1000000000.000"
+
+
+def test_policy_interface():
+    torch.manual_seed(0)
+    policy = NetworkPolicy(ActorCritic(), "a2c")
+    obs = obs_batch(4).numpy()
+    p = policy.probabilities(obs)
+    np.testing.assert_allclose(p.sum(axis=1), 1.0)
+    a1 = policy.sample(obs, np.random.default_rng(3))
+    a2 = policy.sample(obs, np.random.default_rng(3))
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_allclose(policy.log_likelihood(obs, a1), np.log(p[np.arange(4), a1]))
+
+
+def test_nstep_returns_worked_values():
+    rewards = torch.tensor([[1.0], [0.0], [2.0]])
+    dones = torch.tensor([[0.0], [1.0], [0.0]])
+    bootstrap = torch.tensor([10.0])
+    r = nstep_returns(rewards, dones, bootstrap, gamma=0.5)
+    # step 2: 2 + 0.5*10 = 7; step 1 ends the episode: 0; step 0: 1 + 0.5*0 = 1
+    torch.testing.assert_close(r, torch.tensor([[1.0], [0.0], [7.0]]))
+
+
+def test_dataset_observations_are_the_agent_envs(tmp_path):
+    data = RecordingDataset(SAMPLE, cache_dir=tmp_path, val_fraction=0.5)
+    assert len(data.train.episodes) == 1 and len(data.val.episodes) == 1  # split by episode
+    with Recording(data.train.episodes[0].path) as rec:
+        for split in (data.train, data.val):
+            ep = split.episodes[0]
+            want = np.stack(list(rec.episode(ep.index).agent_observations()))
+            got, actions = split.get(np.arange(len(split)))
+            np.testing.assert_array_equal(got, want)
+            np.testing.assert_array_equal(actions, rec.episode(ep.index).agent_view().actions)
+    assert isinstance(data.train.episodes[0].newest, np.memmap)  # streamed from the disk cache
+    again = RecordingDataset(SAMPLE, cache_dir=tmp_path, val_fraction=0.5)
+    assert again.split == data.split
+
+
+def test_dataset_filters_and_refuses_mixed_env_configs(tmp_path, short_config):
+    from collector.env import EnvConfig
+
+    sticky = tmp_path / "sticky.h5"
+    record_scripted(
+        "random",
+        str(sticky),
+        episodes=1,
+        store_frames=False,
+        config=EnvConfig(repeat_action_probability=0.25, max_episode_frames=200),
+    )
+    from collector.errors import InvadersError
+
+    with pytest.raises(InvadersError, match="another environment config"):
+        RecordingDataset([SAMPLE, sticky], cache_dir=tmp_path)
+    only = RecordingDataset(
+        [SAMPLE, sticky], sources=["scripted:random"], cache_dir=tmp_path, val_fraction=0
+    )
+    assert {e.path for e in only.train.episodes} == {sticky}
+    with pytest.raises(InvadersError, match="no recorded episodes match"):
+        RecordingDataset(SAMPLE, players=["nobody"], cache_dir=tmp_path)
