@@ -248,7 +248,7 @@ def train(cfg: A2CConfig, run: RunDir, device: torch.device, resume: bool = Fals
                     **stats,
                 }
             )
-            progress.update(step, score=stats["score"], loss=float(losses["loss"]))
+            progress.update(step, score=stats["score"], loss=float(losses["loss"].detach()))
             if update % cfg.save_every == 0:
                 save()
         save()
