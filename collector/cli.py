@@ -215,7 +215,6 @@ def _print_table(header: list[str], rows: list[list[object]]) -> None:
 
 # -- recover ------------------------------------------------------------------------------------
 def cmd_recover(args: argparse.Namespace) -> int:
-    from collector.journal import journal_path
     from collector.recording import recover
 
     contents = recover(args.file, overwrite=args.overwrite)
@@ -233,7 +232,6 @@ def cmd_recover(args: argparse.Namespace) -> int:
         )
         + ("" if not contents.closed else "; the session had closed cleanly")
     )
-    assert not journal_path(out).exists()
     return 0
 
 

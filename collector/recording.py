@@ -13,7 +13,6 @@ and agent-step views.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections.abc import Iterator, Sequence
@@ -724,7 +723,3 @@ def episode_summary(ep: Episode) -> dict[str, object]:
         "status": status,
         "actions": {name: int(c) for name, c in zip(ACTION_NAMES, counts, strict=True)},
     }
-
-
-def dumps_summary(rows: list[dict[str, object]]) -> str:
-    return json.dumps(rows, indent=2)

@@ -2,7 +2,9 @@
 
 ``L = -(1/M) sum_t ln pi(a_t | s_t)`` over minibatches of recorded (s, a); the validation
 log-likelihood (mean nats per step over held-out episodes) is the thesis's policy likelihood
-(4.5) on unseen data.
+(4.5) on unseen data. BC overfits noisy data (it grows confident where the data hold random
+actions), so the checkpoint also keeps the weights with the best validation log-likelihood, and
+those are the policy that ``load_policy`` returns for a BC run.
 """
 
 from __future__ import annotations
@@ -66,11 +68,17 @@ def train(
     model = PolicyNet().to(device, memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     step = 0
+    best = {"val_loglik": -float("inf"), "step": 0, "policy": None}
     if resume:
         ckpt = load_checkpoint(run.checkpoint, "bc", data.obs_shape)
         load_state(model, ckpt["policy"], run.checkpoint)
         optimizer.load_state_dict(ckpt["optimizer"])
         step = int(ckpt["step"])
+        best = {
+            "val_loglik": float(ckpt["best_val_loglik"]),
+            "step": int(ckpt["best_step"]),
+            "policy": ckpt["best_policy"],
+        }
         restore_rng(rng, ckpt["rng"])
         run.truncate_metrics(step)
 
@@ -82,6 +90,10 @@ def train(
                 "policy": model.state_dict(),
                 "optimizer": optimizer.state_dict(),
                 "step": step,
+                # early stopping: the weights with the best validation log-likelihood so far
+                "best_policy": best["policy"] or model.state_dict(),
+                "best_val_loglik": best["val_loglik"],
+                "best_step": best["step"],
                 "rng": rng_state(rng),
                 "obs_shape": list(data.obs_shape),
                 "env_config": data.env_config.to_json(),
@@ -113,6 +125,13 @@ def train(
                 val = evaluate(model, data.val, device, cfg.val_max_steps)
                 model.train()
                 row.update(val_loglik=val["loglik"], val_acc=val["acc"])
+                if val["loglik"] > best["val_loglik"]:
+                    state = model.state_dict()
+                    best = {
+                        "val_loglik": val["loglik"],
+                        "step": step,
+                        "policy": {k: v.detach().clone() for k, v in state.items()},
+                    }
             run.log(row)
             progress.update(step, loss=row["loss"], val_loglik=val["loglik"])
             if step % cfg.save_every == 0:

@@ -100,7 +100,7 @@ def load_policy(
     kind = ckpt["kind"]
     if kind == "bc" or ckpt.get("generator") == "trpo":
         net: torch.nn.Module = PolicyNet()
-        state = ckpt["policy"] if "policy" in ckpt else ckpt["model"]
+        state = ckpt.get("best_policy") or ckpt["policy"]  # BC: the best validation weights
     else:
         net = ActorCritic()
         state = ckpt["model"]
