@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -167,10 +168,19 @@ class ShapedReward(gym.Wrapper):
         return obs, float(shaped[0]), terminated, truncated, info
 
 
-def make_agent_env(config: EnvConfig, render_mode: str | None = None) -> gym.Env:
-    """The agent's MDP: uint8 observations ``(frame_stack, 84, 84)``, shaped reward, 6 actions."""
+def make_agent_env(
+    config: EnvConfig,
+    render_mode: str | None = None,
+    frame_wrapper: Callable[[gym.Env], gym.Env] | None = None,
+) -> gym.Env:
+    """The agent's MDP: uint8 observations ``(frame_stack, 84, 84)``, shaped reward, 6 actions.
+
+    ``frame_wrapper`` wraps the base env beneath the preprocessing, where it sees every emulator
+    frame (``collector.recorder.FrameRecording`` records an agent's episodes that way).
+    """
+    base = make_env(config, render_mode)
     env = AtariPreprocessing(
-        make_env(config, render_mode),
+        frame_wrapper(base) if frame_wrapper else base,
         noop_max=config.noop_max,
         frame_skip=config.frame_skip,
         screen_size=config.screen_size,

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import time
 
-from collector.env import EnvConfig, FrameStepper
+import gymnasium as gym
+import numpy as np
+
+from collector.env import RAM_SIZE, EnvConfig, FrameStepper
+from collector.errors import InvadersError
 from collector.recording import RecordingWriter
-from collector.schema import CHECKPOINT_EVERY
 
 
 class EpisodeRecorder:
@@ -32,8 +35,7 @@ class EpisodeRecorder:
         s = self.stepper
         reward, terminated, truncated = s.step(requested_action)
         # The screen costs a copy; fetch it only when the writer keeps it (frames or a checkpoint).
-        wants = self.writer.store_frames or self.frames % CHECKPOINT_EVERY == CHECKPOINT_EVERY - 1
-        screen = s.screen() if wants else None
+        screen = s.screen() if self.writer.wants_screen else None
         self.writer.add_frame(
             s.action, keys, reward, s.lives, s.frame_number, s.ram, time_s, screen
         )
@@ -47,6 +49,55 @@ class EpisodeRecorder:
 
     def close(self) -> None:
         self.stepper.close()
+
+
+class FrameRecording(gym.Wrapper):
+    """Records every emulator frame that passes through it into a :class:`RecordingWriter`.
+
+    It wraps the *base* env (one frame per step) beneath the agent's preprocessing
+    (``make_agent_env(config, frame_wrapper=...)``), so an agent's episodes are written frame by
+    frame in exactly the format of a person's. Every reset must give its seed; an episode
+    abandoned by a new reset before it ended is discarded.
+    """
+
+    def __init__(self, env: gym.Env, writer: RecordingWriter):
+        super().__init__(env)
+        self.writer = writer
+        self.ale = env.unwrapped.ale
+        self.ram = np.zeros(RAM_SIZE, dtype=np.uint8)
+        self.frames = 0
+        self.open = False
+
+    def reset(self, *, seed: int | None = None, options=None):
+        if seed is None:
+            raise InvadersError("a recorded episode needs an explicit reset seed")
+        if self.open:
+            self.writer.discard_episode()
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.ale.getRAM(self.ram)
+        self.writer.begin_episode(seed, self.ale.lives(), self.ram, obs)
+        self.frames, self.open = 0, True
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.ale.getRAM(self.ram)
+        screen = obs if self.writer.wants_screen else None  # the base env's obs is the screen
+        self.writer.add_frame(
+            int(action),
+            0,
+            int(reward),
+            self.ale.lives(),
+            self.ale.getEpisodeFrameNumber(),
+            self.ram,
+            self.frames / 60.0,
+            screen,
+        )
+        self.frames += 1
+        if terminated or truncated:
+            self.writer.end_episode(terminated, truncated, obs)
+            self.open = False
+        return obs, reward, terminated, truncated, info
 
 
 class Pacer:

@@ -138,6 +138,11 @@ class RecordingWriter:
 
     # -- episodes -------------------------------------------------------------------------------
     @property
+    def wants_screen(self) -> bool:
+        """Whether :meth:`add_frame` needs the next frame's screen (to store it, or to hash it)."""
+        return self.store_frames or self._n % CHECKPOINT_EVERY == CHECKPOINT_EVERY - 1
+
+    @property
     def episodes_written(self) -> int:
         return self._episode_index
 

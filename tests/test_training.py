@@ -129,7 +129,8 @@ def test_bc_learns_and_resume_continues_exactly(tmp_path, cache):
 
     ckpt = load_checkpoint(straight.checkpoint, "bc")
     assert ckpt["best_step"] == 150 and ckpt["best_val_loglik"] == pytest.approx(
-        float(rows[-1][3]), abs=1e-5)  # early stopping keeps the best validation weights
+        float(rows[-1][3]), abs=1e-5
+    )  # early stopping keeps the best validation weights
 
     split = RunDir(tmp_path / "split", resume=False)
     train_bc(BCConfig(steps=80, val_every=150, batch_size=32), data, split, torch.device("cpu"))

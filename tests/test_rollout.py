@@ -1,0 +1,56 @@
+"""Agent rollouts are recordings in the project's own format, exact to the frame."""
+
+import numpy as np
+import torch
+
+from analysis.rollout import rollout
+from collector.env import EnvConfig
+from collector.recording import Recording
+from models.networks import ActorCritic
+from models.policy import NetworkPolicy
+
+from .conftest import run_cli
+
+
+class Watching(NetworkPolicy):
+    """Remembers every observation batch it was asked about."""
+
+    def __init__(self):
+        torch.manual_seed(0)
+        super().__init__(ActorCritic(), "untrained")
+        self.seen: list[np.ndarray] = []
+
+    def sample(self, obs, rng):
+        self.seen.append(np.array(obs))
+        return super().sample(obs, rng)
+
+
+def test_rollout_records_exact_agent_episodes(tmp_path):
+    config = EnvConfig(max_episode_frames=300)
+    policy = Watching()
+    paths = rollout(
+        policy, tmp_path / "a", episodes=3, num_envs=2, seed=10, config=config, progress=False
+    )
+    assert [p.name for p in paths] == ["untrained-env00.h5", "untrained-env01.h5"]
+    episodes = {}
+    for p in paths:
+        with Recording(p) as rec:
+            assert rec.source == "agent:untrained" and rec.metadata["rollout_seed"] == 10
+            for ep in rec:
+                episodes[ep.seed] = (list(ep.agent_observations()), ep.agent_steps)
+        assert run_cli("replay", str(p)).returncode == 0
+    assert sorted(episodes) == [10, 11, 12]
+    # the first batch held the reset observations of episodes 10 and 11
+    np.testing.assert_array_equal(policy.seen[0][0], episodes[10][0][0])
+    np.testing.assert_array_equal(policy.seen[0][1], episodes[11][0][0])
+    # later observations of episode 10 (env 0, first in every batch while it runs)
+    for k in (1, 40, 74):
+        np.testing.assert_array_equal(policy.seen[k][0], episodes[10][0][k])
+
+    again = rollout(
+        Watching(), tmp_path / "b", episodes=3, num_envs=2, seed=10, config=config, progress=False
+    )
+    for p, q in zip(paths, again, strict=True):
+        with Recording(p) as a, Recording(q) as b:
+            for ea, eb in zip(a, b, strict=True):
+                np.testing.assert_array_equal(ea.actions, eb.actions)  # reproducible
