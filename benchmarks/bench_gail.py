@@ -58,7 +58,7 @@ def main() -> None:
         base = rate(run)
         rows.append(("A2C (shaped reward)", base))
         for generator, steps in (("a2c", args.steps), ("trpo", args.trpo_steps)):
-            run = TimedRun(Path(tmp) / generator)
+            run = TimedRun(Path(tmp) / f"gail-{generator}")
             cfg = gail.GAILConfig(
                 steps=steps,
                 generator=generator,

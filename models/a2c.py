@@ -172,6 +172,9 @@ def a2c_loss(
     mask = ro.valid.flatten()
     count = mask.sum().clamp(min=1.0)
     adv = (returns.flatten() - values).detach()
+    if getattr(cfg, "normalize_advantages", False):  # GAIL: dense positive rewards, see gail.py
+        valid = mask > 0
+        adv = (adv - adv[valid].mean()) / (adv[valid].std() + 1e-8)
     pg = -(dist.log_prob(ro.actions.flatten()) * adv * mask).sum() / count
     vf = (((returns.flatten() - values) ** 2) * mask).sum() / count
     ent = (dist.entropy() * mask).sum() / count

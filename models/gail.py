@@ -47,12 +47,18 @@ class GAILConfig:
     alpha: float = 1e-8  # keeps the log finite
     beta: float = 0.0  # mixed reward r + beta * R_true (5.3)
     gamma: float | None = None  # None: 0.99 for A2C (B.3), 0.995 for TRPO (B.2)
-    learning_rate: float = 7e-4  # A2C generator
+    # A2C generator. Lower than plain A2C's 7e-4: at 7e-4 Adam collapses the generator's entropy
+    # within ~10 updates on the GAIL reward (measured; the thesis gives no rate).
+    learning_rate: float = 1e-4
     ent_coef: float = 0.01
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     disc_learning_rate: float = 2.5e-4
     max_kl: float = 0.01  # TRPO generator (B.2)
+    # The GAIL reward is dense and always positive (~0.7 a step at D = 0.5), so raw A2C
+    # advantages are tens of times larger than on the game reward and the generator's entropy
+    # collapses within a few updates. Normalising them per batch (as TRPO does) prevents that.
+    normalize_advantages: bool = True
     val_every: int = 10  # iterations between validation log-likelihoods
     val_max_steps: int = 2_000
     seed: int = 0
@@ -103,6 +109,7 @@ def train(
         gen_opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, eps=1e-5)
         logits_fn = model.logits
         a2c_cfg = A2CConfig(gamma=cfg.gamma, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef)
+        a2c_cfg.normalize_advantages = cfg.normalize_advantages
     else:
         trpo = TRPOGenerator(TRPOSettings(gamma=cfg.gamma, max_kl=cfg.max_kl), device)
         logits_fn = trpo.logits
