@@ -4,6 +4,7 @@ entry point."""
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def register(sub) -> None:
@@ -32,6 +33,74 @@ def register(sub) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace existing files")
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     p.set_defaults(func=cmd_rollout)
+
+
+def register_evaluate(sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="compare agents with human recordings (Table A.1, figures 5.5-5.10)",
+        description="Record rollouts of each agent (and of a hybrid at each lambda), compute "
+        "the chapter 4 statistics against the human data, and write table.csv, table.md, "
+        "plots/*.png and rollouts/ under --out.",
+    )
+    p.add_argument("--data", nargs="+", required=True, help="human recordings (files/folders)")
+    p.add_argument(
+        "--agent",
+        action="append",
+        default=[],
+        metavar="RUN",
+        help="an a2c, bc or gail run (repeat for several)",
+    )
+    p.add_argument(
+        "--hybrid",
+        nargs=2,
+        metavar=("A2C_RUN", "DISC_RUN"),
+        default=None,
+        help="sweep the eq. 5.1 hybrid of these runs over --lambdas",
+    )
+    p.add_argument(
+        "--lambdas",
+        default="0:2:51",
+        help="START:STOP:COUNT or a list (default 0:2:51, the thesis's)",
+    )
+    p.add_argument(
+        "--discriminator",
+        metavar="DISC_RUN",
+        default=None,
+        help="discriminator for the discriminator reward (default: the hybrid's)",
+    )
+    p.add_argument("--episodes", type=int, default=10, help="rollouts per row (default 10)")
+    p.add_argument("--envs", type=int, default=8, help="envs played at once (default 8)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first rollout episode")
+    p.add_argument("--out", required=True, metavar="RESULTS_DIR")
+    p.add_argument("--overwrite", action="store_true", help="replace existing results")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    p.set_defaults(func=cmd_evaluate)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from analysis.evaluate import evaluate, parse_lambdas
+    from collector.errors import InvadersError
+    from models.common import resolve_device
+
+    if not args.agent and not args.hybrid:
+        raise InvadersError("give at least one --agent RUN or a --hybrid A2C_RUN DISC_RUN")
+    rows = evaluate(
+        args.data,
+        args.out,
+        agents=args.agent,
+        hybrid=tuple(args.hybrid) if args.hybrid else None,
+        lambdas=parse_lambdas(args.lambdas) if args.hybrid else [],
+        discriminator=args.discriminator,
+        episodes=args.episodes,
+        num_envs=args.envs,
+        seed=args.seed,
+        device=resolve_device(args.device),
+        overwrite=args.overwrite,
+    )
+    print((Path(args.out) / "table.md").read_text())
+    print(f"{len(rows)} rows written to {args.out}/table.csv and table.md")
+    return 0
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:

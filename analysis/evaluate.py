@@ -1,0 +1,270 @@
+"""``invaders evaluate``: the thesis's comparison table (appendix A, Table A.1) and the plots of
+figures 5.5-5.10, from human recordings and trained agents.
+
+For each agent (and each lambda of a hybrid sweep) it records ``episodes`` rollouts (see
+:mod:`analysis.rollout`) and computes the chapter 4 statistics against the human data with the
+functions of :mod:`analysis.statistics`, so every number in the table can be recomputed from the
+saved rollout recordings. The human data itself is a row too (compared with itself). A sweep
+reuses one A2C policy and one discriminator; only lambda changes.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from analysis import statistics as st
+from analysis.rollout import rollout, safe_name
+from collector.errors import InvadersError
+from collector.recording import Recording
+from models.data import RecordingDataset, Split
+from models.networks import Discriminator, discriminator_reward
+from models.policy import HybridPolicy, Policy, load_discriminator, load_policy
+
+COLUMNS = [
+    "name",
+    "lam",
+    "policy_likelihood",
+    "reward_score",
+    "episode_score",
+    "length_score",
+    "discriminator_reward",
+    "action_pair_kl",
+    "action_kl",
+    "score_mean",
+    "score_std",
+    "shaped_score_mean",
+    "shaped_score_std",
+    "length_mean",
+    "length_std",
+    "episodes",
+]
+TITLES = {
+    "policy_likelihood": "Policy likelihood (eq. 4.5)",
+    "discriminator_reward": "Discriminator reward (eq. 4.4)",
+    "episode_score": "Episode score (mean raw)",
+    "reward_score": "Reward Z-score (eq. 4.1)",
+    "action_pair_kl": "Action pair KL-div (4.2.4)",
+    "length_score": "Length Z-score (eq. 4.2)",
+}
+
+
+@dataclass
+class Row:
+    name: str
+    lam: float | None
+    policy_likelihood: float | None
+    reward_score: float
+    episode_score: float
+    length_score: float
+    discriminator_reward: float | None
+    action_pair_kl: float
+    action_kl: float
+    score_mean: float
+    score_std: float
+    shaped_score_mean: float
+    shaped_score_std: float
+    length_mean: float
+    length_std: float
+    episodes: int
+
+
+def summaries(paths: list[Path]) -> list[st.EpisodeSummary]:
+    out = []
+    for p in paths:
+        with Recording(p) as rec:
+            out += [st.summarise(e) for e in rec if e.agent_steps > 0]
+    return out
+
+
+@torch.inference_mode()
+def per_episode(split: Split, fn, batch: int = 256) -> list[np.ndarray]:
+    """``fn(obs, actions) -> (B,)`` over every step of every episode of a split."""
+    out = []
+    for ep in split.episodes:
+        values = []
+        for start in range(0, len(ep), batch):
+            idx = np.arange(start, min(start + batch, len(ep)))
+            values.append(np.asarray(fn(ep.observations(idx), ep.actions[idx])))
+        out.append(np.concatenate(values) if values else np.zeros(0))
+    return out
+
+
+def disc_reward_fn(disc: Discriminator, device: torch.device):
+    def fn(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        logits = disc(torch.from_numpy(obs).to(device), torch.from_numpy(actions).to(device))
+        return discriminator_reward(logits).double().cpu().numpy()  # -ln(1 - D)
+
+    return fn
+
+
+def make_row(
+    name: str,
+    lam: float | None,
+    cand: list[st.EpisodeSummary],
+    human: list[st.EpisodeSummary],
+    loglik: list[np.ndarray] | None,
+    disc_rewards: list[np.ndarray] | None,
+) -> Row:
+    m = st.moments(cand)
+    return Row(
+        name=name,
+        lam=lam,
+        policy_likelihood=st.log_policy_likelihood(loglik) if loglik else None,
+        reward_score=st.reward_score(cand, human),
+        episode_score=m["score_mean"],
+        length_score=st.length_score(cand, human),
+        discriminator_reward=st.discriminator_reward_score(disc_rewards) if disc_rewards else None,
+        action_pair_kl=st.action_pair_kl(cand, human),
+        action_kl=st.action_kl(cand, human),
+        episodes=len(cand),
+        **m,
+    )
+
+
+def parse_lambdas(text: str) -> list[float]:
+    """``start:stop:count`` (inclusive, like the thesis's 0:2:51) or a comma-separated list."""
+    try:
+        if ":" in text:
+            start, stop, count = text.split(":")
+            return [float(x) for x in np.linspace(float(start), float(stop), int(count))]
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise InvadersError(f"--lambdas must be START:STOP:COUNT or a list, not {text!r}") from None
+
+
+def evaluate(
+    data: list[str],
+    out: str | Path,
+    *,
+    agents: list[str] = (),
+    hybrid: tuple[str, str] | None = None,
+    lambdas: list[float] = (),
+    discriminator: str | None = None,
+    episodes: int = 10,
+    num_envs: int = 8,
+    seed: int = 0,
+    device: torch.device | None = None,
+    overwrite: bool = False,
+) -> list[Row]:
+    """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``."""
+    device = device or torch.device("cpu")
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise InvadersError(f"{out} already holds results; pass --overwrite to replace them")
+    human_data = RecordingDataset(data, val_fraction=0.0, progress=True)
+    config = human_data.env_config
+    human_files = [Path(f["path"]) for f in human_data.files]
+    human = summaries(human_files)
+    disc = None
+    if hybrid or discriminator:
+        disc = load_discriminator(discriminator or hybrid[1], device, config)
+    disc_fn = disc_reward_fn(disc, device) if disc is not None else None
+
+    def candidate(policy: Policy, name: str, lam: float | None) -> Row:
+        folder = out / "rollouts" / safe_name(name)
+        paths = rollout(
+            policy,
+            folder,
+            episodes=episodes,
+            num_envs=num_envs,
+            seed=seed,
+            config=config,
+            name=name,
+            overwrite=overwrite,
+            progress=True,
+        )
+        cand = summaries(paths)
+        loglik = per_episode(human_data.train, policy.log_likelihood)
+        rewards = None
+        if disc_fn is not None:
+            steps = RecordingDataset(folder, val_fraction=0.0)
+            rewards = per_episode(steps.train, disc_fn)
+        return make_row(name, lam, cand, human, loglik, rewards)
+
+    rows = [
+        make_row(
+            "human",
+            None,
+            human,
+            human,
+            None,
+            per_episode(human_data.train, disc_fn) if disc_fn else None,
+        )
+    ]
+    for agent in agents:
+        policy = load_policy(agent, device, config)
+        rows.append(candidate(policy, Path(agent).name, None))
+    if hybrid:
+        base = load_policy(hybrid[0], device, config)
+        policy = HybridPolicy(base, disc, 0.0)
+        for lam in lambdas:
+            policy.lam = lam  # the sweep reuses one A2C and one discriminator
+            rows.append(candidate(policy, f"hybrid_lam_{lam:.3f}", lam))
+    write_table(rows, out)
+    if hybrid and len(lambdas) > 1:
+        write_plots(rows, out / "plots")
+    return rows
+
+
+def _cell(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.6g}" if math.isfinite(v) else str(v)
+    return str(v)
+
+
+def write_table(rows: list[Row], out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "table.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(COLUMNS)
+        for r in rows:
+            d = asdict(r)
+            w.writerow([_cell(d[c]) for c in COLUMNS])
+    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    for r in rows:
+        d = asdict(r)
+        lines.append("| " + " | ".join(_cell(d[c]) for c in COLUMNS) + " |")
+    note = (
+        "\nReward and length scores are Z-scores (divided by the human standard deviation; "
+        "`analysis.statistics` documents the printed-variance variant). KLs are "
+        "D_KL(human || agent) with 0.5 pseudo-counts per cell. Episode lengths are agent "
+        "steps.\n"
+    )
+    (out / "table.md").write_text("\n".join(lines) + "\n" + note)
+
+
+def write_plots(rows: list[Row], folder: Path) -> None:
+    """Figures 5.5-5.10: each statistic against lambda, with human and agent reference lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    sweep = [r for r in rows if r.lam is not None]
+    refs = [r for r in rows if r.lam is None]
+    lams = [r.lam for r in sweep]
+    for key, title in TITLES.items():
+        ys = [getattr(r, key) for r in sweep]
+        if any(y is None for y in ys):
+            continue
+        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+        ax.plot(lams, ys, "o-", label="hybrid", color="C0")
+        for i, r in enumerate(refs):
+            y = getattr(r, key)
+            if y is not None:
+                ax.axhline(y, linestyle="--", color=f"C{i + 1}", label=r.name)
+        ax.set_xlabel("lambda")
+        ax.set_title(title)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(folder / f"{key}.png")
+        plt.close(fig)

@@ -1,0 +1,102 @@
+"""`invaders evaluate`: the table is recomputable from the saved rollouts alone."""
+
+import csv
+
+import pytest
+import torch
+
+from analysis import statistics as st
+from analysis.evaluate import evaluate, parse_lambdas, summaries
+from collector.errors import InvadersError
+from collector.recording import find_recordings
+from models.common import save_checkpoint
+from models.networks import ActorCritic, Discriminator
+
+from .conftest import run_cli
+
+SAMPLE = "recordings/sample"
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    """An untrained A2C policy and discriminator, saved as real checkpoints."""
+    d = tmp_path_factory.mktemp("ckpt")
+    torch.manual_seed(0)
+    common = {"obs_shape": [4, 84, 84], "step": 0}
+    save_checkpoint(d / "a2c.pt", "a2c", {"model": ActorCritic().state_dict(), **common})
+    save_checkpoint(
+        d / "disc.pt", "discriminator", {"discriminator": Discriminator().state_dict(), **common}
+    )
+    return d / "a2c.pt", d / "disc.pt"
+
+
+def test_parse_lambdas():
+    assert parse_lambdas("0:2:51")[:3] == pytest.approx([0.0, 0.04, 0.08])
+    assert len(parse_lambdas("0:2:51")) == 51 and parse_lambdas("0:2:51")[-1] == 2.0
+    assert parse_lambdas("0.5,1") == [0.5, 1.0]
+    with pytest.raises(InvadersError):
+        parse_lambdas("a:b")
+
+
+def test_evaluate_writes_a_recomputable_table(tmp_path, checkpoints):
+    a2c, disc = checkpoints
+    out = tmp_path / "results"
+    rows = evaluate(
+        [SAMPLE],
+        out,
+        agents=[str(a2c)],
+        hybrid=(str(a2c), str(disc)),
+        lambdas=[0.0, 1.0],
+        episodes=2,
+        num_envs=2,
+        seed=5,
+    )
+    assert [r.name for r in rows] == ["human", "a2c.pt", "hybrid_lam_0.000", "hybrid_lam_1.000"]
+    with open(out / "table.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert [t["name"] for t in table] == [r.name for r in rows]
+    assert (out / "table.md").read_text().startswith("| name | lam | policy_likelihood")
+    assert sorted(p.name for p in (out / "plots").iterdir()) == sorted(
+        f"{k}.png"
+        for k in (
+            "policy_likelihood",
+            "discriminator_reward",
+            "episode_score",
+            "reward_score",
+            "action_pair_kl",
+            "length_score",
+        )
+    )
+    # recompute the hybrid row from its saved rollouts and the human recordings alone
+    human = summaries(find_recordings(SAMPLE)[0])
+    files, _ = find_recordings(out / "rollouts" / "hybrid_lam_1.000")
+    cand = summaries(files)
+    assert len(cand) == 2 and {f.name for f in files} == {
+        "hybrid_lam_1.000-env00.h5",
+        "hybrid_lam_1.000-env01.h5",
+    }
+    row = table[3]
+    assert float(row["reward_score"]) == pytest.approx(st.reward_score(cand, human), rel=1e-5)
+    assert float(row["length_score"]) == pytest.approx(st.length_score(cand, human), rel=1e-5)
+    assert float(row["action_pair_kl"]) == pytest.approx(st.action_pair_kl(cand, human), rel=1e-5)
+    assert float(row["episode_score"]) == pytest.approx(st.moments(cand)["score_mean"])
+    assert table[0]["policy_likelihood"] == "" and float(table[0]["action_kl"]) == 0.0
+    assert float(row["policy_likelihood"]) < 0 and float(row["discriminator_reward"]) > 0
+
+
+def test_evaluate_refuses_to_clobber(tmp_path, checkpoints):
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "table.csv").write_text("keep me")
+    r = run_cli(
+        "evaluate",
+        "--data",
+        SAMPLE,
+        "--agent",
+        str(checkpoints[0]),
+        "--out",
+        str(tmp_path / "r"),
+        "--episodes",
+        "1",
+    )
+    assert r.returncode == 2 and "already holds results" in r.stderr
+    assert (tmp_path / "r" / "table.csv").read_text() == "keep me"
