@@ -103,6 +103,63 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def register_view(sub) -> None:
+    p = sub.add_parser(
+        "view",
+        help="a human episode and an agent's side by side in rerun",
+        description="Stream a human episode and an agent's episode (from the same seed) into "
+        "rerun on one timeline: both screens, score, lives, actions, the agent's action "
+        "probabilities, and with a discriminator -ln(1 - D) and ln pi(human action).",
+    )
+    p.add_argument("human_file", help="the human recording")
+    p.add_argument("--episode", type=int, default=None, help="which episode (default: first)")
+    p.add_argument(
+        "--agent",
+        metavar="RUN",
+        default=None,
+        help="an a2c, bc or gail run: plays the human episode's seed",
+    )
+    p.add_argument(
+        "--rollout",
+        metavar="FILE",
+        default=None,
+        help="a rollout recording to show instead of playing the agent",
+    )
+    p.add_argument(
+        "--discriminator",
+        metavar="DISC_RUN",
+        default=None,
+        help="discriminator for -ln(1 - D) (a GAIL --agent brings its own)",
+    )
+    p.add_argument(
+        "--max-steps", type=int, default=None, help="stream only the first N agent steps"
+    )
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--save", metavar="OUT.rrd", default=None, help="write an .rrd file")
+    out.add_argument("--serve", action="store_true", help="serve a web viewer")
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    p.set_defaults(func=cmd_view)
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from analysis.view import view
+    from models.common import resolve_device
+
+    steps = view(
+        args.human_file,
+        episode=args.episode,
+        agent=args.agent,
+        rollout_file=args.rollout,
+        discriminator=args.discriminator,
+        save=args.save,
+        serve=args.serve,
+        max_steps=args.max_steps,
+        device=resolve_device(args.device),
+    )
+    print(f"streamed {steps} agent steps" + (f" to {args.save}" if args.save else ""))
+    return 0
+
+
 def cmd_rollout(args: argparse.Namespace) -> int:
     from analysis.rollout import rollout
     from collector.recording import Recording

@@ -12,45 +12,12 @@ from collections.abc import Callable
 import numpy as np
 
 from collector.display import ACCENT, DIM, TEXT, GameWindow, pygame
-from collector.env import ACTION_NAMES, FrameStepper
+from collector.env import ACTION_NAMES
 from collector.recording import Episode, Recording
-from collector.schema import CHUNK_FRAMES
+from collector.replay import EpisodeFrames
 
 SPEEDS = {pygame.K_1: 0.5, pygame.K_2: 1.0, pygame.K_3: 2.0, pygame.K_4: 8.0}
 FPS = 60.0
-
-
-class EpisodeFrames:
-    """Frame ``i`` of an episode, from the file or re-simulated in order (cached per chunk)."""
-
-    def __init__(self, episode: Episode):
-        self.episode = episode
-        self._chunk_start = -1
-        self._chunk: np.ndarray | None = None
-        self._stepper: FrameStepper | None = None
-        self._sim_at = -1
-        if not episode.has_frames:
-            self._stepper = FrameStepper(episode.recording.env_config)
-
-    def __getitem__(self, i: int) -> np.ndarray:
-        if self._stepper is None:
-            start = i - i % CHUNK_FRAMES
-            if start != self._chunk_start:
-                self._chunk = self.episode.frames[start : start + CHUNK_FRAMES]
-                self._chunk_start = start
-            return self._chunk[i - start]
-        if i < self._sim_at or self._sim_at < 0:  # going back: start over from the seed
-            self._stepper.reset(self.episode.seed)
-            self._sim_at = -1
-        actions = self.episode.actions
-        while self._sim_at < i:
-            self._sim_at += 1
-            self._stepper.step(int(actions[self._sim_at]))
-        return self._stepper.screen()
-
-    def close(self) -> None:
-        if self._stepper is not None:
-            self._stepper.close()
 
 
 class Playback:

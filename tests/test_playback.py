@@ -3,8 +3,9 @@
 import numpy as np
 import pygame
 
-from collector.playback import EpisodeFrames, Playback
+from collector.playback import Playback
 from collector.recording import Recording
+from collector.replay import EpisodeFrames
 
 from .play_driver import Driver, key
 

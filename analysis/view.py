@@ -1,0 +1,216 @@
+"""``invaders view``: a human episode and an agent's episode side by side in rerun.
+
+One shared timeline, ``agent_step`` (plus ``game_time`` in seconds), carries both game screens
+at full resolution, score and lives, the action taken each step, the agent's action
+probabilities as a bar chart, and, where there is a discriminator, ``-ln(1 - D(s, a))`` for
+both, and the log-likelihood of the human's action under the agent's policy. A blueprint lays it
+out: the two screens side by side, the probabilities beside them, the plots beneath. The
+viewer only reads recordings; the agent's episode is a rollout recording (made on the fly from
+the human episode's seed when ``--agent`` is given without ``--rollout``).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import torch
+
+from analysis.rollout import rollout
+from collector.env import ACTION_NAMES
+from collector.errors import InvadersError
+from collector.recording import Episode, Recording
+from collector.replay import EpisodeFrames
+from models.networks import discriminator_reward
+from models.policy import NetworkPolicy, load_discriminator, load_policy
+
+APP_ID = "invaders-lab"
+FRAMES_PER_STEP = 4
+
+
+def blueprint(has_policy: bool) -> rrb.Blueprint:
+    top = [
+        rrb.Spatial2DView(origin="human", name="Human"),
+        rrb.Spatial2DView(origin="agent", name="Agent"),
+    ]
+    if has_policy:
+        top.append(
+            rrb.BarChartView(origin="agent/probabilities", name="Agent's action probabilities")
+        )
+    plots = [
+        rrb.TimeSeriesView(origin="plots/score", name="Score"),
+        rrb.TimeSeriesView(origin="plots/lives", name="Lives"),
+        rrb.TimeSeriesView(origin="plots/action", name="Action (index)"),
+    ]
+    if has_policy:
+        plots.append(
+            rrb.TimeSeriesView(
+                origin="plots/policy", name="ln pi(human action) / discriminator reward"
+            )
+        )
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(*top, column_shares=[2, 2, 1][: len(top)]),
+            rrb.Horizontal(*plots),
+            row_shares=[3, 2],
+        ),
+        # Opens on the agent-step timeline at the end, with every plot filled in; scrub back.
+        rrb.TimePanel(timeline="agent_step", play_state="following"),
+        collapse_panels=True,
+    )
+
+
+@dataclass
+class Stream:
+    """One side of the view: an episode at the agent's timescale."""
+
+    name: str
+    episode: Episode
+
+    def per_step(self) -> dict[str, np.ndarray]:
+        ep = self.episode
+        view = ep.agent_view()
+        ends = np.minimum(
+            np.arange(len(view.actions)) * FRAMES_PER_STEP + FRAMES_PER_STEP - 1, ep.length - 1
+        )
+        return {
+            "actions": view.actions,
+            "score": np.cumsum(ep.rewards, dtype=np.int64)[ends],
+            "lives": ep.lives[ends],
+            "frames": ends,
+        }
+
+
+@torch.inference_mode()
+def _policy_series(policy: NetworkPolicy | None, disc, episode: Episode, human_actions=None):
+    """Per agent step: probabilities (T, 6), ln pi of given actions, discriminator reward."""
+    if policy is None and disc is None:
+        return None, None, None
+    obs = np.stack(list(episode.agent_observations()))
+    actions = episode.agent_view().actions if human_actions is None else human_actions
+    probs = policy.probabilities(obs) if policy is not None else None
+    loglik = (
+        np.log(np.maximum(probs[np.arange(len(actions)), actions], 1e-300))
+        if (policy is not None)
+        else None
+    )
+    reward = None
+    if disc is not None:
+        t = torch.from_numpy(obs).to(next(disc.parameters()).device)
+        a = torch.from_numpy(np.asarray(actions, dtype=np.int64)).to(t.device)
+        reward = discriminator_reward(disc(t, a)).double().cpu().numpy()
+    return probs, loglik, reward
+
+
+def stream_view(
+    human: Episode,
+    agent: Episode,
+    policy: NetworkPolicy | None = None,
+    disc=None,
+    max_steps: int | None = None,
+) -> int:
+    """Log both episodes into the current rerun recording; returns the steps logged."""
+    sides = [Stream("human", human), Stream("agent", agent)]
+    data = {s.name: s.per_step() for s in sides}
+    frames = {s.name: EpisodeFrames(s.episode) for s in sides}
+    agent_probs, _, agent_reward = _policy_series(policy, disc, agent)
+    _, human_loglik, human_reward = _policy_series(policy, disc, human)
+    rr.log("agent/probabilities", rr.BarChart(np.zeros(len(ACTION_NAMES))), static=True)
+    for name, colour in (("human", [66, 135, 245]), ("agent", [245, 120, 66])):
+        for plot in ("score", "lives", "action"):
+            rr.log(f"plots/{plot}/{name}", rr.SeriesLines(colors=[colour], names=name), static=True)
+    steps = max(len(d["actions"]) for d in data.values())
+    if max_steps is not None:
+        steps = min(steps, max_steps)
+    try:
+        for k in range(steps):
+            rr.set_time("agent_step", sequence=k)
+            rr.set_time("game_time", duration=k * FRAMES_PER_STEP / 60.0)
+            for name, d in data.items():
+                if k >= len(d["actions"]):
+                    continue
+                rr.log(f"{name}/frame", rr.Image(frames[name][int(d["frames"][k])]))
+                rr.log(f"plots/score/{name}", rr.Scalars(float(d["score"][k])))
+                rr.log(f"plots/lives/{name}", rr.Scalars(float(d["lives"][k])))
+                rr.log(f"plots/action/{name}", rr.Scalars(float(d["actions"][k])))
+                rr.log(f"{name}/action", rr.TextLog(ACTION_NAMES[int(d["actions"][k])]))
+            if agent_probs is not None and k < len(agent_probs):
+                rr.log("agent/probabilities", rr.BarChart(agent_probs[k]))
+            if human_loglik is not None and k < len(human_loglik):
+                rr.log("plots/policy/human_loglik", rr.Scalars(float(human_loglik[k])))
+            if human_reward is not None and k < len(human_reward):
+                rr.log("plots/policy/disc_reward_human", rr.Scalars(float(human_reward[k])))
+            if agent_reward is not None and k < len(agent_reward):
+                rr.log("plots/policy/disc_reward_agent", rr.Scalars(float(agent_reward[k])))
+    finally:
+        for f in frames.values():
+            f.close()
+    return steps
+
+
+def _agent_episode(human: Episode, rollout_file: str | None, policy, workdir: Path) -> Episode:
+    if rollout_file:
+        rec = Recording(rollout_file)
+        same_seed = [e for e in rec if e.seed == human.seed]
+        return same_seed[0] if same_seed else rec.episodes[0]
+    paths = rollout(
+        policy,
+        workdir,
+        episodes=1,
+        num_envs=1,
+        seed=human.seed,
+        config=human.recording.env_config,
+        store_frames=True,
+        progress=False,
+    )
+    return Recording(paths[0]).episodes[0]
+
+
+def view(
+    human_file: str,
+    *,
+    episode: int | None = None,
+    agent: str | None = None,
+    rollout_file: str | None = None,
+    discriminator: str | None = None,
+    save: str | None = None,
+    serve: bool = False,
+    max_steps: int | None = None,
+    device=None,
+) -> int:
+    """Open the view: live in a spawned viewer, written to ``save`` (.rrd), or served."""
+    if agent is None and rollout_file is None:
+        raise InvadersError("give --agent RUN or --rollout FILE for the agent's side")
+    if save and Path(save).exists():
+        raise InvadersError(f"{save} already exists; choose another --save path")
+    device = device or torch.device("cpu")
+    rec = Recording(human_file)
+    if not len(rec):
+        raise InvadersError(f"{human_file} has no episodes")
+    human = rec.episode(episode) if episode is not None else rec.episodes[0]
+    policy = load_policy(agent, device, rec.env_config) if agent else None
+    disc = None
+    if discriminator:
+        disc = load_discriminator(discriminator, device, rec.env_config)
+    elif agent:
+        try:  # a GAIL run carries its discriminator
+            disc = load_discriminator(agent, device, rec.env_config)
+        except InvadersError:
+            disc = None
+    bp = blueprint(policy is not None)
+    rr.init(APP_ID, spawn=False)
+    if save:
+        rr.save(save, default_blueprint=bp)
+    elif serve:
+        rr.serve_web_viewer(connect_to=rr.serve_grpc(default_blueprint=bp))
+    else:
+        rr.spawn(default_blueprint=bp)
+    with tempfile.TemporaryDirectory() as tmp:
+        agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
+        steps = stream_view(human, agent_ep, policy, disc, max_steps)
+    rr.disconnect()  # flush the .rrd (or the stream) before returning
+    return steps
