@@ -166,7 +166,7 @@ def evaluate(
         disc = load_discriminator(discriminator or hybrid[1], device, config)
     disc_fn = disc_reward_fn(disc, device) if disc is not None else None
 
-    def candidate(policy: Policy, name: str, lam: float | None) -> Row:
+    def candidate(policy: Policy, name: str, lam: float | None, loglik=None) -> Row:
         folder = out / "rollouts" / safe_name(name)
         paths = rollout(
             policy,
@@ -180,7 +180,8 @@ def evaluate(
             progress=True,
         )
         cand = summaries(paths)
-        loglik = per_episode(human_data.train, policy.log_likelihood)
+        if loglik is None:
+            loglik = per_episode(human_data.train, policy.log_likelihood)
         rewards = None
         if disc_fn is not None:
             steps = RecordingDataset(folder, val_fraction=0.0)
@@ -203,13 +204,38 @@ def evaluate(
     if hybrid:
         base = load_policy(hybrid[0], device, config)
         policy = HybridPolicy(base, disc, 0.0)
+        # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
+        # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
+        parts = per_episode(human_data.train, _pi_and_r(policy))
         for lam in lambdas:
             policy.lam = lam  # the sweep reuses one A2C and one discriminator
-            rows.append(candidate(policy, f"hybrid_lam_{lam:.3f}", lam))
+            loglik = [_hybrid_loglik(x, lam) for x in parts]
+            rows.append(candidate(policy, f"hybrid_lam_{lam:.3f}", lam, loglik))
     write_table(rows, out)
     if hybrid and len(lambdas) > 1:
         write_plots(rows, out / "plots")
     return rows
+
+
+def _pi_and_r(hybrid: HybridPolicy):
+    """Per step: ``[pi(a_j|s), r(s, a_j), one-hot(a)]`` for the human's step, ``(B, 18)``."""
+
+    def fn(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        t = torch.from_numpy(obs).to(hybrid.device)
+        pi = hybrid.policy.probabilities_t(t).double().cpu().numpy()
+        r = discriminator_reward(hybrid.discriminator.all_actions(t)).double().cpu().numpy()
+        onehot = np.eye(pi.shape[1])[actions]
+        return np.concatenate([pi, r, onehot], axis=1)
+
+    return fn
+
+
+def _hybrid_loglik(parts: np.ndarray, lam: float) -> np.ndarray:
+    """``ln pi_lambda(a|s)`` (eq. 5.1) from the output of :func:`_pi_and_r`."""
+    n = parts.shape[1] // 3
+    pi, r, onehot = parts[:, :n], parts[:, n : 2 * n], parts[:, 2 * n :]
+    w = lam * pi + r
+    return np.log((w * onehot).sum(axis=1) / w.sum(axis=1))
 
 
 def _cell(v) -> str:

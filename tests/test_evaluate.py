@@ -100,3 +100,23 @@ def test_evaluate_refuses_to_clobber(tmp_path, checkpoints):
     )
     assert r.returncode == 2 and "already holds results" in r.stderr
     assert (tmp_path / "r" / "table.csv").read_text() == "keep me"
+
+
+def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
+    """Reusing pi and r across lambdas gives exactly the hybrid policy's log-likelihood."""
+    import numpy as np
+
+    from analysis.evaluate import _hybrid_loglik, _pi_and_r
+    from models.policy import HybridPolicy, load_discriminator, load_policy
+
+    hybrid = HybridPolicy(load_policy(checkpoints[0]), load_discriminator(checkpoints[1]), 0.0)
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 256, (7, 4, 84, 84), dtype=np.uint8)
+    actions = rng.integers(0, 6, 7)
+    with torch.inference_mode():
+        parts = _pi_and_r(hybrid)(obs, actions)
+    for lam in (0.0, 0.7, 2.0):
+        hybrid.lam = lam
+        np.testing.assert_allclose(
+            _hybrid_loglik(parts, lam), hybrid.log_likelihood(obs, actions), rtol=1e-5
+        )

@@ -1,0 +1,106 @@
+"""Cost of the chapter 4 statistics, of rollouts, and of a hybrid lambda sweep.
+
+    python benchmarks/bench_analysis.py
+
+1. All statistics over 40 episodes of 900 agent steps (the thesis's data size): the counting
+   statistics alone, and with the network passes that eq. 4.4 and 4.5 need (ln pi and D on
+   36,000 observations).
+2. Rollout agent steps/s with 8 environments played at once (one batched policy call per step)
+   against 1 environment, on the same policy.
+3. The sweep: seconds per lambda for 1, 2 and 4 episodes per lambda (8 envs), extrapolated to
+   the thesis's 51 lambdas.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from analysis import statistics as st
+from analysis.rollout import rollout
+from models.networks import ActorCritic, Discriminator, discriminator_reward
+from models.policy import HybridPolicy, NetworkPolicy
+
+
+def main() -> None:
+    import torch
+
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    eps = [
+        st.EpisodeSummary(
+            float(rng.integers(0, 800)), float(rng.normal()), 900, rng.integers(0, 6, 900)
+        )
+        for _ in range(40)
+    ]
+    other = [
+        st.EpisodeSummary(
+            float(rng.integers(0, 800)), float(rng.normal()), 900, rng.integers(0, 6, 900)
+        )
+        for _ in range(40)
+    ]
+    t = time.perf_counter()
+    for _ in range(20):
+        st.reward_score(other, eps), st.length_score(other, eps)
+        st.action_kl(other, eps), st.action_pair_kl(other, eps), st.moments(other)
+    counting = (time.perf_counter() - t) / 20
+
+    policy = NetworkPolicy(ActorCritic(), "bench")
+    disc = Discriminator().eval()
+    obs = rng.integers(0, 256, (256, 4, 84, 84), dtype=np.uint8)
+    acts = rng.integers(0, 6, 256)
+    t = time.perf_counter()
+    with torch.inference_mode():
+        for _ in range(4):
+            policy.log_likelihood(obs, acts)
+            discriminator_reward(disc(torch.from_numpy(obs), torch.from_numpy(acts)))
+    per_step = (time.perf_counter() - t) / (4 * 256)
+    network = per_step * 36_000
+
+    hybrid = HybridPolicy(policy, disc, 1.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        rates = {}
+        for envs in (1, 8):
+            t = time.perf_counter()
+            paths = rollout(
+                policy, Path(tmp) / f"r{envs}", episodes=8, num_envs=envs, seed=0, progress=False
+            )
+            seconds = time.perf_counter() - t
+            from collector.recording import Recording
+
+            steps = 0
+            for p in paths:
+                with Recording(p) as rec:
+                    steps += sum(e.agent_steps for e in rec)
+            rates[envs] = steps / seconds
+        sweep = {}
+        for n in (1, 2, 4):
+            t = time.perf_counter()
+            rollout(hybrid, Path(tmp) / f"s{n}", episodes=n, num_envs=8, seed=0, progress=False)
+            sweep[n] = time.perf_counter() - t
+
+    print("| measure | value |\n|---|---|")
+    print(
+        f"| counting statistics (reward/length scores, action and pair KL, moments), "
+        f"40 x 900 steps | {counting * 1e3:.1f} ms |"
+    )
+    print(
+        f"| ln pi + D for eq. 4.4/4.5 on 36,000 observations (batches of 256, CPU) | "
+        f"{network:.0f} s ({1 / per_step:,.0f} obs/s) |"
+    )
+    print(f"| rollout, 1 env | {rates[1]:,.0f} agent steps/s |")
+    print(
+        f"| rollout, 8 envs batched | {rates[8]:,.0f} agent steps/s ({rates[8] / rates[1]:.2f}x) |"
+    )
+    for n, s in sweep.items():
+        print(
+            f"| hybrid sweep: {n} episode(s) per lambda | {s:.1f} s per lambda, "
+            f"{51 * s / 60:.1f} min for 51 lambdas |"
+        )
+
+
+if __name__ == "__main__":
+    main()
