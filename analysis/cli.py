@@ -52,6 +52,13 @@ def register_evaluate(sub) -> None:
         help="an a2c, bc or gail run (repeat for several)",
     )
     p.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="RECORDINGS",
+        help="existing recordings as a row (e.g. a scripted session); repeatable",
+    )
+    p.add_argument(
         "--hybrid",
         nargs=2,
         metavar=("A2C_RUN", "DISC_RUN"),
@@ -83,12 +90,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from collector.errors import InvadersError
     from models.common import resolve_device
 
-    if not args.agent and not args.hybrid:
-        raise InvadersError("give at least one --agent RUN or a --hybrid A2C_RUN DISC_RUN")
+    if not args.agent and not args.hybrid and not args.compare:
+        raise InvadersError("give at least one --agent RUN, --compare RECORDINGS or --hybrid")
     rows = evaluate(
         args.data,
         args.out,
         agents=args.agent,
+        compare=args.compare,
         hybrid=tuple(args.hybrid) if args.hybrid else None,
         lambdas=parse_lambdas(args.lambdas) if args.hybrid else [],
         discriminator=args.discriminator,

@@ -143,6 +143,7 @@ def evaluate(
     out: str | Path,
     *,
     agents: list[str] = (),
+    compare: list[str] = (),
     hybrid: tuple[str, str] | None = None,
     lambdas: list[float] = (),
     discriminator: str | None = None,
@@ -201,6 +202,15 @@ def evaluate(
     for agent in agents:
         policy = load_policy(agent, device, config)
         rows.append(candidate(policy, Path(agent).name, None))
+    for path in compare:  # existing recordings as rows: scripted players, saved rollouts, people
+        other = RecordingDataset(path, val_fraction=0.0)
+        if other.env_config != config:
+            raise InvadersError(
+                f"{path} was recorded with another environment config than the human data"
+            )
+        rewards = per_episode(other.train, disc_fn) if disc_fn else None
+        files = [Path(f["path"]) for f in other.files]
+        rows.append(make_row(Path(path).stem, None, summaries(files), human, None, rewards))
     if hybrid:
         base = load_policy(hybrid[0], device, config)
         policy = HybridPolicy(base, disc, 0.0)

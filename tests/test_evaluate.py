@@ -120,3 +120,16 @@ def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
         np.testing.assert_allclose(
             _hybrid_loglik(parts, lam), hybrid.log_likelihood(obs, actions), rtol=1e-5
         )
+
+
+def test_existing_recordings_can_be_a_row(tmp_path, short_config):
+    from collector.scripted import record_scripted
+
+    scripted = tmp_path / "random.h5"
+    record_scripted("random", str(scripted), episodes=2, store_frames=False)
+    rows = evaluate([SAMPLE], tmp_path / "out", compare=[str(scripted)])
+    assert [r.name for r in rows] == ["human", "random"]
+    human = summaries(find_recordings(SAMPLE)[0])
+    cand = summaries([scripted])
+    assert rows[1].action_kl == pytest.approx(st.action_kl(cand, human))
+    assert rows[1].policy_likelihood is None
