@@ -28,6 +28,7 @@ from models.common import (
     restore_rng,
     rng_state,
     save_checkpoint,
+    save_on_interrupt,
 )
 from models.networks import ActorCritic
 
@@ -231,7 +232,7 @@ def train(cfg: A2CConfig, run: RunDir, device: torch.device, resume: bool = Fals
     progress = Progress(cfg.steps, start=step)
     batch = cfg.num_envs * cfg.num_steps
     t_last = time.perf_counter()
-    try:
+    with save_on_interrupt(save, progress.close, collector.close, run.close):
         while step < cfg.steps:
             ro = collector.collect(model.logits, cfg.num_steps)
             losses = a2c_loss(model, ro, ro.rewards, cfg)
@@ -255,11 +256,4 @@ def train(cfg: A2CConfig, run: RunDir, device: torch.device, resume: bool = Fals
             if update % cfg.save_every == 0:
                 save()
         save()
-    except KeyboardInterrupt:
-        save()
-        raise
-    finally:
-        progress.close()
-        collector.close()
-        run.close()
     return step

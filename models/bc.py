@@ -24,6 +24,7 @@ from models.common import (
     restore_rng,
     rng_state,
     save_checkpoint,
+    save_on_interrupt,
 )
 from models.data import RecordingDataset, Split
 from models.networks import PolicyNet
@@ -102,7 +103,7 @@ def train(
 
     progress = Progress(cfg.steps, unit="updates", start=step)
     val = {"loglik": float("nan"), "acc": float("nan")}
-    try:
+    with save_on_interrupt(save, progress.close, run.close):
         while step < cfg.steps:
             obs, act = data.train.sample(cfg.batch_size, rng)
             logits = model(torch.from_numpy(obs).to(device))
@@ -137,10 +138,4 @@ def train(
             if step % cfg.save_every == 0:
                 save()
         save()
-    except KeyboardInterrupt:
-        save()
-        raise
-    finally:
-        progress.close()
-        run.close()
     return step

@@ -10,6 +10,8 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -111,6 +113,20 @@ def check_finite(value: torch.Tensor, what: str, step: int, run: RunDir) -> None
             f"{what} became {value.item()} at step {step}; training stopped and the last good "
             f"checkpoint ({run.checkpoint}) was kept"
         )
+
+
+@contextmanager
+def save_on_interrupt(save: Callable[[], None], *closers: Callable[[], None]) -> Iterator[None]:
+    """Ctrl-C inside the block saves a checkpoint before it propagates; ``closers`` run
+    however the block ends (the training loops' shared ending)."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        save()
+        raise
+    finally:
+        for close in closers:
+            close()
 
 
 # -- run folders ---------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ from models.common import (
     restore_rng,
     rng_state,
     save_checkpoint,
+    save_on_interrupt,
 )
 from models.data import RecordingDataset
 from models.networks import Discriminator
@@ -86,7 +87,7 @@ def train(
     collector = RolloutCollector(env_config, cfg.num_envs, device, seed=cfg.seed + it * 1009)
     steps_per_batch = -(-cfg.batch_size // cfg.num_envs)
     progress = Progress(cfg.iterations, unit="iterations", start=it)
-    try:
+    with save_on_interrupt(save, progress.close, collector.close, run.close):
         while it < cfg.iterations:
             ro = collector.collect(agent.net.logits, steps_per_batch)
             keep = ro.valid.flatten() > 0
@@ -130,11 +131,4 @@ def train(
             if it % cfg.save_every == 0:
                 save()
         save()
-    except KeyboardInterrupt:
-        save()
-        raise
-    finally:
-        progress.close()
-        collector.close()
-        run.close()
     return it

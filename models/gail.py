@@ -30,6 +30,7 @@ from models.common import (
     restore_rng,
     rng_state,
     save_checkpoint,
+    save_on_interrupt,
 )
 from models.data import RecordingDataset
 from models.networks import Discriminator, gail_reward
@@ -159,7 +160,7 @@ def train(
     batch = cfg.num_envs * cfg.num_steps
     val = {"loglik": float("nan"), "acc": float("nan")}
     t_last = time.perf_counter()
-    try:
+    with save_on_interrupt(save, progress.close, collector.close, run.close):
         while step < cfg.steps:
             gen_pairs = []
             gen_stats: dict[str, float] = {}
@@ -220,11 +221,4 @@ def train(
                 save()
             t_last = time.perf_counter()
         save()
-    except KeyboardInterrupt:
-        save()
-        raise
-    finally:
-        progress.close()
-        collector.close()
-        run.close()
     return step
