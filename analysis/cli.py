@@ -18,11 +18,18 @@ def register(sub) -> None:
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--agent", metavar="RUN", help="an a2c, bc or gail run (or checkpoint)")
     who.add_argument(
+        "--scripted",
+        metavar="POLICY",
+        default=None,
+        help="a scripted player: move_to_shield, shield_shoot or random (with --epsilon)",
+    )
+    who.add_argument(
         "--hybrid",
         nargs=2,
         metavar=("A2C_RUN", "DISC_RUN"),
         help="the hybrid of eq. 5.1 from an A2C run and a discriminator run",
     )
+    p.add_argument("--epsilon", type=float, default=0.0, help="--scripted noise (default 0)")
     p.add_argument("--lam", type=float, default=1.0, help="the hybrid's lambda (default 1)")
     p.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
     p.add_argument("--envs", type=int, default=8, help="envs played at once (default 8)")
@@ -169,13 +176,15 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
-    from analysis.rollout import rollout
+    from analysis.rollout import ScriptedAgent, rollout
     from collector.recording import Recording
     from models.common import resolve_device
     from models.policy import load_hybrid, load_policy
 
     device = resolve_device(args.device)
-    if args.hybrid:
+    if args.scripted:
+        policy = ScriptedAgent(args.scripted, args.epsilon)
+    elif args.hybrid:
         policy = load_hybrid(args.hybrid[0], args.hybrid[1], args.lam, device)
     else:
         policy = load_policy(args.agent, device)

@@ -20,8 +20,29 @@ from collector.errors import InvadersError
 from collector.recorder import FrameRecording
 from collector.recording import RecordingWriter
 from collector.schema import make_header
+from collector.scripted import make_policy
 from models.common import Progress
 from models.policy import Policy
+
+
+class ScriptedAgent:
+    """A scripted player (thesis 3.2, 3.3) behind the rollout loop: one automaton per env,
+    acting on that env's RAM once per agent step, as ``invaders scripted`` does."""
+
+    def __init__(self, policy_name: str, epsilon: float = 0.0):
+        make_policy(policy_name, epsilon)  # an unknown name or epsilon fails here, clearly
+        self.name = f"scripted_{policy_name}"
+        self._make = lambda: make_policy(policy_name, epsilon)
+        self._players: dict[int, object] = {}
+
+    def begin(self, env_index: int) -> None:
+        player = self._make()
+        player.reset()
+        self._players[env_index] = player
+
+    def act(self, env_index: int, env, rng: np.random.Generator) -> int:
+        ale = env.unwrapped.ale
+        return self._players[env_index].act(ale.getRAM(), ale.lives(), rng)
 
 
 def safe_name(name: str) -> str:
@@ -29,7 +50,7 @@ def safe_name(name: str) -> str:
 
 
 def rollout(
-    policy: Policy,
+    policy: Policy | ScriptedAgent,
     out_dir: str | Path,
     *,
     episodes: int,
@@ -64,14 +85,20 @@ def rollout(
         rng = np.random.default_rng(seed)
         obs: list[np.ndarray | None] = [None] * num_envs
         started = 0
+        scripted = isinstance(policy, ScriptedAgent)
         for i, env in enumerate(envs):
             obs[i], _ = env.reset(seed=seed + started)
             started += 1
+            if scripted:
+                policy.begin(i)
         finished = 0
         bar = Progress(episodes, unit="episodes") if progress else None
         while finished < episodes:
             live = [i for i in range(num_envs) if obs[i] is not None]
-            actions = policy.sample(np.stack([obs[i] for i in live]), rng)
+            if scripted:
+                actions = [policy.act(i, envs[i], rng) for i in live]
+            else:
+                actions = policy.sample(np.stack([obs[i] for i in live]), rng)
             for i, a in zip(live, actions, strict=True):
                 o, _r, terminated, truncated, _ = envs[i].step(int(a))
                 obs[i] = o
@@ -80,6 +107,8 @@ def rollout(
                     if started < episodes:
                         obs[i], _ = envs[i].reset(seed=seed + started)
                         started += 1
+                        if scripted:
+                            policy.begin(i)
                     else:
                         obs[i] = None
             if bar:

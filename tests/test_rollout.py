@@ -54,3 +54,32 @@ def test_rollout_records_exact_agent_episodes(tmp_path):
         with Recording(p) as a, Recording(q) as b:
             for ea, eb in zip(a, b, strict=True):
                 np.testing.assert_array_equal(ea.actions, eb.actions)  # reproducible
+
+
+def test_scripted_players_roll_out_exactly_as_invaders_scripted(tmp_path, short_config):
+    from analysis.rollout import ScriptedAgent
+    from collector.scripted import record_scripted
+
+    paths = rollout(
+        ScriptedAgent("shield_shoot"),
+        tmp_path / "r",
+        episodes=2,
+        num_envs=2,
+        seed=3,
+        config=short_config,
+        progress=False,
+    )
+    record_scripted(
+        "shield_shoot",
+        str(tmp_path / "s.h5"),
+        episodes=2,
+        seed=3,
+        config=short_config,
+        store_frames=False,
+    )
+    with Recording(tmp_path / "s.h5") as scripted:
+        for i, p in enumerate(paths):
+            with Recording(p) as rec:
+                assert rec.source == "agent:scripted_shield_shoot"
+                np.testing.assert_array_equal(rec[0].actions, scripted[i].actions)
+                np.testing.assert_array_equal(rec[0].ram, scripted[i].ram)
