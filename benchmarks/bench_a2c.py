@@ -133,20 +133,11 @@ def run_ours(num_envs: int, warmup: int, steps: int, seed: int) -> tuple[float, 
 
 # -- Stable-Baselines3 ---------------------------------------------------------------------------
 def make_sb3_base_env() -> gym.Env:
-    """The same game as ours: ``collector.env.make_env``'s settings (frameskip 1, no sticky
-    actions, 6 actions, 108,000-frame limit). Registers ALE itself for SubprocVecEnv workers."""
-    import ale_py as ale
-    import gymnasium
+    """The same game as ours: ``collector.env.make_env`` itself (frameskip 1, no sticky
+    actions, 6 actions, 108,000-frame limit)."""
+    from collector.env import make_env  # importing it registers ALE in SubprocVecEnv workers
 
-    gymnasium.register_envs(ale)
-    cfg = EnvConfig()
-    return gymnasium.make(
-        cfg.env_id,
-        frameskip=1,
-        repeat_action_probability=cfg.repeat_action_probability,
-        full_action_space=False,
-        max_num_frames_per_episode=cfg.max_episode_frames,
-    )
+    return make_env(EnvConfig())
 
 
 # AtariWrapper in SB3 2.x adds FireResetEnv whenever the game has a FIRE action (Space Invaders

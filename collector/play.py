@@ -351,34 +351,30 @@ class PlaySession:
     def _finish_episode(self, terminated: bool, truncated: bool) -> None:
         rec = self.recorder
         rec.end(terminated, truncated, late_frames=self.episode_late, paused_s=self.paused_s)
+        self._note_episode(complete=True, terminated=terminated)
+        self.episode_index += 1
+        self.state = "game_over"
+
+    def _note_episode(self, complete: bool, terminated: bool) -> None:
+        """Add the current episode to the session summary."""
+        rec = self.recorder
         self.summary.episodes.append(
             PlayedEpisode(
                 self.episode_index,
                 self.base_seed + self.episode_index,
                 rec.score,
                 rec.frames,
-                complete=True,
-                terminated=terminated,
+                complete,
+                terminated,
             )
         )
-        self.episode_index += 1
-        self.state = "game_over"
 
     def _end_session(self) -> None:
         """Finalise the file (an episode in progress is kept, marked incomplete), then show the
         summary; after a signal or a closed window, quit at once."""
         if self.writer is not None and not self.writer.closed:
             if self.state in ("playing", "paused") and self.recorder.frames > 0:
-                rec = self.recorder
-                self.summary.episodes.append(
-                    PlayedEpisode(
-                        self.episode_index,
-                        self.base_seed + self.episode_index,
-                        rec.score,
-                        rec.frames,
-                        False,
-                    )
-                )
+                self._note_episode(complete=False, terminated=False)
             elif self.state in ("playing", "paused"):
                 self.writer.discard_episode()  # not a single frame played
             if self.summary.episodes:
