@@ -152,6 +152,20 @@ def register_view(sub) -> None:
     out = p.add_mutually_exclusive_group()
     out.add_argument("--save", metavar="OUT.rrd", default=None, help="write an .rrd file")
     out.add_argument("--serve", action="store_true", help="serve a web viewer")
+    p.add_argument(
+        "--screenshot",
+        metavar="OUT.png",
+        default=None,
+        help="render the view in a headless viewer and save it as a PNG (needs a Vulkan driver; "
+        "with --save the .rrd is kept too)",
+    )
+    p.add_argument(
+        "--at",
+        metavar="STEP",
+        type=int,
+        default=None,
+        help="agent step the --screenshot shows (default: the end)",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     p.set_defaults(func=cmd_view)
 
@@ -168,10 +182,14 @@ def cmd_view(args: argparse.Namespace) -> int:
         discriminator=args.discriminator,
         save=args.save,
         serve=args.serve,
+        screenshot=args.screenshot,
+        at_step=args.at,
         max_steps=args.max_steps,
         device=resolve_device(args.device),
     )
     print(f"streamed {steps} agent steps" + (f" to {args.save}" if args.save else ""))
+    if args.screenshot:
+        print(f"screenshot of the viewer written to {args.screenshot}")
     return 0
 
 

@@ -11,7 +11,12 @@ the human episode's seed when ``--agent`` is given without ``--rollout``).
 
 from __future__ import annotations
 
+import os
+import shutil
+import socket
+import subprocess
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +35,12 @@ from models.policy import NetworkPolicy, load_discriminator, load_policy
 
 APP_ID = "invaders-lab"
 FRAMES_PER_STEP = 4
+HUMAN_COLOUR = [66, 135, 245]
+AGENT_COLOUR = [245, 120, 66]
+LOGLIK_COLOUR = [90, 200, 90]
+# Bars and plot values are action indices; the names go in the titles so the view reads alone.
+ACTION_KEY = "0 NOOP, 1 FIRE, 2 RIGHT, 3 LEFT, 4 R+FIRE, 5 L+FIRE"
+assert len(ACTION_NAMES) == 6 and ACTION_NAMES[4] == "RIGHTFIRE"
 
 
 def blueprint(has_policy: bool) -> rrb.Blueprint:
@@ -39,12 +50,14 @@ def blueprint(has_policy: bool) -> rrb.Blueprint:
     ]
     if has_policy:
         top.append(
-            rrb.BarChartView(origin="agent/probabilities", name="Agent's action probabilities")
+            rrb.BarChartView(
+                origin="agent/probabilities", name="Agent's pi(a | s), actions as below"
+            )
         )
     plots = [
         rrb.TimeSeriesView(origin="plots/score", name="Score"),
         rrb.TimeSeriesView(origin="plots/lives", name="Lives"),
-        rrb.TimeSeriesView(origin="plots/action", name="Action (index)"),
+        rrb.TimeSeriesView(origin="plots/action", name=f"Action: {ACTION_KEY}"),
     ]
     if has_policy:
         plots.append(
@@ -59,7 +72,8 @@ def blueprint(has_policy: bool) -> rrb.Blueprint:
             row_shares=[3, 2],
         ),
         # Opens on the agent-step timeline at the end, with every plot filled in; scrub back.
-        rrb.TimePanel(timeline="agent_step", play_state="following"),
+        # 15 agent steps per second (4 frames each at 60 Hz) plays at the game's own speed.
+        rrb.TimePanel(timeline="agent_step", play_state="following", fps=15, state="collapsed"),
         collapse_panels=True,
     )
 
@@ -119,10 +133,19 @@ def stream_view(
     frames = {s.name: EpisodeFrames(s.episode) for s in sides}
     agent_probs, _, agent_reward = _policy_series(policy, disc, agent)
     _, human_loglik, human_reward = _policy_series(policy, disc, human)
-    rr.log("agent/probabilities", rr.BarChart(np.zeros(len(ACTION_NAMES))), static=True)
-    for name, colour in (("human", [66, 135, 245]), ("agent", [245, 120, 66])):
-        for plot in ("score", "lives", "action"):
-            rr.log(f"plots/{plot}/{name}", rr.SeriesLines(colors=[colour], names=name), static=True)
+    # Only styles are static: static data would shadow every temporal value on the same entity.
+    for name, colour in (("human", HUMAN_COLOUR), ("agent", AGENT_COLOUR)):
+        for plot in ("score", "lives"):
+            style = rr.SeriesLines(colors=[colour], names=name, interpolation_mode="StepAfter")
+            rr.log(f"plots/{plot}/{name}", style, static=True)
+        dots = rr.SeriesPoints(colors=[colour], names=name, markers="circle", marker_sizes=1.5)
+        rr.log(f"plots/action/{name}", dots, static=True)
+    for entity, label, colour in (
+        ("human_loglik", "ln pi(human action)", LOGLIK_COLOUR),
+        ("disc_reward_human", "-ln(1 - D) human", HUMAN_COLOUR),
+        ("disc_reward_agent", "-ln(1 - D) agent", AGENT_COLOUR),
+    ):
+        rr.log(f"plots/policy/{entity}", rr.SeriesLines(colors=[colour], names=label), static=True)
     steps = max(len(d["actions"]) for d in data.values())
     if max_steps is not None:
         steps = min(steps, max_steps)
@@ -139,7 +162,7 @@ def stream_view(
                 rr.log(f"plots/action/{name}", rr.Scalars(float(d["actions"][k])))
                 rr.log(f"{name}/action", rr.TextLog(ACTION_NAMES[int(d["actions"][k])]))
             if agent_probs is not None and k < len(agent_probs):
-                rr.log("agent/probabilities", rr.BarChart(agent_probs[k]))
+                rr.log("agent/probabilities", rr.BarChart(agent_probs[k], color=AGENT_COLOUR))
             if human_loglik is not None and k < len(human_loglik):
                 rr.log("plots/policy/human_loglik", rr.Scalars(float(human_loglik[k])))
             if human_reward is not None and k < len(human_reward):
@@ -170,6 +193,103 @@ def _agent_episode(human: Episode, rollout_file: str | None, policy, workdir: Pa
     return Recording(paths[0]).episodes[0]
 
 
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def save_screenshot(
+    rrd: str | Path,
+    png: str | Path,
+    *,
+    at_step: int | None = None,
+    window_size: tuple[int, int] = (1920, 1080),
+    timeout_s: float = 90.0,
+) -> None:
+    """Render ``rrd`` in a headless rerun viewer and write the whole window to ``png``.
+
+    The viewer opens the file with its blueprint and the time cursor at ``at_step`` on the
+    ``agent_step`` timeline (the end if None), paused. It needs a Vulkan driver: a GPU's, or
+    Mesa's software one (Debian ``mesa-vulkan-drivers``). A viewer loads chunks lazily after it
+    opens a file, so screenshots are taken until two in a row are identical (or ``timeout_s``).
+    """
+    from rerun.experimental import ViewerClient  # rerun 0.41's remote control, experimental
+
+    exe = shutil.which("rerun")
+    if exe is None:
+        raise InvadersError("the rerun viewer executable is not on PATH (it comes with rerun-sdk)")
+    png = Path(png)
+    if png.exists():
+        raise InvadersError(f"{png} already exists; choose another --screenshot path")
+    port = _free_port()
+    width, height = window_size
+    with tempfile.TemporaryFile() as log:
+        # Spawned by hand rather than ViewerClient.spawn to keep the viewer's log off the
+        # terminal and have it for the error message.
+        args = ["--headless", "--port", str(port), "--hide-welcome-screen"]
+        proc = subprocess.Popen(
+            [exe, *args, "--window-size", f"{width}x{height}"],
+            stdout=log,
+            stderr=log,
+            # RUST_LOG=warn keeps the viewer's start-up notice from covering the picture.
+            env={**os.environ, "RERUN_APP_ONLY": "true", "RUST_LOG": "warn"},
+        )
+        try:
+            image = _render(ViewerClient, proc, port, Path(rrd), at_step, timeout_s)
+        except (RuntimeError, OSError, ConnectionError) as exc:
+            log.seek(0)
+            lines = [ln.strip() for ln in log.read().decode(errors="replace").splitlines()]
+            panics = [
+                ln.split("panicked at", 1)[1].strip(" :'") for ln in lines if "panicked at" in ln
+            ]
+            why = panics[0] if panics else str(exc)
+            raise InvadersError(
+                "the headless rerun viewer could not render a screenshot (it needs a Vulkan "
+                f"driver, e.g. Debian's mesa-vulkan-drivers): {why}"
+            ) from exc
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = png.with_name(png.name + ".partial")
+    tmp.write_bytes(image)
+    os.replace(tmp, png)
+
+
+def _render(client_cls, proc, port: int, rrd: Path, at_step, timeout_s: float) -> bytes:
+    deadline = time.monotonic() + timeout_s
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    while True:  # the viewer takes a moment to listen
+        if proc.poll() is not None:
+            raise RuntimeError(f"the viewer exited with status {proc.returncode}")
+        try:
+            client = client_cls.connect(url)
+            client.get_state()
+            break
+        except Exception:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the viewer did not answer") from None
+            time.sleep(0.2)
+    client.open(str(rrd.resolve()))
+    if at_step is None:
+        client.set_time("agent_step", play_state="paused")
+    else:
+        client.set_time("agent_step", sequence=int(at_step), play_state="paused")
+    previous, shots = None, 0
+    while True:
+        image = client.take_screenshot()
+        shots += 1
+        if (image == previous and shots >= 3) or time.monotonic() > deadline:
+            return image
+        previous = image
+        time.sleep(0.3)
+
+
 def view(
     human_file: str,
     *,
@@ -179,14 +299,24 @@ def view(
     discriminator: str | None = None,
     save: str | None = None,
     serve: bool = False,
+    screenshot: str | None = None,
+    at_step: int | None = None,
     max_steps: int | None = None,
     device=None,
 ) -> int:
-    """Open the view: live in a spawned viewer, written to ``save`` (.rrd), or served."""
+    """Open the view: live in a spawned viewer, written to ``save`` (.rrd), or served.
+
+    With ``screenshot`` (a .png path) the view is rendered by a headless viewer instead, with the
+    time cursor at ``at_step``; ``save`` then keeps the .rrd as well.
+    """
     if agent is None and rollout_file is None:
         raise InvadersError("give --agent RUN or --rollout FILE for the agent's side")
     if save and Path(save).exists():
         raise InvadersError(f"{save} already exists; choose another --save path")
+    if screenshot and Path(screenshot).exists():
+        raise InvadersError(f"{screenshot} already exists; choose another --screenshot path")
+    if screenshot and serve:
+        raise InvadersError("--screenshot renders offline; it does not go with --serve")
     device = device or torch.device("cpu")
     rec = Recording(human_file)
     if not len(rec):
@@ -203,14 +333,17 @@ def view(
             disc = None
     bp = blueprint(policy is not None)
     rr.init(APP_ID, spawn=False)
-    if save:
-        rr.save(save, default_blueprint=bp)
-    elif serve:
-        rr.serve_web_viewer(connect_to=rr.serve_grpc(default_blueprint=bp))
-    else:
-        rr.spawn(default_blueprint=bp)
     with tempfile.TemporaryDirectory() as tmp:
+        rrd = save or (str(Path(tmp) / "view.rrd") if screenshot else None)
+        if rrd:
+            rr.save(rrd, default_blueprint=bp)
+        elif serve:
+            rr.serve_web_viewer(connect_to=rr.serve_grpc(default_blueprint=bp))
+        else:
+            rr.spawn(default_blueprint=bp)
         agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
         steps = stream_view(human, agent_ep, policy, disc, max_steps)
-    rr.disconnect()  # flush the .rrd (or the stream) before returning
+        rr.disconnect()  # flush the .rrd (or the stream) before returning
+        if screenshot:
+            save_screenshot(rrd, screenshot, at_step=at_step)
     return steps

@@ -41,10 +41,10 @@ def noframes_path(tmp_path_factory) -> Path:
 
 
 def run_cli(
-    *args: str, cwd: Path | None = None, timeout: float = 120
+    *args: str, cwd: Path | None = None, timeout: float = 120, env: dict | None = None
 ) -> subprocess.CompletedProcess:
-    """Run ``invaders ARGS`` in a fresh process, as a user would."""
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    """Run ``invaders ARGS`` in a fresh process, as a user would (``env`` adds variables)."""
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", **(env or {})}
     return subprocess.run(
         [sys.executable, "-m", "collector.cli", *args],
         capture_output=True,

@@ -1,7 +1,12 @@
-"""`invaders view --save`: the .rrd holds both streams, frame for frame, and a blueprint."""
+"""`invaders view`: the .rrd holds both streams, frame for frame, and a blueprint; --screenshot
+renders it in a headless viewer."""
 
 from collections import Counter
+from pathlib import Path
 
+import cv2
+import numpy as np
+import pytest
 import torch
 from rerun.chunk import RrdReader
 
@@ -12,27 +17,80 @@ from models.networks import ActorCritic
 from .conftest import run_cli
 
 SAMPLE = "recordings/sample/scripted_shield_shoot_eps0.05.h5"
+# Mesa's software Vulkan (or a GPU's driver) registers itself here; without one there is no
+# adapter for the headless viewer.
+HAS_VULKAN = any(
+    any(Path(d).glob("*.json")) for d in ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d")
+)
 
 
-def test_view_saves_human_and_agent_side_by_side(tmp_path):
+@pytest.fixture
+def agent_checkpoint(tmp_path) -> Path:
     torch.manual_seed(0)
-    agent = tmp_path / "a2c.pt"
-    save_checkpoint(
-        agent, "a2c", {"model": ActorCritic().state_dict(), "obs_shape": [4, 84, 84], "step": 0}
-    )
+    path = tmp_path / "a2c.pt"
+    state = {"model": ActorCritic().state_dict(), "obs_shape": [4, 84, 84], "step": 0}
+    save_checkpoint(path, "a2c", state)
+    return path
+
+
+def test_view_saves_human_and_agent_side_by_side(tmp_path, agent_checkpoint):
     out = tmp_path / "view.rrd"
-    r = run_cli("view", SAMPLE, "--episode", "1", "--agent", str(agent), "--save", str(out))
+    r = run_cli(
+        "view", SAMPLE, "--episode", "1", "--agent", str(agent_checkpoint), "--save", str(out)
+    )
     assert r.returncode == 0, r.stderr
     rows: Counter = Counter()
+    static: set[str] = set()
     reader = RrdReader(out)
     for chunk in reader.stream():
-        rows[chunk.entity_path] += chunk.num_rows
+        if chunk.is_static:  # styles (series colours and names)
+            static.add(chunk.entity_path)
+        else:
+            rows[chunk.entity_path] += chunk.num_rows
     with Recording(SAMPLE) as rec:
         human_steps = rec.episode(1).agent_steps
     assert rows["/human/frame"] == human_steps
     assert rows["/agent/frame"] > 0  # the agent's own game from the same seed
     assert rows["/plots/policy/human_loglik"] == human_steps
-    assert rows["/agent/probabilities"] == rows["/agent/frame"] + 1  # + the static placeholder
+    # One bar chart per agent step, and none static: static data would hide every step's bars.
+    assert rows["/agent/probabilities"] == rows["/agent/frame"]
+    assert "/agent/probabilities" not in static and "/human/frame" not in static
     assert any(e.kind == "blueprint" for e in reader.blueprints())
-    again = run_cli("view", SAMPLE, "--agent", str(agent), "--save", str(out))
+    again = run_cli("view", SAMPLE, "--agent", str(agent_checkpoint), "--save", str(out))
     assert again.returncode == 2 and "already exists" in again.stderr
+
+
+@pytest.mark.skipif(not HAS_VULKAN, reason="no Vulkan driver for the headless rerun viewer")
+def test_view_screenshot_shows_both_games(tmp_path, agent_checkpoint):
+    png = tmp_path / "view.png"
+    rrd = tmp_path / "view.rrd"
+    r = run_cli(
+        "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "40", "--at", "30",
+        "--screenshot", str(png), "--save", str(rrd),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert rrd.exists()  # --save keeps the .rrd beside the picture
+    image = cv2.imread(str(png))
+    assert image.shape == (1080, 1920, 3)
+    # The Atari ground colour, from the recorded frame itself, fills the bottom of both game
+    # views (the left and middle thirds); an empty view is only the viewer's dark grey.
+    with Recording(SAMPLE) as rec:
+        frame = rec.episodes[0].frames[0]
+    ground = frame[200, 80][::-1].astype(int)  # RGB -> BGR, as OpenCV reads
+    near = np.abs(image.astype(int) - ground).sum(axis=2) < 12
+    third = image.shape[1] // 3
+    assert near[:, :third].sum() > 2000 and near[:, third : 2 * third].sum() > 2000
+    again = run_cli("view", SAMPLE, "--agent", str(agent_checkpoint), "--screenshot", str(png))
+    assert again.returncode == 2 and "already exists" in again.stderr
+
+
+def test_view_screenshot_without_a_graphics_adapter_is_one_sentence(tmp_path, agent_checkpoint):
+    png = tmp_path / "view.png"
+    r = run_cli(
+        "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "5",
+        "--screenshot", str(png),
+        env={"VK_ICD_FILENAMES": str(tmp_path / "none.json"), "WGPU_BACKEND": "vulkan"},
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "could not render a screenshot" in r.stderr
+    assert "Traceback" not in r.stderr and not png.exists()
