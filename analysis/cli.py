@@ -128,12 +128,21 @@ def register_view(sub) -> None:
     )
     p.add_argument("human_file", help="the human recording")
     p.add_argument("--episode", type=int, default=None, help="which episode (default: first)")
-    p.add_argument(
+    who = p.add_mutually_exclusive_group()
+    who.add_argument(
         "--agent",
         metavar="RUN",
         default=None,
         help="an a2c, bc or gail run: plays the human episode's seed",
     )
+    who.add_argument(
+        "--hybrid",
+        nargs=2,
+        metavar=("A2C_RUN", "DISC_RUN"),
+        default=None,
+        help="the hybrid of eq. 5.1 (at --lam) in place of --agent",
+    )
+    p.add_argument("--lam", type=float, default=1.0, help="the hybrid's lambda (default 1)")
     p.add_argument(
         "--rollout",
         metavar="FILE",
@@ -178,6 +187,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         args.human_file,
         episode=args.episode,
         agent=args.agent,
+        hybrid=tuple(args.hybrid) if args.hybrid else None,
+        lam=args.lam,
         rollout_file=args.rollout,
         discriminator=args.discriminator,
         save=args.save,

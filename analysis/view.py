@@ -31,7 +31,7 @@ from collector.errors import InvadersError
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
 from models.networks import discriminator_reward
-from models.policy import NetworkPolicy, load_discriminator, load_policy
+from models.policy import HybridPolicy, Policy, load_discriminator, load_hybrid, load_policy
 
 APP_ID = "invaders-lab"
 FRAMES_PER_STEP = 4
@@ -43,10 +43,18 @@ ACTION_KEY = "0 NOOP, 1 FIRE, 2 RIGHT, 3 LEFT, 4 R+FIRE, 5 L+FIRE"
 assert len(ACTION_NAMES) == 6 and ACTION_NAMES[4] == "RIGHTFIRE"
 
 
-def blueprint(has_policy: bool) -> rrb.Blueprint:
+def episode_title(side: str, episode: Episode) -> str:
+    """``Human: P01 (human), episode 0, seed 7``: who played, from the file, for a view's title."""
+    rec = episode.recording
+    who = rec.source if rec.source.endswith(rec.player) else f"{rec.player} ({rec.source})"
+    return f"{side}: {who}, episode {episode.index}, seed {episode.seed}"
+
+
+def blueprint(has_policy: bool, human_title: str = "Human", agent_title: str = "Agent"):
+    """Two game views side by side (the probabilities beside them), the plots beneath."""
     top = [
-        rrb.Spatial2DView(origin="human", name="Human"),
-        rrb.Spatial2DView(origin="agent", name="Agent"),
+        rrb.Spatial2DView(origin="human", name=human_title),
+        rrb.Spatial2DView(origin="agent", name=agent_title),
     ]
     if has_policy:
         top.append(
@@ -100,7 +108,7 @@ class Stream:
 
 
 @torch.inference_mode()
-def _policy_series(policy: NetworkPolicy | None, disc, episode: Episode, human_actions=None):
+def _policy_series(policy: Policy | None, disc, episode: Episode, human_actions=None):
     """Per agent step: probabilities (T, 6), ln pi of given actions, discriminator reward."""
     if policy is None and disc is None:
         return None, None, None
@@ -123,7 +131,7 @@ def _policy_series(policy: NetworkPolicy | None, disc, episode: Episode, human_a
 def stream_view(
     human: Episode,
     agent: Episode,
-    policy: NetworkPolicy | None = None,
+    policy: Policy | None = None,
     disc=None,
     max_steps: int | None = None,
 ) -> int:
@@ -295,6 +303,8 @@ def view(
     *,
     episode: int | None = None,
     agent: str | None = None,
+    hybrid: tuple[str, str] | None = None,
+    lam: float = 1.0,
     rollout_file: str | None = None,
     discriminator: str | None = None,
     save: str | None = None,
@@ -306,11 +316,15 @@ def view(
 ) -> int:
     """Open the view: live in a spawned viewer, written to ``save`` (.rrd), or served.
 
+    The agent is a run (``agent``), the eq. 5.1 hybrid of an A2C run and a discriminator run at
+    ``lam`` (``hybrid``), or a saved rollout (``rollout_file``, with either for the policy plots).
     With ``screenshot`` (a .png path) the view is rendered by a headless viewer instead, with the
     time cursor at ``at_step``; ``save`` then keeps the .rrd as well.
     """
-    if agent is None and rollout_file is None:
-        raise InvadersError("give --agent RUN or --rollout FILE for the agent's side")
+    if agent is None and hybrid is None and rollout_file is None:
+        raise InvadersError("give --agent RUN, --hybrid A2C_RUN DISC_RUN or --rollout FILE")
+    if agent and hybrid:
+        raise InvadersError("give --agent or --hybrid, not both")
     if save and Path(save).exists():
         raise InvadersError(f"{save} already exists; choose another --save path")
     if screenshot and Path(screenshot).exists():
@@ -322,18 +336,26 @@ def view(
     if not len(rec):
         raise InvadersError(f"{human_file} has no episodes")
     human = rec.episode(episode) if episode is not None else rec.episodes[0]
-    policy = load_policy(agent, device, rec.env_config) if agent else None
+    policy: Policy | None = None
+    if agent:
+        policy = load_policy(agent, device, rec.env_config)
+    elif hybrid:
+        policy = load_hybrid(*hybrid, lam, device, rec.env_config)
     disc = None
     if discriminator:
         disc = load_discriminator(discriminator, device, rec.env_config)
+    elif isinstance(policy, HybridPolicy):
+        disc = policy.discriminator  # r of eq. 5.1 is the reward shown
     elif agent:
         try:  # a GAIL run carries its discriminator
             disc = load_discriminator(agent, device, rec.env_config)
         except InvadersError:
             disc = None
-    bp = blueprint(policy is not None)
-    rr.init(APP_ID, spawn=False)
     with tempfile.TemporaryDirectory() as tmp:
+        agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
+        titles = episode_title("Human", human), episode_title("Agent", agent_ep)
+        bp = blueprint(policy is not None, *titles)
+        rr.init(APP_ID, spawn=False)
         rrd = save or (str(Path(tmp) / "view.rrd") if screenshot else None)
         if rrd:
             rr.save(rrd, default_blueprint=bp)
@@ -341,7 +363,6 @@ def view(
             rr.serve_web_viewer(connect_to=rr.serve_grpc(default_blueprint=bp))
         else:
             rr.spawn(default_blueprint=bp)
-        agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
         steps = stream_view(human, agent_ep, policy, disc, max_steps)
         rr.disconnect()  # flush the .rrd (or the stream) before returning
         if screenshot:

@@ -122,6 +122,15 @@ def load_discriminator(
 
 
 def load_hybrid(
-    a2c_path: str | Path, disc_path: str | Path, lam: float, device: torch.device | None = None
+    a2c_path: str | Path,
+    disc_path: str | Path,
+    lam: float,
+    device: torch.device | None = None,
+    env_config: EnvConfig | None = None,
 ) -> HybridPolicy:
-    return HybridPolicy(load_policy(a2c_path, device), load_discriminator(disc_path, device), lam)
+    """The eq. 5.1 hybrid of an A2C (or any policy) run and a discriminator run, at ``lam``."""
+    return HybridPolicy(
+        load_policy(a2c_path, device, env_config),
+        load_discriminator(disc_path, device, env_config),
+        lam,
+    )

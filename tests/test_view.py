@@ -12,7 +12,7 @@ from rerun.chunk import RrdReader
 
 from collector.recording import Recording
 from models.common import save_checkpoint
-from models.networks import ActorCritic
+from models.networks import ActorCritic, Discriminator
 
 from .conftest import run_cli
 
@@ -58,6 +58,27 @@ def test_view_saves_human_and_agent_side_by_side(tmp_path, agent_checkpoint):
     assert any(e.kind == "blueprint" for e in reader.blueprints())
     again = run_cli("view", SAMPLE, "--agent", str(agent_checkpoint), "--save", str(out))
     assert again.returncode == 2 and "already exists" in again.stderr
+
+
+def test_view_hybrid_brings_its_discriminator(tmp_path, agent_checkpoint):
+    disc = tmp_path / "disc.pt"
+    state = {"discriminator": Discriminator().state_dict(), "obs_shape": [4, 84, 84], "step": 0}
+    save_checkpoint(disc, "discriminator", state)
+    out = tmp_path / "hybrid.rrd"
+    r = run_cli(
+        "view", SAMPLE, "--hybrid", str(agent_checkpoint), str(disc), "--lam", "0.5",
+        "--max-steps", "25", "--save", str(out),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    rows: Counter = Counter()
+    for chunk in RrdReader(out).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] += chunk.num_rows
+    # The eq. 5.1 reward r = -ln(1 - D) of the hybrid's own discriminator, for both sides.
+    assert rows["/plots/policy/disc_reward_agent"] == rows["/agent/frame"] == 25
+    assert rows["/plots/policy/disc_reward_human"] == rows["/human/frame"] == 25
+    both = run_cli("view", SAMPLE, "--agent", str(agent_checkpoint), "--hybrid", "a", "b")
+    assert both.returncode == 2 and "not allowed with" in both.stderr
 
 
 @pytest.mark.skipif(not HAS_VULKAN, reason="no Vulkan driver for the headless rerun viewer")
