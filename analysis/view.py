@@ -15,6 +15,7 @@ import os
 import shutil
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -201,6 +202,26 @@ def _agent_episode(human: Episode, rollout_file: str | None, policy, workdir: Pa
     return Recording(paths[0]).episodes[0]
 
 
+VIEWER_PORT = 9876  # rerun's default: rr.spawn starts a viewer there or uses the one running
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as sock:
+        sock.settimeout(0.5)
+        return sock.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _check_live_viewer_can_open() -> None:
+    """A spawned viewer on Linux needs a display; without one rerun only logs connection errors."""
+    if not sys.platform.startswith("linux") or _listening(VIEWER_PORT):
+        return
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise InvadersError(
+            "there is no display for a viewer window (DISPLAY is not set); use --save OUT.rrd, "
+            "--serve or --screenshot OUT.png"
+        )
+
+
 def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -331,6 +352,8 @@ def view(
         raise InvadersError(f"{screenshot} already exists; choose another --screenshot path")
     if screenshot and serve:
         raise InvadersError("--screenshot renders offline; it does not go with --serve")
+    if not (save or serve or screenshot):
+        _check_live_viewer_can_open()
     device = device or torch.device("cpu")
     rec = Recording(human_file)
     if not len(rec):

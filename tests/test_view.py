@@ -1,6 +1,7 @@
 """`invaders view`: the .rrd holds both streams, frame for frame, and a blueprint; --screenshot
 renders it in a headless viewer."""
 
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -115,3 +116,13 @@ def test_view_screenshot_without_a_graphics_adapter_is_one_sentence(tmp_path, ag
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "could not render a screenshot" in r.stderr
     assert "Traceback" not in r.stderr and not png.exists()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the display check is Linux's")
+def test_live_view_without_a_display_says_what_to_use(agent_checkpoint):
+    r = run_cli(
+        "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "5",
+        env={"DISPLAY": "", "WAYLAND_DISPLAY": ""},
+    )  # fmt: skip
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
+    assert "no display" in r.stderr and "--save" in r.stderr
