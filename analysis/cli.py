@@ -4,6 +4,7 @@ entry point."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -50,7 +51,7 @@ def register_evaluate(sub) -> None:
         "the chapter 4 statistics against the human data, and write table.csv, table.md, "
         "plots/*.png and rollouts/ under --out.",
     )
-    p.add_argument("--data", nargs="+", required=True, help="human recordings (files/folders)")
+    p.add_argument("--data", nargs="+", help="human recordings (files/folders)")
     p.add_argument(
         "--agent",
         action="append",
@@ -74,7 +75,7 @@ def register_evaluate(sub) -> None:
     )
     p.add_argument(
         "--lambdas",
-        default="0:2:51",
+        default=None,
         help="START:STOP:COUNT or a list (default 0:2:51, the thesis's)",
     )
     p.add_argument(
@@ -83,36 +84,85 @@ def register_evaluate(sub) -> None:
         default=None,
         help="discriminator for the discriminator reward (default: the hybrid's)",
     )
-    p.add_argument("--episodes", type=int, default=10, help="rollouts per row (default 10)")
-    p.add_argument("--envs", type=int, default=8, help="envs played at once (default 8)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the first rollout episode")
+    # None defaults, filled in below, so that --resume can tell what was given.
+    p.add_argument("--episodes", type=int, default=None, help="rollouts per row (default 10)")
+    p.add_argument("--envs", type=int, default=None, help="envs played at once (default 8)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the first rollout episode")
     p.add_argument("--out", required=True, metavar="RESULTS_DIR")
     p.add_argument("--overwrite", action="store_true", help="replace existing results")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="finish an interrupted evaluation in --out with its own arguments (only --out "
+        "and --device may be given); complete rows are read back",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     p.set_defaults(func=cmd_evaluate)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from analysis.evaluate import evaluate, parse_lambdas
+    from analysis.evaluate import evaluate, load_manifest, parse_lambdas
     from collector.errors import InvadersError
     from models.common import resolve_device
 
-    if not args.agent and not args.hybrid and not args.compare:
-        raise InvadersError("give at least one --agent RUN, --compare RECORDINGS or --hybrid")
-    rows = evaluate(
-        args.data,
-        args.out,
-        agents=args.agent,
-        compare=args.compare,
-        hybrid=tuple(args.hybrid) if args.hybrid else None,
-        lambdas=parse_lambdas(args.lambdas) if args.hybrid else [],
-        discriminator=args.discriminator,
-        episodes=args.episodes,
-        num_envs=args.envs,
-        seed=args.seed,
-        device=resolve_device(args.device),
-        overwrite=args.overwrite,
-    )
+    device = resolve_device(args.device)
+    if args.resume:
+        given = [
+            flag
+            for flag, value in (
+                ("--data", args.data),
+                ("--agent", args.agent),
+                ("--compare", args.compare),
+                ("--hybrid", args.hybrid),
+                ("--discriminator", args.discriminator),
+                ("--lambdas", args.lambdas),
+                ("--episodes", args.episodes),
+                ("--envs", args.envs),
+                ("--seed", args.seed),
+                ("--overwrite", args.overwrite),
+            )
+            if value is not None and value is not False and value != []
+        ]
+        if given:
+            raise InvadersError(
+                f"--resume takes the evaluation's own arguments; drop {', '.join(given)}"
+            )
+        saved = load_manifest(args.out)
+        kwargs = dict(saved)
+        kwargs["hybrid"] = tuple(saved["hybrid"]) if saved["hybrid"] else None
+        data = kwargs.pop("data")
+    else:
+        if not args.data:
+            raise InvadersError("give the human recordings with --data")
+        if not args.agent and not args.hybrid and not args.compare:
+            raise InvadersError("give at least one --agent RUN, --compare RECORDINGS or --hybrid")
+        data = args.data
+        kwargs = dict(
+            agents=args.agent,
+            compare=args.compare,
+            hybrid=tuple(args.hybrid) if args.hybrid else None,
+            lambdas=parse_lambdas(args.lambdas or "0:2:51") if args.hybrid else [],
+            discriminator=args.discriminator,
+            episodes=10 if args.episodes is None else args.episodes,
+            num_envs=8 if args.envs is None else args.envs,
+            seed=0 if args.seed is None else args.seed,
+        )
+    try:
+        rows = evaluate(
+            data,
+            args.out,
+            device=device,
+            overwrite=args.overwrite,
+            resume=args.resume,
+            **kwargs,
+        )
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: finished rows are kept; resume with: invaders evaluate --out "
+            f"{args.out} --resume",
+            file=sys.stderr,
+        )
+        return 130
     print((Path(args.out) / "table.md").read_text())
     print(f"{len(rows)} rows written to {args.out}/table.csv and table.md")
     return 0

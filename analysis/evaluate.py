@@ -6,12 +6,20 @@ For each agent (and each lambda of a hybrid sweep) it records ``episodes`` rollo
 functions of :mod:`analysis.statistics`, so every number in the table can be recomputed from the
 saved rollout recordings. The human data itself is a row too (compared with itself). A sweep
 reuses one A2C policy and one discriminator; only lambda changes.
+
+``evaluate.json`` in the results folder records the arguments and the sha256 of every
+checkpoint and recording used. An interrupted evaluation resumes from it (``--resume``): rows
+whose rollouts are complete are read back, not played again, and since a rollout is a function
+of the policy and the seed, the resumed table equals an uninterrupted one.
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import math
+import sys
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -22,6 +30,7 @@ from analysis import statistics as st
 from analysis.rollout import rollout, safe_name
 from collector.errors import InvadersError
 from collector.recording import Recording
+from models.common import file_sha256, format_duration
 from models.data import RecordingDataset, Split
 from models.networks import Discriminator, discriminator_reward
 from models.policy import HybridPolicy, Policy, load_discriminator, load_policy
@@ -138,6 +147,41 @@ def parse_lambdas(text: str) -> list[float]:
         raise InvadersError(f"--lambdas must be START:STOP:COUNT or a list, not {text!r}") from None
 
 
+MANIFEST = "evaluate.json"
+MANIFEST_VERSION = 1
+
+
+def _checkpoint_file(run: str) -> Path:
+    p = Path(run)
+    return p / "checkpoint.pt" if p.is_dir() else p
+
+
+def load_manifest(out: str | Path) -> dict:
+    """The arguments an evaluation in ``out`` was started with (for ``--resume``)."""
+    path = Path(out) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+        if manifest.get("version") != MANIFEST_VERSION:
+            raise ValueError
+        return manifest["args"]
+    except FileNotFoundError:
+        raise InvadersError(f"cannot resume: {path} does not exist") from None
+    except (ValueError, KeyError, TypeError):
+        raise InvadersError(f"cannot resume: {path} is not an evaluation manifest") from None
+
+
+def _complete_rollouts(folder: Path, episodes: int) -> list[Path] | None:
+    """The recordings of a finished row's rollouts, or None if the row must be played."""
+    paths = sorted(folder.glob("*.h5"))
+    if not paths or any(folder.glob("*.journal")):
+        return None
+    try:
+        total = sum(len(Recording(p)) for p in paths)
+    except InvadersError:
+        return None
+    return paths if total == episodes else None
+
+
 def evaluate(
     data: list[str],
     out: str | Path,
@@ -152,34 +196,107 @@ def evaluate(
     seed: int = 0,
     device: torch.device | None = None,
     overwrite: bool = False,
+    resume: bool = False,
 ) -> list[Row]:
-    """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``."""
+    """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
+
+    With ``resume`` the arguments must be those in ``out/evaluate.json`` (see
+    :func:`load_manifest`); rows whose rollouts are complete are read back.
+    """
     device = device or torch.device("cpu")
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise InvadersError(f"{out} already holds results; pass --overwrite to replace them")
+    if resume:
+        load_manifest(out)  # a clear error when there is nothing to resume
+    elif out.exists() and any(out.iterdir()) and not overwrite:
+        raise InvadersError(
+            f"{out} already holds results; pass --resume to finish them or --overwrite to "
+            "replace them"
+        )
     human_data = RecordingDataset(data, val_fraction=0.0, progress=True)
     config = human_data.env_config
     human_files = [Path(f["path"]) for f in human_data.files]
-    human = summaries(human_files)
+
+    def absolute(paths) -> list[str]:  # so that --resume works from any folder
+        return [str(Path(x).resolve()) for x in paths]
+
+    args = {
+        "data": absolute(data),
+        "agents": absolute(agents),
+        "compare": absolute(compare),
+        "hybrid": absolute(hybrid) if hybrid else None,
+        "lambdas": [float(x) for x in lambdas],
+        "discriminator": absolute([discriminator])[0] if discriminator else None,
+        "episodes": int(episodes),
+        "num_envs": int(num_envs),
+        "seed": int(seed),
+    }
+    # Everything is loaded before anything is written, so bad input leaves ``out`` untouched.
     disc = None
     if hybrid or discriminator:
         disc = load_discriminator(discriminator or hybrid[1], device, config)
     disc_fn = disc_reward_fn(disc, device) if disc is not None else None
+    agent_policies = [load_policy(agent, device, config) for agent in agents]
+    hybrid_policy = (
+        HybridPolicy(load_policy(hybrid[0], device, config), disc, 0.0) if hybrid else None
+    )
+    others = [RecordingDataset(path, val_fraction=0.0) for path in compare]
+    for path, other in zip(compare, others, strict=True):
+        if other.env_config != config:
+            raise InvadersError(
+                f"{path} was recorded with another environment config than the human data"
+            )
+    runs = [*agents, *(hybrid or ()), *([discriminator] if discriminator else [])]
+    inputs = {str(_checkpoint_file(r).resolve()): file_sha256(_checkpoint_file(r)) for r in runs}
+    inputs.update({str(Path(f["path"]).resolve()): f["sha256"] for f in human_data.files})
+    if resume:
+        before = json.loads((out / MANIFEST).read_text())
+        if before["args"] != args:
+            raise InvadersError(f"cannot resume: the arguments differ from {out / MANIFEST}")
+        changed = [k for k, v in before["inputs"].items() if inputs.get(k) != v]
+        if changed:
+            raise InvadersError(
+                f"cannot resume: {changed[0]} has changed since the evaluation began"
+            )
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        manifest = {"version": MANIFEST_VERSION, "args": args, "inputs": inputs}
+        (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    human = summaries(human_files)
+    total_rows = 1 + len(agents) + len(compare) + len(lambdas)
+    t0 = time.perf_counter()
+    played = 0  # rows whose rollouts were played in this process, for the ETA
+
+    def report(row: Row, resumed: bool = False) -> None:
+        done = len(rows) + 1
+        elapsed = time.perf_counter() - t0
+        to_play = total_rows - done
+        eta = f"ETA {format_duration(elapsed / played * to_play)}" if played and to_play else ""
+        how = "read back" if resumed else f"{format_duration(elapsed)} elapsed"
+        print(
+            f"row {done}/{total_rows} {row.name}: score {row.score_mean:.1f}, length "
+            f"{row.length_mean:.0f} steps ({how}) {eta}".rstrip(),
+            file=sys.stderr,
+            flush=True,
+        )
 
     def candidate(policy: Policy, name: str, lam: float | None, loglik=None) -> Row:
+        nonlocal played
         folder = out / "rollouts" / safe_name(name)
-        paths = rollout(
-            policy,
-            folder,
-            episodes=episodes,
-            num_envs=num_envs,
-            seed=seed,
-            config=config,
-            name=name,
-            overwrite=overwrite,
-            progress=True,
-        )
+        paths = _complete_rollouts(folder, episodes) if resume else None
+        resumed = paths is not None
+        if paths is None:
+            paths = rollout(
+                policy,
+                folder,
+                episodes=episodes,
+                num_envs=num_envs,
+                seed=seed,
+                config=config,
+                name=name,
+                overwrite=overwrite or resume,  # a resumed row's partial files are replaced
+                progress=True,
+            )
+            played += 1
         cand = summaries(paths)
         if loglik is None:
             loglik = per_episode(human_data.train, policy.log_likelihood)
@@ -187,40 +304,28 @@ def evaluate(
         if disc_fn is not None:
             steps = RecordingDataset(folder, val_fraction=0.0)
             rewards = per_episode(steps.train, disc_fn)
-        return make_row(name, lam, cand, human, loglik, rewards)
+        row = make_row(name, lam, cand, human, loglik, rewards)
+        report(row, resumed)
+        return row
 
-    rows = [
-        make_row(
-            "human",
-            None,
-            human,
-            human,
-            None,
-            per_episode(human_data.train, disc_fn) if disc_fn else None,
-        )
-    ]
-    for agent in agents:
-        policy = load_policy(agent, device, config)
+    rows: list[Row] = []
+    human_reward = per_episode(human_data.train, disc_fn) if disc_fn else None
+    rows.append(make_row("human", None, human, human, None, human_reward))
+    for agent, policy in zip(agents, agent_policies, strict=True):
         rows.append(candidate(policy, Path(agent).name, None))
-    for path in compare:  # existing recordings as rows: scripted players, saved rollouts, people
-        other = RecordingDataset(path, val_fraction=0.0)
-        if other.env_config != config:
-            raise InvadersError(
-                f"{path} was recorded with another environment config than the human data"
-            )
+    for path, other in zip(compare, others, strict=True):
+        # existing recordings as rows: scripted players, saved rollouts, other people
         rewards = per_episode(other.train, disc_fn) if disc_fn else None
         files = [Path(f["path"]) for f in other.files]
         rows.append(make_row(Path(path).stem, None, summaries(files), human, None, rewards))
-    if hybrid:
-        base = load_policy(hybrid[0], device, config)
-        policy = HybridPolicy(base, disc, 0.0)
+    if hybrid_policy is not None:
         # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
         # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
-        parts = per_episode(human_data.train, _pi_and_r(policy))
+        parts = per_episode(human_data.train, _pi_and_r(hybrid_policy))
         for lam in lambdas:
-            policy.lam = lam  # the sweep reuses one A2C and one discriminator
+            hybrid_policy.lam = lam  # the sweep reuses one A2C and one discriminator
             loglik = [_hybrid_loglik(x, lam) for x in parts]
-            rows.append(candidate(policy, f"hybrid_lam_{lam:.3f}", lam, loglik))
+            rows.append(candidate(hybrid_policy, f"hybrid_lam_{lam:.3f}", lam, loglik))
     write_table(rows, out)
     if hybrid and len(lambdas) > 1:
         write_plots(rows, out / "plots")

@@ -241,7 +241,7 @@ class Progress:
         )
         line = (
             f"[{bar:<20}] {done:,}/{self.total:,} {self.unit}  {rate:,.0f}/s  "
-            f"ETA {_duration(eta)}  {extra}"
+            f"ETA {format_duration(eta)}  {extra}"
         )
         print(
             ("\r" if self.tty else "") + line,
@@ -255,7 +255,7 @@ class Progress:
             print(file=sys.stderr)
 
 
-def _duration(seconds: float) -> str:
+def format_duration(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "--:--"
     s = int(seconds)

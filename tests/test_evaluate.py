@@ -133,3 +133,47 @@ def test_existing_recordings_can_be_a_row(tmp_path, short_config):
     cand = summaries([scripted])
     assert rows[1].action_kl == pytest.approx(st.action_kl(cand, human))
     assert rows[1].policy_likelihood is None
+
+
+def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
+    """Ctrl-C keeps the finished rows; --resume reads them back and plays only the rest, and
+    the table equals an uninterrupted evaluation's."""
+    import signal
+    import subprocess
+    import sys
+
+    a2c, disc = checkpoints
+    flags = ["--data", SAMPLE, "--hybrid", str(a2c), str(disc), "--lambdas", "0,0.5,1"]
+    flags += ["--episodes", "1", "--envs", "1", "--seed", "3"]
+    reference = run_cli("evaluate", *flags, "--out", str(tmp_path / "ref"))
+    assert reference.returncode == 0, reference.stderr
+
+    out = tmp_path / "res"
+    cmd = [sys.executable, "-m", "collector.cli", "evaluate", *flags, "--out", str(out)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    seen = []
+    for line in proc.stderr:  # interrupt once the first hybrid row is done
+        seen.append(line)
+        if line.startswith("row 2/4"):
+            proc.send_signal(signal.SIGINT)
+            break
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=120) == 130, "".join(seen) + rest
+    assert "--resume" in rest and "Traceback" not in rest
+    assert not (out / "table.csv").exists()
+
+    again = run_cli("evaluate", "--out", str(out), "--data", SAMPLE, "--resume")
+    assert again.returncode == 2 and "drop --data" in again.stderr
+    resumed = run_cli("evaluate", "--out", str(out), "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    assert "row 2/4 hybrid_lam_0.000" in resumed.stderr and "read back" in resumed.stderr
+    assert (out / "table.csv").read_text() == (tmp_path / "ref" / "table.csv").read_text()
+
+    disc_bytes = disc.read_bytes()  # the module's checkpoint: put back afterwards
+    try:
+        state = {"discriminator": Discriminator().state_dict(), "obs_shape": [4, 84, 84]}
+        save_checkpoint(disc, "discriminator", {**state, "step": 1})
+        r = run_cli("evaluate", "--out", str(out), "--resume")
+        assert r.returncode == 2 and "has changed since the evaluation began" in r.stderr
+    finally:
+        disc.write_bytes(disc_bytes)
