@@ -239,8 +239,9 @@ class Progress:
         extra = "  ".join(
             f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in figures.items()
         )
+        shown = f"{rate:,.0f}" if rate >= 10 else f"{rate:.2g}"  # episodes come < 1/s
         line = (
-            f"[{bar:<20}] {done:,}/{self.total:,} {self.unit}  {rate:,.0f}/s  "
+            f"[{bar:<20}] {done:,}/{self.total:,} {self.unit}  {shown}/s  "
             f"ETA {format_duration(eta)}  {extra}"
         )
         print(

@@ -144,3 +144,19 @@ def test_dataset_filters_and_refuses_mixed_env_configs(tmp_path, short_config):
     assert {e.path for e in only.train.episodes} == {sticky}
     with pytest.raises(InvadersError, match="no recorded episodes match"):
         RecordingDataset(SAMPLE, players=["nobody"], cache_dir=tmp_path)
+
+
+def test_progress_line_gives_rate_and_eta_even_below_one_per_second(capsys, monkeypatch):
+    import models.common as common
+
+    now = [100.0]
+    monkeypatch.setattr(common.time, "perf_counter", lambda: now[0])
+    bar = common.Progress(20, unit="episodes")
+    now[0] += 10.0
+    bar.update(5)
+    line = capsys.readouterr().err
+    assert "5/20 episodes" in line and "0.5/s" in line and "ETA 00:30" in line
+    now[0] += 4000.0
+    bar.update(20)
+    assert "ETA 00:00" in capsys.readouterr().err
+    assert common.format_duration(3725) == "1:02:05"
