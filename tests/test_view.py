@@ -1,6 +1,8 @@
 """`invaders view`: the .rrd holds both streams, frame for frame, and a blueprint; --screenshot
 renders it in a headless viewer."""
 
+import shutil
+import subprocess
 import sys
 from collections import Counter
 from pathlib import Path
@@ -57,6 +59,14 @@ def test_view_saves_human_and_agent_side_by_side(tmp_path, agent_checkpoint):
     assert rows["/agent/probabilities"] == rows["/agent/frame"]
     assert "/agent/probabilities" not in static and "/human/frame" not in static
     assert any(e.kind == "blueprint" for e in reader.blueprints())
+    # rerun's own check that every archetype and component is well formed
+    verify = subprocess.run(
+        [shutil.which("rerun") or "rerun", "rrd", "verify", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert verify.returncode == 0, verify.stderr
     again = run_cli("view", SAMPLE, "--agent", str(agent_checkpoint), "--save", str(out))
     assert again.returncode == 2 and "already exists" in again.stderr
 
