@@ -4,8 +4,33 @@ entry point."""
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 from pathlib import Path
+
+
+def _add_workers_flag(p) -> None:
+    p.add_argument(
+        "--workers",
+        default="auto",
+        help="processes that step the envs at once: a number, or auto (one per CPU core, at "
+        "most one per env; 1 steps them in this process). The rollouts are the same either way",
+    )
+
+
+def _workers(value: str, envs: int) -> int:
+    from collector.errors import InvadersError
+
+    if value == "auto":
+        return max(1, min(os.cpu_count() or 1, envs))
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise InvadersError(f"--workers must be auto or a number of at least 1, not {value!r}")
+    return n
 
 
 def register(sub) -> None:
@@ -39,6 +64,7 @@ def register(sub) -> None:
     p.add_argument("--name", default=None, help="name for the source and files")
     p.add_argument("--frames", action="store_true", help="store RGB frames too")
     p.add_argument("--overwrite", action="store_true", help="replace existing files")
+    _add_workers_flag(p)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     p.set_defaults(func=cmd_rollout)
 
@@ -94,8 +120,9 @@ def register_evaluate(sub) -> None:
         "--resume",
         action="store_true",
         help="finish an interrupted evaluation in --out with its own arguments (only --out "
-        "and --device may be given); complete rows are read back",
+        "--device and --workers may be given); complete rows are read back",
     )
+    _add_workers_flag(p)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     p.set_defaults(func=cmd_evaluate)
 
@@ -154,6 +181,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             device=device,
             overwrite=args.overwrite,
             resume=args.resume,
+            workers=_workers(args.workers, kwargs["num_envs"]),
             **kwargs,
         )
     except KeyboardInterrupt:
@@ -256,6 +284,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 def cmd_rollout(args: argparse.Namespace) -> int:
     from analysis.rollout import ScriptedAgent, rollout
+    from collector.env_pool import EnvWorkers
     from collector.recording import Recording
     from models.common import resolve_device
     from models.policy import load_hybrid, load_policy
@@ -267,16 +296,19 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         policy = load_hybrid(args.hybrid[0], args.hybrid[1], args.lam, device)
     else:
         policy = load_policy(args.agent, device)
-    paths = rollout(
-        policy,
-        args.out,
-        episodes=args.episodes,
-        num_envs=args.envs,
-        seed=args.seed,
-        name=args.name,
-        store_frames=args.frames,
-        overwrite=args.overwrite,
-    )
+    workers = _workers(args.workers, min(args.envs, args.episodes))
+    with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
+        paths = rollout(
+            policy,
+            args.out,
+            episodes=args.episodes,
+            num_envs=args.envs,
+            seed=args.seed,
+            name=args.name,
+            store_frames=args.frames,
+            overwrite=args.overwrite,
+            workers=pool,
+        )
     scores = []
     for path in paths:
         with Recording(path) as rec:

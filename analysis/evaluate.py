@@ -15,6 +15,7 @@ of the policy and the seed, the resumed table equals an uninterrupted one.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -28,6 +29,7 @@ import torch
 
 from analysis import statistics as st
 from analysis.rollout import rollout, safe_name
+from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
 from collector.recording import Recording
 from models.common import file_sha256, format_duration
@@ -197,11 +199,13 @@ def evaluate(
     device: torch.device | None = None,
     overwrite: bool = False,
     resume: bool = False,
+    workers: int = 1,
 ) -> list[Row]:
     """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
 
     With ``resume`` the arguments must be those in ``out/evaluate.json`` (see
-    :func:`load_manifest`); rows whose rollouts are complete are read back.
+    :func:`load_manifest`); rows whose rollouts are complete are read back. ``workers`` > 1
+    steps the rollouts' envs in that many processes (the results are the same).
     """
     device = device or torch.device("cpu")
     out = Path(out)
@@ -295,6 +299,7 @@ def evaluate(
                 name=name,
                 overwrite=overwrite or resume,  # a resumed row's partial files are replaced
                 progress=True,
+                workers=pool,
             )
             played += 1
         cand = summaries(paths)
@@ -309,23 +314,26 @@ def evaluate(
         return row
 
     rows: list[Row] = []
-    human_reward = per_episode(human_data.train, disc_fn) if disc_fn else None
-    rows.append(make_row("human", None, human, human, None, human_reward))
-    for agent, policy in zip(agents, agent_policies, strict=True):
-        rows.append(candidate(policy, Path(agent).name, None))
-    for path, other in zip(compare, others, strict=True):
-        # existing recordings as rows: scripted players, saved rollouts, other people
-        rewards = per_episode(other.train, disc_fn) if disc_fn else None
-        files = [Path(f["path"]) for f in other.files]
-        rows.append(make_row(Path(path).stem, None, summaries(files), human, None, rewards))
-    if hybrid_policy is not None:
-        # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
-        # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
-        parts = per_episode(human_data.train, _pi_and_r(hybrid_policy))
-        for lam in lambdas:
-            hybrid_policy.lam = lam  # the sweep reuses one A2C and one discriminator
-            loglik = [_hybrid_loglik(x, lam) for x in parts]
-            rows.append(candidate(hybrid_policy, f"hybrid_lam_{lam:.3f}", lam, loglik))
+    # One pool of env workers for every row; nullcontext() steps the envs in this process.
+    pool_context = EnvWorkers(workers) if workers > 1 else contextlib.nullcontext()
+    with pool_context as pool:
+        human_reward = per_episode(human_data.train, disc_fn) if disc_fn else None
+        rows.append(make_row("human", None, human, human, None, human_reward))
+        for agent, policy in zip(agents, agent_policies, strict=True):
+            rows.append(candidate(policy, Path(agent).name, None))
+        for path, other in zip(compare, others, strict=True):
+            # existing recordings as rows: scripted players, saved rollouts, other people
+            rewards = per_episode(other.train, disc_fn) if disc_fn else None
+            files = [Path(f["path"]) for f in other.files]
+            rows.append(make_row(Path(path).stem, None, summaries(files), human, None, rewards))
+        if hybrid_policy is not None:
+            # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
+            # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
+            parts = per_episode(human_data.train, _pi_and_r(hybrid_policy))
+            for lam in lambdas:
+                hybrid_policy.lam = lam  # the sweep reuses one A2C and one discriminator
+                loglik = [_hybrid_loglik(x, lam) for x in parts]
+                rows.append(candidate(hybrid_policy, f"hybrid_lam_{lam:.3f}", lam, loglik))
     write_table(rows, out)
     if hybrid and len(lambdas) > 1:
         write_plots(rows, out / "plots")

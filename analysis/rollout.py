@@ -5,7 +5,9 @@ Each of ``num_envs`` agent environments (the project's one agent view) records i
 frame by frame through :class:`collector.recorder.FrameRecording` into its own file
 ``<out>/<name>-envNN.h5``. The policy acts on the batch of all running envs at once. Episode
 ``k`` uses game seed ``seed + k``; action sampling uses ``default_rng(seed)``, stored as
-``rollout_seed``, so the same policy, settings and seed reproduce the rollout.
+``rollout_seed``, so the same policy, settings and seed reproduce the rollout. With a
+:class:`collector.env_pool.EnvWorkers` pool the envs step in worker processes at the same time;
+the rollout is the same either way (a test checks it file for file).
 """
 
 from __future__ import annotations
@@ -15,10 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from collector.env import EnvConfig, make_agent_env
+from collector.env import EnvConfig
+from collector.env_pool import EnvWorkers, RecordedEnvs
 from collector.errors import InvadersError
-from collector.recorder import FrameRecording
-from collector.recording import RecordingWriter
 from collector.schema import make_header
 from collector.scripted import make_policy
 from models.common import Progress
@@ -40,9 +41,8 @@ class ScriptedAgent:
         player.reset()
         self._players[env_index] = player
 
-    def act(self, env_index: int, env, rng: np.random.Generator) -> int:
-        ale = env.unwrapped.ale
-        return self._players[env_index].act(ale.getRAM(), ale.lives(), rng)
+    def act(self, env_index: int, ram: np.ndarray, lives: int, rng: np.random.Generator) -> int:
+        return self._players[env_index].act(ram, lives, rng)
 
 
 def safe_name(name: str) -> str:
@@ -61,8 +61,13 @@ def rollout(
     store_frames: bool = False,
     overwrite: bool = False,
     progress: bool = True,
+    workers: EnvWorkers | None = None,
 ) -> list[Path]:
-    """Play ``episodes`` episodes with ``policy``; returns the recording files written."""
+    """Play ``episodes`` episodes with ``policy``; returns the recording files written.
+
+    ``workers`` steps the envs in those processes (one batched policy call per step either
+    way). Interrupted or failed, it leaves no files behind.
+    """
     if episodes < 1:
         raise InvadersError(f"--episodes must be at least 1, not {episodes}")
     config = config or EnvConfig()
@@ -72,55 +77,48 @@ def rollout(
     header = make_header(config, f"agent:{name}", name)
     header["rollout_seed"] = int(seed)
     paths = [out / f"{name}-env{i:02d}.h5" for i in range(num_envs)]
-    writers: list[RecordingWriter] = []
+    options = {"store_frames": store_frames, "overwrite": overwrite}
+    if workers is not None and workers.size > 1:
+        envs = workers.open(config, paths, header, **options)
+    else:
+        envs = RecordedEnvs(config, paths, header, **options)
     try:
-        for p in paths:
-            writers.append(
-                RecordingWriter(p, header, store_frames=store_frames, overwrite=overwrite)
-            )
-        envs = [
-            make_agent_env(config, frame_wrapper=lambda e, w=w: FrameRecording(e, w))
-            for w in writers
-        ]
         rng = np.random.default_rng(seed)
-        obs: list[np.ndarray | None] = [None] * num_envs
-        started = 0
         scripted = isinstance(policy, ScriptedAgent)
-        for i, env in enumerate(envs):
-            obs[i], _ = env.reset(seed=seed + started)
-            started += 1
-            if scripted:
+        state = envs.reset({i: seed + i for i in range(num_envs)})
+        started = num_envs
+        if scripted:
+            for i in state:
                 policy.begin(i)
         finished = 0
         bar = Progress(episodes, unit="episodes") if progress else None
         while finished < episodes:
-            live = [i for i in range(num_envs) if obs[i] is not None]
+            live = sorted(state)
             if scripted:
-                actions = [policy.act(i, envs[i], rng) for i in live]
+                actions = [policy.act(i, state[i].ram, state[i].lives, rng) for i in live]
             else:
-                actions = policy.sample(np.stack([obs[i] for i in live]), rng)
-            for i, a in zip(live, actions, strict=True):
-                o, _r, terminated, truncated, _ = envs[i].step(int(a))
-                obs[i] = o
-                if terminated or truncated:
+                actions = policy.sample(np.stack([state[i].obs for i in live]), rng)
+            state = envs.step({i: int(a) for i, a in zip(live, actions, strict=True)})
+            seeds = {}
+            for i in live:  # in env order, so the seeds do not depend on where envs run
+                if state[i].done:
                     finished += 1
+                    del state[i]
                     if started < episodes:
-                        obs[i], _ = envs[i].reset(seed=seed + started)
+                        seeds[i] = seed + started
                         started += 1
-                        if scripted:
-                            policy.begin(i)
-                    else:
-                        obs[i] = None
+            if seeds:
+                state.update(envs.reset(seeds))
+                state = dict(sorted(state.items()))
+                if scripted:
+                    for i in seeds:
+                        policy.begin(i)
             if bar:
                 bar.update(finished)
         if bar:
             bar.close()
-        for env in envs:
-            env.close()
-        for w in writers:
-            w.close()
+        envs.close()
     except BaseException:
-        for w in writers:
-            w.discard()
+        envs.discard()
         raise
     return paths

@@ -137,19 +137,21 @@ def test_existing_recordings_can_be_a_row(tmp_path, short_config):
 
 def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     """Ctrl-C keeps the finished rows; --resume reads them back and plays only the rest, and
-    the table equals an uninterrupted evaluation's."""
+    the table equals an uninterrupted evaluation's (played in this process, where the
+    interrupted one steps its envs in 2 worker processes)."""
     import signal
     import subprocess
     import sys
 
     a2c, disc = checkpoints
     flags = ["--data", SAMPLE, "--hybrid", str(a2c), str(disc), "--lambdas", "0,0.5,1"]
-    flags += ["--episodes", "1", "--envs", "1", "--seed", "3"]
-    reference = run_cli("evaluate", *flags, "--out", str(tmp_path / "ref"))
+    flags += ["--episodes", "2", "--envs", "2", "--seed", "3"]
+    reference = run_cli("evaluate", *flags, "--workers", "1", "--out", str(tmp_path / "ref"))
     assert reference.returncode == 0, reference.stderr
 
     out = tmp_path / "res"
-    cmd = [sys.executable, "-m", "collector.cli", "evaluate", *flags, "--out", str(out)]
+    cmd = [sys.executable, "-m", "collector.cli", "evaluate", *flags, "--workers", "2"]
+    cmd += ["--out", str(out)]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     seen = []
     for line in proc.stderr:  # interrupt once the first hybrid row is done
@@ -161,10 +163,12 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     assert proc.wait(timeout=120) == 130, "".join(seen) + rest
     assert "--resume" in rest and "Traceback" not in rest
     assert not (out / "table.csv").exists()
+    # the interrupted row left nothing: its folder is empty or absent
+    assert not list((out / "rollouts" / "hybrid_lam_0.500").glob("*"))
 
     again = run_cli("evaluate", "--out", str(out), "--data", SAMPLE, "--resume")
     assert again.returncode == 2 and "drop --data" in again.stderr
-    resumed = run_cli("evaluate", "--out", str(out), "--resume")
+    resumed = run_cli("evaluate", "--out", str(out), "--resume", "--workers", "2")
     assert resumed.returncode == 0, resumed.stderr
     assert "row 2/4 hybrid_lam_0.000" in resumed.stderr and "read back" in resumed.stderr
     assert (out / "table.csv").read_text() == (tmp_path / "ref" / "table.csv").read_text()

@@ -83,3 +83,49 @@ def test_scripted_players_roll_out_exactly_as_invaders_scripted(tmp_path, short_
                 assert rec.source == "agent:scripted_shield_shoot"
                 np.testing.assert_array_equal(rec[0].actions, scripted[i].actions)
                 np.testing.assert_array_equal(rec[0].ram, scripted[i].ram)
+
+
+class Failing(Watching):
+    def sample(self, obs, rng):
+        if len(self.seen) == 30:
+            raise RuntimeError("policy failed")
+        return super().sample(obs, rng)
+
+
+def test_worker_processes_give_the_same_rollout_and_clean_up_on_failure(tmp_path):
+    from collector.env_pool import EnvWorkers
+
+    config = EnvConfig(max_episode_frames=300)
+    kwargs = dict(episodes=5, num_envs=3, seed=4, config=config, progress=False)
+    here = rollout(Watching(), tmp_path / "here", **kwargs)
+    with EnvWorkers(2) as pool:
+        there = rollout(Watching(), tmp_path / "there", workers=pool, **kwargs)
+        for p, q in zip(here, there, strict=True):
+            assert p.name == q.name
+            with Recording(p) as a, Recording(q) as b:
+                assert [e.seed for e in a] == [e.seed for e in b] and len(a) > 0
+                for ea, eb in zip(a, b, strict=True):
+                    np.testing.assert_array_equal(ea.actions, eb.actions)
+                    np.testing.assert_array_equal(ea.ram, eb.ram)
+                    np.testing.assert_array_equal(ea.rewards, eb.rewards)
+        try:
+            rollout(Failing(), tmp_path / "failed", workers=pool, **kwargs)
+        except RuntimeError as exc:
+            assert "policy failed" in str(exc)
+        else:
+            raise AssertionError("the failing policy did not fail")
+        failed = tmp_path / "failed"
+        assert failed.is_dir() and list(failed.iterdir()) == []  # no files, no journals
+        # the pool is still good for the next row of a sweep
+        scripted = rollout(shield_shoot_agent(), tmp_path / "s", workers=pool, **kwargs)
+        alone = rollout(shield_shoot_agent(), tmp_path / "s1", **kwargs)
+        for p, q in zip(scripted, alone, strict=True):
+            with Recording(p) as a, Recording(q) as b:
+                for ea, eb in zip(a, b, strict=True):
+                    np.testing.assert_array_equal(ea.actions, eb.actions)
+
+
+def shield_shoot_agent():
+    from analysis.rollout import ScriptedAgent
+
+    return ScriptedAgent("shield_shoot", 0.1)

@@ -1,0 +1,271 @@
+"""Recorded agent environments for rollouts, stepped here or in worker processes.
+
+A rollout plays ``n`` agent envs (``make_agent_env``), each recording its episodes frame by frame
+through :class:`collector.recorder.FrameRecording` into its own file. Stepping the emulators and
+recording costs more than the batched policy call (see ``benchmarks/RESULTS.md``), so
+:class:`EnvWorkers` spreads the envs over worker processes, which step their share at the same
+time. Both :class:`RecordedEnvs` (in this process) and the envs a worker pool opens answer the
+same calls, and give the same observations for the same actions and seeds: the caller steps in
+lockstep and decides every reset seed, so where an env runs never changes a rollout.
+
+The workers import only this package (no torch), ignore Ctrl-C (the caller discards their
+files), and live across rows of a sweep: :meth:`EnvWorkers.open` starts a new set of files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import signal
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from collector.env import EnvConfig, make_agent_env
+from collector.errors import InvadersError
+from collector.recorder import FrameRecording
+from collector.recording import RecordingWriter
+
+
+@dataclass
+class EnvState:
+    """What the caller sees of one env after a reset or step."""
+
+    obs: np.ndarray  # uint8 (frame_stack, 84, 84)
+    ram: np.ndarray  # uint8 (128,): scripted players act on it
+    lives: int
+    done: bool = False  # terminated or truncated
+
+
+class RecordedEnvs:
+    """Agent envs in this process, env ``i`` recording into ``paths[i]``.
+
+    Args:
+        config: the environment settings (recorded in each file's header).
+        paths: one recording file per env.
+        header: the recording header (``collector.schema.make_header``).
+        store_frames: also store RGB frames.
+        overwrite: replace existing files (only once the new ones are complete).
+        indices: which envs of a larger set these are (workers hold a share); default all.
+    """
+
+    def __init__(
+        self,
+        config: EnvConfig,
+        paths: list[Path],
+        header: dict,
+        *,
+        store_frames: bool = False,
+        overwrite: bool = False,
+        indices: list[int] | None = None,
+    ):
+        self.indices = list(range(len(paths))) if indices is None else list(indices)
+        self.writers: dict[int, RecordingWriter] = {}
+        self.envs = {}
+        try:
+            for i, p in zip(self.indices, paths, strict=True):
+                w = RecordingWriter(p, header, store_frames=store_frames, overwrite=overwrite)
+                self.writers[i] = w
+                self.envs[i] = make_agent_env(
+                    config, frame_wrapper=lambda e, w=w: FrameRecording(e, w)
+                )
+        except BaseException:
+            self.discard()
+            raise
+
+    def _state(self, i: int, obs, done: bool = False) -> EnvState:
+        ale = self.envs[i].unwrapped.ale
+        return EnvState(np.asarray(obs), ale.getRAM(), int(ale.lives()), done)
+
+    def reset(self, seeds: dict[int, int]) -> dict[int, EnvState]:
+        """Start a new episode in each env ``i`` of ``seeds`` with game seed ``seeds[i]``."""
+        out = {}
+        for i, seed in seeds.items():
+            obs, _ = self.envs[i].reset(seed=int(seed))
+            out[i] = self._state(i, obs)
+        return out
+
+    def step(self, actions: dict[int, int]) -> dict[int, EnvState]:
+        """One agent step in each env ``i`` of ``actions``."""
+        out = {}
+        for i, a in actions.items():
+            obs, _r, terminated, truncated, _ = self.envs[i].step(int(a))
+            out[i] = self._state(i, obs, bool(terminated or truncated))
+        return out
+
+    def close(self) -> None:
+        """Finalise every file (each becomes a complete recording)."""
+        for env in self.envs.values():
+            env.close()
+        for w in self.writers.values():
+            w.close()
+        self.envs, self.writers = {}, {}
+
+    def discard(self) -> None:
+        """Drop every file, finished episodes included: nothing half-done stays on disk."""
+        for env in self.envs.values():
+            env.close()
+        for w in self.writers.values():
+            w.discard()
+        self.envs, self.writers = {}, {}
+
+
+def _worker(conn) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the caller handles Ctrl-C and discards
+    envs: RecordedEnvs | None = None
+    while True:
+        try:
+            cmd, arg = conn.recv()
+        except EOFError:  # the caller is gone: leave nothing half-written
+            if envs is not None:
+                envs.discard()
+            return
+        try:
+            if cmd == "open":
+                envs = RecordedEnvs(**arg)
+                result = None
+            elif cmd == "reset":
+                result = envs.reset(arg)
+            elif cmd == "step":
+                result = envs.step(arg)
+            elif cmd in ("close", "discard"):
+                if envs is not None:
+                    getattr(envs, cmd)()
+                envs, result = None, None
+            elif cmd == "quit":
+                conn.send(("ok", None))
+                return
+            else:
+                raise ValueError(f"unknown command {cmd!r}")
+            conn.send(("ok", result))
+        except BaseException as exc:  # report it; the caller raises it
+            kind = "invaders" if isinstance(exc, InvadersError) else type(exc).__name__
+            conn.send(("error", (kind, str(exc))))
+
+
+class EnvWorkers:
+    """``workers`` processes that hold and step recorded agent envs; use as a context manager.
+
+    ``open(...)`` takes the :class:`RecordedEnvs` arguments and returns an object with the same
+    ``reset``/``step``/``close``/``discard`` calls, env ``i`` living in worker ``i % workers``.
+    """
+
+    def __init__(self, workers: int):
+        if workers < 1:
+            raise InvadersError(f"--workers must be at least 1, not {workers}")
+        # forkserver: a fresh interpreter per worker, not a fork of a process running torch
+        ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
+        self.conns = []
+        self.procs = []
+        for _ in range(workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(child,), daemon=True)
+            proc.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(proc)
+
+    def __enter__(self) -> EnvWorkers:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+    @property
+    def size(self) -> int:
+        return len(self.conns)
+
+    def _call(self, calls: dict[int, tuple[str, object]]) -> dict[int, object]:
+        for w, msg in calls.items():
+            self.conns[w].send(msg)
+        results, error = {}, None
+        for w in calls:  # collect every answer before raising, so the pipes stay in step
+            try:
+                status, value = self.conns[w].recv()
+            except EOFError:
+                status, value = "error", ("RuntimeError", f"env worker {w} died")
+            if status == "ok":
+                results[w] = value
+            elif error is None:
+                error = value
+        if error is not None:
+            kind, message = error
+            raise InvadersError(message) if kind == "invaders" else RuntimeError(message)
+        return results
+
+    def open(
+        self,
+        config: EnvConfig,
+        paths: list[Path],
+        header: dict,
+        *,
+        store_frames: bool = False,
+        overwrite: bool = False,
+    ) -> PooledEnvs:
+        return PooledEnvs(self, config, paths, header, store_frames, overwrite)
+
+    def shutdown(self) -> None:
+        for conn in self.conns:
+            try:
+                conn.send(("quit", None))
+                conn.recv()
+            except (OSError, EOFError):
+                pass
+            conn.close()
+        for proc in self.procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.kill()
+        self.conns, self.procs = [], []
+
+
+class PooledEnvs:
+    """A rollout's envs spread over :class:`EnvWorkers` (see :class:`RecordedEnvs`)."""
+
+    def __init__(self, pool: EnvWorkers, config, paths, header, store_frames, overwrite):
+        self.pool = pool
+        n = pool.size
+        self.owner = {i: i % n for i in range(len(paths))}
+        calls = {}
+        for w in range(min(n, len(paths))):
+            mine = [i for i in range(len(paths)) if self.owner[i] == w]
+            arg = {
+                "config": config,
+                "paths": [paths[i] for i in mine],
+                "header": header,
+                "store_frames": store_frames,
+                "overwrite": overwrite,
+                "indices": mine,
+            }
+            calls[w] = ("open", arg)
+        self.workers = list(calls)
+        try:
+            pool._call(calls)
+        except BaseException:
+            self.discard()
+            raise
+
+    def _split(self, cmd: str, per_env: dict[int, int]) -> dict[int, EnvState]:
+        calls: dict[int, tuple[str, dict]] = {}
+        for i, v in per_env.items():
+            calls.setdefault(self.owner[i], (cmd, {}))[1][i] = v
+        out: dict[int, EnvState] = {}
+        for part in self.pool._call(calls).values():
+            out.update(part)
+        return dict(sorted(out.items()))
+
+    def reset(self, seeds: dict[int, int]) -> dict[int, EnvState]:
+        return self._split("reset", seeds)
+
+    def step(self, actions: dict[int, int]) -> dict[int, EnvState]:
+        return self._split("step", actions)
+
+    def close(self) -> None:
+        self.pool._call({w: ("close", None) for w in self.workers})
+
+    def discard(self) -> None:
+        # a worker that died has nothing more to discard
+        with contextlib.suppress(RuntimeError, InvadersError, OSError):
+            self.pool._call({w: ("discard", None) for w in self.workers})
