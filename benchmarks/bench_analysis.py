@@ -6,13 +6,15 @@
    statistics alone, and with the network passes that eq. 4.4 and 4.5 need (ln pi and D on
    36,000 observations).
 2. Rollout agent steps/s with 8 environments played at once (one batched policy call per step)
-   against 1 environment, on the same policy.
+   against 1 environment, on the same policy; then the 8 envs stepped in worker processes
+   (``collector.env_pool.EnvWorkers``, one per core) against stepping them here.
 3. The sweep: seconds per lambda for 1, 2 and 4 episodes per lambda (8 envs), extrapolated to
-   the thesis's 51 lambdas.
+   the thesis's 51 lambdas, in this process and with the workers.
 """
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -21,6 +23,8 @@ import numpy as np
 
 from analysis import statistics as st
 from analysis.rollout import rollout
+from collector.env_pool import EnvWorkers
+from collector.recording import Recording
 from models.networks import ActorCritic, Discriminator, discriminator_reward
 from models.policy import HybridPolicy, NetworkPolicy
 
@@ -61,26 +65,33 @@ def main() -> None:
     network = per_step * 36_000
 
     hybrid = HybridPolicy(policy, disc, 1.0)
-    with tempfile.TemporaryDirectory() as tmp:
-        rates = {}
-        for envs in (1, 8):
+    n_workers = min(os.cpu_count() or 1, 8)
+    with tempfile.TemporaryDirectory() as tmp, EnvWorkers(n_workers) as pool:
+
+        def steps_per_second(envs: int, workers, tag: str) -> float:
             t = time.perf_counter()
             paths = rollout(
-                policy, Path(tmp) / f"r{envs}", episodes=8, num_envs=envs, seed=0, progress=False
-            )
+                policy, Path(tmp) / tag, episodes=8, num_envs=envs, seed=0, progress=False,
+                workers=workers,
+            )  # fmt: skip
             seconds = time.perf_counter() - t
-            from collector.recording import Recording
-
             steps = 0
             for p in paths:
                 with Recording(p) as rec:
                     steps += sum(e.agent_steps for e in rec)
-            rates[envs] = steps / seconds
-        sweep = {}
+            return steps / seconds
+
+        rates = {1: steps_per_second(1, None, "r1"), 8: steps_per_second(8, None, "r8")}
+        rates["workers"] = steps_per_second(8, pool, "rw")
+        sweep: dict[tuple[int, str], float] = {}
         for n in (1, 2, 4):
-            t = time.perf_counter()
-            rollout(hybrid, Path(tmp) / f"s{n}", episodes=n, num_envs=8, seed=0, progress=False)
-            sweep[n] = time.perf_counter() - t
+            for how, workers in (("here", None), ("workers", pool)):
+                t = time.perf_counter()
+                rollout(
+                    hybrid, Path(tmp) / f"s{n}{how}", episodes=n, num_envs=8, seed=0,
+                    progress=False, workers=workers,
+                )  # fmt: skip
+                sweep[n, how] = time.perf_counter() - t
 
     print("| measure | value |\n|---|---|")
     print(
@@ -95,10 +106,16 @@ def main() -> None:
     print(
         f"| rollout, 8 envs batched | {rates[8]:,.0f} agent steps/s ({rates[8] / rates[1]:.2f}x) |"
     )
-    for n, s in sweep.items():
+    print(
+        f"| rollout, 8 envs batched, stepped in {n_workers} worker processes | "
+        f"{rates['workers']:,.0f} agent steps/s ({rates['workers'] / rates[8]:.2f}x the 8 envs "
+        f"stepped here) |"
+    )
+    for (n, how), s in sweep.items():
+        where = "here" if how == "here" else f"{n_workers} workers"
         print(
-            f"| hybrid sweep: {n} episode(s) per lambda | {s:.1f} s per lambda, "
-            f"{51 * s / 60:.1f} min for 51 lambdas |"
+            f"| hybrid sweep: {n} episode(s) per lambda, envs stepped {where} | {s:.1f} s per "
+            f"lambda, {51 * s / 60:.1f} min for 51 lambdas |"
         )
 
 
