@@ -57,6 +57,33 @@ def conjugate_gradient(fvp, b: torch.Tensor, iters: int, tol: float = 1e-10) -> 
     return x
 
 
+def fisher_vector_product(
+    policy: torch.nn.Module,
+    obs: torch.Tensor,
+    old_logits: torch.Tensor,
+    mask: torch.Tensor,
+    damping: float,
+):
+    """``v -> (F + damping I) v`` for the policy's parameters, F the Fisher of the masked mean
+    ``KL(old || new)`` at ``new = old`` (its Hessian there).
+
+    The KL gradient is built once, with its graph; each product is then one backward pass
+    through it, rather than a fresh forward pass and two backward passes per CG step.
+    """
+    params = list(policy.parameters())
+    old = Categorical(logits=old_logits.detach())
+    new = Categorical(logits=policy(obs))
+    kl = (kl_divergence(old, new) * mask).sum() / mask.sum().clamp(min=1.0)
+    grads = torch.autograd.grad(kl, params, create_graph=True)
+    flat = torch.cat([g.reshape(-1) for g in grads])
+
+    def fvp(v: torch.Tensor) -> torch.Tensor:
+        hv = torch.autograd.grad(flat @ v, params, retain_graph=True)
+        return torch.cat([h.reshape(-1) for h in hv]) + damping * v
+
+    return fvp
+
+
 class TRPOGenerator:
     """Policy + critic updated by TRPO on a rollout with any reward."""
 
@@ -98,15 +125,10 @@ class TRPOGenerator:
         grads = torch.autograd.grad(loss, params)
         g = torch.cat([gr.reshape(-1) for gr in grads])
 
-        def fvp(v: torch.Tensor) -> torch.Tensor:
-            kl = mean_kl()
-            kl_grad = torch.autograd.grad(kl, params, create_graph=True)
-            flat = torch.cat([k.reshape(-1) for k in kl_grad])
-            hv = torch.autograd.grad(flat @ v, params)
-            return torch.cat([h.reshape(-1) for h in hv]) + s.cg_damping * v
-
+        fvp = fisher_vector_product(self.policy, obs, old_logits, mask, s.cg_damping)
         step_dir = conjugate_gradient(fvp, g, s.cg_iters)
         shs = 0.5 * step_dir @ fvp(step_dir)
+        del fvp  # frees the KL gradient's graph before the line search
         full_step = step_dir * torch.sqrt(s.max_kl / shs.clamp(min=1e-12))  # KL(step) ~ max_kl
         old_params = _flat(params)
         expected = g @ full_step

@@ -160,3 +160,45 @@ def test_progress_line_gives_rate_and_eta_even_below_one_per_second(capsys, monk
     bar.update(20)
     assert "ETA 00:00" in capsys.readouterr().err
     assert common.format_duration(3725) == "1:02:05"
+
+
+def test_fisher_vector_product_is_the_categorical_fisher_by_hand():
+    """TRPO's product equals ``sum_i m_i J_i^T (diag p_i - p_i p_i^T) J_i / sum_i m_i + d v``,
+    with ``J_i`` the Jacobian of sample i's logits in the parameters, on every repeated call."""
+    from torch.func import functional_call, jacrev
+
+    from models.trpo import fisher_vector_product
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(5, 4), torch.nn.Tanh(), torch.nn.Linear(4, 3)
+    ).double()
+    obs = torch.randn(7, 5, dtype=torch.float64)
+    mask = torch.tensor([1, 1, 1, 0, 1, 1, 1], dtype=torch.float64)
+    old_logits = net(obs).detach()
+    fvp = fisher_vector_product(net, obs, old_logits, mask, damping=0.1)
+
+    names = [n for n, _ in net.named_parameters()]
+    shapes = [p.shape for p in net.parameters()]
+    flat0 = torch.cat([p.detach().reshape(-1) for p in net.parameters()])
+
+    def logits_of(flat):
+        parts, offset = {}, 0
+        for n, shape in zip(names, shapes, strict=True):
+            k = shape.numel()
+            parts[n] = flat[offset : offset + k].reshape(shape)
+            offset += k
+        return functional_call(net, parts, (obs,))
+
+    jac = jacrev(logits_of)(flat0)  # (7, 3, P)
+    p = torch.softmax(old_logits, dim=-1)
+    fisher = (
+        sum(
+            mask[i] * jac[i].T @ (torch.diag(p[i]) - torch.outer(p[i], p[i])) @ jac[i]
+            for i in range(7)
+        )
+        / mask.sum()
+    )
+    for _ in range(3):
+        v = torch.randn(flat0.numel(), dtype=torch.float64)
+        torch.testing.assert_close(fvp(v), fisher @ v + 0.1 * v)
