@@ -390,8 +390,9 @@ def write_table(rows: list[Row], out: Path) -> None:
     (out / "table.md").write_text("\n".join(lines) + "\n" + note)
 
 
-def write_plots(rows: list[Row], folder: Path) -> None:
-    """Figures 5.5-5.10: each statistic against lambda, with human and agent reference lines."""
+def write_plots(rows: list[Row], folder: Path) -> list[Path]:
+    """Figures 5.5-5.10: each statistic against lambda, with the human and agent rows as
+    reference lines; one PNG per statistic, and ``sweep.png`` with all six."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -400,20 +401,37 @@ def write_plots(rows: list[Row], folder: Path) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     sweep = [r for r in rows if r.lam is not None]
     refs = [r for r in rows if r.lam is None]
-    lams = [r.lam for r in sweep]
-    for key, title in TITLES.items():
-        ys = [getattr(r, key) for r in sweep]
-        if any(y is None for y in ys):
-            continue
-        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-        ax.plot(lams, ys, "o-", label="hybrid", color="C0")
-        for i, r in enumerate(refs):
+    keys = [k for k in TITLES if all(getattr(r, k) is not None for r in sweep)]
+
+    def draw(ax, key: str) -> None:
+        lams, ys = [r.lam for r in sweep], [getattr(r, key) for r in sweep]
+        ax.plot(lams, ys, "o-", ms=3, label="hybrid")
+        for i, r in enumerate(refs):  # one colour per reference row in every panel
             y = getattr(r, key)
             if y is not None:
                 ax.axhline(y, linestyle="--", color=f"C{i + 1}", label=r.name)
         ax.set_xlabel("lambda")
-        ax.set_title(title)
+        ax.set_title(TITLES[key])
         ax.legend(fontsize=8)
+
+    written = []
+    for key in keys:
+        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+        draw(ax, key)
         fig.tight_layout()
         fig.savefig(folder / f"{key}.png")
         plt.close(fig)
+        written.append(folder / f"{key}.png")
+    if keys:
+        cols = min(3, len(keys))
+        nrows = -(-len(keys) // cols)
+        fig, axes = plt.subplots(nrows, cols, figsize=(5 * cols, 3.6 * nrows), dpi=100)
+        for ax, key in zip(np.ravel(axes), keys, strict=False):
+            draw(ax, key)
+        for ax in np.ravel(axes)[len(keys) :]:
+            ax.set_visible(False)
+        fig.tight_layout()
+        fig.savefig(folder / "sweep.png")
+        plt.close(fig)
+        written.append(folder / "sweep.png")
+    return written

@@ -92,7 +92,7 @@ def discriminator_update(
         pred = logits > 0
         n = len(data_act)
         return {
-            "disc_loss": float(loss),
+            "disc_loss": float(loss.detach()),
             "disc_acc_data": float(pred[:n].float().mean()),
             "disc_acc_gen": float((~pred[n:]).float().mean()),
         }

@@ -134,7 +134,7 @@ class TRPOGenerator:
         expected = g @ full_step
         accepted, kl_value = 0.0, 0.0
         with torch.no_grad():
-            base = float(loss)
+            base = float(loss.detach())
             for k in range(s.line_search_steps):
                 frac = 0.5**k
                 _assign(params, old_params + frac * full_step)
@@ -155,8 +155,8 @@ class TRPOGenerator:
         with torch.no_grad():
             entropy = (Categorical(logits=self.policy(obs)).entropy() * mask).sum() / count
         return {
-            "loss": float(loss),
-            "vf_loss": float(v_loss),
+            "loss": float(loss.detach()),
+            "vf_loss": float(v_loss.detach()),
             "kl": kl_value,
             "step_fraction": accepted,
             "entropy": float(entropy),

@@ -65,6 +65,7 @@ def test_evaluate_writes_a_recomputable_table(tmp_path, checkpoints):
             "reward_score",
             "action_pair_kl",
             "length_score",
+            "sweep",  # all six in one figure
         )
     )
     # recompute the hybrid row from its saved rollouts and the human recordings alone
