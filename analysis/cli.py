@@ -238,7 +238,13 @@ def register_view(sub) -> None:
     )
     out = p.add_mutually_exclusive_group()
     out.add_argument("--save", metavar="OUT.rrd", default=None, help="write an .rrd file")
-    out.add_argument("--serve", action="store_true", help="serve a web viewer")
+    out.add_argument(
+        "--serve",
+        action="store_true",
+        help="serve a web viewer (and the data over gRPC) until Ctrl-C, for a browser elsewhere",
+    )
+    p.add_argument("--web-port", type=int, default=9090, help="--serve's web port (9090)")
+    p.add_argument("--grpc-port", type=int, default=9876, help="--serve's data port (9876)")
     p.add_argument(
         "--screenshot",
         metavar="OUT.png",
@@ -271,6 +277,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         discriminator=args.discriminator,
         save=args.save,
         serve=args.serve,
+        web_port=args.web_port,
+        grpc_port=args.grpc_port,
         screenshot=args.screenshot,
         at_step=args.at,
         max_steps=args.max_steps,

@@ -222,6 +222,25 @@ def _check_live_viewer_can_open() -> None:
         )
 
 
+def _serve_until_interrupted(web_port: int, grpc_port: int, steps: int) -> None:
+    """The servers live in this process: keep it alive, and say where to look."""
+    recording = rr.get_data_recording()
+    if recording is not None:
+        recording.flush()
+    host = socket.gethostname()
+    grpc = f"rerun+http://{host}:{grpc_port}/proxy"
+    print(
+        f"serving {steps} agent steps: open http://{host}:{web_port}/?url={grpc} in a browser, "
+        f"or run rerun --connect {grpc} (use localhost on this machine); Ctrl-C stops",
+        flush=True,
+    )
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        pass
+
+
 def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -330,12 +349,17 @@ def view(
     discriminator: str | None = None,
     save: str | None = None,
     serve: bool = False,
+    web_port: int = 9090,
+    grpc_port: int = VIEWER_PORT,
     screenshot: str | None = None,
     at_step: int | None = None,
     max_steps: int | None = None,
     device=None,
 ) -> int:
     """Open the view: live in a spawned viewer, written to ``save`` (.rrd), or served.
+
+    ``serve`` hosts a web viewer on ``web_port`` and the data on ``grpc_port`` (for a browser
+    or a ``rerun --connect`` on another machine) and keeps serving until Ctrl-C.
 
     The agent is a run (``agent``), the eq. 5.1 hybrid of an A2C run and a discriminator run at
     ``lam`` (``hybrid``), or a saved rollout (``rollout_file``, with either for the policy plots).
@@ -383,10 +407,13 @@ def view(
         if rrd:
             rr.save(rrd, default_blueprint=bp)
         elif serve:
-            rr.serve_web_viewer(connect_to=rr.serve_grpc(default_blueprint=bp))
+            grpc_url = rr.serve_grpc(grpc_port=grpc_port, default_blueprint=bp)
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
         else:
             rr.spawn(default_blueprint=bp)
         steps = stream_view(human, agent_ep, policy, disc, max_steps)
+        if serve:
+            _serve_until_interrupted(web_port, grpc_port, steps)
         rr.disconnect()  # flush the .rrd (or the stream) before returning
         if screenshot:
             save_screenshot(rrd, screenshot, at_step=at_step)

@@ -136,3 +136,66 @@ def test_live_view_without_a_display_says_what_to_use(agent_checkpoint):
     )  # fmt: skip
     assert r.returncode == 2 and r.stderr.count("\n") == 1
     assert "no display" in r.stderr and "--save" in r.stderr
+
+
+def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
+    """--serve hosts the web viewer and the data until Ctrl-C; a viewer elsewhere gets every
+    step (checked with a headless viewer where there is a Vulkan driver)."""
+    import os
+    import signal
+    import time
+    import urllib.request
+
+    from analysis.view import _free_port
+
+    web, grpc = _free_port(), _free_port()
+    cmd = [sys.executable, "-m", "collector.cli", "view", SAMPLE, "--agent", str(agent_checkpoint)]
+    cmd += ["--max-steps", "20", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    viewer = None
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("serving 20 agent steps") and "Ctrl-C stops" in line, line
+        page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read()
+        assert b"web viewer" in page.lower()
+        if HAS_VULKAN:
+            from rerun.experimental import ViewerClient
+
+            port = _free_port()
+            viewer = subprocess.Popen(
+                ["rerun", "--headless", "--port", str(port), "--hide-welcome-screen"],
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+                env={**os.environ, "RUST_LOG": "warn"},
+            )
+            deadline = time.monotonic() + 60
+            client = None
+            while client is None:
+                try:
+                    client = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+                    client.get_state()
+                except Exception:
+                    client = None
+                    assert time.monotonic() < deadline, "the headless viewer did not start"
+                    time.sleep(0.2)
+            client.open(f"rerun+http://127.0.0.1:{grpc}/proxy")
+            end = None
+            while end != 19 and time.monotonic() < deadline:
+                time.sleep(0.3)
+                ends = [
+                    t.end
+                    for r in client.get_state().recordings
+                    for t in r.timelines
+                    if t.name == "agent_step"
+                ]
+                end = ends[0] if ends else None
+            assert end == 19  # steps 0-19 reached the viewer
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+        assert "streamed 20 agent steps" in proc.stdout.read()
+    finally:
+        if viewer is not None:
+            viewer.terminate()
+            viewer.wait(timeout=10)
+        if proc.poll() is None:
+            proc.kill()
