@@ -187,8 +187,18 @@ def stream_view(
 def _agent_episode(human: Episode, rollout_file: str | None, policy, workdir: Path) -> Episode:
     if rollout_file:
         rec = Recording(rollout_file)
+        if not len(rec):
+            raise InvadersError(f"{rollout_file} has no episodes")
         same_seed = [e for e in rec if e.seed == human.seed]
-        return same_seed[0] if same_seed else rec.episodes[0]
+        if same_seed:
+            return same_seed[0]
+        first = rec.episodes[0]
+        print(
+            f"note: {rollout_file} has no episode with the human's seed {human.seed}; showing "
+            f"its episode {first.index} (seed {first.seed}), which starts from another screen",
+            file=sys.stderr,
+        )
+        return first
     paths = rollout(
         policy,
         workdir,
