@@ -78,6 +78,13 @@ def register_evaluate(sub) -> None:
         "plots/*.png and rollouts/ under --out.",
     )
     p.add_argument("--data", nargs="+", help="human recordings (files/folders)")
+    p.add_argument("--player", nargs="+", default=None, help="only these players' recordings")
+    p.add_argument(
+        "--source",
+        nargs="+",
+        default=None,
+        help="only these sources in --data, e.g. human (a folder may also hold scripted ones)",
+    )
     p.add_argument(
         "--agent",
         action="append",
@@ -138,6 +145,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             flag
             for flag, value in (
                 ("--data", args.data),
+                ("--player", args.player),
+                ("--source", args.source),
                 ("--agent", args.agent),
                 ("--compare", args.compare),
                 ("--hybrid", args.hybrid),
@@ -173,6 +182,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             episodes=10 if args.episodes is None else args.episodes,
             num_envs=8 if args.envs is None else args.envs,
             seed=0 if args.seed is None else args.seed,
+            players=args.player,
+            sources=args.source,
         )
     try:
         rows = evaluate(

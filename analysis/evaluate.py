@@ -196,6 +196,8 @@ def evaluate(
     episodes: int = 10,
     num_envs: int = 8,
     seed: int = 0,
+    players: list[str] | None = None,
+    sources: list[str] | None = None,
     device: torch.device | None = None,
     overwrite: bool = False,
     resume: bool = False,
@@ -204,7 +206,8 @@ def evaluate(
     """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
 
     With ``resume`` the arguments must be those in ``out/evaluate.json`` (see
-    :func:`load_manifest`); rows whose rollouts are complete are read back. ``workers`` > 1
+    :func:`load_manifest`); rows whose rollouts are complete are read back. ``players`` and
+    ``sources`` select the human data within ``data`` (as for training). ``workers`` > 1
     steps the rollouts' envs in that many processes (the results are the same).
     """
     device = device or torch.device("cpu")
@@ -216,7 +219,9 @@ def evaluate(
             f"{out} already holds results; pass --resume to finish them or --overwrite to "
             "replace them"
         )
-    human_data = RecordingDataset(data, val_fraction=0.0, progress=True)
+    human_data = RecordingDataset(
+        data, val_fraction=0.0, players=players, sources=sources, progress=True
+    )
     config = human_data.env_config
     human_files = [Path(f["path"]) for f in human_data.files]
 
@@ -233,6 +238,8 @@ def evaluate(
         "episodes": int(episodes),
         "num_envs": int(num_envs),
         "seed": int(seed),
+        "players": list(players) if players else None,
+        "sources": list(sources) if sources else None,
     }
     # Everything is loaded before anything is written, so bad input leaves ``out`` untouched.
     disc = None

@@ -1,6 +1,7 @@
 """`invaders evaluate`: the table is recomputable from the saved rollouts alone."""
 
 import csv
+import json
 
 import pytest
 import torch
@@ -182,3 +183,16 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
         assert r.returncode == 2 and "has changed since the evaluation began" in r.stderr
     finally:
         disc.write_bytes(disc_bytes)
+
+
+def test_source_selects_the_human_data(tmp_path, checkpoints):
+    """A recordings folder can hold scripted sessions beside people's: --source picks."""
+    out = tmp_path / "r"
+    args = ["evaluate", "--data", SAMPLE, "--agent", str(checkpoints[0]), "--episodes", "1"]
+    none = run_cli(*args, "--source", "human", "--out", str(out))
+    assert none.returncode == 2 and "no recorded episodes match" in none.stderr
+    assert not out.exists()  # nothing written for bad input
+    rows = evaluate([SAMPLE], tmp_path / "s", compare=[SAMPLE], sources=["scripted"])
+    assert rows[0].episodes == 2
+    manifest = json.loads((tmp_path / "s" / "evaluate.json").read_text())
+    assert manifest["args"]["sources"] == ["scripted"]  # --resume selects the same data
