@@ -302,7 +302,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
-    from analysis.rollout import ScriptedAgent, rollout
+    from analysis.rollout import RolloutInterrupted, ScriptedAgent, rollout
     from collector.env_pool import EnvWorkers
     from collector.recording import Recording
     from models.common import resolve_device
@@ -316,18 +316,28 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     else:
         policy = load_policy(args.agent, device)
     workers = _workers(args.workers, min(args.envs, args.episodes))
-    with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
-        paths = rollout(
-            policy,
-            args.out,
-            episodes=args.episodes,
-            num_envs=args.envs,
-            seed=args.seed,
-            name=args.name,
-            store_frames=args.frames,
-            overwrite=args.overwrite,
-            workers=pool,
+    try:
+        with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
+            paths = rollout(
+                policy,
+                args.out,
+                episodes=args.episodes,
+                num_envs=args.envs,
+                seed=args.seed,
+                name=args.name,
+                store_frames=args.frames,
+                overwrite=args.overwrite,
+                workers=pool,
+                keep_finished_on_interrupt=True,
+            )
+    except RolloutInterrupted as stop:
+        where = ", ".join(p.name for p in stop.paths) or "no file"
+        print(
+            f"\ninterrupted: the {stop.episodes} finished episodes are kept in {where} under "
+            f"{args.out}; the episodes in progress were dropped",
+            file=sys.stderr,
         )
+        return 130
     scores = []
     for path in paths:
         with Recording(path) as rec:

@@ -26,6 +26,14 @@ from models.common import Progress
 from models.policy import Policy
 
 
+class RolloutInterrupted(KeyboardInterrupt):
+    """Ctrl-C in a rollout that keeps its finished episodes: ``paths`` holds them."""
+
+    def __init__(self, paths: list[Path], episodes: int):
+        super().__init__()
+        self.paths, self.episodes = paths, episodes
+
+
 class ScriptedAgent:
     """A scripted player (thesis 3.2, 3.3) behind the rollout loop: one automaton per env,
     acting on that env's RAM once per agent step, as ``invaders scripted`` does."""
@@ -62,11 +70,14 @@ def rollout(
     overwrite: bool = False,
     progress: bool = True,
     workers: EnvWorkers | None = None,
+    keep_finished_on_interrupt: bool = False,
 ) -> list[Path]:
     """Play ``episodes`` episodes with ``policy``; returns the recording files written.
 
     ``workers`` steps the envs in those processes (one batched policy call per step either
-    way). Interrupted or failed, it leaves no files behind.
+    way). Failed, it leaves no files behind; so does Ctrl-C, unless
+    ``keep_finished_on_interrupt``: then the finished episodes are kept and
+    :class:`RolloutInterrupted` says where.
     """
     if episodes < 1:
         raise InvadersError(f"--episodes must be at least 1, not {episodes}")
@@ -82,6 +93,7 @@ def rollout(
         envs = workers.open(config, paths, header, **options)
     else:
         envs = RecordedEnvs(config, paths, header, **options)
+    finished = 0
     try:
         rng = np.random.default_rng(seed)
         scripted = isinstance(policy, ScriptedAgent)
@@ -90,7 +102,6 @@ def rollout(
         if scripted:
             for i in state:
                 policy.begin(i)
-        finished = 0
         bar = Progress(episodes, unit="episodes") if progress else None
         while finished < episodes:
             live = sorted(state)
@@ -118,6 +129,12 @@ def rollout(
         if bar:
             bar.close()
         envs.close()
+    except KeyboardInterrupt:
+        if not keep_finished_on_interrupt:
+            envs.discard()
+            raise
+        kept = envs.keep_finished()
+        raise RolloutInterrupted(kept, finished) from None
     except BaseException:
         envs.discard()
         raise

@@ -111,6 +111,22 @@ class RecordedEnvs:
             w.discard()
         self.envs, self.writers = {}, {}
 
+    def keep_finished(self) -> list[Path]:
+        """Drop the episodes in progress and finalise the files with the finished ones (a file
+        left with none is removed); returns the files kept."""
+        kept = []
+        for env in self.envs.values():
+            env.close()
+        for w in self.writers.values():
+            if w.in_episode:
+                w.discard_episode()
+            if w.episodes_written:
+                kept.append(w.close())
+            else:
+                w.discard()
+        self.envs, self.writers = {}, {}
+        return kept
+
 
 def _worker(conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the caller handles Ctrl-C and discards
@@ -130,10 +146,9 @@ def _worker(conn) -> None:
                 result = envs.reset(arg)
             elif cmd == "step":
                 result = envs.step(arg)
-            elif cmd in ("close", "discard"):
-                if envs is not None:
-                    getattr(envs, cmd)()
-                envs, result = None, None
+            elif cmd in ("close", "discard", "keep_finished"):
+                result = getattr(envs, cmd)() if envs is not None else None
+                envs = None
             elif cmd == "quit":
                 conn.send(("ok", None))
                 return
@@ -159,6 +174,9 @@ class EnvWorkers:
         ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
         self.conns = []
         self.procs = []
+        # Answers not yet read, per worker: a Ctrl-C can land while the caller waits for one,
+        # and the next call must not take that late answer for its own.
+        self.unread: list[int] = []
         for _ in range(workers):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(child,), daemon=True)
@@ -166,6 +184,7 @@ class EnvWorkers:
             child.close()
             self.conns.append(parent)
             self.procs.append(proc)
+            self.unread.append(0)
 
     def __enter__(self) -> EnvWorkers:
         return self
@@ -178,12 +197,18 @@ class EnvWorkers:
         return len(self.conns)
 
     def _call(self, calls: dict[int, tuple[str, object]]) -> dict[int, object]:
+        for w in calls:
+            while self.unread[w]:
+                self.conns[w].recv()
+                self.unread[w] -= 1
         for w, msg in calls.items():
             self.conns[w].send(msg)
+            self.unread[w] += 1
         results, error = {}, None
         for w in calls:  # collect every answer before raising, so the pipes stay in step
             try:
                 status, value = self.conns[w].recv()
+                self.unread[w] -= 1
             except EOFError:
                 status, value = "error", ("RuntimeError", f"env worker {w} died")
             if status == "ok":
@@ -207,8 +232,11 @@ class EnvWorkers:
         return PooledEnvs(self, config, paths, header, store_frames, overwrite)
 
     def shutdown(self) -> None:
-        for conn in self.conns:
+        for w, conn in enumerate(self.conns):
             try:
+                while self.unread[w]:
+                    conn.recv()
+                    self.unread[w] -= 1
                 conn.send(("quit", None))
                 conn.recv()
             except (OSError, EOFError):
@@ -264,6 +292,10 @@ class PooledEnvs:
 
     def close(self) -> None:
         self.pool._call({w: ("close", None) for w in self.workers})
+
+    def keep_finished(self) -> list[Path]:
+        answers = self.pool._call({w: ("keep_finished", None) for w in self.workers})
+        return sorted(p for kept in answers.values() for p in kept)
 
     def discard(self) -> None:
         # a worker that died has nothing more to discard

@@ -146,6 +146,11 @@ class RecordingWriter:
     def episodes_written(self) -> int:
         return self._episode_index
 
+    @property
+    def in_episode(self) -> bool:
+        """Whether an episode has begun and not yet ended."""
+        return self._open
+
     def begin_episode(
         self,
         seed: int,

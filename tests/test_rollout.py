@@ -1,6 +1,7 @@
 """Agent rollouts are recordings in the project's own format, exact to the frame."""
 
 import numpy as np
+import pytest
 import torch
 
 from analysis.rollout import rollout
@@ -129,3 +130,47 @@ def shield_shoot_agent():
     from analysis.rollout import ScriptedAgent
 
     return ScriptedAgent("shield_shoot", 0.1)
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_ctrl_c_keeps_a_rollouts_finished_episodes(tmp_path, workers):
+    """`invaders rollout` interrupted: finished episodes stay (each replays exactly), the ones
+    in progress go, and no journal is left."""
+    import contextlib
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from collector.errors import InvadersError
+    from collector.journal import read_journal
+
+    out = tmp_path / "r"
+    cmd = [sys.executable, "-m", "collector.cli", "rollout", "--scripted", "random"]
+    cmd += ["--episodes", "40", "--envs", "2", "--workers", workers, "--seed", "7"]
+    cmd += ["--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    ended = 0
+    while ended < 1:
+        assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()
+        time.sleep(0.5)
+        ended = 0
+        for journal in out.glob("*.journal"):
+            with contextlib.suppress(InvadersError):  # not yet past its header
+                ended += sum(ep.end is not None for ep in read_journal(journal).episodes)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    err = proc.stderr.read()
+    assert "finished episodes are kept" in err and "Traceback" not in err
+    assert not list(out.glob("*.journal"))
+    kept = sorted(out.glob("*.h5"))
+    assert kept
+    seeds = []
+    for path in kept:
+        with Recording(path) as rec:
+            assert all(ep.complete for ep in rec)
+            seeds += [ep.seed for ep in rec]
+        assert run_cli("replay", str(path)).returncode == 0
+    assert 1 <= len(seeds) < 40 and set(seeds) <= set(range(7, 47))
+    assert f"the {len(seeds)} finished episodes" in err
