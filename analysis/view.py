@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -239,8 +240,9 @@ def _serve_until_interrupted(web_port: int, grpc_port: int, steps: int) -> None:
         recording.flush()
     host = socket.gethostname()
     grpc = f"rerun+http://{host}:{grpc_port}/proxy"
+    query = urllib.parse.quote(grpc, safe=":/")  # a bare "+" would read as a space
     print(
-        f"serving {steps} agent steps: open http://{host}:{web_port}/?url={grpc} in a browser, "
+        f"serving {steps} agent steps: open http://{host}:{web_port}/?url={query} in a browser, "
         f"or run rerun --connect {grpc} (use localhost on this machine); Ctrl-C stops",
         flush=True,
     )

@@ -156,6 +156,7 @@ def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
     try:
         line = proc.stdout.readline()
         assert line.startswith("serving 20 agent steps") and "Ctrl-C stops" in line, line
+        assert "/?url=rerun%2Bhttp://" in line  # "+" escaped in the browser address
         page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read()
         assert b"web viewer" in page.lower()
         if HAS_VULKAN:
