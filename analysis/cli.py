@@ -19,6 +19,14 @@ def _add_workers_flag(p) -> None:
     )
 
 
+def _add_hybrid_flag(p, help: str) -> None:
+    p.add_argument("--hybrid", nargs=2, metavar=("A2C_RUN", "DISC_RUN"), default=None, help=help)
+
+
+def _add_lam_flag(p) -> None:
+    p.add_argument("--lam", type=float, default=1.0, help="the hybrid's lambda (default 1)")
+
+
 def _workers(value: str, envs: int) -> int:
     from collector.errors import InvadersError
 
@@ -49,14 +57,9 @@ def register(sub) -> None:
         default=None,
         help="a scripted player: move_to_shield, shield_shoot or random (with --epsilon)",
     )
-    who.add_argument(
-        "--hybrid",
-        nargs=2,
-        metavar=("A2C_RUN", "DISC_RUN"),
-        help="the hybrid of eq. 5.1 from an A2C run and a discriminator run",
-    )
+    _add_hybrid_flag(who, "the hybrid of eq. 5.1 from an A2C run and a discriminator run")
     p.add_argument("--epsilon", type=float, default=0.0, help="--scripted noise (default 0)")
-    p.add_argument("--lam", type=float, default=1.0, help="the hybrid's lambda (default 1)")
+    _add_lam_flag(p)
     p.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
     p.add_argument("--envs", type=int, default=8, help="envs played at once (default 8)")
     p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
@@ -99,13 +102,7 @@ def register_evaluate(sub) -> None:
         metavar="RECORDINGS",
         help="existing recordings as a row (e.g. a scripted session); repeatable",
     )
-    p.add_argument(
-        "--hybrid",
-        nargs=2,
-        metavar=("A2C_RUN", "DISC_RUN"),
-        default=None,
-        help="sweep the eq. 5.1 hybrid of these runs over --lambdas",
-    )
+    _add_hybrid_flag(p, "sweep the eq. 5.1 hybrid of these runs over --lambdas")
     p.add_argument(
         "--lambdas",
         default=None,
@@ -163,7 +160,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             raise InvadersError(
                 f"--resume takes the evaluation's own arguments; drop {', '.join(given)}"
             )
-        saved = load_manifest(args.out)
+        saved = load_manifest(args.out)["args"]
         kwargs = dict(saved)
         kwargs["hybrid"] = tuple(saved["hybrid"]) if saved["hybrid"] else None
         data = kwargs.pop("data")
@@ -224,14 +221,8 @@ def register_view(sub) -> None:
         default=None,
         help="an a2c, bc or gail run: plays the human episode's seed",
     )
-    who.add_argument(
-        "--hybrid",
-        nargs=2,
-        metavar=("A2C_RUN", "DISC_RUN"),
-        default=None,
-        help="the hybrid of eq. 5.1 (at --lam) in place of --agent",
-    )
-    p.add_argument("--lam", type=float, default=1.0, help="the hybrid's lambda (default 1)")
+    _add_hybrid_flag(who, "the hybrid of eq. 5.1 (at --lam) in place of --agent")
+    _add_lam_flag(p)
     p.add_argument(
         "--rollout",
         metavar="FILE",

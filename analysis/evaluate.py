@@ -159,13 +159,16 @@ def _checkpoint_file(run: str) -> Path:
 
 
 def load_manifest(out: str | Path) -> dict:
-    """The arguments an evaluation in ``out`` was started with (for ``--resume``)."""
+    """What an evaluation in ``out`` was started with (for ``--resume``): ``args`` (the
+    arguments) and ``inputs`` (the sha256 of each checkpoint and recording, by path)."""
     path = Path(out) / MANIFEST
     try:
         manifest = json.loads(path.read_text())
-        if manifest.get("version") != MANIFEST_VERSION:
+        if manifest.get("version") != MANIFEST_VERSION or not all(
+            isinstance(manifest.get(k), dict) for k in ("args", "inputs")
+        ):
             raise ValueError
-        return manifest["args"]
+        return manifest
     except FileNotFoundError:
         raise InvadersError(f"cannot resume: {path} does not exist") from None
     except (ValueError, KeyError, TypeError):
@@ -177,8 +180,11 @@ def _complete_rollouts(folder: Path, episodes: int) -> list[Path] | None:
     paths = sorted(folder.glob("*.h5"))
     if not paths or any(folder.glob("*.journal")):
         return None
+    total = 0
     try:
-        total = sum(len(Recording(p)) for p in paths)
+        for p in paths:
+            with Recording(p) as rec:
+                total += len(rec)
     except InvadersError:
         return None
     return paths if total == episodes else None
@@ -212,9 +218,8 @@ def evaluate(
     """
     device = device or torch.device("cpu")
     out = Path(out)
-    if resume:
-        load_manifest(out)  # a clear error when there is nothing to resume
-    elif out.exists() and any(out.iterdir()) and not overwrite:
+    before = load_manifest(out) if resume else None  # a clear error if there is nothing
+    if before is None and out.exists() and any(out.iterdir()) and not overwrite:
         raise InvadersError(
             f"{out} already holds results; pass --resume to finish them or --overwrite to "
             "replace them"
@@ -259,8 +264,7 @@ def evaluate(
     runs = [*agents, *(hybrid or ()), *([discriminator] if discriminator else [])]
     inputs = {str(_checkpoint_file(r).resolve()): file_sha256(_checkpoint_file(r)) for r in runs}
     inputs.update({str(Path(f["path"]).resolve()): f["sha256"] for f in human_data.files})
-    if resume:
-        before = json.loads((out / MANIFEST).read_text())
+    if before is not None:
         if before["args"] != args:
             raise InvadersError(f"cannot resume: the arguments differ from {out / MANIFEST}")
         changed = [k for k, v in before["inputs"].items() if inputs.get(k) != v]

@@ -120,7 +120,6 @@ def rollout(
                         started += 1
             if seeds:
                 state.update(envs.reset(seeds))
-                state = dict(sorted(state.items()))
                 if scripted:
                     for i in seeds:
                         policy.begin(i)

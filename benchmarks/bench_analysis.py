@@ -8,7 +8,9 @@
 2. Rollout agent steps/s with 8 environments played at once (one batched policy call per step)
    against 1 environment, on the same policy; then the 8 envs stepped in worker processes
    (``collector.env_pool.EnvWorkers``, one per core) against stepping them here.
-3. The sweep: seconds per lambda for 1, 2 and 4 episodes per lambda (8 envs), extrapolated to
+3. Where a rollout step's time goes: the policy call per observation at batch 8 and 256 (A2C
+   and the hybrid), and one env's agent step with recording (``RecordedEnvs``, no policy).
+4. The sweep: seconds per lambda for 1, 2 and 4 episodes per lambda (8 envs), extrapolated to
    the thesis's 51 lambdas, in this process and with the workers.
 """
 
@@ -23,8 +25,10 @@ import numpy as np
 
 from analysis import statistics as st
 from analysis.rollout import rollout
-from collector.env_pool import EnvWorkers
+from collector.env import EnvConfig
+from collector.env_pool import EnvWorkers, RecordedEnvs
 from collector.recording import Recording
+from collector.schema import make_header
 from models.networks import ActorCritic, Discriminator, discriminator_reward
 from models.policy import HybridPolicy, NetworkPolicy
 
@@ -65,6 +69,30 @@ def main() -> None:
     network = per_step * 36_000
 
     hybrid = HybridPolicy(policy, disc, 1.0)
+
+    def ms_per_obs(pol, batch: int) -> float:
+        x = rng.integers(0, 256, (batch, 4, 84, 84), dtype=np.uint8)
+        pol.probabilities(x)  # warm-up
+        n, t = 0, time.perf_counter()
+        while time.perf_counter() - t < 2.0:
+            pol.probabilities(x)
+            n += 1
+        return (time.perf_counter() - t) / n / batch * 1e3
+
+    call = {(name, b): ms_per_obs(pol, b) for name, pol in (("A2C", policy), ("hybrid", hybrid))
+            for b in (8, 256)}  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        envs = RecordedEnvs(
+            EnvConfig(), [Path(tmp) / "e.h5"], make_header(EnvConfig(), "agent:bench", "bench")
+        )
+        envs.reset({0: 0})
+        n, t = 0, time.perf_counter()
+        while n < 2000:
+            if envs.step({0: int(rng.integers(0, 6))})[0].done:
+                envs.reset({0: n})
+            n += 1
+        env_ms = (time.perf_counter() - t) / n * 1e3
+        envs.discard()
     n_workers = min(os.cpu_count() or 1, 8)
     with tempfile.TemporaryDirectory() as tmp, EnvWorkers(n_workers) as pool:
 
@@ -102,6 +130,9 @@ def main() -> None:
         f"| ln pi + D for eq. 4.4/4.5 on 36,000 observations (batches of 256, CPU) | "
         f"{network:.0f} s ({1 / per_step:,.0f} obs/s) |"
     )
+    for (name, b), ms in call.items():
+        print(f"| policy call, {name}, batch {b} | {ms:.2f} ms per observation |")
+    print(f"| one env's agent step with recording, no policy | {env_ms:.2f} ms |")
     print(f"| rollout, 1 env | {rates[1]:,.0f} agent steps/s |")
     print(
         f"| rollout, 8 envs batched | {rates[8]:,.0f} agent steps/s ({rates[8] / rates[1]:.2f}x) |"

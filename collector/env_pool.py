@@ -95,36 +95,35 @@ class RecordedEnvs:
             out[i] = self._state(i, obs, bool(terminated or truncated))
         return out
 
-    def close(self) -> None:
-        """Finalise every file (each becomes a complete recording)."""
+    def _release(self) -> list[RecordingWriter]:
+        """Close the envs and hand over their writers, once: later calls find none."""
         for env in self.envs.values():
             env.close()
-        for w in self.writers.values():
-            w.close()
+        writers = list(self.writers.values())
         self.envs, self.writers = {}, {}
+        return writers
+
+    def close(self) -> None:
+        """Finalise every file (each becomes a complete recording)."""
+        for w in self._release():
+            w.close()
 
     def discard(self) -> None:
         """Drop every file, finished episodes included: nothing half-done stays on disk."""
-        for env in self.envs.values():
-            env.close()
-        for w in self.writers.values():
+        for w in self._release():
             w.discard()
-        self.envs, self.writers = {}, {}
 
     def keep_finished(self) -> list[Path]:
         """Drop the episodes in progress and finalise the files with the finished ones (a file
         left with none is removed); returns the files kept."""
         kept = []
-        for env in self.envs.values():
-            env.close()
-        for w in self.writers.values():
+        for w in self._release():
             if w.in_episode:
                 w.discard_episode()
             if w.episodes_written:
                 kept.append(w.close())
             else:
                 w.discard()
-        self.envs, self.writers = {}, {}
         return kept
 
 
@@ -282,7 +281,7 @@ class PooledEnvs:
         out: dict[int, EnvState] = {}
         for part in self.pool._call(calls).values():
             out.update(part)
-        return dict(sorted(out.items()))
+        return out
 
     def reset(self, seeds: dict[int, int]) -> dict[int, EnvState]:
         return self._split("reset", seeds)
