@@ -1,5 +1,4 @@
-"""``invaders rollout``: plugged into the ``invaders`` CLI through the ``invaders.commands``
-entry point."""
+"""``invaders rollout``, ``evaluate`` and ``view`` (listed in ``collector.cli.COMMANDS``)."""
 
 from __future__ import annotations
 
@@ -8,6 +7,8 @@ import contextlib
 import os
 import sys
 from pathlib import Path
+
+from collector.text import plural
 
 
 def _add_workers_flag(p) -> None:
@@ -20,7 +21,14 @@ def _add_workers_flag(p) -> None:
 
 
 def _add_hybrid_flag(p, help: str) -> None:
-    p.add_argument("--hybrid", nargs=2, metavar=("A2C_RUN", "DISC_RUN"), default=None, help=help)
+    p.add_argument(
+        "--hybrid",
+        nargs=2,
+        metavar=("POLICY_RUN", "DISC_RUN"),
+        default=None,
+        help=f"{help}. POLICY_RUN is an a2c run as in the thesis (5.4), or any bc or gail run; "
+        "DISC_RUN is a discriminator run, or a gail run (its own discriminator)",
+    )
 
 
 def _add_lam_flag(p) -> None:
@@ -41,13 +49,11 @@ def _workers(value: str, envs: int) -> int:
     return n
 
 
-def register(sub) -> None:
-    p = sub.add_parser(
-        "rollout",
-        help="play a trained agent (or a hybrid) and record its episodes",
-        description="Run a policy for N episodes through the project's environment and save "
-        "them as recordings (source agent:<name>), one file per env: OUT/<name>-envNN.h5. "
-        "Episode k uses game seed S+k.",
+def add_rollout(p) -> None:
+    p.description = (
+        "Run a policy for N episodes through the project's environment (an agent's own: the one "
+        "it was trained in) and save them as recordings (source agent:<name>), one file per "
+        "env: OUT/<name>-envNN.h5. Episode k uses game seed S+k."
     )
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--agent", metavar="RUN", help="an a2c, bc or gail run (or checkpoint)")
@@ -57,7 +63,7 @@ def register(sub) -> None:
         default=None,
         help="a scripted player: move_to_shield, shield_shoot or random (with --epsilon)",
     )
-    _add_hybrid_flag(who, "the hybrid of eq. 5.1 from an A2C run and a discriminator run")
+    _add_hybrid_flag(who, "the hybrid of eq. 5.1 from a policy run and a discriminator run")
     p.add_argument("--epsilon", type=float, default=0.0, help="--scripted noise (default 0)")
     _add_lam_flag(p)
     p.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
@@ -72,13 +78,13 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_rollout)
 
 
-def register_evaluate(sub) -> None:
-    p = sub.add_parser(
-        "evaluate",
-        help="compare agents with human recordings (Table A.1, figures 5.5-5.10)",
-        description="Record rollouts of each agent (and of a hybrid at each lambda), compute "
-        "the chapter 4 statistics against the human data, and write table.csv, table.md, "
-        "plots/*.png and rollouts/ under --out.",
+def add_evaluate(p) -> None:
+    from analysis.evaluate import ALLOW_OTHER_ENV
+
+    p.description = (
+        "Record rollouts of each agent (and of a hybrid at each lambda), compute the chapter 4 "
+        "statistics against the human data, and write table.csv, table.md, plots/*.png and "
+        "rollouts/ under --out. Each agent plays in the environment it was trained in."
     )
     p.add_argument("--data", nargs="+", help="human recordings (files/folders)")
     p.add_argument("--player", nargs="+", default=None, help="only these players' recordings")
@@ -119,6 +125,12 @@ def register_evaluate(sub) -> None:
     p.add_argument("--envs", type=int, default=None, help="envs played at once (default 8)")
     p.add_argument("--seed", type=int, default=None, help="seed of the first rollout episode")
     p.add_argument("--out", required=True, metavar="RESULTS_DIR")
+    p.add_argument(
+        ALLOW_OTHER_ENV,
+        action="store_true",
+        help="compare agents trained in another environment (other sticky actions or episode "
+        "length) than the human data; table.md says which were",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace existing results")
     p.add_argument(
         "--resume",
@@ -153,6 +165,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 ("--envs", args.envs),
                 ("--seed", args.seed),
                 ("--overwrite", args.overwrite),
+                ("--allow-other-env", args.allow_other_env),
             )
             if value is not None and value is not False and value != []
         ]
@@ -181,6 +194,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             seed=0 if args.seed is None else args.seed,
             players=args.player,
             sources=args.source,
+            allow_other_env=args.allow_other_env,
         )
     try:
         rows = evaluate(
@@ -200,17 +214,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         )
         return 130
     print((Path(args.out) / "table.md").read_text())
-    print(f"{len(rows)} rows written to {args.out}/table.csv and table.md")
+    print(f"{plural(len(rows), 'row')} written to {args.out}/table.csv and table.md")
     return 0
 
 
-def register_view(sub) -> None:
-    p = sub.add_parser(
-        "view",
-        help="a human episode and an agent's side by side in rerun",
-        description="Stream a human episode and an agent's episode (from the same seed) into "
-        "rerun on one timeline: both screens, score, lives, actions, the agent's action "
-        "probabilities, and with a discriminator -ln(1 - D) and ln pi(human action).",
+def add_view(p) -> None:
+    p.description = (
+        "Stream a human episode and an agent's episode (from the same seed) into rerun on one "
+        "timeline: both screens, score, lives, actions, the agent's action probabilities, and "
+        "with a discriminator -ln(1 - D) and ln pi(human action)."
     )
     p.add_argument("human_file", help="the human recording")
     p.add_argument("--episode", type=int, default=None, help="which episode (default: first)")
@@ -334,7 +346,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         with Recording(path) as rec:
             scores += [e.score for e in rec]
     print(
-        f"recorded {len(scores)} episodes of {policy.name} in {args.out}: mean score "
+        f"recorded {plural(len(scores), 'episode')} of {policy.name} in {args.out}: mean score "
         f"{sum(scores) / len(scores):.1f} (files {paths[0].name} ... {paths[-1].name})"
     )
     return 0

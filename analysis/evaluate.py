@@ -35,7 +35,10 @@ from collector.recording import Recording
 from models.common import file_sha256, format_duration
 from models.data import RecordingDataset, Split
 from models.networks import Discriminator, discriminator_reward
-from models.policy import HybridPolicy, Policy, load_discriminator, load_policy
+from models.policy import HybridPolicy, Policy, load_discriminator, load_policy, require_env
+
+#: the override of :func:`models.policy.require_env` (the table records what it allowed)
+ALLOW_OTHER_ENV = "--allow-other-env"
 
 COLUMNS = [
     "name",
@@ -208,13 +211,16 @@ def evaluate(
     overwrite: bool = False,
     resume: bool = False,
     workers: int = 1,
+    allow_other_env: bool = False,
 ) -> list[Row]:
     """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
 
     With ``resume`` the arguments must be those in ``out/evaluate.json`` (see
     :func:`load_manifest`); rows whose rollouts are complete are read back. ``players`` and
     ``sources`` select the human data within ``data`` (as for training). ``workers`` > 1
-    steps the rollouts' envs in that many processes (the results are the same).
+    steps the rollouts' envs in that many processes (the results are the same). Each agent
+    plays in the environment it was trained in; one trained in another environment than the
+    human data is refused unless ``allow_other_env``, and then ``table.md`` says which.
     """
     device = device or torch.device("cpu")
     out = Path(out)
@@ -245,6 +251,7 @@ def evaluate(
         "seed": int(seed),
         "players": list(players) if players else None,
         "sources": list(sources) if sources else None,
+        "allow_other_env": bool(allow_other_env),
     }
     # Everything is loaded before anything is written, so bad input leaves ``out`` untouched.
     disc = None
@@ -255,6 +262,16 @@ def evaluate(
     hybrid_policy = (
         HybridPolicy(load_policy(hybrid[0], device, config), disc, 0.0) if hybrid else None
     )
+    env_notes = []
+    played = list(zip(agents, agent_policies, strict=True))
+    if hybrid_policy is not None:
+        played.append((hybrid[0], hybrid_policy))
+    for what, policy in played:
+        diff = require_env(
+            what, policy.env_config, config, allow=allow_other_env, flag=ALLOW_OTHER_ENV
+        )
+        if diff:
+            env_notes.append(f"{what} was trained and played in another environment: {diff}")
     others = [RecordingDataset(path, val_fraction=0.0) for path in compare]
     for path, other in zip(compare, others, strict=True):
         if other.env_config != config:
@@ -306,7 +323,7 @@ def evaluate(
                 episodes=episodes,
                 num_envs=num_envs,
                 seed=seed,
-                config=config,
+                config=policy.env_config,  # where the agent was trained
                 name=name,
                 overwrite=overwrite or resume,  # a resumed row's partial files are replaced
                 progress=True,
@@ -345,7 +362,7 @@ def evaluate(
                 hybrid_policy.lam = lam  # the sweep reuses one A2C and one discriminator
                 loglik = [_hybrid_loglik(x, lam) for x in parts]
                 rows.append(candidate(hybrid_policy, f"hybrid_lam_{lam:.3f}", lam, loglik))
-    write_table(rows, out)
+    write_table(rows, out, env_notes)
     if hybrid and len(lambdas) > 1:
         write_plots(rows, out / "plots")
     return rows
@@ -380,7 +397,7 @@ def _cell(v) -> str:
     return str(v)
 
 
-def write_table(rows: list[Row], out: Path) -> None:
+def write_table(rows: list[Row], out: Path, notes: list[str] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "table.csv", "w", newline="") as fh:
         w = csv.writer(fh)
@@ -398,6 +415,8 @@ def write_table(rows: list[Row], out: Path) -> None:
         "D_KL(human || agent) with 0.5 pseudo-counts per cell. Episode lengths are agent "
         "steps.\n"
     )
+    if notes:  # allowed by --allow-other-env
+        note += "".join(f"\nNote: {n} (allowed by {ALLOW_OTHER_ENV}).\n" for n in notes)
     (out / "table.md").write_text("\n".join(lines) + "\n" + note)
 
 

@@ -74,6 +74,9 @@ def rollout(
 ) -> list[Path]:
     """Play ``episodes`` episodes with ``policy``; returns the recording files written.
 
+    ``config`` defaults to the environment the policy was trained in (a scripted player's: the
+    default one).
+
     ``workers`` steps the envs in those processes (one batched policy call per step either
     way). Failed, it leaves no files behind; so does Ctrl-C, unless
     ``keep_finished_on_interrupt``: then the finished episodes are kept and
@@ -81,7 +84,7 @@ def rollout(
     """
     if episodes < 1:
         raise InvadersError(f"--episodes must be at least 1, not {episodes}")
-    config = config or EnvConfig()
+    config = config or getattr(policy, "env_config", None) or EnvConfig()
     name = safe_name(name or policy.name)
     out = Path(out_dir)
     num_envs = max(1, min(num_envs, episodes))

@@ -33,7 +33,14 @@ from collector.errors import InvadersError
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
 from models.networks import discriminator_reward
-from models.policy import HybridPolicy, Policy, load_discriminator, load_hybrid, load_policy
+from models.policy import (
+    HybridPolicy,
+    Policy,
+    load_discriminator,
+    load_hybrid,
+    load_policy,
+    require_env,
+)
 
 APP_ID = "invaders-lab"
 FRAMES_PER_STEP = 4
@@ -206,7 +213,7 @@ def _agent_episode(human: Episode, rollout_file: str | None, policy, workdir: Pa
         episodes=1,
         num_envs=1,
         seed=human.seed,
-        config=human.recording.env_config,
+        config=policy.env_config,  # the agent plays in the environment it was trained in
         store_frames=True,
         progress=False,
     )
@@ -400,6 +407,8 @@ def view(
         policy = load_policy(agent, device, rec.env_config)
     elif hybrid:
         policy = load_hybrid(*hybrid, lam, device, rec.env_config)
+    if policy is not None:
+        require_env(f"the agent {agent or hybrid[0]}", policy.env_config, rec.env_config)
     disc = None
     if discriminator:
         disc = load_discriminator(discriminator, device, rec.env_config)

@@ -18,7 +18,8 @@ import time
 import torch
 from torch.func import functional_call, jvp, linearize, vjp
 
-from models.trpo import TRPOGenerator, TRPOSettings, fisher_vector_product
+from models.configs import TRPOConfig
+from models.trpo import TRPOLearner, fisher_vector_product
 
 
 def ms(fn, seconds: float = 3.0) -> float:
@@ -32,7 +33,7 @@ def ms(fn, seconds: float = 3.0) -> float:
 
 def main() -> None:
     torch.manual_seed(0)
-    net = TRPOGenerator(TRPOSettings(), torch.device("cpu")).policy
+    net = TRPOLearner(TRPOConfig(), torch.device("cpu")).policy
     obs = torch.randint(0, 256, (80, 4, 84, 84), dtype=torch.uint8)
     mask = torch.ones(80)
     with torch.no_grad():

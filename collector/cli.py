@@ -1,56 +1,106 @@
-"""The ``invaders`` command line.
+"""The ``invaders`` command line: one table of commands, :data:`COMMANDS`.
 
-Commands of this package are defined here; other packages add theirs through the
-``invaders.commands`` entry-point group (a callable that takes the subparsers object), so that
-``collector`` never imports ``models`` or ``analysis``.
+Each command names the module and function that add its arguments; that module is imported
+only when the command runs (or its own ``--help`` is asked for). So ``invaders --help`` and the
+recording commands (play, replay, scripted, inspect, recover) never import torch, rerun or
+matplotlib, and the imports still flow one way: ``collector`` names the training and analysis
+commands here but never imports them at import time.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
-from importlib import metadata
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from collector.env import ACTION_NAMES, EnvConfig
 from collector.errors import InvadersError
+from collector.text import plural
+
+if TYPE_CHECKING:
+    from collector.env import EnvConfig
 
 ACTION_ABBREV = ("NO", "FI", "RI", "LE", "RF", "LF")
 
 
-def _env_config(args: argparse.Namespace) -> EnvConfig:
-    return EnvConfig(
-        repeat_action_probability=args.sticky,
-        decision_interval=args.decision_interval,
-        max_episode_frames=args.max_frames,
-    )
+@dataclass(frozen=True)
+class Command:
+    """An ``invaders`` command: its name, its one-line help, and ``module:function``, the
+    function that adds its arguments to its parser and sets ``func`` (imported lazily)."""
+
+    name: str
+    help: str
+    adder: str
+
+    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
+        module, function = self.adder.split(":")
+        getattr(importlib.import_module(module), function)(parser)
 
 
-def _add_env_options(p: argparse.ArgumentParser) -> None:
+#: Every command, in the order ``invaders --help`` lists them. Add a command here.
+COMMANDS: tuple[Command, ...] = (
+    Command("play", "play in a window; every episode is recorded", "collector.cli:add_play"),
+    Command("replay", "re-simulate a recording headless and verify it", "collector.cli:add_replay"),
+    Command(
+        "scripted", "record episodes of a scripted baseline player", "collector.cli:add_scripted"
+    ),
+    Command("inspect", "list the episodes of recordings", "collector.cli:add_inspect"),
+    Command(
+        "recover", "finish the recording of an interrupted session", "collector.cli:add_recover"
+    ),
+    Command(
+        "train", "train an agent headless (a2c, bc, gail, discriminator)", "models.cli:add_train"
+    ),
+    Command(
+        "rollout",
+        "play a trained agent (or a hybrid) and record its episodes",
+        "analysis.cli:add_rollout",
+    ),
+    Command(
+        "evaluate",
+        "compare agents with human recordings (Table A.1, figures 5.5-5.10)",
+        "analysis.cli:add_evaluate",
+    ),
+    Command(
+        "view", "a human episode and an agent's side by side in rerun", "analysis.cli:add_view"
+    ),
+)
+
+
+def env_config_from(args: argparse.Namespace) -> EnvConfig:
+    """The :class:`EnvConfig` of the environment flags (see :func:`add_env_options`)."""
+    from collector.env import EnvConfig
+
     d = EnvConfig()
-    g = p.add_argument_group("environment (recorded in the file)")
-    g.add_argument(
-        "--sticky",
-        type=float,
-        default=d.repeat_action_probability,
-        metavar="P",
-        help="sticky-action probability (default %(default)s)",
+    return EnvConfig(
+        repeat_action_probability=getattr(args, "sticky", d.repeat_action_probability),
+        decision_interval=getattr(args, "decision_interval", d.decision_interval),
+        max_episode_frames=getattr(args, "max_frames", d.max_episode_frames),
     )
-    g.add_argument(
-        "--decision-interval",
-        type=int,
-        default=d.decision_interval,
-        metavar="N",
-        help="frames between action changes (default %(default)s)",
-    )
-    g.add_argument(
-        "--max-frames",
-        type=int,
-        default=d.max_episode_frames,
-        metavar="N",
-        help="truncate episodes after N frames (default %(default)s)",
-    )
+
+
+def add_env_options(p: argparse.ArgumentParser, suppress: bool = False) -> None:
+    """``--sticky``, ``--decision-interval``, ``--max-frames``. With ``suppress``, a flag not
+    given stays out of the namespace (so ``--resume`` can refuse one that is)."""
+    from collector.env import EnvConfig
+
+    d = EnvConfig()
+    g = p.add_argument_group("environment (recorded in the file or checkpoint)")
+    for flag, default, kind, metavar, text in (
+        ("--sticky", d.repeat_action_probability, float, "P", "sticky-action probability"),
+        ("--decision-interval", d.decision_interval, int, "N", "frames between action changes"),
+        ("--max-frames", d.max_episode_frames, int, "N", "truncate episodes after N frames"),
+    ):
+        g.add_argument(
+            flag,
+            type=kind,
+            default=argparse.SUPPRESS if suppress else default,
+            metavar=metavar,
+            help=f"{text} (default {default})",
+        )
 
 
 # -- scripted -----------------------------------------------------------------------------------
@@ -63,14 +113,14 @@ def cmd_scripted(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         epsilon=args.epsilon,
         seed=args.seed,
-        config=_env_config(args),
+        config=env_config_from(args),
         store_frames=not args.no_frames,
         overwrite=args.overwrite,
         fps=args.fps,
         on_episode=print_episode,
     )
     frames = sum(r.frames for r in results)
-    print(f"wrote {args.out}: {len(results)} episodes, {frames} frames")
+    print(f"wrote {args.out}: {plural(len(results), 'episode')}, {plural(frames, 'frame')}")
     return 0
 
 
@@ -85,7 +135,7 @@ def cmd_play(args: argparse.Namespace) -> int:
         scale=args.scale,
         episodes=args.episodes,
         store_frames=not args.no_frames,
-        config=_env_config(args),
+        config=env_config_from(args),
     )
     print_summary(session.run())
     return 0
@@ -146,6 +196,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_inspect(args: argparse.Namespace) -> int:
     import json
 
+    from collector.env import ACTION_NAMES
     from collector.recording import Recording, episode_summary, find_recordings
 
     files, journals = find_recordings(args.path)
@@ -192,7 +243,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     if rows:
         scores = [int(r["score"]) for r in rows]
         print(
-            f"{len(rows)} episodes in {len(files)} files; mean score {sum(scores) / len(rows):.1f}"
+            f"{plural(len(rows), 'episode')} in {plural(len(files), 'file')}; "
+            f"mean score {sum(scores) / len(rows):.1f}"
         )
         legend = ", ".join(f"{a}={n}" for a, n in zip(ACTION_ABBREV, ACTION_NAMES, strict=True))
         print(f"actions: % of agent steps; {legend}")
@@ -223,7 +275,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
         out = out.with_name(out.name.removesuffix(".journal"))
     partial = sum(ep.end is None for ep in contents.episodes)
     print(
-        f"recovered {out}: {len(contents.episodes)} episodes"
+        f"recovered {out}: {plural(len(contents.episodes), 'episode')}"
         f" ({partial} interrupted mid-episode, kept up to its last saved block)"
         + (
             f"; dropped {contents.damaged_bytes} bytes of a torn last write"
@@ -235,23 +287,13 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
-# -- parser -------------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
+# -- arguments of each command (see COMMANDS) ----------------------------------------------------
+def add_scripted(p: argparse.ArgumentParser) -> None:
     from collector.scripted import POLICIES
 
-    parser = argparse.ArgumentParser(
-        prog="invaders",
-        description="Record people playing Atari Space Invaders, train agents that play like "
-        "them, and compare the two.",
-    )
-    parser.add_argument("--version", action="version", version=_version())
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
-    p = sub.add_parser(
-        "scripted",
-        help="record episodes of a scripted baseline player",
-        description="Record episodes of a scripted player (thesis 3.2-3.3) in the "
-        "same format as human sessions.",
+    p.description = (
+        "Record episodes of a scripted player (thesis 3.2-3.3) in the same format as human "
+        "sessions."
     )
     p.add_argument("policy", choices=sorted(POLICIES), help="which scripted player")
     p.add_argument("--episodes", type=int, default=1, help="episodes to play (default 1)")
@@ -271,15 +313,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="pace the game at this many frames/s (default: as fast as possible)",
     )
-    _add_env_options(p)
+    add_env_options(p)
     p.set_defaults(func=cmd_scripted)
 
-    p = sub.add_parser(
-        "play",
-        help="play in a window; every episode is recorded",
-        description="Open a window, play Space Invaders with the keyboard at 60 frames/s, and "
-        "record every episode to DIR/<player>/<UTC time>.h5. Arrows or A/D move, Space fires, "
-        "P pauses, R restarts the game, Esc ends the session.",
+
+def add_play(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Open a window, play Space Invaders with the keyboard at 60 frames/s, and record every "
+        "episode to DIR/<player>/<UTC time>.h5. Arrows or A/D move, Space fires, P pauses, R "
+        "restarts the game, Esc ends the session."
     )
     p.add_argument(
         "--player", default=None, help="participant id (asked in the window if not given)"
@@ -304,15 +346,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="end the session after N episodes (default: until Esc)",
     )
     p.add_argument("--no-frames", action="store_true", help="do not store RGB frames")
-    _add_env_options(p)
+    add_env_options(p)
     p.set_defaults(func=cmd_play)
 
-    p = sub.add_parser(
-        "replay",
-        help="re-simulate a recording headless and verify it",
-        description="Re-simulate every episode from its seed and actions and "
-        "compare reward, lives and RAM on every frame and the screen at each "
-        "checkpoint. Exits 1 if any episode diverges.",
+
+def add_replay(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Re-simulate every episode from its seed and actions and compare reward, lives and RAM "
+        "on every frame and the screen at each checkpoint. Exits 1 if any episode diverges."
     )
     p.add_argument("file", help="recording file (.h5)")
     p.add_argument(
@@ -337,40 +378,61 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=int, default=4, help="window zoom for --show (default 4)")
     p.set_defaults(func=cmd_replay)
 
-    p = sub.add_parser(
-        "inspect",
-        help="list the episodes of recordings",
-        description="A table of episodes: source, player, seed, score, shaped "
-        "score, length and the agent-step action histogram.",
+
+def add_inspect(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "A table of episodes: source, player, seed, score, shaped score, length and the "
+        "agent-step action histogram."
     )
     p.add_argument("path", help="a recording file or a folder of them")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_inspect)
 
-    p = sub.add_parser(
-        "recover",
-        help="finish the recording of an interrupted session",
-        description="Build FILE from FILE.journal, keeping every finished "
-        "episode and all but the last fraction of a second of the last one.",
+
+def add_recover(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Build FILE from FILE.journal, keeping every finished episode and all but the last "
+        "fraction of a second of the last one."
     )
     p.add_argument("file", help="the recording (x.h5) or its journal (x.h5.journal)")
     p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     p.set_defaults(func=cmd_recover)
 
-    for ep in metadata.entry_points(group="invaders.commands"):
-        ep.load()(sub)
+
+# -- the parser ----------------------------------------------------------------------------------
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The ``invaders`` parser. Given ``argv``, only the command it names gets its arguments
+    (and its module imported); without, every command does (for tests and docs)."""
+    parser = argparse.ArgumentParser(
+        prog="invaders",
+        description="Record people playing Atari Space Invaders, train agents that play like "
+        "them, and compare the two.",
+    )
+    parser.add_argument("--version", action=_Version)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    chosen = None if argv is None else next((a for a in argv if not a.startswith("-")), "")
+    for command in COMMANDS:
+        p = sub.add_parser(command.name, help=command.help, description=command.help)
+        if chosen is None or chosen == command.name:
+            command.add_arguments(p)
     return parser
 
 
-def _version() -> str:
-    from collector.schema import invaders_version
+class _Version(argparse.Action):
+    """``--version``, looked up only when asked for (it reads the package metadata)."""
 
-    return f"invaders {invaders_version()}"
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, help="show the version and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from collector.schema import invaders_version
+
+        parser.exit(message=f"invaders {invaders_version()}\n")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(argv).parse_args(argv)
     try:
         return args.func(args)
     except InvadersError as exc:

@@ -9,7 +9,9 @@ Three views of the same emulator, all built from :func:`make_env`:
   every ``decision_interval`` frames, so a recording is a trajectory of the agent's MDP.
 
 :func:`make_vector_env` builds ``ale_py``'s native vector env with settings under which its
-observations are byte-identical to :func:`make_agent_env` (tests prove it), for fast training.
+observations are byte-identical to :func:`make_agent_env` (tests prove it), for fast training;
+:func:`make_agent_vector_env` adds the same shaped reward and Gymnasium's episode statistics, so
+its rewards are the agent env's too.
 """
 
 from __future__ import annotations
@@ -25,7 +27,9 @@ from typing import Any
 import ale_py
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import VectorWrapper
 from gymnasium.wrappers import AtariPreprocessing, FrameStackObservation
+from gymnasium.wrappers.vector import RecordEpisodeStatistics
 
 from collector.errors import InvadersError
 
@@ -218,6 +222,53 @@ def make_vector_env(
     )
     kwargs.update(overrides)
     return ale_py.vector_env.AtariVectorEnv(config.game, num_envs, **kwargs)
+
+
+class ShapedRewardVector(VectorWrapper):
+    """:class:`ShapedReward` for a vector env with next-step autoreset: the same
+    :func:`shaped_rewards`, and 0 on the step that only resets an ended episode.
+
+    The game's own rewards are kept in ``info["raw_reward"]`` (float64 ``(N,)``).
+    """
+
+    def __init__(self, env, config: EnvConfig):
+        super().__init__(env)
+        self._config = config
+        self._lives = np.zeros(self.num_envs, dtype=np.int64)
+        self._resetting = np.zeros(self.num_envs, dtype=bool)
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self._lives = np.asarray(info["lives"], dtype=np.int64)
+        self._resetting[:] = False
+        return obs, info
+
+    def step(self, actions):
+        obs, raw, terminated, truncated, info = self.env.step(actions)
+        lives = np.asarray(info["lives"], dtype=np.int64)
+        shaped = shaped_rewards(raw, self._lives - lives, self._config)
+        shaped[self._resetting] = 0.0
+        self._lives, self._resetting = lives, terminated | truncated
+        info["raw_reward"] = np.asarray(raw, dtype=np.float64)
+        return obs, shaped, terminated, truncated, info
+
+
+def make_agent_vector_env(config: EnvConfig, num_envs: int, history: int = 20) -> VectorWrapper:
+    """:func:`make_vector_env` with the shaped reward of :func:`make_agent_env` (rewards float32
+    ``(N,)``, the game's in ``info["raw_reward"]``) and Gymnasium's episode statistics.
+
+    The returned wrapper's ``return_queue`` / ``length_queue`` hold the shaped return and the
+    length (agent steps) of the last ``history`` episodes; ``game_scores`` is the
+    ``return_queue`` of the game score under it.
+    """
+    base = make_vector_env(config, num_envs)
+    base.metadata.setdefault("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
+    game = RecordEpisodeStatistics(base, buffer_length=history, stats_key="game_episode")
+    env = RecordEpisodeStatistics(
+        ShapedRewardVector(game, config), buffer_length=history, stats_key="episode"
+    )
+    env.game_scores = game.return_queue
+    return env
 
 
 @functools.cache

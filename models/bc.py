@@ -1,53 +1,38 @@
 """Behavioural cloning (thesis 2.3.1): maximum likelihood of recorded actions given states.
 
-``L = -(1/M) sum_t ln pi(a_t | s_t)`` over minibatches of recorded (s, a); the validation
-log-likelihood (mean nats per step over held-out episodes) is the thesis's policy likelihood
-(4.5) on unseen data. BC overfits noisy data (it grows confident where the data hold random
-actions), so the checkpoint also keeps the weights with the best validation log-likelihood, and
-those are the policy that ``load_policy`` returns for a BC run.
+Reads top to bottom as one update (:meth:`BC.update`): draw ``M`` recorded (s, a) pairs, minimise
+``L = -(1/M) sum_t ln pi(a_t | s_t)`` by one Adam step, and every ``val_every`` updates measure
+the validation log-likelihood (mean nats per step over held-out episodes: the thesis's policy
+likelihood, eq. 4.5, on unseen data). BC overfits noisy data (it grows confident where the data
+hold random actions), so the checkpoint also keeps the weights with the best validation
+log-likelihood, and those are the policy that ``load_policy`` returns for a BC run.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
-from models.common import (
-    Progress,
-    RunDir,
-    check_finite,
-    load_checkpoint,
-    load_state,
-    restore_rng,
-    rng_state,
-    save_checkpoint,
-    save_on_interrupt,
-)
+from models.common import RunDir, load_state
+from models.configs import BCConfig
 from models.data import RecordingDataset, Split
+from models.loop import check_finite, fit
 from models.networks import PolicyNet
 
-
-@dataclass
-class BCConfig:
-    steps: int = 5_000  # gradient updates
-    batch_size: int = 64
-    learning_rate: float = 2.5e-4
-    val_every: int = 100  # updates between validation passes
-    val_max_steps: int = 4_000  # validation steps used (a fixed random subset if more)
-    seed: int = 0
-    save_every: int = 500
+__all__ = ["BC", "BCConfig", "evaluate", "train"]
 
 
 @torch.inference_mode()
 def evaluate(
     logits_fn, split: Split, device: torch.device, max_steps: int, batch: int = 256
-) -> dict[str, float]:
-    """Mean log-likelihood (nats/step) and accuracy of a policy on a split's recorded actions."""
+) -> dict[str, float | str]:
+    """Mean log-likelihood (nats/step, eq. 4.5) and accuracy of a policy on a split's recorded
+    actions; "" for both when the split is empty."""
     if len(split) == 0:
-        return {"loglik": float("nan"), "acc": float("nan")}
+        return {"loglik": "", "acc": ""}
     idx = np.arange(len(split))
     if len(idx) > max_steps:
         idx = np.sort(np.random.default_rng(12345).choice(idx, max_steps, replace=False))
@@ -61,81 +46,101 @@ def evaluate(
     return {"loglik": total / len(idx), "acc": correct / len(idx)}
 
 
-def train(
-    cfg: BCConfig, data: RecordingDataset, run: RunDir, device: torch.device, resume: bool = False
-) -> int:
-    torch.manual_seed(cfg.seed)  # before building networks: their init is seeded too
-    rng = np.random.default_rng(cfg.seed)
-    model = PolicyNet().to(device, memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
-    step = 0
-    best = {"val_loglik": -float("inf"), "step": 0, "policy": None}
-    if resume:
-        ckpt = load_checkpoint(run.checkpoint, "bc", data.obs_shape)
-        load_state(model, ckpt["policy"], run.checkpoint)
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step = int(ckpt["step"])
-        best = {
-            "val_loglik": float(ckpt["best_val_loglik"]),
-            "step": int(ckpt["best_step"]),
-            "policy": ckpt["best_policy"],
+class BC:
+    """Behavioural cloning as a :class:`models.loop.Algorithm` (one update = one minibatch)."""
+
+    kind = "bc"
+    unit = "updates"
+    steps_per_update = 1
+    figures = ("loss", "val_loglik")
+
+    def __init__(
+        self,
+        cfg: BCConfig,
+        data: RecordingDataset,
+        device: torch.device,
+        rng: np.random.Generator,
+    ):
+        self.cfg, self.data, self.device, self.rng = cfg, data, device, rng
+        self.model = PolicyNet().to(device, memory_format=torch.channels_last)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.learning_rate)
+        self.updates = 0
+        # early stopping: the weights with the best validation log-likelihood so far
+        self.best: dict[str, Any] = {"val_loglik": -float("inf"), "step": 0, "policy": None}
+
+    def start(self, game_seed: int) -> None:
+        pass  # BC plays no games
+
+    def update(self) -> dict[str, Any]:
+        cfg = self.cfg
+        obs, act = self.data.train.sample(cfg.batch_size, self.rng)
+        logits = self.model(torch.from_numpy(obs).to(self.device))
+        a = torch.from_numpy(act).to(self.device)
+        loss = F.cross_entropy(logits, a)  # -(1/M) sum ln pi(a_t|s_t)  (2.3.1)
+        check_finite(loss, "the BC loss")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.updates += 1
+        row = {
+            "steps": self.updates,
+            "loss": float(loss.detach()),
+            "train_acc": float((logits.argmax(-1) == a).float().mean()),
+            "val_loglik": "",
+            "val_acc": "",
         }
-        restore_rng(rng, ckpt["rng"])
-        run.truncate_metrics(step)
+        if self.updates % cfg.val_every == 0 or self.updates == cfg.steps:
+            self.model.eval()
+            val = evaluate(self.model, self.data.val, self.device, cfg.val_max_steps)
+            self.model.train()
+            row.update(val_loglik=val["loglik"], val_acc=val["acc"])
+            if val["loglik"] != "" and val["loglik"] > self.best["val_loglik"]:
+                state = self.model.state_dict()
+                self.best = {
+                    "val_loglik": val["loglik"],
+                    "step": self.updates,
+                    "policy": {k: v.detach().clone() for k, v in state.items()},
+                }
+        return row
 
-    def save() -> None:
-        save_checkpoint(
-            run.checkpoint,
-            "bc",
-            {
-                "policy": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "step": step,
-                # early stopping: the weights with the best validation log-likelihood so far
-                "best_policy": best["policy"] or model.state_dict(),
-                "best_val_loglik": best["val_loglik"],
-                "best_step": best["step"],
-                "rng": rng_state(rng),
-                "obs_shape": list(data.obs_shape),
-                "env_config": data.env_config.to_json(),
-            },
-        )
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "policy": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "best_policy": self.best["policy"] or self.model.state_dict(),
+            "best_val_loglik": self.best["val_loglik"],
+            "best_step": self.best["step"],
+        }
 
-    progress = Progress(cfg.steps, unit="updates", start=step)
-    val = {"loglik": float("nan"), "acc": float("nan")}
-    with save_on_interrupt(save, progress.close, run.close):
-        while step < cfg.steps:
-            obs, act = data.train.sample(cfg.batch_size, rng)
-            logits = model(torch.from_numpy(obs).to(device))
-            a = torch.from_numpy(act).to(device)
-            loss = F.cross_entropy(logits, a)
-            check_finite(loss, "the BC loss", step, run)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            row = {
-                "steps": step,
-                "loss": float(loss.detach()),
-                "train_acc": float((logits.argmax(-1) == a).float().mean()),
-                "val_loglik": "",
-                "val_acc": "",
-            }
-            if step % cfg.val_every == 0 or step == cfg.steps:
-                model.eval()
-                val = evaluate(model, data.val, device, cfg.val_max_steps)
-                model.train()
-                row.update(val_loglik=val["loglik"], val_acc=val["acc"])
-                if val["loglik"] > best["val_loglik"]:
-                    state = model.state_dict()
-                    best = {
-                        "val_loglik": val["loglik"],
-                        "step": step,
-                        "policy": {k: v.detach().clone() for k, v in state.items()},
-                    }
-            run.log(row)
-            progress.update(step, loss=row["loss"], val_loglik=val["loglik"])
-            if step % cfg.save_every == 0:
-                save()
-        save()
-    return step
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        load_state(self.model, state["policy"], "the checkpoint")
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state["update"])
+        self.best = {
+            "val_loglik": float(state["best_val_loglik"]),
+            "step": int(state["best_step"]),
+            "policy": state["best_policy"],
+        }
+
+    def close(self) -> None:
+        pass
+
+
+def train(
+    cfg: BCConfig,
+    data: RecordingDataset,
+    run: RunDir,
+    device: torch.device,
+    resume: bool = False,
+    record: dict[str, Any] | None = None,
+) -> int:
+    """Train BC into ``run``; returns the updates done (see :func:`models.loop.fit`)."""
+    return fit(
+        lambda rng: BC(cfg, data, device, rng),
+        run,
+        config=cfg,
+        total=cfg.steps,
+        env_config=data.env_config,
+        resume=resume,
+        record=record,
+    )

@@ -1,84 +1,81 @@
-"""``invaders train a2c|bc|gail|discriminator``: plugged into the ``invaders`` CLI through the
-``invaders.commands`` entry point. Each algorithm's hyperparameters become flags whose defaults
-are its config dataclass's (the thesis's values)."""
+"""``invaders train a2c|bc|gail|discriminator``.
+
+Each algorithm's flags are built from its config dataclass in :mod:`models.configs` (the
+defaults are the thesis's); nothing here imports torch until a run starts, so ``--help`` is
+quick. The run itself is :func:`models.loop.fit` on the algorithm's object.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
+import importlib
 import json
 import sys
 import typing
 from pathlib import Path
+from typing import Any, Literal
 
 from collector.errors import InvadersError
+from collector.text import plural
+from models.configs import CONFIGS, Config
 
-ALGORITHMS = ("a2c", "bc", "gail", "discriminator")
-# Fields that are not flags: set from elsewhere (the data, the env).
-_NOT_FLAGS = {"env"}
-
-
-def _configs():
-    from models.a2c import A2CConfig
-    from models.bc import BCConfig
-    from models.discriminator import DiscriminatorConfig
-    from models.gail import GAILConfig
-
-    return {
-        "a2c": A2CConfig,
-        "bc": BCConfig,
-        "gail": GAILConfig,
-        "discriminator": DiscriminatorConfig,
-    }
+HELPS = {
+    "a2c": "advantage actor-critic on the shaped reward (thesis 2.2.2, B.3)",
+    "bc": "behavioural cloning from recordings (2.3.1)",
+    "gail": "GAIL with an A2C or TRPO generator (2.3.2, 3.1, B.2; --beta for 5.3)",
+    "discriminator": "the hybrid agent's discriminator: a trained agent vs data (5.4.1, B.4)",
+}
+#: the field that says how long to train (the one setting --resume may change)
+LENGTH = {"a2c": "steps", "bc": "steps", "gail": "steps", "discriminator": "iterations"}
 
 
-def _add_config_flags(p: argparse.ArgumentParser, config_cls) -> None:
+def add_config_flags(p: argparse.ArgumentParser, config_cls: type[Config]) -> None:
+    """One flag per field: its type, its help and default; ``--x/--no-x`` for booleans and the
+    choices of a ``Literal``. Unset flags stay out of the namespace (``--resume`` needs that)."""
     g = p.add_argument_group("hyperparameters (defaults: the thesis's)")
     hints = typing.get_type_hints(config_cls)
     for f in dataclasses.fields(config_cls):
-        if f.name in _NOT_FLAGS:
-            continue
-        default = f.default
         kind = hints[f.name]
-        if kind == float | None:
-            kind = float
-        choices = ("a2c", "trpo") if f.name == "generator" else None
-        g.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            dest=f.name,
-            type=kind,
-            choices=choices,
-            default=argparse.SUPPRESS,
-            help=f"default {default if default is not None else 'by generator'}",
-        )
+        shown = f"{f.default:,}" if type(f.default) is int else str(f.default)
+        kw: dict[str, Any] = {
+            "dest": f.name,
+            "default": argparse.SUPPRESS,
+            "help": f.metadata["help"] + ("" if f.default is None else f" (default {shown})"),
+        }
+        if kind is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(kind) is Literal:
+            kw["choices"] = typing.get_args(kind)
+        else:
+            base = next(a for a in (typing.get_args(kind) or (kind,)) if a is not type(None))
+            kw["type"] = base
+            kw["metavar"] = "N" if base is int else "X"
+        g.add_argument(f"--{f.name.replace('_', '-')}", **kw)
 
 
-def register(sub) -> None:
-    configs = _configs()
-    p = sub.add_parser(
-        "train",
-        help="train an agent headless (a2c, bc, gail, discriminator)",
-        description="Train headless. A run folder holds config.json, "
-        "metrics.csv (one row per update), checkpoint.pt and data.json. Ctrl-C "
-        "saves a checkpoint; --resume continues exactly.",
+def add_train(p: argparse.ArgumentParser) -> None:
+    from collector.cli import add_env_options
+
+    p.description = (
+        "Train headless. A run folder holds config.json, metrics.csv (one row per update), "
+        "checkpoint.pt and data.json. Ctrl-C saves a checkpoint after the update in progress; "
+        "--resume continues exactly."
     )
     algos = p.add_subparsers(dest="algorithm", metavar="ALGORITHM", required=True)
-    helps = {
-        "a2c": "advantage actor-critic on the shaped reward (thesis 2.2.2, B.3)",
-        "bc": "behavioural cloning from recordings (2.3.1)",
-        "gail": "GAIL with an A2C or TRPO generator (2.3.2, 3.1, B.2; --beta for 5.3)",
-        "discriminator": "the hybrid agent's discriminator: A2C agent vs data (5.4.1, B.4)",
-    }
-    for name in ALGORITHMS:
-        a = algos.add_parser(name, help=helps[name], description=helps[name])
+    for name, config_cls in CONFIGS.items():
+        a = algos.add_parser(name, help=HELPS[name], description=HELPS[name])
         a.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder")
-        if name != "a2c":
+        if name == "a2c":
+            add_env_options(a, suppress=True)
+        else:
             a.add_argument(
                 "--data",
                 nargs="+",
-                default=None,
+                required=True,
                 metavar="PATH",
-                help="recordings: files and/or folders (from data.json on --resume)",
+                help="recordings to learn from: files and/or folders (on --resume, the same)",
             )
             a.add_argument("--player", nargs="+", default=None, help="only these players")
             a.add_argument(
@@ -97,46 +94,44 @@ def register(sub) -> None:
             a.add_argument(
                 "--agent",
                 required=True,
-                metavar="A2C_RUN",
-                help="the trained A2C run (or its checkpoint)",
+                metavar="POLICY_RUN",
+                help="the trained agent whose play the discriminator learns to tell from the "
+                "data: an a2c run as in the thesis (5.4.1), or a bc or gail run (or its "
+                "checkpoint); config.json records it",
             )
         a.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
         a.add_argument("--resume", action="store_true", help="continue the run in --out")
         a.add_argument("--overwrite", action="store_true", help="start --out afresh")
-        _add_config_flags(a, configs[name])
+        add_config_flags(a, config_cls)
         a.set_defaults(func=cmd_train)
 
 
-def _build_config(args: argparse.Namespace, run, config_cls):
-    names = {f.name for f in dataclasses.fields(config_cls)} - _NOT_FLAGS
+def _build_config(args: argparse.Namespace, run) -> Config:
+    """The run's config: from the flags, or on ``--resume`` from its ``config.json`` (where only
+    the training length may be changed)."""
+    config_cls = CONFIGS[args.algorithm]
+    names = {f.name for f in dataclasses.fields(config_cls)}
     given = {k: getattr(args, k) for k in names if hasattr(args, k)}
-    if args.resume:
-        saved = run.read_config()
-        if saved.get("kind") != args.algorithm:
-            raise InvadersError(f"{run.path} is a {saved.get('kind')} run, not {args.algorithm}")
-        length = "iterations" if "iterations" in names else "steps"
-        other = sorted(set(given) - {length})
-        if other:
-            flags = ", ".join(f"--{k.replace('_', '-')}" for k in other)
-            raise InvadersError(f"--resume continues with the run's own config.json; drop {flags}")
-        cfg = config_cls(**saved["config"])
-        if length in given:
-            setattr(cfg, length, given[length])
-        return cfg
-    return config_cls(**given)
+    if not args.resume:
+        return config_cls(**given)
+    saved = run.read_config()
+    if saved.get("kind") != args.algorithm:
+        raise InvadersError(f"{run.path} is a {saved.get('kind')} run, not {args.algorithm}")
+    length = LENGTH[args.algorithm]
+    other = sorted(set(given) - {length})
+    env_flags = [k for k in ("sticky", "decision_interval", "max_frames") if hasattr(args, k)]
+    if other or env_flags:
+        flags = ", ".join(f"--{k.replace('_', '-')}" for k in other + env_flags)
+        raise InvadersError(f"--resume continues with the run's own config.json; drop {flags}")
+    cfg = config_cls.from_dict(saved.get("config"), str(run.config_path))
+    return cfg.replace(**{length: given[length]}) if length in given else cfg
 
 
 def _dataset(args: argparse.Namespace, run):
     from models.data import RecordingDataset
 
-    paths = args.data
-    if paths is None:
-        if not (args.resume and run.data_path.exists()):
-            raise InvadersError("--data is required: the recordings to learn from")
-        saved = json.loads(run.data_path.read_text())
-        paths = [f["path"] for f in saved["files"]]
     data = RecordingDataset(
-        paths,
+        args.data,
         players=args.player,
         sources=args.source,
         val_fraction=args.val_fraction,
@@ -157,45 +152,65 @@ def _dataset(args: argparse.Namespace, run):
                 f"these recordings differ from the ones {run.path} was trained on "
                 "(data.json); resume with the same --data"
             )
-    else:
-        run.data_path.write_text(json.dumps(described, indent=2) + "\n")
-    return data
+    return data, described
+
+
+def _a2c_env(args: argparse.Namespace, run):
+    from collector.cli import env_config_from
+    from collector.env import EnvConfig
+
+    if args.resume:
+        saved = run.read_config().get("env_config")
+        try:
+            return EnvConfig(**saved) if isinstance(saved, dict) else EnvConfig()
+        except TypeError:
+            raise InvadersError(f"{run.config_path} has an unreadable env_config") from None
+    return env_config_from(args)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     import torch  # noqa: F401  (after models/__init__ set the OpenMP policy)
 
-    from models import a2c, bc, discriminator, gail
     from models.common import RunDir, resolve_device
+    from models.loop import Interrupted
 
+    # Everything is checked and loaded before the run folder is created, so a train that fails
+    # on its flags, data or agent leaves nothing behind.
     device = resolve_device(args.device)
-    config_cls = _configs()[args.algorithm]
     run = RunDir(args.out, resume=args.resume, overwrite=args.overwrite)
-    cfg = _build_config(args, run, config_cls)
-    try:
-        if args.algorithm == "a2c":
-            done = a2c.train(cfg, run, device, resume=args.resume)
+    cfg = _build_config(args, run)
+    record: dict[str, Any] = {"device": str(device)}
+    if args.algorithm == "a2c":
+        from models import a2c
+
+        env = _a2c_env(args, run)
+        train = functools.partial(a2c.train, cfg, run, device, env_config=env)
+    else:
+        data, described = _dataset(args, run)
+        if args.algorithm == "discriminator":
+            from models import discriminator
+            from models.policy import load_policy, require_env
+
+            agent = load_policy(args.agent, device)
+            require_env(f"the agent {args.agent}", agent.env_config, data.env_config)
+            record["agent"] = str(Path(args.agent).resolve())
+            train = functools.partial(discriminator.train, cfg, data, agent, run, device)
         else:
-            data = _dataset(args, run)
-            if hasattr(cfg, "env"):  # the run's env is the recordings' env
-                cfg.env = dataclasses.asdict(data.env_config)
-            if not args.resume:
-                run.write_config(args.algorithm, cfg, {"device": str(device)})
-            if args.algorithm == "bc":
-                done = bc.train(cfg, data, run, device, resume=args.resume)
-            elif args.algorithm == "gail":
-                done = gail.train(cfg, data, run, device, resume=args.resume)
-            else:
-                done = discriminator.train(cfg, data, args.agent, run, device, resume=args.resume)
-    except KeyboardInterrupt:
+            module = importlib.import_module(f"models.{args.algorithm}")
+            train = functools.partial(module.train, cfg, data, run, device)
+        if not args.resume:
+            run.start()
+            run.data_path.write_text(json.dumps(described, indent=2) + "\n")
+    try:
+        done = train(resume=args.resume, record=record)
+    except Interrupted as stop:
+        saved = f"saved {run.checkpoint}" if stop.saved else "kept the last checkpoint"
         print(
-            f"interrupted; saved {run.checkpoint}. Continue with: invaders train "
-            f"{args.algorithm} --out {args.out} --resume",
+            f"\ninterrupted; {saved}. Continue with: invaders train {args.algorithm} "
+            f"--out {args.out}{'' if args.algorithm == 'a2c' else ' --data ...'} --resume",
             file=sys.stderr,
         )
         return 130
-    print(
-        f"done: {done:,} {'iterations' if args.algorithm == 'discriminator' else 'steps'}; "
-        f"checkpoint {Path(run.checkpoint)}"
-    )
+    unit = "iteration" if args.algorithm == "discriminator" else "step"
+    print(f"done: {plural(done, unit)}; checkpoint {run.checkpoint}")
     return 0

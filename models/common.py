@@ -10,8 +10,6 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -107,33 +105,13 @@ def restore_rng(rng: np.random.Generator, state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
 
 
-def check_finite(value: torch.Tensor, what: str, step: int, run: RunDir) -> None:
-    if not torch.isfinite(value).all():
-        raise InvadersError(
-            f"{what} became {value.item()} at step {step}; training stopped and the last good "
-            f"checkpoint ({run.checkpoint}) was kept"
-        )
-
-
-@contextmanager
-def save_on_interrupt(save: Callable[[], None], *closers: Callable[[], None]) -> Iterator[None]:
-    """Ctrl-C inside the block saves a checkpoint before it propagates; ``closers`` run
-    however the block ends (the training loops' shared ending)."""
-    try:
-        yield
-    except KeyboardInterrupt:
-        save()
-        raise
-    finally:
-        for close in closers:
-            close()
-
-
 # -- run folders ---------------------------------------------------------------------------------
 class RunDir:
     """A training run's folder.
 
-    It holds ``config.json``, ``metrics.csv``, ``checkpoint.pt`` and ``data.json``.
+    It holds ``config.json``, ``metrics.csv``, ``checkpoint.pt`` and ``data.json``. Opening one
+    only checks it; nothing is created or removed until :meth:`start`, so a run that fails on
+    its arguments or data leaves no folder behind.
     """
 
     def __init__(self, path: str | Path, *, resume: bool, overwrite: bool = False):
@@ -150,12 +128,19 @@ class RunDir:
                 f"{self.path} already holds a run; pass --resume to continue it or "
                 "--overwrite to start again"
             )
-        self.path.mkdir(parents=True, exist_ok=True)
-        if overwrite and not resume:
-            for p in (self.config_path, self.metrics_path, self.checkpoint, self.data_path):
-                p.unlink(missing_ok=True)
+        if self.path.exists() and not self.path.is_dir():
+            raise InvadersError(f"{self.path} exists and is not a folder")
+        self.overwrite = overwrite and not resume
         self._writer = None
         self._fields: list[str] | None = None
+
+    def start(self) -> None:
+        """Create the folder for a new run (with ``overwrite``, emptying the run's files)."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        if self.overwrite:
+            for p in (self.config_path, self.metrics_path, self.checkpoint, self.data_path):
+                p.unlink(missing_ok=True)
+            self.overwrite = False
 
     def write_config(self, kind: str, config: Any, extra: dict[str, Any] | None = None) -> None:
         body = {"kind": kind, "config": dataclasses.asdict(config), **(extra or {})}
@@ -233,8 +218,8 @@ class Progress:
             return
         self.last_print = now
         rate = (done - self.start) / max(now - self.t0, 1e-9)
-        eta = (self.total - done) / rate if rate > 0 else math.inf
-        frac = done / self.total if self.total else 1.0
+        eta = max(self.total - done, 0) / rate if rate > 0 else math.inf
+        frac = min(max(done / self.total, 0.0), 1.0) if self.total else 1.0
         bar = "#" * int(frac * 20)
         extra = "  ".join(
             f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in figures.items()

@@ -1,43 +1,28 @@
 """The standalone discriminator of the hybrid agent (thesis 5.4.1, B.4).
 
-It learns to tell a trained A2C agent's state-action pairs (label 0) from a dataset's (label 1):
-each iteration, 240 fresh pairs from the agent playing and 240 pairs drawn uniformly from the
-dataset, mean squared error of ``D = sigmoid(logit)`` against the labels, Adam.
+Reads top to bottom as one update (:meth:`StandaloneDiscriminator.update`): 240 fresh pairs from
+a trained agent playing (label 0) and 240 pairs drawn uniformly from the dataset (label 1), the
+mean squared error of ``D = sigmoid(logit)`` against the labels, one Adam step. The agent is
+any trained policy run (the thesis uses A2C, 5.4.1); the run's ``config.json`` and checkpoint
+record which one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 
-from models.a2c import RolloutCollector
-from models.common import (
-    Progress,
-    RunDir,
-    check_finite,
-    load_checkpoint,
-    load_state,
-    restore_rng,
-    rng_state,
-    save_checkpoint,
-    save_on_interrupt,
-)
+from models.a2c import EnvRunner
+from models.common import RunDir, load_state
+from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
+from models.loop import check_finite, fit
 from models.networks import Discriminator
-from models.policy import load_policy
+from models.policy import NetworkPolicy
 
-
-@dataclass
-class DiscriminatorConfig:
-    iterations: int = 30_000  # the thesis's discriminator converged by 30,000 (fig. 5.4)
-    batch_size: int = 240  # agent pairs and dataset pairs each (B.4)
-    learning_rate: float = 1e-4
-    num_envs: int = 8  # envs the agent plays in to produce its pairs
-    val_every: int = 100
-    seed: int = 0
-    save_every: int = 500
+__all__ = ["DiscriminatorConfig", "StandaloneDiscriminator", "accuracy", "train"]
 
 
 @torch.inference_mode()
@@ -46,89 +31,104 @@ def accuracy(disc: Discriminator, obs: torch.Tensor, act: torch.Tensor, label: f
     return float((pred == bool(label)).float().mean())
 
 
+class StandaloneDiscriminator:
+    """B.4's discriminator training as a :class:`models.loop.Algorithm` (one update = one
+    iteration of ``batch_size`` + ``batch_size`` pairs)."""
+
+    kind = "discriminator"
+    unit = "iterations"
+    steps_per_update = 1
+    figures = ("loss", "accuracy")
+
+    def __init__(
+        self,
+        cfg: DiscriminatorConfig,
+        data: RecordingDataset,
+        agent: NetworkPolicy,
+        device: torch.device,
+        rng: np.random.Generator,
+    ):
+        self.cfg, self.data, self.agent, self.device, self.rng = cfg, data, agent, device, rng
+        self.disc = Discriminator().to(device, memory_format=torch.channels_last)
+        self.opt = torch.optim.Adam(self.disc.parameters(), lr=cfg.learning_rate)
+        self.steps_per_batch = -(-cfg.batch_size // cfg.num_envs)
+        self.runner: EnvRunner | None = None
+        self.updates = 0
+
+    def start(self, game_seed: int) -> None:
+        self.runner = EnvRunner(self.data.env_config, self.cfg.num_envs, self.device, game_seed)
+
+    def _agent_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
+        assert self.runner is not None
+        batch = self.runner.collect(self.agent.net.logits, self.steps_per_batch)
+        keep = batch.valid.flatten() > 0
+        n = self.cfg.batch_size
+        return batch.obs.flatten(0, 1)[keep][:n], batch.actions.flatten()[keep][:n]
+
+    def update(self) -> dict[str, Any]:
+        cfg, dev = self.cfg, self.device
+        a_obs, a_act = self._agent_pairs()
+        obs, act = self.data.train.sample(len(a_act), self.rng)  # uniform over the data (B.4)
+        d_obs, d_act = torch.from_numpy(obs).to(dev), torch.from_numpy(act).to(dev)
+        prob = torch.sigmoid(self.disc(torch.cat([d_obs, a_obs]), torch.cat([d_act, a_act])))
+        labels = torch.cat([torch.ones(len(d_act)), torch.zeros(len(a_act))]).to(dev)
+        loss = ((prob - labels) ** 2).mean()  # B.4: mean squared error
+        check_finite(loss, "the discriminator loss")
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.updates += 1
+        with torch.no_grad():
+            acc = float(((prob > 0.5) == labels.bool()).float().mean())
+        row: dict[str, Any] = {
+            "steps": self.updates,
+            "loss": float(loss.detach()),
+            "accuracy": acc,
+            "val_acc_data": "",
+            "val_acc_agent": "",
+        }
+        if self.updates % cfg.val_every == 0 or self.updates == cfg.iterations:
+            self.disc.eval()
+            if len(self.data.val):
+                vo, va = self.data.val.sample(cfg.batch_size, np.random.default_rng(self.updates))
+                row["val_acc_data"] = accuracy(
+                    self.disc, torch.from_numpy(vo).to(dev), torch.from_numpy(va).to(dev), 1.0
+                )
+            fresh_obs, fresh_act = self._agent_pairs()  # pairs the discriminator has not seen
+            row["val_acc_agent"] = accuracy(self.disc, fresh_obs, fresh_act, 0.0)
+            self.disc.train()
+        return row
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"discriminator": self.disc.state_dict(), "optimizer": self.opt.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        load_state(self.disc, state["discriminator"], "the checkpoint")
+        self.opt.load_state_dict(state["optimizer"])
+        self.updates = int(state["update"])
+
+    def close(self) -> None:
+        if self.runner is not None:
+            self.runner.close()
+
+
 def train(
     cfg: DiscriminatorConfig,
     data: RecordingDataset,
-    agent_path: str,
+    agent: NetworkPolicy,
     run: RunDir,
     device: torch.device,
     resume: bool = False,
+    record: dict[str, Any] | None = None,
 ) -> int:
-    env_config = data.env_config
-    torch.manual_seed(cfg.seed)  # before building networks: their init is seeded too
-    rng = np.random.default_rng(cfg.seed)
-    agent = load_policy(agent_path, device, env_config)
-    disc = Discriminator().to(device, memory_format=torch.channels_last)
-    opt = torch.optim.Adam(disc.parameters(), lr=cfg.learning_rate)
-    it = 0
-    if resume:
-        ckpt = load_checkpoint(run.checkpoint, "discriminator", env_config.agent_obs_shape)
-        load_state(disc, ckpt["discriminator"], run.checkpoint)
-        opt.load_state_dict(ckpt["optimizer"])
-        it = int(ckpt["step"])
-        restore_rng(rng, ckpt["rng"])
-        run.truncate_metrics(it)
-
-    def save() -> None:
-        save_checkpoint(
-            run.checkpoint,
-            "discriminator",
-            {
-                "discriminator": disc.state_dict(),
-                "optimizer": opt.state_dict(),
-                "step": it,
-                "rng": rng_state(rng),
-                "obs_shape": list(env_config.agent_obs_shape),
-                "env_config": env_config.to_json(),
-                "agent": str(agent_path),
-            },
-        )
-
-    collector = RolloutCollector(env_config, cfg.num_envs, device, seed=cfg.seed + it * 1009)
-    steps_per_batch = -(-cfg.batch_size // cfg.num_envs)
-    progress = Progress(cfg.iterations, unit="iterations", start=it)
-    with save_on_interrupt(save, progress.close, collector.close, run.close):
-        while it < cfg.iterations:
-            ro = collector.collect(agent.net.logits, steps_per_batch)
-            keep = ro.valid.flatten() > 0
-            a_obs = ro.obs.flatten(0, 1)[keep][: cfg.batch_size]
-            a_act = ro.actions.flatten()[keep][: cfg.batch_size]
-            obs, act = data.train.sample(len(a_act), rng)
-            d_obs, d_act = torch.from_numpy(obs).to(device), torch.from_numpy(act).to(device)
-            prob = torch.sigmoid(disc(torch.cat([d_obs, a_obs]), torch.cat([d_act, a_act])))
-            labels = torch.cat([torch.ones(len(d_act)), torch.zeros(len(a_act))]).to(device)
-            loss = ((prob - labels) ** 2).mean()  # B.4: mean squared error
-            check_finite(loss, "the discriminator loss", it, run)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            it += 1
-            with torch.no_grad():
-                pred = prob > 0.5
-                acc = float((pred == labels.bool()).float().mean())
-            row = {
-                "steps": it,
-                "loss": float(loss.detach()),
-                "accuracy": acc,
-                "val_acc_data": "",
-                "val_acc_agent": "",
-            }
-            if it % cfg.val_every == 0 or it == cfg.iterations:
-                disc.eval()
-                if len(data.val):
-                    vo, va = data.val.sample(cfg.batch_size, np.random.default_rng(it))
-                    row["val_acc_data"] = accuracy(
-                        disc, torch.from_numpy(vo).to(device), torch.from_numpy(va).to(device), 1.0
-                    )
-                fresh = collector.collect(agent.net.logits, steps_per_batch)  # unseen pairs
-                ok = fresh.valid.flatten() > 0
-                row["val_acc_agent"] = accuracy(
-                    disc, fresh.obs.flatten(0, 1)[ok], fresh.actions.flatten()[ok], 0.0
-                )
-                disc.train()
-            run.log(row)
-            progress.update(it, loss=row["loss"], acc=acc)
-            if it % cfg.save_every == 0:
-                save()
-        save()
-    return it
+    """Train the discriminator against ``agent`` (see :func:`models.policy.load_policy`) into
+    ``run``; returns the iterations done (see :func:`models.loop.fit`)."""
+    return fit(
+        lambda rng: StandaloneDiscriminator(cfg, data, agent, device, rng),
+        run,
+        config=cfg,
+        total=cfg.iterations,
+        env_config=data.env_config,
+        resume=resume,
+        record=record,
+    )

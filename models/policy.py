@@ -2,11 +2,14 @@
 
 Every policy answers, for a batch of uint8 observations ``(B, 4, 84, 84)``:
 ``probabilities`` ``(B, 6)``, ``sample`` ``(B,)`` and ``log_likelihood`` of given actions ``(B,)``
-(natural log). Evaluation and viewing use only this interface.
+(natural log). Evaluation and viewing use only this interface. A loaded policy also carries the
+``env_config`` it was trained in (from its checkpoint): rollouts, evaluation and views play it
+there, and :func:`require_env` refuses to compare it with data of another environment.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +26,8 @@ class Policy:
 
     name = "policy"
     device = torch.device("cpu")
+    #: the environment the policy was trained in (and is played in)
+    env_config: EnvConfig = EnvConfig()
 
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -52,10 +57,17 @@ class Policy:
 class NetworkPolicy(Policy):
     """A softmax over a network's logits (A2C, BC, a GAIL generator)."""
 
-    def __init__(self, net: torch.nn.Module, name: str, device: torch.device | None = None):
+    def __init__(
+        self,
+        net: torch.nn.Module,
+        name: str,
+        device: torch.device | None = None,
+        env_config: EnvConfig | None = None,
+    ):
         self.net = net.eval()
         self.name = name
         self.device = device or next(net.parameters()).device
+        self.env_config = env_config or EnvConfig()
 
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.softmax(self.net.logits(obs).float(), dim=-1)
@@ -70,6 +82,7 @@ class HybridPolicy(Policy):
         self.discriminator = discriminator.eval()
         self.lam = float(lam)
         self.device = policy.device
+        self.env_config = policy.env_config
 
     @property
     def name(self) -> str:
@@ -90,13 +103,57 @@ def hybrid_distribution(pi: torch.Tensor, r: torch.Tensor, lam: float) -> torch.
 POLICY_KINDS = ("a2c", "bc", "gail")
 
 
+def checkpoint_env(ckpt: dict, path: str | Path) -> EnvConfig:
+    """The environment a checkpoint was trained in."""
+    text = ckpt.get("env_config")
+    if not isinstance(text, str):
+        raise InvadersError(f"{path} does not record the environment it was trained in")
+    try:
+        return EnvConfig.from_json(text)
+    except InvadersError as exc:
+        raise InvadersError(f"{path}: {exc}") from None
+
+
+def env_difference(env: EnvConfig, other: EnvConfig) -> str:
+    """The settings in which ``env`` differs from ``other``, e.g. ``max_episode_frames 500 (not
+    108000)``; "" when they are the same."""
+    a, b = dataclasses.asdict(env), dataclasses.asdict(other)
+    return ", ".join(f"{k} {a[k]} (not {b[k]})" for k in a if a[k] != b[k])
+
+
+def require_env(
+    what: str, env: EnvConfig, expected: EnvConfig, *, allow: bool = False, flag: str = ""
+) -> str:
+    """Refuse, in one sentence, to compare ``what`` (trained in ``env``) with recordings made in
+    ``expected``, unless ``allow`` (the override ``flag``, named in the sentence); returns the
+    difference ("" when none)."""
+    diff = env_difference(env, expected)
+    if diff and not allow:
+        raise InvadersError(
+            f"{what} was trained in another environment than the recordings ({diff})"
+            + (f"; pass {flag} to compare them anyway" if flag else "")
+        )
+    return diff
+
+
 def load_policy(
     path: str | Path, device: torch.device | None = None, env_config: EnvConfig | None = None
 ) -> NetworkPolicy:
-    """The policy in an A2C, BC or GAIL checkpoint (a file or a run folder)."""
+    """The policy in an A2C, BC or GAIL checkpoint (a file or a run folder), with the
+    ``env_config`` it was trained in.
+
+    ``env_config`` is only checked for its observation shape: the policy keeps its own
+    environment; see :func:`require_env` to refuse a mismatch.
+    """
     device = device or torch.device("cpu")
-    shape = (env_config or EnvConfig()).agent_obs_shape
+    shape = env_config.agent_obs_shape if env_config is not None else None
     ckpt = load_checkpoint(path, POLICY_KINDS, shape)
+    trained_in = checkpoint_env(ckpt, path)
+    if tuple(ckpt.get("obs_shape", ())) != trained_in.agent_obs_shape:
+        raise InvadersError(
+            f"{path} was trained on observations of shape {tuple(ckpt.get('obs_shape', ()))}, "
+            f"not {trained_in.agent_obs_shape}"
+        )
     kind = ckpt["kind"]
     if kind == "bc" or ckpt.get("generator") == "trpo":
         net: torch.nn.Module = PolicyNet()
@@ -105,7 +162,9 @@ def load_policy(
         net = ActorCritic()
         state = ckpt["model"]
     load_state(net, state, path)
-    return NetworkPolicy(net.to(device), name=f"{kind}:{Path(path).name}", device=device)
+    return NetworkPolicy(
+        net.to(device), name=f"{kind}:{Path(path).name}", device=device, env_config=trained_in
+    )
 
 
 def load_discriminator(

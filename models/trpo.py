@@ -1,29 +1,25 @@
 """Trust-region policy optimisation (Schulman et al. 2015), the original GAIL generator
-(thesis 2.2.1, B.2): natural-gradient step by conjugate gradient on the Fisher-vector product,
-scaled to the KL limit, then a backtracking line search that keeps ``KL <= max_kl`` and an
-improving surrogate. The critic is a separate network fitted by Adam.
+(thesis 2.2.1, B.2).
+
+Reads top to bottom as one update (:meth:`TRPOLearner.update`): advantages from a separate
+critic, the surrogate of eq. 2.1, a natural-gradient step by conjugate gradient on the
+Fisher-vector product scaled to the KL limit of eq. 2.2, a backtracking line search that keeps
+``KL <= max_kl`` and an improving surrogate, then Adam steps on the critic. It has the same
+interface as :class:`models.a2c.A2CLearner`, so GAIL picks either from one table.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch.distributions import Categorical, kl_divergence
 
-from models.a2c import Rollout, nstep_returns
+from models.a2c import Batch, nstep_returns
+from models.common import load_state
+from models.configs import TRPOConfig
+from models.loop import check_finite
 from models.networks import PolicyNet, ValueNet
-
-
-@dataclass
-class TRPOSettings:
-    gamma: float = 0.995  # B.2
-    max_kl: float = 0.01  # B.2: delta
-    cg_iters: int = 10
-    cg_damping: float = 0.1
-    line_search_steps: int = 10
-    value_lr: float = 1e-3
-    value_iters: int = 5
 
 
 def _flat(params: list[torch.Tensor]) -> torch.Tensor:
@@ -84,10 +80,10 @@ def fisher_vector_product(
     return fvp
 
 
-class TRPOGenerator:
-    """Policy + critic updated by TRPO on a rollout with any reward."""
+class TRPOLearner:
+    """Policy + critic updated by TRPO on a batch with any reward."""
 
-    def __init__(self, settings: TRPOSettings, device: torch.device):
+    def __init__(self, settings: TRPOConfig, device: torch.device):
         self.s = settings
         self.policy = PolicyNet().to(device, memory_format=torch.channels_last)
         self.value = ValueNet().to(device, memory_format=torch.channels_last)
@@ -96,16 +92,21 @@ class TRPOGenerator:
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.policy(obs)
 
-    def update(self, ro: Rollout, rewards: torch.Tensor) -> dict[str, float]:
+    def update(self, batch: Batch, rewards: torch.Tensor) -> dict[str, float]:
         s = self.s
-        obs = ro.obs.flatten(0, 1)
-        actions = ro.actions.flatten()
-        mask = ro.valid.flatten()
+        t, n = batch.actions.shape
+        obs = batch.obs.flatten(0, 1)
+        actions = batch.actions.flatten()
+        mask = batch.valid.flatten()
         count = mask.sum().clamp(min=1.0)
         with torch.no_grad():
-            bootstrap = self.value(ro.last_obs)
-            returns = nstep_returns(rewards, ro.dones, bootstrap, s.gamma).flatten()
-            adv = returns - self.value(obs)
+            bootstrap = self.value(batch.last_obs)  # V(s_T)
+            values = self.value(obs)
+            next_values = torch.cat([values.view(t, n)[1:], bootstrap[None]])  # V(s_{t+1})
+            returns = nstep_returns(
+                rewards, batch.terminated, bootstrap, s.gamma, batch.truncated, next_values
+            ).flatten()
+            adv = returns - values  # A = R_t - V(s_t) (2.2.2), normalised per batch
             adv = (adv - adv[mask > 0].mean()) / (adv[mask > 0].std() + 1e-8)
             old_logits = self.policy(obs)
             old = Categorical(logits=old_logits)
@@ -113,15 +114,16 @@ class TRPOGenerator:
 
         params = [p for p in self.policy.parameters()]
 
-        def surrogate() -> torch.Tensor:
+        def surrogate() -> torch.Tensor:  # L_old(theta) of eq. 2.1, by importance sampling
             logp = Categorical(logits=self.policy(obs)).log_prob(actions)
             return ((logp - old_logp).exp() * adv * mask).sum() / count
 
-        def mean_kl() -> torch.Tensor:
+        def mean_kl() -> torch.Tensor:  # the constraint of eq. 2.2
             new = Categorical(logits=self.policy(obs))
             return (kl_divergence(old, new) * mask).sum() / count
 
         loss = surrogate()
+        check_finite(loss, "the TRPO surrogate")
         grads = torch.autograd.grad(loss, params)
         g = torch.cat([gr.reshape(-1) for gr in grads])
 
@@ -162,14 +164,19 @@ class TRPOGenerator:
             "entropy": float(entropy),
         }
 
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, Any]:
+        # "policy" at the top is what load_policy reads; "trpo" is the rest of the state.
         return {
             "policy": self.policy.state_dict(),
-            "value": self.value.state_dict(),
-            "value_opt": self.value_opt.state_dict(),
+            "trpo": {
+                "policy": self.policy.state_dict(),
+                "value": self.value.state_dict(),
+                "value_opt": self.value_opt.state_dict(),
+            },
         }
 
-    def load_state_dict(self, state: dict) -> None:
-        self.policy.load_state_dict(state["policy"])
-        self.value.load_state_dict(state["value"])
-        self.value_opt.load_state_dict(state["value_opt"])
+    def load_state_dict(self, state: dict[str, Any], where: str = "the checkpoint") -> None:
+        trpo = state["trpo"]
+        load_state(self.policy, trpo["policy"], where)
+        load_state(self.value, trpo["value"], where)
+        self.value_opt.load_state_dict(trpo["value_opt"])

@@ -1,0 +1,208 @@
+"""Every training algorithm's hyperparameters, as typed, frozen dataclasses.
+
+This module does not import torch, so ``invaders train ALGORITHM --help`` is built from these
+classes without loading it: each field becomes a flag (``--num-envs``; booleans ``--x/--no-x``;
+``Literal`` fields list their choices), with the field's ``help`` and its default, which is the
+thesis's value where the thesis gives one. A value read back from a run's ``config.json`` is
+checked against the same declarations (type and range) before use.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from collector.errors import InvadersError
+
+
+def option(default: Any, help: str, *, minimum: float | None = None, above: float | None = None):
+    """A hyperparameter: its default, its help text, and the range it must lie in
+    (``minimum`` inclusive, ``above`` exclusive)."""
+    return field(default=default, metadata={"help": help, "minimum": minimum, "above": above})
+
+
+class Config:
+    """Shared checks of the dataclasses below: every field has the declared type and range."""
+
+    def __post_init__(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            flag = "--" + f.name.replace("_", "-")
+            if not _has_type(value, hints[f.name]):
+                raise InvadersError(f"{flag} must be {_type_name(hints[f.name])}, not {value!r}")
+            lo, above = f.metadata.get("minimum"), f.metadata.get("above")
+            if isinstance(value, float) and not math.isfinite(value):
+                raise InvadersError(f"{flag} must be a finite number, not {value}")
+            if lo is not None and value is not None and value < lo:
+                raise InvadersError(f"{flag} must be at least {lo:g}, not {value:g}")
+            if above is not None and value is not None and value <= above:
+                raise InvadersError(f"{flag} must be above {above:g}, not {value:g}")
+
+    @classmethod
+    def from_dict(cls, values: Any, where: str) -> Any:
+        """Build from a ``config.json``'s ``config`` object, refusing unknown fields."""
+        if not isinstance(values, dict):
+            raise InvadersError(f"{where}: the config is not a JSON object")
+        known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise InvadersError(f"{where} has settings this version does not know: {unknown}")
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> Any:
+        return dataclasses.replace(self, **changes)  # type: ignore[type-var]
+
+
+def _has_type(value: Any, kind: Any) -> bool:
+    origin = typing.get_origin(kind)
+    if origin is Literal:
+        return value in typing.get_args(kind)
+    if origin in (typing.Union, types.UnionType):
+        return any(_has_type(value, k) for k in typing.get_args(kind))
+    if kind is type(None):
+        return value is None
+    if kind is bool:
+        return isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    return isinstance(value, kind)
+
+
+def _type_name(kind: Any) -> str:
+    if typing.get_origin(kind) is Literal:
+        return " or ".join(repr(a) for a in typing.get_args(kind))
+    names = {int: "a whole number", float: "a number", bool: "true or false"}
+    args = [a for a in typing.get_args(kind) if a is not type(None)] or [kind]
+    return names.get(args[0], str(kind))
+
+
+# -- A2C (thesis 2.2.2, B.3) ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class A2CConfig(Config):
+    """Defaults are thesis B.3 (4 envs x 20 steps, gamma 0.99, entropy 0.01, value 0.5, Adam)."""
+
+    steps: int = option(2_000_000, "agent steps to train for, summed over envs", minimum=1)
+    num_envs: int = option(4, "envs played at once (B.3)", minimum=1)
+    num_steps: int = option(20, "steps per env in each update (B.3)", minimum=1)
+    gamma: float = option(0.99, "discount rate (B.3)", above=0.0)
+    ent_coef: float = option(0.01, "entropy coefficient, beta of 2.2.2 (B.3)", minimum=0.0)
+    vf_coef: float = option(0.5, "value-loss coefficient (B.3)", minimum=0.0)
+    learning_rate: float = option(7e-4, "Adam learning rate", above=0.0)
+    adam_eps: float = option(1e-5, "Adam epsilon", above=0.0)
+    max_grad_norm: float = option(0.5, "gradient norm clip", above=0.0)
+    normalize_advantages: bool = option(
+        False, "normalise the advantages of each batch to mean 0, std 1"
+    )
+    seed: int = option(0, "seed of the networks, the action sampling and the games")
+    save_every: int = option(250, "updates between checkpoints", minimum=1)
+
+
+# -- TRPO, the original GAIL generator (thesis 2.2.1, B.2) ---------------------------------------
+@dataclass(frozen=True)
+class TRPOConfig(Config):
+    gamma: float = option(0.995, "discount rate (B.2)", above=0.0)
+    max_kl: float = option(0.01, "KL limit of each step, delta of eq. 2.2 (B.2)", above=0.0)
+    cg_iters: int = option(10, "conjugate-gradient iterations", minimum=1)
+    cg_damping: float = option(0.1, "damping added to the Fisher matrix", minimum=0.0)
+    line_search_steps: int = option(10, "backtracking line-search halvings", minimum=1)
+    value_lr: float = option(1e-3, "Adam learning rate of the critic", above=0.0)
+    value_iters: int = option(5, "critic updates per batch", minimum=1)
+
+
+# -- behavioural cloning (thesis 2.3.1) ----------------------------------------------------------
+@dataclass(frozen=True)
+class BCConfig(Config):
+    steps: int = option(5_000, "gradient updates to train for", minimum=1)
+    batch_size: int = option(64, "recorded (s, a) pairs per update, M of 2.3.1", minimum=1)
+    learning_rate: float = option(2.5e-4, "Adam learning rate", above=0.0)
+    val_every: int = option(100, "updates between validation passes", minimum=1)
+    val_max_steps: int = option(
+        4_000, "validation steps used (a fixed random subset if there are more)", minimum=1
+    )
+    seed: int = option(0, "seed of the network and of the batches")
+    save_every: int = option(500, "updates between checkpoints", minimum=1)
+
+
+# -- GAIL (thesis 2.3.2, 3.1, B.2; mixed reward 5.3) ---------------------------------------------
+@dataclass(frozen=True)
+class GAILConfig(Config):
+    steps: int = option(2_000_000, "generator agent steps to train for", minimum=1)
+    generator: Literal["a2c", "trpo"] = option(
+        "a2c", "the generator: a2c (the thesis's modification, 3.1.2) or trpo (original GAIL)"
+    )
+    num_envs: int = option(4, "envs the generator plays at once (B.3)", minimum=1)
+    num_steps: int = option(20, "steps per env in each generator update (B.2, B.3)", minimum=1)
+    g_steps: int = option(3, "generator updates per iteration, g of 2.3.2 (B.2)", minimum=1)
+    d_steps: int = option(1, "discriminator updates per iteration, d of 2.3.2 (B.2)", minimum=1)
+    alpha: float = option(1e-8, "alpha of the reward -ln(1 - D + alpha) (2.3.2)", above=0.0)
+    beta: float = option(0.0, "mixed reward r + beta * R_true (5.3)", minimum=0.0)
+    gamma: float | None = option(
+        None, "discount rate (default: the generator's, 0.99 for a2c (B.3), 0.995 for trpo (B.2))"
+    )
+    # Lower than plain A2C's 7e-4: at 7e-4 Adam collapses the generator's entropy within ~10
+    # updates on the GAIL reward (measured; the thesis gives no rate).
+    learning_rate: float = option(1e-4, "a2c generator: Adam learning rate", above=0.0)
+    ent_coef: float = option(0.01, "a2c generator: entropy coefficient (B.3)", minimum=0.0)
+    vf_coef: float = option(0.5, "a2c generator: value-loss coefficient (B.3)", minimum=0.0)
+    max_grad_norm: float = option(0.5, "a2c generator: gradient norm clip", above=0.0)
+    # The GAIL reward is dense and always positive (~0.7 a step at D = 0.5), so raw A2C
+    # advantages are tens of times larger than on the game reward and the generator's entropy
+    # collapses within a few updates. Normalising them per batch (as TRPO does) prevents that.
+    normalize_advantages: bool = option(
+        True, "a2c generator: normalise each batch's advantages (TRPO always does)"
+    )
+    max_kl: float = option(0.01, "trpo generator: KL limit, delta of eq. 2.2 (B.2)", above=0.0)
+    disc_learning_rate: float = option(2.5e-4, "discriminator Adam learning rate", above=0.0)
+    val_every: int = option(10, "iterations between validation log-likelihoods", minimum=1)
+    val_max_steps: int = option(2_000, "validation steps used", minimum=1)
+    seed: int = option(0, "seed of the networks, the action sampling, the batches and the games")
+    save_every: int = option(50, "iterations between checkpoints", minimum=1)
+
+    def generator_config(self) -> A2CConfig | TRPOConfig:
+        """The generator's own settings, taken from this config's declared fields."""
+        if self.generator == "a2c":
+            return A2CConfig(
+                num_envs=self.num_envs,
+                num_steps=self.num_steps,
+                gamma=A2CConfig.gamma if self.gamma is None else self.gamma,
+                ent_coef=self.ent_coef,
+                vf_coef=self.vf_coef,
+                learning_rate=self.learning_rate,
+                max_grad_norm=self.max_grad_norm,
+                normalize_advantages=self.normalize_advantages,
+                seed=self.seed,
+            )
+        return TRPOConfig(
+            gamma=TRPOConfig.gamma if self.gamma is None else self.gamma,
+            max_kl=self.max_kl,
+        )
+
+
+# -- the hybrid's standalone discriminator (thesis 5.4.1, B.4) -----------------------------------
+@dataclass(frozen=True)
+class DiscriminatorConfig(Config):
+    iterations: int = option(
+        30_000, "updates to train for (the thesis's converged by 30,000, fig. 5.4)", minimum=1
+    )
+    batch_size: int = option(240, "agent pairs and dataset pairs in each update (B.4)", minimum=1)
+    learning_rate: float = option(1e-4, "Adam learning rate", above=0.0)
+    num_envs: int = option(8, "envs the agent plays in to produce its pairs", minimum=1)
+    val_every: int = option(100, "updates between validation accuracies", minimum=1)
+    seed: int = option(0, "seed of the network, the batches and the games")
+    save_every: int = option(500, "updates between checkpoints", minimum=1)
+
+
+#: ``invaders train ALGORITHM``: each algorithm's config class.
+CONFIGS: dict[str, type[Config]] = {
+    "a2c": A2CConfig,
+    "bc": BCConfig,
+    "gail": GAILConfig,
+    "discriminator": DiscriminatorConfig,
+}
