@@ -70,16 +70,22 @@ COMMANDS: tuple[Command, ...] = (
 )
 
 
-def env_config_from(args: argparse.Namespace) -> EnvConfig:
-    """The :class:`EnvConfig` of the environment flags (see :func:`add_env_options`)."""
+#: the environment flags (see :func:`add_env_options`): argparse dest -> EnvConfig field
+ENV_FLAGS = {
+    "sticky": "repeat_action_probability",
+    "decision_interval": "decision_interval",
+    "max_frames": "max_episode_frames",
+}
+
+
+def env_config_from(args: argparse.Namespace, base: EnvConfig | None = None) -> EnvConfig:
+    """``base`` (default: thesis B.1) with the environment flags given in ``args``."""
+    import dataclasses
+
     from collector.env import EnvConfig
 
-    d = EnvConfig()
-    return EnvConfig(
-        repeat_action_probability=getattr(args, "sticky", d.repeat_action_probability),
-        decision_interval=getattr(args, "decision_interval", d.decision_interval),
-        max_episode_frames=getattr(args, "max_frames", d.max_episode_frames),
-    )
+    given = {field: getattr(args, dest) for dest, field in ENV_FLAGS.items() if hasattr(args, dest)}
+    return dataclasses.replace(base or EnvConfig(), **given)
 
 
 def add_env_options(p: argparse.ArgumentParser, suppress: bool = False) -> None:

@@ -17,6 +17,7 @@ import typing
 from pathlib import Path
 from typing import Any, Literal
 
+from collector.cli import ENV_FLAGS, env_config_from
 from collector.errors import InvadersError
 from collector.text import plural
 from models.configs import CONFIGS, Config
@@ -107,8 +108,8 @@ def add_train(p: argparse.ArgumentParser) -> None:
 
 
 def _build_config(args: argparse.Namespace, run) -> Config:
-    """The run's config: from the flags, or on ``--resume`` from its ``config.json`` (where only
-    the training length may be changed)."""
+    """The run's config: from the flags, or on ``--resume`` from its ``config.json``, where only
+    the training length may change (other flags may be repeated with the run's own values)."""
     config_cls = CONFIGS[args.algorithm]
     names = {f.name for f in dataclasses.fields(config_cls)}
     given = {k: getattr(args, k) for k in names if hasattr(args, k)}
@@ -117,13 +118,16 @@ def _build_config(args: argparse.Namespace, run) -> Config:
     saved = run.read_config()
     if saved.get("kind") != args.algorithm:
         raise InvadersError(f"{run.path} is a {saved.get('kind')} run, not {args.algorithm}")
-    length = LENGTH[args.algorithm]
-    other = sorted(set(given) - {length})
-    env_flags = [k for k in ("sticky", "decision_interval", "max_frames") if hasattr(args, k)]
-    if other or env_flags:
-        flags = ", ".join(f"--{k.replace('_', '-')}" for k in other + env_flags)
-        raise InvadersError(f"--resume continues with the run's own config.json; drop {flags}")
     cfg = config_cls.from_dict(saved.get("config"), str(run.config_path))
+    length = LENGTH[args.algorithm]
+    changed = sorted(k for k in set(given) - {length} if given[k] != getattr(cfg, k))
+    if args.algorithm == "a2c":
+        env = _a2c_env(args, run)
+        asked = env_config_from(args, env)
+        changed += [k for k, v in ENV_FLAGS.items() if getattr(asked, v) != getattr(env, v)]
+    if changed:
+        flags = ", ".join(f"--{k.replace('_', '-')}" for k in changed)
+        raise InvadersError(f"--resume continues with the run's own config.json; drop {flags}")
     return cfg.replace(**{length: given[length]}) if length in given else cfg
 
 
@@ -156,7 +160,6 @@ def _dataset(args: argparse.Namespace, run):
 
 
 def _a2c_env(args: argparse.Namespace, run):
-    from collector.cli import env_config_from
     from collector.env import EnvConfig
 
     if args.resume:

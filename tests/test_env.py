@@ -124,3 +124,35 @@ def test_agent_view_is_byte_identical_to_ale_vector_env():
             alive[i] = not (term or trunc)
     assert compared >= n * 300
     vec.close()
+
+
+def test_vector_env_rewards_and_episode_statistics_are_the_agent_envs():
+    """The shaped reward (B.1) is one formula behind both envs: the training vector env's
+    rewards equal the agent env's step for step, and Gymnasium's episode statistics agree with
+    sums over the agent env's episode."""
+    from collector.env import make_agent_vector_env
+
+    cfg = EnvConfig(max_episode_frames=600)  # 150 agent steps, so episodes end in the test
+    n, seed = 2, 3
+    vec = make_agent_vector_env(cfg, n)
+    vec.reset(seed=seed)
+    envs = [make_agent_env(cfg) for _ in range(n)]
+    for i, e in enumerate(envs):
+        e.reset(seed=seed + i)
+    rng = np.random.default_rng(1)
+    shaped_sums, raw_sums = np.zeros(n), np.zeros(n)
+    nonzero = 0
+    for _ in range(150):
+        actions = rng.integers(0, 6, size=n)
+        _obs, vec_shaped, _term, _trunc, vec_info = vec.step(actions)
+        for i, env in enumerate(envs):
+            _o, shaped, _t, _tr, info = env.step(int(actions[i]))
+            assert vec_shaped[i] == shaped and vec_info["raw_reward"][i] == info["raw_reward"]
+            shaped_sums[i] += shaped
+            raw_sums[i] += info["raw_reward"]
+            nonzero += shaped != 0
+    assert nonzero > 5 and vec.episode_count == n  # both envs' episodes ended at 150 steps
+    np.testing.assert_array_equal(sorted(vec.return_queue), sorted(shaped_sums))
+    np.testing.assert_array_equal(sorted(vec.game_scores), sorted(raw_sums))
+    assert list(vec.length_queue) == [150, 150]
+    vec.close()

@@ -202,3 +202,56 @@ def test_fisher_vector_product_is_the_categorical_fisher_by_hand():
     for _ in range(3):
         v = torch.randn(flat0.numel(), dtype=torch.float64)
         torch.testing.assert_close(fvp(v), fisher @ v + 0.1 * v)
+
+
+def test_nstep_returns_bootstrap_a_truncated_episode_but_not_a_terminated_one():
+    rewards = torch.tensor([[1.0, 1.0], [2.0, 2.0], [0.0, 0.0], [3.0, 3.0]])
+    ended = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    truncated = torch.tensor([[0.0, 0.0], [0.0, 1.0], [0.0, 0.0], [0.0, 0.0]])
+    next_values = torch.tensor([[9.0, 9.0], [8.0, 8.0], [7.0, 7.0], [6.0, 6.0]])
+    bootstrap = torch.tensor([6.0, 6.0])
+    r = nstep_returns(rewards, ended, bootstrap, 0.5, truncated, next_values)
+    # env 0 dies at step 1: R_1 = 2, R_0 = 1 + 0.5 * 2 = 2.
+    # env 1 is cut off at step 1: R_1 = 2 + 0.5 * V(s_2) = 2 + 0.5 * 8 = 6, R_0 = 1 + 3 = 4.
+    # after the end both restart: R_3 = 3 + 0.5 * 6 = 6, R_2 = 0 + 0.5 * 6 = 3.
+    torch.testing.assert_close(r[:, 0], torch.tensor([2.0, 2.0, 3.0, 6.0]))
+    torch.testing.assert_close(r[:, 1], torch.tensor([4.0, 6.0, 3.0, 6.0]))
+
+
+def test_a2c_batch_marks_a_frame_limit_as_truncation_and_bootstraps_from_its_last_obs():
+    from collector.env import EnvConfig
+    from models.a2c import A2CLearner, EnvRunner
+    from models.configs import A2CConfig
+
+    # 40 frames = 10 agent steps: the episode is cut off, the game is not over.
+    runner = EnvRunner(EnvConfig(max_episode_frames=40), 1, torch.device("cpu"), seed=0)
+    batch = runner.collect(lambda obs: torch.zeros(len(obs), 6), 14)
+    runner.close()
+    assert batch.truncated[:, 0].tolist() == [0.0] * 9 + [1.0] + [0.0] * 4
+    assert batch.terminated.sum() == 0 and batch.valid[10, 0] == 0  # step 10 only resets
+    learner = A2CLearner(A2CConfig(gamma=0.9), torch.device("cpu"))
+    with torch.no_grad():
+        values = learner.model(batch.obs.flatten(0, 1))[1].view(14, 1)
+        bootstrap = learner.model(batch.last_obs)[1]
+    next_values = torch.cat([values[1:], bootstrap[None]])
+    r = nstep_returns(batch.rewards, batch.terminated, bootstrap, 0.9, batch.truncated, next_values)
+    # the cut-off step's return is its reward plus the discounted value of the screen it left
+    assert float(r[9, 0]) == pytest.approx(float(batch.rewards[9, 0] + 0.9 * values[10, 0]))
+    assert float(values[10, 0]) != 0.0
+
+
+def test_progress_never_runs_past_its_total_and_fit_says_when_it_rounds_up(capsys, monkeypatch):
+    import models.common as common
+    from models.loop import planned_updates
+
+    now = [0.0]
+    monkeypatch.setattr(common.time, "perf_counter", lambda: now[0])
+    bar = common.Progress(2_000)
+    now[0] += 5.0
+    bar.update(2_160)
+    line = capsys.readouterr().err
+    assert "[" + "#" * 20 + "]" in line and "#" * 21 not in line
+    assert "ETA 00:00" in line and "-" not in line.split("ETA")[1].split()[0]
+    assert planned_updates(2_000, 240, "steps") == 9
+    assert "rounds up to 2,160" in capsys.readouterr().err
+    assert planned_updates(160, 80, "steps") == 2 and capsys.readouterr().err == ""

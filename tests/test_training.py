@@ -1,6 +1,7 @@
 """Every algorithm trains end to end through the CLI on tiny budgets; resume, Ctrl-C and the
 clear errors that users hit."""
 
+import json
 import math
 import os
 import signal
@@ -13,6 +14,7 @@ import pytest
 import torch
 
 from collector.errors import InvadersError
+from collector.recording import Recording
 from models.bc import BCConfig
 from models.bc import train as train_bc
 from models.common import RunDir, load_checkpoint, save_checkpoint
@@ -109,6 +111,9 @@ def test_discriminator_and_hybrid(tmp_path, cache, a2c_run):
     assert r.returncode == 0, r.stderr
     rows = (run / "metrics.csv").read_text().splitlines()
     assert rows[0].startswith("steps,loss,accuracy") and len(rows) == 4
+    recorded = json.loads((run / "config.json").read_text())
+    assert recorded["agent"] == str(a2c_run.resolve())  # which agent it learned against
+    assert load_checkpoint(run, "discriminator")["agent"] == str(a2c_run.resolve())
     hybrid = load_hybrid(a2c_run, run, lam=1.0)
     p = hybrid.probabilities(np.zeros((3, 4, 84, 84), np.uint8))
     np.testing.assert_allclose(p.sum(1), 1.0, rtol=1e-6)
@@ -271,3 +276,76 @@ def test_training_bad_input(tmp_path, cache, a2c_run, case):
     lines = r.stderr.strip().splitlines()
     assert lines[-1].startswith("invaders: error: ") and want in lines[-1], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def _rows(path) -> int:
+    return len(path.read_text().splitlines()) - 1 if path.exists() else 0
+
+
+def test_bc_resumes_bit_for_bit_after_a_real_ctrl_c_at_a_random_moment(tmp_path, cache):
+    """SIGINT lands wherever the loop is (between drawing a batch and counting the step, in a
+    validation pass, in a save); the run saves only between updates, so a resumed run's
+    metrics and weights equal an uninterrupted run's exactly."""
+    argv = ["train", "bc", "--data", SAMPLE, "--steps", "160", "--batch-size", "16"]
+    argv += ["--val-every", "25", "--save-every", "40", "--val-fraction", "0.5", "--device", "cpu"]
+    straight = tmp_path / "straight"
+    r = run_cli(*argv, "--out", str(straight), timeout=600)
+    assert r.returncode == 0, r.stderr
+    want_rows = (straight / "metrics.csv").read_text()
+    assert len(want_rows.splitlines()) == 161
+    rng = np.random.default_rng()
+    run = tmp_path / "split"
+    at = int(rng.integers(3, 80))  # a random row count, then wherever the loop is
+    child = subprocess.Popen(
+        [sys.executable, "-m", "collector.cli", *argv, "--out", str(run)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 300
+    while _rows(run / "metrics.csv") < at:
+        assert time.time() < deadline and child.poll() is None, child.stderr.read()
+        time.sleep(0.01)
+    child.send_signal(signal.SIGINT)
+    _out, err = child.communicate(timeout=120)
+    assert child.returncode == 130, err
+    assert "saved" in err and "Traceback" not in err
+    stopped = load_checkpoint(run, "bc")["step"]
+    assert at <= stopped < 160 and _rows(run / "metrics.csv") == stopped
+    r = run_cli(*argv, "--out", str(run), "--resume", timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert (run / "metrics.csv").read_text() == want_rows, f"stopped at {stopped}"
+    a = load_checkpoint(straight, "bc")
+    b = load_checkpoint(run, "bc")
+    for key in ("policy", "best_policy"):
+        for k in a[key]:
+            torch.testing.assert_close(a[key][k], b[key][k], rtol=0, atol=0)
+    assert a["best_val_loglik"] == b["best_val_loglik"]
+
+
+def test_a_checkpoint_carries_its_env_and_rollout_and_evaluate_play_in_it(tmp_path, cache):
+    run = tmp_path / "a2c400"
+    r = run_cli("train", "a2c", "--out", str(run), "--steps", "80", "--max-frames", "400")
+    assert r.returncode == 0, r.stderr
+    policy = load_policy(run)
+    assert policy.env_config.max_episode_frames == 400
+    config = json.loads((run / "config.json").read_text())
+    assert config["env_config"]["max_episode_frames"] == 400
+    r = run_cli("rollout", "--agent", str(run), "--episodes", "1", "--out", str(tmp_path / "ro"))
+    assert r.returncode == 0, r.stderr
+    with Recording(next((tmp_path / "ro").glob("*.h5"))) as rec:
+        assert rec.env_config.max_episode_frames == 400
+        assert rec.episodes[0].length <= 400
+    argv = ["evaluate", "--data", SAMPLE, "--agent", str(run), "--episodes", "1"]
+    r = run_cli(*argv, "--out", str(tmp_path / "refused"))
+    assert r.returncode == 2 and not (tmp_path / "refused").exists()
+    last = r.stderr.strip().splitlines()[-1]
+    assert "another environment" in last and "max_episode_frames 400 (not 108000)" in last
+    assert "--allow-other-env" in last
+    r = run_cli(*argv, "--out", str(tmp_path / "allowed"), "--allow-other-env", timeout=300)
+    assert r.returncode == 0, r.stderr
+    table = (tmp_path / "allowed" / "table.md").read_text()
+    assert "max_episode_frames 400 (not 108000)" in table and "--allow-other-env" in table
+    manifest = json.loads((tmp_path / "allowed" / "evaluate.json").read_text())
+    assert manifest["args"]["allow_other_env"] is True
+    assert "2 rows written" in r.stdout

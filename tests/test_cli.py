@@ -1,0 +1,132 @@
+"""The command line: one lazy command table, flags built from the typed configs, and the clear
+refusals a user meets before any training starts."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from collector.cli import COMMANDS, build_parser
+
+from .conftest import run_cli
+
+SAMPLE = "recordings/sample"
+SAMPLE_FILE = "recordings/sample/scripted_shield_shoot_eps0.05.h5"
+HEAVY = ("torch", "rerun", "matplotlib")
+
+# Runs the CLI in this process, then prints which heavy modules it imported.
+PROBE = """
+import sys
+from collector.cli import main
+try:
+    code = main(sys.argv[1:])
+except SystemExit as exc:
+    code = exc.code
+{extra}
+heavy = sorted(m for m in sys.modules if m.split(".")[0] in {heavy!r})
+print("HEAVY", heavy, "CODE", code)
+"""
+
+
+def probe(*argv: str, extra: str = "", cwd=None) -> tuple[list[str], object, str]:
+    r = subprocess.run(
+        [sys.executable, "-c", PROBE.format(extra=extra, heavy=HEAVY), *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=cwd,
+    )
+    line = [x for x in r.stdout.splitlines() if x.startswith("HEAVY")]
+    assert line, r.stdout + r.stderr
+    _, heavy, _, code = line[-1].split(" ", 3)
+    return eval(heavy), code, r.stdout + r.stderr  # a list literal and an int/None we printed
+
+
+@pytest.mark.parametrize(
+    "argv,extra",
+    [
+        (["--help"], ""),
+        (["play", "--help"], "import collector.play, collector.display"),
+        (["replay", SAMPLE_FILE, "--episode", "1"], ""),
+        (["inspect", SAMPLE], ""),
+        (["recover", "no-such-session.h5.journal"], ""),
+    ],
+    ids=lambda v: v[0] if isinstance(v, list) else "",
+)
+def test_recording_commands_never_import_torch_rerun_or_matplotlib(argv, extra):
+    heavy, code, out = probe(*argv, extra=extra)
+    assert heavy == [], out
+    if argv[0] in ("replay", "inspect"):
+        assert code == "0", out
+
+
+def test_scripted_records_without_torch_and_says_one_episode(tmp_path):
+    heavy, code, out = probe(
+        "scripted", "random", "--out", str(tmp_path / "r.h5"), "--max-frames", "100"
+    )
+    assert heavy == [] and code == "0", out
+    assert "1 episode, 100 frames" in out
+
+
+def test_the_command_table_is_the_help_and_the_parser():
+    listed = run_cli("--help").stdout
+    for command in COMMANDS:
+        assert f"    {command.name}" in listed and command.help.split()[0] in listed
+    parser = build_parser()  # every command, as the README test parses them
+    for command in COMMANDS:
+        with pytest.raises(SystemExit):
+            parser.parse_args([command.name, "--help"])
+
+
+def test_boolean_hyperparameters_are_switches_and_literals_are_choices(capsys):
+    def parse(*argv):
+        return build_parser(list(argv)).parse_args(list(argv))
+
+    base = ["train", "gail", "--data", SAMPLE, "--out", "x"]
+    assert parse(*base, "--no-normalize-advantages").normalize_advantages is False
+    assert parse(*base, "--normalize-advantages").normalize_advantages is True
+    assert not hasattr(parse(*base), "normalize_advantages")  # the config's default applies
+    with pytest.raises(SystemExit):
+        parse(*base, "--normalize-advantages", "False")  # was True under type=bool
+    with pytest.raises(SystemExit):
+        parse(*base, "--generator", "ppo")
+    assert "invalid choice: 'ppo'" in capsys.readouterr().err
+    assert parse(*base, "--generator", "trpo").generator == "trpo"
+
+
+def test_bc_usage_shows_data_as_required():
+    usage = run_cli("train", "bc", "--help").stdout.split("\n\n")[0]
+    assert "--data PATH" in usage and "[--data" not in usage
+
+
+@pytest.mark.parametrize(
+    "argv,want",
+    [
+        (["train", "bc", "--data", SAMPLE, "--steps", "-5"], "--steps must be at least 1, not -5"),
+        (["train", "a2c", "--gamma", "nan"], "--gamma must be a finite number"),
+        (["train", "gail", "--data", SAMPLE, "--g-steps", "0"], "--g-steps must be at least 1"),
+        (["train", "bc"], "the following arguments are required: --data"),
+        (["train", "bc", "--data", "no/such/folder"], "no/such/folder"),
+        (["train", "discriminator", "--data", SAMPLE, "--agent", "nope"], "no such checkpoint"),
+    ],
+    ids=["negative-steps", "nan", "zero-g-steps", "no-data", "missing-data", "missing-agent"],
+)
+def test_a_train_refused_on_its_arguments_leaves_no_run_folder(tmp_path, argv, want):
+    out = tmp_path / "run"
+    r = run_cli(*argv, "--out", str(out))
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert want in r.stderr.strip().splitlines()[-1] and "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_resume_reads_the_typed_config_back_and_refuses_a_damaged_one(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"")
+    (run / "config.json").write_text(json.dumps({"kind": "bc", "config": {"steps": "many"}}))
+    r = run_cli("train", "bc", "--data", SAMPLE, "--out", str(run), "--resume")
+    assert r.returncode == 2 and "--steps must be a whole number, not 'many'" in r.stderr
+    (run / "config.json").write_text(json.dumps({"kind": "bc", "config": {"colour": 1}}))
+    r = run_cli("train", "bc", "--data", SAMPLE, "--out", str(run), "--resume")
+    assert r.returncode == 2 and "does not know: ['colour']" in r.stderr
