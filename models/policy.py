@@ -104,10 +104,13 @@ POLICY_KINDS = ("a2c", "bc", "gail")
 
 
 def checkpoint_env(ckpt: dict, path: str | Path) -> EnvConfig:
-    """The environment a checkpoint was trained in."""
+    """The environment a checkpoint was trained in (one that records none: the default one,
+    thesis B.1)."""
     text = ckpt.get("env_config")
+    if text is None:
+        return EnvConfig()
     if not isinstance(text, str):
-        raise InvadersError(f"{path} does not record the environment it was trained in")
+        raise InvadersError(f"{path} has an unreadable env_config")
     try:
         return EnvConfig.from_json(text)
     except InvadersError as exc:
