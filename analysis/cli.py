@@ -298,7 +298,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         device=resolve_device(args.device),
     )
-    print(f"streamed {steps} agent steps" + (f" to {args.save}" if args.save else ""))
+    print(f"streamed {plural(steps, 'agent step')}" + (f" to {args.save}" if args.save else ""))
     if args.screenshot:
         print(f"screenshot of the viewer written to {args.screenshot}")
     return 0
@@ -336,7 +336,8 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     except RolloutInterrupted as stop:
         where = ", ".join(p.name for p in stop.paths) or "no file"
         print(
-            f"\ninterrupted: the {stop.episodes} finished episodes are kept in {where} under "
+            f"\ninterrupted: the finished episodes are kept ({plural(stop.episodes, 'episode')}) "
+            f"in {where} under "
             f"{args.out}; the episodes in progress were dropped",
             file=sys.stderr,
         )

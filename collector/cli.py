@@ -193,7 +193,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         finally:
             stepper.close()
         if failed:
-            print(f"{failed} of {len(episodes)} episodes diverged from {rec.path}", file=sys.stderr)
+            print(
+                f"{failed} of {plural(len(episodes), 'episode')} diverged from {rec.path}",
+                file=sys.stderr,
+            )
             return 1
         return 0
 

@@ -18,6 +18,7 @@ import dataclasses
 import math
 import signal
 import sys
+import threading
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -105,11 +106,13 @@ class _HeldInterrupt:
         self.pending = True
 
     def __enter__(self) -> _HeldInterrupt:
-        self._previous = signal.signal(signal.SIGINT, self._handler)
+        if threading.current_thread() is threading.main_thread():  # signals reach only it
+            self._previous = signal.signal(signal.SIGINT, self._handler)
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        signal.signal(signal.SIGINT, self._previous)
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
 
 
 def planned_updates(total: int, steps_per_update: int, unit: str) -> int:
@@ -148,8 +151,13 @@ def fit(
     updates = 0
     if resume:
         ckpt = load_checkpoint(run.checkpoint, algo.kind, env_config.agent_obs_shape)
+        updates = ckpt.get("update")
+        if not isinstance(updates, int) or isinstance(updates, bool) or updates < 0:
+            raise InvadersError(
+                f"{run.checkpoint} does not say how many updates it holds (an older format?); "
+                "it cannot be resumed"
+            )
         algo.load_state_dict(ckpt)
-        updates = int(ckpt["update"])
         restore_rng(rng, ckpt["rng"])
         run.truncate_metrics(updates * algo.steps_per_update)
     else:
