@@ -349,3 +349,69 @@ def test_a_checkpoint_carries_its_env_and_rollout_and_evaluate_play_in_it(tmp_pa
     manifest = json.loads((tmp_path / "allowed" / "evaluate.json").read_text())
     assert manifest["args"]["allow_other_env"] is True
     assert "2 rows written" in r.stdout
+
+
+class _CountingAlgorithm:
+    """A minimal Algorithm whose third update is hit by a real SIGINT halfway through."""
+
+    kind, unit, steps_per_update, figures = "bc", "updates", 1, ("value",)
+
+    def __init__(self, rng):
+        self.rng, self.updates, self.value = rng, 0, 0.0
+
+    def start(self, game_seed):
+        pass
+
+    def update(self):
+        self.value += float(self.rng.random())  # the random stream moves first...
+        if self.updates == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+        self.updates += 1  # ...and the count after: a save in between would be inconsistent
+        return {"steps": self.updates, "value": self.value}
+
+    def state_dict(self):
+        return {"value": self.value}
+
+    def load_state_dict(self, state):
+        self.value, self.updates = state["value"], state["update"]
+
+    def close(self):
+        pass
+
+
+def test_fit_holds_ctrl_c_until_the_update_ends_and_a_second_one_stops_at_once(tmp_path):
+    from collector.env import EnvConfig
+    from models.configs import BCConfig
+    from models.loop import Interrupted, _HeldInterrupt, fit
+
+    run = RunDir(tmp_path / "run", resume=False)
+    with pytest.raises(Interrupted) as stop:
+        fit(_CountingAlgorithm, run, config=BCConfig(), total=10, env_config=EnvConfig())
+    assert stop.value.saved
+    ckpt = load_checkpoint(run.checkpoint, "bc")
+    assert ckpt["update"] == 3 and len(run.metrics_path.read_text().splitlines()) == 1 + 3
+    straight = RunDir(tmp_path / "straight", resume=False)
+    fit(_NoSignal, straight, config=BCConfig(), total=10, env_config=EnvConfig())
+    fit(
+        _NoSignal,
+        RunDir(tmp_path / "run", resume=True),
+        config=BCConfig(),
+        total=10,
+        env_config=EnvConfig(),
+        resume=True,
+    )
+    assert run.metrics_path.read_text() == straight.metrics_path.read_text()
+
+    with _HeldInterrupt() as held:
+        os.kill(os.getpid(), signal.SIGINT)
+        assert held.pending
+        with pytest.raises(Interrupted) as hard:
+            os.kill(os.getpid(), signal.SIGINT)
+    assert not hard.value.saved
+
+
+class _NoSignal(_CountingAlgorithm):
+    def update(self):
+        self.value += float(self.rng.random())
+        self.updates += 1
+        return {"steps": self.updates, "value": self.value}
