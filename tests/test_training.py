@@ -327,6 +327,8 @@ def test_a_checkpoint_carries_its_env_and_rollout_and_evaluate_play_in_it(tmp_pa
     run = tmp_path / "a2c400"
     r = run_cli("train", "a2c", "--out", str(run), "--steps", "80", "--max-frames", "400")
     assert r.returncode == 0, r.stderr
+    assert "score not yet" in r.stderr and "nan" not in r.stderr  # no episode has ended
+    assert "[####################] 80/80 steps" in r.stderr and "done: 80 steps" in r.stdout
     policy = load_policy(run)
     assert policy.env_config.max_episode_frames == 400
     config = json.loads((run / "config.json").read_text())
