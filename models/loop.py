@@ -157,6 +157,8 @@ def fit(
                 f"{run.checkpoint} does not say how many updates it holds (an older format?); "
                 "it cannot be resumed"
             )
+        if ckpt.get("env_config", env_config.to_json()) != env_config.to_json():
+            raise InvadersError(f"{run.checkpoint} was trained in another environment")
         algo.load_state_dict(ckpt)
         restore_rng(rng, ckpt["rng"])
         run.truncate_metrics(updates * algo.steps_per_update)
