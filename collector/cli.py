@@ -121,6 +121,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         stepper = FrameStepper(rec.env_config)
         try:
             for ep in episodes:
+                if ep.frames_only_reason():  # imported, not re-simulatable: say so, not a failure
+                    print(ep.frames_only_reason())
+                    continue
                 r = replay_episode(ep, stepper, check_frames=args.verify)
                 what = (
                     f"ok (reward, lives, RAM on every frame; {r.checkpoints} screen checkpoints"
@@ -199,6 +202,86 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     for j in journals:
         print(f"unfinished session: {j} (run 'invaders recover {j}')")
     return 0
+
+
+# -- import / export (public human datasets, Minari) ----------------------------------------------
+def cmd_import(args: argparse.Namespace) -> int:
+    """``invaders import agc|atari-head PATH --out DIR``: one recording per source trial."""
+    from collector.importers import agc, atari_head
+    from collector.importers.common import run_import
+
+    module, source = {"agc": (agc, "human:agc"), "atari-head": (atari_head, "human:atari-head")}[
+        args.dataset
+    ]
+    trials = module.trials(args.path)
+    if args.limit is not None:
+        trials = trials[: args.limit]
+    run_import(trials, args.out, source, overwrite=args.overwrite)
+    return 0
+
+
+def add_import_parser(sub) -> None:
+    p = sub.add_parser(
+        "import",
+        help="import a public human dataset (Atari Grand Challenge, Atari-HEAD)",
+        description="Turn a downloaded dataset into recordings, one file per source trial "
+        "(DIR/<trial>.h5). Each episode is re-simulated in ale-py: where every screen and "
+        "reward matches it becomes a verified recording with RAM, else a frames-only episode "
+        "(replayable = False). Restartable: trials already imported are skipped.",
+    )
+    p.add_argument("dataset", choices=["agc", "atari-head"], help="which dataset")
+    p.add_argument("path", help="the unpacked dataset folder (Atari-HEAD: also the game's .zip)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the recordings")
+    p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N trials")
+    p.add_argument("--overwrite", action="store_true", help="re-import trials already in DIR")
+    p.set_defaults(func=cmd_import)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """``invaders export minari RECORDINGS --dataset-id NS/NAME-vN``."""
+    from collector.export_minari import export_minari
+
+    path = export_minari(
+        args.recordings,
+        args.dataset_id,
+        observations=args.observations,
+        reward=args.reward,
+        root=args.root,
+        progress=lambda line: print(line, flush=True),
+    )
+    print(f"wrote Minari dataset {args.dataset_id} at {path}")
+    return 0
+
+
+def add_export_parser(sub) -> None:
+    p = sub.add_parser(
+        "export",
+        help="export recordings as a Minari dataset",
+        description="Write recordings as a Minari dataset (lossless, jpeg_encoding false) that "
+        "minari.load_dataset opens; recover_environment() gives the project's env.",
+    )
+    p.add_argument("format", choices=["minari"], help="the dataset format")
+    p.add_argument("recordings", help="a recording file or a folder of them")
+    p.add_argument("--dataset-id", required=True, metavar="NS/NAME-vN", help="Minari dataset id")
+    p.add_argument(
+        "--observations",
+        choices=["agent", "rgb"],
+        default="agent",
+        help="agent: 4x84x84 agent steps; rgb: 210x160x3 emulator frames (default agent)",
+    )
+    p.add_argument(
+        "--reward",
+        choices=["shaped", "raw"],
+        default="shaped",
+        help="thesis B.1 shaped reward or the game's raw reward (default shaped)",
+    )
+    p.add_argument(
+        "--root",
+        default=None,
+        metavar="DIR",
+        help="Minari's datasets folder (default $MINARI_DATASETS_PATH or ~/.minari/datasets)",
+    )
+    p.set_defaults(func=cmd_export)
 
 
 def _short(path: str) -> str:
@@ -356,6 +439,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="the recording (x.h5) or its journal (x.h5.journal)")
     p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     p.set_defaults(func=cmd_recover)
+
+    add_import_parser(sub)
+    add_export_parser(sub)
 
     for ep in metadata.entry_points(group="invaders.commands"):
         ep.load()(sub)

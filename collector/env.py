@@ -179,8 +179,17 @@ def make_agent_env(
     frame (``collector.recorder.FrameRecording`` records an agent's episodes that way).
     """
     base = make_env(config, render_mode)
+    return wrap_agent_view(frame_wrapper(base) if frame_wrapper else base, config)
+
+
+def wrap_agent_view(base: gym.Env, config: EnvConfig) -> gym.Env:
+    """The agent's preprocessing, frame stack and shaped reward over a one-frame-per-step env.
+
+    The one copy of the agent's preprocessing: :func:`make_agent_env` puts it over the emulator,
+    :mod:`collector.frames_view` over stored RGB frames.
+    """
     env = AtariPreprocessing(
-        frame_wrapper(base) if frame_wrapper else base,
+        base,
         noop_max=config.noop_max,
         frame_skip=config.frame_skip,
         screen_size=config.screen_size,

@@ -65,17 +65,20 @@ def episode_name(index: int) -> str:
 def agent_step_rewards(
     rewards: np.ndarray, lives: np.ndarray, reset_lives: int, config: EnvConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Group per-frame rewards into agent steps of ``decision_interval`` frames.
+    """Group per-frame rewards into agent steps of ``frame_skip`` frames.
 
     Args:
         rewards: raw game reward per frame, shape ``(N,)``.
-        lives: lives after each frame, shape ``(N,)``.
+        lives: lives after each frame, shape ``(N,)``, or ``None`` where unknown (imported
+            frames-only episodes: their shaped reward has no life-loss term).
         reset_lives: lives right after reset.
     Returns:
-        ``(raw, shaped)``, each shape ``(ceil(N / decision_interval),)``: the game reward summed
+        ``(raw, shaped)``, each shape ``(ceil(N / frame_skip),)``: the game reward summed
         over each step and the thesis B.1 shaped reward of each step (:func:`shaped_rewards`).
     """
-    k = config.decision_interval
+    k = config.frame_skip  # equal to decision_interval in the project's own recordings
+    if lives is None:
+        lives = np.full(len(rewards), reset_lives, dtype=np.int64)
     n = len(rewards)
     starts = np.arange(0, n, k)
     raw = np.add.reduceat(np.asarray(rewards, dtype=np.int64), starts) if n else np.zeros(0)
@@ -474,6 +477,7 @@ class Episode:
         self.name = group.name.rsplit("/", 1)[-1]
         self.index = int(self.name)
         a = group.attrs
+        self._init_frames_only(a)
         self.seed = int(a["seed"])
         self.score = int(a["score"])
         self.shaped_score = float(a["shaped_score"])
@@ -519,7 +523,14 @@ class Episode:
 
     keys = property(lambda self: self._array("keys"), doc="uint8 ``(N,)`` held-keys bitmask.")
     rewards = property(lambda self: self._array("rewards"), doc="int16 ``(N,)`` game reward.")
-    lives = property(lambda self: self._array("lives"), doc="uint8 ``(N,)`` lives after the frame.")
+
+    @property
+    def lives(self) -> np.ndarray | None:
+        """uint8 ``(N,)`` lives after the frame; ``None`` in a frames-only episode without them."""
+        if not self.replayable and "lives" not in self._g:
+            return None
+        return self._array("lives")
+
     frame_number = property(lambda self: self._array("frame_number"), doc="int32 ``(N,)``.")
     ram = property(lambda self: self._array("ram"), doc="uint8 ``(N, 128)`` RAM after the frame.")
     time = property(lambda self: self._array("time"), doc="float64 ``(N,)`` s since the start.")
@@ -546,22 +557,32 @@ class Episode:
         return FrameArray(self._g["frames"])
 
     def agent_view(self) -> AgentSteps:
-        """The episode at the agent's timescale, from the recorded frames alone."""
+        """The episode at the agent's timescale (steps of ``frame_skip`` frames; a step's action
+        is the one applied on its first frame), from the recorded per-frame data alone."""
         cfg = self.recording.env_config
-        k = cfg.decision_interval
+        k = cfg.frame_skip
         raw, shaped = agent_step_rewards(self.rewards, self.lives, self.reset_lives, cfg)
         dones = np.zeros(len(raw), dtype=bool)
         if self.terminated and len(dones):
             dones[-1] = True
         return AgentSteps(self.actions[::k].copy(), raw, shaped, dones)
 
-    def agent_observations(self) -> Iterator[np.ndarray]:
+    def agent_observations(self, *, final: bool = False) -> Iterator[np.ndarray]:
         """Re-simulate the episode through :func:`make_agent_env` and yield the observation
-        *before* each agent step: uint8 ``(frame_stack, 84, 84)``, ``agent_steps`` of them.
+        *before* each agent step: uint8 ``(frame_stack, 84, 84)``, ``agent_steps`` of them
+        (with ``final``, then the observation after the last step).
 
         The observations come from the same code an agent sees, never a second preprocessing.
+        Where the emulator cannot rebuild them (a frames-only episode, or actions that change
+        inside an agent step), they are derived from the stored frames through the same
+        wrappers (:mod:`collector.frames_view`).
         """
         cfg = self.recording.env_config
+        if self.has_frames and (not self.replayable or cfg.decision_interval != cfg.frame_skip):
+            from collector.frames_view import frames_agent_observations
+
+            yield from frames_agent_observations(self.reset_frame(), self.frames, cfg, final=final)
+            return
         if cfg.decision_interval != cfg.frame_skip:
             raise InvadersError(
                 f"{self.recording.path} was recorded with decision interval "
@@ -577,8 +598,51 @@ class Episode:
                 obs, _r, term, trunc, _ = env.step(int(a))
                 if term or trunc:
                     break
+            if final:
+                yield obs
         finally:
             env.close()
+
+    # -- schema 1.1: imported, frames-only episodes (README "Recording format", minor 1) ----------
+    def _init_frames_only(self, a: h5py.AttributeManager) -> None:
+        #: False for an episode that the emulator cannot re-simulate (its frames are the truth).
+        self.replayable = bool(a.get("replayable", True))
+        #: Frame of the first mismatch with the emulator (-1: the reset screen), or ``None``.
+        mismatch = a.get("first_mismatch")
+        self.first_mismatch = None if mismatch is None else int(mismatch)
+
+    def reset_frame(self) -> np.ndarray:
+        """uint8 ``(210, 160, 3)``: the screen before frame 0 (stored, or re-simulated)."""
+        if "reset_frame" in self._g:
+            return self._array("reset_frame")
+        if not self.replayable:
+            raise InvadersError(
+                f"{self.recording.path} episode {self.name} is frames-only and has no reset frame"
+            )
+        from collector.env import FrameStepper
+
+        stepper = FrameStepper(self.recording.env_config)
+        try:
+            stepper.reset(self.seed)
+            return stepper.screen().copy()
+        finally:
+            stepper.close()
+
+    def frames_only_reason(self) -> str | None:
+        """One sentence on why the episode cannot be replayed, or ``None`` if it can."""
+        if self.replayable:
+            return None
+        where = self.first_mismatch
+        at = (
+            "on the reset screen"
+            if where == RESET_FRAME
+            else ("at an unknown frame" if where is None else f"from frame {where}")
+        )
+        return (
+            f"episode {self.name} is frames-only (imported from {self.recording.source}): "
+            f"the emulator's screens differ from the stored ones {at}, so it is kept as frames "
+            "without RAM and cannot be replayed"
+        )
 
 
 def _plain(value):
@@ -605,6 +669,8 @@ class Recording:
             if a.get("format") != FORMAT_NAME or EPISODES not in self._file:
                 raise InvadersError(f"{self.path} is an HDF5 file but not an invaders recording")
             version = int(a.get("schema_version", -1))
+            #: Minor version (absent: 0). 1 adds imported, frames-only episodes; 1.0 files are 1.1.
+            self.schema_minor = int(a.get("schema_minor", 0))
             if version != SCHEMA_VERSION:
                 raise InvadersError(
                     f"{self.path} has schema version {version}; this invaders reads version "
@@ -720,6 +786,8 @@ def episode_summary(ep: Episode) -> dict[str, object]:
     status = "complete" if ep.complete else "interrupted"
     if ep.complete:
         status = "game over" if ep.terminated else ("truncated" if ep.truncated else "stopped")
+    if not ep.replayable:
+        status += ", frames-only"
     return {
         "file": str(ep.recording.path),
         "episode": ep.name,

@@ -61,6 +61,9 @@ def replay_episode(
         check_frames: also compare every stored RGB frame with the re-simulated screen.
         on_frame: called after each re-simulated frame as ``on_frame(i, stepper)``.
     """
+    reason = episode.frames_only_reason()
+    if reason is not None:
+        raise InvadersError(reason)
     t0 = time.perf_counter()
     rec = episode.recording
     cfg = rec.env_config

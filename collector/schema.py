@@ -18,6 +18,10 @@ from collector.errors import InvadersError
 
 FORMAT_NAME = "invaders-lab recording"
 SCHEMA_VERSION = 1
+#: Minor version, stored as ``schema_minor`` by writers of minor features (absent means 0).
+#: 1 adds imported frames-only episodes (``replayable``, ``first_mismatch``, ``reset_frame``;
+#: no ``ram``/``lives``/``reset_ram``); every 1.0 file is a valid 1.1 file.
+SCHEMA_MINOR = 1
 #: Frames per HDF5 chunk of ``frames`` and per journal block: 32 frames = 0.53 s at 60 fps, so a
 #: killed session loses less than a second.
 CHUNK_FRAMES = 32
@@ -39,7 +43,7 @@ COLUMNS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "ram": (np.dtype("u1"), (RAM_SIZE,)),
 }
 
-_SOURCE = re.compile(r"^(human|scripted:[\w.\-]+|agent:[\w.\-/]+)$")
+_SOURCE = re.compile(r"^(human(:[\w.\-]+)?|scripted:[\w.\-]+|agent:[\w.\-/]+)$")
 
 
 def invaders_version() -> str:
@@ -53,12 +57,14 @@ def make_header(config: EnvConfig, source: str, player: str) -> dict[str, object
     """Root attributes of a new recording.
 
     Args:
-        source: ``human``, ``scripted:<policy>`` or ``agent:<name>``.
+        source: ``human``, ``human:<dataset>`` (imported), ``scripted:<policy>`` or
+            ``agent:<name>``.
         player: who played: a participant id, or the policy/agent name.
     """
     if not _SOURCE.match(source):
         raise InvadersError(
-            f"source {source!r} must be 'human', 'scripted:<policy>' or 'agent:<name>'"
+            f"source {source!r} must be 'human', 'human:<dataset>', 'scripted:<policy>' or "
+            "'agent:<name>'"
         )
     if not player or not player.strip():
         raise InvadersError("the player name must not be empty")

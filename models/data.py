@@ -1,12 +1,14 @@
 """Agent-step samples from recordings, for behavioural cloning, GAIL and the discriminator.
 
 A recording is turned into the agent's view by re-simulating it through the project's agent
-environment (:meth:`collector.recording.Episode.agent_observations`), never by a second copy of
-the preprocessing. Each episode's observations are kept as their newest 84x84 frame only
-(a 4-frame stack repeats each frame 4 times) in a ``.npy`` cache that is memory-mapped, so a
-dataset streams from disk instead of holding every frame in memory. Stacks are rebuilt on access
-exactly as ``FrameStackObservation(padding_type="zero")`` builds them; a test checks byte
-equality with the environment's own observations.
+environment (:meth:`collector.recording.Episode.agent_observations`), or, for imported and
+frames-only episodes, by running its stored frames through that environment's own wrappers
+(:mod:`collector.frames_view`); never by a second copy of the preprocessing. Each episode's
+observations are kept as their newest 84x84 frame only (a 4-frame stack repeats each frame 4
+times) in a ``.npy`` cache that is memory-mapped, so a dataset streams from disk instead of
+holding every frame in memory. Stacks are rebuilt on access exactly as
+``FrameStackObservation(padding_type="zero")`` builds them; a test checks byte equality with
+the environment's own observations.
 """
 
 from __future__ import annotations
@@ -168,12 +170,9 @@ class RecordingDataset:
                 selected.extend((f, i, digest) for i in eps)
         if not selected:
             raise InvadersError(f"no recorded episodes match in {', '.join(map(str, paths))}")
-        cfg = self.env_config
-        if cfg.decision_interval != cfg.frame_skip:
-            raise InvadersError(
-                "these recordings' decision interval differs from the agent's "
-                "frame skip, so they have no agent view"
-            )
+        # Episodes the emulator cannot rebuild (imported, frames-only, or actions changing inside
+        # an agent step) get their observations from stored frames through the same wrappers;
+        # Episode.agent_observations says so in one sentence where neither is possible.
         order = np.random.default_rng(split_seed).permutation(len(selected))
         n_val = round(val_fraction * len(selected))
         if val_fraction > 0 and len(selected) >= 2:

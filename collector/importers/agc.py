@@ -1,0 +1,140 @@
+"""Import the Atari Grand Challenge dataset (Kurin et al. 2017) into recordings.
+
+Published layout (the ``agc`` package of the atarigrandchallenge repository reads it so)::
+
+    ROOT/trajectories/spaceinvaders/<id>.txt     line 1: metadata; line 2: the header
+                                                 "frame,reward,score,terminal, action";
+                                                 then one row per emulator frame (60 Hz, no
+                                                 frame skip), spaces allowed around fields
+    ROOT/screens/spaceinvaders/<id>/<n>.png      n = 1, 2, ...: the screen of row n - 1
+
+Rows count from 0 and screens from 1, so row ``r`` is shown ``<r + 1>.png`` (the screen the
+player saw when taking row ``r``'s action). Actions are ALE's 18-action indices. The release
+was played in the browser on javatari.js, not ALE, and has no seeds and no player ids; the
+replay check tells which episodes ALE reproduces anyway.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from collector.errors import InvadersError
+from collector.importers.common import SourceEpisode, Trial, decode_png
+
+DATASET = "Atari Grand Challenge"
+GAME = "spaceinvaders"
+HEADER = ["frame", "reward", "score", "terminal", "action"]
+FRAME_RATE = 60.0
+
+
+def _paths(root: Path) -> tuple[Path, Path]:
+    trajs, screens = root / "trajectories" / GAME, root / "screens" / GAME
+    if not trajs.is_dir():
+        raise InvadersError(
+            f"{root} is not an Atari Grand Challenge folder: it has no trajectories/{GAME}/"
+        )
+    if not screens.is_dir():
+        raise InvadersError(f"{root} has trajectories/{GAME}/ but no screens/{GAME}/")
+    return trajs, screens
+
+
+def read_trajectory(path: Path) -> tuple[str, np.ndarray]:
+    """``(metadata line, int64 rows (R, 5) frame, reward, score, terminal, action)``."""
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvadersError(f"cannot read {path} ({exc})") from None
+    if len(lines) < 2:
+        raise InvadersError(f"{path} is too short: a metadata line and a header come first")
+    header = lines[1].replace(" ", "").split(",")
+    if header != HEADER:
+        raise InvadersError(
+            f"{path} line 2: the header is {lines[1]!r}, not 'frame,reward,score,terminal, action'"
+        )
+    rows = []
+    for n, line in enumerate(lines[2:], start=3):
+        if not line.strip():
+            continue
+        fields = line.replace(" ", "").split(",")
+        try:
+            if len(fields) != len(HEADER):
+                raise ValueError
+            rows.append([int(x) for x in fields])
+        except ValueError:
+            raise InvadersError(
+                f"{path} line {n}: {line!r} is not five integers frame,reward,score,terminal,action"
+            ) from None
+        if rows[-1][0] != len(rows) - 1:
+            raise InvadersError(
+                f"{path} line {n}: frame {rows[-1][0]} where frame {len(rows) - 1} was expected"
+            )
+        if rows[-1][3] not in (0, 1):
+            raise InvadersError(f"{path} line {n}: terminal must be 0 or 1, not {rows[-1][3]}")
+    if not rows:
+        raise InvadersError(f"{path} has no rows after its header")
+    return lines[0], np.array(rows, dtype=np.int64)
+
+
+def _episode(traj_id: str, txt: Path, screens: Path) -> Iterator[SourceEpisode]:
+    _meta, rows = read_trajectory(txt)
+
+    def screen(r: int) -> np.ndarray:
+        png = screens / traj_id / f"{r + 1}.png"
+        try:
+            data = png.read_bytes()
+        except OSError:
+            raise InvadersError(
+                f"{png} is missing: the screen of {txt} line {r + 3} (frame {r})"
+            ) from None
+        return decode_png(data, str(png))
+
+    yield SourceEpisode(
+        name=traj_id,
+        full_actions=rows[:, 4],
+        rewards=rows[:, 1],
+        frame_ids=rows[:, 0],
+        times=rows[:, 0] / FRAME_RATE,
+        terminated=bool(rows[:, 3].any()),
+        screen=screen,
+        where=lambda r: f"{txt} line {r + 3}",
+        attrs={"source_trajectory": traj_id, "source_final_score": int(rows[-1, 2])},
+        columns={"source_score": rows[:, 2].astype(np.int32)},
+    )
+
+
+def trials(root: str | os.PathLike) -> list[Trial]:
+    """One trial per trajectory file, in id order."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InvadersError(f"{root}: no such folder (expected the unpacked dataset)")
+    trajs, screens = _paths(root)
+    files = sorted(trajs.glob("*.txt"), key=lambda p: (len(p.stem), p.stem))
+    if not files:
+        raise InvadersError(f"{trajs} holds no trajectories (*.txt)")
+    out = []
+    for txt in files:
+        traj_id = txt.stem
+        try:
+            meta = txt.open().readline().strip()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InvadersError(f"cannot read {txt} ({exc})") from None
+        out.append(
+            Trial(
+                name=f"agc_{GAME}_{traj_id}",
+                player=f"agc-{traj_id}",  # the release has no player ids
+                attrs={
+                    "dataset": DATASET,
+                    # the release's folder name (e.g. atari_v1): the release has no version field
+                    "dataset_version": root.resolve().name,
+                    "source_trajectory": traj_id,
+                    "source_metadata": meta,
+                    "source_path": str(txt),
+                },
+                episodes=lambda traj_id=traj_id, txt=txt: _episode(traj_id, txt, screens),
+            )
+        )
+    return out

@@ -1,0 +1,361 @@
+"""What every importer of a public human dataset shares: the action mapping, the replay check,
+and writing one recording per source trial (format 1.1, README "Public human datasets").
+
+Both sources log one row per emulator frame with the screen *shown* on that row (the frame before
+the row's action). So for a source episode of ``R`` rows, the recording holds ``R - 1`` frames:
+``reset_frame`` is row 0's screen, and frame ``i`` (row ``i``'s action, reward) is followed by row
+``i + 1``'s screen. The last row's action is dropped: no screen shows what it did.
+
+Each episode is re-simulated in ale-py from a reset (Space Invaders' reset does not depend on
+the seed with sticky actions off, so the missing seed does not matter; a test checks it) with
+the mapped actions, comparing every screen and reward. If all match, the episode is a verified
+recording with the emulator's RAM, lives and frame numbers; if not, it is kept frames-only
+(``replayable = False``, ``first_mismatch`` = the first differing frame, -1 for the reset screen).
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+from collector.env import (
+    ACTION_NAMES,
+    RAM_SIZE,
+    SCREEN_SHAPE,
+    EnvConfig,
+    FrameStepper,
+    screen_hash,
+)
+from collector.errors import InvadersError
+from collector.recording import EPISODES, Recording, agent_step_rewards, episode_name
+from collector.schema import (
+    CHECKPOINT_EVERY,
+    CHUNK_FRAMES,
+    FRAME_COMPRESSION_LEVEL,
+    RESET_FRAME,
+    SCHEMA_MINOR,
+    make_header,
+)
+
+#: ALE's full action set, in ALE's order: the index both datasets log.
+FULL_ACTION_NAMES: tuple[str, ...] = (
+    "NOOP", "FIRE", "UP", "RIGHT", "LEFT", "DOWN", "UPRIGHT", "UPLEFT", "DOWNRIGHT",
+    "DOWNLEFT", "UPFIRE", "RIGHTFIRE", "LEFTFIRE", "DOWNFIRE", "UPRIGHTFIRE", "UPLEFTFIRE",
+    "DOWNRIGHTFIRE", "DOWNLEFTFIRE",
+)  # fmt: skip
+
+
+def _minimal(name: str) -> int:
+    """Space Invaders reads only left, right and fire: drop UP/DOWN from a full action's name."""
+    fire = "FIRE" in name
+    move = "RIGHT" if "RIGHT" in name else ("LEFT" if "LEFT" in name else "")
+    return ACTION_NAMES.index((move + ("FIRE" if fire else "")) or "NOOP")
+
+
+#: Full (18) action index -> Space Invaders action (6). A test checks that both drive the
+#: emulator identically.
+FULL_TO_MINIMAL = np.array([_minimal(n) for n in FULL_ACTION_NAMES], dtype=np.uint8)
+
+#: The env config of every imported recording: one row per emulator frame and a person free to
+#: change action on any frame (``decision_interval=1``); the agent still steps 4 frames.
+IMPORT_CONFIG = EnvConfig(decision_interval=1)
+
+
+def map_actions(full: np.ndarray, where: Callable[[int], str]) -> np.ndarray:
+    """Map full-set actions ``(N,)`` to the 6 Space Invaders actions; ``where(i)`` names row i."""
+    full = np.asarray(full, dtype=np.int64)
+    bad = np.flatnonzero((full < 0) | (full >= len(FULL_ACTION_NAMES)))
+    if bad.size:
+        raise InvadersError(
+            f"{where(int(bad[0]))}: action {full[bad[0]]} is outside ALE's 18-action set"
+        )
+    return FULL_TO_MINIMAL[full]
+
+
+def decode_png(data: bytes, where: str) -> np.ndarray:
+    """A PNG's pixels as uint8 RGB ``(210, 160, 3)`` (lossless), or one clear error."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InvadersError(f"{where} is not a readable PNG image")
+    if img.shape != SCREEN_SHAPE:
+        raise InvadersError(
+            f"{where} is {img.shape[1]}x{img.shape[0]}, not an Atari screen 160x210"
+        )
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def encode_png(rgb: np.ndarray) -> bytes:
+    """uint8 RGB ``(H, W, 3)`` as PNG bytes (for writing fixtures in a source's layout)."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise InvadersError("cannot encode a PNG")
+    return buf.tobytes()
+
+
+@dataclass
+class SourceEpisode:
+    """One episode as a source logs it: ``R`` rows, one per emulator frame.
+
+    ``screen(r)`` returns the RGB screen shown on row ``r`` (before its action). ``columns`` are
+    extra per-row arrays kept as they are (first ``R - 1`` rows); ``ragged`` maps a name to
+    ``(values (M, ...), offsets (R + 1,))``: row ``r`` owns ``values[offsets[r]:offsets[r+1]]``.
+    """
+
+    name: str
+    full_actions: np.ndarray  # int (R,): ALE full-set index per row
+    rewards: np.ndarray  # int (R,): game reward of each row's frame
+    frame_ids: np.ndarray  # int (R,): the source's frame number of each row
+    times: np.ndarray  # float (R,): seconds since the episode's first row
+    terminated: bool
+    screen: Callable[[int], np.ndarray]
+    where: Callable[[int], str]  # names the file and line of row r, for error messages
+    attrs: dict[str, object] = field(default_factory=dict)
+    columns: dict[str, np.ndarray] = field(default_factory=dict)
+    ragged: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.full_actions)
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One source trial -> one recording file."""
+
+    name: str  # output file stem
+    player: str
+    attrs: dict[str, object]  # root attributes: dataset, version, source ids
+    episodes: Callable[[], Iterator[SourceEpisode]]
+
+
+@dataclass
+class ImportedEpisode:
+    frames: int
+    replayable: bool
+    first_mismatch: int | None
+    off_step_share: float
+
+
+# --------------------------------------------------------------------------------------------
+# One episode: write frames while re-simulating
+# --------------------------------------------------------------------------------------------
+def write_episode(
+    group: h5py.Group, src: SourceEpisode, stepper: FrameStepper, config: EnvConfig
+) -> ImportedEpisode:
+    """Write ``src`` into ``group`` (an empty episode group), checking it against the emulator."""
+    rows = len(src)
+    if rows < 2:
+        raise InvadersError(f"{src.where(0)}: an episode needs at least two rows, it has {rows}")
+    n = rows - 1
+    actions = map_actions(src.full_actions[:n], src.where)
+    rewards = np.asarray(src.rewards[:n], dtype=np.int64)
+    if (np.abs(rewards) > np.iinfo(np.int16).max).any():
+        i = int(np.flatnonzero(np.abs(rewards) > np.iinfo(np.int16).max)[0])
+        raise InvadersError(f"{src.where(i)}: reward {rewards[i]} is out of range")
+
+    reset = src.screen(0)
+    stepper.reset(0)
+    matching = np.array_equal(stepper.screen(), reset)
+    first_mismatch: int | None = None if matching else RESET_FRAME
+    reset_ram = stepper.ram.copy()
+    reset_lives = stepper.lives
+    ram = np.empty((n, RAM_SIZE), np.uint8)
+    lives = np.empty(n, np.uint8)
+    frame_number = np.empty(n, np.int32)
+
+    frames = group.create_dataset(
+        "frames",
+        shape=(n, *SCREEN_SHAPE),
+        dtype=np.uint8,
+        chunks=(CHUNK_FRAMES, *SCREEN_SHAPE),
+        compression="gzip",
+        compression_opts=FRAME_COMPRESSION_LEVEL,
+    )
+    checkpoints = [(RESET_FRAME, screen_hash(reset))]
+    block = np.empty((CHUNK_FRAMES, *SCREEN_SHAPE), np.uint8)
+    game_over = False
+    for i in range(n):
+        screen = src.screen(i + 1)
+        block[i % CHUNK_FRAMES] = screen
+        if i % CHECKPOINT_EVERY == CHECKPOINT_EVERY - 1 or i == n - 1:
+            checkpoints.append((i, screen_hash(screen)))
+        if matching:
+            reward, terminated, truncated = stepper.step(int(actions[i]))
+            ram[i], lives[i], frame_number[i] = stepper.ram, stepper.lives, stepper.frame_number
+            ended_early = (terminated or truncated) and i < n - 1
+            game_over = bool(terminated)
+            if reward != rewards[i] or ended_early or not np.array_equal(stepper.screen(), screen):
+                matching, first_mismatch = False, i
+        if i % CHUNK_FRAMES == CHUNK_FRAMES - 1 or i == n - 1:
+            start = i - i % CHUNK_FRAMES
+            frames[start : i + 1] = block[: i + 1 - start]
+
+    _column(group, "actions", actions.astype(np.uint8))
+    _column(group, "source_actions", np.asarray(src.full_actions[:n], dtype=np.uint8))
+    _column(group, "keys", np.zeros(n, np.uint8))
+    _column(group, "rewards", rewards.astype(np.int16))
+    _column(group, "time", np.asarray(src.times[:n], dtype=np.float64))
+    _column(group, "source_frame_ids", np.asarray(src.frame_ids[:n], dtype=np.int64))
+    for name, values in src.columns.items():
+        _column(group, name, np.asarray(values[:n]))
+    for name, (values, offsets) in src.ragged.items():
+        _column(group, name, np.asarray(values[: offsets[n]]))
+        _column(group, f"{name}_offsets", np.asarray(offsets[: n + 1], dtype=np.int64))
+    group.create_dataset("reset_frame", data=reset)
+    group.create_dataset("checkpoint_frames", data=np.array([c for c, _ in checkpoints], "<i4"))
+    group.create_dataset(
+        "checkpoint_hashes",
+        data=np.frombuffer(b"".join(h for _, h in checkpoints), np.uint8).reshape(-1, 16),
+    )
+    if matching:
+        _column(group, "ram", ram)
+        _column(group, "lives", lives)
+        _column(group, "frame_number", frame_number)
+        group.create_dataset("reset_ram", data=reset_ram)
+        lives_or_none: np.ndarray | None = lives
+    else:
+        # No emulator state exists for these frames: store the source's frame numbers only.
+        _column(group, "frame_number", np.asarray(src.frame_ids[:n], dtype=np.int32))
+        lives_or_none = None
+        reset_lives = 3  # every Space Invaders game starts with 3 lives
+    _raw, shaped = agent_step_rewards(rewards, lives_or_none, reset_lives, config)
+    k = config.frame_skip
+    step_first = actions[np.arange(n) - np.arange(n) % k]
+    a = group.attrs
+    a.update(src.attrs)
+    a["seed"] = 0  # no seed was released; ALE's Space Invaders reset ignores it
+    a["reset_lives"] = int(reset_lives)
+    a["score"] = int(rewards.sum())
+    a["shaped_score"] = float(shaped.sum())
+    a["length"] = n
+    a["agent_steps"] = len(shaped)
+    # The source's terminal flag belongs to its last row, whose frame is not stored; a verified
+    # episode ends as the emulator says it does after its last stored frame.
+    a["terminated"] = game_over if matching else bool(src.terminated)
+    a["source_terminal"] = bool(src.terminated)
+    a["truncated"] = False
+    a["complete"] = True
+    a["replayable"] = bool(matching)
+    if first_mismatch is not None:
+        a["first_mismatch"] = int(first_mismatch)
+    a["source_rows"] = rows
+    #: Share of frames whose action differs from their agent step's first frame (the action an
+    #: agent-step dataset keeps): what the 4-frame agent view loses of a 60 Hz player.
+    a["off_step_action_share"] = float(np.mean(actions != step_first))
+    return ImportedEpisode(n, bool(matching), first_mismatch, float(a["off_step_action_share"]))
+
+
+def _column(group: h5py.Group, name: str, arr: np.ndarray) -> None:
+    kw = dict(chunks=True, compression="gzip", shuffle=arr.dtype.itemsize > 1) if arr.size else {}
+    group.create_dataset(name, data=arr, **kw)
+
+
+# --------------------------------------------------------------------------------------------
+# One trial -> one file, atomically
+# --------------------------------------------------------------------------------------------
+def write_trial(trial: Trial, out: Path, source: str) -> list[ImportedEpisode]:
+    """Import ``trial`` into the recording ``out`` (written to a temporary name, then renamed)."""
+    header = make_header(IMPORT_CONFIG, source, trial.player)
+    header.update(trial.attrs)
+    header["schema_minor"] = SCHEMA_MINOR
+    header["has_frames"] = True
+    header["finalised"] = "import"
+    header["import_command"] = shlex.join(["invaders", *sys.argv[1:]])
+    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    results: list[ImportedEpisode] = []
+    stepper = FrameStepper(IMPORT_CONFIG)
+    try:
+        with h5py.File(tmp, "w") as f:
+            for key, value in header.items():
+                f.attrs[key] = value
+            root = f.create_group(EPISODES)
+            for i, src in enumerate(trial.episodes()):
+                results.append(
+                    write_episode(root.create_group(episode_name(i)), src, stepper, IMPORT_CONFIG)
+                )
+            f.attrs["episode_count"] = len(results)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        Recording(tmp).close()  # what we wrote must read back
+        os.replace(tmp, out)
+    except OSError as exc:
+        raise InvadersError(f"cannot write {out}: {exc.strerror or exc}") from None
+    finally:
+        stepper.close()
+        if tmp.exists():
+            tmp.unlink()
+    return results
+
+
+def _already_imported(out: Path) -> bool:
+    try:
+        with Recording(out) as rec:
+            return rec.metadata.get("finalised") == "import"
+    except InvadersError:
+        return False
+
+
+def run_import(
+    trials: list[Trial], out_dir: str | os.PathLike, source: str, *, overwrite: bool = False
+) -> dict[str, int]:
+    """Import every trial into ``out_dir/<trial>.h5`` with progress; returns the counts.
+
+    Restartable per trial: a trial whose file exists and reads back is skipped (``overwrite``
+    re-imports it); an interrupted trial leaves nothing behind.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InvadersError(f"--out {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvadersError(f"cannot create the folder {out}: {exc.strerror}") from None
+    counts = {"trials": 0, "skipped": 0, "episodes": 0, "replayable": 0, "frames_only": 0}
+    counts["frames"] = 0
+    t0 = time.perf_counter()
+    for k, trial in enumerate(trials, 1):
+        path = out / f"{trial.name}.h5"
+        if path.exists():
+            if not path.is_file():
+                raise InvadersError(f"{path} exists and is not a regular file")
+            if not overwrite and _already_imported(path):
+                counts["skipped"] += 1
+                print(f"[{k}/{len(trials)}] {path.name}: already imported, skipped", flush=True)
+                continue
+            if not overwrite:
+                raise InvadersError(f"{path} exists and is not an import; pass --overwrite")
+        results = write_trial(trial, path, source)
+        counts["trials"] += 1
+        counts["episodes"] += len(results)
+        counts["replayable"] += sum(r.replayable for r in results)
+        counts["frames_only"] += sum(not r.replayable for r in results)
+        counts["frames"] += sum(r.frames for r in results)
+        elapsed = time.perf_counter() - t0
+        rate = counts["frames"] / elapsed if elapsed else 0.0
+        done = counts["trials"]
+        eta = elapsed / done * (len(trials) - k) if done else 0.0
+        kinds = ", ".join(
+            "replayable"
+            if r.replayable
+            else f"frames-only (first mismatch at frame {r.first_mismatch})"
+            for r in results
+        )
+        print(
+            f"[{k}/{len(trials)}] {path.name}: {sum(r.frames for r in results)} frames, "
+            f"{kinds}  [{rate:,.0f} frames/s, ETA {eta:,.0f} s]",
+            flush=True,
+        )
+    print(
+        f"imported {counts['trials']} trials ({counts['skipped']} already there): "
+        f"{counts['episodes']} episodes, {counts['replayable']} replayable, "
+        f"{counts['frames_only']} frames-only, {counts['frames']} frames -> {out}"
+    )
+    return counts
