@@ -578,16 +578,18 @@ class Episode:
         wrappers (:mod:`collector.frames_view`).
         """
         cfg = self.recording.env_config
-        if self.has_frames and (not self.replayable or cfg.decision_interval != cfg.frame_skip):
+        emulatable = self.replayable and self.actions_held_per_step()
+        if not emulatable and self.has_frames:
             from collector.frames_view import frames_agent_observations
 
             yield from frames_agent_observations(self.reset_frame(), self.frames, cfg, final=final)
             return
-        if cfg.decision_interval != cfg.frame_skip:
+        if not emulatable:
             raise InvadersError(
-                f"{self.recording.path} was recorded with decision interval "
-                f"{cfg.decision_interval} but the agent repeats actions {cfg.frame_skip} frames: "
-                "no agent view exists"
+                f"{self.recording.path} episode {self.name} changes action inside agent steps "
+                f"of {cfg.frame_skip} frames and has no frames: no agent view exists"
+                if self.replayable
+                else f"{self.recording.path} episode {self.name} is frames-only without frames"
             )
         self.recording.check_rom()
         env = make_agent_env(cfg)
@@ -610,6 +612,13 @@ class Episode:
         #: Frame of the first mismatch with the emulator (-1: the reset screen), or ``None``.
         mismatch = a.get("first_mismatch")
         self.first_mismatch = None if mismatch is None else int(mismatch)
+
+    def actions_held_per_step(self) -> bool:
+        """Whether every agent step of ``frame_skip`` frames applies one action (so the agent env
+        re-simulates the episode exactly)."""
+        a, k = self.actions, self.recording.env_config.frame_skip
+        i = np.arange(len(a))
+        return bool(np.array_equal(a, a[i - i % k]))
 
     def reset_frame(self) -> np.ndarray:
         """uint8 ``(210, 160, 3)``: the screen before frame 0 (stored, or re-simulated)."""

@@ -250,7 +250,7 @@ def test_atari_head_malformed_row_names_file_and_line(tmp_path, head_zip):
 
 
 # -- training and evaluation on imported folders ---------------------------------------------------
-def test_train_bc_and_gail_on_an_imported_folder(tmp_path, agc_out, head_out):
+def test_train_and_evaluate_on_imported_folders(tmp_path, agc_out, head_out):
     cache = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
     for data in (agc_out, head_out):
         r = run_cli(
@@ -263,3 +263,10 @@ def test_train_bc_and_gail_on_an_imported_folder(tmp_path, agc_out, head_out):
         "--steps", "40", "--g-steps", "1", "--val-every", "1", env=cache,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
+    r = run_cli(
+        "evaluate", "--data", str(agc_out), "--agent", str(tmp_path / f"bc{agc_out.name}"),
+        "--episodes", "1", "--envs", "1", "--out", str(tmp_path / "eval"), env=cache,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    table = (tmp_path / "eval" / "table.csv").read_text().splitlines()
+    assert len(table) == 3 and table[1].startswith("human")  # header, the human data, the agent
