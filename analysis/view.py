@@ -104,7 +104,8 @@ class Stream:
         return {
             "actions": view.actions,
             "score": np.cumsum(ep.rewards, dtype=np.int64)[ends],
-            "lives": ep.lives[ends],
+            # frames-only imports do not know the lives: -1
+            "lives": ep.lives[ends] if ep.lives is not None else np.full(len(ends), -1),
             "frames": ends,
         }
 
@@ -168,7 +169,8 @@ def stream_view(
                     continue
                 rr.log(f"{name}/frame", rr.Image(frames[name][int(d["frames"][k])]))
                 rr.log(f"plots/score/{name}", rr.Scalars(float(d["score"][k])))
-                rr.log(f"plots/lives/{name}", rr.Scalars(float(d["lives"][k])))
+                if d["lives"][k] >= 0:  # -1: unknown (a frames-only import)
+                    rr.log(f"plots/lives/{name}", rr.Scalars(float(d["lives"][k])))
                 rr.log(f"plots/action/{name}", rr.Scalars(float(d["actions"][k])))
                 rr.log(f"{name}/action", rr.TextLog(ACTION_NAMES[int(d["actions"][k])]))
             if agent_probs is not None and k < len(agent_probs):

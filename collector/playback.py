@@ -120,7 +120,7 @@ class Playback:
             (f"Frame  {i + 1} / {ep.length}", 28, TEXT),
             (f"Time  {int(t) // 60:02d}:{t % 60:05.2f}", 28, TEXT),
             (f"Score  {int(score[i]) if ep.length else 0}", 36, TEXT),
-            (f"Lives  {int(ep.lives[i]) if ep.length else ep.reset_lives}", 28, TEXT),
+            (f"Lives  {_lives_text(ep, i)}", 28, TEXT),
             (f"Action  {ACTION_NAMES[int(ep.actions[i])] if ep.length else '-'}", 28, TEXT),
             (f"Keys  {_keys_text(keys)}", 22, DIM),
             (f"Speed  x{self.speed:g}{'  (paused)' if self.paused else ''}", 28, TEXT),
@@ -144,3 +144,11 @@ def _keys_text(bits: int) -> str:
     ]
     held = [n for bit, n in names if bits & bit]
     return " ".join(held) if held else "-"
+
+
+def _lives_text(ep, i: int) -> str:
+    """Lives after frame ``i``; frames-only imports do not know them."""
+    lives = ep.lives
+    if lives is None:
+        return "?"
+    return str(int(lives[i]) if ep.length else ep.reset_lives)
