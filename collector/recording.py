@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -372,9 +372,17 @@ def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalC
     if out.exists() and not overwrite:
         raise InvadersError(f"{out} already exists; pass --overwrite to replace it")
     contents = read_journal(journal)
+    write_atomically(out, lambda tmp: write_hdf5(contents, tmp, how))
+    journal.unlink()
+    return contents
+
+
+def write_atomically(out: Path, write: Callable[[Path], object]) -> None:
+    """``write(tmp)`` a recording to a temporary sibling of ``out``, fsync it, check that it reads
+    back, and rename it to ``out``; on any failure nothing is left behind."""
     tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
     try:
-        write_hdf5(contents, tmp, how)
+        write(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         Recording(tmp).close()  # what we wrote must read back
@@ -385,8 +393,6 @@ def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalC
         if tmp.exists():
             tmp.unlink()
     _fsync_dir(out.parent)
-    journal.unlink()
-    return contents
 
 
 def _fsync_dir(folder: Path) -> None:

@@ -36,7 +36,13 @@ from collector.env import (
     screen_hash,
 )
 from collector.errors import InvadersError
-from collector.recording import EPISODES, Recording, agent_step_rewards, episode_name
+from collector.recording import (
+    EPISODES,
+    Recording,
+    agent_step_rewards,
+    episode_name,
+    write_atomically,
+)
 from collector.schema import (
     CHECKPOINT_EVERY,
     CHUNK_FRAMES,
@@ -269,29 +275,23 @@ def write_trial(trial: Trial, out: Path, source: str) -> list[ImportedEpisode]:
     header["has_frames"] = True
     header["finalised"] = "import"
     header["import_command"] = shlex.join(["invaders", *sys.argv[1:]])
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
     results: list[ImportedEpisode] = []
-    stepper = FrameStepper(IMPORT_CONFIG)
-    try:
+
+    def write(tmp: Path) -> None:
         with h5py.File(tmp, "w") as f:
             for key, value in header.items():
                 f.attrs[key] = value
             root = f.create_group(EPISODES)
             for i, src in enumerate(trial.episodes()):
-                results.append(
-                    write_episode(root.create_group(episode_name(i)), src, stepper, IMPORT_CONFIG)
-                )
+                group = root.create_group(episode_name(i))
+                results.append(write_episode(group, src, stepper, IMPORT_CONFIG))
             f.attrs["episode_count"] = len(results)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        Recording(tmp).close()  # what we wrote must read back
-        os.replace(tmp, out)
-    except OSError as exc:
-        raise InvadersError(f"cannot write {out}: {exc.strerror or exc}") from None
+
+    stepper = FrameStepper(IMPORT_CONFIG)
+    try:
+        write_atomically(out, write)
     finally:
         stepper.close()
-        if tmp.exists():
-            tmp.unlink()
     return results
 
 
