@@ -814,5 +814,6 @@ def episode_summary(ep: Episode) -> dict[str, object]:
         "length": ep.length,
         "agent_steps": ep.agent_steps,
         "status": status,
+        "replayable": ep.replayable,
         "actions": {name: int(c) for name, c in zip(ACTION_NAMES, counts, strict=True)},
     }

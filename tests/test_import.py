@@ -3,6 +3,8 @@ ale-py screens), frames-derived observations, and training on imported folders."
 
 from __future__ import annotations
 
+import json
+import tarfile
 import zipfile
 
 import ale_py
@@ -229,10 +231,37 @@ def test_atari_head_import_keeps_gaze_durations_and_subjects(head_zip, head_out)
                 got = xy[offsets[r] : offsets[r + 1]].reshape(-1)
                 np.testing.assert_allclose(got, want_gaze, rtol=1e-6)
             assert g.attrs["source_episode_id"] == 0
+        # 20 Hz semi-frame-by-frame rows are still emulator frames: agent step j = rows 4j..4j+3
+        ep = rec[0]
+        obs = list(ep.agent_observations())
+        assert len(obs) == ep.agent_steps == 24
+        assert np.array_equal(ep.agent_view().actions, ep.actions[::4])
+        with zipfile.ZipFile(head_zip) as zf, h5py.File(rec.path, "r", locking=False) as f:
+            frame_ids = f["episodes/000/source_frame_ids"][()]
+            assert np.array_equal(frame_ids, [int(r[0].rsplit("_", 1)[1]) for r in rows[:96]])
+            # stored frame i is the PNG of row i + 1
+            member = zf.open("spaceinvaders/101_S1_1_x.tar.bz2")
+            with tarfile.open(fileobj=member, mode="r|*") as tar:
+                pngs = {m.name: tar.extractfile(m).read() for m in tar if m.isfile()}
+        png = pngs[f"101_S1_1_x/{rows[8][0]}.png"]
+        assert np.array_equal(ep.frames[7], decode_png(png, "x"))
     with Recording(head_out / "atari-head_102_S2_2_x.h5") as rec:
         # a saved-state start: the reset screen already differs
         assert not rec[0].replayable and rec[0].first_mismatch == -1
         assert rec.metadata["source_load_trial"] == "1"
+
+
+def test_atari_head_from_an_unpacked_folder_with_meta_data_beside_it(tmp_path, head_zip):
+    with zipfile.ZipFile(head_zip) as zf:
+        zf.extractall(tmp_path / "unpacked")
+    r = run_cli("import", "atari-head", str(tmp_path / "unpacked"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 0, r.stderr
+    assert "3 episodes, 2 replayable, 1 frames-only" in r.stdout
+    with Recording(tmp_path / "o" / "atari-head_102_S2_2_x.h5") as rec:
+        assert rec.player == "S102" and rec.metadata["dataset_version"] == "unpacked"
+    r = run_cli("inspect", str(tmp_path / "o"), "--json")
+    rows = json.loads(r.stdout)["episodes"]
+    assert [e["replayable"] for e in rows] == [True, True, False]
 
 
 def test_atari_head_malformed_row_names_file_and_line(tmp_path, head_zip):
