@@ -182,6 +182,21 @@ def test_agent_steps_of_60hz_rows(agc_out):
         assert np.array_equal(obs[j][:-1], obs[j - 1][1:])
 
 
+def test_agc_rows_after_the_last_screen_are_cut(tmp_path, agc_dir):
+    import shutil
+
+    cut = tmp_path / "cut"
+    shutil.copytree(agc_dir, cut)
+    for n in (179, 180, 181):
+        (cut / f"screens/spaceinvaders/1/{n}.png").unlink()
+    r = run_cli("import", "agc", str(cut), "--out", str(tmp_path / "o"), "--limit", "1")
+    assert r.returncode == 0, r.stderr
+    with Recording(tmp_path / "o" / "agc_spaceinvaders_1.h5") as rec:
+        ep = rec[0]
+        assert ep.length == 177 and ep.attrs["source_rows_without_screen"] == 3
+        assert ep.replayable
+
+
 def test_agc_bad_input_is_one_sentence(tmp_path, agc_dir):
     import shutil
 

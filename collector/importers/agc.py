@@ -81,6 +81,16 @@ def read_trajectory(path: Path) -> tuple[str, np.ndarray]:
 
 def _episode(traj_id: str, txt: Path, screens: Path) -> Iterator[SourceEpisode]:
     _meta, rows = read_trajectory(txt)
+    # The agc loader counts an episode's screens rather than its rows: a trajectory whose last
+    # rows have no screen is cut after its last screen (a screen missing inside is an error).
+    folder = screens / traj_id
+    shown = len(rows)
+    while shown > 0 and not (folder / f"{shown}.png").exists():
+        shown -= 1
+    if shown == 0:
+        raise InvadersError(f"{folder} holds none of the screens of {txt}")
+    cut = len(rows) - shown
+    rows = rows[:shown]
 
     def screen(r: int) -> np.ndarray:
         png = screens / traj_id / f"{r + 1}.png"
@@ -101,7 +111,11 @@ def _episode(traj_id: str, txt: Path, screens: Path) -> Iterator[SourceEpisode]:
         terminated=bool(rows[:, 3].any()),
         screen=screen,
         where=lambda r: f"{txt} line {r + 3}",
-        attrs={"source_trajectory": traj_id, "source_final_score": int(rows[-1, 2])},
+        attrs={
+            "source_trajectory": traj_id,
+            "source_final_score": int(rows[-1, 2]),
+            "source_rows_without_screen": cut,
+        },
         columns={"source_score": rows[:, 2].astype(np.int32)},
     )
 
