@@ -97,6 +97,16 @@ def test_rgb_raw_view_of_an_imported_frames_only_folder(tmp_path, monkeypatch):
         assert env.spec.id == ENV_IDS["rgb"] and env.observation_space.shape == (210, 160, 3)
     finally:
         env.close()
+    # the agent view of a frames-only episode comes from its frames, through the agent wrappers
+    r, root = _export(tmp_path, tmp_path / "imp", "humans/agc-agent-v1")
+    assert r.returncode == 0, r.stderr
+    mep = next(minari.MinariDataset(root / "humans" / "agc-agent-v1" / "data").iterate_episodes())
+    with Recording(tmp_path / "imp" / "agc_spaceinvaders_7.h5") as rec:
+        obs = np.stack(list(rec[0].agent_observations(final=True)))
+        assert mep.observations.shape == (rec[0].agent_steps + 1, 4, 84, 84)
+        assert np.array_equal(mep.observations, obs)
+        # a frames-only episode ends as the source says: AGC's last row is terminal
+        assert rec[0].terminated and mep.terminations[-1] and not mep.truncations[-1]
 
 
 def test_export_refuses_an_existing_dataset_and_bad_ids(tmp_path, recording_path):
