@@ -7,6 +7,7 @@ panel (the HUD) on its right. Nothing here steps the game or touches files.
 from __future__ import annotations
 
 import os
+import sys
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
@@ -25,6 +26,36 @@ WARN = (255, 170, 40)
 RECORD_RED = (230, 40, 40)
 
 
+#: SDL drivers that draw nowhere: a person would face an invisible game.
+INVISIBLE_DRIVERS = ("offscreen", "dummy")
+
+
+def _refuse(why: str) -> None:
+    raise InvadersError(
+        f"there is no display for the game window ({why}); run on a desktop, or under "
+        "Xvfb (xvfb-run invaders ...)"
+    )
+
+
+def _check_display_is_set() -> None:
+    """On Linux, without DISPLAY or WAYLAND_DISPLAY, refuse before SDL prints its own noise."""
+    if os.environ.get("SDL_VIDEODRIVER") or not sys.platform.startswith("linux"):
+        return
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        _refuse("DISPLAY is not set")
+
+
+def _check_visible_driver() -> None:
+    """Refuse a window nobody can see, unless the driver was asked for by name (the tests and
+    screenshots set ``SDL_VIDEODRIVER=dummy``). Without a usable display SDL falls back to its
+    ``offscreen`` driver silently."""
+    driver = pygame.display.get_driver()
+    if driver in INVISIBLE_DRIVERS and os.environ.get("SDL_VIDEODRIVER", "") != driver:
+        pygame.display.quit()
+        display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        _refuse(f"the display {display} cannot be opened" if display else "DISPLAY is not set")
+
+
 class GameWindow:
     """A window showing a 210x160 RGB game frame at ``scale`` plus a text panel.
 
@@ -36,6 +67,7 @@ class GameWindow:
     def __init__(self, scale: int = 4, caption: str = "Space Invaders"):
         if not 1 <= scale <= 8:
             raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
+        _check_display_is_set()
         try:
             pygame.display.init()
             pygame.font.init()
@@ -43,6 +75,7 @@ class GameWindow:
             raise InvadersError(
                 f"cannot open a window ({exc}); run on a desktop, or under Xvfb"
             ) from None
+        _check_visible_driver()
         self.scale = scale
         h, w, _ = SCREEN_SHAPE
         self.game_size = (w * scale, h * scale)

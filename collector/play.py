@@ -248,7 +248,7 @@ class PlaySession:
         handler(key, getattr(event, "unicode", ""))
 
     def _key_name(self, key: int, char: str) -> None:
-        if key == pygame.K_RETURN:
+        if key in (pygame.K_RETURN, pygame.K_KP_ENTER):
             try:
                 self.player = check_player_name(self.name_buffer)
             except InvadersError:
@@ -260,9 +260,16 @@ class PlaySession:
             self.stop_requested = True
         elif key == pygame.K_BACKSPACE:
             self.name_buffer = self.name_buffer[:-1]
-        elif char and (char.isalnum() or char in "_.-") and len(self.name_buffer) < 40:
-            self.name_buffer += char
-            self.name_error = ""
+        elif char and (char.isalnum() or char in "_.-"):
+            if len(self.name_buffer) < 40:
+                self.name_buffer += char
+                self.name_error = ""
+            else:
+                self.name_error = "At most 40 characters"
+        elif char == " ":
+            self.name_error = "No spaces: use _ . or -"
+        elif char.isprintable() and char:
+            self.name_error = f"{char!r} cannot be in a name: letters, digits, _ . or -"
 
     def _key_start(self, key: int, char: str) -> None:
         if key in (pygame.K_RETURN, pygame.K_KP_ENTER):

@@ -43,8 +43,10 @@ def noframes_path(tmp_path_factory) -> Path:
 def run_cli(
     *args: str, cwd: Path | None = None, timeout: float = 120, env: dict | None = None
 ) -> subprocess.CompletedProcess:
-    """Run ``invaders ARGS`` in a fresh process, as a user would (``env`` adds variables)."""
+    """Run ``invaders ARGS`` in a fresh process, as a user would (``env`` adds variables; a
+    ``None`` value removes one)."""
     env = {**os.environ, "PYTHONWARNINGS": "ignore", **(env or {})}
+    env = {k: v for k, v in env.items() if v is not None}
     return subprocess.run(
         [sys.executable, "-m", "collector.cli", *args],
         capture_output=True,

@@ -178,17 +178,47 @@ def test_signals_and_closing_the_window_finalise_the_file(tmp_path, how):
 
 
 def test_name_is_asked_in_the_window(tmp_path):
-    typed = [key(c) for c in (pygame.K_a, pygame.K_SLASH, pygame.K_b)]
+    errors = []
+
+    def note_error(s):
+        errors.append(s.name_error)
+
     s, summary = session(
         tmp_path,
-        (in_state("name"), [*typed, key(pygame.K_RETURN)]),
+        (in_state("name"), [key(pygame.K_a), key(pygame.K_SPACE)]),
+        (in_state("name", 2), note_error),
+        (in_state("name", 3), [key(pygame.K_SLASH)]),
+        (in_state("name", 4), note_error),
+        (in_state("name", 5), [key(pygame.K_b)]),
+        (in_state("name", 6), note_error),
+        (in_state("name", 7), [key(pygame.K_KP_ENTER)]),  # the keypad's Enter submits too
         START,
         (at_frame(10), [key(pygame.K_ESCAPE)]),
         CLOSE_SUMMARY,
         player=None,
     )
-    assert s.player == "ab"  # characters that cannot name a folder are not taken
+    # a space or a character that cannot name a folder is not taken, and the screen says why
+    assert errors == [
+        "No spaces: use _ . or -",
+        "'/' cannot be in a name: letters, digits, _ . or -",
+        "",
+    ]
+    assert s.player == "ab"
     assert summary.path.parent == tmp_path / "ab"
+
+
+@pytest.mark.parametrize("display", ["", ":97"])
+def test_play_without_a_display_refuses_in_one_sentence(tmp_path, display):
+    """SDL would fall back to its invisible offscreen driver and run a game nobody sees."""
+    assert not os.path.exists(f"/tmp/.X11-unix/X{display[1:]}")
+    r = run_cli(
+        "play", "--player", "p1", "--out", str(tmp_path), timeout=60,
+        env={"SDL_VIDEODRIVER": None, "DISPLAY": display, "WAYLAND_DISPLAY": ""},
+    )  # fmt: skip
+    assert r.returncode == 2, r.stdout + r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert "no display for the game window" in last and "Xvfb" in last
+    assert "Traceback" not in r.stderr and not any(tmp_path.rglob("*"))
 
 
 def test_a_session_without_play_writes_nothing(tmp_path):
