@@ -261,6 +261,13 @@ def register_view(sub) -> None:
         default=None,
         help="agent step the --screenshot shows (default: the end)",
     )
+    p.add_argument(
+        "--timeout",
+        metavar="SECONDS",
+        type=float,
+        default=90.0,
+        help="how long --screenshot waits for the headless viewer (default %(default)g)",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     p.set_defaults(func=cmd_view)
 
@@ -283,6 +290,7 @@ def cmd_view(args: argparse.Namespace) -> int:
         grpc_port=args.grpc_port,
         screenshot=args.screenshot,
         at_step=args.at,
+        screenshot_timeout_s=args.timeout,
         max_steps=args.max_steps,
         device=resolve_device(args.device),
     )

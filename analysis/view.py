@@ -11,8 +11,10 @@ the human episode's seed when ``--agent`` is given without ``--rollout``).
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -259,6 +261,48 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
+class ViewerTimeout(RuntimeError):
+    """The headless viewer did not answer, or its picture did not settle, in time."""
+
+
+def stop_process_group(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """Stop ``proc`` (started with ``start_new_session=True``) and everything it started.
+
+    The ``rerun`` on PATH is a Python wrapper that runs the real viewer as its child; ending
+    only the wrapper leaves that viewer running. SIGTERM goes to the whole group; whatever is
+    still there after ``grace_s`` gets SIGKILL.
+    """
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        deadline = time.monotonic() + grace_s
+        while _group_alive(proc) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not _group_alive(proc):
+            break
+
+
+def _group_alive(proc: subprocess.Popen) -> bool:
+    """Whether a process of ``proc``'s group still runs (zombies, which init reaps, do not)."""
+    proc.poll()  # reap the leader
+    try:
+        os.killpg(proc.pid, 0)
+    except ProcessLookupError:
+        return False
+    if not Path("/proc/self/stat").exists():
+        return True
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            state, _ppid, pgid = stat.read_text().rsplit(")", 1)[1].split()[:3]
+        except (OSError, ValueError):
+            continue
+        if int(pgid) == proc.pid and state != "Z":
+            return True
+    return False
+
+
 def save_screenshot(
     rrd: str | Path,
     png: str | Path,
@@ -272,7 +316,9 @@ def save_screenshot(
     The viewer opens the file with its blueprint and the time cursor at ``at_step`` on the
     ``agent_step`` timeline (the end if None), paused. It needs a Vulkan driver: a GPU's, or
     Mesa's software one (Debian ``mesa-vulkan-drivers``). A viewer loads chunks lazily after it
-    opens a file, so screenshots are taken until two in a row are identical (or ``timeout_s``).
+    opens a file, so screenshots are taken until two in a row are identical; if that takes more
+    than ``timeout_s`` the error says it timed out. The viewer's whole process group is stopped
+    on every way out.
     """
     from rerun.experimental import ViewerClient  # rerun 0.41's remote control, experimental
 
@@ -294,9 +340,15 @@ def save_screenshot(
             stderr=log,
             # RUST_LOG=warn keeps the viewer's start-up notice from covering the picture.
             env={**os.environ, "RERUN_APP_ONLY": "true", "RUST_LOG": "warn"},
+            start_new_session=True,  # its own process group, stopped whole below
         )
         try:
             image = _render(ViewerClient, proc, port, Path(rrd), at_step, timeout_s)
+        except ViewerTimeout as exc:
+            raise InvadersError(
+                f"the headless rerun viewer timed out after {timeout_s:g} s ({exc}); a busy "
+                "machine renders slowly: try a longer --timeout"
+            ) from None
         except (RuntimeError, OSError, ConnectionError) as exc:
             log.seek(0)
             lines = [ln.strip() for ln in log.read().decode(errors="replace").splitlines()]
@@ -309,12 +361,7 @@ def save_screenshot(
                 f"driver, e.g. Debian's mesa-vulkan-drivers): {why}"
             ) from exc
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process_group(proc)
     png.parent.mkdir(parents=True, exist_ok=True)
     tmp = png.with_name(png.name + ".partial")
     tmp.write_bytes(image)
@@ -333,7 +380,7 @@ def _render(client_cls, proc, port: int, rrd: Path, at_step, timeout_s: float) -
             break
         except Exception:
             if time.monotonic() > deadline:
-                raise RuntimeError("the viewer did not answer") from None
+                raise ViewerTimeout("it did not answer") from None
             time.sleep(0.2)
     client.open(str(rrd.resolve()))
     if at_step is None:
@@ -344,8 +391,10 @@ def _render(client_cls, proc, port: int, rrd: Path, at_step, timeout_s: float) -
     while True:
         image = client.take_screenshot()
         shots += 1
-        if (image == previous and shots >= 3) or time.monotonic() > deadline:
+        if image == previous and shots >= 3:
             return image
+        if time.monotonic() > deadline:
+            raise ViewerTimeout("its picture was still changing")
         previous = image
         time.sleep(0.3)
 
@@ -365,6 +414,7 @@ def view(
     grpc_port: int = VIEWER_PORT,
     screenshot: str | None = None,
     at_step: int | None = None,
+    screenshot_timeout_s: float = 90.0,
     max_steps: int | None = None,
     device=None,
 ) -> int:
@@ -386,6 +436,10 @@ def view(
         raise InvadersError(f"{save} already exists; choose another --save path")
     if screenshot and Path(screenshot).exists():
         raise InvadersError(f"{screenshot} already exists; choose another --screenshot path")
+    if not (math.isfinite(screenshot_timeout_s) and screenshot_timeout_s > 0):
+        raise InvadersError(
+            f"--timeout must be a positive number of seconds, not {screenshot_timeout_s}"
+        )
     if screenshot and serve:
         raise InvadersError("--screenshot renders offline; it does not go with --serve")
     if not (save or serve or screenshot):
@@ -428,5 +482,5 @@ def view(
             _serve_until_interrupted(web_port, grpc_port, steps)
         rr.disconnect()  # flush the .rrd (or the stream) before returning
         if screenshot:
-            save_screenshot(rrd, screenshot, at_step=at_step)
+            save_screenshot(rrd, screenshot, at_step=at_step, timeout_s=screenshot_timeout_s)
     return steps

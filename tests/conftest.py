@@ -55,3 +55,33 @@ def run_cli(
         env=env,
         timeout=timeout,
     )
+
+
+def marked_env() -> dict[str, str]:
+    """An environment variable that every process a test starts inherits, down to grandchildren
+    (a viewer started by a wrapper script), so that :func:`processes_left` can find them."""
+    import uuid
+
+    return {"INVADERS_TEST_MARK": uuid.uuid4().hex}
+
+
+def processes_left(env: dict[str, str], grace_s: float = 20.0) -> list[str]:
+    """Command lines of running processes (not zombies) that carry ``env``'s mark, after waiting
+    up to ``grace_s`` for them to go."""
+    import time
+
+    mark = f"INVADERS_TEST_MARK={env['INVADERS_TEST_MARK']}".encode()
+    deadline = time.monotonic() + grace_s
+    while True:
+        left = []
+        for proc in Path("/proc").glob("[0-9]*"):
+            try:
+                if mark in (proc / "environ").read_bytes().split(b"\0"):
+                    state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                    if state != "Z":
+                        left.append((proc / "cmdline").read_bytes().replace(b"\0", b" ").decode())
+            except OSError:
+                continue
+        if not left or time.monotonic() > deadline:
+            return left
+        time.sleep(0.2)

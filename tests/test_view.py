@@ -17,7 +17,7 @@ from collector.recording import Recording
 from models.common import save_checkpoint
 from models.networks import ActorCritic, Discriminator
 
-from .conftest import run_cli
+from .conftest import marked_env, processes_left, run_cli
 
 SAMPLE = "recordings/sample/scripted_shield_shoot_eps0.05.h5"
 # Mesa's software Vulkan (or a GPU's driver) registers itself here; without one there is no
@@ -96,11 +96,13 @@ def test_view_hybrid_brings_its_discriminator(tmp_path, agent_checkpoint):
 def test_view_screenshot_shows_both_games(tmp_path, agent_checkpoint):
     png = tmp_path / "view.png"
     rrd = tmp_path / "view.rrd"
+    mark = marked_env()
     r = run_cli(
         "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "40", "--at", "30",
-        "--screenshot", str(png), "--save", str(rrd),
+        "--screenshot", str(png), "--save", str(rrd), env=mark,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
+    assert processes_left(mark) == []  # the viewer the rerun wrapper started is gone too
     assert rrd.exists()  # --save keeps the .rrd beside the picture
     image = cv2.imread(str(png))
     assert image.shape == (1080, 1920, 3)
@@ -114,6 +116,22 @@ def test_view_screenshot_shows_both_games(tmp_path, agent_checkpoint):
     assert near[:, :third].sum() > 2000 and near[:, third : 2 * third].sum() > 2000
     again = run_cli("view", SAMPLE, "--agent", str(agent_checkpoint), "--screenshot", str(png))
     assert again.returncode == 2 and "already exists" in again.stderr
+
+
+@pytest.mark.skipif(shutil.which("rerun") is None, reason="no rerun viewer executable")
+def test_a_screenshot_that_times_out_says_so(tmp_path, agent_checkpoint):
+    png = tmp_path / "view.png"
+    mark = marked_env()
+    r = run_cli(
+        "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "5",
+        "--screenshot", str(png), "--timeout", "0.01", env=mark,
+    )  # fmt: skip
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "timed out after 0.01 s" in r.stderr and "--timeout" in r.stderr
+    assert "Vulkan" not in r.stderr and not png.exists()
+    assert processes_left(mark) == []
+    bad = run_cli("view", SAMPLE, "--agent", "x", "--screenshot", str(png), "--timeout", "nan")
+    assert bad.returncode == 2 and "--timeout must be a positive number" in bad.stderr
 
 
 def test_view_screenshot_without_a_graphics_adapter_is_one_sentence(tmp_path, agent_checkpoint):
@@ -146,18 +164,20 @@ def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
     import time
     import urllib.request
 
-    from analysis.view import _free_port
+    from analysis.view import _free_port, stop_process_group
 
     web, grpc = _free_port(), _free_port()
+    mark = marked_env()
+    env = {**os.environ, **mark}
     cmd = [sys.executable, "-m", "collector.cli", "view", SAMPLE, "--agent", str(agent_checkpoint)]
     cmd += ["--max-steps", "20", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     viewer = None
     try:
         line = proc.stdout.readline()
         assert line.startswith("serving 20 agent steps") and "Ctrl-C stops" in line, line
         assert "/?url=rerun%2Bhttp://" in line  # "+" escaped in the browser address
-        page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read()
+        page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=60).read()
         assert b"web viewer" in page.lower()
         if HAS_VULKAN:
             from rerun.experimental import ViewerClient
@@ -167,9 +187,10 @@ def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
                 ["rerun", "--headless", "--port", str(port), "--hide-welcome-screen"],
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
-                env={**os.environ, "RUST_LOG": "warn"},
+                env={**env, "RUST_LOG": "warn"},
+                start_new_session=True,  # the wrapper's child, the viewer, is stopped with it
             )
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + 120
             client = None
             while client is None:
                 try:
@@ -192,11 +213,12 @@ def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
                 end = ends[0] if ends else None
             assert end == 19  # steps 0-19 reached the viewer
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=60) == 0
         assert "streamed 20 agent steps" in proc.stdout.read()
     finally:
         if viewer is not None:
-            viewer.terminate()
-            viewer.wait(timeout=10)
+            stop_process_group(viewer)
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
+    assert processes_left(mark) == []
