@@ -42,9 +42,20 @@ FRAMES_PER_STEP = 4
 HUMAN_COLOUR = [66, 135, 245]
 AGENT_COLOUR = [245, 120, 66]
 LOGLIK_COLOUR = [90, 200, 90]
-# Bars and plot values are action indices; the names go in the titles so the view reads alone.
+# Plot values are action indices; the names go in the title so the view reads alone.
 ACTION_KEY = "0 NOOP, 1 FIRE, 2 RIGHT, 3 LEFT, 4 R+FIRE, 5 L+FIRE"
 assert len(ACTION_NAMES) == 6 and ACTION_NAMES[4] == "RIGHTFIRE"
+# rerun 0.41's BarChart has no tick labels: each action is its own one-bar chart at its index,
+# so the view's legend names every bar (in the bar's colour).
+ACTION_COLOURS = [
+    [150, 150, 150],
+    [230, 80, 80],
+    [80, 160, 240],
+    [240, 180, 60],
+    [170, 100, 230],
+    [90, 200, 160],
+]
+DISC_ENTITIES = ("plots/policy/disc_reward_human", "plots/policy/disc_reward_agent")
 
 
 def episode_title(side: str, episode: Episode) -> str:
@@ -54,8 +65,17 @@ def episode_title(side: str, episode: Episode) -> str:
     return f"{side}: {who}, episode {episode.index}, seed {episode.seed}"
 
 
-def blueprint(has_policy: bool, human_title: str = "Human", agent_title: str = "Agent"):
-    """Two game views side by side (the probabilities beside them), the plots beneath."""
+def blueprint(
+    has_policy: bool,
+    human_title: str = "Human",
+    agent_title: str = "Agent",
+    has_discriminator: bool = False,
+):
+    """Two game views side by side (the probabilities beside them), the plots beneath.
+
+    ln pi(human action) has a plot of its own, without a legend (a legend's box sits on the
+    lines it names); the discriminator's two rewards share one, their colours in its title.
+    """
     top = [
         rrb.Spatial2DView(origin="human", name=human_title),
         rrb.Spatial2DView(origin="agent", name=agent_title),
@@ -63,20 +83,37 @@ def blueprint(has_policy: bool, human_title: str = "Human", agent_title: str = "
     if has_policy:
         top.append(
             rrb.BarChartView(
-                origin="agent/probabilities", name="Agent's pi(a | s), actions as below"
+                origin="pi",
+                name="Agent's pi(a | s)",
+                # at the bottom the legend covers the bars' feet, not their heights
+                plot_legend=rrb.PlotLegend(corner="LeftBottom", visible=True),
             )
         )
-    plots = [
+    plots: list = [
         rrb.TimeSeriesView(origin="plots/score", name="Score"),
         rrb.TimeSeriesView(origin="plots/lives", name="Lives"),
         rrb.TimeSeriesView(origin="plots/action", name=f"Action: {ACTION_KEY}"),
     ]
+    policy_plots = []
     if has_policy:
-        plots.append(
+        policy_plots.append(
             rrb.TimeSeriesView(
-                origin="plots/policy", name="ln pi(human action) / discriminator reward"
+                origin="plots/policy/human_loglik",
+                name="ln pi(human action) under the agent",
+                plot_legend=rrb.PlotLegend(visible=False),
             )
         )
+    if has_discriminator:
+        policy_plots.append(
+            rrb.TimeSeriesView(
+                origin="plots/policy",
+                contents=[f"+ /{e}" for e in DISC_ENTITIES],
+                name="Discriminator reward -ln(1 - D): human blue, agent orange",
+                plot_legend=rrb.PlotLegend(visible=False),
+            )
+        )
+    if policy_plots:
+        plots.append(rrb.Vertical(*policy_plots))
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(*top, column_shares=[2, 2, 1][: len(top)]),
@@ -174,7 +211,9 @@ def stream_view(
                 rr.log(f"plots/action/{name}", rr.Scalars(float(d["actions"][k])))
                 rr.log(f"{name}/action", rr.TextLog(ACTION_NAMES[int(d["actions"][k])]))
             if agent_probs is not None and k < len(agent_probs):
-                rr.log("agent/probabilities", rr.BarChart(agent_probs[k], color=AGENT_COLOUR))
+                for a, name in enumerate(ACTION_NAMES):
+                    bar = rr.BarChart([agent_probs[k][a]], abscissa=[a], color=ACTION_COLOURS[a])
+                    rr.log(f"pi/{a}_{name}", bar)
             if human_loglik is not None and k < len(human_loglik):
                 rr.log("plots/policy/human_loglik", rr.Scalars(float(human_loglik[k])))
             if human_reward is not None and k < len(human_reward):
@@ -467,7 +506,7 @@ def view(
     with tempfile.TemporaryDirectory() as tmp:
         agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
         titles = episode_title("Human", human), episode_title("Agent", agent_ep)
-        bp = blueprint(policy is not None, *titles)
+        bp = blueprint(policy is not None, *titles, has_discriminator=disc is not None)
         rr.init(APP_ID, spawn=False)
         rrd = save or (str(Path(tmp) / "view.rrd") if screenshot else None)
         if rrd:

@@ -13,6 +13,7 @@ import pytest
 import torch
 from rerun.chunk import RrdReader
 
+from collector.env import ACTION_NAMES
 from collector.recording import Recording
 from models.common import save_checkpoint
 from models.networks import ActorCritic, Discriminator
@@ -55,9 +56,11 @@ def test_view_saves_human_and_agent_side_by_side(tmp_path, agent_checkpoint):
     assert rows["/human/frame"] == human_steps
     assert rows["/agent/frame"] > 0  # the agent's own game from the same seed
     assert rows["/plots/policy/human_loglik"] == human_steps
-    # One bar chart per agent step, and none static: static data would hide every step's bars.
-    assert rows["/agent/probabilities"] == rows["/agent/frame"]
-    assert "/agent/probabilities" not in static and "/human/frame" not in static
+    # Per agent step one bar per action, each its own entity so that the legend names it; none
+    # static: static data would hide every step's bars.
+    bars = [f"/pi/{a}_{name}" for a, name in enumerate(ACTION_NAMES)]
+    assert [rows[b] for b in bars] == [rows["/agent/frame"]] * 6
+    assert not static & set(bars) and "/human/frame" not in static
     assert any(e.kind == "blueprint" for e in reader.blueprints())
     # rerun's own check that every archetype and component is well formed
     verify = subprocess.run(
@@ -69,6 +72,29 @@ def test_view_saves_human_and_agent_side_by_side(tmp_path, agent_checkpoint):
     assert verify.returncode == 0, verify.stderr
     again = run_cli("view", SAMPLE, "--agent", str(agent_checkpoint), "--save", str(out))
     assert again.returncode == 2 and "already exists" in again.stderr
+
+
+def test_no_legend_lies_over_the_ln_pi_line():
+    """ln pi(human action) has a plot to itself, legend hidden; the bars' legend names them."""
+    from analysis.view import DISC_ENTITIES, blueprint
+
+    def views(node):
+        if hasattr(node, "origin"):
+            yield node
+        else:  # a container
+            for child in node.contents:
+                yield from views(child)
+
+    bp = blueprint(True, has_discriminator=True)
+    found = {str(v.origin): v for v in views(bp.root_container)}
+    loglik = found["plots/policy/human_loglik"]
+    assert loglik.properties["PlotLegend"].visible.as_arrow_array().to_pylist() == [False]
+    disc = found["plots/policy"]
+    assert disc.contents == [f"+ /{e}" for e in DISC_ENTITIES]  # not the ln pi line
+    assert disc.properties["PlotLegend"].visible.as_arrow_array().to_pylist() == [False]
+    bars = found["pi"].properties["PlotLegend"]
+    assert bars.visible.as_arrow_array().to_pylist() == [True]
+    assert "plots/policy" not in {str(v.origin) for v in views(blueprint(True).root_container)}
 
 
 def test_view_hybrid_brings_its_discriminator(tmp_path, agent_checkpoint):
