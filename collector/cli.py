@@ -8,6 +8,7 @@ Commands of this package are defined here; other packages add theirs through the
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from importlib import metadata
@@ -86,6 +87,7 @@ def cmd_play(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         store_frames=not args.no_frames,
         config=_env_config(args),
+        allow_slow=args.allow_slow,
     )
     print_summary(session.run())
     return 0
@@ -152,7 +154,9 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     rows = []
     for path in files:
         with Recording(path) as rec:
-            rows.extend(episode_summary(ep) for ep in rec)
+            rows.extend(
+                {**episode_summary(ep), "achieved_fps": ep.attrs.get("achieved_fps")} for ep in rec
+            )
     if args.json:
         print(json.dumps({"episodes": rows, "unfinished": [str(j) for j in journals]}, indent=2))
         return 0
@@ -167,6 +171,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         "frames",
         "steps",
         "status",
+        "fps",
         " ".join(f"{a}%" for a in ACTION_ABBREV),
     ]
     table = []
@@ -185,6 +190,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
                 r["length"],
                 r["agent_steps"],
                 r["status"],
+                _fps_text(r["achieved_fps"]),
                 hist,
             ]
         )
@@ -196,9 +202,17 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         )
         legend = ", ".join(f"{a}={n}" for a, n in zip(ACTION_ABBREV, ACTION_NAMES, strict=True))
         print(f"actions: % of agent steps; {legend}")
+        print("fps: the frame rate a person's game achieved (60 is real time; - for agents)")
     for j in journals:
         print(f"unfinished session: {j} (run 'invaders recover {j}')")
     return 0
+
+
+def _fps_text(value: object) -> str:
+    """An episode's stored ``achieved_fps`` for the table; anything but a finite number is -."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        return "-"
+    return f"{value:.1f}"
 
 
 def _short(path: str) -> str:
@@ -304,6 +318,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="end the session after N episodes (default: until Esc)",
     )
     p.add_argument("--no-frames", action="store_true", help="do not store RGB frames")
+    p.add_argument(
+        "--allow-slow",
+        action="store_true",
+        help="record even if the speed test before the session finds that this machine cannot "
+        "hold 60 frames/s (the game would run in slow motion; each episode stores its rate)",
+    )
     _add_env_options(p)
     p.set_defaults(func=cmd_play)
 

@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,7 @@ from collector.env import (
     RIGHT,
     RIGHTFIRE,
     EnvConfig,
+    FrameStepper,
 )
 from collector.errors import InvadersError
 from collector.recorder import EpisodeRecorder, Pacer
@@ -45,8 +47,12 @@ KEY_BITS = {
     pygame.K_SPACE: KEY_SPACE,
 }
 FPS = 60.0
-#: How long the HUD keeps warning after a late (dropped) frame.
-DROP_WARNING_S = 5.0
+#: Below this share of the target rate the game visibly runs in slow motion.
+SLOW_FRACTION = 0.95
+#: Frames of the speed test before a session (one second at 60 frames/s).
+SELF_TEST_FRAMES = 60
+#: How long the HUD keeps warning after the game ran slow.
+SLOW_WARNING_S = 5.0
 CONTROLS = [
     "Arrows or A / D: move",
     "Space: fire (hold with a move)",
@@ -94,6 +100,7 @@ class PlayedEpisode:
     frames: int
     complete: bool
     terminated: bool = False
+    achieved_fps: float = 0.0
 
 
 @dataclass
@@ -102,6 +109,8 @@ class SessionSummary:
     player: str | None
     episodes: list[PlayedEpisode] = field(default_factory=list)
     late_frames: int = 0
+    self_test_fps: float | None = None  # the loop's rate in the speed test before the session
+    slowest_fps: float | None = None  # the lowest one-second rate while playing, when too slow
 
     def lines(self) -> list[str]:
         if not self.episodes:
@@ -128,6 +137,15 @@ class PlaySession:
         episodes: end the session after this many episodes (``None``: until Esc).
         fps: emulator frames per second; ``None`` runs unthrottled (tests, benchmarks).
         on_tick: called at the top of every loop iteration (tests post events from it).
+        allow_slow: go on when the speed test before the session finds that the loop cannot
+            hold ``fps`` (else :class:`InvadersError`), and do not pause when play runs slow.
+        self_test_frames: frames of that speed test (0: none); only when ``fps`` is set.
+
+    A game that cannot hold its rate runs in slow motion (nothing is dropped: every frame is
+    played and recorded), which a person plays differently. So a session starts with a short
+    speed test of the real loop; during play the HUD says when the last second ran slow, the
+    first time that happens the game pauses so that the player can end the session, and each
+    episode stores the frame rate it achieved (``achieved_fps``).
     """
 
     def __init__(
@@ -142,6 +160,8 @@ class PlaySession:
         config: EnvConfig | None = None,
         fps: float | None = FPS,
         on_tick: TickHook | None = None,
+        allow_slow: bool = False,
+        self_test_frames: int = SELF_TEST_FRAMES,
     ):
         if episodes is not None and episodes < 1:
             raise InvadersError(f"--episodes must be at least 1, not {episodes}")
@@ -155,6 +175,8 @@ class PlaySession:
         self.config = config or EnvConfig()
         self.fps = fps
         self.on_tick = on_tick
+        self.allow_slow = allow_slow
+        self.self_test_frames = self_test_frames
         self.scale = scale
         self.state = "name" if self.player is None else "start"
         self.name_buffer = ""
@@ -170,7 +192,11 @@ class PlaySession:
         self.episode_start = 0.0
         self.paused_at = 0.0
         self.paused_s = 0.0
-        self.last_drop_at = -1e9
+        self.pause_reason = ""  # "slow" when the game paused itself because it ran slow
+        self.frame_times: deque[float] = deque(maxlen=int(fps or FPS))  # last second's frames
+        self.slow_fps = 0.0  # the last second's rate, when it was too slow
+        self.last_slow_at = -1e9
+        self.slow_paused = False  # the game has paused once for running slow
         self.episode_late = 0
         self.pacer: Pacer | None = None
         self.window: GameWindow | None = None
@@ -180,8 +206,10 @@ class PlaySession:
         """Open the window and run until the session ends; the file is finalised on return."""
         self.window = GameWindow(self.scale, "Space Invaders - recording session")
         restore = self._install_signal_handlers()
-        self.pacer = Pacer(self.fps or FPS)
         try:
+            if self.fps is not None and self.self_test_frames > 0:
+                self._speed_test()
+            self.pacer = Pacer(self.fps or FPS)
             while self.state != "done":
                 if self.on_tick is not None:
                     self.on_tick(self)
@@ -202,7 +230,8 @@ class PlaySession:
                     if self.state == "playing" and self.pacer.late_frames > late:
                         self.episode_late += 1
                         self.summary.late_frames += 1
-                        self.last_drop_at = time.perf_counter()
+                    if self.state == "playing":
+                        self._check_rate()
         except KeyboardInterrupt:  # only if it arrived before our handler was installed
             self._end_session()
         finally:
@@ -211,6 +240,69 @@ class PlaySession:
             restore()
             self.window.close()
         return self.summary
+
+    def _speed_test(self) -> None:
+        """Run the loop's per-frame work (step, draw, pace) on a throwaway game for a moment and
+        refuse (unless ``allow_slow``) if it cannot hold the target rate."""
+        target = float(self.fps)
+        state, self.state = self.state, "speed_test"
+        stepper = FrameStepper(self.config)
+        try:
+            stepper.reset(0)
+            pacer = Pacer(target)
+            start = time.perf_counter()
+            for _ in range(self.self_test_frames):
+                if self.on_tick is not None:
+                    self.on_tick(self)
+                pygame.event.pump()  # keys pressed meanwhile stay queued for the first screen
+                stepper.step(NOOP)
+                self.window.draw_frame(stepper.screen())
+                self.window.panel(self._panel_lines())
+                self.window.overlay("One moment", ["Checking that this machine keeps up..."])
+                self.window.flip()
+                pacer.wait()
+            rate = self.self_test_frames / (time.perf_counter() - start)
+        finally:
+            stepper.close()
+            self.state = state
+        self.summary.self_test_fps = rate
+        if rate >= SLOW_FRACTION * target:
+            return
+        if not self.allow_slow:
+            raise InvadersError(
+                f"this machine held only {rate:.1f} of {target:g} frames/s in a speed test of "
+                "the game loop, so the game would run in slow motion; close other programs or "
+                "use a smaller --scale, or pass --allow-slow to record anyway"
+            )
+        print(
+            f"warning: the game loop held only {rate:.1f} of {target:g} frames/s in the speed "
+            "test; recording anyway (--allow-slow); each episode stores its achieved rate",
+            file=sys.stderr,
+        )
+
+    def _check_rate(self) -> None:
+        """After a played frame: measure the last second's rate; if it is too slow, say so in
+        the HUD, and the first time pause the game so that the player can end the session."""
+        now = time.perf_counter()
+        times = self.frame_times
+        times.append(now)
+        if len(times) < times.maxlen:
+            return
+        rate = (len(times) - 1) / (times[-1] - times[0])
+        if rate >= SLOW_FRACTION * float(self.fps):
+            return
+        self.slow_fps, self.last_slow_at = rate, now
+        slowest = self.summary.slowest_fps
+        self.summary.slowest_fps = rate if slowest is None else min(slowest, rate)
+        times.clear()  # the next warning is about the next second
+        if not (self.slow_paused or self.allow_slow):
+            self.slow_paused = True
+            self._pause("slow")
+
+    def _episode_fps(self) -> float:
+        """Frames per second of wall time the current episode achieved, pauses left out."""
+        played_s = time.perf_counter() - self.episode_start - self.paused_s
+        return round(self.recorder.frames / played_s, 2) if played_s > 0 else 0.0
 
     def _install_signal_handlers(self) -> Callable[[], None]:
         """SIGINT (Ctrl-C) and SIGTERM end the session at the next frame, cleanly."""
@@ -277,20 +369,25 @@ class PlaySession:
         elif key == pygame.K_ESCAPE:
             self.stop_requested = True
 
+    def _pause(self, reason: str = "") -> None:
+        self.state = "paused"
+        self.pause_reason = reason
+        self.paused_at = time.perf_counter()
+
     def _key_playing(self, key: int, char: str) -> None:
         if key == pygame.K_p:
-            self.state = "paused"
-            self.paused_at = time.perf_counter()
+            self._pause()
         elif key == pygame.K_r:
             self._restart_episode()
         elif key == pygame.K_ESCAPE:
             self._end_session()
 
     def _key_paused(self, key: int, char: str) -> None:
-        if key == pygame.K_p:
+        if key == pygame.K_p or (self.pause_reason and key in (pygame.K_RETURN, pygame.K_KP_ENTER)):
             self.state = "playing"
             self.paused_s += time.perf_counter() - self.paused_at
-            self.pacer = Pacer(self.fps or FPS)  # a pause is not a dropped frame
+            self.pacer = Pacer(self.fps or FPS)  # a pause is not a late frame
+            self.frame_times.clear()
         elif key == pygame.K_r:
             self._restart_episode()
         elif key == pygame.K_ESCAPE:
@@ -322,6 +419,7 @@ class PlaySession:
         self.tapped = 0  # keys still held carry over into the new game
         self.episode_late = 0
         self.paused_s = 0.0
+        self.frame_times.clear()
         self.state = "playing"
         self.episode_start = time.perf_counter()
         self.pacer = Pacer(self.fps or FPS)
@@ -357,12 +455,22 @@ class PlaySession:
 
     def _finish_episode(self, terminated: bool, truncated: bool) -> None:
         rec = self.recorder
-        rec.end(terminated, truncated, late_frames=self.episode_late, paused_s=self.paused_s)
-        self._note_episode(complete=True, terminated=terminated)
+        attrs = self._episode_attrs()
+        rec.end(terminated, truncated, **attrs)
+        self._note_episode(True, terminated, attrs["achieved_fps"])
         self.episode_index += 1
         self.state = "game_over"
 
-    def _note_episode(self, complete: bool, terminated: bool) -> None:
+    def _episode_attrs(self) -> dict[str, object]:
+        """What the file keeps about how the current episode was played."""
+        return {
+            "late_frames": self.episode_late,
+            "paused_s": self.paused_s,
+            "achieved_fps": self._episode_fps(),
+            "target_fps": float(self.fps) if self.fps is not None else 0.0,
+        }
+
+    def _note_episode(self, complete: bool, terminated: bool, achieved_fps: float) -> None:
         """Add the current episode to the session summary."""
         rec = self.recorder
         self.summary.episodes.append(
@@ -373,6 +481,7 @@ class PlaySession:
                 rec.frames,
                 complete,
                 terminated,
+                achieved_fps,
             )
         )
 
@@ -380,12 +489,16 @@ class PlaySession:
         """Finalise the file (an episode in progress is kept, marked incomplete), then show the
         summary; after a signal or a closed window, quit at once."""
         if self.writer is not None and not self.writer.closed:
+            attrs: dict[str, object] = {}
+            if self.state == "paused":
+                self.paused_s += time.perf_counter() - self.paused_at
             if self.state in ("playing", "paused") and self.recorder.frames > 0:
-                self._note_episode(complete=False, terminated=False)
+                attrs = self._episode_attrs()
+                self._note_episode(False, False, attrs["achieved_fps"])
             elif self.state in ("playing", "paused"):
                 self.writer.discard_episode()  # not a single frame played
             if self.summary.episodes:
-                self.writer.close()
+                self.writer.close(**attrs)
             else:
                 self.writer.discard()
                 self.summary.path = None
@@ -409,6 +522,17 @@ class PlaySession:
             )
         elif self.state == "start":
             w.overlay("SPACE INVADERS", [*CONTROLS, "", "Press Enter to start"])
+        elif self.state == "paused" and self.pause_reason == "slow":
+            w.overlay(
+                "RUNNING SLOW",
+                [
+                    f"This machine played {self.slow_fps:.0f} frames/s, not {self.fps:g}:",
+                    "the game ran in slow motion.",
+                    "",
+                    "Esc: end session    P: go on anyway",
+                ],
+                title_colour=WARN,
+            )
         elif self.state == "paused":
             w.overlay("PAUSED", ["P: resume    R: restart    Esc: end session"])
         elif self.state == "game_over":
@@ -442,13 +566,14 @@ class PlaySession:
                 ("", 16, TEXT),
                 (f"Score  {rec.score}", 36, TEXT),
                 (f"Lives  {rec.stepper.lives}", 28, TEXT),
-                (f"Time  {int(elapsed) // 60:02d}:{int(elapsed) % 60:02d}", 28, TEXT),
+                (f"Game time  {int(elapsed) // 60:02d}:{int(elapsed) % 60:02d}", 28, TEXT),
                 ("", 16, TEXT),
                 (_REC_TEXT[self.state][0], 28, _REC_TEXT[self.state][1]),
                 (f"Action  {ACTION_NAMES[rec.stepper.action]}", 22, DIM),
             ]
-        if time.perf_counter() - self.last_drop_at < DROP_WARNING_S:
-            lines.append((f"! frames dropped: {self.summary.late_frames}", 28, WARN))
+        if time.perf_counter() - self.last_slow_at < SLOW_WARNING_S:
+            lines.append((f"! running slow: {self.slow_fps:.0f} fps", 28, WARN))
+            lines.append(("  the game is in slow motion", 22, WARN))
         if self.summary.episodes:
             best = max(e.score for e in self.summary.episodes)
             lines += [
@@ -463,6 +588,12 @@ class PlaySession:
 def print_summary(summary: SessionSummary) -> None:
     for line in summary.lines():
         print(line)
+    if summary.slowest_fps is not None:
+        print(
+            f"warning: the game ran in slow motion at times (down to {summary.slowest_fps:.1f} "
+            "frames/s); each episode's achieved rate is in 'invaders inspect'",
+            file=sys.stderr,
+        )
     if summary.late_frames:
         n = summary.late_frames
         print(

@@ -243,14 +243,16 @@ class RecordingWriter:
     def closed(self) -> bool:
         return self._closed
 
-    def close(self) -> Path:
-        """Finish the session: end an open episode as interrupted, then build the ``.h5``."""
+    def close(self, **attrs: object) -> Path:
+        """Finish the session: end an open episode as interrupted (``attrs`` are stored with
+        it), then build the ``.h5``."""
         if self._closed:
             return self.path
         self._closed = True
         if self._open:
             self._flush_block()
-            self._journal.put_json(END, {"terminated": False, "truncated": True, "complete": False})
+            end = {"terminated": False, "truncated": True, "complete": False}
+            self._journal.put_json(END, {**attrs, **end})
             self._open = False
             self._episode_index += 1
         self._journal.close()

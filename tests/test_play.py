@@ -264,3 +264,91 @@ def test_screenshot_helper_saves_what_the_window_shows(tmp_path):
         assert image.get_size() == (640 + 280, 840)
     game = pygame.surfarray.array3d(pygame.image.load(str(shots[1])))
     assert len(np.unique(game.reshape(-1, 3), axis=0)) > 5  # a real game frame, not a blank
+
+
+def slowed(driver, delay_s: float, when=lambda s: True):
+    """A machine that cannot keep up: each loop iteration (where ``when``) takes ``delay_s``
+    longer. Rates are then bounded above by 1 / delay_s whatever the load, so the assertions
+    below hold on a busy machine too."""
+    import time
+
+    def tick(s):
+        if when(s):
+            time.sleep(delay_s)
+        driver(s)
+
+    return tick
+
+
+def test_a_machine_that_cannot_hold_60_fps_is_refused_before_the_session(tmp_path):
+    from collector.errors import InvadersError
+
+    s = PlaySession(
+        player="p1", out_dir=tmp_path, fps=60, self_test_frames=20,
+        on_tick=slowed(Driver(), 0.03),
+    )  # fmt: skip
+    with pytest.raises(InvadersError, match=r"held only \d+\.\d of 60 frames/s") as err:
+        s.run()
+    assert "--allow-slow" in str(err.value) and "slow motion" in str(err.value)
+    assert s.summary.self_test_fps < 40 and not any(tmp_path.rglob("*"))
+
+
+def test_allow_slow_records_the_achieved_rate_and_the_hud_says_running_slow(tmp_path, capsys):
+    hud = []
+    s = PlaySession(
+        player="p1", out_dir=tmp_path, seed=5, fps=60, self_test_frames=20, allow_slow=True,
+        config=EnvConfig(max_episode_frames=90),
+        on_tick=slowed(
+            Driver(
+                START,
+                (at_frame(80), lambda s: hud.extend(t for t, *_ in s._panel_lines())),
+                (in_state("game_over", 2), [key(pygame.K_RETURN)]),
+                CLOSE_SUMMARY,
+            ),
+            0.03,
+        ),
+        episodes=1,
+    )  # fmt: skip
+    summary = s.run()
+    assert "warning: the game loop held only" in capsys.readouterr().err
+    assert any(t.startswith("! running slow: ") and t.endswith(" fps") for t in hud), hud
+    assert any(t.startswith("Game time ") for t in hud)  # game time, not wall time
+    assert not any("dropped" in t for t in hud)  # nothing is dropped: the game slows down
+    assert summary.slowest_fps < 40
+    with Recording(summary.path) as rec:
+        ep = rec[0]
+        assert ep.complete and 0 < ep.attrs["achieved_fps"] < 40
+        assert ep.attrs["target_fps"] == 60.0
+    table = run_cli("inspect", str(summary.path))
+    assert table.returncode == 0, table.stderr
+    assert " fps " in table.stdout.splitlines()[0]
+    assert f"  {ep.attrs['achieved_fps']:.1f}  " in table.stdout
+
+
+def test_a_game_that_turns_slow_pauses_once_and_the_player_can_stop(tmp_path):
+    """The speed test passes, then the machine slows down mid-game: the game pauses itself and
+    says why; Esc ends the session and the stopped episode still records its rate."""
+    seen = {}
+
+    def note(s):
+        seen["state"], seen["reason"] = s.state, s.pause_reason
+
+    s = PlaySession(
+        player="p1", out_dir=tmp_path, seed=5, fps=60, self_test_frames=0,  # tested above
+        on_tick=slowed(
+            Driver(
+                START,
+                (lambda s: s.state == "paused", note),
+                (in_state("paused", 3), [key(pygame.K_ESCAPE)]),
+                CLOSE_SUMMARY,
+            ),
+            0.03,
+            when=lambda s: s.state == "playing" and s.recorder.frames > 5,
+        ),
+    )  # fmt: skip
+    summary = s.run()
+    assert seen == {"state": "paused", "reason": "slow"}
+    with Recording(summary.path) as rec:
+        ep = rec[0]
+        assert not ep.complete and 0 < ep.attrs["achieved_fps"] < 57
+        assert ep.attrs["paused_s"] > 0
