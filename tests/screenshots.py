@@ -2,8 +2,9 @@
 
     python -m tests.screenshots docs/
 
-writes play-start.png, play-game.png, play-game-over.png and replay-show.png. The images are
-the window's own pixels, exactly as a participant sees them.
+writes play-name.png, play-start.png, play-game.png, play-game-over.png, play-slow.png and
+replay-show.png. The images are the window's own pixels, exactly as a participant sees them.
+play-slow.png is a machine that cannot keep up, made by slowing each loop iteration down.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -42,6 +44,16 @@ def save_screenshots(out_dir: str | Path) -> list[Path]:
 
     with tempfile.TemporaryDirectory() as tmp:
         keys_down = [key(pygame.K_RIGHT), key(pygame.K_SPACE)]
+        PlaySession(
+            player=None,
+            out_dir=tmp,
+            fps=None,
+            on_tick=Driver(
+                (in_state("name"), [key(pygame.K_p), key(pygame.K_0), key(pygame.K_SPACE)]),
+                (in_state("name", 3), shoot("play-name.png")),
+                (in_state("name", 4), [key(pygame.K_ESCAPE)]),
+            ),
+        ).run()
         session = PlaySession(
             player="P01",
             out_dir=tmp,
@@ -61,6 +73,30 @@ def save_screenshots(out_dir: str | Path) -> list[Path]:
             ),
         )
         summary = session.run()
+
+        def slow_machine(driver):
+            def tick(s):
+                if s.state == "playing":
+                    time.sleep(0.03)  # about 33 frames/s at most
+                driver(s)
+
+            return tick
+
+        PlaySession(
+            player="P01",
+            out_dir=tmp,
+            seed=3,
+            fps=60,
+            self_test_frames=0,
+            on_tick=slow_machine(
+                Driver(
+                    (in_state("start"), [key(pygame.K_RETURN)]),
+                    (in_state("paused", 2), shoot("play-slow.png")),
+                    (in_state("paused", 3), [key(pygame.K_ESCAPE)]),
+                    (in_state("summary", 2), [key(pygame.K_SPACE)]),
+                )
+            ),
+        ).run()
         with Recording(summary.path) as rec:
             Playback(
                 rec,

@@ -254,9 +254,11 @@ def test_screenshot_helper_saves_what_the_window_shows(tmp_path):
 
     shots = save_screenshots(tmp_path)
     assert [p.name for p in shots] == [
+        "play-name.png",
         "play-start.png",
         "play-game.png",
         "play-game-over.png",
+        "play-slow.png",
         "replay-show.png",
     ]
     for p in shots:
