@@ -88,6 +88,7 @@ def cmd_play(args: argparse.Namespace) -> int:
         store_frames=not args.no_frames,
         config=_env_config(args),
         allow_slow=args.allow_slow,
+        announce=True,
     )
     print_summary(session.run())
     return 0

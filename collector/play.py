@@ -140,6 +140,7 @@ class PlaySession:
         allow_slow: go on when the speed test before the session finds that the loop cannot
             hold ``fps`` (else :class:`InvadersError`), and do not pause when play runs slow.
         self_test_frames: frames of that speed test (0: none); only when ``fps`` is set.
+        announce: print a line once the session is ready for signals and keys (the CLI).
 
     A game that cannot hold its rate runs in slow motion (nothing is dropped: every frame is
     played and recorded), which a person plays differently. So a session starts with a short
@@ -162,6 +163,7 @@ class PlaySession:
         on_tick: TickHook | None = None,
         allow_slow: bool = False,
         self_test_frames: int = SELF_TEST_FRAMES,
+        announce: bool = False,
     ):
         if episodes is not None and episodes < 1:
             raise InvadersError(f"--episodes must be at least 1, not {episodes}")
@@ -177,6 +179,7 @@ class PlaySession:
         self.on_tick = on_tick
         self.allow_slow = allow_slow
         self.self_test_frames = self_test_frames
+        self.announce = announce
         self.scale = scale
         self.state = "name" if self.player is None else "start"
         self.name_buffer = ""
@@ -210,6 +213,8 @@ class PlaySession:
             if self.fps is not None and self.self_test_frames > 0:
                 self._speed_test()
             self.pacer = Pacer(self.fps or FPS)
+            if self.announce:
+                print("the window is open: Esc there, or Ctrl-C here, ends the session", flush=True)
             while self.state != "done":
                 if self.on_tick is not None:
                     self.on_tick(self)

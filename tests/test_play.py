@@ -230,20 +230,29 @@ def test_a_session_without_play_writes_nothing(tmp_path):
 def test_the_cli_lists_every_command_and_play_ends_on_sigterm(tmp_path):
     import subprocess
     import sys
-    import time
 
     help_text = run_cli("--help").stdout
     for command in ("scripted", "play", "replay", "inspect", "recover"):
         assert f"    {command}" in help_text
+    # --allow-slow: a busy test machine must not fail the speed test; this is about SIGTERM.
+    cmd = [sys.executable, "-m", "collector.cli", "play", "--player", "p1", "--allow-slow"]
     child = subprocess.Popen(
-        [sys.executable, "-m", "collector.cli", "play", "--player", "p1", "--out", str(tmp_path)],
+        [*cmd, "--out", str(tmp_path)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        start_new_session=True,
     )
-    time.sleep(3)  # it waits at the start screen
-    child.send_signal(signal.SIGTERM)
-    out, err = child.communicate(timeout=20)
+    try:
+        # The line comes once the signal handlers are in place: it waits at the start screen.
+        ready = child.stdout.readline()
+        assert ready.startswith("the window is open"), ready + child.stderr.read()
+        child.send_signal(signal.SIGTERM)
+        out, err = child.communicate(timeout=120)
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+            child.wait()
     assert child.returncode == 0, err
     assert "No episode was recorded" in out and "Traceback" not in err
     assert not any(tmp_path.rglob("*"))

@@ -10,7 +10,7 @@ from collector.recording import Recording
 from models.networks import ActorCritic
 from models.policy import NetworkPolicy
 
-from .conftest import run_cli
+from .conftest import marked_env, processes_left, run_cli
 
 
 class Watching(NetworkPolicy):
@@ -137,6 +137,7 @@ def test_ctrl_c_keeps_a_rollouts_finished_episodes(tmp_path, workers):
     """`invaders rollout` interrupted: finished episodes stay (each replays exactly), the ones
     in progress go, and no journal is left."""
     import contextlib
+    import os
     import signal
     import subprocess
     import sys
@@ -149,19 +150,36 @@ def test_ctrl_c_keeps_a_rollouts_finished_episodes(tmp_path, workers):
     cmd = [sys.executable, "-m", "collector.cli", "rollout", "--scripted", "random"]
     cmd += ["--episodes", "40", "--envs", "2", "--workers", workers, "--seed", "7"]
     cmd += ["--out", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    ended = 0
-    while ended < 1:
-        assert time.monotonic() < deadline and proc.poll() is None, proc.stderr.read()
-        time.sleep(0.5)
+    # stderr to a file: a pipe nobody reads could fill with progress lines and stall the child.
+    log = tmp_path / "stderr.txt"
+    mark = marked_env()
+    with log.open("w") as stderr:
+        proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.DEVNULL,
+            stderr=stderr,
+            text=True,
+            start_new_session=True,
+            env={**os.environ, **mark},
+        )
+    try:
+        deadline = time.monotonic() + 300
         ended = 0
-        for journal in out.glob("*.journal"):
-            with contextlib.suppress(InvadersError):  # not yet past its header
-                ended += sum(ep.end is not None for ep in read_journal(journal).episodes)
-    proc.send_signal(signal.SIGINT)
-    assert proc.wait(timeout=60) == 130
-    err = proc.stderr.read()
+        while ended < 1:  # the condition: an episode has ended in a journal
+            assert time.monotonic() < deadline and proc.poll() is None, log.read_text()
+            time.sleep(0.2)
+            ended = 0
+            for journal in out.glob("*.journal"):
+                with contextlib.suppress(InvadersError):  # not yet past its header
+                    ended += sum(ep.end is not None for ep in read_journal(journal).episodes)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=300) == 130
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert processes_left(mark) == []  # env workers end with it
+    err = log.read_text()
     assert "finished episodes are kept" in err and "Traceback" not in err
     assert not list(out.glob("*.journal"))
     kept = sorted(out.glob("*.h5"))
