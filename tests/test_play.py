@@ -258,6 +258,7 @@ def test_the_cli_lists_every_command_and_play_ends_on_sigterm(tmp_path):
     assert not any(tmp_path.rglob("*"))
 
 
+@pytest.mark.slow  # about 11 s: three sessions and a playback; the pictures in docs/
 def test_screenshot_helper_saves_what_the_window_shows(tmp_path):
     from .screenshots import save_screenshots
 

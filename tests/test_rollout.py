@@ -132,7 +132,7 @@ def shield_shoot_agent():
     return ScriptedAgent("shield_shoot", 0.1)
 
 
-@pytest.mark.parametrize("workers", ["1", "2"])
+@pytest.mark.parametrize("workers", [pytest.param("1", marks=pytest.mark.slow), "2"])
 def test_ctrl_c_keeps_a_rollouts_finished_episodes(tmp_path, workers):
     """`invaders rollout` interrupted: finished episodes stay (each replays exactly), the ones
     in progress go, and no journal is left."""

@@ -118,6 +118,7 @@ def test_view_hybrid_brings_its_discriminator(tmp_path, agent_checkpoint):
     assert both.returncode == 2 and "not allowed with" in both.stderr
 
 
+@pytest.mark.slow  # about 20 s: a rollout and a software-rendered viewer
 @pytest.mark.skipif(not HAS_VULKAN, reason="no Vulkan driver for the headless rerun viewer")
 def test_view_screenshot_shows_both_games(tmp_path, agent_checkpoint):
     png = tmp_path / "view.png"
@@ -145,11 +146,11 @@ def test_view_screenshot_shows_both_games(tmp_path, agent_checkpoint):
 
 
 @pytest.mark.skipif(shutil.which("rerun") is None, reason="no rerun viewer executable")
-def test_a_screenshot_that_times_out_says_so(tmp_path, agent_checkpoint):
+def test_a_screenshot_that_times_out_says_so(tmp_path):
     png = tmp_path / "view.png"
     mark = marked_env()
-    r = run_cli(
-        "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "5",
+    r = run_cli(  # the sample against itself: no agent to play, only the viewer to wait for
+        "view", SAMPLE, "--rollout", SAMPLE, "--max-steps", "5",
         "--screenshot", str(png), "--timeout", "0.01", env=mark,
     )  # fmt: skip
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
@@ -160,10 +161,10 @@ def test_a_screenshot_that_times_out_says_so(tmp_path, agent_checkpoint):
     assert bad.returncode == 2 and "--timeout must be a positive number" in bad.stderr
 
 
-def test_view_screenshot_without_a_graphics_adapter_is_one_sentence(tmp_path, agent_checkpoint):
+def test_view_screenshot_without_a_graphics_adapter_is_one_sentence(tmp_path):
     png = tmp_path / "view.png"
     r = run_cli(
-        "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "5",
+        "view", SAMPLE, "--rollout", SAMPLE, "--max-steps", "5",
         "--screenshot", str(png),
         env={"VK_ICD_FILENAMES": str(tmp_path / "none.json"), "WGPU_BACKEND": "vulkan"},
     )  # fmt: skip
