@@ -51,6 +51,7 @@ FPS = 60.0
 SLOW_FRACTION = 0.95
 #: Frames of the speed test before a session (one second at 60 frames/s).
 SELF_TEST_FRAMES = 60
+SPEED_TEST_WARM_UP = 5
 #: How long the HUD keeps warning after the game ran slow.
 SLOW_WARNING_S = 5.0
 CONTROLS = [
@@ -254,9 +255,11 @@ class PlaySession:
         stepper = FrameStepper(self.config)
         try:
             stepper.reset(0)
-            pacer = Pacer(target)
-            start = time.perf_counter()
-            for _ in range(self.self_test_frames):
+            warm_up = SPEED_TEST_WARM_UP
+            for i in range(warm_up + self.self_test_frames):
+                if i == warm_up:  # the first frames fill caches (text, surfaces): not timed
+                    pacer = Pacer(target)
+                    start = time.perf_counter()
                 if self.on_tick is not None:
                     self.on_tick(self)
                 pygame.event.pump()  # keys pressed meanwhile stay queued for the first screen
@@ -265,7 +268,8 @@ class PlaySession:
                 self.window.panel(self._panel_lines())
                 self.window.overlay("One moment", ["Checking that this machine keeps up..."])
                 self.window.flip()
-                pacer.wait()
+                if i >= warm_up:
+                    pacer.wait()
             rate = self.self_test_frames / (time.perf_counter() - start)
         finally:
             stepper.close()
