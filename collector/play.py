@@ -51,7 +51,7 @@ FPS = 60.0
 SLOW_FRACTION = 0.95
 #: Frames of the speed test before a session (one second at 60 frames/s).
 SELF_TEST_FRAMES = 60
-SPEED_TEST_WARM_UP = 5
+SPEED_TEST_WARM_UP = 5  # untimed frames first: the first draws fill caches
 #: How long the HUD keeps warning after the game ran slow.
 SLOW_WARNING_S = 5.0
 CONTROLS = [

@@ -105,6 +105,7 @@ def test_view_hybrid_brings_its_discriminator(tmp_path, agent_checkpoint):
     r = run_cli(
         "view", SAMPLE, "--hybrid", str(agent_checkpoint), str(disc), "--lam", "0.5",
         "--max-steps", "25", "--save", str(out),
+        "--rollout", SAMPLE,  # the sample as the agent's side: no whole episode to play first
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     rows: Counter = Counter()
