@@ -118,6 +118,10 @@ def register_evaluate(sub) -> None:
     p.add_argument("--episodes", type=int, default=None, help="rollouts per row (default 10)")
     p.add_argument("--envs", type=int, default=None, help="envs played at once (default 8)")
     p.add_argument("--seed", type=int, default=None, help="seed of the first rollout episode")
+    p.add_argument(
+        "--bootstrap", type=int, default=None, help="resamples for the 95%% intervals (1000)"
+    )
+    p.add_argument("--judgements", nargs="+", default=None, metavar="FILES", help="judge answers")
     p.add_argument("--out", required=True, metavar="RESULTS_DIR")
     p.add_argument("--overwrite", action="store_true", help="replace existing results")
     p.add_argument(
@@ -152,6 +156,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 ("--episodes", args.episodes),
                 ("--envs", args.envs),
                 ("--seed", args.seed),
+                ("--bootstrap", args.bootstrap),
+                ("--judgements", args.judgements),
                 ("--overwrite", args.overwrite),
             )
             if value is not None and value is not False and value != []
@@ -181,6 +187,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             seed=0 if args.seed is None else args.seed,
             players=args.player,
             sources=args.source,
+            bootstrap=1000 if args.bootstrap is None else args.bootstrap,
+            judgements=args.judgements or [],
         )
     try:
         rows = evaluate(

@@ -4,31 +4,43 @@ figures 5.5-5.10, from human recordings and trained agents.
 For each agent (and each lambda of a hybrid sweep) it records ``episodes`` rollouts (see
 :mod:`analysis.rollout`) and computes the chapter 4 statistics against the human data with the
 functions of :mod:`analysis.statistics`, so every number in the table can be recomputed from the
-saved rollout recordings. The human data itself is a row too (compared with itself). A sweep
-reuses one A2C policy and one discriminator; only lambda changes.
+saved rollout recordings. The human data itself is the reference row (compared with itself),
+named after its source. A sweep reuses one A2C policy and one discriminator; only lambda
+changes.
 
-``evaluate.json`` in the results folder records the arguments and the sha256 of every
-checkpoint and recording used. An interrupted evaluation resumes from it (``--resume``): rows
-whose rollouts are complete are read back, not played again, and since a rollout is a function
-of the policy and the seed, the resumed table equals an uninterrupted one.
+An evaluation is three steps, each its own unit:
+
+* the **plan** (:class:`EvaluationPlan`, :func:`load_inputs`, :func:`open_results`): the
+  arguments, checked; everything they name loaded and hashed before anything is written; the
+  manifest ``evaluate.json`` written, or on ``--resume`` compared with what it recorded;
+* the **row runner** (:class:`RowRunner`): plays (or reads back) each row's rollouts and turns
+  episodes into a :class:`analysis.table.Row` with its bootstrap intervals and permutation
+  tests;
+* the **writers** (:mod:`analysis.table`): ``table.csv``, ``table.md`` and the plots.
+
+Since a rollout is a function of the policy and the seed, and the intervals are seeded, a
+resumed table equals an uninterrupted one.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+import zlib
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from analysis import statistics as st
+from analysis.judgements import JudgementReport, read_judgements
 from analysis.rollout import rollout, safe_name
+from analysis.table import Row, write_plots, write_table
+from collector.env import EnvConfig
 from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
 from collector.recording import Recording
@@ -37,52 +49,9 @@ from models.data import RecordingDataset, Split
 from models.networks import Discriminator, discriminator_reward
 from models.policy import HybridPolicy, Policy, load_discriminator, load_policy
 
-COLUMNS = [
-    "name",
-    "lam",
-    "policy_likelihood",
-    "reward_score",
-    "episode_score",
-    "length_score",
-    "discriminator_reward",
-    "action_pair_kl",
-    "action_kl",
-    "score_mean",
-    "score_std",
-    "shaped_score_mean",
-    "shaped_score_std",
-    "length_mean",
-    "length_std",
-    "episodes",
-]
-TITLES = {
-    "policy_likelihood": "Policy likelihood (eq. 4.5)",
-    "discriminator_reward": "Discriminator reward (eq. 4.4)",
-    "episode_score": "Episode score (mean raw)",
-    "reward_score": "Reward Z-score (eq. 4.1)",
-    "action_pair_kl": "Action pair KL-div (4.2.4)",
-    "length_score": "Length Z-score (eq. 4.2)",
-}
-
-
-@dataclass
-class Row:
-    name: str
-    lam: float | None
-    policy_likelihood: float | None
-    reward_score: float
-    episode_score: float
-    length_score: float
-    discriminator_reward: float | None
-    action_pair_kl: float
-    action_kl: float
-    score_mean: float
-    score_std: float
-    shaped_score_mean: float
-    shaped_score_std: float
-    length_mean: float
-    length_std: float
-    episodes: int
+MANIFEST = "evaluate.json"
+MANIFEST_VERSION = 2
+DEFAULT_BOOTSTRAP = 1000
 
 
 def summaries(paths: list[Path]) -> list[st.EpisodeSummary]:
@@ -121,41 +90,197 @@ def make_row(
     human: list[st.EpisodeSummary],
     loglik: list[np.ndarray] | None,
     disc_rewards: list[np.ndarray] | None,
+    *,
+    number: int | None = None,
+    source: str = "",
 ) -> Row:
+    """The chapter 4 statistics of ``cand`` against ``human``. "Episode score" and "reward
+    Z-score" are on the thesis's shaped reward (B.1), as in Tables 5.1 and A.1; the raw game
+    points have their own ``raw_*`` columns."""
     m = st.moments(cand)
     return Row(
+        row=number,
         name=name,
+        source=source,
         lam=lam,
         policy_likelihood=st.log_policy_likelihood(loglik) if loglik else None,
-        reward_score=st.reward_score(cand, human),
-        episode_score=m["score_mean"],
+        reward_score=st.reward_score(cand, human, shaped=True),
+        episode_score=m["shaped_score_mean"],
         length_score=st.length_score(cand, human),
         discriminator_reward=st.discriminator_reward_score(disc_rewards) if disc_rewards else None,
         action_pair_kl=st.action_pair_kl(cand, human),
         action_kl=st.action_kl(cand, human),
+        episode_score_std=m["shaped_score_std"],
+        raw_reward_score=st.reward_score(cand, human),
+        raw_score_mean=m["score_mean"],
+        raw_score_std=m["score_std"],
+        length_mean=m["length_mean"],
+        length_std=m["length_std"],
         episodes=len(cand),
-        **m,
     )
 
 
 def parse_lambdas(text: str) -> list[float]:
-    """``start:stop:count`` (inclusive, like the thesis's 0:2:51) or a comma-separated list."""
+    """``start:stop:count`` (inclusive, like the thesis's 0:2:51) or a comma-separated list of
+    distinct finite lambdas >= 0 (two that name the same row, to 3 decimals, are refused)."""
     try:
         if ":" in text:
             start, stop, count = text.split(":")
-            return [float(x) for x in np.linspace(float(start), float(stop), int(count))]
-        return [float(x) for x in text.split(",")]
+            n = int(count)
+            if n < 1:
+                raise InvadersError(
+                    f"--lambdas {text}: the count must be at least 1, not {n}"
+                ) from None
+            values = [float(x) for x in np.linspace(float(start), float(stop), n)]
+        else:
+            values = [float(x) for x in text.split(",")]
     except ValueError:
         raise InvadersError(f"--lambdas must be START:STOP:COUNT or a list, not {text!r}") from None
+    for lam in values:
+        if not math.isfinite(lam) or lam < 0:
+            raise InvadersError(f"--lambdas {text}: each lambda must be a finite number >= 0")
+    names = [hybrid_name(lam) for lam in values]
+    repeated = next((n for i, n in enumerate(names) if n in names[:i]), None)
+    if repeated is not None:
+        raise InvadersError(
+            f"--lambdas {text} gives the row {repeated} twice; list each lambda once"
+        )
+    return values
 
 
-MANIFEST = "evaluate.json"
-MANIFEST_VERSION = 1
+def hybrid_name(lam: float) -> str:
+    return f"hybrid_lam_{lam:.3f}"
+
+
+# -- the plan -----------------------------------------------------------------------------------
+def _absolute(paths) -> list[str]:  # so that --resume works from any folder
+    return [str(Path(x).resolve()) for x in paths]
 
 
 def _checkpoint_file(run: str) -> Path:
     p = Path(run)
     return p / "checkpoint.pt" if p.is_dir() else p
+
+
+@dataclass(frozen=True)
+class EvaluationPlan:
+    """What an evaluation does: its arguments, checked, with absolute paths. The manifest's
+    ``args`` are :meth:`args`, so ``--resume`` rebuilds the same plan from them."""
+
+    data: list[str]
+    agents: list[str] = field(default_factory=list)
+    compare: list[str] = field(default_factory=list)
+    hybrid: list[str] | None = None
+    lambdas: list[float] = field(default_factory=list)
+    discriminator: str | None = None
+    episodes: int = 10
+    num_envs: int = 8
+    seed: int = 0
+    players: list[str] | None = None
+    sources: list[str] | None = None
+    bootstrap: int = DEFAULT_BOOTSTRAP
+    judgements: list[str] = field(default_factory=list)
+
+    @classmethod
+    def make(cls, data: list[str], **kwargs) -> EvaluationPlan:
+        unknown = set(kwargs) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise TypeError(f"unknown evaluation arguments {sorted(unknown)}")
+        hybrid = kwargs.get("hybrid")
+        discriminator = kwargs.get("discriminator")
+        plan = cls(
+            data=_absolute(data),
+            agents=_absolute(kwargs.get("agents") or ()),
+            compare=_absolute(kwargs.get("compare") or ()),
+            hybrid=_absolute(hybrid) if hybrid else None,
+            lambdas=[float(x) for x in kwargs.get("lambdas") or ()],
+            discriminator=_absolute([discriminator])[0] if discriminator else None,
+            episodes=int(kwargs.get("episodes", 10)),
+            num_envs=int(kwargs.get("num_envs", 8)),
+            seed=int(kwargs.get("seed", 0)),
+            players=list(kwargs["players"]) if kwargs.get("players") else None,
+            sources=list(kwargs["sources"]) if kwargs.get("sources") else None,
+            bootstrap=int(kwargs.get("bootstrap", DEFAULT_BOOTSTRAP)),
+            judgements=_absolute(kwargs.get("judgements") or ()),
+        )
+        if plan.bootstrap != 0 and plan.bootstrap < 100:
+            raise InvadersError(
+                f"--bootstrap must be 0 (no intervals or tests) or at least 100, not "
+                f"{plan.bootstrap}"
+            )
+        names = [hybrid_name(lam) for lam in plan.lambdas]
+        if len(set(names)) != len(names):
+            raise InvadersError("the lambdas give the same row twice; list each lambda once")
+        return plan
+
+    def args(self) -> dict:
+        return asdict(self)
+
+    @property
+    def candidate_rows(self) -> int:
+        return len(self.agents) + len(self.compare) + len(self.lambdas)
+
+
+@dataclass
+class Inputs:
+    """Everything an evaluation reads, loaded (and hashed) before anything is written."""
+
+    human_data: RecordingDataset
+    config: EnvConfig
+    human: list[st.EpisodeSummary]
+    reference_source: str  # the human data's source(s): the reference row's name
+    agent_policies: list[Policy]
+    hybrid_policy: HybridPolicy | None
+    others: list[RecordingDataset]
+    disc_fn: object | None
+    hashes: dict[str, str]  # sha256 by absolute path, for the manifest
+    judgements: JudgementReport | None
+
+
+def _sources(dataset: RecordingDataset) -> str:
+    return "+".join(sorted({str(f["source"]) for f in dataset.files}))
+
+
+def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
+    """Load and check everything ``plan`` names; bad input fails here, before any write."""
+    human_data = RecordingDataset(
+        plan.data, val_fraction=0.0, players=plan.players, sources=plan.sources, progress=True
+    )
+    config = human_data.env_config
+    disc = None
+    if plan.hybrid or plan.discriminator:
+        disc = load_discriminator(plan.discriminator or plan.hybrid[1], device, config)
+    agent_policies = [load_policy(agent, device, config) for agent in plan.agents]
+    hybrid_policy = (
+        HybridPolicy(load_policy(plan.hybrid[0], device, config), disc, 0.0)
+        if plan.hybrid
+        else None
+    )
+    others = [RecordingDataset(path, val_fraction=0.0) for path in plan.compare]
+    for path, other in zip(plan.compare, others, strict=True):
+        if other.env_config != config:
+            raise InvadersError(
+                f"{path} was recorded with another environment config than the human data"
+            )
+    judgements = read_judgements(plan.judgements) if plan.judgements else None
+    runs = [*plan.agents, *(plan.hybrid or ())]
+    runs += [plan.discriminator] if plan.discriminator else []
+    hashes = {str(_checkpoint_file(r).resolve()): file_sha256(_checkpoint_file(r)) for r in runs}
+    hashes.update({str(Path(f["path"]).resolve()): f["sha256"] for f in human_data.files})
+    hashes.update({p: file_sha256(Path(p)) for p in plan.judgements})
+    human_files = [Path(f["path"]) for f in human_data.files]
+    return Inputs(
+        human_data=human_data,
+        config=config,
+        human=summaries(human_files),
+        reference_source=_sources(human_data),
+        agent_policies=agent_policies,
+        hybrid_policy=hybrid_policy,
+        others=others,
+        disc_fn=disc_reward_fn(disc, device) if disc is not None else None,
+        hashes=hashes,
+        judgements=judgements,
+    )
 
 
 def load_manifest(out: str | Path) -> dict:
@@ -164,6 +289,13 @@ def load_manifest(out: str | Path) -> dict:
     path = Path(out) / MANIFEST
     try:
         manifest = json.loads(path.read_text())
+        if not isinstance(manifest, dict):
+            raise ValueError
+        if manifest.get("version") == 1:
+            raise InvadersError(
+                f"cannot resume: {path} was written by an older invaders; start the "
+                "evaluation again in another folder"
+            )
         if manifest.get("version") != MANIFEST_VERSION or not all(
             isinstance(manifest.get(k), dict) for k in ("args", "inputs")
         ):
@@ -173,6 +305,24 @@ def load_manifest(out: str | Path) -> dict:
         raise InvadersError(f"cannot resume: {path} does not exist") from None
     except (ValueError, KeyError, TypeError):
         raise InvadersError(f"cannot resume: {path} is not an evaluation manifest") from None
+
+
+def open_results(
+    out: Path, plan: EvaluationPlan, inputs: Inputs, *, resume: bool, overwrite: bool
+) -> None:
+    """Start ``out`` (write the manifest), or check that a resumed evaluation is the same one:
+    the same arguments and unchanged checkpoints, recordings and judgement files."""
+    if not resume:
+        out.mkdir(parents=True, exist_ok=True)
+        manifest = {"version": MANIFEST_VERSION, "args": plan.args(), "inputs": inputs.hashes}
+        (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+        return
+    before = load_manifest(out)
+    if before["args"] != plan.args():
+        raise InvadersError(f"cannot resume: the arguments differ from {out / MANIFEST}")
+    changed = [k for k, v in before["inputs"].items() if inputs.hashes.get(k) != v]
+    if changed:
+        raise InvadersError(f"cannot resume: {changed[0]} has changed since the evaluation began")
 
 
 def _complete_rollouts(folder: Path, episodes: int) -> list[Path] | None:
@@ -190,165 +340,135 @@ def _complete_rollouts(folder: Path, episodes: int) -> list[Path] | None:
     return paths if total == episodes else None
 
 
-def evaluate(
-    data: list[str],
-    out: str | Path,
-    *,
-    agents: list[str] = (),
-    compare: list[str] = (),
-    hybrid: tuple[str, str] | None = None,
-    lambdas: list[float] = (),
-    discriminator: str | None = None,
-    episodes: int = 10,
-    num_envs: int = 8,
-    seed: int = 0,
-    players: list[str] | None = None,
-    sources: list[str] | None = None,
-    device: torch.device | None = None,
-    overwrite: bool = False,
-    resume: bool = False,
-    workers: int = 1,
-) -> list[Row]:
-    """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
+# -- the row runner -----------------------------------------------------------------------------
+class RowRunner:
+    """Plays (or, resuming, reads back) each row's rollouts and computes its statistics.
 
-    With ``resume`` the arguments must be those in ``out/evaluate.json`` (see
-    :func:`load_manifest`); rows whose rollouts are complete are read back. ``players`` and
-    ``sources`` select the human data within ``data`` (as for training). ``workers`` > 1
-    steps the rollouts' envs in that many processes (the results are the same).
+    Rows are numbered from the first candidate (1, 2, ...); the reference row (the human data
+    compared with itself) has no number. Each row's bootstrap and permutation draws are seeded
+    from the evaluation's seed and the row's name, so they do not depend on the other rows.
     """
-    device = device or torch.device("cpu")
-    out = Path(out)
-    before = load_manifest(out) if resume else None  # a clear error if there is nothing
-    if before is None and out.exists() and any(out.iterdir()) and not overwrite:
-        raise InvadersError(
-            f"{out} already holds results; pass --resume to finish them or --overwrite to "
-            "replace them"
-        )
-    human_data = RecordingDataset(
-        data, val_fraction=0.0, players=players, sources=sources, progress=True
-    )
-    config = human_data.env_config
-    human_files = [Path(f["path"]) for f in human_data.files]
 
-    def absolute(paths) -> list[str]:  # so that --resume works from any folder
-        return [str(Path(x).resolve()) for x in paths]
+    def __init__(
+        self,
+        plan: EvaluationPlan,
+        inputs: Inputs,
+        out: Path,
+        *,
+        resume: bool,
+        overwrite: bool,
+        pool: EnvWorkers | None,
+    ):
+        self.plan, self.inputs, self.out = plan, inputs, out
+        self.resume, self.overwrite, self.pool = resume, overwrite, pool
+        self.numbered = 0  # candidate rows finished so far
+        self.played = 0  # rows whose rollouts were played in this process, for the ETA
+        self.t0 = time.perf_counter()
 
-    args = {
-        "data": absolute(data),
-        "agents": absolute(agents),
-        "compare": absolute(compare),
-        "hybrid": absolute(hybrid) if hybrid else None,
-        "lambdas": [float(x) for x in lambdas],
-        "discriminator": absolute([discriminator])[0] if discriminator else None,
-        "episodes": int(episodes),
-        "num_envs": int(num_envs),
-        "seed": int(seed),
-        "players": list(players) if players else None,
-        "sources": list(sources) if sources else None,
-    }
-    # Everything is loaded before anything is written, so bad input leaves ``out`` untouched.
-    disc = None
-    if hybrid or discriminator:
-        disc = load_discriminator(discriminator or hybrid[1], device, config)
-    disc_fn = disc_reward_fn(disc, device) if disc is not None else None
-    agent_policies = [load_policy(agent, device, config) for agent in agents]
-    hybrid_policy = (
-        HybridPolicy(load_policy(hybrid[0], device, config), disc, 0.0) if hybrid else None
-    )
-    others = [RecordingDataset(path, val_fraction=0.0) for path in compare]
-    for path, other in zip(compare, others, strict=True):
-        if other.env_config != config:
-            raise InvadersError(
-                f"{path} was recorded with another environment config than the human data"
-            )
-    runs = [*agents, *(hybrid or ()), *([discriminator] if discriminator else [])]
-    inputs = {str(_checkpoint_file(r).resolve()): file_sha256(_checkpoint_file(r)) for r in runs}
-    inputs.update({str(Path(f["path"]).resolve()): f["sha256"] for f in human_data.files})
-    if before is not None:
-        if before["args"] != args:
-            raise InvadersError(f"cannot resume: the arguments differ from {out / MANIFEST}")
-        changed = [k for k, v in before["inputs"].items() if inputs.get(k) != v]
-        if changed:
-            raise InvadersError(
-                f"cannot resume: {changed[0]} has changed since the evaluation began"
-            )
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        manifest = {"version": MANIFEST_VERSION, "args": args, "inputs": inputs}
-        (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
-    human = summaries(human_files)
-    total_rows = 1 + len(agents) + len(compare) + len(lambdas)
-    t0 = time.perf_counter()
-    played = 0  # rows whose rollouts were played in this process, for the ETA
+    # Each kind of row.
+    def reference(self) -> Row:
+        inputs = self.inputs
+        rewards = per_episode(inputs.human_data.train, inputs.disc_fn) if inputs.disc_fn else None
+        name = inputs.reference_source
+        row = self._row(name, None, inputs.human, None, rewards, source=name, reference=True)
+        self._report(row, "reference")
+        return row
 
-    def report(row: Row, resumed: bool = False) -> None:
-        done = len(rows) + 1
-        elapsed = time.perf_counter() - t0
-        to_play = total_rows - done
-        eta = f"ETA {format_duration(elapsed / played * to_play)}" if played and to_play else ""
-        how = "read back" if resumed else f"{format_duration(elapsed)} elapsed"
-        print(
-            f"row {done}/{total_rows} {row.name}: score {row.score_mean:.1f}, length "
-            f"{row.length_mean:.0f} steps ({how}) {eta}".rstrip(),
-            file=sys.stderr,
-            flush=True,
-        )
+    def agent(self, policy: Policy, name: str) -> Row:
+        return self._candidate(policy, name, None)
 
-    def candidate(policy: Policy, name: str, lam: float | None, loglik=None) -> Row:
-        nonlocal played
-        folder = out / "rollouts" / safe_name(name)
-        paths = _complete_rollouts(folder, episodes) if resume else None
-        resumed = paths is not None
+    def existing(self, path: str, dataset: RecordingDataset) -> Row:
+        """Recordings that exist already as a row: scripted players, saved rollouts, people."""
+        inputs = self.inputs
+        rewards = per_episode(dataset.train, inputs.disc_fn) if inputs.disc_fn else None
+        files = [Path(f["path"]) for f in dataset.files]
+        row = self._row(Path(path).stem, None, summaries(files), None, rewards, _sources(dataset))
+        self._report(row, "recorded")
+        return row
+
+    def hybrid_sweep(self) -> list[Row]:
+        hybrid = self.inputs.hybrid_policy
+        # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
+        # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
+        parts = per_episode(self.inputs.human_data.train, _pi_and_r(hybrid))
+        rows = []
+        for lam in self.plan.lambdas:
+            hybrid.lam = lam  # the sweep reuses one A2C and one discriminator
+            loglik = [_hybrid_loglik(x, lam) for x in parts]
+            rows.append(self._candidate(hybrid, hybrid_name(lam), lam, loglik))
+        return rows
+
+    # What they share.
+    def _candidate(self, policy: Policy, name: str, lam: float | None, loglik=None) -> Row:
+        plan, inputs = self.plan, self.inputs
+        folder = self.out / "rollouts" / safe_name(name)
+        paths = _complete_rollouts(folder, plan.episodes) if self.resume else None
+        how = "read back"
         if paths is None:
             paths = rollout(
                 policy,
                 folder,
-                episodes=episodes,
-                num_envs=num_envs,
-                seed=seed,
-                config=config,
+                episodes=plan.episodes,
+                num_envs=plan.num_envs,
+                seed=plan.seed,
+                config=inputs.config,
                 name=name,
-                overwrite=overwrite or resume,  # a resumed row's partial files are replaced
+                overwrite=self.overwrite or self.resume,  # a resumed row's partial files go
                 progress=True,
-                workers=pool,
+                workers=self.pool,
             )
-            played += 1
-        cand = summaries(paths)
+            self.played += 1
+            how = "played"
         if loglik is None:
-            loglik = per_episode(human_data.train, policy.log_likelihood)
+            loglik = per_episode(inputs.human_data.train, policy.log_likelihood)
         rewards = None
-        if disc_fn is not None:
+        if inputs.disc_fn is not None:
             steps = RecordingDataset(folder, val_fraction=0.0)
-            rewards = per_episode(steps.train, disc_fn)
-        row = make_row(name, lam, cand, human, loglik, rewards)
-        report(row, resumed)
+            rewards = per_episode(steps.train, inputs.disc_fn)
+        row = self._row(name, lam, summaries(paths), loglik, rewards, f"agent:{safe_name(name)}")
+        self._report(row, how)
         return row
 
-    rows: list[Row] = []
-    # One pool of env workers for every row; nullcontext() steps the envs in this process.
-    pool_context = EnvWorkers(workers) if workers > 1 else contextlib.nullcontext()
-    with pool_context as pool:
-        human_reward = per_episode(human_data.train, disc_fn) if disc_fn else None
-        rows.append(make_row("human", None, human, human, None, human_reward))
-        for agent, policy in zip(agents, agent_policies, strict=True):
-            rows.append(candidate(policy, Path(agent).name, None))
-        for path, other in zip(compare, others, strict=True):
-            # existing recordings as rows: scripted players, saved rollouts, other people
-            rewards = per_episode(other.train, disc_fn) if disc_fn else None
-            files = [Path(f["path"]) for f in other.files]
-            rows.append(make_row(Path(path).stem, None, summaries(files), human, None, rewards))
-        if hybrid_policy is not None:
-            # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
-            # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
-            parts = per_episode(human_data.train, _pi_and_r(hybrid_policy))
-            for lam in lambdas:
-                hybrid_policy.lam = lam  # the sweep reuses one A2C and one discriminator
-                loglik = [_hybrid_loglik(x, lam) for x in parts]
-                rows.append(candidate(hybrid_policy, f"hybrid_lam_{lam:.3f}", lam, loglik))
-    write_table(rows, out)
-    if hybrid and len(lambdas) > 1:
-        write_plots(rows, out / "plots")
-    return rows
+    def _row(self, name, lam, cand, loglik, rewards, source: str, reference=False) -> Row:
+        human = self.inputs.human
+        number = None if reference else self.numbered + 1
+        row = make_row(name, lam, cand, human, loglik, rewards, number=number, source=source)
+        n = self.plan.bootstrap
+        if n:
+            seed = [self.plan.seed, zlib.crc32(name.encode())]
+            row.intervals = st.bootstrap_intervals(
+                cand, human, loglik=loglik, disc_rewards=rewards, resamples=n, seed=seed
+            )
+            if not reference:
+                p = st.permutation_pvalues(cand, human, permutations=n, seed=seed)
+                row.score_p, row.length_p, row.action_pair_p = (
+                    p["score_p"],
+                    p["length_p"],
+                    p["action_pair_p"],
+                )
+        if not reference:
+            self.numbered += 1
+        return row
+
+    def _report(self, row: Row, how: str) -> None:
+        elapsed = time.perf_counter() - self.t0
+        figures = f"score {row.episode_score:.1f} (shaped), length {row.length_mean:.0f} steps"
+        if row.row is None:
+            print(f"reference {row.name}: {figures}", file=sys.stderr, flush=True)
+            return
+        total = self.plan.candidate_rows
+        to_play = total - row.row
+        eta = (
+            f" ETA {format_duration(elapsed / self.played * to_play)}"
+            if self.played and to_play
+            else ""
+        )
+        when = f"{format_duration(elapsed)} elapsed" if how == "played" else how
+        print(
+            f"row {row.row}/{total} {row.name}: {figures} ({when}){eta}",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def _pi_and_r(hybrid: HybridPolicy):
@@ -372,77 +492,56 @@ def _hybrid_loglik(parts: np.ndarray, lam: float) -> np.ndarray:
     return np.log((w * onehot).sum(axis=1) / w.sum(axis=1))
 
 
-def _cell(v) -> str:
-    if v is None:
-        return ""
-    if isinstance(v, float):
-        return f"{v:.6g}" if math.isfinite(v) else str(v)
-    return str(v)
+# -- the whole evaluation -----------------------------------------------------------------------
+def evaluate(
+    data: list[str],
+    out: str | Path,
+    *,
+    device: torch.device | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+    workers: int = 1,
+    **arguments,
+) -> list[Row]:
+    """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
 
-
-def write_table(rows: list[Row], out: Path) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "table.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(COLUMNS)
-        for r in rows:
-            d = asdict(r)
-            w.writerow([_cell(d[c]) for c in COLUMNS])
-    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
-    for r in rows:
-        d = asdict(r)
-        lines.append("| " + " | ".join(_cell(d[c]) for c in COLUMNS) + " |")
-    note = (
-        "\nReward and length scores are Z-scores (divided by the human standard deviation; "
-        "`analysis.statistics` documents the printed-variance variant). KLs are "
-        "D_KL(human || agent) with 0.5 pseudo-counts per cell. Episode lengths are agent "
-        "steps.\n"
-    )
-    (out / "table.md").write_text("\n".join(lines) + "\n" + note)
-
-
-def write_plots(rows: list[Row], folder: Path) -> list[Path]:
-    """Figures 5.5-5.10: each statistic against lambda, with the human and agent rows as
-    reference lines; one PNG per statistic, and ``sweep.png`` with all six."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    folder.mkdir(parents=True, exist_ok=True)
-    sweep = [r for r in rows if r.lam is not None]
-    refs = [r for r in rows if r.lam is None]
-    keys = [k for k in TITLES if all(getattr(r, k) is not None for r in sweep)]
-
-    def draw(ax, key: str) -> None:
-        lams, ys = [r.lam for r in sweep], [getattr(r, key) for r in sweep]
-        ax.plot(lams, ys, "o-", ms=3, label="hybrid")
-        for i, r in enumerate(refs):  # one colour per reference row in every panel
-            y = getattr(r, key)
-            if y is not None:
-                ax.axhline(y, linestyle="--", color=f"C{i + 1}", label=r.name)
-        ax.set_xlabel("lambda")
-        ax.set_title(TITLES[key])
-        ax.legend(fontsize=8)
-
-    written = []
-    for key in keys:
-        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-        draw(ax, key)
-        fig.tight_layout()
-        fig.savefig(folder / f"{key}.png")
-        plt.close(fig)
-        written.append(folder / f"{key}.png")
-    if keys:
-        cols = min(3, len(keys))
-        nrows = -(-len(keys) // cols)
-        fig, axes = plt.subplots(nrows, cols, figsize=(5 * cols, 3.6 * nrows), dpi=100)
-        for ax, key in zip(np.ravel(axes), keys, strict=False):
-            draw(ax, key)
-        for ax in np.ravel(axes)[len(keys) :]:
-            ax.set_visible(False)
-        fig.tight_layout()
-        fig.savefig(folder / "sweep.png")
-        plt.close(fig)
-        written.append(folder / "sweep.png")
-    return written
+    ``arguments`` are the fields of :class:`EvaluationPlan` (``agents``, ``compare``,
+    ``hybrid``, ``lambdas``, ``discriminator``, ``episodes``, ``num_envs``, ``seed``,
+    ``players``, ``sources``, ``bootstrap``, ``judgements``). With ``resume`` they must be
+    those in ``out/evaluate.json`` (see :func:`load_manifest`); rows whose rollouts are complete
+    are read back. ``workers`` > 1 steps the rollouts' envs in that many processes (the results
+    are the same).
+    """
+    device = device or torch.device("cpu")
+    out = Path(out)
+    plan = EvaluationPlan.make(data, **arguments)
+    if resume:
+        load_manifest(out)  # a clear error if there is nothing to resume
+    elif out.exists() and any(out.iterdir()) and not overwrite:
+        raise InvadersError(
+            f"{out} already holds results; pass --resume to finish them or --overwrite to "
+            "replace them"
+        )
+    inputs = load_inputs(plan, device)
+    open_results(out, plan, inputs, resume=resume, overwrite=overwrite)
+    # One pool of env workers for every row; nullcontext() steps the envs in this process.
+    with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
+        runner = RowRunner(plan, inputs, out, resume=resume, overwrite=overwrite, pool=pool)
+        rows = [runner.reference()]
+        rows += [
+            runner.agent(policy, Path(agent).name)
+            for agent, policy in zip(plan.agents, inputs.agent_policies, strict=True)
+        ]
+        rows += [
+            runner.existing(path, other)
+            for path, other in zip(plan.compare, inputs.others, strict=True)
+        ]
+        if inputs.hybrid_policy is not None:
+            rows += runner.hybrid_sweep()
+    if inputs.judgements is not None:
+        inputs.judgements.attach(rows)
+        inputs.judgements.write(out)
+    write_table(rows, out, bootstrap=plan.bootstrap)
+    if plan.hybrid and len(plan.lambdas) > 1:
+        write_plots(rows, out / "plots")
+    return rows

@@ -167,3 +167,148 @@ def moments(episodes: Sequence[EpisodeSummary]) -> dict[str, float]:
         v = np.asarray(values, dtype=np.float64)
         out[f"{name}_mean"], out[f"{name}_std"] = float(v.mean()), float(v.std())
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Uncertainty: bootstrap intervals and permutation tests (resampling episodes)
+# --------------------------------------------------------------------------------------------
+#: The statistics that get a bootstrap interval, by their table column.
+INTERVAL_KEYS = (
+    "policy_likelihood",
+    "reward_score",
+    "episode_score",
+    "length_score",
+    "discriminator_reward",
+    "action_pair_kl",
+    "action_kl",
+    "raw_score_mean",
+    "length_mean",
+)
+CONFIDENCE = 0.95
+
+
+def resample_weights(n: int, resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """How often each of ``n`` episodes is drawn in each of ``resamples`` bootstrap samples of
+    size ``n`` (drawn with replacement): float64 ``(resamples, n)``, each row summing to ``n``."""
+    return rng.multinomial(n, np.full(n, 1.0 / n), size=resamples).astype(np.float64)
+
+
+def percentile_interval(samples: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """The percentile bootstrap interval: the ``(1 - c) / 2`` and ``(1 + c) / 2`` quantiles."""
+    s = np.asarray(samples, dtype=np.float64)
+    s = s[~np.isnan(s)]
+    if s.size == 0:
+        return (float("nan"), float("nan"))
+    tail = 100 * (1 - confidence) / 2
+    # Sample quantiles without interpolation, so an infinite score (a resample of a constant
+    # target, see distribution_score) gives an infinite bound rather than nan.
+    low, high = np.percentile(s, [tail, 100 - tail], method="inverted_cdf")
+    return float(low), float(high)
+
+
+def _weighted_distribution_scores(x: np.ndarray, wx: np.ndarray, h: np.ndarray, wh: np.ndarray):
+    """Eq. 4.1 / 4.2 (``z_score``) for each bootstrap sample: ``(B,)``."""
+    mean_h = wh @ h / len(h)
+    std_h = np.sqrt(np.maximum(wh @ (h * h) / len(h) - mean_h**2, 0.0))
+    deviation = np.abs(x[None, :] - mean_h[:, None])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(deviation == 0, 0.0, deviation / std_h[:, None])
+        return np.where(wx > 0, wx * z, 0.0).sum(axis=1) / len(x)  # 0 * inf: not drawn
+
+
+def _kl_rows(p_counts: np.ndarray, q_counts: np.ndarray, smoothing: float) -> np.ndarray:
+    """:func:`kl_divergence` for each row of two ``(B, K)`` count arrays: ``(B,)``."""
+    p = p_counts + smoothing
+    q = q_counts + smoothing
+    p = p / p.sum(axis=1, keepdims=True)
+    q = q / q.sum(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(p > 0, p * np.log(p / q), 0.0)
+    return terms.sum(axis=1)
+
+
+def _episode_action_counts(episodes: Sequence[EpisodeSummary]) -> tuple[np.ndarray, np.ndarray]:
+    """Per episode: action counts ``(E, 6)`` and action-pair counts ``(E, 36)``."""
+    single = np.stack([action_counts([e]) for e in episodes]).astype(np.float64)
+    pairs = np.stack([action_pair_counts([e]).ravel() for e in episodes]).astype(np.float64)
+    return single, pairs
+
+
+def bootstrap_intervals(
+    candidate: Sequence[EpisodeSummary],
+    target: Sequence[EpisodeSummary],
+    *,
+    loglik: Sequence[np.ndarray] | None = None,
+    disc_rewards: Sequence[np.ndarray] | None = None,
+    resamples: int = 1000,
+    seed: int = 0,
+    confidence: float = CONFIDENCE,
+) -> dict[str, tuple[float, float]]:
+    """95% percentile bootstrap intervals of a table row's statistics, keyed as
+    :data:`INTERVAL_KEYS` (a statistic with no data is left out).
+
+    Each bootstrap sample redraws the candidate's episodes and, independently, the target's
+    (with replacement, as many as there are), so an interval holds both sets' sampling noise.
+    The policy likelihood (eq. 4.5) redraws the target episodes it is measured on, the
+    discriminator reward (eq. 4.4) the candidate's. Seeded: the same inputs and ``seed`` give
+    the same intervals.
+    """
+    rng = np.random.default_rng(seed)
+    nc, nh = len(candidate), len(target)
+    wc, wh = resample_weights(nc, resamples, rng), resample_weights(nh, resamples, rng)
+    samples: dict[str, np.ndarray] = {}
+    for key, field in (("reward_score", "shaped_score"), ("length_score", "length")):
+        x = np.array([getattr(e, field) for e in candidate], dtype=np.float64)
+        h = np.array([getattr(e, field) for e in target], dtype=np.float64)
+        samples[key] = _weighted_distribution_scores(x, wc, h, wh)
+    shaped = np.array([e.shaped_score for e in candidate], dtype=np.float64)
+    samples["episode_score"] = wc @ shaped / nc
+    samples["raw_score_mean"] = wc @ np.array([e.score for e in candidate], np.float64) / nc
+    samples["length_mean"] = wc @ np.array([e.length for e in candidate], np.float64) / nc
+    c_single, c_pairs = _episode_action_counts(candidate)
+    h_single, h_pairs = _episode_action_counts(target)
+    samples["action_kl"] = _kl_rows(wh @ h_single, wc @ c_single, ACTION_SMOOTHING)
+    samples["action_pair_kl"] = _kl_rows(wh @ h_pairs, wc @ c_pairs, ACTION_SMOOTHING)
+    for key, per_episode in (("policy_likelihood", loglik), ("discriminator_reward", disc_rewards)):
+        if per_episode:
+            means = np.array([np.mean(x) for x in per_episode if len(x)], dtype=np.float64)
+            w = resample_weights(len(means), resamples, rng)
+            samples[key] = w @ means / len(means)
+    return {k: percentile_interval(samples[k], confidence) for k in INTERVAL_KEYS if k in samples}
+
+
+def permutation_pvalues(
+    candidate: Sequence[EpisodeSummary],
+    target: Sequence[EpisodeSummary],
+    *,
+    permutations: int = 1000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Two-sample permutation tests of candidate against target episodes, two-sided:
+    ``score_p`` (|difference of mean shaped scores|), ``length_p`` (|difference of mean
+    lengths|) and ``action_pair_p`` (the action-pair KL, 4.2.4). Episode labels are shuffled
+    ``permutations`` times; ``p = (1 + #{T* >= T}) / (1 + permutations)``."""
+    rng = np.random.default_rng(seed)
+    episodes = [*candidate, *target]
+    n, nc = len(episodes), len(candidate)
+    # Each row: which pooled episodes form the candidate group in that permutation.
+    in_cand = np.zeros((permutations, n), dtype=np.float64)
+    order = np.argsort(rng.random((permutations, n)), axis=1)[:, :nc]
+    np.put_along_axis(in_cand, order, 1.0, axis=1)
+    observed = np.zeros((1, n))
+    observed[0, :nc] = 1.0
+    masks = np.concatenate([observed, in_cand])  # row 0: the observed split
+
+    def p_value(stat: np.ndarray) -> float:
+        tolerance = 1e-12 * max(1.0, abs(stat[0]))
+        return float((1 + np.sum(stat[1:] >= stat[0] - tolerance)) / (1 + permutations))
+
+    out = {}
+    for key, field in (("score_p", "shaped_score"), ("length_p", "length")):
+        v = np.array([getattr(e, field) for e in episodes], dtype=np.float64)
+        cand_mean = masks @ v / nc
+        target_mean = (1 - masks) @ v / (n - nc)
+        out[key] = p_value(np.abs(cand_mean - target_mean))
+    _, pairs = _episode_action_counts(episodes)
+    out["action_pair_p"] = p_value(_kl_rows((1 - masks) @ pairs, masks @ pairs, ACTION_SMOOTHING))
+    return out

@@ -91,6 +91,28 @@ def cmd_play(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- judge --------------------------------------------------------------------------------------
+def cmd_judge(args: argparse.Namespace) -> int:
+    from collector.judge import JudgeSession
+
+    if not args.human or not args.agent:
+        raise InvadersError("give the clips' recordings with --human FILES and --agent FILES")
+    session = JudgeSession(
+        human=args.human,
+        agent=args.agent,
+        out=args.out,
+        judge=args.judge,
+        clips=args.clips,
+        clip_seconds=args.clip_seconds,
+        seed=args.seed,
+        scale=args.scale,
+    )
+    summary = session.run()
+    for line in summary.lines():
+        print(line)
+    return 0
+
+
 # -- replay -------------------------------------------------------------------------------------
 def cmd_replay(args: argparse.Namespace) -> int:
     from collector.recording import Recording
@@ -306,6 +328,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-frames", action="store_true", help="do not store RGB frames")
     _add_env_options(p)
     p.set_defaults(func=cmd_play)
+
+    p = sub.add_parser(
+        "judge",
+        help="a blind human-or-agent test: judges watch clips and answer H or A",
+        description="Show a judge blind clips from random points of human and agent recordings "
+        "(half each, shuffled by --seed) at the game's speed; for each the judge presses H "
+        "(human) or A (agent), then 1-3 for how sure. R replays a clip once, P pauses, Esc "
+        "stops. Every answer is appended to --out as it is given; run the same command again "
+        "to resume. 'invaders evaluate --judgements FILE' reports the answers.",
+    )
+    p.add_argument("--human", nargs="+", metavar="RECORDINGS", help="human recordings")
+    p.add_argument(
+        "--agent", nargs="+", metavar="RECORDINGS", help="agent (or scripted) recordings"
+    )
+    p.add_argument("--out", required=True, metavar="FILE", help="answers file (JSON lines)")
+    p.add_argument("--judge", default=None, help="judge id (asked in the window if not given)")
+    p.add_argument("--seed", type=int, default=0, help="draws the clips (default 0)")
+    p.add_argument(
+        "--clips", type=int, default=20, help="clips in the study, half human (default 20)"
+    )
+    p.add_argument(
+        "--clip-seconds", type=float, default=15.0, help="seconds of game per clip (default 15)"
+    )
+    p.add_argument("--scale", type=int, default=4, help="integer window zoom (default 4)")
+    p.set_defaults(func=cmd_judge)
 
     p = sub.add_parser(
         "replay",

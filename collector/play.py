@@ -86,6 +86,32 @@ def check_player_name(name: str) -> str:
     return name
 
 
+class NameEntry:
+    """A name typed on a name screen (the play window's player, the judge window's judge):
+    letters, digits, ``_ . -``, checked by :func:`check_player_name` when Enter submits it."""
+
+    def __init__(self) -> None:
+        self.buffer = ""
+        self.error = ""
+
+    def key(self, key: int, char: str) -> str | None:
+        """Handle one KEYDOWN; returns the checked name when Enter submits a valid one."""
+        if key in (pygame.K_RETURN, pygame.K_KP_ENTER):
+            try:
+                return check_player_name(self.buffer)
+            except InvadersError:
+                self.error = "Use letters, digits, _ . or -"
+        elif key == pygame.K_BACKSPACE:
+            self.buffer = self.buffer[:-1]
+        elif char and (char.isalnum() or char in "_.-") and len(self.buffer) < 40:
+            self.buffer += char
+            self.error = ""
+        return None
+
+    def lines(self, label: str = "Name") -> list[str]:
+        return [f"{label}: {self.buffer}_", self.error or "then press Enter"]
+
+
 @dataclass
 class PlayedEpisode:
     index: int
@@ -157,8 +183,7 @@ class PlaySession:
         self.on_tick = on_tick
         self.scale = scale
         self.state = "name" if self.player is None else "start"
-        self.name_buffer = ""
-        self.name_error = ""
+        self.name_entry = NameEntry()
         self.held = 0  # keys held now (bitmask)
         self.tapped = 0  # keys pressed since the last decision frame
         self.stop_requested = False
@@ -248,21 +273,12 @@ class PlaySession:
         handler(key, getattr(event, "unicode", ""))
 
     def _key_name(self, key: int, char: str) -> None:
-        if key == pygame.K_RETURN:
-            try:
-                self.player = check_player_name(self.name_buffer)
-            except InvadersError:
-                self.name_error = "Use letters, digits, _ . or -"
-                return
+        if key == pygame.K_ESCAPE:
+            self.stop_requested = True
+        elif (name := self.name_entry.key(key, char)) is not None:
+            self.player = name
             self.summary.player = self.player
             self.state = "start"
-        elif key == pygame.K_ESCAPE:
-            self.stop_requested = True
-        elif key == pygame.K_BACKSPACE:
-            self.name_buffer = self.name_buffer[:-1]
-        elif char and (char.isalnum() or char in "_.-") and len(self.name_buffer) < 40:
-            self.name_buffer += char
-            self.name_error = ""
 
     def _key_start(self, key: int, char: str) -> None:
         if key in (pygame.K_RETURN, pygame.K_KP_ENTER):
@@ -396,10 +412,7 @@ class PlaySession:
         if self.state in ("playing", "paused"):
             w.record_dot(int(time.perf_counter() * 2) % 2 == 0)
         if self.state == "name":
-            w.overlay(
-                "Who is playing?",
-                [f"Name: {self.name_buffer}_", self.name_error or "then press Enter"],
-            )
+            w.overlay("Who is playing?", self.name_entry.lines())
         elif self.state == "start":
             w.overlay("SPACE INVADERS", [*CONTROLS, "", "Press Enter to start"])
         elif self.state == "paused":

@@ -52,11 +52,15 @@ def test_evaluate_writes_a_recomputable_table(tmp_path, checkpoints):
         num_envs=2,
         seed=5,
     )
-    assert [r.name for r in rows] == ["human", "a2c.pt", "hybrid_lam_0.000", "hybrid_lam_1.000"]
+    # the reference row is named after the sample's source; candidates are numbered from 1
+    names = ["scripted:shield_shoot", "a2c.pt", "hybrid_lam_0.000", "hybrid_lam_1.000"]
+    assert [r.name for r in rows] == names
+    assert [r.row for r in rows] == [None, 1, 2, 3]
     with open(out / "table.csv") as fh:
         table = list(csv.DictReader(fh))
     assert [t["name"] for t in table] == [r.name for r in rows]
-    assert (out / "table.md").read_text().startswith("| name | lam | policy_likelihood")
+    assert [t["row"] for t in table] == ["", "1", "2", "3"]
+    assert (out / "table.md").read_text().startswith("| row | name | source | lam | policy_lik")
     assert sorted(p.name for p in (out / "plots").iterdir()) == sorted(
         f"{k}.png"
         for k in (
@@ -78,10 +82,14 @@ def test_evaluate_writes_a_recomputable_table(tmp_path, checkpoints):
         "hybrid_lam_1.000-env01.h5",
     }
     row = table[3]
-    assert float(row["reward_score"]) == pytest.approx(st.reward_score(cand, human), rel=1e-5)
+    # Table A.1's "Reward Z-Score" and "Episode Score" are on the shaped reward (B.1)
+    shaped_z = st.reward_score(cand, human, shaped=True)
+    assert float(row["reward_score"]) == pytest.approx(shaped_z, rel=1e-5)
+    assert float(row["raw_reward_score"]) == pytest.approx(st.reward_score(cand, human), rel=1e-5)
     assert float(row["length_score"]) == pytest.approx(st.length_score(cand, human), rel=1e-5)
     assert float(row["action_pair_kl"]) == pytest.approx(st.action_pair_kl(cand, human), rel=1e-5)
-    assert float(row["episode_score"]) == pytest.approx(st.moments(cand)["score_mean"])
+    assert float(row["episode_score"]) == pytest.approx(st.moments(cand)["shaped_score_mean"])
+    assert float(row["raw_score_mean"]) == pytest.approx(st.moments(cand)["score_mean"])
     assert table[0]["policy_likelihood"] == "" and float(table[0]["action_kl"]) == 0.0
     assert float(row["policy_likelihood"]) < 0 and float(row["discriminator_reward"]) > 0
 
@@ -130,7 +138,8 @@ def test_existing_recordings_can_be_a_row(tmp_path, short_config):
     scripted = tmp_path / "random.h5"
     record_scripted("random", str(scripted), episodes=2, store_frames=False)
     rows = evaluate([SAMPLE], tmp_path / "out", compare=[str(scripted)])
-    assert [r.name for r in rows] == ["human", "random"]
+    assert [r.name for r in rows] == ["scripted:shield_shoot", "random"]
+    assert rows[1].source == "scripted:random"
     human = summaries(find_recordings(SAMPLE)[0])
     cand = summaries([scripted])
     assert rows[1].action_kl == pytest.approx(st.action_kl(cand, human))

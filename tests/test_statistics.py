@@ -6,17 +6,20 @@ import numpy as np
 import pytest
 
 from analysis.statistics import (
+    INTERVAL_KEYS,
     EpisodeSummary,
     action_counts,
     action_kl,
     action_pair_counts,
     action_pair_kl,
+    bootstrap_intervals,
     discriminator_reward_score,
     distribution_score,
     kl_divergence,
     length_score,
     log_policy_likelihood,
     moments,
+    permutation_pvalues,
     reward_score,
     summarise,
 )
@@ -98,3 +101,60 @@ def test_summaries_of_a_real_recording():
         assert [x.length for x in s] == [e.agent_steps for e in rec]
         assert [x.score for x in s] == [e.score for e in rec]
     assert action_kl(s, s) == 0.0 and reward_score(s[:1], s) > 0
+
+
+# -- intervals and tests ------------------------------------------------------------------------
+def test_a_bootstrap_interval_covers_the_mean_about_95_percent_of_the_time():
+    """Episodes whose shaped scores are drawn from a known distribution (normal, mean 5, sd 3):
+    over 300 seeded repeats the 95% interval of the mean episode score holds 5 about 95% of
+    the time (binomial sd 1.3%; the percentile bootstrap runs a little under for n = 40)."""
+    rng = np.random.default_rng(0)
+    target = [ep([0, 1, 2], score=0, shaped=s) for s in rng.normal(5, 3, 40)]
+    covered = 0
+    for repeat in range(300):
+        scores = rng.normal(5, 3, 40)
+        cand = [ep([0, 1], score=float(s), shaped=float(s)) for s in scores]
+        low, high = bootstrap_intervals(cand, target, resamples=500, seed=repeat)["episode_score"]
+        covered += low <= 5 <= high
+    assert 0.90 <= covered / 300 <= 0.985
+
+
+def test_bootstrap_intervals_are_seeded_and_hold_the_value():
+    eps = [ep([0, 1, 1, 2], score=10 * i, shaped=i) for i in range(8)]
+    other = [ep([3, 3, 4, 5], score=5 * i, shaped=i / 2) for i in range(6)]
+    loglik = [np.log([0.5, 0.25]), np.log([0.1])]
+    a = bootstrap_intervals(other, eps, loglik=loglik, resamples=300, seed=4)
+    assert a == bootstrap_intervals(other, eps, loglik=loglik, resamples=300, seed=4)
+    assert set(a) == {k for k in INTERVAL_KEYS if k != "discriminator_reward"}
+    values = {
+        "episode_score": moments(other)["shaped_score_mean"],
+        "raw_score_mean": moments(other)["score_mean"],
+        "length_mean": 4.0,
+        "action_pair_kl": action_pair_kl(other, eps),
+        "reward_score": reward_score(other, eps, shaped=True),
+        "policy_likelihood": log_policy_likelihood(loglik),
+    }
+    for key, value in values.items():
+        low, high = a[key]
+        assert low <= value <= high, key
+    # the mean of two per-episode means cannot leave the range of those means
+    means = sorted(float(np.mean(x)) for x in loglik)
+    assert means[0] - 1e-12 <= a["policy_likelihood"][0] <= a["policy_likelihood"][1] <= means[1]
+
+
+def test_the_permutation_test_on_worked_values():
+    """Candidate shaped scores {10, 11} against target {0, 1}: of the 6 equally likely splits
+    of the 4 episodes, 2 (the observed and its mirror) give |difference of means| >= 10, so the
+    exact p is 1/3; the Monte Carlo p is within its binomial noise of that."""
+    cand = [ep([0, 0], shaped=10), ep([0, 0], shaped=11)]
+    target = [ep([0, 0], shaped=0), ep([0, 0], shaped=1)]
+    p = permutation_pvalues(cand, target, permutations=4000, seed=1)
+    assert p["score_p"] == pytest.approx(1 / 3, abs=0.03)
+    assert p["length_p"] == 1.0  # equal lengths: every shuffle ties
+    assert p["action_pair_p"] == 1.0  # the same actions
+    # different action pairs: 3 of 3 + 3 episodes, 20 splits, 2 as extreme as observed
+    a = [ep([1, 1, 1, 1]) for _ in range(3)]
+    b = [ep([2, 3, 2, 3]) for _ in range(3)]
+    assert permutation_pvalues(a, b, permutations=4000, seed=2)["action_pair_p"] == pytest.approx(
+        2 / 20, abs=0.02
+    )

@@ -1,0 +1,183 @@
+"""The report of a human-or-agent judging study (``invaders judge``): how often people took each
+source's clips for a person's, and how well each judge told them apart.
+
+* Per source (``human``, ``agent:a2c``, ``scripted:shield_shoot``, ...): the share of its clips
+  judged human, with a Wilson score 95% interval, and the number of answers. A source that
+  people cannot tell from humans has a share near the human clips' own share.
+* Per judge: accuracy (answers equal to the truth) and the signal-detection sensitivity
+  ``d' = z(H) - z(F)``, where the hit rate ``H`` is the share of human clips answered "human"
+  and the false-alarm rate ``F`` the share of agent clips answered "human"; ``z`` is the inverse
+  standard normal CDF. Rates use the log-linear correction (Hautus 1995: add 0.5 to each count
+  and 1 to each total), so a perfect judge gets a finite d'. ``d' = 0``: no better than chance.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from statistics import NormalDist
+
+from collector.errors import InvadersError
+from collector.judge import read_answers
+
+Z95 = NormalDist().inv_cdf(0.975)  # 1.959963984540054
+
+
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion ``k / n`` (95% for the default ``z``):
+    ``(p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)``. ``n = 0`` gives (0, 1)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    centre = p + z * z / (2 * n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    scale = 1 + z * z / n
+    return ((centre - half) / scale, (centre + half) / scale)
+
+
+def d_prime(hits: int, signals: int, false_alarms: int, noises: int) -> float:
+    """``z(H) - z(F)`` with log-linear corrected rates ``H = (hits + 0.5) / (signals + 1)`` and
+    ``F = (false_alarms + 0.5) / (noises + 1)``."""
+    z = NormalDist().inv_cdf
+    return z((hits + 0.5) / (signals + 1)) - z((false_alarms + 0.5) / (noises + 1))
+
+
+@dataclass(frozen=True)
+class SourceShare:
+    source: str
+    truth: str  # "human" or "agent": the side its clips were shown as
+    judged_human: int
+    answers: int
+
+    @property
+    def share(self) -> float:
+        return self.judged_human / self.answers if self.answers else math.nan
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(self.judged_human, self.answers)
+
+
+@dataclass(frozen=True)
+class JudgeScore:
+    judge: str
+    human_clips: int
+    said_human_of_human: int  # hits
+    agent_clips: int
+    said_human_of_agent: int  # false alarms
+
+    @property
+    def answers(self) -> int:
+        return self.human_clips + self.agent_clips
+
+    @property
+    def accuracy(self) -> float:
+        correct = self.said_human_of_human + (self.agent_clips - self.said_human_of_agent)
+        return correct / self.answers if self.answers else math.nan
+
+    @property
+    def d_prime(self) -> float:
+        return d_prime(
+            self.said_human_of_human, self.human_clips, self.said_human_of_agent, self.agent_clips
+        )
+
+
+class JudgementReport:
+    """Answers from one or more answers files, summarised per source and per judge."""
+
+    def __init__(self, answers: Sequence[dict]):
+        self.answers = list(answers)
+        by_source: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
+        by_judge: dict[str, list[int]] = defaultdict(lambda: [0, 0, 0, 0])
+        for a in self.answers:
+            said_human = a["answer"] == "human"
+            cell = by_source[(a["source"], a["truth"])]
+            cell[0] += said_human
+            cell[1] += 1
+            j = by_judge[a["judge"]]
+            if a["truth"] == "human":
+                j[0] += 1
+                j[1] += said_human
+            else:
+                j[2] += 1
+                j[3] += said_human
+        self.sources = [SourceShare(*key, *kn) for key, kn in sorted(by_source.items())]
+        self.judges = [JudgeScore(judge, *v) for judge, v in sorted(by_judge.items())]
+
+    def share_of(self, sources: Sequence[str]) -> SourceShare | None:
+        """The pooled answers on clips of any of ``sources`` (None if there are none)."""
+        cells = [s for s in self.sources if s.source in sources]
+        if not cells:
+            return None
+        k, n = sum(c.judged_human for c in cells), sum(c.answers for c in cells)
+        return SourceShare("+".join(sources), cells[0].truth, k, n)
+
+    def attach(self, rows) -> None:
+        """Fill the ``judged_human`` columns of table rows whose source people judged."""
+        for row in rows:
+            share = self.share_of(row.source.split("+"))
+            if share is not None:
+                row.judged_human = share.share
+                row.judgements = share.answers
+                row.intervals["judged_human"] = share.interval
+
+    def markdown(self) -> str:
+        lines = [
+            "| source | shown as | judged human | Wilson 95% | answers |",
+            "|---|---|---|---|---|",
+        ]
+        for s in self.sources:
+            low, high = s.interval
+            lines.append(
+                f"| {s.source} | {s.truth} | {s.share:.3f} | [{low:.3f}, {high:.3f}] | "
+                f"{s.answers} |"
+            )
+        lines += [
+            "",
+            "| judge | answers | accuracy | d' | human clips said human | agent clips said human |",
+            "|---|---|---|---|---|---|",
+        ]
+        for j in self.judges:
+            lines.append(
+                f"| {j.judge} | {j.answers} | {j.accuracy:.3f} | {j.d_prime:.3f} | "
+                f"{j.said_human_of_human}/{j.human_clips} | "
+                f"{j.said_human_of_agent}/{j.agent_clips} |"
+            )
+        note = (
+            'Judged human: the share of a source\'s clips answered "human", with its Wilson '
+            "score 95% interval. d' = z(H) - z(F): H the share of human clips answered human, F "
+            "the share of agent clips answered human, with the log-linear correction (+0.5 per "
+            "count, +1 per total); 0 is chance."
+        )
+        return "\n".join(lines) + "\n\n" + note + "\n"
+
+    def write(self, out: Path) -> list[Path]:
+        """``judgements.md`` (both tables) and ``judgements.csv`` (per source and per judge)."""
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "judgements.md").write_text(self.markdown())
+        with open(out / "judgements.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["kind", "name", "shown_as", "answers", "judged_human", "low", "high",
+                        "accuracy", "d_prime"])  # fmt: skip
+            for s in self.sources:
+                low, high = s.interval
+                w.writerow(["source", s.source, s.truth, s.answers, f"{s.share:.6g}",
+                            f"{low:.6g}", f"{high:.6g}", "", ""])  # fmt: skip
+            for j in self.judges:
+                w.writerow(["judge", j.judge, "", j.answers, "", "", "",
+                            f"{j.accuracy:.6g}", f"{j.d_prime:.6g}"])  # fmt: skip
+        return [out / "judgements.md", out / "judgements.csv"]
+
+
+def read_judgements(paths: Sequence[str | Path]) -> JudgementReport:
+    """The answers of every answers file in ``paths`` (each validated as it is read)."""
+    answers = []
+    for p in paths:
+        answers += read_answers(p).answers()
+    if not answers:
+        raise InvadersError(f"{', '.join(map(str, paths))} hold no answers yet")
+    return JudgementReport(answers)

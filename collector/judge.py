@@ -1,0 +1,613 @@
+"""``invaders judge``: a blind human-or-agent test in the play window.
+
+A judge watches short clips (``--clip-seconds``, default 15 s of game, at the game's 60 frames
+per second) cut from random points of episodes of human recordings and of agent recordings
+(any recording source), half of each, and says for each whether a person or an agent played it
+(H or A) and how sure they are (1 guess, 2 fairly sure, 3 sure). The panel beside the game shows
+nothing of where a clip comes from. A clip can be replayed once; P pauses; Esc stops (the
+session resumes later where it stopped).
+
+The clips of a study are drawn from ``--seed`` alone, so every judge of one answers file sees
+the same clips; each judge sees them in an order shuffled by the seed and their id. Clips of
+recordings without frames are re-simulated from seed and actions (:class:`EpisodeFrames`, the
+replay path).
+
+The answers file is JSON lines: a ``study`` line first (what the clips are drawn from), then
+one line per clip shown and one per answer, each appended with a single write and fsync'd, so a
+crash loses at most the answer being typed. A clip is marked shown when it starts to play:
+after a crash or Esc the judge does not see it again (a judge never sees a clip twice).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import time
+import zlib
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from collector.display import ACCENT, DIM, TEXT, WARN, GameWindow, pygame
+from collector.errors import InvadersError
+from collector.play import FPS, NameEntry, check_player_name
+from collector.recorder import Pacer
+from collector.recording import Recording, find_recordings
+from collector.replay import EpisodeFrames
+
+FORMAT = "invaders-judgements"
+FORMAT_VERSION = 1
+ANSWERS = ("human", "agent")
+CONFIDENCES = (1, 2, 3)
+#: Frames re-simulated per loop iteration while a clip of a frames-less recording is prepared.
+SEEK_FRAMES_PER_TICK = 600
+CONFIDENCE_KEYS = {
+    pygame.K_1: 1,
+    pygame.K_2: 2,
+    pygame.K_3: 3,
+    pygame.K_KP1: 1,
+    pygame.K_KP2: 2,
+    pygame.K_KP3: 3,
+}
+KEYS_HELP = [
+    "H: human   A: agent",
+    "then 1 / 2 / 3: how sure",
+    "(1 guess, 3 sure)",
+    "R: replay once   P: pause",
+    "Esc: stop (resume later)",
+]
+
+
+@dataclass(frozen=True)
+class Clip:
+    """One clip: ``frames`` frames of an episode from frame ``start``."""
+
+    file: str  # absolute path of the recording
+    episode: int
+    start: int
+    frames: int
+    truth: str  # "human" or "agent": which list it was given in
+    source: str  # the recording's source, e.g. "human" or "agent:a2c"
+
+    @property
+    def key(self) -> tuple[str, int, int, int]:
+        return (self.file, self.episode, self.start, self.frames)
+
+
+# -- drawing the clips ----------------------------------------------------------------------------
+def _segments(paths: list[Path], truth: str, frames: int, rng) -> dict[str, list[Clip]]:
+    """Non-overlapping clips of every episode at least ``frames`` long, by source: each
+    episode is cut into whole clips from a random offset."""
+    by_source: dict[str, list[Clip]] = {}
+    for path in paths:
+        with Recording(path) as rec:
+            rec.check_rom()
+            for ep in rec:
+                whole = ep.length // frames
+                if whole == 0:
+                    continue
+                offset = int(rng.integers(0, ep.length - whole * frames + 1))
+                starts = offset + frames * np.arange(whole)
+                by_source.setdefault(rec.source, []).extend(
+                    Clip(str(path), ep.index, int(s), frames, truth, rec.source) for s in starts
+                )
+    return by_source
+
+
+def _take(by_source: dict[str, list[Clip]], n: int, rng) -> list[Clip]:
+    """``n`` clips, spread evenly over the sources (round robin over shuffled pools)."""
+    pools = []
+    for source in sorted(by_source):
+        pool = list(by_source[source])
+        rng.shuffle(pool)
+        pools.append(pool)
+    out: list[Clip] = []
+    while len(out) < n and any(pools):
+        for pool in pools:
+            if pool and len(out) < n:
+                out.append(pool.pop())
+    return out
+
+
+def recording_files(paths: list[str]) -> list[Path]:
+    files: list[Path] = []
+    for p in paths:
+        found, _journals = find_recordings(p)
+        files.extend(found)
+    return sorted({f.resolve() for f in files})
+
+
+def draw_clips(
+    human: list[str], agent: list[str], *, clips: int, clip_frames: int, seed: int
+) -> list[Clip]:
+    """The study's clips: ``clips / 2`` from the human recordings and as many from the agent
+    recordings, from random points of random episodes, spread evenly over each side's
+    sources. A function of the recordings and ``seed`` only."""
+    if clips < 2 or clips % 2:
+        raise InvadersError(f"--clips must be an even number of at least 2, not {clips}")
+    if clip_frames < 1:
+        raise InvadersError("--clip-seconds must be more than 0")
+    rng = np.random.default_rng(seed)
+    chosen = []
+    for truth, paths in (("human", human), ("agent", agent)):
+        pools = _segments(recording_files(paths), truth, clip_frames, rng)
+        available = sum(len(p) for p in pools.values())
+        if available < clips // 2:
+            raise InvadersError(
+                f"the {truth} recordings hold {available} clips of {clip_frames / FPS:g} s "
+                f"(episodes at least that long); ask for fewer --clips (now {clips}, half "
+                f"{truth}) or shorter --clip-seconds"
+            )
+        chosen += _take(pools, clips // 2, rng)
+    return chosen
+
+
+def judge_order(clips: list[Clip], seed: int, judge: str) -> list[Clip]:
+    """The study's clips in this judge's order: shuffled by the seed and the judge id."""
+    rng = np.random.default_rng([seed, zlib.crc32(judge.encode())])
+    return [clips[i] for i in rng.permutation(len(clips))]
+
+
+# -- the answers file -----------------------------------------------------------------------------
+def _study_header(human, agent, clips: int, clip_frames: int, seed: int) -> dict:
+    def described(paths):
+        out = []
+        for f in recording_files(paths):
+            with Recording(f) as rec:
+                out.append({"file": str(f), "lengths": [int(x) for x in rec.lengths]})
+        return out
+
+    return {
+        "kind": "study",
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "seed": int(seed),
+        "clips": int(clips),
+        "clip_frames": int(clip_frames),
+        "human": described(human),
+        "agent": described(agent),
+    }
+
+
+def _check_answer(rec: dict, where: str) -> dict:
+    """Validate one ``shown`` or ``answer`` record (types and ranges)."""
+    try:
+        check_player_name(str(rec["judge"]))
+        for k in ("episode", "start", "frames", "clip"):
+            if not isinstance(rec[k], int) or isinstance(rec[k], bool) or rec[k] < 0:
+                raise ValueError(k)
+        if not isinstance(rec["file"], str) or rec["truth"] not in ANSWERS:
+            raise ValueError("file")
+        if not isinstance(rec["source"], str):
+            raise ValueError("source")
+        if rec["kind"] == "answer":
+            if rec["answer"] not in ANSWERS or rec["confidence"] not in CONFIDENCES:
+                raise ValueError("answer")
+            t = rec["response_s"]
+            if not isinstance(t, int | float) or not 0 <= t < 1e6:
+                raise ValueError("response_s")
+    except (KeyError, ValueError, TypeError, InvadersError) as exc:
+        raise InvadersError(f"{where} is not a valid judgement record ({exc})") from None
+    return rec
+
+
+@dataclass
+class AnswersFile:
+    """The contents of an answers file: its study line and its records, in order."""
+
+    path: Path
+    study: dict
+    records: list[dict]
+    torn_bytes: int  # bytes of a last line cut short by a crash (not a record)
+
+    def answers(self) -> list[dict]:
+        return [r for r in self.records if r["kind"] == "answer"]
+
+    def shown(self, judge: str) -> set[tuple[str, int, int, int]]:
+        return {
+            (r["file"], r["episode"], r["start"], r["frames"])
+            for r in self.records
+            if r["judge"] == judge
+        }
+
+
+def read_answers(path: str | os.PathLike) -> AnswersFile:
+    """Read and validate an answers file. A last line without its newline is what a crash
+    mid-write leaves: it is not a record and is reported in ``torn_bytes``."""
+    path = Path(path)
+    if not path.is_file():
+        raise InvadersError(f"{path} is not a file" if path.exists() else f"{path}: no such file")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InvadersError(f"cannot read {path}: {exc.strerror}") from None
+    complete, _, torn = data.rpartition(b"\n")
+    if not complete and not data.endswith(b"\n"):
+        complete, torn = b"", data
+    lines = complete.split(b"\n") if complete else []
+    if not lines:
+        raise InvadersError(f"{path} is not an invaders answers file (it is empty)")
+    records = []
+    for number, line in enumerate(lines, 1):
+        try:
+            rec = json.loads(line)
+            if not isinstance(rec, dict):
+                raise ValueError
+        except ValueError:
+            raise InvadersError(f"{path} line {number} is not a JSON record") from None
+        records.append(rec)
+    study = records[0]
+    if study.get("kind") != "study" or study.get("format") != FORMAT:
+        raise InvadersError(f"{path} is not an invaders answers file")
+    if study.get("version") != FORMAT_VERSION:
+        raise InvadersError(
+            f"{path} has answers format version {study.get('version')}; this invaders reads "
+            f"version {FORMAT_VERSION}"
+        )
+    body = []
+    for number, rec in enumerate(records[1:], 2):
+        if rec.get("kind") not in ("shown", "answer"):
+            raise InvadersError(f"{path} line {number} is not a judgement record")
+        body.append(_check_answer(rec, f"{path} line {number}"))
+    return AnswersFile(path, study, body, len(torn))
+
+
+class AnswerLog:
+    """Appends records to an answers file, each as one write followed by fsync."""
+
+    def __init__(self, path: Path, study: dict):
+        self.path = path
+        if path.exists():
+            existing = read_answers(path)
+            theirs = {k: v for k, v in existing.study.items() if k != "created"}
+            if theirs != study:
+                raise InvadersError(
+                    f"{path} holds a study of other clips (other recordings, --seed, --clips or "
+                    "--clip-seconds); give another --out to start a new study"
+                )
+            self.contents = existing
+            if existing.torn_bytes:  # a crash cut the last line short: it was never saved
+                with open(path, "r+b") as fh:
+                    fh.truncate(path.stat().st_size - existing.torn_bytes)
+        else:
+            if path.parent and not path.parent.is_dir():
+                raise InvadersError(f"{path.parent} is not a folder")
+            created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+            tmp = path.with_name(f".{path.name}.tmp")
+            tmp.write_text(json.dumps({**study, "created": created}) + "\n")
+            with open(tmp, "rb") as fh:
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+            self.contents = AnswersFile(path, study, [], 0)
+        self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+
+    def append(self, record: dict) -> None:
+        line = (json.dumps(record) + "\n").encode()
+        view = memoryview(line)
+        while view:
+            view = view[os.write(self._fd, view) :]
+        os.fsync(self._fd)
+        self.contents.records.append(record)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+# -- the window -----------------------------------------------------------------------------------
+class ClipFrames:
+    """The frames of one clip, in order: read from the file, or re-simulated from the episode's
+    seed (the fast-forward to ``start`` runs a slice per loop iteration: :meth:`prepare`)."""
+
+    def __init__(self, clip: Clip):
+        self.clip = clip
+        self._recording = Recording(clip.file)
+        try:
+            self._recording.check_rom()
+            self._frames = EpisodeFrames(self._recording.episode(clip.episode))
+        except BaseException:
+            self._recording.close()
+            raise
+        self._ready_to = -1  # the frame the simulation has reached (re-simulated clips)
+        self.simulated = not self._frames.episode.has_frames
+
+    def prepare(self) -> bool:
+        """Advance towards the clip's first frame; True once it can play."""
+        if not self.simulated or self._ready_to >= self.clip.start - 1:
+            return True
+        target = min(self.clip.start - 1, self._ready_to + SEEK_FRAMES_PER_TICK)
+        self._frames[target]
+        self._ready_to = target
+        return self._ready_to >= self.clip.start - 1
+
+    def rewind(self) -> None:
+        """Play from the clip's start again (a re-simulated clip is sought again)."""
+        self._ready_to = -1
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        """Frame ``i`` of the clip (0-based)."""
+        return self._frames[self.clip.start + i]
+
+    @property
+    def progress(self) -> float:
+        return 1.0 if not self.simulated else max(0.0, self._ready_to + 1) / max(1, self.clip.start)
+
+    def close(self) -> None:
+        self._frames.close()
+        self._recording.close()
+
+
+TickHook = Callable[["JudgeSession"], None]
+
+
+@dataclass
+class JudgeSummary:
+    path: Path
+    judge: str | None
+    answered: int  # answers given in this session
+    total_answered: int  # by this judge in the file
+    clips: int  # in the study
+    remaining: int
+
+    def lines(self) -> list[str]:
+        done = "all clips judged" if not self.remaining else f"{self.remaining} clips to go"
+        return [
+            f"{self.answered} answer{'s' if self.answered != 1 else ''} saved this session",
+            f"{self.total_answered} of {self.clips} clips judged ({done})",
+            f"Saved to {self.path}",
+        ]
+
+
+class JudgeSession:
+    """A judge's session: name screen, then for each clip: ready, play, answer.
+
+    Args:
+        human, agent: recording files or folders.
+        out: the answers file (created, or resumed when it holds this study).
+        judge: judge id; ``None`` asks for it in the window.
+        clips: clips in the study (half human, half agent).
+        clip_seconds: clip length in seconds of game (60 frames each).
+        seed: draws the clips (and, with the judge id, their order).
+        fps: frames per second; ``None`` runs unthrottled (tests).
+        on_tick: called at the top of every loop iteration (tests post events from it).
+    """
+
+    def __init__(
+        self,
+        *,
+        human: list[str],
+        agent: list[str],
+        out: str | Path,
+        judge: str | None = None,
+        clips: int = 20,
+        clip_seconds: float = 15.0,
+        seed: int = 0,
+        scale: int = 4,
+        fps: float | None = FPS,
+        on_tick: TickHook | None = None,
+    ):
+        if not 1 <= scale <= 8:
+            raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
+        if not (clip_seconds > 0 and clip_seconds <= 600):
+            raise InvadersError(f"--clip-seconds must be in (0, 600], not {clip_seconds}")
+        clip_frames = round(clip_seconds * FPS)
+        self.clips = draw_clips(human, agent, clips=clips, clip_frames=clip_frames, seed=seed)
+        self.seed = seed
+        self.log = AnswerLog(Path(out), _study_header(human, agent, clips, clip_frames, seed))
+        self.judge = check_player_name(judge) if judge is not None else None
+        self.scale, self.fps, self.on_tick = scale, fps, on_tick
+        self.name_entry = NameEntry()
+        self.queue: list[Clip] = []
+        self.index = 0  # position of the current clip in this judge's order
+        self.current: Clip | None = None
+        self.frames: ClipFrames | None = None
+        self.shown = 0  # frames of the current clip shown so far
+        self.replayed = False
+        self.answer: str | None = None
+        self.answer_started = 0.0  # when the answer screen opened (for the response time)
+        self.answered = 0
+        self.state = "name"
+        self.window: GameWindow | None = None
+        self.summary: JudgeSummary | None = None
+        if self.judge is not None:
+            self._start_judge()
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def run(self) -> JudgeSummary:
+        self.window = GameWindow(self.scale, "Space Invaders - human or agent?")
+        pacer = Pacer(self.fps or FPS)
+        try:
+            while self.state != "done":
+                if self.on_tick is not None:
+                    self.on_tick(self)
+                for event in pygame.event.get():
+                    self._handle(event)
+                if self.state == "preparing" and self.frames.prepare():
+                    self.state = "playing"
+                    self.shown = 0
+                if self.state == "playing":
+                    self._play_frame()
+                if self.state != "done":
+                    self._draw()
+                if self.fps is not None:
+                    if self.state != "playing":
+                        pacer = Pacer(self.fps)  # only clip frames keep the game's pace
+                    pacer.wait()
+        finally:
+            self._close_clip()
+            self.log.close()
+            self.window.close()
+        return self._summary()
+
+    def _summary(self) -> JudgeSummary:
+        mine = self.log.contents.shown(self.judge) if self.judge else set()
+        answered = sum(
+            1 for r in self.log.contents.answers() if self.judge and r["judge"] == self.judge
+        )
+        remaining = sum(1 for c in self.clips if c.key not in mine)
+        return JudgeSummary(
+            self.log.path, self.judge, self.answered, answered, len(self.clips), remaining
+        )
+
+    # -- events -----------------------------------------------------------------------------------
+    def _handle(self, event) -> None:
+        if event.type == pygame.QUIT:
+            self.state = "done"
+            return
+        if event.type != pygame.KEYDOWN:
+            return
+        key, char = event.key, getattr(event, "unicode", "")
+        if self.state == "summary":
+            self.state = "done"
+        elif key == pygame.K_ESCAPE:
+            self._stop()
+        elif self.state == "name":
+            if (name := self.name_entry.key(key, char)) is not None:
+                self.judge = name
+                self._start_judge()
+        elif self.state == "ready" and key in (pygame.K_RETURN, pygame.K_KP_ENTER, pygame.K_SPACE):
+            self._play_clip()
+        elif self.state == "playing" and key in (pygame.K_p, pygame.K_SPACE):
+            self.state = "paused"
+        elif self.state == "paused" and key in (pygame.K_p, pygame.K_SPACE):
+            self.state = "playing"
+        elif self.state == "answer":
+            self._key_answer(key)
+
+    def _key_answer(self, key: int) -> None:
+        if key == pygame.K_h:
+            self.answer = "human"
+        elif key == pygame.K_a:
+            self.answer = "agent"
+        elif key == pygame.K_r and not self.replayed:
+            self.replayed = True
+            self.frames.rewind()
+            self.state = "preparing"
+        elif key in CONFIDENCE_KEYS and self.answer is not None:
+            self._save_answer(CONFIDENCE_KEYS[key])
+
+    # -- clips ------------------------------------------------------------------------------------
+    def _start_judge(self) -> None:
+        seen = self.log.contents.shown(self.judge)
+        order = judge_order(self.clips, self.seed, self.judge)
+        self.queue = [c for c in order if c.key not in seen]
+        self.index = len(self.clips) - len(self.queue)
+        self._next_clip()
+
+    def _next_clip(self) -> None:
+        self._close_clip()
+        if not self.queue:
+            self._stop()
+            return
+        self.current = self.queue.pop(0)
+        self.index += 1
+        self.frames = ClipFrames(self.current)
+        self.replayed = False
+        self.answer = None
+        self.state = "ready"
+
+    def _play_clip(self) -> None:
+        """The clip starts: from now on it counts as seen (a crash does not show it again)."""
+        self.log.append(self._record("shown"))
+        self.state = "preparing"
+
+    def _play_frame(self) -> None:
+        self.shown += 1
+        if self.shown >= self.current.frames:
+            self.state = "answer"
+            self.answer_started = time.perf_counter()  # the response time runs from here
+
+    def _save_answer(self, confidence: int) -> None:
+        record = self._record("answer")
+        record.update(
+            answer=self.answer,
+            confidence=confidence,
+            response_s=round(time.perf_counter() - self.answer_started, 3),
+            replayed=self.replayed,
+        )
+        self.log.append(record)
+        self.answered += 1
+        self._next_clip()
+
+    def _record(self, kind: str) -> dict:
+        c = self.current
+        return {
+            "kind": kind,
+            "judge": self.judge,
+            "clip": self.index,
+            **asdict(c),
+            "time": _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
+        }
+
+    def _close_clip(self) -> None:
+        if self.frames is not None:
+            self.frames.close()
+            self.frames = None
+
+    def _stop(self) -> None:
+        self._close_clip()
+        self.current = None
+        self.summary = self._summary()
+        self.state = "summary"
+
+    # -- drawing ----------------------------------------------------------------------------------
+    def _draw(self) -> None:
+        w = self.window
+        showing = self.state in ("playing", "paused", "answer") or (
+            self.state == "preparing" and self.replayed and self.shown
+        )
+        if showing:
+            w.draw_frame(self.frames[min(self.shown, self.current.frames) - 1])
+        else:
+            w.clear()
+        w.panel(self._panel_lines())
+        if self.state == "name":
+            w.overlay("Who is judging?", self.name_entry.lines("Judge"))
+        elif self.state == "ready":
+            w.overlay(
+                f"Clip {self.index} of {len(self.clips)}",
+                [
+                    f"{self.current.frames / FPS:g} seconds of a game:",
+                    "did a person or an agent play it?",
+                    "",
+                    "Press Enter to watch",
+                ],
+            )
+        elif self.state == "preparing":
+            w.overlay("Loading clip", [f"{100 * self.frames.progress:.0f}%"], DIM)
+        elif self.state == "paused":
+            w.overlay("PAUSED", ["P: resume    Esc: stop"])
+        elif self.state == "answer":
+            said = {"human": "Human", "agent": "Agent", None: "?"}[self.answer]
+            w.overlay(
+                "Human or agent?",
+                [
+                    "H: human    A: agent",
+                    f"Your answer: {said}",
+                    "then how sure: 1 guess  2 fairly  3 sure" if self.answer else "",
+                    "R: watch it again (once)" if not self.replayed else "(replayed)",
+                ],
+            )
+        elif self.state == "summary":
+            w.overlay("THANK YOU", [*self.summary.lines(), "", "Press any key to close"])
+        w.flip()
+
+    def _panel_lines(self) -> list[tuple[str, int, tuple[int, int, int]]]:
+        lines: list[tuple[str, int, tuple[int, int, int]]] = [
+            ("HUMAN OR AGENT?", 36, ACCENT),
+            ("", 16, TEXT),
+            (f"Judge  {self.judge or '?'}", 28, TEXT),
+        ]
+        if self.current is not None:
+            lines.append((f"Clip  {self.index} of {len(self.clips)}", 28, TEXT))
+            if self.state in ("playing", "paused"):
+                left = (self.current.frames - self.shown) / FPS
+                lines.append((f"Clip time left  {left:4.1f} s", 28, TEXT))
+            if self.state == "answer":
+                lines.append(("Your answer?", 28, WARN))
+        lines += [("", 24, TEXT)] + [(c, 22, DIM) for c in KEYS_HELP]
+        return lines
