@@ -36,7 +36,9 @@ def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     centre = p + z * z / (2 * n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
     scale = 1 + z * z / n
-    return ((centre - half) / scale, (centre + half) / scale)
+    low = 0.0 if k == 0 else (centre - half) / scale  # exactly 0 (1) at k = 0 (k = n)
+    high = 1.0 if k == n else (centre + half) / scale
+    return (low, high)
 
 
 def d_prime(hits: int, signals: int, false_alarms: int, noises: int) -> float:

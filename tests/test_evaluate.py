@@ -146,13 +146,28 @@ def test_existing_recordings_can_be_a_row(tmp_path, short_config):
     assert rows[1].policy_likelihood is None
 
 
+def _group_alive(pgid: int) -> bool:
+    import os
+
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
 def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     """Ctrl-C keeps the finished rows; --resume reads them back and plays only the rest, and
     the table equals an uninterrupted evaluation's (played in this process, where the
     interrupted one steps its envs in 2 worker processes)."""
+    import contextlib
+    import os
+    import queue
     import signal
     import subprocess
     import sys
+    import threading
+    import time
 
     a2c, disc = checkpoints
     flags = ["--data", SAMPLE, "--hybrid", str(a2c), str(disc), "--lambdas", "0,0.5,1"]
@@ -163,15 +178,35 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     out = tmp_path / "res"
     cmd = [sys.executable, "-m", "collector.cli", "evaluate", *flags, "--workers", "2"]
     cmd += ["--out", str(out)]
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(
+        cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, start_new_session=True
+    )
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr], daemon=True).start()
     seen = []
-    for line in proc.stderr:  # interrupt once the first hybrid row is done
-        seen.append(line)
-        if line.startswith("row 2/4"):
-            proc.send_signal(signal.SIGINT)
-            break
-    rest = proc.stderr.read()
-    assert proc.wait(timeout=120) == 130, "".join(seen) + rest
+    try:
+        deadline = time.monotonic() + 300
+        while not seen or not seen[-1].startswith("row 1/3"):  # the first hybrid row is done
+            assert time.monotonic() < deadline, "".join(seen)
+            try:
+                seen.append(lines.get(timeout=1))
+            except queue.Empty:
+                assert proc.poll() is None, "".join(seen)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=300) == 130, "".join(seen)
+        deadline = time.monotonic() + 60
+        while _group_alive(proc.pid):  # the env workers end with it (give them time)
+            assert time.monotonic() < deadline, "a process of the evaluation was left running"
+            time.sleep(0.2)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    rest = []
+    deadline = time.monotonic() + 60
+    while "--resume" not in "".join(rest) and time.monotonic() < deadline:
+        with contextlib.suppress(queue.Empty):
+            rest.append(lines.get(timeout=1))
+    rest = "".join(rest)
     assert "--resume" in rest and "Traceback" not in rest
     assert not (out / "table.csv").exists()
     # the interrupted row left nothing: its folder is empty or absent
@@ -181,7 +216,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     assert again.returncode == 2 and "drop --data" in again.stderr
     resumed = run_cli("evaluate", "--out", str(out), "--resume", "--workers", "2")
     assert resumed.returncode == 0, resumed.stderr
-    assert "row 2/4 hybrid_lam_0.000" in resumed.stderr and "read back" in resumed.stderr
+    assert "row 1/3 hybrid_lam_0.000" in resumed.stderr and "read back" in resumed.stderr
     assert (out / "table.csv").read_text() == (tmp_path / "ref" / "table.csv").read_text()
 
     disc_bytes = disc.read_bytes()  # the module's checkpoint: put back afterwards

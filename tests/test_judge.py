@@ -1,0 +1,403 @@
+"""`invaders judge`: whole judging sessions driven by posted key events (SDL dummy driver), a
+crash mid-session and its resume, and the report's numbers on hand-worked values."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pygame
+import pytest
+
+from analysis.judgements import JudgementReport, d_prime, read_judgements, wilson_interval
+from collector.env import FrameStepper
+from collector.errors import InvadersError
+from collector.judge import ANSWERS, JudgeSession, draw_clips, read_answers
+from collector.recording import Recording
+from collector.scripted import record_scripted
+
+from .conftest import run_cli
+from .play_driver import Driver, in_state, key
+
+ROOT = Path(__file__).resolve().parent.parent
+CLIP_SECONDS = 0.5  # 30 frames: short clips keep the sessions fast
+
+
+@pytest.fixture(scope="module")
+def agent_path(tmp_path_factory, short_config):
+    """The 'agent' side: a random player's episodes, recorded without frames (re-simulated)."""
+    path = tmp_path_factory.mktemp("agent") / "random.h5"
+    record_scripted(
+        "random", str(path), episodes=2, seed=11, config=short_config, store_frames=False
+    )
+    return path
+
+
+def at(index: int, state: str, **more):
+    """True while clip ``index`` (1-based) is in ``state`` (and the session's ``more`` hold)."""
+
+    def cond(s) -> bool:
+        return (
+            s.index == index
+            and s.state == state
+            and all(getattr(s, k) == v for k, v in more.items())
+        )
+
+    return cond
+
+
+def expected_frame(clip, i: int) -> np.ndarray:
+    """Frame ``i`` of a clip, independently: the file's, or re-simulated from the seed."""
+    with Recording(clip.file) as rec:
+        ep = rec.episode(clip.episode)
+        if ep.has_frames:
+            return ep.frames[clip.start + i]
+        stepper = FrameStepper(rec.env_config)
+        stepper.reset(ep.seed)
+        for a in ep.actions[: clip.start + i + 1]:
+            stepper.step(int(a))
+        screen = stepper.screen()
+        stepper.close()
+        return screen
+
+
+def game_area(s) -> np.ndarray:
+    """What the window shows in its game area (scale 1: 210x160)."""
+    return pygame.surfarray.array3d(s.window.surface).transpose(1, 0, 2)[:210, :160].copy()
+
+
+def test_a_whole_judging_session(tmp_path, recording_path, agent_path):
+    out = tmp_path / "study.jsonl"
+    shots = {}
+
+    def capture(s) -> None:  # the game area shows frame shown - 1 at the top of the loop
+        shots[s.index] = (s.current, s.shown - 1, game_area(s))
+
+    typed = [key(c) for c in (pygame.K_j, pygame.K_1)] + [key(pygame.K_RETURN)]
+    script = [(lambda s: s.state == "name", typed)]
+    answers = {1: (pygame.K_h, pygame.K_3), 2: (pygame.K_a, pygame.K_1)}
+    answers |= {3: (pygame.K_a, pygame.K_2), 4: (pygame.K_h, pygame.K_2)}
+    for clip in (1, 2, 3, 4):
+        script.append((at(clip, "ready"), [key(pygame.K_RETURN)]))
+        script.append((at(clip, "playing", shown=10), capture))
+        if clip == 2:  # pause: the clip stands still until P again
+            script.append((at(2, "playing", shown=12), [key(pygame.K_p)]))
+            script.append((at(2, "paused"), [key(pygame.K_h), key(pygame.K_1)]))  # ignored
+            script.append((in_state("paused", 20), lambda s: shots.setdefault("paused", s.shown)))
+            script.append((at(2, "paused"), [key(pygame.K_p)]))
+        if clip == 1:  # answer, then replay once (a second R does nothing), then answer
+            script.append((at(1, "answer"), [key(pygame.K_a), key(pygame.K_r)]))
+            script.append((at(1, "answer", replayed=True), [key(pygame.K_r)]))
+        choice, sure = answers[clip]
+        script.append((at(clip, "answer"), [key(choice)]))
+        script.append((at(clip, "answer"), [key(sure)]))
+    script.append((lambda s: s.state == "summary", [key(pygame.K_SPACE)]))
+    session = JudgeSession(
+        human=[str(recording_path)],
+        agent=[str(agent_path)],
+        out=out,
+        clips=4,
+        clip_seconds=CLIP_SECONDS,
+        seed=3,
+        scale=1,
+        fps=None,
+        on_tick=Driver(*script),
+    )
+    summary = session.run()
+    assert summary.judge == "j1" and summary.answered == 4 and summary.remaining == 0
+
+    contents = read_answers(out)
+    assert contents.study["clips"] == 4 and contents.study["clip_frames"] == 30
+    kinds = [r["kind"] for r in contents.records]
+    assert kinds == ["shown", "answer"] * 4  # each clip marked shown before it played
+    got = contents.answers()
+    assert [(a["answer"], a["confidence"]) for a in got] == [
+        ("human", 3),
+        ("agent", 1),
+        ("agent", 2),
+        ("human", 2),
+    ]
+    assert [a["replayed"] for a in got] == [True, False, False, False]
+    assert sorted(a["truth"] for a in got) == ["agent", "agent", "human", "human"]  # balanced
+    assert len({(a["file"], a["episode"], a["start"]) for a in got}) == 4
+    for a in got:
+        assert a["judge"] == "j1" and a["frames"] == 30 and a["response_s"] >= 0
+        assert a["source"] == (
+            "scripted:shield_shoot" if a["truth"] == "human" else "scripted:random"
+        )
+        with Recording(a["file"]) as rec:  # a clip lies inside its episode
+            assert a["start"] + a["frames"] <= rec.episode(a["episode"]).length
+    # the window showed the clips' own frames, from the file or re-simulated
+    assert shots["paused"] == 12
+    for index in (1, 2, 3, 4):
+        clip, i, pixels = shots[index]
+        np.testing.assert_array_equal(pixels, expected_frame(clip, i))
+    assert {shots[i][0].truth for i in (1, 2, 3, 4)} == {"human", "agent"}
+
+
+def test_the_panel_gives_no_source_away(tmp_path, recording_path, agent_path):
+    seen = []
+    session = JudgeSession(
+        human=[str(recording_path)],
+        agent=[str(agent_path)],
+        out=tmp_path / "s.jsonl",
+        judge="j2",
+        clips=2,
+        clip_seconds=CLIP_SECONDS,
+        fps=None,
+        scale=1,
+        on_tick=Driver(
+            (at(1, "ready"), [key(pygame.K_RETURN)]),
+            (at(1, "playing", shown=5), lambda s: seen.append(s._panel_lines())),
+            (at(1, "answer"), [key(pygame.K_ESCAPE)]),
+            (lambda s: s.state == "summary", [key(pygame.K_SPACE)]),
+        ),
+    )
+    session.run()
+    text = " ".join(line for line, _, _ in seen[0]).lower()
+    for word in ("scripted", "random", "shield", "agent:", ".h5", "human clip"):
+        assert word not in text
+    assert "clip  1 of 2" in text
+
+
+CHILD = textwrap.dedent(
+    """
+    import os, sys
+    import pygame
+    from collector.judge import JudgeSession
+    from tests.play_driver import Driver, key
+
+    human, agent, out = sys.argv[1:4]
+
+    def crash(s):
+        print("crashing", flush=True)
+        os._exit(9)  # no cleanup at all, as if the power went
+
+    def at(i, state):
+        return lambda s: s.index == i and s.state == state
+
+    steps = []
+    for i, (choice, sure) in enumerate([(pygame.K_h, pygame.K_1), (pygame.K_a, pygame.K_3)], 1):
+        steps += [(at(i, "ready"), [key(pygame.K_RETURN)]), (at(i, "answer"), [key(choice)])]
+        steps += [(at(i, "answer"), [key(sure)])]
+    steps += [(at(3, "ready"), [key(pygame.K_RETURN)]), (at(3, "playing"), crash)]
+    JudgeSession(human=[human], agent=[agent], out=out, judge="crash", clips=6,
+                 clip_seconds=0.5, seed=8, scale=1, fps=None, on_tick=Driver(*steps)).run()
+    """
+)
+
+
+def test_a_crash_mid_session_resumes_where_it_stopped(tmp_path, recording_path, agent_path):
+    out = tmp_path / "study.jsonl"
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "SDL_AUDIODRIVER": "dummy"}
+    r = subprocess.run(
+        [sys.executable, "-c", CHILD, str(recording_path), str(agent_path), str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 9 and "crashing" in r.stdout, r.stderr
+    before = read_answers(out)
+    assert [x["kind"] for x in before.records] == ["shown", "answer", "shown", "answer", "shown"]
+    torn = b'{"kind": "answer", "judge": "cr'
+    with open(out, "ab") as fh:  # and the crash tore a last write
+        fh.write(torn)
+    assert read_answers(out).torn_bytes == len(torn)
+
+    seen_again = []
+    steps = []
+    for clip in (4, 5, 6):  # clip 3 was on screen when it crashed: it is not shown again
+        steps += [
+            (at(clip, "ready"), lambda s: seen_again.append(s.current.key)),
+            (at(clip, "ready"), [key(pygame.K_RETURN)]),
+            (at(clip, "answer"), [key(pygame.K_h), key(pygame.K_2)]),
+        ]
+    steps.append((lambda s: s.state == "summary", [key(pygame.K_SPACE)]))
+    session = JudgeSession(
+        human=[str(recording_path)],
+        agent=[str(agent_path)],
+        out=out,
+        judge="crash",
+        clips=6,
+        clip_seconds=CLIP_SECONDS,
+        seed=8,
+        scale=1,
+        fps=None,
+        on_tick=Driver(*steps),
+    )
+    assert session.index == 4  # the first unseen clip is the 4th of this judge's order
+    summary = session.run()
+    after = read_answers(out)
+    assert after.torn_bytes == 0  # the torn fragment (never a saved answer) is gone
+    assert after.records[:5] == before.records  # what was saved is untouched
+    assert summary.answered == 3 and summary.total_answered == 5 and summary.remaining == 0
+    shown = [
+        (x["file"], x["episode"], x["start"], x["frames"])
+        for x in after.records
+        if x["kind"] == "shown"
+    ]
+    assert len(shown) == 6 == len(set(shown))  # every clip once, none twice
+    assert set(seen_again).isdisjoint(shown[:3])
+    assert [a["confidence"] for a in after.answers()] == [1, 3, 2, 2, 2]
+    # another run of the same judge finds nothing left to show
+    done = JudgeSession(
+        human=[str(recording_path)],
+        agent=[str(agent_path)],
+        out=out,
+        judge="crash",
+        clips=6,
+        clip_seconds=CLIP_SECONDS,
+        seed=8,
+        scale=1,
+        fps=None,
+        on_tick=Driver((lambda s: s.state == "summary", [key(pygame.K_SPACE)])),
+    )
+    assert done.run().remaining == 0 and read_answers(out).records == after.records
+
+
+def test_clips_are_balanced_seeded_and_inside_their_episodes(recording_path, agent_path):
+    a = draw_clips([str(recording_path)], [str(agent_path)], clips=10, clip_frames=60, seed=1)
+    assert a == draw_clips(
+        [str(recording_path)], [str(agent_path)], clips=10, clip_frames=60, seed=1
+    )
+    assert a != draw_clips(
+        [str(recording_path)], [str(agent_path)], clips=10, clip_frames=60, seed=2
+    )
+    assert [c.truth for c in a].count("human") == 5 and len({c.key for c in a}) == 10
+    for c in a:  # clips of one episode do not overlap
+        same = [d for d in a if (d.file, d.episode) == (c.file, c.episode) and d != c]
+        assert all(d.start >= c.start + c.frames or c.start >= d.start + d.frames for d in same)
+    with pytest.raises(InvadersError, match="fewer --clips"):
+        draw_clips([str(recording_path)], [str(agent_path)], clips=200, clip_frames=60, seed=1)
+    with pytest.raises(InvadersError, match="even number"):
+        draw_clips([str(recording_path)], [str(agent_path)], clips=3, clip_frames=60, seed=1)
+
+
+def test_bad_answers_files_and_another_study_are_refused(tmp_path, recording_path, agent_path):
+    args = ["judge", "--human", str(recording_path), "--agent", str(agent_path)]
+    args += ["--clips", "2", "--clip-seconds", "0.5", "--judge", "x"]
+    not_ours = tmp_path / "notes.jsonl"
+    not_ours.write_text('{"hello": 1}\n')
+    r = run_cli(*args, "--out", str(not_ours))
+    assert r.returncode == 2 and "not an invaders answers file" in r.stderr
+    assert not_ours.read_text() == '{"hello": 1}\n'  # untouched
+    study = tmp_path / "study.jsonl"
+    JudgeSession(
+        human=[str(recording_path)],
+        agent=[str(agent_path)],
+        out=study,
+        judge="x",
+        clips=2,
+        clip_seconds=CLIP_SECONDS,
+        fps=None,
+        on_tick=Driver((lambda s: True, [key(pygame.K_ESCAPE), key(pygame.K_SPACE)])),
+    ).run()
+    r = run_cli(*args, "--seed", "5", "--out", str(study))
+    assert r.returncode == 2 and "holds a study of other clips" in r.stderr
+    lines = study.read_text().splitlines()
+    study.write_text("\n".join([lines[0], "{not json", ""]))
+    r = run_cli("evaluate", "--data", str(recording_path), "--compare", str(agent_path),
+                "--judgements", str(study), "--out", str(tmp_path / "r"))  # fmt: skip
+    assert r.returncode == 2 and "line 2 is not a JSON record" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "r").exists()
+
+
+# -- the report ---------------------------------------------------------------------------------
+def test_wilson_and_d_prime_on_hand_worked_values():
+    # 8 of 10: p = 0.8, z = 1.959964, z^2 = 3.841459; centre (0.8 + 0.192073) / 1.384146 =
+    # 0.716740, half-width 1.959964 * sqrt(0.016 + 0.009604) / 1.384146 = 0.226578
+    low, high = wilson_interval(8, 10)
+    assert low == pytest.approx(0.490162, abs=1e-6) and high == pytest.approx(0.943318, abs=1e-6)
+    assert wilson_interval(0, 10) == (0.0, pytest.approx(0.277533, abs=1e-6))
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    # hits 8/10, false alarms 2/10 -> H = 8.5/11 = 0.772727, F = 2.5/11 = 0.227273:
+    # z(0.772727) = 0.747859 and z(F) = -z(H), so d' = 1.495717
+    assert d_prime(8, 10, 2, 10) == pytest.approx(1.495717, abs=1e-6)
+    assert d_prime(5, 10, 5, 10) == 0.0  # chance
+    # a perfect judge of 4 + 4: H = 4.5/5, F = 0.5/5 -> 2 z(0.9) = 2.563103
+    assert d_prime(4, 4, 0, 4) == pytest.approx(2.563103, abs=1e-6)
+
+
+def answer(judge, source, truth, said, clip):
+    return {
+        "kind": "answer",
+        "judge": judge,
+        "clip": clip,
+        "file": f"/data/{source}.h5",
+        "episode": 0,
+        "start": 60 * clip,
+        "frames": 60,
+        "truth": truth,
+        "source": source,
+        "answer": said,
+        "confidence": 2,
+        "response_s": 1.5,
+        "replayed": False,
+    }
+
+
+def test_the_report_on_worked_answers(tmp_path):
+    """Judge a: human clips said human 3 of 4, agent clips said human 1 of 4 (accuracy 6/8);
+    judge b: 2 of 2 and 2 of 2 (accuracy 2/4). By source: human 5 of 6, agent:x 1 of 2 and
+    agent:y 2 of 4 said human."""
+    rows = []
+    for i, said in enumerate(["human", "human", "human", "agent"]):
+        rows.append(answer("a", "human", "human", said, i))
+    for i, (src, said) in enumerate([("agent:x", "agent"), ("agent:x", "human"),
+                                     ("agent:y", "agent"), ("agent:y", "agent")]):  # fmt: skip
+        rows.append(answer("a", src, "agent", said, 10 + i))
+    rows += [answer("b", "human", "human", "human", 20 + i) for i in range(2)]
+    rows += [answer("b", "agent:y", "agent", "human", 30 + i) for i in range(2)]
+    report = JudgementReport(rows)
+    shares = {s.source: (s.judged_human, s.answers) for s in report.sources}
+    assert shares == {"human": (5, 6), "agent:x": (1, 2), "agent:y": (2, 4)}
+    by_judge = {j.judge: j for j in report.judges}
+    assert by_judge["a"].accuracy == 0.75 and by_judge["b"].accuracy == 0.5
+    # a: H = 3.5/5 = 0.7, F = 1.5/5 = 0.3 -> 2 z(0.7) = 1.048801; b: H = F = 2.5/3 -> 0
+    assert by_judge["a"].d_prime == pytest.approx(1.048801, abs=1e-6)
+    assert by_judge["b"].d_prime == pytest.approx(0.0, abs=1e-12)
+    md = report.markdown()
+    assert "| human | human | 0.833 | [0.436, 0.970] | 6 |" in md
+    assert "| a | 8 | 0.750 | 1.049 | 3/4 | 1/4 |" in md
+
+    # the same answers through a file, as evaluate reads them
+    path = tmp_path / "answers.jsonl"
+    study = {"kind": "study", "format": "invaders-judgements", "version": 1}
+    path.write_text("\n".join(json.dumps(x) for x in [study, *rows]) + "\n")
+    again = read_judgements([path])
+    assert [(s.source, s.judged_human, s.answers) for s in again.sources] == [
+        (s.source, s.judged_human, s.answers) for s in report.sources
+    ]
+    low, high = wilson_interval(5, 6)
+    assert (low, high) == pytest.approx((0.4365, 0.9699), abs=1e-4)
+    assert not math.isnan(again.judges[0].d_prime)
+
+
+def test_evaluate_adds_the_judgements_to_the_table(tmp_path, recording_path, agent_path):
+    import csv
+
+    rows = [answer("a", "scripted:shield_shoot", "human", "human", i) for i in range(3)]
+    rows += [answer("a", "scripted:random", "agent", s, 10 + i) for i, s in enumerate(ANSWERS)]
+    path = tmp_path / "answers.jsonl"
+    study = {"kind": "study", "format": "invaders-judgements", "version": 1}
+    path.write_text("\n".join(json.dumps(x) for x in [study, *rows]) + "\n")
+    out = tmp_path / "r"
+    r = run_cli("evaluate", "--data", str(recording_path), "--compare", str(agent_path),
+                "--judgements", str(path), "--bootstrap", "200", "--out", str(out))  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    with open(out / "table.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert [t["name"] for t in table] == ["scripted:shield_shoot", "random"]
+    assert (table[0]["judged_human"], table[0]["judgements"]) == ("1", "3")
+    assert (table[1]["judged_human"], table[1]["judgements"]) == ("0.5", "2")
+    assert float(table[1]["judged_human_low"]) == pytest.approx(wilson_interval(1, 2)[0], abs=1e-5)
+    assert "| scripted:random | agent | 0.500 |" in (out / "judgements.md").read_text()
+    # every statistic has its interval, and the candidate its permutation p-values
+    assert table[1]["reward_score_low"] and table[1]["length_mean_high"]
+    assert 0 < float(table[1]["score_p"]) <= 1 and table[0]["score_p"] == ""
