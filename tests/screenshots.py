@@ -2,7 +2,8 @@
 
     python -m tests.screenshots docs/
 
-writes play-start.png, play-game.png, play-game-over.png and replay-show.png. The images are
+writes play-start.png, play-game.png, play-game-over.png, replay-show.png, judge.png and
+judge-answer.png. The images are
 the window's own pixels, exactly as a participant sees them.
 """
 
@@ -20,9 +21,11 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import pygame
 
 from collector.env import EnvConfig
+from collector.judge import JudgeSession
 from collector.play import PlaySession
 from collector.playback import Playback
 from collector.recording import Recording
+from collector.scripted import record_scripted
 
 from .play_driver import Driver, at_frame, in_state, key
 
@@ -77,6 +80,28 @@ def save_screenshots(out_dir: str | Path) -> list[Path]:
                     (lambda p: p.shown == 411, [key(pygame.K_ESCAPE)]),
                 ),
             ).run()
+        # The judge window: the play session above as the human side, a scripted player's as
+        # the agent side.
+        agent = Path(tmp) / "agent.h5"
+        record_scripted("shield_shoot", str(agent), episodes=1, epsilon=0.05, seed=3)
+        JudgeSession(
+            human=[str(summary.path)],
+            agent=[str(agent)],
+            out=Path(tmp) / "answers.jsonl",
+            judge="J01",
+            clips=2,
+            clip_seconds=5,
+            seed=1,
+            fps=None,
+            on_tick=Driver(
+                (lambda j: j.state == "ready", [key(pygame.K_RETURN)]),
+                (lambda j: j.state == "playing" and j.shown == 200, shoot("judge.png")),
+                (lambda j: j.state == "answer", [key(pygame.K_h)]),
+                (lambda j: j.state == "answer" and j.answer, shoot("judge-answer.png")),
+                (lambda j: j.state == "answer", [key(pygame.K_ESCAPE)]),
+                (lambda j: j.state == "summary", [key(pygame.K_SPACE)]),
+            ),
+        ).run()
     return shots
 
 
