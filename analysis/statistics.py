@@ -172,18 +172,17 @@ def moments(episodes: Sequence[EpisodeSummary]) -> dict[str, float]:
 # --------------------------------------------------------------------------------------------
 # Uncertainty: bootstrap intervals and permutation tests (resampling episodes)
 # --------------------------------------------------------------------------------------------
-#: The statistics that get a bootstrap interval, by their table column.
-INTERVAL_KEYS = (
+#: Table A.1's six columns, by the thesis's names and definitions (on the B.1 shaped reward).
+TABLE_A1 = (
     "policy_likelihood",
     "reward_score",
     "episode_score",
     "length_score",
     "discriminator_reward",
     "action_pair_kl",
-    "action_kl",
-    "raw_score_mean",
-    "length_mean",
 )
+#: The statistics that get a bootstrap interval, by their table column.
+INTERVAL_KEYS = (*TABLE_A1, "action_kl", "raw_score_mean", "length_mean")
 CONFIDENCE = 0.95
 
 

@@ -11,17 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.statistics import ACTION_SMOOTHING, INTERVAL_KEYS
+from analysis.statistics import ACTION_SMOOTHING, INTERVAL_KEYS, TABLE_A1
 
-#: Table A.1's six columns, by the thesis's names and definitions (on the B.1 shaped reward).
-TABLE_A1 = (
-    "policy_likelihood",
-    "reward_score",
-    "episode_score",
-    "length_score",
-    "discriminator_reward",
-    "action_pair_kl",
-)
 COLUMNS = [
     "row",
     "name",

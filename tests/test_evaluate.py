@@ -37,6 +37,28 @@ def test_parse_lambdas():
     assert parse_lambdas("0.5,1") == [0.5, 1.0]
     with pytest.raises(InvadersError):
         parse_lambdas("a:b")
+    assert parse_lambdas("1:1:1") == [1.0]
+
+
+@pytest.mark.parametrize(
+    ("lambdas", "says"),
+    [
+        ("0:2:0", "the count must be at least 1, not 0"),
+        ("nan", "each lambda must be a finite number >= 0"),
+        ("0,inf", "each lambda must be a finite number >= 0"),
+        ("-1,1", "each lambda must be a finite number >= 0"),
+        ("1,1", "gives the row hybrid_lam_1.000 twice"),
+        ("0.5,0.5001", "gives the row hybrid_lam_0.500 twice"),  # one name, one folder
+    ],
+)
+def test_bad_lambdas_are_refused_up_front(tmp_path, checkpoints, lambdas, says):
+    a2c, disc = checkpoints
+    out = tmp_path / "r"
+    r = run_cli("evaluate", "--data", SAMPLE, "--hybrid", str(a2c), str(disc),
+                f"--lambdas={lambdas}", "--episodes", "1", "--out", str(out))  # fmt: skip
+    assert r.returncode == 2 and says in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr  # one sentence
+    assert not out.exists()
 
 
 def test_evaluate_writes_a_recomputable_table(tmp_path, checkpoints):

@@ -50,6 +50,14 @@ def at(index: int, state: str, **more):
     return cond
 
 
+def judging(human, agent, out, *steps, **kwargs) -> JudgeSession:
+    """A judge session on these recordings, driven by ``steps`` (short clips, unthrottled)."""
+    kwargs = {"clips": 4, "clip_seconds": CLIP_SECONDS, "seed": 0, "scale": 1, **kwargs}
+    return JudgeSession(
+        human=[str(human)], agent=[str(agent)], out=out, fps=None, on_tick=Driver(*steps), **kwargs
+    )
+
+
 def expected_frame(clip, i: int) -> np.ndarray:
     """Frame ``i`` of a clip, independently: the file's, or re-simulated from the seed."""
     with Recording(clip.file) as rec:
@@ -96,18 +104,7 @@ def test_a_whole_judging_session(tmp_path, recording_path, agent_path):
         script.append((at(clip, "answer"), [key(choice)]))
         script.append((at(clip, "answer"), [key(sure)]))
     script.append((lambda s: s.state == "summary", [key(pygame.K_SPACE)]))
-    session = JudgeSession(
-        human=[str(recording_path)],
-        agent=[str(agent_path)],
-        out=out,
-        clips=4,
-        clip_seconds=CLIP_SECONDS,
-        seed=3,
-        scale=1,
-        fps=None,
-        on_tick=Driver(*script),
-    )
-    summary = session.run()
+    summary = judging(recording_path, agent_path, out, *script, seed=3).run()
     assert summary.judge == "j1" and summary.answered == 4 and summary.remaining == 0
 
     contents = read_answers(out)
@@ -141,23 +138,17 @@ def test_a_whole_judging_session(tmp_path, recording_path, agent_path):
 
 def test_the_panel_gives_no_source_away(tmp_path, recording_path, agent_path):
     seen = []
-    session = JudgeSession(
-        human=[str(recording_path)],
-        agent=[str(agent_path)],
-        out=tmp_path / "s.jsonl",
+    judging(
+        recording_path,
+        agent_path,
+        tmp_path / "s.jsonl",
+        (at(1, "ready"), [key(pygame.K_RETURN)]),
+        (at(1, "playing", shown=5), lambda s: seen.append(s._panel_lines())),
+        (at(1, "answer"), [key(pygame.K_ESCAPE)]),
+        (lambda s: s.state == "summary", [key(pygame.K_SPACE)]),
         judge="j2",
         clips=2,
-        clip_seconds=CLIP_SECONDS,
-        fps=None,
-        scale=1,
-        on_tick=Driver(
-            (at(1, "ready"), [key(pygame.K_RETURN)]),
-            (at(1, "playing", shown=5), lambda s: seen.append(s._panel_lines())),
-            (at(1, "answer"), [key(pygame.K_ESCAPE)]),
-            (lambda s: s.state == "summary", [key(pygame.K_SPACE)]),
-        ),
-    )
-    session.run()
+    ).run()
     text = " ".join(line for line, _, _ in seen[0]).lower()
     for word in ("scripted", "random", "shield", "agent:", ".h5", "human clip"):
         assert word not in text
@@ -219,18 +210,7 @@ def test_a_crash_mid_session_resumes_where_it_stopped(tmp_path, recording_path, 
             (at(clip, "answer"), [key(pygame.K_h), key(pygame.K_2)]),
         ]
     steps.append((lambda s: s.state == "summary", [key(pygame.K_SPACE)]))
-    session = JudgeSession(
-        human=[str(recording_path)],
-        agent=[str(agent_path)],
-        out=out,
-        judge="crash",
-        clips=6,
-        clip_seconds=CLIP_SECONDS,
-        seed=8,
-        scale=1,
-        fps=None,
-        on_tick=Driver(*steps),
-    )
+    session = judging(recording_path, agent_path, out, *steps, judge="crash", clips=6, seed=8)
     assert session.index == 4  # the first unseen clip is the 4th of this judge's order
     summary = session.run()
     after = read_answers(out)
@@ -246,18 +226,8 @@ def test_a_crash_mid_session_resumes_where_it_stopped(tmp_path, recording_path, 
     assert set(seen_again).isdisjoint(shown[:3])
     assert [a["confidence"] for a in after.answers()] == [1, 3, 2, 2, 2]
     # another run of the same judge finds nothing left to show
-    done = JudgeSession(
-        human=[str(recording_path)],
-        agent=[str(agent_path)],
-        out=out,
-        judge="crash",
-        clips=6,
-        clip_seconds=CLIP_SECONDS,
-        seed=8,
-        scale=1,
-        fps=None,
-        on_tick=Driver((lambda s: s.state == "summary", [key(pygame.K_SPACE)])),
-    )
+    close = (lambda s: s.state == "summary", [key(pygame.K_SPACE)])
+    done = judging(recording_path, agent_path, out, close, judge="crash", clips=6, seed=8)
     assert done.run().remaining == 0 and read_answers(out).records == after.records
 
 
@@ -288,16 +258,8 @@ def test_bad_answers_files_and_another_study_are_refused(tmp_path, recording_pat
     assert r.returncode == 2 and "not an invaders answers file" in r.stderr
     assert not_ours.read_text() == '{"hello": 1}\n'  # untouched
     study = tmp_path / "study.jsonl"
-    JudgeSession(
-        human=[str(recording_path)],
-        agent=[str(agent_path)],
-        out=study,
-        judge="x",
-        clips=2,
-        clip_seconds=CLIP_SECONDS,
-        fps=None,
-        on_tick=Driver((lambda s: True, [key(pygame.K_ESCAPE), key(pygame.K_SPACE)])),
-    ).run()
+    stop = (lambda s: True, [key(pygame.K_ESCAPE), key(pygame.K_SPACE)])
+    judging(recording_path, agent_path, study, stop, judge="x", clips=2).run()
     r = run_cli(*args, "--seed", "5", "--out", str(study))
     assert r.returncode == 2 and "holds a study of other clips" in r.stderr
     lines = study.read_text().splitlines()
