@@ -136,15 +136,18 @@ def parse_lambdas(text: str) -> list[float]:
             values = [float(x) for x in text.split(",")]
     except ValueError:
         raise InvadersError(f"--lambdas must be START:STOP:COUNT or a list, not {text!r}") from None
+    return check_lambdas(values, f"--lambdas {text}")
+
+
+def check_lambdas(values: list[float], what: str = "the lambdas") -> list[float]:
+    """Refuse a lambda that is not a finite number >= 0, and two that name the same row."""
     for lam in values:
         if not math.isfinite(lam) or lam < 0:
-            raise InvadersError(f"--lambdas {text}: each lambda must be a finite number >= 0")
+            raise InvadersError(f"{what}: each lambda must be a finite number >= 0")
     names = [hybrid_name(lam) for lam in values]
     repeated = next((n for i, n in enumerate(names) if n in names[:i]), None)
     if repeated is not None:
-        raise InvadersError(
-            f"--lambdas {text} gives the row {repeated} twice; list each lambda once"
-        )
+        raise InvadersError(f"{what} gives the row {repeated} twice; list each lambda once")
     return values
 
 
@@ -208,9 +211,7 @@ class EvaluationPlan:
                 f"--bootstrap must be 0 (no intervals or tests) or at least 100, not "
                 f"{plan.bootstrap}"
             )
-        names = [hybrid_name(lam) for lam in plan.lambdas]
-        if len(set(names)) != len(names):
-            raise InvadersError("the lambdas give the same row twice; list each lambda once")
+        check_lambdas(plan.lambdas)
         return plan
 
     def args(self) -> dict:
@@ -307,9 +308,7 @@ def load_manifest(out: str | Path) -> dict:
         raise InvadersError(f"cannot resume: {path} is not an evaluation manifest") from None
 
 
-def open_results(
-    out: Path, plan: EvaluationPlan, inputs: Inputs, *, resume: bool, overwrite: bool
-) -> None:
+def open_results(out: Path, plan: EvaluationPlan, inputs: Inputs, *, resume: bool) -> None:
     """Start ``out`` (write the manifest), or check that a resumed evaluation is the same one:
     the same arguments and unchanged checkpoints, recordings and judgement files."""
     if not resume:
@@ -523,7 +522,7 @@ def evaluate(
             "replace them"
         )
     inputs = load_inputs(plan, device)
-    open_results(out, plan, inputs, resume=resume, overwrite=overwrite)
+    open_results(out, plan, inputs, resume=resume)
     # One pool of env workers for every row; nullcontext() steps the envs in this process.
     with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
         runner = RowRunner(plan, inputs, out, resume=resume, overwrite=overwrite, pool=pool)

@@ -17,6 +17,11 @@ Conventions, used by every table this project writes:
   Pairs are consecutive decisions within an episode.
 * Discriminator reward (eq. 4.4) and log policy likelihood (eq. 4.5) are means over episodes of
   per-episode means of ``-ln(1 - D(s, a))`` and ``ln pi(a | s)``.
+* The table's "Episode Score" and "Reward Z-Score" (Tables 5.1 and A.1) are on the shaped
+  return of B.1 (``reward_score(..., shaped=True)``); raw game points get their own columns.
+* Uncertainty (:func:`bootstrap_intervals`, :func:`permutation_pvalues`): percentile bootstrap
+  95% intervals from resampled episodes, and two-sample permutation tests that shuffle episode
+  labels, both seeded and vectorised over resamples.
 """
 
 from __future__ import annotations
