@@ -107,7 +107,15 @@ def cmd_judge(args: argparse.Namespace) -> int:
         seed=args.seed,
         scale=args.scale,
     )
-    summary = session.run()
+    try:
+        summary = session.run()
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: every answer given is saved in {args.out}; run the same command "
+            "to resume",
+            file=sys.stderr,
+        )
+        return 130
     for line in summary.lines():
         print(line)
     return 0

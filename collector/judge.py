@@ -130,10 +130,14 @@ def draw_clips(
         raise InvadersError(f"--clips must be an even number of at least 2, not {clips}")
     if clip_frames < 1:
         raise InvadersError("--clip-seconds must be more than 0")
+    files = {"human": recording_files(human), "agent": recording_files(agent)}
+    both = sorted(set(files["human"]) & set(files["agent"]))
+    if both:
+        raise InvadersError(f"{both[0]} is given both as --human and as --agent")
     rng = np.random.default_rng(seed)
     chosen = []
-    for truth, paths in (("human", human), ("agent", agent)):
-        pools = _segments(recording_files(paths), truth, clip_frames, rng)
+    for truth, paths in files.items():
+        pools = _segments(paths, truth, clip_frames, rng)
         available = sum(len(p) for p in pools.values())
         if available < clips // 2:
             raise InvadersError(

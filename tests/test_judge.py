@@ -245,6 +245,9 @@ def test_clips_are_balanced_seeded_and_inside_their_episodes(recording_path, age
         assert all(d.start >= c.start + c.frames or c.start >= d.start + d.frames for d in same)
     with pytest.raises(InvadersError, match="fewer --clips"):
         draw_clips([str(recording_path)], [str(agent_path)], clips=200, clip_frames=60, seed=1)
+    with pytest.raises(InvadersError, match="both as --human and as --agent"):
+        folder = str(recording_path.parent)  # holds the same file
+        draw_clips([str(recording_path)], [folder], clips=2, clip_frames=9, seed=0)
     with pytest.raises(InvadersError, match="even number"):
         draw_clips([str(recording_path)], [str(agent_path)], clips=3, clip_frames=60, seed=1)
 
