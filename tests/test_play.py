@@ -228,6 +228,8 @@ def test_screenshot_helper_saves_what_the_window_shows(tmp_path):
         "play-game.png",
         "play-game-over.png",
         "replay-show.png",
+        "judge.png",
+        "judge-answer.png",
     ]
     for p in shots:
         image = pygame.image.load(str(p))
