@@ -169,18 +169,26 @@ def write_plots(rows: list[Row], folder: Path) -> list[Path]:
 
     def draw(ax, key: str) -> None:
         lams, ys = [r.lam for r in sweep], [getattr(r, key) for r in sweep]
-        bands = [r.intervals.get(key) for r in sweep]
         ax.plot(lams, ys, "o-", ms=3, label="hybrid")
-        if all(bands):
-            low, high = zip(*bands, strict=True)
-            ax.fill_between(lams, low, high, alpha=0.25, color="C0", linewidth=0)
         for i, r in enumerate(refs):  # one colour per reference row in every panel
-            y = getattr(r, key)
-            if y is None:
-                continue
-            ax.axhline(y, linestyle="--", color=f"C{i + 1}", label=r.name)
-            if key in r.intervals and all(map(math.isfinite, r.intervals[key])):
-                ax.axhspan(*r.intervals[key], color=f"C{i + 1}", alpha=0.12, linewidth=0)
+            if getattr(r, key) is not None:
+                ax.axhline(getattr(r, key), linestyle="--", color=f"C{i + 1}", label=r.name)
+        # Bands after the lines: an infinite bound (a score against a resample of a constant
+        # human set) runs to the edge of the view that the finite values set.
+        finite = [b for r in rows for b in r.intervals.get(key, ()) if math.isfinite(b)]
+        if finite:
+            ax.update_datalim([(lams[0], min(finite)), (lams[0], max(finite))])
+            ax.autoscale_view()
+        bottom, top = ax.get_ylim()
+        bands = [r.intervals.get(key) for r in sweep]
+        if all(bands):
+            low, high = np.clip(np.array(bands, dtype=np.float64).T, bottom, top)
+            ax.fill_between(lams, low, high, alpha=0.25, color="C0", linewidth=0)
+        for i, r in enumerate(refs):
+            if getattr(r, key) is not None and key in r.intervals:
+                low, high = np.clip(r.intervals[key], bottom, top)
+                ax.axhspan(low, high, color=f"C{i + 1}", alpha=0.12, linewidth=0)
+        ax.set_ylim(bottom, top)
         ax.set_xlabel("lambda")
         ax.set_title(TITLES[key])
         ax.legend(fontsize=8)
