@@ -42,8 +42,12 @@ FORMAT = "invaders-judgements"
 FORMAT_VERSION = 1
 ANSWERS = ("human", "agent")
 CONFIDENCES = (1, 2, 3)
-#: Frames re-simulated per loop iteration while a clip of a frames-less recording is prepared.
-SEEK_FRAMES_PER_TICK = 600
+#: Frames re-simulated per loop iteration while a clip of a frames-less recording is sought
+#: (about 40 ms of emulation: a key still answers at once).
+SEEK_FRAMES_PER_TICK = 200
+#: The ready screen's shortest wait before a clip starts, the same for every clip, so that how
+#: long a clip takes to prepare (re-simulated or read) is not a clue to its source.
+READY_MIN_S = 1.5
 CONFIDENCE_KEYS = {
     pygame.K_1: 1,
     pygame.K_2: 2,
@@ -305,7 +309,9 @@ class AnswerLog:
 # -- the window -----------------------------------------------------------------------------------
 class ClipFrames:
     """The frames of one clip, in order: read from the file, or re-simulated from the episode's
-    seed (the fast-forward to ``start`` runs a slice per loop iteration: :meth:`prepare`)."""
+    seed (the fast-forward to ``start`` runs a slice per loop iteration: :meth:`prepare`). A
+    re-simulated clip keeps its frames as they are first shown, so a replay starts at once,
+    as a stored clip's does."""
 
     def __init__(self, clip: Clip):
         self.clip = clip
@@ -318,6 +324,7 @@ class ClipFrames:
             raise
         self._ready_to = -1  # the frame the simulation has reached (re-simulated clips)
         self.simulated = not self._frames.episode.has_frames
+        self._cache: list[np.ndarray] = []
 
     def prepare(self) -> bool:
         """Advance towards the clip's first frame; True once it can play."""
@@ -328,17 +335,14 @@ class ClipFrames:
         self._ready_to = target
         return self._ready_to >= self.clip.start - 1
 
-    def rewind(self) -> None:
-        """Play from the clip's start again (a re-simulated clip is sought again)."""
-        self._ready_to = -1
-
     def __getitem__(self, i: int) -> np.ndarray:
         """Frame ``i`` of the clip (0-based)."""
-        return self._frames[self.clip.start + i]
-
-    @property
-    def progress(self) -> float:
-        return 1.0 if not self.simulated else max(0.0, self._ready_to + 1) / max(1, self.clip.start)
+        if not self.simulated:
+            return self._frames[self.clip.start + i]
+        while len(self._cache) <= i:  # in order, on first showing
+            # a copy: the re-simulated screen is a buffer that the next frame reuses
+            self._cache.append(self._frames[self.clip.start + len(self._cache)].copy())
+        return self._cache[i]
 
     def close(self) -> None:
         self._frames.close()
@@ -378,6 +382,7 @@ class JudgeSession:
         seed: draws the clips (and, with the judge id, their order).
         fps: frames per second; ``None`` runs unthrottled (tests).
         on_tick: called at the top of every loop iteration (tests post events from it).
+        ready_min_s: the ready screen's shortest wait (default :data:`READY_MIN_S`).
     """
 
     def __init__(
@@ -393,6 +398,7 @@ class JudgeSession:
         scale: int = 4,
         fps: float | None = FPS,
         on_tick: TickHook | None = None,
+        ready_min_s: float | None = None,
     ):
         if not 1 <= scale <= 8:
             raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
@@ -409,6 +415,10 @@ class JudgeSession:
         self.index = 0  # position of the current clip in this judge's order
         self.current: Clip | None = None
         self.frames: ClipFrames | None = None
+        self.upcoming: ClipFrames | None = None  # the next clip, sought while this one is judged
+        self.ready_min_s = READY_MIN_S if ready_min_s is None else ready_min_s
+        self.ready_since = 0.0
+        self.start_requested = False
         self.shown = 0  # frames of the current clip shown so far
         self.replayed = False
         self.answer: str | None = None
@@ -430,9 +440,10 @@ class JudgeSession:
                     self.on_tick(self)
                 for event in pygame.event.get():
                     self._handle(event)
-                if self.state == "preparing" and self.frames.prepare():
-                    self.state = "playing"
-                    self.shown = 0
+                if self.state == "ready":
+                    self._get_ready()
+                elif self.state == "answer" and self.upcoming is not None:
+                    self.upcoming.prepare()  # the next clip is sought while this one is judged
                 if self.state == "playing":
                     self._play_frame()
                 if self.state != "done":
@@ -443,6 +454,7 @@ class JudgeSession:
                     pacer.wait()
         finally:
             self._close_clip()
+            self._close_upcoming()
             self.log.close()
             self.window.close()
         return self._summary()
@@ -474,7 +486,7 @@ class JudgeSession:
                 self.judge = name
                 self._start_judge()
         elif self.state == "ready" and key in (pygame.K_RETURN, pygame.K_KP_ENTER, pygame.K_SPACE):
-            self._play_clip()
+            self.start_requested = True
         elif self.state == "playing" and key in (pygame.K_p, pygame.K_SPACE):
             self.state = "paused"
         elif self.state == "paused" and key in (pygame.K_p, pygame.K_SPACE):
@@ -489,8 +501,8 @@ class JudgeSession:
             self.answer = "agent"
         elif key == pygame.K_r and not self.replayed:
             self.replayed = True
-            self.frames.rewind()
-            self.state = "preparing"
+            self.shown = 0
+            self.state = "playing"
         elif key in CONFIDENCE_KEYS and self.answer is not None:
             self._save_answer(CONFIDENCE_KEYS[key])
 
@@ -509,21 +521,32 @@ class JudgeSession:
             return
         self.current = self.queue.pop(0)
         self.index += 1
-        self.frames = ClipFrames(self.current)
+        self.frames = self.upcoming or ClipFrames(self.current)
+        self.upcoming = None
         self.replayed = False
         self.answer = None
+        self.shown = 0
+        self.start_requested = False
+        self.ready_since = time.perf_counter()
         self.state = "ready"
 
-    def _play_clip(self) -> None:
-        """The clip starts: from now on it counts as seen (a crash does not show it again)."""
-        self.log.append(self._record("shown"))
-        self.state = "preparing"
+    def _get_ready(self) -> None:
+        """The ready screen: seek the clip; it starts once asked for, sought, and shown for
+        the same shortest time as every clip."""
+        sought = self.frames.prepare()
+        waited = time.perf_counter() - self.ready_since >= self.ready_min_s
+        if sought and waited and self.start_requested:
+            # From now on the clip counts as seen (a crash does not show it again).
+            self.log.append(self._record("shown"))
+            self.state = "playing"
 
     def _play_frame(self) -> None:
         self.shown += 1
         if self.shown >= self.current.frames:
             self.state = "answer"
             self.answer_started = time.perf_counter()  # the response time runs from here
+            if self.upcoming is None and self.queue:
+                self.upcoming = ClipFrames(self.queue[0])
 
     def _save_answer(self, confidence: int) -> None:
         record = self._record("answer")
@@ -552,8 +575,14 @@ class JudgeSession:
             self.frames.close()
             self.frames = None
 
+    def _close_upcoming(self) -> None:
+        if self.upcoming is not None:
+            self.upcoming.close()
+            self.upcoming = None
+
     def _stop(self) -> None:
         self._close_clip()
+        self._close_upcoming()
         self.current = None
         self.summary = self._summary()
         self.state = "summary"
@@ -561,10 +590,7 @@ class JudgeSession:
     # -- drawing ----------------------------------------------------------------------------------
     def _draw(self) -> None:
         w = self.window
-        showing = self.state in ("playing", "paused", "answer") or (
-            self.state == "preparing" and self.replayed and self.shown
-        )
-        if showing:
+        if self.state in ("playing", "paused", "answer") and self.shown:
             w.draw_frame(self.frames[min(self.shown, self.current.frames) - 1])
         else:
             w.clear()
@@ -578,11 +604,9 @@ class JudgeSession:
                     f"{self.current.frames / FPS:g} seconds of a game:",
                     "did a person or an agent play it?",
                     "",
-                    "Press Enter to watch",
+                    "Get ready..." if self.start_requested else "Press Enter to watch",
                 ],
             )
-        elif self.state == "preparing":
-            w.overlay("Loading clip", [f"{100 * self.frames.progress:.0f}%"], DIM)
         elif self.state == "paused":
             w.overlay("PAUSED", ["P: resume    Esc: stop"])
         elif self.state == "answer":

@@ -93,6 +93,7 @@ def save_screenshots(out_dir: str | Path) -> list[Path]:
             clip_seconds=5,
             seed=1,
             fps=None,
+            ready_min_s=0.0,
             on_tick=Driver(
                 (lambda j: j.state == "ready", [key(pygame.K_RETURN)]),
                 (lambda j: j.state == "playing" and j.shown == 200, shoot("judge.png")),

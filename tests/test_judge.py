@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +54,7 @@ def at(index: int, state: str, **more):
 def judging(human, agent, out, *steps, **kwargs) -> JudgeSession:
     """A judge session on these recordings, driven by ``steps`` (short clips, unthrottled)."""
     kwargs = {"clips": 4, "clip_seconds": CLIP_SECONDS, "seed": 0, "scale": 1, **kwargs}
+    kwargs.setdefault("ready_min_s", 0.0)
     return JudgeSession(
         human=[str(human)], agent=[str(agent)], out=out, fps=None, on_tick=Driver(*steps), **kwargs
     )
@@ -99,6 +101,8 @@ def test_a_whole_judging_session(tmp_path, recording_path, agent_path):
             script.append((at(2, "paused"), [key(pygame.K_p)]))
         if clip == 1:  # answer, then replay once (a second R does nothing), then answer
             script.append((at(1, "answer"), [key(pygame.K_a), key(pygame.K_r)]))
+            replay = lambda s: shots.setdefault("replay", (s.shown - 1, game_area(s)))  # noqa: E731
+            script.append((at(1, "playing", replayed=True, shown=10), replay))
             script.append((at(1, "answer", replayed=True), [key(pygame.K_r)]))
         choice, sure = answers[clip]
         script.append((at(clip, "answer"), [key(choice)]))
@@ -134,6 +138,31 @@ def test_a_whole_judging_session(tmp_path, recording_path, agent_path):
         clip, i, pixels = shots[index]
         np.testing.assert_array_equal(pixels, expected_frame(clip, i))
     assert {shots[i][0].truth for i in (1, 2, 3, 4)} == {"human", "agent"}
+    assert shots["replay"][0] == 9  # the replay shows the same frames again
+    np.testing.assert_array_equal(shots["replay"][1], shots[1][2])
+
+
+def test_every_clip_waits_the_same_on_the_ready_screen(tmp_path, recording_path, agent_path):
+    """Stored and re-simulated clips alike start no sooner than the ready screen's shortest
+    wait after it opens (seeking happens behind it), so preparation time is no clue."""
+    waits = {}
+
+    def started(s) -> None:
+        waits.setdefault(s.index, (s.frames.simulated, time.perf_counter() - s.ready_since))
+
+    steps = []
+    for clip in (1, 2, 3, 4):
+        steps += [
+            (at(clip, "ready"), [key(pygame.K_RETURN)]),
+            (at(clip, "playing"), started),
+            (at(clip, "answer"), [key(pygame.K_a), key(pygame.K_1)]),
+        ]
+    steps.append((lambda s: s.state == "summary", [key(pygame.K_SPACE)]))
+    judging(
+        recording_path, agent_path, tmp_path / "w.jsonl", *steps, judge="w", ready_min_s=0.3
+    ).run()
+    assert {simulated for simulated, _ in waits.values()} == {True, False}
+    assert all(wait >= 0.3 for _, wait in waits.values())
 
 
 def test_the_panel_gives_no_source_away(tmp_path, recording_path, agent_path):
@@ -177,7 +206,8 @@ CHILD = textwrap.dedent(
         steps += [(at(i, "answer"), [key(sure)])]
     steps += [(at(3, "ready"), [key(pygame.K_RETURN)]), (at(3, "playing"), crash)]
     JudgeSession(human=[human], agent=[agent], out=out, judge="crash", clips=6,
-                 clip_seconds=0.5, seed=8, scale=1, fps=None, on_tick=Driver(*steps)).run()
+                 clip_seconds=0.5, seed=8, scale=1, fps=None, on_tick=Driver(*steps),
+                 ready_min_s=0.0).run()
     """
 )
 
