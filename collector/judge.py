@@ -84,14 +84,15 @@ class Clip:
 # -- drawing the clips ----------------------------------------------------------------------------
 def _segments(paths: list[Path], truth: str, frames: int, rng) -> dict[str, list[Clip]]:
     """Non-overlapping clips of every episode at least ``frames`` long, by source: each
-    episode is cut into whole clips from a random offset."""
+    episode is cut into whole clips from a random offset. Frames-only imported episodes are
+    left out: their screens are another emulator's (another palette), a clue to their source."""
     by_source: dict[str, list[Clip]] = {}
     for path in paths:
         with Recording(path) as rec:
             rec.check_rom()
             for ep in rec:
                 whole = ep.length // frames
-                if whole == 0:
+                if whole == 0 or not ep.replayable:
                     continue
                 offset = int(rng.integers(0, ep.length - whole * frames + 1))
                 starts = offset + frames * np.arange(whole)
@@ -146,8 +147,8 @@ def draw_clips(
         if available < clips // 2:
             raise InvadersError(
                 f"the {truth} recordings hold {available} clips of {clip_frames / FPS:g} s "
-                f"(episodes at least that long); ask for fewer --clips (now {clips}, half "
-                f"{truth}) or shorter --clip-seconds"
+                f"(in replayable episodes at least that long); ask for fewer --clips (now "
+                f"{clips}, half {truth}) or shorter --clip-seconds"
             )
         chosen += _take(pools, clips // 2, rng)
     return chosen
