@@ -396,3 +396,27 @@ def test_evaluate_adds_the_judgements_to_the_table(tmp_path, recording_path, age
     # every statistic has its interval, and the candidate its permutation p-values
     assert table[1]["reward_score_low"] and table[1]["length_mean_high"]
     assert 0 < float(table[1]["score_p"]) <= 1 and table[0]["score_p"] == ""
+
+
+def test_frames_only_imported_episodes_are_not_clips(tmp_path, agent_path):
+    """An AGC import whose second trajectory ALE does not reproduce keeps it frames-only (its
+    screens are javatari's): no clip comes from it, since its palette would give it away."""
+    from tests.human_fixtures import write_agc
+
+    root = tmp_path / "atari_v1"
+    write_agc(root, {"1": 181, "2": 150}, tamper={"2": 50})
+    out = tmp_path / "agc"
+    r = run_cli("import", "agc", str(root), "--out", str(out))
+    assert r.returncode == 0 and "1 frames-only" in r.stdout, r.stderr
+    files = sorted(out.rglob("*.h5"))
+    replayable = set()
+    for f in files:
+        with Recording(f) as rec:
+            replayable |= {(str(f.resolve()), ep.index) for ep in rec if ep.replayable}
+    assert len(replayable) == 1
+    # the replayable episode (181 frames) holds 9 clips of 20 frames, the other one 7 more
+    clips = draw_clips([str(out)], [str(agent_path)], clips=18, clip_frames=20, seed=0)
+    human = [c for c in clips if c.truth == "human"]
+    assert len(human) == 9 and all((c.file, c.episode) in replayable for c in human)
+    with pytest.raises(InvadersError, match=r"hold 9 clips of 0\.333333 s"):
+        draw_clips([str(out)], [str(agent_path)], clips=20, clip_frames=20, seed=0)
