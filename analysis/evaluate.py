@@ -30,6 +30,7 @@ import math
 import sys
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -185,26 +186,38 @@ class EvaluationPlan:
     judgements: list[str] = field(default_factory=list)
 
     @classmethod
-    def make(cls, data: list[str], **kwargs) -> EvaluationPlan:
-        unknown = set(kwargs) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise TypeError(f"unknown evaluation arguments {sorted(unknown)}")
-        hybrid = kwargs.get("hybrid")
-        discriminator = kwargs.get("discriminator")
+    def make(
+        cls,
+        data: list[str],
+        *,
+        agents: list[str] = (),
+        compare: list[str] = (),
+        hybrid: tuple[str, str] | list[str] | None = None,
+        lambdas: list[float] = (),
+        discriminator: str | None = None,
+        episodes: int = 10,
+        num_envs: int = 8,
+        seed: int = 0,
+        players: list[str] | None = None,
+        sources: list[str] | None = None,
+        bootstrap: int = DEFAULT_BOOTSTRAP,
+        judgements: list[str] = (),
+    ) -> EvaluationPlan:
+        """The plan of these arguments (``evaluate``'s), checked; paths made absolute."""
         plan = cls(
             data=_absolute(data),
-            agents=_absolute(kwargs.get("agents") or ()),
-            compare=_absolute(kwargs.get("compare") or ()),
+            agents=_absolute(agents),
+            compare=_absolute(compare),
             hybrid=_absolute(hybrid) if hybrid else None,
-            lambdas=[float(x) for x in kwargs.get("lambdas") or ()],
+            lambdas=[float(x) for x in lambdas],
             discriminator=_absolute([discriminator])[0] if discriminator else None,
-            episodes=int(kwargs.get("episodes", 10)),
-            num_envs=int(kwargs.get("num_envs", 8)),
-            seed=int(kwargs.get("seed", 0)),
-            players=list(kwargs["players"]) if kwargs.get("players") else None,
-            sources=list(kwargs["sources"]) if kwargs.get("sources") else None,
-            bootstrap=int(kwargs.get("bootstrap", DEFAULT_BOOTSTRAP)),
-            judgements=_absolute(kwargs.get("judgements") or ()),
+            episodes=int(episodes),
+            num_envs=int(num_envs),
+            seed=int(seed),
+            players=list(players) if players else None,
+            sources=list(sources) if sources else None,
+            bootstrap=int(bootstrap),
+            judgements=_absolute(judgements),
         )
         if plan.bootstrap != 0 and plan.bootstrap < 100:
             raise InvadersError(
@@ -233,7 +246,7 @@ class Inputs:
     agent_policies: list[Policy]
     hybrid_policy: HybridPolicy | None
     others: list[RecordingDataset]
-    disc_fn: object | None
+    disc_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None  # -ln(1 - D) per step
     hashes: dict[str, str]  # sha256 by absolute path, for the manifest
     judgements: JudgementReport | None
 
