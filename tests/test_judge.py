@@ -382,17 +382,30 @@ def test_evaluate_adds_the_judgements_to_the_table(tmp_path, recording_path, age
     path = tmp_path / "answers.jsonl"
     study = {"kind": "study", "format": "invaders-judgements", "version": 1}
     path.write_text("\n".join(json.dumps(x) for x in [study, *rows]) + "\n")
+    # and a real session's file: judge b says "human" to all 4 clips (2 of each side)
+    session = tmp_path / "session.jsonl"
+    steps = [(at(i, "ready"), [key(pygame.K_RETURN)]) for i in (1, 2, 3, 4)]
+    steps = [
+        x
+        for i, s in enumerate(steps, 1)
+        for x in (s, (at(i, "answer"), [key(pygame.K_h), key(pygame.K_1)]))
+    ]
+    steps.append((lambda s: s.state == "summary", [key(pygame.K_SPACE)]))
+    judging(recording_path, agent_path, session, *steps, judge="b").run()
     out = tmp_path / "r"
     r = run_cli("evaluate", "--data", str(recording_path), "--compare", str(agent_path),
-                "--judgements", str(path), "--bootstrap", "200", "--out", str(out))  # fmt: skip
+                "--judgements", str(path), str(session), "--bootstrap", "200",
+                "--out", str(out))  # fmt: skip
     assert r.returncode == 0, r.stderr
     with open(out / "table.csv") as fh:
         table = list(csv.DictReader(fh))
     assert [t["name"] for t in table] == ["scripted:shield_shoot", "random"]
-    assert (table[0]["judged_human"], table[0]["judgements"]) == ("1", "3")
-    assert (table[1]["judged_human"], table[1]["judgements"]) == ("0.5", "2")
-    assert float(table[1]["judged_human_low"]) == pytest.approx(wilson_interval(1, 2)[0], abs=1e-5)
-    assert "| scripted:random | agent | 0.500 |" in (out / "judgements.md").read_text()
+    assert (table[0]["judged_human"], table[0]["judgements"]) == ("1", "5")
+    assert (table[1]["judged_human"], table[1]["judgements"]) == ("0.75", "4")
+    assert float(table[1]["judged_human_low"]) == pytest.approx(wilson_interval(3, 4)[0], abs=1e-5)
+    report = (out / "judgements.md").read_text()
+    assert "| scripted:random | agent | 0.750 |" in report
+    assert "| b | 4 | 0.500 | 0.000 | 2/2 | 2/2 |" in report  # always "human": d' = 0
     # every statistic has its interval, and the candidate its permutation p-values
     assert table[1]["reward_score_low"] and table[1]["length_mean_high"]
     assert 0 < float(table[1]["score_p"]) <= 1 and table[0]["score_p"] == ""
