@@ -384,12 +384,10 @@ def test_evaluate_adds_the_judgements_to_the_table(tmp_path, recording_path, age
     path.write_text("\n".join(json.dumps(x) for x in [study, *rows]) + "\n")
     # and a real session's file: judge b says "human" to all 4 clips (2 of each side)
     session = tmp_path / "session.jsonl"
-    steps = [(at(i, "ready"), [key(pygame.K_RETURN)]) for i in (1, 2, 3, 4)]
-    steps = [
-        x
-        for i, s in enumerate(steps, 1)
-        for x in (s, (at(i, "answer"), [key(pygame.K_h), key(pygame.K_1)]))
-    ]
+    steps = []
+    for i in (1, 2, 3, 4):
+        steps += [(at(i, "ready"), [key(pygame.K_RETURN)])]
+        steps += [(at(i, "answer"), [key(pygame.K_h), key(pygame.K_1)])]
     steps.append((lambda s: s.state == "summary", [key(pygame.K_SPACE)]))
     judging(recording_path, agent_path, session, *steps, judge="b").run()
     out = tmp_path / "r"
