@@ -181,7 +181,7 @@ def test_name_is_asked_in_the_window(tmp_path):
     errors = []
 
     def note_error(s):
-        errors.append(s.name_error)
+        errors.append(s.name_entry.error)
 
     s, summary = session(
         tmp_path,
@@ -270,6 +270,8 @@ def test_screenshot_helper_saves_what_the_window_shows(tmp_path):
         "play-game-over.png",
         "play-slow.png",
         "replay-show.png",
+        "judge.png",
+        "judge-answer.png",
     ]
     for p in shots:
         image = pygame.image.load(str(p))
