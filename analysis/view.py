@@ -11,8 +11,10 @@ the human episode's seed when ``--agent`` is given without ``--rollout``).
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -47,9 +49,20 @@ FRAMES_PER_STEP = 4
 HUMAN_COLOUR = [66, 135, 245]
 AGENT_COLOUR = [245, 120, 66]
 LOGLIK_COLOUR = [90, 200, 90]
-# Bars and plot values are action indices; the names go in the titles so the view reads alone.
+# Plot values are action indices; the names go in the title so the view reads alone.
 ACTION_KEY = "0 NOOP, 1 FIRE, 2 RIGHT, 3 LEFT, 4 R+FIRE, 5 L+FIRE"
 assert len(ACTION_NAMES) == 6 and ACTION_NAMES[4] == "RIGHTFIRE"
+# rerun 0.41's BarChart has no tick labels: each action is its own one-bar chart at its index,
+# so the view's legend names every bar (in the bar's colour).
+ACTION_COLOURS = [
+    [150, 150, 150],
+    [230, 80, 80],
+    [80, 160, 240],
+    [240, 180, 60],
+    [170, 100, 230],
+    [90, 200, 160],
+]
+DISC_ENTITIES = ("plots/policy/disc_reward_human", "plots/policy/disc_reward_agent")
 
 
 def episode_title(side: str, episode: Episode) -> str:
@@ -59,8 +72,17 @@ def episode_title(side: str, episode: Episode) -> str:
     return f"{side}: {who}, episode {episode.index}, seed {episode.seed}"
 
 
-def blueprint(has_policy: bool, human_title: str = "Human", agent_title: str = "Agent"):
-    """Two game views side by side (the probabilities beside them), the plots beneath."""
+def blueprint(
+    has_policy: bool,
+    human_title: str = "Human",
+    agent_title: str = "Agent",
+    has_discriminator: bool = False,
+):
+    """Two game views side by side (the probabilities beside them), the plots beneath.
+
+    ln pi(human action) has a plot of its own, without a legend (a legend's box sits on the
+    lines it names); the discriminator's two rewards share one, their colours in its title.
+    """
     top = [
         rrb.Spatial2DView(origin="human", name=human_title),
         rrb.Spatial2DView(origin="agent", name=agent_title),
@@ -68,20 +90,37 @@ def blueprint(has_policy: bool, human_title: str = "Human", agent_title: str = "
     if has_policy:
         top.append(
             rrb.BarChartView(
-                origin="agent/probabilities", name="Agent's pi(a | s), actions as below"
+                origin="pi",
+                name="Agent's pi(a | s)",
+                # at the bottom the legend covers the bars' feet, not their heights
+                plot_legend=rrb.PlotLegend(corner="LeftBottom", visible=True),
             )
         )
-    plots = [
+    plots: list = [
         rrb.TimeSeriesView(origin="plots/score", name="Score"),
         rrb.TimeSeriesView(origin="plots/lives", name="Lives"),
         rrb.TimeSeriesView(origin="plots/action", name=f"Action: {ACTION_KEY}"),
     ]
+    policy_plots = []
     if has_policy:
-        plots.append(
+        policy_plots.append(
             rrb.TimeSeriesView(
-                origin="plots/policy", name="ln pi(human action) / discriminator reward"
+                origin="plots/policy/human_loglik",
+                name="ln pi(human action) under the agent",
+                plot_legend=rrb.PlotLegend(visible=False),
             )
         )
+    if has_discriminator:
+        policy_plots.append(
+            rrb.TimeSeriesView(
+                origin="plots/policy",
+                contents=[f"+ /{e}" for e in DISC_ENTITIES],
+                name="Discriminator reward -ln(1 - D): human blue, agent orange",
+                plot_legend=rrb.PlotLegend(visible=False),
+            )
+        )
+    if policy_plots:
+        plots.append(rrb.Vertical(*policy_plots))
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(*top, column_shares=[2, 2, 1][: len(top)]),
@@ -181,7 +220,9 @@ def stream_view(
                 rr.log(f"plots/action/{name}", rr.Scalars(float(d["actions"][k])))
                 rr.log(f"{name}/action", rr.TextLog(ACTION_NAMES[int(d["actions"][k])]))
             if agent_probs is not None and k < len(agent_probs):
-                rr.log("agent/probabilities", rr.BarChart(agent_probs[k], color=AGENT_COLOUR))
+                for a, name in enumerate(ACTION_NAMES):
+                    bar = rr.BarChart([agent_probs[k][a]], abscissa=[a], color=ACTION_COLOURS[a])
+                    rr.log(f"pi/{a}_{name}", bar)
             if human_loglik is not None and k < len(human_loglik):
                 rr.log("plots/policy/human_loglik", rr.Scalars(float(human_loglik[k])))
             if human_reward is not None and k < len(human_reward):
@@ -268,6 +309,48 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
+class ViewerTimeout(RuntimeError):
+    """The headless viewer did not answer, or its picture did not settle, in time."""
+
+
+def stop_process_group(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """Stop ``proc`` (started with ``start_new_session=True``) and everything it started.
+
+    The ``rerun`` on PATH is a Python wrapper that runs the real viewer as its child; ending
+    only the wrapper leaves that viewer running. SIGTERM goes to the whole group; whatever is
+    still there after ``grace_s`` gets SIGKILL.
+    """
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        deadline = time.monotonic() + grace_s
+        while _group_alive(proc) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not _group_alive(proc):
+            break
+
+
+def _group_alive(proc: subprocess.Popen) -> bool:
+    """Whether a process of ``proc``'s group still runs (zombies, which init reaps, do not)."""
+    proc.poll()  # reap the leader
+    try:
+        os.killpg(proc.pid, 0)
+    except ProcessLookupError:
+        return False
+    if not Path("/proc/self/stat").exists():
+        return True
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            state, _ppid, pgid = stat.read_text().rsplit(")", 1)[1].split()[:3]
+        except (OSError, ValueError):
+            continue
+        if int(pgid) == proc.pid and state != "Z":
+            return True
+    return False
+
+
 def save_screenshot(
     rrd: str | Path,
     png: str | Path,
@@ -281,7 +364,9 @@ def save_screenshot(
     The viewer opens the file with its blueprint and the time cursor at ``at_step`` on the
     ``agent_step`` timeline (the end if None), paused. It needs a Vulkan driver: a GPU's, or
     Mesa's software one (Debian ``mesa-vulkan-drivers``). A viewer loads chunks lazily after it
-    opens a file, so screenshots are taken until two in a row are identical (or ``timeout_s``).
+    opens a file, so screenshots are taken until two in a row are identical; if that takes more
+    than ``timeout_s`` the error says it timed out. The viewer's whole process group is stopped
+    on every way out.
     """
     from rerun.experimental import ViewerClient  # rerun 0.41's remote control, experimental
 
@@ -303,9 +388,15 @@ def save_screenshot(
             stderr=log,
             # RUST_LOG=warn keeps the viewer's start-up notice from covering the picture.
             env={**os.environ, "RERUN_APP_ONLY": "true", "RUST_LOG": "warn"},
+            start_new_session=True,  # its own process group, stopped whole below
         )
         try:
             image = _render(ViewerClient, proc, port, Path(rrd), at_step, timeout_s)
+        except ViewerTimeout as exc:
+            raise InvadersError(
+                f"the headless rerun viewer timed out after {timeout_s:g} s ({exc}); a busy "
+                "machine renders slowly: try a longer --timeout"
+            ) from None
         except (RuntimeError, OSError, ConnectionError) as exc:
             log.seek(0)
             lines = [ln.strip() for ln in log.read().decode(errors="replace").splitlines()]
@@ -318,12 +409,7 @@ def save_screenshot(
                 f"driver, e.g. Debian's mesa-vulkan-drivers): {why}"
             ) from exc
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process_group(proc)
     png.parent.mkdir(parents=True, exist_ok=True)
     tmp = png.with_name(png.name + ".partial")
     tmp.write_bytes(image)
@@ -342,7 +428,7 @@ def _render(client_cls, proc, port: int, rrd: Path, at_step, timeout_s: float) -
             break
         except Exception:
             if time.monotonic() > deadline:
-                raise RuntimeError("the viewer did not answer") from None
+                raise ViewerTimeout("it did not answer") from None
             time.sleep(0.2)
     client.open(str(rrd.resolve()))
     if at_step is None:
@@ -353,8 +439,10 @@ def _render(client_cls, proc, port: int, rrd: Path, at_step, timeout_s: float) -
     while True:
         image = client.take_screenshot()
         shots += 1
-        if (image == previous and shots >= 3) or time.monotonic() > deadline:
+        if image == previous and shots >= 3:
             return image
+        if time.monotonic() > deadline:
+            raise ViewerTimeout("its picture was still changing")
         previous = image
         time.sleep(0.3)
 
@@ -374,6 +462,7 @@ def view(
     grpc_port: int = VIEWER_PORT,
     screenshot: str | None = None,
     at_step: int | None = None,
+    screenshot_timeout_s: float = 90.0,
     max_steps: int | None = None,
     device=None,
 ) -> int:
@@ -395,6 +484,10 @@ def view(
         raise InvadersError(f"{save} already exists; choose another --save path")
     if screenshot and Path(screenshot).exists():
         raise InvadersError(f"{screenshot} already exists; choose another --screenshot path")
+    if not (math.isfinite(screenshot_timeout_s) and screenshot_timeout_s > 0):
+        raise InvadersError(
+            f"--timeout must be a positive number of seconds, not {screenshot_timeout_s}"
+        )
     if screenshot and serve:
         raise InvadersError("--screenshot renders offline; it does not go with --serve")
     if not (save or serve or screenshot):
@@ -424,7 +517,7 @@ def view(
     with tempfile.TemporaryDirectory() as tmp:
         agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
         titles = episode_title("Human", human), episode_title("Agent", agent_ep)
-        bp = blueprint(policy is not None, *titles)
+        bp = blueprint(policy is not None, *titles, has_discriminator=disc is not None)
         rr.init(APP_ID, spawn=False)
         rrd = save or (str(Path(tmp) / "view.rrd") if screenshot else None)
         if rrd:
@@ -439,5 +532,5 @@ def view(
             _serve_until_interrupted(web_port, grpc_port, steps)
         rr.disconnect()  # flush the .rrd (or the stream) before returning
         if screenshot:
-            save_screenshot(rrd, screenshot, at_step=at_step)
+            save_screenshot(rrd, screenshot, at_step=at_step, timeout_s=screenshot_timeout_s)
     return steps

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -43,6 +44,11 @@ class Command:
 #: Every command, in the order ``invaders --help`` lists them. Add a command here.
 COMMANDS: tuple[Command, ...] = (
     Command("play", "play in a window; every episode is recorded", "collector.cli:add_play"),
+    Command(
+        "judge",
+        "a blind human-or-agent test: judges watch clips and answer H or A",
+        "collector.cli:add_judge",
+    ),
     Command("replay", "re-simulate a recording headless and verify it", "collector.cli:add_replay"),
     Command(
         "scripted", "record episodes of a scripted baseline player", "collector.cli:add_scripted"
@@ -148,8 +154,40 @@ def cmd_play(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         store_frames=not args.no_frames,
         config=env_config_from(args),
+        allow_slow=args.allow_slow,
+        announce=True,
     )
     print_summary(session.run())
+    return 0
+
+
+# -- judge --------------------------------------------------------------------------------------
+def cmd_judge(args: argparse.Namespace) -> int:
+    from collector.judge import JudgeSession
+
+    if not args.human or not args.agent:
+        raise InvadersError("give the clips' recordings with --human FILES and --agent FILES")
+    session = JudgeSession(
+        human=args.human,
+        agent=args.agent,
+        out=args.out,
+        judge=args.judge,
+        clips=args.clips,
+        clip_seconds=args.clip_seconds,
+        seed=args.seed,
+        scale=args.scale,
+    )
+    try:
+        summary = session.run()
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: every answer given is saved in {args.out}; run the same command "
+            "to resume",
+            file=sys.stderr,
+        )
+        return 130
+    for line in summary.lines():
+        print(line)
     return 0
 
 
@@ -221,7 +259,9 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     rows = []
     for path in files:
         with Recording(path) as rec:
-            rows.extend(episode_summary(ep) for ep in rec)
+            rows.extend(
+                {**episode_summary(ep), "achieved_fps": ep.attrs.get("achieved_fps")} for ep in rec
+            )
     if args.json:
         print(json.dumps({"episodes": rows, "unfinished": [str(j) for j in journals]}, indent=2))
         return 0
@@ -236,6 +276,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         "frames",
         "steps",
         "status",
+        "fps",
         " ".join(f"{a}%" for a in ACTION_ABBREV),
     ]
     table = []
@@ -254,6 +295,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
                 r["length"],
                 r["agent_steps"],
                 r["status"],
+                _fps_text(r["achieved_fps"]),
                 hist,
             ]
         )
@@ -266,6 +308,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         )
         legend = ", ".join(f"{a}={n}" for a, n in zip(ACTION_ABBREV, ACTION_NAMES, strict=True))
         print(f"actions: % of agent steps; {legend}")
+        print("fps: the frame rate a live game achieved (60 is real time; - where not recorded)")
     for j in journals:
         print(f"unfinished session: {j} (run 'invaders recover {j}')")
     return 0
@@ -345,6 +388,13 @@ def add_export(p: argparse.ArgumentParser) -> None:
         help="Minari's datasets folder (default $MINARI_DATASETS_PATH or ~/.minari/datasets)",
     )
     p.set_defaults(func=cmd_export)
+
+
+def _fps_text(value: object) -> str:
+    """An episode's stored ``achieved_fps`` for the table; anything but a finite number is -."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        return "-"
+    return f"{value:.1f}"
 
 
 def _short(path: str) -> str:
@@ -440,8 +490,39 @@ def add_play(p: argparse.ArgumentParser) -> None:
         help="end the session after N episodes (default: until Esc)",
     )
     p.add_argument("--no-frames", action="store_true", help="do not store RGB frames")
+    p.add_argument(
+        "--allow-slow",
+        action="store_true",
+        help="record even if the speed test before the session finds that this machine cannot "
+        "hold 60 frames/s (the game would run in slow motion; each episode stores its rate)",
+    )
     add_env_options(p)
     p.set_defaults(func=cmd_play)
+
+
+def add_judge(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Show a judge blind clips from random points of human and agent recordings (half each, "
+        "shuffled by --seed) at the game's speed; for each the judge presses H (human) or A "
+        "(agent), then 1-3 for how sure. R replays a clip once, P pauses, Esc stops. Every "
+        "answer is appended to --out as it is given; run the same command again to resume. "
+        "'invaders evaluate --judgements FILE' reports the answers."
+    )
+    p.add_argument("--human", nargs="+", metavar="RECORDINGS", help="human recordings")
+    p.add_argument(
+        "--agent", nargs="+", metavar="RECORDINGS", help="agent (or scripted) recordings"
+    )
+    p.add_argument("--out", required=True, metavar="FILE", help="answers file (JSON lines)")
+    p.add_argument("--judge", default=None, help="judge id (asked in the window if not given)")
+    p.add_argument("--seed", type=int, default=0, help="draws the clips (default 0)")
+    p.add_argument(
+        "--clips", type=int, default=20, help="clips in the study, half human (default 20)"
+    )
+    p.add_argument(
+        "--clip-seconds", type=float, default=15.0, help="seconds of game per clip (default 15)"
+    )
+    p.add_argument("--scale", type=int, default=4, help="integer window zoom (default 4)")
+    p.set_defaults(func=cmd_judge)
 
 
 def add_replay(p: argparse.ArgumentParser) -> None:

@@ -2,8 +2,10 @@
 
     python -m tests.screenshots docs/
 
-writes play-start.png, play-game.png, play-game-over.png and replay-show.png. The images are
-the window's own pixels, exactly as a participant sees them.
+writes play-name.png, play-start.png, play-game.png, play-game-over.png, play-slow.png,
+replay-show.png, judge.png and judge-answer.png. The images are the window's own pixels, exactly
+as a participant sees them. play-slow.png is a machine that cannot keep up, made by slowing each
+loop iteration down.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -20,9 +23,11 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import pygame
 
 from collector.env import EnvConfig
+from collector.judge import JudgeSession
 from collector.play import PlaySession
 from collector.playback import Playback
 from collector.recording import Recording
+from collector.scripted import record_scripted
 
 from .play_driver import Driver, at_frame, in_state, key
 
@@ -42,6 +47,16 @@ def save_screenshots(out_dir: str | Path) -> list[Path]:
 
     with tempfile.TemporaryDirectory() as tmp:
         keys_down = [key(pygame.K_RIGHT), key(pygame.K_SPACE)]
+        PlaySession(
+            player=None,
+            out_dir=tmp,
+            fps=None,
+            on_tick=Driver(
+                (in_state("name"), [key(pygame.K_p), key(pygame.K_0), key(pygame.K_SPACE)]),
+                (in_state("name", 3), shoot("play-name.png")),
+                (in_state("name", 4), [key(pygame.K_ESCAPE)]),
+            ),
+        ).run()
         session = PlaySession(
             player="P01",
             out_dir=tmp,
@@ -61,6 +76,30 @@ def save_screenshots(out_dir: str | Path) -> list[Path]:
             ),
         )
         summary = session.run()
+
+        def slow_machine(driver):
+            def tick(s):
+                if s.state == "playing":
+                    time.sleep(0.03)  # about 33 frames/s at most
+                driver(s)
+
+            return tick
+
+        PlaySession(
+            player="P01",
+            out_dir=tmp,
+            seed=3,
+            fps=60,
+            self_test_frames=0,
+            on_tick=slow_machine(
+                Driver(
+                    (in_state("start"), [key(pygame.K_RETURN)]),
+                    (in_state("paused", 2), shoot("play-slow.png")),
+                    (in_state("paused", 3), [key(pygame.K_ESCAPE)]),
+                    (in_state("summary", 2), [key(pygame.K_SPACE)]),
+                )
+            ),
+        ).run()
         with Recording(summary.path) as rec:
             Playback(
                 rec,
@@ -77,6 +116,29 @@ def save_screenshots(out_dir: str | Path) -> list[Path]:
                     (lambda p: p.shown == 411, [key(pygame.K_ESCAPE)]),
                 ),
             ).run()
+        # The judge window: the play session above as the human side, a scripted player's as
+        # the agent side.
+        agent = Path(tmp) / "agent.h5"
+        record_scripted("shield_shoot", str(agent), episodes=1, epsilon=0.05, seed=3)
+        JudgeSession(
+            human=[str(summary.path)],
+            agent=[str(agent)],
+            out=Path(tmp) / "answers.jsonl",
+            judge="J01",
+            clips=2,
+            clip_seconds=5,
+            seed=1,
+            fps=None,
+            ready_min_s=0.0,
+            on_tick=Driver(
+                (lambda j: j.state == "ready", [key(pygame.K_RETURN)]),
+                (lambda j: j.state == "playing" and j.shown == 200, shoot("judge.png")),
+                (lambda j: j.state == "answer", [key(pygame.K_h)]),
+                (lambda j: j.state == "answer" and j.answer, shoot("judge-answer.png")),
+                (lambda j: j.state == "answer", [key(pygame.K_ESCAPE)]),
+                (lambda j: j.state == "summary", [key(pygame.K_SPACE)]),
+            ),
+        ).run()
     return shots
 
 
