@@ -540,8 +540,8 @@ def evaluate(
     ``hybrid``, ``lambdas``, ``discriminator``, ``episodes``, ``num_envs``, ``seed``,
     ``players``, ``sources``, ``bootstrap``, ``judgements``, ``allow_other_env``). With
     ``resume`` they must be those in ``out/evaluate.json`` (see :func:`load_manifest`); rows
-    whose rollouts are complete are read back. ``workers`` > 1 steps the rollouts' envs in that many processes (the results
-    are the same).
+    whose rollouts are complete are read back. ``workers`` > 1 steps the rollouts' envs in that
+    many processes (the results are the same).
     """
     device = device or torch.device("cpu")
     out = Path(out)
