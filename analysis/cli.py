@@ -352,8 +352,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     except RolloutInterrupted as stop:
         where = ", ".join(p.name for p in stop.paths) or "no file"
         print(
-            f"\ninterrupted: the finished episodes are kept ({plural(stop.episodes, 'episode')}) "
-            f"in {where} under "
+            f"\ninterrupted: the {stop.episodes} finished episodes are kept in {where} under "
             f"{args.out}; the episodes in progress were dropped",
             file=sys.stderr,
         )
