@@ -74,6 +74,33 @@ def cmd_scripted(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- cohort -------------------------------------------------------------------------------------
+def cmd_cohort(args: argparse.Namespace) -> int:
+    from collector.cohort import COHORT_EPISODES, describe_cohort, record_cohort
+    from collector.scripted import print_episode
+
+    print(describe_cohort(), file=sys.stderr)
+
+    def on_participant(participant, path, what) -> None:
+        print(f"{participant.player}: {what} {path}", file=sys.stderr, flush=True)
+
+    paths = record_cohort(
+        args.out,
+        seed=args.seed,
+        config=_env_config(args),
+        store_frames=not args.no_frames,
+        overwrite=args.overwrite,
+        resume=args.resume,
+        on_participant=on_participant,
+        on_episode=print_episode,
+    )
+    print(
+        f"wrote the SYNTHETIC cohort to {args.out}: {len(paths)} participants, "
+        f"{COHORT_EPISODES} episodes (source scripted:cohort)"
+    )
+    return 0
+
+
 # -- play ---------------------------------------------------------------------------------------
 def cmd_play(args: argparse.Namespace) -> int:
     from collector.play import PlaySession, print_summary
@@ -273,6 +300,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_env_options(p)
     p.set_defaults(func=cmd_scripted)
+
+    p = sub.add_parser(
+        "cohort",
+        help="record the synthetic 12-participant cohort (39 episodes)",
+        description="Record a SYNTHETIC cohort standing in for the thesis's participants "
+        "(5.5.1: 39 episodes from 12 people): 12 scripted players P01..P12 with different "
+        "styles, one session file each, DIR/<player>/synthetic-<player>.h5, with "
+        "source scripted:cohort. Not human data.",
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the 12 session files")
+    p.add_argument(
+        "--seed", type=int, default=0, help="base seed (participant k, episode i: S+100k+i)"
+    )
+    p.add_argument("--no-frames", action="store_true", help="do not store RGB frames")
+    p.add_argument("--overwrite", action="store_true", help="replace the sessions in --out")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep participants whose complete session is already in --out",
+    )
+    _add_env_options(p)
+    p.set_defaults(func=cmd_cohort)
 
     p = sub.add_parser(
         "play",

@@ -11,12 +11,14 @@ track when epsilon-noise actions push it off (so the noise stays noise, not drif
 from __future__ import annotations
 
 import sys
+import json
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from collector.env import ACTION_NAMES, FIRE, LEFT, NOOP, RIGHT, EnvConfig
+from collector.env import ACTION_NAMES, FIRE, LEFT, LEFTFIRE, NOOP, RIGHT, RIGHTFIRE, EnvConfig
 from collector.errors import InvadersError
 from collector.recorder import EpisodeRecorder, Pacer
 from collector.recording import RecordingWriter
@@ -28,6 +30,11 @@ RAM_PLAYER_X = 28
 MIDDLE_SHIELD_X = 75
 #: How far left of the shield ``shield_shoot`` steps out to fire.
 SHOOT_OFFSET = 12
+#: Ship x under the centre of the left, middle and right shields (shield pixels 42-49, 74-81,
+#: 106-113; the ship's x is 2-3 px left of its centre, as for ``MIDDLE_SHIELD_X``).
+SHIELD_XS = (43, MIDDLE_SHIELD_X, 107)
+#: The ship's track.
+SHIP_X_RANGE = (35, 117)
 
 
 class ScriptedPolicy:
@@ -93,6 +100,127 @@ class ShieldShoot(ScriptedPolicy):
             return RIGHT
         self.phase = "out"
         return LEFT
+
+
+@dataclass(frozen=True)
+class Style:
+    """How one synthetic participant plays. Times are in agent steps (4 frames, 1/15 s).
+
+    Not from the thesis: a stand-in for its participants until real data is imported. Each field
+    is one habit a person might have; :class:`StyledPlayer` combines them.
+    """
+
+    x_range: tuple[int, int] = SHIP_X_RANGE  # the part of the track they use
+    shield_bias: float = 0.3  # share of new targets that are a shield's cover
+    dwell: float = 40.0  # mean steps spent at a target before picking another
+    roam: int = 82  # how far a new target may be from where the ship is
+    deadband: int = 2  # how close to the target counts as there
+    reaction: int = 0  # steps between seeing the ship's position and steering by it
+    fire_period: float = 8.0  # mean steps between shots
+    fire_regularity: float = 0.5  # 0: shots at random times, 1: a metronome
+    move_fire: float = 0.3  # share of shots taken on the move (RIGHTFIRE / LEFTFIRE)
+    hold: float = 0.0  # chance of keeping the last action instead of deciding anew
+    lapse: float = 0.0  # per-step chance of a lapse of attention (hands off: NOOP)
+    lapse_steps: float = 10.0  # mean length of a lapse
+    respawn_wait: float = 0.0  # mean steps of hesitation after losing a life
+    epsilon: float = 0.0  # chance of a random action (thesis 3.3)
+
+    def __post_init__(self) -> None:
+        lo, hi = self.x_range
+        if not SHIP_X_RANGE[0] <= lo < hi <= SHIP_X_RANGE[1]:
+            raise InvadersError(f"x_range {self.x_range} must lie within {SHIP_X_RANGE}")
+        for name in ("shield_bias", "fire_regularity", "move_fire", "hold", "lapse", "epsilon"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise InvadersError(f"{name} must be between 0 and 1, not {getattr(self, name)}")
+        for name in ("dwell", "fire_period", "lapse_steps"):
+            if getattr(self, name) < 1:
+                raise InvadersError(f"{name} must be at least 1 step, not {getattr(self, name)}")
+        for name in ("roam", "deadband", "reaction", "respawn_wait"):
+            if getattr(self, name) < 0:
+                raise InvadersError(f"{name} must not be negative, not {getattr(self, name)}")
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+
+class StyledPlayer(ScriptedPolicy):
+    """A player with a :class:`Style`: it walks between targets on the track (often a shield's
+    cover), fires in its own rhythm, steers by where it saw the ship ``reaction`` steps ago (so it
+    overshoots), keeps keys held, has lapses and hesitates after losing a life."""
+
+    name = "styled"
+
+    def __init__(self, style: Style):
+        self.style = style
+        self.reset()
+
+    def reset(self) -> None:
+        self.seen: deque[int] = deque(maxlen=self.style.reaction + 1)
+        self.target: int | None = None
+        self.lives: int | None = None
+        self.previous = NOOP
+        self.wait = 0
+        self.fire_in = 0
+
+    def _steps(self, mean: float, rng: np.random.Generator) -> int:
+        """A geometric number of steps >= 1 with this mean."""
+        return int(rng.geometric(1.0 / max(mean, 1.0)))
+
+    def _new_target(self, x: int, rng: np.random.Generator) -> int:
+        st = self.style
+        lo, hi = st.x_range
+        shields = [s for s in SHIELD_XS if lo <= s <= hi]
+        if shields and rng.random() < st.shield_bias:
+            return int(rng.choice(shields))
+        return int(rng.integers(max(lo, x - st.roam), min(hi, x + st.roam) + 1))
+
+    def _fire_due(self, rng: np.random.Generator) -> bool:
+        st = self.style
+        self.fire_in -= 1
+        if self.fire_in > 0:
+            return False
+        jitter = rng.exponential(st.fire_period)
+        self.fire_in = max(1, round(st.fire_regularity * st.fire_period + (1 - st.fire_regularity) * jitter))
+        return True
+
+    def act(self, ram, lives, rng):
+        st = self.style
+        self.seen.append(int(ram[RAM_PLAYER_X]))
+        if self.lives is not None and lives < self.lives:
+            self.wait = int(rng.poisson(st.respawn_wait)) if st.respawn_wait else 0
+            self.target = None
+        self.lives = lives
+        if self.wait > 0:
+            self.wait -= 1
+            action = NOOP
+        elif st.lapse and rng.random() < st.lapse:
+            self.wait = self._steps(st.lapse_steps, rng) - 1
+            action = NOOP
+        elif st.hold and rng.random() < st.hold:
+            action = self.previous
+        else:
+            action = self._decide(rng)
+        self.previous = action
+        return action
+
+    def _decide(self, rng: np.random.Generator) -> int:
+        st = self.style
+        x = self.seen[0]  # where the ship was ``reaction`` steps ago
+        if self.target is None:
+            self.target = self._new_target(x, rng)
+        offset = self.target - x
+        if abs(offset) <= st.deadband:
+            move = 0
+            if rng.random() < 1.0 / st.dwell:
+                self.target = self._new_target(x, rng)
+        else:
+            move = 1 if offset > 0 else -1
+        fire = self._fire_due(rng)
+        if fire and move and rng.random() < st.move_fire:
+            return RIGHTFIRE if move > 0 else LEFTFIRE
+        if fire:
+            return FIRE
+        return {1: RIGHT, -1: LEFT, 0: NOOP}[move]
 
 
 POLICIES: dict[str, Callable[[], ScriptedPolicy]] = {
@@ -163,15 +291,46 @@ def record_scripted(
     episode can be reproduced alone. ``fps`` paces the game like a person playing (``time`` is
     then wall-clock); unpaced, ``time`` is the nominal ``frame / 60``.
     """
-    if episodes < 1:
-        raise InvadersError(f"--episodes must be at least 1, not {episodes}")
-    if fps is not None and fps <= 0:
-        raise InvadersError(f"--fps must be positive, not {fps}")
     config = config or EnvConfig()
     policy = make_policy(policy_name, epsilon)
     header = make_header(config, f"scripted:{policy.name}", player=policy.name)
     header["epsilon"] = float(epsilon)
     header["base_seed"] = int(seed)
+    return record_policy(
+        policy,
+        out,
+        header,
+        episodes=episodes,
+        seed=seed,
+        store_frames=store_frames,
+        overwrite=overwrite,
+        fps=fps,
+        on_episode=on_episode,
+    )
+
+
+def record_policy(
+    policy: ScriptedPolicy,
+    out: str,
+    header: dict[str, object],
+    *,
+    episodes: int,
+    seed: int = 0,
+    rng_key: tuple[int, ...] = (),
+    store_frames: bool = True,
+    overwrite: bool = False,
+    fps: float | None = None,
+    on_episode: Callable[[ScriptedEpisode], None] | None = None,
+) -> list[ScriptedEpisode]:
+    """Record ``episodes`` episodes of ``policy`` into ``out`` with root attributes ``header``
+    (from :func:`collector.schema.make_header`; its ``env_config`` is the game played).
+
+    Episode ``i`` uses game seed ``seed + i`` and RNG ``default_rng([*rng_key, seed, i])``.
+    """
+    if episodes < 1:
+        raise InvadersError(f"--episodes must be at least 1, not {episodes}")
+    if fps is not None and fps <= 0:
+        raise InvadersError(f"--fps must be positive, not {fps}")
     done: list[ScriptedEpisode] = []
     writer = RecordingWriter(out, header, store_frames=store_frames, overwrite=overwrite)
     recorder = EpisodeRecorder(writer)
@@ -179,7 +338,7 @@ def record_scripted(
         with writer:
             for i in range(episodes):
                 ep_seed = seed + i
-                rng = np.random.default_rng([seed, i])
+                rng = np.random.default_rng([*rng_key, seed, i])
                 policy.reset()
                 index = recorder.begin(ep_seed)
                 stepper = recorder.stepper

@@ -92,3 +92,96 @@ def test_scripted_sessions_are_reproducible_and_labelled(tmp_path, short_config)
 def test_unknown_policy_is_a_clear_error():
     with pytest.raises(InvadersError, match="choose one of"):
         make_policy("aimbot")
+
+
+def test_record_scripted_still_reproduces_the_shipped_sample(tmp_path):
+    """The refactor into record_policy must not change what existing policies record."""
+    from pathlib import Path
+
+    sample = Path(__file__).parent.parent / "recordings/sample/scripted_shield_shoot_eps0.05.h5"
+    out = tmp_path / "again.h5"
+    with Recording(sample) as rec:
+        record_scripted(
+            "shield_shoot",
+            str(out),
+            episodes=1,
+            epsilon=rec.metadata["epsilon"],
+            seed=rec.metadata["base_seed"],
+            config=rec.env_config,
+            store_frames=False,
+        )
+        with Recording(out) as again:
+            np.testing.assert_array_equal(again[0].actions, rec[0].actions)
+            np.testing.assert_array_equal(again[0].ram, rec[0].ram)
+            assert again[0].score == rec[0].score
+
+
+def styled_play(style, agent_steps, seed=0):
+    from collector.scripted import StyledPlayer
+
+    stepper = FrameStepper(EnvConfig())
+    stepper.reset(seed)
+    policy = StyledPlayer(style)
+    rng = np.random.default_rng(seed)
+    actions, xs = [], []
+    for _ in range(agent_steps):
+        a = policy.act(stepper.ram, stepper.lives, rng)
+        for _ in range(4):
+            stepper.step(a)
+        actions.append(a)
+        xs.append(int(stepper.ram[RAM_PLAYER_X]))
+    stepper.close()
+    return np.array(actions), np.array(xs)
+
+
+def test_styled_player_keeps_to_its_part_of_the_track():
+    from collector.scripted import Style
+
+    _, xs = styled_play(Style(x_range=(35, 70), dwell=5, fire_period=50), 600)
+    moving = xs[30:]  # the ship cannot move for the first ~60 frames
+    assert moving.max() <= 70 + 4  # deadband plus one step of momentum
+    assert len(np.unique(moving)) > 10  # it does move about
+    _, xs = styled_play(Style(x_range=(80, 117), dwell=5, fire_period=50), 600)
+    # after each life lost the ship waits at x 35 to respawn, then walks back to its side
+    away = xs[xs != 35]
+    assert len(away) > 200 and (away >= 80 - 4).mean() > 0.8
+
+
+def test_styled_player_fire_rhythm_follows_its_period():
+    from collector.env import LEFTFIRE, RIGHTFIRE
+    from collector.scripted import Style
+
+    fires = {}
+    for period in (3.0, 12.0):
+        actions, _ = styled_play(Style(fire_period=period, fire_regularity=1.0), 480)
+        shots = np.isin(actions, (FIRE, RIGHTFIRE, LEFTFIRE))
+        fires[period] = shots.sum()
+        gaps = np.diff(np.flatnonzero(shots))
+        assert np.all(gaps == round(period))  # a metronome: every shot period steps apart
+    assert fires[3.0] > 3 * fires[12.0]
+
+
+def test_styled_player_lapses_and_holds():
+    from collector.env import NOOP
+    from collector.scripted import Style
+
+    base, _ = styled_play(Style(fire_period=4), 900, seed=3)
+    lapsing, _ = styled_play(Style(fire_period=4, lapse=0.05, lapse_steps=20), 900, seed=3)
+    assert (lapsing == NOOP).mean() > (base == NOOP).mean() + 0.3
+    holding, _ = styled_play(Style(fire_period=4, hold=0.8), 900, seed=3)
+
+    def changes(a):
+        return (a[1:] != a[:-1]).mean()
+
+    assert changes(holding) < 0.6 * changes(base)
+
+
+def test_style_rejects_out_of_range_values():
+    from collector.scripted import Style
+
+    with pytest.raises(InvadersError, match="x_range"):
+        Style(x_range=(10, 200))
+    with pytest.raises(InvadersError, match="hold"):
+        Style(hold=1.5)
+    with pytest.raises(InvadersError, match="fire_period"):
+        Style(fire_period=0)

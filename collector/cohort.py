@@ -1,0 +1,231 @@
+"""A SYNTHETIC cohort standing in for the thesis's participants (5.5.1: 39 episodes from 12
+people) until real human data is imported. Not from the thesis.
+
+Twelve scripted "participants" (``P01`` .. ``P12``), each a :class:`collector.scripted.Style`:
+where on the track they play, how much they hide under shields, their firing rhythm, reaction
+delay, key holding, lapses, hesitation after a lost life and random slips. Each participant's
+episodes are recorded like a person's session: one file ``DIR/<player>/synthetic-<player>.h5``,
+``player`` = the participant id, ``source = scripted:cohort`` (so ``--source scripted:cohort`` or
+``--player P01`` select them, and ``--source human`` never does), with the root attributes
+``synthetic = True`` and ``style`` (the Style as JSON).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from collector.env import EnvConfig
+from collector.errors import InvadersError
+from collector.journal import journal_path
+from collector.recording import Recording
+from collector.schema import make_header
+from collector.scripted import EpsilonNoise, ScriptedEpisode, Style, StyledPlayer, record_policy
+
+COHORT_SOURCE = "scripted:cohort"
+
+
+@dataclass(frozen=True)
+class Participant:
+    player: str
+    episodes: int
+    habit: str  # one line, for people reading the cohort
+    style: Style
+
+
+#: 12 participants, 39 episodes (three play 4, the others 3), as in thesis 5.5.1.
+COHORT: tuple[Participant, ...] = (
+    Participant(
+        "P01",
+        4,
+        "cautious: hides under shields, fires steadily, holds keys",
+        Style(shield_bias=0.85, dwell=80, fire_period=5, fire_regularity=0.3, hold=0.4, reaction=1),
+    ),
+    Participant(
+        "P02",
+        4,
+        "sniper: stops to shoot, metronome rhythm, precise",
+        Style(shield_bias=0.6, dwell=60, fire_period=6, fire_regularity=0.8, move_fire=0.1, deadband=1),
+    ),
+    Participant(
+        "P03",
+        4,
+        "spray and pray: runs about firing on the move, some slips",
+        Style(shield_bias=0.3, dwell=12, fire_period=2, move_fire=0.8, epsilon=0.05),
+    ),
+    Participant(
+        "P04",
+        3,
+        "stays on the left half, occasional lapses",
+        Style(x_range=(35, 80), shield_bias=0.6, dwell=80, fire_period=4, lapse=0.01),
+    ),
+    Participant(
+        "P05",
+        3,
+        "stays on the right half, holds keys",
+        Style(x_range=(70, 117), shield_bias=0.7, dwell=70, fire_period=4, hold=0.5),
+    ),
+    Participant(
+        "P06",
+        3,
+        "jittery novice: many slips, slow and imprecise steering",
+        Style(epsilon=0.12, reaction=3, fire_period=3, deadband=4, shield_bias=0.5, dwell=60),
+    ),
+    Participant(
+        "P07",
+        3,
+        "slow reactions, overshoots, waits after losing a life",
+        Style(reaction=5, dwell=60, fire_period=5, respawn_wait=25, shield_bias=0.6),
+    ),
+    Participant(
+        "P08",
+        3,
+        "distracted: long lapses, likes cover",
+        Style(lapse=0.03, lapse_steps=20, fire_period=4, shield_bias=0.7, dwell=60),
+    ),
+    Participant(
+        "P09",
+        3,
+        "centre camper: the middle shield, regular fire",
+        Style(x_range=(60, 90), shield_bias=0.7, dwell=100, fire_period=4, fire_regularity=0.9),
+    ),
+    Participant(
+        "P10",
+        3,
+        "sweeper: always moving across the screen, fires on the move",
+        Style(shield_bias=0.2, dwell=8, fire_period=3, fire_regularity=0.6, move_fire=0.5),
+    ),
+    Participant(
+        "P11",
+        3,
+        "key holder: long presses, a few slips",
+        Style(hold=0.7, fire_period=4, epsilon=0.03, shield_bias=0.6, dwell=60),
+    ),
+    Participant(
+        "P12",
+        3,
+        "hesitant: waits long after a lost life, fires rarely, likes cover",
+        Style(respawn_wait=40, lapse=0.01, reaction=2, fire_period=7, shield_bias=0.7, dwell=70),
+    ),
+)
+COHORT_EPISODES = sum(p.episodes for p in COHORT)
+
+
+def participant_path(out_dir: str | Path, participant: Participant) -> Path:
+    return Path(out_dir) / participant.player / f"synthetic-{participant.player}.h5"
+
+
+def participant_header(participant: Participant, config: EnvConfig, seed: int) -> dict:
+    header = make_header(config, COHORT_SOURCE, player=participant.player)
+    header["synthetic"] = True
+    header["style"] = participant.style.to_json()
+    header["habit"] = participant.habit
+    header["epsilon"] = float(participant.style.epsilon)
+    header["base_seed"] = int(seed)
+    return header
+
+
+def _episode_seed(seed: int, index: int) -> int:
+    return seed + 100 * index  # participant k's episode i: game seed seed + 100 k + i
+
+
+def is_recorded(path: Path, participant: Participant, config: EnvConfig) -> bool:
+    """Whether ``path`` already holds this participant's complete session (for ``resume``).
+
+    Raises if it holds something else, so that resuming never writes over other data.
+    """
+    if not path.exists():
+        return False
+    with Recording(path) as rec:
+        attrs = rec.metadata
+        same = (
+            rec.source == COHORT_SOURCE
+            and rec.player == participant.player
+            and attrs.get("style") == participant.style.to_json()
+            and rec.env_config == config
+        )
+        if not same:
+            raise InvadersError(
+                f"{path} is not participant {participant.player}'s cohort session with this "
+                "style and environment; move it away or pass --overwrite"
+            )
+        if len(rec) != participant.episodes or not all(ep.complete for ep in rec):
+            raise InvadersError(
+                f"{path} holds {len(rec)} of {participant.player}'s {participant.episodes} "
+                "episodes; move it away or pass --overwrite"
+            )
+    return True
+
+
+def record_cohort(
+    out_dir: str | Path,
+    *,
+    seed: int = 0,
+    config: EnvConfig | None = None,
+    store_frames: bool = True,
+    overwrite: bool = False,
+    resume: bool = False,
+    on_participant: Callable[[Participant, Path, str], None] | None = None,
+    on_episode: Callable[[ScriptedEpisode], None] | None = None,
+) -> list[Path]:
+    """Record the synthetic cohort: one session file per participant under ``out_dir``.
+
+    Participant ``k`` (0-based) plays episode ``i`` with game seed ``seed + 100 k + i`` and RNG
+    ``default_rng([k, seed, i])``, so every episode can be reproduced alone. With ``resume``,
+    participants whose complete session is already there are kept (``on_participant`` is told
+    ``"kept"``); ``overwrite`` rewrites them all. Returns the 12 file paths.
+    """
+    if overwrite and resume:
+        raise InvadersError("--overwrite and --resume exclude each other")
+    config = config or EnvConfig()
+    paths = []
+    for k, participant in enumerate(COHORT):
+        path = participant_path(out_dir, participant)
+        paths.append(path)
+        if resume and journal_path(path).exists():
+            raise InvadersError(
+                f"{journal_path(path)} is left from an interrupted run; remove it (it is "
+                "synthetic and is recorded again) or run 'invaders recover' on it"
+            )
+        if resume and is_recorded(path, participant, config):
+            if on_participant:
+                on_participant(participant, path, "kept")
+            continue
+        path.parent.mkdir(parents=True, exist_ok=True)
+        ep_seed = _episode_seed(seed, k)
+        policy = EpsilonNoise(StyledPlayer(participant.style), participant.style.epsilon)
+        record_policy(
+            policy,
+            str(path),
+            participant_header(participant, config, ep_seed),
+            episodes=participant.episodes,
+            seed=ep_seed,
+            rng_key=(k,),
+            store_frames=store_frames,
+            overwrite=overwrite,
+            on_episode=on_episode,
+        )
+        if on_participant:
+            on_participant(participant, path, "recorded")
+    return paths
+
+
+def describe_cohort() -> str:
+    """The cohort as text: one line per participant."""
+    lines = [f"SYNTHETIC cohort ({COHORT_SOURCE}): {len(COHORT)} participants, "
+             f"{COHORT_EPISODES} episodes"]
+    for p in COHORT:
+        lines.append(f"  {p.player}  {p.episodes} episodes  {p.habit}")
+    return "\n".join(lines)
+
+
+def style_of(rec: Recording) -> Style | None:
+    """The Style stored in a cohort recording, or ``None`` for other recordings."""
+    raw = rec.metadata.get("style")
+    if raw is None:
+        return None
+    values = json.loads(raw)
+    values["x_range"] = tuple(values["x_range"])
+    return Style(**values)
