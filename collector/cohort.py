@@ -47,7 +47,9 @@ COHORT: tuple[Participant, ...] = (
         "P02",
         4,
         "sniper: stops to shoot, metronome rhythm, precise",
-        Style(shield_bias=0.6, dwell=60, fire_period=6, fire_regularity=0.8, move_fire=0.1, deadband=1),
+        Style(
+            shield_bias=0.6, dwell=60, fire_period=6, fire_regularity=0.8, move_fire=0.1, deadband=1
+        ),
     ),
     Participant(
         "P03",
@@ -214,8 +216,10 @@ def record_cohort(
 
 def describe_cohort() -> str:
     """The cohort as text: one line per participant."""
-    lines = [f"SYNTHETIC cohort ({COHORT_SOURCE}): {len(COHORT)} participants, "
-             f"{COHORT_EPISODES} episodes"]
+    lines = [
+        f"SYNTHETIC cohort ({COHORT_SOURCE}): {len(COHORT)} participants, "
+        f"{COHORT_EPISODES} episodes"
+    ]
     for p in COHORT:
         lines.append(f"  {p.player}  {p.episodes} episodes  {p.habit}")
     return "\n".join(lines)

@@ -10,8 +10,8 @@ track when epsilon-noise actions push it off (so the noise stays noise, not drif
 
 from __future__ import annotations
 
-import sys
 import json
+import sys
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -180,7 +180,8 @@ class StyledPlayer(ScriptedPolicy):
         if self.fire_in > 0:
             return False
         jitter = rng.exponential(st.fire_period)
-        self.fire_in = max(1, round(st.fire_regularity * st.fire_period + (1 - st.fire_regularity) * jitter))
+        regular = st.fire_regularity * st.fire_period
+        self.fire_in = max(1, round(regular + (1 - st.fire_regularity) * jitter))
         return True
 
     def act(self, ram, lives, rng):

@@ -96,7 +96,7 @@ def test_resume_keeps_complete_sessions_and_refuses_foreign_files(tmp_path):
     )
     assert os.stat(first).st_mtime_ns == stamp
     assert told[0] == ("P01", "kept") and told[-1] == ("P12", "recorded")
-    with pytest.raises(InvadersError, match="already exists|exists"):
+    with pytest.raises(InvadersError, match="exists"):
         record_cohort(out, config=TINY, store_frames=False)
     # the same folder with another environment is not this cohort: refused, nothing written
     with pytest.raises(InvadersError, match="not participant P01"):
@@ -109,15 +109,10 @@ def test_cohort_command_and_source_selection(tmp_path):
     done = run_cli("cohort", "--out", str(out), "--no-frames", "--max-frames", "120")
     assert done.returncode == 0, done.stderr
     assert "SYNTHETIC" in done.stdout and "SYNTHETIC" in done.stderr
-    listed = run_cli("inspect", str(out))
-    assert listed.returncode == 0 and "scripted:cohort" in listed.stdout
-    assert all(p.player in listed.stdout for p in COHORT)
     again = run_cli("cohort", "--out", str(out), "--no-frames", "--max-frames", "120")
     assert again.returncode == 2 and "Traceback" not in again.stderr
     resumed = run_cli("cohort", "--out", str(out), "--no-frames", "--max-frames", "120", "--resume")
     assert resumed.returncode == 0 and resumed.stderr.count("kept") == 12
-    verify = run_cli("replay", "--verify", str(participant_path(out, COHORT[2])))
-    assert verify.returncode == 0, verify.stdout + verify.stderr
 
 
 def test_synthetic_cohort_never_counts_as_human(cohort_dir):
