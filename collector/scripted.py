@@ -35,6 +35,14 @@ SHOOT_OFFSET = 12
 SHIELD_XS = (43, MIDDLE_SHIELD_X, 107)
 #: The ship's track.
 SHIP_X_RANGE = (35, 117)
+#: The two alien shots: RAM bytes of their height (the shot's lower end is at screen row
+#: ``2 * value + 11``; 246 when there is none) and of their x (screen column ``value - 2``),
+#: found by matching RAM to the shots' pixels.
+RAM_SHOT_Y = (81, 82)
+RAM_SHOT_X = (83, 84)
+#: A shot whose height byte is in this range is in the lower half of the screen (rows ~101-191),
+#: where a player sees it coming at the ship.
+SHOT_THREAT_Y = (45, 90)
 
 
 class ScriptedPolicy:
@@ -124,18 +132,21 @@ class Style:
     lapse_steps: float = 10.0  # mean length of a lapse
     respawn_wait: float = 0.0  # mean steps of hesitation after losing a life
     epsilon: float = 0.0  # chance of a random action (thesis 3.3)
+    dodge: float = 0.0  # per-step chance of stepping away from an alien shot coming down at them
+    dodge_width: int = 16  # how near (pixels, either side) a shot must be to count
 
     def __post_init__(self) -> None:
         lo, hi = self.x_range
         if not SHIP_X_RANGE[0] <= lo < hi <= SHIP_X_RANGE[1]:
             raise InvadersError(f"x_range {self.x_range} must lie within {SHIP_X_RANGE}")
-        for name in ("shield_bias", "fire_regularity", "move_fire", "hold", "lapse", "epsilon"):
+        rates = ("shield_bias", "fire_regularity", "move_fire", "hold", "lapse", "epsilon", "dodge")
+        for name in rates:
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise InvadersError(f"{name} must be between 0 and 1, not {getattr(self, name)}")
         for name in ("dwell", "fire_period", "lapse_steps"):
             if getattr(self, name) < 1:
                 raise InvadersError(f"{name} must be at least 1 step, not {getattr(self, name)}")
-        for name in ("roam", "deadband", "reaction", "respawn_wait"):
+        for name in ("roam", "deadband", "reaction", "respawn_wait", "dodge_width"):
             if getattr(self, name) < 0:
                 raise InvadersError(f"{name} must not be negative, not {getattr(self, name)}")
 
@@ -155,7 +166,8 @@ class StyledPlayer(ScriptedPolicy):
         self.reset()
 
     def reset(self) -> None:
-        self.seen: deque[int] = deque(maxlen=self.style.reaction + 1)
+        # what the player saw: (ship x, nearest threatening shot's offset or None), delayed
+        self.seen: deque[tuple[int, int | None]] = deque(maxlen=self.style.reaction + 1)
         self.target: int | None = None
         self.lives: int | None = None
         self.previous = NOOP
@@ -186,7 +198,7 @@ class StyledPlayer(ScriptedPolicy):
 
     def act(self, ram, lives, rng):
         st = self.style
-        self.seen.append(int(ram[RAM_PLAYER_X]))
+        self.seen.append((int(ram[RAM_PLAYER_X]), self._threat(ram)))
         if self.lives is not None and lives < self.lives:
             self.wait = int(rng.poisson(st.respawn_wait)) if st.respawn_wait else 0
             self.target = None
@@ -204,9 +216,30 @@ class StyledPlayer(ScriptedPolicy):
         self.previous = action
         return action
 
+    def _threat(self, ram: np.ndarray) -> int | None:
+        """Column offset (shot minus ship centre) of the nearest alien shot coming down within
+        ``dodge_width`` of the ship, or ``None``."""
+        if not self.style.dodge:
+            return None
+        ship = int(ram[RAM_PLAYER_X]) + 2  # the cannon's column
+        offsets = [
+            int(ram[ax]) - 2 - ship
+            for ay, ax in zip(RAM_SHOT_Y, RAM_SHOT_X, strict=True)
+            if SHOT_THREAT_Y[0] <= int(ram[ay]) <= SHOT_THREAT_Y[1]
+        ]
+        near = [o for o in offsets if abs(o) <= self.style.dodge_width]
+        return min(near, key=abs) if near else None
+
     def _decide(self, rng: np.random.Generator) -> int:
         st = self.style
-        x = self.seen[0]  # where the ship was ``reaction`` steps ago
+        x, threat = self.seen[0]  # what the player saw ``reaction`` steps ago
+        if threat is not None and rng.random() < st.dodge:
+            lo, hi = st.x_range
+            away = -1 if threat > 0 else 1  # step away from the shot, if the track allows
+            if (away < 0 and x <= lo + 4) or (away > 0 and x >= hi - 4):
+                away = -away
+            self.target = None  # pick a new spot once out of the way
+            return RIGHT if away > 0 else LEFT
         if self.target is None:
             self.target = self._new_target(x, rng)
         offset = self.target - x

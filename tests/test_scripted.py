@@ -185,3 +185,29 @@ def test_style_rejects_out_of_range_values():
         Style(hold=1.5)
     with pytest.raises(InvadersError, match="fire_period"):
         Style(fire_period=0)
+
+
+def test_styled_player_steps_away_from_an_alien_shot_above_it():
+    from collector.env import LEFT, RIGHT
+    from collector.scripted import RAM_SHOT_X, RAM_SHOT_Y, Style, StyledPlayer
+
+    def ram_with_shot(ship_x, shot_column, height=70):
+        ram = np.zeros(128, dtype=np.uint8)
+        ram[RAM_PLAYER_X] = ship_x
+        ram[list(RAM_SHOT_Y)] = 246  # no shots
+        ram[RAM_SHOT_Y[0]], ram[RAM_SHOT_X[0]] = height, shot_column + 2
+        return ram
+
+    rng = np.random.default_rng(0)
+    dodger = StyledPlayer(Style(dodge=1.0, dodge_width=10, fire_period=1000))
+    for shot, expected in ((65, LEFT), (58, RIGHT)):  # the cannon is at column 62
+        dodger.reset()
+        assert dodger.act(ram_with_shot(60, shot), 3, rng) == expected
+    dodger.reset()  # at the left end of the track it steps right even with the shot to its left
+    assert dodger.act(ram_with_shot(36, 36), 3, rng) == RIGHT
+    # a shot still high up, or far to the side, is no threat: the player walks to its target
+    calm = Style(dodge=1.0, dodge_width=10, fire_period=1000, x_range=(100, 117))
+    for ram in (ram_with_shot(60, 63, height=20), ram_with_shot(60, 90)):
+        player = StyledPlayer(calm)
+        player.act(ram, 3, rng)  # the first step takes the first shot
+        assert player.act(ram, 3, rng) == RIGHT
