@@ -19,9 +19,12 @@ from collector.scripted import (
 
 def play(policy_name, agent_steps, seed=0, epsilon=0.0):
     """Run a policy on the agent timescale; returns (actions, ship x after each step)."""
+    return play_policy(make_policy(policy_name, epsilon), agent_steps, seed)
+
+
+def play_policy(policy, agent_steps, seed=0):
     stepper = FrameStepper(EnvConfig())
     stepper.reset(seed)
-    policy = make_policy(policy_name, epsilon)
     policy.reset()
     rng = np.random.default_rng(seed)
     actions, xs = [], []
@@ -119,19 +122,7 @@ def test_record_scripted_still_reproduces_the_shipped_sample(tmp_path):
 def styled_play(style, agent_steps, seed=0):
     from collector.scripted import StyledPlayer
 
-    stepper = FrameStepper(EnvConfig())
-    stepper.reset(seed)
-    policy = StyledPlayer(style)
-    rng = np.random.default_rng(seed)
-    actions, xs = [], []
-    for _ in range(agent_steps):
-        a = policy.act(stepper.ram, stepper.lives, rng)
-        for _ in range(4):
-            stepper.step(a)
-        actions.append(a)
-        xs.append(int(stepper.ram[RAM_PLAYER_X]))
-    stepper.close()
-    return np.array(actions), np.array(xs)
+    return play_policy(StyledPlayer(style), agent_steps, seed)
 
 
 def test_styled_player_keeps_to_its_part_of_the_track():
