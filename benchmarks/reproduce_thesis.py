@@ -370,9 +370,21 @@ def interval(row: dict, key: str) -> tuple[float, float]:
     return mean - half, mean + half
 
 
+def ranks(x) -> np.ndarray:
+    """Ranks from 0, ties sharing their mean rank."""
+    x = np.asarray(x, dtype=np.float64)
+    order = np.argsort(x, kind="stable")
+    r = np.empty(len(x))
+    r[order] = np.arange(len(x))
+    for v in np.unique(x):
+        tied = x == v
+        r[tied] = r[tied].mean()
+    return r
+
+
 def spearman(x, y) -> float:
-    """Rank correlation (no ties correction needed for a sign and a size)."""
-    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    """Spearman's rank correlation (0 when either side is constant)."""
+    rx, ry = ranks(x), ranks(y)
     if np.std(rx) == 0 or np.std(ry) == 0:
         return 0.0
     return float(np.corrcoef(rx, ry)[0, 1])
