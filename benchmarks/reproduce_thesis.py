@@ -490,12 +490,13 @@ def findings(rows: dict, betas: tuple[float, ...]) -> list[tuple[str, str, str]]
     return out
 
 
-def participants_table(data: Path, args: argparse.Namespace) -> list[str]:
-    """Each participant against the others: do they differ the way people do?"""
+def selected_episodes(data: Path, args: argparse.Namespace) -> dict[tuple[str, str], list]:
+    """``{(source, player): [EpisodeSummary]}`` of the recordings ``--source/--player`` select
+    (the same rule as the training and evaluation commands)."""
     from analysis import statistics as st
     from collector.recording import Recording, find_recordings
 
-    by_player: dict[str, list] = {}
+    out: dict[tuple[str, str], list] = {}
     for path in find_recordings(data)[0]:
         with Recording(path) as rec:
             if args.player and rec.player not in args.player:
@@ -504,9 +505,19 @@ def participants_table(data: Path, args: argparse.Namespace) -> list[str]:
                 rec.source == s or rec.source.startswith(f"{s}:") for s in args.source
             ):
                 continue
-            by_player.setdefault(rec.player, []).extend(
+            out.setdefault((rec.source, rec.player), []).extend(
                 st.summarise(e) for e in rec if e.agent_steps > 0
             )
+    return out
+
+
+def participants_table(data: Path, args: argparse.Namespace) -> list[str]:
+    """Each participant against the others: do they differ the way people do?"""
+    from analysis import statistics as st
+
+    by_player: dict[str, list] = {}
+    for (_, player), episodes in selected_episodes(data, args).items():
+        by_player.setdefault(player, []).extend(episodes)
     if len(by_player) < 2:
         return []
     lines = [
@@ -537,21 +548,23 @@ def fmt(v, digits=3) -> str:
     return "" if v is None else f"{v:.{digits}f}"
 
 
-def write_report(p: Pipeline, data: Path, results: Path, synthetic: bool) -> Path:
+def write_report(p: Pipeline, data: Path, results: Path) -> Path:
     rows = read_table(results)
     s = p.scale
     lines = [f"# Reproducing the thesis: {p.args.scale} scale", ""]
-    if synthetic:
+    sources = sorted({source for source, _ in selected_episodes(data, p.args)})
+    scripted = [x for x in sources if not x.startswith("human")]
+    if scripted:
         lines += [
-            "**The data is the SYNTHETIC cohort** (`invaders cohort`, source `scripted:cohort`): "
-            "12 scripted participants standing in for the thesis's 12 people. Nothing here is "
-            "a statement about human players.",
+            f"**The data is SYNTHETIC, not people** (sources {', '.join(scripted)}; "
+            "`scripted:cohort` is the 12-participant cohort of `invaders cohort`, standing in "
+            "for the thesis's 12 people). Nothing here is a statement about human players.",
             "",
         ]
     lines += [
-        f"Data: `{data}`"
-        + (f", source {p.args.source}" if p.args.source else "")
-        + (f", players {p.args.player}" if p.args.player else ""),
+        f"Data: `{data}` (sources {', '.join(sources)})"
+        + (f", --source {' '.join(p.args.source)}" if p.args.source else "")
+        + (f", --player {' '.join(p.args.player)}" if p.args.player else ""),
         f"Budgets: A2C {s.a2c_steps:,} steps ({s.a2c_envs} envs); GAIL {s.gail_steps:,} steps, "
         f"TRPO-GAIL {s.trpo_steps:,}; mixed reward beta {', '.join(f'{b:g}' for b in s.betas)}; "
         f"discriminator up to {s.disc_max:,} iterations in chunks of {s.disc_chunk:,}; lambdas "
@@ -736,10 +749,9 @@ def main(argv: list[str] | None = None) -> int:
     p.state.setdefault("_scale", {"wall_s": 0.0})["params"] = asdict(scale)
     p.state["_scale"]["done"] = True
     start = time.monotonic()
-    synthetic = args.data is None
     if args.data is not None and not Path(args.data).exists():
         raise SystemExit(f"--data {args.data} does not exist")
-    data = stage_cohort(p) if synthetic else Path(args.data)
+    data = stage_cohort(p) if args.data is None else Path(args.data)
     dflags = data_flags(args, data)
     a2c = stage_train(p, "a2c", "a2c", scale.a2c_steps, ["--num-envs", str(scale.a2c_envs)])
     disc = stage_discriminator(p, a2c, dflags)
@@ -752,7 +764,7 @@ def main(argv: list[str] | None = None) -> int:
         extra = [*dflags, "--beta", f"{b:g}"]
         agents.append(stage_train(p, f"gail-beta{b:g}", "gail", scale.gail_steps, extra))
     results = stage_evaluate(p, dflags, agents, (a2c, disc))
-    report = write_report(p, data, results, synthetic)
+    report = write_report(p, data, results)
     print(f"wrote {report} ({time.monotonic() - start:.0f} s this invocation)")
     return 0
 

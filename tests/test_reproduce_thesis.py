@@ -153,7 +153,7 @@ def test_smoke_preset_runs_end_to_end_and_resumes_as_a_no_op(tmp_path):
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     report = (out / "report.md").read_text()
-    assert "SYNTHETIC cohort" in report
+    assert "The data is SYNTHETIC, not people" in report and "scripted:cohort" in report
     assert report.count("**1.") == 1 and report.count("**6.") == 1
     assert "| hybrid_lam_2.000 |" in report and "Table 5.1" in report
     stages = json.loads((out / "stages.json").read_text())
@@ -161,5 +161,5 @@ def test_smoke_preset_runs_end_to_end_and_resumes_as_a_no_op(tmp_path):
     assert (out / "disc-best" / "checkpoint.pt").exists()
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert again.stdout.count("skipped") == 9  # cohort a2c disc 4 gail evaluate
+    assert again.stdout.count("skipped") == 8  # cohort, a2c, disc, 4 GAIL runs, evaluate
     assert "invaders train" not in again.stdout
