@@ -345,11 +345,24 @@ def stage_evaluate(p: Pipeline, data: list[str], agents: list[Path], hybrid: tup
 
 
 # -- the report ---------------------------------------------------------------------------------
-def read_table(results: Path) -> dict[str, dict[str, float | str | None]]:
+def read_table(results: Path) -> dict[str, dict]:
+    """``invaders evaluate``'s ``table.csv`` by row name, the reference row (the data itself,
+    named after its sources) as ``human``. ``shaped_score_mean/std`` are its shaped episode
+    score (``episode_score``, B.1), and ``ci`` holds its 95% bootstrap intervals by column."""
     rows = {}
     with open(results / "table.csv", newline="") as fh:
-        for r in csv.DictReader(fh):
-            rows[r["name"]] = {k: _num(v) for k, v in r.items()}
+        for raw in csv.DictReader(fh):
+            r = {k: _num(v) for k, v in raw.items()}
+            r["shaped_score_mean"], r["shaped_score_std"] = (
+                r["episode_score"],
+                r["episode_score_std"],
+            )
+            r["ci"] = {
+                k[: -len("_low")]: (r[k], r[k[: -len("_low")] + "_high"])
+                for k in raw
+                if k.endswith("_low") and r[k] is not None
+            }
+            rows["human" if r["row"] is None else str(r["name"])] = r
     return rows
 
 
@@ -363,7 +376,11 @@ def _num(v: str) -> float | str | None:
 
 
 def interval(row: dict, key: str) -> tuple[float, float]:
-    """95% normal interval of the mean of ``key`` (``score``: the shaped score, or ``length``)."""
+    """95% interval of the mean ``key`` (``score``: the shaped score, or ``length``): the
+    table's bootstrap interval, or a normal one from its standard deviation."""
+    table_column = {"score": "episode_score", "length": "length_mean"}[key]
+    if table_column in row.get("ci", {}):
+        return row["ci"][table_column]
     col = "shaped_score" if key == "score" else key
     mean, sd, n = row[f"{col}_mean"], row[f"{col}_std"], max(row["episodes"], 1)
     half = 1.96 * sd * math.sqrt(n / max(n - 1, 1)) / math.sqrt(n)  # ddof=1 from ddof=0
@@ -392,6 +409,12 @@ def spearman(x, y) -> float:
 
 def fmt_ci(ci: tuple[float, float]) -> str:
     return f"[{ci[0]:.1f}, {ci[1]:.1f}]"
+
+
+def ci_of(row: dict, column: str, digits: int = 3) -> str:
+    """`` [low, high]``: the table's 95% bootstrap interval of ``column``, if it has one."""
+    ci = row.get("ci", {}).get(column)
+    return f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else ""
 
 
 def findings(rows: dict, betas: tuple[float, ...]) -> list[tuple[str, str, str]]:
@@ -431,6 +454,7 @@ def findings(rows: dict, betas: tuple[float, ...]) -> list[tuple[str, str, str]]
     )
 
     ll = np.array([r["policy_likelihood"] for r in hyb])
+    worst = hyb[int(np.argmin(ll))]
     gap = ll.min() - a2c["policy_likelihood"]
     slope = float(np.polyfit(lams, ll, 1)[0]) if len(hyb) > 1 else 0.0
     drop = ll[0] - ll[-1]
@@ -439,7 +463,9 @@ def findings(rows: dict, betas: tuple[float, ...]) -> list[tuple[str, str, str]]
         (
             "3. hybrids' policy likelihood is far above A2C's and falls slowly with lambda",
             "holds" if ok else "does not hold",
-            f"hybrids {ll.min():.3f}..{ll.max():.3f} vs A2C {a2c['policy_likelihood']:.3f} "
+            f"hybrids {ll.min():.3f}{ci_of(worst, 'policy_likelihood')} (lowest, lambda "
+            f"{worst['lam']:.2f}) to {ll.max():.3f} vs A2C {a2c['policy_likelihood']:.3f}"
+            f"{ci_of(a2c, 'policy_likelihood')} "
             f"(gap {gap:.2f} nats); slope {slope:+.3f} per unit lambda, drop {drop:.3f} over the "
             f"sweep (thesis: -1.744 -> -1.773, A2C -4.780)",
         )
@@ -470,20 +496,25 @@ def findings(rows: dict, betas: tuple[float, ...]) -> list[tuple[str, str, str]]
         (
             "5. hybrids' action-pair KL is below A2C's and rises with lambda",
             "holds" if ok else "does not hold",
-            f"{100 * below:.0f}% of lambdas below A2C's {a2c['action_pair_kl']:.3f} "
+            f"{100 * below:.0f}% of lambdas below A2C's {a2c['action_pair_kl']:.3f}"
+            f"{ci_of(a2c, 'action_pair_kl')} "
             f"(hybrids {kl.min():.3f}..{kl.max():.3f}); Spearman(lambda, KL) {rho:+.2f}",
         )
     )
 
     dr = np.array([r["discriminator_reward"] for r in hyb])
+    middle = hyb[int(np.argsort(dr)[len(dr) // 2])]
     a2c_dr = a2c["discriminator_reward"]
     ok = float(np.median(dr)) > max(10 * a2c_dr, a2c_dr + 1.0)
     out.append(
         (
             "6. the discriminator reward of hybrids is far above A2C's",
             "holds" if ok else "does not hold",
-            f"hybrids median {np.median(dr):.3f} (range {dr.min():.3f}..{dr.max():.3f}) vs A2C "
-            f"{a2c_dr:.4f}; the data itself {human['discriminator_reward']:.3f} "
+            f"hybrids median {np.median(dr):.3f} (lambda {middle['lam']:.2f}: "
+            f"{middle['discriminator_reward']:.3f}{ci_of(middle, 'discriminator_reward')}; range "
+            f"{dr.min():.3f}..{dr.max():.3f}) vs A2C {a2c_dr:.4f}"
+            f"{ci_of(a2c, 'discriminator_reward', 4)}; the data itself "
+            f"{human['discriminator_reward']:.3f} "
             f"(thesis: 3.3-6.8 vs 0.0023)",
         )
     )
@@ -597,9 +628,9 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
         "",
         "## Table A.1",
         "",
-        "Each cell: this run / the thesis (the thesis prints 27 of its 51 rows). Reward Z-score "
-        "here is on the raw game score (`invaders evaluate`'s column); the thesis does not say "
-        "which score its Z-score used.",
+        "Each cell: this run [its 95% bootstrap interval, from `invaders evaluate`] / the "
+        "thesis (the thesis prints 27 of its 51 rows). The reward Z-score and the episode score "
+        "are on the shaped return. `human` is the data itself.",
         "",
         "| name | policy likelihood | reward Z | episode score | length Z | disc. reward "
         "| action-pair KL |",
@@ -617,7 +648,11 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
         thesis = THESIS_TABLE_A_1.get("a2c_model" if name == "a2c" else name)
         cells = []
         for i, k in enumerate(keys):
-            ours = fmt(r[k], 1 if k == "shaped_score_mean" else 3)
+            digits = 1 if k == "shaped_score_mean" else 3
+            ours = fmt(r[k], digits)
+            ci = r.get("ci", {}).get("episode_score" if k == "shaped_score_mean" else k)
+            if ci and r["row"] is not None:
+                ours += f" [{fmt(ci[0], digits)}, {fmt(ci[1], digits)}]"
             cells.append(f"{ours} / {thesis[i]:g}" if thesis else ours)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += ["", "## The thesis's findings", ""]

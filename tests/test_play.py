@@ -178,17 +178,47 @@ def test_signals_and_closing_the_window_finalise_the_file(tmp_path, how):
 
 
 def test_name_is_asked_in_the_window(tmp_path):
-    typed = [key(c) for c in (pygame.K_a, pygame.K_SLASH, pygame.K_b)]
+    errors = []
+
+    def note_error(s):
+        errors.append(s.name_entry.error)
+
     s, summary = session(
         tmp_path,
-        (in_state("name"), [*typed, key(pygame.K_RETURN)]),
+        (in_state("name"), [key(pygame.K_a), key(pygame.K_SPACE)]),
+        (in_state("name", 2), note_error),
+        (in_state("name", 3), [key(pygame.K_SLASH)]),
+        (in_state("name", 4), note_error),
+        (in_state("name", 5), [key(pygame.K_b)]),
+        (in_state("name", 6), note_error),
+        (in_state("name", 7), [key(pygame.K_KP_ENTER)]),  # the keypad's Enter submits too
         START,
         (at_frame(10), [key(pygame.K_ESCAPE)]),
         CLOSE_SUMMARY,
         player=None,
     )
-    assert s.player == "ab"  # characters that cannot name a folder are not taken
+    # a space or a character that cannot name a folder is not taken, and the screen says why
+    assert errors == [
+        "No spaces: use _ . or -",
+        "'/' cannot be in a name: letters, digits, _ . or -",
+        "",
+    ]
+    assert s.player == "ab"
     assert summary.path.parent == tmp_path / "ab"
+
+
+@pytest.mark.parametrize("display", ["", ":97"])
+def test_play_without_a_display_refuses_in_one_sentence(tmp_path, display):
+    """SDL would fall back to its invisible offscreen driver and run a game nobody sees."""
+    assert not os.path.exists(f"/tmp/.X11-unix/X{display[1:]}")
+    r = run_cli(
+        "play", "--player", "p1", "--out", str(tmp_path), timeout=60,
+        env={"SDL_VIDEODRIVER": None, "DISPLAY": display, "WAYLAND_DISPLAY": ""},
+    )  # fmt: skip
+    assert r.returncode == 2, r.stdout + r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert "no display for the game window" in last and "Xvfb" in last
+    assert "Traceback" not in r.stderr and not any(tmp_path.rglob("*"))
 
 
 def test_a_session_without_play_writes_nothing(tmp_path):
@@ -200,37 +230,139 @@ def test_a_session_without_play_writes_nothing(tmp_path):
 def test_the_cli_lists_every_command_and_play_ends_on_sigterm(tmp_path):
     import subprocess
     import sys
-    import time
 
     help_text = run_cli("--help").stdout
     for command in ("scripted", "play", "replay", "inspect", "recover"):
         assert f"    {command}" in help_text
+    # --allow-slow: a busy test machine must not fail the speed test; this is about SIGTERM.
+    cmd = [sys.executable, "-m", "collector.cli", "play", "--player", "p1", "--allow-slow"]
     child = subprocess.Popen(
-        [sys.executable, "-m", "collector.cli", "play", "--player", "p1", "--out", str(tmp_path)],
+        [*cmd, "--out", str(tmp_path)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        start_new_session=True,
     )
-    time.sleep(3)  # it waits at the start screen
-    child.send_signal(signal.SIGTERM)
-    out, err = child.communicate(timeout=20)
+    try:
+        # The line comes once the signal handlers are in place: it waits at the start screen.
+        ready = child.stdout.readline()
+        assert ready.startswith("the window is open"), ready + child.stderr.read()
+        child.send_signal(signal.SIGTERM)
+        out, err = child.communicate(timeout=120)
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+            child.wait()
     assert child.returncode == 0, err
     assert "No episode was recorded" in out and "Traceback" not in err
     assert not any(tmp_path.rglob("*"))
 
 
+@pytest.mark.slow  # about 11 s: three sessions and a playback; the pictures in docs/
 def test_screenshot_helper_saves_what_the_window_shows(tmp_path):
     from .screenshots import save_screenshots
 
     shots = save_screenshots(tmp_path)
     assert [p.name for p in shots] == [
+        "play-name.png",
         "play-start.png",
         "play-game.png",
         "play-game-over.png",
+        "play-slow.png",
         "replay-show.png",
+        "judge.png",
+        "judge-answer.png",
     ]
     for p in shots:
         image = pygame.image.load(str(p))
         assert image.get_size() == (640 + 280, 840)
     game = pygame.surfarray.array3d(pygame.image.load(str(shots[1])))
     assert len(np.unique(game.reshape(-1, 3), axis=0)) > 5  # a real game frame, not a blank
+
+
+def slowed(driver, delay_s: float, when=lambda s: True):
+    """A machine that cannot keep up: each loop iteration (where ``when``) takes ``delay_s``
+    longer. Rates are then bounded above by 1 / delay_s whatever the load, so the assertions
+    below hold on a busy machine too."""
+    import time
+
+    def tick(s):
+        if when(s):
+            time.sleep(delay_s)
+        driver(s)
+
+    return tick
+
+
+def test_a_machine_that_cannot_hold_60_fps_is_refused_before_the_session(tmp_path):
+    from collector.errors import InvadersError
+
+    s = PlaySession(
+        player="p1", out_dir=tmp_path, fps=60, self_test_frames=20,
+        on_tick=slowed(Driver(), 0.03),
+    )  # fmt: skip
+    with pytest.raises(InvadersError, match=r"held only \d+\.\d of 60 frames/s") as err:
+        s.run()
+    assert "--allow-slow" in str(err.value) and "slow motion" in str(err.value)
+    assert s.summary.self_test_fps < 40 and not any(tmp_path.rglob("*"))
+
+
+def test_allow_slow_records_the_achieved_rate_and_the_hud_says_running_slow(tmp_path, capsys):
+    hud = []
+    s = PlaySession(
+        player="p1", out_dir=tmp_path, seed=5, fps=60, self_test_frames=20, allow_slow=True,
+        config=EnvConfig(max_episode_frames=90),
+        on_tick=slowed(
+            Driver(
+                START,
+                (at_frame(80), lambda s: hud.extend(t for t, *_ in s._panel_lines())),
+                (in_state("game_over", 2), [key(pygame.K_RETURN)]),
+                CLOSE_SUMMARY,
+            ),
+            0.03,
+        ),
+        episodes=1,
+    )  # fmt: skip
+    summary = s.run()
+    assert "warning: the game loop held only" in capsys.readouterr().err
+    assert any(t.startswith("! running slow: ") and t.endswith(" fps") for t in hud), hud
+    assert any(t.startswith("Game time ") for t in hud)  # game time, not wall time
+    assert not any("dropped" in t for t in hud)  # nothing is dropped: the game slows down
+    assert summary.slowest_fps < 40
+    with Recording(summary.path) as rec:
+        ep = rec[0]
+        assert ep.complete and 0 < ep.attrs["achieved_fps"] < 40
+        assert ep.attrs["target_fps"] == 60.0
+    table = run_cli("inspect", str(summary.path))
+    assert table.returncode == 0, table.stderr
+    assert " fps " in table.stdout.splitlines()[0]
+    assert f"  {ep.attrs['achieved_fps']:.1f}  " in table.stdout
+
+
+def test_a_game_that_turns_slow_pauses_once_and_the_player_can_stop(tmp_path):
+    """The speed test passes, then the machine slows down mid-game: the game pauses itself and
+    says why; Esc ends the session and the stopped episode still records its rate."""
+    seen = {}
+
+    def note(s):
+        seen["state"], seen["reason"] = s.state, s.pause_reason
+
+    s = PlaySession(
+        player="p1", out_dir=tmp_path, seed=5, fps=60, self_test_frames=0,  # tested above
+        on_tick=slowed(
+            Driver(
+                START,
+                (lambda s: s.state == "paused", note),
+                (in_state("paused", 3), [key(pygame.K_ESCAPE)]),
+                CLOSE_SUMMARY,
+            ),
+            0.03,
+            when=lambda s: s.state == "playing" and s.recorder.frames > 5,
+        ),
+    )  # fmt: skip
+    summary = s.run()
+    assert seen == {"state": "paused", "reason": "slow"}
+    with Recording(summary.path) as rec:
+        ep = rec[0]
+        assert not ep.complete and 0 < ep.attrs["achieved_fps"] < 57
+        assert ep.attrs["paused_s"] > 0

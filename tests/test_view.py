@@ -13,11 +13,12 @@ import pytest
 import torch
 from rerun.chunk import RrdReader
 
+from collector.env import ACTION_NAMES
 from collector.recording import Recording
 from models.common import save_checkpoint
 from models.networks import ActorCritic, Discriminator
 
-from .conftest import run_cli
+from .conftest import marked_env, processes_left, run_cli
 
 SAMPLE = "recordings/sample/scripted_shield_shoot_eps0.05.h5"
 # Mesa's software Vulkan (or a GPU's driver) registers itself here; without one there is no
@@ -55,9 +56,11 @@ def test_view_saves_human_and_agent_side_by_side(tmp_path, agent_checkpoint):
     assert rows["/human/frame"] == human_steps
     assert rows["/agent/frame"] > 0  # the agent's own game from the same seed
     assert rows["/plots/policy/human_loglik"] == human_steps
-    # One bar chart per agent step, and none static: static data would hide every step's bars.
-    assert rows["/agent/probabilities"] == rows["/agent/frame"]
-    assert "/agent/probabilities" not in static and "/human/frame" not in static
+    # Per agent step one bar per action, each its own entity so that the legend names it; none
+    # static: static data would hide every step's bars.
+    bars = [f"/pi/{a}_{name}" for a, name in enumerate(ACTION_NAMES)]
+    assert [rows[b] for b in bars] == [rows["/agent/frame"]] * 6
+    assert not static & set(bars) and "/human/frame" not in static
     assert any(e.kind == "blueprint" for e in reader.blueprints())
     # rerun's own check that every archetype and component is well formed
     verify = subprocess.run(
@@ -71,6 +74,29 @@ def test_view_saves_human_and_agent_side_by_side(tmp_path, agent_checkpoint):
     assert again.returncode == 2 and "already exists" in again.stderr
 
 
+def test_no_legend_lies_over_the_ln_pi_line():
+    """ln pi(human action) has a plot to itself, legend hidden; the bars' legend names them."""
+    from analysis.view import DISC_ENTITIES, blueprint
+
+    def views(node):
+        if hasattr(node, "origin"):
+            yield node
+        else:  # a container
+            for child in node.contents:
+                yield from views(child)
+
+    bp = blueprint(True, has_discriminator=True)
+    found = {str(v.origin): v for v in views(bp.root_container)}
+    loglik = found["plots/policy/human_loglik"]
+    assert loglik.properties["PlotLegend"].visible.as_arrow_array().to_pylist() == [False]
+    disc = found["plots/policy"]
+    assert disc.contents == [f"+ /{e}" for e in DISC_ENTITIES]  # not the ln pi line
+    assert disc.properties["PlotLegend"].visible.as_arrow_array().to_pylist() == [False]
+    bars = found["pi"].properties["PlotLegend"]
+    assert bars.visible.as_arrow_array().to_pylist() == [True]
+    assert "plots/policy" not in {str(v.origin) for v in views(blueprint(True).root_container)}
+
+
 def test_view_hybrid_brings_its_discriminator(tmp_path, agent_checkpoint):
     disc = tmp_path / "disc.pt"
     state = {"discriminator": Discriminator().state_dict(), "obs_shape": [4, 84, 84], "step": 0}
@@ -79,6 +105,7 @@ def test_view_hybrid_brings_its_discriminator(tmp_path, agent_checkpoint):
     r = run_cli(
         "view", SAMPLE, "--hybrid", str(agent_checkpoint), str(disc), "--lam", "0.5",
         "--max-steps", "25", "--save", str(out),
+        "--rollout", SAMPLE,  # the sample as the agent's side: no whole episode to play first
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     rows: Counter = Counter()
@@ -92,15 +119,18 @@ def test_view_hybrid_brings_its_discriminator(tmp_path, agent_checkpoint):
     assert both.returncode == 2 and "not allowed with" in both.stderr
 
 
+@pytest.mark.slow  # about 20 s: a rollout and a software-rendered viewer
 @pytest.mark.skipif(not HAS_VULKAN, reason="no Vulkan driver for the headless rerun viewer")
 def test_view_screenshot_shows_both_games(tmp_path, agent_checkpoint):
     png = tmp_path / "view.png"
     rrd = tmp_path / "view.rrd"
+    mark = marked_env()
     r = run_cli(
         "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "40", "--at", "30",
-        "--screenshot", str(png), "--save", str(rrd),
+        "--screenshot", str(png), "--save", str(rrd), env=mark,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
+    assert processes_left(mark) == []  # the viewer the rerun wrapper started is gone too
     assert rrd.exists()  # --save keeps the .rrd beside the picture
     image = cv2.imread(str(png))
     assert image.shape == (1080, 1920, 3)
@@ -116,10 +146,26 @@ def test_view_screenshot_shows_both_games(tmp_path, agent_checkpoint):
     assert again.returncode == 2 and "already exists" in again.stderr
 
 
-def test_view_screenshot_without_a_graphics_adapter_is_one_sentence(tmp_path, agent_checkpoint):
+@pytest.mark.skipif(shutil.which("rerun") is None, reason="no rerun viewer executable")
+def test_a_screenshot_that_times_out_says_so(tmp_path):
+    png = tmp_path / "view.png"
+    mark = marked_env()
+    r = run_cli(  # the sample against itself: no agent to play, only the viewer to wait for
+        "view", SAMPLE, "--rollout", SAMPLE, "--max-steps", "5",
+        "--screenshot", str(png), "--timeout", "0.01", env=mark,
+    )  # fmt: skip
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "timed out after 0.01 s" in r.stderr and "--timeout" in r.stderr
+    assert "Vulkan" not in r.stderr and not png.exists()
+    assert processes_left(mark) == []
+    bad = run_cli("view", SAMPLE, "--agent", "x", "--screenshot", str(png), "--timeout", "nan")
+    assert bad.returncode == 2 and "--timeout must be a positive number" in bad.stderr
+
+
+def test_view_screenshot_without_a_graphics_adapter_is_one_sentence(tmp_path):
     png = tmp_path / "view.png"
     r = run_cli(
-        "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "5",
+        "view", SAMPLE, "--rollout", SAMPLE, "--max-steps", "5",
         "--screenshot", str(png),
         env={"VK_ICD_FILENAMES": str(tmp_path / "none.json"), "WGPU_BACKEND": "vulkan"},
     )  # fmt: skip
@@ -146,18 +192,20 @@ def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
     import time
     import urllib.request
 
-    from analysis.view import _free_port
+    from analysis.view import _free_port, stop_process_group
 
     web, grpc = _free_port(), _free_port()
+    mark = marked_env()
+    env = {**os.environ, **mark}
     cmd = [sys.executable, "-m", "collector.cli", "view", SAMPLE, "--agent", str(agent_checkpoint)]
     cmd += ["--max-steps", "20", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     viewer = None
     try:
         line = proc.stdout.readline()
         assert line.startswith("serving 20 agent steps") and "Ctrl-C stops" in line, line
         assert "/?url=rerun%2Bhttp://" in line  # "+" escaped in the browser address
-        page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read()
+        page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=60).read()
         assert b"web viewer" in page.lower()
         if HAS_VULKAN:
             from rerun.experimental import ViewerClient
@@ -167,9 +215,10 @@ def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
                 ["rerun", "--headless", "--port", str(port), "--hide-welcome-screen"],
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
-                env={**os.environ, "RUST_LOG": "warn"},
+                env={**env, "RUST_LOG": "warn"},
+                start_new_session=True,  # the wrapper's child, the viewer, is stopped with it
             )
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + 120
             client = None
             while client is None:
                 try:
@@ -192,11 +241,12 @@ def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
                 end = ends[0] if ends else None
             assert end == 19  # steps 0-19 reached the viewer
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0
+        assert proc.wait(timeout=60) == 0
         assert "streamed 20 agent steps" in proc.stdout.read()
     finally:
         if viewer is not None:
-            viewer.terminate()
-            viewer.wait(timeout=10)
+            stop_process_group(viewer)
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
+    assert processes_left(mark) == []
