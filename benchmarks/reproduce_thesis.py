@@ -27,9 +27,10 @@ a subprocess, are:
 
 Every stage is skipped when ``OUT/stages.json`` says it finished with the same parameters, and
 continued with ``--resume`` when it was interrupted, so rerunning the same command after a
-Ctrl-C or a crash picks up where it stopped. ``--scale smoke`` runs tiny budgets (minutes) to
-prove the pipeline; ``--scale full`` (the default) is the real experiment (hours to a day on a
-2-core CPU; ``report.md`` and ``benchmarks/RESULTS.md`` give the projection).
+Ctrl-C (which the running command gets too, and saves on) or a crash picks up where it
+stopped. ``--scale smoke`` runs tiny budgets (minutes) to prove the pipeline; ``--scale full``
+(the default) is the real experiment (17-20 hours on an idle 2-core CPU; ``report.md`` and
+``benchmarks/RESULTS.md`` give the projection).
 """
 
 from __future__ import annotations
@@ -172,8 +173,14 @@ class Pipeline:
         print(f"[{name}] invaders {' '.join(argv)}", flush=True)
         env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
         start = time.monotonic()
+        child = subprocess.Popen([sys.executable, "-m", "collector.cli", *argv], env=env)
         try:
-            code = subprocess.call([sys.executable, "-m", "collector.cli", *argv], env=env)
+            code = child.wait()
+        except KeyboardInterrupt:  # the child got the Ctrl-C too: let it save and stop
+            child.wait()
+            raise SystemExit(
+                f"\ninterrupted in stage {name}; rerun the same command to resume"
+            ) from None
         finally:
             entry["wall_s"] += time.monotonic() - start
             self.save()
