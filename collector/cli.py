@@ -53,6 +53,11 @@ COMMANDS: tuple[Command, ...] = (
     Command(
         "scripted", "record episodes of a scripted baseline player", "collector.cli:add_scripted"
     ),
+    Command(
+        "cohort",
+        "record the synthetic 12-participant cohort (39 episodes)",
+        "collector.cli:add_cohort",
+    ),
     Command("inspect", "list the episodes of recordings", "collector.cli:add_inspect"),
     Command(
         "recover", "finish the recording of an interrupted session", "collector.cli:add_recover"
@@ -139,6 +144,33 @@ def cmd_scripted(args: argparse.Namespace) -> int:
     )
     frames = sum(r.frames for r in results)
     print(f"wrote {args.out}: {plural(len(results), 'episode')}, {plural(frames, 'frame')}")
+    return 0
+
+
+# -- cohort -------------------------------------------------------------------------------------
+def cmd_cohort(args: argparse.Namespace) -> int:
+    from collector.cohort import COHORT_EPISODES, describe_cohort, record_cohort
+    from collector.scripted import print_episode
+
+    print(describe_cohort(), file=sys.stderr)
+
+    def on_participant(participant, path, what) -> None:
+        print(f"{participant.player}: {what} {path}", file=sys.stderr, flush=True)
+
+    paths = record_cohort(
+        args.out,
+        seed=args.seed,
+        config=env_config_from(args),
+        store_frames=not args.no_frames,
+        overwrite=args.overwrite,
+        resume=args.resume,
+        on_participant=on_participant,
+        on_episode=print_episode,
+    )
+    print(
+        f"wrote the SYNTHETIC cohort to {args.out}: {len(paths)} participants, "
+        f"{COHORT_EPISODES} episodes (source scripted:cohort)"
+    )
     return 0
 
 
@@ -459,6 +491,28 @@ def add_scripted(p: argparse.ArgumentParser) -> None:
     )
     add_env_options(p)
     p.set_defaults(func=cmd_scripted)
+
+
+def add_cohort(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Record a SYNTHETIC cohort standing in for the thesis's participants (5.5.1: 39 "
+        "episodes from 12 people): 12 scripted players P01..P12 with different styles, one "
+        "session file each, DIR/<player>/synthetic-<player>.h5, with source scripted:cohort. "
+        "Not human data."
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the 12 session files")
+    p.add_argument(
+        "--seed", type=int, default=0, help="base seed (participant k, episode i: S+100k+i)"
+    )
+    p.add_argument("--no-frames", action="store_true", help="do not store RGB frames")
+    p.add_argument("--overwrite", action="store_true", help="replace the sessions in --out")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep participants whose complete session is already in --out",
+    )
+    add_env_options(p)
+    p.set_defaults(func=cmd_cohort)
 
 
 def add_play(p: argparse.ArgumentParser) -> None:

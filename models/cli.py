@@ -66,7 +66,14 @@ def add_train(p: argparse.ArgumentParser) -> None:
     )
     algos = p.add_subparsers(dest="algorithm", metavar="ALGORITHM", required=True)
     for name, config_cls in CONFIGS.items():
-        a = algos.add_parser(name, help=HELPS[name], description=HELPS[name])
+        usage = None
+        if name != "a2c":  # --data is required, except that --resume reads data.json's
+            agent = " --agent POLICY_RUN" if name == "discriminator" else ""
+            usage = (
+                f"%(prog)s --out RUN_DIR --data PATH [PATH ...]{agent} [options]\n"
+                f"       %(prog)s --out RUN_DIR --resume{agent} [--data PATH ...] [options]"
+            )
+        a = algos.add_parser(name, help=HELPS[name], description=HELPS[name], usage=usage)
         a.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder")
         if name == "a2c":
             add_env_options(a, suppress=True)
@@ -74,9 +81,10 @@ def add_train(p: argparse.ArgumentParser) -> None:
             a.add_argument(
                 "--data",
                 nargs="+",
-                required=True,
+                default=None,
                 metavar="PATH",
-                help="recordings to learn from: files and/or folders (on --resume, the same)",
+                help="recordings to learn from: files and/or folders (required; on --resume "
+                "the run's data.json gives them, and --data given must be the same)",
             )
             a.add_argument("--player", nargs="+", default=None, help="only these players")
             a.add_argument(
@@ -134,8 +142,16 @@ def _build_config(args: argparse.Namespace, run) -> Config:
 def _dataset(args: argparse.Namespace, run):
     from models.data import RecordingDataset
 
+    paths = args.data
+    if paths is None:
+        if not (args.resume and run.data_path.exists()):
+            raise InvadersError("--data is required: the recordings to learn from")
+        try:
+            paths = [f["path"] for f in json.loads(run.data_path.read_text())["files"]]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise InvadersError(f"cannot read the recordings' list in {run.data_path}") from None
     data = RecordingDataset(
-        args.data,
+        paths,
         players=args.player,
         sources=args.source,
         val_fraction=args.val_fraction,
@@ -197,6 +213,12 @@ def cmd_train(args: argparse.Namespace) -> int:
             agent = load_policy(args.agent, device)
             require_env(f"the agent {args.agent}", agent.env_config, data.env_config)
             record["agent"] = str(Path(args.agent).resolve())
+            trained_against = run.read_config().get("agent") if args.resume else None
+            if trained_against not in (None, record["agent"]):
+                raise InvadersError(
+                    f"{run.path} was trained against the agent {trained_against}; resume with "
+                    "that --agent"
+                )
             train = functools.partial(discriminator.train, cfg, data, agent, run, device)
         else:
             module = importlib.import_module(f"models.{args.algorithm}")

@@ -96,8 +96,9 @@ def test_boolean_hyperparameters_are_switches_and_literals_are_choices(capsys):
 
 
 def test_bc_usage_shows_data_as_required():
-    usage = run_cli("train", "bc", "--help").stdout.split("\n\n")[0]
-    assert "--data PATH" in usage and "[--data" not in usage
+    new_run, resumed = run_cli("train", "bc", "--help").stdout.split("\n\n")[0].splitlines()[:2]
+    assert "--data PATH" in new_run and "[--data" not in new_run
+    assert "--resume" in resumed
 
 
 @pytest.mark.parametrize(
@@ -106,7 +107,7 @@ def test_bc_usage_shows_data_as_required():
         (["train", "bc", "--data", SAMPLE, "--steps", "-5"], "--steps must be at least 1, not -5"),
         (["train", "a2c", "--gamma", "nan"], "--gamma must be a finite number"),
         (["train", "gail", "--data", SAMPLE, "--g-steps", "0"], "--g-steps must be at least 1"),
-        (["train", "bc"], "the following arguments are required: --data"),
+        (["train", "bc"], "--data is required"),
         (["train", "bc", "--data", "no/such/folder"], "no/such/folder"),
         (["train", "discriminator", "--data", SAMPLE, "--agent", "nope"], "no such checkpoint"),
     ],
