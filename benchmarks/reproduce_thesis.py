@@ -209,6 +209,24 @@ def data_flags(args: argparse.Namespace, data: Path) -> list[str]:
     return flags
 
 
+def env_flags(data: Path) -> list[str]:
+    """``train a2c``'s environment flags for the environment the data were recorded in, so the
+    A2C agent trains, plays and is compared in the data's MDP (evaluate refuses another)."""
+    from collector.recording import Recording, find_recordings
+
+    files, _ = find_recordings(data)
+    if not files:
+        return []
+    with Recording(files[0]) as rec:
+        cfg = rec.env_config
+    return [
+        "--sticky",
+        str(cfg.repeat_action_probability),
+        "--max-frames",
+        str(cfg.max_episode_frames),
+    ]
+
+
 def stage_cohort(p: Pipeline) -> Path:
     data = p.out / "cohort"
     params = {"max_frames": p.scale.max_frames, "frames": p.scale.cohort_frames}
@@ -795,7 +813,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"--data {args.data} does not exist")
     data = stage_cohort(p) if args.data is None else Path(args.data)
     dflags = data_flags(args, data)
-    a2c = stage_train(p, "a2c", "a2c", scale.a2c_steps, ["--num-envs", str(scale.a2c_envs)])
+    a2c_flags = ["--num-envs", str(scale.a2c_envs), *env_flags(data)]
+    a2c = stage_train(p, "a2c", "a2c", scale.a2c_steps, a2c_flags)
     disc = stage_discriminator(p, a2c, dflags)
     agents = [a2c]
     agents.append(stage_train(p, "gail-a2c", "gail", scale.gail_steps, dflags))

@@ -121,7 +121,10 @@ def env_difference(env: EnvConfig, other: EnvConfig) -> str:
     """The settings in which ``env`` differs from ``other``, e.g. ``max_episode_frames 500 (not
     108000)``; "" when they are the same."""
     a, b = dataclasses.asdict(env), dataclasses.asdict(other)
-    return ", ".join(f"{k} {a[k]} (not {b[k]})" for k in a if a[k] != b[k])
+    # The decision interval says how a person's key presses latch; agents act every agent step
+    # whatever it is, so it is no difference in the agent's MDP.
+    keys = [k for k in a if k != "decision_interval"]
+    return ", ".join(f"{k} {a[k]} (not {b[k]})" for k in keys if a[k] != b[k])
 
 
 def require_env(

@@ -255,3 +255,18 @@ def test_progress_never_runs_past_its_total_and_fit_says_when_it_rounds_up(capsy
     assert planned_updates(2_000, 240, "steps") == 9
     assert "rounds up to 2,160" in capsys.readouterr().err
     assert planned_updates(160, 80, "steps") == 2 and capsys.readouterr().err == ""
+
+
+def test_env_difference_names_what_changes_the_agents_mdp():
+    from collector.env import EnvConfig
+    from collector.errors import InvadersError
+    from models.policy import env_difference, require_env
+
+    base = EnvConfig()
+    assert env_difference(EnvConfig(decision_interval=1), base) == ""  # a person's latching only
+    other = EnvConfig(max_episode_frames=400, repeat_action_probability=0.25)
+    diff = env_difference(other, base)
+    assert diff == "repeat_action_probability 0.25 (not 0.0), max_episode_frames 400 (not 108000)"
+    with pytest.raises(InvadersError, match=r"another environment .*; pass --x to compare"):
+        require_env("run", other, base, flag="--x")
+    assert require_env("run", other, base, allow=True, flag="--x") == diff
