@@ -9,6 +9,8 @@ import os
 import sys
 from pathlib import Path
 
+from analysis.cluster import add_cluster_flag
+
 
 def _add_workers_flag(p) -> None:
     p.add_argument(
@@ -69,7 +71,15 @@ def register(sub) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace existing files")
     _add_workers_flag(p)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    add_cluster_flag(p)
     p.set_defaults(func=cmd_rollout)
+    # An install made before `sweep` had its entry point still gets the command.
+    from importlib import metadata
+
+    if not any(e.name == "sweep" for e in metadata.entry_points(group="invaders.commands")):
+        from analysis.sweep import register as register_sweep
+
+        register_sweep(sub)
 
 
 def register_evaluate(sub) -> None:
@@ -124,14 +134,16 @@ def register_evaluate(sub) -> None:
         "--resume",
         action="store_true",
         help="finish an interrupted evaluation in --out with its own arguments (only --out "
-        "--device and --workers may be given); complete rows are read back",
+        "--device, --workers and --cluster may be given); complete rows are read back",
     )
     _add_workers_flag(p)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    add_cluster_flag(p)
     p.set_defaults(func=cmd_evaluate)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    from analysis.cluster import cluster_rollouts
     from analysis.evaluate import evaluate, load_manifest, parse_lambdas
     from collector.errors import InvadersError
     from models.common import resolve_device
@@ -183,15 +195,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             sources=args.source,
         )
     try:
-        rows = evaluate(
-            data,
-            args.out,
-            device=device,
-            overwrite=args.overwrite,
-            resume=args.resume,
-            workers=_workers(args.workers, kwargs["num_envs"]),
-            **kwargs,
-        )
+        with cluster_rollouts(args.cluster, device) as executor:
+            rows = evaluate(
+                data,
+                args.out,
+                device=device,
+                overwrite=args.overwrite,
+                resume=args.resume,
+                workers=_workers(args.workers, kwargs["num_envs"]),
+                executor=executor,
+                **kwargs,
+            )
     except KeyboardInterrupt:
         print(
             f"\ninterrupted: finished rows are kept; resume with: invaders evaluate --out "
@@ -293,7 +307,8 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def cmd_rollout(args: argparse.Namespace) -> int:
-    from analysis.rollout import RolloutInterrupted, ScriptedAgent, rollout
+    from analysis.cluster import LocalRollouts, RolloutJob, cluster_rollouts, rollout_spec
+    from analysis.rollout import RolloutInterrupted, ScriptedAgent
     from collector.env_pool import EnvWorkers
     from collector.recording import Recording
     from models.common import resolve_device
@@ -307,20 +322,17 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     else:
         policy = load_policy(args.agent, device)
     workers = _workers(args.workers, min(args.envs, args.episodes))
+    options = dict(episodes=args.episodes, num_envs=args.envs, seed=args.seed)
+    options.update(name=args.name or policy.name, store_frames=args.frames)
+    options.update(overwrite=args.overwrite)
+    job = RolloutJob(policy, rollout_spec(args), Path(args.out), options)
     try:
-        with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
-            paths = rollout(
-                policy,
-                args.out,
-                episodes=args.episodes,
-                num_envs=args.envs,
-                seed=args.seed,
-                name=args.name,
-                store_frames=args.frames,
-                overwrite=args.overwrite,
-                workers=pool,
-                keep_finished_on_interrupt=True,
-            )
+        if args.cluster:
+            with cluster_rollouts(args.cluster, device) as executor:
+                paths = executor.result(executor.submit(job))
+        else:
+            with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
+                paths = LocalRollouts(pool, keep_finished_on_interrupt=True).result(job)
     except RolloutInterrupted as stop:
         where = ", ".join(p.name for p in stop.paths) or "no file"
         print(

@@ -28,7 +28,8 @@ import numpy as np
 import torch
 
 from analysis import statistics as st
-from analysis.rollout import rollout, safe_name
+from analysis.cluster import LocalRollouts, PolicySpec, RolloutJob
+from analysis.rollout import safe_name
 from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
 from collector.recording import Recording
@@ -208,6 +209,7 @@ def evaluate(
     overwrite: bool = False,
     resume: bool = False,
     workers: int = 1,
+    executor=None,
 ) -> list[Row]:
     """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
 
@@ -215,6 +217,8 @@ def evaluate(
     :func:`load_manifest`); rows whose rollouts are complete are read back. ``players`` and
     ``sources`` select the human data within ``data`` (as for training). ``workers`` > 1
     steps the rollouts' envs in that many processes (the results are the same).
+    ``executor`` (e.g. :class:`analysis.cluster.RayRollouts`) plays the rows' rollouts
+    elsewhere, all submitted before the first is needed; the table is the same.
     """
     device = device or torch.device("cpu")
     out = Path(out)
@@ -294,24 +298,25 @@ def evaluate(
             flush=True,
         )
 
+    def submit(policy: Policy, spec: PolicySpec, name: str) -> None:
+        """Hand a row's rollout to the runner, unless a resumed row already has it."""
+        folder = out / "rollouts" / safe_name(name)
+        paths = _complete_rollouts(folder, episodes) if resume else None
+        if paths is not None:
+            jobs[name] = paths
+            return
+        options = dict(episodes=episodes, num_envs=num_envs, seed=seed, config=config, name=name)
+        # a resumed row's partial files are replaced
+        options.update(overwrite=overwrite or resume, progress=True)
+        jobs[name] = (runner.submit(RolloutJob(policy, spec, folder, options)),)
+
     def candidate(policy: Policy, name: str, lam: float | None, loglik=None) -> Row:
         nonlocal played
         folder = out / "rollouts" / safe_name(name)
-        paths = _complete_rollouts(folder, episodes) if resume else None
-        resumed = paths is not None
-        if paths is None:
-            paths = rollout(
-                policy,
-                folder,
-                episodes=episodes,
-                num_envs=num_envs,
-                seed=seed,
-                config=config,
-                name=name,
-                overwrite=overwrite or resume,  # a resumed row's partial files are replaced
-                progress=True,
-                workers=pool,
-            )
+        paths = jobs.pop(name)
+        resumed = isinstance(paths, list)
+        if not resumed:
+            paths = runner.result(paths[0])
             played += 1
         cand = summaries(paths)
         if loglik is None:
@@ -328,6 +333,14 @@ def evaluate(
     # One pool of env workers for every row; nullcontext() steps the envs in this process.
     pool_context = EnvWorkers(workers) if workers > 1 else contextlib.nullcontext()
     with pool_context as pool:
+        runner = executor or LocalRollouts(pool)
+        jobs: dict[str, object] = {}  # row name -> its rollout's paths, or (handle,)
+        # Each hybrid row has its own HybridPolicy (sharing the one A2C and discriminator).
+        hybrids = [HybridPolicy(hybrid_policy.policy, disc, x) for x in lambdas] if hybrid else []
+        for agent, policy in zip(agents, agent_policies, strict=True):
+            submit(policy, PolicySpec.agent(agent), Path(agent).name)
+        for lam, policy in zip(lambdas, hybrids, strict=True):
+            submit(policy, PolicySpec.hybrid(*hybrid, lam), f"hybrid_lam_{lam:.3f}")
         human_reward = per_episode(human_data.train, disc_fn) if disc_fn else None
         rows.append(make_row("human", None, human, human, None, human_reward))
         for agent, policy in zip(agents, agent_policies, strict=True):
@@ -341,10 +354,9 @@ def evaluate(
             # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
             # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
             parts = per_episode(human_data.train, _pi_and_r(hybrid_policy))
-            for lam in lambdas:
-                hybrid_policy.lam = lam  # the sweep reuses one A2C and one discriminator
+            for lam, policy in zip(lambdas, hybrids, strict=True):
                 loglik = [_hybrid_loglik(x, lam) for x in parts]
-                rows.append(candidate(hybrid_policy, f"hybrid_lam_{lam:.3f}", lam, loglik))
+                rows.append(candidate(policy, f"hybrid_lam_{lam:.3f}", lam, loglik))
     write_table(rows, out)
     if hybrid and len(lambdas) > 1:
         write_plots(rows, out / "plots")

@@ -1,0 +1,389 @@
+"""Ray as the engine beyond one machine (the optional ``cluster`` extra).
+
+What moves to the workers is the work that takes the time; the caller keeps the plan, the
+seeds and every file:
+
+- a rollout (:class:`RolloutJob`) is sent as *what to play*: checkpoint files as bytes (checked
+  against their sha256 and loaded with ``torch.load(weights_only=True)`` on the worker), lambda,
+  seeds and env config. The worker plays it through the same :func:`analysis.rollout.rollout`
+  into a temporary folder and sends the recording files back as bytes, which the caller writes
+  into the results folder. No pickled model ever comes back.
+- a training run of a sweep (:mod:`analysis.sweep`) runs ``invaders train`` on the worker and
+  sends back its run folder's files.
+
+Each task sets its own torch threads (Ray gives a worker one) and registers the ALE envs
+itself. A task whose worker or node dies is retried by Ray (``max_retries``), as is one that
+failed with an ``OSError``; bad input (an :class:`InvadersError`) fails at once, in one sentence.
+
+Both executors here answer ``submit(job) -> handle`` and ``result(handle) -> paths``, so the
+evaluation and the rollout command pick one and otherwise run as before.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from collector.errors import InvadersError
+
+INSTALL_HINT = (
+    "--cluster needs Ray, which the default install leaves out: install the cluster extra with "
+    "pip install -e \".[cluster]\" (or pip install 'ray>=2.40')"
+)
+# A dead worker or node is retried this many times; so is a task that raised OSError.
+MAX_RETRIES = 3
+
+
+def import_ray():
+    """The ``ray`` module, or one sentence on how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise InvadersError(INSTALL_HINT) from None
+    return ray
+
+
+def ray_available() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@contextlib.contextmanager
+def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
+    """Connect to a Ray cluster for the duration of the block; yields the ``ray`` module.
+
+    ``address``: ``auto`` (the cluster this machine is part of, from ``ray start`` or
+    ``RAY_ADDRESS``; with none running, a local one is started for this command), ``local``
+    (always a local one, of ``num_cpus`` CPUs, stopped at the end), or a cluster's
+    ``HOST:PORT`` / ``ray://HOST:PORT``. A connection made here is closed at the end; one
+    already open in this process (``ray.init`` by the caller) is used and left open.
+    """
+    ray = import_ray()
+    if ray.is_initialized():
+        yield ray
+        return
+    if not isinstance(address, str) or not address.strip():
+        raise InvadersError("--cluster takes auto, local or a Ray address such as HOST:6379")
+    common = {"log_to_driver": False, "logging_level": "WARNING"}
+    try:
+        if address == "local":
+            ray.init(num_cpus=num_cpus, include_dashboard=False, **common)
+        elif address == "auto":
+            try:
+                ray.init(address="auto", **common)
+            except ConnectionError:
+                print("no running Ray cluster found; starting a local one", file=sys.stderr)
+                ray.init(num_cpus=num_cpus, include_dashboard=False, **common)
+        else:
+            ray.init(address=address, **common)
+    except (ConnectionError, ValueError, RuntimeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InvadersError(f"cannot connect to the Ray cluster at {address!r} ({first})") from None
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+def remote(ray, fn, *, cpus: float = 1, gpus: float = 0):
+    """``fn`` as a Ray task asking for ``cpus``/``gpus``; retried when its worker or node
+    dies, or when it raised ``OSError`` (up to :data:`MAX_RETRIES` times)."""
+    return ray.remote(
+        max_retries=MAX_RETRIES, retry_exceptions=[OSError], num_cpus=cpus, num_gpus=gpus
+    )(fn)
+
+
+def add_cluster_flag(p) -> None:
+    p.add_argument(
+        "--cluster",
+        metavar="auto|local|ADDRESS",
+        default=None,
+        help="run the rollouts as Ray tasks: auto (the running cluster, else a local one), "
+        "local, or a cluster's HOST:PORT (needs the cluster extra; the results are the same)",
+    )
+
+
+def rollout_spec(args) -> PolicySpec:
+    """The :class:`PolicySpec` of ``invaders rollout``'s --agent/--hybrid/--scripted."""
+    if args.scripted:
+        return PolicySpec("scripted", scripted=args.scripted, epsilon=args.epsilon)
+    if args.hybrid:
+        return PolicySpec.hybrid(args.hybrid[0], args.hybrid[1], args.lam)
+    return PolicySpec.agent(args.agent)
+
+
+def setup_worker(threads: int) -> None:
+    """What every task does first: its own torch threads, and the ALE envs registered."""
+    import ale_py
+    import gymnasium as gym
+    import torch
+
+    torch.set_num_threads(max(1, int(threads)))
+    gym.register_envs(ale_py)
+
+
+# -- files in, files out ------------------------------------------------------------------------
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _checked_name(name: Any, allowed: set[str] | None) -> str:
+    """A file name sent back by a worker: a plain name (no folders), and an expected one."""
+    if not isinstance(name, str) or not name or name in (".", "..") or Path(name).name != name:
+        raise InvadersError(f"a worker sent back a file with a bad name: {name!r}")
+    if allowed is not None and name not in allowed:
+        raise InvadersError(f"a worker sent back an unexpected file: {name!r}")
+    return name
+
+
+def write_files(
+    folder: Path, files: Any, *, allowed: set[str] | None = None, overwrite: bool = False
+) -> list[Path]:
+    """Write ``[(name, bytes), ...]`` from a worker into ``folder`` (each atomically, by a
+    temporary file and a rename), after checking every name and type first."""
+    if not isinstance(files, list | tuple):
+        raise InvadersError("a worker sent back something other than a list of files")
+    checked = []
+    for item in files:
+        if not (isinstance(item, tuple | list) and len(item) == 2 and isinstance(item[1], bytes)):
+            raise InvadersError("a worker sent back something other than (name, bytes) pairs")
+        checked.append((_checked_name(item[0], allowed), item[1]))
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, data in checked:
+        path = folder / name
+        if path.exists() or path.is_symlink():
+            if not path.is_file() or path.is_symlink():
+                raise InvadersError(f"{path} exists and is not a regular file; not replaced")
+            if not overwrite:
+                raise InvadersError(f"{path} already exists (pass --overwrite to replace it)")
+        tmp = path.with_name(f".{name}.part")
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        paths.append(path)
+    return paths
+
+
+def read_files(folder: Path, names: list[str] | None = None) -> list[tuple[str, bytes]]:
+    """The regular files of ``folder`` (or the given ones) as ``(name, bytes)``."""
+    chosen = names if names is not None else sorted(p.name for p in folder.iterdir())
+    return [(n, (folder / n).read_bytes()) for n in chosen if (folder / n).is_file()]
+
+
+# -- what a rollout plays -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class PolicySpec:
+    """A policy described by its checkpoint files, so that a worker can rebuild it.
+
+    ``kind``: ``agent`` (one a2c/bc/gail checkpoint), ``hybrid`` (A2C and discriminator
+    checkpoints, at ``lam``) or ``scripted`` (``scripted`` policy name with ``epsilon``).
+    """
+
+    kind: str
+    checkpoints: tuple[str, ...] = ()
+    lam: float = 1.0
+    scripted: str = ""
+    epsilon: float = 0.0
+
+    @staticmethod
+    def agent(run: str | Path) -> PolicySpec:
+        return PolicySpec("agent", (str(_checkpoint_file(run)),))
+
+    @staticmethod
+    def hybrid(a2c_run: str | Path, disc_run: str | Path, lam: float) -> PolicySpec:
+        return PolicySpec(
+            "hybrid", (str(_checkpoint_file(a2c_run)), str(_checkpoint_file(disc_run))), lam
+        )
+
+
+def _checkpoint_file(run: str | Path) -> Path:
+    p = Path(run)
+    return p / "checkpoint.pt" if p.is_dir() else p
+
+
+@dataclass
+class RolloutJob:
+    """One :func:`analysis.rollout.rollout` call: ``policy`` for this process, ``spec`` for a
+    worker (the same policy), ``out`` its folder, ``options`` its keyword arguments (episodes,
+    num_envs, seed, config, name, store_frames, overwrite)."""
+
+    policy: Any
+    spec: PolicySpec
+    out: Path
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+class LocalRollouts:
+    """Rollouts in this process (its envs in ``pool`` if one is given), one at a time when
+    their result is asked for: the default, and what a cluster run must equal."""
+
+    def __init__(self, pool=None, *, keep_finished_on_interrupt: bool = False):
+        self.pool = pool
+        self.keep_finished_on_interrupt = keep_finished_on_interrupt
+
+    def submit(self, job: RolloutJob) -> RolloutJob:
+        return job
+
+    def result(self, job: RolloutJob) -> list[Path]:
+        from analysis.rollout import rollout
+
+        return rollout(
+            job.policy,
+            job.out,
+            workers=self.pool,
+            keep_finished_on_interrupt=self.keep_finished_on_interrupt,
+            **job.options,
+        )
+
+    def close(self) -> None:
+        pass
+
+
+def _build_policy(spec: PolicySpec, blobs: list, folder: Path, device, config):
+    """On a worker: the policy of ``spec`` from checkpoint bytes, each checked by sha256 and
+    loaded with ``weights_only=True`` (through :func:`models.policy.load_policy`)."""
+    from analysis.rollout import ScriptedAgent
+    from models.policy import HybridPolicy, load_discriminator, load_policy
+
+    if spec.kind == "scripted":
+        return ScriptedAgent(spec.scripted, spec.epsilon)
+    files = []
+    for i, (name, data, sha) in enumerate(blobs):
+        if _sha256(data) != sha:
+            raise InvadersError(f"the checkpoint {name} arrived damaged on a worker")
+        path = folder / f"ckpt{i}-{Path(name).name}"
+        path.write_bytes(data)
+        files.append(path)
+    if spec.kind == "agent":
+        return load_policy(files[0], device, config)
+    if spec.kind == "hybrid":
+        policy = load_policy(files[0], device, config)
+        return HybridPolicy(policy, load_discriminator(files[1], device, config), spec.lam)
+    raise InvadersError(f"unknown policy kind {spec.kind!r}")
+
+
+def rollout_task(
+    spec: PolicySpec, options: dict[str, Any], device: str, threads: int, *blobs
+) -> list[tuple[str, bytes]]:
+    """The body of a rollout task on a worker: rebuild the policy from ``blobs`` (one
+    ``(name, bytes, sha256)`` per checkpoint of ``spec``), play, return the files."""
+    import torch
+
+    from analysis.rollout import rollout
+
+    setup_worker(threads)
+    with tempfile.TemporaryDirectory(prefix="invaders-rollout-") as tmp:
+        policy = _build_policy(spec, blobs, Path(tmp), torch.device(device), options.get("config"))
+        paths = rollout(policy, Path(tmp) / "out", progress=False, **options)
+        return read_files(Path(tmp) / "out", [p.name for p in paths])
+
+
+class RayRollouts:
+    """Rollouts as Ray tasks, each asking for ``cpus`` CPUs (its torch threads) and ``gpus``
+    GPUs. Results are written into their folders as they arrive, in any order, so that an
+    interrupted evaluation keeps every row that finished."""
+
+    def __init__(self, ray, *, device: str = "cpu", cpus: float = 1, gpus: float = 0):
+        self.ray = ray
+        self.device = device
+        self.cpus, self.gpus = cpus, gpus
+        self._task = remote(ray, rollout_task, cpus=cpus, gpus=gpus)
+        self._blobs: dict[str, Any] = {}  # checkpoint path -> object ref of (name, bytes, sha)
+        self._pending: dict[Any, RolloutJob] = {}  # object ref -> its job, while it runs
+        self._done: dict[Any, list[Path]] = {}  # object ref -> the paths written
+
+    def _blob(self, path: str):
+        if path not in self._blobs:
+            try:
+                data = Path(path).read_bytes()
+            except OSError as exc:
+                raise InvadersError(f"cannot read the checkpoint {path} ({exc.strerror})") from None
+            self._blobs[path] = self.ray.put((Path(path).name, data, _sha256(data)))
+        return self._blobs[path]
+
+    def submit(self, job: RolloutJob):
+        from analysis.rollout import safe_name
+
+        prefix = safe_name(job.options.get("name") or job.policy.name)
+        if not job.options.get("overwrite") and any(job.out.glob(f"{prefix}-env*.h5")):
+            raise InvadersError(
+                f"{job.out} already holds recordings of {prefix} (pass --overwrite to replace them)"
+            )
+        options = {k: v for k, v in job.options.items() if k not in ("overwrite", "progress")}
+        blobs = [self._blob(p) for p in job.spec.checkpoints]
+        threads = max(1, int(self.cpus))
+        # the checkpoints as top-level arguments: Ray resolves only those object refs
+        ref = self._task.remote(job.spec, options, self.device, threads, *blobs)
+        self._pending[ref] = job
+        return ref
+
+    def _write(self, ref, files) -> None:
+        job = self._pending.pop(ref)
+        name = job.options.get("name") or "agent"
+        from analysis.rollout import safe_name
+
+        prefix = safe_name(name)
+        allowed = {f"{prefix}-env{i:02d}.h5" for i in range(job.options.get("num_envs", 8))}
+        self._done[ref] = write_files(
+            job.out, files, allowed=allowed, overwrite=bool(job.options.get("overwrite"))
+        )
+
+    def result(self, ref) -> list[Path]:
+        """Wait for ``ref``'s rollout, writing every other one that finishes meanwhile."""
+        while ref in self._pending:
+            ready, _ = self.ray.wait(list(self._pending), num_returns=1)
+            for r in ready:
+                self._write(r, self._get(r))
+        return self._done.pop(ref)
+
+    def _get(self, ref):
+        ray = self.ray
+        try:
+            return ray.get(ref)
+        except ray.exceptions.RayTaskError as exc:
+            cause = getattr(exc, "cause", None)
+            if isinstance(cause, InvadersError):
+                raise InvadersError(str(cause)) from None
+            what = f"{type(cause).__name__}: {cause}" if cause is not None else str(exc)
+            raise InvadersError(f"a rollout task failed on the cluster ({what})") from None
+        except ray.exceptions.RayError as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise InvadersError(
+                f"a rollout task was lost on the cluster after {MAX_RETRIES} retries ({first})"
+            ) from None
+
+    def close(self) -> None:
+        """Cancel what is still running (Ctrl-C, or an error in another row)."""
+        for ref in list(self._pending):
+            with contextlib.suppress(Exception):
+                self.ray.cancel(ref, force=True)
+        self._pending.clear()
+
+
+@contextlib.contextmanager
+def cluster_rollouts(address: str | None, device) -> Iterator[RayRollouts | None]:
+    """``RayRollouts`` on the cluster at ``address`` for the block, or ``None`` (run here)."""
+    if address is None:
+        yield None
+        return
+    device = str(device)
+    gpus = 1 if device.startswith("cuda") else 0
+    with connect(address) as ray:
+        executor = RayRollouts(ray, device=device, gpus=gpus)
+        try:
+            yield executor
+        finally:
+            executor.close()
