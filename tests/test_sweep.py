@@ -1,0 +1,142 @@
+"""``invaders sweep train``: the grid is checked before anything starts; runs train in parallel
+child processes, stop with their process groups on Ctrl-C, resume with ``train --resume`` and
+end in a summary of their final metrics."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from analysis.sweep import _resume_flags, parse_grid
+from collector.cli import main
+from collector.errors import InvadersError
+
+SAMPLE = str(Path("recordings/sample").resolve())
+# Tiny BC runs: a checkpoint every 2 updates, so a run can be stopped early and resumed.
+TINY = ["--data", SAMPLE, "--steps", "40", "--batch-size", "8", "--val-every", "1000"]
+TINY += ["--val-max-steps", "32", "--save-every", "2"]
+
+
+def test_parse_grid():
+    assert parse_grid(["seed=0,1,2", "--learning-rate=1e-3,3e-4"]) == [
+        ("seed", ["0", "1", "2"]),
+        ("learning_rate", ["1e-3", "3e-4"]),
+    ]
+    for bad in (["seed"], ["seed="], ["=1"], ["seed=0,,1"], ["seed=0,0"], ["seed=0", "seed=1"]):
+        with pytest.raises(InvadersError):
+            parse_grid(bad)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--grid", "foo=1"], "train bc has no flag --foo (it has: batch_size, data,"),
+        (["--grid", "seed=0,x"], "--grid point seed=x does not parse: argument --seed: invalid"),
+        (["--grid", "resume=1"], "--grid cannot set --resume: the sweep sets it"),
+        (["--grid", "seed=0", "--", "--bogus", "1"], "the train flags after -- do not parse"),
+        (["--grid", "seed=0", "--", "--out", "x"], "the train flags after -- cannot hold --out"),
+    ],
+)
+def test_a_bad_grid_is_one_sentence_before_anything_starts(tmp_path, capsys, argv, message):
+    out = tmp_path / "sw"
+    if "--" in argv:
+        i = argv.index("--")
+        argv = [*argv[:i], "--out", str(out), *argv[i:]]
+    else:
+        argv = [*argv, "--out", str(out), "--", "--data", SAMPLE]
+    assert main(["sweep", "train", "bc", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"invaders: error: {message}") and "\n" not in err
+    assert not out.exists()
+
+
+def test_a_bc_sweep_needs_data(tmp_path, capsys):
+    assert main(["sweep", "train", "bc", "--grid", "seed=0", "--out", str(tmp_path / "s")]) == 2
+    assert "needs its recordings" in capsys.readouterr().err
+
+
+def test_resume_keeps_the_run_length_and_drops_the_hyperparameters():
+    argv = ["--data", "a.h5", "b.h5", "--steps", "9", "--seed=3", "--batch-size", "8"]
+    assert _resume_flags("bc", argv) == ["--data", "a.h5", "b.h5", "--steps", "9"]
+
+
+def _wait_for(condition, what: str, timeout: float = 180) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.1)
+
+
+def _processes_in(folder: Path) -> list[str]:
+    """Command lines of live processes that name ``folder`` (the sweep's train runs)."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if str(folder) in cmd and "sweep" not in cmd:
+                found.append(cmd)
+    return found
+
+
+def test_ctrl_c_stops_the_runs_and_the_same_command_resumes_them(tmp_path):
+    out = tmp_path / "sw"
+    argv = [sys.executable, "-m", "collector.cli", "sweep", "train", "bc", "--grid", "seed=0,1"]
+    argv += ["--parallel", "2", "--out", str(out), "--", *TINY]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    sweep = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        runs = [out / "runs" / "seed=0", out / "runs" / "seed=1"]
+        _wait_for(lambda: all((r / "checkpoint.pt").exists() for r in runs), "two checkpoints")
+        os.killpg(sweep.pid, signal.SIGINT)  # Ctrl-C in the terminal reaches the sweep's group
+        _, err = sweep.communicate(timeout=120)
+    finally:
+        if sweep.poll() is None:
+            os.killpg(sweep.pid, signal.SIGKILL)
+            sweep.wait()
+    assert sweep.returncode == 130, err
+    assert "run the same command to resume" in err
+    assert _processes_in(out) == []  # each run's process group was stopped
+    status = json.loads((out / "sweep.json").read_text())["runs"]
+    assert {k: v["status"] for k, v in status.items()} == {
+        "seed=0": "interrupted",
+        "seed=1": "interrupted",
+    }
+    # the same command again: each run resumes from its checkpoint and finishes
+    done = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "2 of 2 runs done" in done.stdout
+    for seed in (0, 1):
+        log = (out / "logs" / f"seed={seed}.log").read_text()
+        assert f"train bc --out {out}/runs/seed={seed} --resume --data {SAMPLE} --steps 40" in log
+        with open(out / "runs" / f"seed={seed}" / "metrics.csv") as fh:
+            steps = [int(r["steps"]) for r in csv.DictReader(fh)]
+        assert steps == list(range(1, 41))  # continued, not restarted
+    with open(out / "summary.csv") as fh:
+        summary = list(csv.DictReader(fh))
+    assert [(r["run"], r["seed"], r["status"], r["steps"]) for r in summary] == [
+        ("seed=0", "0", "done", "40"),
+        ("seed=1", "1", "done", "40"),
+    ]
+    for r, seed in zip(summary, (0, 1), strict=True):  # final metrics = last metrics.csv row
+        with open(out / "runs" / f"seed={seed}" / "metrics.csv") as fh:
+            assert r["loss"] == list(csv.DictReader(fh))[-1]["loss"]
+    assert (out / "summary.md").read_text().startswith("| run | seed | status | seconds |")
+    # and once more: nothing left to do
+    again = subprocess.run(argv, capture_output=True, text=True, env=env, timeout=120)
+    assert again.returncode == 0 and "2 of 2 runs already finished; skipped" in again.stderr
+    # another grid in the same folder is refused
+    other = [*argv[: argv.index("seed=0,1")], "seed=5", *argv[argv.index("seed=0,1") + 1 :]]
+    r = subprocess.run(other, capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 2 and "holds a sweep with other arguments" in r.stderr
