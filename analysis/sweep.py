@@ -356,7 +356,10 @@ def run_ray(
     pending = {}
     for point in points:
         here = sweep.run_dir(point)
-        files = read_files(here) if (here / "checkpoint.pt").is_file() else []
+        files = []
+        if (here / "checkpoint.pt").is_file():  # resumed on the worker from the caller's files
+            names = [p.name for p in here.iterdir() if p.is_file() and p.name[0] != "."]
+            files = read_files(here, sorted(names))
         argv = sweep.argv(point, "{RUN_DIR}")
         argv = [a for a in argv if a != "--overwrite"]  # the worker's folder starts empty
         pending[task.remote(argv, files, os.getcwd(), max(1, int(cpus)))] = (point, time.time())
@@ -489,7 +492,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if args.cluster:
             from analysis.cluster import connect
 
-            parse_grid(args.grid)  # bad input fails before a cluster is started
+            # bad input fails before a cluster is started
             grid_points(args.algorithm, parse_grid(args.grid), train_args)
             with connect(args.cluster) as ray:
                 rows = sweep_train(args.algorithm, args.grid, args.out, train_args, ray=ray, **run)

@@ -53,3 +53,17 @@ def run_cli(
         env=env,
         timeout=timeout,
     )
+
+
+def processes_naming(text: str) -> list[str]:
+    """Command lines of the live processes whose command line contains ``text``."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if pid.isdigit() and int(pid) != os.getpid():
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if text in cmd:
+                found.append(cmd)
+    return found

@@ -29,7 +29,7 @@ from collector.recording import Recording
 from models.common import save_checkpoint
 from models.networks import ActorCritic, Discriminator
 
-from .conftest import SHORT, run_cli
+from .conftest import SHORT, processes_naming, run_cli
 
 SAMPLE = "recordings/sample"
 needs_ray = pytest.mark.skipif(not ray_available(), reason="Ray (the cluster extra) is missing")
@@ -56,21 +56,6 @@ def ray_local():
     session = Path(ray._private.worker._global_node.get_session_dir_path()).name
     yield ray, session
     ray.shutdown()
-
-
-def _cluster_processes(session: str) -> list[str]:
-    """Command lines of the processes of this Ray session (raylet, gcs, ray:: workers)."""
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        if session in cmd:
-            found.append(cmd)
-    return found
 
 
 def test_files_from_a_worker_are_checked(tmp_path):
@@ -206,9 +191,9 @@ def test_nothing_of_the_cluster_is_left(ray_local):
     """Runs last in this module: after ``ray.shutdown()`` no raylet or ray:: worker of the
     session remains."""
     ray, session = ray_local
-    assert _cluster_processes(session)  # the check can see the cluster while it runs
+    assert processes_naming(session)  # the check can see the cluster while it runs
     ray.shutdown()
     deadline = time.monotonic() + 60
-    while _cluster_processes(session) and time.monotonic() < deadline:
+    while processes_naming(session) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert _cluster_processes(session) == []
+    assert processes_naming(session) == []

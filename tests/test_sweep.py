@@ -17,6 +17,8 @@ from analysis.sweep import _resume_flags, parse_grid
 from collector.cli import main
 from collector.errors import InvadersError
 
+from .conftest import processes_naming
+
 SAMPLE = str(Path("recordings/sample").resolve())
 # Tiny BC runs: a checkpoint every 2 updates, so a run can be stopped early and resumed.
 TINY = ["--data", SAMPLE, "--steps", "40", "--batch-size", "8", "--val-every", "1000"]
@@ -73,20 +75,6 @@ def _wait_for(condition, what: str, timeout: float = 180) -> None:
         time.sleep(0.1)
 
 
-def _processes_in(folder: Path) -> list[str]:
-    """Command lines of live processes that name ``folder`` (the sweep's train runs)."""
-    found = []
-    for pid in os.listdir("/proc"):
-        if pid.isdigit():
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
-            except OSError:
-                continue
-            if str(folder) in cmd and "sweep" not in cmd:
-                found.append(cmd)
-    return found
-
-
 def test_ctrl_c_stops_the_runs_and_the_same_command_resumes_them(tmp_path):
     out = tmp_path / "sw"
     argv = [sys.executable, "-m", "collector.cli", "sweep", "train", "bc", "--grid", "seed=0,1"]
@@ -107,7 +95,8 @@ def test_ctrl_c_stops_the_runs_and_the_same_command_resumes_them(tmp_path):
             sweep.wait()
     assert sweep.returncode == 130, err
     assert "run the same command to resume" in err
-    assert _processes_in(out) == []  # each run's process group was stopped
+    # each run's process group was stopped
+    assert [c for c in processes_naming(str(out)) if " sweep " not in c] == []
     status = json.loads((out / "sweep.json").read_text())["runs"]
     assert {k: v["status"] for k, v in status.items()} == {
         "seed=0": "interrupted",
