@@ -29,7 +29,7 @@ from collector.recording import Recording
 from models.common import save_checkpoint
 from models.networks import ActorCritic, Discriminator
 
-from .conftest import SHORT, processes_naming, run_cli
+from .conftest import SHORT, run_cli
 
 SAMPLE = "recordings/sample"
 needs_ray = pytest.mark.skipif(not ray_available(), reason="Ray (the cluster extra) is missing")
@@ -56,6 +56,19 @@ def ray_local():
     session = Path(ray._private.worker._global_node.get_session_dir_path()).name
     yield ray, session
     ray.shutdown()
+
+
+def _session_processes(session: str) -> list[str]:
+    """Command lines of the processes of this Ray session (raylet, gcs, ray:: workers)."""
+    found = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if session in cmd:
+            found.append(cmd)
+    return found
 
 
 def test_files_from_a_worker_are_checked(tmp_path):
@@ -105,6 +118,7 @@ def test_evaluate_on_ray_writes_the_same_table(tmp_path, checkpoints, ray_local)
         episodes=2,
         num_envs=2,
         seed=3,
+        bootstrap=100,
     )
     evaluate([SAMPLE], tmp_path / "here", **args)
     executor = RayRollouts(ray)
@@ -191,9 +205,9 @@ def test_nothing_of_the_cluster_is_left(ray_local):
     """Runs last in this module: after ``ray.shutdown()`` no raylet or ray:: worker of the
     session remains."""
     ray, session = ray_local
-    assert processes_naming(session)  # the check can see the cluster while it runs
+    assert _session_processes(session)  # the check can see the cluster while it runs
     ray.shutdown()
     deadline = time.monotonic() + 60
-    while processes_naming(session) and time.monotonic() < deadline:
+    while _session_processes(session) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert processes_naming(session) == []
+    assert _session_processes(session) == []

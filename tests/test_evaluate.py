@@ -37,6 +37,28 @@ def test_parse_lambdas():
     assert parse_lambdas("0.5,1") == [0.5, 1.0]
     with pytest.raises(InvadersError):
         parse_lambdas("a:b")
+    assert parse_lambdas("1:1:1") == [1.0]
+
+
+@pytest.mark.parametrize(
+    ("lambdas", "says"),
+    [
+        ("0:2:0", "the count must be at least 1, not 0"),
+        ("nan", "each lambda must be a finite number >= 0"),
+        ("0,inf", "each lambda must be a finite number >= 0"),
+        ("-1,1", "each lambda must be a finite number >= 0"),
+        ("1,1", "gives the row hybrid_lam_1.000 twice"),
+        ("0.5,0.5001", "gives the row hybrid_lam_0.500 twice"),  # one name, one folder
+    ],
+)
+def test_bad_lambdas_are_refused_up_front(tmp_path, checkpoints, lambdas, says):
+    a2c, disc = checkpoints
+    out = tmp_path / "r"
+    r = run_cli("evaluate", "--data", SAMPLE, "--hybrid", str(a2c), str(disc),
+                f"--lambdas={lambdas}", "--episodes", "1", "--out", str(out))  # fmt: skip
+    assert r.returncode == 2 and says in r.stderr, r.stderr
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr  # one sentence
+    assert not out.exists()
 
 
 def test_evaluate_writes_a_recomputable_table(tmp_path, checkpoints):
@@ -52,11 +74,15 @@ def test_evaluate_writes_a_recomputable_table(tmp_path, checkpoints):
         num_envs=2,
         seed=5,
     )
-    assert [r.name for r in rows] == ["human", "a2c.pt", "hybrid_lam_0.000", "hybrid_lam_1.000"]
+    # the reference row is named after the sample's source; candidates are numbered from 1
+    names = ["scripted:shield_shoot", "a2c.pt", "hybrid_lam_0.000", "hybrid_lam_1.000"]
+    assert [r.name for r in rows] == names
+    assert [r.row for r in rows] == [None, 1, 2, 3]
     with open(out / "table.csv") as fh:
         table = list(csv.DictReader(fh))
     assert [t["name"] for t in table] == [r.name for r in rows]
-    assert (out / "table.md").read_text().startswith("| name | lam | policy_likelihood")
+    assert [t["row"] for t in table] == ["", "1", "2", "3"]
+    assert (out / "table.md").read_text().startswith("| row | name | source | lam | policy_lik")
     assert sorted(p.name for p in (out / "plots").iterdir()) == sorted(
         f"{k}.png"
         for k in (
@@ -78,10 +104,14 @@ def test_evaluate_writes_a_recomputable_table(tmp_path, checkpoints):
         "hybrid_lam_1.000-env01.h5",
     }
     row = table[3]
-    assert float(row["reward_score"]) == pytest.approx(st.reward_score(cand, human), rel=1e-5)
+    # Table A.1's "Reward Z-Score" and "Episode Score" are on the shaped reward (B.1)
+    shaped_z = st.reward_score(cand, human, shaped=True)
+    assert float(row["reward_score"]) == pytest.approx(shaped_z, rel=1e-5)
+    assert float(row["raw_reward_score"]) == pytest.approx(st.reward_score(cand, human), rel=1e-5)
     assert float(row["length_score"]) == pytest.approx(st.length_score(cand, human), rel=1e-5)
     assert float(row["action_pair_kl"]) == pytest.approx(st.action_pair_kl(cand, human), rel=1e-5)
-    assert float(row["episode_score"]) == pytest.approx(st.moments(cand)["score_mean"])
+    assert float(row["episode_score"]) == pytest.approx(st.moments(cand)["shaped_score_mean"])
+    assert float(row["raw_score_mean"]) == pytest.approx(st.moments(cand)["score_mean"])
     assert table[0]["policy_likelihood"] == "" and float(table[0]["action_kl"]) == 0.0
     assert float(row["policy_likelihood"]) < 0 and float(row["discriminator_reward"]) > 0
 
@@ -130,20 +160,36 @@ def test_existing_recordings_can_be_a_row(tmp_path, short_config):
     scripted = tmp_path / "random.h5"
     record_scripted("random", str(scripted), episodes=2, store_frames=False)
     rows = evaluate([SAMPLE], tmp_path / "out", compare=[str(scripted)])
-    assert [r.name for r in rows] == ["human", "random"]
+    assert [r.name for r in rows] == ["scripted:shield_shoot", "random"]
+    assert rows[1].source == "scripted:random"
     human = summaries(find_recordings(SAMPLE)[0])
     cand = summaries([scripted])
     assert rows[1].action_kl == pytest.approx(st.action_kl(cand, human))
     assert rows[1].policy_likelihood is None
 
 
+def _group_alive(pgid: int) -> bool:
+    import os
+
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
 def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     """Ctrl-C keeps the finished rows; --resume reads them back and plays only the rest, and
     the table equals an uninterrupted evaluation's (played in this process, where the
     interrupted one steps its envs in 2 worker processes)."""
+    import contextlib
+    import os
+    import queue
     import signal
     import subprocess
     import sys
+    import threading
+    import time
 
     a2c, disc = checkpoints
     flags = ["--data", SAMPLE, "--hybrid", str(a2c), str(disc), "--lambdas", "0,0.5,1"]
@@ -154,15 +200,35 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     out = tmp_path / "res"
     cmd = [sys.executable, "-m", "collector.cli", "evaluate", *flags, "--workers", "2"]
     cmd += ["--out", str(out)]
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(
+        cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, start_new_session=True
+    )
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr], daemon=True).start()
     seen = []
-    for line in proc.stderr:  # interrupt once the first hybrid row is done
-        seen.append(line)
-        if line.startswith("row 2/4"):
-            proc.send_signal(signal.SIGINT)
-            break
-    rest = proc.stderr.read()
-    assert proc.wait(timeout=120) == 130, "".join(seen) + rest
+    try:
+        deadline = time.monotonic() + 300
+        while not seen or not seen[-1].startswith("row 1/3"):  # the first hybrid row is done
+            assert time.monotonic() < deadline, "".join(seen)
+            try:
+                seen.append(lines.get(timeout=1))
+            except queue.Empty:
+                assert proc.poll() is None, "".join(seen)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=300) == 130, "".join(seen)
+        deadline = time.monotonic() + 60
+        while _group_alive(proc.pid):  # the env workers end with it (give them time)
+            assert time.monotonic() < deadline, "a process of the evaluation was left running"
+            time.sleep(0.2)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+    rest = []
+    deadline = time.monotonic() + 60
+    while "--resume" not in "".join(rest) and time.monotonic() < deadline:
+        with contextlib.suppress(queue.Empty):
+            rest.append(lines.get(timeout=1))
+    rest = "".join(rest)
     assert "--resume" in rest and "Traceback" not in rest
     assert not (out / "table.csv").exists()
     # the interrupted row left nothing: its folder is empty or absent
@@ -172,7 +238,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     assert again.returncode == 2 and "drop --data" in again.stderr
     resumed = run_cli("evaluate", "--out", str(out), "--resume", "--workers", "2")
     assert resumed.returncode == 0, resumed.stderr
-    assert "row 2/4 hybrid_lam_0.000" in resumed.stderr and "read back" in resumed.stderr
+    assert "row 1/3 hybrid_lam_0.000" in resumed.stderr and "read back" in resumed.stderr
     assert (out / "table.csv").read_text() == (tmp_path / "ref" / "table.csv").read_text()
 
     disc_bytes = disc.read_bytes()  # the module's checkpoint: put back afterwards

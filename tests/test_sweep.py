@@ -17,7 +17,7 @@ from analysis.sweep import _resume_flags, parse_grid
 from collector.cli import main
 from collector.errors import InvadersError
 
-from .conftest import processes_naming
+from .conftest import marked_env, processes_left
 
 SAMPLE = str(Path("recordings/sample").resolve())
 # Tiny BC runs: a checkpoint every 2 updates, so a run can be stopped early and resumed.
@@ -79,7 +79,7 @@ def test_ctrl_c_stops_the_runs_and_the_same_command_resumes_them(tmp_path):
     out = tmp_path / "sw"
     argv = [sys.executable, "-m", "collector.cli", "sweep", "train", "bc", "--grid", "seed=0,1"]
     argv += ["--parallel", "2", "--out", str(out), "--", *TINY]
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", **marked_env()}
     sweep = subprocess.Popen(
         argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         start_new_session=True,
@@ -95,8 +95,7 @@ def test_ctrl_c_stops_the_runs_and_the_same_command_resumes_them(tmp_path):
             sweep.wait()
     assert sweep.returncode == 130, err
     assert "run the same command to resume" in err
-    # each run's process group was stopped
-    assert [c for c in processes_naming(str(out)) if " sweep " not in c] == []
+    assert processes_left(env) == []  # the sweep and each run's process group have ended
     status = json.loads((out / "sweep.json").read_text())["runs"]
     assert {k: v["status"] for k, v in status.items()} == {
         "seed=0": "interrupted",
