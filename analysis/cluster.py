@@ -103,12 +103,12 @@ def remote(ray, fn, *, cpus: float = 1, gpus: float = 0):
     )(fn)
 
 
-def add_cluster_flag(p) -> None:
+def add_cluster_flag(p, what: str = "the rollouts") -> None:
     p.add_argument(
         "--cluster",
         metavar="auto|local|ADDRESS",
         default=None,
-        help="run the rollouts as Ray tasks: auto (the running cluster, else a local one), "
+        help=f"run {what} as Ray tasks: auto (the running cluster, else a local one), "
         "local, or a cluster's HOST:PORT (needs the cluster extra; the results are the same)",
     )
 

@@ -448,6 +448,7 @@ def sweep_train(
 
 # -- the command ----------------------------------------------------------------------------------
 def register(sub) -> None:
+    from analysis.cluster import add_cluster_flag
     from models.cli import ALGORITHMS
 
     what = "Train one ordinary run folder per grid point (SWEEP_DIR/runs/KEY=V,...): one "
@@ -472,13 +473,7 @@ def register(sub) -> None:
         )
         a.add_argument("--out", required=True, metavar="SWEEP_DIR", help="the sweep's folder")
         a.add_argument("--parallel", type=int, default=1, help="runs at once here (default 1)")
-        a.add_argument(
-            "--cluster",
-            metavar="auto|local|ADDRESS",
-            default=None,
-            help="run each point as a Ray task: auto (the running cluster, else a local one), "
-            "local, or HOST:PORT (needs the cluster extra)",
-        )
+        add_cluster_flag(a, "the grid points")
         a.add_argument("--run-cpus", type=float, default=1, help="CPUs per Ray task (1)")
         a.add_argument("--run-gpus", type=float, default=0, help="GPUs per Ray task (0)")
         a.add_argument("train_args", nargs="*", metavar="-- TRAIN_FLAGS", help="for every run")

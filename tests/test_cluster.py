@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from analysis.cluster import (
     INSTALL_HINT,
@@ -26,25 +25,13 @@ from analysis.rollout import ScriptedAgent, rollout
 from analysis.sweep import sweep_train
 from collector.errors import InvadersError
 from collector.recording import Recording
-from models.common import save_checkpoint
-from models.networks import ActorCritic, Discriminator
 
+from . import test_evaluate
 from .conftest import SHORT, run_cli
 
 SAMPLE = "recordings/sample"
+checkpoints = test_evaluate.checkpoints  # the fixture: an untrained A2C and discriminator
 needs_ray = pytest.mark.skipif(not ray_available(), reason="Ray (the cluster extra) is missing")
-
-
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    d = tmp_path_factory.mktemp("ckpt")
-    torch.manual_seed(0)
-    common = {"obs_shape": [4, 84, 84], "step": 0}
-    save_checkpoint(d / "a2c.pt", "a2c", {"model": ActorCritic().state_dict(), **common})
-    save_checkpoint(
-        d / "disc.pt", "discriminator", {"discriminator": Discriminator().state_dict(), **common}
-    )
-    return d / "a2c.pt", d / "disc.pt"
 
 
 @pytest.fixture(scope="module")
