@@ -85,6 +85,7 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
                 print("no running Ray cluster found; starting a local one", file=sys.stderr)
                 ray.init(num_cpus=num_cpus, include_dashboard=False, **common)
         else:
+            _check_reachable(address)
             ray.init(address=address, **common)
     except (ConnectionError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -120,6 +121,21 @@ def rollout_spec(args) -> PolicySpec:
     if args.hybrid:
         return PolicySpec.hybrid(args.hybrid[0], args.hybrid[1], args.lam)
     return PolicySpec.agent(args.agent)
+
+
+def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """Fail in one sentence, and fast, where nothing listens at ``HOST:PORT`` (``ray.init``
+    would retry for minutes)."""
+    import socket
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise InvadersError(f"--cluster takes auto, local or HOST:PORT, not {address!r}")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        why = exc.strerror or type(exc).__name__
+        raise InvadersError(f"cannot connect to the Ray cluster at {address} ({why})") from None
 
 
 def setup_worker(threads: int) -> None:
@@ -374,16 +390,34 @@ class RayRollouts:
 
 
 @contextlib.contextmanager
-def cluster_rollouts(address: str | None, device) -> Iterator[RayRollouts | None]:
-    """``RayRollouts`` on the cluster at ``address`` for the block, or ``None`` (run here)."""
+def cluster_rollouts(address: str | None, device) -> Iterator[Any]:
+    """Rollouts on the cluster at ``address`` for the block (connected at the first
+    ``submit``, closed at the end), or ``None``: run here."""
     if address is None:
         yield None
         return
-    device = str(device)
-    gpus = 1 if device.startswith("cuda") else 0
-    with connect(address) as ray:
-        executor = RayRollouts(ray, device=device, gpus=gpus)
-        try:
-            yield executor
-        finally:
-            executor.close()
+    with contextlib.ExitStack() as stack:
+        yield _ConnectOnFirstUse(address, str(device), stack)
+
+
+class _ConnectOnFirstUse:
+    """:class:`RayRollouts` that connects when the first rollout is submitted, so that bad
+    input (checked before that) fails without waiting for a cluster."""
+
+    def __init__(self, address: str, device: str, stack: contextlib.ExitStack):
+        self.address, self.device, self.stack = address, device, stack
+        self.executor: RayRollouts | None = None
+
+    def _executor(self) -> RayRollouts:
+        if self.executor is None:
+            ray = self.stack.enter_context(connect(self.address))
+            gpus = 1 if self.device.startswith("cuda") else 0
+            self.executor = RayRollouts(ray, device=self.device, gpus=gpus)
+            self.stack.callback(self.executor.close)
+        return self.executor
+
+    def submit(self, job: RolloutJob):
+        return self._executor().submit(job)
+
+    def result(self, handle) -> list[Path]:
+        return self._executor().result(handle)

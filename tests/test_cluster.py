@@ -188,6 +188,25 @@ def test_a_sweep_trains_on_ray(tmp_path, ray_local):
 
 
 @needs_ray
+def test_a_cluster_that_is_not_there_is_one_sentence(tmp_path):
+    r = run_cli(
+        *("rollout", "--scripted", "random", "--episodes", "1", "--out", str(tmp_path / "r")),
+        *("--cluster", "127.0.0.1:1"),
+    )
+    assert r.returncode == 2
+    assert r.stderr.strip() == (
+        "invaders: error: cannot connect to the Ray cluster at 127.0.0.1:1 (Connection refused)"
+    )
+    # bad input is found before any cluster is asked
+    r = run_cli(
+        *("sweep", "train", "bc", "--grid", "foo=1", "--out", str(tmp_path / "s")),
+        *("--cluster", "127.0.0.1:1", "--", "--data", SAMPLE),
+    )
+    assert r.returncode == 2 and "train bc has no flag --foo" in r.stderr
+    assert not (tmp_path / "r").exists() and not (tmp_path / "s").exists()
+
+
+@needs_ray
 def test_nothing_of_the_cluster_is_left(ray_local):
     """Runs last in this module: after ``ray.shutdown()`` no raylet or ray:: worker of the
     session remains."""
