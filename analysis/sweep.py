@@ -422,7 +422,7 @@ def sweep_train(
         left = len(todo) - finished
         from models.common import format_duration
 
-        eta = f", ETA {format_duration(elapsed / finished * left / parallel)}" if left else ""
+        eta = f", ETA {format_duration(elapsed / finished * left)}" if left else ""
         line = f"run {finished}/{len(todo)} {point.name}: {state['status']}"
         if state["status"] == "failed":
             line += f" (exit {state['returncode']}; see {sweep.log_path(point)})"
