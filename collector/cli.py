@@ -84,6 +84,9 @@ COMMANDS: tuple[Command, ...] = (
     Command(
         "view", "a human episode and an agent's side by side in rerun", "analysis.cli:add_view"
     ),
+    Command(
+        "sweep", "train one run per point of a hyperparameter grid", "analysis.sweep:add_sweep"
+    ),
 )
 
 
