@@ -23,7 +23,7 @@ import numpy as np
 
 from collector.env import EnvConfig, FrameStepper
 from collector.recorder import Pacer
-from collector.recording import Recording, RecordingWriter
+from collector.recording import FrameRecord, Recording, RecordingWriter
 from collector.replay import replay_episode
 from collector.schema import make_header
 from collector.scripted import record_scripted
@@ -89,7 +89,7 @@ def writer_costs(tmp: Path, store_frames: bool, n: int = 3000) -> dict[str, floa
         costs = np.empty(n)
         for i in range(n):
             t = time.perf_counter()
-            w.add_frame(i % 6, 0, 0, 3, i + 1, rams[i], i / 60, screens[i])
+            w.add_frame(FrameRecord(i % 6, 0, 0, 3, i + 1, rams[i], i / 60, screens[i]))
             costs[i] = time.perf_counter() - t
             if pacer:
                 pacer.wait()

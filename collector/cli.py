@@ -126,7 +126,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     f"ok (reward, lives, RAM on every frame; {r.checkpoints} screen checkpoints"
                     f"{'; every stored frame' if args.verify and ep.has_frames else ''})"
                     if r.ok
-                    else str(r.divergence)
+                    else r.describe()
                 )
                 fps = r.frames / r.seconds if r.seconds else 0.0
                 print(
@@ -137,7 +137,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         finally:
             stepper.close()
         if failed:
-            print(f"{failed} of {len(episodes)} episodes diverged from {rec.path}", file=sys.stderr)
+            print(
+                f"{failed} of {len(episodes)} episodes diverged from {rec.path} "
+                "or hold unreadable frames",
+                file=sys.stderr,
+            )
             return 1
         return 0
 
@@ -232,6 +236,13 @@ def cmd_recover(args: argparse.Namespace) -> int:
         )
         + ("" if not contents.closed else "; the session had closed cleanly")
     )
+    for skip in contents.skipped:
+        print(f"skipped {skip}")
+    if contents.kept_as is not None:
+        print(
+            f"the journal was kept as {contents.kept_as}: {len(contents.skipped)} damaged or "
+            "unusable stretches of it are not in the recording"
+        )
     return 0
 
 

@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -38,6 +39,24 @@ ACTION_NAMES: tuple[str, ...] = ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "
 NOOP, FIRE, RIGHT, LEFT, RIGHTFIRE, LEFTFIRE = range(6)
 SCREEN_SHAPE = (210, 160, 3)
 RAM_SIZE = 128
+
+
+_KIND_WORDS = {bool: "true or false", float: "a finite number", int: "an integer", str: "text"}
+#: field -> (type, lowest, highest) for :class:`EnvConfig` (None: any value of the type).
+_FIELD_RANGES: dict[str, tuple[type, Any, Any]] = {
+    "env_id": (str, None, None),
+    "repeat_action_probability": (float, 0.0, 1.0),
+    "frame_skip": (int, 1, 64),
+    "decision_interval": (int, 1, 64),
+    "screen_size": (int, 1, 1024),
+    "grayscale": (bool, None, None),
+    "frame_stack": (int, 1, 64),
+    "noop_max": (int, 0, 100_000),
+    "alien_reward": (float, -1e6, 1e6),
+    "life_loss_reward": (float, -1e6, 1e6),
+    # ten hours at 60 frames/s; ALE v5's default is 30 minutes
+    "max_episode_frames": (int, 1, 2_160_000),
+}
 
 
 @dataclass(frozen=True)
@@ -67,16 +86,30 @@ class EnvConfig:
     max_episode_frames: int = 108_000
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.repeat_action_probability < 1.0:
+        # Every field is type- and range-checked: an env_config comes from files and flags.
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            kind, lo, hi = _FIELD_RANGES[f.name]
+            if kind is bool:
+                ok = isinstance(value, bool)
+            elif kind is float:
+                ok = isinstance(value, int | float) and not isinstance(value, bool)
+                ok = ok and math.isfinite(value)
+            else:
+                ok = isinstance(value, kind) and not isinstance(value, bool)
+            if not ok:
+                raise InvadersError(
+                    f"the env_config field {f.name} must be {_KIND_WORDS[kind]}, not {value!r}"
+                )
+            if kind is str and not value:
+                raise InvadersError(f"the env_config field {f.name} must not be empty")
+            if lo is not None and not lo <= value <= hi:
+                raise InvadersError(
+                    f"the env_config field {f.name} must be between {lo} and {hi}, not {value!r}"
+                )
+        if not self.repeat_action_probability < 1.0:
             raise InvadersError(
                 f"repeat_action_probability must be in [0, 1), not {self.repeat_action_probability}"
-            )
-        for name in ("frame_skip", "decision_interval", "screen_size", "frame_stack"):
-            if getattr(self, name) < 1:
-                raise InvadersError(f"{name} must be at least 1, not {getattr(self, name)}")
-        if self.max_episode_frames < 1:
-            raise InvadersError(
-                f"max_episode_frames must be positive, not {self.max_episode_frames}"
             )
 
     def to_json(self) -> str:

@@ -9,7 +9,7 @@ import numpy as np
 
 from collector.env import RAM_SIZE, EnvConfig, FrameStepper
 from collector.errors import InvadersError
-from collector.recording import RecordingWriter
+from collector.recording import FrameRecord, RecordingWriter
 
 
 class EpisodeRecorder:
@@ -37,7 +37,7 @@ class EpisodeRecorder:
         # The screen costs a copy; fetch it only when the writer keeps it (frames or a checkpoint).
         screen = s.screen() if self.writer.wants_screen else None
         self.writer.add_frame(
-            s.action, keys, reward, s.lives, s.frame_number, s.ram, time_s, screen
+            FrameRecord(s.action, keys, reward, s.lives, s.frame_number, s.ram, time_s, screen)
         )
         self.frames += 1
         self.score += reward
@@ -84,14 +84,16 @@ class FrameRecording(gym.Wrapper):
         self.ale.getRAM(self.ram)
         screen = obs if self.writer.wants_screen else None  # the base env's obs is the screen
         self.writer.add_frame(
-            int(action),
-            0,
-            int(reward),
-            self.ale.lives(),
-            self.ale.getEpisodeFrameNumber(),
-            self.ram,
-            self.frames / 60.0,
-            screen,
+            FrameRecord(
+                action=int(action),
+                keys=0,
+                reward=int(reward),
+                lives=self.ale.lives(),
+                frame_number=self.ale.getEpisodeFrameNumber(),
+                ram=self.ram,
+                time=self.frames / 60.0,
+                screen=screen,
+            )
         )
         self.frames += 1
         if terminated or truncated:

@@ -13,7 +13,7 @@ import numpy as np
 
 from collector.env import FrameStepper, screen_hash
 from collector.errors import InvadersError
-from collector.recording import Episode, Recording, RecordingWriter
+from collector.recording import Episode, FrameRecord, Recording, RecordingWriter
 from collector.schema import CHUNK_FRAMES, RESET_FRAME
 
 
@@ -36,10 +36,18 @@ class ReplayResult:
     checkpoints: int  # screen hashes compared
     divergence: Divergence | None
     seconds: float
+    #: ``(first, last)`` frame ranges whose stored frames could not be read (``check_frames``)
+    unreadable: tuple[tuple[int, int], ...] = ()
 
     @property
     def ok(self) -> bool:
-        return self.divergence is None
+        return self.divergence is None and not self.unreadable
+
+    def describe(self) -> str:
+        """What went wrong, in one line (empty if nothing did)."""
+        parts = [str(self.divergence)] if self.divergence is not None else []
+        parts += [f"stored frames {a}-{b} are unreadable" for a, b in self.unreadable]
+        return "; ".join(parts)
 
 
 FrameCallback = Callable[[int, FrameStepper], None]
@@ -80,6 +88,7 @@ def replay_episode(
         lives = np.empty(n, dtype=np.int64)
         frame_number = np.empty(n, dtype=np.int64)
         mismatched_screens: list[int] = []
+        unreadable: list[tuple[int, int]] = []
         stepper.reset(episode.seed)
         first: Divergence | None = None
         if not np.array_equal(stepper.ram, episode.reset_ram):
@@ -99,8 +108,14 @@ def replay_episode(
                 mismatched_screens.append(i)
             if stored is not None:
                 if i % CHUNK_FRAMES == 0:
-                    batch = stored[i : i + CHUNK_FRAMES]
-                if not np.array_equal(batch[i % CHUNK_FRAMES], stepper.screen()):
+                    try:
+                        batch = stored[i : i + CHUNK_FRAMES]
+                    except InvadersError:  # report the chunk and check the rest
+                        batch = None
+                        unreadable.append((i, min(i + CHUNK_FRAMES, n) - 1))
+                if batch is not None and not np.array_equal(
+                    batch[i % CHUNK_FRAMES], stepper.screen()
+                ):
                     mismatched_screens.append(i)
             if on_frame is not None:
                 on_frame(i, stepper)
@@ -119,7 +134,11 @@ def replay_episode(
                 f"the ending differs (terminated, truncated: recorded "
                 f"{recorded_end}, replayed {replayed_end})",
             )
-        return ReplayResult(episode, ended_at, len(wanted), first, time.perf_counter() - t0)
+        if first is None and ended_at == n and (why := episode.derived_mismatch()) is not None:
+            first = Divergence(n - 1, why)
+        return ReplayResult(
+            episode, ended_at, len(wanted), first, time.perf_counter() - t0, tuple(unreadable)
+        )
     finally:
         if own:
             stepper.close()
@@ -215,14 +234,16 @@ def write_frames(rec: Recording, out: str, *, overwrite: bool = False) -> list[R
 
             def record(i: int, s: FrameStepper, keys=keys, times=times, ep=ep) -> None:
                 writer.add_frame(
-                    int(ep.actions[i]),
-                    int(keys[i]),
-                    int(ep.rewards[i]),
-                    s.lives,
-                    s.frame_number,
-                    s.ram,
-                    float(times[i]),
-                    s.screen(),
+                    FrameRecord(
+                        action=int(ep.actions[i]),
+                        keys=int(keys[i]),
+                        reward=int(ep.rewards[i]),
+                        lives=s.lives,
+                        frame_number=s.frame_number,
+                        ram=s.ram,
+                        time=float(times[i]),
+                        screen=s.screen(),
+                    )
                 )
 
             result = replay_episode(ep, stepper, on_frame=record)

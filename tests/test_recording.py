@@ -9,7 +9,7 @@ import pytest
 from collector.env import SCREEN_SHAPE, EnvConfig, screen_hash
 from collector.errors import InvadersError
 from collector.journal import journal_path
-from collector.recording import Recording, RecordingWriter
+from collector.recording import FrameRecord, Recording, RecordingWriter
 from collector.schema import CHECKPOINT_EVERY, COLUMNS, SCHEMA_VERSION, make_header
 
 
@@ -35,22 +35,24 @@ def write_synthetic(path, episodes, store_frames=True, discard_between=True):
         for j, ep in enumerate(episodes):
             if discard_between:  # a restarted game is not kept, and its index is reused
                 w.begin_episode(999, 3, reset_ram, reset_screen)
-                w.add_frame(1, 1, 0, 3, 1, reset_ram, 0.0, reset_screen)
+                w.add_frame(FrameRecord(1, 1, 0, 3, 1, reset_ram, 0.0, reset_screen))
                 w.discard_episode()
             assert w.begin_episode(100 + j, 3, reset_ram, reset_screen, difficulty=j) == j
             for i in range(len(ep["actions"])):
                 w.add_frame(
-                    *(
-                        ep[c][i]
-                        for c in (
-                            "actions",
-                            "keys",
-                            "rewards",
-                            "lives",
-                            "frame_number",
-                            "ram",
-                            "time",
-                            "frames",
+                    FrameRecord(
+                        *(
+                            ep[c][i]
+                            for c in (
+                                "actions",
+                                "keys",
+                                "rewards",
+                                "lives",
+                                "frame_number",
+                                "ram",
+                                "time",
+                                "frames",
+                            )
                         )
                     )
                 )
@@ -156,7 +158,7 @@ def test_an_episode_open_at_close_is_kept_as_interrupted(tmp_path):
     with RecordingWriter(path, make_header(cfg, "scripted:x", "x"), store_frames=False) as w:
         w.begin_episode(5, 3, np.zeros(128, np.uint8), z)
         for i in range(70):
-            w.add_frame(0, 0, 0, 3, i + 1, np.zeros(128, np.uint8), i / 60, z)
+            w.add_frame(FrameRecord(0, 0, 0, 3, i + 1, np.zeros(128, np.uint8), i / 60, z))
     with Recording(path) as rec:
         ep = rec[0]
         assert (ep.length, ep.complete, ep.terminated, ep.truncated) == (70, False, False, True)

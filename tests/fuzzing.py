@@ -1,0 +1,494 @@
+"""Damaged copies of a recording and of a journal, and what the public readers make of them.
+
+Shared by ``tests/test_fuzz.py``, ``tests/test_journal_fuzz.py`` and ``benchmarks/fuzz.py``.
+Every variant is made from a seed, so a failing one is reproduced by its (class, seed).
+
+A recording variant is opened with :class:`Recording`, every per-frame array and derived view is
+read, and every episode is replayed with ``check_frames=True``. The outcome is one of:
+
+* ``clean error``: :class:`InvadersError` (one sentence) was raised;
+* ``detected``: the replay reported a divergence or unreadable frames;
+* ``accepted``: everything worked and what was read equals the undamaged file;
+* ``undetectable``: everything worked; what differs is only free text nothing derives from
+  (player, created, versions) or a game seed the replay proves irrelevant (:data:`UNDETECTABLE`);
+* ``wrongly accepted``: everything worked but what was read differs from the undamaged file;
+* ``traceback``: any other exception (a bug).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from collector.env import SCREEN_SHAPE, EnvConfig
+from collector.errors import InvadersError
+from collector.journal import _RECORD, BEGIN, BLOCK, DISCARD, END, MAGIC, SESSION, _records
+from collector.recording import FrameRecord, Recording, RecordingWriter, episode_summary, recover
+from collector.replay import replay_episode
+from collector.schema import COLUMNS, make_header
+
+FUZZ_CONFIG = EnvConfig(max_episode_frames=200)
+OUTCOMES = ("clean error", "detected", "accepted", "undetectable", "wrongly accepted", "traceback")
+
+
+def make_base_recording(path: Path) -> Path:
+    """Two 200-frame shield_shoot episodes with frames (small, so a variant replays fast)."""
+    from collector.scripted import record_scripted
+
+    record_scripted("shield_shoot", str(path), episodes=2, epsilon=0.1, seed=3, config=FUZZ_CONFIG)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Reading a variant
+# --------------------------------------------------------------------------------------------
+def snapshot(rec: Recording) -> dict:
+    """Everything the readers give, except frames (``--verify`` compares those)."""
+    out = {"metadata": dict(rec.metadata), "episodes": []}
+    for ep in rec:
+        summary = episode_summary(ep)
+        summary.pop("file")
+        view = ep.agent_view()
+        arrays = {name: np.array(getattr(ep, name)) for name in COLUMNS}
+        arrays["reset_ram"] = np.array(ep.reset_ram)
+        out["episodes"].append(
+            {
+                "attrs": dict(ep.attrs),
+                "summary": summary,
+                "arrays": arrays,
+                "checkpoints": ep.checkpoints,
+                "view": (view.actions, view.raw_rewards, view.rewards, view.dones),
+            }
+        )
+    return out
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return (
+            isinstance(b, list | tuple)
+            and len(a) == len(b)
+            and all(_same(x, y) for x, y in zip(a, b, strict=True))
+        )
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b))
+    return a == b or (a != a and b != b)  # NaN equals NaN here
+
+
+def exercise(path: Path) -> tuple[dict, list]:
+    """Open, read everything and replay with frame checks; returns (snapshot, replay results)."""
+    with Recording(path) as rec:
+        rec.check_rom()
+        snap = snapshot(rec)
+        results = [replay_episode(ep, check_frames=True) for ep in rec]
+    return snap, results
+
+
+def classify(path: Path, original: dict) -> tuple[str, str]:
+    """``(outcome, detail)`` of reading the variant at ``path`` (see the module docstring)."""
+    try:
+        snap, results = exercise(path)
+    except InvadersError as exc:
+        return "clean error", str(exc)
+    except Exception as exc:
+        return "traceback", f"{type(exc).__name__}: {exc}"
+    bad = [r for r in results if not r.ok]
+    if bad:
+        return "detected", bad[0].describe()
+    if _same(snap, original):
+        return "accepted", ""
+    changed = _changes(snap, original)
+    if all(UNDETECTABLE.match(p) for p in changed):
+        return "undetectable", ", ".join(changed)
+    return "wrongly accepted", ", ".join(changed)
+
+
+def _changes(a, b, where: str = "") -> list[str]:
+    """Every path at which two snapshots differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b), key=str):
+            if k not in a or k not in b:
+                out.append(f"{where}/{k}")
+            elif not _same(a[k], b[k]):
+                out += _changes(a[k], b[k], f"{where}/{k}")
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [
+            p
+            for i, (x, y) in enumerate(zip(a, b, strict=True))
+            if not _same(x, y)
+            for p in _changes(x, y, f"{where}[{i}]")
+        ]
+    return [where or "?"]
+
+
+#: What no check can see: free text that nothing derives from, and the game seed, which
+#: Space Invaders without sticky actions ignores (a replay with another seed is identical).
+UNDETECTABLE = re.compile(
+    r"^(/metadata/(player|created|invaders_version|ale_py_version|gymnasium_version)"
+    r"|/episodes\[\d+\]/(attrs|summary)/(seed|started|player))$"
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Damage
+# --------------------------------------------------------------------------------------------
+def _flip(path: Path, rng: np.random.Generator) -> None:
+    data = bytearray(path.read_bytes())
+    for _ in range(int(rng.integers(1, 4))):
+        i = int(rng.integers(0, len(data)))
+        data[i] ^= 1 << int(rng.integers(0, 8))
+    path.write_bytes(bytes(data))
+
+
+def _truncate(path: Path, rng: np.random.Generator) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: int(rng.integers(0, len(data)))])
+
+
+def _zero(path: Path, rng: np.random.Generator) -> None:
+    data = bytearray(path.read_bytes())
+    n = int(rng.integers(16, 4096))
+    i = int(rng.integers(0, max(1, len(data) - n)))
+    data[i : i + n] = bytes(min(n, len(data) - i))
+    path.write_bytes(bytes(data))
+
+
+def _pick_episode(f: h5py.File, rng: np.random.Generator) -> h5py.Group:
+    names = sorted(f["episodes"])
+    return f["episodes"][names[int(rng.integers(0, len(names)))]]
+
+
+_PER_FRAME = (*COLUMNS, "frames")
+
+
+def _replace(g: h5py.Group, name: str, data=None, **kw) -> None:
+    del g[name]
+    g.create_dataset(name, data=data, **kw)
+
+
+def _dtype_edit(path: Path, rng: np.random.Generator) -> None:
+    with h5py.File(path, "r+") as f:
+        g = _pick_episode(f, rng)
+        name = list(COLUMNS)[int(rng.integers(0, len(COLUMNS)))]
+        arr = g[name][()]
+        choice = int(rng.integers(0, 5))
+        if choice == 0:
+            new = arr.astype(np.float64) + 0.5
+        elif choice == 1:
+            new = arr.astype(np.int8) - 1 if arr.dtype.kind != "f" else arr.astype(np.float32)
+        elif choice == 2:
+            new = arr.astype(np.int64)
+        elif choice == 3:
+            new = arr.astype(np.uint16)
+        else:
+            new = arr.astype("S8") if arr.ndim == 1 else arr.astype(np.int32)
+        _replace(g, name, new)
+
+
+def _shape_edit(path: Path, rng: np.random.Generator) -> None:
+    with h5py.File(path, "r+") as f:
+        g = _pick_episode(f, rng)
+        name = _PER_FRAME[int(rng.integers(0, len(_PER_FRAME)))]
+        if name == "frames":
+            arr = g[name][:, :, :159]
+            _replace(g, name, arr, chunks=True, compression="gzip")
+            return
+        arr = g[name][()]
+        choice = int(rng.integers(0, 4))
+        if choice == 0:
+            new = arr.reshape(len(arr), -1)[:, :1] if arr.ndim == 1 else arr[:, :127]
+        elif choice == 1:
+            new = arr[0]  # a scalar or one row
+        elif choice == 2:
+            new = arr.reshape(1, *arr.shape)
+        else:
+            new = np.stack([arr, arr], axis=-1)
+        _replace(g, name, new)
+
+
+def _length_edit(path: Path, rng: np.random.Generator) -> None:
+    with h5py.File(path, "r+") as f:
+        g = _pick_episode(f, rng)
+        names = [*_PER_FRAME, "checkpoint_frames", "checkpoint_hashes", "reset_ram"]
+        name = names[int(rng.integers(0, len(names)))]
+        arr = g[name][()]
+        k = int(rng.integers(1, 60))
+        if rng.random() < 0.5:
+            new = arr[:-k] if len(arr) > k else arr[:0]
+        else:
+            new = np.concatenate([arr, arr[: min(k, len(arr))]])
+        _replace(g, name, new)
+
+
+def _attr_edit(path: Path, rng: np.random.Generator) -> None:
+    with h5py.File(path, "r+") as f:
+        g = _pick_episode(f, rng)
+        cfg = FUZZ_CONFIG.to_json()
+        edits = [
+            lambda: g.attrs.__setitem__("seed", -1),
+            lambda: g.attrs.__setitem__("seed", np.array([3, 4])),
+            lambda: g.attrs.__setitem__("seed", "three"),
+            lambda: g.attrs.__setitem__("seed", int(g.attrs["seed"]) + 1),
+            lambda: g.attrs.__setitem__("score", int(g.attrs["score"]) + 10),
+            lambda: g.attrs.__setitem__("shaped_score", float(g.attrs["shaped_score"]) + 1),
+            lambda: g.attrs.__setitem__("length", int(g.attrs["length"]) - 5),
+            lambda: g.attrs.__setitem__("length", 10**12),
+            lambda: g.attrs.__setitem__("agent_steps", 1),
+            lambda: g.attrs.__setitem__("reset_lives", 9),
+            lambda: g.attrs.__setitem__("terminated", not bool(g.attrs["terminated"])),
+            lambda: g.attrs.__delitem__("complete"),
+            lambda: f.attrs.__setitem__(
+                "env_config", cfg.replace('"frame_skip": 4', '"frame_skip": "4"')
+            ),
+            lambda: f.attrs.__setitem__(
+                "env_config", cfg.replace('"alien_reward": 1.0', '"alien_reward": "x"')
+            ),
+            lambda: f.attrs.__setitem__(
+                "env_config", cfg.replace('"alien_reward": 1.0', '"alien_reward": 2.0')
+            ),
+            lambda: f.attrs.__setitem__(
+                "env_config", cfg.replace('"max_episode_frames": 200', '"max_episode_frames": 1e30')
+            ),
+            lambda: f.attrs.__setitem__(
+                "env_config", cfg.replace('"noop_max": 0', '"noop_max": -1')
+            ),
+            lambda: f.attrs.__setitem__(
+                "env_config", cfg.replace('"screen_size": 84', '"screen_size": 1000000000')
+            ),
+            lambda: f.attrs.__setitem__(
+                "env_config", cfg.replace('"decision_interval": 4', '"decision_interval": 2')
+            ),
+            lambda: f.attrs.__setitem__("env_config", "{not json"),
+            lambda: f.attrs.__setitem__("env_config", np.array([1, 2])),
+            lambda: f.attrs.__setitem__("schema_version", "1"),
+            lambda: f.attrs.__setitem__("has_frames", False),
+            lambda: f.attrs.__setitem__("episode_count", 5),
+            lambda: f.attrs.__delitem__("player"),
+            lambda: f.attrs.__setitem__("rom_md5", "f" * 32),
+            lambda: _episodes_as_dataset(f),
+            lambda: g.__delitem__("frames"),
+            lambda: f["episodes"].move(g.name.rsplit("/", 1)[-1], "abc"),
+        ]
+        edits[int(rng.integers(0, len(edits)))]()
+
+
+def _episodes_as_dataset(f: h5py.File) -> None:
+    del f["episodes"]
+    f["episodes"] = np.arange(3)
+
+
+def _huge_dims(path: Path, rng: np.random.Generator) -> None:
+    with h5py.File(path, "r+") as f:
+        g = _pick_episode(f, rng)
+        name = _PER_FRAME[int(rng.integers(0, len(_PER_FRAME)))]
+        dtype, shape = COLUMNS.get(name, (np.dtype("u1"), SCREEN_SHAPE))
+        n = 10 ** int(rng.integers(9, 13))
+        del g[name]
+        g.create_dataset(name, shape=(n, *shape), dtype=dtype, chunks=(1024, *shape))
+        if rng.random() < 0.5:
+            g.attrs["length"] = n
+
+
+DAMAGE: dict[str, Callable[[Path, np.random.Generator], None]] = {
+    "byte flips": _flip,
+    "truncation": _truncate,
+    "zeroed block": _zero,
+    "dtype edit": _dtype_edit,
+    "shape edit": _shape_edit,
+    "length edit": _length_edit,
+    "attribute edit": _attr_edit,
+    "huge dimensions": _huge_dims,
+}
+
+
+def make_variant(base: Path, out: Path, damage: str, seed: int) -> Path:
+    """A damaged copy of ``base`` at ``out``; the same (damage, seed) gives the same bytes."""
+    shutil.copy(base, out)
+    DAMAGE[damage](out, np.random.default_rng([seed, list(DAMAGE).index(damage)]))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Journals
+# --------------------------------------------------------------------------------------------
+@dataclass
+class JournalRecord:
+    offset: int
+    size: int  # header + payload bytes
+    kind: int
+    episode: int | None  # index of the kept episode it belongs to (None: session records)
+    order: int  # position within that episode (0: begin, 1..: blocks, then end)
+
+
+def make_base_journal(path: Path) -> Path:
+    """An abandoned session: a discarded game, two complete episodes and one open one (3-5
+    blocks each), with small low-entropy frames so a journal is ~100 KB."""
+    rng = np.random.default_rng(0)
+    header = make_header(EnvConfig(max_episode_frames=1000), "scripted:fuzz", "fuzz")
+    w = RecordingWriter(path, header, store_frames=True)
+    base = np.zeros(SCREEN_SHAPE, np.uint8)
+    frame = 0
+    for n, ending in ((40, "discard"), (100, "end"), (130, "end"), (90, "open")):
+        w.begin_episode(int(rng.integers(0, 1000)), 3, np.arange(128, dtype=np.uint8), base)
+        for i in range(n):
+            screen = base.copy()
+            screen[i % 210, :, frame % 3] = i % 251
+            frame += 1
+            w.add_frame(
+                FrameRecord(
+                    int(rng.integers(0, 6)),
+                    int(rng.integers(0, 32)),
+                    int(rng.choice([0, 0, 10, 30])),
+                    3,
+                    i + 1,
+                    rng.integers(0, 256, 128).astype(np.uint8),
+                    frame / 60,
+                    screen,
+                )
+            )
+        if ending == "discard":
+            w.discard_episode()
+        elif ending == "end":
+            w.end_episode(False, True, screen)
+    w.abandon()
+    return Path(f"{path}.journal")
+
+
+def journal_layout(journal: Path) -> list[JournalRecord]:
+    """Every record of an undamaged journal, with the kept episode it belongs to."""
+    data = journal.read_bytes()
+    out: list[JournalRecord] = []
+    episode, order, pending = None, 0, []
+    for item in _records(data, len(MAGIC)):
+        off, kind, payload = item
+        size = _RECORD.size + len(payload)
+        if kind == BEGIN:
+            episode, order, pending = int(json.loads(payload)["index"]), 0, []
+        rec = JournalRecord(off, size, kind, episode, order)
+        order += 1
+        if kind in (BEGIN, BLOCK, END):
+            pending.append(rec)
+            out.append(rec)
+        else:
+            if kind == DISCARD:  # discard: the game's records belong to no kept episode
+                for r in pending:
+                    r.episode = None
+                rec.episode = None
+            out.append(JournalRecord(off, size, kind, None, 0))
+        if kind == END:
+            episode = None
+    return out
+
+
+def damage_journal(data: bytes, rng: np.random.Generator) -> tuple[bytes, tuple[int, int], str]:
+    """``(damaged bytes, damaged span [lo, hi) in the original, how)``: a flip, a zeroed or
+    garbage run, a deletion or an insertion at a random offset."""
+    how = ("flip", "zero", "garbage", "delete", "insert")[int(rng.integers(0, 5))]
+    n = int(rng.integers(1, 600))
+    i = int(rng.integers(0, len(data)))
+    b = bytearray(data)
+    if how == "flip":
+        b[i] ^= 1 << int(rng.integers(0, 8))
+        return bytes(b), (i, i + 1), how
+    if how == "zero":
+        b[i : i + n] = bytes(len(b[i : i + n]))
+        return bytes(b), (i, i + n), how
+    if how == "garbage":
+        b[i : i + n] = rng.integers(0, 256, len(b[i : i + n])).astype(np.uint8).tobytes()
+        return bytes(b), (i, i + n), how
+    if how == "delete":
+        del b[i : i + n]
+        return bytes(b), (i, i + n), how
+    b[i:i] = rng.integers(0, 256, n).astype(np.uint8).tobytes()
+    return bytes(b), (i, i + 1), how
+
+
+def expected_frames(layout: list[JournalRecord], span: tuple[int, int]) -> dict[int, int]:
+    """Kept episode -> frames that must survive: every block up to the first damaged record of
+    the episode, if its begin record is intact."""
+    lo, hi = span
+
+    def intact(r: JournalRecord) -> bool:
+        return r.offset + r.size <= lo or r.offset >= hi
+
+    out: dict[int, int] = {}
+    dead: set[int] = set()
+    for r in layout:
+        if r.episode is None or r.episode in dead:
+            continue
+        if not intact(r):
+            dead.add(r.episode)
+            continue
+        if r.kind == BEGIN:
+            out[r.episode] = 0
+        elif r.kind == BLOCK and r.episode in out:
+            out[r.episode] += 1  # counted in blocks; converted by the caller
+    return out
+
+
+def check_recover(base_h5: Path, journal: Path, damaged: bytes, span, layout) -> str:
+    """Recover ``damaged`` (written at ``journal``); returns '' or what was lost or wrong."""
+    journal.write_bytes(damaged)
+    out = Path(str(journal).removesuffix(".journal"))
+    try:
+        contents = recover(journal)
+    except InvadersError as exc:
+        if journal.read_bytes() != damaged:
+            return f"refused ({exc}) but changed the journal"
+        session = next(r for r in layout if r.kind == SESSION)
+        if span[0] < session.offset + session.size:
+            return ""  # the session header itself was hit: nothing can be built, nothing lost
+        return f"refused: {exc}"
+    except Exception as exc:
+        return f"traceback {type(exc).__name__}: {exc}"
+    with Recording(base_h5) as whole, Recording(out) as got:
+        by_index = {ep.index: ep for ep in got}
+        for index, blocks in expected_frames(layout, span).items():
+            want = whole.episode(index)
+            frames = min(blocks * 32, want.length)
+            ep = by_index.get(index)
+            if ep is None or ep.length < frames:
+                return f"episode {index}: {frames} intact frames, recovered {ep and ep.length}"
+            for name in COLUMNS:
+                a, b = getattr(ep, name)[:frames], getattr(want, name)[:frames]
+                if not np.array_equal(a, b):
+                    return f"episode {index}: {name} differs"
+            if frames and not np.array_equal(ep.frames[:frames], want.frames[:frames]):
+                return f"episode {index}: frames differ"
+    lossless = damaged == journal_bytes_of(base_h5)
+    if not lossless and contents.kept_as is None and contents.skipped:
+        return "skipped records but deleted the journal"
+    if contents.kept_as is not None and contents.kept_as.read_bytes() != damaged:
+        return "the kept journal differs from the damaged input"
+    return ""
+
+
+_BASE_JOURNALS: dict[Path, bytes] = {}
+
+
+def journal_bytes_of(base_h5: Path) -> bytes:
+    return _BASE_JOURNALS.get(base_h5, b"")
+
+
+def prepare_journal_base(folder: Path) -> tuple[Path, bytes, list[JournalRecord]]:
+    """``(reference .h5 recovered from the undamaged journal, journal bytes, its layout)``."""
+    journal = make_base_journal(folder / "base.h5")
+    data = journal.read_bytes()
+    layout = journal_layout(journal)
+    ref = folder / "reference.h5"
+    shutil.copy(journal, folder / "reference.h5.journal")
+    recover(folder / "reference.h5.journal")
+    _BASE_JOURNALS[ref] = data
+    journal.unlink()
+    return ref, data, layout
