@@ -151,6 +151,14 @@ def _try_lock(fd: int) -> bool:
     return True
 
 
+def _is_locked(path: Path) -> bool:
+    try:
+        with open(path, "rb") as fh:
+            return not _try_lock(fh.fileno())
+    except OSError:
+        return False
+
+
 def _being_written(path: Path) -> InvadersError:
     return InvadersError(
         f"{recording_of(path)} is being recorded by a running session (its journal is locked); "
@@ -217,6 +225,8 @@ class JournalWriter:
                     continue
                 if not path.is_file():
                     raise InvadersError(f"{path} exists and is not a regular file") from None
+                if _is_locked(path):
+                    raise _being_written(path) from None
                 raise InvadersError(
                     f"{path} exists: an earlier session was interrupted; "
                     "run 'invaders recover' on it"

@@ -1,9 +1,11 @@
 """Every bad input ends in one clear sentence and a non-zero exit, and damages nothing."""
 
 import hashlib
+import json
 import shutil
 
 import h5py
+import numpy as np
 import pytest
 
 from .conftest import run_cli
@@ -70,6 +72,13 @@ def make_case(name, tmp_path, recording_path):
         j = tmp_path / "input.h5.journal"
         j.write_bytes(b"garbage")
         return ["recover", str(j)], "is not an invaders recording journal", [j]
+    if name in DATASET_EDITS:
+        copy_with(recording_path, p, DATASET_EDITS[name][0])
+        return ["replay", str(p)], DATASET_EDITS[name][1], [p]
+    if name in CONFIG_EDITS:
+        field, value, fragment = CONFIG_EDITS[name]
+        copy_with(recording_path, p, lambda f: set_config(f, field, value))
+        return ["inspect", str(p)], fragment, [p]
     if name == "bad_epsilon":
         return (
             ["scripted", "random", "--epsilon", "2", "--out", str(p)],
@@ -79,7 +88,76 @@ def make_case(name, tmp_path, recording_path):
     raise AssertionError(name)
 
 
+def replace(name, make):
+    """An edit that swaps episode 000's dataset ``name`` for ``make(old array)``."""
+
+    def edit(f):
+        g = f["episodes/000"]
+        new = make(g[name][()])
+        del g[name]
+        g.create_dataset(name, data=new)
+
+    return edit
+
+
+def huge(f):
+    g = f["episodes/000"]
+    del g["actions"]
+    g.create_dataset("actions", shape=(10**12,), dtype="u1", chunks=(4096,))
+    g.attrs["length"] = 10**12
+
+
+def set_config(f, field, value):
+    cfg = json.loads(f.attrs["env_config"])
+    cfg[field] = value
+    f.attrs["env_config"] = json.dumps(cfg)
+
+
+def episodes_as_dataset(f):
+    del f["episodes"]
+    f["episodes"] = [1, 2, 3]
+
+
+# edit -> what the one sentence says
+DATASET_EDITS = {
+    "float_actions": (replace("actions", lambda a: a + 0.5), "'actions' has dtype float64"),
+    "int8_actions": (replace("actions", lambda a: a.astype("i1") - 1), "has dtype int8"),
+    "ram_127_columns": (replace("ram", lambda a: a[:, :127]), "'ram' has shape (700, 127)"),
+    "rewards_short": (replace("rewards", lambda a: a[:-10]), "'rewards' has shape (690,)"),
+    "extra_actions": (replace("actions", lambda a: np.concatenate([a, a[:50]])), "shape (750,)"),
+    "extra_lives": (replace("lives", lambda a: np.concatenate([a, a[:10]])), "'lives' has shape"),
+    "scalar_actions": (replace("actions", lambda a: a[0]), "'actions' has shape ()"),
+    "column_actions": (replace("actions", lambda a: a[:, None]), "shape (700, 1)"),
+    "seed_array": (
+        lambda f: f["episodes/000"].attrs.__setitem__("seed", [7, 8]),
+        "attribute 'seed' is not a single integer",
+    ),
+    "negative_seed": (
+        lambda f: f["episodes/000"].attrs.__setitem__("seed", -3),
+        "has seed -3, outside [0, 2^63)",
+    ),
+    "episodes_dataset": (episodes_as_dataset, "'episodes' is not an HDF5 group"),
+    "huge_dataset": (huge, "claims 1000000000000 frames"),
+    "frames_missing": (
+        lambda f: f["episodes/001"].__delitem__("frames"),
+        "has no 'frames' although the file says it stores frames",
+    ),
+}
+CONFIG_EDITS = {
+    "config_frame_skip_text": ("frame_skip", "4", "frame_skip must be an integer, not '4'"),
+    "config_alien_reward_text": ("alien_reward", "x", "alien_reward must be a finite number"),
+    "config_huge_max_frames": (
+        "max_episode_frames",
+        10**30,
+        "max_episode_frames must be between 1 and",
+    ),
+    "config_noop_negative": ("noop_max", -1, "noop_max must be between 0 and"),
+    "config_huge_screen": ("screen_size", 10**9, "screen_size must be between 1 and 1024"),
+}
+
 CASES = [
+    *DATASET_EDITS,
+    *CONFIG_EDITS,
     "missing",
     "not_hdf5",
     "truncated",
@@ -118,3 +196,42 @@ def test_inspect_also_rejects_bad_actions(tmp_path, recording_path):
     p = copy_with(recording_path, tmp_path / "a.h5", set_action)
     result = run_cli("inspect", str(p))
     assert result.returncode == 2 and "outside the 6-action set" in result.stderr
+
+
+def frames_chunk_offset(path, episode, chunk):
+    with h5py.File(path, "r") as f:
+        info = f[f"episodes/{episode}/frames"].id.get_chunk_info(chunk)
+        return info.byte_offset + info.size // 2
+
+
+def test_verify_reports_an_unreadable_frames_chunk_and_checks_the_rest(tmp_path, recording_path):
+    """A flipped byte inside a gzip frames chunk: the episode and frames, exit 1, and on."""
+    p = tmp_path / "flip.h5"
+    shutil.copy(recording_path, p)
+    data = bytearray(p.read_bytes())
+    data[frames_chunk_offset(p, "000", 2)] ^= 0xFF
+    p.write_bytes(bytes(data))
+    result = run_cli("replay", str(p), "--verify")
+    assert result.returncode == 1, result.stdout + result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 2 and "Traceback" not in result.stderr
+    assert "episode 000" in lines[0] and "stored frames 64-95 are unreadable" in lines[0]
+    assert "episode 001" in lines[1] and " ok (" in lines[1]  # the rest was checked
+    assert run_cli("replay", str(p)).returncode == 0  # frames are a cache: replay alone is fine
+
+
+def test_an_hdf5_metadata_error_is_one_sentence_naming_the_file(tmp_path, recording_path):
+    """Damaged B-tree nodes (HDF5's own metadata) make h5py raise several error types."""
+    data = recording_path.read_bytes()
+    nodes = [i for i in range(len(data)) if data.startswith(b"TREE", i)]
+    assert nodes
+    for n, node in enumerate(nodes[:4]):
+        p = tmp_path / f"meta{n}.h5"
+        damaged = bytearray(data)
+        damaged[node + 4 : node + 40] = b"\xff" * 36
+        p.write_bytes(bytes(damaged))
+        result = run_cli("replay", str(p))
+        assert "Traceback" not in result.stderr, result.stderr
+        assert result.returncode in (0, 1, 2), result.stderr
+        if result.returncode == 2:
+            assert str(p) in result.stderr and len(result.stderr.strip().splitlines()) == 1

@@ -12,6 +12,8 @@ from collector.journal import journal_path
 from collector.recording import FrameRecord, Recording, RecordingWriter
 from collector.schema import CHECKPOINT_EVERY, COLUMNS, SCHEMA_VERSION, make_header
 
+from .conftest import run_cli
+
 
 def synthetic_episode(rng, n):
     return {
@@ -181,3 +183,120 @@ def test_writer_refuses_to_clobber(tmp_path):
 def test_header_rejects_bad_source():
     with pytest.raises(InvadersError, match="source"):
         make_header(EnvConfig(), "robot", "p")
+
+
+def small_session(path, frames=70, close=True):
+    """A writer with one episode of ``frames`` frames; closed, or left open (returned)."""
+    z = np.zeros(SCREEN_SHAPE, np.uint8)
+    w = RecordingWriter(path, make_header(EnvConfig(), "scripted:x", "x"), store_frames=False)
+    w.begin_episode(5, 3, np.zeros(128, np.uint8), z)
+    for i in range(frames):
+        w.add_frame(FrameRecord(0, 0, 0, 3, i + 1, np.zeros(128, np.uint8), i / 60, z))
+    if close:
+        w.close()
+    return w
+
+
+def test_a_frame_value_that_does_not_fit_its_column_is_refused(tmp_path):
+    z = np.zeros(SCREEN_SHAPE, np.uint8)
+    w = RecordingWriter(tmp_path / "v.h5", make_header(EnvConfig(), "human", "p"))
+    w.begin_episode(5, 3, np.zeros(128, np.uint8), z)
+    w.add_frame(FrameRecord(0, 0, 0, 3, 1, np.zeros(128, np.uint8), 0.0, z))
+    w.add_frame(FrameRecord(0, 0, 0, 300, 2, np.zeros(128, np.uint8), 0.1, z))  # lives 300
+    with pytest.raises(InvadersError, match="frame 1 has lives 300; the 'lives' column holds"):
+        w.end_episode(True, False, z)
+    w.discard()
+
+
+def test_frame_record_fields_cover_the_schema():
+    from dataclasses import fields
+
+    from collector.writer import FRAME_FIELDS
+
+    names = {f.name for f in fields(FrameRecord)}
+    assert set(FRAME_FIELDS) == set(COLUMNS) and set(FRAME_FIELDS.values()) <= names
+
+
+def test_a_journal_being_written_is_refused_by_recover_and_a_second_writer(tmp_path):
+    from collector.recording import recover
+
+    path = tmp_path / "live.h5"
+    w = small_session(path, close=False)
+    result = run_cli("recover", str(path))
+    assert result.returncode == 2 and "being recorded by a running session" in result.stderr
+    assert "invaders recover" not in result.stderr
+    with pytest.raises(InvadersError, match="being recorded by a running session"):
+        recover(path)
+    with pytest.raises(InvadersError, match="being recorded by a running session"):
+        RecordingWriter(path, make_header(EnvConfig(), "human", "p"), overwrite=True)
+    assert journal_path(path).exists()
+    w.close()  # the live session is unharmed
+    with Recording(path) as rec:
+        assert rec[0].length == 70
+
+
+def test_malformed_records_are_skipped_and_reported(tmp_path):
+    """CRC-valid records of the wrong content: a header-less begin, a list, a bad hash."""
+    import struct
+    import zlib
+
+    from collector.journal import BEGIN, END, read_journal
+    from collector.recording import recover
+
+    path = tmp_path / "m.h5"
+    w = small_session(path, close=False)
+    w.abandon()
+    j = journal_path(path)
+
+    def record(kind, obj):
+        payload = json.dumps(obj).encode()
+        return struct.pack("<BII", kind, len(payload), zlib.crc32(payload)) + payload
+
+    extra = record(END, [1, 2]) + record(BEGIN, {"index": 1, "reset_hash": "zz"})
+    extra += record(BEGIN, {"index": 1, "seed": 1, "player": {"a": 1}})
+    j.write_bytes(j.read_bytes() + extra)
+    contents = read_journal(j)
+    assert len(contents.skipped) == 3 and contents.episodes[0].length == 64
+    contents = recover(path)
+    assert contents.kept_as == tmp_path / "m.h5.damaged-journal" and contents.kept_as.exists()
+    with Recording(path) as rec:
+        assert rec[0].length == 64
+
+
+def test_an_orphan_tmp_file_is_removed_and_a_header_only_journal_replaced(tmp_path):
+    import subprocess
+    import sys
+
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    ).stdout.strip()
+    path = tmp_path / "o.h5"
+    orphan = tmp_path / f".o.h5.tmp{dead}"
+    orphan.write_bytes(b"half an HDF5 file")
+    # what a Ctrl-C right after the journal was created leaves: the magic line and the header
+    w = RecordingWriter(path, make_header(EnvConfig(), "human", "p"))
+    w.abandon()
+    assert journal_path(path).exists() and not orphan.exists()
+    orphan.write_bytes(b"again")
+    small_session(path)  # replaces the empty journal: nothing in it was an episode
+    with Recording(path) as rec:
+        assert rec[0].length == 70
+    assert not orphan.exists()
+
+
+def test_errors_name_the_recording_not_its_temporary_file(tmp_path, monkeypatch):
+    import collector.recovery as recovery
+
+    path = tmp_path / "n.h5"
+    w = small_session(path, close=False)
+    w.abandon()
+
+    def failing_write(contents, out, how):  # what h5py raises on a full or read-only disk
+        out.write_bytes(b"partial")
+        raise OSError(f"Unable to synchronously create file (name = '{out}', errno = 28)")
+
+    monkeypatch.setattr(recovery, "write_hdf5", failing_write)
+    with pytest.raises(InvadersError) as info:
+        recovery.recover(path)
+    assert f"cannot write {path}:" in str(info.value) and ".tmp" not in str(info.value)
+    assert journal_path(path).exists() and not list(tmp_path.glob(".n.h5.tmp*"))
