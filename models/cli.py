@@ -108,6 +108,8 @@ def register(sub) -> None:
 
 
 def _build_config(args: argparse.Namespace, run, config_cls):
+    from models.checkpoint import check_config, config_from_saved
+
     names = {f.name for f in dataclasses.fields(config_cls)} - _NOT_FLAGS
     given = {k: getattr(args, k) for k in names if hasattr(args, k)}
     if args.resume:
@@ -119,11 +121,11 @@ def _build_config(args: argparse.Namespace, run, config_cls):
         if other:
             flags = ", ".join(f"--{k.replace('_', '-')}" for k in other)
             raise InvadersError(f"--resume continues with the run's own config.json; drop {flags}")
-        cfg = config_cls(**saved["config"])
+        cfg = config_from_saved(config_cls, saved["config"], run.config_path)
         if length in given:
             setattr(cfg, length, given[length])
         return cfg
-    return config_cls(**given)
+    return check_config(config_cls(**given), "the options")
 
 
 def _dataset(args: argparse.Namespace, run):
@@ -133,7 +135,7 @@ def _dataset(args: argparse.Namespace, run):
     if paths is None:
         if not (args.resume and run.data_path.exists()):
             raise InvadersError("--data is required: the recordings to learn from")
-        saved = json.loads(run.data_path.read_text())
+        saved = run.read_data()
         paths = [f["path"] for f in saved["files"]]
     data = RecordingDataset(
         paths,
@@ -144,7 +146,7 @@ def _dataset(args: argparse.Namespace, run):
     )
     described = data.describe()
     if args.resume and run.data_path.exists():
-        saved = json.loads(run.data_path.read_text())
+        saved = run.read_data()
         if saved["env_config"] != described["env_config"]:
             raise InvadersError(
                 f"these recordings were made with another environment config "

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from collector.errors import InvadersError
+from models.checkpoint import check_checkpoint, check_data_json, check_run_config, check_zip
 
 CHECKPOINT_FORMAT = "invaders-lab checkpoint"
 CHECKPOINT_VERSION = 1
@@ -66,6 +67,7 @@ def load_checkpoint(
     kinds = (kinds,) if isinstance(kinds, str) else kinds
     if not p.exists():
         raise InvadersError(f"{p}: no such checkpoint")
+    check_zip(p)
     try:
         data = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a damaged or foreign file
@@ -86,13 +88,15 @@ def load_checkpoint(
             f"{p} was trained on observations of shape "
             f"{tuple(data.get('obs_shape', ()))}, not {tuple(obs_shape)}"
         )
-    return data
+    return check_checkpoint(data, p)
 
 
 def load_state(module: torch.nn.Module, state: dict[str, Any], path: Path | str) -> None:
+    if not isinstance(state, dict):
+        raise InvadersError(f"{path} is damaged: where a state dict belongs it holds {state!r:.40}")
     try:
         module.load_state_dict(state)
-    except (RuntimeError, KeyError) as exc:
+    except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as exc:
         first = str(exc).splitlines()[0]
         raise InvadersError(f"{path} does not fit this network ({first})") from None
 
@@ -103,8 +107,12 @@ def rng_state(rng: np.random.Generator) -> dict[str, Any]:
 
 
 def restore_rng(rng: np.random.Generator, state: dict[str, Any]) -> None:
-    rng.bit_generator.state = json.loads(state["numpy"])
-    torch.set_rng_state(state["torch"])
+    try:
+        rng.bit_generator.state = json.loads(state["numpy"])
+        torch.set_rng_state(state["torch"])
+    except (ValueError, TypeError, KeyError, RuntimeError, InvadersError) as exc:
+        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InvadersError(f"the checkpoint's random-number state is damaged ({detail})") from None
 
 
 def check_finite(value: torch.Tensor, what: str, step: int, run: RunDir) -> None:
@@ -163,9 +171,18 @@ class RunDir:
 
     def read_config(self) -> dict[str, Any]:
         try:
-            return json.loads(self.config_path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+            saved = json.loads(self.config_path.read_text())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise InvadersError(f"cannot read {self.config_path} ({exc})") from None
+        return check_run_config(saved, self.config_path)
+
+    def read_data(self) -> dict[str, Any]:
+        """``data.json``: the recordings (path, sha256) and env config the run trained on."""
+        try:
+            saved = json.loads(self.data_path.read_text())
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InvadersError(f"cannot read {self.data_path} ({exc})") from None
+        return check_data_json(saved, self.data_path)
 
     def log(self, row: dict[str, Any]) -> None:
         """Append one row to ``metrics.csv`` (columns fixed by the first row)."""

@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import re
 import shutil
 
 import h5py
@@ -235,3 +236,134 @@ def test_an_hdf5_metadata_error_is_one_sentence_naming_the_file(tmp_path, record
         assert result.returncode in (0, 1, 2), result.stderr
         if result.returncode == 2:
             assert str(p) in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+# -- checkpoints and run folders ---------------------------------------------------------------
+def a2c_payload(optimizer_of=None):
+    """A real A2C checkpoint payload (one Adam step taken, so the optimiser has state)."""
+    import torch
+
+    from collector.env import EnvConfig
+    from models.common import rng_state
+    from models.networks import ActorCritic
+
+    model = ActorCritic()
+    params = (optimizer_of or model).parameters()
+    opt = torch.optim.Adam(params, lr=1e-3)
+    sum(p.sum() for p in (optimizer_of or model).parameters()).backward()
+    opt.step()
+    return {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "step": 80,
+        "update": 1,
+        "rng": rng_state(np.random.default_rng(0)),
+        "obs_shape": [4, 84, 84],
+        "env_config": EnvConfig().to_json(),
+    }
+
+
+def _nan_weights(p):
+    p["model"] = {k: v.clone() for k, v in p["model"].items()}
+    next(iter(p["model"].values()))[0] = float("nan")
+
+
+def _policy_net_shapes(p):
+    from models.networks import PolicyNet
+
+    p["model"] = PolicyNet().state_dict()
+
+
+def _bad_rng(p):
+    import torch
+
+    p["rng"] = {"numpy": p["rng"]["numpy"], "torch": torch.zeros(3)}
+
+
+def _other_optimizer(p):
+    from models.networks import Discriminator
+
+    p["optimizer"] = a2c_payload(optimizer_of=Discriminator())["optimizer"]
+
+
+CHECKPOINT_EDITS = {
+    "other_kinds_shape": (_policy_net_shapes, "belongs to another network|does not fit"),
+    "missing_model": (lambda p: p.pop("model"), "it has no 'model'"),
+    "string_state_dict": (
+        lambda p: p.__setitem__("model", "weights"),
+        "'model' is not a state dict of named tensors",
+    ),
+    "other_optimizer": (_other_optimizer, "it belongs to another network"),
+    "step_text": (lambda p: p.__setitem__("step", "abc"), "'step' is 'abc', not a count"),
+    "damaged_rng": (_bad_rng, "random-number state is damaged"),
+    "nan_weights": (_nan_weights, "holds NaN or infinite weights"),
+}
+
+
+@pytest.mark.parametrize("case", list(CHECKPOINT_EDITS))
+def test_a_damaged_checkpoint_is_one_sentence(tmp_path, case):
+    from collector.errors import InvadersError
+    from models.common import load_checkpoint, save_checkpoint
+    from models.policy import load_policy
+
+    edit, fragment = CHECKPOINT_EDITS[case]
+    payload = a2c_payload()
+    edit(payload)
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, "a2c", payload)
+    before = digest(path)
+    with pytest.raises(InvadersError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
+        load_policy(path)
+        ckpt = load_checkpoint(path, "a2c")  # what train --resume reads
+        from models.common import restore_rng
+
+        restore_rng(np.random.default_rng(), ckpt["rng"])
+    assert digest(path) == before
+
+
+def test_a_checkpoint_whose_zip_crc_fails_is_refused(tmp_path):
+    import zipfile
+
+    from collector.errors import InvadersError
+    from models.common import load_checkpoint, save_checkpoint
+
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, "a2c", a2c_payload())
+    with zipfile.ZipFile(path) as zf:
+        member = max(zf.infolist(), key=lambda i: i.file_size)
+    data = bytearray(path.read_bytes())
+    data[member.header_offset + 200 + member.file_size // 2] ^= 0x01  # inside its stored bytes
+    path.write_bytes(bytes(data))
+    with pytest.raises(InvadersError, match="fails its CRC check"):
+        load_checkpoint(path, "a2c")
+
+
+@pytest.mark.parametrize(
+    "saved, fragment",
+    [
+        ({"steps": 100, "colour": 1}, "settings this version does not know: colour"),
+        ({"learning_rate": "fast"}, "learning_rate is 'fast', not a float"),
+        ({"val_every": 0}, "val_every must be at least 1, not 0"),
+        ({"steps": True}, "steps is True, not an int"),
+    ],
+)
+def test_a_damaged_config_json_is_one_sentence(tmp_path, saved, fragment):
+    from collector.errors import InvadersError
+    from models.bc import BCConfig
+    from models.checkpoint import config_from_saved
+
+    with pytest.raises(InvadersError, match=re.escape(fragment)):
+        config_from_saved(BCConfig, saved, tmp_path / "config.json")
+
+
+def test_a_data_json_without_files_is_one_sentence(tmp_path):
+    from collector.errors import InvadersError
+    from models.common import RunDir
+
+    run = RunDir(tmp_path / "run", resume=False)
+    run.data_path.write_text('{"env_config": "{}"}')
+    with pytest.raises(InvadersError, match="has no list of 'files'"):
+        run.read_data()
+    run.config_path.write_text("[1, 2]")
+    with pytest.raises(InvadersError, match="is not a run config"):
+        run.read_config()
