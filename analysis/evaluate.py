@@ -31,6 +31,7 @@ from analysis import statistics as st
 from analysis.rollout import rollout, safe_name
 from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
+from collector.outputs import writable_folder
 from collector.recording import Recording
 from models.common import file_sha256, format_duration
 from models.data import RecordingDataset, Split
@@ -273,7 +274,7 @@ def evaluate(
                 f"cannot resume: {changed[0]} has changed since the evaluation began"
             )
     else:
-        out.mkdir(parents=True, exist_ok=True)
+        writable_folder(out)
         manifest = {"version": MANIFEST_VERSION, "args": args, "inputs": inputs}
         (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     human = summaries(human_files)

@@ -30,6 +30,7 @@ import torch
 from analysis.rollout import rollout
 from collector.env import ACTION_NAMES
 from collector.errors import InvadersError
+from collector.outputs import check_complete, check_target, writable_folder
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
 from models.networks import discriminator_reward
@@ -416,6 +417,9 @@ def view(
         bp = blueprint(policy is not None, *titles)
         rr.init(APP_ID, spawn=False)
         rrd = save or (str(Path(tmp) / "view.rrd") if screenshot else None)
+        if save:  # rerun reports no write errors: check the target before, the file after
+            check_target(Path(save), overwrite=True)
+            writable_folder(Path(save).parent)
         if rrd:
             rr.save(rrd, default_blueprint=bp)
         elif serve:
@@ -427,6 +431,8 @@ def view(
         if serve:
             _serve_until_interrupted(web_port, grpc_port, steps)
         rr.disconnect()  # flush the .rrd (or the stream) before returning
+        if save:
+            check_complete(Path(save))
         if screenshot:
             save_screenshot(rrd, screenshot, at_step=at_step)
     return steps

@@ -382,16 +382,29 @@ def _version() -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from collector.outputs import reason, silence_stdout, stdout_failed
+
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()
+        return code
     except InvadersError as exc:
         print(f"invaders: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("invaders: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
+    except BrokenPipeError:  # `invaders inspect ... | head`: the reader has what it wanted
+        silence_stdout()
         return 0
+    except OSError as exc:  # the disk or stdout failed under a command: one sentence
+        if exc.filename is None and stdout_failed(exc):
+            silence_stdout()
+            print(f"invaders: error: cannot write standard output: {reason(exc)}", file=sys.stderr)
+        else:
+            where = f"{exc.filename}: " if exc.filename else ""
+            print(f"invaders: error: {where}{reason(exc)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

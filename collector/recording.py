@@ -19,7 +19,7 @@ from collector.reader import (
     episode_summary,
     find_recordings,
 )
-from collector.recovery import check_output_path, finalise, recover, write_hdf5
+from collector.recovery import finalise, recover, write_hdf5
 from collector.writer import FrameRecord, RecordingWriter
 
 __all__ = [
@@ -31,7 +31,6 @@ __all__ = [
     "Recording",
     "RecordingWriter",
     "agent_step_rewards",
-    "check_output_path",
     "episode_name",
     "episode_summary",
     "finalise",

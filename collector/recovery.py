@@ -25,6 +25,7 @@ from collector.journal import (
     locked_journal,
     read_journal,
 )
+from collector.outputs import check_target
 from collector.reader import EPISODES, H5_ERRORS, Recording, agent_step_rewards, episode_name
 from collector.schema import CHUNK_FRAMES, COLUMNS, FRAME_COMPRESSION_LEVEL, RESET_FRAME
 
@@ -99,19 +100,10 @@ def write_hdf5(contents: JournalContents, out: Path, how: str) -> None:
         f.attrs["episode_count"] = len(contents.episodes)
 
 
-def check_output_path(out: Path, *, overwrite: bool) -> None:
-    """Refuse an ``out`` that exists unless ``overwrite``, and one that is not a regular file
-    (a folder, a device, a pipe) even then."""
-    if out.is_symlink() or (out.exists() and not out.is_file()):
-        raise InvadersError(f"{out} exists and is not a regular file; not replacing it")
-    if out.exists() and not overwrite:
-        raise InvadersError(f"{out} already exists; pass --overwrite to replace it")
-
-
 def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalContents:
     """Build ``out`` from ``journal`` atomically and check it opens; then delete the journal,
     or, if anything in it was skipped, keep it as ``out + ".damaged-journal"``."""
-    check_output_path(out, overwrite=overwrite)
+    check_target(out, overwrite=overwrite)
     contents = read_journal(journal)
     tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
     try:
@@ -119,7 +111,7 @@ def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalC
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         Recording(tmp, shown_as=out).close()  # what we wrote must read back
-        check_output_path(out, overwrite=overwrite)
+        check_target(out, overwrite=overwrite)
         os.replace(tmp, out)
         _fsync_dir(out.parent)
     except H5_ERRORS as exc:

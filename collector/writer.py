@@ -19,6 +19,7 @@ import numpy as np
 from collector.env import ACTION_NAMES, SCREEN_SHAPE, EnvConfig, screen_hash
 from collector.errors import InvadersError
 from collector.journal import BEGIN, DISCARD, END, JournalWriter, journal_path
+from collector.outputs import check_target, writable_folder
 from collector.recovery import finalise, remove_orphan_tmp
 from collector.schema import CHECKPOINT_EVERY, CHUNK_FRAMES, COLUMNS
 
@@ -87,16 +88,8 @@ class RecordingWriter:
         self.path = Path(path)
         if self.path.is_dir():
             raise InvadersError(f"{self.path} is a folder, not a file name")
-        if self.path.exists() and not self.path.is_file():
-            raise InvadersError(f"{self.path} exists and is not a regular file; not replacing it")
-        if self.path.exists() and not overwrite:
-            raise InvadersError(f"{self.path} already exists; pass --overwrite to replace it")
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise InvadersError(
-                f"cannot create the folder {self.path.parent}: {exc.strerror}"
-            ) from None
+        check_target(self.path, overwrite=overwrite)
+        writable_folder(self.path.parent)
         self.header = dict(header)
         self.config = EnvConfig.from_json(str(header["env_config"]))
         self.store_frames = store_frames

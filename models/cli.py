@@ -167,12 +167,21 @@ def _dataset(args: argparse.Namespace, run):
 def cmd_train(args: argparse.Namespace) -> int:
     import torch  # noqa: F401  (after models/__init__ set the OpenMP policy)
 
-    from models import a2c, bc, discriminator, gail
     from models.common import RunDir, resolve_device
 
     device = resolve_device(args.device)
     config_cls = _configs()[args.algorithm]
     run = RunDir(args.out, resume=args.resume, overwrite=args.overwrite)
+    try:
+        return _train(args, run, config_cls, device)
+    except InvadersError:
+        run.remove_if_empty()  # a refused run leaves no empty folder behind
+        raise
+
+
+def _train(args: argparse.Namespace, run, config_cls, device) -> int:
+    from models import a2c, bc, discriminator, gail
+
     cfg = _build_config(args, run, config_cls)
     try:
         if args.algorithm == "a2c":

@@ -7,7 +7,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -19,6 +18,7 @@ import numpy as np
 import torch
 
 from collector.errors import InvadersError
+from collector.outputs import atomic_write, writable_folder
 from models.checkpoint import check_checkpoint, check_data_json, check_run_config, check_zip
 
 CHECKPOINT_FORMAT = "invaders-lab checkpoint"
@@ -44,11 +44,7 @@ def save_checkpoint(path: Path, kind: str, payload: dict[str, Any]) -> None:
     loaded with ``torch.load(weights_only=True)``.
     """
     data = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": kind, **payload}
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(data, tmp)
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: torch.save(data, tmp))
 
 
 def load_checkpoint(
@@ -158,12 +154,18 @@ class RunDir:
                 f"{self.path} already holds a run; pass --resume to continue it or "
                 "--overwrite to start again"
             )
-        self.path.mkdir(parents=True, exist_ok=True)
+        self.created = not self.path.exists()
+        writable_folder(self.path)
         if overwrite and not resume:
             for p in (self.config_path, self.metrics_path, self.checkpoint, self.data_path):
                 p.unlink(missing_ok=True)
         self._writer = None
         self._fields: list[str] | None = None
+
+    def remove_if_empty(self) -> None:
+        """Remove the folder this run created if nothing was written in it (a refused run)."""
+        if self.created and self.path.is_dir() and not any(self.path.iterdir()):
+            self.path.rmdir()
 
     def write_config(self, kind: str, config: Any, extra: dict[str, Any] | None = None) -> None:
         body = {"kind": kind, "config": dataclasses.asdict(config), **(extra or {})}

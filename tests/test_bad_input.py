@@ -367,3 +367,74 @@ def test_a_data_json_without_files_is_one_sentence(tmp_path):
     run.config_path.write_text("[1, 2]")
     with pytest.raises(InvadersError, match="is not a run config"):
         run.read_config()
+
+
+# -- outputs ------------------------------------------------------------------------------------
+def test_an_output_that_is_not_a_regular_file_is_refused_even_with_overwrite(tmp_path):
+    import os
+
+    result = run_cli("scripted", "random", "--out", os.devnull, "--overwrite", "--max-frames", "50")
+    assert result.returncode == 2, result.stderr
+    assert "is not a regular file" in result.stderr and len(result.stderr.splitlines()) == 1
+    assert not os.path.isfile(os.devnull)  # still the device
+    (tmp_path / "d.h5").mkdir()
+    result = run_cli("scripted", "random", "--out", str(tmp_path / "d.h5"), "--overwrite")
+    assert result.returncode == 2 and "is a folder" in result.stderr
+
+
+@pytest.mark.parametrize("argv", [["inspect", "--json"], ["replay"]])
+def test_a_failing_stdout_is_one_sentence(recording_path, argv):
+    import os
+    import subprocess
+    import sys
+
+    with open("/dev/full", "w") as full:
+        result = subprocess.run(
+            [sys.executable, "-m", "collector.cli", argv[0], str(recording_path), *argv[1:]],
+            stdout=full,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PYTHONWARNINGS": "ignore"},
+            timeout=120,
+        )
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip() == (
+        "invaders: error: cannot write standard output: No space left on device"
+    )
+
+
+def test_an_unwritable_folder_is_one_sentence_and_a_refused_run_leaves_no_folder(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    for argv in (
+        ["scripted", "random", "--out", str(blocker / "x.h5")],
+        ["train", "a2c", "--out", str(blocker / "run"), "--steps", "80"],
+    ):
+        result = run_cli(*argv)
+        assert result.returncode == 2, result.stderr
+        assert re.search("cannot create the folder|exists and is not a folder", result.stderr)
+        assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+    (tmp_path / "empty").mkdir()
+    run = tmp_path / "new-run"
+    result = run_cli("train", "bc", "--data", str(tmp_path / "empty"), "--out", str(run))
+    assert result.returncode == 2 and "holds no recordings" in result.stderr
+    assert not run.exists()
+
+
+def test_a_full_disk_leaves_no_temporary_file_and_the_old_file_intact(tmp_path):
+    import errno
+
+    from collector.errors import InvadersError
+    from collector.outputs import atomic_write
+
+    target = tmp_path / "checkpoint.pt"
+    target.write_bytes(b"the last good checkpoint")
+
+    def fill_disk(tmp):
+        tmp.write_bytes(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(InvadersError, match=r"cannot write .*checkpoint.pt: No space left"):
+        atomic_write(target, fill_disk)
+    assert target.read_bytes() == b"the last good checkpoint"
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
