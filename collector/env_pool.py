@@ -18,6 +18,7 @@ import contextlib
 import multiprocessing as mp
 import os
 import signal
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +28,9 @@ from collector.env import EnvConfig, make_agent_env
 from collector.errors import InvadersError
 from collector.recorder import FrameRecording
 from collector.recording import RecordingWriter
+
+#: How long shutdown waits for a worker's answer, then for it to exit, before killing it.
+SHUTDOWN_WAIT_S = 10.0
 
 
 @dataclass
@@ -128,35 +132,47 @@ class RecordedEnvs:
 
 
 def _worker(conn) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the caller handles Ctrl-C and discards
+    """Serve the caller's calls; quiet however it ends (a Ctrl-C, the caller gone)."""
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the caller handles Ctrl-C and discards
+        _serve(conn)
+    except (KeyboardInterrupt, BrokenPipeError, ConnectionResetError, EOFError):
+        pass  # the caller is gone or stopping; its shutdown decides what stays on disk
+    finally:
+        with contextlib.suppress(OSError):
+            conn.close()
+
+
+def _serve(conn) -> None:
     envs: RecordedEnvs | None = None
-    while True:
-        try:
-            cmd, arg = conn.recv()
-        except EOFError:  # the caller is gone: leave nothing half-written
-            if envs is not None:
-                envs.discard()
-            return
-        try:
-            if cmd == "open":
-                envs = RecordedEnvs(**arg)
-                result = None
-            elif cmd == "reset":
-                result = envs.reset(arg)
-            elif cmd == "step":
-                result = envs.step(arg)
-            elif cmd in ("close", "discard", "keep_finished"):
-                result = getattr(envs, cmd)() if envs is not None else None
-                envs = None
-            elif cmd == "quit":
-                conn.send(("ok", None))
-                return
-            else:
-                raise ValueError(f"unknown command {cmd!r}")
+    try:
+        while True:
+            cmd, arg = conn.recv()  # EOFError: the caller is gone
+            try:
+                if cmd == "open":
+                    envs = RecordedEnvs(**arg)
+                    result = None
+                elif cmd == "reset":
+                    result = envs.reset(arg)
+                elif cmd == "step":
+                    result = envs.step(arg)
+                elif cmd in ("close", "discard", "keep_finished"):
+                    result = getattr(envs, cmd)() if envs is not None else None
+                    envs = None
+                elif cmd == "quit":
+                    conn.send(("ok", None))
+                    return
+                else:
+                    raise ValueError(f"unknown command {cmd!r}")
+            except Exception as exc:  # report it with its traceback; the caller raises it
+                kind = "invaders" if isinstance(exc, InvadersError) else type(exc).__name__
+                conn.send(("error", (kind, str(exc), traceback.format_exc())))
+                continue
             conn.send(("ok", result))
-        except BaseException as exc:  # report it; the caller raises it
-            kind = "invaders" if isinstance(exc, InvadersError) else type(exc).__name__
-            conn.send(("error", (kind, str(exc))))
+    except BaseException:
+        if envs is not None:  # leave nothing half-written
+            envs.discard()
+        raise
 
 
 class EnvWorkers:
@@ -208,15 +224,20 @@ class EnvWorkers:
             try:
                 status, value = self.conns[w].recv()
                 self.unread[w] -= 1
-            except EOFError:
-                status, value = "error", ("RuntimeError", f"env worker {w} died")
+            except (EOFError, OSError):
+                status, value = "error", ("RuntimeError", f"env worker {w} died", "")
             if status == "ok":
                 results[w] = value
             elif error is None:
                 error = value
         if error is not None:
-            kind, message = error
-            raise InvadersError(message) if kind == "invaders" else RuntimeError(message)
+            kind, message, trace = error
+            if kind == "invaders":
+                raise InvadersError(message)
+            # a bug in the worker: its own traceback says where
+            raise RuntimeError(
+                f"env worker failed: {kind}: {message}\n--- in the worker ---\n{trace}"
+            )
         return results
 
     def open(
@@ -231,20 +252,21 @@ class EnvWorkers:
         return PooledEnvs(self, config, paths, header, store_frames, overwrite)
 
     def shutdown(self) -> None:
+        """Ask every worker to quit, wait (bounded) for each, then kill any still there."""
         for w, conn in enumerate(self.conns):
-            try:
-                while self.unread[w]:
+            with contextlib.suppress(OSError, EOFError):
+                while self.unread[w] and conn.poll(SHUTDOWN_WAIT_S):
                     conn.recv()
                     self.unread[w] -= 1
                 conn.send(("quit", None))
-                conn.recv()
-            except (OSError, EOFError):
-                pass
+                if conn.poll(SHUTDOWN_WAIT_S):
+                    conn.recv()
             conn.close()
         for proc in self.procs:
-            proc.join(timeout=10)
+            proc.join(timeout=SHUTDOWN_WAIT_S)
             if proc.is_alive():
                 proc.kill()
+                proc.join()
         self.conns, self.procs = [], []
 
 

@@ -438,3 +438,18 @@ def test_a_full_disk_leaves_no_temporary_file_and_the_old_file_intact(tmp_path):
         atomic_write(target, fill_disk)
     assert target.read_bytes() == b"the last good checkpoint"
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
+
+
+def test_a_worker_error_carries_the_workers_traceback_and_shutdown_is_quiet():
+    from collector.env_pool import EnvWorkers
+
+    pool = EnvWorkers(1)
+    procs = list(pool.procs)
+    with pytest.raises(RuntimeError) as info:
+        pool._call({0: ("step", {0: 1})})  # before any envs are open: a bug in the caller
+    text = str(info.value)
+    assert "env worker failed: AttributeError" in text
+    assert "--- in the worker ---" in text and "Traceback" in text and "_serve" in text
+    pool._call({0: ("close", None)})  # the worker still answers
+    pool.shutdown()
+    assert all(not p.is_alive() and p.exitcode == 0 for p in procs)
