@@ -9,8 +9,8 @@ read, and every episode is replayed with ``check_frames=True``. The outcome is o
 * ``clean error``: :class:`InvadersError` (one sentence) was raised;
 * ``detected``: the replay reported a divergence or unreadable frames;
 * ``accepted``: everything worked and what was read equals the undamaged file;
-* ``undetectable``: everything worked; what differs is only free text nothing derives from
-  (player, created, versions) or a game seed the replay proves irrelevant (:data:`UNDETECTABLE`);
+* ``undetectable``: everything worked; what differs is only metadata nothing reads (player,
+  created, versions) or a game seed the replay proves irrelevant (:data:`UNDETECTABLE`);
 * ``wrongly accepted``: everything worked but what was read differs from the undamaged file;
 * ``traceback``: any other exception (a bug).
 """
@@ -132,10 +132,12 @@ def _changes(a, b, where: str = "") -> list[str]:
     return [where or "?"]
 
 
-#: What no check can see: free text that nothing derives from, and the game seed, which
+#: What no check can see: root attributes that nothing reads (player, created, versions, or
+#: such a key's name), the episode's start time, and the game seed, which
 #: Space Invaders without sticky actions ignores (a replay with another seed is identical).
 UNDETECTABLE = re.compile(
-    r"^(/metadata/(player|created|invaders_version|ale_py_version|gymnasium_version)"
+    r"^(/metadata/(?!(env_config|format|schema_version|source|has_frames|episode_count|rom_md5)$)"
+    r"[^/]+"
     r"|/episodes\[\d+\]/(attrs|summary)/(seed|started|player))$"
 )
 
@@ -147,6 +149,40 @@ def _flip(path: Path, rng: np.random.Generator) -> None:
     data = bytearray(path.read_bytes())
     for _ in range(int(rng.integers(1, 4))):
         i = int(rng.integers(0, len(data)))
+        data[i] ^= 1 << int(rng.integers(0, 8))
+    path.write_bytes(bytes(data))
+
+
+def _raw_data_ranges(path: Path) -> list[tuple[int, int]]:
+    """Byte ranges of dataset contents (chunks, contiguous data); the rest is HDF5 metadata."""
+    spans: list[tuple[int, int]] = []
+
+    def visit(_name, obj):
+        if not isinstance(obj, h5py.Dataset):
+            return
+        if obj.chunks is None:
+            off = obj.id.get_offset()
+            if off is not None:
+                spans.append((off, off + obj.id.get_storage_size()))
+            return
+        for i in range(obj.id.get_num_chunks()):
+            info = obj.id.get_chunk_info(i)
+            spans.append((info.byte_offset, info.byte_offset + info.size))
+
+    with h5py.File(path, "r") as f:
+        f.visititems(visit)
+    return sorted(spans)
+
+
+def _metadata_flip(path: Path, rng: np.random.Generator) -> None:
+    spans = _raw_data_ranges(path)
+    data = bytearray(path.read_bytes())
+    raw = np.zeros(len(data), dtype=bool)
+    for a, b in spans:
+        raw[a:b] = True
+    meta = np.flatnonzero(~raw)
+    for _ in range(int(rng.integers(1, 4))):
+        i = int(meta[int(rng.integers(0, len(meta)))])
         data[i] ^= 1 << int(rng.integers(0, 8))
     path.write_bytes(bytes(data))
 
@@ -302,6 +338,7 @@ def _huge_dims(path: Path, rng: np.random.Generator) -> None:
 
 DAMAGE: dict[str, Callable[[Path, np.random.Generator], None]] = {
     "byte flips": _flip,
+    "metadata byte flips": _metadata_flip,
     "truncation": _truncate,
     "zeroed block": _zero,
     "dtype edit": _dtype_edit,
