@@ -616,7 +616,9 @@ def read_journal(path: Path) -> JournalContents:
         except (_Bad, ValueError) as exc:
             unused(off, kind, len(payload), str(exc).removeprefix(f"{KIND_NAMES[kind]} "))
     if header is None:
-        raise InvadersError(f"{path} is too damaged to recover: its session header is missing")
+        bad = [s.why for s in skipped if s.why.startswith("session record")]
+        why = f" ({bad[0].removeprefix('session record ')})" if bad else ""
+        raise InvadersError(f"{path} is too damaged to recover: its session header is missing{why}")
     for ep in episodes:
         if ep.cut:
             ep.end = None

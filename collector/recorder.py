@@ -10,6 +10,7 @@ import numpy as np
 from collector.env import RAM_SIZE, EnvConfig, FrameStepper
 from collector.errors import InvadersError
 from collector.recording import FrameRecord, RecordingWriter
+from collector.schema import check_seed
 
 
 class EpisodeRecorder:
@@ -24,7 +25,7 @@ class EpisodeRecorder:
     def begin(self, seed: int, **attrs: object) -> int:
         """Reset the game with ``seed`` and open an episode; returns its index in the file."""
         s = self.stepper
-        s.reset(seed)
+        s.reset(check_seed(seed))
         self.frames = 0
         self.score = 0
         return self.writer.begin_episode(seed, s.lives, s.ram, s.screen(), **attrs)
@@ -71,6 +72,7 @@ class FrameRecording(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options=None):
         if seed is None:
             raise InvadersError("a recorded episode needs an explicit reset seed")
+        check_seed(seed)
         if self.open:
             self.writer.discard_episode()
         obs, info = self.env.reset(seed=seed, options=options)

@@ -27,6 +27,16 @@ CHECKPOINT_EVERY = 60
 FRAME_COMPRESSION_LEVEL = 4
 #: Frame index that stands for the screen right after reset in ``checkpoint_frames``.
 RESET_FRAME = -1
+#: Game seeds are integers in ``[0, MAX_SEED)`` (what gymnasium accepts and HDF5 stores).
+MAX_SEED = 2**63
+
+
+def check_seed(seed: object, what: str = "seed") -> int:
+    """``seed`` as an int, or one sentence saying why it cannot be a game seed."""
+    if not isinstance(seed, int | np.integer) or isinstance(seed, bool) or not 0 <= seed < MAX_SEED:
+        raise InvadersError(f"the {what} must be an integer from 0 to 2^63 - 1, not {seed!r}")
+    return int(seed)
+
 
 #: Per-frame datasets of an episode other than ``frames``: name -> (dtype, trailing shape).
 COLUMNS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {

@@ -20,7 +20,7 @@ from collector.env import ACTION_NAMES, FIRE, LEFT, NOOP, RIGHT, EnvConfig
 from collector.errors import InvadersError
 from collector.recorder import EpisodeRecorder, Pacer
 from collector.recording import RecordingWriter
-from collector.schema import make_header
+from collector.schema import check_seed, make_header
 
 #: RAM address of the player's ship x position (35 at spawn, 35..117).
 RAM_PLAYER_X = 28
@@ -167,6 +167,8 @@ def record_scripted(
         raise InvadersError(f"--episodes must be at least 1, not {episodes}")
     if fps is not None and fps <= 0:
         raise InvadersError(f"--fps must be positive, not {fps}")
+    check_seed(seed, "--seed")
+    check_seed(seed + episodes - 1, "last episode's seed (--seed + --episodes - 1)")
     config = config or EnvConfig()
     policy = make_policy(policy_name, epsilon)
     header = make_header(config, f"scripted:{policy.name}", player=policy.name)

@@ -21,7 +21,7 @@ from collector.errors import InvadersError
 from collector.journal import BEGIN, DISCARD, END, JournalWriter, journal_path
 from collector.outputs import check_target, writable_folder
 from collector.recovery import finalise, remove_orphan_tmp
-from collector.schema import CHECKPOINT_EVERY, CHUNK_FRAMES, COLUMNS
+from collector.schema import CHECKPOINT_EVERY, CHUNK_FRAMES, COLUMNS, check_seed
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,6 +91,7 @@ class RecordingWriter:
         check_target(self.path, overwrite=overwrite)
         writable_folder(self.path.parent)
         self.header = dict(header)
+        _check_attrs(self.header, "the recording header")
         self.config = EnvConfig.from_json(str(header["env_config"]))
         self.store_frames = store_frames
         self.header["has_frames"] = store_frames
@@ -127,6 +128,8 @@ class RecordingWriter:
         """Start an episode; returns its index in the file. Extra ``attrs`` are stored too."""
         if self._open:
             raise RuntimeError("begin_episode called twice without end_episode")
+        check_seed(seed)
+        _check_attrs(attrs, "the episode attributes")
         self._open = True
         self._n = 0
         self._score = 0
@@ -169,6 +172,7 @@ class RecordingWriter:
         """Close the episode (the journal thread fsyncs it at once). Extra ``attrs`` are stored."""
         if not self._open:
             raise RuntimeError("end_episode without begin_episode")
+        _check_attrs(attrs, "the episode attributes")
         last = self._n - 1
         if last >= 0 and not any(i == last for i, _ in self._checkpoints):
             self._checkpoints.append((last, screen_hash(final_screen)))
@@ -254,6 +258,17 @@ class RecordingWriter:
         frames = None if self._frames is None else self._frames[:n]
         self._journal.put_block(self._block_start, cols, self._checkpoints, frames)
         self._new_buffers()
+
+
+def _check_attrs(attrs: dict[str, object], what: str) -> None:
+    """Header and episode attributes become HDF5 attributes: text, booleans, finite-size
+    numbers only."""
+    for key, value in attrs.items():
+        ok = isinstance(value, str | bool | float | np.floating | np.bool_) or (
+            isinstance(value, int | np.integer) and -(2**63) <= value < 2**63
+        )
+        if not ok:
+            raise InvadersError(f"{what} field {key!r} is {value!r:.60}, not a number or text")
 
 
 def check_block(columns: dict[str, np.ndarray], start: int) -> dict[str, np.ndarray]:

@@ -80,6 +80,10 @@ def make_case(name, tmp_path, recording_path):
         field, value, fragment = CONFIG_EDITS[name]
         copy_with(recording_path, p, lambda f: set_config(f, field, value))
         return ["inspect", str(p)], fragment, [p]
+    if name in ("negative_seed_flag", "huge_seed_flag"):
+        seed = "-1" if name == "negative_seed_flag" else str(10**20)
+        argv = ["scripted", "random", "--seed", seed, "--out", str(p), "--max-frames", "50"]
+        return argv, "--seed must be an integer from 0 to 2^63 - 1", []
     if name == "bad_epsilon":
         return (
             ["scripted", "random", "--epsilon", "2", "--out", str(p)],
@@ -172,6 +176,8 @@ CASES = [
     "journal_given",
     "not_a_journal",
     "bad_epsilon",
+    "negative_seed_flag",
+    "huge_seed_flag",
 ]
 
 
@@ -186,6 +192,7 @@ def test_bad_input_is_one_sentence_and_harmless(case, tmp_path, recording_path):
     assert lines[0].startswith("invaders: error: ") and fragment in lines[0], lines[0]
     assert "Traceback" not in result.stderr + result.stdout
     assert {f: digest(f) for f in files} == before
+    assert case != "negative_seed_flag" or not (tmp_path / "input.h5").exists()
     assert not (tmp_path / "input.h5.journal").exists() or case in (
         "recover_over_existing",
         "journal_given",
