@@ -172,19 +172,11 @@ class RunDir:
         self.config_path.write_text(json.dumps(body, indent=2) + "\n")
 
     def read_config(self) -> dict[str, Any]:
-        try:
-            saved = json.loads(self.config_path.read_text())
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InvadersError(f"cannot read {self.config_path} ({exc})") from None
-        return check_run_config(saved, self.config_path)
+        return check_run_config(_read_json(self.config_path), self.config_path)
 
     def read_data(self) -> dict[str, Any]:
         """``data.json``: the recordings (path, sha256) and env config the run trained on."""
-        try:
-            saved = json.loads(self.data_path.read_text())
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InvadersError(f"cannot read {self.data_path} ({exc})") from None
-        return check_data_json(saved, self.data_path)
+        return check_data_json(_read_json(self.data_path), self.data_path)
 
     def log(self, row: dict[str, Any]) -> None:
         """Append one row to ``metrics.csv`` (columns fixed by the first row)."""
@@ -220,6 +212,13 @@ class RunDir:
         if self._writer is not None:
             self._writer[0].close()
             self._writer = None
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InvadersError(f"cannot read {path} ({exc})") from None
 
 
 def _fmt(v: Any) -> Any:

@@ -267,6 +267,18 @@ def _length_edit(path: Path, rng: np.random.Generator) -> None:
         _replace(g, name, new)
 
 
+#: (text in the env_config JSON, what it becomes)
+CONFIG_EDITS = [
+    ('"frame_skip": 4', '"frame_skip": "4"'),
+    ('"alien_reward": 1.0', '"alien_reward": "x"'),
+    ('"alien_reward": 1.0', '"alien_reward": 2.0'),
+    ('"max_episode_frames": 200', '"max_episode_frames": 1e30'),
+    ('"noop_max": 0', '"noop_max": -1'),
+    ('"screen_size": 84', '"screen_size": 1000000000'),
+    ('"decision_interval": 4', '"decision_interval": 2'),
+]
+
+
 def _attr_edit(path: Path, rng: np.random.Generator) -> None:
     with h5py.File(path, "r+") as f:
         g = _pick_episode(f, rng)
@@ -284,26 +296,9 @@ def _attr_edit(path: Path, rng: np.random.Generator) -> None:
             lambda: g.attrs.__setitem__("reset_lives", 9),
             lambda: g.attrs.__setitem__("terminated", not bool(g.attrs["terminated"])),
             lambda: g.attrs.__delitem__("complete"),
-            lambda: f.attrs.__setitem__(
-                "env_config", cfg.replace('"frame_skip": 4', '"frame_skip": "4"')
-            ),
-            lambda: f.attrs.__setitem__(
-                "env_config", cfg.replace('"alien_reward": 1.0', '"alien_reward": "x"')
-            ),
-            lambda: f.attrs.__setitem__(
-                "env_config", cfg.replace('"alien_reward": 1.0', '"alien_reward": 2.0')
-            ),
-            lambda: f.attrs.__setitem__(
-                "env_config", cfg.replace('"max_episode_frames": 200', '"max_episode_frames": 1e30')
-            ),
-            lambda: f.attrs.__setitem__(
-                "env_config", cfg.replace('"noop_max": 0', '"noop_max": -1')
-            ),
-            lambda: f.attrs.__setitem__(
-                "env_config", cfg.replace('"screen_size": 84', '"screen_size": 1000000000')
-            ),
-            lambda: f.attrs.__setitem__(
-                "env_config", cfg.replace('"decision_interval": 4', '"decision_interval": 2')
+            *(
+                lambda old=old, new=new: f.attrs.__setitem__("env_config", cfg.replace(old, new))
+                for old, new in CONFIG_EDITS
             ),
             lambda: f.attrs.__setitem__("env_config", "{not json"),
             lambda: f.attrs.__setitem__("env_config", np.array([1, 2])),
