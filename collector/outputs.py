@@ -55,15 +55,21 @@ def writable_folder(folder: Path) -> Path:
     return folder
 
 
-def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` for a temporary file beside ``path``, fsync it and rename it into
-    place. A failure (full disk, read-only folder) removes the temporary file and is one
-    sentence; ``path`` is then as it was."""
+def atomic_write(
+    path: Path, write: Callable[[Path], object], check: Callable[[Path], object] | None = None
+) -> None:
+    """Call ``write(tmp)`` for a temporary file beside ``path``, fsync it, ``check(tmp)`` it if
+    given, and rename it into place (never over something that is not a regular file). A
+    failure (full disk, read-only folder) removes the temporary file and is one sentence;
+    ``path`` is then as it was."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         write(tmp)
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+        if check is not None:
+            check(tmp)
+        check_target(path, overwrite=True)
         os.replace(tmp, path)
     except (OSError, RuntimeError) as exc:
         raise InvadersError(f"cannot write {path}: {reason(exc)}") from None

@@ -65,17 +65,20 @@ def h5_error(path: os.PathLike | str, what: str, exc: BaseException) -> Invaders
 def agent_step_rewards(
     rewards: np.ndarray, lives: np.ndarray, reset_lives: int, config: EnvConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Group per-frame rewards into agent steps of ``decision_interval`` frames.
+    """Group per-frame rewards into agent steps of ``frame_skip`` frames.
 
     Args:
         rewards: raw game reward per frame, shape ``(N,)``.
-        lives: lives after each frame, shape ``(N,)``.
+        lives: lives after each frame, shape ``(N,)``, or ``None`` where unknown (imported
+            frames-only episodes: their shaped reward has no life-loss term).
         reset_lives: lives right after reset.
     Returns:
-        ``(raw, shaped)``, each shape ``(ceil(N / decision_interval),)``: the game reward summed
+        ``(raw, shaped)``, each shape ``(ceil(N / frame_skip),)``: the game reward summed
         over each step and the thesis B.1 shaped reward of each step (:func:`shaped_rewards`).
     """
-    k = config.decision_interval
+    k = config.frame_skip  # equal to decision_interval in the project's own recordings
+    if lives is None:
+        lives = np.full(len(rewards), reset_lives, dtype=np.int64)
     n = len(rewards)
     starts = np.arange(0, n, k)
     raw = np.add.reduceat(np.asarray(rewards, dtype=np.int64), starts) if n else np.zeros(0)
@@ -123,7 +126,7 @@ class FrameArray(Sequence):
 
 @dataclass(frozen=True)
 class AgentSteps:
-    """An episode seen at the agent's timescale (``T = ceil(N / decision_interval)`` steps)."""
+    """An episode seen at the agent's timescale (``T = ceil(N / frame_skip)`` steps)."""
 
     actions: np.ndarray  # uint8 (T,): the action of each step
     raw_rewards: np.ndarray  # int64 (T,): game reward summed over the step
@@ -145,6 +148,8 @@ def _scalar(attrs, name: str, kinds: str, where: str):
     return out
 
 
+#: What a frames-only episode (``replayable = False``) may lack.
+_EMULATOR_STATE = ("ram", "lives", "reset_ram")
 _KIND_WORDS = {"iu": "integer", "iub": "integer", "b": "boolean", "iuf": "number", "f": "number"}
 _BOOL = "b"
 _INT = "iu"
@@ -178,6 +183,7 @@ class Episode:
         self.truncated = _scalar(a, "truncated", _BOOL + _INT, w) in (True, 1)
         self.complete = _scalar(a, "complete", _BOOL + _INT, w) in (True, 1)
         self.reset_lives = _scalar(a, "reset_lives", _INT, w)
+        self._init_frames_only(a)
         cfg = recording.env_config
         if not 0 <= self.seed < 2**63:
             raise InvadersError(f"{w} has seed {self.seed}, outside [0, 2^63)")
@@ -186,7 +192,7 @@ class Episode:
                 f"{w} claims {self.length} frames; its env config allows at most "
                 f"{cfg.max_episode_frames}"
             )
-        if self.agent_steps != -(-self.length // cfg.decision_interval):
+        if self.agent_steps != -(-self.length // cfg.frame_skip):
             raise InvadersError(
                 f"{w} claims {self.agent_steps} agent steps for {self.length} frames"
             )
@@ -194,13 +200,19 @@ class Episode:
             raise InvadersError(f"{w} has reset_lives {self.reset_lives}, outside 0-255")
         self.attrs = {k: _plain(v) for k, v in a.items()}
         self._cache: dict[str, np.ndarray] = {}
+        # A frames-only import (schema 1.1) has no emulator state: no ram, lives or reset_ram.
+        optional = () if self.replayable else _EMULATOR_STATE
         for column, (dtype, shape) in COLUMNS.items():
-            self._check_dataset(column, dtype, (self.length, *shape))
+            if column not in optional or column in group:
+                self._check_dataset(column, dtype, (self.length, *shape))
         k = self._check_dataset("checkpoint_frames", np.dtype("<i4"), None).shape
         if len(k) != 1:
             raise InvadersError(f"{w}: 'checkpoint_frames' is not one-dimensional")
         self._check_dataset("checkpoint_hashes", np.dtype("u1"), (k[0], _HASH_BYTES))
-        self._check_dataset("reset_ram", np.dtype("u1"), (RAM_SIZE,))
+        if "reset_ram" not in optional or "reset_ram" in group:
+            self._check_dataset("reset_ram", np.dtype("u1"), (RAM_SIZE,))
+        if "reset_frame" in group:
+            self._check_dataset("reset_frame", np.dtype("u1"), SCREEN_SHAPE)
         if "frames" in group:
             self._check_dataset("frames", np.dtype("u1"), (self.length, *SCREEN_SHAPE))
         elif recording.has_frames:
@@ -261,7 +273,14 @@ class Episode:
         return arr
 
     keys = property(lambda self: self._array("keys"), doc="uint8 ``(N,)`` held-keys bitmask.")
-    lives = property(lambda self: self._array("lives"), doc="uint8 ``(N,)`` lives after the frame.")
+
+    @property
+    def lives(self) -> np.ndarray | None:
+        """uint8 ``(N,)`` lives after the frame; ``None`` in a frames-only episode without them."""
+        if not self.replayable and "lives" not in self._g:
+            return None
+        return self._array("lives")
+
     frame_number = property(lambda self: self._array("frame_number"), doc="int32 ``(N,)``.")
     ram = property(lambda self: self._array("ram"), doc="uint8 ``(N, 128)`` RAM after the frame.")
     reset_ram = property(lambda self: self._array("reset_ram"), doc="uint8 ``(128,)``.")
@@ -319,27 +338,39 @@ class Episode:
         return None
 
     def agent_view(self) -> AgentSteps:
-        """The episode at the agent's timescale, from the recorded frames alone."""
+        """The episode at the agent's timescale (steps of ``frame_skip`` frames; a step's action
+        is the one applied on its first frame), from the recorded per-frame data alone."""
         cfg = self.recording.env_config
-        k = cfg.decision_interval
+        k = cfg.frame_skip
         raw, shaped = agent_step_rewards(self.rewards, self.lives, self.reset_lives, cfg)
         dones = np.zeros(len(raw), dtype=bool)
         if self.terminated and len(dones):
             dones[-1] = True
         return AgentSteps(self.actions[::k].copy(), raw, shaped, dones)
 
-    def agent_observations(self) -> Iterator[np.ndarray]:
+    def agent_observations(self, *, final: bool = False) -> Iterator[np.ndarray]:
         """Re-simulate the episode through :func:`make_agent_env` and yield the observation
-        *before* each agent step: uint8 ``(frame_stack, 84, 84)``, ``agent_steps`` of them.
+        *before* each agent step: uint8 ``(frame_stack, 84, 84)``, ``agent_steps`` of them
+        (with ``final``, then the observation after the last step).
 
         The observations come from the same code an agent sees, never a second preprocessing.
+        Where the emulator cannot rebuild them (a frames-only episode, or actions that change
+        inside an agent step), they are derived from the stored frames through the same
+        wrappers (:mod:`collector.frames_view`).
         """
         cfg = self.recording.env_config
-        if cfg.decision_interval != cfg.frame_skip:
+        emulatable = self.replayable and self.actions_held_per_step()
+        if not emulatable and self.has_frames:
+            from collector.frames_view import frames_agent_observations
+
+            yield from frames_agent_observations(self.reset_frame(), self.frames, cfg, final=final)
+            return
+        if not emulatable:
             raise InvadersError(
-                f"{self.recording.path} was recorded with decision interval "
-                f"{cfg.decision_interval} but the agent repeats actions {cfg.frame_skip} frames: "
-                "no agent view exists"
+                f"{self.recording.path} episode {self.name} changes action inside agent steps "
+                f"of {cfg.frame_skip} frames and has no frames: no agent view exists"
+                if self.replayable
+                else f"{self.recording.path} episode {self.name} is frames-only without frames"
             )
         self.recording.check_rom()
         env = make_agent_env(cfg)
@@ -350,8 +381,61 @@ class Episode:
                 obs, _r, term, trunc, _ = env.step(int(a))
                 if term or trunc:
                     break
+            if final:
+                yield obs
         finally:
             env.close()
+
+    # -- schema 1.1: imported, frames-only episodes (README "Recording format", minor 1) ----------
+    def _init_frames_only(self, a: h5py.AttributeManager) -> None:
+        #: False for an episode that the emulator cannot re-simulate (its frames are the truth).
+        self.replayable = True
+        if "replayable" in a:
+            self.replayable = _scalar(a, "replayable", _BOOL + _INT, self.where) in (True, 1)
+        #: Frame of the first mismatch with the emulator (-1: the reset screen), or ``None``.
+        self.first_mismatch = None
+        if "first_mismatch" in a:
+            self.first_mismatch = _scalar(a, "first_mismatch", _INT, self.where)
+
+    def actions_held_per_step(self) -> bool:
+        """Whether every agent step of ``frame_skip`` frames applies one action (so the agent env
+        re-simulates the episode exactly)."""
+        a, k = self.actions, self.recording.env_config.frame_skip
+        i = np.arange(len(a))
+        return bool(np.array_equal(a, a[i - i % k]))
+
+    def reset_frame(self) -> np.ndarray:
+        """uint8 ``(210, 160, 3)``: the screen before frame 0 (stored, or re-simulated)."""
+        if "reset_frame" in self._g:
+            return self._array("reset_frame")
+        if not self.replayable:
+            raise InvadersError(
+                f"{self.recording.path} episode {self.name} is frames-only and has no reset frame"
+            )
+        from collector.env import FrameStepper
+
+        stepper = FrameStepper(self.recording.env_config)
+        try:
+            stepper.reset(self.seed)
+            return stepper.screen().copy()
+        finally:
+            stepper.close()
+
+    def frames_only_reason(self) -> str | None:
+        """One sentence on why the episode cannot be replayed, or ``None`` if it can."""
+        if self.replayable:
+            return None
+        where = self.first_mismatch
+        at = (
+            "on the reset screen"
+            if where == RESET_FRAME
+            else ("at an unknown frame" if where is None else f"from frame {where}")
+        )
+        return (
+            f"episode {self.name} is frames-only (imported from {self.recording.source}): "
+            f"the emulator's screens differ from the stored ones {at}, so it is kept as frames "
+            "without RAM and cannot be replayed"
+        )
 
 
 def _plain(value):
@@ -424,6 +508,8 @@ class Recording:
         self.player = _text(a, "player", where)
         self.created = _text(a, "created", where)
         self.schema_version = version
+        #: Minor version (absent: 0). 1 adds imported, frames-only episodes; 1.0 files are 1.1.
+        self.schema_minor = _scalar(a, "schema_minor", _INT, where) if "schema_minor" in a else 0
         if "has_frames" in a:
             _scalar(a, "has_frames", _BOOL + _INT, where)
         if not _SOURCE.match(self.source):
@@ -535,6 +621,8 @@ def episode_summary(ep: Episode) -> dict[str, object]:
     status = "complete" if ep.complete else "interrupted"
     if ep.complete:
         status = "game over" if ep.terminated else ("truncated" if ep.truncated else "stopped")
+    if not ep.replayable:
+        status += ", frames-only"
     return {
         "file": str(ep.recording.path),
         "episode": ep.name,
@@ -546,5 +634,6 @@ def episode_summary(ep: Episode) -> dict[str, object]:
         "length": ep.length,
         "agent_steps": ep.agent_steps,
         "status": status,
+        "replayable": ep.replayable,
         "actions": {name: int(c) for name, c in zip(ACTION_NAMES, counts, strict=True)},
     }

@@ -19,7 +19,7 @@ from collector.reader import (
     episode_summary,
     find_recordings,
 )
-from collector.recovery import finalise, recover, write_hdf5
+from collector.recovery import finalise, recover, write_atomically, write_hdf5
 from collector.writer import FrameRecord, RecordingWriter
 
 __all__ = [
@@ -36,5 +36,6 @@ __all__ = [
     "finalise",
     "find_recordings",
     "recover",
+    "write_atomically",
     "write_hdf5",
 ]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import glob
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import h5py
@@ -25,7 +26,7 @@ from collector.journal import (
     locked_journal,
     read_journal,
 )
-from collector.outputs import check_target
+from collector.outputs import atomic_write, check_target
 from collector.reader import EPISODES, H5_ERRORS, Recording, agent_step_rewards, episode_name
 from collector.schema import CHUNK_FRAMES, COLUMNS, FRAME_COMPRESSION_LEVEL, RESET_FRAME
 
@@ -105,23 +106,27 @@ def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalC
     or, if anything in it was skipped, keep it as ``out + ".damaged-journal"``."""
     check_target(out, overwrite=overwrite)
     contents = read_journal(journal)
+    write_atomically(out, lambda tmp: write_hdf5(contents, tmp, how))
+    _dispose(journal, out, contents)
+    return contents
+
+
+def write_atomically(out: Path, write: Callable[[Path], object]) -> None:
+    """``write(tmp)`` a recording to a temporary sibling of ``out``, fsync it, check that it reads
+    back, and rename it to ``out``; on any failure nothing is left behind, and the message names
+    ``out``, not the temporary file."""
     tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
     try:
-        write_hdf5(contents, tmp, how)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        Recording(tmp, shown_as=out).close()  # what we wrote must read back
-        check_target(out, overwrite=overwrite)
-        os.replace(tmp, out)
+        atomic_write(out, write, check=lambda t: Recording(t, shown_as=out).close())
         _fsync_dir(out.parent)
     except H5_ERRORS as exc:
-        reason = getattr(exc, "strerror", None) or str(exc).replace(str(tmp), str(out))
-        raise InvadersError(f"cannot write {out}: {reason}") from None
+        detail = getattr(exc, "strerror", None) or str(exc).replace(str(tmp), str(out))
+        raise InvadersError(f"cannot write {out}: {detail}") from None
+    except InvadersError as exc:
+        raise InvadersError(str(exc).replace(str(tmp), str(out))) from None
     finally:
         if tmp.exists():
             tmp.unlink()
-    _dispose(journal, out, contents)
-    return contents
 
 
 def _dispose(journal: Path, out: Path, contents: JournalContents) -> None:
