@@ -133,12 +133,13 @@ def _changes(a, b, where: str = "") -> list[str]:
 
 
 #: What no check can see: root attributes that nothing reads (player, created, versions, or
-#: such a key's name), the episode's start time, and the game seed, which
+#: such a key's name), the episode's start time, wall-clock ``time`` values that stay finite and
+#: increasing (nothing derives from them), and the game seed, which
 #: Space Invaders without sticky actions ignores (a replay with another seed is identical).
 UNDETECTABLE = re.compile(
     r"^(/metadata/(?!(env_config|format|schema_version|source|has_frames|episode_count|rom_md5)$)"
     r"[^/]+"
-    r"|/episodes\[\d+\]/(attrs|summary)/(seed|started|player))$"
+    r"|/episodes\[\d+\]/(attrs|summary)/(seed|started|player)|/episodes\[\d+\]/arrays/time)$"
 )
 
 
