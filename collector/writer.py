@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,9 +24,12 @@ from collector.recovery import finalise, remove_orphan_tmp
 from collector.schema import CHECKPOINT_EVERY, CHUNK_FRAMES, COLUMNS, check_seed
 
 
-@dataclass(frozen=True, slots=True)
-class FrameRecord:
-    """One emulator frame, as recorded: the input applied and the state after it."""
+class FrameRecord(NamedTuple):
+    """One emulator frame, as recorded: the input applied and the state after it.
+
+    A typed, immutable record (a named tuple: a game loop makes 60 a second, so it must be
+    cheap); :meth:`RecordingWriter.add_frame` checks a block of them against the schema.
+    """
 
     action: int  # the action applied (index into ACTION_NAMES)
     keys: int  # held-keys bitmask

@@ -209,11 +209,9 @@ def test_a_frame_value_that_does_not_fit_its_column_is_refused(tmp_path):
 
 
 def test_frame_record_fields_cover_the_schema():
-    from dataclasses import fields
-
     from collector.writer import FRAME_FIELDS
 
-    names = {f.name for f in fields(FrameRecord)}
+    names = set(FrameRecord._fields)
     assert set(FRAME_FIELDS) == set(COLUMNS) and set(FRAME_FIELDS.values()) <= names
 
 
