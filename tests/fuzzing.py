@@ -10,7 +10,8 @@ read, and every episode is replayed with ``check_frames=True``. The outcome is o
 * ``detected``: the replay reported a divergence or unreadable frames;
 * ``accepted``: everything worked and what was read equals the undamaged file;
 * ``undetectable``: everything worked; what differs is only metadata nothing reads (player,
-  created, versions) or a game seed the replay proves irrelevant (:data:`UNDETECTABLE`);
+  created, versions), a game seed the replay proves irrelevant (:data:`UNDETECTABLE`), or a
+  decision interval loosened to a divisor of the recorded one (the data fit both);
 * ``wrongly accepted``: everything worked but what was read differs from the undamaged file;
 * ``traceback``: any other exception (a bug).
 """
@@ -107,9 +108,22 @@ def classify(path: Path, original: dict) -> tuple[str, str]:
     if _same(snap, original):
         return "accepted", ""
     changed = _changes(snap, original)
-    if all(UNDETECTABLE.match(p) for p in changed):
+    if all(UNDETECTABLE.match(p) or _looser_interval(p, snap, original) for p in changed):
         return "undetectable", ", ".join(changed)
     return "wrongly accepted", ", ".join(changed)
+
+
+def _looser_interval(path: str, snap: dict, original: dict) -> bool:
+    """An env_config whose only change is a decision interval dividing the recorded one: every
+    trajectory recorded at interval k is also one at any divisor of k, so no check can object."""
+    if path != "/metadata/env_config":
+        return False
+    new = json.loads(snap["metadata"]["env_config"])
+    old = json.loads(original["metadata"]["env_config"])
+    others = {k for k in old if old[k] != new.get(k)} | {k for k in new if k not in old}
+    return (
+        others == {"decision_interval"} and old["decision_interval"] % new["decision_interval"] == 0
+    )
 
 
 def _changes(a, b, where: str = "") -> list[str]:
