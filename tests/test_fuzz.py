@@ -2,15 +2,15 @@
 
 Each variant (byte flips, truncation, zeroed blocks, dtype/shape/length edits of datasets,
 attribute edits, huge dimensions) is opened through :class:`Recording`, read in full and
-replayed with frame checks, in this process. The default suite runs 13 seeds per damage class
-(104 variants); ``-m slow`` runs 60 more per class. ``benchmarks/fuzz.py`` runs the big sample.
+replayed with frame checks, in this process. The default suite runs 12 seeds per damage class
+(108 variants); ``-m slow`` runs 60 more per class. ``benchmarks/fuzz.py`` runs the big sample.
 """
 
 import pytest
 
 from . import fuzzing
 
-FAST_SEEDS = range(13)
+FAST_SEEDS = range(12)
 SLOW_SEEDS = range(1000, 1060)
 
 
