@@ -38,8 +38,9 @@ import numpy as np
 import torch
 
 from analysis import statistics as st
+from analysis.cluster import LocalRollouts, PolicySpec, RolloutJob
 from analysis.judgements import JudgementReport, read_judgements
-from analysis.rollout import rollout, safe_name
+from analysis.rollout import safe_name
 from analysis.table import Row, write_plots, write_table
 from collector.env import EnvConfig
 from collector.env_pool import EnvWorkers
@@ -371,12 +372,45 @@ class RowRunner:
         resume: bool,
         overwrite: bool,
         pool: EnvWorkers | None,
+        executor=None,
     ):
         self.plan, self.inputs, self.out = plan, inputs, out
         self.resume, self.overwrite, self.pool = resume, overwrite, pool
+        # Who plays the rollouts: here (one by one, when a row needs them), or an executor
+        # such as analysis.cluster.RayRollouts (all at once, from submit_all).
+        self.rollouts = executor or LocalRollouts(pool)
+        self.jobs: dict[str, object] = {}  # row name -> its rollout's handle
         self.numbered = 0  # candidate rows finished so far
         self.played = 0  # rows whose rollouts were played in this process, for the ETA
         self.t0 = time.perf_counter()
+
+    def submit_all(self) -> None:
+        """Hand every row's rollout that is not already complete to the rollout runner."""
+        plan, inputs = self.plan, self.inputs
+        rows = [
+            (policy, PolicySpec.agent(agent), Path(agent).name)
+            for agent, policy in zip(plan.agents, inputs.agent_policies, strict=True)
+        ]
+        if inputs.hybrid_policy is not None:
+            a2c, disc = inputs.hybrid_policy.policy, inputs.hybrid_policy.discriminator
+            rows += [
+                (
+                    HybridPolicy(a2c, disc, lam),
+                    PolicySpec.hybrid(*plan.hybrid, lam),
+                    hybrid_name(lam),
+                )
+                for lam in plan.lambdas
+            ]
+        for policy, spec, name in rows:
+            folder = self.out / "rollouts" / safe_name(name)
+            if self.resume and _complete_rollouts(folder, plan.episodes) is not None:
+                continue
+            options = dict(episodes=plan.episodes, num_envs=plan.num_envs, seed=plan.seed)
+            # a resumed row's partial files go
+            options.update(config=inputs.config, name=name, progress=True)
+            options.update(overwrite=self.overwrite or self.resume)
+            job = RolloutJob(policy, spec, folder, options)
+            self.jobs[name] = self.rollouts.submit(job)
 
     # Each kind of row.
     def reference(self) -> Row:
@@ -418,18 +452,7 @@ class RowRunner:
         paths = _complete_rollouts(folder, plan.episodes) if self.resume else None
         how = "read back"
         if paths is None:
-            paths = rollout(
-                policy,
-                folder,
-                episodes=plan.episodes,
-                num_envs=plan.num_envs,
-                seed=plan.seed,
-                config=inputs.config,
-                name=name,
-                overwrite=self.overwrite or self.resume,  # a resumed row's partial files go
-                progress=True,
-                workers=self.pool,
-            )
+            paths = self.rollouts.result(self.jobs.pop(name))  # submitted by submit_all
             self.played += 1
             how = "played"
         if loglik is None:
@@ -514,6 +537,7 @@ def evaluate(
     overwrite: bool = False,
     resume: bool = False,
     workers: int = 1,
+    executor=None,
     **arguments,
 ) -> list[Row]:
     """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
@@ -523,7 +547,8 @@ def evaluate(
     ``players``, ``sources``, ``bootstrap``, ``judgements``). With ``resume`` they must be
     those in ``out/evaluate.json`` (see :func:`load_manifest`); rows whose rollouts are complete
     are read back. ``workers`` > 1 steps the rollouts' envs in that many processes (the results
-    are the same).
+    are the same). ``executor`` (e.g. :class:`analysis.cluster.RayRollouts`) plays the rows'
+    rollouts elsewhere, all submitted before the first is needed; the table is the same.
     """
     device = device or torch.device("cpu")
     out = Path(out)
@@ -539,7 +564,10 @@ def evaluate(
     open_results(out, plan, inputs, resume=resume)
     # One pool of env workers for every row; nullcontext() steps the envs in this process.
     with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
-        runner = RowRunner(plan, inputs, out, resume=resume, overwrite=overwrite, pool=pool)
+        runner = RowRunner(
+            plan, inputs, out, resume=resume, overwrite=overwrite, pool=pool, executor=executor
+        )
+        runner.submit_all()
         rows = [runner.reference()]
         rows += [
             runner.agent(policy, Path(agent).name)
