@@ -3,6 +3,7 @@ ale-py screens), frames-derived observations, and training on imported folders."
 
 from __future__ import annotations
 
+import csv
 import json
 import tarfile
 import zipfile
@@ -312,5 +313,7 @@ def test_train_and_evaluate_on_imported_folders(tmp_path, agc_out, head_out):
         "--episodes", "1", "--envs", "1", "--out", str(tmp_path / "eval"), env=cache,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
-    table = (tmp_path / "eval" / "table.csv").read_text().splitlines()
-    assert len(table) == 3 and table[1].startswith("human")  # header, the human data, the agent
+    with open(tmp_path / "eval" / "table.csv", newline="") as f:
+        table = list(csv.DictReader(f))
+    assert table[0]["name"].startswith("human")  # the human data, then the agent
+    assert len(table) == 2
