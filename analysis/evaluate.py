@@ -45,6 +45,7 @@ from analysis.table import Row, write_plots, write_table
 from collector.env import EnvConfig
 from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
+from collector.outputs import writable_folder
 from collector.recording import Recording
 from models.common import file_sha256, format_duration
 from models.data import RecordingDataset, Split
@@ -345,7 +346,7 @@ def open_results(out: Path, plan: EvaluationPlan, inputs: Inputs, *, resume: boo
     """Start ``out`` (write the manifest), or check that a resumed evaluation is the same one:
     the same arguments and unchanged checkpoints, recordings and judgement files."""
     if not resume:
-        out.mkdir(parents=True, exist_ok=True)
+        writable_folder(out)
         manifest = {"version": MANIFEST_VERSION, "args": plan.args(), "inputs": inputs.hashes}
         (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
         return

@@ -264,7 +264,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     f"ok (reward, lives, RAM on every frame; {r.checkpoints} screen checkpoints"
                     f"{'; every stored frame' if args.verify and ep.has_frames else ''})"
                     if r.ok
-                    else str(r.divergence)
+                    else r.describe()
                 )
                 fps = r.frames / r.seconds if r.seconds else 0.0
                 print(
@@ -276,7 +276,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             stepper.close()
         if failed:
             print(
-                f"{failed} of {plural(len(episodes), 'episode')} diverged from {rec.path}",
+                f"{failed} of {plural(len(episodes), 'episode')} diverged from {rec.path} "
+                "or hold unreadable frames",
                 file=sys.stderr,
             )
             return 1
@@ -463,6 +464,13 @@ def cmd_recover(args: argparse.Namespace) -> int:
         )
         + ("" if not contents.closed else "; the session had closed cleanly")
     )
+    for skip in contents.skipped:
+        print(f"skipped {skip}")
+    if contents.kept_as is not None:
+        print(
+            f"the journal was kept as {contents.kept_as}: {len(contents.skipped)} damaged or "
+            "unusable stretches of it are not in the recording"
+        )
     return 0
 
 
@@ -665,16 +673,29 @@ class _Version(argparse.Action):
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = build_parser(argv).parse_args(argv)
+    from collector.outputs import reason, silence_stdout, stdout_failed
+
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()
+        return code
     except InvadersError as exc:
         print(f"invaders: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("invaders: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
+    except BrokenPipeError:  # `invaders inspect ... | head`: the reader has what it wanted
+        silence_stdout()
         return 0
+    except OSError as exc:  # the disk or stdout failed under a command: one sentence
+        if exc.filename is None and stdout_failed(exc):
+            silence_stdout()
+            print(f"invaders: error: cannot write standard output: {reason(exc)}", file=sys.stderr)
+        else:
+            where = f"{exc.filename}: " if exc.filename else ""
+            print(f"invaders: error: {where}{reason(exc)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

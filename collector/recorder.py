@@ -9,7 +9,8 @@ import numpy as np
 
 from collector.env import RAM_SIZE, EnvConfig, FrameStepper
 from collector.errors import InvadersError
-from collector.recording import RecordingWriter
+from collector.recording import FrameRecord, RecordingWriter
+from collector.schema import check_seed
 
 
 class EpisodeRecorder:
@@ -24,7 +25,7 @@ class EpisodeRecorder:
     def begin(self, seed: int, **attrs: object) -> int:
         """Reset the game with ``seed`` and open an episode; returns its index in the file."""
         s = self.stepper
-        s.reset(seed)
+        s.reset(check_seed(seed))
         self.frames = 0
         self.score = 0
         return self.writer.begin_episode(seed, s.lives, s.ram, s.screen(), **attrs)
@@ -37,7 +38,7 @@ class EpisodeRecorder:
         # The screen costs a copy; fetch it only when the writer keeps it (frames or a checkpoint).
         screen = s.screen() if self.writer.wants_screen else None
         self.writer.add_frame(
-            s.action, keys, reward, s.lives, s.frame_number, s.ram, time_s, screen
+            FrameRecord(s.action, keys, reward, s.lives, s.frame_number, s.ram, time_s, screen)
         )
         self.frames += 1
         self.score += reward
@@ -71,6 +72,7 @@ class FrameRecording(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options=None):
         if seed is None:
             raise InvadersError("a recorded episode needs an explicit reset seed")
+        check_seed(seed)
         if self.open:
             self.writer.discard_episode()
         obs, info = self.env.reset(seed=seed, options=options)
@@ -84,14 +86,16 @@ class FrameRecording(gym.Wrapper):
         self.ale.getRAM(self.ram)
         screen = obs if self.writer.wants_screen else None  # the base env's obs is the screen
         self.writer.add_frame(
-            int(action),
-            0,
-            int(reward),
-            self.ale.lives(),
-            self.ale.getEpisodeFrameNumber(),
-            self.ram,
-            self.frames / 60.0,
-            screen,
+            FrameRecord(
+                action=int(action),
+                keys=0,
+                reward=int(reward),
+                lives=self.ale.lives(),
+                frame_number=self.ale.getEpisodeFrameNumber(),
+                ram=self.ram,
+                time=self.frames / 60.0,
+                screen=screen,
+            )
         )
         self.frames += 1
         if terminated or truncated:

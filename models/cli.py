@@ -118,6 +118,8 @@ def add_train(p: argparse.ArgumentParser) -> None:
 def _build_config(args: argparse.Namespace, run) -> Config:
     """The run's config: from the flags, or on ``--resume`` from its ``config.json``, where only
     the training length may change (other flags may be repeated with the run's own values)."""
+    from models.checkpoint import config_from_saved
+
     config_cls = CONFIGS[args.algorithm]
     names = {f.name for f in dataclasses.fields(config_cls)}
     given = {k: getattr(args, k) for k in names if hasattr(args, k)}
@@ -126,7 +128,7 @@ def _build_config(args: argparse.Namespace, run) -> Config:
     saved = run.read_config()
     if saved.get("kind") != args.algorithm:
         raise InvadersError(f"{run.path} is a {saved.get('kind')} run, not {args.algorithm}")
-    cfg = config_cls.from_dict(saved.get("config"), str(run.config_path))
+    cfg = config_from_saved(config_cls, saved["config"], run.config_path)
     length = LENGTH[args.algorithm]
     changed = sorted(k for k in set(given) - {length} if given[k] != getattr(cfg, k))
     if args.algorithm == "a2c":
@@ -146,10 +148,8 @@ def _dataset(args: argparse.Namespace, run):
     if paths is None:
         if not (args.resume and run.data_path.exists()):
             raise InvadersError("--data is required: the recordings to learn from")
-        try:
-            paths = [f["path"] for f in json.loads(run.data_path.read_text())["files"]]
-        except (OSError, ValueError, KeyError, TypeError):
-            raise InvadersError(f"cannot read the recordings' list in {run.data_path}") from None
+        saved = run.read_data()
+        paths = [f["path"] for f in saved["files"]]
     data = RecordingDataset(
         paths,
         players=args.player,
@@ -159,7 +159,7 @@ def _dataset(args: argparse.Namespace, run):
     )
     described = data.describe()
     if args.resume and run.data_path.exists():
-        saved = json.loads(run.data_path.read_text())
+        saved = run.read_data()
         if saved["env_config"] != described["env_config"]:
             raise InvadersError(
                 f"these recordings were made with another environment config "
@@ -191,12 +191,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     import torch  # noqa: F401  (after models/__init__ set the OpenMP policy)
 
     from models.common import RunDir, resolve_device
-    from models.loop import Interrupted
 
-    # Everything is checked and loaded before the run folder is created, so a train that fails
-    # on its flags, data or agent leaves nothing behind.
+    # Everything is checked and loaded before the run starts: a train that fails on its flags,
+    # data or agent leaves no folder behind (and, with --overwrite, the old run in place).
     device = resolve_device(args.device)
     run = RunDir(args.out, resume=args.resume, overwrite=args.overwrite)
+    try:
+        return _train(args, run, device)
+    except (InvadersError, KeyboardInterrupt):
+        run.remove_if_empty()  # a refused (or at once interrupted) run leaves no empty folder
+        raise
+
+
+def _train(args: argparse.Namespace, run, device) -> int:
+    from models.loop import Interrupted
+
     cfg = _build_config(args, run)
     record: dict[str, Any] = {"device": str(device)}
     if args.algorithm == "a2c":

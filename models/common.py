@@ -7,7 +7,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -17,6 +16,8 @@ import numpy as np
 import torch
 
 from collector.errors import InvadersError
+from collector.outputs import atomic_write, writable_folder
+from models.checkpoint import check_checkpoint, check_data_json, check_run_config, check_zip
 
 CHECKPOINT_FORMAT = "invaders-lab checkpoint"
 CHECKPOINT_VERSION = 1
@@ -41,11 +42,7 @@ def save_checkpoint(path: Path, kind: str, payload: dict[str, Any]) -> None:
     loaded with ``torch.load(weights_only=True)``.
     """
     data = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": kind, **payload}
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(data, tmp)
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: torch.save(data, tmp))
 
 
 def load_checkpoint(
@@ -64,6 +61,7 @@ def load_checkpoint(
     kinds = (kinds,) if isinstance(kinds, str) else kinds
     if not p.exists():
         raise InvadersError(f"{p}: no such checkpoint")
+    check_zip(p)
     try:
         data = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a damaged or foreign file
@@ -84,13 +82,15 @@ def load_checkpoint(
             f"{p} was trained on observations of shape "
             f"{tuple(data.get('obs_shape', ()))}, not {tuple(obs_shape)}"
         )
-    return data
+    return check_checkpoint(data, p)
 
 
 def load_state(module: torch.nn.Module, state: dict[str, Any], path: Path | str) -> None:
+    if not isinstance(state, dict):
+        raise InvadersError(f"{path} is damaged: where a state dict belongs it holds {state!r:.40}")
     try:
         module.load_state_dict(state)
-    except (RuntimeError, KeyError) as exc:
+    except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as exc:
         first = str(exc).splitlines()[0]
         raise InvadersError(f"{path} does not fit this network ({first})") from None
 
@@ -101,8 +101,12 @@ def rng_state(rng: np.random.Generator) -> dict[str, Any]:
 
 
 def restore_rng(rng: np.random.Generator, state: dict[str, Any]) -> None:
-    rng.bit_generator.state = json.loads(state["numpy"])
-    torch.set_rng_state(state["torch"])
+    try:
+        rng.bit_generator.state = json.loads(state["numpy"])
+        torch.set_rng_state(state["torch"])
+    except (ValueError, TypeError, KeyError, RuntimeError, InvadersError) as exc:
+        detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InvadersError(f"the checkpoint's random-number state is damaged ({detail})") from None
 
 
 # -- run folders ---------------------------------------------------------------------------------
@@ -110,8 +114,8 @@ class RunDir:
     """A training run's folder.
 
     It holds ``config.json``, ``metrics.csv``, ``checkpoint.pt`` and ``data.json``. Opening one
-    only checks it; nothing is created or removed until :meth:`start`, so a run that fails on
-    its arguments or data leaves no folder behind.
+    checks it and that the folder can be written; nothing in it is removed until :meth:`start`,
+    and ``train`` removes a folder it created when the run is refused (:meth:`remove_if_empty`).
     """
 
     def __init__(self, path: str | Path, *, resume: bool, overwrite: bool = False):
@@ -130,27 +134,36 @@ class RunDir:
             )
         if self.path.exists() and not self.path.is_dir():
             raise InvadersError(f"{self.path} exists and is not a folder")
+        self.created = not self.path.exists()
+        writable_folder(self.path)
         self.overwrite = overwrite and not resume
         self._writer = None
         self._fields: list[str] | None = None
 
     def start(self) -> None:
-        """Create the folder for a new run (with ``overwrite``, emptying the run's files)."""
+        """Begin a new run: with ``overwrite``, the old run's files go only now, once the new
+        run's arguments and data have been checked."""
         self.path.mkdir(parents=True, exist_ok=True)
         if self.overwrite:
             for p in (self.config_path, self.metrics_path, self.checkpoint, self.data_path):
                 p.unlink(missing_ok=True)
             self.overwrite = False
 
+    def remove_if_empty(self) -> None:
+        """Remove the folder this run created if nothing was written in it (a refused run)."""
+        if self.created and self.path.is_dir() and not any(self.path.iterdir()):
+            self.path.rmdir()
+
     def write_config(self, kind: str, config: Any, extra: dict[str, Any] | None = None) -> None:
         body = {"kind": kind, "config": dataclasses.asdict(config), **(extra or {})}
         self.config_path.write_text(json.dumps(body, indent=2) + "\n")
 
     def read_config(self) -> dict[str, Any]:
-        try:
-            return json.loads(self.config_path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise InvadersError(f"cannot read {self.config_path} ({exc})") from None
+        return check_run_config(_read_json(self.config_path), self.config_path)
+
+    def read_data(self) -> dict[str, Any]:
+        """``data.json``: the recordings (path, sha256) and env config the run trained on."""
+        return check_data_json(_read_json(self.data_path), self.data_path)
 
     def log(self, row: dict[str, Any]) -> None:
         """Append one row to ``metrics.csv`` (columns fixed by the first row)."""
@@ -186,6 +199,13 @@ class RunDir:
         if self._writer is not None:
             self._writer[0].close()
             self._writer = None
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InvadersError(f"cannot read {path} ({exc})") from None
 
 
 def _fmt(v: Any) -> Any:

@@ -43,17 +43,6 @@ class Config:
             if above is not None and value is not None and value <= above:
                 raise InvadersError(f"{flag} must be above {above:g}, not {value:g}")
 
-    @classmethod
-    def from_dict(cls, values: Any, where: str) -> Any:
-        """Build from a ``config.json``'s ``config`` object, refusing unknown fields."""
-        if not isinstance(values, dict):
-            raise InvadersError(f"{where}: the config is not a JSON object")
-        known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise InvadersError(f"{where} has settings this version does not know: {unknown}")
-        return cls(**values)
-
     def replace(self, **changes: Any) -> Any:
         return dataclasses.replace(self, **changes)  # type: ignore[type-var]
 

@@ -127,7 +127,7 @@ def test_resume_reads_the_typed_config_back_and_refuses_a_damaged_one(tmp_path):
     (run / "checkpoint.pt").write_bytes(b"")
     (run / "config.json").write_text(json.dumps({"kind": "bc", "config": {"steps": "many"}}))
     r = run_cli("train", "bc", "--data", SAMPLE, "--out", str(run), "--resume")
-    assert r.returncode == 2 and "--steps must be a whole number, not 'many'" in r.stderr
+    assert r.returncode == 2 and "steps is 'many', not an int" in r.stderr
     (run / "config.json").write_text(json.dumps({"kind": "bc", "config": {"colour": 1}}))
     r = run_cli("train", "bc", "--data", SAMPLE, "--out", str(run), "--resume")
-    assert r.returncode == 2 and "does not know: ['colour']" in r.stderr
+    assert r.returncode == 2 and "does not know: colour" in r.stderr
