@@ -372,10 +372,10 @@ class _CountingAlgorithm:
         return {"steps": self.updates, "value": self.value}
 
     def state_dict(self):
-        return {"value": self.value}
+        return {"total": self.value}
 
     def load_state_dict(self, state):
-        self.value, self.updates = state["value"], state["update"]
+        self.value, self.updates = state["total"], state["update"]
 
     def close(self):
         pass
