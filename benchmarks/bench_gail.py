@@ -1,17 +1,22 @@
 """GAIL's training speed as a ratio to A2C's, same env count, same machine, same script.
 
-    python benchmarks/bench_gail.py [--steps 4000] [--trpo-steps 1200] [--envs 4]
+    python benchmarks/bench_gail.py [--steps 4000] [--trpo-steps 1200] [--envs 4] [--rounds 3]
+        [--trpo fvp_subsample=1 ...]
 
 Each row trains from scratch for the given agent steps (after a warm-up update excluded from
 timing) on the shipped sample recording: plain A2C on the shaped reward, GAIL with the A2C
-generator (thesis default: 3 generator updates per discriminator update), and GAIL with the
-TRPO generator. GAIL's extra cost is the discriminator's forward pass on every generator pair,
-its update on as many dataset pairs, and, for TRPO, conjugate-gradient Fisher products.
+generator (thesis default: 3 generator updates per discriminator update), GAIL with the TRPO
+generator, and any extra TRPO settings given with ``--trpo``. Rows run in interleaved rounds
+(A2C, then every variant, again each round) and each ratio is against its round's A2C, since
+the 2-core machine is shared. GAIL's extra cost is the discriminator's pass over every
+generator pair (reused by its update) and its update on as many dataset pairs; TRPO's is its
+conjugate-gradient Fisher products, line search and critic epochs.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -45,33 +50,69 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--trpo-steps", type=int, default=1200)
     ap.add_argument("--envs", type=int, default=4)
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved repeats of every row")
+    ap.add_argument(
+        "--trpo",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE,...",
+        help="an extra TRPO-generator row with these settings, e.g. fvp_subsample=1 (repeatable)",
+    )
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(2)
     cpu = torch.device("cpu")
+    variants: list[tuple[str, str, int, dict[str, int | float]]] = [
+        ("GAIL, A2C generator (g=3, d=1)", "a2c", args.steps, {}),
+        ("GAIL, TRPO generator (g=3, d=1)", "trpo", args.trpo_steps, {}),
+    ]
+    for spec in args.trpo:
+        extra = {
+            k: float(v) if "." in v else int(v)
+            for k, v in (kv.split("=") for kv in spec.split(","))
+        }
+        variants.append((f"GAIL, TRPO generator, {spec}", "trpo", args.trpo_steps, extra))
+    ratios: dict[str, list[float]] = {name: [] for name, *_ in variants}
+    rates: dict[str, list[float]] = {"A2C (shaped reward)": [], **{n: [] for n in ratios}}
     with tempfile.TemporaryDirectory() as tmp:
         data = RecordingDataset(SAMPLE, cache_dir=Path(tmp) / "cache")
-        rows = []
-        run = TimedRun(Path(tmp) / "a2c")
-        a2c.train(a2c.A2CConfig(steps=args.steps, num_envs=args.envs, save_every=10**9), run, cpu)
-        base = rate(run)
-        rows.append(("A2C (shaped reward)", base))
-        for generator, steps in (("a2c", args.steps), ("trpo", args.trpo_steps)):
-            run = TimedRun(Path(tmp) / f"gail-{generator}")
-            cfg = gail.GAILConfig(
-                steps=steps,
-                generator=generator,
-                num_envs=args.envs,
-                save_every=10**9,
-                val_every=10**9,
+        for r in range(args.rounds):  # A2C, then each variant, again each round
+            run = TimedRun(Path(tmp) / f"a2c-{r}")
+            a2c_cfg = a2c.A2CConfig(steps=args.steps, num_envs=args.envs, save_every=10**9)
+            a2c.train(a2c_cfg, run, cpu)
+            base = rate(run)
+            rates["A2C (shaped reward)"].append(base)
+            for i, (name, generator, steps, extra) in enumerate(variants):
+                run = TimedRun(Path(tmp) / f"gail-{i}-{r}")
+                cfg = gail.GAILConfig(
+                    steps=steps,
+                    generator=generator,
+                    num_envs=args.envs,
+                    save_every=10**9,
+                    val_every=10**9,
+                    **extra,
+                )
+                gail.train(cfg, data, run, cpu)
+                rates[name].append(rate(run))
+                ratios[name].append(rate(run) / base)
+            print(
+                f"round {r + 1}: A2C {base:,.0f} steps/s, "
+                + ", ".join(f"{ratios[n][-1]:.3f}" for n in ratios),
+                flush=True,
             )
-            gail.train(cfg, data, run, cpu)
-            rows.append((f"GAIL, {generator.upper()} generator (g=3, d=1)", rate(run)))
-    print(f"\n{args.envs} envs x 20 steps per update, torch {torch.__version__}, 2 threads\n")
-    print("| variant | agent steps/s | ratio to A2C |\n|---|---|---|")
-    for name, r in rows:
-        print(f"| {name} | {r:,.0f} | {r / base:.2f} |")
+    print(
+        f"\n{args.envs} envs x 20 steps per update, torch {torch.__version__}, 2 threads, "
+        f"{args.rounds} interleaved rounds (median)\n"
+    )
+    print("| variant | agent steps/s | ratio to A2C (same round) | ratios by round |")
+    print("|---|---|---|---|")
+    for name, rs in rates.items():
+        rr = ratios.get(name, [1.0] * len(rs))
+        by_round = ", ".join(f"{x:.2f}" for x in rr)
+        print(
+            f"| {name} | {statistics.median(rs):,.0f} | {statistics.median(rr):.2f} | {by_round} |"
+        )
 
 
 if __name__ == "__main__":

@@ -60,9 +60,17 @@ def discriminator_update(
     gen_act: torch.Tensor,
     data_obs: torch.Tensor,
     data_act: torch.Tensor,
+    gen_logits: torch.Tensor | None = None,
 ) -> dict[str, float]:
-    """One BCE step: data pairs labelled 1, generator pairs labelled 0."""
-    logits = disc(torch.cat([data_obs, gen_obs]), torch.cat([data_act, gen_act]))
+    """One BCE step: data pairs labelled 1, generator pairs labelled 0.
+
+    ``gen_logits``: ``disc(gen_obs, gen_act)`` already computed at the current weights, with
+    its graph (GAIL's reward pass); then only the data pairs go through ``disc`` here.
+    """
+    if gen_logits is None:
+        logits = disc(torch.cat([data_obs, gen_obs]), torch.cat([data_act, gen_act]))
+    else:
+        logits = torch.cat([disc(data_obs, data_act), gen_logits])
     labels = torch.cat([torch.ones(len(data_act)), torch.zeros(len(gen_act))]).to(logits.device)
     loss = F.binary_cross_entropy_with_logits(logits, labels)
     check_finite(loss, "the discriminator loss")
@@ -109,21 +117,26 @@ class GAIL:
         cfg, dev = self.cfg, self.device
         assert self.runner is not None
         t0 = time.perf_counter()
-        gen_pairs, rewards_seen = [], []
+        gen_pairs, gen_logits, rewards_seen = [], [], []
         gen_stats: dict[str, float] = {}
         for _ in range(cfg.g_steps):
             batch = self.runner.collect(self.generator.logits, cfg.num_steps)
+            flat_obs, flat_act = batch.obs.flatten(0, 1), batch.actions.flatten()
+            keep = batch.valid.flatten() > 0
+            # D does not change until the discriminator step below, so this one pass (kept
+            # with its graph) gives both the reward and that step's logits on these pairs.
+            d_logit = self.disc(flat_obs, flat_act)
+            gen_logits.append(d_logit[keep])
             with torch.no_grad():
-                flat_obs, flat_act = batch.obs.flatten(0, 1), batch.actions.flatten()
-                d_logit = self.disc(flat_obs, flat_act).view_as(batch.rewards)
                 # r = -ln(1 - D(s,a) + alpha) (2.3.2) + beta R_true (5.3)
-                reward = (gail_reward(d_logit, cfg.alpha) + cfg.beta * batch.rewards) * batch.valid
+                d = d_logit.detach().view_as(batch.rewards)
+                reward = (gail_reward(d, cfg.alpha) + cfg.beta * batch.rewards) * batch.valid
             rewards_seen.append(float(reward.sum() / batch.valid.sum().clamp(min=1)))
             gen_stats = self.generator.update(batch, reward)
-            keep = batch.valid.flatten() > 0
             gen_pairs.append((flat_obs[keep], flat_act[keep]))
         gen_obs = torch.cat([o for o, _ in gen_pairs])
         gen_act = torch.cat([a for _, a in gen_pairs])
+        shared: torch.Tensor | None = torch.cat(gen_logits)
         for _ in range(cfg.d_steps):
             obs, act = self.data.train.sample(len(gen_act), self.rng)  # as many data pairs (B.2)
             d_stats = discriminator_update(
@@ -133,7 +146,9 @@ class GAIL:
                 gen_act,
                 torch.from_numpy(obs).to(dev),
                 torch.from_numpy(act).to(dev),
+                gen_logits=shared,
             )
+            shared = None  # D has moved: later steps pass the generated pairs through again
         self.updates += 1
         row: dict[str, Any] = {
             "iteration": self.updates,

@@ -99,35 +99,39 @@ class TRPOLearner:
         actions = batch.actions.flatten()
         mask = batch.valid.flatten()
         count = mask.sum().clamp(min=1.0)
+        # One critic pass over the batch and s_T: its graph is the first critic step's below.
+        all_values = self.value(torch.cat([obs, batch.last_obs]))
         with torch.no_grad():
-            bootstrap = self.value(batch.last_obs)  # V(s_T)
-            values = self.value(obs)
+            values, bootstrap = all_values[:-n].detach(), all_values[-n:].detach()  # V(s_T)
             next_values = torch.cat([values.view(t, n)[1:], bootstrap[None]])  # V(s_{t+1})
             returns = nstep_returns(
                 rewards, batch.terminated, bootstrap, s.gamma, batch.truncated, next_values
             ).flatten()
             adv = returns - values  # A = R_t - V(s_t) (2.2.2), normalised per batch
             adv = (adv - adv[mask > 0].mean()) / (adv[mask > 0].std() + 1e-8)
-            old_logits = self.policy(obs)
-            old = Categorical(logits=old_logits)
-            old_logp = old.log_prob(actions)
 
         params = [p for p in self.policy.parameters()]
+        # At theta = theta_old the surrogate's value and gradient come from the same forward
+        # pass as the old policy: ratio exp(ln pi - ln pi_old) = 1, gradient grad ln pi.
+        logits = self.policy(obs)
+        old_logits = logits.detach()
+        old = Categorical(logits=old_logits)
+        old_logp = old.log_prob(actions)
 
-        def surrogate() -> torch.Tensor:  # L_old(theta) of eq. 2.1, by importance sampling
-            logp = Categorical(logits=self.policy(obs)).log_prob(actions)
+        def surrogate(logits: torch.Tensor) -> torch.Tensor:  # L_old(theta) of eq. 2.1 (IS)
+            logp = Categorical(logits=logits).log_prob(actions)
             return ((logp - old_logp).exp() * adv * mask).sum() / count
 
-        def mean_kl() -> torch.Tensor:  # the constraint of eq. 2.2
-            new = Categorical(logits=self.policy(obs))
-            return (kl_divergence(old, new) * mask).sum() / count
-
-        loss = surrogate()
+        loss = surrogate(logits)
         check_finite(loss, "the TRPO surrogate")
         grads = torch.autograd.grad(loss, params)
         g = torch.cat([gr.reshape(-1) for gr in grads])
 
-        fvp = fisher_vector_product(self.policy, obs, old_logits, mask, s.cg_damping)
+        # The Fisher products use every k-th sample (OpenAI baselines' trpo_mpi uses k = 5):
+        # the Fisher is an average over states, and k times fewer states make each of the
+        # cg_iters + 1 products about k times cheaper (benchmarks/bench_fvp.py).
+        k = s.fvp_subsample
+        fvp = fisher_vector_product(self.policy, obs[::k], old_logits[::k], mask[::k], s.cg_damping)
         step_dir = conjugate_gradient(fvp, g, s.cg_iters)
         shs = 0.5 * step_dir @ fvp(step_dir)
         del fvp  # frees the KL gradient's graph before the line search
@@ -135,27 +139,31 @@ class TRPOLearner:
         old_params = _flat(params)
         expected = g @ full_step
         accepted, kl_value = 0.0, 0.0
+        final = old  # the policy after the step, for its entropy
         with torch.no_grad():
             base = float(loss.detach())
-            for k in range(s.line_search_steps):
-                frac = 0.5**k
+            for step in range(s.line_search_steps):
+                frac = 0.5**step
                 _assign(params, old_params + frac * full_step)
-                improve = float(surrogate()) - base
-                kl_value = float(mean_kl())
+                trial = self.policy(obs)  # one pass gives the surrogate and the KL of eq. 2.2
+                improve = float(surrogate(trial)) - base
+                new = Categorical(logits=trial)
+                kl_value = float((kl_divergence(old, new) * mask).sum() / count)
                 if kl_value <= s.max_kl * 1.5 and improve > 0 and expected > 0:
-                    accepted = frac
+                    accepted, final = frac, new
                     break
             else:
                 _assign(params, old_params)
                 kl_value = 0.0
-        v_loss = torch.zeros(())
-        for _ in range(s.value_iters):
-            v_loss = (((self.value(obs) - returns) ** 2) * mask).sum() / count
+        values = all_values[:-n]
+        for i in range(s.value_iters):
+            if i > 0:
+                values = self.value(obs)
+            v_loss = (((values - returns) ** 2) * mask).sum() / count
             self.value_opt.zero_grad(set_to_none=True)
             v_loss.backward()
             self.value_opt.step()
-        with torch.no_grad():
-            entropy = (Categorical(logits=self.policy(obs)).entropy() * mask).sum() / count
+        entropy = (final.entropy() * mask).sum() / count
         return {
             "loss": float(loss.detach()),
             "vf_loss": float(v_loss.detach()),

@@ -1,0 +1,135 @@
+"""The fast paths of the TRPO and GAIL updates compute what the plain computations compute."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+SAMPLE = Path(__file__).parents[1] / "recordings" / "sample"
+
+
+def test_subsampled_fisher_product_is_the_fisher_of_every_kth_sample_by_hand():
+    """``fisher_vector_product`` on ``obs[::k]`` equals ``J^T (diag p - p p^T) J`` averaged (with
+    the mask) over the samples ``0, k, 2k, ...`` only, worked out with ``torch.func.jacrev``, and
+    differs from the full batch's product."""
+    from torch.func import functional_call, jacrev
+
+    from models.trpo import fisher_vector_product
+
+    torch.manual_seed(1)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(5, 4), torch.nn.Tanh(), torch.nn.Linear(4, 3)
+    ).double()
+    obs = torch.randn(13, 5, dtype=torch.float64)
+    mask = torch.ones(13, dtype=torch.float64)
+    mask[5] = 0.0  # one of the subsample's rows is a masked reset step
+    old_logits = net(obs).detach()
+    k = 5
+    fvp = fisher_vector_product(net, obs[::k], old_logits[::k], mask[::k], damping=0.1)
+    full = fisher_vector_product(net, obs, old_logits, mask, damping=0.1)
+
+    names = [n for n, _ in net.named_parameters()]
+    shapes = [p.shape for p in net.parameters()]
+    flat0 = torch.cat([p.detach().reshape(-1) for p in net.parameters()])
+
+    def logits_of(flat):
+        parts, offset = {}, 0
+        for n, shape in zip(names, shapes, strict=True):
+            parts[n] = flat[offset : offset + shape.numel()].reshape(shape)
+            offset += shape.numel()
+        return functional_call(net, parts, (obs,))
+
+    jac = jacrev(logits_of)(flat0)  # (13, 3, P), every sample
+    p = torch.softmax(old_logits, dim=-1)
+    rows = [0, 5, 10]  # every 5th; row 5 is masked out
+    fisher = sum(
+        mask[i] * jac[i].T @ (torch.diag(p[i]) - torch.outer(p[i], p[i])) @ jac[i] for i in rows
+    ) / sum(mask[i] for i in rows)
+    for _ in range(3):
+        v = torch.randn(flat0.numel(), dtype=torch.float64)
+        torch.testing.assert_close(fvp(v), fisher @ v + 0.1 * v)
+        assert not torch.allclose(full(v), fvp(v))
+
+
+@pytest.mark.parametrize("k", [1, 5])
+def test_trpo_update_takes_its_fisher_products_on_every_kth_sample(monkeypatch, k):
+    import models.trpo as trpo
+    from models.a2c import Batch
+    from models.configs import TRPOConfig
+
+    seen = {}
+    real = trpo.fisher_vector_product
+
+    def spy(policy, obs, old_logits, mask, damping):
+        seen.update(obs=obs, mask=mask, damping=damping)
+        return real(policy, obs, old_logits, mask, damping)
+
+    monkeypatch.setattr(trpo, "fisher_vector_product", spy)
+    torch.manual_seed(0)
+    t, n = 5, 2
+    obs = torch.randint(0, 256, (t, n, 4, 84, 84), dtype=torch.uint8)
+    valid = torch.ones(t, n)
+    valid[2, 1] = 0.0
+    zeros = torch.zeros(t, n)
+    batch = Batch(obs, torch.randint(0, 6, (t, n)), torch.randn(t, n), zeros, zeros, valid, obs[0])
+    learner = trpo.TRPOLearner(TRPOConfig(fvp_subsample=k, cg_damping=0.2), torch.device("cpu"))
+    stats = learner.update(batch, torch.randn(t, n))
+    assert torch.equal(seen["obs"], obs.flatten(0, 1)[::k]) and len(seen["obs"]) == -(-10 // k)
+    assert torch.equal(seen["mask"], valid.flatten()[::k]) and seen["damping"] == 0.2
+    assert 0.0 <= stats["kl"] <= 0.015 and np.isfinite(stats["entropy"])
+
+
+def test_shared_discriminator_pass_gives_the_separate_passes_reward_and_update(tmp_path):
+    """GAIL's one discriminator pass per generator batch gives the generator the reward a
+    separate no-grad pass gives, and the discriminator the same first step (and, with
+    ``d_steps=2``, the same second step) as ``discriminator_update`` on the pairs alone."""
+    from models.configs import GAILConfig
+    from models.data import RecordingDataset
+    from models.gail import GAIL, discriminator_update
+    from models.networks import gail_reward
+
+    data = RecordingDataset(SAMPLE, cache_dir=tmp_path / "cache")
+    cfg = GAILConfig(num_envs=2, num_steps=6, g_steps=2, d_steps=2, beta=0.5)
+    gail = GAIL(cfg, data, torch.device("cpu"), np.random.default_rng(3))
+    disc0 = copy.deepcopy(gail.disc)
+    opt0 = type(gail.disc_opt)(disc0.parameters(), **gail.disc_opt.defaults)
+    opt0.load_state_dict(gail.disc_opt.state_dict())
+    batches, rewards, samples = [], [], []
+    real_update, real_sample = gail.generator.update, data.train.sample
+
+    def update(batch, reward):
+        batches.append(batch)
+        rewards.append(reward.clone())
+        return real_update(batch, reward)
+
+    def sample(size, rng):
+        samples.append(real_sample(size, rng))
+        return samples[-1]
+
+    gail.generator.update = update
+    data.train.sample = sample
+    gail.start(game_seed=0)
+    try:
+        gail.update()
+    finally:
+        gail.close()
+    for batch, reward in zip(batches, rewards, strict=True):
+        with torch.no_grad():
+            d = disc0(batch.obs.flatten(0, 1), batch.actions.flatten()).view_as(batch.rewards)
+        expected = (gail_reward(d, cfg.alpha) + cfg.beta * batch.rewards) * batch.valid
+        torch.testing.assert_close(reward, expected)
+    keep = [b.valid.flatten() > 0 for b in batches]
+    gen_obs = torch.cat([b.obs.flatten(0, 1)[m] for b, m in zip(batches, keep, strict=True)])
+    gen_act = torch.cat([b.actions.flatten()[m] for b, m in zip(batches, keep, strict=True)])
+    assert len(samples) == 2 and len(samples[0][1]) == len(gen_act)
+    for obs, act in samples:
+        discriminator_update(
+            disc0, opt0, gen_obs, gen_act, torch.from_numpy(obs), torch.from_numpy(act)
+        )
+    for mine, ref in zip(gail.disc.parameters(), disc0.parameters(), strict=True):
+        # Adam moves each weight by ~2.5e-4 a step; float noise in near-zero gradients is 1e-6.
+        torch.testing.assert_close(mine, ref, rtol=1e-4, atol=2e-5)
