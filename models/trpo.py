@@ -14,6 +14,7 @@ from typing import Any
 
 import torch
 from torch.distributions import Categorical, kl_divergence
+from torch.func import functional_call, jvp, vjp
 
 from models.a2c import Batch, nstep_returns
 from models.common import load_state
@@ -63,19 +64,31 @@ def fisher_vector_product(
     """``v -> (F + damping I) v`` for the policy's parameters, F the Fisher of the masked mean
     ``KL(old || new)`` at ``new = old`` (its Hessian there).
 
-    The KL gradient is built once, with its graph; each product is then one backward pass
-    through it, rather than a fresh forward pass and two backward passes per CG step.
+    Computed in its Gauss-Newton form ``F = mean_i m_i J_i^T (diag p_i - p_i p_i^T) J_i``, with
+    ``J_i`` the Jacobian of sample i's logits: ``J v`` by one forward-mode pass (``jvp``) and
+    ``J^T u`` by a backward pass through one forward kept for the whole update (``vjp``). That
+    is cheaper than differentiating the KL gradient again in every product (double backward
+    through the convolutions; benchmarks/bench_fvp.py).
     """
-    params = list(policy.parameters())
-    old = Categorical(logits=old_logits.detach())
-    new = Categorical(logits=policy(obs))
-    kl = (kl_divergence(old, new) * mask).sum() / mask.sum().clamp(min=1.0)
-    grads = torch.autograd.grad(kl, params, create_graph=True)
-    flat = torch.cat([g.reshape(-1) for g in grads])
+    params = {name: p.detach() for name, p in policy.named_parameters()}
+    shapes = [p.shape for p in params.values()]
+
+    def logits_of(ps: dict[str, torch.Tensor]) -> torch.Tensor:
+        return functional_call(policy, ps, (obs,))
+
+    _, pullback = vjp(logits_of, params)
+    p_old = torch.softmax(old_logits.detach(), dim=-1)
+    weight = (mask / mask.sum().clamp(min=1.0))[:, None]
 
     def fvp(v: torch.Tensor) -> torch.Tensor:
-        hv = torch.autograd.grad(flat @ v, params, retain_graph=True)
-        return torch.cat([h.reshape(-1) for h in hv]) + damping * v
+        tangent, offset = {}, 0
+        for name, shape in zip(params, shapes, strict=True):
+            tangent[name] = v[offset : offset + shape.numel()].reshape(shape)
+            offset += shape.numel()
+        _, jv = jvp(logits_of, (params,), (tangent,))  # J v, (B, 6)
+        u = weight * p_old * (jv - (p_old * jv).sum(-1, keepdim=True))  # (diag p - p p^T) J v
+        (hv,) = pullback(u)
+        return torch.cat([hv[name].reshape(-1) for name in params]) + damping * v
 
     return fvp
 
