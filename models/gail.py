@@ -4,7 +4,8 @@ Reads top to bottom as one iteration (:meth:`GAIL.update`): ``g_steps`` generato
 on a fresh batch with the reward ``-ln(1 - D(s,a) + alpha)`` (2.3.2) plus ``beta`` x the shaped
 game reward (5.3); then ``d_steps`` discriminator updates, each on the generator's pairs from
 those batches and as many pairs drawn from the dataset (B.2; label 1 = human/data,
-0 = generated). The generator is any learner in :data:`GENERATORS`: A2C (the thesis's
+0 = generated); the reward's discriminator pass is the first discriminator update's pass over
+the generated pairs. The generator is any learner in :data:`GENERATORS`: A2C (the thesis's
 modification, 3.1.2, default) or TRPO (the original GAIL). A new generator (PPO, say) is one
 class with ``logits`` / ``update(batch, rewards)`` / ``state_dict`` / ``load_state_dict``, one
 config dataclass in ``models/configs.py``, and one line in the table.

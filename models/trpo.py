@@ -3,8 +3,9 @@
 
 Reads top to bottom as one update (:meth:`TRPOLearner.update`): advantages from a separate
 critic, the surrogate of eq. 2.1, a natural-gradient step by conjugate gradient on the
-Fisher-vector product scaled to the KL limit of eq. 2.2, a backtracking line search that keeps
-``KL <= max_kl`` and an improving surrogate, then Adam steps on the critic. It has the same
+Fisher-vector product (of every ``fvp_subsample``-th sample, as in OpenAI baselines) scaled
+to the KL limit of eq. 2.2, a backtracking line search that keeps ``KL <= max_kl`` and an
+improving surrogate, then Adam steps on the critic. It has the same
 interface as :class:`models.a2c.A2CLearner`, so GAIL picks either from one table.
 """
 

@@ -12,11 +12,11 @@ import torch
 SAMPLE = Path(__file__).parents[1] / "recordings" / "sample"
 
 
-def test_subsampled_fisher_product_is_the_fisher_of_every_kth_sample_by_hand():
-    """``fisher_vector_product`` on ``obs[::k]`` equals ``J^T (diag p - p p^T) J`` averaged (with
-    the mask) over the samples ``0, k, 2k, ...`` only, worked out with ``torch.func.jacrev``, and
-    differs from the full batch's product."""
-    from torch.func import functional_call, jacrev
+def test_subsampled_fisher_product_is_the_kl_hessian_of_every_kth_sample_by_hand():
+    """``fisher_vector_product`` on ``obs[::k]`` equals the Hessian (``torch.func.hessian``) of
+    the masked mean ``KL(old || new)`` over the samples ``0, k, 2k, ...`` only, at new = old,
+    and differs from the full batch's product."""
+    from torch.func import hessian
 
     from models.trpo import fisher_vector_product
 
@@ -32,25 +32,20 @@ def test_subsampled_fisher_product_is_the_fisher_of_every_kth_sample_by_hand():
     fvp = fisher_vector_product(net, obs[::k], old_logits[::k], mask[::k], damping=0.1)
     full = fisher_vector_product(net, obs, old_logits, mask, damping=0.1)
 
-    names = [n for n, _ in net.named_parameters()]
-    shapes = [p.shape for p in net.parameters()]
-    flat0 = torch.cat([p.detach().reshape(-1) for p in net.parameters()])
+    theta = torch.cat([p.detach().reshape(-1) for p in net.parameters()])  # W1, b1, W2, b2
+    rows = torch.tensor([0, 5, 10])  # every 5th; row 5 is masked out
 
-    def logits_of(flat):
-        parts, offset = {}, 0
-        for n, shape in zip(names, shapes, strict=True):
-            parts[n] = flat[offset : offset + shape.numel()].reshape(shape)
-            offset += shape.numel()
-        return functional_call(net, parts, (obs,))
+    def mean_kl(flat: torch.Tensor) -> torch.Tensor:
+        w1, b1 = flat[:20].reshape(4, 5), flat[20:24]
+        w2, b2 = flat[24:36].reshape(3, 4), flat[36:39]
+        new = torch.log_softmax(torch.tanh(obs[rows] @ w1.T + b1) @ w2.T + b2, dim=-1)
+        old = torch.log_softmax(old_logits[rows], dim=-1)
+        kl = (old.exp() * (old - new)).sum(-1)
+        return (kl * mask[rows]).sum() / mask[rows].sum()
 
-    jac = jacrev(logits_of)(flat0)  # (13, 3, P), every sample
-    p = torch.softmax(old_logits, dim=-1)
-    rows = [0, 5, 10]  # every 5th; row 5 is masked out
-    fisher = sum(
-        mask[i] * jac[i].T @ (torch.diag(p[i]) - torch.outer(p[i], p[i])) @ jac[i] for i in rows
-    ) / sum(mask[i] for i in rows)
+    fisher = hessian(mean_kl)(theta)  # (39, 39)
     for _ in range(3):
-        v = torch.randn(flat0.numel(), dtype=torch.float64)
+        v = torch.randn(theta.numel(), dtype=torch.float64)
         torch.testing.assert_close(fvp(v), fisher @ v + 0.1 * v)
         assert not torch.allclose(full(v), fvp(v))
 
