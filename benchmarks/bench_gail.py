@@ -45,6 +45,50 @@ def rate(run: TimedRun) -> float:
     return (s1 - s0) / (t1 - t0)
 
 
+def discriminator_work(rounds: int) -> None:
+    """One iteration's discriminator work alone (3 generator batches of 80 pairs, 240 data
+    pairs, random screens): a no-grad reward pass per batch and then an update passing all 480
+    pairs (before), against the reward pass kept with its graph as the update's generated half
+    (now). Interleaved, median of ``rounds``."""
+    import torch
+
+    from models.networks import Discriminator, gail_reward
+
+    torch.manual_seed(0)
+    disc = Discriminator().to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(disc.parameters(), lr=2.5e-4)
+    screens = lambda n: torch.randint(0, 256, (n, 4, 84, 84), dtype=torch.uint8)  # noqa: E731
+    gens = [(screens(80), torch.randint(0, 6, (80,))) for _ in range(3)]
+    data = (screens(240), torch.randint(0, 6, (240,)))
+    gen_obs, gen_act = torch.cat([o for o, _ in gens]), torch.cat([a for _, a in gens])
+
+    def separate() -> None:
+        for obs, act in gens:
+            with torch.no_grad():
+                gail_reward(disc(obs, act))
+        gail.discriminator_update(disc, opt, gen_obs, gen_act, *data)
+
+    def shared() -> None:
+        logits = [disc(obs, act) for obs, act in gens]
+        for d in logits:
+            gail_reward(d.detach())
+        gail.discriminator_update(disc, opt, gen_obs, gen_act, *data, gen_logits=torch.cat(logits))
+
+    times: dict[str, list[float]] = {"separate passes (before)": [], "shared pass (now)": []}
+    separate(), shared()
+    for _ in range(rounds):
+        for name, fn in zip(times, (separate, shared), strict=True):
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    base = statistics.median(times["separate passes (before)"])
+    print("| discriminator work per iteration | ms | ratio |\n|---|---|---|")
+    for name, ts in times.items():
+        print(
+            f"| {name} | {statistics.median(ts) * 1e3:.0f} | {statistics.median(ts) / base:.2f} |"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000)
@@ -58,10 +102,14 @@ def main() -> None:
         metavar="FIELD=VALUE,...",
         help="an extra TRPO-generator row with these settings, e.g. fvp_subsample=1 (repeatable)",
     )
+    ap.add_argument(
+        "--disc-rounds", type=int, default=8, help="rounds of the discriminator-only timing"
+    )
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(2)
+    discriminator_work(args.disc_rounds)
     cpu = torch.device("cpu")
     variants: list[tuple[str, str, int, dict[str, int | float]]] = [
         ("GAIL, A2C generator (g=3, d=1)", "a2c", args.steps, {}),
