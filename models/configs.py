@@ -195,8 +195,38 @@ class DiscriminatorConfig(Config):
     learning_rate: float = option(1e-4, "Adam learning rate", above=0.0)
     num_envs: int = option(8, "envs the agent plays in to produce its pairs", minimum=1)
     val_every: int = option(100, "updates between validation accuracies", minimum=1)
+    val_pairs: int = option(
+        480,
+        "held-out data pairs in the fixed validation set (drawn once from the validation "
+        "episodes); each validation also plays batch-size fresh agent pairs",
+        minimum=1,
+    )
     seed: int = option(0, "seed of the network, the batches and the games")
     save_every: int = option(500, "updates between checkpoints", minimum=1)
+    # Remedies for an overconfident discriminator (issue 15). NOT from the thesis, which trains
+    # the plain B.4 discriminator; each is off by default, and off is bit-identical to B.4.
+    label_smoothing: float = option(
+        0.0,
+        "NOT from the thesis: MSE targets 1 - e for data pairs and e for agent pairs instead of "
+        "1 and 0 (two-sided label smoothing; keeps D in about [e, 1 - e]); must be below 0.5",
+        minimum=0.0,
+    )
+    weight_decay: float = option(
+        0.0, "NOT from the thesis: L2 penalty of Adam (torch's weight_decay)", minimum=0.0
+    )
+    early_stop_patience: int = option(
+        0,
+        "NOT from the thesis: stop after this many validations without a better held-out "
+        "accuracy, keeping the best weights as the discriminator (0: off)",
+        minimum=0,
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.label_smoothing >= 0.5:
+            raise InvadersError(
+                f"--label-smoothing must be below 0.5, not {self.label_smoothing:g}"
+            )
 
 
 #: ``invaders train ALGORITHM``: each algorithm's config class.

@@ -5,30 +5,122 @@ a trained agent playing (label 0) and 240 pairs drawn uniformly from the dataset
 mean squared error of ``D = sigmoid(logit)`` against the labels, one Adam step. The agent is
 any trained policy run (the thesis uses A2C, 5.4.1); the run's ``config.json`` and checkpoint
 record which one.
+
+Diagnostics (issue 15): at the validation cadence the row also holds the held-out accuracy on a
+fixed set of validation-episode pairs and on fresh agent pairs, their balanced mean
+``val_acc``, the expected calibration error ``val_ece`` and the mean ``D`` and ``r = -ln(1 - D)``
+on either. Options NOT from the thesis (off by default, see :class:`DiscriminatorConfig`): label
+smoothing, weight decay and early stopping on ``val_acc``.
 """
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import numpy as np
 import torch
 
+from collector.errors import InvadersError
 from models.a2c import EnvRunner
-from models.common import RunDir, load_state
+from models.common import RunDir, load_state, rng_state, save_checkpoint
 from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
 from models.loop import check_finite, fit
-from models.networks import Discriminator
-from models.policy import NetworkPolicy
+from models.networks import Discriminator, discriminator_reward
+from models.policy import NetworkPolicy, Policy
 
-__all__ = ["DiscriminatorConfig", "StandaloneDiscriminator", "accuracy", "train"]
+__all__ = [
+    "DiscriminatorConfig",
+    "StandaloneDiscriminator",
+    "accuracy",
+    "calibration",
+    "expected_calibration_error",
+    "reward_scale",
+    "train",
+]
+
+#: Validation columns of ``metrics.csv`` ("" on rows without a validation).
+VAL_COLUMNS = (
+    "val_acc_data",
+    "val_acc_agent",
+    "val_acc",
+    "val_ece",
+    "val_d_data",
+    "val_d_agent",
+    "val_r_data",
+    "val_r_agent",
+)
 
 
 @torch.inference_mode()
 def accuracy(disc: Discriminator, obs: torch.Tensor, act: torch.Tensor, label: float) -> float:
     pred = torch.sigmoid(disc(obs, act)) > 0.5
     return float((pred == bool(label)).float().mean())
+
+
+def expected_calibration_error(prob: np.ndarray, label: np.ndarray, bins: int = 10) -> float:
+    """ECE of ``D``: the pairs are put in ``bins`` equal-width bins of ``D`` over [0, 1]; the
+    ECE is the pair-weighted mean over bins of ``|share of data pairs - mean D|``. 0 when ``D``
+    is calibrated; e.g. ``D = 0.9`` on 10 pairs of which 5 are data gives 0.4."""
+    prob, label = np.asarray(prob, np.float64), np.asarray(label, np.float64)
+    which = np.minimum((prob * bins).astype(np.int64), bins - 1)
+    total = 0.0
+    for b in np.unique(which):
+        sel = which == b
+        total += sel.sum() * abs(label[sel].mean() - prob[sel].mean())
+    return float(total / len(prob))
+
+
+def calibration(data_logit: torch.Tensor, agent_logit: torch.Tensor) -> dict[str, float | str]:
+    """The validation columns from ``D``'s logits on held-out data pairs ``(N,)`` and on agent
+    pairs ``(M,)`` (either may be empty: its columns are then "")."""
+    d_logit = data_logit.detach().double().cpu()
+    a_logit = agent_logit.detach().double().cpu()
+    d, a = torch.sigmoid(d_logit).numpy(), torch.sigmoid(a_logit).numpy()
+    row: dict[str, float | str] = dict.fromkeys(VAL_COLUMNS, "")
+    accs = []
+    for name, p, logit, label in (("data", d, d_logit, 1.0), ("agent", a, a_logit, 0.0)):
+        if len(p):
+            acc = float(((p > 0.5) == bool(label)).mean())
+            accs.append(acc)
+            row[f"val_acc_{name}"] = acc
+            row[f"val_d_{name}"] = float(p.mean())
+            row[f"val_r_{name}"] = float(discriminator_reward(logit).mean())
+    if accs:
+        row["val_acc"] = float(np.mean(accs))  # balanced: each side counts half
+        row["val_ece"] = expected_calibration_error(
+            np.concatenate([d, a]), np.concatenate([np.ones(len(d)), np.zeros(len(a))])
+        )
+    return row
+
+
+@torch.inference_mode()
+def reward_scale(
+    policy: Policy, disc: Discriminator, obs, lam: float, temperature: float = 1.0
+) -> dict[str, float]:
+    """How ``r(s, a)`` compares with ``lam * pi(a|s)`` in eq. 5.1 on observations ``obs``
+    (uint8 ``(B, 4, 84, 84)``), over all actions: their means, the mean share of ``r`` in the
+    weight ``lam * pi + r``, and the hybrid's mean total variation from ``pi``. A share near 0
+    means the hybrid is ``pi`` (as when ``D`` is near 0 on these states)."""
+    from models.policy import hybrid_distribution, hybrid_reward
+
+    t = policy._tensor(obs)
+    pi = policy.probabilities_t(t).double()
+    r = hybrid_reward(disc.all_actions(t).double(), temperature)
+    w = lam * pi + r
+    hybrid = hybrid_distribution(pi, r, lam)
+    return {
+        "mean_lam_pi": float((lam * pi).mean()),
+        "mean_r": float(r.mean()),
+        "median_r": float(r.median()),
+        "r_share": float((r / w).mean()),
+        "tv_from_pi": float(0.5 * (hybrid - pi).abs().sum(-1).mean()),
+    }
+
+
+class StopEarly(Exception):
+    """Raised by :meth:`StandaloneDiscriminator.update` once early stopping has triggered."""
 
 
 class StandaloneDiscriminator:
@@ -50,10 +142,27 @@ class StandaloneDiscriminator:
     ):
         self.cfg, self.data, self.agent, self.device, self.rng = cfg, data, agent, device, rng
         self.disc = Discriminator().to(device, memory_format=torch.channels_last)
-        self.opt = torch.optim.Adam(self.disc.parameters(), lr=cfg.learning_rate)
+        # weight_decay 0 is Adam's own default: the thesis's optimiser exactly
+        self.opt = torch.optim.Adam(
+            self.disc.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay
+        )
         self.steps_per_batch = -(-cfg.batch_size // cfg.num_envs)
         self.runner: EnvRunner | None = None
         self.updates = 0
+        # A fixed held-out set, drawn from its own stream so that the training batches are the
+        # same as without it.
+        self.val_obs: torch.Tensor | None = None
+        self.val_act: torch.Tensor | None = None
+        if len(data.val):
+            pick = np.random.default_rng([cfg.seed, 15]).integers(0, len(data.val), cfg.val_pairs)
+            vo, va = data.val.get(np.sort(pick))
+            self.val_obs, self.val_act = torch.from_numpy(vo).to(device), torch.from_numpy(va)
+            self.val_act = self.val_act.to(device)
+        # early stopping (NOT from the thesis)
+        self.best_acc = -1.0
+        self.best_state: dict[str, torch.Tensor] | None = None
+        self.bad_validations = 0
+        self.stopped = False
 
     def start(self, game_seed: int) -> None:
         self.runner = EnvRunner(self.data.env_config, self.cfg.num_envs, self.device, game_seed)
@@ -67,12 +176,17 @@ class StandaloneDiscriminator:
 
     def update(self) -> dict[str, Any]:
         cfg, dev = self.cfg, self.device
+        if self.stopped:
+            raise StopEarly
         a_obs, a_act = self._agent_pairs()
         obs, act = self.data.train.sample(len(a_act), self.rng)  # uniform over the data (B.4)
         d_obs, d_act = torch.from_numpy(obs).to(dev), torch.from_numpy(act).to(dev)
         prob = torch.sigmoid(self.disc(torch.cat([d_obs, a_obs]), torch.cat([d_act, a_act])))
         labels = torch.cat([torch.ones(len(d_act)), torch.zeros(len(a_act))]).to(dev)
-        loss = ((prob - labels) ** 2).mean()  # B.4: mean squared error
+        # label smoothing (NOT from the thesis): targets 1 - e and e; e = 0 leaves 1 and 0
+        eps = cfg.label_smoothing
+        targets = torch.where(labels > 0, 1.0 - eps, eps) if eps else labels
+        loss = ((prob - targets) ** 2).mean()  # B.4: mean squared error
         check_finite(loss, "the discriminator loss")
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -84,28 +198,62 @@ class StandaloneDiscriminator:
             "steps": self.updates,
             "loss": float(loss.detach()),
             "accuracy": acc,
-            "val_acc_data": "",
-            "val_acc_agent": "",
+            **dict.fromkeys(VAL_COLUMNS, ""),
         }
         if self.updates % cfg.val_every == 0 or self.updates == cfg.iterations:
-            self.disc.eval()
-            if len(self.data.val):
-                vo, va = self.data.val.sample(cfg.batch_size, np.random.default_rng(self.updates))
-                row["val_acc_data"] = accuracy(
-                    self.disc, torch.from_numpy(vo).to(dev), torch.from_numpy(va).to(dev), 1.0
-                )
-            fresh_obs, fresh_act = self._agent_pairs()  # pairs the discriminator has not seen
-            row["val_acc_agent"] = accuracy(self.disc, fresh_obs, fresh_act, 0.0)
-            self.disc.train()
+            row.update(self.validate())
+            if cfg.early_stop_patience:
+                self._track_best(float(row["val_acc"]))
         return row
 
+    @torch.inference_mode()
+    def validate(self) -> dict[str, Any]:
+        """The validation columns on the fixed held-out data pairs and ``batch_size`` fresh agent
+        pairs (pairs the discriminator has not seen)."""
+        self.disc.eval()
+        empty = torch.zeros(0, device=self.device)
+        data_logit = empty if self.val_obs is None else self.disc(self.val_obs, self.val_act)
+        fresh_obs, fresh_act = self._agent_pairs()
+        row = calibration(data_logit, self.disc(fresh_obs, fresh_act))
+        self.disc.train()
+        return row
+
+    def _track_best(self, val_acc: float) -> None:
+        if val_acc > self.best_acc:
+            self.best_acc, self.bad_validations = val_acc, 0
+            self.best_state = {k: v.detach().clone() for k, v in self.disc.state_dict().items()}
+        else:
+            self.bad_validations += 1
+            self.stopped = self.bad_validations >= self.cfg.early_stop_patience
+
     def state_dict(self) -> dict[str, Any]:
-        return {"discriminator": self.disc.state_dict(), "optimizer": self.opt.state_dict()}
+        state: dict[str, Any] = {
+            "discriminator": self.disc.state_dict(),
+            "optimizer": self.opt.state_dict(),
+        }
+        if self.best_state is not None:  # early stopping: the weights the hybrid will use
+            state["best_discriminator"] = self.best_state
+            state["early_stop"] = {
+                "best_acc": self.best_acc,
+                "bad_validations": self.bad_validations,
+                "stopped": self.stopped,
+            }
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         load_state(self.disc, state["discriminator"], "the checkpoint")
         self.opt.load_state_dict(state["optimizer"])
         self.updates = int(state["update"])
+        if "best_discriminator" in state:
+            best = Discriminator()
+            load_state(best, state["best_discriminator"], "the checkpoint")
+            self.best_state = best.state_dict()
+            stop = state.get("early_stop")
+            if not isinstance(stop, dict) or not isinstance(stop.get("stopped"), bool):
+                raise InvadersError("the checkpoint's early-stopping state is unreadable")
+            self.best_acc = float(stop["best_acc"])
+            self.bad_validations = int(stop["bad_validations"])
+            self.stopped = stop["stopped"]
 
     def close(self) -> None:
         if self.runner is not None:
@@ -122,13 +270,44 @@ def train(
     record: dict[str, Any] | None = None,
 ) -> int:
     """Train the discriminator against ``agent`` (see :func:`models.policy.load_policy`) into
-    ``run``; returns the iterations done (see :func:`models.loop.fit`)."""
-    return fit(
-        lambda rng: StandaloneDiscriminator(cfg, data, agent, device, rng),
-        run,
-        config=cfg,
-        total=cfg.iterations,
-        env_config=data.env_config,
-        resume=resume,
-        record=record,
-    )
+    ``run``; returns the iterations done (see :func:`models.loop.fit`), fewer than
+    ``cfg.iterations`` when early stopping ended the run."""
+    made: list[StandaloneDiscriminator] = []
+
+    def make(rng: np.random.Generator) -> StandaloneDiscriminator:
+        made.append(StandaloneDiscriminator(cfg, data, agent, device, rng))
+        return made[-1]
+
+    try:
+        return fit(
+            make,
+            run,
+            config=cfg,
+            total=cfg.iterations,
+            env_config=data.env_config,
+            resume=resume,
+            record=record,
+        )
+    except StopEarly:
+        # fit saves only between updates, which is where StopEarly is raised: write that
+        # checkpoint (same layout as fit's) so the best weights are kept and a resume stops too
+        algo = made[-1]
+        save_checkpoint(
+            run.checkpoint,
+            algo.kind,
+            {
+                **algo.state_dict(),
+                "step": algo.updates,
+                "update": algo.updates,
+                "rng": rng_state(algo.rng),
+                "obs_shape": list(data.env_config.agent_obs_shape),
+                "env_config": data.env_config.to_json(),
+                **(record or {}),
+            },
+        )
+        print(
+            f"\nearly stopping: no better held-out accuracy in {cfg.early_stop_patience} "
+            f"validations; kept the best ({algo.best_acc:.3f}) after {algo.updates} iterations",
+            file=sys.stderr,
+        )
+        return algo.updates

@@ -75,23 +75,44 @@ class NetworkPolicy(Policy):
 
 class HybridPolicy(Policy):
     """Eq. 5.1: ``pi_l(a|s) = (l pi(a|s) + r(s,a)) / sum_j (l pi(a_j|s) + r(s,a_j))`` with
-    ``r = -ln(1 - D(s, a))``. ``lam`` is a plain attribute: changing it costs nothing."""
+    ``r = -ln(1 - D(s, a))``. ``lam`` is a plain attribute: changing it costs nothing.
 
-    def __init__(self, policy: Policy, discriminator: Discriminator, lam: float):
+    ``temperature`` (NOT from the thesis; 1 is the thesis's hybrid): ``r`` is computed from
+    ``D_T = sigmoid(logit / T)``, see :func:`hybrid_reward`."""
+
+    def __init__(
+        self, policy: Policy, discriminator: Discriminator, lam: float, temperature: float = 1.0
+    ):
+        if not (isinstance(temperature, int | float) and 0 < temperature < float("inf")):
+            raise InvadersError(f"the temperature must be a positive number, not {temperature}")
         self.policy = policy
         self.discriminator = discriminator.eval()
         self.lam = float(lam)
+        self.temperature = float(temperature)
         self.device = policy.device
         self.env_config = policy.env_config
 
     @property
     def name(self) -> str:
-        return f"hybrid_lam_{self.lam:.3f}"
+        suffix = "" if self.temperature == 1.0 else f"_T_{self.temperature:g}"
+        return f"hybrid_lam_{self.lam:.3f}{suffix}"
 
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
         pi = self.policy.probabilities_t(obs)
-        r = discriminator_reward(self.discriminator.all_actions(obs).float())
+        r = hybrid_reward(self.discriminator.all_actions(obs).float(), self.temperature)
         return hybrid_distribution(pi, r, self.lam)
+
+
+def hybrid_reward(d_logit: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
+    """``r = -ln(1 - D_T)`` with ``D_T = sigmoid(logit / T)`` (eq. 5.1's ``r`` at ``T = 1``).
+
+    The temperature is NOT from the thesis. ``T > 1`` softens an overconfident ``D`` towards
+    0.5 (temperature scaling of a classifier's logit), raising ``r`` where ``D`` is near 0 and
+    lowering it where ``D`` is near 1, so ``r`` changes shape, not only size. (Dividing ``r``
+    itself by ``T`` would be the same as multiplying ``lam`` by ``T``.)"""
+    if temperature == 1.0:
+        return discriminator_reward(d_logit)  # exactly the thesis's r
+    return discriminator_reward(d_logit / temperature)
 
 
 def hybrid_distribution(pi: torch.Tensor, r: torch.Tensor, lam: float) -> torch.Tensor:
@@ -173,13 +194,14 @@ def load_policy(
 def load_discriminator(
     path: str | Path, device: torch.device | None = None, env_config: EnvConfig | None = None
 ) -> Discriminator:
-    """The discriminator of a standalone-discriminator or GAIL checkpoint."""
+    """The discriminator of a standalone-discriminator or GAIL checkpoint (of a run trained
+    with early stopping, its best weights)."""
     shape = (env_config or EnvConfig()).agent_obs_shape
     ckpt = load_checkpoint(path, ("discriminator", "gail"), shape)
     if "discriminator" not in ckpt:
         raise InvadersError(f"{path} holds no discriminator")
     disc = Discriminator()
-    load_state(disc, ckpt["discriminator"], path)
+    load_state(disc, ckpt.get("best_discriminator") or ckpt["discriminator"], path)
     return disc.to(device or torch.device("cpu")).eval()
 
 
@@ -189,10 +211,13 @@ def load_hybrid(
     lam: float,
     device: torch.device | None = None,
     env_config: EnvConfig | None = None,
+    temperature: float = 1.0,
 ) -> HybridPolicy:
-    """The eq. 5.1 hybrid of an A2C (or any policy) run and a discriminator run, at ``lam``."""
+    """The eq. 5.1 hybrid of an A2C (or any policy) run and a discriminator run, at ``lam``
+    (``temperature``: see :func:`hybrid_reward`, NOT from the thesis)."""
     return HybridPolicy(
         load_policy(a2c_path, device, env_config),
         load_discriminator(disc_path, device, env_config),
         lam,
+        temperature,
     )
