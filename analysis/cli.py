@@ -66,6 +66,14 @@ def add_rollout(p) -> None:
     _add_hybrid_flag(who, "the hybrid of eq. 5.1 from a policy run and a discriminator run")
     p.add_argument("--epsilon", type=float, default=0.0, help="--scripted noise (default 0)")
     _add_lam_flag(p)
+    p.add_argument(
+        "--hybrid-temperature",
+        type=float,
+        default=1.0,
+        metavar="T",
+        help="NOT from the thesis: the hybrid's r = -ln(1 - sigmoid(logit / T)) (default 1, the "
+        "thesis's r)",
+    )
     p.add_argument("--episodes", type=int, default=10, help="episodes (default 10)")
     p.add_argument("--envs", type=int, default=8, help="envs played at once (default 8)")
     p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
@@ -331,7 +339,9 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     if args.scripted:
         policy = ScriptedAgent(args.scripted, args.epsilon)
     elif args.hybrid:
-        policy = load_hybrid(args.hybrid[0], args.hybrid[1], args.lam, device)
+        policy = load_hybrid(
+            args.hybrid[0], args.hybrid[1], args.lam, device, temperature=args.hybrid_temperature
+        )
     else:
         policy = load_policy(args.agent, device)
     workers = _workers(args.workers, min(args.envs, args.episodes))

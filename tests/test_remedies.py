@@ -233,3 +233,11 @@ def test_remedy_flags_say_not_from_the_thesis():
     for flag in ("--label-smoothing", "--weight-decay", "--early-stop-patience", "--val-pairs"):
         assert flag in text
     assert text.count("NOT from the thesis") >= 3
+
+
+def test_rollout_passes_the_hybrid_temperature():
+    from collector.cli import build_parser
+
+    argv = ["rollout", "--hybrid", "a2c", "disc", "--out", "o", "--hybrid-temperature", "2.5"]
+    assert build_parser().parse_args(argv).hybrid_temperature == 2.5
+    assert build_parser().parse_args(argv[:-2]).hybrid_temperature == 1.0  # the thesis's r
