@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from analysis.cluster import add_cluster_flag
+from collector.errors import InvadersError
 from collector.text import plural
 
 
@@ -237,6 +238,41 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         return 130
     print((Path(args.out) / "table.md").read_text())
     print(f"{plural(len(rows), 'row')} written to {args.out}/table.csv and table.md")
+    return 0
+
+
+def add_judgements(p) -> None:
+    p.description = (
+        "Read the answers files of `invaders judge` and print the report: per source the share "
+        "of its clips judged human (Wilson 95% interval, number of answers), per judge the "
+        "accuracy and d'. With --out, also write judgements.md and judgements.csv there. "
+        "(`invaders evaluate ... --judgements FILES` adds the same shares to the table.)"
+    )
+    p.add_argument("files", nargs="+", metavar="FILES", help="answers files of invaders judge")
+    p.add_argument("--out", default=None, metavar="DIR", help="write judgements.md/.csv here")
+    p.add_argument("--overwrite", action="store_true", help="replace a report already in --out")
+    p.set_defaults(func=cmd_judgements)
+
+
+def cmd_judgements(args: argparse.Namespace) -> int:
+    from analysis.judgements import read_judgements
+
+    report = read_judgements(args.files)
+    if args.out is not None:
+        out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise InvadersError(f"--out {out} exists and is not a folder")
+        for name in ("judgements.md", "judgements.csv"):
+            target = out / name
+            if target.exists() and (not args.overwrite or not target.is_file()):
+                raise InvadersError(
+                    f"{target} already exists; pass --overwrite to replace it"
+                    if target.is_file()
+                    else f"{target} exists and is not a regular file"
+                )
+        written = report.write(out)
+        print(f"wrote {', '.join(map(str, written))}", file=sys.stderr)
+    print(report.markdown(), end="")
     return 0
 
 

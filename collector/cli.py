@@ -58,6 +58,11 @@ COMMANDS: tuple[Command, ...] = (
         "record the synthetic 12-participant cohort (39 episodes)",
         "collector.cli:add_cohort",
     ),
+    Command(
+        "judgements",
+        "the report of a judging study: share judged human per source, accuracy and d' per judge",
+        "analysis.cli:add_judgements",
+    ),
     Command("inspect", "list the episodes of recordings", "collector.cli:add_inspect"),
     Command(
         "recover", "finish the recording of an interrupted session", "collector.cli:add_recover"

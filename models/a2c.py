@@ -195,6 +195,7 @@ class A2C:
     kind = "a2c"
     unit = "steps"
     figures = ("score", "loss")
+    finished = False  # runs to --steps
 
     def __init__(self, cfg: A2CConfig, env_config: EnvConfig, device: torch.device):
         self.cfg, self.env_config, self.device = cfg, env_config, device

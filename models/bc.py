@@ -53,6 +53,7 @@ class BC:
     unit = "updates"
     steps_per_update = 1
     figures = ("loss", "val_loglik")
+    finished = False  # runs to --steps
 
     def __init__(
         self,

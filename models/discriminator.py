@@ -23,7 +23,7 @@ import torch
 
 from collector.errors import InvadersError
 from models.a2c import EnvRunner
-from models.common import RunDir, load_state, rng_state, save_checkpoint
+from models.common import RunDir, load_state
 from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
 from models.loop import check_finite, fit
@@ -119,10 +119,6 @@ def reward_scale(
     }
 
 
-class StopEarly(Exception):
-    """Raised by :meth:`StandaloneDiscriminator.update` once early stopping has triggered."""
-
-
 class StandaloneDiscriminator:
     """B.4's discriminator training as a :class:`models.loop.Algorithm` (one update = one
     iteration of ``batch_size`` + ``batch_size`` pairs)."""
@@ -164,6 +160,10 @@ class StandaloneDiscriminator:
         self.bad_validations = 0
         self.stopped = False
 
+    @property
+    def finished(self) -> bool:
+        return self.stopped
+
     def start(self, game_seed: int) -> None:
         self.runner = EnvRunner(self.data.env_config, self.cfg.num_envs, self.device, game_seed)
 
@@ -176,8 +176,6 @@ class StandaloneDiscriminator:
 
     def update(self) -> dict[str, Any]:
         cfg, dev = self.cfg, self.device
-        if self.stopped:
-            raise StopEarly
         a_obs, a_act = self._agent_pairs()
         obs, act = self.data.train.sample(len(a_act), self.rng)  # uniform over the data (B.4)
         d_obs, d_act = torch.from_numpy(obs).to(dev), torch.from_numpy(act).to(dev)
@@ -278,36 +276,20 @@ def train(
         made.append(StandaloneDiscriminator(cfg, data, agent, device, rng))
         return made[-1]
 
-    try:
-        return fit(
-            make,
-            run,
-            config=cfg,
-            total=cfg.iterations,
-            env_config=data.env_config,
-            resume=resume,
-            record=record,
-        )
-    except StopEarly:
-        # fit saves only between updates, which is where StopEarly is raised: write that
-        # checkpoint (same layout as fit's) so the best weights are kept and a resume stops too
-        algo = made[-1]
-        save_checkpoint(
-            run.checkpoint,
-            algo.kind,
-            {
-                **algo.state_dict(),
-                "step": algo.updates,
-                "update": algo.updates,
-                "rng": rng_state(algo.rng),
-                "obs_shape": list(data.env_config.agent_obs_shape),
-                "env_config": data.env_config.to_json(),
-                **(record or {}),
-            },
-        )
+    done = fit(
+        make,
+        run,
+        config=cfg,
+        total=cfg.iterations,
+        env_config=data.env_config,
+        resume=resume,
+        record=record,
+    )
+    algo = made[-1]
+    if algo.stopped:  # fit saved the checkpoint with the best weights; a resume stops too
         print(
             f"\nearly stopping: no better held-out accuracy in {cfg.early_stop_patience} "
             f"validations; kept the best ({algo.best_acc:.3f}) after {algo.updates} iterations",
             file=sys.stderr,
         )
-        return algo.updates
+    return done

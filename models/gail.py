@@ -94,6 +94,7 @@ class GAIL:
     kind = "gail"
     unit = "steps"
     figures = ("val_loglik", "disc_acc_gen")
+    finished = False  # runs to --steps
 
     def __init__(
         self,

@@ -53,6 +53,9 @@ class Algorithm(Protocol):
     steps_per_update: int
     #: metrics shown on the progress line (columns of the row :meth:`update` returns)
     figures: tuple[str, ...]
+    #: True once the algorithm wants no more updates (the discriminator's early stopping):
+    #: :func:`fit` then saves and returns before ``total``
+    finished: bool
 
     def start(self, game_seed: int) -> None:
         """Open whatever the updates play in (after a resume has loaded the state)."""
@@ -190,7 +193,7 @@ def fit(
     try:
         algo.start(config.seed + GAME_SEED_STRIDE * updates)
         with _HeldInterrupt() as interrupt:
-            while updates < end:
+            while updates < end and not algo.finished:
                 try:
                     row = algo.update()
                 except NonFinite as bad:

@@ -373,6 +373,14 @@ def test_the_report_on_worked_answers(tmp_path):
     assert (low, high) == pytest.approx((0.4365, 0.9699), abs=1e-4)
     assert not math.isnan(again.judges[0].d_prime)
 
+    # and through `invaders judgements`, which prints the report and writes it with --out
+    r = run_cli("judgements", str(path), "--out", str(tmp_path / "report"))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == md and (tmp_path / "report" / "judgements.md").read_text() == md
+    again = run_cli("judgements", str(path), "--out", str(tmp_path / "report"))
+    assert again.returncode == 2 and "pass --overwrite" in again.stderr
+    assert "Traceback" not in again.stderr
+
 
 def test_evaluate_adds_the_judgements_to_the_table(tmp_path, recording_path, agent_path):
     import csv

@@ -13,7 +13,6 @@ from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
 from models.discriminator import (
     StandaloneDiscriminator,
-    StopEarly,
     calibration,
     expected_calibration_error,
     reward_scale,
@@ -197,8 +196,7 @@ def test_early_stopping_keeps_the_best_weights(data, agent):
         algo._track_best(acc)
     assert algo.stopped and algo.best_acc == 0.7  # 0.65 and a tie are not better
     assert torch.equal(next(iter(algo.best_state.values())), seen[1])
-    with pytest.raises(StopEarly):
-        algo.update()
+    assert algo.finished  # fit makes no more updates
 
 
 def test_early_stopping_run_stops_saves_best_and_resumes_stopped(tmp_path, data, agent):

@@ -357,6 +357,7 @@ class _CountingAlgorithm:
     """A minimal Algorithm whose third update is hit by a real SIGINT halfway through."""
 
     kind, unit, steps_per_update, figures = "bc", "updates", 1, ("value",)
+    finished = False
 
     def __init__(self, rng):
         self.rng, self.updates, self.value = rng, 0, 0.0
