@@ -42,6 +42,9 @@ ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)
 ACTION_NAMES: tuple[str, ...] = ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE")
 NOOP, FIRE, RIGHT, LEFT, RIGHTFIRE, LEFTFIRE = range(6)
 SCREEN_SHAPE = (210, 160, 3)
+#: emulator frames per second of game time (the NTSC Atari 2600): real-time play, replay and
+#: clips run at it, and a recording's nominal ``time`` is ``frame / FRAME_RATE``
+FRAME_RATE = 60.0
 RAM_SIZE = 128
 
 

@@ -24,6 +24,7 @@ from collector.display import ACCENT, DIM, TEXT, WARN, GameWindow, pygame
 from collector.env import (
     ACTION_NAMES,
     FIRE,
+    FRAME_RATE,
     LEFT,
     LEFTFIRE,
     NOOP,
@@ -46,7 +47,7 @@ KEY_BITS = {
     pygame.K_d: KEY_D,
     pygame.K_SPACE: KEY_SPACE,
 }
-FPS = 60.0
+FPS = FRAME_RATE  # the pacer's target
 #: Below this share of the target rate the game visibly runs in slow motion.
 SLOW_FRACTION = 0.95
 #: Frames of the speed test before a session (one second at 60 frames/s).
@@ -377,8 +378,15 @@ class PlaySession:
         if key in KEY_BITS:
             self.held |= KEY_BITS[key]
             self.tapped |= KEY_BITS[key]
-        handler = getattr(self, f"_key_{self.state}")
-        handler(key, getattr(event, "unicode", ""))
+        handlers = {
+            "name": self._key_name,
+            "start": self._key_start,
+            "playing": self._key_playing,
+            "paused": self._key_paused,
+            "game_over": self._key_game_over,
+            "summary": self._key_summary,
+        }
+        handlers[self.state](key, getattr(event, "unicode", ""))
 
     def _key_name(self, key: int, char: str) -> None:
         if key == pygame.K_ESCAPE:

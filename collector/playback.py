@@ -14,12 +14,12 @@ from collections.abc import Callable
 import numpy as np
 
 from collector.display import ACCENT, DIM, TEXT, WARN, GameWindow, pygame
-from collector.env import ACTION_NAMES
+from collector.env import ACTION_NAMES, FRAME_RATE
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
 
 SPEEDS = {pygame.K_1: 0.5, pygame.K_2: 1.0, pygame.K_3: 2.0, pygame.K_4: 8.0}
-FPS = 60.0
+FPS = FRAME_RATE  # x1 speed
 #: How long a note (such as "no next episode") stays in the panel.
 NOTE_S = 3.0
 

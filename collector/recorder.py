@@ -7,7 +7,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-from collector.env import RAM_SIZE, EnvConfig, FrameStepper
+from collector.env import FRAME_RATE, RAM_SIZE, EnvConfig, FrameStepper
 from collector.errors import InvadersError
 from collector.recording import FrameRecord, RecordingWriter
 from collector.schema import check_seed
@@ -93,7 +93,7 @@ class FrameRecording(gym.Wrapper):
                 lives=self.ale.lives(),
                 frame_number=self.ale.getEpisodeFrameNumber(),
                 ram=self.ram,
-                time=self.frames / 60.0,
+                time=self.frames / FRAME_RATE,
                 screen=screen,
             )
         )

@@ -18,7 +18,17 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from collector.env import ACTION_NAMES, FIRE, LEFT, LEFTFIRE, NOOP, RIGHT, RIGHTFIRE, EnvConfig
+from collector.env import (
+    ACTION_NAMES,
+    FIRE,
+    FRAME_RATE,
+    LEFT,
+    LEFTFIRE,
+    NOOP,
+    RIGHT,
+    RIGHTFIRE,
+    EnvConfig,
+)
 from collector.errors import InvadersError
 from collector.recorder import EpisodeRecorder, Pacer
 from collector.recording import RecordingWriter
@@ -303,9 +313,6 @@ class ScriptedEpisode:
     terminated: bool
 
 
-NOMINAL_FPS = 60.0
-
-
 def record_scripted(
     policy_name: str,
     out: str,
@@ -323,7 +330,7 @@ def record_scripted(
 
     Episode ``i`` uses game seed ``seed + i`` and noise RNG ``default_rng([seed, i])``, so any
     episode can be reproduced alone. ``fps`` paces the game like a person playing (``time`` is
-    then wall-clock); unpaced, ``time`` is the nominal ``frame / 60``.
+    then wall-clock); unpaced, ``time`` is the nominal ``frame / FRAME_RATE``.
     """
     config = config or EnvConfig()
     policy = make_policy(policy_name, epsilon)
@@ -383,7 +390,7 @@ def record_policy(
                 while not (terminated or truncated):
                     if stepper.at_decision:
                         action = policy.act(stepper.ram, stepper.lives, rng)
-                    t = (pacer.due - pacer.start) if pacer else recorder.frames / NOMINAL_FPS
+                    t = (pacer.due - pacer.start) if pacer else recorder.frames / FRAME_RATE
                     _, terminated, truncated = recorder.step(action, 0, t)
                     if pacer:
                         pacer.wait()
