@@ -435,7 +435,7 @@ class RowRunner:
     # Each kind of row.
     def reference(self) -> Row:
         inputs = self.inputs
-        rewards = per_episode(inputs.human_data.train, inputs.disc_fn) if inputs.disc_fn else None
+        rewards = per_episode(inputs.human_data.all, inputs.disc_fn) if inputs.disc_fn else None
         name = inputs.reference_source
         row = self._row(name, None, inputs.human, None, rewards, source=name, reference=True)
         self._report(row, "reference")
@@ -447,7 +447,7 @@ class RowRunner:
     def existing(self, path: str, dataset: RecordingDataset) -> Row:
         """Recordings that exist already as a row: scripted players, saved rollouts, people."""
         inputs = self.inputs
-        rewards = per_episode(dataset.train, inputs.disc_fn) if inputs.disc_fn else None
+        rewards = per_episode(dataset.all, inputs.disc_fn) if inputs.disc_fn else None
         files = [Path(f["path"]) for f in dataset.files]
         row = self._row(Path(path).stem, None, summaries(files), None, rewards, _sources(dataset))
         self._report(row, "recorded")
@@ -457,7 +457,7 @@ class RowRunner:
         hybrid = self.inputs.hybrid_policy
         # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
         # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
-        parts = per_episode(self.inputs.human_data.train, _pi_and_r(hybrid))
+        parts = per_episode(self.inputs.human_data.all, _pi_and_r(hybrid))
         rows = []
         for lam in self.plan.lambdas:
             hybrid.lam = lam  # the sweep reuses one A2C and one discriminator
@@ -476,11 +476,11 @@ class RowRunner:
             self.played += 1
             how = "played"
         if loglik is None:
-            loglik = per_episode(inputs.human_data.train, policy.log_likelihood)
+            loglik = per_episode(inputs.human_data.all, policy.log_likelihood)
         rewards = None
         if inputs.disc_fn is not None:
             steps = RecordingDataset(folder, val_fraction=0.0)
-            rewards = per_episode(steps.train, inputs.disc_fn)
+            rewards = per_episode(steps.all, inputs.disc_fn)
         row = self._row(name, lam, summaries(paths), loglik, rewards, f"agent:{safe_name(name)}")
         self._report(row, how)
         return row

@@ -294,14 +294,14 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     import json
 
     from collector.env import ACTION_NAMES
-    from collector.recording import Recording, episode_summary, find_recordings
+    from collector.recording import Recording, find_recordings, inspect_row
 
     files, journals = find_recordings(args.path)
     rows = []
     for path in files:
         with Recording(path) as rec:
             rows.extend(
-                {**episode_summary(ep), "achieved_fps": ep.attrs.get("achieved_fps")} for ep in rec
+                {**inspect_row(ep), "achieved_fps": ep.attrs.get("achieved_fps")} for ep in rec
             )
     if args.json:
         print(json.dumps({"episodes": rows, "unfinished": [str(j) for j in journals]}, indent=2))

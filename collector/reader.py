@@ -615,7 +615,7 @@ def find_recordings(path: str | os.PathLike) -> tuple[list[Path], list[Path]]:
     return files, journals
 
 
-def episode_summary(ep: Episode) -> dict[str, object]:
+def inspect_row(ep: Episode) -> dict[str, object]:
     """One row of ``invaders inspect``: identifiers, scores and the agent-step action histogram."""
     counts = np.bincount(ep.agent_view().actions, minlength=len(ACTION_NAMES))
     status = "complete" if ep.complete else "interrupted"

@@ -16,8 +16,8 @@ from collector.reader import (
     Recording,
     agent_step_rewards,
     episode_name,
-    episode_summary,
     find_recordings,
+    inspect_row,
 )
 from collector.recovery import finalise, recover, write_atomically, write_hdf5
 from collector.writer import FrameRecord, RecordingWriter
@@ -32,9 +32,9 @@ __all__ = [
     "RecordingWriter",
     "agent_step_rewards",
     "episode_name",
-    "episode_summary",
     "finalise",
     "find_recordings",
+    "inspect_row",
     "recover",
     "write_atomically",
     "write_hdf5",

@@ -183,6 +183,8 @@ class RecordingDataset:
         episodes = [self._load(*selected[i], progress=progress) for i in range(len(selected))]
         self.train = Split([episodes[i] for i in sorted(train_ids)])
         self.val = Split([episodes[i] for i in sorted(val_ids)])
+        #: every selected episode, in file order (evaluation compares against all of the data)
+        self.all = Split(episodes)
         self.split = {
             "train": [_ref(episodes[i]) for i in sorted(train_ids)],
             "val": [_ref(episodes[i]) for i in sorted(val_ids)],

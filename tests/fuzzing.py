@@ -31,7 +31,7 @@ import numpy as np
 from collector.env import SCREEN_SHAPE, EnvConfig
 from collector.errors import InvadersError
 from collector.journal import _RECORD, BEGIN, BLOCK, DISCARD, END, MAGIC, SESSION, _records
-from collector.recording import FrameRecord, Recording, RecordingWriter, episode_summary, recover
+from collector.recording import FrameRecord, Recording, RecordingWriter, inspect_row, recover
 from collector.replay import replay_episode
 from collector.schema import COLUMNS, make_header
 
@@ -54,7 +54,7 @@ def snapshot(rec: Recording) -> dict:
     """Everything the readers give, except frames (``--verify`` compares those)."""
     out = {"metadata": dict(rec.metadata), "episodes": []}
     for ep in rec:
-        summary = episode_summary(ep)
+        summary = inspect_row(ep)
         summary.pop("file")
         view = ep.agent_view()
         arrays = {name: np.array(getattr(ep, name)) for name in COLUMNS}
