@@ -88,7 +88,7 @@ def test_boolean_hyperparameters_are_switches_and_literals_are_choices(capsys):
     assert parse(*base, "--normalize-advantages").normalize_advantages is True
     assert not hasattr(parse(*base), "normalize_advantages")  # the config's default applies
     with pytest.raises(SystemExit):
-        parse(*base, "--normalize-advantages", "False")  # was True under type=bool
+        parse(*base, "--normalize-advantages", "False")  # a bool() parser read "False" as True
     with pytest.raises(SystemExit):
         parse(*base, "--generator", "ppo")
     assert "invalid choice: 'ppo'" in capsys.readouterr().err
