@@ -13,7 +13,7 @@ a subprocess, are:
 1. ``cohort``   the synthetic cohort (only without ``--data``)
 2. ``a2c``      A2C on the shaped reward (thesis B.3)
 3. ``disc``     the hybrid's discriminator (5.4.1, B.4), trained in chunks of iterations until
-               its balanced held-out accuracy (held-out data episodes, fresh agent pairs) has
+               its balanced held-out accuracy (held-out data episodes, held-out agent pairs) has
                not improved for ``patience`` chunks; the best chunk's checkpoint is copied to
                ``OUT/disc-best`` (early stopping on held-out accuracy: not from the thesis,
                which stopped at 30,000 iterations, fig. 5.4)
@@ -690,7 +690,7 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
             "",
             "## Discriminator early stopping (not from the thesis)",
             "",
-            "Held-out accuracy (mean of held-out data episodes and fresh agent pairs) after "
+            "Held-out accuracy (mean of held-out data episodes and held-out agent pairs) after "
             "each chunk: "
             + ", ".join(f"{h['iterations']}: {fmt(h['accuracy'])}" for h in sel["history"])
             + f". Used: the checkpoint at {sel['best']['iterations']} iterations.",

@@ -211,9 +211,16 @@ class DiscriminatorConfig(Config):
     val_every: int = option(100, "updates between validation accuracies", minimum=1)
     val_pairs: int = option(
         480,
-        "held-out data pairs in the fixed validation set (drawn once from the validation "
-        "episodes); each validation also plays batch-size fresh agent pairs",
+        "held-out data pairs in the fixed validation set (drawn once from the validation episodes)",
         minimum=1,
+    )
+    val_agent_pairs: int = option(
+        480,
+        "held-out agent pairs in the fixed validation set: the agent plays 8 games of its own "
+        "(seeds apart from the training games) once, and every 16th step is kept, so that each "
+        "validation scores the same, weakly correlated pairs; 0: each validation plays "
+        "batch-size fresh pairs in the training envs instead (consecutive steps of 8 games)",
+        minimum=0,
     )
     seed: int = option(0, "seed of the network, the batches and the games")
     save_every: int = option(500, "updates between checkpoints", minimum=1)

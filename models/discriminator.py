@@ -7,7 +7,8 @@ any trained policy run (the thesis uses A2C, 5.4.1); the run's ``config.json`` a
 record which one.
 
 Diagnostics (issue 15): at the validation cadence the row also holds the held-out accuracy on a
-fixed set of validation-episode pairs and on fresh agent pairs, their balanced mean
+fixed set of validation-episode pairs and on a fixed set of the agent's pairs played in games of
+its own (``val_agent_pairs``), their balanced mean
 ``val_acc``, the expected calibration error ``val_ece`` and the mean ``D`` and ``r = -ln(1 - D)``
 on either. Options NOT from the thesis (off by default, see :class:`DiscriminatorConfig`): label
 smoothing, weight decay and early stopping on ``val_acc``.
@@ -154,6 +155,8 @@ class StandaloneDiscriminator:
             vo, va = data.val.get(np.sort(pick))
             self.val_obs, self.val_act = torch.from_numpy(vo).to(device), torch.from_numpy(va)
             self.val_act = self.val_act.to(device)
+        # the fixed held-out agent pairs, played on the first validation (see _agent_probe)
+        self.val_agent: tuple[torch.Tensor, torch.Tensor] | None = None
         # early stopping (NOT from the thesis)
         self.best_acc = -1.0
         self.best_state: dict[str, torch.Tensor] | None = None
@@ -173,6 +176,29 @@ class StandaloneDiscriminator:
         keep = batch.valid.flatten() > 0
         n = self.cfg.batch_size
         return batch.obs.flatten(0, 1)[keep][:n], batch.actions.flatten()[keep][:n]
+
+    #: games and step spacing of the fixed held-out agent pairs
+    PROBE_ENVS, PROBE_STRIDE = 8, 16
+
+    def _agent_probe(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``val_agent_pairs`` agent pairs, the same on every call and after a resume: the agent
+        plays ``PROBE_ENVS`` games of its own (game seeds ``seed + 1_000_000 + i``, its own torch
+        generator, so the training envs and the training's random stream are untouched) and
+        every ``PROBE_STRIDE``-th valid step is kept. Consecutive steps of one game are nearly
+        the same screen; the spacing makes the set closer to independent pairs."""
+        n, k = self.cfg.val_agent_pairs, self.PROBE_ENVS
+        steps = -(-n // k) * self.PROBE_STRIDE
+        runner = EnvRunner(self.data.env_config, k, self.device, self.cfg.seed + 1_000_000)
+        try:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.cfg.seed + 1_000_000)
+                batch = runner.collect(self.agent.net.logits, steps)
+        finally:
+            runner.close()
+        obs = batch.obs[:: self.PROBE_STRIDE].flatten(0, 1)
+        act = batch.actions[:: self.PROBE_STRIDE].flatten()
+        keep = batch.valid[:: self.PROBE_STRIDE].flatten() > 0
+        return obs[keep][:n].contiguous(), act[keep][:n].contiguous()
 
     def update(self) -> dict[str, Any]:
         cfg, dev = self.cfg, self.device
@@ -206,13 +232,19 @@ class StandaloneDiscriminator:
 
     @torch.inference_mode()
     def validate(self) -> dict[str, Any]:
-        """The validation columns on the fixed held-out data pairs and ``batch_size`` fresh agent
-        pairs (pairs the discriminator has not seen)."""
+        """The validation columns on the fixed held-out data pairs and the fixed held-out agent
+        pairs (``val_agent_pairs`` 0: ``batch_size`` fresh pairs from the training envs); the
+        discriminator is trained on neither."""
         self.disc.eval()
         empty = torch.zeros(0, device=self.device)
         data_logit = empty if self.val_obs is None else self.disc(self.val_obs, self.val_act)
-        fresh_obs, fresh_act = self._agent_pairs()
-        row = calibration(data_logit, self.disc(fresh_obs, fresh_act))
+        if self.cfg.val_agent_pairs:
+            if self.val_agent is None:
+                self.val_agent = self._agent_probe()
+            agent_obs, agent_act = self.val_agent
+        else:
+            agent_obs, agent_act = self._agent_pairs()
+        row = calibration(data_logit, self.disc(agent_obs, agent_act))
         self.disc.train()
         return row
 

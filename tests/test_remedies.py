@@ -207,6 +207,7 @@ def test_early_stopping_run_stops_saves_best_and_resumes_stopped(tmp_path, data,
         num_envs=2,
         val_every=1,
         val_pairs=16,
+        val_agent_pairs=16,
         learning_rate=1e-30,
         early_stop_patience=1,
     )
@@ -222,6 +223,43 @@ def test_early_stopping_run_stops_saves_best_and_resumes_stopped(tmp_path, data,
         assert torch.equal(v, ckpt["best_discriminator"][k])
     again = RunDir(tmp_path / "disc", resume=True)
     assert train(cfg, data, agent, again, CPU, resume=True) == done
+
+
+def losses(tmp_path, data, agent, name, **options) -> list[str]:
+    cfg = DiscriminatorConfig(iterations=4, batch_size=8, num_envs=2, val_pairs=16, **options)
+    train(cfg, data, agent, RunDir(tmp_path / name, resume=False), CPU)
+    rows = (tmp_path / name / "metrics.csv").read_text().splitlines()
+    head = rows[0].split(",")
+    return [(r.split(",")[head.index("loss")], r.split(",")[head.index("val_acc")]) for r in rows]
+
+
+def test_validation_scores_fixed_agent_pairs_without_touching_training(tmp_path, data, agent):
+    # the fixed agent set: validating every update leaves the training batches as they are
+    quiet = losses(tmp_path, data, agent, "quiet", val_every=100, val_agent_pairs=24)
+    busy = losses(tmp_path, data, agent, "busy", val_every=1, val_agent_pairs=24)
+    assert [loss for loss, _ in busy] == [loss for loss, _ in quiet]
+    assert all(acc for _, acc in busy[1:])  # every update validated
+    # the old way (val_agent_pairs 0) plays the validation pairs in the training envs, so the
+    # batches after the first validation differ
+    old = losses(tmp_path, data, agent, "old", val_every=1, val_agent_pairs=0)
+    assert old[1][0] == quiet[1][0] and [loss for loss, _ in old] != [loss for loss, _ in quiet]
+
+
+def test_agent_probe_is_the_same_pairs_every_time(data, agent):
+    cfg = DiscriminatorConfig(batch_size=8, num_envs=2, val_agent_pairs=96)
+    algo = StandaloneDiscriminator(cfg, data, agent, CPU, np.random.default_rng(0))
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    obs, act = algo._agent_probe()
+    assert torch.equal(torch.get_rng_state(), state)  # the training's stream is untouched
+    assert obs.shape == (96, 4, 84, 84) and obs.dtype == torch.uint8 and act.shape == (96,)
+    again = StandaloneDiscriminator(cfg, data, agent, CPU, np.random.default_rng(9))
+    obs2, act2 = again._agent_probe()  # e.g. after a resume
+    assert torch.equal(obs, obs2) and torch.equal(act, act2)
+    # every 16th step of 8 games: most pairs are other screens (only the games' still, alike
+    # opening screens repeat; 74 of 96 differ)
+    distinct = {bytes(o.numpy()) for o in obs}
+    assert len(distinct) >= 0.6 * len(obs)
 
 
 def test_remedy_flags_say_not_from_the_thesis():
