@@ -1,7 +1,8 @@
 """Reproduce the thesis's chapter 5 experiments (Table 5.1, Table A.1, figures 5.5-5.10) with
 one resumable command, on any recordings folder.
 
-    python benchmarks/reproduce_thesis.py --out runs/thesis [--data DIR] [--scale smoke|full]
+    python benchmarks/reproduce_thesis.py --out runs/thesis [--data DIR] [--scale smoke|mid|full]
+        [--jobs 2] [--threads N]
         [--source S ...] [--player P ...] [--a2c-steps N] [--gail-steps N] [--trpo-steps N]
         [--episodes K] [--device auto]
 
@@ -28,9 +29,12 @@ a subprocess, are:
 Every stage is skipped when ``OUT/stages.json`` says it finished with the same parameters, and
 continued with ``--resume`` when it was interrupted, so rerunning the same command after a
 Ctrl-C (which the running command gets too, and saves on) or a crash picks up where it
-stopped. ``--scale smoke`` runs tiny budgets (minutes) to prove the pipeline; ``--scale full``
-(the default) is the real experiment (17-20 hours on an idle 2-core CPU; ``report.md`` and
-``benchmarks/RESULTS.md`` give the projection).
+stopped. ``--scale smoke`` runs tiny budgets (minutes) to prove the pipeline; ``--scale mid``
+is the largest run that fits one working session (about 2.5 h on a 2-core CPU with ``--jobs
+2``: A2C at 2M steps, GAIL at a tenth of the thesis's budget); ``--scale full`` (the default) is
+the real experiment (17-20 hours on an idle 2-core CPU; ``report.md`` and
+``benchmarks/RESULTS.md`` give the projection). ``--jobs 2`` trains the GAIL runs beside the A2C
+agent and its discriminator (two lanes, the cores shared between them).
 """
 
 from __future__ import annotations
@@ -43,7 +47,9 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -129,6 +135,27 @@ SCALES = {
         max_frames=None,
         cohort_frames=True,
     ),
+    # The largest run that finishes in one working session (about 2.5 h) on a 2-core CPU with
+    # --jobs 2: A2C at the issue's floor of 2M steps, the discriminator in chunks of 500
+    # iterations, GAIL at a tenth and TRPO-GAIL at a fortieth of the thesis's 2.5M steps, and
+    # two of its five betas. Findings that need the GAIL budgets are weaker here than in full.
+    "mid": Scale(
+        a2c_steps=2_000_000,
+        a2c_envs=16,
+        gail_steps=250_000,
+        trpo_steps=60_000,
+        betas=(0.1, 1.0),
+        disc_chunk=500,
+        disc_max=4_000,
+        disc_patience=2,
+        disc_val_every=50,
+        disc_save_every=250,
+        lambdas="0:2:51",
+        episodes=10,
+        envs=8,
+        max_frames=None,
+        cohort_frames=True,
+    ),
     "smoke": Scale(
         a2c_steps=1_600,
         a2c_envs=4,
@@ -155,11 +182,30 @@ class Pipeline:
         self.out, self.scale, self.args = out, scale, args
         self.state_path = out / "stages.json"
         self.state = json.loads(self.state_path.read_text()) if self.state_path.exists() else {}
+        # --jobs 2 runs two lanes of stages from two threads: one lock for the state and its
+        # file, and the lanes still at work share the CPU's cores between their children
+        self.lock = threading.RLock()
+        self.lanes = 1
 
     def save(self) -> None:
-        tmp = self.state_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.state, indent=2) + "\n")
-        tmp.replace(self.state_path)
+        with self.lock:
+            tmp = self.state_path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(self.state, indent=2) + "\n")
+            tmp.replace(self.state_path)
+
+    def torch_threads(self) -> int:
+        """A child's torch threads: the CPU's cores shared among the lanes still at work (so
+        the discriminator's chunks get every core once the GAIL lane has finished)."""
+        cores = self.args.threads or os.cpu_count() or 1
+        return max(1, cores // max(1, self.lanes))
+
+    def lane(self, stages):
+        """Run ``stages()`` as one of the lanes at work; returns what it returns."""
+        try:
+            return stages()
+        finally:
+            with self.lock:
+                self.lanes -= 1
 
     def done(self, name: str, params: dict) -> bool:
         entry = self.state.get(name, {})
@@ -167,11 +213,14 @@ class Pipeline:
 
     def invaders(self, name: str, params: dict, argv: list[str]) -> None:
         """Run ``invaders ARGV`` as stage ``name``; wall time accumulates over resumes."""
-        entry = self.state.setdefault(name, {"wall_s": 0.0})
-        entry.update(params=params, done=False)
-        self.save()
-        print(f"[{name}] invaders {' '.join(argv)}", flush=True)
+        with self.lock:
+            entry = self.state.setdefault(name, {"wall_s": 0.0})
+            entry.update(params=params, done=False)
+            self.save()
+            threads = self.torch_threads()
+        print(f"[{name}] invaders {' '.join(argv)} ({threads} torch threads)", flush=True)
         env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+        env["OMP_NUM_THREADS"] = str(threads)
         start = time.monotonic()
         child = subprocess.Popen([sys.executable, "-m", "collector.cli", *argv], env=env)
         try:
@@ -182,8 +231,9 @@ class Pipeline:
                 f"\ninterrupted in stage {name}; rerun the same command to resume"
             ) from None
         finally:
-            entry["wall_s"] += time.monotonic() - start
-            self.save()
+            with self.lock:
+                entry["wall_s"] += time.monotonic() - start
+                self.save()
         if code != 0:
             raise SystemExit(f"stage {name} failed (exit {code}); rerun the same command to resume")
         entry["done"] = True
@@ -793,7 +843,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trpo-steps", type=int, default=None)
     ap.add_argument("--episodes", type=int, default=None, help="rollouts per evaluated row")
     ap.add_argument("--device", default="auto")
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        choices=(1, 2),
+        default=1,
+        help="2: train the GAIL runs beside the A2C agent and its discriminator (default 1)",
+    )
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="CPU cores shared among the running stages' torch threads (default: all)",
+    )
     args = ap.parse_args(argv)
+    if args.threads is not None and args.threads < 1:
+        ap.error("--threads must be at least 1")
     scale = SCALES[args.scale]
     overrides = {
         k: getattr(args, k)
@@ -814,17 +879,35 @@ def main(argv: list[str] | None = None) -> int:
     data = stage_cohort(p) if args.data is None else Path(args.data)
     dflags = data_flags(args, data)
     a2c_flags = ["--num-envs", str(scale.a2c_envs), *env_flags(data)]
-    a2c = stage_train(p, "a2c", "a2c", scale.a2c_steps, a2c_flags)
-    disc = stage_discriminator(p, a2c, dflags)
-    agents = [a2c]
-    agents.append(stage_train(p, "gail-a2c", "gail", scale.gail_steps, dflags))
-    agents.append(
-        stage_train(p, "gail-trpo", "gail", scale.trpo_steps, [*dflags, "--generator", "trpo"])
-    )
-    for b in scale.betas:
-        extra = [*dflags, "--beta", f"{b:g}"]
-        agents.append(stage_train(p, f"gail-beta{b:g}", "gail", scale.gail_steps, extra))
-    results = stage_evaluate(p, dflags, agents, (a2c, disc))
+
+    def hybrid_lane() -> tuple[Path, Path]:
+        a2c = stage_train(p, "a2c", "a2c", scale.a2c_steps, a2c_flags)
+        return a2c, stage_discriminator(p, a2c, dflags)
+
+    def gail_lane() -> list[Path]:
+        runs = [stage_train(p, "gail-a2c", "gail", scale.gail_steps, dflags)]
+        trpo = [*dflags, "--generator", "trpo"]
+        runs.append(stage_train(p, "gail-trpo", "gail", scale.trpo_steps, trpo))
+        for b in scale.betas:
+            extra = [*dflags, "--beta", f"{b:g}"]
+            runs.append(stage_train(p, f"gail-beta{b:g}", "gail", scale.gail_steps, extra))
+        return runs
+
+    # The GAIL runs need neither the A2C agent nor the discriminator: with --jobs 2 they train
+    # beside them, each child with its share of the cores.
+    if args.jobs == 1:
+        (a2c, disc), gails = hybrid_lane(), gail_lane()
+    else:
+        p.lanes = 2
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            lanes = pool.submit(p.lane, hybrid_lane), pool.submit(p.lane, gail_lane)
+            try:
+                (a2c, disc), gails = lanes[0].result(), lanes[1].result()
+            except BaseException:
+                for lane in lanes:  # the other lane's child saves and stops on the signal too
+                    lane.cancel()
+                raise
+    results = stage_evaluate(p, dflags, [a2c, *gails], (a2c, disc))
     report = write_report(p, data, results)
     print(f"wrote {report} ({time.monotonic() - start:.0f} s this invocation)")
     return 0

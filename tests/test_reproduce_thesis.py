@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -150,8 +151,13 @@ def test_smoke_preset_runs_end_to_end_and_resumes_as_a_no_op(tmp_path):
         "--out",
         str(out),
     ]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    # two lanes: the GAIL runs train beside A2C and the discriminator, a core each
+    done = subprocess.run([*cmd, "--jobs", "2"], capture_output=True, text=True, timeout=1800)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    launched = [line for line in done.stdout.splitlines() if "invaders train" in line]
+    assert any(line.startswith("[gail-a2c]") for line in launched)
+    a2c = next(line for line in launched if line.startswith("[a2c]"))
+    assert a2c.endswith(f"({max(1, (os.cpu_count() or 1) // 2)} torch threads)")
     report = (out / "report.md").read_text()
     assert "The data is SYNTHETIC, not people" in report and "scripted:cohort" in report
     assert report.count("**1.") == 1 and report.count("**6.") == 1
