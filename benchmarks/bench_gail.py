@@ -1,7 +1,7 @@
 """GAIL's training speed as a ratio to A2C's, same env count, same machine, same script.
 
     python benchmarks/bench_gail.py [--steps 4000] [--trpo-steps 1200] [--envs 4] [--rounds 3]
-        [--trpo fvp_subsample=1 ...]
+        [--trpo fvp_subsample=1 ...] [--threads 2]
 
 Each row trains from scratch for the given agent steps (after a warm-up update excluded from
 timing) on the shipped sample recording: plain A2C on the shaped reward, GAIL with the A2C
@@ -103,13 +103,15 @@ def main() -> None:
         help="an extra TRPO-generator row with these settings, e.g. fvp_subsample=1 (repeatable)",
     )
     ap.add_argument(
-        "--disc-rounds", type=int, default=8, help="rounds of the discriminator-only timing"
+        "--disc-rounds", type=int, default=8, help="discriminator-only timing rounds (0: skip)"
     )
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (1 on a shared machine)")
     args = ap.parse_args()
     import torch
 
-    torch.set_num_threads(2)
-    discriminator_work(args.disc_rounds)
+    torch.set_num_threads(args.threads)
+    if args.disc_rounds > 0:
+        discriminator_work(args.disc_rounds)
     cpu = torch.device("cpu")
     variants: list[tuple[str, str, int, dict[str, int | float]]] = [
         ("GAIL, A2C generator (g=3, d=1)", "a2c", args.steps, {}),
@@ -139,6 +141,7 @@ def main() -> None:
                     num_envs=args.envs,
                     save_every=10**9,
                     val_every=10**9,
+                    val_max_steps=1,  # the last update's validation pass is not training
                     **extra,
                 )
                 gail.train(cfg, data, run, cpu)
@@ -150,7 +153,8 @@ def main() -> None:
                 flush=True,
             )
     print(
-        f"\n{args.envs} envs x 20 steps per update, torch {torch.__version__}, 2 threads, "
+        f"\n{args.envs} envs x 20 steps per update, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads, "
         f"{args.rounds} interleaved rounds (median)\n"
     )
     print("| variant | agent steps/s | ratio to A2C (same round) | ratios by round |")

@@ -98,20 +98,27 @@ class A2CConfig(Config):
 class TRPOConfig(Config):
     gamma: float = option(0.995, "discount rate (B.2)", above=0.0)
     max_kl: float = option(0.01, "KL limit of each step, delta of eq. 2.2 (B.2)", above=0.0)
-    # Not from the thesis (it gives none of these three): OpenAI baselines' trpo_mpi values,
-    # kept after measuring (benchmarks/RESULTS.md, "GAIL speed against A2C").
-    cg_iters: int = option(10, "conjugate-gradient iterations (not from the thesis)", minimum=1)
+    # Not from the thesis (it gives none of these): cg_damping, fvp_subsample and value_iters
+    # are OpenAI baselines' trpo_mpi values (its GAIL script); cg_iters is half of trpo_mpi's 10,
+    # which kept the learning curve on three seeds and is faster (benchmarks/RESULTS.md, "GAIL
+    # speed against A2C").
+    cg_iters: int = option(
+        5, "conjugate-gradient iterations (not from the thesis; trpo_mpi uses 10)", minimum=1
+    )
     cg_damping: float = option(
-        0.1, "damping added to the Fisher matrix (not from the thesis)", minimum=0.0
+        0.1, "damping added to the Fisher matrix (not from the thesis; trpo_mpi's)", minimum=0.0
     )
     fvp_subsample: int = option(
         5,
-        "Fisher-vector products on every k-th sample of the batch (1: all; not from the thesis)",
+        "Fisher-vector products on every k-th sample of the batch (1: all; not from the thesis; "
+        "trpo_mpi's)",
         minimum=1,
     )
     line_search_steps: int = option(10, "backtracking line-search halvings", minimum=1)
     value_lr: float = option(1e-3, "Adam learning rate of the critic", above=0.0)
-    value_iters: int = option(5, "critic updates per batch", minimum=1)
+    value_iters: int = option(
+        5, "critic Adam steps per batch (not from the thesis; trpo_mpi's GAIL uses 5)", minimum=1
+    )
 
 
 # -- behavioural cloning (thesis 2.3.1) ----------------------------------------------------------
@@ -159,15 +166,22 @@ class GAILConfig(Config):
     max_kl: float = option(0.01, "trpo generator: KL limit, delta of eq. 2.2 (B.2)", above=0.0)
     cg_iters: int = option(
         TRPOConfig.cg_iters,
-        "trpo generator: conjugate-gradient iterations (not from the thesis)",
+        "trpo generator: conjugate-gradient iterations (not from the thesis; trpo_mpi uses 10)",
         minimum=1,
     )
     cg_damping: float = option(
-        TRPOConfig.cg_damping, "trpo generator: Fisher damping (not from the thesis)", minimum=0.0
+        TRPOConfig.cg_damping,
+        "trpo generator: Fisher damping (not from the thesis; trpo_mpi's)",
+        minimum=0.0,
     )
     fvp_subsample: int = option(
         TRPOConfig.fvp_subsample,
-        "trpo generator: Fisher products on every k-th sample (not from the thesis)",
+        "trpo generator: Fisher products on every k-th sample (not from the thesis; trpo_mpi's)",
+        minimum=1,
+    )
+    value_iters: int = option(
+        TRPOConfig.value_iters,
+        "trpo generator: critic Adam steps per batch (not from the thesis; trpo_mpi's GAIL)",
         minimum=1,
     )
     disc_learning_rate: float = option(2.5e-4, "discriminator Adam learning rate", above=0.0)
@@ -196,6 +210,7 @@ class GAILConfig(Config):
             cg_iters=self.cg_iters,
             cg_damping=self.cg_damping,
             fvp_subsample=self.fvp_subsample,
+            value_iters=self.value_iters,
         )
 
 

@@ -120,7 +120,7 @@ class GAIL:
         assert self.runner is not None
         t0 = time.perf_counter()
         gen_pairs, gen_logits, rewards_seen = [], [], []
-        gen_stats: dict[str, float] = {}
+        gen_stats: list[dict[str, float]] = []
         for _ in range(cfg.g_steps):
             batch = self.runner.collect(self.generator.logits, cfg.num_steps)
             flat_obs, flat_act = batch.obs.flatten(0, 1), batch.actions.flatten()
@@ -134,7 +134,7 @@ class GAIL:
                 d = d_logit.detach().view_as(batch.rewards)
                 reward = (gail_reward(d, cfg.alpha) + cfg.beta * batch.rewards) * batch.valid
             rewards_seen.append(float(reward.sum() / batch.valid.sum().clamp(min=1)))
-            gen_stats = self.generator.update(batch, reward)
+            gen_stats.append(self.generator.update(batch, reward))
             gen_pairs.append((flat_obs[keep], flat_act[keep]))
         gen_obs = torch.cat([o for o, _ in gen_pairs])
         gen_act = torch.cat([a for _, a in gen_pairs])
@@ -156,7 +156,7 @@ class GAIL:
             "iteration": self.updates,
             "steps": self.updates * self.steps_per_update,
             "fps": self.steps_per_update / (time.perf_counter() - t0),
-            **gen_stats,
+            **{k: float(np.mean([st[k] for st in gen_stats])) for k in gen_stats[0]},  # over g
             **d_stats,
             "gail_reward": float(np.mean(rewards_seen)),
             **self.runner.stats(),

@@ -183,6 +183,7 @@ class TRPOLearner:
             "vf_loss": float(v_loss.detach()),
             "kl": kl_value,
             "step_fraction": accepted,
+            "accepted": float(accepted > 0),  # 0: the line search kept the old policy
             "entropy": float(entropy),
         }
 

@@ -54,7 +54,7 @@ def test_subsampled_fisher_product_is_the_kl_hessian_of_every_kth_sample_by_hand
 def test_trpo_update_takes_its_fisher_products_on_every_kth_sample(monkeypatch, k):
     import models.trpo as trpo
     from models.a2c import Batch
-    from models.configs import TRPOConfig
+    from models.configs import GAILConfig
 
     seen = {}
     real = trpo.fisher_vector_product
@@ -71,11 +71,20 @@ def test_trpo_update_takes_its_fisher_products_on_every_kth_sample(monkeypatch, 
     valid[2, 1] = 0.0
     zeros = torch.zeros(t, n)
     batch = Batch(obs, torch.randint(0, 6, (t, n)), torch.randn(t, n), zeros, zeros, valid, obs[0])
-    learner = trpo.TRPOLearner(TRPOConfig(fvp_subsample=k, cg_damping=0.2), torch.device("cpu"))
+    # value_iters reaches the learner from GAIL's flags, as every TRPO knob does.
+    settings = GAILConfig(
+        generator="trpo", fvp_subsample=k, cg_damping=0.2, value_iters=k
+    ).generator_config()
+    learner = trpo.TRPOLearner(settings, torch.device("cpu"))
+    critic_steps = []
+    real_step = learner.value_opt.step
+    learner.value_opt.step = lambda: critic_steps.append(real_step())
     stats = learner.update(batch, torch.randn(t, n))
     assert torch.equal(seen["obs"], obs.flatten(0, 1)[::k]) and len(seen["obs"]) == -(-10 // k)
     assert torch.equal(seen["mask"], valid.flatten()[::k]) and seen["damping"] == 0.2
+    assert len(critic_steps) == k
     assert 0.0 <= stats["kl"] <= 0.015 and np.isfinite(stats["entropy"])
+    assert stats["accepted"] == float(stats["step_fraction"] > 0)
 
 
 def test_shared_discriminator_pass_gives_the_separate_passes_reward_and_update(tmp_path):
@@ -93,13 +102,14 @@ def test_shared_discriminator_pass_gives_the_separate_passes_reward_and_update(t
     disc0 = copy.deepcopy(gail.disc)
     opt0 = type(gail.disc_opt)(disc0.parameters(), **gail.disc_opt.defaults)
     opt0.load_state_dict(gail.disc_opt.state_dict())
-    batches, rewards, samples = [], [], []
+    batches, rewards, samples, stats = [], [], [], []
     real_update, real_sample = gail.generator.update, data.train.sample
 
     def update(batch, reward):
         batches.append(batch)
         rewards.append(reward.clone())
-        return real_update(batch, reward)
+        stats.append(real_update(batch, reward))
+        return stats[-1]
 
     def sample(size, rng):
         samples.append(real_sample(size, rng))
@@ -109,9 +119,11 @@ def test_shared_discriminator_pass_gives_the_separate_passes_reward_and_update(t
     data.train.sample = sample
     gail.start(game_seed=0)
     try:
-        gail.update()
+        row = gail.update()
     finally:
         gail.close()
+    for key in stats[0]:  # the row logs each generator figure's mean over the g updates
+        assert row[key] == pytest.approx(np.mean([st[key] for st in stats]))
     for batch, reward in zip(batches, rewards, strict=True):
         with torch.no_grad():
             d = disc0(batch.obs.flatten(0, 1), batch.actions.flatten()).view_as(batch.rewards)
