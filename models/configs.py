@@ -98,8 +98,8 @@ class A2CConfig(Config):
 class TRPOConfig(Config):
     gamma: float = option(0.995, "discount rate (B.2)", above=0.0)
     max_kl: float = option(0.01, "KL limit of each step, delta of eq. 2.2 (B.2)", above=0.0)
-    # Not from the thesis (it gives none of these): cg_damping, fvp_subsample and value_iters
-    # are OpenAI baselines' trpo_mpi values (its GAIL script); cg_iters is half of trpo_mpi's 10,
+    # Not from the thesis (it gives none of these): the rest are OpenAI baselines' trpo_mpi
+    # values (its GAIL script, run_mujoco.py); cg_iters is half of trpo_mpi's 10,
     # which kept the learning curve on three seeds and is faster (benchmarks/RESULTS.md, "GAIL
     # speed against A2C").
     cg_iters: int = option(
@@ -114,8 +114,12 @@ class TRPOConfig(Config):
         "trpo_mpi's)",
         minimum=1,
     )
-    line_search_steps: int = option(10, "backtracking line-search halvings", minimum=1)
-    value_lr: float = option(1e-3, "Adam learning rate of the critic", above=0.0)
+    line_search_steps: int = option(
+        10, "backtracking line-search halvings (not from the thesis; trpo_mpi's)", minimum=1
+    )
+    value_lr: float = option(
+        1e-3, "Adam learning rate of the critic (not from the thesis; trpo_mpi's GAIL)", above=0.0
+    )
     value_iters: int = option(
         5, "critic Adam steps per batch (not from the thesis; trpo_mpi's GAIL uses 5)", minimum=1
     )
