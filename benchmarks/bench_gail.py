@@ -19,7 +19,6 @@ import argparse
 import statistics
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 from models import a2c, gail  # first: models/ sets OMP_WAIT_POLICY before torch loads
@@ -75,44 +74,19 @@ def discriminator_work(rounds: int) -> None:
             gail_reward(d.detach())
         gail.discriminator_update(disc, opt, gen_obs, gen_act, *data, gen_logits=torch.cat(logits))
 
-    ways = {"separate passes (before)": separate, "shared pass (now)": shared}
-    interleaved("discriminator work per iteration", ways, rounds)
-
-
-def input_scaling(rounds: int) -> None:
-    """The networks' uint8 -> float input scaling on 240 screens (one discriminator batch):
-    convert, divide and reorder to channels-last (before) against ``scale_pixels`` (reorder the
-    uint8, divide into float32; now). Interleaved, median of ``rounds``."""
-    import torch
-
-    from models.networks import scale_pixels
-
-    obs = torch.randint(0, 256, (240, 4, 84, 84), dtype=torch.uint8)
-    ways = {
-        "convert, divide, reorder (before)": lambda: (
-            obs.float().div_(255.0).contiguous(memory_format=torch.channels_last)
-        ),
-        "scale_pixels (now)": lambda: scale_pixels(obs),
-    }
-    interleaved("input scaling, 240 screens", ways, rounds)
-
-
-def interleaved(title: str, ways: dict[str, Callable[[], object]], rounds: int) -> None:
-    """Time each way once per round, in turn, after one warm-up call each; print the medians
-    and their ratio to the first way."""
-    for fn in ways.values():
-        fn()
-    times: dict[str, list[float]] = {name: [] for name in ways}
+    times: dict[str, list[float]] = {"separate passes (before)": [], "shared pass (now)": []}
+    separate(), shared()
     for _ in range(rounds):
-        for name, fn in ways.items():
+        for name, fn in zip(times, (separate, shared), strict=True):
             t = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t)
-    base = statistics.median(next(iter(times.values())))
-    print(f"| {title} | ms | ratio |\n|---|---|---|")
+    base = statistics.median(times["separate passes (before)"])
+    print("| discriminator work per iteration | ms | ratio |\n|---|---|---|")
     for name, ts in times.items():
-        med = statistics.median(ts)
-        print(f"| {name} | {med * 1e3:.1f} | {med / base:.2f} |")
+        print(
+            f"| {name} | {statistics.median(ts) * 1e3:.0f} | {statistics.median(ts) / base:.2f} |"
+        )
 
 
 def main() -> None:
@@ -129,10 +103,7 @@ def main() -> None:
         help="an extra TRPO-generator row with these settings, e.g. fvp_subsample=1 (repeatable)",
     )
     ap.add_argument(
-        "--disc-rounds",
-        type=int,
-        default=8,
-        help="rounds of the discriminator-only and input-scaling timings (0: skip)",
+        "--disc-rounds", type=int, default=8, help="discriminator-only timing rounds (0: skip)"
     )
     ap.add_argument("--threads", type=int, default=2, help="torch threads (1 on a shared machine)")
     args = ap.parse_args()
@@ -140,7 +111,6 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     if args.disc_rounds > 0:
-        input_scaling(4 * args.disc_rounds)
         discriminator_work(args.disc_rounds)
     cpu = torch.device("cpu")
     variants: list[tuple[str, str, int, dict[str, int | float]]] = [
