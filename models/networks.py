@@ -16,15 +16,6 @@ def _init(layer: nn.Module, gain: float = 2**0.5) -> nn.Module:
     return layer
 
 
-def scale_pixels(obs: torch.Tensor) -> torch.Tensor:
-    """uint8 ``(B, C, H, W)`` -> float32 in [0, 1], channels-last (the convolutions' layout).
-
-    The uint8 screens are reordered first and divided straight into float32: one pass over the
-    float data instead of three (convert, divide, reorder), the same values bit for bit.
-    """
-    return obs.contiguous(memory_format=torch.channels_last).div(255.0)
-
-
 class NatureCNN(nn.Module):
     """3 conv layers + fc 512 (Mnih et al. 2015): uint8 ``(B, 4, 84, 84)`` -> float ``(B, 512)``.
 
@@ -44,7 +35,8 @@ class NatureCNN(nn.Module):
         self.fc = _init(nn.Linear(64 * 7 * 7, 512))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = self.conv(scale_pixels(obs))
+        x = obs.float().div_(255.0).contiguous(memory_format=torch.channels_last)
+        x = self.conv(x)
         return F.relu(self.fc(x.flatten(1)))
 
 

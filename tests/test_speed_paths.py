@@ -140,15 +140,3 @@ def test_shared_discriminator_pass_gives_the_separate_passes_reward_and_update(t
     for mine, ref in zip(gail.disc.parameters(), disc0.parameters(), strict=True):
         # Adam moves each weight by ~2.5e-4 a step; float noise in near-zero gradients is 1e-6.
         torch.testing.assert_close(mine, ref, rtol=1e-4, atol=2e-5)
-
-
-def test_scale_pixels_is_float_division_by_255_in_channels_last_layout():
-    """The networks' one-pass input scaling gives what ``obs.float() / 255`` gives, for every
-    pixel value, as float32 laid out channels-last for the convolutions."""
-    from models.networks import scale_pixels
-
-    obs = torch.arange(256, dtype=torch.uint8).repeat(2 * 4 * 8 * 8 // 256).view(2, 4, 8, 8)
-    x = scale_pixels(obs)
-    assert x.dtype == torch.float32 and x.is_contiguous(memory_format=torch.channels_last)
-    assert torch.equal(x, obs.float() / 255.0)
-    assert torch.equal(x, obs.float().div_(255.0).contiguous(memory_format=torch.channels_last))
