@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from analysis.cluster import add_cluster_flag
+from analysis.cluster import add_cluster_flag, add_episodes_per_task_flag
 from collector.errors import InvadersError
 from collector.text import plural
 
@@ -86,11 +86,12 @@ def add_rollout(p) -> None:
     _add_workers_flag(p)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     add_cluster_flag(p)
+    add_episodes_per_task_flag(p)
     p.set_defaults(func=cmd_rollout)
 
 
 def add_evaluate(p) -> None:
-    from analysis.evaluate import ALLOW_OTHER_ENV
+    from analysis.evaluate import ALLOW_OTHER_ENV, DEFAULT_LAMBDA_BATCH
 
     p.description = (
         "Record rollouts of each agent (and of a hybrid at each lambda), compute the chapter 4 "
@@ -151,11 +152,22 @@ def add_evaluate(p) -> None:
         "--resume",
         action="store_true",
         help="finish an interrupted evaluation in --out with its own arguments (only --out "
-        "--device, --workers and --cluster may be given); complete rows are read back",
+        "--device, --workers, --lambda-batch and --cluster may be given); complete rows are "
+        "read back",
     )
     _add_workers_flag(p)
+    p.add_argument(
+        "--lambda-batch",
+        type=int,
+        default=DEFAULT_LAMBDA_BATCH,
+        metavar="N",
+        help=f"hybrid rows played together, one forward pass of the A2C and one of the "
+        f"discriminator per step for all of them (each row has --envs emulators; default "
+        f"{DEFAULT_LAMBDA_BATCH}; the results are the same)",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     add_cluster_flag(p)
+    add_episodes_per_task_flag(p)
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -218,7 +230,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             allow_other_env=args.allow_other_env,
         )
     try:
-        with cluster_rollouts(args.cluster, device) as executor:
+        with cluster_rollouts(args.cluster, device, args.episodes_per_task) as executor:
             rows = evaluate(
                 data,
                 args.out,
@@ -227,6 +239,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 resume=args.resume,
                 workers=_workers(args.workers, kwargs["num_envs"]),
                 executor=executor,
+                lambda_batch=args.lambda_batch,
                 **kwargs,
             )
     except KeyboardInterrupt:
@@ -393,8 +406,8 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     options.update(overwrite=args.overwrite)
     job = RolloutJob(policy, rollout_spec(args), Path(args.out), options)
     try:
-        if args.cluster:
-            with cluster_rollouts(args.cluster, device) as executor:
+        if args.cluster or args.episodes_per_task is not None:
+            with cluster_rollouts(args.cluster, device, args.episodes_per_task) as executor:
                 paths = executor.result(executor.submit(job))
         else:
             with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:

@@ -114,6 +114,17 @@ def add_cluster_flag(p, what: str = "the rollouts") -> None:
     )
 
 
+def add_episodes_per_task_flag(p) -> None:
+    p.add_argument(
+        "--episodes-per-task",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --cluster: split each row's episodes into Ray tasks of N episodes (files "
+        "NAME-epKKKKK-envNN.h5; default: a whole row per task; the results are the same)",
+    )
+
+
 def rollout_spec(args) -> PolicySpec:
     """The :class:`PolicySpec` of ``invaders rollout``'s --agent/--hybrid/--scripted."""
     if args.scripted:
@@ -242,30 +253,113 @@ class RolloutJob:
     options: dict[str, Any] = field(default_factory=dict)
 
 
-class LocalRollouts:
-    """Rollouts in this process (its envs in ``pool`` if one is given), one at a time when
-    their result is asked for: the default, and what a cluster run must equal."""
+def check_lambda_batch(value: Any) -> int:
+    """``--lambda-batch``: how many hybrid rows play together, an integer of at least 1."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise InvadersError(f"--lambda-batch must be a whole number of at least 1, not {value!r}")
+    return value
 
-    def __init__(self, pool=None, *, keep_finished_on_interrupt: bool = False):
+
+def check_episodes_per_task(value: Any) -> int | None:
+    """``--episodes-per-task``: None (a whole row per task) or a whole number of at least 1."""
+    if value is None:
+        return None
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise InvadersError(
+            f"--episodes-per-task must be a whole number of at least 1, not {value!r}"
+        )
+    return value
+
+
+def _chunks(episodes: int, per_task: int | None) -> list[tuple[int | None, int]]:
+    """``(first episode, episodes)`` of each task of a rollout: one task for all (first None:
+    the files are named as a whole rollout's), or chunks of ``per_task``."""
+    if per_task is None or per_task >= episodes:
+        return [(None, episodes)]
+    return [(k, min(per_task, episodes - k)) for k in range(0, episodes, per_task)]
+
+
+class LocalRollouts:
+    """Rollouts in this process (its envs in ``pool`` if one is given), played when their
+    result is asked for: the default, and what a cluster run must equal.
+
+    Hybrid rows that share their A2C and discriminator (a lambda sweep) are played
+    ``lambda_batch`` at a time: asked for one, this plays it with the next ones submitted
+    (:func:`analysis.rollout.rollout_rows`, one forward pass of each network per step for all
+    of them) and keeps the others' files for when they are asked for. The files are the same.
+    """
+
+    def __init__(self, pool=None, *, keep_finished_on_interrupt: bool = False, lambda_batch=1):
+        self.lambda_batch = check_lambda_batch(lambda_batch)
         self.pool = pool
         self.keep_finished_on_interrupt = keep_finished_on_interrupt
+        self._waiting: list[RolloutJob] = []  # submitted, not yet played, in order
+        self._played: dict[int, list[Path]] = {}  # id(job) -> its files, played ahead
+        self.completed = 0  # rollouts played so far (for an ETA)
 
     def submit(self, job: RolloutJob) -> RolloutJob:
+        self._waiting.append(job)
         return job
 
     def result(self, job: RolloutJob) -> list[Path]:
-        from analysis.rollout import rollout
+        from analysis.rollout import RolloutRow, rollout_rows
 
-        return rollout(
-            job.policy,
-            job.out,
+        if id(job) in self._played:
+            return self._played.pop(id(job))
+        batch = [job] + [j for j in self._waiting if j is not job and _batches_with(job, j)]
+        batch = batch[: self.lambda_batch]
+        config = job.options.get("config") or getattr(job.policy, "env_config", None)
+        rows = [
+            RolloutRow(
+                j.policy,
+                j.out,
+                j.options.get("name") or j.policy.name,
+                j.options["episodes"],
+                j.options.get("first_episode") or 0,
+                j.options.get("first_episode") is not None,
+            )
+            for j in batch
+        ]
+        common = {k: v for k, v in job.options.items() if k in _SHARED_OPTIONS}
+        files = rollout_rows(
+            rows,
+            config=config or _default_config(),
             workers=self.pool,
             keep_finished_on_interrupt=self.keep_finished_on_interrupt,
-            **job.options,
+            **common,
         )
+        for j, paths in zip(batch, files, strict=True):
+            self._waiting.remove(j)
+            if j is not job:
+                self._played[id(j)] = paths
+        self.completed += len(batch)
+        return files[0]
 
     def close(self) -> None:
         pass
+
+
+#: the options of a rollout that the rows played together share
+_SHARED_OPTIONS = ("num_envs", "seed", "store_frames", "overwrite", "progress")
+
+
+def _default_config():
+    from collector.env import EnvConfig
+
+    return EnvConfig()
+
+
+def _batches_with(a: RolloutJob, b: RolloutJob) -> bool:
+    """Whether two rollouts can play together with one forward pass of each network: hybrids
+    of the same A2C and discriminator objects, with the same shared options and env."""
+    from models.policy import HybridPolicy
+
+    pa, pb = a.policy, b.policy
+    if not (isinstance(pa, HybridPolicy) and isinstance(pb, HybridPolicy)):
+        return False
+    same_nets = pa.policy is pb.policy and pa.discriminator is pb.discriminator
+    same_options = all(a.options.get(k) == b.options.get(k) for k in (*_SHARED_OPTIONS, "config"))
+    return same_nets and pa.temperature == pb.temperature and same_options
 
 
 def _build_policy(spec: PolicySpec, blobs: list, folder: Path, device, config):
@@ -312,13 +406,23 @@ class RayRollouts:
     GPUs. Results are written into their folders as they arrive, in any order, so that an
     interrupted evaluation keeps every row that finished."""
 
-    def __init__(self, ray, *, device: str = "cpu", cpus: float = 1, gpus: float = 0):
+    def __init__(
+        self,
+        ray,
+        *,
+        device: str = "cpu",
+        cpus: float = 1,
+        gpus: float = 0,
+        episodes_per_task: int | None = None,
+    ):
         self.ray = ray
         self.device = device
         self.cpus, self.gpus = cpus, gpus
+        self.episodes_per_task = check_episodes_per_task(episodes_per_task)
         self._task = remote(ray, rollout_task, cpus=cpus, gpus=gpus)
         self._blobs: dict[str, Any] = {}  # checkpoint path -> object ref of (name, bytes, sha)
-        self._pending: dict[Any, RolloutJob] = {}  # object ref -> its job, while it runs
+        # object ref -> (its job, the first episode of its chunk or None), while it runs
+        self._pending: dict[Any, tuple[RolloutJob, int | None]] = {}
         self._done: dict[Any, list[Path]] = {}  # object ref -> the paths written
 
     def _blob(self, path: str):
@@ -330,40 +434,50 @@ class RayRollouts:
             self._blobs[path] = self.ray.put((Path(path).name, data, _sha256(data)))
         return self._blobs[path]
 
-    def submit(self, job: RolloutJob):
+    def submit(self, job: RolloutJob) -> tuple:
+        """Start ``job``'s rollout: one task, or with ``episodes_per_task`` one task per chunk
+        of that many episodes (episodes ``k..``, each chunk in its own files, the same
+        episodes as one task plays). Returns the handle for :meth:`result`."""
         from analysis.rollout import safe_name
 
         prefix = safe_name(job.options.get("name") or job.policy.name)
-        if not job.options.get("overwrite") and any(job.out.glob(f"{prefix}-env*.h5")):
+        if not job.options.get("overwrite") and any(job.out.glob(f"{prefix}-*env*.h5")):
             raise InvadersError(
                 f"{job.out} already holds recordings of {prefix} (pass --overwrite to replace them)"
             )
         options = {k: v for k, v in job.options.items() if k not in ("overwrite", "progress")}
         blobs = [self._blob(p) for p in job.spec.checkpoints]
         threads = max(1, int(self.cpus))
-        # the checkpoints as top-level arguments: Ray resolves only those object refs
-        ref = self._task.remote(job.spec, options, self.device, threads, *blobs)
-        self._pending[ref] = job
-        return ref
+        refs = []
+        for first, episodes in _chunks(options["episodes"], self.episodes_per_task):
+            chunk = {**options, "episodes": episodes}
+            if first is not None:
+                chunk["first_episode"] = first
+            # the checkpoints as top-level arguments: Ray resolves only those object refs
+            ref = self._task.remote(job.spec, chunk, self.device, threads, *blobs)
+            self._pending[ref] = (job, first)
+            refs.append(ref)
+        return tuple(refs)
 
     def _write(self, ref, files) -> None:
-        job = self._pending.pop(ref)
-        name = job.options.get("name") or "agent"
-        from analysis.rollout import safe_name
+        from analysis.rollout import rollout_file, safe_name
 
-        prefix = safe_name(name)
-        allowed = {f"{prefix}-env{i:02d}.h5" for i in range(job.options.get("num_envs", 8))}
+        job, first = self._pending.pop(ref)
+        prefix = safe_name(job.options.get("name") or "agent")
+        envs = job.options.get("num_envs", 8)
+        allowed = {rollout_file(Path(), prefix, i, first).name for i in range(envs)}
         self._done[ref] = write_files(
             job.out, files, allowed=allowed, overwrite=bool(job.options.get("overwrite"))
         )
 
-    def result(self, ref) -> list[Path]:
-        """Wait for ``ref``'s rollout, writing every other one that finishes meanwhile."""
-        while ref in self._pending:
+    def result(self, handle: tuple) -> list[Path]:
+        """Wait for the rollout of ``handle`` (all its chunks), writing every other one that
+        finishes meanwhile; returns its files, sorted."""
+        while any(ref in self._pending for ref in handle):
             ready, _ = self.ray.wait(list(self._pending), num_returns=1)
             for r in ready:
                 self._write(r, self._get(r))
-        return self._done.pop(ref)
+        return sorted(p for ref in handle for p in self._done.pop(ref))
 
     def _get(self, ref):
         ray = self.ray
@@ -390,29 +504,40 @@ class RayRollouts:
 
 
 @contextlib.contextmanager
-def cluster_rollouts(address: str | None, device) -> Iterator[Any]:
+def cluster_rollouts(
+    address: str | None, device, episodes_per_task: int | None = None
+) -> Iterator[Any]:
     """Rollouts on the cluster at ``address`` for the block (connected at the first
-    ``submit``, closed at the end), or ``None``: run here."""
+    ``submit``, closed at the end), ``episodes_per_task`` episodes a task (None: a whole row),
+    or ``None``: run here (``--episodes-per-task`` then needs ``--cluster``)."""
+    check_episodes_per_task(episodes_per_task)
     if address is None:
+        if episodes_per_task is not None:
+            raise InvadersError("--episodes-per-task splits rows into Ray tasks: give --cluster")
         yield None
         return
     with contextlib.ExitStack() as stack:
-        yield _ConnectOnFirstUse(address, str(device), stack)
+        yield _ConnectOnFirstUse(address, str(device), stack, episodes_per_task)
 
 
 class _ConnectOnFirstUse:
     """:class:`RayRollouts` that connects when the first rollout is submitted, so that bad
     input (checked before that) fails without waiting for a cluster."""
 
-    def __init__(self, address: str, device: str, stack: contextlib.ExitStack):
+    def __init__(
+        self, address: str, device: str, stack: contextlib.ExitStack, episodes_per_task=None
+    ):
         self.address, self.device, self.stack = address, device, stack
+        self.episodes_per_task = episodes_per_task
         self.executor: RayRollouts | None = None
 
     def _executor(self) -> RayRollouts:
         if self.executor is None:
             ray = self.stack.enter_context(connect(self.address))
             gpus = 1 if self.device.startswith("cuda") else 0
-            self.executor = RayRollouts(ray, device=self.device, gpus=gpus)
+            self.executor = RayRollouts(
+                ray, device=self.device, gpus=gpus, episodes_per_task=self.episodes_per_task
+            )
             self.stack.callback(self.executor.close)
         return self.executor
 

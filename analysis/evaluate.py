@@ -38,9 +38,9 @@ import numpy as np
 import torch
 
 from analysis import statistics as st
-from analysis.cluster import LocalRollouts, PolicySpec, RolloutJob
+from analysis.cluster import LocalRollouts, PolicySpec, RolloutJob, check_lambda_batch
 from analysis.judgements import JudgementReport, read_judgements
-from analysis.rollout import safe_name
+from analysis.rollout import rollout_episode_order, safe_name
 from analysis.table import Row, write_plots, write_table
 from collector.env import EnvConfig
 from collector.env_pool import EnvWorkers
@@ -56,16 +56,35 @@ from models.policy import HybridPolicy, Policy, load_discriminator, load_policy,
 ALLOW_OTHER_ENV = "--allow-other-env"
 
 MANIFEST = "evaluate.json"
-MANIFEST_VERSION = 2
+#: hybrid rows played together (each with its own ``--envs`` emulators); the results are the same
+DEFAULT_LAMBDA_BATCH = 8
+#: 3: each rollout episode has its own action stream (older rollouts are other episodes)
+MANIFEST_VERSION = 3
 DEFAULT_BOOTSTRAP = 1000
 
 
-def summaries(paths: list[Path]) -> list[st.EpisodeSummary]:
-    out = []
+def summaries(paths: list[Path], *, rollout: bool = False) -> list[st.EpisodeSummary]:
+    """The episodes of ``paths`` (with at least one agent step), in file order; a
+    ``rollout``'s in the order of their episode index (see :mod:`analysis.rollout`), so that
+    its statistics do not depend on which env or file played which episode."""
+    out, seeds = [], []
     for p in paths:
         with Recording(p) as rec:
-            out += [st.summarise(e) for e in rec if e.agent_steps > 0]
-    return out
+            episodes = [e for e in rec if e.agent_steps > 0]
+            out += [st.summarise(e) for e in episodes]
+            seeds += [e.seed for e in episodes]
+    if not rollout:
+        return out
+    return [out[i] for i in rollout_episode_order(seeds, str(paths[0].parent))]
+
+
+def rollout_disc_rewards(folder: Path, disc_fn) -> list[np.ndarray]:
+    """eq. 4.4's per-step ``r(s, a)`` of each episode of the rollout in ``folder``, in the
+    order of :func:`summaries` with ``rollout=True``."""
+    steps = RecordingDataset(folder, val_fraction=0.0).all
+    rewards = per_episode(steps, disc_fn)
+    order = rollout_episode_order([e.seed for e in steps.episodes], str(folder))
+    return [rewards[i] for i in order]
 
 
 @torch.inference_mode()
@@ -326,7 +345,7 @@ def load_manifest(out: str | Path) -> dict:
         manifest = json.loads(path.read_text())
         if not isinstance(manifest, dict):
             raise ValueError
-        if manifest.get("version") == 1:
+        if manifest.get("version") in (1, 2):
             raise InvadersError(
                 f"cannot resume: {path} was written by an older invaders; start the "
                 "evaluation again in another folder"
@@ -358,19 +377,31 @@ def open_results(out: Path, plan: EvaluationPlan, inputs: Inputs, *, resume: boo
         raise InvadersError(f"cannot resume: {changed[0]} has changed since the evaluation began")
 
 
-def _complete_rollouts(folder: Path, episodes: int) -> list[Path] | None:
-    """The recordings of a finished row's rollouts, or None if the row must be played."""
+def _complete_rollouts(folder: Path, episodes: int, seed: int) -> list[Path] | None:
+    """The recordings of a finished row's rollouts, or None if the row must be played: every
+    episode ``k`` of ``0..episodes-1`` (game seed ``seed + k``) once, with that rollout seed."""
     paths = sorted(folder.glob("*.h5"))
     if not paths or any(folder.glob("*.journal")):
         return None
-    total = 0
+    seeds = []
     try:
         for p in paths:
             with Recording(p) as rec:
-                total += len(rec)
+                if rec.metadata.get("rollout_seed") != seed:
+                    return None
+                seeds += [e.seed for e in rec]
     except InvadersError:
         return None
-    return paths if total == episodes else None
+    return paths if sorted(seeds) == [seed + k for k in range(episodes)] else None
+
+
+def _clear_row(folder: Path, prefix: str) -> None:
+    """Remove the recordings of an incomplete (or replaced) row before it is played again, so
+    that no file of another layout (other ``--envs`` or ``--episodes-per-task``) stays beside
+    the new ones: only regular files named as this row's rollouts (``prefix-...env..h5``)."""
+    for path in folder.glob(f"{prefix}-*env*.h5") if folder.is_dir() else ():
+        if path.is_file() and not path.is_symlink():
+            path.unlink()
 
 
 # -- the row runner -----------------------------------------------------------------------------
@@ -392,15 +423,18 @@ class RowRunner:
         overwrite: bool,
         pool: EnvWorkers | None,
         executor=None,
+        lambda_batch: int = DEFAULT_LAMBDA_BATCH,
     ):
         self.plan, self.inputs, self.out = plan, inputs, out
         self.resume, self.overwrite, self.pool = resume, overwrite, pool
-        # Who plays the rollouts: here (one by one, when a row needs them), or an executor
-        # such as analysis.cluster.RayRollouts (all at once, from submit_all).
-        self.rollouts = executor or LocalRollouts(pool)
+        # Who plays the rollouts: here (when a row needs them, the hybrid rows lambda_batch at
+        # a time), or an executor such as analysis.cluster.RayRollouts (all at once, from
+        # submit_all).
+        self.rollouts = executor or LocalRollouts(pool, lambda_batch=lambda_batch)
         self.jobs: dict[str, object] = {}  # row name -> its rollout's handle
         self.numbered = 0  # candidate rows finished so far
-        self.played = 0  # rows whose rollouts were played in this process, for the ETA
+        self.submitted = 0  # rows whose rollouts are played in this process
+        self.played = 0  # of those, rows played so far, for the ETA
         self.t0 = time.perf_counter()
 
     def submit_all(self) -> None:
@@ -422,8 +456,10 @@ class RowRunner:
             ]
         for policy, spec, name in rows:
             folder = self.out / "rollouts" / safe_name(name)
-            if self.resume and _complete_rollouts(folder, plan.episodes) is not None:
+            if self.resume and _complete_rollouts(folder, plan.episodes, plan.seed) is not None:
                 continue
+            if self.resume or self.overwrite:
+                _clear_row(folder, safe_name(name))
             options = dict(episodes=plan.episodes, num_envs=plan.num_envs, seed=plan.seed)
             # a resumed row's partial files go
             # each agent plays in the env it was trained in (load_inputs checked it)
@@ -431,6 +467,7 @@ class RowRunner:
             options.update(overwrite=self.overwrite or self.resume)
             job = RolloutJob(policy, spec, folder, options)
             self.jobs[name] = self.rollouts.submit(job)
+            self.submitted += 1
 
     # Each kind of row.
     def reference(self) -> Row:
@@ -469,19 +506,20 @@ class RowRunner:
     def _candidate(self, policy: Policy, name: str, lam: float | None, loglik=None) -> Row:
         plan, inputs = self.plan, self.inputs
         folder = self.out / "rollouts" / safe_name(name)
-        paths = _complete_rollouts(folder, plan.episodes) if self.resume else None
+        paths = _complete_rollouts(folder, plan.episodes, plan.seed) if self.resume else None
         how = "read back"
         if paths is None:
             paths = self.rollouts.result(self.jobs.pop(name))  # submitted by submit_all
-            self.played += 1
+            # a batch of hybrid rows is played at once: count them all
+            self.played = max(self.played + 1, getattr(self.rollouts, "completed", 0))
             how = "played"
         if loglik is None:
             loglik = per_episode(inputs.human_data.all, policy.log_likelihood)
         rewards = None
         if inputs.disc_fn is not None:
-            steps = RecordingDataset(folder, val_fraction=0.0)
-            rewards = per_episode(steps.all, inputs.disc_fn)
-        row = self._row(name, lam, summaries(paths), loglik, rewards, f"agent:{safe_name(name)}")
+            rewards = rollout_disc_rewards(folder, inputs.disc_fn)
+        cand = summaries(paths, rollout=True)
+        row = self._row(name, lam, cand, loglik, rewards, f"agent:{safe_name(name)}")
         self._report(row, how)
         return row
 
@@ -513,7 +551,7 @@ class RowRunner:
             print(f"reference {row.name}: {figures}", file=sys.stderr, flush=True)
             return
         total = self.plan.candidate_rows
-        to_play = total - row.row
+        to_play = self.submitted - self.played
         eta = (
             f" ETA {format_duration(elapsed / self.played * to_play)}"
             if self.played and to_play
@@ -558,6 +596,7 @@ def evaluate(
     resume: bool = False,
     workers: int = 1,
     executor=None,
+    lambda_batch: int = DEFAULT_LAMBDA_BATCH,
     **arguments,
 ) -> list[Row]:
     """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
@@ -567,12 +606,15 @@ def evaluate(
     ``players``, ``sources``, ``bootstrap``, ``judgements``, ``allow_other_env``). With
     ``resume`` they must be those in ``out/evaluate.json`` (see :func:`load_manifest`); rows
     whose rollouts are complete are read back. ``workers`` > 1 steps the rollouts' envs in that
-    many processes (the results are the same). ``executor`` (e.g.
+    many processes, and ``lambda_batch`` hybrid rows play together, one forward pass of the
+    A2C and one of the discriminator per step for all of them (the results are the same either
+    way). ``executor`` (e.g.
     :class:`analysis.cluster.RayRollouts`) plays the rows' rollouts elsewhere, all submitted
     before the first is needed; the table is the same.
     """
     device = device or torch.device("cpu")
     out = Path(out)
+    check_lambda_batch(lambda_batch)
     plan = EvaluationPlan.make(data, **arguments)
     if resume:
         load_manifest(out)  # a clear error if there is nothing to resume
@@ -586,7 +628,14 @@ def evaluate(
     # One pool of env workers for every row; nullcontext() steps the envs in this process.
     with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
         runner = RowRunner(
-            plan, inputs, out, resume=resume, overwrite=overwrite, pool=pool, executor=executor
+            plan,
+            inputs,
+            out,
+            resume=resume,
+            overwrite=overwrite,
+            pool=pool,
+            executor=executor,
+            lambda_batch=lambda_batch,
         )
         runner.submit_all()
         rows = [runner.reference()]

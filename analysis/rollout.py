@@ -3,16 +3,30 @@ so that every rollout can be inspected, replayed, verified and viewed like a per
 
 Each of ``num_envs`` agent environments (the project's one agent view) records its episodes
 frame by frame through :class:`collector.recorder.FrameRecording` into its own file
-``<out>/<name>-envNN.h5``. The policy acts on the batch of all running envs at once. Episode
-``k`` uses game seed ``seed + k``; action sampling uses ``default_rng(seed)``, stored as
-``rollout_seed``, so the same policy, settings and seed reproduce the rollout. With a
-:class:`collector.env_pool.EnvWorkers` pool the envs step in worker processes at the same time;
-the rollout is the same either way (a test checks it file for file).
+``<out>/<name>-envNN.h5`` (a chunk of episodes ``k..``: ``<name>-epKKKKK-envNN.h5``). The policy
+acts on the batch of all running envs at once.
+
+Episode ``k`` is a function of the policy, ``seed`` and ``k`` alone: it uses game seed
+``seed + k`` and draws its actions from its own stream ``np.random.default_rng([seed, k])``
+(``seed`` is stored as ``rollout_seed``; ``k`` is the episode's game seed minus it). So the same
+seed gives the same episodes whatever the number of envs, where they step (a
+:class:`collector.env_pool.EnvWorkers` pool), which env plays which episode, and how the
+episodes are split into chunks; readers order a rollout's episodes by ``k``
+(:func:`rollout_episode_order`). (Until this scheme, one stream served every env in env order,
+so a rollout also depended on ``--envs``.) One caveat, measured on this CPU torch: a network's
+float32 probabilities for one observation can differ in the last bits (~3e-8) between batch
+sizes, so an action could differ only where its uniform draw lies that close to a boundary of
+the cumulative distribution (about 1e-7 per step).
+
+:func:`rollout_rows` plays several rows at once, e.g. the hybrids of a lambda sweep: their envs
+step together and one batched call (:func:`models.policy.batched_probabilities`) gives every
+row's distribution; each row still writes its own files, exactly as it would alone.
 """
 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +37,7 @@ from collector.errors import InvadersError
 from collector.schema import make_header
 from collector.scripted import make_policy
 from models.common import Progress
-from models.policy import Policy
+from models.policy import Policy, batched_probabilities, sample_actions
 
 
 class RolloutInterrupted(KeyboardInterrupt):
@@ -57,6 +71,31 @@ def safe_name(name: str) -> str:
     return re.sub(r"[^\w.\-]+", "_", name).strip("_") or "agent"
 
 
+def rollout_file(out: Path, name: str, env: int, first_episode: int | None = None) -> Path:
+    """The file of env ``env`` of a rollout (``first_episode``: that of a chunk of episodes)."""
+    chunk = "" if first_episode is None else f"-ep{first_episode:05d}"
+    return out / f"{name}{chunk}-env{env:02d}.h5"
+
+
+def episode_rng(seed: int, k: int) -> np.random.Generator:
+    """The action stream of episode ``k`` of a rollout with ``seed``."""
+    return np.random.default_rng([int(seed), int(k)])
+
+
+@dataclass
+class RolloutRow:
+    """One row of :func:`rollout_rows`: ``policy`` plays episodes ``first_episode ..
+    first_episode + episodes - 1`` into ``out`` under ``name`` (``chunk``: name its files as a
+    chunk, see :func:`rollout_file`)."""
+
+    policy: Policy | ScriptedAgent
+    out: Path
+    name: str
+    episodes: int
+    first_episode: int = 0
+    chunk: bool = False
+
+
 def rollout(
     policy: Policy | ScriptedAgent,
     out_dir: str | Path,
@@ -71,61 +110,106 @@ def rollout(
     progress: bool = True,
     workers: EnvWorkers | None = None,
     keep_finished_on_interrupt: bool = False,
+    first_episode: int | None = None,
 ) -> list[Path]:
     """Play ``episodes`` episodes with ``policy``; returns the recording files written.
 
     ``config`` defaults to the environment the policy was trained in (a scripted player's: the
-    default one).
+    default one). ``first_episode`` plays the chunk of episodes ``first_episode ..`` of the
+    rollout with ``seed`` (the same episodes as in the whole rollout), named as a chunk.
 
     ``workers`` steps the envs in those processes (one batched policy call per step either
     way). Failed, it leaves no files behind; so does Ctrl-C, unless
     ``keep_finished_on_interrupt``: then the finished episodes are kept and
     :class:`RolloutInterrupted` says where.
     """
-    if episodes < 1:
-        raise InvadersError(f"--episodes must be at least 1, not {episodes}")
     config = config or getattr(policy, "env_config", None) or EnvConfig()
-    name = safe_name(name or policy.name)
-    out = Path(out_dir)
-    num_envs = max(1, min(num_envs, episodes))
-    header = make_header(config, f"agent:{name}", name)
-    header["rollout_seed"] = int(seed)
-    paths = [out / f"{name}-env{i:02d}.h5" for i in range(num_envs)]
+    row = RolloutRow(
+        policy,
+        Path(out_dir),
+        name or policy.name,
+        episodes,
+        first_episode or 0,
+        first_episode is not None,
+    )
+    options = dict(store_frames=store_frames, overwrite=overwrite, progress=progress)
+    options.update(workers=workers, keep_finished_on_interrupt=keep_finished_on_interrupt)
+    return rollout_rows([row], num_envs=num_envs, seed=seed, config=config, **options)[0]
+
+
+def rollout_rows(
+    rows: list[RolloutRow],
+    *,
+    num_envs: int = 8,
+    seed: int = 0,
+    config: EnvConfig,
+    store_frames: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    workers: EnvWorkers | None = None,
+    keep_finished_on_interrupt: bool = False,
+) -> list[list[Path]]:
+    """Play every row's episodes at once, each row with its own ``num_envs`` envs (at most its
+    episodes) in ``config``; returns each row's files. Every env steps in lockstep and ONE
+    :func:`models.policy.batched_probabilities` call per step acts for all rows, so hybrids
+    that share their networks (a lambda sweep) pay one forward pass of each network.
+
+    The files of each row are those :func:`rollout` would write for it alone, episode for
+    episode (see the module docstring). Failure and Ctrl-C: as :func:`rollout`, for all rows.
+    """
+    for row in rows:
+        if row.episodes < 1:
+            raise InvadersError(f"--episodes must be at least 1, not {row.episodes}")
+        if row.first_episode < 0:
+            raise InvadersError(f"the first episode must be at least 0, not {row.first_episode}")
+    names = [safe_name(row.name) for row in rows]
+    paths, headers, row_of = [], [], []
+    for r, (row, name) in enumerate(zip(rows, names, strict=True)):
+        header = make_header(config, f"agent:{name}", name)
+        header["rollout_seed"] = int(seed)
+        first = row.first_episode if row.chunk else None
+        for i in range(max(1, min(num_envs, row.episodes))):
+            paths.append(rollout_file(row.out, name, i, first))
+            headers.append(header)
+            row_of.append(r)
     options = {"store_frames": store_frames, "overwrite": overwrite}
     if workers is not None and workers.size > 1:
-        envs = workers.open(config, paths, header, **options)
+        envs = workers.open(config, paths, headers, **options)
     else:
-        envs = RecordedEnvs(config, paths, header, **options)
+        envs = RecordedEnvs(config, paths, headers, **options)
+    total = sum(row.episodes for row in rows)
     finished = 0
     try:
-        rng = np.random.default_rng(seed)
-        scripted = isinstance(policy, ScriptedAgent)
-        state = envs.reset({i: seed + i for i in range(num_envs)})
-        started = num_envs
-        if scripted:
-            for i in state:
-                policy.begin(i)
-        bar = Progress(episodes, unit="episodes") if progress else None
-        while finished < episodes:
-            live = sorted(state)
-            if scripted:
-                actions = [policy.act(i, state[i].ram, state[i].lives, rng) for i in live]
-            else:
-                actions = policy.sample(np.stack([state[i].obs for i in live]), rng)
-            state = envs.step({i: int(a) for i, a in zip(live, actions, strict=True)})
+        next_k = [row.first_episode for row in rows]  # the next episode each row starts
+        rngs: dict[int, np.random.Generator] = {}  # env -> the action stream of its episode
+
+        def start(g: int, seeds: dict[int, int]) -> None:
+            r = row_of[g]
+            k = next_k[r]
+            next_k[r] += 1
+            rngs[g] = episode_rng(seed, k)
+            seeds[g] = seed + k
+            if isinstance(rows[r].policy, ScriptedAgent):
+                rows[r].policy.begin(g)
+
+        seeds: dict[int, int] = {}
+        for g in range(len(paths)):
+            start(g, seeds)
+        state = envs.reset(seeds)
+        bar = Progress(total, unit="episodes") if progress else None
+        while finished < total:
+            actions = _act(rows, row_of, state, rngs)
+            state = envs.step(actions)
             seeds = {}
-            for i in live:  # in env order, so the seeds do not depend on where envs run
-                if state[i].done:
+            for g in sorted(actions):
+                if state[g].done:
                     finished += 1
-                    del state[i]
-                    if started < episodes:
-                        seeds[i] = seed + started
-                        started += 1
+                    del state[g]
+                    r = row_of[g]
+                    if next_k[r] < rows[r].first_episode + rows[r].episodes:
+                        start(g, seeds)
             if seeds:
                 state.update(envs.reset(seeds))
-                if scripted:
-                    for i in seeds:
-                        policy.begin(i)
             if bar:
                 bar.update(finished)
         if bar:
@@ -140,4 +224,36 @@ def rollout(
     except BaseException:
         envs.discard()
         raise
-    return paths
+    return [[p for p, r in zip(paths, row_of, strict=True) if r == i] for i in range(len(rows))]
+
+
+def _act(rows: list[RolloutRow], row_of: list[int], state: dict, rngs: dict) -> dict[int, int]:
+    """Every live env's next action, each drawn from its episode's own stream."""
+    live = {}  # row -> its live envs, in env order
+    for g in sorted(state):
+        live.setdefault(row_of[g], []).append(g)
+    actions = {}
+    networked = []
+    for r, envs in live.items():
+        policy = rows[r].policy
+        if isinstance(policy, ScriptedAgent):
+            for g in envs:
+                actions[g] = int(policy.act(g, state[g].ram, state[g].lives, rngs[g]))
+        else:
+            networked.append(r)
+    if networked:
+        obs = [np.stack([state[g].obs for g in live[r]]) for r in networked]
+        probs = batched_probabilities([rows[r].policy for r in networked], obs)
+        for r, p in zip(networked, probs, strict=True):
+            u = np.array([rngs[g].random() for g in live[r]])
+            for g, a in zip(live[r], sample_actions(p, u), strict=True):
+                actions[g] = int(a)
+    return actions
+
+
+def rollout_episode_order(seeds: list[int], what: str = "the rollout") -> list[int]:
+    """The positions of a rollout's episodes sorted by episode index ``k`` (game seed
+    ``rollout_seed + k``, so: by game seed); two episodes with one seed are refused."""
+    if len(set(seeds)) != len(seeds):
+        raise InvadersError(f"{what} holds two episodes with one game seed; it is not one rollout")
+    return sorted(range(len(seeds)), key=lambda i: seeds[i])

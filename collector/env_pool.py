@@ -49,7 +49,8 @@ class RecordedEnvs:
     Args:
         config: the environment settings (recorded in each file's header).
         paths: one recording file per env.
-        header: the recording header (``collector.schema.make_header``).
+        header: the recording header (``collector.schema.make_header``), or one per path (the
+            rows of a lambda sweep play together, each under its own name).
         store_frames: also store RGB frames.
         overwrite: replace existing files (only once the new ones are complete).
         indices: which envs of a larger set these are (workers hold a share); default all.
@@ -59,18 +60,19 @@ class RecordedEnvs:
         self,
         config: EnvConfig,
         paths: list[Path],
-        header: dict,
+        header: dict | list[dict],
         *,
         store_frames: bool = False,
         overwrite: bool = False,
         indices: list[int] | None = None,
     ):
         self.indices = list(range(len(paths))) if indices is None else list(indices)
+        headers = per_path(header, paths)
         self.writers: dict[int, RecordingWriter] = {}
         self.envs = {}
         try:
-            for i, p in zip(self.indices, paths, strict=True):
-                w = RecordingWriter(p, header, store_frames=store_frames, overwrite=overwrite)
+            for i, p, h in zip(self.indices, paths, headers, strict=True):
+                w = RecordingWriter(p, h, store_frames=store_frames, overwrite=overwrite)
                 self.writers[i] = w
                 self.envs[i] = make_agent_env(
                     config, frame_wrapper=lambda e, w=w: FrameRecording(e, w)
@@ -129,6 +131,15 @@ class RecordedEnvs:
             else:
                 w.discard()
         return kept
+
+
+def per_path(header: dict | list[dict], paths: list) -> list[dict]:
+    """One header per path: ``header`` itself when it is a list (of as many), else repeated."""
+    if isinstance(header, dict):
+        return [header] * len(paths)
+    if len(header) != len(paths):
+        raise ValueError(f"{len(header)} headers for {len(paths)} recording files")
+    return list(header)
 
 
 def _worker(conn) -> None:
@@ -244,7 +255,7 @@ class EnvWorkers:
         self,
         config: EnvConfig,
         paths: list[Path],
-        header: dict,
+        header: dict | list[dict],
         *,
         store_frames: bool = False,
         overwrite: bool = False,
@@ -277,13 +288,14 @@ class PooledEnvs:
         self.pool = pool
         n = pool.size
         self.owner = {i: i % n for i in range(len(paths))}
+        headers = per_path(header, paths)
         calls = {}
         for w in range(min(n, len(paths))):
             mine = [i for i in range(len(paths)) if self.owner[i] == w]
             arg = {
                 "config": config,
                 "paths": [paths[i] for i in mine],
-                "header": header,
+                "header": [headers[i] for i in mine],
                 "store_frames": store_frames,
                 "overwrite": overwrite,
                 "indices": mine,

@@ -44,8 +44,7 @@ class Policy:
     def sample(self, obs, rng: np.random.Generator) -> np.ndarray:
         """One action per observation, int64 ``(B,)``, drawn with ``rng``."""
         p = self.probabilities(obs)
-        u = rng.random((p.shape[0], 1))
-        return np.minimum((p.cumsum(axis=1) < u).sum(axis=1), p.shape[1] - 1).astype(np.int64)
+        return sample_actions(p, rng.random(p.shape[0]))
 
     def log_likelihood(self, obs, actions) -> np.ndarray:
         """``ln pi(a|s)`` for the given actions, float64 ``(B,)``."""
@@ -119,6 +118,46 @@ def hybrid_distribution(pi: torch.Tensor, r: torch.Tensor, lam: float) -> torch.
     """Eq. 5.1 on tensors ``(B, A)``: ``(lam * pi + r)`` normalised over actions."""
     w = lam * pi + r
     return w / w.sum(dim=-1, keepdim=True)
+
+
+def sample_actions(p: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The inverse-CDF draw: for distributions ``p`` ``(B, A)`` and uniforms ``u`` in [0, 1)
+    ``(B,)``, the first action whose cumulative probability reaches ``u``, int64 ``(B,)``."""
+    u = np.asarray(u, dtype=np.float64).reshape(-1, 1)
+    return np.minimum((p.cumsum(axis=1) < u).sum(axis=1), p.shape[1] - 1).astype(np.int64)
+
+
+@torch.inference_mode()
+def batched_probabilities(policies: list[Policy], obs: list[np.ndarray]) -> list[np.ndarray]:
+    """Each policy's action distribution on its own observations, float64 ``(B_i, 6)``.
+
+    Hybrids that share one policy and one discriminator (the rows of a lambda sweep) cost ONE
+    forward pass of each over all their observations: ``pi(.|s)`` and ``r(s, .)`` do not depend
+    on lambda, and eq. 5.1 then mixes each row's slice with its own lambda. Any other policy
+    answers its own :meth:`Policy.probabilities`.
+    """
+    out: list[np.ndarray | None] = [None] * len(policies)
+    groups: dict[tuple, list[int]] = {}
+    for i, p in enumerate(policies):
+        if isinstance(p, HybridPolicy):
+            key = (id(p.policy), id(p.discriminator), p.temperature)
+        else:
+            key = ("own", i)
+        groups.setdefault(key, []).append(i)
+    for key, members in groups.items():
+        if key[0] == "own":
+            out[members[0]] = policies[members[0]].probabilities(obs[members[0]])
+            continue
+        first = policies[members[0]]
+        t = first._tensor(np.concatenate([obs[i] for i in members]))
+        pi = first.policy.probabilities_t(t)
+        r = hybrid_reward(first.discriminator.all_actions(t).float(), first.temperature)
+        start = 0
+        for i in members:
+            rows = slice(start, start + len(obs[i]))
+            out[i] = hybrid_distribution(pi[rows], r[rows], policies[i].lam).double().cpu().numpy()
+            start += len(obs[i])
+    return out
 
 
 POLICY_KINDS = ("a2c", "bc", "gail")

@@ -126,6 +126,41 @@ def test_evaluate_on_ray_writes_the_same_table(tmp_path, checkpoints, ray_local)
 
 
 @needs_ray
+def test_rows_split_into_chunks_of_episodes_write_the_same_table(tmp_path, checkpoints, ray_local):
+    """--episodes-per-task: a row's episodes as several Ray tasks (episodes k.., own files);
+    the table equals one played here, and a resume with another chunking replaces the row's
+    files of the old layout."""
+    ray, _ = ray_local
+    a2c, disc = checkpoints
+    args = dict(
+        hybrid=(str(a2c), str(disc)), lambdas=[0.5, 1.0], episodes=3, num_envs=2, seed=4,
+        bootstrap=100,
+    )  # fmt: skip
+    evaluate([SAMPLE], tmp_path / "here", **args)
+    evaluate([SAMPLE], tmp_path / "ray", executor=RayRollouts(ray, episodes_per_task=2), **args)
+    table = (tmp_path / "here" / "table.csv").read_bytes()
+    assert (tmp_path / "ray" / "table.csv").read_bytes() == table
+    row = tmp_path / "ray" / "rollouts" / "hybrid_lam_0.500"
+    assert sorted(p.name for p in row.iterdir()) == [
+        "hybrid_lam_0.500-ep00000-env00.h5",
+        "hybrid_lam_0.500-ep00000-env01.h5",
+        "hybrid_lam_0.500-ep00002-env00.h5",
+    ]
+    (row / "hybrid_lam_0.500-ep00002-env00.h5").unlink()  # a chunk lost
+    (tmp_path / "ray" / "table.csv").unlink()
+    evaluate(
+        [SAMPLE], tmp_path / "ray", resume=True,
+        executor=RayRollouts(ray, episodes_per_task=1), **args,
+    )  # fmt: skip
+    assert (tmp_path / "ray" / "table.csv").read_bytes() == table
+    assert sorted(p.name for p in row.iterdir()) == [
+        f"hybrid_lam_0.500-ep{k:05d}-env00.h5" for k in range(3)
+    ]
+    with pytest.raises(InvadersError, match="at least 1"):
+        RayRollouts(ray, episodes_per_task=0)
+
+
+@needs_ray
 def test_a_rollout_on_ray_plays_the_same_episodes(tmp_path, ray_local):
     ray, _ = ray_local
     options = dict(episodes=3, num_envs=2, seed=11, config=SHORT, name="rnd")

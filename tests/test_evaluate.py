@@ -180,8 +180,9 @@ def _group_alive(pgid: int) -> bool:
 
 def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     """Ctrl-C keeps the finished rows; --resume reads them back and plays only the rest, and
-    the table equals an uninterrupted evaluation's (played in this process, where the
-    interrupted one steps its envs in 2 worker processes)."""
+    the table equals an uninterrupted evaluation's (played in this process, all three lambdas
+    together, where the interrupted one plays row by row, its envs in 2 worker processes, and
+    the resumed one plays the last two rows together)."""
     import contextlib
     import os
     import queue
@@ -198,8 +199,9 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     assert reference.returncode == 0, reference.stderr
 
     out = tmp_path / "res"
+    # row by row (--lambda-batch 1), so that Ctrl-C lands while row 2 is played
     cmd = [sys.executable, "-m", "collector.cli", "evaluate", *flags, "--workers", "2"]
-    cmd += ["--out", str(out)]
+    cmd += ["--lambda-batch", "1", "--out", str(out)]
     proc = subprocess.Popen(
         cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, start_new_session=True
     )
@@ -262,3 +264,28 @@ def test_source_selects_the_human_data(tmp_path, checkpoints):
     assert rows[0].episodes == 2
     manifest = json.loads((tmp_path / "s" / "evaluate.json").read_text())
     assert manifest["args"]["sources"] == ["scripted"]  # --resume selects the same data
+
+
+@pytest.mark.slow
+def test_the_table_does_not_depend_on_envs_workers_or_lambda_batching(tmp_path, checkpoints):
+    """Each episode has its own action stream and the statistics order episodes by their
+    index, so --envs, --workers and --lambda-batch change nothing in table.csv; a batched sweep
+    still writes each row's own rollout folder."""
+    a2c, disc = checkpoints
+    flags = ["--data", SAMPLE, "--hybrid", str(a2c), str(disc), "--lambdas", "0,0.5,1"]
+    flags += ["--episodes", "3", "--seed", "2", "--bootstrap", "100"]
+    tables = []
+    for tag, extra in (
+        ("batched", ["--envs", "2"]),  # the default --lambda-batch plays all three together
+        ("unbatched", ["--envs", "2", "--lambda-batch", "1"]),
+        ("envs3", ["--envs", "3", "--lambda-batch", "2", "--workers", "2"]),
+    ):
+        r = run_cli("evaluate", *flags, *extra, "--out", str(tmp_path / tag))
+        assert r.returncode == 0, r.stderr
+        tables.append((tmp_path / tag / "table.csv").read_bytes())
+    assert tables[0] == tables[1] == tables[2]
+    for lam in ("0.000", "0.500", "1.000"):
+        files = sorted(p.name for p in (tmp_path / "batched" / "rollouts" / f"hybrid_lam_{lam}").iterdir())
+        assert files == [f"hybrid_lam_{lam}-env00.h5", f"hybrid_lam_{lam}-env01.h5"]
+    r = run_cli("evaluate", *flags, "--lambda-batch", "0", "--out", str(tmp_path / "bad"))
+    assert r.returncode == 2 and "--lambda-batch must be" in r.stderr and not (tmp_path / "bad").exists()

@@ -21,9 +21,9 @@ class Watching(NetworkPolicy):
         super().__init__(ActorCritic(), "untrained")
         self.seen: list[np.ndarray] = []
 
-    def sample(self, obs, rng):
+    def probabilities(self, obs):
         self.seen.append(np.array(obs))
-        return super().sample(obs, rng)
+        return super().probabilities(obs)
 
 
 def test_rollout_records_exact_agent_episodes(tmp_path):
@@ -87,10 +87,10 @@ def test_scripted_players_roll_out_exactly_as_invaders_scripted(tmp_path, short_
 
 
 class Failing(Watching):
-    def sample(self, obs, rng):
+    def probabilities(self, obs):
         if len(self.seen) == 30:
             raise RuntimeError("policy failed")
-        return super().sample(obs, rng)
+        return super().probabilities(obs)
 
 
 def test_worker_processes_give_the_same_rollout_and_clean_up_on_failure(tmp_path):
@@ -192,3 +192,60 @@ def test_ctrl_c_keeps_a_rollouts_finished_episodes(tmp_path, workers):
         assert run_cli("replay", str(path)).returncode == 0
     assert 1 <= len(seeds) < 40 and set(seeds) <= set(range(7, 47))
     assert f"the {len(seeds)} finished episodes" in err
+
+
+def _actions_by_episode(paths) -> dict[int, np.ndarray]:
+    """Episode index k (game seed - rollout_seed) -> its actions."""
+    out = {}
+    for p in paths:
+        with Recording(p) as rec:
+            for ep in rec:
+                out[ep.seed - rec.metadata["rollout_seed"]] = np.array(ep.actions)
+    return out
+
+
+def test_each_episode_is_the_same_whatever_the_envs_and_the_chunks(tmp_path):
+    """Episode k draws its actions from its own stream, so 1 env, 3 envs and a chunk of
+    episodes 2..3 play the same episodes."""
+    config = EnvConfig(max_episode_frames=300)
+    kw = dict(seed=5, config=config, progress=False)
+    one = _actions_by_episode(rollout(Watching(), tmp_path / "1", episodes=4, num_envs=1, **kw))
+    three = _actions_by_episode(rollout(Watching(), tmp_path / "3", episodes=4, num_envs=3, **kw))
+    chunk_paths = rollout(Watching(), tmp_path / "c", episodes=2, num_envs=2, first_episode=2, **kw)
+    assert [p.name for p in chunk_paths] == ["untrained-ep00002-env00.h5", "untrained-ep00002-env01.h5"]
+    chunk = _actions_by_episode(chunk_paths)
+    assert sorted(one) == sorted(three) == [0, 1, 2, 3] and sorted(chunk) == [2, 3]
+    for k in range(4):
+        np.testing.assert_array_equal(one[k], three[k])
+    for k in (2, 3):
+        np.testing.assert_array_equal(one[k], chunk[k])
+    assert not np.array_equal(one[0][:50], one[1][:50])  # each episode has its own stream
+
+
+def test_hybrid_rows_played_together_equal_each_played_alone(tmp_path):
+    """One forward pass of the A2C and of the discriminator for several lambdas gives each
+    row the episodes it plays alone, in its own files."""
+    from analysis.rollout import RolloutRow, rollout_rows
+    from models.networks import Discriminator
+    from models.policy import HybridPolicy
+
+    config = EnvConfig(max_episode_frames=300)
+    a2c = Watching()
+    disc = Discriminator().eval()
+    lams = [0.0, 0.5, 4.0]
+    rows = [
+        RolloutRow(HybridPolicy(a2c, disc, lam), tmp_path / "together" / str(lam), f"h{lam}", 3)
+        for lam in lams
+    ]
+    together = rollout_rows(rows, num_envs=2, seed=1, config=config, progress=False)
+    assert len(a2c.seen) == 0  # the batched call goes to the networks, not row by row
+    for lam, paths in zip(lams, together, strict=True):
+        assert [p.name for p in paths] == [f"h{lam}-env00.h5", f"h{lam}-env01.h5"]
+        alone = rollout(
+            HybridPolicy(a2c, disc, lam), tmp_path / "alone" / str(lam), episodes=3, num_envs=2,
+            seed=1, config=config, name=f"h{lam}", progress=False,
+        )  # fmt: skip
+        a, b = _actions_by_episode(paths), _actions_by_episode(alone)
+        assert sorted(a) == sorted(b) == [0, 1, 2]
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
