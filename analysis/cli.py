@@ -55,7 +55,8 @@ def add_rollout(p) -> None:
     p.description = (
         "Run a policy for N episodes through the project's environment (an agent's own: the one "
         "it was trained in) and save them as recordings (source agent:<name>), one file per "
-        "env: OUT/<name>-envNN.h5. Episode k uses game seed S+k."
+        "env: OUT/<name>-envNN.h5. Episode k uses game seed S+k and its own action stream "
+        "(seeded by S and k), so it does not depend on --envs or --workers."
     )
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--agent", metavar="RUN", help="an a2c, bc or gail run (or checkpoint)")

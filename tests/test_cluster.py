@@ -94,6 +94,16 @@ def test_cluster_without_ray_says_how_to_install_it(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_episodes_per_task_is_checked_before_anything_runs(tmp_path):
+    out = tmp_path / "r"
+    base = ["rollout", "--scripted", "random", "--episodes", "2", "--out", str(out)]
+    r = run_cli(*base, "--episodes-per-task", "1")
+    assert r.returncode == 2 and "give --cluster" in r.stderr and "Traceback" not in r.stderr
+    r = run_cli(*base, "--cluster", "local", "--episodes-per-task", "0")
+    assert r.returncode == 2 and "--episodes-per-task must be" in r.stderr
+    assert not out.exists()
+
+
 @needs_ray
 def test_evaluate_on_ray_writes_the_same_table(tmp_path, checkpoints, ray_local):
     ray, _ = ray_local

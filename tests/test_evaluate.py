@@ -285,7 +285,9 @@ def test_the_table_does_not_depend_on_envs_workers_or_lambda_batching(tmp_path, 
         tables.append((tmp_path / tag / "table.csv").read_bytes())
     assert tables[0] == tables[1] == tables[2]
     for lam in ("0.000", "0.500", "1.000"):
-        files = sorted(p.name for p in (tmp_path / "batched" / "rollouts" / f"hybrid_lam_{lam}").iterdir())
+        row = tmp_path / "batched" / "rollouts" / f"hybrid_lam_{lam}"
+        files = sorted(p.name for p in row.iterdir())
         assert files == [f"hybrid_lam_{lam}-env00.h5", f"hybrid_lam_{lam}-env01.h5"]
     r = run_cli("evaluate", *flags, "--lambda-batch", "0", "--out", str(tmp_path / "bad"))
-    assert r.returncode == 2 and "--lambda-batch must be" in r.stderr and not (tmp_path / "bad").exists()
+    assert r.returncode == 2 and "--lambda-batch must be" in r.stderr
+    assert not (tmp_path / "bad").exists()

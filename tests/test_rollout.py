@@ -212,7 +212,7 @@ def test_each_episode_is_the_same_whatever_the_envs_and_the_chunks(tmp_path):
     one = _actions_by_episode(rollout(Watching(), tmp_path / "1", episodes=4, num_envs=1, **kw))
     three = _actions_by_episode(rollout(Watching(), tmp_path / "3", episodes=4, num_envs=3, **kw))
     chunk_paths = rollout(Watching(), tmp_path / "c", episodes=2, num_envs=2, first_episode=2, **kw)
-    assert [p.name for p in chunk_paths] == ["untrained-ep00002-env00.h5", "untrained-ep00002-env01.h5"]
+    assert [p.name for p in chunk_paths] == [f"untrained-ep00002-env0{i}.h5" for i in (0, 1)]
     chunk = _actions_by_episode(chunk_paths)
     assert sorted(one) == sorted(three) == [0, 1, 2, 3] and sorted(chunk) == [2, 3]
     for k in range(4):
