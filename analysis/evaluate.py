@@ -510,8 +510,8 @@ class RowRunner:
         how = "read back"
         if paths is None:
             paths = self.rollouts.result(self.jobs.pop(name))  # submitted by submit_all
-            # a batch of hybrid rows is played at once: count them all
-            self.played = max(self.played + 1, getattr(self.rollouts, "completed", 0))
+            # here, a batch of hybrid rows is played at once: the runner counts them all
+            self.played = getattr(self.rollouts, "completed", self.played + 1)
             how = "played"
         if loglik is None:
             loglik = per_episode(inputs.human_data.all, policy.log_likelihood)

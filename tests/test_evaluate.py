@@ -283,6 +283,10 @@ def test_the_table_does_not_depend_on_envs_workers_or_lambda_batching(tmp_path, 
         r = run_cli("evaluate", *flags, *extra, "--out", str(tmp_path / tag))
         assert r.returncode == 0, r.stderr
         tables.append((tmp_path / tag / "table.csv").read_bytes())
+        rows = [x for x in r.stderr.splitlines() if x.startswith("row ")]
+        etas = ["ETA" in x for x in rows]
+        # the ETA counts the rows played ahead in a batch: none is left after the batch
+        assert etas == {"batched": [False] * 3, "unbatched": [True, True, False]}.get(tag, etas)
     assert tables[0] == tables[1] == tables[2]
     for lam in ("0.000", "0.500", "1.000"):
         row = tmp_path / "batched" / "rollouts" / f"hybrid_lam_{lam}"
