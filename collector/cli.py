@@ -364,7 +364,9 @@ def cmd_import(args: argparse.Namespace) -> int:
     module, source = {"agc": (agc, "human:agc"), "atari-head": (atari_head, "human:atari-head")}[
         args.dataset
     ]
-    trials = module.trials(args.path)
+    if args.keep_palette and args.dataset != "agc":
+        raise InvadersError("--keep-palette is for agc: Atari-HEAD was recorded in ALE's colours")
+    trials = module.trials(args.path, **({"keep_palette": True} if args.keep_palette else {}))
     if args.limit is not None:
         trials = trials[: args.limit]
     run_import(trials, args.out, source, overwrite=args.overwrite)
@@ -383,6 +385,13 @@ def add_import(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the recordings")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N trials")
     p.add_argument("--overwrite", action="store_true", help="re-import trials already in DIR")
+    p.add_argument(
+        "--keep-palette",
+        action="store_true",
+        help="agc: keep javatari.js's colours instead of mapping each to ALE's colour of the "
+        "same TIA register (kept, no AGC screen can match the emulator's, and a discriminator "
+        "can tell the data from an agent by its colours alone)",
+    )
     p.set_defaults(func=cmd_import)
 
 

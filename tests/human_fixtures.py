@@ -13,6 +13,7 @@ import numpy as np
 from ale_py import roms
 
 from collector.importers.common import encode_png
+from collector.importers.palette import ALE_RGB, javatari_rgb
 
 
 def emulate(rows: int, seed: int = 0) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
@@ -37,12 +38,29 @@ def emulate(rows: int, seed: int = 0) -> tuple[np.ndarray, list[np.ndarray], np.
     return actions, screens, rewards
 
 
-def write_agc(root: Path, trajectories: dict[str, int], tamper: dict[str, int] | None = None):
-    """AGC layout under ``root``: ``{id: rows}``; ``tamper[id] = r`` alters row r's screen."""
+def as_javatari(screen: np.ndarray) -> np.ndarray:
+    """An ALE screen in the colours javatari.js shows for the same TIA registers (as the AGC's
+    screenshots hold them)."""
+    out = screen.copy()
+    for register, ale in ALE_RGB.items():
+        out[np.all(screen == ale, axis=-1)] = javatari_rgb(register)
+    return out
+
+
+def write_agc(
+    root: Path,
+    trajectories: dict[str, int],
+    tamper: dict[str, int] | None = None,
+    palette: str = "javatari",
+):
+    """AGC layout under ``root``: ``{id: rows}``; ``tamper[id] = r`` alters row r's screen.
+    Screens are in javatari.js's colours, as the release's are (``palette="ale"``: ALE's)."""
     tdir = root / "trajectories" / "spaceinvaders"
     tdir.mkdir(parents=True)
     for k, (traj_id, rows) in enumerate(trajectories.items()):
         actions, screens, rewards = emulate(rows, seed=k)
+        if palette == "javatari":
+            screens = [as_javatari(s) for s in screens]
         if tamper and traj_id in tamper:
             screens[tamper[traj_id]] = screens[tamper[traj_id]].copy()
             screens[tamper[traj_id]][100:104, 50:54] = (200, 72, 72)

@@ -18,9 +18,10 @@ from ale_py import roms
 from collector.env import EnvConfig, FrameStepper
 from collector.frames_view import frames_agent_observations, palette_luminance
 from collector.importers.common import FULL_ACTION_NAMES, FULL_TO_MINIMAL, decode_png
+from collector.importers.palette import ALE_RGB, PaletteMap, javatari_rgb
 from collector.recording import Recording
 from tests.conftest import run_cli
-from tests.human_fixtures import emulate, write_agc, write_atari_head_zip
+from tests.human_fixtures import as_javatari, emulate, write_agc, write_atari_head_zip
 
 
 @pytest.fixture(scope="module")
@@ -130,9 +131,14 @@ def test_agc_import_verifies_what_ale_reproduces(agc_dir, agc_out):
         ep = rec[0]
         assert ep.replayable and ep.first_mismatch is None and ep.length == 180
         assert ep.ram.shape == (180, 128)
-        # lossless frames: row r + 1's PNG is the screen after frame r
+        # lossless frames in ALE's colours: row r + 1's PNG (javatari's colours) is the screen
+        # after frame r
         png = decode_png((agc_dir / "screens/spaceinvaders/1/11.png").read_bytes(), "x")
-        assert np.array_equal(ep.frames[9], png)
+        assert not np.array_equal(ep.frames[9], png)
+        assert np.array_equal(as_javatari(ep.frames[9]), png)
+        assert ep.attrs["palette"] == "javatari.js NTSC mapped to ALE NTSC"
+        assert 0 < ep.attrs["palette_mapped_share"] < 0.5
+        assert ep.attrs["palette_unknown_pixels"] == 0
         lines = (agc_dir / "trajectories/spaceinvaders/1.txt").read_text().splitlines()[2:]
         full = np.array([int(x.split(",")[4]) for x in lines[:180]])
         with h5py.File(rec.path, "r", locking=False) as f:
@@ -142,10 +148,62 @@ def test_agc_import_verifies_what_ale_reproduces(agc_dir, agc_out):
     assert r.returncode == 0 and " ok " in r.stdout, r.stdout + r.stderr
 
 
+def test_space_invaders_draws_only_the_mapped_registers_in_these_ale_colours():
+    ale = ale_py.ALEInterface()
+    ale.setLoggerMode(ale_py.LoggerMode.Error)
+    ale.setFloat("repeat_action_probability", 0.0)
+    ale.loadROM(roms.get_rom_path("space_invaders"))
+    rng = np.random.default_rng(0)
+    seen = {}
+    for _ in range(2):
+        ale.reset_game()
+        while not ale.game_over():  # random play: shots, explosions, lost lives, game over
+            ale.act(ale_py.Action(int(rng.integers(0, 18))))
+            index, rgb = ale.getScreen().ravel(), ale.getScreenRGB().reshape(-1, 3)
+            for register in np.unique(index):
+                colours = np.unique(rgb[index == register], axis=0)
+                assert len(colours) == 1
+                seen[int(register)] = tuple(int(c) for c in colours[0])
+    assert seen == ALE_RGB
+    # every javatari colour differs from every ALE colour but black, so the map is one to one
+    javatari = {javatari_rgb(r) for r in ALE_RGB}
+    assert len(javatari) == len(ALE_RGB) and javatari & set(ALE_RGB.values()) == {(0, 0, 0)}
+
+
+def test_palette_map_maps_javatari_keeps_ale_and_counts_the_unknown():
+    screen = np.zeros((210, 160, 3), np.uint8)
+    screen[:10] = ALE_RGB[0x34]  # shields' colour in ALE's palette
+    screen[10:20] = javatari_rgb(0x34)  # ... and in javatari's
+    screen[20:21, :5] = (200, 72, 72)  # neither
+    pal = PaletteMap()
+    out = pal(screen)
+    assert (out[:20] == ALE_RGB[0x34]).all() and (out[20, :5] == (200, 72, 72)).all()
+    assert (out[21:] == 0).all() and (screen[10] == javatari_rgb(0x34)).all()  # a copy
+    assert (pal.pixels, pal.mapped, pal.unknown) == (210 * 160, 10 * 160, 5)
+    # the shields' grayscale differs by 3 levels unmapped: enough for a network to see
+    assert palette_luminance(screen)[0, 0] - palette_luminance(screen)[10, 0] == 3
+
+
+def test_agc_keep_palette_keeps_javatari_colours_and_cannot_verify(tmp_path, agc_dir):
+    r = run_cli("import", "agc", str(agc_dir), "--out", str(tmp_path), "--keep-palette")
+    assert r.returncode == 0, r.stderr
+    assert "2 episodes, 0 replayable, 2 frames-only" in r.stdout
+    with Recording(tmp_path / "agc_spaceinvaders_1.h5") as rec:
+        ep = rec[0]
+        assert ep.first_mismatch == -1 and ep.attrs["palette"] == "javatari.js NTSC, kept"
+        png = decode_png((agc_dir / "screens/spaceinvaders/1/11.png").read_bytes(), "x")
+        assert np.array_equal(ep.frames[9], png)
+    r = run_cli(
+        "import", "atari-head", str(agc_dir), "--out", str(tmp_path / "h"), "--keep-palette"
+    )
+    assert r.returncode == 2 and "--keep-palette is for agc" in r.stderr
+
+
 def test_agc_mismatch_is_kept_frames_only_and_replay_says_why(agc_out):
     with Recording(agc_out / "agc_spaceinvaders_2.h5") as rec:
         ep = rec[0]
         assert not ep.replayable and ep.first_mismatch == 49
+        assert ep.attrs["palette_unknown_pixels"] == 16  # the altered 4 x 4 pixels
         assert ep.lives is None and ep.has_frames and ep.length == 149
     r = run_cli("replay", str(agc_out / "agc_spaceinvaders_2.h5"))
     assert r.returncode == 0

@@ -11,7 +11,8 @@ Published layout (the ``agc`` package of the atarigrandchallenge repository read
 Rows count from 0 and screens from 1, so row ``r`` is shown ``<r + 1>.png`` (the screen the
 player saw when taking row ``r``'s action). Actions are ALE's 18-action indices. The release
 was played in the browser on javatari.js, not ALE, and has no seeds and no player ids; the
-replay check tells which episodes ALE reproduces anyway.
+replay check tells which episodes ALE reproduces anyway. Its screens are mapped to ALE's colours
+(:mod:`collector.importers.palette`) unless ``keep_palette``.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 
 from collector.errors import InvadersError
 from collector.importers.common import SourceEpisode, Trial, decode_png
+from collector.importers.palette import PaletteMap
 
 DATASET = "Atari Grand Challenge"
 GAME = "spaceinvaders"
@@ -79,7 +81,7 @@ def read_trajectory(path: Path) -> tuple[str, np.ndarray]:
     return lines[0], np.array(rows, dtype=np.int64)
 
 
-def _episode(traj_id: str, txt: Path, screens: Path) -> Iterator[SourceEpisode]:
+def _episode(traj_id: str, txt: Path, screens: Path, keep_palette: bool) -> Iterator[SourceEpisode]:
     _meta, rows = read_trajectory(txt)
     # The agc loader counts an episode's screens rather than its rows: a trajectory whose last
     # rows have no screen is cut after its last screen (a screen missing inside is an error).
@@ -91,6 +93,7 @@ def _episode(traj_id: str, txt: Path, screens: Path) -> Iterator[SourceEpisode]:
         raise InvadersError(f"{folder} holds none of the screens of {txt}")
     cut = len(rows) - shown
     rows = rows[:shown]
+    palette = None if keep_palette else PaletteMap()
 
     def screen(r: int) -> np.ndarray:
         png = screens / traj_id / f"{r + 1}.png"
@@ -100,7 +103,8 @@ def _episode(traj_id: str, txt: Path, screens: Path) -> Iterator[SourceEpisode]:
             raise InvadersError(
                 f"{png} is missing: the screen of {txt} line {r + 3} (frame {r})"
             ) from None
-        return decode_png(data, str(png))
+        rgb = decode_png(data, str(png))
+        return rgb if palette is None else palette(rgb)
 
     yield SourceEpisode(
         name=traj_id,
@@ -117,11 +121,12 @@ def _episode(traj_id: str, txt: Path, screens: Path) -> Iterator[SourceEpisode]:
             "source_rows_without_screen": cut,
         },
         columns={"source_score": rows[:, 2].astype(np.int32)},
+        finish=palette.attrs if palette else lambda: {"palette": "javatari.js NTSC, kept"},
     )
 
 
-def trials(root: str | os.PathLike) -> list[Trial]:
-    """One trial per trajectory file, in id order."""
+def trials(root: str | os.PathLike, keep_palette: bool = False) -> list[Trial]:
+    """One trial per trajectory file, in id order; ``keep_palette`` keeps javatari's colours."""
     root = Path(root)
     if not root.is_dir():
         raise InvadersError(f"{root}: no such folder (expected the unpacked dataset)")
@@ -148,7 +153,9 @@ def trials(root: str | os.PathLike) -> list[Trial]:
                     "source_metadata": meta,
                     "source_path": str(txt),
                 },
-                episodes=lambda traj_id=traj_id, txt=txt: _episode(traj_id, txt, screens),
+                episodes=lambda traj_id=traj_id, txt=txt: _episode(
+                    traj_id, txt, screens, keep_palette
+                ),
             )
         )
     return out

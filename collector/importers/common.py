@@ -127,6 +127,8 @@ class SourceEpisode:
     attrs: dict[str, object] = field(default_factory=dict)
     columns: dict[str, np.ndarray] = field(default_factory=dict)
     ragged: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    #: more attributes, known once every screen has been read (e.g. what a palette map did)
+    finish: Callable[[], dict[str, object]] | None = None
 
     def __len__(self) -> int:
         return len(self.full_actions)
@@ -237,6 +239,8 @@ def write_episode(
     step_first = actions[np.arange(n) - np.arange(n) % k]
     a = group.attrs
     a.update(src.attrs)
+    if src.finish is not None:
+        a.update(src.finish())
     a["seed"] = 0  # no seed was released; ALE's Space Invaders reset ignores it
     a["reset_lives"] = int(reset_lives)
     a["score"] = int(rewards.sum())
