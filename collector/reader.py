@@ -34,8 +34,10 @@ from collector.schema import (
     CHUNK_FRAMES,
     COLUMNS,
     FORMAT_NAME,
+    METADATA_DIGEST,
     RESET_FRAME,
     SCHEMA_VERSION,
+    metadata_digest,
 )
 
 EPISODES = "episodes"
@@ -199,6 +201,7 @@ class Episode:
         if not 0 <= self.reset_lives <= 255:
             raise InvadersError(f"{w} has reset_lives {self.reset_lives}, outside 0-255")
         self.attrs = {k: _plain(v) for k, v in a.items()}
+        _check_digest(a, w, required=recording.schema_minor >= 2)
         self._cache: dict[str, np.ndarray] = {}
         # A frames-only import (schema 1.1) has no emulator state: no ram, lives or reset_ram.
         optional = () if self.replayable else _EMULATOR_STATE
@@ -448,6 +451,22 @@ def _plain(value):
     return value
 
 
+def _check_digest(attrs, where: str, required: bool) -> None:
+    """The metadata checksum of schema 1.2 (see :data:`collector.schema.METADATA_DIGEST`)."""
+    if METADATA_DIGEST not in attrs:
+        if required:
+            raise InvadersError(
+                f"{where} lacks its metadata checksum ({METADATA_DIGEST!r}), which its schema "
+                "version 1.2 writes"
+            )
+        return
+    if _text(attrs, METADATA_DIGEST, where) != metadata_digest(attrs):
+        raise InvadersError(
+            f"{where}: its metadata does not match its checksum ({METADATA_DIGEST}): an "
+            "attribute was changed or damaged after the file was written"
+        )
+
+
 def _text(attrs, name: str, where: str) -> str:
     if name not in attrs:
         raise InvadersError(f"{where} lacks the attribute {name!r}")
@@ -510,6 +529,7 @@ class Recording:
         self.schema_version = version
         #: Minor version (absent: 0). 1 adds imported, frames-only episodes; 1.0 files are 1.1.
         self.schema_minor = _scalar(a, "schema_minor", _INT, where) if "schema_minor" in a else 0
+        _check_digest(a, where, required=self.schema_minor >= 2)
         if "has_frames" in a:
             _scalar(a, "has_frames", _BOOL + _INT, where)
         if not _SOURCE.match(self.source):

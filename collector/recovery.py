@@ -28,7 +28,13 @@ from collector.journal import (
 )
 from collector.outputs import atomic_write, check_target
 from collector.reader import EPISODES, H5_ERRORS, Recording, agent_step_rewards, episode_name
-from collector.schema import CHUNK_FRAMES, COLUMNS, FRAME_COMPRESSION_LEVEL, RESET_FRAME
+from collector.schema import (
+    CHUNK_FRAMES,
+    COLUMNS,
+    FRAME_COMPRESSION_LEVEL,
+    RESET_FRAME,
+    stamp_metadata,
+)
 
 DAMAGED_JOURNAL_SUFFIX = ".damaged-journal"
 
@@ -98,7 +104,9 @@ def write_hdf5(contents: JournalContents, out: Path, how: str) -> None:
             for key, value in end.items():
                 if key not in ("terminated", "truncated", "complete"):
                     g.attrs[key] = value
+            stamp_metadata(g.attrs)
         f.attrs["episode_count"] = len(contents.episodes)
+        stamp_metadata(f.attrs)
 
 
 def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalContents:

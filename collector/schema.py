@@ -6,6 +6,7 @@ The README documents every field; this module is where the code gets them from.
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import re
 from importlib import metadata
 
@@ -20,8 +21,14 @@ FORMAT_NAME = "invaders-lab recording"
 SCHEMA_VERSION = 1
 #: Minor version, stored as ``schema_minor`` by writers of minor features (absent means 0).
 #: 1 adds imported frames-only episodes (``replayable``, ``first_mismatch``, ``reset_frame``;
-#: no ``ram``/``lives``/``reset_ram``); every 1.0 file is a valid 1.1 file.
-SCHEMA_MINOR = 1
+#: no ``ram``/``lives``/``reset_ram``); every 1.0 file is a valid 1.1 file. 2 adds
+#: ``metadata_sha256`` to the file's and every episode's attributes; readers check it where it
+#: is, and older files (without it) read as before.
+SCHEMA_MINOR = 2
+#: The attribute holding the SHA-256 of its group's other attributes (schema 1.2). The frames
+#: and columns have their own checks (screen hashes, replay); this one makes a changed seed,
+#: score, config or name in the metadata an error instead of a silently different recording.
+METADATA_DIGEST = "metadata_sha256"
 #: Frames per HDF5 chunk of ``frames`` and per journal block: 32 frames = 0.53 s at 60 fps, so a
 #: killed session loses less than a second.
 CHUNK_FRAMES = 32
@@ -82,6 +89,7 @@ def make_header(config: EnvConfig, source: str, player: str) -> dict[str, object
     return {
         "format": FORMAT_NAME,
         "schema_version": SCHEMA_VERSION,
+        "schema_minor": SCHEMA_MINOR,
         "env_config": config.to_json(),
         "ale_py_version": ale_py.__version__,
         "gymnasium_version": gymnasium.__version__,
@@ -91,3 +99,34 @@ def make_header(config: EnvConfig, source: str, player: str) -> dict[str, object
         "source": source,
         "invaders_version": invaders_version(),
     }
+
+
+def metadata_digest(attrs) -> str:
+    """SHA-256 (hex) of an HDF5 attribute set's keys and values, ``METADATA_DIGEST`` left out.
+
+    ``attrs`` is an ``h5py`` ``AttributeManager`` (or a mapping of the values it reads back):
+    writers stamp the digest of what they wrote as read back, so writer and reader hash the same
+    values. Each value counts with its type: a string by its UTF-8 text, anything else by its
+    numpy dtype, shape and bytes."""
+    h = hashlib.sha256()
+    for key in sorted(k for k in attrs if k != METADATA_DIGEST):
+        value = attrs[key]
+        h.update(key.encode("utf-8", "surrogatepass") + b"\0")
+        if isinstance(value, str):
+            h.update(b"str\0" + value.encode("utf-8", "surrogatepass"))
+        elif isinstance(value, bytes):
+            h.update(b"bytes\0" + value)
+        else:
+            arr = np.asarray(value)
+            h.update(f"{arr.dtype.str}{arr.shape}\0".encode())
+            if arr.dtype.kind == "O":  # variable-length strings in an array
+                h.update("\0".join(str(v) for v in arr.ravel()).encode("utf-8", "surrogatepass"))
+            else:
+                h.update(arr.tobytes())
+        h.update(b"\0\0")
+    return h.hexdigest()
+
+
+def stamp_metadata(attrs) -> None:
+    """Store ``metadata_digest(attrs)`` in ``attrs``: last, after every other attribute."""
+    attrs[METADATA_DIGEST] = metadata_digest(attrs)

@@ -9,6 +9,8 @@ import h5py
 import numpy as np
 import pytest
 
+from collector.schema import METADATA_DIGEST, stamp_metadata
+
 from .conftest import run_cli
 
 
@@ -17,11 +19,22 @@ def digest(path):
 
 
 def copy_with(src, dst, mutate=None):
+    """A copy of ``src`` changed by ``mutate``, its metadata checksums made anew: a file that
+    was written this way (the checksum itself is tested in tests/test_recording.py)."""
     shutil.copy(src, dst)
     if mutate:
         with h5py.File(dst, "r+") as f:
             mutate(f)
+            restamp(f)
     return dst
+
+
+def restamp(f):
+    episodes = f.get("episodes")
+    groups = [f, *(episodes.values() if isinstance(episodes, h5py.Group) else ())]
+    for g in groups:
+        if isinstance(g, h5py.Group) and METADATA_DIGEST in g.attrs:
+            stamp_metadata(g.attrs)
 
 
 def set_action(f):

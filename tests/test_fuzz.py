@@ -50,9 +50,12 @@ def test_the_fuzzer_can_tell_a_wrong_acceptance(base, tmp_path):
     """The classifier itself: an edit the readers cannot see is reported, not passed."""
     import h5py
 
+    from collector.schema import stamp_metadata
+
     path, original = base
     copy = tmp_path / "c.h5"
     copy.write_bytes(path.read_bytes())
-    with h5py.File(copy, "r+") as f:
+    with h5py.File(copy, "r+") as f:  # an attribute nothing reads, its checksum made anew
         f["episodes/000"].attrs["note"] = "added"
+        stamp_metadata(f["episodes/000"].attrs)
     assert fuzzing.classify(copy, original)[0] == "wrongly accepted"

@@ -127,7 +127,7 @@ def test_agc_import_verifies_what_ale_reproduces(agc_dir, agc_out):
         assert rec.metadata["dataset_version"] == "atari_v1"
         assert rec.metadata["source_trajectory"] == "1"
         assert rec.metadata["import_command"].startswith("invaders import agc")
-        assert rec.schema_minor == 1
+        assert rec.schema_minor == 2
         ep = rec[0]
         assert ep.replayable and ep.first_mismatch is None and ep.length == 180
         assert ep.ram.shape == (180, 128)

@@ -10,7 +10,14 @@ from collector.env import SCREEN_SHAPE, EnvConfig, screen_hash
 from collector.errors import InvadersError
 from collector.journal import journal_path
 from collector.recording import FrameRecord, Recording, RecordingWriter
-from collector.schema import CHECKPOINT_EVERY, COLUMNS, SCHEMA_VERSION, make_header
+from collector.schema import (
+    CHECKPOINT_EVERY,
+    COLUMNS,
+    METADATA_DIGEST,
+    SCHEMA_VERSION,
+    make_header,
+    metadata_digest,
+)
 
 from .conftest import run_cli
 
@@ -298,3 +305,53 @@ def test_errors_name_the_recording_not_its_temporary_file(tmp_path, monkeypatch)
         recovery.recover(path)
     assert f"cannot write {path}:" in str(info.value) and ".tmp" not in str(info.value)
     assert journal_path(path).exists() and not list(tmp_path.glob(".n.h5.tmp*"))
+
+
+# -- the metadata checksum (schema 1.2) ---------------------------------------------------------
+def test_metadata_digest_worked_value():
+    # pinned: a change of the hashing would make every 1.2 file unreadable
+    attrs = {"seed": np.int64(7), "player": "P01", "terminated": np.bool_(True), "x": 0.5}
+    assert metadata_digest(attrs) == metadata_digest({**attrs, METADATA_DIGEST: "anything"})
+    assert metadata_digest(attrs) == (
+        "ca13f6e49b0327a5c30d5e05388ff76220c8a5e546035e0dbb4252c2db5e92bd"
+    )
+    # the type counts, not only the value: 7 as int64 and as int32 differ
+    assert metadata_digest({**attrs, "seed": np.int32(7)}) != metadata_digest(attrs)
+
+
+def test_changed_metadata_is_one_sentence_and_the_file_is_untouched(tmp_path):
+    path = tmp_path / "s.h5"
+    write_synthetic(path, [synthetic_episode(np.random.default_rng(0), 40)] * 2)
+    with Recording(path) as rec:  # a fresh file reads, and says it is 1.2
+        assert rec.schema_minor == 2 and rec[1].seed == 101
+    with h5py.File(path, "r") as f:
+        assert METADATA_DIGEST in f.attrs and METADATA_DIGEST in f["episodes/001"].attrs
+    cases = [
+        ("episodes/001", "seed", np.int64(102), "episode 001: its metadata does not match"),
+        ("/", "player", "someone else", "player.h5: its metadata does not match"),
+        ("episodes/000", METADATA_DIGEST, None, "lacks its metadata checksum"),
+    ]
+    for group, key, value, message in cases:
+        damaged = tmp_path / f"damaged-{key}.h5"
+        damaged.write_bytes(path.read_bytes())
+        with h5py.File(damaged, "r+") as f:
+            if value is None:
+                del f[group].attrs[key]
+            else:
+                f[group].attrs[key] = value
+        before = damaged.read_bytes()
+        r = run_cli("inspect", str(damaged))
+        assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+        assert damaged.read_bytes() == before
+
+
+def test_files_without_a_checksum_read_as_before(tmp_path):
+    path = tmp_path / "old.h5"
+    write_synthetic(path, [synthetic_episode(np.random.default_rng(1), 20)])
+    with h5py.File(path, "r+") as f:  # what a 1.0 writer made
+        for attrs in (f.attrs, f["episodes/000"].attrs):
+            del attrs[METADATA_DIGEST]
+        del f.attrs["schema_minor"]
+    with Recording(path) as rec:
+        assert rec.schema_minor == 0 and rec[0].seed == 100

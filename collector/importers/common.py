@@ -50,6 +50,7 @@ from collector.schema import (
     RESET_FRAME,
     SCHEMA_MINOR,
     make_header,
+    stamp_metadata,
 )
 
 #: ALE's full action set, in ALE's order: the index both datasets log.
@@ -289,7 +290,9 @@ def write_trial(trial: Trial, out: Path, source: str) -> list[ImportedEpisode]:
             for i, src in enumerate(trial.episodes()):
                 group = root.create_group(episode_name(i))
                 results.append(write_episode(group, src, stepper, IMPORT_CONFIG))
+                stamp_metadata(group.attrs)
             f.attrs["episode_count"] = len(results)
+            stamp_metadata(f.attrs)
 
     stepper = FrameStepper(IMPORT_CONFIG)
     try:
