@@ -85,14 +85,17 @@ class Clip:
 def _segments(paths: list[Path], truth: str, frames: int, rng) -> dict[str, list[Clip]]:
     """Non-overlapping clips of every episode at least ``frames`` long, by source: each
     episode is cut into whole clips from a random offset. Frames-only imported episodes are
-    left out: their screens are another emulator's (another palette), a clue to their source."""
+    left out unless their screens were mapped to ALE's colours with no pixel left unknown
+    (``palette_unknown_pixels`` 0, an AGC import): another emulator's palette would be a clue
+    to their source."""
     by_source: dict[str, list[Clip]] = {}
     for path in paths:
         with Recording(path) as rec:
             rec.check_rom()
             for ep in rec:
                 whole = ep.length // frames
-                if whole == 0 or not ep.replayable:
+                in_ale_colours = ep.replayable or ep.attrs.get("palette_unknown_pixels") == 0
+                if whole == 0 or not in_ale_colours:
                     continue
                 offset = int(rng.integers(0, ep.length - whole * frames + 1))
                 starts = offset + frames * np.arange(whole)

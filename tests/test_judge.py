@@ -418,8 +418,9 @@ def test_evaluate_adds_the_judgements_to_the_table(tmp_path, recording_path, age
 
 
 def test_frames_only_imported_episodes_are_not_clips(tmp_path, agent_path):
-    """An AGC import whose second trajectory ALE does not reproduce keeps it frames-only (its
-    screens are javatari's): no clip comes from it, since its palette would give it away."""
+    """An AGC import whose second trajectory ALE does not reproduce keeps it frames-only; its
+    altered screen has a colour in neither palette, so no clip comes from it (colours that are
+    not ALE's would give it away)."""
     from tests.human_fixtures import write_agc
 
     root = tmp_path / "atari_v1"
@@ -439,3 +440,25 @@ def test_frames_only_imported_episodes_are_not_clips(tmp_path, agent_path):
     assert len(human) == 9 and all((c.file, c.episode) in replayable for c in human)
     with pytest.raises(InvadersError, match=r"hold 9 clips of 0\.333333 s"):
         draw_clips([str(out)], [str(agent_path)], clips=20, clip_frames=20, seed=0)
+
+
+def test_frames_only_episodes_in_ale_colours_are_clips(tmp_path, agent_path):
+    """A trajectory that ALE does not reproduce (here: a reward the emulator did not give) but
+    whose screens all map to ALE's colours is as good a clip as a replayable one."""
+    from tests.human_fixtures import write_agc
+
+    root = tmp_path / "atari_v1"
+    write_agc(root, {"1": 181, "2": 150})
+    txt = root / "trajectories/spaceinvaders/2.txt"
+    lines = txt.read_text().splitlines()
+    frame, reward, *rest = lines[2 + 60].split(",")  # row 60 claims 5 points more
+    lines[2 + 60] = ",".join([frame, f" {int(reward) + 5}", *rest])
+    txt.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "agc"
+    r = run_cli("import", "agc", str(root), "--out", str(out))
+    assert r.returncode == 0 and "1 replayable, 1 frames-only" in r.stdout, r.stdout + r.stderr
+    with Recording(out / "agc_spaceinvaders_2.h5") as rec:
+        assert not rec[0].replayable and rec[0].attrs["palette_unknown_pixels"] == 0
+    clips = draw_clips([str(out)], [str(agent_path)], clips=16, clip_frames=20, seed=0)
+    human = {Path(c.file).name for c in clips if c.truth == "human"}
+    assert human == {"agc_spaceinvaders_1.h5", "agc_spaceinvaders_2.h5"}
