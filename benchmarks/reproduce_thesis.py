@@ -137,13 +137,13 @@ SCALES = {
     ),
     # The largest run that finishes in one working session (about 2.5 h) on a 2-core CPU with
     # --jobs 2: A2C at the floor of 2M steps, the discriminator in chunks of 500
-    # iterations, GAIL at a tenth and TRPO-GAIL at a fortieth of the thesis's 2.5M steps, and
+    # iterations, GAIL at a tenth and TRPO-GAIL at an eightieth of the thesis's 2.5M steps, and
     # two of its five betas. Findings that need the GAIL budgets are weaker here than in full.
     "mid": Scale(
         a2c_steps=2_000_000,
         a2c_envs=16,
         gail_steps=250_000,
-        trpo_steps=60_000,
+        trpo_steps=30_000,
         betas=(0.1, 1.0),
         disc_chunk=500,
         disc_max=4_000,
@@ -886,12 +886,12 @@ def main(argv: list[str] | None = None) -> int:
 
     def gail_lane() -> list[Path]:
         runs = [stage_train(p, "gail-a2c", "gail", scale.gail_steps, dflags)]
-        trpo = [*dflags, "--generator", "trpo"]
-        runs.append(stage_train(p, "gail-trpo", "gail", scale.trpo_steps, trpo))
         for b in scale.betas:
             extra = [*dflags, "--beta", f"{b:g}"]
             runs.append(stage_train(p, f"gail-beta{b:g}", "gail", scale.gail_steps, extra))
-        return runs
+        trpo = [*dflags, "--generator", "trpo"]
+        runs.insert(1, stage_train(p, "gail-trpo", "gail", scale.trpo_steps, trpo))
+        return runs  # in the evaluation's order: A2C-GAIL, TRPO-GAIL, then the betas
 
     # The GAIL runs need neither the A2C agent nor the discriminator: with --jobs 2 they train
     # beside them, each child with its share of the cores.
