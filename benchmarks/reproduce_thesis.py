@@ -899,14 +899,16 @@ def main(argv: list[str] | None = None) -> int:
         (a2c, disc), gails = hybrid_lane(), gail_lane()
     else:
         p.lanes = 2
-        with ThreadPoolExecutor(max_workers=2) as pool:
-            lanes = pool.submit(p.lane, hybrid_lane), pool.submit(p.lane, gail_lane)
-            try:
-                (a2c, disc), gails = lanes[0].result(), lanes[1].result()
-            except BaseException:
-                for lane in lanes:  # the other lane's child saves and stops on the signal too
-                    lane.cancel()
-                raise
+        pool = ThreadPoolExecutor(max_workers=2)
+        lanes = pool.submit(p.lane, hybrid_lane), pool.submit(p.lane, gail_lane)
+        try:
+            (a2c, disc), gails = lanes[0].result(), lanes[1].result()
+        except KeyboardInterrupt:
+            # Ctrl-C reached the children too: each saves and stops, and its lane ends
+            pool.shutdown(wait=True)
+            raise SystemExit("\ninterrupted; rerun the same command to resume") from None
+        finally:
+            pool.shutdown(wait=True)
     results = stage_evaluate(p, dflags, [a2c, *gails], (a2c, disc))
     report = write_report(p, data, results)
     print(f"wrote {report} ({time.monotonic() - start:.0f} s this invocation)")
