@@ -50,6 +50,7 @@ from collector.schema import (
     RESET_FRAME,
     SCHEMA_MINOR,
     make_header,
+    stamp_metadata,
 )
 
 #: ALE's full action set, in ALE's order: the index both datasets log.
@@ -127,6 +128,8 @@ class SourceEpisode:
     attrs: dict[str, object] = field(default_factory=dict)
     columns: dict[str, np.ndarray] = field(default_factory=dict)
     ragged: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    #: more attributes, known once every screen has been read (e.g. what a palette map did)
+    finish: Callable[[], dict[str, object]] | None = None
 
     def __len__(self) -> int:
         return len(self.full_actions)
@@ -237,6 +240,8 @@ def write_episode(
     step_first = actions[np.arange(n) - np.arange(n) % k]
     a = group.attrs
     a.update(src.attrs)
+    if src.finish is not None:
+        a.update(src.finish())
     a["seed"] = 0  # no seed was released; ALE's Space Invaders reset ignores it
     a["reset_lives"] = int(reset_lives)
     a["score"] = int(rewards.sum())
@@ -285,7 +290,9 @@ def write_trial(trial: Trial, out: Path, source: str) -> list[ImportedEpisode]:
             for i, src in enumerate(trial.episodes()):
                 group = root.create_group(episode_name(i))
                 results.append(write_episode(group, src, stepper, IMPORT_CONFIG))
+                stamp_metadata(group.attrs)
             f.attrs["episode_count"] = len(results)
+            stamp_metadata(f.attrs)
 
     stepper = FrameStepper(IMPORT_CONFIG)
     try:
