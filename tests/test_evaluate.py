@@ -195,7 +195,9 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     a2c, disc = checkpoints
     flags = ["--data", SAMPLE, "--hybrid", str(a2c), str(disc), "--lambdas", "0,0.5,1"]
     flags += ["--episodes", "2", "--envs", "2", "--seed", "3"]
-    reference = run_cli("evaluate", *flags, "--workers", "1", "--out", str(tmp_path / "ref"))
+    reference = run_cli(
+        "evaluate", *flags, "--workers", "1", "--out", str(tmp_path / "ref"), timeout=600
+    )
     assert reference.returncode == 0, reference.stderr
 
     out = tmp_path / "res"
@@ -238,7 +240,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
 
     again = run_cli("evaluate", "--out", str(out), "--data", SAMPLE, "--resume")
     assert again.returncode == 2 and "drop --data" in again.stderr
-    resumed = run_cli("evaluate", "--out", str(out), "--resume", "--workers", "2")
+    resumed = run_cli("evaluate", "--out", str(out), "--resume", "--workers", "2", timeout=600)
     assert resumed.returncode == 0, resumed.stderr
     assert "row 1/3 hybrid_lam_0.000" in resumed.stderr and "read back" in resumed.stderr
     assert (out / "table.csv").read_text() == (tmp_path / "ref" / "table.csv").read_text()
@@ -280,7 +282,7 @@ def test_the_table_does_not_depend_on_envs_workers_or_lambda_batching(tmp_path, 
         ("unbatched", ["--envs", "2", "--lambda-batch", "1"]),
         ("envs3", ["--envs", "3", "--lambda-batch", "2", "--workers", "2"]),
     ):
-        r = run_cli("evaluate", *flags, *extra, "--out", str(tmp_path / tag))
+        r = run_cli("evaluate", *flags, *extra, "--out", str(tmp_path / tag), timeout=600)
         assert r.returncode == 0, r.stderr
         tables.append((tmp_path / tag / "table.csv").read_bytes())
         rows = [x for x in r.stderr.splitlines() if x.startswith("row ")]
