@@ -128,6 +128,15 @@ def add_evaluate(p) -> None:
         help="START:STOP:COUNT or a list (default 0:2:51, the thesis's)",
     )
     p.add_argument(
+        "--hybrid-temperature",
+        type=float,
+        default=None,
+        metavar="T",
+        help="NOT from the thesis: the hybrid rows' r = -ln(1 - sigmoid(logit / T)) (default 1, "
+        "the thesis's r; rows are then named hybrid_lam_X_T_T). The discriminator-reward "
+        "statistic stays the thesis's r",
+    )
+    p.add_argument(
         "--discriminator",
         metavar="DISC_RUN",
         default=None,
@@ -198,6 +207,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 ("--judgements", args.judgements),
                 ("--overwrite", args.overwrite),
                 ("--allow-other-env", args.allow_other_env),
+                ("--hybrid-temperature", args.hybrid_temperature),
             )
             if value is not None and value is not False and value != []
         ]
@@ -229,6 +239,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             bootstrap=1000 if args.bootstrap is None else args.bootstrap,
             judgements=args.judgements or [],
             allow_other_env=args.allow_other_env,
+            hybrid_temperature=1.0 if args.hybrid_temperature is None else args.hybrid_temperature,
         )
     try:
         with cluster_rollouts(args.cluster, device, args.episodes_per_task) as executor:

@@ -130,7 +130,9 @@ def rollout_spec(args) -> PolicySpec:
     if args.scripted:
         return PolicySpec("scripted", scripted=args.scripted, epsilon=args.epsilon)
     if args.hybrid:
-        return PolicySpec.hybrid(args.hybrid[0], args.hybrid[1], args.lam)
+        return PolicySpec.hybrid(
+            args.hybrid[0], args.hybrid[1], args.lam, temperature=args.hybrid_temperature
+        )
     return PolicySpec.agent(args.agent)
 
 
@@ -224,16 +226,18 @@ class PolicySpec:
     lam: float = 1.0
     scripted: str = ""
     epsilon: float = 0.0
+    temperature: float = 1.0  # a hybrid's (NOT from the thesis; see models.policy)
 
     @staticmethod
     def agent(run: str | Path) -> PolicySpec:
         return PolicySpec("agent", (str(_checkpoint_file(run)),))
 
     @staticmethod
-    def hybrid(a2c_run: str | Path, disc_run: str | Path, lam: float) -> PolicySpec:
-        return PolicySpec(
-            "hybrid", (str(_checkpoint_file(a2c_run)), str(_checkpoint_file(disc_run))), lam
-        )
+    def hybrid(
+        a2c_run: str | Path, disc_run: str | Path, lam: float, temperature: float = 1.0
+    ) -> PolicySpec:
+        checkpoints = (str(_checkpoint_file(a2c_run)), str(_checkpoint_file(disc_run)))
+        return PolicySpec("hybrid", checkpoints, lam, temperature=temperature)
 
 
 def _checkpoint_file(run: str | Path) -> Path:
@@ -381,7 +385,8 @@ def _build_policy(spec: PolicySpec, blobs: list, folder: Path, device, config):
         return load_policy(files[0], device, config)
     if spec.kind == "hybrid":
         policy = load_policy(files[0], device, config)
-        return HybridPolicy(policy, load_discriminator(files[1], device, config), spec.lam)
+        disc = load_discriminator(files[1], device, config)
+        return HybridPolicy(policy, disc, spec.lam, spec.temperature)
     raise InvadersError(f"unknown policy kind {spec.kind!r}")
 
 

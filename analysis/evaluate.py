@@ -50,7 +50,14 @@ from collector.recording import Recording
 from models.common import file_sha256, format_duration
 from models.data import RecordingDataset, Split
 from models.networks import Discriminator, discriminator_reward
-from models.policy import HybridPolicy, Policy, load_discriminator, load_policy, require_env
+from models.policy import (
+    HybridPolicy,
+    Policy,
+    hybrid_reward,
+    load_discriminator,
+    load_policy,
+    require_env,
+)
 
 #: the override of :func:`models.policy.require_env` (the table records what it allowed)
 ALLOW_OTHER_ENV = "--allow-other-env"
@@ -176,8 +183,10 @@ def check_lambdas(values: list[float], what: str = "the lambdas") -> list[float]
     return values
 
 
-def hybrid_name(lam: float) -> str:
-    return f"hybrid_lam_{lam:.3f}"
+def hybrid_name(lam: float, temperature: float = 1.0) -> str:
+    """A hybrid row's name: ``hybrid_lam_0.080``, with ``_T_2`` where its temperature is not
+    the thesis's 1 (as :attr:`models.policy.HybridPolicy.name`)."""
+    return f"hybrid_lam_{lam:.3f}" + ("" if temperature == 1.0 else f"_T_{temperature:g}")
 
 
 # -- the plan -----------------------------------------------------------------------------------
@@ -209,6 +218,7 @@ class EvaluationPlan:
     bootstrap: int = DEFAULT_BOOTSTRAP
     judgements: list[str] = field(default_factory=list)
     allow_other_env: bool = False  # compare agents trained in another env (table.md says so)
+    hybrid_temperature: float = 1.0  # NOT from the thesis: see models.policy.hybrid_reward
 
     @classmethod
     def make(
@@ -228,6 +238,7 @@ class EvaluationPlan:
         bootstrap: int = DEFAULT_BOOTSTRAP,
         judgements: list[str] = (),
         allow_other_env: bool = False,
+        hybrid_temperature: float = 1.0,
     ) -> EvaluationPlan:
         """The plan of these arguments (``evaluate``'s), checked; paths made absolute."""
         plan = cls(
@@ -245,7 +256,11 @@ class EvaluationPlan:
             bootstrap=int(bootstrap),
             judgements=_absolute(judgements),
             allow_other_env=bool(allow_other_env),
+            hybrid_temperature=float(hybrid_temperature),
         )
+        t = plan.hybrid_temperature
+        if not (math.isfinite(t) and t > 0):
+            raise InvadersError(f"--hybrid-temperature must be a positive number, not {t:g}")
         if plan.bootstrap != 0 and plan.bootstrap < 100:
             raise InvadersError(
                 f"--bootstrap must be 0 (no intervals or tests) or at least 100, not "
@@ -294,7 +309,9 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
         disc = load_discriminator(plan.discriminator or plan.hybrid[1], device, config)
     agent_policies = [load_policy(agent, device, config) for agent in plan.agents]
     hybrid_policy = (
-        HybridPolicy(load_policy(plan.hybrid[0], device, config), disc, 0.0)
+        HybridPolicy(
+            load_policy(plan.hybrid[0], device, config), disc, 0.0, plan.hybrid_temperature
+        )
         if plan.hybrid
         else None
     )
@@ -446,11 +463,12 @@ class RowRunner:
         ]
         if inputs.hybrid_policy is not None:
             a2c, disc = inputs.hybrid_policy.policy, inputs.hybrid_policy.discriminator
+            t = plan.hybrid_temperature
             rows += [
                 (
-                    HybridPolicy(a2c, disc, lam),
-                    PolicySpec.hybrid(*plan.hybrid, lam),
-                    hybrid_name(lam),
+                    HybridPolicy(a2c, disc, lam, t),
+                    PolicySpec.hybrid(*plan.hybrid, lam, temperature=t),
+                    hybrid_name(lam, t),
                 )
                 for lam in plan.lambdas
             ]
@@ -499,7 +517,8 @@ class RowRunner:
         for lam in self.plan.lambdas:
             hybrid.lam = lam  # the sweep reuses one A2C and one discriminator
             loglik = [_hybrid_loglik(x, lam) for x in parts]
-            rows.append(self._candidate(hybrid, hybrid_name(lam), lam, loglik))
+            name = hybrid_name(lam, hybrid.temperature)
+            rows.append(self._candidate(hybrid, name, lam, loglik))
         return rows
 
     # What they share.
@@ -568,10 +587,12 @@ class RowRunner:
 def _pi_and_r(hybrid: HybridPolicy):
     """Per step: ``[pi(a_j|s), r(s, a_j), one-hot(a)]`` for the human's step, ``(B, 18)``."""
 
+    @torch.inference_mode()
     def fn(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         t = torch.from_numpy(obs).to(hybrid.device)
         pi = hybrid.policy.probabilities_t(t).double().cpu().numpy()
-        r = discriminator_reward(hybrid.discriminator.all_actions(t)).double().cpu().numpy()
+        r = hybrid_reward(hybrid.discriminator.all_actions(t), hybrid.temperature)
+        r = r.double().cpu().numpy()
         onehot = np.eye(pi.shape[1])[actions]
         return np.concatenate([pi, r, onehot], axis=1)
 

@@ -141,17 +141,35 @@ def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
     from analysis.evaluate import _hybrid_loglik, _pi_and_r
     from models.policy import HybridPolicy, load_discriminator, load_policy
 
-    hybrid = HybridPolicy(load_policy(checkpoints[0]), load_discriminator(checkpoints[1]), 0.0)
     rng = np.random.default_rng(0)
     obs = rng.integers(0, 256, (7, 4, 84, 84), dtype=np.uint8)
     actions = rng.integers(0, 6, 7)
-    with torch.inference_mode():
-        parts = _pi_and_r(hybrid)(obs, actions)
-    for lam in (0.0, 0.7, 2.0):
-        hybrid.lam = lam
-        np.testing.assert_allclose(
-            _hybrid_loglik(parts, lam), hybrid.log_likelihood(obs, actions), rtol=1e-5
-        )
+    for temperature in (1.0, 3.0):  # 3: the remedy NOT from the thesis, in the shortcut too
+        policy, disc = load_policy(checkpoints[0]), load_discriminator(checkpoints[1])
+        hybrid = HybridPolicy(policy, disc, 0.0, temperature)
+        with torch.inference_mode():
+            parts = _pi_and_r(hybrid)(obs, actions)
+        for lam in (0.0, 0.7, 2.0):
+            hybrid.lam = lam
+            np.testing.assert_allclose(
+                _hybrid_loglik(parts, lam), hybrid.log_likelihood(obs, actions), rtol=1e-5
+            )
+    assert not np.allclose(_pi_and_r(HybridPolicy(policy, disc, 0.0))(obs, actions), parts)
+
+
+def test_hybrid_temperature_names_its_rows_and_is_kept_for_resume(tmp_path, checkpoints):
+    out = tmp_path / "t"
+    args = ["evaluate", "--data", SAMPLE, "--hybrid", str(checkpoints[0]), str(checkpoints[1])]
+    args += ["--lambdas", "0,1", "--episodes", "2", "--envs", "2", "--bootstrap", "0"]
+    r = run_cli(*args, "--hybrid-temperature", "2", "--out", str(out), timeout=600)
+    assert r.returncode == 0, r.stderr
+    names = [row["name"] for row in csv.DictReader((out / "table.csv").open())]
+    assert "hybrid_lam_0.000_T_2" in names and "hybrid_lam_1.000_T_2" in names
+    assert json.loads((out / "evaluate.json").read_text())["args"]["hybrid_temperature"] == 2.0
+    r = run_cli("evaluate", "--out", str(out), "--resume", "--hybrid-temperature", "3")
+    assert r.returncode == 2 and "drop --hybrid-temperature" in r.stderr
+    r = run_cli(*args, "--hybrid-temperature", "0", "--out", str(tmp_path / "u"))
+    assert r.returncode == 2 and "--hybrid-temperature must be a positive number" in r.stderr
 
 
 def test_existing_recordings_can_be_a_row(tmp_path, short_config):
