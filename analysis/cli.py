@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from analysis.cluster import add_cluster_flag
+from analysis.cluster import add_cluster_flag, add_episodes_per_task_flag
 from collector.errors import InvadersError
 from collector.text import plural
 
@@ -55,7 +55,8 @@ def add_rollout(p) -> None:
     p.description = (
         "Run a policy for N episodes through the project's environment (an agent's own: the one "
         "it was trained in) and save them as recordings (source agent:<name>), one file per "
-        "env: OUT/<name>-envNN.h5. Episode k uses game seed S+k."
+        "env: OUT/<name>-envNN.h5. Episode k uses game seed S+k and its own action stream "
+        "(seeded by S and k), so it does not depend on --envs or --workers."
     )
     who = p.add_mutually_exclusive_group(required=True)
     who.add_argument("--agent", metavar="RUN", help="an a2c, bc or gail run (or checkpoint)")
@@ -86,11 +87,12 @@ def add_rollout(p) -> None:
     _add_workers_flag(p)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     add_cluster_flag(p)
+    add_episodes_per_task_flag(p)
     p.set_defaults(func=cmd_rollout)
 
 
 def add_evaluate(p) -> None:
-    from analysis.evaluate import ALLOW_OTHER_ENV
+    from analysis.evaluate import ALLOW_OTHER_ENV, DEFAULT_LAMBDA_BATCH
 
     p.description = (
         "Record rollouts of each agent (and of a hybrid at each lambda), compute the chapter 4 "
@@ -126,6 +128,15 @@ def add_evaluate(p) -> None:
         help="START:STOP:COUNT or a list (default 0:2:51, the thesis's)",
     )
     p.add_argument(
+        "--hybrid-temperature",
+        type=float,
+        default=None,
+        metavar="T",
+        help="NOT from the thesis: the hybrid rows' r = -ln(1 - sigmoid(logit / T)) (default 1, "
+        "the thesis's r; rows are then named hybrid_lam_X_T_T). The discriminator-reward "
+        "statistic stays the thesis's r",
+    )
+    p.add_argument(
         "--discriminator",
         metavar="DISC_RUN",
         default=None,
@@ -151,11 +162,22 @@ def add_evaluate(p) -> None:
         "--resume",
         action="store_true",
         help="finish an interrupted evaluation in --out with its own arguments (only --out "
-        "--device, --workers and --cluster may be given); complete rows are read back",
+        "--device, --workers, --lambda-batch and --cluster may be given); complete rows are "
+        "read back",
     )
     _add_workers_flag(p)
+    p.add_argument(
+        "--lambda-batch",
+        type=int,
+        default=DEFAULT_LAMBDA_BATCH,
+        metavar="N",
+        help=f"hybrid rows played together, one forward pass of the A2C and one of the "
+        f"discriminator per step for all of them (each row has --envs emulators; default "
+        f"{DEFAULT_LAMBDA_BATCH}; the results are the same)",
+    )
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     add_cluster_flag(p)
+    add_episodes_per_task_flag(p)
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -185,6 +207,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 ("--judgements", args.judgements),
                 ("--overwrite", args.overwrite),
                 ("--allow-other-env", args.allow_other_env),
+                ("--hybrid-temperature", args.hybrid_temperature),
             )
             if value is not None and value is not False and value != []
         ]
@@ -216,9 +239,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             bootstrap=1000 if args.bootstrap is None else args.bootstrap,
             judgements=args.judgements or [],
             allow_other_env=args.allow_other_env,
+            hybrid_temperature=1.0 if args.hybrid_temperature is None else args.hybrid_temperature,
         )
     try:
-        with cluster_rollouts(args.cluster, device) as executor:
+        with cluster_rollouts(args.cluster, device, args.episodes_per_task) as executor:
             rows = evaluate(
                 data,
                 args.out,
@@ -227,6 +251,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 resume=args.resume,
                 workers=_workers(args.workers, kwargs["num_envs"]),
                 executor=executor,
+                lambda_batch=args.lambda_batch,
                 **kwargs,
             )
     except KeyboardInterrupt:
@@ -393,8 +418,8 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     options.update(overwrite=args.overwrite)
     job = RolloutJob(policy, rollout_spec(args), Path(args.out), options)
     try:
-        if args.cluster:
-            with cluster_rollouts(args.cluster, device) as executor:
+        if args.cluster or args.episodes_per_task is not None:
+            with cluster_rollouts(args.cluster, device, args.episodes_per_task) as executor:
                 paths = executor.result(executor.submit(job))
         else:
             with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:

@@ -141,17 +141,35 @@ def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
     from analysis.evaluate import _hybrid_loglik, _pi_and_r
     from models.policy import HybridPolicy, load_discriminator, load_policy
 
-    hybrid = HybridPolicy(load_policy(checkpoints[0]), load_discriminator(checkpoints[1]), 0.0)
     rng = np.random.default_rng(0)
     obs = rng.integers(0, 256, (7, 4, 84, 84), dtype=np.uint8)
     actions = rng.integers(0, 6, 7)
-    with torch.inference_mode():
-        parts = _pi_and_r(hybrid)(obs, actions)
-    for lam in (0.0, 0.7, 2.0):
-        hybrid.lam = lam
-        np.testing.assert_allclose(
-            _hybrid_loglik(parts, lam), hybrid.log_likelihood(obs, actions), rtol=1e-5
-        )
+    for temperature in (1.0, 3.0):  # 3: the remedy NOT from the thesis, in the shortcut too
+        policy, disc = load_policy(checkpoints[0]), load_discriminator(checkpoints[1])
+        hybrid = HybridPolicy(policy, disc, 0.0, temperature)
+        with torch.inference_mode():
+            parts = _pi_and_r(hybrid)(obs, actions)
+        for lam in (0.0, 0.7, 2.0):
+            hybrid.lam = lam
+            np.testing.assert_allclose(
+                _hybrid_loglik(parts, lam), hybrid.log_likelihood(obs, actions), rtol=1e-5
+            )
+    assert not np.allclose(_pi_and_r(HybridPolicy(policy, disc, 0.0))(obs, actions), parts)
+
+
+def test_hybrid_temperature_names_its_rows_and_is_kept_for_resume(tmp_path, checkpoints):
+    out = tmp_path / "t"
+    args = ["evaluate", "--data", SAMPLE, "--hybrid", str(checkpoints[0]), str(checkpoints[1])]
+    args += ["--lambdas", "0,1", "--episodes", "2", "--envs", "2", "--bootstrap", "0"]
+    r = run_cli(*args, "--hybrid-temperature", "2", "--out", str(out), timeout=600)
+    assert r.returncode == 0, r.stderr
+    names = [row["name"] for row in csv.DictReader((out / "table.csv").open())]
+    assert "hybrid_lam_0.000_T_2" in names and "hybrid_lam_1.000_T_2" in names
+    assert json.loads((out / "evaluate.json").read_text())["args"]["hybrid_temperature"] == 2.0
+    r = run_cli("evaluate", "--out", str(out), "--resume", "--hybrid-temperature", "3")
+    assert r.returncode == 2 and "drop --hybrid-temperature" in r.stderr
+    r = run_cli(*args, "--hybrid-temperature", "0", "--out", str(tmp_path / "u"))
+    assert r.returncode == 2 and "--hybrid-temperature must be a positive number" in r.stderr
 
 
 def test_existing_recordings_can_be_a_row(tmp_path, short_config):
@@ -180,8 +198,9 @@ def _group_alive(pgid: int) -> bool:
 
 def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     """Ctrl-C keeps the finished rows; --resume reads them back and plays only the rest, and
-    the table equals an uninterrupted evaluation's (played in this process, where the
-    interrupted one steps its envs in 2 worker processes)."""
+    the table equals an uninterrupted evaluation's (played in this process, all three lambdas
+    together, where the interrupted one plays row by row, its envs in 2 worker processes, and
+    the resumed one plays the last two rows together)."""
     import contextlib
     import os
     import queue
@@ -194,12 +213,15 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     a2c, disc = checkpoints
     flags = ["--data", SAMPLE, "--hybrid", str(a2c), str(disc), "--lambdas", "0,0.5,1"]
     flags += ["--episodes", "2", "--envs", "2", "--seed", "3"]
-    reference = run_cli("evaluate", *flags, "--workers", "1", "--out", str(tmp_path / "ref"))
+    reference = run_cli(
+        "evaluate", *flags, "--workers", "1", "--out", str(tmp_path / "ref"), timeout=600
+    )
     assert reference.returncode == 0, reference.stderr
 
     out = tmp_path / "res"
+    # row by row (--lambda-batch 1), so that Ctrl-C lands while row 2 is played
     cmd = [sys.executable, "-m", "collector.cli", "evaluate", *flags, "--workers", "2"]
-    cmd += ["--out", str(out)]
+    cmd += ["--lambda-batch", "1", "--out", str(out)]
     proc = subprocess.Popen(
         cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, start_new_session=True
     )
@@ -236,7 +258,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
 
     again = run_cli("evaluate", "--out", str(out), "--data", SAMPLE, "--resume")
     assert again.returncode == 2 and "drop --data" in again.stderr
-    resumed = run_cli("evaluate", "--out", str(out), "--resume", "--workers", "2")
+    resumed = run_cli("evaluate", "--out", str(out), "--resume", "--workers", "2", timeout=600)
     assert resumed.returncode == 0, resumed.stderr
     assert "row 1/3 hybrid_lam_0.000" in resumed.stderr and "read back" in resumed.stderr
     assert (out / "table.csv").read_text() == (tmp_path / "ref" / "table.csv").read_text()
@@ -262,3 +284,34 @@ def test_source_selects_the_human_data(tmp_path, checkpoints):
     assert rows[0].episodes == 2
     manifest = json.loads((tmp_path / "s" / "evaluate.json").read_text())
     assert manifest["args"]["sources"] == ["scripted"]  # --resume selects the same data
+
+
+@pytest.mark.slow
+def test_the_table_does_not_depend_on_envs_workers_or_lambda_batching(tmp_path, checkpoints):
+    """Each episode has its own action stream and the statistics order episodes by their
+    index, so --envs, --workers and --lambda-batch change nothing in table.csv; a batched sweep
+    still writes each row's own rollout folder."""
+    a2c, disc = checkpoints
+    flags = ["--data", SAMPLE, "--hybrid", str(a2c), str(disc), "--lambdas", "0,0.5,1"]
+    flags += ["--episodes", "3", "--seed", "2", "--bootstrap", "100"]
+    tables = []
+    for tag, extra in (
+        ("batched", ["--envs", "2"]),  # the default --lambda-batch plays all three together
+        ("unbatched", ["--envs", "2", "--lambda-batch", "1"]),
+        ("envs3", ["--envs", "3", "--lambda-batch", "2", "--workers", "2"]),
+    ):
+        r = run_cli("evaluate", *flags, *extra, "--out", str(tmp_path / tag), timeout=600)
+        assert r.returncode == 0, r.stderr
+        tables.append((tmp_path / tag / "table.csv").read_bytes())
+        rows = [x for x in r.stderr.splitlines() if x.startswith("row ")]
+        etas = ["ETA" in x for x in rows]
+        # the ETA counts the rows played ahead in a batch: none is left after the batch
+        assert etas == {"batched": [False] * 3, "unbatched": [True, True, False]}.get(tag, etas)
+    assert tables[0] == tables[1] == tables[2]
+    for lam in ("0.000", "0.500", "1.000"):
+        row = tmp_path / "batched" / "rollouts" / f"hybrid_lam_{lam}"
+        files = sorted(p.name for p in row.iterdir())
+        assert files == [f"hybrid_lam_{lam}-env00.h5", f"hybrid_lam_{lam}-env01.h5"]
+    r = run_cli("evaluate", *flags, "--lambda-batch", "0", "--out", str(tmp_path / "bad"))
+    assert r.returncode == 2 and "--lambda-batch must be" in r.stderr
+    assert not (tmp_path / "bad").exists()
