@@ -332,8 +332,10 @@ class LocalRollouts:
             keep_finished_on_interrupt=self.keep_finished_on_interrupt,
             **common,
         )
+        played = {id(j) for j in batch}
+        # by identity: a job asked for without submit (invaders rollout) was never waiting
+        self._waiting = [w for w in self._waiting if id(w) not in played]
         for j, paths in zip(batch, files, strict=True):
-            self._waiting.remove(j)
             if j is not job:
                 self._played[id(j)] = paths
         self.completed += len(batch)
