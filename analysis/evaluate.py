@@ -28,6 +28,7 @@ import contextlib
 import json
 import math
 import sys
+import tempfile
 import time
 import zlib
 from collections.abc import Callable
@@ -88,9 +89,13 @@ def summaries(paths: list[Path], *, rollout: bool = False) -> list[st.EpisodeSum
 def rollout_disc_rewards(folder: Path, disc_fn) -> list[np.ndarray]:
     """eq. 4.4's per-step ``r(s, a)`` of each episode of the rollout in ``folder``, in the
     order of :func:`summaries` with ``rollout=True``."""
-    steps = RecordingDataset(folder, val_fraction=0.0).all
-    rewards = per_episode(steps, disc_fn)
-    order = rollout_episode_order([e.seed for e in steps.episodes], str(folder))
+    # Read once here: its agent view is built in a temporary folder, not in the shared cache,
+    # which every row of a 51-lambda sweep would grow by tens of megabytes.
+    with tempfile.TemporaryDirectory(prefix="invaders-rollout-steps-") as tmp:
+        steps = RecordingDataset(folder, val_fraction=0.0, cache_dir=Path(tmp)).all
+        rewards = per_episode(steps, disc_fn)
+        order = rollout_episode_order([e.seed for e in steps.episodes], str(folder))
+        del steps  # its memory maps, before their files go
     return [rewards[i] for i in order]
 
 

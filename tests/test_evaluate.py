@@ -315,3 +315,15 @@ def test_the_table_does_not_depend_on_envs_workers_or_lambda_batching(tmp_path, 
     r = run_cli("evaluate", *flags, "--lambda-batch", "0", "--out", str(tmp_path / "bad"))
     assert r.returncode == 2 and "--lambda-batch must be" in r.stderr
     assert not (tmp_path / "bad").exists()
+
+
+def test_rollouts_leave_nothing_in_the_shared_agent_step_cache(tmp_path, checkpoints):
+    cache = tmp_path / "xdg"
+    args = ["evaluate", "--data", SAMPLE, "--hybrid", str(checkpoints[0]), str(checkpoints[1])]
+    args += ["--lambdas", "0,1", "--episodes", "2", "--envs", "2", "--bootstrap", "0"]
+    env = {"XDG_CACHE_HOME": str(cache)}
+    r = run_cli(*args, "--out", str(tmp_path / "r"), env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    cached = sorted(p.name for p in (cache / "invaders-lab" / "agent-steps").iterdir())
+    # the sample's two episodes only: each row's rollouts were read from a temporary cache
+    assert len({name.split(".")[0] for name in cached}) == 2, cached
