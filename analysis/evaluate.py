@@ -54,6 +54,7 @@ from models.networks import Discriminator, discriminator_reward
 from models.policy import (
     HybridPolicy,
     Policy,
+    hybrid_name,
     hybrid_reward,
     load_discriminator,
     load_policy,
@@ -186,12 +187,6 @@ def check_lambdas(values: list[float], what: str = "the lambdas") -> list[float]
     if repeated is not None:
         raise InvadersError(f"{what} gives the row {repeated} twice; list each lambda once")
     return values
-
-
-def hybrid_name(lam: float, temperature: float = 1.0) -> str:
-    """A hybrid row's name: ``hybrid_lam_0.080``, with ``_T_2`` where its temperature is not
-    the thesis's 1 (as :attr:`models.policy.HybridPolicy.name`)."""
-    return f"hybrid_lam_{lam:.3f}" + ("" if temperature == 1.0 else f"_T_{temperature:g}")
 
 
 # -- the plan -----------------------------------------------------------------------------------

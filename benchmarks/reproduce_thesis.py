@@ -885,13 +885,15 @@ def main(argv: list[str] | None = None) -> int:
         return a2c, stage_discriminator(p, a2c, dflags)
 
     def gail_lane() -> list[Path]:
-        runs = [stage_train(p, "gail-a2c", "gail", scale.gail_steps, dflags)]
-        for b in scale.betas:
-            extra = [*dflags, "--beta", f"{b:g}"]
-            runs.append(stage_train(p, f"gail-beta{b:g}", "gail", scale.gail_steps, extra))
-        trpo = [*dflags, "--generator", "trpo"]
-        runs.insert(1, stage_train(p, "gail-trpo", "gail", scale.trpo_steps, trpo))
-        return runs  # in the evaluation's order: A2C-GAIL, TRPO-GAIL, then the betas
+        gail = stage_train(p, "gail-a2c", "gail", scale.gail_steps, dflags)
+        n = scale.gail_steps
+        betas = [
+            stage_train(p, f"gail-beta{b:g}", "gail", n, [*dflags, "--beta", f"{b:g}"])
+            for b in scale.betas
+        ]
+        trpo_flags = [*dflags, "--generator", "trpo"]
+        trpo = stage_train(p, "gail-trpo", "gail", scale.trpo_steps, trpo_flags)
+        return [gail, trpo, *betas]  # the evaluation's order
 
     # The GAIL runs need neither the A2C agent nor the discriminator: with --jobs 2 they train
     # beside them, each child with its share of the cores.

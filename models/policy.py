@@ -93,13 +93,18 @@ class HybridPolicy(Policy):
 
     @property
     def name(self) -> str:
-        suffix = "" if self.temperature == 1.0 else f"_T_{self.temperature:g}"
-        return f"hybrid_lam_{self.lam:.3f}{suffix}"
+        return hybrid_name(self.lam, self.temperature)
 
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
         pi = self.policy.probabilities_t(obs)
         r = hybrid_reward(self.discriminator.all_actions(obs).float(), self.temperature)
         return hybrid_distribution(pi, r, self.lam)
+
+
+def hybrid_name(lam: float, temperature: float = 1.0) -> str:
+    """A hybrid's name, and its row's in a sweep: ``hybrid_lam_0.080``, with ``_T_2`` where its
+    temperature is not the thesis's 1."""
+    return f"hybrid_lam_{lam:.3f}" + ("" if temperature == 1.0 else f"_T_{temperature:g}")
 
 
 def hybrid_reward(d_logit: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
