@@ -1,16 +1,18 @@
 """GAIL's training speed as a ratio to A2C's, same env count, same machine, same script.
 
     python benchmarks/bench_gail.py [--steps 4000] [--trpo-steps 1200] [--envs 4] [--rounds 3]
-        [--trpo fvp_subsample=1 ...] [--threads 2]
+        [--trpo fvp_subsample=1 ...] [--trpo critic=shared]
+        [--gail disc_overlap=false] [--threads 2]
 
 Each row trains from scratch for the given agent steps (after a warm-up update excluded from
 timing) on the shipped sample recording: plain A2C on the shaped reward, GAIL with the A2C
 generator (thesis default: 3 generator updates per discriminator update), GAIL with the TRPO
-generator, and any extra TRPO settings given with ``--trpo``. Rows run in interleaved rounds
-(A2C, then every variant, again each round) and each ratio is against its round's A2C, since
-the 2-core machine is shared. GAIL's extra cost is the discriminator's pass over every
-generator pair (reused by its update) and its update on as many dataset pairs; TRPO's is its
-conjugate-gradient Fisher products, line search and critic epochs.
+generator, and a row for each ``--gail`` (A2C generator) or ``--trpo`` setting given. Rows run
+in interleaved rounds (A2C, then every variant, again each round) and each ratio is against its
+round's A2C, since the 2-core machine is shared. GAIL's extra cost is the discriminator's pass
+over every generator pair (reused by its update) and its update on as many dataset pairs, whose
+backward passes run beside the generator's work unless ``disc_overlap=false``; TRPO's is its
+conjugate-gradient Fisher products, line search and critic steps.
 """
 
 from __future__ import annotations
@@ -48,8 +50,10 @@ def rate(run: TimedRun) -> float:
 def discriminator_work(rounds: int) -> None:
     """One iteration's discriminator work alone (3 generator batches of 80 pairs, 240 data
     pairs, random screens): a no-grad reward pass per batch and then an update passing all 480
-    pairs (before), against the reward pass kept with its graph as the update's generated half
-    (now). Interleaved, median of ``rounds``."""
+    pairs (the first session's way), against GAIL's now: the reward pass kept with its graph,
+    each half's backward as its own job (run in turn here; ``--disc-overlap`` runs them in a
+    second thread beside the generator, which only the end-to-end rows below can show).
+    Interleaved, median of ``rounds``."""
     import torch
 
     from models.networks import Discriminator, gail_reward
@@ -69,10 +73,13 @@ def discriminator_work(rounds: int) -> None:
         gail.discriminator_update(disc, opt, gen_obs, gen_act, *data)
 
     def shared() -> None:
-        logits = [disc(obs, act) for obs, act in gens]
-        for d in logits:
-            gail_reward(d.detach())
-        gail.discriminator_update(disc, opt, gen_obs, gen_act, *data, gen_logits=torch.cat(logits))
+        step = gail._DiscriminatorStep(disc, opt, gail._Inline())
+        for obs, act in gens:
+            logits = disc(obs, act)
+            gail_reward(logits.detach())
+            step.generated(logits)
+        step.data(*data)
+        step.step()
 
     times: dict[str, list[float]] = {"separate passes (before)": [], "shared pass (now)": []}
     separate(), shared()
@@ -89,6 +96,18 @@ def discriminator_work(rounds: int) -> None:
         )
 
 
+def setting(text: str) -> bool | int | float | str:
+    """A ``--trpo`` / ``--gail`` value: a bool, an int, a float, or a word (``critic=shared``)."""
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000)
@@ -103,6 +122,13 @@ def main() -> None:
         help="an extra TRPO-generator row with these settings, e.g. fvp_subsample=1 (repeatable)",
     )
     ap.add_argument(
+        "--gail",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE,...",
+        help="an extra A2C-generator row with these settings, e.g. disc_overlap=false",
+    )
+    ap.add_argument(
         "--disc-rounds", type=int, default=8, help="discriminator-only timing rounds (0: skip)"
     )
     ap.add_argument("--threads", type=int, default=2, help="torch threads (1 on a shared machine)")
@@ -113,16 +139,18 @@ def main() -> None:
     if args.disc_rounds > 0:
         discriminator_work(args.disc_rounds)
     cpu = torch.device("cpu")
-    variants: list[tuple[str, str, int, dict[str, int | float]]] = [
+    variants: list[tuple[str, str, int, dict[str, bool | int | float | str]]] = [
         ("GAIL, A2C generator (g=3, d=1)", "a2c", args.steps, {}),
         ("GAIL, TRPO generator (g=3, d=1)", "trpo", args.trpo_steps, {}),
     ]
-    for spec in args.trpo:
-        extra = {
-            k: float(v) if "." in v else int(v)
-            for k, v in (kv.split("=") for kv in spec.split(","))
-        }
-        variants.append((f"GAIL, TRPO generator, {spec}", "trpo", args.trpo_steps, extra))
+    for generator, specs, steps in (
+        ("a2c", args.gail, args.steps),
+        ("trpo", args.trpo, args.trpo_steps),
+    ):
+        for spec in specs:
+            extra = {k: setting(v) for k, v in (kv.split("=") for kv in spec.split(","))}
+            name = f"GAIL, {generator.upper()} generator, {spec}"
+            variants.append((name, generator, steps, extra))
     ratios: dict[str, list[float]] = {name: [] for name, *_ in variants}
     rates: dict[str, list[float]] = {"A2C (shaped reward)": [], **{n: [] for n in ratios}}
     with tempfile.TemporaryDirectory() as tmp:

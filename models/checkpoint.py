@@ -249,6 +249,13 @@ def config_from_saved(config_cls: type, saved: Any, path: Path) -> Any:
     unknown = sorted(set(saved) - known)
     if unknown:
         raise InvadersError(f"{path} has settings this version does not know: {', '.join(unknown)}")
+    # A field the file lacks takes the value such runs had (``absent``), else the default.
+    before = {
+        f.name: f.metadata["absent"]
+        for f in dataclasses.fields(config_cls)
+        if "absent" in f.metadata and f.name not in saved
+    }
+    saved = {**before, **saved}
     # Checked by field name before the dataclass (whose own checks name the CLI flags) is built.
     defaults = {f.name: f.default for f in dataclasses.fields(config_cls)}
     _check_fields(config_cls, {**defaults, **saved}, path)

@@ -30,6 +30,8 @@ HELPS = {
 }
 #: the field that says how long to train (the one setting --resume may change)
 LENGTH = {"a2c": "steps", "bc": "steps", "gail": "steps", "discriminator": "iterations"}
+#: settings that change how a run computes, not what: --resume may change them too
+HOW_NOT_WHAT = {"disc_overlap"}
 
 
 def add_config_flags(p: argparse.ArgumentParser, config_cls: type[Config]) -> None:
@@ -130,7 +132,8 @@ def _build_config(args: argparse.Namespace, run) -> Config:
         raise InvadersError(f"{run.path} is a {saved.get('kind')} run, not {args.algorithm}")
     cfg = config_from_saved(config_cls, saved["config"], run.config_path)
     length = LENGTH[args.algorithm]
-    changed = sorted(k for k in set(given) - {length} if given[k] != getattr(cfg, k))
+    free = {length} | HOW_NOT_WHAT
+    changed = sorted(k for k in set(given) - free if given[k] != getattr(cfg, k))
     if args.algorithm == "a2c":
         env = _a2c_env(args, run)
         asked = env_config_from(args, env)
@@ -138,7 +141,7 @@ def _build_config(args: argparse.Namespace, run) -> Config:
     if changed:
         flags = ", ".join(f"--{k.replace('_', '-')}" for k in changed)
         raise InvadersError(f"--resume continues with the run's own config.json; drop {flags}")
-    return cfg.replace(**{length: given[length]}) if length in given else cfg
+    return cfg.replace(**{k: given[k] for k in free & set(given)})
 
 
 def _dataset(args: argparse.Namespace, run):

@@ -19,10 +19,22 @@ from typing import Any, Literal
 from collector.errors import InvadersError
 
 
-def option(default: Any, help: str, *, minimum: float | None = None, above: float | None = None):
+def option(
+    default: Any,
+    help: str,
+    *,
+    minimum: float | None = None,
+    above: float | None = None,
+    absent: Any = dataclasses.MISSING,
+):
     """A hyperparameter: its default, its help text, and the range it must lie in
-    (``minimum`` inclusive, ``above`` exclusive)."""
-    return field(default=default, metadata={"help": help, "minimum": minimum, "above": above})
+    (``minimum`` inclusive, ``above`` exclusive). ``absent``: the value a saved ``config.json``
+    that lacks the field ran with (a field added later whose default differs from the old
+    behaviour); without it, the default."""
+    meta = {"help": help, "minimum": minimum, "above": above}
+    if absent is not dataclasses.MISSING:
+        meta["absent"] = absent
+    return field(default=default, metadata=meta)
 
 
 class Config:
@@ -123,6 +135,18 @@ class TRPOConfig(Config):
     value_iters: int = option(
         5, "critic Adam steps per batch (not from the thesis; trpo_mpi's GAIL uses 5)", minimum=1
     )
+    # "shared" is sb3-contrib's TRPO with its CnnPolicy (one features extractor): the critic is a
+    # linear head on the policy's trunk and its steps train only that head, so the policy moves
+    # only by the KL-limited step. It skips the critic's own CNN (its passes were ~40% of an
+    # update): TRPO-GAIL ran at 0.39x A2C against 0.23x, with the same learning curves over 6
+    # seeds and on the GAIL learning benchmark over 4 (benchmarks/RESULTS.md). Runs saved before
+    # the option had their own critic.
+    critic: Literal["own", "shared"] = option(
+        "shared",
+        "the critic: shared (a value head on the policy's trunk, trained alone, as sb3-contrib's "
+        "CnnPolicy) or own (a CNN of its own, as trpo_mpi); not from the thesis",
+        absent="own",
+    )
 
 
 # -- behavioural cloning (thesis 2.3.1) ----------------------------------------------------------
@@ -188,7 +212,30 @@ class GAILConfig(Config):
         "trpo generator: critic Adam steps per batch (not from the thesis; trpo_mpi's GAIL)",
         minimum=1,
     )
+    critic: Literal["own", "shared"] = option(
+        TRPOConfig.critic,
+        "trpo generator: a value head on the policy's trunk (shared, sb3-contrib's CnnPolicy) or "
+        "a critic CNN of its own (own, trpo_mpi); not from the thesis",
+        absent="own",
+    )
     disc_learning_rate: float = option(2.5e-4, "discriminator Adam learning rate", above=0.0)
+    # Not an algorithm setting: where the discriminator's backward passes run. Every way runs the
+    # same passes in the same order and gives the same weights, bit for bit
+    # (tests/test_speed_paths.py). A second thread pays only with a core to spare for it: on 2
+    # cores with 2 torch threads it ran 0.57x of in turn (benchmarks/RESULTS.md).
+    disc_overlap: Literal["auto", "on", "off"] = option(
+        "auto",
+        "run the discriminator's backward passes in a second thread beside the generator's work "
+        "(same result, bit for bit); auto: when the cores are at least twice the torch threads",
+    )
+    # Not from the thesis. Mixed precision for the discriminator's trunk only (its head, loss
+    # and weights stay float32): about 2x faster on CPUs with AMX / AVX512-BF16 and on GPUs;
+    # slower where bfloat16 is emulated.
+    disc_precision: Literal["fp32", "bf16"] = option(
+        "fp32",
+        "the discriminator's trunk in float32 or under bfloat16 autocast (not from the thesis; "
+        "fast only with native bfloat16: AMX / AVX512-BF16 CPUs, recent GPUs)",
+    )
     val_every: int = option(10, "iterations between validation log-likelihoods", minimum=1)
     val_max_steps: int = option(2_000, "validation steps used", minimum=1)
     seed: int = option(0, "seed of the networks, the action sampling, the batches and the games")
@@ -215,6 +262,7 @@ class GAILConfig(Config):
             cg_damping=self.cg_damping,
             fvp_subsample=self.fvp_subsample,
             value_iters=self.value_iters,
+            critic=self.critic,
         )
 
 
@@ -240,6 +288,11 @@ class DiscriminatorConfig(Config):
         "validation scores the same, weakly correlated pairs; 0: each validation plays "
         "batch-size fresh pairs in the training envs instead (consecutive steps of 8 games)",
         minimum=0,
+    )
+    precision: Literal["fp32", "bf16"] = option(
+        "fp32",
+        "the trunk in float32 or under bfloat16 autocast (not from the thesis; fast only with "
+        "native bfloat16: AMX / AVX512-BF16 CPUs, recent GPUs)",
     )
     seed: int = option(0, "seed of the network, the batches and the games")
     save_every: int = option(500, "updates between checkpoints", minimum=1)

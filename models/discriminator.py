@@ -138,7 +138,9 @@ class StandaloneDiscriminator:
         rng: np.random.Generator,
     ):
         self.cfg, self.data, self.agent, self.device, self.rng = cfg, data, agent, device, rng
-        self.disc = Discriminator().to(device, memory_format=torch.channels_last)
+        self.disc = Discriminator(precision=cfg.precision).to(
+            device, memory_format=torch.channels_last
+        )
         # weight_decay 0 is Adam's own default: the thesis's optimiser exactly
         self.opt = torch.optim.Adam(
             self.disc.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay

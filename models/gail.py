@@ -5,16 +5,20 @@ on a fresh batch with the reward ``-ln(1 - D(s,a) + alpha)`` (2.3.2) plus ``beta
 game reward (5.3); then ``d_steps`` discriminator updates, each on the generator's pairs from
 those batches and as many pairs drawn from the dataset (B.2; label 1 = human/data,
 0 = generated); the reward's discriminator pass is the first discriminator update's pass over
-the generated pairs. The generator is any learner in :data:`GENERATORS`: A2C (the thesis's
-modification, 3.1.2, default) or TRPO (the original GAIL). A new generator (PPO, say) is one
-class with ``logits`` / ``update(batch, rewards)`` / ``state_dict`` / ``load_state_dict``, one
-config dataclass in ``models/configs.py``, and one line in the table.
+the generated pairs, and that update's backward passes run in a second thread while the
+generator works (:class:`_DiscriminatorStep`). The generator is any learner in
+:data:`GENERATORS`: A2C (the thesis's modification, 3.1.2, default) or TRPO (the original
+GAIL). A new generator (PPO, say) is one class with ``logits`` / ``update(batch, rewards)`` /
+``state_dict`` / ``load_state_dict``, one config dataclass in ``models/configs.py``, and one
+line in the table.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Protocol
 
 import numpy as np
@@ -61,17 +65,10 @@ def discriminator_update(
     gen_act: torch.Tensor,
     data_obs: torch.Tensor,
     data_act: torch.Tensor,
-    gen_logits: torch.Tensor | None = None,
 ) -> dict[str, float]:
-    """One BCE step: data pairs labelled 1, generator pairs labelled 0.
-
-    ``gen_logits``: ``disc(gen_obs, gen_act)`` already computed at the current weights, with
-    its graph (GAIL's reward pass); then only the data pairs go through ``disc`` here.
-    """
-    if gen_logits is None:
-        logits = disc(torch.cat([data_obs, gen_obs]), torch.cat([data_act, gen_act]))
-    else:
-        logits = torch.cat([disc(data_obs, data_act), gen_logits])
+    """One BCE step: data pairs labelled 1, generator pairs labelled 0 (GAIL's second and later
+    steps of an iteration; the first is :class:`_DiscriminatorStep`)."""
+    logits = disc(torch.cat([data_obs, gen_obs]), torch.cat([data_act, gen_act]))
     labels = torch.cat([torch.ones(len(data_act)), torch.zeros(len(gen_act))]).to(logits.device)
     loss = F.binary_cross_entropy_with_logits(logits, labels)
     check_finite(loss, "the discriminator loss")
@@ -85,6 +82,86 @@ def discriminator_update(
             "disc_loss": float(loss.detach()),
             "disc_acc_data": float(pred[:n].float().mean()),
             "disc_acc_gen": float((~pred[n:]).float().mean()),
+        }
+
+
+def overlap_discriminator(setting: str) -> bool:
+    """``--disc-overlap``: ``on``, ``off``, or ``auto``: on when the cores this process may use
+    are at least twice torch's threads, so that the second thread's kernels have cores of their
+    own (on 2 cores with 2 torch threads both streams ran slower than one; benchmarks/RESULTS.md).
+    """
+    if setting != "auto":
+        return setting == "on"
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return cores >= 2 * torch.get_num_threads()
+
+
+class _Inline:
+    """An executor that runs each job at once, in the caller's thread (``--no-disc-overlap``)."""
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
+        done: Future = Future()
+        try:
+            done.set_result(fn(*args))
+        except BaseException as exc:  # handed to .result(), as a thread's would be
+            done.set_exception(exc)
+        return done
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        pass
+
+
+class _DiscriminatorStep:
+    """GAIL's first discriminator update of an iteration, its backward passes run as jobs.
+
+    The BCE mean over ``2M`` pairs (``M`` generated, ``M`` data) is a sum of per-pair terms, so
+    its gradient is the sum of each half's ``backward`` of its summed terms, divided by ``2M`` at
+    the end (``M`` is known only once the last batch is in). D's weights do not change until
+    :meth:`step`, so each generator batch's half can be backpropagated as soon as its reward pass
+    is done, and the data half as soon as ``M`` is known, while the generator collects and
+    updates (torch releases the GIL in its kernels, and ALE's env stepping in C++). Jobs run one
+    at a time in submission order, so the sums, and the weights, are the same in either executor.
+    """
+
+    def __init__(self, disc: Discriminator, opt: torch.optim.Optimizer, executor) -> None:
+        self.disc, self.opt, self.executor = disc, opt, executor
+        self.jobs: list[Future] = []
+        opt.zero_grad(set_to_none=True)
+
+    def _backward(self, logits: torch.Tensor, label: float) -> tuple[torch.Tensor, torch.Tensor]:
+        loss = F.binary_cross_entropy_with_logits(
+            logits, torch.full_like(logits, label), reduction="sum"
+        )
+        loss.backward()
+        return loss.detach(), logits.detach()
+
+    def generated(self, logits: torch.Tensor) -> None:
+        """D's logits on one batch's generated pairs (label 0), with their graph."""
+        self.jobs.append(self.executor.submit(self._backward, logits, 0.0))
+
+    def data(self, obs: torch.Tensor, actions: torch.Tensor) -> None:
+        """Dataset pairs (label 1): their forward pass is part of the job."""
+        self.jobs.append(self.executor.submit(lambda: self._backward(self.disc(obs, actions), 1.0)))
+
+    def step(self) -> dict[str, float]:
+        """Wait for the jobs, then one Adam step on the mean loss; returns the step's figures."""
+        results = [job.result() for job in self.jobs]
+        data_loss, data_logits = results[-1]
+        gen_logits = torch.cat([logits for _, logits in results[:-1]])
+        total = len(data_logits) + len(gen_logits)
+        loss = (data_loss + sum(loss for loss, _ in results[:-1])) / total
+        check_finite(loss, "the discriminator loss")
+        for p in self.disc.parameters():
+            if p.grad is not None:
+                p.grad.div_(total)
+        self.opt.step()
+        return {
+            "disc_loss": float(loss),
+            "disc_acc_data": float((data_logits > 0).float().mean()),
+            "disc_acc_gen": float((gen_logits <= 0).float().mean()),
         }
 
 
@@ -106,11 +183,18 @@ class GAIL:
         self.cfg, self.data, self.device, self.rng = cfg, data, device, rng
         self.env_config: EnvConfig = data.env_config
         self.generator = GENERATORS[cfg.generator](cfg.generator_config(), device)
-        self.disc = Discriminator().to(device, memory_format=torch.channels_last)
+        self.disc = Discriminator(precision=cfg.disc_precision).to(
+            device, memory_format=torch.channels_last
+        )
         self.disc_opt = torch.optim.Adam(self.disc.parameters(), lr=cfg.disc_learning_rate)
         self.steps_per_update = cfg.num_envs * cfg.num_steps * cfg.g_steps
         self.runner: EnvRunner | None = None
         self.updates = 0
+        self.executor = (
+            ThreadPoolExecutor(1, thread_name_prefix="gail-discriminator")
+            if overlap_discriminator(cfg.disc_overlap)
+            else _Inline()
+        )
 
     def start(self, game_seed: int) -> None:
         self.runner = EnvRunner(self.env_config, self.cfg.num_envs, self.device, game_seed)
@@ -119,28 +203,33 @@ class GAIL:
         cfg, dev = self.cfg, self.device
         assert self.runner is not None
         t0 = time.perf_counter()
-        gen_pairs, gen_logits, rewards_seen = [], [], []
+        gen_pairs, rewards_seen = [], []
         gen_stats: list[dict[str, float]] = []
-        for _ in range(cfg.g_steps):
+        first = _DiscriminatorStep(self.disc, self.disc_opt, self.executor)
+        for g in range(cfg.g_steps):
             batch = self.runner.collect(self.generator.logits, cfg.num_steps)
             flat_obs, flat_act = batch.obs.flatten(0, 1), batch.actions.flatten()
             keep = batch.valid.flatten() > 0
             # D does not change until the discriminator step below, so this one pass (kept
             # with its graph) gives both the reward and that step's logits on these pairs.
             d_logit = self.disc(flat_obs, flat_act)
-            gen_logits.append(d_logit[keep])
             with torch.no_grad():
                 # r = -ln(1 - D(s,a) + alpha) (2.3.2) + beta R_true (5.3)
                 d = d_logit.detach().view_as(batch.rewards)
                 reward = (gail_reward(d, cfg.alpha) + cfg.beta * batch.rewards) * batch.valid
+            first.generated(d_logit[keep])  # its backward runs beside the generator's update
+            gen_pairs.append((flat_obs[keep], flat_act[keep]))
+            if g == cfg.g_steps - 1:  # now M is known: as many data pairs (B.2)
+                obs, act = self.data.train.sample(sum(len(a) for _, a in gen_pairs), self.rng)
+                data_pairs = (torch.from_numpy(obs).to(dev), torch.from_numpy(act).to(dev))
+                first.data(*data_pairs)
             rewards_seen.append(float(reward.sum() / batch.valid.sum().clamp(min=1)))
             gen_stats.append(self.generator.update(batch, reward))
-            gen_pairs.append((flat_obs[keep], flat_act[keep]))
+        d_stats = first.step()
         gen_obs = torch.cat([o for o, _ in gen_pairs])
         gen_act = torch.cat([a for _, a in gen_pairs])
-        shared: torch.Tensor | None = torch.cat(gen_logits)
-        for _ in range(cfg.d_steps):
-            obs, act = self.data.train.sample(len(gen_act), self.rng)  # as many data pairs (B.2)
+        for _ in range(cfg.d_steps - 1):  # D has moved: these pass the generated pairs again
+            obs, act = self.data.train.sample(len(gen_act), self.rng)
             d_stats = discriminator_update(
                 self.disc,
                 self.disc_opt,
@@ -148,9 +237,7 @@ class GAIL:
                 gen_act,
                 torch.from_numpy(obs).to(dev),
                 torch.from_numpy(act).to(dev),
-                gen_logits=shared,
             )
-            shared = None  # D has moved: later steps pass the generated pairs through again
         self.updates += 1
         row: dict[str, Any] = {
             "iteration": self.updates,
@@ -185,6 +272,8 @@ class GAIL:
         self.updates = int(state["update"])
 
     def close(self) -> None:
+        # after a second Ctrl-C a job may still run: let it finish, start no other
+        self.executor.shutdown(wait=True, cancel_futures=True)
         if self.runner is not None:
             self.runner.close()
 

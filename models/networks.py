@@ -83,29 +83,52 @@ class ValueNet(nn.Module):
         return self.value(self.trunk(obs)).squeeze(-1)
 
 
+class ValueHead(nn.Module):
+    """State value ``(B,)`` from a trunk's 512 features (the TRPO generator's shared critic)."""
+
+    def __init__(self):
+        super().__init__()
+        self.value = _init(nn.Linear(512, 1), gain=1.0)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.value(features).squeeze(-1)
+
+
 class Discriminator(nn.Module):
     """``D(s, a)``: the trunk's 512 features + one-hot action -> two fc layers -> one logit.
 
     ``forward`` returns the logit ``(B,)``; ``D = sigmoid(logit)`` is the probability that the
-    pair is human (1) rather than generated (0).
+    pair is human (1) rather than generated (0). ``precision="bf16"`` runs the trunk under
+    bfloat16 autocast (training speed, not from the thesis); the head, the logit and the weights
+    stay float32, so a saved discriminator is the same kind of file either way.
     """
 
-    def __init__(self, n_actions: int = N_ACTIONS, hidden: int = 512):
+    def __init__(self, n_actions: int = N_ACTIONS, hidden: int = 512, precision: str = "fp32"):
         super().__init__()
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, not {precision!r}")
         self.n_actions = n_actions
+        self.precision = precision
         self.trunk = NatureCNN()
         self.head = nn.Sequential(
             _init(nn.Linear(512 + n_actions, hidden)), nn.ReLU(), _init(nn.Linear(hidden, 1), 1.0)
         )
 
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """The trunk's float32 features ``(B, 512)``, under autocast when ``precision="bf16"``."""
+        if self.precision == "fp32":
+            return self.trunk(obs)
+        with torch.autocast(obs.device.type, dtype=torch.bfloat16):
+            return self.trunk(obs).float()
+
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        h = self.trunk(obs)
+        h = self.features(obs)
         onehot = F.one_hot(actions.long(), self.n_actions).to(h.dtype)
         return self.head(torch.cat([h, onehot], dim=1)).squeeze(-1)
 
     def all_actions(self, obs: torch.Tensor) -> torch.Tensor:
         """Logits for every action, ``(B, n_actions)``, sharing one trunk pass."""
-        h = self.trunk(obs)
+        h = self.features(obs)
         b = h.shape[0]
         eye = torch.eye(self.n_actions, dtype=h.dtype, device=h.device)
         pairs = torch.cat([h.repeat_interleave(self.n_actions, 0), eye.repeat(b, 1)], dim=1)

@@ -1,12 +1,13 @@
 """Trust-region policy optimisation (Schulman et al. 2015), the original GAIL generator
 (thesis 2.2.1, B.2).
 
-Reads top to bottom as one update (:meth:`TRPOLearner.update`): advantages from a separate
-critic, the surrogate of eq. 2.1, a natural-gradient step by conjugate gradient on the
-Fisher-vector product (of every ``fvp_subsample``-th sample, as in OpenAI baselines) scaled
-to the KL limit of eq. 2.2, a backtracking line search that keeps ``KL <= max_kl`` and an
-improving surrogate, then Adam steps on the critic. It has the same
-interface as :class:`models.a2c.A2CLearner`, so GAIL picks either from one table.
+Reads top to bottom as one update (:meth:`TRPOLearner.update`): advantages from the critic
+(a CNN of its own, or with ``critic="shared"`` a value head on the policy's trunk), the
+surrogate of eq. 2.1, a natural-gradient step by conjugate gradient on the Fisher-vector
+product (of every ``fvp_subsample``-th sample, as in OpenAI baselines) scaled to the KL limit
+of eq. 2.2, a backtracking line search that keeps ``KL <= max_kl`` and an improving surrogate,
+then Adam steps on the critic (only its head when shared). It has the same interface as
+:class:`models.a2c.A2CLearner`, so GAIL picks either from one table.
 """
 
 from __future__ import annotations
@@ -17,11 +18,12 @@ import torch
 from torch.distributions import Categorical, kl_divergence
 from torch.func import functional_call, jvp, vjp
 
+from collector.errors import InvadersError
 from models.a2c import Batch, nstep_returns
 from models.common import load_state
 from models.configs import TRPOConfig
 from models.loop import check_finite
-from models.networks import PolicyNet, ValueNet
+from models.networks import PolicyNet, ValueHead, ValueNet
 
 
 def _flat(params: list[torch.Tensor]) -> torch.Tensor:
@@ -100,7 +102,15 @@ class TRPOLearner:
     def __init__(self, settings: TRPOConfig, device: torch.device):
         self.s = settings
         self.policy = PolicyNet().to(device, memory_format=torch.channels_last)
-        self.value = ValueNet().to(device, memory_format=torch.channels_last)
+        self.shared_critic = settings.critic == "shared"
+        # shared: V is a linear head on the policy's trunk features, and only the head learns
+        # (sb3-contrib's TRPO with a shared extractor drops the critic's gradient on the actor's
+        # parameters: "otherwise it defeats the purpose of the KL constraint").
+        self.value: torch.nn.Module = (
+            ValueHead().to(device)
+            if self.shared_critic
+            else ValueNet().to(device, memory_format=torch.channels_last)
+        )
         self.value_opt = torch.optim.Adam(self.value.parameters(), lr=settings.value_lr)
 
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
@@ -113,8 +123,17 @@ class TRPOLearner:
         actions = batch.actions.flatten()
         mask = batch.valid.flatten()
         count = mask.sum().clamp(min=1.0)
-        # One critic pass over the batch and s_T: its graph is the first critic step's below.
-        all_values = self.value(torch.cat([obs, batch.last_obs]))
+        policy_features: torch.Tensor | None = None
+        if self.shared_critic:
+            # One trunk pass over the batch and s_T gives the policy's logits (with their graph,
+            # for the surrogate's gradient) and, through the head, V(s_t) and V(s_T).
+            features = self.policy.trunk(torch.cat([obs, batch.last_obs]))
+            policy_features = features[:-n]
+            with torch.no_grad():
+                all_values = self.value(features)
+        else:
+            # One critic pass over the batch and s_T: its graph is the first critic step's below.
+            all_values = self.value(torch.cat([obs, batch.last_obs]))
         with torch.no_grad():
             values, bootstrap = all_values[:-n].detach(), all_values[-n:].detach()  # V(s_T)
             next_values = torch.cat([values.view(t, n)[1:], bootstrap[None]])  # V(s_{t+1})
@@ -127,7 +146,10 @@ class TRPOLearner:
         params = [p for p in self.policy.parameters()]
         # At theta = theta_old the surrogate's value and gradient come from the same forward
         # pass as the old policy: ratio exp(ln pi - ln pi_old) = 1, gradient grad ln pi.
-        logits = self.policy(obs)
+        if policy_features is None:
+            logits = self.policy(obs)
+        else:
+            logits = self.policy.policy(policy_features)
         old_logits = logits.detach()
         old = Categorical(logits=old_logits)
         old_logp = old.log_prob(actions)
@@ -154,24 +176,33 @@ class TRPOLearner:
         expected = g @ full_step
         accepted, kl_value = 0.0, 0.0
         final = old  # the policy after the step, for its entropy
+        # the shared critic learns on the trunk's features after the step (as sb3-contrib,
+        # which runs the critic after the policy's update)
+        final_features = None if policy_features is None else policy_features.detach()
         with torch.no_grad():
             base = float(loss.detach())
             for step in range(s.line_search_steps):
                 frac = 0.5**step
                 _assign(params, old_params + frac * full_step)
-                trial = self.policy(obs)  # one pass gives the surrogate and the KL of eq. 2.2
+                # one pass gives the surrogate and the KL of eq. 2.2
+                trial_features = self.policy.trunk(obs)
+                trial = self.policy.policy(trial_features)
                 improve = float(surrogate(trial)) - base
                 new = Categorical(logits=trial)
                 kl_value = float((kl_divergence(old, new) * mask).sum() / count)
                 if kl_value <= s.max_kl * 1.5 and improve > 0 and expected > 0:
                     accepted, final = frac, new
+                    if final_features is not None:
+                        final_features = trial_features
                     break
             else:
                 _assign(params, old_params)
                 kl_value = 0.0
         values = all_values[:-n]
         for i in range(s.value_iters):
-            if i > 0:
+            if final_features is not None:
+                values = self.value(final_features)  # the head alone: cheap
+            elif i > 0:
                 values = self.value(obs)
             v_loss = (((values - returns) ** 2) * mask).sum() / count
             self.value_opt.zero_grad(set_to_none=True)
@@ -192,6 +223,7 @@ class TRPOLearner:
         return {
             "policy": self.policy.state_dict(),
             "trpo": {
+                "critic": self.s.critic,
                 "policy": self.policy.state_dict(),
                 "value": self.value.state_dict(),
                 "value_opt": self.value_opt.state_dict(),
@@ -200,6 +232,12 @@ class TRPOLearner:
 
     def load_state_dict(self, state: dict[str, Any], where: str = "the checkpoint") -> None:
         trpo = state["trpo"]
+        critic = trpo.get("critic", "own")  # checkpoints before the shared critic had their own
+        if critic != self.s.critic:
+            raise InvadersError(
+                f"{where} holds a TRPO generator with the {critic!r} critic, not {self.s.critic!r} "
+                f"(--critic {critic} continues it)"
+            )
         load_state(self.policy, trpo["policy"], where)
         load_state(self.value, trpo["value"], where)
         self.value_opt.load_state_dict(trpo["value_opt"])

@@ -376,6 +376,24 @@ def test_a_damaged_config_json_is_one_sentence(tmp_path, saved, fragment):
         config_from_saved(BCConfig, saved, tmp_path / "config.json")
 
 
+def test_a_config_json_from_before_a_field_existed_runs_as_it_did(tmp_path):
+    """A field added later with a new default (the TRPO critic, now ``shared``) reads as what
+    runs without it had (``own``) when a saved config lacks it, and as saved otherwise; a new
+    config takes the new default."""
+    from collector.errors import InvadersError
+    from models.checkpoint import config_from_saved
+    from models.configs import GAILConfig
+
+    path = tmp_path / "config.json"
+    assert GAILConfig().critic == "shared"
+    assert config_from_saved(GAILConfig, {"generator": "trpo"}, path).critic == "own"
+    saved = {"generator": "trpo", "critic": "shared"}
+    assert config_from_saved(GAILConfig, saved, path).critic == "shared"
+    assert config_from_saved(GAILConfig, {}, path).disc_overlap == "auto"  # no absent: default
+    with pytest.raises(InvadersError, match="critic"):
+        config_from_saved(GAILConfig, {"critic": "theirs"}, path)
+
+
 def test_a_data_json_without_files_is_one_sentence(tmp_path):
     from collector.errors import InvadersError
     from models.common import RunDir

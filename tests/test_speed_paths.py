@@ -140,3 +140,156 @@ def test_shared_discriminator_pass_gives_the_separate_passes_reward_and_update(t
     for mine, ref in zip(gail.disc.parameters(), disc0.parameters(), strict=True):
         # Adam moves each weight by ~2.5e-4 a step; float noise in near-zero gradients is 1e-6.
         torch.testing.assert_close(mine, ref, rtol=1e-4, atol=2e-5)
+
+
+def _trpo_batch(t: int = 6, n: int = 2):
+    from models.a2c import Batch
+
+    obs = torch.randint(0, 256, (t, n, 4, 84, 84), dtype=torch.uint8)
+    zeros = torch.zeros(t, n)
+    return Batch(
+        obs, torch.randint(0, 6, (t, n)), torch.randn(t, n), zeros, zeros, torch.ones(t, n), obs[-1]
+    )
+
+
+def test_shared_critic_trains_only_its_head_and_the_policy_moves_only_by_the_trpo_step():
+    """``--critic shared`` (sb3-contrib's CnnPolicy layout): V is a head on the policy's trunk;
+    the critic's steps change the head and never the policy, so however hard the critic trains,
+    the policy after an update is the same; and the head's loss on the batch falls."""
+    from models.configs import GAILConfig
+    from models.networks import ValueHead
+    from models.trpo import TRPOLearner
+
+    torch.manual_seed(0)
+    batch, rewards = _trpo_batch(), torch.randn(6, 2)
+    policies, heads = [], []
+    for iters in (1, 8):
+        torch.manual_seed(1)  # the same initial networks for both
+        settings = GAILConfig(generator="trpo", critic="shared", value_iters=iters)
+        learner = TRPOLearner(settings.generator_config(), torch.device("cpu"))
+        assert isinstance(learner.value, ValueHead)
+        assert not {id(p) for p in learner.value.parameters()} & {
+            id(p) for p in learner.policy.parameters()
+        }
+        before = copy.deepcopy(learner.policy.state_dict())
+        head0 = copy.deepcopy(learner.value.state_dict())
+        stats = learner.update(batch, rewards)
+        assert stats["accepted"] == 1.0  # the step was taken, so the policy did move
+        assert not torch.equal(before["trunk.fc.weight"], learner.policy.trunk.fc.weight)
+        policies.append(learner.policy.state_dict())
+        heads.append((head0, learner.value.state_dict()))
+    for name in policies[0]:
+        assert torch.equal(policies[0][name], policies[1][name]), name
+    assert torch.equal(heads[0][0]["value.weight"], heads[1][0]["value.weight"])
+    assert not torch.equal(heads[0][1]["value.weight"], heads[1][1]["value.weight"])
+
+
+def test_trpo_checkpoint_names_its_critic_and_a_mismatch_is_one_sentence():
+    from collector.errors import InvadersError
+    from models.configs import GAILConfig
+    from models.trpo import TRPOLearner
+
+    cpu = torch.device("cpu")
+    shared = TRPOLearner(GAILConfig(generator="trpo", critic="shared").generator_config(), cpu)
+    shared.update(_trpo_batch(), torch.randn(6, 2))
+    state = shared.state_dict()
+    assert state["trpo"]["critic"] == "shared"
+    again = TRPOLearner(GAILConfig(generator="trpo", critic="shared").generator_config(), cpu)
+    again.load_state_dict(state)
+    for a, b in zip(again.value.parameters(), shared.value.parameters(), strict=True):
+        assert torch.equal(a, b)
+    own = TRPOLearner(GAILConfig(generator="trpo", critic="own").generator_config(), cpu)
+    with pytest.raises(InvadersError, match=r"'shared' critic, not 'own' \(--critic shared"):
+        own.load_state_dict(state, "run/checkpoint.pt")
+    legacy = own.state_dict()
+    del legacy["trpo"]["critic"]  # a checkpoint from before the option had its own critic
+    own.load_state_dict(legacy)
+    with pytest.raises(InvadersError, match="'own' critic, not 'shared'"):
+        again.load_state_dict(legacy)
+
+
+@pytest.mark.parametrize("generator", ["a2c", "trpo"])
+def test_discriminator_overlap_gives_the_same_run_bit_for_bit_and_leaves_no_thread(
+    tmp_path, generator
+):
+    """``--disc-overlap on`` runs the discriminator's backward passes in a second thread while
+    the generator works; ``off`` runs the same passes in turn. Two iterations each way: the same
+    discriminator, generator and metrics (bar the clock), and the worker thread is gone once
+    training ends."""
+    import threading
+
+    from models.common import RunDir, load_checkpoint
+    from models.configs import GAILConfig
+    from models.data import RecordingDataset
+    from models.gail import train
+
+    data = RecordingDataset(SAMPLE, cache_dir=tmp_path / "cache")
+    states, rows = [], []
+    for overlap in (True, False):
+        cfg = GAILConfig(
+            generator=generator, steps=2 * 2 * 6 * 3, num_envs=2, num_steps=6, g_steps=3,
+            val_every=2, val_max_steps=50, disc_overlap="on" if overlap else "off", seed=4,
+        )  # fmt: skip
+        run = RunDir(tmp_path / f"run-{overlap}", resume=False)
+        train(cfg, data, run, torch.device("cpu"))
+        assert not [t for t in threading.enumerate() if t.name.startswith("gail-discriminator")]
+        states.append(load_checkpoint(run.checkpoint, "gail", (4, 84, 84)))
+        rows.append([r.split(",") for r in run.metrics_path.read_text().splitlines()])
+    header = rows[0][0]
+    clock = header.index("fps")
+    for a, b in zip(rows[0], rows[1], strict=True):
+        assert a[:clock] + a[clock + 1 :] == b[:clock] + b[clock + 1 :]
+
+    def same(a, b, where: str) -> None:  # the whole checkpoint: weights, Adam, random streams
+        if isinstance(a, dict):
+            assert a.keys() == b.keys(), where
+            for key in a:
+                same(a[key], b[key], f"{where}/{key}")
+        elif isinstance(a, torch.Tensor):
+            assert torch.equal(a, b), where
+        else:
+            assert a == b, where
+
+    same(states[0], states[1], "checkpoint")
+    assert "discriminator" in states[0] and "disc_optimizer" in states[0]
+
+
+def test_disc_overlap_auto_wants_twice_the_torch_threads_in_cores(monkeypatch):
+    import models.gail as gail
+
+    for cores, threads, want in [(2, 1, True), (2, 2, False), (16, 4, True), (3, 2, False)]:
+        monkeypatch.setattr(gail.os, "sched_getaffinity", lambda _pid, c=cores: set(range(c)))
+        monkeypatch.setattr(gail.torch, "get_num_threads", lambda t=threads: t)
+        assert gail.overlap_discriminator("auto") is want, (cores, threads)
+        assert gail.overlap_discriminator("on") and not gail.overlap_discriminator("off")
+
+
+def test_bf16_discriminator_runs_its_trunk_in_bfloat16_and_keeps_float32_outside():
+    """``precision="bf16"``: the convolutions see bfloat16, the logits, the gradients and the
+    weights are float32, the state dict is the float32 one's, and the logits agree with the
+    float32 network's to bfloat16's precision."""
+    from models.networks import Discriminator
+
+    torch.manual_seed(0)
+    fp32 = Discriminator()
+    bf16 = Discriminator(precision="bf16")
+    bf16.load_state_dict(fp32.state_dict())
+    seen = []
+    bf16.trunk.conv[0].register_forward_hook(lambda _m, _i, out: seen.append(out.dtype))
+    obs = torch.randint(0, 256, (8, 4, 84, 84), dtype=torch.uint8)
+    act = torch.randint(0, 6, (8,))
+    logits = bf16(obs, act)
+    assert seen == [torch.bfloat16] and logits.dtype == torch.float32
+    reference = fp32(obs, act).detach()
+    assert not torch.equal(logits.detach(), reference)  # autocast was really in effect
+    torch.testing.assert_close(logits.detach(), reference, atol=0.05, rtol=0.05)
+    torch.testing.assert_close(
+        bf16.all_actions(obs).detach(), fp32.all_actions(obs).detach(), atol=0.05, rtol=0.05
+    )
+    logits.sum().backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in bf16.parameters())
+    assert {k: v.dtype for k, v in bf16.state_dict().items()} == {
+        k: v.dtype for k, v in fp32.state_dict().items()
+    }
+    with pytest.raises(ValueError, match="fp32 or bf16"):
+        Discriminator(precision="fp16")

@@ -59,8 +59,10 @@ def test_a2c_trains_resumes_and_loads(a2c_run):
     np.testing.assert_allclose(p.sum(1), 1.0, rtol=1e-6)
 
 
-@pytest.mark.parametrize("generator", ["a2c", "trpo"])
-def test_gail_trains_with_either_generator(tmp_path, cache, generator):
+@pytest.mark.parametrize(
+    ("generator", "extra"), [("a2c", []), ("trpo", []), ("trpo", ["--critic", "own"])]
+)
+def test_gail_trains_with_either_generator(tmp_path, cache, generator, extra):
     run = tmp_path / "gail"
     r = run_cli(
         "train",
@@ -79,6 +81,7 @@ def test_gail_trains_with_either_generator(tmp_path, cache, generator):
         "1",
         "--beta",
         "0.5",
+        *extra,
     )
     assert r.returncode == 0, r.stderr
     ckpt = load_checkpoint(run, "gail")
@@ -88,6 +91,17 @@ def test_gail_trains_with_either_generator(tmp_path, cache, generator):
     load_policy(run)
     load_discriminator(run)
     assert (run / "data.json").exists()
+    # how the discriminator's passes are run may change on resume; what is computed may not
+    other = ["--critic", "shared" if extra else "own"]
+    r = run_cli("train", "gail", "--out", str(run), "--resume", "--steps", "160", *other)
+    assert r.returncode == 2 and "drop --critic" in r.stderr, r.stderr
+    r = run_cli(
+        "train", "gail", "--out", str(run), "--resume", "--steps", "160", "--disc-overlap", "off"
+    )
+    assert r.returncode == 0, r.stderr
+    assert len((run / "metrics.csv").read_text().splitlines()) == 3
+    if generator == "trpo":
+        assert load_checkpoint(run, "gail")["trpo"]["critic"] == (extra[-1] if extra else "shared")
 
 
 def test_discriminator_and_hybrid(tmp_path, cache, a2c_run):
