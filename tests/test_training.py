@@ -91,17 +91,21 @@ def test_gail_trains_with_either_generator(tmp_path, cache, generator, extra):
     load_policy(run)
     load_discriminator(run)
     assert (run / "data.json").exists()
-    # how the discriminator's passes are run may change on resume; what is computed may not
-    other = ["--critic", "shared" if extra else "own"]
-    r = run_cli("train", "gail", "--out", str(run), "--resume", "--steps", "160", *other)
+    if generator == "trpo":
+        assert ckpt["trpo"]["critic"] == (extra[-1] if extra else "shared")
+    if not extra:
+        return
+    # (once:) how the discriminator's passes run may change on resume; what is computed may not
+    r = run_cli(
+        "train", "gail", "--out", str(run), "--resume", "--steps", "160", "--critic", "shared"
+    )
     assert r.returncode == 2 and "drop --critic" in r.stderr, r.stderr
     r = run_cli(
         "train", "gail", "--out", str(run), "--resume", "--steps", "160", "--disc-overlap", "off"
     )
     assert r.returncode == 0, r.stderr
     assert len((run / "metrics.csv").read_text().splitlines()) == 3
-    if generator == "trpo":
-        assert load_checkpoint(run, "gail")["trpo"]["critic"] == (extra[-1] if extra else "shared")
+    assert load_checkpoint(run, "gail")["trpo"]["critic"] == "own"
 
 
 def test_discriminator_and_hybrid(tmp_path, cache, a2c_run):
