@@ -154,16 +154,19 @@ def test_space_invaders_draws_only_the_mapped_registers_in_these_ale_colours():
     ale.setFloat("repeat_action_probability", 0.0)
     ale.loadROM(roms.get_rom_path("space_invaders"))
     rng = np.random.default_rng(0)
-    seen = {}
+    pairs: set[int] = set()  # (palette index << 24 | r << 16 | g << 8 | b), every pixel seen
     for _ in range(2):
         ale.reset_game()
         while not ale.game_over():  # random play: shots, explosions, lost lives, game over
             ale.act(ale_py.Action(int(rng.integers(0, 18))))
-            index, rgb = ale.getScreen().ravel(), ale.getScreenRGB().reshape(-1, 3)
-            for register in np.unique(index):
-                colours = np.unique(rgb[index == register], axis=0)
-                assert len(colours) == 1
-                seen[int(register)] = tuple(int(c) for c in colours[0])
+            index = ale.getScreen().ravel().astype(np.uint32)
+            rgb = ale.getScreenRGB().reshape(-1, 3).astype(np.uint32)
+            keys = np.unique(index << 24 | rgb[:, 0] << 16 | rgb[:, 1] << 8 | rgb[:, 2])
+            pairs.update(int(k) for k in keys)
+    seen: dict[int, tuple[int, int, int]] = {}
+    for key in pairs:
+        register, colour = key >> 24, ((key >> 16) & 255, (key >> 8) & 255, key & 255)
+        assert seen.setdefault(register, colour) == colour, f"register {register:#x}: 2 colours"
     assert seen == ALE_RGB
     # every javatari colour differs from every ALE colour but black, so the map is one to one
     javatari = {javatari_rgb(r) for r in ALE_RGB}
