@@ -100,7 +100,7 @@ def overlap_discriminator(setting: str) -> bool:
 
 
 class _Inline:
-    """An executor that runs each job at once, in the caller's thread (``--no-disc-overlap``)."""
+    """An executor that runs each job at once, in the caller's thread (``--disc-overlap off``)."""
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
         done: Future = Future()
