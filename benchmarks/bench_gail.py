@@ -2,7 +2,7 @@
 
     python benchmarks/bench_gail.py [--steps 4000] [--trpo-steps 1200] [--envs 4] [--rounds 3]
         [--trpo fvp_subsample=1 ...] [--trpo critic=shared]
-        [--gail disc_overlap=false] [--threads 2]
+        [--gail disc_overlap=off] [--threads 2]
 
 Each row trains from scratch for the given agent steps (after a warm-up update excluded from
 timing) on the shipped sample recording: plain A2C on the shaped reward, GAIL with the A2C
@@ -11,8 +11,8 @@ generator, and a row for each ``--gail`` (A2C generator) or ``--trpo`` setting g
 in interleaved rounds (A2C, then every variant, again each round) and each ratio is against its
 round's A2C, since the 2-core machine is shared. GAIL's extra cost is the discriminator's pass
 over every generator pair (reused by its update) and its update on as many dataset pairs, whose
-backward passes run beside the generator's work unless ``disc_overlap=false``; TRPO's is its
-conjugate-gradient Fisher products, line search and critic steps.
+backward passes run beside the generator's work where ``disc_overlap`` turns that on; TRPO's is
+its conjugate-gradient Fisher products, line search and critic steps.
 """
 
 from __future__ import annotations
@@ -126,7 +126,7 @@ def main() -> None:
         action="append",
         default=[],
         metavar="FIELD=VALUE,...",
-        help="an extra A2C-generator row with these settings, e.g. disc_overlap=false",
+        help="an extra A2C-generator row with these settings, e.g. disc_overlap=off",
     )
     ap.add_argument(
         "--disc-rounds", type=int, default=8, help="discriminator-only timing rounds (0: skip)"

@@ -222,7 +222,8 @@ class GAILConfig(Config):
     # Not an algorithm setting: where the discriminator's backward passes run. Every way runs the
     # same passes in the same order and gives the same weights, bit for bit
     # (tests/test_speed_paths.py). A second thread pays only with a core to spare for it: on 2
-    # cores with 2 torch threads it ran 0.57x of in turn (benchmarks/RESULTS.md).
+    # cores with 2 torch threads GAIL ran at 0.66x A2C with it against 0.69x in turn, and with 1
+    # torch thread at 0.72x against 0.62x (benchmarks/RESULTS.md).
     disc_overlap: Literal["auto", "on", "off"] = option(
         "auto",
         "run the discriminator's backward passes in a second thread beside the generator's work "

@@ -58,33 +58,6 @@ GENERATORS: dict[str, Callable[[Any, torch.device], Generator]] = {
 }
 
 
-def discriminator_update(
-    disc: Discriminator,
-    opt: torch.optim.Optimizer,
-    gen_obs: torch.Tensor,
-    gen_act: torch.Tensor,
-    data_obs: torch.Tensor,
-    data_act: torch.Tensor,
-) -> dict[str, float]:
-    """One BCE step: data pairs labelled 1, generator pairs labelled 0 (GAIL's second and later
-    steps of an iteration; the first is :class:`_DiscriminatorStep`)."""
-    logits = disc(torch.cat([data_obs, gen_obs]), torch.cat([data_act, gen_act]))
-    labels = torch.cat([torch.ones(len(data_act)), torch.zeros(len(gen_act))]).to(logits.device)
-    loss = F.binary_cross_entropy_with_logits(logits, labels)
-    check_finite(loss, "the discriminator loss")
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
-    with torch.no_grad():
-        pred = logits > 0
-        n = len(data_act)
-        return {
-            "disc_loss": float(loss.detach()),
-            "disc_acc_data": float(pred[:n].float().mean()),
-            "disc_acc_gen": float((~pred[n:]).float().mean()),
-        }
-
-
 def overlap_discriminator(setting: str) -> bool:
     """``--disc-overlap``: ``on``, ``off``, or ``auto``: on when the cores this process may use
     are at least twice torch's threads, so that the second thread's kernels have cores of their
@@ -165,6 +138,22 @@ class _DiscriminatorStep:
         }
 
 
+def discriminator_update(
+    disc: Discriminator,
+    opt: torch.optim.Optimizer,
+    gen_obs: torch.Tensor,
+    gen_act: torch.Tensor,
+    data_obs: torch.Tensor,
+    data_act: torch.Tensor,
+) -> dict[str, float]:
+    """One BCE step: data pairs labelled 1, generator pairs labelled 0 (GAIL's second and later
+    steps of an iteration, which pass every pair again; the first reuses the reward pass)."""
+    step = _DiscriminatorStep(disc, opt, _Inline())
+    step.generated(disc(gen_obs, gen_act))
+    step.data(data_obs, data_act)
+    return step.step()
+
+
 class GAIL:
     """GAIL as a :class:`models.loop.Algorithm` (one update = one iteration)."""
 
@@ -226,8 +215,9 @@ class GAIL:
             rewards_seen.append(float(reward.sum() / batch.valid.sum().clamp(min=1)))
             gen_stats.append(self.generator.update(batch, reward))
         d_stats = first.step()
-        gen_obs = torch.cat([o for o, _ in gen_pairs])
-        gen_act = torch.cat([a for _, a in gen_pairs])
+        if cfg.d_steps > 1:
+            gen_obs = torch.cat([o for o, _ in gen_pairs])
+            gen_act = torch.cat([a for _, a in gen_pairs])
         for _ in range(cfg.d_steps - 1):  # D has moved: these pass the generated pairs again
             obs, act = self.data.train.sample(len(gen_act), self.rng)
             d_stats = discriminator_update(
