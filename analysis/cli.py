@@ -1,4 +1,4 @@
-"""``invaders rollout``, ``evaluate`` and ``view`` (listed in ``collector.cli.COMMANDS``)."""
+"""``invaders rollout``, ``evaluate`` and ``view`` (listed in ``invaders.cli.COMMANDS``)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from analysis.cluster import add_cluster_flag, add_episodes_per_task_flag
+from analysis.plan import DEFAULT_LAMBDA_BATCH
 from collector.errors import InvadersError
 from collector.text import plural
 
@@ -92,167 +93,71 @@ def add_rollout(p) -> None:
 
 
 def add_evaluate(p) -> None:
-    from analysis.evaluate import ALLOW_OTHER_ENV, DEFAULT_LAMBDA_BATCH
+    from analysis.plan import EvaluationPlan
+    from models.cli import add_config_flags
 
     p.description = (
         "Record rollouts of each agent (and of a hybrid at each lambda), compute the chapter 4 "
         "statistics against the human data, and write table.csv, table.md, plots/*.png and "
         "rollouts/ under --out. Each agent plays in the environment it was trained in."
     )
-    p.add_argument("--data", nargs="+", help="human recordings (files/folders)")
-    p.add_argument("--player", nargs="+", default=None, help="only these players' recordings")
-    p.add_argument(
-        "--source",
-        nargs="+",
-        default=None,
-        help="only these sources in --data, e.g. human (a folder may also hold scripted ones)",
-    )
-    p.add_argument(
-        "--agent",
-        action="append",
-        default=[],
-        metavar="RUN",
-        help="an a2c, bc or gail run (repeat for several)",
-    )
-    p.add_argument(
-        "--compare",
-        action="append",
-        default=[],
-        metavar="RECORDINGS",
-        help="existing recordings as a row (e.g. a scripted session); repeatable",
-    )
-    _add_hybrid_flag(p, "sweep the eq. 5.1 hybrid of these runs over --lambdas")
-    p.add_argument(
-        "--lambdas",
-        default=None,
-        help="START:STOP:COUNT or a list (default 0:2:51, the thesis's)",
-    )
-    p.add_argument(
-        "--hybrid-temperature",
-        type=float,
-        default=None,
-        metavar="T",
-        help="NOT from the thesis: the hybrid rows' r = -ln(1 - sigmoid(logit / T)) (default 1, "
-        "the thesis's r; rows are then named hybrid_lam_X_T_T). The discriminator-reward "
-        "statistic stays the thesis's r",
-    )
-    p.add_argument(
-        "--discriminator",
-        metavar="DISC_RUN",
-        default=None,
-        help="discriminator for the discriminator reward (default: the hybrid's)",
-    )
-    # None defaults, filled in below, so that --resume can tell what was given.
-    p.add_argument("--episodes", type=int, default=None, help="rollouts per row (default 10)")
-    p.add_argument("--envs", type=int, default=None, help="envs played at once (default 8)")
-    p.add_argument("--seed", type=int, default=None, help="seed of the first rollout episode")
-    p.add_argument(
-        "--bootstrap", type=int, default=None, help="resamples for the 95%% intervals (1000)"
-    )
-    p.add_argument("--judgements", nargs="+", default=None, metavar="FILES", help="judge answers")
     p.add_argument("--out", required=True, metavar="RESULTS_DIR")
-    p.add_argument(
-        ALLOW_OTHER_ENV,
-        action="store_true",
-        help="compare agents trained in another environment (other sticky actions or episode "
-        "length) than the human data; table.md says which were",
-    )
-    p.add_argument("--overwrite", action="store_true", help="replace existing results")
-    p.add_argument(
+    add_config_flags(p, EvaluationPlan, "what to evaluate (evaluate.json records it)")
+    g = p.add_argument_group("how to run it (the tables are the same; --resume may change these)")
+    g.add_argument("--overwrite", action="store_true", help="replace existing results")
+    g.add_argument(
         "--resume",
         action="store_true",
-        help="finish an interrupted evaluation in --out with its own arguments (only --out "
-        "--device, --workers, --lambda-batch and --cluster may be given); complete rows are "
-        "read back",
+        help="finish an interrupted evaluation in --out with its own arguments (a flag above "
+        "may be repeated only with its recorded value); complete rows are read back",
     )
-    _add_workers_flag(p)
-    p.add_argument(
+    _add_workers_flag(g)
+    g.add_argument(
         "--lambda-batch",
         type=int,
         default=DEFAULT_LAMBDA_BATCH,
         metavar="N",
-        help=f"hybrid rows played together, one forward pass of the A2C and one of the "
+        help=f"hybrid rows played together, one forward pass of the policy and one of the "
         f"discriminator per step for all of them (each row has --envs emulators; default "
-        f"{DEFAULT_LAMBDA_BATCH}; the results are the same)",
+        f"{DEFAULT_LAMBDA_BATCH})",
     )
-    p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
-    add_cluster_flag(p)
-    add_episodes_per_task_flag(p)
+    g.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    add_cluster_flag(g)
+    add_episodes_per_task_flag(g)
     p.set_defaults(func=cmd_evaluate)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from analysis.cluster import cluster_rollouts
-    from analysis.evaluate import evaluate, load_manifest, parse_lambdas
-    from collector.errors import InvadersError
+    import dataclasses
+
+    from analysis.cluster import cluster_rollouts, import_ray
+    from analysis.evaluate import MANIFEST, load_manifest, run_evaluation
+    from analysis.plan import EvaluationPlan, resumed_plan
     from models.common import resolve_device
 
     device = resolve_device(args.device)
+    names = [f.name for f in dataclasses.fields(EvaluationPlan)]
+    given = {k: getattr(args, k) for k in names if hasattr(args, k)}
     if args.resume:
-        given = [
-            flag
-            for flag, value in (
-                ("--data", args.data),
-                ("--player", args.player),
-                ("--source", args.source),
-                ("--agent", args.agent),
-                ("--compare", args.compare),
-                ("--hybrid", args.hybrid),
-                ("--discriminator", args.discriminator),
-                ("--lambdas", args.lambdas),
-                ("--episodes", args.episodes),
-                ("--envs", args.envs),
-                ("--seed", args.seed),
-                ("--bootstrap", args.bootstrap),
-                ("--judgements", args.judgements),
-                ("--overwrite", args.overwrite),
-                ("--allow-other-env", args.allow_other_env),
-                ("--hybrid-temperature", args.hybrid_temperature),
-            )
-            if value is not None and value is not False and value != []
-        ]
-        if given:
-            raise InvadersError(
-                f"--resume takes the evaluation's own arguments; drop {', '.join(given)}"
-            )
+        if args.overwrite:
+            raise InvadersError("--resume finishes the results in --out; drop --overwrite")
         saved = load_manifest(args.out)["args"]
-        kwargs = dict(saved)
-        kwargs["hybrid"] = tuple(saved["hybrid"]) if saved["hybrid"] else None
-        data = kwargs.pop("data")
+        plan = resumed_plan(saved, given, Path(args.out) / MANIFEST)
     else:
-        if not args.data:
-            raise InvadersError("give the human recordings with --data")
-        if not args.agent and not args.hybrid and not args.compare:
-            raise InvadersError("give at least one --agent RUN, --compare RECORDINGS or --hybrid")
-        data = args.data
-        kwargs = dict(
-            agents=args.agent,
-            compare=args.compare,
-            hybrid=tuple(args.hybrid) if args.hybrid else None,
-            lambdas=parse_lambdas(args.lambdas or "0:2:51") if args.hybrid else [],
-            discriminator=args.discriminator,
-            episodes=10 if args.episodes is None else args.episodes,
-            num_envs=8 if args.envs is None else args.envs,
-            seed=0 if args.seed is None else args.seed,
-            players=args.player,
-            sources=args.source,
-            bootstrap=1000 if args.bootstrap is None else args.bootstrap,
-            judgements=args.judgements or [],
-            allow_other_env=args.allow_other_env,
-            hybrid_temperature=1.0 if args.hybrid_temperature is None else args.hybrid_temperature,
-        )
+        plan = EvaluationPlan.make(**given)
+    if args.cluster is not None:
+        import_ray()  # without Ray: refused before anything is written
     try:
         with cluster_rollouts(args.cluster, device, args.episodes_per_task) as executor:
-            rows = evaluate(
-                data,
+            rows = run_evaluation(
+                plan,
                 args.out,
                 device=device,
                 overwrite=args.overwrite,
                 resume=args.resume,
-                workers=_workers(args.workers, kwargs["num_envs"]),
+                workers=_workers(args.workers, plan.num_envs),
                 executor=executor,
                 lambda_batch=args.lambda_batch,
-                **kwargs,
             )
     except KeyboardInterrupt:
         print(
@@ -395,35 +300,49 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def rollout_spec(args: argparse.Namespace):
+    """The policy spec of ``invaders rollout``'s --agent / --hybrid / --scripted."""
+    from analysis.rollout import ScriptedSpec
+    from collector.env import EnvConfig
+    from models.policy import CheckpointRef, HybridSpec, agent_spec
+
+    if args.scripted:
+        return ScriptedSpec(args.scripted, args.epsilon)
+    if args.hybrid:
+        policy, disc = (CheckpointRef.of(run) for run in args.hybrid)
+        return HybridSpec(policy, disc, args.lam, args.hybrid_temperature)
+    return agent_spec(args.agent, EnvConfig())  # uniform plays the default env (B.1)
+
+
 def cmd_rollout(args: argparse.Namespace) -> int:
-    from analysis.cluster import LocalRollouts, RolloutJob, cluster_rollouts, rollout_spec
-    from analysis.rollout import RolloutInterrupted, ScriptedAgent
+    from analysis.cluster import LocalRollouts, RolloutJob, cluster_rollouts
+    from analysis.rollout import RolloutInterrupted, RolloutOptions
     from collector.env_pool import EnvWorkers
     from collector.recording import Recording
     from models.common import resolve_device
-    from models.policy import load_hybrid, load_policy
+    from models.policy import build
 
     device = resolve_device(args.device)
-    if args.scripted:
-        policy = ScriptedAgent(args.scripted, args.epsilon)
-    elif args.hybrid:
-        policy = load_hybrid(
-            args.hybrid[0], args.hybrid[1], args.lam, device, temperature=args.hybrid_temperature
-        )
-    else:
-        policy = load_policy(args.agent, device)
+    spec = rollout_spec(args)
+    options = RolloutOptions(
+        episodes=args.episodes,
+        num_envs=args.envs,
+        seed=args.seed,
+        name=args.name,
+        store_frames=args.frames,
+        overwrite=args.overwrite,
+    )
+    job = RolloutJob(spec, Path(args.out), options)
+    build(spec, device)  # a bad checkpoint fails here, before a cluster or a file is touched
     workers = _workers(args.workers, min(args.envs, args.episodes))
-    options = dict(episodes=args.episodes, num_envs=args.envs, seed=args.seed)
-    options.update(name=args.name or policy.name, store_frames=args.frames)
-    options.update(overwrite=args.overwrite)
-    job = RolloutJob(policy, rollout_spec(args), Path(args.out), options)
     try:
         if args.cluster or args.episodes_per_task is not None:
             with cluster_rollouts(args.cluster, device, args.episodes_per_task) as executor:
                 paths = executor.result(executor.submit(job))
         else:
             with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
-                paths = LocalRollouts(pool, keep_finished_on_interrupt=True).result(job)
+                local = LocalRollouts(pool, device=device, keep_finished_on_interrupt=True)
+                paths = local.result(job)
     except RolloutInterrupted as stop:
         where = ", ".join(p.name for p in stop.paths) or "no file"
         print(
@@ -437,7 +356,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         with Recording(path) as rec:
             scores += [e.score for e in rec]
     print(
-        f"recorded {plural(len(scores), 'episode')} of {policy.name} in {args.out}: mean score "
+        f"recorded {plural(len(scores), 'episode')} of {job.name} in {args.out}: mean score "
         f"{sum(scores) / len(scores):.1f} (files {paths[0].name} ... {paths[-1].name})"
     )
     return 0

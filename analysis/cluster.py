@@ -27,7 +27,7 @@ import os
 import sys
 import tempfile
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -125,17 +125,6 @@ def add_episodes_per_task_flag(p) -> None:
     )
 
 
-def rollout_spec(args) -> PolicySpec:
-    """The :class:`PolicySpec` of ``invaders rollout``'s --agent/--hybrid/--scripted."""
-    if args.scripted:
-        return PolicySpec("scripted", scripted=args.scripted, epsilon=args.epsilon)
-    if args.hybrid:
-        return PolicySpec.hybrid(
-            args.hybrid[0], args.hybrid[1], args.lam, temperature=args.hybrid_temperature
-        )
-    return PolicySpec.agent(args.agent)
-
-
 def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
     """Fail in one sentence, and fast, where nothing listens at ``HOST:PORT`` (``ray.init``
     would retry for minutes)."""
@@ -214,47 +203,18 @@ def read_files(folder: Path, names: list[str] | None = None) -> list[tuple[str, 
 
 # -- what a rollout plays -----------------------------------------------------------------------
 @dataclass(frozen=True)
-class PolicySpec:
-    """A policy described by its checkpoint files, so that a worker can rebuild it.
-
-    ``kind``: ``agent`` (one a2c/bc/gail checkpoint), ``hybrid`` (A2C and discriminator
-    checkpoints, at ``lam``) or ``scripted`` (``scripted`` policy name with ``epsilon``).
-    """
-
-    kind: str
-    checkpoints: tuple[str, ...] = ()
-    lam: float = 1.0
-    scripted: str = ""
-    epsilon: float = 0.0
-    temperature: float = 1.0  # a hybrid's (NOT from the thesis; see models.policy)
-
-    @staticmethod
-    def agent(run: str | Path) -> PolicySpec:
-        return PolicySpec("agent", (str(_checkpoint_file(run)),))
-
-    @staticmethod
-    def hybrid(
-        a2c_run: str | Path, disc_run: str | Path, lam: float, temperature: float = 1.0
-    ) -> PolicySpec:
-        checkpoints = (str(_checkpoint_file(a2c_run)), str(_checkpoint_file(disc_run)))
-        return PolicySpec("hybrid", checkpoints, lam, temperature=temperature)
-
-
-def _checkpoint_file(run: str | Path) -> Path:
-    p = Path(run)
-    return p / "checkpoint.pt" if p.is_dir() else p
-
-
-@dataclass
 class RolloutJob:
-    """One :func:`analysis.rollout.rollout` call: ``policy`` for this process, ``spec`` for a
-    worker (the same policy), ``out`` its folder, ``options`` its keyword arguments (episodes,
-    num_envs, seed, config, name, store_frames, overwrite)."""
+    """One :func:`analysis.rollout.rollout`: the policy ``spec`` (see
+    :func:`models.policy.build`; a worker rebuilds it from the checkpoint files it names), the
+    folder ``out`` and the :class:`analysis.rollout.RolloutOptions`."""
 
-    policy: Any
-    spec: PolicySpec
+    spec: Any
     out: Path
-    options: dict[str, Any] = field(default_factory=dict)
+    options: Any
+
+    @property
+    def name(self) -> str:
+        return self.options.name or self.spec.name
 
 
 def check_lambda_batch(value: Any) -> int:
@@ -287,18 +247,23 @@ class LocalRollouts:
     """Rollouts in this process (its envs in ``pool`` if one is given), played when their
     result is asked for: the default, and what a cluster run must equal.
 
-    Hybrid rows that share their A2C and discriminator (a lambda sweep) are played
+    Each job's policy is built from its spec on ``device``, sharing loaded networks between
+    jobs that name the same checkpoints. Hybrid rows of the same networks and shared options (a
+    lambda sweep: equal :attr:`models.policy.HybridSpec.batch_key`) are played
     ``lambda_batch`` at a time: asked for one, this plays it with the next ones submitted
     (:func:`analysis.rollout.rollout_rows`, one forward pass of each network per step for all
     of them) and keeps the others' files for when they are asked for. The files are the same.
     """
 
-    def __init__(self, pool=None, *, keep_finished_on_interrupt: bool = False, lambda_batch=1):
+    def __init__(
+        self, pool=None, *, device=None, keep_finished_on_interrupt: bool = False, lambda_batch=1
+    ):
         self.lambda_batch = check_lambda_batch(lambda_batch)
-        self.pool = pool
+        self.pool, self.device = pool, device
         self.keep_finished_on_interrupt = keep_finished_on_interrupt
+        self._networks: dict = {}  # the build cache: checkpoint -> its loaded network
         self._waiting: list[RolloutJob] = []  # submitted, not yet played, in order
-        self._played: dict[int, list[Path]] = {}  # id(job) -> its files, played ahead
+        self._played: dict[RolloutJob, list[Path]] = {}  # its files, played ahead
         self.completed = 0  # rollouts played so far (for an ETA)
 
     def submit(self, job: RolloutJob) -> RolloutJob:
@@ -307,105 +272,101 @@ class LocalRollouts:
 
     def result(self, job: RolloutJob) -> list[Path]:
         from analysis.rollout import RolloutRow, rollout_rows
+        from models.policy import build
 
-        if id(job) in self._played:
-            return self._played.pop(id(job))
-        batch = [job] + [j for j in self._waiting if j is not job and _batches_with(job, j)]
+        if job in self._played:
+            return self._played.pop(job)
+        batch = [job] + [j for j in self._waiting if j != job and _batches_with(job, j)]
         batch = batch[: self.lambda_batch]
-        config = job.options.get("config") or getattr(job.policy, "env_config", None)
+        policies = [build(j.spec, self.device, self._networks) for j in batch]
+        opts = job.options
         rows = [
             RolloutRow(
-                j.policy,
+                policy,
                 j.out,
-                j.options.get("name") or j.policy.name,
-                j.options["episodes"],
-                j.options.get("first_episode") or 0,
-                j.options.get("first_episode") is not None,
+                j.name,
+                j.options.episodes,
+                j.options.first_episode or 0,
+                j.options.first_episode is not None,
             )
-            for j in batch
+            for j, policy in zip(batch, policies, strict=True)
         ]
-        common = {k: v for k, v in job.options.items() if k in _SHARED_OPTIONS}
         files = rollout_rows(
             rows,
-            config=config or _default_config(),
+            num_envs=opts.num_envs,
+            seed=opts.seed,
+            config=opts.config or _played_in(policies[0]),
+            store_frames=opts.store_frames,
+            overwrite=opts.overwrite,
+            progress=opts.progress,
             workers=self.pool,
             keep_finished_on_interrupt=self.keep_finished_on_interrupt,
-            **common,
         )
-        played = {id(j) for j in batch}
-        # by identity: a job asked for without submit (invaders rollout) was never waiting
-        self._waiting = [w for w in self._waiting if id(w) not in played]
+        self._waiting = [w for w in self._waiting if w not in batch]
         for j, paths in zip(batch, files, strict=True):
-            if j is not job:
-                self._played[id(j)] = paths
+            if j != job:
+                self._played[j] = paths
         self.completed += len(batch)
         return files[0]
+
+    def played_ahead(self, job: RolloutJob) -> bool:
+        """Whether ``job`` was played with an earlier one and waits to be asked for."""
+        return job in self._played
 
     def close(self) -> None:
         pass
 
 
-#: the options of a rollout that the rows played together share
-_SHARED_OPTIONS = ("num_envs", "seed", "store_frames", "overwrite", "progress")
-
-
-def _default_config():
+def _played_in(policy):
+    """The environment a policy plays in: the one it was trained in (a scripted player's: the
+    default one, thesis B.1)."""
     from collector.env import EnvConfig
 
-    return EnvConfig()
+    return getattr(policy, "env_config", None) or EnvConfig()
 
 
 def _batches_with(a: RolloutJob, b: RolloutJob) -> bool:
     """Whether two rollouts can play together with one forward pass of each network: hybrids
-    of the same A2C and discriminator objects, with the same shared options and env."""
-    from models.policy import HybridPolicy
-
-    pa, pb = a.policy, b.policy
-    if not (isinstance(pa, HybridPolicy) and isinstance(pb, HybridPolicy)):
-        return False
-    same_nets = pa.policy is pb.policy and pa.discriminator is pb.discriminator
-    same_options = all(a.options.get(k) == b.options.get(k) for k in (*_SHARED_OPTIONS, "config"))
-    return same_nets and pa.temperature == pb.temperature and same_options
+    of the same checkpoints and temperature, with the same shared options."""
+    key_a, key_b = getattr(a.spec, "batch_key", None), getattr(b.spec, "batch_key", None)
+    return key_a is not None and key_a == key_b and a.options.shared() == b.options.shared()
 
 
-def _build_policy(spec: PolicySpec, blobs: list, folder: Path, device, config):
-    """On a worker: the policy of ``spec`` from checkpoint bytes, each checked by sha256 and
-    loaded with ``weights_only=True`` (through :func:`models.policy.load_policy`)."""
-    from analysis.rollout import ScriptedAgent
-    from models.policy import HybridPolicy, load_discriminator, load_policy
+def rollout_task(spec, options, device: str, threads: int, *blobs) -> list[tuple[str, bytes]]:
+    """The body of a rollout task on a worker: rebuild the policy of ``spec`` from ``blobs``
+    (one ``(name, bytes, sha256)`` per checkpoint of the spec, each written to a temporary file
+    and checked by :func:`models.policy.build` against the spec's sha256), play, return the
+    files."""
+    import dataclasses
 
-    if spec.kind == "scripted":
-        return ScriptedAgent(spec.scripted, spec.epsilon)
-    files = []
-    for i, (name, data, sha) in enumerate(blobs):
-        if _sha256(data) != sha:
-            raise InvadersError(f"the checkpoint {name} arrived damaged on a worker")
-        path = folder / f"ckpt{i}-{Path(name).name}"
-        path.write_bytes(data)
-        files.append(path)
-    if spec.kind == "agent":
-        return load_policy(files[0], device, config)
-    if spec.kind == "hybrid":
-        policy = load_policy(files[0], device, config)
-        disc = load_discriminator(files[1], device, config)
-        return HybridPolicy(policy, disc, spec.lam, spec.temperature)
-    raise InvadersError(f"unknown policy kind {spec.kind!r}")
-
-
-def rollout_task(
-    spec: PolicySpec, options: dict[str, Any], device: str, threads: int, *blobs
-) -> list[tuple[str, bytes]]:
-    """The body of a rollout task on a worker: rebuild the policy from ``blobs`` (one
-    ``(name, bytes, sha256)`` per checkpoint of ``spec``), play, return the files."""
     import torch
 
     from analysis.rollout import rollout
+    from models.policy import CheckpointRef, build
 
     setup_worker(threads)
     with tempfile.TemporaryDirectory(prefix="invaders-rollout-") as tmp:
-        policy = _build_policy(spec, blobs, Path(tmp), torch.device(device), options.get("config"))
-        paths = rollout(policy, Path(tmp) / "out", progress=False, **options)
+        local: dict[str, CheckpointRef] = {}
+        for i, (ref, (name, data, sha)) in enumerate(zip(spec.checkpoints, blobs, strict=True)):
+            if _sha256(data) != sha or sha != ref.sha256:
+                raise InvadersError(f"the checkpoint {name} arrived damaged on a worker")
+            path = Path(tmp) / f"ckpt{i}-{Path(name).name}"
+            path.write_bytes(data)
+            local[ref.path] = CheckpointRef(str(path), sha)
+        moved = {
+            f.name: local[value.path]
+            for f in dataclasses.fields(spec)
+            if isinstance(value := getattr(spec, f.name), CheckpointRef)
+        }
+        policy = build(dataclasses.replace(spec, **moved), torch.device(device))
+        paths = rollout(policy, Path(tmp) / "out", **{**_keywords(options), "progress": False})
         return read_files(Path(tmp) / "out", [p.name for p in paths])
+
+
+def _keywords(options) -> dict[str, Any]:
+    import dataclasses
+
+    return {f.name: getattr(options, f.name) for f in dataclasses.fields(options)}
 
 
 class RayRollouts:
@@ -445,21 +406,22 @@ class RayRollouts:
         """Start ``job``'s rollout: one task, or with ``episodes_per_task`` one task per chunk
         of that many episodes (episodes ``k..``, each chunk in its own files, the same
         episodes as one task plays). Returns the handle for :meth:`result`."""
+        import dataclasses
+
         from analysis.rollout import safe_name
 
-        prefix = safe_name(job.options.get("name") or job.policy.name)
-        if not job.options.get("overwrite") and any(job.out.glob(f"{prefix}-*env*.h5")):
+        prefix = safe_name(job.name)
+        if not job.options.overwrite and any(job.out.glob(f"{prefix}-*env*.h5")):
             raise InvadersError(
                 f"{job.out} already holds recordings of {prefix} (pass --overwrite to replace them)"
             )
-        options = {k: v for k, v in job.options.items() if k not in ("overwrite", "progress")}
-        blobs = [self._blob(p) for p in job.spec.checkpoints]
+        # the worker writes into a fresh folder; the name is fixed here, where the files are
+        options = dataclasses.replace(job.options, name=job.name, overwrite=False, progress=False)
+        blobs = [self._blob(ref.path) for ref in job.spec.checkpoints]
         threads = max(1, int(self.cpus))
         refs = []
-        for first, episodes in _chunks(options["episodes"], self.episodes_per_task):
-            chunk = {**options, "episodes": episodes}
-            if first is not None:
-                chunk["first_episode"] = first
+        for first, episodes in _chunks(options.episodes, self.episodes_per_task):
+            chunk = dataclasses.replace(options, episodes=episodes, first_episode=first)
             # the checkpoints as top-level arguments: Ray resolves only those object refs
             ref = self._task.remote(job.spec, chunk, self.device, threads, *blobs)
             self._pending[ref] = (job, first)
@@ -470,11 +432,10 @@ class RayRollouts:
         from analysis.rollout import rollout_file, safe_name
 
         job, first = self._pending.pop(ref)
-        prefix = safe_name(job.options.get("name") or "agent")
-        envs = job.options.get("num_envs", 8)
-        allowed = {rollout_file(Path(), prefix, i, first).name for i in range(envs)}
+        prefix = safe_name(job.name)
+        allowed = {rollout_file(Path(), prefix, i, first).name for i in range(job.options.num_envs)}
         self._done[ref] = write_files(
-            job.out, files, allowed=allowed, overwrite=bool(job.options.get("overwrite"))
+            job.out, files, allowed=allowed, overwrite=job.options.overwrite
         )
 
     def result(self, handle: tuple) -> list[Path]:

@@ -26,50 +26,56 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import sys
 import tempfile
 import time
 import zlib
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from analysis import statistics as st
-from analysis.cluster import LocalRollouts, PolicySpec, RolloutJob, check_lambda_batch
+from analysis.cluster import LocalRollouts, RolloutJob, check_lambda_batch
 from analysis.judgements import JudgementReport, read_judgements
-from analysis.rollout import rollout_episode_order, safe_name
+from analysis.plan import (
+    ALLOW_OTHER_ENV,
+    DEFAULT_LAMBDA_BATCH,
+    MANIFEST_VERSION,
+    UNIFORM,
+    EvaluationPlan,
+    check_lambdas,
+    parse_lambdas,
+)
+from analysis.rollout import RolloutOptions, rollout_episode_order, safe_name
 from analysis.table import Row, write_plots, write_table
 from collector.env import EnvConfig
 from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
-from collector.outputs import writable_folder
+from collector.outputs import writable_folder, write_json
 from collector.recording import Recording
 from models.common import file_sha256, format_duration
 from models.data import RecordingDataset, Split
 from models.networks import Discriminator, discriminator_reward
 from models.policy import (
+    AgentSpec,
+    CheckpointRef,
     HybridPolicy,
+    HybridSpec,
     Policy,
-    hybrid_name,
+    UniformSpec,
+    build,
+    hybrid_log_likelihood,
     hybrid_reward,
     load_discriminator,
-    load_policy,
     require_env,
 )
 
-#: the override of :func:`models.policy.require_env` (the table records what it allowed)
-ALLOW_OTHER_ENV = "--allow-other-env"
+__all__ = ["ALLOW_OTHER_ENV", "EvaluationPlan", "check_lambdas", "evaluate", "parse_lambdas"]
 
 MANIFEST = "evaluate.json"
-#: hybrid rows played together (each with its own ``--envs`` emulators); the results are the same
-DEFAULT_LAMBDA_BATCH = 8
-#: 3: each rollout episode has its own action stream (older rollouts are other episodes)
-MANIFEST_VERSION = 3
-DEFAULT_BOOTSTRAP = 1000
 
 
 def summaries(paths: list[Path], *, rollout: bool = False) -> list[st.EpisodeSummary]:
@@ -158,125 +164,7 @@ def make_row(
     )
 
 
-def parse_lambdas(text: str) -> list[float]:
-    """``start:stop:count`` (inclusive, like the thesis's 0:2:51) or a comma-separated list of
-    distinct finite lambdas >= 0 (two that name the same row, to 3 decimals, are refused)."""
-    try:
-        if ":" in text:
-            start, stop, count = text.split(":")
-            n = int(count)
-            if n < 1:
-                raise InvadersError(
-                    f"--lambdas {text}: the count must be at least 1, not {n}"
-                ) from None
-            values = [float(x) for x in np.linspace(float(start), float(stop), n)]
-        else:
-            values = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise InvadersError(f"--lambdas must be START:STOP:COUNT or a list, not {text!r}") from None
-    return check_lambdas(values, f"--lambdas {text}")
-
-
-def check_lambdas(values: list[float], what: str = "the lambdas") -> list[float]:
-    """Refuse a lambda that is not a finite number >= 0, and two that name the same row."""
-    for lam in values:
-        if not math.isfinite(lam) or lam < 0:
-            raise InvadersError(f"{what}: each lambda must be a finite number >= 0")
-    names = [hybrid_name(lam) for lam in values]
-    repeated = next((n for i, n in enumerate(names) if n in names[:i]), None)
-    if repeated is not None:
-        raise InvadersError(f"{what} gives the row {repeated} twice; list each lambda once")
-    return values
-
-
 # -- the plan -----------------------------------------------------------------------------------
-def _absolute(paths) -> list[str]:  # so that --resume works from any folder
-    return [str(Path(x).resolve()) for x in paths]
-
-
-def _checkpoint_file(run: str) -> Path:
-    p = Path(run)
-    return p / "checkpoint.pt" if p.is_dir() else p
-
-
-@dataclass(frozen=True)
-class EvaluationPlan:
-    """What an evaluation does: its arguments, checked, with absolute paths. The manifest's
-    ``args`` are :meth:`args`, so ``--resume`` rebuilds the same plan from them."""
-
-    data: list[str]
-    agents: list[str] = field(default_factory=list)
-    compare: list[str] = field(default_factory=list)
-    hybrid: list[str] | None = None
-    lambdas: list[float] = field(default_factory=list)
-    discriminator: str | None = None
-    episodes: int = 10
-    num_envs: int = 8
-    seed: int = 0
-    players: list[str] | None = None
-    sources: list[str] | None = None
-    bootstrap: int = DEFAULT_BOOTSTRAP
-    judgements: list[str] = field(default_factory=list)
-    allow_other_env: bool = False  # compare agents trained in another env (table.md says so)
-    hybrid_temperature: float = 1.0  # NOT from the thesis: see models.policy.hybrid_reward
-
-    @classmethod
-    def make(
-        cls,
-        data: list[str],
-        *,
-        agents: list[str] = (),
-        compare: list[str] = (),
-        hybrid: tuple[str, str] | list[str] | None = None,
-        lambdas: list[float] = (),
-        discriminator: str | None = None,
-        episodes: int = 10,
-        num_envs: int = 8,
-        seed: int = 0,
-        players: list[str] | None = None,
-        sources: list[str] | None = None,
-        bootstrap: int = DEFAULT_BOOTSTRAP,
-        judgements: list[str] = (),
-        allow_other_env: bool = False,
-        hybrid_temperature: float = 1.0,
-    ) -> EvaluationPlan:
-        """The plan of these arguments (``evaluate``'s), checked; paths made absolute."""
-        plan = cls(
-            data=_absolute(data),
-            agents=_absolute(agents),
-            compare=_absolute(compare),
-            hybrid=_absolute(hybrid) if hybrid else None,
-            lambdas=[float(x) for x in lambdas],
-            discriminator=_absolute([discriminator])[0] if discriminator else None,
-            episodes=int(episodes),
-            num_envs=int(num_envs),
-            seed=int(seed),
-            players=list(players) if players else None,
-            sources=list(sources) if sources else None,
-            bootstrap=int(bootstrap),
-            judgements=_absolute(judgements),
-            allow_other_env=bool(allow_other_env),
-            hybrid_temperature=float(hybrid_temperature),
-        )
-        t = plan.hybrid_temperature
-        if not (math.isfinite(t) and t > 0):
-            raise InvadersError(f"--hybrid-temperature must be a positive number, not {t:g}")
-        if plan.bootstrap != 0 and plan.bootstrap < 100:
-            raise InvadersError(
-                f"--bootstrap must be 0 (no intervals or tests) or at least 100, not "
-                f"{plan.bootstrap}"
-            )
-        check_lambdas(plan.lambdas)
-        return plan
-
-    def args(self) -> dict:
-        return asdict(self)
-
-    @property
-    def candidate_rows(self) -> int:
-        return len(self.agents) + len(self.compare) + len(self.lambdas)
-
-
 @dataclass
 class Inputs:
     """Everything an evaluation reads, loaded (and hashed) before anything is written."""
@@ -285,8 +173,11 @@ class Inputs:
     config: EnvConfig
     human: list[st.EpisodeSummary]
     reference_source: str  # the human data's source(s): the reference row's name
+    agent_specs: list[AgentSpec | UniformSpec]  # one per --agent, in order
     agent_policies: list[Policy]
-    hybrid_policy: HybridPolicy | None
+    hybrid_specs: list[HybridSpec]  # one per lambda
+    hybrid_policy: HybridPolicy | None  # the sweep's networks (at the first lambda)
+    networks: dict  # models.policy.build's cache: every checkpoint loaded once
     others: list[RecordingDataset]
     disc_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None  # -ln(1 - D) per step
     hashes: dict[str, str]  # sha256 by absolute path, for the manifest
@@ -304,17 +195,21 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
         plan.data, val_fraction=0.0, players=plan.players, sources=plan.sources, progress=True
     )
     config = human_data.env_config
+    networks: dict = {}
     disc = None
     if plan.hybrid or plan.discriminator:
         disc = load_discriminator(plan.discriminator or plan.hybrid[1], device, config)
-    agent_policies = [load_policy(agent, device, config) for agent in plan.agents]
-    hybrid_policy = (
-        HybridPolicy(
-            load_policy(plan.hybrid[0], device, config), disc, 0.0, plan.hybrid_temperature
-        )
-        if plan.hybrid
-        else None
-    )
+    agent_specs = [
+        UniformSpec(config) if agent == UNIFORM else AgentSpec(CheckpointRef.of(agent))
+        for agent in plan.agents
+    ]
+    agent_policies = [build(spec, device, networks) for spec in agent_specs]
+    hybrid_specs, hybrid_policy = [], None
+    if plan.hybrid:
+        policy_ref, disc_ref = (CheckpointRef.of(run) for run in plan.hybrid)
+        t = plan.hybrid_temperature
+        hybrid_specs = [HybridSpec(policy_ref, disc_ref, lam, t) for lam in plan.lambdas]
+        hybrid_policy = build(hybrid_specs[0], device, networks)
     # Each agent plays in the env it was trained in; another than the human data's is refused
     # unless the plan allows it, and then the table says so.
     env_notes = []
@@ -333,9 +228,10 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
                 f"{path} was recorded with another environment config than the human data"
             )
     judgements = read_judgements(plan.judgements) if plan.judgements else None
-    runs = [*plan.agents, *(plan.hybrid or ())]
-    runs += [plan.discriminator] if plan.discriminator else []
-    hashes = {str(_checkpoint_file(r).resolve()): file_sha256(_checkpoint_file(r)) for r in runs}
+    refs = [ref for spec in [*agent_specs, *hybrid_specs[:1]] for ref in spec.checkpoints]
+    if plan.discriminator:
+        refs.append(CheckpointRef.of(plan.discriminator))
+    hashes = {ref.path: ref.sha256 for ref in refs}
     hashes.update({str(Path(f["path"]).resolve()): f["sha256"] for f in human_data.files})
     hashes.update({p: file_sha256(Path(p)) for p in plan.judgements})
     human_files = [Path(f["path"]) for f in human_data.files]
@@ -344,8 +240,11 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
         config=config,
         human=summaries(human_files),
         reference_source=_sources(human_data),
+        agent_specs=agent_specs,
         agent_policies=agent_policies,
+        hybrid_specs=hybrid_specs,
         hybrid_policy=hybrid_policy,
+        networks=networks,
         others=others,
         disc_fn=disc_reward_fn(disc, device) if disc is not None else None,
         hashes=hashes,
@@ -384,7 +283,7 @@ def open_results(out: Path, plan: EvaluationPlan, inputs: Inputs, *, resume: boo
     if not resume:
         writable_folder(out)
         manifest = {"version": MANIFEST_VERSION, "args": plan.args(), "inputs": inputs.hashes}
-        (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+        write_json(out / MANIFEST, manifest)
         return
     before = load_manifest(out)
     if before["args"] != plan.args():
@@ -441,53 +340,44 @@ class RowRunner:
         pool: EnvWorkers | None,
         executor=None,
         lambda_batch: int = DEFAULT_LAMBDA_BATCH,
+        device: torch.device | None = None,
     ):
         self.plan, self.inputs, self.out = plan, inputs, out
         self.resume, self.overwrite, self.pool = resume, overwrite, pool
         # Who plays the rollouts: here (when a row needs them, the hybrid rows lambda_batch at
         # a time), or an executor such as analysis.cluster.RayRollouts (all at once, from
         # submit_all).
-        self.rollouts = executor or LocalRollouts(pool, lambda_batch=lambda_batch)
+        self.rollouts = executor or LocalRollouts(pool, device=device, lambda_batch=lambda_batch)
         self.jobs: dict[str, object] = {}  # row name -> its rollout's handle
         self.numbered = 0  # candidate rows finished so far
-        self.submitted = 0  # rows whose rollouts are played in this process
-        self.played = 0  # of those, rows played so far, for the ETA
+        self.played = 0  # rows whose rollouts were played in this process so far
+        self.play_seconds = 0.0  # time spent waiting for them, for the ETA
         self.t0 = time.perf_counter()
 
     def submit_all(self) -> None:
-        """Hand every row's rollout that is not already complete to the rollout runner."""
+        """Hand every row's rollout that is not already complete to the rollout runner; the
+        rows complete on disk are read back."""
         plan, inputs = self.plan, self.inputs
-        rows = [
-            (policy, PolicySpec.agent(agent), Path(agent).name)
-            for agent, policy in zip(plan.agents, inputs.agent_policies, strict=True)
-        ]
-        if inputs.hybrid_policy is not None:
-            a2c, disc = inputs.hybrid_policy.policy, inputs.hybrid_policy.discriminator
-            t = plan.hybrid_temperature
-            rows += [
-                (
-                    HybridPolicy(a2c, disc, lam, t),
-                    PolicySpec.hybrid(*plan.hybrid, lam, temperature=t),
-                    hybrid_name(lam, t),
-                )
-                for lam in plan.lambdas
-            ]
-        for policy, spec, name in rows:
+        specs = [*inputs.agent_specs, *inputs.hybrid_specs]
+        for spec in specs:
+            name = spec.name
             folder = self.out / "rollouts" / safe_name(name)
             if self.resume and _complete_rollouts(folder, plan.episodes, plan.seed) is not None:
                 continue
             if self.resume or self.overwrite:
-                _clear_row(folder, safe_name(name))
-            options = dict(episodes=plan.episodes, num_envs=plan.num_envs, seed=plan.seed)
-            # a resumed row's partial files go
+                _clear_row(folder, safe_name(name))  # a resumed row's partial files go
             # each agent plays in the env it was trained in (load_inputs checked it)
-            options.update(config=policy.env_config, name=name, progress=True)
-            options.update(overwrite=self.overwrite or self.resume)
-            job = RolloutJob(policy, spec, folder, options)
-            self.jobs[name] = self.rollouts.submit(job)
-            self.submitted += 1
+            options = RolloutOptions(
+                episodes=plan.episodes,
+                num_envs=plan.num_envs,
+                seed=plan.seed,
+                name=name,
+                overwrite=self.overwrite or self.resume,
+            )
+            self.jobs[name] = self.rollouts.submit(RolloutJob(spec, folder, options))
 
-    # Each kind of row.
+        # Each kind of row.
+
     def reference(self) -> Row:
         inputs = self.inputs
         rewards = per_episode(inputs.human_data.all, inputs.disc_fn) if inputs.disc_fn else None
@@ -496,8 +386,8 @@ class RowRunner:
         self._report(row, "reference")
         return row
 
-    def agent(self, policy: Policy, name: str) -> Row:
-        return self._candidate(policy, name, None)
+    def agent(self, spec, policy: Policy) -> Row:
+        return self._candidate(policy, spec.name, None)
 
     def existing(self, path: str, dataset: RecordingDataset) -> Row:
         """Recordings that exist already as a row: scripted players, saved rollouts, people."""
@@ -509,29 +399,31 @@ class RowRunner:
         return row
 
     def hybrid_sweep(self) -> list[Row]:
-        hybrid = self.inputs.hybrid_policy
+        first = self.inputs.hybrid_policy
         # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
         # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
-        parts = per_episode(self.inputs.human_data.all, _pi_and_r(hybrid))
+        parts = per_episode(self.inputs.human_data.all, _pi_and_r(first))
         rows = []
-        for lam in self.plan.lambdas:
-            hybrid.lam = lam  # the sweep reuses one A2C and one discriminator
-            loglik = [_hybrid_loglik(x, lam) for x in parts]
-            name = hybrid_name(lam, hybrid.temperature)
-            rows.append(self._candidate(hybrid, name, lam, loglik))
+        for spec in self.inputs.hybrid_specs:
+            hybrid = build(spec, first.device, self.inputs.networks)  # the same two networks
+            loglik = [hybrid_log_likelihood(*_split_pi_r_a(x), spec.lam) for x in parts]
+            rows.append(self._candidate(hybrid, spec.name, spec.lam, loglik))
         return rows
 
     # What they share.
     def _candidate(self, policy: Policy, name: str, lam: float | None, loglik=None) -> Row:
-        plan, inputs = self.plan, self.inputs
+        inputs = self.inputs
         folder = self.out / "rollouts" / safe_name(name)
-        paths = _complete_rollouts(folder, plan.episodes, plan.seed) if self.resume else None
-        how = "read back"
-        if paths is None:
-            paths = self.rollouts.result(self.jobs.pop(name))  # submitted by submit_all
-            # here, a batch of hybrid rows is played at once: the runner counts them all
+        if name in self.jobs:  # submitted by submit_all: played here (or on the cluster)
+            started = time.perf_counter()
+            paths = self.rollouts.result(self.jobs.pop(name))
+            self.play_seconds += time.perf_counter() - started
+            # a batch of hybrid rows is played at once: the runner counts them all
             self.played = getattr(self.rollouts, "completed", self.played + 1)
             how = "played"
+        else:
+            paths = _complete_rollouts(folder, self.plan.episodes, self.plan.seed)
+            how = "read back"
         if loglik is None:
             loglik = per_episode(inputs.human_data.all, policy.log_likelihood)
         rewards = None
@@ -570,12 +462,14 @@ class RowRunner:
             print(f"reference {row.name}: {figures}", file=sys.stderr, flush=True)
             return
         total = self.plan.candidate_rows
-        to_play = self.submitted - self.played
-        eta = (
-            f" ETA {format_duration(elapsed / self.played * to_play)}"
-            if self.played and to_play
-            else ""
-        )
+        # the rows still to play (not those of a batch played ahead), at the rate rows were
+        # played so far (time spent playing only: loading, the reference row and rows read
+        # back are not in it)
+        ahead = getattr(self.rollouts, "played_ahead", lambda handle: False)
+        to_play = sum(1 for handle in self.jobs.values() if not ahead(handle))
+        eta = ""
+        if self.played and to_play > 0:
+            eta = f" ETA {format_duration(self.play_seconds / self.played * to_play)}"
         when = f"{format_duration(elapsed)} elapsed" if how == "played" else how
         print(
             f"row {row.row}/{total} {row.name}: {figures} ({when}){eta}",
@@ -585,7 +479,8 @@ class RowRunner:
 
 
 def _pi_and_r(hybrid: HybridPolicy):
-    """Per step: ``[pi(a_j|s), r(s, a_j), one-hot(a)]`` for the human's step, ``(B, 18)``."""
+    """Per step: ``pi(.|s)``, ``r(s, .)`` and the human's action, as one ``(B, 2A + 1)`` array
+    (split by :func:`_split_pi_r_a`)."""
 
     @torch.inference_mode()
     def fn(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -593,23 +488,28 @@ def _pi_and_r(hybrid: HybridPolicy):
         pi = hybrid.policy.probabilities_t(t).double().cpu().numpy()
         r = hybrid_reward(hybrid.discriminator.all_actions(t), hybrid.temperature)
         r = r.double().cpu().numpy()
-        onehot = np.eye(pi.shape[1])[actions]
-        return np.concatenate([pi, r, onehot], axis=1)
+        return np.concatenate([pi, r, actions.reshape(-1, 1).astype(np.float64)], axis=1)
 
     return fn
 
 
-def _hybrid_loglik(parts: np.ndarray, lam: float) -> np.ndarray:
-    """``ln pi_lambda(a|s)`` (eq. 5.1) from the output of :func:`_pi_and_r`."""
-    n = parts.shape[1] // 3
-    pi, r, onehot = parts[:, :n], parts[:, n : 2 * n], parts[:, 2 * n :]
-    w = lam * pi + r
-    return np.log((w * onehot).sum(axis=1) / w.sum(axis=1))
+def _split_pi_r_a(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n = (parts.shape[1] - 1) // 2
+    return parts[:, :n], parts[:, n : 2 * n], parts[:, 2 * n].astype(np.int64)
 
 
 # -- the whole evaluation -----------------------------------------------------------------------
-def evaluate(
-    data: list[str],
+def evaluate(data: list[str], out: str | Path, **keywords) -> list[Row]:
+    """:func:`run_evaluation` of the plan of ``data`` and the :class:`EvaluationPlan` fields in
+    ``keywords`` (``agents``, ``compare``, ``hybrid``, ``lambdas``, ...); the other keywords
+    are :func:`run_evaluation`'s."""
+    how = ("device", "overwrite", "resume", "workers", "executor", "lambda_batch")
+    runtime = {k: keywords.pop(k) for k in how if k in keywords}
+    return run_evaluation(EvaluationPlan.make(data=data, **keywords), out, **runtime)
+
+
+def run_evaluation(
+    plan: EvaluationPlan,
     out: str | Path,
     *,
     device: torch.device | None = None,
@@ -618,25 +518,21 @@ def evaluate(
     workers: int = 1,
     executor=None,
     lambda_batch: int = DEFAULT_LAMBDA_BATCH,
-    **arguments,
 ) -> list[Row]:
     """Write ``table.csv``, ``table.md``, ``plots/*.png`` and ``rollouts/`` under ``out``.
 
-    ``arguments`` are the fields of :class:`EvaluationPlan` (``agents``, ``compare``,
-    ``hybrid``, ``lambdas``, ``discriminator``, ``episodes``, ``num_envs``, ``seed``,
-    ``players``, ``sources``, ``bootstrap``, ``judgements``, ``allow_other_env``). With
-    ``resume`` they must be those in ``out/evaluate.json`` (see :func:`load_manifest`); rows
-    whose rollouts are complete are read back. ``workers`` > 1 steps the rollouts' envs in that
-    many processes, and ``lambda_batch`` hybrid rows play together, one forward pass of the
-    A2C and one of the discriminator per step for all of them (the results are the same either
-    way). ``executor`` (e.g.
-    :class:`analysis.cluster.RayRollouts`) plays the rows' rollouts elsewhere, all submitted
-    before the first is needed; the table is the same.
+    With ``resume``, ``plan`` must be the one in ``out/evaluate.json`` (see
+    :func:`load_manifest`); rows whose rollouts are complete are read back. ``workers`` > 1
+    steps the rollouts' envs in that many processes, and ``lambda_batch`` hybrid rows play
+    together, one forward pass of the policy and one of the discriminator per step for all of
+    them. ``executor`` (e.g. :class:`analysis.cluster.RayRollouts`) plays the rows' rollouts
+    elsewhere, all submitted before the first is needed. The table is the same either way.
+    An evaluation refused before its first rollout (a cluster that cannot be reached) leaves
+    nothing behind.
     """
     device = device or torch.device("cpu")
     out = Path(out)
     check_lambda_batch(lambda_batch)
-    plan = EvaluationPlan.make(data, **arguments)
     if resume:
         load_manifest(out)  # a clear error if there is nothing to resume
     elif out.exists() and any(out.iterdir()) and not overwrite:
@@ -645,6 +541,7 @@ def evaluate(
             "replace them"
         )
     inputs = load_inputs(plan, device)
+    created = not out.exists()
     open_results(out, plan, inputs, resume=resume)
     # One pool of env workers for every row; nullcontext() steps the envs in this process.
     with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
@@ -657,12 +554,20 @@ def evaluate(
             pool=pool,
             executor=executor,
             lambda_batch=lambda_batch,
+            device=device,
         )
-        runner.submit_all()
+        try:
+            runner.submit_all()
+        except BaseException:
+            if not resume:  # nothing was played: the refused evaluation leaves nothing
+                (out / MANIFEST).unlink(missing_ok=True)
+                if created and out.is_dir() and not any(out.iterdir()):
+                    out.rmdir()
+            raise
         rows = [runner.reference()]
         rows += [
-            runner.agent(policy, Path(agent).name)
-            for agent, policy in zip(plan.agents, inputs.agent_policies, strict=True)
+            runner.agent(spec, policy)
+            for spec, policy in zip(inputs.agent_specs, inputs.agent_policies, strict=True)
         ]
         rows += [
             runner.existing(path, other)

@@ -37,7 +37,7 @@ from collector.errors import InvadersError
 from collector.schema import make_header
 from collector.scripted import make_policy
 from models.common import Progress
-from models.policy import Policy, batched_probabilities, sample_actions
+from models.policy import BUILDERS, Policy, batched_probabilities, sample_actions
 
 
 class RolloutInterrupted(KeyboardInterrupt):
@@ -65,6 +65,62 @@ class ScriptedAgent:
 
     def act(self, env_index: int, ram: np.ndarray, lives: int, rng: np.random.Generator) -> int:
         return self._players[env_index].act(ram, lives, rng)
+
+
+@dataclass(frozen=True)
+class ScriptedSpec:
+    """A scripted player (``move_to_shield``, ``shield_shoot`` or ``random``) with its epsilon,
+    as a policy spec (:func:`models.policy.build`)."""
+
+    policy: str
+    epsilon: float = 0.0
+    checkpoints = ()
+
+    def __post_init__(self) -> None:
+        make_policy(self.policy, self.epsilon)  # an unknown name or epsilon fails here, clearly
+
+    @property
+    def name(self) -> str:
+        return f"scripted_{self.policy}"
+
+
+BUILDERS[ScriptedSpec] = lambda spec, device, cache: ScriptedAgent(spec.policy, spec.epsilon)
+
+
+@dataclass(frozen=True)
+class RolloutOptions:
+    """How a rollout is played and saved (the keyword arguments of :func:`rollout`), checked
+    once here for every way of playing it (this process, env workers, Ray tasks).
+
+    ``config``: the environment (None: the one the policy was trained in; a scripted player's
+    is the default one, thesis B.1). ``name``: of the source and files (None: the policy's).
+    ``first_episode``: play the chunk of episodes ``first_episode ..`` of the rollout."""
+
+    episodes: int
+    num_envs: int = 8
+    seed: int = 0
+    config: EnvConfig | None = None
+    name: str | None = None
+    store_frames: bool = False
+    overwrite: bool = False
+    progress: bool = True
+    first_episode: int | None = None
+    #: the options hybrid rows played together must share
+    SHARED = ("num_envs", "seed", "config", "store_frames", "overwrite", "progress")
+
+    def __post_init__(self) -> None:
+        checks = [("--episodes", self.episodes, 1), ("--envs", self.num_envs, 1)]
+        checks += [("--seed", self.seed, 0)]
+        if self.first_episode is not None:
+            checks.append(("the first episode", self.first_episode, 0))
+        for flag, value, low in checks:
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise InvadersError(
+                    f"{flag} must be a whole number of at least {low}, not {value!r}"
+                )
+
+    def shared(self) -> tuple:
+        return tuple(getattr(self, k) for k in self.SHARED)
 
 
 def safe_name(name: str) -> str:

@@ -296,7 +296,7 @@ def run_local(sweep: SweepDir, points: list[GridPoint], parallel: int, report) -
                 point = todo.pop(0)
                 log = open(sweep.log_path(point), "a")  # noqa: SIM115 - closed when it ends
                 argv = sweep.argv(point, sweep.run_dir(point))
-                cmd = [sys.executable, "-m", "collector.cli", *argv]
+                cmd = [sys.executable, "-m", "invaders", *argv]
                 log.write(f"$ invaders {' '.join(cmd[3:])}\n")
                 log.flush()
                 proc = subprocess.Popen(
@@ -335,7 +335,7 @@ def train_task(argv: list[str], files: list, cwd: str, threads: int) -> tuple[in
         write_files(run_dir, files)
         argv = [str(run_dir) if a == "{RUN_DIR}" else a for a in argv]
         proc = subprocess.run(
-            [sys.executable, "-m", "collector.cli", *argv],
+            [sys.executable, "-m", "invaders", *argv],
             cwd=cwd if os.path.isdir(cwd) else tmp,
             env=_child_env(threads),
             capture_output=True,

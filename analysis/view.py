@@ -30,23 +30,24 @@ import rerun.blueprint as rrb
 import torch
 
 from analysis.rollout import rollout
-from collector.env import ACTION_NAMES
+from collector.env import ACTION_NAMES, FRAME_RATE
 from collector.errors import InvadersError
 from collector.outputs import check_complete, check_target, writable_folder
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
 from models.networks import discriminator_reward
 from models.policy import (
+    CheckpointRef,
     HybridPolicy,
+    HybridSpec,
     Policy,
+    agent_spec,
+    build,
     load_discriminator,
-    load_hybrid,
-    load_policy,
     require_env,
 )
 
 APP_ID = "invaders-lab"
-FRAMES_PER_STEP = 4
 HUMAN_COLOUR = [66, 135, 245]
 AGENT_COLOUR = [245, 120, 66]
 LOGLIK_COLOUR = [90, 200, 90]
@@ -78,6 +79,7 @@ def blueprint(
     human_title: str = "Human",
     agent_title: str = "Agent",
     has_discriminator: bool = False,
+    steps_per_second: float = FRAME_RATE / 4,
 ):
     """Two game views side by side (the probabilities beside them), the plots beneath.
 
@@ -129,8 +131,10 @@ def blueprint(
             row_shares=[3, 2],
         ),
         # Opens on the agent-step timeline at the end, with every plot filled in; scrub back.
-        # 15 agent steps per second (4 frames each at 60 Hz) plays at the game's own speed.
-        rrb.TimePanel(timeline="agent_step", play_state="following", fps=15, state="collapsed"),
+        # steps_per_second (FRAME_RATE / frame_skip: 15) plays at the game's own speed.
+        rrb.TimePanel(
+            timeline="agent_step", play_state="following", fps=steps_per_second, state="collapsed"
+        ),
         collapse_panels=True,
     )
 
@@ -145,9 +149,8 @@ class Stream:
     def per_step(self) -> dict[str, np.ndarray]:
         ep = self.episode
         view = ep.agent_view()
-        ends = np.minimum(
-            np.arange(len(view.actions)) * FRAMES_PER_STEP + FRAMES_PER_STEP - 1, ep.length - 1
-        )
+        k = ep.recording.env_config.frame_skip  # emulator frames per agent step
+        ends = np.minimum(np.arange(len(view.actions)) * k + k - 1, ep.length - 1)
         return {
             "actions": view.actions,
             "score": np.cumsum(ep.rewards, dtype=np.int64)[ends],
@@ -187,6 +190,7 @@ def stream_view(
 ) -> int:
     """Log both episodes into the current rerun recording; returns the steps logged."""
     sides = [Stream("human", human), Stream("agent", agent)]
+    frame_skip = human.recording.env_config.frame_skip
     data = {s.name: s.per_step() for s in sides}
     frames = {s.name: EpisodeFrames(s.episode) for s in sides}
     agent_probs, _, agent_reward = _policy_series(policy, disc, agent)
@@ -210,7 +214,7 @@ def stream_view(
     try:
         for k in range(steps):
             rr.set_time("agent_step", sequence=k)
-            rr.set_time("game_time", duration=k * FRAMES_PER_STEP / 60.0)
+            rr.set_time("game_time", duration=k * frame_skip / FRAME_RATE)
             for name, d in data.items():
                 if k >= len(d["actions"]):
                     continue
@@ -500,9 +504,10 @@ def view(
     human = rec.episode(episode) if episode is not None else rec.episodes[0]
     policy: Policy | None = None
     if agent:
-        policy = load_policy(agent, device, rec.env_config)
+        policy = build(agent_spec(agent, rec.env_config), device)
     elif hybrid:
-        policy = load_hybrid(*hybrid, lam, device, rec.env_config)
+        policy_ref, disc_ref = (CheckpointRef.of(run) for run in hybrid)
+        policy = build(HybridSpec(policy_ref, disc_ref, lam), device)
     if policy is not None:
         require_env(f"the agent {agent or hybrid[0]}", policy.env_config, rec.env_config)
     disc = None
@@ -518,7 +523,12 @@ def view(
     with tempfile.TemporaryDirectory() as tmp:
         agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
         titles = episode_title("Human", human), episode_title("Agent", agent_ep)
-        bp = blueprint(policy is not None, *titles, has_discriminator=disc is not None)
+        bp = blueprint(
+            policy is not None,
+            *titles,
+            has_discriminator=disc is not None,
+            steps_per_second=FRAME_RATE / rec.env_config.frame_skip,
+        )
         rr.init(APP_ID, spawn=False)
         rrd = save or (str(Path(tmp) / "view.rrd") if screenshot else None)
         if save:  # rerun reports no write errors: check the target before, the file after

@@ -44,9 +44,9 @@ with h5py.File(sys.argv[1], "r") as f:
 
 
 def invaders() -> list[str]:
-    """The installed console script next to this Python, else ``python -m collector.cli``."""
+    """The installed console script next to this Python, else ``python -m invaders``."""
     script = Path(sys.executable).with_name("invaders")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "collector.cli"]
+    return [str(script)] if script.exists() else [sys.executable, "-m", "invaders"]
 
 
 def timed(argv: list[str]) -> float:

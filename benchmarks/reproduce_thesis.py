@@ -222,7 +222,7 @@ class Pipeline:
         env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
         env["OMP_NUM_THREADS"] = str(threads)
         start = time.monotonic()
-        child = subprocess.Popen([sys.executable, "-m", "collector.cli", *argv], env=env)
+        child = subprocess.Popen([sys.executable, "-m", "invaders", *argv], env=env)
         try:
             code = child.wait()
         except KeyboardInterrupt:  # the child got the Ctrl-C too: let it save and stop

@@ -1,20 +1,15 @@
-"""The ``invaders`` command line: one table of commands, :data:`COMMANDS`.
-
-Each command names the module and function that add its arguments; that module is imported
-only when the command runs (or its own ``--help`` is asked for). So ``invaders --help`` and the
-recording commands (play, replay, scripted, inspect, recover) never import torch, rerun or
-matplotlib, and the imports still flow one way: ``collector`` names the training and analysis
-commands here but never imports them at import time.
+"""The recording side's commands (play, judge, replay, scripted, cohort, inspect, recover,
+import, export): each one's ``add_*`` (its arguments) and ``cmd_*`` (what it does), listed in
+the application's command table, :data:`invaders.cli.COMMANDS`, which lives above the three
+packages so that ``collector`` names no command of ``models`` or ``analysis``.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import math
 import os
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -25,74 +20,6 @@ if TYPE_CHECKING:
     from collector.env import EnvConfig
 
 ACTION_ABBREV = ("NO", "FI", "RI", "LE", "RF", "LF")
-
-
-@dataclass(frozen=True)
-class Command:
-    """An ``invaders`` command: its name, its one-line help, and ``module:function``, the
-    function that adds its arguments to its parser and sets ``func`` (imported lazily)."""
-
-    name: str
-    help: str
-    adder: str
-
-    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
-        module, function = self.adder.split(":")
-        getattr(importlib.import_module(module), function)(parser)
-
-
-#: Every command, in the order ``invaders --help`` lists them. Add a command here.
-COMMANDS: tuple[Command, ...] = (
-    Command("play", "play in a window; every episode is recorded", "collector.cli:add_play"),
-    Command(
-        "judge",
-        "a blind human-or-agent test: judges watch clips and answer H or A",
-        "collector.cli:add_judge",
-    ),
-    Command("replay", "re-simulate a recording headless and verify it", "collector.cli:add_replay"),
-    Command(
-        "scripted", "record episodes of a scripted baseline player", "collector.cli:add_scripted"
-    ),
-    Command(
-        "cohort",
-        "record the synthetic 12-participant cohort (39 episodes)",
-        "collector.cli:add_cohort",
-    ),
-    Command(
-        "judgements",
-        "the report of a judging study: share judged human per source, accuracy and d' per judge",
-        "analysis.cli:add_judgements",
-    ),
-    Command("inspect", "list the episodes of recordings", "collector.cli:add_inspect"),
-    Command(
-        "recover", "finish the recording of an interrupted session", "collector.cli:add_recover"
-    ),
-    Command(
-        "import",
-        "import a public human dataset (Atari Grand Challenge, Atari-HEAD)",
-        "collector.cli:add_import",
-    ),
-    Command("export", "export recordings as a Minari dataset", "collector.cli:add_export"),
-    Command(
-        "train", "train an agent headless (a2c, bc, gail, discriminator)", "models.cli:add_train"
-    ),
-    Command(
-        "rollout",
-        "play a trained agent (or a hybrid) and record its episodes",
-        "analysis.cli:add_rollout",
-    ),
-    Command(
-        "evaluate",
-        "compare agents with human recordings (Table A.1, figures 5.5-5.10)",
-        "analysis.cli:add_evaluate",
-    ),
-    Command(
-        "view", "a human episode and an agent's side by side in rerun", "analysis.cli:add_view"
-    ),
-    Command(
-        "sweep", "train one run per point of a hyperparameter grid", "analysis.sweep:add_sweep"
-    ),
-)
 
 
 #: the environment flags (see :func:`add_env_options`): argparse dest -> EnvConfig field
@@ -651,66 +578,3 @@ def add_recover(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="the recording (x.h5) or its journal (x.h5.journal)")
     p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     p.set_defaults(func=cmd_recover)
-
-
-# -- the parser ----------------------------------------------------------------------------------
-def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
-    """The ``invaders`` parser. Given ``argv``, only the command it names gets its arguments
-    (and its module imported); without, every command does (for tests and docs)."""
-    parser = argparse.ArgumentParser(
-        prog="invaders",
-        description="Record people playing Atari Space Invaders, train agents that play like "
-        "them, and compare the two.",
-    )
-    parser.add_argument("--version", action=_Version)
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    chosen = None if argv is None else next((a for a in argv if not a.startswith("-")), "")
-    for command in COMMANDS:
-        p = sub.add_parser(command.name, help=command.help, description=command.help)
-        if chosen is None or chosen == command.name:
-            command.add_arguments(p)
-    return parser
-
-
-class _Version(argparse.Action):
-    """``--version``, looked up only when asked for (it reads the package metadata)."""
-
-    def __init__(self, option_strings, dest, **kwargs):
-        super().__init__(option_strings, dest, nargs=0, help="show the version and exit")
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        from collector.schema import invaders_version
-
-        parser.exit(message=f"invaders {invaders_version()}\n")
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(argv).parse_args(argv)
-    from collector.outputs import reason, silence_stdout, stdout_failed
-
-    try:
-        code = args.func(args)
-        sys.stdout.flush()
-        return code
-    except InvadersError as exc:
-        print(f"invaders: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("invaders: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # `invaders inspect ... | head`: the reader has what it wanted
-        silence_stdout()
-        return 0
-    except OSError as exc:  # the disk or stdout failed under a command: one sentence
-        if exc.filename is None and stdout_failed(exc):
-            silence_stdout()
-            print(f"invaders: error: cannot write standard output: {reason(exc)}", file=sys.stderr)
-        else:
-            where = f"{exc.filename}: " if exc.filename else ""
-            print(f"invaders: error: {where}{reason(exc)}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -109,3 +109,11 @@ def silence_stdout() -> None:
 def stdout_failed(exc: OSError) -> bool:
     """Whether ``exc`` is stdout failing (a closed pipe, a full disk, /dev/full)."""
     return isinstance(exc, BrokenPipeError) or exc.errno in (errno.ENOSPC, errno.EIO, errno.EPIPE)
+
+
+def write_json(path: Path, value: object) -> None:
+    """Write ``value`` as indented JSON (one trailing newline) to ``path`` atomically: every
+    JSON output (config.json, data.json, manifests, summaries) goes through here."""
+    import json
+
+    write_text(path, json.dumps(value, indent=2) + "\n")

@@ -22,7 +22,7 @@ from collector.env import EnvConfig, make_agent_vector_env
 from models.common import RunDir, load_state
 from models.configs import A2CConfig
 from models.loop import check_finite, fit
-from models.networks import ActorCritic
+from models.networks import ActorCritic, slot
 
 __all__ = ["A2C", "A2CConfig", "A2CLearner", "Batch", "EnvRunner", "nstep_returns", "train"]
 
@@ -184,6 +184,9 @@ class A2CLearner:
     def state_dict(self) -> dict[str, Any]:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict()}
 
+    def published(self) -> dict[str, dict]:
+        return {"policy": slot(self.model)}
+
     def load_state_dict(self, state: dict[str, Any], where: str = "the checkpoint") -> None:
         load_state(self.model, state["model"], where)
         self.optimizer.load_state_dict(state["optimizer"])
@@ -194,6 +197,7 @@ class A2C:
 
     kind = "a2c"
     unit = "steps"
+    optimizers = {"optimizer": "model"}  # noqa: RUF012 - read only
     figures = ("score", "loss")
     finished = False  # runs to --steps
 
@@ -225,6 +229,9 @@ class A2C:
 
     def state_dict(self) -> dict[str, Any]:
         return self.learner.state_dict()
+
+    def published(self) -> dict[str, dict]:
+        return self.learner.published()
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.learner.load_state_dict(state)

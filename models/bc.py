@@ -20,7 +20,7 @@ from models.common import RunDir, load_state
 from models.configs import BCConfig
 from models.data import RecordingDataset, Split
 from models.loop import check_finite, fit
-from models.networks import PolicyNet
+from models.networks import PolicyNet, slot
 
 __all__ = ["BC", "BCConfig", "evaluate", "train"]
 
@@ -69,6 +69,8 @@ class BC:
         # early stopping: the weights with the best validation log-likelihood so far
         self.best: dict[str, Any] = {"val_loglik": -float("inf"), "step": 0, "policy": None}
 
+    optimizers = {"optimizer": "policy"}  # noqa: RUF012 - read only
+
     def start(self, game_seed: int) -> None:
         pass  # BC plays no games
 
@@ -90,7 +92,7 @@ class BC:
             "val_loglik": "",
             "val_acc": "",
         }
-        if self.updates % cfg.val_every == 0 or self.updates == cfg.steps:
+        if self.updates % cfg.val_every == 0 or self.updates == cfg.updates:
             self.model.eval()
             val = evaluate(self.model, self.data.val, self.device, cfg.val_max_steps)
             self.model.train()
@@ -112,6 +114,9 @@ class BC:
             "best_val_loglik": self.best["val_loglik"],
             "best_step": self.best["step"],
         }
+
+    def published(self) -> dict[str, dict]:
+        return {"policy": slot(self.model, self.best["policy"])}  # the best validation weights
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         load_state(self.model, state["policy"], "the checkpoint")
@@ -140,7 +145,7 @@ def train(
         lambda rng: BC(cfg, data, device, rng),
         run,
         config=cfg,
-        total=cfg.steps,
+        total=cfg.updates,
         env_config=data.env_config,
         resume=resume,
         record=record,

@@ -12,9 +12,7 @@ config dataclass's types (:func:`check_config`) and the layout ``train`` writes
 from __future__ import annotations
 
 import dataclasses
-import math
 import re
-import types
 import typing
 import zipfile
 from pathlib import Path
@@ -25,23 +23,15 @@ import torch
 from collector.env import EnvConfig
 from collector.errors import InvadersError
 
-#: Payload keys that hold a module's state dict.
-STATE_DICT_KEYS = ("model", "policy", "best_policy", "discriminator", "value")
-#: (optimiser key, checkpoint kind) -> the state dict whose parameters it optimises.
-OPTIMIZER_OF = {
-    ("optimizer", "a2c"): "model",
-    ("optimizer", "gail"): "model",
-    ("optimizer", "bc"): "policy",
-    ("optimizer", "discriminator"): "discriminator",
-    ("disc_optimizer", "gail"): "discriminator",
-    ("value_opt", "trpo"): "value",
-}
+#: Payload keys that hold a module's state dict (at any depth).
+STATE_DICT_KEYS = ("model", "policy", "best_policy", "discriminator", "value", "state")
 COUNTER_KEYS = ("step", "update", "iteration", "best_step")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
 
 class Checkpoint(dict):
-    """A checkpoint's payload; a missing key is an :class:`InvadersError` naming the file."""
+    """A checkpoint's payload; a missing key is an :class:`InvadersError` naming the file (in a
+    section of it, such as ``trpo`` or ``slots``, too)."""
 
     def __init__(self, data: dict, path: Path):
         super().__init__(data)
@@ -52,9 +42,20 @@ class Checkpoint(dict):
             value = super().__getitem__(key)
         except KeyError:
             raise InvadersError(f"{self.path} is damaged: it has no {key!r}") from None
-        if isinstance(value, dict) and not isinstance(value, Checkpoint) and key == "trpo":
+        if _is_section(key, value) and not isinstance(value, Checkpoint):
             return Checkpoint(value, self.path)
         return value
+
+
+def _is_section(key: str, value: Any) -> bool:
+    """A nested part of the payload (``trpo``, ``slots``, a slot, ``early_stop``): a dict that
+    is neither a state dict nor an optimiser state."""
+    return (
+        isinstance(value, dict)
+        and key not in STATE_DICT_KEYS
+        and "param_groups" not in value
+        and not any(isinstance(v, torch.Tensor) for v in value.values())
+    )
 
 
 def check_zip(path: Path) -> None:
@@ -130,19 +131,58 @@ def _check_rng(rng: Any, path: Path) -> None:
         raise InvadersError(f"{path}: its random-number state is damaged")
 
 
-def check_checkpoint(data: dict, path: Path) -> Checkpoint:
-    """Check the payload's structure, types and values; returns it as a :class:`Checkpoint`."""
-    kind = data.get("kind")
-    parts = [(k, data) for k in data]
-    trpo = data.get("trpo")
-    if trpo is not None:
-        if not isinstance(trpo, dict):
-            raise InvadersError(f"{path}: 'trpo' is not a TRPO state")
-        parts += [(k, trpo) for k in trpo]
-    for key, owner in parts:
-        value = owner[key]
-        if key in STATE_DICT_KEYS and not (key == "best_policy" and value is None):
-            _check_state_dict(value, path, key)
+def _check_slots(slots: Any, path: Path) -> None:
+    """``slots``: role -> ``{"network": NAME, "state": STATE_DICT}``, each network one that may
+    fill that role (:data:`models.networks.SLOT_NETWORKS`)."""
+    from models.networks import SLOT_NETWORKS
+
+    if not isinstance(slots, dict) or not slots:
+        raise InvadersError(f"{path}: 'slots' does not list the networks it holds")
+    for role, entry in slots.items():
+        allowed = SLOT_NETWORKS.get(role)
+        if allowed is None:
+            raise InvadersError(f"{path}: its slot {role!r} is not one this version knows")
+        if not isinstance(entry, dict) or set(entry) != {"network", "state"}:
+            raise InvadersError(f"{path}: its {role} slot is damaged")
+        if entry["network"] not in allowed:
+            raise InvadersError(
+                f"{path}: its {role} slot holds a {entry['network']!r}, not one of "
+                f"{', '.join(allowed)}"
+            )
+        _check_state_dict(entry["state"], path, f"slots.{role}")
+
+
+def _walk(data: dict, prefix: str = "") -> list[tuple[str, str, Any]]:
+    """Every ``(dotted path, key, value)`` of the payload, sections included."""
+    out = []
+    for key, value in data.items():
+        out.append((prefix + key, key, value))
+        if _is_section(key, value) and prefix + key != "slots":  # slots: _check_slots
+            out += _walk(value, f"{prefix}{key}.")
+    return out
+
+
+def _lookup(data: dict, dotted: str) -> Any:
+    for part in dotted.split("."):
+        data = data.get(part) if isinstance(data, dict) else None
+    return data
+
+
+def check_checkpoint(
+    data: dict, path: Path, optimizers: dict[str, str] | None = None
+) -> Checkpoint:
+    """Check the payload's structure, types and values; returns it as a :class:`Checkpoint`.
+
+    ``optimizers``: the resuming algorithm's optimiser states by dotted path, each with the
+    state dict whose parameters it optimises (e.g. ``{"optimizer": "model"}``), so that an
+    optimiser of another network is refused before it is loaded."""
+    if "trpo" in data and not isinstance(data["trpo"], dict):
+        raise InvadersError(f"{path}: 'trpo' is not a TRPO state")
+    for dotted, key, value in _walk(data):
+        if dotted == "slots":
+            _check_slots(value, path)
+        elif key in STATE_DICT_KEYS and not (key == "best_policy" and value is None):
+            _check_state_dict(value, path, dotted)
         elif key in COUNTER_KEYS and (
             not isinstance(value, int) or isinstance(value, bool) or value < 0
         ):
@@ -161,109 +201,42 @@ def check_checkpoint(data: dict, path: Path) -> Checkpoint:
                 EnvConfig.from_json(value)
             except InvadersError as exc:
                 raise InvadersError(f"{path}: {exc}") from None
-    for (key, owner_kind), params_key in OPTIMIZER_OF.items():
-        owner = trpo if owner_kind == "trpo" else data
-        if owner is None or key not in owner or (owner_kind not in (kind, "trpo")):
-            continue
-        params = owner.get(params_key)
-        _check_optimizer(owner[key], params if isinstance(params, dict) else None, path, key)
+    for key, params_key in (optimizers or {}).items():
+        opt = _lookup(data, key)
+        if opt is not None:
+            params = _lookup(data, params_key)
+            _check_optimizer(opt, params if isinstance(params, dict) else None, path, key)
     return Checkpoint(data, path)
 
 
 # -- run folders ---------------------------------------------------------------------------------
-_AT_LEAST_ONE = re.compile(r"(^|_)(steps|iterations|envs|every|size|epochs)$|^(num|g|d|val_max)_")
-
-
-def check_config(config: Any, where: str | Path) -> Any:
-    """Check every field of a hyperparameter dataclass against its annotation and range.
-
-    Counts are integers (at least 1 for steps, sizes, ``*_every``), rates and coefficients
-    finite numbers, and ``env`` a valid :class:`EnvConfig`. Returns ``config``.
-    """
-    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-    _check_fields(type(config), values, where)
-    return config
-
-
-def _check_fields(config_cls: type, values: dict[str, Any], where: str | Path) -> None:
-    """:func:`check_config` on the values a ``config_cls`` would be built from."""
-    hints = typing.get_type_hints(config_cls)
-    for name, value in values.items():
-        _check_value(value, hints[name], f"{where}: {name}")
-        if isinstance(value, int) and not isinstance(value, bool):
-            low = 1 if _AT_LEAST_ONE.search(name) else 0
-            if value < low:
-                raise InvadersError(f"{where}: {name} must be at least {low}, not {value}")
-        if isinstance(value, float) and name.endswith("learning_rate") and value <= 0:
-            raise InvadersError(f"{where}: {name} must be positive, not {value}")
-        if name == "gamma" and isinstance(value, float) and not 0 <= value <= 1:
-            raise InvadersError(f"{where}: gamma must be between 0 and 1, not {value}")
-    env = values.get("env")
-    if isinstance(env, dict):
-        try:
-            EnvConfig(**env)
-        except TypeError as exc:
-            raise InvadersError(
-                f"{where}: env has a field this version does not know ({exc})"
-            ) from None
-
-
-def _check_value(value: Any, kind: Any, where: str) -> None:
-    origin = typing.get_origin(kind)
-    if origin in (typing.Union, types.UnionType):
-        for option in typing.get_args(kind):
-            try:
-                _check_value(value, option, where)
-                return
-            except InvadersError:
-                continue
-        raise InvadersError(f"{where} is {value!r}, not a {kind}")
-    if origin is typing.Literal:
-        if value not in typing.get_args(kind):
-            raise InvadersError(f"{where} is {value!r}, not one of {typing.get_args(kind)}")
-        return
-    if kind is type(None):
-        ok = value is None
-    elif kind is bool:
-        ok = isinstance(value, bool)
-    elif kind is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif kind is float:
-        ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-    elif kind is str:
-        ok = isinstance(value, str)
-    else:
-        ok = isinstance(value, origin or kind) if isinstance(origin or kind, type) else True
-    if not ok:
-        name = getattr(kind, "__name__", str(kind))
-        raise InvadersError(
-            f"{where} is {value!r}, not {'an' if name[0] in 'aeiou' else 'a'} {name}"
-        )
-
-
 def config_from_saved(config_cls: type, saved: Any, path: Path) -> Any:
-    """Build ``config_cls`` from a ``config.json``'s ``config`` object, checked."""
+    """Build ``config_cls`` from a saved object (a ``config.json``'s ``config``, a manifest's
+    arguments), each value checked against its field's declared type and range, exactly as its
+    flag is (:func:`models.configs.check_field`), but named by the file and the field.
+
+    A field saved under its former name (``formerly``) is read as the field; a field the file
+    lacks takes the value such files ran with (``absent``), else the default."""
+    from models.configs import check_field
+
     if not isinstance(saved, dict):
         raise InvadersError(f"{path}: 'config' is not a JSON object")
-    known = {f.name for f in dataclasses.fields(config_cls)}
-    unknown = sorted(set(saved) - known)
+    fields = dataclasses.fields(config_cls)
+    renamed = {f.metadata["formerly"]: f.name for f in fields if "formerly" in f.metadata}
+    saved = {renamed.get(k, k): v for k, v in saved.items()}
+    unknown = sorted(set(saved) - {f.name for f in fields})
     if unknown:
         raise InvadersError(f"{path} has settings this version does not know: {', '.join(unknown)}")
-    # A field the file lacks takes the value such runs had (``absent``), else the default.
-    before = {
-        f.name: f.metadata["absent"]
-        for f in dataclasses.fields(config_cls)
-        if "absent" in f.metadata and f.name not in saved
-    }
-    saved = {**before, **saved}
-    # Checked by field name before the dataclass (whose own checks name the CLI flags) is built.
-    defaults = {f.name: f.default for f in dataclasses.fields(config_cls)}
-    _check_fields(config_cls, {**defaults, **saved}, path)
+    before = {f.name: f.metadata["absent"] for f in fields if "absent" in f.metadata}
+    saved = {**{k: v for k, v in before.items() if k not in saved}, **saved}
+    hints = typing.get_type_hints(config_cls)
+    for f in fields:
+        if f.name in saved:
+            check_field(f, hints[f.name], saved[f.name], f"{path}: {f.name}")
     try:
-        config = config_cls(**saved)
+        return config_cls(**saved)
     except (TypeError, ValueError) as exc:
         raise InvadersError(f"{path} holds an invalid config ({exc})") from None
-    return check_config(config, path)
 
 
 def check_run_config(saved: Any, path: Path) -> dict:
@@ -290,3 +263,36 @@ def check_data_json(saved: Any, path: Path) -> dict:
     if not isinstance(saved.get("env_config"), str):
         raise InvadersError(f"{path} is damaged: 'env_config' is not text")
     return saved
+
+
+# -- older checkpoints ---------------------------------------------------------------------------
+def upgrade_version_1(data: dict, path: Path) -> dict:
+    """A version-1 checkpoint (before ``slots``) as version 2.
+
+    Version 1 kept each kind's networks under keys of its own; this is the one place that knows
+    them. The weights a user loads were: BC's best validation policy, an A2C or A2C-GAIL
+    generator's actor-critic, a TRPO-GAIL generator's policy, a GAIL run's discriminator, and a
+    standalone discriminator's best weights (early stopping) or else its last."""
+    kind = data.get("kind")
+    slots: dict[str, dict] = {}
+    if kind == "bc":
+        slots["policy"] = {"network": "PolicyNet", "state": data.get("best_policy")}
+        if slots["policy"]["state"] is None:
+            slots["policy"]["state"] = data.get("policy")
+    elif kind == "a2c" or (kind == "gail" and data.get("generator") != "trpo"):
+        slots["policy"] = {"network": "ActorCritic", "state": data.get("model")}
+    elif kind == "gail":
+        slots["policy"] = {"network": "PolicyNet", "state": data.get("policy")}
+    if kind == "gail":
+        slots["discriminator"] = {"network": "Discriminator", "state": data.get("discriminator")}
+    elif kind == "discriminator":
+        best = data.get("best_discriminator")
+        state = best if best is not None else data.get("discriminator")
+        slots["discriminator"] = {"network": "Discriminator", "state": state}
+    missing = [role for role, entry in slots.items() if entry["state"] is None]
+    if not slots or missing:
+        raise InvadersError(
+            f"{path} is a version-1 checkpoint of kind {kind!r} without its "
+            f"{' and '.join(missing) or 'networks'}; it cannot be read"
+        )
+    return {**data, "version": 2, "slots": slots}

@@ -13,6 +13,7 @@ import functools
 import importlib
 import json
 import sys
+import types
 import typing
 from pathlib import Path
 from typing import Any, Literal
@@ -20,7 +21,7 @@ from typing import Any, Literal
 from collector.cli import ENV_FLAGS, env_config_from
 from collector.errors import InvadersError
 from collector.text import plural
-from models.configs import CONFIGS, Config
+from models.configs import CONFIGS, Config, flag_name
 
 HELPS = {
     "a2c": "advantage actor-critic on the shaped reward (thesis 2.2.2, B.3)",
@@ -29,33 +30,63 @@ HELPS = {
     "discriminator": "the hybrid agent's discriminator: a trained agent vs data (5.4.1, B.4)",
 }
 #: the field that says how long to train (the one setting --resume may change)
-LENGTH = {"a2c": "steps", "bc": "steps", "gail": "steps", "discriminator": "iterations"}
+LENGTH = {"a2c": "steps", "bc": "updates", "gail": "steps", "discriminator": "iterations"}
 #: settings that change how a run computes, not what: --resume may change them too
 HOW_NOT_WHAT = {"disc_overlap"}
 
 
-def add_config_flags(p: argparse.ArgumentParser, config_cls: type[Config]) -> None:
-    """One flag per field: its type, its help and default; ``--x/--no-x`` for booleans and the
-    choices of a ``Literal``. Unset flags stay out of the namespace (``--resume`` needs that)."""
-    g = p.add_argument_group("hyperparameters (defaults: the thesis's)")
+class _Renamed(argparse.Action):
+    """A flag that was renamed: refused in one sentence that names the new one."""
+
+    def __init__(self, option_strings, dest, new_flag: str = "", **kw):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kw)
+        self.new_flag = new_flag
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        raise InvadersError(f"{option_string} is now {self.new_flag}; give that instead")
+
+
+def add_config_flags(
+    p: argparse.ArgumentParser, config_cls: type, title: str = "hyperparameters"
+) -> None:
+    """One flag per field of a config dataclass: its type, help and default; ``--x/--no-x``
+    for booleans, the choices of a ``Literal``, several values for a list, and whatever the
+    field's ``cli`` metadata says (see :func:`models.configs.option`). Unset flags stay out of
+    the namespace, so ``--resume`` can tell what was given."""
+    g = p.add_argument_group(title)
     hints = typing.get_type_hints(config_cls)
     for f in dataclasses.fields(config_cls):
         kind = hints[f.name]
-        shown = f"{f.default:,}" if type(f.default) is int else str(f.default)
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        shown = f"{default:,}" if type(default) is int else str(default)
+        hidden = default is None or default == [] or default is False
         kw: dict[str, Any] = {
             "dest": f.name,
             "default": argparse.SUPPRESS,
-            "help": f.metadata["help"] + ("" if f.default is None else f" (default {shown})"),
+            "help": f.metadata["help"] + ("" if hidden else f" (default {shown})"),
         }
+        optional = typing.get_origin(kind) in (typing.Union, types.UnionType)
+        base = next(a for a in typing.get_args(kind) if a is not type(None)) if optional else kind
         if kind is bool:
             kw["action"] = argparse.BooleanOptionalAction
         elif typing.get_origin(kind) is Literal:
             kw["choices"] = typing.get_args(kind)
+        elif typing.get_origin(base) is list:
+            (item,) = typing.get_args(base)
+            kw.update(type=item, nargs="+")
         else:
-            base = next(a for a in (typing.get_args(kind) or (kind,)) if a is not type(None))
             kw["type"] = base
             kw["metavar"] = "N" if base is int else "X"
-        g.add_argument(f"--{f.name.replace('_', '-')}", **kw)
+        kw.update({k: v for k, v in f.metadata.get("cli", {}).items() if k != "flag"})
+        if kw.get("action") in ("append", "store_true"):
+            kw.pop("nargs", None)
+        if kw.get("action") == "store_true":
+            kw.pop("type", None)
+            kw.pop("metavar", None)
+        g.add_argument(flag_name(f), **kw)
+        if "formerly" in f.metadata:
+            old = "--" + f.metadata["formerly"].replace("_", "-")
+            g.add_argument(old, action=_Renamed, new_flag=flag_name(f), help=argparse.SUPPRESS)
 
 
 def add_train(p: argparse.ArgumentParser) -> None:
@@ -113,7 +144,7 @@ def add_train(p: argparse.ArgumentParser) -> None:
         a.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
         a.add_argument("--resume", action="store_true", help="continue the run in --out")
         a.add_argument("--overwrite", action="store_true", help="start --out afresh")
-        add_config_flags(a, config_cls)
+        add_config_flags(a, config_cls, "hyperparameters (defaults: the thesis's)")
         a.set_defaults(func=cmd_train)
 
 
@@ -183,8 +214,10 @@ def _a2c_env(args: argparse.Namespace, run):
 
     if args.resume:
         saved = run.read_config().get("env_config")
+        if not isinstance(saved, dict):
+            raise InvadersError(f"{run.config_path} does not record the run's env_config")
         try:
-            return EnvConfig(**saved) if isinstance(saved, dict) else EnvConfig()
+            return EnvConfig(**saved)
         except TypeError:
             raise InvadersError(f"{run.config_path} has an unreadable env_config") from None
     return env_config_from(args)
@@ -220,9 +253,9 @@ def _train(args: argparse.Namespace, run, device) -> int:
         data, described = _dataset(args, run)
         if args.algorithm == "discriminator":
             from models import discriminator
-            from models.policy import load_policy, require_env
+            from models.policy import AgentSpec, CheckpointRef, build, require_env
 
-            agent = load_policy(args.agent, device)
+            agent = build(AgentSpec(CheckpointRef.of(args.agent)), device)
             require_env(f"the agent {args.agent}", agent.env_config, data.env_config)
             record["agent"] = str(Path(args.agent).resolve())
             trained_against = run.read_config().get("agent") if args.resume else None
@@ -248,6 +281,6 @@ def _train(args: argparse.Namespace, run, device) -> int:
             file=sys.stderr,
         )
         return 130
-    unit = "iteration" if args.algorithm == "discriminator" else "step"
+    unit = {"discriminator": "iteration", "bc": "update"}.get(args.algorithm, "step")
     print(f"done: {plural(done, unit)}; checkpoint {run.checkpoint}")
     return 0

@@ -17,10 +17,17 @@ import torch
 
 from collector.errors import InvadersError
 from collector.outputs import atomic_write, writable_folder
-from models.checkpoint import check_checkpoint, check_data_json, check_run_config, check_zip
+from models.checkpoint import (
+    check_checkpoint,
+    check_data_json,
+    check_run_config,
+    check_zip,
+    upgrade_version_1,
+)
 
 CHECKPOINT_FORMAT = "invaders-lab checkpoint"
-CHECKPOINT_VERSION = 1
+#: 2: every checkpoint publishes its networks in ``slots`` (version 1 is upgraded on load)
+CHECKPOINT_VERSION = 2
 
 
 def resolve_device(name: str) -> torch.device:
@@ -45,8 +52,17 @@ def save_checkpoint(path: Path, kind: str, payload: dict[str, Any]) -> None:
     atomic_write(path, lambda tmp: torch.save(data, tmp))
 
 
+def checkpoint_file(run: str | Path) -> Path:
+    """The checkpoint of ``run``: a run folder's ``checkpoint.pt``, or the file itself."""
+    p = Path(run)
+    return p / "checkpoint.pt" if p.is_dir() else p
+
+
 def load_checkpoint(
-    path: str | Path, kinds: tuple[str, ...] | str, obs_shape: tuple[int, ...] | None = None
+    path: str | Path,
+    kinds: tuple[str, ...] | str,
+    obs_shape: tuple[int, ...] | None = None,
+    optimizers: dict[str, str] | None = None,
 ) -> dict[str, Any]:
     """Load a checkpoint written by :func:`save_checkpoint`, refusing anything else.
 
@@ -54,10 +70,13 @@ def load_checkpoint(
         path: a checkpoint file, or a run folder (its ``checkpoint.pt``).
         kinds: the kinds acceptable here, e.g. ``("a2c", "gail")``.
         obs_shape: the observation shape the caller will feed; must match the checkpoint's.
+        optimizers: see :func:`models.checkpoint.check_checkpoint` (a resuming algorithm's).
+
+    A checkpoint in a run folder whose ``config.json`` names another kind of run (an A2C
+    checkpoint copied into a BC run) is refused: the folder's config and data would be read as
+    its own.
     """
-    p = Path(path)
-    if p.is_dir():
-        p = p / "checkpoint.pt"
+    p = checkpoint_file(path)
     kinds = (kinds,) if isinstance(kinds, str) else kinds
     if not p.exists():
         raise InvadersError(f"{p}: no such checkpoint")
@@ -68,6 +87,8 @@ def load_checkpoint(
         raise InvadersError(f"{p} is not a readable checkpoint ({type(exc).__name__})") from None
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         raise InvadersError(f"{p} is not an invaders checkpoint")
+    if data.get("version") == 1:
+        data = upgrade_version_1(data, p)
     if data.get("version") != CHECKPOINT_VERSION:
         raise InvadersError(
             f"{p} is checkpoint version {data.get('version')}; this reads {CHECKPOINT_VERSION}"
@@ -82,7 +103,21 @@ def load_checkpoint(
             f"{p} was trained on observations of shape "
             f"{tuple(data.get('obs_shape', ()))}, not {tuple(obs_shape)}"
         )
-    return check_checkpoint(data, p)
+    _check_run_kind(p, data["kind"])
+    return check_checkpoint(data, p, optimizers)
+
+
+def _check_run_kind(checkpoint: Path, kind: str) -> None:
+    """Refuse a checkpoint lying in the run folder of another kind of run."""
+    config = checkpoint.parent / "config.json"
+    if not config.is_file():
+        return  # a checkpoint file on its own
+    saved = check_run_config(_read_json(config), config)
+    if saved["kind"] != kind:
+        raise InvadersError(
+            f"{checkpoint} is a checkpoint of kind {kind!r}, but it lies in the folder of a "
+            f"{saved['kind']} run ({config}); move it to a run folder of its own"
+        )
 
 
 def load_state(module: torch.nn.Module, state: dict[str, Any], path: Path | str) -> None:

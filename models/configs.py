@@ -25,35 +25,67 @@ def option(
     *,
     minimum: float | None = None,
     above: float | None = None,
+    maximum: float | None = None,
+    below: float | None = None,
     absent: Any = dataclasses.MISSING,
+    formerly: str | None = None,
+    **cli: Any,
 ):
-    """A hyperparameter: its default, its help text, and the range it must lie in
-    (``minimum`` inclusive, ``above`` exclusive). ``absent``: the value a saved ``config.json``
-    that lacks the field ran with (a field added later whose default differs from the old
-    behaviour); without it, the default."""
-    meta = {"help": help, "minimum": minimum, "above": above}
+    """A setting: its default, its help text, and the range it must lie in (``minimum`` and
+    ``maximum`` inclusive, ``above`` and ``below`` exclusive). These are the only statement of
+    the range: the CLI, ``__post_init__`` and the checks of a saved ``config.json`` or manifest
+    all read them. ``absent``: the value a saved file that lacks the field ran with (a field added
+    later whose default differs from the old behaviour); without it, the default. ``cli``:
+    argparse keywords of its flag (``flag``, ``nargs``, ``action``, ``metavar``, ``type``)
+    where the field's type does not say them. ``formerly``: the field's name in files saved
+    before it was renamed (read as this field; its old flag is refused with a sentence that
+    names the new one). A list default is copied for each instance."""
+    meta = {"help": help, "cli": cli}
+    meta.update(minimum=minimum, above=above, maximum=maximum, below=below)
+    if formerly is not None:
+        meta["formerly"] = formerly
     if absent is not dataclasses.MISSING:
         meta["absent"] = absent
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
     return field(default=default, metadata=meta)
 
 
+def flag_name(f: dataclasses.Field) -> str:
+    """The command-line flag of a config field: ``--num-envs``, unless its ``cli`` says."""
+    return f.metadata.get("cli", {}).get("flag") or "--" + f.name.replace("_", "-")
+
+
+def check_field(f: dataclasses.Field, kind: Any, value: Any, what: str) -> None:
+    """Refuse ``value`` for field ``f`` (of type ``kind``) unless it has the type and lies in
+    the range ``f`` declares; ``what`` names it in the sentence (a flag, or a file's field)."""
+    if not _has_type(value, kind):
+        raise InvadersError(f"{what} must be {_type_name(kind)}, not {value!r}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise InvadersError(f"{what} must be a finite number, not {value}")
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        return
+    lo, hi, above, below = (f.metadata.get(k) for k in ("minimum", "maximum", "above", "below"))
+    if lo is not None and value < lo:
+        raise InvadersError(f"{what} must be at least {lo:g}, not {value:g}")
+    if hi is not None and value > hi:
+        raise InvadersError(f"{what} must be at most {hi:g}, not {value:g}")
+    if above is not None and value <= above:
+        raise InvadersError(f"{what} must be above {above:g}, not {value:g}")
+    if below is not None and value >= below:
+        raise InvadersError(f"{what} must be below {below:g}, not {value:g}")
+
+
 class Config:
-    """Shared checks of the dataclasses below: every field has the declared type and range."""
+    """Shared checks of the dataclasses below: every field has the declared type and range.
+
+    A value is named by its flag here; :func:`models.checkpoint.config_from_saved` runs the
+    same :func:`check_field` on a file's values, naming the file and the field."""
 
     def __post_init__(self) -> None:
         hints = typing.get_type_hints(type(self))
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            value = getattr(self, f.name)
-            flag = "--" + f.name.replace("_", "-")
-            if not _has_type(value, hints[f.name]):
-                raise InvadersError(f"{flag} must be {_type_name(hints[f.name])}, not {value!r}")
-            lo, above = f.metadata.get("minimum"), f.metadata.get("above")
-            if isinstance(value, float) and not math.isfinite(value):
-                raise InvadersError(f"{flag} must be a finite number, not {value}")
-            if lo is not None and value is not None and value < lo:
-                raise InvadersError(f"{flag} must be at least {lo:g}, not {value:g}")
-            if above is not None and value is not None and value <= above:
-                raise InvadersError(f"{flag} must be above {above:g}, not {value:g}")
+            check_field(f, hints[f.name], getattr(self, f.name), flag_name(f))
 
     def replace(self, **changes: Any) -> Any:
         return dataclasses.replace(self, **changes)  # type: ignore[type-var]
@@ -63,6 +95,9 @@ def _has_type(value: Any, kind: Any) -> bool:
     origin = typing.get_origin(kind)
     if origin is Literal:
         return value in typing.get_args(kind)
+    if origin is list:
+        (item,) = typing.get_args(kind)
+        return isinstance(value, list) and all(_has_type(v, item) for v in value)
     if origin in (typing.Union, types.UnionType):
         return any(_has_type(value, k) for k in typing.get_args(kind))
     if kind is type(None):
@@ -79,8 +114,12 @@ def _has_type(value: Any, kind: Any) -> bool:
 def _type_name(kind: Any) -> str:
     if typing.get_origin(kind) is Literal:
         return " or ".join(repr(a) for a in typing.get_args(kind))
-    names = {int: "a whole number", float: "a number", bool: "true or false"}
+    names = {int: "a whole number", float: "a number", bool: "true or false", str: "text"}
+    if typing.get_origin(kind) is list:
+        return f"a list of {_type_name(typing.get_args(kind)[0]).removeprefix('a ')}s"
     args = [a for a in typing.get_args(kind) if a is not type(None)] or [kind]
+    if typing.get_origin(args[0]) is list:
+        return _type_name(args[0])
     return names.get(args[0], str(kind))
 
 
@@ -92,7 +131,7 @@ class A2CConfig(Config):
     steps: int = option(2_000_000, "agent steps to train for, summed over envs", minimum=1)
     num_envs: int = option(4, "envs played at once (B.3)", minimum=1)
     num_steps: int = option(20, "steps per env in each update (B.3)", minimum=1)
-    gamma: float = option(0.99, "discount rate (B.3)", above=0.0)
+    gamma: float = option(0.99, "discount rate (B.3)", above=0.0, maximum=1.0)
     ent_coef: float = option(0.01, "entropy coefficient, beta of 2.2.2 (B.3)", minimum=0.0)
     vf_coef: float = option(0.5, "value-loss coefficient (B.3)", minimum=0.0)
     learning_rate: float = option(7e-4, "Adam learning rate", above=0.0)
@@ -101,14 +140,14 @@ class A2CConfig(Config):
     normalize_advantages: bool = option(
         False, "normalise the advantages of each batch to mean 0, std 1"
     )
-    seed: int = option(0, "seed of the networks, the action sampling and the games")
+    seed: int = option(0, "seed of the networks, the action sampling and the games", minimum=0)
     save_every: int = option(250, "updates between checkpoints", minimum=1)
 
 
 # -- TRPO, the original GAIL generator (thesis 2.2.1, B.2) ---------------------------------------
 @dataclass(frozen=True)
 class TRPOConfig(Config):
-    gamma: float = option(0.995, "discount rate (B.2)", above=0.0)
+    gamma: float = option(0.995, "discount rate (B.2)", above=0.0, maximum=1.0)
     max_kl: float = option(0.01, "KL limit of each step, delta of eq. 2.2 (B.2)", above=0.0)
     # Not from the thesis (it gives none of these): the rest are OpenAI baselines' trpo_mpi
     # values (its GAIL script, run_mujoco.py); cg_iters is half of trpo_mpi's 10,
@@ -152,14 +191,14 @@ class TRPOConfig(Config):
 # -- behavioural cloning (thesis 2.3.1) ----------------------------------------------------------
 @dataclass(frozen=True)
 class BCConfig(Config):
-    steps: int = option(5_000, "gradient updates to train for", minimum=1)
+    updates: int = option(5_000, "gradient updates to train for", minimum=1, formerly="steps")
     batch_size: int = option(64, "recorded (s, a) pairs per update, M of 2.3.1", minimum=1)
     learning_rate: float = option(2.5e-4, "Adam learning rate", above=0.0)
     val_every: int = option(100, "updates between validation passes", minimum=1)
     val_max_steps: int = option(
         4_000, "validation steps used (a fixed random subset if there are more)", minimum=1
     )
-    seed: int = option(0, "seed of the network and of the batches")
+    seed: int = option(0, "seed of the network and of the batches", minimum=0)
     save_every: int = option(500, "updates between checkpoints", minimum=1)
 
 
@@ -177,7 +216,10 @@ class GAILConfig(Config):
     alpha: float = option(1e-8, "alpha of the reward -ln(1 - D + alpha) (2.3.2)", above=0.0)
     beta: float = option(0.0, "mixed reward r + beta * R_true (5.3)", minimum=0.0)
     gamma: float | None = option(
-        None, "discount rate (default: the generator's, 0.99 for a2c (B.3), 0.995 for trpo (B.2))"
+        None,
+        "discount rate (default: the generator's, 0.99 for a2c (B.3), 0.995 for trpo (B.2))",
+        above=0.0,
+        maximum=1.0,
     )
     # Lower than plain A2C's 7e-4: at 7e-4 Adam collapses the generator's entropy within ~10
     # updates on the GAIL reward (measured; the thesis gives no rate).
@@ -239,7 +281,9 @@ class GAILConfig(Config):
     )
     val_every: int = option(10, "iterations between validation log-likelihoods", minimum=1)
     val_max_steps: int = option(2_000, "validation steps used", minimum=1)
-    seed: int = option(0, "seed of the networks, the action sampling, the batches and the games")
+    seed: int = option(
+        0, "seed of the networks, the action sampling, the batches and the games", minimum=0
+    )
     save_every: int = option(50, "iterations between checkpoints", minimum=1)
 
     def generator_config(self) -> A2CConfig | TRPOConfig:
@@ -295,7 +339,7 @@ class DiscriminatorConfig(Config):
         "the trunk in float32 or under bfloat16 autocast (not from the thesis; fast only with "
         "native bfloat16: AMX / AVX512-BF16 CPUs, recent GPUs)",
     )
-    seed: int = option(0, "seed of the network, the batches and the games")
+    seed: int = option(0, "seed of the network, the batches and the games", minimum=0)
     save_every: int = option(500, "updates between checkpoints", minimum=1)
     # Remedies for an overconfident discriminator (issue 15). NOT from the thesis, which trains
     # the plain B.4 discriminator; each is off by default, and off is bit-identical to B.4.
@@ -304,6 +348,7 @@ class DiscriminatorConfig(Config):
         "NOT from the thesis: MSE targets 1 - e for data pairs and e for agent pairs instead of "
         "1 and 0 (two-sided label smoothing; keeps D in about [e, 1 - e]); must be below 0.5",
         minimum=0.0,
+        below=0.5,
     )
     weight_decay: float = option(
         0.0, "NOT from the thesis: L2 penalty of Adam (torch's weight_decay)", minimum=0.0
@@ -315,12 +360,11 @@ class DiscriminatorConfig(Config):
         minimum=0,
     )
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.label_smoothing >= 0.5:
-            raise InvadersError(
-                f"--label-smoothing must be below 0.5, not {self.label_smoothing:g}"
-            )
+
+def hybrid_name(lam: float, temperature: float = 1.0) -> str:
+    """A hybrid's name, and its row's in a sweep: ``hybrid_lam_0.080``, with ``_T_2`` where its
+    temperature (NOT from the thesis) is not 1."""
+    return f"hybrid_lam_{lam:.3f}" + ("" if temperature == 1.0 else f"_T_{temperature:g}")
 
 
 #: ``invaders train ALGORITHM``: each algorithm's config class.

@@ -28,7 +28,7 @@ from models.common import RunDir, load_state
 from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
 from models.loop import check_finite, fit
-from models.networks import Discriminator, discriminator_reward
+from models.networks import Discriminator, discriminator_reward, slot
 from models.policy import NetworkPolicy, Policy
 
 __all__ = [
@@ -125,6 +125,7 @@ class StandaloneDiscriminator:
     iteration of ``batch_size`` + ``batch_size`` pairs)."""
 
     kind = "discriminator"
+    optimizers = {"optimizer": "discriminator"}  # noqa: RUF012 - read only
     unit = "iterations"
     steps_per_update = 1
     figures = ("loss", "accuracy")
@@ -271,6 +272,10 @@ class StandaloneDiscriminator:
                 "stopped": self.stopped,
             }
         return state
+
+    def published(self) -> dict[str, dict]:
+        # with early stopping, the best weights are the discriminator the hybrid uses
+        return {"discriminator": slot(self.disc, self.best_state)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         load_state(self.disc, state["discriminator"], "the checkpoint")

@@ -33,7 +33,7 @@ from models.common import RunDir, load_state
 from models.configs import GAILConfig
 from models.data import RecordingDataset
 from models.loop import check_finite, fit
-from models.networks import Discriminator, gail_reward
+from models.networks import Discriminator, gail_reward, slot
 from models.trpo import TRPOLearner
 
 __all__ = ["GAIL", "GENERATORS", "GAILConfig", "Generator", "discriminator_update", "train"]
@@ -47,6 +47,10 @@ class Generator(Protocol):
     def update(self, batch: Batch, rewards: torch.Tensor) -> dict[str, float]: ...
 
     def state_dict(self) -> dict[str, Any]: ...
+
+    def published(self) -> dict[str, dict]:
+        """Its policy network as a checkpoint slot (:func:`models.networks.slot`)."""
+        ...
 
     def load_state_dict(self, state: dict[str, Any], where: str = ...) -> None: ...
 
@@ -252,6 +256,18 @@ class GAIL:
             "discriminator": self.disc.state_dict(),
             "disc_optimizer": self.disc_opt.state_dict(),
         }
+
+    @property
+    def optimizers(self) -> dict[str, str]:
+        generator = (
+            {"optimizer": "model"}
+            if self.cfg.generator == "a2c"
+            else {"trpo.value_opt": "trpo.value"}
+        )
+        return {**generator, "disc_optimizer": "discriminator"}
+
+    def published(self) -> dict[str, dict]:
+        return {**self.generator.published(), "discriminator": slot(self.disc)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if state.get("generator") != self.cfg.generator:

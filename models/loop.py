@@ -53,6 +53,9 @@ class Algorithm(Protocol):
     steps_per_update: int
     #: metrics shown on the progress line (columns of the row :meth:`update` returns)
     figures: tuple[str, ...]
+    #: its optimiser states in the checkpoint by dotted path, each with the state dict whose
+    #: parameters it optimises (checked before a resume loads them)
+    optimizers: dict[str, str]
     #: True once the algorithm wants no more updates (the discriminator's early stopping):
     #: :func:`fit` then saves and returns before ``total``
     finished: bool
@@ -67,6 +70,11 @@ class Algorithm(Protocol):
 
     def state_dict(self) -> dict[str, Any]:
         """Tensors and plain values only (checkpoints load with ``weights_only=True``)."""
+        ...
+
+    def published(self) -> dict[str, dict]:
+        """The networks a user of the run loads, as checkpoint slots by role (``policy``,
+        ``discriminator``; see :func:`models.networks.slot`): the checkpoint's ``slots``."""
         ...
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
@@ -153,7 +161,9 @@ def fit(
     algo = make(rng)
     updates = 0
     if resume:
-        ckpt = load_checkpoint(run.checkpoint, algo.kind, env_config.agent_obs_shape)
+        ckpt = load_checkpoint(
+            run.checkpoint, algo.kind, env_config.agent_obs_shape, optimizers=algo.optimizers
+        )
         updates = ckpt.get("update")
         if not isinstance(updates, int) or isinstance(updates, bool) or updates < 0:
             raise InvadersError(
@@ -178,6 +188,8 @@ def fit(
             algo.kind,
             {
                 **algo.state_dict(),
+                # torch.save stores a tensor shared with the state above once
+                "slots": algo.published(),
                 "step": updates * algo.steps_per_update,
                 "update": updates,
                 "rng": rng_state(rng),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -136,10 +138,38 @@ class Discriminator(nn.Module):
 
 
 def gail_reward(d_logit: torch.Tensor, alpha: float = 1e-8) -> torch.Tensor:
-    """Generator reward ``-ln(1 - D(s, a) + alpha)`` (thesis 2.3.2), from D's logit."""
-    return -torch.log1p(-torch.sigmoid(d_logit) + alpha)
+    """Generator reward ``-ln(1 - D(s, a) + alpha)`` (thesis 2.3.2), from D's logit.
+
+    Computed as ``-ln(sigmoid(-x) + alpha) = -logaddexp(logsigmoid(-x), ln alpha)``: finite for
+    every logit (at most ``-ln alpha``), where ``log1p(-sigmoid(x) + alpha)`` in float32 is
+    infinite above ``x`` of about 16.7 (``sigmoid`` rounds to 1) and would end a run in NaN."""
+    log_alpha = torch.tensor(math.log(alpha), dtype=d_logit.dtype, device=d_logit.device)
+    return -torch.logaddexp(F.logsigmoid(-d_logit), log_alpha)
 
 
 def discriminator_reward(d_logit: torch.Tensor) -> torch.Tensor:
     """``r(s, a) = -ln(1 - D(s, a))`` (eq. 4.4, 5.1), computed stably as ``softplus(logit)``."""
     return F.softplus(d_logit)
+
+
+#: The networks a checkpoint may publish, by class name. A checkpoint's slot names its network,
+#: so loading it needs no table of which algorithm saved what: a new network is one entry here.
+NETWORKS: dict[str, type[nn.Module]] = {
+    "ActorCritic": ActorCritic,
+    "PolicyNet": PolicyNet,
+    "Discriminator": Discriminator,
+}
+#: which networks may fill each slot: a policy answers ``logits``, a discriminator ``D(s, a)``
+SLOT_NETWORKS: dict[str, tuple[str, ...]] = {
+    "policy": ("ActorCritic", "PolicyNet"),
+    "discriminator": ("Discriminator",),
+}
+
+
+def slot(net: nn.Module, state: dict[str, torch.Tensor] | None = None) -> dict:
+    """A checkpoint slot: the network's class name and its weights (``state``, e.g. the best
+    validation weights, else its current ones)."""
+    name = type(net).__name__
+    if NETWORKS.get(name) is not type(net):
+        raise TypeError(f"{name} is not a network a checkpoint can publish (see NETWORKS)")
+    return {"network": name, "state": net.state_dict() if state is None else state}

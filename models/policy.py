@@ -10,24 +10,28 @@ there, and :func:`require_env` refuses to compare it with data of another enviro
 from __future__ import annotations
 
 import dataclasses
+import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
 from collector.env import EnvConfig
 from collector.errors import InvadersError
-from models.common import load_checkpoint, load_state
-from models.networks import ActorCritic, Discriminator, PolicyNet, discriminator_reward
+from models.common import checkpoint_file, file_sha256, load_checkpoint, load_state
+from models.configs import hybrid_name
+from models.networks import N_ACTIONS, NETWORKS, Discriminator, discriminator_reward
 
 
 class Policy:
-    """Base class: subclasses implement :meth:`probabilities_t` on tensors."""
+    """Base class: subclasses implement :meth:`probabilities_t` on tensors, and carry ``name``,
+    ``device`` and the ``env_config`` they were trained in (and are played in)."""
 
-    name = "policy"
-    device = torch.device("cpu")
-    #: the environment the policy was trained in (and is played in)
-    env_config: EnvConfig = EnvConfig()
+    name: str
+    device: torch.device
+    env_config: EnvConfig
 
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -66,45 +70,70 @@ class NetworkPolicy(Policy):
         self.net = net.eval()
         self.name = name
         self.device = device or next(net.parameters()).device
-        self.env_config = env_config or EnvConfig()
+        self.env_config = EnvConfig() if env_config is None else env_config
 
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.softmax(self.net.logits(obs).float(), dim=-1)
 
 
+class UniformPolicy(Policy):
+    """The reference row every comparison needs: each of the six actions with probability 1/6,
+    so its likelihood of any data is ``ln(1/6)`` exactly (NOT a row of the thesis's tables)."""
+
+    name = "uniform"
+
+    def __init__(self, env_config: EnvConfig, device: torch.device | None = None):
+        self.env_config = env_config
+        self.device = device or torch.device("cpu")
+
+    def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.full((obs.shape[0], N_ACTIONS), 1.0 / N_ACTIONS, device=obs.device)
+
+    def probabilities(self, obs) -> np.ndarray:
+        return np.full((len(obs), N_ACTIONS), 1.0 / N_ACTIONS)
+
+    def log_likelihood(self, obs, actions) -> np.ndarray:
+        return np.full(len(actions), -math.log(N_ACTIONS))
+
+
+@dataclass(frozen=True, eq=False)
 class HybridPolicy(Policy):
     """Eq. 5.1: ``pi_l(a|s) = (l pi(a|s) + r(s,a)) / sum_j (l pi(a_j|s) + r(s,a_j))`` with
-    ``r = -ln(1 - D(s, a))``. ``lam`` is a plain attribute: changing it costs nothing.
+    ``r = -ln(1 - D(s, a))``. Frozen: a lambda sweep builds one per lambda around the same two
+    networks (which is free: :func:`build` shares them through its cache).
 
     ``temperature`` (NOT from the thesis; 1 is the thesis's hybrid): ``r`` is computed from
     ``D_T = sigmoid(logit / T)``, see :func:`hybrid_reward`."""
 
-    def __init__(
-        self, policy: Policy, discriminator: Discriminator, lam: float, temperature: float = 1.0
-    ):
-        if not (isinstance(temperature, int | float) and 0 < temperature < float("inf")):
-            raise InvadersError(f"the temperature must be a positive number, not {temperature}")
-        self.policy = policy
-        self.discriminator = discriminator.eval()
-        self.lam = float(lam)
-        self.temperature = float(temperature)
-        self.device = policy.device
-        self.env_config = policy.env_config
+    policy: Policy
+    discriminator: Discriminator
+    lam: float
+    temperature: float = 1.0
+
+    def __post_init__(self) -> None:
+        t = self.temperature
+        if not (isinstance(t, int | float) and not isinstance(t, bool) and 0 < t < math.inf):
+            raise InvadersError(f"the temperature must be a positive number, not {t}")
+        if not (isinstance(self.lam, int | float) and math.isfinite(self.lam) and self.lam >= 0):
+            raise InvadersError(f"lambda must be a finite number >= 0, not {self.lam}")
+        self.discriminator.eval()
 
     @property
     def name(self) -> str:
         return hybrid_name(self.lam, self.temperature)
 
+    @property
+    def device(self) -> torch.device:
+        return self.policy.device
+
+    @property
+    def env_config(self) -> EnvConfig:
+        return self.policy.env_config
+
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
         pi = self.policy.probabilities_t(obs)
         r = hybrid_reward(self.discriminator.all_actions(obs).float(), self.temperature)
         return hybrid_distribution(pi, r, self.lam)
-
-
-def hybrid_name(lam: float, temperature: float = 1.0) -> str:
-    """A hybrid's name, and its row's in a sweep: ``hybrid_lam_0.080``, with ``_T_2`` where its
-    temperature is not the thesis's 1."""
-    return f"hybrid_lam_{lam:.3f}" + ("" if temperature == 1.0 else f"_T_{temperature:g}")
 
 
 def hybrid_reward(d_logit: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
@@ -123,6 +152,16 @@ def hybrid_distribution(pi: torch.Tensor, r: torch.Tensor, lam: float) -> torch.
     """Eq. 5.1 on tensors ``(B, A)``: ``(lam * pi + r)`` normalised over actions."""
     w = lam * pi + r
     return w / w.sum(dim=-1, keepdim=True)
+
+
+def hybrid_log_likelihood(
+    pi: np.ndarray, r: np.ndarray, actions: np.ndarray, lam: float
+) -> np.ndarray:
+    """``ln pi_lambda(a|s)`` of eq. 5.1 from ``pi(.|s)`` and ``r(s, .)`` ``(B, A)`` (float64) and
+    the actions taken ``(B,)``: what a lambda sweep needs, since neither depends on lambda."""
+    w = lam * pi + r
+    a = np.asarray(actions, dtype=np.int64)
+    return np.log(w[np.arange(len(a)), a] / w.sum(axis=1))
 
 
 def sample_actions(p: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -166,16 +205,16 @@ def batched_probabilities(policies: list[Policy], obs: list[np.ndarray]) -> list
 
 
 POLICY_KINDS = ("a2c", "bc", "gail")
+DISCRIMINATOR_KINDS = ("discriminator", "gail")
 
 
 def checkpoint_env(ckpt: dict, path: str | Path) -> EnvConfig:
-    """The environment a checkpoint was trained in (one that records none: the default one,
-    thesis B.1)."""
+    """The environment a checkpoint was trained in (checked by :func:`load_checkpoint`)."""
     text = ckpt.get("env_config")
-    if text is None:
-        return EnvConfig()
     if not isinstance(text, str):
-        raise InvadersError(f"{path} has an unreadable env_config")
+        raise InvadersError(
+            f"{path} does not record the environment it was trained in; it cannot be played"
+        )
     try:
         return EnvConfig.from_json(text)
     except InvadersError as exc:
@@ -207,6 +246,32 @@ def require_env(
     return diff
 
 
+def run_name(path: str | Path) -> str:
+    """What a run is called in rows and rollouts: its folder's name (``runs/gail`` and
+    ``runs/gail/checkpoint.pt`` are both ``gail``), or a lone checkpoint file's name."""
+    p = Path(path)
+    return p.resolve().parent.name if p.name == "checkpoint.pt" else p.name
+
+
+def _published(path: str | Path, kinds: tuple[str, ...], role: str, env_config, device):
+    """The network in ``role``'s slot of the checkpoint at ``path`` (one of ``kinds``), its
+    weights loaded, and the environment it was trained in."""
+    shape = env_config.agent_obs_shape if env_config is not None else None
+    ckpt = load_checkpoint(path, kinds, shape)
+    trained_in = checkpoint_env(ckpt, path)
+    if tuple(ckpt.get("obs_shape", ())) != trained_in.agent_obs_shape:
+        raise InvadersError(
+            f"{path} was trained on observations of shape {tuple(ckpt.get('obs_shape', ()))}, "
+            f"not {trained_in.agent_obs_shape}"
+        )
+    entry = ckpt["slots"].get(role)
+    if entry is None:
+        raise InvadersError(f"{path} holds no {role}")
+    net = NETWORKS[entry["network"]]()
+    load_state(net, entry["state"], path)
+    return net.to(device or torch.device("cpu")).eval(), trained_in
+
+
 def load_policy(
     path: str | Path, device: torch.device | None = None, env_config: EnvConfig | None = None
 ) -> NetworkPolicy:
@@ -217,25 +282,8 @@ def load_policy(
     environment; see :func:`require_env` to refuse a mismatch.
     """
     device = device or torch.device("cpu")
-    shape = env_config.agent_obs_shape if env_config is not None else None
-    ckpt = load_checkpoint(path, POLICY_KINDS, shape)
-    trained_in = checkpoint_env(ckpt, path)
-    if tuple(ckpt.get("obs_shape", ())) != trained_in.agent_obs_shape:
-        raise InvadersError(
-            f"{path} was trained on observations of shape {tuple(ckpt.get('obs_shape', ()))}, "
-            f"not {trained_in.agent_obs_shape}"
-        )
-    kind = ckpt["kind"]
-    if kind == "bc" or ckpt.get("generator") == "trpo":
-        net: torch.nn.Module = PolicyNet()
-        state = ckpt.get("best_policy") or ckpt["policy"]  # BC: the best validation weights
-    else:
-        net = ActorCritic()
-        state = ckpt["model"]
-    load_state(net, state, path)
-    return NetworkPolicy(
-        net.to(device), name=f"{kind}:{Path(path).name}", device=device, env_config=trained_in
-    )
+    net, trained_in = _published(path, POLICY_KINDS, "policy", env_config, device)
+    return NetworkPolicy(net, name=run_name(path), device=device, env_config=trained_in)
 
 
 def load_discriminator(
@@ -243,28 +291,143 @@ def load_discriminator(
 ) -> Discriminator:
     """The discriminator of a standalone-discriminator or GAIL checkpoint (of a run trained
     with early stopping, its best weights)."""
-    shape = (env_config or EnvConfig()).agent_obs_shape
-    ckpt = load_checkpoint(path, ("discriminator", "gail"), shape)
-    if "discriminator" not in ckpt:
-        raise InvadersError(f"{path} holds no discriminator")
-    disc = Discriminator()
-    load_state(disc, ckpt.get("best_discriminator") or ckpt["discriminator"], path)
-    return disc.to(device or torch.device("cpu")).eval()
+    net, _ = _published(path, DISCRIMINATOR_KINDS, "discriminator", env_config, device)
+    return net
 
 
-def load_hybrid(
-    a2c_path: str | Path,
-    disc_path: str | Path,
-    lam: float,
-    device: torch.device | None = None,
-    env_config: EnvConfig | None = None,
-    temperature: float = 1.0,
-) -> HybridPolicy:
-    """The eq. 5.1 hybrid of an A2C (or any policy) run and a discriminator run, at ``lam``
-    (``temperature``: see :func:`hybrid_reward`, NOT from the thesis)."""
-    return HybridPolicy(
-        load_policy(a2c_path, device, env_config),
-        load_discriminator(disc_path, device, env_config),
-        lam,
-        temperature,
+# -- specs: a policy described by its files, built anywhere ---------------------------------------
+@dataclass(frozen=True)
+class CheckpointRef:
+    """A checkpoint file by absolute path and sha256: building from it checks the file is the
+    one the spec was made from."""
+
+    path: str
+    sha256: str
+
+    @staticmethod
+    def of(run: str | Path) -> CheckpointRef:
+        p = checkpoint_file(run)
+        if not p.is_file():
+            raise InvadersError(f"{p}: no such checkpoint")
+        return CheckpointRef(str(p.resolve()), file_sha256(p))
+
+    def checked(self) -> Path:
+        p = Path(self.path)
+        if not p.is_file():
+            raise InvadersError(f"{p}: no such checkpoint")
+        if file_sha256(p) != self.sha256:
+            raise InvadersError(f"{p} has changed since it was named (its sha256 differs)")
+        return p
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """A trained a2c, bc or gail run."""
+
+    policy: CheckpointRef
+
+    @property
+    def name(self) -> str:
+        return run_name(self.policy.path)
+
+    @property
+    def checkpoints(self) -> tuple[CheckpointRef, ...]:
+        return (self.policy,)
+
+
+@dataclass(frozen=True)
+class HybridSpec:
+    """The eq. 5.1 hybrid of a policy run and a discriminator run at ``lam`` (``temperature``
+    NOT from the thesis; see :func:`hybrid_reward`)."""
+
+    policy: CheckpointRef
+    discriminator: CheckpointRef
+    lam: float
+    temperature: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.lam) and self.lam >= 0):
+            raise InvadersError(f"lambda must be a finite number >= 0, not {self.lam:g}")
+        if not (math.isfinite(self.temperature) and self.temperature > 0):
+            raise InvadersError(
+                f"the hybrid temperature must be a positive number, not {self.temperature:g}"
+            )
+
+    @property
+    def name(self) -> str:
+        return hybrid_name(self.lam, self.temperature)
+
+    @property
+    def checkpoints(self) -> tuple[CheckpointRef, ...]:
+        return (self.policy, self.discriminator)
+
+    @property
+    def batch_key(self) -> tuple:
+        """Hybrids with one key share both networks' forward passes (a lambda sweep)."""
+        return (self.policy, self.discriminator, self.temperature)
+
+
+@dataclass(frozen=True)
+class UniformSpec:
+    """The uniform random policy (the built-in ``--agent uniform``), played in ``env``."""
+
+    env: EnvConfig
+    name = "uniform"
+    checkpoints = ()
+
+
+#: The name ``--agent`` takes for :class:`UniformSpec` (not a run folder).
+UNIFORM = "uniform"  # analysis.plan.UNIFORM
+
+
+def agent_spec(run: str, env: EnvConfig) -> AgentSpec | UniformSpec:
+    """``--agent RUN``: a run folder or checkpoint, or the built-in ``uniform`` (played in
+    ``env``; write ``./uniform`` for a run folder of that name)."""
+    return UniformSpec(env) if run == UNIFORM else AgentSpec(CheckpointRef.of(run))
+
+
+def _build_agent(spec: AgentSpec, device, cache) -> Policy:
+    return _cached(cache, (spec.policy, "policy", str(device)), lambda: _load_agent(spec, device))
+
+
+def _load_agent(spec: AgentSpec, device) -> NetworkPolicy:
+    policy = load_policy(spec.policy.checked(), device)
+    policy.name = spec.name
+    return policy
+
+
+def _build_hybrid(spec: HybridSpec, device, cache) -> HybridPolicy:
+    policy = _build_agent(AgentSpec(spec.policy), device, cache)
+    disc = _cached(
+        cache,
+        (spec.discriminator, "discriminator", str(device)),
+        lambda: load_discriminator(spec.discriminator.checked(), device, policy.env_config),
     )
+    return HybridPolicy(policy, disc, spec.lam, spec.temperature)
+
+
+def _cached(cache: dict | None, key, load):
+    if cache is None:
+        return load()
+    if key not in cache:
+        cache[key] = load()
+    return cache[key]
+
+
+#: How each kind of spec becomes a policy: a new kind of policy is one entry here (a builder
+#: ``(spec, device, cache) -> Policy``); :mod:`analysis.rollout` adds the scripted players.
+BUILDERS: dict[type, Any] = {
+    AgentSpec: _build_agent,
+    HybridSpec: _build_hybrid,
+    UniformSpec: lambda spec, device, cache: UniformPolicy(spec.env, device),
+}
+
+
+def build(spec, device: torch.device | None = None, cache: dict | None = None) -> Policy:
+    """The policy ``spec`` describes, on ``device``. Its checkpoints are checked against their
+    sha256 and loaded with ``weights_only=True``. ``cache`` (a dict the caller keeps) shares
+    loaded networks between specs that name the same checkpoint, e.g. every hybrid of a sweep."""
+    builder = BUILDERS.get(type(spec))
+    if builder is None:
+        raise InvadersError(f"{type(spec).__name__} is not a kind of policy this version builds")
+    return builder(spec, device or torch.device("cpu"), cache)

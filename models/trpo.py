@@ -23,7 +23,7 @@ from models.a2c import Batch, nstep_returns
 from models.common import load_state
 from models.configs import TRPOConfig
 from models.loop import check_finite
-from models.networks import PolicyNet, ValueHead, ValueNet
+from models.networks import PolicyNet, ValueHead, ValueNet, slot
 
 
 def _flat(params: list[torch.Tensor]) -> torch.Tensor:
@@ -218,10 +218,11 @@ class TRPOLearner:
             "entropy": float(entropy),
         }
 
+    def published(self) -> dict[str, dict]:
+        return {"policy": slot(self.policy)}
+
     def state_dict(self) -> dict[str, Any]:
-        # "policy" at the top is what load_policy reads; "trpo" is the rest of the state.
         return {
-            "policy": self.policy.state_dict(),
             "trpo": {
                 "critic": self.s.critic,
                 "policy": self.policy.state_dict(),

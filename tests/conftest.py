@@ -48,7 +48,7 @@ def run_cli(
     env = {**os.environ, "PYTHONWARNINGS": "ignore", **(env or {})}
     env = {k: v for k, v in env.items() if v is not None}
     return subprocess.run(
-        [sys.executable, "-m", "collector.cli", *args],
+        [sys.executable, "-m", "invaders", *args],
         capture_output=True,
         text=True,
         cwd=cwd,

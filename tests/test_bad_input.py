@@ -428,7 +428,7 @@ def test_a_failing_stdout_is_one_sentence(recording_path, argv):
 
     with open("/dev/full", "w") as full:
         result = subprocess.run(
-            [sys.executable, "-m", "collector.cli", argv[0], str(recording_path), *argv[1:]],
+            [sys.executable, "-m", "invaders", argv[0], str(recording_path), *argv[1:]],
             stdout=full,
             stderr=subprocess.PIPE,
             text=True,

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from collector.cli import COMMANDS, build_parser
+from invaders.cli import COMMANDS, build_parser
 
 from .conftest import run_cli
 
@@ -18,7 +18,7 @@ HEAVY = ("torch", "rerun", "matplotlib")
 # Runs the CLI in this process, then prints which heavy modules it imported.
 PROBE = """
 import sys
-from collector.cli import main
+from invaders.cli import main
 try:
     code = main(sys.argv[1:])
 except SystemExit as exc:
@@ -104,14 +104,30 @@ def test_bc_usage_shows_data_as_required():
 @pytest.mark.parametrize(
     "argv,want",
     [
-        (["train", "bc", "--data", SAMPLE, "--steps", "-5"], "--steps must be at least 1, not -5"),
+        (
+            ["train", "bc", "--data", SAMPLE, "--updates", "-5"],
+            "--updates must be at least 1, not -5",
+        ),
+        (["train", "bc", "--data", SAMPLE, "--steps", "5"], "--steps is now --updates"),
+        (["train", "a2c", "--gamma", "1.5"], "--gamma must be at most 1, not 1.5"),
+        (["train", "gail", "--data", SAMPLE, "--gamma", "0"], "--gamma must be above 0, not 0"),
         (["train", "a2c", "--gamma", "nan"], "--gamma must be a finite number"),
         (["train", "gail", "--data", SAMPLE, "--g-steps", "0"], "--g-steps must be at least 1"),
         (["train", "bc"], "--data is required"),
         (["train", "bc", "--data", "no/such/folder"], "no/such/folder"),
         (["train", "discriminator", "--data", SAMPLE, "--agent", "nope"], "no such checkpoint"),
     ],
-    ids=["negative-steps", "nan", "zero-g-steps", "no-data", "missing-data", "missing-agent"],
+    ids=[
+        "negative-updates",
+        "bc-steps-renamed",
+        "gamma-above-1",
+        "gail-gamma-0",
+        "nan",
+        "zero-g-steps",
+        "no-data",
+        "missing-data",
+        "missing-agent",
+    ],
 )
 def test_a_train_refused_on_its_arguments_leaves_no_run_folder(tmp_path, argv, want):
     out = tmp_path / "run"
@@ -127,7 +143,8 @@ def test_resume_reads_the_typed_config_back_and_refuses_a_damaged_one(tmp_path):
     (run / "checkpoint.pt").write_bytes(b"")
     (run / "config.json").write_text(json.dumps({"kind": "bc", "config": {"steps": "many"}}))
     r = run_cli("train", "bc", "--data", SAMPLE, "--out", str(run), "--resume")
-    assert r.returncode == 2 and "steps is 'many', not an int" in r.stderr
+    # saved before --steps became --updates: read as updates, and checked as its flag is
+    assert r.returncode == 2 and "updates must be a whole number, not 'many'" in r.stderr
     (run / "config.json").write_text(json.dumps({"kind": "bc", "config": {"colour": 1}}))
     r = run_cli("train", "bc", "--data", SAMPLE, "--out", str(run), "--resume")
     assert r.returncode == 2 and "does not know: colour" in r.stderr

@@ -13,7 +13,6 @@ import pytest
 
 from analysis.cluster import (
     INSTALL_HINT,
-    PolicySpec,
     RayRollouts,
     RolloutJob,
     ray_available,
@@ -21,7 +20,7 @@ from analysis.cluster import (
     write_files,
 )
 from analysis.evaluate import evaluate
-from analysis.rollout import ScriptedAgent, rollout
+from analysis.rollout import RolloutOptions, ScriptedAgent, ScriptedSpec, rollout
 from analysis.sweep import sweep_train
 from collector.errors import InvadersError
 from collector.recording import Recording
@@ -176,8 +175,7 @@ def test_a_rollout_on_ray_plays_the_same_episodes(tmp_path, ray_local):
     options = dict(episodes=3, num_envs=2, seed=11, config=SHORT, name="rnd")
     here = rollout(ScriptedAgent("random", 0.0), tmp_path / "here", progress=False, **options)
     executor = RayRollouts(ray)
-    spec = PolicySpec("scripted", scripted="random")
-    job = RolloutJob(ScriptedAgent("random", 0.0), spec, tmp_path / "ray", options)
+    job = RolloutJob(ScriptedSpec("random"), tmp_path / "ray", RolloutOptions(**options))
     there = executor.result(executor.submit(job))
     assert [p.name for p in there] == [p.name for p in here]
     for a, b in zip(here, there, strict=True):

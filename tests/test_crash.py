@@ -40,7 +40,7 @@ def test_sigkill_of_the_cli_keeps_what_reached_the_journal(tmp_path, on_disk=2 *
     """`invaders scripted` killed mid-episode: `recover` rebuilds the finished episodes and the
     interrupted one up to at least what was on disk, and every episode replays exactly."""
     out = tmp_path / "session.h5"
-    cmd = [sys.executable, "-m", "collector.cli", "scripted", "random", "--episodes", "50"]
+    cmd = [sys.executable, "-m", "invaders", "scripted", "random", "--episodes", "50"]
     cmd += ["--fps", str(FPS), "--max-frames", str(EPISODE_FRAMES), "--seed", "3"]
     child = subprocess.Popen(
         [*cmd, "--out", str(out)], stderr=subprocess.DEVNULL, start_new_session=True

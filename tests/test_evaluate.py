@@ -138,8 +138,13 @@ def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
     """Reusing pi and r across lambdas gives exactly the hybrid policy's log-likelihood."""
     import numpy as np
 
-    from analysis.evaluate import _hybrid_loglik, _pi_and_r
-    from models.policy import HybridPolicy, load_discriminator, load_policy
+    from analysis.evaluate import _pi_and_r, _split_pi_r_a
+    from models.policy import (
+        HybridPolicy,
+        hybrid_log_likelihood,
+        load_discriminator,
+        load_policy,
+    )
 
     rng = np.random.default_rng(0)
     obs = rng.integers(0, 256, (7, 4, 84, 84), dtype=np.uint8)
@@ -150,9 +155,11 @@ def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
         with torch.inference_mode():
             parts = _pi_and_r(hybrid)(obs, actions)
         for lam in (0.0, 0.7, 2.0):
-            hybrid.lam = lam
+            at_lam = HybridPolicy(policy, disc, lam, temperature)
             np.testing.assert_allclose(
-                _hybrid_loglik(parts, lam), hybrid.log_likelihood(obs, actions), rtol=1e-5
+                hybrid_log_likelihood(*_split_pi_r_a(parts), lam),
+                at_lam.log_likelihood(obs, actions),
+                rtol=1e-5,
             )
     assert not np.allclose(_pi_and_r(HybridPolicy(policy, disc, 0.0))(obs, actions), parts)
 
@@ -220,7 +227,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
 
     out = tmp_path / "res"
     # row by row (--lambda-batch 1), so that Ctrl-C lands while row 2 is played
-    cmd = [sys.executable, "-m", "collector.cli", "evaluate", *flags, "--workers", "2"]
+    cmd = [sys.executable, "-m", "invaders", "evaluate", *flags, "--workers", "2"]
     cmd += ["--lambda-batch", "1", "--out", str(out)]
     proc = subprocess.Popen(
         cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, start_new_session=True

@@ -1,5 +1,6 @@
 """Networks, formulas, policies and datasets of models/ (fast, CPU)."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -82,9 +83,11 @@ def test_hybrid_policy_combines_real_networks_and_lambda_is_free():
         pi = torch.softmax(base.net.logits(obs), -1)
         r = discriminator_reward(disc.all_actions(obs))
     np.testing.assert_allclose(p, hybrid_distribution(pi, r, 0.5).numpy(), rtol=1e-5)
-    hybrid.lam = 1e9
-    np.testing.assert_allclose(hybrid.probabilities(obs), pi.numpy(), atol=1e-6)
-    assert hybrid.name == "hybrid_lam_1000000000.000"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        hybrid.lam = 1e9  # a sweep builds one hybrid per lambda around the same networks
+    far = HybridPolicy(base, disc, lam=1e9)
+    np.testing.assert_allclose(far.probabilities(obs), pi.numpy(), atol=1e-6)
+    assert far.name == "hybrid_lam_1000000000.000"
 
 
 def test_policy_interface():

@@ -235,7 +235,7 @@ def test_the_cli_lists_every_command_and_play_ends_on_sigterm(tmp_path):
     for command in ("scripted", "play", "replay", "inspect", "recover"):
         assert f"    {command}" in help_text
     # --allow-slow: a busy test machine must not fail the speed test; this is about SIGTERM.
-    cmd = [sys.executable, "-m", "collector.cli", "play", "--player", "p1", "--allow-slow"]
+    cmd = [sys.executable, "-m", "invaders", "play", "--player", "p1", "--allow-slow"]
     child = subprocess.Popen(
         [*cmd, "--out", str(tmp_path)],
         stdout=subprocess.PIPE,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from collector.cli import build_parser
+from invaders.cli import build_parser
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()

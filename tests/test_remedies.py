@@ -272,7 +272,7 @@ def test_remedy_flags_say_not_from_the_thesis():
 
 
 def test_rollout_passes_the_hybrid_temperature():
-    from collector.cli import build_parser
+    from invaders.cli import build_parser
 
     argv = ["rollout", "--hybrid", "a2c", "disc", "--out", "o", "--hybrid-temperature", "2.5"]
     assert build_parser().parse_args(argv).hybrid_temperature == 2.5

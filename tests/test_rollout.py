@@ -147,7 +147,7 @@ def test_ctrl_c_keeps_a_rollouts_finished_episodes(tmp_path, workers):
     from collector.journal import read_journal
 
     out = tmp_path / "r"
-    cmd = [sys.executable, "-m", "collector.cli", "rollout", "--scripted", "random"]
+    cmd = [sys.executable, "-m", "invaders", "rollout", "--scripted", "random"]
     cmd += ["--episodes", "40", "--envs", "2", "--workers", workers, "--seed", "7"]
     cmd += ["--out", str(out)]
     # stderr to a file: a pipe nobody reads could fill with progress lines and stall the child.

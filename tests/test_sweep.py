@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from analysis.sweep import _resume_flags, parse_grid
-from collector.cli import main
 from collector.errors import InvadersError
+from invaders.cli import main
 
 from .conftest import marked_env, processes_left
 
@@ -77,7 +77,7 @@ def _wait_for(condition, what: str, timeout: float = 180) -> None:
 
 def test_ctrl_c_stops_the_runs_and_the_same_command_resumes_them(tmp_path):
     out = tmp_path / "sw"
-    argv = [sys.executable, "-m", "collector.cli", "sweep", "train", "bc", "--grid", "seed=0,1"]
+    argv = [sys.executable, "-m", "invaders", "sweep", "train", "bc", "--grid", "seed=0,1"]
     argv += ["--parallel", "2", "--out", str(out), "--", *TINY]
     env = {**os.environ, "PYTHONWARNINGS": "ignore", **marked_env()}
     sweep = subprocess.Popen(

@@ -19,7 +19,7 @@ from models.bc import BCConfig
 from models.bc import train as train_bc
 from models.common import RunDir, load_checkpoint, save_checkpoint
 from models.data import RecordingDataset
-from models.policy import load_discriminator, load_hybrid, load_policy
+from models.policy import CheckpointRef, HybridSpec, build, load_discriminator, load_policy
 
 from .conftest import run_cli
 
@@ -132,7 +132,7 @@ def test_discriminator_and_hybrid(tmp_path, cache, a2c_run):
     recorded = json.loads((run / "config.json").read_text())
     assert recorded["agent"] == str(a2c_run.resolve())  # which agent it learned against
     assert load_checkpoint(run, "discriminator")["agent"] == str(a2c_run.resolve())
-    hybrid = load_hybrid(a2c_run, run, lam=1.0)
+    hybrid = build(HybridSpec(CheckpointRef.of(a2c_run), CheckpointRef.of(run), lam=1.0))
     p = hybrid.probabilities(np.zeros((3, 4, 84, 84), np.uint8))
     np.testing.assert_allclose(p.sum(1), 1.0, rtol=1e-6)
 
@@ -140,7 +140,7 @@ def test_discriminator_and_hybrid(tmp_path, cache, a2c_run):
 def test_bc_learns_and_resume_continues_exactly(tmp_path, cache):
     data = RecordingDataset(SAMPLE, val_fraction=0.5)
     straight = RunDir(tmp_path / "straight", resume=False)
-    cfg = BCConfig(steps=150, val_every=150, batch_size=32)
+    cfg = BCConfig(updates=150, val_every=150, batch_size=32)
     train_bc(cfg, data, straight, torch.device("cpu"))
     rows = [r.split(",") for r in straight.metrics_path.read_text().splitlines()]
     first_loss = np.mean([float(r[1]) for r in rows[1:11]])
@@ -156,7 +156,7 @@ def test_bc_learns_and_resume_continues_exactly(tmp_path, cache):
     )  # early stopping keeps the best validation weights
 
     split = RunDir(tmp_path / "split", resume=False)
-    train_bc(BCConfig(steps=80, val_every=150, batch_size=32), data, split, torch.device("cpu"))
+    train_bc(BCConfig(updates=80, val_every=150, batch_size=32), data, split, torch.device("cpu"))
     train_bc(cfg, data, RunDir(tmp_path / "split", resume=True), torch.device("cpu"), resume=True)
     a = load_checkpoint(straight.checkpoint, "bc")["policy"]
     b = load_checkpoint(split.checkpoint, "bc")["policy"]
@@ -169,7 +169,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, cache):
     run = RunDir(tmp_path / "nan", resume=False)
     with pytest.raises(InvadersError, match=r"became nan at step .* last good checkpoint"):
         train_bc(
-            BCConfig(steps=400, learning_rate=1e12, save_every=1, val_every=1000),
+            BCConfig(updates=400, learning_rate=1e12, save_every=1, val_every=1000),
             data,
             run,
             torch.device("cpu"),
@@ -184,7 +184,7 @@ def test_ctrl_c_saves_and_resume_continues(tmp_path, cache):
         [
             sys.executable,
             "-m",
-            "collector.cli",
+            "invaders",
             "train",
             "a2c",
             "--out",
@@ -304,7 +304,7 @@ def test_bc_resumes_bit_for_bit_after_a_real_ctrl_c_at_a_random_moment(tmp_path,
     """SIGINT lands wherever the loop is (between drawing a batch and counting the step, in a
     validation pass, in a save); the run saves only between updates, so a resumed run's
     metrics and weights equal an uninterrupted run's exactly."""
-    argv = ["train", "bc", "--data", SAMPLE, "--steps", "160", "--batch-size", "16"]
+    argv = ["train", "bc", "--data", SAMPLE, "--updates", "160", "--batch-size", "16"]
     argv += ["--val-every", "25", "--save-every", "40", "--val-fraction", "0.5", "--device", "cpu"]
     straight = tmp_path / "straight"
     r = run_cli(*argv, "--out", str(straight), timeout=600)
@@ -315,7 +315,7 @@ def test_bc_resumes_bit_for_bit_after_a_real_ctrl_c_at_a_random_moment(tmp_path,
     run = tmp_path / "split"
     at = int(rng.integers(3, 80))  # a random row count, then wherever the loop is
     child = subprocess.Popen(
-        [sys.executable, "-m", "collector.cli", *argv, "--out", str(run)],
+        [sys.executable, "-m", "invaders", *argv, "--out", str(run)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -197,7 +197,7 @@ def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
     web, grpc = _free_port(), _free_port()
     mark = marked_env()
     env = {**os.environ, **mark}
-    cmd = [sys.executable, "-m", "collector.cli", "view", SAMPLE, "--agent", str(agent_checkpoint)]
+    cmd = [sys.executable, "-m", "invaders", "view", SAMPLE, "--agent", str(agent_checkpoint)]
     cmd += ["--max-steps", "20", "--serve", "--web-port", str(web), "--grpc-port", str(grpc)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     viewer = None

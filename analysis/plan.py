@@ -1,0 +1,197 @@
+"""What ``invaders evaluate`` is asked to do, as one typed, frozen config (torch-free, so that
+``invaders evaluate --help`` is built from it without loading torch).
+
+Every field is one flag (:func:`models.cli.add_config_flags`); its type, default and range are
+stated once, here. The manifest ``evaluate.json`` stores these fields, and ``--resume`` rebuilds
+the plan from it: a flag given on resume must equal the saved value (the refusal names it).
+How an evaluation runs (``--workers``, ``--lambda-batch``, ``--device``, ``--cluster``,
+``--episodes-per-task``) is not part of the plan and may change on resume: the tables are the
+same either way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from collector.errors import InvadersError
+from models.configs import Config, flag_name, hybrid_name, option
+
+#: the built-in reference row of ``--agent`` (:class:`models.policy.UniformSpec`)
+UNIFORM = "uniform"
+#: the thesis's sweep (0:2:51), the default of ``--lambdas`` with ``--hybrid``
+THESIS_LAMBDAS = "0:2:51"
+#: the override of :func:`models.policy.require_env` (the table records what it allowed)
+ALLOW_OTHER_ENV = "--allow-other-env"
+#: hybrid rows played together (each with its own ``--envs`` emulators); the results are the same
+DEFAULT_LAMBDA_BATCH = 8
+#: 3: each rollout episode has its own action stream (older rollouts are other episodes)
+MANIFEST_VERSION = 3
+
+
+def parse_lambdas(text: str) -> list[float]:
+    """``start:stop:count`` (inclusive, like the thesis's 0:2:51) or a comma-separated list."""
+    try:
+        if ":" in text:
+            start, stop, count = text.split(":")
+            n = int(count)
+            if n < 1:
+                raise InvadersError(f"--lambdas {text}: the count must be at least 1, not {n}")
+            import numpy as np
+
+            return [float(x) for x in np.linspace(float(start), float(stop), n)]
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise InvadersError(f"--lambdas must be START:STOP:COUNT or a list, not {text!r}") from None
+
+
+def check_lambdas(values: list[float], what: str = "the lambdas") -> list[float]:
+    """Refuse a lambda that is not a finite number >= 0, and two that name the same row."""
+    for lam in values:
+        if not math.isfinite(lam) or lam < 0:
+            raise InvadersError(f"{what}: each lambda must be a finite number >= 0")
+    names = [hybrid_name(lam) for lam in values]
+    repeated = next((n for i, n in enumerate(names) if n in names[:i]), None)
+    if repeated is not None:
+        raise InvadersError(f"{what} gives the row {repeated} twice; list each lambda once")
+    return values
+
+
+def _absolute(paths) -> list[str]:  # so that --resume works from any folder
+    return [str(Path(x).resolve()) for x in paths]
+
+
+@dataclass(frozen=True)
+class EvaluationPlan(Config):
+    """The arguments of ``invaders evaluate``, checked, with absolute paths (see the module
+    docstring). Build it with :meth:`make`, which normalises what the flags give."""
+
+    data: list[str] = option([], "human recordings (files/folders)", metavar="PATH", flag="--data")
+    agents: list[str] = option(
+        [],
+        "an a2c, bc or gail run, or uniform (the built-in uniform random policy, a reference "
+        "row); repeat for several",
+        flag="--agent",
+        action="append",
+        metavar="RUN",
+    )
+    compare: list[str] = option(
+        [],
+        "existing recordings as a row (e.g. a scripted session); repeatable",
+        action="append",
+        metavar="RECORDINGS",
+    )
+    hybrid: list[str] | None = option(
+        None,
+        "sweep the eq. 5.1 hybrid of these runs over --lambdas. POLICY_RUN is an a2c run as in "
+        "the thesis (5.4), or any bc or gail run; DISC_RUN is a discriminator run, or a gail run "
+        "(its own discriminator)",
+        nargs=2,
+        metavar=("POLICY_RUN", "DISC_RUN"),
+    )
+    lambdas: list[float] = option(
+        [],
+        f"START:STOP:COUNT or a list (default {THESIS_LAMBDAS}, the thesis's, with --hybrid)",
+        type=parse_lambdas,
+        nargs=None,
+        metavar="LAMBDAS",
+    )
+    discriminator: str | None = option(
+        None, "discriminator for the discriminator reward (default: the hybrid's)", metavar="RUN"
+    )
+    episodes: int = option(10, "rollouts per row", minimum=1)
+    num_envs: int = option(8, "envs played at once", minimum=1, flag="--envs")
+    seed: int = option(0, "seed of the first rollout episode", minimum=0)
+    players: list[str] | None = option(
+        None, "only these players' recordings", flag="--player", metavar="PLAYER"
+    )
+    sources: list[str] | None = option(
+        None,
+        "only these sources in --data, e.g. human (a folder may also hold scripted ones)",
+        flag="--source",
+        metavar="SOURCE",
+    )
+    bootstrap: int = option(
+        1000, "resamples for the 95%% intervals and tests (0: none; else at least 100)", minimum=0
+    )
+    judgements: list[str] = option([], "judge answers files", metavar="FILES")
+    allow_other_env: bool = option(
+        False,
+        "compare agents trained in another environment (other sticky actions or episode "
+        "length) than the human data; table.md says which were",
+        action="store_true",
+    )
+    hybrid_temperature: float = option(
+        1.0,
+        "NOT from the thesis: the hybrid rows' r = -ln(1 - sigmoid(logit / T)) (1 is the "
+        "thesis's r; rows are then named hybrid_lam_X_T_T). The discriminator-reward "
+        "statistic stays the thesis's r",
+        above=0.0,
+        metavar="T",
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if 0 < self.bootstrap < 100:
+            raise InvadersError(
+                f"--bootstrap must be 0 (no intervals or tests) or at least 100, not "
+                f"{self.bootstrap}"
+            )
+        check_lambdas(self.lambdas)
+
+    @classmethod
+    def make(cls, **given: Any) -> EvaluationPlan:
+        """The plan of these fields (as the flags give them), checked; paths made absolute,
+        and the thesis's lambdas where a hybrid is swept without ``lambdas``."""
+        values = {**given}
+        if not values.get("data"):
+            raise InvadersError("give the human recordings with --data")
+        for key in ("data", "compare", "judgements"):
+            values[key] = _absolute(values.get(key) or [])
+        # "uniform" is a built-in reference row, not a path
+        agents = given.get("agents") or []
+        values["agents"] = [a if a == UNIFORM else _absolute([a])[0] for a in agents]
+        if values.get("hybrid"):
+            values["hybrid"] = _absolute(values["hybrid"])
+            if not values.get("lambdas"):
+                values["lambdas"] = parse_lambdas(THESIS_LAMBDAS)
+        elif values.get("lambdas"):
+            raise InvadersError("--lambdas sweeps a hybrid: give --hybrid POLICY_RUN DISC_RUN too")
+        if values.get("discriminator"):
+            values["discriminator"] = _absolute([values["discriminator"]])[0]
+        for key in ("players", "sources"):
+            values[key] = list(values[key]) if values.get(key) else None
+        plan = cls(**values)
+        if not plan.candidate_rows:
+            raise InvadersError("give at least one --agent RUN, --compare RECORDINGS or --hybrid")
+        return plan
+
+    def args(self) -> dict:
+        """The manifest's ``args``."""
+        return dataclasses.asdict(self)
+
+    @property
+    def candidate_rows(self) -> int:
+        return len(self.agents) + len(self.compare) + len(self.lambdas)
+
+
+def resumed_plan(saved: Any, given: dict[str, Any], where: Path) -> EvaluationPlan:
+    """The plan an evaluation in progress was started with (its manifest's ``saved`` args,
+    checked as a file's values), refusing a given flag whose value differs from it."""
+    from models.checkpoint import config_from_saved
+
+    plan = config_from_saved(EvaluationPlan, saved, where)
+    if not given:
+        return plan
+    asked = EvaluationPlan.make(**{**plan.args(), **given})
+    fields = {f.name: f for f in dataclasses.fields(EvaluationPlan)}
+    changed = [flag_name(fields[k]) for k in given if getattr(asked, k) != getattr(plan, k)]
+    if changed:
+        raise InvadersError(
+            f"--resume continues the evaluation with its own arguments ({where}); drop "
+            + ", ".join(changed)
+        )
+    return plan
