@@ -4,7 +4,6 @@ computes a statistic."""
 
 from __future__ import annotations
 
-import csv
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from analysis.statistics import ACTION_SMOOTHING, INTERVAL_KEYS, TABLE_A1
+from collector.outputs import write_csv, write_text
 
 COLUMNS = [
     "row",
@@ -143,16 +143,12 @@ def write_table(rows: list[Row], out: Path, *, bootstrap: int = 0, notes: list[s
     (``value [low, high]``) with the conventions in a note beneath, and ``notes`` (e.g. agents
     compared across environments by ``--allow-other-env``) under it."""
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "table.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(csv_header())
-        for r in rows:
-            w.writerow(_csv_cells(r))
+    write_csv(out / "table.csv", [csv_header(), *(_csv_cells(r) for r in rows)])
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for r in rows:
         lines.append("| " + " | ".join(_md_cell(r, c) for c in COLUMNS) + " |")
     extra = "".join(f"\nNote: {n} (allowed by --allow-other-env).\n" for n in notes)
-    (out / "table.md").write_text("\n".join(lines) + "\n\n" + table_note(bootstrap) + "\n" + extra)
+    write_text(out / "table.md", "\n".join(lines) + "\n\n" + table_note(bootstrap) + "\n" + extra)
 
 
 def write_plots(rows: list[Row], folder: Path) -> list[Path]:

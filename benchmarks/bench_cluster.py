@@ -31,16 +31,15 @@ def main() -> None:
 
     from analysis.cluster import RayRollouts
     from analysis.evaluate import evaluate
-    from models.common import save_checkpoint
+    from collector.env import EnvConfig
+    from models.common import save_networks
     from models.networks import ActorCritic, Discriminator
 
     cores = os.cpu_count() or 1
     tmp = Path(tempfile.mkdtemp(prefix="bench-cluster-"))
     torch.manual_seed(0)
-    common = {"obs_shape": [4, 84, 84], "step": 0}
-    save_checkpoint(tmp / "a2c.pt", "a2c", {"model": ActorCritic().state_dict(), **common})
-    disc = {"discriminator": Discriminator().state_dict(), **common}
-    save_checkpoint(tmp / "disc.pt", "discriminator", disc)
+    save_networks(tmp / "a2c.pt", "a2c", {"policy": ActorCritic()}, EnvConfig())
+    save_networks(tmp / "disc.pt", "discriminator", {"discriminator": Discriminator()}, EnvConfig())
     lambdas = [2 * i / max(1, opts.lambdas - 1) for i in range(opts.lambdas)]
     args = dict(
         hybrid=(str(tmp / "a2c.pt"), str(tmp / "disc.pt")),

@@ -154,6 +154,22 @@ class EnvConfig:
         return (self.frame_stack, self.screen_size, self.screen_size)
 
 
+def check_recordable(config: EnvConfig, where: str) -> EnvConfig:
+    """Refuse an env whose recordings would not be trajectories of the agent's MDP: a person's
+    action may change only where an agent step begins, so the decision interval must be a
+    whole number of agent steps (``frame_skip``, the project's own recordings: 4 and 4), or 1,
+    the documented path of the imports (frame-by-frame actions of other recorders, whose
+    agent view takes each step's first action). Checked where recordings are written and
+    read."""
+    k, d = config.frame_skip, config.decision_interval
+    if d != 1 and d % k:
+        raise InvadersError(
+            f"{where}: a decision interval of {d} frames is not a whole number of agent steps "
+            f"of {k} frames, so its episodes would not be trajectories of the agent's MDP"
+        )
+    return config
+
+
 def make_env(config: EnvConfig, render_mode: str | None = None) -> gym.Env:
     """The base env: one emulator frame per ``step``, RGB ``(210, 160, 3)`` observations."""
     return gym.make(

@@ -117,3 +117,13 @@ def write_json(path: Path, value: object) -> None:
     import json
 
     write_text(path, json.dumps(value, indent=2) + "\n")
+
+
+def write_csv(path: Path, rows: list[list[object]]) -> None:
+    """Write ``rows`` (the header first) as CSV to ``path`` atomically."""
+    import csv
+    import io
+
+    buffer = io.StringIO(newline="")
+    csv.writer(buffer).writerows(rows)
+    atomic_write(path, lambda tmp: tmp.write_text(buffer.getvalue(), newline=""))

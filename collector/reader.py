@@ -24,6 +24,7 @@ from collector.env import (
     RAM_SIZE,
     SCREEN_SHAPE,
     EnvConfig,
+    check_recordable,
     make_agent_env,
     rom_md5,
     shaped_rewards,
@@ -523,6 +524,7 @@ class Recording:
             self.env_config = EnvConfig.from_json(_text(a, "env_config", where))
         except InvadersError as exc:
             raise InvadersError(f"{self.path}: {exc}") from None
+        check_recordable(self.env_config, str(self.path))
         self.source = _text(a, "source", where)
         self.player = _text(a, "player", where)
         self.created = _text(a, "created", where)

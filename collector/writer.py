@@ -16,7 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from collector.env import ACTION_NAMES, SCREEN_SHAPE, EnvConfig, screen_hash
+from collector.env import ACTION_NAMES, SCREEN_SHAPE, EnvConfig, check_recordable, screen_hash
 from collector.errors import InvadersError
 from collector.journal import BEGIN, DISCARD, END, JournalWriter, journal_path
 from collector.outputs import check_target, writable_folder
@@ -95,7 +95,9 @@ class RecordingWriter:
         writable_folder(self.path.parent)
         self.header = dict(header)
         _check_attrs(self.header, "the recording header")
-        self.config = EnvConfig.from_json(str(header["env_config"]))
+        self.config = check_recordable(
+            EnvConfig.from_json(str(header["env_config"])), str(self.path)
+        )
         self.store_frames = store_frames
         self.header["has_frames"] = store_frames
         remove_orphan_tmp(self.path)

@@ -11,7 +11,6 @@ import argparse
 import dataclasses
 import functools
 import importlib
-import json
 import sys
 import types
 import typing
@@ -20,6 +19,7 @@ from typing import Any, Literal
 
 from collector.cli import ENV_FLAGS, env_config_from
 from collector.errors import InvadersError
+from collector.outputs import write_json
 from collector.text import plural
 from models.configs import CONFIGS, Config, flag_name
 
@@ -270,7 +270,7 @@ def _train(args: argparse.Namespace, run, device) -> int:
             train = functools.partial(module.train, cfg, data, run, device)
         if not args.resume:
             run.start()
-            run.data_path.write_text(json.dumps(described, indent=2) + "\n")
+            write_json(run.data_path, described)
     try:
         done = train(resume=args.resume, record=record)
     except Interrupted as stop:

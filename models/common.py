@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from collector.errors import InvadersError
-from collector.outputs import atomic_write, writable_folder
+from collector.outputs import atomic_write, writable_folder, write_csv, write_json
 from models.checkpoint import (
     check_checkpoint,
     check_data_json,
@@ -56,6 +56,24 @@ def checkpoint_file(run: str | Path) -> Path:
     """The checkpoint of ``run``: a run folder's ``checkpoint.pt``, or the file itself."""
     p = Path(run)
     return p / "checkpoint.pt" if p.is_dir() else p
+
+
+def save_networks(
+    path: Path, kind: str, networks: dict[str, torch.nn.Module], env_config, **extra: Any
+) -> None:
+    """A checkpoint that publishes ``networks`` (role -> network, e.g. ``{"policy": net}``)
+    trained in ``env_config``, without a training state: what ``fit`` writes for users of a
+    run, for tools and tests that make networks by other means."""
+    from models.networks import slot
+
+    payload = {
+        "slots": {role: slot(net) for role, net in networks.items()},
+        "obs_shape": list(env_config.agent_obs_shape),
+        "env_config": env_config.to_json(),
+        "step": 0,
+        **extra,
+    }
+    save_checkpoint(Path(path), kind, payload)
 
 
 def load_checkpoint(
@@ -191,7 +209,7 @@ class RunDir:
 
     def write_config(self, kind: str, config: Any, extra: dict[str, Any] | None = None) -> None:
         body = {"kind": kind, "config": dataclasses.asdict(config), **(extra or {})}
-        self.config_path.write_text(json.dumps(body, indent=2) + "\n")
+        write_json(self.config_path, body)
 
     def read_config(self) -> dict[str, Any]:
         return check_run_config(_read_json(self.config_path), self.config_path)
@@ -227,8 +245,7 @@ class RunDir:
             return
         i = rows[0].index("steps") if "steps" in rows[0] else None
         keep = [rows[0]] + [r for r in rows[1:] if i is None or int(float(r[i])) <= step]
-        with open(self.metrics_path, "w", newline="") as fh:
-            csv.writer(fh).writerows(keep)
+        write_csv(self.metrics_path, keep)
 
     def close(self) -> None:
         if self._writer is not None:

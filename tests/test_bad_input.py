@@ -283,6 +283,15 @@ def a2c_payload(optimizer_of=None):
     }
 
 
+def save_version_1(path, kind, payload):
+    """A checkpoint as version 1 wrote it (its networks under each kind's own keys)."""
+    import torch
+
+    from models.common import CHECKPOINT_FORMAT
+
+    torch.save({"format": CHECKPOINT_FORMAT, "version": 1, "kind": kind, **payload}, path)
+
+
 def _nan_weights(p):
     p["model"] = {k: v.clone() for k, v in p["model"].items()}
     next(iter(p["model"].values()))[0] = float("nan")
@@ -308,7 +317,7 @@ def _other_optimizer(p):
 
 CHECKPOINT_EDITS = {
     "other_kinds_shape": (_policy_net_shapes, "belongs to another network|does not fit"),
-    "missing_model": (lambda p: p.pop("model"), "it has no 'model'"),
+    "missing_model": (lambda p: p.pop("model"), "checkpoint of kind 'a2c' without its policy"),
     "string_state_dict": (
         lambda p: p.__setitem__("model", "weights"),
         "'model' is not a state dict of named tensors",
@@ -323,18 +332,19 @@ CHECKPOINT_EDITS = {
 @pytest.mark.parametrize("case", list(CHECKPOINT_EDITS))
 def test_a_damaged_checkpoint_is_one_sentence(tmp_path, case):
     from collector.errors import InvadersError
-    from models.common import load_checkpoint, save_checkpoint
+    from models.common import load_checkpoint
     from models.policy import load_policy
 
     edit, fragment = CHECKPOINT_EDITS[case]
     payload = a2c_payload()
     edit(payload)
     path = tmp_path / "checkpoint.pt"
-    save_checkpoint(path, "a2c", payload)
+    save_version_1(path, "a2c", payload)  # an older file: the upgrade is checked as a new one
     before = digest(path)
     with pytest.raises(InvadersError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
         load_policy(path)
-        ckpt = load_checkpoint(path, "a2c")  # what train --resume reads
+        # what train --resume reads
+        ckpt = load_checkpoint(path, "a2c", optimizers={"optimizer": "model"})
         from models.common import restore_rng
 
         restore_rng(np.random.default_rng(), ckpt["rng"])

@@ -8,9 +8,10 @@ import torch
 
 from analysis import statistics as st
 from analysis.evaluate import evaluate, parse_lambdas, summaries
+from collector.env import EnvConfig
 from collector.errors import InvadersError
 from collector.recording import find_recordings
-from models.common import save_checkpoint
+from models.common import save_networks
 from models.networks import ActorCritic, Discriminator
 
 from .conftest import run_cli
@@ -23,11 +24,8 @@ def checkpoints(tmp_path_factory):
     """An untrained A2C policy and discriminator, saved as real checkpoints."""
     d = tmp_path_factory.mktemp("ckpt")
     torch.manual_seed(0)
-    common = {"obs_shape": [4, 84, 84], "step": 0}
-    save_checkpoint(d / "a2c.pt", "a2c", {"model": ActorCritic().state_dict(), **common})
-    save_checkpoint(
-        d / "disc.pt", "discriminator", {"discriminator": Discriminator().state_dict(), **common}
-    )
+    save_networks(d / "a2c.pt", "a2c", {"policy": ActorCritic()}, EnvConfig())
+    save_networks(d / "disc.pt", "discriminator", {"discriminator": Discriminator()}, EnvConfig())
     return d / "a2c.pt", d / "disc.pt"
 
 
@@ -272,8 +270,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
 
     disc_bytes = disc.read_bytes()  # the module's checkpoint: put back afterwards
     try:
-        state = {"discriminator": Discriminator().state_dict(), "obs_shape": [4, 84, 84]}
-        save_checkpoint(disc, "discriminator", {**state, "step": 1})
+        save_networks(disc, "discriminator", {"discriminator": Discriminator()}, EnvConfig())
         r = run_cli("evaluate", "--out", str(out), "--resume")
         assert r.returncode == 2 and "has changed since the evaluation began" in r.stderr
     finally:

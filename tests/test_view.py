@@ -13,9 +13,9 @@ import pytest
 import torch
 from rerun.chunk import RrdReader
 
-from collector.env import ACTION_NAMES
+from collector.env import ACTION_NAMES, EnvConfig
 from collector.recording import Recording
-from models.common import save_checkpoint
+from models.common import save_networks
 from models.networks import ActorCritic, Discriminator
 
 from .conftest import marked_env, processes_left, run_cli
@@ -32,8 +32,7 @@ HAS_VULKAN = any(
 def agent_checkpoint(tmp_path) -> Path:
     torch.manual_seed(0)
     path = tmp_path / "a2c.pt"
-    state = {"model": ActorCritic().state_dict(), "obs_shape": [4, 84, 84], "step": 0}
-    save_checkpoint(path, "a2c", state)
+    save_networks(path, "a2c", {"policy": ActorCritic()}, EnvConfig())
     return path
 
 
@@ -99,8 +98,7 @@ def test_no_legend_lies_over_the_ln_pi_line():
 
 def test_view_hybrid_brings_its_discriminator(tmp_path, agent_checkpoint):
     disc = tmp_path / "disc.pt"
-    state = {"discriminator": Discriminator().state_dict(), "obs_shape": [4, 84, 84], "step": 0}
-    save_checkpoint(disc, "discriminator", state)
+    save_networks(disc, "discriminator", {"discriminator": Discriminator()}, EnvConfig())
     out = tmp_path / "hybrid.rrd"
     r = run_cli(
         "view", SAMPLE, "--hybrid", str(agent_checkpoint), str(disc), "--lam", "0.5",
