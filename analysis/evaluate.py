@@ -71,6 +71,7 @@ from models.policy import (
     hybrid_reward,
     load_discriminator,
     require_env,
+    trained_episodes,
 )
 
 __all__ = ["ALLOW_OTHER_ENV", "EvaluationPlan", "check_lambdas", "evaluate", "parse_lambdas"]
@@ -181,6 +182,7 @@ class Inputs:
     others: list[RecordingDataset]
     disc_fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None  # -ln(1 - D) per step
     hashes: dict[str, str]  # sha256 by absolute path, for the manifest
+    scored_episodes: set[tuple[str, int]]  # (file sha256, episode) of the human data
     judgements: JudgementReport | None
     env_notes: list[str]  # agents played in another env than the human data's (allowed)
 
@@ -192,7 +194,11 @@ def _sources(dataset: RecordingDataset) -> str:
 def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
     """Load and check everything ``plan`` names; bad input fails here, before any write."""
     human_data = RecordingDataset(
-        plan.data, val_fraction=0.0, players=plan.players, sources=plan.sources, progress=True
+        plan.data,
+        val_fraction=0.0,
+        players=plan.scored_players,
+        sources=plan.sources,
+        progress=True,
     )
     config = human_data.env_config
     networks: dict = {}
@@ -248,6 +254,7 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
         others=others,
         disc_fn=disc_reward_fn(disc, device) if disc is not None else None,
         hashes=hashes,
+        scored_episodes={(f["sha256"], e) for f in human_data.files for e in f["episodes"]},
         judgements=judgements,
         env_notes=env_notes,
     )
@@ -387,7 +394,17 @@ class RowRunner:
         return row
 
     def agent(self, spec, policy: Policy) -> Row:
-        return self._candidate(policy, spec.name, None)
+        return self._candidate(policy, spec.name, None, in_sample=self._in_sample(spec))
+
+    def _in_sample(self, spec) -> bool | None:
+        """Whether a run of ``spec`` was trained on an episode of the human data (None: not
+        a trained row, or unknown): :func:`models.policy.trained_episodes`."""
+        seen = trained_episodes(spec)
+        if seen is None:
+            return None
+        scored = self.inputs.scored_episodes
+        whole_files = {sha for sha, e in seen if e is None}
+        return bool(seen & scored) or any(sha in whole_files for sha, _ in scored)
 
     def existing(self, path: str, dataset: RecordingDataset) -> Row:
         """Recordings that exist already as a row: scripted players, saved rollouts, people."""
@@ -404,14 +421,17 @@ class RowRunner:
         # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
         parts = per_episode(self.inputs.human_data.all, _pi_and_r(first))
         rows = []
+        in_sample = self._in_sample(self.inputs.hybrid_specs[0])  # one policy and one D for all
         for spec in self.inputs.hybrid_specs:
             hybrid = build(spec, first.device, self.inputs.networks)  # the same two networks
             loglik = [hybrid_log_likelihood(*_split_pi_r_a(x), spec.lam) for x in parts]
-            rows.append(self._candidate(hybrid, spec.name, spec.lam, loglik))
+            rows.append(self._candidate(hybrid, spec.name, spec.lam, loglik, in_sample))
         return rows
 
     # What they share.
-    def _candidate(self, policy: Policy, name: str, lam: float | None, loglik=None) -> Row:
+    def _candidate(
+        self, policy: Policy, name: str, lam: float | None, loglik=None, in_sample=None
+    ) -> Row:
         inputs = self.inputs
         folder = self.out / "rollouts" / safe_name(name)
         if name in self.jobs:  # submitted by submit_all: played here (or on the cluster)
@@ -431,6 +451,7 @@ class RowRunner:
             rewards = rollout_disc_rewards(folder, inputs.disc_fn)
         cand = summaries(paths, rollout=True)
         row = self._row(name, lam, cand, loglik, rewards, f"agent:{safe_name(name)}")
+        row.in_sample = in_sample
         self._report(row, how)
         return row
 

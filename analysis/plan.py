@@ -108,6 +108,13 @@ class EvaluationPlan(Config):
     players: list[str] | None = option(
         None, "only these players' recordings", flag="--player", metavar="PLAYER"
     )
+    holdout_players: list[str] | None = option(
+        None,
+        "score only these players' recordings, players the rows' runs left out of training "
+        "(train --exclude-player); the table's in_sample column says for each row whether any "
+        "component saw them",
+        metavar="PLAYER",
+    )
     sources: list[str] | None = option(
         None,
         "only these sources in --data, e.g. human (a folder may also hold scripted ones)",
@@ -162,8 +169,12 @@ class EvaluationPlan(Config):
             raise InvadersError("--lambdas sweeps a hybrid: give --hybrid POLICY_RUN DISC_RUN too")
         if values.get("discriminator"):
             values["discriminator"] = _absolute([values["discriminator"]])[0]
-        for key in ("players", "sources"):
+        for key in ("players", "sources", "holdout_players"):
             values[key] = list(values[key]) if values.get(key) else None
+        if values["players"] and values["holdout_players"]:
+            raise InvadersError(
+                "--holdout-players chooses the players scored; give it or --player, not both"
+            )
         plan = cls(**values)
         if not plan.candidate_rows:
             raise InvadersError("give at least one --agent RUN, --compare RECORDINGS or --hybrid")
@@ -172,6 +183,11 @@ class EvaluationPlan(Config):
     def args(self) -> dict:
         """The manifest's ``args``."""
         return dataclasses.asdict(self)
+
+    @property
+    def scored_players(self) -> list[str] | None:
+        """The players whose recordings the rows are compared with (None: all)."""
+        return self.holdout_players or self.players
 
     @property
     def candidate_rows(self) -> int:

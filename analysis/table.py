@@ -27,6 +27,7 @@ COLUMNS = [
     "length_mean",
     "length_std",
     "episodes",
+    "in_sample",
     "score_p",
     "length_p",
     "action_pair_p",
@@ -65,6 +66,9 @@ class Row:
     length_mean: float  # agent steps
     length_std: float
     episodes: int
+    #: whether a component of the row (its policy, a hybrid's discriminator) was trained on
+    #: an episode of the human data it is compared with (None: unknown or not a trained row)
+    in_sample: bool | None = None
     score_p: float | None = None  # permutation tests against the human data
     length_p: float | None = None
     action_pair_p: float | None = None
@@ -77,6 +81,8 @@ class Row:
 def _number(v, digits: int = 6) -> str:
     if v is None:
         return ""
+    if isinstance(v, bool):
+        return "yes" if v else "no"
     if isinstance(v, float):
         return f"{v:.{digits}g}" if math.isfinite(v) else str(v)
     return str(v)
@@ -130,6 +136,14 @@ def table_note(bootstrap: int) -> str:
             "statistics |difference of mean shaped scores|, |difference of mean lengths| and "
             "the action-pair KL; p = (1 + #{T* >= T}) / (1 + shuffles))."
         )
+    lines.append(
+        "`in_sample`: yes where a component of the row (its policy run, a hybrid's "
+        "discriminator run) was trained on an episode of the human data it is compared with "
+        "(by the runs' data.json, validation episodes included): its statistics against that "
+        "data, the policy likelihood above all, are not evidence of generalisation; compare "
+        "rows on players no component saw (`--holdout-players`). Empty: not a trained row, or "
+        "a checkpoint file without its run folder."
+    )
     lines.append(
         "`judged_human`: the share of a source's clips that people judged human in "
         "`invaders judge`, with its Wilson 95% interval, of `judgements` answers (empty "

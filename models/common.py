@@ -130,7 +130,7 @@ def _check_run_kind(checkpoint: Path, kind: str) -> None:
     config = checkpoint.parent / "config.json"
     if not config.is_file():
         return  # a checkpoint file on its own
-    saved = check_run_config(_read_json(config), config)
+    saved = check_run_config(read_json(config), config)
     if saved["kind"] != kind:
         raise InvadersError(
             f"{checkpoint} is a checkpoint of kind {kind!r}, but it lies in the folder of a "
@@ -212,11 +212,11 @@ class RunDir:
         write_json(self.config_path, body)
 
     def read_config(self) -> dict[str, Any]:
-        return check_run_config(_read_json(self.config_path), self.config_path)
+        return check_run_config(read_json(self.config_path), self.config_path)
 
     def read_data(self) -> dict[str, Any]:
         """``data.json``: the recordings (path, sha256) and env config the run trained on."""
-        return check_data_json(_read_json(self.data_path), self.data_path)
+        return check_data_json(read_json(self.data_path), self.data_path)
 
     def log(self, row: dict[str, Any]) -> None:
         """Append one row to ``metrics.csv`` (columns fixed by the first row)."""
@@ -253,7 +253,7 @@ class RunDir:
             self._writer = None
 
 
-def _read_json(path: Path) -> Any:
+def read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:

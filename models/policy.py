@@ -20,7 +20,8 @@ import torch
 
 from collector.env import EnvConfig
 from collector.errors import InvadersError
-from models.common import checkpoint_file, file_sha256, load_checkpoint, load_state
+from models.checkpoint import check_data_json, check_run_config
+from models.common import checkpoint_file, file_sha256, load_checkpoint, load_state, read_json
 from models.configs import hybrid_name
 from models.networks import N_ACTIONS, NETWORKS, Discriminator, discriminator_reward
 
@@ -378,6 +379,32 @@ class UniformSpec:
 
 #: The name ``--agent`` takes for :class:`UniformSpec` (not a run folder).
 UNIFORM = "uniform"  # analysis.plan.UNIFORM
+
+
+def trained_episodes(spec) -> set[tuple[str, int | None]] | None:
+    """The recorded episodes any of ``spec``'s runs was trained on, as ``(file sha256, episode
+    index)`` (index None: every episode of that file), from each run folder's ``data.json``
+    (validation episodes included: a run chose its weights on them). An A2C run learned from
+    the game alone (the empty set); None where it cannot be known (a checkpoint file outside
+    its run folder) or the spec names no run (the uniform policy, a scripted player)."""
+    if not spec.checkpoints:
+        return None
+    seen: set[tuple[str, int | None]] = set()
+    for ref in spec.checkpoints:
+        folder = Path(ref.path).parent
+        config, data = folder / "config.json", folder / "data.json"
+        if Path(ref.path).name != "checkpoint.pt" or not config.is_file():
+            return None
+        if check_run_config(read_json(config), config)["kind"] == "a2c":
+            continue
+        if not data.is_file():
+            return None
+        for f in check_data_json(read_json(data), data)["files"]:
+            episodes = f.get("episodes")
+            if not (isinstance(episodes, list) and all(type(e) is int for e in episodes)):
+                episodes = [None]
+            seen.update((f["sha256"], e) for e in episodes)
+    return seen
 
 
 def agent_spec(run: str, env: EnvConfig) -> AgentSpec | UniformSpec:

@@ -1,0 +1,53 @@
+"""Reference rows and held-out players (issue 20): the table says which rows were trained on the
+data they are compared with, and evaluate can score only players a run never saw."""
+
+import csv
+import math
+
+import pytest
+
+from collector.scripted import record_scripted
+
+from .conftest import SHORT, run_cli
+
+
+@pytest.fixture(scope="module")
+def two_players(tmp_path_factory):
+    """Two scripted players (the recordings' ``player`` is the policy's name), short episodes."""
+    d = tmp_path_factory.mktemp("players")
+    for policy in ("shield_shoot", "move_to_shield"):
+        record_scripted(policy, str(d / f"{policy}.h5"), episodes=2, epsilon=0.1, seed=3,
+                        config=SHORT, store_frames=False)  # fmt: skip
+    bc = d / "bc"
+    r = run_cli("train", "bc", "--data", str(d / "shield_shoot.h5"), "--out", str(bc),
+                "--updates", "2", "--val-every", "1", "--device", "cpu", timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    return d, bc
+
+
+def _table(out):
+    with open(out / "table.csv") as fh:
+        return {row["name"]: row for row in csv.DictReader(fh)}
+
+
+def test_in_sample_rows_are_marked_and_held_out_players_are_not(tmp_path, two_players):
+    d, bc = two_players
+    common = ["--agent", str(bc), "--agent", "uniform", "--episodes", "1", "--envs", "1",
+              "--bootstrap", "0", "--device", "cpu"]  # fmt: skip
+    seen = run_cli("evaluate", "--data", str(d), "--player", "shield_shoot", *common,
+                   "--out", str(tmp_path / "seen"), timeout=900)  # fmt: skip
+    assert seen.returncode == 0, seen.stderr
+    rows = _table(tmp_path / "seen")
+    assert rows["bc"]["in_sample"] == "yes"  # trained on shield_shoot's episodes
+    assert rows["uniform"]["in_sample"] == ""  # not a trained row
+    # ln(1/6) (the CSV has 6 significant digits)
+    assert float(rows["uniform"]["policy_likelihood"]) == pytest.approx(-math.log(6), abs=1e-5)
+    held = run_cli("evaluate", "--data", str(d), "--holdout-players", "move_to_shield",
+                   *common, "--out", str(tmp_path / "held"), timeout=900)  # fmt: skip
+    assert held.returncode == 0, held.stderr
+    rows = _table(tmp_path / "held")
+    assert rows["bc"]["in_sample"] == "no"
+    assert rows["scripted:move_to_shield"]["episodes"] == "2"  # only the held-out player scored
+    both = run_cli("evaluate", "--data", str(d), "--holdout-players", "move_to_shield", "--player",
+                   "shield_shoot", *common, "--out", str(tmp_path / "both"))  # fmt: skip
+    assert both.returncode == 2 and "give it or --player, not both" in both.stderr
