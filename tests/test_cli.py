@@ -61,6 +61,28 @@ def test_recording_commands_never_import_torch_rerun_or_matplotlib(argv, extra):
         assert code == "0", out
 
 
+HELP_HEAVY = ("torch", "rerun", "matplotlib", "pygame", "ray")
+
+
+@pytest.mark.parametrize("command", [c.name for c in COMMANDS])
+def test_no_command_help_imports_a_heavy_library(command):
+    r = subprocess.run(
+        [sys.executable, "-c", PROBE.format(extra="", heavy=HELP_HEAVY), command, "--help"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    line = [x for x in r.stdout.splitlines() if x.startswith("HEAVY")]
+    assert line and line[-1].startswith("HEAVY [] CODE 0"), r.stdout[-500:] + r.stderr
+
+
+def test_a_usage_error_is_one_sentence_that_points_to_help():
+    r = run_cli("train", "a2c")  # --out missing
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "--out" in lines[0] and "see invaders train a2c --help" in lines[0]
+
+
 def test_scripted_records_without_torch_and_says_one_episode(tmp_path):
     heavy, code, out = probe(
         "scripted", "random", "--out", str(tmp_path / "r.h5"), "--max-frames", "100"
