@@ -35,6 +35,7 @@ import numpy as np
 
 from collector.env import RAM_SIZE, SCREEN_SHAPE, EnvConfig
 from collector.errors import InvadersError
+from collector.reader import bad_actions, bad_times
 from collector.schema import (
     CHUNK_FRAMES,
     COLUMNS,
@@ -65,6 +66,8 @@ MAX_BLOCK_BYTES = (
 MAX_JSON_BYTES = 1 << 20
 _HEX_HASH = re.compile(r"^[0-9a-f]{32}$")
 _EPISODE_LIMIT = 10**6
+#: The key of an end record that counts the episode's frames (so a lost last block shows).
+END_FRAMES = "frames"
 _SCAN_WINDOW = 1 << 22
 
 
@@ -99,19 +102,24 @@ def encode_block(
 ) -> bytes:
     """Serialise a block; compresses ``frames`` ``(n, 210, 160, 3)`` padded to a full chunk."""
     n = len(columns["actions"])
-    chunk = b""
-    if frames is not None:
-        if n < CHUNK_FRAMES:  # HDF5 stores edge chunks full size
-            padded = np.zeros((CHUNK_FRAMES, *SCREEN_SHAPE), dtype=np.uint8)
-            padded[:n] = frames[:n]
-            frames = padded
-        chunk = zlib.compress(np.ascontiguousarray(frames).data, FRAME_COMPRESSION_LEVEL)
+    chunk = b"" if frames is None else encode_frames_chunk(frames[:n])
     parts = [_BLOCK.pack(start, n, len(checkpoints), len(chunk))]
     for name, (dtype, _shape) in COLUMNS.items():
         parts.append(np.ascontiguousarray(columns[name][:n], dtype=dtype).tobytes())
     parts.extend(_CHECKPOINT.pack(i, h) for i, h in checkpoints)
     parts.append(chunk)
     return b"".join(parts)
+
+
+def encode_frames_chunk(frames: np.ndarray) -> bytes:
+    """``(n <= CHUNK_FRAMES, 210, 160, 3)`` uint8 frames as the bytes of one HDF5 gzip chunk of
+    ``frames`` (padded to a full chunk: HDF5 stores edge chunks full size)."""
+    n = len(frames)
+    if n < CHUNK_FRAMES:
+        padded = np.zeros((CHUNK_FRAMES, *SCREEN_SHAPE), dtype=np.uint8)
+        padded[:n] = frames
+        frames = padded
+    return zlib.compress(np.ascontiguousarray(frames).data, FRAME_COMPRESSION_LEVEL)
 
 
 def decode_block(payload: bytes) -> Block:
@@ -281,8 +289,10 @@ class JournalWriter:
         if self._error is not None:
             err, self._error = self._error, None
             msg = getattr(err, "strerror", None) or str(err)
+            out = recording_of(self.path)
             raise InvadersError(
-                f"writing the journal of {recording_of(self.path)} failed: {msg}"
+                f"writing the journal of {out} failed: {msg}; what was saved stays in "
+                f"{self.path} ('invaders recover {out}' finishes it)"
             ) from None
 
     # -- writer thread --------------------------------------------------------------------------
@@ -430,7 +440,20 @@ def _check_end(info: dict) -> None:
     for key in ("terminated", "truncated", "complete"):
         if not isinstance(info.get(key), bool):
             raise _Bad(f"episode end field {key!r} is not true or false")
+    if END_FRAMES in info:
+        _int(info, END_FRAMES, 0, 2**31, "episode end")
     _scalar_attrs(info, "episode end")
+
+
+def _block_problem(block: Block, episode: JournalEpisode, max_frames: int) -> str | None:
+    """Why a well-formed block's values cannot go into a recording (checked as the reader checks
+    a recording's), or None."""
+    if episode.length + block.length > max_frames:
+        return f"takes the episode past the env config's limit of {max_frames} frames"
+    before = float(episode.blocks[-1].columns["time"][-1]) if episode.blocks else None
+    return bad_actions(block.columns["actions"], block.start) or bad_times(
+        block.columns["time"], before
+    )
 
 
 def _valid_framing(data: bytes, off: int) -> tuple[int, int] | None:
@@ -548,6 +571,7 @@ def read_journal(path: Path) -> JournalContents:
     last_index = -1
     closed = False
     torn = 0
+    max_frames = 0
 
     def unused(off: int, kind: int, length: int, why: str) -> None:
         skipped.append(Skipped(off, _RECORD.size + length, f"{KIND_NAMES[kind]} record {why}"))
@@ -569,6 +593,7 @@ def read_journal(path: Path) -> JournalContents:
                     raise _Bad("is a second session header")
                 _check_header(info)
                 header = info
+                max_frames = EnvConfig.from_json(info["env_config"]).max_episode_frames
             elif header is None:
                 raise _Bad("comes before the session header")
             elif kind == BLOCK:
@@ -583,6 +608,10 @@ def read_journal(path: Path) -> JournalContents:
                         f"of episode {current.index} follows a lost block (frames "
                         f"{current.length}-{block.start - 1} are missing)"
                     )
+                why = _block_problem(block, current, max_frames)
+                if why is not None:
+                    current.cut = True  # the episode is kept up to this block
+                    raise _Bad(f"of episode {current.index} cannot be kept: {why}")
                 current.blocks.append(block)
             elif kind == BEGIN:
                 info = _json(payload, "episode begin")
@@ -601,9 +630,18 @@ def read_journal(path: Path) -> JournalContents:
                 _check_end(info)
                 if current is None:
                     raise _Bad("belongs to no open episode")
-                if not current.cut:
-                    current.end = info
-                last_index, current = current.index, None
+                ended = current
+                last_index, current = ended.index, None
+                frames = info.get(END_FRAMES)
+                if not ended.cut and frames is not None and frames != ended.length:
+                    # its last blocks were lost: the episode is kept, interrupted at the cut
+                    ended.cut = True
+                    raise _Bad(
+                        f"of episode {ended.index} counts {frames} frames, of which "
+                        f"{ended.length} are intact"
+                    )
+                if not ended.cut:
+                    ended.end = info
             elif kind == DISCARD:
                 info = _json(payload, "discard")
                 if current is None or info.get("index") != current.index:

@@ -90,6 +90,32 @@ def agent_step_rewards(
     return raw.astype(np.int64), shaped_rewards(raw, lives_before - lives_after, config)
 
 
+# --------------------------------------------------------------------------------------------
+# Checks of per-frame values, shared by the reader and the journal's reader (recover)
+# --------------------------------------------------------------------------------------------
+def bad_actions(actions: np.ndarray, first_frame: int = 0) -> str | None:
+    """What is wrong with a run of recorded actions (``first_frame`` numbers its first), or None."""
+    bad = np.flatnonzero(np.asarray(actions) >= len(ACTION_NAMES))
+    if not bad.size:
+        return None
+    i = int(bad[0])
+    return (
+        f"frame {first_frame + i} holds action {actions[i]}, outside the "
+        f"{len(ACTION_NAMES)}-action set"
+    )
+
+
+def bad_times(times: np.ndarray, before: float | None = None) -> str | None:
+    """What is wrong with a run of recorded ``time`` values (``before``: the value just before
+    the run), or None: they must be finite and never decrease."""
+    arr = np.asarray(times, dtype=np.float64)
+    if before is not None and arr.size:
+        arr = np.concatenate([[before], arr])
+    if arr.size and (not np.isfinite(arr).all() or (np.diff(arr) < 0).any()):
+        return "'time' holds non-finite or decreasing values"
+    return None
+
+
 class FrameArray(Sequence):
     """Lazy read-only access to an episode's RGB frames, ``(N, 210, 160, 3)`` uint8.
 
@@ -267,12 +293,8 @@ class Episode:
     def actions(self) -> np.ndarray:
         """uint8 ``(N,)``: the action applied on each frame (validated against the action set)."""
         arr = self._array("actions")
-        bad = np.flatnonzero(arr >= len(ACTION_NAMES))
-        if bad.size:
-            raise InvadersError(
-                f"{self.where} frame {bad[0]} holds action "
-                f"{arr[bad[0]]}, outside the {len(ACTION_NAMES)}-action set"
-            )
+        if (why := bad_actions(arr)) is not None:
+            raise InvadersError(f"{self.where} {why}")
         return arr
 
     keys = property(lambda self: self._array("keys"), doc="uint8 ``(N,)`` held-keys bitmask.")
@@ -294,8 +316,8 @@ class Episode:
     def time(self) -> np.ndarray:
         """float64 ``(N,)`` seconds since the session started (finite, never decreasing)."""
         arr = self._array("time")
-        if arr.size and (not np.isfinite(arr).all() or (np.diff(arr) < 0).any()):
-            raise InvadersError(f"{self.where}: 'time' holds non-finite or decreasing values")
+        if (why := bad_times(arr)) is not None:
+            raise InvadersError(f"{self.where}: {why}")
         return arr
 
     @property
@@ -311,6 +333,18 @@ class Episode:
                 f"from {RESET_FRAME} to {self.length - 1}"
             )
         return [(int(i), bytes(h)) for i, h in zip(frames, hashes, strict=True)]
+
+    def check_values(self) -> None:
+        """Read and check every per-frame value a reader checks (actions in the action set,
+        finite and non-decreasing times, checkpoints in order): what a writer checks of a file
+        it has just written, so that nothing it accepts is refused by a later read."""
+        self.actions  # noqa: B018 - each property validates what it reads
+        self.time  # noqa: B018
+        self.checkpoints  # noqa: B018
+        if self.lives is not None:
+            self.lives  # noqa: B018
+        if "reset_frame" in self._g:
+            self.reset_frame()
 
     @property
     def has_frames(self) -> bool:

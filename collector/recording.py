@@ -2,10 +2,11 @@
 
 The parts live in three modules; import from here:
 
-* :mod:`collector.writer` - :class:`RecordingWriter` and its per-frame :class:`FrameRecord`.
+* :mod:`collector.writer` - :class:`RecordingWriter` and its per-frame :class:`FrameRecord`,
+  :func:`finalise` (journal -> ``.h5``) and :func:`write_recording`, the one writer of files.
 * :mod:`collector.reader` - :class:`Recording`, :class:`Episode`, file discovery, the
   ``inspect`` row, and the agent-step view of frame-level data.
-* :mod:`collector.recovery` - :func:`finalise` (journal -> ``.h5``) and :func:`recover`.
+* :mod:`collector.recovery` - :func:`recover` (``invaders recover``).
 """
 
 from collector.reader import (
@@ -19,13 +20,21 @@ from collector.reader import (
     find_recordings,
     inspect_row,
 )
-from collector.recovery import finalise, recover, write_atomically, write_hdf5
-from collector.writer import FrameRecord, RecordingWriter
+from collector.recovery import recover
+from collector.writer import (
+    EpisodeData,
+    FrameRecord,
+    RecordingWriter,
+    finalise,
+    write_atomically,
+    write_recording,
+)
 
 __all__ = [
     "EPISODES",
     "AgentSteps",
     "Episode",
+    "EpisodeData",
     "FrameArray",
     "FrameRecord",
     "Recording",
@@ -37,5 +46,5 @@ __all__ = [
     "inspect_row",
     "recover",
     "write_atomically",
-    "write_hdf5",
+    "write_recording",
 ]

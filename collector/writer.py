@@ -1,27 +1,60 @@
-"""Writing recordings: :class:`RecordingWriter` takes one :class:`FrameRecord` per emulator frame.
+"""Writing recordings: the one writer of ``.h5`` recording files.
 
-Frames go to an append-only journal (:mod:`collector.journal`) on a background thread, and the
-session's ``.h5`` is built from that journal when the session closes
-(:func:`collector.recovery.finalise`: a temporary file renamed into place). Each block of
+:class:`RecordingWriter` takes one :class:`FrameRecord` per emulator frame. Frames go to an
+append-only journal (:mod:`collector.journal`) on a background thread, and the session's ``.h5``
+is built from that journal when the session closes (:func:`finalise`). Each block of
 ``CHUNK_FRAMES`` frames is checked against the schema's columns once, when it is handed to the
 journal, so a value that does not fit its column is an error, never silently wrapped.
+
+Every recording file, whether finalised from a journal or imported from a public dataset
+(:mod:`collector.importers`), is written by :func:`write_recording`: one set of datasets,
+compression settings and derived attributes (:func:`write_episode`). The file is built in
+memory (HDF5's core driver) and only its finished bytes go to disk, through
+:func:`collector.outputs.atomic_write`: a full disk is then an ``OSError`` of a plain write,
+one sentence, never HDF5 failing half-way through its own writes (which, with HDF5 2.0, can end
+the process with SIGSEGV when the failed objects are freed).
 """
 
 from __future__ import annotations
 
+import contextlib
+import glob
 import os
 import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
 
+import h5py
 import numpy as np
 
 from collector.env import ACTION_NAMES, SCREEN_SHAPE, EnvConfig, screen_hash
 from collector.errors import InvadersError
-from collector.journal import BEGIN, DISCARD, END, JournalWriter, journal_path
-from collector.outputs import check_target, writable_folder
-from collector.recovery import finalise, remove_orphan_tmp
-from collector.schema import CHECKPOINT_EVERY, CHUNK_FRAMES, COLUMNS, check_seed
+from collector.journal import (
+    BEGIN,
+    DISCARD,
+    END,
+    END_FRAMES,
+    JournalContents,
+    JournalEpisode,
+    JournalWriter,
+    journal_path,
+    read_journal,
+)
+from collector.outputs import atomic_write, check_target, writable_folder
+from collector.reader import EPISODES, H5_ERRORS, Recording, agent_step_rewards, episode_name
+from collector.schema import (
+    CHECKPOINT_EVERY,
+    CHUNK_FRAMES,
+    COLUMNS,
+    FRAME_COMPRESSION_LEVEL,
+    RESET_FRAME,
+    check_seed,
+    stamp_metadata,
+)
+
+DAMAGED_JOURNAL_SUFFIX = ".damaged-journal"
 
 
 class FrameRecord(NamedTuple):
@@ -187,6 +220,8 @@ class RecordingWriter:
                 "terminated": bool(terminated),
                 "truncated": bool(truncated),
                 "complete": True,
+                # lets a reader of the journal tell a lost last block from a short episode
+                END_FRAMES: self._n,
             },
         )
         self._open = False
@@ -214,13 +249,25 @@ class RecordingWriter:
             if self._open:
                 _check_attrs(attrs, "the episode attributes")
                 self._flush_block()
-                end = {"terminated": False, "truncated": True, "complete": False}
+                end = {
+                    "terminated": False,
+                    "truncated": True,
+                    "complete": False,
+                    END_FRAMES: self._n,
+                }
                 self._journal.put_json(END, {**attrs, **end})
                 self._open = False
                 self._episode_index += 1
             self._journal.close()
             # The journal stays locked until the file is in place, so no recover races this.
-            finalise(journal_path(self.path), self.path, overwrite=True, how="clean")
+            journal = journal_path(self.path)
+            try:
+                finalise(journal, self.path, overwrite=True, how="clean")
+            except InvadersError as exc:
+                raise InvadersError(
+                    f"{exc}; the session stays in {journal} ('invaders recover {self.path}' "
+                    "finishes it)"
+                ) from None
         finally:
             self._journal.release()
         return self.path
@@ -300,3 +347,230 @@ def check_block(columns: dict[str, np.ndarray], start: int) -> dict[str, np.ndar
             )
         out[name] = arr.astype(dtype)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Recording files: every .h5 is written here
+# --------------------------------------------------------------------------------------------
+@dataclass
+class EpisodeData:
+    """One episode as it goes into a recording file.
+
+    ``columns`` are per-frame arrays ``(N, ...)`` in the schema's dtypes (:data:`COLUMNS`; a
+    frames-only import lacks ``ram`` and ``lives``) followed by any extra arrays a source keeps
+    (an import's ``source_actions``, ``gaze_xy``, ...). ``frame_chunks`` are ``(first frame,
+    zlib bytes of a full CHUNK_FRAMES chunk)`` (:func:`collector.journal.encode_frames_chunk`),
+    ``None`` for a recording without frames. ``attrs`` hold what the reader requires beside
+    what is derived here (``seed``, ``reset_lives``, ``terminated``, ``truncated``,
+    ``complete``) and anything else to keep.
+    """
+
+    index: int
+    columns: dict[str, np.ndarray]
+    checkpoints: list[tuple[int, bytes]]  # (frame, 16-byte screen hash); RESET_FRAME first
+    attrs: dict[str, object]
+    frame_chunks: list[tuple[int, bytes]] | None = None
+    reset_ram: np.ndarray | None = None
+    reset_frame: np.ndarray | None = None
+    extra_attrs: dict[str, object] = field(default_factory=dict)  # stored after the derived ones
+
+
+def _column(group: h5py.Group, name: str, arr: np.ndarray) -> None:
+    # an empty dataset cannot be chunked; a chunk never needs to fit inside a short one
+    kw = dict(chunks=True, compression="gzip", shuffle=arr.dtype.itemsize > 1) if arr.size else {}
+    group.create_dataset(name, data=arr, **kw)
+
+
+def write_episode(group: h5py.Group, ep: EpisodeData, config: EnvConfig) -> None:
+    """Write ``ep`` into the empty episode group ``group``, with the derived attributes
+    (``score``, ``shaped_score``, ``length``, ``agent_steps``) and the metadata checksum."""
+    n = len(ep.columns["actions"])
+    for name, arr in ep.columns.items():
+        _column(group, name, np.asarray(arr))
+    if ep.frame_chunks is not None:
+        frames = group.create_dataset(
+            "frames",
+            shape=(n, *SCREEN_SHAPE),
+            maxshape=(None, *SCREEN_SHAPE),  # so a chunk may be longer than a short episode
+            dtype=np.uint8,
+            chunks=(CHUNK_FRAMES, *SCREEN_SHAPE),
+            compression="gzip",
+            compression_opts=FRAME_COMPRESSION_LEVEL,
+        )
+        for start, chunk in ep.frame_chunks:
+            frames.id.write_direct_chunk((start, 0, 0, 0), chunk)
+    group.create_dataset("checkpoint_frames", data=np.array([i for i, _ in ep.checkpoints], "<i4"))
+    group.create_dataset(
+        "checkpoint_hashes",
+        data=np.frombuffer(b"".join(h for _, h in ep.checkpoints), np.uint8).reshape(-1, 16),
+    )
+    if ep.reset_ram is not None:
+        group.create_dataset("reset_ram", data=np.asarray(ep.reset_ram, dtype=np.uint8))
+    if ep.reset_frame is not None:
+        group.create_dataset("reset_frame", data=np.asarray(ep.reset_frame, dtype=np.uint8))
+    rewards = ep.columns["rewards"]
+    reset_lives = int(ep.attrs["reset_lives"])
+    _raw, shaped = agent_step_rewards(rewards, ep.columns.get("lives"), reset_lives, config)
+    a = group.attrs
+    for key, value in ep.attrs.items():
+        a[key] = value
+    a["score"] = int(np.sum(rewards, dtype=np.int64))
+    a["shaped_score"] = float(shaped.sum())
+    a["length"] = n
+    a["agent_steps"] = len(shaped)
+    for key, value in ep.extra_attrs.items():
+        a[key] = value
+    stamp_metadata(a)
+
+
+def recording_image(header: dict[str, object], episodes: Iterable[EpisodeData], how: str) -> bytes:
+    """The bytes of a recording file holding ``episodes``, built in memory (nothing on disk).
+
+    ``how`` is stored as ``finalised`` (``clean``, ``recovered``, ``import``)."""
+    config = EnvConfig.from_json(str(header["env_config"]))
+    with h5py.File(
+        f"invaders-recording-{os.getpid()}.h5", "w", driver="core", backing_store=False,
+        block_size=1 << 20,
+    ) as f:  # fmt: skip
+        for key, value in header.items():
+            f.attrs[key] = value
+        f.attrs["finalised"] = how
+        root = f.create_group(EPISODES)
+        count = 0
+        for ep in episodes:
+            write_episode(root.create_group(episode_name(ep.index)), ep, config)
+            count += 1
+        f.attrs["episode_count"] = count
+        stamp_metadata(f.attrs)
+        f.flush()
+        return f.id.get_file_image()
+
+
+def write_recording(
+    out: Path, header: dict[str, object], episodes: Iterable[EpisodeData], *, how: str
+) -> None:
+    """Write a recording file at ``out`` atomically (see :func:`write_atomically`)."""
+    try:
+        image = recording_image(header, episodes, how)
+    except H5_ERRORS as exc:  # nothing touched the disk: a value HDF5 cannot store
+        raise InvadersError(f"cannot write {out}: {_first_line(exc)}") from None
+    write_atomically(out, lambda tmp: tmp.write_bytes(image))
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def check_recording(path: Path, shown_as: Path) -> None:
+    """Open ``path`` and check every episode's values as every reader of recordings does."""
+    with Recording(path, shown_as=shown_as) as rec:
+        for ep in rec:
+            ep.check_values()
+
+
+def write_atomically(out: Path, write: Callable[[Path], object]) -> None:
+    """``write(tmp)`` a recording to a temporary sibling of ``out``, fsync it, check that it reads
+    back (:func:`check_recording`), and rename it to ``out``; on any failure (a full disk
+    included) nothing is left behind, and the one sentence names ``out``, not the temporary
+    file."""
+    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    try:
+        atomic_write(out, write, check=lambda t: check_recording(t, out))
+        _fsync_dir(out.parent)
+    except H5_ERRORS as exc:
+        detail = getattr(exc, "strerror", None) or _first_line(exc).replace(str(tmp), str(out))
+        raise InvadersError(f"cannot write {out}: {detail}") from None
+    except InvadersError as exc:
+        raise InvadersError(str(exc).replace(str(tmp), str(out))) from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+
+
+def journal_episode_data(ep: JournalEpisode, has_frames: bool) -> EpisodeData:
+    """A journal's episode as it goes into the recording file."""
+    columns = {}
+    for name, (dtype, shape) in COLUMNS.items():
+        parts = [b.columns[name] for b in ep.blocks]
+        columns[name] = np.concatenate(parts) if parts else np.zeros((0, *shape), dtype=dtype)
+    checkpoints = [(RESET_FRAME, bytes.fromhex(str(ep.begin["reset_hash"])))]
+    checkpoints += [c for b in ep.blocks for c in b.checkpoints]
+    end = ep.end or {"terminated": False, "truncated": True, "complete": False}
+    attrs = {k: v for k, v in ep.begin.items() if k not in ("index", "reset_ram", "reset_hash")}
+    attrs.update(
+        terminated=bool(end["terminated"]),
+        truncated=bool(end["truncated"]),
+        complete=bool(end["complete"]),
+    )
+    skip = ("terminated", "truncated", "complete", END_FRAMES)
+    return EpisodeData(
+        index=ep.index,
+        columns=columns,
+        checkpoints=checkpoints,
+        attrs=attrs,
+        frame_chunks=[(b.start, b.frames_chunk) for b in ep.blocks] if has_frames else None,
+        reset_ram=np.array(ep.begin["reset_ram"], dtype=np.uint8),
+        extra_attrs={k: v for k, v in end.items() if k not in skip},
+    )
+
+
+def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalContents:
+    """Build ``out`` from ``journal`` atomically and check it reads back; then delete the
+    journal, or, if anything in it was skipped, keep it as ``out + ".damaged-journal"``. If
+    ``out`` cannot be written (a full disk), the journal stays as it was."""
+    check_target(out, overwrite=overwrite)
+    contents = read_journal(journal)
+    has_frames = bool(contents.header.get("has_frames", True))
+    episodes = (journal_episode_data(ep, has_frames) for ep in contents.episodes)
+    write_recording(out, contents.header, episodes, how=how)
+    dispose_journal(journal, out, contents)
+    return contents
+
+
+def dispose_journal(journal: Path, out: Path, contents: JournalContents) -> None:
+    """Delete a journal that ``out`` holds in full; keep, renamed, one it does not."""
+    if contents.lossless:
+        journal.unlink()
+        return
+    kept = out.with_name(out.name + DAMAGED_JOURNAL_SUFFIX)
+    n = 1
+    while kept.exists():
+        kept = out.with_name(f"{out.name}{DAMAGED_JOURNAL_SUFFIX}.{n}")
+        n += 1
+    os.replace(journal, kept)
+    contents.kept_as = kept
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_orphan_tmp(out: Path) -> list[Path]:
+    """Delete ``.NAME.tmpPID`` files that a write killed mid-way left beside ``out`` (only
+    those whose process is gone); returns what was removed."""
+    removed = []
+    pattern = os.path.join(glob.escape(str(out.parent)), f".{glob.escape(out.name)}.tmp*")
+    for name in glob.glob(pattern):
+        q = Path(name)
+        pid = q.name.rsplit(".tmp", 1)[-1]
+        if not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):
+            continue
+        if q.is_file() and not q.is_symlink():
+            q.unlink(missing_ok=True)
+            removed.append(q)
+    return removed

@@ -291,16 +291,21 @@ def test_an_orphan_tmp_file_is_removed_and_a_header_only_journal_replaced(tmp_pa
 
 def test_errors_name_the_recording_not_its_temporary_file(tmp_path, monkeypatch):
     import collector.recovery as recovery
+    import collector.writer as writer
 
     path = tmp_path / "n.h5"
     w = small_session(path, close=False)
     w.abandon()
+    real_atomically = writer.write_atomically
 
-    def failing_write(contents, out, how):  # what h5py raises on a full or read-only disk
-        out.write_bytes(b"partial")
-        raise OSError(f"Unable to synchronously create file (name = '{out}', errno = 28)")
+    def failing_atomically(out, _write):  # what h5py raises on a full or read-only disk
+        def failing_write(tmp):
+            tmp.write_bytes(b"partial")
+            raise OSError(f"Unable to synchronously create file (name = '{tmp}', errno = 28)")
 
-    monkeypatch.setattr(recovery, "write_hdf5", failing_write)
+        real_atomically(out, failing_write)
+
+    monkeypatch.setattr(writer, "write_atomically", failing_atomically)
     with pytest.raises(InvadersError) as info:
         recovery.recover(path)
     assert f"cannot write {path}:" in str(info.value) and ".tmp" not in str(info.value)
