@@ -24,12 +24,24 @@ from pathlib import Path
 import numpy as np
 
 from collector.errors import InvadersError
-from collector.importers.common import SourceEpisode, Trial, decode_png
+from collector.importers.common import (
+    FRAME_IDS,
+    INT16,
+    INT32,
+    MAX_PNG_BYTES,
+    MAX_TEXT_BYTES,
+    SourceEpisode,
+    Trial,
+    decode_png,
+    read_regular_file,
+)
 from collector.importers.palette import PaletteMap
 
 DATASET = "Atari Grand Challenge"
 GAME = "spaceinvaders"
 HEADER = ["frame", "reward", "score", "terminal", "action"]
+#: The range of each column, as the recording stores it (terminal is 0 or 1, actions ALE's 18).
+RANGES = (FRAME_IDS, INT16, INT32, (0, 1), (0, 17))
 FRAME_RATE = 60.0
 
 
@@ -47,9 +59,9 @@ def _paths(root: Path) -> tuple[Path, Path]:
 def read_trajectory(path: Path) -> tuple[str, np.ndarray]:
     """``(metadata line, int64 rows (R, 5) frame, reward, score, terminal, action)``."""
     try:
-        lines = path.read_text().splitlines()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InvadersError(f"cannot read {path} ({exc})") from None
+        lines = read_regular_file(path, MAX_TEXT_BYTES).decode().splitlines()
+    except UnicodeDecodeError:
+        raise InvadersError(f"{path} is not a text file") from None
     if len(lines) < 2:
         raise InvadersError(f"{path} is too short: a metadata line and a header come first")
     header = lines[1].replace(" ", "").split(",")
@@ -70,12 +82,15 @@ def read_trajectory(path: Path) -> tuple[str, np.ndarray]:
             raise InvadersError(
                 f"{path} line {n}: {line!r} is not five integers frame,reward,score,terminal,action"
             ) from None
+        for name, (lo, hi), value in zip(HEADER, RANGES, rows[-1], strict=True):
+            if not lo <= value <= hi:
+                if name == "terminal":
+                    raise InvadersError(f"{path} line {n}: terminal must be 0 or 1, not {value}")
+                raise InvadersError(f"{path} line {n}: {name} {value} is outside {lo} to {hi}")
         if rows[-1][0] != len(rows) - 1:
             raise InvadersError(
                 f"{path} line {n}: frame {rows[-1][0]} where frame {len(rows) - 1} was expected"
             )
-        if rows[-1][3] not in (0, 1):
-            raise InvadersError(f"{path} line {n}: terminal must be 0 or 1, not {rows[-1][3]}")
     if not rows:
         raise InvadersError(f"{path} has no rows after its header")
     return lines[0], np.array(rows, dtype=np.int64)
@@ -97,12 +112,9 @@ def _episode(traj_id: str, txt: Path, screens: Path, keep_palette: bool) -> Iter
 
     def screen(r: int) -> np.ndarray:
         png = screens / traj_id / f"{r + 1}.png"
-        try:
-            data = png.read_bytes()
-        except OSError:
-            raise InvadersError(
-                f"{png} is missing: the screen of {txt} line {r + 3} (frame {r})"
-            ) from None
+        if not png.exists():
+            raise InvadersError(f"{png} is missing: the screen of {txt} line {r + 3} (frame {r})")
+        data = read_regular_file(png, MAX_PNG_BYTES)
         rgb = decode_png(data, str(png))
         return rgb if palette is None else palette(rgb)
 
@@ -137,10 +149,11 @@ def trials(root: str | os.PathLike, keep_palette: bool = False) -> list[Trial]:
     out = []
     for txt in files:
         traj_id = txt.stem
+        head = read_regular_file(txt, MAX_TEXT_BYTES).split(b"\n", 1)[0]
         try:
-            meta = txt.open().readline().strip()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InvadersError(f"cannot read {txt} ({exc})") from None
+            meta = head.decode().strip()
+        except UnicodeDecodeError:
+            raise InvadersError(f"{txt} is not a text file") from None
         out.append(
             Trial(
                 name=f"agc_{GAME}_{traj_id}",

@@ -29,6 +29,7 @@ import math
 import os
 import tarfile
 import zipfile
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -36,11 +37,35 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from collector.errors import InvadersError
-from collector.importers.common import SourceEpisode, Trial, decode_png
+from collector.importers.common import (
+    FRAME_IDS,
+    INT16,
+    MAX_ARCHIVE_BYTES,
+    MAX_PNG_BYTES,
+    MAX_TEXT_BYTES,
+    MAX_TRIAL_PNG_BYTES,
+    SourceEpisode,
+    Trial,
+    decode_png,
+    open_regular_file,
+    parse_int,
+    read_regular_file,
+)
 
 DATASET = "Atari-HEAD"
 GAME_NAMES = {"spaceinvaders", "space_invaders"}
 HEADER = ["frame_id", "episode_id", "score", "duration(ms)", "unclipped_reward", "action"]
+#: What a row's numbers may be (as stored: int32 scores and episode ids, int16 rewards, float32
+#: durations and gaze). A frame waits for the player's key, but not an hour; gaze is in screen
+#: pixels, a little off the 160 x 210 screen at most, never beyond this bound.
+SCORES = (0, 2**31 - 1)
+EPISODE_IDS = (0, 2**31 - 1)
+MAX_DURATION_MS = 3_600_000
+MAX_GAZE_PX = 100_000.0
+#: Archive members beyond a trial's text lines (folders, stray files) that a trial may have.
+SPARE_MEMBERS = 1024
+#: Errors reading a zip member: a damaged one fails its CRC or its compressed stream.
+_ZIP_ERRORS = (OSError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError, RuntimeError)
 
 
 @dataclass(frozen=True)
@@ -55,10 +80,32 @@ class _Source:
             return [n for n in self.zip.namelist() if not n.endswith("/")]
         return [str(p.relative_to(self.path)) for p in self.path.rglob("*") if p.is_file()]
 
-    def open(self, name: str):
+    def read(self, name: str, limit: int) -> bytes:
+        """A member's bytes, if it holds at most ``limit`` (checked before it is read)."""
+        if self.zip is None:
+            return read_regular_file(self.path / name, limit)
+        with self.open(name, limit) as fh:
+            try:
+                data = fh.read(limit + 1)
+            except _ZIP_ERRORS as exc:
+                raise InvadersError(f"cannot read {self.where(name)} ({exc})") from None
+        if len(data) > limit:
+            raise InvadersError(f"{self.where(name)} holds more than {limit:,} bytes")
+        return data
+
+    def open(self, name: str, limit: int):
+        """A member as a binary stream, if it holds at most ``limit`` bytes."""
+        if self.zip is None:
+            return open_regular_file(self.path / name, limit)
         try:
-            return self.zip.open(name) if self.zip is not None else open(self.path / name, "rb")
-        except (OSError, KeyError, zipfile.BadZipFile) as exc:
+            info = self.zip.getinfo(name)
+            if info.file_size > limit:
+                raise InvadersError(
+                    f"{self.where(name)} holds {info.file_size:,} bytes, more than this kind of "
+                    f"member can ({limit:,})"
+                )
+            return self.zip.open(info)
+        except (KeyError, *_ZIP_ERRORS) as exc:
             raise InvadersError(f"cannot read {self.where(name)} ({exc})") from None
 
     def where(self, name: str) -> str:
@@ -76,13 +123,16 @@ def _open_source(path: Path) -> _Source:
         raise InvadersError(f"{path} is neither a folder nor a readable zip ({exc})") from None
 
 
-def _null_int(text: str, where: str, what: str) -> int | None:
+def _null_int(text: str, where: str, what: str, lo: int, hi: int) -> int | None:
     if text == "null":
         return None
     try:
-        return int(text)
+        value = int(text)
     except ValueError:
-        raise InvadersError(f"{where}: {what} {text!r} is not an integer or null") from None
+        raise InvadersError(f"{where}: {what} {text[:40]!r} is not an integer or null") from None
+    if not lo <= value <= hi:
+        raise InvadersError(f"{where}: {what} {text[:40]} is outside {lo} to {hi}")
+    return value
 
 
 @dataclass
@@ -96,7 +146,8 @@ class TrialRows:
     durations: list[float]
     rewards: list[int]
     actions: list[int]
-    gaze: list[list[float]]
+    gaze: list[np.ndarray]  # float32 (2k,) per row: x0, y0, x1, y1, ...
+    line_count: int = 0  # every line of the text (rows without an action too)
 
 
 def read_trial_text(data: bytes, where: str) -> TrialRows:
@@ -120,24 +171,29 @@ def read_trial_text(data: bytes, where: str) -> TrialRows:
         at = f"{where} line {n}"
         if len(f) < 7:
             raise InvadersError(f"{at}: {len(f)} fields, expected at least 7")
-        action = _null_int(f[5], at, "action")
+        action = _null_int(f[5], at, "action", 0, 17)
         if action is None:
             continue
-        ep = _null_int(f[1], at, "episode_id")
+        ep = _null_int(f[1], at, "episode_id", *EPISODE_IDS)
         episode = episode if ep is None else ep
-        score = _null_int(f[2], at, "score")
-        duration = _null_int(f[3], at, "duration")
-        reward = _null_int(f[4], at, "unclipped_reward")
-        gaze: list[float] = []
+        score = _null_int(f[2], at, "score", *SCORES)
+        duration = _null_int(f[3], at, "duration", 0, MAX_DURATION_MS)
+        reward = _null_int(f[4], at, "unclipped_reward", *INT16)
+        gaze = _NO_GAZE
         if f[6:] != ["null"]:
             try:
-                gaze = [float(x) for x in f[6:]]
+                gaze = np.array(f[6:], dtype=np.float64)
             except ValueError:
                 raise InvadersError(f"{at}: gaze positions are not numbers or null") from None
-            if len(gaze) % 2 or not all(math.isfinite(g) for g in gaze):
-                raise InvadersError(f"{at}: gaze positions must be finite x,y pairs")
+            if len(gaze) % 2 or not (np.abs(gaze) <= MAX_GAZE_PX).all():
+                raise InvadersError(
+                    f"{at}: gaze positions must be x,y pairs of finite pixels within "
+                    f"{MAX_GAZE_PX:,.0f} of the screen"
+                )
+            gaze = gaze.astype(np.float32)
         if "_" not in f[0]:
-            raise InvadersError(f"{at}: frame_id {f[0]!r} is not <id>_<number>")
+            raise InvadersError(f"{at}: frame_id {f[0][:40]!r} is not <id>_<number>")
+        _frame_number(f[0], at)
         out.lines.append(n)
         out.frame_ids.append(f[0])
         out.episode_ids.append(episode)
@@ -148,36 +204,62 @@ def read_trial_text(data: bytes, where: str) -> TrialRows:
         out.gaze.append(gaze)
     if not out.lines:
         raise InvadersError(f"{where} has no rows with an action")
+    out.line_count = len(lines)
     return out
 
 
+_NO_GAZE = np.zeros(0, np.float32)
+
+
 def _frame_number(frame_id: str, where: str) -> int:
-    try:
-        return int(frame_id.rsplit("_", 1)[1])
-    except ValueError:
-        raise InvadersError(f"{where}: frame_id {frame_id!r} does not end in a number") from None
+    text = frame_id.rsplit("_", 1)[1]
+    if not text.isdigit():
+        raise InvadersError(f"{where}: frame_id {frame_id[:40]!r} does not end in a number")
+    return parse_int(text, *FRAME_IDS, "frame number", where)
 
 
-def _read_pngs(src: _Source, name: str) -> dict[str, bytes]:
-    """Every PNG of a trial's ``.tar.bz2``, by file name without ``.png`` (read in one pass)."""
+def _read_pngs(src: _Source, name: str, max_members: int) -> dict[str, bytes]:
+    """Every PNG of a trial's ``.tar.bz2``, by file name without ``.png`` (read in one pass).
+
+    Bounded before anything is read: at most ``max_members`` members, each regular file at most
+    :data:`MAX_PNG_BYTES` (from its header), :data:`MAX_TRIAL_PNG_BYTES` in all."""
+    where = src.where(name)
     out: dict[str, bytes] = {}
-    with src.open(name) as fh:
+    held = 0
+    with src.open(name, MAX_ARCHIVE_BYTES) as fh:
         try:
             with tarfile.open(fileobj=fh, mode="r|*") as tar:
-                for member in tar:
-                    if member.isfile() and member.name.endswith(".png"):
-                        data = tar.extractfile(member)
-                        out[PurePosixPath(member.name).stem] = data.read() if data else b""
-        except (tarfile.TarError, EOFError, OSError) as exc:
-            raise InvadersError(f"{src.where(name)} is not a readable .tar.bz2 ({exc})") from None
+                for count, member in enumerate(tar, 1):
+                    if count > max_members:
+                        raise InvadersError(
+                            f"{where} holds more than {max_members:,} members, more than its "
+                            "trial has frames"
+                        )
+                    if not member.isfile():
+                        continue  # folders, links, devices: never read
+                    if member.size > MAX_PNG_BYTES:
+                        raise InvadersError(
+                            f"{where}:{member.name[:80]} holds {member.size:,} bytes, more than "
+                            f"a screen's PNG can ({MAX_PNG_BYTES:,})"
+                        )
+                    if not member.name.endswith(".png"):
+                        continue
+                    held += member.size
+                    if held > MAX_TRIAL_PNG_BYTES:
+                        raise InvadersError(
+                            f"{where}: its screens hold more than {MAX_TRIAL_PNG_BYTES:,} bytes"
+                        )
+                    data = tar.extractfile(member)
+                    out[PurePosixPath(member.name).stem] = data.read() if data else b""
+        except (tarfile.TarError, *_ZIP_ERRORS) as exc:
+            raise InvadersError(f"{where} is not a readable .tar.bz2 ({exc})") from None
     return out
 
 
 def _episodes(src: _Source, txt: str, tar: str) -> Iterator[SourceEpisode]:
     where = src.where(txt)
-    with src.open(txt) as fh:
-        rows = read_trial_text(fh.read(), where)
-    pngs = _read_pngs(src, tar)
+    rows = read_trial_text(src.read(txt, MAX_TEXT_BYTES), where)
+    pngs = _read_pngs(src, tar, rows.line_count + SPARE_MEMBERS)
     ids = np.array(rows.episode_ids)
     starts = [0, *(np.flatnonzero(ids[1:] != ids[:-1]) + 1).tolist(), len(ids)]
     for a, b in itertools.pairwise(starts):
@@ -197,7 +279,7 @@ def _episodes(src: _Source, txt: str, tar: str) -> Iterator[SourceEpisode]:
         durations = np.array(rows.durations[sel], dtype=np.float32)
         gaze = rows.gaze[sel]
         offsets = np.concatenate([[0], np.cumsum([len(g) // 2 for g in gaze])]).astype(np.int64)
-        flat = np.array([v for g in gaze for v in g], dtype=np.float32).reshape(-1, 2)
+        flat = np.concatenate([_NO_GAZE, *gaze]).reshape(-1, 2)
         scores = np.array(rows.scores[sel], dtype=np.int32)
         yield SourceEpisode(
             name=f"{txt}#{rows.episode_ids[a]}",
@@ -224,11 +306,10 @@ def _read_meta(src: _Source, names: list[str]) -> dict[int, dict[str, str]]:
     meta = [n for n in names if PurePosixPath(n).name == "meta_data.csv"]
     files: list[tuple[str, bytes]] = []
     for n in meta:
-        with src.open(n) as fh:
-            files.append((src.where(n), fh.read()))
+        files.append((src.where(n), src.read(n, MAX_TEXT_BYTES)))
     beside = src.path.parent / "meta_data.csv" if src.zip is not None else None
     if beside is not None and beside.is_file():
-        files.append((str(beside), beside.read_bytes()))
+        files.append((str(beside), read_regular_file(beside, MAX_TEXT_BYTES)))
     out: dict[int, dict[str, str]] = {}
     for where, data in files:
         try:
@@ -258,12 +339,11 @@ def trials(path: str | os.PathLike) -> list[Trial]:
     for txt, tar in sorted(pairs, key=lambda p: PurePosixPath(p[0]).stem):
         stem = PurePosixPath(txt).stem
         parts = stem.split("_")
-        try:
-            trial_id = int(parts[0])
-        except ValueError:
+        if not parts[0].isdigit() or not int(parts[0]) <= FRAME_IDS[1]:
             raise InvadersError(
-                f"{src.where(txt)}: the trial name {stem!r} does not start with a trial id"
-            ) from None
+                f"{src.where(txt)}: the trial name {stem[:80]!r} does not start with a trial id"
+            )
+        trial_id = int(parts[0])
         row = meta.get(trial_id, {})
         player = row.get("subject_id") or (parts[1] if len(parts) > 1 else f"trial{trial_id}")
         attrs: dict[str, object] = {

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import os
 import shlex
+import stat
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -24,7 +26,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 
 from collector.env import (
@@ -36,22 +37,11 @@ from collector.env import (
     screen_hash,
 )
 from collector.errors import InvadersError
-from collector.recording import (
-    EPISODES,
-    Recording,
-    agent_step_rewards,
-    episode_name,
-    write_atomically,
-)
-from collector.schema import (
-    CHECKPOINT_EVERY,
-    CHUNK_FRAMES,
-    FRAME_COMPRESSION_LEVEL,
-    RESET_FRAME,
-    SCHEMA_MINOR,
-    make_header,
-    stamp_metadata,
-)
+from collector.journal import encode_frames_chunk
+from collector.outputs import reason
+from collector.recording import EpisodeData, Recording, write_recording
+from collector.schema import CHECKPOINT_EVERY, CHUNK_FRAMES, RESET_FRAME, SCHEMA_MINOR, make_header
+from collector.writer import remove_orphan_tmp
 
 #: ALE's full action set, in ALE's order: the index both datasets log.
 FULL_ACTION_NAMES: tuple[str, ...] = (
@@ -79,7 +69,7 @@ IMPORT_CONFIG = EnvConfig(decision_interval=1)
 
 def map_actions(full: np.ndarray, where: Callable[[int], str]) -> np.ndarray:
     """Map full-set actions ``(N,)`` to the 6 Space Invaders actions; ``where(i)`` names row i."""
-    full = np.asarray(full, dtype=np.int64)
+    full = np.asarray(full)
     bad = np.flatnonzero((full < 0) | (full >= len(FULL_ACTION_NAMES)))
     if bad.size:
         raise InvadersError(
@@ -88,9 +78,118 @@ def map_actions(full: np.ndarray, where: Callable[[int], str]) -> np.ndarray:
     return FULL_TO_MINIMAL[full]
 
 
+# --------------------------------------------------------------------------------------------
+# The boundary: every byte and number a source gives is checked here before it is used
+# --------------------------------------------------------------------------------------------
+#: The most one source file or archive member may hold, by kind (the release's largest are far
+#: smaller: a screen's PNG is a few KB, a trial's text a few MB). A larger one is refused
+#: before it is read, so no input makes an import hold more than about these many bytes.
+MAX_PNG_BYTES = 1 << 20
+MAX_TEXT_BYTES = 64 << 20
+MAX_ARCHIVE_BYTES = 4 << 30  # a trial's .tar.bz2 (read as a stream, never held whole)
+#: The most PNG bytes of one trial held at once (Atari-HEAD reads a trial's archive in one pass).
+MAX_TRIAL_PNG_BYTES = 512 << 20
+#: Value ranges of the integer fields, as the recording stores them.
+INT16 = (-(2**15), 2**15 - 1)
+INT32 = (-(2**31), 2**31 - 1)
+FRAME_IDS = (0, 2**31 - 1)
+
+
+def check_range(
+    values: np.ndarray, lo: float, hi: float, what: str, where: Callable[[int], str]
+) -> None:
+    """One sentence naming the row of the first value of ``values`` outside ``[lo, hi]``."""
+    arr = np.asarray(values)
+    bad = np.flatnonzero(~((arr >= lo) & (arr <= hi)))  # NaN is outside too
+    if bad.size:
+        i = int(bad[0])
+        raise InvadersError(f"{where(i)}: {what} {arr[i]} is outside {lo:g} to {hi:g}")
+
+
+def parse_int(text: str, lo: int, hi: int, what: str, where: str) -> int:
+    """``text`` as an integer in ``[lo, hi]``, or one sentence naming ``where``."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise InvadersError(f"{where}: {what} {text[:40]!r} is not an integer") from None
+    if not lo <= value <= hi:
+        raise InvadersError(f"{where}: {what} {text[:40]} is outside {lo} to {hi}")
+    return value
+
+
+def read_regular_file(path: Path, limit: int) -> bytes:
+    """The bytes of ``path``, a regular file of at most ``limit`` bytes, or one sentence.
+
+    Opened without blocking (a FIFO or device is refused, never waited on) and checked on the
+    open descriptor, so what is read is what was checked."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise InvadersError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise InvadersError(f"cannot read {path}: {reason(exc)}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise InvadersError(f"{path} is not a regular file")
+        too_big = InvadersError(
+            f"{path} holds more than {limit:,} bytes, more than a file of this kind can"
+        )
+        if st.st_size > limit:
+            raise too_big
+        parts, size = [], 0
+        while chunk := os.read(fd, min(1 << 20, limit + 1 - size)):
+            parts.append(chunk)
+            size += len(chunk)
+            if size > limit:  # it grew while being read
+                raise too_big
+        return b"".join(parts)
+    except OSError as exc:
+        raise InvadersError(f"cannot read {path}: {reason(exc)}") from None
+    finally:
+        os.close(fd)
+
+
+def open_regular_file(path: Path, limit: int):
+    """``path`` opened for reading as a binary stream, once checked as a regular file of at most
+    ``limit`` bytes (see :func:`read_regular_file`)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise InvadersError(f"{path}: no such file") from None
+    except OSError as exc:
+        raise InvadersError(f"cannot read {path}: {reason(exc)}") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_size > limit:
+        os.close(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise InvadersError(f"{path} is not a regular file")
+        raise InvadersError(f"{path} holds more than {limit:,} bytes, more than this kind can")
+    return os.fdopen(fd, "rb")
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def check_png_header(data: bytes, where: str) -> None:
+    """Refuse, from its header alone (before any pixel is decoded), a PNG that is not an Atari
+    screen: 160 x 210 pixels of 8-bit samples."""
+    if len(data) < 33 or data[:8] != _PNG_SIGNATURE or data[12:16] != b"IHDR":
+        raise InvadersError(f"{where} is not a readable PNG image")
+    width, height, depth, colour = struct.unpack(">IIBB", data[16:26])
+    if (height, width) != SCREEN_SHAPE[:2]:
+        raise InvadersError(f"{where} is {width}x{height}, not an Atari screen 160x210")
+    if depth != 8 or colour not in (0, 2, 3, 4, 6):
+        raise InvadersError(f"{where} is not an 8-bit colour PNG (bit depth {depth})")
+
+
 def decode_png(data: bytes, where: str) -> np.ndarray:
     """A PNG's pixels as uint8 RGB ``(210, 160, 3)`` (lossless), or one clear error."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    check_png_header(data, where)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        img = None
     if img is None:
         raise InvadersError(f"{where} is not a readable PNG image")
     if img.shape != SCREEN_SHAPE:
@@ -154,21 +253,19 @@ class ImportedEpisode:
 
 
 # --------------------------------------------------------------------------------------------
-# One episode: write frames while re-simulating
+# One episode: re-simulate it while reading its screens
 # --------------------------------------------------------------------------------------------
-def write_episode(
-    group: h5py.Group, src: SourceEpisode, stepper: FrameStepper, config: EnvConfig
-) -> ImportedEpisode:
-    """Write ``src`` into ``group`` (an empty episode group), checking it against the emulator."""
+def import_episode(
+    index: int, src: SourceEpisode, stepper: FrameStepper, config: EnvConfig
+) -> tuple[EpisodeData, ImportedEpisode]:
+    """``src`` as episode ``index`` of a recording, checked against the emulator on the way."""
     rows = len(src)
     if rows < 2:
         raise InvadersError(f"{src.where(0)}: an episode needs at least two rows, it has {rows}")
     n = rows - 1
     actions = map_actions(src.full_actions[:n], src.where)
     rewards = np.asarray(src.rewards[:n], dtype=np.int64)
-    if (np.abs(rewards) > np.iinfo(np.int16).max).any():
-        i = int(np.flatnonzero(np.abs(rewards) > np.iinfo(np.int16).max)[0])
-        raise InvadersError(f"{src.where(i)}: reward {rewards[i]} is out of range")
+    check_range(rewards, *INT16, "reward", src.where)
 
     reset = src.screen(0)
     stepper.reset(0)
@@ -180,14 +277,7 @@ def write_episode(
     lives = np.empty(n, np.uint8)
     frame_number = np.empty(n, np.int32)
 
-    frames = group.create_dataset(
-        "frames",
-        shape=(n, *SCREEN_SHAPE),
-        dtype=np.uint8,
-        chunks=(CHUNK_FRAMES, *SCREEN_SHAPE),
-        compression="gzip",
-        compression_opts=FRAME_COMPRESSION_LEVEL,
-    )
+    chunks: list[tuple[int, bytes]] = []
     checkpoints = [(RESET_FRAME, screen_hash(reset))]
     block = np.empty((CHUNK_FRAMES, *SCREEN_SHAPE), np.uint8)
     game_over = False
@@ -205,98 +295,85 @@ def write_episode(
                 matching, first_mismatch = False, i
         if i % CHUNK_FRAMES == CHUNK_FRAMES - 1 or i == n - 1:
             start = i - i % CHUNK_FRAMES
-            frames[start : i + 1] = block[: i + 1 - start]
+            chunks.append((start, encode_frames_chunk(block[: i + 1 - start])))
 
-    _column(group, "actions", actions.astype(np.uint8))
-    _column(group, "source_actions", np.asarray(src.full_actions[:n], dtype=np.uint8))
-    _column(group, "keys", np.zeros(n, np.uint8))
-    _column(group, "rewards", rewards.astype(np.int16))
-    _column(group, "time", np.asarray(src.times[:n], dtype=np.float64))
-    _column(group, "source_frame_ids", np.asarray(src.frame_ids[:n], dtype=np.int64))
-    for name, values in src.columns.items():
-        _column(group, name, np.asarray(values[:n]))
-    for name, (values, offsets) in src.ragged.items():
-        _column(group, name, np.asarray(values[: offsets[n]]))
-        _column(group, f"{name}_offsets", np.asarray(offsets[: n + 1], dtype=np.int64))
-    group.create_dataset("reset_frame", data=reset)
-    group.create_dataset("checkpoint_frames", data=np.array([c for c, _ in checkpoints], "<i4"))
-    group.create_dataset(
-        "checkpoint_hashes",
-        data=np.frombuffer(b"".join(h for _, h in checkpoints), np.uint8).reshape(-1, 16),
-    )
+    columns: dict[str, np.ndarray] = {
+        "actions": actions.astype(np.uint8),
+        "keys": np.zeros(n, np.uint8),
+        "rewards": rewards.astype(np.int16),
+        "time": np.asarray(src.times[:n], dtype=np.float64),
+    }
     if matching:
-        _column(group, "ram", ram)
-        _column(group, "lives", lives)
-        _column(group, "frame_number", frame_number)
-        group.create_dataset("reset_ram", data=reset_ram)
-        lives_or_none: np.ndarray | None = lives
+        columns.update(ram=ram, lives=lives, frame_number=frame_number)
     else:
         # No emulator state exists for these frames: store the source's frame numbers only.
-        _column(group, "frame_number", np.asarray(src.frame_ids[:n], dtype=np.int32))
-        lives_or_none = None
+        columns["frame_number"] = np.asarray(src.frame_ids[:n], dtype=np.int32)
         reset_lives = 3  # every Space Invaders game starts with 3 lives
-    _raw, shaped = agent_step_rewards(rewards, lives_or_none, reset_lives, config)
+    columns["source_actions"] = np.asarray(src.full_actions[:n], dtype=np.uint8)
+    columns["source_frame_ids"] = np.asarray(src.frame_ids[:n], dtype=np.int64)
+    for name, values in src.columns.items():
+        columns[name] = np.asarray(values[:n])
+    for name, (values, offsets) in src.ragged.items():
+        columns[name] = np.asarray(values[: offsets[n]])
+        columns[f"{name}_offsets"] = np.asarray(offsets[: n + 1], dtype=np.int64)
+
     k = config.frame_skip
     step_first = actions[np.arange(n) - np.arange(n) % k]
-    a = group.attrs
-    a.update(src.attrs)
-    if src.finish is not None:
-        a.update(src.finish())
-    a["seed"] = 0  # no seed was released; ALE's Space Invaders reset ignores it
-    a["reset_lives"] = int(reset_lives)
-    a["score"] = int(rewards.sum())
-    a["shaped_score"] = float(shaped.sum())
-    a["length"] = n
-    a["agent_steps"] = len(shaped)
-    # The source's terminal flag belongs to its last row, whose frame is not stored; a verified
-    # episode ends as the emulator says it does after its last stored frame.
-    a["terminated"] = game_over if matching else bool(src.terminated)
-    a["source_terminal"] = bool(src.terminated)
-    a["truncated"] = False
-    a["complete"] = True
-    a["replayable"] = bool(matching)
-    if first_mismatch is not None:
-        a["first_mismatch"] = int(first_mismatch)
-    a["source_rows"] = rows
     #: Share of frames whose action differs from their agent step's first frame (the action an
     #: agent-step dataset keeps): what the 4-frame agent view loses of a 60 Hz player.
-    a["off_step_action_share"] = float(np.mean(actions != step_first))
-    return ImportedEpisode(n, bool(matching), first_mismatch, float(a["off_step_action_share"]))
-
-
-def _column(group: h5py.Group, name: str, arr: np.ndarray) -> None:
-    kw = dict(chunks=True, compression="gzip", shuffle=arr.dtype.itemsize > 1) if arr.size else {}
-    group.create_dataset(name, data=arr, **kw)
+    off_step = float(np.mean(actions != step_first))
+    attrs: dict[str, object] = dict(src.attrs)
+    if src.finish is not None:
+        attrs.update(src.finish())
+    attrs.update(
+        seed=0,  # no seed was released; ALE's Space Invaders reset ignores it
+        reset_lives=int(reset_lives),
+        # The source's terminal flag belongs to its last row, whose frame is not stored; a
+        # verified episode ends as the emulator says it does after its last stored frame.
+        terminated=game_over if matching else bool(src.terminated),
+        source_terminal=bool(src.terminated),
+        truncated=False,
+        complete=True,
+        replayable=bool(matching),
+    )
+    if first_mismatch is not None:
+        attrs["first_mismatch"] = int(first_mismatch)
+    attrs["source_rows"] = rows
+    attrs["off_step_action_share"] = off_step
+    data = EpisodeData(
+        index=index,
+        columns=columns,
+        checkpoints=checkpoints,
+        attrs=attrs,
+        frame_chunks=chunks,
+        reset_ram=reset_ram if matching else None,
+        reset_frame=reset,
+    )
+    return data, ImportedEpisode(n, bool(matching), first_mismatch, off_step)
 
 
 # --------------------------------------------------------------------------------------------
-# One trial -> one file, atomically
+# One trial -> one file, through the recording writer
 # --------------------------------------------------------------------------------------------
 def write_trial(trial: Trial, out: Path, source: str) -> list[ImportedEpisode]:
-    """Import ``trial`` into the recording ``out`` (written to a temporary name, then renamed)."""
+    """Import ``trial`` into the recording ``out`` (:func:`collector.writer.write_recording`:
+    built in memory, written to a temporary name, checked, then renamed)."""
     header = make_header(IMPORT_CONFIG, source, trial.player)
     header.update(trial.attrs)
     header["schema_minor"] = SCHEMA_MINOR
     header["has_frames"] = True
-    header["finalised"] = "import"
     header["import_command"] = shlex.join(["invaders", *sys.argv[1:]])
     results: list[ImportedEpisode] = []
 
-    def write(tmp: Path) -> None:
-        with h5py.File(tmp, "w") as f:
-            for key, value in header.items():
-                f.attrs[key] = value
-            root = f.create_group(EPISODES)
-            for i, src in enumerate(trial.episodes()):
-                group = root.create_group(episode_name(i))
-                results.append(write_episode(group, src, stepper, IMPORT_CONFIG))
-                stamp_metadata(group.attrs)
-            f.attrs["episode_count"] = len(results)
-            stamp_metadata(f.attrs)
+    def episodes() -> Iterator[EpisodeData]:
+        for i, src in enumerate(trial.episodes()):
+            data, result = import_episode(i, src, stepper, IMPORT_CONFIG)
+            results.append(result)
+            yield data
 
     stepper = FrameStepper(IMPORT_CONFIG)
     try:
-        write_atomically(out, write)
+        write_recording(out, header, episodes(), how="import")
     finally:
         stepper.close()
     return results
@@ -330,6 +407,7 @@ def run_import(
     t0 = time.perf_counter()
     for k, trial in enumerate(trials, 1):
         path = out / f"{trial.name}.h5"
+        remove_orphan_tmp(path)  # what an import killed mid-write left
         if path.exists():
             if not path.is_file():
                 raise InvadersError(f"{path} exists and is not a regular file")
