@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import shutil
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -58,6 +59,17 @@ def ray_available() -> bool:
     return True
 
 
+#: How long ``--cluster auto`` or ``HOST:PORT`` waits for an address to answer at all.
+REACH_TIMEOUT_S = 10.0
+#: Ray's switch between a node reachable from other machines and a loopback-only one: with it
+#: off, a node's address 127.0.0.1 is kept (not replaced by the machine's external address), so
+#: GCS, raylet, workers, driver and the agents all listen on loopback. Read by Ray at import and
+#: by every process a node starts, so it is set in the environment and in ``ray_constants``.
+_RAY_CLUSTER_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+LOOPBACK = "127.0.0.1"
+_switch_before: dict[str, Any] = {}  # the switch's values before a local node changed them
+
+
 @contextlib.contextmanager
 def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
     """Connect to a Ray cluster for the duration of the block; yields the ``ray`` module.
@@ -67,6 +79,11 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
     (always a local one, of ``num_cpus`` CPUs, stopped at the end), or a cluster's
     ``HOST:PORT`` / ``ray://HOST:PORT``. A connection made here is closed at the end; one
     already open in this process (``ray.init`` by the caller) is used and left open.
+
+    A local node started here listens on loopback only (:func:`_start_local`), and its session
+    folder under Ray's temporary folder is removed once it is stopped. An address that does not
+    answer (``HOST:PORT``, or ``RAY_ADDRESS`` under ``auto``) fails in one sentence within
+    :data:`REACH_TIMEOUT_S` seconds.
     """
     ray = import_ray()
     if ray.is_initialized():
@@ -75,25 +92,78 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
     if not isinstance(address, str) or not address.strip():
         raise InvadersError("--cluster takes auto, local or a Ray address such as HOST:6379")
     common = {"log_to_driver": False, "logging_level": "WARNING"}
+    session: Path | None = None
     try:
         if address == "local":
-            ray.init(num_cpus=num_cpus, include_dashboard=False, **common)
+            session = _start_local(ray, num_cpus, common)
         elif address == "auto":
+            env_address = os.environ.get("RAY_ADDRESS", "").strip()
+            if env_address and env_address != "auto":
+                _check_reachable(env_address, what=f"{env_address} (RAY_ADDRESS)")
             try:
                 ray.init(address="auto", **common)
             except ConnectionError:
+                if env_address and env_address != "auto":
+                    raise
                 print("no running Ray cluster found; starting a local one", file=sys.stderr)
-                ray.init(num_cpus=num_cpus, include_dashboard=False, **common)
+                session = _start_local(ray, num_cpus, common)
         else:
             _check_reachable(address)
             ray.init(address=address, **common)
     except (ConnectionError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        _stop_local(ray, session)
         raise InvadersError(f"cannot connect to the Ray cluster at {address!r} ({first})") from None
     try:
         yield ray
     finally:
         ray.shutdown()
+        _stop_local(ray, session)
+
+
+def _start_local(ray, num_cpus: int | None, common: dict) -> Path | None:
+    """Start a node for this command, bound to loopback; returns its session folder."""
+    from ray._private import ray_constants
+
+    _switch_before.update(
+        env=os.environ.get(_RAY_CLUSTER_SWITCH), ray=ray_constants.ENABLE_RAY_CLUSTER
+    )
+    os.environ[_RAY_CLUSTER_SWITCH] = "0"  # for the processes the node starts
+    ray_constants.ENABLE_RAY_CLUSTER = False  # for this driver, which read it at import
+    try:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address=LOOPBACK, **common)
+    except BaseException:
+        _restore_cluster_switch()
+        raise
+    node = getattr(ray._private.worker, "_global_node", None)
+    return Path(node.get_session_dir_path()) if node is not None else None
+
+
+def _restore_cluster_switch() -> None:
+    from ray._private import ray_constants
+
+    if not _switch_before:
+        return
+    env = _switch_before.pop("env")
+    if env is None:
+        os.environ.pop(_RAY_CLUSTER_SWITCH, None)
+    else:
+        os.environ[_RAY_CLUSTER_SWITCH] = env
+    ray_constants.ENABLE_RAY_CLUSTER = _switch_before.pop("ray")
+
+
+def _stop_local(ray, session: Path | None) -> None:
+    """After ``ray.shutdown()``: remove the session folder of the node this command started
+    (and Ray's ``session_latest`` link if it points there), nothing of any other session."""
+    if session is None:
+        return
+    _restore_cluster_switch()
+    if session.name.startswith("session_") and session.is_dir() and not session.is_symlink():
+        shutil.rmtree(session, ignore_errors=True)
+    latest = session.parent / "session_latest"
+    with contextlib.suppress(OSError):
+        if latest.is_symlink() and Path(os.readlink(latest)).name == session.name:
+            latest.unlink()
 
 
 def remote(ray, fn, *, cpus: float = 1, gpus: float = 0):
@@ -136,19 +206,24 @@ def rollout_spec(args) -> PolicySpec:
     return PolicySpec.agent(args.agent)
 
 
-def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
-    """Fail in one sentence, and fast, where nothing listens at ``HOST:PORT`` (``ray.init``
-    would retry for minutes)."""
+def _check_reachable(
+    address: str, timeout_s: float = REACH_TIMEOUT_S, what: str | None = None
+) -> None:
+    """Fail in one sentence, and within ``timeout_s``, where nothing listens at ``HOST:PORT``
+    (``ray.init`` would retry for minutes)."""
     import socket
 
+    what = what or address
     host, _, port = address.removeprefix("ray://").rpartition(":")
-    if not host or not port.isdigit():
-        raise InvadersError(f"--cluster takes auto, local or HOST:PORT, not {address!r}")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InvadersError(f"--cluster takes auto, local or HOST:PORT, not {what!r}")
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
     except OSError as exc:
         why = exc.strerror or type(exc).__name__
-        raise InvadersError(f"cannot connect to the Ray cluster at {address} ({why})") from None
+        if isinstance(exc, TimeoutError):
+            why = f"no answer within {timeout_s:g} s"
+        raise InvadersError(f"cannot connect to the Ray cluster at {what} ({why})") from None
 
 
 def setup_worker(threads: int) -> None:

@@ -13,7 +13,9 @@ source's clips for a person's, and how well each judge told them apart.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import math
 from collections import defaultdict
 from collections.abc import Sequence
@@ -23,6 +25,7 @@ from statistics import NormalDist
 
 from collector.errors import InvadersError
 from collector.judge import read_answers
+from collector.outputs import writable_folder, write_text
 
 Z95 = NormalDist().inv_cdf(0.975)  # 1.959963984540054
 
@@ -157,22 +160,43 @@ class JudgementReport:
         )
         return "\n".join(lines) + "\n\n" + note + "\n"
 
+    def csv_text(self) -> str:
+        """``judgements.csv``: one row per source and one per judge."""
+        buf = io.StringIO(newline="")
+        w = csv.writer(buf)
+        w.writerow(["kind", "name", "shown_as", "answers", "judged_human", "low", "high",
+                    "accuracy", "d_prime"])  # fmt: skip
+        for s in self.sources:
+            low, high = s.interval
+            w.writerow(["source", s.source, s.truth, s.answers, f"{s.share:.6g}",
+                        f"{low:.6g}", f"{high:.6g}", "", ""])  # fmt: skip
+        for j in self.judges:
+            w.writerow(["judge", j.judge, "", j.answers, "", "", "",
+                        f"{j.accuracy:.6g}", f"{j.d_prime:.6g}"])  # fmt: skip
+        return buf.getvalue()
+
     def write(self, out: Path) -> list[Path]:
-        """``judgements.md`` (both tables) and ``judgements.csv`` (per source and per judge)."""
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "judgements.md").write_text(self.markdown())
-        with open(out / "judgements.csv", "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(["kind", "name", "shown_as", "answers", "judged_human", "low", "high",
-                        "accuracy", "d_prime"])  # fmt: skip
-            for s in self.sources:
-                low, high = s.interval
-                w.writerow(["source", s.source, s.truth, s.answers, f"{s.share:.6g}",
-                            f"{low:.6g}", f"{high:.6g}", "", ""])  # fmt: skip
-            for j in self.judges:
-                w.writerow(["judge", j.judge, "", j.answers, "", "", "",
-                            f"{j.accuracy:.6g}", f"{j.d_prime:.6g}"])  # fmt: skip
-        return [out / "judgements.md", out / "judgements.csv"]
+        """``judgements.md`` (both tables) and ``judgements.csv`` (per source and per judge),
+        each written atomically (:mod:`collector.outputs`). If either cannot be written (a full
+        disk), neither is left, nor a folder made for them."""
+        created = not out.exists()
+        writable_folder(out)
+        files = {out / "judgements.md": self.markdown(), out / "judgements.csv": self.csv_text()}
+        existed = {path for path in files if path.exists()}
+        written: list[Path] = []
+        try:
+            for path, text in files.items():
+                write_text(path, text)
+                written.append(path)
+        except InvadersError:
+            for path in written:
+                if path not in existed:
+                    path.unlink(missing_ok=True)
+            if created:
+                with contextlib.suppress(OSError):
+                    out.rmdir()
+            raise
+        return written
 
 
 def read_judgements(paths: Sequence[str | Path]) -> JudgementReport:

@@ -35,9 +35,18 @@ import numpy as np
 from collector.env import EnvConfig, ShapedReward, make_agent_env, make_env, shaped_rewards
 from collector.errors import InvadersError
 from collector.recording import Episode, Recording, find_recordings
+from collector.writer import pid_alive
 
 ENV_IDS = {"agent": "invaders/SpaceInvadersAgent-v0", "rgb": "invaders/SpaceInvadersFrames-v0"}
-_DATASET_ID = re.compile(r"^[A-Za-z0-9_.\-]+/[A-Za-z0-9_.\-]+-v\d+$")
+_DATASET_ID = re.compile(r"[A-Za-z0-9_.\-]+/[A-Za-z0-9_.\-]+-v\d+")  # matched in full
+INSTALL_HINT = (
+    "export minari needs the minari package, which the default install leaves out: install "
+    "the minari extra with pip install -e \".[minari]\" (or pip install 'minari>=0.5.4')"
+)
+#: Free space kept beyond an episode's bytes before it is handed to Minari (HDF5 metadata and
+#: the last partial chunk of each of its datasets; h5py's chunks are at most 1 MiB).
+_SPACE_MARGIN_BYTES = 8 << 20
+_EXPORT_TMP = ".invaders-export-"
 
 
 class _RawReward(gym.Wrapper):
@@ -145,6 +154,55 @@ def _datasets_root(root: Path):
             os.environ["MINARI_DATASETS_PATH"] = old
 
 
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _buffer_bytes(buf) -> int:
+    """What an episode buffer takes as Minari stores it (uncompressed arrays)."""
+    arrays = (buf.observations, buf.actions, buf.rewards, buf.terminations, buf.truncations)
+    return sum(np.asarray(a).nbytes for a in arrays)
+
+
+def _check_space(folder: Path, buf, final: Path) -> None:
+    """Refuse, before Minari's HDF5 writes begin, an episode the disk has no room for: HDF5
+    failing half-way through a write (a full disk) can end the process with SIGSEGV when its
+    objects are freed, so the room is checked first, as plain file writes are not."""
+    need = _buffer_bytes(buf) + _SPACE_MARGIN_BYTES
+    st = os.statvfs(folder)
+    free = st.f_bavail * st.f_frsize
+    if free < need:
+        raise InvadersError(
+            f"cannot write the Minari dataset {final}: the disk has {free / 1e6:.1f} MB free "
+            f"and episode {buf.id} needs about {need / 1e6:.1f} MB"
+        )
+
+
+def _missing_parents(folder: Path) -> list[Path]:
+    """``folder`` and those of its parents that do not exist yet, deepest first."""
+    out = []
+    while not folder.exists() and folder != folder.parent:
+        out.append(folder)
+        folder = folder.parent
+    return out
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    for folder in folders:
+        with contextlib.suppress(OSError):
+            folder.rmdir()  # only if empty
+
+
+def _remove_orphan_exports(root: Path) -> None:
+    """Remove the temporary folders of exports killed mid-way (their process is gone)."""
+    for tmp in root.glob(f"{_EXPORT_TMP}*"):
+        pid = tmp.name.removeprefix(_EXPORT_TMP)
+        orphan = pid.isdigit() and int(pid) != os.getpid() and not pid_alive(int(pid))
+        if orphan and tmp.is_dir() and not tmp.is_symlink():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
 def default_root() -> Path:
     """Minari's local datasets folder: ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``."""
     env = os.environ.get("MINARI_DATASETS_PATH")
@@ -165,10 +223,12 @@ def export_minari(
     Built in a temporary folder under ``root`` and moved into place once complete, so a failed
     export leaves nothing. Returns the dataset's folder ``root/<namespace>/<name>-vN``.
     """
-    import minari
-
-    if not _DATASET_ID.match(dataset_id):
-        raise InvadersError(f"--dataset-id {dataset_id!r} must look like NAMESPACE/NAME-vN")
+    if not isinstance(dataset_id, str) or not _DATASET_ID.fullmatch(dataset_id):
+        raise InvadersError(f"--dataset-id {dataset_id!r:.80} must look like NAMESPACE/NAME-vN")
+    try:
+        import minari
+    except ImportError:
+        raise InvadersError(INSTALL_HINT) from None
     if observations not in ENV_IDS:
         raise InvadersError(f"--observations must be agent or rgb, not {observations!r}")
     if reward not in ("shaped", "raw"):
@@ -194,18 +254,23 @@ def export_minari(
         gym.spec(ENV_IDS[observations]),
         kwargs={"env_config": env_config, "observations": observations, "reward": reward},
     )
+    made = _missing_parents(final.parent)  # removed again if the export fails
     try:
         root.mkdir(parents=True, exist_ok=True)
-        tmp = Path(root) / f".invaders-export-{os.getpid()}"
+        _remove_orphan_exports(root)
+        tmp = Path(root) / f"{_EXPORT_TMP}{os.getpid()}"
         tmp.mkdir()
     except OSError as exc:
+        _remove_empty(made)
         raise InvadersError(f"cannot write under {root}: {exc.strerror}") from None
+    done = False
     try:
         with _datasets_root(tmp):
             buffers = _buffers(files, observations, reward, progress)
             first = next(buffers, None)
             if first is None:
                 raise InvadersError(f"{recordings} holds no episodes with frames to export")
+            _check_space(tmp, first, final)
             dataset = minari.create_dataset_from_buffers(
                 dataset_id,
                 [first],
@@ -221,14 +286,19 @@ def export_minari(
                 jpeg_encoding=False,
             )
             for buf in buffers:
+                _check_space(tmp, buf, final)
                 dataset.update_dataset_from_buffer([buf])
         final.parent.mkdir(parents=True, exist_ok=True)
         os.replace(tmp / dataset_id, final)
         ns_meta = tmp / dataset_id.split("/")[0] / "namespace_metadata.json"
         if ns_meta.exists() and not (final.parent / ns_meta.name).exists():
             shutil.copy(ns_meta, final.parent / ns_meta.name)
+        done = True
     except (OSError, ValueError) as exc:
-        raise InvadersError(f"cannot write the Minari dataset {final} ({exc})") from None
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else _first_line(exc)
+        raise InvadersError(f"cannot write the Minari dataset {final}: {why}") from None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+        if not done:
+            _remove_empty(made)
     return final

@@ -33,6 +33,8 @@ import numpy as np
 
 from collector.display import ACCENT, DIM, TEXT, WARN, GameWindow, pygame
 from collector.errors import InvadersError
+from collector.inputs import read_regular_file
+from collector.outputs import write_text
 from collector.play import FPS, NameEntry, check_player_name
 from collector.recorder import Pacer
 from collector.recording import Recording, find_recordings
@@ -40,6 +42,8 @@ from collector.replay import EpisodeFrames
 
 FORMAT = "invaders-judgements"
 FORMAT_VERSION = 1
+#: An answers file is a few hundred bytes per clip judged; anything larger is not one.
+MAX_ANSWERS_BYTES = 64 << 20
 ANSWERS = ("human", "agent")
 CONFIDENCES = (1, 2, 3)
 #: Frames re-simulated per loop iteration while a clip of a frames-less recording is sought
@@ -186,20 +190,28 @@ def _study_header(human, agent, clips: int, clip_frames: int, seed: int) -> dict
 
 def _check_answer(rec: dict, where: str) -> dict:
     """Validate one ``shown`` or ``answer`` record (types and ranges)."""
+
+    def integer(value) -> bool:  # JSON true/false are not numbers here
+        return isinstance(value, int) and not isinstance(value, bool)
+
     try:
-        check_player_name(str(rec["judge"]))
+        if not isinstance(rec["judge"], str):
+            raise ValueError("judge")
+        check_player_name(rec["judge"])
         for k in ("episode", "start", "frames", "clip"):
-            if not isinstance(rec[k], int) or isinstance(rec[k], bool) or rec[k] < 0:
+            if not integer(rec[k]) or not 0 <= rec[k] < 2**63:
                 raise ValueError(k)
         if not isinstance(rec["file"], str) or rec["truth"] not in ANSWERS:
             raise ValueError("file")
         if not isinstance(rec["source"], str):
             raise ValueError("source")
         if rec["kind"] == "answer":
-            if rec["answer"] not in ANSWERS or rec["confidence"] not in CONFIDENCES:
+            if rec["answer"] not in ANSWERS:
                 raise ValueError("answer")
+            if not integer(rec["confidence"]) or rec["confidence"] not in CONFIDENCES:
+                raise ValueError("confidence")
             t = rec["response_s"]
-            if not isinstance(t, int | float) or not 0 <= t < 1e6:
+            if not (integer(t) or isinstance(t, float)) or not 0 <= t < 1e6:
                 raise ValueError("response_s")
     except (KeyError, ValueError, TypeError, InvadersError) as exc:
         raise InvadersError(f"{where} is not a valid judgement record ({exc})") from None
@@ -232,10 +244,7 @@ def read_answers(path: str | os.PathLike) -> AnswersFile:
     path = Path(path)
     if not path.is_file():
         raise InvadersError(f"{path} is not a file" if path.exists() else f"{path}: no such file")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InvadersError(f"cannot read {path}: {exc.strerror}") from None
+    data = read_regular_file(path, MAX_ANSWERS_BYTES)
     complete, _, torn = data.rpartition(b"\n")
     if not complete and not data.endswith(b"\n"):
         complete, torn = b"", data
@@ -248,7 +257,7 @@ def read_answers(path: str | os.PathLike) -> AnswersFile:
             rec = json.loads(line)
             if not isinstance(rec, dict):
                 raise ValueError
-        except ValueError:
+        except (ValueError, RecursionError):  # RecursionError: arrays nested thousands deep
             raise InvadersError(f"{path} line {number} is not a JSON record") from None
         records.append(rec)
     study = records[0]
@@ -288,11 +297,7 @@ class AnswerLog:
             if path.parent and not path.parent.is_dir():
                 raise InvadersError(f"{path.parent} is not a folder")
             created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
-            tmp = path.with_name(f".{path.name}.tmp")
-            tmp.write_text(json.dumps({**study, "created": created}) + "\n")
-            with open(tmp, "rb") as fh:
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
+            write_text(path, json.dumps({**study, "created": created}) + "\n")
             self.contents = AnswersFile(path, study, [], 0)
         self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
 
@@ -411,8 +416,9 @@ class JudgeSession:
         clip_frames = round(clip_seconds * FPS)
         self.clips = draw_clips(human, agent, clips=clips, clip_frames=clip_frames, seed=seed)
         self.seed = seed
-        self.log = AnswerLog(Path(out), _study_header(human, agent, clips, clip_frames, seed))
+        # checked before the answers file is created: a refused command leaves nothing behind
         self.judge = check_player_name(judge) if judge is not None else None
+        self.log = AnswerLog(Path(out), _study_header(human, agent, clips, clip_frames, seed))
         self.scale, self.fps, self.on_tick = scale, fps, on_tick
         self.name_entry = NameEntry()
         self.queue: list[Clip] = []

@@ -550,7 +550,8 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (a temporary file's owner, for example)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -568,7 +569,7 @@ def remove_orphan_tmp(out: Path) -> list[Path]:
     for name in glob.glob(pattern):
         q = Path(name)
         pid = q.name.rsplit(".tmp", 1)[-1]
-        if not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):
+        if not pid.isdigit() or int(pid) == os.getpid() or pid_alive(int(pid)):
             continue
         if q.is_file() and not q.is_symlink():
             q.unlink(missing_ok=True)

@@ -33,9 +33,9 @@ from collector.importers.common import (
     SourceEpisode,
     Trial,
     decode_png,
-    read_regular_file,
 )
 from collector.importers.palette import PaletteMap
+from collector.inputs import read_regular_file
 
 DATASET = "Atari Grand Challenge"
 GAME = "spaceinvaders"

@@ -47,10 +47,9 @@ from collector.importers.common import (
     SourceEpisode,
     Trial,
     decode_png,
-    open_regular_file,
     parse_int,
-    read_regular_file,
 )
+from collector.inputs import open_regular_file, read_regular_file
 
 DATASET = "Atari-HEAD"
 GAME_NAMES = {"spaceinvaders", "space_invaders"}

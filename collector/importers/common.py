@@ -15,9 +15,9 @@ recording with the emulator's RAM, lives and frame numbers; if not, it is kept f
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shlex
-import stat
 import struct
 import sys
 import time
@@ -38,7 +38,7 @@ from collector.env import (
 )
 from collector.errors import InvadersError
 from collector.journal import encode_frames_chunk
-from collector.outputs import reason
+from collector.outputs import writable_folder
 from collector.recording import EpisodeData, Recording, write_recording
 from collector.schema import CHECKPOINT_EVERY, CHUNK_FRAMES, RESET_FRAME, SCHEMA_MINOR, make_header
 from collector.writer import remove_orphan_tmp
@@ -115,57 +115,6 @@ def parse_int(text: str, lo: int, hi: int, what: str, where: str) -> int:
     if not lo <= value <= hi:
         raise InvadersError(f"{where}: {what} {text[:40]} is outside {lo} to {hi}")
     return value
-
-
-def read_regular_file(path: Path, limit: int) -> bytes:
-    """The bytes of ``path``, a regular file of at most ``limit`` bytes, or one sentence.
-
-    Opened without blocking (a FIFO or device is refused, never waited on) and checked on the
-    open descriptor, so what is read is what was checked."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
-    except FileNotFoundError:
-        raise InvadersError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise InvadersError(f"cannot read {path}: {reason(exc)}") from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise InvadersError(f"{path} is not a regular file")
-        too_big = InvadersError(
-            f"{path} holds more than {limit:,} bytes, more than a file of this kind can"
-        )
-        if st.st_size > limit:
-            raise too_big
-        parts, size = [], 0
-        while chunk := os.read(fd, min(1 << 20, limit + 1 - size)):
-            parts.append(chunk)
-            size += len(chunk)
-            if size > limit:  # it grew while being read
-                raise too_big
-        return b"".join(parts)
-    except OSError as exc:
-        raise InvadersError(f"cannot read {path}: {reason(exc)}") from None
-    finally:
-        os.close(fd)
-
-
-def open_regular_file(path: Path, limit: int):
-    """``path`` opened for reading as a binary stream, once checked as a regular file of at most
-    ``limit`` bytes (see :func:`read_regular_file`)."""
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
-    except FileNotFoundError:
-        raise InvadersError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise InvadersError(f"cannot read {path}: {reason(exc)}") from None
-    st = os.fstat(fd)
-    if not stat.S_ISREG(st.st_mode) or st.st_size > limit:
-        os.close(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise InvadersError(f"{path} is not a regular file")
-        raise InvadersError(f"{path} holds more than {limit:,} bytes, more than this kind can")
-    return os.fdopen(fd, "rb")
 
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -398,10 +347,18 @@ def run_import(
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InvadersError(f"--out {out} exists and is not a folder")
+    created = not out.exists()
+    writable_folder(out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InvadersError(f"cannot create the folder {out}: {exc.strerror}") from None
+        return _import_all(trials, out, source, overwrite)
+    except BaseException:
+        if created:  # a refused import leaves no empty folder behind
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise
+
+
+def _import_all(trials: list[Trial], out: Path, source: str, overwrite: bool) -> dict[str, int]:
     counts = {"trials": 0, "skipped": 0, "episodes": 0, "replayable": 0, "frames_only": 0}
     counts["frames"] = 0
     t0 = time.perf_counter()
