@@ -110,13 +110,21 @@ class RecordedEnvs:
         return writers
 
     def close(self) -> None:
-        """Finalise every file (each becomes a complete recording)."""
-        for w in self._release():
-            w.close()
+        """Finalise every file (each becomes a complete recording); if one cannot be written
+        (a full disk), the files not yet finalised are dropped."""
+        writers = self._release()
+        try:
+            for w in writers:
+                w.close()
+        except BaseException:
+            for w in reversed(writers):
+                if not w.closed:
+                    w.discard()
+            raise
 
     def discard(self) -> None:
         """Drop every file, finished episodes included: nothing half-done stays on disk."""
-        for w in self._release():
+        for w in reversed(self._release()):  # the writer that made the folder goes last
             w.discard()
 
     def keep_finished(self) -> list[Path]:

@@ -289,10 +289,8 @@ class JournalWriter:
         if self._error is not None:
             err, self._error = self._error, None
             msg = getattr(err, "strerror", None) or str(err)
-            out = recording_of(self.path)
             raise InvadersError(
-                f"writing the journal of {out} failed: {msg}; what was saved stays in "
-                f"{self.path} ('invaders recover {out}' finishes it)"
+                f"writing the journal of {recording_of(self.path)} failed: {msg}"
             ) from None
 
     # -- writer thread --------------------------------------------------------------------------

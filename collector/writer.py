@@ -125,10 +125,14 @@ class RecordingWriter:
         if self.path.is_dir():
             raise InvadersError(f"{self.path} is a folder, not a file name")
         check_target(self.path, overwrite=overwrite)
+        self._made = _missing_folders(self.path.parent)  # removed again by discard()
         writable_folder(self.path.parent)
         self.header = dict(header)
         _check_attrs(self.header, "the recording header")
         self.config = EnvConfig.from_json(str(header["env_config"]))
+        #: A scripted or agent session can be played again: one whose writing fails (a full
+        #: disk) leaves nothing. A person's session stays in its journal for ``recover``.
+        self.repeatable = str(header["source"]).startswith(("scripted:", "agent:"))
         self.store_frames = store_frames
         self.header["has_frames"] = store_frames
         remove_orphan_tmp(self.path)
@@ -179,7 +183,7 @@ class RecordingWriter:
             "started": time.time(),
             **attrs,
         }
-        self._journal.put_json(BEGIN, begin)
+        self._put_json(BEGIN, begin)
         return self._episode_index
 
     def add_frame(self, frame: FrameRecord) -> None:
@@ -213,7 +217,7 @@ class RecordingWriter:
         if last >= 0 and not any(i == last for i, _ in self._checkpoints):
             self._checkpoints.append((last, screen_hash(final_screen)))
         self._flush_block()
-        self._journal.put_json(
+        self._put_json(
             END,
             {
                 **attrs,
@@ -231,7 +235,7 @@ class RecordingWriter:
         """Drop the open episode (a restarted game); its index is reused by the next one."""
         if not self._open:
             raise RuntimeError("discard_episode without begin_episode")
-        self._journal.put_json(DISCARD, {"index": self._episode_index})
+        self._put_json(DISCARD, {"index": self._episode_index})
         self._open = False
 
     # -- session ----------------------------------------------------------------------------
@@ -244,10 +248,11 @@ class RecordingWriter:
         it), then build the ``.h5``."""
         if self._closed:
             return self.path
+        if self._open:
+            _check_attrs(attrs, "the episode attributes")
         self._closed = True
         try:
             if self._open:
-                _check_attrs(attrs, "the episode attributes")
                 self._flush_block()
                 end = {
                     "terminated": False,
@@ -255,19 +260,15 @@ class RecordingWriter:
                     "complete": False,
                     END_FRAMES: self._n,
                 }
-                self._journal.put_json(END, {**attrs, **end})
+                self._put_json(END, {**attrs, **end})
                 self._open = False
                 self._episode_index += 1
-            self._journal.close()
-            # The journal stays locked until the file is in place, so no recover races this.
-            journal = journal_path(self.path)
             try:
-                finalise(journal, self.path, overwrite=True, how="clean")
+                self._journal.close()
+                # The journal stays locked until the file is in place, so no recover races this.
+                finalise(journal_path(self.path), self.path, overwrite=True, how="clean")
             except InvadersError as exc:
-                raise InvadersError(
-                    f"{exc}; the session stays in {journal} ('invaders recover {self.path}' "
-                    "finishes it)"
-                ) from None
+                raise self._failure(exc) from None
         finally:
             self._journal.release()
         return self.path
@@ -279,9 +280,31 @@ class RecordingWriter:
             self._journal.abandon()
 
     def discard(self) -> None:
-        """Stop writing and delete the journal: the session leaves nothing on disk."""
-        self.abandon()
+        """Stop writing and delete the journal (and the folders this writer made, if empty):
+        the session leaves nothing on disk."""
+        self._closed = True
+        self._journal.abandon()  # again is harmless: its thread has stopped, its file closed
         journal_path(self.path).unlink(missing_ok=True)
+        for folder in self._made:
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only if empty
+
+    def _put_json(self, kind: int, data: dict[str, object]) -> None:
+        try:
+            self._journal.put_json(kind, data)
+        except InvadersError as exc:
+            raise self._failure(exc) from None
+
+    def _failure(self, exc: InvadersError) -> InvadersError:
+        """Writing the journal or the file failed (a full disk): the sentence to raise. A
+        :attr:`repeatable` session is discarded; a person's stays in its journal."""
+        if self.repeatable:
+            self.discard()
+            return InvadersError(f"{exc}; nothing of this session was kept")
+        journal = journal_path(self.path)
+        return InvadersError(
+            f"{exc}; what was saved stays in {journal} ('invaders recover {self.path}' finishes it)"
+        )
 
     def __enter__(self) -> RecordingWriter:
         return self
@@ -307,8 +330,20 @@ class RecordingWriter:
             return
         cols = check_block({name: arr[:n] for name, arr in self._cols.items()}, self._block_start)
         frames = None if self._frames is None else self._frames[:n]
-        self._journal.put_block(self._block_start, cols, self._checkpoints, frames)
+        try:
+            self._journal.put_block(self._block_start, cols, self._checkpoints, frames)
+        except InvadersError as exc:
+            raise self._failure(exc) from None
         self._new_buffers()
+
+
+def _missing_folders(folder: Path) -> list[Path]:
+    """``folder`` and those of its parents that do not exist yet, deepest first."""
+    out = []
+    while not folder.exists() and folder != folder.parent:
+        out.append(folder)
+        folder = folder.parent
+    return out
 
 
 def _check_attrs(attrs: dict[str, object], what: str) -> None:

@@ -201,8 +201,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     run = RunDir(args.out, resume=args.resume, overwrite=args.overwrite)
     try:
         return _train(args, run, device)
-    except (InvadersError, KeyboardInterrupt):
-        run.remove_if_empty()  # a refused (or at once interrupted) run leaves no empty folder
+    except (InvadersError, KeyboardInterrupt, OSError):
+        run.remove_if_unstarted()  # a refused or failed run leaves no folder without a checkpoint
         raise
 
 

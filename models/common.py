@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import sys
@@ -42,7 +43,11 @@ def save_checkpoint(path: Path, kind: str, payload: dict[str, Any]) -> None:
     loaded with ``torch.load(weights_only=True)``.
     """
     data = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": kind, **payload}
-    atomic_write(path, lambda tmp: torch.save(data, tmp))
+    # Serialised in memory, then written as plain bytes: a full disk is then the OS's own
+    # "No space left on device", not torch's zip writer failing mid-way.
+    buf = io.BytesIO()
+    torch.save(data, buf)
+    atomic_write(path, lambda tmp: tmp.write_bytes(buf.getbuffer()))
 
 
 def load_checkpoint(
@@ -115,7 +120,8 @@ class RunDir:
 
     It holds ``config.json``, ``metrics.csv``, ``checkpoint.pt`` and ``data.json``. Opening one
     checks it and that the folder can be written; nothing in it is removed until :meth:`start`,
-    and ``train`` removes a folder it created when the run is refused (:meth:`remove_if_empty`).
+    and ``train`` removes what a run that is refused or fails before its first checkpoint wrote
+    (:meth:`remove_if_unstarted`).
     """
 
     def __init__(self, path: str | Path, *, resume: bool, overwrite: bool = False):
@@ -135,6 +141,7 @@ class RunDir:
         if self.path.exists() and not self.path.is_dir():
             raise InvadersError(f"{self.path} exists and is not a folder")
         self.created = not self.path.exists()
+        self.resumed = resume
         writable_folder(self.path)
         self.overwrite = overwrite and not resume
         self._writer = None
@@ -148,6 +155,16 @@ class RunDir:
             for p in (self.config_path, self.metrics_path, self.checkpoint, self.data_path):
                 p.unlink(missing_ok=True)
             self.overwrite = False
+
+    def remove_if_unstarted(self) -> None:
+        """Remove what a new run wrote before its first checkpoint (a refused or failed run,
+        a full disk): a run folder without a checkpoint can neither be resumed nor used."""
+        if self.resumed or self.checkpoint.exists():
+            return
+        self.close()
+        for p in (self.config_path, self.metrics_path, self.data_path):
+            p.unlink(missing_ok=True)
+        self.remove_if_empty()
 
     def remove_if_empty(self) -> None:
         """Remove the folder this run created if nothing was written in it (a refused run)."""
