@@ -77,7 +77,8 @@ class _Source:
     def names(self) -> list[str]:
         if self.zip is not None:
             return [n for n in self.zip.namelist() if not n.endswith("/")]
-        return [str(p.relative_to(self.path)) for p in self.path.rglob("*") if p.is_file()]
+        # everything but folders: a FIFO or device is refused when read, not skipped unseen
+        return [str(p.relative_to(self.path)) for p in self.path.rglob("*") if not p.is_dir()]
 
     def read(self, name: str, limit: int) -> bytes:
         """A member's bytes, if it holds at most ``limit`` (checked before it is read)."""
