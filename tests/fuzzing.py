@@ -19,6 +19,7 @@ read, and every episode is replayed with ``check_frames=True``. The outcome is o
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 from collections.abc import Callable
@@ -539,3 +540,501 @@ def prepare_journal_base(folder: Path) -> tuple[Path, bytes, list[JournalRecord]
     _BASE_JOURNALS[ref] = data
     journal.unlink()
     return ref, data, layout
+
+
+# --------------------------------------------------------------------------------------------
+# Importers: small public datasets in their published layouts, damaged by class
+# --------------------------------------------------------------------------------------------
+#: A variant's file that is a FIFO (folder layouts only).
+FIFO = None
+IMPORT_LAYOUTS = ("agc folder", "atari-head zip", "atari-head folder")
+_HEAD_TRIAL = "101_S1_1_x"
+_HEAD_TEXT = f"spaceinvaders/{_HEAD_TRIAL}.txt"
+_HEAD_TAR = f"spaceinvaders/{_HEAD_TRIAL}.tar.bz2"
+_AGC_TEXT = "trajectories/spaceinvaders/1.txt"
+
+
+@dataclass
+class Dataset:
+    """A dataset as named files (``FIFO`` marks a FIFO); an Atari-HEAD trial's archive is kept
+    as its members (``tar``) unless a class damages its bytes (``tar_raw``)."""
+
+    layout: str
+    files: dict[str, bytes | None]
+    tar: dict[str, bytes] | None = None
+    tar_raw: bytes | None = None
+    stored: bool = False  # zip members uncompressed (so a changed byte is a CRC failure)
+
+    @property
+    def text_name(self) -> str:
+        return _AGC_TEXT if self.layout == "agc folder" else _HEAD_TEXT
+
+    def screens(self) -> list[str]:
+        if self.tar is not None:
+            return sorted(self.tar)
+        return sorted(n for n in self.files if n.endswith(".png"))
+
+    def get_screen(self, name: str) -> bytes | None:
+        return self.tar[name] if self.tar is not None else self.files[name]
+
+    def set_screen(self, name: str, data: bytes) -> None:
+        (self.tar if self.tar is not None else self.files)[name] = data
+
+
+def make_import_bases(folder: Path) -> dict[str, Dataset]:
+    """One small dataset per layout: an AGC trajectory of 40 rows, an Atari-HEAD trial of two
+    episodes (30 and 12 rows), all made from real ale-py screens."""
+    import io
+    import tarfile
+    import zipfile
+
+    from tests.human_fixtures import write_agc, write_atari_head_zip
+
+    root = folder / "agc" / "atari_v1"
+    write_agc(root, {"1": 40})
+    agc_files = {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+    zpath = folder / "head.zip"
+    write_atari_head_zip(zpath, {_HEAD_TRIAL: [30, 12]})
+    with zipfile.ZipFile(zpath) as zf:
+        files = {n: zf.read(n) for n in zf.namelist()}
+    with tarfile.open(fileobj=io.BytesIO(files.pop(_HEAD_TAR)), mode="r:*") as tar:
+        members = {m.name: tar.extractfile(m).read() for m in tar if m.isfile()}
+    return {
+        "agc folder": Dataset("agc folder", agc_files),
+        "atari-head zip": Dataset("atari-head zip", dict(files), dict(members)),
+        "atari-head folder": Dataset("atari-head folder", dict(files), dict(members)),
+    }
+
+
+def _tar_bz2(members: dict[str, bytes]) -> bytes:
+    import io
+    import tarfile
+
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:bz2") as tar:
+        for name, data in members.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    return buf.getvalue()
+
+
+def write_dataset(ds: Dataset, at: Path) -> Path:
+    """Materialise ``ds`` under ``at``; returns the path the importer is given."""
+    import zipfile
+
+    files = dict(ds.files)
+    if ds.layout != "agc folder":
+        files[_HEAD_TAR] = ds.tar_raw if ds.tar_raw is not None else _tar_bz2(ds.tar or {})
+    if ds.layout == "atari-head zip":
+        at.mkdir(parents=True, exist_ok=True)
+        path = at / "spaceinvaders.zip"
+        how = zipfile.ZIP_STORED if ds.stored else zipfile.ZIP_DEFLATED
+        with zipfile.ZipFile(path, "w", how) as zf:
+            for name, data in files.items():
+                zf.writestr(name, data or b"")
+        return path
+    root = at / "atari_v1" if ds.layout == "agc folder" else at / "unpacked"
+    for name, data in files.items():
+        p = root / name
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if data is FIFO:
+            os.mkfifo(p)
+        else:
+            p.write_bytes(data)
+    return root
+
+
+def _rows(ds: Dataset) -> list[str]:
+    return ds.files[ds.text_name].decode().split("\n")
+
+
+def _set_rows(ds: Dataset, lines: list[str]) -> None:
+    ds.files[ds.text_name] = "\n".join(lines).encode()
+
+
+#: What a number in a source row becomes: too large for any column, or not a finite number.
+HUGE_NUMBERS = ("1" + "0" * 30, "-" + "1" + "0" * 30, str(2**40), str(2**63), "1e39", "nan",
+                "inf", "-1", "99999999999")  # fmt: skip
+
+
+def _number_out_of_range(ds: Dataset, rng: np.random.Generator) -> None:
+    lines = _rows(ds)
+    first = 2 if ds.layout == "agc folder" else 1
+    i = int(rng.integers(first, len(lines) - 1))
+    fields = lines[i].split(",")
+    j = int(rng.integers(0, len(fields)))
+    value = HUGE_NUMBERS[int(rng.integers(0, len(HUGE_NUMBERS)))]
+    if ds.layout != "agc folder" and j == 0:
+        value = f"XY_10100_{value}"
+    fields[j] = value
+    lines[i] = ",".join(fields)
+    _set_rows(ds, lines)
+
+
+def _row_edit(ds: Dataset, rng: np.random.Generator) -> None:
+    lines = _rows(ds)
+    i = int(rng.integers(0, len(lines) - 1))
+    choice = int(rng.integers(0, 6))
+    if choice == 0:
+        lines[i] = lines[i].rsplit(",", 1)[0]  # a field fewer
+    elif choice == 1:
+        lines[i] += ",7"  # a field more (Atari-HEAD: an odd gaze list)
+    elif choice == 2:
+        lines[i] = lines[i].replace("0", "zero", 1)
+    elif choice == 3:
+        lines.insert(i, "\x00\xff garbage ,,,")
+    elif choice == 4:
+        lines = lines[: i + 1]
+        lines[-1] = lines[-1][: len(lines[-1]) // 2]  # cut mid-line
+    else:
+        del lines[i]  # a row (or the header) missing
+    _set_rows(ds, lines)
+
+
+def _text_bytes(ds: Dataset, rng: np.random.Generator) -> None:
+    data = bytearray(ds.files[ds.text_name])
+    for _ in range(int(rng.integers(1, 6))):
+        k = int(rng.integers(0, len(data)))
+        data[k] = int(rng.integers(0, 256))
+    ds.files[ds.text_name] = bytes(data)
+
+
+def png_header(width: int, height: int, depth: int = 8, colour: int = 2) -> bytes:
+    """A PNG's signature, IHDR and IEND only: what a size check reads."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        crc = struct.pack(">I", zlib.crc32(kind + body))
+        return struct.pack(">I", len(body)) + kind + body + crc
+
+    ihdr = struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b"")
+
+
+def _png_damage(ds: Dataset, rng: np.random.Generator) -> None:
+    import cv2
+
+    screens = ds.screens()
+    name = screens[int(rng.integers(0, len(screens)))]
+    png = ds.get_screen(name)
+    choice = int(rng.integers(0, 8))
+    if choice == 0:
+        new = b""
+    elif choice == 1:
+        new = png[: int(rng.integers(8, len(png)))]
+    elif choice == 2:
+        b = bytearray(png)
+        for _ in range(int(rng.integers(1, 4))):
+            b[int(rng.integers(8, len(b)))] ^= 1 << int(rng.integers(0, 8))
+        new = bytes(b)
+    elif choice == 3:
+        side = (30000, 40000, 2**31 - 1)[int(rng.integers(0, 3))]
+        new = png_header(side, side)
+    elif choice == 4:
+        new = png_header(160, 210, depth=16)
+    elif choice == 5:  # a real PNG, one pixel wider than a screen
+        new = cv2.imencode(".png", np.zeros((210, 161, 3), np.uint8))[1].tobytes()
+    elif choice == 6:
+        new = cv2.imencode(".jpg", np.zeros((210, 160, 3), np.uint8))[1].tobytes()
+    else:
+        new = png + b"\x00" * (2 << 20)  # a valid screen padded past any PNG's size
+    ds.set_screen(name, new)
+
+
+def _missing_screen(ds: Dataset, rng: np.random.Generator) -> None:
+    screens = ds.screens()
+    name = screens[int(rng.integers(1, len(screens)))]
+    if ds.tar is not None:
+        ds.tar.pop(name)
+    else:
+        ds.files.pop(name)
+
+
+def _not_a_regular_file(ds: Dataset, rng: np.random.Generator) -> None:
+    """A FIFO where a screen, the text or the archive is (folder layouts)."""
+    choice = int(rng.integers(0, 3))
+    if choice == 0 or ds.layout == "atari-head zip":
+        if ds.layout == "agc folder":
+            screens = ds.screens()
+            ds.files[screens[int(rng.integers(0, len(screens)))]] = FIFO
+            return
+        choice = 1
+    if choice == 1 or ds.layout == "agc folder":
+        ds.files[ds.text_name] = FIFO
+    else:
+        ds.tar_raw = b""  # replaced by a FIFO when written
+        ds.files[_HEAD_TAR + ".fifo"] = FIFO
+
+
+def _archive_damage(ds: Dataset, rng: np.random.Generator) -> None:
+    """The zip or tar itself: a changed byte (CRC), cut short, not an archive, bombs."""
+    import tarfile
+
+    if ds.tar is None:  # AGC has no archive: a tree of many stray files instead
+        for k in range(int(rng.integers(1, 3000))):
+            ds.files[f"screens/spaceinvaders/1/stray{k}.txt"] = b""
+        return
+    choice = int(rng.integers(0, 5))
+    raw = _tar_bz2(ds.tar)
+    if choice == 0:  # many empty members
+        ds.tar_raw = _tar_bz2({f"{_HEAD_TRIAL}/e{k}.png": b"" for k in range(5000)})
+    elif choice == 1:  # a member whose header claims 1 GiB
+        info = tarfile.TarInfo(f"{_HEAD_TRIAL}/XY_10100_1.png")
+        info.size = 1 << 30
+        import bz2
+
+        ds.tar_raw = bz2.compress(info.tobuf(format=tarfile.GNU_FORMAT))
+    elif choice == 2:
+        ds.tar_raw = raw[: int(rng.integers(0, len(raw)))]
+    elif choice == 3:
+        ds.tar_raw = bytes(rng.integers(0, 256, 4096).astype(np.uint8))
+    else:  # a changed byte in a stored member: the zip's CRC check (folder: a damaged text)
+        ds.stored = True
+        data = bytearray(ds.files[ds.text_name])
+        data[int(rng.integers(0, len(data)))] ^= 0x10
+        ds.files[ds.text_name] = bytes(data)
+        ds.files["CRC"] = b"flip"  # marks the zip for write_import_variant
+
+
+def _oversized(ds: Dataset, rng: np.random.Generator) -> None:
+    """A text longer than any trial's (valid blank lines), or metadata that is huge."""
+    if rng.random() < 0.5 or ds.layout == "agc folder":
+        ds.files[ds.text_name] += b"\n" * (65 << 20)
+    else:
+        ds.files["meta_data.csv"] += b"x" * (65 << 20)
+
+
+IMPORT_DAMAGE: dict[str, Callable[[Dataset, np.random.Generator], None]] = {
+    "number out of range": _number_out_of_range,
+    "row edit": _row_edit,
+    "text bytes": _text_bytes,
+    "PNG damage": _png_damage,
+    "missing screen": _missing_screen,
+    "not a regular file": _not_a_regular_file,
+    "archive damage": _archive_damage,
+    "oversized member": _oversized,
+}
+
+
+def write_import_variant(base: Dataset, at: Path, damage: str, seed: int) -> Path:
+    """A damaged copy of ``base`` under ``at``; the same (layout, damage, seed), the same bytes."""
+    import copy
+    import zipfile
+
+    ds = copy.deepcopy(base)
+    rng = np.random.default_rng([seed, list(IMPORT_DAMAGE).index(damage)])
+    IMPORT_DAMAGE[damage](ds, rng)
+    crc = ds.files.pop("CRC", None) is not None
+    fifo_tar = ds.files.pop(_HEAD_TAR + ".fifo", 0) is FIFO
+    if crc and ds.layout == "atari-head zip":
+        # flip the byte after the member is written, so the zip holds a failing CRC
+        good = copy.deepcopy(base)
+        good.stored = True
+        path = write_dataset(good, at)
+        data = bytearray(path.read_bytes())
+        text = good.files[good.text_name]
+        k = data.index(text) + int(rng.integers(0, len(text)))
+        data[k] ^= 0x10
+        path.write_bytes(bytes(data))
+        with zipfile.ZipFile(path):  # still opens: the damage shows when the member is read
+            pass
+        return path
+    path = write_dataset(ds, at)
+    if fifo_tar and ds.layout == "atari-head folder":
+        tar = path / _HEAD_TAR
+        tar.unlink()
+        os.mkfifo(tar)
+    return path
+
+
+def check_imported(out: Path) -> str:
+    """'' if every recording the import wrote reads back as the readers require and holds only
+    values the format allows; else what is wrong (a wrong acceptance)."""
+    import math
+
+    for f in sorted(out.glob("*.h5")):
+        with Recording(f) as rec:
+            for ep in rec:
+                ep.check_values()
+                if (why := ep.derived_mismatch()) is not None:
+                    return f"{f.name} episode {ep.name}: {why}"
+                frames = ep.frames[:]
+                if frames.shape != (ep.length, *SCREEN_SHAPE):
+                    return f"{f.name} episode {ep.name}: frames of shape {frames.shape}"
+                with h5py.File(f, "r", locking=False) as h:
+                    g = h[f"episodes/{ep.name}"]
+                    if "gaze_xy" in g and not np.isfinite(g["gaze_xy"][()]).all():
+                        return f"{f.name} episode {ep.name}: a gaze is not finite"
+                    if "duration_ms" in g:
+                        d = g["duration_ms"][()]
+                        bad = ~np.isnan(d) & ((d < 0) | (d > 3_600_000))
+                        if bad.any():
+                            return f"{f.name} episode {ep.name}: a duration of {d[bad][0]} ms"
+                if not all(math.isfinite(float(t)) for t in ep.time[-1:]):
+                    return f"{f.name} episode {ep.name}: time is not finite"
+    return ""
+
+
+def classify_import(path: Path, layout: str, out: Path) -> tuple[str, str]:
+    """``(outcome, detail)`` of importing ``path``: clean error, accepted, wrongly accepted or
+    traceback (hangs and signals are seen by the caller, which runs this in a child)."""
+    import contextlib
+    import io
+
+    from collector.importers import agc, atari_head
+    from collector.importers.common import run_import
+
+    module, source = (agc, "human:agc") if layout == "agc folder" else (
+        atari_head, "human:atari-head")  # fmt: skip
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            run_import(module.trials(path), out, source)
+    except InvadersError as exc:
+        return "clean error", str(exc)
+    except Exception as exc:
+        return "traceback", f"{type(exc).__name__}: {exc}"
+    try:
+        problem = check_imported(out)
+    except InvadersError as exc:
+        return "wrongly accepted", f"written but refused by the reader: {exc}"
+    return ("wrongly accepted", problem) if problem else ("accepted", "")
+
+
+# --------------------------------------------------------------------------------------------
+# Answers files (invaders judge / judgements)
+# --------------------------------------------------------------------------------------------
+def base_answers() -> list[dict]:
+    """A study line, then shown and answer records of two judges."""
+    study = {"kind": "study", "format": "invaders-judgements", "version": 1, "seed": 0,
+             "clips": 2, "clip_frames": 60, "human": [], "agent": [],
+             "created": "2026-12-17T00:00:00+00:00"}  # fmt: skip
+    out = [study]
+    for judge in ("j1", "j2"):
+        for clip, truth in enumerate(("human", "agent")):
+            shown = {"kind": "shown", "judge": judge, "file": "x.h5", "episode": clip,
+                     "start": 60 * clip, "frames": 60, "clip": clip, "truth": truth,
+                     "source": "human" if truth == "human" else "agent:a2c"}  # fmt: skip
+            out.append(shown)
+            out.append({**shown, "kind": "answer", "answer": "human", "confidence": 2,
+                        "response_s": 1.25})  # fmt: skip
+    return out
+
+
+ODD_VALUES = (5, -1, 2**70, 1.5, True, False, None, "x", "", [], {}, [["deep"]], float("nan"),
+              float("inf"), "human", 2, "../../x")  # fmt: skip
+
+
+def _field_type(records: list, rng: np.random.Generator) -> bytes:
+    i = int(rng.integers(1, len(records)))
+    keys = sorted(records[i])
+    key = keys[int(rng.integers(0, len(keys)))]
+    records[i][key] = ODD_VALUES[int(rng.integers(0, len(ODD_VALUES)))]
+    return _lines(records)
+
+
+def _missing_key(records: list, rng: np.random.Generator) -> bytes:
+    i = int(rng.integers(0, len(records)))
+    keys = sorted(records[i])
+    del records[i][keys[int(rng.integers(0, len(keys)))]]
+    return _lines(records)
+
+
+def _deep_nesting(records: list, rng: np.random.Generator) -> bytes:
+    depth = int(rng.integers(1000, 200_000))
+    data = _lines(records)
+    nest = (
+        ("[" * depth + "]" * depth) if rng.random() < 0.5 else ('{"a":' * depth + "1" + "}" * depth)
+    )
+    return data + nest.encode() + b"\n"
+
+
+def _line_bytes(records: list, rng: np.random.Generator) -> bytes:
+    data = bytearray(_lines(records))
+    choice = int(rng.integers(0, 4))
+    if choice == 0:
+        for _ in range(int(rng.integers(1, 6))):
+            data[int(rng.integers(0, len(data)))] = int(rng.integers(0, 256))
+    elif choice == 1:
+        data = data[: int(rng.integers(0, len(data)))]
+    elif choice == 2:
+        k = int(rng.integers(0, len(data)))
+        data[k:k] = b"\n\xff\xfe not json\n"
+    else:
+        data += b"\n\n"
+    return bytes(data)
+
+
+def _study_edit(records: list, rng: np.random.Generator) -> bytes:
+    key = ("kind", "format", "version", "seed")[int(rng.integers(0, 4))]
+    records[0][key] = ODD_VALUES[int(rng.integers(0, len(ODD_VALUES)))]
+    return _lines(records)
+
+
+def _lines(records: list) -> bytes:
+    return "".join(json.dumps(r) + "\n" for r in records).encode()
+
+
+ANSWERS_DAMAGE: dict[str, Callable[[list, np.random.Generator], bytes]] = {
+    "field type": _field_type,
+    "missing key": _missing_key,
+    "deep nesting": _deep_nesting,
+    "line bytes": _line_bytes,
+    "study edit": _study_edit,
+}
+
+
+def write_answers_variant(path: Path, damage: str, seed: int) -> Path:
+    rng = np.random.default_rng([seed, 100 + list(ANSWERS_DAMAGE).index(damage)])
+    path.write_bytes(ANSWERS_DAMAGE[damage](base_answers(), rng))
+    return path
+
+
+def _strictly_valid(rec: dict) -> bool:
+    """An independent statement of what an accepted answers record must be."""
+    from collector.judge import ANSWERS, CONFIDENCES
+
+    def integer(v) -> bool:
+        return type(v) is int and 0 <= v < 2**63
+
+    ok = (
+        type(rec.get("judge")) is str
+        and re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,39}", rec["judge"].strip()) is not None
+        and all(integer(rec.get(k)) for k in ("episode", "start", "frames", "clip"))
+        and type(rec.get("file")) is str
+        and type(rec.get("source")) is str
+        and rec.get("truth") in ANSWERS
+        and type(rec.get("truth")) is str
+    )
+    if ok and rec["kind"] == "answer":
+        t = rec.get("response_s")
+        ok = (
+            type(rec.get("answer")) is str
+            and rec["answer"] in ANSWERS
+            and type(rec.get("confidence")) is int
+            and rec["confidence"] in CONFIDENCES
+            and type(t) in (int, float)
+            and 0 <= t < 1e6
+        )
+    return ok
+
+
+def classify_answers(path: Path) -> tuple[str, str]:
+    """``(outcome, detail)`` of reading an answers file as ``invaders judgements`` does."""
+    from analysis.judgements import read_judgements
+    from collector.judge import read_answers
+
+    try:
+        report = read_judgements([path])
+        report.markdown()
+        report.csv_text()
+        records = read_answers(path).records
+    except InvadersError as exc:
+        return "clean error", str(exc)
+    except Exception as exc:
+        return "traceback", f"{type(exc).__name__}: {exc}"
+    bad = [r for r in records if not _strictly_valid(r)]
+    if bad:
+        return "wrongly accepted", json.dumps(bad[0])[:200]
+    return "accepted", ""
