@@ -5,7 +5,10 @@ One ordinary run folder per grid point (``SWEEP_DIR/runs/<key=value,...>``), eac
 (each in its own process group, stopped with SIGINT on Ctrl-C so it saves its checkpoint), or
 with ``--cluster`` as Ray tasks, each with its own CPU/GPU request (see :mod:`analysis.cluster`).
 
-The grid is checked against the train command's own parser before anything starts.
+Before anything starts, the grid is bounded (:data:`MAX_GRID_POINTS`) and every point's command
+line is parsed by the train command's own parser and built into its config dataclass, whose
+``__post_init__`` checks each value's range (so ``--steps -5`` or a NaN learning rate is refused
+and the refused sweep leaves no folder).
 ``SWEEP_DIR/sweep.json`` records the sweep and each run's status; running the same command
 again skips finished runs, resumes interrupted ones with ``train --resume`` and retries failed
 ones. ``summary.csv`` and ``summary.md`` hold each run's final metrics (the last row of its
@@ -19,6 +22,7 @@ import contextlib
 import csv
 import itertools
 import json
+import math
 import os
 import re
 import signal
@@ -37,6 +41,9 @@ MANIFEST_VERSION = 1
 _OWN_FLAGS = {"out", "resume", "overwrite", "help"}
 # How long a run may take to save its checkpoint after SIGINT before its group is killed.
 STOP_GRACE_S = 60.0
+#: The most grid points one sweep may have: checked before any point is built, so a grid of
+#: 1,000 x 1,000 values is refused at once instead of being parsed for minutes.
+MAX_GRID_POINTS = 1000
 
 
 @dataclass
@@ -111,6 +118,12 @@ def grid_points(
         flag = token.split("=", 1)[0].removeprefix("--").replace("-", "_")
         if token.startswith("--") and flag in _OWN_FLAGS:
             raise InvadersError(f"the train flags after -- cannot hold {token}: the sweep sets it")
+    size = math.prod(len(values) for _, values in grid)
+    if size > MAX_GRID_POINTS:
+        shape = " x ".join(str(len(values)) for _, values in grid)
+        raise InvadersError(
+            f"the grid has {size:,} points ({shape}); a sweep takes at most {MAX_GRID_POINTS:,}"
+        )
     try:
         parser.parse_args(["--out", "RUN", *train_args])
     except InvadersError as exc:
@@ -121,11 +134,15 @@ def grid_points(
         flags = []
         for key, value in values.items():
             flags += [options[key].option_strings[-1], value]
+        shown = ",".join(f"{k}={v}" for k, v in values.items())
         try:
-            parser.parse_args(["--out", "RUN", *train_args, *flags])
+            parsed = parser.parse_args(["--out", "RUN", *train_args, *flags])
         except InvadersError as exc:
-            shown = ",".join(f"{k}={v}" for k, v in values.items())
             raise InvadersError(f"--grid point {shown} does not parse: {exc}") from None
+        try:
+            _build_point_config(algorithm, parsed)
+        except InvadersError as exc:
+            raise InvadersError(f"--grid point {shown} is refused: {exc}") from None
         name = _folder_name(values)
         if name in names:
             raise InvadersError(f"two grid points share the folder name {name}")
@@ -134,6 +151,18 @@ def grid_points(
     if algorithm != "a2c" and "--data" not in train_args and "data" not in dict(grid):
         raise InvadersError(f"train {algorithm} needs its recordings: add -- --data PATH ...")
     return points
+
+
+def _build_point_config(algorithm: str, parsed: argparse.Namespace) -> None:
+    """Build the point's config dataclass (and, for a2c, its env config) as ``invaders train``
+    does: their ``__post_init__`` checks every value's type and range."""
+    from collector.cli import env_config_from
+    from models.cli import _build_config
+
+    parsed.algorithm = algorithm
+    _build_config(parsed, None)  # resume is False here: the config is built from the flags
+    if algorithm == "a2c":
+        env_config_from(parsed)
 
 
 def _resume_flags(algorithm: str, argv: list[str]) -> list[str]:
@@ -313,8 +342,9 @@ def run_local(sweep: SweepDir, points: list[GridPoint], parallel: int, report) -
                 if proc.poll() is not None:
                     log.close()
                     del running[name]
-                    sweep.finish(point, proc.returncode, time.perf_counter() - t0)
-                    report(point)
+                    now = time.perf_counter()
+                    sweep.finish(point, proc.returncode, now - t0)
+                    report(point, [now - r[3] for r in running.values()], parallel)
     except BaseException:
         for point, proc, log, t0 in running.values():
             _stop_group(proc)
@@ -353,6 +383,10 @@ def run_ray(
     from analysis.cluster import read_files, remote, write_files
 
     task = remote(ray, train_task, cpus=cpus, gpus=gpus)
+    try:  # how many tasks the cluster runs at once, for the ETA
+        at_once = max(1, int(ray.cluster_resources().get("CPU", 1) // cpus))
+    except Exception:  # an ETA is not worth failing the sweep for
+        at_once = 1
     pending = {}
     for point in points:
         here = sweep.run_dir(point)
@@ -376,14 +410,26 @@ def run_ray(
                     log.write(f"$ invaders {' '.join(sweep.argv(point, '{RUN_DIR}'))}\n{output}")
                 if files:
                     write_files(sweep.run_dir(point), files, overwrite=True)
-                sweep.finish(point, rc, time.time() - t0)
-                report(point)
+                now = time.time()
+                sweep.finish(point, rc, now - t0)
+                report(point, [now - t for _, t in pending.values()], at_once)
     except BaseException:
         for ref, (point, t0) in pending.items():
             with contextlib.suppress(Exception):
                 ray.cancel(ref, force=True)
             sweep.finish(point, 130, time.time() - t0)
         raise
+
+
+def sweep_eta(took_s: list[float], left: int, running_s: list[float], at_once: int) -> float:
+    """Seconds until the sweep ends: ``left`` runs still to finish (``running_s``: how long each
+    of those already running has run), each taking the mean of ``took_s`` (the finished runs'
+    times), ``at_once`` at a time."""
+    if left <= 0 or not took_s:
+        return 0.0
+    mean = sum(took_s) / len(took_s)
+    work = left * mean - sum(min(s, mean) for s in running_s)
+    return max(0.0, work) / max(1, min(at_once, left))
 
 
 def sweep_train(
@@ -402,8 +448,7 @@ def sweep_train(
     ``ray`` (a connected ``ray`` module) runs the points as Ray tasks; otherwise ``parallel``
     child processes train at once here.
     """
-    if parallel < 1:
-        raise InvadersError(f"--parallel must be at least 1, not {parallel}")
+    check_run_flags(parallel, run_cpus, run_gpus)
     train_args = list(train_args)
     grid = parse_grid(list(grid_specs))
     points = grid_points(algorithm, grid, train_args)
@@ -412,17 +457,18 @@ def sweep_train(
     skipped = len(points) - len(todo)
     if skipped:
         print(f"{skipped} of {len(points)} runs already finished; skipped", file=sys.stderr)
-    t0, finished = time.perf_counter(), 0
+    t0, took = time.perf_counter(), []
 
-    def report(point: GridPoint) -> None:
-        nonlocal finished
-        finished += 1
-        state = sweep.status[point.name]
-        elapsed = time.perf_counter() - t0
-        left = len(todo) - finished
+    def report(point: GridPoint, running_s: list[float], at_once: int) -> None:
         from models.common import format_duration
 
-        eta = f", ETA {format_duration(elapsed / finished * left)}" if left else ""
+        state = sweep.status[point.name]
+        took.append(state["seconds"])
+        finished = len(took)
+        elapsed = time.perf_counter() - t0
+        left = len(todo) - finished
+        eta = sweep_eta(took, left, running_s, at_once)
+        eta = f", ETA {format_duration(eta)}" if left else ""
         line = f"run {finished}/{len(todo)} {point.name}: {state['status']}"
         if state["status"] == "failed":
             line += f" (exit {state['returncode']}; see {sweep.log_path(point)})"
@@ -444,6 +490,16 @@ def sweep_train(
         with contextlib.suppress(ValueError, TypeError):
             signal.signal(signal.SIGTERM, previous)
     return sweep.write_summary()
+
+
+def check_run_flags(parallel: int, run_cpus: float, run_gpus: float) -> None:
+    """``--parallel`` at least 1, ``--run-cpus`` above 0, ``--run-gpus`` at least 0."""
+    if parallel < 1:
+        raise InvadersError(f"--parallel must be at least 1, not {parallel}")
+    if not (math.isfinite(run_cpus) and run_cpus > 0):
+        raise InvadersError(f"--run-cpus must be a number above 0, not {run_cpus:g}")
+    if not (math.isfinite(run_gpus) and run_gpus >= 0):
+        raise InvadersError(f"--run-gpus must be a number of at least 0, not {run_gpus:g}")
 
 
 # -- the command ----------------------------------------------------------------------------------
@@ -470,17 +526,34 @@ def add_sweep(p: argparse.ArgumentParser) -> None:
             help="a train flag and its values, e.g. seed=0,1,2 (repeat: every combination runs)",
         )
         a.add_argument("--out", required=True, metavar="SWEEP_DIR", help="the sweep's folder")
-        a.add_argument("--parallel", type=int, default=1, help="runs at once here (default 1)")
+        a.add_argument("--parallel", type=int, default=None, help="runs at once here (default 1)")
         add_cluster_flag(a, "the grid points")
-        a.add_argument("--run-cpus", type=float, default=1, help="CPUs per Ray task (1)")
-        a.add_argument("--run-gpus", type=float, default=0, help="GPUs per Ray task (0)")
+        a.add_argument(
+            "--run-cpus", type=float, default=None, help="with --cluster: CPUs per Ray task (1)"
+        )
+        a.add_argument(
+            "--run-gpus", type=float, default=None, help="with --cluster: GPUs per Ray task (0)"
+        )
         a.add_argument("train_args", nargs="*", metavar="-- TRAIN_FLAGS", help="for every run")
         a.set_defaults(func=cmd_sweep)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     train_args = list(args.train_args)
-    run = dict(parallel=args.parallel, run_cpus=args.run_cpus, run_gpus=args.run_gpus)
+    # A flag the chosen backend would ignore is refused, not dropped in silence.
+    if args.cluster and args.parallel is not None:
+        raise InvadersError("--parallel runs child processes here; with --cluster, Ray decides")
+    if not args.cluster:
+        given = (("--run-cpus", args.run_cpus), ("--run-gpus", args.run_gpus))
+        ignored = [flag for flag, value in given if value is not None]
+        if ignored:
+            raise InvadersError(f"{' and '.join(ignored)} size each Ray task; they need --cluster")
+    run = dict(
+        parallel=1 if args.parallel is None else args.parallel,
+        run_cpus=1.0 if args.run_cpus is None else args.run_cpus,
+        run_gpus=0.0 if args.run_gpus is None else args.run_gpus,
+    )
+    check_run_flags(**run)
     try:
         if args.cluster:
             from analysis.cluster import connect

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from analysis.sweep import _resume_flags, parse_grid
+from analysis.sweep import MAX_GRID_POINTS, _resume_flags, parse_grid, sweep_eta
 from collector.cli import main
 from collector.errors import InvadersError
 
@@ -56,6 +56,82 @@ def test_a_bad_grid_is_one_sentence_before_anything_starts(tmp_path, capsys, arg
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"invaders: error: {message}") and "\n" not in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("grid", "message"),
+    [
+        (["steps=40,-5"], "--grid point steps=-5 is refused: --steps must be at least 1, not -5"),
+        (["batch-size=0"], "--grid point batch_size=0 is refused: --batch-size must be at least 1"),
+        (["learning-rate=nan"], "is refused: --learning-rate must be a finite number, not nan"),
+    ],
+)
+def test_an_out_of_range_value_is_refused_before_anything_starts(tmp_path, capsys, grid, message):
+    """Each point's config dataclass is built (its own range checks) before any run starts, and
+    the refused sweep leaves no folder."""
+    out = tmp_path / "sw"
+    argv = ["sweep", "train", "bc", *(f"--grid={g}" for g in grid), "--out", str(out)]
+    assert main([*argv, "--", "--data", SAMPLE]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+    assert not out.exists()
+
+
+def test_an_a2c_point_with_a_bad_environment_is_refused(tmp_path, capsys):
+    out = tmp_path / "sw"
+    assert main(["sweep", "train", "a2c", "--grid", "sticky=0,2", "--out", str(out)]) == 2
+    assert "--grid point sticky=2 is refused: the env_config field" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_huge_grid_is_refused_at_once(tmp_path, capsys):
+    values = ",".join(str(i) for i in range(1000))
+    out = tmp_path / "sw"
+    argv = ["sweep", "train", "bc", "--grid", f"seed={values}", "--grid", f"batch-size={values}"]
+    t0 = time.process_time()
+    assert main([*argv, "--out", str(out), "--", "--data", SAMPLE]) == 2
+    assert time.process_time() - t0 < 30  # a generous bound: it used to run for minutes
+    err = capsys.readouterr().err
+    assert (
+        f"the grid has 1,000,000 points (1000 x 1000); a sweep takes at most {MAX_GRID_POINTS:,}"
+        in err
+    )
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--run-cpus", "-1"], "--run-cpus size each Ray task; they need --cluster"),
+        (["--run-gpus", "1"], "--run-gpus size each Ray task; they need --cluster"),
+        (["--run-cpus", "2", "--run-gpus", "1"], "--run-cpus and --run-gpus size each Ray task"),
+        (["--parallel", "0"], "--parallel must be at least 1, not 0"),
+        (["--cluster", "local", "--parallel", "2"], "with --cluster, Ray decides"),
+        (["--cluster", "local", "--run-cpus", "-1"], "--run-cpus must be a number above 0, not -1"),
+        (["--cluster", "local", "--run-gpus", "nan"], "--run-gpus must be a number of at least 0"),
+    ],
+)
+def test_a_flag_that_would_be_ignored_or_out_of_range_is_refused(tmp_path, capsys, flags, message):
+    out = tmp_path / "sw"
+    argv = ["sweep", "train", "bc", "--grid", "seed=0", "--out", str(out), *flags]
+    assert main([*argv, "--", "--data", SAMPLE]) == 2  # refused before Ray is even imported
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+    assert not out.exists()
+
+
+def test_the_eta_counts_the_runs_that_train_at_once():
+    # 4 runs of 10 s, 2 at a time: when the first two finish, 2 are left, one wave of 10 s
+    assert sweep_eta([10.0, 10.0], 2, [], 2) == pytest.approx(10.0)
+    # the first finishes at 10 s while the second has run 10 s too: 3 left, 30 - 10 s of work
+    # over 2 lanes
+    assert sweep_eta([10.0], 3, [10.0], 2) == pytest.approx(10.0)
+    # one at a time: the old formula (mean x runs left), less what the running one has done
+    assert sweep_eta([10.0, 20.0], 3, [5.0], 1) == pytest.approx(40.0)
+    # a running run is counted at most at the mean, and more lanes than runs do not help
+    assert sweep_eta([10.0], 1, [25.0], 4) == 0.0
+    assert sweep_eta([10.0], 2, [], 8) == pytest.approx(10.0)
+    assert sweep_eta([10.0], 0, [], 2) == 0.0
 
 
 def test_a_bc_sweep_needs_data(tmp_path, capsys):
