@@ -100,6 +100,7 @@ ENV_FLAGS = {
     "sticky": "repeat_action_probability",
     "decision_interval": "decision_interval",
     "max_frames": "max_episode_frames",
+    "noop_max": "noop_max",
 }
 
 
@@ -114,8 +115,9 @@ def env_config_from(args: argparse.Namespace, base: EnvConfig | None = None) -> 
 
 
 def add_env_options(p: argparse.ArgumentParser, suppress: bool = False) -> None:
-    """``--sticky``, ``--decision-interval``, ``--max-frames``. With ``suppress``, a flag not
-    given stays out of the namespace (so ``--resume`` can refuse one that is)."""
+    """``--sticky``, ``--decision-interval``, ``--max-frames``, ``--noop-max``. With
+    ``suppress``, a flag not given stays out of the namespace (so ``--resume`` can refuse one
+    that is)."""
     from collector.env import EnvConfig
 
     d = EnvConfig()
@@ -124,6 +126,14 @@ def add_env_options(p: argparse.ArgumentParser, suppress: bool = False) -> None:
         ("--sticky", d.repeat_action_probability, float, "P", "sticky-action probability"),
         ("--decision-interval", d.decision_interval, int, "N", "frames between action changes"),
         ("--max-frames", d.max_episode_frames, int, "N", "truncate episodes after N frames"),
+        (
+            "--noop-max",
+            d.noop_max,
+            int,
+            "N",
+            "no-op starts: each episode begins with 1..N NOOP frames, a count drawn from its "
+            "seed (with sticky actions off, the seed changes nothing else)",
+        ),
     ):
         g.add_argument(
             flag,

@@ -83,7 +83,9 @@ class EnvConfig:
     screen_size: int = 84
     grayscale: bool = True
     frame_stack: int = 4
-    #: Random no-op steps at reset. 0 keeps replays exact and matches the vector env.
+    #: No-op starts (Machado et al. 2018; gymnasium's ``AtariPreprocessing(noop_max=)``): each
+    #: episode begins with 1..noop_max NOOP frames after reset, a count drawn from its seed (see
+    #: :func:`noop_start_frames`), so seeds give different games and replays stay exact. 0: none.
     noop_max: int = 0
     #: Shaped reward for an agent step in which the game gave any positive reward (an alien hit).
     alien_reward: float = 1.0
@@ -155,8 +157,11 @@ class EnvConfig:
 
 
 def make_env(config: EnvConfig, render_mode: str | None = None) -> gym.Env:
-    """The base env: one emulator frame per ``step``, RGB ``(210, 160, 3)`` observations."""
-    return gym.make(
+    """The base env: one emulator frame per ``step``, RGB ``(210, 160, 3)`` observations.
+
+    With ``config.noop_max`` > 0 every reset includes the episode's no-op start frames.
+    """
+    env = gym.make(
         config.env_id,
         frameskip=1,
         repeat_action_probability=config.repeat_action_probability,
@@ -164,6 +169,45 @@ def make_env(config: EnvConfig, render_mode: str | None = None) -> gym.Env:
         max_num_frames_per_episode=config.max_episode_frames,
         render_mode=render_mode,
     )
+    return NoopStarts(env, config.noop_max) if config.noop_max else env
+
+
+#: mixed into the no-op count's generator, so its stream is not a copy of another seeded by the
+#: same episode seed
+_NOOP_STREAM = 0x6E6F6F70
+
+
+def noop_start_frames(seed: int, noop_max: int) -> int:
+    """NOOP frames the episode of ``seed`` begins with: 0 if ``noop_max`` is 0, else one of
+    1..``noop_max`` (as gymnasium's ``AtariPreprocessing``), drawn from a generator seeded by
+    the seed alone, so that recording, replay and the agent view all start the same game."""
+    if noop_max <= 0:
+        return 0
+    return int(np.random.default_rng([int(seed), _NOOP_STREAM]).integers(1, noop_max + 1))
+
+
+class NoopStarts(gym.Wrapper):
+    """Every ``reset(seed=s)`` also plays :func:`noop_start_frames` (s) NOOP frames: the episode
+    (and its recording, which starts after reset) begins there. It lies beneath every other
+    wrapper and :class:`FrameStepper`, so all of them see the same start. With sticky actions
+    off, Space Invaders' reset ignores the seed; no-op starts are what makes seeds differ."""
+
+    def __init__(self, env: gym.Env, noop_max: int):
+        super().__init__(env)
+        self.noop_max = noop_max
+
+    def reset(self, *, seed: int | None = None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        if seed is None:  # an unseeded reset: the env's own generator, as gymnasium does
+            count = int(self.env.unwrapped.np_random.integers(1, self.noop_max + 1))
+        else:
+            count = noop_start_frames(seed, self.noop_max)
+        for _ in range(count):
+            obs, _, terminated, truncated, step_info = self.env.step(NOOP)
+            info.update(step_info)
+            if terminated or truncated:  # only with a huge noop_max: start over without them
+                return self.env.reset(seed=seed, options=options)
+        return obs, info
 
 
 def shaped_rewards(
@@ -230,7 +274,7 @@ def wrap_agent_view(base: gym.Env, config: EnvConfig) -> gym.Env:
     """
     env = AtariPreprocessing(
         base,
-        noop_max=config.noop_max,
+        noop_max=0,  # the no-op starts are the base env's (make_env), derived from the seed
         frame_skip=config.frame_skip,
         screen_size=config.screen_size,
         terminal_on_life_loss=False,
@@ -248,7 +292,8 @@ def make_vector_env(
 
     Its rewards are raw game rewards (no clipping) and ``info["lives"]`` is given, so apply
     :func:`shaped_rewards` to them. Observations match the agent view only with sticky actions off
-    (the vector env draws its sticky-action randomness from other streams).
+    and no no-op starts (the vector env draws its sticky actions and its no-op counts from its own
+    streams, which suits training but not replay).
     """
     kwargs: dict[str, Any] = dict(
         max_num_frames_per_episode=config.max_episode_frames,
