@@ -167,13 +167,22 @@ def cmd_scripted(args: argparse.Namespace) -> int:
 
 # -- cohort -------------------------------------------------------------------------------------
 def cmd_cohort(args: argparse.Namespace) -> int:
-    from collector.cohort import COHORT_EPISODES, describe_cohort, record_cohort
+    import time
+
+    from collector.cohort import COHORT_EPISODES, CohortProgress, describe_cohort, record_cohort
     from collector.scripted import print_episode
 
     print(describe_cohort(), file=sys.stderr)
+    progress = CohortProgress(time.perf_counter)
 
     def on_participant(participant, path, what) -> None:
+        if what == "kept":
+            progress.kept(participant)
         print(f"{participant.player}: {what} {path}", file=sys.stderr, flush=True)
+
+    def on_episode(result) -> None:
+        print_episode(result)
+        print(f"  {progress.episode()}", file=sys.stderr, flush=True)
 
     paths = record_cohort(
         args.out,
@@ -183,7 +192,7 @@ def cmd_cohort(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         resume=args.resume,
         on_participant=on_participant,
-        on_episode=print_episode,
+        on_episode=on_episode,
     )
     print(
         f"wrote the SYNTHETIC cohort to {args.out}: {len(paths)} participants, "

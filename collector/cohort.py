@@ -281,6 +281,19 @@ def record_cohort(
     if overwrite and resume:
         raise InvadersError("--overwrite and --resume exclude each other")
     config = config or EnvConfig()
+    if not (overwrite or resume):  # refused before anything is recorded
+        there = [
+            participant_path(out_dir, p)
+            for p in COHORT
+            if participant_path(out_dir, p).exists()
+            or journal_path(participant_path(out_dir, p)).exists()
+        ]
+        if there:
+            raise InvadersError(
+                f"{out_dir} already holds {len(there)} of the cohort's {len(COHORT)} sessions "
+                "(from " + there[0].name + "); pass --resume to keep them and record the rest, "
+                "or --overwrite to record them all again"
+            )
     paths = []
     for k, participant in enumerate(COHORT):
         path = participant_path(out_dir, participant)
@@ -311,6 +324,28 @@ def record_cohort(
         if on_participant:
             on_participant(participant, path, "recorded")
     return paths
+
+
+class CohortProgress:
+    """The overall progress line of a cohort recording: episodes done of
+    :data:`COHORT_EPISODES`, time so far and an ETA from the rate of the episodes recorded in
+    this run (a kept participant's episodes count as done but took no time)."""
+
+    def __init__(self, clock: Callable[[], float]):
+        self._clock, self._t0 = clock, clock()
+        self.done = self.recorded = 0
+
+    def kept(self, participant: Participant) -> None:
+        self.done += participant.episodes
+
+    def episode(self) -> str:
+        """Count one recorded episode; returns the line to print."""
+        self.done += 1
+        self.recorded += 1
+        elapsed = self._clock() - self._t0
+        left = COHORT_EPISODES - self.done
+        eta = f", ETA {elapsed / self.recorded * left:,.0f} s" if left else ""
+        return f"[{self.done}/{COHORT_EPISODES} episodes, {elapsed:,.0f} s{eta}]"
 
 
 def describe_cohort() -> str:

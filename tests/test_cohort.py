@@ -1,6 +1,7 @@
 """The synthetic cohort that stands in for the thesis's 12 participants (5.5.1)."""
 
 import os
+import re
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from collector.cohort import (
     COHORT,
     COHORT_EPISODES,
     COHORT_SOURCE,
+    CohortProgress,
     participant_path,
     record_cohort,
     style_of,
@@ -96,7 +98,7 @@ def test_resume_keeps_complete_sessions_and_refuses_foreign_files(tmp_path):
     )
     assert os.stat(first).st_mtime_ns == stamp
     assert told[0] == ("P01", "kept") and told[-1] == ("P12", "recorded")
-    with pytest.raises(InvadersError, match="exists"):
+    with pytest.raises(InvadersError, match=r"already holds 12 of .* pass --resume to keep them"):
         record_cohort(out, config=TINY, store_frames=False)
     # the same folder with another environment is not this cohort: refused, nothing written
     with pytest.raises(InvadersError, match="not participant P01"):
@@ -104,13 +106,35 @@ def test_resume_keeps_complete_sessions_and_refuses_foreign_files(tmp_path):
     assert os.stat(first).st_mtime_ns == stamp
 
 
+def test_the_progress_line_counts_kept_episodes_and_times_the_recorded_ones():
+    now = [100.0]
+    progress = CohortProgress(lambda: now[0])
+    progress.kept(COHORT[0])  # already there: counted, but it took no time
+    kept = COHORT[0].episodes
+    now[0] = 110.0
+    left = COHORT_EPISODES - kept - 1
+    assert progress.episode() == f"[{kept + 1}/{COHORT_EPISODES} episodes, 10 s, ETA {10 * left} s]"
+    now[0] = 120.0
+    assert progress.episode().endswith(f"20 s, ETA {10 * (left - 1)} s]")
+    for _ in range(left - 1):
+        line = progress.episode()
+    assert line == f"[{COHORT_EPISODES}/{COHORT_EPISODES} episodes, 20 s]"
+
+
 def test_cohort_command_and_source_selection(tmp_path):
     out = tmp_path / "cli"
     done = run_cli("cohort", "--out", str(out), "--no-frames", "--max-frames", "120")
     assert done.returncode == 0, done.stderr
     assert "SYNTHETIC" in done.stdout and "SYNTHETIC" in done.stderr
+    # overall progress after every episode, with an ETA until the last one
+    assert re.search(r"\[1/39 episodes, [\d,]+ s, ETA [\d,]+ s\]", done.stderr), done.stderr
+    assert re.search(r"\[39/39 episodes, [\d,]+ s\]", done.stderr)
+    assert done.stderr.count("/39 episodes") == 39
     again = run_cli("cohort", "--out", str(out), "--no-frames", "--max-frames", "120")
     assert again.returncode == 2 and "Traceback" not in again.stderr
+    refusal = again.stderr.strip().splitlines()[-1]  # after the cohort's description
+    assert "already holds 12 of the cohort's 12 sessions" in refusal
+    assert "pass --resume to keep them" in refusal and "--overwrite" in refusal
     resumed = run_cli("cohort", "--out", str(out), "--no-frames", "--max-frames", "120", "--resume")
     assert resumed.returncode == 0 and resumed.stderr.count("kept") == 12
 
