@@ -155,6 +155,109 @@ def write_table(rows: list[Row], out: Path, *, bootstrap: int = 0, notes: list[s
     (out / "table.md").write_text("\n".join(lines) + "\n\n" + table_note(bootstrap) + "\n" + extra)
 
 
+#: each statistic's y-axis: what its numbers are
+Y_LABELS = {
+    "policy_likelihood": "mean ln pi(human action | s)",
+    "discriminator_reward": "mean -ln(1 - D(s, a)) per step",
+    "episode_score": "shaped points per episode",
+    "reward_score": "Z (human SDs from the human mean)",
+    "action_pair_kl": "D_KL(human || row), nats",
+    "length_score": "Z (human SDs from the human mean)",
+}
+CAPTION = (
+    "Each statistic against the hybrid's lambda (solid) and the other rows (dashed). "
+    "Shaded: 95% bootstrap intervals, drawn where they can be estimated."
+)
+
+
+def _finite(interval) -> bool:
+    return interval is not None and all(math.isfinite(b) for b in interval)
+
+
+def draw_panel(ax, rows: list[Row], key: str) -> str | None:
+    """One statistic of a sweep on ``ax``: the hybrid rows against lambda with their 95%
+    intervals as a band, the other rows as dashed lines with theirs. An interval with an infinite
+    bound (a Z-score against a resample of too few human episodes, which can have no spread) is
+    not drawn; the panel says so. Returns that note, or ``None``."""
+    sweep = [r for r in rows if r.lam is not None]
+    refs = [r for r in rows if r.lam is None]
+    lams = np.array([r.lam for r in sweep], dtype=np.float64)
+    ax.plot(lams, [getattr(r, key) for r in sweep], "o-", ms=3, color="C0", label="hybrid")
+    for i, r in enumerate(refs):  # one colour per reference row in every panel
+        if getattr(r, key) is not None:
+            ax.axhline(getattr(r, key), linestyle="--", color=f"C{i + 1}", label=r.name)
+    bands = [r.intervals.get(key) for r in sweep]
+    ok = np.array([_finite(b) for b in bands])
+    if ok.any():
+        low, high = np.array([b if _finite(b) else (np.nan, np.nan) for b in bands]).T
+        ax.fill_between(lams, low, high, where=ok, alpha=0.25, color="C0", linewidth=0)
+    with_interval = ["hybrid"] if any(b is not None for b in bands) else []
+    missing = with_interval if not ok.all() else []
+    for i, r in enumerate(refs):
+        if getattr(r, key) is None or key not in r.intervals:
+            continue
+        with_interval = [*with_interval, r.name]
+        if _finite(r.intervals[key]):
+            ax.axhspan(*r.intervals[key], color=f"C{i + 1}", alpha=0.12, linewidth=0)
+        else:
+            missing = [*missing, r.name]
+    ax.set_xlabel("lambda")
+    ax.set_ylabel(Y_LABELS[key], fontsize=9)
+    note = None
+    if missing:
+        human = next((r.episodes for r in refs if r.row is None), None)
+        few = f"{human} human episodes are" if human is not None else "n is"
+        shown = "" if missing == with_interval else " for " + ", ".join(missing)
+        note = f"no 95% interval{shown}: {few} too few (a resample can have no spread)"
+        ax.annotate(
+            note, xy=(0.5, 1.0), xycoords="axes fraction", xytext=(0, 3),
+            textcoords="offset points", ha="center", va="bottom", fontsize=8, style="italic",
+        )  # fmt: skip
+        ax.set_title(TITLES[key], pad=16)
+    else:
+        ax.set_title(TITLES[key])
+    return note
+
+
+def panel_figure(rows: list[Row], key: str):
+    """One statistic's figure, its legend beside the axes (never over the data)."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4), dpi=100)
+    draw_panel(ax, rows, key)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
+    fig.tight_layout()
+    return fig
+
+
+def sweep_figure(rows: list[Row], keys: list[str]):
+    """All the statistics in one figure: one legend for every panel beneath them, and the
+    caption above them."""
+    import matplotlib.pyplot as plt
+
+    cols = min(3, len(keys))
+    nrows = -(-len(keys) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(5.5 * cols, 3.8 * nrows + 0.8), dpi=100)
+    for ax, key in zip(np.ravel(axes), keys, strict=False):
+        draw_panel(ax, rows, key)
+    for ax in np.ravel(axes)[len(keys) :]:
+        ax.set_visible(False)
+    found: dict[str, object] = {}  # every label once, from whichever panel has it
+    for ax in np.ravel(axes)[: len(keys)]:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            found.setdefault(label, handle)
+    order = ["hybrid", *(r.name for r in rows if r.lam is None)]  # the rows' colour order
+    legend = {label: found[label] for label in order if label in found}
+    fig.legend(
+        list(legend.values()), list(legend), loc="lower center", ncol=min(8, len(legend)),
+        fontsize=10, frameon=False,
+    )  # fmt: skip
+    fig.suptitle(CAPTION, fontsize=12)
+    lines = 1 + (len(legend) - 1) // 8
+    fig.tight_layout(rect=(0, (0.15 + 0.25 * lines) / fig.get_figheight(), 1, 1))
+    return fig
+
+
 def write_plots(rows: list[Row], folder: Path) -> list[Path]:
     """Figures 5.5-5.10: each statistic against lambda, with its 95% interval as a band, and
     the other rows as reference lines with theirs; one PNG per statistic, and ``sweep.png``
@@ -166,53 +269,15 @@ def write_plots(rows: list[Row], folder: Path) -> list[Path]:
 
     folder.mkdir(parents=True, exist_ok=True)
     sweep = [r for r in rows if r.lam is not None]
-    refs = [r for r in rows if r.lam is None]
     keys = [k for k in TITLES if all(getattr(r, k) is not None for r in sweep)]
-
-    def draw(ax, key: str) -> None:
-        lams, ys = [r.lam for r in sweep], [getattr(r, key) for r in sweep]
-        ax.plot(lams, ys, "o-", ms=3, label="hybrid")
-        for i, r in enumerate(refs):  # one colour per reference row in every panel
-            if getattr(r, key) is not None:
-                ax.axhline(getattr(r, key), linestyle="--", color=f"C{i + 1}", label=r.name)
-        # Bands after the lines: an infinite bound (a score against a resample of a constant
-        # human set) runs to the edge of the view that the finite values set.
-        finite = [b for r in rows for b in r.intervals.get(key, ()) if math.isfinite(b)]
-        if finite:
-            ax.update_datalim([(lams[0], min(finite)), (lams[0], max(finite))])
-            ax.autoscale_view()
-        bottom, top = ax.get_ylim()
-        bands = [r.intervals.get(key) for r in sweep]
-        if all(bands):
-            low, high = np.clip(np.array(bands, dtype=np.float64).T, bottom, top)
-            ax.fill_between(lams, low, high, alpha=0.25, color="C0", linewidth=0)
-        for i, r in enumerate(refs):
-            if getattr(r, key) is not None and key in r.intervals:
-                low, high = np.clip(r.intervals[key], bottom, top)
-                ax.axhspan(low, high, color=f"C{i + 1}", alpha=0.12, linewidth=0)
-        ax.set_ylim(bottom, top)
-        ax.set_xlabel("lambda")
-        ax.set_title(TITLES[key])
-        ax.legend(fontsize=8)
-
     written = []
     for key in keys:
-        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-        draw(ax, key)
-        fig.tight_layout()
+        fig = panel_figure(rows, key)
         fig.savefig(folder / f"{key}.png")
         plt.close(fig)
         written.append(folder / f"{key}.png")
     if keys:
-        cols = min(3, len(keys))
-        nrows = -(-len(keys) // cols)
-        fig, axes = plt.subplots(nrows, cols, figsize=(5 * cols, 3.6 * nrows), dpi=100)
-        for ax, key in zip(np.ravel(axes), keys, strict=False):
-            draw(ax, key)
-        for ax in np.ravel(axes)[len(keys) :]:
-            ax.set_visible(False)
-        fig.suptitle("shaded: 95% intervals", fontsize=9)
-        fig.tight_layout()
+        fig = sweep_figure(rows, keys)
         fig.savefig(folder / "sweep.png")
         plt.close(fig)
         written.append(folder / "sweep.png")
