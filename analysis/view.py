@@ -54,7 +54,8 @@ LOGLIK_COLOUR = [90, 200, 90]
 ACTION_KEY = "0 NOOP, 1 FIRE, 2 RIGHT, 3 LEFT, 4 R+FIRE, 5 L+FIRE"
 assert len(ACTION_NAMES) == 6 and ACTION_NAMES[4] == "RIGHTFIRE"
 # rerun 0.41's BarChart has no tick labels: each action is its own one-bar chart at its index,
-# so the view's legend names every bar (in the bar's colour).
+# in its own colour. Its legend would lie over the bars (a plot legend sits inside the plot, and
+# a bar of any height can be under it), so the colours are named in a text panel beneath.
 ACTION_COLOURS = [
     [150, 150, 150],
     [230, 80, 80],
@@ -63,6 +64,12 @@ ACTION_COLOURS = [
     [170, 100, 230],
     [90, 200, 160],
 ]
+ACTION_COLOUR_NAMES = ("grey", "red", "blue", "yellow", "purple", "green")
+#: the bars' key, logged as a markdown text document beneath the bar chart
+BAR_KEY_ENTITY = "pi_key"
+BAR_KEY = "Bars, left to right: " + ", ".join(
+    f"**{name}** {colour}" for name, colour in zip(ACTION_NAMES, ACTION_COLOUR_NAMES, strict=True)
+)
 DISC_ENTITIES = ("plots/policy/disc_reward_human", "plots/policy/disc_reward_agent")
 
 
@@ -90,11 +97,14 @@ def blueprint(
     ]
     if has_policy:
         top.append(
-            rrb.BarChartView(
-                origin="pi",
-                name="Agent's pi(a | s)",
-                # at the bottom the legend covers the bars' feet, not their heights
-                plot_legend=rrb.PlotLegend(corner="LeftBottom", visible=True),
+            rrb.Vertical(
+                rrb.BarChartView(
+                    origin="pi",
+                    name="Agent's pi(a | s)",
+                    plot_legend=rrb.PlotLegend(visible=False),  # the key beneath names the bars
+                ),
+                rrb.TextDocumentView(origin=BAR_KEY_ENTITY, name="Key"),
+                row_shares=[5, 1],
             )
         )
     plots: list = [
@@ -204,6 +214,9 @@ def stream_view(
         ("disc_reward_agent", "-ln(1 - D) agent", AGENT_COLOUR),
     ):
         rr.log(f"plots/policy/{entity}", rr.SeriesLines(colors=[colour], names=label), static=True)
+    if agent_probs is not None:
+        key = rr.TextDocument(BAR_KEY, media_type=rr.MediaType.MARKDOWN)
+        rr.log(BAR_KEY_ENTITY, key, static=True)
     steps = max(len(d["actions"]) for d in data.values())
     if max_steps is not None:
         steps = min(steps, max_steps)

@@ -61,6 +61,7 @@ def test_view_saves_human_and_agent_side_by_side(tmp_path, agent_checkpoint):
     bars = [f"/pi/{a}_{name}" for a, name in enumerate(ACTION_NAMES)]
     assert [rows[b] for b in bars] == [rows["/agent/frame"]] * 6
     assert not static & set(bars) and "/human/frame" not in static
+    assert "/pi_key" in static  # the bars' colour key, beneath them
     assert any(e.kind == "blueprint" for e in reader.blueprints())
     # rerun's own check that every archetype and component is well formed
     verify = subprocess.run(
@@ -74,9 +75,10 @@ def test_view_saves_human_and_agent_side_by_side(tmp_path, agent_checkpoint):
     assert again.returncode == 2 and "already exists" in again.stderr
 
 
-def test_no_legend_lies_over_the_ln_pi_line():
-    """ln pi(human action) has a plot to itself, legend hidden; the bars' legend names them."""
-    from analysis.view import DISC_ENTITIES, blueprint
+def test_no_legend_lies_over_the_ln_pi_line_or_the_bars():
+    """ln pi(human action) has a plot to itself, legend hidden; the bars' legend is hidden too
+    (inside the plot it covers low bars) and a text panel beneath names their colours."""
+    from analysis.view import BAR_KEY, BAR_KEY_ENTITY, DISC_ENTITIES, blueprint
 
     def views(node):
         if hasattr(node, "origin"):
@@ -93,7 +95,13 @@ def test_no_legend_lies_over_the_ln_pi_line():
     assert disc.contents == [f"+ /{e}" for e in DISC_ENTITIES]  # not the ln pi line
     assert disc.properties["PlotLegend"].visible.as_arrow_array().to_pylist() == [False]
     bars = found["pi"].properties["PlotLegend"]
-    assert bars.visible.as_arrow_array().to_pylist() == [True]
+    assert bars.visible.as_arrow_array().to_pylist() == [False]
+    assert found[BAR_KEY_ENTITY].class_identifier == "TextDocument"
+    assert BAR_KEY == (
+        "Bars, left to right: **NOOP** grey, **FIRE** red, **RIGHT** blue, **LEFT** yellow, "
+        "**RIGHTFIRE** purple, **LEFTFIRE** green"
+    )
+    assert BAR_KEY_ENTITY not in {str(v.origin) for v in views(blueprint(False).root_container)}
     assert "plots/policy" not in {str(v.origin) for v in views(blueprint(True).root_container)}
 
 
