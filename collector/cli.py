@@ -27,6 +27,7 @@ ENV_FLAGS = {
     "sticky": "repeat_action_probability",
     "decision_interval": "decision_interval",
     "max_frames": "max_episode_frames",
+    "noop_max": "noop_max",
 }
 
 
@@ -41,8 +42,9 @@ def env_config_from(args: argparse.Namespace, base: EnvConfig | None = None) -> 
 
 
 def add_env_options(p: argparse.ArgumentParser, suppress: bool = False) -> None:
-    """``--sticky``, ``--decision-interval``, ``--max-frames``. With ``suppress``, a flag not
-    given stays out of the namespace (so ``--resume`` can refuse one that is)."""
+    """``--sticky``, ``--decision-interval``, ``--max-frames``, ``--noop-max``. With
+    ``suppress``, a flag not given stays out of the namespace (so ``--resume`` can refuse one
+    that is)."""
     from collector.env import EnvConfig
 
     d = EnvConfig()
@@ -51,6 +53,14 @@ def add_env_options(p: argparse.ArgumentParser, suppress: bool = False) -> None:
         ("--sticky", d.repeat_action_probability, float, "P", "sticky-action probability"),
         ("--decision-interval", d.decision_interval, int, "N", "frames between action changes"),
         ("--max-frames", d.max_episode_frames, int, "N", "truncate episodes after N frames"),
+        (
+            "--noop-max",
+            d.noop_max,
+            int,
+            "N",
+            "no-op starts: each episode begins with 1..N NOOP frames, a count drawn from its "
+            "seed (with sticky actions off, the seed changes nothing else)",
+        ),
     ):
         g.add_argument(
             flag,
@@ -84,13 +94,22 @@ def cmd_scripted(args: argparse.Namespace) -> int:
 
 # -- cohort -------------------------------------------------------------------------------------
 def cmd_cohort(args: argparse.Namespace) -> int:
-    from collector.cohort import COHORT_EPISODES, describe_cohort, record_cohort
+    import time
+
+    from collector.cohort import COHORT_EPISODES, CohortProgress, describe_cohort, record_cohort
     from collector.scripted import print_episode
 
     print(describe_cohort(), file=sys.stderr)
+    progress = CohortProgress(time.perf_counter)
 
     def on_participant(participant, path, what) -> None:
+        if what == "kept":
+            progress.kept(participant)
         print(f"{participant.player}: {what} {path}", file=sys.stderr, flush=True)
+
+    def on_episode(result) -> None:
+        print_episode(result)
+        print(f"  {progress.episode()}", file=sys.stderr, flush=True)
 
     paths = record_cohort(
         args.out,
@@ -100,7 +119,7 @@ def cmd_cohort(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         resume=args.resume,
         on_participant=on_participant,
-        on_episode=print_episode,
+        on_episode=on_episode,
     )
     print(
         f"wrote the SYNTHETIC cohort to {args.out}: {len(paths)} participants, "
