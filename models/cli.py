@@ -90,6 +90,14 @@ def add_train(p: argparse.ArgumentParser) -> None:
             )
             a.add_argument("--player", nargs="+", default=None, help="only these players")
             a.add_argument(
+                "--exclude-player",
+                nargs="+",
+                default=None,
+                metavar="PLAYER",
+                help="leave these players out, e.g. to evaluate on players the run never saw "
+                "(data.json records them; on --resume the run's own)",
+            )
+            a.add_argument(
                 "--source",
                 nargs="+",
                 default=None,
@@ -153,9 +161,23 @@ def _dataset(args: argparse.Namespace, run):
             raise InvadersError("--data is required: the recordings to learn from")
         saved = run.read_data()
         paths = [f["path"] for f in saved["files"]]
+    excluded = args.exclude_player
+    if args.resume and run.data_path.exists():
+        saved_excluded = run.read_data().get("exclude_players", [])
+        if not isinstance(saved_excluded, list) or not all(
+            isinstance(p, str) for p in saved_excluded
+        ):
+            raise InvadersError(f"{run.data_path} is damaged: 'exclude_players' is not a list")
+        if excluded is not None and sorted(set(excluded)) != sorted(saved_excluded):
+            raise InvadersError(
+                f"{run.path} was trained with --exclude-player "
+                f"{' '.join(saved_excluded) or '(none)'}; resume with the same players left out"
+            )
+        excluded = saved_excluded
     data = RecordingDataset(
         paths,
         players=args.player,
+        exclude_players=excluded,
         sources=args.source,
         val_fraction=args.val_fraction,
         progress=True,

@@ -109,6 +109,9 @@ class RecordingDataset:
     Args:
         paths: recording files and/or folders of them.
         players: keep only these players (``None``: all).
+        exclude_players: leave these players out (held-out players that the run must never
+            see; recorded in :meth:`describe`). A player may not be in both lists, each one
+            must be in the recordings, and at least one player must be left.
         sources: keep only sources equal to, or starting with ``<s>:``, one of these
             (e.g. ``["human"]`` or ``["scripted"]``).
         val_fraction: share of episodes held out for validation (at least one when there are
@@ -121,6 +124,7 @@ class RecordingDataset:
         paths: str | Path | list[str | Path],
         *,
         players: list[str] | None = None,
+        exclude_players: list[str] | None = None,
         sources: list[str] | None = None,
         val_fraction: float = 0.1,
         split_seed: int = 0,
@@ -132,6 +136,14 @@ class RecordingDataset:
         paths = [paths] if isinstance(paths, str | Path) else list(paths)
         if not paths:
             raise InvadersError("no recordings were given (--data)")
+        excluded = sorted(set(exclude_players or ()))
+        both = sorted(set(players or ()) & set(excluded))
+        if both:
+            raise InvadersError(
+                f"--player and --exclude-player both name {', '.join(both)}; a player is either "
+                "kept or left out"
+            )
+        self.exclude_players = excluded
         files: list[Path] = []
         for p in paths:
             found, _journals = find_recordings(p)
@@ -140,6 +152,7 @@ class RecordingDataset:
         self.files: list[dict[str, object]] = []
         self.env_config: EnvConfig | None = None
         selected: list[tuple[Path, int, str]] = []
+        left_out: set[str] = set()  # excluded players met among the matching recordings
         for f in files:
             with Recording(f) as rec:
                 if players and rec.player not in players:
@@ -147,6 +160,9 @@ class RecordingDataset:
                 if sources and not any(
                     rec.source == s or rec.source.startswith(f"{s}:") for s in sources
                 ):
+                    continue
+                if rec.player in excluded:
+                    left_out.add(rec.player)
                     continue
                 if self.env_config is None:
                     self.env_config = rec.env_config
@@ -168,8 +184,20 @@ class RecordingDataset:
                     }
                 )
                 selected.extend((f, i, digest) for i in eps)
+        where = ", ".join(map(str, paths))
+        # A misspelt held-out player would otherwise leave the run trained on that player.
+        unknown = [p for p in excluded if p not in left_out]
+        if unknown:
+            raise InvadersError(
+                f"--exclude-player {' '.join(unknown)}: no matching recording in {where} is of "
+                f"{'that player' if len(unknown) == 1 else 'those players'}"
+            )
+        if not selected and left_out:
+            raise InvadersError(
+                f"--exclude-player leaves out every player of the matching recordings in {where}"
+            )
         if not selected:
-            raise InvadersError(f"no recorded episodes match in {', '.join(map(str, paths))}")
+            raise InvadersError(f"no recorded episodes match in {where}")
         # Episodes the emulator cannot rebuild (imported, frames-only, or actions changing inside
         # an agent step) get their observations from stored frames through the same wrappers;
         # Episode.agent_observations says so in one sentence where neither is possible.
@@ -195,9 +223,11 @@ class RecordingDataset:
         return self.env_config.agent_obs_shape
 
     def describe(self) -> dict[str, object]:
-        """What the run was trained on: files with hashes, and the episode split."""
+        """What the run was trained on: files with hashes, the players left out
+        (``exclude_players``: the run never saw them), and the episode split."""
         return {
             "files": self.files,
+            "exclude_players": self.exclude_players,
             "env_config": self.env_config.to_json(),
             "split": self.split,
             "train_steps": len(self.train),
