@@ -1,0 +1,407 @@
+"""The classifier two-sample test (Lopez-Paz & Oquab, "Revisiting Classifier Two-Sample Tests",
+ICLR 2017): can a classifier tell a row's play from people's? NOT from the thesis (issue 20).
+
+Both samples are cut into clips, a classifier learns to tell sample A's clips from sample B's,
+and its held-out accuracy is the statistic: 0.5 means it cannot tell them apart, 1.0 that it
+always can.
+
+* **Clips.** A clip is ``clip_steps`` (32, ~2 s of play) consecutive agent steps of one episode;
+  an episode gives its non-overlapping clips, at most ``clips_per_episode`` of them (a seeded
+  choice). Episodes shorter than one clip give none.
+* **Features** (:func:`clip_features`, :data:`FEATURE_NAMES`; 95 per clip), all from the agent
+  view and the actions, so recorded people, imported data and rollouts are treated alike:
+  the clip's action histogram (6), its action-pair histogram (36) and how often the action
+  changes (1); the ship's track over the clip, read from the ship's rows of the newest 84x84
+  frames (share of steps with no ship, mean and spread of x, mean speed, share of steps
+  moving, a 6-bin histogram of x: 11); and the screen at the clip's last step: the 84x84
+  frame pooled to 6x6 (36) and the lit share of the aliens', shields' rows and the leftmost and
+  rightmost lit alien columns (4). The last part tells where in a game a clip is (how many
+  aliens are left), so that the action features are compared at like moments.
+* **Classifier.** L2-regularised logistic regression (Newton's method, float64, features
+  standardised on the training folds, the bias not penalised, classes weighted equally). It
+  takes milliseconds, which is what makes a refit per permutation affordable; a linear model
+  on these features is the measured choice (see ``benchmarks/RESULTS.md``, "The classifier
+  two-sample test").
+* **Folds** are grouped: every episode has a group (its player where one is given, else the
+  episode itself) and a group's clips are all in one fold, so no episode, and no given player,
+  is in both a training and a test fold. Groups are dealt to ``folds`` folds per sample,
+  largest first, each to the fold with the fewest clips of its sample. The larger sample is
+  first subsampled (uniformly over its clips) to as many clips as the smaller, and training
+  weighs both classes equally, so chance is exactly 0.5.
+* **Accuracy interval**: a cluster bootstrap over groups (each sample's groups redrawn with
+  replacement, ``resamples`` times; percentile 95%), which respects that clips of one episode,
+  or one player, are not independent. It holds the test clips' sampling noise, not the
+  classifier's training noise.
+* **p**: a permutation test; the sample labels are permuted over the groups (for groups that
+  are episodes: at the episode level), the whole test is refitted on each of ``permutations``
+  relabellings, and ``p = (1 + #{accuracy* >= accuracy}) / (1 + permutations)`` (one-sided: a
+  classifier that does better than the relabelled ones).
+
+Seeded: the same episodes, groups and config give the same result.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Hashable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from analysis.statistics import CONFIDENCE, percentile_interval
+from collector.env import ACTION_NAMES
+from collector.errors import InvadersError
+
+N_ACTIONS = len(ACTION_NAMES)
+#: Rows of the 84x84 agent view: the ship's, the aliens' (their whole descent) and the shields'.
+SHIP_ROWS = slice(74, 78)
+ALIEN_ROWS = slice(10, 62)
+SHIELD_ROWS = slice(62, 70)
+#: A pixel brighter than this is lit (the background is 0).
+LIT = 40
+POOL = 6
+X_BINS = 6
+
+FEATURE_NAMES: tuple[str, ...] = (
+    *(f"action_{a}" for a in ACTION_NAMES),
+    *(f"pair_{a}_{b}" for a in ACTION_NAMES for b in ACTION_NAMES),
+    "action_changes",
+    "ship_absent",
+    "ship_x_mean",
+    "ship_x_std",
+    "ship_speed",
+    "ship_moving",
+    *(f"ship_x_bin{i}" for i in range(X_BINS)),
+    *(f"screen_{r}_{c}" for r in range(POOL) for c in range(POOL)),
+    "aliens_lit",
+    "shields_lit",
+    "aliens_left",
+    "aliens_right",
+)
+
+
+class ClipSource(Protocol):
+    """An episode at the agent's timescale, e.g. :class:`models.data.EpisodeSteps`."""
+
+    newest: np.ndarray  # uint8 (T, 84, 84): the newest frame of each observation
+    actions: np.ndarray  # int (T,)
+
+
+@dataclass(frozen=True)
+class C2STConfig:
+    clip_steps: int = 32
+    clips_per_episode: int = 64
+    folds: int = 5
+    permutations: int = 100
+    resamples: int = 1000
+    #: L2 penalty on the standardised weights (the loss is summed over clips)
+    l2: float = 10.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name, lo in (
+            ("clip_steps", 2),
+            ("clips_per_episode", 1),
+            ("folds", 2),
+            ("permutations", 0),
+            ("resamples", 1),
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+                raise InvadersError(f"the c2st's {name} must be a whole number >= {lo}")
+        if not (isinstance(self.l2, int | float) and np.isfinite(self.l2) and self.l2 > 0):
+            raise InvadersError(f"the c2st's l2 must be a positive number, not {self.l2!r}")
+
+
+@dataclass(frozen=True)
+class C2STResult:
+    """A classifier two-sample test of sample A against sample B."""
+
+    accuracy: float  # held-out accuracy over both samples' test clips (balanced: chance 0.5)
+    accuracy_low: float  # 95% cluster-bootstrap interval over groups
+    accuracy_high: float
+    p: float  # permutation p-value (1 / (1 + permutations) at best); nan without permutations
+    accuracy_a: float  # share of A's test clips called A
+    accuracy_b: float
+    clips: int  # test clips, both samples (half each)
+    episodes: int  # episodes that gave at least one of them
+    groups: int  # fold groups (players or episodes) among them
+    folds: int
+    permutations: int
+    seconds: float
+
+    def columns(self, prefix: str = "c2st_") -> dict[str, float | int]:
+        """The table's columns: ``c2st_accuracy``, ``c2st_accuracy_low``, ... ``c2st_p``."""
+        return {f"{prefix}{k}": v for k, v in asdict(self).items()}
+
+
+def ship_x(newest: np.ndarray) -> np.ndarray:
+    """The ship's x (column, 0-83) in each 84x84 frame ``(T, 84, 84)``: the median lit column of
+    the ship's rows; nan where none is lit (the ship is hit, or between lives)."""
+    lit = np.asarray(newest[:, SHIP_ROWS]).max(axis=1) > LIT  # (T, 84)
+    count = lit.sum(axis=1)
+    ranked = np.cumsum(lit, axis=1)
+    # the median of the lit columns: the mean of the two middle ones (the same one if odd)
+    lower = np.argmax(ranked >= ((count - 1) // 2 + 1)[:, None], axis=1)
+    upper = np.argmax(ranked >= (count // 2 + 1)[:, None], axis=1)
+    return np.where(count > 0, (lower + upper) / 2.0, np.nan)
+
+
+def clip_features(episode: ClipSource, ends: np.ndarray, clip_steps: int) -> np.ndarray:
+    """:data:`FEATURE_NAMES` for the clips of ``episode`` that end at steps ``ends`` (each
+    ``>= clip_steps - 1``): float64 ``(len(ends), 95)``."""
+    actions = np.asarray(episode.actions, dtype=np.int64)
+    ends = np.asarray(ends, dtype=np.int64)
+    starts = ends - clip_steps + 1
+    if len(ends) and (starts.min() < 0 or ends.max() >= len(actions)):
+        raise InvadersError("a clip runs past its episode")
+    if actions.size and (actions.min() < 0 or actions.max() >= N_ACTIONS):
+        raise InvadersError(f"an episode has actions outside 0-{N_ACTIONS - 1}")
+    first = int(starts.min()) if len(ends) else 0
+    last = int(ends.max()) + 1 if len(ends) else 0
+    x_all = np.full(len(actions), np.nan)
+    x_all[first:last] = ship_x(np.asarray(episode.newest[first:last]))
+    width = episode.newest.shape[-1]
+    rows = []
+    for s, e in zip(starts, ends, strict=True):
+        a = actions[s : e + 1]
+        single = np.bincount(a, minlength=N_ACTIONS) / len(a)
+        pairs = np.bincount(a[:-1] * N_ACTIONS + a[1:], minlength=N_ACTIONS**2) / (len(a) - 1)
+        changes = float(np.mean(a[1:] != a[:-1]))
+        x = x_all[s : e + 1]
+        seen = x[~np.isnan(x)] / width
+        if len(seen):
+            dx = np.abs(np.diff(seen))
+            track = [
+                1 - len(seen) / len(x),
+                seen.mean(),
+                seen.std(),
+                dx.mean() if len(dx) else 0.0,
+                float(np.mean(dx > 0)) if len(dx) else 0.0,
+                *(np.histogram(seen, X_BINS, (0.0, 1.0))[0] / len(seen)),
+            ]
+        else:
+            track = [1.0, 0.5, 0.0, 0.0, 0.0, *np.zeros(X_BINS)]
+        frame = np.asarray(episode.newest[e], dtype=np.float64) / 255.0
+        h, w = frame.shape
+        pooled = frame[: h - h % POOL, : w - w % POOL]
+        pooled = pooled.reshape(POOL, h // POOL, POOL, w // POOL).mean(axis=(1, 3))
+        aliens = frame[ALIEN_ROWS] > LIT / 255.0
+        alien_cols = np.flatnonzero(aliens.any(axis=0))
+        screen = [
+            aliens.mean(),
+            (frame[SHIELD_ROWS] > LIT / 255.0).mean(),
+            alien_cols.min() / w if len(alien_cols) else 0.5,
+            alien_cols.max() / w if len(alien_cols) else 0.5,
+        ]
+        rows.append(np.concatenate([single, pairs, [changes], track, pooled.ravel(), screen]))
+    return np.array(rows, dtype=np.float64).reshape(len(ends), len(FEATURE_NAMES))
+
+
+def clip_ends(length: int, clip_steps: int, most: int, rng: np.random.Generator) -> np.ndarray:
+    """The last steps of an episode's non-overlapping clips, at most ``most`` of them (a seeded
+    choice), in order."""
+    ends = np.arange(clip_steps - 1, length, clip_steps, dtype=np.int64)
+    if len(ends) > most:
+        ends = np.sort(rng.choice(ends, most, replace=False))
+    return ends
+
+
+def fit_logistic(x: torch.Tensor, y: torch.Tensor, l2: float, iterations: int = 50) -> torch.Tensor:
+    """L2-regularised logistic regression by Newton's method on float64 tensors ``x (n, d)``,
+    ``y (n,)`` in {0, 1}: weights ``(d + 1,)`` (the last is the bias, not penalised) minimising
+    ``sum_i c_i logloss_i + l2 / 2 |w|^2``, where ``c_i`` weighs both classes equally
+    (``n / (2 n_class)``). In torch, under one thread (see :func:`classifier_two_sample_test`):
+    numpy's OpenBLAS threads made these small products 30x slower on a busy 2-core machine."""
+    n, d = x.shape
+    xb = torch.cat([x, torch.ones(n, 1, dtype=x.dtype)], dim=1)
+    n1 = y.sum()
+    c = torch.where(y > 0, n / (2 * n1), n / (2 * (n - n1)))
+    penalty = torch.full((d + 1,), float(l2), dtype=x.dtype)
+    penalty[-1] = 0.0
+    w = torch.zeros(d + 1, dtype=x.dtype)
+    for _ in range(iterations):
+        p = torch.sigmoid(xb @ w)
+        grad = xb.T @ (c * (p - y)) + penalty * w
+        hess = (xb.T * (c * p * (1 - p))) @ xb + torch.diag(penalty)
+        hess[-1, -1] += 1e-9  # a separable bias direction stays solvable
+        step = torch.linalg.solve(hess, grad)
+        w -= step
+        if float(step.abs().max()) < 1e-8:
+            break
+    return w
+
+
+def _deal_folds(sizes: np.ndarray, folds: int, rng: np.random.Generator) -> np.ndarray:
+    """Each group's fold: largest group first (ties in a seeded order), each to the fold
+    holding the fewest clips so far."""
+    order = rng.permutation(len(sizes))
+    order = order[np.argsort(-sizes[order], kind="stable")]
+    load = np.zeros(folds, dtype=np.int64)
+    fold = np.empty(len(sizes), dtype=np.int64)
+    for g in order:
+        fold[g] = int(np.argmin(load))
+        load[fold[g]] += sizes[g]
+    return fold
+
+
+@dataclass(frozen=True)
+class _Fit:
+    """Held-out predictions of one cross-validated fit."""
+
+    kept: np.ndarray  # indices of the clips used
+    correct: np.ndarray  # bool, per kept clip
+    accuracy: float
+
+
+def _cross_validate(
+    x: torch.Tensor,
+    label: np.ndarray,
+    group: np.ndarray,
+    cfg: C2STConfig,
+    rng: np.random.Generator,
+) -> _Fit:
+    """Balance the classes, deal grouped folds per class, fit and score every fold."""
+    idx = [np.flatnonzero(label == k) for k in (0, 1)]
+    n = min(len(i) for i in idx)
+    kept = np.sort(np.concatenate([np.sort(rng.choice(i, n, replace=False)) for i in idx]))
+    y, g = label[kept], group[kept]
+    fold = np.empty(len(kept), dtype=np.int64)
+    for k in (0, 1):
+        sel = y == k
+        _, inverse, sizes = np.unique(g[sel], return_inverse=True, return_counts=True)
+        fold[sel] = _deal_folds(sizes, cfg.folds, rng)[inverse]
+    pred = np.zeros(len(kept), dtype=bool)
+    xk = x[torch.from_numpy(kept)]
+    yk = torch.from_numpy(y.astype(np.float64))
+    for f in range(cfg.folds):
+        test = fold == f
+        train = ~test
+        if not test.any():
+            continue
+        if len(np.unique(y[train])) < 2:  # a class wholly in this fold: guess the other
+            pred[test] = y[train][0] == 1
+            continue
+        tr, te = torch.from_numpy(train), torch.from_numpy(test)
+        mean, std = xk[tr].mean(dim=0), xk[tr].std(dim=0, correction=0)
+        std[std == 0] = 1.0
+        w = fit_logistic((xk[tr] - mean) / std, yk[tr], cfg.l2)
+        pred[test] = (((xk[te] - mean) / std) @ w[:-1] + w[-1] > 0).numpy()
+    correct = pred == (y == 1)
+    return _Fit(kept, correct, float(correct.mean()))
+
+
+def classifier_two_sample_test(
+    a: Sequence[ClipSource],
+    b: Sequence[ClipSource],
+    *,
+    groups_a: Sequence[Hashable] | None = None,
+    groups_b: Sequence[Hashable] | None = None,
+    names: tuple[str, str] = ("A", "B"),
+    config: C2STConfig | None = None,
+) -> C2STResult:
+    """Test whether episodes ``a`` and ``b`` (e.g. a cohort's :class:`models.data.EpisodeSteps`
+    and a row's rollouts) come from the same play, as the module docstring describes.
+
+    ``groups_a`` / ``groups_b``: each episode's group (e.g. its player, see
+    :func:`players_of`); ``None``: every episode its own. A group's episodes are kept in one
+    fold; a group may be in one sample only. ``names`` name the samples in errors.
+    """
+    cfg = config or C2STConfig()
+    started = time.perf_counter()
+    feats, labels, groups, episode_of = [], [], [], []
+    keys: dict[tuple[int, Hashable], int] = {}
+    for k, (sample, given) in enumerate(((a, groups_a), (b, groups_b))):
+        if given is not None and len(given) != len(sample):
+            raise InvadersError(f"{names[k]}: {len(sample)} episodes but {len(given)} group labels")
+        for i, ep in enumerate(sample):
+            key = ("episode", k, i) if given is None else ("group", given[i])
+            if given is not None and (1 - k, key) in keys:
+                raise InvadersError(
+                    f"the group {given[i]!r} is in both samples; a group (a player) must be in "
+                    "one, or its episodes cannot be kept out of each other's folds"
+                )
+            rng = np.random.default_rng([cfg.seed, 7, k, i])
+            ends = clip_ends(len(ep.actions), cfg.clip_steps, cfg.clips_per_episode, rng)
+            if not len(ends):
+                continue
+            feats.append(clip_features(ep, ends, cfg.clip_steps))
+            labels.append(np.full(len(ends), k))
+            groups.append(np.full(len(ends), keys.setdefault((k, key), len(keys))))
+            episode_of.append(np.full(len(ends), len(episode_of)))
+    label = np.concatenate(labels) if labels else np.zeros(0, np.int64)
+    group = np.concatenate(groups) if groups else np.zeros(0, np.int64)
+    for k in (0, 1):
+        n_groups = len(np.unique(group[label == k]))
+        n_clips = int(np.sum(label == k))
+        what = "episodes" if (groups_a, groups_b)[k] is None else "players (groups)"
+        if n_groups < cfg.folds or n_clips < 2 * cfg.folds:
+            raise InvadersError(
+                f"the classifier two-sample test needs, in each sample, {cfg.folds} {what} "
+                f"(one per fold) with episodes of at least {cfg.clip_steps} agent steps and "
+                f"{2 * cfg.folds} clips; {names[k]} has {n_groups} with {n_clips} clips"
+            )
+    x = torch.from_numpy(np.concatenate(feats))
+    episode = np.concatenate(episode_of)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _test(x, label, group, episode, cfg, started)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _test(x, label, group, episode, cfg: C2STConfig, started: float) -> C2STResult:
+    """The fit, its interval and its permutations, on the clips' features ``x``."""
+    observed = _cross_validate(x, label, group, cfg, np.random.default_rng([cfg.seed, 0]))
+
+    # cluster bootstrap over groups, each sample's redrawn apart
+    boot = np.random.default_rng([cfg.seed, 2])
+    y_kept, g_kept = label[observed.kept], group[observed.kept]
+    per_class = []
+    for k in (0, 1):
+        sel = y_kept == k
+        _, inverse = np.unique(g_kept[sel], return_inverse=True)
+        totals = np.bincount(inverse).astype(np.float64)
+        hits = np.bincount(inverse, weights=observed.correct[sel].astype(np.float64))
+        w = boot.multinomial(len(totals), np.full(len(totals), 1 / len(totals)), cfg.resamples)
+        # sums, not w @ hits: numpy's threaded BLAS is slow on a busy machine (see fit_logistic)
+        resampled = (w * hits).sum(axis=1) / (w * totals).sum(axis=1)
+        per_class.append((resampled, hits.sum() / totals.sum()))
+    low, high = percentile_interval(0.5 * (per_class[0][0] + per_class[1][0]), CONFIDENCE)
+
+    p = float("nan")
+    if cfg.permutations:
+        # groups are numbered 0..G-1 in order of appearance; each is in one sample
+        group_label = np.zeros(group.max() + 1, dtype=np.int64)
+        group_label[group] = label
+        beaten = 0
+        for j in range(cfg.permutations):
+            rng = np.random.default_rng([cfg.seed, 1, j])
+            relabelled = rng.permutation(group_label)[group]
+            fit = _cross_validate(x, relabelled, group, cfg, rng)
+            beaten += fit.accuracy >= observed.accuracy - 1e-12
+        p = (1 + beaten) / (1 + cfg.permutations)
+    return C2STResult(
+        accuracy=observed.accuracy,
+        accuracy_low=low,
+        accuracy_high=high,
+        p=p,
+        accuracy_a=float(per_class[0][1]),
+        accuracy_b=float(per_class[1][1]),
+        clips=len(observed.kept),
+        episodes=len(np.unique(episode[observed.kept])),
+        groups=len(np.unique(g_kept)),
+        folds=cfg.folds,
+        permutations=cfg.permutations,
+        seconds=time.perf_counter() - started,
+    )
+
+
+def players_of(dataset, episodes: Sequence | None = None) -> list[str]:
+    """The player of each episode of a :class:`models.data.RecordingDataset` (``episodes``:
+    e.g. ``dataset.val.episodes``; default ``dataset.all.episodes``), to pass as groups."""
+    by_path = {str(f["path"]): str(f["player"]) for f in dataset.files}
+    return [by_path[str(e.path)] for e in (dataset.all.episodes if episodes is None else episodes)]
