@@ -50,10 +50,15 @@ import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from statistics import NormalDist
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from collector.env import EnvConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,39 +99,51 @@ THESIS_TABLE_A_1 = {
     "hybrid_lam_1.920": (-1.77244, 1.1549, -1.7, 1.22862, 6.2183, 2.76307),
     "hybrid_lam_2.000": (-1.77269, 1.80309, 6.2, 1.7157, 4.88072, 2.59342),
 }
-THESIS_BUDGETS = "GAIL and mixed-reward runs ~2.5M steps each (5.5.2); discriminator 30,000 "
-THESIS_BUDGETS += "iterations (fig. 5.4); the A2C budget is not stated (trained on a GPU, B.3)"
 
 
 @dataclass(frozen=True)
 class Scale:
+    """One preset's settings. Those with a thesis value in :data:`THESIS_SETTINGS` are compared
+    with it in the report's deviation table; the rest (``disc_chunk``, ``disc_val_every``,
+    ``disc_save_every``, ``envs``, ``cohort_frames``) are bookkeeping that changes no result."""
+
     a2c_steps: int
-    a2c_envs: int
     gail_steps: int
     trpo_steps: int
     betas: tuple[float, ...]
-    disc_chunk: int  # iterations between held-out checks of the early stopping
     disc_max: int
-    disc_patience: int  # chunks without improvement before stopping
+    disc_patience: int  # chunks without a better held-out accuracy before stopping; 0: off
+    disc_chunk: int  # iterations between held-out checks of the early stopping
     disc_val_every: int
     disc_save_every: int
     lambdas: str
     episodes: int
-    envs: int
+    envs: int  # envs each evaluated row plays at once
     max_frames: int | None  # truncate the cohort's (and so every rollout's) episodes
     cohort_frames: bool
+    # The batch shapes of B.2 / B.3 / B.4, the same at every scale.
+    a2c_envs: int = 4
+    a2c_num_steps: int = 20
+    gail_envs: int = 4
+    gail_num_steps: int = 20
+    g_steps: int = 3
+    d_steps: int = 1
+    trpo_envs: int = 1
+    trpo_num_steps: int = 20
+    disc_batch: int = 240
 
 
 SCALES = {
     "full": Scale(
-        a2c_steps=2_000_000,
-        a2c_envs=16,
+        # The thesis gives no A2C budget; its A2C scored a shaped 33.2, and the mid run's 2M
+        # steps reached 6.6 (benchmarks/RESULTS.md), so the full preset trains five times longer.
+        a2c_steps=10_000_000,
         gail_steps=2_500_000,  # 5.5.2: "around 2.5 x 10^6 timesteps each"
-        trpo_steps=1_000_000,  # not stated for the human data; TRPO runs at 0.1x A2C here
+        trpo_steps=1_000_000,  # not stated for the human data
         betas=(0.01, 0.05, 0.1, 0.5, 1.0),  # 5.5.2 (its list repeats 0.01)
+        disc_max=30_000,  # fig. 5.4, one run without early stopping
+        disc_patience=0,
         disc_chunk=2_000,
-        disc_max=30_000,
-        disc_patience=3,
         disc_val_every=100,
         disc_save_every=500,
         lambdas="0:2:51",
@@ -135,19 +152,17 @@ SCALES = {
         max_frames=None,
         cohort_frames=True,
     ),
-    # The largest run that finishes in one working session (about 2.5 h) on a 2-core CPU with
-    # --jobs 2: A2C at the issue's floor of 2M steps, the discriminator in chunks of 500
-    # iterations, GAIL at a tenth and TRPO-GAIL at an eightieth of the thesis's 2.5M steps, and
-    # two of its five betas. Findings that need the GAIL budgets are weaker here than in full.
+    # The largest run that finishes in one working session on a 2-core CPU with --jobs 2: A2C at
+    # 2M steps, the discriminator in chunks of 500 iterations with early stopping, GAIL at a
+    # tenth and TRPO-GAIL at an eightieth of the thesis's 2.5M steps, and two of its five betas.
     "mid": Scale(
         a2c_steps=2_000_000,
-        a2c_envs=16,
         gail_steps=250_000,
         trpo_steps=30_000,
         betas=(0.1, 1.0),
-        disc_chunk=500,
         disc_max=4_000,
         disc_patience=2,
+        disc_chunk=500,
         disc_val_every=50,
         disc_save_every=250,
         lambdas="0:2:51",
@@ -158,13 +173,12 @@ SCALES = {
     ),
     "smoke": Scale(
         a2c_steps=1_600,
-        a2c_envs=4,
         gail_steps=480,
         trpo_steps=240,
         betas=(0.1, 1.0),
-        disc_chunk=10,
         disc_max=30,
         disc_patience=1,
+        disc_chunk=10,
         disc_val_every=5,
         disc_save_every=5,
         lambdas="0:2:3",
@@ -176,10 +190,183 @@ SCALES = {
 }
 
 
+# -- the thesis's settings, and this run's deviations from them -----------------------------------
+@dataclass(frozen=True)
+class ThesisSetting:
+    label: str
+    value: object  # None: the thesis does not state it
+    where: str  # where the thesis says so (or that it does not)
+
+
+#: Every :class:`Scale` field that sets a result, with the thesis's value.
+THESIS_SETTINGS = {
+    "a2c_envs": ThesisSetting("A2C envs", 4, "B.3"),
+    "a2c_num_steps": ThesisSetting("A2C steps per env per update", 20, "B.3"),
+    "a2c_steps": ThesisSetting("A2C budget (agent steps)", None, "not stated (B.3: on a GPU)"),
+    "gail_envs": ThesisSetting("A2C-GAIL generator envs", 4, "B.3: B.3's A2C"),
+    "gail_num_steps": ThesisSetting("A2C-GAIL steps per env per update", 20, "B.3"),
+    "g_steps": ThesisSetting("GAIL generator updates per iteration", 3, "B.2, B.3"),
+    "d_steps": ThesisSetting("GAIL discriminator updates per iteration", 1, "B.2, B.3"),
+    "gail_steps": ThesisSetting("GAIL and mixed-reward budget (steps each)", 2_500_000, "5.5.2"),
+    "trpo_envs": ThesisSetting(
+        "TRPO-GAIL generator envs", 1, "B.2: a batch is 20 steps; 3 batches give 20 * 3 = 60 pairs"
+    ),
+    "trpo_num_steps": ThesisSetting("TRPO-GAIL steps per batch", 20, "B.2"),
+    "trpo_steps": ThesisSetting("TRPO-GAIL budget (steps)", None, "not stated for the human data"),
+    "betas": ThesisSetting("mixed-reward beta", (0.01, 0.05, 0.1, 0.5, 1.0), "5.5.2"),
+    "disc_batch": ThesisSetting("discriminator batch (agent + data pairs)", 240, "B.4"),
+    "disc_max": ThesisSetting("discriminator iterations", 30_000, "fig. 5.4"),
+    "disc_patience": ThesisSetting("discriminator early stopping", 0, "fig. 5.4: none"),
+    "lambdas": ThesisSetting("hybrid lambdas", "0:2:51", "5.5.4"),
+    "episodes": ThesisSetting("episodes per evaluated row", None, "not stated"),
+    "max_frames": ThesisSetting("episode truncation (frames)", None, "B.1: whole episodes"),
+}
+#: Why a preset departs from the thesis, by preset and setting (a setting without an entry
+#: here falls back to :data:`DEFAULT_REASONS`).
+SCALE_REASONS = {
+    "mid": {
+        "gail_steps": "time: six 2.5M-step GAIL runs take most of a day on a 2-core CPU; the mid "
+        "preset fits one working session",
+        "trpo_steps": "time: TRPO-GAIL is the slowest trainer per step",
+        "betas": "time: two of the five mixed-reward runs",
+        "disc_max": "time: fits one working session; held-out accuracy had levelled off "
+        "by 2,500 iterations in the 2026-12-14 mid run",
+        "disc_patience": "time: stops when the held-out accuracy has not improved for this many "
+        "chunks (not from the thesis)",
+    },
+    "smoke": {
+        k: "smoke preset: tiny budgets that only prove the pipeline" for k in THESIS_SETTINGS
+    },
+}
+DEFAULT_REASONS = {
+    "a2c_steps": "our choice: the thesis's A2C scored a shaped 33.2; 2M steps scored 6.6 in the "
+    "2026-12-14 mid run",
+    "trpo_steps": "our choice",
+    "episodes": "our choice: the thesis does not say how many rollouts each row had",
+}
+
+
+def _setting_text(key: str, value) -> str:
+    if value is None:
+        return "whole episodes" if key == "max_frames" else "not stated"
+    if key == "disc_patience":
+        return "off" if value == 0 else f"after {value} chunks without a better held-out accuracy"
+    if isinstance(value, tuple):
+        return ", ".join(f"{v:g}" for v in value)
+    if isinstance(value, int) and not isinstance(value, bool):
+        return f"{value:,}"
+    return str(value)
+
+
+def settings_rows(
+    scale: Scale, scale_name: str, overridden: set[str], synthetic: str | bool | None
+) -> list[dict[str, str]]:
+    """Every result-setting of this run against the thesis: ``{label, thesis, here, status,
+    why}`` with status ``same``, ``deviation`` or ``not stated``. Built from :class:`Scale`,
+    :data:`THESIS_SETTINGS` and the training commands' own defaults (models.configs), so the
+    report's table follows the code. ``synthetic``: ``"cohort"`` (the synthetic cohort), True
+    (other scripted recordings), False (people) or None (``--data`` not read, for a plan)."""
+    from models.configs import A2CConfig, GAILConfig
+
+    rows = [
+        {
+            "label": "data",
+            "thesis": "39 episodes of 12 people (5.5.1)",
+            "here": "SYNTHETIC: scripted players"
+            + (" (the 12-participant cohort of `invaders cohort`)" if synthetic == "cohort" else "")
+            if synthetic
+            else "the recordings given with --data",
+            "status": "deviation" if synthetic else "other data",
+            "why": "scripted players stand in for the thesis's people (its recordings are not "
+            "public): nothing here is a statement about people"
+            if synthetic
+            else "the thesis's recordings are not public",
+        }
+    ]
+    for key, t in THESIS_SETTINGS.items():
+        here = getattr(scale, key)
+        if t.value is None and key != "max_frames":
+            status = "not stated"
+        else:
+            status = "same" if here == t.value else "deviation"
+        if key in overridden:
+            why = f"set on the command line (--{key.replace('_', '-')})"
+        else:
+            why = SCALE_REASONS.get(scale_name, {}).get(key) or DEFAULT_REASONS.get(key, "")
+        rows.append(
+            {
+                "label": t.label,
+                "thesis": t.where
+                if status == "not stated"
+                else f"{_setting_text(key, t.value)} ({t.where})",
+                "here": _setting_text(key, here),
+                "status": status,
+                "why": why if status != "same" else "",
+            }
+        )
+    # The training commands' own defaults where the thesis gives nothing or something else.
+    for label, cls, name, status, why in (
+        ("A2C Adam learning rate", A2CConfig, "learning_rate", "not stated", "our choice"),
+        (
+            "A2C-GAIL generator learning rate",
+            GAILConfig,
+            "learning_rate",
+            "not stated",
+            "at A2C's 7e-4 the generator's entropy collapsed within ~10 updates (models.configs)",
+        ),
+        (
+            "A2C-GAIL generator advantage normalisation",
+            GAILConfig,
+            "normalize_advantages",
+            "deviation",
+            "B.3's A2C does not normalise; on the dense GAIL reward raw advantages collapsed "
+            "the generator's entropy within a few updates (models.configs)",
+        ),
+        ("TRPO critic", GAILConfig, "critic", "not stated", _help(GAILConfig, "critic")),
+        ("TRPO conjugate-gradient iterations", GAILConfig, "cg_iters", "not stated", ""),
+    ):
+        value = next(f.default for f in fields(cls) if f.name == name)
+        rows.append(
+            {
+                "label": label,
+                "thesis": "not stated" if status == "not stated" else "none (B.3's A2C)",
+                "here": f"{value:g}" if isinstance(value, float) else str(value),
+                "status": status,
+                "why": why or _help(cls, name),
+            }
+        )
+    return rows
+
+
+def _help(cls, name: str) -> str:
+    return next(f.metadata.get("help", "") for f in fields(cls) if f.name == name)
+
+
+def settings_table(rows: list[dict[str, str]]) -> list[str]:
+    """The deviation table (deviations first, then the settings the thesis does not state) and
+    one line naming the settings that are the thesis's."""
+    lines = [
+        "| setting | thesis | here | status | why |",
+        "|---|---|---|---|---|",
+    ]
+    for status in ("deviation", "other data", "not stated"):
+        for r in rows:
+            if r["status"] == status:
+                lines.append(
+                    f"| {r['label']} | {r['thesis']} | {r['here']} | {status} | {r['why']} |"
+                )
+    same = [f"{r['label']} {r['here']}" for r in rows if r["status"] == "same"]
+    lines += ["", "As the thesis: " + ("; ".join(same) if same else "nothing") + "."]
+    return lines
+
+
 # -- stages -------------------------------------------------------------------------------------
 class Pipeline:
-    def __init__(self, out: Path, scale: Scale, args: argparse.Namespace):
-        self.out, self.scale, self.args = out, scale, args
+    """The stages' shared state. ``plan``: print each stage's command instead of running it
+    (``--print-plan``): nothing is run and nothing is written."""
+
+    def __init__(self, out: Path, scale: Scale, args: argparse.Namespace, plan: bool = False):
+        self.out, self.scale, self.args, self.plan = out, scale, args, plan
         self.state_path = out / "stages.json"
         self.state = json.loads(self.state_path.read_text()) if self.state_path.exists() else {}
         # --jobs 2 runs two lanes of stages from two threads: one lock for the state and its
@@ -188,6 +375,8 @@ class Pipeline:
         self.lanes = 1
 
     def save(self) -> None:
+        if self.plan:
+            return
         with self.lock:
             tmp = self.state_path.with_suffix(".tmp")
             tmp.write_text(json.dumps(self.state, indent=2) + "\n")
@@ -219,6 +408,8 @@ class Pipeline:
             self.save()
             threads = self.torch_threads()
         print(f"[{name}] invaders {' '.join(argv)} ({threads} torch threads)", flush=True)
+        if self.plan:
+            return
         env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
         env["OMP_NUM_THREADS"] = str(threads)
         start = time.monotonic()
@@ -259,16 +450,20 @@ def data_flags(args: argparse.Namespace, data: Path) -> list[str]:
     return flags
 
 
-def env_flags(data: Path) -> list[str]:
+def env_flags(data: Path, cohort: EnvConfig | None = None) -> list[str]:
     """``train a2c``'s environment flags for the environment the data were recorded in, so the
-    A2C agent trains, plays and is compared in the data's MDP (evaluate refuses another)."""
+    A2C agent trains, plays and is compared in the data's MDP (evaluate refuses another).
+    ``cohort``: the environment the cohort is recorded in, for a plan made before it is."""
     from collector.recording import Recording, find_recordings
 
-    files, _ = find_recordings(data)
-    if not files:
+    files = find_recordings(data)[0] if data.exists() else []
+    if files:
+        with Recording(files[0]) as rec:
+            cfg = rec.env_config
+    elif cohort is not None:
+        cfg = cohort
+    else:
         return []
-    with Recording(files[0]) as rec:
-        cfg = rec.env_config
     return [
         "--sticky",
         str(cfg.repeat_action_probability),
@@ -294,9 +489,13 @@ def stage_cohort(p: Pipeline) -> Path:
     return data
 
 
-def stage_train(p: Pipeline, name: str, algorithm: str, length: int, extra: list[str]) -> Path:
+def stage_train(
+    p: Pipeline, name: str, algorithm: str, length: int, extra: list[str], keep: list[str] = ()
+) -> Path:
+    """``invaders train ALGORITHM`` into ``OUT/name``; ``keep``: flags given on ``--resume``
+    too (the discriminator's ``--agent``)."""
     run = p.out / name
-    params = {"length": length, "extra": extra}
+    params = {"length": length, "extra": [*keep, *extra]}
     if p.done(name, params):
         p.skip(name)
         return run
@@ -304,7 +503,7 @@ def stage_train(p: Pipeline, name: str, algorithm: str, length: int, extra: list
     flag = "--iterations" if algorithm == "discriminator" else "--steps"
     argv = ["train", algorithm, "--out", str(run), flag, str(length), "--device", p.args.device]
     # --resume takes the run's own config; only the length may be given again
-    argv += resume + ([] if resume == ["--resume"] else extra)
+    argv += [*keep, *resume] + ([] if resume == ["--resume"] else extra)
     p.invaders(name, params, argv)
     return run
 
@@ -327,10 +526,45 @@ def held_out_accuracy(rows: list[dict[str, str]], upto: int, since: int) -> floa
     return float(np.mean(vals)) if vals else None
 
 
+def a2c_flags(s: Scale) -> list[str]:
+    """B.3's A2C, every setting spelled out so that the plan shows it."""
+    return [
+        "--num-envs",
+        str(s.a2c_envs),
+        "--num-steps",
+        str(s.a2c_num_steps),
+        "--gamma",
+        "0.99",
+        "--ent-coef",
+        "0.01",
+        "--vf-coef",
+        "0.5",
+    ]
+
+
+def gail_flags(s: Scale, generator: str) -> list[str]:
+    """B.2's TRPO-GAIL (one env of 20 steps a batch, 3 generator batches and 1 discriminator
+    update per iteration: 20 * 3 = 60 pairs) or B.3's A2C-GAIL (4 envs x 20 steps, the same
+    discriminator schedule: 3 * 80 = 240 pairs)."""
+    trpo = generator == "trpo"
+    flags = ["--generator", generator]
+    flags += ["--num-envs", str(s.trpo_envs if trpo else s.gail_envs)]
+    flags += ["--num-steps", str(s.trpo_num_steps if trpo else s.gail_num_steps)]
+    flags += ["--g-steps", str(s.g_steps), "--d-steps", str(s.d_steps)]
+    flags += ["--gamma", "0.995", "--max-kl", "0.01"] if trpo else ["--gamma", "0.99"]
+    return flags
+
+
 def stage_discriminator(p: Pipeline, a2c: Path, data: list[str]) -> Path:
-    """Chunks of iterations until the held-out accuracy stops improving (see the docstring)."""
+    """The hybrid's discriminator (B.4). Without early stopping (``disc_patience`` 0, the
+    thesis's way) one run of ``disc_max`` iterations; with it, chunks of iterations until the
+    held-out accuracy stops improving (see the docstring), the best chunk kept."""
     s = p.scale
     best_dir, run = p.out / "disc-best", p.out / "disc"
+    if s.disc_patience == 0:
+        extra = [*data, "--batch-size", str(s.disc_batch)]
+        extra += ["--val-every", str(s.disc_val_every), "--save-every", str(s.disc_save_every)]
+        return stage_train(p, "disc", "discriminator", s.disc_max, extra, ["--agent", str(a2c)])
     params = {
         "chunk": s.disc_chunk,
         "max": s.disc_max,
@@ -350,22 +584,33 @@ def stage_discriminator(p: Pipeline, a2c: Path, data: list[str]) -> Path:
             stale += 1
     it = sel["history"][-1]["iterations"] if sel["history"] else 0
     entry = p.state.setdefault("disc", {"wall_s": 0.0})
+    if p.plan:
+        print(
+            f"[disc] (stops early after {s.disc_patience} chunks without a better held-out "
+            "accuracy; the best chunk is copied to disc-best)",
+            flush=True,
+        )
     while it < s.disc_max and stale < s.disc_patience:
         target = min(it + s.disc_chunk, s.disc_max)
         extra = [
             *data,
+            "--batch-size",
+            str(s.disc_batch),
             "--val-every",
             str(s.disc_val_every),
             "--save-every",
             str(s.disc_save_every),
         ]
-        resume = run_flags(run)
+        resume = ["--resume"] if p.plan and it > 0 else run_flags(run)
         argv = ["train", "discriminator", "--out", str(run), "--iterations", str(target)]
         argv += ["--agent", str(a2c), "--device", p.args.device, *resume]
         if resume != ["--resume"]:
             argv += extra
         wall = entry["wall_s"]
         p.invaders("disc", params, argv)  # marks it done; undone below until the stop
+        if p.plan:
+            it = target
+            continue
         entry = p.state["disc"]
         acc = held_out_accuracy(read_metrics(run), target, it)
         improved = acc is not None and acc > best + 0.002
@@ -492,108 +737,493 @@ def ci_of(row: dict, column: str, digits: int = 3) -> str:
     return f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else ""
 
 
-def findings(rows: dict, betas: tuple[float, ...]) -> list[tuple[str, str, str]]:
-    """``(finding, verdict, evidence)`` for the thesis's six findings (issue 15)."""
-    human = rows["human"]
-    h_score, h_len = human["shaped_score_mean"], human["length_mean"]
-    a2c, gail = rows["a2c"], rows["gail-a2c"]
-    hyb = sorted((r for r in rows.values() if r["lam"] is not None), key=lambda r: r["lam"])
-    lams = np.array([r["lam"] for r in hyb])
+# -- the verdicts -------------------------------------------------------------------------------
+# Each finding is the thesis's sentence turned into comparisons between rows of the table. A
+# comparison "left is above (or below) right" is judged at ALPHA, two-sided:
+#   holds               p < ALPHA and the difference has the claimed sign;
+#   does not hold       p < ALPHA / m and the opposite sign (m: the finding's comparisons,
+#                       Bonferroni, since one such comparison suffices to refute the finding);
+#   not distinguishable otherwise.
+# A finding holds when every one of its comparisons holds (an intersection-union test, level
+# ALPHA without correction), does not hold when any does not, and is not distinguishable at
+# n = (episodes per row) otherwise. p: the table's permutation test where the comparison is
+# against the data on score or length (analysis.statistics.permutation_pvalues); else a normal
+# approximation from each side's standard error: the episodes' standard deviation / sqrt(n - 1)
+# for score and length, the 95% bootstrap interval's width / (2 * 1.96) for the other
+# statistics. Policy likelihoods are measured on the same recorded episodes for every row, so
+# their errors are positively correlated and treating them as independent is conservative.
+ALPHA = 0.05
+POWER = 0.8
+GAUSS = NormalDist()
+Z95 = GAUSS.inv_cdf(0.975)
+HOLDS, FAILS, UNDECIDED = "holds", "does not hold", "not distinguishable"
+MARK = {HOLDS: "✓", FAILS: "✗", UNDECIDED: "~"}
+#: Per-episode standard deviation columns of the table (population moments, ddof 0).
+SD_COLUMNS = {"episode_score": "episode_score_std", "length_mean": "length_std"}
+
+
+def normal_p(diff: float, se: float) -> float:
+    """Two-sided p of a normal test of ``diff`` with standard error ``se`` (nan: no error)."""
+    if not (math.isfinite(diff) and math.isfinite(se)):
+        return float("nan")
+    if se <= 0:
+        return 1.0 if diff == 0 else 0.0
+    return 2.0 * (1.0 - GAUSS.cdf(abs(diff) / se))
+
+
+def episodes_for_power(
+    effect: float,
+    per_episode_var: float,
+    fixed_var: float = 0.0,
+    alpha: float = ALPHA,
+    power: float = POWER,
+) -> int | None:
+    """Episodes per row at which a two-sided level-``alpha`` normal (two-sample) test of a true
+    difference ``effect`` has ``power``. The difference's variance at n episodes per row is
+    ``per_episode_var / n + fixed_var``: ``per_episode_var`` sums the per-episode variances of
+    the rollout rows that n grows (for a slope, weighted by the regression weights squared),
+    ``fixed_var`` the variance that more rollouts leave (the recorded episodes'). So
+
+        n = ceil(per_episode_var / ((|effect| / (z_{1 - alpha/2} + z_power))^2 - fixed_var))
+
+    e.g. effect 1, two rows of standard deviation 1: n = ceil(2 x 2.8016^2) = 16. None when no
+    n reaches the power (a zero effect, nothing that n grows, or the fixed variance alone too
+    large)."""
+    z = GAUSS.inv_cdf(1 - alpha / 2) + GAUSS.inv_cdf(power)
+    room = (abs(effect) / z) ** 2 - fixed_var
+    if not (math.isfinite(room) and room > 0 and per_episode_var > 0):
+        return None
+    return max(2, math.ceil(per_episode_var / room - 1e-9))
+
+
+def _rollout_row(row: dict) -> bool:
+    return row.get("row") is not None
+
+
+def estimate(row: dict, column: str) -> tuple[float, float, bool]:
+    """``(value, standard error, whether more rollout episodes shrink the error)`` of a row's
+    ``column``. The data's own row and the policy likelihood (measured on the recorded
+    episodes) do not shrink with rollouts."""
+    value = row.get(column)
+    n = row.get("episodes") or 0
+    sd = row.get(SD_COLUMNS.get(column, ""))
+    if sd is not None and n >= 2:
+        se = sd / math.sqrt(n - 1)  # ddof-0 sd to the ddof-1 standard error
+    elif column in row.get("ci", {}):
+        low, high = row["ci"][column]
+        se = (high - low) / (2 * Z95)
+    else:
+        se = float("nan")
+    grows = _rollout_row(row) and column != "policy_likelihood"
+    return (float("nan") if value is None else float(value)), se, grows
+
+
+@dataclass
+class Comparison:
+    """One judged comparison of a finding: ``left - right`` (or a slope) against its claim."""
+
+    label: str  # e.g. "hybrid_lam_0.400 vs a2c"
+    column: str
+    claim: int  # +1: left above right (a rising slope); -1: below (falling)
+    diff: float
+    se: float
+    p: float
+    test: str  # "permutation" or "normal"
+    per_episode_var: float  # see episodes_for_power
+    fixed_var: float
+    episodes: int  # episodes per rollout row now
+    pivot: tuple[str, str] | None = None  # (row, column) of the appendix's table
+    verdict: str = UNDECIDED
+
+    def power_episodes(self) -> int | None:
+        return episodes_for_power(self.diff, self.per_episode_var, self.fixed_var)
+
+
+def _variances(parts: list[tuple[float, float, bool, int]]) -> tuple[float, float]:
+    """``(per_episode_var, fixed_var)`` from ``(weight, se, grows, n)`` terms."""
+    per_episode, fixed = 0.0, 0.0
+    for w, se, grows, n in parts:
+        if grows:
+            per_episode += (w * se) ** 2 * n
+        else:
+            fixed += (w * se) ** 2
+    return per_episode, fixed
+
+
+def compare(left: dict, right: dict, column: str, claim: int, pivot=None) -> Comparison:
+    """``left``'s ``column`` above (claim +1) or below (-1) ``right``'s."""
+    lv, ls, lg = estimate(left, column)
+    rv, rs, rg = estimate(right, column)
+    diff, se = lv - rv, math.hypot(ls, rs)
+    p, test = normal_p(diff, se), "normal"
+    permutation = {"episode_score": "score_p", "length_mean": "length_p"}.get(column)
+    if permutation and not _rollout_row(right) and left.get(permutation) is not None:
+        p, test = float(left[permutation]), "permutation"
+    n = int(left.get("episodes") or 0)
+    per_episode, fixed = _variances(
+        [(1.0, ls, lg, n), (1.0, rs, rg, int(right.get("episodes") or 0))]
+    )
+    label = f"{left['name']} vs {right['name']}"
+    return Comparison(label, column, claim, diff, se, p, test, per_episode, fixed, n, pivot)
+
+
+def trend(rows: list[dict], xs: list[float], column: str, claim: int, what: str) -> Comparison:
+    """The least-squares slope of ``column`` on ``xs`` over ``rows``, rising (claim +1) or
+    falling (-1); its standard error from the rows' own, taken as independent."""
+    x = np.asarray(xs, dtype=np.float64)
+    est = [estimate(r, column) for r in rows]
+    y = np.array([v for v, _, _ in est])
+    sxx = float(((x - x.mean()) ** 2).sum())
+    if len(rows) < 2 or sxx == 0:
+        nan = float("nan")
+        return Comparison(what, column, claim, nan, nan, nan, "normal", 0.0, 0.0, 0)
+    w = (x - x.mean()) / sxx
+    slope = float(w @ y)
+    se = math.sqrt(sum((wi * s) ** 2 for wi, (_, s, _) in zip(w, est, strict=True)))
+    ns = [int(r.get("episodes") or 0) for r in rows]
+    parts = [(wi, s, g, n) for wi, (_, s, g), n in zip(w, est, ns, strict=True)]
+    per_episode, fixed = _variances(parts)
+    n = min(ns)
+    return Comparison(
+        what, column, claim, slope, se, normal_p(slope, se), "normal", per_episode, fixed, n
+    )
+
+
+def judge(comparisons: list[Comparison], alpha: float = ALPHA) -> str:
+    """Each comparison's verdict (set on it), and the finding's: see the rules above."""
+    m = max(1, len(comparisons))
+    for c in comparisons:
+        right_way = math.isfinite(c.diff) and c.diff * c.claim > 0
+        if math.isfinite(c.p) and c.p < alpha and right_way:
+            c.verdict = HOLDS
+        elif math.isfinite(c.p) and c.p < alpha / m and not right_way and c.diff != 0:
+            c.verdict = FAILS
+        else:
+            c.verdict = UNDECIDED
+    if comparisons and all(c.verdict == HOLDS for c in comparisons):
+        return HOLDS
+    if any(c.verdict == FAILS for c in comparisons):
+        return FAILS
+    return UNDECIDED
+
+
+@dataclass
+class Finding:
+    number: int
+    claim: str  # the thesis's sentence, shortened, with where it says it
+    rule: str  # how the numbers here judge it, as a sentence
+    verdict: str  # HOLDS, FAILS or UNDECIDED
+    evidence: str
+    comparisons: list[Comparison]
+    episodes: int  # episodes per rollout row the verdict rests on
+
+    def verdict_text(self) -> str:
+        if self.verdict == UNDECIDED:
+            return f"not distinguishable at n = {self.episodes}"
+        return self.verdict
+
+    def power_text(self) -> str:
+        """For an undecided finding: the episodes per row that give each undecided comparison
+        80% power at the effect seen here (:func:`episodes_for_power`)."""
+        if self.verdict != UNDECIDED:
+            return ""
+        needs = [(c.power_episodes(), c) for c in self.comparisons if c.verdict == UNDECIDED]
+        reachable = [(k, c) for k, c in needs if k is not None]
+        recorded = sum(1 for k, c in needs if k is None and c.per_episode_var == 0)
+        noisy = sum(1 for k, c in needs if k is None and c.per_episode_var > 0)
+        parts = []
+        if reachable:
+            k, c = max(reachable, key=lambda t: t[0])
+            parts.append(
+                f"{k:,} episodes per row give {100 * POWER:.0f}% power to each of the "
+                f"{len(reachable)} undecided comparisons that more rollouts can decide "
+                f"(the largest need: {c.label}, {c.column}, difference {c.diff:+.3g})"
+            )
+        if recorded:
+            parts.append(
+                f"{recorded} undecided comparisons are measured on the recorded episodes, "
+                "which more rollouts do not change"
+            )
+        if noisy:
+            parts.append(
+                f"for {noisy} the recorded episodes' own noise alone exceeds what the effect "
+                "seen allows, so no number of rollouts decides them"
+            )
+        if not parts:  # nothing measurable: no estimate of the effect or of its error
+            return (
+                "Episodes for 80% power: not computable (no estimate of the effect or its error)."
+            )
+        return (
+            "Episodes for 80% power (two-sample normal approximation, two-sided 5%, at the "
+            "effect seen): " + "; ".join(parts) + "."
+        )
+
+
+def fmt_p(p: float) -> str:
+    if not math.isfinite(p):
+        return "p n/a"
+    return "p < 0.001" if p < 0.001 else f"p {p:.3f}"
+
+
+def _count(comparisons: list[Comparison]) -> str:
+    n = {v: sum(c.verdict == v for c in comparisons) for v in (HOLDS, FAILS, UNDECIDED)}
+    return (
+        f"of {len(comparisons)} comparisons {n[HOLDS]} hold, {n[FAILS]} do not, "
+        f"{n[UNDECIDED]} are not distinguishable"
+    )
+
+
+def _line(c: Comparison, digits: int = 3) -> str:
+    return f"{c.label}: {c.diff:+.{digits}f} ({fmt_p(c.p)}, {c.verdict})"
+
+
+def findings(rows: dict, betas: tuple[float, ...]) -> list[Finding]:
+    """The thesis's findings judged on ``rows`` (:func:`read_table`): see the rules above."""
+    human, a2c = rows["human"], rows["a2c"]
+    gails = [r for name, r in rows.items() if name.startswith("gail-")]
+    hyb = sorted((r for r in rows.values() if r.get("lam") is not None), key=lambda r: r["lam"])
+    lams = [r["lam"] for r in hyb]
+    n = min((int(r["episodes"]) for r in rows.values() if _rollout_row(r)), default=0)
     out = []
 
-    a2c_ci, gail_ci = interval(a2c, "score"), interval(gail, "score")
-    trpo_ci = interval(rows["gail-trpo"], "score")
-    ok = a2c_ci[0] > h_score and gail_ci[1] < h_score
-    out.append(
-        (
-            "1. A2C is superhuman and GAIL sub-human on score",
-            "holds" if ok else "does not hold",
-            f"human {h_score:.2f}; A2C {fmt_ci(a2c_ci)}; A2C-GAIL {fmt_ci(gail_ci)} "
-            f"(TRPO-GAIL {fmt_ci(trpo_ci)}); shaped score, 95% intervals",
-        )
+    def finding(number, claim, rule, comparisons, evidence, verdict=None):
+        """``evidence``: a function, called once the comparisons are judged."""
+        v = judge(comparisons) if verdict is None else verdict
+        out.append(Finding(number, claim, rule, v, evidence(), comparisons, n))
+
+    # 1. Table 5.1, 5.5.1
+    sup = compare(a2c, human, "episode_score", +1)
+    sub = compare(rows["gail-a2c"], human, "episode_score", -1)
+    finding(
+        1,
+        "A2C plays at a superhuman level and A2C-GAIL below the human level (5.5.1, Table 5.1)",
+        "A2C's mean shaped score is above the data's, and A2C-GAIL's below it.",
+        [sup, sub],
+        lambda: f"data {human['episode_score']:.2f}; {_line(sup, 2)}; {_line(sub, 2)}",
     )
 
+    # 2. 5.5.2, fig. 5.3
     mixed = [(b, rows[f"gail-beta{b:g}"]) for b in betas]
-    scores = [r["shaped_score_mean"] for _, r in mixed]
-    rho = spearman([b for b, _ in mixed], scores)
-    below = all(interval(r, "score")[1] < h_score for _, r in mixed)
-    ok = rho > 0 and scores[-1] > gail["shaped_score_mean"] and below
-    out.append(
-        (
-            "2. higher beta raises GAIL's score without reaching the human level",
-            "holds" if ok else "does not hold",
-            f"Spearman(beta, score) {rho:+.2f}; "
-            + "; ".join(f"beta {b:g} {fmt_ci(interval(r, 'score'))}" for b, r in mixed)
-            + f"; GAIL {gail['shaped_score_mean']:.1f}; human {h_score:.2f}",
-        )
+    rising = trend(
+        [r for _, r in mixed],
+        [math.log10(b) for b, _ in mixed],
+        "episode_score",
+        +1,
+        "slope of score on log10(beta)",
+    )
+    above = [compare(r, rows["gail-a2c"], "episode_score", +1) for _, r in mixed]
+    below = [compare(r, human, "episode_score", -1) for _, r in mixed]
+    finding(
+        2,
+        "a higher beta gives a higher score, mixing in the game reward scores above GAIL alone, "
+        "and no beta reaches the human level (5.5.2, fig. 5.3)",
+        "The score rises with log10(beta) (least-squares slope over the mixed-reward runs), "
+        "every mixed-reward run scores above A2C-GAIL (beta 0), and every one below the data.",
+        [rising, *above, *below],
+        lambda: f"{_line(rising, 2)} per decade; " + "; ".join(_line(c, 2) for c in above + below),
     )
 
-    ll = np.array([r["policy_likelihood"] for r in hyb])
-    worst = hyb[int(np.argmin(ll))]
-    gap = ll.min() - a2c["policy_likelihood"]
-    slope = float(np.polyfit(lams, ll, 1)[0]) if len(hyb) > 1 else 0.0
-    drop = ll[0] - ll[-1]
-    ok = gap > 1.0 and slope < 0 and drop < 0.5 * gap
-    out.append(
-        (
-            "3. hybrids' policy likelihood is far above A2C's and falls slowly with lambda",
-            "holds" if ok else "does not hold",
-            f"hybrids {ll.min():.3f}{ci_of(worst, 'policy_likelihood')} (lowest, lambda "
-            f"{worst['lam']:.2f}) to {ll.max():.3f} vs A2C {a2c['policy_likelihood']:.3f}"
-            f"{ci_of(a2c, 'policy_likelihood')} "
-            f"(gap {gap:.2f} nats); slope {slope:+.3f} per unit lambda, drop {drop:.3f} over the "
-            f"sweep (thesis: -1.744 -> -1.773, A2C -4.780)",
-        )
-    )
-
-    centred = [
-        r["lam"]
-        for r in hyb
-        if interval(r, "score")[0] <= h_score <= interval(r, "score")[1]
-        and interval(r, "length")[0] <= h_len <= interval(r, "length")[1]
+    # 3. fig. 5.5
+    ll = [
+        compare(h, o, "policy_likelihood", +1, (f"{h['lam']:.2f}", o["name"]))
+        for h in hyb
+        for o in [a2c, *gails]
     ]
-    ok = len(centred) >= max(2, len(hyb) // 10)
-    out.append(
-        (
-            "4. for a range of lambda the hybrids' score and length are centred on the human level",
-            "holds" if ok else "does not hold",
-            f"{len(centred)} of {len(hyb)} lambdas have the human mean score ({h_score:.2f}) and "
-            f"length ({h_len:.0f}) inside both 95% intervals"
-            + (f": lambda {', '.join(f'{x:.2f}' for x in centred[:12])}" if centred else ""),
-        )
+    falls = trend(hyb, lams, "policy_likelihood", -1, "slope of the hybrids' likelihood on lambda")
+    comps = [*ll, falls]
+    finding(
+        3,
+        "for every lambda the hybrids' policy likelihood is significantly higher than GAIL's "
+        "and A2C's, and it falls with lambda (fig. 5.5)",
+        "Every hybrid's policy likelihood of the data is above A2C's and above every GAIL "
+        "run's (A2C and TRPO generators, mixed reward), and its least-squares slope on lambda "
+        "is negative.",
+        comps,
+        lambda: (
+            f"{_count(ll)} (every hybrid against A2C and {len(gails)} GAIL runs; all in the "
+            f"appendix); hybrids {min(r['policy_likelihood'] for r in hyb):.3f} to "
+            f"{max(r['policy_likelihood'] for r in hyb):.3f}, A2C {a2c['policy_likelihood']:.3f}, "
+            "GAIL runs "
+            + ", ".join(f"{g['name']} {g['policy_likelihood']:.3f}" for g in gails)
+            + f"; {_line(falls)} per unit lambda"
+        ),
     )
 
-    kl = np.array([r["action_pair_kl"] for r in hyb])
-    below = float(np.mean(kl < a2c["action_pair_kl"]))
-    rho = spearman(lams, kl)
-    ok = below >= 0.75 and rho > 0
-    out.append(
-        (
-            "5. hybrids' action-pair KL is below A2C's and rises with lambda",
-            "holds" if ok else "does not hold",
-            f"{100 * below:.0f}% of lambdas below A2C's {a2c['action_pair_kl']:.3f}"
-            f"{ci_of(a2c, 'action_pair_kl')} "
-            f"(hybrids {kl.min():.3f}..{kl.max():.3f}); Spearman(lambda, KL) {rho:+.2f}",
-        )
+    # 4. fig. 5.7: centred on the human mean, a claim of no difference.
+    h_score, h_se, _ = estimate(human, "episode_score")
+    scores = [estimate(r, "episode_score") for r in hyb]
+    average = float(np.mean([v for v, _, _ in scores]))
+    # The rows' average, its error at most the mean of theirs (rows fully correlated).
+    se_avg = float(np.mean([s for _, s, _ in scores]))
+    centre = Comparison(
+        "the hybrids' average score vs the data's",
+        "episode_score",
+        0,
+        average - h_score,
+        math.hypot(se_avg, h_se),
+        normal_p(average - h_score, math.hypot(se_avg, h_se)),
+        "normal",
+        se_avg**2 * n,
+        h_se**2,
+        n,
+    )
+    n_above = sum(v > h_score for v, _, _ in scores)
+    n_below = sum(v < h_score for v, _, _ in scores)
+    each = [
+        compare(h, human, "episode_score", 0, (f"{h['lam']:.2f}", "score vs the data")) for h in hyb
+    ]
+    for c in each:  # the appendix's rows: below / above the data, or not distinguishable
+        c.verdict = UNDECIDED if c.p >= ALPHA else ("below" if c.diff < 0 else "above")
+    if centre.p < ALPHA:
+        centre.verdict = v4 = FAILS
+    elif n_above and n_below:
+        centre.verdict = v4 = HOLDS
+    else:
+        centre.verdict, v4 = UNDECIDED, UNDECIDED
+    same = [c.pivot[0] for c in each if c.verdict == UNDECIDED]
+    finding(
+        4,
+        "the hybrids' mean episode score is centred on the human mean, with some variance "
+        "(fig. 5.7)",
+        "The hybrid rows' mean scores lie on both sides of the data's mean, and their average "
+        "is not significantly off it (normal test; the average's error taken as the mean of "
+        "the rows' errors, as if the rows were fully correlated, which can only widen it). "
+        "Significantly off: does not hold; all on one side but not significantly off: not "
+        "distinguishable.",
+        [centre],
+        lambda: (
+            f"data {h_score:.2f}; the {len(hyb)} hybrids' means {min(v for v, _, _ in scores):.2f} "
+            f"to {max(v for v, _, _ in scores):.2f}, {n_above} above and {n_below} below it; "
+            f"{_line(centre, 2)}. Each row alone (permutation test against the data, not the "
+            f"thesis's claim): {len(same)} of {len(hyb)} not distinguishable from the data"
+            + (f" (lambda {', '.join(same)})" if same else "")
+            + f", {sum(c.verdict == 'below' for c in each)} significantly below, "
+            f"{sum(c.verdict == 'above' for c in each)} significantly above"
+        ),
+        verdict=v4,
+    )
+    out[-1].comparisons = [centre, *each]
+
+    # 5. fig. 5.9
+    low = [h for h in hyb if h["lam"] < 1.5]
+    kl = [
+        compare(h, o, "action_pair_kl", -1, (f"{h['lam']:.2f}", o["name"]))
+        for h in low
+        for o in [a2c, *gails]
+    ]
+    rises = trend(hyb, lams, "action_pair_kl", +1, "slope of the hybrids' action-pair KL on lambda")
+    finding(
+        5,
+        "the hybrids' action-pair KL rises with lambda and is lower than GAIL's and A2C's "
+        "for lambda < 1.5 (fig. 5.9)",
+        "Every hybrid with lambda < 1.5 has an action-pair KL below A2C's and below every "
+        "GAIL run's, and the KL's least-squares slope on lambda (all hybrids) is positive.",
+        [*kl, rises],
+        lambda: (
+            f"{_count(kl)} ({len(low)} hybrids against A2C and {len(gails)} GAIL runs; all in "
+            f"the appendix); hybrids {min(r['action_pair_kl'] for r in hyb):.3f} to "
+            f"{max(r['action_pair_kl'] for r in hyb):.3f}, A2C {a2c['action_pair_kl']:.3f}, GAIL "
+            "runs "
+            + ", ".join(f"{g['name']} {g['action_pair_kl']:.3f}" for g in gails)
+            + f"; {_line(rises)} per unit lambda"
+        ),
     )
 
-    dr = np.array([r["discriminator_reward"] for r in hyb])
-    middle = hyb[int(np.argsort(dr)[len(dr) // 2])]
-    a2c_dr = a2c["discriminator_reward"]
-    ok = float(np.median(dr)) > max(10 * a2c_dr, a2c_dr + 1.0)
-    out.append(
-        (
-            "6. the discriminator reward of hybrids is far above A2C's",
-            "holds" if ok else "does not hold",
-            f"hybrids median {np.median(dr):.3f} (lambda {middle['lam']:.2f}: "
-            f"{middle['discriminator_reward']:.3f}{ci_of(middle, 'discriminator_reward')}; range "
-            f"{dr.min():.3f}..{dr.max():.3f}) vs A2C {a2c_dr:.4f}"
-            f"{ci_of(a2c, 'discriminator_reward', 4)}; the data itself "
-            f"{human['discriminator_reward']:.3f} "
-            f"(thesis: 3.3-6.8 vs 0.0023)",
-        )
+    # 6. fig. 5.6
+    dr = [
+        compare(h, o, "discriminator_reward", +1, (f"{h['lam']:.2f}", o["name"]))
+        for h in hyb
+        for o in [a2c, *gails]
+    ]
+    finding(
+        6,
+        "the hybrids achieve a much higher mean discriminator reward than GAIL and A2C (fig. 5.6)",
+        "Every hybrid's mean discriminator reward is above A2C's and above every GAIL run's.",
+        dr,
+        lambda: (
+            f"{_count(dr)} (every hybrid against A2C and {len(gails)} GAIL runs; all in the "
+            f"appendix); hybrids {min(r['discriminator_reward'] for r in hyb):.3f} to "
+            f"{max(r['discriminator_reward'] for r in hyb):.3f}, A2C "
+            f"{a2c['discriminator_reward']:.4f}, GAIL runs "
+            + ", ".join(f"{g['name']} {g['discriminator_reward']:.3f}" for g in gails)
+            + f"; the data itself {human['discriminator_reward']:.3f} (thesis: hybrids 3.3-6.8, "
+            "A2C 0.0023)"
+        ),
+    )
+
+    # 7. fig. 5.10
+    lengths = [estimate(r, "length_mean") for r in hyb]
+    h_len, h_len_se, _ = estimate(human, "length_mean")
+    avg_len = float(np.mean([v for v, _, _ in lengths]))
+    se_len = float(np.mean([s for _, s, _ in lengths]))
+    shorter = Comparison(
+        "the hybrids' average length vs the data's",
+        "length_mean",
+        -1,
+        avg_len - h_len,
+        math.hypot(se_len, h_len_se),
+        normal_p(avg_len - h_len, math.hypot(se_len, h_len_se)),
+        "normal",
+        se_len**2 * n,
+        h_len_se**2,
+        n,
+    )
+    finding(
+        7,
+        "the hybrids tend to have shorter episodes than the human data (fig. 5.10)",
+        "The average of the hybrid rows' mean lengths is below the data's mean length (normal "
+        "test, the average's error as in finding 4).",
+        [shorter],
+        lambda: (
+            f"data {h_len:.0f} agent steps; hybrids {min(v for v, _, _ in lengths):.0f} to "
+            f"{max(v for v, _, _ in lengths):.0f}; {_line(shorter, 0)}"
+        ),
     )
     return out
+
+
+def findings_appendix(found: list[Finding]) -> list[str]:
+    """Every comparison each finding was judged on: a table per finding, hybrids by lambda
+    against each comparator where the finding compares rows, a list otherwise."""
+    lines = [
+        "## Appendix: every comparison the findings are judged on",
+        "",
+        f"Cells: difference (left minus right), its two-sided p, and {MARK[HOLDS]} holds, "
+        f"{MARK[FAILS]} does not hold, {MARK[UNDECIDED]} not distinguishable (finding 4's rows: "
+        "below / above the data, or ~).",
+    ]
+    for f in found:
+        lines += ["", f"### Finding {f.number}", ""]
+        pivoted = [c for c in f.comparisons if c.pivot]
+        listed = [c for c in f.comparisons if not c.pivot]
+        for c in listed:
+            lines.append(
+                f"- {c.label} ({c.column}, {c.test}): {c.diff:+.4g}, se {c.se:.3g}, "
+                f"{fmt_p(c.p)}: {c.verdict}"
+            )
+        if pivoted:
+            cols = list(dict.fromkeys(c.pivot[1] for c in pivoted))
+            by_row: dict[str, dict[str, Comparison]] = {}
+            for c in pivoted:
+                by_row.setdefault(c.pivot[0], {})[c.pivot[1]] = c
+            lines += [
+                *([""] if listed else []),
+                f"{pivoted[0].column}: each hybrid (by lambda) minus each row named above it",
+                "",
+                "| lambda | " + " | ".join(cols) + " |",
+                "|---|" + "---|" * len(cols),
+            ]
+            for lam, cells in by_row.items():
+                text = []
+                for col in cols:
+                    c = cells.get(col)
+                    if c is None:
+                        text.append("")
+                        continue
+                    mark = MARK.get(c.verdict, c.verdict)
+                    text.append(f"{c.diff:+.3g} ({fmt_p(c.p)}) {mark}")
+                lines.append(f"| {lam} | " + " | ".join(text) + " |")
+    return lines
 
 
 def selected_episodes(data: Path, args: argparse.Namespace) -> dict[tuple[str, str], list]:
@@ -671,13 +1301,25 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
         f"Data: `{data}` (sources {', '.join(sources)})"
         + (f", --source {' '.join(p.args.source)}" if p.args.source else "")
         + (f", --player {' '.join(p.args.player)}" if p.args.player else ""),
-        f"Budgets: A2C {s.a2c_steps:,} steps ({s.a2c_envs} envs); GAIL {s.gail_steps:,} steps, "
-        f"TRPO-GAIL {s.trpo_steps:,}; mixed reward beta {', '.join(f'{b:g}' for b in s.betas)}; "
-        f"discriminator up to {s.disc_max:,} iterations in chunks of {s.disc_chunk:,}; lambdas "
-        f"{s.lambdas}, {s.episodes} episodes per row. Thesis: {THESIS_BUDGETS}.",
+        "",
+        "## Settings against the thesis's",
+        "",
+        "Every setting of this run that is not the thesis's, or that the thesis does not state "
+        "(generated from the script's presets and the training commands' defaults; "
+        "`--print-plan` prints each stage's command):",
+        "",
+        *settings_table(
+            settings_rows(
+                s,
+                p.args.scale,
+                set(p.state.get("_scale", {}).get("overridden", [])),
+                ("cohort" if sources == ["scripted:cohort"] else True) if scripted else False,
+            )
+        ),
         "",
         "Scores are the shaped return of B.1 (+1 per alien, -5 per life lost), as in the thesis's "
-        "tables; lengths are agent steps. Intervals are 95% normal intervals of the mean.",
+        "tables; lengths are agent steps. Intervals are the table's 95% bootstrap intervals "
+        "(normal intervals of the mean where it has none).",
         "",
         "## Table 5.1",
         "",
@@ -730,9 +1372,24 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
                 ours += f" [{fmt(ci[0], digits)}, {fmt(ci[1], digits)}]"
             cells.append(f"{ours} / {thesis[i]:g}" if thesis else ours)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", "## The thesis's findings", ""]
-    for finding, verdict, evidence in findings(rows, s.betas):
-        lines.append(f"- **{finding}: {verdict}.** {evidence}.")
+    found = findings(rows, s.betas)
+    lines += [
+        "",
+        "## The thesis's findings",
+        "",
+        f"Each finding: the thesis's claim, the rule that judges it here, and the verdict: "
+        f"holds (every comparison significant at {ALPHA:g} in the claimed direction), does not "
+        f"hold (a comparison significant the other way at {ALPHA:g} / m, m the finding's "
+        "comparisons), or not distinguishable at n episodes per row. GAIL means every GAIL run "
+        "of the table (A2C and TRPO generators, mixed reward). Every comparison is listed in "
+        "the appendix.",
+        "",
+    ]
+    for f in found:
+        lines.append(
+            f"- **{f.number}. {f.claim}: {f.verdict_text()}.** Rule: {f.rule} "
+            f"Here: {f.evidence}. {f.power_text()}".rstrip()
+        )
     sel_path = p.out / "disc-selection.json"
     if sel_path.exists():
         sel = json.loads(sel_path.read_text())
@@ -761,7 +1418,7 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
         if name.startswith("_"):
             continue
         lines.append(f"| {name} | {entry['wall_s']:.0f} |")
-    lines += ["", *projection(p)]
+    lines += ["", *projection(p), "", *findings_appendix(found)]
     report = p.out / "report.md"
     report.write_text("\n".join(lines) + "\n")
     return report
@@ -856,6 +1513,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="CPU cores shared among the running stages' torch threads (default: all)",
     )
+    ap.add_argument(
+        "--print-plan",
+        action="store_true",
+        help="print every stage's command (from OUT's current state) and the settings against "
+        "the thesis's, and run nothing",
+    )
     args = ap.parse_args(argv)
     if args.threads is not None and args.threads < 1:
         ap.error("--threads must be at least 1")
@@ -868,35 +1531,66 @@ def main(argv: list[str] | None = None) -> int:
     scale = replace(scale, **overrides)
     if scale.episodes < 2:
         ap.error("--episodes must be at least 2 (the intervals need two)")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    p = Pipeline(out, scale, args)
-    p.state.setdefault("_scale", {"wall_s": 0.0})["params"] = asdict(scale)
-    p.state["_scale"]["done"] = True
-    start = time.monotonic()
     if args.data is not None and not Path(args.data).exists():
         raise SystemExit(f"--data {args.data} does not exist")
+    out = Path(args.out)
+    if not args.print_plan:
+        out.mkdir(parents=True, exist_ok=True)
+    p = Pipeline(out, scale, args, plan=args.print_plan)
+    p.state.setdefault("_scale", {"wall_s": 0.0})["params"] = asdict(scale)
+    p.state["_scale"]["done"] = True
+    p.state["_scale"]["overridden"] = sorted(overrides)
+    start = time.monotonic()
+    if args.print_plan:
+        print(
+            f"# plan: --scale {args.scale}"
+            + (
+                " with --jobs 2: lane 1 (a2c, disc) runs beside lane 2 (gail-*)"
+                if args.jobs == 2
+                else ""
+            )
+            + "; nothing is run",
+            flush=True,
+        )
     data = stage_cohort(p) if args.data is None else Path(args.data)
     dflags = data_flags(args, data)
-    a2c_flags = ["--num-envs", str(scale.a2c_envs), *env_flags(data)]
+    from collector.env import EnvConfig
+
+    cohort_env = None
+    if args.data is None:  # the environment `invaders cohort` records in
+        cohort_env = EnvConfig(
+            **({"max_episode_frames": scale.max_frames} if scale.max_frames else {})
+        )
+    train_a2c_flags = [*a2c_flags(scale), *env_flags(data, cohort_env)]
 
     def hybrid_lane() -> tuple[Path, Path]:
-        a2c = stage_train(p, "a2c", "a2c", scale.a2c_steps, a2c_flags)
+        a2c = stage_train(p, "a2c", "a2c", scale.a2c_steps, train_a2c_flags)
         return a2c, stage_discriminator(p, a2c, dflags)
 
     def gail_lane() -> list[Path]:
-        gail = stage_train(p, "gail-a2c", "gail", scale.gail_steps, dflags)
+        a2c_gen = [*dflags, *gail_flags(scale, "a2c")]
+        gail = stage_train(p, "gail-a2c", "gail", scale.gail_steps, a2c_gen)
         n = scale.gail_steps
         betas = [
-            stage_train(p, f"gail-beta{b:g}", "gail", n, [*dflags, "--beta", f"{b:g}"])
+            stage_train(p, f"gail-beta{b:g}", "gail", n, [*a2c_gen, "--beta", f"{b:g}"])
             for b in scale.betas
         ]
-        trpo_flags = [*dflags, "--generator", "trpo"]
+        trpo_flags = [*dflags, *gail_flags(scale, "trpo")]
         trpo = stage_train(p, "gail-trpo", "gail", scale.trpo_steps, trpo_flags)
         return [gail, trpo, *betas]  # the evaluation's order
 
     # The GAIL runs need neither the A2C agent nor the discriminator: with --jobs 2 they train
     # beside them, each child with its share of the cores.
+    if args.print_plan:
+        p.lanes = args.jobs
+        (a2c, disc), gails = hybrid_lane(), gail_lane()
+        stage_evaluate(p, dflags, [a2c, *gails], (a2c, disc))
+        synthetic = "cohort" if args.data is None else None
+        print(f"[report] {out / 'report.md'}\n\n## Settings against the thesis's\n")
+        print(
+            "\n".join(settings_table(settings_rows(scale, args.scale, set(overrides), synthetic)))
+        )
+        return 0
     if args.jobs == 1:
         (a2c, disc), gails = hybrid_lane(), gail_lane()
     else:
