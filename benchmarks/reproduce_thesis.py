@@ -1189,8 +1189,9 @@ def findings_appendix(found: list[Finding]) -> list[str]:
         "## Appendix: every comparison the findings are judged on",
         "",
         f"Cells: difference (left minus right), its two-sided p, and {MARK[HOLDS]} holds, "
-        f"{MARK[FAILS]} does not hold, {MARK[UNDECIDED]} not distinguishable (finding 4's rows: "
-        "below / above the data, or ~).",
+        f"{MARK[FAILS]} does not hold (the other way at p < {ALPHA:g} / m, m the finding's "
+        f"comparisons), {MARK[UNDECIDED]} not distinguishable (finding 4's rows: below / above "
+        "the data at p < 0.05, or ~).",
     ]
     for f in found:
         lines += ["", f"### Finding {f.number}", ""]

@@ -1,5 +1,7 @@
-"""benchmarks/reproduce_thesis.py: its findings on worked tables; the smoke preset end to end."""
+"""benchmarks/reproduce_thesis.py: the thesis's settings in its plan, the deviation table, the
+verdict rules and the power formula on worked tables; the smoke preset end to end (slow)."""
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -8,15 +10,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks/reproduce_thesis.py"
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location(
-        "reproduce_thesis", ROOT / "benchmarks/reproduce_thesis.py"
-    )
+    spec = importlib.util.spec_from_file_location("reproduce_thesis", SCRIPT)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up
     spec.loader.exec_module(module)
@@ -36,97 +38,306 @@ def row(
     ll=-1.75,
     disc=5.0,
     kl=2.5,
+    se=0.01,
     n=10,
 ):
+    """A table row as :func:`read_table` gives it; the statistics without a standard deviation
+    column get 95% intervals of half-width 1.96 ``se``."""
+    ci = {
+        k: (v - 1.96 * se, v + 1.96 * se)
+        for k, v in (
+            ("policy_likelihood", ll),
+            ("discriminator_reward", disc),
+            ("action_pair_kl", kl),
+        )
+    }
     return {
         "name": name,
+        "row": None if name == "human" else 1,
         "lam": lam,
-        "policy_likelihood": ll,
+        "policy_likelihood": None if name == "human" else ll,
         "reward_score": 1.0,
         "episode_score": score,
+        "episode_score_std": score_sd,
         "length_score": 1.0,
         "discriminator_reward": disc,
         "action_pair_kl": kl,
-        "action_kl": 0.1,
-        "score_mean": score,
-        "score_std": score_sd,
         "shaped_score_mean": score,
         "shaped_score_std": score_sd,
         "length_mean": length,
         "length_std": length_sd,
         "episodes": n,
+        "ci": ci,
     }
 
 
 def thesis_like(betas=(0.1, 1.0)):
-    """A table shaped like the thesis's: every finding should hold."""
+    """A table shaped like the thesis's, with errors small enough that every finding holds."""
     rows = {
-        "human": row("human", score=4.67, length=902),
-        "a2c": row("a2c", score=33.2, length=1093, ll=-4.78, disc=0.0023, kl=2.73),
-        "gail-a2c": row("gail-a2c", score=-11.9, length=426, ll=-3.0, disc=1.0, kl=3.0),
-        "gail-trpo": row("gail-trpo", score=-13.0, length=400, ll=-3.5, disc=1.0, kl=3.2),
+        "human": row("human", score=4.67, score_sd=7.8, length=902, length_sd=230, n=39),
+        "a2c": row("a2c", score=33.2, score_sd=5.0, length=1093, ll=-4.78, disc=0.0023, kl=2.73),
+        "gail-a2c": row("gail-a2c", score=-11.9, score_sd=3.0, ll=-3.0, disc=1.0, kl=3.0),
+        "gail-trpo": row("gail-trpo", score=-13.0, ll=-3.5, disc=1.0, kl=3.2),
     }
-    for i, b in enumerate(betas):
-        rows[f"gail-beta{b:g}"] = row(f"gail-beta{b:g}", score=-10.0 + 3 * i, length=450)
+    for i, b in enumerate(betas):  # -8 at beta 0.1, -4 at 1: rising, above GAIL, below human
+        rows[f"gail-beta{b:g}"] = row(
+            f"gail-beta{b:g}", score=-8.0 + 4 * i, score_sd=2.0, ll=-2.0, disc=1.0, kl=3.0
+        )
     for i in range(11):
         lam = 0.2 * i
         rows[f"hybrid_lam_{lam:.3f}"] = row(
             f"hybrid_lam_{lam:.3f}",
             lam=lam,
-            score=4.0 + 0.2 * i,
-            length=890,
+            score=4.67 + (2.0 if i % 2 else -2.0),  # on both sides of the human mean
+            score_sd=6.0,
+            length=700,
             ll=-1.74 - 0.015 * i,
             disc=5.0 + 0.1 * (i % 3),
             kl=2.15 + 0.05 * i,
+            se=0.001,
         )
     return rows
 
 
-def test_all_six_findings_hold_on_a_thesis_shaped_table():
-    verdicts = [v for _, v, _ in rt.findings(thesis_like(), (0.1, 1.0))]
-    assert verdicts == ["holds"] * 6
+def verdicts(table, betas=(0.1, 1.0)):
+    return [f.verdict for f in rt.findings(table, betas)]
 
 
-def test_each_finding_fails_when_its_own_numbers_do():
-    betas = (0.1, 1.0)
-    broken = []
-    t = thesis_like()
-    t["a2c"]["shaped_score_mean"] = 4.0
-    broken.append(t)  # not superhuman
-    t = thesis_like()
-    t["gail-beta1"]["shaped_score_mean"] = 20.0
-    broken.append(t)  # past human
-    t = thesis_like()
-    for r in t.values():
-        if r["lam"] is not None:
-            r["policy_likelihood"] = -4.7  # no better than A2C
-    broken.append(t)
-    t = thesis_like()
-    for r in t.values():
-        if r["lam"] is not None:
-            r["shaped_score_mean"] = 30.0  # hybrids far above the human level
-    broken.append(t)
-    t = thesis_like()
-    for r in t.values():
-        if r["lam"] is not None:
-            r["action_pair_kl"] = 3.5 - r["lam"]  # above A2C's and falling
-    broken.append(t)
-    t = thesis_like()
-    for r in t.values():
-        if r["lam"] is not None:
-            r["discriminator_reward"] = 0.003  # as low as A2C's
-    broken.append(t)
-    for k, table in enumerate(broken):
-        verdicts = [v for _, v, _ in rt.findings(table, betas)]
-        assert verdicts[k] == "does not hold", k
-        assert verdicts.count("holds") == 5, (k, verdicts)
+def hybrids(table):
+    return [r for r in table.values() if r["lam"] is not None]
+
+
+def test_every_finding_holds_on_a_thesis_shaped_table():
+    found = rt.findings(thesis_like(), (0.1, 1.0))
+    assert [f.number for f in found] == [1, 2, 3, 4, 5, 6, 7]
+    assert [f.verdict for f in found] == ["holds"] * 7
+    assert all(f.power_text() == "" for f in found)  # power is for undecided findings
+
+
+def _break_a2c_below(t):
+    t["a2c"]["episode_score"] = -10.0  # significantly sub-human
+
+
+def _break_beta_past_human(t):
+    t["gail-beta1"]["episode_score"] = 20.0
+
+
+def _break_likelihood(t):
+    for r in hybrids(t):
+        r["policy_likelihood"] = -4.9  # below A2C's -4.78
+        r["ci"]["policy_likelihood"] = (-4.902, -4.898)
+
+
+def _break_centring(t):
+    for r in hybrids(t):
+        r["episode_score"] = 30.0
+
+
+def _break_kl(t):
+    for r in hybrids(t):
+        r["action_pair_kl"] = 3.5 - r["lam"]  # above A2C's and falling
+        r["ci"]["action_pair_kl"] = (3.499 - r["lam"], 3.501 - r["lam"])
+
+
+def _break_disc_by_mixed_gail(t):
+    # the issue's case: the mixed-reward GAIL rows beat every hybrid
+    t["gail-beta1"]["discriminator_reward"] = 8.0
+    t["gail-beta1"]["ci"]["discriminator_reward"] = (7.98, 8.02)
+
+
+def _break_lengths(t):
+    for r in hybrids(t):
+        r["length_mean"] = 1200.0
+
+
+@pytest.mark.parametrize(
+    "number, damage",
+    [
+        (1, _break_a2c_below),
+        (2, _break_beta_past_human),
+        (3, _break_likelihood),
+        (4, _break_centring),
+        (5, _break_kl),
+        (6, _break_disc_by_mixed_gail),
+        (7, _break_lengths),
+    ],
+)
+def test_each_finding_does_not_hold_when_its_numbers_go_the_other_way(number, damage):
+    table = thesis_like()
+    damage(table)
+    got = verdicts(table)
+    assert got[number - 1] == "does not hold", got
+    assert got.count("holds") == 6, got
+
+
+def test_an_insignificant_difference_is_not_distinguishable_with_the_episodes_for_power():
+    table = thesis_like()
+    table["a2c"]["episode_score"] = 8.0  # above the human 4.67, but within the noise
+    f = rt.findings(table, (0.1, 1.0))[0]
+    assert f.verdict == "not distinguishable"
+    assert f.verdict_text() == "not distinguishable at n = 10"
+    a2c_vs_human = f.comparisons[0]
+    assert a2c_vs_human.verdict == "not distinguishable"
+    # d = 3.33; A2C's per-episode variance 5^2 * 10/9 grows with n; the human mean's
+    # 7.8^2 / 38 does not: n = ceil(27.78 / ((3.33 / 2.8016)^2 - 1.601)) = ceil(27.78 / -0.188)
+    # is out of reach, so the power text says no number of rollouts decides it
+    assert a2c_vs_human.power_episodes() is None
+    assert "no number of rollouts decides" in f.power_text()
+    # a quiet data set and a smaller gap, still undecided: now more rollouts can decide it
+    table["human"]["episode_score_std"] = 1.0
+    table["a2c"]["episode_score"] = 7.0
+    f = rt.findings(table, (0.1, 1.0))[0]
+    assert f.verdict == "not distinguishable"
+    d, fixed = 7.0 - 4.67, 1.0 / 38  # n = ceil(27.78 / (0.6917 - 0.0263)) = 42
+    want = math.ceil(25.0 * 10 / 9 / ((d / (1.959964 + 0.841621)) ** 2 - fixed))
+    assert f.comparisons[0].power_episodes() == want == 42
+    assert f"{want:,} episodes per row give 80% power" in f.power_text()
+
+
+def test_finding_4_all_hybrids_below_the_data_never_holds():
+    table = thesis_like()
+    for r in hybrids(table):
+        r["episode_score"] = 3.5  # all below 4.67, none significantly
+    f = rt.findings(table, (0.1, 1.0))[3]
+    assert f.verdict == "not distinguishable"
+    assert "0 above and 11 below" in f.evidence
+    for r in hybrids(table):
+        r["episode_score"], r["episode_score_std"] = -2.0, 3.0  # all significantly below
+    assert rt.findings(table, (0.1, 1.0))[3].verdict == "does not hold"
+
+
+def test_comparisons_with_the_data_use_the_tables_permutation_p():
+    table = thesis_like()
+    table["a2c"]["score_p"] = 0.3  # the table's permutation test says not significant
+    f = rt.findings(table, (0.1, 1.0))[0]
+    assert f.comparisons[0].test == "permutation" and f.comparisons[0].p == 0.3
+    assert f.verdict == "not distinguishable"
+
+
+def test_the_appendix_lists_every_comparison_a_finding_is_judged_on():
+    found = rt.findings(thesis_like(), (0.1, 1.0))
+    text = "\n".join(rt.findings_appendix(found))
+    # finding 6: 11 hybrids x (A2C + 4 GAIL runs) cells, finding 5 only lambda < 1.5 (8 rows)
+    six = text.split("### Finding 6")[1].split("### Finding 7")[0]
+    assert six.count("\n| ") == 1 + 11
+    assert six.count("✓") == 11 * 5
+    five = text.split("### Finding 5")[1].split("### Finding 6")[0]
+    assert five.count("\n| ") == 1 + 8
+    assert "| lambda | a2c | gail-a2c | gail-trpo | gail-beta0.1 | gail-beta1 |" in five
+    assert "| 1.40 |" in five and "| 1.60 |" not in five
+
+
+def test_power_formula_on_worked_values_and_by_simulation():
+    # the textbook two-sample sizes: 16 per group for d = 1 sd, 63 for d = 0.5 sd
+    assert rt.episodes_for_power(1.0, 2.0) == 16
+    assert rt.episodes_for_power(0.5, 2.0) == 63
+    # a fixed part: (2 / 2.8016)^2 = 0.5096, less 0.1 -> 4 / 0.4096 = 9.77 -> 10
+    assert rt.episodes_for_power(2.0, 4.0, fixed_var=0.1) == 10
+    assert rt.episodes_for_power(2.0, 4.0, fixed_var=0.6) is None  # the fixed part alone
+    assert rt.episodes_for_power(0.0, 2.0) is None
+    assert rt.episodes_for_power(1.0, 0.0, fixed_var=0.01) is None  # nothing grows with n
+    assert rt.normal_p(1.959964, 1.0) == pytest.approx(0.05, abs=1e-6)
+    # at the n it gives, a two-sided z-test at 5% rejects about 80% of the time
+    n = rt.episodes_for_power(1.0, 2.0)
+    rng = np.random.default_rng(0)
+    a = rng.normal(1.0, 1.0, (20_000, n)).mean(axis=1)
+    b = rng.normal(0.0, 1.0, (20_000, n)).mean(axis=1)
+    power = np.mean(np.abs(a - b) / math.sqrt(2 / n) > 1.959964)
+    assert 0.79 < power < 0.83
+
+
+def test_trend_slope_and_its_error_on_worked_values():
+    rows = [row(f"r{i}", lam=float(i), disc=y, se=1.0) for i, y in enumerate([1.0, 2.0, 4.0])]
+    c = rt.trend(rows, [0.0, 1.0, 2.0], "discriminator_reward", +1, "slope")
+    # weights (x - 1) / 2: slope (4 - 1) / 2 = 1.5; se sqrt(0.25 + 0.25) = 0.707
+    assert c.diff == pytest.approx(1.5)
+    assert c.se == pytest.approx(math.sqrt(0.5), rel=1e-4)
+    assert c.per_episode_var == pytest.approx(0.5 * 10, rel=1e-3)  # rollout rows of 10
+    assert rt.judge([c]) == "holds"
+
+
+def plan(*args):
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), "--print-plan", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
+def stage(text, name):
+    lines = [line for line in text.splitlines() if line.startswith(f"[{name}] invaders")]
+    assert lines, text
+    return lines
+
+
+def test_print_plan_shows_the_thesis_batches_and_runs_nothing(tmp_path):
+    out = tmp_path / "run"
+    text = plan("--out", str(out), "--scale", "mid", "--jobs", "2")
+    assert not out.exists()  # nothing written, nothing run
+    (a2c,) = stage(text, "a2c")
+    assert "invaders train a2c" in a2c and "--num-envs 4 --num-steps 20" in a2c
+    assert "--steps 2000000" in a2c and "--gamma 0.99 --ent-coef 0.01 --vf-coef 0.5" in a2c
+    (trpo,) = stage(text, "gail-trpo")
+    assert "--generator trpo --num-envs 1 --num-steps 20 --g-steps 3 --d-steps 1" in trpo
+    assert "--gamma 0.995 --max-kl 0.01" in trpo
+    (gail,) = stage(text, "gail-a2c")
+    assert "--generator a2c --num-envs 4 --num-steps 20 --g-steps 3 --d-steps 1" in gail
+    assert len(stage(text, "gail-beta0.1")) == 1 and len(stage(text, "gail-beta1")) == 1
+    disc = stage(text, "disc")
+    assert len(disc) == 8 and "--batch-size 240" in disc[0]  # chunks of 500 up to 4,000
+    assert disc[-1].split("--iterations ")[1].startswith("4000") and "--resume" in disc[-1]
+    (ev,) = stage(text, "evaluate")
+    assert "--lambdas 0:2:51 --episodes 10" in ev and str(out / "disc-best") in ev
+    assert stage(text, "cohort")
+    # the deviation table: the mid budgets, with their reasons
+    assert "| GAIL and mixed-reward budget (steps each) | 2,500,000 (5.5.2) | 250,000 |" in text
+    assert "| mixed-reward beta | 0.01, 0.05, 0.1, 0.5, 1 (5.5.2) | 0.1, 1 | deviation |" in text
+    assert "| data | 39 episodes of 12 people (5.5.1) | SYNTHETIC" in text
+    assert "A2C envs 4; A2C steps per env per update 20" in text.split("As the thesis:")[1]
+
+
+def test_print_plan_full_scale_is_the_thesis_and_names_command_line_overrides(tmp_path):
+    text = plan("--out", str(tmp_path / "run"), "--gail-steps", "1000")
+    (disc,) = stage(text, "disc")  # one 30,000-iteration run, no early stopping (fig. 5.4)
+    assert "--iterations 30000" in disc and "--resume" not in disc
+    (ev,) = stage(text, "evaluate")
+    assert str(tmp_path / "run" / "disc ") in ev + " "
+    table = text.split("## Settings against the thesis's")[1]
+    deviations = [line.split(" | ")[0] for line in table.splitlines() if "| deviation |" in line]
+    assert deviations == [
+        "| data",
+        "| GAIL and mixed-reward budget (steps each)",
+        "| A2C-GAIL generator advantage normalisation",
+    ]
+    assert "set on the command line (--gail-steps)" in table
+    assert "discriminator iterations 30,000" in table and "early stopping off" in table
+
+
+def test_the_deviation_table_follows_the_presets():
+    scale = rt.SCALES["full"]
+    rows = rt.settings_rows(scale, "full", set(), False)
+    assert not [r for r in rows if r["status"] == "deviation" and r["label"].startswith("A2C ")]
+    changed = dataclasses.replace(scale, a2c_envs=16, trpo_envs=4)
+    rows = {r["label"]: r for r in rt.settings_rows(changed, "full", set(), False)}
+    assert rows["A2C envs"]["status"] == "deviation" and rows["A2C envs"]["here"] == "16"
+    assert rows["TRPO-GAIL generator envs"]["status"] == "deviation"
+    assert rows["data"]["status"] == "other data"
+    lines = rt.settings_table(list(rows.values()))
+    assert any(line.startswith("| A2C envs | 4 (B.3) | 16 | deviation |") for line in lines)
+    assert "A2C envs" not in lines[-1]  # not listed as the thesis's any more
 
 
 def test_interval_and_held_out_accuracy_on_worked_values():
     r = row("x", score=10.0, score_sd=3.0, n=4)  # ddof=0 sd 3 -> ddof=1 sd 3 * sqrt(4/3)
+    r["ci"] = {}
     lo, hi = rt.interval(r, "score")
     assert hi - 10.0 == pytest.approx(1.96 * 3.0 * math.sqrt(4 / 3) / 2)
     assert lo == pytest.approx(20.0 - hi)
+    assert rt.estimate(r, "episode_score")[1] == pytest.approx(3.0 / math.sqrt(3))
     metrics = [
         {"steps": "5", "val_acc_agent": "1.0", "val_acc_data": "0.5"},
         {"steps": "6", "val_acc_agent": "", "val_acc_data": ""},
