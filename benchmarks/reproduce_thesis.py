@@ -2,39 +2,46 @@
 one resumable command, on any recordings folder.
 
     python benchmarks/reproduce_thesis.py --out runs/thesis [--data DIR] [--scale smoke|mid|full]
-        [--jobs 2] [--threads N]
+        [--jobs 2] [--threads N] [--print-plan]
         [--source S ...] [--player P ...] [--a2c-steps N] [--gail-steps N] [--trpo-steps N]
         [--episodes K] [--device auto]
 
 Without ``--data`` it records the SYNTHETIC 12-participant cohort (``invaders cohort``) into
 ``OUT/cohort`` and uses it; with ``--data`` it takes any recordings folder unchanged (an imported
-human dataset, say, with ``--source human``). The stages, each the project's own command run as
-a subprocess, are:
+human dataset, say, with ``--source human``). Every preset trains with the thesis's batches:
+A2C with 4 envs x 20 steps (B.3); A2C-GAIL with B.3's A2C as generator and 3 generator updates
+per discriminator update (3 x 80 = 240 pairs); TRPO-GAIL with one env of 20 steps a batch, 3
+batches per discriminator update (B.2's "20 * 3 = 60"); the discriminator with 240 + 240 pairs
+(B.4). The stages, each the project's own command run as a subprocess, are:
 
 1. ``cohort``   the synthetic cohort (only without ``--data``)
 2. ``a2c``      A2C on the shaped reward (thesis B.3)
-3. ``disc``     the hybrid's discriminator (5.4.1, B.4), trained in chunks of iterations until
-               its balanced held-out accuracy (held-out data episodes, held-out agent pairs) has
-               not improved for ``patience`` chunks; the best chunk's checkpoint is copied to
-               ``OUT/disc-best`` (early stopping on held-out accuracy: not from the thesis,
-               which stopped at 30,000 iterations, fig. 5.4)
+3. ``disc``     the hybrid's discriminator (5.4.1, B.4): at full scale one run of 30,000
+               iterations (fig. 5.4); the smaller presets train it in chunks until its balanced
+               held-out accuracy has not improved for ``patience`` chunks and copy the best
+               chunk's checkpoint to ``OUT/disc-best`` (early stopping: not from the thesis)
 4. ``gail-a2c``, ``gail-trpo``, ``gail-beta<B>``  GAIL with the A2C and TRPO generators, and the
                mixed reward ``r + beta R`` (5.3) at several beta
 5. ``evaluate`` the chapter 4 statistics for all of them, the data itself, and the eq. 5.1
                hybrid at 51 lambdas (0..2), ``--episodes`` rollouts per row
-6. ``report``   ``OUT/report.md``: this run's Table 5.1 and A.1 beside the thesis's, whether each
-               of the thesis's six findings holds (with 95% intervals), the participants against
-               each other, and the stages' wall times with the projected full-run time
+6. ``report``   ``OUT/report.md``: the settings against the thesis's (every deviation with its
+               reason, generated from the presets), this run's Table 5.1 and A.1 beside the
+               thesis's, the thesis's findings judged by significance rules (holds / does not
+               hold / not distinguishable at n, with the episodes per row that would give 80%
+               power; every comparison in an appendix), the participants against each other,
+               and the stages' wall times with the projected full-run time
 
-Every stage is skipped when ``OUT/stages.json`` says it finished with the same parameters, and
-continued with ``--resume`` when it was interrupted, so rerunning the same command after a
-Ctrl-C (which the running command gets too, and saves on) or a crash picks up where it
-stopped. ``--scale smoke`` runs tiny budgets (minutes) to prove the pipeline; ``--scale mid``
-is the largest run that fits one working session (about 2.5 h on a 2-core CPU with ``--jobs
-2``: A2C at 2M steps, GAIL at a tenth of the thesis's budget); ``--scale full`` (the default) is
-the real experiment (17-20 hours on an idle 2-core CPU; ``report.md`` and
-``benchmarks/RESULTS.md`` give the projection). ``--jobs 2`` trains the GAIL runs beside the A2C
-agent and its discriminator (two lanes, the cores shared between them).
+``--print-plan`` prints every stage's exact command (from OUT's current state: a finished stage
+is shown as skipped) and the settings table, and runs and writes nothing. Every stage is
+skipped when ``OUT/stages.json`` says it finished with the same parameters, and continued with
+``--resume`` when it was interrupted, so rerunning the same command after a Ctrl-C (which the
+running command gets too, and saves on) or a crash picks up where it stopped. ``--scale
+smoke`` runs tiny budgets (minutes) to prove the pipeline; ``--scale mid`` fits one working
+session on a 2-core CPU with ``--jobs 2`` (A2C at 2M steps, GAIL at a tenth of the thesis's
+budget); ``--scale full`` (the default) is the real experiment (A2C 10M steps, whose budget the
+thesis does not state; ``report.md`` gives the projected time from the run's own rates).
+``--jobs 2`` trains the GAIL runs beside the A2C agent and its discriminator (two lanes, the
+cores shared between them).
 """
 
 from __future__ import annotations
@@ -225,6 +232,7 @@ THESIS_SETTINGS = {
 #: here falls back to :data:`DEFAULT_REASONS`).
 SCALE_REASONS = {
     "mid": {
+        "a2c_steps": "time: one working session (the thesis does not state its budget)",
         "gail_steps": "time: six 2.5M-step GAIL runs take most of a day on a 2-core CPU; the mid "
         "preset fits one working session",
         "trpo_steps": "time: TRPO-GAIL is the slowest trainer per step",
@@ -1094,8 +1102,10 @@ def findings(rows: dict, betas: tuple[float, ...]) -> list[Finding]:
         lambda: (
             f"data {h_score:.2f}; the {len(hyb)} hybrids' means {min(v for v, _, _ in scores):.2f} "
             f"to {max(v for v, _, _ in scores):.2f}, {n_above} above and {n_below} below it; "
-            f"{_line(centre, 2)}. Each row alone (permutation test against the data, not the "
-            f"thesis's claim): {len(same)} of {len(hyb)} not distinguishable from the data"
+            f"{_line(centre, 2)}. Each row alone ("
+            + " / ".join(sorted({c.test for c in each}))
+            + " test against the data, a different claim from the thesis's): "
+            + f"{len(same)} of {len(hyb)} not distinguishable from the data"
             + (f" (lambda {', '.join(same)})" if same else "")
             + f", {sum(c.verdict == 'below' for c in each)} significantly below, "
             f"{sum(c.verdict == 'above' for c in each)} significantly above"
@@ -1439,9 +1449,12 @@ def projection(p: Pipeline) -> list[str]:
     a2c, gail, trpo = rate("a2c"), rate("gail-a2c"), rate("gail-trpo")
     disc_entry = p.state.get("disc", {})
     sel_path = p.out / "disc-selection.json"
-    disc_its = (
-        json.loads(sel_path.read_text())["history"][-1]["iterations"] if sel_path.exists() else 0
-    )
+    if sel_path.exists():  # early stopping: the chunks done
+        disc_its = json.loads(sel_path.read_text())["history"][-1]["iterations"]
+    elif (p.out / "disc" / "metrics.csv").exists():  # one run: its last logged iteration
+        disc_its = max((int(r["steps"]) for r in read_metrics(p.out / "disc")), default=0)
+    else:
+        disc_its = 0
     out = [
         "Projected full-scale time from the rates measured in this run (median fps of each "
         "run's updates; startup excluded):",
