@@ -38,18 +38,12 @@ import sys
 import tempfile
 from pathlib import Path
 
+from analysis.statistics import TABLE_A1
+
 DETERMINISTIC_RTOL = 1e-2
-#: Statistics compared between the two tables (their names in table.csv).
-STATISTICS = (
-    "policy_likelihood",
-    "reward_score",
-    "episode_score",
-    "length_score",
-    "discriminator_reward",
-    "action_pair_kl",
-    "action_kl",
-    "length_mean",
-)
+#: Statistics compared between the two tables (their names in table.csv): Table A.1's six, the
+#: action KL and the mean length.
+STATISTICS = (*TABLE_A1, "action_kl", "length_mean")
 
 
 def append(md: Path, lines: list[str]) -> None:

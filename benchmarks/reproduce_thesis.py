@@ -897,6 +897,30 @@ def trend(rows: list[dict], xs: list[float], column: str, claim: int, what: str)
     )
 
 
+def average_against(rows: list[dict], reference: dict, column: str, claim: int, label: str):
+    """The average over ``rows`` of their ``column`` against ``reference``'s, by a normal test.
+    The average's error is taken as the mean of the rows' errors, as if the rows were fully
+    correlated: an upper bound, so a significant result is not an artefact of the bound."""
+    est = [estimate(r, column) for r in rows]
+    ref, ref_se, _ = estimate(reference, column)
+    diff = float(np.mean([v for v, _, _ in est])) - ref
+    se_avg = float(np.mean([s for _, s, _ in est]))
+    se = math.hypot(se_avg, ref_se)
+    n = min(int(r.get("episodes") or 0) for r in rows)
+    return Comparison(
+        f"{label} vs the data's",
+        column,
+        claim,
+        diff,
+        se,
+        normal_p(diff, se),
+        "normal",
+        se_avg**2 * n,
+        ref_se**2,
+        n,
+    )
+
+
 def judge(comparisons: list[Comparison], alpha: float = ALPHA) -> str:
     """Each comparison's verdict (set on it), and the finding's: see the rules above."""
     m = max(1, len(comparisons))
@@ -1058,23 +1082,9 @@ def findings(rows: dict, betas: tuple[float, ...]) -> list[Finding]:
     )
 
     # 4. fig. 5.7: centred on the human mean, a claim of no difference.
-    h_score, h_se, _ = estimate(human, "episode_score")
+    h_score = estimate(human, "episode_score")[0]
     scores = [estimate(r, "episode_score") for r in hyb]
-    average = float(np.mean([v for v, _, _ in scores]))
-    # The rows' average, its error at most the mean of theirs (rows fully correlated).
-    se_avg = float(np.mean([s for _, s, _ in scores]))
-    centre = Comparison(
-        "the hybrids' average score vs the data's",
-        "episode_score",
-        0,
-        average - h_score,
-        math.hypot(se_avg, h_se),
-        normal_p(average - h_score, math.hypot(se_avg, h_se)),
-        "normal",
-        se_avg**2 * n,
-        h_se**2,
-        n,
-    )
+    centre = average_against(hyb, human, "episode_score", 0, "the hybrids' average score")
     n_above = sum(v > h_score for v, _, _ in scores)
     n_below = sum(v < h_score for v, _, _ in scores)
     each = [
@@ -1163,21 +1173,8 @@ def findings(rows: dict, betas: tuple[float, ...]) -> list[Finding]:
 
     # 7. fig. 5.10
     lengths = [estimate(r, "length_mean") for r in hyb]
-    h_len, h_len_se, _ = estimate(human, "length_mean")
-    avg_len = float(np.mean([v for v, _, _ in lengths]))
-    se_len = float(np.mean([s for _, s, _ in lengths]))
-    shorter = Comparison(
-        "the hybrids' average length vs the data's",
-        "length_mean",
-        -1,
-        avg_len - h_len,
-        math.hypot(se_len, h_len_se),
-        normal_p(avg_len - h_len, math.hypot(se_len, h_len_se)),
-        "normal",
-        se_len**2 * n,
-        h_len_se**2,
-        n,
-    )
+    h_len = estimate(human, "length_mean")[0]
+    shorter = average_against(hyb, human, "length_mean", -1, "the hybrids' average length")
     finding(
         7,
         "the hybrids tend to have shorter episodes than the human data (fig. 5.10)",

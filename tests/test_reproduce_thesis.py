@@ -317,6 +317,24 @@ def test_print_plan_full_scale_is_the_thesis_and_names_command_line_overrides(tm
     assert "discriminator iterations 30,000" in table and "early stopping off" in table
 
 
+def test_print_plan_follows_the_folders_state_and_writes_nothing(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    state = {
+        "cohort": {"wall_s": 54.0, "done": True, "params": {"max_frames": None, "frames": True}}
+    }
+    (out / "stages.json").write_text(json.dumps(state))
+    (out / "a2c").mkdir()
+    (out / "a2c" / "checkpoint.pt").write_bytes(b"not read by the plan")
+    text = plan("--out", str(out), "--scale", "mid")
+    assert "[cohort] done already (54 s); skipped" in text
+    (a2c,) = stage(text, "a2c")
+    assert "--resume" in a2c.split()  # continued from its checkpoint
+    assert "--num-envs" not in a2c  # --resume takes the run's own config
+    assert json.loads((out / "stages.json").read_text()) == state
+    assert sorted(x.name for x in out.iterdir()) == ["a2c", "stages.json"]
+
+
 def test_the_deviation_table_follows_the_presets():
     scale = rt.SCALES["full"]
     rows = rt.settings_rows(scale, "full", set(), False)
