@@ -841,6 +841,7 @@ class Comparison:
     fixed_var: float
     episodes: int  # episodes per rollout row now
     pivot: tuple[str, str] | None = None  # (row, column) of the appendix's table
+    rollouts: bool = True  # some side's error shrinks with more rollout episodes
     verdict: str = UNDECIDED
 
     def power_episodes(self) -> int | None:
@@ -872,7 +873,9 @@ def compare(left: dict, right: dict, column: str, claim: int, pivot=None) -> Com
         [(1.0, ls, lg, n), (1.0, rs, rg, int(right.get("episodes") or 0))]
     )
     label = f"{left['name']} vs {right['name']}"
-    return Comparison(label, column, claim, diff, se, p, test, per_episode, fixed, n, pivot)
+    return Comparison(
+        label, column, claim, diff, se, p, test, per_episode, fixed, n, pivot, lg or rg
+    )
 
 
 def trend(rows: list[dict], xs: list[float], column: str, claim: int, what: str) -> Comparison:
@@ -892,8 +895,10 @@ def trend(rows: list[dict], xs: list[float], column: str, claim: int, what: str)
     parts = [(wi, s, g, n) for wi, (_, s, g), n in zip(w, est, ns, strict=True)]
     per_episode, fixed = _variances(parts)
     n = min(ns)
+    p = normal_p(slope, se)
+    grows = any(g for _, _, g in est)
     return Comparison(
-        what, column, claim, slope, se, normal_p(slope, se), "normal", per_episode, fixed, n
+        what, column, claim, slope, se, p, "normal", per_episode, fixed, n, None, grows
     )
 
 
@@ -961,25 +966,26 @@ class Finding:
             return ""
         needs = [(c.power_episodes(), c) for c in self.comparisons if c.verdict == UNDECIDED]
         reachable = [(k, c) for k, c in needs if k is not None]
-        recorded = sum(1 for k, c in needs if k is None and c.per_episode_var == 0)
-        noisy = sum(1 for k, c in needs if k is None and c.per_episode_var > 0)
+        recorded = sum(1 for k, c in needs if k is None and not c.rollouts)
+        noisy = sum(1 for k, c in needs if k is None and c.rollouts)
         parts = []
         if reachable:
             k, c = max(reachable, key=lambda t: t[0])
             parts.append(
-                f"{k:,} episodes per row give {100 * POWER:.0f}% power to each of the "
-                f"{len(reachable)} undecided comparisons that more rollouts can decide "
+                f"{k:,} episodes per row give {100 * POWER:.0f}% power to each of "
+                f"{_comparisons(len(reachable))} that more rollouts can decide "
                 f"(the largest need: {c.label}, {c.column}, difference {c.diff:+.3g})"
             )
         if recorded:
             parts.append(
-                f"{recorded} undecided comparisons are measured on the recorded episodes, "
-                "which more rollouts do not change"
+                f"{_comparisons(recorded)} measured on the recorded episodes alone, which more "
+                "rollouts do not change"
             )
         if noisy:
             parts.append(
-                f"for {noisy} the recorded episodes' own noise alone exceeds what the effect "
-                "seen allows, so no number of rollouts decides them"
+                f"no number of rollouts gives {_comparisons(noisy)} that power (at the effect "
+                "and spread seen, the recorded episodes' own noise alone is too large, or the "
+                "rollouts show no spread to scale)"
             )
         if not parts:  # nothing measurable: no estimate of the effect or of its error
             return (
@@ -989,6 +995,10 @@ class Finding:
             "Episodes for 80% power (two-sample normal approximation, two-sided 5%, at the "
             "effect seen): " + "; ".join(parts) + "."
         )
+
+
+def _comparisons(k: int) -> str:
+    return "1 undecided comparison" if k == 1 else f"{k} undecided comparisons"
 
 
 def fmt_p(p: float) -> str:

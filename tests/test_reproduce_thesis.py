@@ -182,7 +182,7 @@ def test_an_insignificant_difference_is_not_distinguishable_with_the_episodes_fo
     # 7.8^2 / 38 does not: n = ceil(27.78 / ((3.33 / 2.8016)^2 - 1.601)) = ceil(27.78 / -0.188)
     # is out of reach, so the power text says no number of rollouts decides it
     assert a2c_vs_human.power_episodes() is None
-    assert "no number of rollouts decides" in f.power_text()
+    assert "no number of rollouts gives 1 undecided comparison that power" in f.power_text()
     # a quiet data set and a smaller gap, still undecided: now more rollouts can decide it
     table["human"]["episode_score_std"] = 1.0
     table["a2c"]["episode_score"] = 7.0
@@ -191,7 +191,17 @@ def test_an_insignificant_difference_is_not_distinguishable_with_the_episodes_fo
     d, fixed = 7.0 - 4.67, 1.0 / 38  # n = ceil(27.78 / (0.6917 - 0.0263)) = 42
     want = math.ceil(25.0 * 10 / 9 / ((d / (1.959964 + 0.841621)) ** 2 - fixed))
     assert f.comparisons[0].power_episodes() == want == 42
-    assert f"{want:,} episodes per row give 80% power" in f.power_text()
+    assert f"{want:,} episodes per row give 80% power to each of 1 undecided" in f.power_text()
+
+
+def test_a_likelihood_left_undecided_is_not_a_matter_of_rollouts():
+    table = thesis_like()
+    for r in hybrids(table):  # as likely as the mixed-reward runs' -2.0
+        r["policy_likelihood"], r["ci"]["policy_likelihood"] = -2.0, (-2.1, -1.9)
+    f = rt.findings(table, (0.1, 1.0))[2]
+    assert f.verdict == "not distinguishable"
+    # 11 hybrids x the 2 mixed-reward runs, and the slope, now 0
+    assert "23 undecided comparisons measured on the recorded episodes alone" in f.power_text()
 
 
 def test_finding_4_all_hybrids_below_the_data_never_holds():
@@ -347,6 +357,60 @@ def test_the_deviation_table_follows_the_presets():
     lines = rt.settings_table(list(rows.values()))
     assert any(line.startswith("| A2C envs | 4 (B.3) | 16 | deviation |") for line in lines)
     assert "A2C envs" not in lines[-1]  # not listed as the thesis's any more
+
+
+def test_the_report_from_an_evaluate_table_judges_every_row(tmp_path):
+    """write_report on a real table.csv (written by analysis.table) and the sample recording."""
+    import argparse
+
+    from analysis.table import Row, write_table
+
+    def as_row(number, r):
+        half = {k: (lo, hi) for k, (lo, hi) in r["ci"].items()}
+        half["episode_score"] = (r["episode_score"] - 1.0, r["episode_score"] + 1.0)
+        half["length_mean"] = (r["length_mean"] - 20.0, r["length_mean"] + 20.0)
+        return Row(
+            row=number,
+            name=r["name"],
+            source="scripted:x",
+            lam=r["lam"],
+            policy_likelihood=r["policy_likelihood"],
+            reward_score=1.0,
+            episode_score=r["episode_score"],
+            length_score=1.0,
+            discriminator_reward=r["discriminator_reward"],
+            action_pair_kl=r["action_pair_kl"],
+            action_kl=0.1,
+            episode_score_std=r["episode_score_std"],
+            raw_reward_score=1.0,
+            raw_score_mean=100.0,
+            raw_score_std=10.0,
+            length_mean=r["length_mean"],
+            length_std=r["length_std"],
+            episodes=r["episodes"],
+            score_p=None if number is None else 0.5,
+            length_p=None if number is None else 0.5,
+            intervals=half,
+        )
+
+    table = thesis_like()
+    rows = [as_row(None if name == "human" else i, r) for i, (name, r) in enumerate(table.items())]
+    write_table(rows, tmp_path / "results", bootstrap=1000)
+    args = argparse.Namespace(scale="mid", source=None, player=None)
+    p = rt.Pipeline(tmp_path, rt.SCALES["mid"], args)
+    p.state = {"_scale": {"overridden": ["episodes"]}}
+    report = rt.write_report(p, ROOT / "recordings" / "sample", tmp_path / "results").read_text()
+    assert "**The data is SYNTHETIC, not people**" in report
+    assert (
+        "| episodes per evaluated row | not stated | 10 | not stated | set on the command" in report
+    )
+    assert report.count("\n- **") == 7
+    # the table's permutation p (0.5) makes A2C against the data undecided, so finding 1 is too
+    assert "- **1. A2C plays at a superhuman level" in report
+    assert "level (5.5.1, Table 5.1): not distinguishable at n = 10.**" in report
+    appendix = report.split("## Appendix")[1]
+    for lam in ("0.00", "0.20", "1.00", "2.00"):
+        assert f"| {lam} |" in appendix.split("### Finding 6")[1]
 
 
 def test_interval_and_held_out_accuracy_on_worked_values():
