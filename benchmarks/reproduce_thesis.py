@@ -715,34 +715,8 @@ def interval(row: dict, key: str) -> tuple[float, float]:
     return mean - half, mean + half
 
 
-def ranks(x) -> np.ndarray:
-    """Ranks from 0, ties sharing their mean rank."""
-    x = np.asarray(x, dtype=np.float64)
-    order = np.argsort(x, kind="stable")
-    r = np.empty(len(x))
-    r[order] = np.arange(len(x))
-    for v in np.unique(x):
-        tied = x == v
-        r[tied] = r[tied].mean()
-    return r
-
-
-def spearman(x, y) -> float:
-    """Spearman's rank correlation (0 when either side is constant)."""
-    rx, ry = ranks(x), ranks(y)
-    if np.std(rx) == 0 or np.std(ry) == 0:
-        return 0.0
-    return float(np.corrcoef(rx, ry)[0, 1])
-
-
 def fmt_ci(ci: tuple[float, float]) -> str:
     return f"[{ci[0]:.1f}, {ci[1]:.1f}]"
-
-
-def ci_of(row: dict, column: str, digits: int = 3) -> str:
-    """`` [low, high]``: the table's 95% bootstrap interval of ``column``, if it has one."""
-    ci = row.get("ci", {}).get(column)
-    return f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else ""
 
 
 # -- the verdicts -------------------------------------------------------------------------------

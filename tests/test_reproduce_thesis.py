@@ -428,9 +428,6 @@ def test_interval_and_held_out_accuracy_on_worked_values():
     ]
     assert rt.held_out_accuracy(metrics, upto=10, since=0) == pytest.approx((0.75 + 0.8) / 2)
     assert rt.held_out_accuracy(metrics, upto=10, since=10) is None
-    assert rt.spearman([0, 1, 2], [1.3, 1.3, 1.4]) == pytest.approx(math.sqrt(3) / 2)
-    assert rt.spearman([0, 1, 2], [5, 5, 5]) == 0.0
-    assert rt.spearman([0, 1, 2, 3], [4, 3, 2, 1]) == pytest.approx(-1.0)
 
 
 @pytest.mark.slow
