@@ -170,10 +170,11 @@ def _resume_flags(algorithm: str, argv: list[str]) -> list[str]:
     the run length, which --resume may extend."""
     import dataclasses
 
+    from models.cli import LENGTH
     from models.configs import CONFIGS
 
     fields = {f.name for f in dataclasses.fields(CONFIGS[algorithm])}
-    fields -= {"steps", "iterations"}
+    fields -= {LENGTH[algorithm]}
     parser = _train_parser(algorithm)
     kept, dropping = [], False
     for token in argv:

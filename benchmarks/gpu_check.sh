@@ -94,7 +94,7 @@ stage() {  # stage NAME ARGS...: run `invaders ARGS` (device or CPU), note its w
   local name="$1"; shift
   local t0=$SECONDS
   echo "[$name] invaders $*" | tee -a "$LOG"
-  if ! "$PY" -m collector.cli "$@" >>"$LOG" 2>&1; then
+  if ! "$PY" -m invaders "$@" >>"$LOG" 2>&1; then
     echo "| $name | \`invaders $*\` | FAILED |" >>"$MD"
     echo "gpu_check.sh: stage $name failed; its output is in $LOG" >&2
     tail -n 20 "$LOG" >&2

@@ -133,7 +133,7 @@ def test_export_minari_on_a_full_disk(disk, recording_path):
 @pytest.mark.slow  # fixtures and a training run: a minute on a 2-core machine
 def test_train_on_a_full_disk_leaves_no_run_folder(disk):
     r = run_cli(
-        "train", "bc", "--data", SAMPLE, "--out", str(disk / "run"), "--steps", "2",
+        "train", "bc", "--data", SAMPLE, "--out", str(disk / "run"), "--updates", "2",
         "--val-every", "1", "--device", "cpu", timeout=600,
     )  # fmt: skip
     assert "checkpoint.pt: No space left on device" in assert_refused(r, disk, [])

@@ -4,7 +4,7 @@ NOOP frames drawn from its seed, and replay still reproduces every frame."""
 
 import numpy as np
 
-from collector.cli import main
+from invaders.cli import main
 from collector.env import EnvConfig, FrameStepper, make_agent_env, noop_start_frames
 from collector.recording import Recording
 

@@ -21,7 +21,7 @@ from .conftest import marked_env, processes_left
 
 SAMPLE = str(Path("recordings/sample").resolve())
 # Tiny BC runs: a checkpoint every 2 updates, so a run can be stopped early and resumed.
-TINY = ["--data", SAMPLE, "--steps", "40", "--batch-size", "8", "--val-every", "1000"]
+TINY = ["--data", SAMPLE, "--updates", "40", "--batch-size", "8", "--val-every", "1000"]
 TINY += ["--val-max-steps", "32", "--save-every", "2"]
 
 
@@ -61,7 +61,10 @@ def test_a_bad_grid_is_one_sentence_before_anything_starts(tmp_path, capsys, arg
 @pytest.mark.parametrize(
     ("grid", "message"),
     [
-        (["steps=40,-5"], "--grid point steps=-5 is refused: --steps must be at least 1, not -5"),
+        (
+            ["updates=40,-5"],
+            "--grid point updates=-5 is refused: --updates must be at least 1, not -5",
+        ),
         (["batch-size=0"], "--grid point batch_size=0 is refused: --batch-size must be at least 1"),
         (["learning-rate=nan"], "is refused: --learning-rate must be a finite number, not nan"),
     ],
@@ -140,8 +143,8 @@ def test_a_bc_sweep_needs_data(tmp_path, capsys):
 
 
 def test_resume_keeps_the_run_length_and_drops_the_hyperparameters():
-    argv = ["--data", "a.h5", "b.h5", "--steps", "9", "--seed=3", "--batch-size", "8"]
-    assert _resume_flags("bc", argv) == ["--data", "a.h5", "b.h5", "--steps", "9"]
+    argv = ["--data", "a.h5", "b.h5", "--updates", "9", "--seed=3", "--batch-size", "8"]
+    assert _resume_flags("bc", argv) == ["--data", "a.h5", "b.h5", "--updates", "9"]
 
 
 def _wait_for(condition, what: str, timeout: float = 180) -> None:
@@ -183,7 +186,7 @@ def test_ctrl_c_stops_the_runs_and_the_same_command_resumes_them(tmp_path):
     assert "2 of 2 runs done" in done.stdout
     for seed in (0, 1):
         log = (out / "logs" / f"seed={seed}.log").read_text()
-        assert f"train bc --out {out}/runs/seed={seed} --resume --data {SAMPLE} --steps 40" in log
+        assert f"train bc --out {out}/runs/seed={seed} --resume --data {SAMPLE} --updates 40" in log
         with open(out / "runs" / f"seed={seed}" / "metrics.csv") as fh:
             steps = [int(r["steps"]) for r in csv.DictReader(fh)]
         assert steps == list(range(1, 41))  # continued, not restarted
