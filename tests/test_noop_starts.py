@@ -4,9 +4,9 @@ NOOP frames drawn from its seed, and replay still reproduces every frame."""
 
 import numpy as np
 
-from invaders.cli import main
 from collector.env import EnvConfig, FrameStepper, make_agent_env, noop_start_frames
 from collector.recording import Recording
+from invaders.cli import main
 
 # Short episodes keep the test quick; the scripted player is deterministic with epsilon 0.
 SHORT = ["--episodes", "3", "--epsilon", "0", "--seed", "0", "--max-frames", "400"]
