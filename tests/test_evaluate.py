@@ -174,7 +174,7 @@ def test_hybrid_temperature_names_its_rows_and_is_kept_for_resume(tmp_path, chec
     r = run_cli("evaluate", "--out", str(out), "--resume", "--hybrid-temperature", "3")
     assert r.returncode == 2 and "drop --hybrid-temperature" in r.stderr
     r = run_cli(*args, "--hybrid-temperature", "0", "--out", str(tmp_path / "u"))
-    assert r.returncode == 2 and "--hybrid-temperature must be a positive number" in r.stderr
+    assert r.returncode == 2 and "--hybrid-temperature must be above 0, not 0" in r.stderr
 
 
 def test_existing_recordings_can_be_a_row(tmp_path, short_config):
