@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from analysis import statistics as st
+from analysis.c2st import C2STConfig, classifier_two_sample_test, players_of
 from analysis.cluster import LocalRollouts, RolloutJob, check_lambda_batch
 from analysis.judgements import JudgementReport, read_judgements
 from analysis.plan import (
@@ -97,14 +98,25 @@ def summaries(paths: list[Path], *, rollout: bool = False) -> list[st.EpisodeSum
 def rollout_disc_rewards(folder: Path, disc_fn) -> list[np.ndarray]:
     """eq. 4.4's per-step ``r(s, a)`` of each episode of the rollout in ``folder``, in the
     order of :func:`summaries` with ``rollout=True``."""
+    return rollout_measures(folder, disc_fn, None)[0]
+
+
+def rollout_measures(folder: Path, disc_fn, c2st) -> tuple[list[np.ndarray] | None, object]:
+    """What a row needs of its rollout's agent steps, read once: eq. 4.4's per-step
+    ``r(s, a)`` of each episode (``disc_fn``; in the order of :func:`summaries` with
+    ``rollout=True``) and ``c2st(episodes)`` (each None where not asked for)."""
     # Read once here: its agent view is built in a temporary folder, not in the shared cache,
     # which every row of a 51-lambda sweep would grow by tens of megabytes.
     with tempfile.TemporaryDirectory(prefix="invaders-rollout-steps-") as tmp:
         steps = RecordingDataset(folder, val_fraction=0.0, cache_dir=Path(tmp)).all
-        rewards = per_episode(steps, disc_fn)
-        order = rollout_episode_order([e.seed for e in steps.episodes], str(folder))
+        rewards = None
+        if disc_fn is not None:
+            order = rollout_episode_order([e.seed for e in steps.episodes], str(folder))
+            by_file = per_episode(steps, disc_fn)
+            rewards = [by_file[i] for i in order]
+        judged = c2st(steps.episodes) if c2st is not None else None
         del steps  # its memory maps, before their files go
-    return [rewards[i] for i in order]
+    return rewards, judged
 
 
 @torch.inference_mode()
@@ -412,6 +424,7 @@ class RowRunner:
         rewards = per_episode(dataset.all, inputs.disc_fn) if inputs.disc_fn else None
         files = [Path(f["path"]) for f in dataset.files]
         row = self._row(Path(path).stem, None, summaries(files), None, rewards, _sources(dataset))
+        self._attach_c2st(row, self._c2st(row.name, players_of(dataset))(dataset.all.episodes))
         self._report(row, "recorded")
         return row
 
@@ -446,14 +459,55 @@ class RowRunner:
             how = "read back"
         if loglik is None:
             loglik = per_episode(inputs.human_data.all, policy.log_likelihood)
-        rewards = None
-        if inputs.disc_fn is not None:
-            rewards = rollout_disc_rewards(folder, inputs.disc_fn)
+        c2st = self._c2st(name) if self.plan.c2st else None
+        rewards, judged = rollout_measures(folder, inputs.disc_fn, c2st)
         cand = summaries(paths, rollout=True)
         row = self._row(name, lam, cand, loglik, rewards, f"agent:{safe_name(name)}")
         row.in_sample = in_sample
+        self._attach_c2st(row, judged)
         self._report(row, how)
         return row
+
+    def _c2st(self, name: str, groups: list | None = None):
+        """The classifier two-sample test of a row's episodes against the human data
+        (:mod:`analysis.c2st`). Human clips are grouped by player where there are at least
+        as many players as folds (5), else by episode; the row's by ``groups`` (its players,
+        for recordings) or by episode; with fewer groups, fewer folds (at least 2). One that
+        cannot be run (too few clips, a player on both sides) leaves the row's c2st empty and
+        says why on stderr."""
+        human = self.inputs.human_data
+        players = players_of(human)
+        folds = C2STConfig.folds
+        human_groups = players if len(set(players)) >= folds else None
+
+        def test(episodes):
+            if not self.plan.c2st:
+                return None
+            n_human = len(set(players)) if human_groups else len(players)
+            n_row = len(set(groups)) if groups else len(episodes)
+            try:
+                return classifier_two_sample_test(
+                    human.all.episodes,
+                    episodes,
+                    groups_a=human_groups,
+                    groups_b=groups,
+                    names=("the human data", name),
+                    config=C2STConfig(
+                        seed=self.plan.seed, folds=max(2, min(folds, n_human, n_row))
+                    ),
+                )
+            except InvadersError as exc:
+                print(f"row {name}: no c2st ({exc})", file=sys.stderr, flush=True)
+                return None
+
+        return test
+
+    @staticmethod
+    def _attach_c2st(row: Row, result) -> None:
+        if result is not None:
+            row.c2st_accuracy, row.c2st_p = result.accuracy, result.p
+            row.intervals["c2st_accuracy"] = (result.accuracy_low, result.accuracy_high)
+            row.c2st_seconds = result.seconds
 
     def _row(self, name, lam, cand, loglik, rewards, source: str, reference=False) -> Row:
         human = self.inputs.human

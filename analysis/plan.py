@@ -131,6 +131,12 @@ class EvaluationPlan(Config):
         "length) than the human data; table.md says which were",
         action="store_true",
     )
+    c2st: bool = option(
+        True,
+        "NOT from the thesis: a classifier two-sample test per row (analysis.c2st): can a "
+        "classifier tell the row's clips from the human data's? c2st_accuracy 0.5: it cannot",
+        absent=False,
+    )
     hybrid_temperature: float = option(
         1.0,
         "NOT from the thesis: the hybrid rows' r = -ln(1 - sigmoid(logit / T)) (1 is the "

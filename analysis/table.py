@@ -28,12 +28,16 @@ COLUMNS = [
     "length_std",
     "episodes",
     "in_sample",
+    "c2st_accuracy",
+    "c2st_p",
     "score_p",
     "length_p",
     "action_pair_p",
     "judged_human",
     "judgements",
 ]
+#: columns with an interval of their own (not the bootstrap's): Wilson, cluster bootstrap
+OWN_INTERVALS = ("judged_human", "c2st_accuracy")
 TITLES = {
     "policy_likelihood": "Policy likelihood (eq. 4.5)",
     "discriminator_reward": "Discriminator reward (eq. 4.4)",
@@ -69,6 +73,11 @@ class Row:
     #: whether a component of the row (its policy, a hybrid's discriminator) was trained on
     #: an episode of the human data it is compared with (None: unknown or not a trained row)
     in_sample: bool | None = None
+    #: the classifier two-sample test against the human data (NOT from the thesis): held-out
+    #: accuracy (0.5: indistinguishable), its 95% interval in ``intervals``, permutation p
+    c2st_accuracy: float | None = None
+    c2st_p: float | None = None
+    c2st_seconds: float | None = None  # its cost, for the report (not a column)
     score_p: float | None = None  # permutation tests against the human data
     length_p: float | None = None
     action_pair_p: float | None = None
@@ -92,7 +101,7 @@ def csv_header() -> list[str]:
     out = []
     for c in COLUMNS:
         out.append(c)
-        if c in INTERVAL_KEYS or c == "judged_human":
+        if c in INTERVAL_KEYS or c in OWN_INTERVALS:
             out += [f"{c}_low", f"{c}_high"]
     return out
 
@@ -102,7 +111,7 @@ def _csv_cells(row: Row) -> list[str]:
     out = []
     for c in COLUMNS:
         out.append(_number(d[c]))
-        if c in INTERVAL_KEYS or c == "judged_human":
+        if c in INTERVAL_KEYS or c in OWN_INTERVALS:
             low, high = row.intervals.get(c, (None, None))
             out += [_number(low), _number(high)]
     return out
@@ -143,6 +152,17 @@ def table_note(bootstrap: int) -> str:
         "data, the policy likelihood above all, are not evidence of generalisation; compare "
         "rows on players no component saw (`--holdout-players`). Empty: not a trained row, or "
         "a checkpoint file without its run folder."
+    )
+    lines.append(
+        "`c2st_accuracy` (NOT from the thesis): a classifier two-sample test (Lopez-Paz & "
+        "Oquab 2017, `analysis.c2st`): a logistic regression on features of 32-step clips "
+        "(actions, action pairs, the ship's track, the screen) learns to tell the row's clips "
+        "from the human data's, with folds grouped by player (human data of at least 5 "
+        "players; else by episode) and by episode (a row), so no episode is in both training "
+        "and test; its held-out accuracy with a 95% cluster bootstrap interval over those "
+        "groups, and `c2st_p`, a permutation test refitted on relabelled groups. 0.5: the "
+        "classifier cannot tell them apart. It sees clips, not whole games: a row can pass it "
+        "and still differ in score or length."
     )
     lines.append(
         "`judged_human`: the share of a source's clips that people judged human in "

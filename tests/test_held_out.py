@@ -51,3 +51,23 @@ def test_in_sample_rows_are_marked_and_held_out_players_are_not(tmp_path, two_pl
     both = run_cli("evaluate", "--data", str(d), "--holdout-players", "move_to_shield", "--player",
                    "shield_shoot", *common, "--out", str(tmp_path / "both"))  # fmt: skip
     assert both.returncode == 2 and "give it or --player, not both" in both.stderr
+
+
+def test_the_table_has_a_c2st_column_that_tells_random_play_from_a_scripted_player(tmp_path):
+    """End to end: the c2st column of a uniform random row against the shipped sample (a
+    scripted shield_shoot player) is far above chance, with its interval; --no-c2st drops it."""
+    out = tmp_path / "e"
+    flags = ["--data", "recordings/sample", "--agent", "uniform", "--episodes", "4",
+             "--envs", "2", "--bootstrap", "0", "--device", "cpu"]  # fmt: skip
+    r = run_cli("evaluate", *flags, "--out", str(out), timeout=900)
+    assert r.returncode == 0, r.stderr
+    row = _table(out)["uniform"]
+    assert float(row["c2st_accuracy"]) >= 0.9, row
+    low, high = float(row["c2st_accuracy_low"]), float(row["c2st_accuracy_high"])
+    assert low <= float(row["c2st_accuracy"]) <= high
+    # 2 human and 4 row episodes: 15 relabellings of the groups, so p cannot go below 1/15
+    assert 0 < float(row["c2st_p"]) < 0.1
+    assert "c2st_accuracy" in (out / "table.md").read_text()
+    off = run_cli("evaluate", *flags, "--no-c2st", "--out", str(tmp_path / "off"), timeout=900)
+    assert off.returncode == 0, off.stderr
+    assert _table(tmp_path / "off")["uniform"]["c2st_accuracy"] == ""
