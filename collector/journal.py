@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collector.env import RAM_SIZE, SCREEN_SHAPE, EnvConfig
+from collector.env_config import RAM_SIZE, SCREEN_SHAPE, EnvConfig
 from collector.errors import InvadersError
 from collector.reader import bad_actions, bad_times
 from collector.schema import (

@@ -19,13 +19,12 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from collector.env import (
+from collector.env_config import (
     ACTION_NAMES,
     RAM_SIZE,
     SCREEN_SHAPE,
     EnvConfig,
     check_recordable,
-    make_agent_env,
     rom_md5,
     shaped_rewards,
 )
@@ -411,6 +410,8 @@ class Episode:
                 else f"{self.recording.path} episode {self.name} is frames-only without frames"
             )
         self.recording.check_rom()
+        from collector.env import make_agent_env  # the emulator, only to re-simulate
+
         env = make_agent_env(cfg)
         try:
             obs, _ = env.reset(seed=self.seed)

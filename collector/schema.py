@@ -10,11 +10,9 @@ import hashlib
 import re
 from importlib import metadata
 
-import ale_py
-import gymnasium
 import numpy as np
 
-from collector.env import RAM_SIZE, EnvConfig, rom_md5
+from collector.env_config import RAM_SIZE, EnvConfig, rom_md5
 from collector.errors import InvadersError
 
 FORMAT_NAME = "invaders-lab recording"
@@ -91,8 +89,8 @@ def make_header(config: EnvConfig, source: str, player: str) -> dict[str, object
         "schema_version": SCHEMA_VERSION,
         "schema_minor": SCHEMA_MINOR,
         "env_config": config.to_json(),
-        "ale_py_version": ale_py.__version__,
-        "gymnasium_version": gymnasium.__version__,
+        "ale_py_version": metadata.version("ale-py"),
+        "gymnasium_version": metadata.version("gymnasium"),
         "rom_md5": rom_md5(config.game),
         "player": player.strip(),
         "created": now.isoformat(),

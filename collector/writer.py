@@ -29,7 +29,13 @@ from typing import NamedTuple
 import h5py
 import numpy as np
 
-from collector.env import ACTION_NAMES, SCREEN_SHAPE, EnvConfig, check_recordable, screen_hash
+from collector.env_config import (
+    ACTION_NAMES,
+    SCREEN_SHAPE,
+    EnvConfig,
+    check_recordable,
+    screen_hash,
+)
 from collector.errors import InvadersError
 from collector.journal import (
     BEGIN,

@@ -76,6 +76,18 @@ def test_no_command_help_imports_a_heavy_library(command):
     assert line and line[-1].startswith("HEAVY [] CODE 0"), r.stdout[-500:] + r.stderr
 
 
+def test_reading_the_recording_format_does_not_import_the_emulator():
+    code = (
+        "import sys\n"
+        "from collector.recording import Recording\n"
+        f"with Recording({SAMPLE_FILE!r}) as rec:\n"
+        "    rec.episodes[0].shaped_score, rec.episodes[1].actions.sum()\n"
+        "print(sorted(m for m in ('ale_py', 'gymnasium', 'torch', 'pygame') if m in sys.modules))"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
+
+
 def test_a_usage_error_is_one_sentence_that_points_to_help():
     r = run_cli("train", "a2c")  # --out missing
     lines = r.stderr.strip().splitlines()
