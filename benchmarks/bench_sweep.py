@@ -23,6 +23,7 @@ few minutes; every row plays the same number of agent steps (L x E x F / 4).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import tempfile
 import time
@@ -32,12 +33,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from analysis.cluster import LocalRollouts, PolicySpec, RolloutJob
+from analysis.cluster import LocalRollouts, RolloutJob
 from analysis.evaluate import disc_reward_fn, rollout_disc_rewards
+from analysis.rollout import RolloutOptions
 from collector.env import EnvConfig
 from collector.recording import Recording
+from models.common import save_networks
 from models.networks import ActorCritic, Discriminator
-from models.policy import HybridPolicy, NetworkPolicy
+from models.policy import AgentSpec, CheckpointRef, HybridSpec
 
 
 def main() -> None:
@@ -50,28 +53,36 @@ def main() -> None:
     torch.manual_seed(0)
     torch.set_num_threads(1)
     config = EnvConfig(max_episode_frames=args.frames)
-    a2c = NetworkPolicy(ActorCritic(), "a2c", env_config=config)
     disc = Discriminator().eval()
     lams = [float(x) for x in np.linspace(0, 2, args.lambdas)]
 
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["XDG_CACHE_HOME"] = str(Path(tmp) / "cache")  # a fresh agent-step cache
+        # untrained networks, as checkpoints: rollout jobs name their policy by its files
+        save_networks(Path(tmp) / "a2c.pt", "a2c", {"policy": ActorCritic()}, config)
+        save_networks(Path(tmp) / "disc.pt", "discriminator", {"discriminator": disc}, config)
+        a2c_ref, disc_ref = (
+            CheckpointRef.of(Path(tmp) / "a2c.pt"),
+            CheckpointRef.of(Path(tmp) / "disc.pt"),
+        )
+        a2c = AgentSpec(a2c_ref)
 
-        def play(tag: str, policies: list, lambda_batch: int) -> tuple[Cost, list[Path]]:
+        def play(tag: str, specs: list, lambda_batch: int) -> tuple[Cost, list[Path]]:
             runner = LocalRollouts(lambda_batch=lambda_batch)
             jobs = []
-            for i, policy in enumerate(policies):
-                options = dict(episodes=args.episodes, num_envs=args.envs, seed=0)
-                options.update(config=config, name=f"row{i}", progress=False)
-                spec = PolicySpec("agent")  # only a cluster worker reads it
-                job = RolloutJob(policy, spec, Path(tmp) / tag / str(i), options)
+            for i, spec in enumerate(specs):
+                options = RolloutOptions(
+                    episodes=args.episodes, num_envs=args.envs, seed=0, config=config
+                )
+                options = dataclasses.replace(options, name=f"row{i}", progress=False)
+                job = RolloutJob(spec, Path(tmp) / tag / str(i), options)
                 jobs.append(runner.submit(job))
             cost = Cost.start()
             for job in jobs:
                 runner.result(job)
             return cost.stop(), [job.out for job in jobs]
 
-        hybrids = [HybridPolicy(a2c, disc, lam) for lam in lams]
+        hybrids = [HybridSpec(a2c_ref, disc_ref, lam) for lam in lams]
         play("warm-up", [a2c, hybrids[0]], 1)  # first calls (torch, the ROM), not timed
         a2c_runs = [play(f"a2c{i}", [a2c], 1)[0] for i in range(3)]
         a = sorted(a2c_runs, key=lambda c: c.cpu)[1]  # the median of 3
