@@ -24,6 +24,44 @@ DIM = (140, 140, 150)
 ACCENT = (120, 220, 120)
 WARN = (255, 170, 40)
 RECORD_RED = (230, 40, 40)
+#: The RGB of each colour name a session's panel uses (``collector.play``'s names).
+COLOURS = {"text": TEXT, "dim": DIM, "accent": ACCENT, "warn": WARN, "rec": (230, 80, 80)}
+
+#: pygame's keys by the ``KeyboardEvent.code`` that names them in a session (``collector.play``).
+KEY_CODES = {
+    pygame.K_LEFT: "ArrowLeft",
+    pygame.K_RIGHT: "ArrowRight",
+    pygame.K_UP: "ArrowUp",
+    pygame.K_DOWN: "ArrowDown",
+    pygame.K_SPACE: "Space",
+    pygame.K_RETURN: "Enter",
+    pygame.K_KP_ENTER: "NumpadEnter",
+    pygame.K_ESCAPE: "Escape",
+    pygame.K_BACKSPACE: "Backspace",
+    **{getattr(pygame, f"K_{c}"): f"Key{c.upper()}" for c in "abcdefghijklmnopqrstuvwxyz"},
+    **{getattr(pygame, f"K_{d}"): f"Digit{d}" for d in "0123456789"},
+    **{getattr(pygame, f"K_KP{d}"): f"Numpad{d}" for d in "0123456789"},
+}
+
+
+def key_code(key: int) -> str:
+    """The ``KeyboardEvent.code`` name of a pygame key (``""`` for one a session ignores)."""
+    return KEY_CODES.get(key, "")
+
+
+def key_input(event: pygame.event.Event):
+    """A KEYDOWN or KEYUP as a session's :class:`collector.play.KeyInput` (else None)."""
+    from collector.play import KeyInput
+
+    if event.type not in (pygame.KEYDOWN, pygame.KEYUP):
+        return None
+    char = getattr(event, "unicode", "") if event.type == pygame.KEYDOWN else ""
+    return KeyInput(key_code(event.key), event.type == pygame.KEYDOWN, char)
+
+
+def panel_colours(lines: list[tuple[str, int, str]]) -> list[tuple[str, int, tuple[int, int, int]]]:
+    """A session's panel lines with their colour names as RGB."""
+    return [(text, size, COLOURS[colour]) for text, size, colour in lines]
 
 
 #: SDL drivers that draw nowhere: a person would face an invisible game.
@@ -135,16 +173,27 @@ class GameWindow:
         colour = RECORD_RED if on else (90, 30, 30)
         pygame.draw.circle(self.surface, colour, (x, 26), 9)
 
-    def overlay(self, title: str, lines: list[str], title_colour=ACCENT) -> None:
-        """A dimmed box over the game area with a title and lines of text."""
+    def overlay(self, title: str, lines: list[str], title_colour=ACCENT, warn=False) -> None:
+        """A dimmed box over the game area with a title and lines of text (``warn``: the title
+        in the warning colour). Text too wide for the game area is set in a smaller font."""
         w, h = self.game_size
         shade = pygame.Surface((w, h), pygame.SRCALPHA)
         shade.fill((0, 0, 0, 185))
         self._game_area.blit(shade, (0, 0))
         y = h // 2 - (60 + 30 * len(lines)) // 2
-        y = self.text(title, (w // 2, y), 56, title_colour, centre=True) + 12
+        colour = WARN if warn else title_colour
+        y = self.text(title, (w // 2, y), self._fitting(title, (56, 36, 28)), colour, centre=True)
+        y += 12
+        sizes = (28, 22) if self.scale >= 3 else (22,)
         for line in lines:
-            y = self.text(line, (w // 2, y), 28 if self.scale >= 3 else 22, TEXT, centre=True)
+            y = self.text(line, (w // 2, y), self._fitting(line, sizes), TEXT, centre=True)
+
+    def _fitting(self, text: str, sizes: tuple[int, ...]) -> int:
+        """The first of ``sizes`` in which ``text`` fits the game area's width with a margin."""
+        for size in sizes:
+            if self._fonts[size].size(text)[0] <= self.game_size[0] - 12:
+                return size
+        return sizes[-1]
 
     def flip(self) -> None:
         pygame.display.flip()

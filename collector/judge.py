@@ -23,20 +23,33 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import threading
 import time
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from collector.display import ACCENT, DIM, TEXT, WARN, GameWindow, pygame
 from collector.errors import InvadersError
-from collector.play import FPS, NameEntry, check_player_name
+from collector.play import (
+    ACCENT,
+    DIM,
+    ENTER_KEYS,
+    FPS,
+    TEXT,
+    WARN,
+    KeyInput,
+    NameEntry,
+    Overlay,
+    PanelLine,
+    check_player_name,
+)
 from collector.recorder import Pacer
 from collector.recording import Recording, find_recordings
 from collector.replay import EpisodeFrames
+from collector.text import plural
 
 FORMAT = "invaders-judgements"
 FORMAT_VERSION = 1
@@ -48,13 +61,14 @@ SEEK_FRAMES_PER_TICK = 200
 #: The ready screen's shortest wait before a clip starts, the same for every clip, so that how
 #: long a clip takes to prepare (re-simulated or read) is not a clue to its source.
 READY_MIN_S = 1.5
+#: by ``KeyboardEvent.code`` (the window maps pygame's keys to these)
 CONFIDENCE_KEYS = {
-    pygame.K_1: 1,
-    pygame.K_2: 2,
-    pygame.K_3: 3,
-    pygame.K_KP1: 1,
-    pygame.K_KP2: 2,
-    pygame.K_KP3: 3,
+    "Digit1": 1,
+    "Digit2": 2,
+    "Digit3": 3,
+    "Numpad1": 1,
+    "Numpad2": 2,
+    "Numpad3": 3,
 }
 KEYS_HELP = [
     "H: human   A: agent",
@@ -268,10 +282,12 @@ def read_answers(path: str | os.PathLike) -> AnswersFile:
 
 
 class AnswerLog:
-    """Appends records to an answers file, each as one write followed by fsync."""
+    """Appends records to an answers file, each as one write followed by fsync (one at a time:
+    the judges of a server append from their own threads)."""
 
     def __init__(self, path: Path, study: dict):
         self.path = path
+        self._lock = threading.Lock()
         if path.exists():
             existing = read_answers(path)
             theirs = {k: v for k, v in existing.study.items() if k != "created"}
@@ -298,19 +314,21 @@ class AnswerLog:
 
     def append(self, record: dict) -> None:
         line = (json.dumps(record) + "\n").encode()
-        view = memoryview(line)
-        while view:
-            view = view[os.write(self._fd, view) :]
-        os.fsync(self._fd)
-        self.contents.records.append(record)
+        with self._lock:
+            view = memoryview(line)
+            while view:
+                view = view[os.write(self._fd, view) :]
+            os.fsync(self._fd)
+            self.contents.records.append(record)
 
     def close(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)
-            self._fd = -1
+        with self._lock:
+            if self._fd >= 0:
+                os.close(self._fd)
+                self._fd = -1
 
 
-# -- the window -----------------------------------------------------------------------------------
+# -- the clips' frames ---------------------------------------------------------------------------
 class ClipFrames:
     """The frames of one clip, in order: read from the file, or re-simulated from the episode's
     seed (the fast-forward to ``start`` runs a slice per loop iteration: :meth:`prepare`). A
@@ -353,6 +371,52 @@ class ClipFrames:
         self._recording.close()
 
 
+class JudgingStudy:
+    """A study's clips and its answers file: what every judge of it shares (the one judge of
+    the window, or the judges of ``invaders serve``, each on their own thread).
+
+    Args:
+        human, agent: recording files or folders.
+        out: the answers file (created, or resumed when it holds this study).
+        clips: clips in the study (half human, half agent).
+        clip_seconds: clip length in seconds of game (60 frames each).
+        seed: draws the clips (and, with a judge's id, their order).
+    """
+
+    def __init__(
+        self,
+        *,
+        human: list[str],
+        agent: list[str],
+        out: str | Path,
+        clips: int = 20,
+        clip_seconds: float = 15.0,
+        seed: int = 0,
+    ):
+        if not (clip_seconds > 0 and clip_seconds <= 600):
+            raise InvadersError(f"--clip-seconds must be in (0, 600], not {clip_seconds}")
+        clip_frames = round(clip_seconds * FPS)
+        self.clips = draw_clips(human, agent, clips=clips, clip_frames=clip_frames, seed=seed)
+        self.seed = seed
+        self.log = AnswerLog(Path(out), _study_header(human, agent, clips, clip_frames, seed))
+
+    def order(self, judge: str) -> list[Clip]:
+        """This judge's clips not yet shown to them, in their order."""
+        seen = self.log.contents.shown(judge)
+        return [c for c in judge_order(self.clips, self.seed, judge) if c.key not in seen]
+
+    def unfinished_judge(self) -> str | None:
+        """The judge of the file's last record, if clips are left for them (who stopped)."""
+        records = self.log.contents.records
+        if not records:
+            return None
+        judge = records[-1]["judge"]
+        return judge if self.order(judge) else None
+
+    def close(self) -> None:
+        self.log.close()
+
+
 TickHook = Callable[["JudgeSession"], None]
 
 
@@ -363,38 +427,52 @@ class JudgeSummary:
     answered: int  # answers given in this session
     total_answered: int  # by this judge in the file
     clips: int  # in the study
-    remaining: int
+    remaining: int  # clips this judge has not been shown
+    stopped: int = 0  # clips shown to this judge but never answered (stopped on screen)
 
     def lines(self) -> list[str]:
-        done = "all clips judged" if not self.remaining else f"{self.remaining} clips to go"
-        return [
-            f"{self.answered} answer{'s' if self.answered != 1 else ''} saved this session",
-            f"{self.total_answered} of {self.clips} clips judged ({done})",
-            f"Saved to {self.path}",
+        out = [
+            f"{plural(self.answered, 'answer')} saved this session",
+            f"{self.total_answered} of {self.clips} clips judged",
         ]
+        if self.stopped:
+            out.append(f"{plural(self.stopped, 'clip')} stopped before an answer (not shown again)")
+        out.append(
+            f"{plural(self.remaining, 'clip')} to go: run again to go on"
+            if self.remaining
+            else "No clips left to judge"
+        )
+        return [*out, f"Saved to {self.path}"]
 
 
 class JudgeSession:
     """A judge's session: name screen, then for each clip: ready, play, answer.
 
+    Like :class:`collector.play.GameSession`, it has no window of its own: each loop iteration
+    of a front end is :meth:`step`, drawing (:meth:`frame`, :meth:`overlay`,
+    :meth:`panel_lines`), then :meth:`pace`. :meth:`run` is the pygame window of
+    ``invaders judge``; ``invaders serve`` drives judges in browsers.
+
     Args:
-        human, agent: recording files or folders.
-        out: the answers file (created, or resumed when it holds this study).
-        judge: judge id; ``None`` asks for it in the window.
-        clips: clips in the study (half human, half agent).
-        clip_seconds: clip length in seconds of game (60 frames each).
-        seed: draws the clips (and, with the judge id, their order).
+        human, agent, out, clips, clip_seconds, seed: the study (see :class:`JudgingStudy`);
+            or ``study``, one built already (it is then not closed with the session).
+        judge: judge id; ``None`` asks for it in the window (offering the id of a judge who
+            stopped with clips left, so that they go on with Enter).
         fps: frames per second; ``None`` runs unthrottled (tests).
         on_tick: called at the top of every loop iteration (tests post events from it).
         ready_min_s: the ready screen's shortest wait (default :data:`READY_MIN_S`).
+        suggest: offer the unfinished judge's id on the name screen.
+        claim: called with a judge id before that judge starts; returns a sentence when the id
+            may not judge now (the server: that judge has a session open already).
+        spin: the pacer busy-waits the last millisecond (see :class:`collector.recorder.Pacer`).
     """
 
     def __init__(
         self,
         *,
-        human: list[str],
-        agent: list[str],
-        out: str | Path,
+        human: list[str] | None = None,
+        agent: list[str] | None = None,
+        out: str | Path | None = None,
         judge: str | None = None,
         clips: int = 20,
         clip_seconds: float = 15.0,
@@ -403,18 +481,31 @@ class JudgeSession:
         fps: float | None = FPS,
         on_tick: TickHook | None = None,
         ready_min_s: float | None = None,
+        study: JudgingStudy | None = None,
+        suggest: bool = True,
+        claim: Callable[[str], str | None] | None = None,
+        spin: bool = True,
     ):
         if not 1 <= scale <= 8:
             raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
-        if not (clip_seconds > 0 and clip_seconds <= 600):
-            raise InvadersError(f"--clip-seconds must be in (0, 600], not {clip_seconds}")
-        clip_frames = round(clip_seconds * FPS)
-        self.clips = draw_clips(human, agent, clips=clips, clip_frames=clip_frames, seed=seed)
-        self.seed = seed
-        self.log = AnswerLog(Path(out), _study_header(human, agent, clips, clip_frames, seed))
+        self.owns_study = study is None
+        if study is None:
+            study = JudgingStudy(
+                human=human or [],
+                agent=agent or [],
+                out=out,
+                clips=clips,
+                clip_seconds=clip_seconds,
+                seed=seed,
+            )
+        self.study = study
+        self.clips = study.clips
+        self.seed = study.seed
+        self.log = study.log
         self.judge = check_player_name(judge) if judge is not None else None
-        self.scale, self.fps, self.on_tick = scale, fps, on_tick
-        self.name_entry = NameEntry()
+        self.scale, self.fps, self.on_tick, self.spin = scale, fps, on_tick, spin
+        self.claim = claim
+        self.name_entry = NameEntry(study.unfinished_judge() if suggest else None)
         self.queue: list[Clip] = []
         self.index = 0  # position of the current clip in this judge's order
         self.current: Clip | None = None
@@ -429,92 +520,126 @@ class JudgeSession:
         self.answer_started = 0.0  # when the answer screen opened (for the response time)
         self.answered = 0
         self.state = "name"
-        self.window: GameWindow | None = None
+        self.window = None
         self.summary: JudgeSummary | None = None
+        self.pacer = Pacer(self.fps or FPS, spin=spin)
         if self.judge is not None:
+            refused = self.claim(self.judge) if self.claim is not None else None
+            if refused:
+                raise InvadersError(refused)
             self._start_judge()
 
     # -- the loop ---------------------------------------------------------------------------------
     def run(self) -> JudgeSummary:
+        """The pygame window of ``invaders judge``, until the judge closes it."""
+        from collector.display import GameWindow, key_input, pygame
+
         self.window = GameWindow(self.scale, "Space Invaders - human or agent?")
-        pacer = Pacer(self.fps or FPS)
+        self.pacer = Pacer(self.fps or FPS)
         try:
             while self.state != "done":
                 if self.on_tick is not None:
                     self.on_tick(self)
+                keys = []
                 for event in pygame.event.get():
-                    self._handle(event)
-                if self.state == "ready":
-                    self._get_ready()
-                elif self.state == "answer" and self.upcoming is not None:
-                    self.upcoming.prepare()  # the next clip is sought while this one is judged
-                if self.state == "playing":
-                    self._play_frame()
+                    if event.type == pygame.QUIT:
+                        self.request_stop()
+                    elif (key := key_input(event)) is not None:
+                        keys.append(key)
+                self.step(keys)
                 if self.state != "done":
                     self._draw()
-                if self.fps is not None:
-                    if self.state != "playing":
-                        pacer = Pacer(self.fps)  # only clip frames keep the game's pace
-                    pacer.wait()
+                self.pace()
         finally:
-            self._close_clip()
-            self._close_upcoming()
-            self.log.close()
+            self.close()
             self.window.close()
         return self._summary()
 
+    def step(self, inputs: Iterable[KeyInput]) -> None:
+        """This iteration's keys, then the clip's work: seek it, or show its next frame."""
+        for key in inputs:
+            if key.down:
+                self.handle(key)
+        if self.state == "ready":
+            self._get_ready()
+        elif self.state == "answer" and self.upcoming is not None:
+            self.upcoming.prepare()  # the next clip is sought while this one is judged
+        if self.state == "playing":
+            self._play_frame()
+
+    def pace(self) -> None:
+        """Wait for the next frame's deadline; only clip frames keep the game's pace."""
+        if self.fps is not None:
+            if self.state != "playing":
+                self.pacer = Pacer(self.fps, spin=self.spin)
+            self.pacer.wait()
+
+    def request_stop(self) -> None:
+        """Quit at once (a closed window or tab); every answer given is saved already."""
+        self.state = "done"
+
+    def close(self) -> None:
+        """Close the clips (and the answers file, when this session opened it)."""
+        self._close_clip()
+        self._close_upcoming()
+        if self.owns_study:
+            self.study.close()
+
     def _summary(self) -> JudgeSummary:
-        mine = self.log.contents.shown(self.judge) if self.judge else set()
-        answered = sum(
-            1 for r in self.log.contents.answers() if self.judge and r["judge"] == self.judge
-        )
+        records = [r for r in self.log.contents.records if self.judge and r["judge"] == self.judge]
+        mine = {(r["file"], r["episode"], r["start"], r["frames"]) for r in records}
+        answered = sum(1 for r in records if r["kind"] == "answer")
         remaining = sum(1 for c in self.clips if c.key not in mine)
         return JudgeSummary(
-            self.log.path, self.judge, self.answered, answered, len(self.clips), remaining
+            self.log.path,
+            self.judge,
+            self.answered,
+            answered,
+            len(self.clips),
+            remaining,
+            stopped=len(mine) - answered,
         )
 
-    # -- events -----------------------------------------------------------------------------------
-    def _handle(self, event) -> None:
-        if event.type == pygame.QUIT:
-            self.state = "done"
-            return
-        if event.type != pygame.KEYDOWN:
-            return
-        key, char = event.key, getattr(event, "unicode", "")
+    # -- keys -------------------------------------------------------------------------------------
+    def handle(self, key: KeyInput) -> None:
+        """One key press, as the current screen takes it."""
+        code = key.code
         if self.state == "summary":
             self.state = "done"
-        elif key == pygame.K_ESCAPE:
+        elif code == "Escape":
             self._stop()
         elif self.state == "name":
-            if (name := self.name_entry.key(key, char)) is not None:
+            if (name := self.name_entry.key(code, key.char)) is not None:
+                refused = self.claim(name) if self.claim is not None else None
+                if refused:
+                    self.name_entry.error = refused
+                    return
                 self.judge = name
                 self._start_judge()
-        elif self.state == "ready" and key in (pygame.K_RETURN, pygame.K_KP_ENTER, pygame.K_SPACE):
+        elif self.state == "ready" and (code in ENTER_KEYS or code == "Space"):
             self.start_requested = True
-        elif self.state == "playing" and key in (pygame.K_p, pygame.K_SPACE):
+        elif self.state == "playing" and code in ("KeyP", "Space"):
             self.state = "paused"
-        elif self.state == "paused" and key in (pygame.K_p, pygame.K_SPACE):
+        elif self.state == "paused" and code in ("KeyP", "Space"):
             self.state = "playing"
         elif self.state == "answer":
-            self._key_answer(key)
+            self._key_answer(code)
 
-    def _key_answer(self, key: int) -> None:
-        if key == pygame.K_h:
+    def _key_answer(self, code: str) -> None:
+        if code == "KeyH":
             self.answer = "human"
-        elif key == pygame.K_a:
+        elif code == "KeyA":
             self.answer = "agent"
-        elif key == pygame.K_r and not self.replayed:
+        elif code == "KeyR" and not self.replayed:
             self.replayed = True
             self.shown = 0
             self.state = "playing"
-        elif key in CONFIDENCE_KEYS and self.answer is not None:
-            self._save_answer(CONFIDENCE_KEYS[key])
+        elif code in CONFIDENCE_KEYS and self.answer is not None:
+            self._save_answer(CONFIDENCE_KEYS[code])
 
     # -- clips ------------------------------------------------------------------------------------
     def _start_judge(self) -> None:
-        seen = self.log.contents.shown(self.judge)
-        order = judge_order(self.clips, self.seed, self.judge)
-        self.queue = [c for c in order if c.key not in seen]
+        self.queue = self.study.order(self.judge)
         self.index = len(self.clips) - len(self.queue)
         self._next_clip()
 
@@ -591,18 +716,19 @@ class JudgeSession:
         self.summary = self._summary()
         self.state = "summary"
 
-    # -- drawing ----------------------------------------------------------------------------------
-    def _draw(self) -> None:
-        w = self.window
+    # -- what the screen shows --------------------------------------------------------------------
+    def frame(self) -> np.ndarray | None:
+        """The clip frame on screen (RGB ``(210, 160, 3)``), or None for a blank game area."""
         if self.state in ("playing", "paused", "answer") and self.shown:
-            w.draw_frame(self.frames[min(self.shown, self.current.frames) - 1])
-        else:
-            w.clear()
-        w.panel(self._panel_lines())
+            return self.frames[min(self.shown, self.current.frames) - 1]
+        return None
+
+    def overlay(self) -> Overlay | None:
+        """The box over the game area on this screen (none while a clip plays)."""
         if self.state == "name":
-            w.overlay("Who is judging?", self.name_entry.lines("Judge"))
-        elif self.state == "ready":
-            w.overlay(
+            return Overlay("Who is judging?", self.name_entry.lines("Judge"))
+        if self.state == "ready":
+            return Overlay(
                 f"Clip {self.index} of {len(self.clips)}",
                 [
                     f"{self.current.frames / FPS:g} seconds of a game:",
@@ -611,11 +737,11 @@ class JudgeSession:
                     "Get ready..." if self.start_requested else "Press Enter to watch",
                 ],
             )
-        elif self.state == "paused":
-            w.overlay("PAUSED", ["P: resume    Esc: stop"])
-        elif self.state == "answer":
+        if self.state == "paused":
+            return Overlay("PAUSED", ["P: resume    Esc: stop"])
+        if self.state == "answer":
             said = {"human": "Human", "agent": "Agent", None: "?"}[self.answer]
-            w.overlay(
+            return Overlay(
                 "Human or agent?",
                 [
                     "H: human    A: agent",
@@ -624,12 +750,27 @@ class JudgeSession:
                     "R: watch it again (once)" if not self.replayed else "(replayed)",
                 ],
             )
-        elif self.state == "summary":
-            w.overlay("THANK YOU", [*self.summary.lines(), "", "Press any key to close"])
+        if self.state == "summary":
+            return Overlay("THANK YOU", [*self.summary.lines(), "", "Press any key to close"])
+        return None
+
+    def _draw(self) -> None:
+        from collector.display import panel_colours
+
+        w = self.window
+        frame = self.frame()
+        if frame is not None:
+            w.draw_frame(frame)
+        else:
+            w.clear()
+        w.panel(panel_colours(self._panel_lines()))
+        if (box := self.overlay()) is not None:
+            w.overlay(box.title, box.lines, warn=box.warn)
         w.flip()
 
-    def _panel_lines(self) -> list[tuple[str, int, tuple[int, int, int]]]:
-        lines: list[tuple[str, int, tuple[int, int, int]]] = [
+    def panel_lines(self) -> list[PanelLine]:
+        """The panel beside the clip: nothing of where the clip comes from."""
+        lines: list[PanelLine] = [
             ("HUMAN OR AGENT?", 36, ACCENT),
             ("", 16, TEXT),
             (f"Judge  {self.judge or '?'}", 28, TEXT),
@@ -643,3 +784,5 @@ class JudgeSession:
                 lines.append(("Your answer?", 28, WARN))
         lines += [("", 24, TEXT)] + [(c, 22, DIM) for c in KEYS_HELP]
         return lines
+
+    _panel_lines = panel_lines

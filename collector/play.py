@@ -1,9 +1,18 @@
-"""``invaders play``: the pygame window in which a person plays and every episode is recorded.
+"""``invaders play``: a person plays and every episode is recorded.
 
-One loop runs at the emulator's 60 frames per second in every screen (name entry, start, game,
-pause, game over, summary). Keys come from KEYDOWN/KEYUP events, kept as a held-keys bitmask,
-so posted events drive it exactly like a keyboard (the tests do that). Disk writes and
-compression happen on the recorder's journal thread; the loop only copies each frame.
+:class:`GameSession` is the game session itself, with no window: its screens (name entry,
+start, game, pause, game over, summary) as a state machine driven by :class:`KeyInput`, the
+held keys latched at every decision frame, the recorder, the pacer and the episodes' book-keeping.
+Two front ends drive it, one loop iteration per emulator frame at 60 frames per second:
+:class:`PlaySession`, the pygame window of ``invaders play``, and ``collector.web``, the browser
+page of ``invaders serve``. So a game played in a browser is recorded by exactly the code that
+records one played at the lab's keyboard.
+
+Keys are named by the browser's ``KeyboardEvent.code`` (``"ArrowLeft"``, ``"KeyA"``,
+``"Enter"``; the window maps pygame's keys to these: ``collector.display.key_code``), and come
+as presses and releases, kept as a held-keys bitmask. Disk writes and compression happen on the
+recorder's journal thread; the loop only copies each frame. This module imports no pygame (the
+window imports it when it opens).
 """
 
 from __future__ import annotations
@@ -16,11 +25,11 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
-from collector.display import ACCENT, DIM, TEXT, WARN, GameWindow, pygame
 from collector.env import (
     ACTION_NAMES,
     FIRE,
@@ -40,13 +49,15 @@ from collector.schema import make_header
 
 #: Bits of the recorded ``keys`` bitmask (the physical keys held on the frame).
 KEY_LEFT, KEY_RIGHT, KEY_A, KEY_D, KEY_SPACE = 1, 2, 4, 8, 16
+#: The game keys, by ``KeyboardEvent.code``.
 KEY_BITS = {
-    pygame.K_LEFT: KEY_LEFT,
-    pygame.K_RIGHT: KEY_RIGHT,
-    pygame.K_a: KEY_A,
-    pygame.K_d: KEY_D,
-    pygame.K_SPACE: KEY_SPACE,
+    "ArrowLeft": KEY_LEFT,
+    "ArrowRight": KEY_RIGHT,
+    "KeyA": KEY_A,
+    "KeyD": KEY_D,
+    "Space": KEY_SPACE,
 }
+ENTER_KEYS = ("Enter", "NumpadEnter")
 FPS = FRAME_RATE  # the pacer's target
 #: Below this share of the target rate the game visibly runs in slow motion.
 SLOW_FRACTION = 0.95
@@ -61,13 +72,34 @@ CONTROLS = [
     "P: pause   R: restart game",
     "Esc: end the session",
 ]
-_REC = (230, 80, 80)
-_REC_TEXT = {
-    "playing": ("REC  recording", _REC),
-    "paused": ("REC  paused", _REC),
-    "game_over": ("episode saved", ACCENT),
+#: Colour names of the panel's lines (each front end has its own colours for them).
+TEXT, DIM, ACCENT, WARN, REC = "text", "dim", "accent", "warn", "rec"
+_REC_TEXT: dict[str, tuple[str, int, str]] = {
+    "playing": ("REC  recording", 28, REC),
+    "paused": ("REC  paused", 28, REC),
+    "game_over": ("episode saved", 28, ACCENT),
 }
 _PLAYER_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,39}$")
+
+PanelLine = tuple[str, int, str]  # text, font size in pixels, colour name
+
+
+class KeyInput(NamedTuple):
+    """One key press or release: ``code`` as ``KeyboardEvent.code`` names it, ``char`` the
+    character it typed (``""`` for none)."""
+
+    code: str
+    down: bool = True
+    char: str = ""
+
+
+@dataclass(frozen=True)
+class Overlay:
+    """The box over the game area: a title and lines (``warn``: the title is a warning)."""
+
+    title: str
+    lines: list[str]
+    warn: bool = False
 
 
 def action_from_keys(bits: int) -> int:
@@ -95,23 +127,31 @@ def check_player_name(name: str) -> str:
 
 
 class NameEntry:
-    """A name typed on a name screen (the play window's player, the judge window's judge):
-    letters, digits, ``_ . -``, checked by :func:`check_player_name` when Enter submits it."""
+    """A name typed on a name screen (the player's, the judge's): letters, digits, ``_ . -``,
+    checked by :func:`check_player_name` when Enter submits it.
 
-    def __init__(self) -> None:
-        self.buffer = ""
+    ``suggested`` is offered as it stands (Enter takes it; typing replaces it): a judge who
+    comes back to a study goes on under the id they had."""
+
+    def __init__(self, suggested: str | None = None) -> None:
+        self.buffer = suggested or ""
+        self.suggested = suggested
         self.error = ""
 
-    def key(self, key: int, char: str) -> str | None:
-        """Handle one KEYDOWN; returns the checked name when Enter submits a valid one."""
-        if key in (pygame.K_RETURN, pygame.K_KP_ENTER):
+    def key(self, code: str, char: str) -> str | None:
+        """Handle one key press; returns the checked name when Enter submits a valid one."""
+        offered = self.suggested is not None and self.buffer == self.suggested
+        if code in ENTER_KEYS:
             try:
                 return check_player_name(self.buffer)
             except InvadersError:
                 self.error = "Use letters, digits, _ . or -"
-        elif key == pygame.K_BACKSPACE:
-            self.buffer = self.buffer[:-1]
+        elif code == "Backspace":
+            self.buffer = "" if offered else self.buffer[:-1]
+            self.suggested = None
         elif char and (char.isalnum() or char in "_.-"):
+            if offered:
+                self.buffer, self.suggested = "", None
             if len(self.buffer) < 40:
                 self.buffer += char
                 self.error = ""
@@ -124,7 +164,11 @@ class NameEntry:
         return None
 
     def lines(self, label: str = "Name") -> list[str]:
-        return [f"{label}: {self.buffer}_", self.error or "then press Enter"]
+        if self.suggested is not None and self.buffer == self.suggested:
+            prompt = "Enter: go on where you stopped (or type your id)"
+        else:
+            prompt = "then press Enter"
+        return [f"{label}: {self.buffer}_", prompt, *([self.error] if self.error else [])]
 
 
 @dataclass
@@ -159,29 +203,29 @@ class SessionSummary:
         return out
 
 
-TickHook = Callable[["PlaySession"], None]
+class GameSession:
+    """A participant's session without a window: screens, game loop and recording.
 
-
-class PlaySession:
-    """A participant's session: screens, game loop and recording.
+    Each loop iteration of a front end is :meth:`step` (the keys of the iteration, then one
+    emulator frame while a game is on), then drawing :meth:`overlay` and :meth:`panel_lines`,
+    then :meth:`pace` (the wait for the next frame's deadline).
 
     Args:
-        player: participant id; ``None`` asks for it in the window.
+        player: participant id; ``None`` asks for it on the name screen.
         out_dir: the session file is ``out_dir/<player>/<UTC timestamp>.h5``.
         seed: episode ``i`` uses ``seed + i``; ``None`` draws a random base seed.
         episodes: end the session after this many episodes (``None``: until Esc).
         fps: emulator frames per second; ``None`` runs unthrottled (tests, benchmarks).
-        on_tick: called at the top of every loop iteration (tests post events from it).
-        allow_slow: go on when the speed test before the session finds that the loop cannot
-            hold ``fps`` (else :class:`InvadersError`), and do not pause when play runs slow.
-        self_test_frames: frames of that speed test (0: none); only when ``fps`` is set.
-        announce: print a line once the session is ready for signals and keys (the CLI).
+        allow_slow: do not pause when play runs slow (each episode still stores its rate).
+        episode_attrs: called when an episode ends; what it returns is stored with the episode
+            (the browser's client, user agent and round-trip times).
+        spin: the pacer busy-waits the last millisecond before a deadline (exact for one window;
+            a server with many sessions sleeps instead).
 
     A game that cannot hold its rate runs in slow motion (nothing is dropped: every frame is
-    played and recorded), which a person plays differently. So a session starts with a short
-    speed test of the real loop; during play the HUD says when the last second ran slow, the
-    first time that happens the game pauses so that the player can end the session, and each
-    episode stores the frame rate it achieved (``achieved_fps``).
+    played and recorded), which a person plays differently. So during play the HUD says when
+    the last second ran slow, the first time that happens the game pauses so that the player can
+    end the session, and each episode stores the frame rate it achieved (``achieved_fps``).
     """
 
     def __init__(
@@ -190,20 +234,16 @@ class PlaySession:
         player: str | None = None,
         out_dir: str | Path = "recordings",
         seed: int | None = None,
-        scale: int = 4,
         episodes: int | None = None,
         store_frames: bool = True,
         config: EnvConfig | None = None,
         fps: float | None = FPS,
-        on_tick: TickHook | None = None,
         allow_slow: bool = False,
-        self_test_frames: int = SELF_TEST_FRAMES,
-        announce: bool = False,
+        episode_attrs: Callable[[], dict[str, object]] | None = None,
+        spin: bool = True,
     ):
         if episodes is not None and episodes < 1:
             raise InvadersError(f"--episodes must be at least 1, not {episodes}")
-        if not 1 <= scale <= 8:
-            raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
         self.player = check_player_name(player) if player is not None else None
         self.out_dir = Path(out_dir)
         self.base_seed = int(seed) if seed is not None else secrets.randbelow(2**31)
@@ -211,11 +251,9 @@ class PlaySession:
         self.store_frames = store_frames
         self.config = config or EnvConfig()
         self.fps = fps
-        self.on_tick = on_tick
         self.allow_slow = allow_slow
-        self.self_test_frames = self_test_frames
-        self.announce = announce
-        self.scale = scale
+        self.extra_episode_attrs = episode_attrs
+        self.spin = spin
         self.state = "name" if self.player is None else "start"
         self.name_entry = NameEntry()
         self.held = 0  # keys held now (bitmask)
@@ -235,92 +273,45 @@ class PlaySession:
         self.last_slow_at = -1e9
         self.slow_paused = False  # the game has paused once for running slow
         self.episode_late = 0
-        self.pacer: Pacer | None = None
-        self.window: GameWindow | None = None
+        self.pacer = self._new_pacer()
 
-    # -- the loop -------------------------------------------------------------------------------
-    def run(self) -> SessionSummary:
-        """Open the window and run until the session ends; the file is finalised on return."""
-        self.window = GameWindow(self.scale, "Space Invaders - recording session")
-        restore = self._install_signal_handlers()
-        try:
-            if self.fps is not None and self.self_test_frames > 0:
-                self._speed_test()
-            self.pacer = Pacer(self.fps or FPS)
-            if self.announce:
-                print("the window is open: Esc there, or Ctrl-C here, ends the session", flush=True)
-            while self.state != "done":
-                if self.on_tick is not None:
-                    self.on_tick(self)
-                was_playing, starts = self.state == "playing", self.episode_starts
-                for event in pygame.event.get():
-                    self._handle(event)
-                if self.stop_requested:
-                    self._end_session()
-                    break
-                # A game (re)started or resumed by this iteration's keys steps from the next one,
-                # so that its first frame sees every key already held.
-                if was_playing and self.state == "playing" and starts == self.episode_starts:
-                    self._play_frame()
-                self._draw()
-                if self.fps is not None:
-                    late = self.pacer.late_frames
-                    self.pacer.wait()
-                    if self.state == "playing" and self.pacer.late_frames > late:
-                        self.episode_late += 1
-                        self.summary.late_frames += 1
-                    if self.state == "playing":
-                        self._check_rate()
-        except KeyboardInterrupt:  # only if it arrived before our handler was installed
-            self._end_session()
-        finally:
-            if self.writer is not None and not self.writer.closed:
-                self._end_session()
-            restore()
-            self.window.close()
-        return self.summary
-
-    def _speed_test(self) -> None:
-        """Run the loop's per-frame work (step, draw, pace) on a throwaway game for a moment and
-        refuse (unless ``allow_slow``) if it cannot hold the target rate."""
-        target = float(self.fps)
-        state, self.state = self.state, "speed_test"
-        stepper = FrameStepper(self.config)
-        try:
-            stepper.reset(0)
-            warm_up = SPEED_TEST_WARM_UP
-            for i in range(warm_up + self.self_test_frames):
-                if i == warm_up:  # the first frames fill caches (text, surfaces): not timed
-                    pacer = Pacer(target)
-                    start = time.perf_counter()
-                if self.on_tick is not None:
-                    self.on_tick(self)
-                pygame.event.pump()  # keys pressed meanwhile stay queued for the first screen
-                stepper.step(NOOP)
-                self.window.draw_frame(stepper.screen())
-                self.window.panel(self._panel_lines())
-                self.window.overlay("One moment", ["Checking that this machine keeps up..."])
-                self.window.flip()
-                if i >= warm_up:
-                    pacer.wait()
-            rate = self.self_test_frames / (time.perf_counter() - start)
-        finally:
-            stepper.close()
-            self.state = state
-        self.summary.self_test_fps = rate
-        if rate >= SLOW_FRACTION * target:
+    # -- one loop iteration -----------------------------------------------------------------
+    def step(self, inputs: Iterable[KeyInput]) -> None:
+        """This iteration's keys, then one emulator frame if a game is on. A game (re)started
+        or resumed by these keys steps from the next iteration, so that its first frame sees
+        every key already held."""
+        was_playing, starts = self.state == "playing", self.episode_starts
+        for key in inputs:
+            self.handle(key)
+        if self.stop_requested:
+            self.end_session()
             return
-        if not self.allow_slow:
-            raise InvadersError(
-                f"this machine held only {rate:.1f} of {target:g} frames/s in a speed test of "
-                "the game loop, so the game would run in slow motion; close other programs or "
-                "use a smaller --scale, or pass --allow-slow to record anyway"
-            )
-        print(
-            f"warning: the game loop held only {rate:.1f} of {target:g} frames/s in the speed "
-            "test; recording anyway (--allow-slow); each episode stores its achieved rate",
-            file=sys.stderr,
-        )
+        if was_playing and self.state == "playing" and starts == self.episode_starts:
+            self._play_frame()
+
+    def pace(self) -> None:
+        """Wait for the next frame's deadline (unthrottled: return at once); count the frame
+        late when the work missed it, and check the last second's rate while playing."""
+        if self.fps is None:
+            return
+        late = self.pacer.late_frames
+        self.pacer.wait()
+        if self.state == "playing" and self.pacer.late_frames > late:
+            self.episode_late += 1
+            self.summary.late_frames += 1
+        if self.state == "playing":
+            self._check_rate()
+
+    def request_stop(self) -> None:
+        """End the session at the next :meth:`step` and quit (a signal, a closed window or tab)."""
+        self.stop_requested = True
+
+    def restart_clock(self) -> None:
+        """Start the pacer's schedule from now (after anything that is not a frame)."""
+        self.pacer = self._new_pacer()
+
+    def _new_pacer(self) -> Pacer:
+        return Pacer(self.fps or FPS, spin=self.spin)
 
     def _check_rate(self) -> None:
         """After a played frame: measure the last second's rate; if it is too slow, say so in
@@ -346,38 +337,15 @@ class PlaySession:
         played_s = time.perf_counter() - self.episode_start - self.paused_s
         return round(self.recorder.frames / played_s, 2) if played_s > 0 else 0.0
 
-    def _install_signal_handlers(self) -> Callable[[], None]:
-        """SIGINT (Ctrl-C) and SIGTERM end the session at the next frame, cleanly."""
-        if threading.current_thread() is not threading.main_thread():
-            return lambda: None
-        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-
-        def request_stop(signum, frame):
-            self.stop_requested = True
-
-        for s in previous:
-            signal.signal(s, request_stop)
-
-        def restore() -> None:
-            for s, handler in previous.items():
-                signal.signal(s, handler)
-
-        return restore
-
-    # -- events ---------------------------------------------------------------------------------
-    def _handle(self, event: pygame.event.Event) -> None:
-        if event.type == pygame.QUIT:
-            self.stop_requested = True
+    # -- keys -------------------------------------------------------------------------------
+    def handle(self, key: KeyInput) -> None:
+        """One key press or release, as the current screen takes it."""
+        bit = KEY_BITS.get(key.code, 0)
+        if not key.down:
+            self.held &= ~bit
             return
-        if event.type == pygame.KEYUP and event.key in KEY_BITS:
-            self.held &= ~KEY_BITS[event.key]
-            return
-        if event.type != pygame.KEYDOWN:
-            return
-        key = event.key
-        if key in KEY_BITS:
-            self.held |= KEY_BITS[key]
-            self.tapped |= KEY_BITS[key]
+        self.held |= bit
+        self.tapped |= bit
         handlers = {
             "name": self._key_name,
             "start": self._key_start,
@@ -385,21 +353,22 @@ class PlaySession:
             "paused": self._key_paused,
             "game_over": self._key_game_over,
             "summary": self._key_summary,
+            "done": lambda code, char: None,
         }
-        handlers[self.state](key, getattr(event, "unicode", ""))
+        handlers[self.state](key.code, key.char)
 
-    def _key_name(self, key: int, char: str) -> None:
-        if key == pygame.K_ESCAPE:
+    def _key_name(self, code: str, char: str) -> None:
+        if code == "Escape":
             self.stop_requested = True
-        elif (name := self.name_entry.key(key, char)) is not None:
+        elif (name := self.name_entry.key(code, char)) is not None:
             self.player = name
             self.summary.player = self.player
             self.state = "start"
 
-    def _key_start(self, key: int, char: str) -> None:
-        if key in (pygame.K_RETURN, pygame.K_KP_ENTER):
+    def _key_start(self, code: str, char: str) -> None:
+        if code in ENTER_KEYS:
             self._begin_episode()
-        elif key == pygame.K_ESCAPE:
+        elif code == "Escape":
             self.stop_requested = True
 
     def _pause(self, reason: str = "") -> None:
@@ -407,38 +376,38 @@ class PlaySession:
         self.pause_reason = reason
         self.paused_at = time.perf_counter()
 
-    def _key_playing(self, key: int, char: str) -> None:
-        if key == pygame.K_p:
+    def _key_playing(self, code: str, char: str) -> None:
+        if code == "KeyP":
             self._pause()
-        elif key == pygame.K_r:
+        elif code == "KeyR":
             self._restart_episode()
-        elif key == pygame.K_ESCAPE:
-            self._end_session()
+        elif code == "Escape":
+            self.end_session()
 
-    def _key_paused(self, key: int, char: str) -> None:
-        if key == pygame.K_p or (self.pause_reason and key in (pygame.K_RETURN, pygame.K_KP_ENTER)):
+    def _key_paused(self, code: str, char: str) -> None:
+        if code == "KeyP" or (self.pause_reason and code in ENTER_KEYS):
             self.state = "playing"
             self.paused_s += time.perf_counter() - self.paused_at
-            self.pacer = Pacer(self.fps or FPS)  # a pause is not a late frame
+            self.restart_clock()  # a pause is not a late frame
             self.frame_times.clear()
-        elif key == pygame.K_r:
+        elif code == "KeyR":
             self._restart_episode()
-        elif key == pygame.K_ESCAPE:
-            self._end_session()
+        elif code == "Escape":
+            self.end_session()
 
-    def _key_game_over(self, key: int, char: str) -> None:
-        if key in (pygame.K_RETURN, pygame.K_KP_ENTER):
+    def _key_game_over(self, code: str, char: str) -> None:
+        if code in ENTER_KEYS:
             if self._episodes_left():
                 self._begin_episode()
             else:
-                self._end_session()
-        elif key == pygame.K_ESCAPE:
-            self._end_session()
+                self.end_session()
+        elif code == "Escape":
+            self.end_session()
 
-    def _key_summary(self, key: int, char: str) -> None:
+    def _key_summary(self, code: str, char: str) -> None:
         self.state = "done"
 
-    # -- episodes -------------------------------------------------------------------------------
+    # -- episodes ---------------------------------------------------------------------------
     def _episodes_left(self) -> bool:
         return self.max_episodes is None or self.episode_index < self.max_episodes
 
@@ -455,7 +424,7 @@ class PlaySession:
         self.frame_times.clear()
         self.state = "playing"
         self.episode_start = time.perf_counter()
-        self.pacer = Pacer(self.fps or FPS)
+        self.restart_clock()
 
     def _restart_episode(self) -> None:
         """R: the current episode is discarded and the same game (same seed) starts again."""
@@ -496,12 +465,15 @@ class PlaySession:
 
     def _episode_attrs(self) -> dict[str, object]:
         """What the file keeps about how the current episode was played."""
-        return {
+        attrs: dict[str, object] = {
             "late_frames": self.episode_late,
             "paused_s": self.paused_s,
             "achieved_fps": self._episode_fps(),
             "target_fps": float(self.fps) if self.fps is not None else 0.0,
         }
+        if self.extra_episode_attrs is not None:
+            attrs.update(self.extra_episode_attrs())
+        return attrs
 
     def _note_episode(self, complete: bool, terminated: bool, achieved_fps: float) -> None:
         """Add the current episode to the session summary."""
@@ -518,9 +490,9 @@ class PlaySession:
             )
         )
 
-    def _end_session(self) -> None:
+    def end_session(self) -> None:
         """Finalise the file (an episode in progress is kept, marked incomplete), then show the
-        summary; after a signal or a closed window, quit at once."""
+        summary; after a stop request (a signal, a closed window or tab), quit at once."""
         if self.writer is not None and not self.writer.closed:
             attrs: dict[str, object] = {}
             if self.state == "paused":
@@ -538,22 +510,35 @@ class PlaySession:
             self.recorder.close()
         self.state = "done" if self.stop_requested else "summary"
 
-    # -- drawing --------------------------------------------------------------------------------
-    def _draw(self) -> None:
-        w = self.window
-        if self.state in ("playing", "paused", "game_over"):
-            w.draw_frame(self.recorder.stepper.screen())
-        else:
-            w.clear()
-        w.panel(self._panel_lines())
-        if self.state in ("playing", "paused"):
-            w.record_dot(int(time.perf_counter() * 2) % 2 == 0)
+    def close(self) -> None:
+        """Finalise the file if the session did not end by itself (an error in a front end)."""
+        if self.writer is not None and not self.writer.closed:
+            self.stop_requested = True
+            self.end_session()
+
+    # -- what the screen shows --------------------------------------------------------------
+    @property
+    def shows_game(self) -> bool:
+        """Whether the game area shows the game (else it is blank under the overlay)."""
+        return self.state in ("playing", "paused", "game_over")
+
+    def screen(self):
+        """The game's current RGB screen ``(210, 160, 3)`` (while :attr:`shows_game`)."""
+        return self.recorder.stepper.screen()
+
+    @property
+    def recording(self) -> bool:
+        """Whether the recording indicator is on (it blinks)."""
+        return self.state in ("playing", "paused")
+
+    def overlay(self) -> Overlay | None:
+        """The box over the game area on this screen (none while a game is played)."""
         if self.state == "name":
-            w.overlay("Who is playing?", self.name_entry.lines())
-        elif self.state == "start":
-            w.overlay("SPACE INVADERS", [*CONTROLS, "", "Press Enter to start"])
-        elif self.state == "paused" and self.pause_reason == "slow":
-            w.overlay(
+            return Overlay("Who is playing?", self.name_entry.lines())
+        if self.state == "start":
+            return Overlay("SPACE INVADERS", [*CONTROLS, "", "Press Enter to start"])
+        if self.state == "paused" and self.pause_reason == "slow":
+            return Overlay(
                 "RUNNING SLOW",
                 [
                     f"This machine played {self.slow_fps:.0f} frames/s, not {self.fps:g}:",
@@ -561,14 +546,14 @@ class PlaySession:
                     "",
                     "Esc: end session    P: go on anyway",
                 ],
-                title_colour=WARN,
+                warn=True,
             )
-        elif self.state == "paused":
-            w.overlay("PAUSED", ["P: resume    R: restart    Esc: end session"])
-        elif self.state == "game_over":
+        if self.state == "paused":
+            return Overlay("PAUSED", ["P: resume    R: restart    Esc: end session"])
+        if self.state == "game_over":
             last = self.summary.episodes[-1]
             more = self._episodes_left()
-            w.overlay(
+            return Overlay(
                 "GAME OVER" if last.terminated else "TIME UP",
                 [
                     f"Score {last.score}",
@@ -576,18 +561,22 @@ class PlaySession:
                     "Enter: next game    Esc: end session" if more else "Enter: finish",
                 ],
             )
-        elif self.state == "summary":
-            w.overlay("SESSION OVER", [*self.summary.lines(), "", "Press any key to close"])
-        w.flip()
+        if self.state == "summary":
+            return Overlay("SESSION OVER", [*self.summary.lines(), "", "Press any key to close"])
+        return None
 
-    def _panel_lines(self) -> list[tuple[str, int, tuple[int, int, int]]]:
-        lines: list[tuple[str, int, tuple[int, int, int]]] = [
+    def panel_lines(self) -> list[PanelLine]:
+        """The HUD beside the game: ``(text, size, colour name)`` lines from the top."""
+        lines: list[PanelLine] = [
             ("SPACE INVADERS", 36, ACCENT),
             ("", 16, TEXT),
             (f"Player  {self.player or '?'}", 28, TEXT),
         ]
         total = f" of {self.max_episodes}" if self.max_episodes else ""
-        game = self.episode_index + (0 if self.state in ("game_over", "summary") else 1)
+        if self.state in ("game_over", "summary"):
+            game = len(self.summary.episodes)  # the last game played, stopped ones included
+        else:
+            game = self.episode_index + 1
         lines.append((f"Game  {max(game, 1)}{total}", 28, TEXT))
         if self.recorder is not None and self.state in ("playing", "paused", "game_over"):
             rec = self.recorder
@@ -598,10 +587,11 @@ class PlaySession:
                 (f"Lives  {rec.stepper.lives}", 28, TEXT),
                 (f"Game time  {int(elapsed) // 60:02d}:{int(elapsed) % 60:02d}", 28, TEXT),
                 ("", 16, TEXT),
-                (_REC_TEXT[self.state][0], 28, _REC_TEXT[self.state][1]),
+                _REC_TEXT[self.state],
                 (f"Action  {ACTION_NAMES[rec.stepper.action]}", 22, DIM),
             ]
-        if time.perf_counter() - self.last_slow_at < SLOW_WARNING_S:
+        # Only beside the game: the pause screen says it itself, and after the game it is stale.
+        if self.state == "playing" and time.perf_counter() - self.last_slow_at < SLOW_WARNING_S:
             lines.append((f"! running slow: {self.slow_fps:.0f} fps", 28, WARN))
             lines.append(("  the game is in slow motion", 22, WARN))
         if self.summary.episodes:
@@ -613,6 +603,182 @@ class PlaySession:
             ]
         lines += [("", 24, TEXT)] + [(c, 22, DIM) for c in CONTROLS]
         return lines
+
+
+TickHook = Callable[["PlaySession"], None]
+
+
+class PlaySession(GameSession):
+    """``invaders play``: a :class:`GameSession` in a pygame window.
+
+    Args (besides :class:`GameSession`'s):
+        scale: integer zoom of the game area.
+        on_tick: called at the top of every loop iteration (tests post events from it).
+        allow_slow: also go on when the speed test before the session finds that the loop
+            cannot hold ``fps`` (else :class:`InvadersError`).
+        self_test_frames: frames of that speed test (0: none); only when ``fps`` is set.
+        announce: print a line once the session is ready for signals and keys (the CLI).
+
+    The session starts with a short speed test of the real loop (step, draw, pace): a machine
+    that cannot hold the rate is refused before anything is recorded, and told which smaller
+    ``--scale`` held it.
+    """
+
+    def __init__(
+        self,
+        *,
+        scale: int = 4,
+        on_tick: TickHook | None = None,
+        self_test_frames: int = SELF_TEST_FRAMES,
+        announce: bool = False,
+        **session: object,
+    ):
+        if not 1 <= scale <= 8:
+            raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
+        super().__init__(**session)
+        self.scale = scale
+        self.on_tick = on_tick
+        self.self_test_frames = self_test_frames
+        self.announce = announce
+        self.window = None
+
+    # -- the loop ---------------------------------------------------------------------------
+    def run(self) -> SessionSummary:
+        """Open the window and run until the session ends; the file is finalised on return."""
+        from collector.display import GameWindow, key_input, pygame
+
+        self.window = GameWindow(self.scale, "Space Invaders - recording session")
+        restore = self._install_signal_handlers()
+        try:
+            if self.fps is not None and self.self_test_frames > 0:
+                self._speed_test()
+            self.restart_clock()
+            if self.announce:
+                print("the window is open: Esc there, or Ctrl-C here, ends the session", flush=True)
+            while self.state != "done":
+                if self.on_tick is not None:
+                    self.on_tick(self)
+                keys = []
+                for event in pygame.event.get():
+                    if event.type == pygame.QUIT:
+                        self.request_stop()
+                    elif (key := key_input(event)) is not None:
+                        keys.append(key)
+                self.step(keys)
+                if self.state == "done":
+                    break
+                self._draw()
+                self.pace()
+        except KeyboardInterrupt:  # only if it arrived before our handler was installed
+            self.request_stop()
+            self.end_session()
+        finally:
+            self.close()
+            restore()
+            self.window.close()
+        return self.summary
+
+    def _speed_test(self) -> None:
+        """Run the loop's per-frame work (step, draw, pace) on a throwaway game for a moment and
+        refuse (unless ``allow_slow``) if it cannot hold the target rate, saying which smaller
+        ``--scale`` did."""
+        target = float(self.fps)
+        rate = self._measure_rate()
+        self.summary.self_test_fps = rate
+        if rate >= SLOW_FRACTION * target:
+            return
+        if not self.allow_slow:
+            raise InvadersError(
+                f"this machine held only {rate:.1f} of {target:g} frames/s in a speed test of "
+                f"the game loop, so the game would run in slow motion; {self._smaller_scale()}"
+                ", or pass --allow-slow to record anyway"
+            )
+        print(
+            f"warning: the game loop held only {rate:.1f} of {target:g} frames/s in the speed "
+            "test; recording anyway (--allow-slow); each episode stores its achieved rate",
+            file=sys.stderr,
+        )
+
+    def _smaller_scale(self) -> str:
+        """Speed tests at each smaller scale: the advice for the refusal's sentence."""
+        from collector.display import GameWindow
+
+        target = float(self.fps)
+        for scale in range(self.scale - 1, 0, -1):
+            self.window.close()
+            self.window = GameWindow(scale, "Space Invaders - recording session")
+            rate = self._measure_rate()
+            if rate >= SLOW_FRACTION * target:
+                return f"--scale {scale} held {rate:.1f} frames/s here (or close other programs)"
+        if self.scale == 1:
+            return "close other programs"
+        return "no smaller --scale held it either: close other programs"
+
+    def _measure_rate(self) -> float:
+        """Frames per second of the loop's per-frame work on a throwaway game."""
+        from collector.display import panel_colours, pygame
+
+        target = float(self.fps)
+        state, self.state = self.state, "speed_test"
+        stepper = FrameStepper(self.config)
+        try:
+            stepper.reset(0)
+            warm_up = SPEED_TEST_WARM_UP
+            for i in range(warm_up + self.self_test_frames):
+                if i == warm_up:  # the first frames fill caches (text, surfaces): not timed
+                    pacer = Pacer(target)
+                    start = time.perf_counter()
+                if self.on_tick is not None:
+                    self.on_tick(self)
+                pygame.event.pump()  # keys pressed meanwhile stay queued for the first screen
+                stepper.step(NOOP)
+                self.window.draw_frame(stepper.screen())
+                self.window.panel(panel_colours(self._panel_lines()))
+                self.window.overlay("One moment", ["Checking that this machine keeps up..."])
+                self.window.flip()
+                if i >= warm_up:
+                    pacer.wait()
+            return self.self_test_frames / (time.perf_counter() - start)
+        finally:
+            stepper.close()
+            self.state = state
+
+    def _install_signal_handlers(self) -> Callable[[], None]:
+        """SIGINT (Ctrl-C) and SIGTERM end the session at the next frame, cleanly."""
+        if threading.current_thread() is not threading.main_thread():
+            return lambda: None
+        previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+
+        def request_stop(signum, frame):
+            self.request_stop()
+
+        for s in previous:
+            signal.signal(s, request_stop)
+
+        def restore() -> None:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+        return restore
+
+    # -- drawing ----------------------------------------------------------------------------
+    def _draw(self) -> None:
+        from collector.display import panel_colours
+
+        w = self.window
+        if self.shows_game:
+            w.draw_frame(self.screen())
+        else:
+            w.clear()
+        w.panel(panel_colours(self._panel_lines()))
+        if self.recording:
+            w.record_dot(int(time.perf_counter() * 2) % 2 == 0)
+        if (box := self.overlay()) is not None:
+            w.overlay(box.title, box.lines, warn=box.warn)
+        w.flip()
+
+    def _panel_lines(self) -> list[PanelLine]:
+        return self.panel_lines()
 
 
 def print_summary(summary: SessionSummary) -> None:

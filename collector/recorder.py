@@ -110,16 +110,19 @@ class Pacer:
     Unlike ``pygame.time.Clock.tick`` (whole milliseconds, ~4% fast at 60 Hz) it keeps the exact
     rate on average. A frame whose work ends more than ``LATE_TOLERANCE_S`` after its deadline
     counts as *late* (on a display it would miss its slot); one more than a whole period behind
-    restarts the schedule from now instead of rushing to catch up.
+    restarts the schedule from now instead of rushing to catch up. With ``spin`` it busy-waits
+    the last millisecond (exact for one window); without, it only sleeps (a server pacing many
+    sessions, whose spinning threads would take the CPU from each other).
     """
 
     LATE_TOLERANCE_S = 0.002
 
-    def __init__(self, fps: float):
+    def __init__(self, fps: float, spin: bool = True):
         self.period = 1.0 / fps
         self.start = time.perf_counter()
         self.due = self.start
         self.late_frames = 0
+        self.spin = spin
 
     def wait(self) -> None:
         """Sleep until the next frame is due."""
@@ -132,6 +135,10 @@ class Pacer:
                 self.due = now
             return
         remaining = self.due - now
+        if not self.spin:
+            if remaining > 0:
+                time.sleep(remaining)
+            return
         if remaining > 0.002:
             time.sleep(remaining - 0.001)
         while time.perf_counter() < self.due:
