@@ -49,6 +49,11 @@ COMMANDS: tuple[Command, ...] = (
         "a blind human-or-agent test: judges watch clips and answer H or A",
         "collector.cli:add_judge",
     ),
+    Command(
+        "serve",
+        "serve a study to web browsers: people play and judge in a page, every game recorded",
+        "collector.web.command:add_serve",
+    ),
     Command("replay", "re-simulate a recording headless and verify it", "collector.cli:add_replay"),
     Command(
         "scripted", "record episodes of a scripted baseline player", "collector.cli:add_scripted"

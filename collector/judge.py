@@ -430,7 +430,7 @@ class JudgeSummary:
     remaining: int  # clips this judge has not been shown
     stopped: int = 0  # clips shown to this judge but never answered (stopped on screen)
 
-    def lines(self) -> list[str]:
+    def lines(self, show_path: bool = True) -> list[str]:
         out = [
             f"{plural(self.answered, 'answer')} saved this session",
             f"{self.total_answered} of {self.clips} clips judged",
@@ -442,7 +442,7 @@ class JudgeSummary:
             if self.remaining
             else "No clips left to judge"
         )
-        return [*out, f"Saved to {self.path}"]
+        return [*out, f"Saved to {self.path}" if show_path else "Saved"]
 
 
 class JudgeSession:
@@ -465,6 +465,7 @@ class JudgeSession:
         claim: called with a judge id before that judge starts; returns a sentence when the id
             may not judge now (the server: that judge has a session open already).
         spin: the pacer busy-waits the last millisecond (see :class:`collector.recorder.Pacer`).
+        show_paths: the summary says where the answers file is (not to a web page).
     """
 
     def __init__(
@@ -485,6 +486,7 @@ class JudgeSession:
         suggest: bool = True,
         claim: Callable[[str], str | None] | None = None,
         spin: bool = True,
+        show_paths: bool = True,
     ):
         if not 1 <= scale <= 8:
             raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
@@ -505,6 +507,7 @@ class JudgeSession:
         self.judge = check_player_name(judge) if judge is not None else None
         self.scale, self.fps, self.on_tick, self.spin = scale, fps, on_tick, spin
         self.claim = claim
+        self.show_paths = show_paths
         self.name_entry = NameEntry(study.unfinished_judge() if suggest else None)
         self.queue: list[Clip] = []
         self.index = 0  # position of the current clip in this judge's order
@@ -751,7 +754,8 @@ class JudgeSession:
                 ],
             )
         if self.state == "summary":
-            return Overlay("THANK YOU", [*self.summary.lines(), "", "Press any key to close"])
+            lines = self.summary.lines(self.show_paths)
+            return Overlay("THANK YOU", [*lines, "", "Press any key to close"])
         return None
 
     def _draw(self) -> None:

@@ -191,7 +191,9 @@ class SessionSummary:
     self_test_fps: float | None = None  # the loop's rate in the speed test before the session
     slowest_fps: float | None = None  # the lowest one-second rate while playing, when too slow
 
-    def lines(self) -> list[str]:
+    def lines(self, show_path: bool = True) -> list[str]:
+        """The summary's sentences (``show_path``: where the file is; a web page is told only
+        that it is saved)."""
         if not self.episodes:
             return ["No episode was recorded; no file was written."]
         scores = ", ".join(str(e.score) for e in self.episodes)
@@ -199,7 +201,7 @@ class SessionSummary:
         out = [f"{n} episode{'s' if n != 1 else ''} recorded", f"Scores: {scores}"]
         if not self.episodes[-1].complete:
             out.append(f"(episode {self.episodes[-1].index + 1} was stopped before game over)")
-        out.append(f"Saved to {self.path}")
+        out.append(f"Saved to {self.path}" if show_path else "Saved")
         return out
 
 
@@ -221,6 +223,7 @@ class GameSession:
             (the browser's client, user agent and round-trip times).
         spin: the pacer busy-waits the last millisecond before a deadline (exact for one window;
             a server with many sessions sleeps instead).
+        show_paths: the summary screen says where the file is (not to a web page).
 
     A game that cannot hold its rate runs in slow motion (nothing is dropped: every frame is
     played and recorded), which a person plays differently. So during play the HUD says when
@@ -241,6 +244,7 @@ class GameSession:
         allow_slow: bool = False,
         episode_attrs: Callable[[], dict[str, object]] | None = None,
         spin: bool = True,
+        show_paths: bool = True,
     ):
         if episodes is not None and episodes < 1:
             raise InvadersError(f"--episodes must be at least 1, not {episodes}")
@@ -254,6 +258,7 @@ class GameSession:
         self.allow_slow = allow_slow
         self.extra_episode_attrs = episode_attrs
         self.spin = spin
+        self.show_paths = show_paths
         self.state = "name" if self.player is None else "start"
         self.name_entry = NameEntry()
         self.held = 0  # keys held now (bitmask)
@@ -562,7 +567,8 @@ class GameSession:
                 ],
             )
         if self.state == "summary":
-            return Overlay("SESSION OVER", [*self.summary.lines(), "", "Press any key to close"])
+            lines = self.summary.lines(self.show_paths)
+            return Overlay("SESSION OVER", [*lines, "", "Press any key to close"])
         return None
 
     def panel_lines(self) -> list[PanelLine]:

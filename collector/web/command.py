@@ -1,0 +1,104 @@
+"""``invaders serve``: its flags and its handler. Importing this module imports no server stack
+(``invaders serve --help`` stays light); the handler imports :mod:`collector.web.server`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from collector.errors import InvadersError
+
+
+def add_serve(p: argparse.ArgumentParser) -> None:
+    p.description = (
+        "Serve a study to web browsers: participants read the instructions, agree, then play "
+        "(and judge clips) in the page while the server runs the game for each of them, with "
+        "the same environment, pacer and recorder as 'invaders play'. Every session lands in "
+        "DIR/<participant>/<UTC time>.h5 (judging answers in DIR/judgements.jsonl). Needs the "
+        "extra 'web' (pip install 'invaders-lab[web]'). See docs/online-studies.md."
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the sessions")
+    p.add_argument(
+        "--study",
+        default=None,
+        metavar="STUDY.toml",
+        help="the study file (default: 3 games, id asked on the page, no consent, no judging)",
+    )
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default %(default)s: this machine only; another address "
+        "makes the study reachable from the network)",
+    )
+    p.add_argument("--port", type=int, default=8000, help="port (default %(default)s; 0: any)")
+    p.add_argument(
+        "--max-sessions",
+        type=int,
+        default=32,
+        metavar="N",
+        help="participants at once; more are asked to come back later (default %(default)s)",
+    )
+    p.add_argument(
+        "--allow-slow",
+        action="store_true",
+        help="do not pause a game when the server cannot hold 60 frames/s (each episode "
+        "stores the rate it achieved either way)",
+    )
+    p.add_argument("--stats-file", default=None, help=argparse.SUPPRESS)  # benchmarks/bench_serve
+    p.set_defaults(func=cmd_serve)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from collector.outputs import writable_folder, write_text
+    from collector.web.study import Study, load_study
+
+    if not 0 <= args.port <= 65535:
+        raise InvadersError(f"--port must be from 0 to 65535, not {args.port}")
+    study = load_study(args.study) if args.study else Study()
+    try:
+        import aiohttp  # noqa: F401
+    except ImportError:
+        raise InvadersError(
+            "invaders serve needs aiohttp: pip install 'invaders-lab[web]'"
+        ) from None
+    import asyncio
+    import json
+    import signal
+    from pathlib import Path
+
+    from collector.web.server import StudyServer, bind, is_loopback, serve
+
+    out = Path(args.out)
+    writable_folder(out)
+    server = StudyServer(
+        study, out, max_sessions=args.max_sessions, allow_slow=args.allow_slow, log=_log
+    )
+    sock = bind(args.host, args.port)
+    host, port = sock.getsockname()[:2]
+    shown = f"[{host}]" if ":" in host else host
+    if not is_loopback(args.host):
+        print(
+            f"warning: --host {args.host} makes the study reachable from the network: anyone "
+            "who can reach this machine can open a session; put it behind an HTTPS proxy "
+            "(docs/online-studies.md)",
+            file=sys.stderr,
+        )
+    print(f"serving {study.title!r} at http://{shown}:{port}/ ; Ctrl-C stops (open sessions "
+          f"are saved); sessions go to {out}", flush=True)  # fmt: skip
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for s in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(s, stop.set)
+        await serve(server, sock, stop)
+
+    asyncio.run(main())
+    if args.stats_file:
+        write_text(Path(args.stats_file), json.dumps(server.stats.as_json()))
+    print("the study server stopped; every session is saved", flush=True)
+    return 0
+
+
+def _log(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)

@@ -1,0 +1,186 @@
+"""The study file of ``invaders serve`` (TOML): what participants read, agree to, play and judge.
+
+Every value is type- and range-checked here, and an unknown key is an error, so a typo in a
+study is one sentence at start-up and never a surprise in front of a participant. Paths in the
+``[judging]`` table are relative to the study file (they are the researcher's, never a
+participant's). See docs/study-example.toml.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from collector.env import EnvConfig
+from collector.errors import InvadersError
+
+PARTICIPANT_MODES = ("ask", "link")
+MAX_TEXT = 20_000  # characters of instructions or consent (they are sent to every page)
+
+
+@dataclass(frozen=True)
+class Judging:
+    """The optional judging part: the blind human-or-agent test of ``invaders judge``."""
+
+    human: tuple[str, ...]
+    agent: tuple[str, ...]
+    clips: int = 20
+    clip_seconds: float = 15.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Study:
+    """A study: the page's texts, how the participant id is given, the games, the judging."""
+
+    title: str = "Space Invaders"
+    instructions: str = (
+        "You will play Space Invaders in this page. Every game is recorded: the keys you "
+        "press and the game's screens, under the id you give."
+    )
+    consent: str = ""  # empty: no consent step
+    participant: str = "ask"  # "ask": typed on the page; "link": from ?participant=ID
+    games: int | None = 3  # games per participant (None: until Esc; 0: no play part)
+    store_frames: bool = True
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    judging: Judging | None = None
+
+    @property
+    def parts(self) -> list[str]:
+        """The parts a participant goes through, in order."""
+        return (["play"] if self.games != 0 else []) + (["judge"] if self.judging else [])
+
+    def public(self) -> dict[str, Any]:
+        """What the page is told (no paths, nothing of the judging's sources)."""
+        return {
+            "title": self.title,
+            "instructions": self.instructions,
+            "consent": self.consent,
+            "participant": self.participant,
+            "games": self.games,
+            "parts": self.parts,
+        }
+
+
+_TOP = {"title", "instructions", "consent", "participant", "play", "judging"}
+_PLAY = {"games", "store_frames", "sticky", "decision_interval", "max_episode_frames"}
+_JUDGING = {"human", "agent", "clips", "clip_seconds", "seed"}
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and check a study file; any problem is one :class:`InvadersError` sentence."""
+    path = Path(path)
+    if not path.is_file():
+        raise InvadersError(f"{path} is not a file" if path.exists() else f"{path}: no such file")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise InvadersError(f"{path} is not a TOML study file (it is not UTF-8 text)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InvadersError(f"{path} is not a valid TOML study file ({exc})") from None
+    except OSError as exc:
+        raise InvadersError(f"cannot read {path}: {exc.strerror}") from None
+    return study_from(data, path)
+
+
+def study_from(data: dict[str, Any], path: Path) -> Study:
+    where = str(path)
+    _known(data, _TOP, where)
+    texts = {k: _text(data, k, where) for k in ("title", "instructions", "consent") if k in data}
+    participant = data.get("participant", "ask")
+    if participant not in PARTICIPANT_MODES:
+        raise InvadersError(f"{where}: participant must be 'ask' or 'link', not {participant!r}")
+    play = _table(data, "play", where)
+    _known(play, _PLAY, f"{where} [play]")
+    games = _int(play, "games", 0, 1000, f"{where} [play]", default=3)
+    if "games" in play and play["games"] == "unlimited":
+        games = None
+    store_frames = play.get("store_frames", True)
+    if not isinstance(store_frames, bool):
+        raise InvadersError(f"{where} [play]: store_frames must be true or false")
+    env = EnvConfig(
+        repeat_action_probability=_number(play, "sticky", 0.0, 0.999, f"{where} [play]", 0.0),
+        decision_interval=_int(play, "decision_interval", 1, 64, f"{where} [play]", default=4),
+        max_episode_frames=_int(
+            play, "max_episode_frames", 1, 2_160_000, f"{where} [play]", default=108_000
+        ),
+    )
+    judging = None
+    if "judging" in data:
+        table = _table(data, "judging", where)
+        _known(table, _JUDGING, f"{where} [judging]")
+        judging = Judging(
+            human=_paths(table, "human", path),
+            agent=_paths(table, "agent", path),
+            clips=_int(table, "clips", 2, 10_000, f"{where} [judging]", default=20),
+            clip_seconds=_number(table, "clip_seconds", 0.1, 600, f"{where} [judging]", 15.0),
+            seed=_int(table, "seed", 0, 2**63 - 1, f"{where} [judging]", default=0),
+        )
+    study = Study(**texts, participant=participant, games=games, store_frames=store_frames,
+                  env=env, judging=judging)  # fmt: skip
+    if not study.parts:
+        raise InvadersError(f"{where}: the study has neither games to play nor clips to judge")
+    return study
+
+
+def _known(data: dict, allowed: set[str], where: str) -> None:
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise InvadersError(
+            f"{where} has keys this version does not know: {', '.join(unknown)} "
+            f"(known: {', '.join(sorted(allowed))})"
+        )
+
+
+def _table(data: dict, key: str, where: str) -> dict:
+    value = data.get(key, {})
+    if not isinstance(value, dict):
+        raise InvadersError(f"{where}: {key} must be a table ([{key}])")
+    return value
+
+
+def _text(data: dict, key: str, where: str) -> str:
+    value = data[key]
+    if not isinstance(value, str) or len(value) > MAX_TEXT:
+        raise InvadersError(f"{where}: {key} must be text of at most {MAX_TEXT:,} characters")
+    return value.strip()
+
+
+def _int(data: dict, key: str, lo: int, hi: int, where: str, default: int) -> int:
+    if key not in data:
+        return default
+    value = data[key]
+    if key == "games" and value == "unlimited":
+        return default
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        extra = ' or "unlimited"' if key == "games" else ""
+        raise InvadersError(
+            f"{where}: {key} must be an integer from {lo} to {hi}{extra}, not {value!r}"
+        )
+    return value
+
+
+def _number(data: dict, key: str, lo: float, hi: float, where: str, default: float) -> float:
+    if key not in data:
+        return default
+    value = data[key]
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not lo <= value <= hi:
+        raise InvadersError(f"{where}: {key} must be a number from {lo:g} to {hi:g}, not {value!r}")
+    return float(value)
+
+
+def _paths(data: dict, key: str, study_path: Path) -> tuple[str, ...]:
+    value = data.get(key)
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise InvadersError(
+            f"{study_path} [judging]: {key} must be a recording or folder, or a list of them"
+        )
+    base = study_path.resolve().parent
+    return tuple(str((base / v).resolve()) for v in value)
