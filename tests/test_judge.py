@@ -462,3 +462,40 @@ def test_frames_only_episodes_in_ale_colours_are_clips(tmp_path, agent_path):
     clips = draw_clips([str(out)], [str(agent_path)], clips=16, clip_frames=20, seed=0)
     human = {Path(c.file).name for c in clips if c.truth == "human"}
     assert human == {"agc_spaceinvaders_1.h5", "agc_spaceinvaders_2.h5"}
+
+
+def test_the_end_screen_counts_a_stopped_clip_and_a_judge_resumes_without_typing(
+    tmp_path, recording_path, agent_path
+):
+    """Esc while clip 3 plays: 2 judged, 1 stopped (never shown again), 3 to go. The next
+    session offers that judge's id on the name screen, so Enter goes on at clip 4."""
+    out = tmp_path / "study.jsonl"
+    steps = []
+    for clip in (1, 2):
+        steps += [(at(clip, "ready"), [key(pygame.K_RETURN)])]
+        steps += [(at(clip, "answer"), [key(pygame.K_h), key(pygame.K_1)])]
+    steps += [(at(3, "ready"), [key(pygame.K_RETURN)]), (at(3, "playing"), [key(pygame.K_ESCAPE)])]
+    steps.append((lambda s: s.state == "summary", [key(pygame.K_SPACE)]))
+    first = judging(recording_path, agent_path, out, *steps, judge="k9", clips=6).run()
+    assert first.lines()[1:4] == [
+        "2 of 6 clips judged",
+        "1 clip stopped before an answer (not shown again)",
+        "3 clips to go: run again to go on",
+    ]
+    offered = []
+    steps = [(lambda s: s.state == "name", lambda s: offered.append(s.name_entry.lines("Judge")))]
+    steps.append((lambda s: s.state == "name", [key(pygame.K_RETURN)]))
+    for clip in (4, 5, 6):
+        steps += [(at(clip, "ready"), [key(pygame.K_RETURN)])]
+        steps += [(at(clip, "answer"), [key(pygame.K_a), key(pygame.K_2)])]
+    steps.append((lambda s: s.state == "summary", [key(pygame.K_SPACE)]))
+    resumed = judging(recording_path, agent_path, out, *steps, clips=6)
+    assert resumed.index == 0  # the id is not known until Enter takes the offered one
+    last = resumed.run()
+    assert offered[0][:2] == ["Judge: k9_", "Enter: go on where you stopped (or type your id)"]
+    assert last.judge == "k9" and last.answered == 3
+    assert last.lines()[1:4] == [
+        "5 of 6 clips judged",
+        "1 clip stopped before an answer (not shown again)",
+        "No clips left to judge",
+    ]

@@ -2,6 +2,7 @@
 
 import os
 import signal
+import time
 
 import numpy as np
 import pygame
@@ -366,3 +367,73 @@ def test_a_game_that_turns_slow_pauses_once_and_the_player_can_stop(tmp_path):
         ep = rec[0]
         assert not ep.complete and 0 < ep.attrs["achieved_fps"] < 57
         assert ep.attrs["paused_s"] > 0
+
+
+def test_a_failed_speed_test_says_which_smaller_scale_held_the_rate(tmp_path):
+    """The refusal measures the smaller scales: here the machine is slow only at scale 3 and
+    up, so the sentence names --scale 2 (with the rate it held)."""
+    from collector.errors import InvadersError
+
+    s = PlaySession(
+        player="p1", out_dir=tmp_path, fps=60, self_test_frames=20, scale=4,
+        on_tick=slowed(Driver(), 0.03, when=lambda s: s.window.scale >= 3),
+    )  # fmt: skip
+    with pytest.raises(InvadersError, match=r"--scale 2 held \d+\.\d frames/s here") as err:
+        s.run()
+    assert "--allow-slow" in str(err.value) and not any(tmp_path.rglob("*"))
+    always = PlaySession(
+        player="p1", out_dir=tmp_path, fps=60, self_test_frames=10, scale=2,
+        on_tick=slowed(Driver(), 0.03),
+    )  # fmt: skip
+    with pytest.raises(InvadersError, match="no smaller --scale held it either"):
+        always.run()
+
+
+def test_the_session_over_panel_counts_the_stopped_game_and_drops_stale_warnings(tmp_path):
+    """Esc in game 2: the summary's panel says Game 2 beside Games played 2; a slow-game
+    warning from the game does not stay on the pause or summary screens."""
+    panels = {}
+
+    def note(state):
+        return lambda s: panels.setdefault(state, [t for t, *_ in s._panel_lines()])
+
+    def went_slow(s):
+        s.last_slow_at, s.slow_fps = time.perf_counter(), 40.0  # as _check_rate records it
+
+    _s, summary = session(
+        tmp_path,
+        START,
+        (in_state("game_over", 2), [key(pygame.K_RETURN)]),
+        (at_frame(10), went_slow),
+        (at_frame(11), note("playing")),
+        (at_frame(12), [key(pygame.K_p)]),
+        (in_state("paused", 2), note("paused")),
+        (in_state("paused", 3), [key(pygame.K_ESCAPE)]),
+        (in_state("summary", 2), note("summary")),
+        CLOSE_SUMMARY,
+        config=EnvConfig(max_episode_frames=60),
+    )
+    assert len(summary.episodes) == 2 and not summary.episodes[1].complete
+    assert "! running slow: 40 fps" in panels["playing"]
+    assert not any("running slow" in t for t in panels["paused"] + panels["summary"])
+    assert "Game  2" in panels["summary"] and "Games played  2" in panels["summary"]
+
+
+def test_the_start_title_fits_a_small_window_and_the_name_hint_keeps_enter(tmp_path):
+    from collector.display import ACCENT, GameWindow
+    from collector.play import NameEntry
+
+    window = GameWindow(2)
+    try:
+        window.clear()
+        window.overlay("SPACE INVADERS", ["Press Enter to start"])
+        pixels = pygame.surfarray.array3d(window.surface)[: window.game_size[0]]
+        title = np.all(pixels == ACCENT, axis=-1)
+        columns = np.flatnonzero(title.any(axis=1))
+        assert columns.size and columns[0] > 0 and columns[-1] < window.game_size[0] - 1
+    finally:
+        window.close()
+    entry = NameEntry()
+    entry.key("KeyP", "p")
+    entry.key("Space", " ")
+    assert entry.lines() == ["Name: p_", "then press Enter", "No spaces: use _ . or -"]

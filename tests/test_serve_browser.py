@@ -100,7 +100,7 @@ def test_a_participant_plays_in_the_browser_and_the_game_verifies(tmp_path, page
             "document.getElementById('panel').innerText.includes('Game time  00:03')",
             timeout=WAIT_MS,
         )
-        assert game_pixels(page) > 3
+        assert game_pixels(page) > 3 and page.is_hidden("#overlay")  # nothing over the game
         assert "Player  P01" in page.inner_text("#panel")
         shot(page, tmp_path, "web-play.png")
         page.keyboard.up("Space")
