@@ -9,8 +9,11 @@ of play every client presses Esc and waits for its session to be saved. Reported
 
 * lateness of the server's frames (p50, p99, max): when a played frame was handed to its
   websocket, after its deadline on the session's pacer;
-* frames recorded (the server's files) against frames delivered (kind-1 frame messages the
-  clients received), and frames the server dropped for a slow client;
+* frames per second each participant's game achieved (60 is real time; below it the game ran
+  in slow motion on the server, every frame still recorded);
+* frames recorded (the server's files) against frames delivered (game frames the clients
+  received: one more per game, its first screen), and frames the server dropped for a slow
+  client (from what it sees, never from the recording);
 * bytes per second per participant (what its client received);
 * CPU per participant: the server process's user+system CPU over the play window, per
   participant, as a share of one core; and against the baseline: the same work (step, record
@@ -202,16 +205,18 @@ def main() -> None:
     print(f"baseline: {cost * 1e3:.2f} ms CPU per frame unthrottled (step, record, encode): "
           f"{cost * 60 * 100:.1f}% of a core for one participant at 60 frames/s")  # fmt: skip
     print(
-        "| N | lateness p50 / p99 / max (ms) | frames > 4 ms late | recorded | delivered | "
-        "dropped | KB/s per participant | CPU per participant (% of a core) | vs baseline |"
+        "| N | frames/s per participant | lateness p50 / p99 / max (ms) | frames > 4 ms late | "
+        "recorded | delivered | dropped | KB/s per participant | CPU per participant "
+        "(% of a core) | vs baseline |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
             r = run_level(n, args.seconds, Path(tmp))
             per = r["cpu_s"] / r["window_s"] / n
+            fps = r["window_frames"] / r["window_s"] / n
             print(
-                f"| {n} | {r['p50']:.2f} / {r['p99']:.2f} / {r['max']:.1f} | "
+                f"| {n} | {fps:.1f} | {r['p50']:.2f} / {r['p99']:.2f} / {r['max']:.1f} | "
                 f"{100 * r['late_4ms']:.2f}% | {r['recorded']:,} | {r['delivered']:,} | "
                 f"{r['dropped']:,} | {r['bytes_per_s'] / 1000:.1f} | {100 * per:.1f} | "
                 f"{per / (cost * 60):.2f}x |",
