@@ -59,6 +59,18 @@ def key_input(event: pygame.event.Event):
     return KeyInput(key_code(event.key), event.type == pygame.KEYDOWN, char)
 
 
+def window_keys(on_quit) -> list:
+    """The key presses and releases waiting in the window's queue, as a session's
+    :class:`collector.play.KeyInput`; a closed window calls ``on_quit()``."""
+    keys = []
+    for event in pygame.event.get():
+        if event.type == pygame.QUIT:
+            on_quit()
+        elif (key := key_input(event)) is not None:
+            keys.append(key)
+    return keys
+
+
 def panel_colours(lines: list[tuple[str, int, str]]) -> list[tuple[str, int, tuple[int, int, int]]]:
     """A session's panel lines with their colour names as RGB."""
     return [(text, size, COLOURS[colour]) for text, size, colour in lines]

@@ -535,7 +535,7 @@ class JudgeSession:
     # -- the loop ---------------------------------------------------------------------------------
     def run(self) -> JudgeSummary:
         """The pygame window of ``invaders judge``, until the judge closes it."""
-        from collector.display import GameWindow, key_input, pygame
+        from collector.display import GameWindow, window_keys
 
         self.window = GameWindow(self.scale, "Space Invaders - human or agent?")
         self.pacer = Pacer(self.fps or FPS)
@@ -543,13 +543,7 @@ class JudgeSession:
             while self.state != "done":
                 if self.on_tick is not None:
                     self.on_tick(self)
-                keys = []
-                for event in pygame.event.get():
-                    if event.type == pygame.QUIT:
-                        self.request_stop()
-                    elif (key := key_input(event)) is not None:
-                        keys.append(key)
-                self.step(keys)
+                self.step(window_keys(self.request_stop))
                 if self.state != "done":
                     self._draw()
                 self.pace()

@@ -651,7 +651,7 @@ class PlaySession(GameSession):
     # -- the loop ---------------------------------------------------------------------------
     def run(self) -> SessionSummary:
         """Open the window and run until the session ends; the file is finalised on return."""
-        from collector.display import GameWindow, key_input, pygame
+        from collector.display import GameWindow, window_keys
 
         self.window = GameWindow(self.scale, "Space Invaders - recording session")
         restore = self._install_signal_handlers()
@@ -664,13 +664,7 @@ class PlaySession(GameSession):
             while self.state != "done":
                 if self.on_tick is not None:
                     self.on_tick(self)
-                keys = []
-                for event in pygame.event.get():
-                    if event.type == pygame.QUIT:
-                        self.request_stop()
-                    elif (key := key_input(event)) is not None:
-                        keys.append(key)
-                self.step(keys)
+                self.step(window_keys(self.request_stop))
                 if self.state == "done":
                     break
                 self._draw()

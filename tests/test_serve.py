@@ -25,6 +25,7 @@ from collector.recording import Recording
 from collector.web.study import load_study
 
 from .conftest import marked_env, processes_left, run_cli
+from .test_judge import agent_path  # noqa: F401 (the fixture)
 
 aiohttp = pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp)")
 
@@ -454,17 +455,6 @@ def test_a_browser_recording_trains_bc(tmp_path):
 
 
 # -- judging ----------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def agent_path(tmp_path_factory, short_config):
-    from collector.scripted import record_scripted
-
-    path = tmp_path_factory.mktemp("agent") / "random.h5"
-    record_scripted(
-        "random", str(path), episodes=2, seed=11, config=short_config, store_frames=False
-    )
-    return path
-
-
 def judging_study(tmp_path, human, agent, participant="ask") -> Path:
     return study_file(
         tmp_path,
@@ -508,7 +498,9 @@ def judge_all(answers):
 
 
 def test_judging_over_the_websocket_is_the_same_study_as_the_window(
-    tmp_path, recording_path, agent_path
+    tmp_path,
+    recording_path,
+    agent_path,  # noqa: F811 (the fixture)
 ):
     from collector.judge import draw_clips, judge_order, read_answers
 

@@ -18,7 +18,8 @@ from collector.judge import read_answers
 from collector.recording import Recording
 
 from .conftest import run_cli
-from .test_serve import agent_path, judging_study, serving, sessions, study_file  # noqa: F401
+from .test_judge import agent_path  # noqa: F401 (the fixture)
+from .test_serve import judging_study, serving, sessions, study_file
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 sync_api = pytest.importorskip("playwright.sync_api", reason="Playwright for Python is missing")
