@@ -497,6 +497,19 @@ def judge_all(answers):
     return script
 
 
+def test_a_judging_study_without_enough_clips_is_refused_and_leaves_nothing(
+    tmp_path,
+    recording_path,
+    agent_path,  # noqa: F811 (the fixture)
+):
+    study = judging_study(tmp_path, recording_path, agent_path)
+    study.write_text(study.read_text().replace("clips = 2", "clips = 400"))
+    out = tmp_path / "out"
+    r = run_cli("serve", "--out", str(out), "--study", str(study), "--port", "0")
+    assert r.returncode == 2 and "ask for fewer --clips" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not out.exists()
+
+
 def test_judging_over_the_websocket_is_the_same_study_as_the_window(
     tmp_path,
     recording_path,

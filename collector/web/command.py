@@ -62,6 +62,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             "invaders serve needs aiohttp: pip install 'invaders-lab[web]'"
         ) from None
     import asyncio
+    import contextlib
     import json
     import signal
     from pathlib import Path
@@ -69,11 +70,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from collector.web.server import StudyServer, bind, is_loopback, serve
 
     out = Path(args.out)
-    writable_folder(out)
-    server = StudyServer(
-        study, out, max_sessions=args.max_sessions, allow_slow=args.allow_slow, log=_log
-    )
     sock = bind(args.host, args.port)
+    existed = out.exists()
+    try:
+        writable_folder(out)
+        server = StudyServer(
+            study, out, max_sessions=args.max_sessions, allow_slow=args.allow_slow, log=_log
+        )
+    except BaseException:
+        sock.close()
+        if not existed:  # a refused command leaves nothing behind (rmdir: only if empty)
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise
     host, port = sock.getsockname()[:2]
     shown = f"[{host}]" if ":" in host else host
     if not is_loopback(args.host):
