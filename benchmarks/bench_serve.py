@@ -8,7 +8,9 @@ move/fire key pressed or released every 2-30 frames, pongs to every ping. After 
 of play every client presses Esc and waits for its session to be saved. Reported per N:
 
 * lateness of the server's frames (p50, p99, max): when a played frame was handed to its
-  websocket, after its deadline on the session's pacer;
+  websocket, after its deadline on the session's pacer; and the part of it spent before the
+  session's thread handed the frame to the event loop (waking up, stepping, recording,
+  encoding): the rest is the event loop's wait for the CPU and the GIL;
 * frames per second each participant's game achieved (60 is real time; below it the game ran
   in slow motion on the server, every frame still recorded);
 * frames recorded (the server's files) against frames delivered (game frames the clients
@@ -184,7 +186,10 @@ def run_level(n: int, seconds: float, tmp: Path) -> dict:
         child.wait(timeout=120)
     stats = json.loads(stats_file.read_text())
     late = np.array(stats["lateness_ms"])
+    handoff = np.array(stats["handoff_ms"])
     got.update(
+        handoff_p50=float(np.percentile(handoff, 50)),
+        handoff_p99=float(np.percentile(handoff, 99)),
         recorded=stats["frames_recorded"],
         dropped=stats["frames_dropped"],
         p50=float(np.percentile(late, 50)),
@@ -205,11 +210,12 @@ def main() -> None:
     print(f"baseline: {cost * 1e3:.2f} ms CPU per frame unthrottled (step, record, encode): "
           f"{cost * 60 * 100:.1f}% of a core for one participant at 60 frames/s")  # fmt: skip
     print(
-        "| N | frames/s per participant | lateness p50 / p99 / max (ms) | frames > 4 ms late | "
+        "| N | frames/s per participant | lateness p50 / p99 / max (ms) | of which stepped and "
+        "encoded, p50 / p99 (ms) | frames > 4 ms late | "
         "recorded | delivered | dropped | KB/s per participant | CPU per participant "
         "(% of a core) | vs baseline |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
             r = run_level(n, args.seconds, Path(tmp))
@@ -217,6 +223,7 @@ def main() -> None:
             fps = r["window_frames"] / r["window_s"] / n
             print(
                 f"| {n} | {fps:.1f} | {r['p50']:.2f} / {r['p99']:.2f} / {r['max']:.1f} | "
+                f"{r['handoff_p50']:.2f} / {r['handoff_p99']:.2f} | "
                 f"{100 * r['late_4ms']:.2f}% | {r['recorded']:,} | {r['delivered']:,} | "
                 f"{r['dropped']:,} | {r['bytes_per_s'] / 1000:.1f} | {100 * per:.1f} | "
                 f"{per / (cost * 60):.2f}x |",
