@@ -112,9 +112,11 @@ def clean_user_agent(text: str) -> str:
 @dataclass
 class ServerStats:
     """What the load benchmark reads (``--stats-file``): every played frame's lateness when it
-    left for its client, and frame counts."""
+    left for its client, and when its session thread handed it over (after stepping and
+    encoding it), and frame counts."""
 
     lateness_s: list[float] = field(default_factory=list)
+    handoff_s: list[float] = field(default_factory=list)
     frames_recorded: int = 0
     frames_sent: int = 0
     frames_dropped: int = 0
@@ -124,6 +126,7 @@ class ServerStats:
     def as_json(self) -> dict[str, Any]:
         return {
             "lateness_ms": [round(x * 1000, 3) for x in self.lateness_s],
+            "handoff_ms": [round(x * 1000, 3) for x in self.handoff_s],
             "frames_recorded": self.frames_recorded,
             "frames_sent": self.frames_sent,
             "frames_dropped": self.frames_dropped,
@@ -273,7 +276,10 @@ class Screen:
             self.palette[new] = True
             self.conn.send(json.dumps({"t": "palette", "entries": entries}))
         payload = bytes([FRAME_INDEXED]) + zlib.compress(flat.data, 1)
-        self.conn.send((payload, due if session.state == "playing" else None), frame=True)
+        if session.state == "playing":  # a played frame: its lateness is measured
+            self.conn.send((payload, due, time.perf_counter()), frame=True)
+        else:
+            self.conn.send((payload, None, None), frame=True)
 
     def clip_frame(self, session: JudgeSession) -> None:
         """A clip's frame as RGB: the same bytes whether stored in the file or re-simulated."""
@@ -286,7 +292,7 @@ class Screen:
             self.conn.send(bytes([FRAME_BLANK]))
             return
         rgb = np.ascontiguousarray(session.frame())
-        self.conn.send((bytes([FRAME_RGB]) + zlib.compress(rgb.data, 1), None), frame=True)
+        self.conn.send((bytes([FRAME_RGB]) + zlib.compress(rgb.data, 1), None, None), frame=True)
 
 
 class StudyServer:
@@ -481,10 +487,11 @@ class StudyServer:
                     await conn.ws.send_bytes(item)
                     stats.bytes_sent += len(item)
                 else:
-                    payload, due = item
+                    payload, due, handed = item
                     conn.frames_delivered += 1
                     if due is not None:
                         stats.lateness_s.append(time.perf_counter() - due)
+                        stats.handoff_s.append(handed - due)
                     await conn.ws.send_bytes(payload)
                     stats.frames_sent += 1
                     stats.bytes_sent += len(payload)
