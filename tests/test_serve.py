@@ -522,6 +522,12 @@ def test_judging_over_the_websocket_is_the_same_study_as_the_window(
         (j,) = run((Participant(server.url, "judge", "J1"), judge_all([("KeyH", 2), ("KeyA", 1)])))
         # the same judge again: nothing left to show, nothing added
         (again,) = run((Participant(server.url, "judge", "J1"), judge_all([])))
+
+        async def study_page():
+            async with aiohttp.ClientSession() as http, http.get(server.url + "api/study") as r:
+                return await r.text()
+
+        public = asyncio.run(study_page())
     answers = read_answers(tmp_path / "sessions/judgements.jsonl")
     got = answers.answers()
     assert [(a["answer"], a["confidence"]) for a in got] == [("human", 2), ("agent", 1)]
@@ -530,8 +536,9 @@ def test_judging_over_the_websocket_is_the_same_study_as_the_window(
     order = judge_order(clips, 4, "J1")
     assert [(a["file"], a["start"]) for a in got] == [(c.file, c.start) for c in order]
     assert answers.study["clip_frames"] == 30 and answers.study["seed"] == 4
-    # the messages never say where a clip comes from
-    sent = " ".join(j.texts).lower()
+    # neither the page's study nor the messages say where a clip comes from
+    assert json.loads(public)["parts"] == ["judge"]
+    sent = " ".join([*j.texts, public]).lower()
     for word in ("scripted", "random", "shield", "agent:", ".h5", str(tmp_path).lower()):
         assert word not in sent
     assert j.frames >= 60 and j.end["summary"][1] == "2 of 2 clips judged"

@@ -125,12 +125,25 @@ def test_a_participant_plays_in_the_browser_and_the_game_verifies(tmp_path, page
 
 
 def test_a_judge_answers_a_clip_in_the_browser(tmp_path, page, recording_path, agent_path):  # noqa: F811
-    study = judging_study(tmp_path, recording_path, agent_path, participant="link")
-    study.write_text(study.read_text().replace("clip_seconds = 0.5", "clip_seconds = 2"))
+    """A two-part study: a short game under the id typed in its name screen, then judging
+    under the same id (not asked again)."""
+    study = judging_study(tmp_path, recording_path, agent_path)
+    text = study.read_text().replace("clip_seconds = 0.5", "clip_seconds = 2")
+    study.write_text(text.replace("games = 0", "games = 1\nmax_episode_frames = 120"))
     with serving(tmp_path, study) as server:
-        page.goto(server.url + "?participant=J7")
+        page.goto(server.url)
         page.click("#begin")
+        in_state(page, "name")
+        page.keyboard.type("J7")
+        page.keyboard.press("Enter")
+        in_state(page, "start")
+        page.keyboard.press("Enter")
+        in_state(page, "game_over")
+        page.keyboard.press("Enter")
+        in_state(page, "summary")
+        page.keyboard.press("Space")
         in_state(page, "ready")
+        assert "Judge  J7" in page.inner_text("#panel")
         assert "Clip 1 of 2" in page.inner_text("#overlay")
         page.keyboard.press("Enter")
         in_state(page, "playing")
@@ -156,5 +169,5 @@ def test_a_judge_answers_a_clip_in_the_browser(tmp_path, page, recording_path, a
     answers = read_answers(tmp_path / "sessions/judgements.jsonl")
     (answer,) = answers.answers()
     assert answer["judge"] == "J7" and answer["answer"] == "human" and answer["confidence"] == 2
-    html = (tmp_path / "web-judge.png").stat().st_size
-    assert html > 1000
+    (game,) = sessions(tmp_path)
+    assert game.parent.name == "J7"

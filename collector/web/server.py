@@ -371,7 +371,7 @@ class StudyServer:
         return web.Response(body=self.static[name], content_type=STATIC[name], charset="utf-8")
 
     async def study_info(self, request: web.Request) -> web.Response:
-        return web.json_response(self.study.public())
+        return web.json_response({**self.study.public(), "keys": sorted(ALLOWED_CODES)})
 
     async def new_session(self, request: web.Request) -> web.Response:
         """``{"part": "play"|"judge", "participant": ID or null}`` -> ``{"token": ...}``."""

@@ -3,13 +3,8 @@
 // and answers pings; it draws the frames and texts the server sends. It decides nothing.
 "use strict";
 
-// The keys the server accepts (collector/web/server.py ALLOWED_CODES); others stay the page's.
-const CODES = new Set(["ArrowLeft", "ArrowRight", "Space", "Enter", "NumpadEnter", "Escape",
-  "Backspace", "Minus", "Period", "Comma", "Slash", "Semicolon", "Quote", "Equal", "Backquote",
-  "BracketLeft", "BracketRight", "Backslash"]);
-for (const c of "ABCDEFGHIJKLMNOPQRSTUVWXYZ") CODES.add("Key" + c);
-for (const d of "0123456789") { CODES.add("Digit" + d); CODES.add("Numpad" + d); }
-const GAME_KEYS = new Set(["ArrowLeft", "ArrowRight", "KeyA", "KeyD", "Space"]);
+// The keys the server accepts (its ALLOWED_CODES, sent with the study); others stay the page's.
+let CODES = new Set();
 
 const $ = (id) => document.getElementById(id);
 const show = (id) => { for (const s of ["intro", "message", "game"]) $(s).hidden = s !== id; };
@@ -27,6 +22,7 @@ async function start() {
   } catch (e) {
     return message("The study cannot be reached", "Please try again in a few minutes.");
   }
+  CODES = new Set(study.keys);
   document.title = study.title;
   $("title").textContent = study.title;
   $("instructions").textContent = study.instructions;
