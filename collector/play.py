@@ -219,8 +219,10 @@ class GameSession:
         episodes: end the session after this many episodes (``None``: until Esc).
         fps: emulator frames per second; ``None`` runs unthrottled (tests, benchmarks).
         allow_slow: do not pause when play runs slow (each episode still stores its rate).
+        begin_attrs: stored with every episode from its start, so that a recovered journal
+            keeps them too (the browser's client and user agent).
         episode_attrs: called when an episode ends; what it returns is stored with the episode
-            (the browser's client, user agent and round-trip times).
+            (the browser's round-trip times).
         spin: the pacer busy-waits the last millisecond before a deadline (exact for one window;
             a server with many sessions sleeps instead).
         show_paths: the summary screen says where the file is (not to a web page).
@@ -242,6 +244,7 @@ class GameSession:
         config: EnvConfig | None = None,
         fps: float | None = FPS,
         allow_slow: bool = False,
+        begin_attrs: dict[str, object] | None = None,
         episode_attrs: Callable[[], dict[str, object]] | None = None,
         spin: bool = True,
         show_paths: bool = True,
@@ -256,6 +259,7 @@ class GameSession:
         self.config = config or EnvConfig()
         self.fps = fps
         self.allow_slow = allow_slow
+        self.begin_attrs = dict(begin_attrs or {})
         self.extra_episode_attrs = episode_attrs
         self.spin = spin
         self.show_paths = show_paths
@@ -421,7 +425,7 @@ class GameSession:
             self.writer = self._open_writer()
             self.recorder = EpisodeRecorder(self.writer)
             self.summary.path = self.writer.path
-        self.recorder.begin(self.base_seed + self.episode_index)
+        self.recorder.begin(self.base_seed + self.episode_index, **self.begin_attrs)
         self.episode_starts += 1
         self.tapped = 0  # keys still held carry over into the new game
         self.episode_late = 0

@@ -439,7 +439,8 @@ def test_sigkill_leaves_journals_that_recover_turns_into_verified_files(tmp_path
     with Recording(path) as rec:
         # at most the last unsaved block (64 frames) and a queue's worth are lost
         assert 0 < rec[0].length <= killed["frames"] and rec[0].length >= 256
-        assert rec[0].attrs.get("client") is None  # the episode never ended: recovered
+        # stored at the episode's start, so kept although it never ended
+        assert rec[0].attrs["client"] == "browser" and "aiohttp" in rec[0].attrs["user_agent"]
     r = run_cli("replay", str(path), "--verify")
     assert r.returncode == 0, r.stdout + r.stderr
 

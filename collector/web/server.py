@@ -216,15 +216,15 @@ class Connection:
             else:
                 keys.append(item)
 
+    def begin_attrs(self) -> dict[str, object]:
+        """Stored with each episode from its start: the client and its user agent."""
+        return {"client": "browser", "user_agent": self.user_agent}
+
     def episode_attrs(self) -> dict[str, object]:
-        """Stored with each episode: the client, its user agent, its round-trip times."""
+        """Stored with each episode at its end: the round-trip times of its pings."""
         games = self.session.episode_starts
         rtts = np.array([r for g, r in self.rtts if g == games]) * 1000
-        attrs: dict[str, object] = {
-            "client": "browser",
-            "user_agent": self.user_agent,
-            "rtt_samples": len(rtts),
-        }
+        attrs: dict[str, object] = {"rtt_samples": len(rtts)}
         if len(rtts):
             attrs["rtt_median_ms"] = round(float(np.median(rtts)), 3)
             attrs["rtt_p95_ms"] = round(float(np.percentile(rtts, 95)), 3)
@@ -516,6 +516,7 @@ class StudyServer:
                 config=self.study.env,
                 fps=self.fps,
                 allow_slow=self.allow_slow,
+                begin_attrs=conn.begin_attrs(),
                 episode_attrs=conn.episode_attrs,
                 spin=False,
                 show_paths=False,
