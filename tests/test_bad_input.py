@@ -372,9 +372,11 @@ def test_a_checkpoint_whose_zip_crc_fails_is_refused(tmp_path):
     "saved, fragment",
     [
         ({"steps": 100, "colour": 1}, "settings this version does not know: colour"),
-        ({"learning_rate": "fast"}, "learning_rate is 'fast', not a float"),
+        ({"learning_rate": "fast"}, "learning_rate must be a number, not 'fast'"),
         ({"val_every": 0}, "val_every must be at least 1, not 0"),
-        ({"steps": True}, "steps is True, not an int"),
+        # saved before --steps became --updates: read as updates, checked as its flag is
+        ({"steps": True}, "updates must be a whole number, not True"),
+        ({"learning_rate": -1.0}, "learning_rate must be above 0, not -1"),
     ],
 )
 def test_a_damaged_config_json_is_one_sentence(tmp_path, saved, fragment):
