@@ -172,7 +172,7 @@ def run_level(n: int, seconds: float, tmp: Path) -> dict:
     stats_file = tmp / f"stats-{n}.json"
     out = tmp / f"sessions-{n}"
     child = subprocess.Popen(
-        [sys.executable, "-m", "collector.cli", "serve", "--out", str(out), "--study", str(study),
+        [sys.executable, "-m", "invaders", "serve", "--out", str(out), "--study", str(study),
          "--port", "0", "--allow-slow", "--max-sessions", str(max(n, 1) + 4),
          "--stats-file", str(stats_file)],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,

@@ -109,3 +109,21 @@ def silence_stdout() -> None:
 def stdout_failed(exc: OSError) -> bool:
     """Whether ``exc`` is stdout failing (a closed pipe, a full disk, /dev/full)."""
     return isinstance(exc, BrokenPipeError) or exc.errno in (errno.ENOSPC, errno.EIO, errno.EPIPE)
+
+
+def write_json(path: Path, value: object) -> None:
+    """Write ``value`` as indented JSON (one trailing newline) to ``path`` atomically: every
+    JSON output (config.json, data.json, manifests, summaries) goes through here."""
+    import json
+
+    write_text(path, json.dumps(value, indent=2) + "\n")
+
+
+def write_csv(path: Path, rows: list[list[object]]) -> None:
+    """Write ``rows`` (the header first) as CSV to ``path`` atomically."""
+    import csv
+    import io
+
+    buffer = io.StringIO(newline="")
+    csv.writer(buffer).writerows(rows)
+    atomic_write(path, lambda tmp: tmp.write_text(buffer.getvalue(), newline=""))

@@ -63,7 +63,7 @@ def serving(tmp_path: Path, study: Path, *flags: str):
     log_path = tmp_path / "server.log"
     log_file = open(log_path, "w")  # noqa: SIM115 (closed below)
     child = subprocess.Popen(
-        [sys.executable, "-m", "collector.cli", "serve", "--out", str(out), "--port", "0",
+        [sys.executable, "-m", "invaders", "serve", "--out", str(out), "--port", "0",
          "--study", str(study), "--allow-slow", *flags],
         stdout=subprocess.PIPE, stderr=log_file, text=True, cwd=ROOT, env=env,
         start_new_session=True,
@@ -201,7 +201,7 @@ def sessions(tmp_path: Path) -> list[Path]:
 # -- the command ------------------------------------------------------------------------------
 def test_serve_help_imports_no_server_stack():
     probe = (
-        "import sys\nfrom collector.cli import main\n"
+        "import sys\nfrom invaders.cli import main\n"
         "try:\n    main(['serve', '--help'])\nexcept SystemExit:\n    pass\n"
         "heavy = ('aiohttp', 'pygame', 'torch', 'rerun', 'matplotlib')\n"
         "print('HEAVY', sorted(m for m in sys.modules if m.split('.')[0] in heavy))\n"
@@ -224,6 +224,7 @@ def test_the_example_study_and_bad_study_files(tmp_path):
         "[play]\ngames = 0": "neither games to play nor clips to judge",
         '[judging]\nhuman = 3\nagent = "x"': "human must be a recording or folder",
         "title = [": "is not a valid TOML study file",
+        "[play]\ndecision_interval = 3": "not a whole number of agent steps",
     }
     for text, sentence in bad.items():
         path = study_file(tmp_path, text)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from collector.env import EnvConfig
+from collector.env import EnvConfig, check_recordable
 from collector.errors import InvadersError
 
 PARTICIPANT_MODES = ("ask", "link")
@@ -109,6 +109,7 @@ def study_from(data: dict[str, Any], path: Path) -> Study:
             play, "max_episode_frames", 1, 2_160_000, f"{where} [play]", default=108_000
         ),
     )
+    check_recordable(env, f"{where} [play]")  # at start-up, not when the first game begins
     judging = None
     if "judging" in data:
         table = _table(data, "judging", where)
