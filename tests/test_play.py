@@ -1,6 +1,7 @@
 """The real play loop, driven headless by posted key events (SDL dummy drivers)."""
 
 import os
+import re
 import signal
 import time
 
@@ -370,17 +371,26 @@ def test_a_game_that_turns_slow_pauses_once_and_the_player_can_stop(tmp_path):
 
 
 def test_a_failed_speed_test_says_which_smaller_scale_held_the_rate(tmp_path):
-    """The refusal measures the smaller scales: here the machine is slow only at scale 3 and
-    up, so the sentence names --scale 2 (with the rate it held)."""
+    """The refusal measures the smaller scales in turn: here the machine is hopelessly slow at
+    scale 3 and up, so the sentence can name only --scale 2 or 1 (with the rate it held), or,
+    on a machine too busy for those too, say that none held it."""
     from collector.errors import InvadersError
+
+    scales = set()
+
+    def note_scale(s):
+        scales.add(s.window.scale)
 
     s = PlaySession(
         player="p1", out_dir=tmp_path, fps=60, self_test_frames=20, scale=4,
-        on_tick=slowed(Driver(), 0.03, when=lambda s: s.window.scale >= 3),
+        on_tick=slowed(note_scale, 0.03, when=lambda s: s.window.scale >= 3),
     )  # fmt: skip
-    with pytest.raises(InvadersError, match=r"--scale 2 held \d+\.\d frames/s here") as err:
+    with pytest.raises(InvadersError) as err:
         s.run()
-    assert "--allow-slow" in str(err.value) and not any(tmp_path.rglob("*"))
+    said = str(err.value)
+    assert re.search(r"--scale [12] held \d+\.\d frames/s here|no smaller --scale held it", said)
+    assert "--allow-slow" in said and not any(tmp_path.rglob("*"))
+    assert {4, 3, 2} <= scales
     always = PlaySession(
         player="p1", out_dir=tmp_path, fps=60, self_test_frames=10, scale=2,
         on_tick=slowed(Driver(), 0.03),
