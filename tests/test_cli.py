@@ -88,6 +88,18 @@ def test_reading_the_recording_format_does_not_import_the_emulator():
     assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
 
 
+def test_the_judging_report_does_not_import_pygame(tmp_path):
+    _, code, out = probe("judgements", str(tmp_path / "none.jsonl"))
+    assert code == "2", out  # no such answers file: one sentence
+    r = subprocess.run(
+        [sys.executable, "-c", "import sys, analysis.judgements; print('pygame' in sys.modules)"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.stdout.strip() == "False", r.stdout + r.stderr
+
+
 def test_a_usage_error_is_one_sentence_that_points_to_help():
     r = run_cli("train", "a2c")  # --out missing
     lines = r.stderr.strip().splitlines()
