@@ -592,7 +592,8 @@ def add_play(p: argparse.ArgumentParser) -> None:
         "--allow-slow",
         action="store_true",
         help="record even if the speed test before the session finds that this machine cannot "
-        "hold 60 frames/s (the game would run in slow motion; each episode stores its rate)",
+        "hold 60 frames/s (the game would run in slow motion; each episode stores its rate); "
+        "it also turns off the pause that a game running slow otherwise makes once",
     )
     add_env_options(p)
     p.set_defaults(func=cmd_play)

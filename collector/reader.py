@@ -1,4 +1,4 @@
-"""Reading recordings (format version 1; the README documents every field).
+"""Reading recordings (format version 1; docs/recording-format.md documents every field).
 
 :class:`Recording` reads a finished file and hides h5py: episodes, metadata, per-frame arrays,
 and agent-step views. Everything read is checked at the boundary: an episode is opened only once
@@ -389,7 +389,7 @@ class Episode:
         finally:
             env.close()
 
-    # -- schema 1.1: imported, frames-only episodes (README "Recording format", minor 1) ----------
+    # -- schema 1.1: imported, frames-only episodes (docs/recording-format.md, minor 1) ----------
     def _init_frames_only(self, a: h5py.AttributeManager) -> None:
         #: False for an episode that the emulator cannot re-simulate (its frames are the truth).
         self.replayable = True

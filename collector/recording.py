@@ -1,4 +1,4 @@
-"""Recordings (format version 1; the README documents every field): the public facade.
+"""Recordings (format version 1; docs/recording-format.md documents every field): the public facade.
 
 The parts live in three modules; import from here:
 

@@ -1,6 +1,6 @@
 """Recording format version 1: the names and types that are the public contract.
 
-The README documents every field; this module is where the code gets them from.
+docs/recording-format.md documents every field; this module is where the code gets them from.
 """
 
 from __future__ import annotations
