@@ -236,6 +236,7 @@ class Driven(collector.judge.JudgeSession):
             at = lambda state, i=i: (lambda s: s.index == i and s.state == state)
             steps += [(at("ready"), [key(pygame.K_RETURN)]), (at("answer"), [key(pygame.K_h)]),
                       (at("answer"), [key(pygame.K_2)])]
+        steps += [(lambda s: s.state == "summary", [key(pygame.K_RETURN)])]  # any key closes it
         super().__init__(**kwargs, fps=None, ready_min_s=0.0, on_tick=Driver(*steps))
 
 collector.judge.JudgeSession = Driven
