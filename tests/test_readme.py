@@ -95,6 +95,7 @@ NOT_RUN_LINES = {
 #: small, so that the example's commands run as written otherwise.
 SMALL = {
     "--steps": "8",  # rounded up to one whole update
+    "--updates": "8",
     "--iterations": "2",
     "--episodes": "2",
     "--lambdas": "0,1",
@@ -194,8 +195,8 @@ def small(line: str) -> str:
         if word in SMALL:
             words[i + 1] = SMALL[word]
     words += ADDED.get(words[1], [])
-    if words[1] == "train" and not {"--steps", "--iterations"} & set(words):
-        length = "--iterations" if words[2] == "discriminator" else "--steps"
+    if words[1] == "train" and not {"--steps", "--updates", "--iterations"} & set(words):
+        length = {"discriminator": "--iterations", "bc": "--updates"}.get(words[2], "--steps")
         words += [length, SMALL[length]]  # the default length is the thesis's
     return shlex.join(words)
 

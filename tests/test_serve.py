@@ -450,7 +450,7 @@ def test_sigkill_leaves_journals_that_recover_turns_into_verified_files(tmp_path
 def test_a_browser_recording_trains_bc(tmp_path):
     with serving(tmp_path, study_file(tmp_path, PLAY_STUDY)) as server:
         run((Participant(server.url), play_one_game()))
-    r = run_cli("train", "bc", "--data", str(tmp_path / "sessions"), "--steps", "2",
+    r = run_cli("train", "bc", "--data", str(tmp_path / "sessions"), "--updates", "2",
                 "--val-fraction", "0", "--out", str(tmp_path / "bc"), timeout=600)  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     assert any((tmp_path / "bc").rglob("*.safetensors")) or any((tmp_path / "bc").rglob("*.pt"))
