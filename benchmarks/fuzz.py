@@ -26,10 +26,8 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import os
 import resource
-import select
 import shutil
 import signal
 import sys
@@ -141,51 +139,6 @@ def journal_rows(folder: Path, n: int) -> tuple[list[str], list[str]]:
     return rows, bad
 
 
-def in_child(fn, *args) -> tuple[str, str, float]:
-    """``fn(*args) -> (outcome, detail)`` run in a forked child: ``(outcome, detail, peak MB)``.
-    A child still running after :data:`HANG_S` is killed (``hang``); one that dies by a signal
-    is ``signal``."""
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child: never returns into the caller's code
-        os.close(r)
-        try:
-            signal.alarm(0)
-            result = list(fn(*args))
-        except BaseException as exc:
-            result = ["traceback", f"{type(exc).__name__}: {exc}"]
-        data = json.dumps(result).encode()
-        while data:
-            data = data[os.write(w, data) :]
-        os._exit(0)
-    os.close(w)
-    deadline = time.monotonic() + HANG_S
-    parts: list[bytes] = []
-    hung = False
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0 or not select.select([r], [], [], left)[0]:
-            hung = True
-            os.kill(pid, signal.SIGKILL)
-            break
-        chunk = os.read(r, 1 << 16)
-        if not chunk:
-            break
-        parts.append(chunk)
-    os.close(r)
-    _, status, usage = os.wait4(pid, 0)
-    peak = usage.ru_maxrss / 1024
-    if hung:
-        return "hang", f"over {HANG_S} s", peak
-    if os.WIFSIGNALED(status):
-        return "signal", f"killed by signal {os.WTERMSIG(status)}", peak
-    try:
-        outcome, detail = json.loads(b"".join(parts))
-    except ValueError:
-        return "traceback", f"the child exited {os.WEXITSTATUS(status)} without a result", peak
-    return outcome, detail, peak
-
-
 _NEW_COLS = ["variants", "clean error", "accepted", "wrongly accepted", "traceback", "hang",
              "signal"]  # fmt: skip
 
@@ -233,7 +186,9 @@ def import_rows(folder: Path, per_class: int) -> tuple[list[str], list[str], flo
                 shutil.rmtree(at, ignore_errors=True)
                 path = fuzzing.write_import_variant(base, at / "in", damage, seed)
                 t0 = time.perf_counter()
-                outcome, detail, peak = in_child(fuzzing.classify_import, path, layout, at / "out")
+                outcome, detail, peak = fuzzing.in_child(
+                    fuzzing.classify_import, path, layout, at / "out"
+                )
                 slowest = max(slowest, time.perf_counter() - t0)
                 what = f"{layout} / {damage} seed {seed}"
                 _count(counts, peaks, f"{layout}: {damage}", outcome, detail, peak, bad, what)
@@ -248,7 +203,7 @@ def answers_rows(folder: Path, per_class: int) -> tuple[list[str], list[str]]:
     for damage in fuzzing.ANSWERS_DAMAGE:
         for seed in range(per_class):
             path = fuzzing.write_answers_variant(folder / "answers.jsonl", damage, seed)
-            outcome, detail, peak = in_child(fuzzing.classify_answers, path)
+            outcome, detail, peak = fuzzing.in_child(fuzzing.classify_answers, path)
             _count(counts, peaks, damage, outcome, detail, peak, bad, f"{damage} seed {seed}")
     # what no random edit makes: a FIFO and a file larger than any answers file
     fifo = folder / "fifo.jsonl"
@@ -258,7 +213,7 @@ def answers_rows(folder: Path, per_class: int) -> tuple[list[str], list[str]]:
     with open(big, "ab") as fh:
         fh.truncate(65 << 20)
     for name, path in (("FIFO", fifo), ("larger than any answers file", big)):
-        outcome, detail, peak = in_child(fuzzing.classify_answers, path)
+        outcome, detail, peak = fuzzing.in_child(fuzzing.classify_answers, path)
         _count(counts, peaks, name, outcome, detail, peak, bad, name)
     return _new_table("answers file damage", counts, peaks), bad
 

@@ -21,7 +21,10 @@ from __future__ import annotations
 import json
 import os
 import re
+import select
 import shutil
+import signal
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -1038,3 +1041,51 @@ def classify_answers(path: Path) -> tuple[str, str]:
     if bad:
         return "wrongly accepted", json.dumps(bad[0])[:200]
     return "accepted", ""
+
+
+# --------------------------------------------------------------------------------------------
+# Running a variant where a hang, a signal and its memory can be seen
+# --------------------------------------------------------------------------------------------
+def in_child(fn, *args, hang_s: float = 60) -> tuple[str, str, float]:
+    """``fn(*args) -> (outcome, detail)`` run in a forked child: ``(outcome, detail, peak MB)``.
+    A child still running after ``hang_s`` seconds is killed (``hang``); one that dies by a signal
+    is ``signal``."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into the caller's code
+        os.close(r)
+        try:
+            signal.alarm(0)
+            result = list(fn(*args))
+        except BaseException as exc:
+            result = ["traceback", f"{type(exc).__name__}: {exc}"]
+        data = json.dumps(result).encode()
+        while data:
+            data = data[os.write(w, data) :]
+        os._exit(0)
+    os.close(w)
+    deadline = time.monotonic() + hang_s
+    parts: list[bytes] = []
+    hung = False
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0 or not select.select([r], [], [], left)[0]:
+            hung = True
+            os.kill(pid, signal.SIGKILL)
+            break
+        chunk = os.read(r, 1 << 16)
+        if not chunk:
+            break
+        parts.append(chunk)
+    os.close(r)
+    _, status, usage = os.wait4(pid, 0)
+    peak = usage.ru_maxrss / 1024
+    if hung:
+        return "hang", f"over {hang_s} s", peak
+    if os.WIFSIGNALED(status):
+        return "signal", f"killed by signal {os.WTERMSIG(status)}", peak
+    try:
+        outcome, detail = json.loads(b"".join(parts))
+    except ValueError:
+        return "traceback", f"the child exited {os.WEXITSTATUS(status)} without a result", peak
+    return outcome, detail, peak

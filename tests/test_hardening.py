@@ -585,3 +585,39 @@ def test_an_unreachable_ray_address_under_auto_fails_fast_in_one_sentence(tmp_pa
         "(Connection refused)"
     )
     assert not (tmp_path / "r").exists()
+
+
+# -- the fuzz classes of benchmarks/fuzz.py, one seed each (the benchmark runs many) ------------
+@pytest.fixture(scope="module")
+def import_bases(tmp_path_factory):
+    from tests import fuzzing
+
+    return fuzzing.make_import_bases(tmp_path_factory.mktemp("bases"))
+
+
+@pytest.mark.parametrize("damage", ["number out of range", "PNG damage", "not a regular file",
+                                    "archive damage", "oversized member"])  # fmt: skip
+@pytest.mark.parametrize("layout", ["agc folder", "atari-head zip", "atari-head folder"])
+def test_a_damaged_dataset_imports_correctly_or_fails_in_one_sentence(
+    import_bases, tmp_path, layout, damage
+):
+    from tests import fuzzing
+
+    path = fuzzing.write_import_variant(import_bases[layout], tmp_path / "in", damage, 0)
+    outcome, detail, _peak = fuzzing.in_child(
+        fuzzing.classify_import, path, layout, tmp_path / "out", hang_s=120
+    )
+    assert outcome in ("clean error", "accepted"), f"{outcome}: {detail}"
+    assert "\n" not in detail
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("damage", ["field type", "missing key", "deep nesting", "line bytes",
+                                    "study edit"])  # fmt: skip
+def test_a_damaged_answers_file_reads_correctly_or_fails_in_one_sentence(tmp_path, damage, seed):
+    from tests import fuzzing
+
+    path = fuzzing.write_answers_variant(tmp_path / "a.jsonl", damage, seed)
+    outcome, detail, _peak = fuzzing.in_child(fuzzing.classify_answers, path, hang_s=120)
+    assert outcome in ("clean error", "accepted"), f"{outcome}: {detail}"
+    assert "\n" not in detail
