@@ -35,7 +35,7 @@ import numpy as np
 from collector.env import EnvConfig, ShapedReward, make_agent_env, make_env, shaped_rewards
 from collector.errors import InvadersError
 from collector.recording import Episode, Recording, find_recordings
-from collector.writer import pid_alive
+from collector.writer import missing_folders, pid_alive
 
 ENV_IDS = {"agent": "invaders/SpaceInvadersAgent-v0", "rgb": "invaders/SpaceInvadersFrames-v0"}
 _DATASET_ID = re.compile(r"[A-Za-z0-9_.\-]+/[A-Za-z0-9_.\-]+-v\d+")  # matched in full
@@ -179,15 +179,6 @@ def _check_space(folder: Path, buf, final: Path) -> None:
         )
 
 
-def _missing_parents(folder: Path) -> list[Path]:
-    """``folder`` and those of its parents that do not exist yet, deepest first."""
-    out = []
-    while not folder.exists() and folder != folder.parent:
-        out.append(folder)
-        folder = folder.parent
-    return out
-
-
 def _remove_empty(folders: list[Path]) -> None:
     for folder in folders:
         with contextlib.suppress(OSError):
@@ -254,7 +245,7 @@ def export_minari(
         gym.spec(ENV_IDS[observations]),
         kwargs={"env_config": env_config, "observations": observations, "reward": reward},
     )
-    made = _missing_parents(final.parent)  # removed again if the export fails
+    made = missing_folders(final.parent)  # removed again if the export fails
     try:
         root.mkdir(parents=True, exist_ok=True)
         _remove_orphan_exports(root)

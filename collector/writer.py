@@ -125,7 +125,7 @@ class RecordingWriter:
         if self.path.is_dir():
             raise InvadersError(f"{self.path} is a folder, not a file name")
         check_target(self.path, overwrite=overwrite)
-        self._made = _missing_folders(self.path.parent)  # removed again by discard()
+        self._made = missing_folders(self.path.parent)  # removed again by discard()
         writable_folder(self.path.parent)
         self.header = dict(header)
         _check_attrs(self.header, "the recording header")
@@ -337,7 +337,7 @@ class RecordingWriter:
         self._new_buffers()
 
 
-def _missing_folders(folder: Path) -> list[Path]:
+def missing_folders(folder: Path) -> list[Path]:
     """``folder`` and those of its parents that do not exist yet, deepest first."""
     out = []
     while not folder.exists() and folder != folder.parent:

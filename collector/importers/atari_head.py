@@ -124,15 +124,7 @@ def _open_source(path: Path) -> _Source:
 
 
 def _null_int(text: str, where: str, what: str, lo: int, hi: int) -> int | None:
-    if text == "null":
-        return None
-    try:
-        value = int(text)
-    except ValueError:
-        raise InvadersError(f"{where}: {what} {text[:40]!r} is not an integer or null") from None
-    if not lo <= value <= hi:
-        raise InvadersError(f"{where}: {what} {text[:40]} is outside {lo} to {hi}")
-    return value
+    return None if text == "null" else parse_int(text, lo, hi, what, where)
 
 
 @dataclass
