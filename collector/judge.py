@@ -188,6 +188,33 @@ def _study_header(human, agent, clips: int, clip_frames: int, seed: int) -> dict
     }
 
 
+def _check_study(study: dict, where: str) -> None:
+    """Validate the study line's fields (types and ranges, as :func:`_study_header` writes
+    them) where they are given: a report needs only the records, so a bare study line reads."""
+
+    def count(value, lo: int) -> bool:
+        return type(value) is int and lo <= value < 2**63
+
+    def recordings(value) -> bool:
+        return isinstance(value, list) and all(
+            isinstance(r, dict)
+            and isinstance(r.get("file"), str)
+            and isinstance(r.get("lengths"), list)
+            and all(count(n, 0) for n in r["lengths"])
+            for r in value
+        )
+
+    for key, check in (
+        ("seed", lambda v: count(v, 0)),
+        ("clips", lambda v: count(v, 0)),
+        ("clip_frames", lambda v: count(v, 1)),
+        ("human", recordings),
+        ("agent", recordings),
+    ):
+        if key in study and not check(study[key]):
+            raise InvadersError(f"{where} is not a valid study record ({key})")
+
+
 def _check_answer(rec: dict, where: str) -> dict:
     """Validate one ``shown`` or ``answer`` record (types and ranges)."""
 
@@ -263,11 +290,12 @@ def read_answers(path: str | os.PathLike) -> AnswersFile:
     study = records[0]
     if study.get("kind") != "study" or study.get("format") != FORMAT:
         raise InvadersError(f"{path} is not an invaders answers file")
-    if study.get("version") != FORMAT_VERSION:
+    if type(study.get("version")) is not int or study["version"] != FORMAT_VERSION:
         raise InvadersError(
-            f"{path} has answers format version {study.get('version')}; this invaders reads "
-            f"version {FORMAT_VERSION}"
+            f"{path} has answers format version {study.get('version')!r:.40}; this invaders "
+            f"reads version {FORMAT_VERSION}"
         )
+    _check_study(study, f"{path} line 1")
     body = []
     for number, rec in enumerate(records[1:], 2):
         if rec.get("kind") not in ("shown", "answer"):

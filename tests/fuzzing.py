@@ -1037,6 +1037,11 @@ def classify_answers(path: Path) -> tuple[str, str]:
         return "clean error", str(exc)
     except Exception as exc:
         return "traceback", f"{type(exc).__name__}: {exc}"
+    study = read_answers(path).study
+    ints = all(type(study[k]) is int and study[k] >= 0 for k in ("seed", "clips") if k in study)
+    lists = all(type(study[k]) is list for k in ("human", "agent") if k in study)
+    if not ints or not lists or type(study.get("version")) is not int:
+        return "wrongly accepted", f"study line {json.dumps(study)[:200]}"
     bad = [r for r in records if not _strictly_valid(r)]
     if bad:
         return "wrongly accepted", json.dumps(bad[0])[:200]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -333,6 +334,23 @@ def test_an_answers_record_of_the_wrong_type_is_one_sentence(tmp_path, record):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "words"),
+    [("version", True, "answers format version True"), ("seed", "x", "study record (seed)"),
+     ("human", [{"file": 3}], "study record (human)")],
+)  # fmt: skip
+def test_a_study_line_of_the_wrong_type_is_one_sentence(tmp_path, key, value, words):
+    from analysis.judgements import read_judgements
+
+    path = _answers_file(tmp_path / "a.jsonl", [_answer()])
+    lines = path.read_text().splitlines()
+    study = json.loads(lines[0])
+    study[key] = value  # version true was read as version 1
+    path.write_text("\n".join([json.dumps(study), *lines[1:]]) + "\n")
+    with pytest.raises(InvadersError, match=re.escape(words)):
+        read_judgements([path])
+
+
 def test_an_answers_file_nested_deep_or_too_large_is_one_sentence(tmp_path):
     from analysis.judgements import read_judgements
     from collector.judge import MAX_ANSWERS_BYTES
@@ -513,8 +531,6 @@ def _listening(pids: set[int]) -> list[tuple[str, str]]:
 
 
 def _pids_in(line: str) -> list[str]:
-    import re
-
     return re.findall(r"pid=(\d+)", line)
 
 
