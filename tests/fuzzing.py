@@ -24,6 +24,7 @@ import re
 import select
 import shutil
 import signal
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -860,7 +861,7 @@ def check_imported(out: Path) -> str:
     for f in sorted(out.glob("*.h5")):
         with Recording(f) as rec:
             for ep in rec:
-                ep.check_values()
+                ep.actions, ep.time, ep.checkpoints  # noqa: B018 - each validates what it reads
                 if (why := ep.derived_mismatch()) is not None:
                     return f"{f.name} episode {ep.name}: {why}"
                 frames = ep.frames[:]
@@ -1031,7 +1032,8 @@ def classify_answers(path: Path) -> tuple[str, str]:
     try:
         report = read_judgements([path])
         report.markdown()
-        report.csv_text()
+        with tempfile.TemporaryDirectory() as tmp:
+            report.write(Path(tmp) / "report")
         records = read_answers(path).records
     except InvadersError as exc:
         return "clean error", str(exc)
