@@ -21,7 +21,11 @@ from __future__ import annotations
 import json
 import os
 import re
+import select
 import shutil
+import signal
+import tempfile
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -857,7 +861,7 @@ def check_imported(out: Path) -> str:
     for f in sorted(out.glob("*.h5")):
         with Recording(f) as rec:
             for ep in rec:
-                ep.check_values()
+                ep.actions, ep.time, ep.checkpoints  # noqa: B018 - each validates what it reads
                 if (why := ep.derived_mismatch()) is not None:
                     return f"{f.name} episode {ep.name}: {why}"
                 frames = ep.frames[:]
@@ -1028,13 +1032,67 @@ def classify_answers(path: Path) -> tuple[str, str]:
     try:
         report = read_judgements([path])
         report.markdown()
-        report.csv_text()
+        with tempfile.TemporaryDirectory() as tmp:
+            report.write(Path(tmp) / "report")
         records = read_answers(path).records
     except InvadersError as exc:
         return "clean error", str(exc)
     except Exception as exc:
         return "traceback", f"{type(exc).__name__}: {exc}"
+    study = read_answers(path).study
+    ints = all(type(study[k]) is int and study[k] >= 0 for k in ("seed", "clips") if k in study)
+    lists = all(type(study[k]) is list for k in ("human", "agent") if k in study)
+    if not ints or not lists or type(study.get("version")) is not int:
+        return "wrongly accepted", f"study line {json.dumps(study)[:200]}"
     bad = [r for r in records if not _strictly_valid(r)]
     if bad:
         return "wrongly accepted", json.dumps(bad[0])[:200]
     return "accepted", ""
+
+
+# --------------------------------------------------------------------------------------------
+# Running a variant where a hang, a signal and its memory can be seen
+# --------------------------------------------------------------------------------------------
+def in_child(fn, *args, hang_s: float = 60) -> tuple[str, str, float]:
+    """``fn(*args) -> (outcome, detail)`` run in a forked child: ``(outcome, detail, peak MB)``.
+    A child still running after ``hang_s`` seconds is killed (``hang``); one that dies by a signal
+    is ``signal``."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into the caller's code
+        os.close(r)
+        try:
+            signal.alarm(0)
+            result = list(fn(*args))
+        except BaseException as exc:
+            result = ["traceback", f"{type(exc).__name__}: {exc}"]
+        data = json.dumps(result).encode()
+        while data:
+            data = data[os.write(w, data) :]
+        os._exit(0)
+    os.close(w)
+    deadline = time.monotonic() + hang_s
+    parts: list[bytes] = []
+    hung = False
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0 or not select.select([r], [], [], left)[0]:
+            hung = True
+            os.kill(pid, signal.SIGKILL)
+            break
+        chunk = os.read(r, 1 << 16)
+        if not chunk:
+            break
+        parts.append(chunk)
+    os.close(r)
+    _, status, usage = os.wait4(pid, 0)
+    peak = usage.ru_maxrss / 1024
+    if hung:
+        return "hang", f"over {hang_s} s", peak
+    if os.WIFSIGNALED(status):
+        return "signal", f"killed by signal {os.WTERMSIG(status)}", peak
+    try:
+        outcome, detail = json.loads(b"".join(parts))
+    except ValueError:
+        return "traceback", f"the child exited {os.WEXITSTATUS(status)} without a result", peak
+    return outcome, detail, peak

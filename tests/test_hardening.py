@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -333,6 +334,23 @@ def test_an_answers_record_of_the_wrong_type_is_one_sentence(tmp_path, record):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "words"),
+    [("version", True, "answers format version True"), ("seed", "x", "study record (seed)"),
+     ("human", [{"file": 3}], "study record (human)")],
+)  # fmt: skip
+def test_a_study_line_of_the_wrong_type_is_one_sentence(tmp_path, key, value, words):
+    from analysis.judgements import read_judgements
+
+    path = _answers_file(tmp_path / "a.jsonl", [_answer()])
+    lines = path.read_text().splitlines()
+    study = json.loads(lines[0])
+    study[key] = value  # version true was read as version 1
+    path.write_text("\n".join([json.dumps(study), *lines[1:]]) + "\n")
+    with pytest.raises(InvadersError, match=re.escape(words)):
+        read_judgements([path])
+
+
 def test_an_answers_file_nested_deep_or_too_large_is_one_sentence(tmp_path):
     from analysis.judgements import read_judgements
     from collector.judge import MAX_ANSWERS_BYTES
@@ -513,8 +531,6 @@ def _listening(pids: set[int]) -> list[tuple[str, str]]:
 
 
 def _pids_in(line: str) -> list[str]:
-    import re
-
     return re.findall(r"pid=(\d+)", line)
 
 
@@ -585,3 +601,39 @@ def test_an_unreachable_ray_address_under_auto_fails_fast_in_one_sentence(tmp_pa
         "(Connection refused)"
     )
     assert not (tmp_path / "r").exists()
+
+
+# -- the fuzz classes of benchmarks/fuzz.py, one seed each (the benchmark runs many) ------------
+@pytest.fixture(scope="module")
+def import_bases(tmp_path_factory):
+    from tests import fuzzing
+
+    return fuzzing.make_import_bases(tmp_path_factory.mktemp("bases"))
+
+
+@pytest.mark.parametrize("damage", ["number out of range", "PNG damage", "not a regular file",
+                                    "archive damage", "oversized member"])  # fmt: skip
+@pytest.mark.parametrize("layout", ["agc folder", "atari-head zip", "atari-head folder"])
+def test_a_damaged_dataset_imports_correctly_or_fails_in_one_sentence(
+    import_bases, tmp_path, layout, damage
+):
+    from tests import fuzzing
+
+    path = fuzzing.write_import_variant(import_bases[layout], tmp_path / "in", damage, 0)
+    outcome, detail, _peak = fuzzing.in_child(
+        fuzzing.classify_import, path, layout, tmp_path / "out", hang_s=120
+    )
+    assert outcome in ("clean error", "accepted"), f"{outcome}: {detail}"
+    assert "\n" not in detail
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("damage", ["field type", "missing key", "deep nesting", "line bytes",
+                                    "study edit"])  # fmt: skip
+def test_a_damaged_answers_file_reads_correctly_or_fails_in_one_sentence(tmp_path, damage, seed):
+    from tests import fuzzing
+
+    path = fuzzing.write_answers_variant(tmp_path / "a.jsonl", damage, seed)
+    outcome, detail, _peak = fuzzing.in_child(fuzzing.classify_answers, path, hang_s=120)
+    assert outcome in ("clean error", "accepted"), f"{outcome}: {detail}"
+    assert "\n" not in detail
