@@ -314,6 +314,16 @@ class DiscriminatorConfig(Config):
         "accuracy, keeping the best weights as the discriminator (0: off)",
         minimum=0,
     )
+    # NOT from the thesis (issue 20): B.4's negatives are the agent's pairs only, so nothing
+    # asks D to tell the person's action from the others on the data's own states, and r came
+    # out nearly the same for all six actions there (the lambda-0 hybrid ~ uniform).
+    action_negatives: float = option(
+        0.0,
+        "NOT from the thesis: weight w of a second MSE term, w * mean(D(s, a')^2), on the batch's "
+        "data states s paired with an action a' the person did not take (uniform among the other "
+        "5), so that r differs between actions on people's states (0: off, B.4 exactly)",
+        minimum=0.0,
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -11,7 +11,8 @@ fixed set of validation-episode pairs and on a fixed set of the agent's pairs pl
 its own (``val_agent_pairs``), their balanced mean
 ``val_acc``, the expected calibration error ``val_ece`` and the mean ``D`` and ``r = -ln(1 - D)``
 on either. Options NOT from the thesis (off by default, see :class:`DiscriminatorConfig`): label
-smoothing, weight decay and early stopping on ``val_acc``.
+smoothing, weight decay, early stopping on ``val_acc`` and action negatives (issue 20: the
+data's states paired with actions the person did not take, as further label-0 pairs).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from collector.errors import InvadersError
 from models.a2c import EnvRunner
@@ -28,7 +30,7 @@ from models.common import RunDir, load_state
 from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
 from models.loop import check_finite, fit
-from models.networks import Discriminator, discriminator_reward
+from models.networks import N_ACTIONS, Discriminator, discriminator_reward
 from models.policy import NetworkPolicy, Policy
 
 __all__ = [
@@ -120,6 +122,13 @@ def reward_scale(
     }
 
 
+def _head_logits(disc: Discriminator, h: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """``disc``'s logits ``(B,)`` from its trunk's features ``h`` and actions, as its
+    ``forward`` computes them after the trunk."""
+    onehot = F.one_hot(actions.long(), disc.n_actions).to(h.dtype)
+    return disc.head(torch.cat([h, onehot], dim=1)).squeeze(-1)
+
+
 class StandaloneDiscriminator:
     """B.4's discriminator training as a :class:`models.loop.Algorithm` (one update = one
     iteration of ``batch_size`` + ``batch_size`` pairs)."""
@@ -207,12 +216,18 @@ class StandaloneDiscriminator:
         a_obs, a_act = self._agent_pairs()
         obs, act = self.data.train.sample(len(a_act), self.rng)  # uniform over the data (B.4)
         d_obs, d_act = torch.from_numpy(obs).to(dev), torch.from_numpy(act).to(dev)
-        prob = torch.sigmoid(self.disc(torch.cat([d_obs, a_obs]), torch.cat([d_act, a_act])))
+        weight = cfg.action_negatives
+        if weight:
+            prob, neg_prob = self._with_action_negatives(d_obs, d_act, a_obs, a_act)
+        else:
+            prob = torch.sigmoid(self.disc(torch.cat([d_obs, a_obs]), torch.cat([d_act, a_act])))
         labels = torch.cat([torch.ones(len(d_act)), torch.zeros(len(a_act))]).to(dev)
         # label smoothing (NOT from the thesis): targets 1 - e and e; e = 0 leaves 1 and 0
         eps = cfg.label_smoothing
         targets = torch.where(labels > 0, 1.0 - eps, eps) if eps else labels
         loss = ((prob - targets) ** 2).mean()  # B.4: mean squared error
+        if weight:  # action negatives (NOT from the thesis): targets e (0), as the agent's pairs
+            loss = loss + weight * ((neg_prob - eps) ** 2).mean()
         check_finite(loss, "the discriminator loss")
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -226,11 +241,25 @@ class StandaloneDiscriminator:
             "accuracy": acc,
             **dict.fromkeys(VAL_COLUMNS, ""),
         }
+        if weight:
+            row["action_negative_d"] = float(neg_prob.detach().mean())
         if self.updates % cfg.val_every == 0 or self.updates == cfg.iterations:
             row.update(self.validate())
             if cfg.early_stop_patience:
                 self._track_best(float(row["val_acc"]))
         return row
+
+    def _with_action_negatives(
+        self, d_obs: torch.Tensor, d_act: torch.Tensor, a_obs: torch.Tensor, a_act: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``D`` on the B.4 pairs (data then agent, ``(2B,)``) and on the data states paired
+        with an action the person did not take, ``a' = (a + k) mod 6`` with ``k`` uniform in
+        1..5 (``(B,)``); the data states' trunk pass is shared. NOT from the thesis."""
+        k = torch.from_numpy(self.rng.integers(1, N_ACTIONS, len(d_act))).to(d_act.device)
+        other = (d_act + k) % N_ACTIONS
+        h = self.disc.features(torch.cat([d_obs, a_obs]))
+        prob = torch.sigmoid(_head_logits(self.disc, h, torch.cat([d_act, a_act])))
+        return prob, torch.sigmoid(_head_logits(self.disc, h[: len(d_act)], other))
 
     @torch.inference_mode()
     def validate(self) -> dict[str, Any]:
