@@ -19,6 +19,7 @@ from models.networks import ActorCritic, Discriminator
 from models.policy import NetworkPolicy
 
 from .conftest import SHORT, run_cli
+from .test_remedies import CPU, action_logit_discriminator, fixed_pairs
 
 
 @pytest.fixture(scope="module")
@@ -102,36 +103,17 @@ def test_train_exclude_player_is_recorded_in_data_json_and_refused_with_player(
 
 
 # -- the action-aware discriminator (NOT from the thesis) and the spread of r -----------------
-CPU = torch.device("cpu")
-
-
+# the helpers of the discriminator's other options (issue 15's tests)
 @pytest.fixture(scope="module")
-def data(recording_path):
+def held_out(recording_path):
+    """Two short episodes: one to train on, one held out."""
     return RecordingDataset(recording_path, val_fraction=0.5)
 
 
 @pytest.fixture(scope="module")
-def agent():
+def random_agent():
     torch.manual_seed(3)
     return NetworkPolicy(ActorCritic(), "random", CPU)
-
-
-def action_logit_discriminator(logits: list[float]) -> Discriminator:
-    """A discriminator whose logit is ``logits[a]`` for action ``a`` on every observation."""
-    disc = Discriminator()
-    with torch.no_grad():
-        for p in disc.head.parameters():
-            p.zero_()
-        for a, v in enumerate(logits):  # hidden unit a carries action a's one-hot, scaled by v
-            disc.head[0].weight[a, 512 + a] = abs(v)
-            disc.head[2].weight[0, a] = math.copysign(1.0, v)
-    return disc
-
-
-def fixed_agent_pairs(n: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
-    g = torch.Generator().manual_seed(11)
-    obs = torch.randint(0, 256, (n, 4, 84, 84), generator=g, dtype=torch.uint8)
-    return obs, torch.arange(n) % 6
 
 
 def test_spread_of_rewards_worked_values():
@@ -151,12 +133,14 @@ def test_spread_of_rewards_worked_values():
         spread_of_rewards(r, np.array([0, 6]))
 
 
-def test_reward_spread_of_a_discriminator_on_a_split(data):
+def test_reward_spread_of_a_discriminator_on_a_split(held_out):
     logits = [0.0, 1.0, -2.0, 3.0, 0.5, -4.0]
     disc = action_logit_discriminator(logits)
-    got = reward_spread(disc, data.val, max_states=50)
+    got = reward_spread(disc, held_out.val, max_states=50)
     r = np.log1p(np.exp(np.array(logits)))  # r = -ln(1 - sigmoid(l)) = ln(1 + e^l)
-    _, actions = data.val.get(np.sort(np.random.default_rng(0).choice(len(data.val), 50, False)))
+    _, actions = held_out.val.get(
+        np.sort(np.random.default_rng(0).choice(len(held_out.val), 50, False))
+    )
     want = spread_of_rewards(np.tile(r, (50, 1)), actions)
     assert got.states == 50
     for k in ("r_mean", "r_std_across_actions", "hybrid0_kl_uniform", "hybrid0_loglik"):
@@ -164,10 +148,10 @@ def test_reward_spread_of_a_discriminator_on_a_split(data):
     assert got.human_action_top == want.human_action_top
 
 
-def one_update(cfg, data, agent, pairs, disc=None):
+def one_update(cfg, held_out, random_agent, pairs, disc=None):
     """The weights before and the row of one update, with fixed agent pairs."""
     torch.manual_seed(0)
-    algo = StandaloneDiscriminator(cfg, data, agent, CPU, np.random.default_rng(5))
+    algo = StandaloneDiscriminator(cfg, held_out, random_agent, CPU, np.random.default_rng(5))
     if disc is not None:
         algo.disc = disc
         algo.opt = torch.optim.Adam(disc.parameters(), lr=cfg.learning_rate)
@@ -176,12 +160,12 @@ def one_update(cfg, data, agent, pairs, disc=None):
     return before, algo.update(), algo
 
 
-def test_action_negatives_off_is_b4_bit_for_bit_over_several_updates(data, agent):
-    pairs = fixed_agent_pairs()
+def test_action_negatives_off_is_b4_bit_for_bit_over_several_updates(held_out, random_agent):
+    pairs = fixed_pairs()
     cfg = DiscriminatorConfig(action_negatives=0.0)
     assert cfg == DiscriminatorConfig()  # off is the default
     torch.manual_seed(0)
-    algo = StandaloneDiscriminator(cfg, data, agent, CPU, np.random.default_rng(5))
+    algo = StandaloneDiscriminator(cfg, held_out, random_agent, CPU, np.random.default_rng(5))
     algo._agent_pairs = lambda: pairs
     ref = Discriminator()
     ref.load_state_dict(algo.disc.state_dict())
@@ -189,8 +173,8 @@ def test_action_negatives_off_is_b4_bit_for_bit_over_several_updates(data, agent
     rng = np.random.default_rng(5)
     for _ in range(3):
         row = algo.update()
-        # B.4 written out: data pairs (label 1) then agent pairs (label 0), MSE, one Adam step
-        obs, act = data.train.sample(8, rng)
+        # B.4 written out: data pairs (label 1), agent pairs (label 0), MSE, one Adam step
+        obs, act = held_out.train.sample(8, rng)
         logit = ref(
             torch.cat([torch.from_numpy(obs), pairs[0]]),
             torch.cat([torch.from_numpy(act), pairs[1]]),
@@ -204,18 +188,20 @@ def test_action_negatives_off_is_b4_bit_for_bit_over_several_updates(data, agent
         assert torch.equal(v, algo.disc.state_dict()[k]), k
 
 
-def test_action_negatives_add_w_times_the_mse_of_unchosen_actions(data, agent):
+def test_action_negatives_add_w_times_the_mse_of_unchosen_actions(held_out, random_agent):
     logits = [0.0, 1.0, -2.0, 3.0, 0.5, -4.0]
-    pairs = fixed_agent_pairs()
+    pairs = fixed_pairs()
     d = 1 / (1 + np.exp(-np.array(logits)))  # D(s, a) = sigmoid(logits[a]) on every state
     rng = np.random.default_rng(5)  # the update's stream: the data batch, then the k's
-    _, act = data.train.sample(8, rng)
+    _, act = held_out.train.sample(8, rng)
     other = (act + rng.integers(1, 6, 8)) % 6
     assert np.all(other != act)
     b4 = (np.sum((d[act] - 1) ** 2) + np.sum(d[pairs[1].numpy()] ** 2)) / 16
     for w, eps in ((0.5, 0.0), (2.0, 0.0), (1.0, 0.1)):
         cfg = DiscriminatorConfig(action_negatives=w, label_smoothing=eps)
-        _, row, _ = one_update(cfg, data, agent, pairs, action_logit_discriminator(logits))
+        _, row, _ = one_update(
+            cfg, held_out, random_agent, pairs, action_logit_discriminator(logits)
+        )
         if eps == 0:
             assert row["loss"] == pytest.approx(b4 + w * np.mean(d[other] ** 2), rel=1e-6)
         else:  # targets 1 - e, e and e
@@ -227,48 +213,48 @@ def test_action_negatives_add_w_times_the_mse_of_unchosen_actions(data, agent):
             )
         assert row["action_negative_d"] == pytest.approx(np.mean(d[other]), rel=1e-6)
     _, off, _ = one_update(
-        DiscriminatorConfig(), data, agent, pairs, action_logit_discriminator(logits)
+        DiscriminatorConfig(), held_out, random_agent, pairs, action_logit_discriminator(logits)
     )
     assert off["loss"] == pytest.approx(b4, rel=1e-6)
     with pytest.raises(InvadersError, match="--action-negatives must be at least 0"):
         DiscriminatorConfig(action_negatives=-1.0)
 
 
-def trained_spread(data, agent, weight: float, updates: int, env: bool):
+def trained_spread(held_out, random_agent, weight: float, updates: int, env: bool):
     """``r``'s spread on the held-out episode after a tiny training run: the agent playing
     (``env``) or fixed noise screens as its pairs."""
     cfg = DiscriminatorConfig(
         batch_size=16, num_envs=2, learning_rate=1e-3, val_every=10_000, action_negatives=weight
     )
     torch.manual_seed(0)
-    algo = StandaloneDiscriminator(cfg, data, agent, CPU, np.random.default_rng(0))
+    algo = StandaloneDiscriminator(cfg, held_out, random_agent, CPU, np.random.default_rng(0))
     if env:
         algo.start(0)
     else:
-        pairs = fixed_agent_pairs(16)
+        pairs = fixed_pairs(16)
         algo._agent_pairs = lambda: pairs
     try:
         for _ in range(updates):
             algo.update()
     finally:
         algo.close()
-    return reward_spread(algo.disc, data.val, max_states=200)
+    return reward_spread(algo.disc, held_out.val, max_states=200)
 
 
-def test_action_negatives_spread_r_across_actions_on_held_out_states(data, agent):
+def test_action_negatives_spread_r_across_actions_on_held_out_states(held_out, random_agent):
     # Without them D learns "data screen or not" and r is ~9 for all six actions (the hybrid is
     # uniform: KL ~1e-4); with them the person's action stands out. The std of r scales with r
     # itself, so the scale-free KL and the likelihood are what is compared.
-    off = trained_spread(data, agent, 0.0, 12, env=False)
-    on = trained_spread(data, agent, 1.0, 12, env=False)
+    off = trained_spread(held_out, random_agent, 0.0, 12, env=False)
+    on = trained_spread(held_out, random_agent, 1.0, 12, env=False)
     assert on.hybrid0_kl_uniform > 10 * off.hybrid0_kl_uniform, (off, on)
     assert on.hybrid0_loglik > off.hybrid0_loglik + 0.1, (off, on)
 
 
 @pytest.mark.slow
-def test_action_negatives_spread_r_with_the_agent_playing(data, agent):
-    off = trained_spread(data, agent, 0.0, 30, env=True)
-    on = trained_spread(data, agent, 1.0, 30, env=True)
+def test_action_negatives_spread_r_with_the_agent_playing(held_out, random_agent):
+    off = trained_spread(held_out, random_agent, 0.0, 30, env=True)
+    on = trained_spread(held_out, random_agent, 1.0, 30, env=True)
     assert on.r_std_across_actions > off.r_std_across_actions, (off, on)
     assert on.hybrid0_kl_uniform > 10 * off.hybrid0_kl_uniform, (off, on)
     assert on.hybrid0_loglik > off.hybrid0_loglik + 0.2, (off, on)
