@@ -208,11 +208,13 @@ def _dataset(args: argparse.Namespace, run):
     data = RecordingDataset(
         paths,
         players=args.player,
-        exclude_players=excluded,
+        # data.json's files already leave the excluded players out: only --data holds them
+        exclude_players=excluded if args.data is not None else None,
         sources=args.source,
         val_fraction=args.val_fraction,
         progress=True,
     )
+    data.exclude_players = sorted(set(excluded or ()))  # what the run left out, for data.json
     described = data.describe()
     if args.resume and run.data_path.exists():
         saved = run.read_data()

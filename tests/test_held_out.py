@@ -2,6 +2,7 @@
 data they are compared with, and evaluate can score only players a run never saw."""
 
 import csv
+import json
 import math
 
 import pytest
@@ -71,3 +72,17 @@ def test_the_table_has_a_c2st_column_that_tells_random_play_from_a_scripted_play
     off = run_cli("evaluate", *flags, "--no-c2st", "--out", str(tmp_path / "off"), timeout=900)
     assert off.returncode == 0, off.stderr
     assert _table(tmp_path / "off")["uniform"]["c2st_accuracy"] == ""
+
+
+def test_a_run_that_left_players_out_resumes_from_its_own_data_json(tmp_path, two_players):
+    d, _ = two_players
+    run = tmp_path / "bc"
+    first = run_cli("train", "bc", "--data", str(d), "--exclude-player", "move_to_shield", "--out",
+                    str(run), "--updates", "2", "--device", "cpu", timeout=600)  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    again = run_cli("train", "bc", "--out", str(run), "--resume", "--updates", "4",
+                    "--device", "cpu", timeout=600)  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    saved = json.loads((run / "data.json").read_text())
+    assert saved["exclude_players"] == ["move_to_shield"]
+    assert {f["player"] for f in saved["files"]} == {"shield_shoot"}
