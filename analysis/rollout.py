@@ -253,9 +253,11 @@ def rollout_rows(
             start(g, seeds)
         state = envs.reset(seeds)
         bar = Progress(total, unit="episodes") if progress else None
+        steps = 0  # agent steps played, so the line moves while the first episodes run
         while finished < total:
             actions = _act(rows, row_of, state, rngs)
             state = envs.step(actions)
+            steps += len(actions)
             seeds = {}
             for g in sorted(actions):
                 if state[g].done:
@@ -267,7 +269,7 @@ def rollout_rows(
             if seeds:
                 state.update(envs.reset(seeds))
             if bar:
-                bar.update(finished)
+                bar.update(finished, **{"agent steps": steps})
         if bar:
             bar.close()
         envs.close()
