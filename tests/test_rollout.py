@@ -116,7 +116,7 @@ def test_worker_processes_give_the_same_rollout_and_clean_up_on_failure(tmp_path
         else:
             raise AssertionError("the failing policy did not fail")
         failed = tmp_path / "failed"
-        assert failed.is_dir() and list(failed.iterdir()) == []  # no files, no journals
+        assert not failed.exists()  # no files, no journals, nor the folder made for them
         # the pool is still good for the next row of a sweep
         scripted = rollout(shield_shoot_agent(), tmp_path / "s", workers=pool, **kwargs)
         alone = rollout(shield_shoot_agent(), tmp_path / "s1", **kwargs)
