@@ -341,10 +341,6 @@ class Episode:
         self.actions  # noqa: B018 - each property validates what it reads
         self.time  # noqa: B018
         self.checkpoints  # noqa: B018
-        if self.lives is not None:
-            self.lives  # noqa: B018
-        if "reset_frame" in self._g:
-            self.reset_frame()
 
     @property
     def has_frames(self) -> bool:
