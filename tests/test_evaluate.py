@@ -8,9 +8,10 @@ import torch
 
 from analysis import statistics as st
 from analysis.evaluate import evaluate, parse_lambdas, summaries
+from collector.env import EnvConfig
 from collector.errors import InvadersError
 from collector.recording import find_recordings
-from models.common import save_checkpoint
+from models.common import save_networks
 from models.networks import ActorCritic, Discriminator
 
 from .conftest import run_cli
@@ -23,11 +24,8 @@ def checkpoints(tmp_path_factory):
     """An untrained A2C policy and discriminator, saved as real checkpoints."""
     d = tmp_path_factory.mktemp("ckpt")
     torch.manual_seed(0)
-    common = {"obs_shape": [4, 84, 84], "step": 0}
-    save_checkpoint(d / "a2c.pt", "a2c", {"model": ActorCritic().state_dict(), **common})
-    save_checkpoint(
-        d / "disc.pt", "discriminator", {"discriminator": Discriminator().state_dict(), **common}
-    )
+    save_networks(d / "a2c.pt", "a2c", {"policy": ActorCritic()}, EnvConfig())
+    save_networks(d / "disc.pt", "discriminator", {"discriminator": Discriminator()}, EnvConfig())
     return d / "a2c.pt", d / "disc.pt"
 
 
@@ -138,8 +136,13 @@ def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
     """Reusing pi and r across lambdas gives exactly the hybrid policy's log-likelihood."""
     import numpy as np
 
-    from analysis.evaluate import _hybrid_loglik, _pi_and_r
-    from models.policy import HybridPolicy, load_discriminator, load_policy
+    from analysis.evaluate import _pi_and_r, _split_pi_r_a
+    from models.policy import (
+        HybridPolicy,
+        hybrid_log_likelihood,
+        load_discriminator,
+        load_policy,
+    )
 
     rng = np.random.default_rng(0)
     obs = rng.integers(0, 256, (7, 4, 84, 84), dtype=np.uint8)
@@ -150,9 +153,11 @@ def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
         with torch.inference_mode():
             parts = _pi_and_r(hybrid)(obs, actions)
         for lam in (0.0, 0.7, 2.0):
-            hybrid.lam = lam
+            at_lam = HybridPolicy(policy, disc, lam, temperature)
             np.testing.assert_allclose(
-                _hybrid_loglik(parts, lam), hybrid.log_likelihood(obs, actions), rtol=1e-5
+                hybrid_log_likelihood(*_split_pi_r_a(parts), lam),
+                at_lam.log_likelihood(obs, actions),
+                rtol=1e-5,
             )
     assert not np.allclose(_pi_and_r(HybridPolicy(policy, disc, 0.0))(obs, actions), parts)
 
@@ -220,7 +225,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
 
     out = tmp_path / "res"
     # row by row (--lambda-batch 1), so that Ctrl-C lands while row 2 is played
-    cmd = [sys.executable, "-m", "collector.cli", "evaluate", *flags, "--workers", "2"]
+    cmd = [sys.executable, "-m", "invaders", "evaluate", *flags, "--workers", "2"]
     cmd += ["--lambda-batch", "1", "--out", str(out)]
     proc = subprocess.Popen(
         cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, start_new_session=True
@@ -265,8 +270,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
 
     disc_bytes = disc.read_bytes()  # the module's checkpoint: put back afterwards
     try:
-        state = {"discriminator": Discriminator().state_dict(), "obs_shape": [4, 84, 84]}
-        save_checkpoint(disc, "discriminator", {**state, "step": 1})
+        save_networks(disc, "discriminator", {"discriminator": Discriminator()}, EnvConfig())
         r = run_cli("evaluate", "--out", str(out), "--resume")
         assert r.returncode == 2 and "has changed since the evaluation began" in r.stderr
     finally:
