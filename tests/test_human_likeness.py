@@ -76,7 +76,7 @@ def test_train_exclude_player_is_recorded_in_data_json_and_refused_with_player(
 ):
     env = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
     run = tmp_path / "bc"
-    common = ("--steps", "2", "--batch-size", "4", "--val-every", "1", "--val-fraction", "0")
+    common = ("--updates", "2", "--batch-size", "4", "--val-every", "1", "--val-fraction", "0")
     r = run_cli(
         "train", "bc", "--data", str(two_players), "--exclude-player", "random",
         "--out", str(run), *common, env=env, timeout=300,
@@ -88,7 +88,7 @@ def test_train_exclude_player_is_recorded_in_data_json_and_refused_with_player(
     # a resume keeps the run's own players left out, and refuses others
     r = run_cli(
         "train", "bc", "--out", str(run), "--resume", "--exclude-player", "shield_shoot",
-        "--steps", "3", env=env, timeout=300,
+        "--updates", "3", env=env, timeout=300,
     )  # fmt: skip
     assert r.returncode == 2 and "resume with the same players left out" in r.stderr, r.stderr
     r = run_cli(
