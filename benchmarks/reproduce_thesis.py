@@ -4,7 +4,7 @@ one resumable command, on any recordings folder.
     python benchmarks/reproduce_thesis.py --out runs/thesis [--data DIR] [--scale smoke|mid|full]
         [--jobs 2] [--threads N] [--print-plan]
         [--source S ...] [--player P ...] [--a2c-steps N] [--gail-steps N] [--trpo-steps N]
-        [--episodes K] [--device auto]
+        [--episodes K] [--device auto] [--holdout-players P ...]
 
 Without ``--data`` it records the SYNTHETIC 12-participant cohort (``invaders cohort``) into
 ``OUT/cohort`` and uses it; with ``--data`` it takes any recordings folder unchanged (an imported
@@ -24,12 +24,28 @@ batches per discriminator update (B.2's "20 * 3 = 60"); the discriminator with 2
                mixed reward ``r + beta R`` (5.3) at several beta
 5. ``evaluate`` the chapter 4 statistics for all of them, the data itself, and the eq. 5.1
                hybrid at 51 lambdas (0..2), ``--episodes`` rollouts per row
-6. ``report``   ``OUT/report.md``: the settings against the thesis's (every deviation with its
+6. issue 20's rows (not from the thesis; the stages of ``benchmarks/human_likeness.py``):
+               ``bc`` (BC on the data, ``bc_updates``), ``disc-bc`` (a discriminator against
+               the BC agent, so that the BC-hybrid's ``r`` is about BC's play: A2C's has seen
+               none of it), the ``uniform`` and ``bc`` rows added to ``evaluate``, and
+               ``evaluate-bc`` (the BC-hybrid at ``bc_lambdas``). Then, held out, every
+               component that reads recordings retrained without ``--holdout-players``
+               (default with the cohort: P03 P07 P11): ``heldout-bc``, ``heldout-gail`` (the
+               A2C generator only), ``heldout-disc-a2c`` and ``heldout-disc-bc`` (one run of
+               ``disc_max`` iterations each, no early stopping), with the A2C agent reused (it
+               reads no recordings), and ``heldout-evaluate-a2c`` / ``heldout-evaluate-bc``
+               scoring those players' recordings alone (uniform, BC, A2C, GAIL, both hybrids
+               at ``bc_lambdas``). With ``--data`` and no ``--holdout-players`` these are
+               skipped.
+7. ``report``   ``OUT/report.md``: the settings against the thesis's (every deviation with its
                reason, generated from the presets), this run's Table 5.1 and A.1 beside the
-               thesis's, the thesis's findings judged by significance rules (holds / does not
-               hold / not distinguishable at n, with the episodes per row that would give 80%
-               power; every comparison in an appendix), the participants against each other,
-               and the stages' wall times with the projected full-run time
+               thesis's (in-sample, as the thesis's are), issue 20's tables (every row with
+               ``in_sample`` and its c2st, in-sample and on the held-out players, with the goal
+               imitator criteria; ``OUT/c2st-heldout.png``), the thesis's findings judged by
+               significance rules (holds / does not hold / not distinguishable at n, with the
+               episodes per row that would give 80% power; every comparison in an appendix),
+               the participants against each other, and the stages' wall times with the
+               projected full-run time
 
 ``--print-plan`` prints every stage's exact command (from OUT's current state: a finished stage
 is shown as skipped) and the settings table, and runs and writes nothing. Every stage is
@@ -112,7 +128,8 @@ THESIS_TABLE_A_1 = {
 class Scale:
     """One preset's settings. Those with a thesis value in :data:`THESIS_SETTINGS` are compared
     with it in the report's deviation table; the rest (``disc_chunk``, ``disc_val_every``,
-    ``disc_save_every``, ``envs``, ``cohort_frames``) are bookkeeping that changes no result."""
+    ``disc_save_every``, ``envs``, ``cohort_frames``) are bookkeeping that changes no result,
+    or (``bc_updates``, ``bc_lambdas``) set rows the thesis does not have (issue 20)."""
 
     a2c_steps: int
     gail_steps: int
@@ -128,6 +145,10 @@ class Scale:
     envs: int  # envs each evaluated row plays at once
     max_frames: int | None  # truncate the cohort's (and so every rollout's) episodes
     cohort_frames: bool
+    # Issue 20's rows, not from the thesis: BC's updates (2.3.1 gives no budget; 5,000 is
+    # `train bc`'s default) and the lambdas of the BC-hybrid and of the held-out hybrids.
+    bc_updates: int = 5_000
+    bc_lambdas: str = "0,0.5,1,2"
     # The batch shapes of B.2 / B.3 / B.4, the same at every scale.
     a2c_envs: int = 4
     a2c_num_steps: int = 20
@@ -193,6 +214,8 @@ SCALES = {
         envs=2,
         max_frames=400,
         cohort_frames=False,
+        bc_updates=20,
+        bc_lambdas="0,2",
     ),
 }
 
@@ -497,6 +520,10 @@ def stage_cohort(p: Pipeline) -> Path:
     return data
 
 
+#: each training command's length flag (the others: --steps, agent steps)
+LENGTH_FLAGS = {"discriminator": "--iterations", "bc": "--updates"}
+
+
 def stage_train(
     p: Pipeline, name: str, algorithm: str, length: int, extra: list[str], keep: list[str] = ()
 ) -> Path:
@@ -508,7 +535,7 @@ def stage_train(
         p.skip(name)
         return run
     resume = run_flags(run)
-    flag = "--iterations" if algorithm == "discriminator" else "--steps"
+    flag = LENGTH_FLAGS.get(algorithm, "--steps")
     argv = ["train", algorithm, "--out", str(run), flag, str(length), "--device", p.args.device]
     # --resume takes the run's own config; only the length may be given again
     argv += [*keep, *resume] + ([] if resume == ["--resume"] else extra)
@@ -1364,6 +1391,7 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
                 ours += f" [{fmt(ci[0], digits)}, {fmt(ci[1], digits)}]"
             cells.append(f"{ours} / {thesis[i]:g}" if thesis else ours)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += issue_20_sections(p, results)
     found = findings(rows, s.betas)
     lines += [
         "",
@@ -1414,6 +1442,38 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
     report = p.out / "report.md"
     report.write_text("\n".join(lines) + "\n")
     return report
+
+
+def issue_20_sections(p: Pipeline, results: Path) -> list[str]:
+    """The report's tables of issue 20 (not from the thesis), where their evaluations exist:
+    every row with its ``in_sample`` column and classifier two-sample test, in-sample (the
+    rows above, the uniform and BC rows, the BC-hybrid) and on the held-out players; the
+    held-out c2st figure is written to ``OUT/c2st-heldout.png``."""
+    hl = human_likeness()
+    lines = []
+    intro = (
+        "Not from the thesis (issue 20). `c2st accuracy`: a classifier's held-out accuracy at "
+        "telling the row's clips from the data's (0.5: it cannot; `analysis.c2st`), with its "
+        "95% interval and permutation p. `a2c-hybrid_lam_X` is the thesis's hybrid, "
+        "`bc-hybrid_lam_X` the same eq. 5.1 on the BC agent, with a discriminator trained "
+        "against BC."
+    )
+    if (p.out / "evaluate-bc" / "table.csv").exists():
+        rows = hl.merged_rows(results, p.out / "evaluate-bc")
+        lines += ["", *hl.table_lines(rows, "## Reference rows and the c2st (in-sample)")]
+        lines += ["", intro + " Every trained row here saw the data it is scored on."]
+    heldout = [p.out / f"{HELDOUT}evaluate-{base}" for base in ("a2c", "bc")]
+    if all((r / "table.csv").exists() for r in heldout):
+        rows = hl.merged_rows(*heldout)
+        players = " ".join(p.args.holdout_players or [])
+        lines += ["", *hl.table_lines(rows, f"## Held-out players ({players})")]
+        lines += [
+            "",
+            intro + f" Every component was trained without {players} (`--exclude-player`) "
+            "and the rows are scored on their recordings alone; figure: `c2st-heldout.png`.",
+        ]
+        hl.plot_c2st(rows, p.out / "c2st-heldout.png")
+    return lines
 
 
 def projection(p: Pipeline) -> list[str]:
@@ -1483,12 +1543,54 @@ def projection(p: Pipeline) -> list[str]:
     return out
 
 
+def human_likeness():
+    """``benchmarks/human_likeness.py``, which builds issue 20's rows from this module's
+    stages; this module is registered first so that it imports this one, not a second copy."""
+    sys.modules.setdefault("reproduce_thesis", sys.modules[__name__])
+    here = str(Path(__file__).resolve().parent)
+    if here not in sys.path:
+        sys.path.insert(0, here)
+    import human_likeness
+
+    return human_likeness
+
+
+#: the stage (and folder) prefix of the held-out components and evaluations
+HELDOUT = "heldout-"
+
+
+def issue_20_preset(scale: Scale, name: str):
+    """The budgets of issue 20's stages (benchmarks/human_likeness.py) at this scale: the
+    thesis's rows' budgets, the discriminators as one run of ``disc_max`` iterations."""
+    return human_likeness().Preset(
+        bc_updates=scale.bc_updates,
+        a2c_steps=scale.a2c_steps,
+        disc_iterations=scale.disc_max,
+        gail_steps=scale.gail_steps,
+        lambdas=scale.bc_lambdas,
+        episodes=scale.episodes,
+        envs=scale.envs,
+        disc_val_every=scale.disc_val_every,
+        disc_batch=scale.disc_batch,
+        reason=f"reproduce_thesis.py --scale {name}",
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", required=True, help="folder for every run, the results and report")
     ap.add_argument("--data", default=None, help="recordings folder (default: the cohort)")
     ap.add_argument("--source", nargs="+", default=None, help="only these sources in --data")
     ap.add_argument("--player", nargs="+", default=None, help="only these players in --data")
+    ap.add_argument(
+        "--holdout-players",
+        nargs="+",
+        default=None,
+        metavar="PLAYER",
+        help="players every held-out component leaves out (train --exclude-player) and the "
+        "held-out evaluations score (default with the cohort: P03 P07 P11; without it, --data "
+        "gets no held-out stages)",
+    )
     ap.add_argument("--scale", choices=sorted(SCALES), default="full")
     ap.add_argument("--a2c-steps", type=int, default=None)
     ap.add_argument("--gail-steps", type=int, default=None)
@@ -1528,6 +1630,10 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--episodes must be at least 2 (the intervals need two)")
     if args.data is not None and not Path(args.data).exists():
         raise SystemExit(f"--data {args.data} does not exist")
+    hl = human_likeness()
+
+    if args.holdout_players is None and args.data is None:
+        args.holdout_players = list(hl.COHORT_HOLDOUT)
     out = Path(args.out)
     if not args.print_plan:
         out.mkdir(parents=True, exist_ok=True)
@@ -1574,12 +1680,37 @@ def main(argv: list[str] | None = None) -> int:
         trpo = stage_train(p, "gail-trpo", "gail", scale.trpo_steps, trpo_flags)
         return [gail, trpo, *betas]  # the evaluation's order
 
+    checks = issue_20_preset(scale, args.scale)
+
+    def issue_20_stages(a2c: Path, disc: Path, gails: list[Path]) -> None:
+        """Issue 20's rows (not from the thesis): in-sample, the uniform and BC rows beside
+        the thesis's and the BC-hybrid (its discriminator trained against BC: A2C's has seen
+        nothing of BC's play); held out, every component retrained without the held-out
+        players (A2C reads no recordings and is reused) and scored on them alone."""
+        train_disc = [*dflags, "--batch-size", str(scale.disc_batch)]
+        train_disc += ["--val-every", str(scale.disc_val_every)]
+        train_disc += ["--save-every", str(scale.disc_save_every)]
+        bc = stage_train(p, "bc", "bc", scale.bc_updates, dflags)
+        disc_bc = stage_train(
+            p, "disc-bc", "discriminator", scale.disc_max, train_disc, ["--agent", str(bc)]
+        )
+        stage_evaluate(p, dflags, [a2c, *gails, "uniform", bc], (a2c, disc))
+        hl.evaluate(p, "evaluate-bc", checks, dflags, [], [], (bc, disc_bc))
+        if not args.holdout_players:
+            print("[heldout-*] no --holdout-players: no held-out stages", flush=True)
+            return
+        runs = hl.train_rows(
+            p, checks, dflags, args.holdout_players, [], HELDOUT, a2c=a2c, jobs=args.jobs
+        )
+        hl.evaluate_rows(p, checks, dflags, args.holdout_players, runs, HELDOUT)
+
     # The GAIL runs need neither the A2C agent nor the discriminator: with --jobs 2 they train
     # beside them, each child with its share of the cores.
     if args.print_plan:
         p.lanes = args.jobs
         (a2c, disc), gails = hybrid_lane(), gail_lane()
-        stage_evaluate(p, dflags, [a2c, *gails], (a2c, disc))
+        p.lanes = 1
+        issue_20_stages(a2c, disc, gails)
         synthetic = "cohort" if args.data is None else None
         print(f"[report] {out / 'report.md'}\n\n## Settings against the thesis's\n")
         print(
@@ -1600,8 +1731,9 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit("\ninterrupted; rerun the same command to resume") from None
         finally:
             pool.shutdown(wait=True)
-    results = stage_evaluate(p, dflags, [a2c, *gails], (a2c, disc))
-    report = write_report(p, data, results)
+    p.lanes = 1
+    issue_20_stages(a2c, disc, gails)
+    report = write_report(p, data, p.out / "results")
     print(f"wrote {report} ({time.monotonic() - start:.0f} s this invocation)")
     return 0
 

@@ -278,8 +278,12 @@ def plan(*args):
     return done.stdout
 
 
+def stage_lines(text, name):
+    return [line for line in text.splitlines() if line.startswith(f"[{name}] invaders")]
+
+
 def stage(text, name):
-    lines = [line for line in text.splitlines() if line.startswith(f"[{name}] invaders")]
+    lines = stage_lines(text, name)
     assert lines, text
     return lines
 
@@ -430,6 +434,117 @@ def test_interval_and_held_out_accuracy_on_worked_values():
     assert rt.held_out_accuracy(metrics, upto=10, since=10) is None
 
 
+def test_print_plan_shows_issue_20s_rows_and_held_out_stages(tmp_path):
+    out = tmp_path / "run"
+    text = plan("--out", str(out), "--scale", "smoke")
+    (bc,) = stage(text, "bc")
+    assert "invaders train bc" in bc and "--updates 20" in bc and "--exclude-player" not in bc
+    (disc_bc,) = stage(text, "disc-bc")
+    assert f"--agent {out / 'bc'} " in disc_bc and "--iterations 30" in disc_bc
+    (ev,) = stage(text, "evaluate")  # the thesis's rows, then the reference rows
+    assert f"--agent uniform --agent {out / 'bc'} --hybrid {out / 'a2c'}" in ev
+    (ev_bc,) = stage(text, "evaluate-bc")
+    assert f"--hybrid {out / 'bc'} {out / 'disc-bc'} --lambdas 0,2" in ev_bc
+    assert "--holdout-players" not in ev_bc  # in-sample, as the thesis's rows
+    held = ("P03", "P07", "P11")
+    for name in ("heldout-bc", "heldout-gail", "heldout-disc-a2c", "heldout-disc-bc"):
+        (line,) = stage(text, name)
+        assert f"--exclude-player {' '.join(held)}" in line, line
+    assert not stage_lines(text, "heldout-a2c")  # A2C reads no recordings: reused
+    (disc_a2c,) = stage(text, "heldout-disc-a2c")
+    assert f"--agent {out / 'a2c'} " in disc_a2c and "--iterations 30" in disc_a2c
+    (disc_bc,) = stage(text, "heldout-disc-bc")
+    assert f"--agent {out / 'heldout-bc'} " in disc_bc
+    (ev,) = stage(text, "heldout-evaluate-a2c")
+    assert f"--holdout-players {' '.join(held)} --agent uniform --agent {out / 'heldout-bc'}" in ev
+    assert f"--hybrid {out / 'a2c'} {out / 'heldout-disc-a2c'} --lambdas 0,2" in ev
+    (ev_bc,) = stage(text, "heldout-evaluate-bc")
+    assert f"--hybrid {out / 'heldout-bc'} {out / 'heldout-disc-bc'}" in ev_bc
+    assert not out.exists()
+
+
+def test_print_plan_with_data_has_held_out_stages_only_when_players_are_given(tmp_path):
+    sample = str(ROOT / "recordings" / "sample")
+    text = plan("--out", str(tmp_path / "a"), "--scale", "smoke", "--data", sample)
+    assert "no --holdout-players: no held-out stages" in text
+    assert not stage_lines(text, "heldout-bc") and stage(text, "evaluate-bc")
+    text = plan(
+        "--out", str(tmp_path / "b"), "--scale", "smoke", "--data", sample,
+        "--holdout-players", "shield_shoot",
+    )  # fmt: skip
+    (bc,) = stage(text, "heldout-bc")
+    assert f"--data {sample} --exclude-player shield_shoot" in bc
+
+
+def candidate(name, number, lam=None, ll=-1.7, score=4.0, length=900.0, acc=0.8, in_sample=None):
+    """An analysis.table Row with a c2st, for write_table."""
+    from analysis.table import Row
+
+    return Row(
+        row=number,
+        name=name,
+        source="human" if number is None else "agent:x",
+        lam=lam,
+        policy_likelihood=None if number is None else ll,
+        reward_score=1.0,
+        episode_score=score,
+        length_score=1.0,
+        discriminator_reward=5.0,
+        action_pair_kl=2.0,
+        action_kl=0.1,
+        episode_score_std=4.0,
+        raw_reward_score=1.0,
+        raw_score_mean=100.0,
+        raw_score_std=10.0,
+        length_mean=length,
+        length_std=100.0,
+        episodes=10,
+        in_sample=in_sample,
+        c2st_accuracy=None if number is None else acc,
+        c2st_p=None if number is None else 0.01,
+        intervals={} if number is None else {"c2st_accuracy": (acc - 0.05, acc + 0.05)},
+    )
+
+
+def test_the_report_has_the_c2st_tables_in_sample_and_held_out(tmp_path):
+    import argparse
+
+    from analysis.table import write_table
+
+    human = candidate("human", None)  # score 4 sd 4 over 10: [1.3, 6.7]; length [833, 967]
+    a2c_rows = [
+        human,
+        candidate("uniform", 1, ll=-1.792, score=-10.0, length=500.0, acc=0.95),
+        candidate("bc", 2, ll=-1.4, score=3.0, length=880.0, acc=0.7, in_sample=False),
+        candidate("a2c", 3, ll=-4.8, score=30.0, acc=0.99, in_sample=False),
+        candidate("hybrid_lam_0.000", 4, lam=0.0, ll=-1.75, acc=0.9, in_sample=False),
+    ]
+    bc_rows = [
+        human,
+        candidate("hybrid_lam_0.000", 1, lam=0.0, ll=-1.4, score=4.5, acc=0.6, in_sample=False),
+        candidate("hybrid_lam_2.000", 2, lam=2.0, ll=-1.5, score=4.5, acc=0.55, in_sample=False),
+    ]
+    for folder, rows in (("heldout-evaluate-a2c", a2c_rows), ("heldout-evaluate-bc", bc_rows)):
+        write_table(rows, tmp_path / folder, bootstrap=1000)
+    args = argparse.Namespace(scale="mid", source=None, player=None, holdout_players=["P03"])
+    p = rt.Pipeline(tmp_path, rt.SCALES["mid"], args)
+    lines = rt.issue_20_sections(p, tmp_path / "results")
+    text = "\n".join(lines)
+    assert "## Reference rows and the c2st (in-sample)" not in text  # no evaluate-bc table
+    assert "## Held-out players (P03)" in text
+    cells = [[c.strip() for c in x.strip("| ").split(" | ")] for x in lines if x.startswith("| ")]
+    table = {c[0]: c for c in cells}
+    assert set(table) >= {"human", "uniform", "bc", "a2c", "a2c-hybrid_lam_0.000"}
+    assert table["bc-hybrid_lam_0.000"][1] == "no"  # in_sample
+    assert table["bc-hybrid_lam_0.000"][5].startswith("0.600 [0.550, 0.650]")
+    # (a) ll >= BC's -1.4, (b) inside the human intervals, (c) the lowest c2st (0.55)
+    assert table["bc-hybrid_lam_0.000"][-3:] == ["yes", "yes", "no"]
+    assert table["bc-hybrid_lam_2.000"][-3:] == ["no", "yes", "yes"]
+    assert table["uniform"][-3:] == ["no", "no", "no"]
+    assert "Rows meeting all three: none." in text
+    assert (tmp_path / "c2st-heldout.png").stat().st_size > 0
+
+
 @pytest.mark.slow
 def test_smoke_preset_runs_end_to_end_and_resumes_as_a_no_op(tmp_path):
     out = tmp_path / "smoke"
@@ -455,7 +570,10 @@ def test_smoke_preset_runs_end_to_end_and_resumes_as_a_no_op(tmp_path):
     stages = json.loads((out / "stages.json").read_text())
     assert all(stages[s]["done"] for s in ("cohort", "a2c", "disc", "gail-trpo", "evaluate"))
     assert (out / "disc-best" / "checkpoint.pt").exists()
+    assert "## Held-out players (P03 P07 P11)" in report and "| bc-hybrid_lam_2.000 |" in report
+    assert (out / "c2st-heldout.png").exists()
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert again.stdout.count("skipped") == 8  # cohort, a2c, disc, 4 GAIL runs, evaluate
+    # cohort, a2c, disc, 4 GAIL runs, evaluate; bc, disc-bc, evaluate-bc; 6 held-out stages
+    assert again.stdout.count("skipped") == 17
     assert "invaders train" not in again.stdout
