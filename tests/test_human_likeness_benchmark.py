@@ -1,0 +1,123 @@
+"""benchmarks/human_likeness.py: its plan (every component leaves the held-out players out,
+both evaluations score only them), its arguments, and the goal imitator criteria on worked
+rows. The runs themselves are reproduce_thesis.py's stages (tests/test_reproduce_thesis.py)."""
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks/human_likeness.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("human_likeness", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+hl = load_script()
+
+
+def run(*args):
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+
+
+def commands(stdout: str) -> dict[str, str]:
+    return {line.split("]")[0][1:]: line for line in stdout.splitlines() if "] invaders " in line}
+
+
+def test_the_plan_leaves_the_held_out_players_out_everywhere_and_scores_only_them(tmp_path):
+    out = tmp_path / "hl"
+    done = run("--out", str(out), "--print-plan")
+    assert done.returncode == 0, done.stderr
+    stages = commands(done.stdout)
+    assert list(stages) == [
+        "cohort", "a2c", "disc-a2c", "bc", "disc-bc", "evaluate-a2c", "evaluate-bc",
+    ]  # fmt: skip
+    assert "--no-frames" in stages["cohort"]
+    held = "P03 P07 P11"
+    for name in ("bc", "disc-a2c", "disc-bc"):
+        assert f"--exclude-player {held}" in stages[name], stages[name]
+    assert "--updates 1500" in stages["bc"] and "--data" not in stages["a2c"]
+    assert f"--agent {out / 'bc'} " in stages["disc-bc"]
+    for name in ("evaluate-a2c", "evaluate-bc"):
+        assert f"--holdout-players {held}" in stages[name] and "--lambdas 0,1,2" in stages[name]
+    assert (
+        f"--agent uniform --agent {out / 'bc'} --agent {out / 'a2c'} --hybrid"
+        in (stages["evaluate-a2c"])
+    )
+    assert f"--hybrid {out / 'bc'} {out / 'disc-bc'}" in stages["evaluate-bc"]
+    assert "no GAIL row" in done.stdout  # the small preset says why it has none
+    assert not out.exists()  # a plan writes nothing
+
+
+def test_the_same_plan_runs_on_a_data_folder_with_its_own_players(tmp_path):
+    sample = ROOT / "recordings" / "sample"
+    done = run(
+        "--out", str(tmp_path / "x"), "--data", str(sample), "--holdout-players", "random",
+        "--source", "scripted", "--preset", "thesis", "--print-plan",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    stages = commands(done.stdout)
+    assert "cohort" not in stages
+    assert f"--data {sample} --source scripted --exclude-player random" in stages["gail"]
+    assert "--holdout-players random" in stages["evaluate-bc"]
+    assert (
+        "--lambdas 0:2:51" in stages["evaluate-a2c"]
+        and "--iterations 30000" in (stages["disc-a2c"])
+    )
+
+
+def test_a_data_folder_without_held_out_players_is_refused_in_one_sentence(tmp_path):
+    done = run("--out", str(tmp_path / "x"), "--data", str(ROOT / "recordings" / "sample"))
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert (
+        done.stderr.strip()
+        .splitlines()[-1]
+        .endswith("--data needs --holdout-players: the players left out and scored")
+    )
+    assert not (tmp_path / "x").exists()
+
+
+def row(name, ll, score, length, acc, number=1):
+    return {
+        "name": name,
+        "row": number,
+        "policy_likelihood": ll,
+        "episode_score": score,
+        "length_mean": length,
+        "c2st_accuracy": acc,
+        "ci": {},
+    }
+
+
+def test_goal_imitator_criteria_on_worked_rows():
+    human = row("human", None, 5.0, 900.0, None, number=None)
+    # normal interval of the mean: 5 +- 1.96 * 2 * sqrt(4/3) / 2 = [2.74, 7.26]; length same
+    human |= {"shaped_score_mean": 5.0, "shaped_score_std": 2.0, "episodes": 4}
+    human |= {"length_std": 20.0}
+    rows = {
+        "human": human,
+        "bc": row("bc", -1.4, 5.0, 900.0, 0.7),
+        "bc-hybrid_lam_1.000": row("bc-hybrid_lam_1.000", -1.39, 7.0, 905.0, 0.6),
+        "a2c": row("a2c", -4.8, 30.0, 900.0, 0.6),  # ties the lowest c2st
+        "uniform": row("uniform", -1.79, 7.5, 900.0, None),
+    }
+    met = hl.criteria(rows)
+    assert met["bc"] == {"a": True, "b": True, "c": False}
+    assert met["bc-hybrid_lam_1.000"] == {"a": True, "b": True, "c": True}
+    assert met["a2c"] == {"a": False, "b": False, "c": True}
+    assert met["uniform"] == {"a": False, "b": False, "c": None}  # 7.5 is above 7.26
+    lines = hl.table_lines(rows, "# t")
+    assert lines[-1].endswith("Rows meeting all three: bc-hybrid_lam_1.000.")
