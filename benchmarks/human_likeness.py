@@ -74,7 +74,7 @@ class Preset:
 PRESETS = {
     # ~30 min of wall time on a busy shared 2-core CPU with --jobs 2 (benchmarks/RESULTS.md)
     "small": Preset(
-        bc_updates=1_500,
+        bc_updates=800,
         a2c_steps=4_000,
         disc_iterations=50,
         disc_batch=120,
@@ -302,6 +302,8 @@ def train_rows(
     """Train every component that reads recordings with ``holdout`` left out (none: in-sample),
     as stages ``PREFIX<name>``; ``a2c``: an A2C run to reuse (A2C reads no recordings).
     ``jobs`` 2: the BC lane beside the A2C lane."""
+    # given on --resume too: a run resumed without --data re-reads the files of its data.json,
+    # from which the held-out players are already gone, and refuses the saved --exclude-player
     exclude = [*dflags, *(["--exclude-player", *holdout] if holdout else [])]
     disc = ["--batch-size", str(preset.disc_batch), "--val-every", str(preset.disc_val_every)]
     disc += ["--save-every", str(preset.disc_val_every)]
@@ -311,20 +313,20 @@ def train_rows(
 
     def discriminator(name: str, agent: Path) -> Path:
         return train(
-            p, prefix + name, "discriminator", preset.disc_iterations, [*exclude, *disc],
-            ["--agent", str(agent)],
+            p, prefix + name, "discriminator", preset.disc_iterations, disc,
+            ["--agent", str(agent), *exclude],
         )  # fmt: skip
 
     def a2c_lane():
         run = a2c or train(p, "a2c", "a2c", preset.a2c_steps, [*rt.a2c_flags(full), *a2c_env])
         gail = None
         if preset.gail_steps:
-            flags = [*exclude, *rt.gail_flags(full, "a2c")]
-            gail = train(p, prefix + "gail", "gail", preset.gail_steps, flags)
+            flags = rt.gail_flags(full, "a2c")
+            gail = train(p, prefix + "gail", "gail", preset.gail_steps, flags, exclude)
         return run, discriminator("disc-a2c", run), gail
 
     def bc_lane():
-        bc = train(p, prefix + "bc", "bc", preset.bc_updates, exclude)
+        bc = train(p, prefix + "bc", "bc", preset.bc_updates, [], exclude)
         return bc, discriminator("disc-bc", bc)
 
     if jobs == 1 or p.plan:  # a plan shows each child's share of the cores all the same

@@ -49,7 +49,7 @@ def test_the_plan_leaves_the_held_out_players_out_everywhere_and_scores_only_the
     held = "P03 P07 P11"
     for name in ("bc", "disc-a2c", "disc-bc"):
         assert f"--exclude-player {held}" in stages[name], stages[name]
-    assert "--updates 1500" in stages["bc"] and "--data" not in stages["a2c"]
+    assert "--updates 800" in stages["bc"] and "--data" not in stages["a2c"]
     assert f"--agent {out / 'bc'} " in stages["disc-bc"]
     for name in ("evaluate-a2c", "evaluate-bc"):
         assert f"--holdout-players {held}" in stages[name] and "--lambdas 0,1,2" in stages[name]
