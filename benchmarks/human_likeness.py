@@ -262,8 +262,8 @@ def plot_c2st(rows: dict[str, dict], path: Path) -> None:
     ax.set_yticks(range(len(named)), [n for n, _ in reversed(named)])
     ax.axvline(0.5, color="grey", linestyle="--", label="0.5: cannot tell from the data")
     ax.set_xlim(0.4, 1.02)
-    ax.set_xlabel("c2st accuracy against the held-out players (95% interval)")
-    ax.legend(loc="lower right", fontsize=8)
+    ax.set_xlabel("c2st accuracy against the scored players (95% interval)")
+    ax.legend(loc="upper left", fontsize=8)  # the left of the plot is empty
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
