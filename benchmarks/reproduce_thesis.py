@@ -26,8 +26,8 @@ batches per discriminator update (B.2's "20 * 3 = 60"); the discriminator with 2
                hybrid at 51 lambdas (0..2), ``--episodes`` rollouts per row
 6. issue 20's rows (not from the thesis; the stages of ``benchmarks/human_likeness.py``):
                ``bc`` (BC on the data, ``bc_updates``), ``disc-bc`` (a discriminator against
-               the BC agent, so that the BC-hybrid's ``r`` is about BC's play: A2C's has seen
-               none of it), the ``uniform`` and ``bc`` rows added to ``evaluate``, and
+               the BC agent, one run of ``disc_max`` iterations, so that the BC-hybrid's ``r``
+               is about BC's play: A2C's has seen none of it), the ``uniform`` and ``bc`` rows added to ``evaluate``, and
                ``evaluate-bc`` (the BC-hybrid at ``bc_lambdas``). Then, held out, every
                component that reads recordings retrained without ``--holdout-players``
                (default with the cohort: P03 P07 P11): ``heldout-bc``, ``heldout-gail`` (the
