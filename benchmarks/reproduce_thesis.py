@@ -27,9 +27,10 @@ batches per discriminator update (B.2's "20 * 3 = 60"); the discriminator with 2
 6. issue 20's rows (not from the thesis; the stages of ``benchmarks/human_likeness.py``):
                ``bc`` (BC on the data, ``bc_updates``), ``disc-bc`` (a discriminator against
                the BC agent, one run of ``disc_max`` iterations, so that the BC-hybrid's ``r``
-               is about BC's play: A2C's has seen none of it), the ``uniform`` and ``bc`` rows added to ``evaluate``, and
-               ``evaluate-bc`` (the BC-hybrid at ``bc_lambdas``). Then, held out, every
-               component that reads recordings retrained without ``--holdout-players``
+               is about BC's play: A2C's has seen none of it), the ``uniform`` and ``bc``
+               rows added to ``evaluate``, and ``evaluate-bc`` (the BC-hybrid at
+               ``bc_lambdas``). Then, held out, every component that reads recordings
+               retrained without ``--holdout-players``
                (default with the cohort: P03 P07 P11): ``heldout-bc``, ``heldout-gail`` (the
                A2C generator only), ``heldout-disc-a2c`` and ``heldout-disc-bc`` (one run of
                ``disc_max`` iterations each, no early stopping), with the A2C agent reused (it
