@@ -31,7 +31,7 @@ class Policy:
     ``device`` and the ``env_config`` they were trained in (and are played in)."""
 
     name: str
-    device: torch.device
+    device = torch.device("cpu")  # where its networks are (one without any: the CPU)
     env_config: EnvConfig
 
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
