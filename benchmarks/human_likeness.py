@@ -142,13 +142,14 @@ def evaluate(p: rt.Pipeline, name: str, s: Preset, data: list[str], holdout, age
     return results
 
 
-def merged_rows(a2c_results: Path, bc_results: Path) -> dict[str, dict]:
-    """Both evaluations' rows by name, the hybrids named after their base; ``human`` once."""
+def merged_rows(a2c_results: Path, bc_results: Path, prefix: str = "") -> dict[str, dict]:
+    """Both evaluations' rows by name, the hybrids named after their base; ``human`` once.
+    ``prefix``: the stage prefix of the runs, taken off their rows' names (evaluate names a
+    row after its run folder: ``heldout-bc`` is the table's ``bc``)."""
     rows = {}
     for base, results in (("a2c", a2c_results), ("bc", bc_results)):
         for name, r in rt.read_table(results).items():
-            if r.get("lam") is not None:
-                name = f"{base}-{name}"
+            name = f"{base}-{name}" if r.get("lam") is not None else name.removeprefix(prefix)
             rows.setdefault(name, r)
     return rows
 

@@ -27,8 +27,9 @@ batches per discriminator update (B.2's "20 * 3 = 60"); the discriminator with 2
 6. issue 20's rows (not from the thesis; the stages of ``benchmarks/human_likeness.py``):
                ``bc`` (BC on the data, ``bc_updates``), ``disc-bc`` (a discriminator against
                the BC agent, one run of ``disc_max`` iterations, so that the BC-hybrid's ``r``
-               is about BC's play: A2C's has seen none of it), the ``uniform`` and ``bc`` rows added to ``evaluate``, and
-               ``evaluate-bc`` (the BC-hybrid at ``bc_lambdas``). Then, held out, every
+               is about BC's play: A2C's has seen none of it), the ``uniform`` and ``bc``
+               rows added to ``evaluate``, and ``evaluate-bc`` (the BC-hybrid at
+               ``bc_lambdas``). Then, held out, every
                component that reads recordings retrained without ``--holdout-players``
                (default with the cohort: P03 P07 P11): ``heldout-bc``, ``heldout-gail`` (the
                A2C generator only), ``heldout-disc-a2c`` and ``heldout-disc-bc`` (one run of
@@ -1464,7 +1465,7 @@ def issue_20_sections(p: Pipeline, results: Path) -> list[str]:
         lines += ["", intro + " Every trained row here saw the data it is scored on."]
     heldout = [p.out / f"{HELDOUT}evaluate-{base}" for base in ("a2c", "bc")]
     if all((r / "table.csv").exists() for r in heldout):
-        rows = hl.merged_rows(*heldout)
+        rows = hl.merged_rows(*heldout, prefix=HELDOUT)
         players = " ".join(p.args.holdout_players or [])
         lines += ["", *hl.table_lines(rows, f"## Held-out players ({players})")]
         lines += [

@@ -515,7 +515,7 @@ def test_the_report_has_the_c2st_tables_in_sample_and_held_out(tmp_path):
     a2c_rows = [
         human,
         candidate("uniform", 1, ll=-1.792, score=-10.0, length=500.0, acc=0.95),
-        candidate("bc", 2, ll=-1.4, score=3.0, length=880.0, acc=0.7, in_sample=False),
+        candidate("heldout-bc", 2, ll=-1.4, score=3.0, length=880.0, acc=0.7, in_sample=False),
         candidate("a2c", 3, ll=-4.8, score=30.0, acc=0.99, in_sample=False),
         candidate("hybrid_lam_0.000", 4, lam=0.0, ll=-1.75, acc=0.9, in_sample=False),
     ]
@@ -534,7 +534,9 @@ def test_the_report_has_the_c2st_tables_in_sample_and_held_out(tmp_path):
     assert "## Held-out players (P03)" in text
     cells = [[c.strip() for c in x.strip("| ").split(" | ")] for x in lines if x.startswith("| ")]
     table = {c[0]: c for c in cells}
+    # the held-out BC run's row is the table's bc, the row criterion (a) compares with
     assert set(table) >= {"human", "uniform", "bc", "a2c", "a2c-hybrid_lam_0.000"}
+    assert table["bc"][-3:] == ["yes", "yes", "no"]
     assert table["bc-hybrid_lam_0.000"][1] == "no"  # in_sample
     assert table["bc-hybrid_lam_0.000"][5].startswith("0.600 [0.550, 0.650]")
     # (a) ll >= BC's -1.4, (b) inside the human intervals, (c) the lowest c2st (0.55)
