@@ -29,8 +29,8 @@ batches per discriminator update (B.2's "20 * 3 = 60"); the discriminator with 2
                the BC agent, one run of ``disc_max`` iterations, so that the BC-hybrid's ``r``
                is about BC's play: A2C's has seen none of it), the ``uniform`` and ``bc``
                rows added to ``evaluate``, and ``evaluate-bc`` (the BC-hybrid at
-               ``bc_lambdas``). Then, held out, every component that reads recordings
-               retrained without ``--holdout-players``
+               ``bc_lambdas``). Then, held out, every
+               component that reads recordings retrained without ``--holdout-players``
                (default with the cohort: P03 P07 P11): ``heldout-bc``, ``heldout-gail`` (the
                A2C generator only), ``heldout-disc-a2c`` and ``heldout-disc-bc`` (one run of
                ``disc_max`` iterations each, no early stopping), with the A2C agent reused (it
@@ -1465,7 +1465,7 @@ def issue_20_sections(p: Pipeline, results: Path) -> list[str]:
         lines += ["", intro + " Every trained row here saw the data it is scored on."]
     heldout = [p.out / f"{HELDOUT}evaluate-{base}" for base in ("a2c", "bc")]
     if all((r / "table.csv").exists() for r in heldout):
-        rows = hl.merged_rows(*heldout)
+        rows = hl.merged_rows(*heldout, prefix=HELDOUT)
         players = " ".join(p.args.holdout_players or [])
         lines += ["", *hl.table_lines(rows, f"## Held-out players ({players})")]
         lines += [
