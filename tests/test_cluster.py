@@ -217,7 +217,7 @@ def test_failed_tasks_are_retried_and_bad_input_is_not(tmp_path, ray_local):
 @needs_ray
 def test_a_sweep_trains_on_ray(tmp_path, ray_local):
     ray, _ = ray_local
-    flags = ["--data", str(Path(SAMPLE).resolve()), "--steps", "3", "--batch-size", "8"]
+    flags = ["--data", str(Path(SAMPLE).resolve()), "--updates", "3", "--batch-size", "8"]
     flags += ["--val-every", "3", "--val-max-steps", "32"]
     rows = sweep_train("bc", ["seed=0,1"], tmp_path / "sw", flags, ray=ray)
     assert [(r["run"], r["status"], r["steps"]) for r in rows] == [

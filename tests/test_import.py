@@ -361,7 +361,7 @@ def test_train_and_evaluate_on_imported_folders(tmp_path, agc_out, head_out):
     for data in (agc_out, head_out):
         r = run_cli(
             "train", "bc", "--data", str(data), "--out", str(tmp_path / f"bc{data.name}"),
-            "--steps", "20", "--val-every", "10", env=cache,
+            "--updates", "20", "--val-every", "10", env=cache,
         )  # fmt: skip
         assert r.returncode == 0, r.stderr
     r = run_cli(
