@@ -261,8 +261,9 @@ def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     # the interrupted row left nothing: its folder is empty or absent
     assert not list((out / "rollouts" / "hybrid_lam_0.500").glob("*"))
 
-    again = run_cli("evaluate", "--out", str(out), "--data", SAMPLE, "--resume")
-    assert again.returncode == 2 and "drop --data" in again.stderr
+    # a flag may be repeated on --resume with its recorded value only
+    again = run_cli("evaluate", "--out", str(out), "--episodes", "99", "--resume")
+    assert again.returncode == 2 and "drop --episodes" in again.stderr
     resumed = run_cli("evaluate", "--out", str(out), "--resume", "--workers", "2", timeout=600)
     assert resumed.returncode == 0, resumed.stderr
     assert "row 1/3 hybrid_lam_0.000" in resumed.stderr and "read back" in resumed.stderr
