@@ -72,6 +72,7 @@ HOW = {
     "(tests/test_play.py drives the real play loop)",
     ("README.md", 1): "ci",
     ("README.md", 2): "tour",
+    ("README.md", 3): "tour",  # How human is it?: run after the tour, on its BC run
     ("docs/environment.md", 0): "verbatim",
     ("docs/judging.md", 0): "judging",
     ("docs/evaluation.md", 0): "small budget",
@@ -211,6 +212,10 @@ def test_the_readme_tour_runs_as_written(workdir):
     assert "| scripted:shield_shoot |" in table and "| tour-bc |" in table
     assert (workdir / "results" / "tour" / "view.rrd").is_file()
     print(f"the README tour took {took:.0f} s")
+    for line in examples()[("README.md", 3)]:  # the reference rows, on the tour's BC run
+        run_line(line, workdir)
+    reference = (workdir / "results" / "reference" / "table.md").read_text()
+    assert "| uniform |" in reference and "| tour-bc |" in reference and "-1.792" in reference
 
 
 @pytest.mark.slow
@@ -225,7 +230,7 @@ JUDGE_CHILD = """
 import sys
 import pygame
 import collector.judge
-from collector.cli import main
+from invaders.cli import main
 from tests.play_driver import Driver, key
 
 class Driven(collector.judge.JudgeSession):
