@@ -136,7 +136,7 @@ def _check_slots(slots: Any, path: Path) -> None:
     fill that role (:data:`models.networks.SLOT_NETWORKS`)."""
     from models.networks import SLOT_NETWORKS
 
-    if not isinstance(slots, dict) or not slots:
+    if not isinstance(slots, dict):
         raise InvadersError(f"{path}: 'slots' does not list the networks it holds")
     for role, entry in slots.items():
         allowed = SLOT_NETWORKS.get(role)

@@ -390,8 +390,13 @@ class _CountingAlgorithm:
         self.updates += 1  # ...and the count after: a save in between would be inconsistent
         return {"steps": self.updates, "value": self.value}
 
+    optimizers = {}  # noqa: RUF012 - read only
+
     def state_dict(self):
         return {"total": self.value}
+
+    def published(self):
+        return {}  # no network: nothing for a user to load
 
     def load_state_dict(self, state):
         self.value, self.updates = state["total"], state["update"]
