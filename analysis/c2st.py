@@ -8,7 +8,7 @@ always can.
 * **Clips.** A clip is ``clip_steps`` (32, ~2 s of play) consecutive agent steps of one episode;
   an episode gives its non-overlapping clips, at most ``clips_per_episode`` of them (a seeded
   choice). Episodes shorter than one clip give none.
-* **Features** (:func:`clip_features`, :data:`FEATURE_NAMES`; 95 per clip), all from the agent
+* **Features** (:func:`clip_features`, :data:`FEATURE_NAMES`; 94 per clip), all from the agent
   view and the actions, so recorded people, imported data and rollouts are treated alike:
   the clip's action histogram (6), its action-pair histogram (36) and how often the action
   changes (1); the ship's track over the clip, read from the ship's rows of the newest 84x84
@@ -45,48 +45,24 @@ from __future__ import annotations
 import time
 from collections.abc import Hashable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Protocol
 
 import numpy as np
 import torch
 
 from analysis.statistics import CONFIDENCE, percentile_interval
-from collector.env import ACTION_NAMES
 from collector.errors import InvadersError
+from models.clips import FEATURE_NAMES, ClipSource, clip_features, ship_x
 
-N_ACTIONS = len(ACTION_NAMES)
-#: Rows of the 84x84 agent view: the ship's, the aliens' (their whole descent) and the shields'.
-SHIP_ROWS = slice(74, 78)
-ALIEN_ROWS = slice(10, 62)
-SHIELD_ROWS = slice(62, 70)
-#: A pixel brighter than this is lit (the background is 0).
-LIT = 40
-POOL = 6
-X_BINS = 6
-
-FEATURE_NAMES: tuple[str, ...] = (
-    *(f"action_{a}" for a in ACTION_NAMES),
-    *(f"pair_{a}_{b}" for a in ACTION_NAMES for b in ACTION_NAMES),
-    "action_changes",
-    "ship_absent",
-    "ship_x_mean",
-    "ship_x_std",
-    "ship_speed",
-    "ship_moving",
-    *(f"ship_x_bin{i}" for i in range(X_BINS)),
-    *(f"screen_{r}_{c}" for r in range(POOL) for c in range(POOL)),
-    "aliens_lit",
-    "shields_lit",
-    "aliens_left",
-    "aliens_right",
-)
-
-
-class ClipSource(Protocol):
-    """An episode at the agent's timescale, e.g. :class:`models.data.EpisodeSteps`."""
-
-    newest: np.ndarray  # uint8 (T, 84, 84): the newest frame of each observation
-    actions: np.ndarray  # int (T,)
+__all__ = [
+    "FEATURE_NAMES",
+    "C2STConfig",
+    "C2STResult",
+    "ClipSource",
+    "classifier_two_sample_test",
+    "clip_features",
+    "players_of",
+    "ship_x",
+]
 
 
 @dataclass(frozen=True)
@@ -135,69 +111,6 @@ class C2STResult:
     def columns(self, prefix: str = "c2st_") -> dict[str, float | int]:
         """The table's columns: ``c2st_accuracy``, ``c2st_accuracy_low``, ... ``c2st_p``."""
         return {f"{prefix}{k}": v for k, v in asdict(self).items()}
-
-
-def ship_x(newest: np.ndarray) -> np.ndarray:
-    """The ship's x (column, 0-83) in each 84x84 frame ``(T, 84, 84)``: the median lit column of
-    the ship's rows; nan where none is lit (the ship is hit, or between lives)."""
-    lit = np.asarray(newest[:, SHIP_ROWS]).max(axis=1) > LIT  # (T, 84)
-    count = lit.sum(axis=1)
-    ranked = np.cumsum(lit, axis=1)
-    # the median of the lit columns: the mean of the two middle ones (the same one if odd)
-    lower = np.argmax(ranked >= ((count - 1) // 2 + 1)[:, None], axis=1)
-    upper = np.argmax(ranked >= (count // 2 + 1)[:, None], axis=1)
-    return np.where(count > 0, (lower + upper) / 2.0, np.nan)
-
-
-def clip_features(episode: ClipSource, ends: np.ndarray, clip_steps: int) -> np.ndarray:
-    """:data:`FEATURE_NAMES` for the clips of ``episode`` that end at steps ``ends`` (each
-    ``>= clip_steps - 1``): float64 ``(len(ends), 95)``."""
-    actions = np.asarray(episode.actions, dtype=np.int64)
-    ends = np.asarray(ends, dtype=np.int64)
-    starts = ends - clip_steps + 1
-    if len(ends) and (starts.min() < 0 or ends.max() >= len(actions)):
-        raise InvadersError("a clip runs past its episode")
-    if actions.size and (actions.min() < 0 or actions.max() >= N_ACTIONS):
-        raise InvadersError(f"an episode has actions outside 0-{N_ACTIONS - 1}")
-    first = int(starts.min()) if len(ends) else 0
-    last = int(ends.max()) + 1 if len(ends) else 0
-    x_all = np.full(len(actions), np.nan)
-    x_all[first:last] = ship_x(np.asarray(episode.newest[first:last]))
-    width = episode.newest.shape[-1]
-    rows = []
-    for s, e in zip(starts, ends, strict=True):
-        a = actions[s : e + 1]
-        single = np.bincount(a, minlength=N_ACTIONS) / len(a)
-        pairs = np.bincount(a[:-1] * N_ACTIONS + a[1:], minlength=N_ACTIONS**2) / (len(a) - 1)
-        changes = float(np.mean(a[1:] != a[:-1]))
-        x = x_all[s : e + 1]
-        seen = x[~np.isnan(x)] / width
-        if len(seen):
-            dx = np.abs(np.diff(seen))
-            track = [
-                1 - len(seen) / len(x),
-                seen.mean(),
-                seen.std(),
-                dx.mean() if len(dx) else 0.0,
-                float(np.mean(dx > 0)) if len(dx) else 0.0,
-                *(np.histogram(seen, X_BINS, (0.0, 1.0))[0] / len(seen)),
-            ]
-        else:
-            track = [1.0, 0.5, 0.0, 0.0, 0.0, *np.zeros(X_BINS)]
-        frame = np.asarray(episode.newest[e], dtype=np.float64) / 255.0
-        h, w = frame.shape
-        pooled = frame[: h - h % POOL, : w - w % POOL]
-        pooled = pooled.reshape(POOL, h // POOL, POOL, w // POOL).mean(axis=(1, 3))
-        aliens = frame[ALIEN_ROWS] > LIT / 255.0
-        alien_cols = np.flatnonzero(aliens.any(axis=0))
-        screen = [
-            aliens.mean(),
-            (frame[SHIELD_ROWS] > LIT / 255.0).mean(),
-            alien_cols.min() / w if len(alien_cols) else 0.5,
-            alien_cols.max() / w if len(alien_cols) else 0.5,
-        ]
-        rows.append(np.concatenate([single, pairs, [changes], track, pooled.ravel(), screen]))
-    return np.array(rows, dtype=np.float64).reshape(len(ends), len(FEATURE_NAMES))
 
 
 def clip_ends(length: int, clip_steps: int, most: int, rng: np.random.Generator) -> np.ndarray:

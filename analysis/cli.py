@@ -145,6 +145,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         plan = resumed_plan(saved, given, Path(args.out) / MANIFEST)
     else:
         plan = EvaluationPlan.make(**given)
+    if plan.per_player:
+        return _evaluate_per_player(args, plan, device)
     if args.cluster is not None:
         import_ray()  # without Ray: refused before anything is written
     try:
@@ -168,6 +170,32 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         return 130
     print((Path(args.out) / "table.md").read_text())
     print(f"{plural(len(rows), 'row')} written to {args.out}/table.csv and table.md")
+    return 0
+
+
+def _evaluate_per_player(args: argparse.Namespace, plan, device) -> int:
+    from analysis.per_player import run_per_player
+
+    if args.cluster is not None:
+        raise InvadersError("--per-player plays its rows here; drop --cluster")
+    try:
+        results = run_per_player(
+            plan,
+            args.out,
+            device=device,
+            overwrite=args.overwrite,
+            resume=args.resume,
+            workers=_workers(args.workers, plan.num_envs),
+        )
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: finished rollouts are kept; resume with: invaders evaluate --out "
+            f"{args.out} --resume",
+            file=sys.stderr,
+        )
+        return 130
+    print((Path(args.out) / "per_player.md").read_text())
+    print(f"{plural(len(results), 'player')} written to {args.out}/per_player.md and players/")
     return 0
 
 
@@ -360,3 +388,54 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         f"{sum(scores) / len(scores):.1f} (files {paths[0].name} ... {paths[-1].name})"
     )
     return 0
+
+
+# -- invaders identify ---------------------------------------------------------------------------
+def add_identify(p) -> None:
+    from models.cli import add_config_flags, add_data_flags
+    from models.configs import IdentifyConfig
+
+    p.description = (
+        "NOT from the thesis: who played this? `identify train` learns to name the player of "
+        "a clip of play (the recordings' player attribute) from the agent view and actions, on "
+        "a split by episode within each player, and writes RUN/report.json and report.md "
+        "(held-out top-1 and top-3 accuracy with 95%% intervals, a confusion matrix). "
+        "`identify predict` names the player of each episode of recordings."
+    )
+    sub = p.add_subparsers(dest="identify_command", metavar="STEP", required=True)
+    t = sub.add_parser(
+        "train",
+        help="train a player identifier on recordings",
+        description="Train a player identifier (models.identify): a logistic regression on "
+        "features of 15-s clips (actions, rhythm, the ship's track, the screen). Ctrl-C "
+        "saves; --resume continues.",
+        usage="%(prog)s --out RUN --data PATH [PATH ...] [options]\n"
+        "       %(prog)s --out RUN --resume [options]",
+    )
+    t.add_argument("--out", required=True, metavar="RUN", help="run folder")
+    add_data_flags(t, by_player=True)
+    t.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out")
+    t.add_argument("--overwrite", action="store_true", help="start --out afresh")
+    add_config_flags(t, IdentifyConfig, "settings")
+    t.set_defaults(func=_identify("cmd_identify_train"))
+    q = sub.add_parser(
+        "predict",
+        help="name the player of each episode of recordings",
+        description="One line per episode: file, episode, the predicted player, its "
+        "probability (the mean over the episode's 15-s clips) and the top 3.",
+    )
+    q.add_argument("run", metavar="RUN", help="an identify train run folder (or its checkpoint)")
+    q.add_argument("files", nargs="+", metavar="FILES", help="recordings (files or folders)")
+    q.add_argument("--json", action="store_true", help="print the answers as JSON")
+    q.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    q.set_defaults(func=_identify("cmd_identify_predict"))
+
+
+def _identify(name: str):
+    def run(args):
+        from analysis import identify
+
+        return getattr(identify, name)(args)
+
+    return run

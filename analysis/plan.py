@@ -146,6 +146,22 @@ class EvaluationPlan(Config):
         metavar="T",
     )
 
+    per_player: list[str] | None = option(
+        None,
+        "NOT from the thesis: per-player imitators, each a bc or gail run trained on one player "
+        "(train --player P --val-per-player): each is compared with its player's held-out "
+        "episodes and with the --agent rows (the pooled imitators) on the same episodes, in "
+        "per_player.md and players/<P>/table.md",
+        nargs="+",
+        metavar="RUN",
+    )
+    identifier: str | None = option(
+        None,
+        "with --per-player: an identify train run; the share of each row's clips it "
+        "attributes to the player (the attribution test)",
+        metavar="RUN",
+    )
+
     def __post_init__(self) -> None:
         super().__post_init__()
         if 0 < self.bootstrap < 100:
@@ -181,7 +197,22 @@ class EvaluationPlan(Config):
             raise InvadersError(
                 "--holdout-players chooses the players scored; give it or --player, not both"
             )
+        if values.get("per_player"):
+            values["per_player"] = _absolute(values["per_player"])
+            if values.get("hybrid") or values.get("compare") or values.get("judgements"):
+                raise InvadersError(
+                    "--per-player compares imitators with their players: give --agent rows "
+                    "(the pooled imitators) beside it, not --hybrid, --compare or --judgements"
+                )
+        else:
+            values["per_player"] = None
+        if values.get("identifier"):
+            if not values["per_player"]:
+                raise InvadersError("--identifier is the attribution test of --per-player")
+            values["identifier"] = _absolute([values["identifier"]])[0]
         plan = cls(**values)
+        if plan.per_player:
+            return plan
         if not plan.candidate_rows:
             raise InvadersError("give at least one --agent RUN, --compare RECORDINGS or --hybrid")
         return plan

@@ -86,6 +86,11 @@ COMMANDS: tuple[Command, ...] = (
         "view", "a human episode and an agent's side by side in rerun", "analysis.cli:add_view"
     ),
     Command(
+        "identify",
+        "who played this? train a player identifier, or name the players of recordings",
+        "analysis.cli:add_identify",
+    ),
+    Command(
         "sweep", "train one run per point of a hyperparameter grid", "analysis.sweep:add_sweep"
     ),
 )

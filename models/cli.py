@@ -30,7 +30,13 @@ HELPS = {
     "discriminator": "the hybrid agent's discriminator: a trained agent vs data (5.4.1, B.4)",
 }
 #: the field that says how long to train (the one setting --resume may change)
-LENGTH = {"a2c": "steps", "bc": "updates", "gail": "steps", "discriminator": "iterations"}
+LENGTH = {
+    "a2c": "steps",
+    "bc": "updates",
+    "gail": "steps",
+    "discriminator": "iterations",
+    "identify": "updates",
+}
 #: settings that change how a run computes, not what: --resume may change them too
 HOW_NOT_WHAT = {"disc_overlap"}
 
@@ -111,35 +117,7 @@ def add_train(p: argparse.ArgumentParser) -> None:
         if name == "a2c":
             add_env_options(a, suppress=True)
         else:
-            a.add_argument(
-                "--data",
-                nargs="+",
-                default=None,
-                metavar="PATH",
-                help="recordings to learn from: files and/or folders (required; on --resume "
-                "the run's data.json gives them, and --data given must be the same)",
-            )
-            a.add_argument("--player", nargs="+", default=None, help="only these players")
-            a.add_argument(
-                "--exclude-player",
-                nargs="+",
-                default=None,
-                metavar="PLAYER",
-                help="leave these players out, e.g. to evaluate on players the run never saw "
-                "(data.json records them; on --resume the run's own)",
-            )
-            a.add_argument(
-                "--source",
-                nargs="+",
-                default=None,
-                help="only these sources, e.g. human or scripted",
-            )
-            a.add_argument(
-                "--val-fraction",
-                type=float,
-                default=0.1,
-                help="share of episodes held out for validation (default 0.1)",
-            )
+            add_data_flags(a)
         if name == "discriminator":
             a.add_argument(
                 "--agent",
@@ -156,12 +134,92 @@ def add_train(p: argparse.ArgumentParser) -> None:
         a.set_defaults(func=cmd_train)
 
 
-def _build_config(args: argparse.Namespace, run) -> Config:
-    """The run's config: from the flags, or on ``--resume`` from its ``config.json``, where only
-    the training length may change (other flags may be repeated with the run's own values)."""
+#: --val-fraction when not given (a run's data.json records the one it used)
+VAL_FRACTION = 0.1
+
+
+def add_data_flags(a: argparse.ArgumentParser, by_player: bool = False) -> None:
+    """The recordings a run learns from: ``--data``, ``--player``, ``--exclude-player``,
+    ``--source`` and the validation split."""
+    a.add_argument(
+        "--data",
+        nargs="+",
+        default=None,
+        metavar="PATH",
+        help="recordings to learn from: files and/or folders (required; on --resume "
+        "the run's data.json gives them, and --data given must be the same)",
+    )
+    a.add_argument(
+        "--player",
+        nargs="+",
+        default=None,
+        help="only these players, e.g. --player P03 for an imitator of one person",
+    )
+    a.add_argument(
+        "--exclude-player",
+        nargs="+",
+        default=None,
+        metavar="PLAYER",
+        help="leave these players out, e.g. to evaluate on players the run never saw "
+        "(data.json records them; on --resume the run's own)",
+    )
+    a.add_argument(
+        "--source",
+        nargs="+",
+        default=None,
+        help="only these sources, e.g. human or scripted",
+    )
+    add_split_flags(a, by_player)
+
+
+def add_split_flags(a: argparse.ArgumentParser, by_player: bool = False) -> None:
+    """``--val-fraction`` and (unless the split is always by player) ``--val-per-player``."""
+    a.add_argument(
+        "--val-fraction",
+        type=float,
+        default=None,
+        metavar="X",
+        help=f"share of episodes held out for validation (default {VAL_FRACTION})",
+    )
+    if not by_player:
+        a.add_argument(
+            "--val-per-player",
+            action="store_true",
+            help="hold out that share of EACH player's episodes (at least one of each player "
+            "with two or more), the same ones whichever players a run keeps: train a pooled "
+            "run and per-player runs (--player) with it to compare them on the same held-out "
+            "episodes (evaluate --per-player)",
+        )
+
+
+def _split_of(args: argparse.Namespace, run) -> tuple[float, bool]:
+    """The validation split: from the flags, or on ``--resume`` the run's own (data.json)."""
+    fraction = args.val_fraction
+    by_player = getattr(args, "val_per_player", False) or getattr(args, "split_by_player", False)
+    if args.resume and run.data_path.exists() and "val_fraction" in run.read_data():
+        saved = run.read_data()  # (a run from before data.json recorded it: the flags')
+        saved_fraction = saved["val_fraction"]
+        saved_by = saved.get("split_by", "episode")
+        if type(saved_fraction) not in (int, float) or saved_by not in ("episode", "player"):
+            raise InvadersError(f"{run.data_path} is damaged: its validation split is unreadable")
+        if fraction is not None and fraction != saved_fraction:
+            raise InvadersError(
+                f"{run.path} holds out --val-fraction {saved_fraction:g}; resume with that "
+                "(or without --val-fraction)"
+            )
+        if getattr(args, "val_per_player", False) and saved_by != "player":
+            raise InvadersError(f"{run.path} was not split by player; drop --val-per-player")
+        return float(saved_fraction), saved_by == "player"
+    return (VAL_FRACTION if fraction is None else fraction), by_player
+
+
+def build_config(args: argparse.Namespace, run, config_cls: type | None = None) -> Config:
+    """The run's config (``config_cls``, default the algorithm's): from the flags, or on
+    ``--resume`` from its ``config.json``, where only the training length may change (other
+    flags may be repeated with the run's own values)."""
     from models.checkpoint import config_from_saved
 
-    config_cls = CONFIGS[args.algorithm]
+    config_cls = config_cls or CONFIGS[args.algorithm]
     names = {f.name for f in dataclasses.fields(config_cls)}
     given = {k: getattr(args, k) for k in names if hasattr(args, k)}
     if not args.resume:
@@ -183,7 +241,9 @@ def _build_config(args: argparse.Namespace, run) -> Config:
     return cfg.replace(**{k: given[k] for k in free & set(given)})
 
 
-def _dataset(args: argparse.Namespace, run):
+def load_dataset(args: argparse.Namespace, run):
+    """The recordings of ``--data`` (or on ``--resume`` the run's data.json), selected and split
+    as the flags (or the run) say: ``(RecordingDataset, its description for data.json)``."""
     from models.data import RecordingDataset
 
     paths = args.data
@@ -205,13 +265,15 @@ def _dataset(args: argparse.Namespace, run):
                 f"{' '.join(saved_excluded) or '(none)'}; resume with the same players left out"
             )
         excluded = saved_excluded
+    fraction, by_player = _split_of(args, run)
     data = RecordingDataset(
         paths,
         players=args.player,
         # data.json's files already leave the excluded players out: only --data holds them
         exclude_players=excluded if args.data is not None else None,
         sources=args.source,
-        val_fraction=args.val_fraction,
+        val_fraction=fraction,
+        split_by_player=by_player,
         progress=True,
     )
     data.exclude_players = sorted(set(excluded or ()))  # what the run left out, for data.json
@@ -266,7 +328,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace, run, device) -> int:
     from models.loop import Interrupted
 
-    cfg = _build_config(args, run)
+    cfg = build_config(args, run)
     record: dict[str, Any] = {"device": str(device)}
     if args.algorithm == "a2c":
         from models import a2c
@@ -274,7 +336,7 @@ def _train(args: argparse.Namespace, run, device) -> int:
         env = _a2c_env(args, run)
         train = functools.partial(a2c.train, cfg, run, device, env_config=env)
     else:
-        data, described = _dataset(args, run)
+        data, described = load_dataset(args, run)
         if args.algorithm == "discriminator":
             from models import discriminator
             from models.policy import AgentSpec, CheckpointRef, build, require_env

@@ -378,6 +378,30 @@ def hybrid_name(lam: float, temperature: float = 1.0) -> str:
 
 
 #: ``invaders train ALGORITHM``: each algorithm's config class.
+# -- player identification (NOT from the thesis; issue 21) ---------------------------------------
+@dataclass(frozen=True)
+class IdentifyConfig(Config):
+    """Who played this clip? A multinomial logistic regression on clip features
+    (:mod:`models.identify`). Not from the thesis: there is none to follow."""
+
+    clip_seconds: float = option(
+        15.0, "clip length in seconds of game time (60 emulator frames a second)", above=0.0
+    )
+    stride_seconds: float = option(
+        1.0, "seconds between the starts of the (overlapping) training clips", above=0.0
+    )
+    updates: int = option(500, "full-batch gradient updates to train for", minimum=1)
+    learning_rate: float = option(0.05, "Adam learning rate", above=0.0)
+    l2: float = option(
+        0.015, "L2 penalty: the loss adds l2 / 2 |W|^2 (standardised features)", minimum=0.0
+    )
+    val_every: int = option(
+        50, "updates between held-out passes (logged, not chosen on)", minimum=1
+    )
+    seed: int = option(0, "seed of the network and of the training order", minimum=0)
+    save_every: int = option(100, "updates between checkpoints", minimum=1)
+
+
 CONFIGS: dict[str, type[Config]] = {
     "a2c": A2CConfig,
     "bc": BCConfig,

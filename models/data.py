@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -117,6 +118,10 @@ class RecordingDataset:
         val_fraction: share of episodes held out for validation (at least one when there are
             two or more episodes).
         split_seed: seed of the episode shuffle that makes the split.
+        split_by_player: hold out ``val_fraction`` of each player's episodes (at least one of
+            each player with two or more), each player's drawn by a shuffle seeded by
+            ``split_seed`` and the player's name only: so a run on one player and a run on all
+            hold out the same episodes of that player (see :func:`held_out_by_player`).
     """
 
     def __init__(
@@ -128,6 +133,7 @@ class RecordingDataset:
         sources: list[str] | None = None,
         val_fraction: float = 0.1,
         split_seed: int = 0,
+        split_by_player: bool = False,
         cache_dir: Path | None = None,
         progress: bool = False,
     ):
@@ -152,6 +158,7 @@ class RecordingDataset:
         self.files: list[dict[str, object]] = []
         self.env_config: EnvConfig | None = None
         selected: list[tuple[Path, int, str]] = []
+        player_of: list[str] = []
         left_out: set[str] = set()  # excluded players met among the matching recordings
         for f in files:
             with Recording(f) as rec:
@@ -184,6 +191,7 @@ class RecordingDataset:
                     }
                 )
                 selected.extend((f, i, digest) for i in eps)
+                player_of.extend(rec.player for _ in eps)
         where = ", ".join(map(str, paths))
         # A misspelt held-out player would otherwise leave the run trained on that player.
         unknown = [p for p in excluded if p not in left_out]
@@ -201,11 +209,16 @@ class RecordingDataset:
         # Episodes the emulator cannot rebuild (imported, frames-only, or actions changing inside
         # an agent step) get their observations from stored frames through the same wrappers;
         # Episode.agent_observations says so in one sentence where neither is possible.
-        order = np.random.default_rng(split_seed).permutation(len(selected))
-        n_val = round(val_fraction * len(selected))
-        if val_fraction > 0 and len(selected) >= 2:
-            n_val = max(1, n_val)
-        val_ids, train_ids = set(order[:n_val].tolist()), order[n_val:]
+        if split_by_player:
+            val_ids = held_out_by_player(player_of, val_fraction, split_seed)
+        else:
+            order = np.random.default_rng(split_seed).permutation(len(selected))
+            val_ids = set(order[: _held_out_count(len(selected), val_fraction)].tolist())
+        train_ids = [i for i in range(len(selected)) if i not in val_ids]
+        self.split_by_player = split_by_player
+        #: each episode's player, in the order of ``self.all.episodes``
+        self.episode_players = player_of
+        self.val_fraction = val_fraction
         if len(train_ids) == 0:
             raise InvadersError("every episode went to validation; lower the validation fraction")
         episodes = [self._load(*selected[i], progress=progress) for i in range(len(selected))]
@@ -228,6 +241,8 @@ class RecordingDataset:
         return {
             "files": self.files,
             "exclude_players": self.exclude_players,
+            "val_fraction": self.val_fraction,
+            "split_by": "player" if self.split_by_player else "episode",
             "env_config": self.env_config.to_json(),
             "split": self.split,
             "train_steps": len(self.train),
@@ -270,6 +285,26 @@ class RecordingDataset:
                 view.dones,
                 cfg.frame_stack,
             )
+
+
+def _held_out_count(n: int, fraction: float) -> int:
+    """Episodes of ``n`` held out: ``round(fraction * n)``, at least one of two or more."""
+    k = round(fraction * n)
+    return max(1, k) if fraction > 0 and n >= 2 else k
+
+
+def held_out_by_player(players: list[str], fraction: float, seed: int) -> set[int]:
+    """Indices (into ``players``, one entry per episode in file order) of the episodes held
+    out when the split is by player: of each player's ``n`` episodes, the first
+    :func:`_held_out_count` of a shuffle seeded by ``seed`` and the player's name. Which of a
+    player's episodes are held out depends on that player's episodes alone."""
+    held: set[int] = set()
+    for player in sorted(set(players)):
+        mine = [i for i, p in enumerate(players) if p == player]
+        rng = np.random.default_rng([seed, zlib.crc32(player.encode())])
+        order = rng.permutation(len(mine))
+        held.update(mine[j] for j in order[: _held_out_count(len(mine), fraction)])
+    return held
 
 
 def _ref(e: EpisodeSteps) -> dict[str, object]:

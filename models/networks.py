@@ -137,6 +137,32 @@ class Discriminator(nn.Module):
         return self.head(pairs).view(b, self.n_actions)
 
 
+class PlayerClassifier(nn.Module):
+    """Who played a clip (NOT from the thesis; :mod:`models.identify`): a multinomial logistic
+    regression on a clip's features ``(B, features)`` -> logits ``(B, players)``. The features
+    are standardised inside by the training clips' mean and spread (kept in the weights, so a
+    checkpoint carries them)."""
+
+    def __init__(self, players: int = 2, features: int = 1):
+        super().__init__()
+        # fixed, not learned; parameters (not buffers) so that the optimiser's state names every
+        # tensor of the network, as the checkpoint check expects
+        self.mean = nn.Parameter(torch.zeros(features, dtype=torch.float64), requires_grad=False)
+        self.std = nn.Parameter(torch.ones(features, dtype=torch.float64), requires_grad=False)
+        self.linear = nn.Linear(features, players, dtype=torch.float64)
+        nn.init.zeros_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+
+    @torch.no_grad()
+    def standardise_by(self, features: torch.Tensor) -> None:
+        std = features.std(dim=0, correction=0)
+        self.mean.copy_(features.mean(dim=0))
+        self.std.copy_(torch.where(std > 0, std, torch.ones_like(std)))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.linear((features.double() - self.mean) / self.std)
+
+
 def gail_reward(d_logit: torch.Tensor, alpha: float = 1e-8) -> torch.Tensor:
     """Generator reward ``-ln(1 - D(s, a) + alpha)`` (thesis 2.3.2), from D's logit.
 
@@ -158,11 +184,13 @@ NETWORKS: dict[str, type[nn.Module]] = {
     "ActorCritic": ActorCritic,
     "PolicyNet": PolicyNet,
     "Discriminator": Discriminator,
+    "PlayerClassifier": PlayerClassifier,
 }
 #: which networks may fill each slot: a policy answers ``logits``, a discriminator ``D(s, a)``
 SLOT_NETWORKS: dict[str, tuple[str, ...]] = {
     "policy": ("ActorCritic", "PolicyNet"),
     "discriminator": ("Discriminator",),
+    "identifier": ("PlayerClassifier",),
 }
 
 

@@ -1,0 +1,285 @@
+"""``invaders identify train|predict``: who played this, and the report of how well a trained
+identifier tells players apart (NOT from the thesis; issue 21). The model is
+:mod:`models.identify`.
+
+The report (``RUN/report.json``, ``RUN/report.md``, ``RUN/confusion.png``) scores the last
+weights on the held-out clips: every non-overlapping full clip of each held-out episode (see
+:func:`models.data.held_out_by_player`). Accuracies have 95% cluster-bootstrap intervals over
+held-out episodes (clips of one episode are not independent), the episodes redrawn
+with replacement.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from analysis.statistics import CONFIDENCE, percentile_interval
+from collector.errors import InvadersError
+from collector.outputs import atomic_write, write_json, write_text
+from collector.text import plural
+from models.data import RecordingDataset
+from models.identify import Identifier, load_identifier
+
+RESAMPLES = 1000
+
+
+@dataclass
+class ClipVerdicts:
+    """The identifier's answers on a set of clips, each of a known player."""
+
+    truth: np.ndarray  # int (clips,): index of the clip's player
+    probs: np.ndarray  # float (clips, players)
+    episode: np.ndarray  # int (clips,): the clip's episode (a cluster of the bootstrap)
+
+    def ranks(self) -> np.ndarray:
+        """Rank of the true player among the answers (0: the top answer)."""
+        own = self.probs[np.arange(len(self.truth)), self.truth][:, None]
+        return (self.probs > own).sum(axis=1)
+
+
+def held_out_verdicts(identifier: Identifier, data: RecordingDataset) -> ClipVerdicts:
+    """The identifier's answers on the held-out clips of ``data.val``'s episodes of its
+    players (non-overlapping clips; see :func:`models.identify.clip_ends`)."""
+    index = {p: k for k, p in enumerate(identifier.players)}
+    player_of = dict(zip(map(id, data.all.episodes), data.episode_players, strict=True))
+    truth, probs, episode = [], [], []
+    for i, ep in enumerate(data.val.episodes):
+        player = player_of[id(ep)]
+        if player not in index:
+            continue
+        p = identifier.episode_probabilities(ep)
+        truth.append(np.full(len(p), index[player]))
+        probs.append(p)
+        episode.append(np.full(len(p), i))
+    if not any(len(t) for t in truth):
+        raise InvadersError(
+            "no held-out episode of the identifier's players is long enough to score it on; "
+            "record more episodes (each player needs two to hold one out)"
+        )
+    return ClipVerdicts(np.concatenate(truth), np.concatenate(probs), np.concatenate(episode))
+
+
+def accuracy_interval(hits: np.ndarray, episode: np.ndarray, seed: int = 0) -> tuple[float, float]:
+    """95% percentile interval of the share of ``hits`` under a cluster bootstrap over
+    episodes: the held-out episodes redrawn with replacement, each with all its clips."""
+    rng = np.random.default_rng([seed, 21])
+    episodes, inverse = np.unique(episode, return_inverse=True)
+    hit_sum = np.bincount(inverse, weights=hits.astype(np.float64))
+    count = np.bincount(inverse).astype(np.float64)
+    drawn = rng.integers(0, len(episodes), size=(RESAMPLES, len(episodes)))
+    return percentile_interval(hit_sum[drawn].sum(1) / count[drawn].sum(1), CONFIDENCE)
+
+
+def write_report(run: Path, identifier: Identifier, data: RecordingDataset) -> dict:
+    """``report.json``, ``report.md`` and ``confusion.png`` of the identifier in ``run``, on
+    the held-out clips of ``data``; returns the report."""
+    verdicts = held_out_verdicts(identifier, data)
+    ranks = verdicts.ranks()
+    players = identifier.players
+    n = len(players)
+    top1, top3 = ranks == 0, ranks < 3
+    confusion = np.zeros((n, n), dtype=np.int64)
+    np.add.at(confusion, (verdicts.truth, verdicts.probs.argmax(axis=1)), 1)
+    per_player = {}
+    for k, p in enumerate(players):
+        mine = verdicts.truth == k
+        per_player[p] = {
+            "clips": int(mine.sum()),
+            "episodes": len(np.unique(verdicts.episode[mine])),
+            "top1_accuracy": float(top1[mine].mean()) if mine.any() else None,
+        }
+    report = {
+        "top1_accuracy": float(top1.mean()),
+        "top1_interval": list(accuracy_interval(top1, verdicts.episode)),
+        "top3_accuracy": float(top3.mean()),
+        "top3_interval": list(accuracy_interval(top3, verdicts.episode)),
+        "chance": 1.0 / n,
+        "players": n,
+        "player_names": players,
+        "clips": len(verdicts.truth),
+        "episodes": len(np.unique(verdicts.episode)),
+        "clip_steps": identifier.clip_steps,
+        "clip_seconds": identifier.clip_steps * identifier.env_config.frame_skip / 60.0,
+        "held_out_mean_log_probability": float(
+            np.log(np.maximum(verdicts.probs[np.arange(len(ranks)), verdicts.truth], 1e-300)).mean()
+        ),
+        "per_player": per_player,
+        "confusion": confusion.tolist(),
+        "note": "held-out clips only: the non-overlapping clips of each held-out episode (an "
+        "episode shorter than one clip is one clip); intervals: 95% percentile cluster "
+        "bootstrap over held-out episodes",
+    }
+    write_json(run / "report.json", report)
+    _confusion_png(run / "confusion.png", confusion, players)
+    write_text(run / "report.md", _markdown(report))
+    return report
+
+
+def _confusion_png(path: Path, confusion: np.ndarray, players: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = confusion / np.maximum(confusion.sum(axis=1, keepdims=True), 1)
+    size = 2.5 + 0.45 * len(players)
+    fig, ax = plt.subplots(figsize=(size, size * 0.9))
+    im = ax.imshow(rows, cmap="Blues", vmin=0, vmax=1)
+    ax.set_xticks(range(len(players)), players, rotation=90)
+    ax.set_yticks(range(len(players)), players)
+    ax.set_xlabel("predicted player")
+    ax.set_ylabel("true player (held-out clips)")
+    for i in range(len(players)):
+        for j in range(len(players)):
+            if confusion[i, j]:
+                colour = "white" if rows[i, j] > 0.5 else "black"
+                ax.text(j, i, str(confusion[i, j]), ha="center", va="center", color=colour)
+    fig.colorbar(im, ax=ax, label="share of the true player's clips")
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    plt.close(fig)
+
+
+def _markdown(r: dict) -> str:
+    lo1, hi1 = r["top1_interval"]
+    lo3, hi3 = r["top3_interval"]
+    lines = [
+        "# Player identification: held-out clips",
+        "",
+        f"{r['players']} players; {r['clips']} held-out clips of {r['clip_seconds']:g} s "
+        f"({r['clip_steps']} agent steps) from {r['episodes']} held-out episodes.",
+        "",
+        "| measure | value | 95% interval |",
+        "|---|---|---|",
+        f"| top-1 accuracy | {r['top1_accuracy']:.3f} | [{lo1:.3f}, {hi1:.3f}] |",
+        f"| top-3 accuracy | {r['top3_accuracy']:.3f} | [{lo3:.3f}, {hi3:.3f}] |",
+        f"| chance (1 / players) | {r['chance']:.3f} | |",
+        f"| mean ln p(true player) | {r['held_out_mean_log_probability']:.3f} | |",
+        "",
+        "| player | held-out episodes | clips | top-1 |",
+        "|---|---|---|---|",
+    ]
+    for p, v in r["per_player"].items():
+        acc = "" if v["top1_accuracy"] is None else f"{v['top1_accuracy']:.2f}"
+        lines.append(f"| {p} | {v['episodes']} | {v['clips']} | {acc} |")
+    lines += [
+        "",
+        "![confusion matrix](confusion.png)",
+        "",
+        "Rows: the true player; columns: the identifier's top answer; counts of held-out "
+        "clips. " + r["note"] + ".",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+# -- the commands --------------------------------------------------------------------------------
+def cmd_identify_train(args: argparse.Namespace) -> int:
+    from models import identify
+    from models.cli import build_config, load_dataset
+    from models.common import RunDir, resolve_device
+    from models.configs import IdentifyConfig
+    from models.loop import Interrupted
+
+    args.algorithm = identify.KIND
+    args.split_by_player = True
+    device = resolve_device(args.device)
+    run = RunDir(args.out, resume=args.resume, overwrite=args.overwrite)
+    try:
+        cfg = build_config(args, run, IdentifyConfig)
+        data, described = load_dataset(args, run)
+        if not args.resume:
+            run.start()
+            write_json(run.data_path, described)
+        try:
+            record = {"device": str(device)}
+            done = identify.train(cfg, data, run, device, resume=args.resume, record=record)
+        except Interrupted as stop:
+            saved = f"saved {run.checkpoint}" if stop.saved else "kept the last checkpoint"
+            print(
+                f"\ninterrupted; {saved}. Continue with: invaders identify train --out "
+                f"{args.out} --resume",
+                file=sys.stderr,
+            )
+            return 130
+    except (InvadersError, KeyboardInterrupt, OSError):
+        run.remove_if_unstarted()
+        raise
+    report = write_report(run.path, load_identifier(run.path, device), data)
+    lo, hi = report["top1_interval"]
+    print(
+        f"done: {plural(done, 'update')}; held-out top-1 {report['top1_accuracy']:.3f} "
+        f"[{lo:.3f}, {hi:.3f}] over {plural(report['clips'], 'clip')} of "
+        f"{plural(report['players'], 'player')} (chance {report['chance']:.3f}); "
+        f"{run.path / 'report.md'}"
+    )
+    return 0
+
+
+@dataclass
+class EpisodeAnswer:
+    file: str
+    episode: int
+    clips: int
+    ranked: list[tuple[str, float]]  # every player with its probability, best first
+
+    def to_json(self) -> dict:
+        best, p = self.ranked[0]
+        return {
+            "file": self.file,
+            "episode": self.episode,
+            "clips": self.clips,
+            "player": best,
+            "probability": p,
+            "top3": [{"player": q, "probability": v} for q, v in self.ranked[:3]],
+        }
+
+
+def identify_files(identifier: Identifier, files: list[str]) -> list[EpisodeAnswer]:
+    """Who played each episode of ``files``: the mean of its clips' probabilities (an episode
+    shorter than one clip is one clip of its length; one shorter than 16 steps is skipped). A
+    file of another environment than the identifier's is refused."""
+    answers = []
+    for f in files:
+        # their agent views are built in a temporary folder: predicting leaves no cache behind
+        with tempfile.TemporaryDirectory(prefix="invaders-identify-") as tmp:
+            data = RecordingDataset(f, val_fraction=0.0, cache_dir=Path(tmp))
+            if data.env_config != identifier.env_config:
+                raise InvadersError(
+                    f"{f} was recorded in another environment than the identifier "
+                    f"{identifier.path} was trained in; it can only name players of its own"
+                )
+            for ep in data.all.episodes:
+                probs = identifier.episode_probabilities(ep)
+                if not len(probs):
+                    continue
+                mean = probs.mean(axis=0)
+                order = np.argsort(-mean, kind="stable")
+                ranked = [(identifier.players[k], float(mean[k])) for k in order]
+                answers.append(EpisodeAnswer(str(ep.path), ep.index, len(probs), ranked))
+            del data
+    return answers
+
+
+def cmd_identify_predict(args: argparse.Namespace) -> int:
+    from models.common import resolve_device
+
+    identifier = load_identifier(args.run, resolve_device(args.device))
+    answers = identify_files(identifier, args.files)
+    if not answers:
+        raise InvadersError("these files hold no episode long enough to identify (16 steps)")
+    if args.json:
+        print(json.dumps([a.to_json() for a in answers], indent=1))
+        return 0
+    for a in answers:
+        (best, p), top = a.ranked[0], a.ranked[:3]
+        shown = ", ".join(f"{q} {v:.2f}" for q, v in top)
+        print(f"{a.file}\tepisode {a.episode}\t{best}\t{p:.3f}\ttop 3: {shown}\t({a.clips} clips)")
+    return 0

@@ -1,0 +1,405 @@
+"""``invaders evaluate --per-player``: an imitator of each person, against that person (NOT from
+the thesis; issue 21).
+
+Each ``--per-player`` run is a bc or gail run trained on one player's episodes (``train
+--player P --val-per-player``). For each, the player's **held-out episodes** are those of its
+run's validation split that no ``--agent`` run (the pooled imitators) trained on; with
+``--val-per-player`` on both, they are the same episodes (:func:`models.data.held_out_by_player`).
+A run chose its best weights on its validation episodes (BC's early stopping), so the
+likelihood there is mildly optimistic for every row alike. Each player gets a table
+(``players/<P>/table.md``: the thesis's statistics of the imitator's and each pooled run's
+rollouts against the player's held-out episodes), and ``per_player.md`` / ``per_player.csv``
+put the players side by side.
+
+**The attribution test** (``--identifier``): an ``identify train`` run names the player of
+every non-overlapping 15-second clip. For each player: the share of its own held-out clips
+attributed to it (how well the identifier knows the person; only clips of episodes the
+identifier did not train on), the share of its imitator's rollout clips attributed to it, and
+the share of each pooled run's clips attributed to it. An imitator that plays like its person
+is attributed to that person about as often as the person's own play is.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import sys
+import tempfile
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+from analysis import statistics as st
+from analysis.cluster import LocalRollouts, RolloutJob
+from analysis.evaluate import (
+    _clear_row,
+    _complete_rollouts,
+    load_manifest,
+    make_row,
+    open_results,
+    per_episode,
+)
+from analysis.plan import EvaluationPlan
+from analysis.rollout import RolloutOptions, safe_name
+from analysis.table import Row, write_table
+from collector.env_pool import EnvWorkers
+from collector.errors import InvadersError
+from collector.outputs import write_csv, write_text
+from collector.recording import Recording
+from models.checkpoint import check_data_json
+from models.common import file_sha256, read_json
+from models.data import RecordingDataset, Split
+from models.identify import Identifier, load_identifier
+from models.policy import AgentSpec, CheckpointRef, agent_spec, build, require_env
+
+Key = tuple[str, int]  # (file sha256, episode index)
+
+
+def split_episodes(run: str | Path, part: str) -> set[Key]:
+    """The ``part`` (``train`` or ``val``) episodes of a run's ``data.json`` split."""
+    folder = Path(run)
+    folder = folder.parent if folder.name == "checkpoint.pt" else folder
+    path = folder / "data.json"
+    if not path.is_file():
+        raise InvadersError(f"{folder} has no data.json: it is not a run trained on recordings")
+    saved = check_data_json(read_json(path), path)
+    sha = {f["path"]: f["sha256"] for f in saved["files"]}
+    split = saved.get("split")
+    entries = split.get(part) if isinstance(split, dict) else None
+    if not isinstance(entries, list):
+        raise InvadersError(f"{path} is damaged: it has no '{part}' split")
+    out = set()
+    for e in entries:
+        if not (
+            isinstance(e, dict)
+            and e.get("path") in sha
+            and type(e.get("episode")) is int
+            and e["episode"] >= 0
+        ):
+            raise InvadersError(f"{path} is damaged: an entry of its '{part}' split is unreadable")
+        out.add((sha[e["path"]], e["episode"]))
+    return out
+
+
+def player_of_run(run: str | Path) -> str:
+    """The one player a per-player run was trained on (its data.json's files)."""
+    folder = Path(run)
+    folder = folder.parent if folder.name == "checkpoint.pt" else folder
+    path = folder / "data.json"
+    if not path.is_file():
+        raise InvadersError(f"{folder} has no data.json: it is not a run trained on recordings")
+    saved = check_data_json(read_json(path), path)
+    players = sorted({str(f.get("player")) for f in saved["files"]})
+    if len(players) != 1:
+        raise InvadersError(
+            f"{folder} was trained on {len(players)} players ({', '.join(players)}); a "
+            "--per-player run is trained on one (train --player P)"
+        )
+    return players[0]
+
+
+@dataclass
+class PlayerResult:
+    """One player's comparison: its imitator and the pooled rows on its held-out episodes."""
+
+    player: str
+    imitator: str
+    held_out: int  # episodes
+    rows: list[Row]  # the player's held-out episodes (reference), the imitator, the pooled runs
+    attributed: dict[str, float | None] = field(default_factory=dict)  # row name -> share
+    attributed_clips: dict[str, int] = field(default_factory=dict)
+    own_attributed: float | None = None  # the player's own held-out clips
+    own_clips: int = 0
+
+
+def _attributed(identifier: Identifier, episodes, player: str) -> tuple[float | None, int]:
+    """Share of the episodes' clips whose top answer is ``player``, and the clip count."""
+    k = identifier.players.index(player)
+    probs = [identifier.episode_probabilities(e) for e in episodes]
+    probs = [p for p in probs if len(p)]
+    if not probs:
+        return None, 0
+    top = np.concatenate(probs).argmax(axis=1)
+    return float(np.mean(top == k)), len(top)
+
+
+def _summaries(data: RecordingDataset, episodes) -> list[st.EpisodeSummary]:
+    out = []
+    for e in episodes:
+        with Recording(e.path) as rec:
+            out.append(st.summarise(rec.episode(e.index)))
+    return out
+
+
+def run_per_player(
+    plan: EvaluationPlan,
+    out: str | Path,
+    *,
+    device: torch.device | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+    workers: int = 1,
+) -> list[PlayerResult]:
+    """Write ``per_player.md``, ``per_player.csv``, ``players/<P>/table.*`` and ``rollouts/``
+    under ``out`` (see the module docstring). ``resume`` reads back complete rollouts."""
+    device = device or torch.device("cpu")
+    out = Path(out)
+    if resume:
+        load_manifest(out)
+    elif out.exists() and any(out.iterdir()) and not overwrite:
+        raise InvadersError(
+            f"{out} already holds results; pass --resume to finish them or --overwrite to "
+            "replace them"
+        )
+    data = RecordingDataset(plan.data, val_fraction=0.0, sources=plan.sources, progress=True)
+    config = data.env_config
+    sha_of = {str(f["path"]): str(f["sha256"]) for f in data.files}
+    player_of = dict(zip(map(id, data.all.episodes), data.episode_players, strict=True))
+
+    def key(e) -> Key:
+        return (sha_of[str(e.path)], e.index)
+
+    cache: dict = {}
+    pooled = [agent_spec(a, config) for a in plan.agents]
+    pooled_policies = [build(s, device, cache) for s in pooled]
+    pooled_train = set().union(
+        *(split_episodes(s.policy.path, "train") for s in pooled if isinstance(s, AgentSpec))
+    )
+    imitators = []
+    for run in plan.per_player:
+        spec = AgentSpec(CheckpointRef.of(run))
+        player = player_of_run(spec.policy.path)
+        if any(p == player for p, _, _ in imitators):
+            raise InvadersError(f"two --per-player runs are imitators of {player}; give one")
+        mine = [e for e in data.all.episodes if player_of[id(e)] == player]
+        if not mine:
+            raise InvadersError(f"{run} imitates {player}, who has no episode in --data")
+        held = split_episodes(spec.policy.path, "val") - pooled_train
+        held_out = [e for e in mine if key(e) in held]
+        if not held_out:
+            raise InvadersError(
+                f"{player} has no held-out episode: none of {run}'s validation episodes is "
+                "outside every --agent run's training split; train them all with "
+                "--val-per-player"
+            )
+        imitators.append((player, spec, held_out))
+    for spec in [*(s for _, s, _ in imitators), *pooled]:
+        require_env(spec.name, build(spec, device, cache).env_config, config)
+    names = [s.name for _, s, _ in imitators] + [s.name for s in pooled]
+    repeated = next((n for i, n in enumerate(names) if n in names[:i]), None)
+    if repeated:
+        raise InvadersError(f"two runs are both called {repeated}; give them folders of own names")
+    identifier = None
+    if plan.identifier:
+        identifier = load_identifier(plan.identifier, device)
+        if identifier.env_config != config:
+            raise InvadersError(
+                f"the identifier {plan.identifier} was trained in another environment than "
+                "the recordings'"
+            )
+        unknown = sorted({p for p, _, _ in imitators} - set(identifier.players))
+        if unknown:
+            raise InvadersError(
+                f"the identifier {plan.identifier} does not know {', '.join(unknown)}; train it "
+                "on recordings of every imitated player"
+            )
+    hashes = {
+        **{str(Path(f["path"]).resolve()): f["sha256"] for f in data.files},
+        **{s.policy.path: s.policy.sha256 for _, s, _ in imitators},
+        **{r.path: r.sha256 for s in pooled for r in s.checkpoints},
+    }
+    if plan.identifier:
+        ident_ckpt = Path(identifier.path)
+        hashes[str(ident_ckpt.resolve())] = file_sha256(ident_ckpt)
+    open_results(out, plan, SimpleNamespace(hashes=hashes), resume=resume)
+
+    # every row's rollouts, played once (a pooled row serves every player)
+    specs = [s for _, s, _ in imitators] + pooled
+    episodes_of: dict[str, Split] = {}
+    summaries_of: dict[str, list[st.EpisodeSummary]] = {}
+    with contextlib.ExitStack() as stack:
+        # the rollouts' agent views, for the attribution test: built once, removed at the end
+        steps_cache = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="invaders-pp-")))
+        pool = stack.enter_context(EnvWorkers(workers)) if workers > 1 else None
+        rollouts = LocalRollouts(pool, device=device)
+        for k, spec in enumerate(specs):
+            folder = out / "rollouts" / safe_name(spec.name)
+            paths = _complete_rollouts(folder, plan.episodes, plan.seed) if resume else None
+            if paths is None:
+                if resume or overwrite:
+                    _clear_row(folder, safe_name(spec.name))
+                options = RolloutOptions(
+                    episodes=plan.episodes,
+                    num_envs=plan.num_envs,
+                    seed=plan.seed,
+                    name=spec.name,
+                    overwrite=overwrite or resume,
+                )
+                print(f"[{k + 1}/{len(specs)}] playing {spec.name}", file=sys.stderr, flush=True)
+                paths = rollouts.result(rollouts.submit(RolloutJob(spec, folder, options)))
+            rows_data = RecordingDataset(folder, val_fraction=0.0, cache_dir=steps_cache)
+            episodes_of[spec.name] = rows_data.all
+            summaries_of[spec.name] = _summaries(rows_data, rows_data.all.episodes)
+
+        identifier_train = split_episodes(plan.identifier, "train") if identifier else set()
+        results = []
+        for player, spec, held_out in imitators:
+            human = _summaries(data, held_out)
+            held_split = Split(held_out)
+            rows = [make_row(f"{player} held-out", None, human, human, None, None, source=player)]
+            for number, (row_spec, policy) in enumerate(
+                [(spec, build(spec, device, cache)), *zip(pooled, pooled_policies, strict=True)], 1
+            ):
+                loglik = per_episode(held_split, policy.log_likelihood)
+                cand = summaries_of[row_spec.name]
+                source = f"agent:{row_spec.name}"
+                row = make_row(
+                    row_spec.name, None, cand, human, loglik, None, number=number, source=source
+                )
+                if plan.bootstrap:
+                    seed = [plan.seed, zlib.crc32(f"{player}/{row_spec.name}".encode())]
+                    row.intervals = st.bootstrap_intervals(
+                        cand, human, loglik=loglik, resamples=plan.bootstrap, seed=seed
+                    )
+                rows.append(row)
+            result = PlayerResult(player, spec.name, len(held_out), rows)
+            if identifier is not None:
+                own = [e for e in held_out if key(e) not in identifier_train]
+                result.own_attributed, result.own_clips = _attributed(identifier, own, player)
+                for row_spec in [spec, *pooled]:
+                    played = episodes_of[row_spec.name].episodes
+                    share, clips = _attributed(identifier, played, player)
+                    result.attributed[row_spec.name] = share
+                    result.attributed_clips[row_spec.name] = clips
+            write_table(rows, out / "players" / safe_name(player), bootstrap=plan.bootstrap)
+            results.append(result)
+            print(_line(result, [s.name for s in pooled]), file=sys.stderr, flush=True)
+        write_summary(out, results, [s.name for s in pooled], identifier is not None)
+        del episodes_of  # their memory maps, before the cache goes
+    return results
+
+
+def _fmt(v: float | None, digits: int = 3) -> str:
+    return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _line(r: PlayerResult, pooled: list[str]) -> str:
+    imitator = r.rows[1]
+    parts = [f"{r.player}: imitator {r.imitator} loglik {_fmt(imitator.policy_likelihood)}"]
+    others = zip(pooled, r.rows[2:], strict=True)
+    parts += [f"{n} {_fmt(row.policy_likelihood)}" for n, row in others]
+    if r.attributed:
+        parts.append(
+            f"attributed: own {_fmt(r.own_attributed, 2)}, imitator "
+            f"{_fmt(r.attributed[r.imitator], 2)}"
+        )
+    return "; ".join(parts)
+
+
+def write_summary(out: Path, results: list[PlayerResult], pooled: list[str], attribution: bool):
+    """``per_player.csv`` and ``per_player.md``: one row per player, and the overall lines."""
+    header = ["player", "imitator", "held_out_episodes", "player_score", "imitator_score"]
+    header += ["imitator_loglik", *(f"{n}_loglik" for n in pooled)]
+    header += ["imitator_action_pair_kl", *(f"{n}_action_pair_kl" for n in pooled)]
+    header += [f"{n}_score" for n in pooled]
+    if attribution:
+        header += ["attributed_own", "attributed_imitator", *(f"attributed_{n}" for n in pooled)]
+        header += ["own_clips", "imitator_clips"]
+    table = [header]
+    for r in results:
+        ref, imitator, others = r.rows[0], r.rows[1], r.rows[2:]
+        cells = [r.player, r.imitator, r.held_out, ref.episode_score, imitator.episode_score]
+        cells += [imitator.policy_likelihood, *(o.policy_likelihood for o in others)]
+        cells += [imitator.action_pair_kl, *(o.action_pair_kl for o in others)]
+        cells += [o.episode_score for o in others]
+        if attribution:
+            cells += [r.own_attributed, r.attributed[r.imitator]]
+            cells += [r.attributed[n] for n in pooled]
+            cells += [r.own_clips, r.attributed_clips[r.imitator]]
+        table.append([_cell(c) for c in cells])
+    write_csv(out / "per_player.csv", table)
+    write_text(out / "per_player.md", _markdown(results, pooled, attribution))
+
+
+def _cell(c) -> str:
+    return "" if c is None else (f"{c:.6g}" if isinstance(c, float) else str(c))
+
+
+def _markdown(results: list[PlayerResult], pooled: list[str], attribution: bool) -> str:
+    cols = ["player", "held-out episodes", "score: player / imitator"]
+    cols += ["loglik: imitator", *(f"loglik: {n}" for n in pooled)]
+    cols += ["pair KL: imitator", *(f"pair KL: {n}" for n in pooled)]
+    if attribution:
+        cols += ["attributed: own clips", "attributed: imitator"]
+        cols += [f"attributed: {n}" for n in pooled]
+    lines = ["# Per-player imitators against their players", "", "| " + " | ".join(cols) + " |"]
+    lines.append("|" + "---|" * len(cols))
+    for r in results:
+        ref, imitator, others = r.rows[0], r.rows[1], r.rows[2:]
+        score = f"{ref.episode_score:.1f} / {imitator.episode_score:.1f}"
+        cells = [r.player, str(r.held_out), score]
+        cells += [_fmt(imitator.policy_likelihood), *(_fmt(o.policy_likelihood) for o in others)]
+        cells += [_fmt(imitator.action_pair_kl), *(_fmt(o.action_pair_kl) for o in others)]
+        if attribution:
+            cells += [_fmt(r.own_attributed, 2), _fmt(r.attributed[r.imitator], 2)]
+            cells += [_fmt(r.attributed[n], 2) for n in pooled]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", *_overall(results, pooled, attribution), "", NOTE]
+    return "\n".join(lines) + "\n"
+
+
+def _overall(results: list[PlayerResult], pooled: list[str], attribution: bool) -> list[str]:
+    n = len(results)
+    lines = []
+    for k, name in enumerate(pooled):
+        better = sum(r.rows[1].policy_likelihood > r.rows[2 + k].policy_likelihood for r in results)
+        mean_i = np.mean([r.rows[1].policy_likelihood for r in results])
+        mean_p = np.mean([r.rows[2 + k].policy_likelihood for r in results])
+        lines.append(
+            f"- Likelihood of the player's held-out episodes: the imitator's above {name}'s for "
+            f"{better} of {n} players (mean {mean_i:.3f} against {mean_p:.3f} nats/step)."
+        )
+    if attribution:
+        pairs = [
+            (r.own_attributed, r.attributed[r.imitator])
+            for r in results
+            if r.own_attributed is not None and r.attributed[r.imitator] is not None
+        ]
+        half = sum(imitator >= own / 2 for own, imitator in pairs)
+        own_all = sum(r.own_attributed * r.own_clips for r in results if r.own_clips)
+        own_n = sum(r.own_clips for r in results if r.own_clips)
+        imi_all = sum(
+            r.attributed[r.imitator] * r.attributed_clips[r.imitator]
+            for r in results
+            if r.attributed_clips[r.imitator]
+        )
+        imi_n = sum(r.attributed_clips[r.imitator] for r in results)
+        lines.append(
+            f"- Attribution: each imitator's clips attributed to its own player at least half as "
+            f"often as that player's own held-out clips for {half} of {len(pairs)} players; over "
+            f"all clips, {imi_all / max(imi_n, 1):.2f} of the imitators' clips against "
+            f"{own_all / max(own_n, 1):.2f} of the players' own."
+        )
+        for name in pooled:
+            shares = [r.attributed[name] for r in results if r.attributed[name] is not None]
+            lines.append(
+                f"- {name}'s clips attributed to each player: mean {np.mean(shares):.2f} "
+                f"(1 / players would be {1 / max(len(results), 1):.2f} for a pooled run spread "
+                "evenly)."
+            )
+    return lines
+
+
+NOTE = (
+    "Held-out episodes: the imitator run's validation episodes that no pooled run trained on "
+    "(the runs chose their best weights on their validation episodes, so every row's likelihood "
+    "there is mildly optimistic alike). loglik: mean ln pi(player's action | state) per step "
+    "over those episodes. score: mean shaped episode score (the player's held-out episodes, "
+    "the imitator's rollouts). pair KL: D_KL(player || row) of action pairs. attributed: the "
+    "identifier's top answer on non-overlapping 15-s clips; own clips only from episodes the "
+    "identifier did not train on. Each player's full table: players/<P>/table.md."
+)
