@@ -82,6 +82,7 @@ HOW = {
     ("docs/cluster.md", 1): "not run: it installs Ray and starts a cluster over several machines "
     "(`ray start`); tests/test_cluster.py runs evaluate and sweep on a local Ray node",
     ("docs/reproduction.md", 0): "small budget",
+    ("docs/identify.md", 0): "small budget",
 }
 #: Lines of a "small budget" block that it does not run, and why.
 NOT_RUN_LINES = {
