@@ -50,7 +50,7 @@ from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
 from collector.outputs import write_csv, write_text
 from collector.recording import Recording
-from models.checkpoint import check_data_json
+from models.checkpoint import check_data_json, check_run_config
 from models.common import file_sha256, read_json
 from models.data import RecordingDataset, Split
 from models.identify import Identifier, load_identifier
@@ -100,6 +100,14 @@ def player_of_run(run: str | Path) -> str:
             "--per-player run is trained on one (train --player P)"
         )
     return players[0]
+
+
+def _started_on(spec: AgentSpec) -> set[Key]:
+    """The training episodes of the run a fine-tuned run started from (``--init-from``)."""
+    config = Path(spec.policy.path).parent / "config.json"
+    saved = check_run_config(read_json(config), config) if config.is_file() else {}
+    init = saved.get("config", {}).get("init_from") if isinstance(saved, dict) else None
+    return split_episodes(init, "train") if isinstance(init, str) else set()
 
 
 @dataclass
@@ -178,7 +186,7 @@ def run_per_player(
         mine = [e for e in data.all.episodes if player_of[id(e)] == player]
         if not mine:
             raise InvadersError(f"{run} imitates {player}, who has no episode in --data")
-        held = split_episodes(spec.policy.path, "val") - pooled_train
+        held = split_episodes(spec.policy.path, "val") - pooled_train - _started_on(spec)
         held_out = [e for e in mine if key(e) in held]
         if not held_out:
             raise InvadersError(

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from collector.errors import InvadersError
 from models.common import RunDir, load_state
 from models.configs import BCConfig
 from models.data import RecordingDataset, Split
@@ -46,6 +47,20 @@ def evaluate(
     return {"loglik": total / len(idx), "acc": correct / len(idx)}
 
 
+def initial_policy(run: str, env_config) -> dict[str, torch.Tensor]:
+    """The policy weights of a bc, gail or a2c run as a :class:`PolicyNet` state dict (an A2C
+    actor-critic's value head left out), refusing a run of another environment."""
+    from models.policy import load_policy, require_env
+
+    policy = load_policy(run, env_config=env_config)
+    require_env(f"--init-from {run}", policy.env_config, env_config)
+    wanted = PolicyNet().state_dict()
+    state = policy.net.state_dict()
+    if not set(wanted) <= set(state):
+        raise InvadersError(f"--init-from {run}: its policy is not one BC can start from")
+    return {k: state[k] for k in wanted}
+
+
 class BC:
     """Behavioural cloning as a :class:`models.loop.Algorithm` (one update = one minibatch)."""
 
@@ -61,6 +76,7 @@ class BC:
         data: RecordingDataset,
         device: torch.device,
         rng: np.random.Generator,
+        init: dict[str, torch.Tensor] | None = None,
     ):
         self.cfg, self.data, self.device, self.rng = cfg, data, device, rng
         self.model = PolicyNet().to(device, memory_format=torch.channels_last)
@@ -68,6 +84,23 @@ class BC:
         self.updates = 0
         # early stopping: the weights with the best validation log-likelihood so far
         self.best: dict[str, Any] = {"val_loglik": -float("inf"), "step": 0, "policy": None}
+        if init is not None:  # fine-tuning: the starting weights are the first to beat
+            load_state(self.model, init, cfg.init_from)
+            self._validate()
+
+    def _validate(self) -> dict[str, Any]:
+        """The validation pass; keeps the weights if they are the best so far."""
+        self.model.eval()
+        val = evaluate(self.model, self.data.val, self.device, self.cfg.val_max_steps)
+        self.model.train()
+        if val["loglik"] != "" and val["loglik"] > self.best["val_loglik"]:
+            state = self.model.state_dict()
+            self.best = {
+                "val_loglik": val["loglik"],
+                "step": self.updates,
+                "policy": {k: v.detach().clone() for k, v in state.items()},
+            }
+        return val
 
     optimizers = {"optimizer": "policy"}  # noqa: RUF012 - read only
 
@@ -93,17 +126,8 @@ class BC:
             "val_acc": "",
         }
         if self.updates % cfg.val_every == 0 or self.updates == cfg.updates:
-            self.model.eval()
-            val = evaluate(self.model, self.data.val, self.device, cfg.val_max_steps)
-            self.model.train()
+            val = self._validate()
             row.update(val_loglik=val["loglik"], val_acc=val["acc"])
-            if val["loglik"] != "" and val["loglik"] > self.best["val_loglik"]:
-                state = self.model.state_dict()
-                self.best = {
-                    "val_loglik": val["loglik"],
-                    "step": self.updates,
-                    "policy": {k: v.detach().clone() for k, v in state.items()},
-                }
         return row
 
     def state_dict(self) -> dict[str, Any]:
@@ -140,9 +164,14 @@ def train(
     resume: bool = False,
     record: dict[str, Any] | None = None,
 ) -> int:
-    """Train BC into ``run``; returns the updates done (see :func:`models.loop.fit`)."""
+    """Train BC into ``run``; returns the updates done (see :func:`models.loop.fit`). With
+    ``cfg.init_from``, a new run starts from that run's policy (a resumed one from its own
+    checkpoint)."""
+    init = None
+    if cfg.init_from is not None and not resume:
+        init = initial_policy(cfg.init_from, data.env_config)
     return fit(
-        lambda rng: BC(cfg, data, device, rng),
+        lambda rng: BC(cfg, data, device, rng, init),
         run,
         config=cfg,
         total=cfg.updates,

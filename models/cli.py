@@ -222,6 +222,8 @@ def build_config(args: argparse.Namespace, run, config_cls: type | None = None) 
     config_cls = config_cls or CONFIGS[args.algorithm]
     names = {f.name for f in dataclasses.fields(config_cls)}
     given = {k: getattr(args, k) for k in names if hasattr(args, k)}
+    if given.get("init_from"):  # so that the run names it from any folder
+        given["init_from"] = str(Path(given["init_from"]).resolve())
     if not args.resume:
         return config_cls(**given)
     saved = run.read_config()

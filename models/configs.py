@@ -200,6 +200,13 @@ class BCConfig(Config):
     )
     seed: int = option(0, "seed of the network and of the batches", minimum=0)
     save_every: int = option(500, "updates between checkpoints", minimum=1)
+    init_from: str | None = option(
+        None,
+        "NOT from the thesis: start from the policy of this bc, gail or a2c run (e.g. a pooled "
+        "imitator, fine-tuned on one player with --player, as Maia's per-player models are); "
+        "its validation score is the first best",
+        metavar="RUN",
+    )
 
 
 # -- GAIL (thesis 2.3.2, 3.1, B.2; mixed reward 5.3) ---------------------------------------------

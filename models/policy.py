@@ -395,7 +395,17 @@ def trained_episodes(spec) -> set[tuple[str, int | None]] | None:
         config, data = folder / "config.json", folder / "data.json"
         if Path(ref.path).name != "checkpoint.pt" or not config.is_file():
             return None
-        if check_run_config(read_json(config), config)["kind"] == "a2c":
+        saved = check_run_config(read_json(config), config)
+        init = saved["config"].get("init_from") if isinstance(saved["config"], dict) else None
+        if isinstance(init, str):  # a fine-tuned run saw what its starting run saw
+            try:
+                started = trained_episodes(AgentSpec(CheckpointRef.of(init)))
+            except InvadersError:  # the starting run is gone: what it saw is unknown
+                return None
+            if started is None:
+                return None
+            seen |= started
+        if saved["kind"] == "a2c":
             continue
         if not data.is_file():
             return None

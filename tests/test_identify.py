@@ -196,3 +196,30 @@ def test_per_player_imitators_are_compared_with_their_players_and_attributed(
     )  # fmt: skip
     assert r.returncode == 2 and "trained on 2 players" in r.stderr
     assert not (tmp_path / "refused").exists()
+
+
+def test_a_per_player_imitator_can_start_from_the_pooled_one(tmp_path, two_players):
+    """train bc --init-from: the run starts from the other run's policy (the first best), names
+    it by its absolute path, and counts what it saw as seen (in_sample)."""
+    from models.policy import AgentSpec, CheckpointRef, trained_episodes
+
+    bc = ["--data", str(two_players), "--val-per-player", "--device", "cpu"]
+    pooled, tuned = tmp_path / "pooled", tmp_path / "tuned"
+    assert run_cli("train", "bc", *bc, "--out", str(pooled), "--updates", "20").returncode == 0
+    r = run_cli(
+        "train", "bc", *bc, "--player", "steady", "--init-from", "pooled", "--out", str(tuned),
+        "--updates", "1", "--learning-rate", "1e-12", cwd=tmp_path,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    config = json.loads((tuned / "config.json").read_text())["config"]
+    assert config["init_from"] == str(pooled.resolve())
+    start = torch.load(pooled / "checkpoint.pt", weights_only=True)["slots"]["policy"]["state"]
+    end = torch.load(tuned / "checkpoint.pt", weights_only=True)["slots"]["policy"]["state"]
+    assert all(torch.allclose(start[k], end[k], atol=1e-6) for k in start)
+    # the tuned run saw only steady's episodes, but started from a run that saw noisy's too
+    seen = trained_episodes(AgentSpec(CheckpointRef.of(tuned)))
+    assert seen >= trained_episodes(AgentSpec(CheckpointRef.of(pooled)))
+    r = run_cli("train", "bc", *bc, "--init-from", str(tmp_path / "nowhere"), "--out",
+                str(tmp_path / "refused"), "--updates", "1")  # fmt: skip
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "refused").exists()
