@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -248,23 +247,21 @@ def identify_files(identifier: Identifier, files: list[str]) -> list[EpisodeAnsw
     file of another environment than the identifier's is refused."""
     answers = []
     for f in files:
-        # their agent views are built in a temporary folder: predicting leaves no cache behind
-        with tempfile.TemporaryDirectory(prefix="invaders-identify-") as tmp:
-            data = RecordingDataset(f, val_fraction=0.0, cache_dir=Path(tmp))
-            if data.env_config != identifier.env_config:
-                raise InvadersError(
-                    f"{f} was recorded in another environment than the identifier "
-                    f"{identifier.path} was trained in; it can only name players of its own"
-                )
-            for ep in data.all.episodes:
-                probs = identifier.episode_probabilities(ep)
-                if not len(probs):
-                    continue
-                mean = probs.mean(axis=0)
-                order = np.argsort(-mean, kind="stable")
-                ranked = [(identifier.players[k], float(mean[k])) for k in order]
-                answers.append(EpisodeAnswer(str(ep.path), ep.index, len(probs), ranked))
-            del data
+        # the agent views go to the shared cache, as training's do: a second look is instant
+        data = RecordingDataset(f, val_fraction=0.0)
+        if data.env_config != identifier.env_config:
+            raise InvadersError(
+                f"{f} was recorded in another environment than the identifier "
+                f"{identifier.path} was trained in; it can only name players of its own"
+            )
+        for ep in data.all.episodes:
+            probs = identifier.episode_probabilities(ep)
+            if not len(probs):
+                continue
+            mean = probs.mean(axis=0)
+            order = np.argsort(-mean, kind="stable")
+            ranked = [(identifier.players[k], float(mean[k])) for k in order]
+            answers.append(EpisodeAnswer(str(ep.path), ep.index, len(probs), ranked))
     return answers
 
 
