@@ -54,7 +54,14 @@ from models.checkpoint import check_data_json, check_run_config
 from models.common import file_sha256, read_json
 from models.data import RecordingDataset, Split
 from models.identify import Identifier, load_identifier
-from models.policy import AgentSpec, CheckpointRef, agent_spec, build, require_env
+from models.policy import (
+    AgentSpec,
+    CheckpointRef,
+    agent_spec,
+    build,
+    require_env,
+    trained_episodes,
+)
 
 Key = tuple[str, int]  # (file sha256, episode index)
 
@@ -268,6 +275,10 @@ def run_per_player(
                 row = make_row(
                     row_spec.name, None, cand, human, loglik, None, number=number, source=source
                 )
+                # as evaluate's column: validation episodes count (a run chose its weights there)
+                seen = trained_episodes(row_spec)
+                if seen is not None:
+                    row.in_sample = any(key(e) in seen for e in held_out)
                 if plan.bootstrap:
                     seed = [plan.seed, zlib.crc32(f"{player}/{row_spec.name}".encode())]
                     row.intervals = st.bootstrap_intervals(
@@ -409,5 +420,6 @@ NOTE = (
     "over those episodes. score: mean shaped episode score (the player's held-out episodes, "
     "the imitator's rollouts). pair KL: D_KL(player || row) of action pairs. attributed: the "
     "identifier's top answer on non-overlapping 15-s clips; own clips only from episodes the "
-    "identifier did not train on. Each player's full table: players/<P>/table.md."
+    "identifier did not train on. Each player's full table: players/<P>/table.md (its "
+    "in_sample is yes for a trained row whose run chose its weights on these episodes)."
 )

@@ -189,6 +189,11 @@ def test_per_player_imitators_are_compared_with_their_players_and_attributed(
         assert np.isfinite(float(row["imitator_loglik"])) and float(row["imitator_loglik"]) < 0
         assert (out / "players" / player / "table.md").exists()
     assert "Attribution:" in (out / "per_player.md").read_text()
+    # --resume reads the rollouts back and writes the same figures
+    before = (out / "per_player.csv").read_text()
+    r = run_cli("evaluate", "--out", str(out), "--resume", timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "playing" not in r.stderr and (out / "per_player.csv").read_text() == before
     # a run trained on both players is not a per-player imitator
     r = run_cli(
         "evaluate", "--data", str(two_players), "--per-player", str(runs["pooled"]),
