@@ -297,7 +297,8 @@ def run_per_player(
             write_table(rows, out / "players" / safe_name(player), bootstrap=plan.bootstrap)
             results.append(result)
             print(_line(result, [s.name for s in pooled]), file=sys.stderr, flush=True)
-        write_summary(out, results, [s.name for s in pooled], identifier is not None)
+        known = len(identifier.players) if identifier is not None else 0
+        write_summary(out, results, [s.name for s in pooled], known)
         del episodes_of  # their memory maps, before the cache goes
     return results
 
@@ -319,8 +320,10 @@ def _line(r: PlayerResult, pooled: list[str]) -> str:
     return "; ".join(parts)
 
 
-def write_summary(out: Path, results: list[PlayerResult], pooled: list[str], attribution: bool):
-    """``per_player.csv`` and ``per_player.md``: one row per player, and the overall lines."""
+def write_summary(out: Path, results: list[PlayerResult], pooled: list[str], known: int) -> None:
+    """``per_player.csv`` and ``per_player.md``: one row per player, and the overall lines;
+    ``known``: the players the identifier can name (0: no attribution test)."""
+    attribution = known > 0
     header = ["player", "imitator", "held_out_episodes", "player_score", "imitator_score"]
     header += ["imitator_loglik", *(f"{n}_loglik" for n in pooled)]
     header += ["imitator_action_pair_kl", *(f"{n}_action_pair_kl" for n in pooled)]
@@ -341,14 +344,15 @@ def write_summary(out: Path, results: list[PlayerResult], pooled: list[str], att
             cells += [r.own_clips, r.attributed_clips[r.imitator]]
         table.append([_cell(c) for c in cells])
     write_csv(out / "per_player.csv", table)
-    write_text(out / "per_player.md", _markdown(results, pooled, attribution))
+    write_text(out / "per_player.md", _markdown(results, pooled, known))
 
 
 def _cell(c) -> str:
     return "" if c is None else (f"{c:.6g}" if isinstance(c, float) else str(c))
 
 
-def _markdown(results: list[PlayerResult], pooled: list[str], attribution: bool) -> str:
+def _markdown(results: list[PlayerResult], pooled: list[str], known: int) -> str:
+    attribution = known > 0
     cols = ["player", "held-out episodes", "score: player / imitator"]
     cols += ["loglik: imitator", *(f"loglik: {n}" for n in pooled)]
     cols += ["pair KL: imitator", *(f"pair KL: {n}" for n in pooled)]
@@ -367,11 +371,11 @@ def _markdown(results: list[PlayerResult], pooled: list[str], attribution: bool)
             cells += [_fmt(r.own_attributed, 2), _fmt(r.attributed[r.imitator], 2)]
             cells += [_fmt(r.attributed[n], 2) for n in pooled]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", *_overall(results, pooled, attribution), "", NOTE]
+    lines += ["", *_overall(results, pooled, known), "", NOTE]
     return "\n".join(lines) + "\n"
 
 
-def _overall(results: list[PlayerResult], pooled: list[str], attribution: bool) -> list[str]:
+def _overall(results: list[PlayerResult], pooled: list[str], known: int) -> list[str]:
     n = len(results)
     lines = []
     for k, name in enumerate(pooled):
@@ -382,7 +386,7 @@ def _overall(results: list[PlayerResult], pooled: list[str], attribution: bool) 
             f"- Likelihood of the player's held-out episodes: the imitator's above {name}'s for "
             f"{better} of {n} players (mean {mean_i:.3f} against {mean_p:.3f} nats/step)."
         )
-    if attribution:
+    if known:
         pairs = [
             (r.own_attributed, r.attributed[r.imitator])
             for r in results
@@ -406,9 +410,9 @@ def _overall(results: list[PlayerResult], pooled: list[str], attribution: bool) 
         for name in pooled:
             shares = [r.attributed[name] for r in results if r.attributed[name] is not None]
             lines.append(
-                f"- {name}'s clips attributed to each player: mean {np.mean(shares):.2f} "
-                f"(1 / players would be {1 / max(len(results), 1):.2f} for a pooled run spread "
-                "evenly)."
+                f"- {name}'s clips attributed to each of these players: mean "
+                f"{np.mean(shares):.2f} (a row spread evenly over the identifier's {known} "
+                f"players: {1 / known:.2f})."
             )
     return lines
 
