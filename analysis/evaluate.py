@@ -296,6 +296,18 @@ def load_manifest(out: str | Path) -> dict:
         raise InvadersError(f"cannot resume: {path} is not an evaluation manifest") from None
 
 
+def check_results_folder(out: Path, *, resume: bool, overwrite: bool) -> None:
+    """Refuse ``out`` unless it is free, replaced (``overwrite``) or resumed (then it must hold
+    a manifest)."""
+    if resume:
+        load_manifest(out)  # a clear error if there is nothing to resume
+    elif out.exists() and any(out.iterdir()) and not overwrite:
+        raise InvadersError(
+            f"{out} already holds results; pass --resume to finish them or --overwrite to "
+            "replace them"
+        )
+
+
 def open_results(out: Path, plan: EvaluationPlan, inputs: Inputs, *, resume: bool) -> None:
     """Start ``out`` (write the manifest), or check that a resumed evaluation is the same one:
     the same arguments and unchanged checkpoints, recordings and judgement files."""
@@ -608,13 +620,7 @@ def run_evaluation(
     device = device or torch.device("cpu")
     out = Path(out)
     check_lambda_batch(lambda_batch)
-    if resume:
-        load_manifest(out)  # a clear error if there is nothing to resume
-    elif out.exists() and any(out.iterdir()) and not overwrite:
-        raise InvadersError(
-            f"{out} already holds results; pass --resume to finish them or --overwrite to "
-            "replace them"
-        )
+    check_results_folder(out, resume=resume, overwrite=overwrite)
     inputs = load_inputs(plan, device)
     created = not out.exists()
     open_results(out, plan, inputs, resume=resume)

@@ -38,7 +38,7 @@ from analysis.cluster import LocalRollouts, RolloutJob
 from analysis.evaluate import (
     _clear_row,
     _complete_rollouts,
-    load_manifest,
+    check_results_folder,
     make_row,
     open_results,
     per_episode,
@@ -66,14 +66,19 @@ from models.policy import (
 Key = tuple[str, int]  # (file sha256, episode index)
 
 
-def split_episodes(run: str | Path, part: str) -> set[Key]:
-    """The ``part`` (``train`` or ``val``) episodes of a run's ``data.json`` split."""
+def _data_json(run: str | Path) -> tuple[dict, Path]:
+    """A run's ``data.json``, checked, and its path."""
     folder = Path(run)
     folder = folder.parent if folder.name == "checkpoint.pt" else folder
     path = folder / "data.json"
     if not path.is_file():
         raise InvadersError(f"{folder} has no data.json: it is not a run trained on recordings")
-    saved = check_data_json(read_json(path), path)
+    return check_data_json(read_json(path), path), path
+
+
+def split_episodes(run: str | Path, part: str) -> set[Key]:
+    """The ``part`` (``train`` or ``val``) episodes of a run's ``data.json`` split."""
+    saved, path = _data_json(run)
     sha = {f["path"]: f["sha256"] for f in saved["files"]}
     split = saved.get("split")
     entries = split.get(part) if isinstance(split, dict) else None
@@ -94,16 +99,11 @@ def split_episodes(run: str | Path, part: str) -> set[Key]:
 
 def player_of_run(run: str | Path) -> str:
     """The one player a per-player run was trained on (its data.json's files)."""
-    folder = Path(run)
-    folder = folder.parent if folder.name == "checkpoint.pt" else folder
-    path = folder / "data.json"
-    if not path.is_file():
-        raise InvadersError(f"{folder} has no data.json: it is not a run trained on recordings")
-    saved = check_data_json(read_json(path), path)
+    saved, path = _data_json(run)
     players = sorted({str(f.get("player")) for f in saved["files"]})
     if len(players) != 1:
         raise InvadersError(
-            f"{folder} was trained on {len(players)} players ({', '.join(players)}); a "
+            f"{path.parent} was trained on {len(players)} players ({', '.join(players)}); a "
             "--per-player run is trained on one (train --player P)"
         )
     return players[0]
@@ -163,13 +163,7 @@ def run_per_player(
     under ``out`` (see the module docstring). ``resume`` reads back complete rollouts."""
     device = device or torch.device("cpu")
     out = Path(out)
-    if resume:
-        load_manifest(out)
-    elif out.exists() and any(out.iterdir()) and not overwrite:
-        raise InvadersError(
-            f"{out} already holds results; pass --resume to finish them or --overwrite to "
-            "replace them"
-        )
+    check_results_folder(out, resume=resume, overwrite=overwrite)
     data = RecordingDataset(plan.data, val_fraction=0.0, sources=plan.sources, progress=True)
     config = data.env_config
     sha_of = {str(f["path"]): str(f["sha256"]) for f in data.files}
