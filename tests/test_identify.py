@@ -228,3 +228,24 @@ def test_a_per_player_imitator_can_start_from_the_pooled_one(tmp_path, two_playe
                 str(tmp_path / "refused"), "--updates", "1")  # fmt: skip
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "refused").exists()
+
+
+@pytest.mark.parametrize(
+    "change, says",
+    [
+        ({"players": ["steady"]}, "'players'"),
+        ({"players": [1, 2]}, "'players'"),
+        ({"clip_steps": -3}, "'clip_steps'"),
+        ({"features": ["action_NOOP"]}, "other features"),
+    ],
+)
+def test_identify_refuses_a_checkpoint_whose_facts_are_damaged(identifier, tmp_path, change, says):
+    from models.identify import load_identifier
+
+    ckpt = torch.load(identifier / "checkpoint.pt", weights_only=True)
+    bad = tmp_path / "checkpoint.pt"
+    torch.save({**ckpt, **change}, bad)
+    from collector.errors import InvadersError
+
+    with pytest.raises(InvadersError, match=says):
+        load_identifier(bad)
