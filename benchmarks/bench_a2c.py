@@ -113,7 +113,10 @@ class TimedRunDir(RunDir):
         super().log(row)
 
 
-def run_ours(num_envs: int, warmup: int, steps: int, seed: int) -> tuple[float, int, float]:
+def run_ours(
+    num_envs: int, warmup: int, steps: int, seed: int, **settings
+) -> tuple[float, int, float]:
+    """``settings``: other ``A2CConfig`` fields (``precision="bf16"``)."""
     batch = num_envs * NUM_STEPS
     warm = warmup_steps(warmup, batch)
     cfg = A2CConfig(
@@ -122,6 +125,7 @@ def run_ours(num_envs: int, warmup: int, steps: int, seed: int) -> tuple[float, 
         num_steps=NUM_STEPS,
         seed=seed,
         save_every=10**9,  # no checkpoint inside the timed window
+        **settings,
     )
     torch.set_num_threads(NUM_THREADS)
     with tempfile.TemporaryDirectory(prefix="bench_a2c_") as tmp:

@@ -11,7 +11,7 @@ generator (``models/gail.py``) is the same learner on another reward.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,9 +22,18 @@ from collector.env import EnvConfig, make_agent_vector_env
 from models.common import RunDir, load_state
 from models.configs import A2CConfig
 from models.loop import check_finite, fit
-from models.networks import ActorCritic, slot
+from models.networks import ActorCritic, TrunkActivations, replay_trunk, slot
 
-__all__ = ["A2C", "A2CConfig", "A2CLearner", "Batch", "EnvRunner", "nstep_returns", "train"]
+__all__ = [
+    "A2C",
+    "A2CConfig",
+    "A2CLearner",
+    "Acted",
+    "Batch",
+    "EnvRunner",
+    "nstep_returns",
+    "train",
+]
 
 
 @dataclass
@@ -38,6 +47,9 @@ class Batch:
     truncated: torch.Tensor  # float32 (T, N): 1 if the step hit the frame limit (a future)
     valid: torch.Tensor  # float32 (T, N): 0 for the reset step that follows an episode's end
     last_obs: torch.Tensor  # uint8 (N, 4, 84, 84): observation after the last step
+    #: what the acting function returned beside each step's logits (its forward pass, which an
+    #: A2C update reuses: :class:`Acted`), one per step; empty if it returned logits only
+    acted: list[Any] = field(default_factory=list)
 
     @property
     def steps(self) -> int:
@@ -60,7 +72,8 @@ class EnvRunner:
         self.num_envs = num_envs
 
     def collect(self, logits_fn, num_steps: int) -> Batch:
-        """Run ``num_steps`` steps; ``logits_fn(obs uint8 (N,4,84,84)) -> logits (N, 6)``."""
+        """Run ``num_steps`` steps; ``logits_fn(obs uint8 (N,4,84,84))`` returns the logits
+        ``(N, 6)``, or ``(logits, extra)``: each step's ``extra`` goes into ``Batch.acted``."""
         n, dev = self.num_envs, self.device
         obs_buf = torch.empty((num_steps, n, *self.obs.shape[1:]), dtype=torch.uint8, device=dev)
         act_buf = torch.empty((num_steps, n), dtype=torch.int64, device=dev)
@@ -68,11 +81,16 @@ class EnvRunner:
         term = np.zeros((num_steps, n), dtype=np.float32)
         trunc = np.zeros((num_steps, n), dtype=np.float32)
         valid = np.ones((num_steps, n), dtype=np.float32)
+        acted = []
         for t in range(num_steps):
             obs_t = torch.from_numpy(self.obs).to(dev, non_blocking=True)
             obs_buf[t] = obs_t
-            with torch.inference_mode():
-                actions = Categorical(logits=logits_fn(obs_t)).sample()
+            with torch.no_grad():  # not inference_mode: an update may backpropagate the pass
+                out = logits_fn(obs_t)
+                if isinstance(out, tuple):
+                    out, extra = out
+                    acted.append(extra)
+                actions = Categorical(logits=out).sample()
             act_buf[t] = actions
             self.obs, rew[t], terminated, truncated, _ = self.envs.step(actions.cpu().numpy())
             live = ~self.resetting
@@ -88,6 +106,7 @@ class EnvRunner:
             as_tensor(trunc),
             as_tensor(valid),
             as_tensor(self.obs),
+            acted,
         )
 
     def stats(self) -> dict[str, Any]:
@@ -133,23 +152,59 @@ def nstep_returns(
     return returns
 
 
+@dataclass
+class Acted:
+    """One acting pass of :meth:`A2CLearner.act`: the trunk's activations and the weights'
+    version they were computed with."""
+
+    version: int
+    trunk: TrunkActivations
+
+
 class A2CLearner:
     """The actor-critic network and its Adam step on a batch with any reward (2.2.2, B.3)."""
 
     def __init__(self, cfg: A2CConfig, device: torch.device):
         self.cfg = cfg
-        self.model = ActorCritic().to(device, memory_format=torch.channels_last)
+        self.model = ActorCritic(precision=cfg.precision).to(
+            device, memory_format=torch.channels_last
+        )
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps
         )
+        self.version = 0  # moves whenever the weights change
 
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.model.logits(obs)
 
+    def act(self, obs: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, Acted]:
+        """:meth:`logits` (the same numbers), and the pass's activations, with which
+        :meth:`update` backpropagates the batch without a second forward pass over it (in
+        float32; under bfloat16 autocast the update passes the batch again)."""
+        if self.model.precision != "fp32":
+            return self.model.logits(obs)
+        h, trunk = self.model.trunk.forward_saving(obs)
+        return self.model.policy(h), Acted(self.version, trunk)
+
+    def _forward(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Logits ``(T*N, 6)`` and values ``(T*N,)`` of the batch, with their graph: from the
+        acting passes when they ran with these weights (the same function of the weights:
+        ``replay_trunk``), else by a forward pass over the batch."""
+        acted = batch.acted
+        if len(acted) == batch.actions.shape[0] and all(
+            isinstance(a, Acted) and a.version == self.version for a in acted
+        ):
+            # step-major, as batch.obs.flatten(0, 1)
+            features = replay_trunk(
+                self.model.trunk, TrunkActivations.cat([a.trunk for a in acted])
+            )
+            return self.model.heads(features)
+        return self.model(batch.obs.flatten(0, 1))
+
     def update(self, batch: Batch, rewards: torch.Tensor) -> dict[str, float]:
         cfg, model = self.cfg, self.model
         t, n = batch.actions.shape
-        logits, values = model(batch.obs.flatten(0, 1))
+        logits, values = self._forward(batch)
         with torch.no_grad():
             _, bootstrap = model(batch.last_obs)  # V(s_T)
             # V(s_{t+1}) for every step: a truncated episode's return starts from it.
@@ -174,6 +229,7 @@ class A2CLearner:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
         self.optimizer.step()
+        self.version += 1
         return {
             "loss": float(loss.detach()),
             "pg_loss": float(pg.detach()),
@@ -190,6 +246,7 @@ class A2CLearner:
     def load_state_dict(self, state: dict[str, Any], where: str = "the checkpoint") -> None:
         load_state(self.model, state["model"], where)
         self.optimizer.load_state_dict(state["optimizer"])
+        self.version += 1
 
 
 class A2C:
@@ -214,7 +271,7 @@ class A2C:
 
     def update(self) -> dict[str, Any]:
         assert self.runner is not None
-        batch = self.runner.collect(self.learner.logits, self.cfg.num_steps)
+        batch = self.runner.collect(self.learner.act, self.cfg.num_steps)
         losses = self.learner.update(batch, batch.rewards)
         self.updates += 1
         now = time.perf_counter()

@@ -140,6 +140,14 @@ class A2CConfig(Config):
     normalize_advantages: bool = option(
         False, "normalise the advantages of each batch to mean 0, std 1"
     )
+    # Not from the thesis. float32 is the default and its results do not depend on this
+    # option's existence; bfloat16 changes the numbers (benchmarks/RESULTS.md, "Training speed,
+    # issue 26"): faster only where bfloat16 is native.
+    precision: Literal["fp32", "bf16"] = option(
+        "fp32",
+        "the network's trunk in float32 or under bfloat16 autocast (not from the thesis; other "
+        "numbers than fp32's; fast only with native bfloat16: AMX / AVX512-BF16 CPUs, GPUs)",
+    )
     seed: int = option(0, "seed of the networks, the action sampling and the games", minimum=0)
     save_every: int = option(250, "updates between checkpoints", minimum=1)
 

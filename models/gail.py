@@ -200,7 +200,9 @@ class GAIL:
         gen_stats: list[dict[str, float]] = []
         first = _DiscriminatorStep(self.disc, self.disc_opt, self.executor)
         for g in range(cfg.g_steps):
-            batch = self.runner.collect(self.generator.logits, cfg.num_steps)
+            # an A2C generator's acting passes also serve its update (A2CLearner.act)
+            act = getattr(self.generator, "act", self.generator.logits)
+            batch = self.runner.collect(act, cfg.num_steps)
             flat_obs, flat_act = batch.obs.flatten(0, 1), batch.actions.flatten()
             keep = batch.valid.flatten() > 0
             # D does not change until the discriminator step below, so this one pass (kept

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -37,26 +39,122 @@ class NatureCNN(nn.Module):
         self.fc = _init(nn.Linear(64 * 7 * 7, 512))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs.float().div_(255.0).contiguous(memory_format=torch.channels_last)
-        x = self.conv(x)
-        return F.relu(self.fc(x.flatten(1)))
+        return self.forward_saving(obs)[0]
+
+    def forward_saving(self, obs: torch.Tensor) -> tuple[torch.Tensor, TrunkActivations]:
+        """The features ``(B, 512)`` and what :func:`replay_trunk` needs to backpropagate
+        through this pass later: the scaled input and each layer's output."""
+        # uint8 to channels-last first, then float: one float copy instead of two, same values
+        x = obs.contiguous(memory_format=torch.channels_last).float().div_(255.0)
+        a1 = self.conv[1](self.conv[0](x))
+        a2 = self.conv[3](self.conv[2](a1))
+        a3 = self.conv[5](self.conv[4](a2))
+        h = F.relu(self.fc(a3.flatten(1)))
+        return h, TrunkActivations(x, a1, a2, a3, h)
+
+
+class TrunkActivations(NamedTuple):
+    """One :class:`NatureCNN` pass: the scaled input, the three conv layers' outputs (after
+    their ReLU, channels-last) and the features, each with the batch first."""
+
+    x: torch.Tensor
+    a1: torch.Tensor
+    a2: torch.Tensor
+    a3: torch.Tensor
+    h: torch.Tensor
+
+    @classmethod
+    def cat(cls, parts: Sequence[TrunkActivations]) -> TrunkActivations:
+        return cls(*(torch.cat(tensors) for tensors in zip(*parts, strict=True)))
+
+
+def replay_trunk(trunk: NatureCNN, saved: TrunkActivations) -> torch.Tensor:
+    """``trunk``'s features on the observations of ``saved``, taken from ``saved`` instead of
+    computed again, with the graph that backpropagates into ``trunk``'s weights.
+
+    The gradients are those of ``trunk(obs)`` (the same backward kernels), so a learner that
+    saved the activations while acting (under ``no_grad``, with the weights it updates now)
+    skips the batch's second forward pass. Only valid while the weights are those of the pass.
+    """
+    c1, c2, c3 = trunk.conv[0], trunk.conv[2], trunk.conv[4]
+    params = (c1.weight, c1.bias, c2.weight, c2.bias, c3.weight, c3.bias)
+    return _ReplayTrunk.apply(saved, (c1, c2, c3), *params, trunk.fc.weight, trunk.fc.bias)
+
+
+class _ReplayTrunk(torch.autograd.Function):
+    """Forward: the saved features. Backward: the trunk's own, layer by layer (ReLU, linear,
+    then each convolution's weight, bias and input gradients), from the saved activations."""
+
+    @staticmethod
+    def forward(ctx, saved, convs, w1, b1, w2, b2, w3, b3, wf, bf):
+        ctx.saved, ctx.convs = saved, convs
+        ctx.save_for_backward(w1, w2, w3, wf)
+        return saved.h.clone()
+
+    @staticmethod
+    def backward(ctx, grad_h):
+        saved, convs = ctx.saved, ctx.convs
+        w1, w2, w3, wf = ctx.saved_tensors
+        g = torch.ops.aten.threshold_backward(grad_h, saved.h, 0)  # ReLU of fc
+        flat = saved.a3.flatten(1)
+        grad_wf, grad_bf = g.t().mm(flat), g.sum(0)
+        g = torch.ops.aten.threshold_backward(g.mm(wf).view(saved.a3.shape), saved.a3, 0)
+        grads = []
+        for conv, weight, inp, below in (
+            (convs[2], w3, saved.a2, saved.a2),
+            (convs[1], w2, saved.a1, saved.a1),
+            (convs[0], w1, saved.x, None),
+        ):
+            g_in, g_w, g_b = torch.ops.aten.convolution_backward(
+                g,
+                inp,
+                weight,
+                [weight.shape[0]],
+                list(conv.stride),
+                list(conv.padding),
+                list(conv.dilation),
+                False,
+                [0, 0],
+                conv.groups,
+                [below is not None, True, True],
+            )
+            grads = [g_w, g_b, *grads]
+            if below is not None:
+                g = torch.ops.aten.threshold_backward(g_in, below, 0)  # ReLU of the layer below
+        return None, None, *grads, grad_wf, grad_bf
 
 
 class ActorCritic(nn.Module):
-    """Policy logits ``(B, 6)`` and state value ``(B,)`` on a shared trunk (A2C, GAIL generator)."""
+    """Policy logits ``(B, 6)`` and state value ``(B,)`` on a shared trunk (A2C, GAIL generator).
 
-    def __init__(self, n_actions: int = N_ACTIONS):
+    ``precision="bf16"`` runs the trunk under bfloat16 autocast (training speed, not from the
+    thesis), as :class:`Discriminator`'s; the heads and the weights stay float32."""
+
+    def __init__(self, n_actions: int = N_ACTIONS, precision: str = "fp32"):
         super().__init__()
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, not {precision!r}")
+        self.precision = precision
         self.trunk = NatureCNN()
         self.policy = _init(nn.Linear(512, n_actions), gain=0.01)
         self.value = _init(nn.Linear(512, 1), gain=1.0)
 
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """The trunk's float32 features ``(B, 512)``, under autocast when ``precision="bf16"``."""
+        if self.precision == "fp32":
+            return self.trunk(obs)
+        with torch.autocast(obs.device.type, dtype=torch.bfloat16):
+            return self.trunk(obs).float()
+
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.trunk(obs)
-        return self.policy(h), self.value(h).squeeze(-1)
+        return self.heads(self.features(obs))
 
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.policy(self.trunk(obs))
+        return self.policy(self.features(obs))
+
+    def heads(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` from the trunk's features."""
+        return self.policy(features), self.value(features).squeeze(-1)
 
 
 class PolicyNet(nn.Module):

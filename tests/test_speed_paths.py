@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 from pathlib import Path
 
 import numpy as np
@@ -293,3 +294,139 @@ def test_bf16_discriminator_runs_its_trunk_in_bfloat16_and_keeps_float32_outside
     }
     with pytest.raises(ValueError, match="fp32 or bf16"):
         Discriminator(precision="fp16")
+
+
+def test_replayed_trunk_backpropagates_as_the_trunk_itself():
+    """The A2C update's trunk from the acting passes' activations (``replay_trunk``): the same
+    features and the same weight gradients as a forward and backward pass over the batch, when
+    the activations were saved one step (batch of N) at a time, up to float rounding (the
+    convolutions of a batch of 3 and of 15 may sum in another order; with 4 envs they were bit for
+    bit the same on the 2-core CPU this was written on)."""
+    from models.networks import ActorCritic, TrunkActivations, replay_trunk
+
+    torch.manual_seed(0)
+    model = ActorCritic().to(memory_format=torch.channels_last)
+    obs = torch.randint(0, 256, (5, 3, 4, 84, 84), dtype=torch.uint8)  # (T, N, ...)
+    weights = torch.randn(15, 6), torch.randn(15)
+
+    def loss_of(logits, values):
+        return (logits * weights[0]).sum() + (values * weights[1]).sum() + logits.pow(2).sum()
+
+    logits, values = model(obs.flatten(0, 1))
+    loss_of(logits, values).backward()
+    expected = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad(set_to_none=True)
+    with torch.no_grad():
+        saved = TrunkActivations.cat([model.trunk.forward_saving(o)[1] for o in obs])
+    replayed = model.heads(replay_trunk(model.trunk, saved))
+    torch.testing.assert_close(replayed[0], logits, rtol=1e-6, atol=1e-7)
+    loss_of(*replayed).backward()
+    for p, want in zip(model.parameters(), expected, strict=True):
+        # float rounding of sums over the batch, relative to the gradient's scale
+        assert float((p.grad - want).abs().max()) <= 1e-5 * float(want.abs().max())
+    assert any(p.grad.abs().sum() > 0 for p in model.trunk.conv[0].parameters())
+
+
+def _a2c_updates(count: int, reuse: bool) -> tuple[list[dict], dict]:
+    from collector.env import EnvConfig
+    from models.a2c import A2C, A2CConfig
+
+    torch.manual_seed(3)
+    algo = A2C(A2CConfig(num_envs=2, num_steps=5, seed=3), EnvConfig(), torch.device("cpu"))
+    if not reuse:  # the update passes its batch forward again, as before the acting passes
+        algo.learner.act = algo.learner.logits
+    algo.start(3)
+    try:
+        rows = [algo.update() for _ in range(count)]
+    finally:
+        algo.close()
+    return rows, algo.learner.model.state_dict()
+
+
+def test_a2c_reusing_its_acting_passes_trains_as_passing_the_batch_again():
+    """Same seed, same first updates: the losses and the weights after them agree whether the
+    update reuses the acting passes or passes the batch forward again."""
+    reused, reused_state = _a2c_updates(4, reuse=True)
+    again, again_state = _a2c_updates(4, reuse=False)
+    for a, b in zip(reused, again, strict=True):
+        for key in ("loss", "pg_loss", "vf_loss", "entropy"):
+            assert a[key] == pytest.approx(b[key], rel=1e-4, abs=1e-6), key
+    for name, tensor in reused_state.items():
+        torch.testing.assert_close(tensor, again_state[name], rtol=1e-5, atol=1e-6)
+    assert reused[0]["loss"] != reused[-1]["loss"]  # it trained
+
+
+def test_acting_passes_of_older_weights_are_not_reused(monkeypatch):
+    """A batch acted with weights that an update has since changed (or a loaded checkpoint)
+    is passed forward again, and a batch acted with the current ones is replayed."""
+    from collector.env import EnvConfig
+    from models import a2c
+
+    learner = a2c.A2CLearner(a2c.A2CConfig(num_envs=2, num_steps=3), torch.device("cpu"))
+    runner = a2c.EnvRunner(EnvConfig(), 2, torch.device("cpu"), 0)
+    replays = []
+    real = a2c.replay_trunk
+    monkeypatch.setattr(a2c, "replay_trunk", lambda *a: replays.append(1) or real(*a))
+    try:
+        batch = runner.collect(learner.act, 3)
+        assert len(batch.acted) == 3 and batch.acted[0].trunk.h.shape == (2, 512)
+        learner.update(batch, batch.rewards)
+        assert replays == [1]
+        learner.update(batch, batch.rewards)  # the weights moved: a forward pass again
+        assert replays == [1]
+        batch = runner.collect(learner.act, 3)
+        learner.load_state_dict(learner.state_dict())
+        learner.update(batch, batch.rewards)
+        assert replays == [1]
+        batch = runner.collect(learner.logits, 3)  # logits alone: nothing to reuse
+        assert batch.acted == []
+        learner.update(batch, batch.rewards)
+        assert replays == [1]
+    finally:
+        runner.close()
+
+
+def test_bf16_a2c_runs_its_trunk_in_bfloat16_and_passes_the_batch_again():
+    from models.a2c import A2CConfig, A2CLearner
+
+    learner = A2CLearner(A2CConfig(precision="bf16"), torch.device("cpu"))
+    seen = []
+    learner.model.trunk.conv[0].register_forward_hook(lambda _m, _i, out: seen.append(out.dtype))
+    obs = torch.randint(0, 256, (4, 4, 84, 84), dtype=torch.uint8)
+    out = learner.act(obs)
+    assert isinstance(out, torch.Tensor) and out.dtype == torch.float32  # no activations
+    assert seen == [torch.bfloat16]
+    fp32 = A2CLearner(A2CConfig(), torch.device("cpu"))
+    fp32.model.load_state_dict(learner.model.state_dict())
+    torch.testing.assert_close(out, fp32.logits(obs), atol=0.02, rtol=0.05)
+    with pytest.raises(ValueError, match="fp32 or bf16"):
+        from models.networks import ActorCritic
+
+        ActorCritic(precision="fp16")
+
+
+def test_a2c_precision_flag_is_checked_recorded_and_kept_on_resume(tmp_path):
+    from collector.errors import InvadersError
+    from models.a2c import A2CConfig
+
+    from .conftest import run_cli
+
+    with pytest.raises(InvadersError, match="--precision must be 'fp32' or 'bf16'"):
+        A2CConfig(precision="fp16")
+    r = run_cli("train", "a2c", "--out", str(tmp_path / "bad"), "--precision", "fp16")
+    assert r.returncode != 0 and "precision" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "bad").exists()
+    run = tmp_path / "bf16"
+    args = ("train", "a2c", "--out", str(run), "--num-envs", "2", "--num-steps", "5")
+    r = run_cli(*args, "--steps", "10", "--precision", "bf16", "--device", "cpu")
+    assert r.returncode == 0, r.stderr
+    config = json.loads((run / "config.json").read_text())
+    assert config["config"]["precision"] == "bf16"
+    r = run_cli("train", "a2c", "--out", str(run), "--resume", "--steps", "20")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((run / "config.json").read_text())["config"]["precision"] == "bf16"
+    r = run_cli(
+        "train", "a2c", "--out", str(run), "--resume", "--steps", "30", "--precision", "fp32"
+    )
+    assert r.returncode != 0 and "drop --precision" in r.stderr and "Traceback" not in r.stderr
+    assert (run / "metrics.csv").read_text().count("\n") == 1 + 2  # an update in each run

@@ -1,0 +1,295 @@
+"""Training speed (issue 26): A2C now, A2C at a baseline commit, Stable-Baselines3 and ALE's
+stepping alone at each env count, and GAIL with the A2C generator against A2C, in one run.
+
+    python benchmarks/bench_speed.py [--steps 4000] [--envs 4 8 16] [--rounds 1]
+        [--baseline COMMIT] [--gail-steps 2400] [--bf16] [--profile]
+
+Needs the ``bench`` extra (stable-baselines3) and git (the baseline's code is ``git archive``d
+into a temporary folder). Rows at each env count ``N`` (agent steps/s summed over envs, timed
+as ``bench_a2c.py`` does: after a warm-up, between the per-update timestamps):
+
+* ALE alone: ``collector.env.make_vector_env`` stepped with random actions and no network, the
+  ceiling of any training loop on this env;
+* ours now: ``models.a2c.train`` at ``A2CConfig(num_envs=N, num_steps=20)``;
+* ours now, acting passes not reused: the same with ``A2CLearner.act`` replaced by ``logits``,
+  so the update passes its batch forward again (the share of that saving);
+* ours at the baseline: the same training call in a child process that imports the
+  baseline commit's ``models`` and ``collector`` (default: the commit before this work);
+* ours, bf16 (with ``--bf16``): ``precision="bf16"``, the opt-in;
+* SB3: ``bench_a2c.run_sb3`` (``n_steps=20``, ``DummyVecEnv``, the same game and network).
+
+Then at 4 envs: A2C, GAIL with the A2C generator (thesis defaults, g = 3, d = 1) now and at the
+baseline, each ratio against its round's A2C. Rows are interleaved (the order reversed every
+other round) since the machine is shared. ``--profile`` first prints where one A2C update's
+time goes at each env count.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch, as bench_a2c
+
+import argparse
+import contextlib
+import io
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import bench_a2c
+import numpy as np
+import torch
+from bench_gail import SAMPLE, TimedRun, rate
+
+ROOT = Path(__file__).resolve().parents[1]
+#: the last commit before issue 26's speed work (acting passes reused, one float copy)
+BASELINE = "8179db033371c0b01dfa8f33326bdcc768523fde"
+
+
+def ale_alone(num_envs: int, warmup: int, steps: int, seed: int) -> tuple[float, int, float]:
+    from collector.env import EnvConfig, make_vector_env
+
+    envs = make_vector_env(EnvConfig(), num_envs)
+    envs.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    per_env = -(-steps // num_envs)
+    actions = rng.integers(0, 6, size=(warmup // num_envs + per_env, num_envs))
+    try:
+        for a in actions[: warmup // num_envs]:
+            envs.step(a)
+        t = time.perf_counter()
+        for a in actions[warmup // num_envs :]:
+            envs.step(a)
+        secs = time.perf_counter() - t
+    finally:
+        envs.close()
+    return per_env * num_envs / secs, per_env * num_envs, secs
+
+
+def ours_without_reuse(num_envs: int, warmup: int, steps: int, seed: int):
+    from models.a2c import A2CLearner
+
+    act = A2CLearner.act
+    A2CLearner.act = A2CLearner.logits  # the update passes the batch forward again
+    try:
+        return bench_a2c.run_ours(num_envs, warmup, steps, seed)
+    finally:
+        A2CLearner.act = act
+
+
+def gail_rate(steps: int, num_envs: int, generator: bool) -> float:
+    """A2C's (``generator`` False) or GAIL-A2C's agent steps/s (the first update untimed)."""
+    from models import a2c, gail
+    from models.data import RecordingDataset
+
+    cpu = torch.device("cpu")
+    with tempfile.TemporaryDirectory() as tmp:
+        run = TimedRun(Path(tmp) / "run")
+        if generator:
+            data = RecordingDataset(SAMPLE, cache_dir=Path(tmp) / "cache")
+            cfg = gail.GAILConfig(
+                steps=steps, num_envs=num_envs, save_every=10**9, val_every=10**9, val_max_steps=1
+            )
+            gail.train(cfg, data, run, cpu)
+        else:
+            a2c.train(a2c.A2CConfig(steps=steps, num_envs=num_envs, save_every=10**9), run, cpu)
+        return rate(run)
+
+
+def child(job: str) -> None:
+    """``--child JOB``: one row in this process (the parent points PYTHONPATH at a baseline)."""
+    spec = json.loads(job)
+    torch.set_num_threads(spec["threads"])
+    with contextlib.redirect_stdout(sys.stderr):
+        if spec["what"] == "a2c":
+            out = bench_a2c.run_ours(spec["envs"], spec["warmup"], spec["steps"], spec["seed"])
+        else:
+            out = (gail_rate(spec["steps"], spec["envs"], spec["what"] == "gail"), 0, 0.0)
+    print(json.dumps(out))
+
+
+def in_baseline(tree: Path, **spec) -> tuple[float, int, float]:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    job = json.dumps({"threads": torch.get_num_threads(), **spec})
+    r = subprocess.run(
+        [sys.executable, __file__, "--child", job],
+        env=env,
+        capture_output=True,
+        text=True,
+        cwd=tree,
+        check=False,
+    )
+    if r.returncode != 0:
+        raise RuntimeError(f"the baseline row failed:\n{r.stderr[-2000:]}")
+    return tuple(json.loads(r.stdout.strip().splitlines()[-1]))
+
+
+def profile(num_envs: int, updates: int) -> None:
+    """Where one A2C update's time goes: env stepping, acting passes, the rest of collection,
+    the update's passes (bootstrap value, replayed trunk, heads, loss), backward, Adam."""
+    from models.a2c import A2CLearner, EnvRunner
+    from models.configs import A2CConfig
+
+    cfg = A2CConfig(num_envs=num_envs)
+    torch.manual_seed(0)
+    learner = A2CLearner(cfg, torch.device("cpu"))
+    runner = EnvRunner(bench_a2c.EnvConfig(), num_envs, torch.device("cpu"), 0)
+    spent: dict[str, float] = {}
+
+    def timed(name: str, fn: Callable) -> Callable:
+        def wrapper(*a, **kw):
+            t = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                spent[name] = spent.get(name, 0.0) + time.perf_counter() - t
+
+        return wrapper
+
+    runner.envs.step = timed("env stepping (ALE + wrappers)", runner.envs.step)
+    act = timed("acting passes (batch N)", learner.act)
+    learner._forward = timed("update: replayed trunk + heads", learner._forward)
+    backward, step = torch.Tensor.backward, learner.optimizer.step
+    learner.optimizer.step = timed("Adam", step)
+    try:
+        torch.Tensor.backward = timed("backward", backward)
+        for u in range(updates + 1):
+            if u == 1:
+                spent.clear()
+                start = time.perf_counter()
+            t = time.perf_counter()
+            batch = runner.collect(act, cfg.num_steps)
+            spent["collection"] = spent.get("collection", 0.0) + time.perf_counter() - t
+            learner.update(batch, batch.rewards)
+    finally:
+        torch.Tensor.backward = backward
+        runner.close()
+    wall = time.perf_counter() - start
+    spent["collection"] -= spent["env stepping (ALE + wrappers)"] + spent["acting passes (batch N)"]
+    spent = {("collection, the rest" if k == "collection" else k): v for k, v in spent.items()}
+    spent["update, the rest (bootstrap pass, loss, clip)"] = wall - sum(spent.values())
+    print(
+        f"\n{num_envs} envs: {updates * num_envs * 20 / wall:,.0f} steps/s over {updates} updates"
+    )
+    print("| part | ms per update | share |\n|---|---|---|")
+    for k, v in spent.items():
+        print(f"| {k} | {1e3 * v / updates:.1f} | {v / wall:.0%} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=4000, help="timed env steps per row")
+    ap.add_argument("--warmup", type=int, default=800, help="untimed env steps first")
+    ap.add_argument("--envs", type=int, nargs="+", default=[4, 8, 16])
+    ap.add_argument("--rounds", type=int, default=1, help="interleaved rounds (median shown)")
+    ap.add_argument("--baseline", default=BASELINE, help="commit of the 'before' rows")
+    ap.add_argument("--gail-steps", type=int, default=2400, help="0: no GAIL rows")
+    ap.add_argument("--bf16", action="store_true", help="add the precision=bf16 rows")
+    ap.add_argument("--profile", action="store_true", help="first, where an update's time goes")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        return child(args.child)
+    torch.set_num_threads(args.threads)
+    if args.profile:
+        for n in args.envs:
+            profile(n, max(3, 2400 // (20 * n)))
+
+    w, s, seed = args.warmup, args.steps, args.seed
+    with tempfile.TemporaryDirectory(prefix="bench_speed_") as tmp:
+        tree = Path(tmp) / "baseline"
+        tree.mkdir()
+        archive = subprocess.run(
+            ["git", "-C", str(ROOT), "archive", args.baseline], capture_output=True, check=True
+        )
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, check=True)
+        rows: dict[tuple[str, int], list[float]] = {}
+        g = args.gail_steps
+        for r in range(args.rounds):
+            for n in args.envs:
+                variants: list[tuple[str, Callable[[], tuple[float, int, float]]]] = [
+                    ("ALE alone (no network)", lambda n=n: ale_alone(n, w, s, seed)),
+                    ("ours now", lambda n=n: bench_a2c.run_ours(n, w, s, seed)),
+                    (
+                        "ours now, acting passes not reused",
+                        lambda n=n: ours_without_reuse(n, w, s, seed),
+                    ),
+                    (
+                        f"ours at {args.baseline[:7]} (before)",
+                        lambda n=n: in_baseline(
+                            tree, what="a2c", envs=n, warmup=w, steps=s, seed=seed
+                        ),
+                    ),
+                    (
+                        "SB3 A2C, n_steps=20, DummyVecEnv",
+                        lambda n=n: bench_a2c.run_sb3(n, w, s, seed),
+                    ),
+                ]
+                if args.bf16:
+                    variants.insert(
+                        3,
+                        (
+                            "ours now, precision=bf16 (opt-in)",
+                            lambda n=n: bench_a2c.run_ours(n, w, s, seed, precision="bf16"),
+                        ),
+                    )
+                for name, fn in variants if r % 2 == 0 else variants[::-1]:
+                    with contextlib.redirect_stderr(io.StringIO()):  # progress bars
+                        steps_s = fn()[0]
+                    rows.setdefault((name, n), []).append(steps_s)
+                    print(f"round {r + 1}, {n} envs: {name}: {steps_s:,.0f} steps/s", flush=True)
+            if g:
+                for name, fn in [
+                    ("A2C", lambda: gail_rate(g, 4, False)),
+                    ("GAIL, A2C generator, now", lambda: gail_rate(g, 4, True)),
+                    (
+                        f"GAIL, A2C generator, at {args.baseline[:7]} (before)",
+                        lambda: in_baseline(tree, what="gail", envs=4, warmup=0, steps=g, seed=0)[
+                            0
+                        ],
+                    ),
+                ]:
+                    with contextlib.redirect_stderr(io.StringIO()):
+                        steps_s = fn()
+                    rows.setdefault((name, 0), []).append(steps_s)
+                    print(f"round {r + 1}, 4 envs: {name}: {steps_s:,.0f} steps/s", flush=True)
+
+    med = {k: statistics.median(v) for k, v in rows.items()}
+    print(
+        f"\ntorch {torch.__version__}, {torch.get_num_threads()} torch threads, "
+        f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.1f}; {args.steps:,} timed steps per row after "
+        f"{args.warmup:,}; {args.rounds} round(s), median shown\n"
+    )
+    print("| envs | row | steps/s | / SB3 | / before | / ALE alone |\n|---|---|---|---|---|---|")
+    before = f"ours at {args.baseline[:7]} (before)"
+    for n in args.envs:
+        sb3, old, ale = (
+            med[("SB3 A2C, n_steps=20, DummyVecEnv", n)],
+            med[(before, n)],
+            med[("ALE alone (no network)", n)],
+        )
+        for (name, m), v in med.items():
+            if m == n:
+                print(
+                    f"| {n} | {name} | {v:,.0f} | {v / sb3:.2f} | {v / old:.2f} | {v / ale:.2f} |"
+                )
+    if args.gail_steps:
+        print("\n| 4 envs | steps/s | / A2C (same round, median) |\n|---|---|---|")
+        base = rows[("A2C", 0)]
+        for (name, m), v in rows.items():
+            if m == 0:
+                ratios = [x / b for x, b in zip(v, base, strict=True)]
+                print(f"| {name} | {statistics.median(v):,.0f} | {statistics.median(ratios):.2f} |")
+
+
+if __name__ == "__main__":
+    main()
