@@ -3,6 +3,7 @@ stepping alone at each env count, and GAIL with the A2C generator against A2C, i
 
     python benchmarks/bench_speed.py [--steps 4000] [--envs 4 8 16] [--rounds 1]
         [--baseline COMMIT] [--gail-steps 2400] [--bf16] [--profile]
+    python benchmarks/bench_speed.py --plan 30   # reproduce_thesis.py's stages: rate x budget
 
 Needs the ``bench`` extra (stable-baselines3) and git (the baseline's code is ``git archive``d
 into a temporary folder). Rows at each env count ``N`` (agent steps/s summed over envs, timed
@@ -41,6 +42,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import bench_a2c
 import numpy as np
@@ -182,6 +184,76 @@ def profile(num_envs: int, updates: int) -> None:
         print(f"| {k} | {1e3 * v / updates:.1f} | {v / wall:.0%} |")
 
 
+def plan_rates(seconds_each: int) -> None:
+    """Each training stage of ``reproduce_thesis.py --scale full`` at its own settings, run
+    briefly (the first update untimed) on the shipped sample; rate x budget = its time."""
+    from reproduce_thesis import SCALES
+
+    from models import a2c, bc, discriminator, gail
+    from models.configs import BCConfig, DiscriminatorConfig
+    from models.data import RecordingDataset
+    from models.policy import AgentSpec, CheckpointRef, build
+
+    full, cpu = SCALES["full"], torch.device("cpu")
+    rates: dict[str, tuple[float, str]] = {}
+    with tempfile.TemporaryDirectory() as tmp, contextlib.redirect_stderr(io.StringIO()):
+        tmp = Path(tmp)
+        data = RecordingDataset(SAMPLE, cache_dir=tmp / "cache")
+
+        def timed(name: str, unit: str, train: Callable[[TimedRun], Any], last: int = 0) -> None:
+            """``last``: updates at the end left out (a final validation pass)."""
+            run = TimedRun(tmp / name)
+            train(run)
+            run.marks = run.marks[: len(run.marks) - last]
+            rates[name] = (rate(run), unit)
+
+        n = max(2, int(seconds_each * 250 / 80)) * 80  # about seconds_each at 250 steps/s
+        cfg_a2c = a2c.A2CConfig(steps=n, num_envs=full.a2c_envs, num_steps=full.a2c_num_steps)
+        timed("A2C", "steps", lambda run: a2c.train(cfg_a2c, run, cpu))
+        gail_cfg = dict(num_envs=full.gail_envs, num_steps=full.gail_num_steps, g_steps=3)
+        gail_cfg.update(save_every=10**9, val_every=10**9, val_max_steps=1)
+        cfg = gail.GAILConfig(steps=max(2, n // 240) * 240, **gail_cfg)
+        timed("GAIL, A2C generator", "steps", lambda run: gail.train(cfg, data, run, cpu))
+        trpo = gail.GAILConfig(
+            steps=max(2, n // 600) * 60,
+            **{**gail_cfg, "num_envs": full.trpo_envs},
+            generator="trpo",
+        )
+        timed("GAIL, TRPO generator", "steps", lambda run: gail.train(trpo, data, run, cpu))
+        agent = build(AgentSpec(CheckpointRef.of(tmp / "A2C")), cpu)
+        disc = DiscriminatorConfig(
+            iterations=max(4, seconds_each), batch_size=full.disc_batch, val_every=10**9
+        )
+        timed(
+            "discriminator",
+            "iterations",
+            lambda run: discriminator.train(disc, data, agent, run, cpu),
+            last=1,  # its last iteration is a validation (480 held-out agent pairs)
+        )
+        cfg_bc = BCConfig(updates=max(3, seconds_each * 10), val_every=10**9)
+        timed("BC", "updates", lambda run: bc.train(cfg_bc, data, run, cpu))
+    gail_runs = 1 + len(full.betas) + 1  # A2C-GAIL, the mixed rewards, the held-out GAIL
+    budget = {
+        "A2C": (full.a2c_steps, 1),
+        "GAIL, A2C generator": (full.gail_steps, gail_runs),
+        "GAIL, TRPO generator": (full.trpo_steps, 1),
+        "discriminator": (full.disc_max, 4),  # against A2C and BC, and their held-out ones
+        "BC": (full.bc_updates, 2),
+    }
+    print(
+        "\n`reproduce_thesis.py --scale full`, its training stages "
+        f"(load average {os.getloadavg()[0]:.1f})\n"
+    )
+    print("| stage | rate | budget | runs | hours |\n|---|---|---|---|---|")
+    total = 0.0
+    for name, (per_s, unit) in rates.items():
+        each, runs = budget[name]
+        hours = each * runs / per_s / 3600
+        total += hours
+        print(f"| {name} | {per_s:,.1f} {unit}/s | {each:,} {unit} | {runs} | {hours:.1f} |")
+    print(f"| training, in all (one after another) | | | | {total:.1f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000, help="timed env steps per row")
@@ -193,12 +265,21 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="add the precision=bf16 rows")
     ap.add_argument("--profile", action="store_true", help="first, where an update's time goes")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument(
+        "--plan",
+        type=int,
+        metavar="SECONDS",
+        help="only: each training stage of reproduce_thesis.py for about SECONDS, x its budget",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         return child(args.child)
     torch.set_num_threads(args.threads)
+    bench_a2c.NUM_THREADS = args.threads
+    if args.plan:
+        return plan_rates(args.plan)
     if args.profile:
         for n in args.envs:
             profile(n, max(3, 2400 // (20 * n)))
