@@ -169,8 +169,9 @@ class A2CLearner:
         self.model = ActorCritic(precision=cfg.precision).to(
             device, memory_format=torch.channels_last
         )
+        # foreach: one kernel per step over all weights, the same numbers as the loop over them
         self.optimizer = torch.optim.Adam(
-            self.model.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps
+            self.model.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps, foreach=True
         )
         self.version = 0  # moves whenever the weights change
 
