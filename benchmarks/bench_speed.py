@@ -14,14 +14,15 @@ as ``bench_a2c.py`` does: after a warm-up, between the per-update timestamps):
 * ours now: ``models.a2c.train`` at ``A2CConfig(num_envs=N, num_steps=20)``;
 * ours now, acting passes not reused: the same with ``A2CLearner.act`` replaced by ``logits``,
   so the update passes its batch forward again (the share of that saving);
-* ours at the baseline: the same training call in a child process that imports the
-  baseline commit's ``models`` and ``collector`` (default: the commit before this work);
+* ours at the baseline: the same training call with the baseline commit's ``models`` and
+  ``collector`` (default: the commit before this work);
 * ours, bf16 (with ``--bf16``): ``precision="bf16"``, the opt-in;
 * SB3: ``bench_a2c.run_sb3`` (``n_steps=20``, ``DummyVecEnv``, the same game and network).
 
 Then at 4 envs: A2C, GAIL with the A2C generator (thesis defaults, g = 3, d = 1) now and at the
-baseline, each ratio against its round's A2C. Rows are interleaved (the order reversed every
-other round) since the machine is shared. ``--profile`` first prints where one A2C update's
+baseline, each ratio against its round's A2C. Every row runs in a fresh child process (its
+imports and its memory its own) and rows are interleaved (the order reversed every other round)
+since the machine is shared. ``--profile`` first prints where one A2C update's
 time goes at each env count.
 """
 
@@ -50,7 +51,7 @@ import torch
 from bench_gail import SAMPLE, TimedRun, rate
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the last commit before issue 26's speed work (acting passes reused, one float copy)
+#: the last commit before issue 26's speed work (before A2C reused its acting passes)
 BASELINE = "8179db033371c0b01dfa8f33326bdcc768523fde"
 
 
@@ -104,23 +105,35 @@ def gail_rate(steps: int, num_envs: int, generator: bool) -> float:
         return rate(run)
 
 
+#: ``--child`` rows: each runs in a fresh process, so no row inherits another's memory or state
+ROWS: dict[str, Callable[..., tuple[float, int, float]]] = {
+    "ale": ale_alone,
+    "a2c": bench_a2c.run_ours,
+    "a2c-not-reused": lambda *a: ours_without_reuse(*a),
+    "a2c-bf16": lambda *a: bench_a2c.run_ours(*a, precision="bf16"),
+    "sb3": bench_a2c.run_sb3,
+    "gail-a2c": lambda envs, warmup, steps, seed: (gail_rate(steps, envs, False), steps, 0.0),
+    "gail": lambda envs, warmup, steps, seed: (gail_rate(steps, envs, True), steps, 0.0),
+}
+
+
 def child(job: str) -> None:
-    """``--child JOB``: one row in this process (the parent points PYTHONPATH at a baseline)."""
+    """``--child JOB``: one row in this process, its rate as JSON on stdout."""
     spec = json.loads(job)
     torch.set_num_threads(spec["threads"])
+    bench_a2c.NUM_THREADS = spec["threads"]
     with contextlib.redirect_stdout(sys.stderr):
-        if spec["what"] == "a2c":
-            out = bench_a2c.run_ours(spec["envs"], spec["warmup"], spec["steps"], spec["seed"])
-        else:
-            out = (gail_rate(spec["steps"], spec["envs"], spec["what"] == "gail"), 0, 0.0)
+        out = ROWS[spec["row"]](spec["envs"], spec["warmup"], spec["steps"], spec["seed"])
     print(json.dumps(out))
 
 
-def in_baseline(tree: Path, **spec) -> tuple[float, int, float]:
+def in_child(tree: Path, row: str, envs: int, warmup: int, steps: int, seed: int) -> float:
+    """Steps/s of ``row`` in a child process that imports the project from ``tree``."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    job = json.dumps({"threads": torch.get_num_threads(), **spec})
+    job = dict(row=row, envs=envs, warmup=warmup, steps=steps, seed=seed)
+    job["threads"] = torch.get_num_threads()
     r = subprocess.run(
-        [sys.executable, __file__, "--child", job],
+        [sys.executable, __file__, "--child", json.dumps(job)],
         env=env,
         capture_output=True,
         text=True,
@@ -128,8 +141,8 @@ def in_baseline(tree: Path, **spec) -> tuple[float, int, float]:
         check=False,
     )
     if r.returncode != 0:
-        raise RuntimeError(f"the baseline row failed:\n{r.stderr[-2000:]}")
-    return tuple(json.loads(r.stdout.strip().splitlines()[-1]))
+        raise RuntimeError(f"the row {row} failed:\n{r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])[0]
 
 
 def profile(num_envs: int, updates: int) -> None:
@@ -294,54 +307,30 @@ def main() -> None:
         subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, check=True)
         rows: dict[tuple[str, int], list[float]] = {}
         g = args.gail_steps
+        before = f"ours at {args.baseline[:7]} (before)"
+        table = [
+            ("ALE alone (no network)", ROOT, "ale"),
+            ("ours now", ROOT, "a2c"),
+            ("ours now, acting passes not reused", ROOT, "a2c-not-reused"),
+            *([("ours now, precision=bf16 (opt-in)", ROOT, "a2c-bf16")] if args.bf16 else []),
+            (before, tree, "a2c"),
+            ("SB3 A2C, n_steps=20, DummyVecEnv", ROOT, "sb3"),
+        ]
+        gail_table = [
+            ("A2C", ROOT, "gail-a2c"),
+            ("GAIL, A2C generator, now", ROOT, "gail"),
+            (f"GAIL, A2C generator, at {args.baseline[:7]} (before)", tree, "gail"),
+        ]
         for r in range(args.rounds):
             for n in args.envs:
-                variants: list[tuple[str, Callable[[], tuple[float, int, float]]]] = [
-                    ("ALE alone (no network)", lambda n=n: ale_alone(n, w, s, seed)),
-                    ("ours now", lambda n=n: bench_a2c.run_ours(n, w, s, seed)),
-                    (
-                        "ours now, acting passes not reused",
-                        lambda n=n: ours_without_reuse(n, w, s, seed),
-                    ),
-                    (
-                        f"ours at {args.baseline[:7]} (before)",
-                        lambda n=n: in_baseline(
-                            tree, what="a2c", envs=n, warmup=w, steps=s, seed=seed
-                        ),
-                    ),
-                    (
-                        "SB3 A2C, n_steps=20, DummyVecEnv",
-                        lambda n=n: bench_a2c.run_sb3(n, w, s, seed),
-                    ),
-                ]
-                if args.bf16:
-                    variants.insert(
-                        3,
-                        (
-                            "ours now, precision=bf16 (opt-in)",
-                            lambda n=n: bench_a2c.run_ours(n, w, s, seed, precision="bf16"),
-                        ),
-                    )
-                for name, fn in variants if r % 2 == 0 else variants[::-1]:
-                    with contextlib.redirect_stderr(io.StringIO()):  # progress bars
-                        steps_s = fn()[0]
+                for name, where, row in table if r % 2 == 0 else table[::-1]:
+                    steps_s = in_child(where, row, n, w, s, seed)
                     rows.setdefault((name, n), []).append(steps_s)
                     print(f"round {r + 1}, {n} envs: {name}: {steps_s:,.0f} steps/s", flush=True)
-            if g:
-                for name, fn in [
-                    ("A2C", lambda: gail_rate(g, 4, False)),
-                    ("GAIL, A2C generator, now", lambda: gail_rate(g, 4, True)),
-                    (
-                        f"GAIL, A2C generator, at {args.baseline[:7]} (before)",
-                        lambda: in_baseline(tree, what="gail", envs=4, warmup=0, steps=g, seed=0)[
-                            0
-                        ],
-                    ),
-                ]:
-                    with contextlib.redirect_stderr(io.StringIO()):
-                        steps_s = fn()
-                    rows.setdefault((name, 0), []).append(steps_s)
-                    print(f"round {r + 1}, 4 envs: {name}: {steps_s:,.0f} steps/s", flush=True)
+            for name, where, row in gail_table if g else []:
+                steps_s = in_child(where, row, 4, 0, g, seed)
+                rows.setdefault((name, 0), []).append(steps_s)
+                print(f"round {r + 1}, 4 envs: {name}: {steps_s:,.0f} steps/s", flush=True)
 
     med = {k: statistics.median(v) for k, v in rows.items()}
     print(
@@ -351,7 +340,6 @@ def main() -> None:
         f"{args.warmup:,}; {args.rounds} round(s), median shown\n"
     )
     print("| envs | row | steps/s | / SB3 | / before | / ALE alone |\n|---|---|---|---|---|---|")
-    before = f"ours at {args.baseline[:7]} (before)"
     for n in args.envs:
         sb3, old, ale = (
             med[("SB3 A2C, n_steps=20, DummyVecEnv", n)],

@@ -44,8 +44,7 @@ class NatureCNN(nn.Module):
     def forward_saving(self, obs: torch.Tensor) -> tuple[torch.Tensor, TrunkActivations]:
         """The features ``(B, 512)`` and what :func:`replay_trunk` needs to backpropagate
         through this pass later: the scaled input and each layer's output."""
-        # uint8 to channels-last first, then float: one float copy instead of two, same values
-        x = obs.contiguous(memory_format=torch.channels_last).float().div_(255.0)
+        x = obs.float().div_(255.0).contiguous(memory_format=torch.channels_last)
         a1 = self.conv[1](self.conv[0](x))
         a2 = self.conv[3](self.conv[2](a1))
         a3 = self.conv[5](self.conv[4](a2))
@@ -124,6 +123,21 @@ class _ReplayTrunk(torch.autograd.Function):
         return None, None, *grads, grad_wf, grad_bf
 
 
+def _checked_precision(precision: str) -> str:
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"precision must be fp32 or bf16, not {precision!r}")
+    return precision
+
+
+def trunk_features(trunk: NatureCNN, obs: torch.Tensor, precision: str) -> torch.Tensor:
+    """``trunk(obs)`` in float32, or under bfloat16 autocast (``precision="bf16"``) with the
+    features cast back to float32 (training speed, not from the thesis)."""
+    if precision == "fp32":
+        return trunk(obs)
+    with torch.autocast(obs.device.type, dtype=torch.bfloat16):
+        return trunk(obs).float()
+
+
 class ActorCritic(nn.Module):
     """Policy logits ``(B, 6)`` and state value ``(B,)`` on a shared trunk (A2C, GAIL generator).
 
@@ -132,19 +146,14 @@ class ActorCritic(nn.Module):
 
     def __init__(self, n_actions: int = N_ACTIONS, precision: str = "fp32"):
         super().__init__()
-        if precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be fp32 or bf16, not {precision!r}")
-        self.precision = precision
+        self.precision = _checked_precision(precision)
         self.trunk = NatureCNN()
         self.policy = _init(nn.Linear(512, n_actions), gain=0.01)
         self.value = _init(nn.Linear(512, 1), gain=1.0)
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """The trunk's float32 features ``(B, 512)``, under autocast when ``precision="bf16"``."""
-        if self.precision == "fp32":
-            return self.trunk(obs)
-        with torch.autocast(obs.device.type, dtype=torch.bfloat16):
-            return self.trunk(obs).float()
+        return trunk_features(self.trunk, obs, self.precision)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.heads(self.features(obs))
@@ -205,10 +214,8 @@ class Discriminator(nn.Module):
 
     def __init__(self, n_actions: int = N_ACTIONS, hidden: int = 512, precision: str = "fp32"):
         super().__init__()
-        if precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be fp32 or bf16, not {precision!r}")
         self.n_actions = n_actions
-        self.precision = precision
+        self.precision = _checked_precision(precision)
         self.trunk = NatureCNN()
         self.head = nn.Sequential(
             _init(nn.Linear(512 + n_actions, hidden)), nn.ReLU(), _init(nn.Linear(hidden, 1), 1.0)
@@ -216,10 +223,7 @@ class Discriminator(nn.Module):
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
         """The trunk's float32 features ``(B, 512)``, under autocast when ``precision="bf16"``."""
-        if self.precision == "fp32":
-            return self.trunk(obs)
-        with torch.autocast(obs.device.type, dtype=torch.bfloat16):
-            return self.trunk(obs).float()
+        return trunk_features(self.trunk, obs, self.precision)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         h = self.features(obs)
