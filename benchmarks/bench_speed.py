@@ -4,6 +4,7 @@ stepping alone at each env count, and GAIL with the A2C generator against A2C, i
     python benchmarks/bench_speed.py [--steps 4000] [--envs 4 8 16] [--rounds 1]
         [--baseline COMMIT] [--gail-steps 2400] [--bf16] [--profile]
     python benchmarks/bench_speed.py --plan 30   # reproduce_thesis.py's stages: rate x budget
+    python benchmarks/bench_speed.py --same 8000  # the baseline's and this tree's runs agree?
 
 Needs the ``bench`` extra (stable-baselines3) and git (the baseline's code is ``git archive``d
 into a temporary folder). Rows at each env count ``N`` (agent steps/s summed over envs, timed
@@ -267,6 +268,42 @@ def plan_rates(seconds_each: int) -> None:
     print(f"| training, in all (one after another) | | | | {total:.1f} |")
 
 
+SAME_RUNS = {  # name: `invaders train` arguments (the thesis's 4 x 20 unless named)
+    "A2C, seed 0": ["a2c", "--seed", "0"],
+    "A2C, seed 1": ["a2c", "--seed", "1"],
+    "A2C, seed 2": ["a2c", "--seed", "2"],
+    "A2C, 8 envs": ["a2c", "--num-envs", "8"],
+    "A2C, 16 envs": ["a2c", "--num-envs", "16"],
+    "GAIL, A2C generator": ["gail", "--data", str(SAMPLE), "--val-every", "5"],
+}
+
+
+def check_same(tree: Path, steps: int, out: Path) -> None:
+    """``--same STEPS``: each of :data:`SAME_RUNS` trained for ``steps`` by the baseline and by
+    this tree (``invaders train``, same seed): whether every ``metrics.csv`` cell but the rate
+    and every weight of the checkpoint are the same."""
+    import csv
+
+    print("| run | updates (before / now) | differing cells | weights bit for bit |")
+    print("|---|---|---|---|")
+    for name, args in SAME_RUNS.items():
+        runs = []
+        for where, label in ((tree, "before"), (ROOT, "now")):
+            run = out / f"{name.replace(' ', '').replace(',', '-')}-{label}"
+            cmd = [sys.executable, "-m", "invaders", "train", *args, "--steps", str(steps)]
+            cmd += ["--out", str(run), "--device", "cpu"]
+            env = {**os.environ, "PYTHONPATH": str(where)}
+            subprocess.run(cmd, env=env, cwd=where, check=True, capture_output=True)
+            rows = list(csv.DictReader((run / "metrics.csv").open()))
+            state = torch.load(run / "checkpoint.pt", weights_only=True)
+            runs.append((rows, state))
+        (a, sa), (b, sb) = runs
+        cells = sum(x[k] != y[k] for x, y in zip(a, b, strict=False) for k in x if k != "fps")
+        nets = [k for k in ("model", "discriminator") if k in sa]
+        same = all(torch.equal(sa[k][p], sb[k][p]) for k in nets for p in sa[k])
+        print(f"| {name} | {len(a)} / {len(b)} | {cells} | {same} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=4000, help="timed env steps per row")
@@ -278,6 +315,13 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="add the precision=bf16 rows")
     ap.add_argument("--profile", action="store_true", help="first, where an update's time goes")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument(
+        "--same",
+        type=int,
+        metavar="STEPS",
+        help="only: train A2C (3 seeds, 8 and 16 envs) and GAIL for STEPS at the baseline and now "
+        "and compare their metrics and weights",
+    )
     ap.add_argument(
         "--plan",
         type=int,
@@ -305,6 +349,8 @@ def main() -> None:
             ["git", "-C", str(ROOT), "archive", args.baseline], capture_output=True, check=True
         )
         subprocess.run(["tar", "-x", "-C", str(tree)], input=archive.stdout, check=True)
+        if args.same:
+            return check_same(tree, args.same, Path(tmp))
         rows: dict[tuple[str, int], list[float]] = {}
         g = args.gail_steps
         before = f"ours at {args.baseline[:7]} (before)"
