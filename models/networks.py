@@ -99,10 +99,10 @@ class _ReplayTrunk(torch.autograd.Function):
         grad_wf, grad_bf = g.t().mm(flat), g.sum(0)
         g = torch.ops.aten.threshold_backward(g.mm(wf).view(saved.a3.shape), saved.a3, 0)
         grads = []
-        for conv, weight, inp, below in (
-            (convs[2], w3, saved.a2, saved.a2),
-            (convs[1], w2, saved.a1, saved.a1),
-            (convs[0], w1, saved.x, None),
+        for conv, weight, inp, relu_below in (
+            (convs[2], w3, saved.a2, True),
+            (convs[1], w2, saved.a1, True),
+            (convs[0], w1, saved.x, False),  # the input: no gradient wanted
         ):
             g_in, g_w, g_b = torch.ops.aten.convolution_backward(
                 g,
@@ -115,11 +115,11 @@ class _ReplayTrunk(torch.autograd.Function):
                 False,
                 [0, 0],
                 conv.groups,
-                [below is not None, True, True],
+                [relu_below, True, True],
             )
             grads = [g_w, g_b, *grads]
-            if below is not None:
-                g = torch.ops.aten.threshold_backward(g_in, below, 0)  # ReLU of the layer below
+            if relu_below:
+                g = torch.ops.aten.threshold_backward(g_in, inp, 0)  # ReLU of the layer below
         return None, None, *grads, grad_wf, grad_bf
 
 
