@@ -157,10 +157,10 @@ def _build_point_config(algorithm: str, parsed: argparse.Namespace) -> None:
     """Build the point's config dataclass (and, for a2c, its env config) as ``invaders train``
     does: their ``__post_init__`` checks every value's type and range."""
     from collector.cli import env_config_from
-    from models.cli import _build_config
+    from models.cli import build_config
 
     parsed.algorithm = algorithm
-    _build_config(parsed, None)  # resume is False here: the config is built from the flags
+    build_config(parsed, None)  # resume is False here: the config is built from the flags
     if algorithm == "a2c":
         env_config_from(parsed)
 

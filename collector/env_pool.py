@@ -310,6 +310,9 @@ class PooledEnvs:
             }
             calls[w] = ("open", arg)
         self.workers = list(calls)
+        # the folders this open makes: each worker's writers remove only their own files, so
+        # the last one out cannot know the folder is empty; discard() removes it here
+        self.made = sorted({Path(p).parent for p in paths if not Path(p).parent.exists()})
         try:
             pool._call(calls)
         except BaseException:
@@ -342,3 +345,7 @@ class PooledEnvs:
         # a worker that died has nothing more to discard
         with contextlib.suppress(RuntimeError, InvadersError, OSError):
             self.pool._call({w: ("discard", None) for w in self.workers})
+        for folder in reversed(self.made):
+            with contextlib.suppress(OSError):  # not empty (another process wrote there): kept
+                if folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+                    folder.rmdir()
