@@ -91,7 +91,7 @@ NOT_RUN_LINES = {
     "python benchmarks/reproduce_thesis.py --out runs/thesis-mid --scale mid --jobs 2 --data "
     "recordings/cohort": "it takes about two hours on 2 cores",
     "python benchmarks/reproduce_thesis.py --out runs/thesis-full --jobs 2 --data "
-    "recordings/cohort": "it takes 17-20 hours on 2 cores",
+    "recordings/cohort": "it takes about 67 hours on 2 cores",
 }
 #: "small budget": each run's length flag (and the rollouts per row, the lambdas, the envs) set
 #: small, so that the example's commands run as written otherwise.
