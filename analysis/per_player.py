@@ -142,7 +142,7 @@ def _attributed(identifier: Identifier, episodes, player: str) -> tuple[float | 
     return float(np.mean(top == k)), len(top)
 
 
-def _summaries(data: RecordingDataset, episodes) -> list[st.EpisodeSummary]:
+def _summaries(episodes) -> list[st.EpisodeSummary]:
     out = []
     for e in episodes:
         with Recording(e.path) as rec:
@@ -252,12 +252,12 @@ def run_per_player(
                 paths = rollouts.result(rollouts.submit(RolloutJob(spec, folder, options)))
             rows_data = RecordingDataset(folder, val_fraction=0.0, cache_dir=steps_cache)
             episodes_of[spec.name] = rows_data.all
-            summaries_of[spec.name] = _summaries(rows_data, rows_data.all.episodes)
+            summaries_of[spec.name] = _summaries(rows_data.all.episodes)
 
         identifier_train = split_episodes(plan.identifier, "train") if identifier else set()
         results = []
         for player, spec, held_out in imitators:
-            human = _summaries(data, held_out)
+            human = _summaries(held_out)
             held_split = Split(held_out)
             rows = [make_row(f"{player} held-out", None, human, human, None, None, source=player)]
             for number, (row_spec, policy) in enumerate(
