@@ -39,7 +39,7 @@ def identifier(tmp_path_factory, two_players) -> Path:
     run = tmp_path_factory.mktemp("id") / "run"
     r = run_cli(
         "identify", "train", "--data", str(two_players), "--out", str(run), "--device", "cpu",
-        "--clip-seconds", "5", "--updates", "150", timeout=600,
+        "--clip-seconds", "5", "--stride-seconds", "2.5", "--updates", "150", timeout=600,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "held-out top-1" in r.stdout
@@ -139,7 +139,16 @@ def test_identify_refuses_a_checkpoint_of_another_kind_or_a_damaged_one(tmp_path
 
 
 def test_identify_train_resumes_exactly(tmp_path, two_players):
-    common = ["--data", str(two_players), "--device", "cpu", "--clip-seconds", "5"]
+    common = [
+        "--data",
+        str(two_players),
+        "--device",
+        "cpu",
+        "--clip-seconds",
+        "5",
+        "--stride-seconds",
+        "5",
+    ]
     straight, split = tmp_path / "straight", tmp_path / "split"
     assert (
         run_cli("identify", "train", *common, "--out", str(straight), "--updates", "60").returncode
