@@ -162,15 +162,19 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 lambda_batch=args.lambda_batch,
             )
     except KeyboardInterrupt:
-        print(
-            f"\ninterrupted: finished rows are kept; resume with: invaders evaluate --out "
-            f"{args.out} --resume",
-            file=sys.stderr,
-        )
-        return 130
+        return _interrupted_evaluation(args.out, "rows")
     print((Path(args.out) / "table.md").read_text())
     print(f"{plural(len(rows), 'row')} written to {args.out}/table.csv and table.md")
     return 0
+
+
+def _interrupted_evaluation(out: str, kept: str) -> int:
+    print(
+        f"\ninterrupted: finished {kept} are kept; resume with: invaders evaluate --out "
+        f"{out} --resume",
+        file=sys.stderr,
+    )
+    return 130
 
 
 def _evaluate_per_player(args: argparse.Namespace, plan, device) -> int:
@@ -188,12 +192,7 @@ def _evaluate_per_player(args: argparse.Namespace, plan, device) -> int:
             workers=_workers(args.workers, plan.num_envs),
         )
     except KeyboardInterrupt:
-        print(
-            f"\ninterrupted: finished rollouts are kept; resume with: invaders evaluate --out "
-            f"{args.out} --resume",
-            file=sys.stderr,
-        )
-        return 130
+        return _interrupted_evaluation(args.out, "rollouts")
     print((Path(args.out) / "per_player.md").read_text())
     print(f"{plural(len(results), 'player')} written to {args.out}/per_player.md and players/")
     return 0

@@ -196,8 +196,8 @@ def _split_of(args: argparse.Namespace, run) -> tuple[float, bool]:
     """The validation split: from the flags, or on ``--resume`` the run's own (data.json)."""
     fraction = args.val_fraction
     by_player = getattr(args, "val_per_player", False) or getattr(args, "split_by_player", False)
-    if args.resume and run.data_path.exists() and "val_fraction" in run.read_data():
-        saved = run.read_data()  # (a run from before data.json recorded it: the flags')
+    saved = run.read_data() if args.resume and run.data_path.exists() else {}
+    if "val_fraction" in saved:  # (a run from before data.json recorded it: the flags')
         saved_fraction = saved["val_fraction"]
         saved_by = saved.get("split_by", "episode")
         if type(saved_fraction) not in (int, float) or saved_by not in ("episode", "player"):

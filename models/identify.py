@@ -157,10 +157,13 @@ def identify_features(episode, ends: np.ndarray, clip_steps: int) -> np.ndarray:
     up to its end where that is shorter."""
     actions = np.asarray(episode.actions, dtype=np.int64)
     steps = step_features(episode.newest, actions)
+    ends = np.asarray(ends, dtype=np.int64)
+    lengths = np.minimum(clip_steps, ends + 1)  # only a short episode's one clip is shorter
+    base_of = np.empty((len(ends), len(CLIP_FEATURE_NAMES)))
+    for n in np.unique(lengths):
+        base_of[lengths == n] = clip_features(episode, ends[lengths == n], int(n))
     rows = []
-    for e in np.asarray(ends, dtype=np.int64):
-        n = int(min(clip_steps, e + 1))
-        base = clip_features(episode, np.array([e]), n)[0]
+    for e, n, base in zip(ends, lengths, base_of, strict=True):
         track = steps[e - n + 1 : e + 1, N_ACTIONS:]
         a = actions[e - n + 1 : e + 1]
         fire = np.isin(a, FIRING)

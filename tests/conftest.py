@@ -40,6 +40,19 @@ def noframes_path(tmp_path_factory) -> Path:
     return path
 
 
+def load_benchmark(name: str):
+    """The script ``benchmarks/<name>.py`` as a module (its dataclasses need it registered)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        name, Path(__file__).parents[1] / "benchmarks" / f"{name}.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 def run_cli(
     *args: str, cwd: Path | None = None, timeout: float = 120, env: dict | None = None
 ) -> subprocess.CompletedProcess:

@@ -1,7 +1,6 @@
 """benchmarks/gpu_check.sh and gpu_check.py: the table match rules on worked rows, bad input,
 and the CPU dry run end to end (slow)."""
 
-import importlib.util
 import os
 import signal
 import subprocess
@@ -11,19 +10,13 @@ from pathlib import Path
 import pytest
 
 from collector.errors import InvadersError
+from tests.conftest import load_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks/gpu_check.sh"
 
 
-def load_helper():
-    spec = importlib.util.spec_from_file_location("gpu_check", ROOT / "benchmarks/gpu_check.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-gc = load_helper()
+gc = load_benchmark("gpu_check")
 
 
 def table_row(name, row, **stats):

@@ -2,25 +2,18 @@
 both evaluations score only them), its arguments, and the goal imitator criteria on worked
 rows. The runs themselves are reproduce_thesis.py's stages (tests/test_reproduce_thesis.py)."""
 
-import importlib.util
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+from tests.conftest import load_benchmark
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks/human_likeness.py"
 
 
-def load_script():
-    spec = importlib.util.spec_from_file_location("human_likeness", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-hl = load_script()
+hl = load_benchmark("human_likeness")
 
 
 def run(*args):

@@ -2,7 +2,6 @@
 verdict rules and the power formula on worked tables; the smoke preset end to end (slow)."""
 
 import dataclasses
-import importlib.util
 import json
 import math
 import os
@@ -13,19 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import load_benchmark
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks/reproduce_thesis.py"
 
 
-def load_script():
-    spec = importlib.util.spec_from_file_location("reproduce_thesis", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-rt = load_script()
+rt = load_benchmark("reproduce_thesis")
 
 
 def row(
