@@ -4,7 +4,7 @@ one resumable command, on any recordings folder.
     python benchmarks/reproduce_thesis.py --out runs/thesis [--data DIR] [--scale smoke|mid|full]
         [--jobs 2] [--threads N] [--print-plan]
         [--source S ...] [--player P ...] [--a2c-steps N] [--gail-steps N] [--trpo-steps N]
-        [--episodes K] [--device auto] [--holdout-players P ...]
+        [--episodes K] [--device auto] [--holdout-players P ...] [--thesis-only]
 
 Without ``--data`` it records the SYNTHETIC 12-participant cohort (``invaders cohort``) into
 ``OUT/cohort`` and uses it; with ``--data`` it takes any recordings folder unchanged (an imported
@@ -57,8 +57,10 @@ smoke`` runs tiny budgets (minutes) to prove the pipeline; ``--scale mid`` fits 
 session on a 2-core CPU with ``--jobs 2`` (A2C at 2M steps, GAIL at a tenth of the thesis's
 budget); ``--scale full`` (the default) is the real experiment (A2C 10M steps, whose budget the
 thesis does not state; ``report.md`` gives the projected time from the run's own rates).
-``--jobs 2`` trains the GAIL runs beside the A2C agent and its discriminator (two lanes, the
-cores shared between them).
+``--thesis-only`` runs the thesis's stages alone (1-5, with ``bc`` for the evaluation's BC
+row) and skips the rest of 6 (``disc-bc``, ``evaluate-bc``, the held-out stages); the report
+names them as not run. ``--jobs 2`` trains the GAIL runs beside the A2C agent and its
+discriminator (two lanes, the cores shared between them).
 """
 
 from __future__ import annotations
@@ -1304,6 +1306,10 @@ def fmt(v, digits=3) -> str:
     return "" if v is None else f"{v:.{digits}f}"
 
 
+# issue 20's stages that --thesis-only skips (bc stays: the thesis's evaluation has its row)
+NOT_THESIS_STAGES = ("disc-bc", "evaluate-bc", "heldout-*")
+
+
 def write_report(p: Pipeline, data: Path, results: Path) -> Path:
     rows = read_table(results)
     s = p.scale
@@ -1392,6 +1398,12 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
                 ours += f" [{fmt(ci[0], digits)}, {fmt(ci[1], digits)}]"
             cells.append(f"{ours} / {thesis[i]:g}" if thesis else ours)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if p.args.thesis_only:
+        lines += [
+            "",
+            f"Not run (`--thesis-only`): {', '.join(f'`{n}`' for n in NOT_THESIS_STAGES)}, "
+            "so issue 20's in-sample c2st table and its held-out tables are not here.",
+        ]
     lines += issue_20_sections(p, results)
     found = findings(rows, s.betas)
     lines += [
@@ -1612,6 +1624,12 @@ def main(argv: list[str] | None = None) -> int:
         help="CPU cores shared among the running stages' torch threads (default: all)",
     )
     ap.add_argument(
+        "--thesis-only",
+        action="store_true",
+        help="only the thesis's stages (and bc, for the evaluation's BC row): skip disc-bc, "
+        "evaluate-bc and the held-out stages (the report names them as not run)",
+    )
+    ap.add_argument(
         "--print-plan",
         action="store_true",
         help="print every stage's command (from OUT's current state) and the settings against "
@@ -1692,6 +1710,10 @@ def main(argv: list[str] | None = None) -> int:
         train_disc += ["--val-every", str(scale.disc_val_every)]
         train_disc += ["--save-every", str(scale.disc_save_every)]
         bc = stage_train(p, "bc", "bc", scale.bc_updates, dflags)
+        if args.thesis_only:
+            stage_evaluate(p, dflags, [a2c, *gails, "uniform", bc], (a2c, disc))
+            print(f"[{', '.join(NOT_THESIS_STAGES)}] --thesis-only: not run", flush=True)
+            return
         disc_bc = stage_train(
             p, "disc-bc", "discriminator", scale.disc_max, train_disc, ["--agent", str(bc)]
         )
