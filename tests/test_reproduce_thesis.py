@@ -356,10 +356,8 @@ def test_the_deviation_table_follows_the_presets():
     assert "A2C envs" not in lines[-1]  # not listed as the thesis's any more
 
 
-def test_the_report_from_an_evaluate_table_judges_every_row(tmp_path):
-    """write_report on a real table.csv (written by analysis.table) and the sample recording."""
-    import argparse
-
+def write_thesis_like_table(results):
+    """A real table.csv (written by analysis.table) of the thesis-shaped rows."""
     from analysis.table import Row, write_table
 
     def as_row(number, r):
@@ -392,7 +390,14 @@ def test_the_report_from_an_evaluate_table_judges_every_row(tmp_path):
 
     table = thesis_like()
     rows = [as_row(None if name == "human" else i, r) for i, (name, r) in enumerate(table.items())]
-    write_table(rows, tmp_path / "results", bootstrap=1000)
+    write_table(rows, results, bootstrap=1000)
+
+
+def test_the_report_from_an_evaluate_table_judges_every_row(tmp_path):
+    """write_report on a real table.csv (written by analysis.table) and the sample recording."""
+    import argparse
+
+    write_thesis_like_table(tmp_path / "results")
     args = argparse.Namespace(scale="mid", source=None, player=None)
     p = rt.Pipeline(tmp_path, rt.SCALES["mid"], args)
     p.state = {"_scale": {"overridden": ["episodes"]}}
@@ -454,6 +459,30 @@ def test_print_plan_shows_issue_20s_rows_and_held_out_stages(tmp_path):
     (ev_bc,) = stage(text, "heldout-evaluate-bc")
     assert f"--hybrid {out / 'heldout-bc'} {out / 'heldout-disc-bc'}" in ev_bc
     assert not out.exists()
+
+
+def test_thesis_only_plans_the_thesis_stages_and_bc_and_the_report_names_the_rest(tmp_path):
+    import argparse
+
+    out = tmp_path / "run"
+    text = plan("--out", str(out), "--scale", "smoke", "--thesis-only")
+    for name in ("a2c", "gail-a2c", "gail-trpo", "bc", "evaluate"):
+        assert len(stage(text, name)) == 1, name
+    assert stage(text, "disc")
+    for name in ("disc-bc", "evaluate-bc", "heldout-bc", "heldout-gail", "heldout-disc-a2c"):
+        assert not stage_lines(text, name), name
+    assert "[disc-bc, evaluate-bc, heldout-*] --thesis-only: not run" in text
+    (ev,) = stage(text, "evaluate")  # BC's row is still there
+    assert f"--agent uniform --agent {out / 'bc'} --hybrid {out / 'a2c'}" in ev
+    assert not out.exists()
+
+    write_thesis_like_table(tmp_path / "results")
+    args = argparse.Namespace(scale="mid", source=None, player=None, thesis_only=True)
+    p = rt.Pipeline(tmp_path, rt.SCALES["mid"], args)
+    p.state = {"_scale": {"overridden": []}}
+    report = rt.write_report(p, ROOT / "recordings" / "sample", tmp_path / "results").read_text()
+    assert "Not run (`--thesis-only`): `disc-bc`, `evaluate-bc`, `heldout-*`" in report
+    assert "## Table A.1" in report and report.count("\n- **") == 7
 
 
 def test_print_plan_with_data_has_held_out_stages_only_when_players_are_given(tmp_path):
