@@ -196,6 +196,10 @@ class RecordingWriter:
 
     def add_frame(self, frame: FrameRecord) -> None:
         """Record one emulator frame (its ``screen`` may be None unless :attr:`wants_screen`)."""
+        if self._n - self._block_start == CHUNK_FRAMES:
+            # a full block goes to the journal with the next frame, not with its own last:
+            # were that the episode's last, end_episode's final checkpoint belongs in it
+            self._flush_block()
         i = self._n - self._block_start
         cols = self._cols
         cols["actions"][i] = frame.action
@@ -211,8 +215,6 @@ class RecordingWriter:
             self._checkpoints.append((self._n, screen_hash(frame.screen)))
         self._n += 1
         self._score += frame.reward
-        if i + 1 == CHUNK_FRAMES:
-            self._flush_block()
 
     def end_episode(
         self, terminated: bool, truncated: bool, final_screen: np.ndarray, **attrs: object

@@ -71,7 +71,8 @@ def write_synthetic(path, episodes, store_frames=True, discard_between=True):
 
 def test_round_trip_of_every_field(tmp_path):
     rng = np.random.default_rng(3)
-    episodes = [synthetic_episode(rng, n) for n in (37, 130)]  # a partial and several chunks
+    # a partial chunk, a whole number of chunks (its last checkpoint after the last block), several
+    episodes = [synthetic_episode(rng, n) for n in (37, 64, 130)]
     path = tmp_path / "s.h5"
     header = write_synthetic(path, episodes)
     assert not journal_path(path).exists()
@@ -82,8 +83,8 @@ def test_round_trip_of_every_field(tmp_path):
         assert rec.env_config == EnvConfig(decision_interval=4)
         for key in ("ale_py_version", "gymnasium_version", "rom_md5", "created"):
             assert rec.metadata[key] == header[key]
-        assert len(rec) == 2
-        np.testing.assert_array_equal(rec.lengths, [37, 130])
+        assert len(rec) == 3
+        np.testing.assert_array_equal(rec.lengths, [37, 64, 130])
         for j, (ep, want) in enumerate(zip(rec, episodes, strict=True)):
             assert (ep.index, ep.seed, ep.length) == (j, 100 + j, len(want["actions"]))
             assert ep.attrs["difficulty"] == j
