@@ -65,6 +65,7 @@ try:
     from stable_baselines3.common.atari_wrappers import AtariWrapper
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.sb2_compat.rmsprop_tf_like import RMSpropTFLike
     from stable_baselines3.common.vec_env import (
         DummyVecEnv,
@@ -205,6 +206,8 @@ def run_sb3(
     else:
         kwargs = dict(n_steps=NUM_STEPS, ent_coef=0.01, vf_coef=0.5)
     model = A2C("CnnPolicy", venv, seed=seed, device="cpu", verbose=0, **kwargs)
+    # a logger with no outputs: SB3's default makes a folder in the temporary directory per run
+    model.set_logger(Logger(folder=None, output_formats=[]))
     timer = Sb3Timer()
     try:
         model.learn(total_timesteps=warm + round_up(steps, batch), callback=timer)
