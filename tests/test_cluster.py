@@ -5,6 +5,7 @@ nothing of the cluster is left running. Everything stays on this machine (a loca
 
 import os
 import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -35,13 +36,17 @@ needs_ray = pytest.mark.skipif(not ray_available(), reason="Ray (the cluster ext
 
 @pytest.fixture(scope="module")
 def ray_local():
-    """One local Ray node for the module, on this machine only; stopped at the end."""
+    """One local Ray node for the module, on this machine only; stopped at the end, and its
+    session folder (Ray's default is /tmp/ray, kept) removed."""
     import ray
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # short: Ray's sockets live under it, and a socket's path may not exceed 107 bytes
+    temp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _temp_dir=temp)
     session = Path(ray._private.worker._global_node.get_session_dir_path()).name
     yield ray, session
     ray.shutdown()
+    shutil.rmtree(temp, ignore_errors=True)
 
 
 def _session_processes(session: str) -> list[str]:
