@@ -71,6 +71,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -459,6 +460,9 @@ class Pipeline:
             with self.lock:
                 entry["wall_s"] += time.monotonic() - start
                 self.save()
+        if code in (130, -signal.SIGINT):  # a Ctrl-C this process did not get (it ran in the
+            # background, where SIGINT is ignored): the child saved and stopped
+            raise SystemExit(f"\ninterrupted in stage {name}; rerun the same command to resume")
         if code != 0:
             raise SystemExit(f"stage {name} failed (exit {code}); rerun the same command to resume")
         entry["done"] = True

@@ -601,3 +601,25 @@ def test_smoke_preset_runs_end_to_end_and_resumes_as_a_no_op(tmp_path):
     # cohort, a2c, disc, 4 GAIL runs, evaluate; bc, disc-bc, evaluate-bc; 6 held-out stages
     assert again.stdout.count("skipped") == 17
     assert "invaders train" not in again.stdout
+
+
+def test_a_stage_its_child_saw_interrupted_is_reported_as_interrupted(tmp_path, monkeypatch):
+    """A child that saved and stopped on a Ctrl-C (exit 130) is an interruption, not a failure,
+    also when this process ignored the signal; another exit is a failure. Either way the
+    stage stays undone, to resume."""
+    import argparse
+
+    class Child:
+        def __init__(self, code):
+            self.code = code
+
+        def wait(self):
+            return self.code
+
+    args = argparse.Namespace(threads=1, device="cpu")
+    p = rt.Pipeline(tmp_path, rt.SCALES["smoke"], args)
+    for code, said in ((130, "interrupted in stage a2c"), (1, r"stage a2c failed \(exit 1\)")):
+        monkeypatch.setattr(rt.subprocess, "Popen", lambda *a, code=code, **k: Child(code))
+        with pytest.raises(SystemExit, match=said):
+            p.invaders("a2c", {"length": 1}, ["train", "a2c"])
+        assert p.state["a2c"]["done"] is False
