@@ -1,4 +1,5 @@
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -9,6 +10,12 @@ import pytest
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+# A suite started in the background without job control (`pytest &` in a script) inherits
+# SIGINT ignored, and so would every command it starts, which then never sees the Ctrl-C that
+# the interruption tests send. A handler here is reset to the default in each child on exec.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 from collector.env import EnvConfig
 from collector.scripted import record_scripted
