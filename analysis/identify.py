@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -182,7 +181,7 @@ def _markdown(r: dict) -> str:
 # -- the commands --------------------------------------------------------------------------------
 def cmd_identify_train(args: argparse.Namespace) -> int:
     from models import identify
-    from models.cli import build_config, load_dataset
+    from models.cli import build_config, load_dataset, report_interrupted
     from models.common import RunDir, resolve_device
     from models.configs import IdentifyConfig
     from models.loop import Interrupted
@@ -201,13 +200,7 @@ def cmd_identify_train(args: argparse.Namespace) -> int:
             record = {"device": str(device)}
             done = identify.train(cfg, data, run, device, resume=args.resume, record=record)
         except Interrupted as stop:
-            saved = f"saved {run.checkpoint}" if stop.saved else "kept the last checkpoint"
-            print(
-                f"\ninterrupted; {saved}. Continue with: invaders identify train --out "
-                f"{args.out} --resume",
-                file=sys.stderr,
-            )
-            return 130
+            return report_interrupted(stop, run, f"identify train --out {args.out}")
     except (InvadersError, KeyboardInterrupt, OSError):
         run.remove_if_unstarted()
         raise

@@ -1402,7 +1402,7 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
                 ours += f" [{fmt(ci[0], digits)}, {fmt(ci[1], digits)}]"
             cells.append(f"{ours} / {thesis[i]:g}" if thesis else ours)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    if getattr(p.args, "thesis_only", False):
+    if p.args.thesis_only:
         lines += [
             "",
             f"Not run (`--thesis-only`): {', '.join(f'`{n}`' for n in NOT_THESIS_STAGES)}, "

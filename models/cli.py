@@ -15,13 +15,17 @@ import sys
 import types
 import typing
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from collector.cli import ENV_FLAGS, env_config_from
 from collector.errors import InvadersError
 from collector.outputs import write_json
 from collector.text import plural
 from models.configs import CONFIGS, Config, flag_name
+
+if TYPE_CHECKING:  # imported where used: the CLI's startup stays light
+    from models.common import RunDir
+    from models.loop import Interrupted
 
 HELPS = {
     "a2c": "advantage actor-critic on the shaped reward (thesis 2.2.2, B.3)",
@@ -213,6 +217,14 @@ def _split_of(args: argparse.Namespace, run) -> tuple[float, bool]:
     return (VAL_FRACTION if fraction is None else fraction), by_player
 
 
+def report_interrupted(stop: Interrupted, run: RunDir, command: str) -> int:
+    """Say what a Ctrl-C kept and how to continue (``invaders COMMAND --resume``); the exit
+    status 130."""
+    saved = f"saved {run.checkpoint}" if stop.saved else "kept the last checkpoint"
+    print(f"\ninterrupted; {saved}. Continue with: invaders {command} --resume", file=sys.stderr)
+    return 130
+
+
 def build_config(args: argparse.Namespace, run, config_cls: type | None = None) -> Config:
     """The run's config (``config_cls``, default the algorithm's): from the flags, or on
     ``--resume`` from its ``config.json``, where only the training length may change (other
@@ -362,13 +374,8 @@ def _train(args: argparse.Namespace, run, device) -> int:
     try:
         done = train(resume=args.resume, record=record)
     except Interrupted as stop:
-        saved = f"saved {run.checkpoint}" if stop.saved else "kept the last checkpoint"
-        print(
-            f"\ninterrupted; {saved}. Continue with: invaders train {args.algorithm} "
-            f"--out {args.out}{'' if args.algorithm == 'a2c' else ' --data ...'} --resume",
-            file=sys.stderr,
-        )
-        return 130
+        more = "" if args.algorithm == "a2c" else " --data ..."
+        return report_interrupted(stop, run, f"train {args.algorithm} --out {args.out}{more}")
     unit = {"discriminator": "iteration", "bc": "update"}.get(args.algorithm, "step")
     print(f"done: {plural(done, unit)}; checkpoint {run.checkpoint}")
     return 0

@@ -398,7 +398,7 @@ def test_the_report_from_an_evaluate_table_judges_every_row(tmp_path):
     import argparse
 
     write_thesis_like_table(tmp_path / "results")
-    args = argparse.Namespace(scale="mid", source=None, player=None)
+    args = argparse.Namespace(scale="mid", source=None, player=None, thesis_only=False)
     p = rt.Pipeline(tmp_path, rt.SCALES["mid"], args)
     p.state = {"_scale": {"overridden": ["episodes"]}}
     report = rt.write_report(p, ROOT / "recordings" / "sample", tmp_path / "results").read_text()
@@ -548,7 +548,9 @@ def test_the_report_has_the_c2st_tables_in_sample_and_held_out(tmp_path):
     ]
     for folder, rows in (("heldout-evaluate-a2c", a2c_rows), ("heldout-evaluate-bc", bc_rows)):
         write_table(rows, tmp_path / folder, bootstrap=1000)
-    args = argparse.Namespace(scale="mid", source=None, player=None, holdout_players=["P03"])
+    args = argparse.Namespace(
+        scale="mid", source=None, player=None, holdout_players=["P03"], thesis_only=False
+    )
     p = rt.Pipeline(tmp_path, rt.SCALES["mid"], args)
     lines = rt.issue_20_sections(p, tmp_path / "results")
     text = "\n".join(lines)
