@@ -18,7 +18,6 @@ window imports it when it opens).
 from __future__ import annotations
 
 import datetime as _dt
-import re
 import secrets
 import signal
 import sys
@@ -46,6 +45,7 @@ from collector.errors import InvadersError
 from collector.recorder import EpisodeRecorder, Pacer
 from collector.recording import RecordingWriter
 from collector.schema import make_header
+from collector.text import check_player_name
 
 #: Bits of the recorded ``keys`` bitmask (the physical keys held on the frame).
 KEY_LEFT, KEY_RIGHT, KEY_A, KEY_D, KEY_SPACE = 1, 2, 4, 8, 16
@@ -79,7 +79,6 @@ _REC_TEXT: dict[str, tuple[str, int, str]] = {
     "paused": ("REC  paused", 28, REC),
     "game_over": ("episode saved", 28, ACCENT),
 }
-_PLAYER_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,39}$")
 
 PanelLine = tuple[str, int, str]  # text, font size in pixels, colour name
 
@@ -114,16 +113,6 @@ def action_from_keys(bits: int) -> int:
     if left:
         return LEFTFIRE if fire else LEFT
     return FIRE if fire else NOOP
-
-
-def check_player_name(name: str) -> str:
-    name = name.strip()
-    if not _PLAYER_NAME.match(name):
-        raise InvadersError(
-            f"player name {name!r} must be 1-40 letters, digits, '_', '.' or '-' "
-            "(it names a folder), starting with a letter or digit"
-        )
-    return name
 
 
 class NameEntry:

@@ -39,6 +39,7 @@ from collector.schema import (
     SCHEMA_VERSION,
     metadata_digest,
 )
+from collector.text import PLAYER_NAME_RULE, is_player_name
 
 EPISODES = "episodes"
 #: Errors h5py raises for a damaged file (HDF5 reports most damage as OSError, some as
@@ -558,6 +559,11 @@ class Recording:
         check_recordable(self.env_config, str(self.path))
         self.source = _text(a, "source", where)
         self.player = _text(a, "player", where)
+        if not is_player_name(self.player):  # it names folders, files and table rows
+            raise InvadersError(
+                f"{self.path} has the player {self.player[:80]!r}, which is not a player name: "
+                f"a player name is {PLAYER_NAME_RULE}"
+            )
         self.created = _text(a, "created", where)
         self.schema_version = version
         #: Minor version (absent: 0). 1 adds imported, frames-only episodes; 1.0 files are 1.1.

@@ -14,6 +14,7 @@ import numpy as np
 
 from collector.env_config import RAM_SIZE, EnvConfig, rom_md5
 from collector.errors import InvadersError
+from collector.text import check_player_name
 
 FORMAT_NAME = "invaders-lab recording"
 SCHEMA_VERSION = 1
@@ -81,8 +82,7 @@ def make_header(config: EnvConfig, source: str, player: str) -> dict[str, object
             f"source {source!r} must be 'human', 'human:<dataset>', 'scripted:<policy>' or "
             "'agent:<name>'"
         )
-    if not player or not player.strip():
-        raise InvadersError("the player name must not be empty")
+    player = check_player_name(player)  # the rule the reader applies to every file
     now = _dt.datetime.now(_dt.UTC).replace(microsecond=0)
     return {
         "format": FORMAT_NAME,
@@ -92,7 +92,7 @@ def make_header(config: EnvConfig, source: str, player: str) -> dict[str, object
         "ale_py_version": metadata.version("ale-py"),
         "gymnasium_version": metadata.version("gymnasium"),
         "rom_md5": rom_md5(config.game),
-        "player": player.strip(),
+        "player": player,
         "created": now.isoformat(),
         "source": source,
         "invaders_version": invaders_version(),

@@ -50,6 +50,7 @@ from collector.importers.common import (
     parse_int,
 )
 from collector.inputs import open_regular_file, read_regular_file
+from collector.text import PLAYER_NAME_RULE, is_player_name
 
 DATASET = "Atari-HEAD"
 GAME_NAMES = {"spaceinvaders", "space_invaders"}
@@ -210,17 +211,41 @@ def _frame_number(frame_id: str, where: str) -> int:
     return parse_int(text, *FRAME_IDS, "frame number", where)
 
 
+class _MemberTooLarge(Exception):
+    def __init__(self, member: tarfile.TarInfo):
+        super().__init__(member.name, member.size)
+        self.name, self.size = member.name, member.size
+
+
+class _BoundedTarInfo(tarfile.TarInfo):
+    """A tar header that is refused, from the size it declares, before tarfile reads or skips
+    that many bytes: a member's data (a member of a type tarfile does not know is skipped by
+    reading through it), or an extended header's (pax, GNU long name: read whole)."""
+
+    def _proc_member(self, tarfile):
+        _check_member_size(self)
+        member = super()._proc_member(tarfile)
+        _check_member_size(member)  # its pax header may have given it another size
+        return member
+
+
+def _check_member_size(member: tarfile.TarInfo) -> None:
+    if member.size > MAX_PNG_BYTES:
+        raise _MemberTooLarge(member)
+
+
 def _read_pngs(src: _Source, name: str, max_members: int) -> dict[str, bytes]:
     """Every PNG of a trial's ``.tar.bz2``, by file name without ``.png`` (read in one pass).
 
-    Bounded before anything is read: at most ``max_members`` members, each regular file at most
-    :data:`MAX_PNG_BYTES` (from its header), :data:`MAX_TRIAL_PNG_BYTES` in all."""
+    Bounded before anything is read: at most ``max_members`` members, each header declaring at
+    most :data:`MAX_PNG_BYTES` (refused from the header, :class:`_BoundedTarInfo`),
+    :data:`MAX_TRIAL_PNG_BYTES` in all."""
     where = src.where(name)
     out: dict[str, bytes] = {}
     held = 0
     with src.open(name, MAX_ARCHIVE_BYTES) as fh:
         try:
-            with tarfile.open(fileobj=fh, mode="r|*") as tar:
+            with tarfile.open(fileobj=fh, mode="r|*", tarinfo=_BoundedTarInfo) as tar:
                 for count, member in enumerate(tar, 1):
                     if count > max_members:
                         raise InvadersError(
@@ -229,11 +254,6 @@ def _read_pngs(src: _Source, name: str, max_members: int) -> dict[str, bytes]:
                         )
                     if not member.isfile():
                         continue  # folders, links, devices: never read
-                    if member.size > MAX_PNG_BYTES:
-                        raise InvadersError(
-                            f"{where}:{member.name[:80]} holds {member.size:,} bytes, more than "
-                            f"a screen's PNG can ({MAX_PNG_BYTES:,})"
-                        )
                     if not member.name.endswith(".png"):
                         continue
                     held += member.size
@@ -243,6 +263,11 @@ def _read_pngs(src: _Source, name: str, max_members: int) -> dict[str, bytes]:
                         )
                     data = tar.extractfile(member)
                     out[PurePosixPath(member.name).stem] = data.read() if data else b""
+        except _MemberTooLarge as big:
+            raise InvadersError(
+                f"{where}:{big.name[:80]} holds {big.size:,} bytes, more than a screen's PNG "
+                f"can ({MAX_PNG_BYTES:,}); refused from its tar header, unread"
+            ) from None
         except (tarfile.TarError, *_ZIP_ERRORS) as exc:
             raise InvadersError(f"{where} is not a readable .tar.bz2 ({exc})") from None
     return out
@@ -338,6 +363,11 @@ def trials(path: str | os.PathLike) -> list[Trial]:
         trial_id = int(parts[0])
         row = meta.get(trial_id, {})
         player = row.get("subject_id") or (parts[1] if len(parts) > 1 else f"trial{trial_id}")
+        if not is_player_name(player):  # refused here, before any trial is imported
+            raise InvadersError(
+                f"{src.where(txt)}: its subject {player[:80]!r} is not a player name: a player "
+                f"name is {PLAYER_NAME_RULE}"
+            )
         attrs: dict[str, object] = {
             "dataset": DATASET,
             "dataset_version": PurePosixPath(src.path.name).stem,

@@ -17,6 +17,7 @@ from typing import Any
 
 from collector.env import EnvConfig, check_recordable
 from collector.errors import InvadersError
+from collector.inputs import read_regular_file
 
 PARTICIPANT_MODES = ("ask", "link")
 MAX_TEXT = 20_000  # characters of instructions or consent (they are sent to every page)
@@ -69,57 +70,124 @@ class Study:
 _TOP = {"title", "instructions", "consent", "participant", "play", "judging"}
 _PLAY = {"games", "store_frames", "sticky", "decision_interval", "max_episode_frames"}
 _JUDGING = {"human", "agent", "clips", "clip_seconds", "seed"}
+#: The largest study file read (its three texts at 20,000 characters are at most 240 KB): a
+#: larger one is refused from its size, before it is read.
+MAX_STUDY_BYTES = 1 << 20
+#: The deepest nesting of arrays and inline tables a study file may have (it needs 2; the TOML
+#: parser recurses once a level, so thousands of levels would exhaust its stack).
+MAX_NESTING = 16
 
 
 def load_study(path: str | Path) -> Study:
-    """Read and check a study file; any problem is one :class:`InvadersError` sentence."""
+    """Read and check a study file; any problem is one :class:`InvadersError` sentence that
+    names the file and, for a value, its key as ``table.key`` (``judging.clips``)."""
     path = Path(path)
     if not path.is_file():
         raise InvadersError(f"{path} is not a file" if path.exists() else f"{path}: no such file")
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except UnicodeDecodeError:
-        raise InvadersError(f"{path} is not a TOML study file (it is not UTF-8 text)") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InvadersError(f"{path} is not a valid TOML study file ({exc})") from None
+        size = path.stat().st_size
     except OSError as exc:
         raise InvadersError(f"cannot read {path}: {exc.strerror}") from None
+    if size > MAX_STUDY_BYTES:
+        raise InvadersError(
+            f"study file {path} holds {size:,} bytes, more than a study file can "
+            f"({MAX_STUDY_BYTES:,}); it was not read"
+        )
+    raw = read_regular_file(path, MAX_STUDY_BYTES)  # a regular file, still within the bound
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InvadersError(f"{path} is not a TOML study file (it is not UTF-8 text)") from None
+    if nesting_depth(text) > MAX_NESTING:
+        raise InvadersError(
+            f"study file {path} nests arrays or inline tables more than {MAX_NESTING} deep, "
+            "deeper than any study"
+        )
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InvadersError(f"{path} is not a valid TOML study file ({exc})") from None
+    except RecursionError:  # a nesting the count above missed; never a traceback
+        raise InvadersError(f"study file {path} nests too deep to be read") from None
     return study_from(data, path)
 
 
+def nesting_depth(text: str) -> int:
+    """The deepest nesting of ``[`` and ``{`` in TOML ``text``, strings and comments left out
+    (a table header ``[play]`` counts 1). Stops counting once past :data:`MAX_NESTING`."""
+    depth = deepest = i = 0
+    n = len(text)
+    while i < n:
+        c = text[i]
+        if c in "\"'":
+            quote = c * 3 if text.startswith(c * 3, i) else c
+            i += len(quote)
+            while i < n and not text.startswith(quote, i):
+                if c == '"' and text[i] == "\\":
+                    i += 1  # an escaped character, a quote too
+                elif len(quote) == 1 and text[i] == "\n":
+                    break  # an unclosed one-line string: the parser says so
+                i += 1
+            i += len(quote)
+        elif c == "#":
+            end = text.find("\n", i)
+            i = n if end < 0 else end
+        else:
+            if c in "[{":
+                depth += 1
+                deepest = max(deepest, depth)
+                if deepest > MAX_NESTING:
+                    return deepest
+            elif c in "]}":
+                depth = max(depth - 1, 0)
+            i += 1
+    return deepest
+
+
 def study_from(data: dict[str, Any], path: Path) -> Study:
-    where = str(path)
-    _known(data, _TOP, where)
+    where = f"study file {path}"
+    _known(data, _TOP, where, "the study file")
     texts = {k: _text(data, k, where) for k in ("title", "instructions", "consent") if k in data}
     participant = data.get("participant", "ask")
     if participant not in PARTICIPANT_MODES:
         raise InvadersError(f"{where}: participant must be 'ask' or 'link', not {participant!r}")
     play = _table(data, "play", where)
-    _known(play, _PLAY, f"{where} [play]")
-    games = _int(play, "games", 0, 1000, f"{where} [play]", default=3)
+    _known(play, _PLAY, where, "its table [play]")
+    games = _int(play, "play.games", 0, 1000, where, default=3)
     if "games" in play and play["games"] == "unlimited":
         games = None
     store_frames = play.get("store_frames", True)
     if not isinstance(store_frames, bool):
-        raise InvadersError(f"{where} [play]: store_frames must be true or false")
+        raise InvadersError(f"{where}: play.store_frames must be true or false")
     env = EnvConfig(
-        repeat_action_probability=_number(play, "sticky", 0.0, 0.999, f"{where} [play]", 0.0),
-        decision_interval=_int(play, "decision_interval", 1, 64, f"{where} [play]", default=4),
+        repeat_action_probability=_number(play, "play.sticky", 0.0, 0.999, where, 0.0),
+        decision_interval=_int(play, "play.decision_interval", 1, 64, where, default=4),
         max_episode_frames=_int(
-            play, "max_episode_frames", 1, 2_160_000, f"{where} [play]", default=108_000
+            play, "play.max_episode_frames", 1, 2_160_000, where, default=108_000
         ),
     )
-    check_recordable(env, f"{where} [play]")  # at start-up, not when the first game begins
+    # at start-up, not when the first game begins
+    check_recordable(env, f"{where}, play.decision_interval")
     judging = None
     if "judging" in data:
         table = _table(data, "judging", where)
-        _known(table, _JUDGING, f"{where} [judging]")
+        _known(table, _JUDGING, where, "its table [judging]")
+        clips = _int(table, "judging.clips", 2, 10_000, where, default=20)
+        if clips % 2:
+            raise InvadersError(
+                f"{where}: judging.clips must be an even number (half human, half agent), "
+                f"not {clips}"
+            )
+        human, agent = _paths(table, "human", path), _paths(table, "agent", path)
+        both = sorted(set(human) & set(agent))
+        if both:
+            raise InvadersError(f"{where}: judging.human and judging.agent both name {both[0]}")
         judging = Judging(
-            human=_paths(table, "human", path),
-            agent=_paths(table, "agent", path),
-            clips=_int(table, "clips", 2, 10_000, f"{where} [judging]", default=20),
-            clip_seconds=_number(table, "clip_seconds", 0.1, 600, f"{where} [judging]", 15.0),
-            seed=_int(table, "seed", 0, 2**63 - 1, f"{where} [judging]", default=0),
+            human=human,
+            agent=agent,
+            clips=clips,
+            clip_seconds=_number(table, "judging.clip_seconds", 0.1, 600, where, 15.0),
+            seed=_int(table, "judging.seed", 0, 2**63 - 1, where, default=0),
         )
     study = Study(**texts, participant=participant, games=games, store_frames=store_frames,
                   env=env, judging=judging)  # fmt: skip
@@ -128,11 +196,11 @@ def study_from(data: dict[str, Any], path: Path) -> Study:
     return study
 
 
-def _known(data: dict, allowed: set[str], where: str) -> None:
+def _known(data: dict, allowed: set[str], where: str, what: str) -> None:
     unknown = sorted(set(data) - allowed)
     if unknown:
         raise InvadersError(
-            f"{where} has keys this version does not know: {', '.join(unknown)} "
+            f"{where}: {what} has keys this version does not know: {', '.join(unknown)} "
             f"(known: {', '.join(sorted(allowed))})"
         )
 
@@ -151,7 +219,9 @@ def _text(data: dict, key: str, where: str) -> str:
     return value.strip()
 
 
-def _int(data: dict, key: str, lo: int, hi: int, where: str, default: int) -> int:
+def _int(data: dict, name: str, lo: int, hi: int, where: str, default: int) -> int:
+    """``data``'s value of the key that ``name`` (``table.key``) names, checked."""
+    key = name.rpartition(".")[2]
     if key not in data:
         return default
     value = data[key]
@@ -160,18 +230,21 @@ def _int(data: dict, key: str, lo: int, hi: int, where: str, default: int) -> in
     if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
         extra = ' or "unlimited"' if key == "games" else ""
         raise InvadersError(
-            f"{where}: {key} must be an integer from {lo} to {hi}{extra}, not {value!r}"
+            f"{where}: {name} must be an integer from {lo} to {hi}{extra}, not {value!r:.80}"
         )
     return value
 
 
-def _number(data: dict, key: str, lo: float, hi: float, where: str, default: float) -> float:
+def _number(data: dict, name: str, lo: float, hi: float, where: str, default: float) -> float:
+    key = name.rpartition(".")[2]
     if key not in data:
         return default
     value = data[key]
     ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
     if not ok or not lo <= value <= hi:
-        raise InvadersError(f"{where}: {key} must be a number from {lo:g} to {hi:g}, not {value!r}")
+        raise InvadersError(
+            f"{where}: {name} must be a number from {lo:g} to {hi:g}, not {value!r:.80}"
+        )
     return float(value)
 
 
@@ -181,7 +254,8 @@ def _paths(data: dict, key: str, study_path: Path) -> tuple[str, ...]:
         value = [value]
     if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
         raise InvadersError(
-            f"{study_path} [judging]: {key} must be a recording or folder, or a list of them"
+            f"study file {study_path}: judging.{key} must be a recording or folder, or a list "
+            "of them"
         )
     base = study_path.resolve().parent
     return tuple(str((base / v).resolve()) for v in value)
