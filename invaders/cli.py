@@ -93,6 +93,11 @@ COMMANDS: tuple[Command, ...] = (
     Command(
         "sweep", "train one run per point of a hyperparameter grid", "analysis.sweep:add_sweep"
     ),
+    Command(
+        "cache",
+        "the size of the agent-view cache that training builds; `cache clear` empties it",
+        "models.cli:add_cache",
+    ),
 )
 
 

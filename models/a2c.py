@@ -21,7 +21,7 @@ from torch.distributions import Categorical
 from collector.env import EnvConfig, make_agent_vector_env
 from models.common import RunDir, load_state
 from models.configs import A2CConfig
-from models.loop import check_finite, fit
+from models.loop import Kept, Trained, check_finite, fit
 from models.networks import ActorCritic, TrunkActivations, replay_trunk, slot
 
 __all__ = [
@@ -295,6 +295,9 @@ class A2C:
         self.learner.load_state_dict(state)
         self.updates = int(state["update"])
 
+    def kept(self) -> Kept:
+        return Kept(f"the last weights (update {self.updates:,})")  # A2C keeps no best
+
     def close(self) -> None:
         if self.runner is not None:
             self.runner.close()
@@ -307,7 +310,7 @@ def train(
     resume: bool = False,
     env_config: EnvConfig | None = None,
     record: dict[str, Any] | None = None,
-) -> int:
+) -> Trained:
     """Train A2C into ``run`` in ``env_config`` (default: thesis B.1); returns the agent steps
     done. Ctrl-C saves after the update in progress and raises :class:`models.loop.Interrupted`."""
     env = env_config or EnvConfig()

@@ -20,7 +20,7 @@ from collector.errors import InvadersError
 from models.common import RunDir, load_state
 from models.configs import BCConfig
 from models.data import RecordingDataset, Split
-from models.loop import check_finite, fit
+from models.loop import Kept, Trained, check_finite, fit
 from models.networks import PolicyNet, slot
 
 __all__ = ["BC", "BCConfig", "evaluate", "train"]
@@ -152,6 +152,25 @@ class BC:
             "policy": state["best_policy"],
         }
 
+    def kept(self) -> Kept:
+        """The weights :meth:`published` holds: the best validation's."""
+        best = self.best
+        if best["policy"] is None:
+            return Kept("the last weights (no held-out episodes to choose by)")
+        loglik = best["val_loglik"]
+        if best["step"] == 0:  # fine-tuning, and no update beat the starting weights
+            return Kept(
+                f"the starting weights of --init-from (validation log-likelihood {loglik:.3f}; "
+                "no update beat them)",
+                loglik,
+            )
+        last = ", the last" if best["step"] == self.updates else ""
+        return Kept(
+            f"the weights of update {best['step']:,}{last} (best validation log-likelihood "
+            f"{loglik:.3f})",
+            loglik,
+        )
+
     def close(self) -> None:
         pass
 
@@ -163,7 +182,7 @@ def train(
     device: torch.device,
     resume: bool = False,
     record: dict[str, Any] | None = None,
-) -> int:
+) -> Trained:
     """Train BC into ``run``; returns the updates done (see :func:`models.loop.fit`). With
     ``cfg.init_from``, a new run starts from that run's policy (a resumed one from its own
     checkpoint)."""

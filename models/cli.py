@@ -377,5 +377,80 @@ def _train(args: argparse.Namespace, run, device) -> int:
         more = "" if args.algorithm == "a2c" else " --data ..."
         return report_interrupted(stop, run, f"train {args.algorithm} --out {args.out}{more}")
     unit = {"discriminator": "iteration", "bc": "update"}.get(args.algorithm, "step")
-    print(f"done: {plural(done, unit)}; checkpoint {run.checkpoint}")
+    report_finished(done, unit, run.checkpoint)
+    return 0
+
+
+def report_finished(done: int, unit: str, checkpoint: Path) -> None:
+    """A finished run's last line on stdout: the count, the weights its checkpoint keeps (a
+    :class:`models.loop.Trained` says which) and where; before it, on stderr, each warning
+    of the run in one sentence."""
+    for warning in getattr(done, "warnings", ()):
+        print(f"warning: {warning}", file=sys.stderr, flush=True)
+    kept = getattr(done, "kept", "the last weights")
+    print(f"done: {plural(done, unit)}; kept {kept}; checkpoint {checkpoint}")
+
+
+# -- invaders cache --------------------------------------------------------------------------
+def add_cache(p: argparse.ArgumentParser) -> None:
+    from models.cache import AGENT_STEPS
+
+    p.description = (
+        "Show the size of the cache that training builds (the agent's view of recorded "
+        f"episodes, {AGENT_STEPS}/, under $XDG_CACHE_HOME/invaders-lab or "
+        "~/.cache/invaders-lab), by kind; `invaders cache clear` empties it. A cleared "
+        "episode's view is built again when a run next needs it."
+    )
+    p.set_defaults(func=cmd_cache)
+    actions = p.add_subparsers(dest="action", metavar="ACTION")
+    c = actions.add_parser(
+        "clear",
+        help="remove the cached files (only those the cache wrote)",
+        description="Remove the files the cache wrote; other files, and anything behind a "
+        "symbolic link, are left as they are.",
+    )
+    c.add_argument(
+        "--older-than",
+        type=float,
+        default=None,
+        metavar="DAYS",
+        help="only files last used more than DAYS days ago",
+    )
+    c.set_defaults(func=cmd_cache_clear)
+
+
+def cmd_cache(args: argparse.Namespace) -> int:
+    from models.cache import cache_root, format_bytes, usage
+
+    root = cache_root()
+    kinds = usage(root)
+    if not kinds:
+        print(f"the cache in {root} is empty")
+        return 0
+    width = max(len(k.kind) for k in kinds)
+    print(f"the cache in {root}:")
+    for k in kinds:
+        size = "a symbolic link, not followed" if k.link else format_bytes(k.bytes)
+        count = "" if k.link else f" in {plural(k.files, 'file')}"
+        print(f"  {k.kind:<{width}}  {size}{count}")
+    total = sum(k.bytes for k in kinds)
+    print(f"  {'total':<{width}}  {format_bytes(total)}; `invaders cache clear` empties it")
+    return 0
+
+
+def cmd_cache_clear(args: argparse.Namespace) -> int:
+    from models.cache import cache_root, clear, format_bytes
+
+    root = cache_root()
+    done = clear(root, args.older_than)
+    why = {
+        "newer": f"used in the last {args.older_than:g} days" if args.older_than else "",
+        "in use": "being written by a running command",
+        "not ours": "not written by the cache",
+    }
+    kept = [f"{plural(n, 'entry', 'entries')} {why[k]}" for k, n in (done.kept or {}).items() if n]
+    print(
+        f"removed {plural(done.removed, 'file')} ({format_bytes(done.removed_bytes)}) from "
+        f"{root}" + (f"; kept {', '.join(kept)}" if kept else "")
+    )
     return 0

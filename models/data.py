@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,14 +25,16 @@ import numpy as np
 from collector.env import EnvConfig
 from collector.errors import InvadersError
 from collector.recording import Recording, find_recordings
-from models.common import file_sha256
+from collector.text import plural
+from models import cache
+from models.common import Progress, file_sha256
 
 CACHE_VERSION = 1
 
 
 def default_cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "invaders-lab" / "agent-steps"
+    """``$XDG_CACHE_HOME/invaders-lab/agent-steps`` (``invaders cache`` shows and clears it)."""
+    return cache.kind_folder(cache.AGENT_STEPS)
 
 
 @dataclass
@@ -221,7 +224,7 @@ class RecordingDataset:
         self.val_fraction = val_fraction
         if len(train_ids) == 0:
             raise InvadersError("every episode went to validation; lower the validation fraction")
-        episodes = [self._load(*selected[i], progress=progress) for i in range(len(selected))]
+        episodes = self._load_all(selected, progress)
         self.train = Split([episodes[i] for i in sorted(train_ids)])
         self.val = Split([episodes[i] for i in sorted(val_ids)])
         #: every selected episode, in file order (evaluation compares against all of the data)
@@ -249,33 +252,76 @@ class RecordingDataset:
             "val_steps": len(self.val),
         }
 
-    def _load(self, path: Path, index: int, digest: str, progress: bool) -> EpisodeSteps:
+    def _cache_paths(self, digest: str, index: int) -> tuple[Path, Path]:
+        """The cached newest frames and actions of one episode (see ``models.cache.WRITTEN``)."""
         cfg = self.env_config
         key = hashlib.sha256(f"{CACHE_VERSION}|{digest}|{index}|{cfg.to_json()}".encode())
         stem = self.cache_dir / key.hexdigest()[:32]
-        frames_path = Path(f"{stem}.frames.npy")
-        meta_path = Path(f"{stem}.steps.npz")
+        return Path(f"{stem}.frames.npy"), Path(f"{stem}.steps.npz")
+
+    def _load_all(self, selected: list[tuple[Path, int, str]], progress: bool):
+        """Every selected episode, building the agent views not yet cached; with ``progress``
+        one progress line of those builds (rate, ETA) on stderr, then the cache's size."""
+        missing = sum(
+            not all(p.exists() for p in self._cache_paths(digest, index))
+            for _, index, digest in selected
+        )
+        bar = None
+        if progress and missing:
+            print(
+                f"building the agent view of {plural(missing, 'episode')} (once; cached in "
+                f"{self.cache_dir})",
+                file=sys.stderr,
+                flush=True,
+            )
+            bar = Progress(missing, unit="episodes")
+        built, episodes = 0, []
+        try:
+            for path, index, digest in selected:
+                episode, made = self._load(path, index, digest)
+                episodes.append(episode)
+                if made and bar is not None:
+                    built += 1
+                    bar.update(built)
+        finally:
+            if bar is not None:
+                bar.close()
+        if bar is not None:
+            size = cache.folder_usage(self.cache_dir).bytes
+            print(
+                f"the agent-view cache holds {cache.format_bytes(size)} in {self.cache_dir} "
+                "(invaders cache clear empties it)",
+                file=sys.stderr,
+                flush=True,
+            )
+        return episodes
+
+    def _load(self, path: Path, index: int, digest: str) -> tuple[EpisodeSteps, bool]:
+        """One episode's steps, and whether its agent view was built (not read from the
+        cache)."""
+        cfg = self.env_config
+        frames_path, meta_path = self._cache_paths(digest, index)
         with Recording(path) as rec:
             ep = rec.episode(index)
             view = ep.agent_view()
-            if not (frames_path.exists() and meta_path.exists()):
-                if progress:
-                    print(
-                        f"building agent view of {path} episode {ep.name} ({ep.agent_steps} steps)",
-                        flush=True,
-                    )
+            built = not (frames_path.exists() and meta_path.exists())
+            if built:
                 newest = np.stack([obs[-1] for obs in ep.agent_observations()])
                 self.cache_dir.mkdir(parents=True, exist_ok=True)
+                if self.cache_dir == default_cache_dir():
+                    cache.mark_root()
                 tmp = frames_path.with_name(frames_path.name + f".tmp{os.getpid()}.npy")
                 np.save(tmp, newest)
                 os.replace(tmp, frames_path)
                 tmp = meta_path.with_name(meta_path.name + f".tmp{os.getpid()}.npz")
                 np.savez(tmp, actions=view.actions)
                 os.replace(tmp, meta_path)
+            else:
+                cache.touch(frames_path, meta_path)  # `invaders cache clear --older-than`
             newest = np.load(frames_path, mmap_mode="r")
             if len(newest) != len(view.actions):
                 raise InvadersError(f"the cache {frames_path} does not fit {path}; delete it")
-            return EpisodeSteps(
+            steps = EpisodeSteps(
                 path,
                 index,
                 ep.seed,
@@ -285,6 +331,7 @@ class RecordingDataset:
                 view.dones,
                 cfg.frame_stack,
             )
+            return steps, built
 
 
 def _held_out_count(n: int, fraction: float) -> int:

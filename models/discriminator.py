@@ -29,7 +29,7 @@ from models.a2c import EnvRunner
 from models.common import RunDir, load_state
 from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
-from models.loop import check_finite, fit
+from models.loop import Kept, Trained, check_finite, fit
 from models.networks import N_ACTIONS, Discriminator, discriminator_reward, slot
 from models.policy import NetworkPolicy, Policy
 
@@ -172,6 +172,7 @@ class StandaloneDiscriminator:
         # early stopping (NOT from the thesis)
         self.best_acc = -1.0
         self.best_state: dict[str, torch.Tensor] | None = None
+        self.best_update: int | None = None  # the iteration of best_state (None: not recorded)
         self.bad_validations = 0
         self.stopped = False
 
@@ -283,6 +284,7 @@ class StandaloneDiscriminator:
     def _track_best(self, val_acc: float) -> None:
         if val_acc > self.best_acc:
             self.best_acc, self.bad_validations = val_acc, 0
+            self.best_update = self.updates
             self.best_state = {k: v.detach().clone() for k, v in self.disc.state_dict().items()}
         else:
             self.bad_validations += 1
@@ -299,6 +301,7 @@ class StandaloneDiscriminator:
                 "best_acc": self.best_acc,
                 "bad_validations": self.bad_validations,
                 "stopped": self.stopped,
+                "best_update": self.best_update,
             }
         return state
 
@@ -320,6 +323,18 @@ class StandaloneDiscriminator:
             self.best_acc = float(stop["best_acc"])
             self.bad_validations = int(stop["bad_validations"])
             self.stopped = stop["stopped"]
+            best_update = stop.get("best_update")  # (absent from older checkpoints)
+            self.best_update = best_update if isinstance(best_update, int) else None
+
+    def kept(self) -> Kept:
+        if self.best_state is None:
+            return Kept(f"the last weights (iteration {self.updates:,})")
+        if self.best_update is None:  # a checkpoint from before it was recorded
+            return Kept(f"the weights with the best held-out accuracy ({self.best_acc:.3f})")
+        return Kept(
+            f"the weights of iteration {self.best_update:,} (best held-out accuracy "
+            f"{self.best_acc:.3f})"
+        )
 
     def close(self) -> None:
         if self.runner is not None:
@@ -334,7 +349,7 @@ def train(
     device: torch.device,
     resume: bool = False,
     record: dict[str, Any] | None = None,
-) -> int:
+) -> Trained:
     """Train the discriminator against ``agent`` (see :func:`models.policy.load_policy`) into
     ``run``; returns the iterations done (see :func:`models.loop.fit`), fewer than
     ``cfg.iterations`` when early stopping ended the run."""
@@ -357,7 +372,7 @@ def train(
     if algo.stopped:  # fit saved the checkpoint with the best weights; a resume stops too
         print(
             f"\nearly stopping: no better held-out accuracy in {cfg.early_stop_patience} "
-            f"validations; kept the best ({algo.best_acc:.3f}) after {algo.updates} iterations",
+            f"validations after {algo.updates:,} iterations",
             file=sys.stderr,
         )
     return done

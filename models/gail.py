@@ -32,7 +32,7 @@ from models.bc import evaluate
 from models.common import RunDir, load_state
 from models.configs import GAILConfig
 from models.data import RecordingDataset
-from models.loop import check_finite, fit
+from models.loop import Kept, Trained, check_finite, fit
 from models.networks import Discriminator, gail_reward, slot
 from models.trpo import TRPOLearner
 
@@ -279,6 +279,9 @@ class GAIL:
         self.disc_opt.load_state_dict(state["disc_optimizer"])
         self.updates = int(state["update"])
 
+    def kept(self) -> Kept:
+        return Kept(f"the last weights (iteration {self.updates:,})")  # GAIL keeps no best
+
     def close(self) -> None:
         # after a second Ctrl-C a job may still run: let it finish, start no other
         self.executor.shutdown(wait=True, cancel_futures=True)
@@ -293,7 +296,7 @@ def train(
     device: torch.device,
     resume: bool = False,
     record: dict[str, Any] | None = None,
-) -> int:
+) -> Trained:
     """Train GAIL into ``run``; returns the generator steps done (see :func:`models.loop.fit`)."""
     return fit(
         lambda rng: GAIL(cfg, data, device, rng),

@@ -14,6 +14,7 @@ at once and keeps the last checkpoint.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import math
 import signal
@@ -36,6 +37,7 @@ from models.common import (
     save_checkpoint,
 )
 from models.configs import Config
+from models.networks import N_ACTIONS
 
 #: Games of a run that restarts at update ``n`` use seeds from ``seed + GAME_SEED_STRIDE * n``,
 #: so a resumed run starts new games rather than replaying its first ones.
@@ -80,6 +82,93 @@ class Algorithm(Protocol):
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
     def close(self) -> None: ...
+
+    # Optional: ``kept() -> Kept``, the weights that ``published()`` holds, for the run's last
+    # line; without it the run is said to keep its last weights.
+
+
+#: The held-out log-likelihood of the uniform policy, ln(1/6) nats per step: a policy that
+#: never beats it predicts the held-out actions no better than chance.
+UNIFORM_LOGLIK = -math.log(N_ACTIONS)
+
+
+@dataclasses.dataclass(frozen=True)
+class Kept:
+    """Which weights a run's checkpoint publishes: ``what`` completes "kept ..." (e.g. "the
+    weights of update 200 (best validation log-likelihood -1.790)"); ``val_loglik`` is their
+    held-out log-likelihood where one was measured (a fine-tuned BC's starting weights are
+    validated before any row of ``metrics.csv``)."""
+
+    what: str
+    val_loglik: float | None = None
+
+
+class Trained(int):
+    """What :func:`fit` returns: the count reached (an ``int``, as before), with ``kept``, the
+    sentence fragment naming the weights kept, and ``warnings``, one sentence each."""
+
+    kept: str
+    warnings: tuple[str, ...]
+
+    def __new__(cls, count: int, kept: str = "the last weights", warnings=()) -> Trained:
+        made = super().__new__(cls, count)
+        made.kept, made.warnings = kept, tuple(warnings)
+        return made
+
+
+def _column(rows: list[dict[str, str]], name: str) -> list[tuple[str, float]]:
+    """``(steps, value)`` of the rows where ``name`` was measured (not "" nor NaN)."""
+    out = []
+    for row in rows:
+        try:
+            value = float(row.get(name) or "nan")
+        except ValueError:
+            continue
+        if math.isfinite(value):
+            out.append((row.get("steps", ""), value))
+    return out
+
+
+def run_warnings(kind: str, rows: list[dict[str, str]], kept: Kept | None = None) -> list[str]:
+    """One sentence for each way a finished run learnt nothing useful, from its ``metrics.csv``
+    rows (as read back: strings): the held-out log-likelihood never above the uniform
+    policy's; a GAIL or A2C run's mean game score never above its first measurement; a
+    discriminator's held-out accuracy never above chance."""
+    warnings = []
+    logliks = [v for _, v in _column(rows, "val_loglik")]
+    if kept is not None and kept.val_loglik is not None:
+        logliks.append(kept.val_loglik)
+    if kind != "identify" and logliks and max(logliks) <= UNIFORM_LOGLIK:
+        warnings.append(
+            f"the held-out log-likelihood never beat the uniform policy's ({UNIFORM_LOGLIK:.3f} "
+            f"= -ln {N_ACTIONS}; at best {max(logliks):.3f}), so this policy predicts the "
+            "held-out actions no better than chance"
+        )
+    scores = _column(rows, "score")
+    if kind in ("a2c", "gail") and len(scores) >= 2:
+        (first_at, first), best = scores[0], max(v for _, v in scores[1:])
+        if best <= first:
+            at = f" at step {int(float(first_at)):,}" if first_at.replace(".", "").isdigit() else ""
+            warnings.append(
+                f"the mean game score never beat its first measurement ({first:.1f}{at}; at "
+                f"best {best:.1f} after it), so the policy did not improve"
+            )
+    accuracies = [v for _, v in _column(rows, "val_acc")]
+    if kind == "discriminator" and accuracies and max(accuracies) <= 0.5:
+        warnings.append(
+            f"the held-out accuracy never beat chance (0.5; at best {max(accuracies):.3f}), so "
+            "the discriminator cannot tell the agent from the data"
+        )
+    return warnings
+
+
+def read_metrics(path) -> list[dict[str, str]]:
+    """A run's ``metrics.csv`` rows (empty if it has none)."""
+    try:
+        with open(path, newline="") as fh:
+            return list(csv.DictReader(fh))
+    except FileNotFoundError:
+        return []
 
 
 class NonFinite(Exception):
@@ -147,9 +236,10 @@ def fit(
     env_config: EnvConfig,
     resume: bool = False,
     record: dict[str, Any] | None = None,
-) -> int:
+) -> Trained:
     """Train ``make(rng)`` into ``run`` until ``total`` (in the algorithm's unit); returns the
-    count reached, rounded up to whole updates.
+    count reached, rounded up to whole updates, as a :class:`Trained` that also says which
+    weights the checkpoint keeps and warns where the run never beat chance or its start.
 
     ``config`` needs ``seed`` and ``save_every``; it is written to ``config.json`` with
     ``record`` (extra facts such as the device or the agent a discriminator learned against).
@@ -231,4 +321,9 @@ def fit(
         progress.close()
         algo.close()
         run.close()
-    return updates * algo.steps_per_update
+    kept = algo.kept() if hasattr(algo, "kept") else None
+    # the whole run's rows: a resumed run's metrics.csv holds those before the resume too
+    warnings = run_warnings(algo.kind, read_metrics(run.metrics_path), kept)
+    return Trained(
+        updates * algo.steps_per_update, kept.what if kept else "the last weights", warnings
+    )
