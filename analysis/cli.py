@@ -122,6 +122,12 @@ def add_evaluate(p) -> None:
         f"{DEFAULT_LAMBDA_BATCH})",
     )
     g.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    g.add_argument(
+        "--verbose",
+        action="store_true",
+        help="print the whole table.md (every column, the intervals and the notes), not the "
+        "summary of its headline columns",
+    )
     add_cluster_flag(g)
     add_episodes_per_task_flag(g)
     p.set_defaults(func=cmd_evaluate)
@@ -163,9 +169,21 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             )
     except KeyboardInterrupt:
         return _interrupted_evaluation(args.out, "rows")
-    print((Path(args.out) / "table.md").read_text())
-    print(f"{plural(len(rows), 'row')} written to {args.out}/table.csv and table.md")
+    print_results(args, rows, plan.bootstrap)
     return 0
+
+
+def print_results(args: argparse.Namespace, rows, bootstrap: int) -> None:
+    """The summary of the table (its headline columns, where the rest is), or with
+    ``--verbose`` the whole of ``table.md``."""
+    from analysis.table import summary, table_notes
+
+    out = Path(args.out)
+    if getattr(args, "verbose", False):
+        print((out / "table.md").read_text())
+        print(f"{plural(len(rows), 'row')} written to {out}/table.csv and table.md")
+        return
+    print(summary(rows, out, bootstrap=bootstrap, notes=table_notes(out)), end="")
 
 
 def _interrupted_evaluation(out: str, kept: str) -> int:
@@ -193,8 +211,16 @@ def _evaluate_per_player(args: argparse.Namespace, plan, device) -> int:
         )
     except KeyboardInterrupt:
         return _interrupted_evaluation(args.out, "rollouts")
-    print((Path(args.out) / "per_player.md").read_text())
-    print(f"{plural(len(results), 'player')} written to {args.out}/per_player.md and players/")
+    text = (Path(args.out) / "per_player.md").read_text()
+    if not getattr(args, "verbose", False):  # the table and the overall lines, not the note
+        from analysis.per_player import NOTE
+
+        text = text.replace(f"\n{NOTE}\n", "\n")
+    print(text)
+    print(
+        f"{plural(len(results), 'player')} written to {args.out}/per_player.md (with the notes "
+        "on how to read it) and players/"
+    )
     return 0
 
 

@@ -185,6 +185,84 @@ def write_table(rows: list[Row], out: Path, *, bootstrap: int = 0, notes: list[s
     write_text(out / "table.md", "\n".join(lines) + "\n\n" + table_note(bootstrap) + "\n" + extra)
 
 
+#: The columns ``invaders evaluate`` prints (``--verbose``: all of them), with the short names
+#: that keep the summary within a terminal's width. Columns empty in every row are left out.
+HEADLINE = {
+    "policy_likelihood": "loglik",
+    "episode_score": "score",
+    "reward_score": "reward_z",
+    "length_score": "length_z",
+    "action_pair_kl": "pair_kl",
+    "discriminator_reward": "disc_reward",
+    "c2st_accuracy": "c2st",
+    "judged_human": "judged_human",
+}
+#: what each short name is, for the summary's key
+HEADLINE_KEY = {
+    "loglik": "policy_likelihood (eq. 4.5, nats/step)",
+    "score": "mean shaped episode score",
+    "reward_z": "reward Z-score (eq. 4.1)",
+    "length_z": "length Z-score (eq. 4.2)",
+    "pair_kl": "action-pair KL (4.2.4)",
+    "disc_reward": "discriminator reward (eq. 4.4)",
+    "c2st": "classifier two-sample accuracy (0.5: indistinguishable)",
+    "judged_human": "share judged human",
+}
+#: hybrid rows a summary shows at most (evenly spaced in lambda, the first and last included)
+SUMMARY_SWEEP_ROWS = 10
+
+
+def summary(rows: list[Row], out: Path, *, bootstrap: int = 0, notes: list[str] = ()) -> str:
+    """What ``invaders evaluate`` prints: the headline columns of the rows (of a long hybrid
+    sweep, :data:`SUMMARY_SWEEP_ROWS` of its rows), with no intervals, a key to the short
+    names, and where the full table and its notes are."""
+    sweep = [r for r in rows if r.lam is not None]
+    shown, skipped = rows, 0
+    if len(sweep) > SUMMARY_SWEEP_ROWS:
+        picks = {round(i) for i in np.linspace(0, len(sweep) - 1, SUMMARY_SWEEP_ROWS)}
+        keep = {id(sweep[i]) for i in picks}
+        shown = [r for r in rows if r.lam is None or id(r) in keep]
+        skipped = len(rows) - len(shown)
+    columns = ["row", "name"] + (["lam"] if sweep else [])
+    columns += [c for c in HEADLINE if any(getattr(r, c) is not None for r in rows)]
+    columns.append("episodes")
+    header = [HEADLINE.get(c, c) for c in columns]
+    cells = [[_number(getattr(r, c), 4) for c in columns] for r in shown]
+    widths = [max(len(h), *(len(row[k]) for row in cells)) for k, h in enumerate(header)]
+
+    def line(values: list[str]) -> str:
+        cells = [  # names left, numbers right
+            v.ljust(w) if c == "name" else v.rjust(w)
+            for c, v, w in zip(columns, values, widths, strict=True)
+        ]
+        return "| " + " | ".join(cells) + " |"
+
+    lines = [line(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    lines += [line(row) for row in cells]
+    if skipped:
+        lines.append(f"({skipped} of the {len(sweep)} hybrid rows not shown)")
+    key = [f"{h}: {HEADLINE_KEY[h]}" for h in header if h in HEADLINE_KEY]
+    lines.append("; ".join(key) + ".")
+    full = f"{len(COLUMNS)} columns" + (", with 95% intervals and p-values" if bootstrap else "")
+    lines.append(
+        f"{len(rows)} row{'s' if len(rows) != 1 else ''} ({full}) and the notes on how to read "
+        f"them: {out / 'table.md'} and {out / 'table.csv'}"
+        + (f"; plots in {out / 'plots'}" if (out / "plots").is_dir() else "")
+    )
+    if notes:
+        lines.append(
+            f"table.md notes {len(notes)} agent{'s' if len(notes) != 1 else ''} played in "
+            "another environment than the human data (--allow-other-env)"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def table_notes(out: Path) -> list[str]:
+    """The ``notes`` that :func:`write_table` wrote under ``out/table.md``'s table."""
+    text = (out / "table.md").read_text()
+    return [line[len("Note: ") :] for line in text.splitlines() if line.startswith("Note: ")]
+
+
 #: each statistic's y-axis: what its numbers are
 Y_LABELS = {
     "policy_likelihood": "mean ln pi(human action | s)",

@@ -189,7 +189,7 @@ def test_evaluate_resume_compares_fields_and_lets_how_it_runs_change(tmp_path):
     flags = ["--data", SAMPLE, "--agent", "uniform", "--episodes", "1", "--envs", "1"]
     first = run_cli("evaluate", *flags, "--bootstrap", "0", "--out", str(out), timeout=600)
     assert first.returncode == 0, first.stderr
-    assert "| uniform |" in first.stdout and "-1.792" in first.stdout
+    assert "| uniform " in first.stdout and "-1.792" in first.stdout  # the summary's row
     again = run_cli("evaluate", "--out", str(out), "--resume", "--episodes", "1",
                     "--workers", "1", "--lambda-batch", "2", timeout=600)  # fmt: skip
     assert again.returncode == 0, again.stderr  # a plan field given with its own value

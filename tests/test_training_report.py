@@ -229,3 +229,78 @@ def test_format_bytes():
         "753.2 MB",
         "1.3 GB",
     ]
+
+
+# -- invaders evaluate: a summary, or --verbose the whole table ---------------------------------
+def _row(number, name, lam=None, **values):
+    from analysis.table import Row
+
+    base = dict.fromkeys(
+        ("reward_score", "episode_score", "length_score", "action_pair_kl", "action_kl"), 0.5
+    )
+    base.update(episode_score_std=1.0, raw_reward_score=0.1, raw_score_mean=120.0)
+    base.update(raw_score_std=30.0, length_mean=600.0, length_std=50.0, episodes=4)
+    base.update(policy_likelihood=None, discriminator_reward=None)
+    return Row(row=number, name=name, source="agent", lam=lam, **{**base, **values})
+
+
+@pytest.fixture
+def fake_evaluation(monkeypatch):
+    """``run_evaluation`` replaced by one that writes a table of made-up rows (as the real one
+    writes it) and returns them: the command's printing, without playing a game."""
+    import analysis.evaluate
+    from analysis.table import write_table
+
+    rows = [
+        _row(None, "scripted:shield_shoot", episode_score=-6.5),
+        _row(1, "uniform", policy_likelihood=-1.791759, c2st_accuracy=0.93),
+        _row(2, "bc-P03", policy_likelihood=-1.7582, c2st_accuracy=0.71),
+    ]
+    rows[1].intervals["policy_likelihood"] = (-1.8, -1.78)
+
+    def run_evaluation(plan, out, **how):
+        write_table(rows, Path(out), bootstrap=plan.bootstrap, notes=["bc-P03 was elsewhere"])
+        return rows
+
+    monkeypatch.setattr(analysis.evaluate, "run_evaluation", run_evaluation)
+    return rows
+
+
+def test_evaluate_prints_a_summary_and_verbose_the_whole_table(tmp_path, capsys, fake_evaluation):
+    from invaders.cli import main
+
+    argv = ["evaluate", "--data", SAMPLE, "--agent", "uniform", "--device", "cpu"]
+    assert main([*argv, "--out", str(tmp_path / "short")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = "| row | name | loglik | score | reward_z | length_z | pair_kl | c2st | episodes |"
+    assert lines[0].split() == header.split()
+    uniform = "| 1 | uniform | -1.792 | 0.5 | 0.5 | 0.5 | 0.5 | 0.93 | 4 |"
+    assert lines[3].split() == uniform.split()
+    assert len(lines) == 8 and max(len(line) for line in lines[:5]) < 100  # within a terminal
+    assert lines[5].startswith("loglik: policy_likelihood (eq. 4.5")
+    table = tmp_path / "short" / "table.md"
+    assert lines[6] == (
+        f"3 rows (26 columns, with 95% intervals and p-values) and the notes on how to read "
+        f"them: {table} and {tmp_path / 'short' / 'table.csv'}"
+    )
+    assert lines[7].startswith("table.md notes 1 agent played in another environment")
+    shown = "\n".join(lines)  # no intervals, no notes
+    assert "[-1.8, -1.78]" not in shown and "Episode score and reward" not in shown
+
+    assert main([*argv, "--out", str(tmp_path / "long"), "--verbose"]) == 0
+    out = capsys.readouterr().out
+    assert out == (tmp_path / "long" / "table.md").read_text() + (
+        f"\n3 rows written to {tmp_path / 'long'}/table.csv and table.md\n"
+    )  # today's full output: every column, the intervals and the notes
+    assert "| 1 | uniform | agent |  | -1.792 [-1.8, -1.78] |" in out
+
+
+def test_a_long_hybrid_sweep_shows_ten_of_its_rows(tmp_path):
+    from analysis.table import summary
+
+    rows = [_row(None, "human"), _row(1, "a2c")]
+    rows += [_row(2 + k, f"hybrid {k / 25:g}", lam=k / 25) for k in range(51)]
+    lines = summary(rows, tmp_path).splitlines()
+    shown = [line.split("|")[3].strip() for line in lines[2:] if line.startswith("| ")]
+    assert shown[:2] == ["", ""] and shown[2] == "0" and shown[-1] == "2" and len(shown) == 12
+    assert "(41 of the 51 hybrid rows not shown)" in lines
