@@ -329,18 +329,33 @@ class JournalWriter:
 # --------------------------------------------------------------------------------------------
 # Reading
 # --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BlockRef:
+    """Where an intact, checked block record lies in the journal: what :func:`read_journal`
+    keeps of a block, so that an index of a long session holds no frames."""
+
+    offset: int  # of the record's payload
+    size: int  # payload bytes
+    crc: int
+    start: int  # the block's first frame
+    length: int  # its frames
+
+
 @dataclass
 class JournalEpisode:
     index: int
     seed: int
     begin: dict[str, object]
-    blocks: list[Block] = field(default_factory=list)
+    blocks: list[BlockRef] = field(default_factory=list)
     end: dict[str, object] | None = None  # None: the session stopped mid-episode
     cut: bool = False  # a block was lost: later frames of the episode cannot be placed
+    length: int = 0  # frames in ``blocks``
+    last_time: float | None = None  # the ``time`` of its last frame (times never decrease)
 
-    @property
-    def length(self) -> int:
-        return sum(b.length for b in self.blocks)
+    def add(self, ref: BlockRef, block: Block) -> None:
+        self.blocks.append(ref)
+        self.length += ref.length
+        self.last_time = float(block.columns["time"][-1])
 
 
 @dataclass(frozen=True)
@@ -364,6 +379,7 @@ class JournalContents:
     #: damaged stretches followed by intact records, and intact records that could not be placed
     skipped: list[Skipped] = field(default_factory=list)
     kept_as: Path | None = None  # where recover kept a journal it could not use in full
+    path: Path | None = None  # the journal read (its blocks: :func:`journal_blocks`)
 
     @property
     def lossless(self) -> bool:
@@ -448,79 +464,111 @@ def _block_problem(block: Block, episode: JournalEpisode, max_frames: int) -> st
     a recording's), or None."""
     if episode.length + block.length > max_frames:
         return f"takes the episode past the env config's limit of {max_frames} frames"
-    before = float(episode.blocks[-1].columns["time"][-1]) if episode.blocks else None
     return bad_actions(block.columns["actions"], block.start) or bad_times(
-        block.columns["time"], before
+        block.columns["time"], episode.last_time
     )
 
 
-def _valid_framing(data: bytes, off: int) -> tuple[int, int] | None:
-    """``(kind, length)`` if an intact record starts at ``off``, else None."""
-    if off + _RECORD.size > len(data):
+class _BytesSource:
+    """A journal held in memory, read as :class:`_FileSource` reads one on disk."""
+
+    def __init__(self, data: bytes):
+        self.data = data
+        self.size = len(data)
+
+    def read(self, off: int, n: int) -> bytes:
+        return self.data[off : off + n]
+
+
+class _FileSource:
+    """A journal on disk, read where it is needed (``pread``): reading never holds more than
+    one record, however long the session."""
+
+    def __init__(self, fd: int):
+        self.fd = fd
+        self.size = os.fstat(fd).st_size
+
+    def read(self, off: int, n: int) -> bytes:
+        n = max(0, min(n, self.size - off))
+        data = os.pread(self.fd, n, off)
+        while len(data) < n:  # a regular file reads short only at its end
+            more = os.pread(self.fd, n - len(data), off + len(data))
+            if not more:
+                break
+            data += more
+        return data
+
+
+_Source = _BytesSource | _FileSource
+
+
+def _intact_record(src: _Source, off: int) -> tuple[int, bytes] | None:
+    """``(kind, payload)`` if an intact record starts at ``off``, else None."""
+    head = src.read(off, _RECORD.size + _BLOCK.size)
+    if len(head) < _RECORD.size:
         return None
-    kind, length, crc = _RECORD.unpack_from(data, off)
+    kind, length, crc = _RECORD.unpack_from(head, 0)
     start = off + _RECORD.size
     limit = MAX_BLOCK_BYTES if kind == BLOCK else MAX_JSON_BYTES
-    if kind not in KIND_NAMES or length > limit or start + length > len(data):
+    if kind not in KIND_NAMES or length > limit or start + length > src.size:
         return None
     # What the writer always writes; it keeps resync from taking zero bytes for a record.
     if kind == BLOCK:
         if length < _BLOCK.size:
             return None
-        _start, n, n_ck, n_chunk = _BLOCK.unpack_from(data, start)
+        _start, n, n_ck, n_chunk = _BLOCK.unpack_from(head, _RECORD.size)
         if length != _BLOCK.size + n * _ROW_BYTES + n_ck * _CHECKPOINT.size + n_chunk:
             return None
-    elif length < 2 or data[start] != ord("{") or data[start + length - 1] != ord("}"):
+    elif length < 2 or head[_RECORD.size] != ord("{") or src.read(start + length - 1, 1) != b"}":
         return None
-    if zlib.crc32(memoryview(data)[start : start + length]) != crc:
+    payload = src.read(start, length)
+    if zlib.crc32(payload) != crc:
         return None
-    return kind, length
+    return kind, payload
 
 
-def _resync(data: bytes, off: int) -> int | None:
+def _resync(src: _Source, off: int) -> int | None:
     """The offset of the next intact record after ``off`` (``None`` if there is none).
 
     Cheap necessary conditions (a known kind byte, a length that fits and, for JSON records, a
-    payload that starts with ``{``) select the candidates; the CRC decides.
+    payload that starts with ``{``) select the candidates; the CRC decides. The journal is
+    scanned a window at a time.
     """
-    arr = np.frombuffer(data, dtype=np.uint8)
-    n = len(arr)
+    n = src.size
     last = n - _RECORD.size  # a record needs its header
     for lo in range(off + 1, last + 1, _SCAN_WINDOW):
         hi = min(lo + _SCAN_WINDOW, last + 1)
-        window = arr[lo : min(hi + _RECORD.size + 1, n)].astype(np.int64)
-        rel = np.arange(hi - lo)
-        kind = window[rel]
-        rel = rel[(kind >= SESSION) & (kind <= CLOSE)]
-        length = window[rel + 1] | window[rel + 2] << 8 | window[rel + 3] << 16
-        length |= window[rel + 4] << 24
+        window = np.frombuffer(src.read(lo, hi - lo + _RECORD.size + 1), dtype=np.uint8)
+        kinds = window[: hi - lo]
+        rel = np.flatnonzero((kinds >= SESSION) & (kinds <= CLOSE))
+        length = window[rel + 1].astype(np.int64) | window[rel + 2].astype(np.int64) << 8
+        length |= window[rel + 3].astype(np.int64) << 16 | window[rel + 4].astype(np.int64) << 24
         is_block = window[rel] == BLOCK
         room = n - (lo + rel) - _RECORD.size
         fits = length <= np.minimum(room, np.where(is_block, MAX_BLOCK_BYTES, MAX_JSON_BYTES))
         rel, length, is_block = rel[fits], length[fits], is_block[fits]
         brace = np.zeros(len(rel), dtype=bool)
-        body = lo + rel[length > 0] + _RECORD.size
-        brace[length > 0] = arr[body] == ord("{")
+        brace[length > 0] = window[rel[length > 0] + _RECORD.size] == ord("{")
         for p in (lo + rel[is_block | brace]).tolist():
-            if _valid_framing(data, p) is not None:
+            if _intact_record(src, p) is not None:
                 return p
     return None
 
 
-def _records(data: bytes, start: int) -> Iterator[tuple[int, int, bytes] | Skipped]:
+def _records(data: bytes | _Source, start: int) -> Iterator[tuple[int, int, bytes] | Skipped]:
     """Intact records ``(offset, kind, payload)`` from ``start``, and the stretches between."""
+    src = data if isinstance(data, _FileSource | _BytesSource) else _BytesSource(data)
     off = start
-    while off < len(data):
-        framing = _valid_framing(data, off)
-        if framing is not None:
-            kind, length = framing
-            body = off + _RECORD.size
-            yield off, kind, data[body : body + length]
-            off = body + length
+    while off < src.size:
+        record = _intact_record(src, off)
+        if record is not None:
+            kind, payload = record
+            yield off, kind, payload
+            off += _RECORD.size + len(payload)
             continue
-        nxt = _resync(data, off)
+        nxt = _resync(src, off)
         if nxt is None:
-            yield Skipped(off, len(data) - off, "torn")
+            yield Skipped(off, src.size - off, "torn")
             return
         yield Skipped(off, nxt - off, "failed its checksum")
         off = nxt
@@ -544,23 +592,45 @@ def _holds_no_episode(path: Path) -> bool:
 
 
 def read_journal(path: Path) -> JournalContents:
-    """Parse a journal, keeping every intact record; discarded episodes are dropped.
+    """Index a journal, keeping every intact record; discarded episodes are dropped.
+
+    Every record is read and checked (CRC, content, every block's values as the reader checks a
+    recording's), one at a time; what is kept of a block is where it lies
+    (:class:`BlockRef`), so the index of a long session is small and
+    :func:`journal_blocks` reads the frames when they are written out.
 
     Damage in the middle is skipped (the reader resynchronises on the next record that passes its
     CRC) and listed in :attr:`JournalContents.skipped`, as are intact records that cannot be
     placed (a block of an episode whose begin record was lost, the frames of an episode after a
     lost block). Raises :class:`InvadersError` only if no session header can be found.
     """
+    with _open_journal(path) as fd:
+        try:
+            return _index(_FileSource(fd), path)
+        except OSError as exc:
+            raise InvadersError(f"cannot read {path}: {exc.strerror}") from None
+
+
+@contextlib.contextmanager
+def _open_journal(path: Path) -> Iterator[int]:
     try:
-        data = path.read_bytes()
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
     except FileNotFoundError:
         raise InvadersError(f"{path}: no such file") from None
     except OSError as exc:
         raise InvadersError(f"cannot read {path}: {exc.strerror}") from None
+    try:
+        yield fd
+    finally:
+        os.close(fd)
+
+
+def _index(src: _Source, path: Path) -> JournalContents:
+    """:func:`read_journal` of ``src``: one pass, one record in memory at a time."""
     skipped: list[Skipped] = []
-    if not data.startswith(MAGIC):
-        framing = _valid_framing(data, len(MAGIC))
-        if framing is None or framing[0] != SESSION:
+    if src.read(0, len(MAGIC)) != MAGIC:
+        record = _intact_record(src, len(MAGIC))
+        if record is None or record[0] != SESSION:
             raise InvadersError(f"{path} is not an invaders recording journal")
         skipped.append(Skipped(0, len(MAGIC), "its first line is damaged"))
     header: dict[str, object] | None = None
@@ -574,9 +644,9 @@ def read_journal(path: Path) -> JournalContents:
     def unused(off: int, kind: int, length: int, why: str) -> None:
         skipped.append(Skipped(off, _RECORD.size + length, f"{KIND_NAMES[kind]} record {why}"))
 
-    for item in _records(data, len(MAGIC)):
+    for item in _records(src, len(MAGIC)):
         if isinstance(item, Skipped):
-            if item.why == "torn" and _RECORD.size + _declared_length(data, item.offset) > (
+            if item.why == "torn" and _RECORD.size + _declared_length(src, item.offset) > (
                 item.length
             ):
                 torn = item.length  # an incomplete last record: the write a crash cut off
@@ -610,7 +680,9 @@ def read_journal(path: Path) -> JournalContents:
                 if why is not None:
                     current.cut = True  # the episode is kept up to this block
                     raise _Bad(f"of episode {current.index} cannot be kept: {why}")
-                current.blocks.append(block)
+                body = off + _RECORD.size
+                ref = BlockRef(body, len(payload), zlib.crc32(payload), block.start, block.length)
+                current.add(ref, block)
             elif kind == BEGIN:
                 info = _json(payload, "episode begin")
                 _check_begin(info)
@@ -658,10 +730,25 @@ def read_journal(path: Path) -> JournalContents:
     for ep in episodes:
         if ep.cut:
             ep.end = None
-    return JournalContents(header, episodes, closed, torn, skipped)
+    return JournalContents(header, episodes, closed, torn, skipped, path=path)
 
 
-def _declared_length(data: bytes, off: int) -> int:
-    if off + _RECORD.size > len(data):
+def _declared_length(src: _Source, off: int) -> int:
+    head = src.read(off, _RECORD.size)
+    if len(head) < _RECORD.size:
         return 1 << 32  # not even a whole record header: torn
-    return _RECORD.unpack_from(data, off)[1]
+    return _RECORD.unpack_from(head, 0)[1]
+
+
+def journal_blocks(path: Path, episode: JournalEpisode) -> Iterator[Block]:
+    """The blocks of an episode of :func:`read_journal`'s index, read from the journal one at a
+    time (so a long episode is never in memory at once), each checked against its CRC again."""
+    with _open_journal(path) as fd:
+        for ref in episode.blocks:
+            try:
+                payload = os.pread(fd, ref.size, ref.offset)
+            except OSError as exc:
+                raise InvadersError(f"cannot read {path}: {exc.strerror}") from None
+            if len(payload) != ref.size or zlib.crc32(payload) != ref.crc:
+                raise InvadersError(f"{path} changed while it was being read; nothing was written")
+            yield decode_block(payload)

@@ -1,10 +1,11 @@
 """``invaders recover``: turning an interrupted session's journal into a recording.
 
-The journal is read as :func:`collector.journal.read_journal` reads it (every record checked,
-every block's values checked as the reader checks a recording's), the file is written by the
-one recording writer (:func:`collector.writer.finalise`: in memory, then atomically, then read
-back and checked as the readers check it), and the journal is deleted only if every byte of it
-was used; a journal from which anything was skipped is kept beside the result as
+The journal is indexed as :func:`collector.journal.read_journal` indexes it (every record
+checked, every block's values checked as the reader checks a recording's), the file is written
+by the one recording writer (:func:`collector.writer.finalise`: block by block into a temporary
+file beside it, then fsynced, read back and checked as the readers check it, and renamed into
+place; memory does not grow with the session), and the journal is deleted only if every byte of
+it was used; a journal from which anything was skipped is kept beside the result as
 ``x.h5.damaged-journal``, and one that cannot become a recording (a full disk, a header the
 readers refuse) stays where it was. :func:`recover` refuses a journal that a running session
 holds locked, and removes temporary files that a killed finalisation left.

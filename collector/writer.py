@@ -8,20 +8,24 @@ journal, so a value that does not fit its column is an error, never silently wra
 
 Every recording file, whether finalised from a journal or imported from a public dataset
 (:mod:`collector.importers`), is written by :func:`write_recording`: one set of datasets,
-compression settings and derived attributes (:func:`write_episode`). The file is built in
-memory (HDF5's core driver) and only its finished bytes go to disk, through
-:func:`collector.outputs.atomic_write`: a full disk is then an ``OSError`` of a plain write,
-one sentence, never HDF5 failing half-way through its own writes (which, with HDF5 2.0, can end
-the process with SIGSEGV when the failed objects are freed).
+compression settings and derived attributes (:func:`write_episode`). The file is written a block
+at a time into a temporary file beside the target, made exclusively under a name of its own
+(so sessions finishing at once in one process never meet), then fsynced, read back and renamed
+into place (:func:`write_atomically`): memory does not grow with the session. HDF5 writes
+through a file object (:class:`_DiskFile`) that never reports a refused write to it, so a full
+disk is one sentence, never HDF5 failing half-way through its own writes (which, with HDF5 2.0,
+can end the process with SIGSEGV when the failed objects are freed).
 """
 
 from __future__ import annotations
 
 import contextlib
 import glob
+import math
 import os
+import secrets
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -45,10 +49,11 @@ from collector.journal import (
     JournalContents,
     JournalEpisode,
     JournalWriter,
+    journal_blocks,
     journal_path,
     read_journal,
 )
-from collector.outputs import atomic_write, check_target, writable_folder
+from collector.outputs import check_target, writable_folder
 from collector.reader import EPISODES, H5_ERRORS, Recording, agent_step_rewards, episode_name
 from collector.schema import (
     CHECKPOINT_EVERY,
@@ -398,8 +403,19 @@ def check_block(columns: dict[str, np.ndarray], start: int) -> dict[str, np.ndar
 # Recording files: every .h5 is written here
 # --------------------------------------------------------------------------------------------
 @dataclass
+class Piece:
+    """Consecutive frames of an episode as they go into its file: the same run of rows of every
+    column (none at all for a piece of checkpoints only), their checkpoints and their
+    ``(first frame, zlib bytes)`` frame chunks."""
+
+    columns: dict[str, np.ndarray]
+    checkpoints: list[tuple[int, bytes]]
+    frame_chunks: list[tuple[int, bytes]]
+
+
+@dataclass
 class EpisodeData:
-    """One episode as it goes into a recording file.
+    """One episode as it goes into a recording file, held whole in memory (an import's).
 
     ``columns`` are per-frame arrays ``(N, ...)`` in the schema's dtypes (:data:`COLUMNS`; a
     frames-only import lacks ``ram`` and ``lives``) followed by any extra arrays a source keeps
@@ -408,6 +424,9 @@ class EpisodeData:
     ``None`` for a recording without frames. ``attrs`` hold what the reader requires beside
     what is derived here (``seed``, ``reset_lives``, ``terminated``, ``truncated``,
     ``complete``) and anything else to keep.
+
+    A journal's episode (:class:`JournalEpisodeData`) offers the same members and comes in
+    blocks; :func:`write_episode` writes either.
     """
 
     index: int
@@ -419,6 +438,66 @@ class EpisodeData:
     reset_frame: np.ndarray | None = None
     extra_attrs: dict[str, object] = field(default_factory=dict)  # stored after the derived ones
 
+    @property
+    def length(self) -> int:
+        return len(self.columns["actions"])
+
+    @property
+    def has_frames(self) -> bool:
+        return self.frame_chunks is not None
+
+    @property
+    def column_types(self) -> dict[str, tuple[np.dtype, tuple[int, ...], int]]:
+        """name -> (dtype, shape of a row, rows): an extra column need not have a row a frame."""
+        return {name: (a.dtype, a.shape[1:], len(a)) for name, a in self.columns.items()}
+
+    def pieces(self) -> Iterator[Piece]:
+        yield Piece(self.columns, self.checkpoints, self.frame_chunks or [])
+
+
+@dataclass
+class JournalEpisodeData:
+    """A journal's episode as it goes into the recording file: its blocks are read from the
+    journal one at a time (:func:`collector.journal.journal_blocks`) while it is written."""
+
+    journal: Path
+    episode: JournalEpisode
+    has_frames: bool
+    index: int = field(init=False)
+    attrs: dict[str, object] = field(init=False)
+    reset_ram: np.ndarray = field(init=False)
+    extra_attrs: dict[str, object] = field(init=False)
+    reset_frame: None = None
+
+    def __post_init__(self) -> None:
+        ep = self.episode
+        end = ep.end or {"terminated": False, "truncated": True, "complete": False}
+        attrs = {k: v for k, v in ep.begin.items() if k not in ("index", "reset_ram", "reset_hash")}
+        attrs.update(
+            terminated=bool(end["terminated"]),
+            truncated=bool(end["truncated"]),
+            complete=bool(end["complete"]),
+        )
+        skip = ("terminated", "truncated", "complete", END_FRAMES)
+        self.index = ep.index
+        self.attrs = attrs
+        self.reset_ram = np.array(ep.begin["reset_ram"], dtype=np.uint8)
+        self.extra_attrs = {k: v for k, v in end.items() if k not in skip}
+
+    @property
+    def length(self) -> int:
+        return self.episode.length
+
+    @property
+    def column_types(self) -> dict[str, tuple[np.dtype, tuple[int, ...], int]]:
+        return {name: (dtype, shape, self.length) for name, (dtype, shape) in COLUMNS.items()}
+
+    def pieces(self) -> Iterator[Piece]:
+        yield Piece({}, [(RESET_FRAME, bytes.fromhex(str(self.episode.begin["reset_hash"])))], [])
+        for b in journal_blocks(self.journal, self.episode):
+            chunks = [(b.start, b.frames_chunk)] if self.has_frames else []
+            yield Piece(b.columns, b.checkpoints, chunks)
+
 
 def _column(group: h5py.Group, name: str, arr: np.ndarray) -> None:
     # an empty dataset cannot be chunked; a chunk never needs to fit inside a short one
@@ -426,13 +505,93 @@ def _column(group: h5py.Group, name: str, arr: np.ndarray) -> None:
     group.create_dataset(name, data=arr, **kw)
 
 
-def write_episode(group: h5py.Group, ep: EpisodeData, config: EnvConfig) -> None:
-    """Write ``ep`` into the empty episode group ``group``, with the derived attributes
-    (``score``, ``shaped_score``, ``length``, ``agent_steps``) and the metadata checksum."""
-    n = len(ep.columns["actions"])
-    for name, arr in ep.columns.items():
-        _column(group, name, np.asarray(arr))
-    if ep.frame_chunks is not None:
+class _ColumnWriter:
+    """Writes one per-frame dataset of ``n`` rows from consecutive pieces.
+
+    A column that comes whole is written as :func:`_column` writes it. One that comes in
+    blocks gets the same dataset (h5py chooses the same chunk shape for the same shape and
+    dtype) and is written a whole HDF5 chunk at a time from a buffer of one chunk, so each chunk
+    is compressed once, from the same values: the file holds the same bytes as if the column
+    had been written at once, and memory holds one chunk (at most 1 MiB) per column.
+    """
+
+    def __init__(self, group: h5py.Group, name: str, dtype, shape: tuple, n: int, keep: bool):
+        self.group, self.name, self.n = group, name, n
+        self.dtype, self.shape = np.dtype(dtype), tuple(shape)
+        self.rows = 0  # handed over so far
+        self.kept: list[np.ndarray] | None = [] if keep else None
+        self.ds: h5py.Dataset | None = None
+        self.whole = False  # written at once by _column
+
+    def add(self, arr: np.ndarray) -> None:
+        arr = np.asarray(arr)
+        if self.kept is not None:
+            self.kept.append(arr.copy())
+        if self.rows == 0 and len(arr) == self.n:
+            _column(self.group, self.name, arr)
+            self.rows, self.whole = self.n, True
+            return
+        if self.ds is None:  # the dataset _column makes of the whole column
+            kw = dict(chunks=True, compression="gzip", shuffle=self.dtype.itemsize > 1)
+            self.ds = self.group.create_dataset(
+                self.name,
+                shape=(self.n, *self.shape),
+                dtype=self.dtype,
+                **(kw if self.n * math.prod(self.shape) else {}),
+            )
+            rows = self.ds.chunks[0] if self.ds.chunks else self.n
+            self.buffer = np.empty((rows, *self.shape), dtype=self.dtype)
+            self.filled = 0  # rows in the buffer
+            self.written = 0  # rows in the dataset
+        if self.rows + len(arr) > self.n:
+            raise ValueError(f"column {self.name!r} gets more than its {self.n} rows")
+        self.rows += len(arr)
+        while len(arr):
+            take = min(len(arr), len(self.buffer) - self.filled)
+            self.buffer[self.filled : self.filled + take] = arr[:take]
+            self.filled += take
+            arr = arr[take:]
+            if self.filled == len(self.buffer):
+                self._write()
+
+    def _write(self) -> None:
+        end = self.written + self.filled
+        self.ds[self.written : end] = self.buffer[: self.filled]
+        self.written, self.filled = end, 0
+
+    def finish(self) -> np.ndarray | None:
+        """Write what is left; returns the column's values if they were kept."""
+        if self.rows != self.n:
+            raise ValueError(f"column {self.name!r} got {self.rows} of its {self.n} rows")
+        if self.ds is None and not self.whole:  # an episode without frames
+            self.add(np.zeros((0, *self.shape), dtype=self.dtype))
+        if self.ds is not None and self.filled:
+            self._write()
+        if self.kept is None:
+            return None
+        return np.concatenate(self.kept) if self.kept else np.zeros(0, self.dtype)
+
+
+#: Columns whose values the derived attributes need (kept while an episode is written).
+_KEPT = ("rewards", "lives")
+
+
+def write_episode(
+    group: h5py.Group,
+    ep: EpisodeData | JournalEpisodeData,
+    config: EnvConfig,
+    after_piece: Callable[[], object] = lambda: None,
+) -> None:
+    """Write ``ep`` into the empty episode group ``group``, piece by piece (``after_piece`` is
+    called after each), with the derived attributes (``score``, ``shaped_score``, ``length``,
+    ``agent_steps``) and the metadata checksum."""
+    n = ep.length
+    columns = {
+        name: _ColumnWriter(group, name, dtype, shape, rows, keep=name in _KEPT)
+        for name, (dtype, shape, rows) in ep.column_types.items()
+    }
+    frames = None
+    if ep.has_frames:
         frames = group.create_dataset(
             "frames",
             shape=(n, *SCREEN_SHAPE),
@@ -442,20 +601,28 @@ def write_episode(group: h5py.Group, ep: EpisodeData, config: EnvConfig) -> None
             compression="gzip",
             compression_opts=FRAME_COMPRESSION_LEVEL,
         )
-        for start, chunk in ep.frame_chunks:
-            frames.id.write_direct_chunk((start, 0, 0, 0), chunk)
-    group.create_dataset("checkpoint_frames", data=np.array([i for i, _ in ep.checkpoints], "<i4"))
+    checkpoints: list[tuple[int, bytes]] = []
+    for piece in ep.pieces():
+        for name, arr in piece.columns.items():
+            columns[name].add(arr)
+        if frames is not None:
+            for start, chunk in piece.frame_chunks:
+                frames.id.write_direct_chunk((start, 0, 0, 0), chunk)
+        checkpoints += piece.checkpoints
+        after_piece()
+    kept = {name: column.finish() for name, column in columns.items()}
+    group.create_dataset("checkpoint_frames", data=np.array([i for i, _ in checkpoints], "<i4"))
     group.create_dataset(
         "checkpoint_hashes",
-        data=np.frombuffer(b"".join(h for _, h in ep.checkpoints), np.uint8).reshape(-1, 16),
+        data=np.frombuffer(b"".join(h for _, h in checkpoints), np.uint8).reshape(-1, 16),
     )
     if ep.reset_ram is not None:
         group.create_dataset("reset_ram", data=np.asarray(ep.reset_ram, dtype=np.uint8))
     if ep.reset_frame is not None:
         group.create_dataset("reset_frame", data=np.asarray(ep.reset_frame, dtype=np.uint8))
-    rewards = ep.columns["rewards"]
+    rewards = kept["rewards"]
     reset_lives = int(ep.attrs["reset_lives"])
-    _raw, shaped = agent_step_rewards(rewards, ep.columns.get("lives"), reset_lives, config)
+    _raw, shaped = agent_step_rewards(rewards, kept.get("lives"), reset_lives, config)
     a = group.attrs
     for key, value in ep.attrs.items():
         a[key] = value
@@ -468,38 +635,121 @@ def write_episode(group: h5py.Group, ep: EpisodeData, config: EnvConfig) -> None
     stamp_metadata(a)
 
 
-def recording_image(header: dict[str, object], episodes: Iterable[EpisodeData], how: str) -> bytes:
-    """The bytes of a recording file holding ``episodes``, built in memory (nothing on disk).
+class _DiskFile:
+    """The file object HDF5 writes a recording through (h5py's ``fileobj`` driver).
+
+    Every write goes straight to the temporary file, so nothing grows in memory with the
+    recording. A write the OS refuses (a full disk) is never reported to HDF5: failing inside
+    its own writes can end the process with SIGSEGV (HDF5 2.0) when the failed objects are
+    freed. The refused bytes are held in memory instead (and read back from there, so HDF5 sees
+    a consistent file), the error is remembered, and :meth:`raise_if_failed`, called by the
+    writer after every block, stops the writing: memory then holds at most a block's worth.
+    """
+
+    def __init__(self, fd: int):
+        self.fd = fd
+        self.pos = 0
+        self.size = 0
+        self.error: OSError | None = None
+        self.held: list[tuple[int, bytes]] = []  # (offset, bytes) the OS refused, in order
+
+    def seek(self, pos: int, whence: int = os.SEEK_SET) -> int:
+        base = {os.SEEK_SET: 0, os.SEEK_CUR: self.pos, os.SEEK_END: self.size}[whence]
+        self.pos = base + pos
+        return self.pos
+
+    def tell(self) -> int:
+        return self.pos
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        n, off = len(view), self.pos
+        if self.error is None:
+            try:
+                while view:
+                    written = os.pwrite(self.fd, view, off)
+                    view, off = view[written:], off + written
+            except OSError as exc:
+                self.error = exc
+        if view:
+            self.held.append((off, bytes(view)))
+        self.pos += n
+        self.size = max(self.size, self.pos)
+        return n
+
+    def readinto(self, buffer) -> int:
+        view = memoryview(buffer).cast("B")
+        n, off = len(view), self.pos
+        data = os.pread(self.fd, n, off) if n else b""
+        view[: len(data)] = data
+        view[len(data) :] = bytes(n - len(data))
+        for at, held in self.held:
+            lo, hi = max(at, off), min(at + len(held), off + n)
+            if lo < hi:
+                view[lo - off : hi - off] = held[lo - at : hi - at]
+        self.pos += n
+        return n
+
+    def read(self, n: int = -1) -> bytes:
+        buffer = bytearray(max(0, self.size - self.pos) if n < 0 else n)
+        self.readinto(buffer)
+        return bytes(buffer)
+
+    def truncate(self, size: int) -> int:
+        if self.error is None:
+            try:
+                os.ftruncate(self.fd, size)
+            except OSError as exc:
+                self.error = exc
+        self.size = size
+        return size
+
+    def flush(self) -> None:
+        pass  # every write went to the OS already; the writer fsyncs the finished file
+
+    def raise_if_failed(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+
+def _write_file(
+    tmp: Path, header: dict[str, object], episodes: Iterable[EpisodeData | JournalEpisodeData],
+    how: str,
+) -> None:  # fmt: skip
+    """Write the recording holding ``episodes`` into the (empty) file ``tmp``, a block at a time.
 
     ``how`` is stored as ``finalised`` (``clean``, ``recovered``, ``import``)."""
     config = EnvConfig.from_json(str(header["env_config"]))
-    with h5py.File(
-        f"invaders-recording-{os.getpid()}.h5", "w", driver="core", backing_store=False,
-        block_size=1 << 20,
-    ) as f:  # fmt: skip
-        for key, value in header.items():
-            f.attrs[key] = value
-        f.attrs["finalised"] = how
-        root = f.create_group(EPISODES)
-        count = 0
-        for ep in episodes:
-            write_episode(root.create_group(episode_name(ep.index)), ep, config)
-            count += 1
-        f.attrs["episode_count"] = count
-        stamp_metadata(f.attrs)
-        f.flush()
-        return f.id.get_file_image()
+    fd = os.open(tmp, os.O_RDWR | os.O_CLOEXEC)
+    try:
+        sink = _DiskFile(fd)
+        with h5py.File(sink, "w") as f:
+            for key, value in header.items():
+                f.attrs[key] = value
+            f.attrs["finalised"] = how
+            root = f.create_group(EPISODES)
+            count = 0
+            for ep in episodes:
+                group = root.create_group(episode_name(ep.index))
+                write_episode(group, ep, config, after_piece=sink.raise_if_failed)
+                count += 1
+            f.attrs["episode_count"] = count
+            stamp_metadata(f.attrs)
+        sink.raise_if_failed()
+    finally:
+        os.close(fd)
 
 
 def write_recording(
-    out: Path, header: dict[str, object], episodes: Iterable[EpisodeData], *, how: str
+    out: Path,
+    header: dict[str, object],
+    episodes: Iterable[EpisodeData | JournalEpisodeData],
+    *,
+    how: str,
 ) -> None:
-    """Write a recording file at ``out`` atomically (see :func:`write_atomically`)."""
-    try:
-        image = recording_image(header, episodes, how)
-    except H5_ERRORS as exc:  # nothing touched the disk: a value HDF5 cannot store
-        raise InvadersError(f"cannot write {out}: {_first_line(exc)}") from None
-    write_atomically(out, lambda tmp: tmp.write_bytes(image))
+    """Write a recording file at ``out`` atomically (see :func:`write_atomically`), streaming:
+    each episode, and each block of one, goes to the temporary file as it comes."""
+    write_atomically(out, lambda tmp: _write_file(tmp, header, episodes, how))
 
 
 def _first_line(exc: BaseException) -> str:
@@ -514,60 +764,69 @@ def check_recording(path: Path, shown_as: Path) -> None:
             ep.check_values()
 
 
+#: A recording's temporary file: ``.NAME.tmpPID-TOKEN`` (``.NAME.tmpPID`` before issue 35).
+_TMP_INFIX = ".tmp"
+
+
+def _create_tmp(out: Path) -> Path:
+    """A new, empty temporary file beside ``out``, created exclusively under a name no other
+    writer (another thread of this process included) uses."""
+    while True:
+        tmp = out.with_name(f".{out.name}{_TMP_INFIX}{os.getpid()}-{secrets.token_hex(6)}")
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
+
+
 def write_atomically(out: Path, write: Callable[[Path], object]) -> None:
-    """``write(tmp)`` a recording to a temporary sibling of ``out``, fsync it, check that it reads
-    back (:func:`check_recording`), and rename it to ``out``; on any failure (a full disk
-    included) nothing is left behind, and the one sentence names ``out``, not the temporary
-    file."""
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    """``write(tmp)`` a recording into a new temporary file beside ``out`` (:func:`_create_tmp`),
+    fsync it, check that it reads back (:func:`check_recording`), and rename it to ``out``; on
+    any failure (a full disk included) nothing is left behind, and the one sentence names
+    ``out``, not the temporary file."""
+    tmp: Path | None = None
     try:
-        atomic_write(out, write, check=lambda t: check_recording(t, out))
+        tmp = _create_tmp(out)
+        write(tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        check_recording(tmp, out)
+        check_target(out, overwrite=True)
+        os.replace(tmp, out)
         _fsync_dir(out.parent)
     except H5_ERRORS as exc:
-        detail = getattr(exc, "strerror", None) or _first_line(exc).replace(str(tmp), str(out))
-        raise InvadersError(f"cannot write {out}: {detail}") from None
+        detail = getattr(exc, "strerror", None) or _first_line(exc)
+        raise InvadersError(f"cannot write {out}: {_named(detail, tmp, out)}") from None
     except InvadersError as exc:
-        raise InvadersError(str(exc).replace(str(tmp), str(out))) from None
+        raise InvadersError(_named(str(exc), tmp, out)) from None
     finally:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
 
 
-def journal_episode_data(ep: JournalEpisode, has_frames: bool) -> EpisodeData:
+def _named(text: str, tmp: Path | None, out: Path) -> str:
+    return text if tmp is None else text.replace(str(tmp), str(out))
+
+
+def journal_episode_data(journal: Path, ep: JournalEpisode, has_frames: bool) -> JournalEpisodeData:
     """A journal's episode as it goes into the recording file."""
-    columns = {}
-    for name, (dtype, shape) in COLUMNS.items():
-        parts = [b.columns[name] for b in ep.blocks]
-        columns[name] = np.concatenate(parts) if parts else np.zeros((0, *shape), dtype=dtype)
-    checkpoints = [(RESET_FRAME, bytes.fromhex(str(ep.begin["reset_hash"])))]
-    checkpoints += [c for b in ep.blocks for c in b.checkpoints]
-    end = ep.end or {"terminated": False, "truncated": True, "complete": False}
-    attrs = {k: v for k, v in ep.begin.items() if k not in ("index", "reset_ram", "reset_hash")}
-    attrs.update(
-        terminated=bool(end["terminated"]),
-        truncated=bool(end["truncated"]),
-        complete=bool(end["complete"]),
-    )
-    skip = ("terminated", "truncated", "complete", END_FRAMES)
-    return EpisodeData(
-        index=ep.index,
-        columns=columns,
-        checkpoints=checkpoints,
-        attrs=attrs,
-        frame_chunks=[(b.start, b.frames_chunk) for b in ep.blocks] if has_frames else None,
-        reset_ram=np.array(ep.begin["reset_ram"], dtype=np.uint8),
-        extra_attrs={k: v for k, v in end.items() if k not in skip},
-    )
+    return JournalEpisodeData(journal, ep, has_frames)
 
 
 def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalContents:
     """Build ``out`` from ``journal`` atomically and check it reads back; then delete the
     journal, or, if anything in it was skipped, keep it as ``out + ".damaged-journal"``. If
-    ``out`` cannot be written (a full disk), the journal stays as it was."""
+    ``out`` cannot be written (a full disk), the journal stays as it was.
+
+    The journal is read twice, a record at a time: once to index and check it
+    (:func:`collector.journal.read_journal`), once to copy its blocks into the file, so memory
+    does not grow with the session."""
     check_target(out, overwrite=overwrite)
     contents = read_journal(journal)
     has_frames = bool(contents.header.get("has_frames", True))
-    episodes = (journal_episode_data(ep, has_frames) for ep in contents.episodes)
+    episodes = (journal_episode_data(journal, ep, has_frames) for ep in contents.episodes)
     write_recording(out, contents.header, episodes, how=how)
     dispose_journal(journal, out, contents)
     return contents
@@ -607,13 +866,14 @@ def pid_alive(pid: int) -> bool:
 
 
 def remove_orphan_tmp(out: Path) -> list[Path]:
-    """Delete ``.NAME.tmpPID`` files that a write killed mid-way left beside ``out`` (only
-    those whose process is gone); returns what was removed."""
+    """Delete temporary files (``.NAME.tmpPID-TOKEN``, or ``.NAME.tmpPID`` as older versions
+    named them) that a write killed mid-way left beside ``out`` (only those whose process is
+    gone: another thread of this one may be writing its own); returns what was removed."""
     removed = []
-    pattern = os.path.join(glob.escape(str(out.parent)), f".{glob.escape(out.name)}.tmp*")
+    pattern = os.path.join(glob.escape(str(out.parent)), f".{glob.escape(out.name)}{_TMP_INFIX}*")
     for name in glob.glob(pattern):
         q = Path(name)
-        pid = q.name.rsplit(".tmp", 1)[-1]
+        pid = q.name.rsplit(_TMP_INFIX, 1)[-1].split("-", 1)[0]
         if not pid.isdigit() or int(pid) == os.getpid() or pid_alive(int(pid)):
             continue
         if q.is_file() and not q.is_symlink():
