@@ -303,7 +303,15 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 
 # -- import / export (public human datasets, Minari) ----------------------------------------------
 def cmd_import(args: argparse.Namespace) -> int:
-    """``invaders import agc|atari-head PATH --out DIR``: one recording per source trial."""
+    """``invaders import agc|atari-head|crowdplay PATH --out DIR``: one recording per source
+    trial (CrowdPlay: per episode and kind of control)."""
+    crowdplay_only = [flag for flag, given in (
+        ("--game", args.game), ("--task", args.task), ("--source", args.source),
+        ("--agent", args.agent), ("--humans-only", args.humans_only)) if given]  # fmt: skip
+    if crowdplay_only and args.dataset != "crowdplay":
+        raise InvadersError(f"{crowdplay_only[0]} is for crowdplay, not {args.dataset}")
+    if args.dataset == "crowdplay":
+        return _import_crowdplay(args)
     from collector.importers import agc, atari_head
     from collector.importers.common import run_import
 
@@ -319,6 +327,24 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _import_crowdplay(args: argparse.Namespace) -> int:
+    from collector.importers import crowdplay
+
+    if args.keep_palette:
+        raise InvadersError("--keep-palette is for agc: CrowdPlay was recorded in ALE's colours")
+    opts = crowdplay.Options(
+        games=tuple(args.game or ["space_invaders"]),
+        tasks=tuple(args.task or ()),
+        sources=tuple(args.source or ()),
+        agent=args.agent or crowdplay.DEFAULT_AGENT,
+        humans_only=args.humans_only,
+        limit=args.limit,
+        overwrite=args.overwrite,
+    )
+    crowdplay.import_dataset(args.path, args.out, opts)
+    return 0
+
+
 def add_import(p: argparse.ArgumentParser) -> None:
     p.description = (
         "Turn a downloaded dataset into recordings, one file per source trial (DIR/<trial>.h5). "
@@ -326,10 +352,16 @@ def add_import(p: argparse.ArgumentParser) -> None:
         "becomes a verified recording with RAM, else a frames-only episode (replayable = "
         "False). Restartable: trials already imported are skipped."
     )
-    p.add_argument("dataset", choices=["agc", "atari-head"], help="which dataset")
-    p.add_argument("path", help="the unpacked dataset folder (Atari-HEAD: also the game's .zip)")
+    p.add_argument("dataset", choices=["agc", "atari-head", "crowdplay"], help="which dataset")
+    p.add_argument(
+        "path",
+        help="the unpacked dataset folder (Atari-HEAD: also the game's .zip; CrowdPlay: the "
+        "folder holding dataset.sqlite and the trajectories)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the recordings")
-    p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N trials")
+    p.add_argument(
+        "--limit", type=int, default=None, metavar="N", help="only the first N trials (episodes)"
+    )
     p.add_argument("--overwrite", action="store_true", help="re-import trials already in DIR")
     p.add_argument(
         "--keep-palette",
@@ -338,6 +370,30 @@ def add_import(p: argparse.ArgumentParser) -> None:
         "same TIA register (kept, no AGC screen can match the emulator's, and a discriminator "
         "can tell the data from an agent by its colours alone)",
     )
+    cp = p.add_argument_group("crowdplay")
+    cp.add_argument("--game", action="append", metavar="GAME",
+                    help="CrowdPlay game: space_invaders (the default), space_invaders_2p, "
+                    "space_invaders_ai (repeat for several)")  # fmt: skip
+    cp.add_argument(
+        "--task",
+        nargs="+",
+        metavar="T",
+        help="only these tasks (plain, insideout, outsidein, rowbyrow, left, ...)",
+    )
+    cp.add_argument(
+        "--source",
+        nargs="+",
+        metavar="S",
+        help="only players recruited so (mturk, email, socialmedia)",
+    )
+    cp.add_argument(
+        "--agent",
+        metavar="AGENT",
+        help="whose actions to import in a two-player game (default game_0>player_0)",
+    )
+    cp.add_argument("--humans-only", action="store_true",
+                    help="drop the steps an AI played instead of splitting them off into "
+                    "their own recordings (source agent:crowdplay-ai)")  # fmt: skip
     p.set_defaults(func=cmd_import)
 
 

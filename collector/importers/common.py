@@ -178,6 +178,15 @@ class SourceEpisode:
     ragged: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     #: more attributes, known once every screen has been read (e.g. what a palette map did)
     finish: Callable[[], dict[str, object]] | None = None
+    #: ``full_actions`` already hold the 6 Space Invaders actions (a source logging ALE's
+    #: minimal set, as CrowdPlay does), so they are range-checked, not mapped
+    minimal_actions: bool = False
+    #: uint8 ``(R, 128)``: the emulator RAM the source logged after each row's action; when
+    #: given, the replay check compares it too, and a frames-only episode keeps it (``source_ram``)
+    ram: np.ndarray | None = None
+    #: False where the source's game cannot be re-simulated at all (e.g. a two-player game, or
+    #: an episode that starts mid-game): the episode comes in frames-only, no emulation tried
+    simulate: bool = True
 
     def __len__(self) -> int:
         return len(self.full_actions)
@@ -199,6 +208,8 @@ class ImportedEpisode:
     replayable: bool
     first_mismatch: int | None
     off_step_share: float
+    #: what differed first: "reset screen", "screen", "reward", "ram" or "ended early"
+    mismatch: str | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -212,14 +223,20 @@ def import_episode(
     if rows < 2:
         raise InvadersError(f"{src.where(0)}: an episode needs at least two rows, it has {rows}")
     n = rows - 1
-    actions = map_actions(src.full_actions[:n], src.where)
+    if src.minimal_actions:
+        actions = np.asarray(src.full_actions[:n])
+        check_range(actions, 0, len(ACTION_NAMES) - 1, "action", src.where)
+        actions = actions.astype(np.uint8)
+    else:
+        actions = map_actions(src.full_actions[:n], src.where)
     rewards = np.asarray(src.rewards[:n], dtype=np.int64)
     check_range(rewards, *INT16, "reward", src.where)
 
     reset = src.screen(0)
     stepper.reset(0)
-    matching = np.array_equal(stepper.screen(), reset)
-    first_mismatch: int | None = None if matching else RESET_FRAME
+    matching = src.simulate and np.array_equal(stepper.screen(), reset)
+    first_mismatch: int | None = None if matching or not src.simulate else RESET_FRAME
+    mismatch = None if matching or not src.simulate else "reset screen"
     reset_ram = stepper.ram.copy()
     reset_lives = stepper.lives
     ram = np.empty((n, RAM_SIZE), np.uint8)
@@ -242,6 +259,11 @@ def import_episode(
             game_over = bool(terminated)
             if reward != rewards[i] or ended_early or not np.array_equal(stepper.screen(), screen):
                 matching, first_mismatch = False, i
+                mismatch = (
+                    "reward" if reward != rewards[i] else "ended early" if ended_early else "screen"
+                )
+            elif src.ram is not None and not np.array_equal(stepper.ram, src.ram[i]):
+                matching, first_mismatch, mismatch = False, i, "ram"
         if i % CHUNK_FRAMES == CHUNK_FRAMES - 1 or i == n - 1:
             start = i - i % CHUNK_FRAMES
             chunks.append((start, encode_frames_chunk(block[: i + 1 - start])))
@@ -258,6 +280,8 @@ def import_episode(
         # No emulator state exists for these frames: store the source's frame numbers only.
         columns["frame_number"] = np.asarray(src.frame_ids[:n], dtype=np.int32)
         reset_lives = 3  # every Space Invaders game starts with 3 lives
+        if src.ram is not None:  # the source's own RAM: what is known of the game's state
+            columns["source_ram"] = np.asarray(src.ram[:n], dtype=np.uint8)
     columns["source_actions"] = np.asarray(src.full_actions[:n], dtype=np.uint8)
     columns["source_frame_ids"] = np.asarray(src.frame_ids[:n], dtype=np.int64)
     for name, values in src.columns.items():
@@ -287,6 +311,8 @@ def import_episode(
     )
     if first_mismatch is not None:
         attrs["first_mismatch"] = int(first_mismatch)
+    if mismatch is not None:
+        attrs["mismatch"] = mismatch
     attrs["source_rows"] = rows
     attrs["off_step_action_share"] = off_step
     data = EpisodeData(
@@ -298,7 +324,7 @@ def import_episode(
         reset_ram=reset_ram if matching else None,
         reset_frame=reset,
     )
-    return data, ImportedEpisode(n, bool(matching), first_mismatch, off_step)
+    return data, ImportedEpisode(n, bool(matching), first_mismatch, off_step, mismatch)
 
 
 # --------------------------------------------------------------------------------------------
