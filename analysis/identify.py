@@ -21,7 +21,7 @@ import numpy as np
 from analysis.statistics import CONFIDENCE, percentile_interval
 from collector.errors import InvadersError
 from collector.outputs import atomic_write, write_json, write_text
-from collector.text import plural
+from collector.text import PLAYER_NAME_RULE, is_player_name, plural
 from models.data import RecordingDataset
 from models.identify import Identifier, load_identifier
 
@@ -179,6 +179,29 @@ def _markdown(r: dict) -> str:
 
 
 # -- the commands --------------------------------------------------------------------------------
+def check_train_flags(args: argparse.Namespace) -> None:
+    """What ``identify train`` can tell of its flags alone, checked before it reads any
+    recording (the config's ranges, --clip-seconds at most an episode, are checked with the
+    config, also before)."""
+    if args.val_fraction is not None and args.val_fraction == 0:
+        raise InvadersError(
+            "identify train needs a --val-fraction above 0: its report scores the identifier "
+            "on held-out episodes"
+        )
+    for flag, names in (("--player", args.player), ("--exclude-player", args.exclude_player)):
+        for name in names or ():
+            if not is_player_name(name):
+                raise InvadersError(
+                    f"{flag} {name[:80]!r} is not a player name: a player name is "
+                    f"{PLAYER_NAME_RULE}"
+                )
+    if args.player is not None and len(set(args.player)) < 2:
+        raise InvadersError(
+            f"identify train tells players apart, so --player must name at least two, not "
+            f"only {args.player[0]}"
+        )
+
+
 def cmd_identify_train(args: argparse.Namespace) -> int:
     from models import identify
     from models.cli import build_config, load_dataset, report_interrupted
@@ -188,6 +211,7 @@ def cmd_identify_train(args: argparse.Namespace) -> int:
 
     args.algorithm = identify.KIND
     args.split_by_player = True
+    check_train_flags(args)
     device = resolve_device(args.device)
     run = RunDir(args.out, resume=args.resume, overwrite=args.overwrite)
     try:
@@ -271,5 +295,6 @@ def cmd_identify_predict(args: argparse.Namespace) -> int:
     for a in answers:
         (best, p), top = a.ranked[0], a.ranked[:3]
         shown = ", ".join(f"{q} {v:.2f}" for q, v in top)
-        print(f"{a.file}\tepisode {a.episode}\t{best}\t{p:.3f}\ttop 3: {shown}\t({a.clips} clips)")
+        clips = plural(a.clips, "clip")
+        print(f"{a.file}\tepisode {a.episode}\t{best}\t{p:.3f}\ttop 3: {shown}\t({clips})")
     return 0

@@ -559,16 +559,16 @@ class Recording:
         check_recordable(self.env_config, str(self.path))
         self.source = _text(a, "source", where)
         self.player = _text(a, "player", where)
-        if not is_player_name(self.player):  # it names folders, files and table rows
-            raise InvadersError(
-                f"{self.path} has the player {self.player[:80]!r}, which is not a player name: "
-                f"a player name is {PLAYER_NAME_RULE}"
-            )
         self.created = _text(a, "created", where)
         self.schema_version = version
         #: Minor version (absent: 0). 1 adds imported, frames-only episodes; 1.0 files are 1.1.
         self.schema_minor = _scalar(a, "schema_minor", _INT, where) if "schema_minor" in a else 0
         _check_digest(a, where, required=self.schema_minor >= 2)
+        if not is_player_name(self.player):  # (after the checksum: a changed one is damage)
+            raise InvadersError(
+                f"{self.path} has the player {self.player[:80]!r}, which is not a player name: "
+                f"a player name is {PLAYER_NAME_RULE}"
+            )
         if "has_frames" in a:
             _scalar(a, "has_frames", _BOOL + _INT, where)
         if not _SOURCE.match(self.source):

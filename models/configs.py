@@ -16,6 +16,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from collector.env_config import FRAME_RATE, EnvConfig
 from collector.errors import InvadersError
 
 
@@ -394,16 +395,29 @@ def hybrid_name(lam: float, temperature: float = 1.0) -> str:
 
 #: ``invaders train ALGORITHM``: each algorithm's config class.
 # -- player identification (NOT from the thesis; issue 21) ---------------------------------------
+#: The longest clip (and stride) of ``identify``: the longest episode of the default environment
+#: (108,000 frames, 30 minutes of game time); no clip of the project's recordings is longer.
+MAX_CLIP_SECONDS = EnvConfig().max_episode_frames / FRAME_RATE
+
+
 @dataclass(frozen=True)
 class IdentifyConfig(Config):
     """Who played this clip? A multinomial logistic regression on clip features
     (:mod:`models.identify`). Not from the thesis: there is none to follow."""
 
     clip_seconds: float = option(
-        15.0, "clip length in seconds of game time (60 emulator frames a second)", above=0.0
+        15.0,
+        "clip length in seconds of game time (60 emulator frames a second; at most "
+        f"{MAX_CLIP_SECONDS:g}, the longest episode of the default environment)",
+        above=0.0,
+        maximum=MAX_CLIP_SECONDS,
     )
     stride_seconds: float = option(
-        1.0, "seconds between the starts of the (overlapping) training clips", above=0.0
+        1.0,
+        "seconds between the starts of the (overlapping) training clips (at most "
+        f"{MAX_CLIP_SECONDS:g})",
+        above=0.0,
+        maximum=MAX_CLIP_SECONDS,
     )
     updates: int = option(500, "full-batch gradient updates to train for", minimum=1)
     learning_rate: float = option(0.05, "Adam learning rate", above=0.0)

@@ -40,6 +40,7 @@ from torch.nn import functional as F
 from collector.env import EnvConfig
 from collector.env_config import ACTION_NAMES, FRAME_RATE
 from collector.errors import InvadersError
+from collector.text import is_player_name
 from models.clips import FEATURE_NAMES as CLIP_FEATURE_NAMES
 from models.clips import clip_features
 from models.common import RunDir, checkpoint_file, load_checkpoint, load_state
@@ -213,7 +214,7 @@ def load_identifier(run: str | Path, device: torch.device | None = None) -> Iden
     if not (
         isinstance(players, list)
         and len(players) >= 2
-        and all(isinstance(p, str) and p for p in players)
+        and all(is_player_name(p) for p in players)
         and len(set(players)) == len(players)
     ):
         raise InvadersError(f"{path} is damaged: its 'players' is not a list of player names")
@@ -281,7 +282,7 @@ class Identify:
         self.updates += 1
         row: dict[str, Any] = {
             "steps": self.updates,
-            "loss": float(loss),
+            "loss": float(loss.detach()),  # float() of a tensor that needs grad warns
             "train_top1": float((logits.argmax(-1) == self.y).double().mean()),
             "val_top1": "",
             "val_top3": "",
