@@ -444,7 +444,7 @@ def cmd_cache_clear(args: argparse.Namespace) -> int:
     root = cache_root()
     done = clear(root, args.older_than)
     why = {
-        "newer": f"used in the last {args.older_than:g} days" if args.older_than else "",
+        "newer": f"used in the last {args.older_than:g} day{'' if args.older_than == 1 else 's'}",
         "in use": "being written by a running command",
         "not ours": "not written by the cache",
     }
