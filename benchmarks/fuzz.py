@@ -1,7 +1,8 @@
 """Robustness fuzz run: damaged recordings, journals, imported datasets and answers files.
 
     PYTHONPATH=. python benchmarks/fuzz.py [--per-class 125] [--journals 400]
-        [--import-per-class 4] [--answers-per-class 40] [--parts recordings,journals,...]
+        [--import-per-class 4] [--crowdplay-per-class 8] [--answers-per-class 40]
+        [--parts recordings,journals,...]
 
 For each damage class of ``tests/fuzzing.py`` (byte flips, truncation, zeroed blocks, dtype /
 shape / length edits, attribute edits, huge dimensions) it makes ``--per-class`` seeded variants
@@ -14,7 +15,9 @@ the slowest variant and the peak memory. Each variant has a 60 s alarm: a hang i
 The importers (``invaders import agc`` from its folder, ``import atari-head`` from a zip and
 from a folder) and the answers files (``invaders judgements``) are fuzzed by the classes of
 ``tests/fuzzing.py`` (numbers out of range, row edits, damaged text, damaged or oversized PNGs,
-missing screens, FIFOs, damaged archives and archive bombs, oversized members; field types,
+missing screens, FIFOs, damaged archives and archive bombs, oversized members; CrowdPlay's
+damaged SQLite, truncated gz/bz2, pickle bytes, wrong shapes and types, huge arrays, pickles
+that would call a function, decompression bombs, from ``tests/crowdplay_fuzzing.py``; field types,
 missing keys, deep nesting, damaged lines, study edits). Each of those variants runs in a
 forked child, so a hang (killed after 60 s), a death by signal and the child's peak memory are
 all seen; the goal is 0 tracebacks, 0 hangs, 0 signals, 0 wrongly accepted, and every refused
@@ -196,6 +199,30 @@ def import_rows(folder: Path, per_class: int) -> tuple[list[str], list[str], flo
     return _new_table("import: layout and damage", counts, peaks), bad, slowest
 
 
+def crowdplay_rows(folder: Path, per_class: int) -> tuple[list[str], list[str], float]:
+    """``invaders import crowdplay`` on damaged CrowdPlay datasets (``tests/crowdplay_fuzzing``):
+    each variant in a forked child, as the other importers' are."""
+    from tests import crowdplay_fuzzing
+
+    base = crowdplay_fuzzing.make_base()
+    counts: dict[str, collections.Counter] = {}
+    peaks: dict[str, float] = {}
+    bad: list[str] = []
+    slowest = 0.0
+    for damage in crowdplay_fuzzing.CROWDPLAY_DAMAGE:
+        for seed in range(per_class):
+            at = folder / "cp-variant"
+            shutil.rmtree(at, ignore_errors=True)
+            root = crowdplay_fuzzing.write_variant(base, at / "in", damage, seed)
+            t0 = time.perf_counter()
+            outcome, detail, peak = fuzzing.in_child(crowdplay_fuzzing.classify, root, at / "out")
+            slowest = max(slowest, time.perf_counter() - t0)
+            what = f"crowdplay / {damage} seed {seed}"
+            _count(counts, peaks, f"crowdplay: {damage}", outcome, detail, peak, bad, what)
+    shutil.rmtree(folder / "cp-variant", ignore_errors=True)
+    return _new_table("import crowdplay: damage", counts, peaks), bad, slowest
+
+
 def answers_rows(folder: Path, per_class: int) -> tuple[list[str], list[str]]:
     counts: dict[str, collections.Counter] = {}
     peaks: dict[str, float] = {}
@@ -224,6 +251,9 @@ def main() -> int:
     ap.add_argument("--journals", type=int, default=400, help="journal variants")
     ap.add_argument(
         "--import-per-class", type=int, default=4, help="import variants per layout and class"
+    )
+    ap.add_argument(
+        "--crowdplay-per-class", type=int, default=8, help="CrowdPlay import variants per class"
     )
     ap.add_argument("--answers-per-class", type=int, default=40, help="answers file variants")
     ap.add_argument(
@@ -256,6 +286,10 @@ def main() -> int:
             tables.append(rows)
             problems += bad
             notes.append(f"slowest import variant {slowest:.1f} s")
+            rows, bad, slowest = crowdplay_rows(folder / "i", args.crowdplay_per_class)
+            tables.append(rows)
+            problems += bad
+            notes.append(f"slowest CrowdPlay import variant {slowest:.1f} s")
         if "answers" in parts:
             rows, bad = answers_rows(folder / "a", args.answers_per_class)
             tables.append(rows)
