@@ -139,6 +139,9 @@ class GameWindow:
         self._game_area = self.surface.subsurface((0, 0, *self.game_size))
         self._fonts = {size: pygame.font.Font(None, size) for size in (22, 28, 36, 56)}
         self._text_cache: dict[tuple[str, int, tuple[int, int, int]], pygame.Surface] = {}
+        self._drawn_text: list[str] = []
+        #: The lines of text on the screen now: those drawn before the last :meth:`flip`.
+        self.shown_text: list[str] = []
 
     # -- drawing ------------------------------------------------------------------------------
     def draw_frame(self, rgb: np.ndarray) -> None:
@@ -169,6 +172,7 @@ class GameWindow:
         if centre:
             x -= surf.get_width() // 2
         self.surface.blit(surf, (x, y))
+        self._drawn_text.append(text)
         return y + surf.get_height() + 4
 
     def panel(self, lines: list[tuple[str, int, tuple[int, int, int]]]) -> None:
@@ -209,6 +213,7 @@ class GameWindow:
 
     def flip(self) -> None:
         pygame.display.flip()
+        self.shown_text, self._drawn_text = self._drawn_text, []
 
     def save(self, path: str) -> None:
         """Save what the window shows as a PNG (works with the dummy video driver too)."""

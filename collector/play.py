@@ -39,7 +39,6 @@ from collector.env import (
     RIGHT,
     RIGHTFIRE,
     EnvConfig,
-    FrameStepper,
 )
 from collector.errors import InvadersError
 from collector.recorder import EpisodeRecorder, Pacer
@@ -61,9 +60,13 @@ ENTER_KEYS = ("Enter", "NumpadEnter")
 FPS = FRAME_RATE  # the pacer's target
 #: Below this share of the target rate the game visibly runs in slow motion.
 SLOW_FRACTION = 0.95
-#: Frames of the speed test before a session (one second at 60 frames/s).
-SELF_TEST_FRAMES = 60
-SPEED_TEST_WARM_UP = 5  # untimed frames first: the first draws fill caches
+#: The speed test before a session plays the game loop itself (see ``PlaySession``): first
+#: ``SPEED_TEST_WARM_UP`` untimed frames (the first draws fill the text and surface caches, the
+#: journal thread writes its first blocks), then ``SELF_TEST_FRAMES`` timed ones, whose mean
+#: rate is the loop's steady-state rate. Three seconds: the game judges itself one second at a
+#: time, and one second of a shared machine was a lucky draw (docs/commands.md, "Play sessions").
+SPEED_TEST_WARM_UP = 30  # half a second
+SELF_TEST_FRAMES = 180  # three seconds at 60 frames/s
 #: How long the HUD keeps warning after the game ran slow.
 SLOW_WARNING_S = 5.0
 CONTROLS = [
@@ -120,37 +123,51 @@ class NameEntry:
     checked by :func:`check_player_name` when Enter submits it.
 
     ``suggested`` is offered as it stands (Enter takes it; typing replaces it): a judge who
-    comes back to a study goes on under the id they had."""
+    comes back to a study goes on under the id they had.
+
+    A refused character (a space, a ``/``) is left out and the screen says why; that hint stays
+    while more letters and digits are typed (a person typing ``John Smith`` would otherwise see
+    it for the blink between the space and the ``S``), until they type one of the separators it
+    suggests, press Backspace, or submit the name."""
 
     def __init__(self, suggested: str | None = None) -> None:
         self.buffer = suggested or ""
         self.suggested = suggested
         self.error = ""
+        self._refused_char = False  # ``error`` is about a character that was left out
 
     def key(self, code: str, char: str) -> str | None:
         """Handle one key press; returns the checked name when Enter submits a valid one."""
         offered = self.suggested is not None and self.buffer == self.suggested
         if code in ENTER_KEYS:
             try:
-                return check_player_name(self.buffer)
+                name = check_player_name(self.buffer)
             except InvadersError:
-                self.error = "Use letters, digits, _ . or -"
+                self._say("Use letters, digits, _ . or -")
+            else:
+                self._say("")
+                return name
         elif code == "Backspace":
             self.buffer = "" if offered else self.buffer[:-1]
             self.suggested = None
+            self._say("")  # the person is correcting the name
         elif char and (char.isalnum() or char in "_.-"):
             if offered:
                 self.buffer, self.suggested = "", None
             if len(self.buffer) < 40:
                 self.buffer += char
-                self.error = ""
+                if not self._refused_char or char in "_.-":
+                    self._say("")
             else:
-                self.error = "At most 40 characters"
+                self._say("At most 40 characters")
         elif char == " ":
-            self.error = "No spaces: use _ . or -"
+            self._say("No spaces: use _ . or -", refused_char=True)
         elif char and char.isprintable():
-            self.error = f"{char!r} cannot be in a name: letters, digits, _ . or -"
+            self._say(f"{char!r} cannot be in a name: letters, digits, _ . or -", refused_char=True)
         return None
+
+    def _say(self, error: str, refused_char: bool = False) -> None:
+        self.error, self._refused_char = error, refused_char
 
     def lines(self, label: str = "Name") -> list[str]:
         if self.suggested is not None and self.buffer == self.suggested:
@@ -615,12 +632,13 @@ class PlaySession(GameSession):
         on_tick: called at the top of every loop iteration (tests post events from it).
         allow_slow: also go on when the speed test before the session finds that the loop
             cannot hold ``fps`` (else :class:`InvadersError`).
-        self_test_frames: frames of that speed test (0: none); only when ``fps`` is set.
+        self_test_frames: timed frames of that speed test (0: none); only when ``fps`` is set.
+        speed_test_warm_up: untimed frames before them.
         announce: print a line once the session is ready for signals and keys (the CLI).
 
-    The session starts with a short speed test of the real loop (step, draw, pace): a machine
-    that cannot hold the rate is refused before anything is recorded, and told which smaller
-    ``--scale`` held it.
+    The session starts with a speed test that plays the game loop itself (:meth:`_iterate`,
+    on a throwaway game recorded into a temporary folder): a machine that cannot hold the rate
+    is refused before anything is recorded, and told which smaller ``--scale`` held it.
     """
 
     def __init__(
@@ -629,6 +647,7 @@ class PlaySession(GameSession):
         scale: int = 4,
         on_tick: TickHook | None = None,
         self_test_frames: int = SELF_TEST_FRAMES,
+        speed_test_warm_up: int = SPEED_TEST_WARM_UP,
         announce: bool = False,
         **session: object,
     ):
@@ -638,6 +657,7 @@ class PlaySession(GameSession):
         self.scale = scale
         self.on_tick = on_tick
         self.self_test_frames = self_test_frames
+        self.speed_test_warm_up = speed_test_warm_up
         self.announce = announce
         self.window = None
 
@@ -657,11 +677,7 @@ class PlaySession(GameSession):
             while self.state != "done":
                 if self.on_tick is not None:
                     self.on_tick(self)
-                self.step(window_keys(self.request_stop))
-                if self.state == "done":
-                    break
-                self._draw()
-                self.pace()
+                self._iterate(window_keys(self.request_stop))
         except KeyboardInterrupt:  # only if it arrived before our handler was installed
             self.request_stop()
             self.end_session()
@@ -671,12 +687,23 @@ class PlaySession(GameSession):
             self.window.close()
         return self.summary
 
+    def _iterate(self, keys: Iterable[KeyInput]) -> None:
+        """One iteration of the game loop: the keys and a frame, drawing, pacing. The speed
+        test runs this same body, so that it measures what the game will do."""
+        self.step(keys)
+        if self.state == "done":
+            return
+        self._draw()
+        self.pace()
+
     def _speed_test(self) -> None:
-        """Run the loop's per-frame work (step, draw, pace) on a throwaway game for a moment and
-        refuse (unless ``allow_slow``) if it cannot hold the target rate, saying which smaller
-        ``--scale`` did."""
+        """Play the game loop on a throwaway game for a moment and refuse (unless
+        ``allow_slow``) if it cannot hold the target rate, saying which smaller ``--scale``
+        did."""
         target = float(self.fps)
         rate = self._measure_rate()
+        if rate is None:  # the session was stopped meanwhile
+            return
         self.summary.self_test_fps = rate
         if rate >= SLOW_FRACTION * target:
             return
@@ -701,40 +728,41 @@ class PlaySession(GameSession):
             self.window.close()
             self.window = GameWindow(scale, "Space Invaders - recording session")
             rate = self._measure_rate()
-            if rate >= SLOW_FRACTION * target:
+            if rate is not None and rate >= SLOW_FRACTION * target:
                 return f"--scale {scale} held {rate:.1f} frames/s here (or close other programs)"
         if self.scale == 1:
             return "close other programs"
         return "no smaller --scale held it either: close other programs"
 
-    def _measure_rate(self) -> float:
-        """Frames per second of the loop's per-frame work on a throwaway game."""
-        from collector.display import panel_colours, pygame
+    def _measure_rate(self) -> float | None:
+        """The steady-state frames per second of the game loop (:meth:`_iterate`: a recorded
+        frame, the game's drawing, pacing) on a throwaway game in this window: the mean over
+        ``self_test_frames`` after ``speed_test_warm_up`` untimed ones. ``None`` when the session
+        was stopped meanwhile (a signal, or the window closed: that stays queued for the loop)."""
+        import tempfile
 
-        target = float(self.fps)
+        from collector.display import pygame
+
         state, self.state = self.state, "speed_test"
-        stepper = FrameStepper(self.config)
-        try:
-            stepper.reset(0)
-            warm_up = SPEED_TEST_WARM_UP
-            for i in range(warm_up + self.self_test_frames):
-                if i == warm_up:  # the first frames fill caches (text, surfaces): not timed
-                    pacer = Pacer(target)
-                    start = time.perf_counter()
-                if self.on_tick is not None:
-                    self.on_tick(self)
-                pygame.event.pump()  # keys pressed meanwhile stay queued for the first screen
-                stepper.step(NOOP)
-                self.window.draw_frame(stepper.screen())
-                self.window.panel(panel_colours(self._panel_lines()))
-                self.window.overlay("One moment", ["Checking that this machine keeps up..."])
-                self.window.flip()
-                if i >= warm_up:
-                    pacer.wait()
-            return self.self_test_frames / (time.perf_counter() - start)
-        finally:
-            stepper.close()
-            self.state = state
+        warm_up = self.speed_test_warm_up
+        with tempfile.TemporaryDirectory(prefix="invaders-speed-test-") as tmp:
+            trial = _SpeedTrial(self, tmp)
+            try:
+                for i in range(warm_up + self.self_test_frames):
+                    if i == warm_up:
+                        start = time.perf_counter()
+                    if self.on_tick is not None:
+                        self.on_tick(self)
+                    if self.stop_requested or pygame.event.peek(pygame.QUIT):
+                        return None
+                    if trial.state != "playing":  # a short game (--max-frames) ended
+                        trial._begin_episode()
+                    pygame.event.pump()  # keys pressed meanwhile stay queued for the first screen
+                    trial._iterate(())
+                return self.self_test_frames / (time.perf_counter() - start)
+            finally:
+                trial.discard()
+                self.state = state
 
     def _install_signal_handlers(self) -> Callable[[], None]:
         """SIGINT (Ctrl-C) and SIGTERM end the session at the next frame, cleanly."""
@@ -772,6 +800,67 @@ class PlaySession(GameSession):
 
     def _panel_lines(self) -> list[PanelLine]:
         return self.panel_lines()
+
+    def overlay(self) -> Overlay | None:
+        """The session's screens; the slow-game pause also names the command-line remedies
+        (a browser participant has none: ``collector.web`` shows :class:`GameSession`'s)."""
+        box = super().overlay()
+        if box is None or not (self.state == "paused" and self.pause_reason == "slow"):
+            return box
+        return Overlay(box.title, [*box.lines[:-1], *self._slow_remedies(), box.lines[-1]], True)
+
+    def _slow_remedies(self) -> list[str]:
+        """What to run next time, in plain words (short lines: they fit a ``--scale 2`` box)."""
+        smaller = 2 if self.scale > 2 else self.scale - 1
+        if smaller >= 1:
+            faster = [
+                "To play at full speed, end the session,",
+                "close other programs, or start again",
+                "in a smaller window:",
+                f"invaders play --scale {smaller}",
+            ]
+        else:
+            faster = ["To play at full speed, end the session", "and close other programs."]
+        return [*faster, "To record anyway, without this pause:", "invaders play --allow-slow", ""]
+
+
+class _SpeedTrial(PlaySession):
+    """The speed test's throwaway game: a session of its own, recorded into a temporary folder
+    and discarded, played in the real session's window by the same loop body. It draws the
+    game's HUD, saying what it is, and no recording indicator."""
+
+    def __init__(self, session: PlaySession, out_dir: str):
+        super().__init__(
+            player="speed-test",
+            out_dir=out_dir,
+            seed=0,
+            config=session.config,
+            fps=session.fps,
+            store_frames=session.store_frames,
+            allow_slow=True,  # the test itself judges the rate
+            spin=session.spin,
+            scale=session.window.scale,
+            self_test_frames=0,
+        )
+        self.window = session.window
+        self._begin_episode()
+
+    @property
+    def recording(self) -> bool:
+        return False
+
+    def panel_lines(self) -> list[PanelLine]:
+        # The game's HUD, line for line, so that the test draws as much text as the game.
+        lines = super().panel_lines()
+        lines[2] = ("Speed test: one moment", 28, ACCENT)
+        rec = lines.index(_REC_TEXT["playing"])
+        lines[rec] = ("not recorded", 28, DIM)
+        return lines
+
+    def discard(self) -> None:
+        """Leave nothing: the throwaway recording is deleted."""
+        self.writer.discard()
+        self.recorder.close()
 
 
 def print_summary(summary: SessionSummary) -> None:

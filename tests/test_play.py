@@ -193,20 +193,20 @@ def test_name_is_asked_in_the_window(tmp_path):
         (in_state("name", 4), note_error),
         (in_state("name", 5), [key(pygame.K_b)]),
         (in_state("name", 6), note_error),
-        (in_state("name", 7), [key(pygame.K_KP_ENTER)]),  # the keypad's Enter submits too
+        (in_state("name", 7), [key(pygame.K_MINUS)]),
+        (in_state("name", 8), note_error),
+        (in_state("name", 9), [key(pygame.K_c), key(pygame.K_KP_ENTER)]),  # keypad Enter too
         START,
         (at_frame(10), [key(pygame.K_ESCAPE)]),
         CLOSE_SUMMARY,
         player=None,
     )
     # a space or a character that cannot name a folder is not taken, and the screen says why
-    assert errors == [
-        "No spaces: use _ . or -",
-        "'/' cannot be in a name: letters, digits, _ . or -",
-        "",
-    ]
-    assert s.player == "ab"
-    assert summary.path.parent == tmp_path / "ab"
+    # until the person types a separator it suggests (a letter after it does not hide it)
+    refused = "'/' cannot be in a name: letters, digits, _ . or -"
+    assert errors == ["No spaces: use _ . or -", refused, refused, ""]
+    assert s.player == "ab-c"
+    assert summary.path.parent == tmp_path / "ab-c"
 
 
 @pytest.mark.parametrize("display", ["", ":97"])
@@ -300,7 +300,7 @@ def test_a_machine_that_cannot_hold_60_fps_is_refused_before_the_session(tmp_pat
     from collector.errors import InvadersError
 
     s = PlaySession(
-        player="p1", out_dir=tmp_path, fps=60, self_test_frames=20,
+        player="p1", out_dir=tmp_path, fps=60, self_test_frames=20, speed_test_warm_up=5,
         on_tick=slowed(Driver(), 0.03),
     )  # fmt: skip
     with pytest.raises(InvadersError, match=r"held only \d+\.\d of 60 frames/s") as err:
@@ -312,7 +312,8 @@ def test_a_machine_that_cannot_hold_60_fps_is_refused_before_the_session(tmp_pat
 def test_allow_slow_records_the_achieved_rate_and_the_hud_says_running_slow(tmp_path, capsys):
     hud = []
     s = PlaySession(
-        player="p1", out_dir=tmp_path, seed=5, fps=60, self_test_frames=20, allow_slow=True,
+        player="p1", out_dir=tmp_path, seed=5, fps=60, self_test_frames=20, speed_test_warm_up=5,
+        allow_slow=True,
         config=EnvConfig(max_episode_frames=90),
         on_tick=slowed(
             Driver(
@@ -382,7 +383,7 @@ def test_a_failed_speed_test_says_which_smaller_scale_held_the_rate(tmp_path):
         scales.add(s.window.scale)
 
     s = PlaySession(
-        player="p1", out_dir=tmp_path, fps=60, self_test_frames=20, scale=4,
+        player="p1", out_dir=tmp_path, fps=60, self_test_frames=20, speed_test_warm_up=5, scale=4,
         on_tick=slowed(note_scale, 0.03, when=lambda s: s.window.scale >= 3),
     )  # fmt: skip
     with pytest.raises(InvadersError) as err:
@@ -392,7 +393,7 @@ def test_a_failed_speed_test_says_which_smaller_scale_held_the_rate(tmp_path):
     assert "--allow-slow" in said and not any(tmp_path.rglob("*"))
     assert {4, 3, 2} <= scales
     always = PlaySession(
-        player="p1", out_dir=tmp_path, fps=60, self_test_frames=10, scale=2,
+        player="p1", out_dir=tmp_path, fps=60, self_test_frames=10, speed_test_warm_up=5, scale=2,
         on_tick=slowed(Driver(), 0.03),
     )  # fmt: skip
     with pytest.raises(InvadersError, match="no smaller --scale held it either"):
@@ -447,3 +448,34 @@ def test_the_start_title_fits_a_small_window_and_the_name_hint_keeps_enter(tmp_p
     entry.key("KeyP", "p")
     entry.key("Space", " ")
     assert entry.lines() == ["Name: p_", "then press Enter", "No spaces: use _ . or -"]
+
+
+def test_a_refused_character_hint_stays_until_the_name_is_fixed():
+    from collector.play import NameEntry
+
+    def typed(entry, text):
+        for c in text:
+            entry.key("Backspace" if c == "\b" else "Enter" if c == "\r" else "Key", c)
+
+    entry = NameEntry()
+    typed(entry, "Jo Sm")  # a person typing fast sees the hint after the space too
+    assert (entry.buffer, entry.error) == ("JoSm", "No spaces: use _ . or -")
+    typed(entry, "\b")
+    assert (entry.buffer, entry.error) == ("JoS", "")
+    typed(entry, "/x")
+    assert entry.error == "'/' cannot be in a name: letters, digits, _ . or -"
+    typed(entry, ".")  # a separator the hint suggests
+    assert (entry.buffer, entry.error) == ("JoSx.", "")
+    # the other messages go with the next accepted key, as they did
+    entry = NameEntry()
+    typed(entry, "\r")
+    assert entry.error == "Use letters, digits, _ . or -"
+    typed(entry, "a")
+    assert entry.error == ""
+    # a name submitted after a refused space leaves no stale hint for what the caller says next
+    entry = NameEntry()
+    typed(entry, "a ")
+    assert entry.key("Enter", "\r") == "a"
+    entry.error = "a is judging in another window"  # as the judge's name screen does
+    typed(entry, "b")
+    assert entry.error == ""
