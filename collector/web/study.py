@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -112,6 +113,15 @@ def load_study(path: str | Path) -> Study:
     return study_from(data, path)
 
 
+#: What can end a string (or start an escape in it), by its opening quote.
+_STRING_STOP = {
+    '"': re.compile(r'["\\\n]'),
+    "'": re.compile(r"['\n]"),
+    '"""': re.compile(r'["\\]'),
+    "'''": re.compile(r"'"),
+}
+
+
 def nesting_depth(text: str) -> int:
     """The deepest nesting of ``[`` and ``{`` in TOML ``text``, strings and comments left out
     (a table header ``[play]`` counts 1). Stops counting once past :data:`MAX_NESTING`."""
@@ -121,14 +131,21 @@ def nesting_depth(text: str) -> int:
         c = text[i]
         if c in "\"'":
             quote = c * 3 if text.startswith(c * 3, i) else c
+            stop = _STRING_STOP[quote]
             i += len(quote)
-            while i < n and not text.startswith(quote, i):
-                if c == '"' and text[i] == "\\":
-                    i += 1  # an escaped character, a quote too
-                elif len(quote) == 1 and text[i] == "\n":
+            while (found := stop.search(text, i)) is not None:
+                i = found.start()
+                if text[i] == "\\":
+                    i += 2  # an escaped character, a quote too
+                elif text[i] == "\n" and len(quote) == 1:
                     break  # an unclosed one-line string: the parser says so
-                i += 1
-            i += len(quote)
+                elif text.startswith(quote, i):
+                    i += len(quote)
+                    break
+                else:
+                    i += 1
+            else:
+                return deepest  # an unclosed string: the parser says so
         elif c == "#":
             end = text.find("\n", i)
             i = n if end < 0 else end
