@@ -78,6 +78,10 @@ HOW = {
     ("docs/evaluation.md", 0): "small budget",
     ("docs/datasets.md", 0): "small budget",
     ("docs/datasets.md", 1): "small budget",
+    ("docs/datasets.md", 2): "not run: it needs the CrowdPlay release (15 GB, not on this "
+    "machine); tests/test_import_crowdplay.py imports datasets in its exact layout",
+    ("docs/datasets.md", 3): "not run: the same; a slow test in tests/test_import_crowdplay.py "
+    "runs identify train and evaluate --holdout-players on an imported folder",
     ("docs/cluster.md", 0): "small budget",
     ("docs/cluster.md", 1): "not run: it installs Ray and starts a cluster over several machines "
     "(`ray start`); tests/test_cluster.py runs evaluate and sweep on a local Ray node",
