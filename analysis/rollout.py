@@ -25,6 +25,7 @@ row's distribution; each row still writes its own files, exactly as it would alo
 
 from __future__ import annotations
 
+import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,7 +125,14 @@ class RolloutOptions:
 
 
 def safe_name(name: str) -> str:
-    return re.sub(r"[^\w.\-]+", "_", name).strip("_") or "agent"
+    """``name`` as a player name (:data:`collector.text.PLAYER_NAME`): ASCII letters, digits,
+    ``_ . -``, at most 40 characters; a longer one keeps its start and a digest of the rest, so
+    two long names stay apart."""
+    name = re.sub(r"[^A-Za-z0-9_.\-]+", "_", name).strip("_.-") or "agent"
+    if len(name) > 40:
+        digest = hashlib.sha1(name.encode()).hexdigest()[:8]
+        name = f"{name[:31]}-{digest}"
+    return name
 
 
 def rollout_file(out: Path, name: str, env: int, first_episode: int | None = None) -> Path:
