@@ -712,6 +712,12 @@ class _DiskFile:
             raise self.error
 
 
+def _open_h5(sink: _DiskFile, mode: str) -> h5py.File:
+    # No chunk cache: columns come a whole chunk at a time (_ColumnWriter), frames as
+    # compressed chunks, so nothing would be read back from it.
+    return h5py.File(sink, mode, rdcc_nbytes=0)
+
+
 def _write_file(
     tmp: Path, header: dict[str, object], episodes: Iterable[EpisodeData | JournalEpisodeData],
     how: str,
@@ -723,16 +729,20 @@ def _write_file(
     fd = os.open(tmp, os.O_RDWR | os.O_CLOEXEC)
     try:
         sink = _DiskFile(fd)
-        with h5py.File(sink, "w") as f:
+        with _open_h5(sink, "w") as f:
             for key, value in header.items():
                 f.attrs[key] = value
             f.attrs["finalised"] = how
-            root = f.create_group(EPISODES)
-            count = 0
-            for ep in episodes:
-                group = root.create_group(episode_name(ep.index))
+            f.create_group(EPISODES)
+        count = 0
+        for ep in episodes:
+            # Each episode in the file opened afresh: HDF5's metadata cache (its objects, not
+            # their bytes on disk, which its size counts) otherwise grows with every episode.
+            with _open_h5(sink, "r+") as f:
+                group = f[EPISODES].create_group(episode_name(ep.index))
                 write_episode(group, ep, config, after_piece=sink.raise_if_failed)
-                count += 1
+            count += 1
+        with _open_h5(sink, "r+") as f:
             f.attrs["episode_count"] = count
             stamp_metadata(f.attrs)
         sink.raise_if_failed()
