@@ -63,8 +63,9 @@ SLOW_FRACTION = 0.95
 #: The speed test before a session plays the game loop itself (see ``PlaySession``): first
 #: ``SPEED_TEST_WARM_UP`` untimed frames (the first draws fill the text and surface caches, the
 #: journal thread writes its first blocks), then ``SELF_TEST_FRAMES`` timed ones, whose mean
-#: rate is the loop's steady-state rate. Three seconds: the game judges itself one second at a
-#: time, and one second of a shared machine was a lucky draw (docs/commands.md, "Play sessions").
+#: rate is the loop's steady-state rate. Three seconds: one second of a shared machine's load was
+#: a lucky draw (it passed, then the game ran at 40-47 frames/s); three put the estimate within
+#: 0.98-1.18 of the following game's rate, and five did no better (benchmarks/RESULTS.md).
 SPEED_TEST_WARM_UP = 30  # half a second
 SELF_TEST_FRAMES = 180  # three seconds at 60 frames/s
 #: How long the HUD keeps warning after the game ran slow.

@@ -52,7 +52,8 @@ def save_screenshots(out_dir: str | Path) -> list[Path]:
             out_dir=tmp,
             fps=None,
             on_tick=Driver(
-                (in_state("name"), [key(pygame.K_p), key(pygame.K_0), key(pygame.K_SPACE)]),
+                # the hint about the refused space stays while more is typed
+                (in_state("name"), [key(k) for k in (pygame.K_p, pygame.K_SPACE, pygame.K_0)]),
                 (in_state("name", 3), shoot("play-name.png")),
                 (in_state("name", 4), [key(pygame.K_ESCAPE)]),
             ),

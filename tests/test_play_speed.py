@@ -85,7 +85,7 @@ def test_a_slow_recording_fails_the_speed_test(tmp_path, monkeypatch):
 
 
 def test_the_warm_up_is_not_timed_and_the_trial_leaves_nothing(tmp_path, monkeypatch):
-    """Only the warm-up is slow: timed, its 4 x 0.1 s would hold the rate under 24 frames/s.
+    """Only the warm-up is slow: timed, its 4 x 0.25 s would hold the rate under 15 frames/s.
     During the test the window shows the game's HUD, saying that it is the speed test, and a
     throwaway journal is written; after it nothing is left of it."""
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
@@ -97,14 +97,14 @@ def test_the_warm_up_is_not_timed_and_the_trial_leaves_nothing(tmp_path, monkeyp
             return
         seen["ticks"] += 1
         if seen["ticks"] <= 4:
-            time.sleep(0.1)
+            time.sleep(0.25)
         if seen["ticks"] == 8:
             seen["text"] = list(s.window.shown_text)
             seen["journals"] = list((tmp_path / "tmp").rglob("*.journal"))
 
     s = speed_tested(tmp_path, tick, self_test_frames=15, speed_test_warm_up=4)
     assert seen["ticks"] == 19
-    assert s.summary.self_test_fps > 40
+    assert s.summary.self_test_fps > 20
     text = seen["text"]
     assert "Speed test: one moment" in text and "not recorded" in text
     assert any(t.startswith("Score ") for t in text)
@@ -115,15 +115,17 @@ def test_the_warm_up_is_not_timed_and_the_trial_leaves_nothing(tmp_path, monkeyp
 
 
 def test_closing_the_window_during_the_speed_test_ends_the_session(tmp_path):
+    ticks = []
+
     def close(s):
+        ticks.append(s.state)
         if s.state == "speed_test":
             pygame.event.post(pygame.event.Event(pygame.QUIT))
 
     s = PlaySession(player="p1", out_dir=tmp_path, fps=60, on_tick=close)
-    t0 = time.perf_counter()
     summary = s.run()
     assert s.state == "done" and summary.path is None and summary.self_test_fps is None
-    assert time.perf_counter() - t0 < 3  # not the whole 3.5 s test, let alone a session
+    assert ticks == ["speed_test", "start"]  # not the rest of the test, nor a session
     assert not any(tmp_path.iterdir())
 
 
@@ -138,14 +140,15 @@ def test_the_slow_screen_names_a_smaller_scale_that_exists(scale, names):
 # -- a real window on Xvfb ------------------------------------------------------------------------
 class XvfbScreen:
     """An Xvfb server in its own process group, its framebuffer mapped to a file (XWD), on a
-    black root window (``-br``)."""
+    black root window (``-br``). ``-noreset``: by default an X server resets when its last
+    client leaves, and a window opened during the reset falls back to SDL's offscreen driver."""
 
     def __init__(self, folder):
         read_fd, write_fd = os.pipe()
         self.fbdir = folder
         self.process = subprocess.Popen(
             ["Xvfb", "-displayfd", str(write_fd), "-screen", "0", "1024x900x24",
-             "-br", "-nolisten", "tcp", "-fbdir", str(folder)],
+             "-br", "-noreset", "-nolisten", "tcp", "-fbdir", str(folder)],
             pass_fds=(write_fd,), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             start_new_session=True,
         )  # fmt: skip
