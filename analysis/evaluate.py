@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import sys
 import tempfile
 import time
@@ -47,11 +48,18 @@ from analysis.plan import (
     MANIFEST_VERSION,
     UNIFORM,
     EvaluationPlan,
+    builtin_agent,
     check_lambdas,
     parse_lambdas,
 )
-from analysis.rollout import RolloutOptions, rollout_episode_order, safe_name
-from analysis.table import Row, write_plots, write_table
+from analysis.rollout import (
+    CohortSpec,
+    RolloutOptions,
+    ScriptedSpec,
+    rollout_episode_order,
+    safe_name,
+)
+from analysis.table import HUMAN_NULL, HUMAN_REFERENCE, Row, write_plots, write_table
 from collector.env import EnvConfig
 from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
@@ -140,6 +148,117 @@ def disc_reward_fn(disc: Discriminator, device: torch.device):
     return fn
 
 
+# -- the c2st of a row ---------------------------------------------------------------------------
+def c2st_groups(players: list[str]) -> list[str] | None:
+    """A sample's c2st fold groups: its episodes' players where it has at least as many
+    players as folds (5), else None (each episode its own group: a single-player recording,
+    a rollout). The same rule on both sides of every row."""
+    return list(players) if len(set(players)) >= C2STConfig.folds else None
+
+
+def _behaviour_test():
+    """The behaviour-only c2st of :mod:`analysis.c2st` (issue 31a), or None where this
+    version has none."""
+    import analysis.c2st as c2st_module
+
+    return getattr(c2st_module, "c2st_behaviour", None)
+
+
+@dataclass(frozen=True)
+class RowC2ST:
+    """A row's classifier two-sample tests against the human data: the full one (behaviour
+    and game state) and the behaviour-only one (None where not run)."""
+
+    full: object | None
+    behaviour: object | None = None
+
+
+def row_c2st(
+    human_episodes: list,
+    human_players: list[str],
+    episodes: list,
+    players: list[str] | None,
+    name: str,
+    seed: int,
+    *,
+    human_name: str = "the human data",
+    permutations: int | None = None,
+    resamples: int | None = None,
+    report: bool = True,
+) -> RowC2ST:
+    """The c2st of a row's ``episodes`` (their ``players``; None: one each, a rollout)
+    against the human data, as every row of ``invaders evaluate`` has it: each side grouped
+    by :func:`c2st_groups`, ``min(5, groups of either side)`` folds (at least 2), seeded by
+    ``seed``. A test that cannot be run (too few clips or groups) is None, and says why on
+    stderr. ``permutations`` / ``resamples``: other than :class:`C2STConfig`'s (the null
+    draws need neither p nor interval); ``report`` False: no line on stderr. Shared with
+    :mod:`analysis.per_player`."""
+    human_groups = c2st_groups(human_players)
+    row_groups = c2st_groups(players) if players is not None else None
+    n_human = len(set(human_players)) if human_groups else len(human_episodes)
+    n_row = len(set(row_groups)) if row_groups else len(episodes)
+    settings = {"seed": seed, "folds": max(2, min(C2STConfig.folds, n_human, n_row))}
+    if permutations is not None:
+        settings["permutations"] = permutations
+    if resamples is not None:
+        settings["resamples"] = resamples
+    config = C2STConfig(**settings)
+    arguments = dict(groups_a=human_groups, groups_b=row_groups, names=(human_name, name))
+    try:
+        full = classifier_two_sample_test(human_episodes, episodes, config=config, **arguments)
+    except InvadersError as exc:
+        if report:
+            print(f"row {name}: no c2st ({exc})", file=sys.stderr, flush=True)
+        return RowC2ST(None)
+    behaviour = None
+    test = _behaviour_test()
+    if test is not None:
+        try:
+            behaviour = test(human_episodes, episodes, config=config, **arguments)
+        except InvadersError as exc:
+            if report:
+                print(f"row {name}: no behaviour c2st ({exc})", file=sys.stderr, flush=True)
+    return RowC2ST(full, behaviour)
+
+
+def attach_c2st(row: Row, result: RowC2ST | None) -> None:
+    """A row's c2st columns (and intervals) from :func:`row_c2st`."""
+    if result is None:
+        return
+    if result.full is not None:
+        full = result.full
+        row.c2st_accuracy, row.c2st_p = full.accuracy, full.p
+        row.intervals["c2st_accuracy"] = (full.accuracy_low, full.accuracy_high)
+        row.c2st_seconds = full.seconds
+    if result.behaviour is not None:
+        beh = result.behaviour
+        row.c2st_behaviour_accuracy, row.c2st_behaviour_p = beh.accuracy, beh.p
+        row.intervals["c2st_behaviour_accuracy"] = (beh.accuracy_low, beh.accuracy_high)
+
+
+#: z of a two-sided 95% normal interval, to read a standard error off an interval
+Z95 = 1.959963984540054
+
+
+def vs_reference_p(row: Row, reference: Row) -> float | None:
+    """One-sided p that ``row``'s c2st accuracy is above ``reference``'s (the human-reference
+    row): z = (acc_row - acc_ref) / sqrt(se_row^2 + se_ref^2), each se the half-width of the
+    accuracy's 95% interval / 1.96, p = 1 - Phi(z). Both rows share the scored players' clips,
+    so their accuracies are positively correlated and the independent-samples spread is an
+    overestimate: conservative (p too large, never too small, for that reason). None where
+    either row lacks its c2st."""
+    a, r = row.c2st_accuracy, reference.c2st_accuracy
+    ia, ir = row.intervals.get("c2st_accuracy"), reference.intervals.get("c2st_accuracy")
+    if a is None or r is None or ia is None or ir is None:
+        return None
+    se = math.hypot((ia[1] - ia[0]) / (2 * Z95), (ir[1] - ir[0]) / (2 * Z95))
+    if not math.isfinite(se):
+        return None
+    if se == 0:
+        return 0.0 if a > r else (0.5 if a == r else 1.0)
+    return 0.5 * math.erfc((a - r) / se / math.sqrt(2))
+
+
 def make_row(
     name: str,
     lam: float | None,
@@ -197,10 +316,61 @@ class Inputs:
     scored_episodes: set[tuple[str, int]]  # (file sha256, episode) of the human data
     judgements: JudgementReport | None
     env_notes: list[str]  # agents played in another env than the human data's (allowed)
+    #: the reference players' recordings (the human-reference row), None without reference rows
+    reference_data: RecordingDataset | None = None
 
 
 def _sources(dataset: RecordingDataset) -> str:
     return "+".join(sorted({str(f["source"]) for f in dataset.files}))
+
+
+def agent_spec_of(agent: str, config: EnvConfig):
+    """The policy spec of ``--agent AGENT`` (a run, or a built-in row of
+    :func:`analysis.plan.builtin_agent`); the built-in rows play in ``config``, the human
+    data's game."""
+    kind = builtin_agent(agent)
+    if kind is None:
+        return AgentSpec(CheckpointRef.of(agent))
+    if kind[0] == UNIFORM:
+        return UniformSpec(config)
+    if kind[0] == "scripted":
+        return ScriptedSpec(kind[1], kind[2], label=agent, env=config)
+    return CohortSpec(kind[1], env=config)
+
+
+def _reference_data(plan: EvaluationPlan, scored: RecordingDataset) -> RecordingDataset:
+    """The human-reference row's recordings: ``--reference-players``', else every player of
+    ``--data`` (its ``--source``) other than the scored ones."""
+    scored_players = sorted({str(f["player"]) for f in scored.files})
+    try:
+        reference = RecordingDataset(
+            plan.data,
+            val_fraction=0.0,
+            players=plan.reference_players,
+            exclude_players=None if plan.reference_players else scored_players,
+            sources=plan.sources,
+        )
+    except InvadersError as exc:
+        if plan.reference_players or "leaves out every player" not in str(exc):
+            raise
+        raise InvadersError(
+            "the human-reference row needs recordings of players other than the scored ones "
+            f"({', '.join(scored_players)}) in --data; there are none"
+        ) from None
+    missing = sorted(
+        set(plan.reference_players or ()) - {str(f["player"]) for f in reference.files}
+    )
+    if missing:
+        raise InvadersError(
+            f"--reference-players {' '.join(missing)}: no matching recording in --data is of "
+            f"{'that player' if len(missing) == 1 else 'those players'}"
+        )
+    if reference.env_config != scored.env_config:
+        raise InvadersError(
+            "the reference players' recordings were made with another environment config than "
+            "the scored players'"
+        )
+    return reference
 
 
 def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
@@ -209,18 +379,18 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
         plan.data,
         val_fraction=0.0,
         players=plan.scored_players,
+        # --reference-players alone: the scored players are the others
+        exclude_players=None if plan.scored_players else plan.reference_players,
         sources=plan.sources,
         progress=True,
     )
     config = human_data.env_config
+    reference_data = _reference_data(plan, human_data) if plan.reference_rows else None
     networks: dict = {}
     disc = None
     if plan.hybrid or plan.discriminator:
         disc = load_discriminator(plan.discriminator or plan.hybrid[1], device, config)
-    agent_specs = [
-        UniformSpec(config) if agent == UNIFORM else AgentSpec(CheckpointRef.of(agent))
-        for agent in plan.agents
-    ]
+    agent_specs = [agent_spec_of(agent, config) for agent in plan.agents]
     agent_policies = [build(spec, device, networks) for spec in agent_specs]
     hybrid_specs, hybrid_policy = [], None
     if plan.hybrid:
@@ -250,7 +420,9 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
     if plan.discriminator:
         refs.append(CheckpointRef.of(plan.discriminator))
     hashes = {ref.path: ref.sha256 for ref in refs}
-    hashes.update({str(Path(f["path"]).resolve()): f["sha256"] for f in human_data.files})
+    for dataset in (human_data, reference_data):
+        files = dataset.files if dataset is not None else []
+        hashes.update({str(Path(f["path"]).resolve()): f["sha256"] for f in files})
     hashes.update({p: file_sha256(Path(p)) for p in plan.judgements})
     human_files = [Path(f["path"]) for f in human_data.files]
     return Inputs(
@@ -269,6 +441,7 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
         scored_episodes={(f["sha256"], e) for f in human_data.files for e in f["episodes"]},
         judgements=judgements,
         env_notes=env_notes,
+        reference_data=reference_data,
     )
 
 
@@ -417,6 +590,98 @@ class RowRunner:
         self._report(row, "reference")
         return row
 
+    def reference_rows(self) -> list[Row]:
+        """``human-reference`` (the reference players' recordings as a row) and, with
+        ``--null-draws``, ``human-null``: see :func:`analysis.table.table_note`."""
+        rows = [self.human_reference()]
+        if self.plan.null_draws:
+            null = self.human_null()
+            rows += [null] if null is not None else []
+        return rows
+
+    def human_reference(self) -> Row:
+        inputs = self.inputs
+        data = inputs.reference_data
+        rewards = per_episode(data.all, inputs.disc_fn) if inputs.disc_fn else None
+        files = [Path(f["path"]) for f in data.files]
+        name = HUMAN_REFERENCE
+        row = self._row(name, None, summaries(files), None, rewards, _sources(data), numbered=False)
+        attach_c2st(row, self._c2st(name, players_of(data))(data.all.episodes))
+        self._report(row, "reference")
+        return row
+
+    def human_null(self) -> Row | None:
+        """The scored episodes split in two at random, ``--null-draws`` times (by player where
+        each half has at least 5 players, else by episode), one half tested against the
+        other: the c2st accuracy's mean, sd and 95th percentile over the draws. The other
+        statistics are the first draw's (half A as the row, half B as the human data)."""
+        human, plan = self.inputs.human_data, self.plan
+        episodes, players = human.all.episodes, players_of(human)
+        summaries_ = self.inputs.human
+        folds = C2STConfig.folds
+        by_player = len(set(players)) >= 2 * folds
+        if len(episodes) < 4:
+            print(
+                f"no {HUMAN_NULL} row: {len(episodes)} scored episodes cannot be split into "
+                "two halves of at least 2",
+                file=sys.stderr,
+                flush=True,
+            )
+            return None
+        full, behaviour, first = [], [], None
+        for j in range(plan.null_draws):
+            rng = np.random.default_rng([plan.seed, zlib.crc32(HUMAN_NULL.encode()), j])
+            if by_player:
+                names = sorted(set(players))
+                chosen = set(rng.permutation(names)[: len(names) // 2].tolist())
+                half = [i for i, p in enumerate(players) if p in chosen]
+            else:
+                half = sorted(rng.permutation(len(episodes))[: len(episodes) // 2].tolist())
+            other = [i for i in range(len(episodes)) if i not in set(half)]
+            first = first or (half, other)
+            result = row_c2st(
+                [episodes[i] for i in other],
+                [players[i] for i in other] if by_player else [str(i) for i in other],
+                [episodes[i] for i in half],
+                [players[i] for i in half] if by_player else None,
+                f"{HUMAN_NULL} draw {j + 1}",
+                plan.seed + j,
+                human_name="the other half",
+                permutations=0,
+                resamples=1,
+                report=False,
+            )
+            if result.full is not None:
+                full.append(result.full.accuracy)
+            if result.behaviour is not None:
+                behaviour.append(result.behaviour.accuracy)
+        half, other = first
+        row = make_row(
+            HUMAN_NULL,
+            None,
+            [summaries_[i] for i in half],
+            [summaries_[i] for i in other],
+            None,
+            None,
+            source=_sources(human),
+        )
+        for what, ran in (("c2st", full), ("behaviour c2st", behaviour)):
+            if len(ran) < plan.null_draws:
+                print(
+                    f"row {HUMAN_NULL}: the {what} ran on {len(ran)} of the {plan.null_draws} "
+                    "draws (the others' halves had too few clips or groups)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+        if len(full) >= 2:
+            row.c2st_accuracy = float(np.mean(full))
+            row.c2st_null_sd = float(np.std(full, ddof=1))
+            row.c2st_null_p95 = float(np.percentile(full, 95))
+        if len(behaviour) >= 2:
+            row.c2st_behaviour_accuracy = float(np.mean(behaviour))
+        self._report(row, "reference")
+        return row
+
     def agent(self, spec, policy: Policy) -> Row:
         return self._candidate(policy, spec.name, None, in_sample=self._in_sample(spec))
 
@@ -436,7 +701,7 @@ class RowRunner:
         rewards = per_episode(dataset.all, inputs.disc_fn) if inputs.disc_fn else None
         files = [Path(f["path"]) for f in dataset.files]
         row = self._row(Path(path).stem, None, summaries(files), None, rewards, _sources(dataset))
-        self._attach_c2st(row, self._c2st(row.name, players_of(dataset))(dataset.all.episodes))
+        attach_c2st(row, self._c2st(row.name, players_of(dataset))(dataset.all.episodes))
         self._report(row, "recorded")
         return row
 
@@ -469,61 +734,40 @@ class RowRunner:
         else:
             paths = _complete_rollouts(folder, self.plan.episodes, self.plan.seed)
             how = "read back"
-        if loglik is None:
+        if loglik is None and hasattr(policy, "log_likelihood"):  # a scripted player has none
             loglik = per_episode(inputs.human_data.all, policy.log_likelihood)
         c2st = self._c2st(name) if self.plan.c2st else None
         rewards, judged = rollout_measures(folder, inputs.disc_fn, c2st)
         cand = summaries(paths, rollout=True)
         row = self._row(name, lam, cand, loglik, rewards, f"agent:{safe_name(name)}")
         row.in_sample = in_sample
-        self._attach_c2st(row, judged)
+        attach_c2st(row, judged)
         self._report(row, how)
         return row
 
     def _c2st(self, name: str, groups: list | None = None):
-        """The classifier two-sample test of a row's episodes against the human data
-        (:mod:`analysis.c2st`). Human clips are grouped by player where there are at least
-        as many players as folds (5), else by episode; the row's by ``groups`` (its players,
-        for recordings) or by episode; with fewer groups, fewer folds (at least 2). One that
-        cannot be run (too few clips, a player on both sides) leaves the row's c2st empty and
-        says why on stderr."""
+        """The classifier two-sample tests of a row's episodes against the human data
+        (:func:`row_c2st`): ``groups`` are its episodes' players (recordings), None for a
+        rollout. None where ``--no-c2st``."""
         human = self.inputs.human_data
-        players = players_of(human)
-        folds = C2STConfig.folds
-        human_groups = players if len(set(players)) >= folds else None
 
         def test(episodes):
             if not self.plan.c2st:
                 return None
-            n_human = len(set(players)) if human_groups else len(players)
-            n_row = len(set(groups)) if groups else len(episodes)
-            try:
-                return classifier_two_sample_test(
-                    human.all.episodes,
-                    episodes,
-                    groups_a=human_groups,
-                    groups_b=groups,
-                    names=("the human data", name),
-                    config=C2STConfig(
-                        seed=self.plan.seed, folds=max(2, min(folds, n_human, n_row))
-                    ),
-                )
-            except InvadersError as exc:
-                print(f"row {name}: no c2st ({exc})", file=sys.stderr, flush=True)
-                return None
+            return row_c2st(
+                human.all.episodes, players_of(human), episodes, groups, name, self.plan.seed
+            )
 
         return test
 
-    @staticmethod
-    def _attach_c2st(row: Row, result) -> None:
-        if result is not None:
-            row.c2st_accuracy, row.c2st_p = result.accuracy, result.p
-            row.intervals["c2st_accuracy"] = (result.accuracy_low, result.accuracy_high)
-            row.c2st_seconds = result.seconds
-
-    def _row(self, name, lam, cand, loglik, rewards, source: str, reference=False) -> Row:
+    def _row(
+        self, name, lam, cand, loglik, rewards, source: str, reference=False, numbered=True
+    ) -> Row:
+        """A row of ``cand`` against the human data; ``reference``: the human data itself
+        (no tests); ``numbered``: a candidate (the reference rows are not)."""
         human = self.inputs.human
-        number = None if reference else self.numbered + 1
+        numbered = numbered and not reference
+        number = self.numbered + 1 if numbered else None
         row = make_row(name, lam, cand, human, loglik, rewards, number=number, source=source)
         n = self.plan.bootstrap
         if n:
@@ -538,7 +782,7 @@ class RowRunner:
                     p["length_p"],
                     p["action_pair_p"],
                 )
-        if not reference:
+        if numbered:
             self.numbered += 1
         return row
 
@@ -646,6 +890,8 @@ def run_evaluation(
                     out.rmdir()
             raise
         rows = [runner.reference()]
+        if plan.reference_rows:
+            rows += runner.reference_rows()
         rows += [
             runner.agent(spec, policy)
             for spec, policy in zip(inputs.agent_specs, inputs.agent_policies, strict=True)
@@ -656,6 +902,11 @@ def run_evaluation(
         ]
         if inputs.hybrid_policy is not None:
             rows += runner.hybrid_sweep()
+    reference = next((r for r in rows if r.name == HUMAN_REFERENCE and r.row is None), None)
+    if reference is not None:
+        for row in rows:
+            if row.row is not None:
+                row.c2st_vs_reference_p = vs_reference_p(row, reference)
     if inputs.judgements is not None:
         inputs.judgements.attach(rows)
         inputs.judgements.write(out)

@@ -22,6 +22,10 @@ from models.configs import Config, flag_name, hybrid_name, option
 
 #: the built-in reference row of ``--agent`` (:class:`models.policy.UniformSpec`)
 UNIFORM = "uniform"
+#: ``--agent scripted:NAME[:EPSILON]`` and ``--agent cohort:PLAYER``: generating policies as rows
+SCRIPTED_PREFIX, COHORT_PREFIX = "scripted:", "cohort:"
+#: the random splits of the held-out episodes behind the ``human-null`` row (``--null-draws``)
+DEFAULT_NULL_DRAWS = 20
 #: the thesis's sweep (0:2:51), the default of ``--lambdas`` with ``--hybrid``
 THESIS_LAMBDAS = "0:2:51"
 #: the override of :func:`models.policy.require_env` (the table records what it allowed)
@@ -60,6 +64,37 @@ def check_lambdas(values: list[float], what: str = "the lambdas") -> list[float]
     return values
 
 
+def builtin_agent(text: str) -> tuple | None:
+    """What ``--agent TEXT`` names when it is not a run: ``("uniform",)``,
+    ``("scripted", NAME, EPSILON)`` or ``("cohort", PLAYER)``; None for a run folder or
+    checkpoint (write ``./scripted:x`` for a folder of such a name). A bad name or epsilon is
+    one clear sentence."""
+    if text == UNIFORM:
+        return (UNIFORM,)
+    if text.startswith(SCRIPTED_PREFIX):
+        from collector.scripted import make_policy
+
+        name, _, eps = text[len(SCRIPTED_PREFIX) :].partition(":")
+        try:
+            epsilon = float(eps) if eps else 0.0
+        except ValueError:
+            epsilon = math.nan
+        if not math.isfinite(epsilon) or not 0.0 <= epsilon <= 1.0:
+            raise InvadersError(
+                f"--agent {text}: the epsilon after the name must be a number from 0 to 1, "
+                f"not {eps!r}"
+            )
+        make_policy(name, epsilon)  # an unknown name: one sentence naming the choices
+        return ("scripted", name, epsilon)
+    if text.startswith(COHORT_PREFIX):
+        from analysis.rollout import cohort_participant
+
+        player = text[len(COHORT_PREFIX) :]
+        cohort_participant(player)
+        return ("cohort", player)
+    return None
+
+
 def _absolute(paths) -> list[str]:  # so that --resume works from any folder
     return [str(Path(x).resolve()) for x in paths]
 
@@ -72,8 +107,10 @@ class EvaluationPlan(Config):
     data: list[str] = option([], "human recordings (files/folders)", metavar="PATH", flag="--data")
     agents: list[str] = option(
         [],
-        "an a2c, bc or gail run, or uniform (the built-in uniform random policy, a reference "
-        "row); repeat for several",
+        "an a2c, bc or gail run; uniform (the built-in uniform random policy, a reference "
+        "row); scripted:NAME[:EPSILON] (a scripted player, e.g. scripted:shield_shoot:0.05); "
+        "cohort:PLAYER (a synthetic cohort participant's own scripted style, e.g. cohort:P05: "
+        "the generating policy of that player's recordings). Repeat for several",
         flag="--agent",
         action="append",
         metavar="RUN",
@@ -114,6 +151,22 @@ class EvaluationPlan(Config):
         "(train --exclude-player); the table's in_sample column says for each row whether any "
         "component saw them",
         metavar="PLAYER",
+    )
+    reference_players: list[str] | None = option(
+        None,
+        "NOT from the thesis: the players of --data whose recordings make the human-reference "
+        "row, compared with the scored players like any row (default with --holdout-players: "
+        "every other player in --data; without it, the scored players are the other players "
+        "of --data, or --player's)",
+        metavar="PLAYER",
+    )
+    null_draws: int = option(
+        DEFAULT_NULL_DRAWS,
+        "NOT from the thesis: with --holdout-players or --reference-players, random splits of "
+        "the scored episodes in two behind the human-null row (its c2st mean, sd and 95th "
+        "percentile); 0: no human-null row",
+        minimum=0,
+        metavar="K",
     )
     sources: list[str] | None = option(
         None,
@@ -170,6 +223,8 @@ class EvaluationPlan(Config):
                 f"{self.bootstrap}"
             )
         check_lambdas(self.lambdas)
+        if self.null_draws == 1:
+            raise InvadersError("--null-draws must be 0 (no human-null row) or at least 2")
 
     @classmethod
     def make(cls, **given: Any) -> EvaluationPlan:
@@ -180,9 +235,9 @@ class EvaluationPlan(Config):
             raise InvadersError("give the human recordings with --data")
         for key in ("data", "compare", "judgements"):
             values[key] = _absolute(values.get(key) or [])
-        # "uniform" is a built-in reference row, not a path
+        # uniform, scripted:... and cohort:... are built-in rows, not paths
         agents = given.get("agents") or []
-        values["agents"] = [a if a == UNIFORM else _absolute([a])[0] for a in agents]
+        values["agents"] = [a if builtin_agent(a) else _absolute([a])[0] for a in agents]
         if values.get("hybrid"):
             values["hybrid"] = _absolute(values["hybrid"])
             if not values.get("lambdas"):
@@ -191,11 +246,18 @@ class EvaluationPlan(Config):
             raise InvadersError("--lambdas sweeps a hybrid: give --hybrid POLICY_RUN DISC_RUN too")
         if values.get("discriminator"):
             values["discriminator"] = _absolute([values["discriminator"]])[0]
-        for key in ("players", "sources", "holdout_players"):
+        for key in ("players", "sources", "holdout_players", "reference_players"):
             values[key] = list(values[key]) if values.get(key) else None
         if values["players"] and values["holdout_players"]:
             raise InvadersError(
                 "--holdout-players chooses the players scored; give it or --player, not both"
+            )
+        reference = set(values["reference_players"] or ())
+        scored = set(values["holdout_players"] or values["players"] or ())
+        if reference & scored:
+            raise InvadersError(
+                f"--reference-players and the scored players both name "
+                f"{', '.join(sorted(reference & scored))}; a player is on one side"
             )
         if values.get("per_player"):
             values["per_player"] = _absolute(values["per_player"])
@@ -225,6 +287,11 @@ class EvaluationPlan(Config):
     def scored_players(self) -> list[str] | None:
         """The players whose recordings the rows are compared with (None: all)."""
         return self.holdout_players or self.players
+
+    @property
+    def reference_rows(self) -> bool:
+        """Whether the table has the human-reference (and human-null) rows."""
+        return bool(self.holdout_players or self.reference_players)
 
     @property
     def candidate_rows(self) -> int:

@@ -51,12 +51,25 @@ class RolloutInterrupted(KeyboardInterrupt):
 
 class ScriptedAgent:
     """A scripted player (thesis 3.2, 3.3) behind the rollout loop: one automaton per env,
-    acting on that env's RAM once per agent step, as ``invaders scripted`` does."""
+    acting on that env's RAM once per agent step, as ``invaders scripted`` does.
 
-    def __init__(self, policy_name: str, epsilon: float = 0.0):
-        make_policy(policy_name, epsilon)  # an unknown name or epsilon fails here, clearly
-        self.name = f"scripted_{policy_name}"
-        self._make = lambda: make_policy(policy_name, epsilon)
+    ``make`` builds the automaton (default: :func:`collector.scripted.make_policy` of
+    ``policy_name`` and ``epsilon``); ``name`` names the rollout; ``env_config`` is the game it
+    plays (None: the default one, thesis B.1)."""
+
+    def __init__(
+        self,
+        policy_name: str,
+        epsilon: float = 0.0,
+        *,
+        make=None,
+        name: str | None = None,
+        env_config: EnvConfig | None = None,
+    ):
+        self._make = make or (lambda: make_policy(policy_name, epsilon))
+        self._make()  # an unknown name or epsilon fails here, clearly
+        self.name = name or f"scripted_{policy_name}"
+        self.env_config = env_config
         self._players: dict[int, object] = {}
 
     def begin(self, env_index: int) -> None:
@@ -71,10 +84,13 @@ class ScriptedAgent:
 @dataclass(frozen=True)
 class ScriptedSpec:
     """A scripted player (``move_to_shield``, ``shield_shoot`` or ``random``) with its epsilon,
-    as a policy spec (:func:`models.policy.build`)."""
+    as a policy spec (:func:`models.policy.build`). ``label``: the row's name (default
+    ``scripted_<policy>``); ``env``: the game it plays (None: the default one)."""
 
     policy: str
     epsilon: float = 0.0
+    label: str | None = None
+    env: EnvConfig | None = None
     checkpoints = ()
 
     def __post_init__(self) -> None:
@@ -82,10 +98,57 @@ class ScriptedSpec:
 
     @property
     def name(self) -> str:
-        return f"scripted_{self.policy}"
+        return self.label or f"scripted_{self.policy}"
 
 
-BUILDERS[ScriptedSpec] = lambda spec, device, cache: ScriptedAgent(spec.policy, spec.epsilon)
+@dataclass(frozen=True)
+class CohortSpec:
+    """A participant of the synthetic cohort (:data:`collector.cohort.COHORT`) playing its own
+    scripted style (its :class:`collector.scripted.StyledPlayer` with its slips, as
+    ``invaders cohort`` records it): the generating policy of that player's recordings, as a
+    policy spec. ``env``: the game it plays (None: the default one)."""
+
+    player: str
+    env: EnvConfig | None = None
+    checkpoints = ()
+
+    def __post_init__(self) -> None:
+        cohort_participant(self.player)  # an unknown participant fails here, clearly
+
+    @property
+    def name(self) -> str:
+        return f"cohort:{self.player}"
+
+
+def cohort_participant(player: str):
+    """The cohort's participant ``player`` (``P01`` .. ``P12``), or one clear sentence."""
+    from collector.cohort import COHORT
+
+    found = next((p for p in COHORT if p.player == player), None)
+    if found is None:
+        raise InvadersError(
+            f"cohort:{player}: the synthetic cohort has no participant {player!r}; choose one "
+            f"of {', '.join(p.player for p in COHORT)}"
+        )
+    return found
+
+
+def _cohort_agent(spec: CohortSpec) -> ScriptedAgent:
+    from collector.scripted import EpsilonNoise, StyledPlayer
+
+    style = cohort_participant(spec.player).style
+    return ScriptedAgent(
+        "styled",
+        make=lambda: EpsilonNoise(StyledPlayer(style), style.epsilon),
+        name=spec.name,
+        env_config=spec.env,
+    )
+
+
+BUILDERS[ScriptedSpec] = lambda spec, device, cache: ScriptedAgent(
+    spec.policy, spec.epsilon, name=spec.name, env_config=spec.env
+)
+BUILDERS[CohortSpec] = lambda spec, device, cache: _cohort_agent(spec)
 
 
 @dataclass(frozen=True)

@@ -30,14 +30,21 @@ COLUMNS = [
     "in_sample",
     "c2st_accuracy",
     "c2st_p",
+    "c2st_vs_reference_p",
+    "c2st_behaviour_accuracy",
+    "c2st_behaviour_p",
+    "c2st_null_sd",
+    "c2st_null_p95",
     "score_p",
     "length_p",
     "action_pair_p",
     "judged_human",
     "judgements",
 ]
-#: columns with an interval of their own (not the bootstrap's): Wilson, cluster bootstrap
-OWN_INTERVALS = ("judged_human", "c2st_accuracy")
+#: columns with an interval of their own (not the bootstrap's): Wilson, the c2st's
+OWN_INTERVALS = ("judged_human", "c2st_accuracy", "c2st_behaviour_accuracy")
+#: the reference rows of an evaluation with held-out or reference players (issue 31)
+HUMAN_REFERENCE, HUMAN_NULL = "human-reference", "human-null"
 TITLES = {
     "policy_likelihood": "Policy likelihood (eq. 4.5)",
     "discriminator_reward": "Discriminator reward (eq. 4.4)",
@@ -78,6 +85,14 @@ class Row:
     c2st_accuracy: float | None = None
     c2st_p: float | None = None
     c2st_seconds: float | None = None  # its cost, for the report (not a column)
+    #: one-sided p of this row's c2st accuracy above the human-reference row's
+    c2st_vs_reference_p: float | None = None
+    #: the behaviour-only c2st (actions and the ship's track, clips of like game phase)
+    c2st_behaviour_accuracy: float | None = None
+    c2st_behaviour_p: float | None = None
+    #: the human-null row only: sd and 95th percentile of its c2st accuracy over the draws
+    c2st_null_sd: float | None = None
+    c2st_null_p95: float | None = None
     score_p: float | None = None  # permutation tests against the human data
     length_p: float | None = None
     action_pair_p: float | None = None
@@ -155,14 +170,38 @@ def table_note(bootstrap: int) -> str:
     )
     lines.append(
         "`c2st_accuracy` (NOT from the thesis): a classifier two-sample test (Lopez-Paz & "
-        "Oquab 2017, `analysis.c2st`): a logistic regression on features of 32-step clips "
-        "(actions, action pairs, the ship's track, the screen) learns to tell the row's clips "
-        "from the human data's, with folds grouped by player (human data of at least 5 "
-        "players; else by episode) and by episode (a row), so no episode is in both training "
-        "and test; its held-out accuracy with a 95% cluster bootstrap interval over those "
-        "groups, and `c2st_p`, a permutation test refitted on relabelled groups. 0.5: the "
-        "classifier cannot tell them apart. It sees clips, not whole games: a row can pass it "
-        "and still differ in score or length."
+        "Oquab 2017, `analysis.c2st`) of behaviour and game state: a logistic regression on "
+        "features of 32-step clips (actions, action pairs, the ship's track, the screen) "
+        "learns to tell the row's clips from the human data's, with folds grouped by player "
+        "in a sample of at least 5 players, else by episode (a rollout, a single-player "
+        "recording), so no episode is in both training and test; its held-out accuracy with "
+        "a 95% interval (the permutation null's spread moved to the accuracy: "
+        "`analysis.c2st`), and `c2st_p`, a permutation test refitted on relabelled groups. "
+        "0.5: the classifier cannot tell them apart. It sees clips, not whole games: a row "
+        "can pass it and still differ in score or length. The screen features also tell how "
+        "far into a game a clip is, so longer games differ from shorter ones there: "
+        "`c2st_behaviour_accuracy` and `c2st_behaviour_p` are the same test on the action and "
+        "ship-track features alone, with clips matched by game phase (aliens left, step in "
+        "the episode; `analysis.c2st.c2st_behaviour`)."
+    )
+    lines.append(
+        "`human-reference` and `human-null` (NOT from the thesis; with `--holdout-players` or "
+        "`--reference-players`): `human-reference` is the other players' recordings (the "
+        "reference players) as a row against the scored players, through the same statistics "
+        "and c2st as any row: what a perfect imitator of the training players scores. "
+        "`human-null` splits the scored episodes in two at random (by player where there are "
+        "at least 10 players, else by episode), `--null-draws` times, and tests one half "
+        "against the other: its `c2st_accuracy` is the mean over the draws, `c2st_null_sd` "
+        "and `c2st_null_p95` their sd and 95th percentile (how far from 0.5 chance alone goes "
+        "at this sample size; its other columns are the first draw's halves). "
+        "`c2st_vs_reference_p`: a one-sided test that the row's c2st accuracy is above the "
+        "human-reference row's: z = (acc_row - acc_ref) / sqrt(se_row^2 + se_ref^2), each "
+        "standard error the half-width of its 95% interval / 1.96, p = 1 - Phi(z) (the two "
+        "rows share the scored clips, so treating them as independent overstates the spread "
+        "of the difference: the test is conservative). A row is indistinguishable from people "
+        "only in this sense, relative to the reference: a large p says the classifier tells "
+        "it from the scored players no better than it tells other people from them; it never "
+        "means that the interval contains 0.5."
     )
     lines.append(
         "`judged_human`: the share of a source's clips that people judged human in "
@@ -195,6 +234,8 @@ HEADLINE = {
     "action_pair_kl": "pair_kl",
     "discriminator_reward": "disc_reward",
     "c2st_accuracy": "c2st",
+    "c2st_vs_reference_p": "vs_ref_p",
+    "c2st_behaviour_accuracy": "c2st_beh",
     "judged_human": "judged_human",
 }
 #: what each short name is, for the summary's key
@@ -205,7 +246,9 @@ HEADLINE_KEY = {
     "length_z": "length Z-score (eq. 4.2)",
     "pair_kl": "action-pair KL (4.2.4)",
     "disc_reward": "discriminator reward (eq. 4.4)",
-    "c2st": "classifier two-sample accuracy (0.5: indistinguishable)",
+    "c2st": "classifier two-sample accuracy (0.5: chance; read it against human-reference)",
+    "vs_ref_p": "p of a c2st accuracy above human-reference's",
+    "c2st_beh": "behaviour-only classifier two-sample accuracy",
     "judged_human": "share judged human",
 }
 #: hybrid rows a summary shows at most (evenly spaced in lambda, the first and last included)
