@@ -146,20 +146,28 @@ def recording_files(paths: list[str]) -> list[Path]:
     return sorted({f.resolve() for f in files})
 
 
+#: What draw_clips' sentences call the study's settings: the command line's flags (``invaders
+#: serve`` passes its study file's keys, ``judging.clips`` and so on).
+FLAG_NAMES = {"clips": "--clips", "clip_seconds": "--clip-seconds", "human": "--human",
+              "agent": "--agent"}  # fmt: skip
+
+
 def draw_clips(
-    human: list[str], agent: list[str], *, clips: int, clip_frames: int, seed: int
-) -> list[Clip]:
+    human: list[str], agent: list[str], *, clips: int, clip_frames: int, seed: int,
+    names: dict[str, str] = FLAG_NAMES,
+) -> list[Clip]:  # fmt: skip
     """The study's clips: ``clips / 2`` from the human recordings and as many from the agent
     recordings, from random points of random episodes, spread evenly over each side's
-    sources. A function of the recordings and ``seed`` only."""
+    sources. A function of the recordings and ``seed`` only. ``names``: what the sentences
+    call the settings (:data:`FLAG_NAMES`)."""
     if clips < 2 or clips % 2:
-        raise InvadersError(f"--clips must be an even number of at least 2, not {clips}")
+        raise InvadersError(f"{names['clips']} must be an even number of at least 2, not {clips}")
     if clip_frames < 1:
-        raise InvadersError("--clip-seconds must be more than 0")
+        raise InvadersError(f"{names['clip_seconds']} must be more than 0")
     files = {"human": recording_files(human), "agent": recording_files(agent)}
     both = sorted(set(files["human"]) & set(files["agent"]))
     if both:
-        raise InvadersError(f"{both[0]} is given both as --human and as --agent")
+        raise InvadersError(f"{both[0]} is given both as {names['human']} and as {names['agent']}")
     rng = np.random.default_rng(seed)
     chosen = []
     for truth, paths in files.items():
@@ -168,8 +176,8 @@ def draw_clips(
         if available < clips // 2:
             raise InvadersError(
                 f"the {truth} recordings hold {available} clips of {clip_frames / FPS:g} s "
-                f"(in replayable episodes at least that long); ask for fewer --clips (now "
-                f"{clips}, half {truth}) or shorter --clip-seconds"
+                f"(in replayable episodes at least that long); ask for fewer {names['clips']} (now "
+                f"{clips}, half {truth}) or a shorter {names['clip_seconds']}"
             )
         chosen += _take(pools, clips // 2, rng)
     return chosen
@@ -414,6 +422,7 @@ class JudgingStudy:
         clips: clips in the study (half human, half agent).
         clip_seconds: clip length in seconds of game (60 frames each).
         seed: draws the clips (and, with a judge's id, their order).
+        names: what its sentences call these settings (see :func:`draw_clips`).
     """
 
     def __init__(
@@ -425,11 +434,14 @@ class JudgingStudy:
         clips: int = 20,
         clip_seconds: float = 15.0,
         seed: int = 0,
+        names: dict[str, str] = FLAG_NAMES,
     ):
         if not (clip_seconds > 0 and clip_seconds <= 600):
-            raise InvadersError(f"--clip-seconds must be in (0, 600], not {clip_seconds}")
+            raise InvadersError(f"{names['clip_seconds']} must be in (0, 600], not {clip_seconds}")
         clip_frames = round(clip_seconds * FPS)
-        self.clips = draw_clips(human, agent, clips=clips, clip_frames=clip_frames, seed=seed)
+        self.clips = draw_clips(
+            human, agent, clips=clips, clip_frames=clip_frames, seed=seed, names=names
+        )
         self.seed = seed
         self.log = AnswerLog(Path(out), _study_header(human, agent, clips, clip_frames, seed))
 

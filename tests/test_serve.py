@@ -508,7 +508,7 @@ def test_a_judging_study_without_enough_clips_is_refused_and_leaves_nothing(
     study.write_text(study.read_text().replace("clips = 2", "clips = 400"))
     out = tmp_path / "out"
     r = run_cli("serve", "--out", str(out), "--study", str(study), "--port", "0")
-    assert r.returncode == 2 and "ask for fewer --clips" in r.stderr, r.stderr
+    assert r.returncode == 2 and "ask for fewer judging.clips" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and not out.exists()
 
 

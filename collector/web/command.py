@@ -105,8 +105,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     asyncio.run(main())
     if args.stats_file:
         write_text(Path(args.stats_file), json.dumps(server.stats.as_json()))
-    print("the study server stopped; every session is saved", flush=True)
-    return 0
+    print(server.exit_line(), flush=True)
+    return 0 if not server.stats.not_saved else 1
 
 
 def _log(line: str) -> None:

@@ -7,6 +7,12 @@ the wait for the next frame's deadline. The event loop only moves messages: keys
 screens and pings out. Blocking work (finalising a recording, an fsync'd answer, seeking a
 re-simulated clip) therefore stalls only its own participant.
 
+Nothing lost, the truth told: each session file is created exclusively (a ``-2``, ``-3`` suffix
+when another session of the same participant began in the same second); the page is told
+"Saved", and the log says "saved", only once the finished file is in place; any failure is one
+sentence to the participant and one line in the log naming the journal kept for ``invaders
+recover``, and the server's last line counts them.
+
 Safety (docs/online-studies.md): a session is reached only through a random single-use token
 from ``POST api/session``; nothing a client sends names a path or file; every message is
 size-limited and checked against its schema; key events are rate-limited; a message that breaks
@@ -17,6 +23,7 @@ and texts that are the same for a human's and an agent's clip.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import queue
 import secrets
@@ -34,8 +41,12 @@ import numpy as np
 from aiohttp import WSMsgType, web
 
 from collector.errors import InvadersError
+from collector.journal import journal_path
 from collector.judge import JudgeSession, JudgingStudy
 from collector.play import FPS, KEY_BITS, GameSession, KeyInput, check_player_name
+from collector.recording import RecordingWriter
+from collector.schema import make_header
+from collector.text import plural
 from collector.web.study import Study
 
 #: Key codes the page may send (``KeyboardEvent.code``): the game's, the screens', and what a
@@ -48,13 +59,29 @@ ALLOWED_CODES = frozenset(
     + ["Minus", "Period", "Comma", "Slash", "Semicolon", "Quote", "Equal", "Backquote"]
     + ["BracketLeft", "BracketRight", "Backslash"]
 )
-MAX_MESSAGE_BYTES = 256  # a client message is one small JSON object
+MAX_MESSAGE_BYTES = 256  # a client message is one small JSON object (256 bytes pass, 257 not)
 MAX_BODY_BYTES = 2048  # POST api/session
+#: A close frame holds 125 bytes: the 2-byte code and at most this much reason (UTF-8).
+MAX_CLOSE_REASON_BYTES = 123
 #: Key events: a bucket of this many, refilled at KEY_RATE a second (a person mashing keys
 #: makes ~20 presses, 40 events, a second).
 KEY_BURST, KEY_RATE = 120, 60.0
 PING_INTERVAL_S = 0.5
-TOKEN_TTL_S = 60.0  # a token not used by a websocket within this is forgotten
+#: A token not used by a websocket within this is forgotten (the page opens its websocket at
+#: once). Tokens never hold a place: the study's capacity counts open websockets only.
+TOKEN_TTL_S = 10.0
+#: Unused tokens one address may hold at once (behind a proxy every participant shares the
+#: proxy's address; a page holds one for a few milliseconds), and all addresses together.
+MAX_TOKENS_PER_ADDRESS = 16
+MAX_TOKENS = 1024
+#: aiohttp pings a websocket that sent nothing for this long and closes it when no pong comes
+#: within half of it: a silent connection is closed, and its place freed, within 15 s.
+HEARTBEAT_S = 10.0
+#: An HTTP connection that has not sent a whole request (its headers) within this is closed,
+#: as is a request whose body has not arrived within it.
+HEADER_TIMEOUT_S = BODY_TIMEOUT_S = 10.0
+#: Sessions of one participant that may begin in the same second (each a file of its own).
+MAX_SAME_SECOND = 1000
 #: Frames waiting for a slow client beyond this are dropped (never recordings: the game is
 #: recorded on the server whatever the client sees).
 MAX_QUEUED_FRAMES = 30
@@ -69,6 +96,26 @@ SECURITY_HEADERS = {
     "Cache-Control": "no-store",
 }
 _STOP = object()  # the websocket closed: the session ends
+#: Names of new session files are chosen and created one at a time (every server of this
+#: process): a name is taken by creating its journal exclusively, never by testing first.
+_NAMES_LOCK = threading.Lock()
+
+#: What a participant is told when their session could not be saved (one sentence each; never
+#: a path: the log line names the files).
+NOT_SAVED_KEPT = (
+    "Your games could not be saved because of a problem on the study server; what you played "
+    "is kept for the researchers to recover, so please tell them."
+)
+NOT_RECORDED = (
+    "Your game could not be recorded because of a problem on the study server; please tell "
+    "the researchers."
+)
+ANSWER_NOT_SAVED = (
+    "Your last answer could not be saved because of a problem on the study server (the ones "
+    "before it are saved); please tell the researchers."
+)
+STUDY_FULL = "The study is full right now; please try again in a few minutes."
+STOPPING = "The study server is stopping; please try again later."
 
 
 class ProtocolError(Exception):
@@ -104,6 +151,12 @@ def check_message(raw: str) -> dict[str, Any]:
     raise ProtocolError(f"a message of unknown type {kind[:20]!r}")
 
 
+def close_reason(text: str) -> bytes:
+    """``text`` as a close frame's reason: at most MAX_CLOSE_REASON_BYTES of UTF-8, cut at a
+    character's boundary (a cut character would make the browser fail the whole close)."""
+    return text.encode()[:MAX_CLOSE_REASON_BYTES].decode("utf-8", "ignore").encode()
+
+
 def clean_user_agent(text: str) -> str:
     """The browser's user agent as stored: printable ASCII, at most USER_AGENT_CHARS."""
     return "".join(c for c in text if " " <= c <= "~")[:USER_AGENT_CHARS]
@@ -122,6 +175,9 @@ class ServerStats:
     frames_dropped: int = 0
     bytes_sent: int = 0
     sessions: int = 0
+    saved: int = 0  # sessions whose file (or answers) were saved
+    not_saved: int = 0  # sessions that failed to save (a play session's journal is kept)
+    nothing: int = 0  # sessions that recorded nothing (no game begun, no answer given)
 
     def as_json(self) -> dict[str, Any]:
         return {
@@ -132,6 +188,9 @@ class ServerStats:
             "frames_dropped": self.frames_dropped,
             "bytes_sent": self.bytes_sent,
             "sessions": self.sessions,
+            "saved": self.saved,
+            "not_saved": self.not_saved,
+            "nothing": self.nothing,
         }
 
 
@@ -160,6 +219,7 @@ class Connection:
         self.keys_allowance = float(KEY_BURST)
         self.keys_checked = time.monotonic()
         self.thread: threading.Thread | None = None
+        self.done: asyncio.Future = self.loop.create_future()  # set when the thread has ended
         self.ended = False
 
     @property
@@ -229,6 +289,76 @@ class Connection:
             attrs["rtt_median_ms"] = round(float(np.median(rtts)), 3)
             attrs["rtt_p95_ms"] = round(float(np.percentile(rtts, 95)), 3)
         return attrs
+
+
+class SessionWriter(RecordingWriter):
+    """A session's recording writer that knows whether its file was finished: :attr:`saved`
+    only once :meth:`close` has put the checked file in place."""
+
+    saved = False
+
+    def close(self, **attrs: object) -> Path:
+        if self.closed:  # a second close (after a failure) returns without trying again
+            return super().close(**attrs)
+        path = super().close(**attrs)
+        self.saved = True
+        return path
+
+
+class WebGameSession(GameSession):
+    """A :class:`GameSession` whose file is created by :meth:`StudyServer.open_recording`."""
+
+    def __init__(self, server: StudyServer, **kwargs: Any):
+        self.server = server
+        super().__init__(**kwargs)
+
+    def _open_writer(self) -> RecordingWriter:
+        return self.server.open_recording(self)
+
+
+class WebJudgeSession(JudgeSession):
+    """A :class:`JudgeSession` whose ready screen lasts the same whatever the clip's source.
+
+    The window's session counts the ready screen's shortest wait from the loop iteration that
+    opens it, which also seeks a slice of a re-simulated clip before the screen is drawn, so an
+    agent's clip (often re-simulated) got a shorter ready screen. Here the wait counts from
+    when the page was handed the screen, the clip is sought (and its first frame made) during
+    the wait, and the clip starts at the wait's end to the millisecond, not at the next frame
+    tick. Only a seek longer than the whole wait lengthens it."""
+
+    ready_shown = True  # whether the page has the current clip's ready screen
+    first_frame_made = False
+
+    def _next_clip(self) -> None:
+        super()._next_clip()
+        if self.state == "ready":
+            self.ready_shown = False
+            self.first_frame_made = False
+
+    def screen_sent(self) -> None:
+        """The page was handed this iteration's screen (from the session loop)."""
+        if self.state == "ready" and not self.ready_shown:
+            self.ready_shown = True
+            self.ready_since = time.perf_counter()
+
+    def _get_ready(self) -> None:
+        if not self.ready_shown:
+            return  # neither seek nor count before the page shows the screen
+        if not self.frames.prepare() or not self.start_requested:
+            return
+        if not self.first_frame_made:
+            self.frames[0]  # read or simulated now, not as the clip starts
+            self.first_frame_made = True
+        left = self.ready_since + self.ready_min_s - time.perf_counter()
+        if left > READY_SLEEP_S:
+            return  # keys stay answered; a later iteration sleeps out the rest
+        if left > 0:
+            time.sleep(left)
+        super()._get_ready()
+
+
+#: The judging ready screen's last wait is slept, not polled at frame ticks (longer than one).
+READY_SLEEP_S = 0.03
 
 
 class Screen:
@@ -307,12 +437,16 @@ class StudyServer:
         fps: frames per second of every game (None: unthrottled, for tests).
         log: where the server's lines go (closed connections and their reasons).
         ready_min_s: the judging ready screen's shortest wait (None: judge.py's).
+        heartbeat_s, token_ttl_s, header_timeout_s: see HEARTBEAT_S, TOKEN_TTL_S and
+            HEADER_TIMEOUT_S (tests shorten them).
     """
 
     def __init__(self, study: Study, out_dir: str | Path, *, max_sessions: int = 32,
                  fps: float | None = FPS, allow_slow: bool = False,
                  log: Callable[[str], None] = print,
-                 ready_min_s: float | None = None):  # fmt: skip
+                 ready_min_s: float | None = None, heartbeat_s: float = HEARTBEAT_S,
+                 token_ttl_s: float = TOKEN_TTL_S,
+                 header_timeout_s: float = HEADER_TIMEOUT_S):  # fmt: skip
         if not 1 <= max_sessions <= 1000:
             raise InvadersError(f"--max-sessions must be from 1 to 1000, not {max_sessions}")
         self.study = study
@@ -322,9 +456,14 @@ class StudyServer:
         self.allow_slow = allow_slow
         self.log = log
         self.ready_min_s = ready_min_s
+        self.heartbeat_s = heartbeat_s
+        self.token_ttl_s = token_ttl_s
+        self.header_timeout_s = header_timeout_s
+        self.stopping = False
         self.stats = ServerStats()
         self._stats_lock = threading.Lock()
-        self.tokens: dict[str, tuple[str, str | None, float]] = {}
+        #: token -> (part, participant, when issued, the requesting address)
+        self.tokens: dict[str, tuple[str, str | None, float, str]] = {}
         self.connections: set[Connection] = set()
         self.judges: set[str] = set()
         self.judges_lock = threading.Lock()
@@ -339,6 +478,7 @@ class StudyServer:
                 clips=j.clips,
                 clip_seconds=j.clip_seconds,
                 seed=j.seed,
+                names={k: f"judging.{k}" for k in ("clips", "clip_seconds", "human", "agent")},
             )
         folder = resources.files("collector.web") / "static"
         self.index_html = (folder / "index.html").read_bytes()
@@ -378,9 +518,12 @@ class StudyServer:
         if request.content_type != "application/json":
             return _refuse(415, "the request must be JSON")
         try:
-            body = await request.json()
+            async with asyncio.timeout(BODY_TIMEOUT_S):
+                body = await request.json()
         except web.HTTPRequestEntityTooLarge:
             return _refuse(413, f"the request is larger than {MAX_BODY_BYTES} bytes")
+        except TimeoutError:
+            return _refuse(408, f"the request's body did not arrive within {BODY_TIMEOUT_S:g} s")
         except ValueError:
             return _refuse(400, "the request is not JSON")
         if not isinstance(body, dict) or set(body) != {"part", "participant"}:
@@ -397,24 +540,42 @@ class StudyServer:
                 return _refuse(400, str(exc))
         elif self.study.participant == "link":
             return _refuse(400, "this study takes the participant id from the link you were given")
+        if self.stopping:
+            return _refuse(503, STOPPING)
+        if len(self.connections) >= self.max_sessions:
+            return _refuse(503, STUDY_FULL)
         now = time.monotonic()
-        self.tokens = {t: v for t, v in self.tokens.items() if now - v[2] < TOKEN_TTL_S}
-        if len(self.connections) + len(self.tokens) >= self.max_sessions:
-            return _refuse(503, "the study is full right now; please try again in a few minutes")
+        self.tokens = {t: v for t, v in self.tokens.items() if now - v[2] < self.token_ttl_s}
+        address = request.remote or "?"
+        if sum(v[3] == address for v in self.tokens.values()) >= MAX_TOKENS_PER_ADDRESS:
+            return _refuse(429, "too many sessions were asked for at once from your address; "
+                                "please try again in a few seconds")  # fmt: skip
+        if len(self.tokens) >= MAX_TOKENS:
+            return _refuse(503, STUDY_FULL)
         token = secrets.token_urlsafe(32)
-        self.tokens[token] = (part, participant, now)
+        self.tokens[token] = (part, participant, now, address)
         return web.json_response({"token": token})
 
     async def websocket(self, request: web.Request) -> web.StreamResponse:
         entry = self.tokens.pop(request.match_info["token"], None)  # single use
-        if entry is None or time.monotonic() - entry[2] >= TOKEN_TTL_S:
+        if entry is None or time.monotonic() - entry[2] >= self.token_ttl_s:
             raise web.HTTPNotFound()
         origin = request.headers.get("Origin")
         if origin is not None and origin.split("://", 1)[-1] != request.host:
             raise web.HTTPForbidden(text="a page of another site may not open a session")
-        part, participant, _ = entry
-        ws = web.WebSocketResponse(max_msg_size=MAX_MESSAGE_BYTES, heartbeat=None)
+        part, participant = entry[:2]
+        # aiohttp refuses a message of max_msg_size bytes or more: one more than ours. No
+        # permessage-deflate: frames are compressed already, and a limit is on what arrives.
+        ws = web.WebSocketResponse(
+            max_msg_size=MAX_MESSAGE_BYTES + 1, heartbeat=self.heartbeat_s, compress=False
+        )
         await ws.prepare(request)
+        # A place is taken only here (no await between the check and the taking).
+        refused = STOPPING if self.stopping else STUDY_FULL
+        if self.stopping or len(self.connections) >= self.max_sessions:
+            await ws.send_str(json.dumps({"t": "error", "text": refused}))
+            await ws.close(code=1013, message=close_reason(refused))
+            return ws
         self.number += 1
         user_agent = clean_user_agent(request.headers.get("User-Agent", ""))
         conn = Connection(self, self.number, part, participant, ws, user_agent)
@@ -432,6 +593,7 @@ class StudyServer:
             self.connections.discard(conn)
             sender.cancel()
             pinger.cancel()
+            conn.done.set_result(None)
             return ws
         conn.thread = threading.Thread(
             target=self._run_session, args=(conn,), name=conn.name, daemon=True
@@ -441,8 +603,8 @@ class StudyServer:
         conn.inputs.put(_STOP)
         if reason:
             self.log(f"{conn.name}: connection closed: {reason}")
-            await ws.close(code=1008, message=reason[:120].encode())
-        await asyncio.get_running_loop().run_in_executor(None, conn.thread.join)
+            await ws.close(code=1008, message=close_reason(reason))
+        await asyncio.shield(conn.done)  # the session is finalised (no executor thread held)
         pinger.cancel()
         await sender
         self.connections.discard(conn)
@@ -464,6 +626,11 @@ class StudyServer:
                 elif msg.type == WSMsgType.ERROR:  # aiohttp has closed it (1009 if too big)
                     if getattr(msg.data, "code", None) == 1009:
                         return f"a message of more than {MAX_MESSAGE_BYTES} bytes"
+                    if isinstance(msg.data, TimeoutError):  # the heartbeat's pong never came
+                        return (
+                            f"silent for {self.heartbeat_s * 1.5:g} s (no answer to the "
+                            "heartbeat); its place is free"
+                        )
                     return f"an unreadable message ({msg.data})"
         except ProtocolError as exc:
             return str(exc)
@@ -508,7 +675,8 @@ class StudyServer:
     # -- sessions (on their own threads) ----------------------------------------------------
     def _new_session(self, conn: Connection) -> GameSession | JudgeSession:
         if conn.part == "play":
-            return GameSession(
+            return WebGameSession(
+                self,
                 player=conn.participant,
                 out_dir=self.out_dir,
                 episodes=self.study.games,
@@ -521,7 +689,7 @@ class StudyServer:
                 spin=False,
                 show_paths=False,
             )
-        return JudgeSession(
+        return WebJudgeSession(
             study=self.judging,
             judge=conn.participant,
             fps=self.fps,
@@ -539,11 +707,35 @@ class StudyServer:
             self.judges.add(judge)
         return None
 
+    def open_recording(self, session: GameSession) -> RecordingWriter:
+        """A new session file ``out/<participant>/<UTC second>[-n].h5`` whose name is taken by
+        creating its journal exclusively (O_EXCL): a name some session holds (its journal or
+        its file exists) is skipped for the next suffix, whichever server or process holds it."""
+        stamp = time.strftime("%Y-%m-%dT%H-%M-%SZ", time.gmtime())
+        folder = self.out_dir / session.player
+        header = make_header(session.config, "human", session.player)
+        header["base_seed"] = session.base_seed
+        # One at a time in this process: a name is never tried by two threads at once, nor is
+        # the folder's write test (its probe file is named by the process).
+        with _NAMES_LOCK:
+            for n in range(1, MAX_SAME_SECOND + 1):
+                path = folder / (f"{stamp}.h5" if n == 1 else f"{stamp}-{n}.h5")
+                try:
+                    return SessionWriter(path, header, store_frames=session.store_frames)
+                except InvadersError:
+                    if not (path.exists() or journal_path(path).exists()):
+                        raise  # not a name taken: a full disk, a folder that cannot be made
+        raise InvadersError(
+            f"more than {MAX_SAME_SECOND} sessions of {session.player} began at {stamp}"
+        )
+
     def _run_session(self, conn: Connection) -> None:
-        """The loop of the pygame window, with the page as its screen."""
+        """The loop of the pygame window, with the page as its screen; then the session is
+        closed and the page and the log are told, truthfully, whether it was saved."""
         session = conn.session
         screen = Screen(conn)
         playing = isinstance(session, GameSession)
+        failure: str | None = None
         try:
             if playing:
                 session.restart_clock()
@@ -559,33 +751,94 @@ class StudyServer:
                 else:
                     screen.clip_frame(session)
                 screen.texts(session, session.state)
+                if not playing:
+                    session.screen_sent()
                 session.pace()
+        except InvadersError as exc:  # a full disk: the sentence says what and where
+            failure = str(exc)
         except Exception as exc:  # a bug must not take the server down: end this session
-            self.log(f"{conn.name}: the session failed: {exc!r}")
+            failure = f"the session failed: {exc!r}"
+        try:
+            session.close()  # finalises a file the loop left open
+        except InvadersError as exc:
+            failure = failure or str(exc)
+        except Exception as exc:
+            failure = failure or f"closing the session failed: {exc!r}"
+        try:
+            if playing:
+                self._end_play(conn, session, failure)
+            else:
+                self._end_judge(conn, session, failure)
         finally:
-            try:
-                session.close()
-            finally:
-                judge = getattr(session, "judge", None) if not playing else None
-                if judge is not None:
-                    with self.judges_lock:
-                        self.judges.discard(judge)
-                who = session.player if playing else session.judge
-                summary = session.summary.lines(False) if session.summary is not None else []
-                conn.send(json.dumps({"t": "end", "participant": who, "summary": summary}))
-                conn.send(_STOP)
-                if playing and session.summary.path is not None:
-                    self.log(f"{conn.name}: saved {session.summary.path}")
+            conn.send(_STOP)
+            with contextlib.suppress(RuntimeError):  # the loop has closed: nobody waits
+                conn.loop.call_soon_threadsafe(_settle, conn.done)
+
+    def _end_play(self, conn: Connection, session: GameSession, failure: str | None) -> None:
+        writer = session.writer
+        if failure is not None and session.recorder is not None:
+            with contextlib.suppress(Exception):  # end_session stopped before closing it
+                session.recorder.close()
+        summary = session.summary.lines(False) if session.summary is not None else []
+        if writer is not None and writer.saved:
+            outcome, text = "saved", "Saved"
+            self.log(f"{conn.name}: saved {writer.path}")
+            if failure is not None:
+                self.log(f"{conn.name}: after its file was saved: {failure}")
+        elif failure is not None:
+            kept = writer is not None and journal_path(writer.path).exists()
+            outcome, text = "failed", NOT_SAVED_KEPT if kept else NOT_RECORDED
+            line = f"{conn.name}: NOT saved: {failure}"
+            if kept and str(journal_path(writer.path)) not in failure:
+                line += f"; its journal {journal_path(writer.path)} is kept for invaders recover"
+            self.log(line)
+        else:
+            outcome, text = "nothing", ""
+        if outcome != "saved":
+            summary = [t for t in summary if t != "Saved"] + ([text] if text else [])
+        self._tell(conn, session.player, summary, outcome, text)
+
+    def _end_judge(self, conn: Connection, session: JudgeSession, failure: str | None) -> None:
+        if session.judge is not None:
+            with self.judges_lock:
+                self.judges.discard(session.judge)
+        summary = session.summary.lines(False) if session.summary is not None else []
+        if failure is not None:
+            outcome, text = "failed", ANSWER_NOT_SAVED
+            self.log(f"{conn.name}: an answer was NOT saved: {failure}")
+            summary = [*summary, text]
+        else:
+            outcome, text = ("saved", "Saved") if session.answered else ("nothing", "")
+        self._tell(conn, session.judge, summary, outcome, text)
+
+    def _tell(self, conn: Connection, who: str | None, summary: list[str], outcome: str,
+              text: str) -> None:  # fmt: skip
+        """The page's last message: what happened (``outcome``: saved, failed or nothing, with
+        ``text``, the sentence for the participant), and whether the server is stopping."""
+        self.count(**{"not_saved" if outcome == "failed" else outcome: 1})
+        message = {"t": "end", "participant": who, "summary": summary, "outcome": outcome,
+                   "text": text, "stopping": self.stopping}  # fmt: skip
+        conn.send(json.dumps(message))
+
+    def exit_line(self) -> str:
+        """The server's last line: how many sessions were saved, and how many were not."""
+        s = self.stats
+        if not s.not_saved:
+            return f"the study server stopped; every session is saved ({s.saved} saved)"
+        return (
+            f"the study server stopped; {s.saved} saved, {plural(s.not_saved, 'session')} NOT "
+            "saved (the lines above name each one's journal; 'invaders recover FILE' finishes it)"
+        )
 
     async def _shutdown(self, app: web.Application) -> None:
-        """Every session still open ends as if its tab closed: recordings are finalised."""
+        """Every session still open ends as if its tab closed: recordings are finalised, and
+        each page is told what happened and that the server is stopping."""
+        self.stopping = True
         for conn in list(self.connections):
             conn.inputs.put(_STOP)
-        loop = asyncio.get_running_loop()
         for conn in list(self.connections):
-            if conn.thread is not None:
-                await loop.run_in_executor(None, conn.thread.join)
-            await conn.ws.close(code=1001, message=b"the study server is stopping")
+            await asyncio.shield(conn.done)
+            await conn.ws.close(code=1001, message=close_reason("the study server is stopping"))
 
     def close(self) -> None:
         if self.judging is not None:
@@ -598,6 +851,11 @@ async def _headers(request: web.Request, handler) -> web.StreamResponse:
     if not isinstance(response, web.WebSocketResponse):
         response.headers.update(SECURITY_HEADERS)
     return response
+
+
+def _settle(done: asyncio.Future) -> None:
+    if not done.done():
+        done.set_result(None)
 
 
 def _refuse(status: int, text: str) -> web.Response:
@@ -635,7 +893,14 @@ def is_loopback(host: str) -> bool:
 
 async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event) -> None:
     """Serve on ``sock`` until ``stop`` is set, then end every session cleanly."""
-    runner = web.AppRunner(server.app(), handle_signals=False, access_log=None)
+    # keepalive_timeout closes a connection that has not sent a whole request in that time
+    # (an idle socket, headers sent byte by byte) as well as an idle kept-alive one.
+    runner = web.AppRunner(
+        server.app(),
+        handle_signals=False,
+        access_log=None,
+        keepalive_timeout=server.header_timeout_s,
+    )
     await runner.setup()
     site = web.SockSite(runner, sock, shutdown_timeout=5.0)
     await site.start()

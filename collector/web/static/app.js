@@ -42,12 +42,24 @@ async function start() {
   show("intro");
   $("begin").addEventListener("click", async () => {
     $("begin").disabled = true;
+    // Each part's last message says what the server did: "saved" only once the file is in
+    // place, "failed" with the one sentence to show, "nothing" when nothing was recorded.
+    let saved = false;
     for (const part of study.parts) {
       const ended = await runPart(part, participant);
       if (!ended) return;
       participant = ended.participant || participant;
+      if (ended.outcome === "saved") saved = true;
+      if (ended.outcome === "failed") return message("Not saved", ended.text);
+      if (ended.stopping) {
+        return message("The study has stopped", saved
+          ? "The study server was stopped; what you did is saved. You can close this page now."
+          : "The study server was stopped before anything was recorded. You can close this page now.");
+      }
     }
-    message("Thank you", "Everything is saved. You can close this page now.");
+    message("Thank you", saved
+      ? "Everything is saved. You can close this page now."
+      : "Nothing was recorded. You can close this page now.");
   }, { once: true });
 }
 
@@ -163,7 +175,7 @@ function playOver(ws, resolve) {
     window.removeEventListener("blur", blur);
     if (ended) return resolve(ended);
     if ($("message").hidden) {
-      message("The session ended", e.reason || "The connection to the study server was lost; what was played is saved.");
+      message("The session ended", e.reason || "The connection to the study server was lost; what you played until then is kept on the server.");
     }
     resolve(null);
   });
