@@ -28,14 +28,35 @@ always can.
   largest first, each to the fold with the fewest clips of its sample. The larger sample is
   first subsampled (uniformly over its clips) to as many clips as the smaller, and training
   weighs both classes equally, so chance is exactly 0.5.
-* **Accuracy interval**: a cluster bootstrap over groups (each sample's groups redrawn with
-  replacement, ``resamples`` times; percentile 95%), which respects that clips of one episode,
-  or one player, are not independent. It holds the test clips' sampling noise, not the
-  classifier's training noise.
+* **Accuracy interval** (issue 31): the permutation null's spread moved to the observed
+  accuracy, ``[accuracy - (q_high - 0.5), accuracy + (0.5 - q_low)]`` (clipped to [0, 1]), where
+  ``q_low`` / ``q_high`` are the permutation accuracies' k-th smallest and k-th largest,
+  ``k = max(1, floor(0.025 (permutations + 1)))`` (the 2nd of 100). It is the inversion of the
+  permutation test under a shift model: the accuracies ``0.5 + d`` for which ``accuracy - d``
+  lies inside the null's central 95%. Each permutation refits the whole test, so the spread
+  holds the classifier's training noise as well as the test clips'; under no difference the
+  interval contains 0.5 exactly when the observed accuracy lies inside the null's central
+  range, i.e. in at least ``1 - 2k / (permutations + 1)`` of draws (96% at 100). Under a real
+  difference it takes the null's spread, which is wider than the spread near 1.0 (so it is, if
+  anything, too wide there). The cluster bootstrap over groups used before (it resamples the
+  test clips without refitting, so it misses the training noise and excluded 0.5 in ~20% of
+  scripted null pairs, ``benchmarks/RESULTS.md``, "A calibrated c2st") is what the interval
+  falls back to only with ``permutations=0``, where there is no null to read.
 * **p**: a permutation test; the sample labels are permuted over the groups (for groups that
   are episodes: at the episode level), the whole test is refitted on each of ``permutations``
   relabellings, and ``p = (1 + #{accuracy* >= accuracy}) / (1 + permutations)`` (one-sided: a
   classifier that does better than the relabelled ones).
+
+* **Behaviour only** (:func:`c2st_behaviour`, issue 31): the same test on the action and ship-track
+  features alone (the first 54 of :data:`FEATURE_NAMES`, :data:`BEHAVIOUR_FEATURES`; no screen
+  features), with every clip's game phase held equal between the samples: each clip falls in a
+  cell of ``phase_bins`` x ``phase_bins`` bins, by the aliens' lit share at its last step (how
+  many aliens are left) and by its last step's index in its episode, the bins' edges being the
+  pooled clips' quantiles (both samples together, whatever their labels; tertiles by default);
+  within each cell both samples keep as many clips as the smaller has there (a seeded choice).
+  Every permutation redoes this matching under its own labels, so ``p`` and the interval stay
+  those of the permutation null. It asks whether the two play differently at like moments of
+  the game, not whether one reaches other moments (a longer game's late clips).
 
 Seeded: the same episodes, groups and config give the same result.
 """
@@ -54,15 +75,23 @@ from collector.errors import InvadersError
 from models.clips import FEATURE_NAMES, ClipSource, clip_features, ship_x
 
 __all__ = [
+    "BEHAVIOUR_FEATURES",
     "FEATURE_NAMES",
     "C2STConfig",
     "C2STResult",
     "ClipSource",
+    "c2st_behaviour",
     "classifier_two_sample_test",
     "clip_features",
     "players_of",
     "ship_x",
 ]
+
+#: The behaviour-only test's features: the action and ship-track ones (no ``screen_*``, no
+#: ``aliens_*`` / ``shields_*``), which are the first 54 of :data:`FEATURE_NAMES`.
+BEHAVIOUR_FEATURES: tuple[str, ...] = FEATURE_NAMES[: FEATURE_NAMES.index("screen_0_0")]
+#: The phase bins per axis (aliens left, step in the episode) of :func:`c2st_behaviour`.
+PHASE_BINS = 3
 
 
 @dataclass(frozen=True)
@@ -96,7 +125,9 @@ class C2STResult:
     """A classifier two-sample test of sample A against sample B."""
 
     accuracy: float  # held-out accuracy over both samples' test clips (balanced: chance 0.5)
-    accuracy_low: float  # 95% cluster-bootstrap interval over groups
+    # 95%: the permutation null's spread moved to the accuracy (the module docstring); with
+    # permutations=0 a cluster bootstrap over groups (test-clip noise only: not calibrated)
+    accuracy_low: float
     accuracy_high: float
     p: float  # permutation p-value (1 / (1 + permutations) at best); nan without permutations
     accuracy_a: float  # share of A's test clips called A
@@ -169,17 +200,31 @@ class _Fit:
     accuracy: float
 
 
+def _balance(label: np.ndarray, strata: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
+    """The clips a fit uses, sorted: within each stratum (all clips: one) both classes keep as
+    many clips as the smaller has there, a uniform choice."""
+    cells = [None] if strata is None else np.unique(strata)
+    kept = []
+    for cell in cells:
+        where = np.ones(len(label), bool) if cell is None else strata == cell
+        idx = [np.flatnonzero(where & (label == k)) for k in (0, 1)]
+        n = min(len(i) for i in idx)
+        if n:
+            kept += [np.sort(rng.choice(i, n, replace=False)) for i in idx]
+    return np.sort(np.concatenate(kept)) if kept else np.zeros(0, np.int64)
+
+
 def _cross_validate(
     x: torch.Tensor,
     label: np.ndarray,
     group: np.ndarray,
     cfg: C2STConfig,
     rng: np.random.Generator,
+    strata: np.ndarray | None = None,
 ) -> _Fit:
-    """Balance the classes, deal grouped folds per class, fit and score every fold."""
-    idx = [np.flatnonzero(label == k) for k in (0, 1)]
-    n = min(len(i) for i in idx)
-    kept = np.sort(np.concatenate([np.sort(rng.choice(i, n, replace=False)) for i in idx]))
+    """Balance the classes (within each stratum), deal grouped folds per class, fit and score
+    every fold."""
+    kept = _balance(label, strata, rng)
     y, g = label[kept], group[kept]
     fold = np.empty(len(kept), dtype=np.int64)
     for k in (0, 1):
@@ -203,28 +248,24 @@ def _cross_validate(
         w = fit_logistic((xk[tr] - mean) / std, yk[tr], cfg.l2)
         pred[test] = (((xk[te] - mean) / std) @ w[:-1] + w[-1] > 0).numpy()
     correct = pred == (y == 1)
-    return _Fit(kept, correct, float(correct.mean()))
+    return _Fit(kept, correct, float(correct.mean()) if len(kept) else float("nan"))
 
 
-def classifier_two_sample_test(
-    a: Sequence[ClipSource],
-    b: Sequence[ClipSource],
-    *,
-    groups_a: Sequence[Hashable] | None = None,
-    groups_b: Sequence[Hashable] | None = None,
-    names: tuple[str, str] = ("A", "B"),
-    config: C2STConfig | None = None,
-) -> C2STResult:
-    """Test whether episodes ``a`` and ``b`` (e.g. a cohort's :class:`models.data.EpisodeSteps`
-    and a row's rollouts) come from the same play, as the module docstring describes.
+@dataclass(frozen=True)
+class _Clips:
+    """Both samples' clips: features ``x (n, 94)``, sample ``label`` (0: A, 1: B), fold
+    ``group``, ``episode`` and the ``step`` (in its episode) of each clip's last step."""
 
-    ``groups_a`` / ``groups_b``: each episode's group (e.g. its player, see
-    :func:`players_of`); ``None``: every episode its own. A group's episodes are kept in one
-    fold; a group may be in one sample only. ``names`` name the samples in errors.
-    """
-    cfg = config or C2STConfig()
-    started = time.perf_counter()
-    feats, labels, groups, episode_of = [], [], [], []
+    x: np.ndarray
+    label: np.ndarray
+    group: np.ndarray
+    episode: np.ndarray
+    step: np.ndarray
+
+
+def _cut_clips(a, b, groups_a, groups_b, names, cfg: C2STConfig) -> _Clips:
+    """Every episode's clips and features; refuses samples too small for ``cfg.folds``."""
+    feats, labels, groups, episode_of, steps = [], [], [], [], []
     keys: dict[tuple[int, Hashable], int] = {}
     for k, (sample, given) in enumerate(((a, groups_a), (b, groups_b))):
         if given is not None and len(given) != len(sample):
@@ -244,6 +285,7 @@ def classifier_two_sample_test(
             labels.append(np.full(len(ends), k))
             groups.append(np.full(len(ends), keys.setdefault((k, key), len(keys))))
             episode_of.append(np.full(len(ends), len(episode_of)))
+            steps.append(ends)
     label = np.concatenate(labels) if labels else np.zeros(0, np.int64)
     group = np.concatenate(groups) if groups else np.zeros(0, np.int64)
     for k in (0, 1):
@@ -256,54 +298,141 @@ def classifier_two_sample_test(
                 f"(one per fold) with episodes of at least {cfg.clip_steps} agent steps and "
                 f"{2 * cfg.folds} clips; {names[k]} has {n_groups} with {n_clips} clips"
             )
-    x = torch.from_numpy(np.concatenate(feats))
-    episode = np.concatenate(episode_of)
+    return _Clips(
+        np.concatenate(feats), label, group, np.concatenate(episode_of), np.concatenate(steps)
+    )
+
+
+def classifier_two_sample_test(
+    a: Sequence[ClipSource],
+    b: Sequence[ClipSource],
+    *,
+    groups_a: Sequence[Hashable] | None = None,
+    groups_b: Sequence[Hashable] | None = None,
+    names: tuple[str, str] = ("A", "B"),
+    config: C2STConfig | None = None,
+) -> C2STResult:
+    """Test whether episodes ``a`` and ``b`` (e.g. a cohort's :class:`models.data.EpisodeSteps`
+    and a row's rollouts) come from the same play, as the module docstring describes: on all
+    94 features, behaviour and game state together.
+
+    ``groups_a`` / ``groups_b``: each episode's group (e.g. its player, see
+    :func:`players_of`); ``None``: every episode its own. A group's episodes are kept in one
+    fold; a group may be in one sample only. ``names`` name the samples in errors.
+    """
+    cfg = config or C2STConfig()
+    started = time.perf_counter()
+    clips = _cut_clips(a, b, groups_a, groups_b, names, cfg)
+    return _run(torch.from_numpy(clips.x), clips, None, cfg, started)
+
+
+def phase_strata(clips_x: np.ndarray, step: np.ndarray, bins: int = PHASE_BINS) -> np.ndarray:
+    """Each clip's game-phase cell (0 .. bins**2 - 1) for :func:`c2st_behaviour`: its bin of the
+    aliens' lit share at its last step (``aliens_lit``) times ``bins`` plus its bin of that
+    step's index in the episode; a bin's edges are the pooled clips' quantiles ``1/bins, ...``
+    (ties fall in the upper bin)."""
+    if not isinstance(bins, int) or isinstance(bins, bool) or bins < 1:
+        raise InvadersError(f"the phase bins must be a whole number >= 1, not {bins!r}")
+    aliens = clips_x[:, FEATURE_NAMES.index("aliens_lit")]
+    cells = np.zeros(len(step), np.int64)
+    for value in (aliens, np.asarray(step, np.float64)):
+        edges = np.quantile(value, np.arange(1, bins) / bins) if len(value) else []
+        cells = cells * bins + np.searchsorted(edges, value, side="right")
+    return cells
+
+
+def c2st_behaviour(
+    a: Sequence[ClipSource],
+    b: Sequence[ClipSource],
+    *,
+    groups_a: Sequence[Hashable] | None = None,
+    groups_b: Sequence[Hashable] | None = None,
+    names: tuple[str, str] = ("A", "B"),
+    config: C2STConfig | None = None,
+    phase_bins: int = PHASE_BINS,
+) -> C2STResult:
+    """The behaviour-only classifier two-sample test of episodes ``a`` against ``b``: the
+    arguments and the result (:class:`C2STResult`: ``accuracy``, its 95% ``accuracy_low`` /
+    ``accuracy_high``, the permutation ``p``, ``clips``, ...) are those of
+    :func:`classifier_two_sample_test`, but the classifier sees only
+    :data:`BEHAVIOUR_FEATURES` (actions and the ship's track, no screen) and both samples'
+    clips are matched by game phase: ``phase_bins`` x ``phase_bins`` cells of aliens left and
+    step in the episode (:func:`phase_strata`), each sample keeping as many clips per cell as
+    the other has there. ``clips`` counts the matched clips. Refused in one sentence where the
+    matched clips are too few for the folds (samples that share too few game phases)."""
+    cfg = config or C2STConfig()
+    started = time.perf_counter()
+    clips = _cut_clips(a, b, groups_a, groups_b, names, cfg)
+    strata = phase_strata(clips.x, clips.step, phase_bins)
+    # the observed fit's own matching (the same seed as _run's), checked before any fit
+    kept = _balance(clips.label, strata, np.random.default_rng([cfg.seed, 0]))
+    for k in (0, 1):
+        mine = kept[clips.label[kept] == k]
+        n_groups = len(np.unique(clips.group[mine]))
+        if n_groups < cfg.folds or len(mine) < 2 * cfg.folds:
+            raise InvadersError(
+                f"the behaviour-only c2st needs, after matching clips of like game phase, "
+                f"{cfg.folds} groups and {2 * cfg.folds} clips in each sample; {names[k]} keeps "
+                f"{n_groups} groups with {len(mine)} clips (the samples share too few phases)"
+            )
+    x = torch.from_numpy(np.ascontiguousarray(clips.x[:, : len(BEHAVIOUR_FEATURES)]))
+    return _run(x, clips, strata, cfg, started)
+
+
+def _run(x: torch.Tensor, clips: _Clips, strata, cfg: C2STConfig, started: float) -> C2STResult:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _test(x, label, group, episode, cfg, started)
+        return _test(x, clips.label, clips.group, clips.episode, cfg, started, strata)
     finally:
         torch.set_num_threads(threads)
 
 
-def _test(x, label, group, episode, cfg: C2STConfig, started: float) -> C2STResult:
-    """The fit, its interval and its permutations, on the clips' features ``x``."""
-    observed = _cross_validate(x, label, group, cfg, np.random.default_rng([cfg.seed, 0]))
+def permutation_interval(
+    accuracy: float, null: np.ndarray, confidence: float = CONFIDENCE
+) -> tuple[float, float]:
+    """The permutation null's spread moved to ``accuracy``: ``[accuracy - (q_high - 0.5),
+    accuracy + (0.5 - q_low)]`` clipped to [0, 1], ``q_low`` / ``q_high`` the ``null``
+    accuracies' k-th smallest / largest, ``k = max(1, floor((1 - confidence) / 2 * (B + 1)))``
+    (see the module docstring)."""
+    s = np.sort(np.asarray(null, dtype=np.float64))
+    k = max(1, int(np.floor((1 - confidence) / 2 * (len(s) + 1) + 1e-9)))
+    q_low, q_high = s[k - 1], s[len(s) - k]
+    return float(max(0.0, accuracy - (q_high - 0.5))), float(min(1.0, accuracy + (0.5 - q_low)))
 
-    # cluster bootstrap over groups, each sample's redrawn apart
-    boot = np.random.default_rng([cfg.seed, 2])
+
+def _test(x, label, group, episode, cfg: C2STConfig, started: float, strata=None) -> C2STResult:
+    """The fit, its interval and its permutations, on the clips' features ``x``."""
+    observed = _cross_validate(x, label, group, cfg, np.random.default_rng([cfg.seed, 0]), strata)
     y_kept, g_kept = label[observed.kept], group[observed.kept]
     per_class = []
     for k in (0, 1):
         sel = y_kept == k
-        _, inverse = np.unique(g_kept[sel], return_inverse=True)
-        totals = np.bincount(inverse).astype(np.float64)
-        hits = np.bincount(inverse, weights=observed.correct[sel].astype(np.float64))
-        w = boot.multinomial(len(totals), np.full(len(totals), 1 / len(totals)), cfg.resamples)
-        # sums, not w @ hits: numpy's threaded BLAS is slow on a busy machine (see fit_logistic)
-        resampled = (w * hits).sum(axis=1) / (w * totals).sum(axis=1)
-        per_class.append((resampled, hits.sum() / totals.sum()))
-    low, high = percentile_interval(0.5 * (per_class[0][0] + per_class[1][0]), CONFIDENCE)
+        per_class.append(float(observed.correct[sel].mean()))
 
     p = float("nan")
     if cfg.permutations:
         # groups are numbered 0..G-1 in order of appearance; each is in one sample
         group_label = np.zeros(group.max() + 1, dtype=np.int64)
         group_label[group] = label
-        beaten = 0
+        null = np.empty(cfg.permutations)
         for j in range(cfg.permutations):
             rng = np.random.default_rng([cfg.seed, 1, j])
             relabelled = rng.permutation(group_label)[group]
-            fit = _cross_validate(x, relabelled, group, cfg, rng)
-            beaten += fit.accuracy >= observed.accuracy - 1e-12
+            null[j] = _cross_validate(x, relabelled, group, cfg, rng, strata).accuracy
+        null = null[~np.isnan(null)]  # a relabelling that shares no phase: no fit
+        beaten = int(np.sum(null >= observed.accuracy - 1e-12))
         p = (1 + beaten) / (1 + cfg.permutations)
+        low, high = permutation_interval(observed.accuracy, null) if len(null) else (np.nan, np.nan)
+    else:
+        low, high = _cluster_bootstrap(observed, y_kept, g_kept, cfg)
     return C2STResult(
         accuracy=observed.accuracy,
         accuracy_low=low,
         accuracy_high=high,
         p=p,
-        accuracy_a=float(per_class[0][1]),
-        accuracy_b=float(per_class[1][1]),
+        accuracy_a=per_class[0],
+        accuracy_b=per_class[1],
         clips=len(observed.kept),
         episodes=len(np.unique(episode[observed.kept])),
         groups=len(np.unique(g_kept)),
@@ -311,6 +440,24 @@ def _test(x, label, group, episode, cfg: C2STConfig, started: float) -> C2STResu
         permutations=cfg.permutations,
         seconds=time.perf_counter() - started,
     )
+
+
+def _cluster_bootstrap(observed: _Fit, y_kept, g_kept, cfg: C2STConfig) -> tuple[float, float]:
+    """The interval before issue 31: each sample's groups redrawn with replacement over the
+    observed fit's test clips, ``resamples`` times, percentile 95%. It holds the test clips'
+    noise only (no refit), so under no difference it is too narrow; used only without
+    permutations."""
+    boot = np.random.default_rng([cfg.seed, 2])
+    resampled = []
+    for k in (0, 1):
+        sel = y_kept == k
+        _, inverse = np.unique(g_kept[sel], return_inverse=True)
+        totals = np.bincount(inverse).astype(np.float64)
+        hits = np.bincount(inverse, weights=observed.correct[sel].astype(np.float64))
+        w = boot.multinomial(len(totals), np.full(len(totals), 1 / len(totals)), cfg.resamples)
+        # sums, not w @ hits: numpy's threaded BLAS is slow on a busy machine (see fit_logistic)
+        resampled.append((w * hits).sum(axis=1) / (w * totals).sum(axis=1))
+    return percentile_interval(0.5 * (resampled[0] + resampled[1]), CONFIDENCE)
 
 
 def players_of(dataset, episodes: Sequence | None = None) -> list[str]:
