@@ -808,7 +808,8 @@ class PlaySession(GameSession):
         box = super().overlay()
         if box is None or not (self.state == "paused" and self.pause_reason == "slow"):
             return box
-        return Overlay(box.title, [*box.lines[:-1], *self._slow_remedies(), box.lines[-1]], True)
+        lines = [*box.lines[:-1], *self._slow_remedies(), box.lines[-1]]
+        return Overlay(box.title, lines, warn=True)
 
     def _slow_remedies(self) -> list[str]:
         """What to run next time, in plain words (short lines: they fit a ``--scale 2`` box)."""
