@@ -230,7 +230,7 @@ def recover_peak_rss(journal: Path, tree: Path) -> tuple[int, float]:
     return kib * 1024, seconds
 
 
-def finish_memory(frames: list[int], baseline_tree: Path | None) -> None:
+def finish_memory(frames: list[int], baseline_tree: Path | None, episode_frames: int) -> None:
     trees = {"this tree": REPO}
     if baseline_tree is not None:
         trees = {"baseline": baseline_tree, **trees}
@@ -241,7 +241,7 @@ def finish_memory(frames: list[int], baseline_tree: Path | None) -> None:
         sizes = {}
         for n in frames:
             t = time.perf_counter()
-            master = write_session_journal(tmp / f"s{n}.h5", n)
+            master = write_session_journal(tmp / f"s{n}.h5", n, episode_frames=episode_frames)
             sizes[n] = (master.stat().st_size, time.perf_counter() - t)
             for name, tree in trees.items():
                 run = tmp / name.replace(" ", "_")
@@ -274,9 +274,11 @@ def main() -> None:
     ap.add_argument("--finish-memory", action="store_true", help="peak RSS of invaders recover")
     ap.add_argument("--frames", default="10000,108000,432000")
     ap.add_argument("--baseline-tree", type=Path, default=None)
+    ap.add_argument("--episode-frames", type=int, default=108_000, help="longest episode")
     args = ap.parse_args()
     if args.finish_memory:
-        finish_memory([int(x) for x in args.frames.split(",")], args.baseline_tree)
+        frames = [int(x) for x in args.frames.split(",")]
+        finish_memory(frames, args.baseline_tree, args.episode_frames)
         return
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)

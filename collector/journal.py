@@ -329,7 +329,7 @@ class JournalWriter:
 # --------------------------------------------------------------------------------------------
 # Reading
 # --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class BlockRef:
     """Where an intact, checked block record lies in the journal: what :func:`read_journal`
     keeps of a block, so that an index of a long session holds no frames."""

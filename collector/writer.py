@@ -650,7 +650,7 @@ class _DiskFile:
         self.fd = fd
         self.pos = 0
         self.size = 0
-        self.error: OSError | None = None
+        self.error: BaseException | None = None
         self.held: list[tuple[int, bytes]] = []  # (offset, bytes) the OS refused, in order
 
     def seek(self, pos: int, whence: int = os.SEEK_SET) -> int:
@@ -669,7 +669,7 @@ class _DiskFile:
                 while view:
                     written = os.pwrite(self.fd, view, off)
                     view, off = view[written:], off + written
-            except OSError as exc:
+            except BaseException as exc:  # a Ctrl-C too: raised by raise_if_failed, not here
                 self.error = exc
         if view:
             self.held.append((off, bytes(view)))
@@ -680,7 +680,10 @@ class _DiskFile:
     def readinto(self, buffer) -> int:
         view = memoryview(buffer).cast("B")
         n, off = len(view), self.pos
-        data = os.pread(self.fd, n, off) if n else b""
+        try:
+            data = os.pread(self.fd, n, off) if n else b""
+        except BaseException as exc:
+            self.error, data = self.error or exc, b""
         view[: len(data)] = data
         view[len(data) :] = bytes(n - len(data))
         for at, held in self.held:
@@ -699,7 +702,7 @@ class _DiskFile:
         if self.error is None:
             try:
                 os.ftruncate(self.fd, size)
-            except OSError as exc:
+            except BaseException as exc:
                 self.error = exc
         self.size = size
         return size
