@@ -77,9 +77,9 @@ MAX_TOKENS = 1024
 #: aiohttp pings a websocket that sent nothing for this long and closes it when no pong comes
 #: within half of it: a silent connection is closed, and its place freed, within 15 s.
 HEARTBEAT_S = 10.0
-#: An HTTP connection that has not sent a whole request (its headers) within this is closed,
-#: as is a request whose body has not arrived within it.
-HEADER_TIMEOUT_S = BODY_TIMEOUT_S = 10.0
+#: An HTTP connection that has not sent a whole request (its headers) within this is closed;
+#: a request whose body has not arrived within it is refused (408).
+HEADER_TIMEOUT_S = 10.0
 #: Sessions of one participant that may begin in the same second (each a file of its own).
 MAX_SAME_SECOND = 1000
 #: Frames waiting for a slow client beyond this are dropped (never recordings: the game is
@@ -438,7 +438,7 @@ class StudyServer:
         log: where the server's lines go (closed connections and their reasons).
         ready_min_s: the judging ready screen's shortest wait (None: judge.py's).
         heartbeat_s, token_ttl_s, header_timeout_s: see HEARTBEAT_S, TOKEN_TTL_S and
-            HEADER_TIMEOUT_S (tests shorten them).
+            HEADER_TIMEOUT_S (the body's timeout too); tests shorten them.
     """
 
     def __init__(self, study: Study, out_dir: str | Path, *, max_sessions: int = 32,
@@ -518,12 +518,14 @@ class StudyServer:
         if request.content_type != "application/json":
             return _refuse(415, "the request must be JSON")
         try:
-            async with asyncio.timeout(BODY_TIMEOUT_S):
+            async with asyncio.timeout(self.header_timeout_s):
                 body = await request.json()
         except web.HTTPRequestEntityTooLarge:
             return _refuse(413, f"the request is larger than {MAX_BODY_BYTES} bytes")
         except TimeoutError:
-            return _refuse(408, f"the request's body did not arrive within {BODY_TIMEOUT_S:g} s")
+            return _refuse(
+                408, f"the request's body did not arrive within {self.header_timeout_s:g} s"
+            )
         except ValueError:
             return _refuse(400, "the request is not JSON")
         if not isinstance(body, dict) or set(body) != {"part", "participant"}:
@@ -900,9 +902,10 @@ async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event) -
         handle_signals=False,
         access_log=None,
         keepalive_timeout=server.header_timeout_s,
+        shutdown_timeout=5.0,
     )
     await runner.setup()
-    site = web.SockSite(runner, sock, shutdown_timeout=5.0)
+    site = web.SockSite(runner, sock)
     await site.start()
     try:
         await stop.wait()
