@@ -499,10 +499,13 @@ class JournalEpisodeData:
             yield Piece(b.columns, b.checkpoints, chunks)
 
 
-def _column(group: h5py.Group, name: str, arr: np.ndarray) -> None:
+def _column_storage(dtype: np.dtype, size: int) -> dict[str, object]:
     # an empty dataset cannot be chunked; a chunk never needs to fit inside a short one
-    kw = dict(chunks=True, compression="gzip", shuffle=arr.dtype.itemsize > 1) if arr.size else {}
-    group.create_dataset(name, data=arr, **kw)
+    return dict(chunks=True, compression="gzip", shuffle=dtype.itemsize > 1) if size else {}
+
+
+def _column(group: h5py.Group, name: str, arr: np.ndarray) -> None:
+    group.create_dataset(name, data=arr, **_column_storage(arr.dtype, arr.size))
 
 
 class _ColumnWriter:
@@ -532,12 +535,11 @@ class _ColumnWriter:
             self.rows, self.whole = self.n, True
             return
         if self.ds is None:  # the dataset _column makes of the whole column
-            kw = dict(chunks=True, compression="gzip", shuffle=self.dtype.itemsize > 1)
             self.ds = self.group.create_dataset(
                 self.name,
                 shape=(self.n, *self.shape),
                 dtype=self.dtype,
-                **(kw if self.n * math.prod(self.shape) else {}),
+                **_column_storage(self.dtype, self.n * math.prod(self.shape)),
             )
             rows = self.ds.chunks[0] if self.ds.chunks else self.n
             self.buffer = np.empty((rows, *self.shape), dtype=self.dtype)
