@@ -667,7 +667,14 @@ class StudyServer:
             except (ConnectionError, RuntimeError):
                 continue  # the client went: the receive loop ends the session
         if not conn.ws.closed:
-            await conn.ws.close()
+            await self._close(conn.ws)
+
+    async def _close(self, ws: web.WebSocketResponse) -> None:
+        """Close a session's websocket when its session has ended (1001 if the server stops)."""
+        if self.stopping:
+            await ws.close(code=1001, message=close_reason("the study server is stopping"))
+        else:
+            await ws.close()
 
     async def _ping_loop(self, conn: Connection) -> None:
         while not conn.ws.closed:
@@ -840,7 +847,7 @@ class StudyServer:
             conn.inputs.put(_STOP)
         for conn in list(self.connections):
             await asyncio.shield(conn.done)
-            await conn.ws.close(code=1001, message=close_reason("the study server is stopping"))
+            await self._close(conn.ws)
 
     def close(self) -> None:
         if self.judging is not None:
