@@ -19,7 +19,10 @@ of play every client presses Esc and waits for its session to be saved. Reported
 * bytes per second per participant (what its client received);
 * CPU per participant: the server process's user+system CPU over the play window, per
   participant, as a share of one core; and against the baseline: the same work (step, record
-  with frames, encode the frame) for 60 frames, timed unthrottled in this process.
+  with frames, encode the frame) for 60 frames, timed unthrottled in this process;
+* files: every session's file present and verified (``replay --verify``: each episode
+  re-simulated to its RAM, rewards and stored frames), no journal left, and the server's exit
+  line saying every session is saved. Any missing or unverified file fails the run.
 
 Load comes from this process's clients too: both share the machine's cores.
 """
@@ -64,6 +67,34 @@ def baseline_frame_cost(frames: int = 600) -> float:
         s.request_stop()
         s.step([])
     return cost
+
+
+def verified_files(out: Path) -> tuple[int, list[str]]:
+    """How many of the ``.h5`` files under ``out`` verify, and what is wrong with the others
+    (a journal left is a session not saved)."""
+    from collector.env import FrameStepper
+    from collector.recording import Recording
+    from collector.replay import replay_episode
+
+    problems = [f"{j} was left (its session was not saved)" for j in sorted(out.rglob("*.journal"))]
+    ok, stepper = 0, None
+    try:
+        for path in sorted(out.rglob("*.h5")):
+            with Recording(path) as rec:
+                stepper = stepper or FrameStepper(rec.env_config)
+                bad = [
+                    ep.name
+                    for ep in rec.episodes
+                    if not replay_episode(ep, stepper, check_frames=True).ok
+                ]
+                if bad or not len(rec):
+                    problems.append(f"{path}: episodes {bad or 'none'} do not verify")
+                else:
+                    ok += 1
+    finally:
+        if stepper is not None:
+            stepper.close()
+    return ok, problems
 
 
 def cpu_seconds(pid: int) -> float:
@@ -184,7 +215,9 @@ def run_level(n: int, seconds: float, tmp: Path) -> dict:
     finally:
         os.killpg(child.pid, signal.SIGTERM)
         child.wait(timeout=120)
+    exit_line = child.stdout.read().strip().splitlines()[-1:]
     stats = json.loads(stats_file.read_text())
+    verified, problems = verified_files(out)
     late = np.array(stats["lateness_ms"])
     handoff = np.array(stats["handoff_ms"])
     got.update(
@@ -197,6 +230,10 @@ def run_level(n: int, seconds: float, tmp: Path) -> dict:
         max=float(late.max()),
         late_4ms=float(np.mean(late > 4.0)),
         files=len(list(out.rglob("*.h5"))),
+        verified=verified,
+        saved=stats["saved"],
+        problems=problems,
+        exit_line=exit_line[0] if exit_line else "(none)",
     )
     return got
 
@@ -213,9 +250,10 @@ def main() -> None:
         "| N | frames/s per participant | lateness p50 / p99 / max (ms) | of which stepped and "
         "encoded, p50 / p99 (ms) | frames > 4 ms late | "
         "recorded | delivered | dropped | KB/s per participant | CPU per participant "
-        "(% of a core) | vs baseline |"
+        "(% of a core) | vs baseline | files verified |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    failed = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
             r = run_level(n, args.seconds, Path(tmp))
@@ -226,10 +264,20 @@ def main() -> None:
                 f"{r['handoff_p50']:.2f} / {r['handoff_p99']:.2f} | "
                 f"{100 * r['late_4ms']:.2f}% | {r['recorded']:,} | {r['delivered']:,} | "
                 f"{r['dropped']:,} | {r['bytes_per_s'] / 1000:.1f} | {100 * per:.1f} | "
-                f"{per / (cost * 60):.2f}x |",
+                f"{per / (cost * 60):.2f}x | {r['verified']} of {n} |",
                 flush=True,
             )
-            assert r["files"] == n and r["ended"] == n, r
+            if r["verified"] != n or r["files"] != n or r["ended"] != n or r["saved"] != n:
+                failed.append(
+                    f"N = {n}: {r['verified']} of {n} files verified ({r['files']} files, "
+                    f"{r['ended']} pages told the end, the server saved {r['saved']}); "
+                    f"{'; '.join(r['problems']) or 'no other problem found'}; the server's "
+                    f"last line: {r['exit_line']}"
+                )
+    if failed:
+        raise SystemExit(
+            "bench_serve: not every session was saved and verified:\n" + "\n".join(failed)
+        )
 
 
 if __name__ == "__main__":
