@@ -22,11 +22,14 @@ command run as a subprocess:
                  from people's (A2C's D has seen nothing of BC's play)
 6. ``gail``      A2C-GAIL (5.3), where the preset affords it
 7. ``evaluate-a2c``  ``invaders evaluate --holdout-players``: uniform, BC, A2C, GAIL and the
-                 A2C-hybrid at the preset's lambdas, each with its c2st
+                 A2C-hybrid at the preset's lambdas, each with its c2st; on the cohort also
+                 the generating policy of a training player (``--agent cohort:P05``); and the
+                 reference rows ``human-reference`` and ``human-null`` (issue 31)
 8. ``evaluate-bc``   the BC-hybrid at the same lambdas (evaluate sweeps one hybrid a call)
 9. ``table``     ``OUT/table.md`` / ``table.csv`` (both evaluations' rows, hybrids renamed
                  ``a2c-hybrid_lam_X`` / ``bc-hybrid_lam_X``), the goal imitator criteria of
-                 issue 20 per row, and ``OUT/c2st.png``
+                 issue 20 per row, read against the reference rows (issue 31), and
+                 ``OUT/c2st.png``
 
 Reruns skip finished stages (``OUT/stages.json``) and resume interrupted ones; ``--print-plan``
 prints every command and runs nothing. ``--jobs 2`` trains the BC lane (bc, disc-bc) beside the
@@ -50,6 +53,14 @@ import reproduce_thesis as rt
 #: the cohort's held-out players: three of the twelve, of three styles (spray and pray, slow
 #: reactions, key holder), 10 of its 39 episodes
 COHORT_HOLDOUT = ("P03", "P07", "P11")
+#: on the cohort, the generating policy of a training player as a row (issue 31): a perfect
+#: imitator of that one player, beside the human-reference row (a perfect imitator of all nine)
+COHORT_GENERATING = "cohort:P05"
+#: the reference rows of an evaluation with held-out players (analysis.table's names)
+HUMAN_REFERENCE, HUMAN_NULL = "human-reference", "human-null"
+REFERENCE_ROWS = (HUMAN_REFERENCE, HUMAN_NULL)
+#: criterion (c) with a reference row: the row's c2st is not above the reference's at this level
+ALPHA = 0.05
 
 
 @dataclass(frozen=True)
@@ -108,6 +119,7 @@ COLUMNS = (
     ("shaped score", "episode_score", 1),
     ("length", "length_mean", 0),
     ("c2st accuracy", "c2st_accuracy", 3),
+    ("behaviour c2st", "c2st_behaviour_accuracy", 3),
 )
 
 
@@ -156,11 +168,15 @@ def merged_rows(a2c_results: Path, bc_results: Path, prefix: str = "") -> dict[s
 
 def criteria(rows: dict[str, dict]) -> dict[str, dict[str, bool | None]]:
     """Issue 20's goal imitator criteria for each candidate row: (a) a policy likelihood at
-    least BC's, (b) mean shaped score and length inside the human 95% intervals, (c) the
+    least BC's, (b) mean shaped score and length inside the human 95% intervals, (c) with a
+    ``human-reference`` row (held-out players, issue 31): a c2st accuracy not above the
+    reference's (``c2st_vs_reference_p`` >= :data:`ALPHA`): the classifier tells the row from
+    the scored players no better than it tells other people from them; without one, the
     lowest c2st accuracy of all rows. None: the row lacks the figure."""
     human = rows["human"]
     score_ci, length_ci = rt.interval(human, "score"), rt.interval(human, "length")
-    candidates = {n: r for n, r in rows.items() if n != "human"}
+    candidates = {n: r for n, r in rows.items() if n != "human" and n not in REFERENCE_ROWS}
+    relative = HUMAN_REFERENCE in rows
     bc = candidates.get("bc", {}).get("policy_likelihood")
     c2sts = [r["c2st_accuracy"] for r in candidates.values() if r.get("c2st_accuracy") is not None]
     out = {}
@@ -170,11 +186,12 @@ def criteria(rows: dict[str, dict]) -> dict[str, dict[str, bool | None]]:
             score_ci[0] <= r["episode_score"] <= score_ci[1]
             and length_ci[0] <= r["length_mean"] <= length_ci[1]
         )
-        out[name] = {
-            "a": None if ll is None or bc is None else ll >= bc,
-            "b": inside,
-            "c": None if acc is None else acc <= min(c2sts),
-        }
+        if relative:
+            vs = r.get("c2st_vs_reference_p")
+            c = None if vs is None else vs >= ALPHA
+        else:
+            c = None if acc is None else acc <= min(c2sts)
+        out[name] = {"a": None if ll is None or bc is None else ll >= bc, "b": inside, "c": c}
     return out
 
 
@@ -183,10 +200,40 @@ def _cell(r: dict, column: str, digits: int) -> str:
     if value is None:
         return ""
     text = f"{value:.{digits}f}"
+    if column == "c2st_accuracy" and r.get("c2st_null_sd") is not None:  # human-null
+        return text + f" (sd {r['c2st_null_sd']:.{digits}f}, p95 {r['c2st_null_p95']:.{digits}f})"
     ci = r.get("ci", {}).get(column)
-    if ci and r["row"] is not None:
+    if ci and (r["row"] is not None or r.get("name") == HUMAN_REFERENCE):
         text += f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
     return text
+
+
+def _p(r: dict, column: str) -> str:
+    return "" if r.get(column) is None else f"{r[column]:.3f}"
+
+
+def reference_lines(rows: dict[str, dict]) -> list[str]:
+    """What the reference rows say, in sentences (none without them)."""
+    ref, null = rows.get(HUMAN_REFERENCE), rows.get(HUMAN_NULL)
+    if ref is None or ref.get("c2st_accuracy") is None:
+        return []
+    text = (
+        f"Reference: the other players' own recordings score c2st {ref['c2st_accuracy']:.3f} "
+        "against the scored players (`human-reference`: a perfect imitator of the training "
+        "players would score about this)"
+    )
+    if null is not None and null.get("c2st_accuracy") is not None:
+        text += (
+            f"; the scored episodes split in two score {null['c2st_accuracy']:.3f} on average "
+            f"(sd {null['c2st_null_sd']:.3f}, 95th percentile {null['c2st_null_p95']:.3f}: "
+            "`human-null`, how far from 0.5 chance alone goes at this sample size)"
+        )
+    return [
+        text + ". A row passes (c) when its accuracy is not significantly above the "
+        f"reference's (`vs ref p` >= {ALPHA}, a one-sided test, `analysis.evaluate."
+        "vs_reference_p`); that says the classifier tells it from the scored players no better "
+        "than it tells other people from them, not that the two cannot be told apart."
+    ]
 
 
 def _mark(value: bool | None) -> str:
@@ -200,9 +247,9 @@ def table_lines(rows: dict[str, dict], header: str) -> list[str]:
     lines = [
         header,
         "",
-        "| row | in_sample | " + " | ".join(h for h, _, _ in COLUMNS) + " | c2st p | (a) | (b) "
-        "| (c) |",
-        "|---|---|" + "---|" * (len(COLUMNS) + 4),
+        "| row | in_sample | " + " | ".join(h for h, _, _ in COLUMNS) + " | c2st p | vs ref p "
+        "| (a) | (b) | (c) |",
+        "|---|---|" + "---|" * (len(COLUMNS) + 5),
     ]
     for name, r in rows.items():
         cells = [_cell(r, c, d) for _, c, d in COLUMNS]
@@ -210,22 +257,29 @@ def table_lines(rows: dict[str, dict], header: str) -> list[str]:
             cells[1] += f" [{score_ci[0]:.1f}, {score_ci[1]:.1f}]"
             cells[2] += f" [{length_ci[0]:.0f}, {length_ci[1]:.0f}]"
         m = met.get(name, {})
-        p = "" if r.get("c2st_p") is None else f"{r['c2st_p']:.3f}"
+        p, vs = _p(r, "c2st_p"), _p(r, "c2st_vs_reference_p")
         marks = [_mark(m.get(k)) for k in "abc"]
         lines.append(
-            f"| {name} | {r.get('in_sample') or ''} | " + " | ".join([*cells, p, *marks]) + " |"
+            f"| {name} | {r.get('in_sample') or ''} | " + " | ".join([*cells, p, vs, *marks]) + " |"
         )
     goal = [n for n, m in met.items() if all(m.values())]
+    relative = HUMAN_REFERENCE in rows
+    c_text = (
+        f"(c) c2st accuracy not above the human-reference row's (vs ref p >= {ALPHA})"
+        if relative
+        else "(c) the lowest c2st accuracy of all rows (no reference rows: no held-out players)"
+    )
     lines += [
         "",
         "Intervals are 95%: the table's bootstrap intervals for the rows, normal intervals of "
         "the mean for the human row's score and length (the range criterion (b) uses). "
         "(a) policy likelihood >= BC's; (b) mean shaped score and length inside the human "
-        "intervals; (c) the lowest c2st accuracy of all rows. Rows meeting all three: "
+        f"intervals; {c_text}. Rows meeting all three: "
         + (", ".join(goal) if goal else "none")
         + ".",
     ]
-    return lines
+    reference = reference_lines(rows)
+    return lines + (["", *reference] if reference else [])
 
 
 def write_csv(rows: dict[str, dict], path: Path) -> None:
@@ -233,7 +287,8 @@ def write_csv(rows: dict[str, dict], path: Path) -> None:
     keys = ["name", "in_sample"]
     for _, c, _ in COLUMNS:
         keys += [c, f"{c}_low", f"{c}_high"]
-    keys += ["c2st_p", "episodes", "criterion_a", "criterion_b", "criterion_c"]
+    keys += ["c2st_p", "c2st_vs_reference_p", "c2st_null_sd", "c2st_null_p95", "episodes"]
+    keys += ["criterion_a", "criterion_b", "criterion_c"]
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(keys)
@@ -243,7 +298,8 @@ def write_csv(rows: dict[str, dict], path: Path) -> None:
                 ci = r.get("ci", {}).get(c, (None, None))
                 line += [r.get(c), *ci]
             m = met.get(name, {})
-            line += [r.get("c2st_p"), r.get("episodes"), *(m.get(k) for k in "abc")]
+            line += [r.get(k) for k in ("c2st_p", "c2st_vs_reference_p", "c2st_null_sd")]
+            line += [r.get("c2st_null_p95"), r.get("episodes"), *(m.get(k) for k in "abc")]
             w.writerow(["" if v is None else v for v in line])
 
 
@@ -262,6 +318,12 @@ def plot_c2st(rows: dict[str, dict], path: Path) -> None:
         ax.errorbar(acc, i, xerr=[[acc - low], [high - acc]], fmt="o", color="C0", capsize=3)
     ax.set_yticks(range(len(named)), [n for n, _ in reversed(named)])
     ax.axvline(0.5, color="grey", linestyle="--", label="0.5: cannot tell from the data")
+    ref, null = rows.get(HUMAN_REFERENCE, {}), rows.get(HUMAN_NULL, {})
+    if ref.get("c2st_accuracy") is not None:
+        ax.axvline(ref["c2st_accuracy"], color="C2", label="human-reference (other players)")
+    if null.get("c2st_null_p95") is not None:
+        ax.axvspan(0.5, null["c2st_null_p95"], color="grey", alpha=0.15,
+                   label="human-null: up to its 95th percentile")  # fmt: skip
     ax.set_xlim(0.4, 1.02)
     ax.set_xlabel("c2st accuracy against the scored players (95% interval)")
     ax.legend(loc="upper left", fontsize=8)  # the left of the plot is empty
@@ -349,11 +411,19 @@ def train_rows(
 
 
 def evaluate_rows(
-    p: rt.Pipeline, preset: Preset, dflags: list[str], holdout: list[str], runs: Runs, prefix=""
+    p: rt.Pipeline,
+    preset: Preset,
+    dflags: list[str],
+    holdout: list[str],
+    runs: Runs,
+    prefix="",
+    generating=(),
 ) -> tuple[Path, Path]:
     """The two evaluations (stages ``PREFIXevaluate-a2c`` and ``-bc``) on ``holdout`` (none:
-    every player): uniform, BC, A2C, GAIL and the A2C-hybrid; the BC-hybrid."""
+    every player): uniform, BC, A2C, GAIL, the ``generating`` policies (e.g. ``cohort:P05``)
+    and the A2C-hybrid; the BC-hybrid. With ``holdout`` both have the reference rows."""
     agents = ["uniform", runs.bc, runs.a2c] + ([runs.gail] if runs.gail else [])
+    agents += list(generating)
     hybrids = (("a2c", agents, (runs.a2c, runs.disc_a2c)), ("bc", [], (runs.bc, runs.disc_bc)))
     return tuple(
         evaluate(p, f"{prefix}evaluate-{base}", preset, dflags, holdout, rows, hybrid)
@@ -419,7 +489,8 @@ def main(argv: list[str] | None = None) -> int:
 
     a2c_env = rt.env_flags(data, EnvConfig() if args.data is None else None)
     runs = train_rows(p, preset, dflags, holdout, a2c_env, jobs=args.jobs)
-    ev_a2c, ev_bc = evaluate_rows(p, preset, dflags, holdout, runs)
+    generating = [COHORT_GENERATING] if args.data is None else []
+    ev_a2c, ev_bc = evaluate_rows(p, preset, dflags, holdout, runs, generating=generating)
     what = "SYNTHETIC cohort" if args.data is None else f"data {data}"
     if args.print_plan:
         print(f"[table] {out / 'table.md'}, {out / 'table.csv'}, {out / 'c2st.png'}")

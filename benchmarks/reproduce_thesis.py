@@ -709,8 +709,10 @@ def stage_evaluate(p: Pipeline, data: list[str], agents: list[Path], hybrid: tup
 # -- the report ---------------------------------------------------------------------------------
 def read_table(results: Path) -> dict[str, dict]:
     """``invaders evaluate``'s ``table.csv`` by row name, the reference row (the data itself,
-    named after its sources) as ``human``. ``shaped_score_mean/std`` are its shaped episode
-    score (``episode_score``, B.1), and ``ci`` holds its 95% bootstrap intervals by column."""
+    named after its sources) as ``human``; the reference rows of held-out players (issue 31)
+    by their names, ``human-reference`` and ``human-null``. ``shaped_score_mean/std`` are its
+    shaped episode score (``episode_score``, B.1), and ``ci`` holds its 95% bootstrap
+    intervals by column."""
     rows = {}
     with open(results / "table.csv", newline="") as fh:
         for raw in csv.DictReader(fh):
@@ -724,8 +726,14 @@ def read_table(results: Path) -> dict[str, dict]:
                 for k in raw
                 if k.endswith("_low") and r[k] is not None
             }
-            rows["human" if r["row"] is None else str(r["name"])] = r
+            unnumbered = r["row"] is None and r["name"] not in REFERENCE_ROWS
+            rows["human" if unnumbered else str(r["name"])] = r
     return rows
+
+
+#: the unnumbered rows of an evaluation with held-out players besides the data itself
+#: (analysis.table.HUMAN_REFERENCE, HUMAN_NULL; not imported: the report reads only CSVs)
+REFERENCE_ROWS = ("human-reference", "human-null")
 
 
 def _num(v: str) -> float | str | None:
@@ -1469,9 +1477,13 @@ def issue_20_sections(p: Pipeline, results: Path) -> list[str]:
     hl = human_likeness()
     lines = []
     intro = (
-        "Not from the thesis (issue 20). `c2st accuracy`: a classifier's held-out accuracy at "
-        "telling the row's clips from the data's (0.5: it cannot; `analysis.c2st`), with its "
-        "95% interval and permutation p. `a2c-hybrid_lam_X` is the thesis's hybrid, "
+        "Not from the thesis (issues 20, 31). `c2st accuracy`: a classifier's held-out accuracy "
+        "at telling the row's clips from the data's (`analysis.c2st`), with its 95% interval "
+        "and permutation p; `behaviour c2st` the same on actions and the ship's track at like "
+        "game phases. On held-out players each row is read against `human-reference` (the "
+        "other players' own recordings: what a perfect imitator of the training players "
+        "scores) and `human-null` (the scored episodes against each other: chance at this "
+        "sample size), not against 0.5. `a2c-hybrid_lam_X` is the thesis's hybrid, "
         "`bc-hybrid_lam_X` the same eq. 5.1 on the BC agent, with a discriminator trained "
         "against BC."
     )

@@ -47,9 +47,9 @@ def test_the_plan_leaves_the_held_out_players_out_everywhere_and_scores_only_the
     for name in ("evaluate-a2c", "evaluate-bc"):
         assert f"--holdout-players {held}" in stages[name] and "--lambdas 0,1,2" in stages[name]
     assert (
-        f"--agent uniform --agent {out / 'bc'} --agent {out / 'a2c'} --hybrid"
+        f"--agent uniform --agent {out / 'bc'} --agent {out / 'a2c'} --agent cohort:P05 --hybrid"
         in (stages["evaluate-a2c"])
-    )
+    )  # on the cohort, a training player's generating policy is a row (issue 31)
     assert f"--hybrid {out / 'bc'} {out / 'disc-bc'}" in stages["evaluate-bc"]
     assert "no GAIL row" in done.stdout  # the small preset says why it has none
     assert not out.exists()  # a plan writes nothing
@@ -114,3 +114,33 @@ def test_goal_imitator_criteria_on_worked_rows():
     assert met["uniform"] == {"a": False, "b": False, "c": None}  # 7.5 is above 7.26
     lines = hl.table_lines(rows, "# t")
     assert lines[-1].endswith("Rows meeting all three: bc-hybrid_lam_1.000.")
+
+
+def test_with_reference_rows_criterion_c_reads_every_row_against_human_reference():
+    """Issue 31: with held-out players, (c) is 'not above the human-reference row's c2st'
+    (c2st_vs_reference_p >= 0.05), and the reference rows are shown, not judged."""
+    human = row("human", None, 5.0, 900.0, None, number=None)
+    human |= {"shaped_score_mean": 5.0, "shaped_score_std": 2.0, "episodes": 4}
+    human |= {"length_std": 20.0}
+    reference = row("human-reference", None, 5.0, 900.0, 0.68, number=None)
+    reference["ci"] = {"c2st_accuracy": (0.6, 0.76)}
+    null = row("human-null", None, 5.0, 900.0, 0.54, number=None)
+    null |= {"c2st_null_sd": 0.04, "c2st_null_p95": 0.61}
+    rows = {
+        "human": human,
+        "human-reference": reference,
+        "human-null": null,
+        "bc": row("bc", -1.4, 5.0, 900.0, 0.7) | {"c2st_vs_reference_p": 0.4},
+        "uniform": row("uniform", -1.79, 5.0, 900.0, 0.99) | {"c2st_vs_reference_p": 0.001},
+    }
+    met = hl.criteria(rows)
+    assert set(met) == {"bc", "uniform"}  # the reference rows are not candidates
+    assert met["bc"]["c"] is True and met["uniform"]["c"] is False
+    lines = hl.table_lines(rows, "# t")
+    cells = {x.split(" | ")[0].strip("| "): x for x in lines if x.startswith("| ")}
+    assert "0.680 [0.600, 0.760]" in cells["human-reference"]
+    assert "0.540 (sd 0.040, p95 0.610)" in cells["human-null"]
+    assert "| 0.400 | yes | yes | yes |" in cells["bc"]
+    text = "\n".join(lines)
+    assert "Rows meeting all three: bc." in text
+    assert "score c2st 0.680 against the scored players" in text and "not above the human" in text
