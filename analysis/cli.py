@@ -447,12 +447,15 @@ def add_identify(p) -> None:
     q = sub.add_parser(
         "predict",
         help="name the player of each episode of recordings",
-        description="One line per episode: file, episode, the predicted player, its "
-        "probability (the mean over the episode's 15-s clips) and the top 3.",
+        description="One line per episode: file, episode, the predicted player (or "
+        "'unknown' when at least half its 15-s clips are none of the identifier's players), "
+        "the top probability (the mean over the clips), the top 3, and 'seen' for an episode "
+        "the identifier was trained on.",
     )
     q.add_argument("run", metavar="RUN", help="an identify train run folder (or its checkpoint)")
     q.add_argument("files", nargs="+", metavar="FILES", help="recordings (files or folders)")
     q.add_argument("--json", action="store_true", help="print the answers as JSON")
+    q.add_argument("--clips", action="store_true", help="one line per clip: its answer")
     q.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     q.set_defaults(func=_identify("cmd_identify_predict"))
 

@@ -6,13 +6,19 @@ The report (``RUN/report.json``, ``RUN/report.md``, ``RUN/confusion.png``) score
 weights on the held-out clips: every non-overlapping full clip of each held-out episode (see
 :func:`models.data.held_out_by_player`). Accuracies have 95% cluster-bootstrap intervals over
 held-out episodes (clips of one episode are not independent), the episodes redrawn
-with replacement.
+with replacement. Top-1 is given closed-set (the top answer, as if every clip were one of the
+players') and open-set (a clip called ``unknown`` counts as wrong); ``unknown_rate`` is the
+share of held-out clips called unknown. The open-set threshold is calibrated on these same
+held-out clips (one number, their 95th percentile of novelty), so the held-out unknown rate is
+about 5% by construction; a new cohort's clips (``benchmarks/bench_identify.py --cross``) are
+the honest test.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +29,7 @@ from collector.errors import InvadersError
 from collector.outputs import atomic_write, write_json, write_text
 from collector.text import PLAYER_NAME_RULE, is_player_name, plural
 from models.data import RecordingDataset
-from models.identify import Identifier, load_identifier
+from models.identify import UNKNOWN, Identifier, load_identifier
 
 RESAMPLES = 1000
 
@@ -35,6 +41,7 @@ class ClipVerdicts:
     truth: np.ndarray  # int (clips,): index of the clip's player
     probs: np.ndarray  # float (clips, players)
     episode: np.ndarray  # int (clips,): the clip's episode (a cluster of the bootstrap)
+    named: np.ndarray  # int (clips,): the open-set answer (-1: unknown)
 
     def ranks(self) -> np.ndarray:
         """Rank of the true player among the answers (0: the top answer)."""
@@ -47,21 +54,22 @@ def held_out_verdicts(identifier: Identifier, data: RecordingDataset) -> ClipVer
     players (non-overlapping clips; see :func:`models.identify.clip_ends`)."""
     index = {p: k for k, p in enumerate(identifier.players)}
     player_of = dict(zip(map(id, data.all.episodes), data.episode_players, strict=True))
-    truth, probs, episode = [], [], []
+    truth, probs, episode, named = [], [], [], []
     for i, ep in enumerate(data.val.episodes):
         player = player_of[id(ep)]
         if player not in index:
             continue
-        p = identifier.episode_probabilities(ep)
+        p, answer = identifier.episode_answers(ep)
         truth.append(np.full(len(p), index[player]))
         probs.append(p)
         episode.append(np.full(len(p), i))
+        named.append(answer)
     if not any(len(t) for t in truth):
         raise InvadersError(
             "no held-out episode of the identifier's players is long enough to score it on; "
             "record more episodes (each player needs two to hold one out)"
         )
-    return ClipVerdicts(np.concatenate(truth), np.concatenate(probs), np.concatenate(episode))
+    return ClipVerdicts(*map(np.concatenate, (truth, probs, episode, named)))
 
 
 def accuracy_interval(hits: np.ndarray, episode: np.ndarray, seed: int = 0) -> tuple[float, float]:
@@ -83,6 +91,8 @@ def write_report(run: Path, identifier: Identifier, data: RecordingDataset) -> d
     players = identifier.players
     n = len(players)
     top1, top3 = ranks == 0, ranks < 3
+    open_top1, unknown = verdicts.named == verdicts.truth, verdicts.named < 0
+    open_set = identifier.open_set
     confusion = np.zeros((n, n), dtype=np.int64)
     np.add.at(confusion, (verdicts.truth, verdicts.probs.argmax(axis=1)), 1)
     per_player = {}
@@ -92,12 +102,21 @@ def write_report(run: Path, identifier: Identifier, data: RecordingDataset) -> d
             "clips": int(mine.sum()),
             "episodes": len(np.unique(verdicts.episode[mine])),
             "top1_accuracy": float(top1[mine].mean()) if mine.any() else None,
+            "unknown_rate": float(unknown[mine].mean()) if mine.any() and open_set else None,
         }
     report = {
         "top1_accuracy": float(top1.mean()),
         "top1_interval": list(accuracy_interval(top1, verdicts.episode)),
         "top3_accuracy": float(top3.mean()),
         "top3_interval": list(accuracy_interval(top3, verdicts.episode)),
+        "open_set": open_set is not None,
+        "open_set_threshold": open_set.threshold if open_set else None,
+        "open_set_keep": open_set.keep if open_set else None,
+        "open_top1_accuracy": float(open_top1.mean()) if open_set else None,
+        "open_top1_interval": (
+            list(accuracy_interval(open_top1, verdicts.episode)) if open_set else None
+        ),
+        "unknown_rate": float(unknown.mean()) if open_set else None,
         "chance": 1.0 / n,
         "players": n,
         "player_names": players,
@@ -112,7 +131,10 @@ def write_report(run: Path, identifier: Identifier, data: RecordingDataset) -> d
         "confusion": confusion.tolist(),
         "note": "held-out clips only: the non-overlapping clips of each held-out episode (an "
         "episode shorter than one clip is one clip); intervals: 95% percentile cluster "
-        "bootstrap over held-out episodes",
+        "bootstrap over held-out episodes; open set: a clip is unknown when its novelty for "
+        "the top player is above the threshold, the 95th percentile of the held-out clips' "
+        "novelty for their own player (calibrated on these clips, so about 5% of them are "
+        "unknown by construction)",
     }
     write_json(run / "report.json", report)
     _confusion_png(run / "confusion.png", confusion, players)
@@ -158,15 +180,17 @@ def _markdown(r: dict) -> str:
         "|---|---|---|",
         f"| top-1 accuracy | {r['top1_accuracy']:.3f} | [{lo1:.3f}, {hi1:.3f}] |",
         f"| top-3 accuracy | {r['top3_accuracy']:.3f} | [{lo3:.3f}, {hi3:.3f}] |",
+        *_open_set_lines(r),
         f"| chance (1 / players) | {r['chance']:.3f} | |",
         f"| mean ln p(true player) | {r['held_out_mean_log_probability']:.3f} | |",
         "",
-        "| player | held-out episodes | clips | top-1 |",
-        "|---|---|---|---|",
+        "| player | held-out episodes | clips | top-1 | unknown |",
+        "|---|---|---|---|---|",
     ]
     for p, v in r["per_player"].items():
         acc = "" if v["top1_accuracy"] is None else f"{v['top1_accuracy']:.2f}"
-        lines.append(f"| {p} | {v['episodes']} | {v['clips']} | {acc} |")
+        unknown = "" if v["unknown_rate"] is None else f"{v['unknown_rate']:.2f}"
+        lines.append(f"| {p} | {v['episodes']} | {v['clips']} | {acc} | {unknown} |")
     lines += [
         "",
         "![confusion matrix](confusion.png)",
@@ -176,6 +200,19 @@ def _markdown(r: dict) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _open_set_lines(r: dict) -> list[str]:
+    if not r["open_set"]:
+        return ["| open set | none: closed-set identifier | |"]
+    lo, hi = r["open_top1_interval"]
+    return [
+        f"| open-set top-1 (unknown counts wrong) | {r['open_top1_accuracy']:.3f} | "
+        f"[{lo:.3f}, {hi:.3f}] |",
+        f"| called unknown | {r['unknown_rate']:.3f} | |",
+        f"| open-set threshold (novelty, held-out {r['open_set_keep']:.0%} quantile) | "
+        f"{r['open_set_threshold']:.3f} | |",
+    ]
 
 
 # -- the commands --------------------------------------------------------------------------------
@@ -230,10 +267,17 @@ def cmd_identify_train(args: argparse.Namespace) -> int:
         raise
     report = write_report(run.path, load_identifier(run.path, device), data)
     lo, hi = report["top1_interval"]
+    open_set = ""
+    if report["open_set"]:
+        open_set = (
+            f"; open-set top-1 {report['open_top1_accuracy']:.3f}, "
+            f"{report['unknown_rate']:.3f} called unknown (threshold "
+            f"{report['open_set_threshold']:.3f})"
+        )
     print(
         f"done: {plural(done, 'update')}; held-out top-1 {report['top1_accuracy']:.3f} "
         f"[{lo:.3f}, {hi:.3f}] over {plural(report['clips'], 'clip')} of "
-        f"{plural(report['players'], 'player')} (chance {report['chance']:.3f}); "
+        f"{plural(report['players'], 'player')} (chance {report['chance']:.3f}){open_set}; "
         f"{run.path / 'report.md'}"
     )
     return 0
@@ -245,6 +289,15 @@ class EpisodeAnswer:
     episode: int
     clips: int
     ranked: list[tuple[str, float]]  # every player with its probability, best first
+    clip_answers: list[str]  # each clip's open-set answer: a player or "unknown"
+    seen: bool | None  # a training episode of the identifier (None: its checkpoint does not say)
+
+    @property
+    def player(self) -> str:
+        """The episode's answer: ``unknown`` when at least half its clips are, else the player
+        of the highest mean probability (a closed-set identifier: always that player)."""
+        unknown = self.clip_answers.count(UNKNOWN)
+        return UNKNOWN if 2 * unknown >= len(self.clip_answers) else self.ranked[0][0]
 
     def to_json(self) -> dict:
         best, p = self.ranked[0]
@@ -252,16 +305,22 @@ class EpisodeAnswer:
             "file": self.file,
             "episode": self.episode,
             "clips": self.clips,
-            "player": best,
+            "player": self.player,
+            "closest": best,
             "probability": p,
+            "unknown_clips": self.clip_answers.count(UNKNOWN),
+            "clip_answers": self.clip_answers,
+            "seen": self.seen,
             "top3": [{"player": q, "probability": v} for q, v in self.ranked[:3]],
         }
 
 
 def identify_files(identifier: Identifier, files: list[str]) -> list[EpisodeAnswer]:
-    """Who played each episode of ``files``: the mean of its clips' probabilities (an episode
-    shorter than one clip is one clip of its length; one shorter than 16 steps is skipped). A
-    file of another environment than the identifier's is refused."""
+    """Who played each episode of ``files``: each clip's open-set answer (a player or
+    ``unknown``; see :class:`models.identify.OpenSet`), and the mean of its clips'
+    probabilities (an episode shorter than one clip is one clip of its length; one shorter
+    than 16 steps is skipped); ``seen`` for an episode the identifier was trained on. A file
+    of another environment than the identifier's is refused."""
     answers = []
     for f in files:
         # the agent views go to the shared cache, as training's do: a second look is instant
@@ -271,15 +330,31 @@ def identify_files(identifier: Identifier, files: list[str]) -> list[EpisodeAnsw
                 f"{f} was recorded in another environment than the identifier "
                 f"{identifier.path} was trained in; it can only name players of its own"
             )
+        sha_of = {str(d["path"]): str(d["sha256"]) for d in data.files}
         for ep in data.all.episodes:
-            probs = identifier.episode_probabilities(ep)
+            probs, named = identifier.episode_answers(ep)
             if not len(probs):
                 continue
             mean = probs.mean(axis=0)
             order = np.argsort(-mean, kind="stable")
             ranked = [(identifier.players[k], float(mean[k])) for k in order]
-            answers.append(EpisodeAnswer(str(ep.path), ep.index, len(probs), ranked))
+            clip_answers = [UNKNOWN if k < 0 else identifier.players[k] for k in named]
+            seen = identifier.was_trained_on((sha_of[str(ep.path)], ep.index))
+            answers.append(
+                EpisodeAnswer(str(ep.path), ep.index, len(probs), ranked, clip_answers, seen)
+            )
     return answers
+
+
+def closed_set_note(identifier: Identifier) -> str | None:
+    """What ``predict`` says of an identifier trained before the open set (issue 31)."""
+    if identifier.open_set is not None:
+        return None
+    return (
+        f"note: {identifier.path} is a closed-set identifier (trained before 'unknown' "
+        "existed, or without held-out clips): it names one of its players for every clip; "
+        "train it again for 'unknown'"
+    )
 
 
 def cmd_identify_predict(args: argparse.Namespace) -> int:
@@ -289,12 +364,23 @@ def cmd_identify_predict(args: argparse.Namespace) -> int:
     answers = identify_files(identifier, args.files)
     if not answers:
         raise InvadersError("these files hold no episode long enough to identify (16 steps)")
+    note = closed_set_note(identifier)
+    if note:
+        print(note, file=sys.stderr)
     if args.json:
         print(json.dumps([a.to_json() for a in answers], indent=1))
         return 0
     for a in answers:
-        (best, p), top = a.ranked[0], a.ranked[:3]
+        seen = "\tseen" if a.seen else ""
+        if getattr(args, "clips", False):
+            for k, answer in enumerate(a.clip_answers):
+                print(f"{a.file}\tepisode {a.episode}\tclip {k}\t{answer}{seen}")
+            continue
+        p, top = a.ranked[0][1], a.ranked[:3]
         shown = ", ".join(f"{q} {v:.2f}" for q, v in top)
-        clips = plural(a.clips, "clip")
-        print(f"{a.file}\tepisode {a.episode}\t{best}\t{p:.3f}\ttop 3: {shown}\t({clips})")
+        unknown = a.clip_answers.count(UNKNOWN)
+        clips = f"{plural(a.clips, 'clip')}, {unknown} unknown"
+        print(
+            f"{a.file}\tepisode {a.episode}\t{a.player}\t{p:.3f}\ttop 3: {shown}\t({clips}){seen}"
+        )
     return 0

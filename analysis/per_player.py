@@ -11,12 +11,20 @@ likelihood there is mildly optimistic for every row alike. Each player gets a ta
 rollouts against the player's held-out episodes), and ``per_player.md`` / ``per_player.csv``
 put the players side by side.
 
+Every row but the player's own gets the classifier two-sample test of
+:func:`analysis.evaluate.row_c2st` (each side grouped by episode: a player's held-out episodes
+are one player's; a test that cannot run, e.g. one held-out episode, is left empty and says
+why) and, with ``--bootstrap N``, the permutation p-values of every evaluate row.
+
 **The attribution test** (``--identifier``): an ``identify train`` run names the player of
-every non-overlapping 15-second clip. For each player: the share of its own held-out clips
-attributed to it (how well the identifier knows the person; only clips of episodes the
-identifier did not train on), the share of its imitator's rollout clips attributed to it, and
-the share of each pooled run's clips attributed to it. An imitator that plays like its person
-is attributed to that person about as often as the person's own play is.
+every non-overlapping 15-second clip, or calls it ``unknown`` (its open set; an unknown clip is
+no player's). For each player: the share of its own held-out clips attributed to it (how well
+the identifier knows the person; only clips of episodes the identifier did not train on), the
+share of its imitator's rollout clips attributed to it, the share of each pooled run's clips
+attributed to it, and the share of the uniform policy's clips (the **floor**: what play with
+no style at all gets; the uniform rollouts are played for it when ``--agent uniform`` is not
+given). An imitator **passes** (:func:`attribution_passes`) when its share is above 0, at
+least half the player's own and at least twice the floor.
 """
 
 from __future__ import annotations
@@ -38,10 +46,12 @@ from analysis.cluster import LocalRollouts, RolloutJob
 from analysis.evaluate import (
     _clear_row,
     _complete_rollouts,
+    attach_c2st,
     check_results_folder,
     make_row,
     open_results,
     per_episode,
+    row_c2st,
 )
 from analysis.plan import EvaluationPlan
 from analysis.rollout import RolloutOptions, safe_name
@@ -57,6 +67,7 @@ from models.identify import Identifier, load_identifier
 from models.policy import (
     AgentSpec,
     CheckpointRef,
+    UniformSpec,
     agent_spec,
     build,
     require_env,
@@ -129,17 +140,37 @@ class PlayerResult:
     attributed_clips: dict[str, int] = field(default_factory=dict)
     own_attributed: float | None = None  # the player's own held-out clips
     own_clips: int = 0
+    floor: float | None = None  # the uniform policy's clips attributed to the player
+
+    @property
+    def passes(self) -> bool | None:
+        """The attribution test of the imitator (None: no identifier, or no clips to judge)."""
+        if not self.attributed:
+            return None
+        return attribution_passes(self.attributed[self.imitator], self.own_attributed, self.floor)
+
+
+def attribution_passes(
+    imitator: float | None, own: float | None, floor: float | None
+) -> bool | None:
+    """Whether an imitator's clips are attributed to its player often enough: a share above 0,
+    at least half the player's own held-out clips' share (``own``) and at least twice the
+    uniform policy's (``floor``). None where a share is missing (no clips)."""
+    if imitator is None or own is None or floor is None:
+        return None
+    return imitator > 0 and imitator >= own / 2 and imitator >= 2 * floor
 
 
 def _attributed(identifier: Identifier, episodes, player: str) -> tuple[float | None, int]:
-    """Share of the episodes' clips whose top answer is ``player``, and the clip count."""
+    """Share of the episodes' clips that the identifier names ``player`` (an ``unknown`` clip
+    is no player's), and the clip count."""
     k = identifier.players.index(player)
-    probs = [identifier.episode_probabilities(e) for e in episodes]
-    probs = [p for p in probs if len(p)]
-    if not probs:
+    named = np.concatenate(
+        [np.zeros(0, np.int64), *(identifier.episode_answers(e)[1] for e in episodes)]
+    )
+    if not len(named):
         return None, 0
-    top = np.concatenate(probs).argmax(axis=1)
-    return float(np.mean(top == k)), len(top)
+    return float(np.mean(named == k)), len(named)
 
 
 def _summaries(episodes) -> list[st.EpisodeSummary]:
@@ -226,8 +257,13 @@ def run_per_player(
         hashes[str(ident_ckpt.resolve())] = file_sha256(ident_ckpt)
     open_results(out, plan, SimpleNamespace(hashes=hashes), resume=resume)
 
-    # every row's rollouts, played once (a pooled row serves every player)
+    # every row's rollouts, played once (a pooled row serves every player); the uniform
+    # policy's also for the attribution floor, played for it alone where no row is uniform
     specs = [s for _, s, _ in imitators] + pooled
+    floor_spec = next((s for s in pooled if isinstance(s, UniformSpec)), None)
+    if identifier is not None and floor_spec is None:
+        floor_spec = UniformSpec(config)
+        specs.append(floor_spec)
     episodes_of: dict[str, Split] = {}
     summaries_of: dict[str, list[st.EpisodeSummary]] = {}
     with contextlib.ExitStack() as stack:
@@ -254,7 +290,10 @@ def run_per_player(
             episodes_of[spec.name] = rows_data.all
             summaries_of[spec.name] = _summaries(rows_data.all.episodes)
 
-        identifier_train = split_episodes(plan.identifier, "train") if identifier else set()
+        identifier_train: set[Key] = set()
+        if identifier is not None:
+            # an identifier trained before issue 31 does not say: its run's data.json does
+            identifier_train = set(identifier.trained or split_episodes(plan.identifier, "train"))
         results = []
         for player, spec, held_out in imitators:
             human = _summaries(held_out)
@@ -273,11 +312,22 @@ def run_per_player(
                 seen = trained_episodes(row_spec)
                 if seen is not None:
                     row.in_sample = any(key(e) in seen for e in held_out)
+                seed = [plan.seed, zlib.crc32(f"{player}/{row_spec.name}".encode())]
                 if plan.bootstrap:
-                    seed = [plan.seed, zlib.crc32(f"{player}/{row_spec.name}".encode())]
                     row.intervals = st.bootstrap_intervals(
                         cand, human, loglik=loglik, resamples=plan.bootstrap, seed=seed
                     )
+                    p = st.permutation_pvalues(cand, human, permutations=plan.bootstrap, seed=seed)
+                    row.score_p, row.length_p = p["score_p"], p["length_p"]
+                    row.action_pair_p = p["action_pair_p"]
+                if plan.c2st:
+                    played = episodes_of[row_spec.name].episodes
+                    judged = row_c2st(
+                        held_out, [player] * len(held_out), played, None,
+                        f"{player}/{row_spec.name}", plan.seed,
+                        human_name=f"{player}'s held-out episodes",
+                    )  # fmt: skip
+                    attach_c2st(row, judged)
                 rows.append(row)
             result = PlayerResult(player, spec.name, len(held_out), rows)
             if identifier is not None:
@@ -288,6 +338,8 @@ def run_per_player(
                     share, clips = _attributed(identifier, played, player)
                     result.attributed[row_spec.name] = share
                     result.attributed_clips[row_spec.name] = clips
+                uniform = episodes_of[floor_spec.name].episodes
+                result.floor = _attributed(identifier, uniform, player)[0]
             write_table(rows, out / "players" / safe_name(player), bootstrap=plan.bootstrap)
             results.append(result)
             print(_line(result, [s.name for s in pooled]), file=sys.stderr, flush=True)
@@ -309,7 +361,8 @@ def _line(r: PlayerResult, pooled: list[str]) -> str:
     if r.attributed:
         parts.append(
             f"attributed: own {_fmt(r.own_attributed, 2)}, imitator "
-            f"{_fmt(r.attributed[r.imitator], 2)}"
+            f"{_fmt(r.attributed[r.imitator], 2)}, floor {_fmt(r.floor, 2)}, passes "
+            f"{_yes_no(r.passes) or 'undecided'}"
         )
     return "; ".join(parts)
 
@@ -324,7 +377,7 @@ def write_summary(out: Path, results: list[PlayerResult], pooled: list[str], kno
     header += [f"{n}_score" for n in pooled]
     if attribution:
         header += ["attributed_own", "attributed_imitator", *(f"attributed_{n}" for n in pooled)]
-        header += ["own_clips", "imitator_clips"]
+        header += ["attribution_floor", "attribution_pass", "own_clips", "imitator_clips"]
     table = [header]
     for r in results:
         ref, imitator, others = r.rows[0], r.rows[1], r.rows[2:]
@@ -335,10 +388,14 @@ def write_summary(out: Path, results: list[PlayerResult], pooled: list[str], kno
         if attribution:
             cells += [r.own_attributed, r.attributed[r.imitator]]
             cells += [r.attributed[n] for n in pooled]
-            cells += [r.own_clips, r.attributed_clips[r.imitator]]
+            cells += [r.floor, _yes_no(r.passes), r.own_clips, r.attributed_clips[r.imitator]]
         table.append([_cell(c) for c in cells])
     write_csv(out / "per_player.csv", table)
     write_text(out / "per_player.md", _markdown(results, pooled, known))
+
+
+def _yes_no(v: bool | None) -> str | None:
+    return None if v is None else ("yes" if v else "no")
 
 
 def _cell(c) -> str:
@@ -353,6 +410,7 @@ def _markdown(results: list[PlayerResult], pooled: list[str], known: int) -> str
     if attribution:
         cols += ["attributed: own clips", "attributed: imitator"]
         cols += [f"attributed: {n}" for n in pooled]
+        cols += ["floor (uniform)", "passes"]
     lines = ["# Per-player imitators against their players", "", "| " + " | ".join(cols) + " |"]
     lines.append("|" + "---|" * len(cols))
     for r in results:
@@ -364,6 +422,7 @@ def _markdown(results: list[PlayerResult], pooled: list[str], known: int) -> str
         if attribution:
             cells += [_fmt(r.own_attributed, 2), _fmt(r.attributed[r.imitator], 2)]
             cells += [_fmt(r.attributed[n], 2) for n in pooled]
+            cells += [_fmt(r.floor, 2), _yes_no(r.passes) or ""]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", *_overall(results, pooled, known), "", NOTE]
     return "\n".join(lines) + "\n"
@@ -381,12 +440,7 @@ def _overall(results: list[PlayerResult], pooled: list[str], known: int) -> list
             f"{better} of {n} players (mean {mean_i:.3f} against {mean_p:.3f} nats/step)."
         )
     if known:
-        pairs = [
-            (r.own_attributed, r.attributed[r.imitator])
-            for r in results
-            if r.own_attributed is not None and r.attributed[r.imitator] is not None
-        ]
-        half = sum(imitator >= own / 2 for own, imitator in pairs)
+        judged = [r.passes for r in results if r.passes is not None]
         own_all = sum(r.own_attributed * r.own_clips for r in results if r.own_clips)
         own_n = sum(r.own_clips for r in results if r.own_clips)
         imi_all = sum(
@@ -396,10 +450,11 @@ def _overall(results: list[PlayerResult], pooled: list[str], known: int) -> list
         )
         imi_n = sum(r.attributed_clips[r.imitator] for r in results)
         lines.append(
-            f"- Attribution: each imitator's clips attributed to its own player at least half as "
-            f"often as that player's own held-out clips for {half} of {len(pairs)} players; over "
-            f"all clips, {imi_all / max(imi_n, 1):.2f} of the imitators' clips against "
-            f"{own_all / max(own_n, 1):.2f} of the players' own."
+            f"- Attribution: the imitator passes (its clips attributed to its player at least "
+            f"half as often as the player's own held-out clips, and at least twice as often as "
+            f"the uniform policy's; unknown clips are no player's) for {sum(judged)} of "
+            f"{len(judged)} players; over all clips, {imi_all / max(imi_n, 1):.2f} of the "
+            f"imitators' clips against {own_all / max(own_n, 1):.2f} of the players' own."
         )
         for name in pooled:
             shares = [r.attributed[name] for r in results if r.attributed[name] is not None]
@@ -417,7 +472,10 @@ NOTE = (
     "there is mildly optimistic alike). loglik: mean ln pi(player's action | state) per step "
     "over those episodes. score: mean shaped episode score (the player's held-out episodes, "
     "the imitator's rollouts). pair KL: D_KL(player || row) of action pairs. attributed: the "
-    "identifier's top answer on non-overlapping 15-s clips; own clips only from episodes the "
-    "identifier did not train on. Each player's full table: players/<P>/table.md (its "
-    "in_sample is yes for a trained row whose run chose its weights on these episodes)."
+    "identifier's open-set answer on non-overlapping 15-s clips (unknown: no player's); own clips "
+    "only from episodes the identifier did not train on; floor: the uniform policy's share; "
+    "passes: above 0, at least half the own share and at least twice the floor. c2st (in each "
+    "player's table): rollouts against the player's held-out episodes, by episode. Each "
+    "player's full table: players/<P>/table.md (its in_sample is yes "
+    "for a trained row whose run chose its weights on these episodes)."
 )

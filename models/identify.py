@@ -25,10 +25,23 @@ imported datasets and agents' rollouts are treated alike.
   least one out of training. Every ``val_every`` updates the held-out clips (non-overlapping)
   are scored and logged; the weights are the last ones, not chosen on the held-out clips, so
   the report's accuracy is not selected on its own test set.
+* **Open set** (:class:`OpenSet`; issue 31): the classifier always names one of its players,
+  so a clip is also scored for novelty: its squared Mahalanobis distance to the named player's
+  mean training clip (standardised features, the pooled within-player covariance plus
+  :data:`OPEN_SET_RIDGE` on its diagonal), divided by that player's own spread (the 90th
+  percentile of its training clips' distances). A clip farther than the held-out clips'
+  :data:`OPEN_SET_KEEP` quantile of that score (each held-out clip scored against its own
+  player) is ``unknown``: about 5% of a known player's unseen clips, by construction. The
+  softmax probability was measured first and cannot do this: scripted random play gets a
+  median top probability of 0.94 (``benchmarks/RESULTS.md``, "An open-set identifier").
+* **Seen**: the checkpoint keeps the training episodes (file sha256, episode index), so a clip
+  of an episode the identifier was trained on is marked ``seen``.
 """
 
 from __future__ import annotations
 
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,7 +62,15 @@ from models.data import RecordingDataset
 from models.loop import check_finite, fit
 from models.networks import PlayerClassifier, slot
 
-__all__ = ["FEATURE_NAMES", "Identifier", "IdentifyConfig", "load_identifier", "train"]
+__all__ = [
+    "FEATURE_NAMES",
+    "UNKNOWN",
+    "Identifier",
+    "IdentifyConfig",
+    "OpenSet",
+    "load_identifier",
+    "train",
+]
 
 KIND = "identify"
 N_ACTIONS = len(ACTION_NAMES)
@@ -91,6 +112,16 @@ FEATURE_NAMES: tuple[str, ...] = (
 )
 #: a clip shorter than this many steps is not classified (``predict``: the episode is skipped)
 MIN_CLIP_STEPS = 16
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+#: the answer for a clip too far from every player (see :class:`OpenSet`)
+UNKNOWN = "unknown"
+#: the share of held-out clips of known players that the open-set threshold keeps named
+OPEN_SET_KEEP = 0.95
+#: added to the diagonal of the pooled within-player covariance (standardised units): 127
+#: features from 27 episodes' overlapping clips are nearly collinear
+OPEN_SET_RIDGE = 0.3
+#: a player's own spread: this quantile of its training clips' distances to its mean
+OPEN_SET_SPREAD = 0.9
 
 
 def clip_steps_of(clip_seconds: float, env_config: EnvConfig) -> int:
@@ -181,8 +212,93 @@ def identify_features(episode, ends: np.ndarray, clip_steps: int) -> np.ndarray:
 
 
 @dataclass
+class OpenSet:
+    """Novelty of a clip for each player (see the module docstring): ``score(z)`` is the
+    squared Mahalanobis distance of standardised features ``z`` to each player's mean, over the
+    player's spread; a clip whose named player scores above ``threshold`` is unknown."""
+
+    means: torch.Tensor  # float64 (players, features), standardised units
+    precision: torch.Tensor  # float64 (features, features)
+    spread: torch.Tensor  # float64 (players,)
+    threshold: float
+    keep: float  # the held-out quantile the threshold is
+    held_out_clips: int  # the clips it was calibrated on
+
+    @classmethod
+    def fit(
+        cls,
+        z: torch.Tensor,
+        y: torch.Tensor,
+        val_z: torch.Tensor,
+        val_y: torch.Tensor,
+        players: int,
+    ) -> OpenSet | None:
+        """From the training clips ``z`` (standardised) of players ``y`` and the held-out
+        ``val_z`` / ``val_y``; None without held-out clips (the identifier is then closed-set)."""
+        if not len(val_y):
+            return None
+        z, val_z = z.double(), val_z.double()
+        means = torch.stack([z[y == k].mean(0) for k in range(players)])
+        resid = z - means[y]
+        cov = resid.T @ resid / len(resid)
+        precision = torch.linalg.inv(cov + OPEN_SET_RIDGE * torch.eye(len(cov), dtype=cov.dtype))
+        raw = cls(means, precision, torch.ones(players, dtype=torch.float64), 0.0, 0.0, 0)
+        own = raw.score(z)[torch.arange(len(y)), y]
+        spread = torch.stack([torch.quantile(own[y == k], OPEN_SET_SPREAD) for k in range(players)])
+        raw.spread = spread.clamp_min(1e-12)
+        held = raw.score(val_z)[torch.arange(len(val_y)), val_y]
+        threshold = float(torch.quantile(held, OPEN_SET_KEEP))
+        return cls(means, precision, raw.spread, threshold, OPEN_SET_KEEP, len(val_y))
+
+    def score(self, z: torch.Tensor) -> torch.Tensor:
+        """``(clips, players)`` novelty of standardised features ``z (clips, features)``."""
+        diff = z.double()[:, None, :] - self.means[None]
+        return torch.einsum("cpf,fg,cpg->cp", diff, self.precision, diff) / self.spread
+
+    def to_checkpoint(self) -> dict[str, Any]:
+        return {
+            "means": self.means,
+            "precision": self.precision,
+            "spread": self.spread,
+            "threshold": self.threshold,
+            "keep": self.keep,
+            "held_out_clips": self.held_out_clips,
+        }
+
+    @classmethod
+    def from_checkpoint(cls, saved: Any, path: Path, players: int) -> OpenSet:
+        """The checkpoint's ``open_set``, checked: shapes, finite values, a positive threshold."""
+        n = len(FEATURE_NAMES)
+        shapes = {"means": (players, n), "precision": (n, n), "spread": (players,)}
+        ok = isinstance(saved, dict) and all(
+            isinstance(saved.get(k), torch.Tensor)
+            and saved[k].dtype == torch.float64
+            and tuple(saved[k].shape) == shape
+            and bool(torch.isfinite(saved[k]).all())
+            for k, shape in shapes.items()
+        )
+        ok = (
+            ok
+            and bool((saved["spread"] > 0).all())
+            and all(type(saved.get(k)) is float for k in ("threshold", "keep"))
+            and math.isfinite(saved["threshold"])
+            and saved["threshold"] > 0
+            and 0 < saved["keep"] <= 1
+            and type(saved.get("held_out_clips")) is int
+            and saved["held_out_clips"] >= 1
+        )
+        if not ok:
+            raise InvadersError(f"{path} is damaged: its 'open_set' is not an open-set threshold")
+        return cls(**{k: saved[k] for k in (*shapes, "threshold", "keep", "held_out_clips")})
+
+
+Key = tuple[str, int]  # an episode: (its file's sha256, its index in the file)
+
+
+@dataclass
 class Identifier:
-    """A trained player identifier: the probability of each player for clips."""
+    """A trained player identifier: the probability of each player for clips, and (open set)
+    which clips are none of its players'."""
 
     model: PlayerClassifier
     players: list[str]
@@ -190,6 +306,10 @@ class Identifier:
     env_config: EnvConfig
     device: torch.device
     path: Path
+    #: None: a checkpoint from before the open set (issue 31): it names a player for every clip
+    open_set: OpenSet | None = None
+    #: the episodes it was trained on (None: an older checkpoint, which does not say)
+    trained: frozenset[Key] | None = None
 
     @torch.inference_mode()
     def probabilities(self, features: np.ndarray) -> np.ndarray:
@@ -199,10 +319,32 @@ class Identifier:
         logits = self.model(torch.from_numpy(features).to(self.device))
         return torch.softmax(logits, dim=-1).cpu().numpy()
 
+    @torch.inference_mode()
+    def answers(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(probabilities (clips, players), named (clips,))``: ``named`` is each clip's
+        player index, or -1 for unknown (its novelty for the top player is above the open-set
+        threshold; a closed-set identifier names the top player always)."""
+        probs = self.probabilities(features)
+        named = probs.argmax(axis=1) if len(probs) else np.zeros(0, dtype=np.int64)
+        if self.open_set is not None and len(probs):
+            z = (torch.from_numpy(features).double() - self.model.mean.cpu()) / self.model.std.cpu()
+            novelty = self.open_set.score(z).numpy()[np.arange(len(named)), named]
+            named = np.where(novelty > self.open_set.threshold, -1, named)
+        return probs, named
+
     def episode_probabilities(self, episode) -> np.ndarray:
         """``(clips, players)`` for an episode's non-overlapping clips (see :func:`clip_ends`)."""
+        return self.episode_answers(episode)[0]
+
+    def episode_answers(self, episode) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`answers` for an episode's non-overlapping clips (see :func:`clip_ends`)."""
         ends = clip_ends(len(episode.actions), self.clip_steps)
-        return self.probabilities(identify_features(episode, ends, self.clip_steps))
+        return self.answers(identify_features(episode, ends, self.clip_steps))
+
+    def was_trained_on(self, key: Key) -> bool | None:
+        """Whether the episode ``(file sha256, index)`` was a training episode (None: the
+        checkpoint does not say)."""
+        return None if self.trained is None else key in self.trained
 
 
 def load_identifier(run: str | Path, device: torch.device | None = None) -> Identifier:
@@ -225,7 +367,34 @@ def load_identifier(run: str | Path, device: torch.device | None = None) -> Iden
     model = PlayerClassifier(len(players), len(FEATURE_NAMES))
     load_state(model, ckpt["slots"]["identifier"]["state"], path)
     env_config = EnvConfig.from_json(ckpt["env_config"])
-    return Identifier(model.to(device).eval(), players, clip_steps, env_config, device, path)
+    # an identifier trained before issue 31 has neither: it loads, closed-set (predict says so)
+    open_set = ckpt.get("open_set")
+    if open_set is not None:
+        open_set = OpenSet.from_checkpoint(open_set, path, len(players))
+    trained = ckpt.get("trained_episodes")
+    if trained is not None:
+        trained = _trained_episodes(trained, path)
+    model = model.to(device).eval()
+    return Identifier(model, players, clip_steps, env_config, device, path, open_set, trained)
+
+
+def _trained_episodes(saved: Any, path: Path) -> frozenset[Key]:
+    if not (
+        isinstance(saved, list)
+        and all(
+            isinstance(e, list | tuple)
+            and len(e) == 2
+            and isinstance(e[0], str)
+            and _SHA256.match(e[0])
+            and type(e[1]) is int
+            and e[1] >= 0
+            for e in saved
+        )
+    ):
+        raise InvadersError(
+            f"{path} is damaged: its 'trained_episodes' is not a list of (sha256, episode)"
+        )
+    return frozenset((sha, index) for sha, index in saved)
 
 
 class Identify:
@@ -265,6 +434,13 @@ class Identify:
         )
         self.model = PlayerClassifier(len(players), len(FEATURE_NAMES)).to(device)
         self.model.standardise_by(self.x)
+        # depends on the training and held-out clips only, not on the weights: fixed here
+        standardised = [
+            (v.double() - self.model.mean) / self.model.std for v in (self.x, self.val_x)
+        ]
+        self.open_set = OpenSet.fit(
+            standardised[0], self.y, standardised[1], self.val_y, len(players)
+        )
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.learning_rate)
         self.updates = 0
 
@@ -308,11 +484,14 @@ class Identify:
         }
 
     def state_dict(self) -> dict[str, Any]:
-        return {
+        state = {
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "step": self.updates,
         }
+        if self.open_set is not None:
+            state["open_set"] = {k: _cpu(v) for k, v in self.open_set.to_checkpoint().items()}
+        return state
 
     def published(self) -> dict[str, dict]:
         return {"identifier": slot(self.model)}
@@ -327,6 +506,10 @@ class Identify:
 
     def close(self) -> None:
         pass
+
+
+def _cpu(value):
+    return value.cpu() if isinstance(value, torch.Tensor) else value
 
 
 def clips_of(
@@ -373,7 +556,8 @@ def train(
     record: dict[str, Any] | None = None,
 ) -> int:
     """Train an identifier into ``run``; returns the updates done (see :func:`models.loop.fit`).
-    The checkpoint and ``config.json`` record the players, the clip length and the features."""
+    The checkpoint and ``config.json`` record the players, the clip length, the features and
+    the training episodes; the checkpoint also holds the open-set threshold (:class:`OpenSet`)."""
     players = trained_players(data)
     if resume:
         saved = run.read_config().get("players")
@@ -382,10 +566,13 @@ def train(
                 f"{run.path} was trained on the players {', '.join(map(str, saved or []))}; "
                 "resume with the same recordings"
             )
+    sha_of = {str(f["path"]): str(f["sha256"]) for f in data.files}
     facts = {
         "players": players,
         "clip_steps": clip_steps_of(cfg.clip_seconds, data.env_config),
         "features": list(FEATURE_NAMES),
+        # what `predict` marks as seen
+        "trained_episodes": sorted([sha_of[str(e.path)], e.index] for e in data.train.episodes),
     }
     return fit(
         lambda rng: Identify(cfg, data, players, device),

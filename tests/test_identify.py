@@ -246,6 +246,8 @@ def test_a_per_player_imitator_can_start_from_the_pooled_one(tmp_path, two_playe
         ({"players": [1, 2]}, "'players'"),
         ({"clip_steps": -3}, "'clip_steps'"),
         ({"features": ["action_NOOP"]}, "other features"),
+        ({"open_set": {"threshold": -1.0}}, "'open_set'"),
+        ({"trained_episodes": [["not a digest", 0]]}, "'trained_episodes'"),
     ],
 )
 def test_identify_refuses_a_checkpoint_whose_facts_are_damaged(identifier, tmp_path, change, says):
