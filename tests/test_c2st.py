@@ -12,6 +12,7 @@ from analysis.c2st import (
     FEATURE_NAMES,
     C2STConfig,
     _deal_folds,
+    c2st_behaviour,
     classifier_two_sample_test,
     clip_ends,
     clip_features,
@@ -76,6 +77,15 @@ def test_a_planted_small_difference_is_detected(played):
     r = classifier_two_sample_test(a, b, config=C2STConfig(permutations=39))
     assert r.p < 0.05 and r.accuracy_low > 0.5, r
     assert r.clips == 2 * 5 * len(b)  # 175 steps: 5 clips of 32 each; A subsampled to B's 30
+
+
+def test_the_behaviour_only_test_finds_the_planted_difference_and_not_halves(played):
+    a, b = played["eps05"].all.episodes, played["eps20"].all.episodes
+    cfg = C2STConfig(permutations=39)
+    r = c2st_behaviour(a, b, config=cfg)
+    assert r.p < 0.05 and r.accuracy_low > 0.5 and r.clips <= 2 * 5 * len(b), r
+    same = c2st_behaviour(a[:5], a[5:], config=cfg)
+    assert same.accuracy_low <= 0.5 <= same.accuracy_high and same.p > 0.05, same
 
 
 def test_the_test_is_seeded_and_deterministic(played):
