@@ -752,3 +752,28 @@ def journal_blocks(path: Path, episode: JournalEpisode) -> Iterator[Block]:
             if len(payload) != ref.size or zlib.crc32(payload) != ref.crc:
                 raise InvadersError(f"{path} changed while it was being read; nothing was written")
             yield decode_block(payload)
+
+
+def episodes_begun(path: Path) -> int:
+    """Episodes a journal has begun and not discarded, counted from its records' headers alone
+    (payloads are skipped, not checked): a cheap count of a live or crashed session's games, as
+    ``invaders serve`` keeps a participant's games per study. Stops at the first record whose
+    header is implausible (damage, or the torn end of a live journal); 0 for an unreadable one."""
+    begun = 0
+    try:
+        with _open_journal(path) as fd:
+            if os.pread(fd, len(MAGIC), 0) != MAGIC:
+                return 0
+            off = len(MAGIC)
+            while len(head := os.pread(fd, _RECORD.size, off)) == _RECORD.size:
+                kind, length, _ = _RECORD.unpack(head)
+                if kind not in KIND_NAMES or length > (
+                    MAX_BLOCK_BYTES if kind == BLOCK else MAX_JSON_BYTES
+                ):
+                    break
+                begun += kind == BEGIN
+                begun -= kind == DISCARD
+                off += _RECORD.size + length
+    except (InvadersError, OSError):
+        return 0
+    return max(begun, 0)

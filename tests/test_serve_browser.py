@@ -142,6 +142,7 @@ def test_a_judge_answers_a_clip_in_the_browser(tmp_path, page, recording_path, a
         page.keyboard.press("Enter")
         in_state(page, "summary")
         page.keyboard.press("Space")
+        page.click("#go-on")  # the page's screen between the parts
         in_state(page, "ready")
         assert "Judge  J7" in page.inner_text("#panel")
         assert "Clip 1 of 2" in page.inner_text("#overlay")

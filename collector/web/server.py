@@ -41,9 +41,21 @@ import numpy as np
 from aiohttp import WSMsgType, web
 
 from collector.errors import InvadersError
-from collector.journal import journal_path
+from collector.importers.palette import ALE_RGB
+from collector.journal import episodes_begun, journal_path
 from collector.judge import JudgeSession, JudgingStudy
-from collector.play import FPS, KEY_BITS, GameSession, KeyInput, check_player_name
+from collector.play import (
+    ENTER_KEYS,
+    FPS,
+    KEY_BITS,
+    TEXT,
+    GameSession,
+    KeyInput,
+    Overlay,
+    PanelLine,
+    check_player_name,
+)
+from collector.reader import Recording
 from collector.recording import RecordingWriter
 from collector.schema import make_header
 from collector.text import plural
@@ -115,6 +127,11 @@ ANSWER_NOT_SAVED = (
     "before it are saved); please tell the researchers."
 )
 STUDY_FULL = "The study is full right now; please try again in a few minutes."
+#: A link whose participant id breaks the rule of ids (told before consent, in these words).
+BAD_ID = (
+    "The participant id in your link cannot be used in this study; please open the link "
+    "exactly as you were given it, or tell the researchers."
+)
 STOPPING = "The study server is stopping; please try again later."
 
 
@@ -221,6 +238,7 @@ class Connection:
         self.thread: threading.Thread | None = None
         self.done: asyncio.Future = self.loop.create_future()  # set when the thread has ended
         self.ended = False
+        self.worker: Any = None  # the worker process running this play session (None: a thread)
 
     @property
     def name(self) -> str:
@@ -237,12 +255,26 @@ class Connection:
         if self.keys_allowance < 1:
             raise ProtocolError(f"key events faster than {KEY_RATE:g} a second")
         self.keys_allowance -= 1
-        self.inputs.put(KeyInput(msg["code"], msg["down"], msg["char"]))
+        key = KeyInput(msg["code"], msg["down"], msg["char"])
+        if self.worker is not None:
+            self.server.pool.key(self, key)
+        else:
+            self.inputs.put(key)
+
+    def stop_session(self) -> None:
+        """The websocket closed (or the server stops): the session ends as if its tab closed."""
+        if self.worker is not None:
+            self.server.pool.stop(self)
+        else:
+            self.inputs.put(_STOP)
 
     def take_pong(self, msg: dict[str, Any]) -> None:
         sent = self.pings.pop(msg["id"], None)
         if sent is None:
             raise ProtocolError(f"a pong for ping {msg['id']}, which was not sent or was answered")
+        if self.worker is not None:  # stored with the game it belongs to, by the worker
+            self.server.pool.rtt(self, time.perf_counter() - sent)
+            return
         games = getattr(self.session, "episode_starts", 0)
         self.rtts.append((games, time.perf_counter() - sent))
 
@@ -257,12 +289,16 @@ class Connection:
     def send(self, item: Any, frame: bool = False) -> None:
         """Queue a message for the client (thread-safe); a frame beyond MAX_QUEUED_FRAMES
         waiting for a slow client is dropped."""
+        self.loop.call_soon_threadsafe(self.deliver, item, frame)
+
+    def deliver(self, item: Any, frame: bool = False) -> None:
+        """:meth:`send` on the event loop (what a worker process sent, or a session thread)."""
         if frame:
             if self.frames_queued - self.frames_delivered >= MAX_QUEUED_FRAMES:
                 self.server.count(frames_dropped=1)
                 return
             self.frames_queued += 1
-        self.loop.call_soon_threadsafe(self.outbox.put_nowait, item)
+        self.outbox.put_nowait(item)
 
     def drain_inputs(self) -> list[KeyInput]:
         keys = []
@@ -305,12 +341,94 @@ class SessionWriter(RecordingWriter):
         return path
 
 
-class WebGameSession(GameSession):
-    """A :class:`GameSession` whose file is created by :meth:`StudyServer.open_recording`."""
+def games_played(out_dir: Path, participant: str) -> int:
+    """The games ``participant`` has begun in the study whose sessions go to ``out_dir``: the
+    episodes of their finished files and of their sessions' journals (live ones too, from the
+    records' headers), so that a reload mid-game or a return does not give more games. A file
+    being finalised is counted once (its ``.h5`` once in place, else its journal)."""
+    folder = out_dir / participant
+    try:
+        names = {p.name for p in folder.iterdir()}
+    except OSError:
+        return 0
+    stems = {n for n in names if n.endswith(".h5")}
+    stems |= {n.removesuffix(".journal") for n in names if n.endswith(".h5.journal")}
+    played = 0
+    for stem in stems:
+        path = folder / stem
+        begun = 0 if path.is_file() else episodes_begun(journal_path(path))
+        if not begun and path.is_file():  # in place (perhaps since the listing)
+            try:
+                with Recording(path) as rec:
+                    begun = len(rec)
+            except InvadersError:
+                begun = episodes_begun(journal_path(path))  # damaged: what its journal holds
+        played += begun
+    return played
 
-    def __init__(self, server: StudyServer, **kwargs: Any):
+
+class WebGameSession(GameSession):
+    """A :class:`GameSession` whose file is created by :meth:`StudyServer.open_recording`.
+
+    Its games are those the participant has left of the study's ``episodes``
+    (:func:`games_played` counts the others: a reload or a return resumes the budget, and one
+    with none left sees a screen saying so); the HUD counts the study's games, and the last
+    screen says what comes next (``next_part``), not "close"."""
+
+    def __init__(self, server: Any, *, next_part: str | None = None, **kwargs: Any):
         self.server = server
+        self.next_part = next_part
+        self.study_games: int | None = kwargs.get("episodes")
+        self.games_before = 0
+        self.budget_spent = False
         super().__init__(**kwargs)
+        if self.player is not None:
+            self._take_budget()
+
+    def _take_budget(self) -> None:
+        if self.study_games is None:
+            return
+        self.games_before = games_played(self.out_dir, self.player)
+        left = self.study_games - self.games_before
+        if left > 0:
+            self.max_episodes = left
+        else:
+            self.budget_spent = True
+            self.state = "summary"  # any key goes on
+
+    def _key_name(self, code: str, char: str) -> None:
+        super()._key_name(code, char)
+        if self.state == "start":  # the id is typed: its games are known
+            self._take_budget()
+
+    def _go_on(self) -> str:
+        return f"Press any key to go on to {self.next_part}" if self.next_part else (
+            "Press any key to finish"
+        )
+
+    def overlay(self) -> Overlay | None:
+        if self.state != "summary":
+            return super().overlay()
+        if self.budget_spent:
+            games = plural(self.study_games, "game")
+            return Overlay("ALL GAMES PLAYED", [
+                f"You have played the {games} of this study already.", "", self._go_on()
+            ])  # fmt: skip
+        return Overlay("END OF THE GAMES", [*self.summary.lines(self.show_paths), "",
+                                            self._go_on()])  # fmt: skip
+
+    def panel_lines(self) -> list[PanelLine]:
+        lines = super().panel_lines()
+        if not self.games_before:
+            return lines
+        if self.state in ("game_over", "summary"):
+            game = len(self.summary.episodes)
+        else:
+            game = self.episode_index + 1
+        shown = f"Game  {self.games_before + max(game, 1)} of {self.study_games}"
+        if self.budget_spent:
+            shown = f"Games played  {self.games_before} of {self.study_games}"
+        return [(shown, 28, TEXT) if t.startswith("Game  ") else (t, s, c) for t, s, c in lines]
 
     def _open_writer(self) -> RecordingWriter:
         return self.server.open_recording(self)
@@ -328,6 +446,32 @@ class WebJudgeSession(JudgeSession):
 
     ready_shown = True  # whether the page has the current clip's ready screen
     first_frame_made = False
+    #: what comes after judging (set by the server; None: the study ends)
+    next_part: str | None = None
+
+    def handle(self, key: KeyInput) -> None:
+        """As the window's, but Esc pauses judging in the page: on its screen Enter goes on
+        with the clips left (any other key finishes)."""
+        summary = self.summary
+        if self.state == "summary" and key.code in ENTER_KEYS and summary and summary.remaining:
+            self._start_judge()
+            return
+        super().handle(key)
+
+    def overlay(self) -> Overlay | None:
+        if self.state != "summary":
+            return super().overlay()
+        s = self.summary
+        lines = [f"{s.total_answered} of {s.clips} clips judged"]
+        if s.stopped:
+            lines.append(f"{plural(s.stopped, 'clip')} stopped before an answer (not shown again)")
+        if s.total_answered:
+            lines.append("Your answers are saved")
+        if s.remaining:
+            return Overlay("JUDGING PAUSED", [*lines, f"{plural(s.remaining, 'clip')} to go", "",
+                                              "Enter: go on judging    Space: finish"])  # fmt: skip
+        finish = f"go on to {self.next_part}" if self.next_part else "finish"
+        return Overlay("ALL CLIPS JUDGED", [*lines, "", f"Press any key to {finish}"])
 
     def _next_clip(self) -> None:
         super()._next_clip()
@@ -359,6 +503,9 @@ class WebJudgeSession(JudgeSession):
 
 #: The judging ready screen's last wait is slept, not polled at frame ticks (longer than one).
 READY_SLEEP_S = 0.03
+#: A game frame's colours are checked against those sent once in this many frames (Space
+#: Invaders draws only ALE_RGB's, tests/test_import.py checks; a check costs a bincount).
+PALETTE_CHECK_FRAMES = 60
 
 
 class Screen:
@@ -366,29 +513,31 @@ class Screen:
 
     def __init__(self, conn: Connection):
         self.conn = conn
-        self.last_screen = ""
+        self.last_texts: object = None
         self.last_frame: object = None
         self.palette = np.zeros(256, dtype=bool)
         self.indices = np.zeros((210, 160), dtype=np.uint8)
+        self.frames = 0  # game frames made (every PALETTE_CHECK_FRAMES-th checks its colours)
+        self.check_every_frame = False  # a colour outside ALE_RGB was drawn
 
     def texts(self, session, state: str) -> None:
+        """The screen's texts, JSON-encoded and sent only when they changed."""
         box = session.overlay()
-        screen = json.dumps(
-            {
-                "t": "screen",
-                "state": state,
-                "overlay": None if box is None else [box.title, box.lines, box.warn],
-                "panel": session.panel_lines(),
-                "rec": bool(getattr(session, "recording", False)),
-            }
+        texts = (
+            state,
+            None if box is None else [box.title, box.lines, box.warn],
+            session.panel_lines(),
+            bool(getattr(session, "recording", False)),
         )
-        if screen != self.last_screen:
-            self.last_screen = screen
-            self.conn.send(screen)
+        if texts != self.last_texts:
+            self.last_texts = texts
+            keys = ("state", "overlay", "panel", "rec")
+            self.conn.send(json.dumps({"t": "screen", **dict(zip(keys, texts, strict=True))}))
 
     def game_frame(self, session: GameSession, due: float) -> None:
-        """The game's screen as ALE palette indices (a third of RGB's bytes), each colour's RGB
-        sent once, the first time it appears."""
+        """The game's screen as ALE palette indices (a third of RGB's bytes). The colours Space
+        Invaders draws (ALE_RGB) are sent once, with the first frame; a frame's colours are
+        checked for any other once a second (and then every frame), its RGB sent when new."""
         key = (session.episode_starts, session.recorder.frames) if session.shows_game else None
         if key == self.last_frame:
             return
@@ -399,8 +548,17 @@ class Screen:
         stepper = session.recorder.stepper
         stepper.ale.getScreen(self.indices)
         flat = self.indices.ravel()
-        new = np.flatnonzero((np.bincount(flat, minlength=256) > 0) & ~self.palette)
-        if new.size:
+        if not self.frames:
+            entries = [[register, *rgb] for register, rgb in ALE_RGB.items()]
+            self.palette[list(ALE_RGB)] = True
+            self.conn.send(json.dumps({"t": "palette", "entries": entries}))
+        self.frames += 1
+        if self.check_every_frame or self.frames % PALETTE_CHECK_FRAMES == 1:
+            new = np.flatnonzero((np.bincount(flat, minlength=256) > 0) & ~self.palette)
+            self.check_every_frame = self.check_every_frame or bool(new.size)
+        else:
+            new = ()
+        if len(new):
             rgb = session.screen().reshape(-1, 3)
             entries = [[int(v), *map(int, rgb[int(np.argmax(flat == v))])] for v in new]
             self.palette[new] = True
@@ -439,6 +597,7 @@ class StudyServer:
         ready_min_s: the judging ready screen's shortest wait (None: judge.py's).
         heartbeat_s, token_ttl_s, header_timeout_s: see HEARTBEAT_S, TOKEN_TTL_S and
             HEADER_TIMEOUT_S (the body's timeout too); tests shorten them.
+        workers: worker processes for the play sessions (0: threads of this process).
     """
 
     def __init__(self, study: Study, out_dir: str | Path, *, max_sessions: int = 32,
@@ -446,7 +605,7 @@ class StudyServer:
                  log: Callable[[str], None] = print,
                  ready_min_s: float | None = None, heartbeat_s: float = HEARTBEAT_S,
                  token_ttl_s: float = TOKEN_TTL_S,
-                 header_timeout_s: float = HEADER_TIMEOUT_S):  # fmt: skip
+                 header_timeout_s: float = HEADER_TIMEOUT_S, workers: int = 0):  # fmt: skip
         if not 1 <= max_sessions <= 1000:
             raise InvadersError(f"--max-sessions must be from 1 to 1000, not {max_sessions}")
         self.study = study
@@ -459,6 +618,10 @@ class StudyServer:
         self.heartbeat_s = heartbeat_s
         self.token_ttl_s = token_ttl_s
         self.header_timeout_s = header_timeout_s
+        #: play sessions run in this many worker processes (collector.web.workers; 0: each on
+        #: a thread of this process); judging always runs here, beside its answers file
+        self.workers = workers
+        self.pool: Any = None
         self.stopping = False
         self.stats = ServerStats()
         self._stats_lock = threading.Lock()
@@ -496,6 +659,7 @@ class StudyServer:
         app.router.add_get("/", self.page)
         app.router.add_get("/static/{name}", self.static_file)
         app.router.add_get("/api/study", self.study_info)
+        app.router.add_get("/api/participant", self.participant_info)
         app.router.add_post("/api/session", self.new_session)
         app.router.add_get("/ws/{token}", self.websocket)
         app.on_shutdown.append(self._shutdown)
@@ -512,6 +676,23 @@ class StudyServer:
 
     async def study_info(self, request: web.Request) -> web.Response:
         return web.json_response({**self.study.public(), "keys": sorted(ALLOWED_CODES)})
+
+    async def participant_info(self, request: web.Request) -> web.Response:
+        """``?id=ID`` -> ``{"participant", "games_played", "games_left"}`` (None: unlimited),
+        so the page resumes a participant's games after a reload or on a return, or, for an id
+        that breaks the rule, 400 with the sentence the participant reads before consent."""
+        try:
+            participant = check_player_name(request.query.get("id", ""))
+        except InvadersError:
+            return _refuse(400, BAD_ID)
+        played = await asyncio.get_running_loop().run_in_executor(
+            None, games_played, self.out_dir, participant
+        )
+        games = self.study.games
+        left = None if games is None else max(games - played, 0)
+        return web.json_response(
+            {"participant": participant, "games_played": played, "games_left": left}
+        )
 
     async def new_session(self, request: web.Request) -> web.Response:
         """``{"part": "play"|"judge", "participant": ID or null}`` -> ``{"token": ...}``."""
@@ -586,9 +767,12 @@ class StudyServer:
         sender = asyncio.create_task(self._send_loop(conn))
         pinger = asyncio.create_task(self._ping_loop(conn))
         try:
-            conn.session = await asyncio.get_running_loop().run_in_executor(
-                None, self._new_session, conn
-            )
+            if self.pool is not None and part == "play":
+                await self.pool.open(conn)  # the session runs in a worker process
+            else:
+                conn.session = await asyncio.get_running_loop().run_in_executor(
+                    None, self._new_session, conn
+                )
         except InvadersError as exc:
             await ws.send_str(json.dumps({"t": "error", "text": str(exc)}))
             await ws.close()
@@ -597,12 +781,13 @@ class StudyServer:
             pinger.cancel()
             conn.done.set_result(None)
             return ws
-        conn.thread = threading.Thread(
-            target=self._run_session, args=(conn,), name=conn.name, daemon=True
-        )
-        conn.thread.start()
+        if conn.worker is None:
+            conn.thread = threading.Thread(
+                target=self._run_session, args=(conn,), name=conn.name, daemon=True
+            )
+            conn.thread.start()
         reason = await self._receive_loop(conn)
-        conn.inputs.put(_STOP)
+        conn.stop_session()
         if reason:
             self.log(f"{conn.name}: connection closed: {reason}")
             await ws.close(code=1008, message=close_reason(reason))
@@ -682,21 +867,29 @@ class StudyServer:
             conn.send(json.dumps(conn.ping()))
 
     # -- sessions (on their own threads) ----------------------------------------------------
+    def play_options(self, conn: Connection) -> dict[str, Any]:
+        """A play session's :class:`WebGameSession` arguments but its server, begin_attrs and
+        episode_attrs (a worker process makes the session from these)."""
+        return {
+            "player": conn.participant,
+            "out_dir": self.out_dir,
+            "episodes": self.study.games,
+            "store_frames": self.study.store_frames,
+            "config": self.study.env,
+            "fps": self.fps,
+            "allow_slow": self.allow_slow,
+            "spin": False,
+            "show_paths": False,
+            "next_part": "judging clips" if "judge" in self.study.parts else None,
+        }
+
     def _new_session(self, conn: Connection) -> GameSession | JudgeSession:
         if conn.part == "play":
             return WebGameSession(
                 self,
-                player=conn.participant,
-                out_dir=self.out_dir,
-                episodes=self.study.games,
-                store_frames=self.study.store_frames,
-                config=self.study.env,
-                fps=self.fps,
-                allow_slow=self.allow_slow,
+                **self.play_options(conn),
                 begin_attrs=conn.begin_attrs(),
                 episode_attrs=conn.episode_attrs,
-                spin=False,
-                show_paths=False,
             )
         return WebJudgeSession(
             study=self.judging,
@@ -843,8 +1036,12 @@ class StudyServer:
         """Every session still open ends as if its tab closed: recordings are finalised, and
         each page is told what happened and that the server is stopping."""
         self.stopping = True
+        for conn in list(self.connections):  # each page says so at once, before the saving
+            conn.send(json.dumps({"t": "stopping"}))
+        if self.pool is not None:
+            self.pool.stopping()
         for conn in list(self.connections):
-            conn.inputs.put(_STOP)
+            conn.stop_session()
         for conn in list(self.connections):
             await asyncio.shield(conn.done)
             await self._close(conn.ws)
@@ -902,6 +1099,11 @@ def is_loopback(host: str) -> bool:
 
 async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event) -> None:
     """Serve on ``sock`` until ``stop`` is set, then end every session cleanly."""
+    if server.workers:  # started here; a session waits for the first of them to be ready
+        from collector.web.workers import WorkerPool
+
+        server.pool = WorkerPool(server, server.workers)
+        server.pool.start()
     # keepalive_timeout closes a connection that has not sent a whole request in that time
     # (an idle socket, headers sent byte by byte) as well as an idle kept-alive one.
     runner = web.AppRunner(
@@ -918,4 +1120,6 @@ async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event) -
         await stop.wait()
     finally:
         await runner.cleanup()
+        if server.pool is not None:
+            await server.pool.close()
         server.close()

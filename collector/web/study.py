@@ -12,6 +12,7 @@ import dataclasses
 import math
 import re
 import tomllib
+import urllib.parse
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +23,8 @@ from collector.inputs import read_regular_file
 
 PARTICIPANT_MODES = ("ask", "link")
 MAX_TEXT = 20_000  # characters of instructions or consent (they are sent to every page)
+MAX_CODE = 100  # characters of a completion code
+MAX_URL = 2000  # characters of a completion URL
 
 
 @dataclass(frozen=True)
@@ -36,13 +39,24 @@ class Judging:
 
 
 @dataclass(frozen=True)
+class Completion:
+    """What the last screen gives a participant who reached the end, as crowd-work sites
+    expect: a code to paste back, and/or a link back to the site (Prolific's
+    ``https://app.prolific.com/submissions/complete?cc=CODE``)."""
+
+    code: str = ""
+    url: str = ""
+
+
+@dataclass(frozen=True)
 class Study:
     """A study: the page's texts, how the participant id is given, the games, the judging."""
 
     title: str = "Space Invaders"
     instructions: str = (
         "You will play Space Invaders in this page. Every game is recorded: the keys you "
-        "press and the game's screens, under the id you give."
+        "press and the game's screens, under the id you give, with your browser's name and "
+        "how long messages take between your browser and the study server."
     )
     consent: str = ""  # empty: no consent step
     participant: str = "ask"  # "ask": typed on the page; "link": from ?participant=ID
@@ -50,6 +64,7 @@ class Study:
     store_frames: bool = True
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     judging: Judging | None = None
+    completion: Completion = dataclasses.field(default_factory=Completion)
 
     @property
     def parts(self) -> list[str]:
@@ -65,12 +80,15 @@ class Study:
             "participant": self.participant,
             "games": self.games,
             "parts": self.parts,
+            "clips": self.judging.clips if self.judging else 0,
+            "completion": {"code": self.completion.code, "url": self.completion.url},
         }
 
 
-_TOP = {"title", "instructions", "consent", "participant", "play", "judging"}
+_TOP = {"title", "instructions", "consent", "participant", "play", "judging", "completion"}
 _PLAY = {"games", "store_frames", "sticky", "decision_interval", "max_episode_frames"}
 _JUDGING = {"human", "agent", "clips", "clip_seconds", "seed"}
+_COMPLETION = {"code", "url"}
 #: The largest study file read (its three texts at 20,000 characters are at most 240 KB): a
 #: larger one is refused from its size, before it is read.
 MAX_STUDY_BYTES = 1 << 20
@@ -207,10 +225,45 @@ def study_from(data: dict[str, Any], path: Path) -> Study:
             seed=_int(table, "judging.seed", 0, 2**63 - 1, where, default=0),
         )
     study = Study(**texts, participant=participant, games=games, store_frames=store_frames,
-                  env=env, judging=judging)  # fmt: skip
+                  env=env, judging=judging, completion=_completion(data, where))  # fmt: skip
     if not study.parts:
         raise InvadersError(f"{where}: the study has neither games to play nor clips to judge")
     return study
+
+
+def _completion(data: dict, where: str) -> Completion:
+    """The ``[completion]`` table: a code (printable, no spaces) and/or an http(s) URL."""
+    table = _table(data, "completion", where)
+    _known(table, _COMPLETION, where, "its table [completion]")
+    code, url = table.get("code", ""), table.get("url", "")
+    if not isinstance(code, str) or len(code) > MAX_CODE or not _one_word(code):
+        raise InvadersError(
+            f"{where}: completion.code must be text of at most {MAX_CODE} characters without spaces"
+        )
+    if not isinstance(url, str) or (url and not _web_address(url)):
+        raise InvadersError(
+            f"{where}: completion.url must be an http:// or https:// address of at most "
+            f"{MAX_URL} characters without spaces, not {url!r:.80}"
+        )
+    if "completion" in data and not (code or url):
+        raise InvadersError(f"{where}: the table [completion] needs a code, a url or both")
+    return Completion(code, url)
+
+
+def _one_word(text: str) -> bool:
+    return text.isprintable() and not any(c.isspace() for c in text)
+
+
+def _web_address(url: str) -> bool:
+    """An http(s) address with a host, printable, without spaces (never javascript: or data:,
+    which the final screen's link would run)."""
+    if len(url) > MAX_URL or not _one_word(url):
+        return False
+    try:
+        parts = urllib.parse.urlsplit(url)
+        return parts.scheme in ("http", "https") and bool(parts.hostname)
+    except ValueError:
+        return False
 
 
 def _known(data: dict, allowed: set[str], where: str, what: str) -> None:

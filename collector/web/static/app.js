@@ -1,24 +1,48 @@
 // The study page: instructions and consent, then each part of the study (play, judge) as a
-// thin screen of a session that runs on the server. The page sends key presses and releases
-// and answers pings; it draws the frames and texts the server sends. It decides nothing.
+// thin screen of a session that runs on the server, then one final screen (with the study's
+// completion code or link back to a crowd-work site). The page sends key presses and releases
+// and answers pings; it draws the frames and texts the server sends. It decides nothing: the
+// server counts a participant's games (a reload or a return resumes them).
 "use strict";
 
 // The keys the server accepts (its ALLOWED_CODES, sent with the study); others stay the page's.
 let CODES = new Set();
+let study = null;
+// The server pings every 0.5 s: this long without a word from it, the page says the
+// connection is lost (and goes back to the game if it comes back); after GIVE_UP_MS it stops.
+const SILENT_MS = 1500;
+const GIVE_UP_MS = 20000;
+// Leaving while a part runs asks first (a game in progress would end).
+let guardLeaving = false;
+window.addEventListener("beforeunload", (e) => {
+  if (!guardLeaving) return;
+  e.preventDefault();
+  e.returnValue = "";  // older browsers need a value to ask
+});
 
 const $ = (id) => document.getElementById(id);
-const show = (id) => { for (const s of ["intro", "message", "game"]) $(s).hidden = s !== id; };
+const show = (id) => {
+  for (const s of ["intro", "message", "game", "between"]) $(s).hidden = s !== id;
+  document.body.dataset.screen = id;  // for the page's tests
+};
 
 function message(title, text) {
   $("message-title").textContent = title;
   $("message-text").textContent = text;
+  $("completion").hidden = true;
   show("message");
 }
 
+async function getJSON(url, options) {
+  const reply = await fetch(url, options);
+  const body = await reply.json().catch(() => ({}));
+  return { ok: reply.ok, status: reply.status, body };
+}
+
 async function start() {
-  let study;
   try {
-    study = await (await fetch("api/study")).json();
+    study = (await getJSON("api/study")).body;
+    if (!study.parts) throw new Error("no study");
   } catch (e) {
     return message("The study cannot be reached", "Please try again in a few minutes.");
   }
@@ -26,11 +50,29 @@ async function start() {
   document.title = study.title;
   $("title").textContent = study.title;
   $("instructions").textContent = study.instructions;
-  let participant = new URLSearchParams(location.search).get("participant");
-  if (study.participant === "link" && !participant) {
-    return message("This link has no participant id", "Please open the link you were given.");
+  let participant = null;  // "ask": typed in the game's name screen
+  let budget = null;
+  if (study.participant === "link") {
+    participant = new URLSearchParams(location.search).get("participant");
+    if (!participant) {
+      return message("This link has no participant id", "Please open the link you were given.");
+    }
+    let reply;
+    try {
+      reply = await getJSON("api/participant?id=" + encodeURIComponent(participant));
+    } catch (e) {
+      return message("The study cannot be reached", "Please try again in a few minutes.");
+    }
+    if (!reply.ok) return message("This link cannot be used", reply.body.error || "Please open the link you were given.");
+    budget = reply.body;
+    participant = budget.participant;
+    if (budget.games_played > 0 && study.parts.includes("play")) {
+      $("resume").textContent = budget.games_left > 0
+        ? `Welcome back: you have played ${budget.games_played} of your ${study.games} games; the rest go on from here.`
+        : `Welcome back: you have played all ${study.games} of your games.`;
+      $("resume").hidden = false;
+    }
   }
-  if (study.participant !== "link") participant = null;  // typed in the game's name screen
   const agree = $("agree");
   if (study.consent) {
     $("consent").textContent = study.consent;
@@ -40,44 +82,94 @@ async function start() {
     $("begin").disabled = false;
   }
   show("intro");
-  $("begin").addEventListener("click", async () => {
+  $("begin").addEventListener("click", () => {
     $("begin").disabled = true;
-    // Each part's last message says what the server did: "saved" only once the file is in
-    // place, "failed" with the one sentence to show, "nothing" when nothing was recorded.
-    let saved = false;
-    for (const part of study.parts) {
-      const ended = await runPart(part, participant);
-      if (!ended) return;
-      participant = ended.participant || participant;
-      if (ended.outcome === "saved") saved = true;
-      if (ended.outcome === "failed") return message("Not saved", ended.text);
-      if (ended.stopping) {
-        return message("The study has stopped", saved
-          ? "The study server was stopped; what you did is saved. You can close this page now."
-          : "The study server was stopped before anything was recorded. You can close this page now.");
-      }
-    }
-    message("Thank you", saved
-      ? "Everything is saved. You can close this page now."
-      : "Nothing was recorded. You can close this page now.");
+    runStudy(participant, budget);
   }, { once: true });
 }
 
-async function runPart(part, participant) {
-  const reply = await fetch("api/session", {
-    method: "POST",
-    headers: { "Content-Type": "application/json" },
-    body: JSON.stringify({ part, participant }),
+async function runStudy(participant, budget) {
+  // Each part's last message says what the server did: "saved" only once the file is in
+  // place, "failed" with the one sentence to show, "nothing" when nothing was recorded.
+  let saved = false;
+  const played = budget ? budget.games_played : 0;
+  const parts = study.parts.filter((p) => !(p === "play" && budget && budget.games_left === 0));
+  for (const [i, part] of parts.entries()) {
+    if (i > 0 && part === "judge") await between();
+    const ended = await runPart(part, participant);
+    if (!ended) return;  // the page says why already
+    participant = ended.participant || participant;
+    if (ended.outcome === "saved") saved = true;
+    if (ended.outcome === "failed") return message("Not saved", ended.text);
+    if (ended.stopping) {
+      return message("The study has stopped", saved
+        ? "The study server was stopped; what you did is saved. You can close this page now."
+        : "The study server was stopped before anything was recorded. You can close this page now.");
+    }
+  }
+  let returning = played > 0;
+  if (!saved && !returning && participant && study.games) {  // an id typed: ask its games
+    const reply = await getJSON("api/participant?id=" + encodeURIComponent(participant)).catch(() => null);
+    returning = Boolean(reply && reply.ok && reply.body.games_played > 0);
+  }
+  finish(saved, returning);
+}
+
+// The play part is over and judging comes next: one screen says so, and waits for the person.
+function between() {
+  $("between-text").textContent =
+    `Now you will watch ${study.clips} short clips of Space Invaders. For each, say whether a ` +
+    "person or a computer program played it, and how sure you are. Nothing you do here " +
+    "changes the clips.";
+  show("between");
+  $("go-on").disabled = false;
+  return new Promise((resolve) => {
+    $("go-on").addEventListener("click", () => { $("go-on").disabled = true; resolve(); }, { once: true });
   });
-  const body = await reply.json().catch(() => ({}));
-  if (!reply.ok) {
-    message("The session could not start", body.error || `The server said ${reply.status}.`);
+}
+
+// The one final screen: thanks, what is saved, and the study's completion code and link.
+function finish(saved, returning) {
+  const { code, url } = study.completion || {};
+  let text = saved ? "Everything you did is saved."
+    : returning ? "Your earlier games are kept; nothing new was recorded this time."
+      : "Nothing was recorded.";
+  if (!url) text += " You can close this page now.";
+  message("Thank you", text);
+  $("completion-code-box").hidden = !code;
+  $("completion-code").textContent = code || "";
+  $("completion-link").hidden = !url;
+  if (url) $("completion-link").href = url;
+  $("completion").hidden = !(code || url);
+  document.body.dataset.state = "finished";
+}
+
+async function runPart(part, participant) {
+  let reply;
+  try {
+    reply = await getJSON("api/session", {
+      method: "POST",
+      headers: { "Content-Type": "application/json" },
+      body: JSON.stringify({ part, participant }),
+    });
+  } catch (e) {
+    message("The study server cannot be reached", "It may have stopped; please try again in a few minutes.");
     return null;
   }
-  const url = new URL("ws/" + body.token, location.href);
+  if (!reply.ok) {
+    message("The session could not start", reply.body.error || `The server said ${reply.status}.`);
+    return null;
+  }
+  const url = new URL("ws/" + reply.body.token, location.href);
   url.protocol = location.protocol === "https:" ? "wss:" : "ws:";
+  $("hint").hidden = part !== "play";  // the keys matter only in a game
+  $("overlay").hidden = true;
+  $("panel-lines").replaceChildren();
   show("game");
-  return new Promise((resolve) => playOver(new WebSocket(url), resolve));
+  guardLeaving = true;
+  const ended = await new Promise((resolve) => playOver(new WebSocket(url), resolve));
+  guardLeaving = false;
+  return ended;
 }
 
 function playOver(ws, resolve) {
@@ -87,6 +179,9 @@ function playOver(ws, resolve) {
   const palette = new Uint8Array(256 * 3);
   let decoding = Promise.resolve();
   let ended = null;
+  let told = false;  // the page shows the server's word (an error, the study stopping)
+  let lost = false;  // "connection lost" shown while the server is silent
+  let lastHeard = performance.now();
   const held = new Set();
 
   const send = (msg) => { if (ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(msg)); };
@@ -105,6 +200,17 @@ function playOver(ws, resolve) {
   window.addEventListener("keydown", keydown);
   window.addEventListener("keyup", keyup);
   window.addEventListener("blur", blur);
+
+  const watchdog = setInterval(() => {
+    const silent = performance.now() - lastHeard;
+    if (silent > GIVE_UP_MS) {
+      ws.close();
+    } else if (silent > SILENT_MS && !lost && !told) {
+      lost = true;
+      message("Connection lost", "The study server has not answered for a few seconds; " +
+        "waiting for it. What you played until now is kept on the server.");
+    }
+  }, 250);
 
   const draw = async (data) => {
     const kind = new Uint8Array(data, 0, 1)[0];
@@ -141,14 +247,15 @@ function playOver(ws, resolve) {
         return div;
       }));
     }
+    // Sizes are the window's pixels at full size; the page scales them with the game (--h).
     $("panel-lines").replaceChildren(...m.panel.map(([text, size, colour]) => {
       const div = document.createElement("div");
       div.className = "c-" + colour;
       if (text) {
         div.textContent = text;
-        div.style.fontSize = Math.round(size * 0.68) + "px";
+        div.style.fontSize = `calc(var(--h) * ${(size * 0.68 / 630).toFixed(5)})`;
       } else {
-        div.style.height = Math.round(size / 2) + "px";
+        div.style.height = `calc(var(--h) * ${(size / 2 / 630).toFixed(5)})`;
       }
       return div;
     }));
@@ -157,6 +264,11 @@ function playOver(ws, resolve) {
   };
 
   ws.addEventListener("message", (e) => {
+    lastHeard = performance.now();
+    if (lost && !told) {  // the server is back
+      lost = false;
+      show("game");
+    }
     if (typeof e.data !== "string") {
       const data = e.data;
       decoding = decoding.then(() => draw(data));  // in order
@@ -167,16 +279,31 @@ function playOver(ws, resolve) {
     else if (m.t === "screen") screen(m);
     else if (m.t === "palette") for (const [v, r, g, b] of m.entries) palette.set([r, g, b], v * 3);
     else if (m.t === "end") ended = m;
-    else if (m.t === "error") message("The session could not start", m.text);
+    else if (m.t === "stopping") {
+      told = true;
+      message("The study has stopped", "The study server is stopping; what you did until now is being saved.");
+    } else if (m.t === "error") {
+      told = true;
+      message("The session could not start", m.text);
+    }
   });
   ws.addEventListener("close", (e) => {
+    clearInterval(watchdog);
     window.removeEventListener("keydown", keydown);
     window.removeEventListener("keyup", keyup);
     window.removeEventListener("blur", blur);
     if (ended) return resolve(ended);
-    if ($("message").hidden) {
-      message("The session ended", e.reason || "The connection to the study server was lost; what you played until then is kept on the server.");
+    if (!told) {
+      if (e.code === 1001) {
+        message("The study has stopped", "The study server was stopped. What you played until then is kept on the server.");
+      } else if (e.reason) {
+        message("The session ended", e.reason);
+      } else {
+        message("Connection lost", "The connection to the study server was lost. What you " +
+          "played until then is kept on the server; please tell the researchers.");
+      }
     }
+    document.body.dataset.state = "closed";
     resolve(null);
   });
 }
