@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from analysis import statistics as st
-from analysis.c2st import C2STConfig, classifier_two_sample_test, players_of
+from analysis.c2st import C2STConfig, c2st_behaviour, classifier_two_sample_test, players_of
 from analysis.cluster import LocalRollouts, RolloutJob, check_lambda_batch
 from analysis.judgements import JudgementReport, read_judgements
 from analysis.plan import (
@@ -156,14 +156,6 @@ def c2st_groups(players: list[str]) -> list[str] | None:
     return list(players) if len(set(players)) >= C2STConfig.folds else None
 
 
-def _behaviour_test():
-    """The behaviour-only c2st of :mod:`analysis.c2st` (issue 31a), or None where this
-    version has none."""
-    import analysis.c2st as c2st_module
-
-    return getattr(c2st_module, "c2st_behaviour", None)
-
-
 @dataclass(frozen=True)
 class RowC2ST:
     """A row's classifier two-sample tests against the human data: the full one (behaviour
@@ -210,14 +202,12 @@ def row_c2st(
         if report:
             print(f"row {name}: no c2st ({exc})", file=sys.stderr, flush=True)
         return RowC2ST(None)
-    behaviour = None
-    test = _behaviour_test()
-    if test is not None:
-        try:
-            behaviour = test(human_episodes, episodes, config=config, **arguments)
-        except InvadersError as exc:
-            if report:
-                print(f"row {name}: no behaviour c2st ({exc})", file=sys.stderr, flush=True)
+    try:
+        behaviour = c2st_behaviour(human_episodes, episodes, config=config, **arguments)
+    except InvadersError as exc:
+        behaviour = None
+        if report:
+            print(f"row {name}: no behaviour c2st ({exc})", file=sys.stderr, flush=True)
     return RowC2ST(full, behaviour)
 
 
@@ -375,15 +365,24 @@ def _reference_data(plan: EvaluationPlan, scored: RecordingDataset) -> Recording
 
 def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
     """Load and check everything ``plan`` names; bad input fails here, before any write."""
-    human_data = RecordingDataset(
-        plan.data,
-        val_fraction=0.0,
-        players=plan.scored_players,
-        # --reference-players alone: the scored players are the others
-        exclude_players=None if plan.scored_players else plan.reference_players,
-        sources=plan.sources,
-        progress=True,
-    )
+    # --reference-players alone: the scored players are the others
+    others = None if plan.scored_players else plan.reference_players
+    try:
+        human_data = RecordingDataset(
+            plan.data,
+            val_fraction=0.0,
+            players=plan.scored_players,
+            exclude_players=others,
+            sources=plan.sources,
+            progress=True,
+        )
+    except InvadersError as exc:
+        if not others or not str(exc).startswith("--exclude-player"):
+            raise
+        raise InvadersError(
+            str(exc).replace("--exclude-player", "--reference-players", 1)
+            + " (without --holdout-players or --player, the other players are scored)"
+        ) from None
     config = human_data.env_config
     reference_data = _reference_data(plan, human_data) if plan.reference_rows else None
     networks: dict = {}

@@ -4,10 +4,13 @@ included), and the generating policy as a row (--agent cohort:P.., scripted:NAME
 
 import csv
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
+import torch
 
+from analysis.c2st import C2STConfig
 from analysis.evaluate import evaluate, vs_reference_p
 from analysis.plan import EvaluationPlan
 from analysis.table import Row
@@ -19,7 +22,9 @@ from collector.scripted import EpsilonNoise, StyledPlayer, record_policy, record
 
 #: 100 agent steps an episode: 3 clips of 32 steps, the fewest that keep every test runnable
 SMALL = EnvConfig(max_episode_frames=400)
-PLAYERS = ("P01", "P03", "P05", "P07", "P09", "P11")
+#: the held-out players play 2 episodes each (the human-null row needs 4), the reference
+#: players 1 each: every episode costs an emulator start, most of these tests' time
+EPISODES = {"P01": 1, "P03": 2, "P05": 1, "P07": 2, "P09": 1}
 HELD_OUT = ("P03", "P07")
 
 
@@ -30,15 +35,29 @@ def styled(player: str):
 
 @pytest.fixture(scope="module")
 def small_cohort(tmp_path_factory):
-    """Six cohort participants, two short episodes each, recorded as `invaders cohort` does."""
+    """Five cohort participants, short episodes, recorded as `invaders cohort` does."""
     out = tmp_path_factory.mktemp("cohort")
-    for k, participant in enumerate(p for p in COHORT if p.player in PLAYERS):
+    for k, participant in enumerate(p for p in COHORT if p.player in EPISODES):
         path = participant_path(out, participant)
         path.parent.mkdir(parents=True)
         header = participant_header(participant, SMALL, 100 * k)
-        record_policy(styled(participant.player), str(path), header, episodes=2, seed=100 * k,
-                      rng_key=(k,), store_frames=False)  # fmt: skip
+        record_policy(styled(participant.player), str(path), header,
+                      episodes=EPISODES[participant.player], seed=100 * k, rng_key=(k,),
+                      store_frames=False)  # fmt: skip
     return out
+
+
+@dataclass(frozen=True)
+class FewerPermutations(C2STConfig):
+    """The c2st with 20 permutations: these tests check the rows' wiring, not the test's
+    power (tests/test_c2st.py), and 100 refits a row were most of their CPU time."""
+
+    permutations: int = 20
+
+
+@pytest.fixture
+def quick_c2st(monkeypatch):
+    monkeypatch.setattr("analysis.evaluate.C2STConfig", FewerPermutations)
 
 
 def _table(out):
@@ -48,7 +67,7 @@ def _table(out):
 
 
 def test_held_out_players_get_reference_rows_and_generating_policies_are_rows(
-    tmp_path, small_cohort
+    tmp_path, small_cohort, quick_c2st
 ):
     out = tmp_path / "held"
     agents = ["cohort:P05"]
@@ -62,7 +81,7 @@ def test_held_out_players_get_reference_rows_and_generating_policies_are_rows(
         assert column in header
     reference, null = table["human-reference"], table["human-null"]
     assert reference["row"] == null["row"] == ""  # not candidates
-    assert reference["episodes"] == "8"  # the four other players' two episodes each
+    assert reference["episodes"] == "3"  # the three other players' one episode each
     assert null["episodes"] == "2"  # half of the held-out players' four
     assert 0 <= float(reference["c2st_accuracy"]) <= 1 and reference["c2st_p"] != ""
     assert float(null["c2st_null_sd"]) >= 0
@@ -78,19 +97,20 @@ def test_held_out_players_get_reference_rows_and_generating_policies_are_rows(
     # action stream [0, k]) has exactly the actions of that style recorded directly
     direct = tmp_path / "p05.h5"
     header = participant_header(next(p for p in COHORT if p.player == "P05"), SMALL, 0)
-    record_policy(styled("P05"), str(direct), header, episodes=2, store_frames=False)
+    record_policy(styled("P05"), str(direct), header, episodes=1, store_frames=False)
     played = {}
     for path in sorted((out / "rollouts" / "cohort_P05").glob("*.h5")):
         with Recording(path) as rec:
             assert rec.source == "agent:cohort_P05" and rec.env_config == SMALL
             played.update({e.seed: e.actions for e in rec})
     with Recording(direct) as rec:
-        assert sorted(played) == [e.seed for e in rec] == [0, 1]
-        for e in rec:
-            np.testing.assert_array_equal(played[e.seed], e.actions)
+        assert sorted(played) == [0, 1] and [e.seed for e in rec] == [0]
+        np.testing.assert_array_equal(played[0], rec[0].actions)
 
 
-def test_single_player_compare_rows_and_a_scripted_agent_row_get_a_c2st(tmp_path, capfd):
+def test_single_player_compare_rows_and_a_scripted_agent_row_get_a_c2st(
+    tmp_path, capfd, quick_c2st
+):
     """`evaluate --data A --compare B --compare C --agent scripted:shield_shoot:0.05` of
     single-player recordings: every row's c2st columns are filled (grouped by episode), random
     play is told from shield_shoot, and the scripted row plays in the data's game."""
@@ -149,3 +169,22 @@ def test_vs_reference_p_is_a_one_sided_z_test_on_the_intervals():
     assert vs_reference_p(cand, ref) == pytest.approx(0.5 * math.erfc(z / math.sqrt(2)))
     assert vs_reference_p(ref, ref) == pytest.approx(0.5)
     assert vs_reference_p(row(None, 0, 0), ref) is None
+
+
+def test_reference_players_alone_score_the_others_and_misnamed_ones_are_refused(
+    tmp_path, small_cohort
+):
+    """--reference-players without --holdout-players: the other players of --data are
+    scored; a reference player with no recording is one sentence naming the flag."""
+    from analysis.evaluate import load_inputs
+
+    plan = EvaluationPlan.make(data=[str(small_cohort)], agents=["uniform"],
+                               reference_players=["P01", "P05", "P09"])  # fmt: skip
+    inputs = load_inputs(plan, torch.device("cpu"))
+    assert {f["player"] for f in inputs.human_data.files} == {"P03", "P07"}
+    assert {f["player"] for f in inputs.reference_data.files} == {"P01", "P05", "P09"}
+    assert len(inputs.reference_data.all.episodes) == 3
+    bad = EvaluationPlan.make(data=[str(small_cohort)], agents=["uniform"],
+                              reference_players=["P02"])  # fmt: skip
+    with pytest.raises(InvadersError, match=r"^--reference-players P02: no matching recording"):
+        load_inputs(bad, torch.device("cpu"))
