@@ -44,6 +44,14 @@ def add_serve(p: argparse.ArgumentParser) -> None:
         help="do not pause a game when the server cannot hold 60 frames/s (each episode "
         "stores the rate it achieved either way)",
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="processes that run the games, each stepping all of its sessions from one "
+        "60 Hz tick (default: one per core; 0: every game on a thread of the server process)",
+    )
     p.add_argument("--stats-file", default=None, help=argparse.SUPPRESS)  # benchmarks/bench_serve
     p.set_defaults(func=cmd_serve)
 
@@ -54,6 +62,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     if not 0 <= args.port <= 65535:
         raise InvadersError(f"--port must be from 0 to 65535, not {args.port}")
+    if args.workers is not None and not 0 <= args.workers <= 256:
+        raise InvadersError(f"--workers must be from 0 to 256, not {args.workers}")
     study = load_study(args.study) if args.study else Study()
     try:
         import aiohttp  # noqa: F401
@@ -68,6 +78,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from collector.web.server import StudyServer, bind, is_loopback, serve
+    from collector.web.workers import default_workers
+
+    workers = default_workers() if args.workers is None else args.workers
 
     out = Path(args.out)
     sock = bind(args.host, args.port)
@@ -75,8 +88,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     try:
         writable_folder(out)
         server = StudyServer(
-            study, out, max_sessions=args.max_sessions, allow_slow=args.allow_slow, log=_log
-        )
+            study, out, max_sessions=args.max_sessions, allow_slow=args.allow_slow, log=_log,
+            workers=workers,
+        )  # fmt: skip
     except BaseException:
         sock.close()
         if not existed:  # a refused command leaves nothing behind (rmdir: only if empty)

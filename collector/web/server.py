@@ -523,10 +523,11 @@ class Screen:
     def texts(self, session, state: str) -> None:
         """The screen's texts, JSON-encoded and sent only when they changed."""
         box = session.overlay()
+        # Tuples: a copy of what is shown now (a session may change its lists in place).
         texts = (
             state,
-            None if box is None else [box.title, box.lines, box.warn],
-            session.panel_lines(),
+            None if box is None else (box.title, tuple(box.lines), box.warn),
+            tuple(session.panel_lines()),
             bool(getattr(session, "recording", False)),
         )
         if texts != self.last_texts:

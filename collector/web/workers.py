@@ -1,0 +1,507 @@
+"""Worker processes of ``invaders serve``: every core steps games.
+
+One process with a thread per session holds one GIL: the server never used more than one core.
+Here the aiohttp front (:class:`collector.web.server.StudyServer`) keeps the websockets, the
+tokens and the judging, and hands each play session to one of ``--workers`` processes (the
+least busy). A worker steps ALL of its sessions from one tick loop, paced by the project's
+deadline pacer (:class:`collector.recorder.Pacer`): each tick, for each session, the keys that
+arrived, one emulator frame, what the screen shows; then the wait for the next deadline. The
+session is the same :class:`collector.web.server.WebGameSession` (its recording, file names and
+endings unchanged); its ending is told by the same code (``StudyServer._end_play``).
+
+Between the front and a worker, one pipe: keys, round-trip times and stops in; each tick's
+compressed frames and texts out as one message. The recording is written and finalised in the
+worker; a session's finalising runs on a thread of its worker, so the other sessions' ticks go
+on. A worker that dies loses nothing silently: its sessions' journals stay for ``invaders
+recover``, each page is told in one sentence, the log names each journal, the exit line counts
+them, and a new worker takes its place. Workers ignore SIGINT and SIGTERM (Ctrl-C reaches the
+whole process group): the front tells them to stop, they finalise every session and exit, and
+the front waits for them; a worker whose front has gone (its pipe closed) does the same.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import multiprocessing
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from collector.errors import InvadersError
+from collector.recorder import Pacer
+
+#: What a participant is told when the process running their game ended (one sentence).
+WORKER_DIED_KEPT = (
+    "Your game stopped because of a problem on the study server; what you played is kept for "
+    "the researchers to recover, so please tell them."
+)
+#: How long the front waits for its workers to finalise their sessions and exit when stopping.
+STOP_WAIT_S = 60.0
+#: How long a session waits for a worker to be ready (they start with the server: seconds).
+START_WAIT_S = 120.0
+NO_WORKER = (
+    "The study server cannot run games right now because of a problem on it; please tell the "
+    "researchers."
+)
+
+
+def default_workers() -> int:
+    """One worker per core this process may use."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):
+        return max(os.cpu_count() or 1, 1)
+
+
+# -- the worker process ---------------------------------------------------------------------------
+class TickPacer(Pacer):
+    """A session's pacer in a worker: it never sleeps (the worker's tick does, once for all its
+    sessions); a frame is late when the session's work ended after the next tick's deadline,
+    exactly :class:`Pacer`'s rule, so ``late_frames`` and the slow-play check are unchanged."""
+
+    def __init__(self, clock: Pacer):
+        self.clock = clock
+        self.period = clock.period
+        self.start = clock.start
+        self.due = clock.due
+        self.late_frames = 0
+        self.spin = False
+
+    def wait(self) -> None:
+        self.due = self.clock.due + self.period
+        if time.perf_counter() - self.due > self.LATE_TOLERANCE_S:
+            self.late_frames += 1
+
+
+class WorkerConnection:
+    """A session's side of its connection in a worker: what ``StudyServer._end_play``, the
+    :class:`Screen` and the session's attributes need of a :class:`Connection`."""
+
+    def __init__(self, worker: Worker, number: int, participant: str | None, user_agent: str):
+        from collector.web.server import Connection
+
+        self.worker = worker
+        self.number = number
+        self.part = "play"
+        self.participant = participant
+        self.user_agent = user_agent
+        self.rtts: list[tuple[int, float]] = []
+        self.keys: list[Any] = []
+        self.session: Any = None
+        self.screen: Any = None
+        self.finaliser: threading.Thread | None = None
+        self.inline = False  # end_session runs in line (the session is being closed)
+        self.finalise_error: BaseException | None = None
+        self._name = Connection.name
+        self.begin_attrs = Connection.begin_attrs.__get__(self)
+        self.episode_attrs = Connection.episode_attrs.__get__(self)
+
+    @property
+    def name(self) -> str:
+        return self._name.fget(self)
+
+    def send(self, item: Any, frame: bool = False) -> None:
+        """Queued for this tick's message to the front (which drops frames for a slow client)."""
+        self.worker.outgoing.append(("out", self.number, item, frame))
+
+    def drain_inputs(self) -> list[Any]:
+        keys, self.keys = self.keys, []
+        return keys
+
+
+def _worker_session_class():
+    from collector.web.server import WebGameSession
+
+    class WorkerGameSession(WebGameSession):
+        """A :class:`WebGameSession` paced by its worker's tick, whose finalising (the file
+        closed and checked) runs on a thread of the worker while the other sessions play."""
+
+        clock: Pacer
+        conn: WorkerConnection
+
+        def _new_pacer(self) -> Pacer:
+            clock = getattr(self, "clock", None)
+            return super()._new_pacer() if clock is None else TickPacer(clock)
+
+        def _open_writer(self):
+            writer = super()._open_writer()
+            self.server.outgoing.append(("journal", self.conn.number, str(writer.path)))
+            return writer
+
+        def end_session(self) -> None:
+            conn = self.conn
+            if conn.inline:  # closed by the worker after a failure, or its last finalising
+                return super().end_session()
+
+            def finalise() -> None:
+                try:
+                    super(WorkerGameSession, self).end_session()
+                except BaseException as exc:  # re-raised in the tick loop: a failure told
+                    conn.finalise_error = exc
+
+            conn.finaliser = threading.Thread(target=finalise, name=conn.name, daemon=True)
+            conn.finaliser.start()
+
+    return WorkerGameSession
+
+
+class Worker:
+    """One worker process's sessions and tick loop (``host`` is a StudyServer without judging
+    whose count and log go to the front)."""
+
+    def __init__(self, pipe, study, out_dir: str, fps: float | None, allow_slow: bool):
+        from collector.web.server import StudyServer
+
+        self.pipe = pipe
+        self.fps = fps
+        self.outgoing: list[tuple] = []
+        self.counts: dict[str, int] = {}
+        self.sessions: dict[int, WorkerConnection] = {}
+        self.session_class = _worker_session_class()
+        worker = self
+
+        class Host(StudyServer):
+            def count(self, **counts: int) -> None:
+                for name, n in counts.items():
+                    worker.counts[name] = worker.counts.get(name, 0) + n
+
+        self.host = Host(
+            dataclasses.replace(study, judging=None), out_dir, fps=fps, allow_slow=allow_slow,
+            log=lambda line: self.outgoing.append(("log", line)),
+        )  # fmt: skip
+        self.host.outgoing = self.outgoing
+        self.clock = Pacer(fps or 60.0, spin=False)
+        self.exiting = False
+
+    # -- messages from the front --------------------------------------------------------------
+    def take(self, msg: tuple) -> None:
+        kind = msg[0]
+        if kind == "open":
+            self.open(*msg[1:])
+        elif kind == "key":
+            conn = self.sessions.get(msg[1])
+            if conn is not None:
+                conn.keys.append(msg[2])
+        elif kind == "rtt":
+            conn = self.sessions.get(msg[1])
+            if conn is not None and conn.session is not None:
+                conn.rtts.append((conn.session.episode_starts, msg[2]))
+        elif kind == "stop":
+            conn = self.sessions.get(msg[1])
+            if conn is not None:
+                conn.session.request_stop()
+        elif kind == "stopping":  # the server stops: every session ends as if its tab closed
+            self.host.stopping = True
+            self.exiting = True
+            for conn in self.sessions.values():
+                conn.session.request_stop()
+
+    def open(self, number: int, participant: str | None, user_agent: str, options: dict) -> None:
+        from collector.web.server import Screen
+
+        conn = WorkerConnection(self, number, participant, user_agent)
+        try:
+            session = self.session_class.__new__(self.session_class)
+            session.clock, session.conn = self.clock, conn
+            session.__init__(
+                self.host, **options, begin_attrs=conn.begin_attrs(),
+                episode_attrs=conn.episode_attrs,
+            )  # fmt: skip
+        except InvadersError as exc:
+            self.outgoing.append(("error", number, str(exc)))
+            return
+        conn.session, conn.screen = session, Screen(conn)
+        self.sessions[number] = conn
+
+    def read(self, timeout: float) -> bool:
+        """Take every message waiting (waiting up to ``timeout`` for the first); False once the
+        front has gone."""
+        try:
+            if not self.pipe.poll(timeout):
+                return True
+            while True:
+                self.take(self.pipe.recv())
+                if not self.pipe.poll(0):
+                    return True
+        except (EOFError, OSError):
+            return False
+
+    # -- the tick -----------------------------------------------------------------------------
+    def tick(self) -> None:
+        due = self.clock.due
+        for conn in list(self.sessions.values()):
+            self.step(conn, due)
+
+    def step(self, conn: WorkerConnection, due: float) -> None:
+        session = conn.session
+        failure: str | None = None
+        try:
+            if conn.finaliser is not None:
+                if conn.finaliser.is_alive():
+                    return  # its file is being finished; the others play on
+                conn.finaliser = None
+                if conn.finalise_error is not None:
+                    raise conn.finalise_error
+            if session.state != "done":
+                frames = session.recorder.frames if session.recorder else 0
+                session.step(conn.drain_inputs())
+                if session.recorder is not None:
+                    self.host.count(frames_recorded=max(session.recorder.frames - frames, 0))
+                if conn.finaliser is not None or session.state == "done":
+                    return  # told at the next tick, once the file is finished
+                conn.screen.game_frame(session, due)
+                conn.screen.texts(session, session.state)
+                session.pace()  # a TickPacer: counts a late frame, never sleeps
+                return
+        except InvadersError as exc:  # a full disk: the sentence says what and where
+            failure = str(exc)
+        except Exception as exc:  # a bug ends this session, not the worker
+            failure = f"the session failed: {exc!r}"
+        self.finish(conn, failure)
+
+    def finish(self, conn: WorkerConnection, failure: str | None) -> None:
+        """As the thread of a session ends in ``StudyServer._run_session``."""
+        session = conn.session
+        conn.inline = True
+        try:
+            session.close()
+        except InvadersError as exc:
+            failure = failure or str(exc)
+        except Exception as exc:
+            failure = failure or f"closing the session failed: {exc!r}"
+        try:
+            self.host._end_play(conn, session, failure)
+        except Exception as exc:  # still the end of the session: the front settles it
+            self.outgoing.append(("log", f"{conn.name}: telling its end failed: {exc!r}"))
+        self.outgoing.append(("done", conn.number))
+        del self.sessions[conn.number]
+
+    def flush(self) -> bool:
+        if self.counts:
+            self.outgoing.append(("count", self.counts))
+            self.counts = {}
+        if not self.outgoing:
+            return True
+        batch, self.outgoing[:] = list(self.outgoing), []
+        try:
+            self.pipe.send(batch)
+        except (BrokenPipeError, OSError):
+            return False
+        return True
+
+    def run(self) -> None:
+        front = True
+        while True:
+            if not self.sessions:
+                if self.exiting or not front:
+                    break
+                front = self.read(0.25)
+                self.clock = Pacer(self.fps or 60.0, spin=False)  # idle: a new schedule
+                for conn in self.sessions.values():
+                    conn.session.clock = self.clock
+                    conn.session.restart_clock()
+                continue
+            if front:
+                front = self.read(0)
+            if not front and not self.exiting:  # the front has gone: save every session
+                self.exiting = True
+                for conn in self.sessions.values():
+                    conn.session.request_stop()
+            self.tick()
+            if front:
+                front = self.flush()
+            else:
+                self.outgoing.clear()
+            if self.fps is not None:
+                self.clock.wait()
+        if front:
+            self.flush()
+
+
+def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool) -> None:
+    """A worker process: ignores Ctrl-C and SIGTERM (its front stops it), runs its sessions."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    worker = Worker(pipe, study, out_dir, fps, allow_slow)
+    try:
+        pipe.send([("ready",)])
+    except OSError:
+        return
+    worker.run()
+
+
+# -- the front's side ---------------------------------------------------------------------------
+@dataclasses.dataclass
+class WorkerHandle:
+    index: int
+    process: Any
+    pipe: Any
+    sessions: dict[int, Any] = dataclasses.field(default_factory=dict)  # number -> Connection
+    journals: dict[int, str] = dataclasses.field(default_factory=dict)
+    ready: bool = False
+    gone: bool = False
+
+
+class WorkerPool:
+    """The front's workers: it starts them, routes each play session's messages to its worker,
+    delivers what comes back, and tells the pages of a worker that died."""
+
+    def __init__(self, server, n: int):
+        if not 1 <= n <= 256:
+            raise InvadersError(f"--workers must be from 1 to 256, not {n}")
+        self.server = server
+        self.n = n
+        self.context = multiprocessing.get_context("spawn")
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.workers: list[WorkerHandle] = []
+        self.started = 0
+        self.died = 0
+
+    def _start_one(self, index: int) -> WorkerHandle:
+        front_end, worker_end = self.context.Pipe(duplex=True)
+        s = self.server
+        process = self.context.Process(
+            target=worker_main, name=f"invaders serve worker {index}",
+            args=(worker_end, s.study, str(s.out_dir), s.fps, s.allow_slow), daemon=True,
+        )  # fmt: skip
+        process.start()
+        worker_end.close()
+        handle = WorkerHandle(index, process, front_end)
+        self.loop.add_reader(front_end.fileno(), self._readable, handle)
+        self.started += 1
+        return handle
+
+    def start(self) -> None:
+        """Start the workers (on the running event loop); each says when it is ready."""
+        self.loop = asyncio.get_running_loop()
+        self.workers = [self._start_one(i) for i in range(self.n)]
+
+    async def open(self, conn) -> None:
+        """Run ``conn``'s play session on the least busy worker (waiting for one to be ready:
+        they start with the server)."""
+        deadline = time.monotonic() + START_WAIT_S
+        while not any(w.ready and not w.gone for w in self.workers):
+            if all(w.gone for w in self.workers) or time.monotonic() > deadline:
+                raise InvadersError(NO_WORKER)
+            await asyncio.sleep(0.02)
+        live = [w for w in self.workers if w.ready and not w.gone]
+        worker = min(live, key=lambda w: len(w.sessions))
+        conn.worker = worker
+        worker.sessions[conn.number] = conn
+        options = self.server.play_options(conn)
+        self._send(worker, ("open", conn.number, conn.participant, conn.user_agent, options))
+
+    def key(self, conn, key) -> None:
+        self._send(conn.worker, ("key", conn.number, key))
+
+    def rtt(self, conn, seconds: float) -> None:
+        self._send(conn.worker, ("rtt", conn.number, seconds))
+
+    def stop(self, conn) -> None:
+        self._send(conn.worker, ("stop", conn.number))
+
+    def stopping(self) -> None:
+        for w in self.workers:
+            self._send(w, ("stopping",))
+
+    def _send(self, worker: WorkerHandle, msg: tuple) -> None:
+        if worker.gone:
+            return
+        try:
+            worker.pipe.send(msg)
+        except (BrokenPipeError, OSError):
+            self._gone(worker)
+
+    def _readable(self, worker: WorkerHandle) -> None:
+        try:
+            while worker.pipe.poll(0):
+                for item in worker.pipe.recv():
+                    self._deliver(worker, item)
+        except (EOFError, OSError):
+            self._gone(worker)
+
+    def _deliver(self, worker: WorkerHandle, item: tuple) -> None:
+        from collector.web.server import _STOP, _settle
+
+        kind, server = item[0], self.server
+        if kind == "out":
+            conn = worker.sessions.get(item[1])
+            if conn is not None:
+                conn.deliver(item[2], item[3])
+        elif kind == "count":
+            server.count(**item[1])
+        elif kind == "log":
+            server.log(item[1])
+        elif kind == "journal":
+            worker.journals[item[1]] = item[2]
+        elif kind == "done" or kind == "error":
+            conn = worker.sessions.pop(item[1], None)
+            worker.journals.pop(item[1], None)
+            if conn is None:
+                return
+            if kind == "error":
+                conn.deliver(json.dumps({"t": "error", "text": item[2]}))
+            conn.deliver(_STOP)
+            _settle(conn.done)
+        elif kind == "ready":
+            worker.ready = True
+
+    def _gone(self, worker: WorkerHandle) -> None:
+        """A worker ended (or its pipe broke) with sessions open: each page is told, each
+        journal named in the log and counted; a new worker takes its place unless stopping."""
+        from collector.journal import journal_path
+        from collector.web.server import _STOP, NOT_RECORDED, _settle
+
+        if worker.gone:
+            return
+        worker.gone = True
+        with contextlib.suppress(Exception):
+            self.loop.remove_reader(worker.pipe.fileno())
+        with contextlib.suppress(Exception):
+            worker.pipe.close()
+        worker.process.join(1.0)
+        code = worker.process.exitcode
+        if worker.sessions or not self.server.stopping:
+            self.died += 1
+            self.server.log(f"worker process {worker.index} ended (exit code {code})")
+        for number, conn in list(worker.sessions.items()):
+            path = worker.journals.get(number)
+            kept = path is not None and journal_path(Path(path)).exists()
+            line = f"{conn.name}: NOT saved: its worker process ended (exit code {code})"
+            if kept:
+                line += f"; its journal {journal_path(Path(path))} is kept for invaders recover"
+            self.server.log(line)
+            text = WORKER_DIED_KEPT if kept else NOT_RECORDED
+            self.server.count(not_saved=1)
+            conn.deliver(json.dumps({
+                "t": "end", "participant": conn.participant, "summary": [text],
+                "outcome": "failed", "text": text, "stopping": self.server.stopping,
+            }))  # fmt: skip
+            conn.deliver(_STOP)
+            _settle(conn.done)
+        worker.sessions.clear()
+        # A worker that never became ready is not replaced (it would fail the same way).
+        if worker.ready and not self.server.stopping and self.loop.is_running():
+            index = self.workers.index(worker)
+            self.workers[index] = self._start_one(worker.index)
+
+    async def close(self) -> None:
+        """Tell every worker to stop (each finalises its sessions), wait for each to exit, and
+        end any that does not within STOP_WAIT_S (its journals stay for recover)."""
+        self.stopping()
+        deadline = time.monotonic() + STOP_WAIT_S
+        for w in self.workers:
+            while w.process.is_alive() and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
+            if w.process.is_alive():
+                w.process.kill()
+            await asyncio.sleep(0)  # deliver what it sent last
+            self._readable(w) if not w.gone else None
+            self._gone(w)
+            w.process.join(5.0)
