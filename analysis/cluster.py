@@ -21,12 +21,17 @@ evaluation and the rollout command pick one and otherwise run as before.
 
 from __future__ import annotations
 
+import _thread
 import contextlib
 import hashlib
+import logging
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +45,8 @@ INSTALL_HINT = (
 )
 # A dead worker or node is retried this many times; so is a task that raised OSError.
 MAX_RETRIES = 3
+#: The longest wait for a task in one call into Ray: a Ctrl-C is raised between two.
+WAIT_S = 0.25
 
 
 def import_ray():
@@ -80,10 +87,12 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
     ``HOST:PORT`` / ``ray://HOST:PORT``. A connection made here is closed at the end; one
     already open in this process (``ray.init`` by the caller) is used and left open.
 
-    A local node started here listens on loopback only (:func:`_start_local`), and its session
-    folder under Ray's temporary folder is removed once it is stopped. An address that does not
-    answer (``HOST:PORT``, or ``RAY_ADDRESS`` under ``auto``) fails in one sentence within
-    :data:`REACH_TIMEOUT_S` seconds.
+    A local node started here (:class:`LocalNode`) runs in its own session, listens on
+    loopback only, and is gone at the end, with its folder. An address that does not answer
+    (``HOST:PORT``, or ``RAY_ADDRESS`` under ``auto``) fails in one sentence within
+    :data:`REACH_TIMEOUT_S` seconds. Ctrl-C while the block runs (:class:`_Sigint`) ends it
+    with ``KeyboardInterrupt`` and the same bounded clean-up; one pressed while Ray connects,
+    or while it is cleaned up, is kept for when that is done.
     """
     ray = import_ray()
     if ray.is_initialized():
@@ -92,37 +101,67 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
     if not isinstance(address, str) or not address.strip():
         raise InvadersError("--cluster takes auto, local or a Ray address such as HOST:6379")
     common = {"log_to_driver": False, "logging_level": "WARNING"}
-    session: Path | None = None
-    try:
-        if address == "local":
-            session = _start_local(ray, num_cpus, common)
-        elif address == "auto":
-            env_address = os.environ.get("RAY_ADDRESS", "").strip()
-            if env_address and env_address != "auto":
-                _check_reachable(env_address, what=f"{env_address} (RAY_ADDRESS)")
+    node: LocalNode | None = None
+    with _sigint.installed():
+        try:
             try:
-                ray.init(address="auto", **common)
-            except ConnectionError:
-                if env_address and env_address != "auto":
-                    raise
-                print("no running Ray cluster found; starting a local one", file=sys.stderr)
-                session = _start_local(ray, num_cpus, common)
-        else:
-            _check_reachable(address)
-            ray.init(address=address, **common)
-    except (ConnectionError, ValueError, RuntimeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        _stop_local(ray, session)
-        raise InvadersError(f"cannot connect to the Ray cluster at {address!r} ({first})") from None
+                if address == "local":
+                    node = _start_local(ray, num_cpus, common)
+                elif address == "auto":
+                    env_address = os.environ.get("RAY_ADDRESS", "").strip()
+                    if env_address and env_address != "auto":
+                        _check_reachable(env_address, what=f"{env_address} (RAY_ADDRESS)")
+                    try:
+                        with _sigint.held():
+                            ray.init(address="auto", **common)
+                    except ConnectionError:
+                        if env_address and env_address != "auto":
+                            raise
+                        print("no running Ray cluster found; starting a local one", file=sys.stderr)
+                        node = _start_local(ray, num_cpus, common)
+                else:
+                    _check_reachable(address)
+                    with _sigint.held():
+                        ray.init(address=address, **common)
+            except (ConnectionError, ValueError, RuntimeError) as exc:
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise InvadersError(
+                    f"cannot connect to the Ray cluster at {address!r} ({first})"
+                ) from None
+            _sigint.check()  # a Ctrl-C kept while Ray connected
+            yield ray
+        finally:
+            with _sigint.held():  # a second Ctrl-C does not cut the clean-up short
+                _disconnect(ray, node)
+        _sigint.check()  # the block was done, but Ctrl-C came during the clean-up
+
+
+#: ``ray.shutdown()`` of this driver gets this long before the local node is killed under it.
+SHUTDOWN_WAIT_S = 5.0
+#: A local node's own stop (Ray's, on SIGTERM) gets this long before what is left is killed.
+NODE_STOP_WAIT_S = 3.0
+
+
+def _disconnect(ray, node: LocalNode | None) -> None:
+    """``ray.shutdown()``, bounded: after :data:`SHUTDOWN_WAIT_S` the local node is killed
+    (a driver whose node is gone stops waiting for it); then the node is stopped."""
+    watchdog = threading.Timer(SHUTDOWN_WAIT_S, node.kill) if node is not None else None
+    if watchdog is not None:
+        watchdog.daemon = True
+        watchdog.start()
     try:
-        yield ray
+        if ray.is_initialized():
+            ray.shutdown()
     finally:
-        ray.shutdown()
-        _stop_local(ray, session)
+        if watchdog is not None:
+            watchdog.cancel()
+        if node is not None:
+            node.stop()
+            _restore_cluster_switch()
 
 
-def _start_local(ray, num_cpus: int | None, common: dict) -> Path | None:
-    """Start a node for this command, bound to loopback; returns its session folder."""
+def _start_local(ray, num_cpus: int | None, common: dict) -> LocalNode:
+    """Start a node for this command, bound to loopback, and connect this driver to it."""
     from ray._private import ray_constants
 
     _switch_before.update(
@@ -130,13 +169,26 @@ def _start_local(ray, num_cpus: int | None, common: dict) -> Path | None:
     )
     os.environ[_RAY_CLUSTER_SWITCH] = "0"  # for the processes the node starts
     ray_constants.ENABLE_RAY_CLUSTER = False  # for this driver, which read it at import
+    node = LocalNode(num_cpus)
     try:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address=LOOPBACK, **common)
+        started = time.monotonic()
+        address = node.start()
+        with _sigint.held():  # a Ctrl-C here would leave a half-made connection
+            ray.init(address=address, _node_ip_address=LOOPBACK, **common)
     except BaseException:
-        _restore_cluster_switch()
+        with _sigint.held():
+            if ray.is_initialized():
+                ray.shutdown()
+            node.stop()
+            _restore_cluster_switch()
         raise
-    node = getattr(ray._private.worker, "_global_node", None)
-    return Path(node.get_session_dir_path()) if node is not None else None
+    cpus = int(ray.cluster_resources().get("CPU", 0))
+    print(
+        f"started a local Ray node ({cpus} CPUs) in {time.monotonic() - started:.1f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+    return node
 
 
 def _restore_cluster_switch() -> None:
@@ -152,18 +204,243 @@ def _restore_cluster_switch() -> None:
     ray_constants.ENABLE_RAY_CLUSTER = _switch_before.pop("ray")
 
 
-def _stop_local(ray, session: Path | None) -> None:
-    """After ``ray.shutdown()``: remove the session folder of the node this command started
-    (and Ray's ``session_latest`` link if it points there), nothing of any other session."""
-    if session is None:
-        return
-    _restore_cluster_switch()
-    if session.name.startswith("session_") and session.is_dir() and not session.is_symlink():
-        shutil.rmtree(session, ignore_errors=True)
-    latest = session.parent / "session_latest"
+#: How long a local node may take to start (about 3-10 s on 2 shared cores).
+NODE_START_TIMEOUT_S = 120.0
+# The launcher: dies with this process (PR_SET_PDEATHSIG, set before exec so that no Python
+# code runs between fork and exec here), then becomes `ray start --head --block`.
+_LAUNCH = """import ctypes, os, signal, sys
+ctypes.CDLL(None).prctl(1, signal.SIGKILL, 0, 0, 0)
+if os.getppid() != int(sys.argv[1]):
+    sys.exit(1)
+os.execv(sys.executable, [sys.executable, "-m", "ray.scripts.scripts", *sys.argv[2:]])
+"""
+
+
+class LocalNode:
+    """A Ray head node for one command: ``ray start --head --block`` in a session of its own
+    (``setsid``), with its own temporary folder.
+
+    Its own session: Ctrl-C at a terminal reaches only the command's process group, not Ray's
+    processes, and every process of the node (GCS, raylet, dashboard head, agents, workers,
+    which Ray puts in process groups of their own, but not sessions) carries the session id,
+    the launcher's pid, which Linux does not give another process while one of them lives.
+    :meth:`stop` kills by that id. Its own folder: ``ray.init(address="auto")`` in another
+    command does not find this node (Ray's address file is in the folder), and removing the
+    folder removes the node's sockets, logs and session folder. Nothing Ray starts for
+    monitoring another machine's logs or an autoscaler is started (``--no-monitor``,
+    ``--include-log-monitor=false``); the dashboard's web frontend is off
+    (``--include-dashboard=false``), though Ray still runs its head process (for usage stats
+    only) and, under the raylet, the dashboard agent and the runtime-env agent, which every
+    node needs.
+    """
+
+    def __init__(self, num_cpus: int | None = None):
+        self.num_cpus = num_cpus
+        # short: Ray's sockets live under it, and a socket's path may not exceed 107 bytes
+        self.folder = Path(tempfile.mkdtemp(prefix="ray-", dir="/tmp"))
+        self.proc: Any = None
+
+    def start(self, timeout_s: float = NODE_START_TIMEOUT_S) -> str:
+        """Start the node; returns the GCS address once the node is up (Ray writes its address
+        file last). Fails in one sentence, with the last line of Ray's output."""
+        import socket
+        import subprocess
+
+        with socket.socket() as s:  # a free port for the GCS (Ray's default, 6379, may be taken)
+            s.bind((LOOPBACK, 0))
+            port = s.getsockname()[1]
+        argv = ["start", "--head", "--block", f"--port={port}", f"--node-ip-address={LOOPBACK}"]
+        argv += [f"--temp-dir={self.folder}", "--include-dashboard=false"]
+        argv += [f"--dashboard-host={LOOPBACK}", "--disable-usage-stats", "--no-monitor"]
+        argv += ["--include-log-monitor=false"]
+        if self.num_cpus is not None:
+            argv.append(f"--num-cpus={self.num_cpus}")
+        log = self.folder / "node.log"
+        # held: a Ctrl-C inside Popen would leave the launcher running, unknown to stop()
+        with open(log, "wb") as out, _sigint.held():
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", _LAUNCH, str(os.getpid()), *argv],
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        _sigint.check()
+        address, address_file = f"{LOOPBACK}:{port}", self.folder / "ray_current_cluster"
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with contextlib.suppress(OSError):
+                if address_file.read_text().strip() == address:
+                    return address
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                why = _last_line(log) or (
+                    f"exit {self.proc.returncode}"
+                    if self.proc.returncode is not None
+                    else f"not up after {timeout_s:g} s"
+                )
+                raise InvadersError(f"cannot start a local Ray node ({why})")
+            time.sleep(0.1)
+
+    def processes(self) -> list[int]:
+        """The live processes of the node's session (zombies are dead)."""
+        if self.proc is None:
+            return []
+        return session_processes(self.proc.pid)
+
+    def kill(self) -> None:
+        """SIGKILL every process of the node's session."""
+        for pid in self.processes():
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+
+    def stop(self, wait_s: float = NODE_STOP_WAIT_S) -> None:
+        """Stop the node: Ray's own stop (SIGTERM to ``ray start``) for up to ``wait_s``
+        seconds, then SIGKILL for whatever is left of its session; then remove its folder."""
+        import subprocess
+
+        if self.proc is not None:
+            if self.proc.poll() is None:
+                with contextlib.suppress(OSError):
+                    self.proc.terminate()
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self.proc.wait(timeout=wait_s)
+            deadline = time.monotonic() + 10.0
+            while self.processes() and time.monotonic() < deadline:
+                self.kill()
+                time.sleep(0.05)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=1.0)
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def session_processes(sid: int) -> list[int]:
+    """The pids of the live (not zombie) processes in session ``sid``, from ``/proc``."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        # after the name: state, ppid, pgrp, session
+        if len(fields) > 3 and fields[0] != "Z" and int(fields[3]) == sid:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _last_line(path: Path) -> str:
     with contextlib.suppress(OSError):
-        if latest.is_symlink() and Path(os.readlink(latest)).name == session.name:
-            latest.unlink()
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines()]
+        lines = [ln for ln in lines if ln]
+        return lines[-1][:200] if lines else ""
+    return ""
+
+
+class _Sigint:
+    """Ctrl-C (SIGINT) while this process uses Ray (installed by :func:`connect`).
+
+    ``KeyboardInterrupt`` is raised at once, as Python does, except where it would do harm;
+    there the interrupt is kept (``pending``) and raised at the next safe point:
+
+    - while :meth:`held`: ``ray.init`` (an interrupted one left a half-made driver that
+      crashed at exit in Ray's io thread), starting the node's launcher, the calls of
+      :class:`RayRollouts` into Ray, and the clean-up. The code that holds it calls
+      :meth:`check` when it is done.
+    - inside :mod:`logging` or :mod:`threading`: e.g. in logging's lock release after a fork,
+      the exception is printed as "Exception ignored" and lost (the command then ran to its
+      end). A thread of this class delivers the interrupt again every 50 ms until it lands
+      outside (no thread is started from the handler, which may have interrupted
+      :mod:`threading` itself).
+
+    A command started with Ctrl-C ignored (``nohup``, ``cmd &`` in a script) keeps ignoring it.
+    """
+
+    RETRY_S = 0.05
+
+    def __init__(self):
+        self.active = False
+        self.pending = False
+        self.holding = 0
+        self._lock = threading.Lock()
+        self._redelivered = False  # the next SIGINT is the thread's, not the user's
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        previous = signal.getsignal(signal.SIGINT)
+        if self.active or previous in (signal.SIG_IGN, None):
+            yield
+            return
+        try:
+            signal.signal(signal.SIGINT, self._handle)
+        except ValueError:  # not the main thread: signals are not ours to handle
+            yield
+            return
+        self.active, self.pending, self._redelivered = True, False, False
+        self._stop.clear()
+        retry = threading.Thread(target=self._retry, name="invaders-sigint", daemon=True)
+        retry.start()
+        try:
+            yield
+        finally:
+            with self._lock:
+                self.active = False
+            self._stop.set()
+            self._wake.set()
+            retry.join()
+            signal.signal(signal.SIGINT, previous)
+
+    @contextlib.contextmanager
+    def held(self) -> Iterator[None]:
+        self.holding += 1
+        try:
+            yield
+        finally:
+            self.holding -= 1
+
+    def check(self) -> None:
+        """Raise the ``KeyboardInterrupt`` kept, if any (not while held)."""
+        if self.pending and not self.holding:
+            self.pending = False
+            raise KeyboardInterrupt
+
+    def _handle(self, signum, frame) -> None:
+        if self._redelivered:
+            self._redelivered = False
+        else:
+            self.pending = True
+        if not self.pending or self.holding:
+            return
+        if _in_fragile_code(frame):
+            self._wake.set()
+            return
+        self.pending = False
+        raise KeyboardInterrupt
+
+    def _retry(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait()
+            self._wake.clear()
+            if self._stop.wait(self.RETRY_S):
+                return
+            with self._lock:
+                if self.active and self.pending and not self.holding:
+                    self._redelivered = True
+                    _thread.interrupt_main(signal.SIGINT)
+
+
+_FRAGILE = {os.path.normcase(m.__file__) for m in (logging, threading)}
+
+
+def _in_fragile_code(frame) -> bool:
+    while frame is not None:
+        if os.path.normcase(frame.f_code.co_filename) in _FRAGILE:
+            return True
+        frame = frame.f_back
+    return False
+
+
+_sigint = _Sigint()
 
 
 def remote(ray, fn, *, cpus: float = 1, gpus: float = 0):
@@ -492,15 +769,17 @@ class RayRollouts:
             )
         # the worker writes into a fresh folder; the name is fixed here, where the files are
         options = dataclasses.replace(job.options, name=job.name, overwrite=False, progress=False)
-        blobs = [self._blob(ref.path) for ref in job.spec.checkpoints]
         threads = max(1, int(self.cpus))
         refs = []
-        for first, episodes in _chunks(options.episodes, self.episodes_per_task):
-            chunk = dataclasses.replace(options, episodes=episodes, first_episode=first)
-            # the checkpoints as top-level arguments: Ray resolves only those object refs
-            ref = self._task.remote(job.spec, chunk, self.device, threads, *blobs)
-            self._pending[ref] = (job, first)
-            refs.append(ref)
+        with _sigint.held():  # Ctrl-C between Ray's calls, not inside them
+            blobs = [self._blob(ref.path) for ref in job.spec.checkpoints]
+            for first, episodes in _chunks(options.episodes, self.episodes_per_task):
+                chunk = dataclasses.replace(options, episodes=episodes, first_episode=first)
+                # the checkpoints as top-level arguments: Ray resolves only those object refs
+                ref = self._task.remote(job.spec, chunk, self.device, threads, *blobs)
+                self._pending[ref] = (job, first)
+                refs.append(ref)
+        _sigint.check()
         return tuple(refs)
 
     def _write(self, ref, files) -> None:
@@ -517,9 +796,11 @@ class RayRollouts:
         """Wait for the rollout of ``handle`` (all its chunks), writing every other one that
         finishes meanwhile; returns its files, sorted."""
         while any(ref in self._pending for ref in handle):
-            ready, _ = self.ray.wait(list(self._pending), num_returns=1)
-            for r in ready:
-                self._write(r, self._get(r))
+            with _sigint.held():  # Ctrl-C is raised between waits (of WAIT_S at most)
+                ready, _ = self.ray.wait(list(self._pending), num_returns=1, timeout=WAIT_S)
+                for r in ready:
+                    self._write(r, self._get(r))
+            _sigint.check()
         return sorted(p for ref in handle for p in self._done.pop(ref))
 
     def _get(self, ref):
@@ -540,10 +821,11 @@ class RayRollouts:
 
     def close(self) -> None:
         """Cancel what is still running (Ctrl-C, or an error in another row)."""
-        for ref in list(self._pending):
-            with contextlib.suppress(Exception):
-                self.ray.cancel(ref, force=True)
-        self._pending.clear()
+        with _sigint.held():
+            for ref in list(self._pending):
+                with contextlib.suppress(Exception):
+                    self.ray.cancel(ref, force=True)
+            self._pending.clear()
 
 
 @contextlib.contextmanager
