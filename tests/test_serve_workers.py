@@ -1,0 +1,121 @@
+"""`invaders serve`'s worker processes (issue 33, item 4): sessions spread over the workers, a
+worker that dies loses nothing silently (its page told in one sentence, its journal named in
+the log and counted, ``recover`` makes it a verified file, a new worker takes its place), and
+Ctrl-C to the whole process group saves every open session and leaves no process behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import pytest
+
+from collector.recording import Recording
+
+from .conftest import run_cli
+from .test_serve import Participant, run, serving, study_file, wait_for
+
+pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp)")
+
+from collector.web.workers import WORKER_DIED_KEPT
+
+
+def worker_pids(server_pid: int) -> list[int]:
+    """The server's worker processes (its children running multiprocessing's spawn)."""
+    found = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            stat = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+            cmdline = (proc / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(stat[1]) == server_pid and b"spawn_main" in cmdline and stat[0] != "Z":
+            found.append(int(proc.name))
+    return sorted(found)
+
+
+def playing_until(frames: int, then):
+    """Enter at the start; once ``frames`` game frames have arrived, ``then(p)`` once."""
+    done = set()
+
+    async def script(p: Participant):
+        if p.state == "start" and "start" not in done:
+            done.add("start")
+            await p.press("Enter")
+            await p.key("ArrowLeft")
+        elif p.state == "playing" and p.frames >= frames and "then" not in done:
+            done.add("then")
+            then(p)
+
+    return script
+
+
+@pytest.mark.slow  # a server with two workers, three games, two replays: ~30 s on 2 cores
+def test_a_dead_worker_is_told_counted_and_replaced_and_ctrl_c_saves_the_rest(tmp_path):
+    study = study_file(tmp_path, "[play]\ngames = 1\nmax_episode_frames = 5000\n")
+    with serving(tmp_path, study, "--workers", "2") as served:
+        pids = wait_for(
+            lambda: len(worker_pids(served.process.pid)) == 2 and worker_pids(served.process.pid),
+            "two workers",
+        )
+        killed = {}
+
+        def kill_its_worker(p: Participant):
+            # Which worker runs it: the one whose session file's journal it holds open.
+            journal = wait_for(
+                lambda: list((tmp_path / "sessions").rglob("*.journal")), "a journal"
+            )
+            for pid in pids:
+                fds = Path(f"/proc/{pid}/fd")
+                if any(str(journal[0]) == os.readlink(fd) for fd in fds.iterdir()):
+                    killed["pid"] = pid
+                    os.kill(pid, signal.SIGKILL)
+
+        (first,) = run(
+            (Participant(served.url, participant="W1"), playing_until(200, kill_its_worker))
+        )
+        assert first.end["outcome"] == "failed" and first.end["text"] == WORKER_DIED_KEPT
+        assert first.end["summary"] == [WORKER_DIED_KEPT]
+        replaced = wait_for(lambda: (w := worker_pids(served.process.pid)) and len(w) == 2
+                            and killed["pid"] not in w and w, "a new worker")  # fmt: skip
+        assert killed["pid"] not in replaced
+        (journal,) = sorted((tmp_path / "sessions").rglob("*.journal"))
+        log = wait_for(lambda: (text := served.log()) and str(journal) in text and text, "the log")
+        assert "W1): NOT saved: its worker process ended" in log and "Traceback" not in log
+
+        # Two more sessions play at once (one on each worker, the least busy first), then
+        # Ctrl-C reaches the whole process group mid-game: both are saved, no process is left.
+        def ctrl_c(p: Participant):
+            if len(interrupt) == 1:
+                os.killpg(served.process.pid, signal.SIGINT)
+            interrupt.append(p.participant)
+
+        interrupt: list[str] = []
+        second, third = run(
+            (Participant(served.url, participant="W2"), playing_until(60, ctrl_c)),
+            (Participant(served.url, participant="W3"), playing_until(60, ctrl_c)),
+        )
+        served.process.wait(timeout=120)
+        last_line = served.process.stdout.read().strip().splitlines()[-1]
+    assert served.process.returncode == 1  # one session was not saved
+    assert "2 saved, 1 session NOT saved" in last_line, last_line
+    for p in (second, third):
+        assert p.end["outcome"] == "saved" and p.end["stopping"] is True, p.end
+        assert p.close_code == 1001
+    saved = sorted((tmp_path / "sessions").rglob("*.h5"))
+    assert [p.parent.name for p in saved] == ["W2", "W3"]
+    r = run_cli("recover", str(journal))
+    assert r.returncode == 0, r.stderr
+    recovered = journal.with_name(journal.name.removesuffix(".journal"))
+    with Recording(recovered) as rec:
+        assert rec[0].length >= 64 and rec[0].attrs["client"] == "browser"
+    for path in [*saved, recovered]:
+        r = run_cli("replay", str(path), "--verify")
+        assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_workers_is_checked(tmp_path):
+    r = run_cli("serve", "--out", str(tmp_path / "out"), "--workers", "-1")
+    assert r.returncode != 0 and "--workers must be from 0 to 256, not -1" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
