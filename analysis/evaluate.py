@@ -627,8 +627,8 @@ class RowRunner:
                 flush=True,
             )
             return None
-        full, behaviour, first = [], [], None
-        for j in range(plan.null_draws):
+
+        def split(j: int) -> tuple[list[int], list[int]]:
             rng = np.random.default_rng([plan.seed, zlib.crc32(HUMAN_NULL.encode()), j])
             if by_player:
                 names = sorted(set(players))
@@ -636,8 +636,12 @@ class RowRunner:
                 half = [i for i, p in enumerate(players) if p in chosen]
             else:
                 half = sorted(rng.permutation(len(episodes))[: len(episodes) // 2].tolist())
-            other = [i for i in range(len(episodes)) if i not in set(half)]
-            first = first or (half, other)
+            return half, [i for i in range(len(episodes)) if i not in set(half)]
+
+        full, behaviour = [], []
+        draws = plan.null_draws if plan.c2st else 0  # --no-c2st: the first split's statistics
+        for j in range(draws):
+            half, other = split(j)
             result = row_c2st(
                 [episodes[i] for i in other],
                 [players[i] for i in other] if by_player else [str(i) for i in other],
@@ -654,7 +658,7 @@ class RowRunner:
                 full.append(result.full.accuracy)
             if result.behaviour is not None:
                 behaviour.append(result.behaviour.accuracy)
-        half, other = first
+        half, other = split(0)
         row = make_row(
             HUMAN_NULL,
             None,
@@ -665,9 +669,9 @@ class RowRunner:
             source=_sources(human),
         )
         for what, ran in (("c2st", full), ("behaviour c2st", behaviour)):
-            if len(ran) < plan.null_draws:
+            if len(ran) < draws:
                 print(
-                    f"row {HUMAN_NULL}: the {what} ran on {len(ran)} of the {plan.null_draws} "
+                    f"row {HUMAN_NULL}: the {what} ran on {len(ran)} of the {draws} "
                     "draws (the others' halves had too few clips or groups)",
                     file=sys.stderr,
                     flush=True,
