@@ -625,3 +625,21 @@ def test_a_stage_its_child_saw_interrupted_is_reported_as_interrupted(tmp_path, 
         with pytest.raises(SystemExit, match=said):
             p.invaders("a2c", {"length": 1}, ["train", "a2c"])
         assert p.state["a2c"]["done"] is False
+
+
+def test_read_table_keeps_the_reference_rows_apart_from_the_data_row(tmp_path):
+    """Issue 31: human-reference and human-null are unnumbered like the data's own row, and
+    the report reads each under its own name (the held-out tables read rows against them)."""
+    from dataclasses import replace
+
+    from analysis.table import write_table
+
+    human = candidate("human", None)
+    reference = replace(candidate("x", 1, acc=0.64), row=None, name="human-reference")
+    null = replace(candidate("x", 1, acc=0.52), row=None, name="human-null", c2st_null_sd=0.1)
+    bc = replace(candidate("bc", 1, acc=0.7), c2st_vs_reference_p=0.3)
+    write_table([human, reference, null, bc], tmp_path, bootstrap=1000)
+    rows = rt.read_table(tmp_path)
+    assert list(rows) == ["human", "human-reference", "human-null", "bc"]
+    assert rows["human-reference"]["c2st_accuracy"] == 0.64
+    assert rows["human-null"]["c2st_null_sd"] == 0.1 and rows["bc"]["c2st_vs_reference_p"] == 0.3
