@@ -27,13 +27,16 @@ imported datasets and agents' rollouts are treated alike.
   the report's accuracy is not selected on its own test set.
 * **Open set** (:class:`OpenSet`; issue 31): the classifier always names one of its players,
   so a clip is also scored for novelty: its squared Mahalanobis distance to the named player's
-  mean training clip (standardised features, the pooled within-player covariance plus
-  :data:`OPEN_SET_RIDGE` on its diagonal), divided by that player's own spread (the 90th
-  percentile of its training clips' distances). A clip farther than the held-out clips'
-  :data:`OPEN_SET_KEEP` quantile of that score (each held-out clip scored against its own
-  player) is ``unknown``: about 5% of a known player's unseen clips, by construction. The
-  softmax probability was measured first and cannot do this: scripted random play gets a
-  median top probability of 0.94 (``benchmarks/RESULTS.md``, "An open-set identifier").
+  mean training clip, on the 85 :data:`NOVELTY_FEATURES` (the standardised features but the
+  screen and the aliens left, which say where in a game a clip is), with the pooled
+  within-player covariance plus :data:`OPEN_SET_RIDGE` on its diagonal, divided by that
+  player's spread (the 90th percentile of the distances of each of its training episodes'
+  clips to the mean of its other training episodes: how far a new episode of the player
+  lands). A clip farther than the held-out clips' :data:`OPEN_SET_KEEP` quantile of that
+  score (each held-out clip scored against its own player) is ``unknown``: about 5% of a
+  known player's unseen clips, by construction. The softmax probability was measured first
+  and cannot do this: scripted random play gets a median top probability of 0.94
+  (``benchmarks/RESULTS.md``, "An open-set identifier").
 * **Seen**: the checkpoint keeps the training episodes (file sha256, episode index), so a clip
   of an episode the identifier was trained on is marked ``seen``.
 """
@@ -120,8 +123,20 @@ OPEN_SET_KEEP = 0.95
 #: added to the diagonal of the pooled within-player covariance (standardised units): 127
 #: features from 27 episodes' overlapping clips are nearly collinear
 OPEN_SET_RIDGE = 0.3
-#: a player's own spread: this quantile of its training clips' distances to its mean
+#: a player's own spread: this quantile of its training clips' distances to the mean of its
+#: other training episodes
 OPEN_SET_SPREAD = 0.9
+#: the features novelty is measured on: all but the screen at the clip's end (the c2st's 40)
+#: and the aliens left, which say where in a game a clip is, not how it is played
+NOVELTY_FEATURES: tuple[str, ...] = tuple(
+    name
+    for name in FEATURE_NAMES
+    if not name.startswith("screen_")
+    and name
+    not in ("aliens_lit", "shields_lit", "aliens_left", "aliens_right", "aliens_left_mean",
+            "aliens_left_std")
+)  # fmt: skip
+NOVELTY_COLUMNS = [FEATURE_NAMES.index(name) for name in NOVELTY_FEATURES]
 
 
 def clip_steps_of(clip_seconds: float, env_config: EnvConfig) -> int:
@@ -214,11 +229,12 @@ def identify_features(episode, ends: np.ndarray, clip_steps: int) -> np.ndarray:
 @dataclass
 class OpenSet:
     """Novelty of a clip for each player (see the module docstring): ``score(z)`` is the
-    squared Mahalanobis distance of standardised features ``z`` to each player's mean, over the
-    player's spread; a clip whose named player scores above ``threshold`` is unknown."""
+    squared Mahalanobis distance of the :data:`NOVELTY_FEATURES` of standardised features ``z``
+    to each player's mean, over the player's spread; a clip whose named player scores above
+    ``threshold`` is unknown."""
 
-    means: torch.Tensor  # float64 (players, features), standardised units
-    precision: torch.Tensor  # float64 (features, features)
+    means: torch.Tensor  # float64 (players, novelty features), standardised units
+    precision: torch.Tensor  # float64 (novelty features, novelty features)
     spread: torch.Tensor  # float64 (players,)
     threshold: float
     keep: float  # the held-out quantile the threshold is
@@ -229,30 +245,53 @@ class OpenSet:
         cls,
         z: torch.Tensor,
         y: torch.Tensor,
+        episode: torch.Tensor,
         val_z: torch.Tensor,
         val_y: torch.Tensor,
         players: int,
     ) -> OpenSet | None:
-        """From the training clips ``z`` (standardised) of players ``y`` and the held-out
-        ``val_z`` / ``val_y``; None without held-out clips (the identifier is then closed-set)."""
+        """From the training clips ``z`` (standardised, all features) of players ``y`` and
+        episodes ``episode`` and the held-out ``val_z`` / ``val_y``; None without held-out
+        clips (the identifier is then closed-set)."""
         if not len(val_y):
             return None
-        z, val_z = z.double(), val_z.double()
+        z = z.double()[:, NOVELTY_COLUMNS]
         means = torch.stack([z[y == k].mean(0) for k in range(players)])
         resid = z - means[y]
         cov = resid.T @ resid / len(resid)
-        precision = torch.linalg.inv(cov + OPEN_SET_RIDGE * torch.eye(len(cov), dtype=cov.dtype))
-        raw = cls(means, precision, torch.ones(players, dtype=torch.float64), 0.0, 0.0, 0)
-        own = raw.score(z)[torch.arange(len(y)), y]
-        spread = torch.stack([torch.quantile(own[y == k], OPEN_SET_SPREAD) for k in range(players)])
-        raw.spread = spread.clamp_min(1e-12)
-        held = raw.score(val_z)[torch.arange(len(val_y)), val_y]
-        threshold = float(torch.quantile(held, OPEN_SET_KEEP))
-        return cls(means, precision, raw.spread, threshold, OPEN_SET_KEEP, len(val_y))
+        ridge = OPEN_SET_RIDGE * torch.eye(len(cov), dtype=cov.dtype)
+        precision = torch.linalg.inv(cov + ridge)
+
+        def distance(x: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+            return torch.einsum("cf,fg,cg->c", x - mean, precision, x - mean)
+
+        # how far a new episode of each player lands: each training episode's clips against
+        # the mean of the player's other training episodes (the clips of one episode are alike,
+        # so the training clips' own distances would flatter a player of few episodes)
+        spread = torch.full((players,), float("nan"), dtype=torch.float64)
+        for k in range(players):
+            mine = y == k
+            away = [
+                distance(z[mine & (episode == e)], z[mine & (episode != e)].mean(0))
+                for e in torch.unique(episode[mine])
+                if bool((mine & (episode != e)).any())
+            ]
+            if away:
+                spread[k] = torch.quantile(torch.cat(away), OPEN_SET_SPREAD)
+        if bool(spread.isnan().all()):  # no player has two training episodes: their own clips
+            own = torch.einsum("cf,fg,cg->c", resid, precision, resid)
+            spread = torch.stack(
+                [torch.quantile(own[y == k], OPEN_SET_SPREAD) for k in range(players)]
+            )
+        spread = torch.where(spread.isnan(), spread.nanmedian(), spread).clamp_min(1e-12)
+        fitted = cls(means, precision, spread, 0.0, OPEN_SET_KEEP, len(val_y))
+        held = fitted.score(val_z)[torch.arange(len(val_y)), val_y]
+        fitted.threshold = float(torch.quantile(held, OPEN_SET_KEEP))
+        return fitted
 
     def score(self, z: torch.Tensor) -> torch.Tensor:
-        """``(clips, players)`` novelty of standardised features ``z (clips, features)``."""
-        diff = z.double()[:, None, :] - self.means[None]
+        """``(clips, players)`` novelty of standardised features ``z (clips, 127)``."""
+        diff = z.double()[:, None, NOVELTY_COLUMNS] - self.means[None]
         return torch.einsum("cpf,fg,cpg->cp", diff, self.precision, diff) / self.spread
 
     def to_checkpoint(self) -> dict[str, Any]:
@@ -263,12 +302,13 @@ class OpenSet:
             "threshold": self.threshold,
             "keep": self.keep,
             "held_out_clips": self.held_out_clips,
+            "novelty_features": list(NOVELTY_FEATURES),
         }
 
     @classmethod
     def from_checkpoint(cls, saved: Any, path: Path, players: int) -> OpenSet:
         """The checkpoint's ``open_set``, checked: shapes, finite values, a positive threshold."""
-        n = len(FEATURE_NAMES)
+        n = len(NOVELTY_FEATURES)
         shapes = {"means": (players, n), "precision": (n, n), "spread": (players,)}
         ok = isinstance(saved, dict) and all(
             isinstance(saved.get(k), torch.Tensor)
@@ -279,6 +319,7 @@ class OpenSet:
         )
         ok = (
             ok
+            and saved.get("novelty_features") == list(NOVELTY_FEATURES)
             and bool((saved["spread"] > 0).all())
             and all(type(saved.get(k)) is float for k in ("threshold", "keep"))
             and math.isfinite(saved["threshold"])
@@ -418,7 +459,7 @@ class Identify:
         self.cfg, self.device, self.players = cfg, device, players
         self.clip_steps = n = clip_steps_of(cfg.clip_seconds, data.env_config)
         stride = clip_steps_of(cfg.stride_seconds, data.env_config)
-        x, y = clips_of(data, data.train.episodes, players, n, stride)
+        x, y, episode = clips_of(data, data.train.episodes, players, n, stride)
         missing = [p for k, p in enumerate(players) if not (y == k).any()]
         if missing:
             raise InvadersError(
@@ -429,18 +470,17 @@ class Identify:
         counts = np.bincount(y, minlength=len(players)).astype(np.float64)
         # every player weighs the same, however much of it was recorded
         self.weight = torch.from_numpy(len(y) / (len(players) * counts)).to(device)
+        val_x, val_y, _ = clips_of(data, data.val.episodes, players, n)
         self.val_x, self.val_y = (
-            torch.from_numpy(v).to(device) for v in clips_of(data, data.val.episodes, players, n)
+            torch.from_numpy(val_x).to(device),
+            torch.from_numpy(val_y).to(device),
         )
         self.model = PlayerClassifier(len(players), len(FEATURE_NAMES)).to(device)
         self.model.standardise_by(self.x)
         # depends on the training and held-out clips only, not on the weights: fixed here
-        standardised = [
-            (v.double() - self.model.mean) / self.model.std for v in (self.x, self.val_x)
-        ]
-        self.open_set = OpenSet.fit(
-            standardised[0], self.y, standardised[1], self.val_y, len(players)
-        )
+        z = [(v.double() - self.model.mean) / self.model.std for v in (self.x, self.val_x)]
+        episode_of = torch.from_numpy(episode).to(device)
+        self.open_set = OpenSet.fit(z[0], self.y, episode_of, z[1], self.val_y, len(players))
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.learning_rate)
         self.updates = 0
 
@@ -518,21 +558,23 @@ def clips_of(
     players: list[str],
     clip_steps: int,
     stride: int | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Features ``(clips, 127)`` and player indices ``(clips,)`` of the clips of ``episodes``
-    (of ``data``) whose player is one of ``players``: one every ``stride`` steps (default
-    non-overlapping)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Features ``(clips, 127)``, player indices ``(clips,)`` and episode indices (into
+    ``episodes``) of the clips of ``episodes`` (of ``data``) whose player is one of
+    ``players``: one every ``stride`` steps (default non-overlapping)."""
     index = {p: k for k, p in enumerate(players)}
     player_of = dict(zip(map(id, data.all.episodes), data.episode_players, strict=True))
     xs, ys = [np.zeros((0, len(FEATURE_NAMES)))], [np.zeros(0, dtype=np.int64)]
-    for e in episodes:
+    es = [np.zeros(0, dtype=np.int64)]
+    for i, e in enumerate(episodes):
         k = index.get(player_of[id(e)])
         ends = clip_ends(len(e), clip_steps, stride)
         if k is None or not len(ends):
             continue
         xs.append(identify_features(e, ends, clip_steps))
         ys.append(np.full(len(ends), k, dtype=np.int64))
-    return np.concatenate(xs), np.concatenate(ys)
+        es.append(np.full(len(ends), i, dtype=np.int64))
+    return np.concatenate(xs), np.concatenate(ys), np.concatenate(es)
 
 
 def trained_players(data: RecordingDataset) -> list[str]:

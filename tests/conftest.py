@@ -105,3 +105,41 @@ def processes_left(env: dict[str, str], grace_s: float = 20.0) -> list[str]:
         if not left or time.monotonic() > deadline:
             return left
         time.sleep(0.2)
+
+
+# -- a trained player identifier, shared by the identify tests (test_identify*.py) -------------
+#: 600 agent steps an episode at most: 8 clips of 5 s (75 steps)
+IDENTIFY_CONFIG = EnvConfig(max_episode_frames=2400)
+
+
+def record_player(path: Path, player: str, epsilon: float, episodes: int, seed: int, config=None):
+    """``episodes`` of shield_shoot at ``epsilon``, recorded as ``player`` (no frames)."""
+    from collector.schema import make_header
+    from collector.scripted import make_policy, record_policy
+
+    config = config or IDENTIFY_CONFIG
+    header = make_header(config, "scripted:test", player=player)
+    policy = make_policy("shield_shoot", epsilon)
+    record_policy(policy, str(path), header, episodes=episodes, seed=seed, store_frames=False)
+
+
+@pytest.fixture(scope="session")
+def identify_players(tmp_path_factory) -> Path:
+    """Two scripted players who differ only in epsilon (0 and 0.3), 3 episodes each."""
+    d = tmp_path_factory.mktemp("two-players")
+    record_player(d / "steady.h5", "steady", 0.0, 3, seed=11)
+    record_player(d / "noisy.h5", "noisy", 0.3, 3, seed=11)
+    return d
+
+
+@pytest.fixture(scope="session")
+def trained_identifier(tmp_path_factory, identify_players) -> Path:
+    """``identify train`` on ``identify_players`` (5-s clips, 150 updates): the run folder."""
+    run = tmp_path_factory.mktemp("id") / "run"
+    r = run_cli(
+        "identify", "train", "--data", str(identify_players), "--out", str(run), "--device",
+        "cpu", "--clip-seconds", "5", "--stride-seconds", "2.5", "--updates", "150", timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "held-out top-1" in r.stdout
+    return run

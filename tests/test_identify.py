@@ -10,40 +10,24 @@ import pytest
 import torch
 
 from collector.env import EnvConfig
-from collector.schema import make_header
-from collector.scripted import make_policy, record_policy
 from models.data import RecordingDataset, held_out_by_player
-from tests.conftest import run_cli
+from tests.conftest import IDENTIFY_CONFIG, record_player, run_cli
 
-#: 600 agent steps an episode at most: 8 clips of 5 s (75 steps)
-CONFIG = EnvConfig(max_episode_frames=2400)
-
-
-def _record(path: Path, player: str, epsilon: float, episodes: int, seed: int, config=CONFIG):
-    policy = make_policy("shield_shoot", epsilon)
-    header = make_header(config, "scripted:test", player=player)
-    record_policy(policy, str(path), header, episodes=episodes, seed=seed, store_frames=False)
+CONFIG = IDENTIFY_CONFIG
+_record = record_player
 
 
 @pytest.fixture(scope="module")
-def two_players(tmp_path_factory) -> Path:
-    """Two scripted players who differ only in epsilon (0 and 0.3), 3 episodes each."""
-    d = tmp_path_factory.mktemp("two-players")
-    _record(d / "steady.h5", "steady", 0.0, 3, seed=11)
-    _record(d / "noisy.h5", "noisy", 0.3, 3, seed=11)
-    return d
+def two_players(identify_players) -> Path:
+    """Two scripted players who differ only in epsilon (0 and 0.3), 3 episodes each (shared
+    with the other identify tests: conftest's ``identify_players``)."""
+    return identify_players
 
 
 @pytest.fixture(scope="module")
-def identifier(tmp_path_factory, two_players) -> Path:
-    run = tmp_path_factory.mktemp("id") / "run"
-    r = run_cli(
-        "identify", "train", "--data", str(two_players), "--out", str(run), "--device", "cpu",
-        "--clip-seconds", "5", "--stride-seconds", "2.5", "--updates", "150", timeout=600,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stderr
-    assert "held-out top-1" in r.stdout
-    return run
+def identifier(trained_identifier) -> Path:
+    """``identify train`` on them (conftest's ``trained_identifier``)."""
+    return trained_identifier
 
 
 def test_the_split_by_player_holds_out_each_players_episodes_the_same_whoever_else_is_kept():

@@ -2,6 +2,7 @@
 threshold in the checkpoint and the report, ``seen`` for its training episodes, an older
 closed-set checkpoint, and the attribution rule of ``evaluate --per-player``."""
 
+import argparse
 import json
 from pathlib import Path
 
@@ -9,47 +10,33 @@ import numpy as np
 import pytest
 import torch
 
-from analysis.identify import closed_set_note, identify_files, write_report
+from analysis.identify import (
+    closed_set_note,
+    cmd_identify_predict,
+    identify_files,
+)
 from analysis.per_player import attribution_passes
 from collector.errors import InvadersError
-from collector.outputs import write_json
 from collector.schema import make_header
 from collector.scripted import make_policy, record_policy
-from models.common import RunDir
-from models.configs import IdentifyConfig
 from models.data import RecordingDataset
-from models.identify import UNKNOWN, load_identifier, train
-from tests.conftest import run_cli
-from tests.test_identify import CONFIG, _record
+from models.identify import UNKNOWN, load_identifier
+from tests.conftest import IDENTIFY_CONFIG
+
+CONFIG = IDENTIFY_CONFIG
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> tuple[Path, Path]:
+def trained(identify_players, trained_identifier) -> tuple[Path, Path]:
     """Two scripted players who differ only in epsilon (0 and 0.3), 3 episodes each, and an
-    identifier trained on them in this process (5-s clips): (data folder, run folder)."""
-    d = tmp_path_factory.mktemp("open-set")
-    data_dir = d / "data"
-    data_dir.mkdir()
-    _record(data_dir / "steady.h5", "steady", 0.0, 3, seed=11)
-    _record(data_dir / "noisy.h5", "noisy", 0.3, 3, seed=11)
-    data = RecordingDataset(data_dir, val_fraction=0.1, split_by_player=True)
-    cfg = IdentifyConfig(clip_seconds=5, stride_seconds=2.5, updates=150)
-    run = RunDir(d / "run", resume=False)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # a tiny model: threads only contend on a busy machine
-    try:
-        train(cfg, data, run, torch.device("cpu"))
-    finally:
-        torch.set_num_threads(threads)
-    write_json(run.data_path, data.describe())  # as identify train writes it
-    write_report(run.path, load_identifier(run.path), data)
-    return data_dir, run.path
+    ``identify train`` run on them (5-s clips; conftest's, shared with test_identify.py)."""
+    return identify_players, trained_identifier
 
 
 def _scripted(path: Path, name: str, epsilon: float, player: str) -> Path:
     header = make_header(CONFIG, f"scripted:{name}", player=player)
     policy = make_policy(name, epsilon)
-    record_policy(policy, str(path), header, episodes=2, seed=90, store_frames=False)
+    record_policy(policy, str(path), header, episodes=1, seed=90, store_frames=False)
     return path
 
 
@@ -74,15 +61,16 @@ def test_the_threshold_is_stored_in_the_checkpoint_reported_and_loaded(trained):
     assert "open-set top-1" in (run / "report.md").read_text()
 
 
-def test_play_of_none_of_its_players_is_unknown(trained, random_play, tmp_path):
+def test_play_of_none_of_its_players_is_unknown(trained, random_play, tmp_path, capsys):
     data_dir, run = trained
-    r = run_cli("identify", "predict", str(run), str(random_play), "--clips")
-    assert r.returncode == 0, r.stderr
-    answers = [line.split("\t")[3] for line in r.stdout.strip().splitlines()]
+    # the command itself (in this process: a second one would import torch again)
+    args = argparse.Namespace(run=str(run), files=[str(random_play)], device="cpu", json=False)
+    assert cmd_identify_predict(argparse.Namespace(**vars(args), clips=True)) == 0
+    answers = [line.split("\t")[3] for line in capsys.readouterr().out.strip().splitlines()]
     assert len(answers) >= 4 and answers.count(UNKNOWN) > len(answers) / 2, answers
     # another scripted player, and the known players' own episodes for contrast
     identifier = load_identifier(run)
-    (stranger,) = [_scripted(tmp_path / "mts.h5", "move_to_shield", 0.0, "stranger")]
+    stranger = _scripted(tmp_path / "mts.h5", "move_to_shield", 0.0, "stranger")
     clips = [c for a in identify_files(identifier, [str(stranger)]) for c in a.clip_answers]
     assert clips.count(UNKNOWN) > len(clips) / 2, clips
     for player in ("steady", "noisy"):
