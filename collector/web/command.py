@@ -108,6 +108,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
         )
     print(f"serving {study.title!r} at http://{shown}:{port}/ ; Ctrl-C stops (open sessions "
           f"are saved); sessions go to {out}", flush=True)  # fmt: skip
+    if study.participant == "link":  # the bare address only says "this link has no id"
+        print(f"this study takes the participant id from the link: participants open "
+              f"http://{shown}:{port}/?participant=ID (for example ?participant=P01)",
+              flush=True)  # fmt: skip
 
     async def main() -> None:
         stop = asyncio.Event()

@@ -402,9 +402,9 @@ class WebGameSession(GameSession):
             self._take_budget()
 
     def _go_on(self) -> str:
-        return f"Press any key to go on to {self.next_part}" if self.next_part else (
-            "Press any key to finish"
-        )
+        if self.next_part:
+            return f"Press any key to go on to {self.next_part}"
+        return "Press any key to finish"
 
     def overlay(self) -> Overlay | None:
         if self.state != "summary":

@@ -33,6 +33,16 @@ function message(title, text) {
   show("message");
 }
 
+// Every request about a participant names them (?participant=ID), so that a proxy in front of
+// several study servers (docs/online-studies.md: nginx's hash $arg_participant) sends all of a
+// participant's requests, websocket included, to the one server holding their files; a page
+// whose id is typed in the game names a key of its own (?route=) until then.
+const pageRoute = Math.random().toString(36).slice(2, 12);
+function routed(path, participant) {
+  const key = participant ? "participant=" + encodeURIComponent(participant) : "route=" + pageRoute;
+  return path + (path.includes("?") ? "&" : "?") + key;
+}
+
 async function getJSON(url, options) {
   const reply = await fetch(url, options);
   const body = await reply.json().catch(() => ({}));
@@ -59,14 +69,14 @@ async function start() {
     }
     let reply;
     try {
-      reply = await getJSON("api/participant?id=" + encodeURIComponent(participant));
+      reply = await getJSON(routed("api/participant?id=" + encodeURIComponent(participant), participant));
     } catch (e) {
       return message("The study cannot be reached", "Please try again in a few minutes.");
     }
     if (!reply.ok) return message("This link cannot be used", reply.body.error || "Please open the link you were given.");
     budget = reply.body;
     participant = budget.participant;
-    if (budget.games_played > 0 && study.parts.includes("play")) {
+    if (study.games && budget.games_played > 0 && study.parts.includes("play")) {
       $("resume").textContent = budget.games_left > 0
         ? `Welcome back: you have played ${budget.games_played} of your ${study.games} games; the rest go on from here.`
         : `Welcome back: you have played all ${study.games} of your games.`;
@@ -109,7 +119,7 @@ async function runStudy(participant, budget) {
   }
   let returning = played > 0;
   if (!saved && !returning && participant && study.games) {  // an id typed: ask its games
-    const reply = await getJSON("api/participant?id=" + encodeURIComponent(participant)).catch(() => null);
+    const reply = await getJSON(routed("api/participant?id=" + encodeURIComponent(participant), participant)).catch(() => null);
     returning = Boolean(reply && reply.ok && reply.body.games_played > 0);
   }
   finish(saved, returning);
@@ -119,8 +129,7 @@ async function runStudy(participant, budget) {
 function between() {
   $("between-text").textContent =
     `Now you will watch ${study.clips} short clips of Space Invaders. For each, say whether a ` +
-    "person or a computer program played it, and how sure you are. Nothing you do here " +
-    "changes the clips.";
+    "person or a computer program played it (H or A), then how sure you are (1, 2 or 3).";
   show("between");
   $("go-on").disabled = false;
   return new Promise((resolve) => {
@@ -147,7 +156,7 @@ function finish(saved, returning) {
 async function runPart(part, participant) {
   let reply;
   try {
-    reply = await getJSON("api/session", {
+    reply = await getJSON(routed("api/session", participant), {
       method: "POST",
       headers: { "Content-Type": "application/json" },
       body: JSON.stringify({ part, participant }),
@@ -160,7 +169,7 @@ async function runPart(part, participant) {
     message("The session could not start", reply.body.error || `The server said ${reply.status}.`);
     return null;
   }
-  const url = new URL("ws/" + reply.body.token, location.href);
+  const url = new URL(routed("ws/" + reply.body.token, participant), location.href);
   url.protocol = location.protocol === "https:" ? "wss:" : "ws:";
   $("hint").hidden = part !== "play";  // the keys matter only in a game
   $("overlay").hidden = true;
