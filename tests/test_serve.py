@@ -102,6 +102,7 @@ class Participant:
 
     def __init__(self, url: str, part: str = "play", participant: str | None = "P01"):
         self.url, self.part, self.participant = url, part, participant
+        self.query = ""  # added to each request, as the page does behind a proxy (?participant=)
         self.state = None
         self.states: list[str] = []
         self.screens: list[dict] = []
@@ -122,11 +123,12 @@ class Participant:
 
     async def run(self, script, http, deadline_s: float = DEADLINE_S) -> Participant:
         r = await http.post(
-            self.url + "api/session", json={"part": self.part, "participant": self.participant}
+            self.url + "api/session" + self.query,
+            json={"part": self.part, "participant": self.participant},
         )
         body = await r.json()
         assert r.status == 200, body
-        async with http.ws_connect(self.url + "ws/" + body["token"]) as ws:
+        async with http.ws_connect(self.url + "ws/" + body["token"] + self.query) as ws:
             self.ws = ws
             async with asyncio.timeout(deadline_s):
                 while True:
