@@ -375,4 +375,5 @@ def test_the_page_says_the_server_went_within_2_s(tmp_path, chromium, how):
             shot(page, tmp_path, "web-stopped.png")
         if how != "SIGSTOP":
             server.process.wait(timeout=60)
+    print(f"{how}: the page said so {told_s:.2f} s after the signal")  # (pytest -s shows it)
     assert told_s < 2.0, told_s
