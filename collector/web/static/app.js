@@ -76,7 +76,7 @@ async function start() {
     if (!reply.ok) return message("This link cannot be used", reply.body.error || "Please open the link you were given.");
     budget = reply.body;
     participant = budget.participant;
-    if (budget.games_played > 0 && study.parts.includes("play")) {
+    if (study.games && budget.games_played > 0 && study.parts.includes("play")) {
       $("resume").textContent = budget.games_left > 0
         ? `Welcome back: you have played ${budget.games_played} of your ${study.games} games; the rest go on from here.`
         : `Welcome back: you have played all ${study.games} of your games.`;
@@ -129,8 +129,7 @@ async function runStudy(participant, budget) {
 function between() {
   $("between-text").textContent =
     `Now you will watch ${study.clips} short clips of Space Invaders. For each, say whether a ` +
-    "person or a computer program played it, and how sure you are. Nothing you do here " +
-    "changes the clips.";
+    "person or a computer program played it (H or A), then how sure you are (1, 2 or 3).";
   show("between");
   $("go-on").disabled = false;
   return new Promise((resolve) => {
