@@ -231,7 +231,13 @@ def add_judgements(p) -> None:
         "accuracy and d'. With --out, also write judgements.md and judgements.csv there. "
         "(`invaders evaluate ... --judgements FILES` adds the same shares to the table.)"
     )
-    p.add_argument("files", nargs="+", metavar="FILES", help="answers files of invaders judge")
+    p.add_argument(
+        "files",
+        nargs="+",
+        metavar="FILES",
+        help="answers files of invaders judge, or folders (every judgements.jsonl below: the "
+        "--out folders of several study servers)",
+    )
     p.add_argument("--out", default=None, metavar="DIR", help="write judgements.md/.csv here")
     p.add_argument("--overwrite", action="store_true", help="replace a report already in --out")
     p.set_defaults(func=cmd_judgements)

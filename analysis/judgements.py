@@ -200,10 +200,19 @@ class JudgementReport:
 
 
 def read_judgements(paths: Sequence[str | Path]) -> JudgementReport:
-    """The answers of every answers file in ``paths`` (each validated as it is read)."""
+    """The answers of every answers file in ``paths`` (each validated as it is read), as one
+    study; a folder stands for every ``judgements.jsonl`` below it (the --out folders of several
+    study servers)."""
     answers = []
     for p in paths:
-        answers += read_answers(p).answers()
+        if not Path(p).is_dir():
+            answers += read_answers(p).answers()
+            continue
+        found = sorted(Path(p).rglob("judgements.jsonl"))
+        if not found:
+            raise InvadersError(f"{p} holds no answers file (judgements.jsonl)")
+        for f in found:
+            answers += read_answers(f).answers()
     if not answers:
         raise InvadersError(f"{', '.join(map(str, paths))} hold no answers yet")
     return JudgementReport(answers)

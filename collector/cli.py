@@ -242,7 +242,20 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from collector.env import ACTION_NAMES
     from collector.recording import Recording, find_recordings, inspect_row
 
-    files, journals = find_recordings(args.path)
+    files, journals, seen = [], [], set()
+    for path in args.path:  # one table; a folder with nothing yet is fine beside others
+        try:
+            found, unfinished = find_recordings(path)
+        except InvadersError:
+            if len(args.path) == 1 or not Path(path).is_dir():
+                raise
+            continue
+        for f in [*found, *unfinished]:
+            if f.resolve() not in seen:  # each file once
+                seen.add(f.resolve())
+                (journals if f in unfinished else files).append(f)
+    if not files and not journals:
+        raise InvadersError(f"{', '.join(args.path)} hold no recordings (*.h5)")
     rows = []
     for path in files:
         with Recording(path) as rec:
@@ -641,7 +654,12 @@ def add_inspect(p: argparse.ArgumentParser) -> None:
         "A table of episodes: source, player, seed, score, shaped score, length and the "
         "agent-step action histogram."
     )
-    p.add_argument("path", help="a recording file or a folder of them")
+    p.add_argument(
+        "path",
+        nargs="+",
+        help="recording files or folders of them (several: one table, e.g. the --out folders "
+        "of several study servers)",
+    )
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_inspect)
 

@@ -6,6 +6,7 @@ carrying ?participant= as the page's do) is a verified file in that server's fol
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import re
 import shutil
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from .conftest import run_cli
 from .test_serve import ROOT, Participant, play_one_game, serving, study_file, wait_for
 from .test_serve_safety import verified
 
@@ -121,7 +123,32 @@ def test_two_servers_behind_nginx_one_participant_one_server(tmp_path):
             (other,) = set(upstreams) - {server}
             assert not list(folders[other].rglob("*.h5"))
             assert verified(path)  # as replay --verify
+            # The servers' folders read as one study (the other has nothing yet).
+            r = run_cli("inspect", *map(str, folders.values()), "--json")
+            assert r.returncode == 0, r.stderr
+            assert [e["player"] for e in json.loads(r.stdout)["episodes"]] == ["P07"]
         finally:
             os.killpg(proxy.pid, signal.SIGTERM)
             proxy.wait(timeout=30)
             proxy.stderr.close()
+
+
+def test_judgements_read_the_answers_of_several_servers_as_one_study(tmp_path):
+    """Each server's --out holds its own judgements.jsonl: the folders (or the files) together
+    are one study; a folder with no answers file is one sentence."""
+    from analysis.judgements import read_judgements
+    from collector.errors import InvadersError
+
+    from .test_full_disk import _answers
+
+    for server in ("a", "b"):
+        (tmp_path / server).mkdir()
+        _answers(tmp_path / server / "judgements.jsonl")
+    both = read_judgements([tmp_path / "a", tmp_path / "b"])
+    files = read_judgements(
+        [tmp_path / "a" / "judgements.jsonl", tmp_path / "b" / "judgements.jsonl"]
+    )
+    assert len(both.answers) == len(files.answers) == 2
+    (tmp_path / "c").mkdir()
+    with pytest.raises(InvadersError, match=r"c holds no answers file \(judgements.jsonl\)$"):
+        read_judgements([tmp_path / "c"])
