@@ -168,17 +168,30 @@ def test_per_player_imitators_are_compared_with_their_players_and_attributed(
     r = run_cli(
         "evaluate", "--data", str(two_players), "--per-player", str(runs["steady"]),
         str(runs["noisy"]), "--agent", str(runs["pooled"]), "--identifier", str(identifier),
-        "--episodes", "2", "--envs", "2", "--bootstrap", "0", "--no-c2st", "--out", str(out),
+        "--episodes", "2", "--envs", "2", "--bootstrap", "0", "--out", str(out),
         "--workers", "1", timeout=900,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
+    # every row is tested, but one held-out episode cannot fill a fold of each side: it says so
+    assert "row steady/bc-steady: no c2st" in r.stderr and "Traceback" not in r.stderr
+    # the uniform floor was played for the attribution test, though no --agent is uniform
+    assert (out / "rollouts" / "uniform").is_dir()
     with open(out / "per_player.csv") as fh:
         rows = {row["player"]: row for row in csv.DictReader(fh)}
     assert sorted(rows) == ["noisy", "steady"]
     for player, row in rows.items():
         assert row["imitator"] == f"bc-{player}" and row["held_out_episodes"] == "1"
-        for column in ("attributed_own", "attributed_imitator", "attributed_bc-pooled"):
+        for column in (
+            "attributed_own",
+            "attributed_imitator",
+            "attributed_bc-pooled",
+            "attribution_floor",
+        ):
             assert 0.0 <= float(row[column]) <= 1.0
+        imitator, own = float(row["attributed_imitator"]), float(row["attributed_own"])
+        floor = float(row["attribution_floor"])
+        passes = imitator > 0 and imitator >= own / 2 and imitator >= 2 * floor
+        assert row["attribution_pass"] == ("yes" if passes else "no")
         assert np.isfinite(float(row["imitator_loglik"])) and float(row["imitator_loglik"]) < 0
         assert (out / "players" / player / "table.md").exists()
     assert "Attribution:" in (out / "per_player.md").read_text()
