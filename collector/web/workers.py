@@ -22,6 +22,7 @@ the front waits for them; a worker whose front has gone (its pipe closed) does t
 from __future__ import annotations
 
 import asyncio
+import atexit
 import contextlib
 import dataclasses
 import json
@@ -134,10 +135,26 @@ def _worker_session_class():
             self.server.outgoing.append(("journal", self.conn.number, str(writer.path)))
             return writer
 
+        # While its file is finished on the finaliser's thread, the rest of the step that
+        # began it (keys after Esc in the same tick, the frame it would play) does nothing: the
+        # thread alone touches the recording.
+        def _finalising(self) -> bool:
+            return self.conn.finaliser is not None and not self.conn.inline
+
+        def handle(self, key) -> None:
+            if not self._finalising():
+                super().handle(key)
+
+        def _play_frame(self) -> None:
+            if not self._finalising():
+                super()._play_frame()
+
         def end_session(self) -> None:
             conn = self.conn
             if conn.inline:  # closed by the worker after a failure, or its last finalising
                 return super().end_session()
+            if conn.finaliser is not None:
+                return  # already being finished
 
             def finalise() -> None:
                 try:
@@ -215,6 +232,12 @@ class Worker:
             )  # fmt: skip
         except InvadersError as exc:
             self.outgoing.append(("error", number, str(exc)))
+            return
+        except Exception as exc:  # a bug: this session is refused, the worker goes on
+            from collector.web.server import NOT_RECORDED
+
+            self.outgoing.append(("log", f"{conn.name}: the session failed to start: {exc!r}"))
+            self.outgoing.append(("error", number, NOT_RECORDED))
             return
         conn.session, conn.screen = session, Screen(conn)
         self.sessions[number] = conn
@@ -381,6 +404,15 @@ class WorkerPool:
         """Start the workers (on the running event loop); each says when it is ready."""
         self.loop = asyncio.get_running_loop()
         self.workers = [self._start_one(i) for i in range(self.n)]
+        # Should this process exit without close() (a crash), its pipes are closed first, so
+        # that each worker saves its sessions and exits, before multiprocessing's exit waits
+        # for them (atexit runs this before multiprocessing's own exit function).
+        atexit.register(self._close_pipes)
+
+    def _close_pipes(self) -> None:
+        for w in self.workers:
+            with contextlib.suppress(Exception):
+                w.pipe.close()
 
     async def open(self, conn) -> None:
         """Run ``conn``'s play session on the least busy worker (waiting for one to be ready:
@@ -501,7 +533,7 @@ class WorkerPool:
                 await asyncio.sleep(0.02)
             if w.process.is_alive():
                 w.process.kill()
-            await asyncio.sleep(0)  # deliver what it sent last
-            self._readable(w) if not w.gone else None
+            if not w.gone:
+                self._readable(w)  # what it sent last
             self._gone(w)
             w.process.join(5.0)
