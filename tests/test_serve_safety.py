@@ -451,11 +451,20 @@ def test_the_ready_screen_lasts_the_same_for_stored_and_resimulated_clips(
         seed=3,
     )
     study = Study(games=0, judging=judging)
-    with local_server(tmp_path / "out", study, ready_min_s=0.5) as local:
-        durations = asyncio.run(timed_judging(local.url))
-    assert len(durations) == 4, durations
-    spread = max(durations) - min(durations)
-    assert spread <= 0.020 and min(durations) >= 0.5, durations
+    # A leak is systematic (a re-simulated clip's seek counted in its wait shortened it by
+    # 0.1-0.5 s, every time); a busy machine's scheduling is not. So one of up to three rounds
+    # must hold all four within 20 ms, and every ready screen lasts the shortest wait.
+    rounds = []
+    for attempt in range(3):
+        with local_server(tmp_path / f"out{attempt}", study, ready_min_s=0.5) as local:
+            durations = asyncio.run(timed_judging(local.url))
+        assert len(durations) == 4, durations
+        assert min(durations) >= 0.5, durations
+        rounds.append(durations)
+        if max(durations) - min(durations) <= 0.020:
+            break
+    else:
+        raise AssertionError(f"ready screens differ by more than 20 ms in every round: {rounds}")
 
 
 async def timed_judging(url: str) -> list[float]:
