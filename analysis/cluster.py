@@ -101,12 +101,12 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
     if not isinstance(address, str) or not address.strip():
         raise InvadersError("--cluster takes auto, local or a Ray address such as HOST:6379")
     common = {"log_to_driver": False, "logging_level": "WARNING"}
-    node: LocalNode | None = None
+    nodes: list[LocalNode] = []  # the local node, once it exists
     with _sigint.installed():
         try:
             try:
                 if address == "local":
-                    node = _start_local(ray, num_cpus, common)
+                    _start_local(ray, num_cpus, common, nodes)
                 elif address == "auto":
                     env_address = os.environ.get("RAY_ADDRESS", "").strip()
                     if env_address and env_address != "auto":
@@ -118,7 +118,7 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
                         if env_address and env_address != "auto":
                             raise
                         print("no running Ray cluster found; starting a local one", file=sys.stderr)
-                        node = _start_local(ray, num_cpus, common)
+                        _start_local(ray, num_cpus, common, nodes)
                 else:
                     _check_reachable(address)
                     with _sigint.held():
@@ -132,14 +132,14 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
             yield ray
         finally:
             with _sigint.held():  # a second Ctrl-C does not cut the clean-up short
-                _disconnect(ray, node)
+                _disconnect(ray, nodes[0] if nodes else None)
         _sigint.check()  # the block was done, but Ctrl-C came during the clean-up
 
 
 #: ``ray.shutdown()`` of this driver gets this long before the local node is killed under it.
 SHUTDOWN_WAIT_S = 5.0
 #: A local node's own stop (Ray's, on SIGTERM) gets this long before what is left is killed.
-NODE_STOP_WAIT_S = 3.0
+NODE_STOP_WAIT_S = 1.0
 
 
 def _disconnect(ray, node: LocalNode | None) -> None:
@@ -160,35 +160,31 @@ def _disconnect(ray, node: LocalNode | None) -> None:
             _restore_cluster_switch()
 
 
-def _start_local(ray, num_cpus: int | None, common: dict) -> LocalNode:
-    """Start a node for this command, bound to loopback, and connect this driver to it."""
+def _start_local(ray, num_cpus: int | None, common: dict, nodes: list) -> None:
+    """Start a node for this command, bound to loopback, and connect this driver to it. The
+    node goes into ``nodes`` as soon as it exists, so that the caller stops it whatever
+    happens after."""
     from ray._private import ray_constants
 
-    _switch_before.update(
-        env=os.environ.get(_RAY_CLUSTER_SWITCH), ray=ray_constants.ENABLE_RAY_CLUSTER
-    )
-    os.environ[_RAY_CLUSTER_SWITCH] = "0"  # for the processes the node starts
-    ray_constants.ENABLE_RAY_CLUSTER = False  # for this driver, which read it at import
-    node = LocalNode(num_cpus)
-    try:
-        started = time.monotonic()
-        address = node.start()
-        with _sigint.held():  # a Ctrl-C here would leave a half-made connection
-            ray.init(address=address, _node_ip_address=LOOPBACK, **common)
-    except BaseException:
-        with _sigint.held():
-            if ray.is_initialized():
-                ray.shutdown()
-            node.stop()
-            _restore_cluster_switch()
-        raise
-    cpus = int(ray.cluster_resources().get("CPU", 0))
+    with _sigint.held():
+        nodes.append(LocalNode(num_cpus))
+        _switch_before.update(
+            env=os.environ.get(_RAY_CLUSTER_SWITCH), ray=ray_constants.ENABLE_RAY_CLUSTER
+        )
+        os.environ[_RAY_CLUSTER_SWITCH] = "0"  # for the processes the node starts
+        ray_constants.ENABLE_RAY_CLUSTER = False  # for this driver, which read it at import
+    _sigint.check()
+    started = time.monotonic()
+    address = nodes[0].start()  # Ctrl-C while it starts: raised here, the node is stopped
+    with _sigint.held():  # a Ctrl-C inside ray.init left a half-made driver
+        ray.init(address=address, _node_ip_address=LOOPBACK, **common)
+        cpus = int(ray.cluster_resources().get("CPU", 0))
+    _sigint.check()
     print(
         f"started a local Ray node ({cpus} CPUs) in {time.monotonic() - started:.1f} s",
         file=sys.stderr,
         flush=True,
     )
-    return node
 
 
 def _restore_cluster_switch() -> None:
@@ -264,22 +260,27 @@ class LocalNode:
                 stdout=out,
                 stderr=subprocess.STDOUT,
                 start_new_session=True,
+                env={**os.environ, _RAY_CLUSTER_SWITCH: "0"},  # a loopback-only node
             )
         _sigint.check()
         address, address_file = f"{LOOPBACK}:{port}", self.folder / "ray_current_cluster"
         deadline = time.monotonic() + timeout_s
         while True:
+            written = ""
             with contextlib.suppress(OSError):
-                if address_file.read_text().strip() == address:
-                    return address
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                why = _last_line(log) or (
-                    f"exit {self.proc.returncode}"
-                    if self.proc.returncode is not None
-                    else f"not up after {timeout_s:g} s"
-                )
-                raise InvadersError(f"cannot start a local Ray node ({why})")
-            time.sleep(0.1)
+                written = address_file.read_text().strip()
+            if written == address:
+                return address
+            if written:
+                why = f"it listens at {written}, not at {address}"
+            elif self.proc.poll() is not None:
+                why = f"ray start exited with {self.proc.returncode}: {_last_line(log)}"
+            elif time.monotonic() > deadline:
+                why = f"not up after {timeout_s:g} s"
+            else:
+                time.sleep(0.1)
+                continue
+            raise InvadersError(f"cannot start a local Ray node ({why})")
 
     def processes(self) -> list[int]:
         """The live processes of the node's session (zombies are dead)."""

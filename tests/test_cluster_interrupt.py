@@ -172,6 +172,7 @@ def interrupt_trial(argv: list[str], moment: str, rng: random.Random) -> dict:
         return dict(
             returncode=returncode,
             seconds=took,
+            sent=sent,
             delay=delay,
             stderr="".join(lines),
             left=left,
