@@ -1,6 +1,6 @@
 """Load on ``invaders serve``: N simulated participants playing at once.
 
-    python benchmarks/bench_serve.py [--participants 1 4 16 32] [--seconds 15]
+    python benchmarks/bench_serve.py [--participants 1 4 16 32] [--seconds 15] [--workers N]
 
 For each N, a real server process (``invaders serve --allow-slow``) and N websocket clients on
 loopback in this process, each playing like a scripted player: Enter to start, then a random
@@ -17,9 +17,11 @@ of play every client presses Esc and waits for its session to be saved. Reported
   received: one more per game, its first screen), and frames the server dropped for a slow
   client (from what it sees, never from the recording);
 * bytes per second per participant (what its client received);
-* CPU per participant: the server process's user+system CPU over the play window, per
-  participant, as a share of one core; and against the baseline: the same work (step, record
-  with frames, encode the frame) for 60 frames, timed unthrottled in this process;
+* CPU per participant: the server's user+system CPU (its process and its worker processes)
+  over the play window, per participant, as a share of one core; and against the baseline: the
+  same work (step, record with frames, encode the frame) for 60 frames, timed unthrottled in
+  this process; and per frame the participants received, against the baseline's per frame
+  (what serving a frame costs beyond a bare GameSession's, whatever the frame rate reached);
 * files: every session's file present and verified (``replay --verify``: each episode
   re-simulated to its RAM, rewards and stored frames), no journal left, and the server's exit
   line saying every session is saved. Any missing or unverified file fails the run.
@@ -98,8 +100,16 @@ def verified_files(out: Path) -> tuple[int, list[str]]:
 
 
 def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """User+system CPU of the server process and of its children (its worker processes)."""
+    total = 0
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(proc.name) == pid or int(fields[1]) == pid:
+            total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 class Client:
@@ -120,7 +130,13 @@ class Client:
     async def run(self, url: str, http) -> None:
         import aiohttp
 
-        r = await http.post(url + "api/session", json={"part": "play", "participant": self.name})
+        while True:  # the server gives one address 16 unused tokens at once (429: wait)
+            r = await http.post(
+                url + "api/session", json={"part": "play", "participant": self.name}
+            )
+            if r.status != 429:
+                break
+            await asyncio.sleep(0.1 + 0.2 * self.rng.random())
         token = (await r.json())["token"]
         async with http.ws_connect(url + "ws/" + token) as ws:
             key = lambda code, down: ws.send_str(  # noqa: E731
@@ -171,10 +187,10 @@ async def load(url: str, n: int, seconds: float, pid: int) -> dict:
     clients = [Client(i, seed=i) for i in range(n)]
     async with aiohttp.ClientSession() as http:
         tasks = [asyncio.create_task(c.run(url, http)) for c in clients]
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 240
         while not all(c.state == "playing" for c in clients):
             if time.monotonic() > deadline:
-                raise SystemExit("the clients did not all start playing within 60 s")
+                raise SystemExit("the clients did not all start playing within 240 s")
             await asyncio.sleep(0.05)
         await asyncio.sleep(1.0)  # past the sessions' first frames
         for c in clients:
@@ -197,7 +213,7 @@ async def load(url: str, n: int, seconds: float, pid: int) -> dict:
     }
 
 
-def run_level(n: int, seconds: float, tmp: Path) -> dict:
+def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str]) -> dict:
     study = tmp / "study.toml"
     study.write_text('[play]\ngames = "unlimited"\n')
     stats_file = tmp / f"stats-{n}.json"
@@ -205,7 +221,7 @@ def run_level(n: int, seconds: float, tmp: Path) -> dict:
     child = subprocess.Popen(
         [sys.executable, "-m", "invaders", "serve", "--out", str(out), "--study", str(study),
          "--port", "0", "--allow-slow", "--max-sessions", str(max(n, 1) + 4),
-         "--stats-file", str(stats_file)],
+         "--stats-file", str(stats_file), *serve_flags],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
         start_new_session=True,
     )  # fmt: skip
@@ -242,7 +258,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--participants", type=int, nargs="+", default=[1, 4, 16, 32])
     ap.add_argument("--seconds", type=float, default=15.0, help="play window per level")
+    ap.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="the server's --workers (default: its own default, one per core)",
+    )
     args = ap.parse_args()
+    serve_flags = [] if args.workers is None else ["--workers", str(args.workers)]
+    print("load average before: " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
     cost = baseline_frame_cost()
     print(f"baseline: {cost * 1e3:.2f} ms CPU per frame unthrottled (step, record, encode): "
           f"{cost * 60 * 100:.1f}% of a core for one participant at 60 frames/s")  # fmt: skip
@@ -250,21 +274,25 @@ def main() -> None:
         "| N | frames/s per participant | lateness p50 / p99 / max (ms) | of which stepped and "
         "encoded, p50 / p99 (ms) | frames > 4 ms late | "
         "recorded | delivered | dropped | KB/s per participant | CPU per participant "
-        "(% of a core) | vs baseline | files verified |"
+        "(% of a core) | vs baseline | server CPU per frame (ms) | vs a bare GameSession's | "
+        "files verified | load average (1 min) after |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     failed = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
-            r = run_level(n, args.seconds, Path(tmp))
+            r = run_level(n, args.seconds, Path(tmp), serve_flags)
             per = r["cpu_s"] / r["window_s"] / n
             fps = r["window_frames"] / r["window_s"] / n
+            per_frame = r["cpu_s"] / max(r["window_frames"], 1)  # front and workers together
             print(
                 f"| {n} | {fps:.1f} | {r['p50']:.2f} / {r['p99']:.2f} / {r['max']:.1f} | "
                 f"{r['handoff_p50']:.2f} / {r['handoff_p99']:.2f} | "
                 f"{100 * r['late_4ms']:.2f}% | {r['recorded']:,} | {r['delivered']:,} | "
                 f"{r['dropped']:,} | {r['bytes_per_s'] / 1000:.1f} | {100 * per:.1f} | "
-                f"{per / (cost * 60):.2f}x | {r['verified']} of {n} |",
+                f"{per / (cost * 60):.2f}x | {per_frame * 1e3:.2f} | {per_frame / cost:.2f}x | "
+                f"{r['verified']} of {n} | "
+                f"{os.getloadavg()[0]:.1f} |",
                 flush=True,
             )
             if r["verified"] != n or r["files"] != n or r["ended"] != n or r["saved"] != n:

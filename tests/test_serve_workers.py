@@ -5,8 +5,10 @@ Ctrl-C to the whole process group saves every open session and leaves no process
 
 from __future__ import annotations
 
+import json
 import os
 import signal
+import time
 from pathlib import Path
 
 import pytest
@@ -119,3 +121,77 @@ def test_workers_is_checked(tmp_path):
     r = run_cli("serve", "--out", str(tmp_path / "out"), "--workers", "-1")
     assert r.returncode != 0 and "--workers must be from 0 to 256, not -1" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
+
+
+class FakePipe:
+    """The worker's end of its pipe, in this process: what it sends is kept."""
+
+    def __init__(self):
+        self.sent: list = []
+
+    def send(self, batch) -> None:
+        self.sent += batch
+
+    def poll(self, timeout: float = 0) -> bool:
+        return False
+
+
+def test_a_session_finished_on_its_thread_plays_no_frame_after_esc(tmp_path, monkeypatch):
+    """Esc mid-game starts the file's finishing on a thread of the worker; the rest of that
+    tick's step (a key after Esc, the frame it would play) must not touch the recording, and
+    the ticks go on for the others meanwhile. The file holds exactly the frames played before
+    Esc, and verifies."""
+    from types import SimpleNamespace
+
+    from collector.env import EnvConfig
+    from collector.play import KeyInput
+    from collector.web import server as web
+    from collector.web.study import Study
+    from collector.web.workers import Worker
+
+    from .test_serve_safety import verified
+
+    study = Study(games=1, env=EnvConfig(max_episode_frames=5000))
+    options = web.StudyServer(study, tmp_path).play_options(SimpleNamespace(participant="P01"))
+    options["fps"] = None  # unthrottled: each tick one frame at once
+    pipe = FakePipe()
+    worker = Worker(pipe, study, str(tmp_path), None, True)
+    worker.take(("open", 1, "P01", "test", options))
+    conn = worker.sessions[1]
+    conn.keys.append(KeyInput("Enter", True, ""))
+    for _ in range(101):
+        worker.tick()
+    session = conn.session
+    played = session.recorder.frames
+    assert session.state == "playing" and played == 100
+
+    slow_close, closing = web.SessionWriter.close, []
+
+    def close(self, **attrs):
+        closing.append(True)
+        time.sleep(0.5)  # the tick goes on meanwhile
+        return slow_close(self, **attrs)
+
+    monkeypatch.setattr(web.SessionWriter, "close", close)
+    conn.keys += [KeyInput("Escape", True, ""), KeyInput("ArrowLeft", True, "")]
+    worker.tick()
+    ticks = 0
+    while conn.finaliser is not None and conn.finaliser.is_alive():
+        worker.tick()
+        ticks += 1
+        time.sleep(0.01)
+    assert closing and ticks > 5  # the file was finished while the worker ticked
+    worker.tick()
+    assert session.state == "summary" and session.writer.saved
+    conn.keys.append(KeyInput("Space", True, " "))
+    worker.tick()
+    worker.tick()
+    assert worker.sessions == {}
+    worker.flush()
+    ends = [json.loads(m[2]) for m in pipe.sent if m[0] == "out" and isinstance(m[2], str)]
+    ends = [m for m in ends if m["t"] == "end"]
+    assert [m["outcome"] for m in ends] == ["saved"] and ("done", 1) in pipe.sent
+    (path,) = sorted(tmp_path.rglob("*.h5"))
+    with Recording(path) as rec:
+        assert rec[0].length == played
+    assert verified(path)

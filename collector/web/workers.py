@@ -3,13 +3,15 @@
 One process with a thread per session holds one GIL: the server never used more than one core.
 Here the aiohttp front (:class:`collector.web.server.StudyServer`) keeps the websockets, the
 tokens and the judging, and hands each play session to one of ``--workers`` processes (the
-least busy). A worker steps ALL of its sessions from one tick loop, paced by the project's
-deadline pacer (:class:`collector.recorder.Pacer`): each tick, for each session, the keys that
-arrived, one emulator frame, what the screen shows; then the wait for the next deadline. The
-session is the same :class:`collector.web.server.WebGameSession` (its recording, file names and
-endings unchanged); its ending is told by the same code (``StudyServer._end_play``).
+least busy). A worker steps ALL of its sessions from one loop, paced by the project's
+deadline pacer (:class:`collector.recorder.Pacer`'s schedule and late-frame rule, one per
+session, each with its own phase spread over the 60 Hz period): it sleeps until the earliest
+deadline (or a message from the front), then, for each session whose frame is due, the keys that
+arrived, one emulator frame, what the screen shows, sent at once. The session is the same
+:class:`collector.web.server.WebGameSession` (its recording, file names and endings unchanged);
+its ending is told by the same code (``StudyServer._end_play``).
 
-Between the front and a worker, one pipe: keys, round-trip times and stops in; each tick's
+Between the front and a worker, one pipe: keys, round-trip times and stops in; each pass's
 compressed frames and texts out as one message. The recording is written and finalised in the
 worker; a session's finalising runs on a thread of its worker, so the other sessions' ticks go
 on. A worker that dies loses nothing silently: its sessions' journals stay for ``invaders
@@ -42,6 +44,8 @@ WORKER_DIED_KEPT = (
     "Your game stopped because of a problem on the study server; what you played is kept for "
     "the researchers to recover, so please tell them."
 )
+#: How often a worker looks whether a session's file, finished on its thread, is done.
+FINALISER_POLL_S = 0.01
 #: How long the front waits for its workers to finalise their sessions and exit when stopping.
 STOP_WAIT_S = 60.0
 #: How long a session waits for a worker to be ready (they start with the server: seconds).
@@ -62,22 +66,24 @@ def default_workers() -> int:
 
 # -- the worker process ---------------------------------------------------------------------------
 class TickPacer(Pacer):
-    """A session's pacer in a worker: it never sleeps (the worker's tick does, once for all its
-    sessions); a frame is late when the session's work ended after the next tick's deadline,
-    exactly :class:`Pacer`'s rule, so ``late_frames`` and the slow-play check are unchanged."""
+    """A session's pacer in a worker: frame ``i`` due at ``start + i / fps`` and a late frame
+    counted exactly as :class:`Pacer` does, but :meth:`wait` never sleeps: the worker sleeps
+    until the earliest deadline of its sessions, then steps each session whose frame is due.
+    Each session's schedule has its own phase, spread over the period, so that a worker's
+    sessions are not all due (and all late but the first) at the same instant."""
 
-    def __init__(self, clock: Pacer):
-        self.clock = clock
-        self.period = clock.period
-        self.start = clock.start
-        self.due = clock.due
-        self.late_frames = 0
-        self.spin = False
+    def __init__(self, fps: float, start: float):
+        super().__init__(fps, spin=False)
+        self.start = self.due = start
 
     def wait(self) -> None:
-        self.due = self.clock.due + self.period
-        if time.perf_counter() - self.due > self.LATE_TOLERANCE_S:
+        self.due += self.period
+        now = time.perf_counter()
+        behind = now - self.due
+        if behind > self.LATE_TOLERANCE_S:
             self.late_frames += 1
+            if behind > self.period:
+                self.due = now
 
 
 class WorkerConnection:
@@ -123,12 +129,11 @@ def _worker_session_class():
         """A :class:`WebGameSession` paced by its worker's tick, whose finalising (the file
         closed and checked) runs on a thread of the worker while the other sessions play."""
 
-        clock: Pacer
         conn: WorkerConnection
 
         def _new_pacer(self) -> Pacer:
-            clock = getattr(self, "clock", None)
-            return super()._new_pacer() if clock is None else TickPacer(clock)
+            fps = self.fps or 60.0
+            return TickPacer(fps, self.conn.worker.phase_start(self.conn, 1.0 / fps))
 
         def _open_writer(self):
             writer = super()._open_writer()
@@ -193,7 +198,6 @@ class Worker:
             log=lambda line: self.outgoing.append(("log", line)),
         )  # fmt: skip
         self.host.outgoing = self.outgoing
-        self.clock = Pacer(fps or 60.0, spin=False)
         self.exiting = False
 
     # -- messages from the front --------------------------------------------------------------
@@ -225,7 +229,7 @@ class Worker:
         conn = WorkerConnection(self, number, participant, user_agent)
         try:
             session = self.session_class.__new__(self.session_class)
-            session.clock, session.conn = self.clock, conn
+            session.conn = conn
             session.__init__(
                 self.host, **options, begin_attrs=conn.begin_attrs(),
                 episode_attrs=conn.episode_attrs,
@@ -256,18 +260,41 @@ class Worker:
             return False
 
     # -- the tick -----------------------------------------------------------------------------
+    def phase_start(self, new: WorkerConnection, period: float) -> float:
+        """When a session's (re)started schedule begins: within one period from now, in the
+        middle of the largest gap between the other sessions' phases."""
+        now = time.perf_counter()
+        phases = sorted(
+            c.session.pacer.due % period
+            for c in self.sessions.values()
+            if c is not new and c.session is not None and isinstance(c.session.pacer, TickPacer)
+        )
+        if not phases:
+            return now
+        gaps = [(b - a, a) for a, b in zip(phases, [*phases[1:], phases[0] + period], strict=True)]
+        width, after = max(gaps)
+        target = (after + width / 2) % period
+        return now + (target - now % period) % period
+
     def tick(self) -> None:
-        due = self.clock.due
+        """Step every session whose frame is due (unthrottled: every session)."""
+        now = time.perf_counter()
         for conn in list(self.sessions.values()):
-            self.step(conn, due)
+            due = conn.session.pacer.due
+            if self.fps is None or due <= now:
+                self.step(conn, due)
+
+    def next_due(self) -> float:
+        return min(c.session.pacer.due for c in self.sessions.values())
 
     def step(self, conn: WorkerConnection, due: float) -> None:
         session = conn.session
         failure: str | None = None
         try:
             if conn.finaliser is not None:
-                if conn.finaliser.is_alive():
-                    return  # its file is being finished; the others play on
+                if conn.finaliser.is_alive():  # its file is being finished; the others play on
+                    session.pacer.due = time.perf_counter() + FINALISER_POLL_S
+                    return
                 conn.finaliser = None
                 if conn.finalise_error is not None:
                     raise conn.finalise_error
@@ -325,13 +352,13 @@ class Worker:
                 if self.exiting or not front:
                     break
                 front = self.read(0.25)
-                self.clock = Pacer(self.fps or 60.0, spin=False)  # idle: a new schedule
-                for conn in self.sessions.values():
-                    conn.session.clock = self.clock
-                    conn.session.restart_clock()
                 continue
+            # Until the earliest deadline, woken at once by a message from the front.
+            wait = 0.0 if self.fps is None else max(self.next_due() - time.perf_counter(), 0.0)
             if front:
-                front = self.read(0)
+                front = self.read(wait)
+            else:
+                time.sleep(wait)
             if not front and not self.exiting:  # the front has gone: save every session
                 self.exiting = True
                 for conn in self.sessions.values():
@@ -341,8 +368,6 @@ class Worker:
                 front = self.flush()
             else:
                 self.outgoing.clear()
-            if self.fps is not None:
-                self.clock.wait()
         if front:
             self.flush()
 
