@@ -38,6 +38,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
 def nginx_conf(folder: Path, port: int, upstreams: list[str]) -> Path:
     """docs/nginx-study.conf with the test's ports, inside a main file of its own (its pid, logs
     and temporary files in ``folder``); each response names the server that answered."""
@@ -131,6 +139,7 @@ def test_two_servers_behind_nginx_one_participant_one_server(tmp_path):
             os.killpg(proxy.pid, signal.SIGTERM)
             proxy.wait(timeout=30)
             proxy.stderr.close()
+            wait_for(lambda: not group_alive(proxy.pid), "nginx's workers to go", 30)
 
 
 def test_judgements_read_the_answers_of_several_servers_as_one_study(tmp_path):
