@@ -128,7 +128,7 @@ def steps(games: dict[str, Played], control: dict[str, np.ndarray] | None = None
                 "task_callables": {
                     "Score": dict(score),
                     "Time played": {a: dt.timedelta(seconds=i // 60) for a in agents},
-                },  # fmt: skip
+                },
                 "episode_callables": {"Score": dict(score)},
             }
         )
