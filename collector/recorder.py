@@ -124,8 +124,9 @@ class Pacer:
         self.late_frames = 0
         self.spin = spin
 
-    def wait(self) -> None:
-        """Sleep until the next frame is due."""
+    def advance(self) -> float:
+        """Move to the next frame's deadline and return the seconds until it (0 for a late
+        frame, which is counted; one more than a period behind restarts the schedule)."""
         self.due += self.period
         now = time.perf_counter()
         behind = now - self.due
@@ -133,8 +134,14 @@ class Pacer:
             self.late_frames += 1
             if behind > self.period:
                 self.due = now
+            return 0.0
+        return max(0.0, self.due - now)
+
+    def wait(self) -> None:
+        """Sleep until the next frame is due."""
+        remaining = self.advance()
+        if remaining == 0.0:
             return
-        remaining = self.due - now
         if not self.spin:
             if remaining > 0:
                 time.sleep(remaining)

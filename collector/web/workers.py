@@ -77,13 +77,7 @@ class TickPacer(Pacer):
         self.start = self.due = start
 
     def wait(self) -> None:
-        self.due += self.period
-        now = time.perf_counter()
-        behind = now - self.due
-        if behind > self.LATE_TOLERANCE_S:
-            self.late_frames += 1
-            if behind > self.period:
-                self.due = now
+        self.advance()  # the worker's loop does the sleeping
 
 
 class WorkerConnection:
