@@ -20,6 +20,7 @@ after a crash or Esc the judge does not see it again (a judge never sees a clip 
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import os
@@ -34,7 +35,7 @@ import numpy as np
 
 from collector.errors import InvadersError
 from collector.inputs import read_regular_file
-from collector.outputs import write_text
+from collector.outputs import reason, write_text
 from collector.play import (
     ACCENT,
     DIM,
@@ -354,12 +355,21 @@ class AnswerLog:
         self._fd = os.open(path, os.O_WRONLY | os.O_APPEND)
 
     def append(self, record: dict) -> None:
+        """Append ``record`` as one line. A write the disk refuses part-way is cut back off, so
+        the next judge's line never follows half a line (which would damage the file)."""
         line = (json.dumps(record) + "\n").encode()
         with self._lock:
-            view = memoryview(line)
-            while view:
-                view = view[os.write(self._fd, view) :]
-            os.fsync(self._fd)
+            size = os.fstat(self._fd).st_size
+            try:
+                view = memoryview(line)
+                while view:
+                    view = view[os.write(self._fd, view) :]
+                os.fsync(self._fd)
+            except OSError as exc:
+                with contextlib.suppress(OSError):
+                    os.ftruncate(self._fd, size)
+                why = reason(exc)
+                raise InvadersError(f"cannot save an answer to {self.path}: {why}") from None
             self.contents.records.append(record)
 
     def close(self) -> None:

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from collector.env import EnvConfig
+from collector.errors import InvadersError
 from collector.journal import journal_path
 from collector.recorder import EpisodeRecorder
 from collector.recording import RecordingWriter
@@ -199,3 +200,31 @@ def test_recover_on_a_full_disk_keeps_the_journal_as_it_was(disk):
     r = run_cli("recover", str(path))
     assert_refused(r, disk, [journal.name])
     assert journal.read_bytes() == before
+
+
+def test_an_answer_refused_by_a_full_disk_is_cut_back_off(disk):
+    """A judge's answer that the disk refuses part-way leaves no half line for the next judge's
+    line to follow (the file would be damaged): the file reads back as it was, and the next
+    answer, once there is room, is appended whole."""
+    from collector.judge import AnswerLog, read_answers
+
+    study = {"kind": "study", "format": "invaders-judgements", "version": 1, "seed": 0}
+    study.update(clips=2, clip_frames=60, human=[], agent=[])
+    answer = {"kind": "answer", "judge": "j1", "file": "x.h5", "episode": 0, "start": 0}
+    answer.update(frames=60, clip=0, truth="human", source="human", answer="agent")
+    answer.update(confidence=2, response_s=1.5)
+    log = AnswerLog(disk / "answers.jsonl", study)
+    try:
+        log.append(answer)
+        before = (disk / "answers.jsonl").read_bytes()
+        fill(disk, leave=0)
+        big = {**answer, "file": "y" * 20_000, "clip": 1}  # more than any last block's room
+        with pytest.raises(InvadersError, match="No space left on device"):
+            log.append(big)
+        assert (disk / "answers.jsonl").read_bytes() == before
+        (disk / FILLER).unlink()
+        log.append({**answer, "clip": 1})
+    finally:
+        log.close()
+    back = read_answers(disk / "answers.jsonl")
+    assert back.torn_bytes == 0 and [r["clip"] for r in back.records] == [0, 1]
