@@ -23,6 +23,7 @@ import math
 import os
 import queue
 import re
+import secrets
 import struct
 import threading
 import time
@@ -159,6 +160,38 @@ def _try_lock(fd: int) -> bool:
     return True
 
 
+def _create_locked(path: Path) -> int:
+    """Create ``path`` exclusively and return its descriptor holding the lock (-1: a recover
+    locked it first). The file is made and locked under a name of its own, then linked to
+    ``path``: a journal is never seen unlocked, so another process's session cannot take a
+    just-created one for a leftover and delete it. Where hard links are not to be had, the
+    file is created in place (that brief window then remains)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND
+    staged = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.new")
+    try:
+        fd = os.open(staged, flags, 0o644)
+    except OSError:
+        fd = -1
+    if fd >= 0:
+        try:
+            _try_lock(fd)  # a name no one else knows: the lock is free
+            os.link(staged, path)  # FileExistsError: taken
+            return fd
+        except FileExistsError:
+            os.close(fd)
+            raise
+        except OSError:  # no hard links on this file system
+            os.close(fd)
+        finally:
+            with contextlib.suppress(OSError):
+                os.unlink(staged)
+    fd = os.open(path, flags, 0o644)
+    if not _try_lock(fd):
+        os.close(fd)
+        return -1
+    return fd
+
+
 def _is_locked(path: Path) -> bool:
     try:
         with open(path, "rb") as fh:
@@ -223,10 +256,9 @@ class JournalWriter:
 
     @staticmethod
     def _create(path: Path) -> int:
-        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND
         for attempt in range(2):
             try:
-                fd = os.open(path, flags, 0o644)
+                fd = _create_locked(path)
             except FileExistsError:
                 if attempt == 0 and _holds_no_episode(path):
                     path.unlink(missing_ok=True)  # left by a session stopped as it started
@@ -241,8 +273,7 @@ class JournalWriter:
                 ) from None
             except OSError as exc:
                 raise InvadersError(f"cannot create {path}: {exc.strerror}") from None
-            if not _try_lock(fd):  # a recover got in first
-                os.close(fd)
+            if fd < 0:  # a recover got in first
                 raise _being_written(path)
             return fd
         raise AssertionError("unreachable")
