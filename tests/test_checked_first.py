@@ -145,7 +145,7 @@ def test_identify_predict_counts_one_clip_in_the_singular(small_identifier, caps
     assert main(["identify", "predict", str(run), str(data / "a.h5"), "--device", "cpu"]) == 0
     out = capsys.readouterr().out
     # episodes of at most 175 agent steps, clips of 150: one clip each
-    assert out.count("(1 clip)") == 2 and "clips)" not in out, out
+    assert out.count("(1 clip,") == 2 and "clips," not in out, out
 
 
 # -- Atari-HEAD: members refused from their tar headers ------------------------------------------

@@ -368,7 +368,7 @@ def test_a_checkpoint_carries_its_env_and_rollout_and_evaluate_play_in_it(tmp_pa
     assert "max_episode_frames 400 (not 108000)" in table and "--allow-other-env" in table
     manifest = json.loads((tmp_path / "allowed" / "evaluate.json").read_text())
     assert manifest["args"]["allow_other_env"] is True
-    assert "2 rows written" in r.stdout
+    assert "2 rows (" in r.stdout  # evaluate's summary
 
 
 class _CountingAlgorithm:

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from analysis.table import COLUMNS
 from collector.errors import InvadersError
 from models import cache
 from models.bc import BCConfig
@@ -280,7 +281,8 @@ def test_evaluate_prints_a_summary_and_verbose_the_whole_table(tmp_path, capsys,
     assert lines[5].startswith("loglik: policy_likelihood (eq. 4.5")
     table = tmp_path / "short" / "table.md"
     assert lines[6] == (
-        f"3 rows (26 columns, with 95% intervals and p-values) and the notes on how to read "
+        f"3 rows ({len(COLUMNS)} columns, with 95% intervals and p-values) and the notes on how "
+        f"to read "
         f"them: {table} and {tmp_path / 'short' / 'table.csv'}"
     )
     assert lines[7].startswith("table.md notes 1 agent played in another environment")
