@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
 import time
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import pytest
 from collector.recording import Recording
 
 from .conftest import run_cli
-from .test_serve import Participant, run, serving, study_file, wait_for
+from .test_serve import DEADLINE_S, Participant, run, serving, study_file, wait_for
 
 pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp)")
 
@@ -165,22 +166,25 @@ def test_a_session_finished_on_its_thread_plays_no_frame_after_esc(tmp_path, mon
     played = session.recorder.frames
     assert session.state == "playing" and played == 100
 
-    slow_close, closing = web.SessionWriter.close, []
+    slow_close, closing, go_on = web.SessionWriter.close, [], threading.Event()
 
     def close(self, **attrs):
         closing.append(True)
-        time.sleep(0.5)  # the tick goes on meanwhile
+        assert go_on.wait(DEADLINE_S)  # held until the worker has ticked on meanwhile
         return slow_close(self, **attrs)
 
     monkeypatch.setattr(web.SessionWriter, "close", close)
     conn.keys += [KeyInput("Escape", True, ""), KeyInput("ArrowLeft", True, "")]
     worker.tick()
-    ticks = 0
+    ticks, deadline = 0, time.monotonic() + DEADLINE_S
     while conn.finaliser is not None and conn.finaliser.is_alive():
+        assert time.monotonic() < deadline, "the file was not finished"
         worker.tick()
         ticks += 1
-        time.sleep(0.01)
-    assert closing and ticks > 5  # the file was finished while the worker ticked
+        if closing and ticks >= 10:
+            go_on.set()
+        time.sleep(0.01)  # a polling interval, not a wait for an outcome
+    assert closing and ticks >= 10  # the file was finished while the worker ticked
     worker.tick()
     assert session.state == "summary" and session.writer.saved
     conn.keys.append(KeyInput("Space", True, " "))
