@@ -143,3 +143,33 @@ def trained_identifier(tmp_path_factory, identify_players) -> Path:
     assert r.returncode == 0, r.stderr
     assert "held-out top-1" in r.stdout
     return run
+
+
+def abandoned_session(
+    path: Path, frames: int, episodes: int = 2, source: str = "scripted:test", player: str = "t"
+) -> Path:
+    """A session of random keys killed after ``episodes`` episodes of at most ``frames`` frames
+    (the env config truncates them there), frames stored: returns the journal it left."""
+    import numpy as np
+
+    from collector.journal import journal_path
+    from collector.recorder import EpisodeRecorder
+    from collector.recording import RecordingWriter
+    from collector.schema import make_header
+
+    config = EnvConfig(max_episode_frames=frames)
+    w = RecordingWriter(path, make_header(config, source, player), store_frames=True)
+    rec = EpisodeRecorder(w)
+    rng = np.random.default_rng(0)
+    try:
+        for e in range(episodes):
+            rec.begin(e)
+            done = False
+            while not done:
+                _, term, trunc = rec.step(int(rng.integers(0, 6)), 0, rec.frames / 60)
+                done = term or trunc
+            rec.end(term, trunc)
+    finally:
+        rec.close()
+    w.abandon()
+    return journal_path(path)

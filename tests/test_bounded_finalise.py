@@ -28,6 +28,7 @@ from collector.journal import journal_path
 from collector.recording import FrameRecord, Recording, RecordingWriter, finalise
 from collector.schema import CHUNK_FRAMES, make_header
 from collector.writer import remove_orphan_tmp
+from tests.conftest import abandoned_session
 
 REPO = Path(__file__).resolve().parents[1]
 #: Distinct screens a synthetic session cycles through (two blocks: a block repeats exactly).
@@ -142,23 +143,11 @@ def test_a_50000_frame_session_finalises_under_a_memory_limit(tmp_path, monkeypa
 
 
 def test_a_real_session_recovered_under_a_memory_limit_replays(tmp_path):
-    from collector.recorder import EpisodeRecorder
     from collector.replay import replay_episode
 
     path = tmp_path / "real.h5"
-    config = EnvConfig(max_episode_frames=200)
-    w = RecordingWriter(path, make_header(config, "human", "p01"), store_frames=True)
-    rec = EpisodeRecorder(w)
-    rng = np.random.default_rng(0)
-    rec.begin(0)
-    done = False
-    while not done:
-        _, term, trunc = rec.step(int(rng.integers(0, 6)), 0, rec.frames / 60)
-        done = term or trunc
-    rec.end(term, trunc)
-    rec.close()
-    w.abandon()
-    r = finalise_in_child(journal_path(path))
+    journal = abandoned_session(path, 200, episodes=1, source="human", player="p01")
+    r = finalise_in_child(journal)
     assert r.returncode == 0, r.stderr[-2000:]
     with Recording(path) as recording:
         assert list(recording.lengths) == [200]

@@ -15,16 +15,10 @@ import shutil
 import subprocess
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from collector.env import EnvConfig
 from collector.errors import InvadersError
-from collector.journal import journal_path
-from collector.recorder import EpisodeRecorder
-from collector.recording import RecordingWriter
-from collector.schema import make_header
-from tests.conftest import run_cli
+from tests.conftest import abandoned_session, run_cli
 from tests.human_fixtures import write_agc, write_atari_head_zip
 
 SAMPLE = "recordings/sample"
@@ -181,21 +175,7 @@ def test_rollout_on_a_full_disk(disk):
 def test_recover_on_a_full_disk_keeps_the_journal_as_it_was(disk):
     """A person's session: its journal must survive a recover that cannot write."""
     path = disk / "session.h5"
-    config = EnvConfig(max_episode_frames=1000)
-    w = RecordingWriter(path, make_header(config, "human", "p01"), store_frames=True)
-    rec = EpisodeRecorder(w)
-    rng = np.random.default_rng(0)
-    try:
-        rec.begin(0)
-        done = False
-        while not done:
-            _, term, trunc = rec.step(int(rng.integers(0, 6)), 0, rec.frames / 60)
-            done = term or trunc
-        rec.end(term, trunc)
-    finally:
-        rec.close()
-    w.abandon()
-    journal = journal_path(path)
+    journal = abandoned_session(path, 1000, episodes=1, source="human", player="p01")
     before = journal.read_bytes()
     r = run_cli("recover", str(path))
     assert_refused(r, disk, [journal.name])

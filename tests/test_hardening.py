@@ -20,20 +20,16 @@ import zipfile
 import zlib
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from analysis.cluster import ray_available
-from collector.env import EnvConfig
 from collector.errors import InvadersError
 from collector.importers import agc, atari_head
 from collector.importers.common import run_import
-from collector.journal import _RECORD, BLOCK, END, MAGIC, _records, journal_path
-from collector.recorder import EpisodeRecorder
-from collector.recording import Recording, RecordingWriter, recover
+from collector.journal import _RECORD, BLOCK, END, MAGIC, _records
+from collector.recording import Recording, recover
 from collector.replay import replay_episode
-from collector.schema import make_header
-from tests.conftest import run_cli
+from tests.conftest import abandoned_session, run_cli
 from tests.human_fixtures import write_agc, write_atari_head_zip
 
 SAMPLE = "recordings/sample"
@@ -387,25 +383,6 @@ def test_a_refused_judge_id_leaves_no_answers_file(tmp_path):
 
 
 # -- recover: validated as the reader validates ----------------------------------------------------
-def _session_journal(path: Path, frames: int, episodes: int = 2) -> Path:
-    """An abandoned scripted session: ``episodes`` episodes of ``frames`` frames each (the
-    env config truncates them there), left as its journal."""
-    config = EnvConfig(max_episode_frames=frames)
-    w = RecordingWriter(path, make_header(config, "scripted:test", "t"), store_frames=True)
-    rec = EpisodeRecorder(w)
-    rng = np.random.default_rng(0)
-    try:
-        for e in range(episodes):
-            rec.begin(e)
-            done = False
-            while not done:
-                _, term, trunc = rec.step(int(rng.integers(0, 6)), 0, rec.frames / 60)
-                done = term or trunc
-            rec.end(term, trunc)
-    finally:
-        rec.close()
-    w.abandon()
-    return journal_path(path)
 
 
 def _blocks(data: bytes) -> list[tuple[int, int, bytes]]:
@@ -423,7 +400,7 @@ def test_recover_refuses_a_block_the_reader_would_refuse_and_keeps_the_journal(t
     """A block that passes its CRC but holds action 200 was written into the .h5 and the
     journal deleted; inspect and replay then refused the file."""
     path = tmp_path / "s.h5"
-    journal = _session_journal(path, frames=100)
+    journal = abandoned_session(path, frames=100)
     data = journal.read_bytes()
     off, kind, payload = _blocks(data)[1]  # episode 0's second block (frames 32-63)
     body = bytearray(payload)
@@ -448,7 +425,7 @@ def test_an_episode_whose_last_block_was_lost_replays_up_to_its_cut(tmp_path):
     """An episode cut short by damage was stored as ended and failed replay ('the ending
     differs'); its end record now counts its frames, so it is kept as interrupted."""
     path = tmp_path / "s.h5"
-    journal = _session_journal(path, frames=90)
+    journal = abandoned_session(path, frames=90)
     data = bytearray(journal.read_bytes())
     off, _kind, _payload = _blocks(bytes(data))[2]  # episode 0's last block (frames 64-89)
     data[off + _RECORD.size + 40] ^= 0xFF  # fails its CRC
@@ -462,7 +439,7 @@ def test_an_episode_whose_last_block_was_lost_replays_up_to_its_cut(tmp_path):
         assert result.ok and result.frames == 64, result.describe()
         assert rec[1].complete and replay_episode(rec[1]).ok
     # an end record whose count disagrees without any damage (a crafted journal) is not trusted
-    journal = _session_journal(tmp_path / "t.h5", frames=40, episodes=1)
+    journal = abandoned_session(tmp_path / "t.h5", frames=40, episodes=1)
     data = journal.read_bytes()
     end = next(r for r in _records(data, len(MAGIC)) if isinstance(r, tuple) and r[1] == END)
     info = json.loads(end[2])
