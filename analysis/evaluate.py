@@ -367,22 +367,15 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
     """Load and check everything ``plan`` names; bad input fails here, before any write."""
     # --reference-players alone: the scored players are the others
     others = None if plan.scored_players else plan.reference_players
-    try:
-        human_data = RecordingDataset(
-            plan.data,
-            val_fraction=0.0,
-            players=plan.scored_players,
-            exclude_players=others,
-            sources=plan.sources,
-            progress=True,
-        )
-    except InvadersError as exc:
-        if not others or not str(exc).startswith("--exclude-player"):
-            raise
-        raise InvadersError(
-            str(exc).replace("--exclude-player", "--reference-players", 1)
-            + " (without --holdout-players or --player, the other players are scored)"
-        ) from None
+    human_data = RecordingDataset(
+        plan.data,
+        val_fraction=0.0,
+        players=plan.scored_players,
+        exclude_players=others,
+        sources=plan.sources,
+        progress=True,
+        exclude_flag="--reference-players",
+    )
     config = human_data.env_config
     reference_data = _reference_data(plan, human_data) if plan.reference_rows else None
     networks: dict = {}

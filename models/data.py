@@ -125,6 +125,7 @@ class RecordingDataset:
             each player with two or more), each player's drawn by a shuffle seeded by
             ``split_seed`` and the player's name only: so a run on one player and a run on all
             hold out the same episodes of that player (see :func:`held_out_by_player`).
+        exclude_flag: the flag that gave ``exclude_players``, as errors name it.
     """
 
     def __init__(
@@ -139,6 +140,7 @@ class RecordingDataset:
         split_by_player: bool = False,
         cache_dir: Path | None = None,
         progress: bool = False,
+        exclude_flag: str = "--exclude-player",
     ):
         if not 0.0 <= val_fraction < 1.0:
             raise InvadersError(f"the validation fraction must be in [0, 1), not {val_fraction}")
@@ -149,7 +151,7 @@ class RecordingDataset:
         both = sorted(set(players or ()) & set(excluded))
         if both:
             raise InvadersError(
-                f"--player and --exclude-player both name {', '.join(both)}; a player is either "
+                f"--player and {exclude_flag} both name {', '.join(both)}; a player is either "
                 "kept or left out"
             )
         self.exclude_players = excluded
@@ -200,12 +202,12 @@ class RecordingDataset:
         unknown = [p for p in excluded if p not in left_out]
         if unknown:
             raise InvadersError(
-                f"--exclude-player {' '.join(unknown)}: no matching recording in {where} is of "
+                f"{exclude_flag} {' '.join(unknown)}: no matching recording in {where} is of "
                 f"{'that player' if len(unknown) == 1 else 'those players'}"
             )
         if not selected and left_out:
             raise InvadersError(
-                f"--exclude-player leaves out every player of the matching recordings in {where}"
+                f"{exclude_flag} leaves out every player of the matching recordings in {where}"
             )
         if not selected:
             raise InvadersError(f"no recorded episodes match in {where}")
