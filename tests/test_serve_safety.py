@@ -33,6 +33,7 @@ from .test_serve import DEADLINE_S, Participant, serving, study_file, wait_for
 
 aiohttp = pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp)")
 
+from collector.web import protocol  # noqa: E402 (after the skip)
 from collector.web import server as web  # noqa: E402 (after the skip: it imports aiohttp)
 
 
@@ -403,11 +404,11 @@ def test_the_message_limit_is_256_bytes_and_close_reasons_fit_a_close_frame(tmp_
         return text[:-1] + " " * (size - len(text)) + "}"  # whitespace is JSON too
 
     assert len(padded("Enter", 256).encode()) == 256
-    assert web.check_message(padded("Enter", 256))["code"] == "Enter"
-    with pytest.raises(web.ProtocolError, match="more than 256 bytes"):
-        web.check_message(padded("Enter", 257))
-    assert web.close_reason("é" * 100) == ("é" * 61).encode()  # 122 bytes: no half character
-    assert web.close_reason("x" * 200) == b"x" * 123
+    assert protocol.check_message(padded("Enter", 256))["code"] == "Enter"
+    with pytest.raises(protocol.ProtocolError, match="more than 256 bytes"):
+        protocol.check_message(padded("Enter", 257))
+    assert protocol.close_reason("é" * 100) == ("é" * 61).encode()  # 122 bytes: no half character
+    assert protocol.close_reason("x" * 200) == b"x" * 123
 
     with local_server(tmp_path / "out", PLAY) as local:
 
@@ -431,7 +432,7 @@ def test_the_message_limit_is_256_bytes_and_close_reasons_fit_a_close_frame(tmp_
     assert "playing" in exact.states  # accepted, and acted on
     assert over.close_code == 1009 and "playing" not in over.states
     assert emojis.close_code == 1008 and emojis.close_reason.startswith("a key code that is not")
-    assert len(emojis.close_reason.encode()) <= web.MAX_CLOSE_REASON_BYTES
+    assert len(emojis.close_reason.encode()) <= protocol.MAX_CLOSE_REASON_BYTES
 
 
 # -- judging ------------------------------------------------------------------------------------
@@ -487,7 +488,7 @@ async def timed_judging(url: str) -> list[float]:
                 async for msg in ws:
                     now = time.perf_counter()
                     if msg.type == aiohttp.WSMsgType.BINARY:
-                        if ready_at is not None and msg.data[0] == web.FRAME_RGB:
+                        if ready_at is not None and msg.data[0] == protocol.FRAME_RGB:
                             durations.append(now - ready_at)
                             ready_at = None
                         continue
