@@ -1,4 +1,6 @@
-"""Networks of thesis 3.1.1: the Nature-DQN trunk, actor-critic heads, and the discriminator."""
+"""Networks of thesis 3.1.1: the Nature-DQN trunk, actor-critic heads, and the discriminator;
+and the same heads on a small MLP over the object-state vector read from RAM (issue 32, NOT
+from the thesis): each network says the ``observation`` it reads, ``pixels`` or ``objects``."""
 
 from __future__ import annotations
 
@@ -25,6 +27,9 @@ class NatureCNN(nn.Module):
 
     Pixels are scaled to [0, 1] inside, so callers pass the env's uint8 observations as they are.
     """
+
+    observation = "pixels"
+    width = 512  # the features' size
 
     def __init__(self, in_channels: int = OBS_SHAPE[0]):
         super().__init__()
@@ -123,6 +128,33 @@ class _ReplayTrunk(torch.autograd.Function):
         return None, None, *grads, grad_wf, grad_bf
 
 
+class ObjectsMLP(nn.Module):
+    """The trunk on object state (issue 32, NOT from the thesis): float32 ``(B, history,
+    features)`` (:data:`collector.objects.OBSERVATION_SHAPE`, each feature in [0, 1]) flattened
+    -> two fully connected ReLU layers -> ``(B, 256)``, initialised as :class:`NatureCNN`.
+
+    About 125k weights against the CNN's 1.7M, on a few hundred inputs instead of 28,224
+    pixels: a pass costs a small fraction of the CNN's (``benchmarks/bench_objects.py``)."""
+
+    observation = "objects"
+    width = 256
+
+    def __init__(self, shape: tuple[int, ...] | None = None):
+        super().__init__()
+        if shape is None:
+            from collector.objects import OBSERVATION_SHAPE as shape
+        inputs = math.prod(shape)
+        self.fc = nn.Sequential(
+            _init(nn.Linear(inputs, self.width)),
+            nn.ReLU(),
+            _init(nn.Linear(self.width, self.width)),
+            nn.ReLU(),
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.fc(obs.float().flatten(1))
+
+
 def _checked_precision(precision: str) -> str:
     if precision not in ("fp32", "bf16"):
         raise ValueError(f"precision must be fp32 or bf16, not {precision!r}")
@@ -138,7 +170,21 @@ def trunk_features(trunk: NatureCNN, obs: torch.Tensor, precision: str) -> torch
         return trunk(obs).float()
 
 
-class ActorCritic(nn.Module):
+class OnTrunk(nn.Module):
+    """A network on a trunk of ``trunk_class`` (:class:`NatureCNN` on pixels, :class:`ObjectsMLP`
+    on objects): it reads the trunk's ``observation``. Each pixels network below has an objects
+    twin that differs only in its trunk (same layer names, heads and interface)."""
+
+    trunk_class: type[nn.Module] = NatureCNN
+    trunk: nn.Module
+
+    @property
+    def observation(self) -> str:
+        """What it reads: ``pixels`` or ``objects`` (its trunk's)."""
+        return self.trunk_class.observation
+
+
+class ActorCritic(OnTrunk):
     """Policy logits ``(B, 6)`` and state value ``(B,)`` on a shared trunk (A2C, GAIL generator).
 
     ``precision="bf16"`` runs the trunk under bfloat16 autocast (training speed, not from the
@@ -147,12 +193,12 @@ class ActorCritic(nn.Module):
     def __init__(self, n_actions: int = N_ACTIONS, precision: str = "fp32"):
         super().__init__()
         self.precision = _checked_precision(precision)
-        self.trunk = NatureCNN()
-        self.policy = _init(nn.Linear(512, n_actions), gain=0.01)
-        self.value = _init(nn.Linear(512, 1), gain=1.0)
+        self.trunk = self.trunk_class()
+        self.policy = _init(nn.Linear(self.trunk.width, n_actions), gain=0.01)
+        self.value = _init(nn.Linear(self.trunk.width, 1), gain=1.0)
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
-        """The trunk's float32 features ``(B, 512)``, under autocast when ``precision="bf16"``."""
+        """The trunk's float32 features ``(B, width)``, under autocast when ``precision="bf16"``."""
         return trunk_features(self.trunk, obs, self.precision)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -166,13 +212,13 @@ class ActorCritic(nn.Module):
         return self.policy(features), self.value(features).squeeze(-1)
 
 
-class PolicyNet(nn.Module):
+class PolicyNet(OnTrunk):
     """Policy logits only (behavioural cloning; the TRPO generator's policy)."""
 
     def __init__(self, n_actions: int = N_ACTIONS):
         super().__init__()
-        self.trunk = NatureCNN()
-        self.policy = _init(nn.Linear(512, n_actions), gain=0.01)
+        self.trunk = self.trunk_class()
+        self.policy = _init(nn.Linear(self.trunk.width, n_actions), gain=0.01)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.policy(self.trunk(obs))
@@ -180,31 +226,32 @@ class PolicyNet(nn.Module):
     logits = forward
 
 
-class ValueNet(nn.Module):
+class ValueNet(OnTrunk):
     """State value ``(B,)`` (the TRPO generator's critic)."""
 
     def __init__(self):
         super().__init__()
-        self.trunk = NatureCNN()
-        self.value = _init(nn.Linear(512, 1), gain=1.0)
+        self.trunk = self.trunk_class()
+        self.value = _init(nn.Linear(self.trunk.width, 1), gain=1.0)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.value(self.trunk(obs)).squeeze(-1)
 
 
 class ValueHead(nn.Module):
-    """State value ``(B,)`` from a trunk's 512 features (the TRPO generator's shared critic)."""
+    """State value ``(B,)`` from a trunk's ``width`` features (the TRPO generator's shared
+    critic; 512: the CNN's)."""
 
-    def __init__(self):
+    def __init__(self, width: int = NatureCNN.width):
         super().__init__()
-        self.value = _init(nn.Linear(512, 1), gain=1.0)
+        self.value = _init(nn.Linear(width, 1), gain=1.0)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.value(features).squeeze(-1)
 
 
-class Discriminator(nn.Module):
-    """``D(s, a)``: the trunk's 512 features + one-hot action -> two fc layers -> one logit.
+class Discriminator(OnTrunk):
+    """``D(s, a)``: the trunk's features (512) + one-hot action -> two fc layers -> one logit.
 
     ``forward`` returns the logit ``(B,)``; ``D = sigmoid(logit)`` is the probability that the
     pair is human (1) rather than generated (0). ``precision="bf16"`` runs the trunk under
@@ -216,13 +263,14 @@ class Discriminator(nn.Module):
         super().__init__()
         self.n_actions = n_actions
         self.precision = _checked_precision(precision)
-        self.trunk = NatureCNN()
+        self.trunk = self.trunk_class()
+        width = self.trunk.width
         self.head = nn.Sequential(
-            _init(nn.Linear(512 + n_actions, hidden)), nn.ReLU(), _init(nn.Linear(hidden, 1), 1.0)
+            _init(nn.Linear(width + n_actions, hidden)), nn.ReLU(), _init(nn.Linear(hidden, 1), 1.0)
         )
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
-        """The trunk's float32 features ``(B, 512)``, under autocast when ``precision="bf16"``."""
+        """The trunk's float32 features ``(B, width)``, under autocast when ``precision="bf16"``."""
         return trunk_features(self.trunk, obs, self.precision)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -265,6 +313,60 @@ class PlayerClassifier(nn.Module):
         return self.linear((features.double() - self.mean) / self.std)
 
 
+# -- the same networks on object state (issue 32, NOT from the thesis) --------------------------
+class ObjectsActorCritic(ActorCritic):
+    """:class:`ActorCritic` on :class:`ObjectsMLP` (A2C, GAIL's A2C generator on objects)."""
+
+    trunk_class = ObjectsMLP
+
+
+class ObjectsPolicyNet(PolicyNet):
+    """:class:`PolicyNet` on :class:`ObjectsMLP` (BC, GAIL's TRPO generator on objects)."""
+
+    trunk_class = ObjectsMLP
+
+
+class ObjectsValueNet(ValueNet):
+    """:class:`ValueNet` on :class:`ObjectsMLP` (the TRPO generator's own critic on objects)."""
+
+    trunk_class = ObjectsMLP
+
+
+class ObjectsDiscriminator(Discriminator):
+    """:class:`Discriminator` on :class:`ObjectsMLP`, its hidden layer the trunk's width (GAIL's
+    and the standalone discriminator on objects; the hybrid's ``r``)."""
+
+    trunk_class = ObjectsMLP
+
+    def __init__(
+        self, n_actions: int = N_ACTIONS, hidden: int = ObjectsMLP.width, precision: str = "fp32"
+    ):
+        super().__init__(n_actions, hidden, precision)
+
+
+#: the observation kinds a network may read (``--observation``; ``collector.env.OBSERVATIONS``)
+OBSERVATIONS = ("pixels", "objects")
+_ON_OBJECTS: dict[type[nn.Module], type[nn.Module]] = {
+    ActorCritic: ObjectsActorCritic,
+    PolicyNet: ObjectsPolicyNet,
+    ValueNet: ObjectsValueNet,
+    Discriminator: ObjectsDiscriminator,
+}
+
+
+def network_for(network: type[OnTrunk], observation: str) -> type[OnTrunk]:
+    """The network of ``network``'s role that reads ``observation``: ``network`` itself on
+    pixels, its objects twin (:class:`ObjectsActorCritic`, ...) on objects."""
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be pixels or objects, not {observation!r}")
+    return network if observation == "pixels" else _ON_OBJECTS[network]
+
+
+def observation_of(net: nn.Module) -> str:
+    """What ``net`` reads: ``pixels`` or ``objects`` (a network without a trunk: pixels)."""
+    return getattr(net, "observation", "pixels")
+
+
 def gail_reward(d_logit: torch.Tensor, alpha: float = 1e-8) -> torch.Tensor:
     """Generator reward ``-ln(1 - D(s, a) + alpha)`` (thesis 2.3.2), from D's logit.
 
@@ -287,11 +389,15 @@ NETWORKS: dict[str, type[nn.Module]] = {
     "PolicyNet": PolicyNet,
     "Discriminator": Discriminator,
     "PlayerClassifier": PlayerClassifier,
+    "ObjectsActorCritic": ObjectsActorCritic,
+    "ObjectsPolicyNet": ObjectsPolicyNet,
+    "ObjectsDiscriminator": ObjectsDiscriminator,
 }
 #: which networks may fill each slot: a policy answers ``logits``, a discriminator ``D(s, a)``
+#: (a slot's network also says the observation it reads: the ``Objects`` ones read objects)
 SLOT_NETWORKS: dict[str, tuple[str, ...]] = {
-    "policy": ("ActorCritic", "PolicyNet"),
-    "discriminator": ("Discriminator",),
+    "policy": ("ActorCritic", "PolicyNet", "ObjectsActorCritic", "ObjectsPolicyNet"),
+    "discriminator": ("Discriminator", "ObjectsDiscriminator"),
     "identifier": ("PlayerClassifier",),
 }
 
