@@ -124,6 +124,19 @@ def _type_name(kind: Any) -> str:
     return names.get(args[0], str(kind))
 
 
+#: What the networks read (issue 32; NOT from the thesis, which trains on pixels): the agent
+#: view's 4 x 84 x 84 pixels, or the object state read from RAM (collector/objects.py,
+#: docs/objects.md) with small MLPs (models.networks.ObjectsMLP): every algorithm's
+#: ``--observation``; a run saved before it trained on pixels (the default).
+Observation = Literal["pixels", "objects"]
+
+
+OBSERVATION_HELP = (
+    "what the networks read: pixels (the thesis's 4x84x84 agent view) or objects (the object "
+    "state read from RAM, with small MLPs; NOT from the thesis; docs/objects.md)"
+)
+
+
 # -- A2C (thesis 2.2.2, B.3) ---------------------------------------------------------------------
 @dataclass(frozen=True)
 class A2CConfig(Config):
@@ -149,6 +162,7 @@ class A2CConfig(Config):
         "the network's trunk in float32 or under bfloat16 autocast (not from the thesis; other "
         "numbers than fp32's; fast only with native bfloat16: AMX / AVX512-BF16 CPUs, GPUs)",
     )
+    observation: Observation = option("pixels", OBSERVATION_HELP)
     seed: int = option(0, "seed of the networks, the action sampling and the games", minimum=0)
     save_every: int = option(250, "updates between checkpoints", minimum=1)
 
@@ -216,6 +230,7 @@ class BCConfig(Config):
         "its validation score is the first best",
         metavar="RUN",
     )
+    observation: Observation = option("pixels", OBSERVATION_HELP)
 
 
 # -- GAIL (thesis 2.3.2, 3.1, B.2; mixed reward 5.3) ---------------------------------------------
@@ -228,6 +243,7 @@ class GAILConfig(Config):
     num_envs: int = option(4, "envs the generator plays at once (B.3)", minimum=1)
     num_steps: int = option(20, "steps per env in each generator update (B.2, B.3)", minimum=1)
     g_steps: int = option(3, "generator updates per iteration, g of 2.3.2 (B.2)", minimum=1)
+    observation: Observation = option("pixels", OBSERVATION_HELP)
     d_steps: int = option(1, "discriminator updates per iteration, d of 2.3.2 (B.2)", minimum=1)
     alpha: float = option(1e-8, "alpha of the reward -ln(1 - D + alpha) (2.3.2)", above=0.0)
     beta: float = option(0.0, "mixed reward r + beta * R_true (5.3)", minimum=0.0)
@@ -318,6 +334,7 @@ class GAILConfig(Config):
             )
         return TRPOConfig(
             gamma=TRPOConfig.gamma if self.gamma is None else self.gamma,
+    observation: Observation = option("pixels", OBSERVATION_HELP)
             max_kl=self.max_kl,
             cg_iters=self.cg_iters,
             cg_damping=self.cg_damping,
@@ -359,6 +376,7 @@ class DiscriminatorConfig(Config):
     save_every: int = option(500, "updates between checkpoints", minimum=1)
     # Remedies for an overconfident discriminator (issue 15). NOT from the thesis, which trains
     # the plain B.4 discriminator; each is off by default, and off is bit-identical to B.4.
+                observation=self.observation,
     label_smoothing: float = option(
         0.0,
         "NOT from the thesis: MSE targets 1 - e for data pairs and e for agent pairs instead of "
@@ -369,6 +387,7 @@ class DiscriminatorConfig(Config):
     weight_decay: float = option(
         0.0, "NOT from the thesis: L2 penalty of Adam (torch's weight_decay)", minimum=0.0
     )
+            observation=self.observation,
     early_stop_patience: int = option(
         0,
         "NOT from the thesis: stop after this many validations without a better held-out "
@@ -400,6 +419,7 @@ def hybrid_name(lam: float, temperature: float = 1.0) -> str:
 MAX_CLIP_SECONDS = EnvConfig().max_episode_frames / FRAME_RATE
 
 
+    observation: Observation = option("pixels", OBSERVATION_HELP)
 @dataclass(frozen=True)
 class IdentifyConfig(Config):
     """Who played this clip? A multinomial logistic regression on clip features
