@@ -25,7 +25,8 @@ os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 import numpy as np
 
 from collector.display import pygame
-from collector.play import FPS, PlaySession
+from collector.game import FPS
+from collector.play import PlaySession
 from collector.recording import Recording
 
 BUDGET_S = 1.0 / FPS

@@ -53,7 +53,8 @@ MOVE_KEYS = ["ArrowLeft", "ArrowRight", "KeyA", "KeyD", "Space"]
 def baseline_frame_cost(frames: int = 600) -> float:
     """CPU seconds per frame of one GameSession unthrottled: step, record with frames, and the
     server's frame encoding (palette indices, zlib level 1)."""
-    from collector.play import GameSession, KeyInput
+    from collector.game import GameSession
+    from collector.screens import KeyInput
 
     with tempfile.TemporaryDirectory() as tmp:
         s = GameSession(player="B0", out_dir=tmp, seed=0, fps=None)

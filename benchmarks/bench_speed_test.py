@@ -27,7 +27,8 @@ if not os.environ.get("DISPLAY"):
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 
 from collector.display import GameWindow, pygame
-from collector.play import FPS, SELF_TEST_FRAMES, SLOW_FRACTION, SPEED_TEST_WARM_UP, PlaySession
+from collector.game import FPS, SLOW_FRACTION
+from collector.play import SELF_TEST_FRAMES, SPEED_TEST_WARM_UP, PlaySession
 
 PASS = SLOW_FRACTION * FPS
 

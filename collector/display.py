@@ -14,8 +14,9 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import numpy as np
 import pygame
 
-from collector.env import SCREEN_SHAPE
+from collector.env_config import SCREEN_SHAPE
 from collector.errors import InvadersError
+from collector.screens import KeyInput
 
 PANEL_WIDTH = 280
 BACKGROUND = (12, 12, 20)
@@ -24,10 +25,10 @@ DIM = (140, 140, 150)
 ACCENT = (120, 220, 120)
 WARN = (255, 170, 40)
 RECORD_RED = (230, 40, 40)
-#: The RGB of each colour name a session's panel uses (``collector.play``'s names).
+#: The RGB of each colour name a session's panel uses (``collector.screens``' names).
 COLOURS = {"text": TEXT, "dim": DIM, "accent": ACCENT, "warn": WARN, "rec": (230, 80, 80)}
 
-#: pygame's keys by the ``KeyboardEvent.code`` that names them in a session (``collector.play``).
+#: pygame's keys by the ``KeyboardEvent.code`` that names them in a session (``collector.screens``).
 KEY_CODES = {
     pygame.K_LEFT: "ArrowLeft",
     pygame.K_RIGHT: "ArrowRight",
@@ -50,9 +51,7 @@ def key_code(key: int) -> str:
 
 
 def key_input(event: pygame.event.Event):
-    """A KEYDOWN or KEYUP as a session's :class:`collector.play.KeyInput` (else None)."""
-    from collector.play import KeyInput
-
+    """A KEYDOWN or KEYUP as a session's :class:`KeyInput` (else None)."""
     if event.type not in (pygame.KEYDOWN, pygame.KEYUP):
         return None
     char = getattr(event, "unicode", "") if event.type == pygame.KEYDOWN else ""
@@ -61,7 +60,7 @@ def key_input(event: pygame.event.Event):
 
 def window_keys(on_quit) -> list:
     """The key presses and releases waiting in the window's queue, as a session's
-    :class:`collector.play.KeyInput`; a closed window calls ``on_quit()``."""
+    :class:`KeyInput`; a closed window calls ``on_quit()``."""
     keys = []
     for event in pygame.event.get():
         if event.type == pygame.QUIT:

@@ -33,26 +33,25 @@ from pathlib import Path
 
 import numpy as np
 
+from collector.env_config import FRAME_RATE as FPS
 from collector.errors import InvadersError
 from collector.inputs import read_regular_file
 from collector.outputs import reason, write_text
-from collector.play import (
+from collector.recorder import Pacer
+from collector.recording import Recording, find_recordings
+from collector.replay import EpisodeFrames
+from collector.screens import (
     ACCENT,
     DIM,
     ENTER_KEYS,
-    FPS,
     TEXT,
     WARN,
     KeyInput,
     NameEntry,
     Overlay,
     PanelLine,
-    check_player_name,
 )
-from collector.recorder import Pacer
-from collector.recording import Recording, find_recordings
-from collector.replay import EpisodeFrames
-from collector.text import plural
+from collector.text import check_player_name, plural
 
 FORMAT = "invaders-judgements"
 FORMAT_VERSION = 1

@@ -17,6 +17,7 @@ from collector.display import ACCENT, DIM, TEXT, WARN, GameWindow, pygame
 from collector.env import ACTION_NAMES, FRAME_RATE
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
+from collector.screens import KEY_A, KEY_D, KEY_LEFT, KEY_RIGHT, KEY_SPACE
 
 SPEEDS = {pygame.K_1: 0.5, pygame.K_2: 1.0, pygame.K_3: 2.0, pygame.K_4: 8.0}
 FPS = FRAME_RATE  # x1 speed
@@ -161,8 +162,6 @@ class Playback:
 
 
 def _keys_text(bits: int) -> str:
-    from collector.play import KEY_A, KEY_D, KEY_LEFT, KEY_RIGHT, KEY_SPACE
-
     names = [
         (KEY_LEFT, "Left"),
         (KEY_RIGHT, "Right"),

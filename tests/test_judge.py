@@ -172,7 +172,7 @@ def test_the_panel_gives_no_source_away(tmp_path, recording_path, agent_path):
         agent_path,
         tmp_path / "s.jsonl",
         (at(1, "ready"), [key(pygame.K_RETURN)]),
-        (at(1, "playing", shown=5), lambda s: seen.append(s._panel_lines())),
+        (at(1, "playing", shown=5), lambda s: seen.append(s.panel_lines())),
         (at(1, "answer"), [key(pygame.K_ESCAPE)]),
         (lambda s: s.state == "summary", [key(pygame.K_SPACE)]),
         judge="j2",

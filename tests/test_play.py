@@ -10,16 +10,10 @@ import pygame
 import pytest
 
 from collector.env import FIRE, LEFT, LEFTFIRE, NOOP, RIGHT, RIGHTFIRE, EnvConfig
-from collector.play import (
-    KEY_A,
-    KEY_D,
-    KEY_LEFT,
-    KEY_RIGHT,
-    KEY_SPACE,
-    PlaySession,
-    action_from_keys,
-)
+from collector.game import action_from_keys
+from collector.play import PlaySession
 from collector.recording import Recording
+from collector.screens import KEY_A, KEY_D, KEY_LEFT, KEY_RIGHT, KEY_SPACE
 
 from .conftest import run_cli
 from .play_driver import Driver, at_frame, in_state, key
@@ -318,7 +312,7 @@ def test_allow_slow_records_the_achieved_rate_and_the_hud_says_running_slow(tmp_
         on_tick=slowed(
             Driver(
                 START,
-                (at_frame(80), lambda s: hud.extend(t for t, *_ in s._panel_lines())),
+                (at_frame(80), lambda s: hud.extend(t for t, *_ in s.panel_lines())),
                 (in_state("game_over", 2), [key(pygame.K_RETURN)]),
                 CLOSE_SUMMARY,
             ),
@@ -406,7 +400,7 @@ def test_the_session_over_panel_counts_the_stopped_game_and_drops_stale_warnings
     panels = {}
 
     def note(state):
-        return lambda s: panels.setdefault(state, [t for t, *_ in s._panel_lines()])
+        return lambda s: panels.setdefault(state, [t for t, *_ in s.panel_lines()])
 
     def went_slow(s):
         s.last_slow_at, s.slow_fps = time.perf_counter(), 40.0  # as _check_rate records it
@@ -432,7 +426,7 @@ def test_the_session_over_panel_counts_the_stopped_game_and_drops_stale_warnings
 
 def test_the_start_title_fits_a_small_window_and_the_name_hint_keeps_enter(tmp_path):
     from collector.display import ACCENT, GameWindow
-    from collector.play import NameEntry
+    from collector.screens import NameEntry
 
     window = GameWindow(2)
     try:
@@ -451,7 +445,7 @@ def test_the_start_title_fits_a_small_window_and_the_name_hint_keeps_enter(tmp_p
 
 
 def test_a_refused_character_hint_stays_until_the_name_is_fixed():
-    from collector.play import NameEntry
+    from collector.screens import NameEntry
 
     def typed(entry, text):
         for c in text:

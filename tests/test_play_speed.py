@@ -20,7 +20,8 @@ import pygame
 import pytest
 
 from collector.display import WARN, GameWindow
-from collector.play import SLOW_FRACTION, PlaySession
+from collector.game import SLOW_FRACTION
+from collector.play import PlaySession
 from collector.recorder import Pacer
 from collector.writer import RecordingWriter
 

@@ -12,8 +12,8 @@ import pytest
 
 from collector.env import EnvConfig
 from collector.errors import InvadersError
-from collector.play import KeyInput
 from collector.recording import Recording
+from collector.screens import KeyInput
 from collector.web.study import Study, study_from
 
 from .test_serve import DEADLINE_S, Participant

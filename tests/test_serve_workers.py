@@ -145,7 +145,7 @@ def test_a_session_finished_on_its_thread_plays_no_frame_after_esc(tmp_path, mon
     from types import SimpleNamespace
 
     from collector.env import EnvConfig
-    from collector.play import KeyInput
+    from collector.screens import KeyInput
     from collector.web import server as web
     from collector.web.study import Study
     from collector.web.workers import Worker

@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from collector.play import KEY_BITS
+from collector.screens import KEY_BITS
 
 #: Key codes the page may send (``KeyboardEvent.code``): the game's, the screens', and what a
 #: name may be typed with (a character that cannot be in a name is refused by the name screen).

@@ -41,23 +41,15 @@ import numpy as np
 from aiohttp import WSMsgType, web
 
 from collector.errors import InvadersError
+from collector.game import FPS, GameSession
 from collector.importers.palette import ALE_RGB
 from collector.journal import episodes_begun, journal_path
 from collector.judge import JudgeSession, JudgingStudy
-from collector.play import (
-    ENTER_KEYS,
-    FPS,
-    TEXT,
-    GameSession,
-    KeyInput,
-    Overlay,
-    PanelLine,
-    check_player_name,
-)
 from collector.reader import Recording
 from collector.recording import RecordingWriter
 from collector.schema import make_header
-from collector.text import plural
+from collector.screens import ENTER_KEYS, TEXT, KeyInput, Overlay, PanelLine
+from collector.text import check_player_name, plural
 from collector.web.protocol import (
     ALLOWED_CODES,
     FRAME_BLANK,
