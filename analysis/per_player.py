@@ -60,8 +60,8 @@ from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
 from collector.outputs import write_csv, write_text
 from collector.recording import Recording
-from models.checkpoint import check_data_json, check_run_config
-from models.common import file_sha256, read_json
+from models.checkpoint import read_data_json, read_run_config
+from models.common import file_sha256
 from models.data import RecordingDataset, Split
 from models.identify import Identifier, load_identifier
 from models.policy import (
@@ -84,7 +84,7 @@ def _data_json(run: str | Path) -> tuple[dict, Path]:
     path = folder / "data.json"
     if not path.is_file():
         raise InvadersError(f"{folder} has no data.json: it is not a run trained on recordings")
-    return check_data_json(read_json(path), path), path
+    return read_data_json(path), path
 
 
 def split_episodes(run: str | Path, part: str) -> set[Key]:
@@ -123,7 +123,7 @@ def player_of_run(run: str | Path) -> str:
 def _started_on(spec: AgentSpec) -> set[Key]:
     """The training episodes of the run a fine-tuned run started from (``--init-from``)."""
     config = Path(spec.policy.path).parent / "config.json"
-    saved = check_run_config(read_json(config), config) if config.is_file() else {}
+    saved = read_run_config(config) if config.is_file() else {}
     init = saved.get("config", {}).get("init_from") if isinstance(saved, dict) else None
     return split_episodes(init, "train") if isinstance(init, str) else set()
 

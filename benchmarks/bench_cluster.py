@@ -32,7 +32,7 @@ def main() -> None:
     from analysis.cluster import RayRollouts
     from analysis.evaluate import evaluate
     from collector.env import EnvConfig
-    from models.common import save_networks
+    from models.checkpoint import save_networks
     from models.networks import ActorCritic, Discriminator
 
     cores = os.cpu_count() or 1

@@ -38,7 +38,7 @@ from analysis.evaluate import disc_reward_fn, rollout_disc_rewards
 from analysis.rollout import RolloutOptions
 from collector.env import EnvConfig
 from collector.recording import Recording
-from models.common import save_networks
+from models.checkpoint import save_networks
 from models.networks import ActorCritic, Discriminator
 from models.policy import AgentSpec, CheckpointRef, HybridSpec
 

@@ -19,7 +19,8 @@ import torch
 from torch.distributions import Categorical
 
 from collector.env import EnvConfig, make_agent_vector_env
-from models.common import RunDir, load_state
+from models.checkpoint import load_state
+from models.common import RunDir
 from models.configs import A2CConfig
 from models.loop import Kept, Trained, check_finite, fit
 from models.networks import ActorCritic, TrunkActivations, replay_trunk, slot

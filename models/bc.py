@@ -17,7 +17,8 @@ import torch
 from torch.nn import functional as F
 
 from collector.errors import InvadersError
-from models.common import RunDir, load_state
+from models.checkpoint import load_state
+from models.common import RunDir
 from models.configs import BCConfig
 from models.data import RecordingDataset, Split
 from models.loop import Kept, Trained, check_finite, fit

@@ -1,4 +1,13 @@
-"""Checking what a checkpoint or a run folder holds before anything uses it.
+"""A run's checkpoint: finding it, writing it, reading it, and checking what it (and its run
+folder) holds before anything uses it. The one module that knows a checkpoint file.
+
+Loading (:func:`load_checkpoint`) reads top to bottom in this file: the file of a run
+(:func:`checkpoint_file`), its zip members' CRCs (:func:`check_zip`), ``torch.load`` with
+``weights_only=True``, its format, version, kind and observation shape, the run folder's
+``config.json`` (:func:`read_run_config`: a checkpoint in another kind of run's folder is
+refused), every field of the payload (:func:`check_checkpoint`), and a state dict into a
+network (:func:`load_state`). Writing is :func:`save_checkpoint` (atomic) and
+:func:`save_networks`.
 
 A checkpoint is loaded with ``torch.load(weights_only=True)`` (no code runs), but what it holds
 can still be damaged or foreign: a zip member whose CRC fails, a string where a state dict
@@ -11,9 +20,9 @@ config dataclass's types (:func:`check_config`) and the layout ``train`` writes
 
 from __future__ import annotations
 
-import dataclasses
+import io
+import json
 import re
-import typing
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -22,11 +31,128 @@ import torch
 
 from collector.env import EnvConfig
 from collector.errors import InvadersError
+from collector.outputs import atomic_write
+
+CHECKPOINT_FORMAT = "invaders-lab checkpoint"
+#: 2: every checkpoint publishes its networks in ``slots`` (version 1 is upgraded on load)
+CHECKPOINT_VERSION = 2
 
 #: Payload keys that hold a module's state dict (at any depth).
 STATE_DICT_KEYS = ("model", "policy", "best_policy", "discriminator", "value", "state")
 COUNTER_KEYS = ("step", "update", "iteration", "best_step")
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+# -- finding, writing, reading -------------------------------------------------------------------
+def checkpoint_file(run: str | Path) -> Path:
+    """The checkpoint of ``run``: a run folder's ``checkpoint.pt``, or the file itself."""
+    p = Path(run)
+    return p / "checkpoint.pt" if p.is_dir() else p
+
+
+def save_checkpoint(path: Path, kind: str, payload: dict[str, Any]) -> None:
+    """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint.
+
+    ``payload`` may hold tensors, state dicts and plain Python values only: checkpoints are
+    loaded with ``torch.load(weights_only=True)``.
+    """
+    data = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": kind, **payload}
+    # Serialised in memory, then written as plain bytes: a full disk is then the OS's own
+    # "No space left on device", not torch's zip writer failing mid-way.
+    buf = io.BytesIO()
+    torch.save(data, buf)
+    atomic_write(path, lambda tmp: tmp.write_bytes(buf.getbuffer()))
+
+
+def save_networks(
+    path: Path, kind: str, networks: dict[str, torch.nn.Module], env_config, **extra: Any
+) -> None:
+    """A checkpoint that publishes ``networks`` (role -> network, e.g. ``{"policy": net}``)
+    trained in ``env_config``, without a training state: what ``fit`` writes for users of a
+    run, for tools and tests that make networks by other means."""
+    from models.networks import slot
+
+    payload = {
+        "slots": {role: slot(net) for role, net in networks.items()},
+        "obs_shape": list(env_config.agent_obs_shape),
+        "env_config": env_config.to_json(),
+        "step": 0,
+        **extra,
+    }
+    save_checkpoint(Path(path), kind, payload)
+
+
+def load_checkpoint(
+    path: str | Path,
+    kinds: tuple[str, ...] | str,
+    obs_shape: tuple[int, ...] | None = None,
+    optimizers: dict[str, str] | None = None,
+) -> Checkpoint:
+    """Load a checkpoint written by :func:`save_checkpoint`, refusing anything else.
+
+    Args:
+        path: a checkpoint file, or a run folder (its ``checkpoint.pt``).
+        kinds: the kinds acceptable here, e.g. ``("a2c", "gail")``.
+        obs_shape: the observation shape the caller will feed; must match the checkpoint's.
+        optimizers: see :func:`check_checkpoint` (a resuming algorithm's).
+
+    A checkpoint in a run folder whose ``config.json`` names another kind of run (an A2C
+    checkpoint copied into a BC run) is refused: the folder's config and data would be read as
+    its own.
+    """
+    p = checkpoint_file(path)
+    kinds = (kinds,) if isinstance(kinds, str) else kinds
+    if not p.exists():
+        raise InvadersError(f"{p}: no such checkpoint")
+    check_zip(p)
+    try:
+        data = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a damaged or foreign file
+        raise InvadersError(f"{p} is not a readable checkpoint ({type(exc).__name__})") from None
+    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
+        raise InvadersError(f"{p} is not an invaders checkpoint")
+    if data.get("version") == 1:
+        data = upgrade_version_1(data, p)
+    if data.get("version") != CHECKPOINT_VERSION:
+        raise InvadersError(
+            f"{p} is checkpoint version {data.get('version')}; this reads {CHECKPOINT_VERSION}"
+        )
+    if data.get("kind") not in kinds:
+        raise InvadersError(
+            f"{p} is a checkpoint of kind {data.get('kind')!r}, but this needs "
+            f"{' or '.join(repr(k) for k in kinds)}"
+        )
+    if obs_shape is not None and tuple(data.get("obs_shape", ())) != tuple(obs_shape):
+        raise InvadersError(
+            f"{p} was trained on observations of shape "
+            f"{tuple(data.get('obs_shape', ()))}, not {tuple(obs_shape)}"
+        )
+    _check_run_kind(p, data["kind"])
+    return check_checkpoint(data, p, optimizers)
+
+
+def _check_run_kind(checkpoint: Path, kind: str) -> None:
+    """Refuse a checkpoint lying in the run folder of another kind of run."""
+    config = checkpoint.parent / "config.json"
+    if not config.is_file():
+        return  # a checkpoint file on its own
+    saved = read_run_config(config)
+    if saved["kind"] != kind:
+        raise InvadersError(
+            f"{checkpoint} is a checkpoint of kind {kind!r}, but it lies in the folder of a "
+            f"{saved['kind']} run ({config}); move it to a run folder of its own"
+        )
+
+
+def load_state(module: torch.nn.Module, state: dict[str, Any], path: Path | str) -> None:
+    """Load a checked state dict into ``module``; one that does not fit it is one sentence."""
+    if not isinstance(state, dict):
+        raise InvadersError(f"{path} is damaged: where a state dict belongs it holds {state!r:.40}")
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        first = str(exc).splitlines()[0]
+        raise InvadersError(f"{path} does not fit this network ({first})") from None
 
 
 class Checkpoint(dict):
@@ -216,27 +342,9 @@ def config_from_saved(config_cls: type, saved: Any, path: Path) -> Any:
     flag is (:func:`models.configs.check_field`), but named by the file and the field.
 
     A field saved under its former name (``formerly``) is read as the field; a field the file
-    lacks takes the value such files ran with (``absent``), else the default."""
-    from models.configs import check_field
-
-    if not isinstance(saved, dict):
-        raise InvadersError(f"{path}: 'config' is not a JSON object")
-    fields = dataclasses.fields(config_cls)
-    renamed = {f.metadata["formerly"]: f.name for f in fields if "formerly" in f.metadata}
-    saved = {renamed.get(k, k): v for k, v in saved.items()}
-    unknown = sorted(set(saved) - {f.name for f in fields})
-    if unknown:
-        raise InvadersError(f"{path} has settings this version does not know: {', '.join(unknown)}")
-    before = {f.name: f.metadata["absent"] for f in fields if "absent" in f.metadata}
-    saved = {**{k: v for k, v in before.items() if k not in saved}, **saved}
-    hints = typing.get_type_hints(config_cls)
-    for f in fields:
-        if f.name in saved:
-            check_field(f, hints[f.name], saved[f.name], f"{path}: {f.name}")
-    try:
-        return config_cls(**saved)
-    except (TypeError, ValueError) as exc:
-        raise InvadersError(f"{path} holds an invalid config ({exc})") from None
+    lacks takes the value such files ran with (``absent``), else the default: the settings
+    layer's :meth:`collector.settings.Settings.from_saved`."""
+    return config_cls.from_saved(saved, path)
 
 
 def check_run_config(saved: Any, path: Path) -> dict:
@@ -263,6 +371,24 @@ def check_data_json(saved: Any, path: Path) -> dict:
     if not isinstance(saved.get("env_config"), str):
         raise InvadersError(f"{path} is damaged: 'env_config' is not text")
     return saved
+
+
+def read_json(path: Path) -> Any:
+    """A JSON file of a run folder; unreadable or not JSON is one sentence."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InvadersError(f"cannot read {path} ({exc})") from None
+
+
+def read_run_config(path: Path) -> dict:
+    """A run folder's ``config.json``, read and checked (:func:`check_run_config`)."""
+    return check_run_config(read_json(path), path)
+
+
+def read_data_json(path: Path) -> dict:
+    """A run folder's ``data.json``, read and checked (:func:`check_data_json`)."""
+    return check_data_json(read_json(path), path)
 
 
 # -- older checkpoints ---------------------------------------------------------------------------

@@ -1,11 +1,11 @@
-"""What every training command shares: devices, checkpoints, run folders, progress."""
+"""What every training command shares: devices, run folders, random-number state, progress.
+
+A checkpoint (finding, writing, reading, checking it) is :mod:`models.checkpoint`'s alone."""
 
 from __future__ import annotations
 
 import csv
-import dataclasses
 import hashlib
-import io
 import json
 import math
 import sys
@@ -17,18 +17,8 @@ import numpy as np
 import torch
 
 from collector.errors import InvadersError
-from collector.outputs import atomic_write, writable_folder, write_csv, write_json
-from models.checkpoint import (
-    check_checkpoint,
-    check_data_json,
-    check_run_config,
-    check_zip,
-    upgrade_version_1,
-)
-
-CHECKPOINT_FORMAT = "invaders-lab checkpoint"
-#: 2: every checkpoint publishes its networks in ``slots`` (version 1 is upgraded on load)
-CHECKPOINT_VERSION = 2
+from collector.outputs import writable_folder, write_csv, write_json
+from models.checkpoint import read_data_json, read_run_config
 
 
 def resolve_device(name: str) -> torch.device:
@@ -40,117 +30,6 @@ def resolve_device(name: str) -> torch.device:
     if name not in ("cpu",) and not name.startswith("cuda"):
         raise InvadersError(f"--device must be auto, cpu or cuda, not {name!r}")
     return torch.device(name)
-
-
-# -- checkpoints ---------------------------------------------------------------------------------
-def save_checkpoint(path: Path, kind: str, payload: dict[str, Any]) -> None:
-    """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint.
-
-    ``payload`` may hold tensors, state dicts and plain Python values only: checkpoints are
-    loaded with ``torch.load(weights_only=True)``.
-    """
-    data = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "kind": kind, **payload}
-    # Serialised in memory, then written as plain bytes: a full disk is then the OS's own
-    # "No space left on device", not torch's zip writer failing mid-way.
-    buf = io.BytesIO()
-    torch.save(data, buf)
-    atomic_write(path, lambda tmp: tmp.write_bytes(buf.getbuffer()))
-
-
-def checkpoint_file(run: str | Path) -> Path:
-    """The checkpoint of ``run``: a run folder's ``checkpoint.pt``, or the file itself."""
-    p = Path(run)
-    return p / "checkpoint.pt" if p.is_dir() else p
-
-
-def save_networks(
-    path: Path, kind: str, networks: dict[str, torch.nn.Module], env_config, **extra: Any
-) -> None:
-    """A checkpoint that publishes ``networks`` (role -> network, e.g. ``{"policy": net}``)
-    trained in ``env_config``, without a training state: what ``fit`` writes for users of a
-    run, for tools and tests that make networks by other means."""
-    from models.networks import slot
-
-    payload = {
-        "slots": {role: slot(net) for role, net in networks.items()},
-        "obs_shape": list(env_config.agent_obs_shape),
-        "env_config": env_config.to_json(),
-        "step": 0,
-        **extra,
-    }
-    save_checkpoint(Path(path), kind, payload)
-
-
-def load_checkpoint(
-    path: str | Path,
-    kinds: tuple[str, ...] | str,
-    obs_shape: tuple[int, ...] | None = None,
-    optimizers: dict[str, str] | None = None,
-) -> dict[str, Any]:
-    """Load a checkpoint written by :func:`save_checkpoint`, refusing anything else.
-
-    Args:
-        path: a checkpoint file, or a run folder (its ``checkpoint.pt``).
-        kinds: the kinds acceptable here, e.g. ``("a2c", "gail")``.
-        obs_shape: the observation shape the caller will feed; must match the checkpoint's.
-        optimizers: see :func:`models.checkpoint.check_checkpoint` (a resuming algorithm's).
-
-    A checkpoint in a run folder whose ``config.json`` names another kind of run (an A2C
-    checkpoint copied into a BC run) is refused: the folder's config and data would be read as
-    its own.
-    """
-    p = checkpoint_file(path)
-    kinds = (kinds,) if isinstance(kinds, str) else kinds
-    if not p.exists():
-        raise InvadersError(f"{p}: no such checkpoint")
-    check_zip(p)
-    try:
-        data = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a damaged or foreign file
-        raise InvadersError(f"{p} is not a readable checkpoint ({type(exc).__name__})") from None
-    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
-        raise InvadersError(f"{p} is not an invaders checkpoint")
-    if data.get("version") == 1:
-        data = upgrade_version_1(data, p)
-    if data.get("version") != CHECKPOINT_VERSION:
-        raise InvadersError(
-            f"{p} is checkpoint version {data.get('version')}; this reads {CHECKPOINT_VERSION}"
-        )
-    if data.get("kind") not in kinds:
-        raise InvadersError(
-            f"{p} is a checkpoint of kind {data.get('kind')!r}, but this needs "
-            f"{' or '.join(repr(k) for k in kinds)}"
-        )
-    if obs_shape is not None and tuple(data.get("obs_shape", ())) != tuple(obs_shape):
-        raise InvadersError(
-            f"{p} was trained on observations of shape "
-            f"{tuple(data.get('obs_shape', ()))}, not {tuple(obs_shape)}"
-        )
-    _check_run_kind(p, data["kind"])
-    return check_checkpoint(data, p, optimizers)
-
-
-def _check_run_kind(checkpoint: Path, kind: str) -> None:
-    """Refuse a checkpoint lying in the run folder of another kind of run."""
-    config = checkpoint.parent / "config.json"
-    if not config.is_file():
-        return  # a checkpoint file on its own
-    saved = check_run_config(read_json(config), config)
-    if saved["kind"] != kind:
-        raise InvadersError(
-            f"{checkpoint} is a checkpoint of kind {kind!r}, but it lies in the folder of a "
-            f"{saved['kind']} run ({config}); move it to a run folder of its own"
-        )
-
-
-def load_state(module: torch.nn.Module, state: dict[str, Any], path: Path | str) -> None:
-    if not isinstance(state, dict):
-        raise InvadersError(f"{path} is damaged: where a state dict belongs it holds {state!r:.40}")
-    try:
-        module.load_state_dict(state)
-    except (RuntimeError, KeyError, TypeError, ValueError, AttributeError) as exc:
-        first = str(exc).splitlines()[0]
-        raise InvadersError(f"{path} does not fit this network ({first})") from None
 
 
 def rng_state(rng: np.random.Generator) -> dict[str, Any]:
@@ -225,15 +104,15 @@ class RunDir:
             self.path.rmdir()
 
     def write_config(self, kind: str, config: Any, extra: dict[str, Any] | None = None) -> None:
-        body = {"kind": kind, "config": dataclasses.asdict(config), **(extra or {})}
+        body = {"kind": kind, "config": config.to_saved(), **(extra or {})}  # (Settings)
         write_json(self.config_path, body)
 
     def read_config(self) -> dict[str, Any]:
-        return check_run_config(read_json(self.config_path), self.config_path)
+        return read_run_config(self.config_path)
 
     def read_data(self) -> dict[str, Any]:
         """``data.json``: the recordings (path, sha256) and env config the run trained on."""
-        return check_data_json(read_json(self.data_path), self.data_path)
+        return read_data_json(self.data_path)
 
     def log(self, row: dict[str, Any]) -> None:
         """Append one row to ``metrics.csv`` (columns fixed by the first row)."""
@@ -268,13 +147,6 @@ class RunDir:
         if self._writer is not None:
             self._writer[0].close()
             self._writer = None
-
-
-def read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InvadersError(f"cannot read {path} ({exc})") from None
 
 
 def _fmt(v: Any) -> Any:

@@ -26,7 +26,8 @@ from torch.nn import functional as F
 
 from collector.errors import InvadersError
 from models.a2c import EnvRunner
-from models.common import RunDir, load_state
+from models.checkpoint import load_state
+from models.common import RunDir
 from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
 from models.loop import Kept, Trained, check_finite, fit

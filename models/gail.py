@@ -29,7 +29,8 @@ from collector.env import EnvConfig
 from collector.errors import InvadersError
 from models.a2c import A2CLearner, Batch, EnvRunner
 from models.bc import evaluate
-from models.common import RunDir, load_state
+from models.checkpoint import load_state
+from models.common import RunDir
 from models.configs import GAILConfig
 from models.data import RecordingDataset
 from models.loop import Kept, Trained, check_finite, fit

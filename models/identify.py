@@ -57,9 +57,10 @@ from collector.env import EnvConfig
 from collector.env_config import ACTION_NAMES, FRAME_RATE
 from collector.errors import InvadersError
 from collector.text import is_player_name
+from models.checkpoint import checkpoint_file, load_checkpoint, load_state
 from models.clips import FEATURE_NAMES as CLIP_FEATURE_NAMES
 from models.clips import clip_features
-from models.common import RunDir, checkpoint_file, load_checkpoint, load_state
+from models.common import RunDir
 from models.configs import IdentifyConfig
 from models.data import RecordingDataset
 from models.loop import check_finite, fit

@@ -28,14 +28,8 @@ import torch
 
 from collector.env import EnvConfig
 from collector.errors import InvadersError
-from models.common import (
-    Progress,
-    RunDir,
-    load_checkpoint,
-    restore_rng,
-    rng_state,
-    save_checkpoint,
-)
+from models.checkpoint import load_checkpoint, save_checkpoint
+from models.common import Progress, RunDir, restore_rng, rng_state
 from models.configs import Config
 from models.networks import N_ACTIONS
 

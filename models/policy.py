@@ -20,8 +20,14 @@ import torch
 
 from collector.env import EnvConfig
 from collector.errors import InvadersError
-from models.checkpoint import check_data_json, check_run_config
-from models.common import checkpoint_file, file_sha256, load_checkpoint, load_state, read_json
+from models.checkpoint import (
+    checkpoint_file,
+    load_checkpoint,
+    load_state,
+    read_data_json,
+    read_run_config,
+)
+from models.common import file_sha256
 from models.configs import hybrid_name
 from models.networks import N_ACTIONS, NETWORKS, Discriminator, discriminator_reward
 
@@ -395,7 +401,7 @@ def trained_episodes(spec) -> set[tuple[str, int | None]] | None:
         config, data = folder / "config.json", folder / "data.json"
         if Path(ref.path).name != "checkpoint.pt" or not config.is_file():
             return None
-        saved = check_run_config(read_json(config), config)
+        saved = read_run_config(config)
         init = saved["config"].get("init_from") if isinstance(saved["config"], dict) else None
         if isinstance(init, str):  # a fine-tuned run saw what its starting run saw
             try:
@@ -409,7 +415,7 @@ def trained_episodes(spec) -> set[tuple[str, int | None]] | None:
             continue
         if not data.is_file():
             return None
-        for f in check_data_json(read_json(data), data)["files"]:
+        for f in read_data_json(data)["files"]:
             episodes = f.get("episodes")
             if not (isinstance(episodes, list) and all(type(e) is int for e in episodes)):
                 episodes = [None]

@@ -20,7 +20,7 @@ from torch.func import functional_call, jvp, vjp
 
 from collector.errors import InvadersError
 from models.a2c import Batch, nstep_returns
-from models.common import load_state
+from models.checkpoint import load_state
 from models.configs import TRPOConfig
 from models.loop import check_finite
 from models.networks import PolicyNet, ValueHead, ValueNet, slot

@@ -287,7 +287,7 @@ def save_version_1(path, kind, payload):
     """A checkpoint as version 1 wrote it (its networks under each kind's own keys)."""
     import torch
 
-    from models.common import CHECKPOINT_FORMAT
+    from models.checkpoint import CHECKPOINT_FORMAT
 
     torch.save({"format": CHECKPOINT_FORMAT, "version": 1, "kind": kind, **payload}, path)
 
@@ -332,7 +332,7 @@ CHECKPOINT_EDITS = {
 @pytest.mark.parametrize("case", list(CHECKPOINT_EDITS))
 def test_a_damaged_checkpoint_is_one_sentence(tmp_path, case):
     from collector.errors import InvadersError
-    from models.common import load_checkpoint
+    from models.checkpoint import load_checkpoint
     from models.policy import load_policy
 
     edit, fragment = CHECKPOINT_EDITS[case]
@@ -355,7 +355,7 @@ def test_a_checkpoint_whose_zip_crc_fails_is_refused(tmp_path):
     import zipfile
 
     from collector.errors import InvadersError
-    from models.common import load_checkpoint, save_checkpoint
+    from models.checkpoint import load_checkpoint, save_checkpoint
 
     path = tmp_path / "checkpoint.pt"
     save_checkpoint(path, "a2c", a2c_payload())

@@ -11,7 +11,7 @@ from analysis.evaluate import evaluate, parse_lambdas, summaries
 from collector.env import EnvConfig
 from collector.errors import InvadersError
 from collector.recording import find_recordings
-from models.common import save_networks
+from models.checkpoint import save_networks
 from models.networks import ActorCritic, Discriminator
 
 from .conftest import run_cli

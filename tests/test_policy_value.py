@@ -12,7 +12,7 @@ import torch
 
 from collector.env import EnvConfig
 from collector.errors import InvadersError
-from models.common import CHECKPOINT_FORMAT, load_checkpoint, save_networks
+from models.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_networks
 from models.networks import ActorCritic, Discriminator, PolicyNet, gail_reward
 from models.policy import (
     AgentSpec,

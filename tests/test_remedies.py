@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from collector.errors import InvadersError
-from models.common import RunDir, load_checkpoint
+from models.checkpoint import load_checkpoint
+from models.common import RunDir
 from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
 from models.discriminator import (

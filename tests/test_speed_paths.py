@@ -219,7 +219,8 @@ def test_discriminator_overlap_gives_the_same_run_bit_for_bit_and_leaves_no_thre
     training ends."""
     import threading
 
-    from models.common import RunDir, load_checkpoint
+    from models.checkpoint import load_checkpoint
+    from models.common import RunDir
     from models.configs import GAILConfig
     from models.data import RecordingDataset
     from models.gail import train

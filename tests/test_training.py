@@ -17,7 +17,8 @@ from collector.errors import InvadersError
 from collector.recording import Recording
 from models.bc import BCConfig
 from models.bc import train as train_bc
-from models.common import RunDir, load_checkpoint, save_checkpoint
+from models.checkpoint import load_checkpoint, save_checkpoint
+from models.common import RunDir
 from models.data import RecordingDataset
 from models.policy import CheckpointRef, HybridSpec, build, load_discriminator, load_policy
 

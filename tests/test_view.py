@@ -15,7 +15,7 @@ from rerun.chunk import RrdReader
 
 from collector.env import ACTION_NAMES, EnvConfig
 from collector.recording import Recording
-from models.common import save_networks
+from models.checkpoint import save_networks
 from models.networks import ActorCritic, Discriminator
 
 from .conftest import marked_env, processes_left, run_cli
