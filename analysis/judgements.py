@@ -23,8 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from statistics import NormalDist
 
+from collector.answers import read_answers
 from collector.errors import InvadersError
-from collector.judge import read_answers
 from collector.outputs import writable_folder, write_text
 
 Z95 = NormalDist().inv_cdf(0.975)  # 1.959963984540054

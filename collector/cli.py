@@ -11,64 +11,12 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+from collector.env_config import add_env_options, env_config_from
 from collector.errors import InvadersError
 from collector.text import plural
 
-if TYPE_CHECKING:
-    from collector.env import EnvConfig
-
 ACTION_ABBREV = ("NO", "FI", "RI", "LE", "RF", "LF")
-
-
-#: the environment flags (see :func:`add_env_options`): argparse dest -> EnvConfig field
-ENV_FLAGS = {
-    "sticky": "repeat_action_probability",
-    "decision_interval": "decision_interval",
-    "max_frames": "max_episode_frames",
-    "noop_max": "noop_max",
-}
-
-
-def env_config_from(args: argparse.Namespace, base: EnvConfig | None = None) -> EnvConfig:
-    """``base`` (default: thesis B.1) with the environment flags given in ``args``."""
-    import dataclasses
-
-    from collector.env import EnvConfig
-
-    given = {field: getattr(args, dest) for dest, field in ENV_FLAGS.items() if hasattr(args, dest)}
-    return dataclasses.replace(base or EnvConfig(), **given)
-
-
-def add_env_options(p: argparse.ArgumentParser, suppress: bool = False) -> None:
-    """``--sticky``, ``--decision-interval``, ``--max-frames``, ``--noop-max``. With
-    ``suppress``, a flag not given stays out of the namespace (so ``--resume`` can refuse one
-    that is)."""
-    from collector.env import EnvConfig
-
-    d = EnvConfig()
-    g = p.add_argument_group("environment (recorded in the file or checkpoint)")
-    for flag, default, kind, metavar, text in (
-        ("--sticky", d.repeat_action_probability, float, "P", "sticky-action probability"),
-        ("--decision-interval", d.decision_interval, int, "N", "frames between action changes"),
-        ("--max-frames", d.max_episode_frames, int, "N", "truncate episodes after N frames"),
-        (
-            "--noop-max",
-            d.noop_max,
-            int,
-            "N",
-            "no-op starts: each episode begins with 1..N NOOP frames, a count drawn from its "
-            "seed (with sticky actions off, the seed changes nothing else)",
-        ),
-    ):
-        g.add_argument(
-            flag,
-            type=kind,
-            default=argparse.SUPPRESS if suppress else default,
-            metavar=metavar,
-            help=f"{text} (default {default})",
-        )
 
 
 # -- scripted -----------------------------------------------------------------------------------
@@ -149,11 +97,11 @@ def cmd_play(args: argparse.Namespace) -> int:
 
 # -- judge --------------------------------------------------------------------------------------
 def cmd_judge(args: argparse.Namespace) -> int:
-    from collector.judge import JudgeSession
+    from collector.judge import JudgeWindow
 
     if not args.human or not args.agent:
         raise InvadersError("give the clips' recordings with --human FILES and --agent FILES")
-    session = JudgeSession(
+    session = JudgeWindow(
         human=args.human,
         agent=args.agent,
         out=args.out,
@@ -239,7 +187,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_inspect(args: argparse.Namespace) -> int:
     import json
 
-    from collector.env import ACTION_NAMES
+    from collector.env_config import ACTION_NAMES
     from collector.recording import Recording, find_recordings, inspect_row
 
     files, journals, seen = [], [], set()

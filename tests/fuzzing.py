@@ -997,7 +997,7 @@ def write_answers_variant(path: Path, damage: str, seed: int) -> Path:
 
 def _strictly_valid(rec: dict) -> bool:
     """An independent statement of what an accepted answers record must be."""
-    from collector.judge import ANSWERS, CONFIDENCES
+    from collector.answers import ANSWERS, CONFIDENCES
 
     def integer(v) -> bool:
         return type(v) is int and 0 <= v < 2**63
@@ -1027,7 +1027,7 @@ def _strictly_valid(rec: dict) -> bool:
 def classify_answers(path: Path) -> tuple[str, str]:
     """``(outcome, detail)`` of reading an answers file as ``invaders judgements`` does."""
     from analysis.judgements import read_judgements
-    from collector.judge import read_answers
+    from collector.answers import read_answers
 
     try:
         report = read_judgements([path])

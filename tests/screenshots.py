@@ -23,7 +23,7 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import pygame
 
 from collector.env import EnvConfig
-from collector.judge import JudgeSession
+from collector.judge import JudgeWindow
 from collector.play import PlaySession
 from collector.playback import Playback
 from collector.recording import Recording
@@ -121,7 +121,7 @@ def save_screenshots(out_dir: str | Path) -> list[Path]:
         # the agent side.
         agent = Path(tmp) / "agent.h5"
         record_scripted("shield_shoot", str(agent), episodes=1, epsilon=0.05, seed=3)
-        JudgeSession(
+        JudgeWindow(
             human=[str(summary.path)],
             agent=[str(agent)],
             out=Path(tmp) / "answers.jsonl",

@@ -186,7 +186,7 @@ def test_an_answer_refused_by_a_full_disk_is_cut_back_off(disk):
     """A judge's answer that the disk refuses part-way leaves no half line for the next judge's
     line to follow (the file would be damaged): the file reads back as it was, and the next
     answer, once there is room, is appended whole."""
-    from collector.judge import AnswerLog, read_answers
+    from collector.answers import AnswerLog, read_answers
 
     study = {"kind": "study", "format": "invaders-judgements", "version": 1, "seed": 0}
     study.update(clips=2, clip_frames=60, human=[], agent=[])

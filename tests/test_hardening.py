@@ -349,7 +349,7 @@ def test_a_study_line_of_the_wrong_type_is_one_sentence(tmp_path, key, value, wo
 
 def test_an_answers_file_nested_deep_or_too_large_is_one_sentence(tmp_path):
     from analysis.judgements import read_judgements
-    from collector.judge import MAX_ANSWERS_BYTES
+    from collector.answers import MAX_ANSWERS_BYTES
 
     deep = tmp_path / "deep.jsonl"
     _answers_file(deep, [])

@@ -15,9 +15,11 @@ import pygame
 import pytest
 
 from analysis.judgements import JudgementReport, d_prime, read_judgements, wilson_interval
+from collector.answers import ANSWERS, read_answers
+from collector.clip_draw import draw_clips
 from collector.env import FrameStepper
 from collector.errors import InvadersError
-from collector.judge import ANSWERS, JudgeSession, draw_clips, read_answers
+from collector.judge import JudgeWindow
 from collector.recording import Recording
 from collector.scripted import record_scripted
 
@@ -51,11 +53,11 @@ def at(index: int, state: str, **more):
     return cond
 
 
-def judging(human, agent, out, *steps, **kwargs) -> JudgeSession:
+def judging(human, agent, out, *steps, **kwargs) -> JudgeWindow:
     """A judge session on these recordings, driven by ``steps`` (short clips, unthrottled)."""
     kwargs = {"clips": 4, "clip_seconds": CLIP_SECONDS, "seed": 0, "scale": 1, **kwargs}
     kwargs.setdefault("ready_min_s", 0.0)
-    return JudgeSession(
+    return JudgeWindow(
         human=[str(human)], agent=[str(agent)], out=out, fps=None, on_tick=Driver(*steps), **kwargs
     )
 
@@ -188,7 +190,7 @@ CHILD = textwrap.dedent(
     """
     import os, sys
     import pygame
-    from collector.judge import JudgeSession
+    from collector.judge import JudgeWindow
     from tests.play_driver import Driver, key
 
     human, agent, out = sys.argv[1:4]
@@ -205,9 +207,9 @@ CHILD = textwrap.dedent(
         steps += [(at(i, "ready"), [key(pygame.K_RETURN)]), (at(i, "answer"), [key(choice)])]
         steps += [(at(i, "answer"), [key(sure)])]
     steps += [(at(3, "ready"), [key(pygame.K_RETURN)]), (at(3, "playing"), crash)]
-    JudgeSession(human=[human], agent=[agent], out=out, judge="crash", clips=6,
-                 clip_seconds=0.5, seed=8, scale=1, fps=None, on_tick=Driver(*steps),
-                 ready_min_s=0.0).run()
+    JudgeWindow(human=[human], agent=[agent], out=out, judge="crash", clips=6,
+                clip_seconds=0.5, seed=8, scale=1, fps=None, on_tick=Driver(*steps),
+                ready_min_s=0.0).run()
     """
 )
 

@@ -238,7 +238,7 @@ import collector.judge
 from invaders.cli import main
 from tests.play_driver import Driver, key
 
-class Driven(collector.judge.JudgeSession):
+class Driven(collector.judge.JudgeWindow):
     # The example's session, unthrottled, with a judge that answers every clip.
     def __init__(self, **kwargs):
         steps = [(lambda s: s.state == "name", [key(pygame.K_j), key(pygame.K_1),
@@ -250,7 +250,7 @@ class Driven(collector.judge.JudgeSession):
         steps += [(lambda s: s.state == "summary", [key(pygame.K_RETURN)])]  # any key closes it
         super().__init__(**kwargs, fps=None, ready_min_s=0.0, on_tick=Driver(*steps))
 
-collector.judge.JudgeSession = Driven
+collector.judge.JudgeWindow = Driven
 sys.exit(main(sys.argv[1:]))
 """
 

@@ -519,7 +519,8 @@ def test_judging_over_the_websocket_is_the_same_study_as_the_window(
     recording_path,
     agent_path,  # noqa: F811 (the fixture)
 ):
-    from collector.judge import draw_clips, judge_order, read_answers
+    from collector.answers import read_answers
+    from collector.clip_draw import draw_clips, judge_order
 
     study = judging_study(tmp_path, recording_path, agent_path)
     with serving(tmp_path, study) as server:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from collector.judge import read_answers
+from collector.answers import read_answers
 from collector.recording import Recording
 
 from .conftest import run_cli

@@ -1,6 +1,6 @@
 """``invaders serve``: studies online. People play and judge in a web browser while the server
-runs the emulator for each of them through the same :class:`collector.play.GameSession` and
-:class:`collector.judge.JudgeSession` as the pygame windows, so every online game is the same
+runs the emulator for each of them through the same :class:`collector.game.GameSession` and
+:class:`collector.judging.JudgeSession` as the pygame windows, so every online game is the same
 verified recording as a local one (docs/online-studies.md).
 
 :mod:`collector.web.study` reads the study file and :mod:`collector.web.command` adds the

@@ -1,7 +1,7 @@
 """The study server of ``invaders serve`` (aiohttp): pages, one websocket per participant.
 
-Each participant's session (a :class:`collector.play.GameSession` or a
-:class:`collector.judge.JudgeSession`) runs on its own thread with its own pacer, exactly the
+Each participant's session (a :class:`collector.game.GameSession` or a
+:class:`collector.judging.JudgeSession`) runs on its own thread with its own pacer, exactly the
 loop of the pygame window: the keys that arrived, one emulator frame, what the screen shows,
 the wait for the next frame's deadline. The event loop only moves messages: keys in, frames,
 screens and pings out. Blocking work (finalising a recording, an fsync'd answer, seeking a
@@ -44,7 +44,7 @@ from collector.errors import InvadersError
 from collector.game import FPS, GameSession
 from collector.importers.palette import ALE_RGB
 from collector.journal import episodes_begun, journal_path
-from collector.judge import JudgeSession, JudgingStudy
+from collector.judging import JudgeSession, JudgingStudy
 from collector.reader import Recording
 from collector.recording import RecordingWriter
 from collector.schema import make_header
@@ -378,17 +378,10 @@ class WebGameSession(GameSession):
 
 
 class WebJudgeSession(JudgeSession):
-    """A :class:`JudgeSession` whose ready screen lasts the same whatever the clip's source.
+    """A :class:`JudgeSession` in a page: Esc pauses judging, and the end screen says what
+    comes next. (Its ready screen's timing is :class:`JudgeSession`'s: the wait counts from
+    :meth:`JudgeSession.screen_shown`, called once the page was handed the screen.)"""
 
-    The window's session counts the ready screen's shortest wait from the loop iteration that
-    opens it, which also seeks a slice of a re-simulated clip before the screen is drawn, so an
-    agent's clip (often re-simulated) got a shorter ready screen. Here the wait counts from
-    when the page was handed the screen, the clip is sought (and its first frame made) during
-    the wait, and the clip starts at the wait's end to the millisecond, not at the next frame
-    tick. Only a seek longer than the whole wait lengthens it."""
-
-    ready_shown = True  # whether the page has the current clip's ready screen
-    first_frame_made = False
     #: what comes after judging (set by the server; None: the study ends)
     next_part: str | None = None
 
@@ -416,36 +409,8 @@ class WebJudgeSession(JudgeSession):
         finish = f"go on to {self.next_part}" if self.next_part else "finish"
         return Overlay("ALL CLIPS JUDGED", [*lines, "", f"Press any key to {finish}"])
 
-    def _next_clip(self) -> None:
-        super()._next_clip()
-        if self.state == "ready":
-            self.ready_shown = False
-            self.first_frame_made = False
-
-    def screen_sent(self) -> None:
-        """The page was handed this iteration's screen (from the session loop)."""
-        if self.state == "ready" and not self.ready_shown:
-            self.ready_shown = True
-            self.ready_since = time.perf_counter()
-
-    def _get_ready(self) -> None:
-        if not self.ready_shown:
-            return  # neither seek nor count before the page shows the screen
-        if not self.frames.prepare() or not self.start_requested:
-            return
-        if not self.first_frame_made:
-            self.frames[0]  # read or simulated now, not as the clip starts
-            self.first_frame_made = True
-        left = self.ready_since + self.ready_min_s - time.perf_counter()
-        if left > READY_SLEEP_S:
-            return  # keys stay answered; a later iteration sleeps out the rest
-        if left > 0:
-            time.sleep(left)
-        super()._get_ready()
 
 
-#: The judging ready screen's last wait is slept, not polled at frame ticks (longer than one).
-READY_SLEEP_S = 0.03
 #: A game frame's colours are checked against those sent once in this many frames (Space
 #: Invaders draws only ALE_RGB's, tests/test_import.py checks; a check costs a bincount).
 PALETTE_CHECK_FRAMES = 60
@@ -535,10 +500,10 @@ class StudyServer:
         out_dir: sessions land in ``out_dir/<participant>/<UTC time>.h5``; judging answers in
             ``out_dir/judgements.jsonl``.
         max_sessions: participants at once (more are told the study is full).
-        allow_slow: do not pause a game that runs slow (see :class:`collector.play.GameSession`).
+        allow_slow: do not pause a game that runs slow (see :class:`collector.game.GameSession`).
         fps: frames per second of every game (None: unthrottled, for tests).
         log: where the server's lines go (closed connections and their reasons).
-        ready_min_s: the judging ready screen's shortest wait (None: judge.py's).
+        ready_min_s: the judging ready screen's shortest wait (None: judging.py's).
         heartbeat_s, token_ttl_s, header_timeout_s: see HEARTBEAT_S, TOKEN_TTL_S and
             HEADER_TIMEOUT_S (the body's timeout too); tests shorten them.
         workers: worker processes for the play sessions (0: threads of this process).
@@ -898,7 +863,7 @@ class StudyServer:
                     screen.clip_frame(session)
                 screen.texts(session, session.state)
                 if not playing:
-                    session.screen_sent()
+                    session.screen_shown()
                 session.pace()
         except InvadersError as exc:  # a full disk: the sentence says what and where
             failure = str(exc)
