@@ -16,6 +16,7 @@ its rewards are the agent env's too.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
@@ -45,19 +46,23 @@ from collector.env_config import (  # noqa: F401 - re-exported: the one place fo
     shaped_rewards,
 )
 from collector.errors import InvadersError
+from collector.objects import OBSERVATION_SHAPE as OBJECT_OBSERVATION_SHAPE
+from collector.objects import ObjectHistory
 
 gym.register_envs(ale_py)
 # ALE prints a banner on every ROM load; keep the CLI's output to what it says itself.
 ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)
 
 
-def make_env(config: EnvConfig, render_mode: str | None = None) -> gym.Env:
-    """The base env: one emulator frame per ``step``, RGB ``(210, 160, 3)`` observations.
+def make_env(config: EnvConfig, render_mode: str | None = None, obs_type: str = "rgb") -> gym.Env:
+    """The base env: one emulator frame per ``step``, RGB ``(210, 160, 3)`` observations
+    (``obs_type="ram"``: the 128-byte RAM, which spares reading out the screen each frame).
 
     With ``config.noop_max`` > 0 every reset includes the episode's no-op start frames.
     """
     env = gym.make(
         config.env_id,
+        obs_type=obs_type,
         frameskip=1,
         repeat_action_probability=config.repeat_action_probability,
         full_action_space=False,
@@ -120,14 +125,78 @@ def make_agent_env(
     config: EnvConfig,
     render_mode: str | None = None,
     frame_wrapper: Callable[[gym.Env], gym.Env] | None = None,
+    observation: str = "pixels",
 ) -> gym.Env:
     """The agent's MDP: uint8 observations ``(frame_stack, 84, 84)``, shaped reward, 6 actions.
 
     ``frame_wrapper`` wraps the base env beneath the preprocessing, where it sees every emulator
     frame (``collector.recorder.FrameRecording`` records an agent's episodes that way).
+    ``observation="objects"``: the same MDP seen as float32 object vectors read from RAM
+    (:class:`ObjectObservation`, :mod:`collector.objects`) instead of pixels.
     """
+    check_observation(observation)
+    if observation == "objects":
+        # Without a frame wrapper or a window nobody needs the screen: read the RAM only.
+        plain = frame_wrapper is None and render_mode is None
+        base = make_env(config, render_mode, obs_type="ram" if plain else "rgb")
+        base = frame_wrapper(base) if frame_wrapper else base
+        return ShapedReward(ObjectObservation(base, config), config)
     base = make_env(config, render_mode)
     return wrap_agent_view(frame_wrapper(base) if frame_wrapper else base, config)
+
+
+#: The agent's observation kinds: the thesis's pixels (the default), or objects from RAM.
+OBSERVATIONS = ("pixels", "objects")
+
+
+def check_observation(observation: str) -> None:
+    """Refuses an observation kind other than :data:`OBSERVATIONS` in one sentence."""
+    if observation not in OBSERVATIONS:
+        raise InvadersError(
+            f"the observation {observation!r} is not one of {', '.join(OBSERVATIONS)}"
+        )
+
+
+def observation_shape(config: EnvConfig, observation: str = "pixels") -> tuple[int, ...]:
+    """One agent observation's shape: ``config.agent_obs_shape`` (uint8 pixels) or
+    :data:`collector.objects.OBSERVATION_SHAPE` (float32 objects)."""
+    check_observation(observation)
+    return OBJECT_OBSERVATION_SHAPE if observation == "objects" else config.agent_obs_shape
+
+
+class ObjectObservation(gym.Wrapper):
+    """The agent's step over a one-frame-per-step env, seen as objects read from RAM.
+
+    A step plays ``frame_skip`` frames with one action under ``AtariPreprocessing``'s rules
+    (rewards summed, stopping at the frame that ends the episode), so episodes, rewards and
+    ``info`` are the pixel agent env's; the observation is
+    :class:`collector.objects.ObjectHistory` of the RAM after the step's last frame.
+    """
+
+    def __init__(self, env: gym.Env, config: EnvConfig):
+        super().__init__(env)
+        self.observation_space = gym.spaces.Box(
+            0.0, 1.0, OBJECT_OBSERVATION_SHAPE, dtype=np.float32
+        )
+        self._frame_skip = config.frame_skip
+        self._ale = env.unwrapped.ale
+        self._ram = np.zeros(RAM_SIZE, dtype=np.uint8)
+        self._history = ObjectHistory()
+
+    def reset(self, **kwargs: Any):
+        _, info = self.env.reset(**kwargs)
+        self._ale.getRAM(self._ram)
+        return self._history.reset(self._ram), info
+
+    def step(self, action):
+        total, terminated, truncated, info = 0.0, False, False, {}
+        for _ in range(self._frame_skip):
+            _, reward, terminated, truncated, info = self.env.step(action)
+            total += reward
+            if terminated or truncated:
+                break
+        self._ale.getRAM(self._ram)
+        return self._history.push(self._ram), total, terminated, truncated, info
 
 
 def wrap_agent_view(base: gym.Env, config: EnvConfig) -> gym.Env:
@@ -207,15 +276,22 @@ class ShapedRewardVector(VectorWrapper):
         return obs, shaped, terminated, truncated, info
 
 
-def make_agent_vector_env(config: EnvConfig, num_envs: int, history: int = 20) -> VectorWrapper:
+def make_agent_vector_env(
+    config: EnvConfig, num_envs: int, history: int = 20, observation: str = "pixels"
+) -> VectorWrapper:
     """:func:`make_vector_env` with the shaped reward of :func:`make_agent_env` (rewards float32
     ``(N,)``, the game's in ``info["raw_reward"]``) and Gymnasium's episode statistics.
 
     The returned wrapper's ``return_queue`` / ``length_queue`` hold the shaped return and the
     length (agent steps) of the last ``history`` episodes; ``game_scores`` is the
-    ``return_queue`` of the game score under it.
+    ``return_queue`` of the game score under it. ``observation="objects"``: the same over
+    :class:`ObjectVectorEnv` (ALE's native vector env gives no RAM), float32 observations.
     """
-    base = make_vector_env(config, num_envs)
+    check_observation(observation)
+    if observation == "objects":
+        base = ObjectVectorEnv(config, num_envs)
+    else:
+        base = make_vector_env(config, num_envs)
     base.metadata.setdefault("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
     game = RecordEpisodeStatistics(base, buffer_length=history, stats_key="game_episode")
     env = RecordEpisodeStatistics(
@@ -223,6 +299,79 @@ def make_agent_vector_env(config: EnvConfig, num_envs: int, history: int = 20) -
     )
     env.game_scores = game.return_queue
     return env
+
+
+class ObjectVectorEnv(gym.vector.VectorEnv):
+    """``N`` object-observation agent envs stepped as one vector env, for training.
+
+    Each env is :class:`ObjectObservation` over :func:`make_env` (RAM observations, no screen
+    read out), so its episodes are :func:`make_agent_env`'s with ``observation="objects"``;
+    rewards are the game's (put :class:`ShapedRewardVector` over it), ``info["lives"]`` is
+    given, and an ended episode resets on the next step, ignoring that step's action (ALE's
+    native vector env's rule). ``reset(seed=s)`` seeds env ``i`` with ``s + i``; later resets
+    draw their no-op starts from each env's own generator. The envs step on a few threads:
+    the emulator releases the GIL while it runs, so two cores step about twice as fast.
+    """
+
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}  # noqa: RUF012
+
+    def __init__(self, config: EnvConfig, num_envs: int, threads: int | None = None):
+        from concurrent.futures import ThreadPoolExecutor
+
+        if num_envs < 1:
+            raise InvadersError(f"a vector env needs at least one env, not {num_envs}")
+        self.num_envs = num_envs
+        self.envs = [
+            ObjectObservation(make_env(config, obs_type="ram"), config) for _ in range(num_envs)
+        ]
+        self.single_observation_space = self.envs[0].observation_space
+        self.single_action_space = self.envs[0].action_space
+        self.observation_space = gym.vector.utils.batch_space(
+            self.single_observation_space, num_envs
+        )
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._obs = np.zeros((num_envs, *OBJECT_OBSERVATION_SHAPE), dtype=np.float32)
+        self._lives = np.zeros(num_envs, dtype=np.int64)
+        self._ended = np.zeros(num_envs, dtype=bool)
+        workers = threads or min(num_envs, os.cpu_count() or 1)
+        self._pool = ThreadPoolExecutor(workers) if workers > 1 else None
+
+    def _map(self, fn, *args):
+        if self._pool is None:
+            return list(map(fn, *args))
+        return list(self._pool.map(fn, *args))
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        def one(i: int):
+            obs, info = self.envs[i].reset(seed=None if seed is None else seed + i)
+            self._obs[i], self._lives[i] = obs, info["lives"]
+
+        self._map(one, range(self.num_envs))
+        self._ended[:] = False
+        return self._obs.copy(), {"lives": self._lives.copy()}
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        rewards = np.zeros(self.num_envs, dtype=np.float64)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = np.zeros(self.num_envs, dtype=bool)
+
+        def one(i: int, action) -> None:
+            if self._ended[i]:
+                obs, info = self.envs[i].reset()
+            else:
+                obs, rewards[i], terminated[i], truncated[i], info = self.envs[i].step(int(action))
+            self._obs[i], self._lives[i] = obs, info["lives"]
+
+        self._map(one, range(self.num_envs), actions)
+        self._ended = terminated | truncated
+        return self._obs.copy(), rewards, terminated, truncated, {"lives": self._lives.copy()}
+
+    def close_extras(self, **kwargs: Any) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+        for env in self.envs:
+            env.close()
 
 
 class FrameStepper:

@@ -348,6 +348,11 @@ class Episode:
         return "frames" in self._g
 
     @property
+    def has_ram(self) -> bool:
+        """Whether the episode stores the emulator's RAM (a frames-only import does not)."""
+        return "ram" in self._g and "reset_ram" in self._g
+
+    @property
     def frames(self) -> FrameArray:
         if not self.has_frames:
             raise InvadersError(

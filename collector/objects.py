@@ -1,0 +1,167 @@
+"""The object-state observation: the game's objects read from the 128-byte RAM (issue 32).
+
+Per agent step a fixed-length float32 vector of :data:`NUM_FEATURES` numbers, each in [0, 1]
+(positions in screen pixels divided by the screen's width or height, flags 0 or 1, fractions),
+and a history of the last :data:`HISTORY` steps: the observation is float32
+:data:`OBSERVATION_SHAPE` ``(HISTORY, NUM_FEATURES)``, oldest step first, with zero rows before
+the episode's first step, exactly as ``FrameStackObservation(padding_type="zero")`` pads the
+pixel view. docs/objects.md gives each feature's RAM address, scaling and how it was checked
+against the screen.
+
+Which RAM: the observation before agent step ``j`` reads the RAM after emulator frame
+``j * frame_skip - 1`` (the reset RAM for ``j = 0``): the frame the pixel view's newest frame
+ends on. (The emulator draws a frame from the RAM of the frame before, so the screen shows the
+RAM one frame older; the tests account for that.)
+
+Numpy only: no emulator, no torch. Recordings (:func:`episode_object_observations`) and the live
+envs (``collector.env.make_agent_env(config, observation="objects")``) both call
+:func:`object_features` and :func:`stack_history`, so the two cannot differ.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from collector.env_config import RAM_SIZE
+from collector.errors import InvadersError
+
+if TYPE_CHECKING:
+    from collector.reader import Episode
+
+#: Steps of history in an observation: the pixel view's 4-frame stack spans the same time, so
+#: objects and pixels agents see equally far back (velocities of shots and the ship, the grid's
+#: direction) and differ only in what they see.
+HISTORY = 4
+
+SCREEN_WIDTH, SCREEN_HEIGHT = 160, 210
+
+# RAM addresses (indices into the 128 bytes, i.e. address - 0x80). docs/objects.md says how each
+# was checked against the screen and where OCAtari's Space Invaders extraction agrees.
+RAM_GRID_Y = 16  # the alien grid's height: its top row's top edge is at screen row 31 + 2 * value
+RAM_ALIENS_LEFT = 17  # aliens alive (0-36): the popcount of the six row bytes
+RAM_ALIEN_ROWS = (23, 22, 21, 20, 19, 18)  # row bytes, top row first; bit c = column c from left
+RAM_GRID_X = 26  # the grid's left edge: column 0's left pixel is at screen column value - 1
+RAM_SHIP_X = 28  # the ship's left pixel is at screen column value - 1
+RAM_SAUCER_X = 30  # the saucer's left pixel is at screen column value - 1; 180: no saucer
+RAM_SHIELDS = 43  # 3 shields x 9 bytes: byte b is screen rows 157 + 2b, 158 + 2b; bit 7 leftmost
+RAM_LIVES = 73  # lives (ALE's lives() reads the same byte)
+RAM_PHASE_TIMER = 74  # counts down one a frame; 128 at a life lost, 64 at the next life's start
+#: (height byte, x byte) of the two alien shots and the player's shot; a height of 246 is no shot.
+RAM_SHOTS = ((81, 83), (82, 84), (85, 87))
+NO_SAUCER = 180
+NO_SHOT = 246
+#: A shot whose height byte is above this is below the playfield (falling off the screen).
+SHOT_LOWEST = 95
+SHIELDS, SHIELD_BYTES = 3, 9
+ROWS = COLS = 6
+
+FEATURE_NAMES: tuple[str, ...] = (
+    "ship_x",
+    *(f"alien_{r}_{c}" for r in range(ROWS) for c in range(COLS)),
+    "grid_x",
+    "grid_y",
+    "aliens_left",
+    *(f"{shot}_{what}" for shot in ("shot1", "shot2", "player_shot") for what in ("on", "x", "y")),
+    *(f"shield_{i}_intact" for i in range(SHIELDS)),
+    "lives",
+    "saucer_on",
+    "saucer_x",
+    "phase_timer",
+)
+NUM_FEATURES = len(FEATURE_NAMES)
+OBSERVATION_SHAPE = (HISTORY, NUM_FEATURES)
+#: index of each feature in the vector
+INDEX = {name: i for i, name in enumerate(FEATURE_NAMES)}
+
+
+def _bits(byte: np.ndarray) -> np.ndarray:
+    """``(..., 8)`` bits of each byte, bit 0 first."""
+    return (byte[..., None] >> np.arange(8, dtype=np.uint8)) & 1
+
+
+def object_features(ram: np.ndarray) -> np.ndarray:
+    """The object vector of each RAM: uint8 ``(..., 128)`` -> float32 ``(..., NUM_FEATURES)``."""
+    ram = np.asarray(ram)
+    if ram.dtype != np.uint8 or ram.ndim < 1 or ram.shape[-1] != RAM_SIZE:
+        raise InvadersError(
+            f"the RAM has shape {ram.shape} {ram.dtype}, not (..., {RAM_SIZE}) uint8"
+        )
+    r = ram.astype(np.float32)
+    out = np.empty((*ram.shape[:-1], NUM_FEATURES), dtype=np.float32)
+    out[..., INDEX["ship_x"]] = (r[..., RAM_SHIP_X] - 1) / SCREEN_WIDTH
+    rows = ram[..., list(RAM_ALIEN_ROWS)]  # (..., 6), top row first
+    alive = _bits(rows)[..., :COLS]  # (..., 6, 6): [row, column]
+    first = INDEX["alien_0_0"]
+    out[..., first : first + ROWS * COLS] = alive.reshape(*ram.shape[:-1], ROWS * COLS)
+    out[..., INDEX["grid_x"]] = (r[..., RAM_GRID_X] - 1) / SCREEN_WIDTH
+    out[..., INDEX["grid_y"]] = (31 + 2 * r[..., RAM_GRID_Y]) / SCREEN_HEIGHT
+    out[..., INDEX["aliens_left"]] = r[..., RAM_ALIENS_LEFT] / (ROWS * COLS)
+    for name, (ya, xa) in zip(("shot1", "shot2", "player_shot"), RAM_SHOTS, strict=True):
+        on = ram[..., ya] <= SHOT_LOWEST
+        out[..., INDEX[f"{name}_on"]] = on
+        out[..., INDEX[f"{name}_x"]] = np.where(on, (r[..., xa] - 2) / SCREEN_WIDTH, 0.0)
+        out[..., INDEX[f"{name}_y"]] = np.where(on, (2 * r[..., ya] + 3) / SCREEN_HEIGHT, 0.0)
+    shields = ram[..., RAM_SHIELDS : RAM_SHIELDS + SHIELDS * SHIELD_BYTES]
+    intact = _bits(shields).reshape(*ram.shape[:-1], SHIELDS, SHIELD_BYTES * 8).sum(-1)
+    first = INDEX["shield_0_intact"]
+    out[..., first : first + SHIELDS] = intact / np.float32(SHIELD_BYTES * 8)
+    out[..., INDEX["lives"]] = np.minimum(r[..., RAM_LIVES], 3) / 3
+    saucer = ram[..., RAM_SAUCER_X] != NO_SAUCER
+    out[..., INDEX["saucer_on"]] = saucer
+    out[..., INDEX["saucer_x"]] = np.where(saucer, (r[..., RAM_SAUCER_X] - 1) / SCREEN_WIDTH, 0.0)
+    out[..., INDEX["phase_timer"]] = r[..., RAM_PHASE_TIMER] / 255
+    return np.clip(out, 0.0, 1.0, out=out)
+
+
+def stack_history(features: np.ndarray, history: int = HISTORY) -> np.ndarray:
+    """Each step's observation from an episode's per-step vectors: float32 ``(T, F)`` ->
+    ``(T, history, F)``, oldest first, zero rows before the first step."""
+    features = np.asarray(features, dtype=np.float32)
+    t = len(features)
+    padded = np.concatenate([np.zeros((history - 1, *features.shape[1:]), np.float32), features])
+    index = np.arange(t)[:, None] + np.arange(history)[None, :]
+    return padded[index]
+
+
+class ObjectHistory:
+    """The rolling observation of a live env: :meth:`reset` with the first RAM, :meth:`push`
+    each step's RAM; :attr:`observation` is a new float32 ``(HISTORY, NUM_FEATURES)`` array."""
+
+    def __init__(self, history: int = HISTORY):
+        self.stack = np.zeros((history, NUM_FEATURES), dtype=np.float32)
+
+    def reset(self, ram: np.ndarray) -> np.ndarray:
+        self.stack[:] = 0.0
+        return self.push(ram)
+
+    def push(self, ram: np.ndarray) -> np.ndarray:
+        self.stack[:-1] = self.stack[1:]
+        self.stack[-1] = object_features(ram)
+        return self.stack.copy()
+
+
+def step_rams(reset_ram: np.ndarray, ram: np.ndarray, frame_skip: int) -> np.ndarray:
+    """The RAM each agent step's observation reads: uint8 ``(ceil(N / frame_skip), 128)``
+    from the reset RAM and the RAM after each of an episode's ``N`` frames."""
+    steps = -(-len(ram) // frame_skip)
+    ends = np.arange(steps) * frame_skip - 1  # the last frame before each step; -1: reset
+    out = np.empty((steps, RAM_SIZE), dtype=np.uint8)
+    if steps:
+        out[0] = reset_ram
+        out[1:] = ram[ends[1:]]
+    return out
+
+
+def episode_object_observations(episode: Episode) -> np.ndarray:
+    """The observation before each agent step of a recorded episode: float32
+    ``(agent_steps, HISTORY, NUM_FEATURES)``, from its stored RAM (no emulator)."""
+    if not episode.has_ram:
+        raise InvadersError(
+            f"{episode.recording.path} episode {episode.name} stores no RAM (imported as "
+            "frames only), so it has no object-state observation; train it on pixels"
+        )
+    cfg = episode.recording.env_config
+    rams = step_rams(episode.reset_ram, episode.ram, cfg.frame_skip)
+    return stack_history(object_features(rams))
