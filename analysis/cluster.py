@@ -529,21 +529,15 @@ def write_files(
         if not (isinstance(item, tuple | list) and len(item) == 2 and isinstance(item[1], bytes)):
             raise InvadersError("a worker sent back something other than (name, bytes) pairs")
         checked.append((_checked_name(item[0], allowed), item[1]))
-    folder.mkdir(parents=True, exist_ok=True)
+    from collector.outputs import atomic_write, check_target, writable_folder
+
+    writable_folder(folder)
+    for name, _ in checked:  # every target checked before the first is written
+        check_target(folder / name, overwrite=overwrite)
     paths = []
     for name, data in checked:
         path = folder / name
-        if path.exists() or path.is_symlink():
-            if not path.is_file() or path.is_symlink():
-                raise InvadersError(f"{path} exists and is not a regular file; not replaced")
-            if not overwrite:
-                raise InvadersError(f"{path} already exists (pass --overwrite to replace it)")
-        tmp = path.with_name(f".{name}.part")
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp, data=data: tmp.write_bytes(data))
         paths.append(path)
     return paths
 

@@ -25,9 +25,12 @@ from collector.outputs import reason, write_text
 
 AGENT_STEPS = "agent-steps"
 #: The files each kind's writer makes, by name: what ``clear`` may remove. Agent steps are
-#: ``<key>.frames.npy`` and ``<key>.steps.npz``, written through ``<name>.tmp<pid>.npy|npz``.
+#: ``<key>.frames.npy`` and ``<key>.steps.npz``, written through ``.<name>.tmp<pid>``
+#: (:func:`collector.outputs.atomic_write`; before it, ``<name>.tmp<pid>.npy|npz``).
 WRITTEN = {
-    AGENT_STEPS: re.compile(r"[0-9a-f]{32}\.(?:frames\.npy|steps\.npz)(?:\.tmp(\d+)\.np[yz])?"),
+    AGENT_STEPS: re.compile(
+        r"\.?[0-9a-f]{32}\.(?:frames\.npy|steps\.npz)(?:\.tmp(\d+)(?:\.np[yz])?)?"
+    ),
 }
 #: Marks the root as a cache (https://bford.info/cachedir/): backup tools skip it, and
 #: ``clear`` knows the folder is ours.

@@ -14,7 +14,6 @@ the environment's own observations.
 from __future__ import annotations
 
 import hashlib
-import os
 import sys
 import zlib
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ import numpy as np
 
 from collector.env import EnvConfig
 from collector.errors import InvadersError
+from collector.outputs import atomic_write
 from collector.recording import Recording, find_recordings
 from collector.text import plural
 from models import cache
@@ -312,12 +312,9 @@ class RecordingDataset:
                 self.cache_dir.mkdir(parents=True, exist_ok=True)
                 if self.cache_dir == default_cache_dir():
                     cache.mark_root()
-                tmp = frames_path.with_name(frames_path.name + f".tmp{os.getpid()}.npy")
-                np.save(tmp, newest)
-                os.replace(tmp, frames_path)
-                tmp = meta_path.with_name(meta_path.name + f".tmp{os.getpid()}.npz")
-                np.savez(tmp, actions=view.actions)
-                os.replace(tmp, meta_path)
+                # frames first: a cache entry counts only once both files exist
+                atomic_write(frames_path, lambda tmp: _save(tmp, np.save, newest))
+                atomic_write(meta_path, lambda tmp: _save(tmp, np.savez, actions=view.actions))
             else:
                 cache.touch(frames_path, meta_path)  # `invaders cache clear --older-than`
             newest = np.load(frames_path, mmap_mode="r")
@@ -334,6 +331,13 @@ class RecordingDataset:
                 cfg.frame_stack,
             )
             return steps, built
+
+
+def _save(path: Path, save, *args, **arrays) -> None:
+    """``np.save`` / ``np.savez`` into exactly ``path`` (given a name, numpy would add its own
+    suffix to it)."""
+    with open(path, "wb") as fh:
+        save(fh, *args, **arrays)
 
 
 def _held_out_count(n: int, fraction: float) -> int:
