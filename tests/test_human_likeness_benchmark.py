@@ -1,19 +1,17 @@
-"""benchmarks/human_likeness.py: its plan (every component leaves the held-out players out,
-both evaluations score only them), its arguments, and the goal imitator criteria on worked
-rows. The runs themselves are reproduce_thesis.py's stages (tests/test_reproduce_thesis.py)."""
+"""benchmarks/human_likeness.py (analysis.pipeline.human_likeness): its plan (every component
+leaves the held-out players out, both evaluations score only them), its arguments, and the goal
+imitator criteria on worked rows (analysis.pipeline.likeness_table). The stages themselves are
+the thesis pipeline's (tests/test_reproduce_thesis.py)."""
 
 import os
 import subprocess
 import sys
 from pathlib import Path
 
-from tests.conftest import load_benchmark
+from analysis.pipeline import likeness_table as hl
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks/human_likeness.py"
-
-
-hl = load_benchmark("human_likeness")
 
 
 def run(*args):

@@ -1,5 +1,6 @@
-"""benchmarks/reproduce_thesis.py: the thesis's settings in its plan, the deviation table, the
-verdict rules and the power formula on worked tables; the smoke preset end to end (slow)."""
+"""benchmarks/reproduce_thesis.py and analysis.pipeline: the thesis's settings in its plan, the
+deviation table, the verdict rules and the power formula on worked tables; the smoke preset end to
+end (slow)."""
 
 import dataclasses
 import json
@@ -12,13 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import load_benchmark
+from analysis.pipeline import findings as fd
+from analysis.pipeline import presets, results, stages
+from analysis.pipeline.report import issue_20_sections, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks/reproduce_thesis.py"
-
-
-rt = load_benchmark("reproduce_thesis")
 
 
 def row(
@@ -93,7 +93,7 @@ def thesis_like(betas=(0.1, 1.0)):
 
 
 def verdicts(table, betas=(0.1, 1.0)):
-    return [f.verdict for f in rt.findings(table, betas)]
+    return [f.verdict for f in fd.thesis_findings(table, betas)]
 
 
 def hybrids(table):
@@ -101,7 +101,7 @@ def hybrids(table):
 
 
 def test_every_finding_holds_on_a_thesis_shaped_table():
-    found = rt.findings(thesis_like(), (0.1, 1.0))
+    found = fd.thesis_findings(thesis_like(), (0.1, 1.0))
     assert [f.number for f in found] == [1, 2, 3, 4, 5, 6, 7]
     assert [f.verdict for f in found] == ["holds"] * 7
     assert all(f.power_text() == "" for f in found)  # power is for undecided findings
@@ -166,7 +166,7 @@ def test_each_finding_does_not_hold_when_its_numbers_go_the_other_way(number, da
 def test_an_insignificant_difference_is_not_distinguishable_with_the_episodes_for_power():
     table = thesis_like()
     table["a2c"]["episode_score"] = 8.0  # above the human 4.67, but within the noise
-    f = rt.findings(table, (0.1, 1.0))[0]
+    f = fd.thesis_findings(table, (0.1, 1.0))[0]
     assert f.verdict == "not distinguishable"
     assert f.verdict_text() == "not distinguishable at n = 10"
     a2c_vs_human = f.comparisons[0]
@@ -179,7 +179,7 @@ def test_an_insignificant_difference_is_not_distinguishable_with_the_episodes_fo
     # a quiet data set and a smaller gap, still undecided: now more rollouts can decide it
     table["human"]["episode_score_std"] = 1.0
     table["a2c"]["episode_score"] = 7.0
-    f = rt.findings(table, (0.1, 1.0))[0]
+    f = fd.thesis_findings(table, (0.1, 1.0))[0]
     assert f.verdict == "not distinguishable"
     d, fixed = 7.0 - 4.67, 1.0 / 38  # n = ceil(27.78 / (0.6917 - 0.0263)) = 42
     want = math.ceil(25.0 * 10 / 9 / ((d / (1.959964 + 0.841621)) ** 2 - fixed))
@@ -191,7 +191,7 @@ def test_a_likelihood_left_undecided_is_not_a_matter_of_rollouts():
     table = thesis_like()
     for r in hybrids(table):  # as likely as the mixed-reward runs' -2.0
         r["policy_likelihood"], r["ci"]["policy_likelihood"] = -2.0, (-2.1, -1.9)
-    f = rt.findings(table, (0.1, 1.0))[2]
+    f = fd.thesis_findings(table, (0.1, 1.0))[2]
     assert f.verdict == "not distinguishable"
     # 11 hybrids x the 2 mixed-reward runs, and the slope, now 0
     assert "23 undecided comparisons measured on the recorded episodes alone" in f.power_text()
@@ -201,25 +201,25 @@ def test_finding_4_all_hybrids_below_the_data_never_holds():
     table = thesis_like()
     for r in hybrids(table):
         r["episode_score"] = 3.5  # all below 4.67, none significantly
-    f = rt.findings(table, (0.1, 1.0))[3]
+    f = fd.thesis_findings(table, (0.1, 1.0))[3]
     assert f.verdict == "not distinguishable"
     assert "0 above and 11 below" in f.evidence
     for r in hybrids(table):
         r["episode_score"], r["episode_score_std"] = -2.0, 3.0  # all significantly below
-    assert rt.findings(table, (0.1, 1.0))[3].verdict == "does not hold"
+    assert fd.thesis_findings(table, (0.1, 1.0))[3].verdict == "does not hold"
 
 
 def test_comparisons_with_the_data_use_the_tables_permutation_p():
     table = thesis_like()
     table["a2c"]["score_p"] = 0.3  # the table's permutation test says not significant
-    f = rt.findings(table, (0.1, 1.0))[0]
+    f = fd.thesis_findings(table, (0.1, 1.0))[0]
     assert f.comparisons[0].test == "permutation" and f.comparisons[0].p == 0.3
     assert f.verdict == "not distinguishable"
 
 
 def test_the_appendix_lists_every_comparison_a_finding_is_judged_on():
-    found = rt.findings(thesis_like(), (0.1, 1.0))
-    text = "\n".join(rt.findings_appendix(found))
+    found = fd.thesis_findings(thesis_like(), (0.1, 1.0))
+    text = "\n".join(fd.findings_appendix(found))
     # finding 6: 11 hybrids x (A2C + 4 GAIL runs) cells, finding 5 only lambda < 1.5 (8 rows)
     six = text.split("### Finding 6")[1].split("### Finding 7")[0]
     assert six.count("\n| ") == 1 + 11
@@ -232,16 +232,16 @@ def test_the_appendix_lists_every_comparison_a_finding_is_judged_on():
 
 def test_power_formula_on_worked_values_and_by_simulation():
     # the textbook two-sample sizes: 16 per group for d = 1 sd, 63 for d = 0.5 sd
-    assert rt.episodes_for_power(1.0, 2.0) == 16
-    assert rt.episodes_for_power(0.5, 2.0) == 63
+    assert fd.episodes_for_power(1.0, 2.0) == 16
+    assert fd.episodes_for_power(0.5, 2.0) == 63
     # a fixed part: (2 / 2.8016)^2 = 0.5096, less 0.1 -> 4 / 0.4096 = 9.77 -> 10
-    assert rt.episodes_for_power(2.0, 4.0, fixed_var=0.1) == 10
-    assert rt.episodes_for_power(2.0, 4.0, fixed_var=0.6) is None  # the fixed part alone
-    assert rt.episodes_for_power(0.0, 2.0) is None
-    assert rt.episodes_for_power(1.0, 0.0, fixed_var=0.01) is None  # nothing grows with n
-    assert rt.normal_p(1.959964, 1.0) == pytest.approx(0.05, abs=1e-6)
+    assert fd.episodes_for_power(2.0, 4.0, fixed_var=0.1) == 10
+    assert fd.episodes_for_power(2.0, 4.0, fixed_var=0.6) is None  # the fixed part alone
+    assert fd.episodes_for_power(0.0, 2.0) is None
+    assert fd.episodes_for_power(1.0, 0.0, fixed_var=0.01) is None  # nothing grows with n
+    assert fd.normal_p(1.959964, 1.0) == pytest.approx(0.05, abs=1e-6)
     # at the n it gives, a two-sided z-test at 5% rejects about 80% of the time
-    n = rt.episodes_for_power(1.0, 2.0)
+    n = fd.episodes_for_power(1.0, 2.0)
     rng = np.random.default_rng(0)
     a = rng.normal(1.0, 1.0, (20_000, n)).mean(axis=1)
     b = rng.normal(0.0, 1.0, (20_000, n)).mean(axis=1)
@@ -251,12 +251,12 @@ def test_power_formula_on_worked_values_and_by_simulation():
 
 def test_trend_slope_and_its_error_on_worked_values():
     rows = [row(f"r{i}", lam=float(i), disc=y, se=1.0) for i, y in enumerate([1.0, 2.0, 4.0])]
-    c = rt.trend(rows, [0.0, 1.0, 2.0], "discriminator_reward", +1, "slope")
+    c = fd.trend(rows, [0.0, 1.0, 2.0], "discriminator_reward", +1, "slope")
     # weights (x - 1) / 2: slope (4 - 1) / 2 = 1.5; se sqrt(0.25 + 0.25) = 0.707
     assert c.diff == pytest.approx(1.5)
     assert c.se == pytest.approx(math.sqrt(0.5), rel=1e-4)
     assert c.per_episode_var == pytest.approx(0.5 * 10, rel=1e-3)  # rollout rows of 10
-    assert rt.judge([c]) == "holds"
+    assert fd.judge([c]) == "holds"
 
 
 def plan(*args):
@@ -343,15 +343,15 @@ def test_print_plan_follows_the_folders_state_and_writes_nothing(tmp_path):
 
 
 def test_the_deviation_table_follows_the_presets():
-    scale = rt.SCALES["full"]
-    rows = rt.settings_rows(scale, "full", set(), False)
+    scale = presets.SCALES["full"]
+    rows = presets.settings_rows(scale, "full", set(), False)
     assert not [r for r in rows if r["status"] == "deviation" and r["label"].startswith("A2C ")]
     changed = dataclasses.replace(scale, a2c_envs=16, trpo_envs=4)
-    rows = {r["label"]: r for r in rt.settings_rows(changed, "full", set(), False)}
+    rows = {r["label"]: r for r in presets.settings_rows(changed, "full", set(), False)}
     assert rows["A2C envs"]["status"] == "deviation" and rows["A2C envs"]["here"] == "16"
     assert rows["TRPO-GAIL generator envs"]["status"] == "deviation"
     assert rows["data"]["status"] == "other data"
-    lines = rt.settings_table(list(rows.values()))
+    lines = presets.settings_table(list(rows.values()))
     assert any(line.startswith("| A2C envs | 4 (B.3) | 16 | deviation |") for line in lines)
     assert "A2C envs" not in lines[-1]  # not listed as the thesis's any more
 
@@ -399,9 +399,9 @@ def test_the_report_from_an_evaluate_table_judges_every_row(tmp_path):
 
     write_thesis_like_table(tmp_path / "results")
     args = argparse.Namespace(scale="mid", source=None, player=None, thesis_only=False)
-    p = rt.Pipeline(tmp_path, rt.SCALES["mid"], args)
+    p = stages.Pipeline(tmp_path, presets.SCALES["mid"], args)
     p.state = {"_scale": {"overridden": ["episodes"]}}
-    report = rt.write_report(p, ROOT / "recordings" / "sample", tmp_path / "results").read_text()
+    report = write_report(p, ROOT / "recordings" / "sample", tmp_path / "results").read_text()
     assert "**The data is SYNTHETIC, not people**" in report
     assert (
         "| episodes per evaluated row | not stated | 10 | not stated | set on the command" in report
@@ -418,18 +418,18 @@ def test_the_report_from_an_evaluate_table_judges_every_row(tmp_path):
 def test_interval_and_held_out_accuracy_on_worked_values():
     r = row("x", score=10.0, score_sd=3.0, n=4)  # ddof=0 sd 3 -> ddof=1 sd 3 * sqrt(4/3)
     r["ci"] = {}
-    lo, hi = rt.interval(r, "score")
+    lo, hi = results.interval(r, "score")
     assert hi - 10.0 == pytest.approx(1.96 * 3.0 * math.sqrt(4 / 3) / 2)
     assert lo == pytest.approx(20.0 - hi)
-    assert rt.estimate(r, "episode_score")[1] == pytest.approx(3.0 / math.sqrt(3))
+    assert fd.estimate(r, "episode_score")[1] == pytest.approx(3.0 / math.sqrt(3))
     metrics = [
         {"steps": "5", "val_acc_agent": "1.0", "val_acc_data": "0.5"},
         {"steps": "6", "val_acc_agent": "", "val_acc_data": ""},
         {"steps": "10", "val_acc_agent": "0.9", "val_acc_data": "0.7"},
         {"steps": "15", "val_acc_agent": "0.2", "val_acc_data": "0.2"},
     ]
-    assert rt.held_out_accuracy(metrics, upto=10, since=0) == pytest.approx((0.75 + 0.8) / 2)
-    assert rt.held_out_accuracy(metrics, upto=10, since=10) is None
+    assert stages.held_out_accuracy(metrics, upto=10, since=0) == pytest.approx((0.75 + 0.8) / 2)
+    assert stages.held_out_accuracy(metrics, upto=10, since=10) is None
 
 
 def test_print_plan_shows_issue_20s_rows_and_held_out_stages(tmp_path):
@@ -478,9 +478,9 @@ def test_thesis_only_plans_the_thesis_stages_and_bc_and_the_report_names_the_res
 
     write_thesis_like_table(tmp_path / "results")
     args = argparse.Namespace(scale="mid", source=None, player=None, thesis_only=True)
-    p = rt.Pipeline(tmp_path, rt.SCALES["mid"], args)
+    p = stages.Pipeline(tmp_path, presets.SCALES["mid"], args)
     p.state = {"_scale": {"overridden": []}}
-    report = rt.write_report(p, ROOT / "recordings" / "sample", tmp_path / "results").read_text()
+    report = write_report(p, ROOT / "recordings" / "sample", tmp_path / "results").read_text()
     assert "Not run (`--thesis-only`): `disc-bc`, `evaluate-bc`, `heldout-*`" in report
     assert "## Table A.1" in report and report.count("\n- **") == 7
 
@@ -551,8 +551,8 @@ def test_the_report_has_the_c2st_tables_in_sample_and_held_out(tmp_path):
     args = argparse.Namespace(
         scale="mid", source=None, player=None, holdout_players=["P03"], thesis_only=False
     )
-    p = rt.Pipeline(tmp_path, rt.SCALES["mid"], args)
-    lines = rt.issue_20_sections(p, tmp_path / "results")
+    p = stages.Pipeline(tmp_path, presets.SCALES["mid"], args)
+    lines = issue_20_sections(p, tmp_path / "results")
     text = "\n".join(lines)
     assert "## Reference rows and the c2st (in-sample)" not in text  # no evaluate-bc table
     assert "## Held-out players (P03)" in text
@@ -619,9 +619,9 @@ def test_a_stage_its_child_saw_interrupted_is_reported_as_interrupted(tmp_path, 
             return self.code
 
     args = argparse.Namespace(threads=1, device="cpu")
-    p = rt.Pipeline(tmp_path, rt.SCALES["smoke"], args)
+    p = stages.Pipeline(tmp_path, presets.SCALES["smoke"], args)
     for code, said in ((130, "interrupted in stage a2c"), (1, r"stage a2c failed \(exit 1\)")):
-        monkeypatch.setattr(rt.subprocess, "Popen", lambda *a, code=code, **k: Child(code))
+        monkeypatch.setattr(stages.subprocess, "Popen", lambda *a, code=code, **k: Child(code))
         with pytest.raises(SystemExit, match=said):
             p.invaders("a2c", {"length": 1}, ["train", "a2c"])
         assert p.state["a2c"]["done"] is False
@@ -639,7 +639,7 @@ def test_read_table_keeps_the_reference_rows_apart_from_the_data_row(tmp_path):
     null = replace(candidate("x", 1, acc=0.52), row=None, name="human-null", c2st_null_sd=0.1)
     bc = replace(candidate("bc", 1, acc=0.7), c2st_vs_reference_p=0.3)
     write_table([human, reference, null, bc], tmp_path, bootstrap=1000)
-    rows = rt.read_table(tmp_path)
+    rows = results.read_table(tmp_path)
     assert list(rows) == ["human", "human-reference", "human-null", "bc"]
     assert rows["human-reference"]["c2st_accuracy"] == 0.64
     assert rows["human-null"]["c2st_null_sd"] == 0.1 and rows["bc"]["c2st_vs_reference_p"] == 0.3
