@@ -12,18 +12,21 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch.distributions import Categorical
+from torch.nn import functional as F
 
 from collector.env import EnvConfig, make_agent_vector_env
+from collector.errors import InvadersError
 from models.checkpoint import load_state
 from models.common import RunDir
 from models.configs import A2CConfig
 from models.loop import Kept, Trained, check_finite, fit
-from models.networks import ActorCritic, TrunkActivations, replay_trunk, slot
+from models.networks import ActorCritic, TrunkActivations, network_for, replay_trunk, slot
 
 __all__ = [
     "A2C",
@@ -32,6 +35,7 @@ __all__ = [
     "Acted",
     "Batch",
     "EnvRunner",
+    "kl_to_reference",
     "nstep_returns",
     "train",
 ]
@@ -65,8 +69,15 @@ class EnvRunner:
     Gymnasium's ``RecordEpisodeStatistics`` inside :func:`collector.env.make_agent_vector_env`.
     """
 
-    def __init__(self, env_config: EnvConfig, num_envs: int, device: torch.device, seed: int):
-        self.envs = make_agent_vector_env(env_config, num_envs)
+    def __init__(
+        self,
+        env_config: EnvConfig,
+        num_envs: int,
+        device: torch.device,
+        seed: int,
+        observation: str = "pixels",
+    ):
+        self.envs = make_agent_vector_env(env_config, num_envs, observation=observation)
         self.obs, _ = self.envs.reset(seed=seed)
         self.resetting = np.zeros(num_envs, dtype=bool)
         self.device = device
@@ -76,7 +87,9 @@ class EnvRunner:
         """Run ``num_steps`` steps; ``logits_fn(obs uint8 (N,4,84,84))`` returns the logits
         ``(N, 6)``, or ``(logits, extra)``: each step's ``extra`` goes into ``Batch.acted``."""
         n, dev = self.num_envs, self.device
-        obs_buf = torch.empty((num_steps, n, *self.obs.shape[1:]), dtype=torch.uint8, device=dev)
+        obs_buf = torch.empty(  # uint8 pixels, float32 objects: the env's own dtype
+            (num_steps, n, *self.obs.shape[1:]), dtype=torch.from_numpy(self.obs).dtype, device=dev
+        )
         act_buf = torch.empty((num_steps, n), dtype=torch.int64, device=dev)
         rew = np.zeros((num_steps, n), dtype=np.float32)
         term = np.zeros((num_steps, n), dtype=np.float32)
@@ -153,6 +166,27 @@ def nstep_returns(
     return returns
 
 
+def kl_to_reference(logits: torch.Tensor, reference_logits: torch.Tensor) -> torch.Tensor:
+    """``KL(pi || pi_ref)`` at each state ``(B,)``: ``sum_a pi(a|s) (ln pi(a|s) - ln pi_ref(a|s))``,
+    exact over the actions, from both networks' logits ``(B, A)`` (NOT from the thesis).
+
+    The direction is the reverse KL of piKL (Jacob et al., ICML 2022) and of KL-regularised
+    fine-tuning: the expectation is under the learner's ``pi``, so ``pi`` may drop actions
+    ``pi_ref`` takes but pays heavily for actions ``pi_ref`` does not take. ``--kl-coef`` adds
+    ``beta`` x its masked mean over the batch's visited states to the A2C loss, with the
+    gradient through ``pi`` only (``pi_ref`` frozen). A term in the loss rather than a penalty
+    ``-beta ln(pi(a_t|s_t) / pi_ref(a_t|s_t))`` in the reward: with 6 actions the exact KL at
+    each visited state costs one more forward pass and has no sampling noise, where the reward
+    form's single-sample estimate is noisy and also moves the critic; and it is the same kind of
+    per-state regulariser as B.3's entropy bonus, which is this KL to the uniform policy up to a
+    constant (``-H(pi) = KL(pi || U) - ln 6``). What it leaves out: the reward form would also
+    steer toward states where ``pi`` can stay close to ``pi_ref`` later (the KL-regularised
+    return); the loss form only keeps ``pi`` close at the states it visits."""
+    log_p = F.log_softmax(logits.float(), dim=-1)
+    log_ref = F.log_softmax(reference_logits.float(), dim=-1)
+    return (log_p.exp() * (log_p - log_ref)).sum(-1)
+
+
 @dataclass
 class Acted:
     """One acting pass of :meth:`A2CLearner.act`: the trunk's activations and the weights'
@@ -167,7 +201,8 @@ class A2CLearner:
 
     def __init__(self, cfg: A2CConfig, device: torch.device):
         self.cfg = cfg
-        self.model = ActorCritic(precision=cfg.precision).to(
+        # on objects (issue 32) the same heads on a small MLP (models.networks.ObjectsMLP)
+        self.model = network_for(ActorCritic, cfg.observation)(precision=cfg.precision).to(
             device, memory_format=torch.channels_last
         )
         # foreach: one kernel per step over all weights, the same numbers as the loop over them
@@ -175,6 +210,11 @@ class A2CLearner:
             self.model.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps, foreach=True
         )
         self.version = 0  # moves whenever the weights change
+        #: NOT from the thesis (issue 32): the frozen pi_BC of ``--kl-to`` (its network, eval
+        #: mode; the update adds ``kl_coef`` x the mean KL(pi || pi_BC) and logs it), and the BC
+        #: anchor of GAIL's ``--bc-coef`` (``models.gail.BCAnchor``: adds ``C`` x its NLL)
+        self.reference: torch.nn.Module | None = None
+        self.anchor: Any = None
 
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.model.logits(obs)
@@ -182,8 +222,8 @@ class A2CLearner:
     def act(self, obs: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, Acted]:
         """:meth:`logits` (the same numbers), and the pass's activations, with which
         :meth:`update` backpropagates the batch without a second forward pass over it (in
-        float32; under bfloat16 autocast the update passes the batch again)."""
-        if self.model.precision != "fp32":
+        float32; under bfloat16 autocast, or on objects, the update passes the batch again)."""
+        if self.model.precision != "fp32" or self.model.observation != "pixels":
             return self.model.logits(obs)
         h, trunk = self.model.trunk.forward_saving(obs)
         return self.model.policy(h), Acted(self.version, trunk)
@@ -226,6 +266,18 @@ class A2CLearner:
         vf = (((returns - values) ** 2) * mask).sum() / count
         ent = (dist.entropy() * mask).sum() / count
         loss = pg + cfg.vf_coef * vf - cfg.ent_coef * ent  # B.3: policy + 0.5 value - 0.01 H
+        extra: dict[str, float] = {}
+        if self.reference is not None:  # + beta KL(pi || pi_BC), see kl_to_reference
+            with torch.no_grad():
+                reference_logits = self.reference.logits(batch.obs.flatten(0, 1))
+            kl = (kl_to_reference(logits, reference_logits) * mask).sum() / count
+            if cfg.kl_coef > 0:
+                loss = loss + cfg.kl_coef * kl
+            extra["kl_to_bc"] = float(kl.detach())
+        if self.anchor is not None:  # + C NLL on a minibatch of the data (GAIL's --bc-coef)
+            nll = self.anchor.nll(model.logits)
+            loss = loss + self.anchor.coef * nll
+            extra["bc_loss"] = float(nll.detach())
         check_finite(loss, "the A2C loss")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -237,6 +289,7 @@ class A2CLearner:
             "pg_loss": float(pg.detach()),
             "vf_loss": float(vf.detach()),
             "entropy": float(ent.detach()),
+            **extra,
         }
 
     def state_dict(self) -> dict[str, Any]:
@@ -260,15 +313,32 @@ class A2C:
     figures = ("score", "loss")
     finished = False  # runs to --steps
 
-    def __init__(self, cfg: A2CConfig, env_config: EnvConfig, device: torch.device):
+    def __init__(
+        self,
+        cfg: A2CConfig,
+        env_config: EnvConfig,
+        device: torch.device,
+        init: Any = None,
+        reference: Any = None,
+    ):
+        """``init``: the BC policy a new run starts from (``--init-from``); ``reference``: the
+        frozen BC policy of ``--kl-to`` (both :func:`models.bc.bc_reference`'s)."""
         self.cfg, self.env_config, self.device = cfg, env_config, device
         self.steps_per_update = cfg.num_envs * cfg.num_steps
         self.learner = A2CLearner(cfg, device)
+        if init is not None:
+            from models.bc import start_from
+
+            start_from(self.learner.model, init, "--init-from", cfg.init_from or "")
+        if reference is not None:
+            self.learner.reference = reference.net
         self.runner: EnvRunner | None = None
         self.updates = 0
 
     def start(self, game_seed: int) -> None:
-        self.runner = EnvRunner(self.env_config, self.cfg.num_envs, self.device, game_seed)
+        self.runner = EnvRunner(
+            self.env_config, self.cfg.num_envs, self.device, game_seed, self.cfg.observation
+        )
         self._t = time.perf_counter()
 
     def update(self) -> dict[str, Any]:
@@ -313,10 +383,41 @@ def train(
     record: dict[str, Any] | None = None,
 ) -> Trained:
     """Train A2C into ``run`` in ``env_config`` (default: thesis B.1); returns the agent steps
-    done. Ctrl-C saves after the update in progress and raises :class:`models.loop.Interrupted`."""
+    done. Ctrl-C saves after the update in progress and raises :class:`models.loop.Interrupted`.
+
+    ``cfg.init_from`` (a new run) starts from a bc run's policy; ``cfg.kl_to`` names the frozen
+    bc policy of ``cfg.kl_coef``. ``config.json`` records each one's sha256 beside its path
+    (``init_from_sha256``, ``kl_to_sha256``), and a resumed run loads the same ``kl_to`` again,
+    refusing it if its sha256 has changed."""
+    from models.bc import bc_reference
+
     env = env_config or EnvConfig()
+    if cfg.kl_coef > 0 and cfg.kl_to is None:
+        raise InvadersError("--kl-coef needs --kl-to BC_RUN: the policy the KL is taken to")
+    record = dict(record or {})
+    saved = run.read_config() if resume else {}
+    observation = getattr(cfg, "observation", "pixels")
+    init = reference = None
+    if cfg.init_from is not None:
+        if resume:  # the run's own checkpoint holds the weights; keep the record
+            if isinstance(saved.get("init_from_sha256"), str):
+                record["init_from_sha256"] = saved["init_from_sha256"]
+        else:
+            init, ref = bc_reference(cfg.init_from, "--init-from", env, device, observation)
+            record["init_from_sha256"] = ref.sha256
+    if cfg.kl_to is not None:
+        recorded = saved.get("kl_to_sha256") if resume else None
+        if resume and not isinstance(recorded, str):
+            raise InvadersError(f"{run.config_path} does not record the sha256 of its --kl-to")
+        if init is not None and Path(cfg.kl_to).resolve() == Path(cfg.init_from).resolve():
+            # the same run, checked a moment ago: loaded once (A2C copies its weights)
+            reference, kl_sha = init, record["init_from_sha256"]
+        else:
+            reference, ref = bc_reference(cfg.kl_to, "--kl-to", env, device, observation, recorded)
+            kl_sha = ref.sha256
+        record["kl_to_sha256"] = kl_sha
     return fit(
-        lambda rng: A2C(cfg, env, device),
+        lambda rng: A2C(cfg, env, device, init, reference),
         run,
         config=cfg,
         total=cfg.steps,

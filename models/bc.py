@@ -22,7 +22,7 @@ from models.common import RunDir
 from models.configs import BCConfig
 from models.data import RecordingDataset, Split
 from models.loop import Kept, Trained, check_finite, fit
-from models.networks import PolicyNet, slot
+from models.networks import PolicyNet, network_for, slot
 
 __all__ = ["BC", "BCConfig", "evaluate", "train"]
 
@@ -48,18 +48,79 @@ def evaluate(
     return {"loglik": total / len(idx), "acc": correct / len(idx)}
 
 
-def initial_policy(run: str, env_config) -> dict[str, torch.Tensor]:
+def initial_policy(run: str, env_config, observation: str = "pixels") -> dict[str, torch.Tensor]:
     """The policy weights of a bc, gail or a2c run as a :class:`PolicyNet` state dict (an A2C
-    actor-critic's value head left out), refusing a run of another environment."""
-    from models.policy import load_policy, require_env
+    actor-critic's value head left out), refusing a run of another environment or observation
+    kind."""
+    from models.policy import load_policy, require_env, require_observation
 
     policy = load_policy(run, env_config=env_config)
     require_env(f"--init-from {run}", policy.env_config, env_config)
-    wanted = PolicyNet().state_dict()
+    require_observation(f"--init-from {run}", policy.observation, observation)
+    wanted = network_for(PolicyNet, observation)().state_dict()
     state = policy.net.state_dict()
     if not set(wanted) <= set(state):
         raise InvadersError(f"--init-from {run}: its policy is not one BC can start from")
     return {k: state[k] for k in wanted}
+
+
+def bc_reference(
+    run: str,
+    flag: str,
+    env_config,
+    device: torch.device,
+    observation: str = "pixels",
+    sha256: str | None = None,
+):
+    """The frozen policy of a bc run, for ``--init-from`` / ``--kl-to`` of an A2C or GAIL run:
+    ``(NetworkPolicy in eval mode on device, its CheckpointRef)``, built through
+    :func:`models.policy.build` (its sha256 checked: ``sha256``, the one a resumed run
+    recorded, else the file's now). Refused in one sentence: a run of another kind, another
+    environment or another observation kind."""
+    from models.checkpoint import checkpoint_file, load_checkpoint
+    from models.policy import AgentSpec, CheckpointRef, build, env_difference
+
+    try:
+        ref = CheckpointRef.of(run)
+        if sha256 is not None:  # a resumed run: the BC it started with, unchanged
+            ref = CheckpointRef(str(checkpoint_file(run).resolve()), sha256)
+            ref.checked()
+        load_checkpoint(ref.path, "bc")  # the kind (and the file) before anything else
+        policy = build(AgentSpec(ref), device)
+    except InvadersError as exc:
+        raise InvadersError(f"{flag} needs a bc run: {exc}") from None
+    diff = env_difference(policy.env_config, env_config)
+    if diff:
+        raise InvadersError(
+            f"{flag} {run} was trained in another environment than this run ({diff})"
+        )
+    theirs = getattr(policy, "observation", "pixels")
+    if theirs != observation:
+        raise InvadersError(f"{flag} {run} sees {theirs}, but this run sees {observation}")
+    for p in policy.net.parameters():
+        p.requires_grad_(False)
+    return policy, ref
+
+
+def start_from(model: torch.nn.Module, policy, flag: str, run: str) -> None:
+    """Load a BC policy's weights (:func:`bc_reference`) into ``model``, a learner's network:
+    every one of BC's tensors (the trunk and the policy head) must be one of ``model``'s, of the
+    same shape, and ``model``'s others only its value head, which keeps its fresh weights."""
+    own, theirs = model.state_dict(), policy.net.state_dict()
+    fresh = set(own) - set(theirs)
+    if (
+        set(theirs) - set(own)
+        or any(own[k].shape != theirs[k].shape for k in theirs)
+        or any(not k.startswith("value.") for k in fresh)
+    ):
+        raise InvadersError(
+            f"{flag} {run}: its {type(policy.net).__name__} is not the trunk and policy head of "
+            f"this run's {type(model).__name__}"
+        )
+    with torch.no_grad():
+        for name, tensor in model.state_dict(keep_vars=True).items():
+            if name in theirs:
+                tensor.copy_(theirs[name])
 
 
 class BC:
@@ -80,7 +141,9 @@ class BC:
         init: dict[str, torch.Tensor] | None = None,
     ):
         self.cfg, self.data, self.device, self.rng = cfg, data, device, rng
-        self.model = PolicyNet().to(device, memory_format=torch.channels_last)
+        # on objects (issue 32) the same head on a small MLP (models.networks.ObjectsMLP)
+        net = network_for(PolicyNet, cfg.observation)
+        self.model = net().to(device, memory_format=torch.channels_last)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.learning_rate)
         self.updates = 0
         # early stopping: the weights with the best validation log-likelihood so far
@@ -189,7 +252,7 @@ def train(
     checkpoint)."""
     init = None
     if cfg.init_from is not None and not resume:
-        init = initial_policy(cfg.init_from, data.env_config)
+        init = initial_policy(cfg.init_from, data.env_config, cfg.observation)
     return fit(
         lambda rng: BC(cfg, data, device, rng, init),
         run,

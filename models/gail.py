@@ -34,10 +34,18 @@ from models.common import RunDir
 from models.configs import GAILConfig
 from models.data import RecordingDataset
 from models.loop import Kept, Trained, check_finite, fit
-from models.networks import Discriminator, gail_reward, slot
+from models.networks import Discriminator, gail_reward, network_for, slot
 from models.trpo import TRPOLearner
 
-__all__ = ["GAIL", "GENERATORS", "GAILConfig", "Generator", "discriminator_update", "train"]
+__all__ = [
+    "GAIL",
+    "GENERATORS",
+    "BCAnchor",
+    "GAILConfig",
+    "Generator",
+    "discriminator_update",
+    "train",
+]
 
 
 class Generator(Protocol):
@@ -61,6 +69,36 @@ GENERATORS: dict[str, Callable[[Any, torch.device], Generator]] = {
     "a2c": A2CLearner,
     "trpo": TRPOLearner,
 }
+
+
+class BCAnchor:
+    """GAIL anchored to BC (``--bc-coef C``; NOT from the thesis: Jena et al. 2020, "Augmenting
+    GAIL with BC for sample efficient imitation learning"): each generator update adds
+    ``C x NLL``, the BC loss ``-(1/M) sum ln pi(a|s)`` (2.3.1) on ``M = --bc-batch-size`` pairs
+    drawn from the data's training split, to the generator's loss. The A2C generator adds it to
+    its loss (:meth:`models.a2c.A2CLearner.update`); TRPO's step is a constrained step on a
+    surrogate with no loss to add it to, so for TRPO :meth:`step` takes a separate Adam step on
+    the policy's ``C x NLL`` after each TRPO step, with an optimiser of its own (the TRPO step
+    stays within its KL limit; the BC step is outside it, as a second, supervised update)."""
+
+    def __init__(self, split, coef: float, batch_size: int, device, rng: np.random.Generator):
+        self.split, self.coef, self.batch_size = split, coef, batch_size
+        self.device, self.rng = device, rng
+
+    def nll(self, logits_fn) -> torch.Tensor:
+        """The BC loss of ``logits_fn`` on a fresh minibatch of data pairs, with its graph."""
+        obs, act = self.split.sample(self.batch_size, self.rng)
+        logits = logits_fn(torch.from_numpy(obs).to(self.device))
+        return F.cross_entropy(logits, torch.from_numpy(act).to(self.device))
+
+    def step(self, policy: torch.nn.Module, optimizer: torch.optim.Optimizer) -> float:
+        """TRPO's separate supervised step: one Adam step on ``C x NLL``; returns the NLL."""
+        nll = self.nll(policy)
+        check_finite(nll, "the BC loss")
+        optimizer.zero_grad(set_to_none=True)
+        (self.coef * nll).backward()
+        optimizer.step()
+        return float(nll.detach())
 
 
 def overlap_discriminator(setting: str) -> bool:
@@ -173,11 +211,27 @@ class GAIL:
         data: RecordingDataset,
         device: torch.device,
         rng: np.random.Generator,
+        init: Any = None,
     ):
+        """``init``: the BC policy a new run's generator starts from (``--init-from``,
+        :func:`models.bc.bc_reference`)."""
         self.cfg, self.data, self.device, self.rng = cfg, data, device, rng
         self.env_config: EnvConfig = data.env_config
-        self.generator = GENERATORS[cfg.generator](cfg.generator_config(), device)
-        self.disc = Discriminator(precision=cfg.disc_precision).to(
+        self.generator = GENERATORS[cfg.generator_name](cfg.generator_config(), device)
+        policy_net = self.generator.model if cfg.generator_name == "a2c" else self.generator.policy
+        if init is not None:
+            from models.bc import start_from
+
+            start_from(policy_net, init, "--init-from", cfg.init_from or "")
+        self.anchor: BCAnchor | None = None
+        self.bc_opt: torch.optim.Optimizer | None = None
+        if cfg.bc_coef > 0:
+            self.anchor = BCAnchor(data.train, cfg.bc_coef, cfg.bc_batch_size, device, rng)
+            if cfg.generator_name == "a2c":
+                self.generator.anchor = self.anchor  # added to the A2C loss
+            else:  # a separate supervised step after each TRPO step (BCAnchor)
+                self.bc_opt = torch.optim.Adam(policy_net.parameters(), lr=cfg.bc_learning_rate)
+        self.disc = network_for(Discriminator, cfg.observation)(precision=cfg.disc_precision).to(
             device, memory_format=torch.channels_last
         )
         self.disc_opt = torch.optim.Adam(self.disc.parameters(), lr=cfg.disc_learning_rate)
@@ -191,7 +245,9 @@ class GAIL:
         )
 
     def start(self, game_seed: int) -> None:
-        self.runner = EnvRunner(self.env_config, self.cfg.num_envs, self.device, game_seed)
+        self.runner = EnvRunner(
+            self.env_config, self.cfg.num_envs, self.device, game_seed, self.cfg.observation
+        )
 
     def update(self) -> dict[str, Any]:
         cfg, dev = self.cfg, self.device
@@ -220,7 +276,11 @@ class GAIL:
                 data_pairs = (torch.from_numpy(obs).to(dev), torch.from_numpy(act).to(dev))
                 first.data(*data_pairs)
             rewards_seen.append(float(reward.sum() / batch.valid.sum().clamp(min=1)))
-            gen_stats.append(self.generator.update(batch, reward))
+            stats = self.generator.update(batch, reward)
+            if self.bc_opt is not None:
+                assert self.anchor is not None
+                stats["bc_loss"] = self.anchor.step(self.generator.policy, self.bc_opt)
+            gen_stats.append(stats)
         d_stats = first.step()
         if cfg.d_steps > 1:
             gen_obs = torch.cat([o for o, _ in gen_pairs])
@@ -255,29 +315,35 @@ class GAIL:
     def state_dict(self) -> dict[str, Any]:
         return {
             **self.generator.state_dict(),
-            "generator": self.cfg.generator,
+            "generator": self.cfg.generator_name,
             "discriminator": self.disc.state_dict(),
             "disc_optimizer": self.disc_opt.state_dict(),
+            **({} if self.bc_opt is None else {"bc_optimizer": self.bc_opt.state_dict()}),
         }
 
     @property
     def optimizers(self) -> dict[str, str]:
         generator = (
             {"optimizer": "model"}
-            if self.cfg.generator == "a2c"
+            if self.cfg.generator_name == "a2c"
             else {"trpo.value_opt": "trpo.value"}
         )
-        return {**generator, "disc_optimizer": "discriminator"}
+        bc = {} if self.bc_opt is None else {"bc_optimizer": "trpo.policy"}
+        return {**generator, "disc_optimizer": "discriminator", **bc}
 
     def published(self) -> dict[str, dict]:
         return {**self.generator.published(), "discriminator": slot(self.disc)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("generator") != self.cfg.generator:
+        if state.get("generator") != self.cfg.generator_name:
             raise InvadersError(f"the checkpoint has a {state.get('generator')} generator")
         self.generator.load_state_dict(state)
         load_state(self.disc, state["discriminator"], "the checkpoint")
         self.disc_opt.load_state_dict(state["disc_optimizer"])
+        if self.bc_opt is not None:
+            if "bc_optimizer" not in state:
+                raise InvadersError("the checkpoint holds no optimiser of the --bc-coef step")
+            self.bc_opt.load_state_dict(state["bc_optimizer"])
         self.updates = int(state["update"])
 
     def kept(self) -> Kept:
@@ -298,9 +364,26 @@ def train(
     resume: bool = False,
     record: dict[str, Any] | None = None,
 ) -> Trained:
-    """Train GAIL into ``run``; returns the generator steps done (see :func:`models.loop.fit`)."""
+    """Train GAIL into ``run``; returns the generator steps done (see :func:`models.loop.fit`).
+    With ``cfg.init_from`` a new run's generator starts from that bc run's policy
+    (``config.json`` records its sha256, ``init_from_sha256``)."""
+    from models.bc import bc_reference
+
+    record = dict(record or {})
+    init = None
+    if cfg.init_from is not None:
+        if resume:  # the run's own checkpoint holds the weights; keep the record
+            saved = run.read_config().get("init_from_sha256")
+            if isinstance(saved, str):
+                record["init_from_sha256"] = saved
+        else:
+            observation = getattr(cfg, "observation", "pixels")
+            init, ref = bc_reference(
+                cfg.init_from, "--init-from", data.env_config, device, observation
+            )
+            record["init_from_sha256"] = ref.sha256
     return fit(
-        lambda rng: GAIL(cfg, data, device, rng),
+        lambda rng: GAIL(cfg, data, device, rng, init),
         run,
         config=cfg,
         total=cfg.steps,

@@ -1,0 +1,213 @@
+"""KL-regularised A2C from BC and BC-anchored GAIL (issue 32, items 3-5; NOT from the thesis)."""
+
+import copy
+import csv
+import dataclasses
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from collector.errors import InvadersError
+from models.a2c import A2C, Batch, kl_to_reference
+from models.a2c import train as train_a2c
+from models.bc import BCConfig, bc_reference
+from models.bc import train as train_bc
+from models.common import RunDir, file_sha256
+from models.configs import A2CConfig, GAILConfig, TRPOConfig
+from models.data import RecordingDataset
+from models.gail import GAIL
+from models.gail import train as train_gail
+
+from .conftest import SHORT, run_cli
+
+CPU = torch.device("cpu")
+#: a tiny A2C: 2 envs x 5 steps an update
+TINY = {"num_envs": 2, "num_steps": 5, "save_every": 1000}
+
+
+@pytest.fixture(scope="module")
+def data(recording_path):
+    return RecordingDataset(recording_path, val_fraction=0.5)
+
+
+@pytest.fixture(scope="module")
+def bc_run(tmp_path_factory, data):
+    """A BC run of a few updates on the tiny recording (SHORT's environment)."""
+    run = tmp_path_factory.mktemp("bc") / "bc"
+    cfg = BCConfig(updates=4, batch_size=16, val_every=4, save_every=4)
+    train_bc(cfg, data, RunDir(run, resume=False), CPU)
+    return run
+
+
+def metrics(run) -> list[dict[str, str]]:
+    with open(run / "metrics.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_the_kl_term_is_the_exact_kl_from_pi_to_the_reference():
+    """KL(pi || pi_BC) for pi uniform and pi_BC = (0.5, 0.1 x 5): (1/6)(ln(1/3) + 5 ln(10/6))
+    = 0.242586 (the other direction would be 0.5 ln 3 + 0.5 ln 0.6 = 0.293893)."""
+    pi = torch.zeros(1, 6)
+    ref = torch.log(torch.tensor([[0.5, 0.1, 0.1, 0.1, 0.1, 0.1]]))
+    worked = (math.log(1 / 3) + 5 * math.log(10 / 6)) / 6
+    assert kl_to_reference(pi, ref).item() == pytest.approx(worked, abs=1e-6)
+    assert worked == pytest.approx(0.242586, abs=1e-6)
+    assert kl_to_reference(ref, pi).item() == pytest.approx(0.293893, abs=1e-6)
+    assert kl_to_reference(ref, ref).item() == pytest.approx(0.0, abs=1e-7)
+
+
+def test_kl_a2c_at_coef_0_starts_with_the_bc_distribution(bc_run, data):
+    policy, ref = bc_reference(str(bc_run), "--kl-to", SHORT, CPU)
+    assert not policy.net.training and ref.sha256 == file_sha256(bc_run / "checkpoint.pt")
+    cfg = A2CConfig(**TINY, steps=10, init_from=str(bc_run), kl_to=str(bc_run), kl_coef=0.0)
+    algo = A2C(cfg, SHORT, CPU, init=policy, reference=policy)
+    obs, _ = data.val.get(np.arange(64))
+    obs = torch.from_numpy(obs)
+    with torch.no_grad():
+        ours = torch.softmax(algo.learner.logits(obs), -1)
+        theirs = policy.probabilities_t(obs)
+    torch.testing.assert_close(ours, theirs, atol=1e-6, rtol=0)
+    # the value head is A2C's fresh one; the trunk and the policy head are BC's exactly
+    bc_state = policy.net.state_dict()
+    for name, tensor in algo.learner.model.state_dict().items():
+        if name in bc_state:
+            assert torch.equal(tensor, bc_state[name]), name
+        else:
+            assert name.startswith("value.")
+    algo.close()
+
+
+def test_a_kl_coefficient_keeps_the_learner_nearer_bc(bc_run):
+    """The learner from BC's weights on the same batches: the KL to BC it logs over the updates
+    after the first is smaller with beta = 1 than with beta = 0 (the first is 0 for both)."""
+    policy, _ = bc_reference(str(bc_run), "--kl-to", SHORT, CPU)
+    batches = [_batch(t=2, n=2, seed=s) for s in range(5)]
+    mean_kl = {}
+    for beta in (0.0, 1.0):
+        torch.manual_seed(0)
+        cfg = A2CConfig(**TINY, learning_rate=3e-3, kl_to=str(bc_run), kl_coef=beta)
+        algo = A2C(cfg, SHORT, CPU, init=policy, reference=policy)
+        kls = [algo.learner.update(b, b.rewards)["kl_to_bc"] for b in batches]
+        assert kls[0] == pytest.approx(0.0, abs=1e-6)
+        mean_kl[beta] = np.mean(kls[1:])
+    assert mean_kl[0.0] > 0 and mean_kl[1.0] < mean_kl[0.0], mean_kl
+
+
+@pytest.mark.slow
+def test_a_kl_coefficient_keeps_the_run_nearer_bc(bc_run, tmp_path):
+    """The same seed from BC's weights: the mean KL to BC over the updates after the first is
+    smaller with beta = 1 than with beta = 0 (the first update's is 0 for both: it is measured
+    on BC's own weights)."""
+    mean_kl = {}
+    for beta in (0.0, 1.0):
+        run = tmp_path / f"beta{beta:g}"
+        cfg = A2CConfig(
+            **TINY, steps=40, learning_rate=3e-3, init_from=str(bc_run), kl_to=str(bc_run),
+            kl_coef=beta,
+        )  # fmt: skip
+        train_a2c(cfg, RunDir(run, resume=False), CPU, env_config=SHORT)
+        rows = metrics(run)
+        assert len(rows) == 4 and float(rows[0]["kl_to_bc"]) == pytest.approx(0.0, abs=1e-6)
+        mean_kl[beta] = np.mean([float(r["kl_to_bc"]) for r in rows[1:]])
+    assert mean_kl[0.0] > 0 and mean_kl[1.0] < mean_kl[0.0], mean_kl
+
+
+@pytest.mark.slow
+def test_resuming_a_kl_run_loads_the_same_frozen_bc(bc_run, tmp_path):
+    bc = tmp_path / "bc"
+    shutil.copytree(bc_run, bc)
+    run = tmp_path / "kl"
+    cfg = A2CConfig(**TINY, steps=10, kl_to=str(bc), kl_coef=0.5)
+    train_a2c(cfg, RunDir(run, resume=False), CPU, env_config=SHORT)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["config"]["kl_to"] == str(bc) and saved["config"]["kl_coef"] == 0.5
+    assert saved["kl_to_sha256"] == file_sha256(bc / "checkpoint.pt")
+    train_a2c(cfg.replace(steps=20), RunDir(run, resume=True), CPU, env_config=SHORT, resume=True)
+    rows = metrics(run)
+    assert [r["update"] for r in rows] == ["1", "2"] and all(r["kl_to_bc"] for r in rows)
+    # the frozen BC changed under the run: its resume is refused, in one sentence
+    ckpt = torch.load(bc / "checkpoint.pt", weights_only=True)
+    ckpt["update"] += 1
+    torch.save(ckpt, bc / "checkpoint.pt")
+    with pytest.raises(InvadersError, match="has changed since it was named"):
+        train_a2c(
+            cfg.replace(steps=30), RunDir(run, resume=True), CPU, env_config=SHORT, resume=True
+        )
+    assert len(metrics(run)) == 2
+
+
+def test_an_init_from_that_is_not_a_bc_run_of_this_environment_is_refused(bc_run, tmp_path):
+    with pytest.raises(InvadersError, match="another environment than this run"):
+        other = dataclasses.replace(SHORT, max_episode_frames=800)
+        bc_reference(str(bc_run), "--init-from", other, CPU)
+    with pytest.raises(InvadersError, match="--kl-coef needs --kl-to"):
+        train_a2c(A2CConfig(**TINY, kl_coef=1.0), RunDir(tmp_path / "x", resume=False), CPU)
+    a2c = tmp_path / "a2c"
+    train_a2c(A2CConfig(**TINY, steps=10), RunDir(a2c, resume=False), CPU, env_config=SHORT)
+    r = run_cli(
+        "train", "a2c", "--init-from", str(a2c), "--max-frames", "700", "--out",
+        str(tmp_path / "refused"), "--steps", "10", "--device", "cpu",
+    )  # fmt: skip
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--init-from needs a bc run" in r.stderr and "'a2c'" in r.stderr
+    assert not (tmp_path / "refused").exists()
+
+
+def _batch(t: int = 3, n: int = 2, seed: int = 0) -> Batch:
+    """Random observations, actions and rewards: what an update reads of a batch."""
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        obs=torch.randint(0, 256, (t, n, 4, 84, 84), dtype=torch.uint8, generator=g),
+        actions=torch.randint(0, 6, (t, n), generator=g),
+        rewards=torch.rand((t, n), generator=g),
+        terminated=torch.zeros(t, n),
+        truncated=torch.zeros(t, n),
+        valid=torch.ones(t, n),
+        last_obs=torch.randint(0, 256, (n, 4, 84, 84), dtype=torch.uint8, generator=g),
+    )
+
+
+def test_bc_anchored_gail_starts_at_bc_and_adds_c_times_the_nll(bc_run, data):
+    """The generator starts at BC's trunk and policy head; with the policy head zeroed (every
+    action 1/6) the BC loss is ln 6 on any minibatch, and the A2C loss with --bc-coef C is the
+    loss without it plus C ln 6."""
+    policy, _ = bc_reference(str(bc_run), "--init-from", SHORT, CPU)
+    c = 0.7
+    cfg = GAILConfig(num_envs=2, num_steps=3, init_from=str(bc_run), bc_coef=c, bc_batch_size=8)
+    gail = GAIL(cfg, data, CPU, np.random.default_rng(0), init=policy)
+    model = gail.generator.model
+    bc_state = policy.net.state_dict()
+    own = model.state_dict()
+    assert all(torch.equal(own[k], bc_state[k]) for k in bc_state)
+    with torch.no_grad():
+        model.policy.weight.zero_()
+        model.policy.bias.zero_()
+    plain = copy.deepcopy(gail.generator)
+    plain.anchor = None
+    batch = _batch()
+    anchored = gail.generator.update(batch, batch.rewards)
+    without = plain.update(batch, batch.rewards)
+    assert anchored["bc_loss"] == pytest.approx(math.log(6), abs=1e-6)
+    assert anchored["loss"] == pytest.approx(without["loss"] + c * math.log(6), abs=1e-5)
+    gail.close()
+
+
+@pytest.mark.slow
+def test_trpo_gail_takes_a_bc_step_of_its_own_and_resumes(bc_run, data, tmp_path):
+    run = tmp_path / "gail"
+    cfg = GAILConfig(
+        generator=TRPOConfig(), num_envs=1, num_steps=4, g_steps=1, steps=4, save_every=1000,
+        init_from=str(bc_run), bc_coef=1.0, bc_batch_size=8, disc_overlap="off",
+    )  # fmt: skip
+    train_gail(cfg, data, RunDir(run, resume=False), CPU)
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert "bc_optimizer" in ckpt
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["init_from_sha256"] == file_sha256(bc_run / "checkpoint.pt")
+    train_gail(cfg.replace(steps=8), data, RunDir(run, resume=True), CPU, resume=True)
+    rows = metrics(run)
+    assert len(rows) == 2 and all(0 < float(r["bc_loss"]) < 10 for r in rows)
