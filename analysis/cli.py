@@ -94,7 +94,7 @@ def add_rollout(p) -> None:
 
 def add_evaluate(p) -> None:
     from analysis.plan import EvaluationPlan
-    from models.cli import add_config_flags
+    from collector.settings import add_flags
 
     p.description = (
         "Record rollouts of each agent (and of a hybrid at each lambda), compute the chapter 4 "
@@ -102,7 +102,7 @@ def add_evaluate(p) -> None:
         "rollouts/ under --out. Each agent plays in the environment it was trained in."
     )
     p.add_argument("--out", required=True, metavar="RESULTS_DIR")
-    add_config_flags(p, EvaluationPlan, "what to evaluate (evaluate.json records it)")
+    add_flags(p, EvaluationPlan, "what to evaluate (evaluate.json records it)")
     g = p.add_argument_group("how to run it (the tables are the same; --resume may change these)")
     g.add_argument("--overwrite", action="store_true", help="replace existing results")
     g.add_argument(
@@ -423,8 +423,9 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 
 # -- invaders identify ---------------------------------------------------------------------------
 def add_identify(p) -> None:
-    from models.cli import add_config_flags, add_data_flags
+    from collector.settings import add_flags
     from models.configs import IdentifyConfig
+    from models.training import add_data_flags
 
     p.description = (
         "NOT from the thesis: who played this? `identify train` learns to name the player of "
@@ -448,7 +449,7 @@ def add_identify(p) -> None:
     t.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     t.add_argument("--resume", action="store_true", help="continue the run in --out")
     t.add_argument("--overwrite", action="store_true", help="start --out afresh")
-    add_config_flags(t, IdentifyConfig, "settings")
+    add_flags(t, IdentifyConfig, "settings")
     t.set_defaults(func=_identify("cmd_identify_train"))
     q = sub.add_parser(
         "predict",

@@ -241,10 +241,9 @@ def check_train_flags(args: argparse.Namespace) -> None:
 
 def cmd_identify_train(args: argparse.Namespace) -> int:
     from models import identify
-    from models.cli import build_config, load_dataset, report_interrupted
     from models.common import RunDir, resolve_device
-    from models.configs import IdentifyConfig
     from models.loop import Interrupted
+    from models.training import build_config, load_dataset, report_interrupted
 
     args.algorithm = identify.KIND
     args.split_by_player = True
@@ -252,7 +251,7 @@ def cmd_identify_train(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     run = RunDir(args.out, resume=args.resume, overwrite=args.overwrite)
     try:
-        cfg = build_config(args, run, IdentifyConfig)
+        cfg = build_config(args, run, identify.KIND)
         data, described = load_dataset(args, run)
         if not args.resume:
             run.start()

@@ -34,6 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from collector.errors import InvadersError
+from collector.outputs import write_csv, write_json, write_text
+from collector.settings import check_number
 
 MANIFEST = "sweep.json"
 MANIFEST_VERSION = 1
@@ -56,7 +58,7 @@ class GridPoint:
     flags: list[str]
 
 
-# -- the grid, checked against ``invaders train``'s own parser ------------------------------------
+# -- the grid, checked against ``invaders train``'s own settings ----------------------------------
 class _Refusal(argparse.ArgumentParser):
     """An argparse parser that raises instead of printing usage and exiting."""
 
@@ -65,15 +67,15 @@ class _Refusal(argparse.ArgumentParser):
 
 
 def _train_parser(algorithm: str) -> argparse.ArgumentParser:
-    from models.cli import add_train
+    """``invaders train ALGORITHM``'s arguments, as the train command adds them."""
+    from models.configs import ALGORITHMS
+    from models.training import add_algorithm_arguments
 
-    sub = _Refusal(prog="invaders", add_help=False).add_subparsers(dest="command")
-    train = sub.add_parser("train")
-    add_train(train)  # the train command's own parser, as `invaders train` builds it
-    algos = next(a for a in train._actions if isinstance(a, argparse._SubParsersAction)).choices
-    if algorithm not in algos:
-        raise InvadersError(f"sweep train takes one of {', '.join(algos)}, not {algorithm!r}")
-    return algos[algorithm]
+    if algorithm not in ALGORITHMS:
+        raise InvadersError(f"sweep train takes one of {', '.join(ALGORITHMS)}, not {algorithm!r}")
+    parser = _Refusal(prog=f"invaders train {algorithm}", add_help=False)
+    add_algorithm_arguments(parser, algorithm)
+    return parser
 
 
 def parse_grid(specs: list[str]) -> list[tuple[str, list[str]]]:
@@ -105,8 +107,10 @@ def grid_points(
 ) -> list[GridPoint]:
     """Every combination of the grid (the first key varies slowest), each checked by parsing
     its whole ``invaders train ALGORITHM`` command line with the train command's parser."""
+    from models.training import train_flags
+
     parser = _train_parser(algorithm)
-    options = {a.dest: a for a in parser._actions if a.option_strings}
+    options = train_flags(algorithm)
     for key, _ in grid:
         if key in _OWN_FLAGS:
             raise InvadersError(f"--grid cannot set --{key.replace('_', '-')}: the sweep sets it")
@@ -133,7 +137,7 @@ def grid_points(
         values = dict(zip((k for k, _ in grid), combo, strict=True))
         flags = []
         for key, value in values.items():
-            flags += [options[key].option_strings[-1], value]
+            flags += [options[key], value]
         shown = ",".join(f"{k}={v}" for k, v in values.items())
         try:
             parsed = parser.parse_args(["--out", "RUN", *train_args, *flags])
@@ -154,10 +158,10 @@ def grid_points(
 
 
 def _build_point_config(algorithm: str, parsed: argparse.Namespace) -> None:
-    """Build the point's config dataclass (and, for a2c, its env config) as ``invaders train``
-    does: their ``__post_init__`` checks every value's type and range."""
-    from collector.cli import env_config_from
-    from models.cli import build_config
+    """Build the point's config (and, for a2c, its env config) as ``invaders train`` does:
+    the settings layer checks every value's type and range."""
+    from collector.env_config import env_config_from
+    from models.training import build_config
 
     parsed.algorithm = algorithm
     build_config(parsed, None)  # resume is False here: the config is built from the flags
@@ -170,17 +174,17 @@ def _resume_flags(algorithm: str, argv: list[str]) -> list[str]:
     the run length, which --resume may extend."""
     import dataclasses
 
-    from models.cli import LENGTH
-    from models.configs import CONFIGS
+    from collector.settings import flag_name
+    from models.configs import ALGORITHMS
+    from models.training import config_flags
 
-    fields = {f.name for f in dataclasses.fields(CONFIGS[algorithm])}
-    fields -= {LENGTH[algorithm]}
-    parser = _train_parser(algorithm)
+    entry = ALGORITHMS[algorithm]
+    length = next(f for f in dataclasses.fields(entry.config) if f.name == entry.length)
+    dropped = config_flags(algorithm) - {flag_name(length)}
     kept, dropping = [], False
     for token in argv:
         if token.startswith("--"):
-            action = parser._option_string_actions.get(token.split("=", 1)[0])
-            dropping = action is not None and action.dest in fields
+            dropping = token.split("=", 1)[0] in dropped
         if not dropping:
             kept.append(token)
     return kept
@@ -226,9 +230,7 @@ class SweepDir:
 
     def save(self) -> None:
         body = {"version": MANIFEST_VERSION, "args": self.args, "runs": self.status}
-        tmp = self.manifest_path.with_name(f".{MANIFEST}.tmp")
-        tmp.write_text(json.dumps(body, indent=2) + "\n")
-        os.replace(tmp, self.manifest_path)
+        write_json(self.manifest_path, body)
 
     def run_dir(self, point: GridPoint) -> Path:
         return self.path / "runs" / point.name
@@ -263,14 +265,13 @@ class SweepDir:
             metric_cols += [c for c in final if c not in metric_cols]
             rows.append({"run": p.name, **p.values, **self.status[p.name], **final})
         columns = ["run", *keys, "status", "seconds", *metric_cols]
-        with open(self.path / "summary.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
-            w.writeheader()
-            w.writerows(rows)
+        write_csv(
+            self.path / "summary.csv", [columns, *([r.get(c, "") for c in columns] for r in rows)]
+        )
         lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
         for r in rows:
             lines.append("| " + " | ".join(_cell(r.get(c)) for c in columns) + " |")
-        (self.path / "summary.md").write_text("\n".join(lines) + "\n")
+        write_text(self.path / "summary.md", "\n".join(lines) + "\n")
         return rows
 
 
@@ -495,18 +496,15 @@ def sweep_train(
 
 def check_run_flags(parallel: int, run_cpus: float, run_gpus: float) -> None:
     """``--parallel`` at least 1, ``--run-cpus`` above 0, ``--run-gpus`` at least 0."""
-    if parallel < 1:
-        raise InvadersError(f"--parallel must be at least 1, not {parallel}")
-    if not (math.isfinite(run_cpus) and run_cpus > 0):
-        raise InvadersError(f"--run-cpus must be a number above 0, not {run_cpus:g}")
-    if not (math.isfinite(run_gpus) and run_gpus >= 0):
-        raise InvadersError(f"--run-gpus must be a number of at least 0, not {run_gpus:g}")
+    check_number(parallel, "--parallel", minimum=1)
+    check_number(run_cpus, "--run-cpus", above=0, kind=float)
+    check_number(run_gpus, "--run-gpus", minimum=0, kind=float)
 
 
 # -- the command ----------------------------------------------------------------------------------
 def add_sweep(p: argparse.ArgumentParser) -> None:
     from analysis.cluster import add_cluster_flag
-    from models.configs import CONFIGS
+    from models.configs import ALGORITHMS
 
     what = "Train one ordinary run folder per grid point (SWEEP_DIR/runs/KEY=V,...): one "
     what += "after another, --parallel N at once, or as Ray tasks with --cluster. Flags after "
@@ -517,7 +515,7 @@ def add_sweep(p: argparse.ArgumentParser) -> None:
     kinds = p.add_subparsers(dest="what", metavar="train", required=True)
     t = kinds.add_parser("train", help="sweep `invaders train ALGORITHM`", description=what)
     algos = t.add_subparsers(dest="algorithm", metavar="ALGORITHM", required=True)
-    for name in CONFIGS:
+    for name in ALGORITHMS:
         a = algos.add_parser(name, help=f"sweep `invaders train {name}`", description=what)
         a.add_argument(
             "--grid",

@@ -10,13 +10,12 @@ import dataclasses
 import functools
 import hashlib
 import json
-import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from collector.errors import InvadersError
+from collector.settings import Settings, add_flags, option
 
 #: The minimal Space Invaders action set, in ALE's order; index = the recorded action.
 ACTION_NAMES: tuple[str, ...] = ("NOOP", "FIRE", "RIGHT", "LEFT", "RIGHTFIRE", "LEFTFIRE")
@@ -28,98 +27,78 @@ FRAME_RATE = 60.0
 RAM_SIZE = 128
 
 
-_KIND_WORDS = {bool: "true or false", float: "a finite number", int: "an integer", str: "text"}
-#: field -> (type, lowest, highest) for :class:`EnvConfig` (None: any value of the type).
-_FIELD_RANGES: dict[str, tuple[type, Any, Any]] = {
-    "env_id": (str, None, None),
-    "repeat_action_probability": (float, 0.0, 1.0),
-    "frame_skip": (int, 1, 64),
-    "decision_interval": (int, 1, 64),
-    "screen_size": (int, 1, 1024),
-    "grayscale": (bool, None, None),
-    "frame_stack": (int, 1, 64),
-    "noop_max": (int, 0, 100_000),
-    "alien_reward": (float, -1e6, 1e6),
-    "life_loss_reward": (float, -1e6, 1e6),
-    # ten hours at 60 frames/s; ALE v5's default is 30 minutes
-    "max_episode_frames": (int, 1, 2_160_000),
-}
-
-
 @dataclass(frozen=True)
-class EnvConfig:
+class EnvConfig(Settings):
     """Everything that decides what the game and the agent's view are. Stored in every recording.
 
-    Defaults follow thesis appendix B.1.
+    Defaults follow thesis appendix B.1. Four fields are flags of the commands that play
+    (:func:`add_env_options`); a bad value of any is one sentence (:mod:`collector.settings`).
     """
 
-    env_id: str = "ALE/SpaceInvaders-v5"
-    #: Sticky actions: chance that the emulator repeats the previous action instead.
-    repeat_action_probability: float = 0.0
-    #: Emulator frames per agent step (the agent's action repeat).
-    frame_skip: int = 4
+    env_id: str = option("ALE/SpaceInvaders-v5", "the ALE environment", nonempty=True, flag=False)
+    repeat_action_probability: float = option(
+        0.0,
+        "sticky-action probability: the chance that the emulator repeats the previous action "
+        "instead",
+        minimum=0.0,
+        below=1.0,
+        flag="--sticky",
+        metavar="P",
+    )
+    frame_skip: int = option(
+        4, "emulator frames per agent step (the agent's action repeat)", minimum=1, maximum=64,
+        flag=False,
+    )  # fmt: skip
     #: A person's action may change only on frames ``t`` with ``t % decision_interval == 0``.
-    decision_interval: int = 4
-    screen_size: int = 84
-    grayscale: bool = True
-    frame_stack: int = 4
+    decision_interval: int = option(
+        4, "frames between action changes", minimum=1, maximum=64, flag="--decision-interval"
+    )
+    screen_size: int = option(84, "the agent view's side", minimum=1, maximum=1024, flag=False)
+    grayscale: bool = option(True, "a grey agent view", flag=False)
+    frame_stack: int = option(4, "agent frames stacked", minimum=1, maximum=64, flag=False)
     #: No-op starts (Machado et al. 2018; gymnasium's ``AtariPreprocessing(noop_max=)``): each
     #: episode begins with 1..noop_max NOOP frames after reset, a count drawn from its seed (see
     #: :func:`noop_start_frames`), so seeds give different games and replays stay exact. 0: none.
-    noop_max: int = 0
+    noop_max: int = option(
+        0,
+        "no-op starts: each episode begins with 1..N NOOP frames, a count drawn from its seed "
+        "(with sticky actions off, the seed changes nothing else)",
+        minimum=0,
+        maximum=100_000,
+        flag="--noop-max",
+    )
     #: Shaped reward for an agent step in which the game gave any positive reward (an alien hit).
-    alien_reward: float = 1.0
+    alien_reward: float = option(
+        1.0, "shaped reward of a step that hits", minimum=-1e6, maximum=1e6, flag=False
+    )
     #: Shaped reward for each life lost.
-    life_loss_reward: float = -5.0
-    #: Emulator frames after which an episode is truncated (ALE v5 default: 30 min at 60 fps).
-    max_episode_frames: int = 108_000
-
-    def __post_init__(self) -> None:
-        # Every field is type- and range-checked: an env_config comes from files and flags.
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            kind, lo, hi = _FIELD_RANGES[f.name]
-            if kind is bool:
-                ok = isinstance(value, bool)
-            elif kind is float:
-                ok = isinstance(value, int | float) and not isinstance(value, bool)
-                ok = ok and math.isfinite(value)
-            else:
-                ok = isinstance(value, kind) and not isinstance(value, bool)
-            if not ok:
-                raise InvadersError(
-                    f"the env_config field {f.name} must be {_KIND_WORDS[kind]}, not {value!r}"
-                )
-            if kind is str and not value:
-                raise InvadersError(f"the env_config field {f.name} must not be empty")
-            if lo is not None and not lo <= value <= hi:
-                raise InvadersError(
-                    f"the env_config field {f.name} must be between {lo} and {hi}, not {value!r}"
-                )
-        if not self.repeat_action_probability < 1.0:
-            raise InvadersError(
-                f"repeat_action_probability must be in [0, 1), not {self.repeat_action_probability}"
-            )
+    life_loss_reward: float = option(
+        -5.0, "shaped reward of a life lost", minimum=-1e6, maximum=1e6, flag=False
+    )
+    #: Emulator frames after which an episode is truncated (ALE v5 default: 30 min at 60 fps;
+    #: at most ten hours).
+    max_episode_frames: int = option(
+        108_000,
+        "truncate episodes after N frames",
+        minimum=1,
+        maximum=2_160_000,
+        flag="--max-frames",
+    )
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> EnvConfig:
-        """Parse the JSON written by :meth:`to_json`; unknown or ill-typed fields are an error."""
+        """Parse the JSON written by :meth:`to_json`; unknown or ill-typed fields are an error
+        (``the env_config: frame_skip must be at least 1, not 0``)."""
         try:
             data = json.loads(text)
         except (json.JSONDecodeError, TypeError) as exc:
             raise InvadersError(f"the env_config is not valid JSON ({exc})") from None
         if not isinstance(data, dict):
             raise InvadersError("the env_config is not a JSON object")
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise InvadersError(
-                f"the env_config has fields this version does not know: {', '.join(unknown)}"
-            )
-        return cls(**data)
+        return cls.from_saved(data, "the env_config")
 
     @property
     def game(self) -> str:
@@ -138,6 +117,28 @@ class EnvConfig:
         if not self.grayscale:
             raise InvadersError("only grayscale agent observations are supported")
         return (self.frame_stack, self.screen_size, self.screen_size)
+
+
+#: the fields of :class:`EnvConfig` that are flags (``--sticky``, ``--decision-interval``,
+#: ``--max-frames``, ``--noop-max``), in the order they are listed
+ENV_FLAGS = ("repeat_action_probability", "decision_interval", "max_episode_frames", "noop_max")
+
+
+def add_env_options(p, suppress: bool = False) -> None:
+    """The environment flags of a command that plays. With ``suppress``, a flag not given
+    stays out of the namespace (so ``--resume`` can refuse one that is)."""
+    add_flags(
+        p,
+        EnvConfig,
+        "environment (recorded in the file or checkpoint)",
+        only=ENV_FLAGS,
+        suppress=suppress,
+    )
+
+
+def env_config_from(args, base: EnvConfig | None = None) -> EnvConfig:
+    """``base`` (default: thesis B.1) with the environment flags given in ``args``."""
+    return EnvConfig.from_flags(args, base or EnvConfig())
 
 
 def check_recordable(config: EnvConfig, where: str) -> EnvConfig:

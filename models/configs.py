@@ -4,130 +4,25 @@ This module does not import torch, so ``invaders train ALGORITHM --help`` is bui
 classes without loading it: each field becomes a flag (``--num-envs``; booleans ``--x/--no-x``;
 ``Literal`` fields list their choices), with the field's ``help`` and its default, which is the
 thesis's value where the thesis gives one. A value read back from a run's ``config.json`` is
-checked against the same declarations (type and range) before use.
+checked against the same declarations (type and range) before use. The declarations are
+:mod:`collector.settings`'s (``option``, ``nested``, ``Settings``).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
-import types
-import typing
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Literal
 
 from collector.env_config import FRAME_RATE, EnvConfig
 from collector.errors import InvadersError
+from collector.settings import Settings, nested, option
+from collector.settings import check_field as check_field  # (re-exported for older imports)
+from collector.settings import flag_name as flag_name
+
+#: the base of every config below (the settings layer's :class:`collector.settings.Settings`)
+Config = Settings
 
 
-def option(
-    default: Any,
-    help: str,
-    *,
-    minimum: float | None = None,
-    above: float | None = None,
-    maximum: float | None = None,
-    below: float | None = None,
-    absent: Any = dataclasses.MISSING,
-    formerly: str | None = None,
-    **cli: Any,
-):
-    """A setting: its default, its help text, and the range it must lie in (``minimum`` and
-    ``maximum`` inclusive, ``above`` and ``below`` exclusive). These are the only statement of
-    the range: the CLI, ``__post_init__`` and the checks of a saved ``config.json`` or manifest
-    all read them. ``absent``: the value a saved file that lacks the field ran with (a field added
-    later whose default differs from the old behaviour); without it, the default. ``cli``:
-    argparse keywords of its flag (``flag``, ``nargs``, ``action``, ``metavar``, ``type``)
-    where the field's type does not say them. ``formerly``: the field's name in files saved
-    before it was renamed (read as this field; its old flag is refused with a sentence that
-    names the new one). A list default is copied for each instance."""
-    meta = {"help": help, "cli": cli}
-    meta.update(minimum=minimum, above=above, maximum=maximum, below=below)
-    if formerly is not None:
-        meta["formerly"] = formerly
-    if absent is not dataclasses.MISSING:
-        meta["absent"] = absent
-    if isinstance(default, list):
-        return field(default_factory=lambda: list(default), metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-def flag_name(f: dataclasses.Field) -> str:
-    """The command-line flag of a config field: ``--num-envs``, unless its ``cli`` says."""
-    return f.metadata.get("cli", {}).get("flag") or "--" + f.name.replace("_", "-")
-
-
-def check_field(f: dataclasses.Field, kind: Any, value: Any, what: str) -> None:
-    """Refuse ``value`` for field ``f`` (of type ``kind``) unless it has the type and lies in
-    the range ``f`` declares; ``what`` names it in the sentence (a flag, or a file's field)."""
-    if not _has_type(value, kind):
-        raise InvadersError(f"{what} must be {_type_name(kind)}, not {value!r}")
-    if isinstance(value, float) and not math.isfinite(value):
-        raise InvadersError(f"{what} must be a finite number, not {value}")
-    if not isinstance(value, int | float) or isinstance(value, bool):
-        return
-    lo, hi, above, below = (f.metadata.get(k) for k in ("minimum", "maximum", "above", "below"))
-    if lo is not None and value < lo:
-        raise InvadersError(f"{what} must be at least {lo:g}, not {value:g}")
-    if hi is not None and value > hi:
-        raise InvadersError(f"{what} must be at most {hi:g}, not {value:g}")
-    if above is not None and value <= above:
-        raise InvadersError(f"{what} must be above {above:g}, not {value:g}")
-    if below is not None and value >= below:
-        raise InvadersError(f"{what} must be below {below:g}, not {value:g}")
-
-
-class Config:
-    """Shared checks of the dataclasses below: every field has the declared type and range.
-
-    A value is named by its flag here; :func:`models.checkpoint.config_from_saved` runs the
-    same :func:`check_field` on a file's values, naming the file and the field."""
-
-    def __post_init__(self) -> None:
-        hints = typing.get_type_hints(type(self))
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            check_field(f, hints[f.name], getattr(self, f.name), flag_name(f))
-
-    def replace(self, **changes: Any) -> Any:
-        return dataclasses.replace(self, **changes)  # type: ignore[type-var]
-
-
-def _has_type(value: Any, kind: Any) -> bool:
-    origin = typing.get_origin(kind)
-    if origin is Literal:
-        return value in typing.get_args(kind)
-    if origin is list:
-        (item,) = typing.get_args(kind)
-        return isinstance(value, list) and all(_has_type(v, item) for v in value)
-    if origin in (typing.Union, types.UnionType):
-        return any(_has_type(value, k) for k in typing.get_args(kind))
-    if kind is type(None):
-        return value is None
-    if kind is bool:
-        return isinstance(value, bool)
-    if kind is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if kind is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    return isinstance(value, kind)
-
-
-def _type_name(kind: Any) -> str:
-    if typing.get_origin(kind) is Literal:
-        return " or ".join(repr(a) for a in typing.get_args(kind))
-    names = {int: "a whole number", float: "a number", bool: "true or false", str: "text"}
-    if typing.get_origin(kind) is list:
-        return f"a list of {_type_name(typing.get_args(kind)[0]).removeprefix('a ')}s"
-    args = [a for a in typing.get_args(kind) if a is not type(None)] or [kind]
-    if typing.get_origin(args[0]) is list:
-        return _type_name(args[0])
-    return names.get(args[0], str(kind))
-
-
-#: What the networks read (issue 32; NOT from the thesis, which trains on pixels): the agent
-#: view's 4 x 84 x 84 pixels, or the object state read from RAM (collector/objects.py,
-#: docs/objects.md) with small MLPs (models.networks.ObjectsMLP): every algorithm's
-#: ``--observation``; a run saved before it trained on pixels (the default).
 Observation = Literal["pixels", "objects"]
 
 
@@ -165,6 +60,27 @@ class A2CConfig(Config):
     observation: Observation = option("pixels", OBSERVATION_HELP)
     seed: int = option(0, "seed of the networks, the action sampling and the games", minimum=0)
     save_every: int = option(250, "updates between checkpoints", minimum=1)
+    # NOT from the thesis (issue 32): RL regularised toward a BC policy, piKL's idea (Jacob et
+    # al., ICML 2022) as a KL term in the loss (models.a2c.kl_to_reference says why the loss).
+    init_from: str | None = option(
+        None,
+        "NOT from the thesis: start from the policy of this bc run (its trunk and policy head; "
+        "the value head starts fresh); same environment and observation kind",
+        metavar="BC_RUN",
+    )
+    kl_to: str | None = option(
+        None,
+        "NOT from the thesis: the frozen bc run pi_BC of --kl-coef; the mean KL(pi || pi_BC) "
+        "is logged (kl_to_bc) even at --kl-coef 0",
+        metavar="BC_RUN",
+    )
+    kl_coef: float = option(
+        0.0,
+        "NOT from the thesis: beta of the loss term beta * KL(pi || pi_BC), the exact KL over "
+        "the 6 actions at each visited state (masked mean over the batch), gradient through "
+        "pi only; needs --kl-to (0: plain A2C)",
+        minimum=0.0,
+    )
 
 
 # -- TRPO, the original GAIL generator (thesis 2.2.1, B.2) ---------------------------------------
@@ -209,6 +125,7 @@ class TRPOConfig(Config):
         "CnnPolicy) or own (a CNN of its own, as trpo_mpi); not from the thesis",
         absent="own",
     )
+    observation: Observation = option("pixels", OBSERVATION_HELP)
 
 
 # -- behavioural cloning (thesis 2.3.1) ----------------------------------------------------------
@@ -221,6 +138,7 @@ class BCConfig(Config):
     val_max_steps: int = option(
         4_000, "validation steps used (a fixed random subset if there are more)", minimum=1
     )
+    observation: Observation = option("pixels", OBSERVATION_HELP)
     seed: int = option(0, "seed of the network and of the batches", minimum=0)
     save_every: int = option(500, "updates between checkpoints", minimum=1)
     init_from: str | None = option(
@@ -230,67 +148,36 @@ class BCConfig(Config):
         "its validation score is the first best",
         metavar="RUN",
     )
-    observation: Observation = option("pixels", OBSERVATION_HELP)
 
 
 # -- GAIL (thesis 2.3.2, 3.1, B.2; mixed reward 5.3) ---------------------------------------------
 @dataclass(frozen=True)
 class GAILConfig(Config):
     steps: int = option(2_000_000, "generator agent steps to train for", minimum=1)
-    generator: Literal["a2c", "trpo"] = option(
-        "a2c", "the generator: a2c (the thesis's modification, 3.1.2) or trpo (original GAIL)"
-    )
     num_envs: int = option(4, "envs the generator plays at once (B.3)", minimum=1)
     num_steps: int = option(20, "steps per env in each generator update (B.2, B.3)", minimum=1)
     g_steps: int = option(3, "generator updates per iteration, g of 2.3.2 (B.2)", minimum=1)
-    observation: Observation = option("pixels", OBSERVATION_HELP)
     d_steps: int = option(1, "discriminator updates per iteration, d of 2.3.2 (B.2)", minimum=1)
     alpha: float = option(1e-8, "alpha of the reward -ln(1 - D + alpha) (2.3.2)", above=0.0)
     beta: float = option(0.0, "mixed reward r + beta * R_true (5.3)", minimum=0.0)
-    gamma: float | None = option(
-        None,
-        "discount rate (default: the generator's, 0.99 for a2c (B.3), 0.995 for trpo (B.2))",
-        above=0.0,
-        maximum=1.0,
-    )
-    # Lower than plain A2C's 7e-4: at 7e-4 Adam collapses the generator's entropy within ~10
-    # updates on the GAIL reward (measured; the thesis gives no rate).
-    learning_rate: float = option(1e-4, "a2c generator: Adam learning rate", above=0.0)
-    ent_coef: float = option(0.01, "a2c generator: entropy coefficient (B.3)", minimum=0.0)
-    vf_coef: float = option(0.5, "a2c generator: value-loss coefficient (B.3)", minimum=0.0)
-    max_grad_norm: float = option(0.5, "a2c generator: gradient norm clip", above=0.0)
-    # The GAIL reward is dense and always positive (~0.7 a step at D = 0.5), so raw A2C
-    # advantages are tens of times larger than on the game reward and the generator's entropy
-    # collapses within a few updates. Normalising them per batch (as TRPO does) prevents that.
-    normalize_advantages: bool = option(
-        True, "a2c generator: normalise each batch's advantages (TRPO always does)"
-    )
-    max_kl: float = option(0.01, "trpo generator: KL limit, delta of eq. 2.2 (B.2)", above=0.0)
-    cg_iters: int = option(
-        TRPOConfig.cg_iters,
-        "trpo generator: conjugate-gradient iterations (not from the thesis; trpo_mpi uses 10)",
-        minimum=1,
-    )
-    cg_damping: float = option(
-        TRPOConfig.cg_damping,
-        "trpo generator: Fisher damping (not from the thesis; trpo_mpi's)",
-        minimum=0.0,
-    )
-    fvp_subsample: int = option(
-        TRPOConfig.fvp_subsample,
-        "trpo generator: Fisher products on every k-th sample (not from the thesis; trpo_mpi's)",
-        minimum=1,
-    )
-    value_iters: int = option(
-        TRPOConfig.value_iters,
-        "trpo generator: critic Adam steps per batch (not from the thesis; trpo_mpi's GAIL)",
-        minimum=1,
-    )
-    critic: Literal["own", "shared"] = option(
-        TRPOConfig.critic,
-        "trpo generator: a value head on the policy's trunk (shared, sb3-contrib's CnnPolicy) or "
-        "a critic CNN of its own (own, trpo_mpi); not from the thesis",
-        absent="own",
+    # The generator's own settings, an A2CConfig or a TRPOConfig (their flags: --gamma,
+    # --learning-rate, --max-kl, ...); what GAIL sets for both (its length, envs, seed,
+    # observation) is shared from the fields of the same name here.
+    generator: A2CConfig | TRPOConfig = nested(
+        {
+            # Lower than plain A2C's 7e-4: at 7e-4 Adam collapses the generator's entropy
+            # within ~10 updates on the GAIL reward (measured; the thesis gives no rate). The
+            # GAIL reward is dense and always positive (~0.7 a step at D = 0.5), so raw A2C
+            # advantages are tens of times larger than on the game reward and the entropy
+            # collapses within a few updates; normalising them per batch (as TRPO does)
+            # prevents that.
+            "a2c": A2CConfig(learning_rate=1e-4, normalize_advantages=True),
+            "trpo": TRPOConfig(),
+        },
+        "a2c",
+        "the generator: a2c (the thesis's modification, 3.1.2) or trpo (original GAIL)",
+        shared=("steps", "num_envs", "num_steps", "seed", "save_every", "observation"),
+        hide=("init_from", "kl_to", "kl_coef"),
     )
     disc_learning_rate: float = option(2.5e-4, "discriminator Adam learning rate", above=0.0)
     # Not an algorithm setting: where the discriminator's backward passes run. Every way runs the
@@ -313,35 +200,44 @@ class GAILConfig(Config):
     )
     val_every: int = option(10, "iterations between validation log-likelihoods", minimum=1)
     val_max_steps: int = option(2_000, "validation steps used", minimum=1)
+    observation: Observation = option("pixels", OBSERVATION_HELP)
     seed: int = option(
         0, "seed of the networks, the action sampling, the batches and the games", minimum=0
     )
     save_every: int = option(50, "iterations between checkpoints", minimum=1)
+    # NOT from the thesis (issue 32): GAIL anchored to BC (Jena et al. 2020, "Augmenting GAIL
+    # with BC for sample efficient imitation learning"); models.gail.BCAnchor.
+    init_from: str | None = option(
+        None,
+        "NOT from the thesis: start the generator from the policy of this bc run (its trunk "
+        "and policy head; value and discriminator fresh); same environment and observation kind",
+        metavar="BC_RUN",
+    )
+    bc_coef: float = option(
+        0.0,
+        "NOT from the thesis: C of the term C * NLL, the BC loss -mean ln pi(a|s) on a "
+        "minibatch of the data's (s, a) pairs per generator update: added to the a2c "
+        "generator's loss; for trpo a separate Adam step on the policy after each TRPO step "
+        "(0: plain GAIL)",
+        minimum=0.0,
+    )
+    bc_batch_size: int = option(
+        64, "NOT from the thesis: data pairs in each --bc-coef minibatch (BC's M)", minimum=1
+    )
+    bc_learning_rate: float = option(
+        2.5e-4,
+        "NOT from the thesis: Adam learning rate of the trpo generator's BC step (BC's)",
+        above=0.0,
+    )
+
+    @property
+    def generator_name(self) -> str:
+        """``a2c`` or ``trpo``: the kind of :attr:`generator` (``models.gail.GENERATORS``)."""
+        return "a2c" if isinstance(self.generator, A2CConfig) else "trpo"
 
     def generator_config(self) -> A2CConfig | TRPOConfig:
-        """The generator's own settings, taken from this config's declared fields."""
-        if self.generator == "a2c":
-            return A2CConfig(
-                num_envs=self.num_envs,
-                num_steps=self.num_steps,
-                gamma=A2CConfig.gamma if self.gamma is None else self.gamma,
-                ent_coef=self.ent_coef,
-                vf_coef=self.vf_coef,
-                learning_rate=self.learning_rate,
-                max_grad_norm=self.max_grad_norm,
-                normalize_advantages=self.normalize_advantages,
-                seed=self.seed,
-            )
-        return TRPOConfig(
-            gamma=TRPOConfig.gamma if self.gamma is None else self.gamma,
-    observation: Observation = option("pixels", OBSERVATION_HELP)
-            max_kl=self.max_kl,
-            cg_iters=self.cg_iters,
-            cg_damping=self.cg_damping,
-            fvp_subsample=self.fvp_subsample,
-            value_iters=self.value_iters,
-            critic=self.critic,
-        )
+        """The generator's own settings (GAIL's length, envs, seed and observation in it)."""
+        return self.generator
 
 
 # -- the hybrid's standalone discriminator (thesis 5.4.1, B.4) -----------------------------------
@@ -372,11 +268,11 @@ class DiscriminatorConfig(Config):
         "the trunk in float32 or under bfloat16 autocast (not from the thesis; fast only with "
         "native bfloat16: AMX / AVX512-BF16 CPUs, recent GPUs)",
     )
+    observation: Observation = option("pixels", OBSERVATION_HELP)
     seed: int = option(0, "seed of the network, the batches and the games", minimum=0)
     save_every: int = option(500, "updates between checkpoints", minimum=1)
     # Remedies for an overconfident discriminator (issue 15). NOT from the thesis, which trains
     # the plain B.4 discriminator; each is off by default, and off is bit-identical to B.4.
-                observation=self.observation,
     label_smoothing: float = option(
         0.0,
         "NOT from the thesis: MSE targets 1 - e for data pairs and e for agent pairs instead of "
@@ -387,7 +283,6 @@ class DiscriminatorConfig(Config):
     weight_decay: float = option(
         0.0, "NOT from the thesis: L2 penalty of Adam (torch's weight_decay)", minimum=0.0
     )
-            observation=self.observation,
     early_stop_patience: int = option(
         0,
         "NOT from the thesis: stop after this many validations without a better held-out "
@@ -412,14 +307,12 @@ def hybrid_name(lam: float, temperature: float = 1.0) -> str:
     return f"hybrid_lam_{lam:.3f}" + ("" if temperature == 1.0 else f"_T_{temperature:g}")
 
 
-#: ``invaders train ALGORITHM``: each algorithm's config class.
 # -- player identification (NOT from the thesis; issue 21) ---------------------------------------
 #: The longest clip (and stride) of ``identify``: the longest episode of the default environment
 #: (108,000 frames, 30 minutes of game time); no clip of the project's recordings is longer.
 MAX_CLIP_SECONDS = EnvConfig().max_episode_frames / FRAME_RATE
 
 
-    observation: Observation = option("pixels", OBSERVATION_HELP)
 @dataclass(frozen=True)
 class IdentifyConfig(Config):
     """Who played this clip? A multinomial logistic regression on clip features
@@ -451,9 +344,82 @@ class IdentifyConfig(Config):
     save_every: int = option(100, "updates between checkpoints", minimum=1)
 
 
-CONFIGS: dict[str, type[Config]] = {
-    "a2c": A2CConfig,
-    "bc": BCConfig,
-    "gail": GAILConfig,
-    "discriminator": DiscriminatorConfig,
+# -- the algorithm registry ------------------------------------------------------------------
+@dataclass(frozen=True)
+class Algorithm:
+    """What the commands know of a kind of run: its config class, its one-line help, the field
+    that says how long to train (the one setting ``--resume`` may change) and its unit, whether
+    it publishes a policy (a ``policy`` slot that rollouts and evaluations play), and its module,
+    whose ``train`` runs it (imported when a run starts)."""
+
+    name: str
+    config: type[Settings]
+    help: str
+    length: str
+    unit: str
+    publishes_policy: bool
+    module: str
+
+
+#: ``invaders train ALGORITHM``, in the order its help lists them. Add an algorithm here.
+ALGORITHMS: dict[str, Algorithm] = {
+    a.name: a
+    for a in (
+        Algorithm(
+            "a2c",
+            A2CConfig,
+            "advantage actor-critic on the shaped reward (thesis 2.2.2, B.3)",
+            "steps",
+            "step",
+            True,
+            "models.a2c",
+        ),
+        Algorithm(
+            "bc",
+            BCConfig,
+            "behavioural cloning from recordings (2.3.1)",
+            "updates",
+            "update",
+            True,
+            "models.bc",
+        ),
+        Algorithm(
+            "gail",
+            GAILConfig,
+            "GAIL with an A2C or TRPO generator (2.3.2, 3.1, B.2; --beta for 5.3)",
+            "steps",
+            "step",
+            True,
+            "models.gail",
+        ),
+        Algorithm(
+            "discriminator",
+            DiscriminatorConfig,
+            "the hybrid agent's discriminator: a trained agent vs data (5.4.1, B.4)",
+            "iterations",
+            "iteration",
+            False,
+            "models.discriminator",
+        ),
+    )
 }
+#: ``invaders identify train``'s runs (not a ``train`` algorithm; trained by its own command)
+IDENTIFY = Algorithm(
+    "identify",
+    IdentifyConfig,
+    "the player identifier (NOT from the thesis)",
+    "updates",
+    "update",
+    False,
+    "models.identify",
+)
+#: the kinds of run whose checkpoint holds a policy
+POLICY_KINDS = tuple(name for name, a in ALGORITHMS.items() if a.publishes_policy)
+
+
+def algorithm(kind: str) -> Algorithm:
+    """The registry entry of a kind of run (a ``train`` algorithm or ``identify``)."""
+    found = ALGORITHMS.get(kind) or (IDENTIFY if kind == IDENTIFY.name else None)
+    if found is None:
+        raise InvadersError(f"{kind!r} is not a kind of run this version knows")
+    return found

@@ -129,10 +129,16 @@ def test_boolean_hyperparameters_are_switches_and_literals_are_choices(capsys):
     def parse(*argv):
         return build_parser(list(argv)).parse_args(list(argv))
 
+    from models.configs import A2CConfig, GAILConfig
+
+    def generator(*argv):  # GAIL's a2c generator, a nested config: its flags are its own
+        return GAILConfig.from_flags(parse(*argv)).generator
+
     base = ["train", "gail", "--data", SAMPLE, "--out", "x"]
-    assert parse(*base, "--no-normalize-advantages").normalize_advantages is False
-    assert parse(*base, "--normalize-advantages").normalize_advantages is True
-    assert not hasattr(parse(*base), "normalize_advantages")  # the config's default applies
+    assert generator(*base, "--no-normalize-advantages").normalize_advantages is False
+    assert generator(*base, "--normalize-advantages").normalize_advantages is True
+    assert not hasattr(parse(*base), "generator.normalize_advantages")  # no flag: the default
+    assert generator(*base) == GAILConfig().generator != A2CConfig()  # GAIL's a2c defaults
     with pytest.raises(SystemExit):
         parse(*base, "--normalize-advantages", "False")  # a bool() parser read "False" as True
     with pytest.raises(SystemExit):

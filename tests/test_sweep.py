@@ -83,7 +83,10 @@ def test_an_out_of_range_value_is_refused_before_anything_starts(tmp_path, capsy
 def test_an_a2c_point_with_a_bad_environment_is_refused(tmp_path, capsys):
     out = tmp_path / "sw"
     assert main(["sweep", "train", "a2c", "--grid", "sticky=0,2", "--out", str(out)]) == 2
-    assert "--grid point sticky=2 is refused: the env_config field" in capsys.readouterr().err
+    assert (
+        "--grid point sticky=2 is refused: --sticky must be below 1, not 2"
+        in capsys.readouterr().err
+    )
     assert not out.exists()
 
 
@@ -110,8 +113,11 @@ def test_a_huge_grid_is_refused_at_once(tmp_path, capsys):
         (["--run-cpus", "2", "--run-gpus", "1"], "--run-cpus and --run-gpus size each Ray task"),
         (["--parallel", "0"], "--parallel must be at least 1, not 0"),
         (["--cluster", "local", "--parallel", "2"], "with --cluster, Ray decides"),
-        (["--cluster", "local", "--run-cpus", "-1"], "--run-cpus must be a number above 0, not -1"),
-        (["--cluster", "local", "--run-gpus", "nan"], "--run-gpus must be a number of at least 0"),
+        (["--cluster", "local", "--run-cpus", "-1"], "--run-cpus must be above 0, not -1"),
+        (
+            ["--cluster", "local", "--run-gpus", "nan"],
+            "--run-gpus must be a finite number, not nan",
+        ),
     ],
 )
 def test_a_flag_that_would_be_ignored_or_out_of_range_is_refused(tmp_path, capsys, flags, message):
