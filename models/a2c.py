@@ -396,7 +396,7 @@ def train(
         raise InvadersError("--kl-coef needs --kl-to BC_RUN: the policy the KL is taken to")
     record = dict(record or {})
     saved = run.read_config() if resume else {}
-    observation = getattr(cfg, "observation", "pixels")
+    observation = cfg.observation
     init = reference = None
     if cfg.init_from is not None:
         if resume:  # the run's own checkpoint holds the weights; keep the record

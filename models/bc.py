@@ -78,25 +78,26 @@ def bc_reference(
     recorded, else the file's now). Refused in one sentence: a run of another kind, another
     environment or another observation kind."""
     from models.checkpoint import checkpoint_file, load_checkpoint
-    from models.policy import AgentSpec, CheckpointRef, build, env_difference
+    from models.policy import AgentSpec, CheckpointRef, build, env_difference, require_observation
 
-    try:
-        ref = CheckpointRef.of(run)
-        if sha256 is not None:  # a resumed run: the BC it started with, unchanged
-            ref = CheckpointRef(str(checkpoint_file(run).resolve()), sha256)
+    ref = CheckpointRef.of(run)
+    if sha256 is not None:  # a resumed run: the BC it started with, unchanged
+        ref = CheckpointRef(str(checkpoint_file(run).resolve()), sha256)
+        try:
             ref.checked()
+        except InvadersError as exc:
+            raise InvadersError(f"{flag} {run}: {exc}; this run was trained against it") from None
+    try:
         load_checkpoint(ref.path, "bc")  # the kind (and the file) before anything else
-        policy = build(AgentSpec(ref), device)
     except InvadersError as exc:
         raise InvadersError(f"{flag} needs a bc run: {exc}") from None
+    policy = build(AgentSpec(ref), device)
     diff = env_difference(policy.env_config, env_config)
     if diff:
         raise InvadersError(
             f"{flag} {run} was trained in another environment than this run ({diff})"
         )
-    theirs = getattr(policy, "observation", "pixels")
-    if theirs != observation:
-        raise InvadersError(f"{flag} {run} sees {theirs}, but this run sees {observation}")
+    require_observation(f"{flag} {run}", policy.observation, observation)
     for p in policy.net.parameters():
         p.requires_grad_(False)
     return policy, ref

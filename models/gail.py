@@ -377,9 +377,8 @@ def train(
             if isinstance(saved, str):
                 record["init_from_sha256"] = saved
         else:
-            observation = getattr(cfg, "observation", "pixels")
             init, ref = bc_reference(
-                cfg.init_from, "--init-from", data.env_config, device, observation
+                cfg.init_from, "--init-from", data.env_config, device, cfg.observation
             )
             record["init_from_sha256"] = ref.sha256
     return fit(
