@@ -37,7 +37,7 @@ SHUTDOWN_WAIT_S = 10.0
 class EnvState:
     """What the caller sees of one env after a reset or step."""
 
-    obs: np.ndarray  # uint8 (frame_stack, 84, 84)
+    obs: np.ndarray  # uint8 (frame_stack, 84, 84), or float32 (4, features) on objects
     ram: np.ndarray  # uint8 (128,): scripted players act on it
     lives: int
     done: bool = False  # terminated or truncated
@@ -54,6 +54,8 @@ class RecordedEnvs:
         store_frames: also store RGB frames.
         overwrite: replace existing files (only once the new ones are complete).
         indices: which envs of a larger set these are (workers hold a share); default all.
+        observation: what the agents see, ``pixels`` or ``objects`` (issue 32), or one per path
+            (rows of policies of both kinds play together); the recordings are the same.
     """
 
     def __init__(
@@ -65,17 +67,19 @@ class RecordedEnvs:
         store_frames: bool = False,
         overwrite: bool = False,
         indices: list[int] | None = None,
+        observation: str | list[str] = "pixels",
     ):
         self.indices = list(range(len(paths))) if indices is None else list(indices)
         headers = per_path(header, paths)
+        observations = per_path(observation, paths)
         self.writers: dict[int, RecordingWriter] = {}
         self.envs = {}
         try:
-            for i, p, h in zip(self.indices, paths, headers, strict=True):
+            for i, p, h, seen in zip(self.indices, paths, headers, observations, strict=True):
                 w = RecordingWriter(p, h, store_frames=store_frames, overwrite=overwrite)
                 self.writers[i] = w
                 self.envs[i] = make_agent_env(
-                    config, frame_wrapper=lambda e, w=w: FrameRecording(e, w)
+                    config, frame_wrapper=lambda e, w=w: FrameRecording(e, w), observation=seen
                 )
         except BaseException:
             self.discard()
@@ -141,9 +145,10 @@ class RecordedEnvs:
         return kept
 
 
-def per_path(header: dict | list[dict], paths: list) -> list[dict]:
-    """One header per path: ``header`` itself when it is a list (of as many), else repeated."""
-    if isinstance(header, dict):
+def per_path(header, paths: list) -> list:
+    """One header (or observation kind) per path: ``header`` itself when it is a list (of as
+    many), else repeated."""
+    if not isinstance(header, list):
         return [header] * len(paths)
     if len(header) != len(paths):
         raise ValueError(f"{len(header)} headers for {len(paths)} recording files")
@@ -267,8 +272,9 @@ class EnvWorkers:
         *,
         store_frames: bool = False,
         overwrite: bool = False,
+        observation: str | list[str] = "pixels",
     ) -> PooledEnvs:
-        return PooledEnvs(self, config, paths, header, store_frames, overwrite)
+        return PooledEnvs(self, config, paths, header, store_frames, overwrite, observation)
 
     def shutdown(self) -> None:
         """Ask every worker to quit, wait (bounded) for each, then kill any still there."""
@@ -292,11 +298,14 @@ class EnvWorkers:
 class PooledEnvs:
     """A rollout's envs spread over :class:`EnvWorkers` (see :class:`RecordedEnvs`)."""
 
-    def __init__(self, pool: EnvWorkers, config, paths, header, store_frames, overwrite):
+    def __init__(
+        self, pool: EnvWorkers, config, paths, header, store_frames, overwrite, observation
+    ):
         self.pool = pool
         n = pool.size
         self.owner = {i: i % n for i in range(len(paths))}
         headers = per_path(header, paths)
+        observations = per_path(observation, paths)
         calls = {}
         for w in range(min(n, len(paths))):
             mine = [i for i in range(len(paths)) if self.owner[i] == w]
@@ -304,6 +313,7 @@ class PooledEnvs:
                 "config": config,
                 "paths": [paths[i] for i in mine],
                 "header": [headers[i] for i in mine],
+                "observation": [observations[i] for i in mine],
                 "store_frames": store_frames,
                 "overwrite": overwrite,
                 "indices": mine,

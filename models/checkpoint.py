@@ -70,11 +70,16 @@ def save_networks(
     """A checkpoint that publishes ``networks`` (role -> network, e.g. ``{"policy": net}``)
     trained in ``env_config``, without a training state: what ``fit`` writes for users of a
     run, for tools and tests that make networks by other means."""
-    from models.networks import slot
+    from collector.env import observation_shape
+    from models.networks import observation_of, slot
 
+    # what its networks read (issue 32): pixels, or objects for the Objects* networks
+    reads = {observation_of(net) for net in networks.values()} or {"pixels"}
+    if len(reads) > 1:
+        raise ValueError("a checkpoint's networks must read one kind of observation")
     payload = {
         "slots": {role: slot(net) for role, net in networks.items()},
-        "obs_shape": list(env_config.agent_obs_shape),
+        "obs_shape": list(observation_shape(env_config, reads.pop())),
         "env_config": env_config.to_json(),
         "step": 0,
         **extra,

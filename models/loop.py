@@ -26,7 +26,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from collector.env import EnvConfig
+from collector.env import EnvConfig, observation_shape
 from collector.errors import InvadersError
 from models.checkpoint import load_checkpoint, save_checkpoint
 from models.common import Progress, RunDir, restore_rng, rng_state
@@ -238,16 +238,18 @@ def fit(
     ``config`` needs ``seed`` and ``save_every``; it is written to ``config.json`` with
     ``record`` (extra facts such as the device or the agent a discriminator learned against).
     The checkpoint holds the algorithm's state, the counters, the random streams and the
-    ``env_config`` the run plays in, which is what loading the policy later yields.
+    ``env_config`` the run plays in, which is what loading the policy later yields, and the
+    shape of the observations it read (``obs_shape``: pixels', or objects' where
+    ``config.observation`` says so; its slots' networks say which kind).
     """
+    observation = getattr(config, "observation", "pixels")
+    obs_shape = observation_shape(env_config, observation)
     torch.manual_seed(config.seed)  # before networks are built: their init is seeded too
     rng = np.random.default_rng(config.seed)
     algo = make(rng)
     updates = 0
     if resume:
-        ckpt = load_checkpoint(
-            run.checkpoint, algo.kind, env_config.agent_obs_shape, optimizers=algo.optimizers
-        )
+        ckpt = load_checkpoint(run.checkpoint, algo.kind, obs_shape, optimizers=algo.optimizers)
         updates = ckpt.get("update")
         if not isinstance(updates, int) or isinstance(updates, bool) or updates < 0:
             raise InvadersError(
@@ -277,7 +279,7 @@ def fit(
                 "step": updates * algo.steps_per_update,
                 "update": updates,
                 "rng": rng_state(rng),
-                "obs_shape": list(env_config.agent_obs_shape),
+                "obs_shape": list(obs_shape),
                 "env_config": env_config.to_json(),
                 **(record or {}),
             },
@@ -286,6 +288,12 @@ def fit(
     spu = algo.steps_per_update
     progress = Progress(end * spu, unit=algo.unit, start=updates * spu)
     shown: dict[str, Any] = dict.fromkeys(algo.figures, "not yet")
+    threads = torch.get_num_threads()
+    if observation == "objects":
+        # The objects networks are small (models.networks.ObjectsMLP): handing their layers to
+        # a second thread costs more than it saves, 2-9x more on this shared 2-core machine
+        # (benchmarks/RESULTS.md, "Object state").
+        torch.set_num_threads(1)
     try:
         algo.start(config.seed + GAME_SEED_STRIDE * updates)
         with _HeldInterrupt() as interrupt:
@@ -312,6 +320,7 @@ def fit(
                     save()
             save()
     finally:
+        torch.set_num_threads(threads)
         progress.close()
         algo.close()
         run.close()

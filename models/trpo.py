@@ -23,7 +23,7 @@ from models.a2c import Batch, nstep_returns
 from models.checkpoint import load_state
 from models.configs import TRPOConfig
 from models.loop import check_finite
-from models.networks import PolicyNet, ValueHead, ValueNet, slot
+from models.networks import PolicyNet, ValueHead, ValueNet, network_for, slot
 
 
 def _flat(params: list[torch.Tensor]) -> torch.Tensor:
@@ -101,15 +101,16 @@ class TRPOLearner:
 
     def __init__(self, settings: TRPOConfig, device: torch.device):
         self.s = settings
-        self.policy = PolicyNet().to(device, memory_format=torch.channels_last)
+        on = settings.observation  # on objects (issue 32): the same heads on a small MLP
+        self.policy = network_for(PolicyNet, on)().to(device, memory_format=torch.channels_last)
         self.shared_critic = settings.critic == "shared"
         # shared: V is a linear head on the policy's trunk features, and only the head learns
         # (sb3-contrib's TRPO with a shared extractor drops the critic's gradient on the actor's
         # parameters: "otherwise it defeats the purpose of the KL constraint").
         self.value: torch.nn.Module = (
-            ValueHead().to(device)
+            ValueHead(self.policy.trunk.width).to(device)
             if self.shared_critic
-            else ValueNet().to(device, memory_format=torch.channels_last)
+            else network_for(ValueNet, on)().to(device, memory_format=torch.channels_last)
         )
         self.value_opt = torch.optim.Adam(self.value.parameters(), lr=settings.value_lr)
 
