@@ -32,10 +32,11 @@ import torch
 from analysis.rollout import rollout
 from collector.env import ACTION_NAMES, FRAME_RATE
 from collector.errors import InvadersError
+from collector.objects import episode_object_observations
 from collector.outputs import check_complete, check_target, writable_folder
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
-from models.networks import discriminator_reward
+from models.networks import discriminator_reward, observation_of
 from models.policy import (
     CheckpointRef,
     HybridPolicy,
@@ -45,6 +46,7 @@ from models.policy import (
     build,
     load_discriminator,
     require_env,
+    require_observation,
 )
 
 APP_ID = "invaders-lab"
@@ -175,7 +177,11 @@ def _policy_series(policy: Policy | None, disc, episode: Episode, human_actions=
     """Per agent step: probabilities (T, 6), ln pi of given actions, discriminator reward."""
     if policy is None and disc is None:
         return None, None, None
-    obs = np.stack(list(episode.agent_observations()))
+    reads = policy.observation if policy is not None else observation_of(disc)
+    if reads == "objects":  # issue 32: what an objects policy (or discriminator) reads
+        obs = episode_object_observations(episode)
+    else:
+        obs = np.stack(list(episode.agent_observations()))
     actions = episode.agent_view().actions if human_actions is None else human_actions
     probs = policy.probabilities(obs) if policy is not None else None
     loglik = (
@@ -533,6 +539,10 @@ def view(
             disc = load_discriminator(agent, device, rec.env_config)
         except InvadersError:
             disc = None
+    if policy is not None and disc is not None:  # both read the same observations (issue 32)
+        require_observation(
+            f"the discriminator {discriminator or agent}", observation_of(disc), policy.observation
+        )
     with tempfile.TemporaryDirectory() as tmp:
         agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
         titles = episode_title("Human", human), episode_title("Agent", agent_ep)
