@@ -409,10 +409,12 @@ class JudgeSession:
         left = self.ready_since + self.ready_min_s - time.perf_counter()
         if left > READY_SLEEP_S:
             return  # keys stay answered; a later iteration sleeps out the rest
+        # From now on the clip counts as seen (a crash does not show it again). Saved before
+        # the last sleep, so that the fsync's time is not added to some waits.
+        self.log.append(self._record("shown"))
+        left = self.ready_since + self.ready_min_s - time.perf_counter()
         if left > 0:
             time.sleep(left)
-        # From now on the clip counts as seen (a crash does not show it again).
-        self.log.append(self._record("shown"))
         self.started_at = time.perf_counter()
         self.state = "playing"
 

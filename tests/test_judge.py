@@ -17,10 +17,12 @@ import pytest
 from analysis.judgements import JudgementReport, d_prime, read_judgements, wilson_interval
 from collector.answers import ANSWERS, read_answers
 from collector.clip_draw import draw_clips
-from collector.env import FrameStepper
+from collector.env import EnvConfig, FrameStepper
 from collector.errors import InvadersError
 from collector.judge import JudgeWindow
+from collector.judging import JudgeSession
 from collector.recording import Recording
+from collector.screens import KeyInput
 from collector.scripted import record_scripted
 
 from .conftest import run_cli
@@ -165,6 +167,68 @@ def test_every_clip_waits_the_same_on_the_ready_screen(tmp_path, recording_path,
     ).run()
     assert {simulated for simulated, _ in waits.values()} == {True, False}
     assert all(wait >= 0.3 for _, wait in waits.values())
+
+
+@pytest.fixture(scope="module")
+def four_sides(tmp_path_factory):
+    """Human and agent recordings, each with frames and without: episodes of 120 frames, so
+    that a seek (a fifth of a second on a busy machine) fits in the ready screen's wait."""
+    folder = tmp_path_factory.mktemp("sides")
+    config = EnvConfig(max_episode_frames=120)
+    paths = {}
+    for truth, player in (("human", "shield_shoot"), ("agent", "random")):
+        for frames in (True, False):
+            path = folder / f"{truth}-{frames}.h5"
+            record_scripted(player, str(path), episodes=1, seed=5, config=config,
+                            store_frames=frames)  # fmt: skip
+            paths.setdefault(truth, []).append(str(path))
+    return paths
+
+
+def ready_screens(sides, out: Path, wait: float) -> dict:
+    """Judge every clip through the state machine as a front end drives it (keys, step, show
+    the screen), answering at once, so each re-simulated clip is sought behind its ready screen.
+    By kind of clip ``(truth, re-simulated)``: when this front end showed the ready screen, and
+    the session's own record of when it counted it shown and when the clip started."""
+    study = {"human": sides["human"], "agent": sides["agent"], "clips": 4, "clip_seconds": 0.1}
+    session = JudgeSession(**study, out=out, judge="t", seed=1, fps=None, ready_min_s=wait)
+    replies = {"ready": [KeyInput("Enter")], "answer": [KeyInput("KeyH"), KeyInput("Digit1")]}
+    readies, shown_at = {}, None
+    try:
+        deadline = time.monotonic() + 60  # a stuck session fails the test, it does not hang
+        while session.state != "summary" and time.monotonic() < deadline:
+            was_ready = session.state == "ready"
+            session.step(replies.get(session.state, []))
+            if was_ready and session.state == "playing":
+                kind = (session.current.truth, session.frames.simulated)
+                readies[kind] = (shown_at, session.ready_since, session.started_at)
+            if session.state == "ready" and session.ready_since is None:
+                shown_at = time.perf_counter()  # the screen is drawn now
+            session.screen_shown()
+    finally:
+        session.close()
+    return readies
+
+
+def test_ready_screens_last_the_same_whatever_the_clips_source(tmp_path, four_sides):
+    """Human and agent clips, stored or re-simulated: each ready screen is counted from when
+    the front end showed it (never before: the step that saves an answer opens the next clip),
+    lasts the shortest wait, and all four last the same to within 20 ms."""
+    wait, rounds = 0.5, []
+    # A leak is systematic (a seek counted in the wait shortens it every time); a busy
+    # machine's scheduling is not: one of up to three rounds must hold all four within 20 ms.
+    for attempt in range(3):
+        readies = ready_screens(four_sides, tmp_path / f"{attempt}.jsonl", wait)
+        kinds = {(t, sim) for t in ("human", "agent") for sim in (False, True)}
+        assert set(readies) == kinds, readies  # seed 1 draws one clip of each kind
+        assert all(since >= shown for shown, since, _ in readies.values()), readies
+        durations = {kind: started - since for kind, (_, since, started) in readies.items()}
+        assert min(durations.values()) >= wait, durations
+        rounds.append(durations)
+        if max(durations.values()) - min(durations.values()) <= 0.020:
+            break
+    else:
+        raise AssertionError(f"ready screens differ by more than 20 ms in every round: {rounds}")
 
 
 def test_the_panel_gives_no_source_away(tmp_path, recording_path, agent_path):
