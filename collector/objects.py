@@ -46,6 +46,8 @@ RAM_GRID_X = 26  # the grid's left edge: column 0's left pixel is at screen colu
 RAM_SHIP_X = 28  # the ship's left pixel is at screen column value - 1
 RAM_SAUCER_X = 30  # the saucer's left pixel is at screen column value - 1; 180: no saucer
 RAM_SHIELDS = 43  # 3 shields x 9 bytes: byte b is screen rows 157 + 2b, 158 + 2b; bit 7 leftmost
+RAM_VISIBLE = 24  # bit 6: the shields are drawn (the game hides them once the aliens come low)
+SHIELDS_SHOWN = 0x40
 RAM_LIVES = 73  # lives (ALE's lives() reads the same byte)
 RAM_PHASE_TIMER = 74  # counts down one a frame; 128 at a life lost, 64 at the next life's start
 #: (height byte, x byte) of the two alien shots and the player's shot; a height of 246 is no shot.
@@ -106,7 +108,10 @@ def object_features(ram: np.ndarray) -> np.ndarray:
     shields = ram[..., RAM_SHIELDS : RAM_SHIELDS + SHIELDS * SHIELD_BYTES]
     intact = _bits(shields).reshape(*ram.shape[:-1], SHIELDS, SHIELD_BYTES * 8).sum(-1)
     first = INDEX["shield_0_intact"]
-    out[..., first : first + SHIELDS] = intact / np.float32(SHIELD_BYTES * 8)
+    shown = (ram[..., RAM_VISIBLE] & SHIELDS_SHOWN) != 0
+    out[..., first : first + SHIELDS] = np.where(
+        shown[..., None], intact / np.float32(SHIELD_BYTES * 8), 0.0
+    )
     out[..., INDEX["lives"]] = np.minimum(r[..., RAM_LIVES], 3) / 3
     saucer = ram[..., RAM_SAUCER_X] != NO_SAUCER
     out[..., INDEX["saucer_on"]] = saucer
