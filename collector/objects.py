@@ -159,14 +159,24 @@ def step_rams(reset_ram: np.ndarray, ram: np.ndarray, frame_skip: int) -> np.nda
     return out
 
 
-def episode_object_observations(episode: Episode) -> np.ndarray:
-    """The observation before each agent step of a recorded episode: float32
-    ``(agent_steps, HISTORY, NUM_FEATURES)``, from its stored RAM (no emulator)."""
+def require_ram(episode: Episode) -> None:
+    """Refuses, in one sentence, an episode that stores no RAM (a frames-only import)."""
     if not episode.has_ram:
         raise InvadersError(
             f"{episode.recording.path} episode {episode.name} stores no RAM (imported as "
             "frames only), so it has no object-state observation; train it on pixels"
         )
+
+
+def episode_object_features(episode: Episode) -> np.ndarray:
+    """Each agent step's own vector of a recorded episode (no history): float32
+    ``(agent_steps, NUM_FEATURES)``, from its stored RAM (no emulator)."""
+    require_ram(episode)
     cfg = episode.recording.env_config
-    rams = step_rams(episode.reset_ram, episode.ram, cfg.frame_skip)
-    return stack_history(object_features(rams))
+    return object_features(step_rams(episode.reset_ram, episode.ram, cfg.frame_skip))
+
+
+def episode_object_observations(episode: Episode) -> np.ndarray:
+    """The observation before each agent step of a recorded episode: float32
+    ``(agent_steps, HISTORY, NUM_FEATURES)``, from its stored RAM (no emulator)."""
+    return stack_history(episode_object_features(episode))

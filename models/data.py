@@ -13,6 +13,7 @@ the environment's own observations.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import sys
 import zlib
@@ -21,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from collector.env import EnvConfig
+from collector.env import EnvConfig, check_observation, observation_shape
 from collector.errors import InvadersError
+from collector.objects import HISTORY as OBJECT_HISTORY
+from collector.objects import episode_object_features, require_ram
 from collector.outputs import atomic_write
 from collector.recording import Recording, find_recordings
 from collector.text import plural
@@ -44,7 +47,9 @@ class EpisodeSteps:
     path: Path
     index: int
     seed: int
-    newest: np.ndarray  # uint8 (T, 84, 84): the newest frame of each observation (memory-mapped)
+    #: uint8 (T, 84, 84): the newest frame of each observation (memory-mapped); objects:
+    #: float32 (T, F), each step's own object vector (collector.objects)
+    newest: np.ndarray
     actions: np.ndarray  # int64 (T,)
     rewards: np.ndarray  # float32 (T,): shaped reward of each step
     dones: np.ndarray  # bool (T,): True on the last step of a game that ended (game over)
@@ -56,7 +61,7 @@ class EpisodeSteps:
     def observations(self, steps: np.ndarray) -> np.ndarray:
         """Stacked observations before the given steps: uint8 ``(len(steps), stack, 84, 84)``."""
         steps = np.asarray(steps, dtype=np.int64)
-        out = np.zeros((len(steps), self.stack, *self.newest.shape[1:]), dtype=np.uint8)
+        out = np.zeros((len(steps), self.stack, *self.newest.shape[1:]), dtype=self.newest.dtype)
         for j, k in enumerate(steps):
             lo = max(0, k - self.stack + 1)
             out[j, self.stack - (k - lo + 1) :] = self.newest[lo : k + 1]
@@ -82,7 +87,7 @@ class Split:
         """``(observations uint8 (B, 4, 84, 84), actions int64 (B,))`` for flat step indices."""
         flat = np.asarray(flat, dtype=np.int64)
         ep, step = self._locate(flat)
-        obs = np.empty((len(flat), *self.obs_shape), dtype=np.uint8)
+        obs = np.empty((len(flat), *self.obs_shape), dtype=self.episodes[0].newest.dtype)
         actions = np.empty(len(flat), dtype=np.int64)
         for e in np.unique(ep):
             sel = np.flatnonzero(ep == e)
@@ -141,7 +146,12 @@ class RecordingDataset:
         cache_dir: Path | None = None,
         progress: bool = False,
         exclude_flag: str = "--exclude-player",
+        observation: str = "pixels",
     ):
+        check_observation(observation)
+        #: the view it holds: "pixels" (the agent view) or "objects" (collector.objects)
+        self.observation = observation
+        self._views: dict[str, RecordingDataset] = {observation: self}
         if not 0.0 <= val_fraction < 1.0:
             raise InvadersError(f"the validation fraction must be in [0, 1), not {val_fraction}")
         paths = [paths] if isinstance(paths, str | Path) else list(paths)
@@ -186,6 +196,9 @@ class RecordingDataset:
                 rec.check_rom()
                 digest = file_sha256(f)
                 eps = [ep.index for ep in rec if ep.agent_steps > 0]
+                if observation == "objects":
+                    for i in eps:  # refused before any view is built
+                        require_ram(rec.episode(i))
                 self.files.append(
                     {
                         "path": str(f),
@@ -226,6 +239,7 @@ class RecordingDataset:
         self.val_fraction = val_fraction
         if len(train_ids) == 0:
             raise InvadersError("every episode went to validation; lower the validation fraction")
+        self._selected, self._train_ids, self._val_ids = selected, train_ids, sorted(val_ids)
         episodes = self._load_all(selected, progress)
         self.train = Split([episodes[i] for i in sorted(train_ids)])
         self.val = Split([episodes[i] for i in sorted(val_ids)])
@@ -237,8 +251,26 @@ class RecordingDataset:
         }
 
     @property
-    def obs_shape(self) -> tuple[int, int, int]:
-        return self.env_config.agent_obs_shape
+    def obs_shape(self) -> tuple[int, ...]:
+        return observation_shape(self.env_config, self.observation)
+
+    def viewed_as(self, observation: str) -> RecordingDataset:
+        """The same files, episodes and split seen as ``observation`` ("pixels" or "objects"):
+        this dataset if it is its own view, else the other view, built (cached) once."""
+        check_observation(observation)
+        if observation not in self._views:
+            other = copy.copy(self)
+            other.observation = observation
+            if observation == "objects":
+                for path, index, _digest in self._selected:
+                    with Recording(path) as rec:
+                        require_ram(rec.episode(index))
+            episodes = other._load_all(self._selected, progress=False)
+            other.train = Split([episodes[i] for i in self._train_ids])
+            other.val = Split([episodes[i] for i in self._val_ids])
+            other.all = Split(episodes)
+            self._views[observation] = other
+        return self._views[observation]
 
     def describe(self) -> dict[str, object]:
         """What the run was trained on: files with hashes, the players left out
@@ -257,7 +289,8 @@ class RecordingDataset:
     def _cache_paths(self, digest: str, index: int) -> tuple[Path, Path]:
         """The cached newest frames and actions of one episode (see ``models.cache.WRITTEN``)."""
         cfg = self.env_config
-        key = hashlib.sha256(f"{CACHE_VERSION}|{digest}|{index}|{cfg.to_json()}".encode())
+        view = "" if self.observation == "pixels" else f"|{self.observation}"  # pixels: as before
+        key = hashlib.sha256(f"{CACHE_VERSION}|{digest}|{index}|{cfg.to_json()}{view}".encode())
         stem = self.cache_dir / key.hexdigest()[:32]
         return Path(f"{stem}.frames.npy"), Path(f"{stem}.steps.npz")
 
@@ -308,7 +341,10 @@ class RecordingDataset:
             view = ep.agent_view()
             built = not (frames_path.exists() and meta_path.exists())
             if built:
-                newest = np.stack([obs[-1] for obs in ep.agent_observations()])
+                if self.observation == "objects":  # from the stored RAM, no emulator
+                    newest = episode_object_features(ep)
+                else:
+                    newest = np.stack([obs[-1] for obs in ep.agent_observations()])
                 self.cache_dir.mkdir(parents=True, exist_ok=True)
                 if self.cache_dir == default_cache_dir():
                     cache.mark_root()
@@ -328,7 +364,7 @@ class RecordingDataset:
                 view.actions.astype(np.int64),
                 view.rewards,
                 view.dones,
-                cfg.frame_stack,
+                OBJECT_HISTORY if self.observation == "objects" else cfg.frame_stack,
             )
             return steps, built
 

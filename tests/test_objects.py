@@ -261,6 +261,11 @@ def test_a_recording_without_ram_is_refused_in_one_sentence(tmp_path):
         assert not rec[0].has_ram
         with pytest.raises(InvadersError, match=r"stores no RAM .* train it on pixels$"):
             O.episode_object_observations(rec[0])
+    from models.data import RecordingDataset
+
+    with pytest.raises(InvadersError, match=r"episode 000 stores no RAM"):
+        RecordingDataset(tmp_path / "out", observation="objects", cache_dir=tmp_path / "c")
+    assert not (tmp_path / "c").exists()
 
 
 def test_bad_ram_and_bad_observation_kinds_are_refused():
@@ -269,3 +274,31 @@ def test_bad_ram_and_bad_observation_kinds_are_refused():
     with pytest.raises(InvadersError, match="not one of pixels, objects"):
         make_agent_env(EnvConfig(), observation="ram")
     assert len(O.FEATURE_NAMES) == len(set(O.FEATURE_NAMES)) == O.NUM_FEATURES
+
+
+def test_the_objects_dataset_gives_the_recorded_vectors_and_caches_them(noframes_path, tmp_path):
+    from models.data import RecordingDataset
+
+    cache_dir = tmp_path / "cache"
+    data = RecordingDataset(noframes_path, observation="objects", cache_dir=cache_dir)
+    assert data.observation == "objects" and data.obs_shape == O.OBSERVATION_SHAPE
+    with Recording(noframes_path) as rec:
+        expected = np.concatenate([O.episode_object_observations(ep) for ep in rec])
+        actions = np.concatenate([ep.agent_view().actions for ep in rec])
+    obs, got_actions = data.all.get(np.arange(len(data.all)))
+    assert obs.dtype == np.float32 and np.array_equal(_bits(obs), _bits(expected))
+    assert np.array_equal(got_actions, actions)
+    batch, _ = data.train.sample(8, np.random.default_rng(0))
+    assert batch.shape == (8, *O.OBSERVATION_SHAPE)
+    # cached under their own keys: a second dataset reads them back without building
+    cached = sorted(p.name for p in cache_dir.iterdir())
+    assert len(cached) == 4
+    again = RecordingDataset(noframes_path, observation="objects", cache_dir=cache_dir)
+    assert sorted(p.name for p in cache_dir.iterdir()) == cached
+    assert np.array_equal(_bits(again.all.get(np.arange(10))[0]), _bits(expected[:10]))
+    # the other view of the same episodes and split, built once
+    pixels = data.viewed_as("pixels")
+    assert pixels is data.viewed_as("pixels") and pixels.viewed_as("objects") is data
+    assert pixels.obs_shape == (4, 84, 84) and pixels.split == data.split
+    assert pixels.val.get(np.arange(3))[0].dtype == np.uint8
+    assert len(list(cache_dir.iterdir())) == 8
