@@ -17,6 +17,7 @@ from pathlib import Path
 
 from analysis.pipeline import human_likeness
 from analysis.pipeline.human_likeness import COHORT_HOLDOUT, PRESETS
+from collector.errors import InvadersError
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -56,7 +57,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return human_likeness.run(parse_args(argv))
+    args = parse_args(argv)
+    try:
+        return human_likeness.run(args)
+    except InvadersError as exc:  # an output that cannot be written, say: one sentence
+        print(f"{Path(sys.argv[0]).name}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from analysis.pipeline import thesis
 from analysis.pipeline.presets import SCALES
+from collector.errors import InvadersError
 
 __all__ = ["SCALES", "main", "parser"]  # SCALES: benchmarks/bench_speed.py reads it
 
@@ -88,7 +89,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--episodes must be at least 2 (the intervals need two)")
     if args.data is not None and not Path(args.data).exists():
         raise SystemExit(f"--data {args.data} does not exist")
-    return thesis.run(args, scale, sorted(overrides))
+    try:
+        return thesis.run(args, scale, sorted(overrides))
+    except InvadersError as exc:  # an output that cannot be written, say: one sentence
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

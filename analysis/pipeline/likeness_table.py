@@ -5,11 +5,12 @@ CSV (:func:`write_csv`) and the c2st figure (:func:`plot_c2st`)."""
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from analysis.pipeline.results import REFERENCE_ROWS, interval, read_table
+from collector.outputs import atomic_write, write_text
+from collector.outputs import write_csv as write_csv_file
 
 if TYPE_CHECKING:
     from analysis.pipeline.stages import Pipeline
@@ -164,18 +165,17 @@ def write_csv(rows: dict[str, dict], path: Path) -> None:
         keys += [c, f"{c}_low", f"{c}_high"]
     keys += ["c2st_p", "c2st_vs_reference_p", "c2st_null_sd", "c2st_null_p95", "episodes"]
     keys += ["criterion_a", "criterion_b", "criterion_c"]
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(keys)
-        for name, r in rows.items():
-            line = [name, r.get("in_sample")]
-            for _, c, _ in COLUMNS:
-                ci = r.get("ci", {}).get(c, (None, None))
-                line += [r.get(c), *ci]
-            m = met.get(name, {})
-            line += [r.get(k) for k in ("c2st_p", "c2st_vs_reference_p", "c2st_null_sd")]
-            line += [r.get("c2st_null_p95"), r.get("episodes"), *(m.get(k) for k in "abc")]
-            w.writerow(["" if v is None else v for v in line])
+    table = [keys]
+    for name, r in rows.items():
+        line = [name, r.get("in_sample")]
+        for _, c, _ in COLUMNS:
+            ci = r.get("ci", {}).get(c, (None, None))
+            line += [r.get(c), *ci]
+        m = met.get(name, {})
+        line += [r.get(k) for k in ("c2st_p", "c2st_vs_reference_p", "c2st_null_sd")]
+        line += [r.get("c2st_null_p95"), r.get("episodes"), *(m.get(k) for k in "abc")]
+        table.append(["" if v is None else v for v in line])
+    write_csv_file(path, table)
 
 
 def plot_c2st(rows: dict[str, dict], path: Path) -> None:
@@ -203,14 +203,14 @@ def plot_c2st(rows: dict[str, dict], path: Path) -> None:
     ax.set_xlabel("c2st accuracy against the scored players (95% interval)")
     ax.legend(loc="upper left", fontsize=8)  # the left of the plot is empty
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
 
 
 def write_table(p: Pipeline, a2c_results: Path, bc_results: Path, what: str) -> Path:
     rows = merged_rows(a2c_results, bc_results)
     header = f"# How human is it: held-out players ({what})"
-    (p.out / "table.md").write_text("\n".join(table_lines(rows, header)) + "\n")
+    write_text(p.out / "table.md", "\n".join(table_lines(rows, header)) + "\n")
     write_csv(rows, p.out / "table.csv")
     plot_c2st(rows, p.out / "c2st.png")
     return p.out / "table.md"

@@ -23,6 +23,7 @@ from analysis.pipeline.presets import (
 )
 from analysis.pipeline.results import fmt, fmt_ci, interval, read_metrics, read_table
 from analysis.pipeline.stages import HELDOUT
+from collector.outputs import write_text
 
 if TYPE_CHECKING:
     from analysis.pipeline.stages import Pipeline
@@ -229,7 +230,7 @@ def write_report(p: Pipeline, data: Path, results: Path) -> Path:
         lines.append(f"| {name} | {entry['wall_s']:.0f} |")
     lines += ["", *projection(p), "", *findings_appendix(found)]
     report = p.out / "report.md"
-    report.write_text("\n".join(lines) + "\n")
+    write_text(report, "\n".join(lines) + "\n")
     return report
 
 

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from analysis.pipeline.results import fmt, read_metrics
+from collector.outputs import write_json
 
 if TYPE_CHECKING:
     from analysis.pipeline.presets import Scale
@@ -53,9 +54,7 @@ class Pipeline:
         if self.plan:
             return
         with self.lock:
-            tmp = self.state_path.with_suffix(".tmp")
-            tmp.write_text(json.dumps(self.state, indent=2) + "\n")
-            tmp.replace(self.state_path)
+            write_json(self.state_path, self.state)
 
     def torch_threads(self) -> int:
         """A child's torch threads: the CPU's cores shared among the lanes still at work (so
@@ -328,7 +327,7 @@ def stage_discriminator(p: Pipeline, a2c: Path, data: list[str]) -> Path:
             }
         )
         sel["best"] = max(sel["history"], key=lambda h: h["accuracy"] or -1)
-        sel_path.write_text(json.dumps(sel, indent=2) + "\n")
+        write_json(sel_path, sel)
         print(
             f"[disc] {target} iterations: held-out accuracy {fmt(acc)}"
             f"{' (best so far)' if improved else ''}",
