@@ -31,8 +31,8 @@ from models.common import RunDir
 from models.configs import DiscriminatorConfig
 from models.data import RecordingDataset
 from models.loop import Kept, Trained, check_finite, fit
-from models.networks import N_ACTIONS, Discriminator, discriminator_reward, slot
-from models.policy import NetworkPolicy, Policy
+from models.networks import N_ACTIONS, Discriminator, discriminator_reward, network_for, slot
+from models.policy import HybridPolicy, NetworkPolicy, Policy, hybrid_distribution
 
 __all__ = [
     "DiscriminatorConfig",
@@ -107,11 +107,7 @@ def reward_scale(
     (uint8 ``(B, 4, 84, 84)``), over all actions: their means, the mean share of ``r`` in the
     weight ``lam * pi + r``, and the hybrid's mean total variation from ``pi``. A share near 0
     means the hybrid is ``pi`` (as when ``D`` is near 0 on these states)."""
-    from models.policy import hybrid_distribution, hybrid_reward
-
-    t = policy._tensor(obs)
-    pi = policy.probabilities_t(t).double()
-    r = hybrid_reward(disc.all_actions(t).double(), temperature)
+    pi, r = HybridPolicy(policy, disc, lam, temperature).parts(obs)
     w = lam * pi + r
     hybrid = hybrid_distribution(pi, r, lam)
     return {
@@ -149,7 +145,7 @@ class StandaloneDiscriminator:
         rng: np.random.Generator,
     ):
         self.cfg, self.data, self.agent, self.device, self.rng = cfg, data, agent, device, rng
-        self.disc = Discriminator(precision=cfg.precision).to(
+        self.disc = network_for(Discriminator, cfg.observation)(precision=cfg.precision).to(
             device, memory_format=torch.channels_last
         )
         # weight_decay 0 is Adam's own default: the thesis's optimiser exactly
@@ -182,7 +178,9 @@ class StandaloneDiscriminator:
         return self.stopped
 
     def start(self, game_seed: int) -> None:
-        self.runner = EnvRunner(self.data.env_config, self.cfg.num_envs, self.device, game_seed)
+        self.runner = EnvRunner(
+            self.data.env_config, self.cfg.num_envs, self.device, game_seed, self.cfg.observation
+        )
 
     def _agent_pairs(self) -> tuple[torch.Tensor, torch.Tensor]:
         assert self.runner is not None
@@ -202,7 +200,9 @@ class StandaloneDiscriminator:
         the same screen; the spacing makes the set closer to independent pairs."""
         n, k = self.cfg.val_agent_pairs, self.PROBE_ENVS
         steps = -(-n // k) * self.PROBE_STRIDE
-        runner = EnvRunner(self.data.env_config, k, self.device, self.cfg.seed + 1_000_000)
+        runner = EnvRunner(
+            self.data.env_config, k, self.device, self.cfg.seed + 1_000_000, self.cfg.observation
+        )
         try:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(self.cfg.seed + 1_000_000)
@@ -315,7 +315,7 @@ class StandaloneDiscriminator:
         self.opt.load_state_dict(state["optimizer"])
         self.updates = int(state["update"])
         if "best_discriminator" in state:
-            best = Discriminator()
+            best = type(self.disc)()
             load_state(best, state["best_discriminator"], "the checkpoint")
             self.best_state = best.state_dict()
             stop = state.get("early_stop")

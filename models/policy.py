@@ -18,8 +18,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from collector.env import EnvConfig
+from collector.env import EnvConfig, observation_shape
 from collector.errors import InvadersError
+from collector.settings import MISSING, Settings, check_fields, option
 from models.checkpoint import (
     checkpoint_file,
     load_checkpoint,
@@ -28,8 +29,14 @@ from models.checkpoint import (
     read_run_config,
 )
 from models.common import file_sha256
-from models.configs import hybrid_name
-from models.networks import N_ACTIONS, NETWORKS, Discriminator, discriminator_reward
+from models.configs import POLICY_KINDS, hybrid_name
+from models.networks import (
+    N_ACTIONS,
+    NETWORKS,
+    Discriminator,
+    discriminator_reward,
+    observation_of,
+)
 
 
 class Policy:
@@ -39,6 +46,9 @@ class Policy:
     name: str
     device = torch.device("cpu")  # where its networks are (one without any: the CPU)
     env_config: EnvConfig
+    #: what it reads (issue 32): ``pixels`` or ``objects``; a rollout plays it in an env of that
+    #: kind, and evaluation scores it on that view of the data
+    observation: str = "pixels"
 
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -78,8 +88,10 @@ class NetworkPolicy(Policy):
         self.name = name
         self.device = device or next(net.parameters()).device
         self.env_config = EnvConfig() if env_config is None else env_config
+        self.observation = observation_of(net)
 
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
+        require_observation(self.name, self.observation, observation_in(obs))
         return torch.softmax(self.net.logits(obs).float(), dim=-1)
 
 
@@ -118,12 +130,13 @@ class HybridPolicy(Policy):
     temperature: float = 1.0
 
     def __post_init__(self) -> None:
-        t = self.temperature
-        if not (isinstance(t, int | float) and not isinstance(t, bool) and 0 < t < math.inf):
-            raise InvadersError(f"the temperature must be a positive number, not {t}")
-        if not (isinstance(self.lam, int | float) and math.isfinite(self.lam) and self.lam >= 0):
-            raise InvadersError(f"lambda must be a finite number >= 0, not {self.lam}")
+        check_fields(HybridSpec, lam=self.lam, temperature=self.temperature)  # its spec's
         self.discriminator.eval()
+        require_observation(
+            f"the hybrid's discriminator (with the policy {self.policy.name})",
+            observation_of(self.discriminator),
+            self.policy.observation,
+        )
 
     @property
     def name(self) -> str:
@@ -137,10 +150,26 @@ class HybridPolicy(Policy):
     def env_config(self) -> EnvConfig:
         return self.policy.env_config
 
+    @property
+    def observation(self) -> str:
+        return self.policy.observation
+
+    @torch.inference_mode()
+    def parts(self, obs) -> tuple[torch.Tensor, torch.Tensor]:
+        """Eq. 5.1's inputs on a batch of observations (array or tensor): ``pi(.|s)`` and
+        ``r(s, .)``, each float64 ``(B, A)`` on the policy's device; neither depends on lambda.
+
+        Float64 is the one precision of eq. 5.1 here (playing, sampling, the likelihoods of a
+        sweep, the diagnostics): ``pi`` is the policy's own distribution (what it plays alone)
+        widened, and ``r`` is computed from D's logits in float64, so that a small ``lam * pi``
+        beside a large ``r`` keeps its digits at every lambda of a sweep."""
+        t = self._tensor(obs)
+        pi = self.policy.probabilities_t(t).double()
+        r = hybrid_reward(self.discriminator.all_actions(t).double(), self.temperature)
+        return pi, r
+
     def probabilities_t(self, obs: torch.Tensor) -> torch.Tensor:
-        pi = self.policy.probabilities_t(obs)
-        r = hybrid_reward(self.discriminator.all_actions(obs).float(), self.temperature)
-        return hybrid_distribution(pi, r, self.lam)
+        return hybrid_distribution(*self.parts(obs), self.lam)
 
 
 def hybrid_reward(d_logit: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
@@ -155,20 +184,19 @@ def hybrid_reward(d_logit: torch.Tensor, temperature: float = 1.0) -> torch.Tens
     return discriminator_reward(d_logit / temperature)
 
 
-def hybrid_distribution(pi: torch.Tensor, r: torch.Tensor, lam: float) -> torch.Tensor:
-    """Eq. 5.1 on tensors ``(B, A)``: ``(lam * pi + r)`` normalised over actions."""
+def hybrid_distribution(pi, r, lam: float):
+    """Eq. 5.1, the one place it is computed: ``pi_lam(a|s) = (lam pi(a|s) + r(s, a)) /
+    sum_j (lam pi(a_j|s) + r(s, a_j))`` on ``pi`` and ``r`` ``(B, A)`` from
+    :meth:`HybridPolicy.parts` (torch tensors or numpy arrays; the result is of their kind)."""
     w = lam * pi + r
-    return w / w.sum(dim=-1, keepdim=True)
+    return w / w.sum(-1)[..., None]
 
 
-def hybrid_log_likelihood(
-    pi: np.ndarray, r: np.ndarray, actions: np.ndarray, lam: float
-) -> np.ndarray:
-    """``ln pi_lambda(a|s)`` of eq. 5.1 from ``pi(.|s)`` and ``r(s, .)`` ``(B, A)`` (float64) and
-    the actions taken ``(B,)``: what a lambda sweep needs, since neither depends on lambda."""
-    w = lam * pi + r
+def hybrid_log_likelihood(pi: np.ndarray, r: np.ndarray, actions: np.ndarray, lam: float):
+    """``ln pi_lam(a|s)`` of :func:`hybrid_distribution` at the actions taken ``(B,)``, from
+    ``pi`` and ``r`` float64 ``(B, A)``: a lambda sweep computes them once for all lambdas."""
     a = np.asarray(actions, dtype=np.int64)
-    return np.log(w[np.arange(len(a)), a] / w.sum(axis=1))
+    return np.log(hybrid_distribution(pi, r, lam)[np.arange(len(a)), a])
 
 
 def sample_actions(p: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -179,13 +207,17 @@ def sample_actions(p: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 @torch.inference_mode()
-def batched_probabilities(policies: list[Policy], obs: list[np.ndarray]) -> list[np.ndarray]:
+def batched_probabilities(
+    policies: list[Policy], obs: list[np.ndarray], rewards: list | None = None
+) -> list[np.ndarray]:
     """Each policy's action distribution on its own observations, float64 ``(B_i, 6)``.
 
     Hybrids that share one policy and one discriminator (the rows of a lambda sweep) cost ONE
     forward pass of each over all their observations: ``pi(.|s)`` and ``r(s, .)`` do not depend
     on lambda, and eq. 5.1 then mixes each row's slice with its own lambda. Any other policy
-    answers its own :meth:`Policy.probabilities`.
+    answers its own :meth:`Policy.probabilities`. ``rewards``: a list of ``len(policies)``
+    that receives each hybrid's ``r(s, .)`` float64 ``(B_i, 6)`` (None for any other policy),
+    so that an evaluation takes eq. 4.4 from the pass that played (:mod:`analysis.rollout`).
     """
     out: list[np.ndarray | None] = [None] * len(policies)
     groups: dict[tuple, list[int]] = {}
@@ -199,19 +231,17 @@ def batched_probabilities(policies: list[Policy], obs: list[np.ndarray]) -> list
         if key[0] == "own":
             out[members[0]] = policies[members[0]].probabilities(obs[members[0]])
             continue
-        first = policies[members[0]]
-        t = first._tensor(np.concatenate([obs[i] for i in members]))
-        pi = first.policy.probabilities_t(t)
-        r = hybrid_reward(first.discriminator.all_actions(t).float(), first.temperature)
+        pi, r = policies[members[0]].parts(np.concatenate([obs[i] for i in members]))
         start = 0
         for i in members:
             rows = slice(start, start + len(obs[i]))
-            out[i] = hybrid_distribution(pi[rows], r[rows], policies[i].lam).double().cpu().numpy()
+            out[i] = hybrid_distribution(pi[rows], r[rows], policies[i].lam).cpu().numpy()
+            if rewards is not None:
+                rewards[i] = r[rows].cpu().numpy()
             start += len(obs[i])
     return out
 
 
-POLICY_KINDS = ("a2c", "bc", "gail")
 DISCRIMINATOR_KINDS = ("discriminator", "gail")
 
 
@@ -238,6 +268,25 @@ def env_difference(env: EnvConfig, other: EnvConfig) -> str:
     return ", ".join(f"{k} {a[k]} (not {b[k]})" for k in keys if a[k] != b[k])
 
 
+_READS = {"pixels": "pixels", "objects": "object state (--observation objects)"}
+
+
+def observation_in(obs) -> str:
+    """The kind of a batch of observations: ``objects`` ``(B, history, features)``, else
+    ``pixels`` ``(B, 4, 84, 84)``."""
+    return "objects" if obs.ndim == 3 else "pixels"
+
+
+def require_observation(what: str, reads: str, given: str) -> None:
+    """Refuse, in one sentence, to give ``what`` (trained on ``reads``) observations of the
+    other kind (``given``): a pixels checkpoint never plays an objects env, nor the reverse."""
+    if reads != given:
+        raise InvadersError(
+            f"{what} was trained on {_READS[reads]}, not {_READS[given]}; it plays and is "
+            f"scored only on {reads}"
+        )
+
+
 def require_env(
     what: str, env: EnvConfig, expected: EnvConfig, *, allow: bool = False, flag: str = ""
 ) -> str:
@@ -262,19 +311,21 @@ def run_name(path: str | Path) -> str:
 
 def _published(path: str | Path, kinds: tuple[str, ...], role: str, env_config, device):
     """The network in ``role``'s slot of the checkpoint at ``path`` (one of ``kinds``), its
-    weights loaded, and the environment it was trained in."""
-    shape = env_config.agent_obs_shape if env_config is not None else None
-    ckpt = load_checkpoint(path, kinds, shape)
+    weights loaded, and the environment it was trained in. The observations' shape is the one
+    the slot's network reads (pixels or objects) in that environment (and in ``env_config``)."""
+    ckpt = load_checkpoint(path, kinds)
     trained_in = checkpoint_env(ckpt, path)
-    if tuple(ckpt.get("obs_shape", ())) != trained_in.agent_obs_shape:
-        raise InvadersError(
-            f"{path} was trained on observations of shape {tuple(ckpt.get('obs_shape', ()))}, "
-            f"not {trained_in.agent_obs_shape}"
-        )
     entry = ckpt["slots"].get(role)
     if entry is None:
         raise InvadersError(f"{path} holds no {role}")
     net = NETWORKS[entry["network"]]()
+    shape = tuple(ckpt.get("obs_shape", ()))
+    for env in (env_config, trained_in):
+        expected = None if env is None else observation_shape(env, observation_of(net))
+        if expected is not None and shape != expected:
+            raise InvadersError(
+                f"{path} was trained on observations of shape {shape}, not {expected}"
+            )
     load_state(net, entry["state"], path)
     return net.to(device or torch.device("cpu")).eval(), trained_in
 
@@ -343,22 +394,17 @@ class AgentSpec:
 
 
 @dataclass(frozen=True)
-class HybridSpec:
+class HybridSpec(Settings):
     """The eq. 5.1 hybrid of a policy run and a discriminator run at ``lam`` (``temperature``
     NOT from the thesis; see :func:`hybrid_reward`)."""
 
-    policy: CheckpointRef
-    discriminator: CheckpointRef
-    lam: float
-    temperature: float = 1.0
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.lam) and self.lam >= 0):
-            raise InvadersError(f"lambda must be a finite number >= 0, not {self.lam:g}")
-        if not (math.isfinite(self.temperature) and self.temperature > 0):
-            raise InvadersError(
-                f"the hybrid temperature must be a positive number, not {self.temperature:g}"
-            )
+    policy: CheckpointRef = option(MISSING, "the policy run", flag=False)
+    discriminator: CheckpointRef = option(MISSING, "the discriminator run", flag=False)
+    lam: float = option(MISSING, "the hybrid's lambda", minimum=0.0, flag="--lam")
+    temperature: float = option(
+        1.0, "the hybrid's temperature (NOT from the thesis)", above=0.0,
+        flag="--hybrid-temperature",
+    )  # fmt: skip
 
     @property
     def name(self) -> str:
@@ -402,8 +448,12 @@ def trained_episodes(spec) -> set[tuple[str, int | None]] | None:
         if Path(ref.path).name != "checkpoint.pt" or not config.is_file():
             return None
         saved = read_run_config(config)
-        init = saved["config"].get("init_from") if isinstance(saved["config"], dict) else None
-        if isinstance(init, str):  # a fine-tuned run saw what its starting run saw
+        config = saved["config"] if isinstance(saved["config"], dict) else {}
+        # a fine-tuned run saw what its starting run saw, and a KL-regularised one (--kl-to)
+        # learned toward a policy of what that saw
+        for init in (config.get("init_from"), config.get("kl_to")):
+            if not isinstance(init, str):
+                continue
             try:
                 started = trained_episodes(AgentSpec(CheckpointRef.of(init)))
             except InvadersError:  # the starting run is gone: what it saw is unknown
@@ -441,12 +491,22 @@ def _load_agent(spec: AgentSpec, device) -> NetworkPolicy:
 
 def _build_hybrid(spec: HybridSpec, device, cache) -> HybridPolicy:
     policy = _build_agent(AgentSpec(spec.policy), device, cache)
-    disc = _cached(
-        cache,
-        (spec.discriminator, "discriminator", str(device)),
-        lambda: load_discriminator(spec.discriminator.checked(), device, policy.env_config),
-    )
+    disc = build_discriminator(spec.discriminator, device, cache, policy.env_config)
     return HybridPolicy(policy, disc, spec.lam, spec.temperature)
+
+
+def build_discriminator(
+    ref: CheckpointRef, device=None, cache: dict | None = None, env_config=None
+) -> Discriminator:
+    """The discriminator of the checkpoint ``ref`` names (checked against its sha256), shared
+    through ``cache`` as :func:`build` shares it: an evaluation's eq. 4.4 and its hybrids use
+    one network. ``env_config``: checked for its observation shape only."""
+    device = device or torch.device("cpu")
+    return _cached(
+        cache,
+        (ref, "discriminator", str(device)),
+        lambda: load_discriminator(ref.checked(), device, env_config),
+    )
 
 
 def _cached(cache: dict | None, key, load):

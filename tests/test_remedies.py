@@ -135,6 +135,8 @@ def test_calibration_columns_worked_values():
 
 
 class FixedPolicy(Policy):
+    name = "fixed"  # every Policy carries a name (a hybrid's messages name its policy)
+
     def __init__(self, pi: torch.Tensor):
         self.pi = pi
 
@@ -165,11 +167,11 @@ def test_temperature_changes_the_hybrid_exactly_per_formula():
         w = [lam * float(pi[0, a]) + math.log1p(math.exp(v / t)) for a, v in enumerate(logits)]
         np.testing.assert_allclose(got, np.tile(np.array(w) / sum(w), (2, 1)), rtol=1e-6)
     # T = 1 is the thesis's hybrid, bit for bit
-    r = torch.nn.functional.softplus(disc.all_actions(obs).float())
-    thesis = hybrid_distribution(pi.expand(2, -1), r, 0.5)
+    r = torch.nn.functional.softplus(disc.all_actions(obs).double())  # eq. 5.1 is float64
+    thesis = hybrid_distribution(pi.double().expand(2, -1), r, 0.5)
     assert torch.equal(HybridPolicy(FixedPolicy(pi), disc, 0.5).probabilities_t(obs), thesis)
     assert HybridPolicy(FixedPolicy(pi), disc, 0.5, 2.0).name == "hybrid_lam_0.500_T_2"
-    with pytest.raises(InvadersError, match="temperature must be a positive number"):
+    with pytest.raises(InvadersError, match="--hybrid-temperature must be above 0, not 0"):
         HybridPolicy(FixedPolicy(pi), disc, 0.5, 0.0)
 
 
