@@ -66,12 +66,14 @@ from __future__ import annotations
 import time
 from collections.abc import Hashable, Sequence
 from dataclasses import asdict, dataclass
+from typing import ClassVar
 
 import numpy as np
 import torch
 
 from analysis.statistics import CONFIDENCE, percentile_interval
 from collector.errors import InvadersError
+from collector.settings import Settings, option
 from models.clips import FEATURE_NAMES, ClipSource, clip_features, ship_x
 
 __all__ = [
@@ -95,29 +97,17 @@ PHASE_BINS = 3
 
 
 @dataclass(frozen=True)
-class C2STConfig:
-    clip_steps: int = 32
-    clips_per_episode: int = 64
-    folds: int = 5
-    permutations: int = 100
-    resamples: int = 1000
-    #: L2 penalty on the standardised weights (the loss is summed over clips)
-    l2: float = 10.0
-    seed: int = 0
+class C2STConfig(Settings):
+    unflagged: ClassVar[str] = "the c2st's "
 
-    def __post_init__(self) -> None:
-        for name, lo in (
-            ("clip_steps", 2),
-            ("clips_per_episode", 1),
-            ("folds", 2),
-            ("permutations", 0),
-            ("resamples", 1),
-        ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < lo:
-                raise InvadersError(f"the c2st's {name} must be a whole number >= {lo}")
-        if not (isinstance(self.l2, int | float) and np.isfinite(self.l2) and self.l2 > 0):
-            raise InvadersError(f"the c2st's l2 must be a positive number, not {self.l2!r}")
+    clip_steps: int = option(32, "agent steps per clip", minimum=2, flag=False)
+    clips_per_episode: int = option(64, "most clips drawn from an episode", minimum=1, flag=False)
+    folds: int = option(5, "cross-validation folds", minimum=2, flag=False)
+    permutations: int = option(100, "permutations of the labels (0: none)", minimum=0, flag=False)
+    resamples: int = option(1000, "bootstrap resamples", minimum=1, flag=False)
+    #: L2 penalty on the standardised weights (the loss is summed over clips)
+    l2: float = option(10.0, "L2 penalty on the standardised weights", above=0.0, flag=False)
+    seed: int = option(0, "seed of the clips, folds and permutations", minimum=0, flag=False)
 
 
 @dataclass(frozen=True)

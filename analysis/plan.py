@@ -1,7 +1,7 @@
 """What ``invaders evaluate`` is asked to do, as one typed, frozen config (torch-free, so that
 ``invaders evaluate --help`` is built from it without loading torch).
 
-Every field is one flag (:func:`models.cli.add_config_flags`); its type, default and range are
+Every field is one flag (:func:`collector.settings.add_flags`); its type, default and range are
 stated once, here. The manifest ``evaluate.json`` stores these fields, and ``--resume`` rebuilds
 the plan from it: a flag given on resume must equal the saved value (the refusal names it).
 How an evaluation runs (``--workers``, ``--lambda-batch``, ``--device``, ``--cluster``,
@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from collector.errors import InvadersError
-from models.configs import Config, flag_name, hybrid_name, option
+from collector.settings import Settings, check_number, flag_name, option
+from models.configs import hybrid_name
 
 #: the built-in reference row of ``--agent`` (:class:`models.policy.UniformSpec`)
 UNIFORM = "uniform"
@@ -42,8 +43,7 @@ def parse_lambdas(text: str) -> list[float]:
         if ":" in text:
             start, stop, count = text.split(":")
             n = int(count)
-            if n < 1:
-                raise InvadersError(f"--lambdas {text}: the count must be at least 1, not {n}")
+            check_number(n, f"--lambdas {text}: the count", minimum=1)
             import numpy as np
 
             return [float(x) for x in np.linspace(float(start), float(stop), n)]
@@ -100,7 +100,7 @@ def _absolute(paths) -> list[str]:  # so that --resume works from any folder
 
 
 @dataclass(frozen=True)
-class EvaluationPlan(Config):
+class EvaluationPlan(Settings):
     """The arguments of ``invaders evaluate``, checked, with absolute paths (see the module
     docstring). Build it with :meth:`make`, which normalises what the flags give."""
 
@@ -165,7 +165,8 @@ class EvaluationPlan(Config):
         "NOT from the thesis: with --holdout-players or --reference-players, random splits of "
         "the scored episodes in two behind the human-null row (its c2st mean, sd and 95th "
         "percentile); 0: no human-null row",
-        minimum=0,
+        minimum=2,
+        also=(0,),
         metavar="K",
     )
     sources: list[str] | None = option(
@@ -175,7 +176,10 @@ class EvaluationPlan(Config):
         metavar="SOURCE",
     )
     bootstrap: int = option(
-        1000, "resamples for the 95%% intervals and tests (0: none; else at least 100)", minimum=0
+        1000,
+        "resamples for the 95%% intervals and tests (0: none; else at least 100)",
+        minimum=100,
+        also=(0,),
     )
     judgements: list[str] = option([], "judge answers files", metavar="FILES")
     allow_other_env: bool = option(
@@ -215,16 +219,8 @@ class EvaluationPlan(Config):
         metavar="RUN",
     )
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if 0 < self.bootstrap < 100:
-            raise InvadersError(
-                f"--bootstrap must be 0 (no intervals or tests) or at least 100, not "
-                f"{self.bootstrap}"
-            )
+    def check(self) -> None:
         check_lambdas(self.lambdas)
-        if self.null_draws == 1:
-            raise InvadersError("--null-draws must be 0 (no human-null row) or at least 2")
 
     @classmethod
     def make(cls, **given: Any) -> EvaluationPlan:
@@ -301,9 +297,7 @@ class EvaluationPlan(Config):
 def resumed_plan(saved: Any, given: dict[str, Any], where: Path) -> EvaluationPlan:
     """The plan an evaluation in progress was started with (its manifest's ``saved`` args,
     checked as a file's values), refusing a given flag whose value differs from it."""
-    from models.checkpoint import config_from_saved
-
-    plan = config_from_saved(EvaluationPlan, saved, where)
+    plan = EvaluationPlan.from_saved(saved, where)
     if not given:
         return plan
     asked = EvaluationPlan.make(**{**plan.args(), **given})

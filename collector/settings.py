@@ -24,7 +24,7 @@ import math
 import types
 import typing
 from collections.abc import Iterable, Mapping
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from collector.errors import InvadersError
 
@@ -42,6 +42,7 @@ def option(
     also: tuple = (),
     nonempty: bool = False,
     flag: str | bool | None = None,
+    named: str | None = None,
     formerly: str | None = None,
     absent: Any = MISSING,
     **cli: Any,
@@ -53,8 +54,9 @@ def option(
     study table all read them.
 
     ``flag``: its command-line flag (default ``--field-name``; False: none, and a bad value is
-    named by the field). ``formerly``: the field's name in files saved before it was renamed
-    (read as this field; its old flag is refused with a sentence naming the new one).
+    named by ``named`` (``the first episode``), else by the field). ``formerly``: the field's
+    name in files saved before it was renamed (read as this field; its old flag is refused with
+    a sentence naming the new one).
     ``absent``: the value a saved file that lacks the field ran with (a field added later whose
     default differs from the old behaviour); without it, the default. ``cli``: argparse
     keywords of its flag (``nargs``, ``action``, ``metavar``, ``type``) where the field's type
@@ -67,6 +69,8 @@ def option(
         meta["nonempty"] = True
     if flag is not None:
         meta["flag"] = flag
+    if named is not None:
+        meta["named"] = named
     if formerly is not None:
         meta["formerly"] = formerly
     if absent is not MISSING:
@@ -140,16 +144,25 @@ def check_value(f: dataclasses.Field, kind: Any, value: Any) -> str | None:
     if value in meta.get("also", ()):
         return None
     lo, hi, above, below = (meta.get(k) for k in ("minimum", "maximum", "above", "below"))
-    besides = "".join(f"{v:g} or " for v in meta.get("also", ()))
-    if lo is not None and value < lo:
-        return f"must be {besides}at least {lo:g}, not {value:g}"
-    if hi is not None and value > hi:
-        return f"must be {besides}at most {hi:g}, not {value:g}"
-    if above is not None and value <= above:
-        return f"must be {besides}above {above:g}, not {value:g}"
-    if below is not None and value >= below:
-        return f"must be {besides}below {below:g}, not {value:g}"
+    besides = "".join(f"{_number(v)} or " for v in meta.get("also", ()))
+    for bound, words, outside in (
+        (lo, "at least", lambda b: value < b),
+        (hi, "at most", lambda b: value > b),
+        (above, "above", lambda b: value <= b),
+        (below, "below", lambda b: value >= b),
+    ):
+        if bound is not None and outside(bound):
+            return f"must be {besides}{words} {_number(bound)}, not {_number(value)}"
     return None
+
+
+def _number(value: float) -> str:
+    """A bound or a value as a sentence writes it: ``1``, ``0.5``, ``2160000``, ``1e-08``."""
+    if isinstance(value, int):
+        return str(value) if abs(value) < 10**16 else f"{value:g}"
+    if value.is_integer() and abs(value) < 1e16:
+        return str(int(value))
+    return f"{value:g}"
 
 
 def check_field(f: dataclasses.Field, kind: Any, value: Any, what: str) -> None:
@@ -207,6 +220,16 @@ def _type_name(kind: Any) -> str:
     return names.get(args[0], getattr(args[0], "__name__", str(kind)))
 
 
+def check_fields(cls: type, **values: Any) -> None:
+    """Check ``values`` against the declarations of ``cls``'s fields of those names, each named
+    by its flag: for an object that carries settings of a group without being one (a built
+    :class:`models.policy.HybridPolicy` carries its spec's lambda and temperature)."""
+    fields = {f.name: f for f in _fields(cls)}
+    for name, value in values.items():
+        f = fields[name]
+        check_field(f, _hints(cls)[name], value, flag_name(f) or f.metadata.get("named") or name)
+
+
 @functools.cache
 def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
@@ -224,6 +247,9 @@ class Settings:
     """A frozen dataclass of declared settings (derive, decorate with
     ``@dataclass(frozen=True)``). ``__post_init__`` checks every field against its declaration,
     then :meth:`check`, the group's checks across fields (override it); nothing else checks."""
+
+    #: how a field without a flag is named in a refusal: this, then the field's name
+    unflagged: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
         hints = _hints(type(self))
@@ -243,7 +269,8 @@ class Settings:
                 if any(getattr(value, k) != v for k, v in shared.items()):
                     object.__setattr__(self, f.name, dataclasses.replace(value, **shared))
                 continue
-            check_field(f, hints[f.name], value, _named(f))
+            named = flag_name(f) or f.metadata.get("named") or self.unflagged + f.name
+            check_field(f, hints[f.name], value, named)
         self.check()
 
     def check(self) -> None:

@@ -162,15 +162,19 @@ DATASET_EDITS = {
     ),
 }
 CONFIG_EDITS = {
-    "config_frame_skip_text": ("frame_skip", "4", "frame_skip must be an integer, not '4'"),
-    "config_alien_reward_text": ("alien_reward", "x", "alien_reward must be a finite number"),
+    "config_frame_skip_text": ("frame_skip", "4", "frame_skip must be a whole number, not '4'"),
+    "config_alien_reward_text": ("alien_reward", "x", "alien_reward must be a number, not 'x'"),
     "config_huge_max_frames": (
         "max_episode_frames",
         10**30,
-        "max_episode_frames must be between 1 and",
+        "max_episode_frames must be at most 2160000, not 1e+30",
     ),
-    "config_noop_negative": ("noop_max", -1, "noop_max must be between 0 and"),
-    "config_huge_screen": ("screen_size", 10**9, "screen_size must be between 1 and 1024"),
+    "config_noop_negative": ("noop_max", -1, "noop_max must be at least 0, not -1"),
+    "config_huge_screen": (
+        "screen_size",
+        10**9,
+        "screen_size must be at most 1024, not 1000000000",
+    ),
 }
 
 CASES = [
@@ -397,10 +401,10 @@ def test_a_config_json_from_before_a_field_existed_runs_as_it_did(tmp_path):
     from models.configs import GAILConfig
 
     path = tmp_path / "config.json"
-    assert GAILConfig().critic == "shared"
-    assert config_from_saved(GAILConfig, {"generator": "trpo"}, path).critic == "own"
+    assert GAILConfig(generator="trpo").generator.critic == "shared"
+    assert config_from_saved(GAILConfig, {"generator": "trpo"}, path).generator.critic == "own"
     saved = {"generator": "trpo", "critic": "shared"}
-    assert config_from_saved(GAILConfig, saved, path).critic == "shared"
+    assert config_from_saved(GAILConfig, saved, path).generator.critic == "shared"
     assert config_from_saved(GAILConfig, {}, path).disc_overlap == "auto"  # no absent: default
     with pytest.raises(InvadersError, match="critic"):
         config_from_saved(GAILConfig, {"critic": "theirs"}, path)

@@ -120,7 +120,7 @@ def test_too_few_episodes_or_clips_is_one_clear_sentence(played):
         classifier_two_sample_test(a, b, config=C2STConfig(clip_steps=200))
     with pytest.raises(InvadersError, match="10 episodes but 3 group labels"):
         classifier_two_sample_test(a, b, groups_a=["x"] * 3)
-    with pytest.raises(InvadersError, match="folds must be a whole number >= 2"):
+    with pytest.raises(InvadersError, match="the c2st's folds must be at least 2, not 1"):
         C2STConfig(folds=1)
 
 

@@ -119,7 +119,7 @@ def test_specs_build_the_same_policy_and_share_networks(nets):
     keys = {HybridSpec(policy, disc, lam).batch_key for lam in (0.0, 0.5)}
     assert len(keys) == 1 and HybridSpec(policy, disc, 0.0, 2.0).batch_key not in keys
     assert build(AgentSpec(policy)).name == "a2c.pt"
-    with pytest.raises(InvadersError, match="lambda must be a finite number >= 0"):
+    with pytest.raises(InvadersError, match="--lam must be at least 0, not -1"):
         HybridSpec(policy, disc, -1.0)
 
 
@@ -180,7 +180,7 @@ def test_rollout_envs_zero_is_refused_the_same_way_everywhere(tmp_path, cluster)
     r = run_cli("rollout", "--scripted", "random", "--episodes", "2", "--envs", "0",
                 "--out", str(tmp_path / "out"), *cluster)  # fmt: skip
     assert r.returncode == 2
-    assert "--envs must be a whole number of at least 1, not 0" in r.stderr
+    assert "--envs must be at least 1, not 0" in r.stderr
     assert not (tmp_path / "out").exists()
 
 

@@ -221,7 +221,7 @@ def test_the_example_study_and_bad_study_files(tmp_path):
     assert example.judging.agent == (str(ROOT / "rollouts/random.h5"),)
     bad = {
         'participant = "url"': "participant must be 'ask' or 'link', not 'url'",
-        "[play]\ngames = -1": "games must be an integer from 0 to 1000",
+        "[play]\ngames = -1": "games must be at least 0, not -1",
         "[play]\ngamez = 2": "keys this version does not know: gamez",
         "[play]\ngames = 0": "neither games to play nor clips to judge",
         '[judging]\nhuman = 3\nagent = "x"': "human must be a recording or folder",

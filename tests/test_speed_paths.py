@@ -55,7 +55,7 @@ def test_subsampled_fisher_product_is_the_kl_hessian_of_every_kth_sample_by_hand
 def test_trpo_update_takes_its_fisher_products_on_every_kth_sample(monkeypatch, k):
     import models.trpo as trpo
     from models.a2c import Batch
-    from models.configs import GAILConfig
+    from models.configs import GAILConfig, TRPOConfig
 
     seen = {}
     real = trpo.fisher_vector_product
@@ -74,7 +74,7 @@ def test_trpo_update_takes_its_fisher_products_on_every_kth_sample(monkeypatch, 
     batch = Batch(obs, torch.randint(0, 6, (t, n)), torch.randn(t, n), zeros, zeros, valid, obs[0])
     # value_iters reaches the learner from GAIL's flags, as every TRPO knob does.
     settings = GAILConfig(
-        generator="trpo", fvp_subsample=k, cg_damping=0.2, value_iters=k
+        generator=TRPOConfig(fvp_subsample=k, cg_damping=0.2, value_iters=k)
     ).generator_config()
     learner = trpo.TRPOLearner(settings, torch.device("cpu"))
     critic_steps = []
@@ -157,7 +157,7 @@ def test_shared_critic_trains_only_its_head_and_the_policy_moves_only_by_the_trp
     """``--critic shared`` (sb3-contrib's CnnPolicy layout): V is a head on the policy's trunk;
     the critic's steps change the head and never the policy, so however hard the critic trains,
     the policy after an update is the same; and the head's loss on the batch falls."""
-    from models.configs import GAILConfig
+    from models.configs import GAILConfig, TRPOConfig
     from models.networks import ValueHead
     from models.trpo import TRPOLearner
 
@@ -166,7 +166,7 @@ def test_shared_critic_trains_only_its_head_and_the_policy_moves_only_by_the_trp
     policies, heads = [], []
     for iters in (1, 8):
         torch.manual_seed(1)  # the same initial networks for both
-        settings = GAILConfig(generator="trpo", critic="shared", value_iters=iters)
+        settings = GAILConfig(generator=TRPOConfig(critic="shared", value_iters=iters))
         learner = TRPOLearner(settings.generator_config(), torch.device("cpu"))
         assert isinstance(learner.value, ValueHead)
         assert not {id(p) for p in learner.value.parameters()} & {
@@ -187,19 +187,19 @@ def test_shared_critic_trains_only_its_head_and_the_policy_moves_only_by_the_trp
 
 def test_trpo_checkpoint_names_its_critic_and_a_mismatch_is_one_sentence():
     from collector.errors import InvadersError
-    from models.configs import GAILConfig
+    from models.configs import GAILConfig, TRPOConfig
     from models.trpo import TRPOLearner
 
     cpu = torch.device("cpu")
-    shared = TRPOLearner(GAILConfig(generator="trpo", critic="shared").generator_config(), cpu)
+    shared = TRPOLearner(GAILConfig(generator=TRPOConfig(critic="shared")).generator_config(), cpu)
     shared.update(_trpo_batch(), torch.randn(6, 2))
     state = shared.state_dict()
     assert state["trpo"]["critic"] == "shared"
-    again = TRPOLearner(GAILConfig(generator="trpo", critic="shared").generator_config(), cpu)
+    again = TRPOLearner(GAILConfig(generator=TRPOConfig(critic="shared")).generator_config(), cpu)
     again.load_state_dict(state)
     for a, b in zip(again.value.parameters(), shared.value.parameters(), strict=True):
         assert torch.equal(a, b)
-    own = TRPOLearner(GAILConfig(generator="trpo", critic="own").generator_config(), cpu)
+    own = TRPOLearner(GAILConfig(generator=TRPOConfig(critic="own")).generator_config(), cpu)
     with pytest.raises(InvadersError, match=r"'shared' critic, not 'own' \(--critic shared"):
         own.load_state_dict(state, "run/checkpoint.pt")
     legacy = own.state_dict()

@@ -9,17 +9,17 @@ participant's). See docs/study-example.toml.
 from __future__ import annotations
 
 import dataclasses
-import math
 import re
 import tomllib
 import urllib.parse
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from collector.env import EnvConfig, check_recordable
+from collector.env_config import EnvConfig, check_recordable
 from collector.errors import InvadersError
 from collector.inputs import read_regular_file
+from collector.settings import MISSING, Settings, option
 
 PARTICIPANT_MODES = ("ask", "link")
 MAX_TEXT = 20_000  # characters of instructions or consent (they are sent to every page)
@@ -28,14 +28,26 @@ MAX_URL = 2000  # characters of a completion URL
 
 
 @dataclass(frozen=True)
-class Judging:
+class Judging(Settings):
     """The optional judging part: the blind human-or-agent test of ``invaders judge``."""
 
-    human: tuple[str, ...]
-    agent: tuple[str, ...]
-    clips: int = 20
-    clip_seconds: float = 15.0
-    seed: int = 0
+    human: tuple[str, ...] = option(MISSING, "human recordings", flag=False)
+    agent: tuple[str, ...] = option(MISSING, "agent recordings", flag=False)
+    clips: int = option(20, "clips, half human", minimum=2, maximum=10_000, flag=False)
+    clip_seconds: float = option(
+        15.0, "seconds of game per clip", minimum=0.1, maximum=600, flag=False
+    )
+    seed: int = option(0, "draws the clips", minimum=0, maximum=2**63 - 1, flag=False)
+
+
+@dataclass(frozen=True)
+class Play(Settings):
+    """The ``[play]`` table's own settings (its environment's are :class:`EnvConfig`'s)."""
+
+    games: int | Literal["unlimited"] = option(
+        3, "games per participant (0: no play part)", minimum=0, maximum=1000, flag=False
+    )
+    store_frames: bool = option(True, "store the screens", flag=False)
 
 
 @dataclass(frozen=True)
@@ -86,7 +98,13 @@ class Study:
 
 
 _TOP = {"title", "instructions", "consent", "participant", "play", "judging", "completion"}
-_PLAY = {"games", "store_frames", "sticky", "decision_interval", "max_episode_frames"}
+#: the ``[play]`` keys of the environment: key -> EnvConfig field (their ranges are its own)
+_PLAY_ENV = {
+    "sticky": "repeat_action_probability",
+    "decision_interval": "decision_interval",
+    "max_episode_frames": "max_episode_frames",
+}
+_PLAY = {"games", "store_frames", *_PLAY_ENV}
 _JUDGING = {"human", "agent", "clips", "clip_seconds", "seed"}
 _COMPLETION = {"code", "url"}
 #: The largest study file read (its three texts at 20,000 characters are at most 240 KB): a
@@ -188,42 +206,27 @@ def study_from(data: dict[str, Any], path: Path) -> Study:
         raise InvadersError(f"{where}: participant must be 'ask' or 'link', not {participant!r}")
     play = _table(data, "play", where)
     _known(play, _PLAY, where, "its table [play]")
-    games = _int(play, "play.games", 0, 1000, where, default=3)
-    if "games" in play and play["games"] == "unlimited":
-        games = None
-    store_frames = play.get("store_frames", True)
-    if not isinstance(store_frames, bool):
-        raise InvadersError(f"{where}: play.store_frames must be true or false")
-    env = EnvConfig(
-        repeat_action_probability=_number(play, "play.sticky", 0.0, 0.999, where, 0.0),
-        decision_interval=_int(play, "play.decision_interval", 1, 64, where, default=4),
-        max_episode_frames=_int(
-            play, "play.max_episode_frames", 1, 2_160_000, where, default=108_000
-        ),
-    )
+    own = Play.from_table({k: v for k, v in play.items() if k not in _PLAY_ENV}, where, "play.")
+    games = None if own.games == "unlimited" else own.games
+    store_frames = own.store_frames
+    env_keys = {k: v for k, v in play.items() if k in _PLAY_ENV}
+    env = EnvConfig.from_table(env_keys, where, "play.", keys=_PLAY_ENV, only=_PLAY_ENV.values())
     # at start-up, not when the first game begins
     check_recordable(env, f"{where}, play.decision_interval")
     judging = None
     if "judging" in data:
         table = _table(data, "judging", where)
         _known(table, _JUDGING, where, "its table [judging]")
-        clips = _int(table, "judging.clips", 2, 10_000, where, default=20)
-        if clips % 2:
+        human, agent = _paths(table, "human", path), _paths(table, "agent", path)
+        judging = Judging.from_table({**table, "human": human, "agent": agent}, where, "judging.")
+        if judging.clips % 2:
             raise InvadersError(
                 f"{where}: judging.clips must be an even number (half human, half agent), "
-                f"not {clips}"
+                f"not {judging.clips}"
             )
-        human, agent = _paths(table, "human", path), _paths(table, "agent", path)
         both = sorted(set(human) & set(agent))
         if both:
             raise InvadersError(f"{where}: judging.human and judging.agent both name {both[0]}")
-        judging = Judging(
-            human=human,
-            agent=agent,
-            clips=clips,
-            clip_seconds=_number(table, "judging.clip_seconds", 0.1, 600, where, 15.0),
-            seed=_int(table, "judging.seed", 0, 2**63 - 1, where, default=0),
-        )
     study = Study(**texts, participant=participant, games=games, store_frames=store_frames,
                   env=env, judging=judging, completion=_completion(data, where))  # fmt: skip
     if not study.parts:
@@ -287,35 +290,6 @@ def _text(data: dict, key: str, where: str) -> str:
     if not isinstance(value, str) or len(value) > MAX_TEXT:
         raise InvadersError(f"{where}: {key} must be text of at most {MAX_TEXT:,} characters")
     return value.strip()
-
-
-def _int(data: dict, name: str, lo: int, hi: int, where: str, default: int) -> int:
-    """``data``'s value of the key that ``name`` (``table.key``) names, checked."""
-    key = name.rpartition(".")[2]
-    if key not in data:
-        return default
-    value = data[key]
-    if key == "games" and value == "unlimited":
-        return default
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        extra = ' or "unlimited"' if key == "games" else ""
-        raise InvadersError(
-            f"{where}: {name} must be an integer from {lo} to {hi}{extra}, not {value!r:.80}"
-        )
-    return value
-
-
-def _number(data: dict, name: str, lo: float, hi: float, where: str, default: float) -> float:
-    key = name.rpartition(".")[2]
-    if key not in data:
-        return default
-    value = data[key]
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-    if not ok or not lo <= value <= hi:
-        raise InvadersError(
-            f"{where}: {name} must be a number from {lo:g} to {hi:g}, not {value!r:.80}"
-        )
-    return float(value)
 
 
 def _paths(data: dict, key: str, study_path: Path) -> tuple[str, ...]:
