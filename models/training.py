@@ -207,7 +207,7 @@ def load_dataset(args: argparse.Namespace, run, observation: str = "pixels"):
         val_fraction=fraction,
         split_by_player=by_player,
         progress=True,
-        **({"observation": observation} if observation != "pixels" else {}),  # F2: until F1 lands
+        observation=observation,
     )
     data.exclude_players = sorted(set(excluded or ()))  # what the run left out, for data.json
     described = data.describe()
