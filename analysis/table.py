@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from analysis.statistics import ACTION_SMOOTHING, INTERVAL_KEYS, TABLE_A1
-from collector.outputs import write_csv, write_text
+from collector.outputs import atomic_write, writable_folder, write_csv, write_text
 
 COLUMNS = [
     "row",
@@ -215,7 +215,7 @@ def write_table(rows: list[Row], out: Path, *, bootstrap: int = 0, notes: list[s
     """``table.csv`` (intervals as ``<column>_low``/``_high``) and ``table.md``
     (``value [low, high]``) with the conventions in a note beneath, and ``notes`` (e.g. agents
     compared across environments by ``--allow-other-env``) under it."""
-    out.mkdir(parents=True, exist_ok=True)
+    writable_folder(out)
     write_csv(out / "table.csv", [csv_header(), *(_csv_cells(r) for r in rows)])
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for r in rows:
@@ -418,18 +418,18 @@ def write_plots(rows: list[Row], folder: Path) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    folder.mkdir(parents=True, exist_ok=True)
+    writable_folder(folder)
     sweep = [r for r in rows if r.lam is not None]
     keys = [k for k in TITLES if all(getattr(r, k) is not None for r in sweep)]
-    written = []
-    for key in keys:
-        fig = panel_figure(rows, key)
-        fig.savefig(folder / f"{key}.png")
-        plt.close(fig)
-        written.append(folder / f"{key}.png")
+    figures = [(f"{key}.png", lambda key=key: panel_figure(rows, key)) for key in keys]
     if keys:
-        fig = sweep_figure(rows, keys)
-        fig.savefig(folder / "sweep.png")
-        plt.close(fig)
-        written.append(folder / "sweep.png")
+        figures.append(("sweep.png", lambda: sweep_figure(rows, keys)))
+    written = []
+    for name, draw in figures:
+        fig = draw()
+        try:  # atomically, never over something that is not a regular file
+            atomic_write(folder / name, lambda tmp, fig=fig: fig.savefig(tmp, format="png"))
+        finally:
+            plt.close(fig)
+        written.append(folder / name)
     return written

@@ -33,7 +33,7 @@ from analysis.rollout import rollout
 from collector.env import ACTION_NAMES, FRAME_RATE
 from collector.errors import InvadersError
 from collector.objects import episode_object_observations
-from collector.outputs import check_complete, check_target, writable_folder
+from collector.outputs import atomic_write, check_complete, check_target, writable_folder
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
 from models.networks import discriminator_reward, observation_of
@@ -434,10 +434,8 @@ def save_screenshot(
             ) from exc
         finally:
             stop_process_group(proc)
-    png.parent.mkdir(parents=True, exist_ok=True)
-    tmp = png.with_name(png.name + ".partial")
-    tmp.write_bytes(image)
-    os.replace(tmp, png)
+    writable_folder(png.parent)
+    atomic_write(png, lambda tmp: tmp.write_bytes(image))
 
 
 def _render(client_cls, proc, port: int, rrd: Path, at_step, timeout_s: float) -> bytes:

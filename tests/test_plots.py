@@ -101,3 +101,21 @@ def test_write_plots_writes_one_figure_per_statistic_and_the_sweep(tmp_path):
     written = write_plots(_rows(), tmp_path)
     assert sorted(p.name for p in written) == sorted([*(f"{k}.png" for k in TITLES), "sweep.png"])
     assert all(p.stat().st_size > 10_000 for p in written)
+
+
+def test_write_plots_never_writes_over_what_is_not_a_regular_file(tmp_path):
+    from collector.errors import InvadersError
+
+    first = tmp_path / f"{next(iter(TITLES))}.png"
+    first.mkdir()  # a folder where the first figure belongs: kept, and one sentence
+    (first / "keep").write_text("mine")
+    with pytest.raises(InvadersError, match=rf"{first.name} exists and is not a regular file"):
+        write_plots(_rows(), tmp_path)
+    assert (first / "keep").read_text() == "mine"
+    assert [p.name for p in tmp_path.iterdir()] == [first.name]  # no temporary file left
+    link = tmp_path / "elsewhere.png"
+    (tmp_path / "sweep").mkdir()
+    (tmp_path / "sweep" / f"{first.name}").symlink_to(link)  # nor through a link
+    with pytest.raises(InvadersError, match="is not a regular file"):
+        write_plots(_rows(), tmp_path / "sweep")
+    assert not link.exists()
