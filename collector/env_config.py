@@ -91,7 +91,7 @@ class EnvConfig(Settings):
     @classmethod
     def from_json(cls, text: str) -> EnvConfig:
         """Parse the JSON written by :meth:`to_json`; unknown or ill-typed fields are an error
-        (``the env_config: frame_skip must be at least 1, not 0``)."""
+        (``the env_config: frame_skip ...``, named as :mod:`collector.settings` names it)."""
         try:
             data = json.loads(text)
         except (json.JSONDecodeError, TypeError) as exc:

@@ -28,6 +28,7 @@ from collector.env import EnvConfig, make_agent_env
 from collector.errors import InvadersError
 from collector.recorder import FrameRecording
 from collector.recording import RecordingWriter
+from collector.settings import check_number
 
 #: How long shutdown waits for a worker's answer, then for it to exit, before killing it.
 SHUTDOWN_WAIT_S = 10.0
@@ -207,8 +208,7 @@ class EnvWorkers:
     """
 
     def __init__(self, workers: int):
-        if workers < 1:
-            raise InvadersError(f"--workers must be at least 1, not {workers}")
+        check_number(workers, "--workers", minimum=1)
         # forkserver: a fresh interpreter per worker, not a fork of a process running torch
         ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
         self.conns = []

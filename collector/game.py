@@ -34,7 +34,6 @@ from collector.env import (
     RIGHTFIRE,
     EnvConfig,
 )
-from collector.errors import InvadersError
 from collector.recorder import EpisodeRecorder, Pacer
 from collector.recording import RecordingWriter
 from collector.schema import make_header
@@ -56,6 +55,7 @@ from collector.screens import (
     Overlay,
     PanelLine,
 )
+from collector.settings import check_number
 from collector.text import check_player_name
 
 FPS = FRAME_RATE  # the pacer's target
@@ -168,8 +168,8 @@ class GameSession:
         spin: bool = True,
         show_paths: bool = True,
     ):
-        if episodes is not None and episodes < 1:
-            raise InvadersError(f"--episodes must be at least 1, not {episodes}")
+        if episodes is not None:
+            check_number(episodes, "--episodes", minimum=1)
         self.player = check_player_name(player) if player is not None else None
         self.out_dir = Path(out_dir)
         self.base_seed = int(seed) if seed is not None else secrets.randbelow(2**31)

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from collector.env import (
+from collector.env_config import (
     ACTION_NAMES,
     FIRE,
     FRAME_RATE,
@@ -30,9 +30,8 @@ from collector.env import (
     EnvConfig,
 )
 from collector.errors import InvadersError
-from collector.recorder import EpisodeRecorder, Pacer
-from collector.recording import RecordingWriter
 from collector.schema import check_seed, make_header
+from collector.settings import Settings, check_number, option
 
 #: RAM address of the player's ship x position (35 at spawn, 35..117).
 RAM_PLAYER_X = 28
@@ -120,45 +119,49 @@ class ShieldShoot(ScriptedPolicy):
         return LEFT
 
 
+def _rate(default: float, help: str):
+    return option(default, help, minimum=0.0, maximum=1.0, flag=False)
+
+
+def _steps(default: float, help: str):
+    return option(default, help, minimum=1.0, flag=False)
+
+
+def _count(default: float, help: str):
+    return option(default, help, minimum=0, flag=False)
+
+
 @dataclass(frozen=True)
-class Style:
+class Style(Settings):
     """How one synthetic participant plays. Times are in agent steps (4 frames, 1/15 s).
 
     Not from the thesis: a stand-in for its participants until real data is imported. Each field
     is one habit a person might have; :class:`StyledPlayer` combines them.
     """
 
-    x_range: tuple[int, int] = SHIP_X_RANGE  # the part of the track they use
-    shield_bias: float = 0.3  # share of new targets that are a shield's cover
-    dwell: float = 40.0  # mean steps spent at a target before picking another
-    roam: int = 82  # how far a new target may be from where the ship is
-    deadband: int = 2  # how close to the target counts as there
-    reaction: int = 0  # steps between seeing the ship's position and steering by it
-    fire_period: float = 8.0  # mean steps between shots
-    fire_regularity: float = 0.5  # 0: shots at random times, 1: a metronome
-    move_fire: float = 0.3  # share of shots taken on the move (RIGHTFIRE / LEFTFIRE)
-    hold: float = 0.0  # chance of keeping the last action instead of deciding anew
-    lapse: float = 0.0  # per-step chance of a lapse of attention (hands off: NOOP)
-    lapse_steps: float = 10.0  # mean length of a lapse
-    respawn_wait: float = 0.0  # mean steps of hesitation after losing a life
-    epsilon: float = 0.0  # chance of a random action (thesis 3.3)
-    dodge: float = 0.0  # per-step chance of stepping away from an alien shot coming down at them
-    dodge_width: int = 16  # how near (pixels, either side) a shot must be to count
+    x_range: tuple[int, int] = option(SHIP_X_RANGE, "the part of the track they use", flag=False)
+    shield_bias: float = _rate(0.3, "share of new targets that are a shield's cover")
+    dwell: float = _steps(40.0, "mean steps spent at a target before picking another")
+    roam: int = _count(82, "how far a new target may be from where the ship is")
+    deadband: int = _count(2, "how close to the target counts as there")
+    reaction: int = _count(0, "steps between seeing the ship's position and steering by it")
+    fire_period: float = _steps(8.0, "mean steps between shots")
+    fire_regularity: float = _rate(0.5, "0: shots at random times, 1: a metronome")
+    move_fire: float = _rate(0.3, "share of shots taken on the move (RIGHTFIRE / LEFTFIRE)")
+    hold: float = _rate(0.0, "chance of keeping the last action instead of deciding anew")
+    lapse: float = _rate(0.0, "per-step chance of a lapse of attention (hands off: NOOP)")
+    lapse_steps: float = _steps(10.0, "mean length of a lapse")
+    respawn_wait: float = _count(0.0, "mean steps of hesitation after losing a life")
+    epsilon: float = _rate(0.0, "chance of a random action (thesis 3.3)")
+    dodge: float = _rate(
+        0.0, "per-step chance of stepping away from an alien shot coming down at them"
+    )
+    dodge_width: int = _count(16, "how near (pixels, either side) a shot must be to count")
 
-    def __post_init__(self) -> None:
+    def check(self) -> None:
         lo, hi = self.x_range
         if not SHIP_X_RANGE[0] <= lo < hi <= SHIP_X_RANGE[1]:
             raise InvadersError(f"x_range {self.x_range} must lie within {SHIP_X_RANGE}")
-        rates = ("shield_bias", "fire_regularity", "move_fire", "hold", "lapse", "epsilon", "dodge")
-        for name in rates:
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise InvadersError(f"{name} must be between 0 and 1, not {getattr(self, name)}")
-        for name in ("dwell", "fire_period", "lapse_steps"):
-            if getattr(self, name) < 1:
-                raise InvadersError(f"{name} must be at least 1 step, not {getattr(self, name)}")
-        for name in ("roam", "deadband", "reaction", "respawn_wait", "dodge_width"):
-            if getattr(self, name) < 0:
-                raise InvadersError(f"{name} must not be negative, not {getattr(self, name)}")
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -279,8 +282,7 @@ class EpsilonNoise(ScriptedPolicy):
     """
 
     def __init__(self, policy: ScriptedPolicy, epsilon: float):
-        if not 0.0 <= epsilon <= 1.0:
-            raise InvadersError(f"epsilon must be between 0 and 1, not {epsilon}")
+        check_number(epsilon, "epsilon", minimum=0.0, maximum=1.0, kind=float)
         self.policy, self.epsilon = policy, epsilon
         self.name = policy.name
 
@@ -368,10 +370,12 @@ def record_policy(
 
     Episode ``i`` uses game seed ``seed + i`` and RNG ``default_rng([*rng_key, seed, i])``.
     """
-    if episodes < 1:
-        raise InvadersError(f"--episodes must be at least 1, not {episodes}")
-    if fps is not None and fps <= 0:
-        raise InvadersError(f"--fps must be positive, not {fps}")
+    from collector.recorder import EpisodeRecorder, Pacer  # the emulator: when recording
+    from collector.recording import RecordingWriter
+
+    check_number(episodes, "--episodes", minimum=1)
+    if fps is not None:
+        check_number(fps, "--fps", above=0.0, kind=float)
     check_seed(seed, "--seed")
     check_seed(seed + episodes - 1, "last episode's seed (--seed + --episodes - 1)")
     done: list[ScriptedEpisode] = []

@@ -100,7 +100,7 @@ def make_case(name, tmp_path, recording_path):
     if name == "bad_epsilon":
         return (
             ["scripted", "random", "--epsilon", "2", "--out", str(p)],
-            "epsilon must be between 0 and 1",
+            "epsilon must be at most 1, not 2",
             [],
         )
     raise AssertionError(name)

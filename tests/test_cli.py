@@ -61,19 +61,50 @@ def test_recording_commands_never_import_torch_rerun_or_matplotlib(argv, extra):
         assert code == "0", out
 
 
-HELP_HEAVY = ("torch", "rerun", "matplotlib", "pygame", "ray")
+HELP_HEAVY = ("torch", "ale_py", "gymnasium", "rerun", "matplotlib", "pygame", "ray")
+
+# In one process: every command's and subcommand's --help (found by walking the parser), each
+# checked for what it imported, so a help that loads the emulator is named.
+HELP_WALK = """
+import argparse, contextlib, io, sys
+from invaders.cli import COMMANDS, build_parser, main
+
+def paths(parser, prefix):
+    yield prefix
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from paths(sub, [*prefix, name])
+
+def heavy():
+    return sorted({m.split(".")[0] for m in sys.modules} & set(HEAVY))
+
+HEAVY = %r
+walked = 0
+for command in COMMANDS:
+    parser = build_parser([command.name])
+    top = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for path in paths(top.choices[command.name], [command.name]):
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):
+            main([*path, "--help"])
+        walked += 1
+        if heavy():
+            print("HEAVY", " ".join(path), heavy())
+            sys.exit(1)
+print("WALKED", walked)
+"""
 
 
-@pytest.mark.parametrize("command", [c.name for c in COMMANDS])
-def test_no_command_help_imports_a_heavy_library(command):
+def test_no_help_of_any_command_or_subcommand_imports_a_heavy_library():
     r = subprocess.run(
-        [sys.executable, "-c", PROBE.format(extra="", heavy=HELP_HEAVY), command, "--help"],
+        [sys.executable, "-c", HELP_WALK % (HELP_HEAVY,)],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=300,
     )
-    line = [x for x in r.stdout.splitlines() if x.startswith("HEAVY")]
-    assert line and line[-1].startswith("HEAVY [] CODE 0"), r.stdout[-500:] + r.stderr
+    assert r.returncode == 0 and "WALKED" in r.stdout, r.stdout[-2000:] + r.stderr[-2000:]
+    walked = int(r.stdout.split("WALKED")[1])
+    assert walked >= len(COMMANDS) + 10  # the subcommands too (train a2c, import, cache clear)
 
 
 def test_reading_the_recording_format_does_not_import_the_emulator():

@@ -71,6 +71,7 @@ from collector.importers.common import (
 )
 from collector.inputs import open_regular_file, read_regular_file
 from collector.outputs import writable_folder
+from collector.settings import check_number
 from collector.text import is_player_name, plural
 from collector.writer import remove_orphan_tmp
 
@@ -892,8 +893,8 @@ def check_options(opts: Options) -> None:
         raise InvadersError(
             f"--agent {opts.agent[:40]!r} is not a CrowdPlay agent such as {DEFAULT_AGENT}"
         )
-    if opts.limit is not None and opts.limit < 1:
-        raise InvadersError(f"--limit must be at least 1, not {opts.limit}")
+    if opts.limit is not None:
+        check_number(opts.limit, "--limit", minimum=1)
 
 
 def select(db: Database, opts: Options) -> tuple[list[Episode], collections.Counter]:
