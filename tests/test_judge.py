@@ -448,6 +448,31 @@ def test_the_report_on_worked_answers(tmp_path):
     assert "Traceback" not in again.stderr
 
 
+READS_ANSWERS = """
+import contextlib, io, json, sys
+from invaders.cli import main
+with contextlib.redirect_stdout(io.StringIO()) as out:
+    code = main(["judgements", sys.argv[1]])
+heavy = [m for m in ("ale_py", "gymnasium", "pygame") if m in sys.modules]
+print(json.dumps({"code": code, "report": out.getvalue(), "heavy": heavy}))
+"""
+
+
+def test_reading_an_answers_file_imports_no_emulator_and_no_pygame(tmp_path):
+    """`invaders judgements` (collector.answers under analysis.judgements) reads and reports an
+    answers file without the emulator or the window."""
+    path = tmp_path / "answers.jsonl"
+    study = {"kind": "study", "format": "invaders-judgements", "version": 1}
+    rows = [answer("a", "human", "human", "human", 0), answer("a", "agent:x", "agent", "human", 1)]
+    path.write_text("\n".join(json.dumps(x) for x in [study, *rows]) + "\n")
+    r = subprocess.run([sys.executable, "-c", READS_ANSWERS, str(path)], capture_output=True,
+                       text=True, timeout=120, cwd=ROOT)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert got["code"] == 0 and "| agent:x | agent | 1.000 |" in got["report"], r.stderr
+    assert got["heavy"] == [], got
+
+
 def test_evaluate_adds_the_judgements_to_the_table(tmp_path, recording_path, agent_path):
     import csv
 
