@@ -140,7 +140,7 @@ def make_agent_env(
         plain = frame_wrapper is None and render_mode is None
         base = make_env(config, render_mode, obs_type="ram" if plain else "rgb")
         base = frame_wrapper(base) if frame_wrapper else base
-        return ShapedReward(ObjectObservation(base, config), config)
+        return ShapedReward(ObjectObservation(base, config, direct=plain), config)
     base = make_env(config, render_mode)
     return wrap_agent_view(frame_wrapper(base) if frame_wrapper else base, config)
 
@@ -173,12 +173,15 @@ class ObjectObservation(gym.Wrapper):
     :class:`collector.objects.ObjectHistory` of the RAM after the step's last frame.
     """
 
-    def __init__(self, env: gym.Env, config: EnvConfig):
+    def __init__(self, env: gym.Env, config: EnvConfig, direct: bool = False):
         super().__init__(env)
         self.observation_space = gym.spaces.Box(
             0.0, 1.0, OBJECT_OBSERVATION_SHAPE, dtype=np.float32
         )
         self._frame_skip = config.frame_skip
+        #: step the emulator itself: only where no wrapper beneath needs to see each frame
+        self._direct = direct
+        self._action_set = env.unwrapped._action_set
         self._ale = env.unwrapped.ale
         self._ram = np.zeros(RAM_SIZE, dtype=np.uint8)
         self._history = ObjectHistory()
@@ -190,12 +193,33 @@ class ObjectObservation(gym.Wrapper):
 
     def step(self, action):
         total, terminated, truncated, info = 0.0, False, False, {}
+        if self._direct:
+            return self._step_emulator(action)
         for _ in range(self._frame_skip):
             _, reward, terminated, truncated, info = self.env.step(action)
             total += reward
             if terminated or truncated:
                 break
         self._ale.getRAM(self._ram)
+        return self._history.push(self._ram), total, terminated, truncated, info
+
+    def _step_emulator(self, action):
+        """:meth:`step` straight on the emulator: what ``AtariEnv.step`` does for each frame
+        (``frameskip=1``), minus reading its observation and building its info per frame."""
+        ale, total = self._ale, 0.0
+        button = self._action_set[action]
+        for _ in range(self._frame_skip):
+            total += ale.act(button, 1.0)
+            terminated = ale.game_over(with_truncation=False)
+            truncated = ale.game_truncated()
+            if terminated or truncated:
+                break
+        ale.getRAM(self._ram)
+        info = {
+            "lives": ale.lives(),
+            "episode_frame_number": ale.getEpisodeFrameNumber(),
+            "frame_number": ale.getFrameNumber(),
+        }
         return self._history.push(self._ram), total, terminated, truncated, info
 
 
@@ -322,7 +346,8 @@ class ObjectVectorEnv(gym.vector.VectorEnv):
             raise InvadersError(f"a vector env needs at least one env, not {num_envs}")
         self.num_envs = num_envs
         self.envs = [
-            ObjectObservation(make_env(config, obs_type="ram"), config) for _ in range(num_envs)
+            ObjectObservation(make_env(config, obs_type="ram"), config, direct=True)
+            for _ in range(num_envs)
         ]
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space

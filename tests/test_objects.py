@@ -153,7 +153,7 @@ def _played_triples(config: EnvConfig, policy, seed: int, frames: int):
             if stepper.at_decision:
                 action = policy.act(stepper.ram, stepper.lives, rng)
             _, terminated, truncated = stepper.step(action)
-            yield older, ram, stepper.screen()
+            yield older, ram, stepper.screen().copy()
             older, ram = ram, stepper.ram.copy()
             if terminated or truncated:
                 return
@@ -203,6 +203,7 @@ def test_recording_and_live_env_give_the_same_vectors_bit_for_bit(noframes_path)
     with Recording(noframes_path) as rec:
         config = rec.env_config
         episodes = [(ep.seed, ep.agent_view(), O.episode_object_observations(ep)) for ep in rec]
+        ends = [(ep.terminated, ep.truncated) for ep in rec]
     for seed, view, recorded in episodes[:1]:  # the vector env below plays both
         assert recorded.shape == (len(view.actions), *O.OBSERVATION_SHAPE)
         assert recorded.dtype == np.float32 and recorded.min() >= 0 and recorded.max() <= 1
@@ -223,8 +224,11 @@ def test_recording_and_live_env_give_the_same_vectors_bit_for_bit(noframes_path)
             for i, (_, _view, recorded) in enumerate(episodes):
                 assert np.array_equal(_bits(obs[i]), _bits(recorded[t])), (i, t)
             actions = np.array([v.actions[t] for _, v, _ in episodes])
-            obs, rewards, *_ = envs.step(actions)
+            obs, rewards, terminated, truncated, _ = envs.step(actions)
             assert np.array_equal(rewards, [v.rewards[t] for _, v, _ in episodes])
+            for i, (_, view, _recorded) in enumerate(episodes):  # the episodes end as recorded
+                last = t == len(view.actions) - 1
+                assert (terminated[i], truncated[i]) == (ends[i] if last else (False, False))
     finally:
         envs.close()
 
