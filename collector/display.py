@@ -17,6 +17,7 @@ import pygame
 from collector.env_config import SCREEN_SHAPE
 from collector.errors import InvadersError
 from collector.screens import KeyInput
+from collector.settings import check_number
 
 PANEL_WIDTH = 280
 BACKGROUND = (12, 12, 20)
@@ -114,8 +115,7 @@ class GameWindow:
     """
 
     def __init__(self, scale: int = 4, caption: str = "Space Invaders"):
-        if not 1 <= scale <= 8:
-            raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
+        check_number(scale, "--scale", minimum=1, maximum=8)
         _check_display_is_set()
         try:
             pygame.display.init()

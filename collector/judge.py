@@ -12,9 +12,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from collector.env_config import FRAME_RATE
-from collector.errors import InvadersError
 from collector.judging import JudgeSession, JudgeSummary
 from collector.recorder import Pacer
+from collector.settings import check_number
 
 TickHook = Callable[["JudgeWindow"], None]
 
@@ -28,8 +28,8 @@ class JudgeWindow(JudgeSession):
     """
 
     def __init__(self, *, scale: int = 4, on_tick: TickHook | None = None, **session: object):
-        if not 1 <= scale <= 8:  # before the session creates the answers file
-            raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
+        # before the session creates the answers file
+        check_number(scale, "--scale", minimum=1, maximum=8)
         super().__init__(**session)
         self.scale = scale
         self.on_tick = on_tick

@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterable
 from collector.errors import InvadersError
 from collector.game import REC_LINES, SLOW_FRACTION, GameSession, SessionSummary
 from collector.screens import ACCENT, DIM, KeyInput, Overlay, PanelLine
+from collector.settings import check_number
 
 #: The speed test before a session plays the game loop itself (see ``PlaySession``): first
 #: ``SPEED_TEST_WARM_UP`` untimed frames (the first draws fill the text and surface caches, the
@@ -58,8 +59,7 @@ class PlaySession(GameSession):
         announce: bool = False,
         **session: object,
     ):
-        if not 1 <= scale <= 8:
-            raise InvadersError(f"--scale must be between 1 and 8, not {scale}")
+        check_number(scale, "--scale", minimum=1, maximum=8)
         super().__init__(**session)
         self.scale = scale
         self.on_tick = on_tick

@@ -120,7 +120,7 @@ def test_a_dead_worker_is_told_counted_and_replaced_and_ctrl_c_saves_the_rest(tm
 
 def test_workers_is_checked(tmp_path):
     r = run_cli("serve", "--out", str(tmp_path / "out"), "--workers", "-1")
-    assert r.returncode != 0 and "--workers must be from 0 to 256, not -1" in r.stderr
+    assert r.returncode != 0 and "--workers must be at least 0, not -1" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
 
 

@@ -7,6 +7,7 @@ import argparse
 import sys
 
 from collector.errors import InvadersError
+from collector.settings import check_number
 
 
 def add_serve(p: argparse.ArgumentParser) -> None:
@@ -60,10 +61,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from collector.outputs import writable_folder, write_text
     from collector.web.study import Study, load_study
 
-    if not 0 <= args.port <= 65535:
-        raise InvadersError(f"--port must be from 0 to 65535, not {args.port}")
-    if args.workers is not None and not 0 <= args.workers <= 256:
-        raise InvadersError(f"--workers must be from 0 to 256, not {args.workers}")
+    check_number(args.port, "--port", minimum=0, maximum=65535)
+    if args.workers is not None:
+        check_number(args.workers, "--workers", minimum=0, maximum=256)
     study = load_study(args.study) if args.study else Study()
     try:
         import aiohttp  # noqa: F401
@@ -77,7 +77,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import signal
     from pathlib import Path
 
-    from collector.web.server import StudyServer, bind, is_loopback, serve
+    from collector.web.server import StudyServer, bind, is_loopback
+    from collector.web.serving import serve
     from collector.web.workers import default_workers
 
     workers = default_workers() if args.workers is None else args.workers

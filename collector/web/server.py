@@ -49,6 +49,7 @@ from collector.reader import Recording
 from collector.recording import RecordingWriter
 from collector.schema import make_header
 from collector.screens import ENTER_KEYS, TEXT, KeyInput, Overlay, PanelLine
+from collector.settings import check_number
 from collector.text import check_player_name, plural
 from collector.web.protocol import (
     ALLOWED_CODES,
@@ -515,8 +516,7 @@ class StudyServer:
                  ready_min_s: float | None = None, heartbeat_s: float = HEARTBEAT_S,
                  token_ttl_s: float = TOKEN_TTL_S,
                  header_timeout_s: float = HEADER_TIMEOUT_S, workers: int = 0):  # fmt: skip
-        if not 1 <= max_sessions <= 1000:
-            raise InvadersError(f"--max-sessions must be from 1 to 1000, not {max_sessions}")
+        check_number(max_sessions, "--max-sessions", minimum=1, maximum=1000)
         self.study = study
         self.out_dir = Path(out_dir)
         self.max_sessions = max_sessions
@@ -1004,31 +1004,3 @@ def is_loopback(host: str) -> bool:
         return all(ipaddress.ip_address(a.split("%")[0]).is_loopback for a in addresses)
     except (socket.gaierror, ValueError):
         return False
-
-
-async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event) -> None:
-    """Serve on ``sock`` until ``stop`` is set, then end every session cleanly."""
-    if server.workers:  # started here; a session waits for the first of them to be ready
-        from collector.web.workers import WorkerPool
-
-        server.pool = WorkerPool(server, server.workers)
-        server.pool.start()
-    # keepalive_timeout closes a connection that has not sent a whole request in that time
-    # (an idle socket, headers sent byte by byte) as well as an idle kept-alive one.
-    runner = web.AppRunner(
-        server.app(),
-        handle_signals=False,
-        access_log=None,
-        keepalive_timeout=server.header_timeout_s,
-        shutdown_timeout=5.0,
-    )
-    await runner.setup()
-    site = web.SockSite(runner, sock)
-    await site.start()
-    try:
-        await stop.wait()
-    finally:
-        await runner.cleanup()
-        if server.pool is not None:
-            await server.pool.close()
-        server.close()

@@ -38,6 +38,7 @@ from typing import Any
 
 from collector.errors import InvadersError
 from collector.recorder import Pacer
+from collector.settings import check_number
 
 #: What a participant is told when the process running their game ended (one sentence).
 WORKER_DIED_KEPT = (
@@ -395,8 +396,7 @@ class WorkerPool:
     delivers what comes back, and tells the pages of a worker that died."""
 
     def __init__(self, server, n: int):
-        if not 1 <= n <= 256:
-            raise InvadersError(f"--workers must be from 1 to 256, not {n}")
+        check_number(n, "--workers", minimum=1, maximum=256)
         self.server = server
         self.n = n
         self.context = multiprocessing.get_context("spawn")
