@@ -3,7 +3,9 @@
 It lives above the three packages (``analysis -> models -> collector``), so no package names
 another's commands. Each command names the module and function that add its arguments; that
 module is imported only when the command runs (or its own ``--help`` is asked for), so no
-command's ``--help`` imports torch, rerun, matplotlib, pygame or ray.
+command's ``--help`` imports torch, the emulator (ale_py, gymnasium), rerun, matplotlib, pygame
+or ray (tests/test_cli.py walks every command and subcommand). It is the one module that names
+the packages' ``cli`` modules: none of collector, models or analysis imports one.
 
 A bad flag ends in one sentence (the usage is one ``--help`` away), like every other refusal.
 """
