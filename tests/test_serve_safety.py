@@ -35,6 +35,7 @@ aiohttp = pytest.importorskip("aiohttp", reason="the server needs the extra 'web
 
 from collector.web import protocol  # noqa: E402 (after the skip)
 from collector.web import server as web  # noqa: E402 (after the skip: it imports aiohttp)
+from collector.web.serving import serve  # noqa: E402
 
 
 # -- the harness ------------------------------------------------------------------------------
@@ -59,7 +60,7 @@ def local_server(out: Path, study: Study, **options):
         async def main():
             box["loop"], box["stop"] = asyncio.get_running_loop(), asyncio.Event()
             ready.set()
-            await web.serve(server, sock, box["stop"])
+            await serve(server, sock, box["stop"])
 
         try:
             asyncio.run(main())
