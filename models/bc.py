@@ -78,7 +78,14 @@ def bc_reference(
     recorded, else the file's now). Refused in one sentence: a run of another kind, another
     environment or another observation kind."""
     from models.checkpoint import checkpoint_file, load_checkpoint
-    from models.policy import AgentSpec, CheckpointRef, build, env_difference, require_observation
+    from models.policy import (
+        AgentSpec,
+        CheckpointRef,
+        build,
+        checkpoint_env,
+        env_difference,
+        require_observation,
+    )
 
     ref = CheckpointRef.of(run)
     if sha256 is not None:  # a resumed run: the BC it started with, unchanged
@@ -88,15 +95,15 @@ def bc_reference(
         except InvadersError as exc:
             raise InvadersError(f"{flag} {run}: {exc}; this run was trained against it") from None
     try:
-        load_checkpoint(ref.path, "bc")  # the kind (and the file) before anything else
+        ckpt = load_checkpoint(ref.path, "bc")  # the kind (and the file) before anything else
     except InvadersError as exc:
         raise InvadersError(f"{flag} needs a bc run: {exc}") from None
-    policy = build(AgentSpec(ref), device)
-    diff = env_difference(policy.env_config, env_config)
+    diff = env_difference(checkpoint_env(ckpt, ref.path), env_config)
     if diff:
         raise InvadersError(
             f"{flag} {run} was trained in another environment than this run ({diff})"
         )
+    policy = build(AgentSpec(ref), device)
     require_observation(f"{flag} {run}", policy.observation, observation)
     for p in policy.net.parameters():
         p.requires_grad_(False)

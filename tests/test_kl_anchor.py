@@ -43,6 +43,12 @@ def bc_run(tmp_path_factory, data):
     return run
 
 
+@pytest.fixture(scope="module")
+def bc_policy(bc_run):
+    """The BC run's frozen policy, as ``--init-from`` / ``--kl-to`` load it."""
+    return bc_reference(str(bc_run), "--kl-to", SHORT, CPU)[0]
+
+
 def metrics(run) -> list[dict[str, str]]:
     with open(run / "metrics.csv", newline="") as fh:
         return list(csv.DictReader(fh))
@@ -60,9 +66,9 @@ def test_the_kl_term_is_the_exact_kl_from_pi_to_the_reference():
     assert kl_to_reference(ref, ref).item() == pytest.approx(0.0, abs=1e-7)
 
 
-def test_kl_a2c_at_coef_0_starts_with_the_bc_distribution(bc_run, data):
-    policy, ref = bc_reference(str(bc_run), "--kl-to", SHORT, CPU)
-    assert not policy.net.training and ref.sha256 == file_sha256(bc_run / "checkpoint.pt")
+def test_kl_a2c_at_coef_0_starts_with_the_bc_distribution(bc_run, bc_policy, data):
+    policy = bc_policy
+    assert not policy.net.training and not any(p.requires_grad for p in policy.net.parameters())
     cfg = A2CConfig(**TINY, steps=10, init_from=str(bc_run), kl_to=str(bc_run), kl_coef=0.0)
     algo = A2C(cfg, SHORT, CPU, init=policy, reference=policy)
     obs, _ = data.val.get(np.arange(64))
@@ -81,17 +87,19 @@ def test_kl_a2c_at_coef_0_starts_with_the_bc_distribution(bc_run, data):
     algo.close()
 
 
-def test_a_kl_coefficient_keeps_the_learner_nearer_bc(bc_run):
+def test_a_kl_coefficient_keeps_the_learner_nearer_bc(bc_run, bc_policy):
     """The learner from BC's weights on the same batches: the KL to BC it logs over the updates
     after the first is smaller with beta = 1 than with beta = 0 (the first is 0 for both)."""
-    policy, _ = bc_reference(str(bc_run), "--kl-to", SHORT, CPU)
+    policy = bc_policy
     batches = [_batch(t=2, n=2, seed=s) for s in range(5)]
+    cfg = A2CConfig(**TINY, learning_rate=3e-3, kl_to=str(bc_run))
+    learner = A2C(cfg, SHORT, CPU, init=policy, reference=policy).learner
+    start = copy.deepcopy(learner.state_dict())  # both runs from the same weights and Adam
     mean_kl = {}
     for beta in (0.0, 1.0):
-        torch.manual_seed(0)
-        cfg = A2CConfig(**TINY, learning_rate=3e-3, kl_to=str(bc_run), kl_coef=beta)
-        algo = A2C(cfg, SHORT, CPU, init=policy, reference=policy)
-        kls = [algo.learner.update(b, b.rewards)["kl_to_bc"] for b in batches]
+        learner.cfg = cfg.replace(kl_coef=beta)
+        learner.load_state_dict(copy.deepcopy(start))
+        kls = [learner.update(b, b.rewards)["kl_to_bc"] for b in batches]
         assert kls[0] == pytest.approx(0.0, abs=1e-6)
         mean_kl[beta] = np.mean(kls[1:])
     assert mean_kl[0.0] > 0 and mean_kl[1.0] < mean_kl[0.0], mean_kl
@@ -144,10 +152,18 @@ def test_an_init_from_that_is_not_a_bc_run_of_this_environment_is_refused(bc_run
     with pytest.raises(InvadersError, match="another environment than this run"):
         other = dataclasses.replace(SHORT, max_episode_frames=800)
         bc_reference(str(bc_run), "--init-from", other, CPU)
+    # a resumed run names the sha256 it recorded: a BC file that differs is refused
+    with pytest.raises(InvadersError, match=r"has changed since it was named.*trained against"):
+        bc_reference(str(bc_run), "--kl-to", SHORT, CPU, sha256="0" * 64)
     with pytest.raises(InvadersError, match="--kl-coef needs --kl-to"):
         train_a2c(A2CConfig(**TINY, kl_coef=1.0), RunDir(tmp_path / "x", resume=False), CPU)
+    # a run of another kind (the BC run's files relabelled a2c: refused on its kind alone)
     a2c = tmp_path / "a2c"
-    train_a2c(A2CConfig(**TINY, steps=10), RunDir(a2c, resume=False), CPU, env_config=SHORT)
+    shutil.copytree(bc_run, a2c)
+    ckpt = torch.load(a2c / "checkpoint.pt", weights_only=True)
+    torch.save({**ckpt, "kind": "a2c"}, a2c / "checkpoint.pt")
+    config = json.loads((a2c / "config.json").read_text())
+    (a2c / "config.json").write_text(json.dumps({**config, "kind": "a2c"}))
     r = run_cli(
         "train", "a2c", "--init-from", str(a2c), "--max-frames", "700", "--out",
         str(tmp_path / "refused"), "--steps", "10", "--device", "cpu",
@@ -171,11 +187,11 @@ def _batch(t: int = 3, n: int = 2, seed: int = 0) -> Batch:
     )
 
 
-def test_bc_anchored_gail_starts_at_bc_and_adds_c_times_the_nll(bc_run, data):
+def test_bc_anchored_gail_starts_at_bc_and_adds_c_times_the_nll(bc_run, bc_policy, data):
     """The generator starts at BC's trunk and policy head; with the policy head zeroed (every
     action 1/6) the BC loss is ln 6 on any minibatch, and the A2C loss with --bc-coef C is the
     loss without it plus C ln 6."""
-    policy, _ = bc_reference(str(bc_run), "--init-from", SHORT, CPU)
+    policy = bc_policy
     c = 0.7
     cfg = GAILConfig(num_envs=2, num_steps=3, init_from=str(bc_run), bc_coef=c, bc_batch_size=8)
     gail = GAIL(cfg, data, CPU, np.random.default_rng(0), init=policy)
