@@ -47,7 +47,7 @@ from collector.env_config import (  # noqa: F401 - re-exported: the one place fo
 )
 from collector.errors import InvadersError
 from collector.objects import OBSERVATION_SHAPE as OBJECT_OBSERVATION_SHAPE
-from collector.objects import ObjectHistory
+from collector.objects import ObjectHistory, object_features
 
 gym.register_envs(ale_py)
 # ALE prints a banner on every ROM load; keep the CLI's output to what it says itself.
@@ -183,28 +183,36 @@ class ObjectObservation(gym.Wrapper):
         self._direct = direct
         self._action_set = env.unwrapped._action_set
         self._ale = env.unwrapped.ale
-        self._ram = np.zeros(RAM_SIZE, dtype=np.uint8)
+        #: the RAM after the last frame played
+        self.ram = np.zeros(RAM_SIZE, dtype=np.uint8)
         self._history = ObjectHistory()
 
     def reset(self, **kwargs: Any):
         _, info = self.env.reset(**kwargs)
-        self._ale.getRAM(self._ram)
-        return self._history.reset(self._ram), info
+        self._ale.getRAM(self.ram)
+        return self._history.reset(self.ram), info
 
     def step(self, action):
-        total, terminated, truncated, info = 0.0, False, False, {}
+        total, terminated, truncated, info = self.play(action)
+        return self._history.push(self.ram), total, terminated, truncated, info
+
+    def play(self, action) -> tuple[float, bool, bool, dict[str, Any]]:
+        """The step's frames without the observation: ``(game reward, terminated, truncated,
+        info)``, the RAM after the last frame left in :attr:`ram` (:class:`ObjectVectorEnv`
+        computes the vectors of all its envs at once)."""
         if self._direct:
-            return self._step_emulator(action)
+            return self._play_emulator(action)
+        total, terminated, truncated, info = 0.0, False, False, {}
         for _ in range(self._frame_skip):
             _, reward, terminated, truncated, info = self.env.step(action)
             total += reward
             if terminated or truncated:
                 break
-        self._ale.getRAM(self._ram)
-        return self._history.push(self._ram), total, terminated, truncated, info
+        self._ale.getRAM(self.ram)
+        return total, terminated, truncated, info
 
-    def _step_emulator(self, action):
-        """:meth:`step` straight on the emulator: what ``AtariEnv.step`` does for each frame
+    def _play_emulator(self, action) -> tuple[float, bool, bool, dict[str, Any]]:
+        """:meth:`play` straight on the emulator: what ``AtariEnv.step`` does for each frame
         (``frameskip=1``), minus reading its observation and building its info per frame."""
         ale, total = self._ale, 0.0
         button = self._action_set[action]
@@ -214,13 +222,13 @@ class ObjectObservation(gym.Wrapper):
             truncated = ale.game_truncated()
             if terminated or truncated:
                 break
-        ale.getRAM(self._ram)
+        ale.getRAM(self.ram)
         info = {
             "lives": ale.lives(),
             "episode_frame_number": ale.getEpisodeFrameNumber(),
             "frame_number": ale.getFrameNumber(),
         }
-        return self._history.push(self._ram), total, terminated, truncated, info
+        return total, terminated, truncated, info
 
 
 def wrap_agent_view(base: gym.Env, config: EnvConfig) -> gym.Env:
@@ -368,29 +376,42 @@ class ObjectVectorEnv(gym.vector.VectorEnv):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         def one(i: int):
-            obs, info = self.envs[i].reset(seed=None if seed is None else seed + i)
-            self._obs[i], self._lives[i] = obs, info["lives"]
+            _, info = self.envs[i].reset(seed=None if seed is None else seed + i)
+            self._lives[i] = info["lives"]
 
         self._map(one, range(self.num_envs))
         self._ended[:] = False
-        return self._obs.copy(), {"lives": self._lives.copy()}
+        self._obs[:] = 0.0
+        return self._observe(np.ones(self.num_envs, dtype=bool)), {"lives": self._lives.copy()}
 
     def step(self, actions):
         actions = np.asarray(actions)
         rewards = np.zeros(self.num_envs, dtype=np.float64)
         terminated = np.zeros(self.num_envs, dtype=bool)
         truncated = np.zeros(self.num_envs, dtype=bool)
+        restarted = self._ended.copy()
 
         def one(i: int, action) -> None:
-            if self._ended[i]:
-                obs, info = self.envs[i].reset()
+            if restarted[i]:
+                _, info = self.envs[i].reset()
             else:
-                obs, rewards[i], terminated[i], truncated[i], info = self.envs[i].step(int(action))
-            self._obs[i], self._lives[i] = obs, info["lives"]
+                rewards[i], terminated[i], truncated[i], info = self.envs[i].play(int(action))
+            self._lives[i] = info["lives"]
 
         self._map(one, range(self.num_envs), actions)
         self._ended = terminated | truncated
-        return self._obs.copy(), rewards, terminated, truncated, {"lives": self._lives.copy()}
+        obs = self._observe(restarted)
+        return obs, rewards, terminated, truncated, {"lives": self._lives.copy()}
+
+    def _observe(self, restarted: np.ndarray) -> np.ndarray:
+        """Every env's observation after its RAM changed: one :func:`object_features` call for
+        all of them, the history shifted as :class:`collector.objects.ObjectHistory` shifts it
+        (an env that restarted begins from zeros)."""
+        rams = np.stack([env.ram for env in self.envs])
+        self._obs[restarted] = 0.0
+        self._obs[:, :-1] = self._obs[:, 1:]
+        self._obs[:, -1] = object_features(rams)
+        return self._obs.copy()
 
     def close_extras(self, **kwargs: Any) -> None:
         if self._pool is not None:

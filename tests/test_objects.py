@@ -229,6 +229,12 @@ def test_recording_and_live_env_give_the_same_vectors_bit_for_bit(noframes_path)
             for i, (_, view, _recorded) in enumerate(episodes):  # the episodes end as recorded
                 last = t == len(view.actions) - 1
                 assert (terminated[i], truncated[i]) == (ends[i] if last else (False, False))
+        # the next step only resets an ended env: its history starts again from zeros (without
+        # no-op starts every reset is the same game state)
+        if all(len(v.actions) == steps for _, v, _ in episodes):
+            obs, rewards, *_ = envs.step(np.zeros(2, np.int64))
+            assert np.array_equal(_bits(obs), _bits(np.stack([r[0] for _, _, r in episodes])))
+            assert not rewards.any()
     finally:
         envs.close()
 
