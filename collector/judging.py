@@ -290,8 +290,15 @@ class JudgeSession:
                 self.handle(key)
         if self.state == "ready":
             self._get_ready()
-        elif self.state == "answer" and self.upcoming is not None:
-            self.upcoming.prepare()  # the next clip is sought while this one is judged
+        elif self.state == "answer" and self.queue:
+            # The next clip is opened and sought while this one is judged: from the iteration
+            # after the answer screen went up, so that opening a re-simulated clip (an
+            # emulator) does not hold this clip's last frame on screen longer than a stored
+            # one's would.
+            if self.upcoming is None:
+                self.upcoming = ClipFrames(self.queue[0])
+            else:
+                self.upcoming.prepare()
         if self.state == "playing":
             self._play_frame()
 
@@ -423,8 +430,6 @@ class JudgeSession:
         if self.shown >= self.current.frames:
             self.state = "answer"
             self.answer_started = time.perf_counter()  # the response time runs from here
-            if self.upcoming is None and self.queue:
-                self.upcoming = ClipFrames(self.queue[0])
 
     def _save_answer(self, confidence: int) -> None:
         record = self._record("answer")

@@ -197,8 +197,10 @@ def ready_screens(sides, out: Path, wait: float) -> dict:
     try:
         deadline = time.monotonic() + 60  # a stuck session fails the test, it does not hang
         while session.state != "summary" and time.monotonic() < deadline:
-            was_ready = session.state == "ready"
+            was_ready, was_playing = session.state == "ready", session.state == "playing"
             session.step(replies.get(session.state, []))
+            if was_playing and session.state == "answer":  # the clip's last frame is drawn now:
+                assert session.upcoming is None  # the next clip is opened after, not before it
             if was_ready and session.state == "playing":
                 kind = (session.current.truth, session.frames.simulated)
                 readies[kind] = (shown_at, session.ready_since, session.started_at)
