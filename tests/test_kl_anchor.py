@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from collector.errors import InvadersError
+from collector.outputs import write_json
 from models.a2c import A2C, Batch, kl_to_reference
 from models.a2c import train as train_a2c
 from models.bc import BCConfig, bc_reference
@@ -21,6 +22,7 @@ from models.configs import A2CConfig, GAILConfig, TRPOConfig
 from models.data import RecordingDataset
 from models.gail import GAIL
 from models.gail import train as train_gail
+from models.policy import AgentSpec, CheckpointRef, trained_episodes
 
 from .conftest import SHORT, run_cli
 
@@ -36,10 +38,12 @@ def data(recording_path):
 
 @pytest.fixture(scope="module")
 def bc_run(tmp_path_factory, data):
-    """A BC run of a few updates on the tiny recording (SHORT's environment)."""
+    """A BC run of a few updates on the tiny recording (SHORT's environment), with the
+    data.json that ``invaders train`` writes."""
     run = tmp_path_factory.mktemp("bc") / "bc"
     cfg = BCConfig(updates=4, batch_size=16, val_every=4, save_every=4)
     train_bc(cfg, data, RunDir(run, resume=False), CPU)
+    write_json(run / "data.json", data.describe())
     return run
 
 
@@ -134,6 +138,9 @@ def test_resuming_a_kl_run_loads_the_same_frozen_bc(bc_run, tmp_path):
     saved = json.loads((run / "config.json").read_text())
     assert saved["config"]["kl_to"] == str(bc) and saved["config"]["kl_coef"] == 0.5
     assert saved["kl_to_sha256"] == file_sha256(bc / "checkpoint.pt")
+    # the KL run learned toward a policy of BC's episodes: it counts them as seen (in_sample)
+    seen = trained_episodes(AgentSpec(CheckpointRef.of(run)))
+    assert seen and seen == trained_episodes(AgentSpec(CheckpointRef.of(bc)))
     train_a2c(cfg.replace(steps=20), RunDir(run, resume=True), CPU, env_config=SHORT, resume=True)
     rows = metrics(run)
     assert [r["update"] for r in rows] == ["1", "2"] and all(r["kl_to_bc"] for r in rows)
