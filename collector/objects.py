@@ -20,15 +20,10 @@ envs (``collector.env.make_agent_env(config, observation="objects")``) both call
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from collector.env_config import RAM_SIZE
 from collector.errors import InvadersError
-
-if TYPE_CHECKING:
-    from collector.reader import Episode
 
 #: Steps of history in an observation: the pixel view's 4-frame stack spans the same time, so
 #: objects and pixels agents see equally far back (velocities of shots and the ship, the grid's
@@ -159,8 +154,10 @@ def step_rams(reset_ram: np.ndarray, ram: np.ndarray, frame_skip: int) -> np.nda
     return out
 
 
-def require_ram(episode: Episode) -> None:
-    """Refuses, in one sentence, an episode that stores no RAM (a frames-only import)."""
+def require_ram(episode) -> None:
+    """Refuses, in one sentence, an episode (a ``collector.reader.Episode``: not imported here,
+    which the reader's own imports would make a cycle) that stores no RAM (a frames-only
+    import)."""
     if not episode.has_ram:
         raise InvadersError(
             f"{episode.recording.path} episode {episode.name} stores no RAM (imported as "
@@ -168,7 +165,7 @@ def require_ram(episode: Episode) -> None:
         )
 
 
-def episode_object_features(episode: Episode) -> np.ndarray:
+def episode_object_features(episode) -> np.ndarray:
     """Each agent step's own vector of a recorded episode (no history): float32
     ``(agent_steps, NUM_FEATURES)``, from its stored RAM (no emulator)."""
     require_ram(episode)
@@ -176,7 +173,7 @@ def episode_object_features(episode: Episode) -> np.ndarray:
     return object_features(step_rams(episode.reset_ram, episode.ram, cfg.frame_skip))
 
 
-def episode_object_observations(episode: Episode) -> np.ndarray:
+def episode_object_observations(episode) -> np.ndarray:
     """The observation before each agent step of a recorded episode: float32
     ``(agent_steps, HISTORY, NUM_FEATURES)``, from its stored RAM (no emulator)."""
     return stack_history(episode_object_features(episode))
