@@ -333,7 +333,7 @@ class Settings:
             if "kinds" in f.metadata:
                 continue
             if f.name in saved:
-                values[f.name] = saved[f.name]
+                values[f.name] = _from_json(saved[f.name], hints[f.name])
             elif "absent" in f.metadata:
                 values[f.name] = f.metadata["absent"]
             else:
@@ -381,6 +381,18 @@ class Settings:
             where,
             lambda name, tail: f"{where}: {prefix}{by_field.get(name, name)} {tail}",
         )
+
+
+def _from_json(value: Any, kind: Any) -> Any:
+    """A JSON list where the field holds a tuple, as the tuple (JSON has no tuples)."""
+    kinds = (
+        typing.get_args(kind)
+        if typing.get_origin(kind) in (typing.Union, types.UnionType)
+        else (kind,)
+    )
+    if isinstance(value, list) and any(typing.get_origin(k) is tuple for k in kinds):
+        return tuple(value)
+    return value
 
 
 def _build(cls: type, values: dict[str, Any], where: Any, named) -> Any:
