@@ -256,3 +256,25 @@ def test_serve_keeps_serving_until_ctrl_c(agent_checkpoint):
             proc.kill()
             proc.wait()
     assert processes_left(mark) == []
+
+
+def test_a_screenshot_is_written_whole_and_never_through_a_link(tmp_path, monkeypatch):
+    """The PNG goes through collector.outputs (atomic, never over what is not a regular file),
+    whatever the viewer: here a stand-in that exits at once and a render that returns bytes."""
+    import analysis.view as view
+    from collector.errors import InvadersError
+
+    image = b"\x89PNG\r\n\x1a\n" + bytes(range(256))
+    true = shutil.which("true")
+    monkeypatch.setattr(view.shutil, "which", lambda name: true)
+    monkeypatch.setattr(view, "_render", lambda *args: image)
+    png = tmp_path / "new" / "view.png"
+    view.save_screenshot(tmp_path / "view.rrd", png)
+    assert png.read_bytes() == image and [p.name for p in png.parent.iterdir()] == ["view.png"]
+    elsewhere = tmp_path / "elsewhere.png"
+    link = tmp_path / "link.png"
+    link.symlink_to(elsewhere)  # a dangling link: it does not "exist", but is no regular file
+    with pytest.raises(InvadersError, match=r"link\.png exists and is not a regular file"):
+        view.save_screenshot(tmp_path / "view.rrd", link)
+    assert not elsewhere.exists() and link.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.png", "new"]  # no temporary file
