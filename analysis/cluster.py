@@ -558,6 +558,9 @@ class RolloutJob:
     spec: Any
     out: Path
     options: Any
+    #: what an evaluation takes of its episodes while they are played
+    #: (:class:`analysis.rollout.MeasureSpec`), or None
+    measure: Any = None
 
     @property
     def name(self) -> str:
@@ -594,8 +597,10 @@ class LocalRollouts:
     """Rollouts in this process (its envs in ``pool`` if one is given), played when their
     result is asked for: the default, and what a cluster run must equal.
 
-    Each job's policy is built from its spec on ``device``, sharing loaded networks between
-    jobs that name the same checkpoints. Hybrid rows of the same networks and shared options (a
+    Each job's policy is built from its spec on ``device`` through ``cache`` (the
+    :func:`models.policy.build` cache of the whole evaluation: every checkpoint loaded once;
+    None: one for this runner). A job's :class:`analysis.rollout.MeasureSpec` is taken while it
+    plays (:meth:`measures`). Hybrid rows of the same networks and shared options (a
     lambda sweep: equal :attr:`models.policy.HybridSpec.batch_key`) are played
     ``lambda_batch`` at a time: asked for one, this plays it with the next ones submitted
     (:func:`analysis.rollout.rollout_rows`, one forward pass of each network per step for all
@@ -603,14 +608,21 @@ class LocalRollouts:
     """
 
     def __init__(
-        self, pool=None, *, device=None, keep_finished_on_interrupt: bool = False, lambda_batch=1
+        self,
+        pool=None,
+        *,
+        device=None,
+        keep_finished_on_interrupt: bool = False,
+        lambda_batch=1,
+        cache: dict | None = None,
     ):
         self.lambda_batch = check_lambda_batch(lambda_batch)
         self.pool, self.device = pool, device
         self.keep_finished_on_interrupt = keep_finished_on_interrupt
-        self._networks: dict = {}  # the build cache: checkpoint -> its loaded network
+        self.cache = {} if cache is None else cache  # checkpoint -> its loaded network
         self._waiting: list[RolloutJob] = []  # submitted, not yet played, in order
         self._played: dict[RolloutJob, list[Path]] = {}  # its files, played ahead
+        self._measured: dict[RolloutJob, list] = {}  # its PlayedEpisodes, until asked for
         self.completed = 0  # rollouts played so far (for an ETA)
 
     def submit(self, job: RolloutJob) -> RolloutJob:
@@ -625,7 +637,7 @@ class LocalRollouts:
             return self._played.pop(job)
         batch = [job] + [j for j in self._waiting if j != job and _batches_with(job, j)]
         batch = batch[: self.lambda_batch]
-        policies = [build(j.spec, self.device, self._networks) for j in batch]
+        policies = [build(j.spec, self.device, self.cache) for j in batch]
         opts = job.options
         rows = [
             RolloutRow(
@@ -635,6 +647,7 @@ class LocalRollouts:
                 j.options.episodes,
                 j.options.first_episode or 0,
                 j.options.first_episode is not None,
+                row_measures(j.measure, self.device, self.cache),
             )
             for j, policy in zip(batch, policies, strict=True)
         ]
@@ -650,11 +663,18 @@ class LocalRollouts:
             keep_finished_on_interrupt=self.keep_finished_on_interrupt,
         )
         self._waiting = [w for w in self._waiting if w not in batch]
-        for j, paths in zip(batch, files, strict=True):
+        for j, paths, row in zip(batch, files, rows, strict=True):
             if j != job:
                 self._played[j] = paths
+            if row.measures is not None:
+                self._measured[j] = row.measures.episodes
         self.completed += len(batch)
         return files[0]
+
+    def measures(self, job: RolloutJob) -> list | None:
+        """The :class:`analysis.rollout.PlayedEpisode` s of a job played here (after
+        :meth:`result`), or None where it asked for none."""
+        return self._measured.pop(job, None)
 
     def played_ahead(self, job: RolloutJob) -> bool:
         """Whether ``job`` was played with an earlier one and waits to be asked for."""
@@ -662,6 +682,21 @@ class LocalRollouts:
 
     def close(self) -> None:
         pass
+
+
+def row_measures(measure, device, cache: dict | None):
+    """The :class:`analysis.rollout.RowMeasures` that takes ``measure`` (a
+    :class:`analysis.rollout.MeasureSpec`, or None) while a row plays, its discriminator
+    built through ``cache``."""
+    from analysis.rollout import RowMeasures
+    from models.policy import build_discriminator
+
+    if measure is None:
+        return None
+    disc = None
+    if measure.discriminator is not None:
+        disc = build_discriminator(measure.discriminator, device, cache)
+    return RowMeasures(disc, measure.clip_steps)
 
 
 def _played_in(policy):
@@ -679,11 +714,19 @@ def _batches_with(a: RolloutJob, b: RolloutJob) -> bool:
     return key_a is not None and key_a == key_b and a.options.shared() == b.options.shared()
 
 
-def rollout_task(spec, options, device: str, threads: int, *blobs) -> list[tuple[str, bytes]]:
-    """The body of a rollout task on a worker: rebuild the policy of ``spec`` from ``blobs``
-    (one ``(name, bytes, sha256)`` per checkpoint of the spec, each written to a temporary file
-    and checked by :func:`models.policy.build` against the spec's sha256), play, return the
-    files."""
+def _task_checkpoints(spec, measure) -> list:
+    """The checkpoints a rollout task needs, each once: the spec's, then the measure's."""
+    refs = [*spec.checkpoints, *(measure.checkpoints if measure is not None else ())]
+    return list({ref.path: ref for ref in refs}.values())
+
+
+def rollout_task(spec, options, measure, device: str, threads: int, *blobs) -> tuple:
+    """The body of a rollout task on a worker: rebuild the policy of ``spec`` (and the
+    discriminator of ``measure``, a :class:`analysis.rollout.MeasureSpec` or None) from
+    ``blobs`` (one ``(name, bytes, sha256)`` per checkpoint of :func:`_task_checkpoints`, each
+    written to a temporary file and checked by :func:`models.policy.build` against the spec's
+    sha256), play, return the files and what ``measure`` took of each episode
+    (:func:`measures_to_wire`)."""
     import dataclasses
 
     import torch
@@ -694,20 +737,99 @@ def rollout_task(spec, options, device: str, threads: int, *blobs) -> list[tuple
     setup_worker(threads)
     with tempfile.TemporaryDirectory(prefix="invaders-rollout-") as tmp:
         local: dict[str, CheckpointRef] = {}
-        for i, (ref, (name, data, sha)) in enumerate(zip(spec.checkpoints, blobs, strict=True)):
+        needed = _task_checkpoints(spec, measure)
+        for i, (ref, (name, data, sha)) in enumerate(zip(needed, blobs, strict=True)):
             if _sha256(data) != sha or sha != ref.sha256:
                 raise InvadersError(f"the checkpoint {name} arrived damaged on a worker")
             path = Path(tmp) / f"ckpt{i}-{Path(name).name}"
             path.write_bytes(data)
             local[ref.path] = CheckpointRef(str(path), sha)
-        moved = {
-            f.name: local[value.path]
-            for f in dataclasses.fields(spec)
-            if isinstance(value := getattr(spec, f.name), CheckpointRef)
-        }
-        policy = build(dataclasses.replace(spec, **moved), torch.device(device))
-        paths = rollout(policy, Path(tmp) / "out", **{**_keywords(options), "progress": False})
-        return read_files(Path(tmp) / "out", [p.name for p in paths])
+
+        def moved(obj):
+            return dataclasses.replace(obj, **{
+                f.name: local[value.path]
+                for f in dataclasses.fields(obj)
+                if isinstance(value := getattr(obj, f.name), CheckpointRef)
+            })  # fmt: skip
+
+        device = torch.device(device)
+        cache: dict = {}  # the hybrid's discriminator and the measure's: one network
+        policy = build(moved(spec), device, cache)
+        measures = row_measures(moved(measure) if measure else None, device, cache)
+        keywords = {**_keywords(options), "progress": False, "measures": measures}
+        paths = rollout(policy, Path(tmp) / "out", **keywords)
+        files = read_files(Path(tmp) / "out", [p.name for p in paths])
+        return files, measures_to_wire(measures)
+
+
+def measures_to_wire(measures) -> list[dict] | None:
+    """A row's :class:`analysis.rollout.PlayedEpisode` s as plain values (numbers, names and
+    numpy arrays) for a task's answer; None where none were asked for."""
+    if measures is None:
+        return None
+    out = []
+    for e in measures.episodes:
+        c = e.clips
+        clips = None
+        if c is not None:
+            clips = {"actions": c.actions, "ship_x": c.ship_x, "last": c.last_screen}
+            clips |= {"screens": {int(n): v for n, v in c.screens.items()}, "width": c.width}
+        out.append(
+            {"k": e.k, "file": e.file, "index": e.index, "rewards": e.rewards, "clips": clips}
+        )
+    return out
+
+
+def measures_from_wire(value: Any, allowed: set[str]) -> list:
+    """:func:`measures_to_wire`'s answer from a worker, checked (types, shapes, file names) and
+    made :class:`analysis.rollout.PlayedEpisode` s again."""
+    import numpy as np
+
+    from analysis.rollout import PlayedEpisode
+    from models.clips import SCREEN_FEATURES, PlayedClips
+
+    def bad() -> InvadersError:
+        return InvadersError("a worker sent back measures of a rollout that do not check")
+
+    def array(a, dtype, shape_tail=()) -> np.ndarray:
+        if not isinstance(a, np.ndarray) or a.dtype != dtype or a.shape[1:] != shape_tail:
+            raise bad()
+        return a
+
+    if not isinstance(value, list):
+        raise bad()
+    out = []
+    for e in value:
+        if not isinstance(e, dict) or set(e) != {"k", "file", "index", "rewards", "clips"}:
+            raise bad()
+        if type(e["k"]) is not int or type(e["index"]) is not int or e["file"] not in allowed:
+            raise bad()
+        rewards = e["rewards"]
+        if rewards is not None:
+            rewards = array(rewards, np.float64)
+        clips, c = None, e["clips"]
+        if c is not None:
+            if not isinstance(c, dict) or not isinstance(c.get("screens"), dict):
+                raise bad()
+            actions = array(c.get("actions"), np.int64)
+            ship = array(c.get("ship_x"), np.float64)
+            screens = {}
+            for n, v in c["screens"].items():
+                if type(n) is not int or n < 1:
+                    raise bad()
+                screens[n] = array(v, np.float64, (SCREEN_FEATURES,))
+                if len(screens[n]) != len(actions) // n:
+                    raise bad()
+            last = c.get("last")
+            if not isinstance(last, np.ndarray) or last.shape != (SCREEN_FEATURES,):
+                raise bad()
+            if len(ship) != len(actions) or type(c.get("width")) is not int:
+                raise bad()
+            clips = PlayedClips(actions, ship, screens, last.astype(np.float64), c["width"])
+        if rewards is not None and clips is not None and len(rewards) != len(clips.actions):
+            raise bad()
+        out.append(PlayedEpisode(e["k"], e["file"], e["index"], rewards, clips))
+    return out
 
 
 def _keywords(options) -> dict[str, Any]:
@@ -739,6 +861,7 @@ class RayRollouts:
         # object ref -> (its job, the first episode of its chunk or None), while it runs
         self._pending: dict[Any, tuple[RolloutJob, int | None]] = {}
         self._done: dict[Any, list[Path]] = {}  # object ref -> the paths written
+        self._measured: dict[Any, list] = {}  # object ref -> its PlayedEpisodes
 
     def _blob(self, path: str):
         if path not in self._blobs:
@@ -767,22 +890,28 @@ class RayRollouts:
         threads = max(1, int(self.cpus))
         refs = []
         with _sigint.held():  # Ctrl-C between Ray's calls, not inside them
-            blobs = [self._blob(ref.path) for ref in job.spec.checkpoints]
+            blobs = [self._blob(ref.path) for ref in _task_checkpoints(job.spec, job.measure)]
             for first, episodes in _chunks(options.episodes, self.episodes_per_task):
                 chunk = dataclasses.replace(options, episodes=episodes, first_episode=first)
                 # the checkpoints as top-level arguments: Ray resolves only those object refs
-                ref = self._task.remote(job.spec, chunk, self.device, threads, *blobs)
+                task = (job.spec, chunk, job.measure, self.device, threads, *blobs)
+                ref = self._task.remote(*task)
                 self._pending[ref] = (job, first)
                 refs.append(ref)
         _sigint.check()
         return tuple(refs)
 
-    def _write(self, ref, files) -> None:
+    def _write(self, ref, answer) -> None:
         from analysis.rollout import rollout_file, safe_name
 
         job, first = self._pending.pop(ref)
         prefix = safe_name(job.name)
         allowed = {rollout_file(Path(), prefix, i, first).name for i in range(job.options.num_envs)}
+        if not (isinstance(answer, tuple) and len(answer) == 2):
+            raise InvadersError("a worker sent back something other than files and measures")
+        files, measured = answer
+        if measured is not None:  # checked before any file is written
+            self._measured[ref] = measures_from_wire(measured, allowed)
         self._done[ref] = write_files(
             job.out, files, allowed=allowed, overwrite=job.options.overwrite
         )
@@ -797,6 +926,15 @@ class RayRollouts:
                     self._write(r, self._get(r))
             _sigint.check()
         return sorted(p for ref in handle for p in self._done.pop(ref))
+
+    def measures(self, handle: tuple) -> list | None:
+        """What the rollout of ``handle`` took of its episodes while they were played (after
+        :meth:`result`): every chunk's :class:`analysis.rollout.PlayedEpisode` s, or None
+        where none were asked for."""
+        chunks = [self._measured.pop(ref, None) for ref in handle]
+        if any(c is None for c in chunks):
+            return None
+        return [e for c in chunks for e in c]
 
     def _get(self, ref):
         ray = self.ray
@@ -866,3 +1004,6 @@ class _ConnectOnFirstUse:
 
     def result(self, handle) -> list[Path]:
         return self._executor().result(handle)
+
+    def measures(self, handle) -> list | None:
+        return self._executor().measures(handle)

@@ -54,6 +54,7 @@ from analysis.plan import (
 )
 from analysis.rollout import (
     CohortSpec,
+    MeasureSpec,
     RolloutOptions,
     ScriptedSpec,
     rollout_episode_order,
@@ -67,7 +68,7 @@ from collector.outputs import writable_folder, write_json
 from collector.recording import Recording
 from models.common import file_sha256, format_duration
 from models.data import RecordingDataset, Split
-from models.networks import Discriminator, discriminator_reward
+from models.networks import Discriminator, discriminator_reward, observation_of
 from models.policy import (
     AgentSpec,
     CheckpointRef,
@@ -76,9 +77,8 @@ from models.policy import (
     Policy,
     UniformSpec,
     build,
+    build_discriminator,
     hybrid_log_likelihood,
-    hybrid_reward,
-    load_discriminator,
     require_env,
     trained_episodes,
 )
@@ -116,14 +116,37 @@ def rollout_measures(folder: Path, disc_fn, c2st) -> tuple[list[np.ndarray] | No
     # Read once here: its agent view is built in a temporary folder, not in the shared cache,
     # which every row of a 51-lambda sweep would grow by tens of megabytes.
     with tempfile.TemporaryDirectory(prefix="invaders-rollout-steps-") as tmp:
-        steps = RecordingDataset(folder, val_fraction=0.0, cache_dir=Path(tmp)).all
+        data = RecordingDataset(folder, val_fraction=0.0, cache_dir=Path(tmp))
+        steps = data.all
         rewards = None
         if disc_fn is not None:
             order = rollout_episode_order([e.seed for e in steps.episodes], str(folder))
-            by_file = per_episode(steps, disc_fn)
+            by_file = per_episode(seen_by(data, disc_fn), disc_fn)
             rewards = [by_file[i] for i in order]
         judged = c2st(steps.episodes) if c2st is not None else None
-        del steps  # its memory maps, before their files go
+        del steps, data  # their memory maps, before their files go
+    return rewards, judged
+
+
+def played_measures(episodes: list | None, folder: Path, disc: bool, c2st) -> tuple | None:
+    """:func:`rollout_measures`' answer from what the rollout took of its episodes while it
+    played them (:class:`analysis.rollout.PlayedEpisode`, see :class:`MeasureSpec`): the
+    rewards in episode order ``k``, the c2st's episodes in the order a reader of ``folder``
+    meets them (by file, then index), so that both equal the re-simulated ones. None where it
+    took nothing, or not all that is asked for (``disc``: the rewards; ``c2st``: the clips)."""
+    if episodes is None:
+        return None
+    if (disc and any(e.rewards is None for e in episodes)) or (
+        c2st is not None and any(e.clips is None for e in episodes)
+    ):
+        return None
+    rewards = None
+    if disc:
+        order = rollout_episode_order([e.k for e in episodes], str(folder))
+        rewards = [episodes[i].rewards for i in order]
+    judged = None
+    if c2st is not None:
+        judged = c2st([e.clips for e in sorted(episodes, key=lambda e: (e.file, e.index))])
     return rewards, judged
 
 
@@ -145,7 +168,15 @@ def disc_reward_fn(disc: Discriminator, device: torch.device):
         logits = disc(torch.from_numpy(obs).to(device), torch.from_numpy(actions).to(device))
         return discriminator_reward(logits).double().cpu().numpy()  # -ln(1 - D)
 
+    fn.observation = observation_of(disc)  # what it reads: see seen_by
     return fn
+
+
+def seen_by(dataset: RecordingDataset, reader) -> Split:
+    """Every episode of ``dataset`` as ``reader`` (a policy, or :func:`disc_reward_fn`'s
+    function) reads it: the pixels view, or the objects view for a network trained on objects
+    (issue 32; ``RecordingDataset.viewed_as``, built once)."""
+    return dataset.viewed_as(getattr(reader, "observation", "pixels")).all
 
 
 # -- the c2st of a row ---------------------------------------------------------------------------
@@ -308,6 +339,9 @@ class Inputs:
     env_notes: list[str]  # agents played in another env than the human data's (allowed)
     #: the reference players' recordings (the human-reference row), None without reference rows
     reference_data: RecordingDataset | None = None
+    #: eq. 4.4's discriminator, by checkpoint (what a rollout is asked to score with) and loaded
+    disc_ref: CheckpointRef | None = None
+    discriminator: Discriminator | None = None
 
 
 def _sources(dataset: RecordingDataset) -> str:
@@ -378,10 +412,11 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
     )
     config = human_data.env_config
     reference_data = _reference_data(plan, human_data) if plan.reference_rows else None
-    networks: dict = {}
-    disc = None
+    networks: dict = {}  # the one build cache: every checkpoint of the evaluation loaded once
+    disc, disc_ref = None, None
     if plan.hybrid or plan.discriminator:
-        disc = load_discriminator(plan.discriminator or plan.hybrid[1], device, config)
+        disc_ref = CheckpointRef.of(plan.discriminator or plan.hybrid[1])
+        disc = build_discriminator(disc_ref, device, networks, config)
     agent_specs = [agent_spec_of(agent, config) for agent in plan.agents]
     agent_policies = [build(spec, device, networks) for spec in agent_specs]
     hybrid_specs, hybrid_policy = [], None
@@ -429,6 +464,8 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
         networks=networks,
         others=others,
         disc_fn=disc_reward_fn(disc, device) if disc is not None else None,
+        disc_ref=disc_ref,
+        discriminator=disc,
         hashes=hashes,
         scored_episodes={(f["sha256"], e) for f in human_data.files for e in f["episodes"]},
         judgements=judgements,
@@ -473,18 +510,19 @@ def check_results_folder(out: Path, *, resume: bool, overwrite: bool) -> None:
         )
 
 
-def open_results(out: Path, plan: EvaluationPlan, inputs: Inputs, *, resume: bool) -> None:
+def open_results(out: Path, plan: EvaluationPlan, hashes: dict[str, str], *, resume: bool) -> None:
     """Start ``out`` (write the manifest), or check that a resumed evaluation is the same one:
-    the same arguments and unchanged checkpoints, recordings and judgement files."""
+    the same arguments and unchanged checkpoints, recordings and judgement files (``hashes``:
+    the sha256 of each, by absolute path)."""
     if not resume:
         writable_folder(out)
-        manifest = {"version": MANIFEST_VERSION, "args": plan.args(), "inputs": inputs.hashes}
+        manifest = {"version": MANIFEST_VERSION, "args": plan.args(), "inputs": hashes}
         write_json(out / MANIFEST, manifest)
         return
     before = load_manifest(out)
     if before["args"] != plan.args():
         raise InvadersError(f"cannot resume: the arguments differ from {out / MANIFEST}")
-    changed = [k for k, v in before["inputs"].items() if inputs.hashes.get(k) != v]
+    changed = [k for k, v in before["inputs"].items() if hashes.get(k) != v]
     if changed:
         raise InvadersError(f"cannot resume: {changed[0]} has changed since the evaluation began")
 
@@ -517,18 +555,57 @@ def _clear_row(folder: Path, prefix: str) -> None:
 
 
 # -- the row runner -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Sample:
+    """The people a row is compared with: their episodes' summaries, the episodes as a reader
+    sees them (``steps(reader)``: a policy's likelihood, the discriminator reward; the c2st
+    reads the pixels view), each episode's player (the c2st's groups) and what the c2st calls
+    them."""
+
+    summaries: list[st.EpisodeSummary]
+    steps: Callable[[object], Split]
+    players: list[str]
+    name: str = "the human data"
+
+    @staticmethod
+    def of(dataset: RecordingDataset, summaries_: list[st.EpisodeSummary]) -> Sample:
+        return Sample(summaries_, lambda reader: seen_by(dataset, reader), players_of(dataset))
+
+
+@dataclass
+class Played:
+    """A row's rollout, played here or on a cluster (``how``: ``played``) or read back from
+    disk (``read back``): its files, its episodes' summaries in episode order ``k``, and what
+    it took of them while it played (:class:`analysis.rollout.PlayedEpisode`; None when read
+    back)."""
+
+    name: str
+    folder: Path
+    paths: list[Path]
+    summaries: list[st.EpisodeSummary]
+    measured: list | None
+    how: str
+
+
 class RowRunner:
     """Plays (or, resuming, reads back) each row's rollouts and computes its statistics.
 
     Rows are numbered from the first candidate (1, 2, ...); the reference row (the human data
     compared with itself) has no number. Each row's bootstrap and permutation draws are seeded
     from the evaluation's seed and the row's name, so they do not depend on the other rows.
+
+    A rollout is played once (:meth:`submit`, :meth:`play`) and takes, while it plays, what
+    its rows need (eq. 4.4's rewards, the c2st's clips: :class:`analysis.rollout.MeasureSpec`);
+    :meth:`candidate` scores it against a :class:`Sample` (the evaluation's human data, or
+    :mod:`analysis.per_player`'s held-out episodes of one player). ``inputs``: the
+    evaluation's (its row kinds: the reference rows, agents, recordings, the sweep); None: a
+    runner of candidate rows only, its checkpoints loaded through ``cache``.
     """
 
     def __init__(
         self,
         plan: EvaluationPlan,
-        inputs: Inputs,
+        inputs: Inputs | None,
         out: Path,
         *,
         resume: bool,
@@ -537,13 +614,23 @@ class RowRunner:
         executor=None,
         lambda_batch: int = DEFAULT_LAMBDA_BATCH,
         device: torch.device | None = None,
+        cache: dict | None = None,
     ):
         self.plan, self.inputs, self.out = plan, inputs, out
         self.resume, self.overwrite, self.pool = resume, overwrite, pool
+        self.human = Sample.of(inputs.human_data, inputs.human) if inputs is not None else None
+        self.disc_fn = inputs.disc_fn if inputs is not None else None
         # Who plays the rollouts: here (when a row needs them, the hybrid rows lambda_batch at
         # a time), or an executor such as analysis.cluster.RayRollouts (all at once, from
-        # submit_all).
-        self.rollouts = executor or LocalRollouts(pool, device=device, lambda_batch=lambda_batch)
+        # submit_all). Every checkpoint through one build cache.
+        cache = inputs.networks if inputs is not None else cache
+        self.rollouts = executor or LocalRollouts(
+            pool, device=device, lambda_batch=lambda_batch, cache=cache
+        )
+        # what each rollout takes while it plays, so that no row is re-simulated: eq. 4.4's
+        # r(s, a) and the c2st's clips
+        disc_ref = inputs.disc_ref if inputs is not None else None
+        self.measure = MeasureSpec(disc_ref, (C2STConfig.clip_steps,) if plan.c2st else ())
         self.jobs: dict[str, object] = {}  # row name -> its rollout's handle
         self.numbered = 0  # candidate rows finished so far
         self.played = 0  # rows whose rollouts were played in this process so far
@@ -553,30 +640,37 @@ class RowRunner:
     def submit_all(self) -> None:
         """Hand every row's rollout that is not already complete to the rollout runner; the
         rows complete on disk are read back."""
-        plan, inputs = self.plan, self.inputs
-        specs = [*inputs.agent_specs, *inputs.hybrid_specs]
-        for spec in specs:
-            name = spec.name
-            folder = self.out / "rollouts" / safe_name(name)
-            if self.resume and _complete_rollouts(folder, plan.episodes, plan.seed) is not None:
-                continue
-            if self.resume or self.overwrite:
-                _clear_row(folder, safe_name(name))  # a resumed row's partial files go
-            # each agent plays in the env it was trained in (load_inputs checked it)
-            options = RolloutOptions(
-                episodes=plan.episodes,
-                num_envs=plan.num_envs,
-                seed=plan.seed,
-                name=name,
-                overwrite=self.overwrite or self.resume,
-            )
-            self.jobs[name] = self.rollouts.submit(RolloutJob(spec, folder, options))
+        for spec in [*self.inputs.agent_specs, *self.inputs.hybrid_specs]:
+            self.submit(spec)
+
+    def submit(self, spec) -> None:
+        """Hand ``spec``'s rollout to the rollout runner, unless it is complete on disk and
+        the evaluation resumes (then :meth:`play` reads it back)."""
+        plan, name = self.plan, spec.name
+        folder = self.out / "rollouts" / safe_name(name)
+        if self.resume and _complete_rollouts(folder, plan.episodes, plan.seed) is not None:
+            return
+        if self.resume or self.overwrite:
+            _clear_row(folder, safe_name(name))  # a resumed row's partial files go
+        # each agent plays in the env it was trained in (load_inputs checked it)
+        options = RolloutOptions(
+            episodes=plan.episodes,
+            num_envs=plan.num_envs,
+            seed=plan.seed,
+            name=name,
+            overwrite=self.overwrite or self.resume,
+        )
+        self.jobs[name] = self.rollouts.submit(RolloutJob(spec, folder, options, self.measure))
 
         # Each kind of row.
 
     def reference(self) -> Row:
         inputs = self.inputs
-        rewards = per_episode(inputs.human_data.all, inputs.disc_fn) if inputs.disc_fn else None
+        rewards = (
+            per_episode(seen_by(inputs.human_data, inputs.disc_fn), inputs.disc_fn)
+            if inputs.disc_fn
+            else None
+        )
         name = inputs.reference_source
         row = self._row(name, None, inputs.human, None, rewards, source=name, reference=True)
         self._report(row, "reference")
@@ -594,7 +688,9 @@ class RowRunner:
     def human_reference(self) -> Row:
         inputs = self.inputs
         data = inputs.reference_data
-        rewards = per_episode(data.all, inputs.disc_fn) if inputs.disc_fn else None
+        rewards = (
+            per_episode(seen_by(data, inputs.disc_fn), inputs.disc_fn) if inputs.disc_fn else None
+        )
         files = [Path(f["path"]) for f in data.files]
         name = HUMAN_REFERENCE
         row = self._row(name, None, summaries(files), None, rewards, _sources(data), numbered=False)
@@ -694,7 +790,11 @@ class RowRunner:
     def existing(self, path: str, dataset: RecordingDataset) -> Row:
         """Recordings that exist already as a row: scripted players, saved rollouts, people."""
         inputs = self.inputs
-        rewards = per_episode(dataset.all, inputs.disc_fn) if inputs.disc_fn else None
+        rewards = (
+            per_episode(seen_by(dataset, inputs.disc_fn), inputs.disc_fn)
+            if inputs.disc_fn
+            else None
+        )
         files = [Path(f["path"]) for f in dataset.files]
         row = self._row(Path(path).stem, None, summaries(files), None, rewards, _sources(dataset))
         attach_c2st(row, self._c2st(row.name, players_of(dataset))(dataset.all.episodes))
@@ -705,7 +805,7 @@ class RowRunner:
         first = self.inputs.hybrid_policy
         # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
         # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
-        parts = per_episode(self.inputs.human_data.all, _pi_and_r(first))
+        parts = per_episode(seen_by(self.inputs.human_data, first), _pi_and_r(first))
         rows = []
         in_sample = self._in_sample(self.inputs.hybrid_specs[0])  # one policy and one D for all
         for spec in self.inputs.hybrid_specs:
@@ -715,14 +815,17 @@ class RowRunner:
         return rows
 
     # What they share.
-    def _candidate(
-        self, policy: Policy, name: str, lam: float | None, loglik=None, in_sample=None
-    ) -> Row:
-        inputs = self.inputs
+    def play(self, name: str) -> Played:
+        """The rollout of the row ``name``: played (submitted by :meth:`submit`), or read back
+        from disk."""
         folder = self.out / "rollouts" / safe_name(name)
-        if name in self.jobs:  # submitted by submit_all: played here (or on the cluster)
+        measured = None  # what the rollout took while it played, if it did
+        if name in self.jobs:  # submitted: played here (or on the cluster)
             started = time.perf_counter()
-            paths = self.rollouts.result(self.jobs.pop(name))
+            handle = self.jobs.pop(name)
+            paths = self.rollouts.result(handle)
+            if hasattr(self.rollouts, "measures"):
+                measured = self.rollouts.measures(handle)
             self.play_seconds += time.perf_counter() - started
             # a batch of hybrid rows is played at once: the runner counts them all
             self.played = getattr(self.rollouts, "completed", self.played + 1)
@@ -730,44 +833,85 @@ class RowRunner:
         else:
             paths = _complete_rollouts(folder, self.plan.episodes, self.plan.seed)
             how = "read back"
+        return Played(name, folder, paths, summaries(paths, rollout=True), measured, how)
+
+    def _candidate(
+        self, policy: Policy, name: str, lam: float | None, loglik=None, in_sample=None
+    ) -> Row:
+        return self.candidate(self.play(name), policy, lam, loglik, in_sample)
+
+    def candidate(
+        self,
+        played: Played,
+        policy: Policy,
+        lam: float | None = None,
+        loglik=None,
+        in_sample=None,
+        *,
+        sample: Sample | None = None,
+        number: int | None = None,
+        label: str | None = None,
+    ) -> Row:
+        """The row of ``played`` (a rollout of ``policy``) against ``sample`` (default: the
+        evaluation's human data): the statistics, eq. 4.4 (with a discriminator), the
+        likelihood of the sample under ``policy`` (unless ``loglik`` is given), the c2st,
+        and with ``--bootstrap`` the intervals and permutation p-values. ``number``: the row's
+        number (default: the next one; given, no progress line is printed); ``label``: what
+        seeds its draws and names it in the c2st's lines (default its name)."""
+        sample = sample or self.human
+        name, label = played.name, label or played.name
         if loglik is None and hasattr(policy, "log_likelihood"):  # a scripted player has none
-            loglik = per_episode(inputs.human_data.all, policy.log_likelihood)
-        c2st = self._c2st(name) if self.plan.c2st else None
-        rewards, judged = rollout_measures(folder, inputs.disc_fn, c2st)
-        cand = summaries(paths, rollout=True)
-        row = self._row(name, lam, cand, loglik, rewards, f"agent:{safe_name(name)}")
+            loglik = per_episode(sample.steps(policy), policy.log_likelihood)
+        c2st = self._c2st(label, sample=sample) if self.plan.c2st else None
+        taken = played_measures(played.measured, played.folder, self.disc_fn is not None, c2st)
+        # a row read back (--resume) is re-simulated: its rollout took nothing in this process
+        rewards, judged = taken or rollout_measures(played.folder, self.disc_fn, c2st)
+        row = self._row(
+            name, lam, played.summaries, loglik, rewards, f"agent:{safe_name(name)}",
+            human=sample.summaries, number=number, label=label,
+        )  # fmt: skip
         row.in_sample = in_sample
         attach_c2st(row, judged)
-        self._report(row, how)
+        if number is None:
+            self._report(row, played.how)
         return row
 
-    def _c2st(self, name: str, groups: list | None = None):
-        """The classifier two-sample tests of a row's episodes against the human data
-        (:func:`row_c2st`): ``groups`` are its episodes' players (recordings), None for a
-        rollout. None where ``--no-c2st``."""
-        human = self.inputs.human_data
+    def _c2st(self, name: str, groups: list | None = None, sample: Sample | None = None):
+        """The classifier two-sample tests of a row's episodes against ``sample`` (default:
+        the human data; :func:`row_c2st`): ``groups`` are its episodes' players
+        (recordings), None for a rollout. None where ``--no-c2st``."""
+        sample = sample or self.human
 
         def test(episodes):
             if not self.plan.c2st:
                 return None
+            human = sample.steps(None).episodes  # the pixels view: the clips read frames
             return row_c2st(
-                human.all.episodes, players_of(human), episodes, groups, name, self.plan.seed
-            )
+                human, sample.players, episodes, groups, name, self.plan.seed,
+                human_name=sample.name,
+            )  # fmt: skip
 
         return test
 
     def _row(
-        self, name, lam, cand, loglik, rewards, source: str, reference=False, numbered=True
-    ) -> Row:
-        """A row of ``cand`` against the human data; ``reference``: the human data itself
-        (no tests); ``numbered``: a candidate (the reference rows are not)."""
-        human = self.inputs.human
+        self, name, lam, cand, loglik, rewards, source: str, reference=False, numbered=True,
+        *, human=None, number=None, label=None,
+    ) -> Row:  # fmt: skip
+        """A row of ``cand`` against the human data (or ``human``, summaries); ``reference``:
+        the human data itself (no tests); ``numbered``: a candidate (the reference rows are
+        not), numbered ``number`` (default: the next); ``label`` seeds its draws (default
+        ``name``)."""
+        human = self.inputs.human if human is None else human
         numbered = numbered and not reference
-        number = self.numbered + 1 if numbered else None
+        counted = numbered and number is None
+        if counted:
+            number = self.numbered + 1
+        elif not numbered:
+            number = None
         row = make_row(name, lam, cand, human, loglik, rewards, number=number, source=source)
         n = self.plan.bootstrap
         if n:
-            seed = [self.plan.seed, zlib.crc32(name.encode())]
+            seed = [self.plan.seed, zlib.crc32((label or name).encode())]
             row.intervals = st.bootstrap_intervals(
                 cand, human, loglik=loglik, disc_rewards=rewards, resamples=n, seed=seed
             )
@@ -778,7 +922,7 @@ class RowRunner:
                     p["length_p"],
                     p["action_pair_p"],
                 )
-        if numbered:
+        if counted:
             self.numbered += 1
         return row
 
@@ -809,12 +953,8 @@ def _pi_and_r(hybrid: HybridPolicy):
     """Per step: ``pi(.|s)``, ``r(s, .)`` and the human's action, as one ``(B, 2A + 1)`` array
     (split by :func:`_split_pi_r_a`)."""
 
-    @torch.inference_mode()
     def fn(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        t = torch.from_numpy(obs).to(hybrid.device)
-        pi = hybrid.policy.probabilities_t(t).double().cpu().numpy()
-        r = hybrid_reward(hybrid.discriminator.all_actions(t), hybrid.temperature)
-        r = r.double().cpu().numpy()
+        pi, r = (x.cpu().numpy() for x in hybrid.parts(obs))  # float64, as the hybrid plays
         return np.concatenate([pi, r, actions.reshape(-1, 1).astype(np.float64)], axis=1)
 
     return fn
@@ -863,7 +1003,7 @@ def run_evaluation(
     check_results_folder(out, resume=resume, overwrite=overwrite)
     inputs = load_inputs(plan, device)
     created = not out.exists()
-    open_results(out, plan, inputs, resume=resume)
+    open_results(out, plan, inputs.hashes, resume=resume)
     # One pool of env workers for every row; nullcontext() steps the envs in this process.
     with EnvWorkers(workers) if workers > 1 else contextlib.nullcontext() as pool:
         runner = RowRunner(

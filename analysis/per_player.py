@@ -33,28 +33,16 @@ import contextlib
 import math
 import sys
 import tempfile
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import torch
 
 from analysis import statistics as st
-from analysis.cluster import LocalRollouts, RolloutJob
-from analysis.evaluate import (
-    _clear_row,
-    _complete_rollouts,
-    attach_c2st,
-    check_results_folder,
-    make_row,
-    open_results,
-    per_episode,
-    row_c2st,
-)
+from analysis.evaluate import RowRunner, Sample, check_results_folder, make_row, open_results
 from analysis.plan import EvaluationPlan
-from analysis.rollout import RolloutOptions, safe_name
+from analysis.rollout import safe_name
 from analysis.table import Row, write_table
 from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
@@ -255,7 +243,7 @@ def run_per_player(
     if plan.identifier:
         ident_ckpt = Path(identifier.path)
         hashes[str(ident_ckpt.resolve())] = file_sha256(ident_ckpt)
-    open_results(out, plan, SimpleNamespace(hashes=hashes), resume=resume)
+    open_results(out, plan, hashes, resume=resume)
 
     # every row's rollouts, played once (a pooled row serves every player); the uniform
     # policy's also for the attribution floor, played for it alone where no row is uniform
@@ -265,30 +253,25 @@ def run_per_player(
         floor_spec = UniformSpec(config)
         specs.append(floor_spec)
     episodes_of: dict[str, Split] = {}
-    summaries_of: dict[str, list[st.EpisodeSummary]] = {}
     with contextlib.ExitStack() as stack:
         # the rollouts' agent views, for the attribution test: built once, removed at the end
         steps_cache = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="invaders-pp-")))
         pool = stack.enter_context(EnvWorkers(workers)) if workers > 1 else None
-        rollouts = LocalRollouts(pool, device=device)
+        # evaluate's row runner: each row played once, taking its c2st clips as it plays
+        runner = RowRunner(
+            plan, None, out, resume=resume, overwrite=overwrite, pool=pool, device=device,
+            cache=cache,
+        )  # fmt: skip
+        played = {}
         for k, spec in enumerate(specs):
-            folder = out / "rollouts" / safe_name(spec.name)
-            paths = _complete_rollouts(folder, plan.episodes, plan.seed) if resume else None
-            if paths is None:
-                if resume or overwrite:
-                    _clear_row(folder, safe_name(spec.name))
-                options = RolloutOptions(
-                    episodes=plan.episodes,
-                    num_envs=plan.num_envs,
-                    seed=plan.seed,
-                    name=spec.name,
-                    overwrite=overwrite or resume,
-                )
+            runner.submit(spec)
+            if spec.name in runner.jobs:  # else complete on disk, read back
                 print(f"[{k + 1}/{len(specs)}] playing {spec.name}", file=sys.stderr, flush=True)
-                paths = rollouts.result(rollouts.submit(RolloutJob(spec, folder, options)))
-            rows_data = RecordingDataset(folder, val_fraction=0.0, cache_dir=steps_cache)
-            episodes_of[spec.name] = rows_data.all
-            summaries_of[spec.name] = _summaries(rows_data.all.episodes)
+            played[spec.name] = runner.play(spec.name)
+            if identifier is not None:  # the identifier reads frames: the rollout's agent view
+                folder = played[spec.name].folder
+                rows_data = RecordingDataset(folder, val_fraction=0.0, cache_dir=steps_cache)
+                episodes_of[spec.name] = rows_data.all
 
         identifier_train: set[Key] = set()
         if identifier is not None:
@@ -298,36 +281,21 @@ def run_per_player(
         for player, spec, held_out in imitators:
             human = _summaries(held_out)
             held_split = Split(held_out)
+            sample = Sample(
+                human, lambda reader, s=held_split: s, [player] * len(held_out),
+                f"{player}'s held-out episodes",
+            )  # fmt: skip
             rows = [make_row(f"{player} held-out", None, human, human, None, None, source=player)]
             for number, (row_spec, policy) in enumerate(
                 [(spec, build(spec, device, cache)), *zip(pooled, pooled_policies, strict=True)], 1
             ):
-                loglik = per_episode(held_split, policy.log_likelihood)
-                cand = summaries_of[row_spec.name]
-                source = f"agent:{row_spec.name}"
-                row = make_row(
-                    row_spec.name, None, cand, human, loglik, None, number=number, source=source
-                )
                 # as evaluate's column: validation episodes count (a run chose its weights there)
                 seen = trained_episodes(row_spec)
-                if seen is not None:
-                    row.in_sample = any(key(e) in seen for e in held_out)
-                seed = [plan.seed, zlib.crc32(f"{player}/{row_spec.name}".encode())]
-                if plan.bootstrap:
-                    row.intervals = st.bootstrap_intervals(
-                        cand, human, loglik=loglik, resamples=plan.bootstrap, seed=seed
-                    )
-                    p = st.permutation_pvalues(cand, human, permutations=plan.bootstrap, seed=seed)
-                    row.score_p, row.length_p = p["score_p"], p["length_p"]
-                    row.action_pair_p = p["action_pair_p"]
-                if plan.c2st:
-                    played = episodes_of[row_spec.name].episodes
-                    judged = row_c2st(
-                        held_out, [player] * len(held_out), played, None,
-                        f"{player}/{row_spec.name}", plan.seed,
-                        human_name=f"{player}'s held-out episodes",
-                    )  # fmt: skip
-                    attach_c2st(row, judged)
+                in_sample = None if seen is None else any(key(e) in seen for e in held_out)
+                row = runner.candidate(
+                    played[row_spec.name], policy, None, None, in_sample, sample=sample,
+                    number=number, label=f"{player}/{row_spec.name}",
+                )  # fmt: skip
                 rows.append(row)
             result = PlayerResult(player, spec.name, len(held_out), rows)
             if identifier is not None:

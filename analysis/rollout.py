@@ -29,6 +29,7 @@ import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,6 +38,7 @@ from collector.env_pool import EnvWorkers, RecordedEnvs
 from collector.errors import InvadersError
 from collector.schema import make_header
 from collector.scripted import make_policy
+from collector.settings import MISSING, Settings, option
 from models.common import Progress
 from models.policy import BUILDERS, Policy, batched_probabilities, sample_actions
 
@@ -152,7 +154,7 @@ BUILDERS[CohortSpec] = lambda spec, device, cache: _cohort_agent(spec)
 
 
 @dataclass(frozen=True)
-class RolloutOptions:
+class RolloutOptions(Settings):
     """How a rollout is played and saved (the keyword arguments of :func:`rollout`), checked
     once here for every way of playing it (this process, env workers, Ray tasks).
 
@@ -160,28 +162,19 @@ class RolloutOptions:
     is the default one, thesis B.1). ``name``: of the source and files (None: the policy's).
     ``first_episode``: play the chunk of episodes ``first_episode ..`` of the rollout."""
 
-    episodes: int
-    num_envs: int = 8
-    seed: int = 0
-    config: EnvConfig | None = None
-    name: str | None = None
-    store_frames: bool = False
-    overwrite: bool = False
-    progress: bool = True
-    first_episode: int | None = None
+    episodes: int = option(MISSING, "episodes to play", minimum=1)
+    num_envs: int = option(8, "envs played at once", minimum=1, flag="--envs")
+    seed: int = option(0, "seed of episode 0", minimum=0)
+    config: EnvConfig | None = option(None, "the environment", flag=False)
+    name: str | None = option(None, "the source's and files' name", flag=False)
+    store_frames: bool = option(False, "store RGB frames", flag=False)
+    overwrite: bool = option(False, "replace existing files", flag=False)
+    progress: bool = option(True, "show progress", flag=False)
+    first_episode: int | None = option(
+        None, "the chunk's first episode", minimum=0, flag=False, named="the first episode"
+    )
     #: the options hybrid rows played together must share
     SHARED = ("num_envs", "seed", "config", "store_frames", "overwrite", "progress")
-
-    def __post_init__(self) -> None:
-        checks = [("--episodes", self.episodes, 1), ("--envs", self.num_envs, 1)]
-        checks += [("--seed", self.seed, 0)]
-        if self.first_episode is not None:
-            checks.append(("the first episode", self.first_episode, 0))
-        for flag, value, low in checks:
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise InvadersError(
-                    f"{flag} must be a whole number of at least {low}, not {value!r}"
-                )
 
     def shared(self) -> tuple:
         return tuple(getattr(self, k) for k in self.SHARED)
@@ -221,6 +214,83 @@ class RolloutRow:
     episodes: int
     first_episode: int = 0
     chunk: bool = False
+    #: what to take of each episode while it is played (an evaluation's row), or None
+    measures: RowMeasures | None = None
+
+
+# -- what an evaluated row takes while it is played -----------------------------------------------
+@dataclass(frozen=True)
+class MeasureSpec:
+    """What an evaluation needs of a row's episodes, asked of the rollout that plays them (so
+    nothing is re-simulated afterwards): eq. 4.4's ``r(s, a)`` of the ``discriminator``
+    checkpoint at every step (None: not asked), and the clip features of clips of each length
+    in ``clip_steps`` (the c2st's; empty: none). Sent to Ray tasks as it is."""
+
+    discriminator: Any = None  # models.policy.CheckpointRef
+    clip_steps: tuple[int, ...] = ()
+
+    @property
+    def checkpoints(self) -> tuple:
+        return (self.discriminator,) if self.discriminator is not None else ()
+
+
+@dataclass
+class PlayedEpisode:
+    """What a row's evaluation takes of one episode while it is played: its index ``k`` in the
+    rollout, its recording file's name and its index there (readers of the folder meet the
+    episodes by file, then index), eq. 4.4's ``r(s, a)`` of each step (float64 ``(T,)``) and its
+    clips' inputs (:class:`models.clips.PlayedClips`); each None where not asked for, or where
+    the row's observations are not what it needs (an objects policy's: no frames)."""
+
+    k: int
+    file: str
+    index: int
+    rewards: np.ndarray | None
+    clips: Any = None  # models.clips.PlayedClips
+
+
+class RowMeasures:
+    """Takes a row's :class:`PlayedEpisode` s while :func:`rollout_rows` plays it:
+    ``discriminator`` (a loaded :class:`models.networks.Discriminator`, or None) scores each
+    step, and clips of ``clip_steps`` are cut as in :func:`models.clips.clip_features`. The
+    discriminator a hybrid row plays with gives its ``r(s, .)`` for free: the same network
+    object (one build cache) at temperature 1 is not run again."""
+
+    def __init__(self, discriminator=None, clip_steps: tuple[int, ...] = ()):
+        self.discriminator = discriminator
+        self.clip_steps = tuple(clip_steps)
+        self.episodes: list[PlayedEpisode] = []
+        self._open: dict[int, tuple[PlayedEpisode, list, Any]] = {}  # env -> taking
+
+    def begin(self, env: int, k: int, file: str, index: int) -> None:
+        from models.clips import ClipRecorder
+
+        recorder = ClipRecorder(self.clip_steps) if self.clip_steps else None
+        self._open[env] = (PlayedEpisode(k, file, index, None), [], recorder)
+
+    def take(self, env: int, obs: np.ndarray, action: int, reward: float | None) -> None:
+        """One step of ``env``: the observation the action was chosen on, and its ``r(s, a)``
+        (None: not scored)."""
+        _, rewards, recorder = self._open[env]
+        rewards.append(reward)
+        if recorder is not None and obs.ndim == 3:  # pixels; an objects view has no frame
+            recorder.step(obs[-1], action)
+
+    def end(self, env: int) -> None:
+        episode, rewards, recorder = self._open.pop(env)
+        if self.discriminator is not None and None not in rewards:
+            episode.rewards = np.array(rewards, dtype=np.float64)
+        if recorder is not None and len(recorder.actions) == len(rewards):
+            episode.clips = recorder.finish()
+        self.episodes.append(episode)
+
+    def reuses(self, policy) -> bool:
+        """Whether ``policy``'s own pass gives this row's ``r(s, .)`` (see the class)."""
+        return (
+            self.discriminator is not None
+            and getattr(policy, "discriminator", None) is self.discriminator
+            and getattr(policy, "temperature", None) == 1.0
+        )
 
 
 def rollout(
@@ -238,6 +308,7 @@ def rollout(
     workers: EnvWorkers | None = None,
     keep_finished_on_interrupt: bool = False,
     first_episode: int | None = None,
+    measures: RowMeasures | None = None,
 ) -> list[Path]:
     """Play ``episodes`` episodes with ``policy``; returns the recording files written.
 
@@ -248,7 +319,8 @@ def rollout(
     ``workers`` steps the envs in those processes (one batched policy call per step either
     way). Failed, it leaves no files behind; so does Ctrl-C, unless
     ``keep_finished_on_interrupt``: then the finished episodes are kept and
-    :class:`RolloutInterrupted` says where.
+    :class:`RolloutInterrupted` says where. ``measures`` takes what an evaluation needs of
+    each episode while it is played (:class:`RowMeasures`).
     """
     config = config or getattr(policy, "env_config", None) or EnvConfig()
     row = RolloutRow(
@@ -258,6 +330,7 @@ def rollout(
         episodes,
         first_episode or 0,
         first_episode is not None,
+        measures,
     )
     options = dict(store_frames=store_frames, overwrite=overwrite, progress=progress)
     options.update(workers=workers, keep_finished_on_interrupt=keep_finished_on_interrupt)
@@ -284,11 +357,6 @@ def rollout_rows(
     The files of each row are those :func:`rollout` would write for it alone, episode for
     episode (see the module docstring). Failure and Ctrl-C: as :func:`rollout`, for all rows.
     """
-    for row in rows:
-        if row.episodes < 1:
-            raise InvadersError(f"--episodes must be at least 1, not {row.episodes}")
-        if row.first_episode < 0:
-            raise InvadersError(f"the first episode must be at least 0, not {row.first_episode}")
     names = [safe_name(row.name) for row in rows]
     paths, headers, row_of = [], [], []
     for r, (row, name) in enumerate(zip(rows, names, strict=True)):
@@ -299,7 +367,10 @@ def rollout_rows(
             paths.append(rollout_file(row.out, name, i, first))
             headers.append(header)
             row_of.append(r)
-    options = {"store_frames": store_frames, "overwrite": overwrite}
+    # each row's envs show its policy what it reads (issue 32: pixels or objects; a scripted
+    # player reads the RAM): a pixels checkpoint never plays an objects env, nor the reverse
+    seen = [getattr(rows[r].policy, "observation", "pixels") for r in row_of]
+    options = {"store_frames": store_frames, "overwrite": overwrite, "observation": seen}
     if workers is not None and workers.size > 1:
         envs = workers.open(config, paths, headers, **options)
     else:
@@ -309,6 +380,7 @@ def rollout_rows(
     try:
         next_k = [row.first_episode for row in rows]  # the next episode each row starts
         rngs: dict[int, np.random.Generator] = {}  # env -> the action stream of its episode
+        in_file = [0] * len(paths)  # episodes each env's file holds so far
 
         def start(g: int, seeds: dict[int, int]) -> None:
             r = row_of[g]
@@ -318,6 +390,9 @@ def rollout_rows(
             seeds[g] = seed + k
             if isinstance(rows[r].policy, ScriptedAgent):
                 rows[r].policy.begin(g)
+            if rows[r].measures is not None:
+                rows[r].measures.begin(g, k, paths[g].name, in_file[g])
+            in_file[g] += 1
 
         seeds: dict[int, int] = {}
         for g in range(len(paths)):
@@ -326,7 +401,8 @@ def rollout_rows(
         bar = Progress(total, unit="episodes") if progress else None
         steps = 0  # agent steps played, so the line moves while the first episodes run
         while finished < total:
-            actions = _act(rows, row_of, state, rngs)
+            actions, hybrid_rewards = _act(rows, row_of, state, rngs)
+            _take_measures(rows, row_of, state, actions, hybrid_rewards)
             state = envs.step(actions)
             steps += len(actions)
             seeds = {}
@@ -335,6 +411,8 @@ def rollout_rows(
                     finished += 1
                     del state[g]
                     r = row_of[g]
+                    if rows[r].measures is not None:
+                        rows[r].measures.end(g)
                     if next_k[r] < rows[r].first_episode + rows[r].episodes:
                         start(g, seeds)
             if seeds:
@@ -356,8 +434,10 @@ def rollout_rows(
     return [[p for p, r in zip(paths, row_of, strict=True) if r == i] for i in range(len(rows))]
 
 
-def _act(rows: list[RolloutRow], row_of: list[int], state: dict, rngs: dict) -> dict[int, int]:
-    """Every live env's next action, each drawn from its episode's own stream."""
+def _act(rows: list[RolloutRow], row_of: list[int], state: dict, rngs: dict) -> tuple[dict, dict]:
+    """Every live env's next action, each drawn from its episode's own stream; and, for the
+    hybrid rows that take eq. 4.4 from their own pass (:meth:`RowMeasures.reuses`), row ->
+    ``r(s, .)`` of its live envs in env order."""
     live = {}  # row -> its live envs, in env order
     for g in sorted(state):
         live.setdefault(row_of[g], []).append(g)
@@ -370,14 +450,72 @@ def _act(rows: list[RolloutRow], row_of: list[int], state: dict, rngs: dict) -> 
                 actions[g] = int(policy.act(g, state[g].ram, state[g].lives, rngs[g]))
         else:
             networked.append(r)
+    reused = {}
     if networked:
         obs = [np.stack([state[g].obs for g in live[r]]) for r in networked]
-        probs = batched_probabilities([rows[r].policy for r in networked], obs)
-        for r, p in zip(networked, probs, strict=True):
+        rewards: list = [None] * len(networked)
+        probs = batched_probabilities([rows[r].policy for r in networked], obs, rewards)
+        for r, p, reward in zip(networked, probs, rewards, strict=True):
             u = np.array([rngs[g].random() for g in live[r]])
             for g, a in zip(live[r], sample_actions(p, u), strict=True):
                 actions[g] = int(a)
-    return actions
+            measures = rows[r].measures
+            if reward is not None and measures is not None and measures.reuses(rows[r].policy):
+                reused[r] = reward
+    return actions, reused
+
+
+def _take_measures(rows, row_of, state: dict, actions: dict, reused: dict) -> None:
+    """Each measured row's step: eq. 4.4's ``r(s, a)`` (from the hybrid's own pass where it
+    played with the row's discriminator, else one pass of that discriminator over the live envs
+    of every row that scores with it) and the clip inputs, on the observations just acted on."""
+    live: dict[int, list[int]] = {}
+    for g in sorted(actions):
+        if rows[row_of[g]].measures is not None:
+            live.setdefault(row_of[g], []).append(g)
+    if not live:
+        return
+    reward: dict[int, float | None] = {}
+    scored: dict[int, list[int]] = {}  # id(discriminator) -> envs it scores this step
+    networks = {}
+    for r, envs in live.items():
+        measures = rows[r].measures
+        if r in reused:
+            a = [actions[g] for g in envs]
+            reward.update(zip(envs, reused[r][np.arange(len(envs)), a].tolist(), strict=True))
+        elif measures.discriminator is not None:
+            disc = measures.discriminator
+            wanted = getattr(disc, "observation", "pixels")
+            for g in envs:
+                if _observation_kind(state[g].obs) == wanted:
+                    scored.setdefault(id(disc), []).append(g)
+                    networks[id(disc)] = disc
+    for key, envs in scored.items():
+        values = _discriminator_rewards(
+            networks[key], np.stack([state[g].obs for g in envs]), [actions[g] for g in envs]
+        )
+        reward.update(zip(envs, values.tolist(), strict=True))
+    for r, envs in live.items():
+        for g in envs:
+            rows[r].measures.take(g, state[g].obs, actions[g], reward.get(g))
+
+
+def _observation_kind(obs: np.ndarray) -> str:
+    return "pixels" if obs.ndim == 3 else "objects"
+
+
+def _discriminator_rewards(disc, obs: np.ndarray, actions: list[int]) -> np.ndarray:
+    """Eq. 4.4's ``r(s, a) = -ln(1 - D(s, a))`` of a batch, float64, as the evaluation of a
+    recording computes it (:func:`analysis.evaluate.disc_reward_fn`)."""
+    import torch
+
+    from models.networks import discriminator_reward
+
+    device = next(disc.parameters()).device
+    with torch.inference_mode():
+        t = torch.from_numpy(obs).to(device)
+        a = torch.as_tensor(actions, dtype=torch.int64, device=device)
+        return discriminator_reward(disc(t, a)).double().cpu().numpy()
 
 
 def rollout_episode_order(seeds: list[int], what: str = "the rollout") -> list[int]:

@@ -13,6 +13,7 @@ leftmost and rightmost lit alien columns (4).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -67,6 +68,92 @@ def ship_x(newest: np.ndarray) -> np.ndarray:
     return np.where(count > 0, (lower + upper) / 2.0, np.nan)
 
 
+#: the screen's features of a clip (its last step's frame): the 6x6 pool and the four lit shares
+SCREEN_FEATURES = POOL * POOL + 4
+
+
+def screen_features(newest_frame: np.ndarray) -> np.ndarray:
+    """The screen part of a clip's features, from the newest 84x84 frame of its last step:
+    the frame pooled to 6x6 (36), the lit share of the aliens' and the shields' rows and the
+    leftmost and rightmost lit alien columns: float64 ``(40,)``."""
+    frame = np.asarray(newest_frame, dtype=np.float64) / 255.0
+    h, w = frame.shape
+    pooled = frame[: h - h % POOL, : w - w % POOL]
+    pooled = pooled.reshape(POOL, h // POOL, POOL, w // POOL).mean(axis=(1, 3))
+    aliens = frame[ALIEN_ROWS] > LIT / 255.0
+    alien_cols = np.flatnonzero(aliens.any(axis=0))
+    screen = [
+        aliens.mean(),
+        (frame[SHIELD_ROWS] > LIT / 255.0).mean(),
+        alien_cols.min() / w if len(alien_cols) else 0.5,
+        alien_cols.max() / w if len(alien_cols) else 0.5,
+    ]
+    return np.concatenate([pooled.ravel(), screen])
+
+
+@dataclass
+class PlayedClips:
+    """What :func:`clip_features` reads of an episode, taken step by step while it is played
+    (:class:`ClipRecorder`), so that no frame is kept: the actions, the ship's x of every step
+    (:func:`ship_x`) and the screen's features (:func:`screen_features`) at the last step of
+    every clip of ``clip_steps`` steps (steps ``clip_steps - 1``, ``2 clip_steps - 1``, ...)
+    and at the episode's last step. The features of its clips equal those of the episode's
+    frames."""
+
+    actions: np.ndarray  # int64 (T,)
+    ship_x: np.ndarray  # float64 (T,), nan where no ship is seen
+    screens: dict[int, np.ndarray]  # clip_steps -> float64 (T // clip_steps, 40)
+    last_screen: np.ndarray  # float64 (40,): the last step's
+    width: int = 84
+
+    def screen(self, step: int) -> np.ndarray:
+        """The screen's features at ``step``, a clip's last step."""
+        if step == len(self.actions) - 1:
+            return self.last_screen
+        for n, screens in self.screens.items():
+            if (step + 1) % n == 0 and (step + 1) // n <= len(screens):
+                return screens[(step + 1) // n - 1]
+        raise InvadersError(f"no clip features were taken at step {step} of this played episode")
+
+
+class ClipRecorder:
+    """Builds an episode's :class:`PlayedClips` one step at a time: :meth:`step` with the
+    newest frame of the observation an action was chosen on and that action; :meth:`finish`
+    after the episode's last step. ``clip_steps``: the clip lengths whose ends are kept."""
+
+    def __init__(self, clip_steps: tuple[int, ...]):
+        self.clip_steps = tuple(sorted(set(clip_steps)))
+        self.actions: list[int] = []
+        self.x: list[float] = []
+        self.screens: dict[int, list[np.ndarray]] = {n: [] for n in self.clip_steps}
+        self.newest: np.ndarray | None = None
+
+    def step(self, newest_frame: np.ndarray, action: int) -> None:
+        frame = np.asarray(newest_frame)
+        self.x.append(float(ship_x(frame[None])[0]))
+        self.actions.append(int(action))
+        t = len(self.actions)
+        for n in self.clip_steps:
+            if t % n == 0:
+                self.screens[n].append(screen_features(frame))
+        self.newest, self.width = frame, frame.shape[-1]
+
+    def finish(self) -> PlayedClips:
+        if self.newest is None:
+            raise InvadersError("an episode of no steps has no clips")
+        screens = {
+            n: np.array(v, dtype=np.float64).reshape(len(v), SCREEN_FEATURES)
+            for n, v in self.screens.items()
+        }
+        return PlayedClips(
+            np.array(self.actions, dtype=np.int64),
+            np.array(self.x, dtype=np.float64),
+            screens,
+            screen_features(self.newest),
+            self.width,
+        )
+
+
 def clip_features(episode: ClipSource, ends: np.ndarray, clip_steps: int) -> np.ndarray:
     """:data:`FEATURE_NAMES` for the clips of ``episode`` that end at steps ``ends`` (each
     ``>= clip_steps - 1``): float64 ``(len(ends), 94)``."""
@@ -77,11 +164,15 @@ def clip_features(episode: ClipSource, ends: np.ndarray, clip_steps: int) -> np.
         raise InvadersError("a clip runs past its episode")
     if actions.size and (actions.min() < 0 or actions.max() >= N_ACTIONS):
         raise InvadersError(f"an episode has actions outside 0-{N_ACTIONS - 1}")
-    first = int(starts.min()) if len(ends) else 0
-    last = int(ends.max()) + 1 if len(ends) else 0
-    x_all = np.full(len(actions), np.nan)
-    x_all[first:last] = ship_x(np.asarray(episode.newest[first:last]))
-    width = episode.newest.shape[-1]
+    played = isinstance(episode, PlayedClips)
+    if played:  # taken while the episode was played (analysis.rollout): no frames kept
+        x_all, width = episode.ship_x, episode.width
+    else:
+        first = int(starts.min()) if len(ends) else 0
+        last = int(ends.max()) + 1 if len(ends) else 0
+        x_all = np.full(len(actions), np.nan)
+        x_all[first:last] = ship_x(np.asarray(episode.newest[first:last]))
+        width = episode.newest.shape[-1]
     rows = []
     for s, e in zip(starts, ends, strict=True):
         a = actions[s : e + 1]
@@ -102,17 +193,6 @@ def clip_features(episode: ClipSource, ends: np.ndarray, clip_steps: int) -> np.
             ]
         else:
             track = [1.0, 0.5, 0.0, 0.0, 0.0, *np.zeros(X_BINS)]
-        frame = np.asarray(episode.newest[e], dtype=np.float64) / 255.0
-        h, w = frame.shape
-        pooled = frame[: h - h % POOL, : w - w % POOL]
-        pooled = pooled.reshape(POOL, h // POOL, POOL, w // POOL).mean(axis=(1, 3))
-        aliens = frame[ALIEN_ROWS] > LIT / 255.0
-        alien_cols = np.flatnonzero(aliens.any(axis=0))
-        screen = [
-            aliens.mean(),
-            (frame[SHIELD_ROWS] > LIT / 255.0).mean(),
-            alien_cols.min() / w if len(alien_cols) else 0.5,
-            alien_cols.max() / w if len(alien_cols) else 0.5,
-        ]
-        rows.append(np.concatenate([single, pairs, [changes], track, pooled.ravel(), screen]))
+        screen = episode.screen(int(e)) if played else screen_features(episode.newest[e])
+        rows.append(np.concatenate([single, pairs, [changes], track, screen]))
     return np.array(rows, dtype=np.float64).reshape(len(ends), len(FEATURE_NAMES))
