@@ -139,6 +139,11 @@ def test_every_feature_group_agrees_with_the_screen(recording_path):
         for ep in rec:  # lives: the byte ALE's lives() reads, every frame
             lives = O.object_features(ep.ram)[:, O.INDEX["lives"]] * 3
             assert np.array_equal(np.rint(lives).astype(np.uint8), np.minimum(ep.lives, 3))
+            # the phase timer counts down a frame at a time, set to 128 (ship hit) or 64 (a
+            # ship comes)
+            timer = np.rint(O.object_features(ep.ram)[:, O.INDEX["phase_timer"]] * 255)
+            step = np.diff(timer) % 256
+            assert (step == 255).mean() > 0.98 and set(timer[1:][step != 255]) <= {64, 128}
     assert_screen_agrees(c, saucer_seen=False)
 
 
