@@ -200,11 +200,11 @@ class JudgeSession:
 
     The ready screen lasts the same whatever the clip's source: its shortest wait counts from
     when the front end showed it (:meth:`screen_shown`), not from the loop iteration that
-    opened it (which, after an answer, also made the next clip ready to seek), the clip is
-    sought and its first frame made during the wait, and the clip starts at the wait's end to
-    the millisecond, not at the next frame tick. Only a seek longer than the whole wait
-    lengthens it. :attr:`ready_since` and :attr:`started_at` record each ready screen's start
-    and end (``time.perf_counter``).
+    opened it (the step that saved the last answer, which may also open the clip's recording
+    or emulator), the clip is sought and its first frame made during the wait, and the clip
+    starts at the wait's end to the millisecond, not at the next frame tick. Only a seek
+    longer than the whole wait lengthens it. :attr:`ready_since` and :attr:`started_at`
+    record each ready screen's start and end (``time.perf_counter``).
 
     Args:
         human, agent, out, clips, clip_seconds, seed: the study (see :class:`JudgingStudy`);
