@@ -142,3 +142,43 @@ def test_with_reference_rows_criterion_c_reads_every_row_against_human_reference
     text = "\n".join(lines)
     assert "Rows meeting all three: bc." in text
     assert "score c2st 0.680 against the scored players" in text and "not above the human" in text
+
+
+def test_a_row_is_one_entry_trained_in_its_lane_and_evaluated_in_order(tmp_path, capsys):
+    """A TrainedRow added to the rows is trained in its lane (after that lane's earlier rows,
+    before its discriminator), with the runs before it in its flags, and scored as an --agent
+    after the rows before it: what helpers adding a row (issue 32) rely on."""
+    import argparse
+
+    from analysis.pipeline import human_likeness as pipeline
+    from analysis.pipeline.stages import Pipeline
+
+    extra = pipeline.TrainedRow(
+        "bc-objects",
+        "bc",
+        "bc_updates",
+        lambda c: ["--observation", "objects", "--note", str(c.runs["bc"])],
+        lane="bc",
+    )
+    preset = pipeline.PRESETS["small"]
+    p = Pipeline(tmp_path, preset, argparse.Namespace(device="cpu", threads=2), plan=True)
+    dflags = ["--data", "D"]
+    runs = pipeline.train_rows(
+        p, preset, dflags, ["P03"], [], "heldout-", {"a2c": tmp_path / "a2c"}, 2,
+        (*pipeline.ROWS, extra),
+    )  # fmt: skip
+    pipeline.evaluate_rows(p, preset, dflags, ["P03"], runs, "heldout-")
+    stages = commands(capsys.readouterr().out)
+    assert list(stages) == [
+        "heldout-disc-a2c", "heldout-bc", "heldout-bc-objects", "heldout-disc-bc",
+        "heldout-evaluate-a2c", "heldout-evaluate-bc",
+    ]  # fmt: skip
+    row = stages["heldout-bc-objects"]
+    assert "invaders train bc --out " + str(tmp_path / "heldout-bc-objects") in row
+    assert "--updates 800" in row and "--data D --exclude-player P03" in row
+    assert f"--observation objects --note {tmp_path / 'heldout-bc'}" in row
+    assert list(runs.rows) == ["bc", "a2c", "bc-objects"]  # the table's order; no GAIL budget
+    agents = [
+        "uniform", tmp_path / "heldout-bc", tmp_path / "a2c", tmp_path / "heldout-bc-objects",
+    ]  # fmt: skip
+    assert " ".join(f"--agent {a}" for a in agents) + " --hybrid" in stages["heldout-evaluate-a2c"]
