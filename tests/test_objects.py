@@ -317,3 +317,28 @@ def test_the_objects_dataset_gives_the_recorded_vectors_and_caches_them(noframes
     assert pixels.obs_shape == (4, 84, 84) and pixels.split == data.split
     assert pixels.val.get(np.arange(3))[0].dtype == np.uint8
     assert len(list(cache_dir.iterdir())) == 8
+
+
+@pytest.mark.slow
+def test_grids_with_empty_columns_are_drawn_where_the_features_say():
+    """No played game empties an outer column of the grid: such grids are made by writing the
+    row bytes, and column C stays drawn at grid_x + 16 C (RAM 26 is column 0's edge)."""
+    for keep in (0b011111, 0b111110, 0b001111, 0b000100):
+        stepper = FrameStepper(EnvConfig())
+        stepper.reset(1)
+        for _ in range(300):
+            stepper.step(0)
+        for address in O.RAM_ALIEN_ROWS:
+            stepper.ale.setRAM(address, int(stepper.ram[address]) & keep)
+        stepper.ale.setRAM(O.RAM_ALIENS_LEFT, bin(keep).count("1") * O.ROWS)
+        stepper.ale.getRAM(stepper.ram)
+        triples, older, ram = [], stepper.ram.copy(), stepper.ram.copy()
+        for _ in range(200):
+            stepper.step(0)
+            triples.append((older, ram, stepper.screen().copy()))
+            older, ram = ram, stepper.ram.copy()
+        stepper.close()
+        c = screen_checks(iter(triples))
+        wrong = sum(v for k, v in c["alien"].items() if len(k) == 3)
+        assert c["alien"][(True, True)] > 0 and wrong <= 2, (bin(keep), c["alien"])
+        assert c["grid"]["off"] <= 0.1 * len(triples)
