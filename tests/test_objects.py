@@ -244,24 +244,30 @@ def test_recording_and_live_env_give_the_same_vectors_bit_for_bit(noframes_path)
         envs.close()
 
 
-def test_a_recorded_objects_agent_reads_back_as_it_played(tmp_path, short_config):
+def test_a_recorded_objects_agent_reads_back_as_it_played(tmp_path):
     """The rollout path: an objects env recording every frame (FrameRecording) sees the vectors
-    that the recording gives back, bit for bit."""
+    that the recording gives back, bit for bit; with no-op starts, and so does the objects env
+    that steps the emulator itself (no wrapper beneath) on the same seed and actions."""
     from collector.recorder import FrameRecording
     from collector.recording import RecordingWriter
     from collector.schema import make_header
 
+    config = EnvConfig(max_episode_frames=700, noop_max=30)
     path = tmp_path / "agent.h5"
     actions = np.random.default_rng(3).integers(0, 6, size=400)
-    writer = RecordingWriter(path, make_header(short_config, "agent:test", player="agent"))
+    writer = RecordingWriter(path, make_header(config, "agent:test", player="agent"))
     with writer:
-        live, _, _ = _live_observations(
-            short_config, 11, actions, frame_wrapper=lambda e: FrameRecording(e, writer)
+        live, rewards, _ = _live_observations(
+            config, 11, actions, frame_wrapper=lambda e: FrameRecording(e, writer)
         )
+    direct, direct_rewards, _ = _live_observations(config, 11, actions)
     with Recording(path) as rec:
         recorded = O.episode_object_observations(rec[0])
         assert np.array_equal(rec[0].agent_view().actions, actions[: len(recorded)])
+        assert np.array_equal(rec[0].agent_view().rewards, rewards)
     assert np.array_equal(_bits(live), _bits(recorded))
+    assert np.array_equal(_bits(direct), _bits(recorded))
+    assert np.array_equal(direct_rewards, rewards)
 
 
 def test_a_recording_without_ram_is_refused_in_one_sentence(tmp_path):
