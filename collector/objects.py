@@ -44,7 +44,7 @@ RAM_SHIELDS = 43  # 3 shields x 9 bytes: byte b is screen rows 157 + 2b, 158 + 2
 RAM_VISIBLE = 24  # bit 6: the shields are drawn (the game hides them once the aliens come low)
 SHIELDS_SHOWN = 0x40
 RAM_LIVES = 73  # lives (ALE's lives() reads the same byte)
-RAM_PHASE_TIMER = 74  # counts down one a frame; 128 at a life lost, 64 at the next life's start
+RAM_PHASE_TIMER = 74  # counts down one a frame; set to 128 when the ship is hit, 64 as a ship comes
 #: (height byte, x byte) of the two alien shots and the player's shot; a height of 246 is no shot.
 RAM_SHOTS = ((81, 83), (82, 84), (85, 87))
 NO_SAUCER = 180
