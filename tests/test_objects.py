@@ -252,7 +252,7 @@ def test_a_recorded_objects_agent_reads_back_as_it_played(tmp_path):
     from collector.recording import RecordingWriter
     from collector.schema import make_header
 
-    config = EnvConfig(max_episode_frames=700, noop_max=30)
+    config = EnvConfig(max_episode_frames=400, noop_max=30)
     path = tmp_path / "agent.h5"
     actions = np.random.default_rng(3).integers(0, 6, size=400)
     writer = RecordingWriter(path, make_header(config, "agent:test", player="agent"))
