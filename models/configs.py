@@ -76,9 +76,10 @@ class A2CConfig(Config):
     )
     kl_coef: float = option(
         0.0,
-        "NOT from the thesis: beta of the loss term beta * KL(pi || pi_BC), the exact KL over "
-        "the 6 actions at each visited state (masked mean over the batch), gradient through "
-        "pi only; needs --kl-to (0: plain A2C)",
+        "NOT from the thesis: beta of the loss term beta * KL(pi || pi_BC) (the reverse KL, "
+        "an expectation under pi), the exact KL over the 6 actions at each visited state "
+        "(masked mean over the batch), in the loss, not the reward; gradient through pi only; "
+        "needs --kl-to (0: plain A2C; docs/training.md)",
         minimum=0.0,
     )
 
