@@ -76,7 +76,11 @@ class ClipFrames:
     """The frames of one clip, in order: read from the file, or re-simulated from the episode's
     seed (the fast-forward to ``start`` runs a slice per loop iteration: :meth:`prepare`). A
     re-simulated clip keeps its frames as they are first shown, so a replay starts at once,
-    as a stored clip's does."""
+    as a stored clip's does.
+
+    A re-simulated clip's emulator is reset to the episode's seed when the clip is opened (a
+    seeded reset reloads the game: the longest single step of a seek, a third of a second on
+    a busy machine), so that it happens before the clip's ready screen is up, not behind it."""
 
     def __init__(self, clip: Clip):
         self.clip = clip
@@ -84,11 +88,16 @@ class ClipFrames:
         try:
             self._recording.check_rom()
             self._frames = EpisodeFrames(self._recording.episode(clip.episode))
+            self.simulated = not self._frames.episode.has_frames
+            self._ready_to = -1  # the frame the simulation has reached (re-simulated clips)
+            if self.simulated:
+                self._frames[0]  # the reset, and the episode's first frame
+                self._ready_to = 0
         except BaseException:
+            if hasattr(self, "_frames"):
+                self._frames.close()
             self._recording.close()
             raise
-        self._ready_to = -1  # the frame the simulation has reached (re-simulated clips)
-        self.simulated = not self._frames.episode.has_frames
         self._cache: list[np.ndarray] = []
 
     def prepare(self) -> bool:
@@ -416,12 +425,10 @@ class JudgeSession:
         left = self.ready_since + self.ready_min_s - time.perf_counter()
         if left > READY_SLEEP_S:
             return  # keys stay answered; a later iteration sleeps out the rest
-        # From now on the clip counts as seen (a crash does not show it again). Saved before
-        # the last sleep, so that the fsync's time is not added to some waits.
-        self.log.append(self._record("shown"))
-        left = self.ready_since + self.ready_min_s - time.perf_counter()
         if left > 0:
             time.sleep(left)
+        # From now on the clip counts as seen (a crash does not show it again).
+        self.log.append(self._record("shown"))
         self.started_at = time.perf_counter()
         self.state = "playing"
 
