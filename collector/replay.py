@@ -4,9 +4,11 @@ each hash checkpoint; optionally every stored frame)."""
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import ale_py
 import numpy as np
@@ -14,7 +16,7 @@ import numpy as np
 from collector.env import FrameStepper, screen_hash
 from collector.errors import InvadersError
 from collector.recording import Episode, FrameRecord, Recording, RecordingWriter
-from collector.schema import CHUNK_FRAMES, RESET_FRAME
+from collector.schema import CHUNK_FRAMES, RESET_FRAME, ContinuationStart, continuation_start
 
 
 @dataclass(frozen=True)
@@ -59,8 +61,13 @@ def replay_episode(
     *,
     check_frames: bool = False,
     on_frame: FrameCallback | None = None,
+    frames: int | None = None,
 ) -> ReplayResult:
     """Re-simulate one episode and compare it with the recording.
+
+    A continuation episode (issue 37: its attributes name a start, :data:`START_ATTRS`) begins
+    where its source recording's episode is at that frame: the source is replayed up to it,
+    verified, and the continuation's own frames from there (:func:`restore_start`).
 
     Args:
         episode: the recorded episode.
@@ -68,10 +75,17 @@ def replay_episode(
             reuse it across episodes).
         check_frames: also compare every stored RGB frame with the re-simulated screen.
         on_frame: called after each re-simulated frame as ``on_frame(i, stepper)``.
+        frames: re-simulate and compare only the first ``frames`` frames (a continuation's
+            start); the ending is then not compared. None: the whole episode.
     """
     reason = episode.frames_only_reason()
     if reason is not None:
         raise InvadersError(reason)
+    if frames is not None and not 0 <= frames <= episode.length:
+        raise InvadersError(
+            f"{episode.recording.path} episode {episode.name} has {episode.length} frames, "
+            f"so it has no frame {frames}"
+        )
     t0 = time.perf_counter()
     rec = episode.recording
     cfg = rec.env_config
@@ -79,7 +93,8 @@ def replay_episode(
     stepper = stepper or FrameStepper(cfg)
     try:
         actions = episode.actions
-        n = len(actions)
+        n = len(actions) if frames is None else frames
+        actions = actions[:n]
         k = cfg.decision_interval
         latched = actions[np.arange(n) - np.arange(n) % k] if n else actions
         off_beat = np.flatnonzero(actions != latched)
@@ -92,7 +107,11 @@ def replay_episode(
         frame_number = np.empty(n, dtype=np.int64)
         mismatched_screens: list[int] = []
         unreadable: list[tuple[int, int]] = []
-        stepper.reset(episode.seed)
+        start = continuation_start(episode.attrs, f"{rec.path} episode {episode.name}")
+        if start is None:
+            stepper.reset(episode.seed)
+        else:
+            restore_start(start, episode, stepper)
         first: Divergence | None = None
         if not np.array_equal(stepper.ram, episode.reset_ram):
             first = Divergence(RESET_FRAME, _ram_difference(episode.reset_ram, stepper.ram))
@@ -127,8 +146,18 @@ def replay_episode(
                 break
         if first is None:
             first = _first_difference(
-                episode, off_beat, rewards, lives, frame_number, ram, mismatched_screens, ended_at
+                episode,
+                off_beat,
+                rewards,
+                lives,
+                frame_number,
+                ram,
+                mismatched_screens,
+                ended_at,
+                n,
             )
+        if frames is not None:  # a prefix: its ending is not the episode's
+            return ReplayResult(episode, ended_at, len(wanted), first, time.perf_counter() - t0)
         recorded_end = (episode.terminated, episode.truncated)
         replayed_end = (bool(terminated), bool(truncated))
         if first is None and episode.complete and n and replayed_end != recorded_end:
@@ -147,6 +176,54 @@ def replay_episode(
             stepper.close()
 
 
+def source_path(continuation: Path, start: ContinuationStart) -> Path:
+    """The source recording a continuation in the file ``continuation`` names (a relative name
+    is relative to that file's folder)."""
+    named = Path(start.file)
+    return named if named.is_absolute() else Path(continuation).parent / named
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 (hex) of a file's bytes, read in 1 MiB pieces."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while piece := f.read(1 << 20):
+            h.update(piece)
+    return h.hexdigest()
+
+
+def restore_start(start: ContinuationStart, episode: Episode, stepper: FrameStepper) -> None:
+    """Bring ``stepper`` to a continuation episode's start by replaying its source recording's
+    episode up to the start frame, verified (RAM, rewards and lives on every frame, the screen
+    at each hash checkpoint); or one sentence saying why not: the source is missing, has
+    changed since (its SHA-256), is of another game, or does not verify up to the start."""
+    where = f"{episode.recording.path} episode {episode.name}"
+    source = source_path(episode.recording.path, start)
+    if not source.is_file():
+        raise InvadersError(f"{where} continues {source}, which is missing")
+    digest = file_sha256(source)
+    if digest != start.sha256:
+        raise InvadersError(
+            f"{where} continues {source}, which has changed since it was played (SHA-256 "
+            f"{digest[:12]}..., the start names {start.sha256[:12]}...)"
+        )
+    with Recording(source) as src:
+        if src.env_config != stepper.config:
+            raise InvadersError(f"{where} continues {source}, which was played in another game")
+        origin = src.episode(start.episode)
+        if origin.seed != episode.seed or start.frame % stepper.config.decision_interval:
+            raise InvadersError(
+                f"{where} names a start (seed {episode.seed}, frame {start.frame}) that is not "
+                f"a decision frame of {source} episode {start.episode} (seed {origin.seed})"
+            )
+        result = replay_episode(origin, stepper, frames=start.frame)
+    if not result.ok:
+        raise InvadersError(
+            f"{where} continues {source} episode {start.episode}, which does not verify up to "
+            f"frame {start.frame}: it {result.divergence}"
+        )
+
+
 def _ram_difference(recorded: np.ndarray, replayed: np.ndarray) -> str:
     addr = int(np.flatnonzero(recorded != replayed)[0])
     return f"RAM differs (address {addr}: recorded {recorded[addr]}, replayed {replayed[addr]})"
@@ -161,6 +238,7 @@ def _first_difference(
     ram: np.ndarray,
     screens: list[int],
     ended_at: int,
+    compared: int,
 ) -> Divergence | None:
     """The earliest of all per-frame differences, with what differed."""
     m = ended_at
@@ -187,11 +265,11 @@ def _first_difference(
         candidates.append(Divergence(i, _ram_difference(ep.ram[i], ram[i])))
     if screens:
         candidates.append(Divergence(screens[0], "the screen differs from the recording"))
-    if ended_at < ep.length:
+    if ended_at < compared:
         candidates.append(
             Divergence(
                 ended_at - 1,
-                f"the game ended after {ended_at} frames; the recording has {ep.length}",
+                f"the game ended after {ended_at} frames; the recording has {compared}",
             )
         )
     return min(candidates, key=lambda d: d.frame) if candidates else None

@@ -8,6 +8,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import re
+from dataclasses import dataclass
 from importlib import metadata
 
 import numpy as np
@@ -24,6 +25,12 @@ SCHEMA_VERSION = 1
 #: ``metadata_sha256`` to the file's and every episode's attributes; readers check it where it
 #: is, and older files (without it) read as before.
 SCHEMA_MINOR = 2
+#: Minor 3 adds continuation episodes (issue 37, docs/takeover.md): an episode that begins at a
+#: recorded moment of another file's episode instead of at reset, named by its
+#: :data:`START_ATTRS`. Only files that hold continuations are stamped 3 (every other file stays
+#: 1.2, a 1.2 file is a valid 1.3 file); a reader older than 1.3 reads such an episode, but its
+#: replay diverges right after reset instead of restoring the start.
+CONTINUATION_MINOR = 3
 #: The attribute holding the SHA-256 of its group's other attributes (schema 1.2). The frames
 #: and columns have their own checks (screen hashes, replay); this one makes a changed seed,
 #: score, config or name in the metadata an error instead of a silently different recording.
@@ -128,3 +135,61 @@ def metadata_digest(attrs) -> str:
 def stamp_metadata(attrs) -> None:
     """Store ``metadata_digest(attrs)`` in ``attrs``: last, after every other attribute."""
     attrs[METADATA_DIGEST] = metadata_digest(attrs)
+
+
+#: A continuation episode's attributes (schema 1.3), name -> (type, meaning): all four or none.
+START_ATTRS: dict[str, tuple[type, str]] = {
+    "start_file": (str, "the source recording, relative to the continuation's folder"),
+    "start_sha256": (str, "the SHA-256 of the source file's bytes when the continuation began"),
+    "start_episode": (int, "the source episode's index in its file"),
+    "start_frame": (
+        int,
+        "frames of the source episode played before the start (whole agent steps)",
+    ),
+}
+
+
+@dataclass(frozen=True)
+class ContinuationStart:
+    """Where a continuation episode begins: frame ``frame`` (frames played since reset) of
+    episode ``episode`` of the recording ``file`` whose bytes had SHA-256 ``sha256``."""
+
+    file: str
+    sha256: str
+    episode: int
+    frame: int
+
+    def attrs(self) -> dict[str, object]:
+        return {
+            "start_file": self.file,
+            "start_sha256": self.sha256,
+            "start_episode": int(self.episode),
+            "start_frame": int(self.frame),
+        }
+
+
+def continuation_start(attrs, where: str) -> ContinuationStart | None:
+    """The start named by an episode's attributes (None: an episode that begins at reset), or
+    one sentence saying why the attributes do not name one."""
+    present = [k for k in START_ATTRS if k in attrs]
+    if not present:
+        return None
+    if len(present) != len(START_ATTRS):
+        missing = ", ".join(k for k in START_ATTRS if k not in attrs)
+        raise InvadersError(f"{where} names a continuation start but lacks {missing}")
+    values = {}
+    for key, (kind, _meaning) in START_ATTRS.items():
+        value = attrs[key]
+        if kind is int:
+            ok = isinstance(value, int | np.integer) and not isinstance(value, bool) and value >= 0
+            value = int(value) if ok else value
+        else:
+            ok = isinstance(value, str) and value != ""
+        if not ok:
+            raise InvadersError(f"{where} has {key} = {value!r:.60}, not a valid {kind.__name__}")
+        values[key] = value
+    if not re.fullmatch(r"[0-9a-f]{64}", values["start_sha256"]):
+        raise InvadersError(f"{where} has a start_sha256 that is not a SHA-256 digest")
+    return ContinuationStart(
+        values["start_file"], values["start_sha256"], values["start_episode"], values["start_frame"]
+    )
