@@ -1,12 +1,16 @@
 """Object state against pixels (issue 32): the two ratios its goals name, in one run.
 
-    python benchmarks/bench_objects.py [--rounds 3] [--bc-seconds 8] [--a2c-steps 8000]
+    python benchmarks/bench_objects.py [--rounds 3] [--bc-pixels-updates 30]
+        [--bc-objects-updates 1500] [--a2c-steps 8000]
 
 * BC on objects / BC on pixels, gradient updates per second (goal: at least 20x):
   ``models.bc.train`` on ``recordings/sample`` at the defaults (M = 64 pairs an update), the
-  one thing changed ``--observation``; validation and checkpoints are kept out of the timed
-  window, the first update (the warm-up) is not timed, and both views are cached before any
-  row runs, so a row times the updates alone (drawing the batch from the cached view included).
+  one thing changed ``--observation``, run as ``invaders train bc`` runs it (``models.bc.train``
+  through ``fit``: its metrics line per update, and on objects its one torch thread);
+  validation and checkpoints are kept out of the timed window, the first update (the warm-up)
+  is not timed, and both views are cached before any row runs, so a row times the updates
+  alone (drawing the batch from the cached view included). Two more rows time ``BC.update``
+  on objects alone on 1 and on 2 torch threads: why ``fit`` gives the objects networks one.
 * A2C on objects / ALE alone at 8 envs, agent steps per second (goal: at least 0.5x): ALE alone
   is ``bench_speed.ale_alone``'s row (``collector.env.make_vector_env``, ALE's native vector
   env, stepped with random actions, no network, no shaped reward: the ceiling of any training
@@ -42,23 +46,43 @@ SAMPLE = ROOT / "recordings" / "sample"
 NUM_ENVS = 8
 
 
-def bc_rate(observation: str, seconds: float, cache: str) -> float:
-    """BC's updates/s on ``observation``: updates for about ``seconds`` after one warm-up."""
+def bc_rate(observation: str, updates: int, cache: str) -> float:
+    """BC's updates/s on ``observation`` as ``invaders train bc`` runs it (``models.bc.train``,
+    so ``fit``'s thread choice too): between the first update's end and the last's."""
+    import torch
+    from bench_gail import TimedRun, rate
+
+    from models.bc import BCConfig, train
+    from models.data import RecordingDataset
+
+    data = RecordingDataset(SAMPLE, cache_dir=Path(cache), observation=observation)
+    if updates < 2:
+        return 0.0  # building the view only
+    cfg = BCConfig(observation=observation, updates=updates, val_every=10**9, save_every=10**9)
+    with tempfile.TemporaryDirectory(prefix="bench_objects_") as tmp:
+        run = TimedRun(Path(tmp) / "run")
+        train(cfg, data, run, torch.device("cpu"))
+        return rate(run)
+
+
+def bc_threads_rate(threads: int, updates: int, cache: str) -> float:
+    """BC's objects update alone (``BC.update``, no ``fit``) on ``threads`` torch threads: why
+    ``fit`` runs the objects networks on one."""
     import numpy as np
     import torch
 
     from models.bc import BC, BCConfig
     from models.data import RecordingDataset
 
-    data = RecordingDataset(SAMPLE, cache_dir=Path(cache), observation=observation)
-    cfg = BCConfig(observation=observation, val_every=10**9, updates=10**9, save_every=10**9)
+    torch.set_num_threads(threads)
+    data = RecordingDataset(SAMPLE, cache_dir=Path(cache), observation="objects")
+    cfg = BCConfig(observation="objects", val_every=10**9)
     algo = BC(cfg, data, torch.device("cpu"), np.random.default_rng(0))
-    algo.update()  # warm-up
-    done, t0 = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - t0) < seconds or done < 3:
+    algo.update()
+    t = time.perf_counter()
+    for _ in range(updates):
         algo.update()
-        done += 1
-    return done / elapsed
+    return updates / (time.perf_counter() - t)
 
 
 def ale_rate(steps: int) -> float:
@@ -108,7 +132,11 @@ def child(job: dict) -> float:
             return ale_rate(job["steps"])
         if job["row"] == "a2c-objects":
             return a2c_rate(job["steps"])
-        return bc_rate(job["row"].removeprefix("bc-"), job["seconds"], job["cache"])
+        if job["row"].startswith("bc-objects-update-"):
+            threads = int(job["row"].removeprefix("bc-objects-update-").removesuffix("t"))
+            return bc_threads_rate(threads, job["updates"]["objects"] // 3, job["cache"])
+        kind = job["row"].removeprefix("bc-")
+        return bc_rate(kind, job["updates"].get(kind, 0), job["cache"])
 
 
 def in_child(job: dict) -> float:
@@ -125,10 +153,20 @@ def in_child(job: dict) -> float:
     return float(json.loads(r.stdout.strip().splitlines()[-1]))
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else the platform's machine."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.machine()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--bc-seconds", type=float, default=8.0, help="timed seconds of a BC row")
+    ap.add_argument("--bc-pixels-updates", type=int, default=30, help="updates of a pixels row")
+    ap.add_argument("--bc-objects-updates", type=int, default=1500, help="of an objects row")
     ap.add_argument("--a2c-steps", type=int, default=8000, help="timed agent steps of a row")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
@@ -140,28 +178,30 @@ def main() -> None:
 
     threads = args.threads or torch.get_num_threads()
     rows = ["bc-pixels", "bc-objects", "ale", "a2c-objects"]
+    rows += ["bc-objects-update-1t", "bc-objects-update-2t"]  # BC.update alone, 1 / 2 threads
     rates: dict[str, list[float]] = {r: [] for r in rows}
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="bench_objects_") as cache:
         # both views built once, before any row is timed (each row reads them from the cache)
         for observation in ("pixels", "objects"):
-            in_child(dict(row=f"bc-{observation}", seconds=0, cache=cache, threads=threads))
+            in_child(dict(row=f"bc-{observation}", updates={}, cache=cache, threads=threads))
         for k in range(args.rounds):
             for row in rows if k % 2 == 0 else rows[::-1]:
-                job = dict(row=row, seconds=args.bc_seconds, steps=args.a2c_steps, cache=cache)
+                updates = {"pixels": args.bc_pixels_updates, "objects": args.bc_objects_updates}
+                job = dict(row=row, updates=updates, steps=args.a2c_steps, cache=cache)
                 rates[row].append(in_child({**job, "threads": threads}))
                 print(f"round {k + 1}: {row} {rates[row][-1]:,.1f}/s", file=sys.stderr)
     load_after = os.getloadavg()
     med = {r: statistics.median(v) for r, v in rates.items()}
     bc, a2c = med["bc-objects"] / med["bc-pixels"], med["a2c-objects"] / med["ale"]
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, ")
     print(
-        f"torch threads {threads}; load average before {load_before[0]:.2f} / "
+        f"machine: {cpu_model()}, {os.cpu_count()} cores; torch threads {threads}; "
+        f"load average before {load_before[0]:.2f} / "
         f"{load_before[1]:.2f} / {load_before[2]:.2f}, after {load_after[0]:.2f} / "
         f"{load_after[1]:.2f} / {load_after[2]:.2f}; {args.rounds} rounds, medians\n"
     )
     print("| row | rate (median) | rounds |\n|---|---|---|")
-    units = {"bc-pixels": "updates/s", "bc-objects": "updates/s"}
+    units = dict.fromkeys([r for r in rows if r.startswith("bc-")], "updates/s")
     for r in rows:
         each = ", ".join(f"{v:,.1f}" for v in rates[r])
         print(f"| {r} | {med[r]:,.1f} {units.get(r, 'steps/s')} | {each} |")
@@ -170,6 +210,8 @@ def main() -> None:
         f"A2C objects / ALE alone at {NUM_ENVS} envs: {a2c:.2f}x "
         f"(goal >= 0.5x: {'met' if a2c >= 0.5 else 'NOT met'})"
     )
+    one = med["bc-objects-update-1t"] / med["bc-objects-update-2t"]
+    print(f"BC objects update alone, 1 torch thread / 2: {one:.1f}x")
 
 
 if __name__ == "__main__":

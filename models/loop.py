@@ -290,9 +290,10 @@ def fit(
     shown: dict[str, Any] = dict.fromkeys(algo.figures, "not yet")
     threads = torch.get_num_threads()
     if observation == "objects":
-        # The objects networks are small (models.networks.ObjectsMLP): handing their layers to
-        # a second thread costs more than it saves, 2-9x more on this shared 2-core machine
-        # (benchmarks/RESULTS.md, "Object state").
+        # The objects networks are small (models.networks.ObjectsMLP): a second thread saves
+        # nothing on their layers (BC's update ran 1.3x faster on one, median of 3 under load;
+        # benchmarks/RESULTS.md, "Object state against pixels"), and the objects env's emulator
+        # threads get the other core.
         torch.set_num_threads(1)
     try:
         algo.start(config.seed + GAME_SEED_STRIDE * updates)
