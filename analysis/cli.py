@@ -89,7 +89,31 @@ def add_rollout(p) -> None:
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     add_cluster_flag(p)
     add_episodes_per_task_flag(p)
+    _add_takeover_flags(p)
     p.set_defaults(func=cmd_rollout)
+
+
+def _add_takeover_flags(p) -> None:
+    """``--from-human``: continuations of people's games (issue 37, docs/takeover.md)."""
+    p.add_argument(
+        "--from-human",
+        metavar="DATA",
+        default=None,
+        help="continue people's games instead of playing whole ones: --steps agent steps from "
+        "each of --starts moments drawn (with --seed) from the recordings at DATA, into "
+        "OUT/<name>-takeover.h5 (docs/takeover.md)",
+    )
+    p.add_argument("--starts", type=int, default=None, metavar="N", help="--from-human starts")
+    p.add_argument(
+        "--steps", type=int, default=None, metavar="K", help="--from-human agent steps per start"
+    )
+    p.add_argument(
+        "--sampling",
+        choices=("uniform", "phase"),
+        default="uniform",
+        help="--from-human starts: uniform over agent steps, or even over the game phases "
+        "(aliens left) (default uniform)",
+    )
 
 
 def add_evaluate(p) -> None:
@@ -383,6 +407,10 @@ def cmd_rollout(args: argparse.Namespace) -> int:
 
     device = resolve_device(args.device)
     spec = rollout_spec(args)
+    if args.from_human is not None:
+        from analysis.takeover import cmd_takeover
+
+        return cmd_takeover(args, spec, device)
     options = RolloutOptions(
         episodes=args.episodes,
         num_envs=args.envs,

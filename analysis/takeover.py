@@ -1,0 +1,182 @@
+"""``invaders rollout --from-human DATA --starts N --steps K`` (issue 37): any policy the rollout
+command plays (a run, a hybrid, uniform, a scripted or cohort player) continues a person's game
+for ``K`` agent steps from each of ``N`` recorded moments, into one recording of continuations.
+
+The starts are :func:`collector.takeover.sample_starts` of ``DATA`` with ``--seed`` (so every
+agent given the same data, ``N``, ``K`` and seed continues from the same moments), their states
+:func:`collector.takeover.start_states` (one verified replay per episode). Continuation ``c``
+(the ``c``-th start in file, episode and frame order) draws its actions from
+:func:`analysis.rollout.episode_rng` ``(seed, c)``; a scripted player first watches the
+person's game up to the start (it acts on each recorded step's RAM with that stream, and its
+choices are dropped), so its own state and noise are where they would be had it played those
+steps itself. docs/takeover.md says what is built and what is not.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from analysis.rollout import ScriptedAgent, episode_rng, safe_name
+from collector.errors import InvadersError
+from collector.recording import Recording, find_recordings
+from collector.takeover import (
+    Continuations,
+    StartMoment,
+    StartState,
+    continuation_header,
+    sample_starts,
+    start_states,
+)
+from models.common import Progress
+from models.policy import Policy, batched_probabilities, sample_actions
+
+
+def takeover_file(out: Path, name: str) -> Path:
+    """The recording of ``name``'s continuations under ``out``."""
+    return Path(out) / f"{name}-takeover.h5"
+
+
+def source_config(files: list[Path]):
+    """The one game every source recording was played in, or one sentence."""
+    configs = {}
+    for f in files:
+        with Recording(f) as rec:
+            configs.setdefault(rec.env_config, f)
+    if len(configs) != 1:
+        a, b = list(configs.values())[:2]
+        raise InvadersError(f"{a} and {b} were played in different games; give one game's data")
+    return next(iter(configs))
+
+
+def _check_game(policy, config) -> None:
+    """A policy continues only the game it was trained in (the episode length aside: a
+    continuation is K steps)."""
+    own = getattr(policy, "env_config", None)
+    if own is None:
+        return
+    same = dataclasses.replace(own, max_episode_frames=config.max_episode_frames)
+    if same != config:
+        raise InvadersError(
+            f"{policy.name} was trained in another game than the recordings were played in "
+            f"({own.to_json()} against {config.to_json()})"
+        )
+
+
+def _already_played(path: Path, moments: list[StartMoment], seed: int, steps: int) -> bool:
+    """Whether ``path`` holds exactly these continuations (a finished earlier run: resumed by
+    keeping it); a file that holds others is refused."""
+    with Recording(path) as rec:
+        same = (
+            rec.metadata.get("continuation_steps") == steps
+            and rec.metadata.get("rollout_seed") == seed
+            and len(rec) == len(moments)
+            and all(
+                (ep.attrs.get("start_episode"), ep.attrs.get("start_frame"), ep.seed)
+                == (m.episode, m.frame, m.seed)
+                and ep.attrs.get("start_sha256") == m.sha256
+                and ep.attrs.get("start_file") == m.start(path.parent).file
+                for ep, m in zip(rec, moments, strict=True)
+            )
+        )
+    if not same:
+        raise InvadersError(f"{path} exists and holds other continuations; --overwrite replaces it")
+    return True
+
+
+def _actor(policy, state: StartState, rng: np.random.Generator):
+    """``act(obs, ram, lives)`` for one continuation."""
+    if isinstance(policy, ScriptedAgent):
+        policy.begin(0)
+        for ram, lives in zip(state.history_ram, state.history_lives, strict=True):
+            policy.act(0, ram, int(lives), rng)  # watching the person's game up to the start
+        return lambda obs, ram, lives: policy.act(0, ram, lives, rng)
+
+    def act(obs, ram, lives) -> int:
+        probs = batched_probabilities([policy], [np.asarray(obs)[None]])[0]
+        return int(sample_actions(probs, np.array([rng.random()]))[0])
+
+    return act
+
+
+def takeover(
+    policy: Policy | ScriptedAgent,
+    data: str | Path,
+    out: str | Path,
+    *,
+    starts: int,
+    steps: int,
+    seed: int = 0,
+    sampling: str = "uniform",
+    name: str | None = None,
+    store_frames: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Play ``policy``'s continuations (``steps`` agent steps from each of ``starts`` start
+    moments of the recordings at ``data``) into one file under ``out``; returns it. A finished
+    file of the same continuations is kept as it is (a resumed run); a failure or Ctrl-C leaves
+    no file."""
+    files, _journals = find_recordings(data)
+    if not files:
+        raise InvadersError(f"{data} holds no finished recordings to take over from")
+    config = source_config(files)
+    _check_game(policy, config)
+    moments = sample_starts(files, starts, steps=steps, seed=seed, sampling=sampling)
+    label = safe_name(name or policy.name)
+    path = takeover_file(Path(out), label)
+    if path.exists() and not overwrite and _already_played(path, moments, seed, steps):
+        return path
+    states = start_states(moments)
+    header = continuation_header(config, label, seed, steps)
+    observation = getattr(policy, "observation", "pixels")
+    bar = Progress(len(states), unit="continuations") if progress else None
+    with Continuations(
+        config,
+        path,
+        header,
+        observation=observation,
+        store_frames=store_frames,
+        overwrite=overwrite,
+    ) as played:
+        for c, state in enumerate(states):
+            played.play(state, _actor(policy, state, episode_rng(seed, c)), steps)
+            if bar:
+                bar.update(c + 1)
+    if bar:
+        bar.close()
+    return path
+
+
+def cmd_takeover(args, spec, device) -> int:
+    """``invaders rollout --from-human``: the rollout command's policy, continuing people."""
+    from models.policy import build
+
+    if args.cluster or args.episodes_per_task is not None:
+        raise InvadersError("--from-human plays in this process; --cluster is not built for it yet")
+    if args.starts is None or args.steps is None:
+        raise InvadersError("--from-human needs --starts N and --steps K")
+    policy = build(spec, device)
+    path = takeover(
+        policy,
+        args.from_human,
+        args.out,
+        starts=args.starts,
+        steps=args.steps,
+        seed=args.seed,
+        sampling=args.sampling,
+        name=args.name,
+        store_frames=args.frames,
+        overwrite=args.overwrite,
+    )
+    with Recording(path) as rec:
+        scores = [ep.score for ep in rec]
+        lengths = [ep.agent_steps for ep in rec]
+    print(
+        f"{path}: {len(scores)} continuations of {policy.name} from {args.from_human} "
+        f"(up to {args.steps} agent steps each, {sum(lengths)} in all; mean score over them "
+        f"{np.mean(scores):.1f})"
+    )
+    return 0

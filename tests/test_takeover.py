@@ -1,0 +1,188 @@
+"""Takeover (issue 37): start states from recordings, and continuations that replay verifies."""
+
+import dataclasses
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+
+from analysis.rollout import ScriptedAgent
+from analysis.takeover import _actor, takeover
+from collector.env import FrameStepper, screen_hash
+from collector.errors import InvadersError
+from collector.recording import Recording
+from collector.replay import replay_episode
+from collector.schema import CONTINUATION_MINOR
+from collector.scripted import record_scripted
+from collector.takeover import (
+    WARMUP_STEPS,
+    Continuations,
+    continuation_header,
+    sample_starts,
+    start_states,
+)
+
+from .conftest import SHORT, run_cli
+
+STEPS = 8  # agent steps per continuation
+
+
+@pytest.fixture(scope="module")
+def source(recording_path, tmp_path_factory):
+    """A copy of the session-wide shield_shoot recording (epsilon 0.1, seed 7, frames stored)."""
+    path = tmp_path_factory.mktemp("takeover") / "people" / "shield_shoot.h5"
+    path.parent.mkdir()
+    shutil.copy(recording_path, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def states(source):
+    return start_states(sample_starts([source], 3, steps=STEPS, seed=11))
+
+
+def test_starts_are_seeded_sorted_and_never_closer_than_k_steps_to_the_end(source):
+    a = sample_starts([source], 20, steps=STEPS, seed=5)
+    assert a == sample_starts([source], 20, steps=STEPS, seed=5)
+    assert a != sample_starts([source], 20, steps=STEPS, seed=6)
+    assert [(m.episode, m.frame) for m in a] == sorted((m.episode, m.frame) for m in a)
+    assert len({(m.episode, m.frame) for m in a}) == 20
+    with Recording(source) as rec:
+        for m in a:
+            assert m.frame == 4 * m.step and m.seed == rec.episode(m.episode).seed
+            assert WARMUP_STEPS < m.step <= rec.episode(m.episode).length // 4 - STEPS
+    phased = sample_starts([source], 20, steps=STEPS, seed=5, sampling="phase")
+    assert all(0 <= m.phase < 4 for m in phased)
+    with pytest.raises(InvadersError, match="fewer than --starts"):
+        sample_starts([source], 10_000, steps=STEPS, seed=5)
+    with pytest.raises(InvadersError, match="sampling"):
+        sample_starts([source], 2, steps=STEPS, seed=5, sampling="by-mood")
+
+
+def test_the_state_restored_at_a_start_is_the_recorded_state(source, states):
+    stepper = FrameStepper(SHORT)
+    try:
+        with Recording(source) as rec:
+            for s in states:
+                ep, f = rec.episode(s.moment.episode), s.moment.frame
+                s.restore(stepper)
+                assert np.array_equal(stepper.ram, ep.ram[f - 1])
+                assert screen_hash(stepper.screen()) == screen_hash(ep.frames[f - 1])
+                assert stepper.at_decision and stepper.frame_number == ep.frame_number[f - 1]
+                stepper.step(int(ep.actions[f]))  # and it goes on as the recording did
+                assert np.array_equal(stepper.ram, ep.ram[f])
+    finally:
+        stepper.close()
+
+
+def _watched(act, seen):
+    """``act``, keeping each observation it is given in ``seen`` (None: not kept)."""
+
+    def watched(obs, ram, lives):
+        if seen is not None:
+            seen.append(obs.copy())
+        return act(obs, ram, lives)
+
+    return watched
+
+
+def _play(states, path, noise_seed, seen=None):
+    """shield_shoot (epsilon 0.1) continuing from ``states`` with noise stream
+    ``default_rng([noise_seed, episode])``, as ``invaders scripted --seed 7`` seeds it."""
+    agent = ScriptedAgent("shield_shoot", 0.1, env_config=SHORT)
+    header = continuation_header(SHORT, "scripted_shield_shoot", noise_seed, STEPS)
+    with Continuations(SHORT, path, header) as played:
+        for s in states:
+            act = _actor(agent, s, np.random.default_rng([noise_seed, s.moment.episode]))
+            assert played.play(s, _watched(act, seen), STEPS) == STEPS
+    return path
+
+
+def test_a_scripted_players_continuations_with_its_own_noise_seeds_are_its_recording(
+    source, states, tmp_path
+):
+    seen = []
+    path = _play(states, tmp_path / "again.h5", 7, seen)
+    differs, views = [], {}
+    with Recording(path) as cont, Recording(source) as rec:
+        assert cont.schema_minor == CONTINUATION_MINOR and len(cont) == len(states)
+        for i, (ep, s) in enumerate(zip(cont, states, strict=True)):
+            f, n = s.moment.frame, STEPS * 4
+            orig = rec.episode(s.moment.episode)
+            assert ep.length == n and ep.attrs["start_frame"] == f
+            assert not ep.attrs["start_file"].startswith("/")  # relative: the two can move
+            assert (path.parent / ep.attrs["start_file"]).resolve() == source.resolve()
+            for column in ("actions", "rewards", "lives", "frame_number", "ram"):
+                assert np.array_equal(getattr(ep, column), getattr(orig, column)[f : f + n])
+            assert np.array_equal(ep.reset_ram, orig.ram[f - 1])
+            # at the start the agent sees what the agent view of the recording shows there
+            if s.moment.episode not in views:
+                views[s.moment.episode] = list(orig.agent_observations())
+            assert np.array_equal(seen[STEPS * i], views[s.moment.episode][s.moment.step])
+        with Recording(_play(states, tmp_path / "other.h5", 8)) as other:
+            pairs = zip(other, cont, strict=True)
+            differs = [not np.array_equal(a.actions, b.actions) for a, b in pairs]
+    assert any(differs)  # other noise, other play: the comparison above can fail
+
+
+def test_a_continuation_passes_replay_verify_and_names_a_missing_or_changed_source(
+    source, tmp_path
+):
+    people = tmp_path / "people"
+    people.mkdir()
+    copy = people / source.name
+    shutil.copy(source, copy)
+    agent = ScriptedAgent("random", env_config=SHORT)
+    out = takeover(agent, copy, tmp_path / "out", starts=2, steps=STEPS, seed=3, progress=False)
+    result = run_cli("replay", str(out), "--verify")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.count(" ok (") == 2
+    made = out.stat().st_mtime_ns  # the same continuations again: the finished file is kept
+    assert takeover(agent, copy, out.parent, starts=2, steps=STEPS, seed=3, progress=False) == out
+    assert out.stat().st_mtime_ns == made
+    with pytest.raises(InvadersError, match="holds other continuations"):
+        takeover(agent, copy, out.parent, starts=2, steps=STEPS, seed=4, progress=False)
+    with h5py.File(copy, "r+") as f:  # the source changes: its RAM at frame 1
+        f["episodes/000/ram"][1, 0] ^= 1
+    with Recording(out) as rec, pytest.raises(InvadersError, match="has changed since") as e:
+        replay_episode(rec.episodes[0])
+    assert str(e.value).count(". ") == 0
+    copy.unlink()
+    with Recording(out) as rec, pytest.raises(InvadersError, match="which is missing"):
+        replay_episode(rec.episodes[0])
+
+
+def test_a_recording_that_does_not_verify_gives_no_start_states(source, tmp_path):
+    bad = tmp_path / "bad.h5"
+    shutil.copy(source, bad)
+    with h5py.File(bad, "r+") as f:
+        f["episodes/000/ram"][40, 3] ^= 1
+    moments = [m for m in sample_starts([bad], 6, steps=STEPS, seed=2) if m.episode == 0]
+    assert moments
+    with pytest.raises(InvadersError, match="does not verify up to frame"):
+        start_states(moments)
+
+
+def test_sticky_actions_continue_exactly_from_a_cloned_state(tmp_path):
+    sticky = dataclasses.replace(SHORT, repeat_action_probability=0.25, max_episode_frames=240)
+    path = tmp_path / "sticky.h5"
+    record_scripted(
+        "shield_shoot",
+        str(path),
+        episodes=1,
+        epsilon=0.1,
+        seed=4,
+        config=sticky,
+        store_frames=False,
+    )
+    states = start_states(sample_starts([path], 2, steps=STEPS, seed=1))
+    agent = ScriptedAgent("shield_shoot", 0.1, env_config=sticky)
+    out = tmp_path / "cont.h5"
+    with Continuations(sticky, out, continuation_header(sticky, "s", 4, STEPS)) as played:
+        for s in states:
+            played.play(s, _actor(agent, s, np.random.default_rng([4, 0])), STEPS)
+    with Recording(out) as cont, Recording(path) as rec:
+        for ep, s in zip(cont, states, strict=True):
+            f = s.moment.frame
+            assert np.array_equal(ep.ram, rec.episode(0).ram[f : f + STEPS * 4])
