@@ -37,6 +37,8 @@ from collector.schema import (
     METADATA_DIGEST,
     RESET_FRAME,
     SCHEMA_VERSION,
+    ContinuationStart,
+    continuation_start,
     metadata_digest,
 )
 from collector.text import PLAYER_NAME_RULE, is_player_name
@@ -398,6 +400,11 @@ class Episode:
         wrappers (:mod:`collector.frames_view`).
         """
         cfg = self.recording.env_config
+        if self.start is not None:
+            raise InvadersError(
+                f"{self.where} is a continuation (it begins at frame {self.start.frame} of "
+                f"{self.start.file}); its agent view is not built yet (docs/takeover.md)"
+            )
         emulatable = self.replayable and self.actions_held_per_step()
         if not emulatable and self.has_frames:
             from collector.frames_view import frames_agent_observations
@@ -426,6 +433,11 @@ class Episode:
                 yield obs
         finally:
             env.close()
+
+    @property
+    def start(self) -> ContinuationStart | None:
+        """Where a continuation episode (schema 1.3, docs/takeover.md) begins; None: at reset."""
+        return continuation_start(self.attrs, self.where)
 
     # -- schema 1.1: imported, frames-only episodes (docs/recording-format.md, minor 1) ----------
     def _init_frames_only(self, a: h5py.AttributeManager) -> None:
@@ -457,7 +469,12 @@ class Episode:
 
         stepper = FrameStepper(self.recording.env_config)
         try:
-            stepper.reset(self.seed)
+            if self.start is None:
+                stepper.reset(self.seed)
+            else:  # a continuation's first screen is its start's: its source replayed to there
+                from collector.replay import restore_start
+
+                restore_start(self.start, self, stepper)
             return stepper.screen().copy()
         finally:
             stepper.close()

@@ -16,7 +16,7 @@ import numpy as np
 from collector.env import FrameStepper, screen_hash
 from collector.errors import InvadersError
 from collector.recording import Episode, FrameRecord, Recording, RecordingWriter
-from collector.schema import CHUNK_FRAMES, RESET_FRAME, ContinuationStart, continuation_start
+from collector.schema import CHUNK_FRAMES, RESET_FRAME, ContinuationStart
 
 
 @dataclass(frozen=True)
@@ -107,11 +107,7 @@ def replay_episode(
         frame_number = np.empty(n, dtype=np.int64)
         mismatched_screens: list[int] = []
         unreadable: list[tuple[int, int]] = []
-        start = continuation_start(episode.attrs, f"{rec.path} episode {episode.name}")
-        if start is None:
-            stepper.reset(episode.seed)
-        else:
-            restore_start(start, episode, stepper)
+        begin(episode, stepper)
         first: Divergence | None = None
         if not np.array_equal(stepper.ram, episode.reset_ram):
             first = Divergence(RESET_FRAME, _ram_difference(episode.reset_ram, stepper.ram))
@@ -174,6 +170,16 @@ def replay_episode(
     finally:
         if own:
             stepper.close()
+
+
+def begin(episode: Episode, stepper: FrameStepper) -> None:
+    """Put ``stepper`` where ``episode`` begins: reset with its seed, or a continuation's start
+    (:func:`restore_start`)."""
+    start = episode.start
+    if start is None:
+        stepper.reset(episode.seed)
+    else:
+        restore_start(start, episode, stepper)
 
 
 def source_path(continuation: Path, start: ContinuationStart) -> Path:
@@ -293,6 +299,11 @@ def write_frames(rec: Recording, out: str, *, overwrite: bool = False) -> list[R
     goes, and nothing is written if it diverges.
     """
     rec.check_rom()
+    if any(ep.start is not None for ep in rec):
+        raise InvadersError(
+            f"{rec.path} holds continuations, whose frames --write-frames does not rebuild yet; "
+            "play them again with --frames"
+        )
     header = {
         k: v
         for k, v in rec.metadata.items()
@@ -385,7 +396,7 @@ class EpisodeFrames:
                 self._chunk_start = start
             return self._chunk[i - start]
         if i < self._sim_at or self._sim_at < 0:  # going back: start over from the seed
-            self._stepper.reset(self.episode.seed)
+            begin(self.episode, self._stepper)
             self._sim_at = -1
         actions = self.episode.actions
         while self._sim_at < i:

@@ -12,7 +12,7 @@ from analysis.takeover import _actor, takeover
 from collector.env import FrameStepper, screen_hash
 from collector.errors import InvadersError
 from collector.recording import Recording
-from collector.replay import replay_episode
+from collector.replay import EpisodeFrames, replay_episode
 from collector.schema import CONTINUATION_MINOR
 from collector.scripted import record_scripted
 from collector.takeover import (
@@ -143,6 +143,18 @@ def test_a_continuation_passes_replay_verify_and_names_a_missing_or_changed_sour
     assert out.stat().st_mtime_ns == made
     with pytest.raises(InvadersError, match="holds other continuations"):
         takeover(agent, copy, out.parent, starts=2, steps=STEPS, seed=4, progress=False)
+    with Recording(out) as rec:  # its screens re-simulated from the start (playback, judge)
+        ep = rec.episodes[1]
+        frames = EpisodeFrames(ep)
+        try:
+            assert [screen_hash(frames[i]) for i, _ in ep.checkpoints[1:]] == [
+                h for _, h in ep.checkpoints[1:]
+            ]
+        finally:
+            frames.close()
+        assert screen_hash(ep.reset_frame()) == dict(ep.checkpoints)[-1]
+        with pytest.raises(InvadersError, match="its agent view is not built yet"):
+            next(ep.agent_observations())
     with h5py.File(copy, "r+") as f:  # the source changes: its RAM at frame 1
         f["episodes/000/ram"][1, 0] ^= 1
     with Recording(out) as rec, pytest.raises(InvadersError, match="has changed since") as e:
