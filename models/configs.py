@@ -16,8 +16,6 @@ from typing import Literal
 from collector.env_config import FRAME_RATE, EnvConfig
 from collector.errors import InvadersError
 from collector.settings import Settings, nested, option
-from collector.settings import check_field as check_field  # (re-exported for older imports)
-from collector.settings import flag_name as flag_name
 
 #: the base of every config below (the settings layer's :class:`collector.settings.Settings`)
 Config = Settings
