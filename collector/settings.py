@@ -464,7 +464,7 @@ def _nested_from_saved(
             for g in _fields(type(other)):
                 if g.name in rest and g.name not in parent and g.name not in f.metadata["shared"]:
                     v = rest[g.name]
-                    if v is None and None not in typing.get_args(_hints(type(other))[g.name]):
+                    if v is None and type(None) not in typing.get_args(_hints(type(other))[g.name]):
                         continue  # "the generator's default"
                     check_field(g, _hints(type(other))[g.name], v, f"{where}: {prefix}{g.name}")
                     if other_kind == kind:
