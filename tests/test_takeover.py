@@ -22,8 +22,9 @@ from collector.takeover import (
     sample_starts,
     start_states,
 )
+from invaders.cli import main
 
-from .conftest import SHORT, run_cli
+from .conftest import SHORT
 
 STEPS = 8  # agent steps per continuation
 
@@ -127,7 +128,7 @@ def test_a_scripted_players_continuations_with_its_own_noise_seeds_are_its_recor
 
 
 def test_a_continuation_passes_replay_verify_and_names_a_missing_or_changed_source(
-    source, tmp_path
+    source, tmp_path, capsys
 ):
     people = tmp_path / "people"
     people.mkdir()
@@ -135,9 +136,8 @@ def test_a_continuation_passes_replay_verify_and_names_a_missing_or_changed_sour
     shutil.copy(source, copy)
     agent = ScriptedAgent("random", env_config=SHORT)
     out = takeover(agent, copy, tmp_path / "out", starts=2, steps=STEPS, seed=3, progress=False)
-    result = run_cli("replay", str(out), "--verify")
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.count(" ok (") == 2
+    assert main(["replay", str(out), "--verify"]) == 0  # the command, in this process
+    assert capsys.readouterr().out.count(" ok (") == 2
     made = out.stat().st_mtime_ns  # the same continuations again: the finished file is kept
     assert takeover(agent, copy, out.parent, starts=2, steps=STEPS, seed=3, progress=False) == out
     assert out.stat().st_mtime_ns == made
