@@ -11,6 +11,7 @@ from analysis.rollout import ScriptedAgent
 from analysis.takeover import _actor, takeover
 from collector.env import FrameStepper, screen_hash
 from collector.errors import InvadersError
+from collector.objects import episode_object_observations
 from collector.recording import Recording
 from collector.replay import EpisodeFrames, replay_episode
 from collector.schema import CONTINUATION_MINOR
@@ -23,6 +24,7 @@ from collector.takeover import (
     start_states,
 )
 from invaders.cli import main
+from models.policy import UniformSpec, build
 
 from .conftest import SHORT
 
@@ -134,7 +136,7 @@ def test_a_continuation_passes_replay_verify_and_names_a_missing_or_changed_sour
     people.mkdir()
     copy = people / source.name
     shutil.copy(source, copy)
-    agent = ScriptedAgent("random", env_config=SHORT)
+    agent = build(UniformSpec(SHORT))  # a policy on observations, as a run's would be
     out = takeover(agent, copy, tmp_path / "out", starts=2, steps=STEPS, seed=3, progress=False)
     assert main(["replay", str(out), "--verify"]) == 0  # the command, in this process
     assert capsys.readouterr().out.count(" ok (") == 2
@@ -198,3 +200,14 @@ def test_sticky_actions_continue_exactly_from_a_cloned_state(tmp_path):
         for ep, s in zip(cont, states, strict=True):
             f = s.moment.frame
             assert np.array_equal(ep.ram, rec.episode(0).ram[f : f + STEPS * 4])
+
+
+def test_an_objects_agent_sees_the_persons_last_steps_at_a_start(source, states, tmp_path):
+    seen = []
+    header = continuation_header(SHORT, "objects", 0, STEPS)
+    with Continuations(SHORT, tmp_path / "o.h5", header, observation="objects") as played:
+        played.play(states[0], _watched(lambda obs, ram, lives: 0, seen), 1)
+    with Recording(source) as rec:
+        views = episode_object_observations(rec.episode(states[0].moment.episode))
+    assert seen[0].shape == views[0].shape and seen[0].any(axis=1).all()  # a full history
+    assert np.array_equal(seen[0], views[states[0].moment.step])
