@@ -198,36 +198,118 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+#: SHA-256 of files already hashed, by (path, inode, size, mtime): a file that changes is hashed
+#: again, and 200 continuations of one large source hash it once.
+_digests: dict[tuple, str] = {}
+#: The last source episode whose starts were verified: (path, sha256, episode) -> frame ->
+#: (the state one agent step before that start, the source's actions of that step).
+_verified_starts: dict[tuple, dict[int, tuple[object, np.ndarray]]] = {}
+
+
+def _digest(path: Path) -> str:
+    st = path.stat()
+    key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    if key not in _digests:
+        _digests.clear()
+        _digests[key] = file_sha256(path)
+    return _digests[key]
+
+
 def restore_start(start: ContinuationStart, episode: Episode, stepper: FrameStepper) -> None:
     """Bring ``stepper`` to a continuation episode's start by replaying its source recording's
     episode up to the start frame, verified (RAM, rewards and lives on every frame, the screen
     at each hash checkpoint); or one sentence saying why not: the source is missing, has
-    changed since (its SHA-256), is of another game, or does not verify up to the start."""
+    changed since (its SHA-256), is of another game, or does not verify up to the start.
+
+    One verified pass of a source episode serves every continuation of ``episode``'s file that
+    starts in it: the pass goes to the last of their starts and clones the emulator (with its
+    random state) one agent step before each; a start is then that clone and the source's own
+    step (an ALE state holds no screen: the step draws it), RAM checked against the source."""
     where = f"{episode.recording.path} episode {episode.name}"
     source = source_path(episode.recording.path, start)
     if not source.is_file():
         raise InvadersError(f"{where} continues {source}, which is missing")
-    digest = file_sha256(source)
+    digest = _digest(source)
     if digest != start.sha256:
         raise InvadersError(
             f"{where} continues {source}, which has changed since it was played (SHA-256 "
             f"{digest[:12]}..., the start names {start.sha256[:12]}...)"
         )
+    cfg = stepper.config
     with Recording(source) as src:
-        if src.env_config != stepper.config:
+        if src.env_config != cfg:
             raise InvadersError(f"{where} continues {source}, which was played in another game")
         origin = src.episode(start.episode)
-        if origin.seed != episode.seed or start.frame % stepper.config.decision_interval:
+        if origin.seed != episode.seed or start.frame % cfg.decision_interval:
             raise InvadersError(
                 f"{where} names a start (seed {episode.seed}, frame {start.frame}) that is not "
                 f"a decision frame of {source} episode {start.episode} (seed {origin.seed})"
             )
-        result = replay_episode(origin, stepper, frames=start.frame)
-    if not result.ok:
-        raise InvadersError(
-            f"{where} continues {source} episode {start.episode}, which does not verify up to "
-            f"frame {start.frame}: it {result.divergence}"
-        )
+        k = cfg.frame_skip
+        key = (str(source.resolve()), digest, start.episode)
+        states = _verified_starts.get(key, {})
+        if start.frame not in states:
+            frames = {start.frame} | _sibling_starts(episode, source, start)
+            states, failure = _verify_states(origin, stepper, frames)
+            if start.frame not in states:
+                raise InvadersError(
+                    f"{where} continues {source} episode {start.episode}, which does not verify "
+                    f"up to frame {start.frame}: it {failure}"
+                )
+            _verified_starts.clear()  # one source episode at a time: bounded memory
+            _verified_starts[key] = states
+        before, actions = states[start.frame]
+        expected = origin.ram[start.frame - 1] if start.frame else origin.reset_ram
+    if before is None:  # a start at reset
+        begin(origin, stepper)
+    else:
+        stepper.ale.restoreState(before)
+        stepper.t = start.frame - k
+        for a in actions:
+            stepper.step(int(a))
+    if not np.array_equal(stepper.ram, expected):
+        raise InvadersError(f"{where}: the restored start differs from {source} there")
+
+
+def _sibling_starts(episode: Episode, source: Path, start: ContinuationStart) -> set[int]:
+    """The start frames of the continuations in ``episode``'s file that start in the same
+    source episode (to clone them all in one pass)."""
+    frames = set()
+    for ep in episode.recording:
+        other = ep.start
+        if (
+            other is not None
+            and (other.episode, other.sha256) == (start.episode, start.sha256)
+            and source_path(episode.recording.path, other) == source
+        ):
+            frames.add(other.frame)
+    return frames
+
+
+def _verify_states(
+    origin: Episode, stepper: FrameStepper, frames: set[int]
+) -> tuple[dict[int, tuple[object, np.ndarray]], Divergence | None]:
+    """One verified replay of ``origin`` to the last of ``frames``: for each start frame that
+    verifies (every frame before it), the state one agent step before it and that step's
+    actions (None for a start at reset, or less than a step after it: replayed from reset);
+    and the divergence that stopped the others (None: none did)."""
+    k = stepper.config.frame_skip
+    before = {f - k for f in frames if f >= k}
+    clones: dict[int, object] = {}
+
+    def clone(i: int, s: FrameStepper) -> None:
+        if i + 1 in before:
+            clones[i + 1] = s.ale.cloneState(include_rng=True)
+
+    last = max(frames)
+    result = replay_episode(origin, stepper, frames=last, on_frame=clone)
+    good = last if result.divergence is None else result.divergence.frame
+    actions = origin.actions
+    states = {}
+    for f in frames:
+        if f <= good:
+            states[f] = (clones[f - k], actions[f - k : f].copy()) if f >= k else (None, None)
+    return states, result.divergence
 
 
 def _ram_difference(recorded: np.ndarray, replayed: np.ndarray) -> str:
