@@ -411,6 +411,8 @@ def cmd_rollout(args: argparse.Namespace) -> int:
         from analysis.takeover import cmd_takeover
 
         return cmd_takeover(args, spec, device)
+    if args.starts is not None or args.steps is not None:
+        raise InvadersError("--starts and --steps go with --from-human DATA")
     options = RolloutOptions(
         episodes=args.episodes,
         num_envs=args.envs,
