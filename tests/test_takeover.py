@@ -19,7 +19,9 @@ from collector.scripted import record_scripted
 from collector.takeover import (
     WARMUP_STEPS,
     Continuations,
+    _stratified,
     continuation_header,
+    game_phase,
     sample_starts,
     start_states,
 )
@@ -61,6 +63,16 @@ def test_starts_are_seeded_sorted_and_never_closer_than_k_steps_to_the_end(sourc
         sample_starts([source], 10_000, steps=STEPS, seed=5)
     with pytest.raises(InvadersError, match="sampling"):
         sample_starts([source], 2, steps=STEPS, seed=5, sampling="by-mood")
+
+
+def test_phase_sampling_splits_the_starts_as_evenly_as_the_phases_allow():
+    phase = np.array([0] * 50 + [1] * 3 + [2] * 20)  # no starts in phase 3
+    chosen = _stratified(np.random.default_rng(0), phase, 30)
+    assert len(set(chosen.tolist())) == 30
+    assert np.bincount(phase[chosen], minlength=4).tolist() == [14, 3, 13, 0]
+    ram = np.zeros((3, 128), dtype=np.uint8)
+    ram[:, 17] = [36, 19, 0]  # aliens left: a new wave, 17 killed, all killed
+    assert game_phase(ram).tolist() == [0, 1, 3]
 
 
 def test_the_state_restored_at_a_start_is_the_recorded_state(source, states):
