@@ -117,7 +117,7 @@ def sample_starts(
                 at = _candidates(ep, steps)
                 if not at.size:
                     continue
-                phase = game_phase(ep.ram[at * k - 1]) if sampling == "phase" else 0 * at
+                phase = game_phase(ep.ram[at * k - 1])  # the RAM at each candidate start
                 pool.append((path, digest, ep.index, ep.seed, k, at, phase))
     total = sum(len(p[5]) for p in pool)
     if total < n:
