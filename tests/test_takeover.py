@@ -7,15 +7,16 @@ import h5py
 import numpy as np
 import pytest
 
-from analysis.rollout import ScriptedAgent
+from analysis.rollout import CohortSpec, ScriptedAgent
 from analysis.takeover import _actor, takeover
+from collector.cohort import COHORT, participant_header
 from collector.env import FrameStepper, screen_hash
 from collector.errors import InvadersError
 from collector.objects import episode_object_observations
 from collector.recording import Recording
 from collector.replay import EpisodeFrames, replay_episode
 from collector.schema import CONTINUATION_MINOR
-from collector.scripted import record_scripted
+from collector.scripted import EpsilonNoise, StyledPlayer, record_policy, record_scripted
 from collector.takeover import (
     WARMUP_STEPS,
     Continuations,
@@ -223,3 +224,27 @@ def test_an_objects_agent_sees_the_persons_last_steps_at_a_start(source, states,
         views = episode_object_observations(rec.episode(states[0].moment.episode))
     assert seen[0].shape == views[0].shape and seen[0].any(axis=1).all()  # a full history
     assert np.array_equal(seen[0], views[states[0].moment.step])
+
+
+def test_a_cohort_players_continuations_with_its_own_noise_are_its_recording(tmp_path):
+    """A styled player (its reaction delay, its waits and its firing rhythm are state) watches
+    the game up to each start and then plays on exactly as it played."""
+    k = 4  # participant P05, as record_cohort seeds it
+    brief = dataclasses.replace(SHORT, max_episode_frames=240)
+    who = COHORT[k]
+    path, ep_seed = tmp_path / "p05.h5", 300 + 100 * k
+    policy = EpsilonNoise(StyledPlayer(who.style), who.style.epsilon)
+    header = participant_header(who, brief, ep_seed)
+    record_policy(
+        policy, str(path), header, episodes=1, seed=ep_seed, rng_key=(k,), store_frames=False
+    )
+    states = start_states(sample_starts([path], 3, steps=STEPS, seed=9))
+    agent = build(CohortSpec(who.player, env=brief))
+    out = tmp_path / "cont.h5"
+    with Continuations(brief, out, continuation_header(brief, "p05", 0, STEPS)) as played:
+        for s in states:
+            played.play(s, _actor(agent, s, np.random.default_rng([k, ep_seed, 0])), STEPS)
+    with Recording(out) as cont, Recording(path) as rec:
+        for ep, s in zip(cont, states, strict=True):
+            f = s.moment.frame
+            assert np.array_equal(ep.actions, rec.episode(0).actions[f : f + STEPS * 4])
