@@ -583,7 +583,8 @@ def test_smoke_preset_runs_end_to_end_and_resumes_as_a_no_op(tmp_path):
         str(out),
     ]
     # two lanes: the GAIL runs train beside A2C and the discriminator, a core each
-    done = subprocess.run([*cmd, "--jobs", "2"], capture_output=True, text=True, timeout=1800)
+    # generous: on the shared 2-core machine at load 14 the baseline took 1,964 s (2026-12-23)
+    done = subprocess.run([*cmd, "--jobs", "2"], capture_output=True, text=True, timeout=3600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     launched = [line for line in done.stdout.splitlines() if "invaders train" in line]
     assert any(line.startswith("[gail-a2c]") for line in launched)
