@@ -4,6 +4,7 @@ never plays an objects env nor the reverse (one sentence)."""
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -75,6 +76,14 @@ def test_a_pixels_checkpoint_never_plays_an_objects_env_nor_the_reverse(tmp_path
     hybrid = HybridPolicy(objects, ObjectsDiscriminator(), 1.0)
     assert hybrid.observation == "objects"
     assert np.allclose(hybrid.probabilities(seen["objects"]).sum(axis=1), 1.0)
+    # invaders view: an objects policy's series on a recorded episode's objects view
+    from analysis.view import _policy_series
+
+    with Recording(next(Path(SAMPLE).glob("*.h5"))) as rec:
+        episode = rec.episodes[0]
+        probs, loglik, reward = _policy_series(objects, ObjectsDiscriminator(), episode)
+        assert probs.shape == (episode.agent_steps, 6) and len(loglik) == len(reward)
+        assert np.isfinite(loglik).all() and (reward > 0).all()
 
 
 def test_bc_on_objects_trains_loads_rolls_out_and_is_scored_on_the_objects_view(tmp_path, cache):
