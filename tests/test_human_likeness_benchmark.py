@@ -33,23 +33,41 @@ def test_the_plan_leaves_the_held_out_players_out_everywhere_and_scores_only_the
     done = run("--out", str(out), "--print-plan")
     assert done.returncode == 0, done.stderr
     stages = commands(done.stdout)
+    kls = [f"kl-a2c-objects-{b}" for b in ("0.01", "0.1", "1")]
     assert list(stages) == [
-        "cohort", "a2c", "disc-a2c", "bc", "disc-bc", "evaluate-a2c", "evaluate-bc",
+        "cohort", "a2c", "bc-objects", *kls, "gail-bc-objects", "disc-a2c", "disc-bc-objects",
+        "bc", "disc-bc", "evaluate-a2c", "evaluate-bc", "evaluate-bc-objects",
     ]  # fmt: skip
     assert "--no-frames" in stages["cohort"]
     held = "P03 P07 P11"
-    for name in ("bc", "disc-a2c", "disc-bc"):
+    for name in ("bc", "disc-a2c", "disc-bc", "bc-objects", "gail-bc-objects", "disc-bc-objects"):
         assert f"--exclude-player {held}" in stages[name], stages[name]
     assert "--updates 800" in stages["bc"] and "--data" not in stages["a2c"]
     assert f"--agent {out / 'bc'} " in stages["disc-bc"]
-    for name in ("evaluate-a2c", "evaluate-bc"):
+    for name in ("evaluate-a2c", "evaluate-bc", "evaluate-bc-objects"):
         assert f"--holdout-players {held}" in stages[name] and "--lambdas 0,1,2" in stages[name]
-    assert (
-        f"--agent uniform --agent {out / 'bc'} --agent {out / 'a2c'} --agent cohort:P05 --hybrid"
-        in (stages["evaluate-a2c"])
-    )  # on the cohort, a training player's generating policy is a row (issue 31)
+    objects = [out / "bc-objects", *(out / k for k in kls), out / "gail-bc-objects"]
+    agents = ["uniform", out / "bc", out / "a2c", *objects, "cohort:P05"]
+    assert " ".join(f"--agent {a}" for a in agents) + " --hybrid" in stages["evaluate-a2c"]
+    # on the cohort, a training player's generating policy is a row (issue 31)
     assert f"--hybrid {out / 'bc'} {out / 'disc-bc'}" in stages["evaluate-bc"]
-    assert "no GAIL row" in done.stdout  # the small preset says why it has none
+    # issue 32's rows: every one reads object state and starts from the objects BC
+    bc_objects = out / "bc-objects"
+    assert (
+        "--updates 1000" in stages["bc-objects"] and "--observation objects" in stages["bc-objects"]
+    )
+    for k, beta in zip(kls, ("0.01", "0.1", "1"), strict=True):
+        assert "--data" not in stages[k] and "--sticky 0.0 --max-frames 108000" in stages[k]
+        assert f"--init-from {bc_objects} --kl-to {bc_objects} --kl-coef {beta} " in stages[k]
+        assert "--steps 50000" in stages[k] and "--observation objects" in stages[k]
+    gail = stages["gail-bc-objects"]
+    assert f"--observation objects --init-from {bc_objects} --bc-coef 0.5 " in gail
+    assert "--steps 30000" in gail and "--generator a2c" in gail
+    disc = stages["disc-bc-objects"]
+    assert f"--agent {bc_objects} " in disc and "--iterations 200" in disc
+    assert "--observation objects" in disc
+    assert f"--hybrid {bc_objects} {out / 'disc-bc-objects'}" in stages["evaluate-bc-objects"]
+    assert "no pixels GAIL row" in done.stdout  # the small preset says why it has none
     assert not out.exists()  # a plan writes nothing
 
 
@@ -154,13 +172,20 @@ def test_a_row_is_one_entry_trained_in_its_lane_and_evaluated_in_order(tmp_path,
     from analysis.pipeline.stages import Pipeline
 
     extra = pipeline.TrainedRow(
-        "bc-objects",
+        "bc-extra",
         "bc",
         "bc_updates",
         lambda c: ["--observation", "objects", "--note", str(c.runs["bc"])],
         lane="bc",
     )
-    preset = pipeline.PRESETS["small"]
+    from dataclasses import replace
+
+    # without issue 32's objects rows (budgets 0, as in the thesis reproduction's held-out
+    # stages): only the extra row is new
+    preset = replace(
+        pipeline.PRESETS["small"],
+        bc_objects_updates=0, kl_a2c_steps=0, gail_objects_steps=0, disc_objects_iterations=0,
+    )  # fmt: skip
     p = Pipeline(tmp_path, preset, argparse.Namespace(device="cpu", threads=2), plan=True)
     dflags = ["--data", "D"]
     runs = pipeline.train_rows(
@@ -170,15 +195,30 @@ def test_a_row_is_one_entry_trained_in_its_lane_and_evaluated_in_order(tmp_path,
     pipeline.evaluate_rows(p, preset, dflags, ["P03"], runs, "heldout-")
     stages = commands(capsys.readouterr().out)
     assert list(stages) == [
-        "heldout-disc-a2c", "heldout-bc", "heldout-bc-objects", "heldout-disc-bc",
+        "heldout-disc-a2c", "heldout-bc", "heldout-bc-extra", "heldout-disc-bc",
         "heldout-evaluate-a2c", "heldout-evaluate-bc",
     ]  # fmt: skip
-    row = stages["heldout-bc-objects"]
-    assert "invaders train bc --out " + str(tmp_path / "heldout-bc-objects") in row
+    row = stages["heldout-bc-extra"]
+    assert "invaders train bc --out " + str(tmp_path / "heldout-bc-extra") in row
     assert "--updates 800" in row and "--data D --exclude-player P03" in row
     assert f"--observation objects --note {tmp_path / 'heldout-bc'}" in row
-    assert list(runs.rows) == ["bc", "a2c", "bc-objects"]  # the table's order; no GAIL budget
+    assert list(runs.rows) == ["bc", "a2c", "bc-extra"]  # the table's order; no GAIL budget
     agents = [
-        "uniform", tmp_path / "heldout-bc", tmp_path / "a2c", tmp_path / "heldout-bc-objects",
+        "uniform", tmp_path / "heldout-bc", tmp_path / "a2c", tmp_path / "heldout-bc-extra",
     ]  # fmt: skip
     assert " ".join(f"--agent {a}" for a in agents) + " --hybrid" in stages["heldout-evaluate-a2c"]
+
+
+def test_a_further_hybrid_s_rows_are_named_after_its_base_in_the_table():
+    """Issue 32's objects BC-hybrid is a third evaluation (evaluate sweeps one hybrid a call):
+    its rows join the table as ``bc-objects-hybrid_lam_X`` beside the BC-hybrid's, the
+    reference rows once. (The saved smoke evaluation of the BC-hybrid stands in for it.)"""
+    smoke = ROOT / "tests/data/pipeline/thesis-smoke"
+    a2c, bc = smoke / "heldout-evaluate-a2c", smoke / "heldout-evaluate-bc"
+    two = hl.merged_rows(a2c, bc, prefix="heldout-")
+    three = hl.merged_rows(a2c, bc, prefix="heldout-", more={"bc-objects": bc})
+    hybrids = [n for n in two if n.startswith("bc-hybrid_lam_")]
+    assert hybrids and set(three) == set(two) | {f"bc-objects-{n[3:]}" for n in hybrids}
+    for n in hybrids:
+        assert three[f"bc-objects-{n[3:]}"]["policy_likelihood"] == two[n]["policy_likelihood"]
+    assert three["human-reference"] == two["human-reference"]

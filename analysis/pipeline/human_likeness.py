@@ -18,17 +18,23 @@ command run as a subprocess:
                  something about the base's own mistakes if D learnt to tell that base's play
                  from people's (A2C's D has seen nothing of BC's play)
 6. ``gail``      A2C-GAIL (5.3), where the preset affords it
-7. ``evaluate-a2c``  ``invaders evaluate --holdout-players``: uniform, BC, A2C, GAIL and the
-                 A2C-hybrid at the preset's lambdas, each with its c2st; on the cohort also
+7. issue 32's rows on object state (docs/objects.md), where the preset gives them budgets
+   (``small`` does; the thesis's reproduction does not): ``bc-objects`` (BC), three
+   ``kl-a2c-objects-BETA`` (A2C from that BC with ``--kl-to`` it at each :data:`KL_BETAS`),
+   ``gail-bc-objects`` (A2C-GAIL from it with ``--bc-coef``) and ``disc-bc-objects`` (an
+   objects discriminator against it, for the objects BC-hybrid), in the A2C lane
+8. ``evaluate-a2c``  ``invaders evaluate --holdout-players``: uniform, every trained row and
+                 the A2C-hybrid at the preset's lambdas, each with its c2st; on the cohort also
                  the generating policy of a training player (``--agent cohort:P05``); and the
                  reference rows ``human-reference`` and ``human-null`` (issue 31)
-8. ``evaluate-bc``   the BC-hybrid at the same lambdas (evaluate sweeps one hybrid a call)
-9. ``table``     ``OUT/table.md`` / ``table.csv`` (both evaluations' rows, hybrids renamed
-                 ``a2c-hybrid_lam_X`` / ``bc-hybrid_lam_X``), the goal imitator criteria of
-                 issue 20 per row, read against the reference rows (issue 31), and
-                 ``OUT/c2st.png``
+9. ``evaluate-bc``   the BC-hybrid at the same lambdas (evaluate sweeps one hybrid a call);
+   ``evaluate-bc-objects`` the objects BC-hybrid (:data:`HYBRIDS`)
+10. ``table``    ``OUT/table.md`` / ``table.csv`` (every evaluation's rows, hybrids renamed
+                 ``a2c-hybrid_lam_X`` / ``bc-hybrid_lam_X`` / ``bc-objects-hybrid_lam_X``),
+                 the goal imitator criteria of issue 20 per row, read against the reference
+                 rows (issue 31), and ``OUT/c2st.png``
 
-The trained rows (2, 3, 6) are the entries of :data:`ROWS`: a row is one
+The trained rows (2, 3, 6, 7) are the entries of :data:`ROWS`: a row is one
 :class:`TrainedRow` there. Reruns skip finished stages (``OUT/stages.json``) and resume
 interrupted ones; ``--print-plan`` prints every command and runs nothing. ``--jobs 2`` trains
 the BC lane (bc, disc-bc) beside the A2C lane (a2c, disc-a2c, gail).
@@ -39,7 +45,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from analysis.pipeline.likeness_table import write_table
@@ -78,6 +84,13 @@ class Preset:
     disc_val_agent_pairs: int | None = None
     max_frames: int | None = None  # the cohort's (stage_cohort reads these two)
     cohort_frames: bool = False  # c2st and BC read the agent view, rebuilt by replay
+    #: issue 32's rows on object state (docs/objects.md; 0: no such row, as in the thesis's
+    #: reproduction): BC's updates, each KL-A2C's steps (one row per :data:`KL_BETAS`), the
+    #: BC-anchored GAIL's steps, and the objects BC-hybrid's discriminator's iterations
+    bc_objects_updates: int = 0
+    kl_a2c_steps: int = 0
+    gail_objects_steps: int = 0
+    disc_objects_iterations: int = 0
 
 
 PRESETS = {
@@ -93,9 +106,25 @@ PRESETS = {
         envs=5,
         disc_val_every=25,
         disc_val_agent_pairs=0,
+        # issue 32's objects rows, measured on this preset's cohort (29 training episodes) at
+        # load 14 (benchmarks/RESULTS.md, "objects rows"): objects BC ran 74-94 updates/s and
+        # its validation log-likelihood peaked at update 350 (-1.365; within 0.02 of it from
+        # update 150, falling after ~1,100 as it overfits): 1,000 updates, the best kept
+        bc_objects_updates=1_000,
+        # KL-A2C on objects ran 360 steps/s; at 20,000 steps its score was still rising (its
+        # likelihood is BC's start, held by the KL): 50,000 steps, ~2.5 min a row
+        kl_a2c_steps=50_000,
+        # BC-anchored A2C-GAIL on objects ran 250 steps/s; its validation log-likelihood
+        # stayed at -1.36 +- 0.01 (BC's) from 2,400 to 12,000 steps: 30,000 steps, ~2 min
+        gail_objects_steps=30_000,
+        # the objects discriminator ran 3.3 iterations/s; validation accuracy 0.75-0.80 from
+        # 25 iterations on: 200 iterations, ~1 min
+        disc_objects_iterations=200,
         reason="a budget for a busy shared 2-core CPU (A2C trained at 8 to 23 steps/s there): "
-        "A2C and both discriminators are barely trained; no GAIL row: at thousands of steps "
-        "A2C-GAIL is an untrained policy, and the mid run's 250,000 steps take hours here",
+        "A2C and both pixels discriminators are barely trained; no pixels GAIL row: at "
+        "thousands of steps A2C-GAIL is an untrained policy, and the mid run's 250,000 steps "
+        "take hours here; the objects rows (issue 32) are trained to their validation "
+        "likelihood's plateau",
     ),
     # the thesis's budgets (5.5, B.2-B.4) and BC's default; hours to days on a CPU
     "thesis": Preset(
@@ -181,6 +210,17 @@ class TrainedRow:
     shared: bool = False
 
 
+OBJECTS = ["--observation", "objects"]
+#: the objects rows' lane: the A2C lane (a2c, disc-a2c: ~10 min at load 14) is the shorter
+#: one beside the BC lane (bc's agent view and pixels updates, disc-bc: ~15 min), so with
+#: --jobs 2 the objects rows (~10 min there) train while the pixels BC does
+OBJECTS_LANE = "a2c"
+#: the KL-A2C rows' --kl-coef, one row each: from barely held (0.01; the entropy bonus is 0.01
+#: too) to BC's distribution weighing as much as the game's shaped reward (1)
+KL_BETAS = ("0.01", "0.1", "1")
+#: the BC-anchored GAIL's --bc-coef (C times BC's loss beside the generator's A2C loss)
+GAIL_BC_COEF = "0.5"
+
 #: the rows every held-out evaluation trains and scores, in the table's order (after uniform)
 ROWS = (
     TrainedRow("bc", "bc", "bc_updates", lane="bc"),
@@ -193,6 +233,38 @@ ROWS = (
         shared=True,
     ),
     TrainedRow("gail", "gail", "gail_steps", lambda c: gail_flags(THESIS_BATCHES, "a2c")),
+    # issue 32 (not from the thesis): the recipes from BC on object state, all in one lane
+    # since they start from the objects BC; A2C's environment flags are the data's, which a
+    # run from BC must share (docs/training.md, "Recipes from BC")
+    TrainedRow("bc-objects", "bc", "bc_objects_updates", lambda c: [*OBJECTS], lane=OBJECTS_LANE),
+    *(
+        TrainedRow(
+            f"kl-a2c-objects-{beta}",
+            "a2c",
+            "kl_a2c_steps",
+            lambda c, beta=beta: [
+                *a2c_flags(THESIS_BATCHES),
+                *c.env,
+                *OBJECTS,
+                *("--init-from", str(c.runs["bc-objects"]), "--kl-to", str(c.runs["bc-objects"])),
+                *("--kl-coef", beta),
+            ],
+            lane=OBJECTS_LANE,
+            data=False,
+        )
+        for beta in KL_BETAS
+    ),
+    TrainedRow(
+        "gail-bc-objects",
+        "gail",
+        "gail_objects_steps",
+        lambda c: [
+            *gail_flags(THESIS_BATCHES, "a2c"),
+            *OBJECTS,
+            *("--init-from", str(c.runs["bc-objects"]), "--bc-coef", GAIL_BC_COEF),
+        ],
+        lane=OBJECTS_LANE,
+    ),
 )
 
 
@@ -205,6 +277,25 @@ class Runs:
     rows: dict[str, Path]
     disc_a2c: Path
     disc_bc: Path
+    #: the discriminators of the :data:`HYBRIDS` the preset trains, by their base row
+    discs: dict[str, Path] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Hybrid:
+    """An eq. 5.1 hybrid beyond the A2C- and BC-hybrids: a discriminator against its base
+    row (stage ``PREFIXdisc-<base>``, in the base's lane after its rows) and its own
+    evaluation (``PREFIXevaluate-<base>``: evaluate sweeps one hybrid a call), its rows named
+    ``<base>-hybrid_lam_X``."""
+
+    base: str  # the row it reweights
+    budget: str  # the Preset field with its discriminator's iterations; 0: no such hybrid
+    flags: tuple[str, ...] = ()  # the discriminator's own training flags
+
+
+#: issue 32's hybrid: the objects BC reweighted by a discriminator that reads object state too
+#: (a hybrid's policy and discriminator read the same kind, models.policy.HybridPolicy)
+HYBRIDS = (Hybrid("bc-objects", "disc_objects_iterations", tuple(OBJECTS)),)
 
 
 def train_rows(
@@ -240,20 +331,32 @@ def train_rows(
         return train(p, name, row.algorithm, length, flags, exclude if row.data else ())
 
     def lane(which: str):
-        def stages() -> tuple[dict[str, Path], Path]:
+        def stages() -> tuple[dict[str, Path], Path, dict[str, Path]]:
             runs = {}
             for row in rows:
                 if row.lane == which and (row.name in reuse or getattr(preset, row.budget)):
                     runs[row.name] = train_row(row, runs)
             agent = ["--agent", str(runs[which]), *exclude]
             name = f"{prefix}disc-{which}"
-            return runs, train(p, name, "discriminator", preset.disc_iterations, disc, agent)
+            base = train(p, name, "discriminator", preset.disc_iterations, disc, agent)
+            discs = {}
+            for h in HYBRIDS:
+                if h.base in runs and getattr(preset, h.budget):
+                    agent = ["--agent", str(runs[h.base]), *exclude]
+                    length = getattr(preset, h.budget)
+                    extra = [*disc, *h.flags]
+                    discs[h.base] = train(
+                        p, f"{prefix}disc-{h.base}", "discriminator", length, extra, agent
+                    )
+            return runs, base, discs
 
         return stages
 
-    (a2c_runs, disc_a2c), (bc_runs, disc_bc) = p.two_lanes(lane("a2c"), lane("bc"), jobs)
+    lanes = p.two_lanes(lane("a2c"), lane("bc"), jobs)
+    (a2c_runs, disc_a2c, a2c_discs), (bc_runs, disc_bc, bc_discs) = lanes
     trained = a2c_runs | bc_runs
-    return Runs({r.name: trained[r.name] for r in rows if r.name in trained}, disc_a2c, disc_bc)
+    rows_run = {r.name: trained[r.name] for r in rows if r.name in trained}
+    return Runs(rows_run, disc_a2c, disc_bc, a2c_discs | bc_discs)
 
 
 def evaluate_rows(
@@ -264,15 +367,16 @@ def evaluate_rows(
     runs: Runs,
     prefix="",
     generating=(),
-) -> tuple[Path, Path]:
-    """The two evaluations (stages ``PREFIXevaluate-a2c`` and ``-bc``) on ``holdout`` (none:
-    every player): uniform, every trained row, the ``generating`` policies (e.g.
-    ``cohort:P05``) and the A2C-hybrid; the BC-hybrid. With ``holdout`` both have the
-    reference rows."""
+) -> tuple[Path, ...]:
+    """The evaluations (stages ``PREFIXevaluate-a2c``, ``-bc`` and one per trained
+    :data:`HYBRIDS` entry, ``-<base>``) on ``holdout`` (none: every player): uniform, every
+    trained row, the ``generating`` policies (e.g. ``cohort:P05``) and the A2C-hybrid; the
+    BC-hybrid; each further hybrid. With ``holdout`` all have the reference rows."""
     agents = ["uniform", *runs.rows.values(), *generating]
     hybrids = (
         ("a2c", agents, (runs.rows["a2c"], runs.disc_a2c)),
         ("bc", [], (runs.rows["bc"], runs.disc_bc)),
+        *((base, [], (runs.rows[base], disc)) for base, disc in runs.discs.items()),
     )
     return tuple(
         evaluate(p, f"{prefix}evaluate-{base}", preset, dflags, holdout, rows, hybrid)
@@ -303,11 +407,11 @@ def run(args: argparse.Namespace) -> int:
     a2c_env = env_flags(data, EnvConfig() if args.data is None else None)
     runs = train_rows(p, preset, dflags, holdout, a2c_env, jobs=args.jobs)
     generating = [COHORT_GENERATING] if args.data is None else []
-    ev_a2c, ev_bc = evaluate_rows(p, preset, dflags, holdout, runs, generating=generating)
+    ev_a2c, ev_bc, *more = evaluate_rows(p, preset, dflags, holdout, runs, generating=generating)
     what = "SYNTHETIC cohort" if args.data is None else f"data {data}"
     if args.print_plan:
         print(f"[table] {out / 'table.md'}, {out / 'table.csv'}, {out / 'c2st.png'}")
         return 0
-    table = write_table(p, ev_a2c, ev_bc, what)
+    table = write_table(p, ev_a2c, ev_bc, what, dict(zip(runs.discs, more, strict=True)))
     print(f"wrote {table} ({time.monotonic() - start:.0f} s this invocation)")
     return 0

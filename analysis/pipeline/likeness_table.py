@@ -30,12 +30,16 @@ COLUMNS = (
 )
 
 
-def merged_rows(a2c_results: Path, bc_results: Path, prefix: str = "") -> dict[str, dict]:
+def merged_rows(
+    a2c_results: Path, bc_results: Path, prefix: str = "", more: dict[str, Path] | None = None
+) -> dict[str, dict]:
     """Both evaluations' rows by name, the hybrids named after their base; ``human`` once.
     ``prefix``: the stage prefix of the runs, taken off their rows' names (evaluate names a
-    row after its run folder: ``heldout-bc`` is the table's ``bc``)."""
+    row after its run folder: ``heldout-bc`` is the table's ``bc``). ``more``: further
+    hybrids' evaluations by their base row (``human_likeness.HYBRIDS``)."""
     rows = {}
-    for base, results in (("a2c", a2c_results), ("bc", bc_results)):
+    evaluations = (("a2c", a2c_results), ("bc", bc_results), *(more or {}).items())
+    for base, results in evaluations:
         for name, r in read_table(results).items():
             name = f"{base}-{name}" if r.get("lam") is not None else name.removeprefix(prefix)
             rows.setdefault(name, r)
@@ -207,8 +211,10 @@ def plot_c2st(rows: dict[str, dict], path: Path) -> None:
     plt.close(fig)
 
 
-def write_table(p: Pipeline, a2c_results: Path, bc_results: Path, what: str) -> Path:
-    rows = merged_rows(a2c_results, bc_results)
+def write_table(
+    p: Pipeline, a2c_results: Path, bc_results: Path, what: str, more: dict[str, Path] | None = None
+) -> Path:
+    rows = merged_rows(a2c_results, bc_results, more=more)
     header = f"# How human is it: held-out players ({what})"
     write_text(p.out / "table.md", "\n".join(table_lines(rows, header)) + "\n")
     write_csv(rows, p.out / "table.csv")
