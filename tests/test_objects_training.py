@@ -16,11 +16,11 @@ from collector.errors import InvadersError
 from collector.objects import OBSERVATION_SHAPE
 from collector.recording import Recording
 from collector.replay import replay_episode
+from invaders.cli import main as invaders_main
 from models.checkpoint import load_checkpoint, save_networks
 from models.data import RecordingDataset
 from models.networks import (
     ActorCritic,
-    Discriminator,
     ObjectsActorCritic,
     ObjectsDiscriminator,
     ObjectsPolicyNet,
@@ -71,8 +71,8 @@ def test_a_pixels_checkpoint_never_plays_an_objects_env_nor_the_reverse(tmp_path
     assert "trained on object state (--observation objects), not pixels" in one_line(refused)
     # the hybrid: pi and r read one kind
     with pytest.raises(InvadersError) as refused:
-        HybridPolicy(objects, Discriminator(), 1.0)
-    assert "discriminator" in one_line(refused) and "not object state" in str(refused.value)
+        HybridPolicy(pixels, ObjectsDiscriminator(), 1.0)
+    assert "discriminator" in one_line(refused) and "object state" in str(refused.value)
     hybrid = HybridPolicy(objects, ObjectsDiscriminator(), 1.0)
     assert hybrid.observation == "objects"
     assert np.allclose(hybrid.probabilities(seen["objects"]).sum(axis=1), 1.0)
@@ -86,20 +86,31 @@ def test_a_pixels_checkpoint_never_plays_an_objects_env_nor_the_reverse(tmp_path
         assert np.isfinite(loglik).all() and (reward > 0).all()
 
 
-def test_bc_on_objects_trains_loads_rolls_out_and_is_scored_on_the_objects_view(tmp_path, cache):
-    run = tmp_path / "bc"
+@pytest.fixture(scope="module")
+def bc_objects_run(tmp_path_factory, cache):
+    run = tmp_path_factory.mktemp("runs") / "bc"
     argv = ["train", "bc", "--data", SAMPLE, "--observation", "objects", "--out", str(run)]
-    r = run_cli(*argv, "--updates", "30", "--val-every", "10", "--device", "cpu")
-    assert r.returncode == 0, r.stderr
-    assert json.loads((run / "config.json").read_text())["config"]["observation"] == "objects"
-    policy = load_policy(run)
+    # the command line in this process (a fresh one would cost a second torch import)
+    assert invaders_main([*argv, "--updates", "30", "--val-every", "10", "--device", "cpu"]) == 0
+    return run
+
+
+def test_bc_on_objects_trains_loads_and_rolls_out(tmp_path, bc_objects_run):
+    config = json.loads((bc_objects_run / "config.json").read_text())
+    assert config["config"]["observation"] == "objects"
+    policy = load_policy(bc_objects_run)
     assert isinstance(policy.net, ObjectsPolicyNet) and policy.observation == "objects"
-    # evaluate plays it in an objects env and takes its likelihood on the objects view
-    (row,) = [
-        r
-        for r in evaluate([SAMPLE], tmp_path / "ev", agents=[str(run)], episodes=1)
-        if r.name == "bc"
-    ]
+    files = rollout(policy, tmp_path / "ro", episodes=1, num_envs=1, config=SHORT, progress=False)
+    with Recording(files[0]) as rec:  # a recording like any other: pixels and RAM, replayable
+        assert rec.source == "agent:bc" and rec.episodes[0].length <= 400
+        assert replay_episode(rec.episodes[0]).ok
+
+
+@pytest.mark.slow
+def test_evaluate_scores_an_objects_run_on_the_objects_view(tmp_path, bc_objects_run):
+    policy = load_policy(bc_objects_run)
+    rows = evaluate([SAMPLE], tmp_path / "ev", agents=[str(bc_objects_run)], episodes=1)
+    (row,) = [r for r in rows if r.name == "bc"]
     view = RecordingDataset(SAMPLE, val_fraction=0.0, observation="objects").all
     per_episode = [
         policy.log_likelihood(ep.observations(np.arange(len(ep))), ep.actions).mean()
@@ -109,7 +120,7 @@ def test_bc_on_objects_trains_loads_rolls_out_and_is_scored_on_the_objects_view(
     assert row.policy_likelihood == pytest.approx(np.mean(per_episode), rel=1e-12)
     assert row.policy_likelihood < 0
     (played,) = (tmp_path / "ev" / "rollouts" / "bc").glob("*.h5")
-    with Recording(played) as rec:  # a recording like any other: pixels and RAM, replayable
+    with Recording(played) as rec:  # played in an objects env, recorded as any other
         assert rec.source == "agent:bc" and rec.episodes[0].agent_steps == row.length_mean
         assert replay_episode(rec.episodes[0]).ok
 
@@ -118,9 +129,8 @@ def test_bc_on_objects_trains_loads_rolls_out_and_is_scored_on_the_objects_view(
 def a2c_objects_run(tmp_path_factory, cache):
     run = tmp_path_factory.mktemp("runs") / "a2c"
     argv = ["train", "a2c", "--observation", "objects", "--max-frames", "400", "--out", str(run)]
-    r = run_cli(*argv, "--steps", "160", "--num-envs", "2", "--device", "cpu")
-    assert r.returncode == 0, r.stderr
-    assert "done: 160 steps" in r.stdout
+    assert invaders_main([*argv, "--steps", "160", "--num-envs", "2", "--device", "cpu"]) == 0
+    assert load_checkpoint(run, "a2c")["step"] == 160
     return run
 
 
