@@ -226,6 +226,7 @@ def test_an_objects_agent_sees_the_persons_last_steps_at_a_start(source, states,
     assert np.array_equal(seen[0], views[states[0].moment.step])
 
 
+@pytest.mark.slow  # a second player's recording; shield_shoot's test above covers the default suite
 def test_a_cohort_players_continuations_with_its_own_noise_are_its_recording(tmp_path):
     """A styled player (its reaction delay, its waits and its firing rhythm are state) watches
     the game up to each start and then plays on exactly as it played."""
