@@ -14,8 +14,8 @@ from collector.env import FrameStepper, screen_hash
 from collector.errors import InvadersError
 from collector.objects import episode_object_observations
 from collector.recording import Recording
-from collector.replay import EpisodeFrames, replay_episode
-from collector.schema import CONTINUATION_MINOR
+from collector.replay import EpisodeFrames, file_sha256, replay_episode
+from collector.schema import CONTINUATION_MINOR, stamp_metadata
 from collector.scripted import EpsilonNoise, StyledPlayer, record_policy, record_scripted
 from collector.takeover import (
     WARMUP_STEPS,
@@ -249,3 +249,38 @@ def test_a_cohort_players_continuations_with_its_own_noise_are_its_recording(tmp
         for ep, s in zip(cont, states, strict=True):
             f = s.moment.frame
             assert np.array_equal(ep.actions, rec.episode(0).actions[f : f + STEPS * 4])
+
+
+def test_a_source_diverging_between_two_starts_verifies_the_first_and_refuses_the_second(
+    source, tmp_path
+):
+    people = tmp_path / "people"
+    people.mkdir()
+    copy = people / source.name
+    shutil.copy(source, copy)
+    moments = [m for m in sample_starts([copy], 8, steps=STEPS, seed=2) if m.episode == 0]
+    first, second = moments[0], moments[-1]
+    assert second.frame - first.frame > 8
+    out = tmp_path / "cont.h5"
+    header = continuation_header(SHORT, "random", 0, STEPS)
+    agent = ScriptedAgent("random", env_config=SHORT)
+    with Continuations(SHORT, out, header) as played:
+        for s in start_states([first, second]):
+            played.play(s, _actor(agent, s, np.random.default_rng(0)), STEPS)
+    with h5py.File(copy, "r+") as f:  # the source diverges between the two starts
+        f["episodes/000/ram"][second.frame - 4, 5] ^= 1
+    digest = file_sha256(copy)
+    with h5py.File(out, "r+") as f:  # and the continuations name the changed file's digest
+        for g in f["episodes"].values():
+            g.attrs["start_sha256"] = digest
+            stamp_metadata(g.attrs)
+    with Recording(out) as rec:
+        assert replay_episode(rec.episodes[0]).ok
+        with pytest.raises(InvadersError, match=f"does not verify up to frame {second.frame}"):
+            replay_episode(rec.episodes[1])
+
+
+def test_starts_without_from_human_are_refused_in_one_sentence(tmp_path, capsys):
+    assert main(["rollout", "--scripted", "random", "--starts", "3", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["invaders: error: --starts and --steps go with --from-human DATA"]
