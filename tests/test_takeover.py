@@ -150,8 +150,11 @@ def test_a_continuation_passes_replay_verify_and_names_a_missing_or_changed_sour
     copy = people / source.name
     shutil.copy(source, copy)
     agent = build(UniformSpec(SHORT))  # a policy on observations, as a run's would be
-    out = takeover(agent, copy, tmp_path / "out", starts=2, steps=STEPS, seed=3, progress=False)
-    assert main(["replay", str(out), "--verify"]) == 0  # the command, in this process
+    flags = ["--from-human", str(copy), "--starts", "2", "--steps", str(STEPS), "--seed", "3"]
+    assert main(["rollout", "--agent", "uniform", *flags, "--out", str(tmp_path / "out")]) == 0
+    out = tmp_path / "out" / "uniform-takeover.h5"
+    assert "2 continuations of uniform" in capsys.readouterr().out
+    assert main(["replay", str(out), "--verify"]) == 0  # the commands, in this process
     assert capsys.readouterr().out.count(" ok (") == 2
     made = out.stat().st_mtime_ns  # the same continuations again: the finished file is kept
     assert takeover(agent, copy, out.parent, starts=2, steps=STEPS, seed=3, progress=False) == out
