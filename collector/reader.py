@@ -467,14 +467,14 @@ class Episode:
             )
         from collector.env import FrameStepper
 
+        if self.start is not None:  # its source replayed to the start: collector.replay's
+            raise InvadersError(
+                f"{self.where} is a continuation; its first screen is its start's "
+                "(collector.replay.EpisodeFrames re-simulates it)"
+            )
         stepper = FrameStepper(self.recording.env_config)
         try:
-            if self.start is None:
-                stepper.reset(self.seed)
-            else:  # a continuation's first screen is its start's: its source replayed to there
-                from collector.replay import restore_start
-
-                restore_start(self.start, self, stepper)
+            stepper.reset(self.seed)
             return stepper.screen().copy()
         finally:
             stepper.close()

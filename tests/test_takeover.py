@@ -170,7 +170,8 @@ def test_a_continuation_passes_replay_verify_and_names_a_missing_or_changed_sour
             ]
         finally:
             frames.close()
-        assert screen_hash(ep.reset_frame()) == dict(ep.checkpoints)[-1]
+        with pytest.raises(InvadersError, match="is a continuation"):
+            ep.reset_frame()
         with pytest.raises(InvadersError, match="its agent view is not built yet"):
             next(ep.agent_observations())
     with h5py.File(copy, "r+") as f:  # the source changes: its RAM at frame 1
