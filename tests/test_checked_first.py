@@ -247,7 +247,9 @@ def test_study_file_messages_name_its_keys_not_flags(tmp_path):
     bad = {
         '[judging]\nhuman = "h"\nagent = "a"\nclips = 3': "judging.clips must be an even number",
         '[judging]\nhuman = "h"\nagent = "a"\nclips = 1': "judging.clips must be at least 2, not 1",
-        '[judging]\nhuman = "h"\nagent = "a"\nclip_seconds = 0': "judging.clip_seconds must be at least 0.1, not 0",
+        '[judging]\nhuman = "h"\nagent = "a"\nclip_seconds = 0': (
+            "judging.clip_seconds must be at least 0.1, not 0"
+        ),
         '[judging]\nhuman = "h"\nagent = "a"\nseed = -1': "judging.seed must be at least 0, not -1",
         '[judging]\nhuman = "h"\nagent = "h"': "judging.human and judging.agent both name",
         "[judging]\nagent = 'a'": "judging.human must be a recording or folder",

@@ -411,7 +411,6 @@ class WebJudgeSession(JudgeSession):
         return Overlay("ALL CLIPS JUDGED", [*lines, "", f"Press any key to {finish}"])
 
 
-
 #: A game frame's colours are checked against those sent once in this many frames (Space
 #: Invaders draws only ALE_RGB's, tests/test_import.py checks; a check costs a bincount).
 PALETTE_CHECK_FRAMES = 60
