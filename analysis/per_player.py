@@ -262,14 +262,14 @@ def run_per_player(
             plan, None, out, resume=resume, overwrite=overwrite, pool=pool, device=device,
             cache=cache,
         )  # fmt: skip
-        played = {}
+        rollout_of = {}  # row name -> its Played rollout
         for k, spec in enumerate(specs):
             runner.submit(spec)
             if spec.name in runner.jobs:  # else complete on disk, read back
                 print(f"[{k + 1}/{len(specs)}] playing {spec.name}", file=sys.stderr, flush=True)
-            played[spec.name] = runner.play(spec.name)
+            rollout_of[spec.name] = runner.play(spec.name)
             if identifier is not None:  # the identifier reads frames: the rollout's agent view
-                folder = played[spec.name].folder
+                folder = rollout_of[spec.name].folder
                 rows_data = RecordingDataset(folder, val_fraction=0.0, cache_dir=steps_cache)
                 episodes_of[spec.name] = rows_data.all
 
@@ -293,7 +293,7 @@ def run_per_player(
                 seen = trained_episodes(row_spec)
                 in_sample = None if seen is None else any(key(e) in seen for e in held_out)
                 row = runner.candidate(
-                    played[row_spec.name], policy, None, None, in_sample, sample=sample,
+                    rollout_of[row_spec.name], policy, None, None, in_sample, sample=sample,
                     number=number, label=f"{player}/{row_spec.name}",
                 )  # fmt: skip
                 rows.append(row)

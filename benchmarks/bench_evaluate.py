@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -60,17 +61,21 @@ def make_inputs(work: Path, human_episodes: int, max_frames: int) -> tuple[Path,
     return human, a2c, disc
 
 
-def run_evaluate(tree: Path, arguments: list[str], out: Path, cache: Path) -> float:
-    """Wall seconds of one ``invaders evaluate`` of ``tree`` in a fresh process."""
+def run_evaluate(tree: Path, arguments: list[str], out: Path, cache: Path) -> tuple[float, float]:
+    """Wall seconds and CPU seconds (user + system, its env workers included) of one
+    ``invaders evaluate`` of ``tree`` in a fresh process."""
     env = {**os.environ, "PYTHONPATH": str(tree), "XDG_CACHE_HOME": str(cache)}
     env.update(SDL_VIDEODRIVER="dummy", SDL_AUDIODRIVER="dummy")
     command = [sys.executable, "-m", "invaders", "evaluate", *arguments, "--out", str(out)]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
     done = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True)
     seconds = time.perf_counter() - started
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if done.returncode != 0:
         sys.exit(f"evaluate in {tree} failed ({done.returncode}):\n{done.stderr[-3000:]}")
-    return seconds
+    return seconds, cpu
 
 
 def read_table(path: Path) -> tuple[list[str], list[dict[str, str]]]:
@@ -121,6 +126,7 @@ def main() -> int:
     print(f"evaluate {' '.join(arguments)}", flush=True)
     print(f"load average at the start: {load()}", flush=True)
     times: dict[str, list[float]] = {"before": [], "after": []}
+    cpus: dict[str, list[float]] = {"before": [], "after": []}
     tables: dict[str, list[Path]] = {"before": [], "after": []}
     for which, tree in trees.items():  # warm-up: the agent-view cache of the human data
         run_evaluate(tree, arguments, args.work / f"warm-{which}", cache)
@@ -128,17 +134,22 @@ def main() -> int:
         order = ["before", "after"] if i % 2 == 0 else ["after", "before"]
         for which in order:
             out = args.work / f"{which}-{i}"
-            seconds = run_evaluate(trees[which], arguments, out, cache)
+            seconds, cpu = run_evaluate(trees[which], arguments, out, cache)
             times[which].append(seconds)
+            cpus[which].append(cpu)
             tables[which].append(out / "table.csv")
-            print(f"repeat {i + 1} {which}: {seconds:.1f} s (load {load()})", flush=True)
-    median = {k: statistics.median(v) for k, v in times.items()}
-    print(
-        f"median before {median['before']:.1f} s, after {median['after']:.1f} s: "
-        f"after/before {median['after'] / median['before']:.2f} "
-        f"(runs: before {', '.join(f'{t:.1f}' for t in times['before'])}; "
-        f"after {', '.join(f'{t:.1f}' for t in times['after'])})"
-    )
+            print(
+                f"repeat {i + 1} {which}: {seconds:.1f} s wall, {cpu:.1f} s CPU (load {load()})",
+                flush=True,
+            )
+    for what, figures in (("wall", times), ("CPU", cpus)):
+        median = {k: statistics.median(v) for k, v in figures.items()}
+        print(
+            f"{what}: median before {median['before']:.1f} s, after {median['after']:.1f} s: "
+            f"after/before {median['after'] / median['before']:.2f} "
+            f"(runs: before {', '.join(f'{t:.1f}' for t in figures['before'])}; "
+            f"after {', '.join(f'{t:.1f}' for t in figures['after'])})"
+        )
     print(f"load average at the end: {load()}")
     problems, added = [], []
     for b, a in zip(tables["before"], tables["after"], strict=True):
