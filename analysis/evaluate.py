@@ -632,6 +632,7 @@ class RowRunner:
         disc_ref = inputs.disc_ref if inputs is not None else None
         self.measure = MeasureSpec(disc_ref, (C2STConfig.clip_steps,) if plan.c2st else ())
         self.jobs: dict[str, object] = {}  # row name -> its rollout's handle
+        self._human_parts: list[np.ndarray] | None = None  # see _parts
         self.numbered = 0  # candidate rows finished so far
         self.played = 0  # rows whose rollouts were played in this process so far
         self.play_seconds = 0.0  # time spent waiting for them, for the ETA
@@ -666,11 +667,13 @@ class RowRunner:
 
     def reference(self) -> Row:
         inputs = self.inputs
-        rewards = (
-            per_episode(seen_by(inputs.human_data, inputs.disc_fn), inputs.disc_fn)
-            if inputs.disc_fn
-            else None
-        )
+        hybrid = inputs.hybrid_policy
+        if self._sweep_scores(hybrid):  # eq. 4.4 from the sweep's one pass over the human data
+            rewards = [r[np.arange(len(a)), a] for _, r, a in map(_split_pi_r_a, self._parts())]
+        elif inputs.disc_fn:
+            rewards = per_episode(seen_by(inputs.human_data, inputs.disc_fn), inputs.disc_fn)
+        else:
+            rewards = None
         name = inputs.reference_source
         row = self._row(name, None, inputs.human, None, rewards, source=name, reference=True)
         self._report(row, "reference")
@@ -801,11 +804,30 @@ class RowRunner:
         self._report(row, "recorded")
         return row
 
+    def _sweep_scores(self, hybrid: HybridPolicy | None) -> bool:
+        """Whether the sweep's ``r(s, .)`` is eq. 4.4's: its discriminator is the evaluation's
+        (one build cache: the same network) at temperature 1."""
+        return (
+            hybrid is not None
+            and hybrid.discriminator is self.inputs.discriminator
+            and hybrid.temperature == 1.0
+        )
+
+    def _parts(self) -> list[np.ndarray]:
+        """The sweep's ``pi(.|s)``, ``r(s, .)`` and the human's actions on every step of the
+        human data (:func:`_pi_and_r`), computed once: the reference row's eq. 4.4 and every
+        lambda's likelihood read them."""
+        if self._human_parts is None:
+            first = self.inputs.hybrid_policy
+            steps = seen_by(self.inputs.human_data, first)
+            self._human_parts = per_episode(steps, _pi_and_r(first))
+        return self._human_parts
+
     def hybrid_sweep(self) -> list[Row]:
         first = self.inputs.hybrid_policy
         # pi(.|s) and r(s, .) on the human data do not depend on lambda: compute them once,
         # then each lambda's likelihood (eq. 4.5 of eq. 5.1) is arithmetic.
-        parts = per_episode(seen_by(self.inputs.human_data, first), _pi_and_r(first))
+        parts = self._parts()
         rows = []
         in_sample = self._in_sample(self.inputs.hybrid_specs[0])  # one policy and one D for all
         for spec in self.inputs.hybrid_specs:
