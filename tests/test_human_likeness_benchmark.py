@@ -222,3 +222,27 @@ def test_a_further_hybrid_s_rows_are_named_after_its_base_in_the_table():
     for n in hybrids:
         assert three[f"bc-objects-{n[3:]}"]["policy_likelihood"] == two[n]["policy_likelihood"]
     assert three["human-reference"] == two["human-reference"]
+
+
+def test_criterion_a_reads_the_higher_of_pixels_and_objects_bc():
+    """Issue 32: (a) is a likelihood at least BC's, pixels and objects: with both BC rows a
+    row must reach the higher one (here bc-objects' -1.30), and the footer says so."""
+    human = row("human", None, 5.0, 900.0, None, number=None)
+    human |= {"shaped_score_mean": 5.0, "shaped_score_std": 2.0, "episodes": 4}
+    human |= {"length_std": 20.0}
+    rows = {
+        "human": human,
+        "bc": row("bc", -1.4, 5.0, 900.0, 0.7),
+        "bc-objects": row("bc-objects", -1.3, 5.0, 900.0, 0.7),
+        "kl-a2c-objects-0.1": row("kl-a2c-objects-0.1", -1.35, 5.0, 900.0, 0.7),
+    }
+    met = hl.criteria(rows)
+    assert met["kl-a2c-objects-0.1"]["a"] is False and met["bc"]["a"] is False
+    assert met["bc-objects"]["a"] is True
+    assert (
+        "(a) policy likelihood >= the higher of bc's and bc-objects'"
+        in hl.table_lines(rows, "# t")[-1]
+    )
+    del rows["bc-objects"]  # pixels BC alone: the row beats it
+    assert hl.criteria(rows)["kl-a2c-objects-0.1"]["a"] is True
+    assert "(a) policy likelihood >= BC's;" in hl.table_lines(rows, "# t")[-1]

@@ -19,6 +19,9 @@ if TYPE_CHECKING:
 HUMAN_REFERENCE, HUMAN_NULL = REFERENCE_ROWS
 #: criterion (c) with a reference row: the row's c2st is not above the reference's at this level
 ALPHA = 0.05
+#: the BC rows criterion (a) reads: a row must reach the higher of their likelihoods (issue 32:
+#: "at least BC's, pixels and objects")
+BC_ROWS = ("bc", "bc-objects")
 
 #: the table's columns: (header, table.csv column, digits)
 COLUMNS = (
@@ -48,16 +51,18 @@ def merged_rows(
 
 def criteria(rows: dict[str, dict]) -> dict[str, dict[str, bool | None]]:
     """Issue 20's goal imitator criteria for each candidate row: (a) a policy likelihood at
-    least BC's, (b) mean shaped score and length inside the human 95% intervals, (c) with a
-    ``human-reference`` row (held-out players, issue 31): a c2st accuracy not above the
-    reference's (``c2st_vs_reference_p`` >= :data:`ALPHA`): the classifier tells the row from
-    the scored players no better than it tells other people from them; without one, the
-    lowest c2st accuracy of all rows. None: the row lacks the figure."""
+    least BC's (the higher of :data:`BC_ROWS`' where both are rows), (b) mean shaped score
+    and length inside the human 95% intervals, (c) with a ``human-reference`` row (held-out
+    players, issue 31): a c2st accuracy not above the reference's (``c2st_vs_reference_p``
+    >= :data:`ALPHA`): the classifier tells the row from the scored players no better than
+    it tells other people from them; without one, the lowest c2st accuracy of all rows.
+    None: the row lacks the figure."""
     human = rows["human"]
     score_ci, length_ci = interval(human, "score"), interval(human, "length")
     candidates = {n: r for n, r in rows.items() if n != "human" and n not in REFERENCE_ROWS}
     relative = HUMAN_REFERENCE in rows
-    bc = candidates.get("bc", {}).get("policy_likelihood")
+    bcs = [candidates.get(n, {}).get("policy_likelihood") for n in BC_ROWS]
+    bc = max((x for x in bcs if x is not None), default=None)
     c2sts = [r["c2st_accuracy"] for r in candidates.values() if r.get("c2st_accuracy") is not None]
     out = {}
     for name, r in candidates.items():
@@ -149,11 +154,13 @@ def table_lines(rows: dict[str, dict], header: str) -> list[str]:
         if relative
         else "(c) the lowest c2st accuracy of all rows (no reference rows: no held-out players)"
     )
+    both = all(n in rows for n in BC_ROWS)
+    bc_text = "the higher of bc's and bc-objects'" if both else "BC's"
     lines += [
         "",
         "Intervals are 95%: the table's bootstrap intervals for the rows, normal intervals of "
         "the mean for the human row's score and length (the range criterion (b) uses). "
-        "(a) policy likelihood >= BC's; (b) mean shaped score and length inside the human "
+        f"(a) policy likelihood >= {bc_text}; (b) mean shaped score and length inside the human "
         f"intervals; {c_text}. Rows meeting all three: "
         + (", ".join(goal) if goal else "none")
         + ".",
