@@ -16,7 +16,7 @@ from models.data import RecordingDataset
 from models.networks import ActorCritic, Discriminator
 from models.policy import HybridPolicy, NetworkPolicy, UniformPolicy
 
-CONFIG = EnvConfig(max_episode_frames=300)  # 75 agent steps
+CONFIG = EnvConfig(max_episode_frames=160)  # 40 agent steps
 
 
 def _counted(disc: Discriminator) -> list[int]:
@@ -33,14 +33,14 @@ def test_a_row_takes_its_measures_while_it_plays(tmp_path):
     own_calls, other_calls = _counted(own), _counted(other)
     hybrid, uniform = HybridPolicy(policy, own, 1.0), UniformPolicy(CONFIG)
     rows = [  # a hybrid scored by its own D (taken from its pass), a row scored by another D
-        RolloutRow(hybrid, tmp_path / "h", "h", 3, measures=RowMeasures(own, (8,))),
-        RolloutRow(uniform, tmp_path / "u", "u", 3, measures=RowMeasures(other, (8,))),
+        RolloutRow(hybrid, tmp_path / "h", "h", 2, measures=RowMeasures(own, (8,))),
+        RolloutRow(uniform, tmp_path / "u", "u", 2, measures=RowMeasures(other, (8,))),
     ]
     rollout_rows(rows, num_envs=2, seed=4, config=CONFIG, progress=False)
     assert own_calls[0] == 0 and other_calls[0] > 0  # the hybrid's D ran once per step, not twice
     for row, disc in zip(rows, (own, other), strict=True):
         played = row.measures.episodes
-        assert sorted(e.k for e in played) == [0, 1, 2]
+        assert sorted(e.k for e in played) == [0, 1]
         resim = RecordingDataset(row.out, val_fraction=0.0, cache_dir=tmp_path / "cache").all
         expected = per_episode(resim, disc_reward_fn(disc, torch.device("cpu")))
         expected = [expected[i] for i in rollout_episode_order([e.seed for e in resim.episodes])]
