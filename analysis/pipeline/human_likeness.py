@@ -94,7 +94,8 @@ class Preset:
 
 
 PRESETS = {
-    # ~30 min of wall time on a busy shared 2-core CPU with --jobs 2 (benchmarks/RESULTS.md)
+    # ~29 min at load 10-12 before the objects rows; with them 20 min at load 3-7, --jobs 2
+    # (benchmarks/RESULTS.md, "Issue 32's rows in the held-out table")
     "small": Preset(
         bc_updates=800,
         a2c_steps=4_000,
