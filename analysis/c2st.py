@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Hashable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import ClassVar
 
@@ -155,12 +156,16 @@ def fit_logistic(x: torch.Tensor, y: torch.Tensor, l2: float, iterations: int = 
     c = torch.where(y > 0, n / (2 * n1), n / (2 * (n - n1)))
     penalty = torch.full((d + 1,), float(l2), dtype=x.dtype)
     penalty[-1] = 0.0
+    # the Hessian's constant part, made once (the same sums as adding each in every step);
+    # a separable bias direction stays solvable
+    ridge = torch.diag(penalty)
+    ridge[-1, -1] += 1e-9
+    xt = xb.T
     w = torch.zeros(d + 1, dtype=x.dtype)
     for _ in range(iterations):
         p = torch.sigmoid(xb @ w)
-        grad = xb.T @ (c * (p - y)) + penalty * w
-        hess = (xb.T * (c * p * (1 - p))) @ xb + torch.diag(penalty)
-        hess[-1, -1] += 1e-9  # a separable bias direction stays solvable
+        grad = xt @ (c * (p - y)) + penalty * w
+        hess = (xt * (c * p * (1 - p))) @ xb + ridge
         step = torch.linalg.solve(hess, grad)
         w -= step
         if float(step.abs().max()) < 1e-8:
@@ -233,9 +238,10 @@ def _cross_validate(
             pred[test] = y[train][0] == 1
             continue
         tr, te = torch.from_numpy(train), torch.from_numpy(test)
-        mean, std = xk[tr].mean(dim=0), xk[tr].std(dim=0, correction=0)
+        x_train = xk[tr]  # one gather of the training rows, not three
+        mean, std = x_train.mean(dim=0), x_train.std(dim=0, correction=0)
         std[std == 0] = 1.0
-        w = fit_logistic((xk[tr] - mean) / std, yk[tr], cfg.l2)
+        w = fit_logistic((x_train - mean) / std, yk[tr], cfg.l2)
         pred[test] = (((xk[te] - mean) / std) @ w[:-1] + w[-1] > 0).numpy()
     correct = pred == (y == 1)
     return _Fit(kept, correct, float(correct.mean()) if len(kept) else float("nan"))
@@ -373,7 +379,8 @@ def _run(x: torch.Tensor, clips: _Clips, strata, cfg: C2STConfig, started: float
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _test(x, clips.label, clips.group, clips.episode, cfg, started, strata)
+        label, group, episode = clips.label, clips.group, clips.episode
+        return _test(x, label, group, episode, cfg, started, strata, workers=threads)
     finally:
         torch.set_num_threads(threads)
 
@@ -391,8 +398,14 @@ def permutation_interval(
     return float(max(0.0, accuracy - (q_high - 0.5))), float(min(1.0, accuracy + (0.5 - q_low)))
 
 
-def _test(x, label, group, episode, cfg: C2STConfig, started: float, strata=None) -> C2STResult:
-    """The fit, its interval and its permutations, on the clips' features ``x``."""
+def _test(
+    x, label, group, episode, cfg: C2STConfig, started: float, strata=None, workers: int = 1
+) -> C2STResult:
+    """The fit, its interval and its permutations, on the clips' features ``x``. The
+    permutations' fits are independent (each its own seeded stream), so ``workers`` threads
+    share them out, each torch op on one thread as in a sequential run: the same accuracies,
+    in their own order, on the cores a single-threaded fit leaves idle (torch's ops release
+    the GIL)."""
     observed = _cross_validate(x, label, group, cfg, np.random.default_rng([cfg.seed, 0]), strata)
     y_kept, g_kept = label[observed.kept], group[observed.kept]
     per_class = []
@@ -405,11 +418,20 @@ def _test(x, label, group, episode, cfg: C2STConfig, started: float, strata=None
         # groups are numbered 0..G-1 in order of appearance; each is in one sample
         group_label = np.zeros(group.max() + 1, dtype=np.int64)
         group_label[group] = label
-        null = np.empty(cfg.permutations)
-        for j in range(cfg.permutations):
+
+        def permuted(j: int) -> float:
             rng = np.random.default_rng([cfg.seed, 1, j])
             relabelled = rng.permutation(group_label)[group]
-            null[j] = _cross_validate(x, relabelled, group, cfg, rng, strata).accuracy
+            return _cross_validate(x, relabelled, group, cfg, rng, strata).accuracy
+
+        workers = max(1, min(workers, cfg.permutations))
+        if workers > 1:
+            # set_num_threads holds for the thread that calls it: each worker sets its own
+            one_thread = dict(initializer=torch.set_num_threads, initargs=(1,))
+            with ThreadPoolExecutor(workers, **one_thread) as pool:
+                null = np.array(list(pool.map(permuted, range(cfg.permutations))), np.float64)
+        else:
+            null = np.array([permuted(j) for j in range(cfg.permutations)], np.float64)
         null = null[~np.isnan(null)]  # a relabelling that shares no phase: no fit
         beaten = int(np.sum(null >= observed.accuracy - 1e-12))
         p = (1 + beaten) / (1 + cfg.permutations)
