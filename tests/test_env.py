@@ -22,8 +22,11 @@ def test_config_json_round_trip_and_strictness():
     assert EnvConfig.from_json(cfg.to_json()) == cfg
     with pytest.raises(InvadersError, match="does not know: colour"):
         EnvConfig.from_json('{"colour": 1}')
-    with pytest.raises(InvadersError, match="repeat_action_probability"):
+    # a value from code is named by its flag, one read from a file by the file's field
+    with pytest.raises(InvadersError, match=r"^--sticky must be below 1, not 1\.5$"):
         EnvConfig(repeat_action_probability=1.5)
+    with pytest.raises(InvadersError, match="the env_config: repeat_action_probability must be"):
+        EnvConfig.from_json('{"repeat_action_probability": 1.5}')
 
 
 def test_defaults_follow_thesis_b1():
