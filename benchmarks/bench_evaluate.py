@@ -14,6 +14,7 @@ policy and discriminator saved as checkpoints (seeded), swept over ``--lambdas``
 The script then checks that every ``table.csv`` of both trees is identical in every column
 they share, and lists the columns the new tree adds. Run::
 
+    git worktree add --detach /tmp/baseline e6ca7aa   # the tree before one pass per row
     python benchmarks/bench_evaluate.py --baseline /tmp/baseline
 """
 
@@ -104,7 +105,12 @@ def load() -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--baseline", type=Path, default=Path("/tmp/baseline"))
+    p.add_argument(
+        "--baseline",
+        type=Path,
+        required=True,
+        help="a checkout of the tree to compare with (e.g. a git worktree of e6ca7aa)",
+    )
     p.add_argument("--work", type=Path, default=Path("/tmp/bench_evaluate"))
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--episodes", type=int, default=6, help="rollouts per row")
