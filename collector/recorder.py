@@ -83,6 +83,11 @@ class FrameRecording(gym.Wrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
+        self.record_frame(action, reward, obs, terminated, truncated)
+        return obs, reward, terminated, truncated, info
+
+    def record_frame(self, action, reward, obs, terminated: bool, truncated: bool) -> None:
+        """Write the frame just stepped; end the episode if the game ended in it."""
         self.ale.getRAM(self.ram)
         screen = obs if self.writer.wants_screen else None  # the base env's obs is the screen
         self.writer.add_frame(
@@ -101,7 +106,6 @@ class FrameRecording(gym.Wrapper):
         if terminated or truncated:
             self.writer.end_episode(terminated, truncated, obs)
             self.open = False
-        return obs, reward, terminated, truncated, info
 
 
 class Pacer:

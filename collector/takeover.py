@@ -35,10 +35,10 @@ import gymnasium as gym
 import numpy as np
 
 from collector.env import EnvConfig, FrameStepper, make_agent_env
-from collector.env_config import FRAME_RATE, RAM_SIZE
 from collector.errors import InvadersError
 from collector.objects import HISTORY, RAM_ALIENS_LEFT
-from collector.recording import Episode, FrameRecord, Recording, RecordingWriter
+from collector.recorder import FrameRecording
+from collector.recording import Episode, Recording, RecordingWriter
 from collector.replay import file_sha256, replay_episode
 from collector.schema import CONTINUATION_MINOR, ContinuationStart, make_header
 
@@ -251,19 +251,11 @@ def _episode_states(
     ]
 
 
-class ContinuationRecording(gym.Wrapper):
+class ContinuationRecording(FrameRecording):
     """Records the frames of a continuation, and only those, into a :class:`RecordingWriter`:
-    it wraps the base env beneath the agent's preprocessing (as
+    it wraps the base env beneath the agent's preprocessing (as its base
     :class:`collector.recorder.FrameRecording` does) and records from :meth:`begin` on, so the
     reset and the warm-up before a start are not recorded."""
-
-    def __init__(self, env: gym.Env, writer: RecordingWriter):
-        super().__init__(env)
-        self.writer = writer
-        self.ale = env.unwrapped.ale
-        self.ram = np.zeros(RAM_SIZE, dtype=np.uint8)
-        self.frames = 0
-        self.open = False
 
     def reset(self, **kwargs):
         if self.open:
@@ -281,23 +273,7 @@ class ContinuationRecording(gym.Wrapper):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         if self.open:
-            self.ale.getRAM(self.ram)
-            self.writer.add_frame(
-                FrameRecord(
-                    action=int(action),
-                    keys=0,
-                    reward=int(reward),
-                    lives=self.ale.lives(),
-                    frame_number=self.ale.getEpisodeFrameNumber(),
-                    ram=self.ram,
-                    time=self.frames / FRAME_RATE,
-                    screen=obs if self.writer.wants_screen else None,
-                )
-            )
-            self.frames += 1
-            if terminated or truncated:
-                self.writer.end_episode(terminated, truncated, obs)
-                self.open = False
+            self.record_frame(action, reward, obs, terminated, truncated)
         return obs, reward, terminated, truncated, info
 
     def end(self) -> None:
