@@ -32,6 +32,11 @@ FORMAT_VERSION = 1
 MAX_ANSWERS_BYTES = 64 << 20
 ANSWERS = ("human", "agent")
 CONFIDENCES = (1, 2, 3)
+#: A matched study's records name the start their clip begins from (docs/takeover.md "Matched
+#: judging"): the person's recording, episode and frame; records of other studies have none.
+MATCHED_KEYS = ("start_file", "start_episode", "start_frame")
+#: A matched study's designs (``collector.clip_draw.DESIGNS``).
+MATCHED_DESIGNS = ("unpaired", "paired")
 
 
 def _check_study(study: dict, where: str) -> None:
@@ -56,6 +61,8 @@ def _check_study(study: dict, where: str) -> None:
         ("clip_frames", lambda v: count(v, 1)),
         ("human", recordings),
         ("agent", recordings),
+        ("matched", recordings),
+        ("design", lambda v: v in MATCHED_DESIGNS),
     ):
         if key in study and not check(study[key]):
             raise InvadersError(f"{where} is not a valid study record ({key})")
@@ -72,8 +79,18 @@ def _check_answer(rec: dict, where: str) -> dict:
             raise ValueError("judge")
         check_player_name(rec["judge"])
         for k in ("episode", "start", "frames", "clip"):
-            if not integer(rec[k]) or not 0 <= rec[k] < 2**63:
+            # start -1: a matched continuation's clip opens on the screen it begins from
+            if not integer(rec[k]) or not (-1 if k == "start" else 0) <= rec[k] < 2**63:
                 raise ValueError(k)
+        given = [k for k in MATCHED_KEYS if k in rec]
+        if given and (
+            len(given) < len(MATCHED_KEYS)
+            or not isinstance(rec["start_file"], str)
+            or not all(
+                integer(rec[k]) and 0 <= rec[k] < 2**63 for k in ("start_episode", "start_frame")
+            )
+        ):
+            raise ValueError("start_file, start_episode, start_frame")
         if not isinstance(rec["file"], str) or rec["truth"] not in ANSWERS:
             raise ValueError("file")
         if not isinstance(rec["source"], str):

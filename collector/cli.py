@@ -99,16 +99,26 @@ def cmd_play(args: argparse.Namespace) -> int:
 def cmd_judge(args: argparse.Namespace) -> int:
     from collector.judge import JudgeWindow
 
-    if not args.human or not args.agent:
+    if args.matched:
+        if args.clip_seconds is not None:
+            raise InvadersError(
+                "--clip-seconds does not go with --matched: a matched clip is the start's "
+                "screen and the continuations' K steps"
+            )
+    elif not args.human or not args.agent:
         raise InvadersError("give the clips' recordings with --human FILES and --agent FILES")
+    elif args.paired:
+        raise InvadersError("--paired is a design of matched studies: give it with --matched")
     session = JudgeWindow(
-        human=args.human,
-        agent=args.agent,
+        human=args.human or [],
+        agent=args.agent or [],
         out=args.out,
         judge=args.judge,
         clips=args.clips,
-        clip_seconds=args.clip_seconds,
+        clip_seconds=15.0 if args.clip_seconds is None else args.clip_seconds,
         seed=args.seed,
+        matched=args.matched,
+        design="paired" if args.paired else "unpaired",
         scale=args.scale,
     )
     try:
@@ -562,7 +572,20 @@ def add_judge(p: argparse.ArgumentParser) -> None:
         "--clips", type=int, default=20, help="clips in the study, half human (default 20)"
     )
     p.add_argument(
-        "--clip-seconds", type=float, default=15.0, help="seconds of game per clip (default 15)"
+        "--clip-seconds", type=float, default=None, help="seconds of game per clip (default 15)"
+    )
+    p.add_argument(
+        "--matched",
+        nargs="+",
+        metavar="TAKEOVER_FILES",
+        help="a matched study (docs/takeover.md): continuations of 'invaders rollout "
+        "--from-human', each judge seeing either the person's own clip or an agent's from each "
+        "start (instead of --human and --agent)",
+    )
+    p.add_argument(
+        "--paired",
+        action="store_true",
+        help="with --matched: show each judge both clips of a start, in a random order",
     )
     p.add_argument("--scale", type=int, default=4, help="integer window zoom (default 4)")
     p.set_defaults(func=cmd_judge)

@@ -24,8 +24,17 @@ from pathlib import Path
 
 import numpy as np
 
-from collector.answers import AnswerLog
-from collector.clip_draw import FLAG_NAMES, Clip, draw_clips, judge_order, study_header
+from collector.answers import MATCHED_KEYS, AnswerLog
+from collector.clip_draw import (
+    FLAG_NAMES,
+    Clip,
+    MatchedStart,
+    draw_clips,
+    draw_matched,
+    judge_order,
+    matched_clips,
+    study_header,
+)
 from collector.env_config import FRAME_RATE as FPS
 from collector.errors import InvadersError
 from collector.recorder import Pacer
@@ -85,14 +94,21 @@ class ClipFrames:
     def __init__(self, clip: Clip):
         self.clip = clip
         self._recording = Recording(clip.file)
+        self._opening: np.ndarray | None = None  # a stored continuation's start screen
         try:
             self._recording.check_rom()
-            self._frames = EpisodeFrames(self._recording.episode(clip.episode))
+            episode = self._recording.episode(clip.episode)
+            self._frames = EpisodeFrames(episode)
             self.simulated = not self._frames.episode.has_frames
             self._ready_to = -1  # the frame the simulation has reached (re-simulated clips)
+            first = min(clip.start, 0)  # -1: the screen the episode begins from
             if self.simulated:
-                self._frames[0]  # the reset, and the episode's first frame
-                self._ready_to = 0
+                # the reset (a continuation's: its source replayed to the start, verified),
+                # and the clip's first frame if it opens on that screen
+                self._frames[first]
+                self._ready_to = first
+            elif first < 0:  # stored frames hold no start screen: the replay's own start
+                self._opening = _start_screen(episode)
         except BaseException:
             if hasattr(self, "_frames"):
                 self._frames.close()
@@ -112,6 +128,8 @@ class ClipFrames:
     def __getitem__(self, i: int) -> np.ndarray:
         """Frame ``i`` of the clip (0-based)."""
         if not self.simulated:
+            if self.clip.start + i < 0:
+                return self._opening
             return self._frames[self.clip.start + i]
         while len(self._cache) <= i:  # in order, on first showing
             # a copy: the re-simulated screen is a buffer that the next frame reuses
@@ -123,6 +141,19 @@ class ClipFrames:
         self._recording.close()
 
 
+def _start_screen(episode) -> np.ndarray:
+    """The screen ``episode`` begins from (a continuation's: its start), as its replay begins."""
+    from collector.env import FrameStepper
+    from collector.replay import begin
+
+    stepper = FrameStepper(episode.recording.env_config)
+    try:
+        begin(episode, stepper)
+        return stepper.screen().copy()
+    finally:
+        stepper.close()
+
+
 class JudgingStudy:
     """A study's clips and its answers file: what every judge of it shares (the one judge of
     the window, or the judges of ``invaders serve``, each on their own thread).
@@ -130,10 +161,16 @@ class JudgingStudy:
     Args:
         human, agent: recording files or folders.
         out: the answers file (created, or resumed when it holds this study).
-        clips: clips in the study (half human, half agent).
+        clips: clips each judge sees (half human, half agent).
         clip_seconds: clip length in seconds of game (60 frames each).
         seed: draws the clips (and, with a judge's id, their order).
         names: what its sentences call these settings (see :func:`draw_clips`).
+        matched: continuation files of ``invaders rollout --from-human``: a matched study
+            (``human`` and ``agent`` then empty, ``clip_seconds`` unused: every clip is the
+            start's screen and the continuations' ``K`` steps; see
+            :func:`collector.clip_draw.draw_matched`).
+        design: a matched study's ``unpaired`` (each judge sees the person's clip or an
+            agent's of each start) or ``paired`` (both).
     """
 
     def __init__(
@@ -146,20 +183,50 @@ class JudgingStudy:
         clip_seconds: float = 15.0,
         seed: int = 0,
         names: dict[str, str] = FLAG_NAMES,
+        matched: list[str] | None = None,
+        design: str = "unpaired",
     ):
-        if not (clip_seconds > 0 and clip_seconds <= 600):
-            raise InvadersError(f"{names['clip_seconds']} must be in (0, 600], not {clip_seconds}")
-        clip_frames = round(clip_seconds * FPS)
-        self.clips = draw_clips(
-            human, agent, clips=clips, clip_frames=clip_frames, seed=seed, names=names
-        )
         self.seed = seed
-        self.log = AnswerLog(Path(out), study_header(human, agent, clips, clip_frames, seed))
+        self.design = design
+        self.starts: list[MatchedStart] | None = None
+        if matched:
+            if human or agent:
+                raise InvadersError(
+                    f"{names['human']} and {names['agent']} do not go with "
+                    f"{names.get('matched', '--matched')}: the person's clips are cut from the "
+                    "recordings its continuations start in"
+                )
+            clip_frames, self.starts = draw_matched(
+                matched, clips=clips, design=design, seed=seed, names=names
+            )
+            # every clip of the study, once (the judges see their own share of it)
+            self.clips = [s.person for s in self.starts]
+            self.clips += [c for s in self.starts for c in s.agents]
+            header = study_header([], [], clips, clip_frames, seed, matched, design)
+        else:
+            if not (clip_seconds > 0 and clip_seconds <= 600):
+                raise InvadersError(
+                    f"{names['clip_seconds']} must be in (0, 600], not {clip_seconds}"
+                )
+            clip_frames = round(clip_seconds * FPS)
+            self.clips = draw_clips(
+                human, agent, clips=clips, clip_frames=clip_frames, seed=seed, names=names
+            )
+            header = study_header(human, agent, clips, clip_frames, seed)
+        self.log = AnswerLog(Path(out), header)
+
+    def clips_for(self, judge: str) -> list[Clip]:
+        """The clips this judge sees, in the study's order: all of them, or in a matched study
+        the judge's own share (:func:`collector.clip_draw.matched_clips`)."""
+        if self.starts is None:
+            return self.clips
+        return matched_clips(self.starts, self.design, self.seed, judge)
 
     def order(self, judge: str) -> list[Clip]:
         """This judge's clips not yet shown to them, in their order."""
         seen = self.log.contents.shown(judge)
-        return [c for c in judge_order(self.clips, self.seed, judge) if c.key not in seen]
+        mine = judge_order(self.clips_for(judge), self.seed, judge)
+        return [c for c in mine if c.key not in seen]
 
     def unfinished_judge(self) -> str | None:
         """The judge of the file's last record, if clips are left for them (who stopped)."""
@@ -216,8 +283,9 @@ class JudgeSession:
     record each ready screen's start and end (``time.perf_counter``).
 
     Args:
-        human, agent, out, clips, clip_seconds, seed: the study (see :class:`JudgingStudy`);
-            or ``study``, one built already (it is then not closed with the session).
+        human, agent, out, clips, clip_seconds, seed, matched, design: the study (see
+            :class:`JudgingStudy`); or ``study``, one built already (it is then not closed with
+            the session).
         judge: judge id; ``None`` asks for it on the name screen (offering the id of a judge
             who stopped with clips left, so that they go on with Enter).
         fps: frames per second; ``None`` runs unthrottled (tests).
@@ -242,6 +310,8 @@ class JudgeSession:
         fps: float | None = FPS,
         ready_min_s: float | None = None,
         study: JudgingStudy | None = None,
+        matched: list[str] | None = None,
+        design: str = "unpaired",
         suggest: bool = True,
         claim: Callable[[str], str | None] | None = None,
         spin: bool = True,
@@ -258,9 +328,11 @@ class JudgeSession:
                 clips=clips,
                 clip_seconds=clip_seconds,
                 seed=seed,
+                matched=matched,
+                design=design,
             )
         self.study = study
-        self.clips = study.clips
+        self.clips = study.clips  # until a judge starts (then the clips they see)
         self.seed = study.seed
         self.log = study.log
         self.fps, self.spin = fps, spin
@@ -389,6 +461,7 @@ class JudgeSession:
 
     # -- clips ------------------------------------------------------------------------------------
     def _start_judge(self) -> None:
+        self.clips = self.study.clips_for(self.judge)  # a matched study's: this judge's share
         self.queue = self.study.order(self.judge)
         self.index = len(self.clips) - len(self.queue)
         self._next_clip()
@@ -452,11 +525,15 @@ class JudgeSession:
 
     def _record(self, kind: str) -> dict:
         c = self.current
+        clip = asdict(c)
+        if c.matched_start is None:  # a whole-game study's records are as they were
+            for key in MATCHED_KEYS:
+                del clip[key]
         return {
             "kind": kind,
             "judge": self.judge,
             "clip": self.index,
-            **asdict(c),
+            **clip,
             "time": _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
         }
 
