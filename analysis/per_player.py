@@ -2,9 +2,13 @@
 the thesis; issue 21).
 
 Each ``--per-player`` run is a bc or gail run trained on one player's episodes (``train
---player P --val-per-player``). For each, the player's **held-out episodes** are those of its
-run's validation split that no ``--agent`` run (the pooled imitators) trained on; with
-``--val-per-player`` on both, they are the same episodes (:func:`models.data.held_out_by_player`).
+--player P --val-per-player``), pixels or objects, or an a2c run trained with ``--kl-to`` such
+a bc run (KL-regularised A2C reads no recordings: its player and its split are its ``--kl-to``
+run's, which its ``config.json`` names by path and sha256; :func:`data_run`). For each, the
+player's **held-out episodes** are those of its run's validation split that no ``--agent`` run
+(the pooled imitators) trained on, nor any run that it or they started from or learned toward
+(``--init-from``, ``--kl-to``; :func:`trained_on`); with ``--val-per-player`` on all of them,
+they are the same episodes (:func:`models.data.held_out_by_player`).
 A run chose its best weights on its validation episodes (BC's early stopping), so the
 likelihood there is mildly optimistic for every row alike. Each player gets a table
 (``players/<P>/table.md``: the thesis's statistics of the imitator's and each pooled run's
@@ -48,7 +52,7 @@ from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError
 from collector.outputs import write_csv, write_text
 from collector.recording import Recording
-from models.checkpoint import read_data_json, read_run_config
+from models.checkpoint import checkpoint_file, read_data_json, read_run_config
 from models.common import file_sha256
 from models.data import RecordingDataset, Split
 from models.identify import Identifier, load_identifier
@@ -65,14 +69,57 @@ from models.policy import (
 Key = tuple[str, int]  # (file sha256, episode index)
 
 
+def _folder(run: str | Path) -> Path:
+    folder = Path(run)
+    return folder.parent if folder.name == "checkpoint.pt" else folder
+
+
 def _data_json(run: str | Path) -> tuple[dict, Path]:
     """A run's ``data.json``, checked, and its path."""
-    folder = Path(run)
-    folder = folder.parent if folder.name == "checkpoint.pt" else folder
+    folder = _folder(run)
     path = folder / "data.json"
     if not path.is_file():
         raise InvadersError(f"{folder} has no data.json: it is not a run trained on recordings")
     return read_data_json(path), path
+
+
+def _config(run: str | Path) -> tuple[dict, dict]:
+    """A run's checked ``config.json`` and its settings (``{}`` for either where it has none)."""
+    path = _folder(run) / "config.json"
+    saved = read_run_config(path) if path.is_file() else {}
+    settings = saved.get("config")
+    return saved, settings if isinstance(settings, dict) else {}
+
+
+def data_run(run: str | Path) -> Path:
+    """The run folder whose ``data.json`` says which recordings a per-player run learned
+    from: its own, or for an A2C run (which reads no recordings) its ``--kl-to`` bc run's, the
+    one its ``config.json`` names by path and sha256 (checked: a changed or missing one is
+    refused, since the player it imitates would then be unknown)."""
+    folder = _folder(run)
+    if (folder / "data.json").is_file():
+        return folder
+    saved, settings = _config(folder)
+    kl_to = settings.get("kl_to") if saved.get("kind") == "a2c" else None
+    if not isinstance(kl_to, str):
+        raise InvadersError(
+            f"{folder} has no data.json and no --kl-to run, so it imitates no one player: a "
+            "--per-player run is a bc or gail run trained with --player P, or an a2c run "
+            "trained with --kl-to a per-player bc run"
+        )
+    recorded = saved.get("kl_to_sha256")
+    reference = _folder(kl_to)
+    try:
+        CheckpointRef(str(checkpoint_file(reference).resolve()), str(recorded)).checked()
+    except InvadersError:
+        raise InvadersError(
+            f"{folder}'s --kl-to run {reference} is missing or has changed since {folder.name} "
+            "was trained (its checkpoint's sha256 differs from config.json's), so the player "
+            "it imitates is unknown"
+        ) from None
+    if not (reference / "data.json").is_file():
+        raise InvadersError(f"{folder}'s --kl-to run {reference} has no data.json")
+    return reference
 
 
 def split_episodes(run: str | Path, part: str) -> set[Key]:
@@ -97,23 +144,42 @@ def split_episodes(run: str | Path, part: str) -> set[Key]:
 
 
 def player_of_run(run: str | Path) -> str:
-    """The one player a per-player run was trained on (its data.json's files)."""
-    saved, path = _data_json(run)
+    """The one player a per-player run was trained on: its data.json's files, or for an A2C
+    run those of its ``--kl-to`` bc run (:func:`data_run`)."""
+    source = data_run(run)
+    saved, path = _data_json(source)
     players = sorted({str(f.get("player")) for f in saved["files"]})
     if len(players) != 1:
+        through = "" if source == _folder(run) else f" (the --kl-to run of {_folder(run)})"
         raise InvadersError(
-            f"{path.parent} was trained on {len(players)} players ({', '.join(players)}); a "
-            "--per-player run is trained on one (train --player P)"
+            f"{path.parent}{through} was trained on {len(players)} players "
+            f"({', '.join(players)}); a --per-player run is trained on one (train --player P)"
         )
     return players[0]
 
 
-def _started_on(spec: AgentSpec) -> set[Key]:
-    """The training episodes of the run a fine-tuned run started from (``--init-from``)."""
-    config = Path(spec.policy.path).parent / "config.json"
-    saved = read_run_config(config) if config.is_file() else {}
-    init = saved.get("config", {}).get("init_from") if isinstance(saved, dict) else None
-    return split_episodes(init, "train") if isinstance(init, str) else set()
+def trained_on(run: str | Path) -> set[Key]:
+    """The training episodes of a run and of every run it started from or learned toward
+    (``--init-from``, ``--kl-to``, and theirs in turn): none of them is held out."""
+    out: set[Key] = set()
+    todo, visited = [_folder(run)], set()
+    while todo:
+        folder = todo.pop()
+        if folder.resolve() in visited:
+            continue
+        if not folder.is_dir():
+            raise InvadersError(
+                f"{_folder(run)} started from or learned toward {folder}, which is gone: the "
+                "episodes it trained on, which cannot be held out, are unknown"
+            )
+        visited.add(folder.resolve())
+        if (folder / "data.json").is_file():
+            out |= split_episodes(folder, "train")
+        _, settings = _config(folder)
+        todo += [
+            _folder(settings[k]) for k in ("init_from", "kl_to") if isinstance(settings.get(k), str)
+        ]
+    return out
 
 
 @dataclass
@@ -195,7 +261,7 @@ def run_per_player(
     pooled = [agent_spec(a, config) for a in plan.agents]
     pooled_policies = [build(s, device, cache) for s in pooled]
     pooled_train = set().union(
-        *(split_episodes(s.policy.path, "train") for s in pooled if isinstance(s, AgentSpec))
+        *(trained_on(s.policy.path) for s in pooled if isinstance(s, AgentSpec))
     )
     imitators = []
     for run in plan.per_player:
@@ -206,7 +272,8 @@ def run_per_player(
         mine = [e for e in data.all.episodes if player_of[id(e)] == player]
         if not mine:
             raise InvadersError(f"{run} imitates {player}, who has no episode in --data")
-        held = split_episodes(spec.policy.path, "val") - pooled_train - _started_on(spec)
+        held = split_episodes(data_run(spec.policy.path), "val")
+        held -= pooled_train | trained_on(spec.policy.path)
         held_out = [e for e in mine if key(e) in held]
         if not held_out:
             raise InvadersError(

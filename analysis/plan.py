@@ -52,6 +52,25 @@ def parse_lambdas(text: str) -> list[float]:
         raise InvadersError(f"--lambdas must be START:STOP:COUNT or a list, not {text!r}") from None
 
 
+def parse_matched(text: str) -> str:
+    """``--matched N:K`` (``N`` starts, ``K`` agent steps, whole numbers of at least 1) as
+    ``"N:K"``; anything else in one sentence."""
+    parts = str(text).split(":")
+    ok = len(parts) == 2 and all(p.strip().isdigit() for p in parts)
+    if not ok or min(int(p) for p in parts) < 1:
+        raise InvadersError(
+            "--matched must be N:K, the starts and the agent steps from each (whole numbers of "
+            f"at least 1, e.g. 200:32), not {text!r}"
+        )
+    return f"{int(parts[0])}:{int(parts[1])}"
+
+
+def matched_numbers(text: str) -> tuple[int, int]:
+    """``(N, K)`` of ``--matched N:K``."""
+    n, k = parse_matched(text).split(":")
+    return int(n), int(k)
+
+
 def check_lambdas(values: list[float], what: str = "the lambdas") -> list[float]:
     """Refuse a lambda that is not a finite number >= 0, and two that name the same row."""
     for lam in values:
@@ -206,7 +225,8 @@ class EvaluationPlan(Settings):
     per_player: list[str] | None = option(
         None,
         "NOT from the thesis: per-player imitators, each a bc or gail run trained on one player "
-        "(train --player P --val-per-player): each is compared with its player's held-out "
+        "(train --player P --val-per-player) or an a2c run with --kl-to such a bc run (its "
+        "player): each is compared with its player's held-out "
         "episodes and with the --agent rows (the pooled imitators) on the same episodes, in "
         "per_player.md and players/<P>/table.md",
         nargs="+",
@@ -218,9 +238,20 @@ class EvaluationPlan(Settings):
         "attributes to the player (the attribution test)",
         metavar="RUN",
     )
+    matched: str | None = option(
+        None,
+        "NOT from the thesis (issue 37): each row's policy continues the scored people's games "
+        "for K agent steps from N recorded moments (the same for every row), and the table "
+        "gains matched columns against the people's own next K steps from the same starts "
+        "(docs/takeover.md)",
+        type=parse_matched,
+        metavar="N:K",
+    )
 
     def check(self) -> None:
         check_lambdas(self.lambdas)
+        if self.matched is not None:
+            parse_matched(self.matched)
 
     @classmethod
     def make(cls, **given: Any) -> EvaluationPlan:
@@ -264,6 +295,9 @@ class EvaluationPlan(Settings):
                 )
         else:
             values["per_player"] = None
+        values["matched"] = parse_matched(values["matched"]) if values.get("matched") else None
+        if values["matched"] and values["per_player"]:
+            raise InvadersError("--matched compares the evaluation's rows: not with --per-player")
         if values.get("identifier"):
             if not values["per_player"]:
                 raise InvadersError("--identifier is the attribution test of --per-player")
@@ -276,8 +310,12 @@ class EvaluationPlan(Settings):
         return plan
 
     def args(self) -> dict:
-        """The manifest's ``args``."""
-        return dataclasses.asdict(self)
+        """The manifest's ``args`` (without ``matched`` where it is not asked for, so that the
+        manifests of evaluations begun before it existed resume)."""
+        args = dataclasses.asdict(self)
+        if args["matched"] is None:
+            del args["matched"]
+        return args
 
     @property
     def scored_players(self) -> list[str] | None:
