@@ -549,7 +549,12 @@ class StudyServer:
                 clips=j.clips,
                 clip_seconds=j.clip_seconds,
                 seed=j.seed,
-                names={k: f"judging.{k}" for k in ("clips", "clip_seconds", "human", "agent")},
+                matched=list(j.matched),
+                design=j.design,
+                names={
+                    k: f"judging.{k}"
+                    for k in ("clips", "clip_seconds", "human", "agent", "matched", "design")
+                },
             )
         folder = resources.files("collector.web") / "static"
         self.index_html = (folder / "index.html").read_bytes()

@@ -19,7 +19,7 @@ from typing import Any, Literal
 from collector.env_config import EnvConfig, check_recordable
 from collector.errors import InvadersError
 from collector.inputs import read_regular_file
-from collector.settings import MISSING, Settings, option
+from collector.settings import Settings, option
 
 PARTICIPANT_MODES = ("ask", "link")
 MAX_TEXT = 20_000  # characters of instructions or consent (they are sent to every page)
@@ -31,8 +31,11 @@ MAX_URL = 2000  # characters of a completion URL
 class Judging(Settings):
     """The optional judging part: the blind human-or-agent test of ``invaders judge``."""
 
-    human: tuple[str, ...] = option(MISSING, "human recordings", flag=False)
-    agent: tuple[str, ...] = option(MISSING, "agent recordings", flag=False)
+    human: tuple[str, ...] = option((), "human recordings", flag=False)
+    agent: tuple[str, ...] = option((), "agent recordings", flag=False)
+    # a matched study (docs/takeover.md "Matched judging"): continuations instead of both
+    matched: tuple[str, ...] = option((), "continuations of rollout --from-human", flag=False)
+    design: str = option("unpaired", "a matched study's: unpaired or paired", flag=False)
     clips: int = option(20, "clips, half human", minimum=2, maximum=10_000, flag=False)
     clip_seconds: float = option(
         15.0, "seconds of game per clip", minimum=0.1, maximum=600, flag=False
@@ -105,7 +108,7 @@ _PLAY_ENV = {
     "max_episode_frames": "max_episode_frames",
 }
 _PLAY = {"games", "store_frames", *_PLAY_ENV}
-_JUDGING = {"human", "agent", "clips", "clip_seconds", "seed"}
+_JUDGING = {"human", "agent", "clips", "clip_seconds", "seed", "matched", "design"}
 _COMPLETION = {"code", "url"}
 #: The largest study file read (its three texts at 20,000 characters are at most 240 KB): a
 #: larger one is refused from its size, before it is read.
@@ -217,14 +220,13 @@ def study_from(data: dict[str, Any], path: Path) -> Study:
     if "judging" in data:
         table = _table(data, "judging", where)
         _known(table, _JUDGING, where, "its table [judging]")
-        human, agent = _paths(table, "human", path), _paths(table, "agent", path)
-        judging = Judging.from_table({**table, "human": human, "agent": agent}, where, "judging.")
+        judging = _judging(table, path, where)
         if judging.clips % 2:
             raise InvadersError(
                 f"{where}: judging.clips must be an even number (half human, half agent), "
                 f"not {judging.clips}"
             )
-        both = sorted(set(human) & set(agent))
+        both = sorted(set(judging.human) & set(judging.agent))
         if both:
             raise InvadersError(f"{where}: judging.human and judging.agent both name {both[0]}")
     study = Study(**texts, participant=participant, games=games, store_frames=store_frames,
@@ -232,6 +234,32 @@ def study_from(data: dict[str, Any], path: Path) -> Study:
     if not study.parts:
         raise InvadersError(f"{where}: the study has neither games to play nor clips to judge")
     return study
+
+
+def _judging(table: dict, path: Path, where: str) -> Judging:
+    """The ``[judging]`` table: ``human`` and ``agent`` recordings, or a matched study's
+    ``matched`` continuations and its ``design`` (``unpaired`` or ``paired``)."""
+    if "matched" not in table:
+        if "design" in table:
+            raise InvadersError(
+                f"{where}: judging.design is a matched study's: give judging.matched"
+            )
+        paths = {k: _paths(table, k, path) for k in ("human", "agent")}
+    else:
+        for key in ("human", "agent", "clip_seconds"):
+            if key in table:
+                raise InvadersError(
+                    f"{where}: judging.{key} does not go with judging.matched (the person's clips "
+                    "come from the recordings the continuations start in, and each clip is "
+                    "their K steps)"
+                )
+        paths = {"matched": _paths(table, "matched", path)}
+        design = table.get("design", "unpaired")
+        if design not in ("unpaired", "paired"):
+            raise InvadersError(
+                f"{where}: judging.design must be 'unpaired' or 'paired', not {design!r:.40}"
+            )
+    return Judging.from_table({**table, **paths}, where, "judging.")
 
 
 def _completion(data: dict, where: str) -> Completion:
