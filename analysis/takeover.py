@@ -154,15 +154,14 @@ def cmd_takeover(args, spec, device) -> int:
     """``invaders rollout --from-human``: the rollout command's policy, continuing people."""
     from models.policy import build
 
-    if args.cluster or args.episodes_per_task is not None:
-        raise InvadersError("--from-human plays in this process; --cluster is not built for it yet")
     if args.starts is None or args.steps is None:
         raise InvadersError("--from-human needs --starts N and --steps K")
+    if args.episodes_per_task is not None and not args.cluster:
+        raise InvadersError(
+            "--episodes-per-task splits the continuations into Ray tasks: give --cluster"
+        )
     policy = build(spec, device)
-    path = takeover(
-        policy,
-        args.from_human,
-        args.out,
+    how = dict(
         starts=args.starts,
         steps=args.steps,
         seed=args.seed,
@@ -171,6 +170,25 @@ def cmd_takeover(args, spec, device) -> int:
         store_frames=args.frames,
         overwrite=args.overwrite,
     )
+    if args.cluster:  # the same file, played as Ray tasks (analysis.cluster, docs/cluster.md)
+        import sys
+
+        from analysis.cluster import TakeoverInterrupted, takeover_on_cluster
+
+        try:
+            path = takeover_on_cluster(
+                args.cluster, spec, policy, args.from_human, args.out,
+                per_task=args.episodes_per_task, device=str(device), **how,
+            )  # fmt: skip
+        except TakeoverInterrupted as stop:
+            print(
+                f"\ninterrupted: {stop.kept} of {stop.total} continuations came back and are "
+                f"kept in {stop.parts}; the same command plays the rest",
+                file=sys.stderr,
+            )
+            return 130
+    else:
+        path = takeover(policy, args.from_human, args.out, **how)
     with Recording(path) as rec:
         scores = [ep.score for ep in rec]
         lengths = [ep.agent_steps for ep in rec]
