@@ -338,11 +338,27 @@ def add_view(p) -> None:
         "with --save the .rrd is kept too)",
     )
     p.add_argument(
-        "--at",
+        "--screenshot-step",
         metavar="STEP",
         type=int,
         default=None,
         help="agent step the --screenshot shows (default: the end)",
+    )
+    p.add_argument(
+        "--at",
+        metavar="SECONDS",
+        type=float,
+        default=None,
+        help="a takeover: the person's next --steps agent steps and the agent's, both from the "
+        "emulator state at the recorded moment nearest SECONDS of the episode (needs --agent "
+        "or --hybrid)",
+    )
+    p.add_argument(
+        "--steps",
+        metavar="K",
+        type=int,
+        default=None,
+        help="agent steps each side plays from --at (default 128)",
     )
     p.add_argument(
         "--timeout",
@@ -372,12 +388,15 @@ def cmd_view(args: argparse.Namespace) -> int:
         web_port=args.web_port,
         grpc_port=args.grpc_port,
         screenshot=args.screenshot,
-        at_step=args.at,
+        at_step=args.screenshot_step,
         screenshot_timeout_s=args.timeout,
         max_steps=args.max_steps,
+        at_seconds=args.at,
+        steps=args.steps,
         device=resolve_device(args.device),
     )
-    print(f"streamed {plural(steps, 'agent step')}" + (f" to {args.save}" if args.save else ""))
+    what = plural(steps, "agent step") + (f" from {args.at:g} s" if args.at is not None else "")
+    print(f"streamed {what}" + (f" to {args.save}" if args.save else ""))
     if args.screenshot:
         print(f"screenshot of the viewer written to {args.screenshot}")
     return 0

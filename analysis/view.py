@@ -21,6 +21,7 @@ import sys
 import tempfile
 import time
 import urllib.parse
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,13 +30,21 @@ import rerun as rr
 import rerun.blueprint as rrb
 import torch
 
-from analysis.rollout import rollout
+from analysis.rollout import episode_rng, rollout, safe_name
 from collector.env import ACTION_NAMES, FRAME_RATE
 from collector.errors import InvadersError
 from collector.objects import episode_object_observations
 from collector.outputs import atomic_write, check_complete, check_target, writable_folder
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
+from collector.takeover import (
+    WARMUP_STEPS,
+    Continuations,
+    StartState,
+    continuation_header,
+    start_at,
+    start_states,
+)
 from models.networks import discriminator_reward, observation_of
 from models.policy import (
     CheckpointRef,
@@ -47,6 +56,7 @@ from models.policy import (
     load_discriminator,
     require_env,
     require_observation,
+    sample_actions,
 )
 
 APP_ID = "invaders-lab"
@@ -183,6 +193,12 @@ def _policy_series(policy: Policy | None, disc, episode: Episode, human_actions=
     else:
         obs = np.stack(list(episode.agent_observations()))
     actions = episode.agent_view().actions if human_actions is None else human_actions
+    return _series(policy, disc, obs, actions)
+
+
+@torch.inference_mode()
+def _series(policy: Policy | None, disc, obs: np.ndarray, actions: np.ndarray):
+    """:func:`_policy_series` on given observations (T, ...) and the actions taken on them."""
     probs = policy.probabilities(obs) if policy is not None else None
     loglik = (
         np.log(np.maximum(probs[np.arange(len(actions)), actions], 1e-300))
@@ -197,6 +213,18 @@ def _policy_series(policy: Policy | None, disc, episode: Episode, human_actions=
     return probs, loglik, reward
 
 
+@dataclass
+class Side:
+    """One side of the timeline: ``screen(k)``, ``score`` and ``lives`` at each of its steps, and
+    the action taken at each (``actions``). A whole episode shows one screen per action, the one
+    after it; a takeover one more: the start, before its first action."""
+
+    screen: Callable[[int], np.ndarray]
+    score: np.ndarray
+    lives: np.ndarray  # -1: unknown (a frames-only import)
+    actions: np.ndarray
+
+
 def stream_view(
     human: Episode,
     agent: Episode,
@@ -205,12 +233,43 @@ def stream_view(
     max_steps: int | None = None,
 ) -> int:
     """Log both episodes into the current rerun recording; returns the steps logged."""
-    sides = [Stream("human", human), Stream("agent", agent)]
-    frame_skip = human.recording.env_config.frame_skip
-    data = {s.name: s.per_step() for s in sides}
-    frames = {s.name: EpisodeFrames(s.episode) for s in sides}
+    frames = {"human": EpisodeFrames(human), "agent": EpisodeFrames(agent)}
     agent_probs, _, agent_reward = _policy_series(policy, disc, agent)
     _, human_loglik, human_reward = _policy_series(policy, disc, human)
+    sides = {}
+    for name, ep in (("human", human), ("agent", agent)):
+        d = Stream(name, ep).per_step()
+        screen = lambda k, f=frames[name], ends=d["frames"]: f[int(ends[k])]  # noqa: E731
+        sides[name] = Side(screen, d["score"], d["lives"], d["actions"])
+    try:
+        return log_timeline(
+            sides,
+            human.recording.env_config.frame_skip,
+            agent_probs=agent_probs,
+            human_loglik=human_loglik,
+            human_reward=human_reward,
+            agent_reward=agent_reward,
+            max_steps=max_steps,
+        )
+    finally:
+        for f in frames.values():
+            f.close()
+
+
+def log_timeline(
+    sides: dict[str, Side],
+    frame_skip: int,
+    *,
+    agent_probs: np.ndarray | None = None,
+    human_loglik: np.ndarray | None = None,
+    human_reward: np.ndarray | None = None,
+    agent_reward: np.ndarray | None = None,
+    max_steps: int | None = None,
+    first_step: int = 0,
+) -> int:
+    """Log the ``human`` and ``agent`` sides, step by step on the ``agent_step`` timeline (from
+    0), into the current rerun recording; ``game_time`` counts from agent step ``first_step`` of
+    the game. Returns the steps logged."""
     # Only styles are static: static data would shadow every temporal value on the same entity.
     for name, colour in (("human", HUMAN_COLOUR), ("agent", AGENT_COLOUR)):
         for plot in ("score", "lives"):
@@ -227,35 +286,31 @@ def stream_view(
     if agent_probs is not None:
         key = rr.TextDocument(BAR_KEY, media_type=rr.MediaType.MARKDOWN)
         rr.log(BAR_KEY_ENTITY, key, static=True)
-    steps = max(len(d["actions"]) for d in data.values())
+    steps = max(len(s.score) for s in sides.values())
     if max_steps is not None:
         steps = min(steps, max_steps)
-    try:
-        for k in range(steps):
-            rr.set_time("agent_step", sequence=k)
-            rr.set_time("game_time", duration=k * frame_skip / FRAME_RATE)
-            for name, d in data.items():
-                if k >= len(d["actions"]):
-                    continue
-                rr.log(f"{name}/frame", rr.Image(frames[name][int(d["frames"][k])]))
-                rr.log(f"plots/score/{name}", rr.Scalars(float(d["score"][k])))
-                if d["lives"][k] >= 0:  # -1: unknown (a frames-only import)
-                    rr.log(f"plots/lives/{name}", rr.Scalars(float(d["lives"][k])))
-                rr.log(f"plots/action/{name}", rr.Scalars(float(d["actions"][k])))
-                rr.log(f"{name}/action", rr.TextLog(ACTION_NAMES[int(d["actions"][k])]))
-            if agent_probs is not None and k < len(agent_probs):
-                for a, name in enumerate(ACTION_NAMES):
-                    bar = rr.BarChart([agent_probs[k][a]], abscissa=[a], color=ACTION_COLOURS[a])
-                    rr.log(f"pi/{a}_{name}", bar)
-            if human_loglik is not None and k < len(human_loglik):
-                rr.log("plots/policy/human_loglik", rr.Scalars(float(human_loglik[k])))
-            if human_reward is not None and k < len(human_reward):
-                rr.log("plots/policy/disc_reward_human", rr.Scalars(float(human_reward[k])))
-            if agent_reward is not None and k < len(agent_reward):
-                rr.log("plots/policy/disc_reward_agent", rr.Scalars(float(agent_reward[k])))
-    finally:
-        for f in frames.values():
-            f.close()
+    for k in range(steps):
+        rr.set_time("agent_step", sequence=k)
+        rr.set_time("game_time", duration=(first_step + k) * frame_skip / FRAME_RATE)
+        for name, s in sides.items():
+            if k < len(s.score):
+                rr.log(f"{name}/frame", rr.Image(s.screen(k)))
+                rr.log(f"plots/score/{name}", rr.Scalars(float(s.score[k])))
+                if s.lives[k] >= 0:  # -1: unknown (a frames-only import)
+                    rr.log(f"plots/lives/{name}", rr.Scalars(float(s.lives[k])))
+            if k < len(s.actions):
+                rr.log(f"plots/action/{name}", rr.Scalars(float(s.actions[k])))
+                rr.log(f"{name}/action", rr.TextLog(ACTION_NAMES[int(s.actions[k])]))
+        if agent_probs is not None and k < len(agent_probs):
+            for a, name in enumerate(ACTION_NAMES):
+                bar = rr.BarChart([agent_probs[k][a]], abscissa=[a], color=ACTION_COLOURS[a])
+                rr.log(f"pi/{a}_{name}", bar)
+        if human_loglik is not None and k < len(human_loglik):
+            rr.log("plots/policy/human_loglik", rr.Scalars(float(human_loglik[k])))
+        if human_reward is not None and k < len(human_reward):
+            rr.log("plots/policy/disc_reward_human", rr.Scalars(float(human_reward[k])))
+        if agent_reward is not None and k < len(agent_reward):
+            rr.log("plots/policy/disc_reward_agent", rr.Scalars(float(agent_reward[k])))
     return steps
 
 
@@ -286,6 +341,172 @@ def _agent_episode(human: Episode, rollout_file: str | None, policy, workdir: Pa
     )
     return Recording(paths[0]).episodes[0]
 
+
+@dataclass
+class Takeover:
+    """What ``view --at`` shows: the person's next steps and the agent's from one start."""
+
+    person: Side
+    agent: Side
+    agent_probs: np.ndarray  # (steps, 6): what the agent drew each of its actions from
+    human_loglik: np.ndarray | None
+    human_reward: np.ndarray | None
+    agent_reward: np.ndarray | None
+    start: StartState
+    frame_skip: int
+
+    def log(self) -> int:
+        return log_timeline(
+            {"human": self.person, "agent": self.agent},
+            self.frame_skip,
+            agent_probs=self.agent_probs,
+            human_loglik=self.human_loglik,
+            human_reward=self.human_reward,
+            agent_reward=self.agent_reward,
+            first_step=self.start.moment.step,
+        )
+
+
+def takeover_step(human: Episode, at_seconds: float) -> int:
+    """The agent step of ``human`` nearest ``at_seconds`` of game time, where a takeover can
+    start (past the warm-up, before the person's last step), or one sentence."""
+    if not (math.isfinite(at_seconds) and at_seconds >= 0):
+        raise InvadersError(f"--at must be a number of seconds of at least 0, not {at_seconds}")
+    k = human.recording.env_config.frame_skip
+    where = f"{human.recording.path} episode {human.index}"
+    last = human.length // k - 1  # the person's last step begins here
+    step = round(at_seconds * FRAME_RATE / k)
+    if step > last:
+        raise InvadersError(
+            f"--at {at_seconds:g} s is beyond {where}, whose last agent step begins at "
+            f"{last * k / FRAME_RATE:.2f} s"
+        )
+    first = WARMUP_STEPS + 1
+    if step < first:
+        raise InvadersError(
+            f"--at {at_seconds:g} s is too early: a takeover starts at least {first} agent steps "
+            f"({first * k / FRAME_RATE:.2f} s) into the episode, after the {WARMUP_STEPS} steps "
+            "that fill the agent's observation"
+        )
+    return step
+
+
+def takeover_view(
+    human: Episode, policy: Policy, disc, at_seconds: float, steps: int, workdir: Path
+) -> Takeover:
+    """The person's next ``steps`` agent steps of ``human`` and ``policy``'s, both from the
+    emulator state at the agent step nearest ``at_seconds`` (collector.takeover's verified
+    replay: :func:`collector.takeover.start_states`).
+
+    Both are continuations played in the agent's env from that state
+    (:class:`collector.takeover.Continuations`): the person's replays their recorded actions
+    and is checked against the recording frame by frame (RAM, rewards, lives), so what it shows
+    is what they saw; the agent's draws each action from its probabilities with
+    ``episode_rng(seed, 0)``, the stream of a rollout of the episode's seed."""
+    rec = human.recording
+    cfg = rec.env_config
+    k = cfg.frame_skip
+    step = takeover_step(human, at_seconds)
+    shown = min(steps, human.length // k - step)  # the person's whole steps left
+    actions = human.agent_view().actions[step : step + shown]
+    window = human.actions[step * k : (step + len(actions)) * k]
+    held = window.reshape(len(actions), k)
+    if not (held == held[:, :1]).all():
+        raise InvadersError(
+            f"{rec.path} episode {human.index} changes action inside agent steps after "
+            f"{at_seconds:g} s, so the agent's env cannot replay the person's next steps"
+        )
+    [start] = start_states([start_at(rec.path, human.index, step)])
+    screens: dict[str, list[np.ndarray]] = {"human": [], "agent": []}
+    seen: dict[str, list[np.ndarray]] = {"human": [], "agent": []}
+    probs: list[np.ndarray] = []
+    rng = episode_rng(human.seed, 0)
+    path = workdir / "takeover.h5"
+    header = continuation_header(cfg, safe_name(policy.name), human.seed, steps)
+    with Continuations(cfg, path, header, observation=policy.observation) as played:
+
+        def watched(name: str, choose: Callable[[np.ndarray], int]):
+            def act(obs, _ram, _lives) -> int:
+                screens[name].append(played.ale.getScreenRGB().copy())  # before the action
+                seen[name].append(np.array(obs))
+                return choose(obs)
+
+            return act
+
+        def person(_obs) -> int:
+            return int(actions[len(seen["human"]) - 1])
+
+        def agent(obs) -> int:
+            p = policy.probabilities(np.asarray(obs)[None])[0]
+            probs.append(p)
+            return int(sample_actions(p[None], np.array([rng.random()]))[0])
+
+        for name, choose, n in (("human", person, len(actions)), ("agent", agent, steps)):
+            played.play(start, watched(name, choose), n)
+            screens[name].append(played.ale.getScreenRGB().copy())  # after the last step
+    with Recording(path) as played_rec:
+        person_ep, agent_ep = played_rec.episodes
+        _check_person(human, person_ep, start.moment.frame, len(window))
+        base = int(human.rewards[: start.moment.frame].sum(dtype=np.int64))
+        sides = {
+            name: _side(ep, screens[name], base, start.lives)
+            for name, ep in (("human", person_ep), ("agent", agent_ep))
+        }
+    person_obs, agent_obs = (np.stack(seen[name]) for name in ("human", "agent"))
+    _, human_loglik, human_reward = _series(policy, disc, person_obs, sides["human"].actions)
+    agent_reward = None
+    if disc is not None:
+        _, _, agent_reward = _series(None, disc, agent_obs, sides["agent"].actions)
+    return Takeover(
+        sides["human"],
+        sides["agent"],
+        np.stack(probs),
+        human_loglik,
+        human_reward,
+        agent_reward,
+        start,
+        k,
+    )
+
+
+def _side(ep: Episode, screens: list[np.ndarray], base_score: int, start_lives: int) -> Side:
+    """A continuation as a side of the timeline: its screens from the start (one more than its
+    steps), the game's score and the lives at each."""
+    k = ep.recording.env_config.frame_skip
+    actions = ep.agent_view().actions
+    ends = np.minimum(np.arange(1, len(actions) + 1) * k, ep.length) - 1
+    score = base_score + np.concatenate([[0], np.cumsum(ep.rewards, dtype=np.int64)[ends]])
+    lives = np.concatenate([[start_lives], ep.lives[ends]]).astype(np.int64)
+    return Side(screens.__getitem__, score, lives, actions)
+
+
+def _check_person(human: Episode, played: Episode, frame: int, frames: int) -> None:
+    """The person's continuation is the recording's next ``frames`` frames (RAM, rewards,
+    lives, where the game ends), or one sentence: the recording verifies up to the start but
+    not after it."""
+    where = f"{human.recording.path} episode {human.index} does not verify after frame {frame}"
+    n = min(played.length, frames)
+    for what, mine, theirs in (
+        ("RAM", played.ram[:n], human.ram[frame : frame + n]),
+        ("reward", played.rewards[:n], human.rewards[frame : frame + n]),
+        ("lives", played.lives[:n], human.lives[frame : frame + n]),
+    ):
+        differs = np.flatnonzero((mine != theirs).reshape(n, -1).any(axis=1))
+        if differs.size:
+            raise InvadersError(
+                f"{where}: the person's actions replayed from there give another {what} at "
+                f"frame {frame + int(differs[0])}"
+            )
+    if played.length != frames:
+        raise InvadersError(
+            f"{where}: the person's actions replayed from there end the game at frame "
+            f"{frame + played.length}, not {frame + frames}"
+        )
+
+
+#: ``--steps`` when ``--at`` comes without it: 128 agent steps (8.5 s of play at 15 steps a
+#: second), the longer K of the matched comparison (docs/takeover.md).
+TAKEOVER_STEPS = 128
 
 VIEWER_PORT = 9876  # rerun's default: rr.spawn starts a viewer there or uses the one running
 
@@ -486,6 +707,8 @@ def view(
     at_step: int | None = None,
     screenshot_timeout_s: float = 90.0,
     max_steps: int | None = None,
+    at_seconds: float | None = None,
+    steps: int | None = None,
     device=None,
 ) -> int:
     """Open the view: live in a spawned viewer, written to ``save`` (.rrd), or served.
@@ -497,7 +720,26 @@ def view(
     ``lam`` (``hybrid``), or a saved rollout (``rollout_file``, with either for the policy plots).
     With ``screenshot`` (a .png path) the view is rendered by a headless viewer instead, with the
     time cursor at ``at_step``; ``save`` then keeps the .rrd as well.
+
+    With ``at_seconds`` it is a takeover instead (issue 37): the person's next ``steps`` agent
+    steps (default :data:`TAKEOVER_STEPS`) and the agent's, both from the emulator state at the
+    recorded agent step nearest ``at_seconds`` (:func:`takeover_view`).
     """
+    if at_seconds is None and steps is not None:
+        raise InvadersError("--steps K goes with --at SECONDS")
+    if at_seconds is not None:
+        if agent is None and hybrid is None:
+            raise InvadersError(
+                "--at SECONDS needs --agent RUN or --hybrid A2C_RUN DISC_RUN: the agent that "
+                "continues the person's game from there"
+            )
+        if rollout_file is not None:
+            raise InvadersError("--at plays the agent from the recorded moment; not with --rollout")
+        if max_steps is not None:
+            raise InvadersError("--at shows --steps K agent steps; --max-steps does not go with it")
+        steps = TAKEOVER_STEPS if steps is None else steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+            raise InvadersError(f"--steps must be a whole number of at least 1, not {steps!r}")
     if agent is None and hybrid is None and rollout_file is None:
         raise InvadersError("give --agent RUN, --hybrid A2C_RUN DISC_RUN or --rollout FILE")
     if agent and hybrid:
@@ -519,6 +761,11 @@ def view(
     if not len(rec):
         raise InvadersError(f"{human_file} has no episodes")
     human = rec.episode(episode) if episode is not None else rec.episodes[0]
+    if at_seconds is not None:  # refused before a policy is loaded
+        reason = human.frames_only_reason()
+        if reason is not None:
+            raise InvadersError(f"--at needs an episode the emulator can replay; {reason}")
+        takeover_step(human, at_seconds)
     policy: Policy | None = None
     if agent:
         policy = build(agent_spec(agent, rec.env_config), device)
@@ -542,8 +789,29 @@ def view(
             f"the discriminator {discriminator or agent}", observation_of(disc), policy.observation
         )
     with tempfile.TemporaryDirectory() as tmp:
-        agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
-        titles = episode_title("Human", human), episode_title("Agent", agent_ep)
+        if at_seconds is None:
+            agent_ep = _agent_episode(human, rollout_file, policy, Path(tmp))
+            titles = episode_title("Human", human), episode_title("Agent", agent_ep)
+
+            def stream() -> int:
+                return stream_view(human, agent_ep, policy, disc, max_steps)
+        else:
+            shown = takeover_view(human, policy, disc, at_seconds, steps, Path(tmp))
+            at = shown.start.moment.frame / FRAME_RATE
+            titles = (
+                f"{episode_title('Human', human)}, from {at:.2f} s",
+                f"Agent: {policy.name}, from the same state",
+            )
+            if len(shown.person.actions) < steps:
+                print(
+                    f"note: the episode ends {len(shown.person.actions)} agent steps after "
+                    f"{at:.2f} s, so the person's side shows those and the agent's {steps}",
+                    file=sys.stderr,
+                )
+
+            def stream() -> int:
+                return shown.log() - 1  # the start, then the steps played from it
+
         bp = blueprint(
             policy is not None,
             *titles,
@@ -562,7 +830,7 @@ def view(
             rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
         else:
             rr.spawn(default_blueprint=bp)
-        steps = stream_view(human, agent_ep, policy, disc, max_steps)
+        steps = stream()
         if serve:
             _serve_until_interrupted(web_port, grpc_port, steps)
         rr.disconnect()  # flush the .rrd (or the stream) before returning

@@ -142,6 +142,28 @@ def sample_starts(
     return moments
 
 
+def start_at(file: str | os.PathLike, episode: int, step: int) -> StartMoment:
+    """The start moment at agent step ``step`` of episode ``episode`` of ``file``, chosen rather
+    than sampled (``invaders view --at``); one sentence for a frames-only episode, or a step
+    earlier than ``WARMUP_STEPS + 1`` or without a step of the recording after it."""
+    path = Path(file)
+    digest = file_sha256(path)
+    with Recording(path) as rec:
+        ep = rec.episode(episode)
+        reason = ep.frames_only_reason()
+        if reason is not None:
+            raise InvadersError(f"{path}: {reason}")
+        k = rec.env_config.frame_skip
+        last = ep.length // k - 1  # the person still takes a step from there
+        if not WARMUP_STEPS + 1 <= step <= last:
+            raise InvadersError(
+                f"{path} episode {ep.name} has starts at agent steps {WARMUP_STEPS + 1} to "
+                f"{last}, not {step}"
+            )
+        phase = int(game_phase(ep.ram[step * k - 1]))
+        return StartMoment(path, digest, ep.index, ep.seed, step, step * k, phase)
+
+
 def _stratified(rng: np.random.Generator, phase: np.ndarray, n: int) -> np.ndarray:
     """``n`` indices of ``phase``: as even a split over the phases present as their sizes
     allow (a phase with too few gives all it has, the rest go to the others), uniform within."""
