@@ -9,6 +9,9 @@ source's clips for a person's, and how well each judge told them apart.
   and the false-alarm rate ``F`` the share of agent clips answered "human"; ``z`` is the inverse
   standard normal CDF. Rates use the log-linear correction (Hautus 1995: add 0.5 to each count
   and 1 to each total), so a perfect judge gets a finite d'. ``d' = 0``: no better than chance.
+* Matched (a study of ``invaders judge --matched``, whose answers name their start): per agent
+  source, the accuracy on its continuations and on the person's own clips from the same starts,
+  grouped by start (each start's accuracy, averaged over starts, with an interval over starts).
 """
 
 from __future__ import annotations
@@ -91,8 +94,69 @@ class JudgeScore:
         )
 
 
+@dataclass(frozen=True)
+class MatchedScore:
+    """A matched study's answers on one agent source's continuations and on the person's own
+    clips from the same starts (docs/takeover.md "Matched judging"), grouped by start:
+    ``per_start`` holds each start's (correct answers, answers)."""
+
+    source: str
+    per_start: tuple[tuple[int, int], ...]
+    person_said_human: int
+    person_answers: int
+    agent_said_human: int
+    agent_answers: int
+
+    @property
+    def answers(self) -> int:
+        return self.person_answers + self.agent_answers
+
+    @property
+    def accuracy(self) -> float:
+        """The mean over starts of each start's accuracy (every start weighs the same)."""
+        return sum(c / n for c, n in self.per_start) / len(self.per_start)
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        """95% interval of :attr:`accuracy` with the starts as the units (normal, by the
+        spread of the per-start accuracies; (0, 1) with fewer than 2 starts), clipped."""
+        s = len(self.per_start)
+        if s < 2:
+            return (0.0, 1.0)
+        mean = self.accuracy
+        var = sum((c / n - mean) ** 2 for c, n in self.per_start) / (s - 1)
+        half = Z95 * math.sqrt(var / s)
+        return (max(0.0, mean - half), min(1.0, mean + half))
+
+
+def matched_scores(answers: Sequence[dict]) -> list[MatchedScore]:
+    """Per agent source of a matched study's answers (those that name their start), its
+    matched accuracy grouped by start: its clips' answers and the person's at the starts it
+    was judged at. Empty for answers of whole-game studies."""
+    by_start: dict[tuple, list[dict]] = defaultdict(list)
+    for a in answers:
+        if "start_file" in a:
+            by_start[(a["start_file"], a["start_episode"], a["start_frame"])].append(a)
+    sources = sorted({a["source"] for g in by_start.values() for a in g if a["truth"] == "agent"})
+    out = []
+    for source in sources:
+        per_start, person, agent = [], [0, 0], [0, 0]
+        for group in by_start.values():
+            if not any(a["truth"] == "agent" and a["source"] == source for a in group):
+                continue
+            mine = [a for a in group if a["truth"] == "human" or a["source"] == source]
+            per_start.append((sum(a["answer"] == a["truth"] for a in mine), len(mine)))
+            for a in mine:
+                cell = person if a["truth"] == "human" else agent
+                cell[0] += a["answer"] == "human"
+                cell[1] += 1
+        out.append(MatchedScore(source, tuple(per_start), *person, *agent))
+    return out
+
+
 class JudgementReport:
-    """Answers from one or more answers files, summarised per source and per judge."""
+    """Answers from one or more answers files, summarised per source and per judge (and, for a
+    matched study, per agent source grouped by start: :func:`matched_scores`)."""
 
     def __init__(self, answers: Sequence[dict]):
         self.answers = list(answers)
@@ -112,6 +176,7 @@ class JudgementReport:
                 j[3] += said_human
         self.sources = [SourceShare(*key, *kn) for key, kn in sorted(by_source.items())]
         self.judges = [JudgeScore(judge, *v) for judge, v in sorted(by_judge.items())]
+        self.matched = matched_scores(self.answers)
 
     def share_of(self, sources: Sequence[str]) -> SourceShare | None:
         """The pooled answers on clips of any of ``sources`` (None if there are none)."""
@@ -158,21 +223,58 @@ class JudgementReport:
             "the share of agent clips answered human, with the log-linear correction (+0.5 per "
             "count, +1 per total); 0 is chance."
         )
+        text = "\n".join(lines) + "\n\n" + note + "\n"
+        if self.matched:
+            text += "\n" + self._matched_markdown()
+        return text
+
+    def _matched_markdown(self) -> str:
+        lines = [
+            'Matched (the same starts; docs/takeover.md "Matched judging"):',
+            "",
+            "| agent source | starts | answers | matched accuracy | 95% by start | "
+            "person's clips said human | agent's clips said human |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for m in self.matched:
+            low, high = m.interval
+            lines.append(
+                f"| {m.source} | {len(m.per_start)} | {m.answers} | {m.accuracy:.3f} | "
+                f"[{low:.3f}, {high:.3f}] | {m.person_said_human}/{m.person_answers} | "
+                f"{m.agent_said_human}/{m.agent_answers} |"
+            )
+        note = (
+            "Matched accuracy: the answers on an agent's continuations and on the person's own "
+            "clips from the same starts, the accuracy of each start averaged over the starts "
+            "(every start weighs the same), with a normal 95% interval over starts; 0.5 is "
+            "chance."
+        )
         return "\n".join(lines) + "\n\n" + note + "\n"
 
     def csv_text(self) -> str:
-        """``judgements.csv``: one row per source and one per judge."""
+        """``judgements.csv``: one row per source and one per judge (and, for a matched study,
+        one per agent source: its clips' share judged human with its Wilson interval, its
+        matched accuracy, and that accuracy's starts and interval by start)."""
         buf = io.StringIO(newline="")
         w = csv.writer(buf)
+        more = ["starts", "accuracy_low", "accuracy_high"] if self.matched else []
+        blank = [""] * len(more)
         w.writerow(["kind", "name", "shown_as", "answers", "judged_human", "low", "high",
-                    "accuracy", "d_prime"])  # fmt: skip
+                    "accuracy", "d_prime", *more])  # fmt: skip
         for s in self.sources:
             low, high = s.interval
             w.writerow(["source", s.source, s.truth, s.answers, f"{s.share:.6g}",
-                        f"{low:.6g}", f"{high:.6g}", "", ""])  # fmt: skip
+                        f"{low:.6g}", f"{high:.6g}", "", "", *blank])  # fmt: skip
         for j in self.judges:
             w.writerow(["judge", j.judge, "", j.answers, "", "", "",
-                        f"{j.accuracy:.6g}", f"{j.d_prime:.6g}"])  # fmt: skip
+                        f"{j.accuracy:.6g}", f"{j.d_prime:.6g}", *blank])  # fmt: skip
+        for m in self.matched:
+            share = SourceShare(m.source, "agent", m.agent_said_human, m.agent_answers)
+            low, high = share.interval
+            a_low, a_high = m.interval
+            w.writerow(["matched", m.source, "agent", m.answers, f"{share.share:.6g}",
+                        f"{low:.6g}", f"{high:.6g}", f"{m.accuracy:.6g}", "",
+                        len(m.per_start), f"{a_low:.6g}", f"{a_high:.6g}"])  # fmt: skip
         return buf.getvalue()
 
     def write(self, out: Path) -> list[Path]:
