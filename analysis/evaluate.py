@@ -42,6 +42,16 @@ from analysis import statistics as st
 from analysis.c2st import C2STConfig, c2st_behaviour, classifier_two_sample_test, players_of
 from analysis.cluster import LocalRollouts, RolloutJob, check_lambda_batch
 from analysis.judgements import JudgementReport, read_judgements
+from analysis.matched import (
+    MatchedResult,
+    MatchedStarts,
+    human_twin,
+    matched_statistics,
+    own_columns,
+    play_matched,
+    views_of,
+    window_loglik,
+)
 from analysis.plan import (
     ALLOW_OTHER_ENV,
     DEFAULT_LAMBDA_BATCH,
@@ -50,6 +60,7 @@ from analysis.plan import (
     EvaluationPlan,
     builtin_agent,
     check_lambdas,
+    matched_numbers,
     parse_lambdas,
 )
 from analysis.rollout import (
@@ -257,6 +268,14 @@ def attach_c2st(row: Row, result: RowC2ST | None) -> None:
         row.intervals["c2st_behaviour_accuracy"] = (beh.accuracy_low, beh.accuracy_high)
 
 
+def attach_matched(row: Row, result: MatchedResult) -> None:
+    """A row's ``--matched`` columns (and intervals) from :mod:`analysis.matched`."""
+    for key, value in result.values.items():
+        setattr(row, key, value)
+    row.intervals.update(result.intervals)
+    row.matched_seconds = result.seconds
+
+
 #: z of a two-sided 95% normal interval, to read a standard error off an interval
 Z95 = 1.959963984540054
 
@@ -342,6 +361,8 @@ class Inputs:
     #: eq. 4.4's discriminator, by checkpoint (what a rollout is asked to score with) and loaded
     disc_ref: CheckpointRef | None = None
     discriminator: Discriminator | None = None
+    #: ``--matched N:K``'s starts in the human data and the people's own windows there
+    matched: MatchedStarts | None = None
 
 
 def _sources(dataset: RecordingDataset) -> str:
@@ -452,6 +473,14 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
         hashes.update({str(Path(f["path"]).resolve()): f["sha256"] for f in files})
     hashes.update({p: file_sha256(Path(p)) for p in plan.judgements})
     human_files = [Path(f["path"]) for f in human_data.files]
+    matched = None
+    if plan.matched:  # drawn here, so a K no episode is long enough for fails before any write
+        n, k = matched_numbers(plan.matched)
+        try:
+            views = views_of(seen_by(human_data, None))
+            matched = MatchedStarts.draw(human_files, n, k, plan.seed, views=views)
+        except InvadersError as exc:
+            raise InvadersError(f"--matched {plan.matched}: {exc}") from None
     return Inputs(
         human_data=human_data,
         config=config,
@@ -471,6 +500,7 @@ def load_inputs(plan: EvaluationPlan, device: torch.device) -> Inputs:
         judgements=judgements,
         env_notes=env_notes,
         reference_data=reference_data,
+        matched=matched,
     )
 
 
@@ -676,6 +706,10 @@ class RowRunner:
             rewards = None
         name = inputs.reference_source
         row = self._row(name, None, inputs.human, None, rewards, source=name, reference=True)
+        if inputs.matched is not None:  # the people's own lives lost and score over K steps
+            options = self._matched_options(name)
+            seed, resamples = options["seed"], options["resamples"]
+            attach_matched(row, own_columns(inputs.matched.people, seed=seed, resamples=resamples))
         self._report(row, "reference")
         return row
 
@@ -698,6 +732,8 @@ class RowRunner:
         name = HUMAN_REFERENCE
         row = self._row(name, None, summaries(files), None, rewards, _sources(data), numbered=False)
         attach_c2st(row, self._c2st(name, players_of(data))(data.all.episodes))
+        if inputs.matched is not None:  # its matched twin: the people's own windows halved
+            attach_matched(row, human_twin(inputs.matched, **self._matched_options(name)))
         self._report(row, "reference")
         return row
 
@@ -894,9 +930,47 @@ class RowRunner:
         )  # fmt: skip
         row.in_sample = in_sample
         attach_c2st(row, judged)
+        if sample is self.human and self.inputs is not None and self.inputs.matched is not None:
+            self.matched_row(row, policy, label, loglik)
         if number is None:
             self._report(row, played.how)
         return row
+
+    def matched_row(self, row: Row, policy, label: str, loglik) -> None:
+        """``--matched``: ``policy``'s continuations from the starts (played into
+        ``OUT/matched/``, or a finished file of them kept) against the people's own next steps
+        (:mod:`analysis.matched`); ``loglik``: the row's ``ln pi(a | s)`` on every step of the
+        human data (None: a scripted player)."""
+        starts, started = self.inputs.matched, time.perf_counter()
+        folder = writable_folder(self.out / "matched")
+        path = folder / f"{safe_name(label)}-takeover.h5"
+        windows = play_matched(
+            policy, starts, path, self.inputs.config, label=label, overwrite=self.overwrite
+        )
+        playing = time.perf_counter() - started
+        ll = None
+        if loglik:
+            ll = window_loglik(loglik, seen_by(self.inputs.human_data, policy).episodes, starts)
+        result = matched_statistics(
+            windows, starts.people, loglik=ll, name=label, **self._matched_options(label)
+        )
+        result.seconds = time.perf_counter() - started
+        attach_matched(row, result)
+        print(
+            f"row {label}: matched {self.plan.matched} in {result.seconds:.1f} s "
+            f"(continuations {playing:.1f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def _matched_options(self, label: str) -> dict:
+        config = C2STConfig(seed=self.plan.seed) if self.plan.c2st else None
+        return dict(
+            seed=[self.plan.seed, zlib.crc32(f"matched {label}".encode())],
+            resamples=self.plan.bootstrap,
+            c2st=config,
+            report=lambda line: print(line, file=sys.stderr, flush=True),
+        )
 
     def _c2st(self, name: str, groups: list | None = None, sample: Sample | None = None):
         """The classifier two-sample tests of a row's episodes against ``sample`` (default:
@@ -1068,7 +1142,7 @@ def run_evaluation(
     if inputs.judgements is not None:
         inputs.judgements.attach(rows)
         inputs.judgements.write(out)
-    write_table(rows, out, bootstrap=plan.bootstrap, notes=inputs.env_notes)
+    write_table(rows, out, bootstrap=plan.bootstrap, notes=inputs.env_notes, matched=plan.matched)
     if plan.hybrid and len(plan.lambdas) > 1:
         write_plots(rows, out / "plots")
     return rows

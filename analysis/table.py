@@ -93,6 +93,16 @@ class Row:
     #: the human-null row only: sd and 95th percentile of its c2st accuracy over the draws
     c2st_null_sd: float | None = None
     c2st_null_p95: float | None = None
+    #: ``--matched N:K`` (issue 37, :mod:`analysis.matched`): the row's continuations from the
+    #: people's recorded moments against the people's own next K steps (None without it)
+    matched_likelihood: float | None = None
+    matched_action_kl: float | None = None
+    matched_pair_kl: float | None = None
+    matched_lives_lost: float | None = None
+    matched_score: float | None = None
+    c2st_matched_accuracy: float | None = None
+    c2st_matched_p: float | None = None
+    matched_seconds: float | None = None  # its cost, for the report (not a column)
     score_p: float | None = None  # permutation tests against the human data
     length_p: float | None = None
     action_pair_p: float | None = None
@@ -112,21 +122,43 @@ def _number(v, digits: int = 6) -> str:
     return str(v)
 
 
-def csv_header() -> list[str]:
+#: the columns ``--matched`` adds after :data:`COLUMNS` (:data:`analysis.matched.MATCHED_COLUMNS`),
+#: each but the p with its interval; a table without ``--matched`` has none of them
+MATCHED_COLUMNS = (
+    "matched_likelihood",
+    "matched_action_kl",
+    "matched_pair_kl",
+    "matched_lives_lost",
+    "matched_score",
+    "c2st_matched_accuracy",
+    "c2st_matched_p",
+)
+MATCHED_INTERVALS = MATCHED_COLUMNS[:-1]
+
+
+def _columns(matched: bool) -> list[str]:
+    return [*COLUMNS, *MATCHED_COLUMNS] if matched else COLUMNS
+
+
+def _has_interval(c: str) -> bool:
+    return c in INTERVAL_KEYS or c in OWN_INTERVALS or c in MATCHED_INTERVALS
+
+
+def csv_header(matched: bool = False) -> list[str]:
     out = []
-    for c in COLUMNS:
+    for c in _columns(matched):
         out.append(c)
-        if c in INTERVAL_KEYS or c in OWN_INTERVALS:
+        if _has_interval(c):
             out += [f"{c}_low", f"{c}_high"]
     return out
 
 
-def _csv_cells(row: Row) -> list[str]:
+def _csv_cells(row: Row, matched: bool = False) -> list[str]:
     d = asdict(row)
     out = []
-    for c in COLUMNS:
+    for c in _columns(matched):
         out.append(_number(d[c]))
-        if c in INTERVAL_KEYS or c in OWN_INTERVALS:
+        if _has_interval(c):
             low, high = row.intervals.get(c, (None, None))
             out += [_number(low), _number(high)]
     return out
@@ -211,17 +243,53 @@ def table_note(bootstrap: int) -> str:
     return "\n\n".join(lines)
 
 
-def write_table(rows: list[Row], out: Path, *, bootstrap: int = 0, notes: list[str] = ()) -> None:
+def write_table(
+    rows: list[Row],
+    out: Path,
+    *,
+    bootstrap: int = 0,
+    notes: list[str] = (),
+    matched: str | None = None,
+) -> None:
     """``table.csv`` (intervals as ``<column>_low``/``_high``) and ``table.md``
     (``value [low, high]``) with the conventions in a note beneath, and ``notes`` (e.g. agents
-    compared across environments by ``--allow-other-env``) under it."""
+    compared across environments by ``--allow-other-env``) under it. ``matched``: the
+    evaluation's ``--matched N:K``, whose columns (:data:`MATCHED_COLUMNS`) and note follow."""
     writable_folder(out)
-    write_csv(out / "table.csv", [csv_header(), *(_csv_cells(r) for r in rows)])
-    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    on = matched is not None
+    columns = _columns(on)
+    write_csv(out / "table.csv", [csv_header(on), *(_csv_cells(r, on) for r in rows)])
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in rows:
-        lines.append("| " + " | ".join(_md_cell(r, c) for c in COLUMNS) + " |")
+        lines.append("| " + " | ".join(_md_cell(r, c) for c in columns) + " |")
+    note = table_note(bootstrap) + ("\n\n" + matched_note(matched) if on else "")
     extra = "".join(f"\nNote: {n} (allowed by --allow-other-env).\n" for n in notes)
-    write_text(out / "table.md", "\n".join(lines) + "\n\n" + table_note(bootstrap) + "\n" + extra)
+    write_text(out / "table.md", "\n".join(lines) + "\n\n" + note + "\n" + extra)
+
+
+def matched_note(matched: str) -> str:
+    """The note on ``--matched N:K``'s columns."""
+    n, k = matched.split(":")
+    return (
+        f"Matched columns (`--matched {matched}`, issue 37, NOT from the thesis, "
+        "`analysis.matched`, docs/takeover.md): each row's policy continues the scored "
+        f"people's games for {k} agent steps from each of {n} recorded moments (the same "
+        "starts for every row), and its continuations are compared with the people's own "
+        f"next {k} steps from the same starts. `matched_likelihood`: mean over starts of the "
+        f"mean ln pi(a | s) of the person's next {k} actions; `matched_action_kl` / "
+        "`matched_pair_kl`: the action and action-pair KLs (as above) of the continuations "
+        "against the people's windows; `matched_lives_lost` / `matched_score`: mean lives "
+        f"lost and game points over the {k} steps (the unnumbered row: the people's own); "
+        "intervals: 95% percentile bootstrap over starts (both sides of a start redrawn "
+        "together). `c2st_matched_accuracy` / `c2st_matched_p`: the classifier two-sample "
+        "test on 32-step clips of the continuations against the people's clips from the same "
+        "starts, folds grouped by start, the null swapping the two sides within starts (its "
+        "interval calibrated as the c2st's). `human-reference`'s matched columns are its "
+        "matched twin: other players' continuations from these starts do not exist, so they "
+        "are the null of the people's own windows split in two (half the starts against the "
+        "other half; its lives lost and score are the people's own). Rows of existing "
+        "recordings (`--compare`) cannot continue a game and have none."
+    )
 
 
 #: The columns ``invaders evaluate`` prints (``--verbose``: all of them), with the short names

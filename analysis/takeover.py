@@ -15,6 +15,7 @@ steps itself. docs/takeover.md says what is built and what is not.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -126,10 +127,49 @@ def takeover(
     _check_game(policy, config)
     moments = sample_starts(files, starts, steps=steps, seed=seed, sampling=sampling)
     label = safe_name(name or policy.name)
-    path = takeover_file(Path(out), label)
+    return play_continuations(
+        policy,
+        moments,
+        lambda: start_states(moments),
+        takeover_file(Path(out), label),
+        config,
+        seed=seed,
+        steps=steps,
+        label=label,
+        store_frames=store_frames,
+        overwrite=overwrite,
+        progress=progress,
+    )
+
+
+def play_continuations(
+    policy: Policy | ScriptedAgent,
+    moments: list[StartMoment],
+    states: list[StartState] | Callable[[], list[StartState]],
+    path: Path,
+    config,
+    *,
+    seed: int,
+    steps: int,
+    label: str,
+    streams: Callable[[int, StartMoment], np.random.Generator] | None = None,
+    watch: Callable[[int, np.ndarray, int], None] | None = None,
+    store_frames: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """:func:`takeover`'s playing part, for starts drawn once and shared by several policies
+    (``invaders evaluate --matched``): ``policy``'s continuations of ``steps`` agent steps from
+    ``moments`` into ``path``. ``states``: their :func:`collector.takeover.start_states`, or a
+    function giving them (called only when the file must be played: a finished file of exactly
+    these continuations is kept as it is). ``streams(c, moment)``: continuation ``c``'s action
+    stream (default :func:`analysis.rollout.episode_rng` ``(seed, c)``; a test gives a scripted
+    player its recording's own). ``watch(c, obs, action)``: called with each observation acted
+    on and its action. A failure or Ctrl-C leaves no file."""
     if path.exists() and not overwrite and _already_played(path, moments, seed, steps):
         return path
-    states = start_states(moments)
+    states = states() if callable(states) else states
+    streams = streams or (lambda c, _moment: episode_rng(seed, c))
     header = continuation_header(config, label, seed, steps)
     observation = getattr(policy, "observation", "pixels")
     bar = Progress(len(states), unit="continuations") if progress else None
@@ -142,12 +182,24 @@ def takeover(
         overwrite=overwrite,
     ) as played:
         for c, state in enumerate(states):
-            played.play(state, _actor(policy, state, episode_rng(seed, c)), steps)
+            act = _actor(policy, state, streams(c, state.moment))
+            if watch is not None:
+                act = _watched(act, c, watch)
+            played.play(state, act, steps)
             if bar:
                 bar.update(c + 1)
     if bar:
         bar.close()
     return path
+
+
+def _watched(act, c: int, watch):
+    def watched(obs, ram, lives) -> int:
+        action = act(obs, ram, lives)
+        watch(c, obs, action)
+        return action
+
+    return watched
 
 
 def cmd_takeover(args, spec, device) -> int:

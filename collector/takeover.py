@@ -391,3 +391,76 @@ class Continuations:
             self.writer.close()
         else:
             self.writer.discard()
+
+
+@dataclass(frozen=True)
+class NextSteps:
+    """``steps`` agent steps of one episode from a start (the person's own next steps, or a
+    continuation): each step's action, and over them the game points scored and the lives lost
+    (lives at the start minus lives after the last step)."""
+
+    actions: np.ndarray  # int64 (steps,)
+    score: int
+    lives_lost: int
+
+
+def recorded_next_steps(ep: Episode, moment: StartMoment, steps: int) -> NextSteps:
+    """The person's own next ``steps`` agent steps from ``moment`` in its recorded episode
+    ``ep``: frames ``moment.frame .. moment.frame + steps * frame_skip - 1`` (a start lies at
+    least ``steps`` before its episode's end, :func:`sample_starts`)."""
+    k = ep.recording.env_config.frame_skip
+    f, n = moment.frame, steps * k
+    if f + n > ep.length:
+        raise InvadersError(f"{ep.where} ends before {steps} agent steps after frame {f}")
+    lives = ep.lives
+    return NextSteps(
+        ep.actions[f : f + n : k].astype(np.int64),
+        int(ep.rewards[f : f + n].sum()),
+        int(lives[f - 1]) - int(lives[f + n - 1]),
+    )
+
+
+def continuation_steps(ep: Episode) -> NextSteps:
+    """A recorded continuation's :class:`NextSteps` (fewer steps where its game ended)."""
+    lives = ep.lives
+    end = int(lives[-1]) if len(lives) else ep.reset_lives
+    return NextSteps(ep.agent_view().actions.astype(np.int64), int(ep.score), ep.reset_lives - end)
+
+
+class StartView:
+    """The pixels agent view (the newest 84x84 frame of each observation) of actions played
+    from start states, re-simulated in one pixels agent env: what a policy that reads objects
+    (whose continuations saw no frames) would have been shown, for the clip features."""
+
+    def __init__(self, config: EnvConfig):
+        self.env = make_agent_env(config)
+        self.ale = self.env.unwrapped.ale
+        self.was_reset = False
+
+    def newest(self, start: StartState, actions: np.ndarray) -> np.ndarray:
+        """uint8 ``(len(actions), 84, 84)``: the newest frame of the observation each of
+        ``actions`` is played on, from ``start`` (its warm-up first, as a continuation plays)."""
+        if not self.was_reset:
+            self.env.reset(seed=int(start.moment.seed))
+            self.was_reset = True
+        self.ale.restoreState(start.warmup_state)
+        obs = None
+        for a in start.warmup_actions:
+            obs, *_ = self.env.step(int(a))
+        if obs is None or not np.array_equal(self.ale.getRAM(), start.ram):
+            m = start.moment
+            raise InvadersError(
+                f"{m.file} episode {m.episode}: the pixels view is not at the recorded state at "
+                f"frame {m.frame} after its warm-up"
+            )
+        frames = []
+        for a in np.asarray(actions, dtype=np.int64):
+            frames.append(np.asarray(obs)[-1])
+            obs, _r, terminated, truncated, _ = self.env.step(int(a))
+            if terminated or truncated:
+                break
+        shape = self.env.observation_space.shape[1:]
+        return np.array(frames, dtype=np.uint8).reshape(len(frames), *shape)
+
+    def close(self) -> None:
+        self.env.close()
