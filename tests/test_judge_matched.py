@@ -13,7 +13,7 @@ from analysis.judgements import JudgementReport, matched_scores
 from analysis.rollout import ScriptedAgent
 from analysis.takeover import takeover
 from collector.answers import read_answers
-from collector.clip_draw import draw_matched, matched_clips
+from collector.clip_draw import draw_matched, judge_order, matched_clips
 from collector.errors import InvadersError
 from collector.judging import ClipFrames, JudgeSession, JudgingStudy
 from collector.recording import Recording
@@ -230,3 +230,42 @@ def test_bad_matched_input_is_one_sentence(study_files, tmp_path, capsys):
             study_from({"play": {"games": 0}, "judging": table}, where)
     study = study_from({"play": {"games": 0}, "judging": {"matched": "out"}}, where).judging
     assert study.matched == (str(a.parent.resolve()),) and study.design == "unpaired"
+
+
+@pytest.mark.slow  # a server process, and clips at the game's speed (about 15 s)
+def test_the_online_judging_part_serves_a_matched_study(study_files, tmp_path):
+    from .test_serve import Participant, judge_all, run, serving, study_file
+
+    root, _person, a, b = study_files
+    study = study_file(
+        tmp_path,
+        f"""
+        [play]
+        games = 0
+        [judging]
+        matched = ["{a}", "{b}"]
+        clips = 2
+        seed = 5
+        """,
+    )
+    with serving(tmp_path, study) as server:
+        (j,) = run((Participant(server.url, "judge", "J1"), judge_all([("KeyH", 2), ("KeyA", 1)])))
+    answers = read_answers(tmp_path / "sessions/judgements.jsonl")
+    assert answers.study["design"] == "unpaired" and len(answers.study["matched"]) == 2
+    got = answers.answers()
+    assert [(r["answer"], r["confidence"]) for r in got] == [("human", 2), ("agent", 1)]
+    assert Counter(r["truth"] for r in got) == {"human": 1, "agent": 1}
+    assert len({(r["start_file"], r["start_episode"], r["start_frame"]) for r in got}) == 2
+    study_ = JudgingStudy(human=[], agent=[], out=tmp_path / "sessions/judgements.jsonl",
+                          clips=2, seed=5, matched=[str(a), str(b)])  # fmt: skip
+    try:  # the window's study of the same settings: the same clips, in the same order
+        mine = judge_order(study_.clips_for("J1"), 5, "J1")
+        assert [(r["file"], r["episode"], r["start"]) for r in got] == [
+            (c.file, c.episode, c.start) for c in mine
+        ]
+        assert study_.order("J1") == []  # all shown already
+    finally:
+        study_.close()
+    sent = " ".join(j.texts).lower()
+    for word in ("uniform", "random", "agent:", ".h5", str(root).lower()):
+        assert word not in sent
