@@ -304,6 +304,8 @@ HEADLINE = {
     "c2st_accuracy": "c2st",
     "c2st_vs_reference_p": "vs_ref_p",
     "c2st_behaviour_accuracy": "c2st_beh",
+    "matched_lives_lost": "m_lives",
+    "c2st_matched_accuracy": "c2st_m",
     "judged_human": "judged_human",
 }
 #: what each short name is, for the summary's key
@@ -317,6 +319,8 @@ HEADLINE_KEY = {
     "c2st": "classifier two-sample accuracy (0.5: chance; read it against human-reference)",
     "vs_ref_p": "p of a c2st accuracy above human-reference's",
     "c2st_beh": "behaviour-only classifier two-sample accuracy",
+    "m_lives": "lives lost over the --matched K steps",
+    "c2st_m": "matched (paired by start) classifier two-sample accuracy",
     "judged_human": "share judged human",
 }
 #: hybrid rows a summary shows at most (evenly spaced in lambda, the first and last included)
@@ -354,7 +358,9 @@ def summary(rows: list[Row], out: Path, *, bootstrap: int = 0, notes: list[str] 
         lines.append(f"({skipped} of the {len(sweep)} hybrid rows not shown)")
     key = [f"{h}: {HEADLINE_KEY[h]}" for h in header if h in HEADLINE_KEY]
     lines.append("; ".join(key) + ".")
-    full = f"{len(COLUMNS)} columns" + (", with 95% intervals and p-values" if bootstrap else "")
+    matched = any(r.matched_lives_lost is not None for r in rows)
+    intervals = ", with 95% intervals and p-values" if bootstrap else ""
+    full = f"{len(_columns(matched))} columns{intervals}"
     lines.append(
         f"{len(rows)} row{'s' if len(rows) != 1 else ''} ({full}) and the notes on how to read "
         f"them: {out / 'table.md'} and {out / 'table.csv'}"
