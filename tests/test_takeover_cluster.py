@@ -220,3 +220,20 @@ def test_an_objects_runs_rollout_on_ray_plays_the_same_episodes(objects_run, tmp
                 assert ea.seed == eb.seed
                 assert np.array_equal(ea.actions, eb.actions)
                 assert np.array_equal(ea.ram, eb.ram)
+
+
+def test_episodes_per_task_without_cluster_is_one_sentence(people, tmp_path, capsys):
+    args = ["rollout", "--scripted", "random", "--from-human", str(people), "--out", str(tmp_path)]
+    assert main([*args, "--starts", "3", "--steps", "8", "--episodes-per-task", "2"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "invaders: error: --episodes-per-task splits the continuations into Ray tasks: give "
+        "--cluster"
+    ]
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+@needs_ray
+def test_nothing_of_the_cluster_is_left(ray_local):
+    """Runs last in this module: test_cluster's check on this module's Ray node."""
+    test_cluster.test_nothing_of_the_cluster_is_left(ray_local)
