@@ -344,27 +344,51 @@ def _agent_episode(human: Episode, rollout_file: str | None, policy, workdir: Pa
 
 @dataclass
 class Takeover:
-    """What ``view --at`` shows: the person's next steps and the agent's from one start."""
+    """What ``view --at`` shows: the person's next steps and the agent's from one start, played
+    into the recording ``path`` (frames stored: read back step by step as they are logged)."""
 
-    person: Side
-    agent: Side
+    path: Path
+    start: StartState
+    start_screen: np.ndarray
+    score: dict[str, np.ndarray]  # the game's score at the start and after each step
+    lives: dict[str, np.ndarray]
     agent_probs: np.ndarray  # (steps, 6): what the agent drew each of its actions from
     human_loglik: np.ndarray | None
     human_reward: np.ndarray | None
     agent_reward: np.ndarray | None
-    start: StartState
-    frame_skip: int
 
     def log(self) -> int:
-        return log_timeline(
-            {"human": self.person, "agent": self.agent},
-            self.frame_skip,
-            agent_probs=self.agent_probs,
-            human_loglik=self.human_loglik,
-            human_reward=self.human_reward,
-            agent_reward=self.agent_reward,
-            first_step=self.start.moment.step,
-        )
+        """Log both sides (step 0: the start, then one step after another); returns the steps
+        logged."""
+        with Recording(self.path) as rec:
+            k = rec.env_config.frame_skip
+            frames = {name: EpisodeFrames(ep) for name, ep in zip(SIDES, rec.episodes, strict=True)}
+            try:
+                sides = {}
+                for name, f in frames.items():
+                    ep = f.episode
+
+                    def screen(t: int, f=f, ep=ep) -> np.ndarray:
+                        return self.start_screen if t == 0 else f[min(t * k, ep.length) - 1]
+
+                    actions = ep.agent_view().actions
+                    sides[name] = Side(screen, self.score[name], self.lives[name], actions)
+                return log_timeline(
+                    sides,
+                    k,
+                    agent_probs=self.agent_probs,
+                    human_loglik=self.human_loglik,
+                    human_reward=self.human_reward,
+                    agent_reward=self.agent_reward,
+                    first_step=self.start.moment.step,
+                )
+            finally:
+                for f in frames.values():
+                    f.close()
+
+
+#: The two sides of a view, in the order a takeover plays them.
+SIDES = ("human", "agent")
 
 
 def takeover_step(human: Episode, at_seconds: float) -> int:
@@ -396,88 +420,76 @@ def takeover_view(
 ) -> Takeover:
     """The person's next ``steps`` agent steps of ``human`` and ``policy``'s, both from the
     emulator state at the agent step nearest ``at_seconds`` (collector.takeover's verified
-    replay: :func:`collector.takeover.start_states`).
+    replay: :func:`collector.takeover.start_states`), played into ``workdir``.
 
     Both are continuations played in the agent's env from that state
     (:class:`collector.takeover.Continuations`): the person's replays their recorded actions
     and is checked against the recording frame by frame (RAM, rewards, lives), so what it shows
     is what they saw; the agent's draws each action from its probabilities with
-    ``episode_rng(seed, 0)``, the stream of a rollout of the episode's seed."""
+    ``episode_rng(seed, 0)``, the stream of a rollout of the episode's seed. The person's side
+    ends early where their game does."""
     rec = human.recording
     cfg = rec.env_config
     k = cfg.frame_skip
     step = takeover_step(human, at_seconds)
     shown = min(steps, human.length // k - step)  # the person's whole steps left
     actions = human.agent_view().actions[step : step + shown]
-    window = human.actions[step * k : (step + len(actions)) * k]
-    held = window.reshape(len(actions), k)
+    held = human.actions[step * k : (step + shown) * k].reshape(shown, k)
     if not (held == held[:, :1]).all():
         raise InvadersError(
             f"{rec.path} episode {human.index} changes action inside agent steps after "
             f"{at_seconds:g} s, so the agent's env cannot replay the person's next steps"
         )
     [start] = start_states([start_at(rec.path, human.index, step)])
-    screens: dict[str, list[np.ndarray]] = {"human": [], "agent": []}
-    seen: dict[str, list[np.ndarray]] = {"human": [], "agent": []}
-    probs: list[np.ndarray] = []
+    series: dict[str, list] = {"probs": [], "loglik": [], "human": [], "agent": []}
     rng = episode_rng(human.seed, 0)
     path = workdir / "takeover.h5"
     header = continuation_header(cfg, safe_name(policy.name), human.seed, steps)
-    with Continuations(cfg, path, header, observation=policy.observation) as played:
+    with Continuations(
+        cfg, path, header, observation=policy.observation, store_frames=True
+    ) as played:
 
-        def watched(name: str, choose: Callable[[np.ndarray], int]):
-            def act(obs, _ram, _lives) -> int:
-                screens[name].append(played.ale.getScreenRGB().copy())  # before the action
-                seen[name].append(np.array(obs))
-                return choose(obs)
+        def person(obs, _ram, _lives) -> int:
+            if not series["loglik"]:  # the start: the same screen for both sides
+                start_screen.append(played.ale.getScreenRGB().copy())
+            a = int(actions[len(series["loglik"])])
+            _, loglik, reward = _series(policy, disc, np.asarray(obs)[None], np.array([a]))
+            series["loglik"].append(loglik[0])
+            series["human"] += [] if reward is None else [reward[0]]
+            return a
 
-            return act
-
-        def person(_obs) -> int:
-            return int(actions[len(seen["human"]) - 1])
-
-        def agent(obs) -> int:
+        def agent(obs, _ram, _lives) -> int:
             p = policy.probabilities(np.asarray(obs)[None])[0]
-            probs.append(p)
-            return int(sample_actions(p[None], np.array([rng.random()]))[0])
+            series["probs"].append(p)
+            a = int(sample_actions(p[None], np.array([rng.random()]))[0])
+            if disc is not None:
+                series["agent"].append(_series(None, disc, np.asarray(obs)[None], [a])[2][0])
+            return a
 
-        for name, choose, n in (("human", person, len(actions)), ("agent", agent, steps)):
-            played.play(start, watched(name, choose), n)
-            screens[name].append(played.ale.getScreenRGB().copy())  # after the last step
+        start_screen: list[np.ndarray] = []
+        for act, n in ((person, shown), (agent, steps)):
+            played.play(start, act, n)
+    score, lives = {}, {}
     with Recording(path) as played_rec:
-        person_ep, agent_ep = played_rec.episodes
-        _check_person(human, person_ep, start.moment.frame, len(window))
         base = int(human.rewards[: start.moment.frame].sum(dtype=np.int64))
-        sides = {
-            name: _side(ep, screens[name], base, start.lives)
-            for name, ep in (("human", person_ep), ("agent", agent_ep))
-        }
-    person_obs, agent_obs = (np.stack(seen[name]) for name in ("human", "agent"))
-    _, human_loglik, human_reward = _series(policy, disc, person_obs, sides["human"].actions)
-    agent_reward = None
-    if disc is not None:
-        _, _, agent_reward = _series(None, disc, agent_obs, sides["agent"].actions)
+        for name, ep in zip(SIDES, played_rec.episodes, strict=True):
+            if name == "human":
+                _check_person(human, ep, start.moment.frame, shown * k)
+            ends = np.minimum(np.arange(1, ep.agent_steps + 1) * k, ep.length) - 1
+            total = np.cumsum(ep.rewards, dtype=np.int64)[ends]
+            score[name] = base + np.concatenate([[0], total])
+            lives[name] = np.concatenate([[start.lives], ep.lives[ends]]).astype(np.int64)
     return Takeover(
-        sides["human"],
-        sides["agent"],
-        np.stack(probs),
-        human_loglik,
-        human_reward,
-        agent_reward,
+        path,
         start,
-        k,
+        start_screen[0],
+        score,
+        lives,
+        np.stack(series["probs"]),
+        np.array(series["loglik"]),
+        np.array(series["human"]) if disc is not None else None,
+        np.array(series["agent"]) if disc is not None else None,
     )
-
-
-def _side(ep: Episode, screens: list[np.ndarray], base_score: int, start_lives: int) -> Side:
-    """A continuation as a side of the timeline: its screens from the start (one more than its
-    steps), the game's score and the lives at each."""
-    k = ep.recording.env_config.frame_skip
-    actions = ep.agent_view().actions
-    ends = np.minimum(np.arange(1, len(actions) + 1) * k, ep.length) - 1
-    score = base_score + np.concatenate([[0], np.cumsum(ep.rewards, dtype=np.int64)[ends]])
-    lives = np.concatenate([[start_lives], ep.lives[ends]]).astype(np.int64)
-    return Side(screens.__getitem__, score, lives, actions)
 
 
 def _check_person(human: Episode, played: Episode, frame: int, frames: int) -> None:
@@ -802,9 +814,9 @@ def view(
                 f"{episode_title('Human', human)}, from {at:.2f} s",
                 f"Agent: {policy.name}, from the same state",
             )
-            if len(shown.person.actions) < steps:
+            if len(shown.human_loglik) < steps:
                 print(
-                    f"note: the episode ends {len(shown.person.actions)} agent steps after "
+                    f"note: the episode ends {len(shown.human_loglik)} agent steps after "
                     f"{at:.2f} s, so the person's side shows those and the agent's {steps}",
                     file=sys.stderr,
                 )

@@ -17,14 +17,14 @@ from collector.schema import stamp_metadata
 from collector.takeover import WARMUP_STEPS
 from invaders.cli import main
 from models.checkpoint import save_networks
-from models.networks import ActorCritic, ObjectsActorCritic
+from models.networks import ActorCritic, ObjectsActorCritic, ObjectsDiscriminator
 
 from .conftest import marked_env, processes_left, run_cli
 from .test_view import HAS_VULKAN, SAMPLE
 
-EPISODE, AT, STEPS = 1, 10.0, 12
+EPISODE, AT, STEPS = 1, 12.0, 8
 K = 4  # the sample's frame skip
-START = round(AT * FRAME_RATE / K)  # the agent step nearest 10 s: 150
+START = round(AT * FRAME_RATE / K)  # the agent step nearest 12 s: 180
 
 
 def _logged(rrd) -> dict[str, dict[int, object]]:
@@ -97,16 +97,22 @@ def test_the_agents_probabilities_along_its_continuation_sum_to_one(takeover_rrd
     assert sorted(takeover_rrd["/plots/policy/human_loglik"]) == list(range(STEPS))
 
 
-def test_an_objects_agent_continues_from_the_same_screen(tmp_path):
+def test_an_objects_hybrid_continues_from_the_same_screen_with_its_rewards(tmp_path):
+    """An objects run's eq. 5.1 hybrid: the same start, and -ln(1 - D) along both sides."""
     torch.manual_seed(0)
-    run = tmp_path / "objects.pt"
+    run, disc = tmp_path / "objects.pt", tmp_path / "disc.pt"
     save_networks(run, "a2c", {"policy": ObjectsActorCritic()}, EnvConfig())
+    save_networks(disc, "discriminator", {"discriminator": ObjectsDiscriminator()}, EnvConfig())
     out = tmp_path / "objects.rrd"
-    args = ["--episode", str(EPISODE), "--at", str(AT), "--steps", "3"]
-    assert main(["view", SAMPLE, *args, "--agent", str(run), "--save", str(out)]) == 0
+    args = ["--episode", str(EPISODE), "--at", str(AT), "--steps", "3", "--lam", "0.5"]
+    assert main(["view", SAMPLE, *args, "--hybrid", str(run), str(disc), "--save", str(out)]) == 0
     logged = _logged(out)
     assert np.array_equal(logged["/agent/frame"][0], logged["/human/frame"][0])
-    assert len(logged["/pi/0_NOOP"]) == 3
+    bars = [logged[f"/pi/{a}_{name}"] for a, name in enumerate(ACTION_NAMES)]
+    assert np.allclose([sum(b[t] for b in bars) for t in range(3)], 1.0, atol=1e-6)
+    for side in ("human", "agent"):
+        rewards = logged[f"/plots/policy/disc_reward_{side}"]
+        assert sorted(rewards) == [0, 1, 2] and all(r > 0 for r in rewards.values())
 
 
 def _error(capsys, *args: str) -> str:
