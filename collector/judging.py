@@ -17,6 +17,7 @@ answers file (``collector.answers``). This module imports no pygame.
 from __future__ import annotations
 
 import datetime as _dt
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass
@@ -89,35 +90,67 @@ class ClipFrames:
 
     A re-simulated clip's emulator is reset to the episode's seed when the clip is opened (a
     seeded reset reloads the game: the longest single step of a seek, a third of a second on
-    a busy machine), so that it happens before the clip's ready screen is up, not behind it."""
+    a busy machine), so that it happens before the clip's ready screen is up, not behind it.
+
+    A matched clip (issue 37) is prepared whole on a worker thread, whatever its source: an
+    agent's continuation begins where its source is at the start, one verified replay of the
+    source episode (``collector.replay.restore_start``), which could hold the loop for seconds
+    where the person's clip of the same start reads stored frames at once; a screen that stops
+    answering keys before one kind of clip would tell the judge what comes. :meth:`prepare`
+    says when it is done (and raises what stopped it)."""
 
     def __init__(self, clip: Clip):
         self.clip = clip
-        self._recording = Recording(clip.file)
         self._opening: np.ndarray | None = None  # a stored continuation's start screen
+        self._cache: list[np.ndarray] = []
+        self._worker: threading.Thread | None = None
+        self._failure: BaseException | None = None
+        self._opened = False  # the recording and its frames are open (close them)
+        if clip.matched_start is None:
+            self._open()
+            return
+        self._worker = threading.Thread(target=self._prepare_all, name="clip", daemon=True)
+        self._worker.start()
+
+    def _open(self) -> None:
+        self._recording = Recording(self.clip.file)
         try:
             self._recording.check_rom()
-            episode = self._recording.episode(clip.episode)
+            episode = self._recording.episode(self.clip.episode)
             self._frames = EpisodeFrames(episode)
             self.simulated = not self._frames.episode.has_frames
             self._ready_to = -1  # the frame the simulation has reached (re-simulated clips)
-            first = min(clip.start, 0)  # -1: the screen the episode begins from
-            if self.simulated:
-                # the reset (a continuation's: its source replayed to the start, verified),
-                # and the clip's first frame if it opens on that screen
-                self._frames[first]
-                self._ready_to = first
-            elif first < 0:  # stored frames hold no start screen: the replay's own start
+            if self.clip.start < 0:  # it opens on the screen its episode begins from
                 self._opening = _start_screen(episode)
+            if self.simulated:  # the reset (a continuation's: its source at the start), and
+                self._frames[0]  # the episode's first frame
+                self._ready_to = 0
         except BaseException:
             if hasattr(self, "_frames"):
                 self._frames.close()
             self._recording.close()
             raise
-        self._cache: list[np.ndarray] = []
+        self._opened = True
+
+    def _prepare_all(self) -> None:
+        """The worker thread's: open, seek to the clip and make its first frame."""
+        try:
+            self._open()
+            if self.simulated and self._ready_to < self.clip.start - 1:
+                self._frames[self.clip.start - 1]
+                self._ready_to = self.clip.start - 1
+            self[0]
+        except BaseException as exc:  # raised again by prepare(), on the session's thread
+            self._failure = exc
 
     def prepare(self) -> bool:
         """Advance towards the clip's first frame; True once it can play."""
+        if self._worker is not None:
+            if self._worker.is_alive():
+                return False
+            self._worker = None
+            if self._failure is not None:
+                raise self._failure
         if not self.simulated or self._ready_to >= self.clip.start - 1:
             return True
         target = min(self.clip.start - 1, self._ready_to + SEEK_FRAMES_PER_TICK)
@@ -127,18 +160,25 @@ class ClipFrames:
 
     def __getitem__(self, i: int) -> np.ndarray:
         """Frame ``i`` of the clip (0-based)."""
+        at = self.clip.start + i  # the episode's frame (-1: the screen it begins from)
+        if at < 0:
+            return self._opening
         if not self.simulated:
-            if self.clip.start + i < 0:
-                return self._opening
-            return self._frames[self.clip.start + i]
-        while len(self._cache) <= i:  # in order, on first showing
+            return self._frames[at]
+        first = max(self.clip.start, 0)
+        while len(self._cache) <= at - first:  # in order, on first showing
             # a copy: the re-simulated screen is a buffer that the next frame reuses
-            self._cache.append(self._frames[self.clip.start + len(self._cache)].copy())
-        return self._cache[i]
+            self._cache.append(self._frames[first + len(self._cache)].copy())
+        return self._cache[at - first]
 
     def close(self) -> None:
-        self._frames.close()
-        self._recording.close()
+        if self._worker is not None:
+            self._worker.join()  # it holds the files until it is done
+            self._worker = None
+        if self._opened:
+            self._opened = False
+            self._frames.close()
+            self._recording.close()
 
 
 def _start_screen(episode) -> np.ndarray:

@@ -209,10 +209,12 @@ _verified_starts: dict[tuple, dict[int, tuple[object, np.ndarray]]] = {}
 def _digest(path: Path) -> str:
     st = path.stat()
     key = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
-    if key not in _digests:
+    digest = _digests.get(key)
+    if digest is None:  # a local, not a second look-up: judges' threads share this cache
+        digest = file_sha256(path)
         _digests.clear()
-        _digests[key] = file_sha256(path)
-    return _digests[key]
+        _digests[key] = digest
+    return digest
 
 
 def restore_start(start: ContinuationStart, episode: Episode, stepper: FrameStepper) -> None:

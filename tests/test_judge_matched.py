@@ -3,6 +3,8 @@ agent's, never both unless the study is paired; the clips of a start open on the
 the answers name the start and the report groups by it. Headless, through JudgeSession."""
 
 import shutil
+import threading
+import time
 from collections import Counter
 
 import h5py
@@ -50,12 +52,23 @@ def study_files(recording_path, tmp_path_factory):
 def _judge(session: JudgeSession, answer: str = "KeyH") -> None:
     """Every clip of ``session``: watch, answer, confidence 2."""
     replies = {"ready": [KeyInput("Enter")], "answer": [KeyInput(answer), KeyInput("Digit2")]}
-    for _ in range(100_000):  # a stuck session fails, it does not hang
+    deadline = time.monotonic() + 120  # a stuck session fails, it does not hang
+    while time.monotonic() < deadline:
         if session.state == "summary":
             return
         session.step(replies.get(session.state, []))
         session.screen_shown()
+        time.sleep(0.001)  # matched clips are prepared on a thread: leave it the GIL
     raise AssertionError(f"the session is stuck in {session.state}")
+
+
+def _prepared(clip: ClipFrames) -> ClipFrames:
+    """``clip`` once it can play."""
+    deadline = time.monotonic() + 120
+    while not clip.prepare():
+        assert time.monotonic() < deadline, "the clip was never prepared"
+        time.sleep(0.01)
+    return clip
 
 
 def test_unpaired_never_shows_both_clips_of_a_start_and_is_balanced(study_files):
@@ -137,7 +150,7 @@ def test_both_clips_of_a_start_open_on_the_identical_screen(study_files):
         for s in starts:
             f = s.person.start_frame
             recorded = rec.episode(s.person.episode).frames
-            clips = [ClipFrames(c) for c in (s.person, *s.agents)]
+            clips = [_prepared(ClipFrames(c)) for c in (s.person, *s.agents)]
             try:
                 assert {c.simulated for c in clips[1:]} == {True, False}  # b's frames stored
                 for c in clips:
@@ -269,3 +282,47 @@ def test_the_online_judging_part_serves_a_matched_study(study_files, tmp_path):
     sent = " ".join(j.texts).lower()
     for word in ("uniform", "random", "agent:", ".h5", str(root).lower()):
         assert word not in sent
+
+
+def test_a_matched_clip_is_prepared_on_a_thread_and_its_failure_raised_by_prepare(
+    study_files, tmp_path, monkeypatch
+):
+    import collector.replay as replay
+
+    _root, person, a, _b = study_files
+    _frames, (start,) = draw_matched([str(a)], clips=2, design="paired", seed=0)
+    gate, entered = threading.Event(), threading.Event()
+    restore_start = replay.restore_start
+
+    def held(*args, **kwargs):
+        entered.set()
+        assert gate.wait(120)
+        return restore_start(*args, **kwargs)
+
+    monkeypatch.setattr(replay, "restore_start", held)
+    clip = ClipFrames(start.agents[0])
+    try:
+        assert entered.wait(120)  # the source's replay to the start has begun, elsewhere,
+        assert not clip.prepare()  # and the session's loop goes on meanwhile
+        gate.set()
+        with Recording(person) as rec:
+            screen = rec.episode(start.person.episode).frames[start.person.start]
+        assert np.array_equal(_prepared(clip)[0], screen)
+    finally:
+        gate.set()
+        clip.close()
+    monkeypatch.undo()
+    (tmp_path / "people").mkdir()  # the source changes after the study was drawn
+    shutil.copy(person, tmp_path / "people" / person.name)
+    shutil.copytree(a.parent, tmp_path / "out")
+    copied = str(tmp_path / "out" / a.name)
+    _frames, (start,) = draw_matched([copied], clips=2, design="paired", seed=0)
+    with h5py.File(tmp_path / "people" / person.name, "r+") as f:
+        f["episodes/000/ram"][1, 0] ^= 1
+        f["episodes/001/ram"][1, 0] ^= 1
+    clip = ClipFrames(start.agents[0])
+    try:
+        with pytest.raises(InvadersError, match="has changed since it was played"):
+            _prepared(clip)
+    finally:
+        clip.close()
