@@ -131,15 +131,18 @@ class Client:
     async def run(self, url: str, http) -> None:
         import aiohttp
 
+        query = f"?participant={self.name}"  # as the page's requests (what a proxy routes by)
         while True:  # the server gives one address 16 unused tokens at once (429: wait)
             r = await http.post(
-                url + "api/session", json={"part": "play", "participant": self.name}
+                url + "api/session" + query, json={"part": "play", "participant": self.name}
             )
             if r.status != 429:
                 break
             await asyncio.sleep(0.1 + 0.2 * self.rng.random())
-        token = (await r.json())["token"]
-        async with http.ws_connect(url + "ws/" + token) as ws:
+        body = await r.json()
+        if "token" not in body:
+            raise SystemExit(f"{self.name}: the server refused a session: {body}")
+        async with http.ws_connect(url + "ws/" + body["token"] + query) as ws:
             key = lambda code, down: ws.send_str(  # noqa: E731
                 json.dumps({"t": "key", "code": code, "down": down, "char": ""})
             )

@@ -102,7 +102,9 @@ class Participant:
 
     def __init__(self, url: str, part: str = "play", participant: str | None = "P01"):
         self.url, self.part, self.participant = url, part, participant
-        self.query = ""  # added to each request, as the page does behind a proxy (?participant=)
+        # added to each request, as the page's are: what a proxy routes by, which the server
+        # requires of a request naming a participant
+        self.query = f"?participant={participant}" if participant else ""
         self.state = None
         self.states: list[str] = []
         self.screens: list[dict] = []
@@ -121,14 +123,19 @@ class Participant:
         await self.key(code, True, char)
         await self.key(code, False)
 
-    async def run(self, script, http, deadline_s: float = DEADLINE_S) -> Participant:
+    async def token(self, http) -> str:
         r = await http.post(
             self.url + "api/session" + self.query,
             json={"part": self.part, "participant": self.participant},
         )
         body = await r.json()
         assert r.status == 200, body
-        async with http.ws_connect(self.url + "ws/" + body["token"] + self.query) as ws:
+        return body["token"]
+
+    async def run(self, script, http, deadline_s: float = DEADLINE_S, token: str | None = None):
+        """Play with ``script`` (with ``token`` from :meth:`token`, or a new one)."""
+        token = token or await self.token(http)
+        async with http.ws_connect(self.url + "ws/" + token + self.query) as ws:
             self.ws = ws
             async with asyncio.timeout(deadline_s):
                 while True:
@@ -373,8 +380,12 @@ def test_the_http_side_refuses_what_it_does_not_know(tmp_path):
                 big = {"data": "x" * 5000, "headers": {"Content-Type": "application/json"}}
                 async with http.post(server.url + "api/session", **big) as r:
                     got["too big"] = r.status
+                unrouted = {"part": "play", "participant": "P1"}  # without ?participant=P1
+                async with http.post(server.url + "api/session", json=unrouted) as r:
+                    got["unrouted"] = (r.status, (await r.json())["error"])
                 async with http.post(
-                    server.url + "api/session", json={"part": "play", "participant": "P1"}
+                    server.url + "api/session?participant=P1",
+                    json={"part": "play", "participant": "P1"},
                 ) as r:
                     token = (await r.json())["token"]
                 assert len(token) >= 40
@@ -391,6 +402,7 @@ def test_the_http_side_refuses_what_it_does_not_know(tmp_path):
     assert got["path as id"][0] == 400 and "names a folder" in got["path as id"][1]
     assert got["extra field"][0] == 400 and got["no such part"][0] == 400
     assert got["too big"] == 413 and got["reused token"] == 404
+    assert got["unrouted"][0] == 400 and "?participant=ID" in got["unrouted"][1]
     assert "default-src 'self'" in got["csp"]
     assert not sessions(tmp_path)
 

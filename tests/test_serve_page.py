@@ -103,11 +103,15 @@ def test_a_participants_games_hold_across_a_reload_and_a_return(tmp_path):
     assert sorted(len(x) for x in lengths) == [1, 1]
     assert sorted(x[0][1] for x in lengths) == [False, True]  # game 1 stopped, game 2 over
     assert web.games_played(out, "R1") == 2 and web.games_played(out, "nobody") == 0
-    # The id typed in the name screen ("ask" studies) is counted the same way.
+    # An id typed in the name screen ("ask" studies) ends that session (nothing recorded): the
+    # page goes on in a session under ?participant=, whose games are counted the same way.
     typed = web.WebGameSession(None, out_dir=out, episodes=2, fps=None, spin=False)
     typed.step([KeyInput("KeyR", True, "R"), KeyInput("Digit1", True, "1")])
     typed.step([KeyInput("Enter", True, "")])
-    assert typed.player == "R1" and typed.state == "summary" and typed.budget_spent
+    assert typed.player == "R1" and typed.state == "done" and typed.identified
+    assert typed.writer is None
+    named = web.WebGameSession(None, player="R1", out_dir=out, episodes=2, fps=None, spin=False)
+    assert named.state == "summary" and named.budget_spent
 
 
 def test_a_journal_counts_the_games_it_began(tmp_path):

@@ -152,6 +152,7 @@ def together(n: int, at_frames: int, key: str = "Escape"):
 
 
 PLAY = Study(games=1, env=EnvConfig(max_episode_frames=5000))
+KEY_ENTER = {"t": "key", "code": "Enter", "down": True, "char": ""}
 
 
 # -- nothing lost, the truth told ---------------------------------------------------------------
@@ -180,21 +181,49 @@ def test_eight_sessions_ending_at_once_are_each_saved_and_told_so(tmp_path, thre
     "tabs",
     [4, pytest.param(16, marks=pytest.mark.slow)],  # 16: ~25 s on the shared machine
 )
-def test_tabs_of_one_id_ending_at_once_get_a_verified_file_each(tmp_path, thread_errors, tabs):
-    """Sessions of P01 begin in the same second (each needs a name of its own) and are
-    finalised at the same instant (each in its own temporary file)."""
+def test_tabs_of_one_id_opened_at_once_play_one_at_a_time(tmp_path, thread_errors, tabs):
+    """Tabs of P01 whose websockets open in the same instant: one plays (its file verified),
+    each other is told in one sentence that the id plays in another page, and records
+    nothing (two at once would each be given the games left); a token asked for meanwhile is
+    refused (409). Once that tab has closed, a new one goes on at once, its games counted with
+    the first's (the study's one game is played: nothing more is recorded)."""
     out = tmp_path / "sessions"
     with local_server(out, PLAY) as local:
-        scripts = together(tabs, at_frames=10)
-        pages = [Participant(local.url, participant="P01") for _ in range(tabs)]
-        run_all(*zip(pages, scripts, strict=True))
+
+        async def main():
+            async with aiohttp.ClientSession() as http:
+                pages = [Participant(local.url, participant="P01") for _ in range(tabs)]
+                tokens = [await p.token(http) for p in pages]  # before any websocket opens
+                scripts = [together(1, at_frames=120)[0] for _ in pages]
+
+                async def meanwhile():
+                    async with asyncio.timeout(60):
+                        while not any(c.live for c in list(local.server.connections)):
+                            await asyncio.sleep(0.02)
+                    return await post_session(http, local.url, "P01")
+
+                refused_token, *_ = await asyncio.gather(
+                    meanwhile(),
+                    *(p.run(s, http, DEADLINE_S, t) for p, s, t in zip(pages, scripts, tokens,
+                                                                         strict=True)),
+                )  # fmt: skip
+                again = Participant(local.url, participant="P01")
+                await again.run(together(1, at_frames=30)[0], http)
+                return pages, refused_token, again
+
+        pages, refused_token, again = asyncio.run(main())
         log = list(local.log)
+    played = [p for p in pages if p.end is not None]
+    refused = [p for p in pages if p.end is None]
+    assert len(played) == 1 and played[0].end["outcome"] == "saved", [p.texts[:1] for p in pages]
+    for p in refused:
+        assert json.loads(p.texts[0]) == {"t": "error", "text": web.ALREADY_PLAYING}
+        assert p.close_code == 1008 and p.frames == 0
+    assert refused_token == (409, {"error": web.ALREADY_PLAYING})
+    assert again.states == ["summary"] and again.end["outcome"] == "nothing"
     files, journals = files_and_journals(out)
-    assert len(files) == tabs and journals == [], (files, journals, log)
-    assert {f.parent.name for f in files} == {"P01"}
-    assert any(f.stem.endswith("-2") for f in files)  # tabs that began in the same second
-    assert all(p.end["outcome"] == "saved" for p in pages), [p.end for p in pages]
-    assert verified(*files) and thread_errors == []
+    assert len(files) == 1 and journals == [], (files, journals, log)
+    assert files[0].parent.name == "P01" and verified(*files) and thread_errors == []
 
 
 def test_a_name_taken_by_another_process_is_skipped_never_overwritten(tmp_path):
@@ -305,8 +334,9 @@ def test_a_full_disk_is_one_sentence_to_the_page_and_the_journal_recovers(
 
 # -- the protocol -------------------------------------------------------------------------------
 async def post_session(http, url: str, participant: str | None = "P1"):
+    query = f"?participant={participant}" if participant else ""
     async with http.post(
-        url + "api/session", json={"part": "play", "participant": participant}
+        url + "api/session" + query, json={"part": "play", "participant": participant}
     ) as r:
         return r.status, await r.json()
 
@@ -399,6 +429,111 @@ def test_a_silent_websocket_and_idle_sockets_are_closed(tmp_path):
         assert slow_body < 5 and answer.startswith(b"HTTP/1.1 408"), answer[:200]
 
 
+def test_a_websocket_that_sends_but_never_reads_is_closed_and_its_session_saved(tmp_path):
+    """Keys every 0.1 s keep aiohttp's heartbeat from ever pinging; the server's own pings (a
+    random id each) go unanswered by a client that reads nothing, so after pong_timeout_s the
+    connection is closed, its place freed and its game saved. (The default: 20 s.)"""
+    with local_server(tmp_path / "out", PLAY, max_sessions=1, pong_timeout_s=3.0) as local:
+
+        async def deaf():
+            async with aiohttp.ClientSession() as http:
+                _, body = await post_session(http, local.url)
+                ws = await http.ws_connect(
+                    local.url + "ws/" + body["token"] + "?participant=P1", autoping=False
+                )
+                frames = 0  # first as a page: pongs, Enter, until the game has 30 frames
+                async for msg in ws:
+                    if msg.type == aiohttp.WSMsgType.BINARY:
+                        frames += 1
+                        if frames == 30:
+                            break  # (a game under way: the connection answered until now)
+                        continue
+                    m = json.loads(msg.data)
+                    if m["t"] == "ping":
+                        await ws.send_str(json.dumps({"t": "pong", "id": m["id"]}))
+                    elif m["t"] == "screen" and m["state"] == "start":
+                        await ws.send_str(json.dumps(KEY_ENTER))
+                assert frames == 30 and not ws.closed, local.log
+                deaf_from = time.monotonic()  # then keys only, nothing read
+                with contextlib.suppress(ConnectionError):  # once the server has cut it
+                    for _ in range(300):  # (Enter does nothing in a game)
+                        if not local.server.connections:
+                            break
+                        await ws.send_str(json.dumps(KEY_ENTER))
+                        await asyncio.sleep(0.1)
+                closed_after = time.monotonic() - deaf_from
+                async with asyncio.timeout(30):  # its game is saved, then its place freed
+                    while local.server.connections:
+                        await asyncio.sleep(0.05)
+                await ws.close()
+                status, _ = await post_session(http, local.url)  # its place is free
+                return closed_after, status
+
+        closed_after, status = asyncio.run(deaf())
+        log = list(local.log)
+    assert 2.0 <= closed_after < 15 and status == 200, closed_after
+    assert any("no answer to 3 s of pings (the page does not read" in line for line in log), log
+    files, journals = files_and_journals(tmp_path / "out")
+    assert len(files) == 1 and journals == [] and verified(*files), log
+
+
+def test_client_addresses_are_the_peer_unless_it_is_a_proxy_named_trusted():
+    from multidict import CIMultiDict
+
+    trusted = web.parse_trusted_proxies(["127.0.0.1", "10.1.0.0/16"])
+
+    def of(remote, *headers):
+        return web.client_address(remote, CIMultiDict(headers), trusted)
+
+    xff = "X-Forwarded-For"
+    assert of("127.0.0.1") == "127.0.0.1"  # no header: the proxy itself
+    assert of("127.0.0.1", (xff, "203.0.113.7")) == "203.0.113.7"
+    # What a client wrote itself is left of what the proxies appended: never reached.
+    assert of("127.0.0.1", (xff, "198.51.100.1, 203.0.113.7, 10.1.2.3")) == "203.0.113.7"
+    assert of("127.0.0.1", (xff, "198.51.100.1"), (xff, "203.0.113.7")) == "203.0.113.7"
+    assert of("127.0.0.1", ("X-Real-IP", "203.0.113.8")) == "203.0.113.8"
+    assert of("127.0.0.1", (xff, "not-an-address")) == "127.0.0.1"
+    assert of("192.0.2.9", (xff, "203.0.113.7")) == "192.0.2.9"  # not trusted: its own
+    assert web.client_address("127.0.0.1", CIMultiDict([(xff, "203.0.113.7")]), ()) == ("127.0.0.1")
+    with pytest.raises(web.InvadersError, match=r"^--trusted-proxy 'proxy' is not an IP"):
+        web.parse_trusted_proxies(["proxy"])
+
+
+def test_participant_queries_and_tokens_are_limited_per_client_behind_a_trusted_proxy(tmp_path):
+    """``GET api/participant`` is limited per address (429 past its burst); with the proxy
+    named trusted, each client it names in X-Forwarded-For has its own limits (the tokens'
+    too); without, a header is not believed (everyone is the proxy's one address)."""
+    trusted = web.parse_trusted_proxies(["127.0.0.1"])
+
+    async def asks(url: str, forwarded: str, n: int) -> list[int]:
+        async with aiohttp.ClientSession(headers={"X-Forwarded-For": forwarded}) as http:
+            statuses = []
+            for _ in range(n):
+                async with http.get(url + "api/participant", params={"id": "P1"}) as r:
+                    statuses.append(r.status)
+                    last = await r.json()
+            return statuses, last
+
+    async def tokens(url: str, forwarded: str, n: int) -> list[int]:
+        async with aiohttp.ClientSession(headers={"X-Forwarded-For": forwarded}) as http:
+            return [(await post_session(http, url, f"T{i}"))[0] for i in range(n)]
+
+    burst = web.PARTICIPANT_BURST
+    slow = {"participant_rate": 1e-3}  # refilled hardly at all while the test asks
+    with local_server(tmp_path / "a", PLAY, trusted_proxies=trusted, **slow) as local:
+        first, last = asyncio.run(asks(local.url, "203.0.113.1", burst + 1))
+        other, _ = asyncio.run(asks(local.url, "203.0.113.2", 1))
+        held = asyncio.run(tokens(local.url, "203.0.113.1", web.MAX_TOKENS_PER_ADDRESS + 1))
+        held_other = asyncio.run(tokens(local.url, "203.0.113.2", 1))
+    assert first == [200] * burst + [429] and last == {"error": web.TOO_MANY}
+    assert other == [200]
+    assert held == [200] * web.MAX_TOKENS_PER_ADDRESS + [429] and held_other == [200]
+    with local_server(tmp_path / "b", PLAY, **slow) as local:  # no proxy trusted: nor the header
+        first, _ = asyncio.run(asks(local.url, "203.0.113.1", burst))
+        other, _ = asyncio.run(asks(local.url, "203.0.113.2", 1))
+    assert first == [200] * burst and other == [429]
+
+
 def test_the_message_limit_is_256_bytes_and_close_reasons_fit_a_close_frame(tmp_path):
     def padded(code: str, size: int) -> str:
         text = json.dumps({"t": "key", "code": code, "down": True, "char": ""})
@@ -476,7 +611,8 @@ async def timed_judging(url: str) -> list[float]:
     ready_at = current = None
     answered: set[str] = set()
     async with aiohttp.ClientSession() as http:
-        async with http.post(url + "api/session", json={"part": "judge", "participant": "J1"}) as r:
+        judge = {"part": "judge", "participant": "J1"}
+        async with http.post(url + "api/session?participant=J1", json=judge) as r:
             token = (await r.json())["token"]
         async with http.ws_connect(url + "ws/" + token) as ws:
 

@@ -53,6 +53,16 @@ def add_serve(p: argparse.ArgumentParser) -> None:
         help="processes that run the games, each stepping all of its sessions from one "
         "60 Hz tick (default: one per core; 0: every game on a thread of the server process)",
     )
+    p.add_argument(
+        "--trusted-proxy",
+        action="append",
+        default=[],
+        metavar="ADDRESS",
+        help="a reverse proxy in front of the server (an address, or a network such as "
+        "10.0.0.0/8; may be given again): its requests are counted, for the per-address "
+        "limits, as coming from the client it names in X-Forwarded-For (or X-Real-IP). "
+        "Without it, every participant behind a proxy is the proxy's one address",
+    )
     p.add_argument("--stats-file", default=None, help=argparse.SUPPRESS)  # benchmarks/bench_serve
     p.set_defaults(func=cmd_serve)
 
@@ -77,11 +87,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import signal
     from pathlib import Path
 
-    from collector.web.server import StudyServer, bind, is_loopback
+    from collector.web.server import StudyServer, bind, is_loopback, parse_trusted_proxies
     from collector.web.serving import serve
     from collector.web.workers import default_workers
 
     workers = default_workers() if args.workers is None else args.workers
+    trusted = parse_trusted_proxies(args.trusted_proxy)
 
     out = Path(args.out)
     sock = bind(args.host, args.port)
@@ -90,7 +101,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         writable_folder(out)
         server = StudyServer(
             study, out, max_sessions=args.max_sessions, allow_slow=args.allow_slow, log=_log,
-            workers=workers,
+            workers=workers, trusted_proxies=trusted,
         )  # fmt: skip
     except BaseException:
         sock.close()

@@ -79,6 +79,16 @@ MAX_TOKENS = 1024
 #: aiohttp pings a websocket that sent nothing for this long and closes it when no pong comes
 #: within half of it: a silent connection is closed, and its place freed, within 15 s.
 HEARTBEAT_S = 10.0
+#: A client that sends (keys) but does not read what it is sent resets aiohttp's heartbeat for
+#: ever: a websocket whose page has answered none of the server's pings (every 0.5 s, each with
+#: a random id, so only a page that read the ping can answer it) for this long is closed, and
+#: its place freed (a page in a background tab still answers: websocket messages reach it).
+PONG_TIMEOUT_S = 20.0
+#: ``GET api/participant`` (it reads the participant's folder): a bucket of this many requests
+#: per client address, refilled at this many a second (a page asks once or twice).
+PARTICIPANT_BURST, PARTICIPANT_RATE = 20, 2.0
+#: Addresses whose buckets are remembered; past it, those refilled to the full are forgotten.
+MAX_ADDRESSES = 10000
 #: An HTTP connection that has not sent a whole request (its headers) within this is closed;
 #: a request whose body has not arrived within it is refused (408).
 HEADER_TIMEOUT_S = 10.0
@@ -121,6 +131,16 @@ BAD_ID = (
     "exactly as you were given it, or tell the researchers."
 )
 STOPPING = "The study server is stopping; please try again later."
+TOO_MANY = "Too many requests came from your address at once; please try again in a few seconds."
+#: A second play session of a participant while one is open (on this server: behind the proxy
+#: a participant always reaches the same one). Two at once would each count the games left.
+ALREADY_PLAYING = (
+    "You are already playing this study in another page; please go on there (or, if you "
+    "closed it a moment ago, try again in half a minute)."
+)
+#: A request about a participant must carry ?participant=ID (the page's requests do): that is
+#: what a proxy in front of several servers routes by.
+UNROUTED = "a request about a participant must name them in its address (?participant=ID)"
 
 
 @dataclass
@@ -155,6 +175,90 @@ class ServerStats:
         }
 
 
+class RateBucket:
+    """A token bucket: ``burst`` at once, refilled at ``rate`` a second (key events, requests)."""
+
+    def __init__(self, burst: float, rate: float, now: float):
+        self.burst, self.rate = burst, rate
+        self.allowance, self.checked = float(burst), now
+
+    def take(self, now: float) -> bool:
+        """One more, if the bucket holds one (then it is taken)."""
+        self.allowance = min(self.burst, self.allowance + (now - self.checked) * self.rate)
+        self.checked = now
+        if self.allowance < 1:
+            return False
+        self.allowance -= 1
+        return True
+
+    def full(self, now: float) -> bool:
+        return self.allowance + (now - self.checked) * self.rate >= self.burst
+
+
+class AddressLimit:
+    """A :class:`RateBucket` per client address (bounded: refilled ones are forgotten)."""
+
+    def __init__(self, burst: float, rate: float):
+        self.burst, self.rate = burst, rate
+        self.buckets: dict[str, RateBucket] = {}
+
+    def take(self, address: str) -> bool:
+        now = time.monotonic()
+        if len(self.buckets) >= MAX_ADDRESSES:
+            self.buckets = {a: b for a, b in self.buckets.items() if not b.full(now)}
+        bucket = self.buckets.get(address)
+        if bucket is None:
+            bucket = self.buckets[address] = RateBucket(self.burst, self.rate, now)
+        return bucket.take(now)
+
+
+def parse_trusted_proxies(values: list[str]) -> tuple:
+    """``--trusted-proxy`` values (addresses or networks, ``10.0.0.0/8``) as networks, or one
+    sentence naming the one that is neither."""
+    import ipaddress
+
+    networks = []
+    for value in values:
+        try:
+            networks.append(ipaddress.ip_network(value.strip(), strict=False))
+        except ValueError:
+            raise InvadersError(
+                f"--trusted-proxy {value!r} is not an IP address or network (e.g. 127.0.0.1, "
+                "10.0.0.0/8)"
+            ) from None
+    return tuple(networks)
+
+
+def client_address(remote: str | None, headers: Any, trusted: tuple) -> str:
+    """The address a request came from: the peer's, or, when the peer is a trusted proxy, the
+    client it names (``X-Forwarded-For``, read from the right: the first hop that is not a
+    trusted proxy; else ``X-Real-IP``). What a client wrote into those headers itself is left
+    of what the proxies appended, so it is never reached."""
+    import ipaddress
+
+    def address(text: str):
+        try:
+            return ipaddress.ip_address(text.strip().split("%")[0])
+        except ValueError:
+            return None
+
+    peer = address(remote or "")
+    if peer is None or not any(peer in net for net in trusted):
+        return remote or "?"
+    hops = [h for v in headers.getall("X-Forwarded-For", []) for h in v.split(",") if h.strip()]
+    if not hops and headers.get("X-Real-IP"):
+        hops = [headers["X-Real-IP"]]
+    client = peer
+    for hop in reversed(hops):
+        ip = address(hop)
+        if ip is None:  # not an address: the hop before it is what we know
+            break
+        client = ip
+        if not any(ip in net for net in trusted):
+            break
+    return str(client)
+
+
 class Connection:
     """One participant's websocket and the session thread behind it."""
 
@@ -174,11 +278,13 @@ class Connection:
         self.frames_queued = 0
         self.frames_delivered = 0
         self.rtts: list[tuple[int, float]] = []  # (the session's games begun, seconds)
-        self.pings: dict[int, float] = {}
-        self.next_ping = 0
+        self.pings: dict[int, float] = {}  # ping id -> when sent (oldest first)
+        self.last_pong = time.monotonic()  # (or when the connection opened)
+        self.live = True  # the websocket is open (not yet closed by either side)
+        self.dropped = False  # closed by the server: its client did not answer pings
+        self.transport: Any = None  # the connection's (cut when the client does not read)
         self.session: GameSession | JudgeSession | None = None
-        self.keys_allowance = float(KEY_BURST)
-        self.keys_checked = time.monotonic()
+        self.keys = RateBucket(KEY_BURST, KEY_RATE, time.monotonic())
         self.thread: threading.Thread | None = None
         self.done: asyncio.Future = self.loop.create_future()  # set when the thread has ended
         self.ended = False
@@ -191,14 +297,8 @@ class Connection:
 
     # -- from the event loop ----------------------------------------------------------------
     def take_key(self, msg: dict[str, Any]) -> None:
-        now = time.monotonic()
-        self.keys_allowance = min(
-            KEY_BURST, self.keys_allowance + (now - self.keys_checked) * KEY_RATE
-        )
-        self.keys_checked = now
-        if self.keys_allowance < 1:
+        if not self.keys.take(time.monotonic()):
             raise ProtocolError(f"key events faster than {KEY_RATE:g} a second")
-        self.keys_allowance -= 1
         key = KeyInput(msg["code"], msg["down"], msg["char"])
         if self.worker is not None:
             self.server.pool.key(self, key)
@@ -216,6 +316,7 @@ class Connection:
         sent = self.pings.pop(msg["id"], None)
         if sent is None:
             raise ProtocolError(f"a pong for ping {msg['id']}, which was not sent or was answered")
+        self.last_pong = time.monotonic()
         if self.worker is not None:  # stored with the game it belongs to, by the worker
             self.server.pool.rtt(self, time.perf_counter() - sent)
             return
@@ -223,11 +324,12 @@ class Connection:
         self.rtts.append((games, time.perf_counter() - sent))
 
     def ping(self) -> dict[str, Any]:
-        self.next_ping += 1
+        # A random id (exact as a JavaScript number): a pong proves the page read the ping.
+        ping = secrets.randbits(48)
         if len(self.pings) > 20:  # a client that stopped answering: keep the newest
-            self.pings.pop(min(self.pings))
-        self.pings[self.next_ping] = time.perf_counter()
-        return {"t": "ping", "id": self.next_ping}
+            self.pings.pop(next(iter(self.pings)))
+        self.pings[ping] = time.perf_counter()
+        return {"t": "ping", "id": ping}
 
     # -- from the session thread ------------------------------------------------------------
     def send(self, item: Any, frame: bool = False) -> None:
@@ -325,6 +427,7 @@ class WebGameSession(GameSession):
         self.study_games: int | None = kwargs.get("episodes")
         self.games_before = 0
         self.budget_spent = False
+        self.identified = False  # an id typed in its name screen ends it (see _key_name)
         super().__init__(**kwargs)
         if self.player is not None:
             self._take_budget()
@@ -342,8 +445,13 @@ class WebGameSession(GameSession):
 
     def _key_name(self, code: str, char: str) -> None:
         super()._key_name(code, char)
-        if self.state == "start":  # the id is typed: its games are known
-            self._take_budget()
+        if self.state == "start":
+            # The id is typed: this session ends at once, having recorded nothing, and the page
+            # goes on in a new one named ?participant=ID, which a proxy in front of several
+            # servers sends to the id's own server (where its games are counted and a second
+            # page of the id is refused), not this one (reached by the page's ?route= key).
+            self.identified = True
+            self.state = "done"
 
     def _go_on(self) -> str:
         if self.next_part:
@@ -385,10 +493,16 @@ class WebJudgeSession(JudgeSession):
 
     #: what comes after judging (set by the server; None: the study ends)
     next_part: str | None = None
+    #: the id typed in its name screen: it then ends, and the page goes on under ?participant=
+    identified: str | None = None
 
     def handle(self, key: KeyInput) -> None:
         """As the window's, but Esc pauses judging in the page: on its screen Enter goes on
         with the clips left (any other key finishes)."""
+        if self.state == "name" and key.code != "Escape":  # as a game's (WebGameSession)
+            if (name := self.name_entry.key(key.code, key.char)) is not None:
+                self.identified, self.state = name, "done"
+            return
         summary = self.summary
         if self.state == "summary" and key.code in ENTER_KEYS and summary and summary.remaining:
             self._start_judge()
@@ -504,17 +618,23 @@ class StudyServer:
         fps: frames per second of every game (None: unthrottled, for tests).
         log: where the server's lines go (closed connections and their reasons).
         ready_min_s: the judging ready screen's shortest wait (None: judging.py's).
-        heartbeat_s, token_ttl_s, header_timeout_s: see HEARTBEAT_S, TOKEN_TTL_S and
-            HEADER_TIMEOUT_S (the body's timeout too); tests shorten them.
+        heartbeat_s, pong_timeout_s, token_ttl_s, header_timeout_s: see HEARTBEAT_S,
+            PONG_TIMEOUT_S, TOKEN_TTL_S and HEADER_TIMEOUT_S (the body's timeout too); tests
+            shorten them.
         workers: worker processes for the play sessions (0: threads of this process).
+        trusted_proxies: networks (:func:`parse_trusted_proxies`) whose requests name their
+            client in X-Forwarded-For / X-Real-IP (the per-address limits count that client).
+        participant_rate: PARTICIPANT_RATE (tests slow it, so that a burst is exact).
     """
 
     def __init__(self, study: Study, out_dir: str | Path, *, max_sessions: int = 32,
                  fps: float | None = FPS, allow_slow: bool = False,
                  log: Callable[[str], None] = print,
                  ready_min_s: float | None = None, heartbeat_s: float = HEARTBEAT_S,
-                 token_ttl_s: float = TOKEN_TTL_S,
-                 header_timeout_s: float = HEADER_TIMEOUT_S, workers: int = 0):  # fmt: skip
+                 pong_timeout_s: float = PONG_TIMEOUT_S, token_ttl_s: float = TOKEN_TTL_S,
+                 header_timeout_s: float = HEADER_TIMEOUT_S, workers: int = 0,
+                 trusted_proxies: tuple = (),
+                 participant_rate: float = PARTICIPANT_RATE):  # fmt: skip
         check_number(max_sessions, "--max-sessions", minimum=1, maximum=1000)
         self.study = study
         self.out_dir = Path(out_dir)
@@ -524,7 +644,10 @@ class StudyServer:
         self.log = log
         self.ready_min_s = ready_min_s
         self.heartbeat_s = heartbeat_s
+        self.pong_timeout_s = pong_timeout_s
         self.token_ttl_s = token_ttl_s
+        self.trusted_proxies = tuple(trusted_proxies)
+        self.participant_queries = AddressLimit(PARTICIPANT_BURST, participant_rate)
         self.header_timeout_s = header_timeout_s
         #: play sessions run in this many worker processes (collector.web.workers; 0: each on
         #: a thread of this process); judging always runs here, beside its answers file
@@ -578,6 +701,17 @@ class StudyServer:
         app.on_shutdown.append(self._shutdown)
         return app
 
+    def playing(self, participant: str) -> bool:
+        """Whether ``participant`` has a play session whose websocket is open here (one that
+        is closing, its file being finished, counts its games already, from its journal)."""
+        return any(
+            c.live and c.part == "play" and c.participant == participant for c in self.connections
+        )
+
+    def address(self, request: web.Request) -> str:
+        """The client's address, as the per-address limits count it (:func:`client_address`)."""
+        return client_address(request.remote, request.headers, self.trusted_proxies)
+
     async def page(self, request: web.Request) -> web.Response:
         return web.Response(body=self.index_html, content_type="text/html", charset="utf-8")
 
@@ -593,7 +727,10 @@ class StudyServer:
     async def participant_info(self, request: web.Request) -> web.Response:
         """``?id=ID`` -> ``{"participant", "games_played", "games_left"}`` (None: unlimited),
         so the page resumes a participant's games after a reload or on a return, or, for an id
-        that breaks the rule, 400 with the sentence the participant reads before consent."""
+        that breaks the rule, 400 with the sentence the participant reads before consent;
+        429 past PARTICIPANT_BURST requests from one address (each reads a folder)."""
+        if not self.participant_queries.take(self.address(request)):
+            return _refuse(429, TOO_MANY)
         try:
             participant = check_player_name(request.query.get("id", ""))
         except InvadersError:
@@ -631,18 +768,23 @@ class StudyServer:
             if not isinstance(participant, str):
                 return _refuse(400, "the participant id must be text")
             try:
-                participant = check_player_name(participant)
+                checked = check_player_name(participant)
             except InvadersError as exc:
                 return _refuse(400, str(exc))
+            if request.query.get("participant") != participant:
+                return _refuse(400, UNROUTED)
+            participant = checked
         elif self.study.participant == "link":
             return _refuse(400, "this study takes the participant id from the link you were given")
         if self.stopping:
             return _refuse(503, STOPPING)
         if len(self.connections) >= self.max_sessions:
             return _refuse(503, STUDY_FULL)
+        if part == "play" and participant is not None and self.playing(participant):
+            return _refuse(409, ALREADY_PLAYING)  # (the websocket checks again, for certain)
         now = time.monotonic()
         self.tokens = {t: v for t, v in self.tokens.items() if now - v[2] < self.token_ttl_s}
-        address = request.remote or "?"
+        address = self.address(request)
         if sum(v[3] == address for v in self.tokens.values()) >= MAX_TOKENS_PER_ADDRESS:
             return _refuse(429, "too many sessions were asked for at once from your address; "
                                 "please try again in a few seconds")  # fmt: skip
@@ -672,9 +814,14 @@ class StudyServer:
             await ws.send_str(json.dumps({"t": "error", "text": refused}))
             await ws.close(code=1013, message=close_reason(refused))
             return ws
+        if part == "play" and participant is not None and self.playing(participant):
+            await ws.send_str(json.dumps({"t": "error", "text": ALREADY_PLAYING}))
+            await ws.close(code=1008, message=close_reason(ALREADY_PLAYING))
+            return ws
         self.number += 1
         user_agent = clean_user_agent(request.headers.get("User-Agent", ""))
         conn = Connection(self, self.number, part, participant, ws, user_agent)
+        conn.transport = request.transport
         self.connections.add(conn)
         self.stats.sessions += 1
         sender = asyncio.create_task(self._send_loop(conn))
@@ -700,8 +847,9 @@ class StudyServer:
             )
             conn.thread.start()
         reason = await self._receive_loop(conn)
+        conn.live = False
         conn.stop_session()
-        if reason:
+        if reason and not conn.dropped:  # (one the ping loop closed, it logged)
             self.log(f"{conn.name}: connection closed: {reason}")
             await ws.close(code=1008, message=close_reason(reason))
         await asyncio.shield(conn.done)  # the session is finalised (no executor thread held)
@@ -777,7 +925,28 @@ class StudyServer:
     async def _ping_loop(self, conn: Connection) -> None:
         while not conn.ws.closed:
             await asyncio.sleep(PING_INTERVAL_S)
+            if time.monotonic() - conn.last_pong > self.pong_timeout_s:
+                await self._drop(
+                    conn,
+                    f"no answer to {self.pong_timeout_s:g} s of pings (the "
+                    "page does not read what it is sent); its place is free",
+                )
+                return
             conn.send(json.dumps(conn.ping()))
+
+    async def _drop(self, conn: Connection, reason: str) -> None:
+        """Close a websocket whose client does not read: a close frame if it goes out within a
+        second, else the connection is cut (a close waits for a write the client never reads),
+        so that its sends end and its place is freed; the session ends as if its tab closed."""
+        conn.dropped = True
+        self.log(f"{conn.name}: connection closed: {reason}")
+        try:
+            async with asyncio.timeout(1.0):
+                await conn.ws.close(code=1008, message=close_reason(reason))
+        except TimeoutError:
+            pass
+        if conn.transport is not None:
+            conn.transport.abort()
 
     # -- sessions (on their own threads) ----------------------------------------------------
     def play_options(self, conn: Connection) -> dict[str, Any]:
@@ -907,6 +1076,8 @@ class StudyServer:
             if kept and str(journal_path(writer.path)) not in failure:
                 line += f"; its journal {journal_path(writer.path)} is kept for invaders recover"
             self.log(line)
+        elif getattr(session, "identified", False):  # the page goes on under ?participant=
+            outcome, text = "identified", ""
         else:
             outcome, text = "nothing", ""
         if outcome != "saved":
@@ -922,6 +1093,8 @@ class StudyServer:
             outcome, text = "failed", ANSWER_NOT_SAVED
             self.log(f"{conn.name}: an answer was NOT saved: {failure}")
             summary = [*summary, text]
+        elif getattr(session, "identified", None):  # the page goes on under ?participant=
+            return self._tell(conn, session.identified, [], "identified", "")
         else:
             outcome, text = ("saved", "Saved") if session.answered else ("nothing", "")
         self._tell(conn, session.judge, summary, outcome, text)
@@ -929,8 +1102,10 @@ class StudyServer:
     def _tell(self, conn: Connection, who: str | None, summary: list[str], outcome: str,
               text: str) -> None:  # fmt: skip
         """The page's last message: what happened (``outcome``: saved, failed or nothing, with
-        ``text``, the sentence for the participant), and whether the server is stopping."""
-        self.count(**{"not_saved" if outcome == "failed" else outcome: 1})
+        ``text``, the sentence for the participant; identified: the id was typed, and the page
+        goes on in a session under it), and whether the server is stopping."""
+        if outcome != "identified":  # (not a session's end for the participant)
+            self.count(**{"not_saved" if outcome == "failed" else outcome: 1})
         message = {"t": "end", "participant": who, "summary": summary, "outcome": outcome,
                    "text": text, "stopping": self.stopping}  # fmt: skip
         conn.send(json.dumps(message))

@@ -43,10 +43,23 @@ function routed(path, participant) {
   return path + (path.includes("?") ? "&" : "?") + key;
 }
 
+// A server refuses more than a few requests from one address at once (429): a crowd behind one
+// proxy may meet that, so the page waits a moment and asks again (for up to half a minute).
 async function getJSON(url, options) {
-  const reply = await fetch(url, options);
-  const body = await reply.json().catch(() => ({}));
-  return { ok: reply.ok, status: reply.status, body };
+  for (let tries = 0; ; tries++) {
+    const reply = await fetch(url, options);
+    const body = await reply.json().catch(() => ({}));
+    if (reply.status !== 429 || tries >= 20) return { ok: reply.ok, status: reply.status, body };
+    await new Promise((r) => setTimeout(r, 500 + 1500 * Math.random()));
+  }
+}
+
+// An id typed in the game's name screen: the page goes on under ?participant=ID (so that a
+// reload keeps it, and a proxy sends the rest to the id's own server).
+function moveTo(participant) {
+  const address = new URL(location.href);
+  address.searchParams.set("participant", participant);
+  history.replaceState(null, "", address);
 }
 
 async function start() {
@@ -62,8 +75,10 @@ async function start() {
   $("instructions").textContent = study.instructions;
   let participant = null;  // "ask": typed in the game's name screen
   let budget = null;
-  if (study.participant === "link") {
-    participant = new URLSearchParams(location.search).get("participant");
+  const linked = new URLSearchParams(location.search).get("participant");
+  // "ask": an id typed before is in the address (moveTo), so a reload goes on with it.
+  if (study.participant === "link" || linked) {
+    participant = linked;
     if (!participant) {
       return message("This link has no participant id", "Please open the link you were given.");
     }
@@ -106,7 +121,12 @@ async function runStudy(participant, budget) {
   const parts = study.parts.filter((p) => !(p === "play" && budget && budget.games_left === 0));
   for (const [i, part] of parts.entries()) {
     if (i > 0 && part === "judge") await between();
-    const ended = await runPart(part, participant);
+    let ended = await runPart(part, participant);
+    if (ended && ended.outcome === "identified") {  // the id typed: on under it (moveTo)
+      participant = ended.participant;
+      moveTo(participant);
+      ended = await runPart(part, participant);
+    }
     if (!ended) return;  // the page says why already
     participant = ended.participant || participant;
     if (ended.outcome === "saved") saved = true;
