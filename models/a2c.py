@@ -215,6 +215,8 @@ class A2CLearner:
         #: anchor of GAIL's ``--bc-coef`` (``models.gail.BCAnchor``: adds ``C`` x its NLL)
         self.reference: torch.nn.Module | None = None
         self.anchor: Any = None
+        #: beta of the KL term at this update (``kl_coef``, or ``--kl-coef-end``'s schedule)
+        self.kl_coef = cfg.kl_coef
 
     def logits(self, obs: torch.Tensor) -> torch.Tensor:
         return self.model.logits(obs)
@@ -247,6 +249,13 @@ class A2CLearner:
         cfg, model = self.cfg, self.model
         t, n = batch.actions.shape
         logits, values = self._forward(batch)
+        kl_each = None
+        if self.reference is not None:  # KL(pi || pi_BC) at each visited state, see kl_to_reference
+            with torch.no_grad():
+                reference_logits = self.reference.logits(batch.obs.flatten(0, 1))
+            kl_each = kl_to_reference(logits, reference_logits)
+            if cfg.kl_in_reward:  # r_t - beta KL_t: the KL-regularised return (--kl-in-reward)
+                rewards = rewards - self.kl_coef * kl_each.detach().view(t, n) * batch.valid
         with torch.no_grad():
             _, bootstrap = model(batch.last_obs)  # V(s_T)
             # V(s_{t+1}) for every step: a truncated episode's return starts from it.
@@ -267,13 +276,13 @@ class A2CLearner:
         ent = (dist.entropy() * mask).sum() / count
         loss = pg + cfg.vf_coef * vf - cfg.ent_coef * ent  # B.3: policy + 0.5 value - 0.01 H
         extra: dict[str, float] = {}
-        if self.reference is not None:  # + beta KL(pi || pi_BC), see kl_to_reference
-            with torch.no_grad():
-                reference_logits = self.reference.logits(batch.obs.flatten(0, 1))
-            kl = (kl_to_reference(logits, reference_logits) * mask).sum() / count
-            if cfg.kl_coef > 0:
-                loss = loss + cfg.kl_coef * kl
+        if kl_each is not None:  # + beta KL(pi || pi_BC), see kl_to_reference
+            kl = (kl_each * mask).sum() / count
+            if self.kl_coef > 0:
+                loss = loss + self.kl_coef * kl
             extra["kl_to_bc"] = float(kl.detach())
+            if cfg.kl_coef_end >= 0:
+                extra["kl_coef"] = self.kl_coef
         if self.anchor is not None:  # + C NLL on a minibatch of the data (GAIL's --bc-coef)
             nll = self.anchor.nll(model.logits)
             loss = loss + self.anchor.coef * nll
@@ -320,9 +329,11 @@ class A2C:
         device: torch.device,
         init: Any = None,
         reference: Any = None,
+        validation: Any = None,
     ):
         """``init``: the BC policy a new run starts from (``--init-from``); ``reference``: the
-        frozen BC policy of ``--kl-to`` (both :func:`models.bc.bc_reference`'s)."""
+        frozen BC policy of ``--kl-to`` (both :func:`models.bc.bc_reference`'s);
+        ``validation``: the episodes of ``--val-every`` (:func:`models.bc.validation_split`)."""
         self.cfg, self.env_config, self.device = cfg, env_config, device
         self.steps_per_update = cfg.num_envs * cfg.num_steps
         self.learner = A2CLearner(cfg, device)
@@ -332,8 +343,17 @@ class A2C:
             start_from(self.learner.model, init, "--init-from", cfg.init_from or "")
         if reference is not None:
             self.learner.reference = reference.net
+        self.validation = validation
         self.runner: EnvRunner | None = None
         self.updates = 0
+
+    def kl_coef_at(self, step: int) -> float:
+        """beta at agent step ``step``: ``--kl-coef``, or with ``--kl-coef-end`` the line from
+        it (step 0) to that (``--steps``)."""
+        cfg = self.cfg
+        if cfg.kl_coef_end < 0:
+            return cfg.kl_coef
+        return cfg.kl_coef + (cfg.kl_coef_end - cfg.kl_coef) * min(1.0, step / cfg.steps)
 
     def start(self, game_seed: int) -> None:
         self.runner = EnvRunner(
@@ -344,17 +364,27 @@ class A2C:
     def update(self) -> dict[str, Any]:
         assert self.runner is not None
         batch = self.runner.collect(self.learner.act, self.cfg.num_steps)
+        self.learner.kl_coef = self.kl_coef_at(self.updates * self.steps_per_update)
         losses = self.learner.update(batch, batch.rewards)
         self.updates += 1
         now = time.perf_counter()
         fps, self._t = self.steps_per_update / (now - self._t), now
-        return {
+        row = {
             "update": self.updates,
             "steps": self.updates * self.steps_per_update,
             "fps": fps,
             **losses,
             **self.runner.stats(),
         }
+        if self.validation is not None:  # --val-every: BC's validation log-likelihood (eq. 4.5)
+            row.update(val_loglik="", val_acc="")
+            steps = self.updates * self.steps_per_update
+            if self.updates % self.cfg.val_every == 0 or steps >= self.cfg.steps:
+                from models.bc import evaluate
+
+                val = evaluate(self.learner.logits, self.validation, self.device, VAL_MAX_STEPS)
+                row.update(val_loglik=val["loglik"], val_acc=val["acc"])
+        return row
 
     def state_dict(self) -> dict[str, Any]:
         return self.learner.state_dict()
@@ -374,6 +404,10 @@ class A2C:
             self.runner.close()
 
 
+#: the validation steps ``--val-every`` scores (BC's own default ``--val-max-steps``)
+VAL_MAX_STEPS = 4_000
+
+
 def train(
     cfg: A2CConfig,
     run: RunDir,
@@ -389,11 +423,17 @@ def train(
     bc policy of ``cfg.kl_coef``. ``config.json`` records each one's sha256 beside its path
     (``init_from_sha256``, ``kl_to_sha256``), and a resumed run loads the same ``kl_to`` again,
     refusing it if its sha256 has changed."""
-    from models.bc import bc_reference
+    from models.bc import bc_reference, validation_split
 
     env = env_config or EnvConfig()
-    if cfg.kl_coef > 0 and cfg.kl_to is None:
+    if (cfg.kl_coef > 0 or cfg.kl_coef_end > 0) and cfg.kl_to is None:
         raise InvadersError("--kl-coef needs --kl-to BC_RUN: the policy the KL is taken to")
+    if cfg.kl_in_reward and cfg.kl_coef <= 0 and cfg.kl_coef_end <= 0:
+        raise InvadersError("--kl-in-reward needs --kl-coef (or --kl-coef-end) above 0")
+    if cfg.val_every and cfg.kl_to is None and cfg.init_from is None:
+        raise InvadersError(
+            "--val-every needs --kl-to or --init-from BC_RUN: its validation episodes are scored"
+        )
     record = dict(record or {})
     saved = run.read_config() if resume else {}
     observation = cfg.observation
@@ -416,8 +456,12 @@ def train(
             reference, ref = bc_reference(cfg.kl_to, "--kl-to", env, device, observation, recorded)
             kl_sha = ref.sha256
         record["kl_to_sha256"] = kl_sha
+    validation = None
+    if cfg.val_every:
+        flag = "--kl-to" if cfg.kl_to is not None else "--init-from"
+        validation = validation_split(cfg.kl_to or cfg.init_from, flag, observation)
     return fit(
-        lambda rng: A2C(cfg, env, device, init, reference),
+        lambda rng: A2C(cfg, env, device, init, reference, validation),
         run,
         config=cfg,
         total=cfg.steps,

@@ -110,6 +110,38 @@ def bc_reference(
     return policy, ref
 
 
+def validation_split(run: str, flag: str, observation: str) -> Split:
+    """The validation episodes of a bc run (its ``data.json``'s split), seen as
+    ``observation``: for an A2C run's ``--val-every``, which scores its policy on the episodes
+    its ``--kl-to`` (or ``--init-from``) BC chose its weights by. Refused in one sentence when
+    the recordings are gone or changed, or the split they give is not the one recorded."""
+    from pathlib import Path
+
+    from models.checkpoint import read_data_json
+
+    path = Path(run) / "data.json"
+    if not path.is_file():
+        raise InvadersError(f"{flag} {run} has no data.json: its validation episodes are unknown")
+    saved = read_data_json(path)
+    data = RecordingDataset(
+        [f["path"] for f in saved["files"]],
+        val_fraction=float(saved.get("val_fraction", 0.1)),
+        split_by_player=saved.get("split_by") == "player",
+        observation=observation,
+    )
+    described = data.describe()
+    same_files = sorted(f["sha256"] for f in saved["files"]) == sorted(
+        f["sha256"] for f in described["files"]
+    )
+    recorded = saved.get("split", {}).get("val") if isinstance(saved.get("split"), dict) else None
+    if not same_files or (recorded is not None and recorded != described["split"]["val"]):
+        raise InvadersError(
+            f"{flag} {run}: its recordings have changed since it was trained (data.json), so "
+            "its validation episodes cannot be scored"
+        )
+    return data.val
+
+
 def start_from(model: torch.nn.Module, policy, flag: str, run: str) -> None:
     """Load a BC policy's weights (:func:`bc_reference`) into ``model``, a learner's network:
     every one of BC's tensors (the trunk and the policy head) must be one of ``model``'s, of the

@@ -80,6 +80,26 @@ class A2CConfig(Config):
         "needs --kl-to (0: plain A2C; docs/training.md)",
         minimum=0.0,
     )
+    kl_in_reward: bool = option(
+        False,
+        "NOT from the thesis: also take beta * KL(pi || pi_BC) of each visited state from that "
+        "step's reward, so the return counts the KL of the states to come (the KL-regularised "
+        "return; with the loss term, its exact gradient); needs --kl-coef above 0",
+    )
+    kl_coef_end: float = option(
+        -1.0,
+        "NOT from the thesis: beta at the run's last step, beta moving linearly from "
+        "--kl-coef at step 0 (-1: constant --kl-coef)",
+        minimum=0.0,
+        also=(-1.0,),
+    )
+    val_every: int = option(
+        0,
+        "NOT from the thesis: updates between validation log-likelihoods (val_loglik in "
+        "metrics.csv) of the policy on the validation episodes of the --kl-to (else "
+        "--init-from) bc run (0: none)",
+        minimum=0,
+    )
 
 
 # -- TRPO, the original GAIL generator (thesis 2.2.1, B.2) ---------------------------------------
@@ -176,7 +196,7 @@ class GAILConfig(Config):
         "a2c",
         "the generator: a2c (the thesis's modification, 3.1.2) or trpo (original GAIL)",
         shared=("steps", "num_envs", "num_steps", "seed", "save_every", "observation"),
-        hide=("init_from", "kl_to", "kl_coef"),
+        hide=("init_from", "kl_to", "kl_coef", "kl_in_reward", "kl_coef_end", "val_every"),
     )
     disc_learning_rate: float = option(2.5e-4, "discriminator Adam learning rate", above=0.0)
     # Not an algorithm setting: where the discriminator's backward passes run. Every way runs the

@@ -196,6 +196,98 @@ def _batch(observation: str, t: int = 3, n: int = 2, seed: int = 0) -> Batch:
     )
 
 
+def test_kl_in_reward_takes_beta_kl_of_each_state_from_that_steps_reward(bc):
+    """--kl-in-reward: the update equals the loss-only update on the rewards
+    ``r_t - beta KL(pi(.|s_t) || pi_BC(.|s_t))``, the KL from the weights before the step, and
+    0 taken from a step masked out (the reset step after a game's end)."""
+    made = bc("objects")
+    beta, run = 0.4, str(made.run)
+    cfg = A2CConfig(**TINY, observation="objects", kl_to=run, kl_coef=beta, kl_in_reward=True)
+    algo = A2C(cfg, SHORT, CPU, init=made.policy, reference=made.policy)
+    learner = algo.learner
+    with torch.no_grad():  # move pi off BC, so that the KL is not 0
+        for p in learner.model.policy.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    plain = copy.deepcopy(learner)
+    plain.cfg = cfg.replace(kl_in_reward=False)
+    batch = _batch("objects")
+    batch.valid[1, 0] = 0.0
+    with torch.no_grad():
+        flat = batch.obs.flatten(0, 1)
+        kl = kl_to_reference(learner.logits(flat), made.policy.net.logits(flat)).view(3, 2)
+    assert float(kl.min()) > 1e-3
+    taken = batch.rewards - beta * kl * batch.valid
+    assert taken[1, 0] == batch.rewards[1, 0]
+    in_reward = learner.update(batch, batch.rewards)
+    as_plain = plain.update(batch, taken)
+    assert in_reward == pytest.approx(as_plain, abs=1e-6)
+    for (name, ours), theirs in zip(
+        learner.model.state_dict().items(), plain.model.state_dict().values(), strict=True
+    ):
+        torch.testing.assert_close(ours, theirs, atol=1e-6, rtol=0, msg=name)
+    algo.close()
+
+
+def test_kl_coef_end_moves_beta_on_a_line_and_bad_pairs_are_refused(bc, tmp_path):
+    run = str(bc("objects").run)
+    cfg = A2CConfig(**TINY, steps=100, observation="objects", kl_to=run, kl_coef=1.0)
+    scheduled = A2C(cfg.replace(kl_coef_end=0.2), SHORT, CPU)
+    assert [scheduled.kl_coef_at(s) for s in (0, 50, 100, 500)] == pytest.approx(
+        [1.0, 0.6, 0.2, 0.2]
+    )
+    assert A2C(cfg, SHORT, CPU).kl_coef_at(50) == 1.0  # -1: constant
+    with pytest.raises(InvadersError, match="--kl-in-reward needs --kl-coef"):
+        train_a2c(
+            A2CConfig(**TINY, kl_in_reward=True, kl_to=run),
+            RunDir(tmp_path / "a", resume=False),
+            CPU,
+        )
+    with pytest.raises(InvadersError, match="--val-every needs --kl-to or --init-from"):
+        train_a2c(A2CConfig(**TINY, val_every=5), RunDir(tmp_path / "b", resume=False), CPU)
+    bare = tmp_path / "bare"
+    shutil.copytree(run, bare)
+    (bare / "data.json").unlink()
+    with pytest.raises(InvadersError, match=r"has no data\.json"):
+        train_a2c(
+            A2CConfig(**TINY, observation="objects", init_from=str(bare), val_every=5),
+            RunDir(tmp_path / "c", resume=False), CPU, env_config=SHORT,
+        )  # fmt: skip
+
+
+def test_val_every_scores_the_validation_episodes_of_the_bc_run(bc):
+    from models.bc import validation_split
+
+    made = bc("objects")
+    val = validation_split(str(made.run), "--kl-to", "objects")
+    assert len(val) == len(made.data.val) > 0
+    ours, theirs = val.get(np.arange(len(val))), made.data.val.get(np.arange(len(val)))
+    assert all(np.array_equal(a, b) for a, b in zip(ours, theirs, strict=True))
+
+
+@pytest.mark.slow
+def test_val_every_logs_the_likelihood_of_bcs_validation_episodes(bc, tmp_path):
+    """--val-every 3 on a run of 4 updates: val_loglik at updates 3 and 4 (the last) only, the
+    last one the final policy's log-likelihood on the BC run's validation episodes, and the
+    scheduled beta in kl_coef."""
+    from models.bc import evaluate as evaluate_bc
+    from models.policy import load_policy
+
+    made = bc("objects")
+    run, out = str(made.run), tmp_path / "kl"
+    cfg = A2CConfig(
+        **TINY, steps=40, observation="objects", init_from=run, kl_to=run, kl_coef=0.5,
+        kl_coef_end=0.1, val_every=3,
+    )  # fmt: skip
+    train_a2c(cfg, RunDir(out, resume=False), CPU, env_config=SHORT)
+    rows = metrics(out)
+    assert [bool(r["val_loglik"]) for r in rows] == [False, False, True, True]
+    assert [float(r["kl_coef"]) for r in rows] == pytest.approx([0.5, 0.4, 0.3, 0.2])
+    final = load_policy(str(out), CPU)
+    val = evaluate_bc(final.net.logits, made.data.val, CPU, 4_000)
+    assert float(rows[-1]["val_loglik"]) == pytest.approx(val["loglik"], abs=1e-5)
+    assert -math.log(6) - 1 < val["loglik"] < 0
+
+
 @pytest.mark.parametrize("observation", BOTH)
 def test_bc_anchored_gail_starts_at_bc_and_adds_c_times_the_nll(bc, observation):
     """The generator starts at BC's trunk and policy head; with the policy head zeroed (every
