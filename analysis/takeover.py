@@ -25,6 +25,7 @@ from collector.errors import InvadersError
 from collector.recording import Recording, find_recordings
 from collector.takeover import (
     Continuations,
+    StartEnv,
     StartMoment,
     StartState,
     continuation_header,
@@ -32,7 +33,11 @@ from collector.takeover import (
     start_states,
 )
 from models.common import Progress
-from models.policy import Policy, batched_probabilities, sample_actions
+from models.policy import Policy, UniformPolicy, batched_probabilities, sample_actions
+
+#: continuations a network policy plays at once, one batched policy call a step
+#: (:func:`play_continuations`)
+BATCH = 16
 
 
 def takeover_file(out: Path, name: str) -> Path:
@@ -157,6 +162,7 @@ def play_continuations(
     store_frames: bool = False,
     overwrite: bool = False,
     progress: bool = True,
+    batch: int = BATCH,
 ) -> Path:
     """:func:`takeover`'s playing part, for starts drawn once and shared by several policies
     (``invaders evaluate --matched``): ``policy``'s continuations of ``steps`` agent steps from
@@ -165,13 +171,24 @@ def play_continuations(
     these continuations is kept as it is). ``streams(c, moment)``: continuation ``c``'s action
     stream (default :func:`analysis.rollout.episode_rng` ``(seed, c)``; a test gives a scripted
     player its recording's own). ``watch(c, obs, action)``: called with each observation acted
-    on and its action. A failure or Ctrl-C leaves no file."""
+    on and its action. A failure or Ctrl-C leaves no file.
+
+    A network policy's continuations are first played ``batch`` at a time in plain agent envs
+    in lockstep, one batched policy call a step (:func:`_planned_actions`: each continuation
+    still draws from its own stream, one uniform a step, as :func:`_actor` does), then recorded
+    one by one with those actions; the policy's cost is what a rollout's is, not one call per
+    step. (As in :mod:`analysis.rollout`, a float32 probability can differ in its last bits
+    between batch sizes, so an action could differ only where its uniform lies within ~1e-7 of
+    a boundary of the cumulative distribution.)"""
     if path.exists() and not overwrite and _already_played(path, moments, seed, steps):
         return path
     states = states() if callable(states) else states
     streams = streams or (lambda c, _moment: episode_rng(seed, c))
     header = continuation_header(config, label, seed, steps)
     observation = getattr(policy, "observation", "pixels")
+    planned = None
+    if not isinstance(policy, ScriptedAgent | UniformPolicy) and batch > 1:
+        planned = _planned_actions(policy, states, streams, steps, config, batch)
     bar = Progress(len(states), unit="continuations") if progress else None
     with Continuations(
         config,
@@ -182,7 +199,10 @@ def play_continuations(
         overwrite=overwrite,
     ) as played:
         for c, state in enumerate(states):
-            act = _actor(policy, state, streams(c, state.moment))
+            if planned is None:
+                act = _actor(policy, state, streams(c, state.moment))
+            else:
+                act = _replaying(planned[c], state.moment)
             if watch is not None:
                 act = _watched(act, c, watch)
             played.play(state, act, steps)
@@ -191,6 +211,55 @@ def play_continuations(
     if bar:
         bar.close()
     return path
+
+
+def _planned_actions(policy, states, streams, steps: int, config, batch: int) -> list:
+    """Each continuation's actions, played ``batch`` at a time in lockstep (see
+    :func:`play_continuations`): int64 arrays, shorter where the game ended."""
+    observation = getattr(policy, "observation", "pixels")
+    envs = [StartEnv(config, observation) for _ in range(min(batch, len(states)))]
+    planned: list = [None] * len(states)
+    try:
+        for first in range(0, len(states), len(envs)):
+            group = range(first, min(first + len(envs), len(states)))
+            env_of = {c: envs[c - first] for c in group}
+            obs = {c: env_of[c].enter(states[c]) for c in group}
+            rngs = {c: streams(c, states[c].moment) for c in group}
+            acts: dict[int, list[int]] = {c: [] for c in group}
+            live = list(group)
+            while live:
+                probs = batched_probabilities([policy], [np.stack([obs[c] for c in live])])[0]
+                chosen = sample_actions(probs, np.array([rngs[c].random() for c in live]))
+                still = []
+                for c, a in zip(live, chosen.tolist(), strict=True):
+                    acts[c].append(int(a))
+                    obs[c], _r, terminated, truncated, _ = env_of[c].env.step(int(a))
+                    if not (terminated or truncated) and len(acts[c]) < steps:
+                        still.append(c)
+                live = still
+            for c in group:
+                planned[c] = np.array(acts[c], dtype=np.int64)
+    finally:
+        for env in envs:
+            env.close()
+    return planned
+
+
+def _replaying(actions: np.ndarray, moment: StartMoment):
+    """``act`` that plays ``actions`` in order (a continuation planned by
+    :func:`_planned_actions`); one sentence if the recording env asks for more."""
+    queue = iter(actions.tolist())
+
+    def act(obs, ram, lives) -> int:
+        try:
+            return next(queue)
+        except StopIteration:
+            raise InvadersError(
+                f"{moment.file} episode {moment.episode}: the continuation from frame "
+                f"{moment.frame} went on past where its batched play ended"
+            ) from None
+
+    return act
 
 
 def _watched(act, c: int, watch):

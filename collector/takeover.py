@@ -427,20 +427,19 @@ def continuation_steps(ep: Episode) -> NextSteps:
     return NextSteps(ep.agent_view().actions.astype(np.int64), int(ep.score), ep.reset_lives - end)
 
 
-class StartView:
-    """The pixels agent view (the newest 84x84 frame of each observation) of actions played
-    from start states, re-simulated in one pixels agent env: what a policy that reads objects
-    (whose continuations saw no frames) would have been shown, for the clip features."""
+class StartEnv:
+    """One agent env (no recording; ``observation``: ``pixels`` or ``objects``) that a start is
+    entered in as a continuation enters it (:meth:`Continuations.play`: the warm-up stepped from
+    the state cloned before it), for playing or re-simulating steps from starts."""
 
-    def __init__(self, config: EnvConfig):
-        self.env = make_agent_env(config)
+    def __init__(self, config: EnvConfig, observation: str = "pixels"):
+        self.env = make_agent_env(config, observation=observation)
         self.ale = self.env.unwrapped.ale
         self.was_reset = False
 
-    def newest(self, start: StartState, actions: np.ndarray) -> np.ndarray:
-        """uint8 ``(len(actions), 84, 84)``: the newest frame of the observation each of
-        ``actions`` is played on, from ``start`` (its warm-up first, as a continuation plays)."""
-        if not self.was_reset:
+    def enter(self, start: StartState) -> np.ndarray:
+        """Put the env at ``start``; returns the observation there."""
+        if not self.was_reset:  # builds the wrappers' state; the warm-up replaces all of it
             self.env.reset(seed=int(start.moment.seed))
             self.was_reset = True
         self.ale.restoreState(start.warmup_state)
@@ -450,9 +449,27 @@ class StartView:
         if obs is None or not np.array_equal(self.ale.getRAM(), start.ram):
             m = start.moment
             raise InvadersError(
-                f"{m.file} episode {m.episode}: the pixels view is not at the recorded state at "
+                f"{m.file} episode {m.episode}: the agent env is not at the recorded state at "
                 f"frame {m.frame} after its warm-up"
             )
+        return obs
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class StartView(StartEnv):
+    """The pixels agent view (the newest 84x84 frame of each observation) of actions played
+    from start states, re-simulated in one pixels agent env: what a policy that reads objects
+    (whose continuations saw no frames) would have been shown, for the clip features."""
+
+    def __init__(self, config: EnvConfig):
+        super().__init__(config, "pixels")
+
+    def newest(self, start: StartState, actions: np.ndarray) -> np.ndarray:
+        """uint8 ``(len(actions), 84, 84)``: the newest frame of the observation each of
+        ``actions`` is played on, from ``start`` (its warm-up first, as a continuation plays)."""
+        obs = self.enter(start)
         frames = []
         for a in np.asarray(actions, dtype=np.int64):
             frames.append(np.asarray(obs)[-1])
@@ -461,6 +478,3 @@ class StartView:
                 break
         shape = self.env.observation_space.shape[1:]
         return np.array(frames, dtype=np.uint8).reshape(len(frames), *shape)
-
-    def close(self) -> None:
-        self.env.close()

@@ -19,9 +19,11 @@ from analysis.matched import (
 )
 from analysis.rollout import ScriptedAgent
 from analysis.table import COLUMNS, MATCHED_COLUMNS, csv_header
+from analysis.takeover import play_continuations
 from collector.recording import Recording
 from invaders.cli import main
 from models.data import RecordingDataset
+from models.policy import Policy
 
 from .conftest import SHORT
 
@@ -170,3 +172,37 @@ def test_without_matched_the_table_and_the_manifest_are_as_before():
     assert "matched" not in plan.args()  # an older manifest still resumes
     matched = EvaluationPlan.make(data=["x"], agents=["uniform"], matched="0200:32")
     assert matched.args()["matched"] == "200:32"
+
+
+class _Looking(Policy):
+    """A policy whose distribution depends on what it sees (the mean of each of its frames),
+    float64, so that batching cannot change it."""
+
+    name = "looking"
+
+    def __init__(self):
+        self.env_config = SHORT
+
+    def probabilities(self, obs):
+        z = np.asarray(obs, dtype=np.float64).mean(axis=(2, 3)) / 8.0  # (B, 4)
+        logits = np.concatenate([z, -z[:, :2]], axis=1)  # (B, 6)
+        p = np.exp(logits - logits.max(axis=1, keepdims=True))
+        return p / p.sum(axis=1, keepdims=True)
+
+
+@pytest.mark.slow
+def test_a_network_policys_continuations_played_in_batches_are_those_played_one_by_one(
+    people, tmp_path
+):
+    starts = _starts(people, 4)
+    files = []
+    for batch in (1, 3):  # one by one (one call a step), then three at once and one
+        path = tmp_path / f"batch{batch}-takeover.h5"
+        play_continuations(
+            _Looking(), starts.moments, starts.states, path, SHORT,
+            seed=5, steps=12, label="looking", batch=batch, progress=False,
+        )  # fmt: skip
+        with Recording(path) as rec:
+            files.append([(ep.actions.tolist(), ep.rewards.tolist()) for ep in rec])
+    assert files[0] == files[1]
+    assert len({str(actions) for actions, _ in files[0]}) > 1  # they differ between starts
