@@ -293,7 +293,8 @@ def add_view(p) -> None:
     p.description = (
         "Stream a human episode and an agent's episode (from the same seed) into rerun on one "
         "timeline: both screens, score, lives, actions, the agent's action probabilities, and "
-        "with a discriminator -ln(1 - D) and ln pi(human action)."
+        "with a discriminator -ln(1 - D) and ln pi(human action). With --at SECONDS, the "
+        "person's next --steps agent steps and the agent's, both from that recorded moment."
     )
     p.add_argument("human_file", help="the human recording")
     p.add_argument("--episode", type=int, default=None, help="which episode (default: first)")

@@ -7,6 +7,10 @@ both, and the log-likelihood of the human's action under the agent's policy. A b
 out: the two screens side by side, the probabilities beside them, the plots beneath. The
 viewer only reads recordings; the agent's episode is a rollout recording (made on the fly from
 the human episode's seed when ``--agent`` is given without ``--rollout``).
+
+With ``--at SECONDS`` (issue 37) it shows a takeover instead: the person's next ``--steps`` agent
+steps and the agent's, both played from the emulator state at that recorded moment
+(:func:`takeover_view`, docs/takeover.md), on the same timeline and in the same layout.
 """
 
 from __future__ import annotations
@@ -442,6 +446,7 @@ def takeover_view(
         )
     [start] = start_states([start_at(rec.path, human.index, step)])
     series: dict[str, list] = {"probs": [], "loglik": [], "human": [], "agent": []}
+    start_screen: list[np.ndarray] = []  # the same for both sides
     rng = episode_rng(human.seed, 0)
     path = workdir / "takeover.h5"
     header = continuation_header(cfg, safe_name(policy.name), human.seed, steps)
@@ -450,7 +455,7 @@ def takeover_view(
     ) as played:
 
         def person(obs, _ram, _lives) -> int:
-            if not series["loglik"]:  # the start: the same screen for both sides
+            if not series["loglik"]:  # at the start
                 start_screen.append(played.ale.getScreenRGB().copy())
             a = int(actions[len(series["loglik"])])
             _, loglik, reward = _series(policy, disc, np.asarray(obs)[None], np.array([a]))
@@ -466,7 +471,6 @@ def takeover_view(
                 series["agent"].append(_series(None, disc, np.asarray(obs)[None], [a])[2][0])
             return a
 
-        start_screen: list[np.ndarray] = []
         for act, n in ((person, shown), (agent, steps)):
             played.play(start, act, n)
     score, lives = {}, {}
