@@ -866,6 +866,15 @@ def task_answer(ray, ref, what: str):
         ) from None
 
 
+def cancel(ray, pending: dict) -> None:
+    """Cancel the tasks whose refs are the keys of ``pending``, and forget them."""
+    with _sigint.held():
+        for ref in list(pending):
+            with contextlib.suppress(Exception):
+                ray.cancel(ref, force=True)
+        pending.clear()
+
+
 class RayRollouts:
     """Rollouts as Ray tasks, each asking for ``cpus`` CPUs (its torch threads) and ``gpus``
     GPUs. Results are written into their folders as they arrive, in any order, so that an
@@ -969,11 +978,7 @@ class RayRollouts:
 
     def close(self) -> None:
         """Cancel what is still running (Ctrl-C, or an error in another row)."""
-        with _sigint.held():
-            for ref in list(self._pending):
-                with contextlib.suppress(Exception):
-                    self.ray.cancel(ref, force=True)
-            self._pending.clear()
+        cancel(self.ray, self._pending)
 
 
 @contextlib.contextmanager
@@ -1393,11 +1398,7 @@ class RayTakeovers:
 
     def close(self) -> None:
         """Cancel what is still running (Ctrl-C, or an error in another task)."""
-        with _sigint.held():
-            for ref in list(self._pending):
-                with contextlib.suppress(Exception):
-                    self.ray.cancel(ref, force=True)
-            self._pending.clear()
+        cancel(self.ray, self._pending)
 
 
 def takeover_on_cluster(
