@@ -88,7 +88,7 @@ def add_rollout(p) -> None:
     _add_workers_flag(p)
     p.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
     add_cluster_flag(p)
-    add_episodes_per_task_flag(p)
+    add_episodes_per_task_flag(p, takeover=True)
     _add_takeover_flags(p)
     p.set_defaults(func=cmd_rollout)
 

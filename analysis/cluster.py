@@ -463,14 +463,18 @@ def add_cluster_flag(p, what: str = "the rollouts") -> None:
     )
 
 
-def add_episodes_per_task_flag(p) -> None:
+def add_episodes_per_task_flag(p, *, takeover: bool = False) -> None:
+    """``--episodes-per-task``; ``takeover``: the command also takes ``--from-human``."""
+    also = ""
+    if takeover:
+        also = f"; with --from-human: N continuations a task (default {CONTINUATIONS_PER_TASK})"
     p.add_argument(
         "--episodes-per-task",
         type=int,
         default=None,
         metavar="N",
         help="with --cluster: split each row's episodes into Ray tasks of N episodes (files "
-        "NAME-epKKKKK-envNN.h5; default: a whole row per task; the results are the same)",
+        "NAME-epKKKKK-envNN.h5; default: a whole row per task; the results are the same)" + also,
     )
 
 
