@@ -1,11 +1,15 @@
 """Load on ``invaders serve``: N simulated participants playing at once.
 
     python benchmarks/bench_serve.py [--participants 1 4 16 32] [--seconds 15] [--workers N]
+    python benchmarks/bench_serve.py --servers 2 --proxy nginx [--participants 2 8 32 64]
 
 For each N, a real server process (``invaders serve --allow-slow``) and N websocket clients on
-loopback in this process, each playing like a scripted player: Enter to start, then a random
-move/fire key pressed or released every 2-30 frames, pongs to every ping. After ``--seconds``
-of play every client presses Esc and waits for its session to be saved. Reported per N:
+loopback in this process (with ``--servers K --proxy nginx``: K servers, each with its own
+--out and ``--trusted-proxy 127.0.0.1``, behind nginx running docs/nginx-study.conf, which
+routes each client by its ?participant= id; the clients talk to nginx only), each playing
+like a scripted player: Enter to start, then a random move/fire key pressed or released every
+2-30 frames, pongs to every ping. After ``--seconds`` of play every client presses Esc and
+waits for its session to be saved. Reported per N:
 
 * lateness of the server's frames (p50, p99, max): when a played frame was handed to its
   websocket, after its deadline on the session's pacer; and the part of it spent before the
@@ -17,14 +21,16 @@ of play every client presses Esc and waits for its session to be saved. Reported
   received: one more per game, its first screen), and frames the server dropped for a slow
   client (from what it sees, never from the recording);
 * bytes per second per participant (what its client received);
-* CPU per participant: the server's user+system CPU (its process and its worker processes)
-  over the play window, per participant, as a share of one core; and against the baseline: the
-  same work (step, record with frames, encode the frame) for 60 frames, timed unthrottled in
-  this process; and per frame the participants received, against the baseline's per frame
-  (what serving a frame costs beyond a bare GameSession's, whatever the frame rate reached);
+* CPU per participant: the servers' user+system CPU (their processes and their worker
+  processes) over the play window, per participant, as a share of one core; per frame the
+  participants received, split into the front's and the workers', against the baseline's per
+  frame: the same work (step, record with frames, encode the frame) of a bare GameSession,
+  timed unthrottled in a fresh process before and after each level (what serving a frame
+  costs beyond a bare GameSession's, whatever the frame rate reached); nginx's CPU per frame;
 * files: every session's file present and verified (``replay --verify``: each episode
   re-simulated to its RAM, rewards and stored frames), no journal left, and the server's exit
-  line saying every session is saved. Any missing or unverified file fails the run.
+  line saying every session is saved (with several servers: how many files each holds). Any
+  missing or unverified file fails the run.
 
 Load comes from this process's clients too: both share the machine's cores.
 """
@@ -33,10 +39,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import re
+import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -100,17 +109,23 @@ def verified_files(out: Path) -> tuple[int, list[str]]:
     return ok, problems
 
 
-def cpu_seconds(pid: int) -> float:
-    """User+system CPU of the server process and of its children (its worker processes)."""
-    total = 0
+def cpu_seconds(pids: list[int]) -> tuple[float, float]:
+    """User+system CPU of the processes ``pids`` and of their children (a server's worker
+    processes, nginx's workers): (theirs, their children's)."""
+    own = children = 0
+    roots = set(pids)
     for proc in Path("/proc").glob("[0-9]*"):
         try:
             fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        if int(proc.name) == pid or int(fields[1]) == pid:
-            total += int(fields[11]) + int(fields[12])
-    return total / os.sysconf("SC_CLK_TCK")
+        ticks = int(fields[11]) + int(fields[12])
+        if int(proc.name) in roots:
+            own += ticks
+        elif int(fields[1]) in roots:
+            children += ticks
+    tick = os.sysconf("SC_CLK_TCK")
+    return own / tick, children / tick
 
 
 class Client:
@@ -185,7 +200,7 @@ class Client:
                     await key("Escape", True)
 
 
-async def load(url: str, n: int, seconds: float, pid: int) -> dict:
+async def load(url: str, n: int, seconds: float, servers: list[int], proxy: int | None) -> dict:
     import aiohttp
 
     clients = [Client(i, seed=i) for i in range(n)]
@@ -199,9 +214,10 @@ async def load(url: str, n: int, seconds: float, pid: int) -> dict:
         await asyncio.sleep(1.0)  # past the sessions' first frames
         for c in clients:
             c.counting = True
-        cpu0, t0 = cpu_seconds(pid), time.monotonic()
+        proxies = [proxy] if proxy else []
+        cpu0, nginx0, t0 = cpu_seconds(servers), cpu_seconds(proxies), time.monotonic()
         await asyncio.sleep(seconds)
-        cpu1, t1 = cpu_seconds(pid), time.monotonic()
+        cpu1, nginx1, t1 = cpu_seconds(servers), cpu_seconds(proxies), time.monotonic()
         for c in clients:
             c.counting = False
             c.stop = True
@@ -209,7 +225,10 @@ async def load(url: str, n: int, seconds: float, pid: int) -> dict:
     window = t1 - t0
     return {
         "window_s": window,
-        "cpu_s": cpu1 - cpu0,
+        "front_cpu_s": cpu1[0] - cpu0[0],
+        "workers_cpu_s": cpu1[1] - cpu0[1],
+        "cpu_s": sum(cpu1) - sum(cpu0),
+        "nginx_cpu_s": sum(nginx1) - sum(nginx0),
         "delivered": sum(c.frames for c in clients),
         "window_frames": sum(c.window_frames for c in clients),
         "bytes_per_s": sum(c.window_bytes for c in clients) / window / n,
@@ -217,45 +236,139 @@ async def load(url: str, n: int, seconds: float, pid: int) -> dict:
     }
 
 
-def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str]) -> dict:
+def nginx_config(folder: Path, port: int, upstreams: list[str], extra: str = "") -> Path:
+    """docs/nginx-study.conf listening on ``port`` with ``upstreams`` as its servers, inside a
+    main file of its own (its pid, logs and temporary files in ``folder``); ``extra`` is added
+    to its location (tests/test_serve_nginx.py names the answering server in a header)."""
+    site = (ROOT / "docs" / "nginx-study.conf").read_text()
+    site = site.replace("listen 127.0.0.1:8000;", f"listen 127.0.0.1:{port};")
+    servers = "".join(f"    server {u};\n" for u in upstreams)
+    site, n = re.subn(r"(    server 127\.0\.0\.1:800[12];\n)+", servers, site)
+    assert n == 1, "docs/nginx-study.conf no longer lists its example servers"
+    site = site.replace("proxy_pass http://invaders_study;", "proxy_pass http://invaders_study;"
+                        + extra)  # fmt: skip
+    (folder / "site.conf").write_text(site)
+    temp = "".join(f"    {k}_temp_path {folder}/{k};\n" for k in
+                   ("client_body", "proxy", "fastcgi", "uwsgi", "scgi"))  # fmt: skip
+    main = folder / "nginx.conf"
+    main.write_text(
+        ("user root;\n" if os.geteuid() == 0 else "")
+        + f"worker_processes auto;\ndaemon off;\npid {folder}/nginx.pid;\n"
+        f"error_log {folder}/error.log;\nevents {{ worker_connections 1024; }}\n"
+        f"http {{\n    access_log off;\n{temp}    include {folder}/site.conf;\n}}\n"
+    )
+    return main
+
+
+def nginx_binary() -> str | None:
+    return shutil.which("nginx") or (
+        "/usr/sbin/nginx" if os.access("/usr/sbin/nginx", os.X_OK) else None
+    )
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def stop_group(child: subprocess.Popen) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(child.pid, signal.SIGTERM)
+    child.wait(timeout=120)
+
+
+def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str], servers: int) -> dict:
+    """N clients against ``servers`` servers (more than one: behind nginx, as
+    docs/nginx-study.conf routes them), each with its own --out."""
     study = tmp / "study.toml"
     study.write_text('[play]\ngames = "unlimited"\n')
-    stats_file = tmp / f"stats-{n}.json"
-    out = tmp / f"sessions-{n}"
-    child = subprocess.Popen(
-        [sys.executable, "-m", "invaders", "serve", "--out", str(out), "--study", str(study),
-         "--port", "0", "--allow-slow", "--max-sessions", str(max(n, 1) + 4),
-         "--stats-file", str(stats_file), *serve_flags],
-        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
-        start_new_session=True,
-    )  # fmt: skip
+    level = tmp / f"level-{n}-{servers}"
+    level.mkdir()
+    children, outs, stats_files = [], [], []
+    proxy = None
     try:
-        url = re.search(r"at (http://\S+/)", child.stdout.readline()).group(1)
-        got = asyncio.run(load(url, n, seconds, child.pid))
+        urls = []
+        for k in range(servers):
+            outs.append(level / f"sessions-{k}")
+            stats_files.append(level / f"stats-{k}.json")
+            child = subprocess.Popen(
+                [sys.executable, "-m", "invaders", "serve", "--out", str(outs[-1]),
+                 "--study", str(study), "--port", "0", "--allow-slow",
+                 "--max-sessions", str(max(n, 1) + 4), "--stats-file", str(stats_files[-1]),
+                 *(["--trusted-proxy", "127.0.0.1"] if servers > 1 else []), *serve_flags],
+                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+                start_new_session=True,
+            )  # fmt: skip
+            children.append(child)
+            urls.append(re.search(r"at (http://\S+/)", child.stdout.readline()).group(1))
+        url = urls[0]
+        if servers > 1:
+            port = free_port()
+            upstreams = [re.search(r"//(.+)/", u).group(1) for u in urls]
+            conf = nginx_config(level, port, upstreams)
+            proxy = subprocess.Popen(
+                [nginx_binary(), "-p", str(level), "-c", str(conf)],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+            )  # fmt: skip
+            url = f"http://127.0.0.1:{port}/"
+            wait_answering(url, proxy)
+        got = asyncio.run(
+            load(url, n, seconds, [c.pid for c in children], proxy.pid if proxy else None)
+        )
     finally:
-        os.killpg(child.pid, signal.SIGTERM)
-        child.wait(timeout=120)
-    exit_line = child.stdout.read().strip().splitlines()[-1:]
-    stats = json.loads(stats_file.read_text())
-    verified, problems = verified_files(out)
-    late = np.array(stats["lateness_ms"])
-    handoff = np.array(stats["handoff_ms"])
+        for child in children:
+            stop_group(child)
+        if proxy is not None:
+            stop_group(proxy)
+    exit_lines = [(c.stdout.read().strip().splitlines() or ["(none)"])[-1] for c in children]
+    stats = [json.loads(f.read_text()) for f in stats_files]
+    late = np.concatenate([s["lateness_ms"] for s in stats])
+    handoff = np.concatenate([s["handoff_ms"] for s in stats])
+    checked = [verified_files(out) for out in outs]
     got.update(
         handoff_p50=float(np.percentile(handoff, 50)),
         handoff_p99=float(np.percentile(handoff, 99)),
-        recorded=stats["frames_recorded"],
-        dropped=stats["frames_dropped"],
+        recorded=sum(s["frames_recorded"] for s in stats),
+        dropped=sum(s["frames_dropped"] for s in stats),
         p50=float(np.percentile(late, 50)),
         p99=float(np.percentile(late, 99)),
         max=float(late.max()),
         late_4ms=float(np.mean(late > 4.0)),
-        files=len(list(out.rglob("*.h5"))),
-        verified=verified,
-        saved=stats["saved"],
-        problems=problems,
-        exit_line=exit_line[0] if exit_line else "(none)",
+        files=sum(len(list(out.rglob("*.h5"))) for out in outs),
+        spread=[len(list(out.rglob("*.h5"))) for out in outs],
+        verified=sum(ok for ok, _ in checked),
+        saved=sum(s["saved"] for s in stats),
+        problems=[p for _, problems in checked for p in problems],
+        exit_line="; ".join(exit_lines),
     )
     return got
+
+
+def wait_answering(url: str, proxy: subprocess.Popen) -> None:
+    import urllib.error
+    import urllib.request
+
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if proxy.poll() is not None:
+            raise SystemExit(f"nginx exited at once (exit code {proxy.returncode})")
+        try:
+            with urllib.request.urlopen(url + "api/study?route=0", timeout=5):
+                return
+        except (urllib.error.URLError, OSError):
+            time.sleep(0.1)
+    raise SystemExit("nginx did not answer within 60 s")
+
+
+def fresh_baseline() -> float:
+    """:func:`baseline_frame_cost` in a fresh process (as fresh as the servers it is compared
+    with: nothing imported or warmed by this one)."""
+    r = subprocess.run(
+        [sys.executable, str(Path(__file__).resolve()), "--baseline-only"],
+        capture_output=True, text=True, cwd=ROOT, check=True,
+    )  # fmt: skip
+    return float(r.stdout.split()[-1])
 
 
 def main() -> None:
@@ -266,45 +379,72 @@ def main() -> None:
         "--workers",
         type=int,
         default=None,
-        help="the server's --workers (default: its own default, one per core)",
+        help="each server's --workers (default: its own default, one per core)",
     )
+    ap.add_argument(
+        "--servers",
+        type=int,
+        default=1,
+        help="servers, each with its own --out; more than one needs --proxy nginx",
+    )
+    ap.add_argument(
+        "--proxy",
+        choices=["nginx"],
+        default=None,
+        help="in front of the servers: nginx running docs/nginx-study.conf (routing by id)",
+    )
+    ap.add_argument("--baseline-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.baseline_only:
+        print(baseline_frame_cost())
+        return
+    if args.servers < 1 or (args.servers > 1) != (args.proxy is not None):
+        raise SystemExit("bench_serve: --servers 2 or more goes with --proxy nginx, and only so")
+    if args.proxy == "nginx" and nginx_binary() is None:
+        raise SystemExit("bench_serve: --proxy nginx needs nginx (apt-get install nginx)")
     serve_flags = [] if args.workers is None else ["--workers", str(args.workers)]
     print("load average before: " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
-    cost = baseline_frame_cost()
-    print(f"baseline: {cost * 1e3:.2f} ms CPU per frame unthrottled (step, record, encode): "
-          f"{cost * 60 * 100:.1f}% of a core for one participant at 60 frames/s")  # fmt: skip
+    setup = f"{args.servers} server(s)" + (" behind nginx" if args.proxy else "")
+    print(f"{setup}; the baseline (step, record, encode one frame of a bare GameSession, "
+          "unthrottled) is timed in a fresh process before and after each level")  # fmt: skip
     print(
         "| N | frames/s per participant | lateness p50 / p99 / max (ms) | of which stepped and "
         "encoded, p50 / p99 (ms) | frames > 4 ms late | "
         "recorded | delivered | dropped | KB/s per participant | CPU per participant "
-        "(% of a core) | vs baseline | server CPU per frame (ms) | vs a bare GameSession's | "
-        "files verified | load average (1 min) after |"
+        "(% of a core) | server CPU per frame (ms): front + workers | baseline (ms) | "
+        "vs a bare GameSession's | nginx CPU per frame (ms) | files verified (per server) | "
+        "load average (1 min) after |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     failed = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
-            r = run_level(n, args.seconds, Path(tmp), serve_flags)
+            before = fresh_baseline()
+            r = run_level(n, args.seconds, Path(tmp), serve_flags, args.servers)
+            cost = (before + fresh_baseline()) / 2
             per = r["cpu_s"] / r["window_s"] / n
             fps = r["window_frames"] / r["window_s"] / n
-            per_frame = r["cpu_s"] / max(r["window_frames"], 1)  # front and workers together
+            frames = max(r["window_frames"], 1)
+            per_frame = r["cpu_s"] / frames  # fronts and workers together
+            nginx = f"{r['nginx_cpu_s'] / frames * 1e3:.3f}" if args.proxy else "-"
             print(
                 f"| {n} | {fps:.1f} | {r['p50']:.2f} / {r['p99']:.2f} / {r['max']:.1f} | "
                 f"{r['handoff_p50']:.2f} / {r['handoff_p99']:.2f} | "
                 f"{100 * r['late_4ms']:.2f}% | {r['recorded']:,} | {r['delivered']:,} | "
                 f"{r['dropped']:,} | {r['bytes_per_s'] / 1000:.1f} | {100 * per:.1f} | "
-                f"{per / (cost * 60):.2f}x | {per_frame * 1e3:.2f} | {per_frame / cost:.2f}x | "
-                f"{r['verified']} of {n} | "
+                f"{per_frame * 1e3:.3f}: {r['front_cpu_s'] / frames * 1e3:.3f} + "
+                f"{r['workers_cpu_s'] / frames * 1e3:.3f} | {cost * 1e3:.3f} | "
+                f"{per_frame / cost:.2f}x | {nginx} | "
+                f"{r['verified']} of {n} ({' + '.join(map(str, r['spread']))}) | "
                 f"{os.getloadavg()[0]:.1f} |",
                 flush=True,
             )
             if r["verified"] != n or r["files"] != n or r["ended"] != n or r["saved"] != n:
                 failed.append(
                     f"N = {n}: {r['verified']} of {n} files verified ({r['files']} files, "
-                    f"{r['ended']} pages told the end, the server saved {r['saved']}); "
-                    f"{'; '.join(r['problems']) or 'no other problem found'}; the server's "
-                    f"last line: {r['exit_line']}"
+                    f"{r['ended']} pages told the end, the servers saved {r['saved']}); "
+                    f"{'; '.join(r['problems']) or 'no other problem found'}; the servers' "
+                    f"last lines: {r['exit_line']}"
                 )
     if failed:
         raise SystemExit(

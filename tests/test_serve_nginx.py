@@ -1,7 +1,10 @@
 """Past one host (issue 33, item 5): two ``invaders serve`` processes, each with its own --out,
 behind Debian's nginx running docs/nginx-study.conf on loopback. A participant id reaches the
 same server every time, ids spread over both, and a game played through nginx (its requests
-carrying ?participant= as the page's do) is a verified file in that server's folder."""
+carrying ?participant= as the page's do) is a verified file in that server's folder; an id
+typed in the page goes on on its own server too, one page of it at a time. (nginx's
+configuration is made by benchmarks/bench_serve.py, whose --servers 2 --proxy nginx runs the
+same.)"""
 
 from __future__ import annotations
 
@@ -10,33 +13,25 @@ import contextlib
 import json
 import os
 import re
-import shutil
 import signal
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
 
+from benchmarks.bench_serve import free_port, nginx_binary, nginx_config
+
 from .conftest import run_cli
-from .test_serve import ROOT, Participant, play_one_game, serving, study_file, wait_for
+from .test_serve import Participant, play_one_game, serving, study_file, wait_for
 from .test_serve_safety import verified
 
 aiohttp = pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp)")
 
-NGINX = shutil.which("nginx") or (
-    "/usr/sbin/nginx" if os.access("/usr/sbin/nginx", os.X_OK) else None
-)
+NGINX = nginx_binary()
 pytestmark = pytest.mark.skipif(
     NGINX is None, reason="nginx is not installed (apt-get install nginx; .ci/run does)"
 )
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def group_alive(pgid: int) -> bool:
@@ -45,31 +40,6 @@ def group_alive(pgid: int) -> bool:
     except ProcessLookupError:
         return False
     return True
-
-
-def nginx_conf(folder: Path, port: int, upstreams: list[str]) -> Path:
-    """docs/nginx-study.conf with the test's ports, inside a main file of its own (its pid, logs
-    and temporary files in ``folder``); each response names the server that answered."""
-    site = (ROOT / "docs" / "nginx-study.conf").read_text()
-    site = site.replace("listen 127.0.0.1:8000;", f"listen 127.0.0.1:{port};")
-    servers = "".join(f"    server {u};\n" for u in upstreams)
-    site, n = re.subn(r"(    server 127\.0\.0\.1:800[12];\n)+", servers, site)
-    assert n == 1
-    named = "\n        add_header X-Study-Server $upstream_addr always;"
-    site = site.replace(
-        "proxy_pass http://invaders_study;", "proxy_pass http://invaders_study;" + named
-    )
-    (folder / "site.conf").write_text(site)
-    temp = "".join(f"    {k}_temp_path {folder}/{k};\n" for k in
-                   ("client_body", "proxy", "fastcgi", "uwsgi", "scgi"))  # fmt: skip
-    main = folder / "nginx.conf"
-    main.write_text(
-        ("user root;\n" if os.geteuid() == 0 else "")
-        + f"worker_processes 1;\ndaemon off;\npid {folder}/nginx.pid;\n"
-        f"error_log {folder}/error.log;\nevents {{ worker_connections 256; }}\n"
-        f"http {{\n    access_log off;\n{temp}    include {folder}/site.conf;\n}}\n"
-    )
-    return main
 
 
 @contextlib.contextmanager
@@ -87,7 +57,9 @@ def behind_nginx(tmp_path: Path, study: Path, *flags: str):
         folders = dict(zip(upstreams, (tmp_path / "a" / "sessions", tmp_path / "b" / "sessions"),
                            strict=True))  # fmt: skip
         port = free_port()
-        conf = nginx_conf(tmp_path, port, upstreams)
+        # each response names the server that answered
+        named = "\n        add_header X-Study-Server $upstream_addr always;"
+        conf = nginx_config(tmp_path, port, upstreams, named)
         proxy = subprocess.Popen(
             [NGINX, "-p", str(tmp_path), "-c", str(conf)],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
