@@ -430,7 +430,28 @@ def cmd_rollout(args: argparse.Namespace) -> int:
     if args.from_human is not None:
         from analysis.takeover import cmd_takeover
 
-        return cmd_takeover(args, spec, device)
+        if not args.cluster:
+            return cmd_takeover(args, spec, device)
+        import functools
+
+        from analysis.cluster import TakeoverInterrupted, takeover_on_cluster
+
+        play = functools.partial(  # the same file, played as Ray tasks (docs/cluster.md)
+            takeover_on_cluster,
+            address=args.cluster,
+            spec=spec,
+            per_task=args.episodes_per_task,
+            device=str(device),
+        )
+        try:
+            return cmd_takeover(args, spec, device, play=play)
+        except TakeoverInterrupted as stop:
+            print(
+                f"\ninterrupted: {stop.kept} of {stop.total} continuations came back and are "
+                f"kept in {stop.parts}; the same command plays the rest",
+                file=sys.stderr,
+            )
+            return 130
     if args.starts is not None or args.steps is not None:
         raise InvadersError("--starts and --steps go with --from-human DATA")
     options = RolloutOptions(

@@ -10,6 +10,12 @@ seeds and every file:
   into the results folder. No pickled model ever comes back.
 - a training run of a sweep (:mod:`analysis.sweep`) runs ``invaders train`` on the worker and
   sends back its run folder's files.
+- a takeover (:class:`TakeoverJob`, ``rollout --from-human --cluster``) is sent as tasks of
+  starts drawn here: checkpoints and the source recordings as bytes (each checked against its
+  sha256), the starts and seeds. The worker replays the source episodes to the starts,
+  verified, plays the continuations and sends back one file, which is checked and kept in a
+  parts folder; all parts are merged into the one file the local run writes, and a run cut
+  short resumes from its parts.
 
 Each task sets its own torch threads (Ray gives a worker one) and registers the ALE envs
 itself. A task whose worker or node dies is retried by Ray (``max_retries``), as is one that
@@ -1406,12 +1412,12 @@ class RayTakeovers:
 
 
 def takeover_on_cluster(
-    address: str,
-    spec,
     policy,
     data: str | Path,
     out: str | Path,
     *,
+    address: str,
+    spec,
     starts: int,
     steps: int,
     seed: int = 0,
@@ -1425,10 +1431,11 @@ def takeover_on_cluster(
     """:func:`analysis.takeover.takeover` with its continuations played as Ray tasks on the
     cluster at ``address`` (:func:`connect`), ``per_task`` continuations a task: the same
     starts, the same file, the same continuations. ``policy`` is ``spec`` built here (its name
-    and game are checked here, before any cluster is asked). A finished file of the same
-    continuations is kept as it is; a run cut short (Ctrl-C: :class:`TakeoverInterrupted`, a
-    failed task, a killed command) keeps the parts that came back, and the same command plays
-    only the rest."""
+    and game are checked here, before any cluster is asked; a worker builds ``spec``). A
+    finished file of the same continuations is kept as it is; a run cut short (Ctrl-C:
+    :class:`TakeoverInterrupted`, a failed task, a killed command) keeps the parts that came
+    back, and the same command plays only the rest. The rollout command passes it to
+    :func:`analysis.takeover.cmd_takeover` as its ``play``."""
     from analysis.rollout import safe_name
     from analysis.takeover import _already_played, _check_game, source_config, takeover_file
     from collector.recording import find_recordings

@@ -271,8 +271,11 @@ def _watched(act, c: int, watch):
     return watched
 
 
-def cmd_takeover(args, spec, device) -> int:
-    """``invaders rollout --from-human``: the rollout command's policy, continuing people."""
+def cmd_takeover(args, spec, device, play=None) -> int:
+    """``invaders rollout --from-human``: the rollout command's policy, continuing people.
+    ``play``: what plays them in place of :func:`takeover`, with its arguments (``--cluster``:
+    :func:`analysis.cluster.takeover_on_cluster`, chosen by the rollout command, so that this
+    module does not import the cluster's, which imports it)."""
     from models.policy import build
 
     if args.starts is None or args.steps is None:
@@ -282,7 +285,10 @@ def cmd_takeover(args, spec, device) -> int:
             "--episodes-per-task splits the continuations into Ray tasks: give --cluster"
         )
     policy = build(spec, device)
-    how = dict(
+    path = (play or takeover)(
+        policy,
+        args.from_human,
+        args.out,
         starts=args.starts,
         steps=args.steps,
         seed=args.seed,
@@ -291,25 +297,6 @@ def cmd_takeover(args, spec, device) -> int:
         store_frames=args.frames,
         overwrite=args.overwrite,
     )
-    if args.cluster:  # the same file, played as Ray tasks (analysis.cluster, docs/cluster.md)
-        import sys
-
-        from analysis.cluster import TakeoverInterrupted, takeover_on_cluster
-
-        try:
-            path = takeover_on_cluster(
-                args.cluster, spec, policy, args.from_human, args.out,
-                per_task=args.episodes_per_task, device=str(device), **how,
-            )  # fmt: skip
-        except TakeoverInterrupted as stop:
-            print(
-                f"\ninterrupted: {stop.kept} of {stop.total} continuations came back and are "
-                f"kept in {stop.parts}; the same command plays the rest",
-                file=sys.stderr,
-            )
-            return 130
-    else:
-        path = takeover(policy, args.from_human, args.out, **how)
     with Recording(path) as rec:
         scores = [ep.score for ep in rec]
         lengths = [ep.agent_steps for ep in rec]
