@@ -44,7 +44,14 @@ import numpy as np
 import torch
 
 from analysis import statistics as st
-from analysis.evaluate import RowRunner, Sample, check_results_folder, make_row, open_results
+from analysis.evaluate import (
+    RowRunner,
+    Sample,
+    check_results_folder,
+    make_row,
+    open_results,
+    seen_by,
+)
 from analysis.plan import EvaluationPlan
 from analysis.rollout import safe_name
 from analysis.table import Row, write_table
@@ -227,6 +234,13 @@ def _attributed(identifier: Identifier, episodes, player: str) -> tuple[float | 
     return float(np.mean(named == k)), len(named)
 
 
+def _held_out_view(data: RecordingDataset, reader, positions: list[int]) -> Split:
+    """A player's held-out episodes (``positions`` in ``data.all``) as ``reader`` reads them:
+    the pixels view, or the objects view for a run trained on objects."""
+    episodes = seen_by(data, reader).episodes
+    return Split([episodes[k] for k in positions])
+
+
 def _summaries(episodes) -> list[st.EpisodeSummary]:
     out = []
     for e in episodes:
@@ -253,6 +267,8 @@ def run_per_player(
     config = data.env_config
     sha_of = {str(f["path"]): str(f["sha256"]) for f in data.files}
     player_of = dict(zip(map(id, data.all.episodes), data.episode_players, strict=True))
+
+    position = {id(e): k for k, e in enumerate(data.all.episodes)}
 
     def key(e) -> Key:
         return (sha_of[str(e.path)], e.index)
@@ -347,10 +363,10 @@ def run_per_player(
         results = []
         for player, spec, held_out in imitators:
             human = _summaries(held_out)
-            held_split = Split(held_out)
+            positions = [position[id(e)] for e in held_out]
             sample = Sample(
-                human, lambda reader, s=held_split: s, [player] * len(held_out),
-                f"{player}'s held-out episodes",
+                human, lambda reader, at=positions: _held_out_view(data, reader, at),
+                [player] * len(held_out), f"{player}'s held-out episodes",
             )  # fmt: skip
             rows = [make_row(f"{player} held-out", None, human, human, None, None, source=player)]
             for number, (row_spec, policy) in enumerate(
