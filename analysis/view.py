@@ -820,8 +820,8 @@ def view(
             )
             if len(shown.human_loglik) < steps:
                 print(
-                    f"note: the episode ends {len(shown.human_loglik)} agent steps after "
-                    f"{at:.2f} s, so the person's side shows those and the agent's {steps}",
+                    f"note: the recorded game ends {len(shown.human_loglik)} agent steps after "
+                    f"{at:.2f} s, so the person's side shows those (--steps {steps})",
                     file=sys.stderr,
                 )
 

@@ -115,6 +115,20 @@ def test_an_objects_hybrid_continues_from_the_same_screen_with_its_rewards(tmp_p
         assert sorted(rewards) == [0, 1, 2] and all(r > 0 for r in rewards.values())
 
 
+def test_near_the_end_the_persons_side_shows_the_steps_left(tmp_path, capsys):
+    with Recording(SAMPLE) as rec:
+        ep = rec.episode(0)
+        last = ep.length // K - 1  # the person's last whole step begins here
+        screens = [ep.frames[(last - 2 + t) * K - 1] for t in range(4)]
+    out = tmp_path / "end.rrd"
+    at = (last - 2) * K / FRAME_RATE  # three whole steps before the recording ends
+    assert main(["view", SAMPLE, "--at", f"{at}", "--agent", "uniform", "--save", str(out)]) == 0
+    assert "the person's side shows those" in capsys.readouterr().err
+    shown = _logged(out)["/human/frame"]
+    assert sorted(shown) == [0, 1, 2, 3]
+    assert all(np.array_equal(shown[t], screens[t]) for t in range(4))
+
+
 def _error(capsys, *args: str) -> str:
     assert main(["view", *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
