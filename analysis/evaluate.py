@@ -951,8 +951,9 @@ class RowRunner:
         ll = None
         if loglik:
             ll = window_loglik(loglik, seen_by(self.inputs.human_data, policy).episodes, starts)
+        options = self._matched_options(label)
         result = matched_statistics(
-            windows, starts.people, loglik=ll, name=label, **self._matched_options(label)
+            windows, starts.people, loglik=ll, groups=starts.groups(), name=label, **options
         )
         result.seconds = time.perf_counter() - started
         attach_matched(row, result)

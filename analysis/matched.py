@@ -118,6 +118,10 @@ class MatchedStarts:
             self._states = start_states(self.moments)
         return self._states
 
+    def groups(self) -> list[int]:
+        """Each start's fold group for the paired c2st (:func:`overlap_groups`)."""
+        return overlap_groups(self.moments, self.steps)
+
     def keys(self) -> list[tuple[Path, int]]:
         """Each start's episode, as ``(resolved file, index)``."""
         return [(Path(m.file).resolve(), m.episode) for m in self.moments]
@@ -202,14 +206,16 @@ def matched_statistics(
     seed=0,
     resamples: int = 1000,
     c2st: C2STConfig | None = None,
+    groups: Sequence[int] | None = None,
     name: str = "the row",
     report: Callable[[str], None] | None = None,
 ) -> MatchedResult:
     """The matched columns of ``row``'s windows against ``people``'s (start ``c`` of each side
     at position ``c``): see the module docstring. ``loglik``: ``ln pi(a | s)`` of each of the
     person's windows' steps under the row's policy (None: no likelihood, a scripted player);
-    ``c2st``: the paired c2st's config (None: not run); ``report``: where a c2st that cannot be
-    run says why."""
+    ``c2st``: the paired c2st's config (None: not run), ``groups`` its fold groups (each
+    start's: :meth:`MatchedStarts.groups`); ``report``: where a c2st that cannot be run says
+    why."""
     if len(row) != len(people) or not len(row):
         raise InvadersError(f"{name}: {len(row)} continuations for {len(people)} starts")
     cand, human = _summaries(row), _summaries(people)
@@ -244,7 +250,7 @@ def matched_statistics(
     result = MatchedResult(values, intervals)
     if c2st is not None:
         try:
-            test = paired_c2st(people, row, config=c2st, names=("the people", name))
+            test = paired_c2st(people, row, groups=groups, config=c2st, names=("the people", name))
         except InvadersError as exc:
             if report:
                 report(f"row {name}: no matched c2st ({exc})")
@@ -282,9 +288,12 @@ def human_twin(
         raise InvadersError(f"{len(people)} start cannot be split in two for the matched twin")
     a = [people[i] for i in order[:half]]
     b = [people[i] for i in order[half : 2 * half]]
+    own = starts.groups()
+    groups = linked_groups([own[i] for i in order[:half]], [own[i] for i in order[half : 2 * half]])
     result = matched_statistics(
-        b, a, seed=[*seeds, 1], resamples=resamples, c2st=c2st, name=TWIN, report=report
-    )
+        b, a, seed=[*seeds, 1], resamples=resamples, c2st=c2st, groups=groups, name=TWIN,
+        report=report,
+    )  # fmt: skip
     own = own_columns(people, seed=seed, resamples=resamples)
     for key in ("matched_lives_lost", "matched_score"):
         result.values[key] = own.values[key]
@@ -322,12 +331,58 @@ def _paired_clips(a: Sequence[Window], b: Sequence[Window], clip_steps: int):
     return np.concatenate(feats), np.concatenate(labels), np.concatenate(starts)
 
 
-def _deal(starts: np.ndarray, folds: int, rng: np.random.Generator) -> np.ndarray:
-    """Each clip's fold: the starts in a seeded order, dealt round the folds."""
-    unique = np.unique(starts)
+def _deal(group: np.ndarray, folds: int, rng: np.random.Generator) -> np.ndarray:
+    """Each clip's fold: the groups in a seeded order, largest first, each to the fold that
+    holds the fewest clips so far."""
+    unique, sizes = np.unique(group, return_counts=True)
+    order = rng.permutation(len(unique))
+    order = order[np.argsort(-sizes[order], kind="stable")]
+    load = np.zeros(folds, dtype=np.int64)
     fold_of = np.empty(unique.max() + 1, dtype=np.int64)
-    fold_of[rng.permutation(unique)] = np.arange(len(unique)) % folds
-    return fold_of[starts]
+    for g in order:
+        fold_of[unique[g]] = int(np.argmin(load))
+        load[fold_of[unique[g]]] += sizes[g]
+    return fold_of[group]
+
+
+def overlap_groups(moments: Sequence[StartMoment], steps: int) -> list[int]:
+    """Each start's fold group: starts of one episode whose windows of ``steps`` agent steps
+    share a step (or chain through others that do) form one group. The person's windows from
+    such starts hold the same recorded steps, so apart in training and test folds the
+    classifier would learn the person's one realisation of them and know it again."""
+    order = sorted(
+        range(len(moments)),
+        key=lambda c: (str(moments[c].file), moments[c].episode, moments[c].step),
+    )
+    group = [0] * len(moments)
+    current, last = -1, None
+    for c in order:
+        m = moments[c]
+        key = (str(m.file), m.episode)
+        if last is None or last[0] != key or m.step - last[1] >= steps:
+            current += 1
+        group[c] = current
+        last = (key, m.step)
+    return group
+
+
+def linked_groups(a: Sequence[int], b: Sequence[int]) -> list[int]:
+    """Fold groups of pairs whose two windows come from starts of groups ``a[i]`` and ``b[i]``
+    (the human-reference twin's pairs of two starts): pairs that share a group, on either side,
+    are one group (union-find)."""
+    parent: dict[tuple[int, int], tuple[int, int]] = {}
+
+    def find(x):
+        parent.setdefault(x, x)
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for ga, gb in zip(a, b, strict=True):  # a group id names the same starts on both sides
+        parent[find((0, ga))] = find((0, gb))
+    roots: dict = {}
+    return [roots.setdefault(find((0, ga)), len(roots)) for ga in a]
 
 
 def _fit(x, label: np.ndarray, fold: np.ndarray, folds: int, l2: float) -> np.ndarray:
@@ -355,38 +410,46 @@ def paired_c2st(
     a: Sequence[Window],
     b: Sequence[Window],
     *,
+    groups: Sequence[int] | None = None,
     config: C2STConfig | None = None,
     names: tuple[str, str] = ("A", "B"),
 ) -> C2STResult:
     """The classifier two-sample test of windows ``a`` against ``b``, window ``c`` of each from
-    the same start ``c``: folds by start, the null by swapping the sides within starts (module
-    docstring). Refused in one sentence where fewer starts than folds give a clip."""
+    the same start ``c``: folds by ``groups`` (each start's group, e.g.
+    :meth:`MatchedStarts.groups`; None: each start its own), the null by swapping the sides
+    within groups (module docstring). Refused in one sentence where fewer groups than folds
+    give a clip."""
     import torch
 
     cfg = config or C2STConfig()
     started = time.perf_counter()
     x_np, label, starts = _paired_clips(a, b, cfg.clip_steps)
-    n_starts = len(np.unique(starts))
-    if n_starts < cfg.folds:
+    group_of = np.arange(len(a)) if groups is None else np.asarray(groups, dtype=np.int64)
+    if len(group_of) != len(a):
+        raise InvadersError(f"{len(a)} starts but {len(group_of)} fold groups")
+    group = group_of[starts] if len(starts) else starts
+    n_starts, n_groups = len(np.unique(starts)), len(np.unique(group))
+    if n_groups < cfg.folds:
         shortest = min((len(w.actions) for w in (*a, *b)), default=0)
         raise InvadersError(
-            f"the matched c2st needs {cfg.folds} starts whose windows on both sides hold a clip "
-            f"of {cfg.clip_steps} agent steps; {n_starts} do ({names[0]} against {names[1]}, "
+            f"the matched c2st needs {cfg.folds} groups of starts (starts whose windows share "
+            f"no step are apart) whose windows on both sides hold a clip of {cfg.clip_steps} "
+            f"agent steps; {n_groups} do ({names[0]} against {names[1]}, {n_starts} starts, "
             f"the shortest window {shortest} steps)"
         )
     x = torch.from_numpy(np.ascontiguousarray(x_np))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small products: one thread is fastest (see analysis.c2st)
     try:
-        fold = _deal(starts, cfg.folds, np.random.default_rng([cfg.seed, 0]))
+        fold = _deal(group, cfg.folds, np.random.default_rng([cfg.seed, 0]))
         correct = _fit(x, label, fold, cfg.folds, cfg.l2)
         accuracy = float(correct.mean())
         null = []
         for j in range(cfg.permutations):
             rng = np.random.default_rng([cfg.seed, 1, j])
-            swap = rng.random(starts.max() + 1) < 0.5
-            relabelled = np.where(swap[starts], 1 - label, label)
-            fold_j = _deal(starts, cfg.folds, rng)
+            swap = rng.random(group.max() + 1) < 0.5
+            relabelled = np.where(swap[group], 1 - label, label)
+            fold_j = _deal(group, cfg.folds, rng)
             null.append(float(_fit(x, relabelled, fold_j, cfg.folds, cfg.l2).mean()))
     finally:
         torch.set_num_threads(threads)
@@ -405,7 +468,7 @@ def paired_c2st(
         accuracy_b=float(correct[label == 1].mean()),
         clips=len(label),
         episodes=n_starts,
-        groups=n_starts,
+        groups=n_groups,
         folds=cfg.folds,
         permutations=cfg.permutations,
         seconds=time.perf_counter() - started,

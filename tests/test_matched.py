@@ -1,7 +1,9 @@
 """``invaders evaluate --matched N:K`` (issue 37): continuations from people's recorded moments
 against the people's own next K steps (analysis.matched)."""
 
+import dataclasses
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +14,9 @@ from analysis.matched import (
     MatchedStarts,
     Window,
     human_twin,
+    linked_groups,
     matched_statistics,
+    overlap_groups,
     paired_c2st,
     play_matched,
     views_of,
@@ -21,6 +25,8 @@ from analysis.rollout import ScriptedAgent
 from analysis.table import COLUMNS, MATCHED_COLUMNS, csv_header
 from analysis.takeover import play_continuations
 from collector.recording import Recording
+from collector.scripted import record_scripted
+from collector.takeover import StartMoment
 from invaders.cli import main
 from models.data import RecordingDataset
 from models.policy import Policy
@@ -85,13 +91,29 @@ def test_a_scripted_players_continuations_with_its_own_noise_are_its_next_k_step
 
 
 @pytest.mark.slow
-def test_other_noise_seeds_give_a_matched_c2st_interval_containing_one_half(people, tmp_path):
-    starts = _starts(people, 60, seed=3)
-    own = play_matched(_agent(), starts, tmp_path / "own-takeover.h5", SHORT, streams=_own_noise)
-    other = play_matched(_agent(), starts, tmp_path / "other-takeover.h5", SHORT)  # (seed, c)
+def test_other_noise_seeds_give_a_matched_c2st_interval_containing_one_half(tmp_path):
+    """The recording's own next steps against the same player's continuations with other noise
+    (each continuation ``c`` its stream ``default_rng([0, c])``): the null. The starts' windows
+    share no step here; where they do, the person's windows hold the same recorded steps, and
+    folds by start alone let the classifier learn that one realisation (measured: 0.66, p 0.01,
+    on 60 starts in two 175-step episodes), which :func:`overlap_groups` prevents."""
+    config = dataclasses.replace(SHORT, max_episode_frames=2400)
+    source = tmp_path / "people" / "shield_shoot.h5"
+    source.parent.mkdir()
+    record_scripted(
+        "shield_shoot", str(source), episodes=4, epsilon=0.1, seed=SCRIPTED_SEED, config=config,
+        store_frames=False,
+    )  # fmt: skip
+    starts = _starts(source, 40, seed=3)
+    groups = starts.groups()
+    agent = ScriptedAgent("shield_shoot", 0.1, env_config=config)
+    own = play_matched(agent, starts, tmp_path / "own-takeover.h5", config, streams=_own_noise)
+    pairs = zip(own, starts.people, strict=True)
+    assert all(np.array_equal(a.actions, p.actions) for a, p in pairs)
+    other = play_matched(agent, starts, tmp_path / "other-takeover.h5", config)
     assert any(not np.array_equal(a.actions, b.actions) for a, b in zip(own, other, strict=True))
-    test = paired_c2st(own, other, config=C2STConfig(seed=1))
-    assert test.episodes == 60 and test.clips == 120
+    test = paired_c2st(own, other, groups=groups, config=C2STConfig(seed=1))
+    assert test.episodes == 40 and test.groups == len(set(groups)) >= 20
     assert test.accuracy_low <= 0.5 <= test.accuracy_high, test
 
 
@@ -126,14 +148,27 @@ def test_matched_statistics_of_a_hand_made_case():
     assert 0 <= low <= 0.5 <= high <= 1
     # windows of 4 steps hold no 32-step clip: no c2st, and one sentence why
     assert v["c2st_matched_accuracy"] is None and len(lines) == 1
-    assert "matched c2st needs 5 starts" in lines[0] and "\n" not in lines[0]
+    assert "matched c2st needs 5 groups of starts" in lines[0] and "\n" not in lines[0]
     assert st.action_kl(people, people) == 0  # the estimator the columns share with action_kl
+
+
+def _moments(steps, episode=0):
+    return [StartMoment(Path("p.h5"), "", episode, 0, s, 4 * s, 0) for s in steps]
+
+
+def test_starts_whose_windows_share_a_step_are_one_fold_group():
+    # windows of 4 steps: 10-13 and 13-16 share step 13; 17 is apart; another episode is apart
+    moments = _moments([10, 13, 17, 40]) + _moments([10], episode=1)
+    assert overlap_groups(moments, 4) == [0, 0, 1, 2, 3]
+    assert overlap_groups(list(reversed(moments)), 4) == [3, 2, 1, 0, 0]
+    # pairs of two starts (the twin's): a pair links its two groups, so 0-1 and 1-2 are one
+    assert linked_groups([0, 1, 3], [1, 2, 4]) == [0, 0, 1]
 
 
 def test_the_human_reference_twin_is_the_people_split_in_two():
     rng = np.random.default_rng(0)
     people = [_window(rng.integers(0, 6, 4), int(s), int(s) % 2) for s in range(10)]
-    starts = MatchedStarts([None] * 10, 4, 0, people)
+    starts = MatchedStarts(_moments(range(10, 110, 10)), 4, 0, people)
     twin = human_twin(starts, seed=0, resamples=0, c2st=None)
     assert twin.values["matched_lives_lost"] == 0.5  # the people's own, all ten starts
     assert twin.values["matched_score"] == 4.5
