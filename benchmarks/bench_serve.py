@@ -25,8 +25,11 @@ waits for its session to be saved. Reported per N:
   processes) over the play window, per participant, as a share of one core; per frame the
   participants received, split into the front's and the workers', against the baseline's per
   frame: the same work (step, record with frames, encode the frame) of a bare GameSession,
-  timed unthrottled in a fresh process before and after each level (what serving a frame
-  costs beyond a bare GameSession's, whatever the frame rate reached); nginx's CPU per frame;
+  timed in a fresh process before and after each level, unthrottled and paced at 60 Hz by
+  its own pacer as the window plays it (a paced frame costs more: it starts on caches that
+  other processes used while it slept, as a server's frame does), so the ratio is what
+  serving a frame costs beyond a bare GameSession's, whatever the frame rate reached; nginx's
+  CPU per frame;
 * files: every session's file present and verified (``replay --verify``: each episode
   re-simulated to its RAM, rewards and stored frames), no journal left, and the server's exit
   line saying every session is saved (with several servers: how many files each holds). Any
@@ -59,22 +62,26 @@ ROOT = Path(__file__).resolve().parent.parent
 MOVE_KEYS = ["ArrowLeft", "ArrowRight", "KeyA", "KeyD", "Space"]
 
 
-def baseline_frame_cost(frames: int = 600) -> float:
-    """CPU seconds per frame of one GameSession unthrottled: step, record with frames, and the
-    server's frame encoding (palette indices, zlib level 1)."""
+def baseline_frame_cost(frames: int = 600, fps: float | None = None) -> float:
+    """CPU seconds per frame of one GameSession: step, record with frames, and the server's
+    frame encoding (palette indices, zlib level 1); unthrottled, or paced at ``fps`` by its own
+    pacer as the window plays it (sleeping between frames, as a server's worker does: each
+    frame then starts on caches other processes have used meanwhile)."""
     from collector.game import GameSession
     from collector.screens import KeyInput
 
     with tempfile.TemporaryDirectory() as tmp:
-        s = GameSession(player="B0", out_dir=tmp, seed=0, fps=None)
+        s = GameSession(player="B0", out_dir=tmp, seed=0, fps=fps, allow_slow=True, spin=False)
         s.step([KeyInput("Enter")])
         s.step([KeyInput("ArrowRight")])
+        s.restart_clock()
         indices = np.zeros((210, 160), dtype=np.uint8)
         start = time.process_time()
         for i in range(frames):
             s.step([KeyInput("Space", i % 20 < 10)])
             s.recorder.stepper.ale.getScreen(indices)
             zlib.compress(indices.data, 1)
+            s.pace()
         cost = (time.process_time() - start) / frames
         s.request_stop()
         s.step([])
@@ -361,14 +368,14 @@ def wait_answering(url: str, proxy: subprocess.Popen) -> None:
     raise SystemExit("nginx did not answer within 60 s")
 
 
-def fresh_baseline() -> float:
-    """:func:`baseline_frame_cost` in a fresh process (as fresh as the servers it is compared
-    with: nothing imported or warmed by this one)."""
+def fresh_baseline() -> np.ndarray:
+    """:func:`baseline_frame_cost` unthrottled and paced at 60 Hz, in a fresh process (as fresh
+    as the servers it is compared with: nothing imported or warmed by this one)."""
     r = subprocess.run(
         [sys.executable, str(Path(__file__).resolve()), "--baseline-only"],
         capture_output=True, text=True, cwd=ROOT, check=True,
     )  # fmt: skip
-    return float(r.stdout.split()[-1])
+    return np.array([float(x) for x in r.stdout.split()[-2:]])
 
 
 def main() -> None:
@@ -396,7 +403,7 @@ def main() -> None:
     ap.add_argument("--baseline-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.baseline_only:
-        print(baseline_frame_cost())
+        print(baseline_frame_cost(), baseline_frame_cost(300, fps=60.0))
         return
     if args.servers < 1 or (args.servers > 1) != (args.proxy is not None):
         raise SystemExit("bench_serve: --servers 2 or more goes with --proxy nginx, and only so")
@@ -405,14 +412,16 @@ def main() -> None:
     serve_flags = [] if args.workers is None else ["--workers", str(args.workers)]
     print("load average before: " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
     setup = f"{args.servers} server(s)" + (" behind nginx" if args.proxy else "")
-    print(f"{setup}; the baseline (step, record, encode one frame of a bare GameSession, "
-          "unthrottled) is timed in a fresh process before and after each level")  # fmt: skip
+    print(f"{setup}; the baselines (step, record, encode one frame of a bare GameSession, "
+          "unthrottled and paced at 60 Hz) are timed in a fresh process before and after each "
+          "level")  # fmt: skip
     print(
         "| N | frames/s per participant | lateness p50 / p99 / max (ms) | of which stepped and "
         "encoded, p50 / p99 (ms) | frames > 4 ms late | "
         "recorded | delivered | dropped | KB/s per participant | CPU per participant "
-        "(% of a core) | server CPU per frame (ms): front + workers | baseline (ms) | "
-        "vs a bare GameSession's | nginx CPU per frame (ms) | files verified (per server) | "
+        "(% of a core) | server CPU per frame (ms): front + workers | a bare GameSession's "
+        "(ms): unthrottled / paced at 60 Hz | server vs bare: unthrottled / paced | "
+        "nginx CPU per frame (ms) | files verified (per server) | "
         "load average (1 min) after |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -421,7 +430,7 @@ def main() -> None:
         for n in args.participants:
             before = fresh_baseline()
             r = run_level(n, args.seconds, Path(tmp), serve_flags, args.servers)
-            cost = (before + fresh_baseline()) / 2
+            cost, paced = (before + fresh_baseline()) / 2
             per = r["cpu_s"] / r["window_s"] / n
             fps = r["window_frames"] / r["window_s"] / n
             frames = max(r["window_frames"], 1)
@@ -433,8 +442,9 @@ def main() -> None:
                 f"{100 * r['late_4ms']:.2f}% | {r['recorded']:,} | {r['delivered']:,} | "
                 f"{r['dropped']:,} | {r['bytes_per_s'] / 1000:.1f} | {100 * per:.1f} | "
                 f"{per_frame * 1e3:.3f}: {r['front_cpu_s'] / frames * 1e3:.3f} + "
-                f"{r['workers_cpu_s'] / frames * 1e3:.3f} | {cost * 1e3:.3f} | "
-                f"{per_frame / cost:.2f}x | {nginx} | "
+                f"{r['workers_cpu_s'] / frames * 1e3:.3f} | {cost * 1e3:.3f} / "
+                f"{paced * 1e3:.3f} | {per_frame / cost:.2f}x / {per_frame / paced:.2f}x | "
+                f"{nginx} | "
                 f"{r['verified']} of {n} ({' + '.join(map(str, r['spread']))}) | "
                 f"{os.getloadavg()[0]:.1f} |",
                 flush=True,

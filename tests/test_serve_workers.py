@@ -129,12 +129,20 @@ class FakePipe:
 
     def __init__(self):
         self.sent: list = []
+        self.quiet, self.unused = os.pipe()  # what the worker waits on: nothing comes
 
     def send(self, batch) -> None:
         self.sent += batch
 
     def poll(self, timeout: float = 0) -> bool:
         return False
+
+    def fileno(self) -> int:
+        return self.quiet
+
+    def close(self) -> None:
+        os.close(self.quiet)
+        os.close(self.unused)
 
 
 def test_a_session_finished_on_its_thread_plays_no_frame_after_esc(tmp_path, monkeypatch):
@@ -199,3 +207,4 @@ def test_a_session_finished_on_its_thread_plays_no_frame_after_esc(tmp_path, mon
     with Recording(path) as rec:
         assert rec[0].length == played
     assert verified(path)
+    pipe.close()

@@ -30,6 +30,7 @@ import dataclasses
 import json
 import multiprocessing
 import os
+import select
 import signal
 import threading
 import time
@@ -176,6 +177,7 @@ class Worker:
         from collector.web.server import StudyServer
 
         self.pipe = pipe
+        self.pipe_fd = pipe.fileno()
         self.fps = fps
         self.outgoing: list[tuple] = []
         self.counts: dict[str, int] = {}
@@ -241,15 +243,22 @@ class Worker:
         conn.session, conn.screen = session, Screen(conn)
         self.sessions[number] = conn
 
+    def waiting(self, timeout: float) -> bool:
+        """Whether the front has sent something, waiting up to ``timeout`` s for it: select's
+        microseconds (a worker has few descriptors). Connection.poll waits in whole
+        milliseconds rounded up, a frame late by up to 1 ms, and builds a selector each call
+        (~25 us, several times a frame)."""
+        return bool(select.select([self.pipe_fd], [], [], timeout)[0])
+
     def read(self, timeout: float) -> bool:
         """Take every message waiting (waiting up to ``timeout`` for the first); False once the
         front has gone."""
         try:
-            if not self.pipe.poll(timeout):
+            if not self.waiting(timeout):
                 return True
             while True:
                 self.take(self.pipe.recv())
-                if not self.pipe.poll(0):
+                if not self.waiting(0):
                     return True
         except (EOFError, OSError):
             return False
@@ -389,6 +398,7 @@ class WorkerHandle:
     journals: dict[int, str] = dataclasses.field(default_factory=dict)
     ready: bool = False
     gone: bool = False
+    poller: Any = None  # a select.poll of the pipe (whether more is waiting)
 
 
 class WorkerPool:
@@ -414,7 +424,8 @@ class WorkerPool:
         )  # fmt: skip
         process.start()
         worker_end.close()
-        handle = WorkerHandle(index, process, front_end)
+        handle = WorkerHandle(index, process, front_end, poller=select.poll())
+        handle.poller.register(front_end.fileno(), select.POLLIN)
         self.loop.add_reader(front_end.fileno(), self._readable, handle)
         self.started += 1
         return handle
@@ -471,7 +482,9 @@ class WorkerPool:
 
     def _readable(self, worker: WorkerHandle) -> None:
         try:
-            while worker.pipe.poll(0):
+            # Every message waiting (a poll object of its own: Connection.poll builds a
+            # selector each call, ~25 us, twice a message).
+            while worker.poller.poll(0):
                 for item in worker.pipe.recv():
                     self._deliver(worker, item)
         except (EOFError, OSError):
