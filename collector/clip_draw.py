@@ -193,6 +193,7 @@ def draw_matched(
     if not paths:
         raise InvadersError(f"{flag} names no recordings")
     digests: dict[Path, str] = {}
+    sources: dict[Path, tuple[EnvConfig, str, list[int]]] = {}  # game, source, episode lengths
     steps_of: dict[int, Path] = {}
     by_start: dict[tuple[str, int, int], list[Clip]] = {}
     people: dict[tuple[str, int, int], Clip] = {}
@@ -220,17 +221,15 @@ def draw_matched(
                 )
             key = (str(person_file), start.episode, start.frame)
             if key not in people:
-                with Recording(person_file) as src:
-                    origin_length = (
-                        src.episode(start.episode).length if start.episode < len(src) else -1
+                if person_file not in sources:  # read once per file
+                    with Recording(person_file) as src:
+                        sources[person_file] = (src.env_config, src.source, list(src.lengths))
+                src_config, human_source, lengths = sources[person_file]
+                if src_config != config or start.episode >= len(lengths):
+                    raise InvadersError(
+                        f"{where} continues {person_file}, which holds no such episode of its game"
                     )
-                    if src.env_config != config or start.episode >= len(src):
-                        raise InvadersError(
-                            f"{where} continues {person_file}, which holds no such episode of "
-                            "its game"
-                        )
-                    human_source = src.source
-                if not 1 <= start.frame <= origin_length - clip_frames + 1:
+                if not 1 <= start.frame <= lengths[start.episode] - clip_frames + 1:
                     raise InvadersError(
                         f"{where} starts at frame {start.frame} of {person_file} episode "
                         f"{start.episode}, which does not hold {steps} agent steps after it"

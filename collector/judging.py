@@ -120,11 +120,16 @@ class ClipFrames:
             self._frames = EpisodeFrames(episode)
             self.simulated = not self._frames.episode.has_frames
             self._ready_to = -1  # the frame the simulation has reached (re-simulated clips)
-            if self.clip.start < 0:  # it opens on the screen its episode begins from
-                self._opening = _start_screen(episode)
-            if self.simulated:  # the reset (a continuation's: its source at the start), and
-                self._frames[0]  # the episode's first frame
+            if self.simulated:
+                if self.clip.start < 0:  # it opens on the screen its episode begins from:
+                    # EpisodeFrames' frame -1, right after its begin (a continuation's: its
+                    # source replayed to the start); frame 0 begins again from the replay's
+                    # cached state (no second replay), and frames then run forward
+                    self._opening = self._frames[-1].copy()
+                self._frames[0]  # the reset, and the episode's first frame
                 self._ready_to = 0
+            elif self.clip.start < 0:  # stored frames hold no start screen: the replay's own
+                self._opening = _start_screen(episode)
         except BaseException:
             if hasattr(self, "_frames"):
                 self._frames.close()

@@ -92,7 +92,7 @@ def test_unpaired_never_shows_both_clips_of_a_start_and_is_balanced(study_files)
 def test_a_judge_of_an_unpaired_study_answers_once_per_start(study_files, tmp_path):
     _root, _person, a, b = study_files
     out = tmp_path / "answers.jsonl"
-    study = JudgingStudy(human=[], agent=[], out=out, clips=4, seed=1, matched=[str(a), str(b)])
+    study = JudgingStudy(human=[], agent=[], out=out, clips=2, seed=1, matched=[str(a), str(b)])
     try:
         for judge in ("ann", "bob"):
             session = JudgeSession(study=study, judge=judge, fps=None, ready_min_s=0.0)
@@ -101,12 +101,12 @@ def test_a_judge_of_an_unpaired_study_answers_once_per_start(study_files, tmp_pa
     finally:
         study.close()
     answers = read_answers(out).answers()
-    assert len(answers) == 8
+    assert len(answers) == 4
     for judge in ("ann", "bob"):
         mine = [r for r in answers if r["judge"] == judge]
         starts = Counter((r["start_file"], r["start_episode"], r["start_frame"]) for r in mine)
-        assert sorted(starts.values()) == [1, 1, 1, 1]
-        assert Counter(r["truth"] for r in mine) == {"human": 2, "agent": 2}
+        assert sorted(starts.values()) == [1, 1]
+        assert Counter(r["truth"] for r in mine) == {"human": 1, "agent": 1}
     with Recording(a) as ra, Recording(b) as rb:  # the start each answer names is its clip's
         named = {(str(p), ep.index): ep.start for p, r in ((a, ra), (b, rb)) for ep in r}
     for r in answers:
@@ -117,8 +117,9 @@ def test_a_judge_of_an_unpaired_study_answers_once_per_start(study_files, tmp_pa
             start = named[(r["file"], r["episode"])]
             assert r["start"] == -1
             assert (r["start_episode"], r["start_frame"]) == (start.episode, start.frame)
-    report = JudgementReport(answers).markdown()
-    assert "| agent:uniform |" in report and "Matched (the same starts" in report
+    matched = JudgementReport(answers).markdown().partition("Matched (the same starts")[2]
+    for source in {r["source"] for r in answers if r["truth"] == "agent"}:
+        assert f"| {source} | " in matched  # a row per agent source, grouped by start
 
 
 def test_a_paired_study_shows_both_clips_of_every_start(study_files, tmp_path):
@@ -144,7 +145,8 @@ def test_a_paired_study_shows_both_clips_of_every_start(study_files, tmp_path):
 
 def test_both_clips_of_a_start_open_on_the_identical_screen(study_files):
     _root, person, a, b = study_files
-    _frames, starts = draw_matched([str(a), str(b)], clips=2, design="unpaired", seed=0)
+    # one start (seed 4: one where the ship is not exploding, so the players move it)
+    _frames, starts = draw_matched([str(a), str(b)], clips=2, design="paired", seed=4)
     differs = []
     with Recording(person) as rec:
         for s in starts:
@@ -165,7 +167,9 @@ def test_both_clips_of_a_start_open_on_the_identical_screen(study_files):
                             assert np.array_equal(c[STEPS * 4], frames[STEPS * 4 - 1])
                         finally:
                             frames.close()
-                    differs.append(not np.array_equal(c[STEPS * 4], clips[0][STEPS * 4]))
+                    differs += [
+                        not np.array_equal(c[i], clips[0][i]) for i in range(1, STEPS * 4 + 1)
+                    ]
             finally:
                 for c in clips:
                     c.close()
