@@ -71,7 +71,15 @@ def objects_run(tmp_path_factory):
 def _played(path):
     with Recording(path) as rec:
         return rec.metadata, [
-            (ep.actions.copy(), ep.rewards.copy(), ep.lives.copy(), ep.ram.copy(), ep.attrs)
+            (
+                ep.actions.copy(),
+                ep.rewards.copy(),
+                ep.lives.copy(),
+                ep.ram.copy(),
+                ep.frame_number.copy(),
+                ep.frames[:] if ep.has_frames else None,
+                ep.attrs,
+            )
             for ep in rec
         ]
 
@@ -80,11 +88,18 @@ def _same_continuations(a, b) -> None:
     meta_a, eps_a = _played(a)
     meta_b, eps_b = _played(b)
     assert len(eps_a) == len(eps_b) == STARTS
-    for key in ("continuation_steps", "rollout_seed", "source", "player", "env_config"):
+    for key in (
+        "continuation_steps",
+        "rollout_seed",
+        "source",
+        "player",
+        "env_config",
+        "has_frames",
+    ):
         assert meta_a[key] == meta_b[key]
     for (*cols_a, attrs_a), (*cols_b, attrs_b) in zip(eps_a, eps_b, strict=True):
         for x, y in zip(cols_a, cols_b, strict=True):
-            assert np.array_equal(x, y)
+            assert (x is None and y is None) or np.array_equal(x, y)
         assert {k: v for k, v in attrs_a.items() if k not in CLOCK} == {
             k: v for k, v in attrs_b.items() if k not in CLOCK
         }  # the seed, the start, the score, the length, the end
@@ -101,16 +116,17 @@ def test_parts_played_apart_are_checked_resumed_and_merged_into_the_local_file(
 ):
     """Each task's part is checked before it is kept (a part of other continuations is refused,
     nothing is written); a run cut short plans only what no part holds; the merged file has the
-    local run's continuations, its starts named from its own folder, and replays."""
+    local run's continuations (frames too), its starts named from its own folder, and
+    replays."""
     spec = AgentSpec(CheckpointRef.of(objects_run))
     policy = build(spec)
     local = takeover(policy, people, tmp_path / "here", starts=STARTS, steps=STEPS, seed=5,
-                     progress=False)  # fmt: skip
+                     store_frames=True, progress=False)  # fmt: skip
     source = people / "shield_shoot.h5"
     moments = sample_starts([source], STARTS, steps=STEPS, seed=5)
     path = tmp_path / "there" / local.name
     job = TakeoverJob(spec, tuple(moments), path, SHORT, safe_name(policy.name), 5, STEPS,
-                      "objects")  # fmt: skip
+                      "objects", store_frames=True)  # fmt: skip
     assert plan_takeover(job, 2) == ([], [(0, 2), (2, 1)], [])
     threads = torch.get_num_threads()  # a task sets its worker's threads
     try:
