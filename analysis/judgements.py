@@ -131,8 +131,11 @@ class MatchedScore:
 
 def matched_scores(answers: Sequence[dict]) -> list[MatchedScore]:
     """Per agent source of a matched study's answers (those that name their start), its
-    matched accuracy grouped by start: its clips' answers and the person's at the starts it
-    was judged at. Empty for answers of whole-game studies."""
+    matched accuracy grouped by start: at each start it continues (its clip's answers name it,
+    or the person's clip's ``start_agents`` list it), its clips' answers and the person's. In
+    an unpaired study a judge sees one clip of a start, so with few judges a start may hold
+    answers on one kind only; it still counts (each start is the person's for about half the
+    judges). Empty for answers of whole-game studies."""
     by_start: dict[tuple, list[dict]] = defaultdict(list)
     for a in answers:
         if "start_file" in a:
@@ -142,7 +145,12 @@ def matched_scores(answers: Sequence[dict]) -> list[MatchedScore]:
     for source in sources:
         per_start, person, agent = [], [0, 0], [0, 0]
         for group in by_start.values():
-            if not any(a["truth"] == "agent" and a["source"] == source for a in group):
+            if not any(
+                a["source"] == source
+                if a["truth"] == "agent"
+                else source in a.get("start_agents", ())
+                for a in group
+            ):
                 continue
             mine = [a for a in group if a["truth"] == "human" or a["source"] == source]
             per_start.append((sum(a["answer"] == a["truth"] for a in mine), len(mine)))

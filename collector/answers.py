@@ -34,6 +34,8 @@ ANSWERS = ("human", "agent")
 CONFIDENCES = (1, 2, 3)
 #: A matched study's records name the start their clip begins from (docs/takeover.md "Matched
 #: judging"): the person's recording, episode and frame; records of other studies have none.
+#: The person's clip of a start also lists the sources of the agents that continue it
+#: (``start_agents``).
 MATCHED_KEYS = ("start_file", "start_episode", "start_frame")
 #: A matched study's designs (``collector.clip_draw.DESIGNS``).
 MATCHED_DESIGNS = ("unpaired", "paired")
@@ -91,6 +93,9 @@ def _check_answer(rec: dict, where: str) -> dict:
             )
         ):
             raise ValueError("start_file, start_episode, start_frame")
+        agents = rec.get("start_agents", [])
+        if not isinstance(agents, list) or not all(isinstance(a, str) for a in agents):
+            raise ValueError("start_agents")
         if not isinstance(rec["file"], str) or rec["truth"] not in ANSWERS:
             raise ValueError("file")
         if not isinstance(rec["source"], str):

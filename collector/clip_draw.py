@@ -12,7 +12,7 @@ the person's or an agent's clip of each start (``unpaired``), or both (``paired`
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +41,9 @@ class Clip:
     start_file: str | None = None
     start_episode: int | None = None
     start_frame: int | None = None
+    # the person's clip of a matched start: the sources of the agents that continue it (so a
+    # report knows the starts each agent was judged against, whoever saw which clip)
+    start_agents: tuple[str, ...] | None = None
 
     @property
     def key(self) -> tuple[str, int, int, int]:
@@ -252,7 +255,11 @@ def draw_matched(
         )
     rng = np.random.default_rng(seed)
     chosen = sorted(rng.choice(len(keys), size=wanted, replace=False).tolist())
-    starts = [MatchedStart(people[keys[i]], tuple(by_start[keys[i]])) for i in chosen]
+    starts = []
+    for i in chosen:
+        agents = tuple(by_start[keys[i]])
+        continued_by = tuple(sorted({c.source for c in agents}))
+        starts.append(MatchedStart(replace(people[keys[i]], start_agents=continued_by), agents))
     return clip_frames, starts
 
 

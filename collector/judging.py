@@ -574,6 +574,10 @@ class JudgeSession:
         if c.matched_start is None:  # a whole-game study's records are as they were
             for key in MATCHED_KEYS:
                 del clip[key]
+        if c.start_agents is None:  # only the person's clip of a matched start has them
+            del clip["start_agents"]
+        else:
+            clip["start_agents"] = list(c.start_agents)  # as the file holds it
         return {
             "kind": kind,
             "judge": self.judge,

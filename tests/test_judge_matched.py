@@ -2,6 +2,7 @@
 agent's, never both unless the study is paired; the clips of a start open on the same screen;
 the answers name the start and the report groups by it. Headless, through JudgeSession."""
 
+import dataclasses
 import shutil
 import threading
 import time
@@ -113,6 +114,7 @@ def test_a_judge_of_an_unpaired_study_answers_once_per_start(study_files, tmp_pa
         assert r["frames"] == STEPS * 4 + 1
         if r["truth"] == "human":  # the person's clip: their recording, from the start's screen
             assert (r["file"], r["start"]) == (r["start_file"], r["start_frame"] - 1)
+            assert r["start_agents"] == ["agent:random", "agent:uniform"]  # who continues it
         else:  # an agent's: its continuation, from the screen it begins from
             start = named[(r["file"], r["episode"])]
             assert r["start"] == -1
@@ -177,31 +179,37 @@ def test_both_clips_of_a_start_open_on_the_identical_screen(study_files):
 
 
 def test_the_report_groups_matched_answers_by_start():
-    def answer(start, truth, said, source):
-        return {"judge": "j", "truth": truth, "answer": said, "source": source,
-                "start_file": "p.h5", "start_episode": 0, "start_frame": start}  # fmt: skip
+    def answer(start, truth, said, source, agents=("agent:x",)):
+        a = {"judge": "j", "truth": truth, "answer": said, "source": source,
+             "start_file": "p.h5", "start_episode": 0, "start_frame": start}  # fmt: skip
+        return {**a, "start_agents": list(agents)} if truth == "human" else a
 
     answers = [
         answer(20, "human", "human", "human"),  # start 20: 2 of 2 right
         answer(20, "agent", "agent", "agent:x"),
-        answer(24, "human", "agent", "human"),  # start 24: 0 of 1 right
+        answer(24, "human", "agent", "human"),  # start 24: 0 of 1 (only the person's judged)
         answer(28, "agent", "agent", "agent:x"),  # start 28: 2 of 3 right
         answer(28, "agent", "human", "agent:x"),
         answer(28, "human", "human", "human"),
-        answer(32, "agent", "human", "agent:y"),  # another agent's start only
+        answer(32, "agent", "human", "agent:y"),  # agent:y's starts: 0 of 1, and 1 of 1
+        answer(36, "human", "human", "human", agents=("agent:y",)),
     ]
     x, y = matched_scores(answers)
-    assert x.source == "agent:x" and x.per_start == ((2, 2), (2, 3))  # start 24: no agent:x
-    assert x.accuracy == pytest.approx((1 + 2 / 3) / 2)
+    assert x.source == "agent:x" and x.per_start == ((2, 2), (0, 1), (2, 3))
+    assert x.accuracy == pytest.approx((1 + 0 + 2 / 3) / 3)
+    spread = np.std([1, 0, 2 / 3], ddof=1) / np.sqrt(3) * 1.959963984540054
+    assert x.accuracy + spread > 1 and x.interval == (0.0, 1.0)  # clipped both sides
+    half = x.per_start[:1] + x.per_start[2:]  # without start 24: clipped above only
     spread = np.std([1, 2 / 3], ddof=1) / np.sqrt(2) * 1.959963984540054
-    assert x.interval == pytest.approx((x.accuracy - spread, 1.0))
+    clipped = dataclasses.replace(x, per_start=half)
+    assert clipped.interval == pytest.approx((clipped.accuracy - spread, 1.0))
     assert (x.person_said_human, x.person_answers, x.agent_said_human, x.agent_answers) == (
-        2, 2, 1, 3,
+        2, 3, 1, 3,
     )  # fmt: skip
-    assert y.per_start == ((0, 1),) and y.interval == (0.0, 1.0)
-    assert matched_scores([{**a, "start_file": None} for a in answers][:0]) == []
+    assert y.per_start == ((0, 1), (1, 1)) and y.accuracy == 0.5 and y.interval == (0.0, 1.0)
+    assert matched_scores([{k: v for k, v in a.items() if "start" not in k} for a in answers]) == []
     csv = JudgementReport(answers).csv_text()
-    assert "matched,agent:x,agent,5,0.333333" in csv and ",2," in csv
+    assert "\nmatched,agent:x,agent,6,0.333333," in csv and ",3,0." in csv
 
 
 def test_bad_matched_input_is_one_sentence(study_files, tmp_path, capsys):
