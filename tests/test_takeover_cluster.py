@@ -37,7 +37,7 @@ from collector.replay import file_sha256, replay_episode
 from collector.takeover import sample_starts
 from invaders.cli import main
 from models.checkpoint import save_networks
-from models.networks import ObjectsActorCritic
+from models.networks import ActorCritic, ObjectsActorCritic
 from models.policy import AgentSpec, CheckpointRef, build
 
 from . import test_cluster
@@ -217,6 +217,24 @@ def test_takeover_on_ray_is_the_local_one_and_resumes_without_its_finished_parts
     assert planned[-1] == [(1, 1)]  # only the lost part was played again
     _same_continuations(local, again / local.name)
     assert not job.parts.exists()
+
+
+@pytest.mark.slow  # a local Ray node: 30 s and more to start here
+@needs_ray
+def test_pixels_and_scripted_players_continue_on_ray_as_here(people, tmp_path, ray_local):
+    """A pixels network (its frame stack from the person's last steps) and a scripted player
+    (which watches the person's game up to each start) continue as they do here."""
+    torch.manual_seed(4)
+    pixels = tmp_path / "pixels.pt"
+    save_networks(pixels, "a2c", {"policy": ActorCritic()}, SHORT)
+    for who in (["--agent", str(pixels)], ["--scripted", "shield_shoot", "--epsilon", "0.3"]):
+        args = ["rollout", *who, "--from-human", str(people), "--starts", str(STARTS)]
+        args += ["--steps", str(STEPS), "--seed", "2", "--device", "cpu", "--name", "p"]
+        assert main([*args, "--out", str(tmp_path / "here")]) == 0
+        assert main([*args, "--out", str(tmp_path / "ray"), "--cluster", "auto"]) == 0
+        _same_continuations(tmp_path / "here" / "p-takeover.h5", tmp_path / "ray" / "p-takeover.h5")
+        for f in (tmp_path / "here" / "p-takeover.h5", tmp_path / "ray" / "p-takeover.h5"):
+            f.unlink()
 
 
 @pytest.mark.slow  # a local Ray node: 30 s and more to start here
