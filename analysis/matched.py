@@ -21,18 +21,21 @@ that no difference in survival before a start (which game phases a row reaches) 
   start redrawn together); and ``c2st_matched_accuracy``, :func:`paired_c2st`.
 * **The paired c2st** (:func:`paired_c2st`): the features of :mod:`analysis.c2st` on the
   windows' 32-step clips (a start's clips on both sides, as many on each as the shorter side
-  has); folds dealt by start, so a start's clips (both sides) are never split between training
-  and test; the same logistic regression; the permutation null swaps the two sides' labels
-  within each start (each start's labels kept or exchanged, with probability 1/2), refitting
-  and re-dealing the folds each time; ``p`` and the calibrated interval as in
+  has); folds dealt by groups of starts (:func:`overlap_groups`: starts whose windows share a
+  recorded step are one group), so a start's clips (both sides) and the person's overlapping
+  windows are never split between training and test; the same logistic regression; the
+  permutation null swaps the two sides' labels within each group (kept or exchanged, with
+  probability 1/2), refitting and re-dealing the folds each time; ``p`` and the calibrated
+  interval as in
   :mod:`analysis.c2st`. Two clips of one start share the game state, so the screen features
   carry almost nothing: what is left to tell them apart is the behaviour.
 * **The human-reference row's matched twin** (:func:`human_twin`): other players'
   continuations from these starts do not exist (they did not play from them), so its matched
-  columns are the null of the people's own windows split in two: the starts are split at
-  random (seeded) into halves A and B, paired in order, and B's windows stand as the row
-  against A's (the KLs, the paired c2st); its lives lost and score are the people's own over
-  ``K`` (what an imitator that survives as people do shows there).
+  columns are the null of the people's own windows split in two: the fold groups of starts
+  (:func:`overlap_groups`) are split at random (seeded) into halves A and B, and B's windows
+  stand as the row against A's (the KLs; the c2st of :mod:`analysis.c2st` on the same clips,
+  two samples of groups, since the halves share no start to pair by); its lives lost and score
+  are the people's own over ``K`` (what an imitator that survives as people do shows there).
 """
 
 from __future__ import annotations
@@ -46,7 +49,13 @@ from pathlib import Path
 import numpy as np
 
 from analysis import statistics as st
-from analysis.c2st import C2STConfig, C2STResult, fit_logistic, permutation_interval
+from analysis.c2st import (
+    C2STConfig,
+    C2STResult,
+    classifier_two_sample_test,
+    fit_logistic,
+    permutation_interval,
+)
 from analysis.rollout import safe_name
 from analysis.takeover import play_continuations
 from collector.errors import InvadersError
@@ -277,28 +286,48 @@ def window_loglik(
 def human_twin(
     starts: MatchedStarts, *, seed, resamples: int, c2st: C2STConfig | None, report=None
 ) -> MatchedResult:
-    """The human-reference row's matched columns: the people's windows split in two (module
-    docstring)."""
+    """The human-reference row's matched columns: the people's windows split in two by their
+    fold groups (:meth:`MatchedStarts.groups`, a seeded half of the groups against the other),
+    compared by the same KLs and, as two samples of groups (a group wholly on one side), by
+    :func:`analysis.c2st.classifier_two_sample_test` on the same clips; its lives lost and score
+    are the people's own (module docstring)."""
     people = starts.people
     seeds = [int(x) for x in np.atleast_1d(seed)]
     rng = np.random.default_rng([*seeds, zlib.crc32(TWIN.encode())])
-    order = rng.permutation(len(people))
-    half = len(people) // 2
-    if half < 1:
-        raise InvadersError(f"{len(people)} start cannot be split in two for the matched twin")
-    a = [people[i] for i in order[:half]]
-    b = [people[i] for i in order[half : 2 * half]]
-    own = starts.groups()
-    groups = linked_groups([own[i] for i in order[:half]], [own[i] for i in order[half : 2 * half]])
-    result = matched_statistics(
-        b, a, seed=[*seeds, 1], resamples=resamples, c2st=c2st, groups=groups, name=TWIN,
-        report=report,
-    )  # fmt: skip
+    group = np.asarray(starts.groups(), dtype=np.int64)
+    names = np.unique(group)
+    chosen = set(rng.permutation(names)[: len(names) // 2].tolist())
+    a = [i for i in range(len(people)) if group[i] in chosen]
+    b = [i for i in range(len(people)) if group[i] not in chosen]
+    if not a or not b:
+        raise InvadersError(
+            f"{len(names)} group of starts cannot be split in two for the matched twin"
+        )
+    side_a, side_b = [people[i] for i in a], [people[i] for i in b]
     own = own_columns(people, seed=seed, resamples=resamples)
-    for key in ("matched_lives_lost", "matched_score"):
-        result.values[key] = own.values[key]
-        if key in own.intervals:
-            result.intervals[key] = own.intervals[key]
+    values = dict(own.values)
+    intervals = dict(own.intervals)
+    cand, human = _summaries(side_b), _summaries(side_a)
+    values["matched_action_kl"] = st.action_kl(cand, human)
+    values["matched_pair_kl"] = st.action_pair_kl(cand, human)
+    if resamples:
+        boot = st.bootstrap_intervals(cand, human, resamples=resamples, seed=[*seeds, 1])
+        intervals["matched_action_kl"] = boot["action_kl"]
+        intervals["matched_pair_kl"] = boot["action_pair_kl"]
+    result = MatchedResult(values, intervals)
+    if c2st is not None:
+        try:
+            test = classifier_two_sample_test(
+                side_a, side_b, groups_a=group[a].tolist(), groups_b=group[b].tolist(),
+                names=("half of the people's windows", TWIN), config=c2st,
+            )  # fmt: skip
+        except InvadersError as exc:
+            if report:
+                report(f"row {TWIN}: no matched c2st ({exc})")
+        else:
+            result.c2st = test
+            values["c2st_matched_accuracy"], values["c2st_matched_p"] = test.accuracy, test.p
+            intervals["c2st_matched_accuracy"] = (test.accuracy_low, test.accuracy_high)
     return result
 
 
@@ -364,25 +393,6 @@ def overlap_groups(moments: Sequence[StartMoment], steps: int) -> list[int]:
         group[c] = current
         last = (key, m.step)
     return group
-
-
-def linked_groups(a: Sequence[int], b: Sequence[int]) -> list[int]:
-    """Fold groups of pairs whose two windows come from starts of groups ``a[i]`` and ``b[i]``
-    (the human-reference twin's pairs of two starts): pairs that share a group, on either side,
-    are one group (union-find)."""
-    parent: dict[tuple[int, int], tuple[int, int]] = {}
-
-    def find(x):
-        parent.setdefault(x, x)
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for ga, gb in zip(a, b, strict=True):  # a group id names the same starts on both sides
-        parent[find((0, ga))] = find((0, gb))
-    roots: dict = {}
-    return [roots.setdefault(find((0, ga)), len(roots)) for ga in a]
 
 
 def _fit(x, label: np.ndarray, fold: np.ndarray, folds: int, l2: float) -> np.ndarray:

@@ -283,11 +283,13 @@ def matched_note(matched: str) -> str:
         "intervals: 95% percentile bootstrap over starts (both sides of a start redrawn "
         "together). `c2st_matched_accuracy` / `c2st_matched_p`: the classifier two-sample "
         "test on 32-step clips of the continuations against the people's clips from the same "
-        "starts, folds grouped by start, the null swapping the two sides within starts (its "
-        "interval calibrated as the c2st's). `human-reference`'s matched columns are its "
-        "matched twin: other players' continuations from these starts do not exist, so they "
-        "are the null of the people's own windows split in two (half the starts against the "
-        "other half; its lives lost and score are the people's own). Rows of existing "
+        "starts, folds grouped by start (starts whose windows share a step: one group), the "
+        "null swapping the two sides within groups (its interval calibrated as the c2st's). "
+        "`human-reference`'s matched columns are its matched twin: other players' "
+        "continuations from these starts do not exist, so they are the null of the people's "
+        "own windows split in two (half the groups of starts against the other half, by the "
+        "KLs and the unpaired c2st; its lives lost and score are the people's own). Rows of "
+        "existing "
         "recordings (`--compare`) cannot continue a game and have none."
     )
 

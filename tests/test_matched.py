@@ -14,7 +14,6 @@ from analysis.matched import (
     MatchedStarts,
     Window,
     human_twin,
-    linked_groups,
     matched_statistics,
     overlap_groups,
     paired_c2st,
@@ -161,8 +160,6 @@ def test_starts_whose_windows_share_a_step_are_one_fold_group():
     moments = _moments([10, 13, 17, 40]) + _moments([10], episode=1)
     assert overlap_groups(moments, 4) == [0, 0, 1, 2, 3]
     assert overlap_groups(list(reversed(moments)), 4) == [3, 2, 1, 0, 0]
-    # pairs of two starts (the twin's): a pair links its two groups, so 0-1 and 1-2 are one
-    assert linked_groups([0, 1, 3], [1, 2, 4]) == [0, 0, 1]
 
 
 def test_the_human_reference_twin_is_the_people_split_in_two():
