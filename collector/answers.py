@@ -80,9 +80,9 @@ def _check_answer(rec: dict, where: str) -> dict:
         if not isinstance(rec["judge"], str):
             raise ValueError("judge")
         check_player_name(rec["judge"])
-        for k in ("episode", "start", "frames", "clip"):
-            # start -1: a matched continuation's clip opens on the screen it begins from
-            if not integer(rec[k]) or not (-1 if k == "start" else 0) <= rec[k] < 2**63:
+        lowest = {"start": -1 if "start_file" in rec else 0}  # -1: a matched continuation's
+        for k in ("episode", "start", "frames", "clip"):  # clip opens on its start's screen
+            if not integer(rec[k]) or not lowest.get(k, 0) <= rec[k] < 2**63:
                 raise ValueError(k)
         given = [k for k in MATCHED_KEYS if k in rec]
         if given and (

@@ -338,3 +338,33 @@ def test_a_matched_clip_is_prepared_on_a_thread_and_its_failure_raised_by_prepar
             _prepared(clip)
     finally:
         clip.close()
+
+
+def test_a_matched_records_start_is_checked_when_read(tmp_path):
+    import json
+
+    from collector.answers import FORMAT, FORMAT_VERSION
+
+    study = {"kind": "study", "format": FORMAT, "version": FORMAT_VERSION, "design": "paired"}
+    clip = {"kind": "shown", "judge": "j", "clip": 1, "file": "/c.h5", "episode": 0, "start": -1,
+            "frames": 33, "truth": "agent", "source": "agent:x", "start_file": "/p.h5",
+            "start_episode": 0, "start_frame": 40}  # fmt: skip
+    path = tmp_path / "answers.jsonl"
+
+    def lines(*records):
+        path.write_text("".join(json.dumps(r) + "\n" for r in (study, *records)))
+        return path
+
+    assert read_answers(lines(clip)).records == [clip]
+    without = {k: v for k, v in clip.items() if k != "start_frame"}
+    for bad, what in (
+        ({k: v for k, v in clip.items() if not k.startswith("start_")}, r"\(start\)"),
+        (without, "start_file, start_episode, start_frame"),
+        ({**clip, "start_frame": -4}, "start_file, start_episode, start_frame"),
+        ({**clip, "start_agents": "agent:x"}, "start_agents"),
+    ):
+        with pytest.raises(InvadersError, match=what):
+            read_answers(lines(bad))
+    with pytest.raises(InvadersError, match=r"not a valid study record \(design\)"):
+        study["design"] = "both"
+        read_answers(lines(clip))
