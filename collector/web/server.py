@@ -81,8 +81,9 @@ MAX_TOKENS = 1024
 HEARTBEAT_S = 10.0
 #: A client that sends (keys) but does not read what it is sent resets aiohttp's heartbeat for
 #: ever: a websocket whose page has answered none of the server's pings (every 0.5 s, each with
-#: a random id, so only a page that read the ping can answer it) for this long is closed, and
-#: its place freed (a page in a background tab still answers: websocket messages reach it).
+#: a random id, so only a page that read the ping can answer it) for this long (counted in
+#: pings sent: 40) is closed, and its place freed (a page in a background tab still answers:
+#: websocket messages reach it).
 PONG_TIMEOUT_S = 20.0
 #: ``GET api/participant`` (it reads the participant's folder): a bucket of this many requests
 #: per client address, refilled at this many a second (a page asks once or twice).
@@ -279,7 +280,9 @@ class Connection:
         self.frames_delivered = 0
         self.rtts: list[tuple[int, float]] = []  # (the session's games begun, seconds)
         self.pings: dict[int, float] = {}  # ping id -> when sent (oldest first)
-        self.last_pong = time.monotonic()  # (or when the connection opened)
+        # Pings sent since the last pong: counted, not timed, so that a server that was itself
+        # stopped or starved (no pings sent meanwhile) does not blame its clients.
+        self.unanswered = 0
         self.live = True  # the websocket is open (not yet closed by either side)
         self.dropped = False  # closed by the server: its client did not answer pings
         self.transport: Any = None  # the connection's (cut when the client does not read)
@@ -316,7 +319,7 @@ class Connection:
         sent = self.pings.pop(msg["id"], None)
         if sent is None:
             raise ProtocolError(f"a pong for ping {msg['id']}, which was not sent or was answered")
-        self.last_pong = time.monotonic()
+        self.unanswered = 0
         if self.worker is not None:  # stored with the game it belongs to, by the worker
             self.server.pool.rtt(self, time.perf_counter() - sent)
             return
@@ -329,6 +332,7 @@ class Connection:
         if len(self.pings) > 20:  # a client that stopped answering: keep the newest
             self.pings.pop(next(iter(self.pings)))
         self.pings[ping] = time.perf_counter()
+        self.unanswered += 1
         return {"t": "ping", "id": ping}
 
     # -- from the session thread ------------------------------------------------------------
@@ -925,7 +929,7 @@ class StudyServer:
     async def _ping_loop(self, conn: Connection) -> None:
         while not conn.ws.closed:
             await asyncio.sleep(PING_INTERVAL_S)
-            if time.monotonic() - conn.last_pong > self.pong_timeout_s:
+            if conn.unanswered * PING_INTERVAL_S >= self.pong_timeout_s:
                 await self._drop(
                     conn,
                     f"no answer to {self.pong_timeout_s:g} s of pings (the "
