@@ -93,6 +93,9 @@ def test_a_participant_plays_in_the_browser_and_the_game_verifies(tmp_path, page
         shot(page, tmp_path, "web-name.png")
         page.keyboard.press("Enter")
         in_state(page, "start")
+        # The typed id ended the first session; the page went on under ?participant= (so a
+        # reload keeps it, and a proxy routes the game to the id's server).
+        assert page.url.endswith("/?participant=P01"), page.url
         page.keyboard.press("Enter")
         in_state(page, "playing")
         page.keyboard.down("ArrowRight")

@@ -499,6 +499,19 @@ def test_client_addresses_are_the_peer_unless_it_is_a_proxy_named_trusted():
         web.parse_trusted_proxies(["proxy"])
 
 
+def test_the_per_address_limit_refuses_past_its_burst_and_remembers_a_bounded_number(
+    monkeypatch,
+):
+    monkeypatch.setattr(web, "MAX_ADDRESSES", 8)
+    limit = web.AddressLimit(2, 0.0)  # never refilled
+    assert [limit.take("a") for _ in range(3)] == [True, True, False]
+    for i in range(100):  # many addresses, each spent: memory stays bounded
+        limit.take(f"x{i}")
+        limit.take(f"x{i}")
+        assert len(limit.buckets) <= 8
+    assert limit.take("b") and limit.take("b") and not limit.take("b")
+
+
 def test_participant_queries_and_tokens_are_limited_per_client_behind_a_trusted_proxy(tmp_path):
     """``GET api/participant`` is limited per address (429 past its burst); with the proxy
     named trusted, each client it names in X-Forwarded-For has its own limits (the tokens'

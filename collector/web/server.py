@@ -207,6 +207,8 @@ class AddressLimit:
         now = time.monotonic()
         if len(self.buckets) >= MAX_ADDRESSES:
             self.buckets = {a: b for a, b in self.buckets.items() if not b.full(now)}
+            if len(self.buckets) >= MAX_ADDRESSES // 2:  # too many to remember: afresh
+                self.buckets = {}
         bucket = self.buckets.get(address)
         if bucket is None:
             bucket = self.buckets[address] = RateBucket(self.burst, self.rate, now)
