@@ -35,7 +35,8 @@ def test_the_plan_leaves_the_held_out_players_out_everywhere_and_scores_only_the
     stages = commands(done.stdout)
     kls = [f"kl-a2c-objects-{b}" for b in ("0.01", "0.1", "1")]
     assert list(stages) == [
-        "cohort", "a2c", "bc-objects", *kls, "gail-bc-objects", "disc-a2c", "disc-bc-objects",
+        "cohort", "a2c", "bc-objects", *kls, "gail-bc-objects", "kl-reward-a2c-objects",
+        "disc-a2c", "disc-bc-objects",
         "bc", "disc-bc", "evaluate-a2c", "evaluate-bc", "evaluate-bc-objects",
     ]  # fmt: skip
     assert "--no-frames" in stages["cohort"]
@@ -47,6 +48,7 @@ def test_the_plan_leaves_the_held_out_players_out_everywhere_and_scores_only_the
     for name in ("evaluate-a2c", "evaluate-bc", "evaluate-bc-objects"):
         assert f"--holdout-players {held}" in stages[name] and "--lambdas 0,1,2" in stages[name]
     objects = [out / "bc-objects", *(out / k for k in kls), out / "gail-bc-objects"]
+    objects.append(out / "kl-reward-a2c-objects")
     agents = ["uniform", out / "bc", out / "a2c", *objects, "cohort:P05"]
     assert " ".join(f"--agent {a}" for a in agents) + " --hybrid" in stages["evaluate-a2c"]
     # on the cohort, a training player's generating policy is a row (issue 31)
@@ -60,6 +62,10 @@ def test_the_plan_leaves_the_held_out_players_out_everywhere_and_scores_only_the
         assert "--data" not in stages[k] and "--sticky 0.0 --max-frames 108000" in stages[k]
         assert f"--init-from {bc_objects} --kl-to {bc_objects} --kl-coef {beta} " in stages[k]
         assert "--steps 50000" in stages[k] and "--observation objects" in stages[k]
+    reward = stages["kl-reward-a2c-objects"]  # KL in the reward, beta 1 -> 0.05, no entropy bonus
+    assert "--ent-coef 0 " in reward and "--ent-coef 0.01" not in reward
+    assert f"--kl-to {bc_objects} --kl-coef 1 --kl-coef-end 0.05 --kl-in-reward " in reward
+    assert "--steps 100000" in reward
     gail = stages["gail-bc-objects"]
     assert f"--observation objects --init-from {bc_objects} --bc-coef 0.5 " in gail
     assert "--steps 30000" in gail and "--generator a2c" in gail
@@ -185,6 +191,7 @@ def test_a_row_is_one_entry_trained_in_its_lane_and_evaluated_in_order(tmp_path,
     preset = replace(
         pipeline.PRESETS["small"],
         bc_objects_updates=0, kl_a2c_steps=0, gail_objects_steps=0, disc_objects_iterations=0,
+        kl_reward_steps=0,
     )  # fmt: skip
     p = Pipeline(tmp_path, preset, argparse.Namespace(device="cpu", threads=2), plan=True)
     dflags = ["--data", "D"]

@@ -21,7 +21,8 @@ command run as a subprocess:
 7. issue 32's rows on object state (docs/objects.md), where the preset gives them budgets
    (``small`` does; the thesis's reproduction does not): ``bc-objects`` (BC), three
    ``kl-a2c-objects-BETA`` (A2C from that BC with ``--kl-to`` it at each :data:`KL_BETAS`),
-   ``gail-bc-objects`` (A2C-GAIL from it with ``--bc-coef``) and ``disc-bc-objects`` (an
+   ``gail-bc-objects`` (A2C-GAIL from it with ``--bc-coef``), ``kl-reward-a2c-objects`` (the
+   KL in the reward too, beta 1 -> 0.05: :data:`KL_REWARD`) and ``disc-bc-objects`` (an
    objects discriminator against it, for the objects BC-hybrid), in the A2C lane
 8. ``evaluate-a2c``  ``invaders evaluate --holdout-players``: uniform, every trained row and
                  the A2C-hybrid at the preset's lambdas, each with its c2st; on the cohort also
@@ -91,6 +92,8 @@ class Preset:
     kl_a2c_steps: int = 0
     gail_objects_steps: int = 0
     disc_objects_iterations: int = 0
+    #: the KL-in-the-reward A2C's steps (:data:`KL_REWARD`; 0: no such row)
+    kl_reward_steps: int = 0
 
 
 PRESETS = {
@@ -121,6 +124,11 @@ PRESETS = {
         # the objects discriminator ran 3.3 iterations/s; validation accuracy 0.75-0.80 from
         # 25 iterations on: 200 iterations, ~1 min
         disc_objects_iterations=200,
+        # KL in the reward, beta 1 -> 0.05 (round 5, issue 32): at 100,000 steps its held-out
+        # games were the longest of the recipes tried (benchmarks/RESULTS.md, "Best imitator
+        # row"); ~4-6 min at 300-400 steps/s, so the preset's ~20 min becomes ~26 (estimated
+        # from the stage times, not rerun)
+        kl_reward_steps=100_000,
         reason="a budget for a busy shared 2-core CPU (A2C trained at 8 to 23 steps/s there): "
         "A2C and both pixels discriminators are barely trained; no pixels GAIL row: at "
         "thousands of steps A2C-GAIL is an untrained policy, and the mid run's 250,000 steps "
@@ -221,6 +229,18 @@ OBJECTS_LANE = "a2c"
 KL_BETAS = ("0.01", "0.1", "1")
 #: the BC-anchored GAIL's --bc-coef (C times BC's loss beside the generator's A2C loss)
 GAIL_BC_COEF = "0.5"
+#: the KL-in-the-reward row (issue 32, round 5; docs/training.md): r - beta KL per state as well
+#: as the loss term, beta on a line from 1 to 0.05 over the run, no entropy bonus (the KL to BC
+#: is its regulariser; B.3's bonus pulls toward the uniform policy), and the validation
+#: likelihood in metrics.csv (benchmarks/learning_curves.py draws it)
+KL_REWARD = ("--kl-coef", "1", "--kl-coef-end", "0.05", "--kl-in-reward", "--val-every", "25")
+
+
+def without_entropy_bonus(flags: list[str]) -> list[str]:
+    """``flags`` with ``--ent-coef 0`` for B.3's value."""
+    before = ["", *flags[:-1]]
+    return [("0" if b == "--ent-coef" else f) for b, f in zip(before, flags, strict=True)]
+
 
 #: the rows every held-out evaluation trains and scores, in the table's order (after uniform)
 ROWS = (
@@ -265,6 +285,20 @@ ROWS = (
             *("--init-from", str(c.runs["bc-objects"]), "--bc-coef", GAIL_BC_COEF),
         ],
         lane=OBJECTS_LANE,
+    ),
+    TrainedRow(
+        "kl-reward-a2c-objects",
+        "a2c",
+        "kl_reward_steps",
+        lambda c: [
+            *without_entropy_bonus(a2c_flags(THESIS_BATCHES)),
+            *c.env,
+            *OBJECTS,
+            *("--init-from", str(c.runs["bc-objects"]), "--kl-to", str(c.runs["bc-objects"])),
+            *KL_REWARD,
+        ],
+        lane=OBJECTS_LANE,
+        data=False,
     ),
 )
 
