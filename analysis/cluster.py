@@ -1040,8 +1040,10 @@ class _ConnectOnFirstUse:
 
 
 # -- continuations of people's games (issue 37, docs/takeover.md) ------------------------------
-#: Continuations one takeover task plays where ``--episodes-per-task`` does not say.
-CONTINUATIONS_PER_TASK = 25
+#: Continuations one takeover task plays where ``--episodes-per-task`` does not say: a multiple
+#: of :data:`analysis.takeover.BATCH`, so that a network policy's continuations are batched
+#: as on one machine (a float32 probability may differ in its last bits between batch sizes).
+CONTINUATIONS_PER_TASK = 32
 #: A part of a takeover: continuations ``FIRST .. FIRST + COUNT - 1`` (``part-FIRST-COUNT.h5``).
 _PART = re.compile(r"^part-(\d{5})-(\d{5})\.h5$")
 
@@ -1071,7 +1073,6 @@ class TakeoverJob:
     label: str
     seed: int
     steps: int
-    observation: str = "pixels"
     store_frames: bool = False
     overwrite: bool = False
 
@@ -1175,14 +1176,13 @@ def task_plan(job: TakeoverJob, first: int, count: int) -> dict:
     return {
         "spec": job.spec,
         "moments": moments,
-        "named": [m.start(job.parts) for m in moments],
-        "sources": list(dict.fromkeys(str(m.file) for m in moments)),
+        # each source file once: its path here, and its name relative to the parts folder
+        "sources": list(dict.fromkeys((str(m.file), m.start(job.parts).file) for m in moments)),
         "first": first,
         "config": job.config,
         "label": job.label,
         "seed": job.seed,
         "steps": job.steps,
-        "observation": job.observation,
         "store_frames": job.store_frames,
     }
 
@@ -1219,50 +1219,59 @@ def takeover_task(plan: dict, device: str, threads: int, checkpoints: int, *blob
     first ``checkpoints`` ``blobs`` (as a rollout task does), write the source recordings (the
     rest of ``blobs``, ``(name, bytes, sha256)``, one per ``plan["sources"]``) into a temporary
     folder, each checked against its sha256, bring the emulator to each start by a verified
-    replay of its episode there (:func:`collector.takeover.start_states`), play, and send back
-    the one part file. Each episode names its start as ``plan["named"]`` says (the original
-    source, relative to the parts folder), not the worker's copy."""
+    replay of its episode there (:func:`collector.takeover.start_states`), play through
+    :func:`analysis.takeover.play_continuations` (as here, continuation ``c`` with the stream
+    ``(seed, c)``), and send back the one part file.
+
+    Each source is written where its name relative to the parts folder (``plan["sources"]``
+    holds it beside the caller's path) leads from the part's folder on the worker, so the part
+    names its sources exactly as a part written by the caller would."""
     import dataclasses
 
     import torch
 
     from analysis.rollout import episode_rng
-    from analysis.takeover import _actor
-    from collector.takeover import Continuations, continuation_header, start_states
+    from analysis.takeover import play_continuations
+    from collector.takeover import start_states
     from models.policy import build
 
     setup_worker(threads)
     with tempfile.TemporaryDirectory(prefix="invaders-takeover-") as tmp:
         tmp = Path(tmp)
         moved = _received_checkpoints(tmp, list(plan["spec"].checkpoints), blobs[:checkpoints])
+        sources = plan["sources"]
+        ups = max((Path(rel).parts.count("..") for _, rel in sources), default=0)
+        out = tmp.joinpath("w", *([".up"] * ups))  # as deep as the names climb
+        out.mkdir(parents=True)
         copies: dict[str, Path] = {}
-        for i, (source, (name, data, sha)) in enumerate(
-            zip(plan["sources"], blobs[checkpoints:], strict=True)
-        ):
+        for (source, rel), (name, data, sha) in zip(sources, blobs[checkpoints:], strict=True):
             if _sha256(data) != sha:
                 raise InvadersError(f"the recording {name} arrived damaged on a worker")
-            copy = tmp / "sources" / str(i) / Path(name).name
-            copy.parent.mkdir(parents=True)
+            copy = Path(os.path.normpath(out / rel))
+            if not copy.is_relative_to(tmp / "w") or copy.exists():
+                raise InvadersError(f"a takeover task cannot lay out the recording {rel!r}")
+            copy.parent.mkdir(parents=True, exist_ok=True)
             copy.write_bytes(data)
             copies[source] = copy
         moments = [dataclasses.replace(m, file=copies[str(m.file)]) for m in plan["moments"]]
         states = start_states(moments)  # refuses a copy whose sha256 is not the moment's
         policy = build(moved(plan["spec"]), torch.device(device))
-        first, seed, steps = plan["first"], plan["seed"], plan["steps"]
-        part = tmp / "out" / part_name(first, len(moments))
-        part.parent.mkdir()
-        header = continuation_header(plan["config"], plan["label"], seed, steps)
-        with Continuations(
-            plan["config"],
+        first, seed = plan["first"], plan["seed"]
+        part = out / part_name(first, len(moments))
+        play_continuations(
+            policy,
+            moments,
+            states,
             part,
-            header,
-            observation=plan["observation"],
+            plan["config"],
+            seed=seed,
+            steps=plan["steps"],
+            label=plan["label"],
+            streams=lambda c, _moment: episode_rng(seed, first + c),
             store_frames=plan["store_frames"],
-        ) as played:
-            for i, (state, named) in enumerate(zip(states, plan["named"], strict=True)):
-                act = _actor(policy, state, episode_rng(seed, first + i))
-                played.play(state, act, steps, named)
-        return read_files(part.parent, [part.name])
+            progress=False,
+        )
+        return read_files(out, [part.name])
 
 
 def _episode_data(ep, index: int, named):
@@ -1375,7 +1384,7 @@ class RayTakeovers:
             for first, count in chunks:
                 plan = task_plan(job, first, count)
                 digests = {str(m.file): m.sha256 for m in plan["moments"]}
-                blobs = [self._blob(Path(s), digests[s]) for s in plan["sources"]]
+                blobs = [self._blob(Path(s), digests[s]) for s, _rel in plan["sources"]]
                 # the files as top-level arguments: Ray resolves only those object refs
                 ref = self._task.remote(
                     plan, self.device, threads, len(checkpoints), *checkpoints, *blobs
@@ -1451,9 +1460,8 @@ def takeover_on_cluster(
     path = takeover_file(Path(out), label)
     if path.exists() and not overwrite and _already_played(path, moments, seed, steps):
         return path
-    observation = getattr(policy, "observation", "pixels")
     job = TakeoverJob(
-        spec, tuple(moments), path, config, label, seed, steps, observation, store_frames, overwrite
+        spec, tuple(moments), path, config, label, seed, steps, store_frames, overwrite
     )
     plan_takeover(job, per_task)  # a parts folder that is not this takeover's: refused here
     gpus = 1 if str(device).startswith("cuda") else 0

@@ -34,15 +34,14 @@ def main() -> None:
     p.add_argument("--starts", type=int, default=200)
     p.add_argument("--steps", type=int, default=32)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--task-sizes", type=int, nargs="+", default=[10, 25, 50])
+    p.add_argument("--task-sizes", type=int, nargs="+", default=[16, 32, 64])
     args = p.parse_args()
 
     import torch
 
-    from analysis.rollout import episode_rng
-    from analysis.takeover import _actor, source_config
+    from analysis.takeover import play_continuations, source_config
     from collector.recording import find_recordings
-    from collector.takeover import Continuations, continuation_header, sample_starts, start_states
+    from collector.takeover import sample_starts, start_states
     from models.policy import agent_spec, build
 
     torch.set_num_threads(1)  # as a Ray task plays
@@ -54,12 +53,10 @@ def main() -> None:
     t1 = time.process_time()
     states = start_states(moments)
     t2 = time.process_time()
-    with tempfile.TemporaryDirectory() as tmp:
-        header = continuation_header(config, "cost", args.seed, args.steps)
+    with tempfile.TemporaryDirectory() as tmp:  # as a task plays them (batched)
         out = Path(tmp) / "cost.h5"
-        with Continuations(config, out, header, observation=policy.observation) as played:
-            for c, s in enumerate(states):
-                played.play(s, _actor(policy, s, episode_rng(args.seed, c)), args.steps)
+        how = dict(seed=args.seed, steps=args.steps, label="cost", progress=False)
+        play_continuations(policy, moments, states, out, config, **how)
     t3 = time.process_time()
     print(
         f"N={args.starts} K={args.steps} {policy.name} ({policy.observation}), CPU s: "

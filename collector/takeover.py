@@ -349,13 +349,9 @@ class Continuations:
         self.ale = self.env.unwrapped.ale
         self.was_reset = False
 
-    def play(
-        self, start: StartState, act: Act, steps: int, named: ContinuationStart | None = None
-    ) -> int:
+    def play(self, start: StartState, act: Act, steps: int) -> int:
         """Play ``steps`` agent steps (fewer if the game ends) from ``start``, choosing each by
-        ``act``; returns the agent steps played. ``named``: the start as the episode names it
-        (default: its source relative to this file's folder; a Ray task plays from a copy of the
-        source and names the original, see :mod:`analysis.cluster`)."""
+        ``act``; returns the agent steps played."""
         m = start.moment
         if not self.was_reset:  # builds the wrappers' state; the warm-up then replaces all of
             self.env.reset(seed=int(m.seed))  # it (the stack, the objects' history, the lives)
@@ -370,7 +366,7 @@ class Continuations:
                 f"{m.file} episode {m.episode}: the agent env is not at the recorded state at "
                 f"frame {m.frame} after its warm-up"
             )
-        self.recorder.begin(m.seed, (named or m.start(self.path.parent)).attrs())
+        self.recorder.begin(m.seed, m.start(self.path.parent).attrs())
         played = 0
         lives = int(self.ale.lives())
         while played < steps:

@@ -30,7 +30,7 @@ from analysis.cluster import (
     write_part,
 )
 from analysis.rollout import RolloutOptions, rollout, safe_name
-from analysis.takeover import takeover
+from analysis.takeover import BATCH, takeover
 from collector.errors import InvadersError
 from collector.recording import Recording
 from collector.replay import file_sha256, replay_episode
@@ -126,8 +126,11 @@ def test_parts_played_apart_are_checked_resumed_and_merged_into_the_local_file(
     moments = sample_starts([source], STARTS, steps=STEPS, seed=5)
     path = tmp_path / "there" / local.name
     job = TakeoverJob(spec, tuple(moments), path, SHORT, safe_name(policy.name), 5, STEPS,
-                      "objects", store_frames=True)  # fmt: skip
+                      store_frames=True)  # fmt: skip
     assert plan_takeover(job, 2) == ([], [(0, 2), (2, 1)], [])
+    # the default task size batches a network's continuations as one machine does
+    assert cluster.CONTINUATIONS_PER_TASK % BATCH == 0
+    assert plan_takeover(job, None)[1] == [(0, STARTS)]
     threads = torch.get_num_threads()  # a task sets its worker's threads
     try:
         answers = {}
@@ -192,7 +195,7 @@ def test_takeover_on_ray_is_the_local_one_and_resumes_without_its_finished_parts
     again = tmp_path / "again"
     moments = sample_starts([people / "shield_shoot.h5"], STARTS, steps=STEPS, seed=5)
     job = TakeoverJob(spec, tuple(moments), again / local.name, SHORT, safe_name(policy.name),
-                      5, STEPS, "objects")  # fmt: skip
+                      5, STEPS)  # fmt: skip
 
     def cut(*_args):
         raise KeyboardInterrupt
