@@ -1045,7 +1045,7 @@ class _ConnectOnFirstUse:
 #: as on one machine (a float32 probability may differ in its last bits between batch sizes).
 CONTINUATIONS_PER_TASK = 32
 #: A part of a takeover: continuations ``FIRST .. FIRST + COUNT - 1`` (``part-FIRST-COUNT.h5``).
-_PART = re.compile(r"^part-(\d{5})-(\d{5})\.h5$")
+_PART = re.compile(r"^part-(\d{5,})-(\d{5,})\.h5$")
 
 
 def part_name(first: int, count: int) -> str:
@@ -1139,6 +1139,8 @@ def plan_takeover(job: TakeoverJob, per_task: int | None) -> tuple[list, list, l
             continue
         found = _PART.match(name)
         path = folder / name
+        if found is not None and name != part_name(int(found[1]), int(found[2])):
+            found = None  # a number written otherwise (part-000001-...) is not one of ours
         if found is None or path.is_symlink() or not path.is_file():
             raise InvadersError(f"{folder} holds {name}, which is not a part of a takeover")
         if job.overwrite:
