@@ -22,6 +22,7 @@ from typing import NamedTuple
 import pytest
 
 from collector.env import EnvConfig
+from collector.errors import InvadersError
 from collector.journal import journal_path
 from collector.recording import Recording
 from collector.web.study import Judging, Study
@@ -33,7 +34,7 @@ from .test_serve import DEADLINE_S, Participant, serving, study_file, wait_for
 
 aiohttp = pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp)")
 
-from collector.web import protocol  # noqa: E402 (after the skip)
+from collector.web import limits, protocol  # noqa: E402 (after the skip)
 from collector.web import server as web  # noqa: E402 (after the skip: it imports aiohttp)
 from collector.web.serving import serve  # noqa: E402
 
@@ -480,10 +481,10 @@ def test_a_websocket_that_sends_but_never_reads_is_closed_and_its_session_saved(
 def test_client_addresses_are_the_peer_unless_it_is_a_proxy_named_trusted():
     from multidict import CIMultiDict
 
-    trusted = web.parse_trusted_proxies(["127.0.0.1", "10.1.0.0/16"])
+    trusted = limits.parse_trusted_proxies(["127.0.0.1", "10.1.0.0/16"])
 
     def of(remote, *headers):
-        return web.client_address(remote, CIMultiDict(headers), trusted)
+        return limits.client_address(remote, CIMultiDict(headers), trusted)
 
     xff = "X-Forwarded-For"
     assert of("127.0.0.1") == "127.0.0.1"  # no header: the proxy itself
@@ -494,16 +495,17 @@ def test_client_addresses_are_the_peer_unless_it_is_a_proxy_named_trusted():
     assert of("127.0.0.1", ("X-Real-IP", "203.0.113.8")) == "203.0.113.8"
     assert of("127.0.0.1", (xff, "not-an-address")) == "127.0.0.1"
     assert of("192.0.2.9", (xff, "203.0.113.7")) == "192.0.2.9"  # not trusted: its own
-    assert web.client_address("127.0.0.1", CIMultiDict([(xff, "203.0.113.7")]), ()) == ("127.0.0.1")
-    with pytest.raises(web.InvadersError, match=r"^--trusted-proxy 'proxy' is not an IP"):
-        web.parse_trusted_proxies(["proxy"])
+    untrusting = limits.client_address("127.0.0.1", CIMultiDict([(xff, "203.0.113.7")]), ())
+    assert untrusting == "127.0.0.1"  # no proxy named: the header is not believed
+    with pytest.raises(InvadersError, match=r"^--trusted-proxy 'proxy' is not an IP"):
+        limits.parse_trusted_proxies(["proxy"])
 
 
 def test_the_per_address_limit_refuses_past_its_burst_and_remembers_a_bounded_number(
     monkeypatch,
 ):
-    monkeypatch.setattr(web, "MAX_ADDRESSES", 8)
-    limit = web.AddressLimit(2, 0.0)  # never refilled
+    monkeypatch.setattr(limits, "MAX_ADDRESSES", 8)
+    limit = limits.AddressLimit(2, 0.0)  # never refilled
     assert [limit.take("a") for _ in range(3)] == [True, True, False]
     for i in range(100):  # many addresses, each spent: memory stays bounded
         limit.take(f"x{i}")
@@ -516,7 +518,7 @@ def test_participant_queries_and_tokens_are_limited_per_client_behind_a_trusted_
     """``GET api/participant`` is limited per address (429 past its burst); with the proxy
     named trusted, each client it names in X-Forwarded-For has its own limits (the tokens'
     too); without, a header is not believed (everyone is the proxy's one address)."""
-    trusted = web.parse_trusted_proxies(["127.0.0.1"])
+    trusted = limits.parse_trusted_proxies(["127.0.0.1"])
 
     async def asks(url: str, forwarded: str, n: int) -> list[int]:
         async with aiohttp.ClientSession(headers={"X-Forwarded-For": forwarded}) as http:

@@ -87,7 +87,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import signal
     from pathlib import Path
 
-    from collector.web.server import StudyServer, bind, is_loopback, parse_trusted_proxies
+    from collector.web.limits import parse_trusted_proxies
+    from collector.web.server import StudyServer, bind, is_loopback
     from collector.web.serving import serve
     from collector.web.workers import default_workers
 
