@@ -540,6 +540,15 @@ def test_judging_over_the_websocket_is_the_same_study_as_the_window(
         # the same judge again: nothing left to show, nothing added
         (again,) = run((Participant(server.url, "judge", "J1"), judge_all([])))
 
+        async def types_j2(p: Participant):  # an id typed in judging's name screen
+            if p.state == "name" and not getattr(p, "typed", False):
+                p.typed = True
+                for code, char in (("KeyJ", "J"), ("Digit2", "2"), ("Enter", "")):
+                    await p.press(code, char)
+
+        # ends that session: the page goes on under ?participant=J2 (nothing was judged yet)
+        (typed,) = run((Participant(server.url, "judge", None), types_j2))
+
         async def study_page():
             async with aiohttp.ClientSession() as http, http.get(server.url + "api/study") as r:
                 return await r.text()
@@ -560,4 +569,6 @@ def test_judging_over_the_websocket_is_the_same_study_as_the_window(
         assert word not in sent
     assert j.frames >= 60 and j.end["summary"][1] == "2 of 2 clips judged"
     assert "No clips left to judge" in again.end["summary"]
+    assert typed.end["outcome"] == "identified" and typed.end["participant"] == "J2"
+    assert typed.states == ["name"]  # no clip was shown under it
     assert read_answers(tmp_path / "sessions/judgements.jsonl").records == answers.records
