@@ -124,10 +124,11 @@ PRESETS = {
         # the objects discriminator ran 3.3 iterations/s; validation accuracy 0.75-0.80 from
         # 25 iterations on: 200 iterations, ~1 min
         disc_objects_iterations=200,
-        # KL in the reward, beta 1 -> 0.05 (round 5, issue 32): at 100,000 steps its held-out
-        # games were the longest of the recipes tried (benchmarks/RESULTS.md, "Best imitator
-        # row"); ~4-6 min at 300-400 steps/s, so the preset's ~20 min becomes ~26 (estimated
-        # from the stage times, not rerun)
+        # KL in the reward, beta 1 -> 0.05 (round 5, issue 32): at 100,000 steps the best
+        # held-out likelihood of the recipes tried and, on seed 0, the longest games (663; seed
+        # 1: 445), meeting no criterion (benchmarks/RESULTS.md, "Best imitator row"); ~4-6 min
+        # at 300-400 steps/s, so the preset's ~20 min becomes ~26 (estimated from the stage
+        # times, not rerun)
         kl_reward_steps=100_000,
         reason="a budget for a busy shared 2-core CPU (A2C trained at 8 to 23 steps/s there): "
         "A2C and both pixels discriminators are barely trained; no pixels GAIL row: at "
