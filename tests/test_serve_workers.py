@@ -69,9 +69,12 @@ def test_a_dead_worker_is_told_counted_and_replaced_and_ctrl_c_saves_the_rest(tm
             journal = wait_for(
                 lambda: list((tmp_path / "sessions").rglob("*.journal")), "a journal"
             )
+            # By inode: the journal is created under a name of its own, then linked into place
+            # (collector/journal.py), so the open file's path is not the journal's name.
+            inode = journal[0].stat().st_ino
             for pid in pids:
                 fds = Path(f"/proc/{pid}/fd")
-                if any(str(journal[0]) == os.readlink(fd) for fd in fds.iterdir()):
+                if any(fd.stat().st_ino == inode for fd in fds.iterdir() if fd.exists()):
                     killed["pid"] = pid
                     os.kill(pid, signal.SIGKILL)
 
