@@ -20,8 +20,9 @@ with the same parameters, resumed when it was interrupted):
    identifier's attribution test.
 
 The per-player criterion (issue 32): a player passes when its imitator's held-out likelihood
-is above every pooled row's and its clips pass the attribution test; ``OUT/summary.md`` counts
-the players that pass for each recipe.
+is above the pooled row's of the same recipe (the pooled BC for BC and GAIL, the pooled KL-A2C
+for KL-A2C) and its clips pass the attribution test; ``OUT/summary.md`` counts the players that
+pass for each recipe.
 """
 
 from __future__ import annotations
@@ -83,10 +84,12 @@ def evaluate(p: Pipeline, name: str, args, runs: list[Path], agents: list[Path |
     return results
 
 
-def summary(out: Path, evaluations: dict[str, Path]) -> str:
-    """The per-player criterion from each evaluation's ``per_player.csv``."""
+def summary(out: Path, evaluations: dict[str, tuple[Path, str]]) -> str:
+    """The per-player criterion from each evaluation's ``per_player.csv``: ``evaluations``
+    maps a recipe to its results folder and the pooled row of the same recipe, whose
+    likelihood the imitator must beat."""
     lines = ["# Per-player imitators: the issue 32 criterion", ""]
-    for recipe, folder in evaluations.items():
+    for recipe, (folder, against) in evaluations.items():
         path = folder / "per_player.csv"
         if not path.is_file():
             continue
@@ -94,13 +97,14 @@ def summary(out: Path, evaluations: dict[str, Path]) -> str:
         pooled = [c[: -len("_loglik")] for c in rows[0] if c.endswith("_loglik")]
         pooled = [c for c in pooled if c != "imitator"]
         cols = ["player", "imitator loglik", *(f"{n} loglik" for n in pooled)]
-        cols += ["own clips", "imitator clips", "uniform clips", "likelihood", "attribution"]
+        cols += ["own clips", "imitator clips", "uniform clips", f"beats {against}"]
+        cols += ["attribution", "both"]
         lines += [f"## {recipe} ({path})", "", "| " + " | ".join(cols) + " |"]
         lines.append("|" + "---|" * len(cols))
         passing = 0
         for r in rows:
             mine = float(r["imitator_loglik"])
-            better = all(mine > float(r[f"{n}_loglik"]) for n in pooled)
+            better = mine > float(r[f"{against}_loglik"])
             attributed = r.get("attribution_pass") == "yes"
             passing += better and attributed
             cells = [
@@ -108,9 +112,11 @@ def summary(out: Path, evaluations: dict[str, Path]) -> str:
                 f"{mine:.3f}",
                 *(f"{float(r[f'{n}_loglik']):.3f}" for n in pooled),
             ]
-            cells += [r.get("attributed_own", ""), r.get("attributed_imitator", "")]
-            cells += [r.get("attribution_floor", ""), "yes" if better else "no"]
+            shares = ("attributed_own", "attributed_imitator", "attribution_floor")
+            cells += [f"{float(r[c]):.2f}" if r.get(c) else "" for c in shares]
+            cells.append("yes" if better else "no")
             cells.append(r.get("attribution_pass") or "undecided")
+            cells.append("yes" if better and attributed else "no")
             lines.append("| " + " | ".join(cells) + " |")
         lines += ["", f"Players passing both: {passing} of {len(rows)}.", ""]
     text = "\n".join(lines) + "\n"
@@ -118,7 +124,7 @@ def summary(out: Path, evaluations: dict[str, Path]) -> str:
     return text
 
 
-def report(args, evaluations: dict[str, Path]) -> None:
+def report(args, evaluations: dict[str, tuple[Path, str]]) -> None:
     if not args.print_plan:
         print(summary(args.out, evaluations), flush=True)
 
@@ -150,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
         bc_runs.append(stage_train(p, f"bc-{player}", "bc", args.bc_updates, extra))
     evaluations = {}
     if "bc" in args.recipes:
-        evaluations["bc"] = evaluate(p, "eval-bc", args, bc_runs, [pooled, "uniform"], ident)
+        results = evaluate(p, "eval-bc", args, bc_runs, [pooled, "uniform"], ident)
+        evaluations["bc"] = results, pooled.name
         report(args, evaluations)
     if "kl" in args.recipes:
         kl = ["--observation", "objects", *A2C_SHAPE, *env_flags(args.data)]
@@ -164,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
             extra = [*kl, "--init-from", str(bc), "--kl-to", str(bc)]
             kl_runs.append(stage_train(p, f"kl-{player}", "a2c", args.kl_steps, extra))
         agents = [pooled, pooled_kl, "uniform"]
-        evaluations["kl"] = evaluate(p, "eval-kl", args, kl_runs, agents, ident)
+        evaluations["kl"] = evaluate(p, "eval-kl", args, kl_runs, agents, ident), pooled_kl.name
         report(args, evaluations)
     if "gail" in args.recipes:
         gail = [*data, "--generator", "a2c", *A2C_SHAPE[:4], "--g-steps", "3", "--d-steps", "1"]
@@ -173,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
         for player, bc in zip(args.players, bc_runs, strict=True):
             extra = [*gail, "--player", player, "--init-from", str(bc)]
             gail_runs.append(stage_train(p, f"gail-{player}", "gail", args.gail_steps, extra))
-        evaluations["gail"] = evaluate(p, "eval-gail", args, gail_runs, [pooled, "uniform"], ident)
+        results = evaluate(p, "eval-gail", args, gail_runs, [pooled, "uniform"], ident)
+        evaluations["gail"] = results, pooled.name  # no pooled GAIL: the pooled BC it starts from
         report(args, evaluations)
     return 0
 

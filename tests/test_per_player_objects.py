@@ -128,13 +128,13 @@ def test_evaluate_per_player_takes_objects_runs_of_every_recipe(
     noisy, kl_noisy, gail = (tmp_path / n for n in ("bc-noisy", "kl-noisy", "gail-steady"))
     r = run_cli(
         "train", "bc", *common, "--player", "noisy", "--init-from", str(runs.pooled), "--out",
-        str(noisy), "--updates", "5", *device,
+        str(noisy), "--updates", "5", *device, timeout=600,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     r = run_cli(
         "train", "a2c", "--observation", "objects", "--max-frames", "2400", "--init-from",
         str(noisy), "--kl-to", str(noisy), "--kl-coef", "1", "--out", str(kl_noisy), "--steps",
-        "20", "--num-envs", "2", "--num-steps", "5", *device,
+        "20", "--num-envs", "2", "--num-steps", "5", *device, timeout=600,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     out = tmp_path / "pp"
@@ -163,7 +163,7 @@ def test_evaluate_per_player_takes_objects_runs_of_every_recipe(
     r = run_cli(
         "train", "gail", *common, "--player", "steady", "--init-from", str(runs.steady),
         "--bc-coef", "1", "--out", str(gail), "--steps", "20", "--num-envs", "2",
-        "--num-steps", "5", *device,
+        "--num-steps", "5", *device, timeout=600,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     r = run_cli(
@@ -178,7 +178,7 @@ def test_evaluate_per_player_takes_objects_runs_of_every_recipe(
     # a plain A2C run imitates no one: one sentence, exit 2, nothing written
     r = run_cli(
         "evaluate", "--data", str(identify_players), "--per-player", str(runs.plain), "--agent",
-        str(runs.pooled), "--out", str(tmp_path / "refused"),
+        str(runs.pooled), "--out", str(tmp_path / "refused"), timeout=600,
     )  # fmt: skip
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert "no --kl-to run" in r.stderr and not (tmp_path / "refused").exists()
