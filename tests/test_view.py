@@ -132,8 +132,8 @@ def test_view_screenshot_shows_both_games(tmp_path, agent_checkpoint):
     rrd = tmp_path / "view.rrd"
     mark = marked_env()
     r = run_cli(
-        "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "40", "--screenshot-step", "30",
-        "--screenshot", str(png), "--save", str(rrd), env=mark,
+        "view", SAMPLE, "--agent", str(agent_checkpoint), "--max-steps", "40",
+        "--screenshot-step", "30", "--screenshot", str(png), "--save", str(rrd), env=mark,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert processes_left(mark) == []  # the viewer the rerun wrapper started is gone too
