@@ -1447,20 +1447,13 @@ def takeover_on_cluster(
     :class:`TakeoverInterrupted`, a failed task, a killed command) keeps the parts that came
     back, and the same command plays only the rest. The rollout command passes it to
     :func:`analysis.takeover.cmd_takeover` as its ``play``."""
-    from analysis.rollout import safe_name
-    from analysis.takeover import _already_played, _check_game, source_config, takeover_file
-    from collector.recording import find_recordings
-    from collector.takeover import sample_starts
+    from analysis.takeover import already_played, takeover_file, takeover_plan
 
-    files, _journals = find_recordings(data)
-    if not files:
-        raise InvadersError(f"{data} holds no finished recordings to take over from")
-    config = source_config(files)
-    _check_game(policy, config)
-    moments = sample_starts(files, starts, steps=steps, seed=seed, sampling=sampling)
-    label = safe_name(name or policy.name)
+    config, moments, label = takeover_plan(
+        policy, data, starts=starts, steps=steps, seed=seed, sampling=sampling, name=name
+    )
     path = takeover_file(Path(out), label)
-    if path.exists() and not overwrite and _already_played(path, moments, seed, steps):
+    if path.exists() and not overwrite and already_played(path, moments, seed, steps):
         return path
     job = TakeoverJob(
         spec, tuple(moments), path, config, label, seed, steps, store_frames, overwrite

@@ -71,7 +71,7 @@ def _check_game(policy, config) -> None:
         )
 
 
-def _already_played(path: Path, moments: list[StartMoment], seed: int, steps: int) -> bool:
+def already_played(path: Path, moments: list[StartMoment], seed: int, steps: int) -> bool:
     """Whether ``path`` holds exactly these continuations (a finished earlier run: resumed by
     keeping it); a file that holds others is refused."""
     with Recording(path) as rec:
@@ -107,6 +107,22 @@ def _actor(policy, state: StartState, rng: np.random.Generator):
     return act
 
 
+def takeover_plan(
+    policy, data: str | Path, *, starts: int, steps: int, seed: int, sampling: str, name: str | None
+):
+    """``(config, moments, label)`` of ``policy``'s continuations of the recordings at ``data``:
+    their one game (``policy``'s own, checked), the starts drawn, and the name its file takes;
+    one sentence where ``data`` holds no finished recordings. The local and the cluster path
+    both begin here, so they continue from the same starts."""
+    files, _journals = find_recordings(data)
+    if not files:
+        raise InvadersError(f"{data} holds no finished recordings to take over from")
+    config = source_config(files)
+    _check_game(policy, config)
+    moments = sample_starts(files, starts, steps=steps, seed=seed, sampling=sampling)
+    return config, moments, safe_name(name or policy.name)
+
+
 def takeover(
     policy: Policy | ScriptedAgent,
     data: str | Path,
@@ -125,13 +141,9 @@ def takeover(
     moments of the recordings at ``data``) into one file under ``out``; returns it. A finished
     file of the same continuations is kept as it is (a resumed run); a failure or Ctrl-C leaves
     no file."""
-    files, _journals = find_recordings(data)
-    if not files:
-        raise InvadersError(f"{data} holds no finished recordings to take over from")
-    config = source_config(files)
-    _check_game(policy, config)
-    moments = sample_starts(files, starts, steps=steps, seed=seed, sampling=sampling)
-    label = safe_name(name or policy.name)
+    config, moments, label = takeover_plan(
+        policy, data, starts=starts, steps=steps, seed=seed, sampling=sampling, name=name
+    )
     return play_continuations(
         policy,
         moments,
@@ -180,7 +192,7 @@ def play_continuations(
     step. (As in :mod:`analysis.rollout`, a float32 probability can differ in its last bits
     between batch sizes, so an action could differ only where its uniform lies within ~1e-7 of
     a boundary of the cumulative distribution.)"""
-    if path.exists() and not overwrite and _already_played(path, moments, seed, steps):
+    if path.exists() and not overwrite and already_played(path, moments, seed, steps):
         return path
     states = states() if callable(states) else states
     streams = streams or (lambda c, _moment: episode_rng(seed, c))
