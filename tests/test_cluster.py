@@ -140,6 +140,7 @@ def test_evaluate_on_ray_writes_the_same_table(tmp_path, checkpoints, ray_local)
 
 
 @needs_ray
+@pytest.mark.slow  # CI time: 60 s; test_evaluate_on_ray_writes_the_same_table stays
 def test_rows_split_into_chunks_of_episodes_write_the_same_table(tmp_path, checkpoints, ray_local):
     """--episodes-per-task: a row's episodes as several Ray tasks (episodes k.., own files);
     the table equals one played here, and a resume with another chunking replaces the row's

@@ -162,6 +162,7 @@ def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
     assert not np.allclose(_pi_and_r(HybridPolicy(policy, disc, 0.0))(obs, actions), parts)
 
 
+@pytest.mark.slow  # CI time: 28 s; the temperature formula and its rollout stay (test_remedies.py)
 def test_hybrid_temperature_names_its_rows_and_is_kept_for_resume(tmp_path, checkpoints):
     out = tmp_path / "t"
     args = ["evaluate", "--data", SAMPLE, "--hybrid", str(checkpoints[0]), str(checkpoints[1])]
@@ -201,6 +202,7 @@ def _group_alive(pgid: int) -> bool:
     return True
 
 
+@pytest.mark.slow  # CI time: 64 s; evaluate's resume checks stay (test_policy_value.py)
 def test_an_interrupted_sweep_resumes_to_the_same_table(tmp_path, checkpoints):
     """Ctrl-C keeps the finished rows; --resume reads them back and plays only the rest, and
     the table equals an uninterrupted evaluation's (played in this process, all three lambdas

@@ -356,6 +356,7 @@ def test_atari_head_malformed_row_names_file_and_line(tmp_path, head_zip):
 
 
 # -- training and evaluation on imported folders ---------------------------------------------------
+@pytest.mark.slow  # CI time: 24 s; the importers' own round trips stay in this file
 def test_train_and_evaluate_on_imported_folders(tmp_path, agc_out, head_out):
     cache = {"XDG_CACHE_HOME": str(tmp_path / "cache")}
     for data in (agc_out, head_out):

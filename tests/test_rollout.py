@@ -204,6 +204,7 @@ def _actions_by_episode(paths) -> dict[int, np.ndarray]:
     return out
 
 
+@pytest.mark.slow  # CI time: 37 s; test_rollout_records_exact_agent_episodes stays
 def test_each_episode_is_the_same_whatever_the_envs_and_the_chunks(tmp_path):
     """Episode k draws its actions from its own stream, so 1 env, 3 envs and a chunk of
     episodes 2..3 play the same episodes."""
@@ -222,6 +223,7 @@ def test_each_episode_is_the_same_whatever_the_envs_and_the_chunks(tmp_path):
     assert not np.array_equal(one[0][:50], one[1][:50])  # each episode has its own stream
 
 
+@pytest.mark.slow  # CI time: 92 s; batched = unbatched stays at table level (test_evaluate)
 def test_hybrid_rows_played_together_equal_each_played_alone(tmp_path):
     """One forward pass of the A2C and of the discriminator for several lambdas gives each
     row the episodes it plays alone, in its own files."""

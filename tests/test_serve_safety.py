@@ -611,7 +611,9 @@ def test_the_ready_screen_lasts_the_same_for_stored_and_resimulated_clips(
         with local_server(tmp_path / f"out{attempt}", study, ready_min_s=0.5) as local:
             durations = asyncio.run(timed_judging(local.url))
         assert len(durations) == 4, durations
-        assert min(durations) >= 0.5, durations
+        # seen from the page: a ready screen delivered a few ms later than it was sent (a busy
+        # machine) looks that much shorter, so the floor allows 10 ms of delivery jitter
+        assert min(durations) >= 0.5 - 0.010, durations
         rounds.append(durations)
         if max(durations) - min(durations) <= 0.020:
             break

@@ -160,6 +160,7 @@ def _wait_for(condition, what: str, timeout: float = 180) -> None:
         time.sleep(0.1)
 
 
+@pytest.mark.slow  # CI time: 30 s; Ctrl-C and resume of one run stay (test_training.py)
 def test_ctrl_c_stops_the_runs_and_the_same_command_resumes_them(tmp_path):
     out = tmp_path / "sw"
     argv = [sys.executable, "-m", "invaders", "sweep", "train", "bc", "--grid", "seed=0,1"]
