@@ -36,6 +36,7 @@ import numpy as np
 from collector.env import EnvConfig
 from collector.env_pool import EnvWorkers, RecordedEnvs
 from collector.errors import InvadersError
+from collector.objects import kind_of_features
 from collector.schema import make_header
 from collector.scripted import make_policy
 from collector.settings import MISSING, Settings, option
@@ -501,7 +502,7 @@ def _take_measures(rows, row_of, state: dict, actions: dict, reused: dict) -> No
 
 
 def _observation_kind(obs: np.ndarray) -> str:
-    return "pixels" if obs.ndim == 3 else "objects"
+    return "pixels" if obs.ndim == 3 else kind_of_features(obs.shape[-1])
 
 
 def _discriminator_rewards(disc, obs: np.ndarray, actions: list[int]) -> np.ndarray:

@@ -37,7 +37,7 @@ import torch
 from analysis.rollout import episode_rng, rollout, safe_name
 from collector.env import ACTION_NAMES, FRAME_RATE
 from collector.errors import InvadersError
-from collector.objects import episode_object_observations
+from collector.objects import episode_object_observations, is_objects
 from collector.outputs import atomic_write, check_complete, check_target, writable_folder
 from collector.recording import Episode, Recording
 from collector.replay import EpisodeFrames
@@ -192,8 +192,8 @@ def _policy_series(policy: Policy | None, disc, episode: Episode, human_actions=
     if policy is None and disc is None:
         return None, None, None
     reads = policy.observation if policy is not None else observation_of(disc)
-    if reads == "objects":  # issue 32: what an objects policy (or discriminator) reads
-        obs = episode_object_observations(episode)
+    if is_objects(reads):  # issue 32: what an objects policy (or discriminator) reads
+        obs = episode_object_observations(episode, reads)
     else:
         obs = np.stack(list(episode.agent_observations()))
     actions = episode.agent_view().actions if human_actions is None else human_actions

@@ -46,8 +46,15 @@ from collector.env_config import (  # noqa: F401 - re-exported: the one place fo
     shaped_rewards,
 )
 from collector.errors import InvadersError
-from collector.objects import OBSERVATION_SHAPE as OBJECT_OBSERVATION_SHAPE
-from collector.objects import ObjectHistory, object_features
+from collector.objects import (
+    NUM_FEATURES,
+    ObjectHistory,
+    action_one_hot,
+    is_objects,
+    kind_shape,
+    object_features,
+    with_action,
+)
 
 gym.register_envs(ale_py)
 # ALE prints a banner on every ROM load; keep the CLI's output to what it says itself.
@@ -132,21 +139,25 @@ def make_agent_env(
     ``frame_wrapper`` wraps the base env beneath the preprocessing, where it sees every emulator
     frame (``collector.recorder.FrameRecording`` records an agent's episodes that way).
     ``observation="objects"``: the same MDP seen as float32 object vectors read from RAM
-    (:class:`ObjectObservation`, :mod:`collector.objects`) instead of pixels.
+    (:class:`ObjectObservation`, :mod:`collector.objects`) instead of pixels;
+    ``"objects-action"``: those and the one-hot of the action stepped before.
     """
     check_observation(observation)
-    if observation == "objects":
+    if is_objects(observation):
         # Without a frame wrapper or a window nobody needs the screen: read the RAM only.
         plain = frame_wrapper is None and render_mode is None
         base = make_env(config, render_mode, obs_type="ram" if plain else "rgb")
         base = frame_wrapper(base) if frame_wrapper else base
-        return ShapedReward(ObjectObservation(base, config, direct=plain), config)
+        return ShapedReward(
+            ObjectObservation(base, config, direct=plain, observation=observation), config
+        )
     base = make_env(config, render_mode)
     return wrap_agent_view(frame_wrapper(base) if frame_wrapper else base, config)
 
 
-#: The agent's observation kinds: the thesis's pixels (the default), or objects from RAM.
-OBSERVATIONS = ("pixels", "objects")
+#: The agent's observation kinds: the thesis's pixels (the default), or objects from RAM (alone,
+#: or with the previous action: docs/objects.md).
+OBSERVATIONS = ("pixels", "objects", "objects-action")
 
 
 def check_observation(observation: str) -> None:
@@ -159,9 +170,9 @@ def check_observation(observation: str) -> None:
 
 def observation_shape(config: EnvConfig, observation: str = "pixels") -> tuple[int, ...]:
     """One agent observation's shape: ``config.agent_obs_shape`` (uint8 pixels) or
-    :data:`collector.objects.OBSERVATION_SHAPE` (float32 objects)."""
+    :func:`collector.objects.kind_shape` (float32 objects, with or without the action)."""
     check_observation(observation)
-    return OBJECT_OBSERVATION_SHAPE if observation == "objects" else config.agent_obs_shape
+    return kind_shape(observation) if is_objects(observation) else config.agent_obs_shape
 
 
 class ObjectObservation(gym.Wrapper):
@@ -170,14 +181,16 @@ class ObjectObservation(gym.Wrapper):
     A step plays ``frame_skip`` frames with one action under ``AtariPreprocessing``'s rules
     (rewards summed, stopping at the frame that ends the episode), so episodes, rewards and
     ``info`` are the pixel agent env's; the observation is
-    :class:`collector.objects.ObjectHistory` of the RAM after the step's last frame.
+    :class:`collector.objects.ObjectHistory` of the RAM after the step's last frame (for
+    ``observation="objects-action"`` with the one-hot of the action it stepped; zeros after a
+    reset).
     """
 
-    def __init__(self, env: gym.Env, config: EnvConfig, direct: bool = False):
+    def __init__(
+        self, env: gym.Env, config: EnvConfig, direct: bool = False, observation: str = "objects"
+    ):
         super().__init__(env)
-        self.observation_space = gym.spaces.Box(
-            0.0, 1.0, OBJECT_OBSERVATION_SHAPE, dtype=np.float32
-        )
+        self.observation_space = gym.spaces.Box(0.0, 1.0, kind_shape(observation), dtype=np.float32)
         self._frame_skip = config.frame_skip
         #: step the emulator itself: only where no wrapper beneath needs to see each frame
         self._direct = direct
@@ -185,7 +198,7 @@ class ObjectObservation(gym.Wrapper):
         self._ale = env.unwrapped.ale
         #: the RAM after the last frame played
         self.ram = np.zeros(RAM_SIZE, dtype=np.uint8)
-        self._history = ObjectHistory()
+        self._history = ObjectHistory(observation=observation)
 
     def reset(self, **kwargs: Any):
         _, info = self.env.reset(**kwargs)
@@ -194,7 +207,7 @@ class ObjectObservation(gym.Wrapper):
 
     def step(self, action):
         total, terminated, truncated, info = self.play(action)
-        return self._history.push(self.ram), total, terminated, truncated, info
+        return self._history.push(self.ram, int(action)), total, terminated, truncated, info
 
     def play(self, action) -> tuple[float, bool, bool, dict[str, Any]]:
         """The step's frames without the observation: ``(game reward, terminated, truncated,
@@ -317,11 +330,12 @@ def make_agent_vector_env(
     The returned wrapper's ``return_queue`` / ``length_queue`` hold the shaped return and the
     length (agent steps) of the last ``history`` episodes; ``game_scores`` is the
     ``return_queue`` of the game score under it. ``observation="objects"``: the same over
-    :class:`ObjectVectorEnv` (ALE's native vector env gives no RAM), float32 observations.
+    :class:`ObjectVectorEnv` (ALE's native vector env gives no RAM), float32 observations;
+    ``"objects-action"`` the same with the previous action.
     """
     check_observation(observation)
-    if observation == "objects":
-        base = ObjectVectorEnv(config, num_envs)
+    if is_objects(observation):
+        base = ObjectVectorEnv(config, num_envs, observation=observation)
     else:
         base = make_vector_env(config, num_envs)
     base.metadata.setdefault("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
@@ -343,27 +357,38 @@ class ObjectVectorEnv(gym.vector.VectorEnv):
     native vector env's rule). ``reset(seed=s)`` seeds env ``i`` with ``s + i``; later resets
     draw their no-op starts from each env's own generator. The envs step on a few threads:
     the emulator releases the GIL while it runs, so two cores step about twice as fast.
+    ``observation="objects-action"``: each step's vector also holds the one-hot of the action
+    the env stepped (zeros on a reset, whose action is ignored), as :class:`ObjectObservation`.
     """
 
     metadata = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}  # noqa: RUF012
 
-    def __init__(self, config: EnvConfig, num_envs: int, threads: int | None = None):
+    def __init__(
+        self,
+        config: EnvConfig,
+        num_envs: int,
+        threads: int | None = None,
+        observation: str = "objects",
+    ):
         from concurrent.futures import ThreadPoolExecutor
 
         if num_envs < 1:
             raise InvadersError(f"a vector env needs at least one env, not {num_envs}")
         self.num_envs = num_envs
         self.envs = [
-            ObjectObservation(make_env(config, obs_type="ram"), config, direct=True)
+            ObjectObservation(
+                make_env(config, obs_type="ram"), config, direct=True, observation=observation
+            )
             for _ in range(num_envs)
         ]
+        self._with_action = with_action(observation)
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
         self.observation_space = gym.vector.utils.batch_space(
             self.single_observation_space, num_envs
         )
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
-        self._obs = np.zeros((num_envs, *OBJECT_OBSERVATION_SHAPE), dtype=np.float32)
+        self._obs = np.zeros((num_envs, *kind_shape(observation)), dtype=np.float32)
         self._lives = np.zeros(num_envs, dtype=np.int64)
         self._ended = np.zeros(num_envs, dtype=bool)
         workers = threads or min(num_envs, os.cpu_count() or 1)
@@ -382,7 +407,8 @@ class ObjectVectorEnv(gym.vector.VectorEnv):
         self._map(one, range(self.num_envs))
         self._ended[:] = False
         self._obs[:] = 0.0
-        return self._observe(np.ones(self.num_envs, dtype=bool)), {"lives": self._lives.copy()}
+        restarted = np.ones(self.num_envs, dtype=bool)
+        return self._observe(restarted, None), {"lives": self._lives.copy()}
 
     def step(self, actions):
         actions = np.asarray(actions)
@@ -400,17 +426,22 @@ class ObjectVectorEnv(gym.vector.VectorEnv):
 
         self._map(one, range(self.num_envs), actions)
         self._ended = terminated | truncated
-        obs = self._observe(restarted)
+        obs = self._observe(restarted, actions)
         return obs, rewards, terminated, truncated, {"lives": self._lives.copy()}
 
-    def _observe(self, restarted: np.ndarray) -> np.ndarray:
+    def _observe(self, restarted: np.ndarray, actions: np.ndarray | None) -> np.ndarray:
         """Every env's observation after its RAM changed: one :func:`object_features` call for
         all of them, the history shifted as :class:`collector.objects.ObjectHistory` shifts it
-        (an env that restarted begins from zeros)."""
+        (an env that restarted begins from zeros, its previous action none)."""
         rams = np.stack([env.ram for env in self.envs])
         self._obs[restarted] = 0.0
         self._obs[:, :-1] = self._obs[:, 1:]
-        self._obs[:, -1] = object_features(rams)
+        self._obs[:, -1, :NUM_FEATURES] = object_features(rams)
+        if self._with_action:
+            stepped = np.full(self.num_envs, -1, np.int64)
+            if actions is not None:
+                stepped = np.where(restarted, -1, np.asarray(actions, dtype=np.int64))
+            self._obs[:, -1, NUM_FEATURES:] = action_one_hot(stepped)
         return self._obs.copy()
 
     def close_extras(self, **kwargs: Any) -> None:

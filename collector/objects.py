@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from collector.env_config import RAM_SIZE
+from collector.env_config import ACTION_NAMES, RAM_SIZE
 from collector.errors import InvadersError
 
 #: Steps of history in an observation: the pixel view's 4-frame stack spans the same time, so
@@ -72,6 +72,44 @@ OBSERVATION_SHAPE = (HISTORY, NUM_FEATURES)
 #: index of each feature in the vector
 INDEX = {name: i for i, name in enumerate(FEATURE_NAMES)}
 
+#: The object-state observation kinds (``--observation``; docs/objects.md): ``objects`` (the 56
+#: features above) and ``objects-action`` (the same plus a one-hot of the agent action taken at
+#: the step before: the key a person holds, issue 32; an all-zero block at an episode's first
+#: step, where no action came before).
+OBJECT_KINDS = ("objects", "objects-action")
+#: numbers of the previous-action block of ``objects-action``: one per action
+ACTION_FEATURES = len(ACTION_NAMES)
+#: ``objects-action``'s per-step vector: the 56 object features, then the previous action's
+#: one-hot (``prev_NOOP`` .. ``prev_LEFTFIRE``)
+ACTION_FEATURE_NAMES = (*FEATURE_NAMES, *(f"prev_{name}" for name in ACTION_NAMES))
+ACTION_OBSERVATION_SHAPE = (HISTORY, len(ACTION_FEATURE_NAMES))
+
+
+def is_objects(observation: str) -> bool:
+    """Whether the observation kind ``observation`` is object state read from RAM (either of
+    :data:`OBJECT_KINDS`), not pixels."""
+    return observation in OBJECT_KINDS
+
+
+def with_action(observation: str) -> bool:
+    """Whether the observation kind ``observation`` carries the previous action."""
+    return observation == "objects-action"
+
+
+def kind_shape(observation: str) -> tuple[int, int]:
+    """One observation's shape of an object kind: ``(HISTORY, 56)`` or ``(HISTORY, 62)``."""
+    if not is_objects(observation):
+        raise InvadersError(f"{observation!r} is not an object observation kind")
+    return ACTION_OBSERVATION_SHAPE if with_action(observation) else OBSERVATION_SHAPE
+
+
+def kind_of_features(features: int) -> str:
+    """The object kind whose per-step vector has ``features`` numbers (56 or 62)."""
+    for kind in OBJECT_KINDS:
+        if kind_shape(kind)[-1] == features:
+            return kind
+    raise InvadersError(f"no object observation has {features} numbers per step")
+
 
 def _bits(byte: np.ndarray) -> np.ndarray:
     """``(..., 8)`` bits of each byte, bit 0 first."""
@@ -115,6 +153,32 @@ def object_features(ram: np.ndarray) -> np.ndarray:
     return np.clip(out, 0.0, 1.0, out=out)
 
 
+def action_one_hot(actions: np.ndarray) -> np.ndarray:
+    """The one-hot of each action: int ``(...)`` -> float32 ``(..., ACTION_FEATURES)``; an
+    action of -1 (none) is an all-zero row."""
+    actions = np.asarray(actions, dtype=np.int64)
+    if np.any((actions < -1) | (actions >= ACTION_FEATURES)):
+        raise InvadersError(f"an action is outside 0-{ACTION_FEATURES - 1}: {actions}")
+    return (actions[..., None] == np.arange(ACTION_FEATURES)).astype(np.float32)
+
+
+def previous_actions(actions: np.ndarray) -> np.ndarray:
+    """The action before each agent step of an episode: int ``(T,)`` -> int64 ``(T,)``, the
+    actions shifted by one step, -1 (none) at the first step."""
+    actions = np.asarray(actions, dtype=np.int64)
+    return np.concatenate([np.full(min(1, len(actions)), -1, np.int64), actions[:-1]])
+
+
+def with_previous_action(features: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """``objects-action``'s per-step vectors of an episode: float32 ``(T, 56)`` object features
+    and int ``(T,)`` actions taken at each step -> ``(T, 62)``, each step's features then the
+    one-hot of the action taken at the step before (zeros at the first step)."""
+    features = np.asarray(features, dtype=np.float32)
+    if len(features) != len(actions):
+        raise InvadersError(f"{len(features)} steps of features but {len(actions)} actions")
+    return np.concatenate([features, action_one_hot(previous_actions(actions))], axis=-1)
+
+
 def stack_history(features: np.ndarray, history: int = HISTORY) -> np.ndarray:
     """Each step's observation from an episode's per-step vectors: float32 ``(T, F)`` ->
     ``(T, history, F)``, oldest first, zero rows before the first step."""
@@ -127,18 +191,23 @@ def stack_history(features: np.ndarray, history: int = HISTORY) -> np.ndarray:
 
 class ObjectHistory:
     """The rolling observation of a live env: :meth:`reset` with the first RAM, :meth:`push`
-    each step's RAM; :attr:`observation` is a new float32 ``(HISTORY, NUM_FEATURES)`` array."""
+    each step's RAM (and, for ``objects-action``, the action just stepped); each returns a new
+    float32 ``(HISTORY, 56)`` (``(HISTORY, 62)`` for ``objects-action``) array."""
 
-    def __init__(self, history: int = HISTORY):
-        self.stack = np.zeros((history, NUM_FEATURES), dtype=np.float32)
+    def __init__(self, history: int = HISTORY, observation: str = "objects"):
+        self.with_action = with_action(observation)
+        self.stack = np.zeros((history, kind_shape(observation)[-1]), dtype=np.float32)
 
     def reset(self, ram: np.ndarray) -> np.ndarray:
         self.stack[:] = 0.0
         return self.push(ram)
 
-    def push(self, ram: np.ndarray) -> np.ndarray:
+    def push(self, ram: np.ndarray, action: int | None = None) -> np.ndarray:
+        """``action``: the action that led to ``ram`` (None at a reset: no action before)."""
         self.stack[:-1] = self.stack[1:]
-        self.stack[-1] = object_features(ram)
+        self.stack[-1, :NUM_FEATURES] = object_features(ram)
+        if self.with_action:
+            self.stack[-1, NUM_FEATURES:] = action_one_hot(-1 if action is None else action)
         return self.stack.copy()
 
 
@@ -173,7 +242,19 @@ def episode_object_features(episode) -> np.ndarray:
     return object_features(step_rams(episode.reset_ram, episode.ram, cfg.frame_skip))
 
 
-def episode_object_observations(episode) -> np.ndarray:
+def episode_step_features(episode, observation: str = "objects") -> np.ndarray:
+    """Each agent step's own vector of a recorded episode in the object kind ``observation``:
+    :func:`episode_object_features`, and for ``objects-action`` the recorded agent-step actions
+    shifted by one step (:func:`with_previous_action`): a person's previous key state."""
+    features = episode_object_features(episode)
+    if with_action(observation):
+        return with_previous_action(features, episode.agent_view().actions)
+    kind_shape(observation)  # refuses a kind that is no object kind
+    return features
+
+
+def episode_object_observations(episode, observation: str = "objects") -> np.ndarray:
     """The observation before each agent step of a recorded episode: float32
-    ``(agent_steps, HISTORY, NUM_FEATURES)``, from its stored RAM (no emulator)."""
-    return stack_history(episode_object_features(episode))
+    ``(agent_steps, HISTORY, 56)`` (``objects``) or ``(agent_steps, HISTORY, 62)``
+    (``objects-action``), from its stored RAM and actions (no emulator)."""
+    return stack_history(episode_step_features(episode, observation))

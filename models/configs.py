@@ -21,12 +21,13 @@ from collector.settings import Settings, nested, option
 Config = Settings
 
 
-Observation = Literal["pixels", "objects"]
+Observation = Literal["pixels", "objects", "objects-action"]
 
 
 OBSERVATION_HELP = (
-    "what the networks read: pixels (the thesis's 4x84x84 agent view) or objects (the object "
-    "state read from RAM, with small MLPs; NOT from the thesis; docs/objects.md)"
+    "what the networks read: pixels (the thesis's 4x84x84 agent view), objects (the object "
+    "state read from RAM, with small MLPs; NOT from the thesis; docs/objects.md) or "
+    "objects-action (the object state and the action taken at the step before)"
 )
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from collector.env import EnvConfig, check_observation, observation_shape
 from collector.errors import InvadersError
 from collector.objects import HISTORY as OBJECT_HISTORY
-from collector.objects import episode_object_features, require_ram
+from collector.objects import episode_step_features, is_objects, require_ram
 from collector.outputs import atomic_write
 from collector.recording import Recording, find_recordings
 from collector.text import plural
@@ -149,7 +149,8 @@ class RecordingDataset:
         observation: str = "pixels",
     ):
         check_observation(observation)
-        #: the view it holds: "pixels" (the agent view) or "objects" (collector.objects)
+        #: the view it holds: "pixels" (the agent view), "objects" or "objects-action"
+        #: (collector.objects)
         self.observation = observation
         self._views: dict[str, RecordingDataset] = {observation: self}
         if not 0.0 <= val_fraction < 1.0:
@@ -196,7 +197,7 @@ class RecordingDataset:
                 rec.check_rom()
                 digest = file_sha256(f)
                 eps = [ep.index for ep in rec if ep.agent_steps > 0]
-                if observation == "objects":
+                if is_objects(observation):
                     for i in eps:  # refused before any view is built
                         require_ram(rec.episode(i))
                 self.files.append(
@@ -255,13 +256,13 @@ class RecordingDataset:
         return observation_shape(self.env_config, self.observation)
 
     def viewed_as(self, observation: str) -> RecordingDataset:
-        """The same files, episodes and split seen as ``observation`` ("pixels" or "objects"):
+        """The same files, episodes and split seen as ``observation`` (one of OBSERVATIONS):
         this dataset if it is its own view, else the other view, built (cached) once."""
         check_observation(observation)
         if observation not in self._views:
             other = copy.copy(self)
             other.observation = observation
-            if observation == "objects":
+            if is_objects(observation):
                 for path, index, _digest in self._selected:
                     with Recording(path) as rec:
                         require_ram(rec.episode(index))
@@ -341,8 +342,8 @@ class RecordingDataset:
             view = ep.agent_view()
             built = not (frames_path.exists() and meta_path.exists())
             if built:
-                if self.observation == "objects":  # from the stored RAM, no emulator
-                    newest = episode_object_features(ep)
+                if is_objects(self.observation):  # from the stored RAM (and actions)
+                    newest = episode_step_features(ep, self.observation)
                 else:
                     newest = np.stack([obs[-1] for obs in ep.agent_observations()])
                 self.cache_dir.mkdir(parents=True, exist_ok=True)
@@ -364,7 +365,7 @@ class RecordingDataset:
                 view.actions.astype(np.int64),
                 view.rewards,
                 view.dones,
-                OBJECT_HISTORY if self.observation == "objects" else cfg.frame_stack,
+                OBJECT_HISTORY if is_objects(self.observation) else cfg.frame_stack,
             )
             return steps, built
 

@@ -28,6 +28,7 @@ import torch
 
 from collector.env import EnvConfig, observation_shape
 from collector.errors import InvadersError
+from collector.objects import is_objects
 from models.checkpoint import load_checkpoint, save_checkpoint
 from models.common import Progress, RunDir, restore_rng, rng_state
 from models.configs import Config
@@ -289,7 +290,7 @@ def fit(
     progress = Progress(end * spu, unit=algo.unit, start=updates * spu)
     shown: dict[str, Any] = dict.fromkeys(algo.figures, "not yet")
     threads = torch.get_num_threads()
-    if observation == "objects":
+    if is_objects(observation):
         # The objects networks are small (models.networks.ObjectsMLP): a second thread saves
         # nothing on their layers (BC's update ran 1.3x faster on one, median of 3 under load;
         # benchmarks/RESULTS.md, "Object state against pixels"), and the objects env's emulator

@@ -155,6 +155,19 @@ class ObjectsMLP(nn.Module):
         return self.fc(obs.float().flatten(1))
 
 
+class ObjectsActionMLP(ObjectsMLP):
+    """:class:`ObjectsMLP` on ``objects-action`` (issue 32, NOT from the thesis): each step's
+    object features and the one-hot of the action taken before it,
+    :data:`collector.objects.ACTION_OBSERVATION_SHAPE` ``(4, 62)`` flattened to 248 inputs."""
+
+    observation = "objects-action"
+
+    def __init__(self, shape: tuple[int, ...] | None = None):
+        if shape is None:
+            from collector.objects import ACTION_OBSERVATION_SHAPE as shape
+        super().__init__(shape)
+
+
 def _checked_precision(precision: str) -> str:
     if precision not in ("fp32", "bf16"):
         raise ValueError(f"precision must be fp32 or bf16, not {precision!r}")
@@ -344,22 +357,58 @@ class ObjectsDiscriminator(Discriminator):
         super().__init__(n_actions, hidden, precision)
 
 
+# -- on objects-action: the objects twins with the previous action's one-hot as input too -----
+class ObjectsActionActorCritic(ActorCritic):
+    """:class:`ActorCritic` on :class:`ObjectsActionMLP`."""
+
+    trunk_class = ObjectsActionMLP
+
+
+class ObjectsActionPolicyNet(PolicyNet):
+    """:class:`PolicyNet` on :class:`ObjectsActionMLP`."""
+
+    trunk_class = ObjectsActionMLP
+
+
+class ObjectsActionValueNet(ValueNet):
+    """:class:`ValueNet` on :class:`ObjectsActionMLP`."""
+
+    trunk_class = ObjectsActionMLP
+
+
+class ObjectsActionDiscriminator(ObjectsDiscriminator):
+    """:class:`ObjectsDiscriminator` on :class:`ObjectsActionMLP`."""
+
+    trunk_class = ObjectsActionMLP
+
+
 #: the observation kinds a network may read (``--observation``; ``collector.env.OBSERVATIONS``)
-OBSERVATIONS = ("pixels", "objects")
-_ON_OBJECTS: dict[type[nn.Module], type[nn.Module]] = {
-    ActorCritic: ObjectsActorCritic,
-    PolicyNet: ObjectsPolicyNet,
-    ValueNet: ObjectsValueNet,
-    Discriminator: ObjectsDiscriminator,
+OBSERVATIONS = ("pixels", "objects", "objects-action")
+_TWINS: dict[str, dict[type[nn.Module], type[nn.Module]]] = {
+    "objects": {
+        ActorCritic: ObjectsActorCritic,
+        PolicyNet: ObjectsPolicyNet,
+        ValueNet: ObjectsValueNet,
+        Discriminator: ObjectsDiscriminator,
+    },
+    "objects-action": {
+        ActorCritic: ObjectsActionActorCritic,
+        PolicyNet: ObjectsActionPolicyNet,
+        ValueNet: ObjectsActionValueNet,
+        Discriminator: ObjectsActionDiscriminator,
+    },
 }
 
 
 def network_for(network: type[OnTrunk], observation: str) -> type[OnTrunk]:
     """The network of ``network``'s role that reads ``observation``: ``network`` itself on
-    pixels, its objects twin (:class:`ObjectsActorCritic`, ...) on objects."""
+    pixels, its objects twin (:class:`ObjectsActorCritic`, ...) on objects, its objects-action
+    twin (:class:`ObjectsActionActorCritic`, ...) on objects-action."""
     if observation not in OBSERVATIONS:
-        raise ValueError(f"observation must be pixels or objects, not {observation!r}")
-    return network if observation == "pixels" else _ON_OBJECTS[network]
+        raise ValueError(
+            f"observation must be one of {', '.join(OBSERVATIONS)}, not {observation!r}"
+        )
+    return network if observation == "pixels" else _TWINS[observation][network]
 
 
 def observation_of(net: nn.Module) -> str:
@@ -392,12 +441,22 @@ NETWORKS: dict[str, type[nn.Module]] = {
     "ObjectsActorCritic": ObjectsActorCritic,
     "ObjectsPolicyNet": ObjectsPolicyNet,
     "ObjectsDiscriminator": ObjectsDiscriminator,
+    "ObjectsActionActorCritic": ObjectsActionActorCritic,
+    "ObjectsActionPolicyNet": ObjectsActionPolicyNet,
+    "ObjectsActionDiscriminator": ObjectsActionDiscriminator,
 }
 #: which networks may fill each slot: a policy answers ``logits``, a discriminator ``D(s, a)``
 #: (a slot's network also says the observation it reads: the ``Objects`` ones read objects)
 SLOT_NETWORKS: dict[str, tuple[str, ...]] = {
-    "policy": ("ActorCritic", "PolicyNet", "ObjectsActorCritic", "ObjectsPolicyNet"),
-    "discriminator": ("Discriminator", "ObjectsDiscriminator"),
+    "policy": (
+        "ActorCritic",
+        "PolicyNet",
+        "ObjectsActorCritic",
+        "ObjectsPolicyNet",
+        "ObjectsActionActorCritic",
+        "ObjectsActionPolicyNet",
+    ),
+    "discriminator": ("Discriminator", "ObjectsDiscriminator", "ObjectsActionDiscriminator"),
     "identifier": ("PlayerClassifier",),
 }
 

@@ -20,6 +20,7 @@ import torch
 
 from collector.env import EnvConfig, observation_shape
 from collector.errors import InvadersError
+from collector.objects import kind_of_features
 from collector.settings import MISSING, Settings, check_fields, option
 from models.checkpoint import (
     checkpoint_file,
@@ -268,13 +269,17 @@ def env_difference(env: EnvConfig, other: EnvConfig) -> str:
     return ", ".join(f"{k} {a[k]} (not {b[k]})" for k in keys if a[k] != b[k])
 
 
-_READS = {"pixels": "pixels", "objects": "object state (--observation objects)"}
+_READS = {
+    "pixels": "pixels",
+    "objects": "object state (--observation objects)",
+    "objects-action": "object state with the previous action (--observation objects-action)",
+}
 
 
 def observation_in(obs) -> str:
-    """The kind of a batch of observations: ``objects`` ``(B, history, features)``, else
-    ``pixels`` ``(B, 4, 84, 84)``."""
-    return "objects" if obs.ndim == 3 else "pixels"
+    """The kind of a batch of observations: ``objects`` ``(B, history, 56)`` or
+    ``objects-action`` ``(B, history, 62)``, else ``pixels`` ``(B, 4, 84, 84)``."""
+    return kind_of_features(obs.shape[-1]) if obs.ndim == 3 else "pixels"
 
 
 def require_observation(what: str, reads: str, given: str) -> None:

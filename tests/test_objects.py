@@ -186,8 +186,10 @@ def _bits(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float32).view(np.uint32)
 
 
-def _live_observations(config: EnvConfig, seed: int, actions: np.ndarray, **kwargs):
-    env = make_agent_env(config, observation="objects", **kwargs)
+def _live_observations(
+    config: EnvConfig, seed: int, actions: np.ndarray, observation="objects", **kwargs
+):
+    env = make_agent_env(config, observation=observation, **kwargs)
     try:
         obs, _ = env.reset(seed=seed)
         out, rewards = [], []  # the observation before each step, and its reward
@@ -202,26 +204,31 @@ def _live_observations(config: EnvConfig, seed: int, actions: np.ndarray, **kwar
         env.close()
 
 
-def test_recording_and_live_env_give_the_same_vectors_bit_for_bit(noframes_path):
-    """A recorded scripted episode's vectors (from its stored RAM) equal the live objects env's
-    on the same seed and actions, and so do its shaped rewards; so do the vector env's."""
+@pytest.mark.parametrize("kind", O.OBJECT_KINDS)
+def test_recording_and_live_env_give_the_same_vectors_bit_for_bit(noframes_path, kind):
+    """A recorded scripted episode's vectors (from its stored RAM, and for objects-action its
+    actions shifted by one step) equal the live objects env's on the same seed and actions, and
+    so do its shaped rewards; so do the vector env's."""
     with Recording(noframes_path) as rec:
         config = rec.env_config
-        episodes = [(ep.seed, ep.agent_view(), O.episode_object_observations(ep)) for ep in rec]
+        episodes = [
+            (ep.seed, ep.agent_view(), O.episode_object_observations(ep, kind)) for ep in rec
+        ]
         ends = [(ep.terminated, ep.truncated) for ep in rec]
+    shape = O.kind_shape(kind)
     for seed, view, recorded in episodes[:1]:  # the vector env below plays both
-        assert recorded.shape == (len(view.actions), *O.OBSERVATION_SHAPE)
+        assert recorded.shape == (len(view.actions), *shape)
         assert recorded.dtype == np.float32 and recorded.min() >= 0 and recorded.max() <= 1
-        live, rewards, space = _live_observations(config, seed, view.actions)
+        live, rewards, space = _live_observations(config, seed, view.actions, kind)
         assert np.array_equal(_bits(live), _bits(recorded))
         assert np.array_equal(rewards, view.rewards)
-        assert space.shape == O.OBSERVATION_SHAPE and space.contains(live[-1])
+        assert space.shape == shape and space.contains(live[-1])
         # the history: step t's rows are steps t-3..t, zeros before the start
         assert not recorded[0, :-1].any() and np.array_equal(recorded[5, 2], recorded[6, 1])
     # the training vector env: env i is seeded seed + i (the two episodes' seeds are 7 and 8)
     seeds = [s for s, _, _ in episodes]
     assert seeds == [seeds[0], seeds[0] + 1]
-    envs = make_agent_vector_env(config, 2, observation="objects")
+    envs = make_agent_vector_env(config, 2, observation=kind)
     try:
         obs, _ = envs.reset(seed=seeds[0])
         steps = min(len(v.actions) for _, v, _ in episodes)
@@ -292,7 +299,7 @@ def test_a_recording_without_ram_is_refused_in_one_sentence(tmp_path):
 def test_bad_ram_and_bad_observation_kinds_are_refused():
     with pytest.raises(InvadersError, match="not \\(\\.\\.\\., 128\\) uint8"):
         O.object_features(np.zeros(127, np.uint8))
-    with pytest.raises(InvadersError, match="not one of pixels, objects"):
+    with pytest.raises(InvadersError, match="not one of pixels, objects, objects-action"):
         make_agent_env(EnvConfig(), observation="ram")
     assert len(O.FEATURE_NAMES) == len(set(O.FEATURE_NAMES)) == O.NUM_FEATURES
 

@@ -219,15 +219,23 @@ def test_sticky_actions_continue_exactly_from_a_cloned_state(tmp_path):
             assert np.array_equal(ep.ram, rec.episode(0).ram[f : f + STEPS * 4])
 
 
-def test_an_objects_agent_sees_the_persons_last_steps_at_a_start(source, states, tmp_path):
+@pytest.mark.parametrize("kind", ["objects", "objects-action"])
+def test_an_objects_agent_sees_the_persons_last_steps_at_a_start(source, states, tmp_path, kind):
+    """objects-action: the warm-up steps are the person's own actions, so the first observation
+    of a continuation holds the person's previous action (and the three before it)."""
     seen = []
     header = continuation_header(SHORT, "objects", 0, STEPS)
-    with Continuations(SHORT, tmp_path / "o.h5", header, observation="objects") as played:
+    with Continuations(SHORT, tmp_path / "o.h5", header, observation=kind) as played:
         played.play(states[0], _watched(lambda obs, ram, lives: 0, seen), 1)
     with Recording(source) as rec:
-        views = episode_object_observations(rec.episode(states[0].moment.episode))
+        episode = rec.episode(states[0].moment.episode)
+        views = episode_object_observations(episode, kind)
+        actions = episode.agent_view().actions
     assert seen[0].shape == views[0].shape and seen[0].any(axis=1).all()  # a full history
-    assert np.array_equal(seen[0], views[states[0].moment.step])
+    step = states[0].moment.step
+    assert np.array_equal(seen[0], views[step])
+    if kind == "objects-action":
+        assert seen[0][-1, 56:].argmax() == actions[step - 1] and seen[0][-1, 56:].sum() == 1
 
 
 @pytest.mark.slow  # a second player's recording; shield_shoot's test above covers the default suite
