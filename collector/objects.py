@@ -13,6 +13,11 @@ Which RAM: the observation before agent step ``j`` reads the RAM after emulator 
 ends on. (The emulator draws a frame from the RAM of the frame before, so the screen shows the
 RAM one frame older; the tests account for that.)
 
+The kind ``objects-action`` (:data:`OBJECT_KINDS`) adds to each step's vector the one-hot of
+the agent action taken at the step before (all zeros at an episode's first step):
+:data:`ACTION_OBSERVATION_SHAPE` ``(HISTORY, NUM_FEATURES + 6)``, from a recording's actions
+shifted by one agent step (:func:`with_previous_action`) or the action a live env last stepped.
+
 Numpy only: no emulator, no torch. Recordings (:func:`episode_object_observations`) and the live
 envs (``collector.env.make_agent_env(config, observation="objects")``) both call
 :func:`object_features` and :func:`stack_history`, so the two cannot differ.
