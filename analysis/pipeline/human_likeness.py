@@ -259,6 +259,15 @@ ROWS = (
     # since they start from the objects BC; A2C's environment flags are the data's, which a
     # run from BC must share (docs/training.md, "Recipes from BC")
     TrainedRow("bc-objects", "bc", "bc_objects_updates", lambda c: [*OBJECTS], lane=OBJECTS_LANE),
+    # the same BC seeing the previous action too (key holding, docs/objects.md): the round-5
+    # best row, (a) and (c) met, (b) not (benchmarks/RESULTS.md, "Previous action as input")
+    TrainedRow(
+        "bc-objects-action",
+        "bc",
+        "bc_objects_updates",
+        lambda c: ["--observation", "objects-action"],
+        lane=OBJECTS_LANE,
+    ),
     *(
         TrainedRow(
             f"kl-a2c-objects-{beta}",
