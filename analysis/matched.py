@@ -258,16 +258,26 @@ def matched_statistics(
         intervals = {k: st.percentile_interval(v) for k, v in samples.items()}
     result = MatchedResult(values, intervals)
     if c2st is not None:
-        try:
-            test = paired_c2st(people, row, groups=groups, config=c2st, names=("the people", name))
-        except InvadersError as exc:
-            if report:
-                report(f"row {name}: no matched c2st ({exc})")
-        else:
-            result.c2st = test
-            values["c2st_matched_accuracy"], values["c2st_matched_p"] = test.accuracy, test.p
-            intervals["c2st_matched_accuracy"] = (test.accuracy_low, test.accuracy_high)
+        names = ("the people", name)
+        _add_c2st(
+            result, name, lambda: paired_c2st(people, row, groups=groups, config=c2st, names=names),
+            report,
+        )  # fmt: skip
     return result
+
+
+def _add_c2st(result: MatchedResult, name: str, run, report) -> None:
+    """``result`` gains the matched c2st ``run()`` gives; where it cannot be run (too few
+    groups, say), ``report`` is told the one sentence why and the columns stay empty."""
+    try:
+        test = run()
+    except InvadersError as exc:
+        if report:
+            report(f"row {name}: no matched c2st ({exc})")
+        return
+    result.c2st = test
+    result.values["c2st_matched_accuracy"], result.values["c2st_matched_p"] = test.accuracy, test.p
+    result.intervals["c2st_matched_accuracy"] = (test.accuracy_low, test.accuracy_high)
 
 
 def window_loglik(
@@ -316,18 +326,14 @@ def human_twin(
         intervals["matched_pair_kl"] = boot["action_pair_kl"]
     result = MatchedResult(values, intervals)
     if c2st is not None:
-        try:
-            test = classifier_two_sample_test(
+
+        def twin_test():
+            return classifier_two_sample_test(
                 side_a, side_b, groups_a=group[a].tolist(), groups_b=group[b].tolist(),
                 names=("half of the people's windows", TWIN), config=c2st,
             )  # fmt: skip
-        except InvadersError as exc:
-            if report:
-                report(f"row {TWIN}: no matched c2st ({exc})")
-        else:
-            result.c2st = test
-            values["c2st_matched_accuracy"], values["c2st_matched_p"] = test.accuracy, test.p
-            intervals["c2st_matched_accuracy"] = (test.accuracy_low, test.accuracy_high)
+
+        _add_c2st(result, TWIN, twin_test, report)
     return result
 
 
