@@ -47,13 +47,17 @@ from collector.env_config import (  # noqa: F401 - re-exported: the one place fo
 )
 from collector.errors import InvadersError
 from collector.objects import (
+    ACTION_FEATURES,
     NUM_FEATURES,
+    OBJECT_KINDS,
     ObjectHistory,
     action_one_hot,
+    danger_map,
     is_objects,
     kind_shape,
     object_features,
     with_action,
+    with_danger,
 )
 
 gym.register_envs(ale_py)
@@ -157,7 +161,7 @@ def make_agent_env(
 
 #: The agent's observation kinds: the thesis's pixels (the default), or objects from RAM (alone,
 #: or with the previous action: docs/objects.md).
-OBSERVATIONS = ("pixels", "objects", "objects-action")
+OBSERVATIONS = ("pixels", *OBJECT_KINDS)
 
 
 def check_observation(observation: str) -> None:
@@ -382,6 +386,7 @@ class ObjectVectorEnv(gym.vector.VectorEnv):
             for _ in range(num_envs)
         ]
         self._with_action = with_action(observation)
+        self._with_danger = with_danger(observation)
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
         self.observation_space = gym.vector.utils.batch_space(
@@ -441,7 +446,10 @@ class ObjectVectorEnv(gym.vector.VectorEnv):
             stepped = np.full(self.num_envs, -1, np.int64)
             if actions is not None:
                 stepped = np.where(restarted, -1, np.asarray(actions, dtype=np.int64))
-            self._obs[:, -1, NUM_FEATURES:] = action_one_hot(stepped)
+            block = slice(NUM_FEATURES, NUM_FEATURES + ACTION_FEATURES)
+            self._obs[:, -1, block] = action_one_hot(stepped)
+        if self._with_danger:  # objects-action-danger: the danger map after the action
+            self._obs[:, -1, NUM_FEATURES + ACTION_FEATURES :] = danger_map(rams)
         return self._obs.copy()
 
     def close_extras(self, **kwargs: Any) -> None:

@@ -17,6 +17,8 @@ The kind ``objects-action`` (:data:`OBJECT_KINDS`) adds to each step's vector th
 the agent action taken at the step before (all zeros at an episode's first step):
 :data:`ACTION_OBSERVATION_SHAPE` ``(HISTORY, NUM_FEATURES + 6)``, from a recording's actions
 shifted by one agent step (:func:`with_previous_action`) or the action a live env last stepped.
+The kind ``objects-action-danger`` adds to that the :func:`danger_map`: which 8-pixel bins
+beside the cannon hold an alien shot coming down (:data:`DANGER_OBSERVATION_SHAPE`).
 
 Numpy only: no emulator, no torch. Recordings (:func:`episode_object_observations`) and the live
 envs (``collector.env.make_agent_env(config, observation="objects")``) both call
@@ -81,13 +83,36 @@ INDEX = {name: i for i, name in enumerate(FEATURE_NAMES)}
 #: features above) and ``objects-action`` (the same plus a one-hot of the agent action taken at
 #: the step before: the key a person holds, issue 32; an all-zero block at an episode's first
 #: step, where no action came before).
-OBJECT_KINDS = ("objects", "objects-action")
+OBJECT_KINDS = ("objects", "objects-action", "objects-action-danger")
 #: numbers of the previous-action block of ``objects-action``: one per action
 ACTION_FEATURES = len(ACTION_NAMES)
 #: ``objects-action``'s per-step vector: the 56 object features, then the previous action's
 #: one-hot (``prev_NOOP`` .. ``prev_LEFTFIRE``)
 ACTION_FEATURE_NAMES = (*FEATURE_NAMES, *(f"prev_{name}" for name in ACTION_NAMES))
 ACTION_OBSERVATION_SHAPE = (HISTORY, len(ACTION_FEATURE_NAMES))
+
+#: ``objects-action-danger`` (issue 32, round 6; docs/objects.md, "The danger map"): the
+#: ``objects-action`` vector, then where the alien shots coming down are relative to the cannon:
+#: one number per bin of :data:`DANGER_BIN_PX` pixels of a shot's column minus the cannon's,
+#: from ``-DANGER_REACH`` to ``+DANGER_REACH``, 1 where an alien shot in the screen's lower half
+#: (height byte :data:`DANGER_TOP` .. :data:`SHOT_LOWEST`) is in that bin, else 0. The same
+#: offsets are in ``ship_x`` and ``shotN_x`` already, but as the difference of two numbers in
+#: [0, 1] a shot a cannon's width away is 0.05 apart, and the BC did not learn to step away
+#: within the preset's budget before it overfitted (benchmarks/RESULTS.md, "Dodging").
+DANGER_BIN_PX = 8  # about the cannon's width (7 pixels)
+DANGER_REACH = 32  # 4 bins a side: a shot farther away cannot hit the cannon before it moves
+DANGER_BINS = 2 * DANGER_REACH // DANGER_BIN_PX
+#: a shot's height byte from which it is in the screen's lower half (its top at row 93 or below)
+DANGER_TOP = 45
+#: the cannon's column: its leftmost pixel (``RAM_SHIP_X`` - 1) plus 3, as collector.scripted
+CANNON_OFFSET = 2
+DANGER_FEATURE_NAMES = tuple(
+    f"danger_{lo:+d}_{lo + DANGER_BIN_PX:+d}"
+    for lo in range(-DANGER_REACH, DANGER_REACH, DANGER_BIN_PX)
+)
+DANGER_OBSERVATION_SHAPE = (HISTORY, len(ACTION_FEATURE_NAMES) + DANGER_BINS)
+#: ``objects-action-danger``'s per-step vector's names: 56 + 6 + 8
+DANGER_KIND_FEATURE_NAMES = (*ACTION_FEATURE_NAMES, *DANGER_FEATURE_NAMES)
 
 
 def is_objects(observation: str) -> bool:
@@ -98,13 +123,21 @@ def is_objects(observation: str) -> bool:
 
 def with_action(observation: str) -> bool:
     """Whether the observation kind ``observation`` carries the previous action."""
-    return observation == "objects-action"
+    return observation in ("objects-action", "objects-action-danger")
+
+
+def with_danger(observation: str) -> bool:
+    """Whether the observation kind ``observation`` carries the danger map."""
+    return observation == "objects-action-danger"
 
 
 def kind_shape(observation: str) -> tuple[int, int]:
-    """One observation's shape of an object kind: ``(HISTORY, 56)`` or ``(HISTORY, 62)``."""
+    """One observation's shape of an object kind: ``(HISTORY, 56)``, ``(HISTORY, 62)`` or
+    ``(HISTORY, 70)``."""
     if not is_objects(observation):
         raise InvadersError(f"{observation!r} is not an object observation kind")
+    if with_danger(observation):
+        return DANGER_OBSERVATION_SHAPE
     return ACTION_OBSERVATION_SHAPE if with_action(observation) else OBSERVATION_SHAPE
 
 
@@ -158,6 +191,27 @@ def object_features(ram: np.ndarray) -> np.ndarray:
     return np.clip(out, 0.0, 1.0, out=out)
 
 
+def danger_map(ram: np.ndarray) -> np.ndarray:
+    """The danger map of each RAM (``objects-action-danger``): uint8 ``(..., 128)`` -> float32
+    ``(..., DANGER_BINS)``, bin ``b`` 1 where an alien shot in the screen's lower half has its
+    column minus the cannon's in ``[-DANGER_REACH + b * DANGER_BIN_PX, ... + DANGER_BIN_PX)``."""
+    ram = np.asarray(ram)
+    if ram.dtype != np.uint8 or ram.ndim < 1 or ram.shape[-1] != RAM_SIZE:
+        raise InvadersError(
+            f"the RAM has shape {ram.shape} {ram.dtype}, not (..., {RAM_SIZE}) uint8"
+        )
+    r = ram.astype(np.int64)
+    cannon = r[..., RAM_SHIP_X] + CANNON_OFFSET
+    out = np.zeros((*ram.shape[:-1], DANGER_BINS), dtype=np.float32)
+    for ya, xa in RAM_SHOTS[:2]:  # the two alien shots
+        offset = (r[..., xa] - 2) - cannon  # the shot's column (as shotN_x) minus the cannon's
+        b = (offset + DANGER_REACH) // DANGER_BIN_PX
+        near = (r[..., ya] >= DANGER_TOP) & (r[..., ya] <= SHOT_LOWEST) & (b >= 0)
+        near &= b < DANGER_BINS
+        out += near[..., None] & (np.arange(DANGER_BINS) == b[..., None])
+    return np.minimum(out, 1.0, out=out)  # two shots in one bin: still 1
+
+
 def action_one_hot(actions: np.ndarray) -> np.ndarray:
     """The one-hot of each action: int ``(...)`` -> float32 ``(..., ACTION_FEATURES)``; an
     action of -1 (none) is an all-zero row."""
@@ -201,6 +255,7 @@ class ObjectHistory:
 
     def __init__(self, history: int = HISTORY, observation: str = "objects"):
         self.with_action = with_action(observation)
+        self.with_danger = with_danger(observation)
         self.stack = np.zeros((history, kind_shape(observation)[-1]), dtype=np.float32)
 
     def reset(self, ram: np.ndarray) -> np.ndarray:
@@ -212,7 +267,10 @@ class ObjectHistory:
         self.stack[:-1] = self.stack[1:]
         self.stack[-1, :NUM_FEATURES] = object_features(ram)
         if self.with_action:
-            self.stack[-1, NUM_FEATURES:] = action_one_hot(-1 if action is None else action)
+            block = slice(NUM_FEATURES, NUM_FEATURES + ACTION_FEATURES)
+            self.stack[-1, block] = action_one_hot(-1 if action is None else action)
+        if self.with_danger:
+            self.stack[-1, NUM_FEATURES + ACTION_FEATURES :] = danger_map(ram)
         return self.stack.copy()
 
 
@@ -250,16 +308,22 @@ def episode_object_features(episode) -> np.ndarray:
 def episode_step_features(episode, observation: str = "objects") -> np.ndarray:
     """Each agent step's own vector of a recorded episode in the object kind ``observation``:
     :func:`episode_object_features`, and for ``objects-action`` the recorded agent-step actions
-    shifted by one step (:func:`with_previous_action`): a person's previous key state."""
+    shifted by one step (:func:`with_previous_action`): a person's previous key state; for
+    ``objects-action-danger`` those and each step's :func:`danger_map` (from the same RAM)."""
     features = episode_object_features(episode)
-    if with_action(observation):
-        return with_previous_action(features, episode.agent_view().actions)
     kind_shape(observation)  # refuses a kind that is no object kind
+    if with_action(observation):
+        features = with_previous_action(features, episode.agent_view().actions)
+    if with_danger(observation):
+        cfg = episode.recording.env_config
+        rams = step_rams(episode.reset_ram, episode.ram, cfg.frame_skip)
+        features = np.concatenate([features, danger_map(rams)], axis=-1)
     return features
 
 
 def episode_object_observations(episode, observation: str = "objects") -> np.ndarray:
     """The observation before each agent step of a recorded episode: float32
-    ``(agent_steps, HISTORY, 56)`` (``objects``) or ``(agent_steps, HISTORY, 62)``
-    (``objects-action``), from its stored RAM and actions (no emulator)."""
+    ``(agent_steps, HISTORY, 56)`` (``objects``), ``(agent_steps, HISTORY, 62)``
+    (``objects-action``) or ``(agent_steps, HISTORY, 70)`` (``objects-action-danger``), from its
+    stored RAM and actions (no emulator)."""
     return stack_history(episode_step_features(episode, observation))

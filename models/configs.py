@@ -21,13 +21,14 @@ from collector.settings import Settings, nested, option
 Config = Settings
 
 
-Observation = Literal["pixels", "objects", "objects-action"]
+Observation = Literal["pixels", "objects", "objects-action", "objects-action-danger"]
 
 
 OBSERVATION_HELP = (
     "what the networks read: pixels (the thesis's 4x84x84 agent view), objects (the object "
     "state read from RAM, with small MLPs; NOT from the thesis; docs/objects.md) or "
-    "objects-action (the object state and the action taken at the step before)"
+    "objects-action (the object state and the action taken at the step before) or "
+    "objects-action-danger (those and where the alien shots coming down are beside the cannon)"
 )
 
 

@@ -168,6 +168,20 @@ class ObjectsActionMLP(ObjectsMLP):
         super().__init__(shape)
 
 
+class ObjectsDangerMLP(ObjectsMLP):
+    """:class:`ObjectsMLP` on ``objects-action-danger`` (issue 32, round 6, NOT from the thesis):
+    ``objects-action``'s 62 numbers of each step and the danger map (which 8-pixel bins beside
+    the cannon hold an alien shot coming down), :data:`collector.objects.DANGER_OBSERVATION_SHAPE`
+    ``(4, 70)`` flattened to 280 inputs."""
+
+    observation = "objects-action-danger"
+
+    def __init__(self, shape: tuple[int, ...] | None = None):
+        if shape is None:
+            from collector.objects import DANGER_OBSERVATION_SHAPE as shape
+        super().__init__(shape)
+
+
 def _checked_precision(precision: str) -> str:
     if precision not in ("fp32", "bf16"):
         raise ValueError(f"precision must be fp32 or bf16, not {precision!r}")
@@ -382,8 +396,33 @@ class ObjectsActionDiscriminator(ObjectsDiscriminator):
     trunk_class = ObjectsActionMLP
 
 
+# -- on objects-action-danger: the objects-action twins with the danger map as input too ------
+class ObjectsDangerActorCritic(ActorCritic):
+    """:class:`ActorCritic` on :class:`ObjectsDangerMLP`."""
+
+    trunk_class = ObjectsDangerMLP
+
+
+class ObjectsDangerPolicyNet(PolicyNet):
+    """:class:`PolicyNet` on :class:`ObjectsDangerMLP`."""
+
+    trunk_class = ObjectsDangerMLP
+
+
+class ObjectsDangerValueNet(ValueNet):
+    """:class:`ValueNet` on :class:`ObjectsDangerMLP`."""
+
+    trunk_class = ObjectsDangerMLP
+
+
+class ObjectsDangerDiscriminator(ObjectsDiscriminator):
+    """:class:`ObjectsDiscriminator` on :class:`ObjectsDangerMLP`."""
+
+    trunk_class = ObjectsDangerMLP
+
+
 #: the observation kinds a network may read (``--observation``; ``collector.env.OBSERVATIONS``)
-OBSERVATIONS = ("pixels", "objects", "objects-action")
+OBSERVATIONS = ("pixels", "objects", "objects-action", "objects-action-danger")
 _TWINS: dict[str, dict[type[nn.Module], type[nn.Module]]] = {
     "objects": {
         ActorCritic: ObjectsActorCritic,
@@ -396,6 +435,12 @@ _TWINS: dict[str, dict[type[nn.Module], type[nn.Module]]] = {
         PolicyNet: ObjectsActionPolicyNet,
         ValueNet: ObjectsActionValueNet,
         Discriminator: ObjectsActionDiscriminator,
+    },
+    "objects-action-danger": {
+        ActorCritic: ObjectsDangerActorCritic,
+        PolicyNet: ObjectsDangerPolicyNet,
+        ValueNet: ObjectsDangerValueNet,
+        Discriminator: ObjectsDangerDiscriminator,
     },
 }
 
@@ -444,6 +489,9 @@ NETWORKS: dict[str, type[nn.Module]] = {
     "ObjectsActionActorCritic": ObjectsActionActorCritic,
     "ObjectsActionPolicyNet": ObjectsActionPolicyNet,
     "ObjectsActionDiscriminator": ObjectsActionDiscriminator,
+    "ObjectsDangerActorCritic": ObjectsDangerActorCritic,
+    "ObjectsDangerPolicyNet": ObjectsDangerPolicyNet,
+    "ObjectsDangerDiscriminator": ObjectsDangerDiscriminator,
 }
 #: which networks may fill each slot: a policy answers ``logits``, a discriminator ``D(s, a)``
 #: (a slot's network also says the observation it reads: the ``Objects`` ones read objects)
@@ -455,8 +503,15 @@ SLOT_NETWORKS: dict[str, tuple[str, ...]] = {
         "ObjectsPolicyNet",
         "ObjectsActionActorCritic",
         "ObjectsActionPolicyNet",
+        "ObjectsDangerActorCritic",
+        "ObjectsDangerPolicyNet",
     ),
-    "discriminator": ("Discriminator", "ObjectsDiscriminator", "ObjectsActionDiscriminator"),
+    "discriminator": (
+        "Discriminator",
+        "ObjectsDiscriminator",
+        "ObjectsActionDiscriminator",
+        "ObjectsDangerDiscriminator",
+    ),
     "identifier": ("PlayerClassifier",),
 }
 

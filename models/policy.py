@@ -273,12 +273,15 @@ _READS = {
     "pixels": "pixels",
     "objects": "object state (--observation objects)",
     "objects-action": "object state with the previous action (--observation objects-action)",
+    "objects-action-danger": "object state with the previous action and the danger map "
+    "(--observation objects-action-danger)",
 }
 
 
 def observation_in(obs) -> str:
     """The kind of a batch of observations: ``objects`` ``(B, history, 56)`` or
-    ``objects-action`` ``(B, history, 62)``, else ``pixels`` ``(B, 4, 84, 84)``."""
+    ``objects-action`` ``(B, history, 62)``, ``objects-action-danger`` ``(B, history, 70)``, else
+    ``pixels`` ``(B, 4, 84, 84)``."""
     return kind_of_features(obs.shape[-1]) if obs.ndim == 3 else "pixels"
 
 
