@@ -35,23 +35,27 @@ def test_the_plan_leaves_the_held_out_players_out_everywhere_and_scores_only_the
     stages = commands(done.stdout)
     kls = [f"kl-a2c-objects-{b}" for b in ("0.01", "0.1", "1")]
     assert list(stages) == [
-        "cohort", "a2c", "bc-objects", "bc-objects-action", *kls, "gail-bc-objects",
+        "cohort", "a2c", "bc-objects", "bc-objects-action", "bc-objects-action-danger", *kls,
+        "gail-bc-objects",
         "kl-reward-a2c-objects",
         "disc-a2c", "disc-bc-objects",
         "bc", "disc-bc", "evaluate-a2c", "evaluate-bc", "evaluate-bc-objects",
     ]  # fmt: skip
     assert "--no-frames" in stages["cohort"]
     held = "P03 P07 P11"
-    trained_on_data = ("bc", "disc-a2c", "disc-bc", "bc-objects", "bc-objects-action")
+    danger = "bc-objects-action-danger"
+    trained_on_data = ("bc", "disc-a2c", "disc-bc", "bc-objects", "bc-objects-action", danger)
     for name in (*trained_on_data, "gail-bc-objects", "disc-bc-objects"):
         assert f"--exclude-player {held}" in stages[name], stages[name]
     assert "--updates 1000 " in stages["bc-objects-action"]
     assert "--observation objects-action " in stages["bc-objects-action"]
+    assert "--updates 1000 " in stages[danger]
+    assert "--observation objects-action-danger " in stages[danger]
     assert "--updates 800" in stages["bc"] and "--data" not in stages["a2c"]
     assert f"--agent {out / 'bc'} " in stages["disc-bc"]
     for name in ("evaluate-a2c", "evaluate-bc", "evaluate-bc-objects"):
         assert f"--holdout-players {held}" in stages[name] and "--lambdas 0,1,2" in stages[name]
-    objects = [out / "bc-objects", out / "bc-objects-action"]
+    objects = [out / "bc-objects", out / "bc-objects-action", out / danger]
     objects += [*(out / k for k in kls), out / "gail-bc-objects"]
     objects.append(out / "kl-reward-a2c-objects")
     agents = ["uniform", out / "bc", out / "a2c", *objects, "cohort:P05"]

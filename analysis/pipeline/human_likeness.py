@@ -19,7 +19,9 @@ command run as a subprocess:
                  from people's (A2C's D has seen nothing of BC's play)
 6. ``gail``      A2C-GAIL (5.3), where the preset affords it
 7. issue 32's rows on object state (docs/objects.md), where the preset gives them budgets
-   (``small`` does; the thesis's reproduction does not): ``bc-objects`` (BC), three
+   (``small`` does; the thesis's reproduction does not): ``bc-objects`` (BC),
+   ``bc-objects-action`` and ``bc-objects-action-danger`` (the same BC seeing the previous action,
+   and the danger map too), three
    ``kl-a2c-objects-BETA`` (A2C from that BC with ``--kl-to`` it at each :data:`KL_BETAS`),
    ``gail-bc-objects`` (A2C-GAIL from it with ``--bc-coef``), ``kl-reward-a2c-objects`` (the
    KL in the reward too, beta 1 -> 0.05: :data:`KL_REWARD`) and ``disc-bc-objects`` (an
@@ -266,6 +268,16 @@ ROWS = (
         "bc",
         "bc_objects_updates",
         lambda c: ["--observation", "objects-action"],
+        lane=OBJECTS_LANE,
+    ),
+    # the same BC seeing the danger map too (issue 32, round 6: which 8-px bins beside the
+    # cannon hold an alien shot coming down; docs/objects.md): it steps away from shots as the
+    # players do and meets (a), (b) and (c) (benchmarks/RESULTS.md, "Dodging")
+    TrainedRow(
+        "bc-objects-action-danger",
+        "bc",
+        "bc_objects_updates",
+        lambda c: ["--observation", "objects-action-danger"],
         lane=OBJECTS_LANE,
     ),
     *(
