@@ -434,7 +434,7 @@ def cmd_rollout(args: argparse.Namespace) -> int:
             return cmd_takeover(args, spec, device)
         import functools
 
-        from analysis.cluster import TakeoverInterrupted, takeover_on_cluster
+        from analysis.cluster_takeover import TakeoverInterrupted, takeover_on_cluster
 
         play = functools.partial(  # the same file, played as Ray tasks (docs/cluster.md)
             takeover_on_cluster,

@@ -10,12 +10,12 @@ seeds and every file:
   into the results folder. No pickled model ever comes back.
 - a training run of a sweep (:mod:`analysis.sweep`) runs ``invaders train`` on the worker and
   sends back its run folder's files.
-- a takeover (:class:`TakeoverJob`, ``rollout --from-human --cluster``) is sent as tasks of
-  starts drawn here: checkpoints and the source recordings as bytes (each checked against its
-  sha256), the starts and seeds. The worker replays the source episodes to the starts,
-  verified, plays the continuations and sends back one file, which is checked and kept in a
-  parts folder; all parts are merged into the one file the local run writes, and a run cut
-  short resumes from its parts.
+- a takeover (:mod:`analysis.cluster_takeover`, ``rollout --from-human --cluster``) is sent as
+  tasks of starts drawn here: checkpoints and the source recordings as bytes (each checked
+  against its sha256), the starts and seeds. The worker replays the source episodes to the
+  starts, verified, plays the continuations and sends back one file, which is checked and kept
+  in a parts folder; all parts are merged into the one file the local run writes, and a run
+  cut short resumes from its parts.
 
 Each task sets its own torch threads (Ray gives a worker one) and registers the ALE envs
 itself. A task whose worker or node dies is retried by Ray (``max_retries``), as is one that
@@ -32,7 +32,6 @@ import contextlib
 import hashlib
 import logging
 import os
-import re
 import shutil
 import signal
 import sys
@@ -109,7 +108,7 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
         raise InvadersError("--cluster takes auto, local or a Ray address such as HOST:6379")
     common = {"log_to_driver": False, "logging_level": "WARNING"}
     nodes: list[LocalNode] = []  # the local node, once it exists
-    with _sigint.installed():
+    with sigint.installed():
         try:
             try:
                 if address == "local":
@@ -119,7 +118,7 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
                     if env_address and env_address != "auto":
                         _check_reachable(env_address, what=f"{env_address} (RAY_ADDRESS)")
                     try:
-                        with _sigint.held():
+                        with sigint.held():
                             ray.init(address="auto", **common)
                     except ConnectionError:
                         if env_address and env_address != "auto":
@@ -128,19 +127,19 @@ def connect(address: str, *, num_cpus: int | None = None) -> Iterator[Any]:
                         _start_local(ray, num_cpus, common, nodes)
                 else:
                     _check_reachable(address)
-                    with _sigint.held():
+                    with sigint.held():
                         ray.init(address=address, **common)
             except (ConnectionError, ValueError, RuntimeError) as exc:
                 first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
                 raise InvadersError(
                     f"cannot connect to the Ray cluster at {address!r} ({first})"
                 ) from None
-            _sigint.check()  # a Ctrl-C kept while Ray connected
+            sigint.check()  # a Ctrl-C kept while Ray connected
             yield ray
         finally:
-            with _sigint.held():  # a second Ctrl-C does not cut the clean-up short
+            with sigint.held():  # a second Ctrl-C does not cut the clean-up short
                 _disconnect(ray, nodes[0] if nodes else None)
-        _sigint.check()  # the block was done, but Ctrl-C came during the clean-up
+        sigint.check()  # the block was done, but Ctrl-C came during the clean-up
 
 
 #: ``ray.shutdown()`` of this driver gets this long before the local node is killed under it.
@@ -173,20 +172,20 @@ def _start_local(ray, num_cpus: int | None, common: dict, nodes: list) -> None:
     happens after."""
     from ray._private import ray_constants
 
-    with _sigint.held():
+    with sigint.held():
         nodes.append(LocalNode(num_cpus))
         _switch_before.update(
             env=os.environ.get(_RAY_CLUSTER_SWITCH), ray=ray_constants.ENABLE_RAY_CLUSTER
         )
         os.environ[_RAY_CLUSTER_SWITCH] = "0"  # for the processes the node starts
         ray_constants.ENABLE_RAY_CLUSTER = False  # for this driver, which read it at import
-    _sigint.check()
+    sigint.check()
     started = time.monotonic()
     address = nodes[0].start()  # Ctrl-C while it starts: raised here, the node is stopped
-    with _sigint.held():  # a Ctrl-C inside ray.init left a half-made driver
+    with sigint.held():  # a Ctrl-C inside ray.init left a half-made driver
         ray.init(address=address, _node_ip_address=LOOPBACK, **common)
         cpus = int(ray.cluster_resources().get("CPU", 0))
-    _sigint.check()
+    sigint.check()
     print(
         f"started a local Ray node ({cpus} CPUs) in {time.monotonic() - started:.1f} s",
         file=sys.stderr,
@@ -260,7 +259,7 @@ class LocalNode:
             argv.append(f"--num-cpus={self.num_cpus}")
         log = self.folder / "node.log"
         # held: a Ctrl-C inside Popen would leave the launcher running, unknown to stop()
-        with open(log, "wb") as out, _sigint.held():
+        with open(log, "wb") as out, sigint.held():
             self.proc = subprocess.Popen(
                 [sys.executable, "-c", _LAUNCH, str(os.getpid()), *argv],
                 stdin=subprocess.DEVNULL,
@@ -269,7 +268,7 @@ class LocalNode:
                 start_new_session=True,
                 env={**os.environ, _RAY_CLUSTER_SWITCH: "0"},  # a loopback-only node
             )
-        _sigint.check()
+        sigint.check()
         address, address_file = f"{LOOPBACK}:{port}", self.folder / "ray_current_cluster"
         deadline = time.monotonic() + timeout_s
         while True:
@@ -448,7 +447,8 @@ def _in_fragile_code(frame) -> bool:
     return False
 
 
-_sigint = _Sigint()
+#: The one Ctrl-C handling of this process (:func:`connect` installs it; the executors hold it).
+sigint = _Sigint()
 
 
 def remote(ray, fn, *, cpus: float = 1, gpus: float = 0):
@@ -467,6 +467,13 @@ def add_cluster_flag(p, what: str = "the rollouts") -> None:
         help=f"run {what} as Ray tasks: auto (the running cluster, else a local one), "
         "local, or a cluster's HOST:PORT (needs the cluster extra; the results are the same)",
     )
+
+
+#: Continuations one takeover task plays where ``--episodes-per-task`` does not say: a multiple
+#: of :data:`analysis.takeover.BATCH`, so that a network policy's continuations are batched
+#: as on one machine (a float32 probability may differ in its last bits between batch sizes).
+#: Here, beside the flag it is the default of; :mod:`analysis.cluster_takeover` plans by it.
+CONTINUATIONS_PER_TASK = 32
 
 
 def add_episodes_per_task_flag(p, *, takeover: bool = False) -> None:
@@ -515,11 +522,11 @@ def setup_worker(threads: int) -> None:
 
 
 # -- files in, files out ------------------------------------------------------------------------
-def _sha256(data: bytes) -> str:
+def bytes_sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def _checked_name(name: Any, allowed: set[str] | None) -> str:
+def checked_name(name: Any, allowed: set[str] | None) -> str:
     """A file name sent back by a worker: a plain name (no folders), and an expected one."""
     if not isinstance(name, str) or not name or name in (".", "..") or Path(name).name != name:
         raise InvadersError(f"a worker sent back a file with a bad name: {name!r}")
@@ -539,7 +546,7 @@ def write_files(
     for item in files:
         if not (isinstance(item, tuple | list) and len(item) == 2 and isinstance(item[1], bytes)):
             raise InvadersError("a worker sent back something other than (name, bytes) pairs")
-        checked.append((_checked_name(item[0], allowed), item[1]))
+        checked.append((checked_name(item[0], allowed), item[1]))
     from collector.outputs import atomic_write, check_target, writable_folder
 
     writable_folder(folder)
@@ -745,7 +752,7 @@ def rollout_task(spec, options, measure, device: str, threads: int, *blobs) -> t
 
     setup_worker(threads)
     with tempfile.TemporaryDirectory(prefix="invaders-rollout-") as tmp:
-        moved = _received_checkpoints(Path(tmp), _task_checkpoints(spec, measure), blobs)
+        moved = received_checkpoints(Path(tmp), _task_checkpoints(spec, measure), blobs)
         device = torch.device(device)
         cache: dict = {}  # the hybrid's discriminator and the measure's: one network
         policy = build(moved(spec), device, cache)
@@ -756,7 +763,7 @@ def rollout_task(spec, options, measure, device: str, threads: int, *blobs) -> t
         return files, measures_to_wire(measures)
 
 
-def _received_checkpoints(tmp: Path, needed: list, blobs: tuple):
+def received_checkpoints(tmp: Path, needed: list, blobs: tuple):
     """Write a task's checkpoint ``blobs`` (one ``(name, bytes, sha256)`` per ref of ``needed``)
     into ``tmp``, each checked against its ref's sha256; returns ``moved(spec)``: the spec (a
     dataclass) with every checkpoint it names replaced by the worker's copy."""
@@ -766,7 +773,7 @@ def _received_checkpoints(tmp: Path, needed: list, blobs: tuple):
 
     local: dict[str, CheckpointRef] = {}
     for i, (ref, (name, data, sha)) in enumerate(zip(needed, blobs, strict=True)):
-        if _sha256(data) != sha or sha != ref.sha256:
+        if bytes_sha256(data) != sha or sha != ref.sha256:
             raise InvadersError(f"the checkpoint {name} arrived damaged on a worker")
         path = tmp / f"ckpt{i}-{Path(name).name}"
         path.write_bytes(data)
@@ -878,7 +885,7 @@ def task_answer(ray, ref, what: str):
 
 def cancel(ray, pending: dict) -> None:
     """Cancel the tasks whose refs are the keys of ``pending``, and forget them."""
-    with _sigint.held():
+    with sigint.held():
         for ref in list(pending):
             with contextlib.suppress(Exception):
                 ray.cancel(ref, force=True)
@@ -916,7 +923,7 @@ class RayRollouts:
                 data = Path(path).read_bytes()
             except OSError as exc:
                 raise InvadersError(f"cannot read the checkpoint {path} ({exc.strerror})") from None
-            self._blobs[path] = self.ray.put((Path(path).name, data, _sha256(data)))
+            self._blobs[path] = self.ray.put((Path(path).name, data, bytes_sha256(data)))
         return self._blobs[path]
 
     def submit(self, job: RolloutJob) -> tuple:
@@ -936,7 +943,7 @@ class RayRollouts:
         options = dataclasses.replace(job.options, name=job.name, overwrite=False, progress=False)
         threads = max(1, int(self.cpus))
         refs = []
-        with _sigint.held():  # Ctrl-C between Ray's calls, not inside them
+        with sigint.held():  # Ctrl-C between Ray's calls, not inside them
             blobs = [self._blob(ref.path) for ref in _task_checkpoints(job.spec, job.measure)]
             for first, episodes in _chunks(options.episodes, self.episodes_per_task):
                 chunk = dataclasses.replace(options, episodes=episodes, first_episode=first)
@@ -945,7 +952,7 @@ class RayRollouts:
                 ref = self._task.remote(*task)
                 self._pending[ref] = (job, first)
                 refs.append(ref)
-        _sigint.check()
+        sigint.check()
         return tuple(refs)
 
     def _write(self, ref, answer) -> None:
@@ -967,11 +974,11 @@ class RayRollouts:
         """Wait for the rollout of ``handle`` (all its chunks), writing every other one that
         finishes meanwhile; returns its files, sorted."""
         while any(ref in self._pending for ref in handle):
-            with _sigint.held():  # Ctrl-C is raised between waits (of WAIT_S at most)
+            with sigint.held():  # Ctrl-C is raised between waits (of WAIT_S at most)
                 ready, _ = self.ray.wait(list(self._pending), num_returns=1, timeout=WAIT_S)
                 for r in ready:
                     self._write(r, self._get(r))
-            _sigint.check()
+            sigint.check()
         return sorted(p for ref in handle for p in self._done.pop(ref))
 
     def measures(self, handle: tuple) -> list | None:
@@ -1037,434 +1044,3 @@ class _ConnectOnFirstUse:
 
     def measures(self, handle) -> list | None:
         return self._executor().measures(handle)
-
-
-# -- continuations of people's games (issue 37, docs/takeover.md) ------------------------------
-#: Continuations one takeover task plays where ``--episodes-per-task`` does not say: a multiple
-#: of :data:`analysis.takeover.BATCH`, so that a network policy's continuations are batched
-#: as on one machine (a float32 probability may differ in its last bits between batch sizes).
-CONTINUATIONS_PER_TASK = 32
-#: A part of a takeover: continuations ``FIRST .. FIRST + COUNT - 1`` (``part-FIRST-COUNT.h5``).
-_PART = re.compile(r"^part-(\d{5,})-(\d{5,})\.h5$")
-
-
-def part_name(first: int, count: int) -> str:
-    return f"part-{first:05d}-{count:05d}.h5"
-
-
-def parts_folder(path: Path) -> Path:
-    """Where the parts of the takeover file ``path`` wait until all are there."""
-    return path.with_name(path.name.removesuffix(".h5") + ".parts")
-
-
-@dataclass(frozen=True)
-class TakeoverJob:
-    """Continuations of ``spec``'s policy (rebuilt on a worker from its checkpoint files, as a
-    rollout's) into the one file ``path``: continuation ``c`` from ``moments[c]`` (the
-    :class:`collector.takeover.StartMoment` s in file, episode and frame order) with the action
-    stream :func:`analysis.rollout.episode_rng` ``(seed, c)``, ``steps`` agent steps, in the
-    source recordings' game ``config``, under the name ``label``: what
-    :func:`analysis.takeover.takeover` plays here."""
-
-    spec: Any
-    moments: tuple
-    path: Path
-    config: Any
-    label: str
-    seed: int
-    steps: int
-    store_frames: bool = False
-    overwrite: bool = False
-
-    @property
-    def parts(self) -> Path:
-        return parts_folder(self.path)
-
-
-class TakeoverInterrupted(Exception):
-    """Ctrl-C during a takeover on the cluster: ``kept`` of ``total`` continuations came back
-    and wait in ``parts`` for the same command to play the rest."""
-
-    def __init__(self, parts: Path, kept: int, total: int):
-        super().__init__(parts, kept, total)
-        self.parts, self.kept, self.total = parts, kept, total
-
-
-def _check_part(path: Path, job: TakeoverJob, first: int, count: int, shown_as: Path) -> None:
-    """Refuse (one sentence) a part that does not hold continuations ``first .. first + count -
-    1`` of ``job``: the same game, name, seed, steps and frames, and each episode from its
-    planned start (named relative to the parts folder), with its seed, at most ``steps``
-    agent steps long and with values every reader accepts."""
-    from collector.recording import Recording
-
-    planned = job.moments[first : first + count]
-    with Recording(path, shown_as=shown_as) as rec:
-        meta = rec.metadata
-        same = (
-            rec.env_config == job.config
-            and (rec.source, rec.player) == (f"agent:{job.label}", job.label)
-            and rec.has_frames == job.store_frames
-            and meta.get("continuation_steps") == job.steps
-            and meta.get("rollout_seed") == job.seed
-            and len(rec) == count
-        )
-        for ep, m in zip(rec, planned, strict=False):
-            if not same:
-                break
-            same = ep.start == m.start(job.parts) and ep.seed == m.seed
-            same = same and 1 <= ep.agent_steps <= job.steps
-            ep.check_values()
-    if not same:
-        raise InvadersError(
-            f"{shown_as} does not hold continuations {first}-{first + count - 1} of this takeover"
-        )
-
-
-def plan_takeover(job: TakeoverJob, per_task: int | None) -> tuple[list, list, list]:
-    """``(kept, chunks, stale)``: the parts already in ``job.parts`` (a killed run's, each
-    checked, as ``(first, count)``), the ``(first, count)`` of each task still to play (the
-    continuations no part holds, ``per_task`` at a time), and with ``job.overwrite`` the part
-    files to remove before playing (then every continuation is played again). A part that is
-    not this job's is refused in one sentence (unless ``job.overwrite``), and so is a file in
-    the folder that is not a part (never removed); nothing is removed here."""
-    per_task = check_episodes_per_task(per_task) or CONTINUATIONS_PER_TASK
-    covered = [False] * len(job.moments)
-    kept, stale = [], []
-    folder = job.parts
-    if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
-        raise InvadersError(f"{folder} exists and is not a folder; not using it")
-    names = sorted(p.name for p in folder.iterdir()) if folder.is_dir() else []
-    for name in names:
-        if name.startswith("."):  # a temporary file of a write cut short
-            continue
-        found = _PART.match(name)
-        path = folder / name
-        if found is not None and name != part_name(int(found[1]), int(found[2])):
-            found = None  # a number written otherwise (part-000001-...) is not one of ours
-        if found is None or path.is_symlink() or not path.is_file():
-            raise InvadersError(f"{folder} holds {name}, which is not a part of a takeover")
-        if job.overwrite:
-            stale.append(path)
-            continue
-        first, count = int(found[1]), int(found[2])
-        if count < 1 or first + count > len(covered) or any(covered[first : first + count]):
-            raise InvadersError(
-                f"{path} holds other continuations than this takeover's; --overwrite replaces them"
-            )
-        try:
-            _check_part(path, job, first, count, shown_as=path)
-        except InvadersError as exc:
-            raise InvadersError(f"{exc}; --overwrite replaces it") from None
-        covered[first : first + count] = [True] * count
-        kept.append((first, count))
-    chunks = []
-    c = 0
-    while c < len(covered):
-        if covered[c]:
-            c += 1
-            continue
-        end = c
-        while end < len(covered) and not covered[end] and end - c < per_task:
-            end += 1
-        chunks.append((c, end - c))
-        c = end
-    return kept, chunks, stale
-
-
-def task_plan(job: TakeoverJob, first: int, count: int) -> dict:
-    """What a task of continuations ``first .. first + count - 1`` of ``job`` is sent beside
-    the files (:func:`takeover_task`)."""
-    moments = job.moments[first : first + count]
-    return {
-        "spec": job.spec,
-        "moments": moments,
-        # each source file once: its path here, and its name relative to the parts folder
-        "sources": list(dict.fromkeys((str(m.file), m.start(job.parts).file) for m in moments)),
-        "first": first,
-        "config": job.config,
-        "label": job.label,
-        "seed": job.seed,
-        "steps": job.steps,
-        "store_frames": job.store_frames,
-    }
-
-
-def write_part(job: TakeoverJob, first: int, count: int, answer: Any) -> Path:
-    """Write a task's answer (:func:`takeover_task`: one ``(name, bytes)``) into ``job``'s
-    parts folder, atomically and only after it checks (:func:`_check_part`): the expected name,
-    and in it continuations ``first .. first + count - 1`` of ``job``; else one sentence."""
-    from collector.outputs import atomic_write, check_target, writable_folder
-
-    name = part_name(first, count)
-    if not (
-        isinstance(answer, list)
-        and len(answer) == 1
-        and isinstance(answer[0], tuple | list)
-        and len(answer[0]) == 2
-        and isinstance(answer[0][1], bytes)
-    ):
-        raise InvadersError("a worker sent back something other than one file of continuations")
-    _checked_name(answer[0][0], {name})
-    data = answer[0][1]
-    path = writable_folder(job.parts) / name
-    check_target(path, overwrite=False)
-    atomic_write(
-        path,
-        lambda tmp: tmp.write_bytes(data),
-        check=lambda tmp: _check_part(tmp, job, first, count, shown_as=path),
-    )
-    return path
-
-
-def takeover_task(plan: dict, device: str, threads: int, checkpoints: int, *blobs) -> list:
-    """The body of a takeover task on a worker: rebuild the policy of ``plan["spec"]`` from the
-    first ``checkpoints`` ``blobs`` (as a rollout task does), write the source recordings (the
-    rest of ``blobs``, ``(name, bytes, sha256)``, one per ``plan["sources"]``) into a temporary
-    folder, each checked against its sha256, bring the emulator to each start by a verified
-    replay of its episode there (:func:`collector.takeover.start_states`), play through
-    :func:`analysis.takeover.play_continuations` (as here, continuation ``c`` with the stream
-    ``(seed, c)``), and send back the one part file.
-
-    Each source is written where its name relative to the parts folder (``plan["sources"]``
-    holds it beside the caller's path) leads from the part's folder on the worker, so the part
-    names its sources exactly as a part written by the caller would."""
-    import dataclasses
-
-    import torch
-
-    from analysis.rollout import episode_rng
-    from analysis.takeover import play_continuations
-    from collector.takeover import start_states
-    from models.policy import build
-
-    setup_worker(threads)
-    with tempfile.TemporaryDirectory(prefix="invaders-takeover-") as tmp:
-        tmp = Path(tmp)
-        moved = _received_checkpoints(tmp, list(plan["spec"].checkpoints), blobs[:checkpoints])
-        sources = plan["sources"]
-        ups = max((Path(rel).parts.count("..") for _, rel in sources), default=0)
-        out = tmp.joinpath("w", *([".up"] * ups))  # as deep as the names climb
-        out.mkdir(parents=True)
-        copies: dict[str, Path] = {}
-        for (source, rel), (name, data, sha) in zip(sources, blobs[checkpoints:], strict=True):
-            if _sha256(data) != sha:
-                raise InvadersError(f"the recording {name} arrived damaged on a worker")
-            copy = Path(os.path.normpath(out / rel))
-            if not copy.is_relative_to(tmp / "w") or copy.exists():
-                raise InvadersError(f"a takeover task cannot lay out the recording {rel!r}")
-            copy.parent.mkdir(parents=True, exist_ok=True)
-            copy.write_bytes(data)
-            copies[source] = copy
-        moments = [dataclasses.replace(m, file=copies[str(m.file)]) for m in plan["moments"]]
-        states = start_states(moments)  # refuses a copy whose sha256 is not the moment's
-        policy = build(moved(plan["spec"]), torch.device(device))
-        first, seed = plan["first"], plan["seed"]
-        part = out / part_name(first, len(moments))
-        play_continuations(
-            policy,
-            moments,
-            states,
-            part,
-            plan["config"],
-            seed=seed,
-            steps=plan["steps"],
-            label=plan["label"],
-            streams=lambda c, _moment: episode_rng(seed, first + c),
-            store_frames=plan["store_frames"],
-            progress=False,
-        )
-        return read_files(out, [part.name])
-
-
-def _episode_data(ep, index: int, named):
-    """The episode ``ep`` of a part as episode ``index`` of the takeover file, its start named
-    ``named`` (relative to that file's folder): its columns, checkpoints, frames and attributes
-    as recorded (the derived ones and the digest are written again by the writer)."""
-    import numpy as np
-
-    from collector.journal import encode_frames_chunk
-    from collector.recording import EpisodeData
-    from collector.schema import CHUNK_FRAMES, COLUMNS, METADATA_DIGEST
-
-    derived = {"score", "shaped_score", "length", "agent_steps", METADATA_DIGEST}
-    attrs = {k: v for k, v in ep.attrs.items() if k not in derived} | named.attrs()
-    chunks = None
-    if ep.has_frames:
-        frames = ep.frames
-        chunks = [
-            (s, encode_frames_chunk(np.asarray(frames[s : s + CHUNK_FRAMES])))
-            for s in range(0, ep.length, CHUNK_FRAMES)
-        ]
-    columns = {name: np.asarray(getattr(ep, name)) for name in COLUMNS}
-    return EpisodeData(index, columns, ep.checkpoints, attrs, chunks, reset_ram=ep.reset_ram)
-
-
-def merge_takeover(job: TakeoverJob, parts: list[tuple[int, int]]) -> Path:
-    """Write the parts ``(first, count)`` (covering every continuation of ``job``) into the one
-    file ``job.path`` through the one recording writer (atomically, read back before it is in
-    place), each start named relative to that file's folder; then remove the parts."""
-    from collector.outputs import check_target
-    from collector.recording import Recording, write_recording
-    from collector.takeover import continuation_header
-
-    parts = sorted(parts)
-    if [f for f, _ in parts] != [sum(n for _, n in parts[:i]) for i in range(len(parts))] or (
-        sum(n for _, n in parts) != len(job.moments)
-    ):
-        raise InvadersError(f"the parts in {job.parts} do not hold every continuation once")
-    files = [job.parts / part_name(f, n) for f, n in parts]
-    named = [m.start(job.path.parent) for m in job.moments]
-    header = continuation_header(job.config, job.label, job.seed, job.steps)
-    header["has_frames"] = job.store_frames
-
-    def episodes():
-        c = 0
-        for path in files:
-            with Recording(path) as rec:
-                for ep in rec:
-                    yield _episode_data(ep, c, named[c])
-                    c += 1
-
-    check_target(job.path, overwrite=job.overwrite)
-    write_recording(job.path, header, episodes(), how="clean")
-    for path in files:
-        path.unlink()
-    with contextlib.suppress(OSError):  # kept where anything else is in it
-        job.parts.rmdir()
-    return job.path
-
-
-class RayTakeovers:
-    """Takeovers as Ray tasks of ``per_task`` continuations each (default
-    :data:`CONTINUATIONS_PER_TASK`), each asking for ``cpus`` CPUs and ``gpus`` GPUs: every
-    part is written into the job's parts folder as it arrives, after it is checked; the one file
-    is written when all are there. A run cut short keeps its parts, and the same job resumes
-    from them (:func:`plan_takeover`)."""
-
-    def __init__(
-        self,
-        ray,
-        *,
-        device: str = "cpu",
-        cpus: float = 1,
-        gpus: float = 0,
-        per_task: int | None = None,
-    ):
-        self.ray = ray
-        self.device = device
-        self.cpus = cpus
-        self.per_task = check_episodes_per_task(per_task)
-        self._task = remote(ray, takeover_task, cpus=cpus, gpus=gpus)
-        self._blobs: dict[str, Any] = {}  # file path -> object ref of (name, bytes, sha)
-        self._pending: dict[Any, tuple[TakeoverJob, int, int]] = {}  # ref -> (job, first, count)
-        self._kept: dict[TakeoverJob, list[tuple[int, int]]] = {}  # the parts in place
-
-    def _blob(self, path: Path, sha256: str | None = None):
-        key = str(path)
-        if key not in self._blobs:
-            try:
-                data = Path(path).read_bytes()
-            except OSError as exc:
-                raise InvadersError(f"cannot read {path} ({exc.strerror})") from None
-            digest = _sha256(data)
-            if sha256 is not None and digest != sha256:
-                raise InvadersError(f"{path} has changed since its starts were drawn")
-            self._blobs[key] = self.ray.put((Path(path).name, data, digest))
-        return self._blobs[key]
-
-    def submit(self, job: TakeoverJob) -> tuple:
-        """Start the tasks of the continuations of ``job`` that no part holds yet; returns the
-        handle for :meth:`result`."""
-        kept, chunks, stale = plan_takeover(job, self.per_task)
-        for path in stale:  # --overwrite: played again
-            path.unlink()
-        self._kept[job] = kept
-        threads = max(1, int(self.cpus))
-        refs = []
-        with _sigint.held():  # Ctrl-C between Ray's calls, not inside them
-            checkpoints = [self._blob(Path(ref.path)) for ref in job.spec.checkpoints]
-            for first, count in chunks:
-                plan = task_plan(job, first, count)
-                digests = {str(m.file): m.sha256 for m in plan["moments"]}
-                blobs = [self._blob(Path(s), digests[s]) for s, _rel in plan["sources"]]
-                # the files as top-level arguments: Ray resolves only those object refs
-                ref = self._task.remote(
-                    plan, self.device, threads, len(checkpoints), *checkpoints, *blobs
-                )
-                self._pending[ref] = (job, first, count)
-                refs.append(ref)
-        _sigint.check()
-        return job, tuple(refs)
-
-    def _write(self, ref, answer) -> None:
-        job, first, count = self._pending.pop(ref)
-        write_part(job, first, count, answer)
-        self._kept[job].append((first, count))
-
-    def result(self, handle: tuple) -> Path:
-        """Wait for the tasks of ``handle`` (writing every part that arrives meanwhile, of any
-        job), then write the job's one file; returns it."""
-        job, refs = handle
-        while any(ref in self._pending for ref in refs):
-            with _sigint.held():  # Ctrl-C is raised between waits (of WAIT_S at most)
-                ready, _ = self.ray.wait(list(self._pending), num_returns=1, timeout=WAIT_S)
-                for r in ready:
-                    self._write(r, task_answer(self.ray, r, "a takeover task"))
-            _sigint.check()
-        return merge_takeover(job, self._kept.pop(job))
-
-    def kept(self, job: TakeoverJob) -> int:
-        """How many of ``job``'s continuations are in its parts folder."""
-        return sum(n for _, n in self._kept.get(job, []))
-
-    def close(self) -> None:
-        """Cancel what is still running (Ctrl-C, or an error in another task)."""
-        cancel(self.ray, self._pending)
-
-
-def takeover_on_cluster(
-    policy,
-    data: str | Path,
-    out: str | Path,
-    *,
-    address: str,
-    spec,
-    starts: int,
-    steps: int,
-    seed: int = 0,
-    sampling: str = "uniform",
-    name: str | None = None,
-    store_frames: bool = False,
-    overwrite: bool = False,
-    per_task: int | None = None,
-    device: str = "cpu",
-) -> Path:
-    """:func:`analysis.takeover.takeover` with its continuations played as Ray tasks on the
-    cluster at ``address`` (:func:`connect`), ``per_task`` continuations a task: the same
-    starts, the same file, the same continuations. ``policy`` is ``spec`` built here (its name
-    and game are checked here, before any cluster is asked; a worker builds ``spec``). A
-    finished file of the same continuations is kept as it is; a run cut short (Ctrl-C:
-    :class:`TakeoverInterrupted`, a failed task, a killed command) keeps the parts that came
-    back, and the same command plays only the rest. The rollout command passes it to
-    :func:`analysis.takeover.cmd_takeover` as its ``play``."""
-    from analysis.takeover import already_played, takeover_file, takeover_plan
-
-    config, moments, label = takeover_plan(
-        policy, data, starts=starts, steps=steps, seed=seed, sampling=sampling, name=name
-    )
-    path = takeover_file(Path(out), label)
-    if path.exists() and not overwrite and already_played(path, moments, seed, steps):
-        return path
-    job = TakeoverJob(
-        spec, tuple(moments), path, config, label, seed, steps, store_frames, overwrite
-    )
-    plan_takeover(job, per_task)  # a parts folder that is not this takeover's: refused here
-    gpus = 1 if str(device).startswith("cuda") else 0
-    with connect(address) as ray:
-        executor = RayTakeovers(ray, device=str(device), gpus=gpus, per_task=per_task)
-        try:
-            return executor.result(executor.submit(job))
-        except KeyboardInterrupt:
-            raise TakeoverInterrupted(job.parts, executor.kept(job), len(moments)) from None
-        finally:
-            executor.close()

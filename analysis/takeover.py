@@ -286,8 +286,8 @@ def _watched(act, c: int, watch):
 def cmd_takeover(args, spec, device, play=None) -> int:
     """``invaders rollout --from-human``: the rollout command's policy, continuing people.
     ``play``: what plays them in place of :func:`takeover`, with its arguments (``--cluster``:
-    :func:`analysis.cluster.takeover_on_cluster`, chosen by the rollout command, so that this
-    module does not import the cluster's, which imports it)."""
+    :func:`analysis.cluster_takeover.takeover_on_cluster`, chosen by the rollout command, so
+    that this module does not import the cluster's, which imports it)."""
     from models.policy import build
 
     if args.starts is None or args.steps is None:

@@ -248,7 +248,7 @@ def tally(results: list[dict]) -> str:
 def test_a_ctrl_c_inside_logging_is_raised_just_after_it():
     """Raised inside logging (its lock release after a fork), a KeyboardInterrupt was printed as
     "Exception ignored" and lost; it is delivered again once the code is out of logging."""
-    from analysis.cluster import _sigint
+    from analysis.cluster import sigint
 
     class CtrlCWhileLogging(logging.Handler):
         def emit(self, record):
@@ -260,7 +260,7 @@ def test_a_ctrl_c_inside_logging_is_raised_just_after_it():
     logger.addHandler(handler)
     after_logging = False
     try:
-        with _sigint.installed(), pytest.raises(KeyboardInterrupt):
+        with sigint.installed(), pytest.raises(KeyboardInterrupt):
             logger.warning("a record")
             after_logging = True
             deadline = time.monotonic() + 10
@@ -273,20 +273,20 @@ def test_a_ctrl_c_inside_logging_is_raised_just_after_it():
 
 
 def test_a_ctrl_c_while_held_waits_for_the_check_and_an_ignored_one_stays_ignored():
-    from analysis.cluster import _sigint
+    from analysis.cluster import sigint
 
-    with _sigint.installed():
-        with _sigint.held():
+    with sigint.installed():
+        with sigint.held():
             signal.raise_signal(signal.SIGINT)
             time.sleep(0.2)  # the retry thread does not deliver it while held
         with pytest.raises(KeyboardInterrupt):
-            _sigint.check()
-        _sigint.check()  # raised once
+            sigint.check()
+        sigint.check()  # raised once
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        with _sigint.installed():
+        with sigint.installed():
             signal.raise_signal(signal.SIGINT)
-            _sigint.check()
+            sigint.check()
         assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, previous)

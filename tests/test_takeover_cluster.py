@@ -3,10 +3,10 @@
 and a run cut short resumes without playing its finished parts again; an objects run's rollout
 on Ray plays the episodes it plays here.
 
-The default suite plays the tasks in this process (:func:`analysis.cluster.takeover_task` is a
-plain function), so parts, their checks, the resume plan and the merge are tested without Ray;
-the tests on a local Ray node (test_cluster's fixture: 30 s and more to start on 2 shared
-cores) are slow-marked."""
+The default suite plays the tasks in this process
+(:func:`analysis.cluster_takeover.takeover_task` is a plain function), so parts, their checks,
+the resume plan and the merge are tested without Ray; the tests on a local Ray node
+(test_cluster's fixture: 30 s and more to start on 2 shared cores) are slow-marked."""
 
 import os
 import shutil
@@ -16,15 +16,13 @@ import numpy as np
 import pytest
 import torch
 
-import analysis.cluster as cluster
-from analysis.cluster import (
-    RayRollouts,
-    RolloutJob,
+import analysis.cluster_takeover as cluster_takeover
+from analysis.cluster import CONTINUATIONS_PER_TASK, RayRollouts, RolloutJob, ray_available
+from analysis.cluster_takeover import (
     TakeoverJob,
     merge_takeover,
     part_name,
     plan_takeover,
-    ray_available,
     takeover_task,
     task_plan,
     write_part,
@@ -129,7 +127,7 @@ def test_parts_played_apart_are_checked_resumed_and_merged_into_the_local_file(
                       store_frames=True)  # fmt: skip
     assert plan_takeover(job, 2) == ([], [(0, 2), (2, 1)], [])
     # the default task size batches a network's continuations as one machine does
-    assert cluster.CONTINUATIONS_PER_TASK % BATCH == 0
+    assert CONTINUATIONS_PER_TASK % BATCH == 0
     assert plan_takeover(job, None)[1] == [(0, STARTS)]
     threads = torch.get_num_threads()  # a task sets its worker's threads
     try:
@@ -188,7 +186,7 @@ def test_takeover_on_ray_is_the_local_one_and_resumes_without_its_finished_parts
     assert main([*args, "--out", str(out), "--cluster", "auto", "--episodes-per-task", "2"]) == 0
     there = out / local.name
     _same_continuations(local, there)
-    assert not cluster.parts_folder(there).exists()  # the parts are gone once merged
+    assert not cluster_takeover.parts_folder(there).exists()  # the parts are gone once merged
 
     # a run cut short after its parts came back, and one of them lost: the same command plays
     # only the lost one
@@ -200,9 +198,9 @@ def test_takeover_on_ray_is_the_local_one_and_resumes_without_its_finished_parts
     def cut(*_args):
         raise KeyboardInterrupt
 
-    takeovers = cluster.RayTakeovers(ray_local[0], per_task=1)
+    takeovers = cluster_takeover.RayTakeovers(ray_local[0], per_task=1)
     with monkeypatch.context() as m:
-        m.setattr(cluster, "merge_takeover", cut)
+        m.setattr(cluster_takeover, "merge_takeover", cut)
         with pytest.raises(KeyboardInterrupt):
             takeovers.result(takeovers.submit(job))
     parts = sorted(p.name for p in job.parts.iterdir())
@@ -215,7 +213,7 @@ def test_takeover_on_ray_is_the_local_one_and_resumes_without_its_finished_parts
         planned.append(plan[1])
         return plan
 
-    monkeypatch.setattr(cluster, "plan_takeover", spy)
+    monkeypatch.setattr(cluster_takeover, "plan_takeover", spy)
     assert main([*args, "--out", str(again), "--cluster", "auto"]) == 0
     assert planned[-1] == [(1, 1)]  # only the lost part was played again
     _same_continuations(local, again / local.name)
