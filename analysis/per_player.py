@@ -16,7 +16,7 @@ rollouts against the player's held-out episodes), and ``per_player.md`` / ``per_
 put the players side by side.
 
 Every row but the player's own gets the classifier two-sample test of
-:func:`analysis.evaluate.row_c2st` (each side grouped by episode: a player's held-out episodes
+:func:`analysis.rows.row_c2st` (each side grouped by episode: a player's held-out episodes
 are one player's; a test that cannot run, e.g. one held-out episode, is left empty and says
 why) and, with ``--bootstrap N``, the permutation p-values of every evaluate row.
 
@@ -44,16 +44,10 @@ import numpy as np
 import torch
 
 from analysis import statistics as st
-from analysis.evaluate import (
-    RowRunner,
-    Sample,
-    check_results_folder,
-    make_row,
-    open_results,
-    seen_by,
-)
+from analysis.evaluate import check_results_folder, open_results
 from analysis.plan import EvaluationPlan
 from analysis.rollout import safe_name
+from analysis.rows import RowRunner, Sample, make_row, seen_by
 from analysis.table import Row, write_table
 from collector.env_pool import EnvWorkers
 from collector.errors import InvadersError

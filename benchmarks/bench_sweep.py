@@ -13,7 +13,7 @@ does not depend on the weights), through the evaluation's own rollout runner
     (the default ``--lambda-batch``);
 
 and the per-row pass that follows in ``invaders evaluate``: eq. 4.4's ``r(s, a)`` over the
-row's own rollouts (:func:`analysis.evaluate.rollout_disc_rewards`, which rebuilds each
+row's own rollouts (:func:`analysis.rows.rollout_disc_rewards`, which rebuilds each
 episode's observations by replay; a fresh agent-step cache, as a new evaluation has).
 
 The issue's goal is (c) <= 1.3 x L x (a). Episodes are cut at F frames so that a run takes a
@@ -34,8 +34,9 @@ import numpy as np
 import torch
 
 from analysis.cluster import LocalRollouts, RolloutJob
-from analysis.evaluate import disc_reward_fn, rollout_disc_rewards
+from analysis.evaluate import disc_reward_fn
 from analysis.rollout import RolloutOptions
+from analysis.rows import rollout_disc_rewards
 from collector.env import EnvConfig
 from collector.recording import Recording
 from models.checkpoint import save_networks

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from analysis import statistics as st
-from analysis.evaluate import evaluate, parse_lambdas, summaries
+from analysis.evaluate import evaluate, parse_lambdas
+from analysis.rows import summaries
 from collector.env import EnvConfig
 from collector.errors import InvadersError
 from collector.recording import find_recordings
@@ -136,7 +137,7 @@ def test_the_sweep_likelihood_shortcut_equals_the_hybrid_policy(checkpoints):
     """Reusing pi and r across lambdas gives exactly the hybrid policy's log-likelihood."""
     import numpy as np
 
-    from analysis.evaluate import _pi_and_r, _split_pi_r_a
+    from analysis.rows import _pi_and_r, _split_pi_r_a
     from models.policy import (
         HybridPolicy,
         hybrid_log_likelihood,

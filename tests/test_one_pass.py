@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-import analysis.evaluate as evaluate_module
+import analysis.rows as rows_module
 from analysis.cluster import measures_from_wire, measures_to_wire
-from analysis.evaluate import disc_reward_fn, evaluate, per_episode, played_measures
+from analysis.evaluate import disc_reward_fn, evaluate
 from analysis.rollout import RolloutRow, RowMeasures, rollout_episode_order, rollout_rows
+from analysis.rows import per_episode, played_measures
 from collector.env import EnvConfig
 from collector.errors import InvadersError
 from models.clips import clip_features
@@ -87,9 +88,9 @@ def test_evaluate_plays_each_row_once(tmp_path, monkeypatch):
     keywords = dict(hybrid=(str(tmp_path / "a2c.pt"), str(tmp_path / "d.pt")), lambdas=[0.0, 1.0])
     keywords.update(episodes=1, num_envs=1, seed=3, bootstrap=0)
     resimulated = []
-    real = evaluate_module.rollout_measures
+    real = rows_module.rollout_measures
     monkeypatch.setattr(
-        evaluate_module,
+        rows_module,
         "rollout_measures",
         lambda folder, *a: resimulated.append(folder.name) or real(folder, *a),
     )

@@ -57,7 +57,7 @@ class FewerPermutations(C2STConfig):
 
 @pytest.fixture
 def quick_c2st(monkeypatch):
-    monkeypatch.setattr("analysis.evaluate.C2STConfig", FewerPermutations)
+    monkeypatch.setattr("analysis.rows.C2STConfig", FewerPermutations)
 
 
 def _table(out):
