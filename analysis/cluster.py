@@ -892,6 +892,19 @@ def cancel(ray, pending: dict) -> None:
         pending.clear()
 
 
+def wait_for(ray, pending: dict, refs, arrived) -> None:
+    """Wait until none of ``refs`` is among ``pending`` (the refs of the tasks still running),
+    handing every task that finishes meanwhile, of any job, to ``arrived(ref)``, which takes it
+    out of ``pending``. Ctrl-C is raised between waits (of :data:`WAIT_S` at most), never inside
+    Ray's calls."""
+    while any(ref in pending for ref in refs):
+        with sigint.held():
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=WAIT_S)
+            for r in ready:
+                arrived(r)
+        sigint.check()
+
+
 class RayRollouts:
     """Rollouts as Ray tasks, each asking for ``cpus`` CPUs (its torch threads) and ``gpus``
     GPUs. Results are written into their folders as they arrive, in any order, so that an
@@ -973,12 +986,7 @@ class RayRollouts:
     def result(self, handle: tuple) -> list[Path]:
         """Wait for the rollout of ``handle`` (all its chunks), writing every other one that
         finishes meanwhile; returns its files, sorted."""
-        while any(ref in self._pending for ref in handle):
-            with sigint.held():  # Ctrl-C is raised between waits (of WAIT_S at most)
-                ready, _ = self.ray.wait(list(self._pending), num_returns=1, timeout=WAIT_S)
-                for r in ready:
-                    self._write(r, self._get(r))
-            sigint.check()
+        wait_for(self.ray, self._pending, handle, lambda r: self._write(r, self._get(r)))
         return sorted(p for ref in handle for p in self._done.pop(ref))
 
     def measures(self, handle: tuple) -> list | None:

@@ -21,7 +21,6 @@ from typing import Any
 
 from analysis.cluster import (
     CONTINUATIONS_PER_TASK,
-    WAIT_S,
     bytes_sha256,
     cancel,
     check_episodes_per_task,
@@ -33,6 +32,7 @@ from analysis.cluster import (
     setup_worker,
     sigint,
     task_answer,
+    wait_for,
 )
 from collector.errors import InvadersError
 
@@ -397,12 +397,12 @@ class RayTakeovers:
         """Wait for the tasks of ``handle`` (writing every part that arrives meanwhile, of any
         job), then write the job's one file; returns it."""
         job, refs = handle
-        while any(ref in self._pending for ref in refs):
-            with sigint.held():  # Ctrl-C is raised between waits (of WAIT_S at most)
-                ready, _ = self.ray.wait(list(self._pending), num_returns=1, timeout=WAIT_S)
-                for r in ready:
-                    self._write(r, task_answer(self.ray, r, "a takeover task"))
-            sigint.check()
+        wait_for(
+            self.ray,
+            self._pending,
+            refs,
+            lambda r: self._write(r, task_answer(self.ray, r, "a takeover task")),
+        )
         return merge_takeover(job, self._kept.pop(job))
 
     def kept(self, job: TakeoverJob) -> int:
