@@ -27,11 +27,13 @@ import asyncio
 import atexit
 import contextlib
 import dataclasses
+import gc
 import json
 import multiprocessing
 import os
 import select
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -46,6 +48,8 @@ WORKER_DIED_KEPT = (
     "Your game stopped because of a problem on the study server; what you played is kept for "
     "the researchers to recover, so please tell them."
 )
+#: A worker's GIL switch interval (see worker_main): N = 16, p99 lateness 16 -> 11 ms.
+SWITCH_INTERVAL_S = 0.0005
 #: How often a worker looks whether a session's file, finished on its thread, is done.
 FINALISER_POLL_S = 0.01
 #: How long the front waits for its workers to finalise their sessions and exit when stopping.
@@ -173,8 +177,9 @@ class Worker:
     """One worker process's sessions and tick loop (``host`` is a StudyServer without judging
     whose count and log go to the front)."""
 
-    def __init__(self, pipe, study, out_dir: str, fps: float | None, allow_slow: bool):
-        from collector.web.server import StudyServer
+    def __init__(self, pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
+                 frame_level: int | None = None):  # fmt: skip
+        from collector.web.server import SERVE_FRAME_LEVEL, StudyServer
 
         self.pipe = pipe
         self.pipe_fd = pipe.fileno()
@@ -193,6 +198,7 @@ class Worker:
         self.host = Host(
             dataclasses.replace(study, judging=None), out_dir, fps=fps, allow_slow=allow_slow,
             log=lambda line: self.outgoing.append(("log", line)),
+            frame_level=SERVE_FRAME_LEVEL if frame_level is None else frame_level,
         )  # fmt: skip
         self.host.outgoing = self.outgoing
         self.exiting = False
@@ -376,11 +382,19 @@ class Worker:
             self.flush()
 
 
-def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool) -> None:
+def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
+                frame_level: int | None = None) -> None:  # fmt: skip
     """A worker process: ignores Ctrl-C and SIGTERM (its front stops it), runs its sessions."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    worker = Worker(pipe, study, out_dir, fps, allow_slow)
+    # The tick thread shares the GIL with its sessions' journal writers: one holding it makes
+    # the tick wait up to the switch interval (5 ms by default) for a frame due now.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    worker = Worker(pipe, study, out_dir, fps, allow_slow, frame_level)
+    # What start-up made (modules, the emulator's tables) is never garbage: frozen, so that a
+    # collection walks only what the sessions make (a full one took 73-85 ms, all games late).
+    gc.collect()
+    gc.freeze()
     try:
         pipe.send([("ready",)])
     except OSError:
@@ -420,7 +434,8 @@ class WorkerPool:
         s = self.server
         process = self.context.Process(
             target=worker_main, name=f"invaders serve worker {index}",
-            args=(worker_end, s.study, str(s.out_dir), s.fps, s.allow_slow), daemon=True,
+            args=(worker_end, s.study, str(s.out_dir), s.fps, s.allow_slow, s.frame_level),
+            daemon=True,
         )  # fmt: skip
         process.start()
         worker_end.close()
@@ -446,14 +461,17 @@ class WorkerPool:
 
     async def open(self, conn) -> None:
         """Run ``conn``'s play session on the least busy worker (waiting for one to be ready:
-        they start with the server)."""
+        they start with the server). A worker still starting counts too (its messages wait
+        in its pipe): else every session that arrives while the others start, a crowd
+        arriving with the server, would stay on the first one ready (at 16 participants, all
+        16 on one worker of two)."""
         deadline = time.monotonic() + START_WAIT_S
         while not any(w.ready and not w.gone for w in self.workers):
             if all(w.gone for w in self.workers) or time.monotonic() > deadline:
                 raise InvadersError(NO_WORKER)
             await asyncio.sleep(0.02)
-        live = [w for w in self.workers if w.ready and not w.gone]
-        worker = min(live, key=lambda w: len(w.sessions))
+        live = [w for w in self.workers if not w.gone]
+        worker = min(live, key=lambda w: (len(w.sessions), not w.ready))
         conn.worker = worker
         worker.sessions[conn.number] = conn
         options = self.server.play_options(conn)
