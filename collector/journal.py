@@ -53,6 +53,10 @@ _BLOCK = struct.Struct("<IIII")  # start frame, n frames, n checkpoints, compres
 _CHECKPOINT = struct.Struct("<i16s")
 #: fsync at most this often (SIGKILL needs none; power loss does).
 FSYNC_INTERVAL_S = 1.0
+#: A background journal's writer thread: its nice (Linux nice is per thread) and the blocks
+#: that may wait for it (each 32 frames, about half a second of play).
+BACKGROUND_NICE = 10
+BACKGROUND_QUEUE = 1
 #: Bytes of one frame's columns in a block.
 _ROW_BYTES = sum(d.itemsize * math.prod(s) for d, s in COLUMNS.values())
 _CHUNK_BYTES = CHUNK_FRAMES * math.prod(SCREEN_SHAPE)
@@ -100,10 +104,17 @@ def encode_block(
     columns: dict[str, np.ndarray],
     checkpoints: list[tuple[int, bytes]],
     frames: np.ndarray | None,
+    level: int | None = None,
 ) -> bytes:
-    """Serialise a block; compresses ``frames`` ``(n, 210, 160, 3)`` padded to a full chunk."""
+    """Serialise a block; compresses ``frames`` ``(n, 210, 160, 3)`` padded to a full chunk
+    (at ``level``; None: the format's FRAME_COMPRESSION_LEVEL)."""
     n = len(columns["actions"])
-    chunk = b"" if frames is None else encode_frames_chunk(frames[:n])
+    if frames is None:
+        chunk = b""
+    elif level is None:
+        chunk = encode_frames_chunk(frames[:n])
+    else:
+        chunk = encode_frames_chunk(frames[:n], level)
     parts = [_BLOCK.pack(start, n, len(checkpoints), len(chunk))]
     for name, (dtype, _shape) in COLUMNS.items():
         parts.append(np.ascontiguousarray(columns[name][:n], dtype=dtype).tobytes())
@@ -112,15 +123,17 @@ def encode_block(
     return b"".join(parts)
 
 
-def encode_frames_chunk(frames: np.ndarray) -> bytes:
+def encode_frames_chunk(frames: np.ndarray, level: int = FRAME_COMPRESSION_LEVEL) -> bytes:
     """``(n <= CHUNK_FRAMES, 210, 160, 3)`` uint8 frames as the bytes of one HDF5 gzip chunk of
-    ``frames`` (padded to a full chunk: HDF5 stores edge chunks full size)."""
+    ``frames`` (padded to a full chunk: HDF5 stores edge chunks full size). Any ``level``
+    (1-9) decodes the same: a lower one is faster and larger (benchmarks/RESULTS.md, "Serve
+    capacity, round 6")."""
     n = len(frames)
     if n < CHUNK_FRAMES:
         padded = np.zeros((CHUNK_FRAMES, *SCREEN_SHAPE), dtype=np.uint8)
         padded[:n] = frames
         frames = padded
-    return zlib.compress(np.ascontiguousarray(frames).data, FRAME_COMPRESSION_LEVEL)
+    return zlib.compress(np.ascontiguousarray(frames).data, level)
 
 
 def decode_block(payload: bytes) -> Block:
@@ -233,13 +246,24 @@ class JournalWriter:
     ``put_*`` calls return at once; a bounded queue applies back-pressure only if the disk cannot
     keep up. A write error is raised (as :class:`InvadersError`) by the next call. The journal
     stays locked until :meth:`release` (after :meth:`close`) or :meth:`abandon`.
+
+    ``frame_level``: the zlib level of the frames' chunks (None: the format's). ``background``
+    (a server stepping many games in one process): the writer thread runs at a lower priority
+    (nice +BACKGROUND_NICE, Linux: per thread), so that the thread stepping the games preempts
+    its compression; and since a thread that waits could fall behind its game, at most
+    BACKGROUND_QUEUE blocks wait for it (a kill still loses only about the last second): past
+    that the producer waits for it, and :attr:`lagged` counts the times it did.
     """
 
-    def __init__(self, path: Path, header: dict[str, object]):
+    def __init__(self, path: Path, header: dict[str, object], *,
+                 frame_level: int | None = None, background: bool = False):  # fmt: skip
         self.path = path
+        self.frame_level = frame_level
+        self.background = background
+        self.lagged = 0  # puts that found the queue full (background: the writer fell behind)
         self._fd = self._create(path)
         try:
-            self._queue: queue.Queue = queue.Queue(maxsize=32)
+            self._queue: queue.Queue = queue.Queue(maxsize=BACKGROUND_QUEUE if background else 32)
             self._error: BaseException | None = None
             self._last_fsync = 0.0
             self._write(MAGIC)
@@ -300,6 +324,12 @@ class JournalWriter:
         self._thread.join()
         self._raise_if_failed()
 
+    def flush(self) -> None:
+        """Wait until everything put so far is written (benchmarks/bench_serve.py counts the
+        writer thread's work so)."""
+        self._queue.join()
+        self._raise_if_failed()
+
     def release(self) -> None:
         """Close the file, which releases its lock."""
         if self._fd >= 0:
@@ -314,6 +344,8 @@ class JournalWriter:
 
     def _put(self, item) -> None:
         self._raise_if_failed()
+        if self._queue.full():
+            self.lagged += 1
         self._queue.put(item)
 
     def _raise_if_failed(self) -> None:
@@ -326,22 +358,32 @@ class JournalWriter:
 
     # -- writer thread --------------------------------------------------------------------------
     def _run(self) -> None:
+        if self.background:
+            with contextlib.suppress(AttributeError, OSError):  # not Linux: as it was
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)
         while True:
             item = self._queue.get()
             if item is None:
+                self._queue.task_done()
                 return
-            if self._error is not None:
-                continue  # keep draining so the producer never blocks
-            kind, payload, block = item
             try:
-                if block is not None:
-                    payload = encode_block(*block)
-                self._write_record(kind, payload)
-                now = time.monotonic()
-                if kind in (END, DISCARD, CLOSE) or now - self._last_fsync >= FSYNC_INTERVAL_S:
-                    self._fsync()
-            except BaseException as exc:
-                self._error = exc
+                self._write_item(item)
+            finally:
+                self._queue.task_done()  # (flush)
+
+    def _write_item(self, item) -> None:
+        if self._error is not None:
+            return  # keep draining so the producer never blocks
+        kind, payload, block = item
+        try:
+            if block is not None:
+                payload = encode_block(*block, self.frame_level)
+            self._write_record(kind, payload)
+            now = time.monotonic()
+            if kind in (END, DISCARD, CLOSE) or now - self._last_fsync >= FSYNC_INTERVAL_S:
+                self._fsync()
+        except BaseException as exc:
+            self._error = exc
 
     def _write_record(self, kind: int, payload: bytes) -> None:
         self._write(_RECORD.pack(kind, len(payload), zlib.crc32(payload)) + payload)

@@ -124,6 +124,9 @@ class RecordingWriter:
             something that is not a regular file).
     """
 
+    #: :class:`JournalWriter`'s options (a study server's: its frames' level, background)
+    journal_options: dict[str, object] = {}  # noqa: RUF012 (read only)
+
     def __init__(
         self,
         path: str | os.PathLike,
@@ -149,7 +152,7 @@ class RecordingWriter:
         self.store_frames = store_frames
         self.header["has_frames"] = store_frames
         remove_orphan_tmp(self.path)
-        self._journal = JournalWriter(journal_path(self.path), self.header)
+        self._journal = JournalWriter(journal_path(self.path), self.header, **self.journal_options)
         self._episode_index = 0
         self._n = 0
         self._open = False

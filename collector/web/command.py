@@ -54,6 +54,15 @@ def add_serve(p: argparse.ArgumentParser) -> None:
         "60 Hz tick (default: one per core; 0: every game on a thread of the server process)",
     )
     p.add_argument(
+        "--frame-compression",
+        type=int,
+        default=None,
+        metavar="LEVEL",
+        help="zlib level 1-9 of the recorded frames (default: the format's, 4); 3 costs less "
+        "than half of 4's CPU a frame, for files about 1.3x as large (the same format: every "
+        "reader and replay --verify read any level); see docs/online-studies.md, Capacity",
+    )
+    p.add_argument(
         "--trusted-proxy",
         action="append",
         default=[],
@@ -103,6 +112,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         server = StudyServer(
             study, out, max_sessions=args.max_sessions, allow_slow=args.allow_slow, log=_log,
             workers=workers, trusted_proxies=trusted,
+            **({} if args.frame_compression is None else {"frame_level": args.frame_compression}),
         )  # fmt: skip
     except BaseException:
         sock.close()

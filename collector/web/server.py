@@ -47,7 +47,7 @@ from collector.journal import episodes_begun, journal_path
 from collector.judging import JudgeSession, JudgingStudy
 from collector.reader import Recording
 from collector.recording import RecordingWriter
-from collector.schema import make_header
+from collector.schema import FRAME_COMPRESSION_LEVEL, make_header
 from collector.screens import ENTER_KEYS, TEXT, KeyInput, Overlay, PanelLine
 from collector.settings import check_number
 from collector.text import check_player_name, plural
@@ -97,6 +97,10 @@ MAX_SAME_SECOND = 1000
 #: Frames waiting for a slow client beyond this are dropped (never recordings: the game is
 #: recorded on the server whatever the client sees).
 MAX_QUEUED_FRAMES = 30
+#: The zlib level of a served session's frames: the format's FRAME_COMPRESSION_LEVEL (4) for
+#: now; 3 costs 0.29 ms a frame against 4's 0.65 for files 1.32x as large (benchmarks/
+#: RESULTS.md, "Serve capacity, round 6"): ``--frame-compression``.
+SERVE_FRAME_LEVEL = FRAME_COMPRESSION_LEVEL
 STATIC = {"app.js": "text/javascript", "style.css": "text/css"}
 SECURITY_HEADERS = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; object-src 'none'; "
@@ -151,6 +155,7 @@ class ServerStats:
 
     lateness_s: list[float] = field(default_factory=list)
     handoff_s: list[float] = field(default_factory=list)
+    sent_at: list[float] = field(default_factory=list)  # when each left (time.monotonic's clock)
     frames_recorded: int = 0
     frames_sent: int = 0
     frames_dropped: int = 0
@@ -164,6 +169,7 @@ class ServerStats:
         return {
             "lateness_ms": [round(x * 1000, 3) for x in self.lateness_s],
             "handoff_ms": [round(x * 1000, 3) for x in self.handoff_s],
+            "sent_at": [round(x, 4) for x in self.sent_at],
             "frames_recorded": self.frames_recorded,
             "frames_sent": self.frames_sent,
             "frames_dropped": self.frames_dropped,
@@ -297,6 +303,15 @@ class SessionWriter(RecordingWriter):
     only once :meth:`close` has put the checked file in place."""
 
     saved = False
+
+    def __init__(self, *args: Any, journal_options: dict[str, object], **kwargs: Any):
+        self.journal_options = journal_options
+        super().__init__(*args, **kwargs)
+
+    @property
+    def journal_lagged(self) -> int:
+        """Times the game waited for its journal's writer (a machine too busy to keep up)."""
+        return self._journal.lagged
 
     def close(self, **attrs: object) -> Path:
         if self.closed:  # a second close (after a failure) returns without trying again
@@ -544,6 +559,8 @@ class StudyServer:
         trusted_proxies: networks (:func:`limits.parse_trusted_proxies`) whose requests name their
             client in X-Forwarded-For / X-Real-IP (the per-address limits count that client).
         participant_rate: PARTICIPANT_RATE (tests slow it, so that a burst is exact).
+        frame_level: the zlib level of the recordings' frames (``--frame-compression``;
+            SERVE_FRAME_LEVEL by default; any level is the same format).
     """
 
     def __init__(self, study: Study, out_dir: str | Path, *, max_sessions: int = 32,
@@ -553,8 +570,11 @@ class StudyServer:
                  pong_timeout_s: float = PONG_TIMEOUT_S, token_ttl_s: float = TOKEN_TTL_S,
                  header_timeout_s: float = HEADER_TIMEOUT_S, workers: int = 0,
                  trusted_proxies: tuple = (),
-                 participant_rate: float = PARTICIPANT_RATE):  # fmt: skip
+                 participant_rate: float = PARTICIPANT_RATE,
+                 frame_level: int = SERVE_FRAME_LEVEL):  # fmt: skip
         check_number(max_sessions, "--max-sessions", minimum=1, maximum=1000)
+        check_number(frame_level, "--frame-compression", minimum=1, maximum=9)
+        self.frame_level = frame_level
         self.study = study
         self.out_dir = Path(out_dir)
         self.max_sessions = max_sessions
@@ -826,6 +846,7 @@ class StudyServer:
                     if due is not None:
                         stats.lateness_s.append(time.perf_counter() - due)
                         stats.handoff_s.append(handed - due)
+                        stats.sent_at.append(time.monotonic())
                     await conn.ws.send_bytes(payload)
                     stats.frames_sent += 1
                     stats.bytes_sent += len(payload)
@@ -924,7 +945,10 @@ class StudyServer:
             for n in range(1, MAX_SAME_SECOND + 1):
                 path = folder / (f"{stamp}.h5" if n == 1 else f"{stamp}-{n}.h5")
                 try:
-                    return SessionWriter(path, header, store_frames=session.store_frames)
+                    return SessionWriter(
+                        path, header, store_frames=session.store_frames,
+                        journal_options={"frame_level": self.frame_level, "background": True},
+                    )  # fmt: skip
                 except InvadersError:
                     if not (path.exists() or journal_path(path).exists()):
                         raise  # not a name taken: a full disk, a folder that cannot be made
@@ -983,6 +1007,9 @@ class StudyServer:
             with contextlib.suppress(Exception):  # end_session stopped before closing it
                 session.recorder.close()
         summary = session.summary.lines(False) if session.summary is not None else []
+        if writer is not None and getattr(writer, "journal_lagged", 0):
+            self.log(f"{conn.name}: its game waited {plural(writer.journal_lagged, 'time')} "
+                     "for its journal (the machine could not keep up)")  # fmt: skip
         if writer is not None and writer.saved:
             outcome, text = "saved", "Saved"
             self.log(f"{conn.name}: saved {writer.path}")
