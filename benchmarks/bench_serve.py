@@ -62,19 +62,28 @@ ROOT = Path(__file__).resolve().parent.parent
 MOVE_KEYS = ["ArrowLeft", "ArrowRight", "KeyA", "KeyD", "Space"]
 
 
-def baseline_frame_cost(frames: int = 600, fps: float | None = None) -> float:
-    """CPU seconds per frame of one GameSession: step, record with frames, and the server's
-    frame encoding (palette indices, zlib level 1); unthrottled, or paced at ``fps`` by its own
-    pacer as the window plays it (sleeping between frames, as a server's worker does: each
-    frame then starts on caches other processes have used meanwhile)."""
+def baseline_frame_cost(
+    frames: int = 600, fps: float | None = None, frame_level: int | None = None
+) -> float:
+    """CPU seconds per frame of one GameSession: step, record with frames (compressed at the
+    server's ``frame_level``; None: the format's), and the server's frame encoding (palette
+    indices, zlib level 1); unthrottled, or paced at ``fps`` by its own pacer as the window
+    plays it (sleeping between frames, as a server's worker does: each frame then starts on
+    caches other processes have used meanwhile). The clock stops once its journal's writer
+    thread has written every block handed to it (before round 6 an unthrottled run stopped
+    with most of the frames' compression still queued, uncounted: about half a frame's work)."""
     from collector.game import GameSession
+    from collector.recording import RecordingWriter
     from collector.screens import KeyInput
 
+    if frame_level is not None:  # as the server's sessions write (collector.web.server)
+        RecordingWriter.journal_options = {"frame_level": frame_level}
     with tempfile.TemporaryDirectory() as tmp:
         s = GameSession(player="B0", out_dir=tmp, seed=0, fps=fps, allow_slow=True, spin=False)
         s.step([KeyInput("Enter")])
         s.step([KeyInput("ArrowRight")])
         s.restart_clock()
+        s.writer._journal.flush()
         indices = np.zeros((210, 160), dtype=np.uint8)
         start = time.process_time()
         for i in range(frames):
@@ -82,6 +91,7 @@ def baseline_frame_cost(frames: int = 600, fps: float | None = None) -> float:
             s.recorder.stepper.ale.getScreen(indices)
             zlib.compress(indices.data, 1)
             s.pace()
+        s.writer._journal.flush()
         cost = (time.process_time() - start) / frames
         s.request_stop()
         s.step([])
@@ -231,6 +241,7 @@ async def load(url: str, n: int, seconds: float, servers: list[int], proxy: int 
         await asyncio.wait_for(asyncio.gather(*tasks), 120)
     window = t1 - t0
     return {
+        "window": (t0, t1),
         "window_s": window,
         "front_cpu_s": cpu1[0] - cpu0[0],
         "workers_cpu_s": cpu1[1] - cpu0[1],
@@ -332,8 +343,15 @@ def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str], servers
     stats = [json.loads(f.read_text()) for f in stats_files]
     late = np.concatenate([s["lateness_ms"] for s in stats])
     handoff = np.concatenate([s["handoff_ms"] for s in stats])
+    sent = np.concatenate([s["sent_at"] for s in stats])
+    t0, t1 = got["window"]
+    in_window = late[(sent >= t0) & (sent <= t1)]  # every participant playing, none arriving
     checked = [verified_files(out) for out in outs]
     got.update(
+        window_p50=float(np.percentile(in_window, 50)),
+        window_p99=float(np.percentile(in_window, 99)),
+        window_max=float(in_window.max()),
+        window_late_4ms=float(np.mean(in_window > 4.0)),
         handoff_p50=float(np.percentile(handoff, 50)),
         handoff_p99=float(np.percentile(handoff, 99)),
         recorded=sum(s["frames_recorded"] for s in stats),
@@ -343,6 +361,7 @@ def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str], servers
         max=float(late.max()),
         late_4ms=float(np.mean(late > 4.0)),
         files=sum(len(list(out.rglob("*.h5"))) for out in outs),
+        file_bytes=sum(f.stat().st_size for out in outs for f in out.rglob("*.h5")),
         spread=[len(list(out.rglob("*.h5"))) for out in outs],
         verified=sum(ok for ok, _ in checked),
         saved=sum(s["saved"] for s in stats),
@@ -368,11 +387,12 @@ def wait_answering(url: str, proxy: subprocess.Popen) -> None:
     raise SystemExit("nginx did not answer within 60 s")
 
 
-def fresh_baseline() -> np.ndarray:
+def fresh_baseline(frame_level: int | None) -> np.ndarray:
     """:func:`baseline_frame_cost` unthrottled and paced at 60 Hz, in a fresh process (as fresh
     as the servers it is compared with: nothing imported or warmed by this one)."""
+    level = [] if frame_level is None else ["--frame-compression", str(frame_level)]
     r = subprocess.run(
-        [sys.executable, str(Path(__file__).resolve()), "--baseline-only"],
+        [sys.executable, str(Path(__file__).resolve()), "--baseline-only", *level],
         capture_output=True, text=True, cwd=ROOT, check=True,
     )  # fmt: skip
     return np.array([float(x) for x in r.stdout.split()[-2:]])
@@ -400,47 +420,64 @@ def main() -> None:
         default=None,
         help="in front of the servers: nginx running docs/nginx-study.conf (routing by id)",
     )
+    ap.add_argument(
+        "--frame-compression",
+        type=int,
+        default=None,
+        metavar="LEVEL",
+        help="each server's --frame-compression (default: its own); the bare GameSession "
+        "compresses its frames at the same level",
+    )
     ap.add_argument("--baseline-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    level = args.frame_compression
     if args.baseline_only:
-        print(baseline_frame_cost(), baseline_frame_cost(300, fps=60.0))
+        print(baseline_frame_cost(frame_level=level),
+              baseline_frame_cost(300, fps=60.0, frame_level=level))  # fmt: skip
         return
     if args.servers < 1 or (args.servers > 1) != (args.proxy is not None):
         raise SystemExit("bench_serve: --servers 2 or more goes with --proxy nginx, and only so")
     if args.proxy == "nginx" and nginx_binary() is None:
         raise SystemExit("bench_serve: --proxy nginx needs nginx (apt-get install nginx)")
     serve_flags = [] if args.workers is None else ["--workers", str(args.workers)]
+    if level is not None:
+        serve_flags += ["--frame-compression", str(level)]
     print("load average before: " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
     setup = f"{args.servers} server(s)" + (" behind nginx" if args.proxy else "")
     print(f"{setup}; the baselines (step, record, encode one frame of a bare GameSession, "
           "unthrottled and paced at 60 Hz) are timed in a fresh process before and after each "
           "level")  # fmt: skip
     print(
-        "| N | frames/s per participant | lateness p50 / p99 / max (ms) | of which stepped and "
-        "encoded, p50 / p99 (ms) | frames > 4 ms late | "
-        "recorded | delivered | dropped | KB/s per participant | CPU per participant "
+        "| N | frames/s per participant | lateness in the play window p50 / p99 / max (ms) | "
+        "frames > 4 ms late in the window | lateness of every played frame (arrivals too) "
+        "p50 / p99 / max (ms) | of which stepped and encoded, p50 / p99 (ms) | "
+        "frames > 4 ms late, all | recorded | delivered | dropped | file KB per frame | "
+        "KB/s per participant | CPU per participant "
         "(% of a core) | server CPU per frame (ms): front + workers | a bare GameSession's "
         "(ms): unthrottled / paced at 60 Hz | server vs bare: unthrottled / paced | "
         "nginx CPU per frame (ms) | files verified (per server) | "
         "load average (1 min) after |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---" * 19 + "|")
     failed = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
-            before = fresh_baseline()
+            before = fresh_baseline(level)
             r = run_level(n, args.seconds, Path(tmp), serve_flags, args.servers)
-            cost, paced = (before + fresh_baseline()) / 2
+            cost, paced = (before + fresh_baseline(level)) / 2
             per = r["cpu_s"] / r["window_s"] / n
             fps = r["window_frames"] / r["window_s"] / n
             frames = max(r["window_frames"], 1)
             per_frame = r["cpu_s"] / frames  # fronts and workers together
             nginx = f"{r['nginx_cpu_s'] / frames * 1e3:.3f}" if args.proxy else "-"
             print(
-                f"| {n} | {fps:.1f} | {r['p50']:.2f} / {r['p99']:.2f} / {r['max']:.1f} | "
+                f"| {n} | {fps:.1f} | {r['window_p50']:.2f} / {r['window_p99']:.2f} / "
+                f"{r['window_max']:.1f} | {100 * r['window_late_4ms']:.2f}% | "
+                f"{r['p50']:.2f} / {r['p99']:.2f} / {r['max']:.1f} | "
                 f"{r['handoff_p50']:.2f} / {r['handoff_p99']:.2f} | "
                 f"{100 * r['late_4ms']:.2f}% | {r['recorded']:,} | {r['delivered']:,} | "
-                f"{r['dropped']:,} | {r['bytes_per_s'] / 1000:.1f} | {100 * per:.1f} | "
+                f"{r['dropped']:,} | {r['file_bytes'] / max(r['recorded'], 1) / 1000:.2f} | "
+                f"{r['bytes_per_s'] / 1000:.1f} | {100 * per:.1f} | "
                 f"{per_frame * 1e3:.3f}: {r['front_cpu_s'] / frames * 1e3:.3f} + "
                 f"{r['workers_cpu_s'] / frames * 1e3:.3f} | {cost * 1e3:.3f} / "
                 f"{paced * 1e3:.3f} | {per_frame / cost:.2f}x / {per_frame / paced:.2f}x | "
