@@ -9,7 +9,9 @@ agent steps.
 the ``--kl-to`` BC run's validation episodes, eq. 4.5); ``length`` and ``shaped_score`` are the
 means of the last 20 training games (``EnvRunner.stats``: sampled actions, the training envs).
 ``--bc-run`` draws that BC run's best validation log-likelihood as a line, the human intervals
-(criterion (b) of the held-out table) as bands.
+(criterion (b) of the held-out table) as bands. A BC run logs no games: ``benchmarks/bc_curve.py``
+retrains its recipe and plays games every N updates into a ``metrics.csv`` of the same columns
+(``steps`` then counts updates: ``--x-label updates``).
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ PANELS = (
     ("length", "game length (agent steps, last 20 games)"),
     ("shaped_score", "shaped score (B.1, last 20 games)"),
 )
+#: the panels' titles for bc_curve.py's metrics.csv, whose games are played at each point
+GAME_TITLES = {"length": "game length (agent steps)", "shaped_score": "shaped score (B.1)"}
 
 
 def read_curves(run: Path) -> dict[str, list[tuple[int, float]]]:
@@ -60,7 +64,10 @@ def interval(text: str | None) -> tuple[float, float] | None:
     return low, high
 
 
-def figure(runs, labels, bc_line, bands):
+def figure(runs, labels, bc_line, bands, x_label="agent steps"):
+    """The three panels; ``x_label`` "updates": a bc_curve.py metrics.csv (its games are played
+    at each point, not the last 20 training games)."""
+    titles = dict(PANELS) | (GAME_TITLES if x_label == "updates" else {})
     import matplotlib
 
     matplotlib.use("Agg")
@@ -78,9 +85,9 @@ def figure(runs, labels, bc_line, bands):
     for ax, band in zip(axes[1:], bands, strict=True):
         if band is not None:
             ax.axhspan(*band, color="green", alpha=0.12, label="players' 95% interval")
-    for ax, (_, title) in zip(axes, PANELS, strict=True):
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("agent steps", fontsize=8)
+    for ax, (key, _) in zip(axes, PANELS, strict=True):
+        ax.set_title(titles[key], fontsize=9)
+        ax.set_xlabel(x_label, fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
@@ -97,6 +104,11 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("--bc-run", type=Path, default=None)
     a.add_argument("--human-length", default=None, metavar="LOW,HIGH")
     a.add_argument("--human-score", default=None, metavar="LOW,HIGH")
+    a.add_argument(
+        "--x-label",
+        default="agent steps",
+        help="what metrics.csv's steps count (updates: a benchmarks/bc_curve.py metrics.csv)",
+    )
     args = a.parse_args(argv)
     labels = args.label or [r.name for r in args.runs]
     try:
@@ -104,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             raise InvadersError("--label needs one name per run")
         bc_line = best_val_loglik(args.bc_run) if args.bc_run else None
         bands = (interval(args.human_length), interval(args.human_score))
-        fig = figure(args.runs, labels, bc_line, bands)
+        fig = figure(args.runs, labels, bc_line, bands, args.x_label)
         import matplotlib.pyplot as plt
 
         try:
