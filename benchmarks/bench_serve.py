@@ -406,7 +406,7 @@ def main() -> None:
         "--workers",
         type=int,
         default=None,
-        help="each server's --workers (default: its own default, one per core)",
+        help="each server's --workers (default: its own: one per core, growing to four)",
     )
     ap.add_argument(
         "--servers",

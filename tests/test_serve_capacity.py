@@ -44,6 +44,30 @@ def test_sessions_arriving_while_a_worker_starts_are_spread_over_every_worker():
     assert all(msg[0] == "open" for p in pipes for msg in p.sent)
 
 
+def test_the_pool_grows_as_participants_arrive_up_to_its_limit():
+    """With the default --workers, a worker is added whenever every worker has GROW_AT
+    sessions, up to ``grow_to``; a few participants never start more than the first ones."""
+    from collector.web.workers import GROW_AT, WorkerHandle, WorkerPool
+
+    pool = WorkerPool(SimpleNamespace(play_options=lambda conn: {}), 2, grow_to=8)
+    pool._start_one = lambda index: WorkerHandle(index, None, SentPipe(), ready=False)
+    pool.workers = [pool._start_one(0), pool._start_one(1)]
+    pool.workers[0].ready = True
+    counts = []
+
+    async def arrive(first: int, last: int) -> None:
+        for number in range(first, last):
+            conn = SimpleNamespace(number=number, participant=f"B{number:02d}", user_agent="")
+            await pool.open(conn)
+            counts.append(len(pool.workers))
+
+    asyncio.run(arrive(0, 2 * GROW_AT))
+    assert len(pool.workers) == 2  # 4 participants: the first two workers
+    asyncio.run(arrive(2 * GROW_AT, 32))
+    assert len(pool.workers) == 8 and counts[-1] == 8
+    assert sorted(len(w.sessions) for w in pool.workers) == [4] * 8
+
+
 class SentPipe:
     """The front's end of a worker's pipe: each message sent is kept."""
 

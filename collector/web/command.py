@@ -51,7 +51,8 @@ def add_serve(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="N",
         help="processes that run the games, each stepping all of its sessions from one "
-        "60 Hz tick (default: one per core; 0: every game on a thread of the server process)",
+        "60 Hz tick (default: one per core at first, more as participants arrive, up to four per "
+        "core; 0: every game on a thread of the server process)",
     )
     p.add_argument(
         "--frame-compression",
@@ -99,7 +100,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from collector.web.limits import parse_trusted_proxies
     from collector.web.server import StudyServer, bind, is_loopback
     from collector.web.serving import serve
-    from collector.web.workers import default_workers
+    from collector.web.workers import default_workers, most_workers
 
     workers = default_workers() if args.workers is None else args.workers
     trusted = parse_trusted_proxies(args.trusted_proxy)
@@ -112,6 +113,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         server = StudyServer(
             study, out, max_sessions=args.max_sessions, allow_slow=args.allow_slow, log=_log,
             workers=workers, trusted_proxies=trusted,
+            workers_up_to=most_workers(args.max_sessions) if args.workers is None else None,
             **({} if args.frame_compression is None else {"frame_level": args.frame_compression}),
         )  # fmt: skip
     except BaseException:

@@ -17,7 +17,7 @@ from collector.web.workers import WorkerPool
 async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event) -> None:
     """Serve on ``sock`` until ``stop`` is set, then end every session cleanly."""
     if server.workers:  # started here; a session waits for the first of them to be ready
-        server.pool = WorkerPool(server, server.workers)
+        server.pool = WorkerPool(server, server.workers, grow_to=server.workers_up_to)
         server.pool.start()
     # keepalive_timeout closes a connection that has not sent a whole request in that time
     # (an idle socket, headers sent byte by byte) as well as an idle kept-alive one.

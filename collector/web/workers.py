@@ -62,12 +62,27 @@ NO_WORKER = (
 )
 
 
+#: By default the server starts one worker per core and, as participants arrive, adds workers
+#: up to this many per core: a new one whenever every worker has GROW_AT sessions. Fewer
+#: sessions a worker means less waiting for its one tick thread and GIL, and a session's start
+#: (the emulator made and reset: 200-450 ms holding the GIL) stalls fewer others. On 2 cores,
+#: 16 participants: p99 lateness 13 ms with 2 workers, 6-9 with 4, 4.4-5.8 with 8; each worker
+#: ~73 MB and a little more CPU a frame (benchmarks/RESULTS.md, "Serve capacity, round 6").
+WORKERS_PER_CORE = 4
+GROW_AT = 2
+
+
 def default_workers() -> int:
     """One worker per core this process may use."""
     try:
         return max(len(os.sched_getaffinity(0)), 1)
     except (AttributeError, OSError):
         return max(os.cpu_count() or 1, 1)
+
+
+def most_workers(max_sessions: int) -> int:
+    """How many workers a server with the default ``--workers`` may grow to."""
+    return max(min(WORKERS_PER_CORE * default_workers(), max_sessions), default_workers())
 
 
 # -- the worker process ---------------------------------------------------------------------------
@@ -419,10 +434,11 @@ class WorkerPool:
     """The front's workers: it starts them, routes each play session's messages to its worker,
     delivers what comes back, and tells the pages of a worker that died."""
 
-    def __init__(self, server, n: int):
+    def __init__(self, server, n: int, grow_to: int | None = None):
         check_number(n, "--workers", minimum=1, maximum=256)
         self.server = server
         self.n = n
+        self.grow_to = max(grow_to or n, n)  # workers started as participants arrive
         self.context = multiprocessing.get_context("spawn")
         self.loop: asyncio.AbstractEventLoop | None = None
         self.workers: list[WorkerHandle] = []
@@ -472,6 +488,9 @@ class WorkerPool:
             await asyncio.sleep(0.02)
         live = [w for w in self.workers if not w.gone]
         worker = min(live, key=lambda w: (len(w.sessions), not w.ready))
+        if len(worker.sessions) >= GROW_AT and len(self.workers) < self.grow_to:
+            worker = self._start_one(len(self.workers))  # every worker has GROW_AT: one more
+            self.workers.append(worker)
         conn.worker = worker
         worker.sessions[conn.number] = conn
         options = self.server.play_options(conn)
