@@ -91,7 +91,7 @@ ACTION_FEATURES = len(ACTION_NAMES)
 ACTION_FEATURE_NAMES = (*FEATURE_NAMES, *(f"prev_{name}" for name in ACTION_NAMES))
 ACTION_OBSERVATION_SHAPE = (HISTORY, len(ACTION_FEATURE_NAMES))
 
-#: ``objects-action-danger`` (issue 32, round 6; docs/objects.md, "The danger map"): the
+#: ``objects-action-danger`` (issue 32, round 6; docs/objects.md, "With the danger map"): the
 #: ``objects-action`` vector, then where the alien shots coming down are relative to the cannon:
 #: one number per bin of :data:`DANGER_BIN_PX` pixels of a shot's column minus the cannon's,
 #: from ``-DANGER_REACH`` to ``+DANGER_REACH``, 1 where an alien shot in the screen's lower half
@@ -100,9 +100,12 @@ ACTION_OBSERVATION_SHAPE = (HISTORY, len(ACTION_FEATURE_NAMES))
 #: [0, 1] a shot a cannon's width away is 0.05 apart, and the BC did not learn to step away
 #: within the preset's budget before it overfitted (benchmarks/RESULTS.md, "Dodging").
 DANGER_BIN_PX = 8  # about the cannon's width (7 pixels)
-DANGER_REACH = 32  # 4 bins a side: a shot farther away cannot hit the cannon before it moves
+#: 4 bins a side: shots fall straight down, so one farther away hits only a cannon that walks
+#: under it
+DANGER_REACH = 32
 DANGER_BINS = 2 * DANGER_REACH // DANGER_BIN_PX
-#: a shot's height byte from which it is in the screen's lower half (its top at row 93 or below)
+#: a shot's height byte from which it is in the screen's lower half (its top at row 93 or below;
+#: the cohort's dodge rule, collector.scripted.SHOT_THREAT_Y, starts there too)
 DANGER_TOP = 45
 #: the cannon's column: its leftmost pixel (``RAM_SHIP_X`` - 1) plus 3, as collector.scripted
 CANNON_OFFSET = 2
@@ -116,7 +119,7 @@ DANGER_KIND_FEATURE_NAMES = (*ACTION_FEATURE_NAMES, *DANGER_FEATURE_NAMES)
 
 
 def is_objects(observation: str) -> bool:
-    """Whether the observation kind ``observation`` is object state read from RAM (either of
+    """Whether the observation kind ``observation`` is object state read from RAM (one of
     :data:`OBJECT_KINDS`), not pixels."""
     return observation in OBJECT_KINDS
 
