@@ -3,13 +3,14 @@ state and scored with ``invaders evaluate --per-player`` and the open-set attrib
 one resumable command.
 
     python benchmarks/per_player_imitators.py --out runs/pp [--data DIR] [--players P01 ...]
-        [--recipes bc kl gail] [--episodes 10] [--print-plan]
+        [--recipes bc kl gail] [--observation objects] [--episodes 10] [--print-plan]
 
 Stages (each the project's own command, skipped when ``OUT/stages.json`` says it finished
 with the same parameters, resumed when it was interrupted):
 
-1. ``pooled-bc``: objects BC on every player with ``--val-per-player``, so that each player's
-   held-out episodes (the same ones in every run) are outside the pooled run's training;
+1. ``pooled-bc``: BC on object state (``--observation``, default ``objects``, every run's
+   kind) on every player with ``--val-per-player``, so that each player's held-out episodes
+   (the same ones in every run) are outside the pooled run's training;
 2. ``identify``: the player identifier, on the same per-player split (same fraction, seed 0);
 3. ``bc-P``: per-player BC fine-tuned from the pooled run (``train bc --player P --init-from``);
 4. ``pooled-kl`` and ``kl-P``: KL-regularised A2C from the pooled BC and from each player's BC
@@ -33,6 +34,7 @@ import sys
 from pathlib import Path
 
 from analysis.pipeline.stages import Pipeline, env_flags, stage_train
+from collector.objects import OBJECT_KINDS
 from collector.outputs import write_text
 
 COHORT = Path("/tmp/I/small/cohort")
@@ -48,6 +50,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--data", type=Path, default=COHORT, help=f"recordings (default {COHORT})")
     ap.add_argument("--players", nargs="+", default=PLAYERS, help="the imitated players")
     ap.add_argument("--recipes", nargs="+", choices=RECIPES, default=list(RECIPES))
+    ap.add_argument(
+        "--observation", choices=OBJECT_KINDS, default="objects",
+        help="the object-state kind every run trains on (default objects)",
+    )  # fmt: skip
     ap.add_argument("--pooled-updates", type=int, default=1500, help="pooled objects BC updates")
     ap.add_argument("--bc-updates", type=int, default=300, help="per-player BC updates")
     ap.add_argument("--bc-learning-rate", default="1e-4", help="per-player BC learning rate")
@@ -136,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.print_plan:
         args.out.mkdir(parents=True, exist_ok=True)
     p = Pipeline(args.out, None, args, plan=args.print_plan)
-    data = ["--data", str(args.data), "--val-per-player", "--observation", "objects"]
+    data = ["--data", str(args.data), "--val-per-player", "--observation", args.observation]
     pooled = stage_train(p, "pooled-bc", "bc", args.pooled_updates, data)
     ident = p.out / "identify"
     params = {"data": str(args.data)}
@@ -160,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         evaluations["bc"] = results, pooled.name
         report(args, evaluations)
     if "kl" in args.recipes:
-        kl = ["--observation", "objects", *A2C_SHAPE, *env_flags(args.data)]
+        kl = ["--observation", args.observation, *A2C_SHAPE, *env_flags(args.data)]
         kl += ["--kl-coef", args.kl_coef]
         pooled_kl = stage_train(
             p, "pooled-kl", "a2c", args.kl_steps,
