@@ -442,11 +442,14 @@ def main() -> None:
     serve_flags = [] if args.workers is None else ["--workers", str(args.workers)]
     if level is not None:
         serve_flags += ["--frame-compression", str(level)]
+    from collector.web.server import SERVE_FRAME_LEVEL
+
+    bare_level = SERVE_FRAME_LEVEL if level is None else level  # the servers' frames' level
     print("load average before: " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
     setup = f"{args.servers} server(s)" + (" behind nginx" if args.proxy else "")
     print(f"{setup}; the baselines (step, record, encode one frame of a bare GameSession, "
-          "unthrottled and paced at 60 Hz) are timed in a fresh process before and after each "
-          "level")  # fmt: skip
+          f"unthrottled and paced at 60 Hz; frames at zlib level {bare_level}, as the servers') "
+          "are timed in a fresh process before and after each level")  # fmt: skip
     print(
         "| N | frames/s per participant | lateness in the play window p50 / p99 / max (ms) | "
         "frames > 4 ms late in the window | lateness of every played frame (arrivals too) "
@@ -462,9 +465,9 @@ def main() -> None:
     failed = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
-            before = fresh_baseline(level)
+            before = fresh_baseline(bare_level)
             r = run_level(n, args.seconds, Path(tmp), serve_flags, args.servers)
-            cost, paced = (before + fresh_baseline(level)) / 2
+            cost, paced = (before + fresh_baseline(bare_level)) / 2
             per = r["cpu_s"] / r["window_s"] / n
             fps = r["window_frames"] / r["window_s"] / n
             frames = max(r["window_frames"], 1)

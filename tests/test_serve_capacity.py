@@ -136,9 +136,10 @@ def test_a_background_journal_writes_at_a_lower_priority_and_its_lag_is_bounded_
     assert kinds.count(BLOCK) == 1 and kinds.count(journal.BEGIN) == 2
 
 
-def test_a_session_served_with_frame_compression_3_verifies_and_holds_level_3_chunks(tmp_path):
+def test_a_session_served_with_frame_compression_2_verifies_and_holds_level_2_chunks(tmp_path):
     """The worker's sessions write their frames at the server's level: the file's chunks are
-    exactly zlib level 3 of the frames (smaller than 1, the same format), and it verifies."""
+    exactly zlib level 2 of the frames (not the default's; smaller than 1's; the same format),
+    and it verifies."""
     from collector.env import EnvConfig
     from collector.recording import Recording
     from collector.screens import KeyInput
@@ -153,7 +154,7 @@ def test_a_session_served_with_frame_compression_3_verifies_and_holds_level_3_ch
     options["fps"] = None  # unthrottled: each tick one frame
     pipe = FakePipe()
     try:
-        worker = Worker(pipe, study, str(tmp_path), None, True, frame_level=3)
+        worker = Worker(pipe, study, str(tmp_path), None, True, frame_level=2)
         worker.take(("open", 1, "P01", "test", options))
         conn = worker.sessions[1]
         conn.keys.append(KeyInput("Enter", True, ""))
@@ -174,7 +175,11 @@ def test_a_session_served_with_frame_compression_3_verifies_and_holds_level_3_ch
         frames = np.asarray(rec.episodes[0].frames[:32])
     with h5py.File(path, "r") as f:
         _, chunk = f["episodes/000/frames"].id.read_direct_chunk((0, 0, 0, 0))
-    assert chunk == encode_frames_chunk(frames, 3)
+    assert (
+        chunk
+        == encode_frames_chunk(frames, 2)
+        != encode_frames_chunk(frames, web.SERVE_FRAME_LEVEL)
+    )
     assert len(chunk) < len(encode_frames_chunk(frames, 1))
 
 

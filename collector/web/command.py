@@ -59,9 +59,9 @@ def add_serve(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="LEVEL",
-        help="zlib level 1-9 of the recorded frames (default: the format's, 4); 3 costs less "
-        "than half of 4's CPU a frame, for files about 1.3x as large (the same format: every "
-        "reader and replay --verify read any level); see docs/online-studies.md, Capacity",
+        help="zlib level 1-9 of the recorded frames (default 3: less than half the CPU a frame "
+        "of the level 'invaders play' writes, 4, for files about 1.3x as large; the same "
+        "format: every reader and replay --verify read any level); see docs/online-studies.md",
     )
     p.add_argument(
         "--trusted-proxy",

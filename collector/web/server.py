@@ -47,7 +47,7 @@ from collector.journal import episodes_begun, journal_path
 from collector.judging import JudgeSession, JudgingStudy
 from collector.reader import Recording
 from collector.recording import RecordingWriter
-from collector.schema import FRAME_COMPRESSION_LEVEL, make_header
+from collector.schema import make_header
 from collector.screens import ENTER_KEYS, TEXT, KeyInput, Overlay, PanelLine
 from collector.settings import check_number
 from collector.text import check_player_name, plural
@@ -97,10 +97,12 @@ MAX_SAME_SECOND = 1000
 #: Frames waiting for a slow client beyond this are dropped (never recordings: the game is
 #: recorded on the server whatever the client sees).
 MAX_QUEUED_FRAMES = 30
-#: The zlib level of a served session's frames: the format's FRAME_COMPRESSION_LEVEL (4) for
-#: now; 3 costs 0.29 ms a frame against 4's 0.65 for files 1.32x as large (benchmarks/
-#: RESULTS.md, "Serve capacity, round 6"): ``--frame-compression``.
-SERVE_FRAME_LEVEL = FRAME_COMPRESSION_LEVEL
+#: The zlib level of a served session's frames (``--frame-compression``): 3, not the format's
+#: FRAME_COMPRESSION_LEVEL (4, what ``invaders play`` writes): 0.29 ms of CPU a frame against
+#: 4's 0.65, for files 1.32x as large (1.40 against 1.06 KB a frame), the same format. A server
+#: steps many games: on 2 cores, 32 participants held 58-60 frames/s at 3, 50-57 at 4
+#: (benchmarks/RESULTS.md, "Serve capacity, round 6").
+SERVE_FRAME_LEVEL = 3
 STATIC = {"app.js": "text/javascript", "style.css": "text/css"}
 SECURITY_HEADERS = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; object-src 'none'; "
