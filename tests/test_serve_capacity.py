@@ -168,6 +168,15 @@ def test_a_session_served_with_frame_compression_2_verifies_and_holds_level_2_ch
             time.sleep(0.01)  # polling a condition
         path = conn.session.writer.path
         assert conn.session.writer.saved
+        # Had the game waited for its journal, its end says so in the log (one line).
+        conn.session.writer._journal.lagged = 3
+        conn.keys.append(KeyInput("Space", True, ""))
+        while 1 in worker.sessions:
+            assert time.monotonic() < deadline, "the session did not end"
+            worker.tick()
+        logs = [m[1] for m in worker.outgoing if m[0] == "log"]
+        waited = "session 1 (play, P01): its game waited 3 times for its journal"
+        assert any(line.startswith(waited) for line in logs), logs
     finally:
         pipe.close()
     assert verified(path)
