@@ -267,6 +267,8 @@ class JournalWriter:
             self._error: BaseException | None = None
             self._last_fsync = 0.0
             self._write(MAGIC)
+            if frame_level is not None:  # so the finished file's frames say their level
+                header = {**header, "frame_level": frame_level}
             self._write_record(SESSION, json.dumps(header).encode())
             self._fsync()
             self._thread = threading.Thread(target=self._run, name="journal-writer", daemon=True)
@@ -360,7 +362,9 @@ class JournalWriter:
     def _run(self) -> None:
         if self.background:
             with contextlib.suppress(AttributeError, OSError):  # not Linux: as it was
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)
+                tid = threading.get_native_id()  # relative: a niced server stays below
+                niced = min(os.getpriority(os.PRIO_PROCESS, tid) + BACKGROUND_NICE, 19)
+                os.setpriority(os.PRIO_PROCESS, tid, niced)
         while True:
             item = self._queue.get()
             if item is None:
@@ -501,6 +505,9 @@ def _check_header(info: dict) -> None:
             raise _Bad(f"session header field {key!r} is missing or not text")
     if not isinstance(info.get("has_frames", True), bool):
         raise _Bad("session header field 'has_frames' is not true or false")
+    level = info.get("frame_level", FRAME_COMPRESSION_LEVEL)
+    if type(level) is not int or not 1 <= level <= 9:
+        raise _Bad("session header field 'frame_level' is not a zlib level from 1 to 9")
     try:
         EnvConfig.from_json(info["env_config"])
     except InvadersError as exc:

@@ -440,6 +440,7 @@ class EpisodeData:
     reset_ram: np.ndarray | None = None
     reset_frame: np.ndarray | None = None
     extra_attrs: dict[str, object] = field(default_factory=dict)  # stored after the derived ones
+    frame_level: int = FRAME_COMPRESSION_LEVEL  # the zlib level of ``frame_chunks``
 
     @property
     def length(self) -> int:
@@ -466,6 +467,7 @@ class JournalEpisodeData:
     journal: Path
     episode: JournalEpisode
     has_frames: bool
+    frame_level: int = FRAME_COMPRESSION_LEVEL  # the zlib level of its blocks' frame chunks
     index: int = field(init=False)
     attrs: dict[str, object] = field(init=False)
     reset_ram: np.ndarray = field(init=False)
@@ -604,7 +606,7 @@ def write_episode(
             dtype=np.uint8,
             chunks=(CHUNK_FRAMES, *SCREEN_SHAPE),
             compression="gzip",
-            compression_opts=FRAME_COMPRESSION_LEVEL,
+            compression_opts=ep.frame_level,  # what the chunks were compressed at
         )
     checkpoints: list[tuple[int, bytes]] = []
     for piece in ep.pieces():
@@ -828,9 +830,11 @@ def _named(text: str, tmp: Path | None, out: Path) -> str:
     return text if tmp is None else text.replace(str(tmp), str(out))
 
 
-def journal_episode_data(journal: Path, ep: JournalEpisode, has_frames: bool) -> JournalEpisodeData:
+def journal_episode_data(
+    journal: Path, ep: JournalEpisode, has_frames: bool, frame_level: int = FRAME_COMPRESSION_LEVEL
+) -> JournalEpisodeData:
     """A journal's episode as it goes into the recording file."""
-    return JournalEpisodeData(journal, ep, has_frames)
+    return JournalEpisodeData(journal, ep, has_frames, frame_level)
 
 
 def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalContents:
@@ -844,7 +848,8 @@ def finalise(journal: Path, out: Path, *, overwrite: bool, how: str) -> JournalC
     check_target(out, overwrite=overwrite)
     contents = read_journal(journal)
     has_frames = bool(contents.header.get("has_frames", True))
-    episodes = (journal_episode_data(journal, ep, has_frames) for ep in contents.episodes)
+    level = int(contents.header.get("frame_level", FRAME_COMPRESSION_LEVEL))  # checked on read
+    episodes = (journal_episode_data(journal, ep, has_frames, level) for ep in contents.episodes)
     write_recording(out, contents.header, episodes, how=how)
     dispose_journal(journal, out, contents)
     return contents

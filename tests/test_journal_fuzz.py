@@ -66,3 +66,18 @@ def test_a_journal_without_its_header_is_refused_and_kept(journal_base, tmp_path
     with pytest.raises(InvadersError, match="session header is missing"):
         fuzzing.recover(journal)
     assert journal.exists() and not (tmp_path / "h.h5").exists()
+
+
+@pytest.mark.parametrize("level", [0, 10, "3", True])
+def test_a_journal_header_with_a_bad_frame_level_is_refused_and_kept(tmp_path, level):
+    from collector.env import EnvConfig
+    from collector.journal import JournalWriter
+    from collector.schema import make_header
+
+    journal = tmp_path / "l.h5.journal"
+    w = JournalWriter(journal, make_header(EnvConfig(), "human", "p"), frame_level=level)
+    w.close()
+    w.release()
+    with pytest.raises(InvadersError, match="'frame_level' is not a zlib level from 1 to 9"):
+        read_journal(journal)
+    assert journal.exists()

@@ -105,7 +105,8 @@ def test_a_background_journal_writes_at_a_lower_priority_and_its_lag_is_bounded_
     w = JournalWriter(tmp_path / "x.h5.journal", {"player": "P01"}, background=True)
     try:
         deadline = time.monotonic() + DEADLINE_S
-        while _thread_nice(w._thread.native_id) != before + journal.BACKGROUND_NICE:
+        niced = min(before + journal.BACKGROUND_NICE, 19)  # Linux's ceiling (a niced run)
+        while _thread_nice(w._thread.native_id) != niced:
             assert time.monotonic() < deadline, "the writer thread was not niced"
             time.sleep(0.01)  # polling a condition
         assert _thread_nice(threading.get_native_id()) == before
@@ -184,6 +185,8 @@ def test_a_session_served_with_frame_compression_2_verifies_and_holds_level_2_ch
         frames = np.asarray(rec.episodes[0].frames[:32])
     with h5py.File(path, "r") as f:
         _, chunk = f["episodes/000/frames"].id.read_direct_chunk((0, 0, 0, 0))
+        declared = f["episodes/000/frames"].compression_opts  # the file says what it holds
+    assert declared == 2
     assert (
         chunk
         == encode_frames_chunk(frames, 2)
