@@ -54,6 +54,29 @@ RAM_SHOT_X = (83, 84)
 SHOT_THREAT_Y = (45, 90)
 
 
+def threat_offset(ram: np.ndarray, dodge_width: int) -> int | None:
+    """Column offset (shot minus cannon) of the nearest alien shot coming down in the lower half
+    within ``dodge_width`` pixels of the cannon, or ``None``: what a styled player dodges."""
+    ship = int(ram[RAM_PLAYER_X]) + 2  # the cannon's column
+    offsets = [
+        int(ram[ax]) - 2 - ship
+        for ay, ax in zip(RAM_SHOT_Y, RAM_SHOT_X, strict=True)
+        if SHOT_THREAT_Y[0] <= int(ram[ay]) <= SHOT_THREAT_Y[1]
+    ]
+    near = [o for o in offsets if abs(o) <= dodge_width]
+    return min(near, key=abs) if near else None
+
+
+def dodge_direction(offset: int, x: int, x_range: tuple[int, int]) -> int:
+    """The way (+1 right, -1 left) a styled player at ship x ``x`` steps to dodge a shot at
+    ``offset``: away from it, turned back within 4 px of either end of its ``x_range``."""
+    lo, hi = x_range
+    away = -1 if offset > 0 else 1
+    if (away < 0 and x <= lo + 4) or (away > 0 and x >= hi - 4):
+        away = -away
+    return away
+
+
 class ScriptedPolicy:
     """A hard-coded player. ``act`` is called once per agent step."""
 
@@ -234,23 +257,13 @@ class StyledPlayer(ScriptedPolicy):
         ``dodge_width`` of the ship, or ``None``."""
         if not self.style.dodge:
             return None
-        ship = int(ram[RAM_PLAYER_X]) + 2  # the cannon's column
-        offsets = [
-            int(ram[ax]) - 2 - ship
-            for ay, ax in zip(RAM_SHOT_Y, RAM_SHOT_X, strict=True)
-            if SHOT_THREAT_Y[0] <= int(ram[ay]) <= SHOT_THREAT_Y[1]
-        ]
-        near = [o for o in offsets if abs(o) <= self.style.dodge_width]
-        return min(near, key=abs) if near else None
+        return threat_offset(ram, self.style.dodge_width)
 
     def _decide(self, rng: np.random.Generator) -> int:
         st = self.style
         x, threat = self.seen[0]  # what the player saw ``reaction`` steps ago
         if threat is not None and rng.random() < st.dodge:
-            lo, hi = st.x_range
-            away = -1 if threat > 0 else 1  # step away from the shot, if the track allows
-            if (away < 0 and x <= lo + 4) or (away > 0 and x >= hi - 4):
-                away = -away
+            away = dodge_direction(threat, x, st.x_range)
             self.target = None  # pick a new spot once out of the way
             return RIGHT if away > 0 else LEFT
         if self.target is None:
