@@ -27,7 +27,6 @@ from pathlib import Path
 
 import numpy as np
 
-from collector.cohort import style_of
 from collector.env_config import LEFT, LEFTFIRE, RIGHT, RIGHTFIRE
 from collector.errors import InvadersError
 from collector.objects import episode_object_observations, require_ram, step_rams
@@ -82,6 +81,8 @@ def player_recordings(data: Path, players: list[str]) -> dict[str, list[Path]]:
 
 def measure(paths: list[Path], policy=None, reaction_delay: bool = False) -> dict[str, object]:
     """One player's row (see the module's docstring) over the recordings ``paths``."""
+    from collector.cohort import style_of  # (the emulator: not for --help)
+
     threat, way, actions, probs, style = [], [], [], [], None
     for path in paths:
         with Recording(path) as rec:
