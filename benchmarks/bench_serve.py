@@ -35,7 +35,12 @@ waits for its session to be saved. Reported per N:
   line saying every session is saved (with several servers: how many files each holds). Any
   missing or unverified file fails the run.
 
-Load comes from this process's clients too: both share the machine's cores.
+Load comes from this process's clients too: both share the machine's cores (the clients' CPU
+over the window is a column). To see the server with its load generator out of the way, as
+remote browsers would be, run the bench with its own session's scheduling weight lowered (the
+servers and nginx start in sessions of their own, so they keep theirs)::
+
+    sh -c 'echo 19 > /proc/self/autogroup; exec nice -n 19 python benchmarks/bench_serve.py ...'
 """
 
 from __future__ import annotations
@@ -233,8 +238,10 @@ async def load(url: str, n: int, seconds: float, servers: list[int], proxy: int 
             c.counting = True
         proxies = [proxy] if proxy else []
         cpu0, nginx0, t0 = cpu_seconds(servers), cpu_seconds(proxies), time.monotonic()
+        clients0 = time.process_time()  # this process: the clients standing in for browsers
         await asyncio.sleep(seconds)
         cpu1, nginx1, t1 = cpu_seconds(servers), cpu_seconds(proxies), time.monotonic()
+        clients1 = time.process_time()
         for c in clients:
             c.counting = False
             c.stop = True
@@ -247,6 +254,7 @@ async def load(url: str, n: int, seconds: float, servers: list[int], proxy: int 
         "workers_cpu_s": cpu1[1] - cpu0[1],
         "cpu_s": sum(cpu1) - sum(cpu0),
         "nginx_cpu_s": sum(nginx1) - sum(nginx0),
+        "clients_cpu_s": clients1 - clients0,
         "delivered": sum(c.frames for c in clients),
         "window_frames": sum(c.window_frames for c in clients),
         "bytes_per_s": sum(c.window_bytes for c in clients) / window / n,
@@ -458,10 +466,10 @@ def main() -> None:
         "KB/s per participant | CPU per participant "
         "(% of a core) | server CPU per frame (ms): front + workers | a bare GameSession's "
         "(ms): unthrottled / paced at 60 Hz | server vs bare: unthrottled / paced | "
-        "nginx CPU per frame (ms) | files verified (per server) | "
+        "nginx CPU per frame (ms) | the clients' CPU (% of a core) | files verified (per server) | "
         "load average (1 min) after |"
     )
-    print("|---" * 19 + "|")
+    print("|---" * 20 + "|")
     failed = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
@@ -484,7 +492,7 @@ def main() -> None:
                 f"{per_frame * 1e3:.3f}: {r['front_cpu_s'] / frames * 1e3:.3f} + "
                 f"{r['workers_cpu_s'] / frames * 1e3:.3f} | {cost * 1e3:.3f} / "
                 f"{paced * 1e3:.3f} | {per_frame / cost:.2f}x / {per_frame / paced:.2f}x | "
-                f"{nginx} | "
+                f"{nginx} | {100 * r['clients_cpu_s'] / r['window_s']:.0f}% | "
                 f"{r['verified']} of {n} ({' + '.join(map(str, r['spread']))}) | "
                 f"{os.getloadavg()[0]:.1f} |",
                 flush=True,
