@@ -28,7 +28,8 @@ share of its imitator's rollout clips attributed to it, the share of each pooled
 attributed to it, and the share of the uniform policy's clips (the **floor**: what play with
 no style at all gets; the uniform rollouts are played for it when ``--agent uniform`` is not
 given). An imitator **passes** (:func:`attribution_passes`) when its share is above 0, at
-least half the player's own and at least twice the floor.
+least half the player's own and at least twice the floor; undecided where the player's own
+clips are none of them named as the player.
 """
 
 from __future__ import annotations
@@ -210,8 +211,11 @@ def attribution_passes(
 ) -> bool | None:
     """Whether an imitator's clips are attributed to its player often enough: a share above 0,
     at least half the player's own held-out clips' share (``own``) and at least twice the
-    uniform policy's (``floor``). None where a share is missing (no clips)."""
-    if imitator is None or own is None or floor is None:
+    uniform policy's (``floor``). None where a share is missing (no clips), or where none of
+    the player's own clips is attributed to them (``own`` 0: an identifier that does not know
+    the person from their own play cannot say an imitator plays like them; "half of 0" would
+    pass any imitator with one clip named)."""
+    if imitator is None or own is None or floor is None or own == 0:
         return None
     return imitator > 0 and imitator >= own / 2 and imitator >= 2 * floor
 

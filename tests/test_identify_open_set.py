@@ -113,7 +113,8 @@ def test_an_identifier_from_before_the_open_set_loads_closed_set(trained, tmp_pa
         (0.25, 0.60, 0.10, False),  # under half the player's own share
         (0.30, 0.40, 0.20, False),  # half the own share, but under twice the floor (0.40)
         (1.00, 0.80, 1.00, False),  # the closed-set failure: uniform play all named the player
-        (0.00, 0.00, 0.00, False),  # a share of 0 never passes
+        (0.00, 0.10, 0.00, False),  # a share of 0 never passes
+        (0.30, 0.00, 0.00, None),  # the player's own clips never named them: undecided
         (0.50, 1.00, 0.25, True),  # exactly half and exactly twice
         (0.50, None, 0.10, None),  # no own clips: undecided
     ],
