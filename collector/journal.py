@@ -248,11 +248,13 @@ class JournalWriter:
     stays locked until :meth:`release` (after :meth:`close`) or :meth:`abandon`.
 
     ``frame_level``: the zlib level of the frames' chunks (None: the format's). ``background``
-    (a server stepping many games in one process): the writer thread runs at a lower priority
-    (nice +BACKGROUND_NICE, Linux: per thread), so that the thread stepping the games preempts
-    its compression; and since a thread that waits could fall behind its game, at most
-    BACKGROUND_QUEUE blocks wait for it (a kill still loses only about the last second): past
-    that the producer waits for it, and :attr:`lagged` counts the times it did.
+    (a server stepping many games in one process): the writer thread runs at the lowest
+    priority (Linux, per thread: SCHED_IDLE, and BACKGROUND_NICE nice levels below its process
+    where that is refused), so that the thread stepping the games preempts its compression at
+    once (at nice +10 alone a woken game still waited a few ms behind it); and since a thread
+    that waits could fall behind its game, at most BACKGROUND_QUEUE blocks wait for it (a kill
+    still loses only about the last second): past that the producer waits for it, and
+    :attr:`lagged` counts the times it did.
     """
 
     def __init__(self, path: Path, header: dict[str, object], *,
@@ -365,6 +367,7 @@ class JournalWriter:
                 tid = threading.get_native_id()  # relative: a niced server stays below
                 niced = min(os.getpriority(os.PRIO_PROCESS, tid) + BACKGROUND_NICE, 19)
                 os.setpriority(os.PRIO_PROCESS, tid, niced)
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))  # runs when idle
         while True:
             item = self._queue.get()
             if item is None:

@@ -5,6 +5,7 @@ those still starting; served journals write in the background with their lag bou
 from __future__ import annotations
 
 import asyncio
+import os
 import threading
 import time
 from pathlib import Path
@@ -110,6 +111,8 @@ def test_a_background_journal_writes_at_a_lower_priority_and_its_lag_is_bounded_
             assert time.monotonic() < deadline, "the writer thread was not niced"
             time.sleep(0.01)  # polling a condition
         assert _thread_nice(threading.get_native_id()) == before
+        assert os.sched_getscheduler(w._thread.native_id) == os.SCHED_IDLE  # runs when idle
+        assert os.sched_getscheduler(threading.get_native_id()) == os.SCHED_OTHER
 
         columns = {name: np.zeros((1, *shape), dtype=dtype)
                    for name, (dtype, shape) in journal.COLUMNS.items()}  # fmt: skip
