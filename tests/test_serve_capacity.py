@@ -79,6 +79,23 @@ class SentPipe:
         self.sent.append(msg)
 
 
+def _idle_allowed() -> bool:
+    """Whether this machine lets a thread make itself SCHED_IDLE (tried on a thread of its own)."""
+    allowed: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(threading.get_native_id(), os.SCHED_IDLE, os.sched_param(0))
+            allowed.append(True)
+        except OSError:
+            allowed.append(False)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return allowed[0]
+
+
 def _thread_nice(native_id: int) -> int:
     stat = Path(f"/proc/self/task/{native_id}/stat").read_text()
     return int(stat.rsplit(")", 1)[1].split()[16])  # field 19: nice
@@ -111,7 +128,8 @@ def test_a_background_journal_writes_at_a_lower_priority_and_its_lag_is_bounded_
             assert time.monotonic() < deadline, "the writer thread was not niced"
             time.sleep(0.01)  # polling a condition
         assert _thread_nice(threading.get_native_id()) == before
-        assert os.sched_getscheduler(w._thread.native_id) == os.SCHED_IDLE  # runs when idle
+        if _idle_allowed():  # a sandbox may refuse it: then the nice alone
+            assert os.sched_getscheduler(w._thread.native_id) == os.SCHED_IDLE  # runs when idle
         assert os.sched_getscheduler(threading.get_native_id()) == os.SCHED_OTHER
 
         columns = {name: np.zeros((1, *shape), dtype=dtype)
