@@ -79,19 +79,26 @@ def player_recordings(data: Path, players: list[str]) -> dict[str, list[Path]]:
     return found
 
 
-def measure(paths: list[Path], policy=None, reaction_delay: bool = False) -> dict[str, object]:
-    """One player's row (see the module's docstring) over the recordings ``paths``."""
+def cohort_style(rec, path: Path):
+    """The synthetic player's style stored in ``rec`` (its threat test needs it), refused in one
+    sentence for a recording of anyone else."""
     from collector.cohort import style_of  # (the emulator: not for --help)
 
+    style = style_of(rec)
+    if style is None:
+        raise InvadersError(
+            f"{path} stores no player style (not a synthetic cohort recording), so it "
+            "has no threat steps"
+        )
+    return style
+
+
+def measure(paths: list[Path], policy=None, reaction_delay: bool = False) -> dict[str, object]:
+    """One player's row (see the module's docstring) over the recordings ``paths``."""
     threat, way, actions, probs, style = [], [], [], [], None
     for path in paths:
         with Recording(path) as rec:
-            style = style_of(rec)
-            if style is None:
-                raise InvadersError(
-                    f"{path} stores no player style (not a synthetic cohort recording), so it "
-                    "has no threat steps"
-                )
+            style = cohort_style(rec, path)
             if policy is not None:
                 from models.policy import require_env  # (torch: only with a run)
 

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from dodging import LEFTS, RIGHTS, player_recordings, threat_steps
+from dodging import LEFTS, RIGHTS, cohort_style, player_recordings, threat_steps
 
 from collector.errors import InvadersError
 from collector.objects import (
@@ -100,17 +100,10 @@ def variant_inputs(variant: str, rams: np.ndarray, threat: np.ndarray, way: np.n
 def load(entries: list[tuple[Path, int]], variant: str, history: int):
     """Observations ``(N, history, F)``, actions, threat flags and dodge ways of the episodes
     ``entries`` (path, episode index)."""
-    from collector.cohort import style_of  # (the emulator: not for --help)
-
     obs, actions, threats, ways = [], [], [], []
     for path, index in entries:
         with Recording(path) as rec:
-            style = style_of(rec)
-            if style is None:
-                raise InvadersError(
-                    f"{path} stores no player style (not a synthetic cohort recording), so it "
-                    "has no threat steps"
-                )
+            style = cohort_style(rec, path)
             ep = rec.episode(index)
             require_ram(ep)
             rams = step_rams(ep.reset_ram, ep.ram, rec.env_config.frame_skip)

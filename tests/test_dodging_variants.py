@@ -10,10 +10,11 @@ import pytest
 
 from collector.errors import InvadersError
 from collector.objects import danger_map
-from collector.scripted import RAM_PLAYER_X, RAM_SHOT_X, RAM_SHOT_Y, Style
+from collector.scripted import Style
+
+from .test_dodging_benchmark import ram  # RAM of worked values
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-NO_SHOT = 246  # a shot's height byte when there is none
 
 
 @pytest.fixture(scope="module")
@@ -25,18 +26,6 @@ def variants():
         yield load_benchmark("dodging_variants")
     finally:
         sys.path.remove(str(BENCHMARKS))
-
-
-def ram(ship_x: int, *shots: tuple[int, int]) -> np.ndarray:
-    """RAM with the ship at ``ship_x`` and alien shots at (height byte, column offset to the
-    cannon)."""
-    r = np.zeros(128, dtype=np.uint8)
-    r[RAM_PLAYER_X] = ship_x
-    r[list(RAM_SHOT_Y)] = NO_SHOT
-    for i, (y, offset) in enumerate(shots):
-        r[RAM_SHOT_Y[i]] = y
-        r[RAM_SHOT_X[i]] = ship_x + 2 + offset + 2  # cannon column ship_x + 2, shot x - 2
-    return r
 
 
 def test_ego_inputs_are_the_offset_and_height_of_each_shot(variants):
