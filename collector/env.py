@@ -46,19 +46,7 @@ from collector.env_config import (  # noqa: F401 - re-exported: the one place fo
     shaped_rewards,
 )
 from collector.errors import InvadersError
-from collector.objects import (
-    ACTION_FEATURES,
-    NUM_FEATURES,
-    OBJECT_KINDS,
-    ObjectHistory,
-    action_one_hot,
-    danger_map,
-    is_objects,
-    kind_shape,
-    object_features,
-    with_action,
-    with_danger,
-)
+from collector.objects import OBJECT_KINDS, ObjectHistory, is_objects, kind_shape, step_vectors
 
 gym.register_envs(ale_py)
 # ALE prints a banner on every ROM load; keep the CLI's output to what it says itself.
@@ -385,8 +373,7 @@ class ObjectVectorEnv(gym.vector.VectorEnv):
             )
             for _ in range(num_envs)
         ]
-        self._with_action = with_action(observation)
-        self._with_danger = with_danger(observation)
+        self._observation = observation
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
         self.observation_space = gym.vector.utils.batch_space(
@@ -435,21 +422,16 @@ class ObjectVectorEnv(gym.vector.VectorEnv):
         return obs, rewards, terminated, truncated, {"lives": self._lives.copy()}
 
     def _observe(self, restarted: np.ndarray, actions: np.ndarray | None) -> np.ndarray:
-        """Every env's observation after its RAM changed: one :func:`object_features` call for
+        """Every env's observation after its RAM changed: one :func:`step_vectors` call for
         all of them, the history shifted as :class:`collector.objects.ObjectHistory` shifts it
         (an env that restarted begins from zeros, its previous action none)."""
         rams = np.stack([env.ram for env in self.envs])
         self._obs[restarted] = 0.0
         self._obs[:, :-1] = self._obs[:, 1:]
-        self._obs[:, -1, :NUM_FEATURES] = object_features(rams)
-        if self._with_action:
-            stepped = np.full(self.num_envs, -1, np.int64)
-            if actions is not None:
-                stepped = np.where(restarted, -1, np.asarray(actions, dtype=np.int64))
-            block = slice(NUM_FEATURES, NUM_FEATURES + ACTION_FEATURES)
-            self._obs[:, -1, block] = action_one_hot(stepped)
-        if self._with_danger:  # objects-action-danger: the danger map after the action
-            self._obs[:, -1, NUM_FEATURES + ACTION_FEATURES :] = danger_map(rams)
+        stepped = np.full(self.num_envs, -1, np.int64)  # a restarted env's: none
+        if actions is not None:
+            stepped = np.where(restarted, -1, np.asarray(actions, dtype=np.int64))
+        self._obs[:, -1] = step_vectors(rams, stepped, self._observation)
         return self._obs.copy()
 
     def close_extras(self, **kwargs: Any) -> None:

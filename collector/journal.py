@@ -104,17 +104,12 @@ def encode_block(
     columns: dict[str, np.ndarray],
     checkpoints: list[tuple[int, bytes]],
     frames: np.ndarray | None,
-    level: int | None = None,
+    level: int = FRAME_COMPRESSION_LEVEL,
 ) -> bytes:
     """Serialise a block; compresses ``frames`` ``(n, 210, 160, 3)`` padded to a full chunk
-    (at ``level``; None: the format's FRAME_COMPRESSION_LEVEL)."""
+    at zlib ``level``."""
     n = len(columns["actions"])
-    if frames is None:
-        chunk = b""
-    elif level is None:
-        chunk = encode_frames_chunk(frames[:n])
-    else:
-        chunk = encode_frames_chunk(frames[:n], level)
+    chunk = b"" if frames is None else encode_frames_chunk(frames[:n], level)
     parts = [_BLOCK.pack(start, n, len(checkpoints), len(chunk))]
     for name, (dtype, _shape) in COLUMNS.items():
         parts.append(np.ascontiguousarray(columns[name][:n], dtype=dtype).tobytes())
@@ -384,7 +379,7 @@ class JournalWriter:
         kind, payload, block = item
         try:
             if block is not None:
-                payload = encode_block(*block, self.frame_level)
+                payload = encode_block(*block, self.frame_level or FRAME_COMPRESSION_LEVEL)
             self._write_record(kind, payload)
             now = time.monotonic()
             if kind in (END, DISCARD, CLOSE) or now - self._last_fsync >= FSYNC_INTERVAL_S:

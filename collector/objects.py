@@ -251,14 +251,27 @@ def stack_history(features: np.ndarray, history: int = HISTORY) -> np.ndarray:
     return padded[index]
 
 
+def step_vectors(ram: np.ndarray, action, observation: str) -> np.ndarray:
+    """Each step's own vector in the object kind ``observation`` from the RAM after it and
+    the action that led to it (-1: none, at a reset): uint8 ``(..., 128)`` and int ``(...)`` ->
+    float32 ``(..., F)``: the features, then for ``objects-action`` the action's one-hot, then
+    for ``objects-action-danger`` the danger map. The one layout of a step's vector, for the
+    live env (:class:`ObjectHistory`) and the vector env alike."""
+    parts = [object_features(ram)]
+    if with_action(observation):
+        parts.append(action_one_hot(action))
+    if with_danger(observation):
+        parts.append(danger_map(ram))
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
+
+
 class ObjectHistory:
     """The rolling observation of a live env: :meth:`reset` with the first RAM, :meth:`push`
     each step's RAM (and, for ``objects-action``, the action just stepped); each returns a new
     float32 ``(HISTORY, 56)`` (``(HISTORY, 62)`` for ``objects-action``) array."""
 
     def __init__(self, history: int = HISTORY, observation: str = "objects"):
-        self.with_action = with_action(observation)
-        self.with_danger = with_danger(observation)
+        self.observation = observation
         self.stack = np.zeros((history, kind_shape(observation)[-1]), dtype=np.float32)
 
     def reset(self, ram: np.ndarray) -> np.ndarray:
@@ -268,12 +281,7 @@ class ObjectHistory:
     def push(self, ram: np.ndarray, action: int | None = None) -> np.ndarray:
         """``action``: the action that led to ``ram`` (None at a reset: no action before)."""
         self.stack[:-1] = self.stack[1:]
-        self.stack[-1, :NUM_FEATURES] = object_features(ram)
-        if self.with_action:
-            block = slice(NUM_FEATURES, NUM_FEATURES + ACTION_FEATURES)
-            self.stack[-1, block] = action_one_hot(-1 if action is None else action)
-        if self.with_danger:
-            self.stack[-1, NUM_FEATURES + ACTION_FEATURES :] = danger_map(ram)
+        self.stack[-1] = step_vectors(ram, -1 if action is None else action, self.observation)
         return self.stack.copy()
 
 

@@ -99,8 +99,8 @@ MAX_SAME_SECOND = 1000
 MAX_QUEUED_FRAMES = 30
 #: The zlib level of a served session's frames (``--frame-compression``): 3, not the format's
 #: FRAME_COMPRESSION_LEVEL (4, what ``invaders play`` writes): 0.29 ms of CPU a frame against
-#: 4's 0.65, for files 1.32x as large (1.40 against 1.06 KB a frame), the same format. A server
-#: steps many games: on 2 cores, 32 participants held 58-60 frames/s at 3, 50-57 at 4
+#: 4's 0.65, for files 1.32x as large (1.50 against 1.14 KB a frame), the same format. A
+#: server steps many games: on 2 cores, 32 participants held 58-60 frames/s at 3, 50-57 at 4
 #: (benchmarks/RESULTS.md, "Serve capacity, round 6").
 SERVE_FRAME_LEVEL = 3
 STATIC = {"app.js": "text/javascript", "style.css": "text/css"}
