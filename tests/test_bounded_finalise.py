@@ -53,10 +53,12 @@ def write_journal(path: Path, episode_lengths: list[int], noise_bytes: int, monk
     memo: dict[tuple, bytes] = {}
     real = journal_module.encode_frames_chunk
 
-    def encode_once(frames: np.ndarray) -> bytes:
-        key = (len(frames), frames[0].tobytes(), frames[-1].tobytes())
+    def encode_once(
+        frames: np.ndarray, level: int = journal_module.FRAME_COMPRESSION_LEVEL
+    ) -> bytes:
+        key = (level, len(frames), frames[0].tobytes(), frames[-1].tobytes())
         if key not in memo:
-            memo[key] = real(frames)
+            memo[key] = real(frames, level)
         return memo[key]
 
     monkeypatch.setattr(journal_module, "encode_frames_chunk", encode_once)
