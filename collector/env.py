@@ -469,6 +469,14 @@ class FrameStepper:
         self.t = 0
         self.action = NOOP
         self.lives = 0
+        #: Asked first by :meth:`reset`: ``start_states(seed)`` is the game's start made
+        #: elsewhere (a checked :class:`collector.start_states.StartState`: what ``reset(seed)``
+        #: leaves, the emulator's generator included), restored instead of loading the ROM; or
+        #: None: reset as usual. A server's worker sets it, so that no ROM loads on its loop.
+        self.start_states: Callable[[int], Any] | None = None
+        #: Called by :meth:`close` instead of closing the emulator (a worker's spares take it).
+        self.keeper: Callable[[FrameStepper], None] | None = None
+        self._start: Any = None  # the restored start, whose screen the emulator does not hold
 
     @property
     def at_decision(self) -> bool:
@@ -476,7 +484,16 @@ class FrameStepper:
         return self.t % self.config.decision_interval == 0
 
     def reset(self, seed: int) -> None:
-        self.env.reset(seed=int(seed))
+        start = None if self.start_states is None else self.start_states(int(seed))
+        if start is None:
+            self.env.reset(seed=int(seed))
+        else:  # ~0.1 ms: the state reset(seed) leaves (what this emulator played is overwritten)
+            if self.config.repeat_action_probability > 0:
+                # A state leaves out the last action, which a sticky action repeats: a reset
+                # (~7 ms, no ROM load) makes it NOOP, as after reset(seed)'s no-op starts.
+                self.ale.reset_game()
+            self.ale.restoreState(start.emulator)
+        self._start = start
         self.t = 0
         self.action = NOOP
         self.lives = self.ale.lives()
@@ -509,8 +526,27 @@ class FrameStepper:
 
     def screen(self) -> np.ndarray:
         """The current RGB screen ``(210, 160, 3)`` uint8, in a buffer reused by the next call."""
-        self.ale.getScreenRGB(self._screen)
+        if self.at_restored_start:  # a state restored leaves the emulator's frame buffer
+            self._screen[...] = self._start.rgb
+        else:
+            self.ale.getScreenRGB(self._screen)
         return self._screen
 
+    @property
+    def at_restored_start(self) -> bool:
+        """Whether the screen now is a restored start's (not in the emulator's frame buffer)."""
+        return self.t == 0 and self._start is not None
+
+    def screen_indices(self, out: np.ndarray) -> np.ndarray:
+        """The current screen as ALE palette indices ``(210, 160)`` uint8, into ``out``."""
+        if self.at_restored_start:
+            out[...] = self._start.indices
+        else:
+            self.ale.getScreen(out)
+        return out
+
     def close(self) -> None:
-        self.env.close()
+        if self.keeper is not None:
+            self.keeper(self)
+        else:
+            self.env.close()

@@ -342,7 +342,7 @@ class GameSession:
     def _begin_episode(self) -> None:
         if self.writer is None:
             self.writer = self._open_writer()
-            self.recorder = EpisodeRecorder(self.writer)
+            self.recorder = self._new_recorder()
             self.summary.path = self.writer.path
         self.recorder.begin(self.base_seed + self.episode_index, **self.begin_attrs)
         self.episode_starts += 1
@@ -358,6 +358,11 @@ class GameSession:
         """R: the current episode is discarded and the same game (same seed) starts again."""
         self.writer.discard_episode()
         self._begin_episode()
+
+    def _new_recorder(self) -> EpisodeRecorder:
+        """The session's recorder, made at its first game (a server's worker gives it a kept
+        emulator: collector.web.workers)."""
+        return EpisodeRecorder(self.writer)
 
     def _open_writer(self) -> RecordingWriter:
         stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H-%M-%SZ")

@@ -16,9 +16,15 @@ from collector.schema import check_seed
 class EpisodeRecorder:
     """Steps a :class:`FrameStepper` and records every frame into a :class:`RecordingWriter`."""
 
-    def __init__(self, writer: RecordingWriter, config: EnvConfig | None = None):
+    def __init__(
+        self,
+        writer: RecordingWriter,
+        config: EnvConfig | None = None,
+        stepper: FrameStepper | None = None,
+    ):
         self.writer = writer
-        self.stepper = FrameStepper(config or writer.config)
+        # A stepper given is one a server's worker kept (collector.start_states.SpareSteppers).
+        self.stepper = stepper if stepper is not None else FrameStepper(config or writer.config)
         self.frames = 0
         self.score = 0
 
