@@ -53,6 +53,8 @@ STATE_HEADER_BYTES = 128
 STATES_KEPT = 256
 #: Emulators a maker keeps, one per environment config (a server has one).
 MAKER_CONFIGS = 4
+#: How long a game about to begin waits for the maker to start (and make its emulator).
+MAKER_START_S = 30.0
 #: Spare emulators a worker keeps (each ~10 MB), and how many it makes while idle.
 SPARES_MAX = 4
 SPARES_IDLE = 3
@@ -139,11 +141,13 @@ def load_start_state(data: Any, seed: int, config: EnvConfig) -> StartState:
 
 
 # -- the maker: a process of the worker's own ----------------------------------------------------
-def maker_main(fd: int) -> None:
-    """The maker's loop: each request ``(config JSON, seed)`` on the socket ``fd`` is answered
-    ``(config JSON, seed, state bytes or a sentence)``. It runs only when no game wants the CPU
-    (SCHED_IDLE, else nice 19), ignores Ctrl-C and SIGTERM (they reach the server's whole
-    process group; its worker stops it) and ends when its worker's end of the socket closes."""
+def maker_main(fd: int, config_json: str) -> None:
+    """The maker's loop: it makes an emulator of ``config_json`` (its worker's study's), says
+    ``"ready"`` on the socket ``fd``, then answers each request ``(config JSON, seed)`` with
+    ``(config JSON, seed, what make_start_state made, or a sentence)``. It runs only when no
+    game wants the CPU (SCHED_IDLE, else nice 19), ignores Ctrl-C and SIGTERM (they reach the
+    server's whole process group; its worker stops it) and ends when its worker's end of the
+    socket closes."""
     from collector.env import FrameStepper
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -155,6 +159,12 @@ def maker_main(fd: int) -> None:
             os.nice(19)
     pipe = Connection(fd)
     steppers: collections.OrderedDict[str, FrameStepper] = collections.OrderedDict()
+    with contextlib.suppress(InvadersError):  # else told with the first request's answer
+        steppers[config_json] = FrameStepper(EnvConfig.from_json(config_json))
+    try:
+        pipe.send("ready")
+    except OSError:
+        return
     while True:
         try:
             request = pipe.recv()
@@ -200,16 +210,21 @@ class StartStates:
         self.urgent: collections.deque[tuple[str, int]] = collections.deque()
         self.later: collections.deque[tuple[str, int]] = collections.deque()
         self.in_flight: tuple[str, int] | None = None
+        self.started_at = time.monotonic()
+        self.ready_at: float | None = None  # when the maker said it is ready
         self.counts = {"restored": 0, "blocking": 0, "refused": 0}
 
-    def start(self) -> None:
-        """Start the maker (a child process: its worker may not have multiprocessing's)."""
+    def start(self, config: EnvConfig) -> None:
+        """Start the maker, with an emulator of ``config`` (a child process of this one: a
+        worker, a daemon process, may not start multiprocessing's)."""
         ours, theirs = socket.socketpair()
         code = (  # Ctrl-C reaches the server's whole group: ignored from the first line
             "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
             "signal.signal(signal.SIGTERM, signal.SIG_IGN); "
-            f"from collector.start_states import maker_main; maker_main({theirs.fileno()})"
+            "from collector.start_states import maker_main; "
+            f"maker_main({theirs.fileno()}, {config.to_json()!r})"
         )
+        self.started_at = time.monotonic()
         self.process = subprocess.Popen(
             [sys.executable, "-c", code], pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL,
             close_fds=True,
@@ -246,12 +261,18 @@ class StartStates:
 
     def waiting(self, config: EnvConfig, seed: int, within: float) -> bool:
         """Whether ``seed``'s state is asked for, not here yet, and asked less than ``within``
-        seconds ago (a game about to begin may wait that long for it)."""
+        seconds ago, or since the maker became ready (a game about to begin may wait that long
+        for it; while the maker starts, up to MAKER_START_S)."""
         asked = self.asked.get((config.to_json(), int(seed)))
-        return asked is not None and time.monotonic() - asked < within
+        if asked is None:
+            return False
+        now = time.monotonic()
+        if self.ready_at is None:
+            return now - self.started_at < MAKER_START_S
+        return now - max(asked, self.ready_at) < within
 
     def _send_next(self) -> None:
-        while self.in_flight is None and (self.urgent or self.later):
+        while self.ready_at is not None and self.in_flight is None and (self.urgent or self.later):
             key = (self.urgent or self.later).popleft()
             if key not in self.asked:
                 continue  # already here (asked twice)
@@ -268,7 +289,11 @@ class StartStates:
             return
         try:
             while self.pipe.poll(0):
-                self._answer(self.pipe.recv())
+                answer = self.pipe.recv()
+                if answer == "ready" and self.ready_at is None:
+                    self.ready_at = time.monotonic()
+                else:
+                    self._answer(answer)
         except (EOFError, OSError):
             self._maker_gone(f"it ended (exit code {self.process and self.process.poll()})")
             return

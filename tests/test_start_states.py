@@ -28,19 +28,22 @@ FRAMES = 300
 DEADLINE_S = 120.0
 
 
-def states_from_a_maker(config: EnvConfig, seeds) -> dict[int, object]:
-    """Each seed's start state, made by a maker process and checked as a worker takes it."""
+@pytest.fixture(scope="module")
+def made_elsewhere() -> dict[tuple[EnvConfig, int], object]:
+    """Each config's and seed's start state, made by one maker process and checked as a
+    worker takes it."""
     states = StartStates()
-    states.start()
+    states.start(PLAIN)
+    wanted = [(config, seed) for config in (STICKY_NOOPS, PLAIN) for seed in SEEDS]
     try:
-        for seed in seeds:
+        for config, seed in wanted:
             states.want(config, seed)
         deadline = time.monotonic() + DEADLINE_S
-        while any(states.waiting(config, seed, DEADLINE_S) for seed in seeds):
+        while any(states.waiting(config, seed, DEADLINE_S) for config, seed in wanted):
             assert time.monotonic() < deadline, "the maker made no state"
             states.receive()
             time.sleep(0.01)  # a polling interval, not a wait for an outcome
-        got = {seed: states.take(config, seed) for seed in seeds}
+        got = {(config, seed): states.take(config, seed) for config, seed in wanted}
         assert states.counts["refused"] == 0 and None not in got.values()
         return got
     finally:
@@ -62,8 +65,8 @@ def play(stepper: FrameStepper, actions) -> list[tuple]:
 
 
 @pytest.mark.parametrize("config", [STICKY_NOOPS, PLAIN], ids=["sticky-noops", "plain"])
-def test_a_restored_start_is_the_reset_bit_for_bit(config):
-    states = states_from_a_maker(config, SEEDS)
+def test_a_restored_start_is_the_reset_bit_for_bit(config, made_elsewhere):
+    states = {seed: made_elsewhere[config, seed] for seed in SEEDS}
     fresh, used = FrameStepper(config), FrameStepper(config)
     rng = np.random.default_rng(5)
     try:

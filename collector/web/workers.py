@@ -42,6 +42,7 @@ from typing import Any
 from collector.errors import InvadersError
 from collector.recorder import Pacer
 from collector.settings import check_number
+from collector.start_states import SpareSteppers, StartStates
 
 #: What a participant is told when the process running their game ended (one sentence).
 WORKER_DIED_KEPT = (
@@ -56,6 +57,14 @@ FINALISER_POLL_S = 0.01
 STOP_WAIT_S = 60.0
 #: How long a session waits for a worker to be ready (they start with the server: seconds).
 START_WAIT_S = 120.0
+#: How long a game about to begin (Enter on the start or game-over screen) waits for its start
+#: state, asked for when its session opened or its previous game began; after that it is reset
+#: on the loop (the ROM loaded: ~0.2 s holding the GIL, every other game of the worker waits).
+#: The keys wait meanwhile (in order): only the screen before the game shows a little longer.
+STATE_WAIT_S = 1.0
+#: Set to 0 in a server's environment: no start states (every game reset on the loop), to
+#: measure what they change (benchmarks/RESULTS.md).
+START_STATES_ENV = "INVADERS_SERVE_START_STATES"
 NO_WORKER = (
     "The study server cannot run games right now because of a problem on it; please tell the "
     "researchers."
@@ -150,6 +159,13 @@ def _worker_session_class():
             fps = self.fps or 60.0
             return TickPacer(fps, self.conn.worker.phase_start(self.conn, 1.0 / fps))
 
+        def _new_recorder(self):
+            from collector.recorder import EpisodeRecorder
+
+            worker = self.conn.worker
+            stepper = worker.spares.take(self.config, worker.states.provider(self.config))
+            return EpisodeRecorder(self.writer, stepper=stepper)
+
         def _open_writer(self):
             writer = super()._open_writer()
             self.server.outgoing.append(("journal", self.conn.number, str(writer.path)))
@@ -188,12 +204,43 @@ def _worker_session_class():
     return WorkerGameSession
 
 
+class _StartScreen:
+    """What ``Screen.game_frame`` reads a restored game's first screen from (it reads the
+    emulator's, whose frame buffer a restored state does not set): the start's indices."""
+
+    def __init__(self, stepper):
+        self.stepper = stepper
+
+    def getScreen(self, out) -> None:  # the emulator's name
+        self.stepper.screen_indices(out)
+
+
+def _worker_screen_class():
+    from collector.web.server import Screen
+
+    class WorkerScreen(Screen):
+        """A :class:`Screen` that shows a game started from a start state right from its first
+        frame (the one frame whose screen is the state's, not the emulator's)."""
+
+        def game_frame(self, session, due: float) -> None:
+            stepper = session.recorder.stepper if session.recorder is not None else None
+            if stepper is None or not stepper.at_restored_start:
+                return super().game_frame(session, due)
+            ale, stepper.ale = stepper.ale, _StartScreen(stepper)
+            try:
+                super().game_frame(session, due)
+            finally:
+                stepper.ale = ale
+
+    return WorkerScreen
+
+
 class Worker:
     """One worker process's sessions and tick loop (``host`` is a StudyServer without judging
     whose count and log go to the front)."""
 
     def __init__(self, pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
-                 frame_level: int | None = None):  # fmt: skip
+                 frame_level: int | None = None, start_states: bool = False):  # fmt: skip
         from collector.web.server import SERVE_FRAME_LEVEL, StudyServer
 
         self.pipe = pipe
@@ -203,6 +250,15 @@ class Worker:
         self.counts: dict[str, int] = {}
         self.sessions: dict[int, WorkerConnection] = {}
         self.session_class = _worker_session_class()
+        self.screen_class = _worker_screen_class()
+        self.config = study.env
+        # Emulators kept between sessions, and games' start states made off this loop by a
+        # process of this worker's own (collector/start_states.py): no ROM load on the loop.
+        self.spares = SpareSteppers()
+        self.spares_failed = False
+        self.states = StartStates(log=lambda line: self.outgoing.append(("log", line)))
+        if start_states:
+            self.states.start(self.config)
         worker = self
 
         class Host(StudyServer):
@@ -242,8 +298,6 @@ class Worker:
                 conn.session.request_stop()
 
     def open(self, number: int, participant: str | None, user_agent: str, options: dict) -> None:
-        from collector.web.server import Screen
-
         conn = WorkerConnection(self, number, participant, user_agent)
         try:
             session = self.session_class.__new__(self.session_class)
@@ -261,15 +315,22 @@ class Worker:
             self.outgoing.append(("log", f"{conn.name}: the session failed to start: {exc!r}"))
             self.outgoing.append(("error", number, NOT_RECORDED))
             return
-        conn.session, conn.screen = session, Screen(conn)
+        conn.session, conn.screen = session, self.screen_class(conn)
         self.sessions[number] = conn
+        self.states.want(session.config, session.base_seed, urgent=True)  # its first game's
+        self.states.want(session.config, session.base_seed + 1)
 
     def waiting(self, timeout: float) -> bool:
         """Whether the front has sent something, waiting up to ``timeout`` s for it: select's
         microseconds (a worker has few descriptors). Connection.poll waits in whole
         milliseconds rounded up, a frame late by up to 1 ms, and builds a selector each call
         (~25 us, several times a frame)."""
-        return bool(select.select([self.pipe_fd], [], [], timeout)[0])
+        maker = self.states.fileno()
+        fds = [self.pipe_fd] if maker is None else [self.pipe_fd, maker]
+        ready = select.select(fds, [], [], timeout)[0]
+        if maker is not None and maker in ready:
+            self.states.receive()
+        return self.pipe_fd in ready
 
     def read(self, timeout: float) -> bool:
         """Take every message waiting (waiting up to ``timeout`` for the first); False once the
@@ -325,7 +386,7 @@ class Worker:
                     raise conn.finalise_error
             if session.state != "done":
                 frames = session.recorder.frames if session.recorder else 0
-                session.step(conn.drain_inputs())
+                session.step(self.inputs(conn))
                 if session.recorder is not None:
                     self.host.count(frames_recorded=max(session.recorder.frames - frames, 0))
                 if conn.finaliser is not None or session.state == "done":
@@ -339,6 +400,37 @@ class Worker:
         except Exception as exc:  # a bug ends this session, not the worker
             failure = f"the session failed: {exc!r}"
         self.finish(conn, failure)
+
+    def inputs(self, conn: WorkerConnection) -> list[Any]:
+        """The keys that came for a session; none yet while the game they may begin (on the
+        start or game-over screen) waits for its start state, up to STATE_WAIT_S after it was
+        asked for (then it is reset on the loop, counted)."""
+        s = conn.session
+        if (
+            conn.keys
+            and s.state in ("start", "game_over")
+            and self.states.waiting(s.config, s.base_seed + s.episode_index, STATE_WAIT_S)
+        ):
+            return []
+        return conn.drain_inputs()
+
+    def make_spare(self) -> None:
+        """One spare emulator more, while no game is stepped (it takes ~0.2 s)."""
+        try:
+            self.spares.make_one(self.config)
+        except Exception as exc:  # sessions make their own (and fail, told, if they must)
+            self.spares_failed = True
+            self.outgoing.append(("log", f"making a spare emulator failed: {exc!r}"))
+
+    def summary_line(self) -> str:
+        """The worker's start states and emulators, for the server's log (at its exit)."""
+        st, sp = self.states.counts, self.spares.counts
+        return (
+            f"worker process {os.getpid()}: games started from a start state made off its "
+            f"loop {st['restored']}, reset on its loop {st['blocking']} (their state had not "
+            f"come), states refused {st['refused']}; emulators reused {sp['reused']}, made "
+            f"for a game {sp['made_in_play']}, made while idle {sp['made_idle']}"
+        )
 
     def finish(self, conn: WorkerConnection, failure: str | None) -> None:
         """As the thread of a session ends in ``StudyServer._run_session``."""
@@ -376,7 +468,11 @@ class Worker:
             if not self.sessions:
                 if self.exiting or not front:
                     break
-                front = self.read(0.25)
+                if not self.spares_failed and self.spares.short(self.config):
+                    self.make_spare()  # no game to stall
+                    front = self.read(0)
+                else:
+                    front = self.read(0.25)
                 continue
             # Until the earliest deadline, woken at once by a message from the front.
             wait = 0.0 if self.fps is None else max(self.next_due() - time.perf_counter(), 0.0)
@@ -393,6 +489,7 @@ class Worker:
                 front = self.flush()
             else:
                 self.outgoing.clear()
+        self.outgoing.append(("log", self.summary_line()))
         if front:
             self.flush()
 
@@ -405,16 +502,22 @@ def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
     # The tick thread shares the GIL with its sessions' journal writers: one holding it makes
     # the tick wait up to the switch interval (5 ms by default) for a frame due now.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    worker = Worker(pipe, study, out_dir, fps, allow_slow, frame_level)
-    # What start-up made (modules, the emulator's tables) is never garbage: frozen, so that a
-    # collection walks only what the sessions make (a full one took 73-85 ms, all games late).
-    gc.collect()
-    gc.freeze()
+    start_states = os.environ.get(START_STATES_ENV, "1") != "0"
+    worker = Worker(pipe, study, out_dir, fps, allow_slow, frame_level, start_states)
     try:
-        pipe.send([("ready",)])
-    except OSError:
-        return
-    worker.run()
+        worker.make_spare()  # for the first session; more while the worker is idle
+        # What start-up made (modules, the emulator's tables) is never garbage: frozen, so that
+        # a collection walks only what the sessions make (a full one took 73-85 ms, all late).
+        gc.collect()
+        gc.freeze()
+        try:
+            pipe.send([("ready",)])
+        except OSError:
+            return
+        worker.run()
+    finally:
+        worker.states.close()
+        worker.spares.close()
 
 
 # -- the front's side ---------------------------------------------------------------------------
