@@ -21,15 +21,19 @@ waits for its session to be saved. Reported per N:
   received: one more per game, its first screen), and frames the server dropped for a slow
   client (from what it sees, never from the recording);
 * bytes per second per participant (what its client received);
-* CPU per participant: the servers' user+system CPU (their processes and their worker
-  processes) over the play window, per participant, as a share of one core; per frame the
-  participants received, split into the front's and the workers', against the baseline's per
-  frame: the same work (step, record with frames, encode the frame) of a bare GameSession,
+* CPU per participant: the servers' user+system CPU (their processes, their worker
+  processes and each worker's start-state maker) over the play window, per participant, as a
+  share of one core; per frame the participants received, split into the front's and the
+  workers' (makers included), against the baseline's per frame: the same work (step, record
+  with frames, encode the frame) of a bare GameSession,
   timed in a fresh process before and after each level, unthrottled and paced at 60 Hz by
   its own pacer as the window plays it (a paced frame costs more: it starts on caches that
   other processes used while it slept, as a server's frame does), so the ratio is what
   serving a frame costs beyond a bare GameSession's, whatever the frame rate reached; nginx's
   CPU per frame;
+* games' starts (the servers' logs, each worker's line at its exit): games started from a start
+  state made off the worker's loop, games reset on it (the ROM loaded there: no state had come),
+  emulators reused from an ended session, made for a game, made while the worker was idle;
 * files: every session's file present and verified (``replay --verify``: each episode
   re-simulated to its RAM, rewards and stored frames), no journal left, and the server's exit
   line saying every session is saved (with several servers: how many files each holds). Any
@@ -132,22 +136,44 @@ def verified_files(out: Path) -> tuple[int, list[str]]:
 
 
 def cpu_seconds(pids: list[int]) -> tuple[float, float]:
-    """User+system CPU of the processes ``pids`` and of their children (a server's worker
-    processes, nginx's workers): (theirs, their children's)."""
-    own = children = 0
-    roots = set(pids)
+    """User+system CPU of the processes ``pids`` and of all their descendants (a server's
+    worker processes and each worker's start-state maker, nginx's workers): (theirs, their
+    descendants')."""
+    ticks, parents = {}, {}
     for proc in Path("/proc").glob("[0-9]*"):
         try:
             fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        ticks = int(fields[11]) + int(fields[12])
-        if int(proc.name) in roots:
-            own += ticks
-        elif int(fields[1]) in roots:
-            children += ticks
+        ticks[int(proc.name)] = int(fields[11]) + int(fields[12])
+        parents[int(proc.name)] = int(fields[1])
+    roots = set(pids)
+
+    def descends(pid: int) -> bool:
+        while pid in parents and pid > 1:
+            pid = parents[pid]
+            if pid in roots:
+                return True
+        return False
+
+    own = sum(t for pid, t in ticks.items() if pid in roots)
+    below = sum(t for pid, t in ticks.items() if pid not in roots and descends(pid))
     tick = os.sysconf("SC_CLK_TCK")
-    return own / tick, children / tick
+    return own / tick, below / tick
+
+
+#: What each worker says of its games' starts when it exits (collector/web/workers.py).
+STARTS_LINE = re.compile(
+    r"games started from a start state made off its loop (\d+), reset on its loop (\d+) .*"
+    r"states refused (\d+); emulators reused (\d+), made for a game (\d+), made while idle (\d+)"
+)
+
+
+def starts_counted(logs: list[str]) -> np.ndarray:
+    """The workers' start counts summed: restored, reset on the loop, refused, emulators
+    reused, made for a game, made while idle (zeros from a server without them)."""
+    found = [m.groups() for text in logs for m in STARTS_LINE.finditer(text)]
+    return np.array(found, dtype=np.int64).sum(axis=0) if found else np.zeros(6, np.int64)
 
 
 class Client:
@@ -309,21 +335,21 @@ def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str], servers
     docs/nginx-study.conf routes them), each with its own --out."""
     study = tmp / "study.toml"
     study.write_text('[play]\ngames = "unlimited"\n')
-    level = tmp / f"level-{n}-{servers}"
-    level.mkdir()
-    children, outs, stats_files = [], [], []
+    level = Path(tempfile.mkdtemp(prefix=f"level-{n}-{servers}-", dir=tmp))  # N may repeat
+    children, outs, stats_files, log_files = [], [], [], []
     proxy = None
     try:
         urls = []
         for k in range(servers):
             outs.append(level / f"sessions-{k}")
             stats_files.append(level / f"stats-{k}.json")
+            log_files.append(level / f"log-{k}.txt")  # its log: the workers' start counts
             child = subprocess.Popen(
                 [sys.executable, "-m", "invaders", "serve", "--out", str(outs[-1]),
                  "--study", str(study), "--port", "0", "--allow-slow",
                  "--max-sessions", str(max(n, 1) + 4), "--stats-file", str(stats_files[-1]),
                  *(["--trusted-proxy", "127.0.0.1"] if servers > 1 else []), *serve_flags],
-                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT,
+                stdout=subprocess.PIPE, stderr=log_files[-1].open("w"), text=True, cwd=ROOT,
                 start_new_session=True,
             )  # fmt: skip
             children.append(child)
@@ -348,6 +374,7 @@ def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str], servers
         if proxy is not None:
             stop_group(proxy)
     exit_lines = [(c.stdout.read().strip().splitlines() or ["(none)"])[-1] for c in children]
+    logs = [f.read_text() for f in log_files]
     stats = [json.loads(f.read_text()) for f in stats_files]
     late = np.concatenate([s["lateness_ms"] for s in stats])
     handoff = np.concatenate([s["handoff_ms"] for s in stats])
@@ -375,6 +402,7 @@ def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str], servers
         saved=sum(s["saved"] for s in stats),
         problems=[p for _, problems in checked for p in problems],
         exit_line="; ".join(exit_lines),
+        starts=starts_counted(logs),
     )
     return got
 
@@ -467,9 +495,10 @@ def main() -> None:
         "(% of a core) | server CPU per frame (ms): front + workers | a bare GameSession's "
         "(ms): unthrottled / paced at 60 Hz | server vs bare: unthrottled / paced | "
         "nginx CPU per frame (ms) | the clients' CPU (% of a core) | files verified (per server) | "
-        "load average (1 min) after |"
+        "games started from a start state / reset on the loop; emulators reused / made "
+        "for a game / made idle | load average (1 min) after |"
     )
-    print("|---" * 20 + "|")
+    print("|---" * 21 + "|")
     failed = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
@@ -481,6 +510,7 @@ def main() -> None:
             frames = max(r["window_frames"], 1)
             per_frame = r["cpu_s"] / frames  # fronts and workers together
             nginx = f"{r['nginx_cpu_s'] / frames * 1e3:.3f}" if args.proxy else "-"
+            starts = r["starts"]
             print(
                 f"| {n} | {fps:.1f} | {r['window_p50']:.2f} / {r['window_p99']:.2f} / "
                 f"{r['window_max']:.1f} | {100 * r['window_late_4ms']:.2f}% | "
@@ -494,6 +524,7 @@ def main() -> None:
                 f"{paced * 1e3:.3f} | {per_frame / cost:.2f}x / {per_frame / paced:.2f}x | "
                 f"{nginx} | {100 * r['clients_cpu_s'] / r['window_s']:.0f}% | "
                 f"{r['verified']} of {n} ({' + '.join(map(str, r['spread']))}) | "
+                f"{starts[0]} / {starts[1]}; {starts[3]} / {starts[4]} / {starts[5]} | "
                 f"{os.getloadavg()[0]:.1f} |",
                 flush=True,
             )
