@@ -7,7 +7,7 @@ session's first game also makes its emulator (``make_env``). Two things take bot
 
 * **Start states**: the emulator's state right after ``reset(seed)`` (its no-op starts and its
   random generator included: ``cloneState(include_rng=True)``, ~14 KB) is made by a *maker*, a
-  process of the worker's own (:func:`maker_main`) at idle priority, for the seeds a session
+  process of the worker's own (:func:`maker_main`) at nice 19, for the seeds a session
   will need (its current and next games': a session's game ``i`` uses ``base_seed + i``), and
   sent back as bytes. :class:`StartStates` asks for them, checks each (:func:`load_start_state`)
   and hands it to the session's :class:`collector.env.FrameStepper`, which restores it
@@ -145,18 +145,18 @@ def maker_main(fd: int, config_json: str) -> None:
     """The maker's loop: it makes an emulator of ``config_json`` (its worker's study's), says
     ``"ready"`` on the socket ``fd``, then answers each request ``(config JSON, seed)`` with
     ``(config JSON, seed, what make_start_state made, or a sentence)``. It runs only when no
-    game wants the CPU (SCHED_IDLE, else nice 19), ignores Ctrl-C and SIGTERM (they reach the
+    game wants the CPU (nice 19), ignores Ctrl-C and SIGTERM (they reach the
     server's whole process group; its worker stops it) and ends when its worker's end of the
     socket closes."""
     from collector.env import FrameStepper
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):  # not Linux, or a sandbox that refuses it
-        with contextlib.suppress(OSError):
-            os.nice(19)
+    # Nice 19, not SCHED_IDLE: within the server's autogroup it yields to every game, but it
+    # still gets a share when the machine is busy (at SCHED_IDLE any other job starved it, and
+    # the games it was making states for were reset on their loops).
+    with contextlib.suppress(OSError):
+        os.nice(19)
     pipe = Connection(fd)
     steppers: collections.OrderedDict[str, FrameStepper] = collections.OrderedDict()
     with contextlib.suppress(InvadersError):  # else told with the first request's answer
@@ -270,6 +270,15 @@ class StartStates:
         if self.ready_at is None:
             return now - self.started_at < MAKER_START_S
         return now - max(asked, self.ready_at) < within
+
+    def hurry(self, config: EnvConfig, seed: int) -> None:
+        """``seed``'s state next (a game waits for it), unless it is being made already."""
+        key = (config.to_json(), int(seed))
+        if key in self.asked and key != self.in_flight:
+            for queue in (self.urgent, self.later):
+                with contextlib.suppress(ValueError):
+                    queue.remove(key)
+            self.urgent.appendleft(key)
 
     def _send_next(self) -> None:
         while self.ready_at is not None and self.in_flight is None and (self.urgent or self.later):

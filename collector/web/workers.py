@@ -25,12 +25,14 @@ from __future__ import annotations
 
 import asyncio
 import atexit
+import collections
 import contextlib
 import dataclasses
 import gc
 import json
 import multiprocessing
 import os
+import secrets
 import select
 import signal
 import sys
@@ -62,6 +64,8 @@ START_WAIT_S = 120.0
 #: on the loop (the ROM loaded: ~0.2 s holding the GIL, every other game of the worker waits).
 #: The keys wait meanwhile (in order): only the screen before the game shows a little longer.
 STATE_WAIT_S = 1.0
+#: Base seeds a worker draws ahead, their first games' start states made before anyone comes.
+SEEDS_AHEAD = 2
 #: Set to 0 in a server's environment: no start states (every game reset on the loop), to
 #: measure what they change (benchmarks/RESULTS.md).
 START_STATES_ENV = "INVADERS_SERVE_START_STATES"
@@ -257,8 +261,13 @@ class Worker:
         self.spares = SpareSteppers()
         self.spares_failed = False
         self.states = StartStates(log=lambda line: self.outgoing.append(("log", line)))
+        # Base seeds drawn ahead (as GameSession draws one), their first games' states asked for
+        # now: a session that arrives takes one, its first game's start already made.
+        self.seeds: collections.deque[int] = collections.deque()
         if start_states:
             self.states.start(self.config)
+            for _ in range(SEEDS_AHEAD):
+                self.draw_seed()
         worker = self
 
         class Host(StudyServer):
@@ -297,8 +306,16 @@ class Worker:
             for conn in self.sessions.values():
                 conn.session.request_stop()
 
+    def draw_seed(self) -> None:
+        seed = secrets.randbelow(2**31)  # as GameSession draws a base seed
+        self.seeds.append(seed)
+        self.states.want(self.config, seed)
+
     def open(self, number: int, participant: str | None, user_agent: str, options: dict) -> None:
         conn = WorkerConnection(self, number, participant, user_agent)
+        if options.get("seed") is None and self.seeds:
+            options = {**options, "seed": self.seeds.popleft()}  # its first game's state asked
+            self.draw_seed()
         try:
             session = self.session_class.__new__(self.session_class)
             session.conn = conn
@@ -406,11 +423,13 @@ class Worker:
         start or game-over screen) waits for its start state, up to STATE_WAIT_S after it was
         asked for (then it is reset on the loop, counted)."""
         s = conn.session
+        seed = s.base_seed + s.episode_index
         if (
             conn.keys
             and s.state in ("start", "game_over")
-            and self.states.waiting(s.config, s.base_seed + s.episode_index, STATE_WAIT_S)
+            and self.states.waiting(s.config, seed, STATE_WAIT_S)
         ):
+            self.states.hurry(s.config, seed)
             return []
         return conn.drain_inputs()
 
