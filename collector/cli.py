@@ -44,11 +44,18 @@ def cmd_scripted(args: argparse.Namespace) -> int:
 def cmd_cohort(args: argparse.Namespace) -> int:
     import time
 
-    from collector.cohort import COHORT_EPISODES, CohortProgress, describe_cohort, record_cohort
+    from collector.cohort import (
+        COHORT_EPISODES,
+        CohortProgress,
+        check_sessions,
+        describe_cohort,
+        record_cohort,
+    )
     from collector.scripted import print_episode
 
-    print(describe_cohort(), file=sys.stderr)
-    progress = CohortProgress(time.perf_counter)
+    sessions = check_sessions(args.sessions)
+    print(describe_cohort(sessions), file=sys.stderr)
+    progress = CohortProgress(time.perf_counter, sessions)
 
     def on_participant(participant, path, what) -> None:
         if what == "kept":
@@ -66,12 +73,14 @@ def cmd_cohort(args: argparse.Namespace) -> int:
         store_frames=not args.no_frames,
         overwrite=args.overwrite,
         resume=args.resume,
+        sessions=sessions,
         on_participant=on_participant,
         on_episode=on_episode,
     )
+    files = f" in {len(paths)} session files" if sessions > 1 else ""
     print(
-        f"wrote the SYNTHETIC cohort to {args.out}: {len(paths)} participants, "
-        f"{COHORT_EPISODES} episodes (source scripted:cohort)"
+        f"wrote the SYNTHETIC cohort to {args.out}: {len(paths) // sessions} participants, "
+        f"{COHORT_EPISODES * sessions} episodes{files} (source scripted:cohort)"
     )
     return 0
 
@@ -501,6 +510,15 @@ def add_cohort(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the 12 session files")
     p.add_argument(
         "--seed", type=int, default=0, help="base seed (participant k, episode i: S+100k+i)"
+    )
+    p.add_argument(
+        "--sessions",
+        type=int,
+        default=1,
+        metavar="K",
+        help="NOT from the thesis: each participant plays K sessions of its episodes (K times "
+        "the 39; new seeds; session s >= 2 in DIR/<player>/synthetic-<player>-session<s>.h5; "
+        "default 1, the thesis's cohort)",
     )
     p.add_argument("--no-frames", action="store_true", help="do not store RGB frames")
     p.add_argument("--overwrite", action="store_true", help="replace the sessions in --out")

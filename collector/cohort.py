@@ -9,6 +9,13 @@ episodes are recorded like a person's session: one file ``DIR/<player>/synthetic
 ``player`` = the participant id, ``source = scripted:cohort`` (so ``--source scripted:cohort`` or
 ``--player P01`` select them, and ``--source human`` never does), with the root attributes
 ``synthetic = True`` and ``style`` (the Style as JSON).
+
+``sessions`` K (``invaders cohort --sessions K``; NOT from the thesis, default 1 = the thesis's
+39 episodes): each participant comes back for K sessions of its thesis count of episodes, so
+K times as many episodes, for per-player measurements that need more than the thesis's 3-4
+episodes a person. Session 1 is the file above, unchanged; session ``s`` >= 2 is
+``DIR/<player>/synthetic-<player>-session<s>.h5`` (root attribute ``session = s``) and holds
+the participant's next episodes with new game seeds (:func:`record_cohort`).
 """
 
 from __future__ import annotations
@@ -212,24 +219,45 @@ COHORT: tuple[Participant, ...] = (
     ),
 )
 COHORT_EPISODES = sum(p.episodes for p in COHORT)
+#: participant k's episode seeds are seed + 100 k + i: K sessions of at most 4 episodes stay
+#: below the next participant's first
+MAX_SESSIONS = 100 // max(p.episodes for p in COHORT)
 
 
-def participant_path(out_dir: str | Path, participant: Participant) -> Path:
-    return Path(out_dir) / participant.player / f"synthetic-{participant.player}.h5"
+def check_sessions(sessions: object) -> int:
+    """``--sessions``: an int from 1 to :data:`MAX_SESSIONS`."""
+    if type(sessions) is not int or not 1 <= sessions <= MAX_SESSIONS:
+        raise InvadersError(
+            f"--sessions must be a whole number from 1 to {MAX_SESSIONS} (beyond it a "
+            f"participant's game seeds would reach the next one's), not {sessions!r}"
+        )
+    return sessions
 
 
-def participant_header(participant: Participant, config: EnvConfig, seed: int) -> dict:
+def participant_path(out_dir: str | Path, participant: Participant, session: int = 1) -> Path:
+    """The file of a participant's ``session`` (1: the thesis-sized cohort's one file)."""
+    tail = "" if session == 1 else f"-session{session}"
+    return Path(out_dir) / participant.player / f"synthetic-{participant.player}{tail}.h5"
+
+
+def participant_header(
+    participant: Participant, config: EnvConfig, seed: int, session: int = 1
+) -> dict:
     header = make_header(config, COHORT_SOURCE, player=participant.player)
     header["synthetic"] = True
     header["style"] = participant.style.to_json()
     header["habit"] = participant.habit
     header["epsilon"] = float(participant.style.epsilon)
     header["base_seed"] = int(seed)
+    if session > 1:  # session 1's header stays the thesis-sized cohort's
+        header["session"] = int(session)
     return header
 
 
-def _episode_seed(seed: int, index: int) -> int:
-    return seed + 100 * index  # participant k's episode i: game seed seed + 100 k + i
+def _episode_seed(seed: int, index: int, session: int = 1) -> int:
+    """The game seed of the first episode of participant ``index``'s ``session``: participant
+    k's episode i (counted over its sessions) has game seed seed + 100 k + i."""
+    return seed + 100 * index + (session - 1) * COHORT[index].episodes
 
 
 def is_recorded(path: Path, participant: Participant, config: EnvConfig) -> bool:
@@ -268,35 +296,41 @@ def record_cohort(
     store_frames: bool = True,
     overwrite: bool = False,
     resume: bool = False,
+    sessions: int = 1,
     on_participant: Callable[[Participant, Path, str], None] | None = None,
     on_episode: Callable[[ScriptedEpisode], None] | None = None,
 ) -> list[Path]:
-    """Record the synthetic cohort: one session file per participant under ``out_dir``.
+    """Record the synthetic cohort: ``sessions`` session files per participant under
+    ``out_dir`` (:func:`participant_path`), each of the participant's thesis count ``n`` of
+    episodes.
 
-    Participant ``k`` (0-based) plays episode ``i`` with game seed ``seed + 100 k + i`` and RNG
-    ``default_rng([k, seed, i])``, so every episode can be reproduced alone. With ``resume``,
-    participants whose complete session is already there are kept (``on_participant`` is told
-    ``"kept"``); ``overwrite`` rewrites them all. Returns the 12 file paths.
+    Participant ``k`` (0-based) plays its episode ``i`` (counted over its sessions: session
+    ``s`` holds ``i = (s - 1) n .. s n - 1``) with game seed ``seed + 100 k + i`` and RNG
+    ``default_rng([k, b, i - (s - 1) n])``, where ``b`` is the session's first game seed, so
+    every episode can be reproduced alone and session 1 is the thesis-sized cohort's file
+    whatever ``sessions`` is. With ``resume``, sessions already complete are kept
+    (``on_participant`` is told ``"kept"``); ``overwrite`` rewrites them all. Returns the
+    ``12 sessions`` file paths, participant by participant.
     """
     if overwrite and resume:
         raise InvadersError("--overwrite and --resume exclude each other")
+    check_sessions(sessions)
     config = config or EnvConfig()
+    planned = [
+        (k, participant, session, participant_path(out_dir, participant, session))
+        for k, participant in enumerate(COHORT)
+        for session in range(1, sessions + 1)
+    ]
     if not (overwrite or resume):  # refused before anything is recorded
-        there = [
-            participant_path(out_dir, p)
-            for p in COHORT
-            if participant_path(out_dir, p).exists()
-            or journal_path(participant_path(out_dir, p)).exists()
-        ]
+        there = [path for *_, path in planned if path.exists() or journal_path(path).exists()]
         if there:
             raise InvadersError(
-                f"{out_dir} already holds {len(there)} of the cohort's {len(COHORT)} sessions "
+                f"{out_dir} already holds {len(there)} of the cohort's {len(planned)} sessions "
                 "(from " + there[0].name + "); pass --resume to keep them and record the rest, "
                 "or --overwrite to record them all again"
             )
     paths = []
-    for k, participant in enumerate(COHORT):
-        path = participant_path(out_dir, participant)
+    for k, participant, session, path in planned:
         paths.append(path)
         if resume and journal_path(path).exists():
             raise InvadersError(
@@ -308,12 +342,12 @@ def record_cohort(
                 on_participant(participant, path, "kept")
             continue
         path.parent.mkdir(parents=True, exist_ok=True)
-        ep_seed = _episode_seed(seed, k)
+        ep_seed = _episode_seed(seed, k, session)
         policy = EpsilonNoise(StyledPlayer(participant.style), participant.style.epsilon)
         record_policy(
             policy,
             str(path),
-            participant_header(participant, config, ep_seed),
+            participant_header(participant, config, ep_seed, session),
             episodes=participant.episodes,
             seed=ep_seed,
             rng_key=(k,),
@@ -328,12 +362,13 @@ def record_cohort(
 
 class CohortProgress:
     """The overall progress line of a cohort recording: episodes done of
-    :data:`COHORT_EPISODES`, time so far and an ETA from the rate of the episodes recorded in
-    this run (a kept participant's episodes count as done but took no time)."""
+    :data:`COHORT_EPISODES` times the sessions, time so far and an ETA from the rate of the
+    episodes recorded in this run (a kept session's episodes count as done but took no time)."""
 
-    def __init__(self, clock: Callable[[], float]):
+    def __init__(self, clock: Callable[[], float], sessions: int = 1):
         self._clock, self._t0 = clock, clock()
         self.done = self.recorded = 0
+        self.total = COHORT_EPISODES * sessions
 
     def kept(self, participant: Participant) -> None:
         self.done += participant.episodes
@@ -343,19 +378,20 @@ class CohortProgress:
         self.done += 1
         self.recorded += 1
         elapsed = self._clock() - self._t0
-        left = COHORT_EPISODES - self.done
+        left = self.total - self.done
         eta = f", ETA {elapsed / self.recorded * left:,.0f} s" if left else ""
-        return f"[{self.done}/{COHORT_EPISODES} episodes, {elapsed:,.0f} s{eta}]"
+        return f"[{self.done}/{self.total} episodes, {elapsed:,.0f} s{eta}]"
 
 
-def describe_cohort() -> str:
+def describe_cohort(sessions: int = 1) -> str:
     """The cohort as text: one line per participant."""
+    each = f" ({sessions} sessions each)" if sessions > 1 else ""
     lines = [
         f"SYNTHETIC cohort ({COHORT_SOURCE}): {len(COHORT)} participants, "
-        f"{COHORT_EPISODES} episodes"
+        f"{COHORT_EPISODES * sessions} episodes{each}"
     ]
     for p in COHORT:
-        lines.append(f"  {p.player}  {p.episodes} episodes  {p.habit}")
+        lines.append(f"  {p.player}  {p.episodes * sessions} episodes  {p.habit}")
     return "\n".join(lines)
 
 
