@@ -5,12 +5,18 @@ Each ``--per-player`` run is a bc or gail run trained on one player's episodes (
 --player P --val-per-player``), pixels or objects, or an a2c run trained with ``--kl-to`` such
 a bc run (KL-regularised A2C reads no recordings: its player and its split are its ``--kl-to``
 run's, which its ``config.json`` names by path and sha256; :func:`data_run`). For each, the
-player's **held-out episodes** are those of its run's validation split that no ``--agent`` run
-(the pooled imitators) trained on, nor any run that it or they started from or learned toward
-(``--init-from``, ``--kl-to``; :func:`trained_on`); with ``--val-per-player`` on all of them,
-they are the same episodes (:func:`models.data.held_out_by_player`).
-A run chose its best weights on its validation episodes (BC's early stopping), so the
-likelihood there is mildly optimistic for every row alike. Each player gets a table
+player's **held-out episodes** are its **unseen** episodes where it has any: its episodes in
+``--data`` that no run of the evaluation (the imitator, the ``--agent`` runs, any run they
+started from or learned toward, the identifier) trained on or chose its weights on (none of
+their ``data.json`` train or validation splits holds them; the runs were trained on part of
+the recordings, e.g. ``benchmarks/per_player_imitators.py --scoring-sessions``), so scoring,
+selection and training episodes are apart. Else (every run trained on all of ``--data``) they
+are the imitator run's validation episodes that no ``--agent`` run (the pooled imitators)
+trained on, nor any run that it or they started from or learned toward (``--init-from``,
+``--kl-to``; :func:`trained_on`); with ``--val-per-player`` on all of them, they are the same
+episodes (:func:`models.data.held_out_by_player`). A run chose its best weights on its
+validation episodes (BC's early stopping), so the likelihood there is mildly optimistic for
+every row alike; ``held_out_kind`` in ``per_player.csv`` says which. Each player gets a table
 (``players/<P>/table.md``: the thesis's statistics of the imitator's and each pooled run's
 rollouts against the player's held-out episodes), and ``per_player.md`` / ``per_player.csv``
 put the players side by side.
@@ -160,9 +166,10 @@ def player_of_run(run: str | Path) -> str:
     return players[0]
 
 
-def trained_on(run: str | Path) -> set[Key]:
+def trained_on(run: str | Path, parts: tuple[str, ...] = ("train",)) -> set[Key]:
     """The training episodes of a run and of every run it started from or learned toward
-    (``--init-from``, ``--kl-to``, and theirs in turn): none of them is held out."""
+    (``--init-from``, ``--kl-to``, and theirs in turn): none of them is held out. ``parts``
+    ``("train", "val")``: also the episodes each chose its weights on (every episode it saw)."""
     out: set[Key] = set()
     todo, visited = [_folder(run)], set()
     while todo:
@@ -176,12 +183,24 @@ def trained_on(run: str | Path) -> set[Key]:
             )
         visited.add(folder.resolve())
         if (folder / "data.json").is_file():
-            out |= split_episodes(folder, "train")
+            for part in parts:
+                out |= split_episodes(folder, part)
         _, settings = _config(folder)
         todo += [
             _folder(settings[k]) for k in ("init_from", "kl_to") if isinstance(settings.get(k), str)
         ]
     return out
+
+
+def held_out_keys(mine: list[Key], seen: set[Key], validation: set[Key]) -> tuple[set[Key], str]:
+    """A player's held-out episodes among its episodes ``mine``, and which kind they are:
+    ``"unseen"``, those outside ``seen`` (every episode a run of the evaluation or the
+    identifier trained or chose its weights on), where there are any; else ``"validation"``,
+    those in ``validation`` (the imitator's validation episodes that no run trained on)."""
+    unseen = {k for k in mine if k not in seen}
+    if unseen:
+        return unseen, "unseen"
+    return {k for k in mine if k in validation}, "validation"
 
 
 @dataclass
@@ -197,6 +216,9 @@ class PlayerResult:
     own_attributed: float | None = None  # the player's own held-out clips
     own_clips: int = 0
     floor: float | None = None  # the uniform policy's clips attributed to the player
+    #: "unseen": episodes no run nor the identifier trained or chose weights on; "validation":
+    #: the imitator's validation episodes (no pooled run trained on them)
+    held_out_kind: str = "validation"
 
     @property
     def passes(self) -> bool | None:
@@ -274,31 +296,39 @@ def run_per_player(
     cache: dict = {}
     pooled = [agent_spec(a, config) for a in plan.agents]
     pooled_policies = [build(s, device, cache) for s in pooled]
-    pooled_train = set().union(
-        *(trained_on(s.policy.path) for s in pooled if isinstance(s, AgentSpec))
-    )
+    pooled_runs = [s.policy.path for s in pooled if isinstance(s, AgentSpec)]
+    pooled_train = set().union(*(trained_on(r) for r in pooled_runs))
+    # every episode a pooled row or the identifier trained on or chose its weights (or its
+    # open-set threshold) on: a player's episodes outside these and its imitator's are unseen
+    pooled_seen = set().union(*(trained_on(r, ("train", "val")) for r in pooled_runs))
+    if plan.identifier and (_folder(plan.identifier) / "data.json").is_file():
+        pooled_seen |= split_episodes(plan.identifier, "train") | split_episodes(
+            plan.identifier, "val"
+        )
     imitators = []
     for run in plan.per_player:
         spec = AgentSpec(CheckpointRef.of(run))
         player = player_of_run(spec.policy.path)
-        if any(p == player for p, _, _ in imitators):
+        if any(p == player for p, *_ in imitators):
             raise InvadersError(f"two --per-player runs are imitators of {player}; give one")
         mine = [e for e in data.all.episodes if player_of[id(e)] == player]
         if not mine:
             raise InvadersError(f"{run} imitates {player}, who has no episode in --data")
-        held = split_episodes(data_run(spec.policy.path), "val")
-        held -= pooled_train | trained_on(spec.policy.path)
-        held_out = [e for e in mine if key(e) in held]
+        seen = pooled_seen | trained_on(spec.policy.path, ("train", "val"))
+        validation = split_episodes(data_run(spec.policy.path), "val")
+        validation -= pooled_train | trained_on(spec.policy.path)
+        chosen, kind = held_out_keys([key(e) for e in mine], seen, validation)
+        held_out = [e for e in mine if key(e) in chosen]
         if not held_out:
             raise InvadersError(
                 f"{player} has no held-out episode: none of {run}'s validation episodes is "
                 "outside every --agent run's training split; train them all with "
                 "--val-per-player"
             )
-        imitators.append((player, spec, held_out))
-    for spec in [*(s for _, s, _ in imitators), *pooled]:
+        imitators.append((player, spec, held_out, kind))
+    for spec in [*(s for _, s, *_ in imitators), *pooled]:
         require_env(spec.name, build(spec, device, cache).env_config, config)
-    names = [s.name for _, s, _ in imitators] + [s.name for s in pooled]
+    names = [s.name for _, s, *_ in imitators] + [s.name for s in pooled]
     repeated = next((n for i, n in enumerate(names) if n in names[:i]), None)
     if repeated:
         raise InvadersError(f"two runs are both called {repeated}; give them folders of own names")
@@ -310,7 +340,7 @@ def run_per_player(
                 f"the identifier {plan.identifier} was trained in another environment than "
                 "the recordings'"
             )
-        unknown = sorted({p for p, _, _ in imitators} - set(identifier.players))
+        unknown = sorted({p for p, *_ in imitators} - set(identifier.players))
         if unknown:
             raise InvadersError(
                 f"the identifier {plan.identifier} does not know {', '.join(unknown)}; train it "
@@ -318,7 +348,7 @@ def run_per_player(
             )
     hashes = {
         **{str(Path(f["path"]).resolve()): f["sha256"] for f in data.files},
-        **{s.policy.path: s.policy.sha256 for _, s, _ in imitators},
+        **{s.policy.path: s.policy.sha256 for _, s, *_ in imitators},
         **{r.path: r.sha256 for s in pooled for r in s.checkpoints},
     }
     if plan.identifier:
@@ -328,7 +358,7 @@ def run_per_player(
 
     # every row's rollouts, played once (a pooled row serves every player); the uniform
     # policy's also for the attribution floor, played for it alone where no row is uniform
-    specs = [s for _, s, _ in imitators] + pooled
+    specs = [s for _, s, *_ in imitators] + pooled
     floor_spec = next((s for s in pooled if isinstance(s, UniformSpec)), None)
     if identifier is not None and floor_spec is None:
         floor_spec = UniformSpec(config)
@@ -359,7 +389,7 @@ def run_per_player(
             # an identifier trained before issue 31 does not say: its run's data.json does
             identifier_train = set(identifier.trained or split_episodes(plan.identifier, "train"))
         results = []
-        for player, spec, held_out in imitators:
+        for player, spec, held_out, kind in imitators:
             human = _summaries(held_out)
             positions = [position[id(e)] for e in held_out]
             sample = Sample(
@@ -378,7 +408,7 @@ def run_per_player(
                     number=number, label=f"{player}/{row_spec.name}",
                 )  # fmt: skip
                 rows.append(row)
-            result = PlayerResult(player, spec.name, len(held_out), rows)
+            result = PlayerResult(player, spec.name, len(held_out), rows, held_out_kind=kind)
             if identifier is not None:
                 own = [e for e in held_out if key(e) not in identifier_train]
                 result.own_attributed, result.own_clips = _attributed(identifier, own, player)
@@ -420,7 +450,8 @@ def write_summary(out: Path, results: list[PlayerResult], pooled: list[str], kno
     """``per_player.csv`` and ``per_player.md``: one row per player, and the overall lines;
     ``known``: the players the identifier can name (0: no attribution test)."""
     attribution = known > 0
-    header = ["player", "imitator", "held_out_episodes", "player_score", "imitator_score"]
+    header = ["player", "imitator", "held_out_episodes", "held_out_kind"]
+    header += ["player_score", "imitator_score"]
     header += ["imitator_loglik", *(f"{n}_loglik" for n in pooled)]
     header += ["imitator_action_pair_kl", *(f"{n}_action_pair_kl" for n in pooled)]
     header += [f"{n}_score" for n in pooled]
@@ -430,7 +461,8 @@ def write_summary(out: Path, results: list[PlayerResult], pooled: list[str], kno
     table = [header]
     for r in results:
         ref, imitator, others = r.rows[0], r.rows[1], r.rows[2:]
-        cells = [r.player, r.imitator, r.held_out, ref.episode_score, imitator.episode_score]
+        cells = [r.player, r.imitator, r.held_out, r.held_out_kind]
+        cells += [ref.episode_score, imitator.episode_score]
         cells += [imitator.policy_likelihood, *(o.policy_likelihood for o in others)]
         cells += [imitator.action_pair_kl, *(o.action_pair_kl for o in others)]
         cells += [o.episode_score for o in others]
@@ -465,7 +497,7 @@ def _markdown(results: list[PlayerResult], pooled: list[str], known: int) -> str
     for r in results:
         ref, imitator, others = r.rows[0], r.rows[1], r.rows[2:]
         score = f"{ref.episode_score:.1f} / {imitator.episode_score:.1f}"
-        cells = [r.player, str(r.held_out), score]
+        cells = [r.player, f"{r.held_out} ({r.held_out_kind})", score]
         cells += [_fmt(imitator.policy_likelihood), *(_fmt(o.policy_likelihood) for o in others)]
         cells += [_fmt(imitator.action_pair_kl), *(_fmt(o.action_pair_kl) for o in others)]
         if attribution:
@@ -516,9 +548,11 @@ def _overall(results: list[PlayerResult], pooled: list[str], known: int) -> list
 
 
 NOTE = (
-    "Held-out episodes: the imitator run's validation episodes that no pooled run trained on "
-    "(the runs chose their best weights on their validation episodes, so every row's likelihood "
-    "there is mildly optimistic alike). loglik: mean ln pi(player's action | state) per step "
+    "Held-out episodes (unseen): the player's episodes that no run nor the identifier trained "
+    "or chose its weights on; (validation): where there are none, the imitator run's "
+    "validation episodes that no pooled run trained on (the runs chose their best weights on "
+    "their validation episodes, so every row's likelihood there is mildly optimistic alike). "
+    "loglik: mean ln pi(player's action | state) per step "
     "over those episodes. score: mean shaped episode score (the player's held-out episodes, "
     "the imitator's rollouts). pair KL: D_KL(player || row) of action pairs. attributed: the "
     "identifier's open-set answer on non-overlapping 15-s clips (unknown: no player's); own clips "

@@ -4,6 +4,19 @@ one resumable command.
 
     python benchmarks/per_player_imitators.py --out runs/pp [--data DIR] [--players P01 ...]
         [--recipes bc kl gail] [--observation objects] [--episodes 10] [--print-plan]
+        [--scoring-sessions N [--val-fraction X]] [--rollout-seed S]
+
+**Train / selection / scoring** (``--scoring-sessions N``, for a cohort recorded with
+``invaders cohort --sessions K``, K > N): every player's last N sessions are its **scoring**
+episodes, which no run and not the identifier sees; the runs and the identifier learn from the
+other sessions, split by ``--val-per-player`` (``--val-fraction``, the same for all, so the
+same episodes) into **train** and **selection** episodes (BC keeps its weights of best
+likelihood there, the identifier sets its open-set threshold there). ``evaluate --per-player``
+then scores the likelihood and the player's own clips on the scoring episodes (its unseen
+episodes; ``per_player.csv``'s ``held_out_kind`` says ``unseen``). ``OUT/split.json`` lists
+each player's three sets, checked disjoint and the same for every run. Without it (0, the
+default) every run sees every session, and the held-out episodes are the selection episodes,
+as before (the likelihood there mildly optimistic).
 
 Stages (each the project's own command, skipped when ``OUT/stages.json`` says it finished
 with the same parameters, resumed when it was interrupted):
@@ -34,8 +47,9 @@ import sys
 from pathlib import Path
 
 from analysis.pipeline.stages import Pipeline, env_flags, stage_train
+from collector.errors import InvadersError
 from collector.objects import OBJECT_KINDS
-from collector.outputs import write_text
+from collector.outputs import write_json, write_text
 
 COHORT = Path("/tmp/I/small/cohort")
 PLAYERS = [f"P{k:02d}" for k in range(1, 13)]
@@ -63,17 +77,122 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--bc-coef", default="0.5", help="GAIL's BC anchor C")
     ap.add_argument("--episodes", type=int, default=10, help="rollouts per evaluated row")
     ap.add_argument("--envs", type=int, default=5, help="envs per evaluated row")
+    ap.add_argument(
+        "--rollout-seed", type=int, default=0,
+        help="seed of the first rollout episode (0, evaluate's default: folders eval-RECIPE; "
+        "else eval-RECIPE-seedS)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--scoring-sessions", type=int, default=0, metavar="N",
+        help="score on each player's last N sessions, which no run sees (0: score on the "
+        "selection episodes, as before)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--val-fraction", type=float, default=None, metavar="X",
+        help="share of each player's (non-scoring) episodes that select the weights: train's "
+        "and identify train's --val-fraction (default theirs)",
+    )  # fmt: skip
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=None, help="CPU cores for the children")
     ap.add_argument("--print-plan", action="store_true", help="print the commands, run nothing")
     return ap.parse_args(argv)
 
 
+def session_files(data: Path, scoring_sessions: int) -> tuple[list[Path], list[Path]]:
+    """``(learning, scoring)``: the recordings of ``data`` the runs learn from and those of
+    every player's last ``scoring_sessions`` sessions (the root attribute ``session``, 1 where
+    absent: ``invaders cohort --sessions K``), which no run sees. Refused where a player has
+    no session left to learn from."""
+    from collector.recording import Recording, find_recordings
+
+    sessions: dict[str, dict[int, list[Path]]] = {}
+    for path in find_recordings(data)[0]:
+        with Recording(path) as rec:
+            session = rec.metadata.get("session", 1)
+            sessions.setdefault(rec.player, {}).setdefault(int(session), []).append(path)
+    learning, scoring = [], []
+    for player, by_session in sorted(sessions.items()):
+        order = sorted(by_session)
+        if len(order) <= scoring_sessions:
+            raise InvadersError(
+                f"{player} has {len(order)} session(s) in {data}, so --scoring-sessions "
+                f"{scoring_sessions} leaves none to learn from; record the cohort with "
+                f"invaders cohort --sessions {scoring_sessions + 1} or more"
+            )
+        cut = len(order) - scoring_sessions
+        learning += [f for s in order[:cut] for f in by_session[s]]
+        scoring += [f for s in order[cut:] for f in by_session[s]]
+    return learning, scoring
+
+
+def episode_split(runs: dict[str, dict], scoring: dict[str, list[dict]]) -> dict[str, dict]:
+    """Each player's train, selection and scoring episodes (``{"path", "episode"}``) from the
+    runs' ``data.json`` (``runs``: run name -> its data.json; the first is the pooled run) and
+    the scoring episodes (player -> episodes). Refused unless the three are disjoint and every
+    run's split of a player's episodes is the pooled run's (same episodes learnt from, same
+    ones selecting the weights), and no run saw a scoring episode."""
+
+    def by_player(saved: dict) -> dict[str, dict[str, set]]:
+        player_of = {f["path"]: f["player"] for f in saved["files"]}
+        out: dict[str, dict[str, set]] = {}
+        for part, name in (("train", "train"), ("val", "selection")):
+            for e in saved["split"][part]:
+                sets = out.setdefault(player_of[e["path"]], {"train": set(), "selection": set()})
+                sets[name].add((e["path"], e["episode"]))
+        return out
+
+    names = list(runs)
+    pooled = by_player(runs[names[0]])
+    table = {}
+    for player in sorted(set(pooled) | set(scoring)):
+        sets = pooled.get(player, {"train": set(), "selection": set()})
+        scored = {(e["path"], e["episode"]) for e in scoring.get(player, [])}
+        if sets["train"] & sets["selection"] or (sets["train"] | sets["selection"]) & scored:
+            raise InvadersError(f"{player}'s train, selection and scoring episodes overlap")
+        for name in names[1:]:
+            theirs = by_player(runs[name]).get(player)
+            if theirs is not None and theirs != sets:
+                raise InvadersError(
+                    f"{name} split {player}'s episodes otherwise than {names[0]}: give every "
+                    "run the same --val-fraction and --val-per-player"
+                )
+        table[player] = {
+            k: [{"path": p, "episode": i} for p, i in sorted(v)]
+            for k, v in (("train", sets["train"]), ("selection", sets["selection"]))
+        }
+        table[player]["scoring"] = [{"path": p, "episode": i} for p, i in sorted(scored)]
+    return table
+
+
+def write_split(out: Path, runs: list[Path], scoring_files: list[Path]) -> dict[str, dict]:
+    """``OUT/split.json``: :func:`episode_split` of the trained runs and the scoring files."""
+    from collector.recording import Recording
+    from models.checkpoint import read_data_json
+
+    scoring: dict[str, list[dict]] = {}
+    for path in scoring_files:
+        with Recording(path) as rec:
+            eps = [{"path": str(path), "episode": ep.index} for ep in rec if ep.agent_steps > 0]
+            scoring.setdefault(rec.player, []).extend(eps)
+    saved = {r.name: read_data_json(r / "data.json") for r in runs}
+    table = episode_split(saved, scoring)
+    counts = {p: {k: len(v) for k, v in t.items()} for p, t in table.items()}
+    write_json(
+        out / "split.json", {"runs": [str(r) for r in runs], "counts": counts, "players": table}
+    )
+    return table
+
+
 def evaluate(p: Pipeline, name: str, args, runs: list[Path], agents: list[Path | str], ident):
-    """``evaluate --per-player`` of ``runs`` against ``agents`` into ``OUT/name``."""
-    results = p.out / name
+    """``evaluate --per-player`` of ``runs`` against ``agents`` into ``OUT/name`` (with a
+    ``--rollout-seed``, ``OUT/name-seedS``)."""
     params = {"runs": [str(r) for r in runs], "agents": [str(a) for a in agents]}
     params |= {"episodes": args.episodes, "identifier": str(ident)}
+    seed = ["--seed", str(args.rollout_seed)] if args.rollout_seed else []
+    if args.rollout_seed:  # (absent at 0, so that evaluations begun before it resume)
+        params["seed"] = args.rollout_seed
+        name = f"{name}-seed{args.rollout_seed}"
+    results = p.out / name
     if p.done(name, params):
         p.skip(name)
         return results
@@ -83,7 +202,7 @@ def evaluate(p: Pipeline, name: str, args, runs: list[Path], agents: list[Path |
         argv = ["evaluate", "--data", str(args.data), "--per-player", *map(str, runs)]
         for a in agents:
             argv += ["--agent", str(a)]
-        argv += ["--identifier", str(ident), "--episodes", str(args.episodes)]
+        argv += ["--identifier", str(ident), "--episodes", str(args.episodes), *seed]
         argv += ["--envs", str(args.envs), "--out", str(results), "--device", args.device]
         argv += ["--overwrite"] if results.exists() else []
     p.invaders(name, params, argv)
@@ -102,7 +221,8 @@ def summary(out: Path, evaluations: dict[str, tuple[Path, str]]) -> str:
         rows = list(csv.DictReader(path.open()))
         pooled = [c[: -len("_loglik")] for c in rows[0] if c.endswith("_loglik")]
         pooled = [c for c in pooled if c != "imitator"]
-        cols = ["player", "imitator loglik", *(f"{n} loglik" for n in pooled)]
+        cols = ["player", "held-out episodes", "imitator loglik"]
+        cols += [f"{n} loglik" for n in pooled]
         cols += ["own clips", "imitator clips", "uniform clips", f"beats {against}"]
         cols += ["attribution", "both"]
         lines += [f"## {recipe} ({path})", "", "| " + " | ".join(cols) + " |"]
@@ -113,13 +233,15 @@ def summary(out: Path, evaluations: dict[str, tuple[Path, str]]) -> str:
             better = mine > float(r[f"{against}_loglik"])
             attributed = r.get("attribution_pass") == "yes"
             passing += better and attributed
-            cells = [
-                r["player"],
-                f"{mine:.3f}",
-                *(f"{float(r[f'{n}_loglik']):.3f}" for n in pooled),
-            ]
-            shares = ("attributed_own", "attributed_imitator", "attribution_floor")
-            cells += [f"{float(r[c]):.2f}" if r.get(c) else "" for c in shares]
+            kind = r.get("held_out_kind") or "validation"  # (a csv from before it said)
+            cells = [r["player"], f"{r['held_out_episodes']} ({kind})", f"{mine:.3f}"]
+            cells += [f"{float(r[f'{n}_loglik']):.3f}" for n in pooled]
+            # a share, and in brackets the clips it is of
+            shares = (("attributed_own", "own_clips"), ("attributed_imitator", "imitator_clips"))
+            shares += (("attribution_floor", None),)
+            for share, clips in shares:
+                cell = f"{float(r[share]):.2f}" if r.get(share) else ""
+                cells.append(f"{cell} ({r[clips]})" if cell and r.get(clips) else cell)
             cells.append("yes" if better else "no")
             cells.append(r.get("attribution_pass") or "undecided")
             cells.append("yes" if better and attributed else "no")
@@ -142,10 +264,19 @@ def main(argv: list[str] | None = None) -> int:
     if not args.print_plan:
         args.out.mkdir(parents=True, exist_ok=True)
     p = Pipeline(args.out, None, args, plan=args.print_plan)
-    data = ["--data", str(args.data), "--val-per-player", "--observation", args.observation]
+    # what the runs and the identifier learn from: every recording, or all but the scoring
+    # sessions; split alike into train and selection episodes
+    learning, scoring = [args.data], []
+    if args.scoring_sessions:
+        learning, scoring = session_files(args.data, args.scoring_sessions)
+    fraction = [] if args.val_fraction is None else ["--val-fraction", f"{args.val_fraction:g}"]
+    seen = ["--data", *map(str, learning), *fraction]
+    data = [*seen, "--val-per-player", "--observation", args.observation]
     pooled = stage_train(p, "pooled-bc", "bc", args.pooled_updates, data)
     ident = p.out / "identify"
     params = {"data": str(args.data)}
+    if args.scoring_sessions or fraction:  # (absent otherwise, so that old runs resume)
+        params = {"data": seen}
     if p.done("identify", params):
         p.skip("identify")
     else:
@@ -153,13 +284,15 @@ def main(argv: list[str] | None = None) -> int:
         if (ident / "checkpoint.pt").exists():
             argv.append("--resume")
         else:
-            argv += ["--data", str(args.data)] + (["--overwrite"] if ident.exists() else [])
+            argv += [*seen] + (["--overwrite"] if ident.exists() else [])
         p.invaders("identify", params, argv)
     bc_runs = []
     for player in args.players:
         extra = [*data, "--player", player, "--init-from", str(pooled), "--val-every", "25"]
         extra += ["--learning-rate", args.bc_learning_rate]
         bc_runs.append(stage_train(p, f"bc-{player}", "bc", args.bc_updates, extra))
+    if not args.print_plan:
+        write_split(args.out, [pooled, ident, *bc_runs], scoring)
     evaluations = {}
     if "bc" in args.recipes:
         results = evaluate(p, "eval-bc", args, bc_runs, [pooled, "uniform"], ident)
