@@ -141,22 +141,18 @@ def load_start_state(data: Any, seed: int, config: EnvConfig) -> StartState:
 
 
 # -- the maker: a process of the worker's own ----------------------------------------------------
-def maker_main(fd: int, config_json: str) -> None:
+def maker_main(fd: int, config_json: str, prompt: int = 0) -> None:
     """The maker's loop: it makes an emulator of ``config_json`` (its worker's study's), says
     ``"ready"`` on the socket ``fd``, then answers each request ``(config JSON, seed)`` with
     ``(config JSON, seed, what make_start_state made, or a sentence)``. It runs only when no
     game wants the CPU (nice 19), ignores Ctrl-C and SIGTERM (they reach the
     server's whole process group; its worker stops it) and ends when its worker's end of the
-    socket closes."""
+    socket closes. Its first ``prompt`` answers (the states of the games a crowd arriving
+    begins) it makes at its worker's priority, the rest at nice 19."""
     from collector.env import FrameStepper
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    # Nice 19, not SCHED_IDLE: within the server's autogroup it yields to every game, but it
-    # still gets a share when the machine is busy (at SCHED_IDLE any other job starved it, and
-    # the games it was making states for were reset on their loops).
-    with contextlib.suppress(OSError):
-        os.nice(19)
     pipe = Connection(fd)
     steppers: collections.OrderedDict[str, FrameStepper] = collections.OrderedDict()
     with contextlib.suppress(InvadersError):  # else told with the first request's answer
@@ -165,11 +161,19 @@ def maker_main(fd: int, config_json: str) -> None:
         pipe.send("ready")
     except OSError:
         return
+    answered = 0
     while True:
+        if answered == prompt:
+            # Nice 19, not SCHED_IDLE: in the server's autogroup it yields to every game, yet
+            # gets a share when the machine is busy (at SCHED_IDLE any other job starved it,
+            # and the games it was making states for were reset on their loops).
+            with contextlib.suppress(OSError):
+                os.nice(19)
         try:
             request = pipe.recv()
         except (EOFError, OSError):
             break
+        answered += 1
         key = request if isinstance(request, tuple) and len(request) == 2 else (None, None)
         config_json, seed = key
         try:
@@ -194,6 +198,34 @@ def maker_main(fd: int, config_json: str) -> None:
         stepper.close()
 
 
+class _Forked:
+    """A forked maker's process: what :meth:`StartStates.close` and tests ask of a Popen."""
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            with contextlib.suppress(ChildProcessError):
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+                if pid:
+                    self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired("the start state maker", timeout)
+            time.sleep(0.005)  # a polling interval: it exits at once when its socket closes
+        return self.returncode
+
+    def kill(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.pid, signal.SIGKILL)
+
+
 class StartStates:
     """A worker's start states: asked of its maker one at a time (a game about to begin first,
     a session's next game after), kept until used or pushed out (:data:`STATES_KEPT`), and
@@ -214,17 +246,36 @@ class StartStates:
         self.ready_at: float | None = None  # when the maker said it is ready
         self.counts = {"restored": 0, "blocking": 0, "refused": 0}
 
-    def start(self, config: EnvConfig) -> None:
-        """Start the maker, with an emulator of ``config`` (a child process of this one: a
-        worker, a daemon process, may not start multiprocessing's)."""
+    def start(self, config: EnvConfig, prompt: int = 0) -> None:
+        """Start the maker, with an emulator of ``config``, its first ``prompt`` states made at
+        this process's priority: forked from this process (its modules imported already: a
+        worker starts with a crowd arriving, when a second import would delay every game's
+        start), else a new Python process."""
         ours, theirs = socket.socketpair()
+        self.started_at = time.monotonic()
+        if hasattr(os, "fork"):
+            pid = os.fork()
+            if pid == 0:  # the maker: nothing of this process is used but its modules
+                try:
+                    ours.close()
+                    fd = theirs.fileno()
+                    os.closerange(3, fd)  # the worker's pipe and files stay the worker's
+                    os.closerange(fd + 1, os.sysconf("SC_OPEN_MAX"))
+                    signal.signal(signal.SIGINT, signal.SIG_IGN)
+                    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+                    maker_main(fd, config.to_json(), prompt)
+                finally:
+                    os._exit(0)  # none of this process's exit handlers
+            theirs.close()
+            self.process = _Forked(pid)
+            self.pipe = Connection(ours.detach())
+            return
         code = (  # Ctrl-C reaches the server's whole group: ignored from the first line
             "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
             "signal.signal(signal.SIGTERM, signal.SIG_IGN); "
             "from collector.start_states import maker_main; "
-            f"maker_main({theirs.fileno()}, {config.to_json()!r})"
+            f"maker_main({theirs.fileno()}, {config.to_json()!r}, {prompt})"
         )
-        self.started_at = time.monotonic()
         self.process = subprocess.Popen(
             [sys.executable, "-c", code], pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL,
             close_fds=True,

@@ -265,7 +265,7 @@ class Worker:
         # now: a session that arrives takes one, its first game's start already made.
         self.seeds: collections.deque[int] = collections.deque()
         if start_states:
-            self.states.start(self.config)
+            self.states.start(self.config, prompt=SEEDS_AHEAD + 2)
             for _ in range(SEEDS_AHEAD):
                 self.draw_seed()
         worker = self
