@@ -14,6 +14,8 @@ from collector.env import EnvConfig
 from collector.errors import InvadersError
 from collector.recording import Recording
 from collector.screens import KeyInput
+from collector.web.page_sessions import WebGameSession
+from collector.web.recordings import games_played
 from collector.web.study import Study, study_from
 
 from .test_serve import DEADLINE_S, Participant
@@ -102,15 +104,15 @@ def test_a_participants_games_hold_across_a_reload_and_a_return(tmp_path):
             lengths.append([(ep.length, ep.complete) for ep in rec.episodes])
     assert sorted(len(x) for x in lengths) == [1, 1]
     assert sorted(x[0][1] for x in lengths) == [False, True]  # game 1 stopped, game 2 over
-    assert web.games_played(out, "R1") == 2 and web.games_played(out, "nobody") == 0
+    assert games_played(out, "R1") == 2 and games_played(out, "nobody") == 0
     # An id typed in the name screen ("ask" studies) ends that session (nothing recorded): the
     # page goes on in a session under ?participant=, whose games are counted the same way.
-    typed = web.WebGameSession(None, out_dir=out, episodes=2, fps=None, spin=False)
+    typed = WebGameSession(None, out_dir=out, episodes=2, fps=None, spin=False)
     typed.step([KeyInput("KeyR", True, "R"), KeyInput("Digit1", True, "1")])
     typed.step([KeyInput("Enter", True, "")])
     assert typed.player == "R1" and typed.state == "done" and typed.identified
     assert typed.writer is None
-    named = web.WebGameSession(None, player="R1", out_dir=out, episodes=2, fps=None, spin=False)
+    named = WebGameSession(None, player="R1", out_dir=out, episodes=2, fps=None, spin=False)
     assert named.state == "summary" and named.budget_spent
 
 
@@ -129,7 +131,7 @@ def test_a_journal_counts_the_games_it_began(tmp_path):
     with open(path, "ab") as fh:
         fh.write(bytes([BEGIN]) + (40).to_bytes(4, "little") + b"\0\0\0\0{")  # torn
     assert episodes_begun(path) == 3
-    assert web.games_played(tmp_path, "J1") == 3
+    assert games_played(tmp_path, "J1") == 3
     path.write_bytes(b"not a journal")
     assert episodes_begun(path) == 0 and episodes_begun(tmp_path / "none") == 0
 

@@ -25,6 +25,9 @@ from collector.env import EnvConfig
 from collector.errors import InvadersError
 from collector.journal import journal_path
 from collector.recording import Recording
+from collector.screens import KeyInput
+from collector.web.endings import NOT_RECORDED, NOT_SAVED_KEPT
+from collector.web.page_sessions import WebGameSession
 from collector.web.study import Judging, Study
 
 from .conftest import run_cli
@@ -243,8 +246,8 @@ def test_a_name_taken_by_another_process_is_skipped_never_overwritten(tmp_path):
     fcntl.flock(holder.fileno(), fcntl.LOCK_EX)
     try:
         server = web.StudyServer(PLAY, out, log=lambda line: None)
-        session = web.WebGameSession(server, player="P01", out_dir=out, fps=None)
-        session.step([web.KeyInput("Enter")])
+        session = WebGameSession(server, player="P01", out_dir=out, fps=None)
+        session.step([KeyInput("Enter")])
         session.step([])
         if time.strftime("%Y-%m-%dT%H-%M-%SZ", time.gmtime()) == stamp:  # same second
             assert session.writer.path.name == f"{stamp}-3.h5"
@@ -314,10 +317,10 @@ def test_a_full_disk_is_one_sentence_to_the_page_and_the_journal_recovers(
         scripts = together(1, at_frames=0)
         (second,) = run_all((Participant(local.url, participant="F2"), scripts[0]))
         log = "\n".join(local.log)
-        exit_line = local.server.exit_line()
-    assert first.end["outcome"] == "failed" and first.end["text"] == web.NOT_SAVED_KEPT
-    assert "Saved" not in first.end["summary"] and first.end["summary"][-1] == web.NOT_SAVED_KEPT
-    assert second.end["outcome"] == "failed" and second.end["text"] == web.NOT_RECORDED
+        exit_line = local.server.stats.exit_line()
+    assert first.end["outcome"] == "failed" and first.end["text"] == NOT_SAVED_KEPT
+    assert "Saved" not in first.end["summary"] and first.end["summary"][-1] == NOT_SAVED_KEPT
+    assert second.end["outcome"] == "failed" and second.end["text"] == NOT_RECORDED
     assert "No space left on device" in log and ": saved " not in log
     (journal,) = [j for j in out.rglob("*.journal")]
     assert "F1): NOT saved: " in log and str(journal) in log

@@ -158,6 +158,7 @@ def test_a_session_finished_on_its_thread_plays_no_frame_after_esc(tmp_path, mon
     from collector.env import EnvConfig
     from collector.screens import KeyInput
     from collector.web import server as web
+    from collector.web.recordings import SessionWriter
     from collector.web.study import Study
     from collector.web.workers import Worker
 
@@ -177,14 +178,14 @@ def test_a_session_finished_on_its_thread_plays_no_frame_after_esc(tmp_path, mon
     played = session.recorder.frames
     assert session.state == "playing" and played == 100
 
-    slow_close, closing, go_on = web.SessionWriter.close, [], threading.Event()
+    slow_close, closing, go_on = SessionWriter.close, [], threading.Event()
 
     def close(self, **attrs):
         closing.append(True)
         assert go_on.wait(DEADLINE_S)  # held until the worker has ticked on meanwhile
         return slow_close(self, **attrs)
 
-    monkeypatch.setattr(web.SessionWriter, "close", close)
+    monkeypatch.setattr(SessionWriter, "close", close)
     conn.keys += [KeyInput("Escape", True, ""), KeyInput("ArrowLeft", True, "")]
     worker.tick()
     ticks, deadline = 0, time.monotonic() + DEADLINE_S

@@ -5,5 +5,5 @@ verified recording as a local one (docs/online-studies.md).
 
 :mod:`collector.web.study` reads the study file and :mod:`collector.web.command` adds the
 command's flags; neither imports the server stack (aiohttp, the optional extra ``web``), which
-only :mod:`collector.web.server` does.
+only :mod:`collector.web.server` and the modules it imports do.
 """

@@ -148,7 +148,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     asyncio.run(main())
     if args.stats_file:
         write_text(Path(args.stats_file), json.dumps(server.stats.as_json()))
-    print(server.exit_line(), flush=True)
+    print(server.stats.exit_line(), flush=True)
     return 0 if not server.stats.not_saved else 1
 
 

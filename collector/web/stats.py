@@ -1,0 +1,53 @@
+"""What a study server counts (``invaders serve --stats-file``, read by the load benchmark) and
+the last line it prints: how many sessions were saved, and how many were not."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from collector.text import plural
+
+
+@dataclass
+class ServerStats:
+    """What the load benchmark reads (``--stats-file``): every played frame's lateness when it
+    left for its client, and when its session thread handed it over (after stepping and
+    encoding it), and frame counts."""
+
+    lateness_s: list[float] = field(default_factory=list)
+    handoff_s: list[float] = field(default_factory=list)
+    sent_at: list[float] = field(default_factory=list)  # when each left (time.monotonic's clock)
+    frames_recorded: int = 0
+    frames_sent: int = 0
+    frames_dropped: int = 0
+    bytes_sent: int = 0
+    sessions: int = 0
+    saved: int = 0  # sessions whose file (or answers) were saved
+    not_saved: int = 0  # sessions that failed to save (a play session's journal is kept)
+    nothing: int = 0  # sessions that recorded nothing (no game begun, no answer given)
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "lateness_ms": [round(x * 1000, 3) for x in self.lateness_s],
+            "handoff_ms": [round(x * 1000, 3) for x in self.handoff_s],
+            "sent_at": [round(x, 4) for x in self.sent_at],
+            "frames_recorded": self.frames_recorded,
+            "frames_sent": self.frames_sent,
+            "frames_dropped": self.frames_dropped,
+            "bytes_sent": self.bytes_sent,
+            "sessions": self.sessions,
+            "saved": self.saved,
+            "not_saved": self.not_saved,
+            "nothing": self.nothing,
+        }
+
+    def exit_line(self) -> str:
+        """The server's last line: how many sessions were saved, and how many were not."""
+        if not self.not_saved:
+            return f"the study server stopped; every session is saved ({self.saved} saved)"
+        return (
+            f"the study server stopped; {self.saved} saved, {plural(self.not_saved, 'session')} "
+            "NOT saved (the lines above name each one's journal; 'invaders recover FILE' "
+            "finishes it)"
+        )
