@@ -21,7 +21,8 @@ import numpy as np
 
 from collector.env import FrameStepper
 from collector.importers.common import IMPORT_CONFIG
-from collector.importers.crowdplay import DEFAULT_AGENT, TASK_DEFINITIONS
+from collector.importers.crowdplay import DEFAULT_AGENT
+from collector.importers.crowdplay_database import TASK_DEFINITIONS
 from collector.scripted import make_policy
 
 SECOND_AGENT = "game_0>player_1"

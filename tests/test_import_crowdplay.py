@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from collector.errors import InvadersError
-from collector.importers import crowdplay
-from collector.importers.crowdplay import DEFAULT_AGENT, Options, import_dataset, safe_loads
+from collector.importers.crowdplay import DEFAULT_AGENT, Options, import_dataset
+from collector.importers.crowdplay_pickle import safe_load, safe_loads
 from collector.recording import Recording
 from tests.conftest import run_cli
 from tests.crowdplay_fixtures import (
@@ -339,7 +339,7 @@ def test_a_flood_of_tiny_objects_is_refused_before_it_fills_memory():
     for packed in (gzip.GzipFile(fileobj=io.BytesIO(gzip.compress(claim))),
                    bz2.BZ2File(io.BytesIO(bz2.compress(claim)))):  # fmt: skip
         with pytest.raises(InvadersError, match="more than 16,777,216"):
-            crowdplay.safe_load(packed, "claim", 1 << 40)
+            safe_load(packed, "claim", 1 << 40)
 
 
 # -- the lab's analyses on an imported CrowdPlay folder ------------------------------------------
