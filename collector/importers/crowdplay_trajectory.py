@@ -21,14 +21,14 @@ from collector.inputs import open_regular_file
 
 #: The trajectory file names the release uses, in the order its loader tries them.
 SUFFIXES = (".pickle", ".pickle.gz", ".pickle.bz2")
+#: An agent of a CrowdPlay game: the keys of a step's fields.
+AGENT_NAME = re.compile(r"game_\d{1,3}>player_\d{1,3}")
 #: A trajectory file as stored, and what it decompresses to: a step holds a 100,800-byte
 #: screen, so 4 GiB is about 11 minutes of one game at 60 steps a second.
 MAX_TRAJECTORY_FILE_BYTES = 4 << 30
 MAX_TRAJECTORY_BYTES = 4 << 30
 #: The most steps one trajectory may hold (about 4.6 hours at 60 steps a second).
 MAX_STEPS = 1_000_000
-#: An agent of a CrowdPlay game.
-AGENT_NAME = re.compile(r"game_\d{1,3}>player_\d{1,3}")
 
 
 @dataclass
