@@ -24,6 +24,8 @@ from collector.web.protocol import MAX_MESSAGE_BYTES, ProtocolError, check_messa
 #: Key events: a bucket of this many, refilled at KEY_RATE a second (a person mashing keys
 #: makes ~20 presses, 40 events, a second).
 KEY_BURST, KEY_RATE = 120, 60.0
+#: Each page is pinged this often: the round-trip times stored with its games, and the proof
+#: that it reads what it is sent (PONG_TIMEOUT_S in server.py).
 PING_INTERVAL_S = 0.5
 #: Frames waiting for a slow client beyond this are dropped (never recordings: the game is
 #: recorded on the server whatever the client sees).
@@ -240,5 +242,6 @@ class Connection:
 
 
 def _settle(done: asyncio.Future) -> None:
+    """Mark a session ended (``Connection.done``), once (on the event loop)."""
     if not done.done():
         done.set_result(None)
