@@ -33,7 +33,8 @@ waits for its session to be saved. Reported per N:
   CPU per frame;
 * games' starts (the servers' logs, each worker's line at its exit): games started from a start
   state made off the worker's loop, games reset on it (the ROM loaded there: no state had come),
-  emulators reused from an ended session, made for a game, made while the worker was idle;
+  emulators taken from the worker's spares (made while it was idle, or given back by an ended
+  session), made for a game, made while the worker was idle;
 * files: every session's file present and verified (``replay --verify``: each episode
   re-simulated to its RAM, rewards and stored frames), no journal left, and the server's exit
   line saying every session is saved (with several servers: how many files each holds). Any
@@ -165,13 +166,14 @@ def cpu_seconds(pids: list[int]) -> tuple[float, float]:
 #: What each worker says of its games' starts when it exits (collector/web/workers.py).
 STARTS_LINE = re.compile(
     r"games started from a start state made off its loop (\d+), reset on its loop (\d+) .*"
-    r"states refused (\d+); emulators reused (\d+), made for a game (\d+), made while idle (\d+)"
+    r"states refused (\d+); emulators from the spares (\d+), made for a game (\d+), "
+    r"made while idle (\d+)"
 )
 
 
 def starts_counted(logs: list[str]) -> np.ndarray:
     """The workers' start counts summed: restored, reset on the loop, refused, emulators
-    reused, made for a game, made while idle (zeros from a server without them)."""
+    from the spares, made for a game, made while idle (zeros from a server without them)."""
     found = [m.groups() for text in logs for m in STARTS_LINE.finditer(text)]
     return np.array(found, dtype=np.int64).sum(axis=0) if found else np.zeros(6, np.int64)
 
@@ -375,6 +377,9 @@ def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str], servers
             stop_group(proxy)
     exit_lines = [(c.stdout.read().strip().splitlines() or ["(none)"])[-1] for c in children]
     logs = [f.read_text() for f in log_files]
+    if os.environ.get("BENCH_SERVE_LOGS"):  # a folder to keep the servers' logs in
+        for f in [*log_files, *stats_files]:
+            shutil.copy(f, Path(os.environ["BENCH_SERVE_LOGS"]) / f"{level.name}-{f.name}")
     stats = [json.loads(f.read_text()) for f in stats_files]
     late = np.concatenate([s["lateness_ms"] for s in stats])
     handoff = np.concatenate([s["handoff_ms"] for s in stats])
@@ -495,8 +500,8 @@ def main() -> None:
         "(% of a core) | server CPU per frame (ms): front + workers | a bare GameSession's "
         "(ms): unthrottled / paced at 60 Hz | server vs bare: unthrottled / paced | "
         "nginx CPU per frame (ms) | the clients' CPU (% of a core) | files verified (per server) | "
-        "games started from a start state / reset on the loop; emulators reused / made "
-        "for a game / made idle | load average (1 min) after |"
+        "games started from a start state / reset on the loop; emulators from the spares / "
+        "made for a game / made idle | load average (1 min) after |"
     )
     print("|---" * 21 + "|")
     failed = []

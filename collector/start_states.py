@@ -57,7 +57,7 @@ MAKER_CONFIGS = 4
 MAKER_START_S = 30.0
 #: Spare emulators a worker keeps (each ~10 MB), and how many it makes while idle.
 SPARES_MAX = 4
-SPARES_IDLE = 3
+SPARES_IDLE = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,22 +141,27 @@ def load_start_state(data: Any, seed: int, config: EnvConfig) -> StartState:
 
 
 # -- the maker: a process of the worker's own ----------------------------------------------------
-def maker_main(fd: int, config_json: str, prompt: int = 0) -> None:
+def maker_main(fd: int, config_json: str, prompt: int = 0, stepper=None) -> None:
     """The maker's loop: it makes an emulator of ``config_json`` (its worker's study's), says
     ``"ready"`` on the socket ``fd``, then answers each request ``(config JSON, seed)`` with
     ``(config JSON, seed, what make_start_state made, or a sentence)``. It runs only when no
     game wants the CPU (nice 19), ignores Ctrl-C and SIGTERM (they reach the
     server's whole process group; its worker stops it) and ends when its worker's end of the
     socket closes. Its first ``prompt`` answers (the states of the games a crowd arriving
-    begins) it makes at its worker's priority, the rest at nice 19."""
+    begins) it makes at its worker's priority, the rest at nice 19. ``stepper``: an emulator
+    of ``config_json`` to make them with (a forked maker's copy of its worker's spare)."""
     from collector.env import FrameStepper
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     pipe = Connection(fd)
     steppers: collections.OrderedDict[str, FrameStepper] = collections.OrderedDict()
-    with contextlib.suppress(InvadersError):  # else told with the first request's answer
-        steppers[config_json] = FrameStepper(EnvConfig.from_json(config_json))
+    if stepper is not None:
+        stepper.keeper = None  # this process's own copy
+        steppers[config_json] = stepper
+    else:
+        with contextlib.suppress(InvadersError):  # else told with the first request's answer
+            steppers[config_json] = FrameStepper(EnvConfig.from_json(config_json))
     try:
         pipe.send("ready")
     except OSError:
@@ -246,11 +251,12 @@ class StartStates:
         self.ready_at: float | None = None  # when the maker said it is ready
         self.counts = {"restored": 0, "blocking": 0, "refused": 0}
 
-    def start(self, config: EnvConfig, prompt: int = 0) -> None:
+    def start(self, config: EnvConfig, prompt: int = 0, stepper=None) -> None:
         """Start the maker, with an emulator of ``config``, its first ``prompt`` states made at
         this process's priority: forked from this process (its modules imported already: a
         worker starts with a crowd arriving, when a second import would delay every game's
-        start), else a new Python process."""
+        start; ``stepper``, an emulator of ``config`` made already, is its own copy), else a new
+        Python process."""
         ours, theirs = socket.socketpair()
         self.started_at = time.monotonic()
         if hasattr(os, "fork"):
@@ -263,7 +269,7 @@ class StartStates:
                     os.closerange(fd + 1, os.sysconf("SC_OPEN_MAX"))
                     signal.signal(signal.SIGINT, signal.SIG_IGN)
                     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-                    maker_main(fd, config.to_json(), prompt)
+                    maker_main(fd, config.to_json(), prompt, stepper)
                 finally:
                     os._exit(0)  # none of this process's exit handlers
             theirs.close()
@@ -292,6 +298,7 @@ class StartStates:
             with contextlib.suppress(OSError):
                 self.pipe.close()
             self.pipe = None
+        self.ready.clear()  # no emulator state left for the interpreter's exit to find
         if self.process is not None:
             try:
                 self.process.wait(5.0)
@@ -407,14 +414,15 @@ class StartStates:
 
 class SpareSteppers:
     """A worker's idle emulators, by environment config, at most :data:`SPARES_MAX`. A session
-    takes one for its first game (one made there and then, counted ``made_in_play``, if none is
-    spare) and its stepper comes back when the session closes it (``close`` hands it back, from
-    whichever thread finishes the session's file); one more than the pool holds is closed."""
+    takes one for its first game (counted ``spare``; one made there and then, counted
+    ``made_in_play``, if none is) and its stepper comes back when the session closes it
+    (``close`` hands it back, from whichever thread finishes the session's file); one more than
+    the pool holds is closed."""
 
     def __init__(self):
         self.lock = threading.Lock()
         self.spares: list = []
-        self.counts = {"reused": 0, "made_in_play": 0, "made_idle": 0}
+        self.counts = {"spare": 0, "made_in_play": 0, "made_idle": 0}
 
     def take(self, config: EnvConfig, start_states=None):
         from collector.env import FrameStepper
@@ -423,7 +431,7 @@ class SpareSteppers:
             stepper = next((s for s in self.spares if s.config == config), None)
             if stepper is not None:
                 self.spares.remove(stepper)
-                self.counts["reused"] += 1
+                self.counts["spare"] += 1
         if stepper is None:
             stepper = FrameStepper(config)
             self.counts["made_in_play"] += 1

@@ -97,7 +97,7 @@ def test_served_games_start_from_states_made_off_the_loop_on_kept_emulators(tmp_
         # Every game began from a state (its keys waited for it), the second session on the
         # emulator the first one gave back; the page saw each game's reset screen first.
         assert worker.states.counts == {"restored": 4, "blocking": 0, "refused": 0}
-        assert worker.spares.counts == {"reused": 1, "made_in_play": 1, "made_idle": 0}
+        assert worker.spares.counts == {"spare": 2, "made_in_play": 0, "made_idle": 1}
         seeds, indices = zip(*shown, *shown2, strict=True)
         for seed, screen, reset in zip(seeds, indices, reset_screens(seeds), strict=True):
             assert np.array_equal(screen, reset), seed

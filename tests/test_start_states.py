@@ -125,11 +125,11 @@ def test_spares_are_reused_and_their_number_bounded(monkeypatch):
     monkeypatch.setattr(start_states, "SPARES_MAX", 1)
     spares = SpareSteppers()
     first = spares.take(PLAIN)
-    assert spares.counts == {"reused": 0, "made_in_play": 1, "made_idle": 0}
+    assert spares.counts == {"spare": 0, "made_in_play": 1, "made_idle": 0}
     first.close()  # back to the pool, its emulator open
     first.close()  # closed twice (a failure path): still one spare
     assert spares.spares == [first] and spares.take(PLAIN) is first
-    assert spares.counts["reused"] == 1
+    assert spares.counts["spare"] == 1
     second = spares.take(PLAIN)  # none spare: made now, counted
     first.close()
     second.close()  # the pool is full: this one is closed for good

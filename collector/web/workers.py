@@ -265,7 +265,10 @@ class Worker:
         # now: a session that arrives takes one, its first game's start already made.
         self.seeds: collections.deque[int] = collections.deque()
         if start_states:
-            self.states.start(self.config, prompt=SEEDS_AHEAD + 2)
+            # The maker, forked, makes its states with its own copy of this first spare.
+            self.make_spare()
+            spare = self.spares.spares[0] if self.spares.spares else None
+            self.states.start(self.config, prompt=SEEDS_AHEAD, stepper=spare)
             for _ in range(SEEDS_AHEAD):
                 self.draw_seed()
         worker = self
@@ -447,7 +450,7 @@ class Worker:
         return (
             f"worker process {os.getpid()}: games started from a start state made off its "
             f"loop {st['restored']}, reset on its loop {st['blocking']} (their state had not "
-            f"come), states refused {st['refused']}; emulators reused {sp['reused']}, made "
+            f"come), states refused {st['refused']}; emulators from the spares {sp['spare']}, made "
             f"for a game {sp['made_in_play']}, made while idle {sp['made_idle']}"
         )
 
@@ -524,7 +527,8 @@ def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
     start_states = os.environ.get(START_STATES_ENV, "1") != "0"
     worker = Worker(pipe, study, out_dir, fps, allow_slow, frame_level, start_states)
     try:
-        worker.make_spare()  # for the first session; more while the worker is idle
+        if not start_states:
+            worker.make_spare()  # for the first session (with them, made already); more idle
         # What start-up made (modules, the emulator's tables) is never garbage: frozen, so that
         # a collection walks only what the sessions make (a full one took 73-85 ms, all late).
         gc.collect()
