@@ -6,13 +6,14 @@ other games of that worker wait: ``FrameStepper.reset(seed)`` is gymnasium's see
 session's first game also makes its emulator (``make_env``). Two things take both off the loop:
 
 * **Start states**: the emulator's state right after ``reset(seed)`` (its no-op starts and its
-  random generator included: ``cloneState(include_rng=True)``, ~14 KB) is made by a *maker*, a
-  process of the worker's own (:func:`maker_main`) at nice 19, for the seeds a session
-  will need (its current and next games': a session's game ``i`` uses ``base_seed + i``), and
-  sent back as bytes. :class:`StartStates` asks for them, checks each (:func:`load_start_state`)
-  and hands it to the session's :class:`collector.env.FrameStepper`, which restores it
-  (``restoreState``, ~0.1 ms) instead of resetting. A game whose state has not come is reset
-  as before, and counted.
+  random generator included: ``cloneState(include_rng=True)``, ~14 KB) and its screen are made
+  by a *maker*, a process forked from the worker (:func:`maker_main`, nice 19 after its first
+  two), for the seeds a session will need (its first game's, its base seed drawn ahead; the
+  next game's while the last one's score shows: a session's game ``i`` uses ``base_seed +
+  i``), and sent back as bytes. :class:`StartStates` asks for them, checks each
+  (:func:`load_start_state`) and hands it to the session's
+  :class:`collector.env.FrameStepper`, which restores it (``restoreState``, ~0.1 ms) instead
+  of resetting. A game whose state has not come is reset as before, and counted.
 * **Spare emulators** (:class:`SpareSteppers`): a session's stepper goes back to its worker when
   the session ends and serves the next one (a restored state makes what it played before
   irrelevant: tests/test_start_states.py proves it bit for bit); a worker makes spares while it
@@ -395,11 +396,10 @@ class StartStates:
 
     # -- using ----------------------------------------------------------------------------------
     def take(self, config: EnvConfig, seed: int):
-        """``seed``'s checked state (kept: a restarted game uses it again) and the next game's
-        asked for; None, counted, when it has not come (the stepper resets the blocking way)."""
+        """``seed``'s checked state (kept: a restarted game uses it again); None, counted, when
+        it has not come (the stepper resets the blocking way)."""
         key = (config.to_json(), int(seed))
         state = self.ready.get(key)
-        self.want(config, seed + 1)
         if state is None:
             self.counts["blocking"] += 1
             return None

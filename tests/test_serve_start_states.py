@@ -129,16 +129,16 @@ def test_a_state_not_come_in_time_or_refused_is_reset_on_the_loop_counted(tmp_pa
         assert conn.session.state == "start"  # Enter waits for the state...
         until(worker, lambda: conn.session.state == "playing", "game")  # ...0.2 s at most
         assert worker.states.counts == {"restored": 0, "blocking": 1, "refused": 0}
-        # The next game's state comes, but broken: refused in one sentence, reset on the loop.
+        # The first game's state comes, but broken: refused in one sentence.
         key = maker.recv()
         assert key == (CONFIG.to_json(), conn.session.base_seed)  # the first game's, unanswered
         maker.send((*key, (b"x", b"", b"")))
         until(worker, lambda: worker.states.counts["refused"] == 1, "refusal")
-        key = maker.recv()  # then the next game's is asked for
+        until(worker, lambda: conn.session.state == "game_over", "game over")
+        key = maker.recv()  # the next game's, asked for once the first has ended
         assert key[1] == conn.session.base_seed + 1
         maker.send((*key, "making a start state failed: a test"))
         until(worker, lambda: worker.states.counts["refused"] == 2, "refusal")
-        until(worker, lambda: conn.session.state == "game_over", "game over")
         conn.keys.append(KeyInput("Enter", True, ""))
         until(worker, lambda: conn.session.state == "playing", "second game")
         assert worker.states.counts == {"restored": 0, "blocking": 2, "refused": 2}

@@ -64,7 +64,8 @@ START_WAIT_S = 120.0
 #: on the loop (the ROM loaded: ~0.2 s holding the GIL, every other game of the worker waits).
 #: The keys wait meanwhile (in order): only the screen before the game shows a little longer.
 STATE_WAIT_S = 1.0
-#: Base seeds a worker draws ahead, their first games' start states made before anyone comes.
+#: Base seeds a worker draws ahead (at its start, and again while it has no session), their
+#: first games' start states made before anyone comes.
 SEEDS_AHEAD = 2
 #: Set to 0 in a server's environment: no start states (every game reset on the loop), to
 #: measure what they change (benchmarks/RESULTS.md).
@@ -131,6 +132,7 @@ class WorkerConnection:
         self.session: Any = None
         self.screen: Any = None
         self.finaliser: threading.Thread | None = None
+        self.next_asked = -1  # the game whose next one's start state was asked for
         self.inline = False  # end_session runs in line (the session is being closed)
         self.finalise_error: BaseException | None = None
         self._name = Connection.name
@@ -318,7 +320,6 @@ class Worker:
         conn = WorkerConnection(self, number, participant, user_agent)
         if options.get("seed") is None and self.seeds:
             options = {**options, "seed": self.seeds.popleft()}  # its first game's state asked
-            self.draw_seed()
         try:
             session = self.session_class.__new__(self.session_class)
             session.conn = conn
@@ -338,7 +339,6 @@ class Worker:
         conn.session, conn.screen = session, self.screen_class(conn)
         self.sessions[number] = conn
         self.states.want(session.config, session.base_seed, urgent=True)  # its first game's
-        self.states.want(session.config, session.base_seed + 1)
 
     def waiting(self, timeout: float) -> bool:
         """Whether the front has sent something, waiting up to ``timeout`` s for it: select's
@@ -411,6 +411,8 @@ class Worker:
                     self.host.count(frames_recorded=max(session.recorder.frames - frames, 0))
                 if conn.finaliser is not None or session.state == "done":
                     return  # told at the next tick, once the file is finished
+                if session.state == "game_over" and conn.next_asked != session.episode_index:
+                    self.ask_next(conn)
                 conn.screen.game_frame(session, due)
                 conn.screen.texts(session, session.state)
                 session.pace()  # a TickPacer: counts a late frame, never sleeps
@@ -435,6 +437,15 @@ class Worker:
             self.states.hurry(s.config, seed)
             return []
         return conn.drain_inputs()
+
+    def ask_next(self, conn: WorkerConnection) -> None:
+        """A game just ended: the next one's start state, made while its score shows (asked
+        earlier, it would be made during play: CPU the games then want, for a game that may
+        never come)."""
+        s = conn.session
+        conn.next_asked = s.episode_index
+        if s.max_episodes is None or s.episode_index < s.max_episodes:
+            self.states.want(s.config, s.base_seed + s.episode_index, urgent=True)
 
     def make_spare(self) -> None:
         """One spare emulator more, while no game is stepped (it takes ~0.2 s)."""
@@ -490,6 +501,8 @@ class Worker:
             if not self.sessions:
                 if self.exiting or not front:
                     break
+                if self.states.pipe is not None and len(self.seeds) < SEEDS_AHEAD:
+                    self.draw_seed()  # for the next session to come
                 if not self.spares_failed and self.spares.short(self.config):
                     self.make_spare()  # no game to stall
                     front = self.read(0)
