@@ -4,7 +4,7 @@ one resumable command.
 
     python benchmarks/per_player_imitators.py --out runs/pp [--data DIR] [--players P01 ...]
         [--recipes bc kl gail] [--observation objects] [--episodes 10] [--print-plan]
-        [--scoring-sessions N [--val-fraction X]] [--rollout-seed S]
+        [--scoring-sessions N [--val-fraction X]] [--rollout-seed S] [--bc-seed S]
 
 **Train / selection / scoring** (``--scoring-sessions N``, for a cohort recorded with
 ``invaders cohort --sessions K``, K > N): every player's last N sessions are its **scoring**
@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 from pathlib import Path
 
@@ -71,6 +72,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--pooled-updates", type=int, default=1500, help="pooled objects BC updates")
     ap.add_argument("--bc-updates", type=int, default=300, help="per-player BC updates")
     ap.add_argument("--bc-learning-rate", default="1e-4", help="per-player BC learning rate")
+    ap.add_argument(
+        "--bc-seed", type=int, default=0,
+        help="per-player BC's --seed (its batches; 0: train's default, folders bc-P; else "
+        "bc-P-seedS, and the recipes' evaluations eval-RECIPE-seedS)",
+    )  # fmt: skip
     ap.add_argument("--kl-steps", type=int, default=20000, help="KL-A2C agent steps per run")
     ap.add_argument("--kl-coef", default="1", help="KL-A2C's BETA")
     ap.add_argument("--gail-steps", type=int, default=10000, help="GAIL agent steps per run")
@@ -80,7 +86,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument(
         "--rollout-seed", type=int, default=0,
         help="seed of the first rollout episode (0, evaluate's default: folders eval-RECIPE; "
-        "else eval-RECIPE-seedS)",
+        "else eval-RECIPE-rolloutsS)",
     )  # fmt: skip
     ap.add_argument(
         "--scoring-sessions", type=int, default=0, metavar="N",
@@ -183,20 +189,35 @@ def write_split(out: Path, runs: list[Path], scoring_files: list[Path]) -> dict[
     return table
 
 
+def _same_evaluation(results: Path, runs: list[Path], agents: list[Path | str], args) -> bool:
+    """Whether ``results`` holds an evaluation begun with these runs, rows and rollouts."""
+    try:
+        saved = json.loads((results / "evaluate.json").read_text())["args"]
+        return (
+            saved["per_player"] == [str(r) for r in runs]
+            and saved["agents"] == [str(a) for a in agents]
+            and (saved["episodes"], saved["seed"]) == (args.episodes, args.rollout_seed)
+        )
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
 def evaluate(p: Pipeline, name: str, args, runs: list[Path], agents: list[Path | str], ident):
     """``evaluate --per-player`` of ``runs`` against ``agents`` into ``OUT/name`` (with a
-    ``--rollout-seed``, ``OUT/name-seedS``)."""
+    ``--rollout-seed``, ``OUT/name-rolloutsS``)."""
     params = {"runs": [str(r) for r in runs], "agents": [str(a) for a in agents]}
     params |= {"episodes": args.episodes, "identifier": str(ident)}
     seed = ["--seed", str(args.rollout_seed)] if args.rollout_seed else []
     if args.rollout_seed:  # (absent at 0, so that evaluations begun before it resume)
         params["seed"] = args.rollout_seed
-        name = f"{name}-seed{args.rollout_seed}"
+        name = f"{name}-rollouts{args.rollout_seed}"
     results = p.out / name
     if p.done(name, params):
         p.skip(name)
         return results
-    if (results / "evaluate.json").exists():
+    # resumed only where this same evaluation was interrupted: one of other runs (say, of one
+    # player before all twelve) is played again from the start
+    if _same_evaluation(results, runs, agents, args):
         argv = ["evaluate", "--out", str(results), "--resume", "--device", args.device]
     else:
         argv = ["evaluate", "--data", str(args.data), "--per-player", *map(str, runs)]
@@ -281,21 +302,25 @@ def main(argv: list[str] | None = None) -> int:
         p.skip("identify")
     else:
         argv = ["identify", "train", "--out", str(ident)]
-        if (ident / "checkpoint.pt").exists():
+        interrupted = p.state.get("identify", {}).get("params") == params
+        if interrupted and (ident / "checkpoint.pt").exists():
             argv.append("--resume")
         else:
             argv += [*seen] + (["--overwrite"] if ident.exists() else [])
         p.invaders("identify", params, argv)
     bc_runs = []
+    # another --bc-seed: the per-player runs (and what starts from them) in folders of their own
+    tail = f"-seed{args.bc_seed}" if args.bc_seed else ""
     for player in args.players:
         extra = [*data, "--player", player, "--init-from", str(pooled), "--val-every", "25"]
         extra += ["--learning-rate", args.bc_learning_rate]
-        bc_runs.append(stage_train(p, f"bc-{player}", "bc", args.bc_updates, extra))
+        extra += ["--seed", str(args.bc_seed)] if args.bc_seed else []
+        bc_runs.append(stage_train(p, f"bc-{player}{tail}", "bc", args.bc_updates, extra))
     if not args.print_plan:
         write_split(args.out, [pooled, ident, *bc_runs], scoring)
     evaluations = {}
     if "bc" in args.recipes:
-        results = evaluate(p, "eval-bc", args, bc_runs, [pooled, "uniform"], ident)
+        results = evaluate(p, f"eval-bc{tail}", args, bc_runs, [pooled, "uniform"], ident)
         evaluations["bc"] = results, pooled.name
         report(args, evaluations)
     if "kl" in args.recipes:
@@ -308,9 +333,10 @@ def main(argv: list[str] | None = None) -> int:
         kl_runs = []
         for player, bc in zip(args.players, bc_runs, strict=True):
             extra = [*kl, "--init-from", str(bc), "--kl-to", str(bc)]
-            kl_runs.append(stage_train(p, f"kl-{player}", "a2c", args.kl_steps, extra))
+            kl_runs.append(stage_train(p, f"kl-{player}{tail}", "a2c", args.kl_steps, extra))
         agents = [pooled, pooled_kl, "uniform"]
-        evaluations["kl"] = evaluate(p, "eval-kl", args, kl_runs, agents, ident), pooled_kl.name
+        results = evaluate(p, f"eval-kl{tail}", args, kl_runs, agents, ident)
+        evaluations["kl"] = results, pooled_kl.name
         report(args, evaluations)
     if "gail" in args.recipes:
         gail = [*data, "--generator", "a2c", *A2C_SHAPE[:4], "--g-steps", "3", "--d-steps", "1"]
@@ -318,8 +344,9 @@ def main(argv: list[str] | None = None) -> int:
         gail_runs = []
         for player, bc in zip(args.players, bc_runs, strict=True):
             extra = [*gail, "--player", player, "--init-from", str(bc)]
-            gail_runs.append(stage_train(p, f"gail-{player}", "gail", args.gail_steps, extra))
-        results = evaluate(p, "eval-gail", args, gail_runs, [pooled, "uniform"], ident)
+            name = f"gail-{player}{tail}"
+            gail_runs.append(stage_train(p, name, "gail", args.gail_steps, extra))
+        results = evaluate(p, f"eval-gail{tail}", args, gail_runs, [pooled, "uniform"], ident)
         evaluations["gail"] = results, pooled.name  # no pooled GAIL: the pooled BC it starts from
         report(args, evaluations)
     return 0

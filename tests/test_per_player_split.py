@@ -70,3 +70,24 @@ def test_evaluate_scores_on_the_unseen_episodes_where_there_are_any_else_on_vali
     # every episode seen (runs trained on all of --data): the imitator's validation episodes
     assert held_out_keys([a, b, c], {a, b, c}, {c}) == ({c}, "validation")
     assert held_out_keys([a, b], {a, b}, set()) == (set(), "validation")
+
+
+def test_an_evaluation_of_other_runs_is_begun_again_not_resumed(tmp_path):
+    """One player's evaluation, then all twelve's into the same folder: the benchmark resumes
+    only an evaluation begun with the same runs, rows and rollouts (it once resumed the one
+    player's and would have marked all twelve done)."""
+    import argparse
+    import json
+
+    bench = _benchmark()
+    args = argparse.Namespace(episodes=10, rollout_seed=0)
+    runs, agents = [tmp_path / "bc-P01"], [tmp_path / "pooled-bc", "uniform"]
+    assert not bench._same_evaluation(tmp_path, runs, agents, args)  # no evaluate.json
+    saved = {"per_player": [str(r) for r in runs], "agents": [str(a) for a in agents]}
+    saved |= {"episodes": 10, "seed": 0}
+    (tmp_path / "evaluate.json").write_text(json.dumps({"args": saved}))
+    assert bench._same_evaluation(tmp_path, runs, agents, args)
+    assert not bench._same_evaluation(tmp_path, [*runs, tmp_path / "bc-P02"], agents, args)
+    assert not bench._same_evaluation(
+        tmp_path, runs, agents, argparse.Namespace(episodes=10, rollout_seed=1000)
+    )
