@@ -340,7 +340,8 @@ class StartStates:
             self.urgent.appendleft(key)
 
     def _send_next(self) -> None:
-        while self.ready_at is not None and self.in_flight is None and (self.urgent or self.later):
+        # Sent before the maker says it is ready too: its socket keeps them until it reads.
+        while self.in_flight is None and (self.urgent or self.later):
             key = (self.urgent or self.later).popleft()
             if key not in self.asked:
                 continue  # already here (asked twice)

@@ -60,10 +60,12 @@ STOP_WAIT_S = 60.0
 #: How long a session waits for a worker to be ready (they start with the server: seconds).
 START_WAIT_S = 120.0
 #: How long a game about to begin (Enter on the start or game-over screen) waits for its start
-#: state, asked for when its session opened or its previous game began; after that it is reset
-#: on the loop (the ROM loaded: ~0.2 s holding the GIL, every other game of the worker waits).
-#: The keys wait meanwhile (in order): only the screen before the game shows a little longer.
-STATE_WAIT_S = 1.0
+#: state (from when it was asked for, or the maker became ready); after that it is reset on the
+#: loop (the ROM loaded: ~0.2 s holding the GIL, every other game of the worker waits). The
+#: keys wait meanwhile (in order): only the screen before the game shows a little longer. 1 s
+#: was too short when a crowd arrives with the server: 8 makers then make 16 states at once on
+#: 2 cores (>= 1.6 s), and half the first games were reset on their loops.
+STATE_WAIT_S = 2.0
 #: Base seeds a worker draws ahead (at its start, and again while it has no session), their
 #: first games' start states made before anyone comes.
 SEEDS_AHEAD = 2
