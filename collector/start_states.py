@@ -7,13 +7,12 @@ session's first game also makes its emulator (``make_env``). Two things take bot
 
 * **Start states**: the emulator's state right after ``reset(seed)`` (its no-op starts and its
   random generator included: ``cloneState(include_rng=True)``, ~14 KB) and its screen are made
-  by a *maker*, a process forked from the worker (:func:`maker_main`, nice 19 after its first
-  two), for the seeds a session will need (its first game's, its base seed drawn ahead; the
-  next game's while the last one's score shows: a session's game ``i`` uses ``base_seed +
-  i``), and sent back as bytes. :class:`StartStates` asks for them, checks each
-  (:func:`load_start_state`) and hands it to the session's
-  :class:`collector.env.FrameStepper`, which restores it (``restoreState``, ~0.1 ms) instead
-  of resetting. A game whose state has not come is reset as before, and counted.
+  by a *maker*, a process forked from the worker (:func:`maker_main`), for the seeds a session
+  will need (its first game's, its base seed drawn ahead; the next game's while the last one's
+  score shows: a session's game ``i`` uses ``base_seed + i``), and sent back as bytes.
+  :class:`StartStates` asks for them, checks each (:func:`load_start_state`) and hands it to
+  the session's :class:`collector.env.FrameStepper`, which restores it (``restoreState``,
+  ~0.1 ms) instead of resetting. A game whose state has not come is reset as before, counted.
 * **Spare emulators** (:class:`SpareSteppers`): a session's stepper goes back to its worker when
   the session ends and serves the next one (a restored state makes what it played before
   irrelevant: tests/test_start_states.py proves it bit for bit); a worker makes spares while it
@@ -58,7 +57,7 @@ MAKER_CONFIGS = 4
 MAKER_START_S = 30.0
 #: Spare emulators a worker keeps (each ~10 MB), and how many it makes while idle.
 SPARES_MAX = 4
-SPARES_IDLE = 2
+SPARES_IDLE = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,15 +141,16 @@ def load_start_state(data: Any, seed: int, config: EnvConfig) -> StartState:
 
 
 # -- the maker: a process of the worker's own ----------------------------------------------------
-def maker_main(fd: int, config_json: str, prompt: int = 0, stepper=None) -> None:
+def maker_main(fd: int, config_json: str, stepper=None) -> None:
     """The maker's loop: it makes an emulator of ``config_json`` (its worker's study's), says
     ``"ready"`` on the socket ``fd``, then answers each request ``(config JSON, seed)`` with
-    ``(config JSON, seed, what make_start_state made, or a sentence)``. It runs only when no
-    game wants the CPU (nice 19), ignores Ctrl-C and SIGTERM (they reach the
-    server's whole process group; its worker stops it) and ends when its worker's end of the
-    socket closes. Its first ``prompt`` answers (the states of the games a crowd arriving
-    begins) it makes at its worker's priority, the rest at nice 19. ``stepper``: an emulator
-    of ``config_json`` to make them with (a forked maker's copy of its worker's spare)."""
+    ``(config JSON, seed, what make_start_state made, or a sentence)``, at its worker's
+    priority: every state it is asked for is one a game waits for, or made while the worker
+    is idle (at nice 19, or SCHED_IDLE, it starved when 32 games played, and half their first
+    games were reset on their loops). It ignores Ctrl-C and SIGTERM (they reach the server's
+    whole process group; its worker stops it) and ends when its worker's end of the socket
+    closes. ``stepper``: an emulator of ``config_json`` to make them with (a forked maker's
+    copy of its worker's spare)."""
     from collector.env import FrameStepper
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -167,19 +167,11 @@ def maker_main(fd: int, config_json: str, prompt: int = 0, stepper=None) -> None
         pipe.send("ready")
     except OSError:
         return
-    answered = 0
     while True:
-        if answered == prompt:
-            # Nice 19, not SCHED_IDLE: in the server's autogroup it yields to every game, yet
-            # gets a share when the machine is busy (at SCHED_IDLE any other job starved it,
-            # and the games it was making states for were reset on their loops).
-            with contextlib.suppress(OSError):
-                os.nice(19)
         try:
             request = pipe.recv()
         except (EOFError, OSError):
             break
-        answered += 1
         key = request if isinstance(request, tuple) and len(request) == 2 else (None, None)
         config_json, seed = key
         try:
@@ -252,12 +244,11 @@ class StartStates:
         self.ready_at: float | None = None  # when the maker said it is ready
         self.counts = {"restored": 0, "blocking": 0, "refused": 0}
 
-    def start(self, config: EnvConfig, prompt: int = 0, stepper=None) -> None:
-        """Start the maker, with an emulator of ``config``, its first ``prompt`` states made at
-        this process's priority: forked from this process (its modules imported already: a
-        worker starts with a crowd arriving, when a second import would delay every game's
-        start; ``stepper``, an emulator of ``config`` made already, is its own copy), else a new
-        Python process."""
+    def start(self, config: EnvConfig, stepper=None) -> None:
+        """Start the maker, with an emulator of ``config``: forked from this process (its
+        modules imported already: a worker starts with a crowd arriving, when a second import
+        would delay every game's start; ``stepper``, an emulator of ``config`` made already, is
+        its own copy), else a new Python process."""
         ours, theirs = socket.socketpair()
         self.started_at = time.monotonic()
         if hasattr(os, "fork"):
@@ -270,7 +261,7 @@ class StartStates:
                     os.closerange(fd + 1, os.sysconf("SC_OPEN_MAX"))
                     signal.signal(signal.SIGINT, signal.SIG_IGN)
                     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-                    maker_main(fd, config.to_json(), prompt, stepper)
+                    maker_main(fd, config.to_json(), stepper)
                 finally:
                     os._exit(0)  # none of this process's exit handlers
             theirs.close()
@@ -281,7 +272,7 @@ class StartStates:
             "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
             "signal.signal(signal.SIGTERM, signal.SIG_IGN); "
             "from collector.start_states import maker_main; "
-            f"maker_main({theirs.fileno()}, {config.to_json()!r}, {prompt})"
+            f"maker_main({theirs.fileno()}, {config.to_json()!r})"
         )
         self.process = subprocess.Popen(
             [sys.executable, "-c", code], pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL,

@@ -272,7 +272,7 @@ class Worker:
             # The maker, forked, makes its states with its own copy of this first spare.
             self.make_spare()
             spare = self.spares.spares[0] if self.spares.spares else None
-            self.states.start(self.config, prompt=SEEDS_AHEAD, stepper=spare)
+            self.states.start(self.config, stepper=spare)
             for _ in range(SEEDS_AHEAD):
                 self.draw_seed()
         worker = self
