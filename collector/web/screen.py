@@ -62,7 +62,7 @@ class Screen:
             self.conn.send(bytes([FRAME_BLANK]), frame=False)
             return
         stepper = session.recorder.stepper
-        stepper.ale.getScreen(self.indices)
+        stepper.screen_indices(self.indices)  # a restored start's first screen too
         flat = self.indices.ravel()
         if not self.frames:
             entries = [[register, *rgb] for register, rgb in ALE_RGB.items()]

@@ -212,37 +212,6 @@ def _worker_session_class():
     return WorkerGameSession
 
 
-class _StartScreen:
-    """What ``Screen.game_frame`` reads a restored game's first screen from (it reads the
-    emulator's, whose frame buffer a restored state does not set): the start's indices."""
-
-    def __init__(self, stepper):
-        self.stepper = stepper
-
-    def getScreen(self, out) -> None:  # the emulator's name
-        self.stepper.screen_indices(out)
-
-
-def _worker_screen_class():
-    from collector.web.server import Screen
-
-    class WorkerScreen(Screen):
-        """A :class:`Screen` that shows a game started from a start state right from its first
-        frame (the one frame whose screen is the state's, not the emulator's)."""
-
-        def game_frame(self, session, due: float) -> None:
-            stepper = session.recorder.stepper if session.recorder is not None else None
-            if stepper is None or not stepper.at_restored_start:
-                return super().game_frame(session, due)
-            ale, stepper.ale = stepper.ale, _StartScreen(stepper)
-            try:
-                super().game_frame(session, due)
-            finally:
-                stepper.ale = ale
-
-    return WorkerScreen
-
-
 class Worker:
     """One worker process's sessions and tick loop (``host`` is a StudyServer without judging
     whose count and log go to the front)."""
@@ -258,7 +227,6 @@ class Worker:
         self.counts: dict[str, int] = {}
         self.sessions: dict[int, WorkerConnection] = {}
         self.session_class = _worker_session_class()
-        self.screen_class = _worker_screen_class()
         self.config = study.env
         # Emulators kept between sessions, and games' start states made off this loop by a
         # process of this worker's own (collector/start_states.py): no ROM load on the loop.
@@ -319,6 +287,8 @@ class Worker:
         self.states.want(self.config, seed)
 
     def open(self, number: int, participant: str | None, user_agent: str, options: dict) -> None:
+        from collector.web.server import Screen
+
         conn = WorkerConnection(self, number, participant, user_agent)
         if options.get("seed") is None and self.seeds:
             options = {**options, "seed": self.seeds.popleft()}  # its first game's state asked
@@ -338,7 +308,7 @@ class Worker:
             self.outgoing.append(("log", f"{conn.name}: the session failed to start: {exc!r}"))
             self.outgoing.append(("error", number, NOT_RECORDED))
             return
-        conn.session, conn.screen = session, self.screen_class(conn)
+        conn.session, conn.screen = session, Screen(conn)
         self.sessions[number] = conn
         self.states.want(session.config, session.base_seed, urgent=True)  # its first game's
 
