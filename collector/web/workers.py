@@ -19,6 +19,9 @@ recover``, each page is told in one sentence, the log names each journal, the ex
 them, and a new worker takes its place. Workers ignore SIGINT and SIGTERM (Ctrl-C reaches the
 whole process group): the front tells them to stop, they finalise every session and exit, and
 the front waits for them; a worker whose front has gone (its pipe closed) does the same.
+
+No ROM is loaded on a worker's loop: its games start from start states made by a process
+forked from it, on emulators it keeps between sessions (collector/start_states.py).
 """
 
 from __future__ import annotations
