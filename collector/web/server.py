@@ -41,16 +41,11 @@ from collector.judging import JudgingStudy
 from collector.recording import RecordingWriter
 from collector.settings import check_number
 from collector.text import check_player_name
-
-# (_STOP, _settle, NOT_RECORDED, WebGameSession and Screen: collector.web.workers imports them
-# from here.)
-from collector.web.connection import _STOP, Connection, _settle  # noqa: F401
-from collector.web.endings import NOT_RECORDED, end_play  # noqa: F401
+from collector.web.connection import Connection
 from collector.web.limits import AddressLimit, client_address
-from collector.web.page_sessions import JudgeClaims, WebGameSession  # noqa: F401
+from collector.web.page_sessions import JudgeClaims
 from collector.web.protocol import ALLOWED_CODES, MAX_MESSAGE_BYTES, clean_user_agent, close_reason
 from collector.web.recordings import games_played, open_session_file
-from collector.web.screen import Screen  # noqa: F401
 from collector.web.stats import ServerStats
 from collector.web.study import Study
 from collector.web.threaded import new_session, run_session
@@ -392,10 +387,6 @@ class StudyServer:
     def open_recording(self, session: GameSession) -> RecordingWriter:
         """A new file for a play session of this server (:func:`open_session_file`)."""
         return open_session_file(self.out_dir, session, self.frame_level)
-
-    def _end_play(self, conn: Connection, session: GameSession, failure: str | None) -> None:
-        """:func:`collector.web.endings.end_play` (a worker process's sessions end through it)."""
-        end_play(self, conn, session, failure)
 
     async def _shutdown(self, app: web.Application) -> None:
         """Every session still open ends as if its tab closed: recordings are finalised, and

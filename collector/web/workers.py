@@ -8,8 +8,8 @@ deadline pacer (:class:`collector.recorder.Pacer`'s schedule and late-frame rule
 session, each with its own phase spread over the 60 Hz period): it sleeps until the earliest
 deadline (or a message from the front), then, for each session whose frame is due, the keys that
 arrived, one emulator frame, what the screen shows, sent at once. The session is the same
-:class:`collector.web.server.WebGameSession` (its recording, file names and endings unchanged);
-its ending is told by the same code (``StudyServer._end_play``).
+:class:`collector.web.page_sessions.WebGameSession` (its recording, file names and endings
+unchanged); its ending is told by the same code (:func:`collector.web.endings.end_play`).
 
 Between the front and a worker, one pipe: keys, round-trip times and stops in; each pass's
 compressed frames and texts out as one message. The recording is written and finalised in the
@@ -121,11 +121,12 @@ class TickPacer(Pacer):
 
 
 class WorkerConnection:
-    """A session's side of its connection in a worker: what ``StudyServer._end_play``, the
-    :class:`Screen` and the session's attributes need of a :class:`Connection`."""
+    """A session's side of its connection in a worker: what
+    :func:`~collector.web.endings.end_play`, the :class:`Screen` and the session's attributes
+    need of a :class:`Connection`."""
 
     def __init__(self, worker: Worker, number: int, participant: str | None, user_agent: str):
-        from collector.web.server import Connection
+        from collector.web.connection import Connection
 
         self.worker = worker
         self.number = number
@@ -158,7 +159,7 @@ class WorkerConnection:
 
 
 def _worker_session_class():
-    from collector.web.server import WebGameSession
+    from collector.web.page_sessions import WebGameSession
 
     class WorkerGameSession(WebGameSession):
         """A :class:`WebGameSession` paced by its worker's tick, whose finalising (the file
@@ -290,7 +291,7 @@ class Worker:
         self.states.want(self.config, seed)
 
     def open(self, number: int, participant: str | None, user_agent: str, options: dict) -> None:
-        from collector.web.server import Screen
+        from collector.web.screen import Screen
 
         conn = WorkerConnection(self, number, participant, user_agent)
         if options.get("seed") is None and self.seeds:
@@ -306,7 +307,7 @@ class Worker:
             self.outgoing.append(("error", number, str(exc)))
             return
         except Exception as exc:  # a bug: this session is refused, the worker goes on
-            from collector.web.server import NOT_RECORDED
+            from collector.web.endings import NOT_RECORDED
 
             self.outgoing.append(("log", f"{conn.name}: the session failed to start: {exc!r}"))
             self.outgoing.append(("error", number, NOT_RECORDED))
@@ -441,7 +442,7 @@ class Worker:
         )
 
     def finish(self, conn: WorkerConnection, failure: str | None) -> None:
-        """As the thread of a session ends in ``StudyServer._run_session``."""
+        """As the thread of a session ends in :func:`collector.web.threaded.run_session`."""
         session = conn.session
         conn.inline = True
         try:
@@ -451,7 +452,9 @@ class Worker:
         except Exception as exc:
             failure = failure or f"closing the session failed: {exc!r}"
         try:
-            self.host._end_play(conn, session, failure)
+            from collector.web.endings import end_play
+
+            end_play(self.host, conn, session, failure)
         except Exception as exc:  # still the end of the session: the front settles it
             self.outgoing.append(("log", f"{conn.name}: telling its end failed: {exc!r}"))
         self.outgoing.append(("done", conn.number))
@@ -642,7 +645,7 @@ class WorkerPool:
             self._gone(worker)
 
     def _deliver(self, worker: WorkerHandle, item: tuple) -> None:
-        from collector.web.server import _STOP, _settle
+        from collector.web.connection import _STOP, _settle
 
         kind, server = item[0], self.server
         if kind == "out":
@@ -671,7 +674,8 @@ class WorkerPool:
         """A worker ended (or its pipe broke) with sessions open: each page is told, each
         journal named in the log and counted; a new worker takes its place unless stopping."""
         from collector.journal import journal_path
-        from collector.web.server import _STOP, NOT_RECORDED, _settle
+        from collector.web.connection import _STOP, _settle
+        from collector.web.endings import NOT_RECORDED
 
         if worker.gone:
             return
