@@ -332,9 +332,13 @@ def stop_group(child: subprocess.Popen) -> None:
     child.wait(timeout=120)
 
 
-def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str], servers: int) -> dict:
+def run_level(
+    n: int, seconds: float, tmp: Path, serve_flags: list[str], servers: int, pin: bool = False
+) -> dict:
     """N clients against ``servers`` servers (more than one: behind nginx, as
-    docs/nginx-study.conf routes them), each with its own --out."""
+    docs/nginx-study.conf routes them), each with its own --out. ``pin``: server ``k``, its
+    workers and their makers run on core ``k`` only (``taskset``), standing in for one host
+    each."""
     study = tmp / "study.toml"
     study.write_text('[play]\ngames = "unlimited"\n')
     level = Path(tempfile.mkdtemp(prefix=f"level-{n}-{servers}-", dir=tmp))  # N may repeat
@@ -346,8 +350,9 @@ def run_level(n: int, seconds: float, tmp: Path, serve_flags: list[str], servers
             outs.append(level / f"sessions-{k}")
             stats_files.append(level / f"stats-{k}.json")
             log_files.append(level / f"log-{k}.txt")  # its log: the workers' start counts
+            taskset = ["taskset", "-c", str(k % os.cpu_count())] if pin else []
             child = subprocess.Popen(
-                [sys.executable, "-m", "invaders", "serve", "--out", str(outs[-1]),
+                [*taskset, sys.executable, "-m", "invaders", "serve", "--out", str(outs[-1]),
                  "--study", str(study), "--port", "0", "--allow-slow",
                  "--max-sessions", str(max(n, 1) + 4), "--stats-file", str(stats_files[-1]),
                  *(["--trusted-proxy", "127.0.0.1"] if servers > 1 else []), *serve_flags],
@@ -469,6 +474,12 @@ def main() -> None:
         help="each server's --frame-compression (default: its own); the bare GameSession "
         "compresses its frames at the same level",
     )
+    ap.add_argument(
+        "--pin",
+        action="store_true",
+        help="server k (its workers too) on core k only, a stand-in for one host each: with "
+        "--workers 1, one pinned server against two behind nginx shows what a second host adds",
+    )
     ap.add_argument("--baseline-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     level = args.frame_compression
@@ -488,6 +499,7 @@ def main() -> None:
     bare_level = SERVE_FRAME_LEVEL if level is None else level  # the servers' frames' level
     print("load average before: " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
     setup = f"{args.servers} server(s)" + (" behind nginx" if args.proxy else "")
+    setup += ", server k pinned to core k" if args.pin else ""
     print(f"{setup}; the baselines (step, record, encode one frame of a bare GameSession, "
           f"unthrottled and paced at 60 Hz; frames at zlib level {bare_level}, as the servers') "
           "are timed in a fresh process before and after each level")  # fmt: skip
@@ -508,7 +520,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.participants:
             before = fresh_baseline(bare_level)
-            r = run_level(n, args.seconds, Path(tmp), serve_flags, args.servers)
+            r = run_level(n, args.seconds, Path(tmp), serve_flags, args.servers, args.pin)
             cost, paced = (before + fresh_baseline(bare_level)) / 2
             per = r["cpu_s"] / r["window_s"] / n
             fps = r["window_frames"] / r["window_s"] / n
