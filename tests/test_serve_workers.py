@@ -25,16 +25,22 @@ from collector.web.workers import WORKER_DIED_KEPT
 
 
 def worker_pids(server_pid: int) -> list[int]:
-    """The server's worker processes (its children running multiprocessing's spawn)."""
-    found = []
+    """The server's worker processes: the children of its forkserver (a child of the server
+    running multiprocessing's forkserver), or, where workers are spawned, its own children
+    running multiprocessing's spawn."""
+    children: dict[int, list[tuple[int, bytes]]] = {}
     for proc in Path("/proc").glob("[0-9]*"):
         try:
             stat = (proc / "stat").read_text().rsplit(")", 1)[1].split()
             cmdline = (proc / "cmdline").read_bytes()
         except OSError:
             continue
-        if int(stat[1]) == server_pid and b"spawn_main" in cmdline and stat[0] != "Z":
-            found.append(int(proc.name))
+        if stat[0] != "Z":
+            children.setdefault(int(stat[1]), []).append((int(proc.name), cmdline))
+    found = [pid for pid, cmdline in children.get(server_pid, []) if b"spawn_main" in cmdline]
+    for pid, cmdline in children.get(server_pid, []):
+        if b"multiprocessing.forkserver" in cmdline:
+            found += [child for child, _ in children.get(pid, [])]
     return sorted(found)
 
 

@@ -75,6 +75,13 @@ SEEDS_AHEAD = 2
 #: Set to 0 in a server's environment: no start states (every game reset on the loop), to
 #: measure what they change (benchmarks/RESULTS.md).
 START_STATES_ENV = "INVADERS_SERVE_START_STATES"
+#: What a worker runs, imported once by the forkserver that each worker is forked from (where
+#: there is one): a spawned worker imports them itself, ~1 s of CPU each, and the pool grows
+#: while a crowd arrives, so the arrival's games waited for those imports on two cores.
+WORKER_PRELOAD = (
+    "collector.web.workers", "collector.web.server", "collector.web.page_sessions",
+    "collector.start_states", "collector.env", "collector.game", "ale_py", "gymnasium",
+)  # fmt: skip
 NO_WORKER = (
     "The study server cannot run games right now because of a problem on it; please tell the "
     "researchers."
@@ -535,6 +542,17 @@ def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
 
 
 # -- the front's side ---------------------------------------------------------------------------
+def worker_context() -> multiprocessing.context.BaseContext:
+    """Workers forked from a forkserver that has imported :data:`WORKER_PRELOAD` (Linux, macOS),
+    else spawned. Either way a worker shares nothing with the front but its arguments: the
+    forkserver is a fresh process, not a fork of the front with its threads and sockets."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(WORKER_PRELOAD))
+    return context
+
+
 @dataclasses.dataclass
 class WorkerHandle:
     index: int
@@ -556,7 +574,7 @@ class WorkerPool:
         self.server = server
         self.n = n
         self.grow_to = max(grow_to or n, n)  # workers started as participants arrive
-        self.context = multiprocessing.get_context("spawn")
+        self.context = worker_context()
         self.loop: asyncio.AbstractEventLoop | None = None
         self.workers: list[WorkerHandle] = []
         self.started = 0
