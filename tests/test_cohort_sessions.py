@@ -2,7 +2,6 @@
 episodes, with new seeds; K = 1 is the thesis-sized cohort, file for file."""
 
 import dataclasses
-import importlib.util
 from pathlib import Path
 
 import h5py
@@ -23,19 +22,9 @@ from collector.cohort import (
 from collector.env import EnvConfig
 from collector.errors import InvadersError
 from collector.recording import Recording
-from tests.conftest import run_cli
+from tests.conftest import load_benchmark, run_cli
 
 TINY = EnvConfig(max_episode_frames=60)
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _benchmark():
-    spec = importlib.util.spec_from_file_location(
-        "per_player_imitators", ROOT / "benchmarks/per_player_imitators.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 #: the wall-clock stamps of a recording (when it and each episode were made) and the digests
@@ -171,7 +160,7 @@ def test_cli_refuses_sessions_0_and_progress_counts_every_session(tmp_path, monk
 
 def test_the_benchmark_scores_on_the_last_sessions_and_learns_from_the_others(two_sessions):
     out, _ = two_sessions
-    bench = _benchmark()
+    bench = load_benchmark("per_player_imitators")
     learning, scoring = bench.session_files(out, 1)
     assert learning == [participant_path(out, p, 1) for p in SMALL]
     assert scoring == [participant_path(out, p, 2) for p in SMALL]

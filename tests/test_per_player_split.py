@@ -1,24 +1,11 @@
 """The per-player test's split of each player's episodes into train / selection / scoring:
 the benchmark's record of it (``split.json``) and evaluate's choice of held-out episodes."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
 from analysis.per_player import held_out_keys
 from collector.errors import InvadersError
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _benchmark():
-    spec = importlib.util.spec_from_file_location(
-        "per_player_imitators", ROOT / "benchmarks/per_player_imitators.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests.conftest import load_benchmark
 
 
 def data_json(split: dict[str, dict[str, list[int]]]) -> dict:
@@ -36,7 +23,7 @@ def scoring(player: str, episodes: list[int]) -> list[dict]:
 
 
 def test_each_players_three_sets_are_recorded_when_disjoint_and_alike_in_every_run():
-    bench = _benchmark()
+    bench = load_benchmark("per_player_imitators")
     pooled = data_json({"P01": {"train": [0, 2, 3], "val": [1]}, "P02": {"train": [1], "val": [0]}})
     mine = data_json({"P01": {"train": [0, 2, 3], "val": [1]}})  # bc-P01: the same split
     table = bench.episode_split(
@@ -50,7 +37,7 @@ def test_each_players_three_sets_are_recorded_when_disjoint_and_alike_in_every_r
 
 
 def test_an_overlap_or_a_run_split_otherwise_is_refused():
-    bench = _benchmark()
+    bench = load_benchmark("per_player_imitators")
     pooled = data_json({"P01": {"train": [0, 2], "val": [1]}})
     other = data_json({"P01": {"train": [0, 1], "val": [2]}})  # another --val-fraction/seed
     with pytest.raises(InvadersError, match="bc-P01 split P01's episodes otherwise than pooled"):
@@ -79,7 +66,7 @@ def test_an_evaluation_of_other_runs_is_begun_again_not_resumed(tmp_path):
     import argparse
     import json
 
-    bench = _benchmark()
+    bench = load_benchmark("per_player_imitators")
     args = argparse.Namespace(episodes=10, rollout_seed=0)
     runs, agents = [tmp_path / "bc-P01"], [tmp_path / "pooled-bc", "uniform"]
     assert not bench._same_evaluation(tmp_path, runs, agents, args)  # no evaluate.json
