@@ -31,7 +31,7 @@ waits for its session to be saved. Reported per N:
   other processes used while it slept, as a server's frame does), so the ratio is what
   serving a frame costs beyond a bare GameSession's, whatever the frame rate reached; nginx's
   CPU per frame;
-* games' starts (the servers' logs, each worker's line at its exit): games started from a start
+* games' starts (the servers' stats, each worker's counts at its exit): games started from a start
   state made off the worker's loop, games reset on it (the ROM loaded there: no state had come),
   emulators taken from the worker's spares (made while it was idle, or given back by an ended
   session), made for a game, made while the worker was idle;
@@ -163,19 +163,16 @@ def cpu_seconds(pids: list[int]) -> tuple[float, float]:
     return own / tick, below / tick
 
 
-#: What each worker says of its games' starts when it exits (collector/web/workers.py).
-STARTS_LINE = re.compile(
-    r"games started from a start state made off its loop (\d+), reset on its loop (\d+) .*"
-    r"states refused (\d+); emulators from the spares (\d+), made for a game (\d+), "
-    r"made while idle (\d+)"
-)
+#: The servers' counts of their games' starts (``--stats-file``; each worker's at its exit).
+START_COUNTS = (
+    "starts_restored", "starts_on_loop", "states_refused", "emulators_reused",
+    "emulators_made_in_play", "emulators_made_idle",
+)  # fmt: skip
 
 
-def starts_counted(logs: list[str]) -> np.ndarray:
-    """The workers' start counts summed: restored, reset on the loop, refused, emulators
-    from the spares, made for a game, made while idle (zeros from a server without them)."""
-    found = [m.groups() for text in logs for m in STARTS_LINE.finditer(text)]
-    return np.array(found, dtype=np.int64).sum(axis=0) if found else np.zeros(6, np.int64)
+def starts_counted(stats: list[dict]) -> np.ndarray:
+    """The servers' start counts summed, in :data:`START_COUNTS`' order."""
+    return np.array([[s.get(name, 0) for name in START_COUNTS] for s in stats]).sum(axis=0)
 
 
 class Client:
@@ -349,7 +346,7 @@ def run_level(
         for k in range(servers):
             outs.append(level / f"sessions-{k}")
             stats_files.append(level / f"stats-{k}.json")
-            log_files.append(level / f"log-{k}.txt")  # its log: the workers' start counts
+            log_files.append(level / f"log-{k}.txt")  # its log (kept with BENCH_SERVE_LOGS)
             taskset = ["taskset", "-c", str(k % os.cpu_count())] if pin else []
             child = subprocess.Popen(
                 [*taskset, sys.executable, "-m", "invaders", "serve", "--out", str(outs[-1]),
@@ -381,7 +378,6 @@ def run_level(
         if proxy is not None:
             stop_group(proxy)
     exit_lines = [(c.stdout.read().strip().splitlines() or ["(none)"])[-1] for c in children]
-    logs = [f.read_text() for f in log_files]
     if os.environ.get("BENCH_SERVE_LOGS"):  # a folder to keep the servers' logs in
         for f in [*log_files, *stats_files]:
             shutil.copy(f, Path(os.environ["BENCH_SERVE_LOGS"]) / f"{level.name}-{f.name}")
@@ -412,7 +408,7 @@ def run_level(
         saved=sum(s["saved"] for s in stats),
         problems=[p for _, problems in checked for p in problems],
         exit_line="; ".join(exit_lines),
-        starts=starts_counted(logs),
+        starts=starts_counted(stats),
     )
     return got
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
+import re
 import signal
 import socket
 import threading
@@ -272,7 +274,9 @@ def test_sigterm_with_eight_playing_saves_each_and_tells_each_page(tmp_path):
                     await p.press("Enter")
                 if all(q.frames >= 30 for q in players) and not stopped:
                     stopped["at"] = time.monotonic()
-                    served.process.send_signal(signal.SIGTERM)
+                    # The whole group, as a service manager or `kill -- -PGID` does: the
+                    # workers' forkserver gets it too (and must outlive it).
+                    os.killpg(served.process.pid, signal.SIGTERM)
 
             return script
 
@@ -289,6 +293,9 @@ def test_sigterm_with_eight_playing_saves_each_and_tells_each_page(tmp_path):
     files, journals = files_and_journals(tmp_path / "sessions")
     assert len(files) == 8 and journals == [] and "Traceback" not in log
     assert verified(*files)
+    # The front heard every worker to its end: their last words count the 8 games' starts.
+    starts = re.findall(r"start state made off its loop (\d+), reset on its loop (\d+)", log)
+    assert sum(int(a) + int(b) for a, b in starts) == 8, log
 
 
 def test_a_full_disk_is_one_sentence_to_the_page_and_the_journal_recovers(

@@ -19,6 +19,7 @@ pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp
 from collector.env import EnvConfig, FrameStepper
 from collector.screens import KeyInput
 from collector.web import workers
+from collector.web.stats import ServerStats
 from collector.web.study import Study
 
 from .test_serve_safety import verified
@@ -107,6 +108,13 @@ def test_served_games_start_from_states_made_off_the_loop_on_kept_emulators(tmp_
         assert [m["outcome"] for m in ends] == ["saved", "saved"]
         assert verified(first, second)
         assert "start state made off its loop 4, reset on its loop 0" in worker.summary_line()
+        # What the worker tells the front at its exit: fields of the server's --stats-file.
+        counts = worker.start_counts()
+        assert counts == {
+            "starts_restored": 4, "starts_on_loop": 0, "states_refused": 0,
+            "emulators_reused": 2, "emulators_made_in_play": 0, "emulators_made_idle": 1,
+        }  # fmt: skip
+        assert {name: ServerStats(**counts).as_json()[name] for name in counts} == counts
     finally:
         worker.states.close()
         worker.spares.close()
@@ -157,6 +165,8 @@ def test_a_state_not_come_in_time_or_refused_is_reset_on_the_loop_counted(tmp_pa
         assert "reset on its loop 2 (their state had not come), states refused 2" in (
             worker.summary_line()
         )
+        counts = worker.start_counts()
+        assert (counts["starts_on_loop"], counts["states_refused"]) == (2, 2)
     finally:
         worker.states.close()
         worker.spares.close()

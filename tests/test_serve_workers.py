@@ -218,3 +218,18 @@ def test_a_session_finished_on_its_thread_plays_no_frame_after_esc(tmp_path, mon
         assert rec[0].length == played
     assert verified(path)
     pipe.close()
+
+
+def test_sigterm_to_the_group_leaves_the_workers_their_last_word(tmp_path):
+    """SIGTERM to the server's whole process group (a service manager's stop) reaches the
+    workers' forkserver too; it must outlive it, or the front takes the workers for dead
+    (multiprocessing learns a forked worker's exit from its forkserver) and closes their pipes
+    before they have said their last (each worker's count of its games' starts)."""
+    study = study_file(tmp_path, "[play]\ngames = 1\n")
+    with serving(tmp_path, study, "--workers", "2") as served:
+        wait_for(lambda: len(worker_pids(served.process.pid)) == 2, "two workers")
+        os.killpg(served.process.pid, signal.SIGTERM)
+        served.process.wait(timeout=DEADLINE_S)
+        log = served.log()
+    assert served.process.returncode == 0, log
+    assert log.count("games started from a start state made off its loop") == 2, log

@@ -26,6 +26,13 @@ class ServerStats:
     saved: int = 0  # sessions whose file (or answers) were saved
     not_saved: int = 0  # sessions that failed to save (a play session's journal is kept)
     nothing: int = 0  # sessions that recorded nothing (no game begun, no answer given)
+    # How the workers' games started (collector/start_states.py), told by each at its exit:
+    starts_restored: int = 0  # from a start state made off the worker's loop
+    starts_on_loop: int = 0  # reset on the loop (the ROM loaded there: no state had come)
+    states_refused: int = 0  # start states that failed their checks
+    emulators_reused: int = 0  # taken from a worker's spares (made idle, or given back)
+    emulators_made_in_play: int = 0  # made for a game while others played
+    emulators_made_idle: int = 0  # made while the worker had no game
 
     def as_json(self) -> dict[str, Any]:
         return {
@@ -40,6 +47,12 @@ class ServerStats:
             "saved": self.saved,
             "not_saved": self.not_saved,
             "nothing": self.nothing,
+            "starts_restored": self.starts_restored,
+            "starts_on_loop": self.starts_on_loop,
+            "states_refused": self.states_refused,
+            "emulators_reused": self.emulators_reused,
+            "emulators_made_in_play": self.emulators_made_in_play,
+            "emulators_made_idle": self.emulators_made_idle,
         }
 
     def exit_line(self) -> str:

@@ -81,6 +81,7 @@ START_STATES_ENV = "INVADERS_SERVE_START_STATES"
 WORKER_PRELOAD = (
     "collector.web.workers", "collector.web.server", "collector.web.page_sessions",
     "collector.start_states", "collector.env", "collector.game", "ale_py", "gymnasium",
+    "collector.web.worker_forkserver",  # last: the forkserver outlives a SIGTERM to the group
 )  # fmt: skip
 NO_WORKER = (
     "The study server cannot run games right now because of a problem on it; please tell the "
@@ -438,6 +439,15 @@ class Worker:
             self.spares_failed = True
             self.outgoing.append(("log", f"making a spare emulator failed: {exc!r}"))
 
+    def start_counts(self) -> dict[str, int]:
+        """The worker's start states and emulators, as the server's stats count them."""
+        st, sp = self.states.counts, self.spares.counts
+        return {
+            "starts_restored": st["restored"], "starts_on_loop": st["blocking"],
+            "states_refused": st["refused"], "emulators_reused": sp["spare"],
+            "emulators_made_in_play": sp["made_in_play"], "emulators_made_idle": sp["made_idle"],
+        }  # fmt: skip
+
     def summary_line(self) -> str:
         """The worker's start states and emulators, for the server's log (at its exit)."""
         st, sp = self.states.counts, self.spares.counts
@@ -509,7 +519,7 @@ class Worker:
                 front = self.flush()
             else:
                 self.outgoing.clear()
-        self.outgoing.append(("log", self.summary_line()))
+        self.outgoing += [("count", self.start_counts()), ("log", self.summary_line())]
         if front:
             self.flush()
 
