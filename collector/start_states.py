@@ -27,7 +27,6 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
-import functools
 import os
 import signal
 import socket
@@ -96,11 +95,6 @@ def _screen(data: Any, shape: tuple[int, ...], seed: int, what: str) -> np.ndarr
     return np.frombuffer(raw, dtype=np.uint8).reshape(shape)
 
 
-@functools.lru_cache(maxsize=8)
-def _rom_md5(game: str) -> str:
-    return rom_md5(game)
-
-
 def load_start_state(data: Any, seed: int, config: EnvConfig) -> StartState:
     """The start in ``data`` (what :func:`make_start_state` made, from a maker), checked before
     any emulator takes it: three bytes objects of plausible sizes, a state ``ale_py`` reads, as
@@ -122,7 +116,7 @@ def load_start_state(data: Any, seed: int, config: EnvConfig) -> StartState:
             f"the start state of seed {seed} has {len(emulator):,} bytes, outside the "
             f"{STATE_MIN_BYTES:,}-{STATE_MAX_BYTES:,} an emulator state has"
         )
-    if _rom_md5(config.game).encode() not in emulator[:STATE_HEADER_BYTES]:
+    if rom_md5(config.game).encode() not in emulator[:STATE_HEADER_BYTES]:
         raise InvadersError(f"the start state of seed {seed} is not one of this game's emulator")
     try:
         state = ale_py.ALEState(emulator)
@@ -259,8 +253,6 @@ class StartStates:
                     fd = theirs.fileno()
                     os.closerange(3, fd)  # the worker's pipe and files stay the worker's
                     os.closerange(fd + 1, os.sysconf("SC_OPEN_MAX"))
-                    signal.signal(signal.SIGINT, signal.SIG_IGN)
-                    signal.signal(signal.SIGTERM, signal.SIG_IGN)
                     maker_main(fd, config.to_json(), stepper)
                 finally:
                     os._exit(0)  # none of this process's exit handlers
