@@ -79,6 +79,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )  # fmt: skip
     ap.add_argument("--kl-steps", type=int, default=20000, help="KL-A2C agent steps per run")
     ap.add_argument("--kl-coef", default="1", help="KL-A2C's BETA")
+    ap.add_argument(
+        "--kl-val-every", type=int, default=0, metavar="N",
+        help="KL-A2C's --val-every: its likelihood on its --kl-to run's selection episodes "
+        "every N updates, in metrics.csv (0, the default: none)",
+    )  # fmt: skip
     ap.add_argument("--gail-steps", type=int, default=10000, help="GAIL agent steps per run")
     ap.add_argument("--bc-coef", default="0.5", help="GAIL's BC anchor C")
     ap.add_argument("--episodes", type=int, default=10, help="rollouts per evaluated row")
@@ -248,12 +253,17 @@ def summary(out: Path, evaluations: dict[str, tuple[Path, str]]) -> str:
         cols += ["attribution", "both"]
         lines += [f"## {recipe} ({path})", "", "| " + " | ".join(cols) + " |"]
         lines.append("|" + "---|" * len(cols))
-        passing = 0
+        passing, strict = [], []
+        # KL-A2C's pooled row is the pooled KL-A2C; above every pooled row is the stricter test
+        rivals = [n for n in pooled if n != "uniform"]
         for r in rows:
             mine = float(r["imitator_loglik"])
             better = mine > float(r[f"{against}_loglik"])
             attributed = r.get("attribution_pass") == "yes"
-            passing += better and attributed
+            if better and attributed:
+                passing.append(r["player"])
+            if attributed and all(mine > float(r[f"{n}_loglik"]) for n in rivals):
+                strict.append(r["player"])
             kind = r.get("held_out_kind") or "validation"  # (a csv from before it said)
             cells = [r["player"], f"{r['held_out_episodes']} ({kind})", f"{mine:.3f}"]
             cells += [f"{float(r[f'{n}_loglik']):.3f}" for n in pooled]
@@ -267,7 +277,16 @@ def summary(out: Path, evaluations: dict[str, tuple[Path, str]]) -> str:
             cells.append(r.get("attribution_pass") or "undecided")
             cells.append("yes" if better and attributed else "no")
             lines.append("| " + " | ".join(cells) + " |")
-        lines += ["", f"Players passing both: {passing} of {len(rows)}.", ""]
+        lines += [
+            "",
+            f"Players passing both: {len(passing)} of {len(rows)} ({', '.join(passing)}).",
+        ]
+        if rivals != [against]:
+            lines.append(
+                f"Above every pooled row ({', '.join(rivals)}) and attributed: {len(strict)} of "
+                f"{len(rows)} ({', '.join(strict)})."
+            )
+        lines.append("")
     text = "\n".join(lines) + "\n"
     write_text(out / "summary.md", text)
     return text
@@ -326,6 +345,8 @@ def main(argv: list[str] | None = None) -> int:
     if "kl" in args.recipes:
         kl = ["--observation", args.observation, *A2C_SHAPE, *env_flags(args.data)]
         kl += ["--kl-coef", args.kl_coef]
+        # (absent at 0, so that runs trained before the flag resume)
+        kl += ["--val-every", str(args.kl_val_every)] if args.kl_val_every else []
         pooled_kl = stage_train(
             p, "pooled-kl", "a2c", args.kl_steps,
             [*kl, "--init-from", str(pooled), "--kl-to", str(pooled)],

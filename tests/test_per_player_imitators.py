@@ -50,3 +50,41 @@ def test_the_default_kind_is_objects_and_pixels_is_refused(tmp_path):
     )
     assert done.returncode == 2 and "invalid choice: 'pixels'" in done.stderr
     assert "Traceback" not in done.stderr and not (tmp_path / "x").exists()
+
+
+def test_kl_val_every_logs_the_selection_likelihood_of_every_kl_run_and_only_when_asked(tmp_path):
+    asked = plan(tmp_path, "--recipes", "kl", "--players", "P01", "--kl-val-every", "25")
+    plain = plan(tmp_path, "--recipes", "kl", "--players", "P01")
+    for name in ("pooled-kl", "kl-P01"):
+        assert asked[name].count("--val-every 25 ") == 1, asked[name]
+        # at 0 the argv is the one runs trained before the flag have in stages.json
+        assert "--val-every" not in plain[name], plain[name]
+    assert "--val-every 25 " in asked["bc-P01"]  # (BC's own, unchanged)
+
+
+def test_the_summary_counts_kl_players_against_the_pooled_kl_and_against_every_pooled_row(
+    tmp_path,
+):
+    from tests.conftest import load_benchmark
+
+    pp = load_benchmark("per_player_imitators")
+    results = tmp_path / "eval-kl"
+    results.mkdir()
+    head = "player,held_out_episodes,imitator_loglik,pooled-bc_loglik,pooled-kl_loglik,"
+    head += "uniform_loglik,attributed_own,attributed_imitator,attribution_floor,"
+    head += "attribution_pass,own_clips,imitator_clips"
+    rows = [
+        "P01,3,-0.80,-0.90,-0.95,-1.79,0.8,0.5,0,yes,10,30",  # above both pooled rows
+        "P02,3,-0.92,-0.90,-0.95,-1.79,0.8,0.5,0,yes,10,30",  # above pooled KL only
+        "P03,3,-0.70,-0.90,-0.95,-1.79,0.8,0.1,0,no,10,30",  # not attributed
+    ]
+    (results / "per_player.csv").write_text("\n".join([head, *rows]) + "\n")
+    text = pp.summary(tmp_path, {"kl": (results, "pooled-kl")})
+    assert "Players passing both: 2 of 3 (P01, P02)." in text
+    assert "Above every pooled row (pooled-bc, pooled-kl) and attributed: 1 of 3 (P01)." in text
+    assert (tmp_path / "summary.md").read_text() == text
+    # BC's evaluation has one pooled row (no pooled-kl column): no second count
+    drop = [",".join(c for i, c in enumerate(r.split(",")) if i != 4) for r in [head, *rows]]
+    (results / "per_player.csv").write_text("\n".join(drop) + "\n")
+    bc = pp.summary(tmp_path, {"bc": (results, "pooled-bc")})
+    assert "Players passing both: 1 of 3 (P01)." in bc and "Above every" not in bc
