@@ -58,6 +58,9 @@ def rollout_rows(evaluation: Path, ident, cache_dir: Path | None) -> list[dict[s
         own_player = folder.name.split("-")[-1]
         own = own_player if own_player in ident.players else None
         top, named, own_novelty = [], [], []
+        # how long the agent lives: an imitator that dies early plays states its player's
+        # clips do not show
+        lengths = [len(episode.actions) for episode in data.all.episodes]
         for episode in data.all.episodes:
             ends = clip_ends(len(episode.actions), ident.clip_steps)
             features = identify_features(episode, ends, ident.clip_steps)
@@ -75,6 +78,7 @@ def rollout_rows(evaluation: Path, ident, cache_dir: Path | None) -> list[dict[s
             {
                 "agent": folder.name,
                 "clips": len(named),
+                "length": float(np.mean(lengths)) if lengths else float("nan"),
                 "median": float(np.median(top)) if top else float("nan"),
                 "min": float(np.min(top)) if top else float("nan"),
                 "own": float(np.median(own_novelty)) if own_novelty else None,
@@ -88,13 +92,15 @@ def table(rows: list[dict[str, object]], threshold: float) -> str:
     lines = [
         f"threshold {threshold:.3f}",
         "",
-        "| agent | clips | median novelty (top) | min | median novelty (own player) | named |",
-        "|---|---|---|---|---|---|",
+        "| agent | mean length | clips | median novelty (top) | min | median novelty (own player) "
+        "| named |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         own = "-" if r["own"] is None else f"{r['own']:.2f}"
         named = ", ".join(f"{k} {v}" for k, v in r["named"].items())
-        cells = [r["agent"], str(r["clips"]), f"{r['median']:.2f}", f"{r['min']:.2f}", own, named]
+        cells = [r["agent"], f"{r['length']:.0f}", str(r["clips"]), f"{r['median']:.2f}"]
+        cells += [f"{r['min']:.2f}", own, named]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
