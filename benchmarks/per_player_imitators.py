@@ -4,7 +4,7 @@ one resumable command.
 
     python benchmarks/per_player_imitators.py --out runs/pp [--data DIR] [--players P01 ...]
         [--recipes bc kl gail] [--observation objects] [--episodes 10] [--print-plan]
-        [--scoring-sessions N [--val-fraction X]] [--rollout-seed S] [--bc-seed S]
+        [--scoring-sessions N [--val-fraction X]] [--rollout-seed S] [--bc-seed S [S ...]]
 
 **Train / selection / scoring** (``--scoring-sessions N``, for a cohort recorded with
 ``invaders cohort --sessions K``, K > N): every player's last N sessions are its **scoring**
@@ -26,6 +26,7 @@ with the same parameters, resumed when it was interrupted):
    (the same ones in every run) are outside the pooled run's training;
 2. ``identify``: the player identifier, on the same per-player split (same fraction, seed 0);
 3. ``bc-P``: per-player BC fine-tuned from the pooled run (``train bc --player P --init-from``);
+   with several ``--bc-seed``, one run a seed, the one of best selection likelihood kept;
 4. ``pooled-kl`` and ``kl-P``: KL-regularised A2C from the pooled BC and from each player's BC
    (``train a2c --init-from BC --kl-to BC``);
 5. ``gail-P``: BC-anchored GAIL per player from the player's BC (``--player P --bc-coef``);
@@ -73,9 +74,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--bc-updates", type=int, default=300, help="per-player BC updates")
     ap.add_argument("--bc-learning-rate", default="1e-4", help="per-player BC learning rate")
     ap.add_argument(
-        "--bc-seed", type=int, default=0,
+        "--bc-seed", type=int, nargs="+", default=[0], metavar="S",
         help="per-player BC's --seed (its batches; 0: train's default, folders bc-P; else "
-        "bc-P-seedS, and the recipes' evaluations eval-RECIPE-seedS)",
+        "bc-P-seedS, and the recipes' evaluations eval-RECIPE-seedS); several: one run a "
+        "seed, and each player's run of best likelihood on its selection episodes is the "
+        "one evaluated and started from (evaluations eval-RECIPE-seedsS1-S2-...; the choice "
+        "in OUT/bc-choice-seedsS1-S2-....json)",
     )  # fmt: skip
     ap.add_argument("--kl-steps", type=int, default=20000, help="KL-A2C agent steps per run")
     ap.add_argument("--kl-coef", default="1", help="KL-A2C's BETA")
@@ -192,6 +196,20 @@ def write_split(out: Path, runs: list[Path], scoring_files: list[Path]) -> dict[
         out / "split.json", {"runs": [str(r) for r in runs], "counts": counts, "players": table}
     )
     return table
+
+
+def selection_loglik(run: Path) -> float:
+    """A BC run's best likelihood on its selection episodes (``val_loglik`` in its
+    metrics.csv), which is that of the weights it keeps."""
+    path = run / "metrics.csv"
+    try:
+        with path.open() as f:
+            vals = [float(r["val_loglik"]) for r in csv.DictReader(f) if r.get("val_loglik")]
+    except (OSError, ValueError, KeyError) as exc:
+        raise InvadersError(f"{path} is not a BC run's metrics ({exc})") from None
+    if not vals:
+        raise InvadersError(f"{path} logs no selection likelihood (val_loglik)")
+    return max(vals)
 
 
 def _same_evaluation(results: Path, runs: list[Path], agents: list[Path | str], args) -> bool:
@@ -327,16 +345,31 @@ def main(argv: list[str] | None = None) -> int:
         else:
             argv += [*seen] + (["--overwrite"] if ident.exists() else [])
         p.invaders("identify", params, argv)
-    bc_runs = []
     # another --bc-seed: the per-player runs (and what starts from them) in folders of their own
-    tail = f"-seed{args.bc_seed}" if args.bc_seed else ""
+    seeds = list(dict.fromkeys(args.bc_seed))
+    tail = f"-seed{seeds[0]}" if seeds != [0] else ""
+    tail = f"-seeds{'-'.join(map(str, seeds))}" if len(seeds) > 1 else tail
+    every_run, bc_runs, choice = [], [], {}
     for player in args.players:
-        extra = [*data, "--player", player, "--init-from", str(pooled), "--val-every", "25"]
-        extra += ["--learning-rate", args.bc_learning_rate]
-        extra += ["--seed", str(args.bc_seed)] if args.bc_seed else []
-        bc_runs.append(stage_train(p, f"bc-{player}{tail}", "bc", args.bc_updates, extra))
+        candidates = []
+        for seed in seeds:
+            extra = [*data, "--player", player, "--init-from", str(pooled), "--val-every", "25"]
+            extra += ["--learning-rate", args.bc_learning_rate]
+            extra += ["--seed", str(seed)] if seed else []
+            name = f"bc-{player}-seed{seed}" if seed else f"bc-{player}"
+            candidates.append(stage_train(p, name, "bc", args.bc_updates, extra))
+        every_run += candidates
+        if len(candidates) > 1 and not args.print_plan:
+            scores = {run.name: selection_loglik(run) for run in candidates}
+            best = max(candidates, key=lambda run: scores[run.name])
+            choice[player] = {"chosen": best.name, "selection_loglik": scores}
+            print(f"[{player}] chose {best.name} by selection loglik {scores}", flush=True)
+            candidates = [best]
+        bc_runs.append(candidates[0])
+    if choice:
+        write_json(args.out / f"bc-choice{tail}.json", choice)
     if not args.print_plan:
-        write_split(args.out, [pooled, ident, *bc_runs], scoring)
+        write_split(args.out, [pooled, ident, *every_run], scoring)
     evaluations = {}
     if "bc" in args.recipes:
         results = evaluate(p, f"eval-bc{tail}", args, bc_runs, [pooled, "uniform"], ident)

@@ -88,3 +88,32 @@ def test_the_summary_counts_kl_players_against_the_pooled_kl_and_against_every_p
     (results / "per_player.csv").write_text("\n".join(drop) + "\n")
     bc = pp.summary(tmp_path, {"bc": (results, "pooled-bc")})
     assert "Players passing both: 1 of 3 (P01)." in bc and "Above every" not in bc
+
+
+def test_several_bc_seeds_train_one_run_each_and_evaluate_under_a_name_of_their_own(tmp_path):
+    stages = plan(tmp_path, "--recipes", "bc", "kl", "--players", "P01", "--bc-seed", "0", "2")
+    assert list(stages) == ["pooled-bc", "identify", "bc-P01", "bc-P01-seed2", "eval-bc-seeds0-2",
+                            "pooled-kl", "kl-P01-seeds0-2", "eval-kl-seeds0-2"]  # fmt: skip
+    assert "--seed" not in stages["bc-P01"] and "--seed 2 " in stages["bc-P01-seed2"] + " "
+    one = plan(tmp_path, "--recipes", "bc", "--players", "P01", "--bc-seed", "2")
+    assert list(one) == ["pooled-bc", "identify", "bc-P01-seed2", "eval-bc-seed2"]
+
+
+def test_a_bc_runs_selection_likelihood_is_its_best_logged_one_and_none_is_refused(tmp_path):
+    import pytest
+
+    from collector.errors import InvadersError
+    from tests.conftest import load_benchmark
+
+    pp = load_benchmark("per_player_imitators")
+    run = tmp_path / "bc-P01"
+    run.mkdir()
+    rows = ["steps,loss,train_acc,val_loglik,val_acc", "25,1,0.5,-0.90,0.5", "30,1,0.5,,",
+            "50,1,0.5,-0.82,0.6", "75,1,0.5,-0.85,0.6"]  # fmt: skip
+    (run / "metrics.csv").write_text("\n".join(rows) + "\n")
+    assert pp.selection_loglik(run) == -0.82
+    (run / "metrics.csv").write_text(rows[0] + "\n" + rows[2] + "\n")
+    with pytest.raises(InvadersError, match="logs no selection likelihood"):
+        pp.selection_loglik(run)
+    with pytest.raises(InvadersError, match="is not a BC run's metrics"):
+        pp.selection_loglik(tmp_path / "absent")
