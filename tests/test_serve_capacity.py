@@ -1,11 +1,14 @@
-"""Capacity of ``invaders serve`` (issue 33, round 6): sessions spread over every worker, even
-those still starting; served journals write in the background with their lag bounded and told;
-``--frame-compression`` writes the same format at another zlib level."""
+"""Capacity of ``invaders serve`` (issue 33, rounds 6 and 8): the address given once every
+worker is warm; sessions spread over every worker, warm ones first, even those still starting;
+served journals write in the background with their lag bounded and told; ``--frame-compression``
+writes the same format at another zlib level."""
 
 from __future__ import annotations
 
 import asyncio
+import json
 import os
+import signal
 import threading
 import time
 from pathlib import Path
@@ -17,9 +20,9 @@ import pytest
 
 from collector.journal import BLOCK, MAGIC, JournalWriter, _records, encode_frames_chunk
 
+from . import test_serve as ts
 from .conftest import run_cli
-from .test_serve import DEADLINE_S
-from .test_serve_workers import FakePipe
+from .test_serve_workers import FakePipe, worker_pids
 
 
 def test_sessions_arriving_while_a_worker_starts_are_spread_over_every_worker():
@@ -45,28 +48,106 @@ def test_sessions_arriving_while_a_worker_starts_are_spread_over_every_worker():
     assert all(msg[0] == "open" for p in pipes for msg in p.sent)
 
 
-def test_the_pool_grows_as_participants_arrive_up_to_its_limit():
-    """With the default --workers, a worker is added whenever every worker has GROW_AT
-    sessions, up to ``grow_to``; a few participants never start more than the first ones."""
-    from collector.web.workers import GROW_AT, WorkerHandle, WorkerPool
+def test_the_address_waits_for_every_worker_to_be_warm_and_sessions_go_to_warm_ones_first():
+    """A crowd arriving at once used to find workers still being made (the pool grew while it
+    arrived: their emulators and first start states made on the cores its games needed). Now
+    :meth:`WorkerPool.warm` returns only when every worker is warm (or gone), and a session
+    goes to the least busy worker, a warm one before a cold one."""
+    from collector.web.workers import WorkerHandle, WorkerPool
 
-    pool = WorkerPool(SimpleNamespace(play_options=lambda conn: {}), 2, grow_to=8)
-    pool._start_one = lambda index: WorkerHandle(index, None, SentPipe(), ready=False)
-    pool.workers = [pool._start_one(0), pool._start_one(1)]
-    pool.workers[0].ready = True
-    counts = []
+    pool = WorkerPool(SimpleNamespace(play_options=lambda conn: {}), 3)
+    pool.workers = [WorkerHandle(i, None, SentPipe(), ready=True) for i in range(3)]
+    pool.workers[2].gone = True  # a worker that died does not hold the address back
 
-    async def arrive(first: int, last: int) -> None:
-        for number in range(first, last):
-            conn = SimpleNamespace(number=number, participant=f"B{number:02d}", user_agent="")
-            await pool.open(conn)
-            counts.append(len(pool.workers))
+    async def scenario() -> list:
+        waiting = asyncio.ensure_future(pool.warm(within=30))
+        await asyncio.sleep(0.1)
+        seen = [waiting.done()]  # nobody warm yet: still waiting
+        pool._deliver(pool.workers[1], ("warm",))
+        await asyncio.sleep(0.1)
+        seen.append(waiting.done())  # one of two live workers warm: still waiting
+        conn = SimpleNamespace(number=0, participant="B00", user_agent="")
+        await pool.open(conn)  # meanwhile a participant comes: the warm worker takes it
+        seen.append(conn.worker.index)
+        pool._deliver(pool.workers[0], ("warm",))
+        seen.append(await asyncio.wait_for(waiting, 5))  # how many are warm
+        return seen
 
-    asyncio.run(arrive(0, 2 * GROW_AT))
-    assert len(pool.workers) == 2  # 4 participants: the first two workers
-    asyncio.run(arrive(2 * GROW_AT, 32))
-    assert len(pool.workers) == 8 and counts[-1] == 8
-    assert sorted(len(w.sessions) for w in pool.workers) == [4] * 8
+    assert asyncio.run(scenario()) == [False, False, 1, 2]
+
+    cold = WorkerPool(SimpleNamespace(), 1)
+    cold.workers = [WorkerHandle(0, None, SentPipe(), ready=True)]
+    assert asyncio.run(cold.warm(within=0.2)) == 0  # never warm: given up after ``within``
+
+
+def test_a_worker_says_it_is_warm_once_its_spares_and_first_start_states_are_made(tmp_path):
+    """A real worker (its maker forked, in this process's child): it tells the front "warm"
+    after "ready", once it holds SPARES_IDLE spare emulators and every start state it asked
+    for (its SEEDS_AHEAD sessions' first games) has come, and only once."""
+    import multiprocessing
+
+    from collector.start_states import SPARES_IDLE
+    from collector.web.study import Study
+    from collector.web.workers import SEEDS_AHEAD, Worker
+
+    front, end = multiprocessing.Pipe(duplex=True)
+    worker = Worker(end, Study(games=1), str(tmp_path), 60.0, True, start_states=True)
+    thread = threading.Thread(target=worker.run, daemon=True)
+    thread.start()
+    got: list = []
+    try:
+        deadline = time.monotonic() + ts.DEADLINE_S
+        while ("warm",) not in got and time.monotonic() < deadline:
+            if front.poll(0.1):
+                got += front.recv()
+        assert ("warm",) in got, got
+        assert len(worker.spares.spares) >= SPARES_IDLE
+        assert len(worker.seeds) == SEEDS_AHEAD and not worker.states.asked
+        assert all(worker.states.ready.get((worker.config.to_json(), s)) for s in worker.seeds)
+        while front.poll(0.5):
+            got += front.recv()
+        assert got.count(("warm",)) == 1
+    finally:
+        front.close()  # the worker's front has gone: it ends
+        thread.join(ts.DEADLINE_S)
+        worker.states.close()
+        worker.spares.close()
+    assert not thread.is_alive()
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            stat = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(stat[1]) == pid and stat[0] != "Z":
+            found.append(int(proc.name))
+    return found
+
+
+def test_serve_says_its_address_once_every_worker_is_warm_and_a_first_game_waits_for_nothing(
+    tmp_path,
+):
+    """The whole command: by default four workers a core (here --max-sessions 3: three), all
+    started, each with its start-state maker, before the address is printed; the first
+    participant's game then starts from a start state on a spare emulator (nothing made while
+    it plays), as the stats file counts."""
+    stats = tmp_path / "stats.json"
+    flags = ("--max-sessions", "3", "--stats-file", str(stats))
+    with ts.serving(tmp_path, ts.study_file(tmp_path, ts.PLAY_STUDY), *flags) as served:
+        workers = worker_pids(served.process.pid)  # as the address was printed
+        assert len(workers) == 3, workers
+        assert all(_children(pid) for pid in workers)  # each with its maker, forked already
+        assert "starting 3 worker processes" in served.log()
+        (p,) = ts.run((ts.Participant(served.url), ts.play_one_game()))
+        assert p.end["summary"][-1] == "Saved"
+        os.killpg(served.process.pid, signal.SIGINT)
+        served.process.wait(timeout=60)
+    counts = json.loads(stats.read_text())
+    assert counts["starts_restored"] == 1 and counts["starts_on_loop"] == 0, counts
+    assert counts["emulators_reused"] == 1 and counts["emulators_made_in_play"] == 0, counts
 
 
 class SentPipe:
@@ -115,14 +196,14 @@ def test_a_background_journal_writes_at_a_lower_priority_and_its_lag_is_bounded_
     def slow_write(self, kind, payload):
         if kind == BLOCK and not held.is_set():
             taken.set()
-            assert held.wait(DEADLINE_S)
+            assert held.wait(ts.DEADLINE_S)
         return real_write(self, kind, payload)
 
     monkeypatch.setattr(journal.JournalWriter, "_write_record", slow_write)
     before = _thread_nice(threading.get_native_id())
     w = JournalWriter(tmp_path / "x.h5.journal", {"player": "P01"}, background=True)
     try:
-        deadline = time.monotonic() + DEADLINE_S
+        deadline = time.monotonic() + ts.DEADLINE_S
         niced = min(before + journal.BACKGROUND_NICE, 19)  # Linux's ceiling (a niced run)
         while _thread_nice(w._thread.native_id) != niced:
             assert time.monotonic() < deadline, "the writer thread was not niced"
@@ -135,18 +216,18 @@ def test_a_background_journal_writes_at_a_lower_priority_and_its_lag_is_bounded_
         columns = {name: np.zeros((1, *shape), dtype=dtype)
                    for name, (dtype, shape) in journal.COLUMNS.items()}  # fmt: skip
         w.put_block(0, columns, [], None)  # taken by the writer, which is held
-        assert taken.wait(DEADLINE_S)
+        assert taken.wait(ts.DEADLINE_S)
         w.put_json(journal.BEGIN, {"n": 1})  # waits in the queue (one may)
         assert w.lagged == 0
         third = threading.Thread(target=w.put_json, args=(journal.BEGIN, {"n": 2}))
         third.start()  # the queue is full: this put waits for the writer
-        deadline = time.monotonic() + DEADLINE_S
+        deadline = time.monotonic() + ts.DEADLINE_S
         while w.lagged != 1:
             assert time.monotonic() < deadline, "a put into a full queue was not counted"
             time.sleep(0.01)
         assert third.is_alive()
         held.set()
-        third.join(DEADLINE_S)
+        third.join(ts.DEADLINE_S)
         assert not third.is_alive()
         w.flush()
         w.close()
@@ -183,7 +264,7 @@ def test_a_session_served_with_frame_compression_2_verifies_and_holds_level_2_ch
         for _ in range(70):
             worker.tick()
         conn.keys.append(KeyInput("Escape", True, ""))
-        deadline = time.monotonic() + DEADLINE_S
+        deadline = time.monotonic() + ts.DEADLINE_S
         while 1 in worker.sessions and conn.session.state != "summary":
             assert time.monotonic() < deadline, "the file was not finished"
             worker.tick()

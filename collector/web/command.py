@@ -51,8 +51,8 @@ def add_serve(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="N",
         help="processes that run the games, each stepping all of its sessions from one "
-        "60 Hz tick (default: one per core at first, more as participants arrive, up to four per "
-        "core; 0: every game on a thread of the server process)",
+        "60 Hz tick, all started (and warm) before the address is given (default: four per "
+        "core, at most --max-sessions; 0: every game on a thread of the server process)",
     )
     p.add_argument(
         "--frame-compression",
@@ -100,9 +100,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from collector.web.limits import parse_trusted_proxies
     from collector.web.server import StudyServer, bind, is_loopback
     from collector.web.serving import serve
-    from collector.web.workers import default_workers, most_workers
+    from collector.web.workers import default_workers
 
-    workers = default_workers() if args.workers is None else args.workers
+    workers = default_workers(args.max_sessions) if args.workers is None else args.workers
     trusted = parse_trusted_proxies(args.trusted_proxy)
 
     out = Path(args.out)
@@ -113,7 +113,6 @@ def cmd_serve(args: argparse.Namespace) -> int:
         server = StudyServer(
             study, out, max_sessions=args.max_sessions, allow_slow=args.allow_slow, log=_log,
             workers=workers, trusted_proxies=trusted,
-            workers_up_to=most_workers(args.max_sessions) if args.workers is None else None,
             **({} if args.frame_compression is None else {"frame_level": args.frame_compression}),
         )  # fmt: skip
     except BaseException:
@@ -131,19 +130,25 @@ def cmd_serve(args: argparse.Namespace) -> int:
             "(docs/online-studies.md)",
             file=sys.stderr,
         )
-    print(f"serving {study.title!r} at http://{shown}:{port}/ ; Ctrl-C stops (open sessions "
-          f"are saved); sessions go to {out}", flush=True)  # fmt: skip
-    if study.participant == "link":  # the bare address only says "this link has no id"
-        print(f"this study takes the participant id from the link: participants open "
-              f"http://{shown}:{port}/?participant=ID (for example ?participant=P01)",
-              flush=True)  # fmt: skip
+
+    def serving() -> None:
+        print(f"serving {study.title!r} at http://{shown}:{port}/ ; Ctrl-C stops (open "
+              f"sessions are saved); sessions go to {out}", flush=True)  # fmt: skip
+        if study.participant == "link":  # the bare address only says "this link has no id"
+            print(f"this study takes the participant id from the link: participants open "
+                  f"http://{shown}:{port}/?participant=ID (for example ?participant=P01)",
+                  flush=True)  # fmt: skip
+
+    if workers:  # the address comes once they are warm: a crowd may arrive at once
+        _log(f"starting {workers} worker processes for the games (--workers); the address "
+             "follows when they are ready")  # fmt: skip
 
     async def main() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for s in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(s, stop.set)
-        await serve(server, sock, stop)
+        await serve(server, sock, stop, serving)
 
     asyncio.run(main())
     if args.stats_file:

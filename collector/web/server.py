@@ -127,8 +127,6 @@ class StudyServer:
         participant_rate: PARTICIPANT_RATE (tests slow it, so that a burst is exact).
         frame_level: the zlib level of the recordings' frames (``--frame-compression``;
             SERVE_FRAME_LEVEL by default; any level is the same format).
-        workers_up_to: workers the pool may grow to as participants arrive
-            (:func:`collector.web.workers.most_workers`; None: ``workers`` only).
     """
 
     def __init__(self, study: Study, out_dir: str | Path, *, max_sessions: int = 32,
@@ -139,8 +137,7 @@ class StudyServer:
                  header_timeout_s: float = HEADER_TIMEOUT_S, workers: int = 0,
                  trusted_proxies: tuple = (),
                  participant_rate: float = PARTICIPANT_RATE,
-                 frame_level: int = SERVE_FRAME_LEVEL,
-                 workers_up_to: int | None = None):  # fmt: skip
+                 frame_level: int = SERVE_FRAME_LEVEL):  # fmt: skip
         check_number(max_sessions, "--max-sessions", minimum=1, maximum=1000)
         check_number(frame_level, "--frame-compression", minimum=1, maximum=9)
         self.frame_level = frame_level
@@ -160,8 +157,6 @@ class StudyServer:
         #: play sessions run in this many worker processes (collector.web.workers; 0: each on
         #: a thread of this process); judging always runs here, beside its answers file
         self.workers = workers
-        #: more workers may be started as participants arrive, up to this many (None: no more)
-        self.workers_up_to = workers_up_to
         self.pool: Any = None
         self.stopping = False
         self.stats = ServerStats()

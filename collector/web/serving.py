@@ -7,17 +7,21 @@ from __future__ import annotations
 
 import asyncio
 import socket
+from collections.abc import Callable
 
 from aiohttp import web
 
 from collector.web.server import StudyServer
-from collector.web.workers import WorkerPool
+from collector.web.workers import WARM_WAIT_S, WorkerPool
 
 
-async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event) -> None:
-    """Serve on ``sock`` until ``stop`` is set, then end every session cleanly."""
-    if server.workers:  # started here; a session waits for the first of them to be ready
-        server.pool = WorkerPool(server, server.workers, grow_to=server.workers_up_to)
+async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event,
+                serving: Callable[[], None] = lambda: None) -> None:  # fmt: skip
+    """Serve on ``sock`` until ``stop`` is set, then end every session cleanly; ``serving`` is
+    called once the site is up and the workers are warm (or WARM_WAIT_S has passed): the
+    moment to give out the study's address."""
+    if server.workers:
+        server.pool = WorkerPool(server, server.workers)
         server.pool.start()
     # keepalive_timeout closes a connection that has not sent a whole request in that time
     # (an idle socket, headers sent byte by byte) as well as an idle kept-alive one.
@@ -32,6 +36,16 @@ async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event) -
     site = web.SockSite(runner, sock)
     await site.start()
     try:
+        if server.pool is not None:
+            warm, stopped = (asyncio.ensure_future(c) for c in (server.pool.warm(), stop.wait()))
+            await asyncio.wait([warm, stopped], return_when=asyncio.FIRST_COMPLETED)
+            if warm.done() and warm.result() < len(server.pool.workers):
+                server.log(f"{warm.result()} of {len(server.pool.workers)} worker processes "
+                           f"were warm after {WARM_WAIT_S:g} s; serving anyway")  # fmt: skip
+            warm.cancel()
+            stopped.cancel()
+        if not stop.is_set():
+            serving()
         await stop.wait()
     finally:
         await runner.cleanup()

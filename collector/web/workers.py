@@ -89,27 +89,30 @@ NO_WORKER = (
 )
 
 
-#: By default the server starts one worker per core and, as participants arrive, adds workers
-#: up to this many per core: a new one whenever every worker has GROW_AT sessions. Fewer
-#: sessions a worker means less waiting for its one tick thread and GIL, and a session's start
-#: (the emulator made and reset: 200-450 ms holding the GIL) stalls fewer others. On 2 cores,
-#: 16 participants: p99 lateness 13 ms with 2 workers, 6-9 with 4, 4.4-5.8 with 8; each worker
-#: ~73 MB and a little more CPU a frame (benchmarks/RESULTS.md, "Serve capacity, round 6").
+#: By default the server starts this many workers per core (one per session at most), all
+#: before it says its address: fewer sessions a worker means less waiting for its one tick
+#: thread and GIL. On 2 cores, 16 participants: p99 lateness 13 ms with 2 workers, 6-9 with
+#: 4, 4.4-5.8 with 8; each worker ~73 MB and a little more CPU a frame (benchmarks/RESULTS.md,
+#: "Serve capacity, round 6"). Until round 8 one per core started and more as participants
+#: came: a crowd arriving at once then waited for workers being made (RESULTS, "Serve: warm
+#: before the address is given").
 WORKERS_PER_CORE = 4
-GROW_AT = 2
+#: How long the server waits for its workers to be warm (:meth:`WorkerPool.warm`) before it
+#: says its address anyway (a worker still warming takes sessions: they wait in its pipe).
+WARM_WAIT_S = 60.0
 
 
-def default_workers() -> int:
-    """One worker per core this process may use."""
+def cores() -> int:
+    """The cores this process may use."""
     try:
         return max(len(os.sched_getaffinity(0)), 1)
     except (AttributeError, OSError):
         return max(os.cpu_count() or 1, 1)
 
 
-def most_workers(max_sessions: int) -> int:
-    """How many workers a server with the default ``--workers`` may grow to."""
-    return max(min(WORKERS_PER_CORE * default_workers(), max_sessions), default_workers())
+def default_workers(max_sessions: int) -> int:
+    """The default ``--workers``: :data:`WORKERS_PER_CORE` a core, no more than sessions."""
+    return max(min(WORKERS_PER_CORE * cores(), max_sessions), 1)
 
 
 # -- the worker process ---------------------------------------------------------------------------
@@ -269,6 +272,7 @@ class Worker:
         )  # fmt: skip
         self.host.outgoing = self.outgoing
         self.exiting = False
+        self.warm = False  # told the front, once, that it has made what a crowd's arrival needs
 
     # -- messages from the front --------------------------------------------------------------
     def take(self, msg: tuple) -> None:
@@ -502,7 +506,11 @@ class Worker:
                     self.make_spare()  # no game to stall
                     front = self.read(0)
                 else:
-                    front = self.read(0.25)
+                    if not self.warm and not self.states.asked:
+                        self.warm = True  # its emulators and its first games' starts are made
+                        self.outgoing.append(("warm",))
+                        front = self.flush()
+                    front = front and self.read(0.25)
                 continue
             # Until the earliest deadline, woken at once by a message from the front.
             wait = 0.0 if self.fps is None else max(self.next_due() - time.perf_counter(), 0.0)
@@ -571,6 +579,7 @@ class WorkerHandle:
     sessions: dict[int, Any] = dataclasses.field(default_factory=dict)  # number -> Connection
     journals: dict[int, str] = dataclasses.field(default_factory=dict)
     ready: bool = False
+    warm: bool = False
     gone: bool = False
     poller: Any = None  # a select.poll of the pipe (whether more is waiting)
 
@@ -579,11 +588,10 @@ class WorkerPool:
     """The front's workers: it starts them, routes each play session's messages to its worker,
     delivers what comes back, and tells the pages of a worker that died."""
 
-    def __init__(self, server, n: int, grow_to: int | None = None):
+    def __init__(self, server, n: int):
         check_number(n, "--workers", minimum=1, maximum=256)
         self.server = server
         self.n = n
-        self.grow_to = max(grow_to or n, n)  # workers started as participants arrive
         self.context = worker_context()
         self.loop: asyncio.AbstractEventLoop | None = None
         self.workers: list[WorkerHandle] = []
@@ -607,7 +615,8 @@ class WorkerPool:
         return handle
 
     def start(self) -> None:
-        """Start the workers (on the running event loop); each says when it is ready."""
+        """Start the workers (on the running event loop); each says when it is ready, and when
+        it is warm (:meth:`warm`)."""
         self.loop = asyncio.get_running_loop()
         self.workers = [self._start_one(i) for i in range(self.n)]
         # Should this process exit without close() (a crash), its pipes are closed first, so
@@ -615,27 +624,33 @@ class WorkerPool:
         # for them (atexit runs this before multiprocessing's own exit function).
         atexit.register(self._close_pipes)
 
+    async def warm(self, within: float = WARM_WAIT_S) -> int:
+        """Wait until every worker is warm (its spare emulators made and the start states of
+        the sessions it expects first: what a crowd arriving at once would otherwise wait for,
+        its frames late, on a busy machine) or gone, at most ``within`` seconds; how many are."""
+        deadline = time.monotonic() + within
+        while not all(w.warm or w.gone for w in self.workers) and time.monotonic() < deadline:
+            await asyncio.sleep(0.02)
+        return sum(w.warm and not w.gone for w in self.workers)
+
     def _close_pipes(self) -> None:
         for w in self.workers:
             with contextlib.suppress(Exception):
                 w.pipe.close()
 
     async def open(self, conn) -> None:
-        """Run ``conn``'s play session on the least busy worker (waiting for one to be ready:
-        they start with the server). A worker still starting counts too (its messages wait
-        in its pipe): else every session that arrives while the others start, a crowd
-        arriving with the server, would stay on the first one ready (at 16 participants, all
-        16 on one worker of two)."""
+        """Run ``conn``'s play session on the least busy worker, a warm one first (waiting for
+        one to be ready). A worker still starting counts too (its messages wait in its pipe):
+        else every session that arrives while the others start (a crowd arriving before they
+        are warm, or while a worker that died is replaced) would stay on the first one ready
+        (at 16 participants, all 16 on one worker of two)."""
         deadline = time.monotonic() + START_WAIT_S
         while not any(w.ready and not w.gone for w in self.workers):
             if all(w.gone for w in self.workers) or time.monotonic() > deadline:
                 raise InvadersError(NO_WORKER)
             await asyncio.sleep(0.02)
         live = [w for w in self.workers if not w.gone]
-        worker = min(live, key=lambda w: (len(w.sessions), not w.ready))
-        if len(worker.sessions) >= GROW_AT and len(self.workers) < self.grow_to:
-            worker = self._start_one(len(self.workers))  # every worker has GROW_AT: one more
-            self.workers.append(worker)
+        worker = min(live, key=lambda w: (len(w.sessions), not w.warm, not w.ready))
         conn.worker = worker
         worker.sessions[conn.number] = conn
         options = self.server.play_options(conn)
@@ -697,6 +712,8 @@ class WorkerPool:
             _settle(conn.done)
         elif kind == "ready":
             worker.ready = True
+        elif kind == "warm":
+            worker.warm = True
 
     def _gone(self, worker: WorkerHandle) -> None:
         """A worker ended (or its pipe broke) with sessions open: each page is told, each
