@@ -6,6 +6,7 @@ docs/recording-format.md documents every field; this module is where the code ge
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import hashlib
 import re
 from dataclasses import dataclass
@@ -69,9 +70,17 @@ COLUMNS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
 _SOURCE = re.compile(r"^(human(:[\w.\-]+)?|scripted:[\w.\-]+|agent:[\w.\-/]+)$")
 
 
+@functools.cache
+def package_version(name: str) -> str:
+    """An installed package's version, read once a process (~1.5 ms each: the server opens a
+    file on a worker's loop as each participant's first game begins; what this process runs
+    does not change while it runs)."""
+    return metadata.version(name)
+
+
 def invaders_version() -> str:
     try:
-        return metadata.version("invaders-lab")
+        return package_version("invaders-lab")
     except metadata.PackageNotFoundError:
         return "unknown"
 
@@ -96,8 +105,8 @@ def make_header(config: EnvConfig, source: str, player: str) -> dict[str, object
         "schema_version": SCHEMA_VERSION,
         "schema_minor": SCHEMA_MINOR,
         "env_config": config.to_json(),
-        "ale_py_version": metadata.version("ale-py"),
-        "gymnasium_version": metadata.version("gymnasium"),
+        "ale_py_version": package_version("ale-py"),
+        "gymnasium_version": package_version("gymnasium"),
         "rom_md5": rom_md5(config.game),
         "player": player,
         "created": now.isoformat(),

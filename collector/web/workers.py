@@ -46,6 +46,7 @@ from typing import Any
 
 from collector.errors import InvadersError
 from collector.recorder import Pacer
+from collector.schema import package_version
 from collector.settings import check_number
 from collector.start_states import SpareSteppers, StartStates
 
@@ -251,6 +252,9 @@ class Worker:
         # Base seeds drawn ahead (as GameSession draws one), their first games' states asked for
         # now: a session that arrives takes one, its first game's start already made.
         self.seeds: collections.deque[int] = collections.deque()
+        for package in ("invaders-lab", "ale-py", "gymnasium"):  # read now, not as a file opens
+            with contextlib.suppress(Exception):
+                package_version(package)
         if start_states:
             # The maker, forked, makes its states with its own copy of this first spare.
             self.make_spare()
