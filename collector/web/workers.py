@@ -98,6 +98,8 @@ NO_WORKER = (
 #: came: a crowd arriving at once then waited for workers being made (RESULTS, "Serve: warm
 #: before the address is given").
 WORKERS_PER_CORE = 4
+#: How often a worker tells the front how many frames its sessions recorded (the stats' count).
+COUNTS_EVERY_S = 0.5
 #: How long the server waits for its workers to be warm (:meth:`WorkerPool.warm`) before it
 #: says its address anyway (a worker still warming takes sessions: they wait in its pipe).
 WARM_WAIT_S = 60.0
@@ -241,6 +243,7 @@ class Worker:
         self.fps = fps
         self.outgoing: list[tuple] = []
         self.counts: dict[str, int] = {}
+        self.counts_due = 0.0  # when frames recorded are next told (flush)
         self.sessions: dict[int, WorkerConnection] = {}
         self.session_class = _worker_session_class()
         self.config = study.env
@@ -486,9 +489,18 @@ class Worker:
         del self.sessions[conn.number]
 
     def flush(self) -> bool:
-        if self.counts:
+        # Frames recorded are told at most every COUNTS_EVERY_S (a message and the front's
+        # lock each tick otherwise); any other count (a session saved or not) at once, and all
+        # with a session's end.
+        now = time.monotonic()
+        if self.counts and (
+            now >= self.counts_due
+            or self.counts.keys() != {"frames_recorded"}
+            or any(item[0] == "done" for item in self.outgoing)
+        ):
             self.outgoing.append(("count", self.counts))
             self.counts = {}
+            self.counts_due = now + COUNTS_EVERY_S
         if not self.outgoing:
             return True
         batch, self.outgoing[:] = list(self.outgoing), []
@@ -531,6 +543,7 @@ class Worker:
                 front = self.flush()
             else:
                 self.outgoing.clear()
+        self.counts_due = 0.0  # every count told
         self.outgoing += [("count", self.start_counts()), ("log", self.summary_line())]
         if front:
             self.flush()
@@ -692,8 +705,6 @@ class WorkerPool:
             self._gone(worker)
 
     def _deliver(self, worker: WorkerHandle, item: tuple) -> None:
-        from collector.web.connection import _STOP, _settle
-
         kind, server = item[0], self.server
         if kind == "out":
             conn = worker.sessions.get(item[1])
@@ -706,6 +717,8 @@ class WorkerPool:
         elif kind == "journal":
             worker.journals[item[1]] = item[2]
         elif kind == "done" or kind == "error":
+            from collector.web.connection import _STOP, _settle
+
             conn = worker.sessions.pop(item[1], None)
             worker.journals.pop(item[1], None)
             if conn is None:
