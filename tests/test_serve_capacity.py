@@ -48,6 +48,38 @@ def test_sessions_arriving_while_a_worker_starts_are_spread_over_every_worker():
     assert all(msg[0] == "open" for p in pipes for msg in p.sent)
 
 
+def test_sessions_frames_are_spread_over_the_period_across_every_worker():
+    """The front gives each play session a phase of the 60 Hz period, the middle of the widest
+    gap between all its sessions' (whichever worker plays them), freed when the session ends;
+    a worker starts that session's schedule at that phase of the machine's clock."""
+    from collector.web.workers import Worker, WorkerConnection, WorkerHandle, WorkerPool
+
+    pool = WorkerPool(SimpleNamespace(play_options=lambda conn: {}), 2)
+    pool.workers = [WorkerHandle(i, None, SentPipe(), ready=True, warm=True) for i in range(2)]
+
+    async def arrive(numbers) -> None:
+        for number in numbers:
+            conn = SimpleNamespace(number=number, participant="B", user_agent="")
+            conn.done = SimpleNamespace(done=lambda: True)  # settled already
+            conn.deliver = lambda item: None
+            await pool.open(conn)
+
+    asyncio.run(arrive(range(4)))
+    sent = {m[1]: m[5] for w in pool.workers for m in w.pipe.sent}
+    assert sent == {0: 0.0, 1: 0.5, 2: 0.75, 3: 0.25}  # two workers, one spread
+    pool._deliver(pool.workers[1], ("done", 1))  # session 1 ends: its phase is free
+    asyncio.run(arrive([4]))
+    assert pool.workers[1].pipe.sent[-1][5] == 0.5 and 1 not in pool.phases
+
+    period = 1 / 60
+    worker = SimpleNamespace(sessions={})
+    conn = WorkerConnection(SimpleNamespace(), 7, "B", "", phase=0.25)
+    for _ in range(3):
+        start = Worker.phase_start(worker, conn, period)
+        assert 0 <= start - time.perf_counter() <= period
+        assert abs(start % period - 0.25 * period) < 1e-6
+
+
 def test_the_address_waits_for_every_worker_to_be_warm_and_sessions_go_to_warm_ones_first():
     """A crowd arriving at once used to find workers still being made (the pool grew while it
     arrived: their emulators and first start states made on the cores its games needed). Now

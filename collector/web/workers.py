@@ -134,16 +134,28 @@ class TickPacer(Pacer):
         self.advance()  # the worker's loop does the sleeping
 
 
+def widest_gap_middle(phases: list[float], period: float) -> float | None:
+    """The middle of the largest gap between ``phases`` on a circle of ``period`` (None: none)."""
+    if not phases:
+        return None
+    phases = sorted(phases)
+    gaps = [(b - a, a) for a, b in zip(phases, [*phases[1:], phases[0] + period], strict=True)]
+    width, after = max(gaps)
+    return (after + width / 2) % period
+
+
 class WorkerConnection:
     """A session's side of its connection in a worker: what
     :func:`~collector.web.endings.end_play`, the :class:`Screen` and the session's attributes
     need of a :class:`Connection`."""
 
-    def __init__(self, worker: Worker, number: int, participant: str | None, user_agent: str):
+    def __init__(self, worker: Worker, number: int, participant: str | None, user_agent: str,
+                 phase: float | None = None):  # fmt: skip
         from collector.web.connection import Connection
 
         self.worker = worker
         self.number = number
+        self.phase = phase  # of the frame period, in [0, 1), as the front spread it (or None)
         self.part = "play"
         self.participant = participant
         self.user_agent = user_agent
@@ -309,10 +321,11 @@ class Worker:
         self.seeds.append(seed)
         self.states.want(self.config, seed)
 
-    def open(self, number: int, participant: str | None, user_agent: str, options: dict) -> None:
+    def open(self, number: int, participant: str | None, user_agent: str, options: dict,
+             phase: float | None = None) -> None:  # fmt: skip
         from collector.web.screen import Screen
 
-        conn = WorkerConnection(self, number, participant, user_agent)
+        conn = WorkerConnection(self, number, participant, user_agent, phase)
         if options.get("seed") is None and self.seeds:
             options = {**options, "seed": self.seeds.popleft()}  # its first game's state asked
         try:
@@ -362,19 +375,20 @@ class Worker:
 
     # -- the tick -----------------------------------------------------------------------------
     def phase_start(self, new: WorkerConnection, period: float) -> float:
-        """When a session's (re)started schedule begins: within one period from now, in the
-        middle of the largest gap between the other sessions' phases."""
+        """When a session's (re)started schedule begins: within one period from now, at the
+        phase the front gave it (spread over every session of the server: the clock is the
+        machine's), else in the middle of the largest gap between this worker's sessions'."""
         now = time.perf_counter()
-        phases = sorted(
-            c.session.pacer.due % period
-            for c in self.sessions.values()
-            if c is not new and c.session is not None and isinstance(c.session.pacer, TickPacer)
-        )
-        if not phases:
-            return now
-        gaps = [(b - a, a) for a, b in zip(phases, [*phases[1:], phases[0] + period], strict=True)]
-        width, after = max(gaps)
-        target = (after + width / 2) % period
+        if new.phase is not None:
+            target = new.phase * period
+        else:
+            target = widest_gap_middle(
+                [c.session.pacer.due % period for c in self.sessions.values()
+                 if c is not new and c.session is not None
+                 and isinstance(c.session.pacer, TickPacer)], period,
+            )  # fmt: skip
+            if target is None:
+                return now
         return now + (target - now % period) % period
 
     def tick(self) -> None:
@@ -614,6 +628,7 @@ class WorkerPool:
         self.workers: list[WorkerHandle] = []
         self.started = 0
         self.died = 0
+        self.phases: dict[int, float] = {}  # session number -> its frames' phase in the period
 
     def _start_one(self, index: int) -> WorkerHandle:
         front_end, worker_end = self.context.Pipe(duplex=True)
@@ -671,7 +686,13 @@ class WorkerPool:
         conn.worker = worker
         worker.sessions[conn.number] = conn
         options = self.server.play_options(conn)
-        self._send(worker, ("open", conn.number, conn.participant, conn.user_agent, options))
+        # Frames of all the server's sessions spread evenly over the period, whichever worker
+        # plays them: each worker spreading only its own, two workers' frames often came due
+        # together and one waited for a core.
+        phase = widest_gap_middle(list(self.phases.values()), 1.0) or 0.0
+        self.phases[conn.number] = phase
+        self._send(worker, ("open", conn.number, conn.participant, conn.user_agent, options,
+                            phase))  # fmt: skip
 
     def key(self, conn, key) -> None:
         self._send(conn.worker, ("key", conn.number, key))
@@ -719,6 +740,7 @@ class WorkerPool:
         elif kind == "done" or kind == "error":
             from collector.web.connection import _STOP, _settle
 
+            self.phases.pop(item[1], None)
             conn = worker.sessions.pop(item[1], None)
             worker.journals.pop(item[1], None)
             if conn is None:
@@ -752,6 +774,7 @@ class WorkerPool:
             self.died += 1
             self.server.log(f"worker process {worker.index} ended (exit code {code})")
         for number, conn in list(worker.sessions.items()):
+            self.phases.pop(number, None)
             path = worker.journals.get(number)
             kept = path is not None and journal_path(Path(path)).exists()
             line = f"{conn.name}: NOT saved: its worker process ended (exit code {code})"
