@@ -77,8 +77,8 @@ SEEDS_AHEAD = 2
 #: measure what they change (benchmarks/RESULTS.md).
 START_STATES_ENV = "INVADERS_SERVE_START_STATES"
 #: What a worker runs, imported once by the forkserver that each worker is forked from (where
-#: there is one): a spawned worker imports them itself, ~1 s of CPU each, and the pool grows
-#: while a crowd arrives, so the arrival's games waited for those imports on two cores.
+#: there is one): a spawned worker imports them itself, ~1 s of CPU each (8 workers: 8 s of
+#: CPU before the address is given on two cores, and again for each worker that replaces one).
 WORKER_PRELOAD = (
     "collector.web.workers", "collector.web.server", "collector.web.page_sessions",
     "collector.start_states", "collector.env", "collector.game", "ale_py", "gymnasium",
