@@ -98,6 +98,11 @@ NO_WORKER = (
 #: came: a crowd arriving at once then waited for workers being made (RESULTS, "Serve: warm
 #: before the address is given").
 WORKERS_PER_CORE = 4
+#: How long an idle worker (no session, its spares and first start states made) sleeps at most:
+#: a message from the front or its maker wakes it at once, so this only bounds a wait that
+#: nothing ends (woken four times a second, an idle server's eight workers took 0.33% of a
+#: core, 10 ticks in 30 s: at one participant 0.06 ms of each frame; now none in 30 s).
+IDLE_WAIT_S = 5.0
 #: How often a worker tells the front how many frames its sessions recorded (the stats' count).
 COUNTS_EVERY_S = 0.5
 #: How long the server waits for its workers to be warm (:meth:`WorkerPool.warm`) before it
@@ -540,7 +545,7 @@ class Worker:
                         self.warm = True  # its emulators and its first games' starts are made
                         self.outgoing.append(("warm",))
                         front = self.flush()
-                    front = front and self.read(0.25)
+                    front = front and self.read(IDLE_WAIT_S)  # woken by the front or maker
                 continue
             # Until the earliest deadline, woken at once by a message from the front.
             wait = 0.0 if self.fps is None else max(self.next_due() - time.perf_counter(), 0.0)
