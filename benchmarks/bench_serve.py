@@ -16,7 +16,10 @@ waits for its session to be saved. Reported per N:
   session's thread handed the frame to the event loop (waking up, stepping, recording,
   encoding): the rest is the event loop's wait for the CPU and the GIL;
 * frames per second each participant's game achieved (60 is real time; below it the game ran
-  in slow motion on the server, every frame still recorded);
+  in slow motion on the server, every frame still recorded): the played frames the servers
+  handed to the websockets in the window, per participant; beside it the frames the clients
+  counted in the window (the same, unless this process's clients fell behind reading: at 32 on
+  two cores they counted 60-72 a second while the servers sent 60, backlog read late);
 * frames recorded (the server's files) against frames delivered (game frames the clients
   received: one more per game, its first screen), and frames the server dropped for a slow
   client (from what it sees, never from the recording);
@@ -205,7 +208,14 @@ class Client:
         if "token" not in body:
             raise SystemExit(f"{self.name}: the server refused a session: {body}")
         async with http.ws_connect(url + "ws/" + body["token"] + query) as ws:
-            key = lambda code, down: ws.send_str(  # noqa: E731
+
+            async def send(text: str) -> None:
+                # The session may have ended (its game over, the study's games played) and the
+                # server be closing the socket: the next receive says so, a send just fails.
+                with contextlib.suppress(ConnectionResetError):
+                    await ws.send_str(text)
+
+            key = lambda code, down: send(  # noqa: E731
                 json.dumps({"t": "key", "code": code, "down": down, "char": ""})
             )
             escaped = False
@@ -230,7 +240,7 @@ class Client:
                         self.window_bytes += len(msg.data)
                     m = json.loads(msg.data)
                     if m["t"] == "ping":
-                        await ws.send_str(json.dumps({"t": "pong", "id": m["id"]}))
+                        await send(json.dumps({"t": "pong", "id": m["id"]}))
                     elif m["t"] == "screen":
                         self.state = m["state"]
                         if self.state in ("start", "game_over"):
@@ -387,6 +397,7 @@ def run_level(
     sent = np.concatenate([s["sent_at"] for s in stats])
     t0, t1 = got["window"]
     in_window = late[(sent >= t0) & (sent <= t1)]  # every participant playing, none arriving
+    got["played"] = len(in_window)  # what the servers sent in the window (played frames)
     checked = [verified_files(out) for out in outs]
     got.update(
         window_p50=float(np.percentile(in_window, 50)),
@@ -500,7 +511,8 @@ def main() -> None:
           f"unthrottled and paced at 60 Hz; frames at zlib level {bare_level}, as the servers') "
           "are timed in a fresh process before and after each level")  # fmt: skip
     print(
-        "| N | frames/s per participant | lateness in the play window p50 / p99 / max (ms) | "
+        "| N | frames/s per participant (the clients counted) | lateness in the play window "
+        "p50 / p99 / max (ms) | "
         "frames > 4 ms late in the window | lateness of every played frame (arrivals too) "
         "p50 / p99 / max (ms) | of which stepped and encoded, p50 / p99 (ms) | "
         "frames > 4 ms late, all | recorded | delivered | dropped | file KB per frame | "
@@ -519,13 +531,15 @@ def main() -> None:
             r = run_level(n, args.seconds, Path(tmp), serve_flags, args.servers, args.pin)
             cost, paced = (before + fresh_baseline(bare_level)) / 2
             per = r["cpu_s"] / r["window_s"] / n
-            fps = r["window_frames"] / r["window_s"] / n
-            frames = max(r["window_frames"], 1)
+            fps = r["played"] / r["window_s"] / n
+            counted = r["window_frames"] / r["window_s"] / n  # by the clients
+            frames = max(r["played"], 1)
             per_frame = r["cpu_s"] / frames  # fronts and workers together
             nginx = f"{r['nginx_cpu_s'] / frames * 1e3:.3f}" if args.proxy else "-"
             starts = r["starts"]
             print(
-                f"| {n} | {fps:.1f} | {r['window_p50']:.2f} / {r['window_p99']:.2f} / "
+                f"| {n} | {fps:.1f} ({counted:.1f}) | "
+                f"{r['window_p50']:.2f} / {r['window_p99']:.2f} / "
                 f"{r['window_max']:.1f} | {100 * r['window_late_4ms']:.2f}% | "
                 f"{r['p50']:.2f} / {r['p99']:.2f} / {r['max']:.1f} | "
                 f"{r['handoff_p50']:.2f} / {r['handoff_p99']:.2f} | "

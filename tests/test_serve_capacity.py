@@ -112,6 +112,16 @@ def test_the_address_waits_for_every_worker_to_be_warm_and_sessions_go_to_warm_o
     assert asyncio.run(cold.warm(within=0.2)) == 0  # never warm: given up after ``within``
 
 
+def test_each_worker_draws_ahead_the_first_games_of_its_share_of_the_sessions():
+    """A crowd of --max-sessions arriving at once finds every first game's start state made:
+    each worker draws its share ahead (at least SEEDS_AHEAD, at most SEEDS_AHEAD_MAX)."""
+    from collector.web.workers import SEEDS_AHEAD, SEEDS_AHEAD_MAX, seeds_ahead
+
+    assert seeds_ahead(32, 8) == 4 and seeds_ahead(36, 8) == 5 and seeds_ahead(33, 8) == 5
+    assert seeds_ahead(3, 3) == SEEDS_AHEAD == 2
+    assert seeds_ahead(1000, 1) == SEEDS_AHEAD_MAX == 8
+
+
 def test_a_worker_says_it_is_warm_once_its_spares_and_first_start_states_are_made(tmp_path):
     """A real worker (its maker forked, in this process's child): it tells the front "warm"
     after "ready", once it holds SPARES_IDLE spare emulators and every start state it asked

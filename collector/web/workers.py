@@ -71,8 +71,12 @@ START_WAIT_S = 120.0
 #: 2 cores (>= 1.6 s), and half the first games were reset on their loops.
 STATE_WAIT_S = 2.0
 #: Base seeds a worker draws ahead (at its start, and again while it has no session), their
-#: first games' start states made before anyone comes.
+#: first games' start states made before anyone comes: at least this many, and as many as the
+#: sessions it may hold at once (``--max-sessions`` over the workers, :func:`seeds_ahead`), so
+#: that a crowd arriving at once needs no state made while it arrives.
 SEEDS_AHEAD = 2
+#: At most this many drawn ahead (each a state made at the start: ~0.2 s of CPU, ~14 KB).
+SEEDS_AHEAD_MAX = 8
 #: Set to 0 in a server's environment: no start states (every game reset on the loop), to
 #: measure what they change (benchmarks/RESULTS.md).
 START_STATES_ENV = "INVADERS_SERVE_START_STATES"
@@ -116,6 +120,12 @@ def cores() -> int:
         return max(len(os.sched_getaffinity(0)), 1)
     except (AttributeError, OSError):
         return max(os.cpu_count() or 1, 1)
+
+
+def seeds_ahead(max_sessions: int, workers: int) -> int:
+    """The base seeds each of ``workers`` draws ahead: its share of ``max_sessions``."""
+    share = -(-max_sessions // max(workers, 1))
+    return min(max(share, SEEDS_AHEAD), SEEDS_AHEAD_MAX)
 
 
 def default_workers(max_sessions: int) -> int:
@@ -252,7 +262,8 @@ class Worker:
     whose count and log go to the front)."""
 
     def __init__(self, pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
-                 frame_level: int | None = None, start_states: bool = False):  # fmt: skip
+                 frame_level: int | None = None, start_states: bool = False,
+                 seeds: int = SEEDS_AHEAD):  # fmt: skip
         from collector.web.server import SERVE_FRAME_LEVEL, StudyServer
 
         self.pipe = pipe
@@ -272,6 +283,7 @@ class Worker:
         # Base seeds drawn ahead (as GameSession draws one), their first games' states asked for
         # now: a session that arrives takes one, its first game's start already made.
         self.seeds: collections.deque[int] = collections.deque()
+        self.seeds_ahead = seeds
         for package in ("invaders-lab", "ale-py", "gymnasium"):  # read now, not as a file opens
             with contextlib.suppress(Exception):
                 package_version(package)
@@ -280,7 +292,7 @@ class Worker:
             self.make_spare()
             spare = self.spares.spares[0] if self.spares.spares else None
             self.states.start(self.config, stepper=spare)
-            for _ in range(SEEDS_AHEAD):
+            for _ in range(self.seeds_ahead):
                 self.draw_seed()
         worker = self
 
@@ -535,7 +547,7 @@ class Worker:
             if not self.sessions:
                 if self.exiting or not front:
                     break
-                if self.states.pipe is not None and len(self.seeds) < SEEDS_AHEAD:
+                if self.states.pipe is not None and len(self.seeds) < self.seeds_ahead:
                     self.draw_seed()  # for the next session to come
                 if not self.spares_failed and self.spares.short(self.config):
                     self.make_spare()  # no game to stall
@@ -569,7 +581,7 @@ class Worker:
 
 
 def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
-                frame_level: int | None = None) -> None:  # fmt: skip
+                frame_level: int | None = None, seeds: int = SEEDS_AHEAD) -> None:  # fmt: skip
     """A worker process: ignores Ctrl-C and SIGTERM (its front stops it), runs its sessions."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -577,7 +589,7 @@ def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
     # the tick wait up to the switch interval (5 ms by default) for a frame due now.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     start_states = os.environ.get(START_STATES_ENV, "1") != "0"
-    worker = Worker(pipe, study, out_dir, fps, allow_slow, frame_level, start_states)
+    worker = Worker(pipe, study, out_dir, fps, allow_slow, frame_level, start_states, seeds)
     try:
         if not start_states:
             worker.make_spare()  # for the first session (with them, made already); more idle
@@ -640,7 +652,8 @@ class WorkerPool:
         s = self.server
         process = self.context.Process(
             target=worker_main, name=f"invaders serve worker {index}",
-            args=(worker_end, s.study, str(s.out_dir), s.fps, s.allow_slow, s.frame_level),
+            args=(worker_end, s.study, str(s.out_dir), s.fps, s.allow_slow, s.frame_level,
+                  seeds_ahead(s.max_sessions, self.n)),
             daemon=True,
         )  # fmt: skip
         process.start()
