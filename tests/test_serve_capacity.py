@@ -21,7 +21,7 @@ import pytest
 from collector.journal import BLOCK, MAGIC, JournalWriter, _records, encode_frames_chunk
 
 from . import test_serve as ts
-from .conftest import run_cli
+from .conftest import marked_env, processes_left, run_cli
 from .test_serve_workers import FakePipe, worker_pids
 
 
@@ -190,6 +190,35 @@ def test_serve_says_its_address_once_every_worker_is_warm_and_a_first_game_waits
     counts = json.loads(stats.read_text())
     assert counts["starts_restored"] == 1 and counts["starts_on_loop"] == 0, counts
     assert counts["emulators_reused"] == 1 and counts["emulators_made_in_play"] == 0, counts
+
+
+def test_ctrl_c_while_the_workers_warm_ends_the_server_cleanly_without_an_address(tmp_path):
+    """Ctrl-C as the workers start (the address not yet given, on any machine but a very fast
+    one): the exit line says nothing was lost, the exit status is 0, no traceback, and no
+    process (worker, maker, forkserver) is left."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, **marked_env(), "PYTHONWARNINGS": "ignore"}
+    child = subprocess.Popen(
+        [sys.executable, "-m", "invaders", "serve", "--out", str(tmp_path / "out"), "--port",
+         "0", "--max-sessions", "4"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ts.ROOT, env=env,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        line = child.stderr.readline()  # said before the workers start
+        assert "starting 4 worker processes" in line, line
+        os.killpg(child.pid, signal.SIGINT)
+        out, err = child.communicate(timeout=ts.DEADLINE_S)
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+            child.wait()
+    assert child.returncode == 0, err
+    assert "every session is saved (0 saved)" in out, out
+    assert "Traceback" not in err, err
+    assert processes_left(env) == []
 
 
 class SentPipe:
