@@ -139,15 +139,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
                   f"http://{shown}:{port}/?participant=ID (for example ?participant=P01)",
                   flush=True)  # fmt: skip
 
-    if workers:  # the address comes once they are warm: a crowd may arrive at once
-        _log(f"starting {workers} worker processes for the games (--workers); the address "
-             "follows when they are ready")  # fmt: skip
-
     async def main() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for s in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(s, stop.set)
+        if workers:  # the address comes once they are warm (a crowd may arrive at once); said
+            # once Ctrl-C stops the server cleanly (before, it would interrupt the loop's start)
+            _log(f"starting {workers} worker processes for the games (--workers); the address "
+                 "follows when they are ready")  # fmt: skip
         await serve(server, sock, stop, serving)
 
     asyncio.run(main())
