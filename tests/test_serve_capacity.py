@@ -22,7 +22,7 @@ from collector.journal import BLOCK, MAGIC, JournalWriter, _records, encode_fram
 
 from . import test_serve as ts
 from .conftest import marked_env, processes_left, run_cli
-from .test_serve_workers import FakePipe, worker_pids
+from .test_serve_workers import FakePipe, process_children, worker_pids
 
 
 def test_sessions_arriving_while_a_worker_starts_are_spread_over_every_worker():
@@ -157,18 +157,6 @@ def test_a_worker_says_it_is_warm_once_its_spares_and_first_start_states_are_mad
     assert not thread.is_alive()
 
 
-def _children(pid: int) -> list[int]:
-    found = []
-    for proc in Path("/proc").glob("[0-9]*"):
-        try:
-            stat = (proc / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(stat[1]) == pid and stat[0] != "Z":
-            found.append(int(proc.name))
-    return found
-
-
 def test_serve_says_its_address_once_every_worker_is_warm_and_a_first_game_waits_for_nothing(
     tmp_path,
 ):
@@ -181,7 +169,8 @@ def test_serve_says_its_address_once_every_worker_is_warm_and_a_first_game_waits
     with ts.serving(tmp_path, ts.study_file(tmp_path, ts.PLAY_STUDY), *flags) as served:
         workers = worker_pids(served.process.pid)  # as the address was printed
         assert len(workers) == 3, workers
-        assert all(_children(pid) for pid in workers)  # each with its maker, forked already
+        children = process_children()
+        assert all(children.get(pid) for pid in workers)  # each with its maker, forked already
         assert "starting 3 worker processes" in served.log()
         (p,) = ts.run((ts.Participant(served.url), ts.play_one_game()))
         assert p.end["summary"][-1] == "Saved"

@@ -24,10 +24,8 @@ pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp
 from collector.web.workers import WORKER_DIED_KEPT
 
 
-def worker_pids(server_pid: int) -> list[int]:
-    """The server's worker processes: the children of its forkserver (a child of the server
-    running multiprocessing's forkserver), or, where workers are spawned, its own children
-    running multiprocessing's spawn."""
+def process_children() -> dict[int, list[tuple[int, bytes]]]:
+    """Every live (not zombie) process's children: parent pid -> [(pid, command line)]."""
     children: dict[int, list[tuple[int, bytes]]] = {}
     for proc in Path("/proc").glob("[0-9]*"):
         try:
@@ -37,6 +35,14 @@ def worker_pids(server_pid: int) -> list[int]:
             continue
         if stat[0] != "Z":
             children.setdefault(int(stat[1]), []).append((int(proc.name), cmdline))
+    return children
+
+
+def worker_pids(server_pid: int) -> list[int]:
+    """The server's worker processes: the children of its forkserver (a child of the server
+    running multiprocessing's forkserver), or, where workers are spawned, its own children
+    running multiprocessing's spawn."""
+    children = process_children()
     found = [pid for pid, cmdline in children.get(server_pid, []) if b"spawn_main" in cmdline]
     for pid, cmdline in children.get(server_pid, []):
         if b"multiprocessing.forkserver" in cmdline:
