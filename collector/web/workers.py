@@ -517,6 +517,7 @@ class Worker:
         except Exception as exc:  # still the end of the session: the front settles it
             self.outgoing.append(("log", f"{conn.name}: telling its end failed: {exc!r}"))
         self.outgoing.append(("done", conn.number))
+        self.counts_due = 0.0  # every count told with the session's end
         del self.sessions[conn.number]
 
     def flush(self) -> bool:
@@ -524,11 +525,7 @@ class Worker:
         # lock each tick otherwise); any other count (a session saved or not) at once, and all
         # with a session's end.
         now = time.monotonic()
-        if self.counts and (
-            now >= self.counts_due
-            or self.counts.keys() != {"frames_recorded"}
-            or any(item[0] == "done" for item in self.outgoing)
-        ):
+        if self.counts and (now >= self.counts_due or self.counts.keys() != {"frames_recorded"}):
             self.outgoing.append(("count", self.counts))
             self.counts = {}
             self.counts_due = now + COUNTS_EVERY_S
