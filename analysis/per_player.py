@@ -242,7 +242,7 @@ def attribution_passes(
     return imitator > 0 and imitator >= own / 2 and imitator >= 2 * floor
 
 
-def _attributed(identifier: Identifier, episodes, player: str) -> tuple[float | None, int]:
+def attributed_share(identifier: Identifier, episodes, player: str) -> tuple[float | None, int]:
     """Share of the episodes' clips that the identifier names ``player`` (an ``unknown`` clip
     is no player's), and the clip count."""
     k = identifier.players.index(player)
@@ -411,14 +411,14 @@ def run_per_player(
             result = PlayerResult(player, spec.name, len(held_out), rows, held_out_kind=kind)
             if identifier is not None:
                 own = [e for e in held_out if key(e) not in identifier_train]
-                result.own_attributed, result.own_clips = _attributed(identifier, own, player)
+                result.own_attributed, result.own_clips = attributed_share(identifier, own, player)
                 for row_spec in [spec, *pooled]:
                     played = episodes_of[row_spec.name].episodes
-                    share, clips = _attributed(identifier, played, player)
+                    share, clips = attributed_share(identifier, played, player)
                     result.attributed[row_spec.name] = share
                     result.attributed_clips[row_spec.name] = clips
                 uniform = episodes_of[floor_spec.name].episodes
-                result.floor = _attributed(identifier, uniform, player)[0]
+                result.floor = attributed_share(identifier, uniform, player)[0]
             write_table(rows, out / "players" / safe_name(player), bootstrap=plan.bootstrap)
             results.append(result)
             print(_line(result, [s.name for s in pooled]), file=sys.stderr, flush=True)

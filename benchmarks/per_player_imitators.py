@@ -43,6 +43,7 @@ pass for each recipe.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import sys
@@ -56,6 +57,8 @@ from collector.outputs import write_json, write_text
 COHORT = Path("/tmp/I/small/cohort")
 PLAYERS = [f"P{k:02d}" for k in range(1, 13)]
 RECIPES = ("bc", "kl", "gail")
+#: how a player's run is kept among several --bc-seed candidates
+CHOICE_RULES = ("selection-loglik", "attribution")
 #: A2C's B.3 batch shape, as the human-likeness preset's objects rows
 A2C_SHAPE = ["--num-envs", "4", "--num-steps", "20", "--gamma", "0.99", "--ent-coef", "0.01"]
 
@@ -80,6 +83,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "seed, and each player's run of best likelihood on its selection episodes is the "
         "one evaluated and started from (evaluations eval-RECIPE-seedsS1-S2-...; the choice "
         "in OUT/bc-choice-seedsS1-S2-....json)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--choose-by", choices=CHOICE_RULES, default="selection-loglik",
+        help="with several --bc-seed, how each player's run is kept: selection-loglik (the "
+        "default: best likelihood on its selection episodes) or attribution (the most of its "
+        "own rollouts' clips, on --choice-seed, that the identifier names as the player; "
+        "ties by selection likelihood)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--choice-seed", type=int, default=2000, metavar="S",
+        help="--choose-by attribution: seed of the first of the selection rollouts (default "
+        "2000; they must not overlap the scored rollouts of --rollout-seed)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--choice-episodes", type=int, default=None, metavar="N",
+        help="--choose-by attribution: selection rollouts a candidate (default --episodes)",
     )  # fmt: skip
     ap.add_argument("--kl-steps", type=int, default=20000, help="KL-A2C agent steps per run")
     ap.add_argument("--kl-coef", default="1", help="KL-A2C's BETA")
@@ -212,6 +231,125 @@ def selection_loglik(run: Path) -> float:
     return max(vals)
 
 
+def choose_by_attribution(named: dict[str, tuple[int, int]], logliks: dict[str, float]) -> str:
+    """The candidate kept by ``--choose-by attribution``: ``named`` maps each candidate run to
+    ``(clips named as its player, clips)`` of its selection rollouts; the highest share wins
+    (a candidate with no clip counts as a share below 0), ties by the higher selection
+    likelihood (``logliks``), then the first given."""
+    if not named:
+        raise InvadersError("no candidate run to choose from")
+
+    def share(run: str) -> float:
+        hits, clips = named[run]
+        return hits / clips if clips else -1.0
+
+    return max(named, key=lambda run: (share(run), logliks[run]))
+
+
+def choice_rollouts(p: Pipeline, args, candidates: list[Path]) -> dict[str, Path]:
+    """Each candidate's selection rollouts (``invaders rollout``, ``--choice-episodes`` from
+    game seed ``--choice-seed``) in ``OUT/choice-rolloutsS/<run>``: run name -> folder."""
+    seed, episodes = args.choice_seed, args.choice_episodes
+    folders = {}
+    for run in candidates:
+        name = f"choice-rollouts{seed}/{run.name}"
+        folder = p.out / name
+        params = {"run": str(run), "episodes": episodes, "seed": seed, "envs": args.envs}
+        folders[run.name] = folder
+        if p.done(name, params):
+            p.skip(name)
+            continue
+        argv = ["rollout", "--agent", str(run), "--episodes", str(episodes), "--seed", str(seed)]
+        argv += ["--envs", str(args.envs), "--out", str(folder), "--name", run.name]
+        argv += ["--device", args.device] + (["--overwrite"] if folder.exists() else [])
+        p.invaders(name, params, argv)
+    return folders
+
+
+def attribute_rollouts(ident: Path, folders: dict[str, tuple[Path, str]], device: str):
+    """``(clips named as the player, clips)`` of each folder's rollouts (run name -> (folder,
+    player)), by the identifier as ``evaluate --per-player`` names an imitator's clips."""
+    import tempfile
+    import time
+
+    import torch
+
+    from analysis.per_player import attributed_share
+    from models.data import RecordingDataset
+    from models.identify import load_identifier
+
+    identifier = load_identifier(ident, torch.device(device))
+    out = {}
+    start, cpu = time.monotonic(), time.process_time()
+    with tempfile.TemporaryDirectory(prefix="invaders-choice-") as cache:
+        for name, (folder, player) in folders.items():
+            played = RecordingDataset(folder, val_fraction=0.0, cache_dir=Path(cache)).all
+            share, clips = attributed_share(identifier, played.episodes, player)
+            out[name] = (round((share or 0.0) * clips), clips)
+            took = f"{time.monotonic() - start:.0f} s, CPU {time.process_time() - cpu:.0f} s"
+            print(
+                f"[choice] {name}: {out[name][0]} of {clips} clips named {player} ({took})",
+                flush=True,
+            )
+            start, cpu = time.monotonic(), time.process_time()
+    return out
+
+
+def choose_runs(p: Pipeline, args, by_player: dict[str, list[Path]], ident: Path, path: Path):
+    """Each player's run among its candidates (``by_player``), by ``--choose-by``, written
+    with its figures to ``path``: player -> the kept run. Only the candidates' selection
+    likelihoods, and for ``attribution`` their selection rollouts and the identifier (which
+    learnt from the train and selection episodes), decide: nothing of the scoring episodes
+    or of the scored rollouts."""
+    if p.plan:  # the rollouts' commands are shown; nothing is chosen
+        if args.choose_by == "attribution":
+            choice_rollouts(p, args, [r for runs in by_player.values() for r in runs])
+        return {}
+    loglik = {r.name: selection_loglik(r) for runs in by_player.values() for r in runs}
+    if args.choose_by == "selection-loglik":
+        choice, kept = {}, {}
+        for player, runs in by_player.items():
+            best = max(runs, key=lambda run: loglik[run.name])
+            scores = {r.name: loglik[r.name] for r in runs}
+            choice[player] = {"chosen": best.name, "selection_loglik": scores}
+            print(f"[{player}] chose {best.name} by selection loglik {scores}", flush=True)
+            kept[player] = best
+        write_json(path, choice)
+        return kept
+    candidates = [r for runs in by_player.values() for r in runs]
+    folders = choice_rollouts(p, args, candidates)
+    rollouts = {"seed": args.choice_seed, "episodes": args.choice_episodes, "envs": args.envs}
+    rollouts |= {"identifier": str(ident), "candidates": [r.name for r in candidates]}
+    named = None
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        saved = json.loads(path.read_text())  # counted before with these same rollouts
+        if saved["rollouts"] == rollouts:
+            named = {
+                r: tuple(c["named"]) for t in saved["players"].values()
+                for r, c in t["candidates"].items()
+            }  # fmt: skip
+    if named is None or set(named) != set(rollouts["candidates"]):
+        where = {r.name: (folders[r.name], pl) for pl, runs in by_player.items() for r in runs}
+        named = attribute_rollouts(ident, where, args.device)
+    players, kept = {}, {}
+    for player, runs in by_player.items():
+        best_name = choose_by_attribution(
+            {r.name: named[r.name] for r in runs}, {r.name: loglik[r.name] for r in runs}
+        )
+        kept[player] = next(r for r in runs if r.name == best_name)
+        figures = {}
+        for r in runs:
+            hits, clips = named[r.name]
+            share = round(hits / clips, 4) if clips else None
+            figures[r.name] = {"named": [hits, clips], "share": share}
+            figures[r.name]["selection_loglik"] = loglik[r.name]
+        players[player] = {"chosen": best_name, "candidates": figures}
+        shares = {r: f["share"] for r, f in figures.items()}
+        print(f"[{player}] chose {best_name} by selection-rollout attribution {shares}", flush=True)
+    write_json(path, {"rule": "attribution", "rollouts": rollouts, "players": players})
+    return kept
+
+
 def _same_evaluation(results: Path, runs: list[Path], agents: list[Path | str], args) -> bool:
     """Whether ``results`` holds an evaluation begun with these runs, rows and rollouts."""
     try:
@@ -317,6 +455,23 @@ def report(args, evaluations: dict[str, tuple[Path, str]]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.choice_episodes is None:
+        args.choice_episodes = args.episodes
+    if args.choose_by == "attribution":
+        if len(set(args.bc_seed)) < 2:
+            raise SystemExit(
+                "--choose-by attribution chooses among several --bc-seed; give two or more"
+            )
+        if args.choice_episodes < 1:
+            raise SystemExit("--choice-episodes must be at least 1")
+        scored = range(args.rollout_seed, args.rollout_seed + args.episodes)
+        chosen_on = range(args.choice_seed, args.choice_seed + args.choice_episodes)
+        if set(scored) & set(chosen_on):
+            raise SystemExit(
+                f"the selection rollouts (seeds {chosen_on.start}-{chosen_on.stop - 1}) overlap "
+                f"the scored ones (seeds {scored.start}-{scored.stop - 1}): give another "
+                "--choice-seed"
+            )
     args.out = args.out.resolve()
     args.data = args.data.resolve()
     if not args.print_plan:
@@ -349,7 +504,11 @@ def main(argv: list[str] | None = None) -> int:
     seeds = list(dict.fromkeys(args.bc_seed))
     tail = f"-seed{seeds[0]}" if seeds != [0] else ""
     tail = f"-seeds{'-'.join(map(str, seeds))}" if len(seeds) > 1 else tail
-    every_run, bc_runs, choice = [], [], {}
+    if args.choose_by == "attribution":
+        tail += f"-byattribution{args.choice_seed}"
+        if args.choice_episodes != args.episodes:
+            tail += f"x{args.choice_episodes}"
+    every_run, by_player = [], {}
     for player in args.players:
         candidates = []
         for seed in seeds:
@@ -359,15 +518,11 @@ def main(argv: list[str] | None = None) -> int:
             name = f"bc-{player}-seed{seed}" if seed else f"bc-{player}"
             candidates.append(stage_train(p, name, "bc", args.bc_updates, extra))
         every_run += candidates
-        if len(candidates) > 1 and not args.print_plan:
-            scores = {run.name: selection_loglik(run) for run in candidates}
-            best = max(candidates, key=lambda run: scores[run.name])
-            choice[player] = {"chosen": best.name, "selection_loglik": scores}
-            print(f"[{player}] chose {best.name} by selection loglik {scores}", flush=True)
-            candidates = [best]
-        bc_runs.append(candidates[0])
-    if choice:
-        write_json(args.out / f"bc-choice{tail}.json", choice)
+        by_player[player] = candidates
+    chosen = {player: runs[0] for player, runs in by_player.items()}
+    if len(seeds) > 1:
+        chosen |= choose_runs(p, args, by_player, ident, args.out / f"bc-choice{tail}.json")
+    bc_runs = [chosen[player] for player in args.players]
     if not args.print_plan:
         write_split(args.out, [pooled, ident, *every_run], scoring)
     evaluations = {}

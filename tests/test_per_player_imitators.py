@@ -117,3 +117,42 @@ def test_a_bc_runs_selection_likelihood_is_its_best_logged_one_and_none_is_refus
         pp.selection_loglik(run)
     with pytest.raises(InvadersError, match="is not a BC run's metrics"):
         pp.selection_loglik(tmp_path / "absent")
+
+
+def test_attribution_keeps_the_candidate_of_highest_share_ties_by_selection_likelihood():
+    import pytest
+
+    from collector.errors import InvadersError
+    from tests.conftest import load_benchmark
+
+    pp = load_benchmark("per_player_imitators")
+    loglik = {"bc-P01": -0.662, "bc-P01-seed1": -0.670, "bc-P01-seed2": -0.667}
+    # a share, not a count: 9 of 40 (0.225) loses to 8 of 30 (0.267)
+    named = {"bc-P01": (9, 40), "bc-P01-seed1": (8, 30), "bc-P01-seed2": (4, 20)}
+    assert pp.choose_by_attribution(named, loglik) == "bc-P01-seed1"
+    # 3 of 6 and 5 of 10 tie at 0.5: the higher selection likelihood (-0.667) wins
+    named = {"bc-P01": (1, 10), "bc-P01-seed1": (3, 6), "bc-P01-seed2": (5, 10)}
+    assert pp.choose_by_attribution(named, loglik) == "bc-P01-seed2"
+    # a candidate without clips ranks below one with none of its clips named
+    named = {"bc-P01": (0, 0), "bc-P01-seed1": (0, 12), "bc-P01-seed2": (0, 0)}
+    assert pp.choose_by_attribution(named, loglik) == "bc-P01-seed1"
+    with pytest.raises(InvadersError, match="no candidate"):
+        pp.choose_by_attribution({}, loglik)
+
+
+def test_choosing_by_attribution_rolls_out_every_candidate_on_its_own_seeds(tmp_path):
+    flags = ["--recipes", "bc", "--players", "P01", "--bc-seed", "0", "2"]
+    stages = plan(tmp_path, *flags, "--choose-by", "attribution", "--choice-seed", "500")
+    assert list(stages) == ["pooled-bc", "identify", "bc-P01", "bc-P01-seed2",
+                            "choice-rollouts500/bc-P01", "choice-rollouts500/bc-P01-seed2",
+                            "eval-bc-seeds0-2-byattribution500"]  # fmt: skip
+    rollout = stages["choice-rollouts500/bc-P01-seed2"] + " "
+    assert "--seed 500 " in rollout and "--episodes 10 " in rollout, rollout
+    assert "--seed 500 " not in stages["eval-bc-seeds0-2-byattribution500"]
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), "--out", str(tmp_path / "pp"), "--print-plan", *flags,
+         "--choose-by", "attribution", "--choice-seed", "1005", "--rollout-seed", "1000"],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )  # fmt: skip
+    assert done.returncode != 0 and "Traceback" not in done.stderr
+    assert "overlap the scored ones (seeds 1000-1009)" in done.stderr, done.stderr
