@@ -328,10 +328,11 @@ def test_a_reload_mid_game_resumes_then_judging_then_one_completion_screen_at_13
 @pytest.mark.slow  # a server started and stopped per case: ~14 s each on the shared machine
 @pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL", "SIGSTOP"])
 def test_the_page_says_the_server_went_within_2_s(tmp_path, chromium, how):
-    """Mid-game the server stops (SIGTERM: it saves the game and says so), dies (SIGKILL:
-    the connection closes) or falls silent (SIGSTOP: no close, only the pings stop): within
-    2 s the page says so, and the game is no longer shown; a silent server that comes back
-    (SIGCONT) gets the game shown again."""
+    """Mid-game the server stops (SIGTERM: it saves the game and says so), its front dies
+    (SIGKILL: the worker that has the game's socket saves the game and says so, then closes
+    it) or falls silent (SIGSTOP: no close, and only the pings stop: the worker's frames go
+    on): within 2 s the page says so, and the game is no longer shown; a silent server that
+    comes back (SIGCONT) gets the game shown again."""
     import signal
     import time
 
@@ -354,7 +355,7 @@ def test_the_page_says_the_server_went_within_2_s(tmp_path, chromium, how):
         page.wait_for_function("document.getElementById('panel').innerText.includes('00:01')")
         went = time.monotonic()
         os.kill(server.process.pid, getattr(signal, how))
-        title = "The study has stopped" if how == "SIGTERM" else "Connection lost"
+        title = "Connection lost" if how == "SIGSTOP" else "The study has stopped"
         try:
             page.wait_for_function(
                 f"document.getElementById('message-title').textContent === {title!r}",
@@ -370,12 +371,13 @@ def test_the_page_says_the_server_went_within_2_s(tmp_path, chromium, how):
         if how == "SIGSTOP":  # the server is back: so is the game
             page.wait_for_selector("#game:not([hidden])", timeout=WAIT_MS)
             in_state(page, "playing")
-        if how == "SIGTERM":
+        if how != "SIGSTOP":
             page.wait_for_function(
                 "document.getElementById('message-text').textContent.includes('is saved')",
                 timeout=WAIT_MS,
             )
-            shot(page, tmp_path, "web-stopped.png")
+            if how == "SIGTERM":
+                shot(page, tmp_path, "web-stopped.png")
         if how != "SIGSTOP":
             server.process.wait(timeout=60)
     print(f"{how}: the page said so {told_s:.2f} s after the signal")  # (pytest -s shows it)

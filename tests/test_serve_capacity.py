@@ -39,7 +39,9 @@ def test_sessions_arriving_while_a_worker_starts_are_spread_over_every_worker():
 
     async def arrive() -> None:
         for number in range(16):
-            conn = SimpleNamespace(number=number, participant=f"B{number:02d}", user_agent="")
+            conn = SimpleNamespace(
+                number=number, participant=f"B{number:02d}", user_agent="", handoff=False
+            )
             await pool.open(conn)
 
     asyncio.run(arrive())
@@ -59,7 +61,7 @@ def test_sessions_frames_are_spread_over_the_period_across_every_worker():
 
     async def arrive(numbers) -> None:
         for number in numbers:
-            conn = SimpleNamespace(number=number, participant="B", user_agent="")
+            conn = SimpleNamespace(number=number, participant="B", user_agent="", handoff=False)
             conn.done = SimpleNamespace(done=lambda: True)  # settled already
             conn.deliver = lambda item: None
             await pool.open(conn)
@@ -98,7 +100,7 @@ def test_the_address_waits_for_every_worker_to_be_warm_and_sessions_go_to_warm_o
         pool._deliver(pool.workers[1], ("warm",))
         await asyncio.sleep(0.1)
         seen.append(waiting.done())  # one of two live workers warm: still waiting
-        conn = SimpleNamespace(number=0, participant="B00", user_agent="")
+        conn = SimpleNamespace(number=0, participant="B00", user_agent="", handoff=False)
         await pool.open(conn)  # meanwhile a participant comes: the warm worker takes it
         seen.append(conn.worker.index)
         pool._deliver(pool.workers[0], ("warm",))

@@ -29,6 +29,7 @@ from collector.journal import journal_path
 from collector.recording import Recording
 from collector.screens import KeyInput
 from collector.web.endings import NOT_RECORDED, NOT_SAVED_KEPT
+from collector.web.handoff import HANDOFF_ENV
 from collector.web.page_sessions import WebGameSession
 from collector.web.study import Judging, Study
 
@@ -440,11 +441,21 @@ def test_a_silent_websocket_and_idle_sockets_are_closed(tmp_path):
         assert slow_body < 5 and answer.startswith(b"HTTP/1.1 408"), answer[:200]
 
 
-def test_a_websocket_that_sends_but_never_reads_is_closed_and_its_session_saved(tmp_path):
+@pytest.mark.parametrize("runs", ["thread", "worker, socket handed", "worker, forwarded"])
+def test_a_websocket_that_sends_but_never_reads_is_closed_and_its_session_saved(
+    tmp_path, monkeypatch, runs
+):
     """Keys every 0.1 s keep aiohttp's heartbeat from ever pinging; the server's own pings (a
     random id each) go unanswered by a client that reads nothing, so after pong_timeout_s the
-    connection is closed, its place freed and its game saved. (The default: 20 s.)"""
-    with local_server(tmp_path / "out", PLAY, max_sessions=1, pong_timeout_s=3.0) as local:
+    connection is closed, its place freed and its game saved. (The default: 20 s.) Whether the
+    game runs on a thread, or in a worker process that writes to the socket itself
+    (collector/web/handoff.py: the front cuts the socket for both) or sends through the front."""
+    if runs == "worker, forwarded":
+        monkeypatch.setenv(HANDOFF_ENV, "0")
+    workers = 0 if runs == "thread" else 1
+    with local_server(
+        tmp_path / "out", PLAY, max_sessions=1, pong_timeout_s=3.0, workers=workers
+    ) as local:
 
         async def deaf():
             async with aiohttp.ClientSession() as http:
@@ -465,6 +476,8 @@ def test_a_websocket_that_sends_but_never_reads_is_closed_and_its_session_saved(
                     elif m["t"] == "screen" and m["state"] == "start":
                         await ws.send_str(json.dumps(KEY_ENTER))
                 assert frames == 30 and not ws.closed, local.log
+                handed = [c.handed for c in local.server.connections]
+                assert handed == [runs == "worker, socket handed"], handed
                 deaf_from = time.monotonic()  # then keys only, nothing read
                 with contextlib.suppress(ConnectionError):  # once the server has cut it
                     for _ in range(300):  # (Enter does nothing in a game)

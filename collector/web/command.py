@@ -115,6 +115,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
             workers=workers, trusted_proxies=trusted,
             **({} if args.frame_compression is None else {"frame_level": args.frame_compression}),
         )  # fmt: skip
+        server.stats.timings = bool(args.stats_file)  # else memory would grow with every frame
     except BaseException:
         sock.close()
         if not existed:  # a refused command leaves nothing behind (rmdir: only if empty)

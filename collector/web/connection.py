@@ -5,9 +5,11 @@ frames dropped for a client too slow to read them; a client that stops reading i
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import queue
 import secrets
+import socket
 import threading
 import time
 from typing import Any
@@ -65,6 +67,12 @@ class Connection:
         self.done: asyncio.Future = self.loop.create_future()  # set when the thread has ended
         self.ended = False
         self.worker: Any = None  # the worker process running this play session (None: a thread)
+        #: its socket is to be handed to the worker (collector/web/handoff.py): aiohttp's own
+        #: pings, pongs and close replies are off
+        self.handoff = False
+        self.handed = False  # the worker has the socket: only it writes to it meanwhile
+        self.cut = False  # the worker could not write its last messages: the stream is cut
+        self.violation: str | None = None  # why it is closed with 1008 once the worker is done
 
     @property
     def name(self) -> str:
@@ -155,7 +163,7 @@ class Connection:
                 else:
                     payload, due, handed = item
                     self.frames_delivered += 1
-                    if due is not None:
+                    if due is not None and stats.timings:
                         stats.lateness_s.append(time.perf_counter() - due)
                         stats.handoff_s.append(handed - due)
                         stats.sent_at.append(time.monotonic())
@@ -168,8 +176,14 @@ class Connection:
             await self.close_websocket()
 
     async def close_websocket(self) -> None:
-        """Close the websocket when its session has ended (1001 if the server stops)."""
-        if self.server.stopping:
+        """Close the websocket when its session has ended (1001 if the server stops; 1008 with
+        the reason if it broke the protocol while its worker had the socket)."""
+        if self.cut:  # half a frame went out: no close frame can follow it
+            if self.transport is not None:
+                self.transport.abort()
+        elif self.violation is not None:
+            await self.ws.close(code=1008, message=close_reason(self.violation))
+        elif self.server.stopping:
             await self.ws.close(code=1001, message=close_reason("the study server is stopping"))
         else:
             await self.ws.close()
@@ -191,6 +205,13 @@ class Connection:
         so that its sends end and its place is freed; the session ends as if its tab closed."""
         self.dropped = True
         self.server.log(f"{self.name}: connection closed: {reason}")
+        if self.handed:  # the worker writes to it: cut for both (its writes fail, it ends)
+            sock = self.transport.get_extra_info("socket") if self.transport else None
+            with contextlib.suppress(OSError, AttributeError):
+                sock.shutdown(socket.SHUT_RDWR)
+            if self.transport is not None:
+                self.transport.abort()
+            return
         try:
             async with asyncio.timeout(1.0):
                 await self.ws.close(code=1008, message=close_reason(reason))
@@ -206,7 +227,11 @@ class Connection:
         self.loop.call_soon_threadsafe(self.deliver, item, frame)
 
     def deliver(self, item: Any, frame: bool = False) -> None:
-        """:meth:`send` on the event loop (what a worker process sent, or a session thread)."""
+        """:meth:`send` on the event loop (what a worker process sent, or a session thread);
+        while the worker has the socket, through the worker."""
+        if self.handed:
+            self.server.pool.write(self, item)
+            return
         if frame:
             if self.frames_queued - self.frames_delivered >= MAX_QUEUED_FRAMES:
                 self.server.count(frames_dropped=1)

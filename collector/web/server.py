@@ -306,11 +306,18 @@ class StudyServer:
         if origin is not None and origin.split("://", 1)[-1] != request.host:
             raise web.HTTPForbidden(text="a page of another site may not open a session")
         part, participant = entry[:2]
+        # A play session's socket is handed to its worker, which alone writes to it until the
+        # session ends (collector/web/handoff.py): aiohttp's pings, pongs and close replies
+        # would write between its frames, so they are off (a silent page is closed by the
+        # server's own pings: PONG_TIMEOUT_S).
+        handoff = part == "play" and self.pool is not None and self.pool.handoff
         # aiohttp refuses a message of max_msg_size bytes or more: one more than ours. No
         # permessage-deflate: frames are compressed already, and a limit is on what arrives.
         ws = web.WebSocketResponse(
-            max_msg_size=MAX_MESSAGE_BYTES + 1, heartbeat=self.heartbeat_s, compress=False
-        )
+            max_msg_size=MAX_MESSAGE_BYTES + 1, compress=False,
+            heartbeat=None if handoff else self.heartbeat_s,
+            autoping=not handoff, autoclose=not handoff,
+        )  # fmt: skip
         await ws.prepare(request)
         # A place is taken only here (no await between the check and the taking).
         refused = STOPPING if self.stopping else STUDY_FULL
@@ -326,10 +333,12 @@ class StudyServer:
         user_agent = clean_user_agent(request.headers.get("User-Agent", ""))
         conn = Connection(self, self.number, part, participant, ws, user_agent)
         conn.transport = request.transport
+        conn.handoff = handoff
         self.connections.add(conn)
         self.stats.sessions += 1
-        sender = asyncio.create_task(conn.send_loop())
-        pinger = asyncio.create_task(conn.ping_loop())
+        # (For a socket to be handed, nothing of the front's may be written before it is.)
+        tasks = [] if handoff else [asyncio.create_task(conn.send_loop()),
+                                    asyncio.create_task(conn.ping_loop())]  # fmt: skip
         try:
             if self.pool is not None and part == "play":
                 await self.pool.open(conn)  # the session runs in a worker process
@@ -341,10 +350,13 @@ class StudyServer:
             await ws.send_str(json.dumps({"t": "error", "text": str(exc)}))
             await ws.close()
             self.connections.discard(conn)
-            sender.cancel()
-            pinger.cancel()
+            for task in tasks:
+                task.cancel()
             conn.done.set_result(None)
             return ws
+        if handoff:
+            tasks = [asyncio.create_task(conn.send_loop()), asyncio.create_task(conn.ping_loop())]
+        sender, pinger = tasks
         if conn.worker is None:
             conn.thread = threading.Thread(
                 target=run_session, args=(self, conn), name=conn.name, daemon=True
@@ -355,7 +367,10 @@ class StudyServer:
         conn.stop_session()
         if reason and not conn.dropped:  # (one the ping loop closed, it logged)
             self.log(f"{conn.name}: connection closed: {reason}")
-            await ws.close(code=1008, message=close_reason(reason))
+            if conn.handed:  # closed with it once the worker has given the socket back
+                conn.violation = reason
+            else:
+                await ws.close(code=1008, message=close_reason(reason))
         await asyncio.shield(conn.done)  # the session is finalised (no executor thread held)
         pinger.cancel()
         await sender

@@ -15,6 +15,9 @@ class ServerStats:
     left for its client, and when its session thread handed it over (after stepping and
     encoding it), and frame counts."""
 
+    #: Whether each frame's timings are kept (the three lists below, ~100 bytes a frame: 0.6 GB
+    #: an hour at 32 participants): only for ``--stats-file``, so that memory stays flat.
+    timings: bool = True
     lateness_s: list[float] = field(default_factory=list)
     handoff_s: list[float] = field(default_factory=list)
     sent_at: list[float] = field(default_factory=list)  # when each left (time.monotonic's clock)

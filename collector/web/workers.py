@@ -38,6 +38,7 @@ import os
 import secrets
 import select
 import signal
+import socket
 import sys
 import threading
 import time
@@ -49,6 +50,14 @@ from collector.recorder import Pacer
 from collector.schema import package_version
 from collector.settings import check_number
 from collector.start_states import SpareSteppers, StartStates
+from collector.web.handoff import (
+    RELEASE_WAIT_S,
+    HandedSocket,
+    channel_socket,
+    handoff_supported,
+    receive_socket,
+    send_socket,
+)
 
 #: What a participant is told when the process running their game ended (one sentence).
 WORKER_DIED_KEPT = (
@@ -107,8 +116,11 @@ WORKERS_PER_CORE = 4
 #: nothing ends (woken four times a second, an idle server's eight workers took 0.33% of a
 #: core, 10 ticks in 30 s: at one participant 0.06 ms of each frame; now none in 30 s).
 IDLE_WAIT_S = 5.0
-#: How often a worker tells the front how many frames its sessions recorded (the stats' count).
+#: How often a worker tells the front how many frames its sessions recorded and sent (the
+#: stats' counts), and the sent frames' timings.
 COUNTS_EVERY_S = 0.5
+#: The counts told every COUNTS_EVERY_S (any other, a session saved or not, is told at once).
+PERIODIC_COUNTS = frozenset({"frames_recorded", "frames_sent", "bytes_sent", "frames_dropped"})
 #: How long the server waits for its workers to be warm (:meth:`WorkerPool.warm`) before it
 #: says its address anyway (a worker still warming takes sessions: they wait in its pipe).
 WARM_WAIT_S = 60.0
@@ -180,6 +192,7 @@ class WorkerConnection:
         self.screen: Any = None
         self.finaliser: threading.Thread | None = None
         self.next_asked = -1  # the game whose next one's start state was asked for
+        self.handed: HandedSocket | None = None  # its websocket's socket, written here
         self.inline = False  # end_session runs in line (the session is being closed)
         self.finalise_error: BaseException | None = None
         self._name = Connection.name
@@ -191,8 +204,13 @@ class WorkerConnection:
         return self._name.fget(self)
 
     def send(self, item: Any, frame: bool = False) -> None:
-        """Queued for this tick's message to the front (which drops frames for a slow client)."""
-        self.worker.outgoing.append(("out", self.number, item, frame))
+        """Queued for the participant's socket when it was handed here (written at the end of
+        the tick), else for this tick's message to the front (which drops frames for a slow
+        client)."""
+        if self.handed is not None:
+            self.handed.send(item, frame)
+        else:
+            self.worker.outgoing.append(("out", self.number, item, frame))
 
     def drain_inputs(self) -> list[Any]:
         keys, self.keys = self.keys, []
@@ -263,11 +281,17 @@ class Worker:
 
     def __init__(self, pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
                  frame_level: int | None = None, start_states: bool = False,
-                 seeds: int = SEEDS_AHEAD):  # fmt: skip
+                 seeds: int = SEEDS_AHEAD, channel: Any = None,
+                 timings: bool = True):  # fmt: skip
         from collector.web.server import SERVE_FRAME_LEVEL, StudyServer
 
         self.pipe = pipe
         self.pipe_fd = pipe.fileno()
+        self.channel = channel  # where the front passes the sockets of handed sessions
+        self.timings = timings  # each sent frame's lateness kept for the stats
+        self.sent_timings: tuple[list[float], list[float], list[float]] = ([], [], [])
+        # Sessions ended whose last messages are still being written to their sockets.
+        self.releasing: dict[int, tuple[WorkerConnection, float]] = {}
         self.fps = fps
         self.outgoing: list[tuple] = []
         self.counts: dict[str, int] = {}
@@ -327,6 +351,10 @@ class Worker:
             conn = self.sessions.get(msg[1])
             if conn is not None:
                 conn.session.request_stop()
+        elif kind == "text":  # the front's (a ping, "stopping") for a handed socket
+            conn = self.sessions.get(msg[1]) or self.releasing.get(msg[1], (None,))[0]
+            if conn is not None and conn.handed is not None:
+                conn.handed.send(msg[2])
         elif kind == "stopping":  # the server stops: every session ends as if its tab closed
             self.host.stopping = True
             self.exiting = True
@@ -339,10 +367,18 @@ class Worker:
         self.states.want(self.config, seed)
 
     def open(self, number: int, participant: str | None, user_agent: str, options: dict,
-             phase: float | None = None) -> None:  # fmt: skip
+             phase: float | None = None, handed: bool = False) -> None:  # fmt: skip
+        from collector.web.endings import NOT_RECORDED
         from collector.web.screen import Screen
 
         conn = WorkerConnection(self, number, participant, user_agent, phase)
+        if handed:
+            try:
+                conn.handed = HandedSocket(receive_socket(self.channel, number), self.timings)
+            except (OSError, AttributeError) as exc:
+                self.outgoing.append(("log", f"{conn.name}: its socket did not come: {exc}"))
+                self.outgoing.append(("error", number, NOT_RECORDED))
+                return
         if options.get("seed") is None and self.seeds:
             options = {**options, "seed": self.seeds.popleft()}  # its first game's state asked
         try:
@@ -353,17 +389,25 @@ class Worker:
                 episode_attrs=conn.episode_attrs,
             )  # fmt: skip
         except InvadersError as exc:
-            self.outgoing.append(("error", number, str(exc)))
+            self.refuse(conn, str(exc))
             return
         except Exception as exc:  # a bug: this session is refused, the worker goes on
-            from collector.web.endings import NOT_RECORDED
-
             self.outgoing.append(("log", f"{conn.name}: the session failed to start: {exc!r}"))
-            self.outgoing.append(("error", number, NOT_RECORDED))
+            self.refuse(conn, NOT_RECORDED)
             return
         conn.session, conn.screen = session, Screen(conn)
         self.sessions[number] = conn
         self.states.want(session.config, session.base_seed, urgent=True)  # its first game's
+
+    def refuse(self, conn: WorkerConnection, text: str) -> None:
+        """A session that did not start: its socket given back untouched, the front tells."""
+        if conn.handed is not None:
+            conn.handed.close()
+        self.outgoing.append(("error", conn.number, text))
+
+    def handed_sockets(self) -> list[HandedSocket]:
+        conns = [*self.sessions.values(), *(c for c, _ in self.releasing.values())]
+        return [c.handed for c in conns if c.handed is not None]
 
     def waiting(self, timeout: float) -> bool:
         """Whether the front has sent something, waiting up to ``timeout`` s for it: select's
@@ -372,9 +416,12 @@ class Worker:
         (~25 us, several times a frame)."""
         maker = self.states.fileno()
         fds = [self.pipe_fd] if maker is None else [self.pipe_fd, maker]
-        ready = select.select(fds, [], [], timeout)[0]
+        behind = [h for h in self.handed_sockets() if h.waiting]  # a slow client's rest
+        ready, writable, _ = select.select(fds, behind, [], timeout)
         if maker is not None and maker in ready:
             self.states.receive()
+        for handed in writable:
+            handed.flush()
         return self.pipe_fd in ready
 
     def read(self, timeout: float) -> bool:
@@ -516,17 +563,48 @@ class Worker:
             end_play(self.host, conn, session, failure)
         except Exception as exc:  # still the end of the session: the front settles it
             self.outgoing.append(("log", f"{conn.name}: telling its end failed: {exc!r}"))
-        self.outgoing.append(("done", conn.number))
+        if conn.handed is not None:  # "done" once its last messages are written
+            self.releasing[conn.number] = (conn, time.monotonic() + RELEASE_WAIT_S)
+        else:
+            self.outgoing.append(("done", conn.number))
         self.counts_due = 0.0  # every count told with the session's end
         del self.sessions[conn.number]
+
+    def write_sockets(self) -> None:
+        """Write what this tick queued for the handed sockets; give back (tell the front:
+        "done") those of ended sessions once their last messages are written, or cut them
+        (their client does not read) after RELEASE_WAIT_S."""
+        for conn in self.sessions.values():
+            if conn.handed is not None and conn.handed.waiting:
+                conn.handed.flush()
+        now = time.monotonic()
+        for number, (conn, deadline) in list(self.releasing.items()):
+            written = conn.handed.flush()
+            if written or now >= deadline:
+                self.take_sent(conn.handed)
+                conn.handed.close()
+                del self.releasing[number]
+                self.outgoing.append(("done", number) if written else ("done", number, "cut"))
+
+    def take_sent(self, handed: HandedSocket) -> None:
+        counts, timings = handed.take_stats()
+        self.host.count(**counts)
+        for mine, its in zip(self.sent_timings, timings, strict=True):
+            mine += its
 
     def flush(self) -> bool:
         # Frames recorded are told at most every COUNTS_EVERY_S (a message and the front's
         # lock each tick otherwise); any other count (a session saved or not) at once, and all
         # with a session's end.
         now = time.monotonic()
-        if self.counts and (now >= self.counts_due or self.counts.keys() != {"frames_recorded"}):
+        if now >= self.counts_due:
+            for handed in self.handed_sockets():
+                self.take_sent(handed)
+        if self.counts and (now >= self.counts_due or not self.counts.keys() <= PERIODIC_COUNTS):
             self.outgoing.append(("count", self.counts))
+            if self.sent_timings[0]:
+                self.outgoing.append(("timings", *self.sent_timings))
+                self.sent_timings = ([], [], [])
             self.counts = {}
             self.counts_due = now + COUNTS_EVERY_S
         if not self.outgoing:
@@ -541,7 +619,7 @@ class Worker:
     def run(self) -> None:
         front = True
         while True:
-            if not self.sessions:
+            if not self.sessions and not self.releasing:
                 if self.exiting or not front:
                     break
                 if self.states.pipe is not None and len(self.seeds) < self.seeds_ahead:
@@ -557,16 +635,24 @@ class Worker:
                     front = front and self.read(IDLE_WAIT_S)  # woken by the front or maker
                 continue
             # Until the earliest deadline, woken at once by a message from the front.
-            wait = 0.0 if self.fps is None else max(self.next_due() - time.perf_counter(), 0.0)
+            if not self.sessions:  # only sockets being given back: their client is slow
+                wait = FINALISER_POLL_S
+            elif self.fps is None:
+                wait = 0.0
+            else:
+                wait = max(self.next_due() - time.perf_counter(), 0.0)
             if front:
                 front = self.read(wait)
             else:
                 time.sleep(wait)
             if not front and not self.exiting:  # the front has gone: save every session
                 self.exiting = True
+                # Pages whose socket is this worker's hear it from here: saved, the study over.
+                self.host.stopping = True
                 for conn in self.sessions.values():
                     conn.session.request_stop()
             self.tick()
+            self.write_sockets()
             if front:
                 front = self.flush()
             else:
@@ -578,7 +664,8 @@ class Worker:
 
 
 def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
-                frame_level: int | None = None, seeds: int = SEEDS_AHEAD) -> None:  # fmt: skip
+                frame_level: int | None = None, seeds: int = SEEDS_AHEAD, channel: Any = None,
+                timings: bool = True) -> None:  # fmt: skip
     """A worker process: ignores Ctrl-C and SIGTERM (its front stops it), runs its sessions."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
@@ -586,7 +673,10 @@ def worker_main(pipe, study, out_dir: str, fps: float | None, allow_slow: bool,
     # the tick wait up to the switch interval (5 ms by default) for a frame due now.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     start_states = os.environ.get(START_STATES_ENV, "1") != "0"
-    worker = Worker(pipe, study, out_dir, fps, allow_slow, frame_level, start_states, seeds)
+    if channel is not None:  # a socketpair's end (a Connection): the passed sockets' way
+        channel = channel_socket(channel)
+    worker = Worker(pipe, study, out_dir, fps, allow_slow, frame_level, start_states, seeds,
+                    channel, timings)  # fmt: skip
     try:
         if not start_states:
             worker.make_spare()  # for the first session (with them, made already); more idle
@@ -627,6 +717,7 @@ class WorkerHandle:
     warm: bool = False
     gone: bool = False
     poller: Any = None  # a select.poll of the pipe (whether more is waiting)
+    channel: socket.socket | None = None  # where sessions' sockets are passed (handoff.py)
 
 
 class WorkerPool:
@@ -643,19 +734,27 @@ class WorkerPool:
         self.started = 0
         self.died = 0
         self.phases: dict[int, float] = {}  # session number -> its frames' phase in the period
+        #: play sessions' websockets are handed to their workers (collector/web/handoff.py)
+        self.handoff = handoff_supported()
 
     def _start_one(self, index: int) -> WorkerHandle:
         front_end, worker_end = self.context.Pipe(duplex=True)
+        channel = worker_channel = None
+        if self.handoff:
+            channel, worker_channel = self.context.Pipe(duplex=True)
         s = self.server
         process = self.context.Process(
             target=worker_main, name=f"invaders serve worker {index}",
             args=(worker_end, s.study, str(s.out_dir), s.fps, s.allow_slow, s.frame_level,
-                  seeds_ahead(s.max_sessions, self.n)),
+                  seeds_ahead(s.max_sessions, self.n), worker_channel, s.stats.timings),
             daemon=True,
         )  # fmt: skip
         process.start()
         worker_end.close()
-        handle = WorkerHandle(index, process, front_end, poller=select.poll())
+        if channel is not None:
+            worker_channel.close()
+            channel = channel_socket(channel)
+        handle = WorkerHandle(index, process, front_end, poller=select.poll(), channel=channel)
         handle.poller.register(front_end.fileno(), select.POLLIN)
         self.loop.add_reader(front_end.fileno(), self._readable, handle)
         self.started += 1
@@ -706,8 +805,29 @@ class WorkerPool:
         # together and one waited for a core.
         phase = widest_gap_middle(list(self.phases.values()), 1.0) or 0.0
         self.phases[conn.number] = phase
+        conn.handed = self._hand(worker, conn)
         self._send(worker, ("open", conn.number, conn.participant, conn.user_agent, options,
-                            phase))  # fmt: skip
+                            phase, conn.handed))  # fmt: skip
+
+    def _hand(self, worker: WorkerHandle, conn) -> bool:
+        """Pass ``conn``'s socket to ``worker`` (before the "open" that names it), if it asked
+        (:attr:`Connection.handoff`) and nothing of the front's waits to be written to it."""
+        if not conn.handoff or worker.channel is None or worker.gone or conn.transport is None:
+            return False
+        transport = conn.transport
+        sock = transport.get_extra_info("socket")
+        if sock is None or transport.get_write_buffer_size():
+            return False
+        try:
+            send_socket(worker.channel, conn.number, sock.fileno())
+        except OSError:
+            return False
+        return True
+
+    def write(self, conn, item: Any) -> None:
+        """Something the front says to a page whose socket is its worker's (a ping, an
+        error): written by the worker between its frames."""
+        self._send(conn.worker, ("text", conn.number, item))
 
     def key(self, conn, key) -> None:
         self._send(conn.worker, ("key", conn.number, key))
@@ -748,6 +868,11 @@ class WorkerPool:
                 conn.deliver(item[2], item[3])
         elif kind == "count":
             server.count(**item[1])
+        elif kind == "timings":  # of the frames a worker wrote to handed sockets
+            stats = server.stats
+            stats.lateness_s += item[1]
+            stats.handoff_s += item[2]
+            stats.sent_at += item[3]
         elif kind == "log":
             server.log(item[1])
         elif kind == "journal":
@@ -760,6 +885,8 @@ class WorkerPool:
             worker.journals.pop(item[1], None)
             if conn is None:
                 return
+            conn.handed = False  # the socket is the front's again
+            conn.cut = kind == "done" and len(item) > 2  # its last messages did not all go out
             if kind == "error":
                 conn.deliver(json.dumps({"t": "error", "text": item[2]}))
             conn.deliver(_STOP)
@@ -783,6 +910,8 @@ class WorkerPool:
             self.loop.remove_reader(worker.pipe.fileno())
         with contextlib.suppress(Exception):
             worker.pipe.close()
+        if worker.channel is not None:
+            worker.channel.close()
         worker.process.join(1.0)
         code = worker.process.exitcode
         if worker.sessions or not self.server.stopping:
@@ -790,6 +919,7 @@ class WorkerPool:
             self.server.log(f"worker process {worker.index} ended (exit code {code})")
         for number, conn in list(worker.sessions.items()):
             self.phases.pop(number, None)
+            conn.handed = False
             path = worker.journals.get(number)
             kept = path is not None and journal_path(Path(path)).exists()
             line = f"{conn.name}: NOT saved: its worker process ended (exit code {code})"

@@ -8,8 +8,8 @@
 // The keys the server accepts (its ALLOWED_CODES, sent with the study); others stay the page's.
 let CODES = new Set();
 let study = null;
-// The server pings every 0.5 s: this long without a word from it, the page says the
-// connection is lost (and goes back to the game if it comes back); after GIVE_UP_MS it stops.
+// The server pings every 0.5 s: this long without a ping, the page says the connection is
+// lost (and goes back to the game if the pings come back); after GIVE_UP_MS it stops.
 const SILENT_MS = 1500;
 const GIVE_UP_MS = 20000;
 // Leaving while a part runs asks first (a game in progress would end).
@@ -293,18 +293,22 @@ function playOver(ws, resolve) {
   };
 
   ws.addEventListener("message", (e) => {
-    lastHeard = performance.now();
-    if (lost && !told) {  // the server is back
-      lost = false;
-      show("game");
-    }
     if (typeof e.data !== "string") {
       const data = e.data;
       decoding = decoding.then(() => draw(data));  // in order
       return;
     }
     const m = JSON.parse(e.data);
-    if (m.t === "ping") send({ t: "pong", id: m.id });
+    if (m.t === "ping") {
+      // Only the pings say the server's front is alive: a game's frames and texts come from
+      // the process that plays it, which goes on while the front is stopped or starved.
+      lastHeard = performance.now();
+      if (lost && !told) {  // the server is back
+        lost = false;
+        show("game");
+      }
+      send({ t: "pong", id: m.id });
+    }
     else if (m.t === "screen") screen(m);
     else if (m.t === "palette") for (const [v, r, g, b] of m.entries) palette.set([r, g, b], v * 3);
     else if (m.t === "end") ended = m;
