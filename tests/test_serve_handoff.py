@@ -27,7 +27,7 @@ from collector.web.handoff import (
     send_socket,
 )
 
-from .test_serve_safety import PLAY, local_server, post_session
+from .test_serve_safety import PLAY, local_server, silent_page
 
 aiohttp = pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp)")
 linux_only = pytest.mark.skipif(sys.platform != "linux", reason="the handoff is Linux's")
@@ -124,26 +124,8 @@ def test_a_silent_page_whose_socket_is_its_workers_is_closed_by_the_servers_ping
     with local_server(
         tmp_path / "out", PLAY, max_sessions=1, pong_timeout_s=2.0, workers=1
     ) as local:
-
-        async def silent():
-            async with aiohttp.ClientSession() as http:
-                _, body = await post_session(http, local.url)
-                ws = await http.ws_connect(
-                    local.url + "ws/" + body["token"] + "?participant=P1", autoping=False
-                )
-                deadline = time.monotonic() + 60
-                while not any(c.handed for c in local.server.connections):
-                    assert time.monotonic() < deadline, local.log
-                    await asyncio.sleep(0.02)
-                opened = time.monotonic()
-                while local.server.connections and time.monotonic() - opened < 30:
-                    await asyncio.sleep(0.05)  # never reading: no pong is ever sent
-                closed_after = time.monotonic() - opened
-                await ws.close()
-                status, _ = await post_session(http, local.url)  # its place is free
-                return closed_after, status
-
-        closed_after, status = asyncio.run(silent())
+        handed = lambda: any(c.handed for c in local.server.connections)  # noqa: E731
+        closed_after, status = asyncio.run(silent_page(local, handed, "?participant=P1"))
         log = list(local.log)
     assert closed_after < 2.0 + 5.0 and status == 200, (closed_after, log)
     assert any("no answer to 2 s of pings" in line for line in log), log

@@ -36,7 +36,7 @@ from collector.web.study import Judging, Study
 from .conftest import run_cli
 from .test_full_disk import disk, fill, small_disk  # noqa: F401 (fixtures)
 from .test_judge import agent_path  # noqa: F401 (the fixture)
-from .test_serve import DEADLINE_S, Participant, serving, study_file, wait_for
+from .test_serve import DEADLINE_S, Participant, serving, study_file
 
 aiohttp = pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp)")
 
@@ -396,6 +396,25 @@ def test_tokens_hold_no_place_expire_and_are_limited_per_address(tmp_path):
     assert code == 1013 and json.loads(texts[0]) == {"t": "error", "text": web.STUDY_FULL}
 
 
+async def silent_page(local: Local, opened, query: str = "") -> tuple[float, int]:
+    """A websocket that neither reads nor sends: how long after ``opened()`` first held the
+    server took to close it, and the status of the next session's request (its place free)."""
+    async with aiohttp.ClientSession() as http:
+        _, body = await post_session(http, local.url)
+        ws = await http.ws_connect(local.url + "ws/" + body["token"] + query, autoping=False)
+        deadline = time.monotonic() + DEADLINE_S
+        while not opened():
+            assert time.monotonic() < deadline, local.log
+            await asyncio.sleep(0.02)
+        since = time.monotonic()
+        while local.server.connections and time.monotonic() - since < 30:
+            await asyncio.sleep(0.05)  # never reading: no pong is ever sent
+        closed_after = time.monotonic() - since
+        await ws.close()
+        status, _ = await post_session(http, local.url)  # its place is free
+        return closed_after, status
+
+
 def test_a_silent_websocket_and_idle_sockets_are_closed(tmp_path):
     """A websocket that neither reads nor sends is closed by the heartbeat and frees its place;
     a TCP socket that sends nothing, or headers that never end, or a body that never comes, is
@@ -404,20 +423,7 @@ def test_a_silent_websocket_and_idle_sockets_are_closed(tmp_path):
     with local_server(tmp_path / "out", PLAY, **options) as local:
         port = int(local.url.rsplit(":", 1)[1].strip("/"))
 
-        async def silent():
-            async with aiohttp.ClientSession() as http:
-                _, body = await post_session(http, local.url)
-                ws = await http.ws_connect(local.url + "ws/" + body["token"], autoping=False)
-                wait_for(lambda: local.server.connections, "the session", 30)
-                opened = time.monotonic()
-                while local.server.connections and time.monotonic() - opened < 30:
-                    await asyncio.sleep(0.05)  # never reading: no pong is ever sent
-                closed_after = time.monotonic() - opened
-                await ws.close()
-                status, _ = await post_session(http, local.url)  # its place is free
-                return closed_after, status
-
-        closed_after, status = asyncio.run(silent())
+        closed_after, status = asyncio.run(silent_page(local, lambda: local.server.connections))
         assert closed_after < 0.4 * 1.5 + 2.0 and status == 200, closed_after
         assert any("silent for 0.6 s" in line for line in local.log), local.log
 
