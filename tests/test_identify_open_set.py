@@ -124,12 +124,12 @@ def test_the_attribution_rule(imitator, own, floor, passes):
 
 
 def test_unknown_clips_are_no_players_in_the_attribution(trained, random_play):
-    from analysis.per_player import _attributed
+    from analysis.per_player import attributed_share
 
     _, run = trained
     identifier = load_identifier(run)
     random = RecordingDataset(random_play, val_fraction=0.0)
     episodes = random.all.episodes
     named = np.concatenate([identifier.episode_answers(e)[1] for e in episodes])
-    shares = [_attributed(identifier, episodes, p)[0] for p in identifier.players]
+    shares = [attributed_share(identifier, episodes, p)[0] for p in identifier.players]
     assert sum(shares) == pytest.approx(np.mean(named >= 0)) and sum(shares) < 0.5
