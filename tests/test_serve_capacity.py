@@ -29,7 +29,7 @@ def test_sessions_arriving_while_a_worker_starts_are_spread_over_every_worker():
     """A crowd that arrives with the server: one worker is ready, the other still starting.
     Every session used to go to the ready one (16 of 16 on one worker of two); now a starting
     worker takes its share (its messages wait in its pipe)."""
-    from collector.web.workers import WorkerHandle, WorkerPool
+    from collector.web.pool import WorkerHandle, WorkerPool
 
     server = SimpleNamespace(play_options=lambda conn: {})
     pool = WorkerPool(server, 2)
@@ -54,7 +54,8 @@ def test_sessions_frames_are_spread_over_the_period_across_every_worker():
     """The front gives each play session a phase of the 60 Hz period, the middle of the widest
     gap between all its sessions' (whichever worker plays them), freed when the session ends;
     a worker starts that session's schedule at that phase of the machine's clock."""
-    from collector.web.workers import Worker, WorkerConnection, WorkerHandle, WorkerPool
+    from collector.web.pool import WorkerHandle, WorkerPool
+    from collector.web.workers import Worker, WorkerConnection
 
     pool = WorkerPool(SimpleNamespace(play_options=lambda conn: {}), 2)
     pool.workers = [WorkerHandle(i, None, SentPipe(), ready=True, warm=True) for i in range(2)]
@@ -87,7 +88,7 @@ def test_the_address_waits_for_every_worker_to_be_warm_and_sessions_go_to_warm_o
     arrived: their emulators and first start states made on the cores its games needed). Now
     :meth:`WorkerPool.warm` returns only when every worker is warm (or gone), and a session
     goes to the least busy worker, a warm one before a cold one."""
-    from collector.web.workers import WorkerHandle, WorkerPool
+    from collector.web.pool import WorkerHandle, WorkerPool
 
     pool = WorkerPool(SimpleNamespace(play_options=lambda conn: {}), 3)
     pool.workers = [WorkerHandle(i, None, SentPipe(), ready=True) for i in range(3)]

@@ -21,7 +21,7 @@ from .test_serve import DEADLINE_S, Participant, run, serving, study_file, wait_
 
 pytest.importorskip("aiohttp", reason="the server needs the extra 'web' (aiohttp)")
 
-from collector.web.workers import WORKER_DIED_KEPT
+from collector.web.pool import WORKER_DIED_KEPT
 
 
 def process_children() -> dict[int, list[tuple[int, bytes]]]:

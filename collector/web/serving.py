@@ -1,5 +1,5 @@
 """Running a :class:`collector.web.server.StudyServer`: its aiohttp site on a socket and, when
-it has workers, the worker processes (:class:`collector.web.workers.WorkerPool`) that play its
+it has workers, the worker processes (:class:`collector.web.pool.WorkerPool`) that play its
 sessions, until asked to stop. Above both modules, so that neither imports the other back.
 """
 
@@ -11,8 +11,8 @@ from collections.abc import Callable
 
 from aiohttp import web
 
+from collector.web.pool import WARM_WAIT_S, WorkerPool
 from collector.web.server import StudyServer
-from collector.web.workers import WARM_WAIT_S, WorkerPool
 
 
 async def serve(server: StudyServer, sock: socket.socket, stop: asyncio.Event,

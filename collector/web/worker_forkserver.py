@@ -1,5 +1,5 @@
 """Imported by the forkserver that a study server's workers are forked from (the last of
-:data:`collector.web.workers.WORKER_PRELOAD`), and nowhere else: it makes that process ignore
+:data:`collector.web.pool.WORKER_PRELOAD`), and nowhere else: it makes that process ignore
 SIGTERM, as the workers themselves do.
 
 A SIGTERM to the server's process group (``kill -- -PGID``, a service manager) would otherwise
